@@ -1,0 +1,1 @@
+//! The render farm (issue 3).

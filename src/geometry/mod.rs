@@ -1,0 +1,1 @@
+//! Geometry: rays, shapes, BVH and portals. All in world space, `f64`.

@@ -1,0 +1,15 @@
+//! Scenes: the description, its parsers, validation, and the built scene.
+//!
+//! - [`model`]: the description ([`SceneDesc`]), serde-ready; JSON is its
+//!   serde form.
+//! - [`parse`]: the paper's `.obj`-extended text format (`tobj` reads meshes).
+//! - [`validate`]: checks that every parser shares (links, radii, normals...).
+//! - [`build`]: turns a valid description into a traceable [`Scene`].
+
+pub mod build;
+pub mod model;
+pub mod parse;
+pub mod validate;
+
+pub use build::{BuildError, Scene};
+pub use model::SceneDesc;

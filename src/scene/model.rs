@@ -1,0 +1,136 @@
+//! The scene description: what a scene file says, before anything is built.
+//!
+//! This is the form that travels: the `.obj`-extended parser produces it, JSON
+//! (serde) reads and writes it, and the HTTP API carries it. It holds plain
+//! numbers only; [`crate::scene::build`] turns it into a traceable scene.
+//!
+//! Units and spaces: all positions are world space, lengths in scene units,
+//! angles of portals in radians (as in the paper), the camera's field of view
+//! in degrees. Colours are linear RGB.
+
+use serde::{Deserialize, Serialize};
+
+/// Linear RGB triple as written in scene files.
+pub type Rgb = [f64; 3];
+/// A point or direction in world space.
+pub type Point = [f64; 3];
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SceneDesc {
+    pub camera: CameraDesc,
+    /// Defaults the scene proposes; render options override them.
+    #[serde(default)]
+    pub defaults: SceneDefaults,
+    /// Radiance of every ray that escapes the scene.
+    #[serde(default)]
+    pub background: Rgb,
+    #[serde(default)]
+    pub materials: Vec<MaterialDesc>,
+    #[serde(default)]
+    pub shapes: Vec<ShapeDesc>,
+    #[serde(default)]
+    pub meshes: Vec<MeshDesc>,
+    #[serde(default)]
+    pub point_lights: Vec<PointLightDesc>,
+    #[serde(default)]
+    pub portals: Vec<PortalDesc>,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct CameraDesc {
+    pub eye: Point,
+    pub target: Point,
+    pub up: Point,
+    /// Vertical field of view in degrees, in (0, 180).
+    pub vfov_deg: f64,
+    /// Lens diameter in scene units; 0 is a pinhole.
+    #[serde(default)]
+    pub aperture: f64,
+    /// Distance from the eye to the plane in focus; used when `aperture > 0`.
+    #[serde(default)]
+    pub focus_distance: Option<f64>,
+}
+
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SceneDefaults {
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub width: Option<u32>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub height: Option<u32>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub samples: Option<u32>,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct MaterialDesc {
+    pub name: String,
+    pub kind: MaterialKind,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "type", rename_all = "lowercase", deny_unknown_fields)]
+pub enum MaterialKind {
+    /// Lambertian reflection with this albedo (each channel in [0, 1]).
+    Diffuse { albedo: Rgb },
+    /// Perfect specular reflection, tinted.
+    Mirror { tint: Rgb },
+    /// Glossy reflection around the mirror direction; roughness in (0, 1].
+    Glossy { tint: Rgb, roughness: f64 },
+    /// Emits this radiance from its front side; reflects nothing.
+    Emissive { radiance: Rgb },
+}
+
+/// An analytic shape. `material` names a [`MaterialDesc`].
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "type", rename_all = "lowercase", deny_unknown_fields)]
+pub enum ShapeDesc {
+    Sphere { center: Point, radius: f64, material: String },
+    /// Infinite plane through `point`; front side is `normal`.
+    Plane { point: Point, normal: Point, material: String },
+    /// Parallelogram `origin + a*edge1 + b*edge2`, `a, b` in [0, 1];
+    /// front side is `edge1 x edge2`.
+    Quad { origin: Point, edge1: Point, edge2: Point, material: String },
+    /// Disc; front side is `normal`.
+    Disc { center: Point, normal: Point, radius: f64, material: String },
+}
+
+/// A triangle mesh, already resolved from OBJ (`v`/`f`, or an external file).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct MeshDesc {
+    pub name: String,
+    pub positions: Vec<Point>,
+    /// Vertex indices, three per triangle, into `positions`.
+    pub triangles: Vec<[u32; 3]>,
+    /// Material name per triangle (same length as `triangles`).
+    pub materials: Vec<String>,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PointLightDesc {
+    pub position: Point,
+    /// Radiant intensity per channel (W/sr).
+    pub intensity: Rgb,
+}
+
+/// A portal disc, exactly the paper's six parameters (DESIGN.md section 1).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PortalDesc {
+    pub name: String,
+    pub center: Point,
+    /// Rotation in the x-y plane, radians.
+    pub theta: f64,
+    /// Rotation in the x-z plane, radians (applied before `theta`).
+    pub phi: f64,
+    /// Turn of the baseline about the normal, radians.
+    pub rho: f64,
+    pub radius: f64,
+    /// Name of the linked portal (not itself).
+    pub link: String,
+}

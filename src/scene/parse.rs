@@ -1,0 +1,1 @@
+//! The `.obj`-extended scene parser.

@@ -1,0 +1,1 @@
+//! Scene validation shared by every front end.
