@@ -1,6 +1,213 @@
-//! The command line.
+//! The `portalfarm` command line. `main.rs` only calls [`main`].
+//!
+//! - `render`: a local render with a progress bar and a one-line summary.
+//! - `convert`: scene files between the `.obj`-extended format and JSON.
+//! - `serve`, `coordinator`, `worker`, `submit`: the farm roles ([`farm`]).
+
+pub mod farm;
+
+use std::error::Error;
+use std::path::{Path, PathBuf};
 use std::process::ExitCode;
+use std::time::Instant;
+
+use clap::{Parser, Subcommand};
+use indicatif::{ProgressBar, ProgressStyle};
+
+use crate::farm::image::{self, ImageFormat};
+use crate::render::integrator::Context;
+use crate::render::{Limits, render_frame, render_sample};
+use crate::scene::{Scene, parse};
+
+#[derive(Debug, Parser)]
+#[command(
+    name = "portalfarm",
+    version,
+    about = "Ray tracing scenes with viewing portals, locally or on a render farm"
+)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Debug, Subcommand)]
+enum Command {
+    /// Render a scene locally.
+    Render(RenderArgs),
+    /// Convert a scene between the .obj-extended format and JSON (by extension).
+    Convert(ConvertArgs),
+    /// Coordinator plus in-process workers, in one process.
+    Serve(farm::ServeArgs),
+    /// The coordinator alone (REST API, scheduler, store).
+    Coordinator(farm::CoordinatorArgs),
+    /// A worker that renders units leased from a coordinator.
+    Worker(farm::WorkerArgs),
+    /// Submit a scene to a coordinator, optionally wait and save the image.
+    Submit(farm::SubmitArgs),
+}
+
+#[derive(Debug, clap::Args)]
+struct RenderArgs {
+    /// Scene file (.obj-extended or .json).
+    scene: PathBuf,
+    /// Output image: .png (8-bit sRGB), .pfm or .exr (linear float).
+    #[arg(short, long)]
+    output: Option<PathBuf>,
+    #[command(flatten)]
+    opts: farm::FarmRenderOpts,
+    /// Worker threads (default: all cores). Never changes the image.
+    #[arg(long)]
+    threads: Option<usize>,
+    /// Trace one sample `x,y,s` and print its radiance instead of rendering.
+    #[arg(long, value_parser = parse_debug_pixel)]
+    debug_pixel: Option<(u32, u32, u32)>,
+    /// No progress bar.
+    #[arg(long, short)]
+    quiet: bool,
+}
+
+#[derive(Debug, clap::Args)]
+struct ConvertArgs {
+    /// Input scene (.obj-extended or .json).
+    input: PathBuf,
+    /// Output scene (.json or .obj).
+    #[arg(short, long)]
+    output: PathBuf,
+}
+
+fn parse_debug_pixel(s: &str) -> Result<(u32, u32, u32), String> {
+    let parts: Vec<&str> = s.split(',').map(str::trim).collect();
+    let [x, y, n] = parts.as_slice() else {
+        return Err("expected x,y,s".into());
+    };
+    let num = |v: &str| v.parse::<u32>().map_err(|e| format!("`{v}`: {e}"));
+    Ok((num(x)?, num(y)?, num(n)?))
+}
 
 pub fn main() -> ExitCode {
-    ExitCode::SUCCESS
+    let cli = Cli::parse();
+    init_tracing();
+    let result = match cli.command {
+        Command::Render(a) => render(a),
+        Command::Convert(a) => convert(a),
+        Command::Serve(a) => farm::run_serve(a),
+        Command::Coordinator(a) => farm::run_coordinator(a),
+        Command::Worker(a) => farm::run_worker(a),
+        Command::Submit(a) => farm::run_submit(a),
+    };
+    match result {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("error: {e}");
+            ExitCode::FAILURE
+        }
+    }
+}
+
+fn init_tracing() {
+    let filter = tracing_subscriber::EnvFilter::try_from_default_env()
+        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info"));
+    let _ = tracing_subscriber::fmt()
+        .with_env_filter(filter)
+        .with_writer(std::io::stderr)
+        .try_init();
+}
+
+/// Loads and builds a scene file, errors carrying file and line.
+pub fn load_scene(path: &Path) -> Result<(crate::scene::SceneDesc, Scene), Box<dyn Error>> {
+    let desc = parse::load_file(path)?;
+    let scene = Scene::build(&desc).map_err(|e| format!("{}: {e}", path.display()))?;
+    Ok((desc, scene))
+}
+
+fn render(args: RenderArgs) -> Result<(), Box<dyn Error>> {
+    let (desc, scene) = load_scene(&args.scene)?;
+    let settings = args
+        .opts
+        .overrides()
+        .resolve(&desc.defaults, &Limits::default())?;
+    if let Some((x, y, s)) = args.debug_pixel {
+        if x >= settings.width || y >= settings.height || s >= settings.spp {
+            return Err(format!(
+                "--debug-pixel {x},{y},{s} is outside {}x{} at {} spp",
+                settings.width, settings.height, settings.spp
+            )
+            .into());
+        }
+        let ctx = Context::new(&scene, &settings);
+        let (l, stats) = render_sample(&ctx, x, y, s);
+        println!(
+            "pixel ({x}, {y}) sample {s}: radiance {:.9} {:.9} {:.9}, {} rays",
+            l.x, l.y, l.z, stats.rays
+        );
+        return Ok(());
+    }
+    let output = args
+        .output
+        .unwrap_or_else(|| args.scene.with_extension("png"));
+    let format = ImageFormat::from_path(&output).ok_or_else(|| {
+        format!(
+            "{}: unknown image format (use .png, .pfm or .exr)",
+            output.display()
+        )
+    })?;
+    let pool = rayon::ThreadPoolBuilder::new()
+        .num_threads(args.threads.unwrap_or(0))
+        .build()?;
+    let total = u64::from(settings.width) * u64::from(settings.height) * u64::from(settings.spp);
+    let bar = if args.quiet {
+        ProgressBar::hidden()
+    } else {
+        ProgressBar::new(total)
+    };
+    bar.set_style(
+        ProgressStyle::with_template("{bar:40} {percent:>3}% {elapsed} eta {eta}")
+            .unwrap_or_else(|_| ProgressStyle::default_bar()),
+    );
+    let start = Instant::now();
+    let (film, stats) =
+        pool.install(|| render_frame(&scene, &settings, &|done| bar.set_position(done)));
+    let secs = start.elapsed().as_secs_f64();
+    bar.finish_and_clear();
+    let bytes = image::encode(&film, format)?;
+    std::fs::write(&output, bytes).map_err(|e| format!("{}: {e}", output.display()))?;
+    for nf in stats.non_finite.iter().take(5) {
+        eprintln!(
+            "warning: non-finite sample at pixel ({}, {}) sample {} (counted as zero)",
+            nf.x, nf.y, nf.sample
+        );
+    }
+    if stats.non_finite.len() > 5 {
+        eprintln!(
+            "warning: {} non-finite samples in all",
+            stats.non_finite.len()
+        );
+    }
+    println!(
+        "{}x{}, {} spp, {:.2} s, {:.1} M rays, {:.2} M rays/s -> {}",
+        settings.width,
+        settings.height,
+        settings.spp,
+        secs,
+        stats.rays as f64 / 1e6,
+        stats.rays as f64 / 1e6 / secs.max(1e-9),
+        output.display()
+    );
+    Ok(())
+}
+
+fn convert(args: ConvertArgs) -> Result<(), Box<dyn Error>> {
+    let desc = parse::load_file(&args.input)?;
+    let ext = args
+        .output
+        .extension()
+        .and_then(|e| e.to_str())
+        .unwrap_or("");
+    let text = match ext {
+        "json" => serde_json::to_string_pretty(&desc)? + "\n",
+        "obj" => crate::scene::write::to_obj(&desc),
+        _ => return Err(format!("{}: write .json or .obj", args.output.display()).into()),
+    };
+    std::fs::write(&args.output, text).map_err(|e| format!("{}: {e}", args.output.display()))?;
+    Ok(())
 }

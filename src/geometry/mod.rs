@@ -1,1 +1,18 @@
-//! Geometry: rays, shapes, BVH and portals. All in world space, `f64`.
+//! Geometry: rays, analytic shapes, triangles, the BVH, and portals.
+//!
+//! Everything is world space in `f64`: scenes may sit 1e5 from the origin and
+//! portals may differ in size by 1e6, where `f32` runs out of digits.
+//!
+//! - [`ray`]: rays and the scale-aware origin offset for spawned rays.
+//! - [`shapes`]: sphere (stable form), plane, quad, disc, triangle.
+//! - [`bvh`]: a SAH bounding-volume hierarchy over finite primitives.
+//! - [`portal`]: the portal frame, ray-portal hit, and the teleport transform.
+
+pub mod bvh;
+pub mod portal;
+pub mod ray;
+pub mod shapes;
+
+pub use glam::DVec3 as Vec3;
+pub use portal::Portal;
+pub use ray::Ray;

@@ -17,7 +17,9 @@ pub const FIXED_ONE: f64 = (1u64 << FIXED_FRAC_BITS) as f64;
 
 /// A pixel rectangle, half-open: `x0 <= x < x1`, `y0 <= y < y1`, with `y`
 /// growing downwards from the top row of the image.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize)]
+#[derive(
+    Debug, Clone, Copy, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize, utoipa::ToSchema,
+)]
 pub struct Rect {
     pub x0: u32,
     pub y0: u32,

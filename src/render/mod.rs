@@ -1,9 +1,22 @@
 //! Rendering: everything between a built scene and pixels.
+//!
+//! - [`camera`]: primary rays. [`sampler`]: per-sample random numbers.
+//! - [`material`]: BSDFs. [`light`]: emitters and the light-choice table.
+//! - [`integrator`]: one sample of light transport per call (`whitted`,
+//!   `path`, `reference`), with portal lighting in its own module.
+//! - [`film`]: tile buffers and the frame they merge into.
+//! - [`tile`]: the tile loop (one integrator call per pixel sample) and the
+//!   local frame renderer. [`output`]: PNG, PFM and EXR.
 
+pub mod camera;
 pub mod film;
+pub mod integrator;
+pub mod light;
+pub mod material;
+pub mod sampler;
 pub mod settings;
 pub mod tile;
 
 pub use film::{Film, Rect, TileBuffer};
 pub use settings::{IntegratorKind, Limits, PortalLight, RenderSettings, SettingsOverrides};
-pub use tile::render_tile;
+pub use tile::{render_frame, render_sample, render_tile};

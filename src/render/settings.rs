@@ -10,7 +10,18 @@ use serde::{Deserialize, Serialize};
 use crate::scene::model::SceneDefaults;
 
 /// Which transport algorithm traces each sample.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize, clap::ValueEnum)]
+#[derive(
+    Debug,
+    Clone,
+    Copy,
+    PartialEq,
+    Eq,
+    Hash,
+    Serialize,
+    Deserialize,
+    clap::ValueEnum,
+    utoipa::ToSchema,
+)]
 #[serde(rename_all = "lowercase")]
 pub enum IntegratorKind {
     /// The paper's renderer (Cook et al. 1984): direct light at diffuse
@@ -25,7 +36,18 @@ pub enum IntegratorKind {
 
 /// How light from emitters reaches a shading point through portals
 /// (DESIGN.md section 2).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize, clap::ValueEnum)]
+#[derive(
+    Debug,
+    Clone,
+    Copy,
+    PartialEq,
+    Eq,
+    Hash,
+    Serialize,
+    Deserialize,
+    clap::ValueEnum,
+    utoipa::ToSchema,
+)]
 #[serde(rename_all = "lowercase")]
 pub enum PortalLight {
     None,
@@ -93,7 +115,7 @@ impl Default for Limits {
 }
 
 /// The options a user may set; `None` means "scene default, else built-in".
-#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize, utoipa::ToSchema)]
 #[serde(deny_unknown_fields)]
 pub struct SettingsOverrides {
     #[serde(default, skip_serializing_if = "Option::is_none")]
@@ -122,7 +144,7 @@ pub struct SettingsOverrides {
 
 /// Fully resolved settings. `tile` and `samples_per_pass` decide only how
 /// work is split; they never change a byte of the image (DESIGN.md section 3).
-#[derive(Debug, Clone, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Eq, Hash, Serialize, Deserialize, utoipa::ToSchema)]
 pub struct RenderSettings {
     pub width: u32,
     pub height: u32,

@@ -1,22 +1,104 @@
-//! Scheduling of samples over a tile (placeholder until the tracer lands).
-use std::ops::Range;
+//! Scheduling: the tile loop and the local frame renderer.
+//!
+//! The tile loop calls the integrator once per pixel sample and adds the
+//! result to the tile's buffer; it never decides anything about the image
+//! itself, so any tile can be replayed anywhere (DESIGN.md section 3).
 
-use crate::render::{Rect, RenderSettings, TileBuffer};
+use std::ops::Range;
+use std::sync::atomic::{AtomicU64, Ordering};
+
+use glam::DVec3;
+use rayon::prelude::*;
+
+use crate::render::film::NonFinite;
+use crate::render::integrator::{self, Context, SampleStats};
+use crate::render::sampler::Sampler;
+use crate::render::{Film, Rect, RenderSettings, TileBuffer};
 use crate::scene::Scene;
 
-/// Renders samples `samples` of every pixel in `rect`. The result depends only
-/// on the scene, the settings, the rectangle and the sample range.
+/// One sample of one pixel: radiance and the rays it traced. Exactly what
+/// the tile loop computes for `(x, y, s)`, for `--debug-pixel`.
+pub fn render_sample(ctx: &Context, x: u32, y: u32, s: u32) -> (DVec3, SampleStats) {
+    let mut stats = SampleStats::default();
+    let mut sampler = Sampler::new(ctx.settings.seed, x, y, s);
+    let [jx, jy] = sampler.next_2d();
+    let lens = sampler.next_2d();
+    let ray = ctx.scene.camera.ray(
+        f64::from(x) + jx,
+        f64::from(y) + jy,
+        ctx.settings.width,
+        ctx.settings.height,
+        lens,
+    );
+    let l = integrator::radiance(ctx, ray, &mut sampler, &mut stats);
+    (l, stats)
+}
+
+/// Renders samples `samples` of every pixel in `rect`. The result depends
+/// only on the scene, the settings, the rectangle and the sample range.
 pub fn render_tile(
-    _scene: &Scene,
-    _settings: &RenderSettings,
+    scene: &Scene,
+    settings: &RenderSettings,
     rect: Rect,
     samples: Range<u32>,
 ) -> TileBuffer {
-    let mut t = TileBuffer::new(rect);
-    for p in &mut t.pixels {
-        for _ in samples.clone() {
-            p.add_sample([0.5, 0.5, 0.5]);
+    let ctx = Context::new(scene, settings);
+    let mut tile = TileBuffer::new(rect);
+    let mut rays = 0;
+    let mut i = 0;
+    for y in rect.y0..rect.y1 {
+        for x in rect.x0..rect.x1 {
+            let pixel = &mut tile.pixels[i];
+            i += 1;
+            for s in samples.clone() {
+                let (l, st) = render_sample(&ctx, x, y, s);
+                rays += st.rays;
+                if !pixel.add_sample(l.to_array()) {
+                    tile.non_finite.push(NonFinite { x, y, sample: s });
+                }
+            }
         }
     }
-    t
+    tile.rays = rays;
+    tile
+}
+
+/// What a local render did.
+#[derive(Debug, Clone, Default)]
+pub struct FrameStats {
+    pub rays: u64,
+    pub non_finite: Vec<NonFinite>,
+}
+
+/// Renders the whole frame locally: tiles in parallel on the current rayon
+/// pool, each tile's samples split into the job's passes exactly as the farm
+/// would split them (it makes no difference to the bytes, by construction).
+/// `progress` receives the number of pixel samples finished so far.
+pub fn render_frame(
+    scene: &Scene,
+    settings: &RenderSettings,
+    progress: &(dyn Fn(u64) + Sync),
+) -> (Film, FrameStats) {
+    let done = AtomicU64::new(0);
+    let tiles = Rect::tiles(settings.width, settings.height, settings.tile);
+    let buffers: Vec<TileBuffer> = tiles
+        .par_iter()
+        .map(|&rect| {
+            let t = render_tile(scene, settings, rect, 0..settings.spp);
+            let n = done.fetch_add(
+                rect.area() as u64 * u64::from(settings.spp),
+                Ordering::Relaxed,
+            );
+            progress(n + rect.area() as u64 * u64::from(settings.spp));
+            t
+        })
+        .collect();
+    let mut film = Film::new(settings.width, settings.height);
+    let mut stats = FrameStats::default();
+    for b in &buffers {
+        film.merge(b);
+        stats.rays += b.rays;
+        stats.non_finite.extend_from_slice(&b.non_finite);
+    }
+    (film, stats)
 }

@@ -1,13 +1,753 @@
-//! The built scene.
-use crate::scene::model::SceneDesc;
+//! The built, traceable scene and its intersection queries.
+//!
+//! [`Scene::build`] turns a valid [`SceneDesc`] into flat arrays: analytic
+//! primitives and triangles (behind a BVH only when there are many), infinite
+//! planes, portals, materials and lights, plus tables computed once per scene
+//! (light choice, the portal chains the `image` estimator follows, the
+//! irradiance at each portal centre for `naive`). Building is deterministic:
+//! every worker that builds the same description traces the same scene.
 
-#[derive(Debug, thiserror::Error)]
+use glam::DVec3;
+
+use crate::geometry::bvh::Bvh;
+use crate::geometry::portal::PortalHit;
+use crate::geometry::ray::{offset_origin, spawn_to};
+use crate::geometry::shapes::{Aabb, Disc, Plane, Quad, Sphere, Triangle};
+use crate::geometry::{Portal, Ray};
+use crate::render::camera::Camera;
+use crate::render::light::{Light, LightPoint, LightTable};
+use crate::render::material::Material;
+use crate::scene::model::{MaterialKind, SceneDefaults, SceneDesc, ShapeDesc};
+
+#[derive(Debug, thiserror::Error, PartialEq)]
 pub enum BuildError {
-    #[error("{0}")]
-    Invalid(String),
+    #[error("unknown material `{0}`")]
+    UnknownMaterial(String),
+    #[error("portal `{0}` is linked to `{1}`, which does not exist")]
+    UnknownLink(String, String),
+    #[error("portal `{0}` is linked to itself")]
+    SelfLink(String),
+    #[error(
+        "the camera is degenerate (eye on target, up parallel to the view, or a bad field of view)"
+    )]
+    Camera,
+    #[error("{0} has a non-finite or non-positive size")]
+    Degenerate(String),
 }
+
+/// A finite primitive.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Prim {
+    Sphere(Sphere),
+    Quad(Quad),
+    Disc(Disc),
+    Triangle(Triangle),
+}
+
+impl Prim {
+    #[inline]
+    pub fn intersect(&self, ray: &Ray, t_max: f64) -> Option<f64> {
+        match self {
+            Prim::Sphere(s) => s.intersect(ray, t_max),
+            Prim::Quad(q) => q.intersect(ray, t_max),
+            Prim::Disc(d) => d.intersect(ray, t_max),
+            Prim::Triangle(t) => t.intersect(ray, t_max),
+        }
+    }
+    /// Unit geometric normal at `p`, pointing to the front side.
+    #[inline]
+    pub fn normal(&self, p: DVec3) -> DVec3 {
+        match self {
+            Prim::Sphere(s) => s.normal_at(p),
+            Prim::Quad(q) => q.normal,
+            Prim::Disc(d) => d.normal,
+            Prim::Triangle(t) => t.normal,
+        }
+    }
+    pub fn bounds(&self) -> Aabb {
+        match self {
+            Prim::Sphere(s) => s.bounds(),
+            Prim::Quad(q) => q.bounds(),
+            Prim::Disc(d) => d.bounds(),
+            Prim::Triangle(t) => t.bounds(),
+        }
+    }
+    pub fn area(&self) -> f64 {
+        match self {
+            Prim::Sphere(s) => s.area(),
+            Prim::Quad(q) => q.area(),
+            Prim::Disc(d) => d.area(),
+            Prim::Triangle(t) => t.area(),
+        }
+    }
+    /// Uniform point on the surface and its front normal.
+    pub fn sample(&self, u: [f64; 2]) -> (DVec3, DVec3) {
+        match self {
+            Prim::Sphere(s) => s.sample(u),
+            Prim::Quad(q) => (q.sample(u), q.normal),
+            Prim::Disc(d) => (d.sample(u), d.normal),
+            Prim::Triangle(t) => (t.sample(u), t.normal),
+        }
+    }
+}
+
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Surface {
+    pub prim: Prim,
+    pub material: u32,
+    /// Index into [`Scene::lights`] when this surface is an area light.
+    pub light: Option<u32>,
+}
+
+/// What a ray hit.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum HitKind {
+    /// A surface (index into `surfaces`, or `planes` when `plane`).
+    Surface {
+        index: u32,
+        plane: bool,
+    },
+    Portal {
+        index: u32,
+        hit: PortalHit,
+    },
+}
+
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Hit {
+    pub t: f64,
+    pub p: DVec3,
+    /// Unit geometric normal, pointing to the front side of the surface.
+    pub n: DVec3,
+    pub kind: HitKind,
+}
+
+/// Portal chains the `image` estimator follows: sequences of entry portals
+/// `P1..Pk` where each next entry can be seen from the previous exit.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct Chains {
+    /// `next[q]`: entry portals a ray leaving portal `q` can reach.
+    pub next: Vec<Vec<u16>>,
+    /// Chains enumerated up to this many portals (all of them up to there).
+    pub max_len: usize,
+    /// Every chain of length `1..=max_len`, shortest first, as index ranges
+    /// into `portals`.
+    pub list: Vec<(u32, u16)>,
+    pub portals: Vec<u16>,
+}
+
+/// Most chains the image estimator enumerates per shading point.
+pub const MAX_CHAINS: usize = 256;
 
 #[derive(Debug)]
 pub struct Scene {
-    pub desc: SceneDesc,
+    pub camera: Camera,
+    pub background: DVec3,
+    pub defaults: SceneDefaults,
+    pub materials: Vec<Material>,
+    pub surfaces: Vec<Surface>,
+    /// Infinite planes with their material.
+    pub planes: Vec<(Plane, u32)>,
+    /// Built only when there are enough finite primitives to pay for it.
+    bvh: Option<Bvh>,
+    pub portals: Vec<Portal>,
+    pub lights: Vec<Light>,
+    pub light_table: LightTable,
+    pub chains: Chains,
+    /// `E_Q` per portal: direct irradiance at the portal's centre from the
+    /// lights in front of it (for the `naive` estimator).
+    pub portal_irradiance: Vec<DVec3>,
+}
+
+/// Below this many finite primitives a linear loop beats a BVH.
+const BVH_THRESHOLD: usize = 12;
+
+/// Two surfaces closer than this fraction of the hit distance are coplanar;
+/// a portal then wins over the surface it is set into.
+const COPLANAR: f64 = 1e-9;
+
+fn v3(p: [f64; 3]) -> DVec3 {
+    DVec3::from_array(p)
+}
+
+impl Scene {
+    pub fn build(desc: &SceneDesc) -> Result<Scene, BuildError> {
+        let c = &desc.camera;
+        let camera = Camera::new(
+            v3(c.eye),
+            v3(c.target),
+            v3(c.up),
+            c.vfov_deg,
+            c.aperture,
+            c.focus_distance,
+        )
+        .ok_or(BuildError::Camera)?;
+
+        let materials: Vec<Material> = desc
+            .materials
+            .iter()
+            .map(|m| match m.kind {
+                MaterialKind::Diffuse { albedo } => Material::Diffuse { albedo: v3(albedo) },
+                MaterialKind::Mirror { tint } => Material::Mirror { tint: v3(tint) },
+                MaterialKind::Glossy { tint, roughness } => Material::Glossy {
+                    tint: v3(tint),
+                    exponent: Material::glossy_exponent(roughness),
+                },
+                MaterialKind::Emissive { radiance } => Material::Emissive {
+                    radiance: v3(radiance),
+                },
+            })
+            .collect();
+        let find_material = |name: &str| -> Result<u32, BuildError> {
+            desc.materials
+                .iter()
+                .position(|m| m.name == name)
+                .map(|i| i as u32)
+                .ok_or_else(|| BuildError::UnknownMaterial(name.to_string()))
+        };
+
+        let mut surfaces = Vec::new();
+        let mut planes = Vec::new();
+        for (i, s) in desc.shapes.iter().enumerate() {
+            let bad = || BuildError::Degenerate(format!("shape #{}", i + 1));
+            match s {
+                ShapeDesc::Sphere {
+                    center,
+                    radius,
+                    material,
+                } => {
+                    if !(*radius > 0.0 && radius.is_finite()) {
+                        return Err(bad());
+                    }
+                    surfaces.push((
+                        Prim::Sphere(Sphere {
+                            center: v3(*center),
+                            radius: *radius,
+                        }),
+                        find_material(material)?,
+                    ));
+                }
+                ShapeDesc::Plane {
+                    point,
+                    normal,
+                    material,
+                } => {
+                    let n = v3(*normal).try_normalize().ok_or_else(bad)?;
+                    planes.push((
+                        Plane {
+                            point: v3(*point),
+                            normal: n,
+                        },
+                        find_material(material)?,
+                    ));
+                }
+                ShapeDesc::Quad {
+                    origin,
+                    edge1,
+                    edge2,
+                    material,
+                } => {
+                    let (e1, e2) = (v3(*edge1), v3(*edge2));
+                    let a = e1.cross(e2).length();
+                    if !(a > 0.0 && a.is_finite()) {
+                        return Err(bad());
+                    }
+                    surfaces.push((
+                        Prim::Quad(Quad::new(v3(*origin), e1, e2)),
+                        find_material(material)?,
+                    ));
+                }
+                ShapeDesc::Disc {
+                    center,
+                    normal,
+                    radius,
+                    material,
+                } => {
+                    let n = v3(*normal).try_normalize().ok_or_else(bad)?;
+                    if !(*radius > 0.0 && radius.is_finite()) {
+                        return Err(bad());
+                    }
+                    surfaces.push((
+                        Prim::Disc(Disc::new(v3(*center), n, *radius)),
+                        find_material(material)?,
+                    ));
+                }
+            }
+        }
+        for mesh in &desc.meshes {
+            let mats: Vec<u32> = mesh
+                .materials
+                .iter()
+                .map(|m| find_material(m))
+                .collect::<Result<_, _>>()?;
+            for (k, tri) in mesh.triangles.iter().enumerate() {
+                let get = |i: u32| mesh.positions.get(i as usize).map(|p| v3(*p));
+                let (Some(a), Some(b), Some(c)) = (get(tri[0]), get(tri[1]), get(tri[2])) else {
+                    return Err(BuildError::Degenerate(format!(
+                        "mesh `{}` face #{}",
+                        mesh.name,
+                        k + 1
+                    )));
+                };
+                // Degenerate triangles cover no area: drop them.
+                if let Some(t) = Triangle::new(a, b, c) {
+                    let m = mats.get(k).or(mats.first()).copied().unwrap_or(0);
+                    surfaces.push((Prim::Triangle(t), m));
+                }
+            }
+        }
+
+        let mut lights = Vec::new();
+        let surfaces: Vec<Surface> = surfaces
+            .into_iter()
+            .enumerate()
+            .map(|(i, (prim, material))| {
+                let light = match materials.get(material as usize) {
+                    Some(Material::Emissive { radiance }) if radiance.max_element() > 0.0 => {
+                        lights.push(Light::Area {
+                            surface: i as u32,
+                            radiance: *radiance,
+                            area: prim.area(),
+                        });
+                        Some(lights.len() as u32 - 1)
+                    }
+                    _ => None,
+                };
+                Surface {
+                    prim,
+                    material,
+                    light,
+                }
+            })
+            .collect();
+        for pl in &desc.point_lights {
+            lights.push(Light::Point {
+                position: v3(pl.position),
+                intensity: v3(pl.intensity),
+            });
+        }
+        let light_table = LightTable::new(&lights);
+
+        let mut portals = Vec::with_capacity(desc.portals.len());
+        for p in &desc.portals {
+            let link = desc
+                .portals
+                .iter()
+                .position(|q| q.name == p.link)
+                .ok_or_else(|| BuildError::UnknownLink(p.name.clone(), p.link.clone()))?;
+            if desc.portals[link].name == p.name {
+                return Err(BuildError::SelfLink(p.name.clone()));
+            }
+            let numbers = [
+                p.center[0],
+                p.center[1],
+                p.center[2],
+                p.theta,
+                p.phi,
+                p.rho,
+                p.radius,
+            ];
+            if !numbers.iter().all(|v| v.is_finite()) || p.radius <= 0.0 {
+                return Err(BuildError::Degenerate(format!("portal `{}`", p.name)));
+            }
+            portals.push(Portal::new(
+                v3(p.center),
+                p.theta,
+                p.phi,
+                p.rho,
+                p.radius,
+                link,
+            ));
+        }
+
+        let bvh = (surfaces.len() > BVH_THRESHOLD).then(|| {
+            let bounds: Vec<Aabb> = surfaces.iter().map(|s| s.prim.bounds()).collect();
+            Bvh::build(&bounds)
+        });
+
+        let mut scene = Scene {
+            camera,
+            background: v3(desc.background),
+            defaults: desc.defaults.clone(),
+            materials,
+            surfaces,
+            planes,
+            bvh,
+            portals,
+            lights,
+            light_table,
+            chains: Chains::default(),
+            portal_irradiance: Vec::new(),
+        };
+        scene.chains = scene.build_chains();
+        scene.portal_irradiance = (0..scene.portals.len())
+            .map(|q| scene.irradiance_at_portal(q))
+            .collect();
+        Ok(scene)
+    }
+
+    pub fn has_portals(&self) -> bool {
+        !self.portals.is_empty()
+    }
+
+    #[inline]
+    pub fn material_of(&self, kind: &HitKind) -> Option<&Material> {
+        match *kind {
+            HitKind::Surface {
+                index,
+                plane: false,
+            } => self
+                .materials
+                .get(self.surfaces[index as usize].material as usize),
+            HitKind::Surface { index, plane: true } => {
+                self.materials.get(self.planes[index as usize].1 as usize)
+            }
+            HitKind::Portal { .. } => None,
+        }
+    }
+
+    /// The area light a surface hit belongs to, if any.
+    #[inline]
+    pub fn light_of(&self, kind: &HitKind) -> Option<u32> {
+        match *kind {
+            HitKind::Surface {
+                index,
+                plane: false,
+            } => self.surfaces[index as usize].light,
+            _ => None,
+        }
+    }
+
+    /// Nearest surface hit within `t_max` (portals ignored).
+    #[inline]
+    fn nearest_surface(&self, ray: &Ray, t_max: f64) -> (f64, Option<HitKind>) {
+        let mut best_t = t_max;
+        let mut best = None;
+        for (i, (pl, _)) in self.planes.iter().enumerate() {
+            if let Some(t) = pl.intersect(ray, best_t) {
+                best_t = t;
+                best = Some(HitKind::Surface {
+                    index: i as u32,
+                    plane: true,
+                });
+            }
+        }
+        match &self.bvh {
+            Some(bvh) => {
+                bvh.traverse(ray.o, ray.d, best_t, |p, t| {
+                    if let Some(th) = self.surfaces[p as usize].prim.intersect(ray, t) {
+                        best = Some(HitKind::Surface {
+                            index: p,
+                            plane: false,
+                        });
+                        Some(th)
+                    } else {
+                        Some(t)
+                    }
+                });
+                if let Some(HitKind::Surface {
+                    index,
+                    plane: false,
+                }) = best
+                {
+                    // Recover the exact distance of the winning primitive.
+                    if let Some(t) = self.surfaces[index as usize].prim.intersect(ray, t_max) {
+                        best_t = t;
+                    }
+                }
+            }
+            None => {
+                for (i, s) in self.surfaces.iter().enumerate() {
+                    if let Some(t) = s.prim.intersect(ray, best_t) {
+                        best_t = t;
+                        best = Some(HitKind::Surface {
+                            index: i as u32,
+                            plane: false,
+                        });
+                    }
+                }
+            }
+        }
+        (best_t, best)
+    }
+
+    /// Nearest hit: surfaces, and portals from the front. A portal wins over
+    /// a surface it is coplanar with (set into a floor), deterministically.
+    #[inline]
+    pub fn intersect(&self, ray: &Ray, t_max: f64) -> Option<Hit> {
+        let (t_s, surf) = self.nearest_surface(ray, t_max);
+        let mut best: Option<Hit> = None;
+        if !self.portals.is_empty() {
+            let mut limit = if surf.is_some() {
+                t_s * (1.0 + COPLANAR)
+            } else {
+                t_max
+            };
+            for (i, portal) in self.portals.iter().enumerate() {
+                if let Some(h) = portal.intersect(ray, limit) {
+                    limit = h.t;
+                    best = Some(Hit {
+                        t: h.t,
+                        p: portal.point(h.u, h.v),
+                        n: portal.n,
+                        kind: HitKind::Portal {
+                            index: i as u32,
+                            hit: h,
+                        },
+                    });
+                }
+            }
+        }
+        if best.is_some() {
+            return best;
+        }
+        let kind = surf?;
+        let p = ray.at(t_s);
+        let n = match kind {
+            HitKind::Surface { index, plane: true } => self.planes[index as usize].0.normal,
+            HitKind::Surface { index, .. } => self.surfaces[index as usize].prim.normal(p),
+            HitKind::Portal { .. } => DVec3::ZERO,
+        };
+        Some(Hit { t: t_s, p, n, kind })
+    }
+
+    /// Whether anything, a surface or a portal's front, lies on the ray
+    /// before `t_max`. A straight segment that crosses a portal is not a
+    /// path (the ray would have been teleported), so portals occlude.
+    #[inline]
+    pub fn occluded(&self, ray: &Ray, t_max: f64) -> bool {
+        if self
+            .planes
+            .iter()
+            .any(|(pl, _)| pl.intersect(ray, t_max).is_some())
+        {
+            return true;
+        }
+        if self
+            .portals
+            .iter()
+            .any(|p| p.intersect(ray, t_max).is_some())
+        {
+            return true;
+        }
+        match &self.bvh {
+            Some(bvh) => {
+                let mut hit = false;
+                bvh.traverse(ray.o, ray.d, t_max, |p, t| {
+                    if self.surfaces[p as usize].prim.intersect(ray, t).is_some() {
+                        hit = true;
+                        None
+                    } else {
+                        Some(t)
+                    }
+                });
+                hit
+            }
+            None => self
+                .surfaces
+                .iter()
+                .any(|s| s.prim.intersect(ray, t_max).is_some()),
+        }
+    }
+
+    /// Chooses a point on light `light` with `u` in `[0, 1)^2`.
+    #[inline]
+    pub fn sample_light(&self, light: usize, u: [f64; 2]) -> Option<LightPoint> {
+        match *self.lights.get(light)? {
+            Light::Area {
+                surface,
+                radiance,
+                area,
+            } => {
+                let (p, n) = self.surfaces[surface as usize].prim.sample(u);
+                Some(LightPoint {
+                    p,
+                    n,
+                    emission: radiance,
+                    pdf_area: 1.0 / area,
+                })
+            }
+            Light::Point {
+                position,
+                intensity,
+            } => Some(LightPoint {
+                p: position,
+                n: DVec3::ZERO,
+                emission: intensity,
+                pdf_area: 0.0,
+            }),
+        }
+    }
+
+    /// Area density of choosing a point on area light `light` (light choice
+    /// included).
+    #[inline]
+    pub fn light_pdf_area(&self, light: u32) -> f64 {
+        match self.lights.get(light as usize) {
+            Some(Light::Area { area, .. }) => self.light_table.pmf(light as usize) / area,
+            _ => 0.0,
+        }
+    }
+
+    /// Whether some point of the light may lie in front of portal `q`.
+    fn light_in_front_of(&self, light: &Light, q: &Portal) -> bool {
+        match *light {
+            Light::Point { position, .. } => q.in_front(position),
+            Light::Area { surface, .. } => {
+                let b = self.surfaces[surface as usize].prim.bounds();
+                (0..8).any(|i| {
+                    let c = DVec3::new(
+                        if i & 1 == 0 { b.min.x } else { b.max.x },
+                        if i & 2 == 0 { b.min.y } else { b.max.y },
+                        if i & 4 == 0 { b.min.z } else { b.max.z },
+                    );
+                    q.in_front(c)
+                })
+            }
+        }
+    }
+
+    fn build_chains(&self) -> Chains {
+        let n = self.portals.len();
+        // Disc `a` reaches in front of the plane of `b`.
+        let reaches = |a: &Portal, b: &Portal| {
+            let s = (1.0 - a.n.dot(b.n).powi(2)).max(0.0).sqrt();
+            (a.center - b.center).dot(b.n) + a.radius * s > 0.0
+        };
+        let next: Vec<Vec<u16>> = (0..n)
+            .map(|q| {
+                let pq = &self.portals[q];
+                (0..n)
+                    .filter(|&p| {
+                        p != q && reaches(&self.portals[p], pq) && reaches(pq, &self.portals[p])
+                    })
+                    .map(|p| p as u16)
+                    .collect()
+            })
+            .collect();
+        let lit_exit: Vec<bool> = (0..n)
+            .map(|q| {
+                self.lights
+                    .iter()
+                    .any(|l| self.light_in_front_of(l, &self.portals[q]))
+            })
+            .collect();
+        // Breadth-first: all chains of length k before any of length k + 1,
+        // stopping at the last length that keeps the total under MAX_CHAINS.
+        let mut frontier: Vec<Vec<u16>> = (0..n as u16).map(|p| vec![p]).collect();
+        let mut chains = Chains {
+            next: next.clone(),
+            ..Chains::default()
+        };
+        let limit = crate::render::Limits::default().max_portal_depth as usize;
+        let mut all: Vec<Vec<u16>> = Vec::new();
+        let mut len = 1;
+        while !frontier.is_empty() && len <= limit {
+            let useful: Vec<&Vec<u16>> = frontier
+                .iter()
+                .filter(|c| {
+                    c.last()
+                        .is_some_and(|&p| lit_exit[self.portals[p as usize].link])
+                })
+                .collect();
+            if all.len() + useful.len() > MAX_CHAINS {
+                break;
+            }
+            all.extend(useful.into_iter().cloned());
+            chains.max_len = len;
+            let mut grown = Vec::new();
+            for c in &frontier {
+                let Some(&last) = c.last() else { continue };
+                for &p in &next[self.portals[last as usize].link] {
+                    let mut g = c.clone();
+                    g.push(p);
+                    grown.push(g);
+                }
+                if grown.len() > 4 * MAX_CHAINS {
+                    break;
+                }
+            }
+            frontier = grown;
+            len += 1;
+        }
+        for c in all {
+            chains
+                .list
+                .push((chains.portals.len() as u32, c.len() as u16));
+            chains.portals.extend(c);
+        }
+        chains
+    }
+
+    /// Whether `chain` (entry portals) is one the image estimator follows.
+    pub fn chain_followed(&self, chain: &[u16]) -> bool {
+        if chain.is_empty() || chain.len() > self.chains.max_len {
+            return false;
+        }
+        let Some(&last) = chain.last() else {
+            return false;
+        };
+        let lit = self
+            .lights
+            .iter()
+            .any(|l| self.light_in_front_of(l, &self.portals[self.portals[last as usize].link]));
+        lit && chain.windows(2).all(|w| {
+            let exit = self.portals[w[0] as usize].link;
+            self.chains.next[exit].contains(&w[1])
+        })
+    }
+
+    /// Direct irradiance at portal `q`'s centre from lights in front of it,
+    /// by a fixed stratified quadrature (deterministic, so every worker
+    /// agrees).
+    fn irradiance_at_portal(&self, q: usize) -> DVec3 {
+        let portal = &self.portals[q];
+        let x = offset_origin(portal.center, portal.n);
+        let mut e = DVec3::ZERO;
+        const STRATA: usize = 24;
+        for light in &self.lights {
+            match *light {
+                Light::Point {
+                    position,
+                    intensity,
+                } => {
+                    let cos = (position - x).normalize_or_zero().dot(portal.n);
+                    let (ray, dist) = spawn_to(x, portal.n, position);
+                    if cos > 0.0 && !self.occluded(&ray, dist) {
+                        e += intensity * cos / (position - x).length_squared();
+                    }
+                }
+                Light::Area {
+                    surface,
+                    radiance,
+                    area,
+                } => {
+                    let prim = &self.surfaces[surface as usize].prim;
+                    let mut sum = DVec3::ZERO;
+                    for i in 0..STRATA {
+                        for j in 0..STRATA {
+                            let u = [
+                                (i as f64 + 0.5) / STRATA as f64,
+                                (j as f64 + 0.5) / STRATA as f64,
+                            ];
+                            let (z, nz) = prim.sample(u);
+                            let to = z - x;
+                            let d2 = to.length_squared();
+                            let w = to / d2.sqrt();
+                            let (cos_x, cos_z) = (w.dot(portal.n), -w.dot(nz));
+                            if cos_x <= 0.0 || cos_z <= 0.0 {
+                                continue;
+                            }
+                            let (ray, dist) = spawn_to(x, portal.n, z);
+                            if !self.occluded(&ray, dist) {
+                                sum += radiance * (cos_x * cos_z / d2 * area);
+                            }
+                        }
+                    }
+                    e += sum / (STRATA * STRATA) as f64;
+                }
+            }
+        }
+        e
+    }
 }

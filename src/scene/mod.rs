@@ -4,12 +4,14 @@
 //!   serde form.
 //! - [`parse`]: the paper's `.obj`-extended text format (`tobj` reads meshes).
 //! - [`validate`]: checks that every parser shares (links, radii, normals...).
+//! - [`write`]: the description back as `.obj`-extended text.
 //! - [`build`]: turns a valid description into a traceable [`Scene`].
 
 pub mod build;
 pub mod model;
 pub mod parse;
 pub mod validate;
+pub mod write;
 
 pub use build::{BuildError, Scene};
 pub use model::SceneDesc;

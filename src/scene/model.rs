@@ -88,14 +88,32 @@ pub enum MaterialKind {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(tag = "type", rename_all = "lowercase", deny_unknown_fields)]
 pub enum ShapeDesc {
-    Sphere { center: Point, radius: f64, material: String },
+    Sphere {
+        center: Point,
+        radius: f64,
+        material: String,
+    },
     /// Infinite plane through `point`; front side is `normal`.
-    Plane { point: Point, normal: Point, material: String },
+    Plane {
+        point: Point,
+        normal: Point,
+        material: String,
+    },
     /// Parallelogram `origin + a*edge1 + b*edge2`, `a, b` in [0, 1];
     /// front side is `edge1 x edge2`.
-    Quad { origin: Point, edge1: Point, edge2: Point, material: String },
+    Quad {
+        origin: Point,
+        edge1: Point,
+        edge2: Point,
+        material: String,
+    },
     /// Disc; front side is `normal`.
-    Disc { center: Point, normal: Point, radius: f64, material: String },
+    Disc {
+        center: Point,
+        normal: Point,
+        radius: f64,
+        material: String,
+    },
 }
 
 /// A triangle mesh, already resolved from OBJ (`v`/`f`, or an external file).

@@ -1,0 +1,258 @@
+//! A bounding-volume hierarchy over finite primitives, built with the binned
+//! surface-area heuristic and traversed with a fixed-size stack (no
+//! allocation per ray).
+//!
+//! The BVH knows primitives only by index and bounds; the caller's closure
+//! intersects a leaf's primitives and shrinks `t_max` as it finds hits.
+
+use glam::DVec3;
+
+use super::shapes::Aabb;
+
+#[derive(Debug, Clone, Copy)]
+struct Node {
+    bounds: Aabb,
+    /// Leaf: first primitive in `order`; interior: index of the right child
+    /// (the left child is the next node).
+    offset: u32,
+    /// Primitives in a leaf; 0 for an interior node.
+    count: u16,
+    /// Split axis of an interior node, to visit the nearer child first.
+    axis: u8,
+}
+
+#[derive(Debug, Clone, Default)]
+pub struct Bvh {
+    nodes: Vec<Node>,
+    /// Primitive indices in leaf order.
+    order: Vec<u32>,
+}
+
+const BINS: usize = 12;
+const MAX_LEAF: usize = 4;
+/// Deep enough for any tree the builder makes (it stops splitting at 48
+/// levels), so traversal never overflows its stack.
+const STACK: usize = 64;
+const MAX_BUILD_DEPTH: usize = 48;
+
+impl Bvh {
+    /// Builds over primitives with the given bounds. Non-finite bounds are
+    /// the caller's to reject; they are kept out of the SAH here.
+    pub fn build(bounds: &[Aabb]) -> Bvh {
+        let mut bvh = Bvh {
+            nodes: Vec::with_capacity(bounds.len().max(1) * 2),
+            order: (0..bounds.len() as u32).collect(),
+        };
+        if bounds.is_empty() {
+            return bvh;
+        }
+        let centroids: Vec<DVec3> = bounds.iter().map(Aabb::centroid).collect();
+        let n = bvh.order.len();
+        bvh.build_node(bounds, &centroids, 0, n, 0);
+        bvh
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.nodes.is_empty()
+    }
+
+    fn build_node(
+        &mut self,
+        bounds: &[Aabb],
+        cents: &[DVec3],
+        lo: usize,
+        hi: usize,
+        depth: usize,
+    ) -> usize {
+        let idx = self.nodes.len();
+        let mut bb = Aabb::EMPTY;
+        let mut cb = Aabb::EMPTY;
+        for &p in &self.order[lo..hi] {
+            bb = bb.union(bounds[p as usize]);
+            cb = cb.grow(cents[p as usize]);
+        }
+        self.nodes.push(Node {
+            bounds: bb,
+            offset: lo as u32,
+            count: (hi - lo) as u16,
+            axis: 0,
+        });
+        let count = hi - lo;
+        // Past the depth limit only a leaf too large for `count` splits on
+        // (by median, so at most 16 more levels: the stack stays deep enough).
+        if (count <= MAX_LEAF || depth >= MAX_BUILD_DEPTH) && count <= u16::MAX as usize {
+            return idx;
+        }
+        let extent = cb.max - cb.min;
+        let axis = if extent.x >= extent.y && extent.x >= extent.z {
+            0
+        } else if extent.y >= extent.z {
+            1
+        } else {
+            2
+        };
+        let (cmin, cext) = (cb.min[axis], extent[axis]);
+        let mid = if cext > 0.0 && cext.is_finite() {
+            // Binned SAH.
+            let bin_of = |c: f64| (((c - cmin) / cext * BINS as f64) as usize).min(BINS - 1);
+            let mut bin_bounds = [Aabb::EMPTY; BINS];
+            let mut bin_count = [0usize; BINS];
+            for &p in &self.order[lo..hi] {
+                let b = bin_of(cents[p as usize][axis]);
+                bin_bounds[b] = bin_bounds[b].union(bounds[p as usize]);
+                bin_count[b] += 1;
+            }
+            let mut best = (f64::INFINITY, 0usize);
+            for split in 1..BINS {
+                let (mut lb, mut lc, mut rb, mut rc) = (Aabb::EMPTY, 0, Aabb::EMPTY, 0);
+                for i in 0..split {
+                    lb = lb.union(bin_bounds[i]);
+                    lc += bin_count[i];
+                }
+                for i in split..BINS {
+                    rb = rb.union(bin_bounds[i]);
+                    rc += bin_count[i];
+                }
+                if lc == 0 || rc == 0 {
+                    continue;
+                }
+                let cost = lb.surface_area() * lc as f64 + rb.surface_area() * rc as f64;
+                if cost < best.0 {
+                    best = (cost, split);
+                }
+            }
+            let leaf_cost = bb.surface_area() * count as f64;
+            if best.0 >= leaf_cost && count <= MAX_LEAF * 4 {
+                return idx;
+            }
+            if best.1 == 0 {
+                lo + count / 2
+            } else {
+                let split = best.1;
+                let slice = &mut self.order[lo..hi];
+                let mut i = 0;
+                for j in 0..slice.len() {
+                    if bin_of(cents[slice[j] as usize][axis]) < split {
+                        slice.swap(i, j);
+                        i += 1;
+                    }
+                }
+                lo + i
+            }
+        } else {
+            lo + count / 2
+        };
+        let mid = if mid == lo || mid == hi {
+            lo + count / 2
+        } else {
+            mid
+        };
+        self.build_node(bounds, cents, lo, mid, depth + 1);
+        let right = self.build_node(bounds, cents, mid, hi, depth + 1);
+        let node = &mut self.nodes[idx];
+        node.offset = right as u32;
+        node.count = 0;
+        node.axis = axis as u8;
+        idx
+    }
+
+    /// Visits every leaf primitive whose node bounds the ray meets within
+    /// `t_max`, nearest child first. `visit(prim, t_max)` returns the new
+    /// `t_max` (smaller on a hit) or `None` to stop at once (shadow rays).
+    #[inline]
+    pub fn traverse(
+        &self,
+        o: DVec3,
+        d: DVec3,
+        mut t_max: f64,
+        mut visit: impl FnMut(u32, f64) -> Option<f64>,
+    ) -> f64 {
+        if self.nodes.is_empty() {
+            return t_max;
+        }
+        let inv = DVec3::ONE / d;
+        let neg = [d.x < 0.0, d.y < 0.0, d.z < 0.0];
+        let mut stack = [0u32; STACK];
+        let mut sp = 0usize;
+        let mut node = 0usize;
+        loop {
+            let n = &self.nodes[node];
+            if n.bounds.hit(o, inv, t_max) {
+                if n.count > 0 {
+                    let first = n.offset as usize;
+                    for &p in &self.order[first..first + n.count as usize] {
+                        match visit(p, t_max) {
+                            Some(t) => t_max = t,
+                            None => return t_max,
+                        }
+                    }
+                } else {
+                    let (near, far) = if neg[n.axis as usize] {
+                        (n.offset as usize, node + 1)
+                    } else {
+                        (node + 1, n.offset as usize)
+                    };
+                    if sp < STACK {
+                        stack[sp] = far as u32;
+                        sp += 1;
+                    }
+                    node = near;
+                    continue;
+                }
+            }
+            if sp == 0 {
+                return t_max;
+            }
+            sp -= 1;
+            node = stack[sp] as usize;
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::geometry::Ray;
+    use crate::geometry::shapes::Sphere;
+
+    #[test]
+    fn bvh_finds_the_same_nearest_hit_as_brute_force() {
+        let mut spheres = Vec::new();
+        let mut h = 12345u64;
+        let mut rnd = || {
+            h ^= h << 13;
+            h ^= h >> 7;
+            h ^= h << 17;
+            (h >> 11) as f64 / (1u64 << 53) as f64
+        };
+        for _ in 0..500 {
+            spheres.push(Sphere {
+                center: DVec3::new(
+                    rnd() * 20.0 - 10.0,
+                    rnd() * 20.0 - 10.0,
+                    rnd() * 20.0 - 10.0,
+                ),
+                radius: 0.1 + rnd() * 0.5,
+            });
+        }
+        let bounds: Vec<Aabb> = spheres.iter().map(Sphere::bounds).collect();
+        let bvh = Bvh::build(&bounds);
+        for _ in 0..2000 {
+            let o = DVec3::new(
+                rnd() * 30.0 - 15.0,
+                rnd() * 30.0 - 15.0,
+                rnd() * 30.0 - 15.0,
+            );
+            let d = DVec3::new(rnd() - 0.5, rnd() - 0.5, rnd() - 0.5).normalize();
+            let ray = Ray::new(o, d);
+            let brute = spheres
+                .iter()
+                .filter_map(|s| s.intersect(&ray, f64::INFINITY))
+                .fold(f64::INFINITY, f64::min);
+            let got = bvh.traverse(o, d, f64::INFINITY, |p, t| {
+                Some(spheres[p as usize].intersect(&ray, t).unwrap_or(t))
+            });
+            assert_eq!(got, brute);
+        }
+    }
+}

@@ -1,0 +1,402 @@
+//! Analytic shapes and triangles: intersection, area sampling, bounds.
+//!
+//! All functions take world-space rays with unit directions and return the
+//! parametric distance `t` of the nearest hit in `(t_min, t_max)`.
+
+use glam::DVec3;
+
+use super::Ray;
+
+/// Smallest distance a hit may have. Spawned rays are already offset off
+/// their surface (see [`super::ray::offset_origin`]), so this only rejects
+/// hits at the origin itself.
+pub const T_MIN: f64 = 0.0;
+
+/// Axis-aligned bounding box.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Aabb {
+    pub min: DVec3,
+    pub max: DVec3,
+}
+
+impl Aabb {
+    pub const EMPTY: Aabb = Aabb {
+        min: DVec3::splat(f64::INFINITY),
+        max: DVec3::splat(f64::NEG_INFINITY),
+    };
+    pub fn union(self, o: Aabb) -> Aabb {
+        Aabb {
+            min: self.min.min(o.min),
+            max: self.max.max(o.max),
+        }
+    }
+    pub fn grow(self, p: DVec3) -> Aabb {
+        Aabb {
+            min: self.min.min(p),
+            max: self.max.max(p),
+        }
+    }
+    pub fn centroid(&self) -> DVec3 {
+        (self.min + self.max) * 0.5
+    }
+    pub fn surface_area(&self) -> f64 {
+        let e = (self.max - self.min).max(DVec3::ZERO);
+        2.0 * (e.x * e.y + e.y * e.z + e.z * e.x)
+    }
+    /// Slab test against a ray with precomputed inverse direction.
+    #[inline]
+    pub fn hit(&self, o: DVec3, inv_d: DVec3, t_max: f64) -> bool {
+        let t0 = (self.min - o) * inv_d;
+        let t1 = (self.max - o) * inv_d;
+        let tmin = t0.min(t1).max_element().max(0.0);
+        // A tiny relative slack keeps rays along a face from slipping through.
+        let tmax = t0.max(t1).min_element().min(t_max) * (1.0 + 4.0 * f64::EPSILON);
+        tmin <= tmax
+    }
+}
+
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Sphere {
+    pub center: DVec3,
+    pub radius: f64,
+}
+
+impl Sphere {
+    /// Ray-sphere intersection in the numerically stable form of Haines et
+    /// al., "Precision Improvements for Ray/Sphere Intersection" (Ray Tracing
+    /// Gems, ch. 7): the discriminant is computed from the ray's closest
+    /// approach, not from `b^2 - 4ac`, and the smaller root from `c / q`.
+    #[inline]
+    pub fn intersect(&self, ray: &Ray, t_max: f64) -> Option<f64> {
+        let f = ray.o - self.center;
+        let b = -f.dot(ray.d); // d is unit, a = 1
+        let c = f.length_squared() - self.radius * self.radius;
+        let l = f + b * ray.d;
+        let disc = self.radius * self.radius - l.length_squared();
+        if disc < 0.0 {
+            return None;
+        }
+        let q = b + b.signum() * disc.sqrt();
+        if q == 0.0 {
+            return None;
+        }
+        let (t0, t1) = {
+            let a = c / q;
+            let b2 = q;
+            if a < b2 { (a, b2) } else { (b2, a) }
+        };
+        if t0 > T_MIN && t0 < t_max {
+            Some(t0)
+        } else if t1 > T_MIN && t1 < t_max {
+            Some(t1)
+        } else {
+            None
+        }
+    }
+    pub fn normal_at(&self, p: DVec3) -> DVec3 {
+        (p - self.center) / self.radius
+    }
+    pub fn area(&self) -> f64 {
+        4.0 * std::f64::consts::PI * self.radius * self.radius
+    }
+    pub fn bounds(&self) -> Aabb {
+        Aabb {
+            min: self.center - DVec3::splat(self.radius),
+            max: self.center + DVec3::splat(self.radius),
+        }
+    }
+    /// Uniform point on the surface and its outward normal.
+    pub fn sample(&self, u: [f64; 2]) -> (DVec3, DVec3) {
+        let z = 1.0 - 2.0 * u[0];
+        let r = (1.0 - z * z).max(0.0).sqrt();
+        let phi = 2.0 * std::f64::consts::PI * u[1];
+        let n = DVec3::new(r * phi.cos(), r * phi.sin(), z);
+        (self.center + n * self.radius, n)
+    }
+}
+
+/// Infinite plane; `normal` is unit and marks the front side.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Plane {
+    pub point: DVec3,
+    pub normal: DVec3,
+}
+
+impl Plane {
+    #[inline]
+    pub fn intersect(&self, ray: &Ray, t_max: f64) -> Option<f64> {
+        let denom = ray.d.dot(self.normal);
+        if denom == 0.0 {
+            return None;
+        }
+        let t = (self.point - ray.o).dot(self.normal) / denom;
+        (t > T_MIN && t < t_max).then_some(t)
+    }
+}
+
+/// Parallelogram `origin + a e1 + b e2`, `a, b` in `[0, 1]`; front is
+/// `e1 x e2`.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Quad {
+    pub origin: DVec3,
+    pub e1: DVec3,
+    pub e2: DVec3,
+    /// Unit normal `e1 x e2 / |e1 x e2|`.
+    pub normal: DVec3,
+    /// `(e1 x e2) / |e1 x e2|^2`, for the planar coordinates.
+    w: DVec3,
+    area: f64,
+}
+
+impl Quad {
+    pub fn new(origin: DVec3, e1: DVec3, e2: DVec3) -> Quad {
+        let n = e1.cross(e2);
+        let len2 = n.length_squared();
+        Quad {
+            origin,
+            e1,
+            e2,
+            normal: n / len2.sqrt(),
+            w: n / len2,
+            area: len2.sqrt(),
+        }
+    }
+    #[inline]
+    pub fn intersect(&self, ray: &Ray, t_max: f64) -> Option<f64> {
+        let denom = ray.d.dot(self.normal);
+        if denom == 0.0 {
+            return None;
+        }
+        let t = (self.origin - ray.o).dot(self.normal) / denom;
+        if !(t > T_MIN && t < t_max) {
+            return None;
+        }
+        let q = ray.at(t) - self.origin;
+        let a = self.w.dot(q.cross(self.e2));
+        let b = self.w.dot(self.e1.cross(q));
+        ((0.0..=1.0).contains(&a) && (0.0..=1.0).contains(&b)).then_some(t)
+    }
+    pub fn area(&self) -> f64 {
+        self.area
+    }
+    pub fn bounds(&self) -> Aabb {
+        Aabb::EMPTY
+            .grow(self.origin)
+            .grow(self.origin + self.e1)
+            .grow(self.origin + self.e2)
+            .grow(self.origin + self.e1 + self.e2)
+    }
+    pub fn sample(&self, u: [f64; 2]) -> DVec3 {
+        self.origin + self.e1 * u[0] + self.e2 * u[1]
+    }
+}
+
+/// Disc; `normal` is unit and marks the front side.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Disc {
+    pub center: DVec3,
+    pub normal: DVec3,
+    pub radius: f64,
+    /// Orthonormal tangents spanning the disc (any pair will do: a disc's
+    /// look does not depend on them).
+    pub s: DVec3,
+    pub t: DVec3,
+}
+
+impl Disc {
+    pub fn new(center: DVec3, normal: DVec3, radius: f64) -> Disc {
+        let (s, t) = normal.any_orthonormal_pair();
+        Disc {
+            center,
+            normal,
+            radius,
+            s,
+            t,
+        }
+    }
+    #[inline]
+    pub fn intersect(&self, ray: &Ray, t_max: f64) -> Option<f64> {
+        let denom = ray.d.dot(self.normal);
+        if denom == 0.0 {
+            return None;
+        }
+        let t = (self.center - ray.o).dot(self.normal) / denom;
+        if !(t > T_MIN && t < t_max) {
+            return None;
+        }
+        let q = ray.at(t) - self.center;
+        let (u, v) = (q.dot(self.s), q.dot(self.t));
+        (u * u + v * v <= self.radius * self.radius).then_some(t)
+    }
+    pub fn area(&self) -> f64 {
+        std::f64::consts::PI * self.radius * self.radius
+    }
+    pub fn bounds(&self) -> Aabb {
+        // Extent of a disc along axis i is r * sqrt(1 - n_i^2).
+        let e = (DVec3::ONE - self.normal * self.normal).max(DVec3::ZERO);
+        let e = DVec3::new(e.x.sqrt(), e.y.sqrt(), e.z.sqrt()) * self.radius;
+        Aabb {
+            min: self.center - e,
+            max: self.center + e,
+        }
+    }
+    pub fn sample(&self, u: [f64; 2]) -> DVec3 {
+        let (x, y) = concentric_disc(u);
+        self.center + (self.s * x + self.t * y) * self.radius
+    }
+}
+
+/// Triangle with vertices `a, b, c`; front is `(b - a) x (c - a)`.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Triangle {
+    pub a: DVec3,
+    pub e1: DVec3,
+    pub e2: DVec3,
+    pub normal: DVec3,
+    area: f64,
+}
+
+impl Triangle {
+    /// `None` for a degenerate (zero-area or non-finite) triangle, which a
+    /// scene then simply does not contain.
+    pub fn new(a: DVec3, b: DVec3, c: DVec3) -> Option<Triangle> {
+        let e1 = b - a;
+        let e2 = c - a;
+        let n = e1.cross(e2);
+        let len = n.length();
+        if !(len > 0.0 && len.is_finite()) {
+            return None;
+        }
+        Some(Triangle {
+            a,
+            e1,
+            e2,
+            normal: n / len,
+            area: 0.5 * len,
+        })
+    }
+    /// Möller-Trumbore, in `f64`.
+    #[inline]
+    pub fn intersect(&self, ray: &Ray, t_max: f64) -> Option<f64> {
+        let p = ray.d.cross(self.e2);
+        let det = self.e1.dot(p);
+        if det == 0.0 {
+            return None;
+        }
+        let inv = 1.0 / det;
+        let s = ray.o - self.a;
+        let u = s.dot(p) * inv;
+        if !(0.0..=1.0).contains(&u) {
+            return None;
+        }
+        let q = s.cross(self.e1);
+        let v = ray.d.dot(q) * inv;
+        if v < 0.0 || u + v > 1.0 {
+            return None;
+        }
+        let t = self.e2.dot(q) * inv;
+        (t > T_MIN && t < t_max).then_some(t)
+    }
+    pub fn area(&self) -> f64 {
+        self.area
+    }
+    pub fn bounds(&self) -> Aabb {
+        Aabb::EMPTY
+            .grow(self.a)
+            .grow(self.a + self.e1)
+            .grow(self.a + self.e2)
+    }
+    pub fn sample(&self, u: [f64; 2]) -> DVec3 {
+        // Uniform barycentrics: (1 - sqrt u0, sqrt u0 (1 - u1), sqrt u0 u1).
+        let su = u[0].sqrt();
+        self.a + self.e1 * (su * (1.0 - u[1])) + self.e2 * (su * u[1])
+    }
+}
+
+/// Shirley-Chiu concentric map of the unit square onto the unit disc
+/// (area-preserving up to a constant, so uniform in, uniform out).
+#[inline]
+pub fn concentric_disc(u: [f64; 2]) -> (f64, f64) {
+    let a = 2.0 * u[0] - 1.0;
+    let b = 2.0 * u[1] - 1.0;
+    if a == 0.0 && b == 0.0 {
+        return (0.0, 0.0);
+    }
+    let (r, theta) = if a.abs() > b.abs() {
+        (a, std::f64::consts::FRAC_PI_4 * (b / a))
+    } else {
+        (
+            b,
+            std::f64::consts::FRAC_PI_2 - std::f64::consts::FRAC_PI_4 * (a / b),
+        )
+    };
+    (r * theta.cos(), r * theta.sin())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn stable_sphere_hit_far_away_is_accurate() {
+        // A tiny sphere seen from far away: the naive quadratic loses all
+        // digits of the discriminant here.
+        let s = Sphere {
+            center: DVec3::new(0.0, 0.0, 1e7),
+            radius: 1e-2,
+        };
+        let r = Ray::new(DVec3::ZERO, DVec3::Z);
+        let t = s.intersect(&r, f64::INFINITY).expect("hit");
+        assert!((t - (1e7 - 1e-2)).abs() < 1e-6, "t = {t}");
+    }
+
+    #[test]
+    fn sphere_from_inside_hits_far_side() {
+        let s = Sphere {
+            center: DVec3::ZERO,
+            radius: 2.0,
+        };
+        let r = Ray::new(DVec3::ZERO, DVec3::X);
+        assert_eq!(s.intersect(&r, f64::INFINITY), Some(2.0));
+    }
+
+    #[test]
+    fn quad_and_triangle_hit_inside_only() {
+        let q = Quad::new(DVec3::ZERO, DVec3::X, DVec3::Y);
+        let down = -DVec3::Z;
+        assert!(
+            q.intersect(&Ray::new(DVec3::new(0.5, 0.5, 1.0), down), 9.0)
+                .is_some()
+        );
+        assert!(
+            q.intersect(&Ray::new(DVec3::new(1.5, 0.5, 1.0), down), 9.0)
+                .is_none()
+        );
+        let t = Triangle::new(DVec3::ZERO, DVec3::X, DVec3::Y).expect("tri");
+        assert!(
+            t.intersect(&Ray::new(DVec3::new(0.2, 0.2, 1.0), down), 9.0)
+                .is_some()
+        );
+        assert!(
+            t.intersect(&Ray::new(DVec3::new(0.6, 0.6, 1.0), down), 9.0)
+                .is_none()
+        );
+        assert!(Triangle::new(DVec3::ZERO, DVec3::X, DVec3::X * 2.0).is_none());
+    }
+
+    #[test]
+    fn disc_bounds_contain_samples() {
+        let d = Disc::new(
+            DVec3::new(1.0, 2.0, 3.0),
+            DVec3::new(1.0, 1.0, 0.0).normalize(),
+            2.0,
+        );
+        let b = d.bounds();
+        for i in 0..16 {
+            for j in 0..16 {
+                let p = d.sample([(i as f64 + 0.5) / 16.0, (j as f64 + 0.5) / 16.0]);
+                assert!(p.cmpge(b.min - 1e-12).all() && p.cmple(b.max + 1e-12).all());
+            }
+        }
+    }
+}

@@ -1,0 +1,320 @@
+//! Light gathered at a rough surface point: direct light and the portal
+//! estimators of DESIGN.md section 2.
+//!
+//! Every estimator returns radiance reflected towards `wo` (the BSDF and
+//! cosine are applied) and counts the rays it traces. Only emitters are
+//! gathered here; the background is found by BSDF sampling alone.
+
+use std::f64::consts::PI;
+
+use glam::DVec3;
+
+use super::mis::{self, Segment, Technique, Vertex};
+use super::{Context, SampleStats};
+use crate::geometry::Ray;
+use crate::geometry::ray::{spawn, spawn_to};
+use crate::geometry::shapes::concentric_disc;
+use crate::render::material::Material;
+use crate::render::sampler::Sampler;
+use crate::render::settings::PortalLight;
+use crate::scene::build::HitKind;
+
+/// Dimension where the portal estimators of bounce `b` start reading
+/// numbers: far past the Sobol dimensions, so their variable count never
+/// shifts the stratified dimensions of later bounces.
+fn portal_dims(bounce: u32) -> u32 {
+    (1 << 20) + bounce * (1 << 16)
+}
+
+/// What a light-seeking ray found.
+#[derive(Debug, Clone, Copy)]
+pub struct EmitterHit {
+    pub emission: DVec3,
+    pub light: Option<u32>,
+    pub seg: Segment,
+    /// Cosine at the emitter between its front normal and the way back.
+    pub cos_z: f64,
+}
+
+/// Follows `ray` through up to `budget` portals until it meets a surface;
+/// returns what it found if that is the front of an emitter.
+pub fn trace_light(
+    ctx: &Context,
+    mut ray: Ray,
+    budget: u32,
+    stats: &mut SampleStats,
+) -> Option<EmitterHit> {
+    let scene = ctx.scene;
+    let mut seg = Segment::new();
+    loop {
+        stats.rays += 1;
+        let hit = scene.intersect(&ray, f64::INFINITY)?;
+        match hit.kind {
+            HitKind::Portal { index, hit: ph } => {
+                if seg.len >= budget as usize {
+                    return None;
+                }
+                let p = &scene.portals[index as usize];
+                let q = &scene.portals[p.link];
+                if !seg.cross(index, hit.t, -ray.d.dot(p.n), p.radius, q.radius) {
+                    return None;
+                }
+                ray = p.teleport(q, &ray, &ph);
+            }
+            HitKind::Surface { .. } => {
+                seg.travel(hit.t);
+                let Some(Material::Emissive { radiance }) = scene.material_of(&hit.kind) else {
+                    return None;
+                };
+                let cos_z = -ray.d.dot(hit.n);
+                return (cos_z > 0.0).then_some(EmitterHit {
+                    emission: *radiance,
+                    light: scene.light_of(&hit.kind),
+                    seg,
+                    cos_z,
+                });
+            }
+        }
+    }
+}
+
+/// All light gathered at `v` for one sample: direct light, then portal
+/// light by the render's estimator.
+pub fn gather(
+    ctx: &Context,
+    v: &Vertex,
+    bounce: u32,
+    sampler: &mut Sampler,
+    stats: &mut SampleStats,
+) -> DVec3 {
+    let mut l = DVec3::ZERO;
+    if !ctx.scene.lights.is_empty() {
+        l += connect(ctx, v, &[], sampler, stats);
+    }
+    if v.budget == 0 || ctx.scene.portals.is_empty() {
+        return l;
+    }
+    let next = sampler.dimension();
+    sampler.set_dimension(portal_dims(bounce));
+    l += match ctx.tech.portal_light {
+        PortalLight::None => DVec3::ZERO,
+        PortalLight::Naive => naive(ctx, v, sampler, stats),
+        PortalLight::Center => center(ctx, v, stats),
+        PortalLight::Stochastic => disc_samples(ctx, v, sampler, stats),
+        PortalLight::Image => image(ctx, v, sampler, stats),
+        PortalLight::Mis => disc_samples(ctx, v, sampler, stats) + image(ctx, v, sampler, stats),
+    };
+    sampler.set_dimension(next);
+    l
+}
+
+/// The `image` estimator over every followed chain the path's budget allows.
+fn image(ctx: &Context, v: &Vertex, sampler: &mut Sampler, stats: &mut SampleStats) -> DVec3 {
+    let scene = ctx.scene;
+    let mut l = DVec3::ZERO;
+    for &(start, len) in &scene.chains.list {
+        let chain = &scene.chains.portals[start as usize..start as usize + len as usize];
+        if chain.len() > v.budget as usize || !scene.portals[chain[0] as usize].in_front(v.p) {
+            continue;
+        }
+        l += connect(ctx, v, chain, sampler, stats);
+    }
+    l
+}
+
+/// Light sampling through portal chain `chain` (entry portals; empty for
+/// direct light): choose a light and a point `z` on it, map `z` back to its
+/// virtual image `z_v` through the chain, and check that the straight path
+/// `x -> z_v` really crosses each portal of the chain in turn and reaches
+/// `z` unoccluded.
+fn connect(
+    ctx: &Context,
+    v: &Vertex,
+    chain: &[u16],
+    sampler: &mut Sampler,
+    stats: &mut SampleStats,
+) -> DVec3 {
+    let scene = ctx.scene;
+    let u_light = sampler.next_1d();
+    let u_point = sampler.next_2d();
+    let Some(li) = scene.light_table.choose(u_light) else {
+        return DVec3::ZERO;
+    };
+    let Some(lp) = scene.sample_light(li, u_point) else {
+        return DVec3::ZERO;
+    };
+    let pmf = scene.light_table.pmf(li);
+    // Virtual image: T_{Q->P} applied from the last portal back to the first.
+    let mut zv = lp.p;
+    let mut scale = 1.0;
+    for &pi in chain.iter().rev() {
+        let p = &scene.portals[pi as usize];
+        let q = &scene.portals[p.link];
+        zv = q.map_point(p, zv);
+        scale *= p.radius / q.radius;
+    }
+    let to = zv - v.p;
+    let dist = to.length();
+    if !(dist > 0.0 && dist.is_finite()) {
+        return DVec3::ZERO;
+    }
+    let wi = to / dist;
+    let cos_x = wi.dot(v.n);
+    if cos_x <= 0.0 {
+        return DVec3::ZERO;
+    }
+    let f = v.material.eval(v.n, v.wo, wi);
+    if f == DVec3::ZERO {
+        return DVec3::ZERO;
+    }
+    let mut seg = Segment::new();
+    let (mut ray, mut remaining) = spawn_to(v.p, v.n, zv);
+    for &pi in chain {
+        stats.rays += 1;
+        let Some(hit) = scene.intersect(&ray, remaining) else {
+            return DVec3::ZERO;
+        };
+        let HitKind::Portal { index, hit: ph } = hit.kind else {
+            return DVec3::ZERO;
+        };
+        if index != u32::from(pi) {
+            return DVec3::ZERO;
+        }
+        let p = &scene.portals[pi as usize];
+        let q = &scene.portals[p.link];
+        seg.cross(index, hit.t, -ray.d.dot(p.n), p.radius, q.radius);
+        remaining = (remaining - hit.t) * (q.radius / p.radius);
+        ray = p.teleport(q, &ray, &ph);
+    }
+    stats.rays += 1;
+    if scene.occluded(&ray, remaining * (1.0 - 1e-7)) {
+        return DVec3::ZERO;
+    }
+    if lp.pdf_area == 0.0 {
+        // Point light: its virtual image has intensity I s^2.
+        return f * lp.emission * (cos_x * scale * scale / (dist * dist * pmf));
+    }
+    let cos_z = -ray.d.dot(lp.n);
+    if cos_z <= 0.0 {
+        return DVec3::ZERO;
+    }
+    seg.virtual_len = dist;
+    seg.scale = scale;
+    let w = mis::weight(ctx, v, &seg, Some(li as u32), cos_z, wi, Technique::Light);
+    f * lp.emission * (w * cos_x * cos_z * scale * scale / (dist * dist * pmf * lp.pdf_area))
+}
+
+/// Directions towards points `y` of a portal's disc, with the BSDF and
+/// cosine at `x` and the cosine at the portal; `None` if `y` cannot
+/// contribute.
+#[inline]
+fn towards(v: &Vertex, y: DVec3, portal_n: DVec3) -> Option<(DVec3, f64, DVec3, f64, f64)> {
+    let to = y - v.p;
+    let d2 = to.length_squared();
+    let wi = to / d2.sqrt();
+    let cos_x = wi.dot(v.n);
+    let cos_p = -wi.dot(portal_n);
+    if cos_x <= 0.0 || cos_p <= 0.0 || !d2.is_finite() {
+        return None;
+    }
+    let f = v.material.eval(v.n, v.wo, wi);
+    (f != DVec3::ZERO).then_some((wi, cos_x, f, cos_p, d2))
+}
+
+/// Paper method 3 (`stochastic`): `N` uniform points on each portal's
+/// disc, each ray teleported and traced; in `mis` mode the same samples,
+/// weighted against BSDF and light sampling.
+fn disc_samples(
+    ctx: &Context,
+    v: &Vertex,
+    sampler: &mut Sampler,
+    stats: &mut SampleStats,
+) -> DVec3 {
+    let scene = ctx.scene;
+    let n = ctx.settings.portal_samples;
+    let mis = ctx.tech.portal_light == PortalLight::Mis;
+    let mut l = DVec3::ZERO;
+    for (pi, portal) in scene.portals.iter().enumerate() {
+        if !portal.in_front(v.p) {
+            continue;
+        }
+        for _ in 0..n {
+            let (a, b) = concentric_disc(sampler.next_2d());
+            let Some((wi, cos_x, f, cos_p, d2)) = towards(v, portal.point(a, b), portal.n) else {
+                continue;
+            };
+            let Some(eh) = trace_light(ctx, spawn(v.p, v.n, wi), v.budget, stats) else {
+                continue;
+            };
+            if eh.seg.len == 0 || usize::from(eh.seg.chain[0]) != pi {
+                continue;
+            }
+            let w = if mis {
+                mis::weight(
+                    ctx,
+                    v,
+                    &eh.seg,
+                    eh.light,
+                    eh.cos_z,
+                    wi,
+                    Technique::PortalDisc,
+                )
+            } else {
+                1.0
+            };
+            l += f * eh.emission * (w * cos_x * cos_p * portal.area() / (d2 * f64::from(n)));
+        }
+    }
+    l
+}
+
+/// Paper method 2 (`center`): one ray to each portal's centre, traced
+/// through; what it finds stands for the whole disc.
+fn center(ctx: &Context, v: &Vertex, stats: &mut SampleStats) -> DVec3 {
+    let scene = ctx.scene;
+    let mut l = DVec3::ZERO;
+    for (pi, portal) in scene.portals.iter().enumerate() {
+        if !portal.in_front(v.p) {
+            continue;
+        }
+        let Some((wi, cos_x, f, cos_p, d2)) = towards(v, portal.center, portal.n) else {
+            continue;
+        };
+        let Some(eh) = trace_light(ctx, spawn(v.p, v.n, wi), v.budget, stats) else {
+            continue;
+        };
+        if eh.seg.len == 0 || usize::from(eh.seg.chain[0]) != pi {
+            continue;
+        }
+        l += f * eh.emission * (cos_x * cos_p * portal.area() / d2);
+    }
+    l
+}
+
+/// Paper method 1 (`naive`): each portal is a diffuse area light of
+/// radiance `E_Q / pi`, shadow-tested like one.
+fn naive(ctx: &Context, v: &Vertex, sampler: &mut Sampler, stats: &mut SampleStats) -> DVec3 {
+    let scene = ctx.scene;
+    let n = ctx.settings.portal_samples;
+    let mut l = DVec3::ZERO;
+    for portal in &scene.portals {
+        let radiance = scene.portal_irradiance[portal.link] / PI;
+        if radiance == DVec3::ZERO || !portal.in_front(v.p) {
+            continue;
+        }
+        for _ in 0..n {
+            let (a, b) = concentric_disc(sampler.next_2d());
+            let y = portal.point(a, b);
+            let Some((_, cos_x, f, cos_p, d2)) = towards(v, y, portal.n) else {
+                continue;
+            };
+            stats.rays += 1;
+            let (ray, dist) = spawn_to(v.p, v.n, y);
+            if scene.occluded(&ray, dist) {
+                continue;
+            }
+            l += f * radiance * (cos_x * cos_p * portal.area() / (d2 * f64::from(n)));
+        }
+    }
+    l
+}

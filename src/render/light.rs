@@ -1,0 +1,102 @@
+//! Light sources the integrators sample directly.
+//!
+//! Area lights are emissive surfaces (quads, discs, spheres, triangles) that
+//! emit from their front side; point lights have an intensity in W/sr.
+//! Lights are chosen in proportion to their power, a fixed table built with
+//! the scene, so the choice is a pure function of the sample's numbers.
+
+use glam::DVec3;
+
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Light {
+    /// Emissive surface `surface` (index into the scene's surfaces).
+    Area {
+        surface: u32,
+        radiance: DVec3,
+        area: f64,
+    },
+    Point {
+        position: DVec3,
+        intensity: DVec3,
+    },
+}
+
+/// A point chosen on a light.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct LightPoint {
+    pub p: DVec3,
+    /// Unit front normal of the emitter at `p` (zero for a point light).
+    pub n: DVec3,
+    /// Emitted radiance (area) or intensity (point).
+    pub emission: DVec3,
+    /// Area density of choosing `p` given this light; 0 for a point light.
+    pub pdf_area: f64,
+}
+
+pub fn luminance(c: DVec3) -> f64 {
+    0.2126 * c.x + 0.7152 * c.y + 0.0722 * c.z
+}
+
+impl Light {
+    pub fn is_delta(&self) -> bool {
+        matches!(self, Light::Point { .. })
+    }
+    /// Emitted power (luminance), the weight for choosing this light.
+    pub fn power(&self) -> f64 {
+        match *self {
+            Light::Area { radiance, area, .. } => luminance(radiance) * area * std::f64::consts::PI,
+            Light::Point { intensity, .. } => luminance(intensity) * 4.0 * std::f64::consts::PI,
+        }
+    }
+}
+
+/// Power-proportional choice among lights.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct LightTable {
+    /// Inclusive running sums of power, normalised to end at 1.
+    cdf: Vec<f64>,
+    pmf: Vec<f64>,
+}
+
+impl LightTable {
+    pub fn new(lights: &[Light]) -> LightTable {
+        let powers: Vec<f64> = lights.iter().map(|l| l.power().max(0.0)).collect();
+        let total: f64 = powers.iter().sum();
+        if !(total > 0.0 && total.is_finite()) {
+            return LightTable {
+                cdf: Vec::new(),
+                pmf: vec![0.0; lights.len()],
+            };
+        }
+        let pmf: Vec<f64> = powers.iter().map(|p| p / total).collect();
+        let mut acc = 0.0;
+        let mut cdf: Vec<f64> = pmf
+            .iter()
+            .map(|p| {
+                acc += p;
+                acc
+            })
+            .collect();
+        if let Some(last) = cdf.last_mut() {
+            *last = 1.0;
+        }
+        LightTable { cdf, pmf }
+    }
+
+    /// Index of the light chosen by `u` in `[0, 1)`, if any light emits.
+    #[inline]
+    pub fn choose(&self, u: f64) -> Option<usize> {
+        if self.cdf.is_empty() {
+            return None;
+        }
+        let i = self.cdf.partition_point(|&c| c <= u);
+        let i = i.min(self.cdf.len() - 1);
+        // Skip zero-power entries that share a cdf value.
+        (self.pmf[i] > 0.0).then_some(i)
+    }
+
+    #[inline]
+    pub fn pmf(&self, light: usize) -> f64 {
+        self.pmf.get(light).copied().unwrap_or(0.0)
+    }
+}
