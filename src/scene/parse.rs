@@ -1,1 +1,1242 @@
-//! The `.obj`-extended scene parser.
+//! The `.obj`-extended scene parser (the paper's "modified .obj"), and the
+//! JSON front end.
+//!
+//! The grammar is written down in `scenes/FORMAT.md`. In short: one text file;
+//! standard OBJ lines (`v`, `vt`, `vn`, `f`, `o`, `g`, `s`, `usemtl`,
+//! `mtllib`) describe triangle meshes, and the extension keywords (`camera`,
+//! `resolution`, `samples`, `background`, `material`, `sphere`, `plane`,
+//! `quad`, `disc`, `pointlight`, `portal`) describe everything else.
+//!
+//! How it works: one pass over the lines checks every line (its keyword, the
+//! count, syntax and finiteness of its numbers, face indices against the
+//! vertices defined so far, the size [`Limits`]) and records a line number per
+//! item. The mesh lines (already checked) are then handed to
+//! [`tobj::load_obj_buf`] (triangulate, single index), which builds the
+//! meshes. Material names are resolved after the whole file is read, so a
+//! material may be used before it is defined. Finally
+//! [`validate`](crate::scene::validate::validate_all) runs on the whole
+//! description and each of its errors is mapped back to the line of the item
+//! that caused it; the error on the earliest line is reported.
+//!
+//! Nothing here panics on any input, and memory is bounded by the limits.
+
+use std::collections::HashMap;
+use std::fmt;
+use std::io::Read;
+use std::panic::{AssertUnwindSafe, catch_unwind};
+use std::path::{Component, Path, PathBuf};
+
+use crate::scene::model::{
+    CameraDesc, MaterialDesc, MaterialKind, MeshDesc, PointLightDesc, PortalDesc, Rgb,
+    SceneDefaults, SceneDesc, ShapeDesc,
+};
+use crate::scene::validate::{Item, Limits, ValidationError, validate_all, validate_with};
+
+/// A scene that could not be read, with where the problem is.
+///
+/// `Display` gives `file:line: keyword: message`, leaving out absent parts,
+/// e.g. `scenes/x.obj:12: portal: linked to missing portal `b``. Without a
+/// file but with a line it is `line 12: keyword: message`.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct SceneError {
+    /// The file the line is in (the scene file, or an `.mtl` file it uses).
+    pub file: Option<PathBuf>,
+    /// 1-based line number of the offending line, when the fault is on one.
+    pub line: Option<u32>,
+    /// The keyword of that line (`portal`, `f`, `Kd`...), or for JSON the
+    /// path of the offending item (`portals[1]`).
+    pub keyword: Option<String>,
+    /// What is wrong, in words.
+    pub message: String,
+}
+
+impl SceneError {
+    fn whole(message: impl Into<String>) -> Self {
+        SceneError {
+            file: None,
+            line: None,
+            keyword: None,
+            message: message.into(),
+        }
+    }
+
+    fn at(line: u32, keyword: &str, message: impl Into<String>) -> Self {
+        SceneError {
+            file: None,
+            line: Some(line),
+            keyword: Some(keyword.to_owned()),
+            message: message.into(),
+        }
+    }
+}
+
+impl fmt::Display for SceneError {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match (&self.file, self.line) {
+            (Some(file), Some(line)) => write!(f, "{}:{line}: ", file.display())?,
+            (Some(file), None) => write!(f, "{}: ", file.display())?,
+            (None, Some(line)) => write!(f, "line {line}: ")?,
+            (None, None) => {}
+        }
+        if let Some(k) = &self.keyword {
+            write!(f, "{k}: ")?;
+        }
+        write!(f, "{}", self.message)
+    }
+}
+
+impl std::error::Error for SceneError {}
+
+/// Reads a scene file with the default [`Limits`]: `.json` (any case) as
+/// JSON, anything else as `.obj`-extended, with `mtllib` files resolved in the
+/// file's folder.
+pub fn load_file(path: &Path) -> Result<SceneDesc, SceneError> {
+    load_file_with_limits(path, &Limits::default())
+}
+
+/// [`load_file`] with explicit limits.
+pub fn load_file_with_limits(path: &Path, limits: &Limits) -> Result<SceneDesc, SceneError> {
+    let in_file = |mut e: SceneError| {
+        if e.file.is_none() {
+            e.file = Some(path.to_path_buf());
+        }
+        e
+    };
+    let text = read_text(path, limits.max_scene_bytes).map_err(in_file)?;
+    let is_json = path
+        .extension()
+        .and_then(|e| e.to_str())
+        .is_some_and(|e| e.eq_ignore_ascii_case("json"));
+    if is_json {
+        parse_json_with_limits(&text, limits).map_err(in_file)
+    } else {
+        let base = match path.parent() {
+            Some(p) if !p.as_os_str().is_empty() => p,
+            _ => Path::new("."),
+        };
+        parse_str_with_limits(&text, Some(base), limits).map_err(in_file)
+    }
+}
+
+/// Parses `.obj`-extended text with the default [`Limits`].
+///
+/// `base_dir` is the folder `mtllib` files are resolved in (they may not
+/// leave it); with `None`, `mtllib` is an error ("external files are not
+/// allowed here"), which is what a scene received over the network wants.
+pub fn parse_str(text: &str, base_dir: Option<&Path>) -> Result<SceneDesc, SceneError> {
+    parse_str_with_limits(text, base_dir, &Limits::default())
+}
+
+/// [`parse_str`] with explicit limits.
+pub fn parse_str_with_limits(
+    text: &str,
+    base_dir: Option<&Path>,
+    limits: &Limits,
+) -> Result<SceneDesc, SceneError> {
+    if text.len() > limits.max_scene_bytes {
+        return Err(SceneError::whole(format!(
+            "scene is {} bytes, above the limit of {}",
+            text.len(),
+            limits.max_scene_bytes
+        )));
+    }
+    let mut p = Parser::new(base_dir, limits);
+    for (i, raw) in text.lines().enumerate() {
+        let line = u32::try_from(i + 1).unwrap_or(u32::MAX);
+        p.line(raw, line)?;
+    }
+    p.finish()
+}
+
+/// Parses the JSON (serde) form of [`SceneDesc`] with the default limits, then
+/// validates it. Syntax errors carry serde_json's line (and its column, in the
+/// message); validation errors name the item by its JSON path in `keyword`.
+pub fn parse_json(text: &str) -> Result<SceneDesc, SceneError> {
+    parse_json_with_limits(text, &Limits::default())
+}
+
+/// [`parse_json`] with explicit limits.
+pub fn parse_json_with_limits(text: &str, limits: &Limits) -> Result<SceneDesc, SceneError> {
+    if text.len() > limits.max_scene_bytes {
+        return Err(SceneError::whole(format!(
+            "scene is {} bytes, above the limit of {}",
+            text.len(),
+            limits.max_scene_bytes
+        )));
+    }
+    let desc: SceneDesc = serde_json::from_str(text).map_err(|e| SceneError {
+        file: None,
+        line: u32::try_from(e.line()).ok().filter(|l| *l > 0),
+        keyword: None,
+        message: format!("invalid JSON: {e}"),
+    })?;
+    validate_with(&desc, limits).map_err(|e| json_validation_error(&e))?;
+    Ok(desc)
+}
+
+fn json_validation_error(e: &ValidationError) -> SceneError {
+    let mut message = e.message.clone();
+    if let Some(r) = &e.related {
+        message.push_str(&format!(" (see {})", r.json_path()));
+    }
+    SceneError {
+        file: None,
+        line: None,
+        keyword: Some(e.item.json_path()),
+        message,
+    }
+}
+
+/// Reads at most `max` bytes of UTF-8 text.
+fn read_text(path: &Path, max: usize) -> Result<String, SceneError> {
+    let file = std::fs::File::open(path)
+        .map_err(|e| SceneError::whole(format!("cannot open the file: {e}")))?;
+    let mut bytes = Vec::new();
+    let cap = u64::try_from(max).unwrap_or(u64::MAX).saturating_add(1);
+    file.take(cap)
+        .read_to_end(&mut bytes)
+        .map_err(|e| SceneError::whole(format!("cannot read the file: {e}")))?;
+    if bytes.len() > max {
+        return Err(SceneError::whole(format!(
+            "file is larger than the limit of {max} bytes"
+        )));
+    }
+    String::from_utf8(bytes).map_err(|e| {
+        let valid = e.utf8_error().valid_up_to();
+        let line = e.as_bytes()[..valid]
+            .iter()
+            .filter(|b| **b == b'\n')
+            .count()
+            + 1;
+        SceneError {
+            file: None,
+            line: u32::try_from(line).ok(),
+            keyword: None,
+            message: "the file is not UTF-8 text".to_owned(),
+        }
+    })
+}
+
+/// Where an item was defined: the scene line, and for `.mtl` materials also
+/// the `.mtl` file and its line.
+#[derive(Debug, Clone)]
+struct Origin {
+    line: u32,
+    keyword: String,
+    mtl: Option<(PathBuf, u32)>,
+}
+
+impl Origin {
+    fn scene(line: u32, keyword: &str) -> Self {
+        Origin {
+            line,
+            keyword: keyword.to_owned(),
+            mtl: None,
+        }
+    }
+
+    fn sort_key(&self) -> (u32, u32) {
+        (self.line, self.mtl.as_ref().map_or(0, |m| m.1))
+    }
+
+    fn error(&self, message: String) -> SceneError {
+        match &self.mtl {
+            Some((file, line)) => SceneError {
+                file: Some(file.clone()),
+                line: Some(*line),
+                keyword: Some(self.keyword.clone()),
+                message: format!(
+                    "{message} (material library of `mtllib` at line {})",
+                    self.line
+                ),
+            },
+            None => SceneError::at(self.line, &self.keyword, message),
+        }
+    }
+
+    fn describe(&self) -> String {
+        match &self.mtl {
+            Some((file, line)) => format!("{}:{line}", file.display()),
+            None => format!("line {}", self.line),
+        }
+    }
+}
+
+/// A run of triangles using one `usemtl` (index into `Parser::usemtl`).
+#[derive(Debug, Clone, Copy)]
+struct MaterialRun {
+    first_triangle: usize,
+    usemtl: usize,
+}
+
+struct Parser<'a> {
+    limits: &'a Limits,
+    base_dir: Option<&'a Path>,
+    canonical_base: Option<PathBuf>,
+
+    camera: Option<(CameraDesc, u32)>,
+    resolution: Option<(u32, u32, u32)>,
+    samples: Option<(u32, u32)>,
+    background: Option<(Rgb, u32)>,
+    materials: Vec<MaterialDesc>,
+    material_origins: Vec<Origin>,
+    shapes: Vec<ShapeDesc>,
+    shape_lines: Vec<u32>,
+    point_lights: Vec<PointLightDesc>,
+    point_light_lines: Vec<u32>,
+    portals: Vec<PortalDesc>,
+    portal_lines: Vec<u32>,
+    mtl_files: usize,
+
+    // Mesh bookkeeping.
+    n_v: usize,
+    n_vt: usize,
+    n_vn: usize,
+    n_triangles: usize,
+    /// The checked mesh lines, for tobj.
+    obj_text: String,
+    /// `(first triangle, line)` per face line, in order.
+    face_lines: Vec<(usize, u32)>,
+    /// `(name, line)` per `usemtl` line.
+    usemtl: Vec<(String, u32)>,
+    current_usemtl: Option<usize>,
+    material_runs: Vec<MaterialRun>,
+}
+
+/// The arguments of one line, consumed left to right.
+struct Args<'t> {
+    keyword: &'t str,
+    line: u32,
+    tokens: std::str::SplitWhitespace<'t>,
+    /// 1-based position of the next argument.
+    next: usize,
+}
+
+impl<'t> Args<'t> {
+    fn err(&self, message: impl Into<String>) -> SceneError {
+        SceneError::at(self.line, self.keyword, message)
+    }
+
+    fn token(&mut self, what: &str) -> Result<&'t str, SceneError> {
+        let n = self.next;
+        match self.tokens.next() {
+            Some(t) => {
+                self.next += 1;
+                Ok(t)
+            }
+            None => Err(self.err(format!("missing {what} (argument {n})"))),
+        }
+    }
+
+    /// A finite number.
+    fn num(&mut self, what: &str) -> Result<f64, SceneError> {
+        let n = self.next;
+        let t = self.token(what)?;
+        parse_finite(t).map_err(|m| self.err(format!("{what} (argument {n}): {m}")))
+    }
+
+    fn vec3(&mut self, what: &str) -> Result<[f64; 3], SceneError> {
+        Ok([
+            self.num(&format!("{what} x"))?,
+            self.num(&format!("{what} y"))?,
+            self.num(&format!("{what} z"))?,
+        ])
+    }
+
+    fn rgb(&mut self, what: &str) -> Result<[f64; 3], SceneError> {
+        Ok([
+            self.num(&format!("{what} red"))?,
+            self.num(&format!("{what} green"))?,
+            self.num(&format!("{what} blue"))?,
+        ])
+    }
+
+    /// A whole number that fits a `u32`.
+    fn count(&mut self, what: &str) -> Result<u32, SceneError> {
+        let n = self.next;
+        let t = self.token(what)?;
+        t.parse::<u32>().map_err(|_| {
+            self.err(format!(
+                "{what} (argument {n}): expected a whole number from 0 to {}, found `{t}`",
+                u32::MAX
+            ))
+        })
+    }
+
+    /// A name (material or portal); its form is checked by validation.
+    fn name(&mut self, what: &str) -> Result<String, SceneError> {
+        Ok(self.token(what)?.to_owned())
+    }
+
+    fn has_more(&self) -> bool {
+        self.tokens.clone().next().is_some()
+    }
+
+    fn end(mut self) -> Result<(), SceneError> {
+        match self.tokens.next() {
+            None => Ok(()),
+            Some(t) => Err(self.err(format!(
+                "unexpected extra argument `{t}` (argument {})",
+                self.next
+            ))),
+        }
+    }
+}
+
+/// Parses a plain float; rejects nan and infinities.
+fn parse_finite(t: &str) -> Result<f64, String> {
+    match t.parse::<f64>() {
+        Ok(x) if x.is_finite() => Ok(x),
+        Ok(_) => Err(format!("`{t}` is not a finite number")),
+        Err(_) => Err(format!("`{t}` is not a number")),
+    }
+}
+
+/// Parses a float as tobj will read it (its private `Float` type is `f32`
+/// unless tobj's `use_f64` feature is on; the type is taken from
+/// [`tobj::Mesh::positions`]); rejects values that are not finite there.
+fn parse_obj_float(t: &str) -> Result<f64, String> {
+    fn parse_as<F: std::str::FromStr + Into<f64>>(_: &[F], t: &str) -> Result<f64, String> {
+        match t.parse::<F>().map(Into::into) {
+            Ok(x) if x.is_finite() => Ok(x),
+            Ok(_) => Err(format!("`{t}` is not a finite number")),
+            Err(_) => Err(format!("`{t}` is not a number")),
+        }
+    }
+    parse_as(&tobj::Mesh::default().positions, t)
+}
+
+/// A colour from tobj in `f64`.
+fn rgb_of<F: Into<f64> + Copy>(c: [F; 3]) -> Rgb {
+    [c[0].into(), c[1].into(), c[2].into()]
+}
+
+/// The text after the keyword, trimmed (file and material names may hold
+/// spaces, as in tobj).
+fn rest_of_line<'t>(line: &'t str, keyword: &str) -> &'t str {
+    let trimmed = line.trim_start();
+    trimmed.get(keyword.len()..).unwrap_or("").trim()
+}
+
+const MATERIAL_KINDS: &str = "diffuse, mirror, glossy or emissive";
+
+impl<'a> Parser<'a> {
+    fn new(base_dir: Option<&'a Path>, limits: &'a Limits) -> Self {
+        Parser {
+            limits,
+            base_dir,
+            canonical_base: None,
+            camera: None,
+            resolution: None,
+            samples: None,
+            background: None,
+            materials: Vec::new(),
+            material_origins: Vec::new(),
+            shapes: Vec::new(),
+            shape_lines: Vec::new(),
+            point_lights: Vec::new(),
+            point_light_lines: Vec::new(),
+            portals: Vec::new(),
+            portal_lines: Vec::new(),
+            mtl_files: 0,
+            n_v: 0,
+            n_vt: 0,
+            n_vn: 0,
+            n_triangles: 0,
+            obj_text: String::new(),
+            face_lines: Vec::new(),
+            usemtl: Vec::new(),
+            current_usemtl: None,
+            material_runs: Vec::new(),
+        }
+    }
+
+    fn line(&mut self, raw: &str, line: u32) -> Result<(), SceneError> {
+        let text = match raw.find('#') {
+            Some(i) => &raw[..i],
+            None => raw,
+        };
+        let mut tokens = text.split_whitespace();
+        let Some(keyword) = tokens.next() else {
+            return Ok(());
+        };
+        let mut a = Args {
+            keyword,
+            line,
+            tokens,
+            next: 1,
+        };
+        match keyword {
+            "camera" => self.camera(a),
+            "resolution" => {
+                if let Some((_, _, first)) = self.resolution {
+                    return Err(a.err(format!("duplicate `resolution` (first at line {first})")));
+                }
+                let w = a.count("width W")?;
+                let h = a.count("height H")?;
+                a.end()?;
+                self.resolution = Some((w, h, line));
+                Ok(())
+            }
+            "samples" => {
+                if let Some((_, first)) = self.samples {
+                    return Err(a.err(format!("duplicate `samples` (first at line {first})")));
+                }
+                let n = a.count("sample count N")?;
+                a.end()?;
+                self.samples = Some((n, line));
+                Ok(())
+            }
+            "background" => {
+                if let Some((_, first)) = self.background {
+                    return Err(a.err(format!("duplicate `background` (first at line {first})")));
+                }
+                let c = a.rgb("background")?;
+                a.end()?;
+                self.background = Some((c, line));
+                Ok(())
+            }
+            "material" => self.material(a),
+            "sphere" | "plane" | "quad" | "disc" => self.shape(a),
+            "pointlight" => {
+                if self.point_lights.len() >= self.limits.max_point_lights {
+                    return Err(a.err(format!(
+                        "more than {} point lights (the limit)",
+                        self.limits.max_point_lights
+                    )));
+                }
+                let position = a.vec3("position")?;
+                let intensity = a.rgb("intensity")?;
+                a.end()?;
+                self.point_lights.push(PointLightDesc {
+                    position,
+                    intensity,
+                });
+                self.point_light_lines.push(line);
+                Ok(())
+            }
+            "portal" => self.portal(a),
+            "v" | "vt" | "vn" => self.vertex(a, text),
+            "f" => self.face(a, text),
+            "o" | "g" => {
+                self.obj_text.push_str(text.trim());
+                self.obj_text.push('\n');
+                Ok(())
+            }
+            // Smoothing groups do not matter to a ray tracer.
+            "s" => Ok(()),
+            "usemtl" => {
+                let name = rest_of_line(text, keyword);
+                if name.is_empty() {
+                    return Err(a.err("missing material name"));
+                }
+                self.usemtl.push((name.to_owned(), line));
+                self.current_usemtl = Some(self.usemtl.len() - 1);
+                Ok(())
+            }
+            "mtllib" => {
+                let file = rest_of_line(text, keyword);
+                self.mtllib(&a, file)
+            }
+            "l" | "p" | "curv" | "curv2" | "surf" => Err(a.err(format!(
+                "OBJ `{keyword}` elements are not supported (only polygon faces `f`)"
+            ))),
+            _ => Err(a.err(format!("unknown keyword `{keyword}`"))),
+        }
+    }
+
+    fn camera(&mut self, mut a: Args<'_>) -> Result<(), SceneError> {
+        if let Some((_, first)) = &self.camera {
+            return Err(a.err(format!(
+                "more than one camera (the first is at line {first})"
+            )));
+        }
+        let eye = a.vec3("eye E")?;
+        let target = a.vec3("target T")?;
+        let up = a.vec3("up U")?;
+        let vfov_deg = a.num("VFOV_DEGREES")?;
+        let (aperture, focus_distance) = if a.has_more() {
+            let ap = a.num("APERTURE")?;
+            let fd = a.num("FOCUS_DISTANCE (it must follow APERTURE)")?;
+            (ap, Some(fd))
+        } else {
+            (0.0, None)
+        };
+        let line = a.line;
+        a.end()?;
+        self.camera = Some((
+            CameraDesc {
+                eye,
+                target,
+                up,
+                vfov_deg,
+                aperture,
+                focus_distance,
+            },
+            line,
+        ));
+        Ok(())
+    }
+
+    fn check_material_count(&self, a: &Args<'_>) -> Result<(), SceneError> {
+        if self.materials.len() >= self.limits.max_materials {
+            return Err(a.err(format!(
+                "more than {} materials (the limit)",
+                self.limits.max_materials
+            )));
+        }
+        Ok(())
+    }
+
+    fn material(&mut self, mut a: Args<'_>) -> Result<(), SceneError> {
+        self.check_material_count(&a)?;
+        let name = a.name("material NAME")?;
+        let n = a.next;
+        let kind_word = a.token(&format!("material type ({MATERIAL_KINDS})"))?;
+        let kind = match kind_word {
+            "diffuse" => MaterialKind::Diffuse {
+                albedo: a.rgb("albedo")?,
+            },
+            "mirror" => MaterialKind::Mirror {
+                tint: a.rgb("tint")?,
+            },
+            "glossy" => MaterialKind::Glossy {
+                tint: a.rgb("tint")?,
+                roughness: a.num("ROUGHNESS")?,
+            },
+            "emissive" => MaterialKind::Emissive {
+                radiance: a.rgb("radiance")?,
+            },
+            other => {
+                return Err(a.err(format!(
+                    "unknown material type `{other}` (argument {n}; expected {MATERIAL_KINDS})"
+                )));
+            }
+        };
+        let line = a.line;
+        a.end()?;
+        self.materials.push(MaterialDesc { name, kind });
+        self.material_origins.push(Origin::scene(line, "material"));
+        Ok(())
+    }
+
+    fn shape(&mut self, mut a: Args<'_>) -> Result<(), SceneError> {
+        if self.shapes.len() >= self.limits.max_primitives {
+            return Err(a.err(format!(
+                "more than {} shapes (the limit)",
+                self.limits.max_primitives
+            )));
+        }
+        let shape = match a.keyword {
+            "sphere" => ShapeDesc::Sphere {
+                center: a.vec3("centre C")?,
+                radius: a.num("RADIUS")?,
+                material: a.name("MATERIAL")?,
+            },
+            "plane" => ShapeDesc::Plane {
+                point: a.vec3("point P")?,
+                normal: a.vec3("normal N")?,
+                material: a.name("MATERIAL")?,
+            },
+            "quad" => ShapeDesc::Quad {
+                origin: a.vec3("origin O")?,
+                edge1: a.vec3("edge E1")?,
+                edge2: a.vec3("edge E2")?,
+                material: a.name("MATERIAL")?,
+            },
+            _ => ShapeDesc::Disc {
+                center: a.vec3("centre C")?,
+                normal: a.vec3("normal N")?,
+                radius: a.num("RADIUS")?,
+                material: a.name("MATERIAL")?,
+            },
+        };
+        let line = a.line;
+        a.end()?;
+        self.shapes.push(shape);
+        self.shape_lines.push(line);
+        Ok(())
+    }
+
+    fn portal(&mut self, mut a: Args<'_>) -> Result<(), SceneError> {
+        if self.portals.len() >= self.limits.max_portals {
+            return Err(a.err(format!(
+                "more than {} portals (the limit)",
+                self.limits.max_portals
+            )));
+        }
+        let portal = PortalDesc {
+            name: a.name("portal NAME")?,
+            center: a.vec3("centre C")?,
+            theta: a.num("THETA")?,
+            phi: a.num("PHI")?,
+            rho: a.num("RHO")?,
+            radius: a.num("RADIUS")?,
+            link: a.name("LINK")?,
+        };
+        let line = a.line;
+        a.end()?;
+        self.portals.push(portal);
+        self.portal_lines.push(line);
+        Ok(())
+    }
+
+    /// `v x y z [w | r g b]`, `vt u v [w]`, `vn x y z`.
+    fn vertex(&mut self, mut a: Args<'_>, text: &str) -> Result<(), SceneError> {
+        let mut values = Vec::with_capacity(6);
+        while let Some(t) = a.tokens.next() {
+            if values.len() == 6 {
+                return Err(a.err(format!("unexpected extra argument `{t}`")));
+            }
+            let n = values.len() + 1;
+            values.push(parse_obj_float(t).map_err(|m| a.err(format!("argument {n}: {m}")))?);
+        }
+        let counter = match a.keyword {
+            "v" => {
+                match values.len() {
+                    3 | 6 => {}
+                    4 => {
+                        let w = values[3];
+                        if w == 0.0 {
+                            return Err(a.err("the weight w is zero"));
+                        }
+                        if values[..3].iter().any(|x| !(x / w).is_finite()) {
+                            return Err(a.err("position divided by w is not finite"));
+                        }
+                    }
+                    n => {
+                        return Err(a.err(format!(
+                            "expected 3 numbers (x y z), 4 (x y z w) or 6 (x y z r g b), found {n}"
+                        )));
+                    }
+                }
+                &mut self.n_v
+            }
+            "vt" => {
+                if !(2..=3).contains(&values.len()) {
+                    return Err(a.err(format!(
+                        "expected 2 or 3 numbers (u v [w]), found {}",
+                        values.len()
+                    )));
+                }
+                &mut self.n_vt
+            }
+            _ => {
+                if values.len() != 3 {
+                    return Err(a.err(format!(
+                        "expected 3 numbers (x y z), found {}",
+                        values.len()
+                    )));
+                }
+                &mut self.n_vn
+            }
+        };
+        if *counter >= self.limits.max_vertices {
+            return Err(a.err(format!(
+                "more than {} `{}` lines (the vertex limit)",
+                self.limits.max_vertices, a.keyword
+            )));
+        }
+        *counter += 1;
+        self.obj_text.push_str(text.trim());
+        self.obj_text.push('\n');
+        Ok(())
+    }
+
+    /// `f v1[/vt1[/vn1]] v2... v3...` (at least three corners).
+    fn face(&mut self, a: Args<'_>, text: &str) -> Result<(), SceneError> {
+        let mut corners = 0usize;
+        for (i, t) in a.tokens.clone().enumerate() {
+            let parts: Vec<&str> = t.split('/').collect();
+            if parts.len() > 3 {
+                return Err(a.err(format!(
+                    "corner {} `{t}`: expected v, v/vt, v//vn or v/vt/vn",
+                    i + 1
+                )));
+            }
+            let kinds = [
+                ("vertex", self.n_v),
+                ("texture coordinate", self.n_vt),
+                ("normal", self.n_vn),
+            ];
+            for (k, part) in parts.iter().enumerate() {
+                let (what, defined) = kinds[k];
+                if part.is_empty() {
+                    if k == 0 {
+                        return Err(a.err(format!("corner {} `{t}`: missing vertex index", i + 1)));
+                    }
+                    continue;
+                }
+                let idx: i64 = part.parse().map_err(|_| {
+                    a.err(format!(
+                        "corner {} `{t}`: `{part}` is not a whole number",
+                        i + 1
+                    ))
+                })?;
+                let defined_i = i64::try_from(defined).unwrap_or(i64::MAX);
+                let ok = if idx > 0 {
+                    idx <= defined_i
+                } else if idx < 0 {
+                    idx.checked_add(defined_i).is_some_and(|r| r >= 0)
+                } else {
+                    false
+                };
+                if !ok {
+                    return Err(a.err(format!(
+                        "corner {} `{t}`: {what} index {idx} is out of range ({defined} defined so far; indices start at 1, negative ones count back)",
+                        i + 1
+                    )));
+                }
+            }
+            corners += 1;
+        }
+        if corners < 3 {
+            return Err(a.err(format!("a face needs at least 3 corners, found {corners}")));
+        }
+        let Some(usemtl) = self.current_usemtl else {
+            return Err(a.err("face has no material: put `usemtl NAME` before it"));
+        };
+        let triangles = corners - 2;
+        if self.n_triangles.saturating_add(triangles) > self.limits.max_triangles {
+            return Err(a.err(format!(
+                "more than {} triangles (the limit)",
+                self.limits.max_triangles
+            )));
+        }
+        if self.material_runs.last().is_none_or(|r| r.usemtl != usemtl) {
+            self.material_runs.push(MaterialRun {
+                first_triangle: self.n_triangles,
+                usemtl,
+            });
+        }
+        self.face_lines.push((self.n_triangles, a.line));
+        self.n_triangles += triangles;
+        self.obj_text.push_str(text.trim());
+        self.obj_text.push('\n');
+        Ok(())
+    }
+
+    fn mtllib(&mut self, a: &Args<'_>, file: &str) -> Result<(), SceneError> {
+        let Some(base) = self.base_dir else {
+            return Err(a.err("external files are not allowed here"));
+        };
+        if file.is_empty() {
+            return Err(a.err("missing file name"));
+        }
+        if self.mtl_files >= self.limits.max_mtl_files {
+            return Err(a.err(format!(
+                "more than {} material libraries (the limit)",
+                self.limits.max_mtl_files
+            )));
+        }
+        self.mtl_files += 1;
+        let rel = Path::new(file);
+        let mut depth = 0i64;
+        for c in rel.components() {
+            match c {
+                Component::Normal(_) => depth += 1,
+                Component::CurDir => {}
+                Component::ParentDir => {
+                    depth -= 1;
+                    if depth < 0 {
+                        return Err(a.err(format!("`{file}` escapes the scene folder")));
+                    }
+                }
+                Component::RootDir | Component::Prefix(_) => {
+                    return Err(a.err(format!(
+                        "`{file}` is an absolute path; material libraries must be inside the scene folder"
+                    )));
+                }
+            }
+        }
+        if self.canonical_base.is_none() {
+            let c = base.canonicalize().map_err(|e| {
+                a.err(format!(
+                    "cannot resolve the scene folder `{}`: {e}",
+                    base.display()
+                ))
+            })?;
+            self.canonical_base = Some(c);
+        }
+        let joined = base.join(rel);
+        let canonical = joined
+            .canonicalize()
+            .map_err(|e| a.err(format!("cannot open `{file}`: {e}")))?;
+        if !self
+            .canonical_base
+            .as_ref()
+            .is_some_and(|b| canonical.starts_with(b))
+        {
+            return Err(a.err(format!(
+                "`{file}` escapes the scene folder (through a symbolic link)"
+            )));
+        }
+        let text = read_text(&canonical, self.limits.max_mtl_bytes).map_err(|mut e| {
+            e.message = format!("`{file}`: {}", e.message);
+            if e.line.is_some() {
+                e.file = Some(joined.clone());
+            } else {
+                e.line = Some(a.line);
+                e.keyword = Some(a.keyword.to_owned());
+            }
+            e
+        })?;
+        let newmtl = prescan_mtl(&text, &joined, a.line)?;
+        let loaded = catch_unwind(AssertUnwindSafe(|| {
+            tobj::load_mtl_buf(&mut std::io::Cursor::new(text.as_bytes()))
+        }));
+        let materials = match loaded {
+            Ok(Ok((materials, _))) => materials,
+            Ok(Err(e)) => return Err(a.err(format!("`{file}`: {e}"))),
+            Err(_) => return Err(a.err(format!("`{file}`: the material reader failed"))),
+        };
+        let mut lines = newmtl.into_iter();
+        for m in materials {
+            if self.materials.len() >= self.limits.max_materials {
+                return Err(a.err(format!(
+                    "`{file}` brings the materials above the limit of {}",
+                    self.limits.max_materials
+                )));
+            }
+            // tobj returns materials in file order, one per `newmtl`.
+            let mtl_line = lines.next().unwrap_or(0);
+            self.materials.push(MaterialDesc {
+                kind: mtl_kind(&m),
+                name: m.name,
+            });
+            self.material_origins.push(Origin {
+                line: a.line,
+                keyword: "newmtl".to_owned(),
+                mtl: Some((joined.clone(), mtl_line)),
+            });
+        }
+        Ok(())
+    }
+
+    fn finish(self) -> Result<SceneDesc, SceneError> {
+        let Some((camera, _)) = self.camera.clone() else {
+            return Err(SceneError::whole(
+                "missing camera: a scene needs exactly one `camera` line",
+            ));
+        };
+        let meshes = self.build_meshes()?;
+        let desc = SceneDesc {
+            camera,
+            defaults: SceneDefaults {
+                width: self.resolution.map(|r| r.0),
+                height: self.resolution.map(|r| r.1),
+                samples: self.samples.map(|s| s.0),
+            },
+            background: self.background.map_or([0.0; 3], |b| b.0),
+            materials: self.materials.clone(),
+            shapes: self.shapes.clone(),
+            meshes,
+            point_lights: self.point_lights.clone(),
+            portals: self.portals.clone(),
+        };
+
+        // Every problem, with where it is; report the earliest.
+        let mut problems: Vec<(Origin, String)> = Vec::new();
+        let known: std::collections::HashSet<&str> =
+            desc.materials.iter().map(|m| m.name.as_str()).collect();
+        if let Some((name, line)) = self
+            .usemtl
+            .iter()
+            .find(|(n, _)| !known.contains(n.as_str()))
+        {
+            problems.push((
+                Origin::scene(*line, "usemtl"),
+                format!("unknown material `{name}`"),
+            ));
+        }
+        for e in validate_all(&desc, self.limits) {
+            problems.push(self.locate(&desc, &e));
+        }
+        match problems.into_iter().min_by_key(|(o, _)| o.sort_key()) {
+            Some((origin, message)) => Err(origin.error(message)),
+            None => Ok(desc),
+        }
+    }
+
+    /// Maps a validation error to the line of the item at fault.
+    fn locate(&self, desc: &SceneDesc, e: &ValidationError) -> (Origin, String) {
+        let mut message = e.message.clone();
+        if let Some(r) = e.related.as_ref().and_then(|r| self.origin(desc, r)) {
+            message.push_str(&format!(" (see {})", r.describe()));
+        }
+        match self.origin(desc, &e.item) {
+            Some(o) => (o, message),
+            // Only whole-scene counts have no line; the parser enforces those
+            // limits while reading, so this is a fallback.
+            None => (Origin::scene(0, "scene"), message),
+        }
+    }
+
+    fn origin(&self, desc: &SceneDesc, item: &Item) -> Option<Origin> {
+        let at = |lines: &[u32], i: usize, kw: &str| lines.get(i).map(|l| Origin::scene(*l, kw));
+        match item {
+            Item::Scene => None,
+            Item::Camera => self.camera.as_ref().map(|c| Origin::scene(c.1, "camera")),
+            Item::Resolution => self.resolution.map(|r| Origin::scene(r.2, "resolution")),
+            Item::Samples => self.samples.map(|s| Origin::scene(s.1, "samples")),
+            Item::Background => self.background.map(|b| Origin::scene(b.1, "background")),
+            Item::Material { index, .. } => self.material_origins.get(*index).cloned(),
+            Item::Shape { index, kind } => at(&self.shape_lines, *index, kind),
+            Item::PointLight { index } => at(&self.point_light_lines, *index, "pointlight"),
+            Item::Portal { index, .. } => at(&self.portal_lines, *index, "portal"),
+            Item::Mesh { index, .. } => {
+                let first = mesh_offset(desc, *index);
+                self.face_origin(first)
+            }
+            Item::MeshTriangle { mesh, triangle } => {
+                self.face_origin(mesh_offset(desc, *mesh) + triangle)
+            }
+            Item::MeshVertex { mesh, vertex } => {
+                let m = desc.meshes.get(*mesh)?;
+                let v = u32::try_from(*vertex).ok()?;
+                let t = m.triangles.iter().position(|t| t.contains(&v)).unwrap_or(0);
+                self.face_origin(mesh_offset(desc, *mesh) + t)
+            }
+            Item::MeshMaterial { mesh, triangle } => {
+                let g = mesh_offset(desc, *mesh) + triangle;
+                let i = self
+                    .material_runs
+                    .partition_point(|r| r.first_triangle <= g)
+                    .checked_sub(1)?;
+                let run = self.material_runs.get(i)?;
+                let (_, line) = self.usemtl.get(run.usemtl)?;
+                Some(Origin::scene(*line, "usemtl"))
+            }
+        }
+    }
+
+    fn face_origin(&self, triangle: usize) -> Option<Origin> {
+        let i = self
+            .face_lines
+            .partition_point(|(t, _)| *t <= triangle)
+            .checked_sub(1)?;
+        self.face_lines.get(i).map(|(_, l)| Origin::scene(*l, "f"))
+    }
+
+    /// Builds the meshes from the checked mesh lines with tobj.
+    fn build_meshes(&self) -> Result<Vec<MeshDesc>, SceneError> {
+        if self.n_triangles == 0 {
+            return Ok(Vec::new());
+        }
+        let first_face = self.face_lines.first().map_or(0, |f| f.1);
+        let fail = |m: String| SceneError::at(first_face, "f", m);
+        let options = tobj::LoadOptions {
+            triangulate: true,
+            single_index: true,
+            ..Default::default()
+        };
+        let loaded = catch_unwind(AssertUnwindSafe(|| {
+            let mut reader = std::io::Cursor::new(self.obj_text.as_bytes());
+            // Material libraries were read (and checked) line by line already,
+            // and `usemtl` is tracked here, so tobj gets neither.
+            tobj::load_obj_buf(&mut reader, &options, |_| Ok(Default::default()))
+        }));
+        let models = match loaded {
+            Ok(Ok((models, _))) => models,
+            Ok(Err(e)) => return Err(fail(format!("cannot read the meshes: {e}"))),
+            Err(_) => return Err(fail("cannot read the meshes: the OBJ reader failed".into())),
+        };
+        let mut meshes = Vec::new();
+        let mut global = 0usize;
+        let mut run = 0usize;
+        for (i, model) in models.into_iter().enumerate() {
+            let mesh = model.mesh;
+            if mesh.indices.is_empty() {
+                continue;
+            }
+            let positions: Vec<[f64; 3]> = mesh
+                .positions
+                .chunks_exact(3)
+                .map(|p| rgb_of([p[0], p[1], p[2]]))
+                .collect();
+            let triangles: Vec<[u32; 3]> = mesh
+                .indices
+                .chunks_exact(3)
+                .map(|t| [t[0], t[1], t[2]])
+                .collect();
+            let mut materials = Vec::with_capacity(triangles.len());
+            for _ in 0..triangles.len() {
+                while self
+                    .material_runs
+                    .get(run + 1)
+                    .is_some_and(|r| r.first_triangle <= global)
+                {
+                    run += 1;
+                }
+                let name = self
+                    .material_runs
+                    .get(run)
+                    .and_then(|r| self.usemtl.get(r.usemtl))
+                    .map_or_else(String::new, |u| u.0.clone());
+                materials.push(name);
+                global += 1;
+            }
+            let name = if model.name.is_empty() {
+                format!("mesh{i}")
+            } else {
+                model.name
+            };
+            meshes.push(MeshDesc {
+                name,
+                positions,
+                triangles,
+                materials,
+            });
+        }
+        if global != self.n_triangles {
+            return Err(fail(format!(
+                "internal error: the OBJ reader made {global} triangles, expected {}",
+                self.n_triangles
+            )));
+        }
+        Ok(meshes)
+    }
+}
+
+/// Global index of the first triangle of mesh `index`.
+fn mesh_offset(desc: &SceneDesc, index: usize) -> usize {
+    desc.meshes
+        .iter()
+        .take(index)
+        .map(|m| m.triangles.len())
+        .sum()
+}
+
+/// How an `.mtl` material maps to ours: non-zero `Ke` is emissive, else
+/// non-zero `Ks` is a mirror tinted `Ks`, else diffuse with albedo `Kd`
+/// (0.8 grey when `Kd` is absent, the MTL default).
+fn mtl_kind(m: &tobj::Material) -> MaterialKind {
+    let non_zero = |c: Rgb| c.iter().any(|x| *x != 0.0);
+    if let Some(ke) = m.emissive.map(rgb_of).filter(|c| non_zero(*c)) {
+        MaterialKind::Emissive { radiance: ke }
+    } else if let Some(ks) = m.specular.map(rgb_of).filter(|c| non_zero(*c)) {
+        MaterialKind::Mirror { tint: ks }
+    } else {
+        MaterialKind::Diffuse {
+            albedo: m.diffuse.map_or([0.8; 3], rgb_of),
+        }
+    }
+}
+
+/// Checks the `.mtl` lines tobj would fail (or panic) on, with their line
+/// numbers; returns the line of each `newmtl`, in order.
+fn prescan_mtl(text: &str, file: &Path, mtllib_line: u32) -> Result<Vec<u32>, SceneError> {
+    let mut newmtl = Vec::new();
+    for (i, raw) in text.lines().enumerate() {
+        let line = u32::try_from(i + 1).unwrap_or(u32::MAX);
+        let mut words = raw.split_whitespace();
+        let Some(keyword) = words.next() else {
+            continue;
+        };
+        let err = |m: String| SceneError {
+            file: Some(file.to_path_buf()),
+            line: Some(line),
+            keyword: Some(keyword.to_owned()),
+            message: format!("{m} (material library of `mtllib` at line {mtllib_line})"),
+        };
+        match keyword {
+            "newmtl" => {
+                if rest_of_line(raw, keyword).is_empty() {
+                    return Err(err("missing material name".into()));
+                }
+                newmtl.push(line);
+            }
+            "Ka" | "Kd" | "Ks" | "Ke" => {
+                for (n, what) in ["red", "green", "blue"].iter().enumerate() {
+                    let Some(t) = words.next() else {
+                        return Err(err(format!("missing {what} (argument {})", n + 1)));
+                    };
+                    parse_obj_float(t).map_err(|m| err(format!("{what}: {m}")))?;
+                }
+            }
+            "Ns" | "Ni" | "d" => {
+                let Some(t) = words.next() else {
+                    return Err(err("missing value (argument 1)".into()));
+                };
+                parse_obj_float(t).map_err(err)?;
+            }
+            "illum" => {
+                let t = words.next().unwrap_or("");
+                if t.parse::<u8>().is_err() {
+                    return Err(err(format!(
+                        "expected an illumination model 0..255, found `{t}`"
+                    )));
+                }
+            }
+            k if (k.starts_with("map_") || k == "bump")
+                && rest_of_line(raw, keyword).is_empty() =>
+            {
+                return Err(err("missing texture file name".into()));
+            }
+            _ => {}
+        }
+    }
+    Ok(newmtl)
+}
+
+/// Shorthand used by tests and tools: a material-name lookup over a
+/// description (first definition wins).
+pub fn material_index(desc: &SceneDesc) -> HashMap<&str, usize> {
+    let mut map = HashMap::new();
+    for (i, m) in desc.materials.iter().enumerate() {
+        map.entry(m.name.as_str()).or_insert(i);
+    }
+    map
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const MINI: &str =
+        "camera 0 1 5  0 1 0  0 1 0  40\nmaterial w diffuse 0.8 0.8 0.8\nsphere 0 1 0 1 w\n";
+
+    #[test]
+    fn mini_parses() {
+        let d = parse_str(MINI, None);
+        assert!(d.is_ok(), "{d:?}");
+    }
+
+    #[test]
+    fn display_has_all_parts() {
+        let e = SceneError {
+            file: Some(PathBuf::from("scenes/x.obj")),
+            line: Some(12),
+            keyword: Some("portal".into()),
+            message: "linked to missing portal `b`".into(),
+        };
+        assert_eq!(
+            e.to_string(),
+            "scenes/x.obj:12: portal: linked to missing portal `b`"
+        );
+        let e = SceneError::whole("missing camera");
+        assert_eq!(e.to_string(), "missing camera");
+    }
+
+    #[test]
+    fn mesh_material_maps_to_usemtl_line() {
+        let text = format!("{MINI}v 0 0 0\nv 1 0 0\nv 0 1 0\nusemtl nope\nf 1 2 3\n");
+        let e = parse_str(&text, None).err();
+        assert_eq!(e.as_ref().and_then(|e| e.line), Some(7), "{e:?}");
+    }
+
+    #[test]
+    fn quads_triangulate_with_materials() {
+        let text = format!(
+            "{MINI}o box\nv 0 0 0\nv 1 0 0\nv 1 1 0\nv 0 1 0\nusemtl w\nf 1 2 3 4\nf -4 -3 -2\n"
+        );
+        let d = parse_str(&text, None);
+        let Ok(d) = d else {
+            panic!("{d:?}");
+        };
+        assert_eq!(d.meshes.len(), 1);
+        assert_eq!(d.meshes[0].triangles.len(), 3);
+        assert_eq!(d.meshes[0].materials, vec!["w"; 3]);
+        assert_eq!(d.meshes[0].name, "box");
+    }
+}

@@ -1,1 +1,913 @@
 //! Scene validation shared by every front end.
+//!
+//! [`validate`] checks a [`SceneDesc`] however it was produced (the
+//! `.obj`-extended parser, JSON, the HTTP API): finite numbers, positive radii,
+//! non-degenerate normals, edges and camera frames, known material names,
+//! unique names, portal links (present, not to itself, mutual), and the size
+//! [`Limits`]. Each [`ValidationError`] names the [`Item`] at fault (kind, index
+//! and name), so a front end can map it back to where it came from: the OBJ
+//! parser keeps a line number per item and reports that line.
+//!
+//! Decisions the format leaves open, fixed here:
+//! - Portal links must be **mutual**: if `a` links to `b` then `b` links to
+//!   `a`. The teleport transform `T_{P->Q}` is inverted by `T_{Q->P}`
+//!   (DESIGN.md 1), so a one-way link has no consistent way back.
+//! - Colours that reflect (diffuse albedo, mirror and glossy tints) must lie in
+//!   `[0, 1]` per channel (energy conservation). Radiances and intensities must
+//!   be finite and `>= 0`.
+//! - Degenerate (zero-area) mesh triangles are allowed; they are never hit.
+
+use std::collections::HashMap;
+use std::fmt;
+
+use crate::scene::model::{
+    CameraDesc, MaterialKind, MeshDesc, Point, PortalDesc, Rgb, SceneDesc, ShapeDesc,
+};
+
+/// Size limits, enforced by [`validate_with`] and by the parsers while they
+/// read (a parser stops as soon as a count passes its limit, so memory stays
+/// bounded by these numbers and by `max_scene_bytes`).
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Limits {
+    /// Largest scene text (OBJ or JSON) in bytes. Default 256 MiB.
+    pub max_scene_bytes: usize,
+    /// Largest `.mtl` file in bytes. Default 16 MiB.
+    pub max_mtl_bytes: usize,
+    /// Most `mtllib` files per scene. Default 64.
+    pub max_mtl_files: usize,
+    /// Most mesh vertex positions in the whole scene (OBJ `v` lines, and the
+    /// positions of all [`MeshDesc`]s together). Default 4 000 000.
+    pub max_vertices: usize,
+    /// Most mesh triangles in the whole scene, after triangulation.
+    /// Default 2 000 000.
+    pub max_triangles: usize,
+    /// Most meshes (OBJ objects or groups with faces). Default 100 000.
+    pub max_meshes: usize,
+    /// Most analytic shapes (spheres, planes, quads, discs). Default 100 000.
+    pub max_primitives: usize,
+    /// Most point lights. Default 10 000.
+    pub max_point_lights: usize,
+    /// Most portals. Default 64.
+    pub max_portals: usize,
+    /// Most materials (scene `material` lines plus `.mtl` materials).
+    /// Default 10 000.
+    pub max_materials: usize,
+    /// Longest material, portal or mesh name in bytes. Default 256.
+    pub max_name_bytes: usize,
+    /// Largest image width and height in pixels. Default 16 384.
+    pub max_image_side: u32,
+    /// Most pixels (`width * height`). Default 67 108 864 (8192 x 8192).
+    pub max_pixels: u64,
+    /// Most samples per pixel. Default 1 048 576.
+    pub max_samples: u32,
+}
+
+/// The name the task brief uses for [`Limits`].
+pub type SceneLimits = Limits;
+
+impl Default for Limits {
+    fn default() -> Self {
+        Limits {
+            max_scene_bytes: 256 << 20,
+            max_mtl_bytes: 16 << 20,
+            max_mtl_files: 64,
+            max_vertices: 4_000_000,
+            max_triangles: 2_000_000,
+            max_meshes: 100_000,
+            max_primitives: 100_000,
+            max_point_lights: 10_000,
+            max_portals: 64,
+            max_materials: 10_000,
+            max_name_bytes: 256,
+            max_image_side: 16_384,
+            max_pixels: 1 << 26,
+            max_samples: 1 << 20,
+        }
+    }
+}
+
+/// The part of a scene description a [`ValidationError`] is about.
+///
+/// Indices are positions in the corresponding `Vec` of [`SceneDesc`].
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum Item {
+    /// The scene as a whole (for example a count over its limit).
+    Scene,
+    Camera,
+    /// `defaults.width` / `defaults.height`.
+    Resolution,
+    /// `defaults.samples`.
+    Samples,
+    Background,
+    Material {
+        index: usize,
+        name: String,
+    },
+    /// `kind` is `sphere`, `plane`, `quad` or `disc`.
+    Shape {
+        index: usize,
+        kind: &'static str,
+    },
+    Mesh {
+        index: usize,
+        name: String,
+    },
+    /// A position of a mesh.
+    MeshVertex {
+        mesh: usize,
+        vertex: usize,
+    },
+    /// The vertex indices of a mesh triangle.
+    MeshTriangle {
+        mesh: usize,
+        triangle: usize,
+    },
+    /// The material name of a mesh triangle.
+    MeshMaterial {
+        mesh: usize,
+        triangle: usize,
+    },
+    PointLight {
+        index: usize,
+    },
+    Portal {
+        index: usize,
+        name: String,
+    },
+}
+
+impl Item {
+    /// The item's place in the JSON form, e.g. `portals[1]`.
+    pub fn json_path(&self) -> String {
+        match self {
+            Item::Scene => "scene".to_owned(),
+            Item::Camera => "camera".to_owned(),
+            Item::Resolution => "defaults".to_owned(),
+            Item::Samples => "defaults.samples".to_owned(),
+            Item::Background => "background".to_owned(),
+            Item::Material { index, .. } => format!("materials[{index}]"),
+            Item::Shape { index, .. } => format!("shapes[{index}]"),
+            Item::Mesh { index, .. } => format!("meshes[{index}]"),
+            Item::MeshVertex { mesh, vertex } => format!("meshes[{mesh}].positions[{vertex}]"),
+            Item::MeshTriangle { mesh, triangle } => {
+                format!("meshes[{mesh}].triangles[{triangle}]")
+            }
+            Item::MeshMaterial { mesh, triangle } => {
+                format!("meshes[{mesh}].materials[{triangle}]")
+            }
+            Item::PointLight { index } => format!("point_lights[{index}]"),
+            Item::Portal { index, .. } => format!("portals[{index}]"),
+        }
+    }
+}
+
+impl fmt::Display for Item {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self {
+            Item::Scene => write!(f, "scene"),
+            Item::Camera => write!(f, "camera"),
+            Item::Resolution => write!(f, "resolution"),
+            Item::Samples => write!(f, "samples"),
+            Item::Background => write!(f, "background"),
+            Item::Material { index, name } => write!(f, "material #{index} `{name}`"),
+            Item::Shape { index, kind } => write!(f, "{kind} (shape #{index})"),
+            Item::Mesh { index, name } => write!(f, "mesh #{index} `{name}`"),
+            Item::MeshVertex { mesh, vertex } => write!(f, "mesh #{mesh} vertex #{vertex}"),
+            Item::MeshTriangle { mesh, triangle } => {
+                write!(f, "mesh #{mesh} triangle #{triangle}")
+            }
+            Item::MeshMaterial { mesh, triangle } => {
+                write!(f, "mesh #{mesh} triangle #{triangle} material")
+            }
+            Item::PointLight { index } => write!(f, "point light #{index}"),
+            Item::Portal { index, name } => write!(f, "portal #{index} `{name}`"),
+        }
+    }
+}
+
+/// One problem in a scene description.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct ValidationError {
+    /// What is wrong.
+    pub item: Item,
+    /// What is wrong with it, in words, without the item's name.
+    pub message: String,
+    /// Another item involved, e.g. the first definition of a duplicate name or
+    /// the portal a link points to.
+    pub related: Option<Item>,
+}
+
+impl fmt::Display for ValidationError {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        write!(f, "{}: {}", self.item, self.message)?;
+        if let Some(related) = &self.related {
+            write!(f, " (see {related})")?;
+        }
+        Ok(())
+    }
+}
+
+impl std::error::Error for ValidationError {}
+
+/// Checks `desc` with the default [`Limits`]; returns the first problem.
+pub fn validate(desc: &SceneDesc) -> Result<(), ValidationError> {
+    validate_with(desc, &Limits::default())
+}
+
+/// Checks `desc` against `limits`; returns the first problem.
+pub fn validate_with(desc: &SceneDesc, limits: &Limits) -> Result<(), ValidationError> {
+    match validate_all(desc, limits).into_iter().next() {
+        Some(e) => Err(e),
+        None => Ok(()),
+    }
+}
+
+/// Most problems [`validate_all`] reports.
+pub const MAX_REPORTED: usize = 100;
+
+/// Checks `desc` against `limits` and returns every problem found (at most
+/// [`MAX_REPORTED`]; at most one per mesh), in the order camera, defaults,
+/// background, materials, shapes, meshes, point lights, portals.
+pub fn validate_all(desc: &SceneDesc, limits: &Limits) -> Vec<ValidationError> {
+    let mut v = Checker {
+        errors: Vec::new(),
+        limits,
+    };
+    v.camera(&desc.camera);
+    v.defaults(desc);
+    if let Err(m) = non_negative_rgb(&desc.background, "background radiance") {
+        v.push(Item::Background, m);
+    }
+    let materials = v.materials(desc);
+    v.shapes(desc, &materials);
+    v.meshes(desc, &materials);
+    v.point_lights(desc);
+    v.portals(desc);
+    v.errors.truncate(MAX_REPORTED);
+    v.errors
+}
+
+struct Checker<'a> {
+    errors: Vec<ValidationError>,
+    limits: &'a Limits,
+}
+
+/// Relative tolerance below which two directions count as parallel
+/// (`|a x b| <= PARALLEL_EPS * |a| |b|`, the sine of the angle between them).
+pub const PARALLEL_EPS: f64 = 1e-9;
+
+fn finite3(p: &Point) -> bool {
+    p.iter().all(|x| x.is_finite())
+}
+
+fn sub(a: &Point, b: &Point) -> Point {
+    [a[0] - b[0], a[1] - b[1], a[2] - b[2]]
+}
+
+fn cross(a: &Point, b: &Point) -> Point {
+    [
+        a[1] * b[2] - a[2] * b[1],
+        a[2] * b[0] - a[0] * b[2],
+        a[0] * b[1] - a[1] * b[0],
+    ]
+}
+
+fn length(a: &Point) -> f64 {
+    // hypot-style scaling so that huge finite vectors do not overflow to inf.
+    let m = a.iter().fold(0.0_f64, |m, x| m.max(x.abs()));
+    if m == 0.0 || !m.is_finite() {
+        return m;
+    }
+    let s = [a[0] / m, a[1] / m, a[2] / m];
+    m * (s[0] * s[0] + s[1] * s[1] + s[2] * s[2]).sqrt()
+}
+
+/// `true` when `a` and `b` (both non-zero) are parallel or anti-parallel.
+fn parallel(a: &Point, b: &Point) -> bool {
+    let (la, lb) = (length(a), length(b));
+    let ua = [a[0] / la, a[1] / la, a[2] / la];
+    let ub = [b[0] / lb, b[1] / lb, b[2] / lb];
+    length(&cross(&ua, &ub)) <= PARALLEL_EPS
+}
+
+fn point_check(p: &Point, what: &str) -> Result<(), String> {
+    if finite3(p) {
+        Ok(())
+    } else {
+        Err(format!("{what} has a non-finite coordinate {p:?}"))
+    }
+}
+
+fn direction_check(d: &Point, what: &str) -> Result<(), String> {
+    point_check(d, what)?;
+    if length(d) == 0.0 {
+        return Err(format!("{what} has zero length"));
+    }
+    Ok(())
+}
+
+fn radius_check(r: f64) -> Result<(), String> {
+    if !r.is_finite() {
+        Err(format!("radius must be finite, found {r}"))
+    } else if r <= 0.0 {
+        Err(format!("radius must be > 0, found {r}"))
+    } else {
+        Ok(())
+    }
+}
+
+fn non_negative_rgb(c: &Rgb, what: &str) -> Result<(), String> {
+    if !finite3(c) {
+        return Err(format!("{what} has a non-finite channel {c:?}"));
+    }
+    if c.iter().any(|x| *x < 0.0) {
+        return Err(format!("{what} must be >= 0 per channel, found {c:?}"));
+    }
+    Ok(())
+}
+
+fn unit_rgb(c: &Rgb, what: &str) -> Result<(), String> {
+    non_negative_rgb(c, what)?;
+    if c.iter().any(|x| *x > 1.0) {
+        return Err(format!(
+            "{what} must be in [0, 1] per channel (energy conservation), found {c:?}"
+        ));
+    }
+    Ok(())
+}
+
+/// Checks a material or portal name: non-empty, at most `max` bytes, no
+/// whitespace, control characters or `#` (so it can be written in a scene
+/// file).
+pub fn name_check(name: &str, max: usize) -> Result<(), String> {
+    if name.is_empty() {
+        return Err("name is empty".to_owned());
+    }
+    if name.len() > max {
+        return Err(format!("name is longer than {max} bytes"));
+    }
+    if name
+        .chars()
+        .any(|c| c.is_whitespace() || c.is_control() || c == '#')
+    {
+        return Err(format!(
+            "name `{}` contains whitespace, a control character or `#`",
+            name.escape_debug()
+        ));
+    }
+    Ok(())
+}
+
+impl Checker<'_> {
+    fn push(&mut self, item: Item, message: String) {
+        self.push_related(item, message, None);
+    }
+
+    fn push_related(&mut self, item: Item, message: String, related: Option<Item>) {
+        if self.errors.len() < MAX_REPORTED {
+            self.errors.push(ValidationError {
+                item,
+                message,
+                related,
+            });
+        }
+    }
+
+    fn camera(&mut self, c: &CameraDesc) {
+        if let Err(m) = camera_check(c) {
+            self.push(Item::Camera, m);
+        }
+    }
+
+    fn defaults(&mut self, desc: &SceneDesc) {
+        let d = &desc.defaults;
+        let side = self.limits.max_image_side;
+        for (what, v) in [("width", d.width), ("height", d.height)] {
+            match v {
+                Some(0) => self.push(Item::Resolution, format!("{what} must be at least 1")),
+                Some(v) if v > side => self.push(
+                    Item::Resolution,
+                    format!("{what} {v} is above the limit of {side} pixels"),
+                ),
+                _ => {}
+            }
+        }
+        if let (Some(w), Some(h)) = (d.width, d.height) {
+            let pixels = u64::from(w) * u64::from(h);
+            if w <= side && h <= side && pixels > self.limits.max_pixels {
+                self.push(
+                    Item::Resolution,
+                    format!(
+                        "{w} x {h} = {pixels} pixels is above the limit of {}",
+                        self.limits.max_pixels
+                    ),
+                );
+            }
+        }
+        match d.samples {
+            Some(0) => self.push(Item::Samples, "samples must be at least 1".to_owned()),
+            Some(s) if s > self.limits.max_samples => self.push(
+                Item::Samples,
+                format!(
+                    "{s} samples per pixel is above the limit of {}",
+                    self.limits.max_samples
+                ),
+            ),
+            _ => {}
+        }
+    }
+
+    /// Checks materials; returns the map from name to index (first wins).
+    fn materials<'d>(&mut self, desc: &'d SceneDesc) -> HashMap<&'d str, usize> {
+        let mut names: HashMap<&str, usize> = HashMap::new();
+        if desc.materials.len() > self.limits.max_materials {
+            self.push(
+                Item::Scene,
+                format!(
+                    "{} materials is above the limit of {}",
+                    desc.materials.len(),
+                    self.limits.max_materials
+                ),
+            );
+        }
+        for (index, m) in desc.materials.iter().enumerate() {
+            let item = || Item::Material {
+                index,
+                name: m.name.clone(),
+            };
+            if let Err(msg) = name_check(&m.name, self.limits.max_name_bytes) {
+                self.push(item(), msg);
+            }
+            if let Some(&first) = names.get(m.name.as_str()) {
+                self.push_related(
+                    item(),
+                    format!("duplicate material name `{}`", m.name),
+                    Some(Item::Material {
+                        index: first,
+                        name: m.name.clone(),
+                    }),
+                );
+            } else {
+                names.insert(&m.name, index);
+            }
+            let r = match &m.kind {
+                MaterialKind::Diffuse { albedo } => unit_rgb(albedo, "diffuse albedo"),
+                MaterialKind::Mirror { tint } => unit_rgb(tint, "mirror tint"),
+                MaterialKind::Glossy { tint, roughness } => {
+                    unit_rgb(tint, "glossy tint").and_then(|()| {
+                        if roughness.is_finite() && *roughness > 0.0 && *roughness <= 1.0 {
+                            Ok(())
+                        } else {
+                            Err(format!("roughness must be in (0, 1], found {roughness}"))
+                        }
+                    })
+                }
+                MaterialKind::Emissive { radiance } => {
+                    non_negative_rgb(radiance, "emitted radiance")
+                }
+            };
+            if let Err(msg) = r {
+                self.push(item(), msg);
+            }
+        }
+        names
+    }
+
+    fn shapes(&mut self, desc: &SceneDesc, materials: &HashMap<&str, usize>) {
+        if desc.shapes.len() > self.limits.max_primitives {
+            self.push(
+                Item::Shape {
+                    index: self.limits.max_primitives,
+                    kind: shape_kind(&desc.shapes[self.limits.max_primitives]),
+                },
+                format!(
+                    "more than {} shapes (the limit)",
+                    self.limits.max_primitives
+                ),
+            );
+        }
+        for (index, s) in desc.shapes.iter().enumerate() {
+            let item = Item::Shape {
+                index,
+                kind: shape_kind(s),
+            };
+            if let Err(m) = shape_check(s) {
+                self.push(item.clone(), m);
+            }
+            let material = shape_material(s);
+            if !materials.contains_key(material) {
+                self.push(item, format!("unknown material `{material}`"));
+            }
+        }
+    }
+
+    fn meshes(&mut self, desc: &SceneDesc, materials: &HashMap<&str, usize>) {
+        if desc.meshes.len() > self.limits.max_meshes {
+            self.push(
+                Item::Scene,
+                format!(
+                    "{} meshes is above the limit of {}",
+                    desc.meshes.len(),
+                    self.limits.max_meshes
+                ),
+            );
+        }
+        let mut vertices = 0usize;
+        let mut triangles = 0usize;
+        for (index, mesh) in desc.meshes.iter().enumerate() {
+            vertices = vertices.saturating_add(mesh.positions.len());
+            triangles = triangles.saturating_add(mesh.triangles.len());
+            if vertices > self.limits.max_vertices {
+                self.push(
+                    Item::Mesh {
+                        index,
+                        name: mesh.name.clone(),
+                    },
+                    format!(
+                        "the scene's meshes have more than {} vertices (the limit)",
+                        self.limits.max_vertices
+                    ),
+                );
+                return;
+            }
+            if triangles > self.limits.max_triangles {
+                self.push(
+                    Item::Mesh {
+                        index,
+                        name: mesh.name.clone(),
+                    },
+                    format!(
+                        "the scene's meshes have more than {} triangles (the limit)",
+                        self.limits.max_triangles
+                    ),
+                );
+                return;
+            }
+            if let Err((item, m)) = mesh_check(index, mesh, materials, self.limits) {
+                self.push(item, m);
+            }
+        }
+    }
+
+    fn point_lights(&mut self, desc: &SceneDesc) {
+        let max = self.limits.max_point_lights;
+        if desc.point_lights.len() > max {
+            self.push(
+                Item::PointLight { index: max },
+                format!("more than {max} point lights (the limit)"),
+            );
+        }
+        for (index, l) in desc.point_lights.iter().enumerate() {
+            let r = point_check(&l.position, "position")
+                .and_then(|()| non_negative_rgb(&l.intensity, "intensity"));
+            if let Err(m) = r {
+                self.push(Item::PointLight { index }, m);
+            }
+        }
+    }
+
+    fn portals(&mut self, desc: &SceneDesc) {
+        let max = self.limits.max_portals;
+        if let Some(p) = desc.portals.get(max) {
+            self.push(
+                Item::Portal {
+                    index: max,
+                    name: p.name.clone(),
+                },
+                format!("more than {max} portals (the limit)"),
+            );
+        }
+        let mut names: HashMap<&str, usize> = HashMap::new();
+        for (index, p) in desc.portals.iter().enumerate() {
+            let item = || Item::Portal {
+                index,
+                name: p.name.clone(),
+            };
+            if let Err(m) = name_check(&p.name, self.limits.max_name_bytes) {
+                self.push(item(), m);
+            }
+            if let Some(&first) = names.get(p.name.as_str()) {
+                self.push_related(
+                    item(),
+                    format!("duplicate portal name `{}`", p.name),
+                    Some(Item::Portal {
+                        index: first,
+                        name: p.name.clone(),
+                    }),
+                );
+            } else {
+                names.insert(&p.name, index);
+            }
+            if let Err(m) = portal_check(p) {
+                self.push(item(), m);
+            }
+        }
+        for (index, p) in desc.portals.iter().enumerate() {
+            let item = || Item::Portal {
+                index,
+                name: p.name.clone(),
+            };
+            if p.link == p.name {
+                self.push(item(), format!("linked to itself (`{}`)", p.name));
+                continue;
+            }
+            let Some(&other) = names.get(p.link.as_str()) else {
+                self.push(item(), format!("linked to missing portal `{}`", p.link));
+                continue;
+            };
+            let q = &desc.portals[other];
+            // When `q`'s own link is broken, that is the error to report.
+            let q_link_ok = q.link != q.name && names.contains_key(q.link.as_str());
+            if q_link_ok && q.link != p.name {
+                self.push_related(
+                    item(),
+                    format!(
+                        "linked to portal `{}`, which links to `{}` instead; links must be mutual",
+                        q.name, q.link
+                    ),
+                    Some(Item::Portal {
+                        index: other,
+                        name: q.name.clone(),
+                    }),
+                );
+            }
+        }
+    }
+}
+
+/// Checks a camera: finite numbers, `eye != target`, a non-zero up vector not
+/// parallel to the view direction, `vfov_deg` in (0, 180), `aperture >= 0`,
+/// and a focus distance `> 0` when given.
+pub fn camera_check(c: &CameraDesc) -> Result<(), String> {
+    point_check(&c.eye, "eye")?;
+    point_check(&c.target, "target")?;
+    direction_check(&c.up, "up vector")?;
+    let view = sub(&c.target, &c.eye);
+    let scale = length(&c.eye).max(length(&c.target));
+    let dist = length(&view);
+    if dist == 0.0 || dist <= 1e-12 * scale {
+        return Err("eye and target are the same point".to_owned());
+    }
+    if parallel(&view, &c.up) {
+        return Err("up vector is parallel to the view direction (target - eye)".to_owned());
+    }
+    if !(c.vfov_deg.is_finite() && c.vfov_deg > 0.0 && c.vfov_deg < 180.0) {
+        return Err(format!(
+            "vertical field of view must be in (0, 180) degrees, found {}",
+            c.vfov_deg
+        ));
+    }
+    if !(c.aperture.is_finite() && c.aperture >= 0.0) {
+        return Err(format!(
+            "aperture must be finite and >= 0, found {}",
+            c.aperture
+        ));
+    }
+    if let Some(f) = c.focus_distance
+        && !(f.is_finite() && f > 0.0)
+    {
+        return Err(format!("focus distance must be finite and > 0, found {f}"));
+    }
+    Ok(())
+}
+
+/// `sphere`, `plane`, `quad` or `disc`: the OBJ keyword of a shape.
+pub fn shape_kind(s: &ShapeDesc) -> &'static str {
+    match s {
+        ShapeDesc::Sphere { .. } => "sphere",
+        ShapeDesc::Plane { .. } => "plane",
+        ShapeDesc::Quad { .. } => "quad",
+        ShapeDesc::Disc { .. } => "disc",
+    }
+}
+
+fn shape_material(s: &ShapeDesc) -> &str {
+    match s {
+        ShapeDesc::Sphere { material, .. }
+        | ShapeDesc::Plane { material, .. }
+        | ShapeDesc::Quad { material, .. }
+        | ShapeDesc::Disc { material, .. } => material,
+    }
+}
+
+/// Checks a shape's geometry (not its material name).
+pub fn shape_check(s: &ShapeDesc) -> Result<(), String> {
+    match s {
+        ShapeDesc::Sphere { center, radius, .. } => {
+            point_check(center, "centre")?;
+            radius_check(*radius)
+        }
+        ShapeDesc::Plane { point, normal, .. } => {
+            point_check(point, "point")?;
+            direction_check(normal, "normal")
+        }
+        ShapeDesc::Quad {
+            origin,
+            edge1,
+            edge2,
+            ..
+        } => {
+            point_check(origin, "origin")?;
+            direction_check(edge1, "edge1")?;
+            direction_check(edge2, "edge2")?;
+            if parallel(edge1, edge2) {
+                return Err("edge1 and edge2 are parallel (the quad has no area)".to_owned());
+            }
+            Ok(())
+        }
+        ShapeDesc::Disc {
+            center,
+            normal,
+            radius,
+            ..
+        } => {
+            point_check(center, "centre")?;
+            direction_check(normal, "normal")?;
+            radius_check(*radius)
+        }
+    }
+}
+
+/// Checks a portal's numbers (not its name or link).
+pub fn portal_check(p: &PortalDesc) -> Result<(), String> {
+    point_check(&p.center, "centre")?;
+    for (what, a) in [("theta", p.theta), ("phi", p.phi), ("rho", p.rho)] {
+        if !a.is_finite() {
+            return Err(format!("{what} must be finite, found {a}"));
+        }
+    }
+    radius_check(p.radius)
+}
+
+fn mesh_check(
+    index: usize,
+    mesh: &MeshDesc,
+    materials: &HashMap<&str, usize>,
+    limits: &Limits,
+) -> Result<(), (Item, String)> {
+    let whole = || Item::Mesh {
+        index,
+        name: mesh.name.clone(),
+    };
+    if mesh.name.len() > limits.max_name_bytes {
+        return Err((
+            whole(),
+            format!("name is longer than {} bytes", limits.max_name_bytes),
+        ));
+    }
+    if mesh.materials.len() != mesh.triangles.len() {
+        return Err((
+            whole(),
+            format!(
+                "{} material names for {} triangles (need one per triangle)",
+                mesh.materials.len(),
+                mesh.triangles.len()
+            ),
+        ));
+    }
+    if let Some(vertex) = mesh.positions.iter().position(|p| !finite3(p)) {
+        return Err((
+            Item::MeshVertex {
+                mesh: index,
+                vertex,
+            },
+            "position has a non-finite coordinate".to_owned(),
+        ));
+    }
+    let n = mesh.positions.len();
+    for (triangle, t) in mesh.triangles.iter().enumerate() {
+        if let Some(i) = t
+            .iter()
+            .find(|i| usize::try_from(**i).map_or(true, |i| i >= n))
+        {
+            return Err((
+                Item::MeshTriangle {
+                    mesh: index,
+                    triangle,
+                },
+                format!("vertex index {i} is out of range ({n} positions)"),
+            ));
+        }
+    }
+    for (triangle, m) in mesh.materials.iter().enumerate() {
+        if !materials.contains_key(m.as_str()) {
+            return Err((
+                Item::MeshMaterial {
+                    mesh: index,
+                    triangle,
+                },
+                format!("unknown material `{m}`"),
+            ));
+        }
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::scene::model::{MaterialDesc, SceneDefaults};
+
+    fn scene() -> SceneDesc {
+        SceneDesc {
+            camera: CameraDesc {
+                eye: [0.0, 1.0, 5.0],
+                target: [0.0, 1.0, 0.0],
+                up: [0.0, 1.0, 0.0],
+                vfov_deg: 40.0,
+                aperture: 0.0,
+                focus_distance: None,
+            },
+            defaults: SceneDefaults::default(),
+            background: [0.3, 0.45, 0.8],
+            materials: vec![MaterialDesc {
+                name: "white".into(),
+                kind: MaterialKind::Diffuse {
+                    albedo: [0.8, 0.8, 0.8],
+                },
+            }],
+            shapes: vec![ShapeDesc::Sphere {
+                center: [0.0; 3],
+                radius: 1.0,
+                material: "white".into(),
+            }],
+            meshes: vec![],
+            point_lights: vec![],
+            portals: vec![],
+        }
+    }
+
+    fn portal(name: &str, link: &str) -> PortalDesc {
+        PortalDesc {
+            name: name.into(),
+            center: [0.0; 3],
+            theta: 0.0,
+            phi: 0.0,
+            rho: 0.0,
+            radius: 1.0,
+            link: link.into(),
+        }
+    }
+
+    #[test]
+    fn valid_scene_passes() {
+        assert_eq!(validate(&scene()), Ok(()));
+    }
+
+    #[test]
+    fn one_way_link_is_rejected_on_the_odd_portal() {
+        let mut s = scene();
+        s.portals = vec![portal("a", "b"), portal("b", "c"), portal("c", "b")];
+        let errs = validate_all(&s, &Limits::default());
+        assert_eq!(errs.len(), 1, "{errs:?}");
+        assert_eq!(
+            errs[0].item,
+            Item::Portal {
+                index: 0,
+                name: "a".into()
+            }
+        );
+        assert!(errs[0].message.contains("mutual"));
+    }
+
+    #[test]
+    fn up_parallel_and_fov() {
+        let mut s = scene();
+        s.camera.up = [0.0, 0.0, -3.0];
+        assert!(validate(&s).is_err_and(|e| e.message.contains("parallel")));
+        let mut s = scene();
+        s.camera.vfov_deg = 180.0;
+        assert!(validate(&s).is_err_and(|e| e.item == Item::Camera));
+    }
+
+    #[test]
+    fn huge_vectors_do_not_overflow() {
+        let mut s = scene();
+        s.shapes = vec![ShapeDesc::Quad {
+            origin: [0.0; 3],
+            edge1: [1e300, 0.0, 0.0],
+            edge2: [0.0, 1e300, 0.0],
+            material: "white".into(),
+        }];
+        assert_eq!(validate(&s), Ok(()));
+    }
+
+    #[test]
+    fn mesh_errors_name_the_triangle() {
+        let mut s = scene();
+        s.meshes = vec![MeshDesc {
+            name: "m".into(),
+            positions: vec![[0.0; 3]; 3],
+            triangles: vec![[0, 1, 2], [0, 1, 3]],
+            materials: vec!["white".into(), "white".into()],
+        }];
+        let e = validate(&s).err();
+        assert_eq!(
+            e.map(|e| e.item),
+            Some(Item::MeshTriangle {
+                mesh: 0,
+                triangle: 1
+            })
+        );
+    }
+}

@@ -1,0 +1,754 @@
+//! Integration tests of the `.obj`-extended scene format and its JSON form:
+//! every required error with its message and line, the shipped scenes, `.mtl`
+//! libraries, limits, and a bounded fuzz that nothing panics.
+
+use std::path::{Path, PathBuf};
+
+use portalfarm::scene::model::{MaterialKind, SceneDesc, ShapeDesc};
+use portalfarm::scene::parse::{
+    SceneError, load_file, parse_json, parse_str, parse_str_with_limits,
+};
+use portalfarm::scene::validate::Limits;
+use proptest::prelude::*;
+
+/// A valid scene; line numbers below refer to it (1-based).
+const BASE: &str = "\
+camera 0 2 8  0 1 0  0 1 0  45
+resolution 320 240
+samples 16
+background 0.3 0.45 0.8
+material white diffuse 0.8 0.8 0.8
+material chrome mirror 0.9 0.9 0.9
+plane 0 0 0  0 1 0  white
+sphere 0 1 0  1 chrome
+portal a  0 1 -3  0 0 0  1 b
+portal b  0 3 -3  0 0 3.14159  1 a
+";
+
+fn ok(text: &str) -> SceneDesc {
+    match parse_str(text, None) {
+        Ok(d) => d,
+        Err(e) => panic!("expected Ok, got error: {e}"),
+    }
+}
+
+fn err(text: &str) -> SceneError {
+    match parse_str(text, None) {
+        Ok(_) => panic!("expected an error for:\n{text}"),
+        Err(e) => e,
+    }
+}
+
+/// Asserts the error is on `line` and its message contains `needle`.
+#[track_caller]
+fn assert_err(text: &str, line: u32, needle: &str) -> SceneError {
+    let e = err(text);
+    assert_eq!(e.line, Some(line), "wrong line in `{e}`");
+    assert!(
+        e.message.contains(needle),
+        "message `{}` lacks `{needle}`",
+        e.message
+    );
+    e
+}
+
+/// BASE with line `n` (1-based) replaced.
+fn replace_line(n: usize, with: &str) -> String {
+    BASE.lines()
+        .enumerate()
+        .map(|(i, l)| if i + 1 == n { with } else { l })
+        .collect::<Vec<_>>()
+        .join("\n")
+}
+
+fn scenes_dir() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("scenes")
+}
+
+#[test]
+fn base_scene_is_valid() {
+    let d = ok(BASE);
+    assert_eq!(d.defaults.width, Some(320));
+    assert_eq!(d.defaults.samples, Some(16));
+    assert_eq!(d.portals.len(), 2);
+    assert_eq!(d.shapes.len(), 2);
+}
+
+#[test]
+fn unknown_keyword() {
+    let e = assert_err(&format!("{BASE}cube 1 2 3\n"), 11, "unknown keyword `cube`");
+    assert_eq!(e.keyword.as_deref(), Some("cube"));
+    assert_eq!(e.to_string(), "line 11: cube: unknown keyword `cube`");
+}
+
+#[test]
+fn obj_lines_and_points_are_refused() {
+    assert_err(
+        &format!("{BASE}v 0 0 0\nv 1 0 0\nl 1 2\n"),
+        13,
+        "not supported",
+    );
+}
+
+#[test]
+fn unknown_material_on_a_shape() {
+    let e = assert_err(
+        &format!("{BASE}sphere 2 1 0 0.5 gold\n"),
+        11,
+        "unknown material `gold`",
+    );
+    assert_eq!(e.keyword.as_deref(), Some("sphere"));
+}
+
+#[test]
+fn unknown_material_on_faces_points_to_usemtl() {
+    let text = format!("{BASE}v 0 0 0\nv 1 0 0\nv 0 1 0\nusemtl gold\nf 1 2 3\n");
+    let e = assert_err(&text, 14, "unknown material `gold`");
+    assert_eq!(e.keyword.as_deref(), Some("usemtl"));
+}
+
+#[test]
+fn materials_may_be_used_before_definition() {
+    let text = "\
+sphere 0 1 0 1 late
+camera 0 2 8  0 1 0  0 1 0  45
+v 0 0 0
+v 1 0 0
+v 0 1 0
+usemtl late
+f 1 2 3
+material late glossy 0.5 0.5 0.5 0.3
+";
+    let d = ok(text);
+    assert_eq!(d.meshes.len(), 1);
+    assert_eq!(d.meshes[0].materials, vec!["late".to_owned()]);
+}
+
+#[test]
+fn faces_need_a_material() {
+    let text = format!("{BASE}v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 3\n");
+    assert_err(&text, 14, "face has no material");
+}
+
+#[test]
+fn duplicate_material() {
+    let e = assert_err(
+        &format!("{BASE}material white diffuse 0.5 0.5 0.5\n"),
+        11,
+        "duplicate material name `white`",
+    );
+    assert!(e.message.contains("line 5"), "{e}");
+}
+
+#[test]
+fn duplicate_portal() {
+    let text = format!("{BASE}portal a 5 1 -3  0 0 0  1 b\n");
+    let e = err(&text);
+    // The duplicate is on line 11 (b's link to `a` is then ambiguous, but the
+    // duplicate name is reported).
+    assert_eq!(e.line, Some(11), "{e}");
+    assert!(e.message.contains("duplicate portal name `a`"), "{e}");
+    assert!(e.message.contains("line 9"), "{e}");
+}
+
+#[test]
+fn portal_linked_to_itself() {
+    let text = replace_line(9, "portal a  0 1 -3  0 0 0  1 a");
+    let e = assert_err(&text, 9, "linked to itself");
+    assert_eq!(e.keyword.as_deref(), Some("portal"));
+}
+
+#[test]
+fn portal_linked_to_missing() {
+    let text = replace_line(10, "portal b  0 3 -3  0 0 0  1 zz");
+    let e = assert_err(&text, 10, "linked to missing portal `zz`");
+    assert_eq!(
+        e.to_string(),
+        "line 10: portal: linked to missing portal `zz`"
+    );
+}
+
+#[test]
+fn portal_links_must_be_mutual() {
+    // a -> b, b -> c, c -> b: a is the odd one out.
+    let text = format!(
+        "{}\nportal c 0 5 -3  0 0 0  1 b\n",
+        replace_line(10, "portal b  0 3 -3  0 0 0  1 c")
+    );
+    let e = assert_err(&text, 9, "links must be mutual");
+    assert!(e.message.contains("`b`, which links to `c`"), "{e}");
+    assert!(e.message.contains("line 10"), "{e}");
+}
+
+#[test]
+fn radius_must_be_positive() {
+    assert_err(
+        &replace_line(8, "sphere 0 1 0  0 chrome"),
+        8,
+        "radius must be > 0",
+    );
+    assert_err(
+        &replace_line(8, "sphere 0 1 0  -2 chrome"),
+        8,
+        "radius must be > 0",
+    );
+    assert_err(
+        &replace_line(9, "portal a  0 1 -3  0 0 0  0 b"),
+        9,
+        "radius must be > 0",
+    );
+    assert_err(
+        &format!("{BASE}disc 0 1 0  0 1 0  -1 white\n"),
+        11,
+        "radius must be > 0",
+    );
+}
+
+#[test]
+fn numbers_must_be_finite_present_single_and_well_formed() {
+    assert_err(
+        &replace_line(8, "sphere 0 nan 0  1 chrome"),
+        8,
+        "not a finite number",
+    );
+    assert_err(
+        &replace_line(8, "sphere 0 inf 0  1 chrome"),
+        8,
+        "not a finite number",
+    );
+    assert_err(
+        &replace_line(9, "portal a  0 1 -3  0 -infinity 0  1 b"),
+        9,
+        "not a finite number",
+    );
+    assert_err(
+        &replace_line(8, "sphere 0 1x 0  1 chrome"),
+        8,
+        "`1x` is not a number",
+    );
+    let e = assert_err(
+        &replace_line(8, "sphere 0 1 0"),
+        8,
+        "missing RADIUS (argument 4)",
+    );
+    assert_eq!(e.keyword.as_deref(), Some("sphere"));
+    assert_err(
+        &replace_line(8, "sphere 0 1 0  1 chrome extra"),
+        8,
+        "unexpected extra argument `extra`",
+    );
+    assert_err(
+        &replace_line(4, "background 0.3 0.45"),
+        4,
+        "missing background blue",
+    );
+    assert_err(&format!("{BASE}v 0 0 nan\n"), 11, "not a finite number");
+    assert_err(&format!("{BASE}v 0 0 1e39\n"), 11, "not a finite number");
+    assert_err(&format!("{BASE}v 0 0\n"), 11, "expected 3 numbers");
+    assert_err(&format!("{BASE}vn 0 0 1 1\n"), 11, "expected 3 numbers");
+    assert_err(&replace_line(2, "resolution 320.5 240"), 2, "whole number");
+    assert_err(&replace_line(2, "resolution -3 240"), 2, "whole number");
+}
+
+#[test]
+fn zero_normals_and_edges() {
+    assert_err(
+        &replace_line(7, "plane 0 0 0  0 0 0  white"),
+        7,
+        "normal has zero length",
+    );
+    assert_err(
+        &format!("{BASE}disc 0 1 0  0 0 0  1 white\n"),
+        11,
+        "normal has zero length",
+    );
+    assert_err(
+        &format!("{BASE}quad 0 0 0  0 0 0  1 0 0  white\n"),
+        11,
+        "edge1 has zero length",
+    );
+    assert_err(
+        &format!("{BASE}quad 0 0 0  1 0 0  0 0 0  white\n"),
+        11,
+        "edge2 has zero length",
+    );
+    assert_err(
+        &format!("{BASE}quad 0 0 0  1 0 0  -2 0 0  white\n"),
+        11,
+        "parallel",
+    );
+}
+
+#[test]
+fn camera_checks() {
+    assert_err(
+        &replace_line(1, "camera 0 2 8  0 1 0  0 -2 -16  45"),
+        1,
+        "up vector is parallel to the view direction",
+    );
+    assert_err(
+        &replace_line(1, "camera 0 2 8  0 2 8  0 1 0  45"),
+        1,
+        "eye and target are the same point",
+    );
+    assert_err(
+        &replace_line(1, "camera 0 2 8  0 1 0  0 1 0  0"),
+        1,
+        "(0, 180)",
+    );
+    assert_err(
+        &replace_line(1, "camera 0 2 8  0 1 0  0 1 0  180"),
+        1,
+        "(0, 180)",
+    );
+    assert_err(
+        &replace_line(1, "camera 0 2 8  0 1 0  0 1 0  -5"),
+        1,
+        "(0, 180)",
+    );
+    assert_err(
+        &replace_line(1, "camera 0 2 8  0 1 0  0 0 0  45"),
+        1,
+        "up vector has zero length",
+    );
+    assert_err(
+        &replace_line(1, "camera 0 2 8  0 1 0  0 1 0  45 0.1"),
+        1,
+        "missing FOCUS_DISTANCE",
+    );
+    let d = ok(&replace_line(1, "camera 0 2 8  0 1 0  0 1 0  45 0.1 8"));
+    assert_eq!(d.camera.aperture, 0.1);
+    assert_eq!(d.camera.focus_distance, Some(8.0));
+}
+
+#[test]
+fn missing_and_extra_cameras() {
+    let no_camera: String = BASE.lines().skip(1).map(|l| format!("{l}\n")).collect();
+    let e = err(&no_camera);
+    assert_eq!(e.line, None);
+    assert!(e.message.starts_with("missing camera"), "{e}");
+    let e = assert_err(
+        &format!("{BASE}camera 1 2 8  0 1 0  0 1 0  45\n"),
+        11,
+        "more than one camera",
+    );
+    assert!(e.message.contains("line 1"), "{e}");
+}
+
+#[test]
+fn resolution_and_samples_bounds() {
+    assert_err(
+        &replace_line(2, "resolution 0 240"),
+        2,
+        "width must be at least 1",
+    );
+    assert_err(
+        &replace_line(2, "resolution 320 0"),
+        2,
+        "height must be at least 1",
+    );
+    assert_err(
+        &replace_line(2, "resolution 100000 240"),
+        2,
+        "above the limit",
+    );
+    assert_err(
+        &replace_line(2, "resolution 16000 16000"),
+        2,
+        "pixels is above the limit",
+    );
+    assert_err(
+        &replace_line(3, "samples 0"),
+        3,
+        "samples must be at least 1",
+    );
+    assert_err(&replace_line(3, "samples 4000000000"), 3, "above the limit");
+    assert_err(&replace_line(3, "samples 99999999999"), 3, "whole number");
+    assert_err(
+        &format!("{BASE}samples 4\n"),
+        11,
+        "duplicate `samples` (first at line 3)",
+    );
+}
+
+#[test]
+fn face_index_out_of_range() {
+    let mesh = "v 0 0 0\nv 1 0 0\nv 0 1 0\nusemtl white\n";
+    assert_err(
+        &format!("{BASE}{mesh}f 1 2 4\n"),
+        15,
+        "vertex index 4 is out of range",
+    );
+    assert_err(
+        &format!("{BASE}{mesh}f 1 2 -4\n"),
+        15,
+        "vertex index -4 is out of range",
+    );
+    assert_err(
+        &format!("{BASE}{mesh}f 1 2 0\n"),
+        15,
+        "vertex index 0 is out of range",
+    );
+    assert_err(
+        &format!("{BASE}{mesh}f 1/1 2 3\n"),
+        15,
+        "texture coordinate index 1",
+    );
+    assert_err(&format!("{BASE}{mesh}f 1 2\n"), 15, "at least 3 corners");
+    assert_err(&format!("{BASE}{mesh}f 1 2 x\n"), 15, "not a whole number");
+    // Valid relative and slashed indices.
+    let d = ok(&format!("{BASE}{mesh}vn 0 0 1\nf -3//1 -2//1 -1//1\n"));
+    assert_eq!(d.meshes[0].triangles.len(), 1);
+}
+
+#[test]
+fn external_files_need_a_folder() {
+    assert_err(
+        &format!("{BASE}mtllib x.mtl\n"),
+        11,
+        "external files are not allowed here",
+    );
+}
+
+fn write(dir: &Path, name: &str, text: &str) -> PathBuf {
+    let p = dir.join(name);
+    if let Some(parent) = p.parent() {
+        std::fs::create_dir_all(parent).expect("create dir");
+    }
+    std::fs::write(&p, text).expect("write test file");
+    p
+}
+
+#[test]
+fn mtllib_may_not_escape_the_scene_folder() {
+    let tmp = tempfile::tempdir().expect("tempdir");
+    write(tmp.path(), "outside.mtl", "newmtl o\nKd 1 1 1\n");
+    let inner = tmp.path().join("scene");
+    let scene = write(&inner, "s.obj", &format!("{BASE}mtllib ../outside.mtl\n"));
+    let e = load_file(&scene).expect_err("escaping mtllib");
+    assert_eq!(e.line, Some(11), "{e}");
+    assert!(e.message.contains("escapes the scene folder"), "{e}");
+    assert!(
+        e.to_string()
+            .starts_with(&format!("{}:11: mtllib: ", scene.display())),
+        "{e}"
+    );
+
+    let scene = write(&inner, "abs.obj", &format!("{BASE}mtllib /etc/passwd\n"));
+    let e = load_file(&scene).expect_err("absolute mtllib");
+    assert_eq!(e.line, Some(11), "{e}");
+    assert!(e.message.contains("absolute path"), "{e}");
+
+    #[cfg(unix)]
+    {
+        std::os::unix::fs::symlink(tmp.path().join("outside.mtl"), inner.join("link.mtl"))
+            .expect("symlink");
+        let scene = write(&inner, "sym.obj", &format!("{BASE}mtllib link.mtl\n"));
+        let e = load_file(&scene).expect_err("symlinked mtllib");
+        assert_eq!(e.line, Some(11), "{e}");
+        assert!(e.message.contains("escapes the scene folder"), "{e}");
+    }
+}
+
+#[test]
+fn mtllib_materials_map_to_ours() {
+    let tmp = tempfile::tempdir().expect("tempdir");
+    write(
+        tmp.path(),
+        "mats/m.mtl",
+        "# test\nnewmtl matte\nKd 0.2 0.4 0.6\nKs 0 0 0\n\nnewmtl shiny\nKd 0.1 0.1 0.1\nKs 0.9 0.8 0.7\n\nnewmtl lamp\nKe 5 5 5\n",
+    );
+    let scene = write(
+        tmp.path(),
+        "s.obj",
+        &format!(
+            "{BASE}mtllib mats/m.mtl\nv 0 0 0\nv 1 0 0\nv 1 1 0\nv 0 1 0\nusemtl matte\nf 1 2 3\nusemtl lamp\nf 1 3 4\nusemtl shiny\nf 1 2 4\nusemtl chrome\nf 2 3 4\n"
+        ),
+    );
+    let d = load_file(&scene).unwrap_or_else(|e| panic!("{e}"));
+    let find = |n: &str| {
+        d.materials
+            .iter()
+            .find(|m| m.name == n)
+            .map(|m| m.kind)
+            .unwrap_or_else(|| panic!("no material {n}"))
+    };
+    assert_eq!(
+        find("matte"),
+        MaterialKind::Diffuse {
+            albedo: [0.2f32 as f64, 0.4f32 as f64, 0.6f32 as f64]
+        }
+    );
+    assert!(matches!(find("shiny"), MaterialKind::Mirror { .. }));
+    assert_eq!(find("lamp"), MaterialKind::Emissive { radiance: [5.0; 3] });
+    let mats: Vec<&str> = d
+        .meshes
+        .iter()
+        .flat_map(|m| m.materials.iter().map(String::as_str))
+        .collect();
+    assert_eq!(mats, ["matte", "lamp", "shiny", "chrome"]);
+}
+
+#[test]
+fn mtl_errors_point_into_the_mtl_file() {
+    let tmp = tempfile::tempdir().expect("tempdir");
+    // tobj itself would panic on a short `Kd`.
+    write(tmp.path(), "bad.mtl", "newmtl a\nKd 1 1\n");
+    let scene = write(tmp.path(), "s.obj", &format!("{BASE}mtllib bad.mtl\n"));
+    let e = load_file(&scene).expect_err("short Kd");
+    assert_eq!(e.line, Some(2), "{e}");
+    assert_eq!(
+        e.file.as_deref(),
+        Some(tmp.path().join("bad.mtl").as_path())
+    );
+    assert!(e.message.contains("missing blue"), "{e}");
+    assert!(e.message.contains("line 11"), "{e}");
+
+    // A bright Kd is a validation error, reported at its line in the .mtl.
+    write(
+        tmp.path(),
+        "bright.mtl",
+        "newmtl a\nKd 1 1 1\n\nnewmtl b\nKd 2 2 2\n",
+    );
+    let scene = write(tmp.path(), "t.obj", &format!("{BASE}mtllib bright.mtl\n"));
+    let e = load_file(&scene).expect_err("bright Kd");
+    assert_eq!(e.line, Some(4), "{e}");
+    assert!(e.message.contains("[0, 1]"), "{e}");
+
+    // A material defined both in the scene and in the .mtl.
+    write(tmp.path(), "dup.mtl", "newmtl white\nKd 1 1 1\n");
+    let scene = write(tmp.path(), "u.obj", &format!("{BASE}mtllib dup.mtl\n"));
+    let e = load_file(&scene).expect_err("duplicate");
+    assert!(e.message.contains("duplicate material name `white`"), "{e}");
+    assert!(e.message.contains("line 5"), "{e}");
+}
+
+#[test]
+fn limits_are_enforced_while_parsing() {
+    let limits = Limits {
+        max_portals: 1,
+        ..Limits::default()
+    };
+    let e = parse_str_with_limits(BASE, None, &limits).expect_err("two portals");
+    assert_eq!(e.line, Some(10), "{e}");
+    assert!(e.message.contains("more than 1 portals"), "{e}");
+
+    let limits = Limits {
+        max_triangles: 2,
+        ..Limits::default()
+    };
+    let text =
+        format!("{BASE}v 0 0 0\nv 1 0 0\nv 1 1 0\nv 0 1 0\nv 0 2 0\nusemtl white\nf 1 2 3 4 5\n");
+    let e = parse_str_with_limits(&text, None, &limits).expect_err("too many triangles");
+    assert_eq!(e.line, Some(17), "{e}");
+
+    let limits = Limits {
+        max_scene_bytes: 10,
+        ..Limits::default()
+    };
+    let e = parse_str_with_limits(BASE, None, &limits).expect_err("too big");
+    assert!(e.message.contains("above the limit"), "{e}");
+}
+
+#[test]
+fn comments_and_blank_lines() {
+    let text = format!(
+        "# header\n\n{}  # trailing\n",
+        BASE.replace('\n', "  # c\n")
+    );
+    let d = ok(&text);
+    assert_eq!(d, ok(BASE));
+}
+
+#[test]
+fn json_round_trip_and_errors() {
+    let d = ok(BASE);
+    let json = serde_json::to_string_pretty(&d).expect("serialize");
+    assert_eq!(parse_json(&json).expect("round trip"), d);
+
+    let e = parse_json("{\n  \"camera\": {\n    \"eye\": [0, 1]\n  }\n}").expect_err("bad json");
+    assert_eq!(e.line, Some(3), "{e}");
+    assert!(e.message.contains("column"), "{e}");
+
+    let mut bad = d.clone();
+    bad.portals[1].link = "nope".into();
+    let json = serde_json::to_string(&bad).expect("serialize");
+    let e = parse_json(&json).expect_err("invalid");
+    assert_eq!(e.keyword.as_deref(), Some("portals[1]"), "{e}");
+    assert!(e.message.contains("linked to missing portal `nope`"), "{e}");
+
+    let tmp = tempfile::tempdir().expect("tempdir");
+    let p = write(
+        tmp.path(),
+        "s.JSON",
+        &serde_json::to_string(&d).expect("json"),
+    );
+    assert_eq!(load_file(&p).expect("load json"), d);
+}
+
+#[test]
+fn every_shipped_scene_loads() {
+    let names = [
+        "basic",
+        "hallway",
+        "spiral",
+        "aerial",
+        "light",
+        "light-blocked",
+        "spheres",
+        "point-light",
+    ];
+    for name in names {
+        let path = scenes_dir().join(format!("{name}.obj"));
+        let d = load_file(&path).unwrap_or_else(|e| panic!("{e}"));
+        assert_eq!(d.defaults.width, Some(320), "{name}");
+        assert_eq!(d.defaults.height, Some(240), "{name}");
+        assert_eq!(d.defaults.samples, Some(16), "{name}");
+        // The subject: two mirror spheres, the smaller red, on a white plane.
+        let spheres: Vec<(f64, &str)> = d
+            .shapes
+            .iter()
+            .filter_map(|s| match s {
+                ShapeDesc::Sphere {
+                    radius, material, ..
+                } => Some((*radius, material.as_str())),
+                _ => None,
+            })
+            .collect();
+        assert_eq!(spheres.len(), 2, "{name}");
+        let small = spheres
+            .iter()
+            .min_by(|a, b| a.0.total_cmp(&b.0))
+            .map(|s| s.1);
+        let kind = |m: &str| d.materials.iter().find(|x| x.name == m).map(|x| x.kind);
+        assert!(
+            matches!(small.and_then(kind), Some(MaterialKind::Mirror { tint }) if tint[0] > tint[1]),
+            "{name}: the smaller sphere must be a red-tinted mirror"
+        );
+        let expected_portals = if name == "spheres" { 0 } else { 2 };
+        assert_eq!(d.portals.len(), expected_portals, "{name}");
+        let text = std::fs::read_to_string(&path).expect("read");
+        assert!(
+            text.starts_with("# "),
+            "{name}: first line explains the setup"
+        );
+    }
+}
+
+#[test]
+fn shipped_portals_face_the_intended_way() {
+    let normal = |d: &SceneDesc, n: &str| {
+        let p = d.portals.iter().find(|p| p.name == n).expect("portal");
+        [
+            p.phi.sin() * p.theta.cos(),
+            p.phi.sin() * p.theta.sin(),
+            p.phi.cos(),
+        ]
+    };
+    let near = |a: [f64; 3], b: [f64; 3]| a.iter().zip(b).all(|(x, y)| (x - y).abs() < 1e-9);
+    let load = |n: &str| load_file(&scenes_dir().join(n)).unwrap_or_else(|e| panic!("{e}"));
+    let d = load("basic.obj");
+    assert!(near(normal(&d, "back"), [0.0, 0.0, 1.0]));
+    assert!(near(normal(&d, "top"), [0.0, 0.0, 1.0]));
+    let d = load("hallway.obj");
+    assert!(near(normal(&d, "near"), [0.0, 0.0, -1.0]));
+    let d = load("aerial.obj");
+    assert!(near(normal(&d, "down"), [0.0, -1.0, 0.0]));
+    let d = load("light.obj");
+    assert!(near(normal(&d, "ground"), [0.0, 1.0, 0.0]));
+    assert!(near(normal(&d, "sky"), [0.0, 1.0, 0.0]));
+    let ground = d
+        .portals
+        .iter()
+        .find(|p| p.name == "ground")
+        .expect("ground");
+    assert_eq!(
+        ground.center[1], 0.0,
+        "the ground portal lies in the floor plane"
+    );
+}
+
+#[test]
+fn non_utf8_file_reports_its_line() {
+    let tmp = tempfile::tempdir().expect("tempdir");
+    let p = tmp.path().join("bad.obj");
+    let mut bytes = BASE.as_bytes().to_vec();
+    bytes.extend_from_slice(b"sphere 0 0 0 1 \xff\n");
+    std::fs::write(&p, bytes).expect("write");
+    let e = load_file(&p).expect_err("not utf-8");
+    assert_eq!(e.line, Some(11), "{e}");
+}
+
+/// Lines worth mutating into: valid, broken, and hostile ones.
+fn line_strategy() -> impl Strategy<Value = String> {
+    prop_oneof![
+        Just("v 0 0 0".to_owned()),
+        Just("v 1 0 0 2".to_owned()),
+        Just("vt 0 1".to_owned()),
+        Just("vn 0 1 0".to_owned()),
+        Just("usemtl white".to_owned()),
+        Just("usemtl".to_owned()),
+        Just("f 1 2 3".to_owned()),
+        Just("f -1 -2 -3 -4".to_owned()),
+        Just("f 1/1/1 2//1 3/1".to_owned()),
+        Just("f 1/2/3/4 1 1".to_owned()),
+        Just("o thing".to_owned()),
+        Just("g".to_owned()),
+        Just("mtllib x.mtl".to_owned()),
+        Just("portal c 0 0 0 0 0 0 1 a".to_owned()),
+        Just("camera 0 0 0 0 0 0 0 0 0 0".to_owned()),
+        Just("quad 0 0 0 1 0 0 0 1 0 white".to_owned()),
+        Just("material white emissive 1 1 1".to_owned()),
+        "[a-z]{1,8}( [-0-9.eEnaif/]{1,6}){0,12}",
+        "\\PC{0,40}",
+    ]
+}
+
+proptest! {
+    #![proptest_config(ProptestConfig { cases: 256, ..ProptestConfig::default() })]
+
+    /// Mutated scenes never panic; every error has a line, except the one
+    /// whole-file error (no camera).
+    #[test]
+    fn mutated_scenes_never_panic(
+        edits in proptest::collection::vec((0usize..16, 0u8..4, line_strategy()), 0..6)
+    ) {
+        let mut lines: Vec<String> = BASE.lines().map(str::to_owned).collect();
+        for (at, op, new) in edits {
+            let i = at % (lines.len() + 1);
+            match op {
+                0 => lines.insert(i, new),
+                1 if i < lines.len() => { lines.remove(i); }
+                2 if i < lines.len() => lines[i] = new,
+                _ => {
+                    // Damage one token of an existing line.
+                    if let Some(l) = lines.get_mut(i) {
+                        let mut toks: Vec<String> = l.split_whitespace().map(str::to_owned).collect();
+                        if !toks.is_empty() {
+                            let k = new.len() % toks.len();
+                            toks[k] = new.split_whitespace().next().unwrap_or("").to_owned();
+                        }
+                        *l = toks.join(" ");
+                    }
+                }
+            }
+        }
+        let text = lines.join("\n");
+        match parse_str(&text, None) {
+            Ok(_) => {}
+            Err(e) => {
+                let whole = e.message.starts_with("missing camera");
+                prop_assert!(e.line.is_some() || whole, "no line in `{}` for:\n{}", e, text);
+                let n = u32::try_from(lines.len()).unwrap_or(u32::MAX);
+                prop_assert!(e.line.is_none_or(|l| l >= 1 && l <= n), "line out of file: {}", e);
+            }
+        }
+    }
+
+    /// Arbitrary text never panics either.
+    #[test]
+    fn arbitrary_text_never_panics(text in "\\PC{0,400}") {
+        let _ = parse_str(&text, None);
+        let _ = parse_json(&text);
+    }
+}
