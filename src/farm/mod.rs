@@ -1,1 +1,31 @@
-//! The render farm (issue 3).
+//! The render farm (issue 3): a coordinator that splits jobs into work units
+//! (tile x pass), leases them to pulling workers over HTTP and assembles
+//! their exact integer results, so a farm's image equals a local render
+//! byte for byte (DESIGN.md sections 3 and 4).
+//!
+//! # Layout
+//!
+//! - [`protocol`]: the JSON wire types shared by all sides.
+//! - [`coordinator`]: the server: [`coordinator::run`], the router and its
+//!   [`coordinator::ApiError`] ([`coordinator::api`]), the in-memory
+//!   scheduler of jobs, units, leases and workers
+//!   ([`coordinator::scheduler`]), and the OpenAPI document
+//!   ([`coordinator::openapi`]).
+//! - [`store`]: durable jobs and completed units in SQLite, written in
+//!   group-committed batches by one writer thread.
+//! - [`worker`]: the pull loop: lease, fetch and cache the scene, render,
+//!   heartbeat, send the result; releases its leases on shutdown.
+//! - [`client`]: submit a job, follow it, fetch its image (the `submit`
+//!   command).
+//! - [`scene_io`]: parsing, content hash and building of submitted scenes.
+//! - [`image`]: PNG/PFM/EXR bytes of a film, and films as stored bytes.
+
+pub mod client;
+pub mod coordinator;
+pub mod image;
+pub mod protocol;
+pub mod scene_io;
+pub mod store;
+pub mod worker;
+
+pub use scene_io::scene_hash;

@@ -1,0 +1,1157 @@
+openapi: 3.1.0
+info:
+  title: portalfarm
+  description: A distributed tile render farm for scenes with viewing portals. Clients submit jobs and fetch images (tag `jobs`); workers lease work units, render them and send binary results (tag `worker`). Errors are JSON `{error, detail, line?}`.
+  license:
+    name: MIT OR Apache-2.0
+    identifier: MIT OR Apache-2.0
+  version: '1'
+paths:
+  /healthz:
+    get:
+      tags:
+      - health
+      summary: Liveness.
+      operationId: healthz
+      responses:
+        '200':
+          description: The process is up
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Health'
+  /readyz:
+    get:
+      tags:
+      - health
+      summary: 'Readiness: the database is usable.'
+      operationId: readyz
+      responses:
+        '200':
+          description: Ready
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Health'
+        '503':
+          description: The database is not usable
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/ErrorBody'
+  /v1/jobs:
+    get:
+      tags:
+      - jobs
+      summary: List jobs, newest first.
+      operationId: list_jobs
+      parameters:
+      - name: limit
+        in: query
+        description: Page size, 1..=500, default 50
+        required: false
+        schema:
+          type: integer
+          format: int32
+          minimum: 0
+      - name: before
+        in: query
+        description: The `next` cursor of the previous page
+        required: false
+        schema:
+          type: string
+      - name: state
+        in: query
+        description: Only jobs in this state
+        required: false
+        schema:
+          $ref: '#/components/schemas/JobState'
+      responses:
+        '200':
+          description: ''
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/JobList'
+        '400':
+          description: Bad query
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/ErrorBody'
+      security:
+      - client_token: []
+    post:
+      tags:
+      - jobs
+      summary: Submit a job.
+      description: |-
+        The scene text is parsed and validated, the settings resolved against
+        the scene's defaults and the server's limits. With an `Idempotency-Key`
+        header a retried identical request returns the job it created (200).
+      operationId: create_job
+      parameters:
+      - name: Idempotency-Key
+        in: header
+        description: Makes retries safe
+        required: false
+        schema:
+          type:
+          - string
+          - 'null'
+      requestBody:
+        content:
+          application/json:
+            schema:
+              $ref: '#/components/schemas/SubmitJob'
+        required: true
+      responses:
+        '200':
+          description: 'Same Idempotency-Key and body as an earlier request: that job'
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Job'
+        '201':
+          description: Accepted
+          headers:
+            Location:
+              schema:
+                type: string
+              description: The job's URL
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Job'
+        '400':
+          description: Malformed body
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/ErrorBody'
+        '409':
+          description: Idempotency-Key reused with a different body
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/ErrorBody'
+        '413':
+          description: Scene or body too large
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/ErrorBody'
+        '415':
+          description: Not JSON
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/ErrorBody'
+        '422':
+          description: Invalid scene (with line) or settings
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/ErrorBody'
+      security:
+      - client_token: []
+  /v1/jobs/{id}:
+    get:
+      tags:
+      - jobs
+      summary: A job's state and progress.
+      operationId: get_job
+      parameters:
+      - name: id
+        in: path
+        description: Job id
+        required: true
+        schema:
+          type: string
+      responses:
+        '200':
+          description: ''
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Job'
+        '404':
+          description: ''
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/ErrorBody'
+      security:
+      - client_token: []
+    delete:
+      tags:
+      - jobs
+      summary: Cancel a job (idempotent; a finished job is returned unchanged).
+      operationId: cancel_job
+      parameters:
+      - name: id
+        in: path
+        description: Job id
+        required: true
+        schema:
+          type: string
+      responses:
+        '200':
+          description: The job, now canceled (or already ended)
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Job'
+        '404':
+          description: ''
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/ErrorBody'
+      security:
+      - client_token: []
+  /v1/jobs/{id}/events:
+    get:
+      tags:
+      - jobs
+      summary: |-
+        Server-sent events of one job: `state` (first, and on every change),
+        `progress`, and `unit` (with its rectangle). Ends after a terminal state.
+      operationId: job_events
+      parameters:
+      - name: id
+        in: path
+        description: Job id
+        required: true
+        schema:
+          type: string
+      responses:
+        '200':
+          description: text/event-stream of JobEvent (event name = type)
+          content:
+            text/event-stream:
+              schema:
+                $ref: '#/components/schemas/JobEvent'
+        '404':
+          description: ''
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/ErrorBody'
+      security:
+      - client_token: []
+  /v1/jobs/{id}/image:
+    get:
+      tags:
+      - jobs
+      summary: |-
+        The job's image. While it runs: finished units in place, the rest
+        transparent (alpha 0).
+      operationId: get_image
+      parameters:
+      - name: id
+        in: path
+        description: Job id
+        required: true
+        schema:
+          type: string
+      - name: format
+        in: query
+        description: png (default, RGBA 8-bit sRGB), pfm (linear float RGB) or exr (linear float RGBA)
+        required: false
+        schema:
+          type: string
+      responses:
+        '200':
+          description: The image
+          content:
+            image/png:
+              schema:
+                type: array
+                items:
+                  type: integer
+                  format: int32
+                  minimum: 0
+            image/x-portable-floatmap:
+              schema:
+                type: array
+                items:
+                  type: integer
+                  format: int32
+                  minimum: 0
+            image/x-exr:
+              schema:
+                type: array
+                items:
+                  type: integer
+                  format: int32
+                  minimum: 0
+        '400':
+          description: ''
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/ErrorBody'
+        '404':
+          description: ''
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/ErrorBody'
+      security:
+      - client_token: []
+  /v1/openapi.yaml:
+    get:
+      tags:
+      - health
+      summary: This API's OpenAPI document.
+      operationId: openapi_yaml
+      responses:
+        '200':
+          description: OpenAPI 3 document
+          content:
+            application/yaml:
+              schema:
+                type: string
+  /v1/worker/lease:
+    post:
+      tags:
+      - worker
+      summary: |-
+        Lease one work unit. Long-polls up to the server's wait; 204 if no work
+        came up in that time.
+      operationId: lease
+      requestBody:
+        content:
+          application/json:
+            schema:
+              $ref: '#/components/schemas/LeaseRequest'
+        required: true
+      responses:
+        '200':
+          description: A unit to render
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Lease'
+        '204':
+          description: No work right now; ask again
+        '400':
+          description: ''
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/ErrorBody'
+      security:
+      - worker_token: []
+  /v1/worker/leases/{id}:
+    delete:
+      tags:
+      - worker
+      summary: Give a lease back (the worker is stopping); its unit is requeued at once.
+      operationId: release
+      parameters:
+      - name: id
+        in: path
+        description: Lease id
+        required: true
+        schema:
+          type: string
+      responses:
+        '204':
+          description: Released
+        '404':
+          description: Unknown lease
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/ErrorBody'
+      security:
+      - worker_token: []
+  /v1/worker/leases/{id}/failure:
+    post:
+      tags:
+      - worker
+      summary: |-
+        Report that a unit failed to render; it returns to the queue. Repeated
+        failures keep the worker off the job, and fail the job.
+      operationId: report_failure
+      parameters:
+      - name: id
+        in: path
+        description: Lease id
+        required: true
+        schema:
+          type: string
+      requestBody:
+        content:
+          application/json:
+            schema:
+              $ref: '#/components/schemas/FailureReport'
+        required: true
+      responses:
+        '204':
+          description: Recorded
+        '404':
+          description: Unknown lease
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/ErrorBody'
+      security:
+      - worker_token: []
+  /v1/worker/leases/{id}/heartbeat:
+    post:
+      tags:
+      - worker
+      summary: Extend a lease. `cancel` tells the worker to drop the unit.
+      operationId: heartbeat
+      parameters:
+      - name: id
+        in: path
+        description: Lease id
+        required: true
+        schema:
+          type: string
+      responses:
+        '200':
+          description: ''
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/HeartbeatReply'
+        '404':
+          description: Unknown lease
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/ErrorBody'
+      security:
+      - worker_token: []
+  /v1/worker/leases/{id}/result:
+    put:
+      tags:
+      - worker
+      summary: |-
+        Submit a unit's result: the binary `TileBuffer` encoding (little-endian:
+        magic `PFT1`, rect, ray count, non-finite count, per pixel three i128
+        fixed-point sums and a u32 count, then the non-finite samples). Answered
+        only once the result is durable.
+      operationId: submit_result
+      parameters:
+      - name: id
+        in: path
+        description: Lease id
+        required: true
+        schema:
+          type: string
+      requestBody:
+        description: TileBuffer::encode bytes
+        content:
+          application/octet-stream:
+            schema:
+              type: array
+              items:
+                type: integer
+                format: int32
+                minimum: 0
+        required: true
+      responses:
+        '200':
+          description: ''
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/ResultReply'
+        '404':
+          description: Unknown lease
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/ErrorBody'
+        '413':
+          description: Body larger than the unit allows
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/ErrorBody'
+        '415':
+          description: Not application/octet-stream
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/ErrorBody'
+        '422':
+          description: Wrong rectangle, size or sample counts
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/ErrorBody'
+        '503':
+          description: Not durable yet; retry
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/ErrorBody'
+      security:
+      - worker_token: []
+  /v1/worker/register:
+    post:
+      tags:
+      - worker
+      summary: Register a worker; the answer fixes the lease timings it must follow.
+      operationId: register
+      requestBody:
+        content:
+          application/json:
+            schema:
+              $ref: '#/components/schemas/RegisterWorker'
+        required: true
+      responses:
+        '200':
+          description: ''
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Registered'
+        '400':
+          description: ''
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/ErrorBody'
+      security:
+      - worker_token: []
+  /v1/worker/scenes/{hash}:
+    get:
+      tags:
+      - worker
+      summary: A scene's canonical JSON description, by content hash.
+      operationId: get_scene
+      parameters:
+      - name: hash
+        in: path
+        description: blake3 hex of the scene's canonical JSON
+        required: true
+        schema:
+          type: string
+      responses:
+        '200':
+          description: The scene description (JSON); its blake3 is the hash
+          content:
+            application/json:
+              schema:
+                type: object
+        '404':
+          description: ''
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/ErrorBody'
+      security:
+      - worker_token: []
+components:
+  schemas:
+    ErrorBody:
+      type: object
+      description: Body of every error answer.
+      required:
+      - error
+      - detail
+      properties:
+        detail:
+          type: string
+          description: What was wrong, for people.
+        error:
+          type: string
+          description: A stable machine-readable code, e.g. `invalid_scene`.
+        line:
+          type:
+          - integer
+          - 'null'
+          format: int32
+          description: Line of the scene text at fault, for scene errors.
+          minimum: 0
+    FailureReport:
+      type: object
+      required:
+      - error
+      properties:
+        error:
+          type: string
+          description: What went wrong while rendering the unit.
+      additionalProperties: false
+    Health:
+      type: object
+      required:
+      - status
+      properties:
+        status:
+          type: string
+    HeartbeatReply:
+      type: object
+      required:
+      - deadline_ms
+      - cancel
+      properties:
+        cancel:
+          type: boolean
+          description: |-
+            Stop working on this unit: its job was canceled or finished, or the
+            unit was completed by someone else.
+        deadline_ms:
+          type: integer
+          format: int64
+          description: New deadline, milliseconds since the Unix epoch.
+          minimum: 0
+        reason:
+          type:
+          - string
+          - 'null'
+          description: Why `cancel` is set.
+    IntegratorKind:
+      type: string
+      description: Which transport algorithm traces each sample.
+      enum:
+      - whitted
+      - path
+      - reference
+    Job:
+      type: object
+      required:
+      - id
+      - name
+      - state
+      - priority
+      - scene_hash
+      - settings
+      - progress
+      - timings
+      - non_finite_count
+      - non_finite
+      properties:
+        error:
+          type:
+          - string
+          - 'null'
+          description: Why the job failed.
+        id:
+          type: string
+        name:
+          type: string
+        non_finite:
+          type: array
+          items:
+            $ref: '#/components/schemas/NonFiniteSample'
+        non_finite_count:
+          type: integer
+          format: int64
+          description: How many non-finite samples were seen, and the first few of them.
+          minimum: 0
+        priority:
+          type: integer
+          format: int32
+        progress:
+          $ref: '#/components/schemas/Progress'
+        scene_hash:
+          type: string
+          description: blake3 of the parsed scene's canonical JSON.
+        settings:
+          $ref: '#/components/schemas/RenderSettings'
+          description: The resolved settings the job renders with.
+        state:
+          $ref: '#/components/schemas/JobState'
+        timings:
+          $ref: '#/components/schemas/Timings'
+    JobEvent:
+      oneOf:
+      - type: object
+        description: The whole job, sent first and on every state change.
+        required:
+        - job
+        - type
+        properties:
+          job:
+            $ref: '#/components/schemas/Job'
+          type:
+            type: string
+            enum:
+            - state
+      - type: object
+        required:
+        - job_id
+        - progress
+        - type
+        properties:
+          job_id:
+            type: string
+          progress:
+            $ref: '#/components/schemas/Progress'
+          type:
+            type: string
+            enum:
+            - progress
+      - type: object
+        description: A unit's result was merged into the image.
+        required:
+        - job_id
+        - unit
+        - rect
+        - samples
+        - type
+        properties:
+          job_id:
+            type: string
+          rect:
+            $ref: '#/components/schemas/Rect'
+          samples:
+            $ref: '#/components/schemas/SampleRange'
+          type:
+            type: string
+            enum:
+            - unit
+          unit:
+            type: integer
+            format: int32
+            minimum: 0
+      description: |-
+        One server-sent event of `GET /v1/jobs/{id}/events`; the SSE event name
+        is the `type` tag (`state`, `progress`, `unit`).
+    JobList:
+      type: object
+      description: '`GET /v1/jobs` answer, newest first.'
+      required:
+      - jobs
+      properties:
+        jobs:
+          type: array
+          items:
+            $ref: '#/components/schemas/Job'
+        next:
+          type:
+          - string
+          - 'null'
+          description: Pass as `before` to get the next (older) page; absent on the last page.
+    JobState:
+      type: string
+      enum:
+      - queued
+      - running
+      - completed
+      - failed
+      - canceled
+    Lease:
+      type: object
+      description: 'One work unit leased to a worker: a tile times a range of samples.'
+      required:
+      - lease_id
+      - job_id
+      - scene_hash
+      - settings
+      - unit
+      - rect
+      - samples
+      - deadline_ms
+      - lease_ms
+      properties:
+        deadline_ms:
+          type: integer
+          format: int64
+          description: |-
+            Milliseconds since the Unix epoch after which the unit returns to
+            the queue unless heartbeated.
+          minimum: 0
+        job_id:
+          type: string
+        lease_id:
+          type: string
+          description: 'Fencing token: every later call about this unit names it.'
+        lease_ms:
+          type: integer
+          format: int64
+          description: The lease's duration; heartbeat well within it.
+          minimum: 0
+        rect:
+          $ref: '#/components/schemas/Rect'
+        samples:
+          $ref: '#/components/schemas/SampleRange'
+        scene_hash:
+          type: string
+          description: Fetch the scene with `GET /v1/worker/scenes/{scene_hash}`.
+        settings:
+          $ref: '#/components/schemas/RenderSettings'
+        unit:
+          type: integer
+          format: int32
+          minimum: 0
+    LeaseRequest:
+      type: object
+      required:
+      - worker_id
+      properties:
+        worker_id:
+          type: string
+      additionalProperties: false
+    NonFiniteSample:
+      type: object
+      description: A sample whose radiance was NaN or infinite (it contributed zero).
+      required:
+      - x
+      - y
+      - sample
+      properties:
+        sample:
+          type: integer
+          format: int32
+          minimum: 0
+        x:
+          type: integer
+          format: int32
+          minimum: 0
+        y:
+          type: integer
+          format: int32
+          minimum: 0
+    PortalLight:
+      type: string
+      description: |-
+        How light from emitters reaches a shading point through portals
+        (DESIGN.md section 2).
+      enum:
+      - none
+      - naive
+      - center
+      - stochastic
+      - image
+      - mis
+    Progress:
+      type: object
+      description: How far a job has come. "Samples" count pixel samples (pixels x spp).
+      required:
+      - units_done
+      - units_total
+      - samples_done
+      - samples_total
+      - fraction
+      properties:
+        eta_seconds:
+          type:
+          - number
+          - 'null'
+          format: double
+          description: |-
+            Estimated seconds until completion from the recent rate; absent until
+            there is a rate to go by, and once the job is terminal.
+        fraction:
+          type: number
+          format: double
+          description: '`samples_done / samples_total`, in [0, 1].'
+        samples_done:
+          type: integer
+          format: int64
+          minimum: 0
+        samples_total:
+          type: integer
+          format: int64
+          minimum: 0
+        units_done:
+          type: integer
+          format: int64
+          minimum: 0
+        units_total:
+          type: integer
+          format: int64
+          minimum: 0
+    Rect:
+      type: object
+      description: |-
+        A pixel rectangle, half-open: `x0 <= x < x1`, `y0 <= y < y1`, with `y`
+        growing downwards from the top row of the image.
+      required:
+      - x0
+      - y0
+      - x1
+      - y1
+      properties:
+        x0:
+          type: integer
+          format: int32
+          minimum: 0
+        x1:
+          type: integer
+          format: int32
+          minimum: 0
+        y0:
+          type: integer
+          format: int32
+          minimum: 0
+        y1:
+          type: integer
+          format: int32
+          minimum: 0
+    RegisterWorker:
+      type: object
+      properties:
+        name:
+          type: string
+          description: A label for people (host name, ...).
+        slots:
+          type: integer
+          format: int32
+          description: Units the worker renders at once.
+          minimum: 0
+      additionalProperties: false
+    Registered:
+      type: object
+      description: |-
+        The coordinator's answer to a registration: the worker's id and the
+        timings it should follow.
+      required:
+      - worker_id
+      - lease_ms
+      - heartbeat_ms
+      - poll_wait_ms
+      properties:
+        heartbeat_ms:
+          type: integer
+          format: int64
+          description: How often to heartbeat a lease.
+          minimum: 0
+        lease_ms:
+          type: integer
+          format: int64
+          description: How long a lease lasts without a heartbeat.
+          minimum: 0
+        poll_wait_ms:
+          type: integer
+          format: int64
+          description: How long `POST /v1/worker/lease` waits for work before answering 204.
+          minimum: 0
+        worker_id:
+          type: string
+    RenderSettings:
+      type: object
+      description: |-
+        Fully resolved settings. `tile` and `samples_per_pass` decide only how
+        work is split; they never change a byte of the image (DESIGN.md section 3).
+      required:
+      - width
+      - height
+      - spp
+      - seed
+      - tile
+      - samples_per_pass
+      - integrator
+      - portal_light
+      - portal_samples
+      - max_depth
+      - max_portal_depth
+      properties:
+        height:
+          type: integer
+          format: int32
+          minimum: 0
+        integrator:
+          $ref: '#/components/schemas/IntegratorKind'
+        max_depth:
+          type: integer
+          format: int32
+          description: Surface bounces along a path.
+          minimum: 0
+        max_portal_depth:
+          type: integer
+          format: int32
+          description: Portal traversals along a path, counted separately from bounces.
+          minimum: 0
+        portal_light:
+          $ref: '#/components/schemas/PortalLight'
+        portal_samples:
+          type: integer
+          format: int32
+          description: Points sampled per portal per shading point (stochastic, naive, mis).
+          minimum: 0
+        samples_per_pass:
+          type: integer
+          format: int32
+          description: Samples per work unit; the first pass gives an early full preview.
+          minimum: 0
+        seed:
+          type: integer
+          format: int64
+          minimum: 0
+        spp:
+          type: integer
+          format: int32
+          description: Samples per pixel.
+          minimum: 0
+        tile:
+          type: integer
+          format: int32
+          description: Tile edge in pixels.
+          minimum: 0
+        width:
+          type: integer
+          format: int32
+          minimum: 0
+    ResultReply:
+      type: object
+      required:
+      - status
+      properties:
+        status:
+          $ref: '#/components/schemas/ResultStatus'
+    ResultStatus:
+      type: string
+      enum:
+      - accepted
+      - duplicate
+      - discarded
+    SampleRange:
+      type: object
+      description: Half-open range of sample indices `start..end`.
+      required:
+      - start
+      - end
+      properties:
+        end:
+          type: integer
+          format: int32
+          minimum: 0
+        start:
+          type: integer
+          format: int32
+          minimum: 0
+    SettingsOverrides:
+      type: object
+      description: The options a user may set; `None` means "scene default, else built-in".
+      properties:
+        height:
+          type:
+          - integer
+          - 'null'
+          format: int32
+          minimum: 0
+        integrator:
+          oneOf:
+          - type: 'null'
+          - $ref: '#/components/schemas/IntegratorKind'
+        max_depth:
+          type:
+          - integer
+          - 'null'
+          format: int32
+          minimum: 0
+        max_portal_depth:
+          type:
+          - integer
+          - 'null'
+          format: int32
+          minimum: 0
+        portal_light:
+          oneOf:
+          - type: 'null'
+          - $ref: '#/components/schemas/PortalLight'
+        portal_samples:
+          type:
+          - integer
+          - 'null'
+          format: int32
+          minimum: 0
+        samples_per_pass:
+          type:
+          - integer
+          - 'null'
+          format: int32
+          minimum: 0
+        seed:
+          type:
+          - integer
+          - 'null'
+          format: int64
+          minimum: 0
+        spp:
+          type:
+          - integer
+          - 'null'
+          format: int32
+          minimum: 0
+        tile:
+          type:
+          - integer
+          - 'null'
+          format: int32
+          minimum: 0
+        width:
+          type:
+          - integer
+          - 'null'
+          format: int32
+          minimum: 0
+      additionalProperties: false
+    SubmitJob:
+      type: object
+      description: '`POST /v1/jobs` body.'
+      required:
+      - scene
+      properties:
+        name:
+          type:
+          - string
+          - 'null'
+          description: A label for people; defaults to empty.
+        priority:
+          type: integer
+          format: int32
+          description: Higher is leased first; among equals the oldest job goes first.
+        scene:
+          type: string
+          description: The scene in the `.obj`-extended text format.
+        settings:
+          $ref: '#/components/schemas/SettingsOverrides'
+          description: Render options; missing ones take the scene's defaults.
+      additionalProperties: false
+    Timings:
+      type: object
+      description: Wall-clock times, milliseconds since the Unix epoch.
+      required:
+      - created_ms
+      properties:
+        created_ms:
+          type: integer
+          format: int64
+          minimum: 0
+        finished_ms:
+          type:
+          - integer
+          - 'null'
+          format: int64
+          minimum: 0
+        render_seconds:
+          type:
+          - number
+          - 'null'
+          format: double
+          description: Seconds from start to finish (or to now while running).
+        started_ms:
+          type:
+          - integer
+          - 'null'
+          format: int64
+          description: When the first unit was leased.
+          minimum: 0
+  securitySchemes:
+    client_token:
+      type: http
+      scheme: bearer
+      description: Required when the server was started with a token; always off-loopback.
+    worker_token:
+      type: http
+      scheme: bearer
+      description: Required when the server was started with a token; always off-loopback.
+tags:
+- name: jobs
+  description: Submitting, watching and fetching render jobs
+- name: worker
+  description: 'The worker protocol: register, lease, heartbeat, result, release'
+- name: health
+  description: Liveness, readiness and this document

@@ -1,0 +1,408 @@
+//! Command-line front ends of the farm roles: `serve` (coordinator plus
+//! in-process workers), `coordinator`, `worker` and `submit`.
+
+use std::error::Error;
+use std::net::SocketAddr;
+use std::path::PathBuf;
+use std::time::Duration;
+
+use indicatif::{ProgressBar, ProgressStyle};
+
+use crate::farm::client::Client;
+use crate::farm::coordinator::{self, CoordinatorConfig};
+use crate::farm::image::ImageFormat;
+use crate::farm::protocol::{Job, SubmitJob};
+use crate::farm::worker::{self, WorkerConfig};
+use crate::render::{IntegratorKind, Limits, PortalLight, SettingsOverrides};
+
+type CliResult = Result<(), Box<dyn Error>>;
+
+fn cores() -> usize {
+    std::thread::available_parallelism()
+        .map(|n| n.get())
+        .unwrap_or(1)
+}
+
+/// Options of the coordinator, shared by `serve` and `coordinator`.
+#[derive(Debug, Clone, clap::Args)]
+pub struct CoordinatorOpts {
+    /// Address to listen on. A non-loopback address requires both tokens.
+    #[arg(long, env = "PORTALFARM_ADDR", default_value = "127.0.0.1:8080")]
+    pub addr: SocketAddr,
+    /// Folder of the SQLite database (created if missing).
+    #[arg(long, env = "PORTALFARM_DATA", default_value = "./portalfarm-data")]
+    pub data: PathBuf,
+    /// Bearer token clients must send (`/v1/jobs...`).
+    #[arg(long, env = "PORTALFARM_TOKEN", hide_env_values = true)]
+    pub token: Option<String>,
+    /// Bearer token workers must send (`/v1/worker/...`); must differ from --token.
+    #[arg(long, env = "PORTALFARM_WORKER_TOKEN", hide_env_values = true)]
+    pub worker_token: Option<String>,
+    /// Most pixels (width x height) a job may ask for.
+    #[arg(long, default_value_t = Limits::default().max_pixels)]
+    pub max_pixels: u64,
+    /// Most samples per pixel a job may ask for.
+    #[arg(long, default_value_t = Limits::default().max_spp)]
+    pub max_spp: u32,
+    /// Longest scene text accepted, in bytes.
+    #[arg(long, default_value_t = 16 << 20)]
+    pub max_scene_bytes: usize,
+    /// Most work units (tiles x passes) one job may split into.
+    #[arg(long, default_value_t = 1 << 20)]
+    pub max_units: u64,
+    /// Lease duration in milliseconds: a lost worker costs at most this.
+    #[arg(long, default_value_t = 30_000)]
+    pub lease_ms: u64,
+    /// How long a worker's lease request waits for work, in milliseconds.
+    #[arg(long, default_value_t = 20_000)]
+    pub poll_wait_ms: u64,
+}
+
+impl CoordinatorOpts {
+    fn config(&self) -> CoordinatorConfig {
+        let mut c = CoordinatorConfig::new(&self.data);
+        c.client_token = self.token.clone();
+        c.worker_token = self.worker_token.clone();
+        c.limits.max_pixels = self.max_pixels;
+        c.limits.max_spp = self.max_spp;
+        c.max_scene_bytes = self.max_scene_bytes;
+        c.max_units = self.max_units;
+        c.sched.lease = Duration::from_millis(self.lease_ms.max(50));
+        c.poll_wait = Duration::from_millis(self.poll_wait_ms.max(10));
+        c
+    }
+}
+
+#[derive(Debug, Clone, clap::Args)]
+pub struct ServeArgs {
+    #[command(flatten)]
+    pub coordinator: CoordinatorOpts,
+    /// Units rendered at once by the in-process workers (default: cores).
+    #[arg(long)]
+    pub workers: Option<usize>,
+}
+
+#[derive(Debug, Clone, clap::Args)]
+pub struct CoordinatorArgs {
+    #[command(flatten)]
+    pub coordinator: CoordinatorOpts,
+}
+
+#[derive(Debug, Clone, clap::Args)]
+pub struct WorkerArgs {
+    /// Base URL of the coordinator.
+    #[arg(long, env = "PORTALFARM_COORDINATOR")]
+    pub coordinator: String,
+    /// Units rendered at once (default: cores).
+    #[arg(long)]
+    pub threads: Option<usize>,
+    /// A name for this worker in the coordinator's logs.
+    #[arg(long)]
+    pub name: Option<String>,
+    /// Bearer token of the worker API.
+    #[arg(long, env = "PORTALFARM_WORKER_TOKEN", hide_env_values = true)]
+    pub worker_token: Option<String>,
+}
+
+/// Render options, as for `render`; unset ones take the scene's defaults.
+#[derive(Debug, Clone, Default, clap::Args)]
+pub struct FarmRenderOpts {
+    #[arg(long)]
+    pub width: Option<u32>,
+    #[arg(long)]
+    pub height: Option<u32>,
+    /// Samples per pixel.
+    #[arg(long)]
+    pub spp: Option<u32>,
+    #[arg(long)]
+    pub seed: Option<u64>,
+    /// Tile edge in pixels.
+    #[arg(long)]
+    pub tile: Option<u32>,
+    /// Samples per work unit (the first pass is a quick full preview).
+    #[arg(long)]
+    pub samples_per_pass: Option<u32>,
+    #[arg(long, value_enum)]
+    pub integrator: Option<IntegratorKind>,
+    #[arg(long, value_enum)]
+    pub portal_light: Option<PortalLight>,
+    #[arg(long)]
+    pub portal_samples: Option<u32>,
+    #[arg(long)]
+    pub max_depth: Option<u32>,
+    #[arg(long)]
+    pub max_portal_depth: Option<u32>,
+}
+
+impl FarmRenderOpts {
+    pub fn overrides(&self) -> SettingsOverrides {
+        SettingsOverrides {
+            width: self.width,
+            height: self.height,
+            spp: self.spp,
+            seed: self.seed,
+            tile: self.tile,
+            samples_per_pass: self.samples_per_pass,
+            integrator: self.integrator,
+            portal_light: self.portal_light,
+            portal_samples: self.portal_samples,
+            max_depth: self.max_depth,
+            max_portal_depth: self.max_portal_depth,
+        }
+    }
+}
+
+#[derive(Debug, Clone, clap::Args)]
+pub struct SubmitArgs {
+    /// The scene file.
+    pub scene: PathBuf,
+    /// Base URL of the coordinator.
+    #[arg(
+        long,
+        env = "PORTALFARM_SERVER",
+        default_value = "http://127.0.0.1:8080"
+    )]
+    pub server: String,
+    /// Follow the job with a progress bar until it ends.
+    #[arg(long)]
+    pub wait: bool,
+    /// Write the finished image here (format by extension: png, pfm, exr);
+    /// implies --wait.
+    #[arg(short, long)]
+    pub output: Option<PathBuf>,
+    /// A label for the job.
+    #[arg(long)]
+    pub name: Option<String>,
+    /// Higher priority jobs are rendered first.
+    #[arg(long, default_value_t = 0, allow_hyphen_values = true)]
+    pub priority: i32,
+    /// Makes a retried submission return the job the first one created.
+    #[arg(long)]
+    pub idempotency_key: Option<String>,
+    /// Bearer token of the client API.
+    #[arg(long, env = "PORTALFARM_TOKEN", hide_env_values = true)]
+    pub token: Option<String>,
+    #[command(flatten)]
+    pub render: FarmRenderOpts,
+}
+
+fn runtime() -> Result<tokio::runtime::Runtime, Box<dyn Error>> {
+    Ok(tokio::runtime::Builder::new_multi_thread()
+        .enable_all()
+        .build()?)
+}
+
+fn init_tracing() {
+    let filter = tracing_subscriber::EnvFilter::try_from_default_env()
+        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info"));
+    // Another part of the program may have set one up already.
+    let _ = tracing_subscriber::fmt()
+        .with_env_filter(filter)
+        .with_writer(std::io::stderr)
+        .try_init();
+}
+
+/// Resolves on SIGTERM or Ctrl-C.
+async fn terminate() {
+    #[cfg(unix)]
+    {
+        use tokio::signal::unix::{SignalKind, signal};
+        match signal(SignalKind::terminate()) {
+            Ok(mut term) => {
+                tokio::select! {
+                    _ = term.recv() => {}
+                    _ = tokio::signal::ctrl_c() => {}
+                }
+            }
+            Err(_) => {
+                let _ = tokio::signal::ctrl_c().await;
+            }
+        }
+    }
+    #[cfg(not(unix))]
+    {
+        let _ = tokio::signal::ctrl_c().await;
+    }
+}
+
+fn print_banner(addr: SocketAddr, token: bool) {
+    let url = format!("http://{addr}");
+    let auth = if token {
+        " -H \"authorization: Bearer $PORTALFARM_TOKEN\""
+    } else {
+        ""
+    };
+    println!("portalfarm API: {url}/v1/jobs  (OpenAPI document: {url}/v1/openapi.yaml)");
+    println!("submit the bundled hallway scene:");
+    println!(
+        "  jq -Rs '{{scene: ., settings: {{width: 320, height: 240, spp: 16}}}}' scenes/hallway.obj \
+| curl -sS -X POST{auth} -H 'content-type: application/json' --data-binary @- {url}/v1/jobs"
+    );
+    println!("  (or: portalfarm submit scenes/hallway.obj --server {url} --wait -o hallway.png)");
+}
+
+pub fn run_serve(args: ServeArgs) -> CliResult {
+    init_tracing();
+    let rt = runtime()?;
+    rt.block_on(async move {
+        let listener = tokio::net::TcpListener::bind(args.coordinator.addr).await?;
+        let addr = listener.local_addr()?;
+        let cfg = args.coordinator.config();
+        print_banner(addr, cfg.client_token.is_some());
+        let (stop_tx, stop_rx) = tokio::sync::watch::channel(false);
+        let local = if addr.ip().is_unspecified() {
+            SocketAddr::new(std::net::Ipv4Addr::LOCALHOST.into(), addr.port())
+        } else {
+            addr
+        };
+        let wcfg = WorkerConfig {
+            coordinator: format!("http://{local}"),
+            token: cfg.worker_token.clone(),
+            threads: args.workers.unwrap_or_else(cores).max(1),
+            name: "serve".into(),
+        };
+        let mut wstop = stop_rx.clone();
+        let workers = tokio::spawn(worker::run(wcfg, async move {
+            let _ = wstop.wait_for(|v| *v).await;
+        }));
+        let mut cstop = stop_rx;
+        tokio::spawn(async move {
+            terminate().await;
+            let _ = stop_tx.send(true);
+        });
+        let served = coordinator::run(
+            listener,
+            async move {
+                let _ = cstop.wait_for(|v| *v).await;
+            },
+            cfg,
+        )
+        .await;
+        workers.abort();
+        served?;
+        Ok(())
+    })
+}
+
+pub fn run_coordinator(args: CoordinatorArgs) -> CliResult {
+    init_tracing();
+    let rt = runtime()?;
+    rt.block_on(async move {
+        let listener = tokio::net::TcpListener::bind(args.coordinator.addr).await?;
+        let addr = listener.local_addr()?;
+        // Tests and scripts read the bound address (port 0 picks one).
+        println!("portalfarm coordinator listening on http://{addr}");
+        coordinator::run(listener, terminate(), args.coordinator.config()).await?;
+        Ok(())
+    })
+}
+
+pub fn run_worker(args: WorkerArgs) -> CliResult {
+    init_tracing();
+    let rt = runtime()?;
+    let cfg = WorkerConfig {
+        coordinator: args.coordinator,
+        token: args.worker_token,
+        threads: args.threads.unwrap_or_else(cores).max(1),
+        name: args
+            .name
+            .unwrap_or_else(|| format!("worker-{}", std::process::id())),
+    };
+    rt.block_on(worker::run(cfg, terminate()))?;
+    Ok(())
+}
+
+/// Scene text to send: the file as is when it stands alone, else its JSON
+/// description (a scene with `mtllib` files needs them resolved here).
+fn scene_text(path: &std::path::Path) -> Result<String, Box<dyn Error>> {
+    let desc = crate::scene::parse::load_file(path)?;
+    let text = std::fs::read_to_string(path)?;
+    let is_json = path
+        .extension()
+        .is_some_and(|e| e.eq_ignore_ascii_case("json"));
+    if is_json || crate::scene::parse::parse_str(&text, None).is_ok() {
+        return Ok(text);
+    }
+    Ok(serde_json::to_string(&desc)?)
+}
+
+pub fn run_submit(args: SubmitArgs) -> CliResult {
+    let format = match &args.output {
+        Some(p) => Some(ImageFormat::from_path(p).ok_or_else(|| {
+            format!(
+                "{}: unknown image format; use .png, .pfm or .exr",
+                p.display()
+            )
+        })?),
+        None => None,
+    };
+    let scene = scene_text(&args.scene)?;
+    let rt = runtime()?;
+    rt.block_on(async move {
+        let client = Client::new(&args.server, args.token.clone())?;
+        let job = client
+            .submit(
+                &SubmitJob {
+                    scene,
+                    settings: args.render.overrides(),
+                    name: Some(args.name.clone().unwrap_or_else(|| {
+                        args.scene
+                            .file_name()
+                            .map(|n| n.to_string_lossy().into_owned())
+                            .unwrap_or_default()
+                    })),
+                    priority: args.priority,
+                },
+                args.idempotency_key.as_deref(),
+            )
+            .await?;
+        eprintln!("job {} {}", job.id, job.state.name());
+        if !args.wait && format.is_none() {
+            println!("{}", job.id);
+            return Ok(());
+        }
+        let bar = progress_bar(&job);
+        let done = client.wait(&job.id, |j| update_bar(&bar, j)).await;
+        bar.finish_and_clear();
+        let done = done?;
+        eprintln!(
+            "job {} completed in {:.1} s",
+            done.id,
+            done.timings.render_seconds.unwrap_or(0.0)
+        );
+        if let (Some(path), Some(format)) = (&args.output, format) {
+            let bytes = client.image(&done.id, format).await?;
+            std::fs::write(path, bytes)?;
+            eprintln!("wrote {}", path.display());
+        }
+        println!("{}", done.id);
+        Ok(())
+    })
+}
+
+fn progress_bar(job: &Job) -> ProgressBar {
+    let bar = ProgressBar::new(job.progress.samples_total);
+    let style = ProgressStyle::with_template(
+        "{spinner} [{elapsed_precise}] {wide_bar} {percent:>3}% samples {human_pos}/{human_len} {msg}",
+    )
+    .unwrap_or_else(|_| ProgressStyle::default_bar());
+    bar.set_style(style);
+    bar.enable_steady_tick(Duration::from_millis(200));
+    bar
+}
+
+fn update_bar(bar: &ProgressBar, j: &Job) {
+    bar.set_length(j.progress.samples_total);
+    bar.set_position(j.progress.samples_done);
+    let eta = j
+        .progress
+        .eta_seconds
+        .map(|s| format!(" ETA {}s", s.ceil() as u64))
+        .unwrap_or_default();
+    bar.set_message(format!(
+        "| units {}/{} | {}{eta}",
+        j.progress.units_done,
+        j.progress.units_total,
+        j.state.name()
+    ));
+}

@@ -1,0 +1,877 @@
+//! The HTTP router and its handlers. Bodies are read and parsed by hand so
+//! every rejection, including a malformed or oversized body, is an
+//! [`ApiError`] with the JSON error shape.
+
+use std::convert::Infallible;
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use axum::Router;
+use axum::body::{Body, Bytes};
+use axum::extract::{Path, RawQuery, Request, State};
+use axum::http::{HeaderMap, HeaderValue, StatusCode, header};
+use axum::middleware::{self, Next};
+use axum::response::sse::{Event, KeepAlive, Sse};
+use axum::response::{IntoResponse, Response};
+use axum::routing::{get, post, put};
+use futures::{Stream, StreamExt};
+use serde::de::DeserializeOwned;
+use tokio::sync::broadcast;
+
+use super::error::ApiError;
+use super::scheduler::{JobEntry, MergeOutcome, NewJob, ResultTarget, new_id, now_ms};
+use super::{AppState, Shared};
+use crate::farm::image::{ImageFormat, encode};
+use crate::farm::protocol::{
+    FailureReport, Health, IDEMPOTENCY_HEADER, Job, JobEvent, JobList, JobState, Lease,
+    LeaseRequest, RegisterWorker, Registered, ResultReply, ResultStatus, SubmitJob,
+};
+use crate::farm::scene_io;
+use crate::farm::store::{JobRow, Op};
+use crate::render::{SettingsOverrides, TileBuffer};
+
+type ApiResult<T> = Result<T, ApiError>;
+
+/// Builds the whole API on `state`.
+pub fn router(state: AppState) -> Router {
+    let body_limit = state.cfg.max_scene_bytes.saturating_mul(2) + (1 << 20);
+    let client = Router::new()
+        .route("/v1/jobs", post(create_job).get(list_jobs))
+        .route("/v1/jobs/{id}", get(get_job).delete(cancel_job))
+        .route("/v1/jobs/{id}/image", get(get_image))
+        .route("/v1/jobs/{id}/events", get(job_events))
+        .route_layer(middleware::from_fn_with_state(state.clone(), client_auth));
+    let worker = Router::new()
+        .route("/v1/worker/register", post(register))
+        .route("/v1/worker/lease", post(lease))
+        .route("/v1/worker/scenes/{hash}", get(get_scene))
+        .route("/v1/worker/leases/{id}/heartbeat", post(heartbeat))
+        .route("/v1/worker/leases/{id}/result", put(submit_result))
+        .route("/v1/worker/leases/{id}/failure", post(report_failure))
+        .route("/v1/worker/leases/{id}", axum::routing::delete(release))
+        .route_layer(middleware::from_fn_with_state(state.clone(), worker_auth));
+    Router::new()
+        .route("/healthz", get(healthz))
+        .route("/readyz", get(readyz))
+        .route("/v1/openapi.yaml", get(openapi_yaml))
+        .merge(client)
+        .merge(worker)
+        .fallback(not_found)
+        .method_not_allowed_fallback(method_not_allowed)
+        // Handlers read bodies themselves, with their own limits.
+        .layer(axum::extract::DefaultBodyLimit::max(body_limit))
+        .with_state(state)
+}
+
+async fn not_found() -> ApiError {
+    ApiError::NotFound("no such endpoint".into())
+}
+
+async fn method_not_allowed() -> ApiError {
+    ApiError::MethodNotAllowed
+}
+
+// ---------------------------------------------------------------- auth
+
+fn bearer(headers: &HeaderMap) -> Option<&str> {
+    let v = headers.get(header::AUTHORIZATION)?.to_str().ok()?;
+    let (scheme, token) = v.split_once(' ')?;
+    scheme.eq_ignore_ascii_case("bearer").then(|| token.trim())
+}
+
+/// Constant-time in the token: both sides are hashed to fixed length and
+/// `blake3::Hash` compares in constant time.
+fn token_matches(expected: &Option<String>, headers: &HeaderMap) -> bool {
+    match expected {
+        None => true,
+        Some(want) => bearer(headers)
+            .is_some_and(|got| blake3::hash(got.as_bytes()) == blake3::hash(want.as_bytes())),
+    }
+}
+
+async fn client_auth(State(s): State<AppState>, req: Request, next: Next) -> Response {
+    if !token_matches(&s.cfg.client_token, req.headers()) {
+        return ApiError::Unauthorized.into_response();
+    }
+    next.run(req).await
+}
+
+async fn worker_auth(State(s): State<AppState>, req: Request, next: Next) -> Response {
+    if !token_matches(&s.cfg.worker_token, req.headers()) {
+        return ApiError::Unauthorized.into_response();
+    }
+    next.run(req).await
+}
+
+// ---------------------------------------------------------------- bodies
+
+async fn read_body(body: Body, limit: usize) -> ApiResult<Bytes> {
+    axum::body::to_bytes(body, limit).await.map_err(|e| {
+        // A length-limit error is the only kind a well-formed client sees.
+        let msg = e.to_string();
+        if msg.contains("length limit") {
+            ApiError::TooLarge(format!("body larger than {limit} bytes"))
+        } else {
+            ApiError::BadRequest(format!("could not read body: {msg}"))
+        }
+    })
+}
+
+fn require_json(headers: &HeaderMap) -> ApiResult<()> {
+    match headers.get(header::CONTENT_TYPE) {
+        None => Ok(()),
+        Some(v) => {
+            let v = v.to_str().unwrap_or("");
+            if v.to_ascii_lowercase().contains("json") {
+                Ok(())
+            } else {
+                Err(ApiError::UnsupportedMedia(format!(
+                    "expected application/json, got {v}"
+                )))
+            }
+        }
+    }
+}
+
+fn parse_json<T: DeserializeOwned>(bytes: &[u8]) -> ApiResult<T> {
+    serde_json::from_slice(bytes).map_err(|e| ApiError::BadRequest(format!("invalid JSON: {e}")))
+}
+
+async fn json_body<T: DeserializeOwned>(headers: &HeaderMap, body: Body) -> ApiResult<T> {
+    require_json(headers)?;
+    let bytes = read_body(body, 1 << 20).await?;
+    parse_json(&bytes)
+}
+
+/// `key=value&...` into pairs (values percent-decoded enough for ids).
+fn query_pairs(q: &Option<String>) -> Vec<(String, String)> {
+    let Some(q) = q else { return Vec::new() };
+    q.split('&')
+        .filter(|p| !p.is_empty())
+        .map(|p| {
+            let (k, v) = p.split_once('=').unwrap_or((p, ""));
+            (k.to_string(), v.replace("%2C", ",").replace('+', " "))
+        })
+        .collect()
+}
+
+fn lookup_job<T>(s: &Shared, id: &str, f: impl FnOnce(&JobEntry) -> T) -> ApiResult<T> {
+    s.sched()
+        .jobs
+        .get(id)
+        .map(f)
+        .ok_or_else(|| ApiError::NotFound(format!("no job {id}")))
+}
+
+fn job_response(status: StatusCode, job: Job) -> Response {
+    let loc = format!("/v1/jobs/{}", job.id);
+    let mut r = (status, axum::Json(job)).into_response();
+    if let Ok(v) = HeaderValue::from_str(&loc) {
+        r.headers_mut().insert(header::LOCATION, v);
+    }
+    r
+}
+
+// ---------------------------------------------------------------- health
+
+/// Liveness.
+#[utoipa::path(get, path = "/healthz", tag = "health",
+    responses((status = 200, description = "The process is up", body = Health)))]
+pub async fn healthz() -> axum::Json<Health> {
+    axum::Json(Health {
+        status: "ok".into(),
+    })
+}
+
+/// Readiness: the database is usable.
+#[utoipa::path(get, path = "/readyz", tag = "health",
+    responses((status = 200, description = "Ready", body = Health),
+              (status = 503, description = "The database is not usable", body = crate::farm::protocol::ErrorBody)))]
+pub async fn readyz(State(s): State<AppState>) -> ApiResult<axum::Json<Health>> {
+    let s2 = s.clone();
+    tokio::task::spawn_blocking(move || s2.store.ping())
+        .await
+        .map_err(|e| ApiError::Unavailable(e.to_string()))?
+        .map_err(|e| ApiError::Unavailable(e.to_string()))?;
+    Ok(axum::Json(Health {
+        status: "ready".into(),
+    }))
+}
+
+/// This API's OpenAPI document.
+#[utoipa::path(get, path = "/v1/openapi.yaml", tag = "health",
+    responses((status = 200, description = "OpenAPI 3 document", content_type = "application/yaml", body = String)))]
+pub async fn openapi_yaml() -> Response {
+    match super::openapi::yaml() {
+        Ok(y) => ([(header::CONTENT_TYPE, "application/yaml")], y).into_response(),
+        Err(e) => ApiError::Unavailable(e).into_response(),
+    }
+}
+
+// ---------------------------------------------------------------- jobs
+
+/// Submit a job.
+///
+/// The scene text is parsed and validated, the settings resolved against
+/// the scene's defaults and the server's limits. With an `Idempotency-Key`
+/// header a retried identical request returns the job it created (200).
+#[utoipa::path(post, path = "/v1/jobs", tag = "jobs",
+    request_body = SubmitJob,
+    params(("Idempotency-Key" = Option<String>, Header, description = "Makes retries safe")),
+    responses(
+        (status = 201, description = "Accepted", body = Job,
+         headers(("Location" = String, description = "The job's URL"))),
+        (status = 200, description = "Same Idempotency-Key and body as an earlier request: that job", body = Job),
+        (status = 400, description = "Malformed body", body = crate::farm::protocol::ErrorBody),
+        (status = 409, description = "Idempotency-Key reused with a different body", body = crate::farm::protocol::ErrorBody),
+        (status = 413, description = "Scene or body too large", body = crate::farm::protocol::ErrorBody),
+        (status = 415, description = "Not JSON", body = crate::farm::protocol::ErrorBody),
+        (status = 422, description = "Invalid scene (with line) or settings", body = crate::farm::protocol::ErrorBody),
+    ),
+    security(("client_token" = [])))]
+pub async fn create_job(
+    State(s): State<AppState>,
+    headers: HeaderMap,
+    body: Body,
+) -> ApiResult<Response> {
+    require_json(&headers)?;
+    let limit = s.cfg.max_scene_bytes.saturating_mul(2) + (64 << 10);
+    let bytes = read_body(body, limit).await?;
+    let key = match headers.get(IDEMPOTENCY_HEADER) {
+        None => None,
+        Some(v) => match v.to_str() {
+            Ok(k) if !k.is_empty() && k.len() <= 200 => Some(k.to_string()),
+            _ => {
+                return Err(ApiError::BadRequest(
+                    "Idempotency-Key must be 1..=200 visible ASCII characters".into(),
+                ));
+            }
+        },
+    };
+    let request_hash = scene_io::hash_bytes(&bytes);
+    if let Some(k) = &key
+        && let Some(r) = idempotent_replay(&s, k, &request_hash)
+    {
+        return r;
+    }
+
+    // Settings are checked on their own so an unknown one is named as such.
+    let mut value: serde_json::Value = parse_json(&bytes)?;
+    let Some(obj) = value.as_object_mut() else {
+        return Err(ApiError::BadRequest("body must be a JSON object".into()));
+    };
+    let overrides: SettingsOverrides = match obj.remove("settings") {
+        None | Some(serde_json::Value::Null) => SettingsOverrides::default(),
+        Some(v) => serde_json::from_value(v)
+            .map_err(|e| ApiError::InvalidSettings(format!("settings: {e}")))?,
+    };
+    let submit: SubmitJob = serde_json::from_value(value)
+        .map_err(|e| ApiError::BadRequest(format!("invalid job: {e}")))?;
+    if submit.scene.len() > s.cfg.max_scene_bytes {
+        return Err(ApiError::TooLarge(format!(
+            "scene is {} bytes; the limit is {}",
+            submit.scene.len(),
+            s.cfg.max_scene_bytes
+        )));
+    }
+    let name = submit.name.unwrap_or_default();
+    if name.len() > 1000 {
+        return Err(ApiError::BadRequest("name longer than 1000 bytes".into()));
+    }
+
+    let scene_text = submit.scene;
+    let (desc, scene_json) = tokio::task::spawn_blocking(move || {
+        let desc = scene_io::parse_scene(&scene_text)?;
+        scene_io::build_scene(&desc)?;
+        let json = scene_io::canonical_json(&desc);
+        Ok::<_, scene_io::SceneProblem>((desc, json))
+    })
+    .await
+    .map_err(|e| ApiError::Unavailable(e.to_string()))?
+    .map_err(|p| ApiError::InvalidScene {
+        detail: p.message,
+        line: p.line,
+    })?;
+    let settings = overrides
+        .resolve(&desc.defaults, &s.cfg.limits)
+        .map_err(|e| ApiError::InvalidSettings(e.to_string()))?;
+    let units = super::scheduler::Layout::count(&settings);
+    if units > s.cfg.max_units {
+        return Err(ApiError::InvalidSettings(format!(
+            "{units} work units exceed the limit of {}; raise tile or samples_per_pass",
+            s.cfg.max_units
+        )));
+    }
+    let scene_hash = scene_io::hash_bytes(&scene_json);
+    let scene_json = Arc::new(scene_json);
+    let id = new_id("job_");
+    let created_ms = now_ms();
+    let seq = {
+        let mut sc = s.sched();
+        let seq = sc.next_seq;
+        sc.next_seq += 1;
+        seq
+    };
+    let settings_json =
+        serde_json::to_string(&settings).map_err(|e| ApiError::Unavailable(e.to_string()))?;
+    let row = JobRow {
+        id: id.clone(),
+        seq,
+        name: name.clone(),
+        priority: submit.priority,
+        scene_hash: scene_hash.clone(),
+        settings_json,
+        state: JobState::Queued.name().into(),
+        created_ms,
+        started_ms: None,
+        finished_ms: None,
+        error: None,
+        idempotency_key: key.clone(),
+        request_hash: Some(request_hash.clone()),
+        non_finite_json: None,
+    };
+    let ops = vec![
+        Op::Scene {
+            hash: scene_hash.clone(),
+            json: scene_json.clone(),
+        },
+        Op::Job(Box::new(row)),
+    ];
+    if let Err(e) = s.store.write(ops).await {
+        // Lost a race on the same Idempotency-Key: answer with the winner.
+        if let Some(k) = &key
+            && let Some(r) = idempotent_replay(&s, k, &request_hash)
+        {
+            return r;
+        }
+        return Err(ApiError::Unavailable(e.to_string()));
+    }
+    let job = JobEntry::new(NewJob {
+        id: id.clone(),
+        seq,
+        name,
+        priority: submit.priority,
+        scene_hash,
+        scene_json,
+        settings,
+        created_ms,
+        idempotency_key: key,
+        request_hash: Some(request_hash),
+    });
+    let view = job.view();
+    s.sched().add_job(job);
+    tracing::info!(job = %id, units, "job accepted");
+    Ok(job_response(StatusCode::CREATED, view))
+}
+
+fn idempotent_replay(s: &Shared, key: &str, request_hash: &str) -> Option<ApiResult<Response>> {
+    let sc = s.sched();
+    let id = sc.idempotency.get(key)?;
+    let job = sc.jobs.get(id)?;
+    if job.request_hash.as_deref() != Some(request_hash) {
+        return Some(Err(ApiError::Conflict(
+            "Idempotency-Key was used with a different request".into(),
+        )));
+    }
+    Some(Ok(job_response(StatusCode::OK, job.view())))
+}
+
+/// List jobs, newest first.
+#[utoipa::path(get, path = "/v1/jobs", tag = "jobs",
+    params(
+        ("limit" = Option<u32>, Query, description = "Page size, 1..=500, default 50"),
+        ("before" = Option<String>, Query, description = "The `next` cursor of the previous page"),
+        ("state" = Option<JobState>, Query, description = "Only jobs in this state"),
+    ),
+    responses((status = 200, body = JobList),
+              (status = 400, description = "Bad query", body = crate::farm::protocol::ErrorBody)),
+    security(("client_token" = [])))]
+pub async fn list_jobs(
+    State(s): State<AppState>,
+    RawQuery(q): RawQuery,
+) -> ApiResult<axum::Json<JobList>> {
+    let mut limit = 50usize;
+    let mut before = u64::MAX;
+    let mut state = None;
+    for (k, v) in query_pairs(&q) {
+        match k.as_str() {
+            "limit" => {
+                limit = v
+                    .parse::<usize>()
+                    .ok()
+                    .filter(|l| (1..=500).contains(l))
+                    .ok_or_else(|| ApiError::BadRequest("limit must be in 1..=500".into()))?;
+            }
+            "before" => {
+                before = v
+                    .parse()
+                    .map_err(|_| ApiError::BadRequest("bad `before` cursor".into()))?;
+            }
+            "state" => {
+                state = Some(
+                    JobState::from_name(&v)
+                        .ok_or_else(|| ApiError::BadRequest(format!("unknown state {v}")))?,
+                );
+            }
+            other => return Err(ApiError::BadRequest(format!("unknown parameter {other}"))),
+        }
+    }
+    let sc = s.sched();
+    let mut jobs: Vec<&JobEntry> = sc
+        .jobs
+        .values()
+        .filter(|j| j.seq < before && state.is_none_or(|st| j.state == st))
+        .collect();
+    jobs.sort_by_key(|j| std::cmp::Reverse(j.seq));
+    let more = jobs.len() > limit;
+    jobs.truncate(limit);
+    let next = if more {
+        jobs.last().map(|j| j.seq.to_string())
+    } else {
+        None
+    };
+    Ok(axum::Json(JobList {
+        jobs: jobs.iter().map(|j| j.view()).collect(),
+        next,
+    }))
+}
+
+/// A job's state and progress.
+#[utoipa::path(get, path = "/v1/jobs/{id}", tag = "jobs",
+    params(("id" = String, Path, description = "Job id")),
+    responses((status = 200, body = Job),
+              (status = 404, body = crate::farm::protocol::ErrorBody)),
+    security(("client_token" = [])))]
+pub async fn get_job(
+    State(s): State<AppState>,
+    Path(id): Path<String>,
+) -> ApiResult<axum::Json<Job>> {
+    lookup_job(&s, &id, |j| axum::Json(j.view()))
+}
+
+/// Cancel a job (idempotent; a finished job is returned unchanged).
+#[utoipa::path(delete, path = "/v1/jobs/{id}", tag = "jobs",
+    params(("id" = String, Path, description = "Job id")),
+    responses((status = 200, description = "The job, now canceled (or already ended)", body = Job),
+              (status = 404, body = crate::farm::protocol::ErrorBody)),
+    security(("client_token" = [])))]
+pub async fn cancel_job(
+    State(s): State<AppState>,
+    Path(id): Path<String>,
+) -> ApiResult<axum::Json<Job>> {
+    let fin = {
+        let mut sc = s.sched();
+        if !sc.jobs.contains_key(&id) {
+            return Err(ApiError::NotFound(format!("no job {id}")));
+        }
+        sc.cancel(&id)
+    };
+    if let Some(f) = fin {
+        tracing::info!(job = %id, "job canceled");
+        s.persist_finished(f)
+            .await
+            .map_err(|e| ApiError::Unavailable(e.to_string()))?;
+    }
+    lookup_job(&s, &id, |j| axum::Json(j.view()))
+}
+
+/// The job's image. While it runs: finished units in place, the rest
+/// transparent (alpha 0).
+#[utoipa::path(get, path = "/v1/jobs/{id}/image", tag = "jobs",
+    params(("id" = String, Path, description = "Job id"),
+           ("format" = Option<String>, Query, description = "png (default, RGBA 8-bit sRGB), pfm (linear float RGB) or exr (linear float RGBA)")),
+    responses((status = 200, description = "The image", content((Vec<u8> = "image/png"), (Vec<u8> = "image/x-portable-floatmap"), (Vec<u8> = "image/x-exr"))),
+              (status = 400, body = crate::farm::protocol::ErrorBody),
+              (status = 404, body = crate::farm::protocol::ErrorBody)),
+    security(("client_token" = [])))]
+pub async fn get_image(
+    State(s): State<AppState>,
+    Path(id): Path<String>,
+    RawQuery(q): RawQuery,
+) -> ApiResult<Response> {
+    let mut format = ImageFormat::Png;
+    for (k, v) in query_pairs(&q) {
+        match k.as_str() {
+            "format" => {
+                format = ImageFormat::from_name(&v).ok_or_else(|| {
+                    ApiError::BadRequest(format!("unknown format {v}; use png, pfm or exr"))
+                })?
+            }
+            other => return Err(ApiError::BadRequest(format!("unknown parameter {other}"))),
+        }
+    }
+    let film = s
+        .film(&id)
+        .await?
+        .ok_or_else(|| ApiError::NotFound(format!("no job {id}")))?;
+    let bytes = tokio::task::spawn_blocking(move || encode(&film, format))
+        .await
+        .map_err(|e| ApiError::Unavailable(e.to_string()))?
+        .map_err(ApiError::Unavailable)?;
+    Ok(([(header::CONTENT_TYPE, format.media_type())], bytes).into_response())
+}
+
+fn event_job_id(e: &JobEvent) -> &str {
+    match e {
+        JobEvent::State { job } => &job.id,
+        JobEvent::Progress { job_id, .. } | JobEvent::Unit { job_id, .. } => job_id,
+    }
+}
+
+fn sse_event(e: &JobEvent) -> Event {
+    let data = serde_json::to_string(e).unwrap_or_else(|_| "{}".into());
+    Event::default().event(e.kind()).data(data)
+}
+
+/// Server-sent events of one job: `state` (first, and on every change),
+/// `progress`, and `unit` (with its rectangle). Ends after a terminal state.
+#[utoipa::path(get, path = "/v1/jobs/{id}/events", tag = "jobs",
+    params(("id" = String, Path, description = "Job id")),
+    responses((status = 200, description = "text/event-stream of JobEvent (event name = type)", content_type = "text/event-stream", body = JobEvent),
+              (status = 404, body = crate::farm::protocol::ErrorBody)),
+    security(("client_token" = [])))]
+pub async fn job_events(
+    State(s): State<AppState>,
+    Path(id): Path<String>,
+) -> ApiResult<Sse<impl Stream<Item = Result<Event, Infallible>>>> {
+    // Subscribe before the snapshot so nothing falls between them.
+    let (rx, snapshot) = {
+        let sc = s.sched();
+        let rx = sc.events.subscribe();
+        let job = sc
+            .jobs
+            .get(&id)
+            .ok_or_else(|| ApiError::NotFound(format!("no job {id}")))?
+            .view();
+        (rx, job)
+    };
+    let terminal = snapshot.state.is_terminal();
+    let first = futures::stream::once(async move {
+        Ok(sse_event(&JobEvent::State {
+            job: Box::new(snapshot),
+        }))
+    });
+    struct St {
+        rx: broadcast::Receiver<Arc<JobEvent>>,
+        stop: tokio::sync::watch::Receiver<bool>,
+        id: String,
+        done: bool,
+        shared: AppState,
+    }
+    let st = St {
+        rx,
+        stop: s.shutdown.clone(),
+        id,
+        done: terminal,
+        shared: s.clone(),
+    };
+    let rest = futures::stream::unfold(st, |mut st| async move {
+        if st.done {
+            return None;
+        }
+        loop {
+            let got = tokio::select! {
+                r = st.rx.recv() => Some(r),
+                _ = st.stop.wait_for(|v| *v) => None,
+            };
+            match got? {
+                Ok(e) if event_job_id(&e) == st.id => {
+                    if let JobEvent::State { job } = &*e {
+                        st.done = job.state.is_terminal();
+                    }
+                    let ev = sse_event(&e);
+                    return Some((Ok(ev), st));
+                }
+                Ok(_) => continue,
+                Err(broadcast::error::RecvError::Lagged(_)) => {
+                    // Fell behind: resend the whole state instead.
+                    let job = st.shared.sched().jobs.get(&st.id).map(|j| j.view())?;
+                    st.done = job.state.is_terminal();
+                    let ev = sse_event(&JobEvent::State { job: Box::new(job) });
+                    return Some((Ok(ev), st));
+                }
+                Err(broadcast::error::RecvError::Closed) => return None,
+            }
+        }
+    });
+    Ok(Sse::new(first.chain(rest)).keep_alive(KeepAlive::new().interval(Duration::from_secs(15))))
+}
+
+// ---------------------------------------------------------------- workers
+
+/// Register a worker; the answer fixes the lease timings it must follow.
+#[utoipa::path(post, path = "/v1/worker/register", tag = "worker",
+    request_body = RegisterWorker,
+    responses((status = 200, body = Registered),
+              (status = 400, body = crate::farm::protocol::ErrorBody)),
+    security(("worker_token" = [])))]
+pub async fn register(
+    State(s): State<AppState>,
+    headers: HeaderMap,
+    body: Body,
+) -> ApiResult<axum::Json<Registered>> {
+    let req: RegisterWorker = json_body(&headers, body).await?;
+    let name: String = req.name.chars().take(200).collect();
+    let id = s.sched().register(name.clone(), req.slots.clamp(1, 4096));
+    tracing::info!(worker = %id, %name, slots = req.slots, "worker registered");
+    let lease_ms = s.cfg.sched.lease.as_millis() as u64;
+    Ok(axum::Json(Registered {
+        worker_id: id,
+        lease_ms,
+        heartbeat_ms: (lease_ms / 3).max(1),
+        poll_wait_ms: s.cfg.poll_wait.as_millis() as u64,
+    }))
+}
+
+/// Lease one work unit. Long-polls up to the server's wait; 204 if no work
+/// came up in that time.
+#[utoipa::path(post, path = "/v1/worker/lease", tag = "worker",
+    request_body = LeaseRequest,
+    responses((status = 200, description = "A unit to render", body = Lease),
+              (status = 204, description = "No work right now; ask again"),
+              (status = 400, body = crate::farm::protocol::ErrorBody)),
+    security(("worker_token" = [])))]
+pub async fn lease(
+    State(s): State<AppState>,
+    headers: HeaderMap,
+    body: Body,
+) -> ApiResult<Response> {
+    let req: LeaseRequest = json_body(&headers, body).await?;
+    if req.worker_id.is_empty() || req.worker_id.len() > 100 {
+        return Err(ApiError::BadRequest(
+            "worker_id must be 1..=100 bytes".into(),
+        ));
+    }
+    let deadline = tokio::time::Instant::now() + s.cfg.poll_wait;
+    let mut stop = s.shutdown.clone();
+    let work = s.sched().work.clone();
+    loop {
+        let notified = work.notified();
+        tokio::pin!(notified);
+        notified.as_mut().enable();
+        let granted = s.sched().lease(&req.worker_id, Instant::now());
+        if let Some(g) = granted {
+            if let Some((job_id, started_ms)) = g.started {
+                let s2 = s.clone();
+                // Best effort: a lost start time costs nothing but a timing.
+                tokio::spawn(async move {
+                    let _ = s2
+                        .store
+                        .write(vec![Op::Started {
+                            id: job_id,
+                            started_ms,
+                        }])
+                        .await;
+                });
+            }
+            return Ok(axum::Json(g.lease).into_response());
+        }
+        tokio::select! {
+            _ = &mut notified => continue,
+            _ = tokio::time::sleep_until(deadline) => break,
+            _ = stop.wait_for(|v| *v) => break,
+        }
+    }
+    Ok(StatusCode::NO_CONTENT.into_response())
+}
+
+/// A scene's canonical JSON description, by content hash.
+#[utoipa::path(get, path = "/v1/worker/scenes/{hash}", tag = "worker",
+    params(("hash" = String, Path, description = "blake3 hex of the scene's canonical JSON")),
+    responses((status = 200, description = "The scene description (JSON); its blake3 is the hash", content_type = "application/json", body = Object),
+              (status = 404, body = crate::farm::protocol::ErrorBody)),
+    security(("worker_token" = [])))]
+pub async fn get_scene(State(s): State<AppState>, Path(hash): Path<String>) -> ApiResult<Response> {
+    let live = {
+        let sc = s.sched();
+        sc.jobs
+            .values()
+            .filter(|j| j.scene_hash == hash)
+            .find_map(|j| j.run.as_ref().map(|r| r.scene_json.clone()))
+    };
+    let bytes = match live {
+        Some(b) => b.as_ref().clone(),
+        None => s
+            .store
+            .scene(&hash)
+            .map_err(|e| ApiError::Unavailable(e.to_string()))?
+            .ok_or_else(|| ApiError::NotFound(format!("no scene {hash}")))?,
+    };
+    Ok(([(header::CONTENT_TYPE, "application/json")], bytes).into_response())
+}
+
+/// Extend a lease. `cancel` tells the worker to drop the unit.
+#[utoipa::path(post, path = "/v1/worker/leases/{id}/heartbeat", tag = "worker",
+    params(("id" = String, Path, description = "Lease id")),
+    responses((status = 200, body = crate::farm::protocol::HeartbeatReply),
+              (status = 404, description = "Unknown lease", body = crate::farm::protocol::ErrorBody)),
+    security(("worker_token" = [])))]
+pub async fn heartbeat(
+    State(s): State<AppState>,
+    Path(id): Path<String>,
+) -> ApiResult<axum::Json<crate::farm::protocol::HeartbeatReply>> {
+    s.sched()
+        .heartbeat(&id, Instant::now())
+        .map(axum::Json)
+        .ok_or_else(|| ApiError::UnknownLease(format!("no lease {id}")))
+}
+
+/// Submit a unit's result: the binary `TileBuffer` encoding (little-endian:
+/// magic `PFT1`, rect, ray count, non-finite count, per pixel three i128
+/// fixed-point sums and a u32 count, then the non-finite samples). Answered
+/// only once the result is durable.
+#[utoipa::path(put, path = "/v1/worker/leases/{id}/result", tag = "worker",
+    params(("id" = String, Path, description = "Lease id")),
+    request_body(content = Vec<u8>, content_type = "application/octet-stream", description = "TileBuffer::encode bytes"),
+    responses((status = 200, body = ResultReply),
+              (status = 404, description = "Unknown lease", body = crate::farm::protocol::ErrorBody),
+              (status = 413, description = "Body larger than the unit allows", body = crate::farm::protocol::ErrorBody),
+              (status = 415, description = "Not application/octet-stream", body = crate::farm::protocol::ErrorBody),
+              (status = 422, description = "Wrong rectangle, size or sample counts", body = crate::farm::protocol::ErrorBody),
+              (status = 503, description = "Not durable yet; retry", body = crate::farm::protocol::ErrorBody)),
+    security(("worker_token" = [])))]
+pub async fn submit_result(
+    State(s): State<AppState>,
+    Path(id): Path<String>,
+    headers: HeaderMap,
+    body: Body,
+) -> ApiResult<axum::Json<ResultReply>> {
+    let target = s.sched().result_target(&id);
+    let reply = |status| Ok(axum::Json(ResultReply { status }));
+    let (job_id, unit, rect, samples) = match target {
+        ResultTarget::Unknown => return Err(ApiError::UnknownLease(format!("no lease {id}"))),
+        ResultTarget::Duplicate => return reply(ResultStatus::Duplicate),
+        ResultTarget::Discarded => return reply(ResultStatus::Discarded),
+        ResultTarget::Open {
+            job_id,
+            unit,
+            rect,
+            samples,
+        } => (job_id, unit, rect, samples),
+    };
+    match headers
+        .get(header::CONTENT_TYPE)
+        .and_then(|v| v.to_str().ok())
+    {
+        Some(ct) if ct.starts_with(crate::farm::protocol::RESULT_MEDIA_TYPE) => {}
+        other => {
+            return Err(ApiError::UnsupportedMedia(format!(
+                "expected application/octet-stream, got {}",
+                other.unwrap_or("nothing")
+            )));
+        }
+    }
+    let per_unit = u64::from(samples.end - samples.start) * rect.area() as u64;
+    let max_nf = per_unit.min(1 << 20) as usize;
+    let limit = TileBuffer::encoded_len(rect, max_nf);
+    let bytes = match read_body(body, limit).await {
+        Ok(b) => b,
+        Err(e) => {
+            let fin = s.sched().bad_result(&id, "result body too large");
+            if let Some(f) = fin {
+                let _ = s.persist_finished(f).await;
+            }
+            return Err(e);
+        }
+    };
+    let tile = match validate_result(&bytes, rect, samples.clone()) {
+        Ok(t) => t,
+        Err(why) => {
+            tracing::warn!(lease = %id, job = %job_id, unit, %why, "rejected result");
+            let fin = s.sched().bad_result(&id, &why);
+            if let Some(f) = fin {
+                let _ = s.persist_finished(f).await;
+            }
+            return Err(ApiError::BadResult(why));
+        }
+    };
+    // Durable first, then merged and acknowledged.
+    s.store
+        .write(vec![Op::Unit {
+            job_id: job_id.clone(),
+            unit,
+            data: bytes.to_vec(),
+        }])
+        .await
+        .map_err(|e| ApiError::Unavailable(e.to_string()))?;
+    let outcome = s.sched().merge(&id, &job_id, unit, &tile);
+    match outcome {
+        MergeOutcome::Duplicate => reply(ResultStatus::Duplicate),
+        MergeOutcome::Discarded => reply(ResultStatus::Discarded),
+        MergeOutcome::Merged(fin) => {
+            if let Some(f) = fin {
+                tracing::info!(job = %job_id, "job completed");
+                s.persist_finished(f)
+                    .await
+                    .map_err(|e| ApiError::Unavailable(e.to_string()))?;
+            }
+            reply(ResultStatus::Accepted)
+        }
+    }
+}
+
+/// Decodes a result and checks it is exactly the leased unit: its
+/// rectangle, its length, and every pixel's sample count.
+fn validate_result(
+    bytes: &[u8],
+    rect: crate::render::Rect,
+    samples: std::ops::Range<u32>,
+) -> Result<TileBuffer, String> {
+    let tile =
+        TileBuffer::decode(bytes, rect).map_err(|e| format!("{e} (expected rect {rect})"))?;
+    let n = samples.end - samples.start;
+    if let Some(p) = tile.pixels.iter().find(|p| p.count != n) {
+        return Err(format!("a pixel has {} samples; the unit has {n}", p.count));
+    }
+    if tile
+        .non_finite
+        .iter()
+        .any(|f| f.sample < samples.start || f.sample >= samples.end)
+    {
+        return Err("a non-finite sample lies outside the unit's sample range".into());
+    }
+    Ok(tile)
+}
+
+/// Report that a unit failed to render; it returns to the queue. Repeated
+/// failures keep the worker off the job, and fail the job.
+#[utoipa::path(post, path = "/v1/worker/leases/{id}/failure", tag = "worker",
+    params(("id" = String, Path, description = "Lease id")),
+    request_body = FailureReport,
+    responses((status = 204, description = "Recorded"),
+              (status = 404, description = "Unknown lease", body = crate::farm::protocol::ErrorBody)),
+    security(("worker_token" = [])))]
+pub async fn report_failure(
+    State(s): State<AppState>,
+    Path(id): Path<String>,
+    headers: HeaderMap,
+    body: Body,
+) -> ApiResult<StatusCode> {
+    let rep: FailureReport = json_body(&headers, body).await?;
+    let error: String = rep.error.chars().take(2000).collect();
+    let fin = s
+        .sched()
+        .fail(&id, &error)
+        .ok_or_else(|| ApiError::UnknownLease(format!("no lease {id}")))?;
+    tracing::warn!(lease = %id, %error, "worker reported a failed unit");
+    if let Some(f) = fin {
+        s.persist_finished(f)
+            .await
+            .map_err(|e| ApiError::Unavailable(e.to_string()))?;
+    }
+    Ok(StatusCode::NO_CONTENT)
+}
+
+/// Give a lease back (the worker is stopping); its unit is requeued at once.
+#[utoipa::path(delete, path = "/v1/worker/leases/{id}", tag = "worker",
+    params(("id" = String, Path, description = "Lease id")),
+    responses((status = 204, description = "Released"),
+              (status = 404, description = "Unknown lease", body = crate::farm::protocol::ErrorBody)),
+    security(("worker_token" = [])))]
+pub async fn release(State(s): State<AppState>, Path(id): Path<String>) -> ApiResult<StatusCode> {
+    if s.sched().release(&id) {
+        Ok(StatusCode::NO_CONTENT)
+    } else {
+        Err(ApiError::UnknownLease(format!("no lease {id}")))
+    }
+}

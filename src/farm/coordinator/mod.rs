@@ -1,0 +1,304 @@
+//! The coordinator: owns jobs, hands out leases, assembles results, serves
+//! the REST API. [`run`] serves on a bound listener until `shutdown`
+//! resolves, so tests bind port 0 and the CLI binds the configured address.
+
+pub mod api;
+pub mod error;
+pub mod openapi;
+pub mod scheduler;
+
+use std::future::Future;
+use std::net::SocketAddr;
+use std::path::PathBuf;
+use std::sync::{Arc, Mutex, MutexGuard};
+use std::time::{Duration, Instant};
+
+use tokio::sync::watch;
+
+pub use error::ApiError;
+pub use scheduler::SchedConfig;
+
+use crate::farm::image::{film_from_bytes, film_to_bytes};
+use crate::farm::protocol::JobState;
+use crate::farm::store::{Op, Store, StoreError};
+use crate::render::{Film, Limits, RenderSettings};
+use scheduler::{Finished, JobEntry, NewJob, Scheduler};
+
+#[derive(Debug, Clone)]
+pub struct CoordinatorConfig {
+    pub data_dir: PathBuf,
+    /// Bearer token for the client API (`/v1/jobs...`); `None` = open.
+    pub client_token: Option<String>,
+    /// Bearer token for the worker API (`/v1/worker/...`); `None` = open.
+    pub worker_token: Option<String>,
+    pub limits: Limits,
+    /// Longest scene text accepted, in bytes.
+    pub max_scene_bytes: usize,
+    /// Most work units one job may split into.
+    pub max_units: u64,
+    pub sched: SchedConfig,
+    /// How long a lease request waits for work before answering 204.
+    pub poll_wait: Duration,
+}
+
+impl CoordinatorConfig {
+    pub fn new(data_dir: impl Into<PathBuf>) -> CoordinatorConfig {
+        CoordinatorConfig {
+            data_dir: data_dir.into(),
+            client_token: None,
+            worker_token: None,
+            limits: Limits::default(),
+            max_scene_bytes: 16 << 20,
+            max_units: 1 << 20,
+            sched: SchedConfig::default(),
+            poll_wait: Duration::from_secs(20),
+        }
+    }
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum ServeError {
+    #[error("store: {0}")]
+    Store(#[from] StoreError),
+    #[error("io: {0}")]
+    Io(#[from] std::io::Error),
+    #[error("{0}")]
+    Config(String),
+}
+
+/// Shared state of the running coordinator.
+#[derive(Debug)]
+pub struct Shared {
+    pub cfg: CoordinatorConfig,
+    sched: Mutex<Scheduler>,
+    pub store: Store,
+    pub shutdown: watch::Receiver<bool>,
+}
+
+pub type AppState = Arc<Shared>;
+
+impl Shared {
+    /// The scheduler lock. A panic while holding it cannot leave torn state
+    /// worth refusing service over (every mutation is a few field writes),
+    /// so a poisoned lock is taken over.
+    pub fn sched(&self) -> MutexGuard<'_, Scheduler> {
+        self.sched.lock().unwrap_or_else(|p| p.into_inner())
+    }
+
+    /// Makes a finished job durable, then lets go of its in-memory film.
+    pub async fn persist_finished(&self, f: Finished) -> Result<(), StoreError> {
+        let film = f.film.clone();
+        let bytes = tokio::task::spawn_blocking(move || film_to_bytes(&film))
+            .await
+            .map_err(|e| StoreError::Corrupt(e.to_string()))?;
+        let summary = {
+            let s = self.sched();
+            s.jobs
+                .get(&f.id)
+                .map(summary_json)
+                .unwrap_or_else(|| f.non_finite_json.clone())
+        };
+        self.store
+            .write(vec![Op::Finish {
+                id: f.id.clone(),
+                state: f.state.name().to_string(),
+                finished_ms: f.finished_ms,
+                error: f.error.clone(),
+                non_finite_json: summary,
+                film: Some(bytes),
+            }])
+            .await?;
+        if let Some(j) = self.sched().jobs.get_mut(&f.id) {
+            j.final_film = None;
+        }
+        Ok(())
+    }
+
+    /// The film of a job: live, just finished, or from the store.
+    pub async fn film(&self, id: &str) -> Result<Option<Arc<Film>>, ApiError> {
+        let (w, h) = {
+            let s = self.sched();
+            let Some(j) = s.jobs.get(id) else {
+                return Ok(None);
+            };
+            if let Some(run) = &j.run {
+                return Ok(Some(Arc::new(run.film.clone())));
+            }
+            if let Some(f) = &j.final_film {
+                return Ok(Some(f.clone()));
+            }
+            (j.settings.width, j.settings.height)
+        };
+        let store_bytes = self
+            .store
+            .film(id)
+            .map_err(|e| ApiError::Unavailable(e.to_string()))?;
+        match store_bytes {
+            Some(b) => tokio::task::spawn_blocking(move || film_from_bytes(&b, w, h))
+                .await
+                .map_err(|e| ApiError::Unavailable(e.to_string()))?
+                .map(|f| Some(Arc::new(f)))
+                .map_err(ApiError::Unavailable),
+            // A job that ended before any unit: an empty film.
+            None => Ok(Some(Arc::new(Film::new(w, h)))),
+        }
+    }
+}
+
+/// What a finished job's row keeps besides its state.
+fn summary_json(j: &JobEntry) -> String {
+    serde_json::json!({
+        "count": j.non_finite_count,
+        "first": j.non_finite,
+        "units_done": j.units_done,
+        "samples_done": j.samples_done,
+    })
+    .to_string()
+}
+
+/// Rebuilds the scheduler from the store after a (re)start.
+fn restore(store: &Store, sched: &mut Scheduler) -> Result<Vec<Finished>, StoreError> {
+    let mut finished = Vec::new();
+    for lj in store.load()? {
+        let row = lj.row;
+        let Ok(settings) = serde_json::from_str::<RenderSettings>(&row.settings_json) else {
+            tracing::error!(job = %row.id, "stored settings unreadable; job skipped");
+            continue;
+        };
+        let state = JobState::from_name(&row.state).unwrap_or(JobState::Failed);
+        let scene_json = Arc::new(lj.scene_json.unwrap_or_default());
+        let mut job = JobEntry::new(NewJob {
+            id: row.id.clone(),
+            seq: row.seq,
+            name: row.name,
+            priority: row.priority,
+            scene_hash: row.scene_hash,
+            scene_json,
+            settings,
+            created_ms: row.created_ms,
+            idempotency_key: row.idempotency_key,
+            request_hash: row.request_hash,
+        });
+        job.started_ms = row.started_ms;
+        if state.is_terminal() {
+            job.state = state;
+            job.finished_ms = row.finished_ms;
+            job.error = row.error;
+            job.run = None;
+            if let Some(v) = row
+                .non_finite_json
+                .as_deref()
+                .and_then(|s| serde_json::from_str::<serde_json::Value>(s).ok())
+            {
+                job.non_finite_count = v["count"].as_u64().unwrap_or(0);
+                job.non_finite = serde_json::from_value(v["first"].clone()).unwrap_or_default();
+                job.units_done = v["units_done"].as_u64().unwrap_or(0);
+                job.samples_done = v["samples_done"].as_u64().unwrap_or(0);
+            }
+            sched.add_job(job);
+            continue;
+        }
+        // Running jobs go back to queued until a unit is leased again.
+        job.state = JobState::Queued;
+        if job.run.as_ref().is_some_and(|r| r.scene_json.is_empty()) {
+            tracing::error!(job = %row.id, "stored scene missing; job failed");
+            sched.add_job(job);
+            finished.extend(sched.finish(&row.id, JobState::Failed, Some("scene lost".into())));
+            continue;
+        }
+        let restored = lj.units.len();
+        for (unit, data) in &lj.units {
+            if let Err(e) = job.restore_unit(*unit, data) {
+                tracing::error!(job = %row.id, unit, error = %e, "stored unit unreadable; re-rendering it");
+            }
+        }
+        if job.started_ms.is_some() && job.units_done > 0 {
+            job.state = JobState::Running;
+        }
+        let complete = job.units_done >= job.units_total;
+        tracing::info!(job = %row.id, restored, "job resumed");
+        sched.add_job(job);
+        if complete {
+            finished.extend(sched.finish(&row.id, JobState::Completed, None));
+        }
+    }
+    Ok(finished)
+}
+
+fn tokens_ok(cfg: &CoordinatorConfig, addr: SocketAddr) -> Result<(), ServeError> {
+    let empty = |t: &Option<String>| t.as_deref().is_some_and(str::is_empty);
+    if empty(&cfg.client_token) || empty(&cfg.worker_token) {
+        return Err(ServeError::Config("access tokens must not be empty".into()));
+    }
+    if cfg.client_token.is_some() && cfg.client_token == cfg.worker_token {
+        return Err(ServeError::Config(
+            "the client token and the worker token must differ".into(),
+        ));
+    }
+    if !addr.ip().is_loopback() && (cfg.client_token.is_none() || cfg.worker_token.is_none()) {
+        return Err(ServeError::Config(format!(
+            "refusing to listen on non-loopback address {addr} without both --token and --worker-token"
+        )));
+    }
+    Ok(())
+}
+
+/// Serves the coordinator on `listener` until `shutdown` resolves, then
+/// finishes in-flight requests, ends long polls and event streams, and
+/// flushes the store.
+pub async fn run(
+    listener: tokio::net::TcpListener,
+    shutdown: impl Future<Output = ()> + Send + 'static,
+    cfg: CoordinatorConfig,
+) -> Result<(), ServeError> {
+    let addr = listener.local_addr()?;
+    tokens_ok(&cfg, addr)?;
+    let dir = cfg.data_dir.clone();
+    let store = tokio::task::spawn_blocking(move || Store::open(&dir))
+        .await
+        .map_err(|e| ServeError::Config(e.to_string()))??;
+    let mut sched = Scheduler::new(cfg.sched);
+    let finished = restore(&store, &mut sched)?;
+    let (stop_tx, stop_rx) = watch::channel(false);
+    let shared = Arc::new(Shared {
+        cfg,
+        sched: Mutex::new(sched),
+        store,
+        shutdown: stop_rx,
+    });
+    for f in finished {
+        shared.persist_finished(f).await?;
+    }
+    let reaper = tokio::spawn(reap_loop(shared.clone()));
+    let app = api::router(shared.clone());
+    tracing::info!(%addr, "coordinator listening");
+    let stop = async move {
+        shutdown.await;
+        tracing::info!("coordinator shutting down");
+        let _ = stop_tx.send(true);
+    };
+    let served = axum::serve(listener, app)
+        .with_graceful_shutdown(stop)
+        .await;
+    reaper.abort();
+    let s2 = shared.clone();
+    let _ = tokio::task::spawn_blocking(move || s2.store.close()).await;
+    served?;
+    Ok(())
+}
+
+async fn reap_loop(shared: AppState) {
+    let lease = shared.cfg.sched.lease;
+    let tick = (lease / 4).clamp(Duration::from_millis(20), Duration::from_secs(1));
+    let mut iv = tokio::time::interval(tick);
+    iv.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
+    loop {
+        iv.tick().await;
+        let finished = shared.sched().reap(Instant::now());
+        for f in finished {
+            if let Err(e) = shared.persist_finished(f).await {
+                tracing::error!(error = %e, "could not store a failed job");
+            }
+        }
+    }
+}

@@ -1,0 +1,794 @@
+//! The coordinator's in-memory scheduling state: jobs, their work units, the
+//! leases on them and the workers. Pure and synchronous (no I/O): the API
+//! layer calls it under one mutex and persists what it returns.
+//!
+//! A job's units are `pass x tile`, numbered pass-major, so leasing the
+//! lowest open index first renders the whole frame at low sample count
+//! before any refinement (a quick full preview).
+
+use std::cmp::Reverse;
+use std::collections::{BTreeSet, HashMap};
+use std::ops::Range;
+use std::sync::Arc;
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
+
+use tokio::sync::{Notify, broadcast};
+
+use crate::farm::protocol::{
+    HeartbeatReply, Job, JobEvent, JobState, Lease, NonFiniteSample, Progress, SampleRange, Timings,
+};
+use crate::render::{Film, Rect, RenderSettings, TileBuffer};
+
+/// How many non-finite samples a job keeps to report (all are counted).
+const NON_FINITE_KEEP: usize = 16;
+
+pub fn now_ms() -> u64 {
+    SystemTime::now()
+        .duration_since(UNIX_EPOCH)
+        .map(|d| d.as_millis() as u64)
+        .unwrap_or(0)
+}
+
+/// A fresh unguessable-enough id: job and lease ids only need to be unique
+/// and not collide across restarts.
+pub fn new_id(prefix: &str) -> String {
+    static COUNTER: AtomicU64 = AtomicU64::new(0);
+    let mut h = blake3::Hasher::new();
+    h.update(&COUNTER.fetch_add(1, Ordering::Relaxed).to_le_bytes());
+    h.update(
+        &SystemTime::now()
+            .duration_since(UNIX_EPOCH)
+            .map(|d| d.as_nanos())
+            .unwrap_or(0)
+            .to_le_bytes(),
+    );
+    h.update(&std::process::id().to_le_bytes());
+    let hex = h.finalize().to_hex();
+    format!("{prefix}{}", &hex.as_str()[..20])
+}
+
+#[derive(Debug, Clone, Copy)]
+pub struct SchedConfig {
+    pub lease: Duration,
+    /// Failures (reported or expired leases) of one unit that fail its job.
+    pub max_unit_failures: u32,
+    /// Failures of one worker on one job that keep it off that job.
+    pub max_worker_failures: u32,
+}
+
+impl Default for SchedConfig {
+    fn default() -> Self {
+        SchedConfig {
+            lease: Duration::from_secs(30),
+            max_unit_failures: 3,
+            max_worker_failures: 2,
+        }
+    }
+}
+
+/// How a job's frame is cut into units.
+#[derive(Debug, Clone)]
+pub struct Layout {
+    pub tiles: Vec<Rect>,
+    pub passes: Vec<Range<u32>>,
+}
+
+impl Layout {
+    pub fn new(s: &RenderSettings) -> Layout {
+        let tiles = Rect::tiles(s.width, s.height, s.tile);
+        let step = s.samples_per_pass.max(1);
+        let mut passes = Vec::new();
+        let mut start = 0;
+        while start < s.spp {
+            let end = start.saturating_add(step).min(s.spp);
+            passes.push(start..end);
+            start = end;
+        }
+        Layout { tiles, passes }
+    }
+    /// Units in a job, computed without building the layout.
+    pub fn count(s: &RenderSettings) -> u64 {
+        let t = u64::from(s.tile.max(1));
+        let tiles = u64::from(s.width).div_ceil(t) * u64::from(s.height).div_ceil(t);
+        tiles * u64::from(s.spp).div_ceil(u64::from(s.samples_per_pass.max(1)))
+    }
+    pub fn len(&self) -> usize {
+        self.tiles.len() * self.passes.len()
+    }
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+    pub fn unit(&self, i: u32) -> Option<(Rect, Range<u32>)> {
+        let n = self.tiles.len();
+        if n == 0 {
+            return None;
+        }
+        let i = i as usize;
+        let rect = *self.tiles.get(i % n)?;
+        let pass = self.passes.get(i / n)?.clone();
+        Some((rect, pass))
+    }
+}
+
+#[derive(Debug, Clone, Default)]
+struct UnitState {
+    done: bool,
+    lease: Option<String>,
+    failures: u32,
+}
+
+/// What an unfinished job carries: its units and its accumulation buffer.
+#[derive(Debug)]
+pub struct RunData {
+    layout: Layout,
+    units: Vec<UnitState>,
+    open: BTreeSet<u32>,
+    pub film: Film,
+    worker_failures: HashMap<String, u32>,
+    pub scene_json: Arc<Vec<u8>>,
+    rate_base: Option<(Instant, u64)>,
+}
+
+#[derive(Debug)]
+pub struct JobEntry {
+    pub id: String,
+    pub seq: u64,
+    pub name: String,
+    pub priority: i32,
+    pub scene_hash: String,
+    pub settings: RenderSettings,
+    pub state: JobState,
+    pub created_ms: u64,
+    pub started_ms: Option<u64>,
+    pub finished_ms: Option<u64>,
+    pub error: Option<String>,
+    pub idempotency_key: Option<String>,
+    pub request_hash: Option<String>,
+    pub units_total: u64,
+    pub units_done: u64,
+    pub samples_total: u64,
+    pub samples_done: u64,
+    pub non_finite_count: u64,
+    pub non_finite: Vec<NonFiniteSample>,
+    pub run: Option<RunData>,
+    /// The final film between the job's end and its durable write; image
+    /// requests read it here until the store has it.
+    pub final_film: Option<Arc<Film>>,
+}
+
+/// Parameters of a newly accepted job.
+#[derive(Debug, Clone)]
+pub struct NewJob {
+    pub id: String,
+    pub seq: u64,
+    pub name: String,
+    pub priority: i32,
+    pub scene_hash: String,
+    pub scene_json: Arc<Vec<u8>>,
+    pub settings: RenderSettings,
+    pub created_ms: u64,
+    pub idempotency_key: Option<String>,
+    pub request_hash: Option<String>,
+}
+
+impl JobEntry {
+    pub fn new(n: NewJob) -> JobEntry {
+        let layout = Layout::new(&n.settings);
+        let units = vec![UnitState::default(); layout.len()];
+        let open = (0..layout.len() as u32).collect();
+        let s = &n.settings;
+        JobEntry {
+            samples_total: u64::from(s.width) * u64::from(s.height) * u64::from(s.spp),
+            units_total: layout.len() as u64,
+            run: Some(RunData {
+                layout,
+                units,
+                open,
+                film: Film::new(s.width, s.height),
+                worker_failures: HashMap::new(),
+                scene_json: n.scene_json,
+                rate_base: None,
+            }),
+            id: n.id,
+            seq: n.seq,
+            name: n.name,
+            priority: n.priority,
+            scene_hash: n.scene_hash,
+            settings: n.settings,
+            state: JobState::Queued,
+            created_ms: n.created_ms,
+            started_ms: None,
+            finished_ms: None,
+            error: None,
+            idempotency_key: n.idempotency_key,
+            request_hash: n.request_hash,
+            units_done: 0,
+            samples_done: 0,
+            non_finite_count: 0,
+            non_finite: Vec::new(),
+            final_film: None,
+        }
+    }
+
+    /// Merges a completed unit; `false` if it was done already.
+    fn merge(&mut self, unit: u32, tile: &TileBuffer) -> bool {
+        let Some(run) = self.run.as_mut() else {
+            return false;
+        };
+        let Some(u) = run.units.get_mut(unit as usize) else {
+            return false;
+        };
+        if u.done {
+            return false;
+        }
+        u.done = true;
+        u.lease = None;
+        run.open.remove(&unit);
+        run.film.merge(tile);
+        self.units_done += 1;
+        let samples = run
+            .layout
+            .unit(unit)
+            .map(|(r, s)| r.area() as u64 * u64::from(s.end - s.start))
+            .unwrap_or(0);
+        self.samples_done += samples;
+        self.non_finite_count += tile.non_finite.len() as u64;
+        for n in &tile.non_finite {
+            if self.non_finite.len() >= NON_FINITE_KEEP {
+                break;
+            }
+            self.non_finite.push(NonFiniteSample {
+                x: n.x,
+                y: n.y,
+                sample: n.sample,
+            });
+        }
+        true
+    }
+
+    /// Restores a unit completed before a restart.
+    pub fn restore_unit(&mut self, unit: u32, data: &[u8]) -> Result<(), String> {
+        let (rect, _) = self
+            .run
+            .as_ref()
+            .and_then(|r| r.layout.unit(unit))
+            .ok_or_else(|| format!("unit {unit} out of range"))?;
+        let tile = TileBuffer::decode(data, rect).map_err(|e| e.to_string())?;
+        self.merge(unit, &tile);
+        Ok(())
+    }
+
+    pub fn progress(&self) -> Progress {
+        let fraction = if self.samples_total == 0 {
+            0.0
+        } else {
+            self.samples_done as f64 / self.samples_total as f64
+        };
+        let eta_seconds = self.run.as_ref().and_then(|r| {
+            let (t0, base) = r.rate_base?;
+            let done = self.samples_done.checked_sub(base)?;
+            let secs = t0.elapsed().as_secs_f64();
+            if done == 0 || secs <= 0.0 || self.state.is_terminal() {
+                return None;
+            }
+            let remaining = self.samples_total.saturating_sub(self.samples_done) as f64;
+            Some(remaining / (done as f64 / secs))
+        });
+        Progress {
+            units_done: self.units_done,
+            units_total: self.units_total,
+            samples_done: self.samples_done,
+            samples_total: self.samples_total,
+            fraction,
+            eta_seconds,
+        }
+    }
+
+    pub fn view(&self) -> Job {
+        let render_seconds = self.started_ms.map(|s| {
+            let end = self.finished_ms.unwrap_or_else(now_ms);
+            end.saturating_sub(s) as f64 / 1000.0
+        });
+        Job {
+            id: self.id.clone(),
+            name: self.name.clone(),
+            state: self.state,
+            priority: self.priority,
+            scene_hash: self.scene_hash.clone(),
+            settings: self.settings.clone(),
+            progress: self.progress(),
+            timings: Timings {
+                created_ms: self.created_ms,
+                started_ms: self.started_ms,
+                finished_ms: self.finished_ms,
+                render_seconds,
+            },
+            error: self.error.clone(),
+            non_finite_count: self.non_finite_count,
+            non_finite: self.non_finite.clone(),
+        }
+    }
+
+    pub fn non_finite_json(&self) -> String {
+        serde_json::json!({"count": self.non_finite_count, "first": self.non_finite}).to_string()
+    }
+}
+
+#[derive(Debug, Clone)]
+struct LeaseEntry {
+    job_id: String,
+    unit: u32,
+    worker_id: String,
+    deadline: Instant,
+    /// False once expired or released; a late result may still land.
+    live: bool,
+    issued: Instant,
+}
+
+#[derive(Debug, Clone)]
+pub struct WorkerEntry {
+    pub name: String,
+    pub slots: u32,
+    pub last_seen: Instant,
+}
+
+/// A job that reached a terminal state inside the scheduler; the caller
+/// persists it.
+#[derive(Debug)]
+pub struct Finished {
+    pub id: String,
+    pub state: JobState,
+    pub finished_ms: u64,
+    pub error: Option<String>,
+    pub non_finite_json: String,
+    pub film: Arc<Film>,
+}
+
+#[derive(Debug)]
+pub struct Granted {
+    pub lease: Lease,
+    /// Set when this lease started its job (queued -> running).
+    pub started: Option<(String, u64)>,
+}
+
+/// Where a submitted result stands before it is decoded.
+#[derive(Debug, PartialEq, Eq)]
+pub enum ResultTarget {
+    Unknown,
+    Duplicate,
+    Discarded,
+    Open {
+        job_id: String,
+        unit: u32,
+        rect: Rect,
+        samples: Range<u32>,
+    },
+}
+
+#[derive(Debug)]
+pub enum MergeOutcome {
+    Duplicate,
+    Discarded,
+    Merged(Option<Finished>),
+}
+
+#[derive(Debug)]
+pub struct Scheduler {
+    pub cfg: SchedConfig,
+    pub jobs: HashMap<String, JobEntry>,
+    leases: HashMap<String, LeaseEntry>,
+    pub workers: HashMap<String, WorkerEntry>,
+    pub idempotency: HashMap<String, String>,
+    pub next_seq: u64,
+    /// Wakes long-polling lease requests when work may have appeared.
+    pub work: Arc<Notify>,
+    pub events: broadcast::Sender<Arc<JobEvent>>,
+}
+
+impl Scheduler {
+    pub fn new(cfg: SchedConfig) -> Scheduler {
+        Scheduler {
+            cfg,
+            jobs: HashMap::new(),
+            leases: HashMap::new(),
+            workers: HashMap::new(),
+            idempotency: HashMap::new(),
+            next_seq: 1,
+            work: Arc::new(Notify::new()),
+            events: broadcast::channel(1024).0,
+        }
+    }
+
+    fn emit(&self, e: JobEvent) {
+        // No subscribers is fine.
+        let _ = self.events.send(Arc::new(e));
+    }
+
+    fn emit_state(&self, id: &str) {
+        if let Some(j) = self.jobs.get(id) {
+            self.emit(JobEvent::State {
+                job: Box::new(j.view()),
+            });
+        }
+    }
+
+    pub fn add_job(&mut self, job: JobEntry) {
+        self.next_seq = self.next_seq.max(job.seq + 1);
+        if let Some(k) = &job.idempotency_key {
+            self.idempotency.insert(k.clone(), job.id.clone());
+        }
+        let id = job.id.clone();
+        let runnable = job.run.is_some() && !job.state.is_terminal();
+        self.jobs.insert(id.clone(), job);
+        self.emit_state(&id);
+        if runnable {
+            self.work.notify_waiters();
+        }
+    }
+
+    /// Removes a job that could not be made durable.
+    pub fn remove_job(&mut self, id: &str) {
+        if let Some(j) = self.jobs.remove(id)
+            && let Some(k) = j.idempotency_key
+        {
+            self.idempotency.remove(&k);
+        }
+    }
+
+    pub fn register(&mut self, name: String, slots: u32) -> String {
+        let id = new_id("w_");
+        self.workers.insert(
+            id.clone(),
+            WorkerEntry {
+                name,
+                slots,
+                last_seen: Instant::now(),
+            },
+        );
+        id
+    }
+
+    /// Hands out the next unit for `worker_id`: highest priority first,
+    /// then oldest job, then lowest unit index (earliest pass).
+    pub fn lease(&mut self, worker_id: &str, now: Instant) -> Option<Granted> {
+        match self.workers.get_mut(worker_id) {
+            Some(w) => w.last_seen = now,
+            // Workers survive a coordinator restart; take them back as is.
+            None => {
+                self.workers.insert(
+                    worker_id.to_string(),
+                    WorkerEntry {
+                        name: String::new(),
+                        slots: 1,
+                        last_seen: now,
+                    },
+                );
+            }
+        }
+        let max_wf = self.cfg.max_worker_failures;
+        let job_id = self
+            .jobs
+            .values()
+            .filter(|j| matches!(j.state, JobState::Queued | JobState::Running))
+            .filter(|j| {
+                j.run.as_ref().is_some_and(|r| {
+                    !r.open.is_empty()
+                        && r.worker_failures.get(worker_id).copied().unwrap_or(0) < max_wf
+                })
+            })
+            .min_by_key(|j| (Reverse(j.priority), j.seq))?
+            .id
+            .clone();
+        let lease_ms = self.cfg.lease.as_millis() as u64;
+        let job = self.jobs.get_mut(&job_id)?;
+        let run = job.run.as_mut()?;
+        let unit = run.open.pop_first()?;
+        let (rect, samples) = run.layout.unit(unit)?;
+        let lease_id = new_id("l_");
+        if let Some(u) = run.units.get_mut(unit as usize) {
+            u.lease = Some(lease_id.clone());
+        }
+        if run.rate_base.is_none() {
+            run.rate_base = Some((now, job.samples_done));
+        }
+        let mut started = None;
+        if job.state == JobState::Queued {
+            job.state = JobState::Running;
+            let t = now_ms();
+            job.started_ms.get_or_insert(t);
+            started = Some((job_id.clone(), t));
+        }
+        let lease = Lease {
+            lease_id: lease_id.clone(),
+            job_id: job_id.clone(),
+            scene_hash: job.scene_hash.clone(),
+            settings: job.settings.clone(),
+            unit,
+            rect,
+            samples: SampleRange {
+                start: samples.start,
+                end: samples.end,
+            },
+            deadline_ms: now_ms() + lease_ms,
+            lease_ms,
+        };
+        self.leases.insert(
+            lease_id,
+            LeaseEntry {
+                job_id: job_id.clone(),
+                unit,
+                worker_id: worker_id.to_string(),
+                deadline: now + self.cfg.lease,
+                live: true,
+                issued: now,
+            },
+        );
+        if started.is_some() {
+            self.emit_state(&job_id);
+        }
+        Some(Granted { lease, started })
+    }
+
+    /// Extends a lease. An expired lease whose unit nobody else holds is
+    /// taken back; otherwise the worker is told to stop.
+    pub fn heartbeat(&mut self, lease_id: &str, now: Instant) -> Option<HeartbeatReply> {
+        let lease_dur = self.cfg.lease;
+        let l = self.leases.get(lease_id)?.clone();
+        if let Some(w) = self.workers.get_mut(&l.worker_id) {
+            w.last_seen = now;
+        }
+        let stop = |reason: &str| HeartbeatReply {
+            deadline_ms: now_ms(),
+            cancel: true,
+            reason: Some(reason.to_string()),
+        };
+        let Some(job) = self.jobs.get_mut(&l.job_id) else {
+            return Some(stop("job gone"));
+        };
+        if job.state.is_terminal() {
+            return Some(stop(job.state.name()));
+        }
+        let Some(run) = job.run.as_mut() else {
+            return Some(stop("job gone"));
+        };
+        let Some(u) = run.units.get_mut(l.unit as usize) else {
+            return Some(stop("unit gone"));
+        };
+        if u.done {
+            return Some(stop("unit already complete"));
+        }
+        match &u.lease {
+            Some(holder) if holder == lease_id => {}
+            None if !l.live => {
+                // Expired but nobody else took it: resume.
+                u.lease = Some(lease_id.to_string());
+                run.open.remove(&l.unit);
+            }
+            _ => return Some(stop("unit re-leased")),
+        }
+        if let Some(e) = self.leases.get_mut(lease_id) {
+            e.deadline = now + lease_dur;
+            e.live = true;
+        }
+        Some(HeartbeatReply {
+            deadline_ms: now_ms() + lease_dur.as_millis() as u64,
+            cancel: false,
+            reason: None,
+        })
+    }
+
+    /// Ends a lease and reopens its unit if it still holds it.
+    fn end_lease(&mut self, lease_id: &str) -> Option<LeaseEntry> {
+        let l = self.leases.get_mut(lease_id)?;
+        let was_live = l.live;
+        l.live = false;
+        let l = l.clone();
+        if !was_live {
+            return Some(l);
+        }
+        if let Some(run) = self.jobs.get_mut(&l.job_id).and_then(|j| j.run.as_mut())
+            && let Some(u) = run.units.get_mut(l.unit as usize)
+            && u.lease.as_deref() == Some(lease_id)
+        {
+            u.lease = None;
+            if !u.done {
+                run.open.insert(l.unit);
+                self.work.notify_waiters();
+            }
+        }
+        Some(l)
+    }
+
+    /// A worker gives a lease back (shutting down): no failure is counted.
+    pub fn release(&mut self, lease_id: &str) -> bool {
+        self.end_lease(lease_id).is_some()
+    }
+
+    /// A unit failed on a worker. Returns `None` for an unknown lease, and
+    /// the job if this failure ended it.
+    pub fn fail(&mut self, lease_id: &str, error: &str) -> Option<Option<Finished>> {
+        let l = self.end_lease(lease_id)?;
+        Some(self.count_failure(&l, error))
+    }
+
+    fn count_failure(&mut self, l: &LeaseEntry, error: &str) -> Option<Finished> {
+        let (max_u, max_w) = (self.cfg.max_unit_failures, self.cfg.max_worker_failures);
+        let job = self.jobs.get_mut(&l.job_id)?;
+        if job.state.is_terminal() {
+            return None;
+        }
+        let run = job.run.as_mut()?;
+        *run.worker_failures.entry(l.worker_id.clone()).or_insert(0) += 1;
+        if run.worker_failures.get(&l.worker_id).copied().unwrap_or(0) >= max_w {
+            tracing::warn!(job = %l.job_id, worker = %l.worker_id, "worker kept off job");
+        }
+        let u = run.units.get_mut(l.unit as usize)?;
+        if u.done {
+            return None;
+        }
+        u.failures += 1;
+        if u.failures >= max_u {
+            let msg = format!(
+                "unit {} failed {} times; last error: {error}",
+                l.unit, u.failures
+            );
+            return self.finish(&l.job_id, JobState::Failed, Some(msg));
+        }
+        None
+    }
+
+    /// Where a result for `lease_id` would go.
+    pub fn result_target(&self, lease_id: &str) -> ResultTarget {
+        let Some(l) = self.leases.get(lease_id) else {
+            return ResultTarget::Unknown;
+        };
+        let Some(job) = self.jobs.get(&l.job_id) else {
+            return ResultTarget::Discarded;
+        };
+        // Every unit of a completed job is complete.
+        if job.state == JobState::Completed {
+            return ResultTarget::Duplicate;
+        }
+        let Some(run) = job.run.as_ref().filter(|_| !job.state.is_terminal()) else {
+            return ResultTarget::Discarded;
+        };
+        match run.units.get(l.unit as usize) {
+            Some(u) if u.done => ResultTarget::Duplicate,
+            Some(_) => match run.layout.unit(l.unit) {
+                Some((rect, samples)) => ResultTarget::Open {
+                    job_id: l.job_id.clone(),
+                    unit: l.unit,
+                    rect,
+                    samples,
+                },
+                None => ResultTarget::Discarded,
+            },
+            None => ResultTarget::Discarded,
+        }
+    }
+
+    /// A result body that did not decode: the unit goes back to the queue
+    /// and the worker's failure is counted.
+    pub fn bad_result(&mut self, lease_id: &str, why: &str) -> Option<Finished> {
+        let l = self.end_lease(lease_id)?;
+        self.count_failure(&l, why)
+    }
+
+    /// Merges a durable unit result into its job.
+    pub fn merge(
+        &mut self,
+        lease_id: &str,
+        job_id: &str,
+        unit: u32,
+        tile: &TileBuffer,
+    ) -> MergeOutcome {
+        if let Some(l) = self.leases.get_mut(lease_id) {
+            l.live = false;
+        }
+        let Some(job) = self.jobs.get_mut(job_id) else {
+            return MergeOutcome::Discarded;
+        };
+        if job.state == JobState::Completed {
+            return MergeOutcome::Duplicate;
+        }
+        if job.state.is_terminal() {
+            return MergeOutcome::Discarded;
+        }
+        if !job.merge(unit, tile) {
+            return MergeOutcome::Duplicate;
+        }
+        let complete = job.units_done >= job.units_total;
+        let progress = job.progress();
+        let rect = tile.rect;
+        let samples = job
+            .run
+            .as_ref()
+            .and_then(|r| r.layout.unit(unit))
+            .map(|(_, s)| SampleRange {
+                start: s.start,
+                end: s.end,
+            })
+            .unwrap_or(SampleRange { start: 0, end: 0 });
+        self.emit(JobEvent::Unit {
+            job_id: job_id.to_string(),
+            unit,
+            rect,
+            samples,
+        });
+        self.emit(JobEvent::Progress {
+            job_id: job_id.to_string(),
+            progress,
+        });
+        if complete {
+            return MergeOutcome::Merged(self.finish(job_id, JobState::Completed, None));
+        }
+        MergeOutcome::Merged(None)
+    }
+
+    /// Ends a job: drops its units and leases, keeps its film until the
+    /// caller has stored it.
+    pub fn finish(&mut self, id: &str, state: JobState, error: Option<String>) -> Option<Finished> {
+        let job = self.jobs.get_mut(id)?;
+        if job.state.is_terminal() {
+            return None;
+        }
+        job.state = state;
+        job.error = error.clone();
+        let t = now_ms();
+        job.finished_ms = Some(t);
+        let film = Arc::new(job.run.take()?.film);
+        job.final_film = Some(film.clone());
+        let fin = Finished {
+            id: id.to_string(),
+            state,
+            finished_ms: t,
+            error,
+            non_finite_json: job.non_finite_json(),
+            film,
+        };
+        // Leases of the job are dead; results for them are discarded.
+        for l in self.leases.values_mut().filter(|l| l.job_id == id) {
+            l.live = false;
+        }
+        self.emit_state(id);
+        Some(fin)
+    }
+
+    pub fn cancel(&mut self, id: &str) -> Option<Finished> {
+        self.finish(id, JobState::Canceled, None)
+    }
+
+    /// Returns the units of expired leases to the queue; forgets lease
+    /// records long dead. Returns jobs failed by repeated expiry.
+    pub fn reap(&mut self, now: Instant) -> Vec<Finished> {
+        let expired: Vec<String> = self
+            .leases
+            .iter()
+            .filter(|(_, l)| l.live && l.deadline <= now)
+            .map(|(id, _)| id.clone())
+            .collect();
+        let mut out = Vec::new();
+        for id in expired {
+            if let Some(l) = self.end_lease(&id) {
+                tracing::info!(lease = %id, job = %l.job_id, unit = l.unit, "lease expired");
+                if let Some(f) = self.count_failure(&l, "lease expired (worker lost)") {
+                    out.push(f);
+                }
+            }
+        }
+        // Dead leases are kept a while so late results still land.
+        let keep = self.cfg.lease * 20 + Duration::from_secs(60);
+        self.leases
+            .retain(|_, l| l.live || now.saturating_duration_since(l.issued) < keep);
+        let stale = Duration::from_secs(3600);
+        self.workers
+            .retain(|_, w| now.saturating_duration_since(w.last_seen) < stale);
+        out
+    }
+
+    /// Number of live leases (for tests and metrics).
+    pub fn live_leases(&self) -> usize {
+        self.leases.values().filter(|l| l.live).count()
+    }
+}

@@ -1,0 +1,128 @@
+//! Image bytes of a (possibly partial) film in the formats the API serves.
+//! Pixels with no sample yet are transparent (alpha 0) in PNG and EXR.
+
+use crate::render::{Film, Rect, TileBuffer};
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum ImageFormat {
+    Png,
+    Pfm,
+    Exr,
+}
+
+impl ImageFormat {
+    pub fn from_name(s: &str) -> Option<ImageFormat> {
+        match s.to_ascii_lowercase().as_str() {
+            "png" => Some(ImageFormat::Png),
+            "pfm" => Some(ImageFormat::Pfm),
+            "exr" => Some(ImageFormat::Exr),
+            _ => None,
+        }
+    }
+    /// From a file name's extension.
+    pub fn from_path(p: &std::path::Path) -> Option<ImageFormat> {
+        Self::from_name(p.extension()?.to_str()?)
+    }
+    pub fn name(self) -> &'static str {
+        match self {
+            ImageFormat::Png => "png",
+            ImageFormat::Pfm => "pfm",
+            ImageFormat::Exr => "exr",
+        }
+    }
+    pub fn media_type(self) -> &'static str {
+        match self {
+            ImageFormat::Png => "image/png",
+            ImageFormat::Pfm => "image/x-portable-floatmap",
+            ImageFormat::Exr => "image/x-exr",
+        }
+    }
+}
+
+/// Encodes `film`; the same bytes the local `render` command writes.
+pub fn encode(film: &Film, format: ImageFormat) -> Result<Vec<u8>, String> {
+    match format {
+        ImageFormat::Png => Ok(fallback::png(film)),
+        ImageFormat::Pfm => Ok(fallback::pfm(film)),
+        ImageFormat::Exr => fallback::exr(film),
+    }
+}
+
+/// A whole film as one tile buffer (how the store keeps a finished film).
+pub fn film_to_bytes(film: &Film) -> Vec<u8> {
+    TileBuffer {
+        rect: Rect::new(0, 0, film.width, film.height),
+        pixels: film.pixels.clone(),
+        non_finite: Vec::new(),
+        rays: 0,
+    }
+    .encode()
+}
+
+pub fn film_from_bytes(bytes: &[u8], width: u32, height: u32) -> Result<Film, String> {
+    let t = TileBuffer::decode(bytes, Rect::new(0, 0, width, height)).map_err(|e| e.to_string())?;
+    Ok(Film {
+        width,
+        height,
+        pixels: t.pixels,
+    })
+}
+
+mod fallback {
+    use std::io::Cursor;
+
+    use crate::render::Film;
+
+    fn srgb(c: f32) -> u8 {
+        let c = c.clamp(0.0, 1.0);
+        let v = if c <= 0.003_130_8 {
+            12.92 * c
+        } else {
+            1.055 * c.powf(1.0 / 2.4) - 0.055
+        };
+        (v * 255.0).round() as u8
+    }
+
+    pub fn png(film: &Film) -> Vec<u8> {
+        let mut buf = Vec::with_capacity(film.pixels.len() * 4);
+        for [r, g, b, a] in film.to_rgba() {
+            buf.extend_from_slice(&[srgb(r), srgb(g), srgb(b), (a * 255.0) as u8]);
+        }
+        let mut out = Vec::new();
+        let enc = image::codecs::png::PngEncoder::new(&mut out);
+        use image::ImageEncoder;
+        let _ = enc.write_image(
+            &buf,
+            film.width,
+            film.height,
+            image::ExtendedColorType::Rgba8,
+        );
+        out
+    }
+
+    pub fn pfm(film: &Film) -> Vec<u8> {
+        let mut out = format!("PF\n{} {}\n-1.0\n", film.width, film.height).into_bytes();
+        let rgba = film.to_rgba();
+        let w = film.width as usize;
+        // PFM stores rows bottom to top.
+        for y in (0..film.height as usize).rev() {
+            for p in &rgba[y * w..(y + 1) * w] {
+                for c in &p[..3] {
+                    out.extend_from_slice(&c.to_le_bytes());
+                }
+            }
+        }
+        out
+    }
+
+    pub fn exr(film: &Film) -> Result<Vec<u8>, String> {
+        let data: Vec<f32> = film.to_rgba().into_iter().flatten().collect();
+        let img = image::Rgba32FImage::from_raw(film.width, film.height, data)
+            .ok_or("film size mismatch")?;
+        let mut out = Cursor::new(Vec::new());
+        image::DynamicImage::ImageRgba32F(img)
+            .write_to(&mut out, image::ImageFormat::OpenExr)
+            .map_err(|e| e.to_string())?;
+        Ok(out.into_inner())
+    }
+}

@@ -1,0 +1,277 @@
+//! Wire types of the farm's HTTP API, shared by the coordinator, the worker
+//! and the client. Everything here is JSON except a unit's result, which
+//! travels as [`crate::render::TileBuffer::encode`] bytes (exact integers, no
+//! float formatting on the way).
+
+use serde::{Deserialize, Serialize};
+use utoipa::ToSchema;
+
+use crate::render::{Rect, RenderSettings, SettingsOverrides};
+
+/// Media type of a unit's result body.
+pub const RESULT_MEDIA_TYPE: &str = "application/octet-stream";
+/// Header that makes `POST /v1/jobs` safe to retry.
+pub const IDEMPOTENCY_HEADER: &str = "idempotency-key";
+
+/// `POST /v1/jobs` body.
+#[derive(Debug, Clone, Serialize, Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct SubmitJob {
+    /// The scene in the `.obj`-extended text format.
+    pub scene: String,
+    /// Render options; missing ones take the scene's defaults.
+    #[serde(default)]
+    pub settings: SettingsOverrides,
+    /// A label for people; defaults to empty.
+    #[serde(default)]
+    pub name: Option<String>,
+    /// Higher is leased first; among equals the oldest job goes first.
+    #[serde(default)]
+    pub priority: i32,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize, ToSchema)]
+#[serde(rename_all = "lowercase")]
+pub enum JobState {
+    Queued,
+    Running,
+    Completed,
+    Failed,
+    Canceled,
+}
+
+impl JobState {
+    pub fn is_terminal(self) -> bool {
+        matches!(
+            self,
+            JobState::Completed | JobState::Failed | JobState::Canceled
+        )
+    }
+    pub fn name(self) -> &'static str {
+        match self {
+            JobState::Queued => "queued",
+            JobState::Running => "running",
+            JobState::Completed => "completed",
+            JobState::Failed => "failed",
+            JobState::Canceled => "canceled",
+        }
+    }
+    pub fn from_name(s: &str) -> Option<JobState> {
+        Some(match s {
+            "queued" => JobState::Queued,
+            "running" => JobState::Running,
+            "completed" => JobState::Completed,
+            "failed" => JobState::Failed,
+            "canceled" => JobState::Canceled,
+            _ => return None,
+        })
+    }
+}
+
+/// How far a job has come. "Samples" count pixel samples (pixels x spp).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+pub struct Progress {
+    pub units_done: u64,
+    pub units_total: u64,
+    pub samples_done: u64,
+    pub samples_total: u64,
+    /// `samples_done / samples_total`, in [0, 1].
+    pub fraction: f64,
+    /// Estimated seconds until completion from the recent rate; absent until
+    /// there is a rate to go by, and once the job is terminal.
+    pub eta_seconds: Option<f64>,
+}
+
+/// Wall-clock times, milliseconds since the Unix epoch.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+pub struct Timings {
+    pub created_ms: u64,
+    /// When the first unit was leased.
+    pub started_ms: Option<u64>,
+    pub finished_ms: Option<u64>,
+    /// Seconds from start to finish (or to now while running).
+    pub render_seconds: Option<f64>,
+}
+
+/// A sample whose radiance was NaN or infinite (it contributed zero).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, ToSchema)]
+pub struct NonFiniteSample {
+    pub x: u32,
+    pub y: u32,
+    pub sample: u32,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+pub struct Job {
+    pub id: String,
+    pub name: String,
+    pub state: JobState,
+    pub priority: i32,
+    /// blake3 of the parsed scene's canonical JSON.
+    pub scene_hash: String,
+    /// The resolved settings the job renders with.
+    pub settings: RenderSettings,
+    pub progress: Progress,
+    pub timings: Timings,
+    /// Why the job failed.
+    pub error: Option<String>,
+    /// How many non-finite samples were seen, and the first few of them.
+    pub non_finite_count: u64,
+    pub non_finite: Vec<NonFiniteSample>,
+}
+
+/// `GET /v1/jobs` answer, newest first.
+#[derive(Debug, Clone, Serialize, Deserialize, ToSchema)]
+pub struct JobList {
+    pub jobs: Vec<Job>,
+    /// Pass as `before` to get the next (older) page; absent on the last page.
+    pub next: Option<String>,
+}
+
+/// Body of every error answer.
+#[derive(Debug, Clone, Serialize, Deserialize, ToSchema)]
+pub struct ErrorBody {
+    /// A stable machine-readable code, e.g. `invalid_scene`.
+    pub error: String,
+    /// What was wrong, for people.
+    pub detail: String,
+    /// Line of the scene text at fault, for scene errors.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub line: Option<u32>,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize, ToSchema)]
+pub struct Health {
+    pub status: String,
+}
+
+// ---------------------------------------------------------------- events
+
+/// One server-sent event of `GET /v1/jobs/{id}/events`; the SSE event name
+/// is the `type` tag (`state`, `progress`, `unit`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+#[serde(tag = "type", rename_all = "lowercase")]
+pub enum JobEvent {
+    /// The whole job, sent first and on every state change.
+    State {
+        job: Box<Job>,
+    },
+    Progress {
+        job_id: String,
+        progress: Progress,
+    },
+    /// A unit's result was merged into the image.
+    Unit {
+        job_id: String,
+        unit: u32,
+        rect: Rect,
+        samples: SampleRange,
+    },
+}
+
+impl JobEvent {
+    pub fn kind(&self) -> &'static str {
+        match self {
+            JobEvent::State { .. } => "state",
+            JobEvent::Progress { .. } => "progress",
+            JobEvent::Unit { .. } => "unit",
+        }
+    }
+}
+
+// ---------------------------------------------------------------- workers
+
+/// Half-open range of sample indices `start..end`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, ToSchema)]
+pub struct SampleRange {
+    pub start: u32,
+    pub end: u32,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct RegisterWorker {
+    /// A label for people (host name, ...).
+    #[serde(default)]
+    pub name: String,
+    /// Units the worker renders at once.
+    #[serde(default = "one")]
+    pub slots: u32,
+}
+
+fn one() -> u32 {
+    1
+}
+
+/// The coordinator's answer to a registration: the worker's id and the
+/// timings it should follow.
+#[derive(Debug, Clone, Serialize, Deserialize, ToSchema)]
+pub struct Registered {
+    pub worker_id: String,
+    /// How long a lease lasts without a heartbeat.
+    pub lease_ms: u64,
+    /// How often to heartbeat a lease.
+    pub heartbeat_ms: u64,
+    /// How long `POST /v1/worker/lease` waits for work before answering 204.
+    pub poll_wait_ms: u64,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct LeaseRequest {
+    pub worker_id: String,
+}
+
+/// One work unit leased to a worker: a tile times a range of samples.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+pub struct Lease {
+    /// Fencing token: every later call about this unit names it.
+    pub lease_id: String,
+    pub job_id: String,
+    /// Fetch the scene with `GET /v1/worker/scenes/{scene_hash}`.
+    pub scene_hash: String,
+    pub settings: RenderSettings,
+    pub unit: u32,
+    pub rect: Rect,
+    pub samples: SampleRange,
+    /// Milliseconds since the Unix epoch after which the unit returns to
+    /// the queue unless heartbeated.
+    pub deadline_ms: u64,
+    /// The lease's duration; heartbeat well within it.
+    pub lease_ms: u64,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize, ToSchema)]
+pub struct HeartbeatReply {
+    /// New deadline, milliseconds since the Unix epoch.
+    pub deadline_ms: u64,
+    /// Stop working on this unit: its job was canceled or finished, or the
+    /// unit was completed by someone else.
+    pub cancel: bool,
+    /// Why `cancel` is set.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub reason: Option<String>,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, ToSchema)]
+#[serde(rename_all = "lowercase")]
+pub enum ResultStatus {
+    /// Merged into the job's image (and durable).
+    Accepted,
+    /// The unit was already complete; this copy was dropped.
+    Duplicate,
+    /// The job is no longer running; the result was dropped.
+    Discarded,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize, ToSchema)]
+pub struct ResultReply {
+    pub status: ResultStatus,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct FailureReport {
+    /// What went wrong while rendering the unit.
+    pub error: String,
+}

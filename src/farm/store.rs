@@ -1,0 +1,387 @@
+//! The coordinator's durable state in embedded SQLite (`<data>/farm.sqlite3`).
+//!
+//! What is stored: accepted jobs, their scenes, each completed unit's encoded
+//! [`crate::render::TileBuffer`] while the job runs, and the final film once
+//! it ends (the unit rows are then dropped). Scheduling state (leases,
+//! queues, workers) is memory only: it is rebuilt from this on restart.
+//!
+//! All writes go through one writer thread that gathers whatever batches are
+//! waiting into one transaction (group commit): callers await the commit, so
+//! an acknowledgement always follows durability, while the writing itself
+//! stays off the async runtime and off the scheduler lock.
+
+use std::path::Path;
+use std::sync::{Arc, Mutex, mpsc};
+use std::thread::JoinHandle;
+
+use rusqlite::{Connection, OptionalExtension, params};
+use tokio::sync::oneshot;
+
+#[derive(Debug, thiserror::Error)]
+pub enum StoreError {
+    #[error("sqlite: {0}")]
+    Sqlite(#[from] rusqlite::Error),
+    #[error("io: {0}")]
+    Io(#[from] std::io::Error),
+    #[error("the store is closed")]
+    Closed,
+    #[error("stored data is corrupt: {0}")]
+    Corrupt(String),
+}
+
+/// A job's durable row.
+#[derive(Debug, Clone, PartialEq)]
+pub struct JobRow {
+    pub id: String,
+    pub seq: u64,
+    pub name: String,
+    pub priority: i32,
+    pub scene_hash: String,
+    /// `RenderSettings` as JSON.
+    pub settings_json: String,
+    pub state: String,
+    pub created_ms: u64,
+    pub started_ms: Option<u64>,
+    pub finished_ms: Option<u64>,
+    pub error: Option<String>,
+    pub idempotency_key: Option<String>,
+    pub request_hash: Option<String>,
+    /// `{"count": N, "first": [...]}` once the job has ended.
+    pub non_finite_json: Option<String>,
+}
+
+/// One write; a batch of them commits atomically.
+#[derive(Debug)]
+pub enum Op {
+    Scene {
+        hash: String,
+        json: Arc<Vec<u8>>,
+    },
+    Job(Box<JobRow>),
+    Started {
+        id: String,
+        started_ms: u64,
+    },
+    Unit {
+        job_id: String,
+        unit: u32,
+        data: Vec<u8>,
+    },
+    /// The job ended: its state, and its film replacing its unit rows.
+    Finish {
+        id: String,
+        state: String,
+        finished_ms: u64,
+        error: Option<String>,
+        non_finite_json: String,
+        film: Option<Vec<u8>>,
+    },
+}
+
+/// A job as loaded at startup, with the units completed before the stop.
+#[derive(Debug)]
+pub struct LoadedJob {
+    pub row: JobRow,
+    /// Present for jobs that had not ended.
+    pub scene_json: Option<Vec<u8>>,
+    pub units: Vec<(u32, Vec<u8>)>,
+}
+
+type Reply = oneshot::Sender<Result<(), String>>;
+type Batch = (Vec<Op>, Reply);
+
+pub struct Store {
+    tx: Mutex<Option<mpsc::Sender<Batch>>>,
+    writer: Mutex<Option<JoinHandle<()>>>,
+    read: Mutex<Connection>,
+}
+
+impl std::fmt::Debug for Store {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str("Store")
+    }
+}
+
+const SCHEMA: &str = "
+CREATE TABLE IF NOT EXISTS scenes(hash TEXT PRIMARY KEY, json BLOB NOT NULL);
+CREATE TABLE IF NOT EXISTS jobs(
+  id TEXT PRIMARY KEY,
+  seq INTEGER NOT NULL UNIQUE,
+  name TEXT NOT NULL,
+  priority INTEGER NOT NULL,
+  scene_hash TEXT NOT NULL,
+  settings TEXT NOT NULL,
+  state TEXT NOT NULL,
+  created_ms INTEGER NOT NULL,
+  started_ms INTEGER,
+  finished_ms INTEGER,
+  error TEXT,
+  idem_key TEXT UNIQUE,
+  request_hash TEXT,
+  non_finite TEXT
+);
+CREATE TABLE IF NOT EXISTS units(
+  job_id TEXT NOT NULL,
+  unit INTEGER NOT NULL,
+  data BLOB NOT NULL,
+  PRIMARY KEY(job_id, unit)
+);
+CREATE TABLE IF NOT EXISTS films(job_id TEXT PRIMARY KEY, data BLOB NOT NULL);
+";
+
+fn open_conn(path: &Path) -> Result<Connection, StoreError> {
+    let conn = Connection::open(path)?;
+    // WAL survives a killed process; NORMAL sync keeps commits cheap.
+    conn.pragma_update(None, "journal_mode", "WAL")?;
+    conn.pragma_update(None, "synchronous", "NORMAL")?;
+    conn.busy_timeout(std::time::Duration::from_secs(5))?;
+    Ok(conn)
+}
+
+impl Store {
+    /// Opens (creating if needed) the database under `dir`.
+    pub fn open(dir: &Path) -> Result<Store, StoreError> {
+        std::fs::create_dir_all(dir)?;
+        let path = dir.join("farm.sqlite3");
+        let wconn = open_conn(&path)?;
+        wconn.execute_batch(SCHEMA)?;
+        let read = open_conn(&path)?;
+        let (tx, rx) = mpsc::channel::<Batch>();
+        let writer = std::thread::Builder::new()
+            .name("farm-store".into())
+            .spawn(move || writer_loop(wconn, rx))?;
+        Ok(Store {
+            tx: Mutex::new(Some(tx)),
+            writer: Mutex::new(Some(writer)),
+            read: Mutex::new(read),
+        })
+    }
+
+    /// Commits `ops` atomically; resolves once they are durable.
+    pub async fn write(&self, ops: Vec<Op>) -> Result<(), StoreError> {
+        let (reply, done) = oneshot::channel();
+        {
+            let tx = self.tx.lock().map_err(|_| StoreError::Closed)?;
+            let tx = tx.as_ref().ok_or(StoreError::Closed)?;
+            tx.send((ops, reply)).map_err(|_| StoreError::Closed)?;
+        }
+        match done.await {
+            Ok(Ok(())) => Ok(()),
+            Ok(Err(e)) => Err(StoreError::Corrupt(e)),
+            Err(_) => Err(StoreError::Closed),
+        }
+    }
+
+    /// Flushes pending writes and stops the writer (blocking).
+    pub fn close(&self) {
+        if let Ok(mut tx) = self.tx.lock() {
+            tx.take();
+        }
+        let handle = self.writer.lock().ok().and_then(|mut w| w.take());
+        if let Some(h) = handle {
+            let _ = h.join();
+        }
+    }
+
+    fn with_read<T>(
+        &self,
+        f: impl FnOnce(&Connection) -> Result<T, rusqlite::Error>,
+    ) -> Result<T, StoreError> {
+        let conn = self.read.lock().map_err(|_| StoreError::Closed)?;
+        Ok(f(&conn)?)
+    }
+
+    /// Is the database usable?
+    pub fn ping(&self) -> Result<(), StoreError> {
+        self.with_read(|c| c.query_row("SELECT count(*) FROM jobs", [], |r| r.get::<_, i64>(0)))?;
+        if self.tx.lock().map(|t| t.is_none()).unwrap_or(true) {
+            return Err(StoreError::Closed);
+        }
+        Ok(())
+    }
+
+    pub fn film(&self, job_id: &str) -> Result<Option<Vec<u8>>, StoreError> {
+        self.with_read(|c| {
+            c.query_row("SELECT data FROM films WHERE job_id = ?1", [job_id], |r| {
+                r.get(0)
+            })
+            .optional()
+        })
+    }
+
+    pub fn scene(&self, hash: &str) -> Result<Option<Vec<u8>>, StoreError> {
+        self.with_read(|c| {
+            c.query_row("SELECT json FROM scenes WHERE hash = ?1", [hash], |r| {
+                r.get(0)
+            })
+            .optional()
+        })
+    }
+
+    /// Everything needed to resume: all jobs, and for the unfinished ones
+    /// their scene and completed units.
+    pub fn load(&self) -> Result<Vec<LoadedJob>, StoreError> {
+        self.with_read(|c| {
+            let mut stmt = c.prepare(
+                "SELECT id, seq, name, priority, scene_hash, settings, state, created_ms,
+                        started_ms, finished_ms, error, idem_key, request_hash, non_finite
+                 FROM jobs ORDER BY seq",
+            )?;
+            let rows = stmt
+                .query_map([], |r| {
+                    Ok(JobRow {
+                        id: r.get(0)?,
+                        seq: r.get::<_, i64>(1)? as u64,
+                        name: r.get(2)?,
+                        priority: r.get(3)?,
+                        scene_hash: r.get(4)?,
+                        settings_json: r.get(5)?,
+                        state: r.get(6)?,
+                        created_ms: r.get::<_, i64>(7)? as u64,
+                        started_ms: r.get::<_, Option<i64>>(8)?.map(|v| v as u64),
+                        finished_ms: r.get::<_, Option<i64>>(9)?.map(|v| v as u64),
+                        error: r.get(10)?,
+                        idempotency_key: r.get(11)?,
+                        request_hash: r.get(12)?,
+                        non_finite_json: r.get(13)?,
+                    })
+                })?
+                .collect::<Result<Vec<_>, _>>()?;
+            let mut out = Vec::with_capacity(rows.len());
+            for row in rows {
+                let open = !matches!(row.state.as_str(), "completed" | "failed" | "canceled");
+                let (scene_json, units) = if open {
+                    let scene = c
+                        .query_row(
+                            "SELECT json FROM scenes WHERE hash = ?1",
+                            [&row.scene_hash],
+                            |r| r.get(0),
+                        )
+                        .optional()?;
+                    let mut us = c.prepare("SELECT unit, data FROM units WHERE job_id = ?1")?;
+                    let units = us
+                        .query_map([&row.id], |r| Ok((r.get::<_, i64>(0)? as u32, r.get(1)?)))?
+                        .collect::<Result<Vec<_>, _>>()?;
+                    (scene, units)
+                } else {
+                    (None, Vec::new())
+                };
+                out.push(LoadedJob {
+                    row,
+                    scene_json,
+                    units,
+                });
+            }
+            Ok(out)
+        })
+    }
+}
+
+fn apply(conn: &Connection, op: &Op) -> Result<(), rusqlite::Error> {
+    match op {
+        Op::Scene { hash, json } => {
+            conn.execute(
+                "INSERT OR IGNORE INTO scenes(hash, json) VALUES (?1, ?2)",
+                params![hash, json.as_slice()],
+            )?;
+        }
+        Op::Job(j) => {
+            conn.execute(
+                "INSERT INTO jobs(id, seq, name, priority, scene_hash, settings, state, created_ms,
+                                  started_ms, finished_ms, error, idem_key, request_hash, non_finite)
+                 VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7, ?8, ?9, ?10, ?11, ?12, ?13, ?14)",
+                params![
+                    j.id,
+                    j.seq as i64,
+                    j.name,
+                    j.priority,
+                    j.scene_hash,
+                    j.settings_json,
+                    j.state,
+                    j.created_ms as i64,
+                    j.started_ms.map(|v| v as i64),
+                    j.finished_ms.map(|v| v as i64),
+                    j.error,
+                    j.idempotency_key,
+                    j.request_hash,
+                    j.non_finite_json,
+                ],
+            )?;
+        }
+        Op::Started { id, started_ms } => {
+            conn.execute(
+                "UPDATE jobs SET started_ms = ?2, state = 'running'
+                 WHERE id = ?1 AND state = 'queued'",
+                params![id, *started_ms as i64],
+            )?;
+        }
+        Op::Unit { job_id, unit, data } => {
+            conn.execute(
+                "INSERT OR IGNORE INTO units(job_id, unit, data) VALUES (?1, ?2, ?3)",
+                params![job_id, i64::from(*unit), data],
+            )?;
+        }
+        Op::Finish {
+            id,
+            state,
+            finished_ms,
+            error,
+            non_finite_json,
+            film,
+        } => {
+            conn.execute(
+                "UPDATE jobs SET state = ?2, finished_ms = ?3, error = ?4, non_finite = ?5
+                 WHERE id = ?1",
+                params![id, state, *finished_ms as i64, error, non_finite_json],
+            )?;
+            if let Some(film) = film {
+                conn.execute(
+                    "INSERT OR REPLACE INTO films(job_id, data) VALUES (?1, ?2)",
+                    params![id, film],
+                )?;
+            }
+            conn.execute("DELETE FROM units WHERE job_id = ?1", [id])?;
+        }
+    }
+    Ok(())
+}
+
+fn commit(conn: &mut Connection, batches: &[&[Op]]) -> Result<(), rusqlite::Error> {
+    let tx = conn.transaction()?;
+    for ops in batches {
+        for op in *ops {
+            apply(&tx, op)?;
+        }
+    }
+    tx.commit()
+}
+
+fn writer_loop(mut conn: Connection, rx: mpsc::Receiver<Batch>) {
+    while let Ok(first) = rx.recv() {
+        let mut pending = vec![first];
+        // Group commit: whatever else is already waiting joins this
+        // transaction (bounded so one commit never grows without end).
+        while pending.len() < 256 {
+            match rx.try_recv() {
+                Ok(b) => pending.push(b),
+                Err(_) => break,
+            }
+        }
+        let all: Vec<&[Op]> = pending.iter().map(|(ops, _)| ops.as_slice()).collect();
+        if commit(&mut conn, &all).is_ok() {
+            for (_, reply) in pending {
+                let _ = reply.send(Ok(()));
+            }
+            continue;
+        }
+        // Something in the group failed: commit each batch on its own so
+        // one bad batch cannot fail the others.
+        for (ops, reply) in pending {
+            let r = commit(&mut conn, &[ops.as_slice()]).map_err(|e| {
+                tracing::error!(error = %e, "store write failed");
+                e.to_string()
+            });
+            let _ = reply.send(r);
+        }
+    }
+}

@@ -1,0 +1,1037 @@
+//! Router-level tests of the farm's HTTP API: every endpoint and error,
+//! leases, fencing, expiry, priorities, idempotency, cancel, auth, events,
+//! restart. Each test runs its own coordinator on 127.0.0.1:0.
+
+mod farm_support;
+
+use std::time::Duration;
+
+use farm_support::{SCENE, Server, http, local_render, pfm, small};
+use portalfarm::farm::image::film_from_bytes;
+use portalfarm::farm::protocol::{
+    ErrorBody, HeartbeatReply, Job, JobList, JobState, Lease, Registered, ResultReply, ResultStatus,
+};
+use portalfarm::farm::worker::{self, WorkerConfig};
+use portalfarm::render::{Rect, SettingsOverrides, render_tile};
+use portalfarm::scene::{Scene, SceneDesc};
+use serde_json::json;
+
+type R = reqwest::Response;
+
+async fn submit(c: &reqwest::Client, url: &str, body: serde_json::Value) -> R {
+    c.post(format!("{url}/v1/jobs"))
+        .json(&body)
+        .send()
+        .await
+        .expect("send")
+}
+
+async fn submit_ok(c: &reqwest::Client, url: &str, o: &SettingsOverrides, priority: i32) -> Job {
+    let r = submit(
+        c,
+        url,
+        json!({"scene": SCENE, "settings": o, "priority": priority}),
+    )
+    .await;
+    assert_eq!(r.status(), 201);
+    r.json().await.expect("job")
+}
+
+async fn err(r: R, status: u16, code: &str) -> ErrorBody {
+    assert_eq!(r.status().as_u16(), status);
+    let b: ErrorBody = r.json().await.expect("error body is JSON");
+    assert_eq!(b.error, code, "{b:?}");
+    b
+}
+
+async fn register(c: &reqwest::Client, url: &str) -> Registered {
+    c.post(format!("{url}/v1/worker/register"))
+        .json(&json!({"name": "test", "slots": 1}))
+        .send()
+        .await
+        .expect("send")
+        .json()
+        .await
+        .expect("registered")
+}
+
+async fn lease(c: &reqwest::Client, url: &str, worker: &str) -> Option<Lease> {
+    let r = c
+        .post(format!("{url}/v1/worker/lease"))
+        .json(&json!({"worker_id": worker}))
+        .send()
+        .await
+        .expect("send");
+    match r.status().as_u16() {
+        200 => Some(r.json().await.expect("lease")),
+        204 => None,
+        s => panic!("lease answered {s}"),
+    }
+}
+
+async fn put_result(c: &reqwest::Client, url: &str, lease_id: &str, body: Vec<u8>) -> R {
+    c.put(format!("{url}/v1/worker/leases/{lease_id}/result"))
+        .header("content-type", "application/octet-stream")
+        .body(body)
+        .send()
+        .await
+        .expect("send")
+}
+
+async fn job(c: &reqwest::Client, url: &str, id: &str) -> Job {
+    c.get(format!("{url}/v1/jobs/{id}"))
+        .send()
+        .await
+        .expect("send")
+        .json()
+        .await
+        .expect("job")
+}
+
+async fn scene_for(c: &reqwest::Client, url: &str, hash: &str) -> Scene {
+    let bytes = c
+        .get(format!("{url}/v1/worker/scenes/{hash}"))
+        .send()
+        .await
+        .expect("send")
+        .bytes()
+        .await
+        .expect("bytes");
+    assert_eq!(portalfarm::farm::scene_io::hash_bytes(&bytes), hash);
+    let desc: SceneDesc = serde_json::from_slice(&bytes).expect("scene json");
+    assert_eq!(portalfarm::farm::scene_hash(&desc), hash);
+    Scene::build(&desc).expect("builds")
+}
+
+fn render(scene: &Scene, l: &Lease) -> Vec<u8> {
+    render_tile(scene, &l.settings, l.rect, l.samples.start..l.samples.end).encode()
+}
+
+#[tokio::test]
+async fn health_and_readiness() {
+    let s = Server::start(|_| {}).await;
+    let c = http();
+    let r = c
+        .get(format!("{}/healthz", s.url))
+        .send()
+        .await
+        .expect("send");
+    assert_eq!(r.status(), 200);
+    let r = c
+        .get(format!("{}/readyz", s.url))
+        .send()
+        .await
+        .expect("send");
+    assert_eq!(r.status(), 200);
+    let r = c.get(format!("{}/nope", s.url)).send().await.expect("send");
+    err(r, 404, "not_found").await;
+    let r = c
+        .put(format!("{}/healthz", s.url))
+        .send()
+        .await
+        .expect("send");
+    err(r, 405, "method_not_allowed").await;
+    let r = c
+        .get(format!("{}/v1/openapi.yaml", s.url))
+        .send()
+        .await
+        .expect("send");
+    assert_eq!(r.status(), 200);
+    assert!(r.text().await.expect("text").contains("/v1/worker/lease"));
+    s.stop().await;
+}
+
+#[tokio::test]
+async fn submit_get_list_paginate() {
+    let s = Server::start(|_| {}).await;
+    let c = http();
+    let r = submit(
+        &c,
+        &s.url,
+        json!({"scene": SCENE, "settings": small(), "name": "one"}),
+    )
+    .await;
+    assert_eq!(r.status(), 201);
+    let loc = r.headers()["location"].to_str().expect("ascii").to_string();
+    let j: Job = r.json().await.expect("job");
+    assert_eq!(loc, format!("/v1/jobs/{}", j.id));
+    assert_eq!(j.state, JobState::Queued);
+    assert_eq!(j.name, "one");
+    assert_eq!(j.settings.width, 24);
+    // 3x2 tiles x 2 passes
+    assert_eq!(j.progress.units_total, 12);
+    assert_eq!(j.progress.samples_total, 24 * 16 * 4);
+    let got = job(&c, &s.url, &j.id).await;
+    assert_eq!(got.id, j.id);
+
+    let mut ids = vec![j.id.clone()];
+    for _ in 0..2 {
+        ids.push(submit_ok(&c, &s.url, &small(), 0).await.id);
+    }
+    let page: JobList = c
+        .get(format!("{}/v1/jobs?limit=2", s.url))
+        .send()
+        .await
+        .expect("send")
+        .json()
+        .await
+        .expect("list");
+    assert_eq!(
+        page.jobs.iter().map(|j| j.id.clone()).collect::<Vec<_>>(),
+        vec![ids[2].clone(), ids[1].clone()],
+        "newest first"
+    );
+    let next = page.next.expect("a second page");
+    let page2: JobList = c
+        .get(format!("{}/v1/jobs?limit=2&before={next}", s.url))
+        .send()
+        .await
+        .expect("send")
+        .json()
+        .await
+        .expect("list");
+    assert_eq!(page2.jobs.len(), 1);
+    assert_eq!(page2.jobs[0].id, ids[0]);
+    assert!(page2.next.is_none());
+    let r = c
+        .get(format!("{}/v1/jobs?limit=0", s.url))
+        .send()
+        .await
+        .expect("send");
+    err(r, 400, "bad_request").await;
+    let r = c
+        .get(format!("{}/v1/jobs?state=bogus", s.url))
+        .send()
+        .await
+        .expect("send");
+    err(r, 400, "bad_request").await;
+    let queued: JobList = c
+        .get(format!("{}/v1/jobs?state=queued", s.url))
+        .send()
+        .await
+        .expect("send")
+        .json()
+        .await
+        .expect("list");
+    assert_eq!(queued.jobs.len(), 3);
+    s.stop().await;
+}
+
+#[tokio::test]
+async fn bad_requests_get_json_errors() {
+    let s = Server::start(|c| {
+        c.max_scene_bytes = 4096;
+        c.limits.max_pixels = 1 << 20;
+    })
+    .await;
+    let c = http();
+    let url = &s.url;
+    // Scene error with its line.
+    let bad = format!("{SCENE}\nsphere 0 0 0 oops red\n");
+    let lines = bad.lines().count() as u32;
+    let b = err(
+        submit(&c, url, json!({"scene": bad})).await,
+        422,
+        "invalid_scene",
+    )
+    .await;
+    assert_eq!(b.line, Some(lines), "{b:?}");
+    let b = err(
+        submit(&c, url, json!({"scene": "portal a 0 0 0 0 0 0 1 a\n"})).await,
+        422,
+        "invalid_scene",
+    )
+    .await;
+    assert!(!b.detail.is_empty());
+    // Unknown and absurd settings.
+    let b = err(
+        submit(&c, url, json!({"scene": SCENE, "settings": {"wdith": 3}})).await,
+        422,
+        "invalid_settings",
+    )
+    .await;
+    assert!(b.detail.contains("wdith"), "{b:?}");
+    for settings in [
+        json!({"width": 0}),
+        json!({"width": 100000, "height": 100000}),
+        json!({"spp": 0}),
+        json!({"spp": 10_000_000}),
+        json!({"tile": 0}),
+        json!({"width": -3}),
+        json!({"integrator": "magic"}),
+    ] {
+        err(
+            submit(&c, url, json!({"scene": SCENE, "settings": settings})).await,
+            422,
+            "invalid_settings",
+        )
+        .await;
+    }
+    // Too many units.
+    err(
+        submit(
+            &c,
+            url,
+            json!({"scene": SCENE, "settings": {"width": 1024, "height": 1024, "tile": 1, "spp": 4, "samples_per_pass": 1}}),
+        )
+        .await,
+        422,
+        "invalid_settings",
+    )
+    .await;
+    // Scene too large.
+    let huge = format!("{SCENE}{}", "# padding\n".repeat(1000));
+    err(
+        submit(&c, url, json!({"scene": huge})).await,
+        413,
+        "too_large",
+    )
+    .await;
+    // Malformed bodies.
+    let r = c
+        .post(format!("{url}/v1/jobs"))
+        .header("content-type", "application/json")
+        .body("{not json")
+        .send()
+        .await
+        .expect("send");
+    err(r, 400, "bad_request").await;
+    err(submit(&c, url, json!([1, 2])).await, 400, "bad_request").await;
+    err(
+        submit(&c, url, json!({"settings": {}})).await,
+        400,
+        "bad_request",
+    )
+    .await;
+    err(
+        submit(&c, url, json!({"scene": SCENE, "extra": 1})).await,
+        400,
+        "bad_request",
+    )
+    .await;
+    err(
+        submit(&c, url, json!({"scene": SCENE, "priority": "high"})).await,
+        400,
+        "bad_request",
+    )
+    .await;
+    let r = c
+        .post(format!("{url}/v1/jobs"))
+        .header("content-type", "text/plain")
+        .body(SCENE)
+        .send()
+        .await
+        .expect("send");
+    err(r, 415, "unsupported_media_type").await;
+    // Unknown job, bad image format.
+    let r = c
+        .get(format!("{url}/v1/jobs/nope"))
+        .send()
+        .await
+        .expect("send");
+    err(r, 404, "not_found").await;
+    let r = c
+        .delete(format!("{url}/v1/jobs/nope"))
+        .send()
+        .await
+        .expect("send");
+    err(r, 404, "not_found").await;
+    let r = c
+        .get(format!("{url}/v1/jobs/nope/events"))
+        .send()
+        .await
+        .expect("send");
+    err(r, 404, "not_found").await;
+    let j = submit_ok(&c, url, &small(), 0).await;
+    let r = c
+        .get(format!("{url}/v1/jobs/{}/image?format=gif", j.id))
+        .send()
+        .await
+        .expect("send");
+    err(r, 400, "bad_request").await;
+    // Worker side: malformed and unknown.
+    let r = c
+        .post(format!("{url}/v1/worker/lease"))
+        .json(&json!({"worker": 1}))
+        .send()
+        .await
+        .expect("send");
+    err(r, 400, "bad_request").await;
+    let r = c
+        .post(format!("{url}/v1/worker/leases/nope/heartbeat"))
+        .send()
+        .await
+        .expect("send");
+    err(r, 404, "unknown_lease").await;
+    err(
+        put_result(&c, url, "nope", vec![1, 2, 3]).await,
+        404,
+        "unknown_lease",
+    )
+    .await;
+    let r = c
+        .delete(format!("{url}/v1/worker/leases/nope"))
+        .send()
+        .await
+        .expect("send");
+    err(r, 404, "unknown_lease").await;
+    let r = c
+        .post(format!("{url}/v1/worker/leases/nope/failure"))
+        .json(&json!({"error": "x"}))
+        .send()
+        .await
+        .expect("send");
+    err(r, 404, "unknown_lease").await;
+    let r = c
+        .get(format!("{url}/v1/worker/scenes/0000"))
+        .send()
+        .await
+        .expect("send");
+    err(r, 404, "not_found").await;
+    // None of that touched the accepted job.
+    let after = job(&c, url, &j.id).await;
+    assert_eq!(after.state, JobState::Queued);
+    s.stop().await;
+}
+
+#[tokio::test]
+async fn worker_protocol_results_fencing_and_image() {
+    // Lenient failure limits: this test sends several bad results.
+    let s = Server::start(|c| {
+        c.sched.max_unit_failures = 10;
+        c.sched.max_worker_failures = 10;
+    })
+    .await;
+    let c = http();
+    let url = &s.url;
+    let o = small();
+    let j = submit_ok(&c, url, &o, 0).await;
+    let w = register(&c, url).await;
+    let l = lease(&c, url, &w.worker_id).await.expect("a unit");
+    assert_eq!(l.job_id, j.id);
+    assert_eq!(l.unit, 0);
+    assert_eq!(l.rect, Rect::new(0, 0, 8, 8));
+    assert_eq!((l.samples.start, l.samples.end), (0, 2));
+    assert_eq!(l.scene_hash, j.scene_hash);
+    assert_eq!(job(&c, url, &j.id).await.state, JobState::Running);
+    let scene = scene_for(&c, url, &l.scene_hash).await;
+
+    let hb: HeartbeatReply = c
+        .post(format!("{url}/v1/worker/leases/{}/heartbeat", l.lease_id))
+        .send()
+        .await
+        .expect("send")
+        .json()
+        .await
+        .expect("hb");
+    assert!(!hb.cancel);
+    assert!(hb.deadline_ms >= l.deadline_ms);
+
+    // Wrong content type, wrong rectangle, truncated, wrong sample count:
+    // all refused, and none alters the image.
+    let good = render(&scene, &l);
+    let r = c
+        .put(format!("{url}/v1/worker/leases/{}/result", l.lease_id))
+        .header("content-type", "application/json")
+        .body(good.clone())
+        .send()
+        .await
+        .expect("send");
+    err(r, 415, "unsupported_media_type").await;
+    let other = render_tile(&scene, &l.settings, Rect::new(8, 0, 16, 8), 0..2).encode();
+    err(
+        put_result(&c, url, &l.lease_id, other).await,
+        422,
+        "bad_result",
+    )
+    .await;
+    // The bad result returned the unit to the queue; lease it again.
+    let l2 = lease(&c, url, &w.worker_id).await.expect("requeued unit");
+    assert_eq!(l2.unit, 0);
+    err(
+        put_result(&c, url, &l2.lease_id, good[..good.len() - 1].to_vec()).await,
+        422,
+        "bad_result",
+    )
+    .await;
+    let l3 = lease(&c, url, &w.worker_id).await.expect("requeued unit");
+    assert_eq!(l3.unit, 0);
+    let three_samples = render_tile(&scene, &l.settings, l.rect, 0..3).encode();
+    err(
+        put_result(&c, url, &l3.lease_id, three_samples).await,
+        422,
+        "bad_result",
+    )
+    .await;
+    let img = c
+        .get(format!("{url}/v1/jobs/{}/image?format=pfm", j.id))
+        .send()
+        .await
+        .expect("send")
+        .bytes()
+        .await
+        .expect("bytes");
+    let empty = pfm(&portalfarm::render::Film::new(24, 16));
+    assert_eq!(
+        img.as_ref(),
+        empty.as_slice(),
+        "bad results changed the image"
+    );
+    let w2 = register(&c, url).await;
+    let l4 = lease(&c, url, &w2.worker_id).await.expect("unit");
+    assert_eq!(l4.unit, 0);
+    // Late result on the first (dead) lease of an open unit is accepted.
+    let r: ResultReply = put_result(&c, url, &l.lease_id, good.clone())
+        .await
+        .json()
+        .await
+        .expect("reply");
+    assert_eq!(r.status, ResultStatus::Accepted);
+    // The unit is complete: the current holder's result is a duplicate.
+    let r: ResultReply = put_result(&c, url, &l4.lease_id, good.clone())
+        .await
+        .json()
+        .await
+        .expect("reply");
+    assert_eq!(r.status, ResultStatus::Duplicate);
+    let hb: HeartbeatReply = c
+        .post(format!("{url}/v1/worker/leases/{}/heartbeat", l4.lease_id))
+        .send()
+        .await
+        .expect("send")
+        .json()
+        .await
+        .expect("hb");
+    assert!(hb.cancel, "unit done elsewhere");
+    let j1 = job(&c, url, &j.id).await;
+    assert_eq!(j1.progress.units_done, 1);
+    assert_eq!(j1.progress.samples_done, 64 * 2);
+
+    // The running image: unit 0 in place, the rest transparent.
+    let png = c
+        .get(format!("{url}/v1/jobs/{}/image", j.id))
+        .send()
+        .await
+        .expect("send");
+    assert_eq!(png.headers()["content-type"], "image/png");
+    let png = png.bytes().await.expect("bytes");
+    let decoded = image::load_from_memory(&png).expect("png").to_rgba8();
+    assert_eq!(decoded.dimensions(), (24, 16));
+    assert_eq!(decoded.get_pixel(0, 0)[3], 255);
+    assert_eq!(decoded.get_pixel(23, 15)[3], 0);
+    let exr = c
+        .get(format!("{url}/v1/jobs/{}/image?format=exr", j.id))
+        .send()
+        .await
+        .expect("send");
+    assert_eq!(exr.status(), 200);
+    assert!(!exr.bytes().await.expect("bytes").is_empty());
+
+    // Finish the job by hand (w2), releasing one lease on the way.
+    let l5 = lease(&c, url, &w2.worker_id).await.expect("unit");
+    let r = c
+        .delete(format!("{url}/v1/worker/leases/{}", l5.lease_id))
+        .send()
+        .await
+        .expect("send");
+    assert_eq!(r.status(), 204);
+    while let Some(l) = lease(&c, url, &w2.worker_id).await {
+        let r: ResultReply = put_result(&c, url, &l.lease_id, render(&scene, &l))
+            .await
+            .json()
+            .await
+            .expect("reply");
+        assert_eq!(r.status, ResultStatus::Accepted);
+    }
+    let done = job(&c, url, &j.id).await;
+    assert_eq!(done.state, JobState::Completed);
+    assert_eq!(done.progress.units_done, 12);
+    assert_eq!(done.progress.fraction, 1.0);
+    let img = c
+        .get(format!("{url}/v1/jobs/{}/image?format=pfm", j.id))
+        .send()
+        .await
+        .expect("send")
+        .bytes()
+        .await
+        .expect("bytes");
+    let (_, film) = local_render(SCENE, &o);
+    assert_eq!(
+        img.as_ref(),
+        pfm(&film).as_slice(),
+        "farm image == local render"
+    );
+    s.stop().await;
+}
+
+#[tokio::test]
+async fn lease_expiry_requeues_and_late_result_lands() {
+    let s = Server::start(|c| {
+        c.sched.lease = Duration::from_millis(300);
+        c.poll_wait = Duration::from_millis(50);
+    })
+    .await;
+    let c = http();
+    let url = &s.url;
+    let o = SettingsOverrides {
+        tile: Some(64),
+        spp: Some(2),
+        samples_per_pass: Some(2),
+        ..small()
+    };
+    let j = submit_ok(&c, url, &o, 0).await;
+    assert_eq!(j.progress.units_total, 1);
+    let w = register(&c, url).await;
+    let l1 = lease(&c, url, &w.worker_id).await.expect("unit");
+    // Nothing left while it is leased.
+    assert!(lease(&c, url, &w.worker_id).await.is_none());
+    tokio::time::sleep(Duration::from_millis(700)).await;
+    let w2 = register(&c, url).await;
+    let l2 = lease(&c, url, &w2.worker_id)
+        .await
+        .expect("expired unit back in the queue");
+    assert_eq!(l2.unit, l1.unit);
+    assert_ne!(l2.lease_id, l1.lease_id);
+    // The expired lease's heartbeat is told to stop (someone else has it).
+    let hb: HeartbeatReply = c
+        .post(format!("{url}/v1/worker/leases/{}/heartbeat", l1.lease_id))
+        .send()
+        .await
+        .expect("send")
+        .json()
+        .await
+        .expect("hb");
+    assert!(hb.cancel);
+    let scene = scene_for(&c, url, &l1.scene_hash).await;
+    let body = render(&scene, &l1);
+    let r: ResultReply = put_result(&c, url, &l1.lease_id, body.clone())
+        .await
+        .json()
+        .await
+        .expect("reply");
+    assert_eq!(
+        r.status,
+        ResultStatus::Accepted,
+        "late result of an open unit"
+    );
+    let r: ResultReply = put_result(&c, url, &l2.lease_id, body)
+        .await
+        .json()
+        .await
+        .expect("reply");
+    assert_eq!(r.status, ResultStatus::Duplicate);
+    assert_eq!(job(&c, url, &j.id).await.state, JobState::Completed);
+    s.stop().await;
+}
+
+#[tokio::test]
+async fn priority_then_age_orders_leases() {
+    let s = Server::start(|_| {}).await;
+    let c = http();
+    let url = &s.url;
+    let low = submit_ok(&c, url, &small(), 0).await;
+    let old_high = submit_ok(&c, url, &small(), 5).await;
+    let new_high = submit_ok(&c, url, &small(), 5).await;
+    let w = register(&c, url).await;
+    let l = lease(&c, url, &w.worker_id).await.expect("unit");
+    assert_eq!(l.job_id, old_high.id, "highest priority, then oldest");
+    c.delete(format!("{url}/v1/jobs/{}", old_high.id))
+        .send()
+        .await
+        .expect("send");
+    let l = lease(&c, url, &w.worker_id).await.expect("unit");
+    assert_eq!(l.job_id, new_high.id);
+    c.delete(format!("{url}/v1/jobs/{}", new_high.id))
+        .send()
+        .await
+        .expect("send");
+    let l = lease(&c, url, &w.worker_id).await.expect("unit");
+    assert_eq!(l.job_id, low.id);
+    s.stop().await;
+}
+
+#[tokio::test]
+async fn idempotent_submit() {
+    let s = Server::start(|_| {}).await;
+    let c = http();
+    let url = &s.url;
+    let body = json!({"scene": SCENE, "settings": small()});
+    let post = |key: &'static str, body: serde_json::Value| {
+        let c = c.clone();
+        let url = url.clone();
+        async move {
+            c.post(format!("{url}/v1/jobs"))
+                .header("idempotency-key", key)
+                .json(&body)
+                .send()
+                .await
+                .expect("send")
+        }
+    };
+    let r1 = post("k1", body.clone()).await;
+    assert_eq!(r1.status(), 201);
+    let j1: Job = r1.json().await.expect("job");
+    let r2 = post("k1", body.clone()).await;
+    assert_eq!(r2.status(), 200);
+    let j2: Job = r2.json().await.expect("job");
+    assert_eq!(j1.id, j2.id);
+    let other = json!({"scene": SCENE, "settings": {"spp": 2}});
+    err(post("k1", other).await, 409, "conflict").await;
+    let list: JobList = c
+        .get(format!("{url}/v1/jobs"))
+        .send()
+        .await
+        .expect("send")
+        .json()
+        .await
+        .expect("list");
+    assert_eq!(list.jobs.len(), 1);
+    // The key survives a restart.
+    let dir = s.stop().await;
+    let s = Server::start_in(dir, |_| {}).await;
+    let r3 = post2(&c, &s.url, "k1", &body).await;
+    assert_eq!(r3.status(), 200);
+    let j3: Job = r3.json().await.expect("job");
+    assert_eq!(j3.id, j1.id);
+    s.stop().await;
+}
+
+async fn post2(c: &reqwest::Client, url: &str, key: &str, body: &serde_json::Value) -> R {
+    c.post(format!("{url}/v1/jobs"))
+        .header("idempotency-key", key)
+        .json(body)
+        .send()
+        .await
+        .expect("send")
+}
+
+#[tokio::test]
+async fn cancel_is_idempotent_and_stops_workers() {
+    let s = Server::start(|_| {}).await;
+    let c = http();
+    let url = &s.url;
+    let j = submit_ok(&c, url, &small(), 0).await;
+    let w = register(&c, url).await;
+    let l = lease(&c, url, &w.worker_id).await.expect("unit");
+    let scene = scene_for(&c, url, &l.scene_hash).await;
+    let r = c
+        .delete(format!("{url}/v1/jobs/{}", j.id))
+        .send()
+        .await
+        .expect("send");
+    assert_eq!(r.status(), 200);
+    let v: Job = r.json().await.expect("job");
+    assert_eq!(v.state, JobState::Canceled);
+    let r = c
+        .delete(format!("{url}/v1/jobs/{}", j.id))
+        .send()
+        .await
+        .expect("send");
+    assert_eq!(r.status(), 200);
+    let v2: Job = r.json().await.expect("job");
+    assert_eq!(v2.state, JobState::Canceled);
+    assert_eq!(v2.timings.finished_ms, v.timings.finished_ms);
+    let hb: HeartbeatReply = c
+        .post(format!("{url}/v1/worker/leases/{}/heartbeat", l.lease_id))
+        .send()
+        .await
+        .expect("send")
+        .json()
+        .await
+        .expect("hb");
+    assert!(hb.cancel);
+    let r: ResultReply = put_result(&c, url, &l.lease_id, render(&scene, &l))
+        .await
+        .json()
+        .await
+        .expect("reply");
+    assert_eq!(r.status, ResultStatus::Discarded);
+    assert!(lease(&c, url, &w.worker_id).await.is_none(), "no work left");
+    // The image of a canceled job is still served (empty here).
+    let r = c
+        .get(format!("{url}/v1/jobs/{}/image", j.id))
+        .send()
+        .await
+        .expect("send");
+    assert_eq!(r.status(), 200);
+    s.stop().await;
+}
+
+#[tokio::test]
+async fn failing_units_fail_the_job_and_block_the_worker() {
+    let s = Server::start(|_| {}).await;
+    let c = http();
+    let url = &s.url;
+    let j = submit_ok(&c, url, &small(), 0).await;
+    let fail = |id: String| {
+        let c = c.clone();
+        let url = url.clone();
+        async move {
+            let r = c
+                .post(format!("{url}/v1/worker/leases/{id}/failure"))
+                .json(&json!({"error": "boom"}))
+                .send()
+                .await
+                .expect("send");
+            assert_eq!(r.status(), 204);
+        }
+    };
+    let w1 = register(&c, url).await;
+    fail(lease(&c, url, &w1.worker_id).await.expect("unit").lease_id).await;
+    fail(lease(&c, url, &w1.worker_id).await.expect("unit").lease_id).await;
+    assert!(
+        lease(&c, url, &w1.worker_id).await.is_none(),
+        "a worker failing a job twice is kept off it"
+    );
+    let w2 = register(&c, url).await;
+    let l = lease(&c, url, &w2.worker_id).await.expect("unit");
+    assert_eq!(l.unit, 0);
+    fail(l.lease_id).await;
+    let done = job(&c, url, &j.id).await;
+    assert_eq!(done.state, JobState::Failed);
+    assert!(
+        done.error.as_deref().is_some_and(|e| e.contains("boom")),
+        "{done:?}"
+    );
+    s.stop().await;
+}
+
+#[tokio::test]
+async fn tokens_separate_clients_and_workers() {
+    let s = Server::start(|c| {
+        c.client_token = Some("client-secret".into());
+        c.worker_token = Some("worker-secret".into());
+    })
+    .await;
+    let c = http();
+    let url = &s.url;
+    let jobs = format!("{url}/v1/jobs");
+    let reg = format!("{url}/v1/worker/register");
+    err(
+        c.get(&jobs).send().await.expect("send"),
+        401,
+        "unauthorized",
+    )
+    .await;
+    let r = c
+        .get(&jobs)
+        .bearer_auth("worker-secret")
+        .send()
+        .await
+        .expect("send");
+    assert_eq!(r.headers()["www-authenticate"], "Bearer");
+    err(r, 401, "unauthorized").await;
+    err(
+        c.get(&jobs)
+            .bearer_auth("client-secreT")
+            .send()
+            .await
+            .expect("send"),
+        401,
+        "unauthorized",
+    )
+    .await;
+    let r = c
+        .get(&jobs)
+        .bearer_auth("client-secret")
+        .send()
+        .await
+        .expect("send");
+    assert_eq!(r.status(), 200);
+    let body = json!({"name": "w"});
+    err(
+        c.post(&reg)
+            .bearer_auth("client-secret")
+            .json(&body)
+            .send()
+            .await
+            .expect("send"),
+        401,
+        "unauthorized",
+    )
+    .await;
+    let r = c
+        .post(&reg)
+        .bearer_auth("worker-secret")
+        .json(&body)
+        .send()
+        .await
+        .expect("send");
+    assert_eq!(r.status(), 200);
+    // Health stays open.
+    let r = c.get(format!("{url}/healthz")).send().await.expect("send");
+    assert_eq!(r.status(), 200);
+    s.stop().await;
+
+    // Off loopback without tokens: refuse to start.
+    let dir = tempfile::tempdir().expect("tempdir");
+    let listener = tokio::net::TcpListener::bind("0.0.0.0:0")
+        .await
+        .expect("bind");
+    let r = portalfarm::farm::coordinator::run(
+        listener,
+        async {},
+        portalfarm::farm::coordinator::CoordinatorConfig::new(dir.path()),
+    )
+    .await;
+    assert!(r.is_err());
+    // Same token for both roles: refused.
+    let listener = tokio::net::TcpListener::bind("127.0.0.1:0")
+        .await
+        .expect("bind");
+    let mut cfg = portalfarm::farm::coordinator::CoordinatorConfig::new(dir.path());
+    cfg.client_token = Some("same".into());
+    cfg.worker_token = Some("same".into());
+    assert!(
+        portalfarm::farm::coordinator::run(listener, async {}, cfg)
+            .await
+            .is_err()
+    );
+}
+
+#[tokio::test]
+async fn events_stream_state_units_and_progress() {
+    let s = Server::start(|_| {}).await;
+    let c = http();
+    let url = &s.url;
+    let o = SettingsOverrides {
+        tile: Some(64),
+        spp: Some(2),
+        samples_per_pass: Some(1),
+        ..small()
+    };
+    let j = submit_ok(&c, url, &o, 0).await;
+    let mut events = c
+        .get(format!("{url}/v1/jobs/{}/events", j.id))
+        .send()
+        .await
+        .expect("send");
+    assert_eq!(events.status(), 200);
+    let w = register(&c, url).await;
+    let mut scene = None;
+    while let Some(l) = lease(&c, url, &w.worker_id).await {
+        let sc = match &scene {
+            Some(s) => s,
+            None => scene.insert(scene_for(&c, url, &l.scene_hash).await),
+        };
+        put_result(&c, url, &l.lease_id, render(sc, &l)).await;
+    }
+    let mut text = String::new();
+    // The stream ends after the terminal state.
+    while let Some(chunk) = tokio::time::timeout(Duration::from_secs(10), events.chunk())
+        .await
+        .expect("events in time")
+        .expect("chunk")
+    {
+        text.push_str(&String::from_utf8_lossy(&chunk));
+    }
+    let names: Vec<&str> = text
+        .lines()
+        .filter_map(|l| l.strip_prefix("event: "))
+        .collect();
+    assert_eq!(names.first(), Some(&"state"), "{text}");
+    assert_eq!(names.iter().filter(|n| **n == "unit").count(), 2, "{text}");
+    assert!(names.contains(&"progress"));
+    assert!(text.contains("\"state\":\"running\""));
+    assert!(text.contains("\"state\":\"completed\""));
+    assert!(text.contains("\"rect\":{\"x0\":0,\"y0\":0,\"x1\":24,\"y1\":16}"));
+    s.stop().await;
+}
+
+#[tokio::test]
+async fn restart_keeps_jobs_and_completed_units() {
+    let s = Server::start(|_| {}).await;
+    let c = http();
+    let o = small();
+    let j = submit_ok(&c, &s.url, &o, 0).await;
+    let w = register(&c, &s.url).await;
+    let mut scene = None;
+    for _ in 0..5 {
+        let l = lease(&c, &s.url, &w.worker_id).await.expect("unit");
+        let sc = match &scene {
+            Some(s) => s,
+            None => scene.insert(scene_for(&c, &s.url, &l.scene_hash).await),
+        };
+        put_result(&c, &s.url, &l.lease_id, render(sc, &l)).await;
+    }
+    // One more leased but unfinished: its lease dies with the server.
+    let pending = lease(&c, &s.url, &w.worker_id).await.expect("unit");
+    let dir = s.stop().await;
+    let s = Server::start_in(dir, |_| {}).await;
+    let url = &s.url;
+    let back = job(&c, url, &j.id).await;
+    assert_eq!(back.progress.units_done, 5);
+    assert!(!back.state.is_terminal());
+    let r = put_result(&c, url, &pending.lease_id, vec![0; 8]).await;
+    err(r, 404, "unknown_lease").await;
+    let sc = scene.expect("scene");
+    while let Some(l) = lease(&c, url, &w.worker_id).await {
+        put_result(&c, url, &l.lease_id, render(&sc, &l)).await;
+    }
+    let done = job(&c, url, &j.id).await;
+    assert_eq!(done.state, JobState::Completed);
+    let dir = s.stop().await;
+    // Finished jobs come back with their image.
+    let s = Server::start_in(dir, |_| {}).await;
+    let img = c
+        .get(format!("{}/v1/jobs/{}/image?format=pfm", s.url, j.id))
+        .send()
+        .await
+        .expect("send")
+        .bytes()
+        .await
+        .expect("bytes");
+    let (settings, film) = local_render(SCENE, &o);
+    assert_eq!(img.as_ref(), pfm(&film).as_slice());
+    let again = job(&c, &s.url, &j.id).await;
+    assert_eq!(again.state, JobState::Completed);
+    assert_eq!(again.progress.units_done, 12);
+    assert_eq!(again.settings, settings);
+    let _ = film_from_bytes;
+    s.stop().await;
+}
+
+#[tokio::test]
+async fn in_process_workers_match_local_render() {
+    let s = Server::start(|_| {}).await;
+    let c = http();
+    let o = SettingsOverrides {
+        tile: Some(5),
+        samples_per_pass: Some(3),
+        ..small()
+    };
+    let (stop_tx, stop_rx) = tokio::sync::watch::channel(false);
+    let mut handles = Vec::new();
+    for i in 0..2 {
+        let mut rx = stop_rx.clone();
+        handles.push(tokio::spawn(worker::run(
+            WorkerConfig {
+                coordinator: s.url.clone(),
+                token: None,
+                threads: 2,
+                name: format!("w{i}"),
+            },
+            async move {
+                let _ = rx.wait_for(|v| *v).await;
+            },
+        )));
+    }
+    let client = portalfarm::farm::client::Client::new(&s.url, None).expect("client");
+    let j = submit_ok(&c, &s.url, &o, 0).await;
+    let done = tokio::time::timeout(Duration::from_secs(30), client.wait(&j.id, |_| {}))
+        .await
+        .expect("in time")
+        .expect("completed");
+    assert_eq!(done.progress.units_done, done.progress.units_total);
+    let img = client
+        .image(&j.id, portalfarm::farm::image::ImageFormat::Pfm)
+        .await
+        .expect("image");
+    let (_, film) = local_render(SCENE, &o);
+    assert_eq!(img, pfm(&film));
+    let _ = stop_tx.send(true);
+    for h in handles {
+        h.await.expect("join").expect("worker ok");
+    }
+    s.stop().await;
+}
