@@ -543,6 +543,16 @@ fn limits_are_enforced_while_parsing() {
     assert_eq!(e.line, Some(17), "{e}");
 
     let limits = Limits {
+        max_meshes: 1,
+        ..Limits::default()
+    };
+    let text =
+        format!("{BASE}v 0 0 0\nv 1 0 0\nv 1 1 0\nusemtl white\no a\nf 1 2 3\no b\nf 1 2 3\n");
+    let e = parse_str_with_limits(&text, None, &limits).expect_err("too many meshes");
+    assert_eq!(e.line, Some(18), "{e}");
+    assert!(e.message.contains("more than 1 meshes"), "{e}");
+
+    let limits = Limits {
         max_scene_bytes: 10,
         ..Limits::default()
     };

@@ -20,7 +20,6 @@
 //!
 //! Nothing here panics on any input, and memory is bounded by the limits.
 
-use std::collections::HashMap;
 use std::fmt;
 use std::io::Read;
 use std::panic::{AssertUnwindSafe, catch_unwind};
@@ -235,8 +234,10 @@ impl Origin {
         }
     }
 
+    /// Earliest line first; problems without a line (line 0) last.
     fn sort_key(&self) -> (u32, u32) {
-        (self.line, self.mtl.as_ref().map_or(0, |m| m.1))
+        let line = if self.line == 0 { u32::MAX } else { self.line };
+        (line, self.mtl.as_ref().map_or(0, |m| m.1))
     }
 
     fn error(&self, message: String) -> SceneError {
@@ -250,6 +251,7 @@ impl Origin {
                     self.line
                 ),
             },
+            None if self.line == 0 => SceneError::whole(message),
             None => SceneError::at(self.line, &self.keyword, message),
         }
     }
@@ -1177,16 +1179,6 @@ fn prescan_mtl(text: &str, file: &Path, mtllib_line: u32) -> Result<Vec<u32>, Sc
         }
     }
     Ok(newmtl)
-}
-
-/// Shorthand used by tests and tools: a material-name lookup over a
-/// description (first definition wins).
-pub fn material_index(desc: &SceneDesc) -> HashMap<&str, usize> {
-    let mut map = HashMap::new();
-    for (i, m) in desc.materials.iter().enumerate() {
-        map.entry(m.name.as_str()).or_insert(i);
-    }
-    map
 }
 
 #[cfg(test)]

@@ -91,7 +91,8 @@ impl Default for Limits {
 /// Indices are positions in the corresponding `Vec` of [`SceneDesc`].
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub enum Item {
-    /// The scene as a whole (for example a count over its limit).
+    /// The scene as a whole (not used by the checks here; kept for front
+    /// ends that report whole-scene problems).
     Scene,
     Camera,
     /// `defaults.width` / `defaults.height`.
@@ -420,14 +421,14 @@ impl Checker<'_> {
     /// Checks materials; returns the map from name to index (first wins).
     fn materials<'d>(&mut self, desc: &'d SceneDesc) -> HashMap<&'d str, usize> {
         let mut names: HashMap<&str, usize> = HashMap::new();
-        if desc.materials.len() > self.limits.max_materials {
+        let max = self.limits.max_materials;
+        if let Some(m) = desc.materials.get(max) {
             self.push(
-                Item::Scene,
-                format!(
-                    "{} materials is above the limit of {}",
-                    desc.materials.len(),
-                    self.limits.max_materials
-                ),
+                Item::Material {
+                    index: max,
+                    name: m.name.clone(),
+                },
+                format!("more than {max} materials (the limit)"),
             );
         }
         for (index, m) in desc.materials.iter().enumerate() {
@@ -502,14 +503,14 @@ impl Checker<'_> {
     }
 
     fn meshes(&mut self, desc: &SceneDesc, materials: &HashMap<&str, usize>) {
-        if desc.meshes.len() > self.limits.max_meshes {
+        let max = self.limits.max_meshes;
+        if let Some(m) = desc.meshes.get(max) {
             self.push(
-                Item::Scene,
-                format!(
-                    "{} meshes is above the limit of {}",
-                    desc.meshes.len(),
-                    self.limits.max_meshes
-                ),
+                Item::Mesh {
+                    index: max,
+                    name: m.name.clone(),
+                },
+                format!("more than {max} meshes (the limit)"),
             );
         }
         let mut vertices = 0usize;
