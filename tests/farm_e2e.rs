@@ -1,0 +1,300 @@
+//! End to end with real processes: a coordinator and worker processes
+//! render `scenes/hallway.obj`, and the image must equal the local `render`
+//! bytes; also with a worker SIGKILLed or SIGTERMed mid-job, and with the
+//! coordinator SIGKILLed and restarted on the same data folder.
+
+use std::io::{BufRead, BufReader};
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+use portalfarm::farm::protocol::{Job, JobState};
+use serde_json::json;
+
+const BIN: &str = env!("CARGO_BIN_EXE_portalfarm");
+
+fn hallway() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("scenes/hallway.obj")
+}
+
+/// A child process killed when dropped (also when a test fails).
+struct Proc(Child);
+
+impl Drop for Proc {
+    fn drop(&mut self) {
+        let _ = self.0.kill();
+        let _ = self.0.wait();
+    }
+}
+
+impl Proc {
+    fn sigkill(&mut self) {
+        let _ = self.0.kill();
+        let _ = self.0.wait();
+    }
+    fn sigterm_and_wait(&mut self) {
+        let pid = self.0.id().to_string();
+        let st = Command::new("kill").args(["-TERM", &pid]).status();
+        assert!(st.is_ok_and(|s| s.success()), "kill -TERM");
+        let t0 = Instant::now();
+        loop {
+            if let Ok(Some(_)) = self.0.try_wait() {
+                return;
+            }
+            assert!(
+                t0.elapsed() < Duration::from_secs(10),
+                "worker did not stop on SIGTERM"
+            );
+            std::thread::sleep(Duration::from_millis(20));
+        }
+    }
+}
+
+/// Starts a coordinator; returns it and its base URL.
+fn coordinator(data: &Path, addr: &str, lease_ms: u64) -> (Proc, String) {
+    let log = std::fs::File::create(data.with_extension(format!("{}.log", std::process::id())))
+        .map(Stdio::from)
+        .unwrap_or_else(|_| Stdio::null());
+    let mut child = Command::new(BIN)
+        .args(["coordinator", "--addr", addr, "--data"])
+        .arg(data)
+        .args(["--lease-ms", &lease_ms.to_string(), "--poll-wait-ms", "500"])
+        .env("RUST_LOG", "warn")
+        .stdout(Stdio::piped())
+        .stderr(log)
+        .spawn()
+        .expect("spawn coordinator");
+    let out = child.stdout.take().expect("stdout");
+    let mut line = String::new();
+    BufReader::new(out).read_line(&mut line).expect("banner");
+    let url = line
+        .split_whitespace()
+        .find(|w| w.starts_with("http://"))
+        .unwrap_or_else(|| panic!("no URL in {line:?}"))
+        .to_string();
+    (Proc(child), url)
+}
+
+fn worker(url: &str, name: &str) -> Proc {
+    Proc(
+        Command::new(BIN)
+            .args([
+                "worker",
+                "--coordinator",
+                url,
+                "--threads",
+                "1",
+                "--name",
+                name,
+            ])
+            .env("RUST_LOG", "warn")
+            .stdout(Stdio::null())
+            .stderr(Stdio::null())
+            .spawn()
+            .expect("spawn worker"),
+    )
+}
+
+/// The local `render` command's PFM bytes.
+fn local_pfm(dir: &Path, opts: &[&str]) -> Vec<u8> {
+    let out = dir.join("local.pfm");
+    let st = Command::new(BIN)
+        .arg("render")
+        .arg(hallway())
+        .arg("-o")
+        .arg(&out)
+        .args(opts)
+        .arg("-q")
+        .stdout(Stdio::null())
+        .status()
+        .expect("render");
+    assert!(st.success());
+    std::fs::read(out).expect("local image")
+}
+
+fn client() -> reqwest::Client {
+    reqwest::Client::builder()
+        .timeout(Duration::from_secs(10))
+        .build()
+        .expect("client")
+}
+
+async fn submit(url: &str, settings: serde_json::Value) -> Job {
+    let scene = std::fs::read_to_string(hallway()).expect("scene");
+    let r = client()
+        .post(format!("{url}/v1/jobs"))
+        .json(&json!({"scene": scene, "settings": settings, "name": "e2e"}))
+        .send()
+        .await
+        .expect("submit");
+    assert_eq!(r.status(), 201);
+    r.json().await.expect("job")
+}
+
+/// The job, riding out a coordinator that is restarting.
+async fn poll(url: &str, id: &str) -> Option<Job> {
+    client()
+        .get(format!("{url}/v1/jobs/{id}"))
+        .send()
+        .await
+        .ok()?
+        .json()
+        .await
+        .ok()
+}
+
+async fn wait_until(url: &str, id: &str, secs: u64, what: &str, f: impl Fn(&Job) -> bool) -> Job {
+    let t0 = Instant::now();
+    loop {
+        if let Some(j) = poll(url, id).await {
+            assert_ne!(j.state, JobState::Failed, "{:?}", j.error);
+            if f(&j) {
+                return j;
+            }
+        }
+        assert!(
+            t0.elapsed() < Duration::from_secs(secs),
+            "timed out waiting for {what}"
+        );
+        tokio::time::sleep(Duration::from_millis(25)).await;
+    }
+}
+
+async fn farm_pfm(url: &str, id: &str) -> Vec<u8> {
+    client()
+        .get(format!("{url}/v1/jobs/{id}/image?format=pfm"))
+        .send()
+        .await
+        .expect("image")
+        .bytes()
+        .await
+        .expect("bytes")
+        .to_vec()
+}
+
+#[tokio::test]
+async fn coordinator_and_two_workers_match_local_render() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let (_c, url) = coordinator(&dir.path().join("data"), "127.0.0.1:0", 5000);
+    let _w1 = worker(&url, "w1");
+    let _w2 = worker(&url, "w2");
+    let out = dir.path().join("farm.pfm");
+    // Different tiling and passes than the local render: same bytes.
+    let st = Command::new(BIN)
+        .arg("submit")
+        .arg(hallway())
+        .args(["--server", &url, "--wait", "-o"])
+        .arg(&out)
+        .args(["--width", "48", "--height", "32", "--spp", "4"])
+        .args(["--tile", "10", "--samples-per-pass", "1"])
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .status()
+        .expect("submit");
+    assert!(st.success());
+    let farm = std::fs::read(&out).expect("farm image");
+    let local = local_pfm(
+        dir.path(),
+        &["--width", "48", "--height", "32", "--spp", "4"],
+    );
+    assert_eq!(farm, local, "farm image differs from local render");
+}
+
+const SLOW: [&str; 6] = ["--width", "48", "--height", "32", "--spp", "96"];
+
+fn slow_settings() -> serde_json::Value {
+    json!({"width": 48, "height": 32, "spp": 96, "tile": 16, "samples_per_pass": 8})
+}
+
+#[tokio::test]
+async fn worker_killed_or_stopped_mid_job() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    // A long lease: only an explicit release on SIGTERM frees a unit fast.
+    let (_c, url) = coordinator(&dir.path().join("data"), "127.0.0.1:0", 1500);
+    let local = local_pfm(dir.path(), &SLOW);
+
+    // SIGKILL: the lost unit comes back after its lease (1.5 s).
+    let mut a = worker(&url, "a");
+    let job = submit(&url, slow_settings()).await;
+    let seen = wait_until(&url, &job.id, 30, "first units", |j| {
+        j.progress.units_done >= 4
+    })
+    .await;
+    a.sigkill();
+    assert!(
+        seen.progress.units_done < seen.progress.units_total,
+        "killed after the end"
+    );
+    let _b = worker(&url, "b");
+    let done = wait_until(&url, &job.id, 40, "completion after SIGKILL", |j| {
+        j.state == JobState::Completed
+    })
+    .await;
+    assert_eq!(done.progress.units_done, done.progress.units_total);
+    assert_eq!(farm_pfm(&url, &job.id).await, local);
+}
+
+#[tokio::test]
+async fn worker_sigterm_releases_its_lease() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    // With a 60 s lease, finishing quickly proves the lease was released.
+    let (_c, url) = coordinator(&dir.path().join("data"), "127.0.0.1:0", 60_000);
+    let mut a = worker(&url, "a");
+    let job = submit(
+        &url,
+        json!({"width": 48, "height": 32, "spp": 32, "tile": 16, "samples_per_pass": 4}),
+    )
+    .await;
+    let seen = wait_until(&url, &job.id, 30, "first units", |j| {
+        j.progress.units_done >= 2
+    })
+    .await;
+    a.sigterm_and_wait();
+    let after = poll(&url, &job.id).await.expect("job");
+    assert!(seen.progress.units_done < after.progress.units_total);
+    let t0 = Instant::now();
+    let _b = worker(&url, "b");
+    wait_until(&url, &job.id, 30, "completion after SIGTERM", |j| {
+        j.state == JobState::Completed
+    })
+    .await;
+    assert!(t0.elapsed() < Duration::from_secs(30));
+    let local = local_pfm(
+        dir.path(),
+        &["--width", "48", "--height", "32", "--spp", "32"],
+    );
+    assert_eq!(farm_pfm(&url, &job.id).await, local);
+}
+
+#[tokio::test]
+async fn coordinator_killed_and_restarted_mid_job() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let data = dir.path().join("data");
+    let (mut c1, url) = coordinator(&data, "127.0.0.1:0", 2000);
+    let addr = url.trim_start_matches("http://").to_string();
+    let _w1 = worker(&url, "w1");
+    let _w2 = worker(&url, "w2");
+    let job = submit(&url, slow_settings()).await;
+    let before = wait_until(&url, &job.id, 30, "first units", |j| {
+        j.progress.units_done >= 6
+    })
+    .await;
+    c1.sigkill();
+    assert!(before.progress.units_done < before.progress.units_total);
+    // Same address and data folder; the workers reconnect by themselves.
+    let (_c2, url2) = coordinator(&data, &addr, 2000);
+    assert_eq!(url2, url);
+    let resumed = poll(&url, &job.id).await.expect("job survived the restart");
+    assert!(
+        resumed.progress.units_done >= before.progress.units_done,
+        "acknowledged units lost: {} < {}",
+        resumed.progress.units_done,
+        before.progress.units_done
+    );
+    let done = wait_until(&url, &job.id, 60, "completion after restart", |j| {
+        j.state == JobState::Completed
+    })
+    .await;
+    assert_eq!(done.progress.units_done, done.progress.units_total);
+    assert_eq!(farm_pfm(&url, &job.id).await, local_pfm(dir.path(), &SLOW));
+}
