@@ -287,6 +287,21 @@ async fn bad_requests_get_json_errors() {
         "too_large",
     )
     .await;
+    // A body past the transport limit is refused before it is parsed.
+    let r = c
+        .post(format!("{url}/v1/jobs"))
+        .header("content-type", "application/json")
+        .body(vec![b' '; 200_000])
+        .send()
+        .await
+        .expect("send");
+    err(r, 413, "too_large").await;
+    let r = c
+        .get(format!("{url}/v1/jobs/nope/image"))
+        .send()
+        .await
+        .expect("send");
+    err(r, 404, "not_found").await;
     // Malformed bodies.
     let r = c
         .post(format!("{url}/v1/jobs"))
