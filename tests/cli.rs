@@ -1,0 +1,124 @@
+//! The `portalfarm` command line, run as a user would run it.
+
+use std::path::Path;
+use std::process::Command;
+
+fn portalfarm() -> Command {
+    Command::new(env!("CARGO_BIN_EXE_portalfarm"))
+}
+
+fn render(scene: &str, out: &Path, extra: &[&str]) {
+    let o = portalfarm()
+        .args([
+            "render", scene, "-q", "--width", "40", "--height", "30", "--spp", "3", "-o",
+        ])
+        .arg(out)
+        .args(extra)
+        .output()
+        .expect("run portalfarm");
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let summary = String::from_utf8_lossy(&o.stdout);
+    assert!(
+        summary.contains("40x30, 3 spp") && summary.contains("rays/s"),
+        "{summary}"
+    );
+}
+
+/// `--tile` and `--threads` never change a byte (DESIGN.md section 3).
+#[test]
+fn tiles_and_threads_do_not_change_the_image() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    for scene in ["scenes/hallway.obj", "scenes/light.obj"] {
+        let a = dir.path().join("a.pfm");
+        let b = dir.path().join("b.pfm");
+        render(scene, &a, &["--tile", "8", "--threads", "1"]);
+        render(scene, &b, &["--tile", "64", "--threads", "2"]);
+        let (a, b) = (std::fs::read(a).expect("a"), std::fs::read(b).expect("b"));
+        assert_eq!(a.len(), 3 * 4 * 40 * 30 + "PF\n40 30\n-1.0\n".len());
+        assert!(a == b, "{scene}: images differ");
+    }
+}
+
+#[test]
+fn every_output_format_is_written() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    for ext in ["png", "pfm", "exr"] {
+        let out = dir.path().join(format!("x.{ext}"));
+        render("scenes/basic.obj", &out, &[]);
+        let bytes = std::fs::read(&out).expect("output");
+        let magic: &[u8] = match ext {
+            "png" => b"\x89PNG",
+            "pfm" => b"PF\n",
+            _ => b"\x76\x2f\x31\x01",
+        };
+        assert!(bytes.starts_with(magic), "{ext}");
+    }
+}
+
+#[test]
+fn bad_scene_fails_with_file_and_line() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let scene = dir.path().join("bad.obj");
+    std::fs::write(
+        &scene,
+        "camera 0 0 5 0 0 0 0 1 0 40\nmaterial m diffuse 1 1 1\nsphere 0 0 0 -1 m\n",
+    )
+    .expect("write");
+    let o = portalfarm()
+        .arg("render")
+        .arg(&scene)
+        .arg("-q")
+        .output()
+        .expect("run");
+    assert!(!o.status.success());
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(err.contains("bad.obj:3"), "{err}");
+    assert!(!err.contains("panicked"), "{err}");
+}
+
+#[test]
+fn convert_round_trips_through_json() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let json = dir.path().join("s.json");
+    let obj = dir.path().join("s.obj");
+    for scene in ["scenes/light-blocked.obj", "scenes/aerial.obj"] {
+        for (i, o) in [(scene.as_ref(), &json), (json.as_path(), &obj)] {
+            let st = portalfarm()
+                .arg("convert")
+                .arg(i)
+                .arg("-o")
+                .arg(o)
+                .status()
+                .expect("run");
+            assert!(st.success());
+        }
+        let a = portalfarm::scene::parse::load_file(Path::new(scene)).expect("original");
+        let b = portalfarm::scene::parse::load_file(&json).expect("json");
+        let c = portalfarm::scene::parse::load_file(&obj).expect("obj again");
+        assert_eq!(a, b);
+        assert_eq!(a, c);
+    }
+}
+
+#[test]
+fn debug_pixel_prints_one_sample() {
+    let o = portalfarm()
+        .args([
+            "render",
+            "scenes/basic.obj",
+            "--width",
+            "40",
+            "--height",
+            "30",
+            "--debug-pixel",
+            "20,15,0",
+        ])
+        .output()
+        .expect("run");
+    assert!(o.status.success());
+    let out = String::from_utf8_lossy(&o.stdout);
+    assert!(
+        out.starts_with("pixel (20, 15) sample 0: radiance"),
+        "{out}"
+    );
+}

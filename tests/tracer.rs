@@ -1,0 +1,386 @@
+//! Analytic and statistical checks of the tracer (issue 2).
+//!
+//! Each test builds a tiny scene and checks an answer known in closed form,
+//! or compares estimators with bounds computed from the samples.
+
+use glam::DVec3;
+use portalfarm::render::integrator::Context;
+use portalfarm::render::{Film, Limits};
+use portalfarm::render::{
+    IntegratorKind, PortalLight, RenderSettings, SettingsOverrides, render_frame, render_sample,
+};
+use portalfarm::scene::{Scene, parse};
+
+fn scene(text: &str) -> Scene {
+    let desc = parse::parse_str(text, None).unwrap_or_else(|e| panic!("test scene: {e}"));
+    Scene::build(&desc).unwrap_or_else(|e| panic!("test scene: {e}"))
+}
+
+fn settings(
+    w: u32,
+    h: u32,
+    spp: u32,
+    integrator: IntegratorKind,
+    pl: PortalLight,
+) -> RenderSettings {
+    SettingsOverrides {
+        width: Some(w),
+        height: Some(h),
+        spp: Some(spp),
+        integrator: Some(integrator),
+        portal_light: Some(pl),
+        ..Default::default()
+    }
+    .resolve(&Default::default(), &Limits::default())
+    .expect("valid settings")
+}
+
+fn mean_rgb(film: &Film) -> Vec<DVec3> {
+    film.pixels
+        .iter()
+        .map(|p| DVec3::from_array(p.mean().expect("every pixel sampled").map(f64::from)))
+        .collect()
+}
+
+/// A diffuse sphere of albedo `a` in a uniform background `L` returns
+/// exactly `a L`: one bounce, then every path escapes. With a pair of
+/// portals beside it the environment seen through them is still uniform,
+/// so the answer must not change for any estimator.
+#[test]
+fn furnace_diffuse_sphere_returns_albedo_times_background() {
+    let base = "camera 0 0 5  0 0 0  0 1 0  10\nbackground 0.7 0.7 0.7\nmaterial m diffuse 0.5 0.5 0.5\nsphere 0 0 0 1 m\n";
+    let with_portals =
+        format!("{base}portal a 3 0 0  0 1.5707963 0  1 b\nportal b -3 2 -4  1.0 0.6 0.3 0.4 a\n");
+    for text in [base.to_string(), with_portals] {
+        let sc = scene(&text);
+        for integrator in [IntegratorKind::Path, IntegratorKind::Reference] {
+            for pl in PortalLight::ALL {
+                let s = settings(9, 9, 8, integrator, pl);
+                let (film, stats) = render_frame(&sc, &s, &|_| {});
+                assert!(stats.non_finite.is_empty());
+                // The centre pixel sees only the sphere (fov 10 deg at 5).
+                let c = mean_rgb(&film)[4 * 9 + 4];
+                for ch in c.to_array() {
+                    assert!((ch - 0.35).abs() < 1e-6, "{integrator:?}/{pl:?}: {c}");
+                }
+            }
+        }
+    }
+}
+
+/// A point light seen only through a portal lights a diffuse floor with the
+/// irradiance of its virtual image: `E = I s^2 cos / D^2` with `s = r_P/r_Q`
+/// (here 2), `D` the distance to the image.
+///
+/// Layout: floor `y = 0` (albedo 0.6); portal P at (0, 3, 0) facing down,
+/// radius 1; its link Q at (10, -5, 0) facing down, radius 0.5; the light 1
+/// below Q. The floor hides the light from every floor point directly. The
+/// light's image through the pair sits at (0, 5, 0) (1 below Q, doubled,
+/// mirrored through P's disc by the back-to-back join).
+#[test]
+fn point_light_through_portal_gives_virtual_image_irradiance() {
+    let i = 10.0;
+    let albedo = 0.6;
+    for &(x, z) in &[(0.0, 0.0), (1.0, 0.5), (-0.7, -0.9)] {
+        let text = format!(
+            "camera {x} 1 {z}  {x} 0 {z}  0 0 -1  0.01\nbackground 0 0 0\nmaterial floor diffuse {albedo} {albedo} {albedo}\n\
+             plane 0 0 0 0 1 0 floor\npointlight 10 -6 0 {i} {i} {i}\n\
+             portal p 0 3 0  -1.5707963267949 1.5707963267949 0 1 q\nportal q 10 -5 0  -1.5707963267949 1.5707963267949 0.4 0.5 p\n"
+        );
+        let sc = scene(&text);
+        let zv = DVec3::new(0.0, 5.0, 0.0);
+        let xp = DVec3::new(x, 0.0, z);
+        let d2 = (zv - xp).length_squared();
+        let cos = (zv - xp).normalize().y;
+        let expected = albedo / std::f64::consts::PI * i * 4.0 * cos / d2;
+        for integrator in [IntegratorKind::Whitted, IntegratorKind::Path] {
+            for pl in [PortalLight::Image, PortalLight::Mis] {
+                let s = settings(1, 1, 4, integrator, pl);
+                let (film, _) = render_frame(&sc, &s, &|_| {});
+                let got = mean_rgb(&film)[0].x;
+                assert!(
+                    (got - expected).abs() < 1e-6 * expected,
+                    "{integrator:?}/{pl:?} at ({x},{z}): {got} vs {expected}"
+                );
+            }
+            // The paper's stochastic method cannot see a point light.
+            let s = settings(1, 1, 4, integrator, PortalLight::Stochastic);
+            let (film, _) = render_frame(&sc, &s, &|_| {});
+            assert_eq!(mean_rgb(&film)[0].x, 0.0);
+        }
+    }
+}
+
+/// A portal set into the floor wins over the coplanar floor everywhere
+/// inside its disc (no speckle), here and 1e5 from the origin.
+#[test]
+fn coplanar_floor_portal_shows_no_speckle() {
+    for off in [0.0, 1e5] {
+        let text = format!(
+            "camera {off} 4 {off}  {off} 0 {off}  0 0 -1  40\nbackground 1 1 1\nmaterial floor diffuse 0.5 0.5 0.5\n\
+             plane {off} 0 {off}  0 1 0 floor\n\
+             portal in {off} 0 {off}  1.5707963267949 1.5707963267949 0 1 out\n\
+             portal out {o2} 5 {off}  1.5707963267949 1.5707963267949 0 1 in\n",
+            o2 = off + 20.0
+        );
+        let sc = scene(&text);
+        // Whitted, no lights: the floor is black, the portal shows the sky.
+        let s = settings(48, 48, 4, IntegratorKind::Whitted, PortalLight::None);
+        let (film, _) = render_frame(&sc, &s, &|_| {});
+        let px = mean_rgb(&film);
+        let half = (20.0f64).to_radians().tan() * 4.0; // half the visible floor
+        let (mut inside, mut outside) = (0, 0);
+        for y in 0..48 {
+            for x in 0..48 {
+                // Floor position of the pixel centre (camera looks down -y, up -z).
+                let u = ((x as f64 + 0.5) / 24.0 - 1.0) * half;
+                let v = ((y as f64 + 0.5) / 24.0 - 1.0) * half;
+                let r = (u * u + v * v).sqrt();
+                let val = px[y * 48 + x].x;
+                if r < 0.9 {
+                    inside += 1;
+                    assert_eq!(
+                        val, 1.0,
+                        "speckle inside the disc at {x},{y} (offset {off})"
+                    );
+                } else if r > 1.1 {
+                    outside += 1;
+                    assert_eq!(
+                        val, 0.0,
+                        "portal outside the disc at {x},{y} (offset {off})"
+                    );
+                }
+            }
+        }
+        assert!(inside > 100 && outside > 100);
+    }
+}
+
+/// Two portals facing each other: every path ends at the portal-depth limit
+/// (the hall is black beyond it), finite everywhere, for every estimator.
+#[test]
+fn infinite_hallway_terminates_and_stays_finite() {
+    let text = "camera 0 1 3  0 1 -2  0 1 0  60\nbackground 0.2 0.3 0.5\nmaterial w diffuse 0.8 0.8 0.8\nmaterial l emissive 5 5 5\n\
+                plane 0 0 0 0 1 0 w\nquad -1 3 -1  2 0 0  0 0 2  l\n\
+                portal a 0 1 -4  0 0 0 1.5 b\nportal b 0 1 4  0 3.14159265358979 0 1.5 a\n";
+    let sc = scene(text);
+    for pl in PortalLight::ALL {
+        for integrator in [IntegratorKind::Whitted, IntegratorKind::Path] {
+            let mut s = settings(16, 12, 2, integrator, pl);
+            s.max_portal_depth = 12;
+            let (film, stats) = render_frame(&sc, &s, &|_| {});
+            assert!(stats.non_finite.is_empty(), "{pl:?}");
+            assert!(mean_rgb(&film).iter().all(|c| c.is_finite()));
+        }
+    }
+}
+
+/// `--debug-pixel` replays exactly the sample the tile loop computed.
+#[test]
+fn one_sample_replays_exactly() {
+    let sc = scene(
+        "camera 0 1 5  0 0 0  0 1 0  40\nbackground 0.5 0.5 0.5\nmaterial m diffuse 0.5 0.5 0.5\nmaterial l emissive 4 4 4\nplane 0 0 0 0 1 0 m\nsphere 0 1 0 0.5 l\n",
+    );
+    let s = settings(4, 4, 1, IntegratorKind::Path, PortalLight::Mis);
+    let (film, _) = render_frame(&sc, &s, &|_| {});
+    let ctx = Context::new(&sc, &s);
+    let (l, _) = render_sample(&ctx, 2, 3, 0);
+    let mut p = portalfarm::render::film::PixelSum::default();
+    p.add_sample(l.to_array());
+    assert_eq!(film.pixels[3 * 4 + 2], p);
+}
+
+/// Per-block means of `reps` independent renders (different seeds), and
+/// their standard errors, estimated from the replicates themselves.
+fn block_stats(sc: &Scene, base: &RenderSettings, reps: u64, block: u32) -> Vec<(f64, f64)> {
+    let (bw, bh) = (base.width / block, base.height / block);
+    let mut per_rep: Vec<Vec<f64>> = Vec::new();
+    for r in 0..reps {
+        let s = RenderSettings {
+            seed: base.seed + r,
+            ..base.clone()
+        };
+        let (film, stats) = render_frame(sc, &s, &|_| {});
+        assert!(stats.non_finite.is_empty());
+        let px = mean_rgb(&film);
+        let mut blocks = vec![0.0; (bw * bh) as usize];
+        for y in 0..base.height {
+            for x in 0..base.width {
+                let b = ((y / block).min(bh - 1) * bw + (x / block).min(bw - 1)) as usize;
+                let c = px[(y * base.width + x) as usize];
+                blocks[b] += (c.x + c.y + c.z) / 3.0 / f64::from(block * block);
+            }
+        }
+        per_rep.push(blocks);
+    }
+    let k = reps as f64;
+    (0..per_rep[0].len())
+        .map(|b| {
+            let m = per_rep.iter().map(|r| r[b]).sum::<f64>() / k;
+            let var = per_rep.iter().map(|r| (r[b] - m).powi(2)).sum::<f64>() / (k - 1.0);
+            (m, (var / k).sqrt())
+        })
+        .collect()
+}
+
+/// ln Gamma (Lanczos, g = 7), for the t distribution below.
+fn ln_gamma(x: f64) -> f64 {
+    const C: [f64; 9] = [
+        0.999_999_999_999_809_9,
+        676.520_368_121_885_1,
+        -1_259.139_216_722_402_8,
+        771.323_428_777_653_1,
+        -176.615_029_162_140_6,
+        12.507_343_278_686_905,
+        -0.138_571_095_265_720_12,
+        9.984_369_578_019_572e-6,
+        1.505_632_735_149_311_6e-7,
+    ];
+    let x = x - 1.0;
+    let t = x + 7.5;
+    let s: f64 = C[0] + (1..9).map(|i| C[i] / (x + i as f64)).sum::<f64>();
+    0.5 * (2.0 * std::f64::consts::PI).ln() + (x + 0.5) * t.ln() - t + s.ln()
+}
+
+/// Regularised incomplete beta `I_x(a, b)` by Lentz's continued fraction.
+fn inc_beta(x: f64, a: f64, b: f64) -> f64 {
+    if x <= 0.0 {
+        return 0.0;
+    }
+    if x >= 1.0 {
+        return 1.0;
+    }
+    if x > (a + 1.0) / (a + b + 2.0) {
+        return 1.0 - inc_beta(1.0 - x, b, a);
+    }
+    let front =
+        (ln_gamma(a + b) - ln_gamma(a) - ln_gamma(b) + a * x.ln() + b * (1.0 - x).ln()).exp() / a;
+    let (mut c, mut d) = (1.0, 1.0 - (a + b) * x / (a + 1.0));
+    d = 1.0 / if d.abs() < 1e-300 { 1e-300 } else { d };
+    let mut f = d;
+    for m in 1..300 {
+        let m = m as f64;
+        for num in [
+            m * (b - m) * x / ((a + 2.0 * m - 1.0) * (a + 2.0 * m)),
+            -(a + m) * (a + b + m) * x / ((a + 2.0 * m) * (a + 2.0 * m + 1.0)),
+        ] {
+            d = 1.0 + num * d;
+            d = 1.0 / if d.abs() < 1e-300 { 1e-300 } else { d };
+            c = 1.0 + num / c;
+            if c.abs() < 1e-300 {
+                c = 1e-300;
+            }
+            f *= c * d;
+        }
+        if (c * d - 1.0).abs() < 1e-15 {
+            break;
+        }
+    }
+    front * f
+}
+
+/// Two-sided critical value of Student's t with `df` degrees of freedom:
+/// `P(|T| > t) = alpha`.
+fn t_critical(df: f64, alpha: f64) -> f64 {
+    let tail = |t: f64| inc_beta(df / (df + t * t), df / 2.0, 0.5);
+    let (mut lo, mut hi) = (0.0, 1e3);
+    for _ in 0..200 {
+        let mid = 0.5 * (lo + hi);
+        if tail(mid) > alpha {
+            lo = mid
+        } else {
+            hi = mid
+        }
+    }
+    0.5 * (lo + hi)
+}
+
+#[test]
+fn t_critical_matches_tables() {
+    // Standard two-sided table values.
+    assert!((t_critical(10.0, 0.05) - 2.228).abs() < 1e-3);
+    assert!((t_critical(30.0, 0.01) - 2.750).abs() < 1e-3);
+    assert!((t_critical(1e6, 0.05) - 1.960).abs() < 1e-3);
+}
+
+/// Per block: Welch's t statistic of the difference of two renders, and the
+/// ratio of |t| to the critical value at per-comparison level `alpha`
+/// (above 1: significant).
+fn welch(a: &[(f64, f64)], b: &[(f64, f64)], n: f64, alpha: f64) -> Vec<f64> {
+    a.iter()
+        .zip(b)
+        .map(|(x, y)| {
+            let (va, vb) = (x.1 * x.1, y.1 * y.1);
+            if va + vb == 0.0 {
+                return if x.0 == y.0 { 0.0 } else { f64::INFINITY };
+            }
+            let t = (x.0 - y.0).abs() / (va + vb).sqrt();
+            let df = (va + vb).powi(2) / (va * va / (n - 1.0) + vb * vb / (n - 1.0));
+            t / t_critical(df, alpha)
+        })
+        .collect()
+}
+
+/// On the paper's light scenes, the unbiased estimators agree with the
+/// BSDF-only reference within bounds computed from the replicates (Welch's
+/// t per image block, Bonferroni-corrected to a family-wise false-alarm
+/// rate of 1e-3), and `naive` and `center` show their bias: some block
+/// differs significantly at the same level.
+#[test]
+fn estimators_agree_with_bsdf_only_reference_on_light_scenes() {
+    // Replicates with many samples each, so that the rare bright paths
+    // (caustics through the mirror spheres) land in most replicates and the
+    // variance estimated across replicates is not an underestimate.
+    const REPS: u64 = 32;
+    const BLOCKS: usize = 12;
+    // 2 scenes x 6 methods x 12 blocks comparisons.
+    let alpha = 1e-3 / (2.0 * 6.0 * BLOCKS as f64);
+    let mut report = Vec::new();
+    for file in ["scenes/light.obj", "scenes/light-blocked.obj"] {
+        let desc = parse::load_file(std::path::Path::new(file)).expect("scene");
+        let sc = Scene::build(&desc).expect("build");
+        let mut reference = settings(16, 12, 128, IntegratorKind::Reference, PortalLight::None);
+        reference.max_depth = 3;
+        reference.seed = 1 << 40;
+        let r = block_stats(&sc, &reference, REPS, 4);
+        assert_eq!(r.len(), BLOCKS);
+        for pl in PortalLight::ALL {
+            let mut s = settings(16, 12, 32, IntegratorKind::Path, pl);
+            s.max_depth = 3;
+            let e = block_stats(&sc, &s, REPS, 4);
+            let ratios = welch(&e, &r, REPS as f64, alpha);
+            let (worst, b) = ratios
+                .iter()
+                .copied()
+                .enumerate()
+                .map(|(i, v)| (v, i))
+                .fold((0.0, 0), |m, v| if v.0 > m.0 { v } else { m });
+            let line = format!(
+                "{file} {:>10}: max |t|/t_crit = {worst:5.2} (block {b}: {:.4} +- {:.4} vs reference {:.4} +- {:.4})",
+                pl.name(),
+                e[b].0,
+                e[b].1,
+                r[b].0,
+                r[b].1
+            );
+            println!("{line}");
+            report.push((pl, worst, line));
+        }
+    }
+    for (pl, worst, line) in &report {
+        match pl {
+            PortalLight::Naive | PortalLight::Center => {
+                // Biased by design: on at least one of the two scenes.
+                let any = report
+                    .iter()
+                    .filter(|(p, _, _)| p == pl)
+                    .any(|(_, w, _)| *w > 1.0);
+                assert!(any, "{pl:?} shows no bias: {line}");
+            }
+            _ => assert!(
+                *worst <= 1.0,
+                "unbiased estimator disagrees with the reference: {line}"
+            ),
+        }
+    }
+}
