@@ -384,3 +384,37 @@ fn estimators_agree_with_bsdf_only_reference_on_light_scenes() {
         }
     }
 }
+
+/// No non-finite pixel anywhere: every bundled scene, every estimator, both
+/// integrators.
+#[test]
+fn every_scene_and_estimator_stays_finite() {
+    let mut renders = 0;
+    for entry in std::fs::read_dir("scenes").expect("scenes/") {
+        let path = entry.expect("entry").path();
+        if path.extension().and_then(|e| e.to_str()) != Some("obj") {
+            continue;
+        }
+        let desc = parse::load_file(&path).expect("scene parses");
+        let sc = Scene::build(&desc).expect("scene builds");
+        for integrator in [IntegratorKind::Whitted, IntegratorKind::Path] {
+            for pl in PortalLight::ALL {
+                let s = settings(12, 9, 2, integrator, pl);
+                let (film, stats) = render_frame(&sc, &s, &|_| {});
+                assert!(
+                    stats.non_finite.is_empty(),
+                    "{}: {integrator:?}/{pl:?}: {:?}",
+                    path.display(),
+                    stats.non_finite
+                );
+                assert!(
+                    mean_rgb(&film)
+                        .iter()
+                        .all(|c| c.is_finite() && c.min_element() >= 0.0)
+                );
+                renders += 1;
+            }
+        }
+    }
+    assert!(renders >= 8 * 12, "only {renders} renders");
+}

@@ -222,4 +222,60 @@ mod tests {
         let back = Ray::new(p.center - p.n, p.n);
         assert!(p.intersect(&back, f64::INFINITY).is_none());
     }
+
+    #[test]
+    fn rim_rays_hit_or_miss_consistently() {
+        let (p, q) = pair();
+        let eye = p.center + p.n * 3.0 + p.t * 0.7;
+        let mut hits = 0;
+        for k in 0..4096 {
+            let a = k as f64 / 4096.0 * std::f64::consts::TAU;
+            // Exactly at the rim, and one part in 1e12 either side.
+            for s in [1.0 - 1e-12, 1.0, 1.0 + 1e-12] {
+                let target = p.point(s * a.cos(), s * a.sin());
+                let ray = Ray::new(eye, (target - eye).normalize());
+                match p.intersect(&ray, f64::INFINITY) {
+                    Some(h) => {
+                        hits += 1;
+                        // The decision is the one the local coordinates give,
+                        // and the exit lies on the linked disc.
+                        assert!(h.u * h.u + h.v * h.v <= 1.0);
+                        let out = p.teleport(&q, &ray, &h);
+                        let l = out.o - q.center;
+                        let r2 = (l.dot(q.b).powi(2) + l.dot(q.t).powi(2)) / (q.radius * q.radius);
+                        // The origin offset moves each coordinate by 2^14 ulps
+                        // (~1.5e-11 here), so allow that much off the rim.
+                        let slack =
+                            4.0 * 16384.0 * f64::EPSILON * q.center.abs().max_element().max(1.0)
+                                / q.radius;
+                        assert!(r2 <= 1.0 + slack, "exit off the disc: {r2}");
+                        assert!(out.d.dot(q.n) > 0.0 && out.d.is_finite());
+                    }
+                    None => assert!(s >= 1.0, "inside ray missed at {a}"),
+                }
+            }
+        }
+        assert!(hits >= 4096, "{hits}");
+    }
+
+    #[test]
+    fn grazing_rays_never_produce_nan() {
+        let (p, q) = pair();
+        for k in 0..2000 {
+            // |d . n| from 1e-1 down to 1e-300 and exactly 0.
+            let e = if k == 1999 {
+                0.0
+            } else {
+                10f64.powf(-(k as f64) * 0.15)
+            };
+            let d = (p.b - p.n * e).normalize();
+            let ray = Ray::new(p.center + p.n * e * 0.5 - p.b * 0.25, d);
+            if let Some(h) = p.intersect(&ray, f64::INFINITY) {
+                assert!(h.t.is_finite() && h.u.is_finite() && h.v.is_finite());
+                let out = p.teleport(&q, &ray, &h);
+                assert!(out.o.is_finite() && out.d.is_finite());
+                assert!(out.d.dot(q.n) >= 0.0);
+            }
+        }
+    }
 }
