@@ -1,0 +1,843 @@
+//! `portalfarm converge`: speed against error, per portal-lighting method.
+//!
+//! For each method and a ladder of sample counts (1, 2, 4, ... while the
+//! method's time budget lasts) the scene is rendered and timed, and the RMSE
+//! and relative MSE of its linear radiance against a reference image are
+//! measured (DESIGN.md section 5).
+//!
+//! The reference is rendered once, by default with the `path` integrator and
+//! `mis` portal lighting (the most efficient unbiased combination; the
+//! BSDF-only `reference` integrator cannot see point lights at all) at a
+//! high sample count, as two independent halves with different seeds. Their
+//! mean is the reference; half the RMSE between them estimates the
+//! reference's own RMSE. Both halves are cached under the output folder in
+//! files named by the reference's settings and a hash of the scene file and
+//! those settings, so later runs reuse them.
+//!
+//! Outputs: `convergence.csv` (scene, method, spp, seconds, rmse, relmse),
+//! `convergence.png` (RMSE against wall time, log-log, one line per method)
+//! and `convergence.md` (the table printed on standard output).
+
+use std::error::Error;
+use std::fmt::Write as _;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use crate::render::{
+    Film, IntegratorKind, Limits, PortalLight, RenderSettings, SettingsOverrides, render_frame,
+};
+use crate::scene::{Scene, SceneDesc};
+
+/// Denominator offset of the relative MSE: `(x - r)^2 / (r^2 + EPS)`.
+pub const RELMSE_EPS: f64 = 1e-2;
+
+#[derive(Debug, clap::Args)]
+pub struct ConvergeArgs {
+    /// Scene file (.obj-extended or .json).
+    pub scene: PathBuf,
+    /// Comma-separated methods: portal-light methods (none, naive, center,
+    /// stochastic, image, mis) with the `path` integrator, or `reference`
+    /// for the BSDF-only integrator.
+    #[arg(
+        long,
+        value_delimiter = ',',
+        value_parser = parse_method,
+        default_value = "none,naive,center,stochastic,image,mis"
+    )]
+    pub methods: Vec<Method>,
+    /// Wall-time budget per method, in seconds, for its whole spp ladder.
+    #[arg(long, default_value_t = 20.0)]
+    pub budget: f64,
+    /// Output folder (CSV, plot, table, cached reference).
+    #[arg(long, default_value = "converge-out")]
+    pub out: PathBuf,
+    /// Image width (default: the scene's, else the renderer's).
+    #[arg(long)]
+    pub width: Option<u32>,
+    /// Image height (default: the scene's, else the renderer's).
+    #[arg(long)]
+    pub height: Option<u32>,
+    /// Samples per pixel of the reference (in two halves of different seeds).
+    #[arg(long, default_value_t = 4096)]
+    pub ref_spp: u32,
+    /// Integrator of the reference.
+    #[arg(long, value_enum, default_value = "path")]
+    pub ref_integrator: IntegratorKind,
+    /// Portal-light method of the reference (unbiased: none, stochastic, image, mis).
+    #[arg(long, value_enum, default_value = "mis")]
+    pub ref_portal_light: PortalLight,
+    /// Surface bounces (default: the renderer's).
+    #[arg(long)]
+    pub max_depth: Option<u32>,
+    /// Points sampled per portal per shading point.
+    #[arg(long)]
+    pub portal_samples: Option<u32>,
+    /// Seed of the measured renders (the reference uses two others).
+    #[arg(long, default_value_t = 1)]
+    pub seed: u64,
+    /// Largest spp of the ladder.
+    #[arg(long, default_value_t = 65536)]
+    pub max_spp: u32,
+    /// Worker threads (default: all cores).
+    #[arg(long)]
+    pub threads: Option<usize>,
+}
+
+/// One line of the plot: an integrator and a portal-light method.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Method {
+    pub label: String,
+    pub integrator: IntegratorKind,
+    pub portal_light: PortalLight,
+}
+
+impl Method {
+    /// `naive` and `center` are biased by design (DESIGN.md section 2).
+    pub fn biased(&self) -> bool {
+        self.integrator != IntegratorKind::Reference
+            && matches!(self.portal_light, PortalLight::Naive | PortalLight::Center)
+    }
+}
+
+fn parse_method(s: &str) -> Result<Method, String> {
+    let s = s.trim();
+    if s == "reference" {
+        return Ok(Method {
+            label: "reference".into(),
+            integrator: IntegratorKind::Reference,
+            portal_light: PortalLight::None,
+        });
+    }
+    PortalLight::ALL
+        .into_iter()
+        .find(|m| m.name() == s)
+        .map(|m| Method {
+            label: m.name().into(),
+            integrator: IntegratorKind::Path,
+            portal_light: m,
+        })
+        .ok_or_else(|| {
+            format!("unknown method `{s}` (none, naive, center, stochastic, image, mis, reference)")
+        })
+}
+
+/// Linear RGB, row-major from the top row, three floats per pixel.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Image {
+    pub width: u32,
+    pub height: u32,
+    pub rgb: Vec<f32>,
+}
+
+impl Image {
+    pub fn from_film(film: &Film) -> Image {
+        let rgb = film
+            .pixels
+            .iter()
+            .flat_map(|p| p.mean().unwrap_or([0.0; 3]))
+            .collect();
+        Image {
+            width: film.width,
+            height: film.height,
+            rgb,
+        }
+    }
+
+    /// Per-value mean of two images of the same size.
+    pub fn average(a: &Image, b: &Image) -> Image {
+        Image {
+            width: a.width,
+            height: a.height,
+            rgb: a
+                .rgb
+                .iter()
+                .zip(&b.rgb)
+                .map(|(x, y)| 0.5 * (x + y))
+                .collect(),
+        }
+    }
+
+    pub fn mean(&self) -> f64 {
+        self.rgb.iter().map(|&v| f64::from(v)).sum::<f64>() / self.rgb.len().max(1) as f64
+    }
+
+    /// Little-endian PFM, rows bottom to top (what `render -o x.pfm` writes).
+    pub fn to_pfm(&self) -> Vec<u8> {
+        let mut out = format!("PF\n{} {}\n-1.0\n", self.width, self.height).into_bytes();
+        let row = self.width as usize * 3;
+        for y in (0..self.height as usize).rev() {
+            for v in &self.rgb[y * row..(y + 1) * row] {
+                out.extend_from_slice(&v.to_le_bytes());
+            }
+        }
+        out
+    }
+
+    /// Reads a colour PFM (either byte order).
+    pub fn from_pfm(bytes: &[u8]) -> Result<Image, String> {
+        let mut fields = Vec::new();
+        let mut pos = 0;
+        while fields.len() < 4 {
+            while pos < bytes.len() && bytes[pos].is_ascii_whitespace() {
+                pos += 1;
+            }
+            let start = pos;
+            while pos < bytes.len() && !bytes[pos].is_ascii_whitespace() {
+                pos += 1;
+            }
+            if start == pos {
+                return Err("PFM header is truncated".into());
+            }
+            fields.push(String::from_utf8_lossy(&bytes[start..pos]).into_owned());
+        }
+        pos += 1; // the single whitespace byte after the scale
+        if fields[0] != "PF" {
+            return Err(format!("not a colour PFM (magic `{}`)", fields[0]));
+        }
+        let num = |s: &str| s.parse::<u32>().map_err(|e| format!("PFM size `{s}`: {e}"));
+        let (width, height) = (num(&fields[1])?, num(&fields[2])?);
+        let scale: f64 = fields[3]
+            .parse()
+            .map_err(|e| format!("PFM scale `{}`: {e}", fields[3]))?;
+        let n = width as usize * height as usize * 3;
+        let data = bytes.get(pos..).unwrap_or_default();
+        if data.len() != n * 4 {
+            return Err(format!(
+                "PFM has {} data bytes, expected {}",
+                data.len(),
+                n * 4
+            ));
+        }
+        let floats: Vec<f32> = data
+            .chunks_exact(4)
+            .map(|c| {
+                let b = [c[0], c[1], c[2], c[3]];
+                if scale < 0.0 {
+                    f32::from_le_bytes(b)
+                } else {
+                    f32::from_be_bytes(b)
+                }
+            })
+            .collect();
+        let row = width as usize * 3;
+        let mut rgb = Vec::with_capacity(n);
+        for y in (0..height as usize).rev() {
+            rgb.extend_from_slice(&floats[y * row..(y + 1) * row]);
+        }
+        Ok(Image { width, height, rgb })
+    }
+}
+
+/// Error of `img` against `reference`.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Error2 {
+    pub rmse: f64,
+    pub relmse: f64,
+}
+
+/// RMSE and relative MSE over all pixels and channels.
+pub fn error(img: &Image, reference: &Image) -> Error2 {
+    let n = img.rgb.len().min(reference.rgb.len()).max(1) as f64;
+    let (mut se, mut rel) = (0.0, 0.0);
+    for (&x, &r) in img.rgb.iter().zip(&reference.rgb) {
+        let d = f64::from(x) - f64::from(r);
+        se += d * d;
+        rel += d * d / (f64::from(r) * f64::from(r) + RELMSE_EPS);
+    }
+    Error2 {
+        rmse: (se / n).sqrt(),
+        relmse: rel / n,
+    }
+}
+
+/// One measured render.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Point {
+    pub method: String,
+    pub spp: u32,
+    pub seconds: f64,
+    pub rmse: f64,
+    pub relmse: f64,
+}
+
+/// The reference and what is known of its own error.
+#[derive(Debug, Clone)]
+pub struct Reference {
+    pub image: Image,
+    pub description: String,
+    /// Estimated RMSE of the reference itself: RMSE(a, b) / 2.
+    pub rmse: f64,
+    /// Estimated relative MSE of the reference: relMSE(a, b) / 4.
+    pub relmse: f64,
+    pub seconds: f64,
+    pub cached: bool,
+}
+
+struct Renderer<'a> {
+    scene: &'a Scene,
+    desc: &'a SceneDesc,
+    pool: rayon::ThreadPool,
+    base: SettingsOverrides,
+}
+
+impl Renderer<'_> {
+    fn settings(
+        &self,
+        integrator: IntegratorKind,
+        portal_light: PortalLight,
+        spp: u32,
+        seed: u64,
+    ) -> Result<RenderSettings, Box<dyn Error>> {
+        let o = SettingsOverrides {
+            spp: Some(spp),
+            seed: Some(seed),
+            integrator: Some(integrator),
+            portal_light: Some(portal_light),
+            ..self.base.clone()
+        };
+        Ok(o.resolve(&self.desc.defaults, &Limits::default())?)
+    }
+
+    /// Renders and times one image (tracing only: the scene is built once).
+    fn render(&self, settings: &RenderSettings) -> (Image, f64, usize) {
+        let start = Instant::now();
+        let (film, stats) = self
+            .pool
+            .install(|| render_frame(self.scene, settings, &|_| {}));
+        let secs = start.elapsed().as_secs_f64();
+        (Image::from_film(&film), secs, stats.non_finite.len())
+    }
+}
+
+fn warn_non_finite(n: usize, what: &str) {
+    if n > 0 {
+        eprintln!("warning: {what}: {n} non-finite samples (counted as zero)");
+    }
+}
+
+pub fn run(args: ConvergeArgs) -> Result<(), Box<dyn Error>> {
+    if !(args.budget.is_finite() && args.budget > 0.0) {
+        return Err(format!(
+            "--budget {}: must be a positive number of seconds",
+            args.budget
+        )
+        .into());
+    }
+    if args.ref_spp < 2 {
+        return Err("--ref-spp: must be at least 2 (two halves)".into());
+    }
+    if args.methods.is_empty() {
+        return Err("--methods: name at least one method".into());
+    }
+    if matches!(
+        args.ref_portal_light,
+        PortalLight::Naive | PortalLight::Center
+    ) && args.ref_integrator != IntegratorKind::Reference
+    {
+        return Err("--ref-portal-light: naive and center are biased; pick an unbiased one".into());
+    }
+    let (desc, scene) = super::load_scene(&args.scene)?;
+    let scene_bytes =
+        std::fs::read(&args.scene).map_err(|e| format!("{}: {e}", args.scene.display()))?;
+    let scene_name = args
+        .scene
+        .file_stem()
+        .map(|s| s.to_string_lossy().into_owned())
+        .unwrap_or_else(|| "scene".into());
+    std::fs::create_dir_all(&args.out).map_err(|e| format!("{}: {e}", args.out.display()))?;
+    let pool = rayon::ThreadPoolBuilder::new()
+        .num_threads(args.threads.unwrap_or(0))
+        .build()?;
+    let r = Renderer {
+        scene: &scene,
+        desc: &desc,
+        pool,
+        base: SettingsOverrides {
+            width: args.width,
+            height: args.height,
+            max_depth: args.max_depth,
+            portal_samples: args.portal_samples,
+            ..SettingsOverrides::default()
+        },
+    };
+
+    let reference = reference(&r, &args, &scene_name, &scene_bytes)?;
+    eprintln!(
+        "reference: {} ({}; {:.1} s); its estimated RMSE {:.3e}, relMSE {:.3e}",
+        reference.description,
+        if reference.cached {
+            "cached"
+        } else {
+            "rendered"
+        },
+        reference.seconds,
+        reference.rmse,
+        reference.relmse
+    );
+
+    let mut points = Vec::new();
+    for m in &args.methods {
+        let mut spent = 0.0;
+        let mut spp = 1u32;
+        loop {
+            let s = r.settings(m.integrator, m.portal_light, spp, args.seed)?;
+            let (img, secs, nf) = r.render(&s);
+            warn_non_finite(nf, &format!("{} at {spp} spp", m.label));
+            spent += secs;
+            let e = error(&img, &reference.image);
+            eprintln!(
+                "{:>10} {:>6} spp {:>8.3} s  rmse {:.4e}  relmse {:.4e}",
+                m.label, spp, secs, e.rmse, e.relmse
+            );
+            points.push(Point {
+                method: m.label.clone(),
+                spp,
+                seconds: secs,
+                rmse: e.rmse,
+                relmse: e.relmse,
+            });
+            // The next rung takes about twice as long as this one.
+            if spent + 2.0 * secs > args.budget || spp >= args.max_spp {
+                break;
+            }
+            spp = spp.saturating_mul(2).min(args.max_spp);
+        }
+    }
+
+    let mut csv = String::from("scene,method,spp,seconds,rmse,relmse\n");
+    for p in &points {
+        let _ = writeln!(
+            csv,
+            "{scene_name},{},{},{:.6},{:.6e},{:.6e}",
+            p.method, p.spp, p.seconds, p.rmse, p.relmse
+        );
+    }
+    write_file(&args.out.join("convergence.csv"), csv.as_bytes())?;
+
+    let table = table(&scene_name, &args, &reference, &points);
+    print!("{table}");
+    write_file(&args.out.join("convergence.md"), table.as_bytes())?;
+
+    let png = args.out.join("convergence.png");
+    plot(&png, &scene_name, &args.methods, &points, reference.rmse)
+        .map_err(|e| format!("{}: {e}", png.display()))?;
+    eprintln!(
+        "wrote {}, {} and {}",
+        args.out.join("convergence.csv").display(),
+        args.out.join("convergence.md").display(),
+        png.display()
+    );
+    Ok(())
+}
+
+fn write_file(path: &Path, bytes: &[u8]) -> Result<(), Box<dyn Error>> {
+    std::fs::write(path, bytes).map_err(|e| format!("{}: {e}", path.display()).into())
+}
+
+/// Renders the reference as two halves (or loads them from the cache).
+fn reference(
+    r: &Renderer,
+    args: &ConvergeArgs,
+    scene_name: &str,
+    scene_bytes: &[u8],
+) -> Result<Reference, Box<dyn Error>> {
+    let half = args.ref_spp / 2;
+    let seed_a = args.seed.wrapping_add(0x9e37_79b9_7f4a_7c15);
+    let seed_b = args.seed.wrapping_add(0x632b_e59b_d9b4_e019);
+    let sa = r.settings(args.ref_integrator, args.ref_portal_light, half, seed_a)?;
+    let sb = r.settings(args.ref_integrator, args.ref_portal_light, half, seed_b)?;
+    let mut h = blake3::Hasher::new();
+    h.update(scene_bytes);
+    h.update(serde_json::to_string(&sa)?.as_bytes());
+    h.update(serde_json::to_string(&sb)?.as_bytes());
+    let hash = h.finalize().to_hex();
+    let method = if sa.integrator == IntegratorKind::Reference {
+        "bsdf".to_string()
+    } else {
+        sa.portal_light.name().to_string()
+    };
+    let stem = format!(
+        "reference-{scene_name}-{}x{}-{}-{method}-{}spp-d{}-{}",
+        sa.width,
+        sa.height,
+        sa.integrator.name(),
+        2 * half,
+        sa.max_depth,
+        &hash.as_str()[..16]
+    );
+    let description = format!(
+        "{} integrator, portal light {method}, {} spp as two halves of {half} (seeds {seed_a:#x}, {seed_b:#x}), {}x{}, max depth {}",
+        sa.integrator.name(),
+        2 * half,
+        sa.width,
+        sa.height,
+        sa.max_depth
+    );
+    let path_a = args.out.join(format!("{stem}.a.pfm"));
+    let path_b = args.out.join(format!("{stem}.b.pfm"));
+    let path_json = args.out.join(format!("{stem}.json"));
+    let load = |p: &Path| -> Option<Image> {
+        let img = Image::from_pfm(&std::fs::read(p).ok()?).ok()?;
+        (img.width == sa.width && img.height == sa.height).then_some(img)
+    };
+    let (a, b, seconds, cached) = match (load(&path_a), load(&path_b)) {
+        (Some(a), Some(b)) => {
+            let seconds = std::fs::read(&path_json)
+                .ok()
+                .and_then(|j| serde_json::from_slice::<serde_json::Value>(&j).ok())
+                .and_then(|v| v["seconds"].as_f64())
+                .unwrap_or(f64::NAN);
+            (a, b, seconds, true)
+        }
+        _ => {
+            eprintln!("rendering the reference: {description}");
+            let (a, ta, nfa) = r.render(&sa);
+            let (b, tb, nfb) = r.render(&sb);
+            warn_non_finite(nfa + nfb, "reference");
+            write_file(&path_a, &a.to_pfm())?;
+            write_file(&path_b, &b.to_pfm())?;
+            (a, b, ta + tb, false)
+        }
+    };
+    let e = error(&a, &b);
+    let image = Image::average(&a, &b);
+    let reference = Reference {
+        description,
+        rmse: e.rmse / 2.0,
+        relmse: e.relmse / 4.0,
+        seconds,
+        cached,
+        image,
+    };
+    let meta = serde_json::json!({
+        "scene": args.scene.display().to_string(),
+        "description": reference.description,
+        "settings_a": sa,
+        "settings_b": sb,
+        "seconds": seconds,
+        "estimated_rmse": reference.rmse,
+        "estimated_relmse": reference.relmse,
+        "mean": reference.image.mean(),
+    });
+    write_file(&path_json, serde_json::to_string_pretty(&meta)?.as_bytes())?;
+    Ok(reference)
+}
+
+/// `log(y)` at `log(x)` on the piecewise-linear log-log curve through
+/// `pts` (sorted by x), or `None` outside it.
+fn interp_loglog(pts: &[(f64, f64)], x: f64) -> Option<f64> {
+    pts.windows(2).find_map(|w| {
+        let ((x0, y0), (x1, y1)) = (w[0], w[1]);
+        let (lo, hi) = (x0.min(x1), x0.max(x1));
+        if x < lo || x > hi {
+            return None;
+        }
+        if (x1 - x0).abs() == 0.0 {
+            return Some(y0);
+        }
+        let f = (x.ln() - x0.ln()) / (x1.ln() - x0.ln());
+        Some((y0.ln() + f * (y1.ln() - y0.ln())).exp())
+    })
+}
+
+/// A method's error/time curve, in ladder order.
+fn curve<'p>(points: &'p [Point], method: &str) -> Vec<&'p Point> {
+    points.iter().filter(|p| p.method == method).collect()
+}
+
+/// RMSE of a method at wall time `t`: interpolated on its curve, else
+/// extrapolated with the Monte Carlo rate `rmse ~ t^-1/2` (flagged).
+fn rmse_at(c: &[&Point], t: f64) -> Option<(f64, bool)> {
+    let pts: Vec<(f64, f64)> = c.iter().map(|p| (p.seconds, p.rmse)).collect();
+    if let Some(v) = interp_loglog(&pts, t) {
+        return Some((v, false));
+    }
+    let first = c.first()?;
+    let last = c.last()?;
+    let anchor = if t < first.seconds { first } else { last };
+    Some((anchor.rmse * (anchor.seconds / t).sqrt(), true))
+}
+
+/// Time a method needs to reach RMSE `target`: the first crossing of its
+/// curve, else extrapolated with `t ~ rmse^-2` (flagged).
+fn time_to(c: &[&Point], target: f64) -> Option<(f64, bool)> {
+    let first = c.first()?;
+    if first.rmse <= target {
+        return Some((
+            first.seconds * (first.rmse / target).powi(2),
+            first.rmse < target,
+        ));
+    }
+    // Crossings on the (error, time) curve: error falls as time grows.
+    let pts: Vec<(f64, f64)> = c.iter().map(|p| (p.rmse, p.seconds)).collect();
+    for w in pts.windows(2) {
+        let ((e0, _), (e1, _)) = (w[0], w[1]);
+        if e1 <= target && target <= e0 {
+            return interp_loglog(w, target).map(|t| (t, false));
+        }
+    }
+    let last = c.last()?;
+    Some((last.seconds * (last.rmse / target).powi(2), true))
+}
+
+fn table(scene: &str, args: &ConvergeArgs, reference: &Reference, points: &[Point]) -> String {
+    let mut s = String::new();
+    let _ = writeln!(
+        s,
+        "### {scene}: error against time ({} s per method)\n",
+        args.budget
+    );
+    let _ = writeln!(
+        s,
+        "Reference: {}; rendered in {:.1} s; its own estimated RMSE {:.3e} and relMSE {:.3e} (from the difference of its two halves), mean radiance {:.4}.\n",
+        reference.description,
+        reference.seconds,
+        reference.rmse,
+        reference.relmse,
+        reference.image.mean()
+    );
+    let stoch = curve(points, "stochastic");
+    let stoch_last = stoch.last().copied();
+    // Equal time: the longest single render every method reached.
+    let t_eq = args
+        .methods
+        .iter()
+        .filter_map(|m| curve(points, &m.label).last().map(|p| p.seconds))
+        .fold(f64::INFINITY, f64::min);
+    let stoch_eq = rmse_at(&stoch, t_eq).map(|v| v.0);
+    let _ = writeln!(
+        s,
+        "| method | spp reached | seconds | RMSE | relMSE | RMSE at {t_eq:.2} s (equal time) | RMSE / stochastic's at equal time | time to stochastic's RMSE{} | time vs stochastic |",
+        stoch_last
+            .map(|p| format!(" ({:.3e})", p.rmse))
+            .unwrap_or_default()
+    );
+    let _ = writeln!(s, "|---|---:|---:|---:|---:|---:|---:|---:|---:|");
+    for m in &args.methods {
+        let c = curve(points, &m.label);
+        let Some(last) = c.last() else { continue };
+        let eq = rmse_at(&c, t_eq);
+        let eq_s = eq
+            .map(|(v, x)| format!("{}{v:.3e}", if x { "~" } else { "" }))
+            .unwrap_or_else(|| "-".into());
+        let ratio = match (eq, stoch_eq) {
+            (Some((v, _)), Some(st)) if st > 0.0 => format!("{:.3}", v / st),
+            _ => "-".into(),
+        };
+        let (tt, tr) = match (stoch_last, time_to(&c, stoch_last.map_or(0.0, |p| p.rmse))) {
+            (Some(sl), Some((t, extrapolated))) => {
+                if m.biased() && extrapolated && last.rmse > sl.rmse {
+                    ("not reached (biased)".to_string(), "-".to_string())
+                } else {
+                    let mark = if extrapolated { "~" } else { "" };
+                    (
+                        format!("{mark}{t:.3} s"),
+                        format!("{mark}{:.3}", t / sl.seconds),
+                    )
+                }
+            }
+            _ => ("-".into(), "-".into()),
+        };
+        let _ = writeln!(
+            s,
+            "| {}{} | {} | {:.3} | {:.3e} | {:.3e} | {eq_s} | {ratio} | {tt} | {tr} |",
+            m.label,
+            if m.biased() { " (biased)" } else { "" },
+            last.spp,
+            last.seconds,
+            last.rmse,
+            last.relmse
+        );
+    }
+    let _ = writeln!(
+        s,
+        "\n`~`: extrapolated beyond the measured curve with the Monte Carlo rate (RMSE proportional to time^-1/2). Errors include the reference's own (measured MSE = true MSE + about {:.3e}).",
+        reference.rmse * reference.rmse
+    );
+    s
+}
+
+const COLORS: [(u8, u8, u8); 8] = [
+    (31, 119, 180),
+    (255, 127, 14),
+    (44, 160, 44),
+    (214, 39, 40),
+    (148, 103, 189),
+    (140, 86, 75),
+    (227, 119, 194),
+    (127, 127, 127),
+];
+
+fn register_font() -> Result<(), String> {
+    static FONT: std::sync::OnceLock<Result<(), String>> = std::sync::OnceLock::new();
+    FONT.get_or_init(|| {
+        plotters::style::register_font(
+            "sans-serif",
+            plotters::style::FontStyle::Normal,
+            dejavu::sans::regular(),
+        )
+        .map_err(|_| "cannot load the bundled DejaVu Sans font".to_string())
+    })
+    .clone()
+}
+
+/// RMSE against wall time, log-log, one line per method; the reference's
+/// own estimated RMSE as a dashed line.
+pub fn plot(
+    path: &Path,
+    scene: &str,
+    methods: &[Method],
+    points: &[Point],
+    ref_rmse: f64,
+) -> Result<(), Box<dyn Error>> {
+    use plotters::prelude::*;
+    register_font()?;
+    let pos = |v: f64| v.is_finite() && v > 0.0;
+    let xs: Vec<f64> = points
+        .iter()
+        .map(|p| p.seconds)
+        .filter(|&v| pos(v))
+        .collect();
+    let mut ys: Vec<f64> = points.iter().map(|p| p.rmse).filter(|&v| pos(v)).collect();
+    if pos(ref_rmse) {
+        ys.push(ref_rmse);
+    }
+    let range = |v: &[f64]| {
+        let lo = v.iter().copied().fold(f64::INFINITY, f64::min);
+        let hi = v.iter().copied().fold(0.0, f64::max);
+        if lo.is_finite() && hi > 0.0 {
+            (lo / 1.5, hi * 1.5)
+        } else {
+            (1e-3, 1.0)
+        }
+    };
+    let (x0, x1) = range(&xs);
+    let (y0, y1) = range(&ys);
+    let root = BitMapBackend::new(path, (900, 640)).into_drawing_area();
+    root.fill(&WHITE)?;
+    let mut chart = ChartBuilder::on(&root)
+        .caption(
+            format!("{scene}: RMSE against wall time"),
+            ("sans-serif", 24),
+        )
+        .margin(16)
+        .x_label_area_size(48)
+        .y_label_area_size(80)
+        .build_cartesian_2d((x0..x1).log_scale(), (y0..y1).log_scale())?;
+    chart
+        .configure_mesh()
+        .x_desc("wall time of one render (s)")
+        .y_desc("RMSE of linear radiance")
+        .x_label_formatter(&|v| format!("{v:.3}"))
+        .y_label_formatter(&|v| format!("{v:.1e}"))
+        .label_style(("sans-serif", 14))
+        .draw()?;
+    for (i, m) in methods.iter().enumerate() {
+        let (r, g, b) = COLORS[i % COLORS.len()];
+        let color = RGBColor(r, g, b);
+        let data: Vec<(f64, f64)> = curve(points, &m.label)
+            .iter()
+            .filter(|p| pos(p.seconds) && pos(p.rmse))
+            .map(|p| (p.seconds, p.rmse))
+            .collect();
+        let label = if m.biased() {
+            format!("{} (biased)", m.label)
+        } else {
+            m.label.clone()
+        };
+        chart
+            .draw_series(LineSeries::new(data, color.stroke_width(2)).point_size(3))?
+            .label(label)
+            .legend(move |(x, y)| {
+                PathElement::new(vec![(x, y), (x + 20, y)], color.stroke_width(2))
+            });
+    }
+    if pos(ref_rmse) {
+        chart
+            .draw_series(DashedLineSeries::new(
+                vec![(x0, ref_rmse), (x1, ref_rmse)],
+                6,
+                4,
+                BLACK.stroke_width(1),
+            ))?
+            .label("reference's own RMSE")
+            .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], BLACK));
+    }
+    chart
+        .configure_series_labels()
+        .background_style(WHITE.mix(0.85))
+        .border_style(BLACK)
+        .label_font(("sans-serif", 15))
+        .position(SeriesLabelPosition::LowerLeft)
+        .draw()?;
+    root.present()?;
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn pfm_round_trip() {
+        let img = Image {
+            width: 3,
+            height: 2,
+            rgb: (0..18).map(|i| i as f32 * 0.5).collect(),
+        };
+        assert_eq!(Image::from_pfm(&img.to_pfm()), Ok(img));
+    }
+
+    #[test]
+    fn pfm_rejects_garbage() {
+        assert!(Image::from_pfm(b"P6\n1 1\n255\n").is_err());
+        assert!(Image::from_pfm(b"PF\n2 2\n-1.0\n\0\0").is_err());
+        assert!(Image::from_pfm(b"PF\n").is_err());
+    }
+
+    #[test]
+    fn error_of_identical_images_is_zero() {
+        let a = Image {
+            width: 1,
+            height: 1,
+            rgb: vec![1.0, 2.0, 3.0],
+        };
+        let e = error(&a, &a);
+        assert_eq!((e.rmse, e.relmse), (0.0, 0.0));
+        let b = Image {
+            rgb: vec![2.0, 3.0, 4.0],
+            ..a.clone()
+        };
+        assert!((error(&b, &a).rmse - 1.0).abs() < 1e-12);
+    }
+
+    #[test]
+    fn methods_parse() {
+        assert_eq!(
+            parse_method("mis").map(|m| m.portal_light),
+            Ok(PortalLight::Mis)
+        );
+        assert!(parse_method("reference").is_ok_and(|m| !m.biased()));
+        assert!(parse_method("center").is_ok_and(|m| m.biased()));
+        assert!(parse_method("bogus").is_err());
+    }
+
+    #[test]
+    fn time_to_interpolates_and_extrapolates() {
+        let mk = |spp, seconds: f64, rmse: f64| Point {
+            method: "m".into(),
+            spp,
+            seconds,
+            rmse,
+            relmse: 0.0,
+        };
+        let pts = [mk(1, 1.0, 1.0), mk(4, 4.0, 0.5)];
+        let c: Vec<&Point> = pts.iter().collect();
+        let (t, x) = time_to(&c, 0.5).unwrap_or((0.0, true));
+        assert!(!x && (t - 4.0).abs() < 1e-9);
+        let (t, x) = time_to(&c, 0.25).unwrap_or((0.0, false));
+        assert!(x && (t - 16.0).abs() < 1e-9);
+        let (v, x) = rmse_at(&c, 2.0).unwrap_or((0.0, true));
+        assert!(!x && (v - 0.5f64.sqrt()).abs() < 1e-9);
+    }
+}
