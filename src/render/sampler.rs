@@ -4,17 +4,23 @@
 //! `(job seed, x, y, s, dimension)`: never of the tile, thread, worker or
 //! time. The first [`SOBOL_DIMS`] dimensions come from an Owen-scrambled
 //! Sobol sequence (`sobol_burley`) seeded by a hash of the pixel, which
-//! stratifies pixel, lens and first-bounce samples; later dimensions come from
-//! a counter-based hash, which never runs out.
+//! stratifies pixel, lens and first-bounce samples, where stratification
+//! pays; later dimensions come from a counter-based hash, which is several
+//! times cheaper and never runs out.
 
-/// Dimensions served by Sobol; the rest are hashed.
-pub const SOBOL_DIMS: u32 = sobol_burley::NUM_DIMENSIONS;
+/// Dimensions served by Sobol (camera and first bounce); the rest are
+/// hashed. Must stay below `sobol_burley::NUM_DIMENSIONS`.
+pub const SOBOL_DIMS: u32 = 12;
 
 #[derive(Debug, Clone)]
 pub struct Sampler {
     pixel_seed: u64,
     index: u32,
     dim: u32,
+    /// Sobol dimensions come four at a time (`sample_4d`, SIMD): the last
+    /// set computed, and which set it is (`u32::MAX`: none yet).
+    cache: [f32; 4],
+    cache_set: u32,
 }
 
 /// A 64-bit finaliser (SplitMix64 / Stafford variant 13).
@@ -40,6 +46,8 @@ impl Sampler {
             pixel_seed: mix64(mix64(seed ^ 0x5851_f42d_4c95_7f2d) ^ pixel),
             index,
             dim: 0,
+            cache: [0.0; 4],
+            cache_set: u32::MAX,
         }
     }
 
@@ -61,7 +69,12 @@ impl Sampler {
         self.dim = self.dim.wrapping_add(1);
         // Sobol supports 2^16 samples per pixel (settings enforce it).
         if d < SOBOL_DIMS && self.index < (1 << 16) {
-            let v = f64::from(sobol_burley::sample(self.index, d, self.pixel_seed as u32));
+            let set = d / 4;
+            if set != self.cache_set {
+                self.cache = sobol_burley::sample_4d(self.index, set, self.pixel_seed as u32);
+                self.cache_set = set;
+            }
+            let v = f64::from(self.cache[(d % 4) as usize]);
             // f32 in [0, 1) stays below 1 as f64.
             v.min(1.0 - f64::EPSILON)
         } else {
@@ -97,6 +110,8 @@ mod tests {
         let mut d = Sampler::new(7, 3, 4, 5);
         d.set_dimension(300);
         assert_eq!(d.next_1d(), va[300]);
+        d.set_dimension(5);
+        assert_eq!(d.next_1d(), va[5]);
     }
 
     #[test]

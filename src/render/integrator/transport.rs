@@ -19,8 +19,9 @@ use crate::scene::build::HitKind;
 
 /// Sobol dimensions used by the camera (pixel jitter, lens).
 pub const CAMERA_DIMS: u32 = 4;
-/// Sobol dimensions each bounce reads: direct light (3), BSDF (2), roulette.
-pub const BOUNCE_DIMS: u32 = 6;
+/// Sobol dimensions each bounce reads: direct light (3), BSDF (2), roulette
+/// (1), padded to two sets of four so the sets line up with `sample_4d`.
+pub const BOUNCE_DIMS: u32 = 8;
 
 /// The last rough vertex, kept to weight an emitter the BSDF sample hits.
 #[derive(Debug, Clone, Copy)]
