@@ -2,8 +2,10 @@
 //!
 //! - `render`: a local render with a progress bar and a one-line summary.
 //! - `convert`: scene files between the `.obj`-extended format and JSON.
+//! - `converge`: error against wall time per portal-light method ([`converge`]).
 //! - `serve`, `coordinator`, `worker`, `submit`: the farm roles ([`farm`]).
 
+pub mod converge;
 pub mod farm;
 
 use std::error::Error;
@@ -36,6 +38,8 @@ enum Command {
     Render(RenderArgs),
     /// Convert a scene between the .obj-extended format and JSON (by extension).
     Convert(ConvertArgs),
+    /// Error against wall time for each portal-lighting method.
+    Converge(converge::ConvergeArgs),
     /// Coordinator plus in-process workers, in one process.
     Serve(farm::ServeArgs),
     /// The coordinator alone (REST API, scheduler, store).
@@ -90,6 +94,7 @@ pub fn main() -> ExitCode {
     let result = match cli.command {
         Command::Render(a) => render(a),
         Command::Convert(a) => convert(a),
+        Command::Converge(a) => converge::run(a),
         Command::Serve(a) => farm::run_serve(a),
         Command::Coordinator(a) => farm::run_coordinator(a),
         Command::Worker(a) => farm::run_worker(a),
