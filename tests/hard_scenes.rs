@@ -1,0 +1,651 @@
+//! Hard cases for the portal tracer (issue 6, DESIGN.md section 1 numerics).
+//!
+//! Each scene in `scenes/hard/` is rendered at a tiny size with every
+//! portal-lighting method under both `whitted` and `path`; every render must
+//! have no non-finite sample and show the property its scene file describes.
+//! Each test prints how many renders (hard cases) it ran.
+
+use std::f64::consts::PI;
+use std::path::Path;
+
+use glam::{DMat3, DVec3};
+use portalfarm::render::integrator::{Context, SampleStats, radiance};
+use portalfarm::render::sampler::Sampler;
+use portalfarm::render::{
+    IntegratorKind, Limits, PortalLight, RenderSettings, SettingsOverrides, render_frame,
+};
+use portalfarm::scene::model::{SceneDesc, ShapeDesc};
+use portalfarm::scene::{Scene, parse};
+
+const INTEGRATORS: [IntegratorKind; 2] = [IntegratorKind::Whitted, IntegratorKind::Path];
+/// Exactness of the film: sums are fixed point with 2^32 steps per unit.
+const FIXED: f64 = 1e-9;
+
+fn load(name: &str) -> SceneDesc {
+    let path = Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("scenes/hard")
+        .join(name);
+    parse::load_file(&path).unwrap_or_else(|e| panic!("{name}: {e}"))
+}
+
+fn build(desc: &SceneDesc) -> Scene {
+    Scene::build(desc).unwrap_or_else(|e| panic!("build: {e}"))
+}
+
+fn settings(size: (u32, u32), spp: u32, i: IntegratorKind, pl: PortalLight) -> RenderSettings {
+    SettingsOverrides {
+        width: Some(size.0),
+        height: Some(size.1),
+        spp: Some(spp),
+        integrator: Some(i),
+        portal_light: Some(pl),
+        ..Default::default()
+    }
+    .resolve(&Default::default(), &Limits::default())
+    .expect("valid settings")
+}
+
+/// Renders and returns per-pixel mean radiance; no sample may be non-finite.
+fn render(scene: &Scene, s: &RenderSettings, what: &str) -> Vec<DVec3> {
+    let (film, stats) = render_frame(scene, s, &|_| {});
+    assert!(
+        stats.non_finite.is_empty(),
+        "{what} {:?}/{:?}: non-finite samples {:?}",
+        s.integrator,
+        s.portal_light,
+        &stats.non_finite[..stats.non_finite.len().min(5)]
+    );
+    film.pixels
+        .iter()
+        .map(|p| DVec3::from_array(p.mean().expect("pixel sampled").map(f64::from)))
+        .collect()
+}
+
+/// Every (integrator, portal-lighting method) pair.
+fn methods() -> impl Iterator<Item = (IntegratorKind, PortalLight)> {
+    INTEGRATORS
+        .into_iter()
+        .flat_map(|i| PortalLight::ALL.into_iter().map(move |pl| (i, pl)))
+}
+
+/// Distance from the axis, in the plane through the target, of pixel
+/// `(x, y)`'s centre for a square image of a camera looking straight at it
+/// from `dist` with vertical field of view `fov_deg`, and the width of a
+/// pixel there.
+fn radius_of_pixel(x: u32, y: u32, n: u32, fov_deg: f64, dist: f64) -> (f64, f64) {
+    let half = (fov_deg.to_radians() / 2.0).tan() * dist;
+    let h = f64::from(n) / 2.0;
+    let u = ((f64::from(x) + 0.5) / h - 1.0) * half;
+    let v = ((f64::from(y) + 0.5) / h - 1.0) * half;
+    ((u * u + v * v).sqrt(), 2.0 * half / f64::from(n))
+}
+
+/// The scene rotated by `angle` about the z axis and then moved by `off`.
+/// Portals: `Rz(a) Rz(theta) Ry(phi) Rz(rho) = Rz(a + theta) ...`.
+fn transform(desc: &SceneDesc, angle: f64, off: DVec3) -> SceneDesc {
+    let r = DMat3::from_rotation_z(angle);
+    let pt = |p: [f64; 3]| (r * DVec3::from_array(p) + off).to_array();
+    let v = |p: [f64; 3]| (r * DVec3::from_array(p)).to_array();
+    let mut d = desc.clone();
+    d.camera.eye = pt(d.camera.eye);
+    d.camera.target = pt(d.camera.target);
+    d.camera.up = v(d.camera.up);
+    for s in &mut d.shapes {
+        match s {
+            ShapeDesc::Sphere { center, .. } => *center = pt(*center),
+            ShapeDesc::Plane { point, normal, .. } => {
+                *point = pt(*point);
+                *normal = v(*normal);
+            }
+            ShapeDesc::Quad {
+                origin,
+                edge1,
+                edge2,
+                ..
+            } => {
+                *origin = pt(*origin);
+                *edge1 = v(*edge1);
+                *edge2 = v(*edge2);
+            }
+            ShapeDesc::Disc { center, normal, .. } => {
+                *center = pt(*center);
+                *normal = v(*normal);
+            }
+        }
+    }
+    for m in &mut d.meshes {
+        for p in &mut m.positions {
+            *p = pt(*p);
+        }
+    }
+    for l in &mut d.point_lights {
+        l.position = pt(l.position);
+    }
+    for p in &mut d.portals {
+        p.center = pt(p.center);
+        p.theta += angle;
+    }
+    d
+}
+
+fn report(case: &str, renders: usize, detail: &str) {
+    eprintln!("hard_scenes: {case}: {renders} renders ok; {detail}");
+}
+
+/// Grazing views: the eye a hair off the portal's plane, from both sides
+/// and exactly in it. Only the sky (0.5) and an emitter (2) can be seen, so
+/// every pixel lies in [0.5, 2]; a darker pixel is a lost or stuck ray.
+#[test]
+fn grazing_views_of_a_portal() {
+    let base = load("grazing.obj");
+    let mut renders = 0;
+    let mut through = 0;
+    for elev in [1e-2, 1e-5, 1e-9, 1e-14, 0.0, -1e-9, -1e-2] {
+        let mut desc = base.clone();
+        desc.camera.eye = [-5.0, 0.0, 5.0 * elev];
+        let scene = build(&desc);
+        for (i, pl) in methods() {
+            let px = render(&scene, &settings((16, 16), 4, i, pl), "grazing");
+            renders += 1;
+            for (k, c) in px.iter().enumerate() {
+                for ch in c.to_array() {
+                    assert!(
+                        (0.5 - FIXED..=2.0 + FIXED).contains(&ch),
+                        "grazing elev {elev:e} {i:?}/{pl:?}: pixel {k} = {c}"
+                    );
+                }
+                if c.x > 0.5 + FIXED {
+                    through += 1;
+                }
+            }
+        }
+    }
+    assert!(through > 0, "the emitter was never seen through the portal");
+    report(
+        "grazing",
+        renders,
+        &format!("{through} pixels saw the emitter through the portal"),
+    );
+}
+
+/// Rays at the rim: inside the disc exactly 1, outside exactly 0, rim pixels
+/// in [0, 1]; and single rays aimed at exact rim points give 0 or 1.
+#[test]
+fn rays_aimed_exactly_at_the_rim() {
+    let desc = load("rim.obj");
+    let scene = build(&desc);
+    let n = 32;
+    let mut renders = 0;
+    let mut rim_rays = 0;
+    let mut rim_through = 0;
+    for (i, pl) in methods() {
+        let s = settings((n, n), 4, i, pl);
+        let px = render(&scene, &s, "rim");
+        renders += 1;
+        for y in 0..n {
+            for x in 0..n {
+                let (r, w) = radius_of_pixel(x, y, n, 40.0, 4.0);
+                let c = px[(y * n + x) as usize];
+                for ch in c.to_array() {
+                    assert!((-FIXED..=1.0 + FIXED).contains(&ch), "rim: {x},{y} = {c}");
+                }
+                if r < 1.0 - 1.5 * w {
+                    assert_eq!(c, DVec3::ONE, "rim {i:?}/{pl:?}: speckle inside at {x},{y}");
+                } else if r > 1.0 + 1.5 * w {
+                    assert_eq!(c, DVec3::ZERO, "rim {i:?}/{pl:?}: light outside at {x},{y}");
+                }
+            }
+        }
+        // Rays from the eye through exact rim points (as exact as f64 is),
+        // including the four where u^2 + v^2 = 1 holds exactly.
+        let ctx = Context::new(&scene, &s);
+        let p = &scene.portals[0];
+        let eye = DVec3::new(0.0, 0.0, 4.0);
+        for k in 0..720 {
+            let a = f64::from(k) * PI / 360.0;
+            let (u, v) = match k % 180 {
+                0 => (a.cos().round(), a.sin().round()),
+                _ => (a.cos(), a.sin()),
+            };
+            let target = p.point(u, v);
+            let ray = portalfarm::geometry::Ray::new(eye, (target - eye).normalize());
+            let mut sampler = Sampler::new(1, 0, 0, k);
+            let mut st = SampleStats::default();
+            let l = radiance(&ctx, ray, &mut sampler, &mut st);
+            rim_rays += 1;
+            assert!(
+                l == DVec3::ZERO || l == DVec3::ONE,
+                "rim ray at ({u}, {v}) {i:?}/{pl:?}: {l}"
+            );
+            if l == DVec3::ONE {
+                rim_through += 1;
+            }
+        }
+    }
+    report(
+        "rim",
+        renders,
+        &format!("{rim_rays} exact-rim rays, {rim_through} went through"),
+    );
+}
+
+/// A portal set into the floor: every pixel well inside the disc shows the
+/// emitter on the far side (exactly 3), here and 1e5 from the origin.
+#[test]
+fn portal_set_into_the_floor() {
+    let base = load("floor.obj");
+    let n = 32;
+    let mut renders = 0;
+    let mut inside = 0;
+    for off in [DVec3::ZERO, DVec3::splat(1e5)] {
+        let scene = build(&transform(&base, 0.0, off));
+        for (i, pl) in methods() {
+            let px = render(&scene, &settings((n, n), 4, i, pl), "floor");
+            renders += 1;
+            for y in 0..n {
+                for x in 0..n {
+                    let (r, w) = radius_of_pixel(x, y, n, 40.0, 4.0);
+                    if r < 1.0 - 1.5 * w {
+                        inside += 1;
+                        let c = px[(y * n + x) as usize];
+                        assert!(
+                            (c - DVec3::splat(3.0)).abs().max_element() <= FIXED,
+                            "floor speckle at {x},{y} (offset {off}) {i:?}/{pl:?}: {c}"
+                        );
+                    }
+                }
+            }
+        }
+    }
+    report(
+        "floor",
+        renders,
+        &format!("{inside} pixels inside the disc, all showing the far side"),
+    );
+}
+
+/// Two portals facing each other 1e-6 apart: inside the discs every path
+/// ends at the portal-depth limit (exactly black); nothing leaks through the
+/// gap. Also 1e5 from the origin and at the largest allowed depth.
+#[test]
+fn facing_portals_a_hair_apart() {
+    let base = load("facing.obj");
+    let n = 24;
+    let mut renders = 0;
+    for off in [DVec3::ZERO, DVec3::splat(1e5)] {
+        let scene = build(&transform(&base, 0.0, off));
+        for (i, pl) in methods() {
+            for depth in [8, 32] {
+                if depth == 32 && pl != PortalLight::Mis {
+                    continue;
+                }
+                let mut s = settings((n, n), 2, i, pl);
+                s.max_portal_depth = depth;
+                let px = render(&scene, &s, "facing");
+                renders += 1;
+                for y in 0..n {
+                    for x in 0..n {
+                        let (r, w) = radius_of_pixel(x, y, n, 40.0, 5.0);
+                        if r < 1.0 - 1.5 * w {
+                            let c = px[(y * n + x) as usize];
+                            assert_eq!(
+                                c,
+                                DVec3::ZERO,
+                                "leak through the gap at {x},{y} (offset {off}) {i:?}/{pl:?}"
+                            );
+                        }
+                    }
+                }
+            }
+        }
+    }
+    report(
+        "facing",
+        renders,
+        "every disc pixel ended at the depth limit",
+    );
+}
+
+/// Portals of very different sizes (1e-3 and 1e3, both ways): the image
+/// through the pair equals the image of the world mapped by `T_{Q->P}`.
+/// Camera rays are the same in both, so pixels can differ only where a
+/// sample lies within rounding (~1e-12 of the view) of a sphere's outline:
+/// the expected number of such samples is far below one per frame; we allow
+/// one pixel per frame, off by at most one sample.
+#[test]
+fn portals_of_very_different_sizes() {
+    let n = 24;
+    let spp = 4;
+    let mut renders = 0;
+    let mut differing = 0;
+    for (portal, direct) in [
+        ("sizes-small.obj", "sizes-small-direct.obj"),
+        ("sizes-large.obj", "sizes-large-direct.obj"),
+    ] {
+        let a = build(&load(portal));
+        let b = build(&load(direct));
+        for (i, pl) in methods() {
+            let s = settings((n, n), spp, i, pl);
+            let pa = render(&a, &s, portal);
+            let pb = render(&b, &s, direct);
+            renders += 2;
+            let mut bad = 0;
+            for (k, (x, y)) in pa.iter().zip(&pb).enumerate() {
+                let d = (*x - *y).abs().max_element();
+                if d > FIXED {
+                    bad += 1;
+                    assert!(
+                        d <= 2.0 / f64::from(spp) + FIXED,
+                        "{portal} {i:?}/{pl:?}: pixel {k}: {x} vs {y}"
+                    );
+                }
+                // The emitters must actually be in view (not all sky).
+            }
+            assert!(bad <= 1, "{portal} {i:?}/{pl:?}: {bad} pixels differ");
+            differing += bad;
+            let lit = pa.iter().filter(|c| c.x > 0.5).count();
+            assert!(lit > 10 && lit < pa.len(), "{portal}: {lit} emitter pixels");
+        }
+    }
+    report(
+        "sizes",
+        renders,
+        &format!("{differing} pixels differed by one sample"),
+    );
+}
+
+/// ln Gamma (Lanczos, g = 7), for the t distribution.
+fn ln_gamma(x: f64) -> f64 {
+    const C: [f64; 9] = [
+        0.999_999_999_999_809_9,
+        676.520_368_121_885_1,
+        -1_259.139_216_722_402_8,
+        771.323_428_777_653_1,
+        -176.615_029_162_140_6,
+        12.507_343_278_686_905,
+        -0.138_571_095_265_720_12,
+        9.984_369_578_019_572e-6,
+        1.505_632_735_149_311_6e-7,
+    ];
+    let x = x - 1.0;
+    let t = x + 7.5;
+    let s: f64 = C[0] + (1..9).map(|i| C[i] / (x + i as f64)).sum::<f64>();
+    0.5 * (2.0 * PI).ln() + (x + 0.5) * t.ln() - t + s.ln()
+}
+
+/// Regularised incomplete beta `I_x(a, b)` (Lentz's continued fraction).
+fn inc_beta(x: f64, a: f64, b: f64) -> f64 {
+    if x <= 0.0 {
+        return 0.0;
+    }
+    if x >= 1.0 {
+        return 1.0;
+    }
+    if x > (a + 1.0) / (a + b + 2.0) {
+        return 1.0 - inc_beta(1.0 - x, b, a);
+    }
+    let front =
+        (ln_gamma(a + b) - ln_gamma(a) - ln_gamma(b) + a * x.ln() + b * (1.0 - x).ln()).exp() / a;
+    let tiny = |v: f64| if v.abs() < 1e-300 { 1e-300 } else { v };
+    let (mut c, mut d) = (1.0, 1.0 / tiny(1.0 - (a + b) * x / (a + 1.0)));
+    let mut f = d;
+    for m in 1..300 {
+        let m = f64::from(m);
+        for num in [
+            m * (b - m) * x / ((a + 2.0 * m - 1.0) * (a + 2.0 * m)),
+            -(a + m) * (a + b + m) * x / ((a + 2.0 * m) * (a + 2.0 * m + 1.0)),
+        ] {
+            d = 1.0 / tiny(1.0 + num * d);
+            c = tiny(1.0 + num / c);
+            f *= c * d;
+        }
+        if (c * d - 1.0).abs() < 1e-15 {
+            break;
+        }
+    }
+    front * f
+}
+
+/// Two-sided Student t critical value: `P(|T| > t) = alpha`.
+fn t_critical(df: f64, alpha: f64) -> f64 {
+    let tail = |t: f64| inc_beta(df / (df + t * t), df / 2.0, 0.5);
+    let (mut lo, mut hi) = (0.0, 1e4);
+    for _ in 0..200 {
+        let mid = 0.5 * (lo + hi);
+        if tail(mid) > alpha {
+            lo = mid
+        } else {
+            hi = mid
+        }
+    }
+    0.5 * (lo + hi)
+}
+
+#[test]
+fn t_critical_matches_tables() {
+    assert!((t_critical(10.0, 0.05) - 2.228).abs() < 2e-3);
+    assert!((t_critical(6.0, 0.01) - 3.707).abs() < 2e-3);
+}
+
+/// Block means (luminance) of one render, `block` x `block` pixels.
+fn blocks(px: &[DVec3], w: u32, h: u32, block: u32) -> Vec<f64> {
+    let mut out = Vec::new();
+    for by in (0..h).step_by(block as usize) {
+        for bx in (0..w).step_by(block as usize) {
+            let mut sum = 0.0;
+            let mut k = 0.0;
+            for y in by..(by + block).min(h) {
+                for x in bx..(bx + block).min(w) {
+                    sum += px[(y * w + x) as usize].dot(DVec3::splat(1.0 / 3.0));
+                    k += 1.0;
+                }
+            }
+            out.push(sum / k);
+        }
+    }
+    out
+}
+
+/// The whole scene moved 1e5 from the origin, and also rotated, renders the
+/// same as the original within the noise. The bound per block is Welch's
+/// two-sample t with the variances measured from `R` replicate renders of
+/// each scene (different seeds), Bonferroni-corrected over blocks, plus an
+/// allowance of two samples per block flipping across an edge (camera rays
+/// of the moved scene differ from the original's by rounding).
+#[test]
+fn scene_moved_far_and_rotated_matches_original() {
+    const R: u64 = 4;
+    const ALPHA: f64 = 1e-3;
+    let (w, h, spp, block) = (16u32, 12u32, 8u32, 4u32);
+    let base = load("moved-base.obj");
+    let variants = [
+        (
+            "moved 1e5",
+            transform(&base, 0.0, DVec3::new(1e5, -1e5, 1e5)),
+        ),
+        (
+            "rotated 0.7 and moved 1e5",
+            transform(&base, 0.7, DVec3::new(-1e5, 1e5, 1e5)),
+        ),
+    ];
+    let orig = build(&base);
+    let moved: Vec<(&str, Scene)> = variants.iter().map(|(n, d)| (*n, build(d))).collect();
+    let mut renders = 0;
+    let mut worst = 0.0f64;
+    let stats = |xs: &[Vec<f64>], b: usize| {
+        let m = xs.iter().map(|x| x[b]).sum::<f64>() / xs.len() as f64;
+        let v = xs.iter().map(|x| (x[b] - m).powi(2)).sum::<f64>() / (xs.len() as f64 - 1.0);
+        (m, v)
+    };
+    for (i, pl) in methods() {
+        let rep = |scene: &Scene| -> (Vec<Vec<f64>>, f64) {
+            let mut out = Vec::new();
+            let mut max_px = 0.0f64;
+            for seed in 0..R {
+                let mut s = settings((w, h), spp, i, pl);
+                s.seed = 1000 + seed;
+                let px = render(scene, &s, "moved");
+                max_px = px.iter().fold(max_px, |a, c| a.max(c.max_element()));
+                out.push(blocks(&px, w, h, block));
+            }
+            (out, max_px)
+        };
+        let (o, o_max) = rep(&orig);
+        renders += R as usize;
+        let nb = o[0].len();
+        let t = t_critical(2.0 * (R as f64) - 2.0, ALPHA / nb as f64);
+        for (name, scene) in &moved {
+            let (m, m_max) = rep(scene);
+            renders += R as usize;
+            for b in 0..nb {
+                let (mo, vo) = stats(&o, b);
+                let (mm, vm) = stats(&m, b);
+                let se = ((vo + vm) / R as f64).sqrt();
+                let flip = 2.0 * o_max.max(m_max) / f64::from(spp * block * block);
+                let bound = t * se + flip + FIXED;
+                let diff = (mm - mo).abs();
+                worst = worst.max(diff / bound);
+                assert!(
+                    diff <= bound,
+                    "{name} {i:?}/{pl:?}: block {b}: {mm} vs {mo} (bound {bound}: t {t:.1} se {se:e} flip {flip:e})"
+                );
+            }
+        }
+    }
+    report(
+        "moved/rotated",
+        renders,
+        &format!("worst block difference {worst:.2} of its bound"),
+    );
+}
+
+/// A chain of 12 portal pairs: visible through to the end iff the portal
+/// depth limit allows 12 traversals; otherwise black, never anything else.
+#[test]
+fn portal_chain_deeper_than_the_limit() {
+    let scene = build(&load("chain.obj"));
+    let mut renders = 0;
+    for (i, pl) in methods() {
+        for (depth, want) in [(8, 0.0), (11, 0.0), (12, 1.0), (32, 1.0)] {
+            let mut s = settings((12, 12), 2, i, pl);
+            s.max_portal_depth = depth;
+            let px = render(&scene, &s, "chain");
+            renders += 1;
+            for (k, c) in px.iter().enumerate() {
+                assert_eq!(
+                    *c,
+                    DVec3::splat(want),
+                    "chain of 12 with limit {depth} {i:?}/{pl:?}: pixel {k}"
+                );
+            }
+        }
+    }
+    report("chain", renders, "limits 8, 11 black; 12, 32 see the end");
+}
+
+/// Lights behind the linked portal: their virtual images lie in front of the
+/// entry portal, one behind every floor point that looks at it. No light can
+/// come through: every pixel is exactly 0. Control: with the lights moved in
+/// front of the linked portal the floor is lit by every method but
+/// `whitted`/`none` (which has no way to reach them).
+#[test]
+fn light_whose_virtual_image_lies_behind_the_viewer() {
+    let text = std::fs::read_to_string(
+        Path::new(env!("CARGO_MANIFEST_DIR")).join("scenes/hard/light-behind.obj"),
+    )
+    .expect("read");
+    let behind = build(&parse::parse_str(&text, None).expect("parse"));
+    let control_text = text
+        .replace("pointlight 50 4 0", "pointlight 50 2 0")
+        .replace("pointlight 50 7 0", "pointlight 50 1 0")
+        .replace(
+            "quad 49.5 4.5 -0.5  1 0 0  0 0 1  light",
+            "quad 49.5 1.5 -0.5  0 0 1  1 0 0  light",
+        );
+    assert_ne!(control_text, text);
+    let control = build(&parse::parse_str(&control_text, None).expect("parse"));
+    let mut renders = 0;
+    for (i, pl) in methods() {
+        let s = settings((16, 16), 4, i, pl);
+        let px = render(&behind, &s, "light-behind");
+        renders += 1;
+        for (k, c) in px.iter().enumerate() {
+            assert_eq!(
+                *c,
+                DVec3::ZERO,
+                "light behind q leaks {i:?}/{pl:?}: pixel {k}"
+            );
+        }
+        let px = render(&control, &s, "light-front");
+        renders += 1;
+        let total: f64 = px.iter().map(|c| c.x).sum();
+        if i == IntegratorKind::Whitted && pl == PortalLight::None {
+            assert_eq!(total, 0.0);
+        } else {
+            assert!(total > 0.0, "control not lit {i:?}/{pl:?}");
+        }
+    }
+    report("light-behind", renders, "no leak; control lit");
+}
+
+/// A mesh with degenerate triangles renders exactly like the same mesh with
+/// the zero-area triangles removed (they are never hit).
+#[test]
+fn mesh_with_degenerate_triangles() {
+    let desc = load("degenerate.obj");
+    let mut clean = desc.clone();
+    let mut removed = 0;
+    for m in &mut clean.meshes {
+        let pos = m.positions.clone();
+        let keep: Vec<bool> = m
+            .triangles
+            .iter()
+            .map(|t| {
+                let [a, b, c] = t.map(|k| DVec3::from_array(pos[k as usize]));
+                (b - a).cross(c - a) != DVec3::ZERO
+            })
+            .collect();
+        removed += keep.iter().filter(|k| !**k).count();
+        let mut it = keep.iter();
+        m.triangles.retain(|_| *it.next().unwrap_or(&true));
+        let mut it = keep.iter();
+        m.materials.retain(|_| *it.next().unwrap_or(&true));
+    }
+    assert_eq!(removed, 4, "the scene's four zero-area triangles");
+    let a = build(&desc);
+    let b = build(&clean);
+    let mut renders = 0;
+    for (i, pl) in methods() {
+        let s = settings((20, 15), 4, i, pl);
+        let pa = render(&a, &s, "degenerate");
+        let pb = render(&b, &s, "degenerate-clean");
+        renders += 2;
+        assert_eq!(
+            pa, pb,
+            "degenerate triangles changed the image {i:?}/{pl:?}"
+        );
+    }
+    report(
+        "degenerate",
+        renders,
+        &format!("{removed} zero-area triangles changed nothing"),
+    );
+}
+
+/// The count of hard cases, for the record.
+#[test]
+fn count_of_hard_cases() {
+    let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("scenes/hard");
+    let files = std::fs::read_dir(&dir)
+        .expect("scenes/hard")
+        .filter(|e| {
+            e.as_ref()
+                .is_ok_and(|e| e.path().extension().is_some_and(|x| x == "obj"))
+        })
+        .count();
+    eprintln!(
+        "hard_scenes: 9 hard cases (grazing, rim, floor, facing, sizes, moved/rotated, chain, light-behind, degenerate) in {files} scene files, each with {} integrator x method pairs",
+        INTEGRATORS.len() * PortalLight::ALL.len()
+    );
+    assert_eq!(files, 12);
+}
