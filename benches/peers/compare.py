@@ -128,7 +128,10 @@ def agreement(parts_a, parts_b, k):
     va = blocks(np.var(parts_a, axis=0, ddof=1), k) / (k * k * len(parts_a))
     vb = blocks(np.var(parts_b, axis=0, ddof=1), k) / (k * k * len(parts_b))
     diff = ba.mean(axis=0) - bb.mean(axis=0)
-    z = diff / np.sqrt(np.maximum(va + vb, 1e-30))
+    # Pixels without noise (the sky seen directly is exactly the background
+    # in both) differ only by float rounding: floor the variance there.
+    scale = np.maximum(np.abs(ba.mean(axis=0)), np.abs(bb.mean(axis=0)))
+    z = diff / np.sqrt(va + vb + (1e-5 * scale) ** 2 + 1e-30)
     mean_a = a.reshape(-1, 3).mean(axis=0)
     mean_b = b.reshape(-1, 3).mean(axis=0)
     se_a = np.array([p.reshape(-1, 3).mean(axis=0) for p in parts_a]).std(axis=0, ddof=1) / np.sqrt(len(parts_a))
@@ -173,6 +176,8 @@ def main():
     p.add_argument("--threads", type=int, default=0, help="threads for both (0: all cores)")
     p.add_argument("--variants", default="scalar_rgb,llvm_ad_rgb")
     p.add_argument("--out", default="benches/results/peers")
+    p.add_argument("--analyze-only", action="store_true",
+                   help="reuse the renders of results.json in --out; only recompute the comparison")
     args = p.parse_args()
     if args.worker:
         worker(args)
@@ -183,6 +188,11 @@ def main():
     import mitsuba as mi
 
     rows = []
+    if args.analyze_only:
+        with open(os.path.join(args.out, "results.json")) as f:
+            old = json.load(f)
+        rows = [{k: v for k, v in r.items() if not k.startswith("rmse") and k != "mean"} for r in old["rows"]]
+        spps = []
     for spp in spps:
         out = os.path.join(args.out, f"portalfarm-{spp}spp.exr")
         secs, wall = render_portalfarm(args, spp, 1, out)
@@ -199,14 +209,19 @@ def main():
     t0 = time.perf_counter()
     for i in range(args.ref_parts):
         out = os.path.join(args.out, f"ref-portalfarm-{args.ref_spp}spp-part{i}.exr")
-        render_portalfarm(args, args.ref_spp, 100 + i, out)
+        if not args.analyze_only:
+            render_portalfarm(args, args.ref_spp, 100 + i, out)
         ref_pf.append(read_exr(out))
     t_ref_pf = time.perf_counter() - t0
     jobs = [[args.ref_spp, 100 + i, os.path.join(args.out, f"ref-mitsuba-{args.ref_spp}spp-part{i}.exr")]
             for i in range(args.ref_parts)]
     t0 = time.perf_counter()
-    run_mitsuba(args, "llvm_ad_rgb" if "llvm_ad_rgb" in variants else variants[0], jobs)
+    if not args.analyze_only:
+        run_mitsuba(args, "llvm_ad_rgb" if "llvm_ad_rgb" in variants else variants[0], jobs)
     t_ref_mi = time.perf_counter() - t0
+    if args.analyze_only:
+        t_ref_pf = old["reference"]["seconds_portalfarm"]
+        t_ref_mi = old["reference"]["seconds_mitsuba"]
     ref_mi = [read_exr(j[2]) for j in jobs]
     agree, a, b, z = agreement(ref_pf, ref_mi, args.block)
     shared = 0.5 * (a + b)
@@ -247,13 +262,17 @@ def table(r):
         f"path tracer, max depth {r['max_depth_portalfarm']} bounces (Mitsuba max_depth {r['max_depth_mitsuba']}), "
         f"{r['threads']} threads",
         "",
-        "| renderer | spp | render seconds | portalfarm time / this | RMSE vs shared reference |",
-        "|---|---:|---:|---:|---:|",
+        "| renderer | spp | render seconds | portalfarm's time / this | RMSE vs shared reference "
+        "| seconds to portalfarm's RMSE at this spp (t × (RMSE / RMSE_pf)²) |",
+        "|---|---:|---:|---:|---:|---:|",
     ]
-    pf = {row["spp"]: row["seconds"] for row in r["rows"] if row["renderer"] == "portalfarm"}
+    pf = {row["spp"]: row for row in r["rows"] if row["renderer"] == "portalfarm"}
     for row in r["rows"]:
-        ratio = pf[row["spp"]] / row["seconds"] if row["seconds"] > 0 else float("nan")
-        lines.append(f"| {row['renderer']} | {row['spp']} | {row['seconds']:.3f} | {ratio:.2f} | {row['rmse_shared']:.4e} |")
+        p = pf[row["spp"]]
+        ratio = p["seconds"] / row["seconds"] if row["seconds"] > 0 else float("nan")
+        t_eq = row["seconds"] * (row["rmse_shared"] / p["rmse_shared"]) ** 2
+        lines.append(f"| {row['renderer']} | {row['spp']} | {row['seconds']:.3f} | {ratio:.2f} "
+                     f"| {row['rmse_shared']:.4e} | {t_eq:.3f} |")
     a = r["agreement"]
     ref = r["reference"]
     fmt = lambda v: "(" + ", ".join(f"{x:.5f}" for x in v) + ")"  # noqa: E731

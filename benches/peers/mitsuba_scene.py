@@ -18,7 +18,7 @@ dropped. The mapping, item by item:
   (portalfarm's emitters reflect nothing; Mitsuba would otherwise give them a
   default 0.5 diffuse BSDF).
 - plane: a `rectangle` scaled to PLANE_HALF_SIZE (portalfarm's plane is
-  infinite; at 1e5 units the edge sits far below one pixel of the horizon).
+  infinite; at 1e5 units its edge sits 2e-5 rad below the horizon, and the sliver of sky under it makes the horizon pixel row about 0.1% brighter than the infinite plane (the only disagreement left, see results.md); a 1e7 rectangle is worse: Mitsuba's float32 intersection then breaks up the floor).
 - quad O E1 E2: a `rectangle` whose local frame maps (x, y, z) to
   (E1/2, E2/2, unit(E1 x E2)) around the centre O + E1/2 + E2/2, so Mitsuba's
   +z normal is portalfarm's front `E1 x E2`.

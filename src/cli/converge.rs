@@ -37,7 +37,8 @@ pub struct ConvergeArgs {
     pub scene: PathBuf,
     /// Comma-separated methods: portal-light methods (none, naive, center,
     /// stochastic, image, mis) with the `path` integrator, or `reference`
-    /// for the BSDF-only integrator.
+    /// (alias `bsdf-only`, plotted as `bsdf-only`) for the BSDF-only
+    /// integrator.
     #[arg(
         long,
         value_delimiter = ',',
@@ -101,9 +102,9 @@ impl Method {
 
 fn parse_method(s: &str) -> Result<Method, String> {
     let s = s.trim();
-    if s == "reference" {
+    if s == "reference" || s == "bsdf-only" {
         return Ok(Method {
-            label: "reference".into(),
+            label: "bsdf-only".into(),
             integrator: IntegratorKind::Reference,
             portal_light: PortalLight::None,
         });
@@ -607,12 +608,12 @@ fn table(scene: &str, args: &ConvergeArgs, reference: &Reference, points: &[Poin
     let stoch_eq = rmse_at(&stoch, t_eq).map(|v| v.0);
     let _ = writeln!(
         s,
-        "| method | spp reached | seconds | RMSE | relMSE | RMSE at {t_eq:.2} s (equal time) | RMSE / stochastic's at equal time | time to stochastic's RMSE{} | time vs stochastic |",
+        "| method | spp reached | seconds | ms per spp | RMSE | relMSE | RMSE at {t_eq:.2} s (equal time) | RMSE / stochastic's at equal time | time to stochastic's RMSE{} | time vs stochastic |",
         stoch_last
             .map(|p| format!(" ({:.3e})", p.rmse))
             .unwrap_or_default()
     );
-    let _ = writeln!(s, "|---|---:|---:|---:|---:|---:|---:|---:|---:|");
+    let _ = writeln!(s, "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|");
     for m in &args.methods {
         let c = curve(points, &m.label);
         let Some(last) = c.last() else { continue };
@@ -640,11 +641,12 @@ fn table(scene: &str, args: &ConvergeArgs, reference: &Reference, points: &[Poin
         };
         let _ = writeln!(
             s,
-            "| {}{} | {} | {:.3} | {:.3e} | {:.3e} | {eq_s} | {ratio} | {tt} | {tr} |",
+            "| {}{} | {} | {:.3} | {:.1} | {:.3e} | {:.3e} | {eq_s} | {ratio} | {tt} | {tr} |",
             m.label,
             if m.biased() { " (biased)" } else { "" },
             last.spp,
             last.seconds,
+            1e3 * last.seconds / f64::from(last.spp.max(1)),
             last.rmse,
             last.relmse
         );
