@@ -1,0 +1,146 @@
+#!/bin/bash
+# portalfarm-healthcheck: the health probe of the portalfarm image, for every
+# role, with nothing but bash (the slim image has no curl).
+#
+#   portalfarm-healthcheck          the role's own check (Docker HEALTHCHECK,
+#                                   worker readiness): serve and coordinator:
+#                                   GET /healthz on the address they listen on;
+#                                   worker: GET /healthz of its coordinator;
+#                                   other commands (render, submit...): healthy
+#   portalfarm-healthcheck --alive  the portalfarm process exists and is
+#                                   neither stopped nor a zombie (worker
+#                                   liveness: it has no HTTP port of its own)
+#   portalfarm-healthcheck URL      GET URL answers 200
+#
+# The role and its --addr / --coordinator flags are read from the command
+# line of PID 1 (PORTALFARM_HEALTHCHECK_PID names another process); a flag
+# missing there falls back to PORTALFARM_ADDR / PORTALFARM_COORDINATOR and
+# then to the binary's defaults, as portalfarm itself resolves them.
+# Exit status 0 = healthy, 1 = unhealthy (with the reason on stderr).
+set -euo pipefail
+
+timeout_s=${PORTALFARM_HEALTHCHECK_TIMEOUT:-4}
+pid=${PORTALFARM_HEALTHCHECK_PID:-1}
+
+# Bound the whole check (a connect to an unreachable host can hang).
+if [[ -z ${_PORTALFARM_HEALTHCHECK_TIMED:-} ]] && command -v timeout >/dev/null; then
+    _PORTALFARM_HEALTHCHECK_TIMED=1 exec timeout "$timeout_s" bash "$0" "$@"
+fi
+
+die() {
+    echo "portalfarm-healthcheck: $*" >&2
+    exit 1
+}
+
+# http_get URL: succeeds when URL answers HTTP 200.
+http_get() {
+    local url=$1 rest hostport host port path status
+    [[ $url == http://* ]] || die "only http:// URLs are supported: $url"
+    rest=${url#http://}
+    hostport=${rest%%/*}
+    if [[ $rest == */* ]]; then path=/${rest#*/}; else path=/; fi
+    hostport=${hostport##*@}
+    if [[ $hostport == \[*\]* ]]; then
+        host=${hostport%%]*}
+        host=${host#[}
+        port=${hostport#*]}
+        port=${port#:}
+    elif [[ $hostport == *:* ]]; then
+        host=${hostport%:*}
+        port=${hostport##*:}
+    else
+        host=$hostport
+        port=80
+    fi
+    port=${port:-80}
+    exec 3<>"/dev/tcp/$host/$port" || die "cannot connect to $host:$port ($url)"
+    printf 'GET %s HTTP/1.1\r\nHost: %s\r\nConnection: close\r\n\r\n' "$path" "$hostport" >&3
+    IFS= read -r -t "$timeout_s" status <&3 || die "no answer from $url"
+    exec 3<&-
+    status=${status%$'\r'}
+    [[ $status =~ ^HTTP/1\.[01]\ 200( |$) ]] || die "$url answered: $status"
+}
+
+# A listen address as a URL to reach it from inside the container.
+local_url() {
+    local addr=$1 host port
+    port=${addr##*:}
+    host=${addr%:*}
+    case $host in
+        0.0.0.0) host=127.0.0.1 ;;
+        "[::]") host="[::1]" ;;
+    esac
+    echo "http://$host:$port"
+}
+
+cmdline=()
+if [[ -r /proc/$pid/cmdline ]]; then
+    mapfile -d '' -t cmdline </proc/"$pid"/cmdline
+fi
+
+# flag NAME: the value of --NAME on the process's command line, if any.
+flag() {
+    local i a
+    for ((i = 0; i < ${#cmdline[@]}; i++)); do
+        a=${cmdline[i]}
+        if [[ $a == "--$1" ]] && ((i + 1 < ${#cmdline[@]})); then
+            echo "${cmdline[i + 1]}"
+            return 0
+        elif [[ $a == "--$1="* ]]; then
+            echo "${a#*=}"
+            return 0
+        fi
+    done
+    return 1
+}
+
+case ${1:-} in
+    "")
+        role=
+        for a in "${cmdline[@]}"; do
+            case $a in
+                serve | coordinator | worker | submit | render | convert)
+                    role=$a
+                    break
+                    ;;
+            esac
+        done
+        case $role in
+            serve | coordinator)
+                addr=$(flag addr) || addr=${PORTALFARM_ADDR:-127.0.0.1:8080}
+                http_get "$(local_url "$addr")/healthz"
+                ;;
+            worker)
+                coord=$(flag coordinator) || coord=${PORTALFARM_COORDINATOR:-}
+                [[ -n $coord ]] || die "worker without --coordinator or PORTALFARM_COORDINATOR"
+                http_get "${coord%/}/healthz"
+                ;;
+            "")
+                # No portalfarm process found: say so, unless it is not us.
+                [[ ${#cmdline[@]} -gt 0 ]] || die "no process $pid"
+                die "process $pid is not a portalfarm server or worker: ${cmdline[*]}"
+                ;;
+            *) ;; # one-off commands have nothing to probe
+        esac
+        ;;
+    --alive)
+        [[ -r /proc/$pid/stat ]] || die "no process $pid"
+        read -r stat </proc/"$pid"/stat
+        state=${stat##*) }
+        state=${state%% *}
+        case $state in
+            Z | X | T | t) die "process $pid is in state $state" ;;
+        esac
+        [[ ${cmdline[0]:-} == *portalfarm* || ${cmdline[*]} == *" portalfarm "* ]] ||
+            die "process $pid is not portalfarm: ${cmdline[*]}"
+        ;;
+    http://*)
+        http_get "$1"
+        ;;
+    -h | --help)
+        sed -n '2,19s/^# \{0,1\}//p' "$0"
+        ;;
+    *)
+        die "usage: portalfarm-healthcheck [--alive | URL]"
+        ;;
+esac

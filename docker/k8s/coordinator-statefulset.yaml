@@ -1,0 +1,116 @@
+# The coordinator: one replica, never more (its state is one SQLite
+# database on the PersistentVolumeClaim made from volumeClaimTemplates).
+# tests/deploy.rs starts the binary with exactly these args and env.
+apiVersion: apps/v1
+kind: StatefulSet
+metadata:
+  name: portalfarm-coordinator
+  labels:
+    app.kubernetes.io/name: portalfarm
+    app.kubernetes.io/component: coordinator
+spec:
+  replicas: 1
+  serviceName: portalfarm-coordinator
+  selector:
+    matchLabels:
+      app.kubernetes.io/name: portalfarm
+      app.kubernetes.io/component: coordinator
+  persistentVolumeClaimRetentionPolicy:
+    whenDeleted: Retain
+    whenScaled: Retain
+  template:
+    metadata:
+      labels:
+        app.kubernetes.io/name: portalfarm
+        app.kubernetes.io/component: coordinator
+    spec:
+      # On SIGTERM the coordinator finishes in-flight requests, ends long
+      # polls and event streams and flushes its database.
+      terminationGracePeriodSeconds: 30
+      automountServiceAccountToken: false
+      securityContext:
+        runAsNonRoot: true
+        runAsUser: 10001
+        runAsGroup: 10001
+        fsGroup: 10001
+        seccompProfile:
+          type: RuntimeDefault
+      containers:
+        - name: coordinator
+          image: portalfarm:local
+          imagePullPolicy: IfNotPresent
+          args: ["coordinator"]
+          env:
+            - name: PORTALFARM_ADDR
+              value: "0.0.0.0:8080"
+            - name: PORTALFARM_DATA
+              value: /data
+            - name: PORTALFARM_TOKEN
+              valueFrom:
+                secretKeyRef:
+                  name: portalfarm-tokens
+                  key: client-token
+            - name: PORTALFARM_WORKER_TOKEN
+              valueFrom:
+                secretKeyRef:
+                  name: portalfarm-tokens
+                  key: worker-token
+            - name: RUST_LOG
+              value: info
+          ports:
+            - name: http
+              containerPort: 8080
+              protocol: TCP
+          # Reopening a large database may take a while.
+          startupProbe:
+            httpGet:
+              path: /healthz
+              port: http
+            periodSeconds: 2
+            failureThreshold: 60
+          livenessProbe:
+            httpGet:
+              path: /healthz
+              port: http
+            periodSeconds: 20
+            timeoutSeconds: 5
+            failureThreshold: 3
+          # Ready while its database is usable.
+          readinessProbe:
+            httpGet:
+              path: /readyz
+              port: http
+            periodSeconds: 10
+            timeoutSeconds: 5
+            failureThreshold: 3
+          resources:
+            requests:
+              cpu: 250m
+              memory: 256Mi
+            limits:
+              cpu: "1"
+              memory: 1Gi
+          securityContext:
+            allowPrivilegeEscalation: false
+            readOnlyRootFilesystem: true
+            capabilities:
+              drop: ["ALL"]
+          volumeMounts:
+            - name: data
+              mountPath: /data
+            - name: tmp
+              mountPath: /tmp
+      volumes:
+        - name: tmp
+          emptyDir: {}
+  volumeClaimTemplates:
+    - metadata:
+        name: data
+        labels:
+          app.kubernetes.io/name: portalfarm
+          app.kubernetes.io/component: coordinator
+      spec:
+        accessModes: ["ReadWriteOnce"]
+        resources:
+          requests:
+            storage: 5Gi
