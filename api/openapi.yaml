@@ -1,7 +1,7 @@
 openapi: 3.1.0
 info:
   title: portalfarm
-  description: A distributed tile render farm for scenes with viewing portals. Clients submit jobs and fetch images (tag `jobs`); workers lease work units, render them and send binary results (tag `worker`). Errors are JSON `{error, detail, line?}`.
+  description: A distributed tile render farm for scenes with viewing portals. Clients submit jobs and fetch images (tag `jobs`); workers lease work units, render them and send binary results (tag `worker`). Errors are JSON `{error, detail, line?}`. The web dashboard is served at `/` (not part of this document).
   license:
     name: MIT OR Apache-2.0
     identifier: MIT OR Apache-2.0
@@ -20,6 +20,23 @@ paths:
             application/json:
               schema:
                 $ref: '#/components/schemas/Health'
+  /metrics:
+    get:
+      tags:
+      - health
+      summary: |-
+        Prometheus metrics (text format 0.0.4). Protected by the client
+        (operator) token.
+      operationId: metrics
+      responses:
+        '200':
+          description: Prometheus text exposition
+          content:
+            text/plain:
+              schema:
+                type: string
+      security:
+      - client_token: []
   /readyz:
     get:
       tags:
@@ -246,7 +263,9 @@ paths:
       - jobs
       summary: |-
         The job's image. While it runs: finished units in place, the rest
-        transparent (alpha 0).
+        transparent (alpha 0). With `x0`, `y0`, `x1`, `y1` (all four): only that
+        rectangle (half-open, inside the frame), e.g. the `rect` of a `unit`
+        event, so a live view fetches what changed instead of the whole image.
       operationId: get_image
       parameters:
       - name: id
@@ -261,6 +280,38 @@ paths:
         required: false
         schema:
           type: string
+      - name: x0
+        in: query
+        description: Left edge of a rectangle (inclusive)
+        required: false
+        schema:
+          type: integer
+          format: int32
+          minimum: 0
+      - name: y0
+        in: query
+        description: Top edge of a rectangle (inclusive)
+        required: false
+        schema:
+          type: integer
+          format: int32
+          minimum: 0
+      - name: x1
+        in: query
+        description: Right edge of a rectangle (exclusive)
+        required: false
+        schema:
+          type: integer
+          format: int32
+          minimum: 0
+      - name: y1
+        in: query
+        description: Bottom edge of a rectangle (exclusive)
+        required: false
+        schema:
+          type: integer
+          format: int32
+          minimum: 0
       responses:
         '200':
           description: The image
@@ -313,6 +364,21 @@ paths:
             application/yaml:
               schema:
                 type: string
+  /v1/scenes:
+    get:
+      tags:
+      - jobs
+      summary: The scenes bundled with the server (`scenes/*.obj`), by name.
+      operationId: list_scenes
+      responses:
+        '200':
+          description: ''
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/SceneList'
+      security:
+      - client_token: []
   /v1/worker/lease:
     post:
       tags:
@@ -550,8 +616,59 @@ paths:
                 $ref: '#/components/schemas/ErrorBody'
       security:
       - worker_token: []
+  /v1/workers:
+    get:
+      tags:
+      - jobs
+      summary: 'The workers seen in the last hour: state, current units, throughput.'
+      operationId: list_workers
+      responses:
+        '200':
+          description: ''
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/WorkerList'
+      security:
+      - client_token: []
 components:
   schemas:
+    BundledScene:
+      type: object
+      description: One bundled scene (`scenes/*.obj`, embedded in the binary).
+      required:
+      - name
+      - description
+      - text
+      properties:
+        description:
+          type: string
+          description: The file's first comment line.
+        name:
+          type: string
+          description: File name without `.obj`, e.g. `hallway`.
+        text:
+          type: string
+          description: The scene text, ready to submit as `SubmitJob.scene`.
+    CurrentUnit:
+      type: object
+      description: A unit a worker holds a live lease on.
+      required:
+      - job_id
+      - unit
+      - rect
+      - samples
+      properties:
+        job_id:
+          type: string
+        rect:
+          $ref: '#/components/schemas/Rect'
+        samples:
+          $ref: '#/components/schemas/SampleRange'
+        unit:
+          type: integer
+          format: int32
+          minimum: 0
     ErrorBody:
       type: object
       description: Body of every error answer.
@@ -663,6 +780,13 @@ components:
           $ref: '#/components/schemas/JobState'
         timings:
           $ref: '#/components/schemas/Timings'
+        workers:
+          type: array
+          items:
+            $ref: '#/components/schemas/JobWorker'
+          description: |-
+            Workers whose results were merged into the image, with their unit
+            counts (since the coordinator last started).
     JobEvent:
       oneOf:
       - type: object
@@ -740,6 +864,22 @@ components:
       - completed
       - failed
       - canceled
+    JobWorker:
+      type: object
+      description: A worker's share of a job.
+      required:
+      - worker_id
+      - name
+      - units
+      properties:
+        name:
+          type: string
+        units:
+          type: integer
+          format: int64
+          minimum: 0
+        worker_id:
+          type: string
     Lease:
       type: object
       description: 'One work unit leased to a worker: a tile times a range of samples.'
@@ -1021,6 +1161,16 @@ components:
           type: integer
           format: int32
           minimum: 0
+    SceneList:
+      type: object
+      description: '`GET /v1/scenes` answer, by name.'
+      required:
+      - scenes
+      properties:
+        scenes:
+          type: array
+          items:
+            $ref: '#/components/schemas/BundledScene'
     SettingsOverrides:
       type: object
       description: The options a user may set; `None` means "scene default, else built-in".
@@ -1139,6 +1289,73 @@ components:
           format: int64
           description: When the first unit was leased.
           minimum: 0
+    WorkerList:
+      type: object
+      description: '`GET /v1/workers` answer, by name then id.'
+      required:
+      - workers
+      properties:
+        workers:
+          type: array
+          items:
+            $ref: '#/components/schemas/WorkerView'
+    WorkerState:
+      type: string
+      enum:
+      - idle
+      - rendering
+      - offline
+    WorkerView:
+      type: object
+      description: A worker as the coordinator sees it.
+      required:
+      - id
+      - name
+      - state
+      - slots
+      - current
+      - units_done
+      - samples_done
+      - last_seen_seconds
+      properties:
+        current:
+          type: array
+          items:
+            $ref: '#/components/schemas/CurrentUnit'
+          description: The units it is rendering now.
+        id:
+          type: string
+        last_seen_seconds:
+          type: number
+          format: double
+          description: Seconds since the worker last called the coordinator.
+        name:
+          type: string
+        samples_done:
+          type: integer
+          format: int64
+          description: Pixel samples of those units.
+          minimum: 0
+        samples_per_second:
+          type:
+          - number
+          - 'null'
+          format: double
+          description: |-
+            Recent rate (pixel samples per second, lease to result), smoothed
+            over its last units; absent before its first unit.
+        slots:
+          type: integer
+          format: int32
+          description: Units it renders at once.
+          minimum: 0
+        state:
+          $ref: '#/components/schemas/WorkerState'
+        units_done:
+          type: integer
+          format: int64
+          description: Units whose results were merged.
+          minimum: 0
   securitySchemes:
     client_token:
       type: http
@@ -1150,8 +1367,8 @@ components:
       description: Required when the server was started with a token; always off-loopback.
 tags:
 - name: jobs
-  description: Submitting, watching and fetching render jobs
+  description: Submitting, watching and fetching render jobs; bundled scenes; workers' status
 - name: worker
   description: 'The worker protocol: register, lease, heartbeat, result, release'
 - name: health
-  description: Liveness, readiness and this document
+  description: Liveness, readiness, Prometheus metrics and this document

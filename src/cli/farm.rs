@@ -32,7 +32,8 @@ pub struct CoordinatorOpts {
     /// Folder of the SQLite database (created if missing).
     #[arg(long, env = "PORTALFARM_DATA", default_value = "./portalfarm-data")]
     pub data: PathBuf,
-    /// Bearer token clients must send (`/v1/jobs...`).
+    /// Bearer token clients and operators must send (`/v1/jobs...`,
+    /// `/v1/scenes`, `/v1/workers`, `/metrics`; the dashboard asks for it).
     #[arg(long, env = "PORTALFARM_TOKEN", hide_env_values = true)]
     pub token: Option<String>,
     /// Bearer token workers must send (`/v1/worker/...`); must differ from --token.
@@ -232,7 +233,9 @@ fn print_banner(addr: SocketAddr, token: bool) {
     } else {
         ""
     };
+    println!("portalfarm dashboard: {url}/");
     println!("portalfarm API: {url}/v1/jobs  (OpenAPI document: {url}/v1/openapi.yaml)");
+    println!("metrics: {url}/metrics (Prometheus text; needs the client token when one is set)");
     println!("submit the bundled hallway scene:");
     println!(
         "  jq -Rs '{{scene: ., settings: {{width: 320, height: 240, spp: 16}}}}' scenes/hallway.obj \

@@ -48,6 +48,27 @@ pub fn encode(film: &Film, format: ImageFormat) -> Result<Vec<u8>, String> {
     }
 }
 
+/// The part of `film` inside `rect` (which must lie within it) as a film
+/// of its own: what `GET /v1/jobs/{id}/image?x0=..` encodes.
+pub fn crop(film: &Film, rect: Rect) -> Option<Film> {
+    if rect.x0 >= rect.x1 || rect.y0 >= rect.y1 || rect.x1 > film.width || rect.y1 > film.height {
+        return None;
+    }
+    let w = film.width as usize;
+    let mut pixels = Vec::with_capacity(rect.area());
+    for y in rect.y0 as usize..rect.y1 as usize {
+        let row = film
+            .pixels
+            .get(y * w + rect.x0 as usize..y * w + rect.x1 as usize)?;
+        pixels.extend_from_slice(row);
+    }
+    Some(Film {
+        width: rect.width(),
+        height: rect.height(),
+        pixels,
+    })
+}
+
 /// A whole film as one tile buffer (how the store keeps a finished film).
 pub fn film_to_bytes(film: &Film) -> Vec<u8> {
     TileBuffer {

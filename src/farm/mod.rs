@@ -18,13 +18,23 @@
 //! - [`client`]: submit a job, follow it, fetch its image (the `submit`
 //!   command).
 //! - [`scene_io`]: parsing, content hash and building of submitted scenes.
-//! - [`image`]: PNG/PFM/EXR bytes of a film, and films as stored bytes.
+//! - [`image`]: PNG/PFM/EXR bytes of a film (or of a rectangle of it), and
+//!   films as stored bytes.
+//! - [`metrics`]: counters and histograms, and their Prometheus text
+//!   (`GET /metrics`).
+//! - [`scenes`]: the bundled `scenes/*.obj`, embedded at compile time
+//!   (`GET /v1/scenes`).
+//! - `dashboard/`: the web dashboard served at `/` (plain HTML, JS and CSS
+//!   embedded with `include_str!`; no build step), routed by
+//!   [`coordinator::dashboard`].
 
 pub mod client;
 pub mod coordinator;
 pub mod image;
+pub mod metrics;
 pub mod protocol;
 pub mod scene_io;
+pub mod scenes;
 pub mod store;
 pub mod worker;
 

@@ -118,6 +118,18 @@ pub struct Job {
     /// How many non-finite samples were seen, and the first few of them.
     pub non_finite_count: u64,
     pub non_finite: Vec<NonFiniteSample>,
+    /// Workers whose results were merged into the image, with their unit
+    /// counts (since the coordinator last started).
+    #[serde(default)]
+    pub workers: Vec<JobWorker>,
+}
+
+/// A worker's share of a job.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize, ToSchema)]
+pub struct JobWorker {
+    pub worker_id: String,
+    pub name: String,
+    pub units: u64,
 }
 
 /// `GET /v1/jobs` answer, newest first.
@@ -143,6 +155,70 @@ pub struct ErrorBody {
 #[derive(Debug, Clone, Serialize, Deserialize, ToSchema)]
 pub struct Health {
     pub status: String,
+}
+
+/// One bundled scene (`scenes/*.obj`, embedded in the binary).
+#[derive(Debug, Clone, Serialize, Deserialize, ToSchema)]
+pub struct BundledScene {
+    /// File name without `.obj`, e.g. `hallway`.
+    pub name: String,
+    /// The file's first comment line.
+    pub description: String,
+    /// The scene text, ready to submit as `SubmitJob.scene`.
+    pub text: String,
+}
+
+/// `GET /v1/scenes` answer, by name.
+#[derive(Debug, Clone, Serialize, Deserialize, ToSchema)]
+pub struct SceneList {
+    pub scenes: Vec<BundledScene>,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, ToSchema)]
+#[serde(rename_all = "lowercase")]
+pub enum WorkerState {
+    /// Polling for work.
+    Idle,
+    /// Holding at least one live lease.
+    Rendering,
+    /// Not heard from for longer than a lease plus a long poll.
+    Offline,
+}
+
+/// A unit a worker holds a live lease on.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+pub struct CurrentUnit {
+    pub job_id: String,
+    pub unit: u32,
+    pub rect: Rect,
+    pub samples: SampleRange,
+}
+
+/// A worker as the coordinator sees it.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+pub struct WorkerView {
+    pub id: String,
+    pub name: String,
+    pub state: WorkerState,
+    /// Units it renders at once.
+    pub slots: u32,
+    /// The units it is rendering now.
+    pub current: Vec<CurrentUnit>,
+    /// Units whose results were merged.
+    pub units_done: u64,
+    /// Pixel samples of those units.
+    pub samples_done: u64,
+    /// Recent rate (pixel samples per second, lease to result), smoothed
+    /// over its last units; absent before its first unit.
+    pub samples_per_second: Option<f64>,
+    /// Seconds since the worker last called the coordinator.
+    pub last_seen_seconds: f64,
+}
+
+/// `GET /v1/workers` answer, by name then id.
+#[derive(Debug, Clone, Serialize, Deserialize, ToSchema)]
+pub struct WorkerList {
+    pub workers: Vec<WorkerView>,
 }
 
 // ---------------------------------------------------------------- events

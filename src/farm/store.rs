@@ -17,6 +17,8 @@ use std::thread::JoinHandle;
 use rusqlite::{Connection, OptionalExtension, params};
 use tokio::sync::oneshot;
 
+use crate::farm::metrics::{FAST_BUCKETS, Histogram};
+
 #[derive(Debug, thiserror::Error)]
 pub enum StoreError {
     #[error("sqlite: {0}")]
@@ -91,6 +93,8 @@ type Reply = oneshot::Sender<Result<(), String>>;
 type Batch = (Vec<Op>, Reply);
 
 pub struct Store {
+    /// How long durable commits take, as callers of [`Store::write`] wait.
+    pub db_write: Histogram,
     tx: Mutex<Option<mpsc::Sender<Batch>>>,
     writer: Mutex<Option<JoinHandle<()>>>,
     read: Mutex<Connection>,
@@ -151,6 +155,7 @@ impl Store {
             .name("farm-store".into())
             .spawn(move || writer_loop(wconn, rx))?;
         Ok(Store {
+            db_write: Histogram::new(FAST_BUCKETS),
             tx: Mutex::new(Some(tx)),
             writer: Mutex::new(Some(writer)),
             read: Mutex::new(read),
@@ -159,6 +164,13 @@ impl Store {
 
     /// Commits `ops` atomically; resolves once they are durable.
     pub async fn write(&self, ops: Vec<Op>) -> Result<(), StoreError> {
+        let t0 = std::time::Instant::now();
+        let r = self.write_inner(ops).await;
+        self.db_write.observe(t0.elapsed());
+        r
+    }
+
+    async fn write_inner(&self, ops: Vec<Op>) -> Result<(), StoreError> {
         let (reply, done) = oneshot::channel();
         {
             let tx = self.tx.lock().map_err(|_| StoreError::Closed)?;

@@ -15,6 +15,7 @@ use std::time::Duration;
 
 use reqwest::StatusCode;
 use tokio::sync::{OnceCell, watch};
+use tracing::Instrument;
 
 use crate::farm::protocol::{
     FailureReport, HeartbeatReply, Lease, LeaseRequest, RESULT_MEDIA_TYPE, RegisterWorker,
@@ -196,8 +197,8 @@ async fn slot_loop(w: Arc<Inner>, slot: usize) -> Result<(), WorkerError> {
             }
         };
         backoff = Duration::from_millis(100);
-        tracing::debug!(slot, lease = %lease.lease_id, job = %lease.job_id, unit = lease.unit, "leased");
-        work(&w, lease).await;
+        let span = tracing::info_span!("unit", slot, job = %lease.job_id, unit = lease.unit, lease = %lease.lease_id);
+        work(&w, lease).instrument(span).await;
     }
 }
 
@@ -221,6 +222,13 @@ async fn work(w: &Arc<Inner>, lease: Lease) {
     };
     let (settings, rect) = (lease.settings.clone(), lease.rect);
     let samples = lease.samples.start..lease.samples.end;
+    let pixel_samples = rect.area() as u64 * u64::from(samples.end - samples.start);
+    tracing::info!(
+        rect = %rect,
+        samples = %format!("{}..{}", samples.start, samples.end),
+        "rendering unit"
+    );
+    let t0 = std::time::Instant::now();
     let mut render =
         tokio::task::spawn_blocking(move || render_tile(&scene, &settings, rect, samples));
     let beat = Duration::from_millis(w.reg.heartbeat_ms.max(10));
@@ -238,7 +246,16 @@ async fn work(w: &Arc<Inner>, lease: Lease) {
         }
     };
     let tile = match outcome {
-        Ok(Ok(tile)) => tile,
+        Ok(Ok(tile)) => {
+            let secs = t0.elapsed().as_secs_f64();
+            tracing::info!(
+                ms = (secs * 1000.0).round() as u64,
+                samples_per_sec = (pixel_samples as f64 / secs.max(1e-9)).round() as u64,
+                rays = tile.rays,
+                "unit rendered"
+            );
+            tile
+        }
         Ok(Err(join)) => {
             let msg = if join.is_panic() {
                 "the renderer panicked".to_string()

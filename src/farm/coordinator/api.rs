@@ -17,18 +17,22 @@ use axum::routing::{get, post, put};
 use futures::{Stream, StreamExt};
 use serde::de::DeserializeOwned;
 use tokio::sync::broadcast;
+use tower_http::trace::TraceLayer;
+use tracing::Instrument;
 
 use super::error::ApiError;
 use super::scheduler::{JobEntry, MergeOutcome, NewJob, ResultTarget, new_id, now_ms};
 use super::{AppState, Shared};
 use crate::farm::image::{ImageFormat, encode};
+use crate::farm::metrics::Gauges;
 use crate::farm::protocol::{
-    FailureReport, Health, IDEMPOTENCY_HEADER, Job, JobEvent, JobList, JobState, Lease,
-    LeaseRequest, RegisterWorker, Registered, ResultReply, ResultStatus, SubmitJob,
+    BundledScene, FailureReport, Health, IDEMPOTENCY_HEADER, Job, JobEvent, JobList, JobState,
+    Lease, LeaseRequest, RegisterWorker, Registered, ResultReply, ResultStatus, SceneList,
+    SubmitJob, WorkerList, WorkerState,
 };
 use crate::farm::scene_io;
 use crate::farm::store::{JobRow, Op};
-use crate::render::{SettingsOverrides, TileBuffer};
+use crate::render::{Rect, SettingsOverrides, TileBuffer};
 
 type ApiResult<T> = Result<T, ApiError>;
 
@@ -40,6 +44,9 @@ pub fn router(state: AppState) -> Router {
         .route("/v1/jobs/{id}", get(get_job).delete(cancel_job))
         .route("/v1/jobs/{id}/image", get(get_image))
         .route("/v1/jobs/{id}/events", get(job_events))
+        .route("/v1/scenes", get(list_scenes))
+        .route("/v1/workers", get(list_workers))
+        .route("/metrics", get(metrics))
         .route_layer(middleware::from_fn_with_state(state.clone(), client_auth));
     let worker = Router::new()
         .route("/v1/worker/register", post(register))
@@ -51,6 +58,9 @@ pub fn router(state: AppState) -> Router {
         .route("/v1/worker/leases/{id}", axum::routing::delete(release))
         .route_layer(middleware::from_fn_with_state(state.clone(), worker_auth));
     Router::new()
+        .route("/", get(super::dashboard::index))
+        .route("/dashboard/app.js", get(super::dashboard::script))
+        .route("/dashboard/app.css", get(super::dashboard::style))
         .route("/healthz", get(healthz))
         .route("/readyz", get(readyz))
         .route("/v1/openapi.yaml", get(openapi_yaml))
@@ -60,6 +70,13 @@ pub fn router(state: AppState) -> Router {
         .method_not_allowed_fallback(method_not_allowed)
         // Handlers read bodies themselves, with their own limits.
         .layer(axum::extract::DefaultBodyLimit::max(body_limit))
+        // One span per request: method and path only (never headers, so
+        // never a token; never the query).
+        .layer(
+            TraceLayer::new_for_http().make_span_with(|req: &Request| {
+                tracing::info_span!("request", method = %req.method(), path = %req.uri().path())
+            }),
+        )
         .with_state(state)
 }
 
@@ -476,10 +493,16 @@ pub async fn cancel_job(
 }
 
 /// The job's image. While it runs: finished units in place, the rest
-/// transparent (alpha 0).
+/// transparent (alpha 0). With `x0`, `y0`, `x1`, `y1` (all four): only that
+/// rectangle (half-open, inside the frame), e.g. the `rect` of a `unit`
+/// event, so a live view fetches what changed instead of the whole image.
 #[utoipa::path(get, path = "/v1/jobs/{id}/image", tag = "jobs",
     params(("id" = String, Path, description = "Job id"),
-           ("format" = Option<String>, Query, description = "png (default, RGBA 8-bit sRGB), pfm (linear float RGB) or exr (linear float RGBA)")),
+           ("format" = Option<String>, Query, description = "png (default, RGBA 8-bit sRGB), pfm (linear float RGB) or exr (linear float RGBA)"),
+           ("x0" = Option<u32>, Query, description = "Left edge of a rectangle (inclusive)"),
+           ("y0" = Option<u32>, Query, description = "Top edge of a rectangle (inclusive)"),
+           ("x1" = Option<u32>, Query, description = "Right edge of a rectangle (exclusive)"),
+           ("y1" = Option<u32>, Query, description = "Bottom edge of a rectangle (exclusive)")),
     responses((status = 200, description = "The image", content((Vec<u8> = "image/png"), (Vec<u8> = "image/x-portable-floatmap"), (Vec<u8> = "image/x-exr"))),
               (status = 400, body = crate::farm::protocol::ErrorBody),
               (status = 404, body = crate::farm::protocol::ErrorBody)),
@@ -490,25 +513,116 @@ pub async fn get_image(
     RawQuery(q): RawQuery,
 ) -> ApiResult<Response> {
     let mut format = ImageFormat::Png;
+    let mut edges: [Option<u32>; 4] = [None; 4];
     for (k, v) in query_pairs(&q) {
-        match k.as_str() {
+        let edge = match k.as_str() {
             "format" => {
                 format = ImageFormat::from_name(&v).ok_or_else(|| {
                     ApiError::BadRequest(format!("unknown format {v}; use png, pfm or exr"))
-                })?
+                })?;
+                continue;
             }
+            "x0" => 0,
+            "y0" => 1,
+            "x1" => 2,
+            "y1" => 3,
             other => return Err(ApiError::BadRequest(format!("unknown parameter {other}"))),
-        }
+        };
+        let n = v
+            .parse::<u32>()
+            .map_err(|_| ApiError::BadRequest(format!("{k} must be a pixel coordinate")))?;
+        edges[edge] = Some(n);
     }
+    let rect = match edges {
+        [None, None, None, None] => None,
+        [Some(x0), Some(y0), Some(x1), Some(y1)] => Some(Rect::new(x0, y0, x1, y1)),
+        _ => {
+            return Err(ApiError::BadRequest(
+                "a rectangle needs all of x0, y0, x1 and y1".into(),
+            ));
+        }
+    };
     let film = s
-        .film(&id)
+        .film_region(&id, rect)
         .await?
         .ok_or_else(|| ApiError::NotFound(format!("no job {id}")))?;
     let bytes = tokio::task::spawn_blocking(move || encode(&film, format))
         .await
         .map_err(|e| ApiError::Unavailable(e.to_string()))?
         .map_err(ApiError::Unavailable)?;
-    Ok(([(header::CONTENT_TYPE, format.media_type())], bytes).into_response())
+    Ok((
+        [
+            (header::CONTENT_TYPE, format.media_type()),
+            (header::CACHE_CONTROL, "no-store"),
+        ],
+        bytes,
+    )
+        .into_response())
+}
+
+/// The scenes bundled with the server (`scenes/*.obj`), by name.
+#[utoipa::path(get, path = "/v1/scenes", tag = "jobs",
+    responses((status = 200, body = SceneList)),
+    security(("client_token" = [])))]
+pub async fn list_scenes() -> axum::Json<SceneList> {
+    let scenes = crate::farm::scenes::BUNDLED
+        .iter()
+        .map(|(name, text)| BundledScene {
+            name: (*name).to_string(),
+            description: crate::farm::scenes::description(text),
+            text: (*text).to_string(),
+        })
+        .collect();
+    axum::Json(SceneList { scenes })
+}
+
+/// The workers seen in the last hour: state, current units, throughput.
+#[utoipa::path(get, path = "/v1/workers", tag = "jobs",
+    responses((status = 200, body = WorkerList)),
+    security(("client_token" = [])))]
+pub async fn list_workers(State(s): State<AppState>) -> axum::Json<WorkerList> {
+    let workers = s
+        .sched()
+        .worker_views(Instant::now(), s.cfg.offline_after());
+    axum::Json(WorkerList { workers })
+}
+
+/// Prometheus metrics (text format 0.0.4). Protected by the client
+/// (operator) token.
+#[utoipa::path(get, path = "/metrics", tag = "health",
+    responses((status = 200, description = "Prometheus text exposition", content_type = "text/plain", body = String)),
+    security(("client_token" = [])))]
+pub async fn metrics(State(s): State<AppState>) -> Response {
+    let gauges = {
+        let sc = s.sched();
+        let views = sc.worker_views(Instant::now(), s.cfg.offline_after());
+        let workers = [
+            (WorkerState::Idle, "idle"),
+            (WorkerState::Rendering, "rendering"),
+            (WorkerState::Offline, "offline"),
+        ]
+        .into_iter()
+        .map(|(st, name)| (name, views.iter().filter(|w| w.state == st).count() as u64))
+        .collect();
+        Gauges {
+            jobs: sc.job_counts(),
+            workers,
+            live_leases: sc.live_leases() as u64,
+        }
+    };
+    let s2 = s.clone();
+    let db_ok = tokio::task::spawn_blocking(move || s2.store.ping().is_ok())
+        .await
+        .unwrap_or(false);
+    let text = s.metrics.render(&gauges, db_ok, &s.store.db_write);
+    (
+        [(
+            header::CONTENT_TYPE,
+            "text/plain; version=0.0.4; charset=utf-8",
+        )],
+        text,
+    )
+        .into_response()
 }
 
 fn event_job_id(e: &JobEvent) -> &str {
@@ -642,6 +756,7 @@ pub async fn lease(
             "worker_id must be 1..=100 bytes".into(),
         ));
     }
+    let asked = Instant::now();
     let deadline = tokio::time::Instant::now() + s.cfg.poll_wait;
     let mut stop = s.shutdown.clone();
     let work = s.sched().work.clone();
@@ -664,6 +779,8 @@ pub async fn lease(
                         .await;
                 });
             }
+            s.metrics.lease_latency.observe(asked.elapsed());
+            tracing::debug!(job = %g.lease.job_id, unit = g.lease.unit, worker = %req.worker_id, "unit leased");
             return Ok(axum::Json(g.lease).into_response());
         }
         tokio::select! {
@@ -761,6 +878,22 @@ pub async fn submit_result(
             )));
         }
     }
+    let span = tracing::info_span!("unit", job = %job_id, unit, lease = %id);
+    accept_result(s, id, body, job_id, unit, rect, samples)
+        .instrument(span)
+        .await
+}
+
+async fn accept_result(
+    s: AppState,
+    id: String,
+    body: Body,
+    job_id: String,
+    unit: u32,
+    rect: Rect,
+    samples: std::ops::Range<u32>,
+) -> ApiResult<axum::Json<ResultReply>> {
+    let reply = |status| Ok(axum::Json(ResultReply { status }));
     let per_unit = u64::from(samples.end - samples.start) * rect.area() as u64;
     let max_nf = per_unit.min(1 << 20) as usize;
     let limit = TileBuffer::encoded_len(rect, max_nf);
@@ -795,6 +928,7 @@ pub async fn submit_result(
         .await
         .map_err(|e| ApiError::Unavailable(e.to_string()))?;
     let outcome = s.sched().merge(&id, &job_id, unit, &tile);
+    tracing::debug!(rays = tile.rays, outcome = ?std::mem::discriminant(&outcome), "unit result stored");
     match outcome {
         MergeOutcome::Duplicate => reply(ResultStatus::Duplicate),
         MergeOutcome::Discarded => reply(ResultStatus::Discarded),

@@ -3,6 +3,7 @@
 //! resolves, so tests bind port 0 and the CLI binds the configured address.
 
 pub mod api;
+pub mod dashboard;
 pub mod error;
 pub mod openapi;
 pub mod scheduler;
@@ -18,10 +19,10 @@ use tokio::sync::watch;
 pub use error::ApiError;
 pub use scheduler::SchedConfig;
 
-use crate::farm::image::{film_from_bytes, film_to_bytes};
+use crate::farm::image::{crop, film_from_bytes, film_to_bytes};
 use crate::farm::protocol::JobState;
 use crate::farm::store::{Op, Store, StoreError};
-use crate::render::{Film, Limits, RenderSettings};
+use crate::render::{Film, Limits, Rect, RenderSettings};
 use scheduler::{Finished, JobEntry, NewJob, Scheduler};
 
 #[derive(Debug, Clone)]
@@ -42,6 +43,12 @@ pub struct CoordinatorConfig {
 }
 
 impl CoordinatorConfig {
+    /// A worker not heard from for this long is shown as offline: an idle
+    /// one calls at least once per long poll, a busy one once per lease.
+    pub fn offline_after(&self) -> Duration {
+        self.poll_wait + self.sched.lease
+    }
+
     pub fn new(data_dir: impl Into<PathBuf>) -> CoordinatorConfig {
         CoordinatorConfig {
             data_dir: data_dir.into(),
@@ -73,6 +80,7 @@ pub struct Shared {
     sched: Mutex<Scheduler>,
     pub store: Store,
     pub shutdown: watch::Receiver<bool>,
+    pub metrics: Arc<crate::farm::metrics::Metrics>,
 }
 
 pub type AppState = Arc<Shared>;
@@ -116,31 +124,58 @@ impl Shared {
 
     /// The film of a job: live, just finished, or from the store.
     pub async fn film(&self, id: &str) -> Result<Option<Arc<Film>>, ApiError> {
+        self.film_region(id, None).await
+    }
+
+    /// The film of a job, or only the part inside `rect` (cut under the
+    /// lock for a live job, so a small rectangle costs little). `Err` for a
+    /// rectangle outside the frame.
+    pub async fn film_region(
+        &self,
+        id: &str,
+        rect: Option<Rect>,
+    ) -> Result<Option<Arc<Film>>, ApiError> {
+        let outside = || ApiError::BadRequest("the rectangle must lie inside the image".into());
+        let cut = |f: &Film| -> Result<Option<Arc<Film>>, ApiError> {
+            match rect {
+                None => Ok(Some(Arc::new(f.clone()))),
+                Some(r) => crop(f, r).map(|c| Some(Arc::new(c))).ok_or_else(outside),
+            }
+        };
         let (w, h) = {
             let s = self.sched();
             let Some(j) = s.jobs.get(id) else {
                 return Ok(None);
             };
             if let Some(run) = &j.run {
-                return Ok(Some(Arc::new(run.film.clone())));
+                return cut(&run.film);
             }
             if let Some(f) = &j.final_film {
-                return Ok(Some(f.clone()));
+                return match rect {
+                    None => Ok(Some(f.clone())),
+                    Some(_) => cut(f),
+                };
             }
             (j.settings.width, j.settings.height)
         };
+        if let Some(r) = rect {
+            crop(&Film::new(w, h), r).ok_or_else(outside)?;
+        }
         let store_bytes = self
             .store
             .film(id)
             .map_err(|e| ApiError::Unavailable(e.to_string()))?;
-        match store_bytes {
+        let film = match store_bytes {
             Some(b) => tokio::task::spawn_blocking(move || film_from_bytes(&b, w, h))
                 .await
                 .map_err(|e| ApiError::Unavailable(e.to_string()))?
-                .map(|f| Some(Arc::new(f)))
-                .map_err(ApiError::Unavailable),
+                .map_err(ApiError::Unavailable)?,
             // A job that ended before any unit: an empty film.
-            None => Ok(Some(Arc::new(Film::new(w, h)))),
+            None => Film::new(w, h),
+        };
+        match rect {
+            None => Ok(Some(Arc::new(film))),
+            Some(_) => cut(&film),
         }
     }
 }
@@ -260,7 +295,9 @@ pub async fn run(
     let mut sched = Scheduler::new(cfg.sched);
     let finished = restore(&store, &mut sched)?;
     let (stop_tx, stop_rx) = watch::channel(false);
+    let metrics = sched.metrics.clone();
     let shared = Arc::new(Shared {
+        metrics,
         cfg,
         sched: Mutex::new(sched),
         store,

@@ -35,13 +35,14 @@ impl Modify for Security {
         title = "portalfarm",
         description = "A distributed tile render farm for scenes with viewing portals. \
 Clients submit jobs and fetch images (tag `jobs`); workers lease work units, render them \
-and send binary results (tag `worker`). Errors are JSON `{error, detail, line?}`.",
+and send binary results (tag `worker`). Errors are JSON `{error, detail, line?}`. \
+The web dashboard is served at `/` (not part of this document).",
         version = "1"
     ),
     paths(
         api::healthz, api::readyz, api::openapi_yaml,
         api::create_job, api::list_jobs, api::get_job, api::cancel_job, api::get_image,
-        api::job_events,
+        api::job_events, api::list_scenes, api::list_workers, api::metrics,
         api::register, api::lease, api::get_scene, api::heartbeat, api::submit_result,
         api::report_failure, api::release,
     ),
@@ -51,13 +52,15 @@ and send binary results (tag `worker`). Errors are JSON `{error, detail, line?}`
         protocol::Health, protocol::JobEvent, protocol::SampleRange, protocol::RegisterWorker,
         protocol::Registered, protocol::LeaseRequest, protocol::Lease, protocol::HeartbeatReply,
         protocol::ResultStatus, protocol::ResultReply, protocol::FailureReport,
+        protocol::JobWorker, protocol::BundledScene, protocol::SceneList, protocol::WorkerState,
+        protocol::CurrentUnit, protocol::WorkerView, protocol::WorkerList,
         SettingsOverrides, RenderSettings, IntegratorKind, PortalLight, Rect,
     )),
     modifiers(&Security),
     tags(
-        (name = "jobs", description = "Submitting, watching and fetching render jobs"),
+        (name = "jobs", description = "Submitting, watching and fetching render jobs; bundled scenes; workers' status"),
         (name = "worker", description = "The worker protocol: register, lease, heartbeat, result, release"),
-        (name = "health", description = "Liveness, readiness and this document"),
+        (name = "health", description = "Liveness, readiness, Prometheus metrics and this document"),
     )
 )]
 pub struct ApiDoc;

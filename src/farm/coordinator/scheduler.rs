@@ -7,7 +7,7 @@
 //! before any refinement (a quick full preview).
 
 use std::cmp::Reverse;
-use std::collections::{BTreeSet, HashMap};
+use std::collections::{BTreeMap, BTreeSet, HashMap};
 use std::ops::Range;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicU64, Ordering};
@@ -15,8 +15,10 @@ use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
 use tokio::sync::{Notify, broadcast};
 
+use crate::farm::metrics::{Metrics, inc};
 use crate::farm::protocol::{
-    HeartbeatReply, Job, JobEvent, JobState, Lease, NonFiniteSample, Progress, SampleRange, Timings,
+    CurrentUnit, HeartbeatReply, Job, JobEvent, JobState, JobWorker, Lease, NonFiniteSample,
+    Progress, SampleRange, Timings, WorkerState, WorkerView,
 };
 use crate::render::{Film, Rect, RenderSettings, TileBuffer};
 
@@ -152,6 +154,8 @@ pub struct JobEntry {
     pub non_finite_count: u64,
     pub non_finite: Vec<NonFiniteSample>,
     pub run: Option<RunData>,
+    /// Worker id -> (name, units merged) of the workers that rendered it.
+    pub rendered_by: BTreeMap<String, (String, u64)>,
     /// The final film between the job's end and its durable write; image
     /// requests read it here until the store has it.
     pub final_film: Option<Arc<Film>>,
@@ -207,6 +211,7 @@ impl JobEntry {
             samples_done: 0,
             non_finite_count: 0,
             non_finite: Vec::new(),
+            rendered_by: BTreeMap::new(),
             final_film: None,
         }
     }
@@ -307,6 +312,15 @@ impl JobEntry {
             error: self.error.clone(),
             non_finite_count: self.non_finite_count,
             non_finite: self.non_finite.clone(),
+            workers: self
+                .rendered_by
+                .iter()
+                .map(|(id, (name, units))| JobWorker {
+                    worker_id: id.clone(),
+                    name: name.clone(),
+                    units: *units,
+                })
+                .collect(),
         }
     }
 
@@ -331,6 +345,23 @@ pub struct WorkerEntry {
     pub name: String,
     pub slots: u32,
     pub last_seen: Instant,
+    pub units_done: u64,
+    pub samples_done: u64,
+    /// Smoothed pixel samples per second over its recent units.
+    pub rate: Option<f64>,
+}
+
+impl WorkerEntry {
+    fn new(name: String, slots: u32, now: Instant) -> WorkerEntry {
+        WorkerEntry {
+            name,
+            slots,
+            last_seen: now,
+            units_done: 0,
+            samples_done: 0,
+            rate: None,
+        }
+    }
 }
 
 /// A job that reached a terminal state inside the scheduler; the caller
@@ -384,6 +415,7 @@ pub struct Scheduler {
     /// Wakes long-polling lease requests when work may have appeared.
     pub work: Arc<Notify>,
     pub events: broadcast::Sender<Arc<JobEvent>>,
+    pub metrics: Arc<Metrics>,
 }
 
 impl Scheduler {
@@ -397,6 +429,7 @@ impl Scheduler {
             next_seq: 1,
             work: Arc::new(Notify::new()),
             events: broadcast::channel(1024).0,
+            metrics: Arc::new(Metrics::default()),
         }
     }
 
@@ -438,14 +471,8 @@ impl Scheduler {
 
     pub fn register(&mut self, name: String, slots: u32) -> String {
         let id = new_id("w_");
-        self.workers.insert(
-            id.clone(),
-            WorkerEntry {
-                name,
-                slots,
-                last_seen: Instant::now(),
-            },
-        );
+        self.workers
+            .insert(id.clone(), WorkerEntry::new(name, slots, Instant::now()));
         id
     }
 
@@ -458,11 +485,7 @@ impl Scheduler {
             None => {
                 self.workers.insert(
                     worker_id.to_string(),
-                    WorkerEntry {
-                        name: String::new(),
-                        slots: 1,
-                        last_seen: now,
-                    },
+                    WorkerEntry::new(String::new(), 1, now),
                 );
             }
         }
@@ -524,6 +547,7 @@ impl Scheduler {
                 issued: now,
             },
         );
+        inc(&self.metrics.units_leased, 1);
         if started.is_some() {
             self.emit_state(&job_id);
         }
@@ -609,6 +633,7 @@ impl Scheduler {
     /// the job if this failure ended it.
     pub fn fail(&mut self, lease_id: &str, error: &str) -> Option<Option<Finished>> {
         let l = self.end_lease(lease_id)?;
+        inc(&self.metrics.units_failed, 1);
         Some(self.count_failure(&l, error))
     }
 
@@ -672,6 +697,7 @@ impl Scheduler {
     /// and the worker's failure is counted.
     pub fn bad_result(&mut self, lease_id: &str, why: &str) -> Option<Finished> {
         let l = self.end_lease(lease_id)?;
+        inc(&self.metrics.units_failed, 1);
         self.count_failure(&l, why)
     }
 
@@ -683,8 +709,10 @@ impl Scheduler {
         unit: u32,
         tile: &TileBuffer,
     ) -> MergeOutcome {
+        let mut by = None;
         if let Some(l) = self.leases.get_mut(lease_id) {
             l.live = false;
+            by = Some((l.worker_id.clone(), l.issued));
         }
         let Some(job) = self.jobs.get_mut(job_id) else {
             return MergeOutcome::Discarded;
@@ -695,8 +723,33 @@ impl Scheduler {
         if job.state.is_terminal() {
             return MergeOutcome::Discarded;
         }
+        let before = job.samples_done;
         if !job.merge(unit, tile) {
             return MergeOutcome::Duplicate;
+        }
+        let unit_samples = job.samples_done - before;
+        let m = &self.metrics;
+        inc(&m.units_completed, 1);
+        inc(&m.samples, unit_samples);
+        inc(&m.rays, tile.rays);
+        if let Some((worker_id, issued)) = by {
+            let took = issued.elapsed();
+            m.unit_seconds.observe(took);
+            let name = match self.workers.get_mut(&worker_id) {
+                Some(w) => {
+                    w.units_done += 1;
+                    w.samples_done += unit_samples;
+                    let secs = took.as_secs_f64();
+                    if secs > 0.0 {
+                        let r = unit_samples as f64 / secs;
+                        w.rate = Some(w.rate.map_or(r, |old| 0.7 * old + 0.3 * r));
+                    }
+                    w.name.clone()
+                }
+                None => String::new(),
+            };
+            let e = job.rendered_by.entry(worker_id).or_insert((name, 0));
+            e.1 += 1;
         }
         let complete = job.units_done >= job.units_total;
         let progress = job.progress();
@@ -772,6 +825,7 @@ impl Scheduler {
         for id in expired {
             if let Some(l) = self.end_lease(&id) {
                 tracing::info!(lease = %id, job = %l.job_id, unit = l.unit, "lease expired");
+                inc(&self.metrics.units_expired, 1);
                 if let Some(f) = self.count_failure(&l, "lease expired (worker lost)") {
                     out.push(f);
                 }
@@ -785,6 +839,72 @@ impl Scheduler {
         self.workers
             .retain(|_, w| now.saturating_duration_since(w.last_seen) < stale);
         out
+    }
+
+    /// Every known worker; one not heard from for `offline_after` is
+    /// offline.
+    pub fn worker_views(&self, now: Instant, offline_after: Duration) -> Vec<WorkerView> {
+        let mut current: HashMap<&str, Vec<CurrentUnit>> = HashMap::new();
+        for l in self.leases.values().filter(|l| l.live) {
+            let Some((rect, samples)) = self
+                .jobs
+                .get(&l.job_id)
+                .and_then(|j| j.run.as_ref())
+                .and_then(|r| r.layout.unit(l.unit))
+            else {
+                continue;
+            };
+            current.entry(&l.worker_id).or_default().push(CurrentUnit {
+                job_id: l.job_id.clone(),
+                unit: l.unit,
+                rect,
+                samples: SampleRange {
+                    start: samples.start,
+                    end: samples.end,
+                },
+            });
+        }
+        let mut out: Vec<WorkerView> = self
+            .workers
+            .iter()
+            .map(|(id, w)| {
+                let mut cur = current.remove(id.as_str()).unwrap_or_default();
+                cur.sort_by(|a, b| (&a.job_id, a.unit).cmp(&(&b.job_id, b.unit)));
+                let age = now.saturating_duration_since(w.last_seen);
+                let state = if age > offline_after {
+                    WorkerState::Offline
+                } else if cur.is_empty() {
+                    WorkerState::Idle
+                } else {
+                    WorkerState::Rendering
+                };
+                WorkerView {
+                    id: id.clone(),
+                    name: w.name.clone(),
+                    state,
+                    slots: w.slots,
+                    current: cur,
+                    units_done: w.units_done,
+                    samples_done: w.samples_done,
+                    samples_per_second: w.rate,
+                    last_seen_seconds: age.as_secs_f64(),
+                }
+            })
+            .collect();
+        out.sort_by(|a, b| (&a.name, &a.id).cmp(&(&b.name, &b.id)));
+        out
+    }
+
+    /// `(state, jobs)` for every job state.
+    pub fn job_counts(&self) -> Vec<(&'static str, u64)> {
+        use JobState::*;
+        [Queued, Running, Completed, Failed, Canceled]
+            .into_iter()
+            .map(|st| {
+                let n = self.jobs.values().filter(|j| j.state == st).count() as u64;
+                (st.name(), n)
+            })
+            .collect()
     }
 
     /// Number of live leases (for tests and metrics).

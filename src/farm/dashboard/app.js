@@ -1,0 +1,507 @@
+// portalfarm dashboard: plain JS, no build step, embedded in the binary.
+//
+// Live preview: the job's server-sent events (read with fetch so the
+// bearer token travels in a header) announce each merged unit with its
+// rectangle; the page fetches only that rectangle
+// (GET /v1/jobs/{id}/image?x0&y0&x1&y1) and draws it onto the canvas.
+// Fetches are coalesced (one per distinct rectangle, at most 4 at once);
+// if more than 48 rectangles queue up, they are replaced by a single
+// whole-image fetch. The whole image is fetched only when a job is opened
+// (if it has units already) and once when it ends.
+'use strict';
+
+const TOKEN_KEY = 'portalfarm.clientToken';
+const MAX_INFLIGHT = 4;
+const MAX_QUEUED_RECTS = 48;
+const $ = (id) => document.getElementById(id);
+
+const app = {
+  token: sessionStorage.getItem(TOKEN_KEY) || '',
+  tokenWaiters: [],
+  scenes: [],
+  jobs: new Map(),
+  current: null,
+  ready: false,
+};
+window.portalfarm = app;
+
+// ------------------------------------------------------------ API + token
+
+function authHeaders(extra) {
+  const h = Object.assign({}, extra || {});
+  if (app.token) h['Authorization'] = 'Bearer ' + app.token;
+  return h;
+}
+
+function askToken() {
+  $('token-dialog').hidden = false;
+  $('token-input').focus();
+  return new Promise((resolve) => app.tokenWaiters.push(resolve));
+}
+
+// fetch with the client token; on 401 asks for the token once and retries.
+async function api(path, opts) {
+  opts = opts || {};
+  for (;;) {
+    const r = await fetch(path, Object.assign({}, opts, { headers: authHeaders(opts.headers) }));
+    if (r.status !== 401) return r;
+    await askToken();
+  }
+}
+
+async function apiJson(path, opts) {
+  const r = await api(path, opts);
+  let body = null;
+  try { body = await r.json(); } catch (_) { body = null; }
+  return { ok: r.ok, status: r.status, body };
+}
+
+function setConn(text) { $('conn').textContent = text; }
+
+// ------------------------------------------------------------ formatting
+
+function fmtSeconds(s) {
+  if (s == null || !isFinite(s)) return '–';
+  if (s < 10) return s.toFixed(1) + ' s';
+  s = Math.round(s);
+  if (s < 60) return s + ' s';
+  const m = Math.floor(s / 60), r = s % 60;
+  if (m < 60) return m + ' m ' + String(r).padStart(2, '0') + ' s';
+  return Math.floor(m / 60) + ' h ' + String(m % 60).padStart(2, '0') + ' m';
+}
+
+function fmtCount(n) {
+  if (n == null) return '–';
+  if (n >= 1e9) return (n / 1e9).toFixed(2) + ' G';
+  if (n >= 1e6) return (n / 1e6).toFixed(2) + ' M';
+  if (n >= 1e4) return (n / 1e3).toFixed(1) + ' k';
+  return String(Math.round(n));
+}
+
+function pct(p) { return Math.floor((p.fraction || 0) * 1000) / 10; }
+function unitPct(p) { return p.units_total ? Math.floor(p.units_done / p.units_total * 1000) / 10 : 0; }
+function terminal(state) { return state === 'completed' || state === 'failed' || state === 'canceled'; }
+
+function elapsed(job) {
+  const t = job.timings;
+  if (t.render_seconds != null) return t.render_seconds;
+  if (!terminal(job.state)) return (Date.now() - t.created_ms) / 1000;
+  return null;
+}
+
+function el(tag, attrs, ...kids) {
+  const e = document.createElement(tag);
+  for (const [k, v] of Object.entries(attrs || {})) {
+    if (k === 'class') e.className = v;
+    else if (k.startsWith('on')) e.addEventListener(k.slice(2), v);
+    else e.setAttribute(k, v);
+  }
+  for (const k of kids) e.append(k instanceof Node ? k : String(k));
+  return e;
+}
+
+function setBar(bar, percent) {
+  bar.setAttribute('aria-valuenow', String(percent));
+  bar.firstElementChild.style.width = Math.min(100, percent) + '%';
+}
+
+function bar(percent, cls) {
+  const b = el('div', { class: 'bar', role: 'progressbar', 'aria-valuemin': '0', 'aria-valuemax': '100' },
+    el('div', { class: 'fill' + (cls ? ' ' + cls : '') }));
+  setBar(b, percent);
+  return b;
+}
+
+// ------------------------------------------------------------ scenes + submit
+
+function renderGutter(badLine) {
+  const g = $('gutter');
+  const n = Math.max(1, $('scene-text').value.split('\n').length);
+  g.replaceChildren();
+  for (let i = 1; i <= n; i++) {
+    g.append(i === badLine ? el('span', { class: 'bad' }, String(i)) : String(i));
+    g.append('\n');
+  }
+  g.scrollTop = $('scene-text').scrollTop;
+}
+
+function showSceneError(msg, line) {
+  const box = $('scene-error');
+  box.hidden = !msg;
+  box.textContent = msg && line && !/^line \d+/i.test(msg) ? 'Line ' + line + ': ' + msg : msg;
+  box.dataset.line = line ? String(line) : '';
+  renderGutter(line || 0);
+  if (line) {
+    const ta = $('scene-text');
+    const lh = parseFloat(getComputedStyle(ta).lineHeight) || 18;
+    ta.scrollTop = Math.max(0, (line - 3) * lh);
+    $('gutter').scrollTop = ta.scrollTop;
+  }
+}
+
+async function loadScenes() {
+  const r = await apiJson('/v1/scenes');
+  if (!r.ok || !r.body) return;
+  app.scenes = r.body.scenes;
+  const sel = $('scene-select');
+  for (const s of app.scenes) sel.append(el('option', { value: s.name }, s.name));
+  const pick = app.scenes.find((s) => s.name === 'hallway') || app.scenes[0];
+  if (pick) { sel.value = pick.name; pickScene(); }
+}
+
+function pickScene() {
+  const s = app.scenes.find((x) => x.name === $('scene-select').value);
+  $('scene-desc').textContent = s ? s.description : '';
+  if (s) {
+    $('scene-text').value = s.text;
+    if (!$('f-name').value || app.scenes.some((x) => x.name === $('f-name').value)) $('f-name').value = s.name;
+  }
+  showSceneError('', 0);
+}
+
+function numField(id) {
+  const v = $(id).value.trim();
+  if (v === '') return undefined;
+  const n = Number(v);
+  return Number.isFinite(n) ? n : v;
+}
+
+async function submitJob(ev) {
+  ev.preventDefault();
+  const settings = {};
+  const put = (k, v) => { if (v !== undefined && v !== '') settings[k] = v; };
+  put('width', numField('f-width'));
+  put('height', numField('f-height'));
+  put('spp', numField('f-spp'));
+  put('samples_per_pass', numField('f-spass'));
+  put('tile', numField('f-tile'));
+  put('integrator', $('f-integrator').value);
+  put('portal_light', $('f-portal').value);
+  const body = {
+    scene: $('scene-text').value,
+    name: $('f-name').value,
+    priority: numField('f-priority') || 0,
+    settings,
+  };
+  $('submit-btn').disabled = true;
+  $('submit-status').textContent = 'submitting…';
+  try {
+    const r = await apiJson('/v1/jobs', {
+      method: 'POST',
+      headers: { 'Content-Type': 'application/json' },
+      body: JSON.stringify(body),
+    });
+    if (r.ok && r.body) {
+      showSceneError('', 0);
+      $('submit-status').textContent = 'submitted ' + r.body.id;
+      app.jobs.set(r.body.id, r.body);
+      renderJobs();
+      openJob(r.body.id);
+    } else {
+      const e = r.body || { detail: 'HTTP ' + r.status };
+      $('submit-status').textContent = 'rejected';
+      showSceneError((e.error === 'invalid_scene' ? '' : (e.error || 'error') + ': ') + e.detail, e.line || 0);
+    }
+  } catch (e) {
+    $('submit-status').textContent = 'could not reach the coordinator';
+  } finally {
+    $('submit-btn').disabled = false;
+  }
+}
+
+// ------------------------------------------------------------ job list
+
+async function refreshJobs() {
+  try {
+    const r = await apiJson('/v1/jobs?limit=100');
+    if (!r.ok || !r.body) { setConn('coordinator answered ' + r.status); return; }
+    setConn('connected · ' + new Date().toLocaleTimeString());
+    const seen = new Set();
+    for (const j of r.body.jobs) {
+      seen.add(j.id);
+      // The open job's live events are fresher than a poll.
+      if (!(app.current && app.current.id === j.id && app.jobs.has(j.id) && !terminal(j.state) && (app.jobs.get(j.id).progress.samples_done > j.progress.samples_done))) {
+        app.jobs.set(j.id, j);
+      }
+    }
+    for (const id of [...app.jobs.keys()]) if (!seen.has(id) && !(app.current && app.current.id === id)) app.jobs.delete(id);
+    renderJobs();
+  } catch (_) {
+    setConn('coordinator unreachable');
+  }
+}
+
+function renderJobs() {
+  const rows = [...app.jobs.values()].sort((a, b) => b.timings.created_ms - a.timings.created_ms);
+  $('jobs-empty').hidden = rows.length > 0;
+  $('job-rows').replaceChildren(...rows.map((j) => {
+    const p = j.progress;
+    const cancel = terminal(j.state) ? '' :
+      el('button', { type: 'button', class: 'danger', 'data-cancel': j.id, onclick: () => cancelJob(j.id) }, 'Cancel');
+    return el('tr', { 'data-job': j.id, class: app.current && app.current.id === j.id ? 'selected' : '' },
+      el('td', {}, el('a', { onclick: () => openJob(j.id), title: j.id }, j.name || j.id)),
+      el('td', {}, el('span', { class: 'state ' + j.state }, j.state)),
+      el('td', {}, el('div', { class: 'progress-cell' },
+        bar(pct(p)), bar(unitPct(p), 'units'),
+        el('small', {}, pct(p) + ' % samples · units ' + p.units_done + '/' + p.units_total))),
+      el('td', {}, fmtSeconds(elapsed(j))),
+      el('td', {}, terminal(j.state) ? '–' : fmtSeconds(p.eta_seconds)),
+      el('td', {}, String(j.priority)),
+      el('td', {}, cancel));
+  }));
+}
+
+async function cancelJob(id) {
+  const r = await apiJson('/v1/jobs/' + encodeURIComponent(id), { method: 'DELETE' });
+  if (r.ok && r.body) { app.jobs.set(id, r.body); renderJobs(); if (app.current && app.current.id === id) renderJobView(r.body); }
+}
+
+// ------------------------------------------------------------ job view
+
+function renderJobView(job) {
+  $('job-view').hidden = false;
+  $('job-title').textContent = job.name || job.id;
+  $('job-title').title = job.id;
+  const st = $('job-state');
+  st.textContent = job.state;
+  st.className = 'state ' + job.state;
+  renderProgress(job.progress);
+  const t = job.timings;
+  const bits = ['id ' + job.id, 'elapsed ' + fmtSeconds(elapsed(job))];
+  if (!terminal(job.state) && job.progress.eta_seconds != null) bits.push('ETA ' + fmtSeconds(job.progress.eta_seconds));
+  if (t.finished_ms) bits.push('finished ' + new Date(t.finished_ms).toLocaleTimeString());
+  $('job-times').textContent = bits.join(' · ');
+  $('job-cancel').hidden = terminal(job.state);
+  const errs = [];
+  if (job.error) errs.push(job.error);
+  if (job.non_finite_count) {
+    const first = job.non_finite.map((n) => '(' + n.x + ', ' + n.y + ') sample ' + n.sample).join(', ');
+    errs.push(job.non_finite_count + ' non-finite samples (counted as zero): ' + first);
+  }
+  if (app.current && app.current.streamError) errs.push(app.current.streamError);
+  $('job-errors').textContent = errs.length ? errs.join('\n') : 'none';
+  $('job-errors').className = errs.length ? 'error' : 'muted';
+  $('job-workers').replaceChildren(...(job.workers || []).map((w) =>
+    el('li', { title: w.worker_id }, (w.name || w.worker_id) + ' — ' + w.units + (w.units === 1 ? ' unit' : ' units'))));
+  if (!(job.workers || []).length) $('job-workers').append(el('li', { class: 'muted' }, 'nobody yet'));
+  $('job-settings').replaceChildren(...Object.entries(job.settings).map(([k, v]) =>
+    el('tr', {}, el('td', {}, k), el('td', {}, typeof v === 'object' ? JSON.stringify(v) : String(v)))));
+}
+
+function renderProgress(p) {
+  setBar($('job-bar-samples'), pct(p));
+  setBar($('job-bar-units'), unitPct(p));
+  $('job-pct').textContent = pct(p) + ' %';
+  $('job-units').textContent = p.units_done + '/' + p.units_total;
+}
+
+function openJob(id) {
+  if (app.current) app.current.abort.abort();
+  const job = app.jobs.get(id);
+  const cur = {
+    id,
+    abort: new AbortController(),
+    queue: new Map(),
+    wantFull: false,
+    inflight: 0,
+    seq: 0,
+    fullDrawnSeq: 0,
+    ended: false,
+    streamError: '',
+  };
+  app.current = cur;
+  history.replaceState(null, '', '#job/' + encodeURIComponent(id));
+  const canvas = $('preview');
+  if (job) {
+    canvas.width = job.settings.width;
+    canvas.height = job.settings.height;
+    renderJobView(job);
+  }
+  canvas.getContext('2d').clearRect(0, 0, canvas.width, canvas.height);
+  renderJobs();
+  followEvents(cur);
+}
+
+function onJob(cur, job) {
+  const canvas = $('preview');
+  if (canvas.width !== job.settings.width || canvas.height !== job.settings.height) {
+    canvas.width = job.settings.width;
+    canvas.height = job.settings.height;
+  }
+  app.jobs.set(job.id, job);
+  renderJobView(job);
+  renderJobs();
+}
+
+// Reads the SSE stream with fetch (EventSource cannot send a bearer token).
+async function followEvents(cur) {
+  let first = true;
+  while (!cur.abort.signal.aborted && !cur.ended) {
+    try {
+      const r = await api('/v1/jobs/' + encodeURIComponent(cur.id) + '/events', { signal: cur.abort.signal });
+      if (!r.ok) { cur.streamError = 'event stream: HTTP ' + r.status; return; }
+      cur.streamError = '';
+      const reader = r.body.getReader();
+      const dec = new TextDecoder();
+      let buf = '';
+      for (;;) {
+        const { value, done } = await reader.read();
+        if (done) break;
+        buf += dec.decode(value, { stream: true }).replace(/\r\n/g, '\n');
+        let i;
+        while ((i = buf.indexOf('\n\n')) >= 0) {
+          const block = buf.slice(0, i);
+          buf = buf.slice(i + 2);
+          let data = '';
+          for (const line of block.split('\n')) if (line.startsWith('data:')) data += line.slice(5).replace(/^ /, '');
+          if (!data) continue;
+          let ev;
+          try { ev = JSON.parse(data); } catch (_) { continue; }
+          handleEvent(cur, ev, first);
+          first = false;
+        }
+      }
+    } catch (e) {
+      if (cur.abort.signal.aborted) return;
+      cur.streamError = 'event stream interrupted; reconnecting';
+    }
+    if (!cur.ended) await new Promise((res) => setTimeout(res, 1000));
+    first = true;
+  }
+}
+
+function handleEvent(cur, ev, first) {
+  if (app.current !== cur) return;
+  if (ev.type === 'state') {
+    const job = ev.job;
+    onJob(cur, job);
+    // On (re)connect: whatever is rendered so far, in one fetch.
+    if (first && job.progress.units_done > 0) requestFull(cur);
+    if (terminal(job.state)) { cur.ended = true; requestFull(cur); }
+  } else if (ev.type === 'progress') {
+    const job = app.jobs.get(cur.id);
+    if (job) { job.progress = ev.progress; renderProgress(ev.progress); renderJobs(); }
+  } else if (ev.type === 'unit') {
+    requestRect(cur, ev.rect);
+  }
+}
+
+function requestRect(cur, r) {
+  if (cur.wantFull) return;
+  cur.queue.set(r.x0 + ',' + r.y0 + ',' + r.x1 + ',' + r.y1, r);
+  if (cur.queue.size > MAX_QUEUED_RECTS) requestFull(cur);
+  pump(cur);
+}
+
+function requestFull(cur) {
+  cur.queue.clear();
+  cur.wantFull = true;
+  pump(cur);
+}
+
+function pump(cur) {
+  while (cur.inflight < MAX_INFLIGHT && app.current === cur) {
+    let rect = null;
+    if (cur.wantFull) {
+      cur.wantFull = false;
+    } else {
+      const next = cur.queue.entries().next();
+      if (next.done) return;
+      cur.queue.delete(next.value[0]);
+      rect = next.value[1];
+    }
+    const seq = ++cur.seq;
+    cur.inflight++;
+    drawImage(cur, rect, seq).finally(() => { cur.inflight--; pump(cur); });
+  }
+}
+
+async function drawImage(cur, rect, seq) {
+  let url = '/v1/jobs/' + encodeURIComponent(cur.id) + '/image?format=png';
+  if (rect) url += '&x0=' + rect.x0 + '&y0=' + rect.y0 + '&x1=' + rect.x1 + '&y1=' + rect.y1;
+  try {
+    const r = await api(url, { signal: cur.abort.signal });
+    if (!r.ok) return;
+    const bmp = await createImageBitmap(await r.blob());
+    // A fetch started before the last whole image drawn holds older pixels.
+    if (app.current !== cur || seq < cur.fullDrawnSeq) return;
+    const ctx = $('preview').getContext('2d');
+    const x = rect ? rect.x0 : 0, y = rect ? rect.y0 : 0;
+    ctx.clearRect(x, y, bmp.width, bmp.height);
+    ctx.drawImage(bmp, x, y);
+    if (!rect) cur.fullDrawnSeq = seq;
+    cur.drawn = (cur.drawn || 0) + 1;
+  } catch (_) {
+    // Aborted or unreachable: the next event or the final fetch redraws.
+  }
+}
+
+async function download(format) {
+  const cur = app.current;
+  if (!cur) return;
+  const job = app.jobs.get(cur.id);
+  const r = await api('/v1/jobs/' + encodeURIComponent(cur.id) + '/image?format=' + format);
+  if (!r.ok) return;
+  const url = URL.createObjectURL(await r.blob());
+  const a = el('a', { href: url, download: ((job && job.name) || cur.id) + '.' + format });
+  document.body.append(a);
+  a.click();
+  a.remove();
+  setTimeout(() => URL.revokeObjectURL(url), 10000);
+}
+
+// ------------------------------------------------------------ workers
+
+async function refreshWorkers() {
+  try {
+    const r = await apiJson('/v1/workers');
+    if (!r.ok || !r.body) return;
+    const ws = r.body.workers;
+    $('workers-empty').hidden = ws.length > 0;
+    $('worker-rows').replaceChildren(...ws.map((w) => el('tr', { 'data-worker': w.id },
+      el('td', { title: w.id }, w.name || w.id),
+      el('td', {}, el('span', { class: 'state ' + w.state }, w.state)),
+      el('td', {}, w.current.length ? w.current.map((u) => {
+        const j = app.jobs.get(u.job_id);
+        return ((j && j.name) || u.job_id) + ' #' + u.unit + ' [' + u.rect.x0 + ',' + u.rect.y0 + '–' + u.rect.x1 + ',' + u.rect.y1 + ')';
+      }).join('; ') : '–'),
+      el('td', {}, String(w.units_done)),
+      el('td', {}, w.samples_per_second == null ? '–' : fmtCount(w.samples_per_second)),
+      el('td', {}, fmtSeconds(w.last_seen_seconds) + ' ago'))));
+  } catch (_) { /* shown by the job poll */ }
+}
+
+// ------------------------------------------------------------ start
+
+function start() {
+  $('token-form').addEventListener('submit', (ev) => {
+    ev.preventDefault();
+    app.token = $('token-input').value.trim();
+    sessionStorage.setItem(TOKEN_KEY, app.token);
+    $('token-input').value = '';
+    $('token-dialog').hidden = true;
+    const w = app.tokenWaiters.splice(0);
+    for (const f of w) f();
+  });
+  $('token-btn').addEventListener('click', () => { askToken(); });
+  $('scene-select').addEventListener('change', pickScene);
+  $('scene-text').addEventListener('input', () => renderGutter(0));
+  $('scene-text').addEventListener('scroll', () => { $('gutter').scrollTop = $('scene-text').scrollTop; });
+  $('submit-form').addEventListener('submit', submitJob);
+  $('job-cancel').addEventListener('click', () => { if (app.current) cancelJob(app.current.id); });
+  for (const b of document.querySelectorAll('.downloads button[data-format]')) {
+    b.addEventListener('click', () => download(b.dataset.format));
+  }
+  renderGutter(0);
+  Promise.all([loadScenes(), refreshJobs(), refreshWorkers()]).then(() => {
+    const m = location.hash.match(/^#job\/(.+)$/);
+    if (m && app.jobs.has(decodeURIComponent(m[1]))) openJob(decodeURIComponent(m[1]));
+    app.ready = true;
+  });
+  setInterval(refreshJobs, 2000);
+  setInterval(refreshWorkers, 2000);
+  // Elapsed times tick between polls.
+  setInterval(() => { const c = app.current && app.jobs.get(app.current.id); if (c && !terminal(c.state)) renderJobView(c); }, 1000);
+}
+
+start();

@@ -1,0 +1,418 @@
+//! The dashboard in a real headless Chromium, driven over the DevTools
+//! protocol: a coordinator with both tokens and an in-process worker on
+//! 127.0.0.1:0; the page asks for the client token, a broken scene shows
+//! its line, a bundled scene is submitted through the form, the preview
+//! canvas fills in from unit events, the progress bar reaches 100 %, and a
+//! screenshot is saved (`src/farm/dashboard/screenshot.png`, or the path in
+//! `PORTALFARM_SCREENSHOT`).
+//!
+//! Without a `chromium` on PATH (or `PORTALFARM_CHROMIUM`) the test skips
+//! with a message, unless `PORTALFARM_REQUIRE_BROWSER=1` (as set by
+//! `.ci/browser-checks.sh`, which installs Debian's chromium), where it fails.
+//! Every wait is bounded; the browser is killed when the test ends.
+
+mod farm_support;
+
+use std::io::{BufRead, BufReader};
+use std::net::TcpStream;
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::sync::mpsc;
+use std::time::{Duration, Instant};
+
+use farm_support::Server;
+use portalfarm::farm::worker::{self, WorkerConfig};
+use serde_json::{Value, json};
+use tungstenite::stream::MaybeTlsStream;
+use tungstenite::{Message, WebSocket};
+
+const CLIENT_TOKEN: &str = "dash-client-token";
+const WORKER_TOKEN: &str = "dash-worker-token";
+
+fn find_chromium() -> Option<PathBuf> {
+    if let Some(p) = std::env::var_os("PORTALFARM_CHROMIUM") {
+        return Some(PathBuf::from(p));
+    }
+    let path = std::env::var_os("PATH")?;
+    for dir in std::env::split_paths(&path) {
+        for name in [
+            "chromium",
+            "chromium-browser",
+            "google-chrome",
+            "google-chrome-stable",
+        ] {
+            let p = dir.join(name);
+            if p.is_file() {
+                return Some(p);
+            }
+        }
+    }
+    None
+}
+
+/// The browser process; killed on drop, whatever happens.
+struct Browser {
+    child: Child,
+    _profile: tempfile::TempDir,
+    ws_url: String,
+}
+
+impl Drop for Browser {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
+impl Browser {
+    fn launch(exe: &Path) -> Browser {
+        let profile = tempfile::tempdir().expect("profile dir");
+        let mut child = Command::new(exe)
+            .args([
+                "--headless",
+                "--no-sandbox",
+                "--disable-gpu",
+                "--disable-dev-shm-usage",
+                "--disable-quic",
+                "--no-first-run",
+                "--no-default-browser-check",
+                "--disable-background-networking",
+                "--disable-component-update",
+                "--disable-sync",
+                "--disable-extensions",
+                "--mute-audio",
+                "--hide-scrollbars",
+                "--window-size=1400,1000",
+                "--remote-debugging-address=127.0.0.1",
+                "--remote-debugging-port=0",
+            ])
+            .arg(format!("--user-data-dir={}", profile.path().display()))
+            .arg("about:blank")
+            .stdin(Stdio::null())
+            .stdout(Stdio::null())
+            .stderr(Stdio::piped())
+            .spawn()
+            .expect("start chromium");
+        let stderr = child.stderr.take().expect("stderr");
+        let (tx, rx) = mpsc::channel::<String>();
+        std::thread::spawn(move || {
+            let mut tx = Some(tx);
+            for line in BufReader::new(stderr).lines() {
+                let Ok(line) = line else { break };
+                if let Some(i) = line.find("ws://") {
+                    if let Some(t) = tx.take() {
+                        let _ = t.send(line[i..].trim().to_string());
+                    }
+                } else if std::env::var_os("PORTALFARM_BROWSER_LOG").is_some() {
+                    eprintln!("chromium: {line}");
+                }
+            }
+        });
+        let ws_url = match rx.recv_timeout(Duration::from_secs(30)) {
+            Ok(u) => u,
+            Err(_) => {
+                let _ = child.kill();
+                panic!("chromium printed no DevTools address within 30 s");
+            }
+        };
+        Browser {
+            child,
+            _profile: profile,
+            ws_url,
+        }
+    }
+}
+
+/// A DevTools protocol connection to one target.
+struct Cdp {
+    ws: WebSocket<MaybeTlsStream<TcpStream>>,
+    next: u64,
+}
+
+impl Cdp {
+    fn connect(url: &str) -> Cdp {
+        let (ws, _) = tungstenite::connect(url).expect("DevTools websocket");
+        if let MaybeTlsStream::Plain(s) = ws.get_ref() {
+            s.set_read_timeout(Some(Duration::from_secs(30)))
+                .expect("read timeout");
+        }
+        Cdp { ws, next: 1 }
+    }
+
+    fn call(&mut self, method: &str, params: Value) -> Value {
+        let id = self.next;
+        self.next += 1;
+        let msg = json!({"id": id, "method": method, "params": params});
+        self.ws
+            .send(Message::text(msg.to_string()))
+            .expect("send to chromium");
+        loop {
+            let m = self.ws.read().expect("read from chromium");
+            let Message::Text(t) = m else { continue };
+            let v: Value = serde_json::from_str(t.as_str()).expect("DevTools JSON");
+            if v["id"].as_u64() != Some(id) {
+                continue; // an event
+            }
+            if !v["error"].is_null() {
+                panic!("{method}: {}", v["error"]);
+            }
+            return v["result"].clone();
+        }
+    }
+
+    /// Evaluates `expr` in the page (promises awaited) and returns its value.
+    fn eval(&mut self, expr: &str) -> Value {
+        let r = self.call(
+            "Runtime.evaluate",
+            json!({"expression": expr, "awaitPromise": true, "returnByValue": true}),
+        );
+        if !r["exceptionDetails"].is_null() {
+            panic!("page threw evaluating {expr}: {}", r["exceptionDetails"]);
+        }
+        r["result"]["value"].clone()
+    }
+
+    /// Polls `expr` until it is truthy; panics after `limit`.
+    fn wait_for(&mut self, what: &str, expr: &str, limit: Duration) -> Value {
+        let t0 = Instant::now();
+        loop {
+            let v = self.eval(expr);
+            let truthy = match &v {
+                Value::Null => false,
+                Value::Bool(b) => *b,
+                Value::Number(n) => n.as_f64().is_some_and(|f| f != 0.0),
+                Value::String(s) => !s.is_empty(),
+                _ => true,
+            };
+            if truthy {
+                return v;
+            }
+            if t0.elapsed() > limit {
+                let state = self.eval(
+                    "JSON.stringify({state: document.getElementById('job-state')?.textContent, \
+                     pct: document.getElementById('job-pct')?.textContent, \
+                     err: document.getElementById('scene-error')?.textContent, \
+                     status: document.getElementById('submit-status')?.textContent, \
+                     conn: document.getElementById('conn')?.textContent})",
+                );
+                panic!("timed out after {limit:?} waiting for {what}; page: {state}");
+            }
+            std::thread::sleep(Duration::from_millis(100));
+        }
+    }
+}
+
+fn base64_decode(s: &str) -> Vec<u8> {
+    let val = |c: u8| -> Option<u32> {
+        Some(match c {
+            b'A'..=b'Z' => c - b'A',
+            b'a'..=b'z' => c - b'a' + 26,
+            b'0'..=b'9' => c - b'0' + 52,
+            b'+' => 62,
+            b'/' => 63,
+            _ => return None,
+        } as u32)
+    };
+    let mut out = Vec::with_capacity(s.len() * 3 / 4);
+    let (mut acc, mut bits) = (0u32, 0u32);
+    for c in s.bytes().filter_map(val) {
+        acc = (acc << 6) | c;
+        bits += 6;
+        if bits >= 8 {
+            bits -= 8;
+            out.push((acc >> bits) as u8);
+        }
+    }
+    out
+}
+
+const OPAQUE_PIXELS: &str = "(() => { const c = document.getElementById('preview'); \
+    if (c.width < 2) return 0; \
+    const d = c.getContext('2d').getImageData(0, 0, c.width, c.height).data; \
+    let n = 0; for (let i = 3; i < d.length; i += 4) if (d[i] > 0) n++; return n; })()";
+
+fn drive(browser_ws: &str, dashboard: &str, shot: &Path) {
+    let long = Duration::from_secs(120);
+    let short = Duration::from_secs(20);
+    // A fresh page target, then a connection to it.
+    let mut b = Cdp::connect(browser_ws);
+    let target = b.call("Target.createTarget", json!({"url": "about:blank"}));
+    let id = target["targetId"].as_str().expect("targetId").to_string();
+    let host = browser_ws
+        .trim_start_matches("ws://")
+        .split('/')
+        .next()
+        .expect("host:port");
+    let mut p = Cdp::connect(&format!("ws://{host}/devtools/page/{id}"));
+    p.call(
+        "Emulation.setDeviceMetricsOverride",
+        json!({"width": 1400, "height": 1000, "deviceScaleFactor": 1, "mobile": false}),
+    );
+    p.call("Page.navigate", json!({"url": dashboard}));
+
+    // The API answers 401: the page asks for the client token, once.
+    p.wait_for(
+        "the token dialog",
+        "document.readyState === 'complete' && !document.getElementById('token-dialog').hidden",
+        short,
+    );
+    p.eval(&format!(
+        "document.getElementById('token-input').value = '{CLIENT_TOKEN}'; \
+         document.getElementById('token-form').requestSubmit(); true"
+    ));
+    p.wait_for(
+        "the bundled scenes",
+        "window.portalfarm && window.portalfarm.ready && \
+         document.querySelectorAll('#scene-select option').length > 2",
+        short,
+    );
+    let kept = p.eval("sessionStorage.getItem('portalfarm.clientToken')");
+    assert_eq!(kept, json!(CLIENT_TOKEN), "token kept in sessionStorage");
+    let local = p.eval("localStorage.length");
+    assert_eq!(local, json!(0), "nothing in localStorage");
+
+    // A broken scene: the error names its line beside the text.
+    p.eval(
+        "{ const s = document.getElementById('scene-select'); s.value = ''; \
+         s.dispatchEvent(new Event('change')); \
+         document.getElementById('scene-text').value = \
+           'camera 0 1 5  0 1 0  0 1 0  45\\nsphere 0 1 0 1 nosuchmaterial\\n'; \
+         document.getElementById('submit-btn').click(); true; }",
+    );
+    let line = p.wait_for(
+        "the scene error",
+        "!document.getElementById('scene-error').hidden && \
+         document.getElementById('scene-error').dataset.line",
+        short,
+    );
+    assert_eq!(line, json!("2"), "error on line 2");
+    let gutter = p.eval("document.querySelector('#gutter .bad')?.textContent");
+    assert_eq!(gutter, json!("2"), "line 2 marked in the gutter");
+
+    // A bundled scene through the form.
+    p.eval(
+        "{ const s = document.getElementById('scene-select'); s.value = 'hallway'; \
+         s.dispatchEvent(new Event('change')); \
+         const set = (id, v) => { document.getElementById(id).value = v; }; \
+         set('f-name', 'browser-test hallway'); set('f-width', '320'); set('f-height', '240'); \
+         set('f-spp', '16'); set('f-spass', '4'); set('f-tile', '32'); \
+         set('f-integrator', 'path'); set('f-portal', 'mis'); \
+         document.getElementById('submit-btn').click(); true; }",
+    );
+    p.wait_for(
+        "the job view",
+        "!document.getElementById('job-view').hidden && \
+         document.getElementById('scene-error').hidden",
+        short,
+    );
+    let partial = p.wait_for("rendered pixels in the preview", OPAQUE_PIXELS, long);
+    eprintln!("first rendered pixels on the canvas: {partial}");
+    p.wait_for(
+        "the progress bar at 100 %",
+        "document.getElementById('job-bar-samples').getAttribute('aria-valuenow') === '100' && \
+         document.getElementById('job-state').textContent === 'completed'",
+        long,
+    );
+    // The final whole image lands: every pixel rendered.
+    p.wait_for(
+        "every pixel in the preview",
+        &format!("{OPAQUE_PIXELS} === 320 * 240"),
+        short,
+    );
+    let units = p.eval("document.getElementById('job-units').textContent");
+    assert_eq!(units, json!("320/320"));
+    p.wait_for(
+        "the job row at 100 %",
+        "[...document.querySelectorAll('#job-rows tr')].some(r => \
+           r.textContent.includes('browser-test hallway') && r.textContent.includes('100 % samples') \
+           && r.textContent.includes('completed'))",
+        short,
+    );
+    p.wait_for(
+        "the worker in the workers view",
+        "[...document.querySelectorAll('#worker-rows tr')].some(r => \
+           r.textContent.includes('browser-worker') && /\\b320\\b/.test(r.textContent))",
+        short,
+    );
+    let rendered_by = p.eval("document.getElementById('job-workers').textContent");
+    assert!(
+        rendered_by
+            .as_str()
+            .is_some_and(|t| t.contains("browser-worker") && t.contains("320 units")),
+        "{rendered_by}"
+    );
+    // The live view fetched rectangles, not the whole image per event.
+    let fetches = p.eval(
+        "(() => { const e = performance.getEntriesByType('resource').map(e => e.name) \
+           .filter(n => n.includes('/image')); \
+           return {whole: e.filter(n => !n.includes('x0=')).length, \
+                   rects: e.filter(n => n.includes('x0=')).length}; })()",
+    );
+    eprintln!("image fetches: {fetches}");
+    let whole = fetches["whole"].as_u64().unwrap_or(u64::MAX);
+    assert!(whole <= 3, "whole-image fetches: {fetches}");
+
+    let shot_png = p.call(
+        "Page.captureScreenshot",
+        json!({"format": "png", "captureBeyondViewport": false}),
+    );
+    let bytes = base64_decode(shot_png["data"].as_str().expect("screenshot data"));
+    assert!(bytes.starts_with(b"\x89PNG"), "a PNG screenshot");
+    if let Some(dir) = shot.parent() {
+        std::fs::create_dir_all(dir).expect("screenshot folder");
+    }
+    std::fs::write(shot, &bytes).expect("write screenshot");
+    eprintln!("screenshot: {} ({} bytes)", shot.display(), bytes.len());
+    let _ = b.call("Target.closeTarget", json!({"targetId": id}));
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn dashboard_renders_a_submitted_scene_live() {
+    let Some(exe) = find_chromium() else {
+        if std::env::var_os("PORTALFARM_REQUIRE_BROWSER").is_some() {
+            panic!("no chromium found and PORTALFARM_REQUIRE_BROWSER is set");
+        }
+        eprintln!(
+            "SKIPPED dashboard_renders_a_submitted_scene_live: no chromium on PATH \
+             (apt-get install chromium, or run .ci/browser-checks.sh)"
+        );
+        return;
+    };
+    let t0 = Instant::now();
+    let s = Server::start(|c| {
+        c.client_token = Some(CLIENT_TOKEN.into());
+        c.worker_token = Some(WORKER_TOKEN.into());
+    })
+    .await;
+    let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
+    let w = tokio::spawn(worker::run(
+        WorkerConfig {
+            coordinator: s.url.clone(),
+            token: Some(WORKER_TOKEN.into()),
+            threads: 2,
+            name: "browser-worker".into(),
+        },
+        async move {
+            let _ = stop_rx.await;
+        },
+    ));
+    let shot = std::env::var_os("PORTALFARM_SCREENSHOT")
+        .map(PathBuf::from)
+        .unwrap_or_else(|| {
+            Path::new(env!("CARGO_MANIFEST_DIR")).join("src/farm/dashboard/screenshot.png")
+        });
+    let url = format!("{}/", s.url);
+    let driven = tokio::task::spawn_blocking(move || {
+        let browser = Browser::launch(&exe);
+        drive(&browser.ws_url, &url, &shot);
+        drop(browser);
+    })
+    .await;
+    let _ = stop_tx.send(());
+    let _ = w.await;
+    s.stop().await;
+    if let Err(e) = driven {
+        std::panic::resume_unwind(e.into_panic());
+    }
+    eprintln!("browser test took {:.1} s", t0.elapsed().as_secs_f64());
+}

@@ -1,0 +1,367 @@
+//! The dashboard's API and the operator's view: `/`, `/v1/scenes`,
+//! `/v1/workers`, `/metrics`, image rectangles, and which token opens what.
+
+mod farm_support;
+
+use std::time::Duration;
+
+use farm_support::{SCENE, Server, http, small};
+use portalfarm::farm::protocol::{ErrorBody, Job, JobState, SceneList, WorkerList, WorkerState};
+use portalfarm::farm::worker::{self, WorkerConfig};
+use serde_json::json;
+
+async fn wait_done(c: &reqwest::Client, url: &str, id: &str) -> Job {
+    for _ in 0..600 {
+        let j: Job = c
+            .get(format!("{url}/v1/jobs/{id}"))
+            .send()
+            .await
+            .expect("send")
+            .json()
+            .await
+            .expect("job");
+        if j.state.is_terminal() {
+            return j;
+        }
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+    panic!("job {id} did not finish");
+}
+
+fn spawn_worker(url: &str, token: Option<&str>) -> tokio::sync::oneshot::Sender<()> {
+    let (tx, rx) = tokio::sync::oneshot::channel::<()>();
+    let cfg = WorkerConfig {
+        coordinator: url.to_string(),
+        token: token.map(String::from),
+        threads: 2,
+        name: "obs-worker".into(),
+    };
+    tokio::spawn(worker::run(cfg, async move {
+        let _ = rx.await;
+    }));
+    tx
+}
+
+fn metric(text: &str, series: &str) -> f64 {
+    text.lines()
+        .find_map(|l| l.strip_prefix(series)?.strip_prefix(' ')?.parse().ok())
+        .unwrap_or_else(|| panic!("no series {series} in\n{text}"))
+}
+
+#[tokio::test]
+async fn dashboard_assets_are_served_without_a_token() {
+    let s = Server::start(|c| {
+        c.client_token = Some("client-secret".into());
+        c.worker_token = Some("worker-secret".into());
+    })
+    .await;
+    let c = http();
+    for (path, media, needle) in [
+        ("/", "text/html", "portalfarm"),
+        ("/dashboard/app.js", "text/javascript", "sessionStorage"),
+        ("/dashboard/app.css", "text/css", "body"),
+    ] {
+        let r = c
+            .get(format!("{}{path}", s.url))
+            .send()
+            .await
+            .expect("send");
+        assert_eq!(r.status(), 200, "{path}");
+        let ct = r.headers()["content-type"]
+            .to_str()
+            .expect("ascii")
+            .to_string();
+        assert!(ct.starts_with(media), "{path}: {ct}");
+        assert!(r.headers().contains_key("content-security-policy"));
+        let body = r.text().await.expect("text");
+        assert!(body.contains(needle), "{path}");
+        // The assets carry no secret.
+        assert!(!body.contains("client-secret") && !body.contains("worker-secret"));
+    }
+    s.stop().await;
+}
+
+#[tokio::test]
+async fn scenes_lists_every_bundled_scene_and_each_submits() {
+    let s = Server::start(|_| {}).await;
+    let c = http();
+    let list: SceneList = c
+        .get(format!("{}/v1/scenes", s.url))
+        .send()
+        .await
+        .expect("send")
+        .json()
+        .await
+        .expect("scene list");
+    let names: Vec<&str> = list.scenes.iter().map(|s| s.name.as_str()).collect();
+    for want in ["basic", "hallway", "spheres", "aerial"] {
+        assert!(names.contains(&want), "{names:?}");
+    }
+    let on_disk = std::fs::read_dir(concat!(env!("CARGO_MANIFEST_DIR"), "/scenes"))
+        .expect("scenes dir")
+        .filter_map(|e| e.ok())
+        .filter(|e| e.path().extension().is_some_and(|x| x == "obj"))
+        .count();
+    assert_eq!(list.scenes.len(), on_disk, "every scenes/*.obj is bundled");
+    for sc in &list.scenes {
+        assert!(!sc.description.is_empty(), "{} has a description", sc.name);
+        let r = c
+            .post(format!("{}/v1/jobs", s.url))
+            .json(&json!({"scene": sc.text, "settings": {"width": 8, "height": 8, "spp": 1}}))
+            .send()
+            .await
+            .expect("send");
+        assert_eq!(r.status(), 201, "{} is accepted", sc.name);
+    }
+    s.stop().await;
+}
+
+#[tokio::test]
+async fn workers_metrics_and_image_rectangles_after_a_job() {
+    let s = Server::start(|_| {}).await;
+    let c = http();
+    let url = &s.url;
+    let stop = spawn_worker(url, None);
+    let r = c
+        .post(format!("{url}/v1/jobs"))
+        .json(&json!({"scene": SCENE, "settings": small(), "name": "obs"}))
+        .send()
+        .await
+        .expect("send");
+    assert_eq!(r.status(), 201);
+    let job: Job = r.json().await.expect("job");
+    let done = wait_done(&c, url, &job.id).await;
+    assert_eq!(done.state, JobState::Completed);
+    assert_eq!(done.workers.len(), 1, "{:?}", done.workers);
+    assert_eq!(done.workers[0].name, "obs-worker");
+    assert_eq!(done.workers[0].units, done.progress.units_total);
+
+    let wl: WorkerList = c
+        .get(format!("{url}/v1/workers"))
+        .send()
+        .await
+        .expect("send")
+        .json()
+        .await
+        .expect("workers");
+    assert_eq!(wl.workers.len(), 1);
+    let w = &wl.workers[0];
+    assert_eq!(w.name, "obs-worker");
+    assert_eq!(w.state, WorkerState::Idle);
+    assert!(w.current.is_empty());
+    assert_eq!(w.units_done, done.progress.units_total);
+    assert_eq!(w.samples_done, done.progress.samples_total);
+    assert!(w.samples_per_second.is_some_and(|r| r > 0.0));
+
+    let r = c.get(format!("{url}/metrics")).send().await.expect("send");
+    assert_eq!(r.status(), 200);
+    assert!(
+        r.headers()["content-type"]
+            .to_str()
+            .expect("ascii")
+            .starts_with("text/plain; version=0.0.4")
+    );
+    let text = r.text().await.expect("text");
+    let units = done.progress.units_total as f64;
+    assert_eq!(metric(&text, "portalfarm_jobs{state=\"completed\"}"), 1.0);
+    assert_eq!(metric(&text, "portalfarm_jobs{state=\"running\"}"), 0.0);
+    assert_eq!(
+        metric(&text, "portalfarm_units_total{event=\"completed\"}"),
+        units
+    );
+    assert!(metric(&text, "portalfarm_units_total{event=\"leased\"}") >= units);
+    assert_eq!(
+        metric(&text, "portalfarm_units_total{event=\"expired\"}"),
+        0.0
+    );
+    assert_eq!(
+        metric(&text, "portalfarm_units_total{event=\"failed\"}"),
+        0.0
+    );
+    assert_eq!(
+        metric(&text, "portalfarm_samples_total"),
+        done.progress.samples_total as f64
+    );
+    assert!(metric(&text, "portalfarm_rays_total") >= done.progress.samples_total as f64);
+    assert_eq!(metric(&text, "portalfarm_workers{state=\"idle\"}"), 1.0);
+    assert_eq!(metric(&text, "portalfarm_database_up"), 1.0);
+    assert_eq!(metric(&text, "portalfarm_unit_render_seconds_count"), units);
+    assert!(metric(&text, "portalfarm_lease_latency_seconds_count") >= units);
+    assert!(metric(&text, "portalfarm_db_write_seconds_count") >= units);
+    assert_eq!(
+        metric(&text, "portalfarm_unit_render_seconds_bucket{le=\"+Inf\"}"),
+        units
+    );
+    // Every sample line belongs to a declared family.
+    for l in text
+        .lines()
+        .filter(|l| !l.starts_with('#') && !l.is_empty())
+    {
+        let name = l.split(['{', ' ']).next().unwrap_or("");
+        let family = name
+            .trim_end_matches("_bucket")
+            .trim_end_matches("_sum")
+            .trim_end_matches("_count");
+        assert!(
+            text.contains(&format!("# TYPE {name} "))
+                || text.contains(&format!("# TYPE {family} ")),
+            "{l}"
+        );
+    }
+
+    // A rectangle of the image is that part of the whole image.
+    let whole = c
+        .get(format!("{url}/v1/jobs/{}/image?format=pfm", job.id))
+        .send()
+        .await
+        .expect("send")
+        .bytes()
+        .await
+        .expect("bytes");
+    let part = c
+        .get(format!(
+            "{url}/v1/jobs/{}/image?format=pfm&x0=8&y0=4&x1=20&y1=16",
+            job.id
+        ))
+        .send()
+        .await
+        .expect("send");
+    assert_eq!(part.status(), 200);
+    let part = part.bytes().await.expect("bytes");
+    let pfm_px = |b: &[u8], w: usize, h: usize, x: usize, y: usize| -> [u8; 12] {
+        let head = format!("PF\n{w} {h}\n-1.0\n").len();
+        let row = h - 1 - y; // PFM rows run bottom to top
+        let at = head + (row * w + x) * 12;
+        b[at..at + 12].try_into().expect("12 bytes")
+    };
+    let (w, h) = (done.settings.width as usize, done.settings.height as usize);
+    for y in 4..16 {
+        for x in 8..20 {
+            assert_eq!(
+                pfm_px(&part, 12, 12, x - 8, y - 4),
+                pfm_px(&whole, w, h, x, y),
+                "pixel {x},{y}"
+            );
+        }
+    }
+    let png = c
+        .get(format!(
+            "{url}/v1/jobs/{}/image?x0=0&y0=0&x1=8&y1=8",
+            job.id
+        ))
+        .send()
+        .await
+        .expect("send");
+    assert_eq!(png.headers()["content-type"], "image/png");
+    for bad in [
+        "x0=0&y0=0&x1=8",
+        "x0=0&y0=0&x1=999&y1=8",
+        "x0=8&y0=0&x1=8&y1=8",
+        "x0=-1&y0=0&x1=8&y1=8",
+        "x0=a&y0=0&x1=8&y1=8",
+    ] {
+        let r = c
+            .get(format!("{url}/v1/jobs/{}/image?{bad}", job.id))
+            .send()
+            .await
+            .expect("send");
+        assert_eq!(r.status(), 400, "{bad}");
+        let b: ErrorBody = r.json().await.expect("error body");
+        assert_eq!(b.error, "bad_request");
+    }
+    let _ = stop.send(());
+    s.stop().await;
+}
+
+#[tokio::test]
+async fn each_token_opens_only_its_own_endpoints() {
+    let s = Server::start(|c| {
+        c.client_token = Some("client-secret".into());
+        c.worker_token = Some("worker-secret".into());
+    })
+    .await;
+    let c = http();
+    let url = &s.url;
+    let client_gets = [
+        "/v1/jobs",
+        "/v1/scenes",
+        "/v1/workers",
+        "/metrics",
+        "/v1/jobs/nope",
+        "/v1/jobs/nope/image",
+        "/v1/jobs/nope/events",
+    ];
+    let mut bodies = Vec::new();
+    for p in client_gets {
+        for tok in [None, Some("worker-secret"), Some("client-secreT"), Some("")] {
+            let mut rb = c.get(format!("{url}{p}"));
+            if let Some(t) = tok {
+                rb = rb.bearer_auth(t);
+            }
+            let r = rb.send().await.expect("send");
+            assert_eq!(r.status(), 401, "{p} with {tok:?}");
+            assert_eq!(r.headers()["www-authenticate"], "Bearer");
+            bodies.push(r.text().await.expect("text"));
+        }
+        let r = c
+            .get(format!("{url}{p}"))
+            .bearer_auth("client-secret")
+            .send()
+            .await
+            .expect("send");
+        assert_ne!(r.status(), 401, "{p} with the client token");
+    }
+    // Worker endpoints refuse the client token.
+    for (method, p) in [
+        ("POST", "/v1/worker/register"),
+        ("POST", "/v1/worker/lease"),
+        ("GET", "/v1/worker/scenes/abc"),
+        ("POST", "/v1/worker/leases/l_x/heartbeat"),
+        ("PUT", "/v1/worker/leases/l_x/result"),
+        ("POST", "/v1/worker/leases/l_x/failure"),
+        ("DELETE", "/v1/worker/leases/l_x"),
+    ] {
+        let m = reqwest::Method::from_bytes(method.as_bytes()).expect("method");
+        for tok in [None, Some("client-secret")] {
+            let mut rb = c.request(m.clone(), format!("{url}{p}"));
+            if let Some(t) = tok {
+                rb = rb.bearer_auth(t);
+            }
+            let r = rb.send().await.expect("send");
+            assert_eq!(r.status(), 401, "{method} {p} with {tok:?}");
+            bodies.push(r.text().await.expect("text"));
+        }
+        let r = c
+            .request(m, format!("{url}{p}"))
+            .bearer_auth("worker-secret")
+            .json(&json!({}))
+            .send()
+            .await
+            .expect("send");
+        assert_ne!(r.status(), 401, "{method} {p} with the worker token");
+    }
+    // Every 401 is the same bytes: nothing says which token or why.
+    bodies.dedup();
+    assert_eq!(bodies.len(), 1, "{bodies:?}");
+    assert!(!bodies[0].contains("worker") && !bodies[0].contains("client"));
+    // Open to all: health, readiness, the API document, the dashboard.
+    for p in ["/healthz", "/readyz", "/v1/openapi.yaml", "/"] {
+        let r = c.get(format!("{url}{p}")).send().await.expect("send");
+        assert_eq!(r.status(), 200, "{p}");
+    }
+    // A worker with the client token is refused at registration.
+    let r = worker::run(
+        WorkerConfig {
+            coordinator: url.clone(),
+            token: Some("client-secret".into()),
+            threads: 1,
+            name: "wrong".into(),
+        },
+        async {
+            tokio::time::sleep(Duration::from_secs(10)).await;
+        },
+    )
+    .await;
+    assert!(matches!(r, Err(worker::WorkerError::Unauthorized)));
+    s.stop().await;
+}
