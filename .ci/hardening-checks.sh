@@ -1,0 +1,97 @@
+#!/usr/bin/env bash
+# Hardening checks (issue 6) that need more than `cargo test`:
+#  1. schemathesis (PyPI, pinned, in a venv under target/) against a live
+#     `portalfarm coordinator` on 127.0.0.1 with a temporary --data folder and
+#     both bearer tokens, for the client (`jobs`) and worker endpoints, with
+#     the checks not_a_server_error and response_schema_conformance;
+#  2. the fuzz target builds, if nightly and cargo-fuzz are installed (it is
+#     not installed here by default; the script says so and goes on).
+# Bounded: schemathesis runs under `timeout`, few examples per operation.
+# Environment: HARDENING_MAX_EXAMPLES (default 15), HARDENING_TIMEOUT
+# (seconds, default 300), HARDENING_FUZZ_SECONDS (default 0: build only).
+set -euo pipefail
+cd "$(dirname "$0")/.."
+
+SCHEMATHESIS_VERSION=4.32.5
+MAX_EXAMPLES=${HARDENING_MAX_EXAMPLES:-15}
+TIMEOUT=${HARDENING_TIMEOUT:-300}
+FUZZ_SECONDS=${HARDENING_FUZZ_SECONDS:-0}
+
+VENV=target/hardening-venv
+if ! "$VENV/bin/schemathesis" --version 2>/dev/null | grep -q "$SCHEMATHESIS_VERSION"; then
+  echo "== schemathesis $SCHEMATHESIS_VERSION into $VENV"
+  python3 -m venv "$VENV"
+  "$VENV/bin/pip" install --quiet "schemathesis==$SCHEMATHESIS_VERSION"
+fi
+
+echo "== build portalfarm"
+cargo build --locked --quiet --bin portalfarm
+BIN=target/debug/portalfarm
+
+DATA=$(mktemp -d)
+LOG="$DATA/coordinator.log"
+CLIENT_TOKEN="client-$RANDOM$RANDOM"
+WORKER_TOKEN="worker-$RANDOM$RANDOM"
+PORT=$(python3 -c 'import socket; s=socket.socket(); s.bind(("127.0.0.1",0)); print(s.getsockname()[1])')
+URL="http://127.0.0.1:$PORT"
+
+# Short lease poll so a generated lease request does not hang the run.
+"$BIN" coordinator --addr "127.0.0.1:$PORT" --data "$DATA/db" \
+  --token "$CLIENT_TOKEN" --worker-token "$WORKER_TOKEN" \
+  --poll-wait-ms 200 >"$LOG" 2>&1 &
+COORD=$!
+cleanup() {
+  kill "$COORD" 2>/dev/null || true
+  wait "$COORD" 2>/dev/null || true
+  rm -rf "$DATA"
+}
+trap cleanup EXIT
+
+for _ in $(seq 1 100); do
+  curl -fsS "$URL/healthz" >/dev/null 2>&1 && break
+  sleep 0.1
+done
+curl -fsS "$URL/healthz" >/dev/null
+
+# One real job so ids, images and leases exist for the stateful links.
+curl -fsS -H "Authorization: Bearer $CLIENT_TOKEN" -H 'content-type: application/json' \
+  -d "$(python3 -c 'import json,sys; print(json.dumps({"scene": open("tests/farm_scene.obj").read(), "settings": {"width": 8, "height": 8, "spp": 1}}))')" \
+  "$URL/v1/jobs" >/dev/null || echo "note: seeding a job failed (the API shape may have changed)"
+
+status=0
+run_st() {
+  local tag=$1 token=$2
+  echo "== schemathesis: $tag endpoints (max $MAX_EXAMPLES examples per operation, timeout ${TIMEOUT}s)"
+  timeout "$TIMEOUT" "$VENV/bin/schemathesis" run api/openapi.yaml \
+    --url "$URL" \
+    --include-tag "$tag" \
+    --header "Authorization: Bearer $token" \
+    --checks not_a_server_error,response_schema_conformance \
+    --max-examples "$MAX_EXAMPLES" \
+    --request-timeout 10 \
+    --seed 6 \
+    --no-color \
+    || status=$?
+}
+run_st jobs "$CLIENT_TOKEN"
+run_st worker "$WORKER_TOKEN"
+run_st health "$CLIENT_TOKEN"
+
+if ! kill -0 "$COORD" 2>/dev/null; then
+  echo "coordinator died during the run; its log:"
+  cat "$LOG"
+  status=1
+fi
+
+echo "== fuzz target"
+if cargo +nightly fuzz --version >/dev/null 2>&1; then
+  (cd fuzz && cargo +nightly fuzz build parse_scene)
+  if [ "$FUZZ_SECONDS" -gt 0 ]; then
+    (cd fuzz && mkdir -p corpus/parse_scene && cargo +nightly fuzz run parse_scene corpus/parse_scene ../scenes ../scenes/hard -- \
+      -max_total_time="$FUZZ_SECONDS" -max_len=65536 -rss_limit_mb=2048)
+  fi
+else
+  echo "cargo-fuzz or nightly not installed: fuzz/ not built (cargo install cargo-fuzz)"
+fi
+
+exit "$status"
