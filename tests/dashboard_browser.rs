@@ -331,7 +331,8 @@ fn drive(browser_ws: &str, dashboard: &str, shot: &Path) {
     p.wait_for(
         "the worker in the workers view",
         "[...document.querySelectorAll('#worker-rows tr')].some(r => \
-           r.textContent.includes('browser-worker') && /\\b320\\b/.test(r.textContent))",
+           r.textContent.includes('browser-worker') && r.textContent.includes('idle') && \
+           [...r.cells].some(c => c.textContent === '320'))",
         short,
     );
     let rendered_by = p.eval("document.getElementById('job-workers').textContent");

@@ -158,8 +158,11 @@ impl Shared {
             }
             (j.settings.width, j.settings.height)
         };
-        if let Some(r) = rect {
-            crop(&Film::new(w, h), r).ok_or_else(outside)?;
+        // Refuse a bad rectangle before reading the stored film.
+        if let Some(r) = rect
+            && (r.x0 >= r.x1 || r.y0 >= r.y1 || r.x1 > w || r.y1 > h)
+        {
+            return Err(outside());
         }
         let store_bytes = self
             .store

@@ -375,8 +375,9 @@ function handleEvent(cur, ev, first) {
   if (ev.type === 'state') {
     const job = ev.job;
     onJob(cur, job);
-    // On (re)connect: whatever is rendered so far, in one fetch.
-    if (first && job.progress.units_done > 0) requestFull(cur);
+    // On (re)connect, or a resent state after the stream fell behind (unit
+    // events may be lost): whatever is rendered so far, in one fetch.
+    if (job.progress.units_done > 0 && !terminal(job.state)) requestFull(cur);
     if (terminal(job.state)) { cur.ended = true; requestFull(cur); }
   } else if (ev.type === 'progress') {
     const job = app.jobs.get(cur.id);
