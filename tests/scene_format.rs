@@ -664,18 +664,17 @@ fn shipped_portals_face_the_intended_way() {
     assert!(near(normal(&d, "near"), [0.0, 0.0, -1.0]));
     let d = load("aerial.obj");
     assert!(near(normal(&d, "down"), [0.0, -1.0, 0.0]));
-    let d = load("light.obj");
-    assert!(near(normal(&d, "ground"), [0.0, 1.0, 0.0]));
-    assert!(near(normal(&d, "sky"), [0.0, 1.0, 0.0]));
-    let ground = d
-        .portals
-        .iter()
-        .find(|p| p.name == "ground")
-        .expect("ground");
-    assert_eq!(
-        ground.center[1], 0.0,
-        "the ground portal lies in the floor plane"
-    );
+    for scene in ["light.obj", "light-blocked.obj"] {
+        let d = load(scene);
+        assert!(near(normal(&d, "sky"), [0.0, 1.0, 0.0]));
+        // The ground portal stands beside the spheres and faces them (and a
+        // little towards the camera), so the light it passes lights them.
+        let n = normal(&d, "ground");
+        assert!(
+            near(n, [-0.95, 0.0, 0.31]) || (n[0] < -0.9 && n[1].abs() < 1e-9),
+            "{scene}: {n:?}"
+        );
+    }
 }
 
 #[test]

@@ -211,8 +211,10 @@ impl SettingsOverrides {
         };
         let spp = s.spp;
         let s = RenderSettings {
-            // Default: a quick first pass, then passes of growing size.
-            samples_per_pass: self.samples_per_pass.unwrap_or(spp.clamp(1, 4)),
+            // Default: about eight passes, so the first one is a quick full
+            // preview while units stay large enough that their per-unit cost
+            // (a request, a database row, a merge) is small beside rendering.
+            samples_per_pass: self.samples_per_pass.unwrap_or((spp / 8).clamp(1, 64)),
             ..s
         };
         s.validate(limits)?;
