@@ -84,10 +84,9 @@ async fn uploads_cut_midway_change_no_image() {
 }
 
 /// Twelve cuts, as a flaky link makes them: the worker's retries of one
-/// upload are cut again, and the coordinator counts every cut body as a
-/// failed unit ("result body too large"), so after three the job fails.
+/// upload are cut again. A cut body is not a bad result, so no unit fails
+/// and every job still completes.
 #[tokio::test(flavor = "multi_thread", worker_threads = 4)]
-#[ignore = "bug: src/farm/coordinator/api.rs put_result counts a body cut by the network as a bad result (\"result body too large\"); three cuts fail the job"]
 async fn many_uploads_cut_midway_still_complete_every_job() {
     run(12).await;
 }

@@ -457,7 +457,6 @@ fn counted_len() -> usize {
 /// line ("shape #1 has a non-finite or non-positive size", "the camera is
 /// degenerate"). They should be errors on their line (or be built).
 #[test]
-#[ignore = "bug: src/scene/validate.rs shape_check/camera_check accept normals, edges and up vectors whose length over/underflows; Scene::build then fails without a line"]
 fn extreme_vectors_are_rejected_on_their_line() {
     let head = "camera 0 1 5  0 0 0  0 1 0  40\nmaterial m diffuse 0.5 0.5 0.5\n";
     let mut bad = Vec::new();

@@ -426,10 +426,6 @@ fn hit_decision_matches_reference_and_exit_rays_leave_the_front() {
         band_hit.get(),
         exits.get()
     );
-    eprintln!(
-        "props_portal hit/miss: {} grazing exits left on the wrong side of Q (known bug, see the ignored test)",
-        GRAZING_WRONG_SIDE.with(Cell::get)
-    );
     // The band is a margin, not a way out: most decisions must be checked,
     // and both answers must occur.
     assert!(
@@ -438,10 +434,6 @@ fn hit_decision_matches_reference_and_exit_rays_leave_the_front() {
         band.get()
     );
     assert!(hits.get() * 10 > n && misses.get() * 10 > n);
-}
-
-thread_local! {
-    static GRAZING_WRONG_SIDE: Cell<u64> = const { Cell::new(0) };
 }
 
 fn check_exit(p: &Portal, q: &Portal, ray: &Ray, h: &PortalHit) -> Result<(), TestCaseError> {
@@ -459,17 +451,8 @@ fn check_exit(p: &Portal, q: &Portal, ray: &Ray, h: &PortalHit) -> Result<(), Te
     check((out.d.length() - 1.0).abs() <= K * U, || {
         format!("exit dir not unit {out:?}")
     })?;
-    // Grazing entries (|d . n_P| within rounding of 0) are a known bug: the
-    // mapped direction's normal component can round to the wrong sign (see
-    // `grazing_exit_ray_leaves_front`, ignored). They are counted, and must
-    // still not re-hit Q; every other exit must leave Q's front.
-    if ray.d.dot(p.n).abs() <= K * U && out.d.dot(q.n) <= 0.0 {
-        GRAZING_WRONG_SIDE.with(|c| c.set(c.get() + 1));
-        check(q.intersect(&out, f64::INFINITY).is_none(), || {
-            format!("grazing exit ray hits Q again: Q {q:?} exit {out:?}")
-        })?;
-        return Ok(());
-    }
+    // Every exit, grazing ones included, leaves Q's front (teleport keeps
+    // the normal component at least 1e-12).
     check(out.d.dot(q.n) > 0.0, || {
         format!(
             "exit ray does not leave Q's front: d . n_Q = {:e} (entry d . n_P = {:e}); P {p:?} Q {q:?} ray {ray:?} hit {h:?}",
@@ -561,7 +544,6 @@ fn closed_form_frame_matches_quaternion_reference() {
 /// Q's front (DESIGN.md 1: `R d . n_Q = -(d . n_P) > 0`). `map_dir` recomputes
 /// the normal component from dot products whose rounding (~1e-16) exceeds it.
 #[test]
-#[ignore = "bug: src/geometry/portal.rs teleport/map_dir: a grazing hit (|d.n_P| ~ 1e-17) exits with d.n_Q < 0"]
 fn grazing_exit_ray_leaves_front() {
     let p = Portal::new(
         DVec3::new(0.0, -3.755350512592664, 0.0),

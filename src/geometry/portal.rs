@@ -129,6 +129,15 @@ impl Portal {
     pub fn teleport(&self, q: &Portal, ray: &Ray, hit: &PortalHit) -> Ray {
         let exit = q.center + (q.b * hit.u - q.t * hit.v) * q.radius;
         let mut d = self.map_dir(q, ray.d);
+        // `R d . n_Q = -(d . n_P) > 0` holds exactly, but for a grazing ray
+        // the rounding of the in-plane terms (~1e-16) can outweigh it: keep
+        // the exit's normal component at least 1e-12, so the ray always
+        // leaves Q's front (a tilt far below any visible angle).
+        let want = (-ray.d.dot(self.n)).max(1e-12);
+        let dn = d.dot(q.n);
+        if dn < want {
+            d += q.n * (want - dn);
+        }
         // R is a rotation; renormalise only to stop drift over long chains.
         d /= d.length();
         Ray::new(offset_origin(exit, q.n), d)

@@ -301,8 +301,14 @@ fn point_check(p: &Point, what: &str) -> Result<(), String> {
 
 fn direction_check(d: &Point, what: &str) -> Result<(), String> {
     point_check(d, what)?;
-    if length(d) == 0.0 {
+    let l = length(d);
+    if l == 0.0 {
         return Err(format!("{what} has zero length"));
+    }
+    // Products of two such vectors (cross products, normalisation) must
+    // neither overflow nor underflow in f64.
+    if !(1e-150..=1e150).contains(&l) {
+        return Err(format!("{what} has length {l:e}, outside 1e-150..1e150"));
     }
     Ok(())
 }

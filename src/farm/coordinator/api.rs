@@ -900,9 +900,14 @@ async fn accept_result(
     let bytes = match read_body(body, limit).await {
         Ok(b) => b,
         Err(e) => {
-            let fin = s.sched().bad_result(&id, "result body too large");
-            if let Some(f) = fin {
-                let _ = s.persist_finished(f).await;
+            // Only an oversized body is the worker's fault. A body cut by the
+            // network says nothing about the unit: the lease stays, and the
+            // worker's retry delivers it.
+            if matches!(e, ApiError::TooLarge(_)) {
+                let fin = s.sched().bad_result(&id, "result body too large");
+                if let Some(f) = fin {
+                    let _ = s.persist_finished(f).await;
+                }
             }
             return Err(e);
         }
