@@ -194,13 +194,7 @@ fn runtime() -> Result<tokio::runtime::Runtime, Box<dyn Error>> {
 }
 
 fn init_tracing() {
-    let filter = tracing_subscriber::EnvFilter::try_from_default_env()
-        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info"));
-    // Another part of the program may have set one up already.
-    let _ = tracing_subscriber::fmt()
-        .with_env_filter(filter)
-        .with_writer(std::io::stderr)
-        .try_init();
+    super::init_tracing();
 }
 
 /// Resolves on SIGTERM or Ctrl-C.
