@@ -26,7 +26,7 @@ fi
 
 echo "== build portalfarm"
 cargo build --locked --quiet --bin portalfarm
-BIN=target/debug/portalfarm
+BIN="${CARGO_TARGET_DIR:-target}/debug/portalfarm"
 
 DATA=$(mktemp -d)
 LOG="$DATA/coordinator.log"
