@@ -888,7 +888,9 @@ mod tests {
     }
 
     #[test]
-    fn huge_vectors_do_not_overflow() {
+    fn huge_vectors_are_refused_before_they_overflow() {
+        // The quad's area (1e600) is not representable: refused here, with
+        // the item named, rather than failing later in the build.
         let mut s = scene();
         s.shapes = vec![ShapeDesc::Quad {
             origin: [0.0; 3],
@@ -896,7 +898,12 @@ mod tests {
             edge2: [0.0, 1e300, 0.0],
             material: "white".into(),
         }];
-        assert_eq!(validate(&s), Ok(()));
+        let e = validate(&s).expect_err("edge of length 1e300");
+        assert!(
+            e.message.contains("edge1 has length 1e300"),
+            "{}",
+            e.message
+        );
     }
 
     #[test]
