@@ -14,7 +14,6 @@ use std::time::{Duration, Instant};
 
 use farm_support::{SCENE, Server, local_render, pfm};
 use portalfarm::farm::protocol::{Job, JobState};
-use portalfarm::farm::worker::{self, WorkerConfig};
 use portalfarm::render::SettingsOverrides;
 use serde_json::json;
 use tokio::io::{AsyncReadExt, AsyncWriteExt};
@@ -110,19 +109,7 @@ async fn run(faults: u32) {
         }
     });
     let (stop_tx, stop_rx) = tokio::sync::watch::channel(false);
-    let mut workers = Vec::new();
-    for k in 0..2 {
-        let cfg = WorkerConfig {
-            coordinator: proxy_url.clone(),
-            token: None,
-            threads: 1,
-            name: format!("fault-{k}"),
-        };
-        let mut rx = stop_rx.clone();
-        workers.push(tokio::spawn(worker::run(cfg, async move {
-            let _ = rx.changed().await;
-        })));
-    }
+    let workers = farm_support::spawn_workers(&proxy_url, 2, "fault", &stop_rx);
     let c = farm_support::http();
     let mut jobs = Vec::new();
     for i in 0..JOBS {

@@ -12,7 +12,6 @@ use std::time::{Duration, Instant};
 
 use farm_support::{SCENE, Server, local_render, pfm};
 use portalfarm::farm::protocol::{Job, JobState};
-use portalfarm::farm::worker::{self, WorkerConfig};
 use portalfarm::render::SettingsOverrides;
 use serde_json::json;
 
@@ -53,19 +52,7 @@ async fn hundred_clients_submit_poll_and_get_correct_images() {
     let server = Server::start(|_| {}).await;
     let url = server.url.clone();
     let (stop_tx, stop_rx) = tokio::sync::watch::channel(false);
-    let mut workers = Vec::new();
-    for k in 0..WORKERS {
-        let cfg = WorkerConfig {
-            coordinator: url.clone(),
-            token: None,
-            threads: 1,
-            name: format!("load-{k}"),
-        };
-        let mut rx = stop_rx.clone();
-        workers.push(tokio::spawn(worker::run(cfg, async move {
-            let _ = rx.changed().await;
-        })));
-    }
+    let workers = farm_support::spawn_workers(&url, WORKERS, "load", &stop_rx);
     let latencies = Arc::new(Mutex::new(Vec::<Duration>::new()));
     let started = Instant::now();
     let mut clients = Vec::new();

@@ -105,3 +105,27 @@ pub fn small() -> SettingsOverrides {
         ..Default::default()
     }
 }
+
+/// Starts `n` in-process workers (one thread each, named `{prefix}-{k}`)
+/// against `url`; they stop when `stop` changes.
+pub fn spawn_workers(
+    url: &str,
+    n: usize,
+    prefix: &str,
+    stop: &tokio::sync::watch::Receiver<bool>,
+) -> Vec<tokio::task::JoinHandle<Result<(), portalfarm::farm::worker::WorkerError>>> {
+    (0..n)
+        .map(|k| {
+            let cfg = portalfarm::farm::worker::WorkerConfig {
+                coordinator: url.to_string(),
+                token: None,
+                threads: 1,
+                name: format!("{prefix}-{k}"),
+            };
+            let mut rx = stop.clone();
+            tokio::spawn(portalfarm::farm::worker::run(cfg, async move {
+                let _ = rx.changed().await;
+            }))
+        })
+        .collect()
+}
