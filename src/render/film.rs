@@ -64,6 +64,31 @@ impl fmt::Display for Rect {
     }
 }
 
+/// `(c * FIXED_ONE).round() as i128` (half away from zero, saturating),
+/// computed without the library calls behind `round` and the f64-to-i128
+/// conversion, which cost more than the rest of a sky pixel's sample.
+#[inline]
+pub fn to_fixed(c: f64) -> i128 {
+    let y = c * FIXED_ONE;
+    if y.abs() < (1u64 << 62) as f64 {
+        // Below 2^62 truncation fits an i64 (one instruction) and is exact,
+        // and so is the fraction `y - t` (Sterbenz; 0 once |y| >= 2^52).
+        let t = y as i64;
+        let frac = y - t as f64;
+        let r = if frac >= 0.5 {
+            t + 1
+        } else if frac <= -0.5 {
+            t - 1
+        } else {
+            t
+        };
+        i128::from(r)
+    } else {
+        // `as` saturates; radiance is never negative, but stay exact for it.
+        y.round() as i128
+    }
+}
+
 /// One accumulated pixel: fixed-point sums per channel and the sample count.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
 pub struct PixelSum {
@@ -81,8 +106,7 @@ impl PixelSum {
             return false;
         }
         for (s, c) in self.sum.iter_mut().zip(rgb) {
-            // `as` saturates; radiance is never negative, but stay exact for it.
-            *s = s.saturating_add((c * FIXED_ONE).round() as i128);
+            *s = s.saturating_add(to_fixed(c));
         }
         true
     }
@@ -282,5 +306,37 @@ impl Film {
                 None => [0.0, 0.0, 0.0, 0.0],
             })
             .collect()
+    }
+}
+
+#[cfg(test)]
+mod fixed_tests {
+    use super::*;
+
+    #[test]
+    fn to_fixed_is_round_then_saturating_cast() {
+        let reference = |c: f64| (c * FIXED_ONE).round() as i128;
+        // Exact halves, both signs, around every power of two up to past
+        // 2^62 (where the fast path hands over), and a hashed spread.
+        let mut values = vec![0.0, -0.0, 1e300, -1e300, f64::MIN_POSITIVE, 5e-324];
+        for e in -40..=40 {
+            let p = 2f64.powi(e);
+            for k in [-1.5, -0.5, 0.5, 1.0, 1.5, 2.5, 3.0] {
+                for ulps in -2i64..=2 {
+                    let v = k * p / FIXED_ONE;
+                    let v = f64::from_bits((v.to_bits() as i64 + ulps) as u64);
+                    values.extend([v, -v]);
+                }
+            }
+        }
+        let mut z = 1u64;
+        for _ in 0..100_000 {
+            z = crate::render::sampler::mix64(z);
+            let mag = 2f64.powi((z % 128) as i32 - 64);
+            values.push(((z >> 11) as f64 / (1u64 << 53) as f64 - 0.5) * mag);
+        }
+        for v in values {
+            assert_eq!(to_fixed(v), reference(v), "{v:e}");
+        }
     }
 }

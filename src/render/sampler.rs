@@ -16,11 +16,71 @@ pub const SOBOL_DIMS: u32 = 12;
 pub struct Sampler {
     pixel_seed: u64,
     index: u32,
+    /// The sample index shuffled by the pixel's seed, bit-reversed, as
+    /// `sobol_burley` computes it at the start of every `sample_4d`.
+    shuffled_rev: u32,
     dim: u32,
     /// Sobol dimensions come four at a time (`sample_4d`, SIMD): the last
     /// set computed, and which set it is (`u32::MAX`: none yet).
     cache: [f32; 4],
     cache_set: u32,
+}
+
+/// Sets of four Sobol dimensions served by [`sobol_4d`].
+const SOBOL_SETS: usize = SOBOL_DIMS.div_ceil(4) as usize;
+
+/// The Sobol generator matrices of the first [`SOBOL_SETS`] sets, applied to
+/// each nibble of the (reversed, top 16 bits of the) index: the product is
+/// linear over GF(2), so the XOR of four looked-up entries equals
+/// `sobol_burley`'s loop over every set bit, which costs more than the rest
+/// of `sample_4d`.
+struct SobolTables([[[[u32; 4]; 16]; 4]; SOBOL_SETS]);
+
+static SOBOL_TABLES: std::sync::LazyLock<SobolTables> = std::sync::LazyLock::new(|| {
+    let mut t = [[[[0u32; 4]; 16]; 4]; SOBOL_SETS];
+    for (set, tables) in t.iter_mut().enumerate() {
+        for (k, table) in tables.iter_mut().enumerate() {
+            for (nibble, entry) in table.iter_mut().enumerate() {
+                let rev = (nibble as u32) << (28 - 4 * k);
+                *entry = sobol_burley::parts::sobol_int4_rev(rev, set as u32).into();
+            }
+        }
+    }
+    SobolTables(t)
+});
+
+/// Exactly `sobol_burley::sample_4d(index, set, seed)` for `set <
+/// SOBOL_SETS`, given `shuffled_rev` of [`shuffle`] for `(index, seed)`.
+#[inline]
+fn sobol_4d(shuffled_rev: u32, set: usize, seed: u32) -> [f32; 4] {
+    use sobol_burley::parts::{Int4, hash_int4, owen_scramble_int4_rev};
+    let tables = &SOBOL_TABLES.0[set];
+    let mut sobol = [0u32; 4];
+    for (k, table) in tables.iter().enumerate() {
+        let e = table[((shuffled_rev >> (28 - 4 * k)) & 0xf) as usize];
+        for (s, v) in sobol.iter_mut().zip(e) {
+            *s ^= v;
+        }
+    }
+    // The scramble of `sample_4d`, from the seed and the set.
+    let seed = seed.wrapping_mul(0x9c8f_2d3b);
+    let scramble: Int4 = [
+        seed ^ set as u32 ^ 0x912f_69ba,
+        seed ^ set as u32 ^ 0x174f_18ab,
+        seed ^ set as u32 ^ 0x691e_72ca,
+        seed ^ set as u32 ^ 0xb40c_c1b8,
+    ]
+    .into();
+    owen_scramble_int4_rev(sobol.into(), hash_int4(scramble))
+        .reverse_bits()
+        .to_f32_norm()
+}
+
+/// The seeded shuffle of the sample index that starts `sample_4d`.
+#[inline]
+fn shuffle(index: u32, seed: u32) -> u32 {
+    use sobol_burley::parts::{hash, owen_scramble_rev};
+    owen_scramble_rev(index.reverse_bits(), hash(seed ^ 0x79c6_8e4a))
 }
 
 /// A 64-bit finaliser (SplitMix64 / Stafford variant 13).
@@ -42,9 +102,11 @@ impl Sampler {
     #[inline]
     pub fn new(seed: u64, x: u32, y: u32, index: u32) -> Sampler {
         let pixel = (u64::from(y) << 32) | u64::from(x);
+        let pixel_seed = mix64(mix64(seed ^ 0x5851_f42d_4c95_7f2d) ^ pixel);
         Sampler {
-            pixel_seed: mix64(mix64(seed ^ 0x5851_f42d_4c95_7f2d) ^ pixel),
+            pixel_seed,
             index,
+            shuffled_rev: shuffle(index, pixel_seed as u32),
             dim: 0,
             cache: [0.0; 4],
             cache_set: u32::MAX,
@@ -71,8 +133,7 @@ impl Sampler {
         if d < SOBOL_DIMS && self.index < (1 << 16) {
             let set = d / 4;
             if set != self.cache_set {
-                self.cache = sobol_burley::sample_4d(self.index, set, self.pixel_seed as u32);
-                self.cache_set = set;
+                self.refill(set);
             }
             let v = f64::from(self.cache[(d % 4) as usize]);
             // f32 in [0, 1) stays below 1 as f64.
@@ -82,6 +143,14 @@ impl Sampler {
                 self.pixel_seed ^ mix64((u64::from(self.index) << 32) | u64::from(d)),
             ))
         }
+    }
+
+    /// Out of line, so the common path of [`Sampler::next_1d`] stays small
+    /// enough to inline at every call.
+    #[inline(never)]
+    fn refill(&mut self, set: u32) {
+        self.cache = sobol_4d(self.shuffled_rev, set as usize, self.pixel_seed as u32);
+        self.cache_set = set;
     }
 
     #[inline]
@@ -112,6 +181,28 @@ mod tests {
         assert_eq!(d.next_1d(), va[300]);
         d.set_dimension(5);
         assert_eq!(d.next_1d(), va[5]);
+    }
+
+    #[test]
+    fn sobol_tables_equal_sample_4d() {
+        let mut z = 3u64;
+        for i in 0..20_000u32 {
+            z = mix64(z);
+            // Every index of the first 1024, then random ones up to 2^16.
+            let index = if i < 1024 {
+                i
+            } else {
+                (z >> 40) as u32 & 0xffff
+            };
+            let seed = z as u32;
+            for set in 0..SOBOL_SETS {
+                assert_eq!(
+                    sobol_4d(shuffle(index, seed), set, seed),
+                    sobol_burley::sample_4d(index, set as u32, seed),
+                    "index {index} set {set} seed {seed}"
+                );
+            }
+        }
     }
 
     #[test]
