@@ -38,7 +38,8 @@ pub struct ConvergeArgs {
     /// Comma-separated methods: portal-light methods (none, naive, center,
     /// stochastic, image, mis) with the `path` integrator, or `reference`
     /// (alias `bsdf-only`, plotted as `bsdf-only`) for the BSDF-only
-    /// integrator.
+    /// integrator. `METHOD:N` sets that method's points per portal per
+    /// shading point (e.g. `stochastic:16`, the paper's "multiple rays").
     #[arg(
         long,
         value_delimiter = ',',
@@ -90,6 +91,8 @@ pub struct Method {
     pub label: String,
     pub integrator: IntegratorKind,
     pub portal_light: PortalLight,
+    /// Points per portal per shading point, if not `--portal-samples`.
+    pub portal_samples: Option<u32>,
 }
 
 impl Method {
@@ -102,24 +105,45 @@ impl Method {
 
 fn parse_method(s: &str) -> Result<Method, String> {
     let s = s.trim();
-    if s == "reference" || s == "bsdf-only" {
-        return Ok(Method {
+    let (name, portal_samples) = match s.split_once(':') {
+        None => (s, None),
+        Some((name, n)) => match n.trim().parse::<u32>() {
+            Ok(n) if n > 0 => (name.trim(), Some(n)),
+            _ => {
+                return Err(format!(
+                    "method `{s}`: the count after `:` must be a positive integer"
+                ));
+            }
+        },
+    };
+    let mut m = if name == "reference" || name == "bsdf-only" {
+        Method {
             label: "bsdf-only".into(),
             integrator: IntegratorKind::Reference,
             portal_light: PortalLight::None,
-        });
+            portal_samples: None,
+        }
+    } else {
+        PortalLight::ALL
+            .into_iter()
+            .find(|m| m.name() == name)
+            .map(|m| Method {
+                label: m.name().into(),
+                integrator: IntegratorKind::Path,
+                portal_light: m,
+                portal_samples: None,
+            })
+            .ok_or_else(|| {
+                format!(
+                    "unknown method `{name}` (none, naive, center, stochastic, image, mis, reference; optionally `:N` points per portal)"
+                )
+            })?
+    };
+    if let Some(n) = portal_samples {
+        m.label = format!("{}:{n}", m.label);
+        m.portal_samples = Some(n);
     }
-    PortalLight::ALL
-        .into_iter()
-        .find(|m| m.name() == s)
-        .map(|m| Method {
-            label: m.name().into(),
-            integrator: IntegratorKind::Path,
-            portal_light: m,
-        })
-        .ok_or_else(|| {
-            format!("unknown method `{s}` (none, naive, center, stochastic, image, mis, reference)")
-        })
+    Ok(m)
 }
 
 /// Linear RGB, row-major from the top row, three floats per pixel.
@@ -286,6 +310,7 @@ impl Renderer<'_> {
         &self,
         integrator: IntegratorKind,
         portal_light: PortalLight,
+        portal_samples: Option<u32>,
         spp: u32,
         seed: u64,
     ) -> Result<RenderSettings, Box<dyn Error>> {
@@ -294,6 +319,7 @@ impl Renderer<'_> {
             seed: Some(seed),
             integrator: Some(integrator),
             portal_light: Some(portal_light),
+            portal_samples: portal_samples.or(self.base.portal_samples),
             ..self.base.clone()
         };
         Ok(o.resolve(&self.desc.defaults, &Limits::default())?)
@@ -381,7 +407,13 @@ pub fn run(args: ConvergeArgs) -> Result<(), Box<dyn Error>> {
         let mut spent = 0.0;
         let mut spp = 1u32;
         loop {
-            let s = r.settings(m.integrator, m.portal_light, spp, args.seed)?;
+            let s = r.settings(
+                m.integrator,
+                m.portal_light,
+                m.portal_samples,
+                spp,
+                args.seed,
+            )?;
             let (img, secs, nf) = r.render(&s);
             warn_non_finite(nf, &format!("{} at {spp} spp", m.label));
             spent += secs;
@@ -445,8 +477,20 @@ fn reference(
     let half = args.ref_spp / 2;
     let seed_a = args.seed.wrapping_add(0x9e37_79b9_7f4a_7c15);
     let seed_b = args.seed.wrapping_add(0x632b_e59b_d9b4_e019);
-    let sa = r.settings(args.ref_integrator, args.ref_portal_light, half, seed_a)?;
-    let sb = r.settings(args.ref_integrator, args.ref_portal_light, half, seed_b)?;
+    let sa = r.settings(
+        args.ref_integrator,
+        args.ref_portal_light,
+        None,
+        half,
+        seed_a,
+    )?;
+    let sb = r.settings(
+        args.ref_integrator,
+        args.ref_portal_light,
+        None,
+        half,
+        seed_b,
+    )?;
     let mut h = blake3::Hasher::new();
     h.update(scene_bytes);
     h.update(serde_json::to_string(&sa)?.as_bytes());
@@ -822,6 +866,13 @@ mod tests {
         assert!(parse_method("reference").is_ok_and(|m| !m.biased()));
         assert!(parse_method("center").is_ok_and(|m| m.biased()));
         assert!(parse_method("bogus").is_err());
+        let m = parse_method("stochastic:16");
+        assert_eq!(
+            m.as_ref().map(|m| (m.label.as_str(), m.portal_samples)),
+            Ok(("stochastic:16", Some(16)))
+        );
+        assert!(parse_method("stochastic:0").is_err());
+        assert!(parse_method("stochastic:x").is_err());
     }
 
     #[test]
