@@ -3,96 +3,18 @@
 //! bytes; also with a worker SIGKILLed or SIGTERMed mid-job, and with the
 //! coordinator SIGKILLed and restarted on the same data folder.
 
-use std::io::{BufRead, BufReader};
+mod farm_support;
+
 use std::path::{Path, PathBuf};
-use std::process::{Child, Command, Stdio};
+use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
+use farm_support::{BIN, coordinator, worker};
 use portalfarm::farm::protocol::{Job, JobState};
 use serde_json::json;
 
-const BIN: &str = env!("CARGO_BIN_EXE_portalfarm");
-
 fn hallway() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("scenes/hallway.obj")
-}
-
-/// A child process killed when dropped (also when a test fails).
-struct Proc(Child);
-
-impl Drop for Proc {
-    fn drop(&mut self) {
-        let _ = self.0.kill();
-        let _ = self.0.wait();
-    }
-}
-
-impl Proc {
-    fn sigkill(&mut self) {
-        let _ = self.0.kill();
-        let _ = self.0.wait();
-    }
-    fn sigterm_and_wait(&mut self) {
-        let pid = self.0.id().to_string();
-        let st = Command::new("kill").args(["-TERM", &pid]).status();
-        assert!(st.is_ok_and(|s| s.success()), "kill -TERM");
-        let t0 = Instant::now();
-        loop {
-            if let Ok(Some(_)) = self.0.try_wait() {
-                return;
-            }
-            assert!(
-                t0.elapsed() < Duration::from_secs(10),
-                "worker did not stop on SIGTERM"
-            );
-            std::thread::sleep(Duration::from_millis(20));
-        }
-    }
-}
-
-/// Starts a coordinator; returns it and its base URL.
-fn coordinator(data: &Path, addr: &str, lease_ms: u64) -> (Proc, String) {
-    let log = std::fs::File::create(data.with_extension(format!("{}.log", std::process::id())))
-        .map(Stdio::from)
-        .unwrap_or_else(|_| Stdio::null());
-    let mut child = Command::new(BIN)
-        .args(["coordinator", "--addr", addr, "--data"])
-        .arg(data)
-        .args(["--lease-ms", &lease_ms.to_string(), "--poll-wait-ms", "500"])
-        .env("RUST_LOG", "warn")
-        .stdout(Stdio::piped())
-        .stderr(log)
-        .spawn()
-        .expect("spawn coordinator");
-    let out = child.stdout.take().expect("stdout");
-    let mut line = String::new();
-    BufReader::new(out).read_line(&mut line).expect("banner");
-    let url = line
-        .split_whitespace()
-        .find(|w| w.starts_with("http://"))
-        .unwrap_or_else(|| panic!("no URL in {line:?}"))
-        .to_string();
-    (Proc(child), url)
-}
-
-fn worker(url: &str, name: &str) -> Proc {
-    Proc(
-        Command::new(BIN)
-            .args([
-                "worker",
-                "--coordinator",
-                url,
-                "--threads",
-                "1",
-                "--name",
-                name,
-            ])
-            .env("RUST_LOG", "warn")
-            .stdout(Stdio::null())
-            .stderr(Stdio::null())
-            .spawn()
-            .expect("spawn worker"),
-    )
 }
 
 /// The local `render` command's PFM bytes.
@@ -176,8 +98,8 @@ async fn farm_pfm(url: &str, id: &str) -> Vec<u8> {
 async fn coordinator_and_two_workers_match_local_render() {
     let dir = tempfile::tempdir().expect("tempdir");
     let (_c, url) = coordinator(&dir.path().join("data"), "127.0.0.1:0", 5000);
-    let _w1 = worker(&url, "w1");
-    let _w2 = worker(&url, "w2");
+    let _w1 = worker(&url, "w1", None);
+    let _w2 = worker(&url, "w2", None);
     let out = dir.path().join("farm.pfm");
     // Different tiling and passes than the local render: same bytes.
     let st = Command::new(BIN)
@@ -214,7 +136,7 @@ async fn worker_killed_or_stopped_mid_job() {
     let local = local_pfm(dir.path(), &SLOW);
 
     // SIGKILL: the lost unit comes back after its lease (1.5 s).
-    let mut a = worker(&url, "a");
+    let mut a = worker(&url, "a", None);
     let job = submit(&url, slow_settings()).await;
     let seen = wait_until(&url, &job.id, 30, "first units", |j| {
         j.progress.units_done >= 4
@@ -225,7 +147,7 @@ async fn worker_killed_or_stopped_mid_job() {
         seen.progress.units_done < seen.progress.units_total,
         "killed after the end"
     );
-    let _b = worker(&url, "b");
+    let _b = worker(&url, "b", None);
     let done = wait_until(&url, &job.id, 40, "completion after SIGKILL", |j| {
         j.state == JobState::Completed
     })
@@ -239,7 +161,7 @@ async fn worker_sigterm_releases_its_lease() {
     let dir = tempfile::tempdir().expect("tempdir");
     // With a 60 s lease, finishing quickly proves the lease was released.
     let (_c, url) = coordinator(&dir.path().join("data"), "127.0.0.1:0", 60_000);
-    let mut a = worker(&url, "a");
+    let mut a = worker(&url, "a", None);
     let job = submit(
         &url,
         json!({"width": 48, "height": 32, "spp": 32, "tile": 16, "samples_per_pass": 4}),
@@ -253,7 +175,7 @@ async fn worker_sigterm_releases_its_lease() {
     let after = poll(&url, &job.id).await.expect("job");
     assert!(seen.progress.units_done < after.progress.units_total);
     let t0 = Instant::now();
-    let _b = worker(&url, "b");
+    let _b = worker(&url, "b", None);
     wait_until(&url, &job.id, 30, "completion after SIGTERM", |j| {
         j.state == JobState::Completed
     })
@@ -272,8 +194,8 @@ async fn coordinator_killed_and_restarted_mid_job() {
     let data = dir.path().join("data");
     let (mut c1, url) = coordinator(&data, "127.0.0.1:0", 2000);
     let addr = url.trim_start_matches("http://").to_string();
-    let _w1 = worker(&url, "w1");
-    let _w2 = worker(&url, "w2");
+    let _w1 = worker(&url, "w1", None);
+    let _w2 = worker(&url, "w2", None);
     let job = submit(&url, slow_settings()).await;
     let before = wait_until(&url, &job.id, 30, "first units", |j| {
         j.progress.units_done >= 6

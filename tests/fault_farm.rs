@@ -1,47 +1,249 @@
-//! Fault test (issue 6): workers reach the coordinator through a TCP proxy
-//! that cuts connections in the middle of result uploads (the request is
-//! half sent, then both sides are dropped). The coordinator must not let a
-//! truncated body change any image, the units must be rendered again, and at
-//! the end every job is complete and byte-identical to its local render.
-//! Prints the number of faults injected. (SIGKILL of workers and of the
-//! coordinator with restart are in `tests/farm_e2e.rs`.)
+//! Fault test (issue 6) with real processes: a coordinator process on a
+//! fixed data folder and port, worker processes (some of them reaching it
+//! through a TCP proxy that cuts result uploads midway), and small jobs kept
+//! queued while a fault schedule drawn from a seed SIGKILLs random workers
+//! (and starts replacements), SIGKILLs the coordinator and restarts it on
+//! the same port and data, and cuts uploads. At the end every job must be
+//! complete, every image byte-identical to its local render, and the logs
+//! must show the faults. Prints the seed and the faults injected by kind.
+//!
+//! Replay another schedule with `PORTALFARM_FAULT_SEED=<u64> cargo test
+//! --test fault_farm -- --nocapture`; `PORTALFARM_FAULT_LOGS=<dir>` keeps
+//! the data folder and every process's log there.
 
 mod farm_support;
 
+use std::net::SocketAddr;
+use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::sync::atomic::{AtomicU32, Ordering};
 use std::time::{Duration, Instant};
 
-use farm_support::{SCENE, Server, local_render, pfm};
-use portalfarm::farm::protocol::{Job, JobState};
+use farm_support::{Proc, SCENE, coordinator, coordinator_log, local_render, pfm, worker};
+use portalfarm::farm::protocol::{IDEMPOTENCY_HEADER, Job, JobState};
 use portalfarm::render::SettingsOverrides;
 use serde_json::json;
-use tokio::io::{AsyncReadExt, AsyncWriteExt};
+use tokio::io::{AsyncRead, AsyncReadExt, AsyncWrite, AsyncWriteExt};
 use tokio::net::{TcpListener, TcpStream};
 
-const JOBS: u64 = 4;
-const DEADLINE: Duration = Duration::from_secs(40);
+const SEED_VAR: &str = "PORTALFARM_FAULT_SEED";
+const LOGS_VAR: &str = "PORTALFARM_FAULT_LOGS";
+const DEFAULT_SEED: u64 = 0x5eed_fa17;
+const WORKERS: usize = 4;
+/// Workers in slots `0..PROXIED` talk through the cutting proxy.
+const PROXIED: usize = 2;
+/// Short, so a killed worker's unit comes back quickly.
+const LEASE_MS: u64 = 1000;
+const STEPS: usize = 22;
+/// Unfinished jobs present before every fault, so each lands on running work.
+const BACKLOG: usize = 2;
+const DEADLINE: Duration = Duration::from_secs(120);
 
-fn overrides(seed: u64) -> SettingsOverrides {
+/// SplitMix64: the whole schedule is a function of the seed.
+struct Rng(u64);
+
+impl Rng {
+    fn next(&mut self) -> u64 {
+        self.0 = self.0.wrapping_add(0x9e37_79b9_7f4a_7c15);
+        let mut z = self.0;
+        z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
+        z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
+        z ^ (z >> 31)
+    }
+
+    /// Uniform in `lo..hi` (the modulo bias is irrelevant at these sizes).
+    fn range(&mut self, lo: u64, hi: u64) -> u64 {
+        lo + self.next() % (hi - lo)
+    }
+}
+
+#[derive(Debug, Clone, Copy)]
+enum Fault {
+    /// SIGKILL the worker in this slot and start a replacement there.
+    KillWorker(usize),
+    /// SIGKILL the coordinator, stay down this many ms, restart it.
+    RestartCoordinator(u64),
+    /// Cut this many of the next result uploads through the proxy.
+    CutUploads(u32),
+}
+
+#[derive(Debug)]
+struct Step {
+    wait_ms: u64,
+    fault: Fault,
+}
+
+fn seed() -> u64 {
+    match std::env::var(SEED_VAR) {
+        Ok(s) => {
+            let s = s.trim();
+            let parsed = match s.strip_prefix("0x") {
+                Some(hex) => u64::from_str_radix(hex, 16),
+                None => s.parse(),
+            };
+            parsed.unwrap_or_else(|e| panic!("{SEED_VAR}={s:?} is not a u64: {e}"))
+        }
+        Err(_) => DEFAULT_SEED,
+    }
+}
+
+fn shuffle(rng: &mut Rng, v: &mut [u64]) {
+    for i in (1..v.len()).rev() {
+        let j = rng.range(0, i as u64 + 1) as usize;
+        v.swap(i, j);
+    }
+}
+
+/// Faults drawn at random, every kind at least once. The last third has
+/// no coordinator restart but at least two worker kills: a restart reloads
+/// every unfinished unit from the database, so only kills after the last
+/// restart show that the scheduler itself loses no unit.
+fn schedule(rng: &mut Rng) -> Vec<Step> {
+    const KILL: u64 = 0;
+    const RESTART: u64 = 1;
+    const CUT: u64 = 2;
+    let tail_len = STEPS / 3;
+    let mut head = vec![RESTART];
+    while head.len() < STEPS - tail_len {
+        // Worker kills 45 %, coordinator restarts 15 %, cuts 40 %.
+        head.push(match rng.range(0, 100) {
+            0..45 => KILL,
+            45..60 => RESTART,
+            _ => CUT,
+        });
+    }
+    let mut tail = vec![KILL, KILL, CUT];
+    while tail.len() < tail_len {
+        tail.push(if rng.range(0, 100) < 55 { KILL } else { CUT });
+    }
+    shuffle(rng, &mut head);
+    shuffle(rng, &mut tail);
+    head.into_iter()
+        .chain(tail)
+        .map(|k| {
+            let fault = match k {
+                KILL => Fault::KillWorker(rng.range(0, WORKERS as u64) as usize),
+                RESTART => Fault::RestartCoordinator(rng.range(100, 600)),
+                _ => Fault::CutUploads(rng.range(1, 4) as u32),
+            };
+            Step {
+                wait_ms: rng.range(150, 500),
+                fault,
+            }
+        })
+        .collect()
+}
+
+/// Job `i`: 4 tiles x 4 passes, a few tens of ms of rendering per unit.
+fn settings(i: u64) -> SettingsOverrides {
     SettingsOverrides {
-        width: Some(16),
-        height: Some(8),
-        spp: Some(2),
-        seed: Some(seed),
-        tile: Some(8),
-        samples_per_pass: Some(1),
+        width: Some(32),
+        height: Some(32),
+        spp: Some(96),
+        seed: Some(i),
+        tile: Some(16),
+        samples_per_pass: Some(24),
         ..Default::default()
     }
 }
 
-/// Forwards one connection; cuts it inside the first result upload it sees
-/// while `budget` lasts.
-async fn pipe(mut down: TcpStream, upstream: std::net::SocketAddr, budget: Arc<AtomicU32>) {
+// ---------------------------------------------------------------- proxy
+
+/// Upload cuts the schedule has asked for, and those made. Cuts alternate
+/// between the two ways a line can die during an upload: halfway through
+/// the body (nothing reaches the coordinator intact), and after the whole
+/// body with the reply lost (the unit is stored; the worker's retry is a
+/// stale duplicate that must change nothing).
+#[derive(Default)]
+struct Cutter {
+    armed: AtomicU32,
+    made: AtomicU32,
+    mid_body: AtomicU32,
+    reply_lost: AtomicU32,
+}
+
+impl Cutter {
+    fn take(&self) -> bool {
+        self.armed
+            .fetch_update(Ordering::SeqCst, Ordering::SeqCst, |b| b.checked_sub(1))
+            .is_ok()
+    }
+}
+
+async fn proxy(listener: TcpListener, upstream: SocketAddr, cutter: Arc<Cutter>) {
+    loop {
+        let Ok((s, _)) = listener.accept().await else {
+            return;
+        };
+        tokio::spawn(pipe(s, upstream, cutter.clone()));
+    }
+}
+
+fn find(hay: &[u8], needle: &[u8]) -> Option<usize> {
+    hay.windows(needle.len()).position(|w| w == needle)
+}
+
+/// Where a result upload (`PUT /v1/worker/leases/ID/result`) starts.
+fn upload_start(chunk: &[u8]) -> Option<usize> {
+    let at = find(chunk, b"/result ")?;
+    Some(
+        chunk[..at]
+            .windows(4)
+            .rposition(|w| w == b"PUT ")
+            .unwrap_or(0),
+    )
+}
+
+fn content_length(head: &[u8]) -> Option<usize> {
+    String::from_utf8_lossy(head).lines().find_map(|l| {
+        let (k, v) = l.split_once(':')?;
+        if k.trim().eq_ignore_ascii_case("content-length") {
+            v.trim().parse().ok()
+        } else {
+            None
+        }
+    })
+}
+
+/// Forwards an upload's head and then half (`whole == false`) or all of
+/// its body; `false` if the worker hung up first.
+async fn forward_upload(
+    down: &mut (impl AsyncRead + Unpin),
+    up: &mut (impl AsyncWrite + Unpin),
+    mut req: Vec<u8>,
+    whole: bool,
+) -> bool {
+    let mut buf = vec![0u8; 16 * 1024];
+    let head_end = loop {
+        if let Some(i) = find(&req, b"\r\n\r\n") {
+            break i + 4;
+        }
+        match down.read(&mut buf).await {
+            Ok(0) | Err(_) => return false,
+            Ok(n) => req.extend_from_slice(&buf[..n]),
+        }
+    };
+    let body = content_length(&req[..head_end]).unwrap_or(0);
+    let keep = head_end + if whole { body } else { body / 2 };
+    while req.len() < keep {
+        match down.read(&mut buf).await {
+            Ok(0) | Err(_) => return false,
+            Ok(n) => req.extend_from_slice(&buf[..n]),
+        }
+    }
+    up.write_all(&req[..keep]).await.is_ok() && up.flush().await.is_ok()
+}
+
+/// Forwards one connection, cutting the first upload in it while cuts are
+/// armed.
+async fn pipe(mut down: TcpStream, upstream: SocketAddr, cutter: Arc<Cutter>) {
     let Ok(mut up) = TcpStream::connect(upstream).await else {
         return;
     };
     let (mut dr, mut dw) = down.split();
     let (mut ur, mut uw) = up.split();
+    // Set once the upload's reply is to be swallowed.
+    let swallow = std::sync::atomic::AtomicBool::new(false);
     let to_up = async {
         let mut buf = vec![0u8; 64 * 1024];
         loop {
@@ -50,15 +252,29 @@ async fn pipe(mut down: TcpStream, upstream: std::net::SocketAddr, budget: Arc<A
                 Ok(n) => n,
             };
             let chunk = &buf[..n];
-            let is_upload = chunk.windows(7).any(|w| w == b"/result");
-            if is_upload
-                && budget
-                    .fetch_update(Ordering::SeqCst, Ordering::SeqCst, |b| b.checked_sub(1))
-                    .is_ok()
+            if let Some(start) = upload_start(chunk)
+                && cutter.take()
             {
-                // Half of what the worker sent, then the line goes dead.
-                let _ = uw.write_all(&chunk[..n / 2]).await;
-                let _ = uw.flush().await;
+                let whole = cutter.made.fetch_add(1, Ordering::SeqCst) % 2 == 1;
+                swallow.store(whole, Ordering::SeqCst);
+                if uw.write_all(&chunk[..start]).await.is_ok()
+                    && forward_upload(&mut dr, &mut uw, chunk[start..].to_vec(), whole).await
+                {
+                    let kind = if whole {
+                        &cutter.reply_lost
+                    } else {
+                        &cutter.mid_body
+                    };
+                    kind.fetch_add(1, Ordering::SeqCst);
+                    if whole {
+                        // The reply, when it comes, ends the connection.
+                        std::future::pending::<()>().await;
+                    }
+                } else {
+                    // Not cut after all; leave the cut for the next upload.
+                    cutter.made.fetch_sub(1, Ordering::SeqCst);
+                    cutter.armed.fetch_add(1, Ordering::SeqCst);
+                }
                 return;
             }
             if uw.write_all(chunk).await.is_err() {
@@ -67,7 +283,16 @@ async fn pipe(mut down: TcpStream, upstream: std::net::SocketAddr, budget: Arc<A
         }
     };
     let to_down = async {
-        let _ = tokio::io::copy(&mut ur, &mut dw).await;
+        let mut buf = vec![0u8; 64 * 1024];
+        loop {
+            let n = match ur.read(&mut buf).await {
+                Ok(0) | Err(_) => return,
+                Ok(n) => n,
+            };
+            if swallow.load(Ordering::SeqCst) || dw.write_all(&buf[..n]).await.is_err() {
+                return;
+            }
+        }
     };
     tokio::select! {
         _ = to_up => {},
@@ -75,110 +300,322 @@ async fn pipe(mut down: TcpStream, upstream: std::net::SocketAddr, budget: Arc<A
     }
 }
 
-/// Two cuts: each lands on some unit at most twice, under the coordinator's
-/// three-failures-per-unit limit; every job must complete correctly.
-#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
-async fn uploads_cut_midway_change_no_image() {
-    run(2).await;
+// ---------------------------------------------------------------- farm
+
+struct Farm {
+    dir: PathBuf,
+    data: PathBuf,
+    addr: String,
+    url: String,
+    proxy_url: String,
+    coord: Proc,
+    workers: Vec<Proc>,
+    started: usize,
 }
 
-/// Twelve cuts, as a flaky link makes them: the worker's retries of one
-/// upload are cut again. A cut body is not a bad result, so no unit fails
-/// and every job still completes.
-#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
-async fn many_uploads_cut_midway_still_complete_every_job() {
-    run(12).await;
-}
-
-async fn run(faults: u32) {
-    let server = Server::start(|c| {
-        c.sched.lease = Duration::from_millis(1500);
-    })
-    .await;
-    let budget = Arc::new(AtomicU32::new(faults));
-    let proxy = TcpListener::bind("127.0.0.1:0").await.expect("bind");
-    let proxy_url = format!("http://{}", proxy.local_addr().expect("addr"));
-    let upstream = server.addr;
-    let b = budget.clone();
-    let proxy_task = tokio::spawn(async move {
-        loop {
-            let Ok((s, _)) = proxy.accept().await else {
-                return;
-            };
-            tokio::spawn(pipe(s, upstream, b.clone()));
-        }
-    });
-    let (stop_tx, stop_rx) = tokio::sync::watch::channel(false);
-    let workers = farm_support::spawn_workers(&proxy_url, 2, "fault", &stop_rx);
-    let c = farm_support::http();
-    let mut jobs = Vec::new();
-    for i in 0..JOBS {
-        let r = c
-            .post(format!("{}/v1/jobs", server.url))
-            .json(&json!({"scene": SCENE, "settings": overrides(i)}))
-            .send()
-            .await
-            .expect("submit");
-        assert_eq!(r.status(), 201);
-        let j: Job = r.json().await.expect("job");
-        jobs.push((i, j.id));
+impl Farm {
+    /// A new worker process for `slot` (its route fixed by the slot), with
+    /// its own log file.
+    fn start_worker(&mut self, slot: usize) -> Proc {
+        let via = if slot < PROXIED {
+            &self.proxy_url
+        } else {
+            &self.url
+        };
+        let name = format!("w{slot}-{}", self.started);
+        self.started += 1;
+        worker(via, &name, Some(&self.dir.join(format!("{name}.log"))))
     }
-    let started = Instant::now();
+
+    fn kill_worker(&mut self, slot: usize) {
+        if let Some(w) = self.workers.get_mut(slot) {
+            w.sigkill();
+        }
+        let fresh = self.start_worker(slot);
+        if let Some(w) = self.workers.get_mut(slot) {
+            *w = fresh;
+        }
+    }
+
+    fn restart_coordinator(&mut self, down: Duration) {
+        self.coord.sigkill();
+        std::thread::sleep(down);
+        let (c, url) = coordinator(&self.data, &self.addr, LEASE_MS);
+        assert_eq!(url, self.url, "restarted coordinator on another address");
+        self.coord = c;
+    }
+}
+
+fn client() -> reqwest::Client {
+    reqwest::Client::builder()
+        .timeout(Duration::from_secs(10))
+        .build()
+        .expect("client")
+}
+
+/// Submits job `i`; the idempotency key makes a retry return the same job.
+async fn submit(c: &reqwest::Client, url: &str, i: u64) -> String {
+    let t0 = Instant::now();
+    loop {
+        let r = c
+            .post(format!("{url}/v1/jobs"))
+            .header(IDEMPOTENCY_HEADER, format!("fault-{i}"))
+            .json(&json!({"scene": SCENE, "settings": settings(i), "name": format!("fault-{i}")}))
+            .send()
+            .await;
+        if let Ok(r) = r
+            && r.status().is_success()
+            && let Ok(j) = r.json::<Job>().await
+        {
+            return j.id;
+        }
+        assert!(
+            t0.elapsed() < Duration::from_secs(20),
+            "cannot submit job {i}"
+        );
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    }
+}
+
+/// The job, or `None` while the coordinator is unreachable. A failed or
+/// canceled job fails the test at once.
+async fn job(c: &reqwest::Client, url: &str, i: u64, id: &str) -> Option<Job> {
+    let j: Job = c
+        .get(format!("{url}/v1/jobs/{id}"))
+        .send()
+        .await
+        .ok()?
+        .json()
+        .await
+        .ok()?;
+    assert!(
+        !matches!(j.state, JobState::Failed | JobState::Canceled),
+        "job {i} ({id}) {:?}: {:?}",
+        j.state,
+        j.error
+    );
+    Some(j)
+}
+
+fn completed(j: &Option<Job>) -> bool {
+    j.as_ref().is_some_and(|j| j.state == JobState::Completed)
+}
+
+/// Submits jobs until `BACKLOG` of them are unfinished.
+async fn keep_backlog(c: &reqwest::Client, url: &str, jobs: &mut Vec<(u64, String)>) {
+    let mut open = 0;
+    for (i, id) in jobs.iter() {
+        if !completed(&job(c, url, *i, id).await) {
+            open += 1;
+        }
+    }
+    while open < BACKLOG {
+        let i = jobs.len() as u64;
+        jobs.push((i, submit(c, url, i).await));
+        open += 1;
+    }
+}
+
+fn lines_with(text: &str, all: &[&str]) -> usize {
+    text.lines()
+        .filter(|l| all.iter().all(|w| l.contains(w)))
+        .count()
+}
+
+/// The text of every worker log in `dir`, proxied workers' and direct.
+fn worker_logs(dir: &Path) -> (String, String) {
+    let (mut proxied, mut direct) = (String::new(), String::new());
+    let Ok(entries) = std::fs::read_dir(dir) else {
+        return (proxied, direct);
+    };
+    for e in entries.flatten() {
+        let name = e.file_name().to_string_lossy().into_owned();
+        let Some(slot) = name
+            .strip_prefix('w')
+            .and_then(|r| r.split('-').next())
+            .and_then(|s| s.parse::<usize>().ok())
+        else {
+            continue;
+        };
+        let text = std::fs::read_to_string(e.path()).unwrap_or_default();
+        if slot < PROXIED {
+            proxied.push_str(&text);
+        } else {
+            direct.push_str(&text);
+        }
+    }
+    (proxied, direct)
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn jobs_survive_killed_workers_restarted_coordinator_and_cut_uploads() {
+    let seed = seed();
+    eprintln!("fault_farm: seed {seed:#x} (set {SEED_VAR} to run another schedule)");
+    let plan = schedule(&mut Rng(seed));
+    let tmp = tempfile::tempdir().expect("tempdir");
+    let dir = match std::env::var_os(LOGS_VAR) {
+        Some(d) => {
+            let d = PathBuf::from(d);
+            std::fs::create_dir_all(&d).expect("create the logs folder");
+            // Old logs would be counted again.
+            let empty = std::fs::read_dir(&d).is_ok_and(|mut e| e.next().is_none());
+            assert!(
+                empty,
+                "{LOGS_VAR}={} must be a new or empty folder",
+                d.display()
+            );
+            d
+        }
+        None => tmp.path().to_path_buf(),
+    };
+    let data = dir.join("data");
+    let (coord, url) = coordinator(&data, "127.0.0.1:0", LEASE_MS);
+    let addr = url.trim_start_matches("http://").to_string();
+    let upstream: SocketAddr = addr.parse().expect("coordinator address");
+    let cutter = Arc::new(Cutter::default());
+    let listener = TcpListener::bind("127.0.0.1:0").await.expect("bind proxy");
+    let proxy_url = format!("http://{}", listener.local_addr().expect("proxy addr"));
+    let proxy_task = tokio::spawn(proxy(listener, upstream, cutter.clone()));
+    let mut farm = Farm {
+        dir: dir.clone(),
+        data: data.clone(),
+        addr,
+        url: url.clone(),
+        proxy_url,
+        coord,
+        workers: Vec::new(),
+        started: 0,
+    };
+    for slot in 0..WORKERS {
+        let w = farm.start_worker(slot);
+        farm.workers.push(w);
+    }
+
+    let c = client();
+    let mut jobs = Vec::new();
+    let (mut kills, mut restarts) = (0u32, 0u32);
+    let t0 = Instant::now();
+    for step in &plan {
+        tokio::time::sleep(Duration::from_millis(step.wait_ms)).await;
+        keep_backlog(&c, &url, &mut jobs).await;
+        match step.fault {
+            Fault::KillWorker(slot) => {
+                tokio::task::block_in_place(|| farm.kill_worker(slot));
+                kills += 1;
+            }
+            Fault::RestartCoordinator(down) => {
+                let down = Duration::from_millis(down);
+                tokio::task::block_in_place(|| farm.restart_coordinator(down));
+                restarts += 1;
+            }
+            Fault::CutUploads(n) => {
+                cutter.armed.fetch_add(n, Ordering::SeqCst);
+            }
+        }
+    }
+    let faults_over = t0.elapsed();
+
+    let mut units = 0;
     for (i, id) in &jobs {
         loop {
-            let j: Job = c
-                .get(format!("{}/v1/jobs/{id}", server.url))
-                .send()
-                .await
-                .expect("status")
-                .json()
-                .await
-                .expect("job");
-            assert!(
-                !matches!(j.state, JobState::Failed | JobState::Canceled),
-                "job {i}: {:?} {:?}",
-                j.state,
-                j.error
-            );
-            if j.state == JobState::Completed {
+            let j = job(&c, &url, *i, id).await;
+            if let Some(j) = &j
+                && j.state == JobState::Completed
+            {
+                assert_eq!(j.progress.units_done, j.progress.units_total);
+                units += j.progress.units_total;
                 break;
             }
             assert!(
-                started.elapsed() < DEADLINE,
-                "job {i} not complete: {:?}",
-                j.progress
+                t0.elapsed() < DEADLINE,
+                "job {i} ({id}) not complete after {DEADLINE:?}: {:?}",
+                j.map(|j| j.progress)
             );
-            tokio::time::sleep(Duration::from_millis(50)).await;
+            tokio::time::sleep(Duration::from_millis(100)).await;
         }
     }
-    let injected = faults - budget.load(Ordering::SeqCst);
+    let all_done = t0.elapsed();
+    let (mid_body, reply_lost) = (
+        cutter.mid_body.load(Ordering::SeqCst),
+        cutter.reply_lost.load(Ordering::SeqCst),
+    );
+    let cuts = mid_body + reply_lost;
+
     for (i, id) in &jobs {
         let img = c
-            .get(format!("{}/v1/jobs/{id}/image?format=pfm", server.url))
+            .get(format!("{url}/v1/jobs/{id}/image?format=pfm"))
             .send()
             .await
             .expect("image")
             .bytes()
             .await
-            .expect("bytes");
-        let o = overrides(*i);
+            .expect("image bytes");
+        let o = settings(*i);
         let (_, film) = tokio::task::spawn_blocking(move || local_render(SCENE, &o))
             .await
-            .expect("local");
+            .expect("local render");
         assert!(
             pfm(&film) == img.as_ref(),
-            "job {i}: image differs from local render"
+            "job {i} ({id}): farm image differs from the local render"
         );
     }
+
+    // The faults, as the processes saw them.
+    let clog = std::fs::read_to_string(coordinator_log(&data)).unwrap_or_default();
+    let (plog, dlog) = worker_logs(&dir);
+    let listening = lines_with(&clog, &["coordinator listening"]);
+    let resumed = lines_with(&clog, &["job resumed"]);
+    let expired = lines_with(&clog, &["lease expired"]);
+    let last_start = clog.rfind("coordinator listening").unwrap_or(0);
+    let expired_late = lines_with(&clog[last_start..], &["lease expired"]);
+    let unreachable = lines_with(&plog, &["coordinator not reachable"])
+        + lines_with(&dlog, &["coordinator not reachable"]);
+    // The failed request's URL names the upload.
+    let upload_retries = lines_with(&plog, &["not reachable", "/result)"]);
+    let duplicates = lines_with(&plog, &["result delivered", "status=Duplicate"]);
     eprintln!(
-        "fault_farm: {injected} uploads cut midway over {JOBS} jobs; all complete, images byte-identical to local renders, in {:.1} s",
-        started.elapsed().as_secs_f64()
+        "fault_farm: faults injected: {kills} worker SIGKILL, {restarts} coordinator restarts, {cuts} cut uploads, total {} (cuts: {mid_body} mid-body, {reply_lost} reply lost)",
+        kills + restarts + cuts
     );
-    assert!(injected > 0, "no fault was injected");
-    let _ = stop_tx.send(true);
-    for w in workers {
-        let _ = tokio::time::timeout(Duration::from_secs(10), w).await;
-    }
+    eprintln!(
+        "fault_farm: {} jobs ({} units) complete and byte-identical to local renders; faults over {:.1} s, all done at {:.1} s; {} worker processes",
+        jobs.len(),
+        units,
+        faults_over.as_secs_f64(),
+        all_done.as_secs_f64(),
+        farm.started
+    );
+    eprintln!(
+        "fault_farm: logs: coordinator {listening} starts, {resumed} jobs resumed, {expired} leases expired ({expired_late} after the last restart); workers {unreachable} unreachable-coordinator retries, {upload_retries} upload retries behind the proxy, {duplicates} acknowledged as duplicates"
+    );
+    assert!(
+        kills > 0 && restarts > 0 && cuts > 0,
+        "a fault kind was never injected"
+    );
+    assert_eq!(
+        listening as u32,
+        restarts + 1,
+        "coordinator log does not show every restart"
+    );
+    assert!(
+        resumed as u32 >= restarts,
+        "each restart found unfinished jobs, but only {resumed} resumed"
+    );
+    assert!(
+        expired_late > 0,
+        "no killed worker's lease expired after the last restart"
+    );
+    assert!(
+        unreachable > 0,
+        "no worker log shows the coordinator going away"
+    );
+    assert!(
+        upload_retries > 0,
+        "no proxied worker log shows a retried upload"
+    );
+    assert!(
+        reply_lost == 0 || duplicates > 0,
+        "uploads whose reply was lost were never retried as duplicates"
+    );
     proxy_task.abort();
-    server.stop().await;
 }

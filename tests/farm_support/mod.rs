@@ -1,9 +1,13 @@
 //! Helpers shared by the farm tests: an in-process coordinator on
-//! 127.0.0.1:0, a small scene, and a local reference render.
+//! 127.0.0.1:0, a small scene, a local reference render, and coordinator
+//! and worker processes of the real binary.
 #![allow(dead_code)]
 
+use std::io::{BufRead, BufReader};
 use std::net::SocketAddr;
-use std::time::Duration;
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
 
 use portalfarm::farm::coordinator::{self, CoordinatorConfig};
 use portalfarm::farm::image::{ImageFormat, encode};
@@ -128,4 +132,103 @@ pub fn spawn_workers(
             }))
         })
         .collect()
+}
+
+pub const BIN: &str = env!("CARGO_BIN_EXE_portalfarm");
+
+/// A child process killed when dropped (also when a test fails).
+pub struct Proc(pub Child);
+
+impl Drop for Proc {
+    fn drop(&mut self) {
+        let _ = self.0.kill();
+        let _ = self.0.wait();
+    }
+}
+
+impl Proc {
+    pub fn sigkill(&mut self) {
+        let _ = self.0.kill();
+        let _ = self.0.wait();
+    }
+
+    pub fn sigterm_and_wait(&mut self) {
+        let pid = self.0.id().to_string();
+        let st = Command::new("kill").args(["-TERM", &pid]).status();
+        assert!(st.is_ok_and(|s| s.success()), "kill -TERM");
+        let t0 = Instant::now();
+        loop {
+            if let Ok(Some(_)) = self.0.try_wait() {
+                return;
+            }
+            assert!(
+                t0.elapsed() < Duration::from_secs(10),
+                "process {pid} did not stop on SIGTERM"
+            );
+            std::thread::sleep(Duration::from_millis(20));
+        }
+    }
+}
+
+/// Where the coordinator on `data` logs: appended to, so one file holds
+/// every restart.
+pub fn coordinator_log(data: &Path) -> PathBuf {
+    data.with_extension("log")
+}
+
+/// Starts a coordinator process (log level info, into
+/// [`coordinator_log`]); returns it and its base URL once it listens.
+pub fn coordinator(data: &Path, addr: &str, lease_ms: u64) -> (Proc, String) {
+    let log = std::fs::OpenOptions::new()
+        .create(true)
+        .append(true)
+        .open(coordinator_log(data))
+        .map(Stdio::from)
+        .unwrap_or_else(|_| Stdio::null());
+    let mut child = Command::new(BIN)
+        .args(["coordinator", "--addr", addr, "--data"])
+        .arg(data)
+        .args(["--lease-ms", &lease_ms.to_string(), "--poll-wait-ms", "500"])
+        .env("RUST_LOG", "info")
+        .env("NO_COLOR", "1")
+        .stdout(Stdio::piped())
+        .stderr(log)
+        .spawn()
+        .expect("spawn coordinator");
+    let out = child.stdout.take().expect("stdout");
+    let mut line = String::new();
+    BufReader::new(out).read_line(&mut line).expect("banner");
+    let url = line
+        .split_whitespace()
+        .find(|w| w.starts_with("http://"))
+        .unwrap_or_else(|| panic!("no URL in coordinator banner {line:?}"))
+        .to_string();
+    (Proc(child), url)
+}
+
+/// Starts a worker process (one render thread) against `url`; with `log`,
+/// its stderr goes there with the worker's connection retries (debug).
+pub fn worker(url: &str, name: &str, log: Option<&Path>) -> Proc {
+    let stderr = log
+        .and_then(|p| std::fs::File::create(p).ok())
+        .map(Stdio::from)
+        .unwrap_or_else(Stdio::null);
+    Proc(
+        Command::new(BIN)
+            .args([
+                "worker",
+                "--coordinator",
+                url,
+                "--threads",
+                "1",
+                "--name",
+                name,
+            ])
+            .env("RUST_LOG", "info,portalfarm::farm::worker=debug")
+            .env("NO_COLOR", "1")
+            .stdout(Stdio::null())
+            .stderr(stderr)
+            .spawn()
+            .expect("spawn worker"),
+    )
 }
