@@ -12,9 +12,69 @@
 /// hashed. Must stay below `sobol_burley::NUM_DIMENSIONS`.
 pub const SOBOL_DIMS: u32 = 12;
 
+/// What the samplers of one pixel share: its seed and the Owen scrambles
+/// `sobol_burley` derives from it, hashed once per pixel instead of once
+/// per sample and set.
+#[derive(Debug, Clone, Copy)]
+pub struct PixelSampler {
+    pixel_seed: u64,
+    /// `hash(seed ^ 0x79c68e4a)`: the scramble of the sample index.
+    index_scramble: u32,
+    /// `hash_int4` of each Sobol set's scramble.
+    set_scrambles: [[u32; 4]; SOBOL_SETS],
+}
+
+impl PixelSampler {
+    #[inline]
+    pub fn new(seed: u64, x: u32, y: u32) -> PixelSampler {
+        let pixel = (u64::from(y) << 32) | u64::from(x);
+        PixelSampler::from_seed(mix64(mix64(seed ^ 0x5851_f42d_4c95_7f2d) ^ pixel))
+    }
+
+    #[inline]
+    fn from_seed(pixel_seed: u64) -> PixelSampler {
+        use sobol_burley::parts::{Int4, hash, hash_int4};
+        // The constants and mixing of `sample_4d`'s scramble, per set.
+        let s = (pixel_seed as u32).wrapping_mul(0x9c8f_2d3b);
+        let mut set_scrambles = [[0u32; 4]; SOBOL_SETS];
+        for (set, out) in set_scrambles.iter_mut().enumerate() {
+            let d = set as u32;
+            let scramble: Int4 = [
+                s ^ d ^ 0x912f_69ba,
+                s ^ d ^ 0x174f_18ab,
+                s ^ d ^ 0x691e_72ca,
+                s ^ d ^ 0xb40c_c1b8,
+            ]
+            .into();
+            *out = hash_int4(scramble).into();
+        }
+        PixelSampler {
+            pixel_seed,
+            index_scramble: hash(pixel_seed as u32 ^ 0x79c6_8e4a),
+            set_scrambles,
+        }
+    }
+
+    /// The sampler of sample `index` of this pixel.
+    #[inline]
+    pub fn sample(&self, index: u32) -> Sampler {
+        Sampler {
+            pixel: *self,
+            index,
+            shuffled_rev: sobol_burley::parts::owen_scramble_rev(
+                index.reverse_bits(),
+                self.index_scramble,
+            ),
+            dim: 0,
+            cache: [0.0; 4],
+            cache_set: u32::MAX,
+        }
+    }
+}
+
 #[derive(Debug, Clone)]
 pub struct Sampler {
-    pixel_seed: u64,
+    pixel: PixelSampler,
     index: u32,
     /// The sample index shuffled by the pixel's seed, bit-reversed, as
     /// `sobol_burley` computes it at the start of every `sample_4d`.
@@ -32,8 +92,7 @@ const SOBOL_SETS: usize = SOBOL_DIMS.div_ceil(4) as usize;
 /// The Sobol generator matrices of the first [`SOBOL_SETS`] sets, applied to
 /// each nibble of the (reversed, top 16 bits of the) index: the product is
 /// linear over GF(2), so the XOR of four looked-up entries equals
-/// `sobol_burley`'s loop over every set bit, which costs more than the rest
-/// of `sample_4d`.
+/// `sobol_burley`'s loop over every set bit of the index, in fewer steps.
 struct SobolTables([[[[u32; 4]; 16]; 4]; SOBOL_SETS]);
 
 static SOBOL_TABLES: std::sync::LazyLock<SobolTables> = std::sync::LazyLock::new(|| {
@@ -50,10 +109,10 @@ static SOBOL_TABLES: std::sync::LazyLock<SobolTables> = std::sync::LazyLock::new
 });
 
 /// Exactly `sobol_burley::sample_4d(index, set, seed)` for `set <
-/// SOBOL_SETS`, given `shuffled_rev` of [`shuffle`] for `(index, seed)`.
+/// SOBOL_SETS`, given the shuffled index and the set's hashed scramble.
 #[inline]
-fn sobol_4d(shuffled_rev: u32, set: usize, seed: u32) -> [f32; 4] {
-    use sobol_burley::parts::{Int4, hash_int4, owen_scramble_int4_rev};
+fn sobol_4d(shuffled_rev: u32, set: usize, scramble: [u32; 4]) -> [f32; 4] {
+    use sobol_burley::parts::owen_scramble_int4_rev;
     let tables = &SOBOL_TABLES.0[set];
     let mut sobol = [0u32; 4];
     for (k, table) in tables.iter().enumerate() {
@@ -62,25 +121,9 @@ fn sobol_4d(shuffled_rev: u32, set: usize, seed: u32) -> [f32; 4] {
             *s ^= v;
         }
     }
-    // The scramble of `sample_4d`, from the seed and the set.
-    let seed = seed.wrapping_mul(0x9c8f_2d3b);
-    let scramble: Int4 = [
-        seed ^ set as u32 ^ 0x912f_69ba,
-        seed ^ set as u32 ^ 0x174f_18ab,
-        seed ^ set as u32 ^ 0x691e_72ca,
-        seed ^ set as u32 ^ 0xb40c_c1b8,
-    ]
-    .into();
-    owen_scramble_int4_rev(sobol.into(), hash_int4(scramble))
+    owen_scramble_int4_rev(sobol.into(), scramble.into())
         .reverse_bits()
         .to_f32_norm()
-}
-
-/// The seeded shuffle of the sample index that starts `sample_4d`.
-#[inline]
-fn shuffle(index: u32, seed: u32) -> u32 {
-    use sobol_burley::parts::{hash, owen_scramble_rev};
-    owen_scramble_rev(index.reverse_bits(), hash(seed ^ 0x79c6_8e4a))
 }
 
 /// A 64-bit finaliser (SplitMix64 / Stafford variant 13).
@@ -101,16 +144,7 @@ impl Sampler {
     /// Sampler for sample `index` of pixel `(x, y)` of a job with `seed`.
     #[inline]
     pub fn new(seed: u64, x: u32, y: u32, index: u32) -> Sampler {
-        let pixel = (u64::from(y) << 32) | u64::from(x);
-        let pixel_seed = mix64(mix64(seed ^ 0x5851_f42d_4c95_7f2d) ^ pixel);
-        Sampler {
-            pixel_seed,
-            index,
-            shuffled_rev: shuffle(index, pixel_seed as u32),
-            dim: 0,
-            cache: [0.0; 4],
-            cache_set: u32::MAX,
-        }
+        PixelSampler::new(seed, x, y).sample(index)
     }
 
     /// Jumps to dimension `dim`, so each stage of a path reads its own
@@ -140,7 +174,7 @@ impl Sampler {
             v.min(1.0 - f64::EPSILON)
         } else {
             unit(mix64(
-                self.pixel_seed ^ mix64((u64::from(self.index) << 32) | u64::from(d)),
+                self.pixel.pixel_seed ^ mix64((u64::from(self.index) << 32) | u64::from(d)),
             ))
         }
     }
@@ -149,7 +183,8 @@ impl Sampler {
     /// enough to inline at every call.
     #[inline(never)]
     fn refill(&mut self, set: u32) {
-        self.cache = sobol_4d(self.shuffled_rev, set as usize, self.pixel_seed as u32);
+        let i = set as usize;
+        self.cache = sobol_4d(self.shuffled_rev, i, self.pixel.set_scrambles[i]);
         self.cache_set = set;
     }
 
@@ -195,9 +230,15 @@ mod tests {
                 (z >> 40) as u32 & 0xffff
             };
             let seed = z as u32;
+            // `sample_4d` takes the low 32 bits of the pixel seed.
+            let pixel = PixelSampler::from_seed(u64::from(seed) | (z << 32));
             for set in 0..SOBOL_SETS {
                 assert_eq!(
-                    sobol_4d(shuffle(index, seed), set, seed),
+                    sobol_4d(
+                        pixel.sample(index).shuffled_rev,
+                        set,
+                        pixel.set_scrambles[set]
+                    ),
                     sobol_burley::sample_4d(index, set as u32, seed),
                     "index {index} set {set} seed {seed}"
                 );

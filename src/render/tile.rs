@@ -12,15 +12,27 @@ use rayon::prelude::*;
 
 use crate::render::film::NonFinite;
 use crate::render::integrator::{self, Context, SampleStats};
-use crate::render::sampler::Sampler;
+use crate::render::sampler::PixelSampler;
 use crate::render::{Film, Rect, RenderSettings, TileBuffer};
 use crate::scene::Scene;
 
 /// One sample of one pixel: radiance and the rays it traced. Exactly what
 /// the tile loop computes for `(x, y, s)`, for `--debug-pixel`.
 pub fn render_sample(ctx: &Context, x: u32, y: u32, s: u32) -> (DVec3, SampleStats) {
+    render_pixel_sample(ctx, &PixelSampler::new(ctx.settings.seed, x, y), x, y, s)
+}
+
+/// [`render_sample`] with the pixel's sampler state made once per pixel.
+#[inline]
+fn render_pixel_sample(
+    ctx: &Context,
+    pixel: &PixelSampler,
+    x: u32,
+    y: u32,
+    s: u32,
+) -> (DVec3, SampleStats) {
     let mut stats = SampleStats::default();
-    let mut sampler = Sampler::new(ctx.settings.seed, x, y, s);
+    let mut sampler = pixel.sample(s);
     let [jx, jy] = sampler.next_2d();
     let lens = sampler.next_2d();
     let ray = ctx.scene.camera.ray(
@@ -50,8 +62,9 @@ pub fn render_tile(
         for x in rect.x0..rect.x1 {
             let pixel = &mut tile.pixels[i];
             i += 1;
+            let pixel_sampler = PixelSampler::new(settings.seed, x, y);
             for s in samples.clone() {
-                let (l, st) = render_sample(&ctx, x, y, s);
+                let (l, st) = render_pixel_sample(&ctx, &pixel_sampler, x, y, s);
                 rays += st.rays;
                 if !pixel.add_sample(l.to_array()) {
                     tile.non_finite.push(NonFinite { x, y, sample: s });
