@@ -66,7 +66,8 @@ impl fmt::Display for Rect {
 
 /// `(c * FIXED_ONE).round() as i128` (half away from zero, saturating),
 /// computed without the library calls behind `round` and the f64-to-i128
-/// conversion, which cost more than the rest of a sky pixel's sample.
+/// conversion, which were about a tenth of a sample's instructions on
+/// `scenes/spheres.obj`.
 #[inline]
 pub fn to_fixed(c: f64) -> i128 {
     let y = c * FIXED_ONE;
