@@ -35,10 +35,13 @@ WORKER_TOKEN="worker-$RANDOM$RANDOM"
 PORT=$(python3 -c 'import socket; s=socket.socket(); s.bind(("127.0.0.1",0)); print(s.getsockname()[1])')
 URL="http://127.0.0.1:$PORT"
 
-# Short lease poll so a generated lease request does not hang the run.
+# Short lease poll and event-stream life so neither a generated lease
+# request nor the event stream of the seeded job (which never ends: there
+# are no workers) holds the run up; schemathesis would cut a stream at
+# --request-timeout without a failure, but 10 s per call adds up.
 "$BIN" coordinator --addr "127.0.0.1:$PORT" --data "$DATA/db" \
   --token "$CLIENT_TOKEN" --worker-token "$WORKER_TOKEN" \
-  --poll-wait-ms 200 >"$LOG" 2>&1 &
+  --poll-wait-ms 200 --events-max-secs 1 >"$LOG" 2>&1 &
 COORD=$!
 cleanup() {
   kill "$COORD" 2>/dev/null || true
@@ -59,10 +62,8 @@ curl -fsS -H "Authorization: Bearer $CLIENT_TOKEN" -H 'content-type: application
   "$URL/v1/jobs" >/dev/null || echo "note: seeding a job failed (the API shape may have changed)"
 
 status=0
-# Two operations are left out until their OpenAPI descriptions are fixed
-# (issue 6 note): the SSE stream is described as one JobEvent object where
-# each event's `data` holds one, and the YAML document as a string where
-# schemathesis parses an object. Neither is a server error.
+# Every operation of each tag is tested; the event stream's events are
+# checked one by one, each `data` against JobEvent (contentSchema).
 run_st() {
   local tag=$1 token=$2
   echo "== schemathesis: $tag endpoints (max $MAX_EXAMPLES examples per operation, timeout ${TIMEOUT}s)"
@@ -71,8 +72,6 @@ run_st() {
     --include-tag "$tag" \
     --header "Authorization: Bearer $token" \
     --checks not_a_server_error,response_schema_conformance \
-    --exclude-path '/v1/jobs/{id}/events' \
-    --exclude-path '/v1/openapi.yaml' \
     --max-examples "$MAX_EXAMPLES" \
     --request-timeout 10 \
     --seed 6 \

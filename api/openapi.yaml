@@ -233,7 +233,10 @@ paths:
       - jobs
       summary: |-
         Server-sent events of one job: `state` (first, and on every change),
-        `progress`, and `unit` (with its rectangle). Ends after a terminal state.
+        `progress`, and `unit` (with its rectangle). Ends after a terminal state,
+        and after the server's longest stream life (default 10 minutes): a
+        client that still wants events reconnects and starts from a fresh
+        `state`, so nothing is lost.
       operationId: job_events
       parameters:
       - name: id
@@ -244,11 +247,28 @@ paths:
           type: string
       responses:
         '200':
-          description: text/event-stream of JobEvent (event name = type)
+          description: A stream of events; each `data` is one JobEvent in JSON, and the event name is its `type`
           content:
             text/event-stream:
               schema:
-                $ref: '#/components/schemas/JobEvent'
+                type: object
+                description: One server-sent event. Comment lines (keep-alives) carry no event.
+                required:
+                - event
+                - data
+                properties:
+                  data:
+                    type: string
+                    description: 'The event as JSON: a `JobEvent` whose `type` is the event name'
+                    contentSchema:
+                      $ref: '#/components/schemas/JobEvent'
+                    contentMediaType: application/json
+                  event:
+                    type: string
+                    enum:
+                    - state
+                    - progress
+                    - unit
         '404':
           description: ''
           content:
@@ -359,11 +379,11 @@ paths:
       operationId: openapi_yaml
       responses:
         '200':
-          description: OpenAPI 3 document
+          description: OpenAPI 3.1 document (a YAML mapping)
           content:
             application/yaml:
               schema:
-                type: string
+                type: object
   /v1/scenes:
     get:
       tags:

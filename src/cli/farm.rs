@@ -57,6 +57,17 @@ pub struct CoordinatorOpts {
     /// How long a worker's lease request waits for work, in milliseconds.
     #[arg(long, default_value_t = 20_000)]
     pub poll_wait_ms: u64,
+    /// Longest wait for a request's headers, and for the next request on an
+    /// idle kept-alive connection, in milliseconds; then the connection closes.
+    #[arg(long, default_value_t = 10_000)]
+    pub header_timeout_ms: u64,
+    /// Longest time to receive one request body, in milliseconds; then 408.
+    #[arg(long, default_value_t = 60_000)]
+    pub body_timeout_ms: u64,
+    /// Longest life of one job event stream, in seconds; the client
+    /// reconnects and starts from a full `state` event.
+    #[arg(long, default_value_t = 600)]
+    pub events_max_secs: u64,
 }
 
 impl CoordinatorOpts {
@@ -70,6 +81,9 @@ impl CoordinatorOpts {
         c.max_units = self.max_units;
         c.sched.lease = Duration::from_millis(self.lease_ms.max(50));
         c.poll_wait = Duration::from_millis(self.poll_wait_ms.max(10));
+        c.header_timeout = Duration::from_millis(self.header_timeout_ms.max(10));
+        c.body_timeout = Duration::from_millis(self.body_timeout_ms.max(10));
+        c.events_max = Duration::from_secs(self.events_max_secs.max(1));
         c
     }
 }

@@ -70,6 +70,7 @@ pub fn router(state: AppState) -> Router {
         .method_not_allowed_fallback(method_not_allowed)
         // Handlers read bodies themselves, with their own limits.
         .layer(axum::extract::DefaultBodyLimit::max(body_limit))
+        .layer(middleware::from_fn_with_state(state.clone(), body_deadline))
         // One span per request: method and path only (never headers, so
         // never a token; never the query).
         .layer(
@@ -122,16 +123,98 @@ async fn worker_auth(State(s): State<AppState>, req: Request, next: Next) -> Res
 
 // ---------------------------------------------------------------- bodies
 
+/// Reads a whole body of at most `limit` bytes. A declared length over the
+/// limit is refused before a byte of it is read, and a chunked body stops
+/// being read at the limit: either way hyper then closes the connection
+/// rather than drain the rest.
 async fn read_body(body: Body, limit: usize) -> ApiResult<Bytes> {
+    let too_large = || ApiError::TooLarge(format!("body larger than {limit} bytes"));
+    if http_body::Body::size_hint(&body).lower() > limit as u64 {
+        return Err(too_large());
+    }
     axum::body::to_bytes(body, limit).await.map_err(|e| {
-        // A length-limit error is the only kind a well-formed client sees.
-        let msg = e.to_string();
-        if msg.contains("length limit") {
-            ApiError::TooLarge(format!("body larger than {limit} bytes"))
-        } else {
-            ApiError::BadRequest(format!("could not read body: {msg}"))
+        let e = e.into_inner();
+        let mut cause: Option<&(dyn std::error::Error + 'static)> = Some(&*e);
+        while let Some(c) = cause {
+            if c.is::<http_body_util::LengthLimitError>() {
+                return too_large();
+            }
+            if c.is::<BodyTimeout>() {
+                return ApiError::Timeout(c.to_string());
+            }
+            cause = c.source();
         }
+        ApiError::BadRequest(format!("could not read body: {e}"))
     })
+}
+
+/// The error a body past its deadline ends with.
+#[derive(Debug, thiserror::Error)]
+#[error("the request body did not arrive within {0:?}")]
+struct BodyTimeout(Duration);
+
+/// A request body that fails with [`BodyTimeout`] once its deadline has
+/// passed, however the bytes trickle in.
+struct DeadlineBody {
+    inner: Body,
+    deadline: tokio::time::Instant,
+    timeout: Duration,
+    // Made on the first read, so a body never read costs no timer.
+    sleep: Option<std::pin::Pin<Box<tokio::time::Sleep>>>,
+}
+
+impl http_body::Body for DeadlineBody {
+    type Data = Bytes;
+    type Error = axum::Error;
+
+    fn poll_frame(
+        mut self: std::pin::Pin<&mut Self>,
+        cx: &mut std::task::Context<'_>,
+    ) -> std::task::Poll<Option<Result<http_body::Frame<Bytes>, axum::Error>>> {
+        use std::future::Future;
+        let this = &mut *self;
+        // Bytes already here win over the deadline.
+        if let std::task::Poll::Ready(f) = std::pin::Pin::new(&mut this.inner).poll_frame(cx) {
+            return std::task::Poll::Ready(f);
+        }
+        let deadline = this.deadline;
+        let sleep = this
+            .sleep
+            .get_or_insert_with(|| Box::pin(tokio::time::sleep_until(deadline)));
+        match sleep.as_mut().poll(cx) {
+            std::task::Poll::Ready(()) => {
+                std::task::Poll::Ready(Some(Err(axum::Error::new(BodyTimeout(this.timeout)))))
+            }
+            std::task::Poll::Pending => std::task::Poll::Pending,
+        }
+    }
+
+    fn is_end_stream(&self) -> bool {
+        self.inner.is_end_stream()
+    }
+
+    fn size_hint(&self) -> http_body::SizeHint {
+        self.inner.size_hint()
+    }
+}
+
+/// Gives every request body the server's body deadline, counted from the
+/// end of its headers.
+async fn body_deadline(State(s): State<AppState>, req: Request, next: Next) -> Response {
+    if http_body::Body::is_end_stream(req.body()) {
+        return next.run(req).await;
+    }
+    let timeout = s.cfg.body_timeout;
+    let deadline = tokio::time::Instant::now() + timeout;
+    let req = req.map(|inner| {
+        Body::new(DeadlineBody {
+            inner,
+            deadline,
+            timeout,
+            sleep: None,
+        })
+    });
+    next.run(req).await
 }
 
 fn require_json(headers: &HeaderMap) -> ApiResult<()> {
@@ -217,7 +300,7 @@ pub async fn readyz(State(s): State<AppState>) -> ApiResult<axum::Json<Health>> 
 
 /// This API's OpenAPI document.
 #[utoipa::path(get, path = "/v1/openapi.yaml", tag = "health",
-    responses((status = 200, description = "OpenAPI 3 document", content_type = "application/yaml", body = String)))]
+    responses((status = 200, description = "OpenAPI 3.1 document (a YAML mapping)", content_type = "application/yaml", body = Object)))]
 pub async fn openapi_yaml() -> Response {
     match super::openapi::yaml() {
         Ok(y) => ([(header::CONTENT_TYPE, "application/yaml")], y).into_response(),
@@ -638,10 +721,13 @@ fn sse_event(e: &JobEvent) -> Event {
 }
 
 /// Server-sent events of one job: `state` (first, and on every change),
-/// `progress`, and `unit` (with its rectangle). Ends after a terminal state.
+/// `progress`, and `unit` (with its rectangle). Ends after a terminal state,
+/// and after the server's longest stream life (default 10 minutes): a
+/// client that still wants events reconnects and starts from a fresh
+/// `state`, so nothing is lost.
 #[utoipa::path(get, path = "/v1/jobs/{id}/events", tag = "jobs",
     params(("id" = String, Path, description = "Job id")),
-    responses((status = 200, description = "text/event-stream of JobEvent (event name = type)", content_type = "text/event-stream", body = JobEvent),
+    responses((status = 200, description = "A stream of events; each `data` is one JobEvent in JSON, and the event name is its `type`", content_type = "text/event-stream", body = JobEvent),
               (status = 404, body = crate::farm::protocol::ErrorBody)),
     security(("client_token" = [])))]
 pub async fn job_events(
@@ -708,7 +794,11 @@ pub async fn job_events(
             }
         }
     });
-    Ok(Sse::new(first.chain(rest)).keep_alive(KeepAlive::new().interval(Duration::from_secs(15))))
+    // A stream of a job that never ends must end some time too.
+    let events = first
+        .chain(rest)
+        .take_until(tokio::time::sleep(s.cfg.events_max));
+    Ok(Sse::new(events).keep_alive(KeepAlive::new().interval(Duration::from_secs(15))))
 }
 
 // ---------------------------------------------------------------- workers

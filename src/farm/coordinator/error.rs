@@ -18,6 +18,9 @@ pub enum ApiError {
     InvalidSettings(String),
     #[error("request too large")]
     TooLarge(String),
+    /// The request body did not arrive in time.
+    #[error("request timeout")]
+    Timeout(String),
     #[error("unauthorized")]
     Unauthorized,
     #[error("not found")]
@@ -45,6 +48,7 @@ impl ApiError {
                 StatusCode::UNPROCESSABLE_ENTITY
             }
             ApiError::TooLarge(_) => StatusCode::PAYLOAD_TOO_LARGE,
+            ApiError::Timeout(_) => StatusCode::REQUEST_TIMEOUT,
             ApiError::Unauthorized => StatusCode::UNAUTHORIZED,
             ApiError::NotFound(_) => StatusCode::NOT_FOUND,
             ApiError::UnknownLease(_) => StatusCode::NOT_FOUND,
@@ -62,6 +66,7 @@ impl ApiError {
             ApiError::InvalidScene { .. } => "invalid_scene",
             ApiError::InvalidSettings(_) => "invalid_settings",
             ApiError::TooLarge(_) => "too_large",
+            ApiError::Timeout(_) => "timeout",
             ApiError::Unauthorized => "unauthorized",
             ApiError::NotFound(_) => "not_found",
             ApiError::UnknownLease(_) => "unknown_lease",
@@ -78,6 +83,7 @@ impl ApiError {
             ApiError::BadRequest(d)
             | ApiError::InvalidSettings(d)
             | ApiError::TooLarge(d)
+            | ApiError::Timeout(d)
             | ApiError::NotFound(d)
             | ApiError::UnknownLease(d)
             | ApiError::BadResult(d)

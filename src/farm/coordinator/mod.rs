@@ -40,6 +40,19 @@ pub struct CoordinatorConfig {
     pub sched: SchedConfig,
     /// How long a lease request waits for work before answering 204.
     pub poll_wait: Duration,
+    /// Longest wait for a request's headers (from its first byte, or from
+    /// the end of the previous request on a kept-alive connection); then
+    /// the connection is closed (slowloris).
+    pub header_timeout: Duration,
+    /// Longest time to read one request body, from the end of its headers;
+    /// then 408. A total, not an idle timeout, so dripping bytes does not
+    /// extend it.
+    pub body_timeout: Duration,
+    /// Longest life of one event stream; then it ends and the client
+    /// reconnects, starting again from a full `state` event. Bounds what an
+    /// abandoned stream holds and lets a stream of a job that never ends
+    /// finish.
+    pub events_max: Duration,
 }
 
 impl CoordinatorConfig {
@@ -59,6 +72,9 @@ impl CoordinatorConfig {
             max_units: 1 << 20,
             sched: SchedConfig::default(),
             poll_wait: Duration::from_secs(20),
+            header_timeout: Duration::from_secs(10),
+            body_timeout: Duration::from_secs(60),
+            events_max: Duration::from_secs(600),
         }
     }
 }
@@ -312,19 +328,77 @@ pub async fn run(
     let reaper = tokio::spawn(reap_loop(shared.clone()));
     let app = api::router(shared.clone());
     tracing::info!(%addr, "coordinator listening");
-    let stop = async move {
+    let stop = tokio::spawn(async move {
         shutdown.await;
         tracing::info!("coordinator shutting down");
         let _ = stop_tx.send(true);
-    };
-    let served = axum::serve(listener, app)
-        .with_graceful_shutdown(stop)
-        .await;
+    });
+    serve(listener, app, &shared).await;
+    stop.abort();
     reaper.abort();
     let s2 = shared.clone();
     let _ = tokio::task::spawn_blocking(move || s2.store.close()).await;
-    served?;
     Ok(())
+}
+
+/// Accepts HTTP/1.1 connections until the shutdown flag is set, then lets
+/// every open connection finish its request in flight (long polls and
+/// event streams end on the same flag) and returns once all have closed.
+/// hyper directly rather than `axum::serve`, for the header timeout.
+async fn serve(listener: tokio::net::TcpListener, app: axum::Router, shared: &AppState) {
+    use hyper_util::rt::{TokioIo, TokioTimer};
+    use hyper_util::service::TowerToHyperService;
+
+    let mut http = hyper::server::conn::http1::Builder::new();
+    // The header timer also runs while a kept-alive connection waits for
+    // its next request, so it doubles as the idle timeout.
+    http.timer(TokioTimer::new())
+        .header_read_timeout(shared.cfg.header_timeout);
+    let graceful = hyper_util::server::graceful::GracefulShutdown::new();
+    let mut stopping = shared.shutdown.clone();
+    let mut conns = tokio::task::JoinSet::new();
+    loop {
+        while conns.try_join_next().is_some() {}
+        let accepted = tokio::select! {
+            r = listener.accept() => r,
+            _ = stopping.wait_for(|v| *v) => break,
+        };
+        let (tcp, peer) = match accepted {
+            Ok(c) => c,
+            Err(e) => {
+                // Out of file descriptors and the like: wait instead of
+                // spinning; the listener itself stays good.
+                tracing::warn!(error = %e, "accept failed");
+                tokio::time::sleep(Duration::from_millis(50)).await;
+                continue;
+            }
+        };
+        let _ = tcp.set_nodelay(true);
+        let conn = http.serve_connection(TokioIo::new(tcp), TowerToHyperService::new(app.clone()));
+        let conn = graceful.watch(conn);
+        conns.spawn(async move {
+            // Timeouts and resets are the peer's doing; nothing to answer.
+            if let Err(e) = conn.await {
+                tracing::debug!(%peer, error = %e, "connection ended with an error");
+            }
+        });
+    }
+    drop(listener);
+    // A peer still sending a request gets as long as it would for its
+    // headers; one stalled mid-body must not hold the shutdown for the whole
+    // body timeout. Dropped connections cancel their handlers; the store
+    // still flushes what was written.
+    let grace = shared.cfg.header_timeout;
+    if tokio::time::timeout(grace, graceful.shutdown())
+        .await
+        .is_err()
+    {
+        tracing::warn!(
+            ?grace,
+            "connections still open after the grace period; closing them"
+        );
+    }
+    conns.shutdown().await;
 }
 
 async fn reap_loop(shared: AppState) {

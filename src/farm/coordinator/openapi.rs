@@ -29,6 +29,58 @@ impl Modify for Security {
     }
 }
 
+/// The event stream's 200 as OpenAPI 3.1 describes a sequential media type:
+/// `schema` is one event (`event` name, `data` text), and `data` is JSON
+/// text whose `contentSchema` is a `JobEvent`. utoipa has no
+/// `contentSchema`, so it goes in through the schema's extension map.
+struct EventStream;
+
+impl Modify for EventStream {
+    fn modify(&self, doc: &mut utoipa::openapi::OpenApi) {
+        use utoipa::openapi::extensions::Extensions;
+        use utoipa::openapi::schema::{ObjectBuilder, Type};
+        use utoipa::openapi::{RefOr, Schema};
+
+        let Some(op) = doc
+            .paths
+            .paths
+            .get_mut("/v1/jobs/{id}/events")
+            .and_then(|p| p.get.as_mut())
+        else {
+            return;
+        };
+        let Some(RefOr::T(ok)) = op.responses.responses.get_mut("200") else {
+            return;
+        };
+        let Some(content) = ok.content.get_mut("text/event-stream") else {
+            return;
+        };
+        let mut data = ObjectBuilder::new()
+            .schema_type(Type::String)
+            .content_media_type("application/json")
+            .description(Some(
+                "The event as JSON: a `JobEvent` whose `type` is the event name",
+            ))
+            .build();
+        let content_schema = serde_json::json!({ "$ref": "#/components/schemas/JobEvent" });
+        data.extensions = Some(Extensions::from_iter([("contentSchema", content_schema)]));
+        let event = ObjectBuilder::new()
+            .schema_type(Type::String)
+            .enum_values(Some(["state", "progress", "unit"]))
+            .build();
+        let one = ObjectBuilder::new()
+            .description(Some(
+                "One server-sent event. Comment lines (keep-alives) carry no event.",
+            ))
+            .property("event", event)
+            .property("data", data)
+            .required("event")
+            .required("data")
+            .build();
+        content.schema = Some(RefOr::T(Schema::Object(one)));
+    }
+}
+
 #[derive(OpenApi)]
 #[openapi(
     info(
@@ -56,7 +108,7 @@ The web dashboard is served at `/` (not part of this document).",
         protocol::CurrentUnit, protocol::WorkerView, protocol::WorkerList,
         SettingsOverrides, RenderSettings, IntegratorKind, PortalLight, Rect,
     )),
-    modifiers(&Security),
+    modifiers(&Security, &EventStream),
     tags(
         (name = "jobs", description = "Submitting, watching and fetching render jobs; bundled scenes; workers' status"),
         (name = "worker", description = "The worker protocol: register, lease, heartbeat, result, release"),
