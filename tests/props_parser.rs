@@ -486,3 +486,43 @@ fn extreme_vectors_are_rejected_on_their_line() {
     }
     assert!(bad.is_empty(), "{}", bad.join("\n"));
 }
+
+/// Inputs the cargo-fuzz target `parse_scene` found (minimised with
+/// `cargo fuzz tmin`), each checked against the same contract as the fuzz
+/// target: a model that validates, or an error whose line is in the text.
+const FUZZ_FOUND: &[(&str, &str)] = &[
+    // serde_json puts an error at the end of a text ending in a newline on
+    // the line after the last one.
+    ("json error at the end, after a newline", "{\n"),
+    (
+        "json error at the end, after blank lines",
+        "{\"camera\":\n\n\n",
+    ),
+];
+
+#[test]
+fn inputs_the_fuzzer_found_end_in_a_model_or_a_located_error() {
+    for (what, text) in FUZZ_FOUND {
+        let lines = text.lines().count().max(1);
+        let outcome = if text.trim_start().starts_with('{') {
+            parse::parse_json(text)
+        } else {
+            parse::parse_str(text, None)
+        };
+        match outcome {
+            Ok(desc) => assert!(
+                validate_with(&desc, &Limits::default()).is_ok(),
+                "{what}: parsed but does not validate"
+            ),
+            Err(e) => {
+                if let Some(l) = e.line {
+                    assert!(
+                        l >= 1 && l as usize <= lines,
+                        "{what}: error line {l} outside the text ({lines} lines): {e}"
+                    );
+                }
+            }
+        }
+    }
+    eprintln!("props_parser: {} fuzzer-found inputs", FUZZ_FOUND.len());
+}

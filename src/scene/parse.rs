@@ -163,9 +163,14 @@ pub fn parse_json_with_limits(text: &str, limits: &Limits) -> Result<SceneDesc, 
             limits.max_scene_bytes
         )));
     }
+    // serde_json puts an error at the very end of a text that ends in a
+    // newline on the line after it (`{\n` fails at line 2): report the last
+    // line instead, so the line is always one of the text's.
     let desc: SceneDesc = serde_json::from_str(text).map_err(|e| SceneError {
         file: None,
-        line: u32::try_from(e.line()).ok().filter(|l| *l > 0),
+        line: u32::try_from(e.line().min(text.lines().count().max(1)))
+            .ok()
+            .filter(|l| *l > 0),
         keyword: None,
         message: format!("invalid JSON: {e}"),
     })?;
