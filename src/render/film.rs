@@ -172,9 +172,13 @@ impl TileBuffer {
     }
 
     /// Exact size of the encoding of a buffer over `rect` with `non_finite`
-    /// reported samples.
+    /// reported samples. Saturates: `decode` is given any rectangle, and no body is
+    /// `usize::MAX` bytes long, so an absurd one ends in a length error.
     pub fn encoded_len(rect: Rect, non_finite: usize) -> usize {
-        4 + 16 + 8 + 4 + rect.area() * PIXEL_BYTES + non_finite * 12
+        rect.area()
+            .saturating_mul(PIXEL_BYTES)
+            .saturating_add(non_finite.saturating_mul(12))
+            .saturating_add(4 + 16 + 8 + 4)
     }
 
     /// Little-endian binary encoding: magic, rect, rays, non-finite count,
@@ -339,5 +343,31 @@ mod fixed_tests {
         for v in values {
             assert_eq!(to_fixed(v), reference(v), "{v:e}");
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Found by the `decode_tile` fuzz target: a rectangle whose encoded
+    /// size overflows `usize` panicked in `encoded_len` (debug) or wrapped
+    /// to a small size (release) instead of being a length error.
+    #[test]
+    fn decode_with_a_huge_rectangle_is_a_length_error() {
+        let huge = Rect::new(0, 0, u32::MAX, u32::MAX);
+        let mut body = TileBuffer::new(Rect::new(0, 0, 1, 1)).encode();
+        body[4..20].copy_from_slice(
+            &[0, 0, u32::MAX, u32::MAX]
+                .iter()
+                .flat_map(|v: &u32| v.to_le_bytes())
+                .collect::<Vec<u8>>(),
+        );
+        assert!(matches!(
+            TileBuffer::decode(&body, huge),
+            Err(DecodeError::Length { .. })
+        ));
+        let t = TileBuffer::new(Rect::new(2, 3, 5, 4));
+        assert_eq!(TileBuffer::decode(&t.encode(), t.rect), Ok(t));
     }
 }
