@@ -4,8 +4,9 @@
 #     `portalfarm coordinator` on 127.0.0.1 with a temporary --data folder and
 #     both bearer tokens, for the client (`jobs`) and worker endpoints, with
 #     the checks not_a_server_error and response_schema_conformance;
-#  2. the fuzz target builds, if nightly and cargo-fuzz are installed (it is
-#     not installed here by default; the script says so and goes on).
+#  2. the fuzz targets build, if cargo-fuzz is installed (stable toolchain
+#     with RUSTC_BOOTSTRAP=1; it is not installed here by default: the
+#     script says so and goes on).
 # Bounded: schemathesis runs under `timeout`, few examples per operation.
 # Environment: HARDENING_MAX_EXAMPLES (default 15), HARDENING_TIMEOUT
 # (seconds, default 300), HARDENING_FUZZ_SECONDS (default 0: build only).
@@ -89,14 +90,28 @@ if ! kill -0 "$COORD" 2>/dev/null; then
 fi
 
 echo "== fuzz target"
-if cargo +nightly fuzz --version >/dev/null 2>&1; then
-  (cd fuzz && cargo +nightly fuzz build parse_scene)
+# cargo-fuzz needs nightly flags (-Zsanitizer); the stable toolchain accepts
+# them with RUSTC_BOOTSTRAP=1, so no nightly is needed. CI does not install
+# cargo-fuzz (minutes of build); to run the fuzzers by hand:
+#   cargo install cargo-fuzz --version 0.13.2 --locked
+#   cd fuzz && mkdir -p corpus/parse_scene corpus/decode_tile
+#   RUSTC_BOOTSTRAP=1 cargo fuzz run parse_scene corpus/parse_scene seeds/parse_scene \
+#     ../scenes ../scenes/hard -- -max_len=65536 -rss_limit_mb=2048 -max_total_time=600
+#   RUSTC_BOOTSTRAP=1 cargo fuzz run decode_tile corpus/decode_tile seeds/decode_tile -- \
+#     -max_len=65536 -rss_limit_mb=2048 -max_total_time=600
+# With HARDENING_FUZZ_SECONDS=N each target runs N seconds here.
+if cargo fuzz --version >/dev/null 2>&1; then
+  export RUSTC_BOOTSTRAP=1
+  (cd fuzz && cargo fuzz build)
   if [ "$FUZZ_SECONDS" -gt 0 ]; then
-    (cd fuzz && mkdir -p corpus/parse_scene && cargo +nightly fuzz run parse_scene corpus/parse_scene ../scenes ../scenes/hard -- \
-      -max_total_time="$FUZZ_SECONDS" -max_len=65536 -rss_limit_mb=2048)
+    (cd fuzz && mkdir -p corpus/parse_scene corpus/decode_tile &&
+      cargo fuzz run parse_scene corpus/parse_scene seeds/parse_scene ../scenes ../scenes/hard -- \
+        -max_total_time="$FUZZ_SECONDS" -max_len=65536 -rss_limit_mb=2048 &&
+      cargo fuzz run decode_tile corpus/decode_tile seeds/decode_tile -- \
+        -max_total_time="$FUZZ_SECONDS" -max_len=65536 -rss_limit_mb=2048)
   fi
 else
-  echo "cargo-fuzz or nightly not installed: fuzz/ not built (cargo install cargo-fuzz)"
+  echo "cargo-fuzz not installed: fuzz/ not built (cargo install cargo-fuzz --version 0.13.2 --locked)"
 fi
 
 exit "$status"

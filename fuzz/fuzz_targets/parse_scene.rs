@@ -5,8 +5,11 @@
 //! whole scene (missing camera, too large). Panics, aborts, timeouts and
 //! out-of-memory are all findings.
 //!
-//! Run: `cd fuzz && cargo +nightly fuzz run parse_scene -- -max_len=65536`
-//! (seeds: `cargo +nightly fuzz run parse_scene ../scenes ../scenes/hard`).
+//! Run (stable toolchain; `RUSTC_BOOTSTRAP=1` lets it take cargo-fuzz's
+//! nightly flags): `cd fuzz && RUSTC_BOOTSTRAP=1 cargo fuzz run parse_scene
+//! corpus/parse_scene seeds/parse_scene ../scenes ../scenes/hard --
+//! -max_len=65536 -rss_limit_mb=2048` (`seeds/parse_scene` holds the scenes
+//! as JSON, for the JSON front end).
 #![no_main]
 
 use libfuzzer_sys::fuzz_target;
