@@ -430,6 +430,38 @@ paths:
                 $ref: '#/components/schemas/ErrorBody'
       security:
       - worker_token: []
+  /v1/worker/leases:
+    post:
+      tags:
+      - worker
+      summary: |-
+        Lease up to `max` work units in one request, each with its own lease
+        (fencing token and deadline). Long-polls up to the server's wait for the
+        first; 204 if no work came up in that time.
+      operationId: lease_batch
+      requestBody:
+        content:
+          application/json:
+            schema:
+              $ref: '#/components/schemas/LeaseBatchRequest'
+        required: true
+      responses:
+        '200':
+          description: 1..=max units to render
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/LeaseBatch'
+        '204':
+          description: No work right now; ask again
+        '400':
+          description: Malformed body, or max outside 1..=256
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/ErrorBody'
+      security:
+      - worker_token: []
   /v1/worker/leases/{id}:
     delete:
       tags:
@@ -608,6 +640,76 @@ paths:
                 $ref: '#/components/schemas/ErrorBody'
       security:
       - worker_token: []
+  /v1/worker/results:
+    post:
+      tags:
+      - worker
+      summary: |-
+        Submit finished results in one request, each for its own lease, and
+        lease the next units in the same round trip (`?lease=N`, never waiting).
+        Every item is judged on its own, exactly as `PUT
+        /v1/worker/leases/{id}/result` would judge it; the accepted ones are
+        made durable in one transaction before the answer.
+      operationId: submit_results
+      parameters:
+      - name: worker_id
+        in: query
+        description: The worker; required with `lease`
+        required: false
+        schema:
+          type: string
+      - name: lease
+        in: query
+        description: Also lease up to this many units, 0..=256 (default 0)
+        required: false
+        schema:
+          type: integer
+          format: int32
+          minimum: 0
+      requestBody:
+        description: 'Little-endian: magic `PFB1`, u32 count (1..=256), then per result a u16 lease-id length, the id, a u32 length and the `TileBuffer::encode` bytes'
+        content:
+          application/x-portalfarm-results:
+            schema:
+              type: array
+              items:
+                type: integer
+                format: int32
+                minimum: 0
+        required: true
+      responses:
+        '200':
+          description: One status per result, in order, and the new leases
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/ResultBatchReply'
+        '400':
+          description: Malformed batch framing or query, or more than 256 items or leases
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/ErrorBody'
+        '413':
+          description: Body larger than 64 MiB
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/ErrorBody'
+        '415':
+          description: Not application/x-portalfarm-results
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/ErrorBody'
+        '503':
+          description: Not durable yet; nothing was applied; retry
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/ErrorBody'
+      security:
+      - worker_token: []
   /v1/worker/scenes/{hash}:
     get:
       tags:
@@ -653,6 +755,30 @@ paths:
       - client_token: []
 components:
   schemas:
+    BatchItemReply:
+      type: object
+      required:
+      - lease_id
+      - status
+      properties:
+        error:
+          type:
+          - string
+          - 'null'
+          description: Why the item was rejected.
+        lease_id:
+          type: string
+        status:
+          $ref: '#/components/schemas/BatchItemStatus'
+    BatchItemStatus:
+      type: string
+      description: What became of one result of a batch.
+      enum:
+      - accepted
+      - duplicate
+      - discarded
+      - unknown_lease
+      - rejected
     BundledScene:
       type: object
       description: One bundled scene (`scenes/*.obj`, embedded in the binary).
@@ -944,6 +1070,30 @@ components:
           type: integer
           format: int32
           minimum: 0
+    LeaseBatch:
+      type: object
+      description: Units leased in one request, each with its own lease.
+      required:
+      - leases
+      properties:
+        leases:
+          type: array
+          items:
+            $ref: '#/components/schemas/Lease'
+    LeaseBatchRequest:
+      type: object
+      description: '`POST /v1/worker/leases` body.'
+      required:
+      - worker_id
+      properties:
+        max:
+          type: integer
+          format: int32
+          description: Most units to lease, `1..=256` (the worker's free slots).
+          minimum: 0
+        worker_id:
+          type: string
+      additionalProperties: false
     LeaseRequest:
       type: object
       required:
@@ -1153,6 +1303,22 @@ components:
           type: integer
           format: int32
           minimum: 0
+    ResultBatchReply:
+      type: object
+      description: |-
+        `POST /v1/worker/results` answer: one entry per result, in order, and
+        the leases asked for with `?lease=N`.
+      required:
+      - results
+      properties:
+        leases:
+          type: array
+          items:
+            $ref: '#/components/schemas/Lease'
+        results:
+          type: array
+          items:
+            $ref: '#/components/schemas/BatchItemReply'
     ResultReply:
       type: object
       required:

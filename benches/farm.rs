@@ -9,6 +9,8 @@
 //!    and their ratio, in one run.
 //!
 //! Environment: `FARM_BENCH_WORKERS` (simulated workers, default 64),
+//! `FARM_BENCH_SLOTS` (units each leases and answers per request, as a real
+//! worker with that many slots does; default 8),
 //! `FARM_BENCH_UNITS` (tiles of the throughput job, default 16384),
 //! `FARM_BENCH_SIZE`/`FARM_BENCH_SPP` (overhead job, default 512 / 64),
 //! `FARM_BENCH_SCENE` (default scenes/spheres.obj).
@@ -19,7 +21,8 @@ use std::time::{Duration, Instant};
 use portalfarm::farm::client::Client;
 use portalfarm::farm::coordinator::{self, CoordinatorConfig};
 use portalfarm::farm::protocol::{
-    JobState, Lease, LeaseRequest, RegisterWorker, Registered, SubmitJob,
+    BatchItemStatus, JobState, Lease, LeaseBatch, LeaseBatchRequest, RESULT_BATCH_MEDIA_TYPE,
+    RegisterWorker, Registered, ResultBatchReply, SubmitJob, encode_result_batch,
 };
 use portalfarm::farm::worker::{self, WorkerConfig};
 use portalfarm::render::{Limits, SettingsOverrides, TileBuffer, render_frame};
@@ -65,10 +68,14 @@ async fn start(
     Ok((url, tx))
 }
 
-/// One simulated worker: lease, answer with a correctly sized zero result,
-/// repeat until the queue stays empty.
+/// One simulated worker with `slots` slots, speaking the real worker's
+/// protocol: when idle, lease up to `slots` units in one long poll; answer
+/// every unit at once with a correctly sized zero result, in one batch
+/// whose reply carries the next leases; repeat until the queue stays empty.
+/// A lease's latency is the round trip of the request that brought it.
 async fn fake_worker(
     url: String,
+    slots: u32,
     latencies: Arc<Mutex<Vec<f64>>>,
     done: Arc<std::sync::atomic::AtomicU64>,
 ) -> Result<(), Error> {
@@ -77,46 +84,78 @@ async fn fake_worker(
         .post(format!("{url}/v1/worker/register"))
         .json(&RegisterWorker {
             name: "bench".into(),
-            slots: 1,
+            slots,
         })
         .send()
         .await?
         .json()
         .await?;
+    let results_url = format!(
+        "{url}/v1/worker/results?worker_id={}&lease={slots}",
+        reg.worker_id
+    );
     let mut local = Vec::new();
     let mut empty = 0;
+    let mut leases: Vec<Lease> = Vec::new();
     loop {
         let t = Instant::now();
-        let r = http
-            .post(format!("{url}/v1/worker/lease"))
-            .json(&LeaseRequest {
-                worker_id: reg.worker_id.clone(),
-            })
-            .send()
-            .await?;
-        if r.status() == reqwest::StatusCode::NO_CONTENT {
-            empty += 1;
-            if empty >= 2 {
-                break;
+        if leases.is_empty() {
+            let r = http
+                .post(format!("{url}/v1/worker/leases"))
+                .json(&LeaseBatchRequest {
+                    worker_id: reg.worker_id.clone(),
+                    max: slots,
+                })
+                .send()
+                .await?;
+            if r.status() == reqwest::StatusCode::NO_CONTENT {
+                empty += 1;
+                if empty >= 2 {
+                    break;
+                }
+                continue;
             }
+            leases = r.json::<LeaseBatch>().await?.leases;
+            let ms = t.elapsed().as_secs_f64() * 1e3;
+            local.extend(std::iter::repeat_n(ms, leases.len()));
             continue;
         }
-        let lease: Lease = r.json().await?;
-        local.push(t.elapsed().as_secs_f64() * 1e3);
-        let mut tile = TileBuffer::new(lease.rect);
-        let n = lease.samples.end - lease.samples.start;
-        for p in &mut tile.pixels {
-            p.count = n;
-        }
-        let resp = http
-            .put(format!("{url}/v1/worker/leases/{}/result", lease.lease_id))
-            .header("content-type", "application/octet-stream")
-            .body(tile.encode())
+        let bodies: Vec<Vec<u8>> = leases
+            .iter()
+            .map(|l| {
+                let mut tile = TileBuffer::new(l.rect);
+                let n = l.samples.end - l.samples.start;
+                for p in &mut tile.pixels {
+                    p.count = n;
+                }
+                tile.encode()
+            })
+            .collect();
+        let body = encode_result_batch(
+            leases
+                .iter()
+                .zip(&bodies)
+                .map(|(l, b)| (l.lease_id.as_str(), b.as_slice())),
+        );
+        let t = Instant::now();
+        let reply: ResultBatchReply = http
+            .post(&results_url)
+            .header("content-type", RESULT_BATCH_MEDIA_TYPE)
+            .body(body)
             .send()
+            .await?
+            .error_for_status()?
+            .json()
             .await?;
-        if resp.status().is_success() {
-            done.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
-        }
+        let ms = t.elapsed().as_secs_f64() * 1e3;
+        let accepted = reply
+            .results
+            .iter()
+            .filter(|r| r.status == BatchItemStatus::Accepted)
+            .count();
+        done.fetch_add(accepted as u64, std::sync::atomic::Ordering::Relaxed);
+        local.extend(std::iter::repeat_n(ms, reply.leases.len()));
+        leases = reply.leases;
     }
     latencies.lock().await.extend(local);
     Ok(())
@@ -124,6 +163,7 @@ async fn fake_worker(
 
 async fn throughput(scene_text: &str) -> Result<(), Error> {
     let workers = env_u32("FARM_BENCH_WORKERS", 64);
+    let slots = env_u32("FARM_BENCH_SLOTS", 8);
     let units = env_u32("FARM_BENCH_UNITS", 16384);
     let dir = tempfile::tempdir()?;
     let (url, stop) = start(dir.path(), Duration::from_millis(200)).await?;
@@ -151,7 +191,14 @@ async fn throughput(scene_text: &str) -> Result<(), Error> {
     let done = Arc::new(std::sync::atomic::AtomicU64::new(0));
     let t0 = Instant::now();
     let tasks: Vec<_> = (0..workers)
-        .map(|_| tokio::spawn(fake_worker(url.clone(), latencies.clone(), done.clone())))
+        .map(|_| {
+            tokio::spawn(fake_worker(
+                url.clone(),
+                slots,
+                latencies.clone(),
+                done.clone(),
+            ))
+        })
         .collect();
     for t in tasks {
         t.await??;
@@ -162,7 +209,7 @@ async fn throughput(scene_text: &str) -> Result<(), Error> {
     lat.sort_by(f64::total_cmp);
     let n = done.load(std::sync::atomic::Ordering::Relaxed);
     println!(
-        "throughput: {workers} simulated workers, {n} units completed in {secs:.2} s = {:.0} units/s; \
+        "throughput: {workers} simulated workers x {slots} slots, {n} units completed in {secs:.2} s = {:.0} units/s; \
          lease latency p50 {:.2} ms, p90 {:.2} ms, p99 {:.2} ms; job {state:?}",
         n as f64 / secs,
         percentile(&lat, 0.5),

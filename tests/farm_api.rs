@@ -9,7 +9,9 @@ use std::time::Duration;
 use farm_support::{SCENE, Server, http, local_render, pfm, small};
 use portalfarm::farm::image::film_from_bytes;
 use portalfarm::farm::protocol::{
-    ErrorBody, HeartbeatReply, Job, JobList, JobState, Lease, Registered, ResultReply, ResultStatus,
+    BatchItemStatus, ErrorBody, HeartbeatReply, Job, JobList, JobState, Lease, LeaseBatch,
+    RESULT_BATCH_MEDIA_TYPE, Registered, ResultBatchReply, ResultReply, ResultStatus,
+    encode_result_batch,
 };
 use portalfarm::farm::worker::{self, WorkerConfig};
 use portalfarm::render::{Rect, SettingsOverrides, render_tile};
@@ -1048,5 +1050,209 @@ async fn in_process_workers_match_local_render() {
     for h in handles {
         h.await.expect("join").expect("worker ok");
     }
+    s.stop().await;
+}
+
+// ---------------------------------------------------------------- batches
+
+async fn lease_many(c: &reqwest::Client, url: &str, worker: &str, max: u32) -> R {
+    c.post(format!("{url}/v1/worker/leases"))
+        .json(&json!({"worker_id": worker, "max": max}))
+        .send()
+        .await
+        .expect("send")
+}
+
+async fn post_results(c: &reqwest::Client, url: &str, query: &str, body: Vec<u8>) -> R {
+    c.post(format!("{url}/v1/worker/results?{query}"))
+        .header("content-type", RESULT_BATCH_MEDIA_TYPE)
+        .body(body)
+        .send()
+        .await
+        .expect("send")
+}
+
+#[tokio::test]
+async fn batch_leases_results_fencing_and_image() {
+    // Lenient failure limits: the batch carries a bad result.
+    let s = Server::start(|c| {
+        c.sched.max_unit_failures = 10;
+        c.sched.max_worker_failures = 10;
+    })
+    .await;
+    let c = http();
+    let url = &s.url;
+    let o = small();
+    let j = submit_ok(&c, url, &o, 0).await;
+    let w = register(&c, url).await;
+    let r = lease_many(&c, url, &w.worker_id, 4).await;
+    assert_eq!(r.status(), 200);
+    let first: LeaseBatch = r.json().await.expect("leases");
+    let ls = first.leases;
+    assert_eq!(ls.len(), 4);
+    assert_eq!(ls.iter().map(|l| l.unit).collect::<Vec<_>>(), [0, 1, 2, 3]);
+    let ids: std::collections::HashSet<_> = ls.iter().map(|l| &l.lease_id).collect();
+    assert_eq!(ids.len(), 4, "each unit has its own lease");
+    assert!(ls.iter().all(|l| l.job_id == j.id && l.deadline_ms > 0));
+    let scene = scene_for(&c, url, &ls[0].scene_hash).await;
+
+    // One batch: good, bad (wrong sample count), unknown lease, good, and
+    // the first result again. Each item is judged on its own.
+    let good0 = render(&scene, &ls[0]);
+    let bad1 = render_tile(&scene, &ls[1].settings, ls[1].rect, 0..3).encode();
+    let good2 = render(&scene, &ls[2]);
+    let body = encode_result_batch([
+        (ls[0].lease_id.as_str(), good0.as_slice()),
+        (ls[1].lease_id.as_str(), bad1.as_slice()),
+        ("l_nope", good2.as_slice()),
+        (ls[2].lease_id.as_str(), good2.as_slice()),
+        (ls[0].lease_id.as_str(), good0.as_slice()),
+    ]);
+    let q = format!("worker_id={}&lease=2", w.worker_id);
+    let r = post_results(&c, url, &q, body).await;
+    assert_eq!(r.status(), 200);
+    let rep: ResultBatchReply = r.json().await.expect("reply");
+    let st: Vec<_> = rep.results.iter().map(|r| r.status).collect();
+    use BatchItemStatus::*;
+    assert_eq!(st, [Accepted, Rejected, UnknownLease, Accepted, Duplicate]);
+    assert!(rep.results[1].error.is_some());
+    assert_eq!(rep.results[2].lease_id, "l_nope");
+    // The rejected unit went back to the queue and is leased first.
+    let next: Vec<u32> = rep.leases.iter().map(|l| l.unit).collect();
+    assert_eq!(next, [1, 4]);
+    assert_eq!(job(&c, url, &j.id).await.progress.units_done, 2);
+
+    // Fencing, per lease: the completed units' leases are told to stop,
+    // the one still rendering is extended, the rejected one lost its unit.
+    let hb = |id: String| {
+        let c = c.clone();
+        async move {
+            c.post(format!("{url}/v1/worker/leases/{id}/heartbeat"))
+                .send()
+                .await
+                .expect("send")
+                .json::<HeartbeatReply>()
+                .await
+                .expect("hb")
+        }
+    };
+    assert!(hb(ls[0].lease_id.clone()).await.cancel);
+    assert!(hb(ls[2].lease_id.clone()).await.cancel);
+    assert!(!hb(ls[3].lease_id.clone()).await.cancel);
+    assert!(hb(ls[1].lease_id.clone()).await.cancel, "unit re-leased");
+    // A result under one lease for another lease's rectangle is rejected.
+    let wrong = render(&scene, &ls[3]);
+    let r = post_results(
+        &c,
+        url,
+        "",
+        encode_result_batch([(rep.leases[0].lease_id.as_str(), wrong.as_slice())]),
+    )
+    .await;
+    let r2: ResultBatchReply = r.json().await.expect("reply");
+    assert_eq!(r2.results[0].status, Rejected);
+    assert!(r2.leases.is_empty(), "no lease asked for");
+
+    // Finish the job through batches; a partial batch is all that is left
+    // at the end. The image equals the local render byte for byte.
+    let mut held: Vec<Lease> = vec![ls[3].clone(), rep.leases[1].clone()];
+    held.extend(
+        lease_many(&c, url, &w.worker_id, 256)
+            .await
+            .json::<LeaseBatch>()
+            .await
+            .expect("leases")
+            .leases,
+    );
+    assert_eq!(held.len(), 12 - 2, "every open unit, and no more");
+    let bodies: Vec<Vec<u8>> = held.iter().map(|l| render(&scene, l)).collect();
+    let body = encode_result_batch(
+        held.iter()
+            .zip(&bodies)
+            .map(|(l, b)| (l.lease_id.as_str(), b.as_slice())),
+    );
+    let rep: ResultBatchReply = post_results(&c, url, &q, body)
+        .await
+        .json()
+        .await
+        .expect("reply");
+    assert!(rep.results.iter().all(|r| r.status == Accepted), "{rep:?}");
+    assert!(rep.leases.is_empty());
+    let done = job(&c, url, &j.id).await;
+    assert_eq!(done.state, JobState::Completed);
+    let img = c
+        .get(format!("{url}/v1/jobs/{}/image?format=pfm", j.id))
+        .send()
+        .await
+        .expect("send")
+        .bytes()
+        .await
+        .expect("bytes");
+    let (_, film) = local_render(SCENE, &o);
+    assert_eq!(img.as_ref(), pfm(&film).as_slice());
+    // Nothing left: a batch lease long-polls, then 204.
+    assert_eq!(lease_many(&c, url, &w.worker_id, 8).await.status(), 204);
+    s.stop().await;
+}
+
+#[tokio::test]
+async fn batch_limits_and_malformed_batches() {
+    let s = Server::start(|_| {}).await;
+    let c = http();
+    let url = &s.url;
+    submit_ok(&c, url, &small(), 0).await;
+    let w = register(&c, url).await;
+    let wid = &w.worker_id;
+    err(lease_many(&c, url, wid, 257).await, 400, "bad_request").await;
+    err(lease_many(&c, url, wid, 0).await, 400, "bad_request").await;
+    let r = c
+        .post(format!("{url}/v1/worker/leases"))
+        .json(&json!({"worker_id": wid, "max": 2, "extra": 1}))
+        .send()
+        .await
+        .expect("send");
+    err(r, 400, "bad_request").await;
+    let one = encode_result_batch([("l_x", &b"x"[..])]);
+    for q in [
+        format!("worker_id={wid}&lease=257"),
+        "lease=1".to_string(),
+        format!("worker_id={wid}&lease=many"),
+        "nonsense=1".to_string(),
+    ] {
+        err(
+            post_results(&c, url, &q, one.clone()).await,
+            400,
+            "bad_request",
+        )
+        .await;
+    }
+    // Framing: empty, cut short, trailing bytes, more than 256 items.
+    let mut trailing = one.clone();
+    trailing.push(0);
+    let ids: Vec<String> = (0..257).map(|i| format!("l_{i}")).collect();
+    let too_many = encode_result_batch(ids.iter().map(|i| (i.as_str(), &b""[..])));
+    for body in [
+        encode_result_batch([]),
+        one[..one.len() - 1].to_vec(),
+        trailing,
+        too_many,
+        b"not a batch".to_vec(),
+    ] {
+        err(post_results(&c, url, "", body).await, 400, "bad_request").await;
+    }
+    let r = c
+        .post(format!("{url}/v1/worker/results"))
+        .header("content-type", "application/octet-stream")
+        .body(one.clone())
+        .send()
+        .await
+        .expect("send");
+    err(r, 415, "unsupported_media_type").await;
+    // None of that leased or touched anything.
+    let l = lease_many(&c, url, wid, 256).await;
+    assert_eq!(
+        l.json::<LeaseBatch>().await.expect("leases").leases.len(),
+        12
+    );
     s.stop().await;
 }

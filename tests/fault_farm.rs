@@ -183,13 +183,17 @@ fn find(hay: &[u8], needle: &[u8]) -> Option<usize> {
     hay.windows(needle.len()).position(|w| w == needle)
 }
 
-/// Where a result upload (`PUT /v1/worker/leases/ID/result`) starts.
+/// Where a result upload (`PUT /v1/worker/leases/ID/result`, or the
+/// worker's batch `POST /v1/worker/results?...`) starts.
 fn upload_start(chunk: &[u8]) -> Option<usize> {
-    let at = find(chunk, b"/result ")?;
+    let (at, method) = match find(chunk, b"/result ") {
+        Some(at) => (at, &b"PUT "[..]),
+        None => (find(chunk, b"/v1/worker/results")?, &b"POST "[..]),
+    };
     Some(
         chunk[..at]
-            .windows(4)
-            .rposition(|w| w == b"PUT ")
+            .windows(method.len())
+            .rposition(|w| w == method)
             .unwrap_or(0),
     )
 }
@@ -571,7 +575,7 @@ async fn jobs_survive_killed_workers_restarted_coordinator_and_cut_uploads() {
     let unreachable = lines_with(&plog, &["coordinator not reachable"])
         + lines_with(&dlog, &["coordinator not reachable"]);
     // The failed request's URL names the upload.
-    let upload_retries = lines_with(&plog, &["not reachable", "/result)"]);
+    let upload_retries = lines_with(&plog, &["not reachable", "/result"]);
     let duplicates = lines_with(&plog, &["result delivered", "status=Duplicate"]);
     eprintln!(
         "fault_farm: faults injected: {kills} worker SIGKILL, {restarts} coordinator restarts, {cuts} cut uploads, total {} (cuts: {mid_body} mid-body, {reply_lost} reply lost)",

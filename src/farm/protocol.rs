@@ -351,3 +351,145 @@ pub struct FailureReport {
     /// What went wrong while rendering the unit.
     pub error: String,
 }
+
+// ---------------------------------------------------------------- batches
+//
+// One HTTP round trip per unit caps a coordinator at a few thousand units a
+// second, so a worker leases up to its free slots in one request and sends
+// every finished result in one request whose reply carries its next leases.
+// Each unit still has its own lease (fencing token, deadline).
+
+/// Most units one lease request, or one result batch, may carry.
+pub const MAX_BATCH: u32 = 256;
+/// Largest result batch body, in bytes (workers split larger ones).
+pub const MAX_BATCH_BYTES: usize = 64 << 20;
+/// Media type of a result batch body ([`encode_result_batch`]).
+pub const RESULT_BATCH_MEDIA_TYPE: &str = "application/x-portalfarm-results";
+const BATCH_MAGIC: &[u8; 4] = b"PFB1";
+
+/// `POST /v1/worker/leases` body.
+#[derive(Debug, Clone, Serialize, Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct LeaseBatchRequest {
+    pub worker_id: String,
+    /// Most units to lease, `1..=256` (the worker's free slots).
+    #[serde(default = "one")]
+    pub max: u32,
+}
+
+/// Units leased in one request, each with its own lease.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+pub struct LeaseBatch {
+    pub leases: Vec<Lease>,
+}
+
+/// What became of one result of a batch.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, ToSchema)]
+#[serde(rename_all = "snake_case")]
+pub enum BatchItemStatus {
+    /// Merged into the job's image (and durable).
+    Accepted,
+    /// The unit was already complete; this copy was dropped.
+    Duplicate,
+    /// The job is no longer running; the result was dropped.
+    Discarded,
+    /// No such lease.
+    UnknownLease,
+    /// Wrong rectangle, size or sample counts; the unit was requeued and
+    /// the failure counted, as for a single bad result.
+    Rejected,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+pub struct BatchItemReply {
+    pub lease_id: String,
+    pub status: BatchItemStatus,
+    /// Why the item was rejected.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub error: Option<String>,
+}
+
+/// `POST /v1/worker/results` answer: one entry per result, in order, and
+/// the leases asked for with `?lease=N`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+pub struct ResultBatchReply {
+    pub results: Vec<BatchItemReply>,
+    #[serde(default)]
+    pub leases: Vec<Lease>,
+}
+
+/// Frames results for `POST /v1/worker/results`, little-endian: magic
+/// `PFB1`, u32 item count, then per item a u16 lease-id length, the id's
+/// bytes, a u32 result length and the result (`TileBuffer::encode` bytes).
+pub fn encode_result_batch<'a>(items: impl IntoIterator<Item = (&'a str, &'a [u8])>) -> Vec<u8> {
+    let items: Vec<_> = items.into_iter().collect();
+    let len: usize = items.iter().map(|(id, d)| 6 + id.len() + d.len()).sum();
+    let mut out = Vec::with_capacity(8 + len);
+    out.extend_from_slice(BATCH_MAGIC);
+    out.extend_from_slice(&(items.len() as u32).to_le_bytes());
+    for (id, data) in items {
+        out.extend_from_slice(&(id.len() as u16).to_le_bytes());
+        out.extend_from_slice(id.as_bytes());
+        out.extend_from_slice(&(data.len() as u32).to_le_bytes());
+        out.extend_from_slice(data);
+    }
+    out
+}
+
+/// Splits a result batch into `(lease id, result bytes)`; `Err` says what
+/// is wrong with the framing (item contents are checked per item later).
+pub fn decode_result_batch(bytes: &[u8]) -> Result<Vec<(&str, &[u8])>, String> {
+    fn take<'a>(b: &mut &'a [u8], n: usize, what: &str) -> Result<&'a [u8], String> {
+        if b.len() < n {
+            return Err(format!("result batch cut short in {what}"));
+        }
+        let (head, rest) = b.split_at(n);
+        *b = rest;
+        Ok(head)
+    }
+    let mut b = bytes;
+    if take(&mut b, 4, "the magic")? != BATCH_MAGIC {
+        return Err("not a result batch (magic PFB1 expected)".into());
+    }
+    let mut n4 = [0u8; 4];
+    n4.copy_from_slice(take(&mut b, 4, "the count")?);
+    let count = u32::from_le_bytes(n4);
+    if count == 0 || count > MAX_BATCH {
+        return Err(format!(
+            "a result batch holds 1..={MAX_BATCH} items, not {count}"
+        ));
+    }
+    let mut items = Vec::with_capacity(count as usize);
+    for i in 0..count {
+        let mut n2 = [0u8; 2];
+        n2.copy_from_slice(take(&mut b, 2, "a lease id length")?);
+        let id = take(&mut b, usize::from(u16::from_le_bytes(n2)), "a lease id")?;
+        let id = std::str::from_utf8(id).map_err(|_| format!("item {i}: lease id is not UTF-8"))?;
+        n4.copy_from_slice(take(&mut b, 4, "a result length")?);
+        let data = take(&mut b, u32::from_le_bytes(n4) as usize, "a result")?;
+        items.push((id, data));
+    }
+    if !b.is_empty() {
+        return Err(format!("{} bytes after the last result", b.len()));
+    }
+    Ok(items)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn result_batch_round_trips_and_refuses_bad_framing() {
+        let body = encode_result_batch([("l_a", &b"xyz"[..]), ("l_bb", &b""[..])]);
+        let items = decode_result_batch(&body).expect("decodes");
+        assert_eq!(items, vec![("l_a", &b"xyz"[..]), ("l_bb", &b""[..])]);
+        for cut in 0..body.len() {
+            assert!(decode_result_batch(&body[..cut]).is_err(), "cut at {cut}");
+        }
+        let mut extra = body.clone();
+        extra.push(0);
+        assert!(decode_result_batch(&extra).is_err());
+        assert!(decode_result_batch(&encode_result_batch([])).is_err());
+    }
+}

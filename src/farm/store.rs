@@ -289,20 +289,21 @@ impl Store {
     }
 }
 
+// Cached statements: parsing the SQL again per unit cost as much as the
+// insert itself.
 fn apply(conn: &Connection, op: &Op) -> Result<(), rusqlite::Error> {
     match op {
         Op::Scene { hash, json } => {
-            conn.execute(
-                "INSERT OR IGNORE INTO scenes(hash, json) VALUES (?1, ?2)",
-                params![hash, json.as_slice()],
-            )?;
+            conn.prepare_cached("INSERT OR IGNORE INTO scenes(hash, json) VALUES (?1, ?2)")?
+                .execute(params![hash, json.as_slice()])?;
         }
         Op::Job(j) => {
-            conn.execute(
+            conn.prepare_cached(
                 "INSERT INTO jobs(id, seq, name, priority, scene_hash, settings, state, created_ms,
                                   started_ms, finished_ms, error, idem_key, request_hash, non_finite)
                  VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7, ?8, ?9, ?10, ?11, ?12, ?13, ?14)",
-                params![
+            )?
+            .execute(params![
                     j.id,
                     j.seq as i64,
                     j.name,
@@ -317,21 +318,20 @@ fn apply(conn: &Connection, op: &Op) -> Result<(), rusqlite::Error> {
                     j.idempotency_key,
                     j.request_hash,
                     j.non_finite_json,
-                ],
-            )?;
+                ])?;
         }
         Op::Started { id, started_ms } => {
-            conn.execute(
+            conn.prepare_cached(
                 "UPDATE jobs SET started_ms = ?2, state = 'running'
                  WHERE id = ?1 AND state = 'queued'",
-                params![id, *started_ms as i64],
-            )?;
+            )?
+            .execute(params![id, *started_ms as i64])?;
         }
         Op::Unit { job_id, unit, data } => {
-            conn.execute(
+            conn.prepare_cached(
                 "INSERT OR IGNORE INTO units(job_id, unit, data) VALUES (?1, ?2, ?3)",
-                params![job_id, i64::from(*unit), data],
-            )?;
+            )?
+            .execute(params![job_id, i64::from(*unit), data])?;
         }
         Op::Finish {
             id,
@@ -341,18 +341,23 @@ fn apply(conn: &Connection, op: &Op) -> Result<(), rusqlite::Error> {
             non_finite_json,
             film,
         } => {
-            conn.execute(
+            conn.prepare_cached(
                 "UPDATE jobs SET state = ?2, finished_ms = ?3, error = ?4, non_finite = ?5
                  WHERE id = ?1",
-                params![id, state, *finished_ms as i64, error, non_finite_json],
-            )?;
+            )?
+            .execute(params![
+                id,
+                state,
+                *finished_ms as i64,
+                error,
+                non_finite_json
+            ])?;
             if let Some(film) = film {
-                conn.execute(
-                    "INSERT OR REPLACE INTO films(job_id, data) VALUES (?1, ?2)",
-                    params![id, film],
-                )?;
+                conn.prepare_cached("INSERT OR REPLACE INTO films(job_id, data) VALUES (?1, ?2)")?
+                    .execute(params![id, film])?;
             }
-            conn.execute("DELETE FROM units WHERE job_id = ?1", [id])?;
+            conn.prepare_cached("DELETE FROM units WHERE job_id = ?1")?
+                .execute([id])?;
         }
     }
     Ok(())

@@ -1,12 +1,14 @@
 //! A worker: pulls work units from a coordinator, renders them, sends the
 //! exact binary results back.
 //!
-//! Each of its `threads` slots runs the same loop: long-poll a lease, get
-//! the job's built scene from the cache (fetched by content hash and built
-//! once), render the unit on a blocking thread while heartbeating the
-//! lease, then send the result, retrying while the coordinator is away. On
-//! shutdown every slot gives its lease back at once; a killed worker costs
-//! at most the lease time.
+//! One loop talks to the coordinator for all `threads` slots: when idle it
+//! long-polls for as many units as it has slots (one request, one lease per
+//! unit); each unit renders in its own task (the job's built scene comes from
+//! a cache, fetched by content hash and built once) while heartbeating its
+//! lease; finished results go back together in one request whose answer
+//! carries the next leases for the freed slots, retried while the
+//! coordinator is away. On shutdown every unit's lease is given back at
+//! once; a killed worker costs at most the lease time.
 
 use std::collections::{HashMap, VecDeque};
 use std::future::Future;
@@ -15,11 +17,13 @@ use std::time::Duration;
 
 use reqwest::StatusCode;
 use tokio::sync::{OnceCell, watch};
+use tokio::task::JoinSet;
 use tracing::Instrument;
 
 use crate::farm::protocol::{
-    FailureReport, HeartbeatReply, Lease, LeaseRequest, RESULT_MEDIA_TYPE, RegisterWorker,
-    Registered, ResultReply,
+    BatchItemStatus, FailureReport, HeartbeatReply, Lease, LeaseBatch, LeaseBatchRequest,
+    MAX_BATCH, RESULT_BATCH_MEDIA_TYPE, RegisterWorker, Registered, ResultBatchReply,
+    encode_result_batch,
 };
 use crate::farm::scene_io;
 use crate::render::render_tile;
@@ -27,6 +31,9 @@ use crate::scene::{Scene, SceneDesc};
 
 /// Built scenes kept per worker.
 const SCENE_CACHE: usize = 8;
+/// Bytes of results sent in one request at most (well under the
+/// coordinator's 64 MiB limit).
+const BATCH_BYTES: usize = 16 << 20;
 
 #[derive(Debug, Clone)]
 pub struct WorkerConfig {
@@ -136,80 +143,213 @@ pub async fn run(
         scenes: Mutex::new((HashMap::new(), VecDeque::new())),
         stop,
     });
-    let mut slots = Vec::new();
-    for slot in 0..threads {
-        slots.push(tokio::spawn(slot_loop(inner.clone(), slot)));
-    }
-    let mut result = Ok(());
-    for s in slots {
-        if let Ok(Err(e)) = s.await {
-            result = Err(e);
-        }
-    }
+    let result = pump(inner).await;
     tracing::info!("worker stopped");
     result
 }
 
-async fn slot_loop(w: Arc<Inner>, slot: usize) -> Result<(), WorkerError> {
+/// A rendered unit waiting to be delivered.
+struct Done {
+    lease: Lease,
+    body: Vec<u8>,
+    /// Past this the unit has surely been handed to someone else.
+    give_up: tokio::time::Instant,
+}
+
+/// Why a result batch was not delivered.
+enum SendError {
+    Unauthorized,
+    /// The coordinator is away or not durable yet: send again later.
+    Retry,
+}
+
+/// The worker's one conversation with the coordinator, for all its slots.
+async fn pump(w: Arc<Inner>) -> Result<(), WorkerError> {
+    let slots = w.cfg.threads.clamp(1, MAX_BATCH as usize);
     let mut stop = w.stop.clone();
+    let mut units: JoinSet<Option<Done>> = JoinSet::new();
+    let mut pending: Vec<Done> = Vec::new();
     let mut backoff = Duration::from_millis(100);
     loop {
-        if *stop.borrow() {
-            return Ok(());
+        while let Some(r) = units.try_join_next() {
+            pending.extend(r.ok().flatten());
         }
-        let req = authed(
-            w.http.post(url(&w.cfg.coordinator, "/v1/worker/lease")),
-            &w.cfg.token,
-        )
-        .timeout(Duration::from_millis(w.reg.poll_wait_ms) + Duration::from_secs(15))
-        .json(&LeaseRequest {
-            worker_id: w.reg.worker_id.clone(),
-        });
-        let resp = tokio::select! {
-            r = req.send() => r,
-            _ = stopped(&mut stop) => return Ok(()),
-        };
-        let lease = match resp {
-            Ok(r) if r.status() == StatusCode::OK => match r.json::<Lease>().await {
-                Ok(l) => l,
-                Err(e) => {
-                    tracing::warn!(error = %e, "unreadable lease");
-                    continue;
+        let stopping = *stop.borrow();
+        if !pending.is_empty() {
+            let want = if stopping { 0 } else { slots - units.len() };
+            match send_results(&w, &mut pending, want).await {
+                Ok(leases) => {
+                    backoff = Duration::from_millis(100);
+                    for l in leases {
+                        start_unit(&w, &mut units, l);
+                    }
                 }
-            },
-            Ok(r) if r.status() == StatusCode::NO_CONTENT => {
-                backoff = Duration::from_millis(100);
-                continue;
-            }
-            Ok(r) if r.status() == StatusCode::UNAUTHORIZED => {
-                return Err(WorkerError::Unauthorized);
-            }
-            other => {
-                match other {
-                    Ok(r) => tracing::warn!(status = %r.status(), "lease request refused"),
-                    Err(e) => tracing::debug!(error = %e, "coordinator not reachable"),
+                Err(SendError::Unauthorized) => return Err(WorkerError::Unauthorized),
+                Err(SendError::Retry) => {
+                    let now = tokio::time::Instant::now();
+                    pending.retain(|d| d.give_up > now);
+                    // Stopping: the units' leases lapse and others redo them.
+                    if stopping || nap(&mut stop, backoff).await {
+                        pending.clear();
+                    }
+                    backoff = (backoff * 2).min(Duration::from_secs(2));
                 }
-                if nap(&mut stop, backoff).await {
-                    return Ok(());
-                }
-                backoff = (backoff * 2).min(Duration::from_secs(2));
-                continue;
             }
-        };
-        backoff = Duration::from_millis(100);
-        let span = tracing::info_span!("unit", slot, job = %lease.job_id, unit = lease.unit, lease = %lease.lease_id);
-        work(&w, lease).instrument(span).await;
+            continue;
+        }
+        if units.is_empty() {
+            if stopping {
+                return Ok(());
+            }
+            // Idle: long-poll for as many units as there are slots.
+            let leases = tokio::select! {
+                r = lease_batch(&w, slots) => r,
+                _ = stopped(&mut stop) => continue,
+            };
+            match leases {
+                Ok(Some(leases)) => {
+                    backoff = Duration::from_millis(100);
+                    for l in leases {
+                        start_unit(&w, &mut units, l);
+                    }
+                }
+                Ok(None) => backoff = Duration::from_millis(100),
+                Err(SendError::Unauthorized) => return Err(WorkerError::Unauthorized),
+                Err(SendError::Retry) => {
+                    nap(&mut stop, backoff).await;
+                    backoff = (backoff * 2).min(Duration::from_secs(2));
+                }
+            }
+            continue;
+        }
+        // Rendering: wait for a unit to end (shutdown ends them all).
+        if let Some(r) = units.join_next().await {
+            pending.extend(r.ok().flatten());
+        }
     }
 }
 
-/// Renders one leased unit and delivers it (or gives the lease back).
-async fn work(w: &Arc<Inner>, lease: Lease) {
+fn start_unit(w: &Arc<Inner>, units: &mut JoinSet<Option<Done>>, lease: Lease) {
+    let span = tracing::info_span!("unit", job = %lease.job_id, unit = lease.unit, lease = %lease.lease_id);
+    let w = w.clone();
+    units.spawn(async move { work(&w, lease).await }.instrument(span));
+}
+
+/// `Ok(None)` when no work came up within the long poll.
+async fn lease_batch(w: &Inner, max: usize) -> Result<Option<Vec<Lease>>, SendError> {
+    let r = authed(
+        w.http.post(url(&w.cfg.coordinator, "/v1/worker/leases")),
+        &w.cfg.token,
+    )
+    .timeout(Duration::from_millis(w.reg.poll_wait_ms) + Duration::from_secs(15))
+    .json(&LeaseBatchRequest {
+        worker_id: w.reg.worker_id.clone(),
+        max: max as u32,
+    })
+    .send()
+    .await;
+    match r {
+        Ok(r) if r.status() == StatusCode::OK => match r.json::<LeaseBatch>().await {
+            Ok(b) => Ok(Some(b.leases)),
+            Err(e) => {
+                tracing::warn!(error = %e, "unreadable leases");
+                Err(SendError::Retry)
+            }
+        },
+        Ok(r) if r.status() == StatusCode::NO_CONTENT => Ok(None),
+        Ok(r) if r.status() == StatusCode::UNAUTHORIZED => Err(SendError::Unauthorized),
+        Ok(r) => {
+            tracing::warn!(status = %r.status(), "lease request refused");
+            Err(SendError::Retry)
+        }
+        Err(e) => {
+            tracing::debug!(error = %e, "coordinator not reachable");
+            Err(SendError::Retry)
+        }
+    }
+}
+
+/// Sends the first results of `pending` (up to the batch limits) in one
+/// request that also leases up to `want` units; removes what the
+/// coordinator answered for, or refused outright.
+async fn send_results(
+    w: &Inner,
+    pending: &mut Vec<Done>,
+    want: usize,
+) -> Result<Vec<Lease>, SendError> {
+    let mut n = 0;
+    let mut bytes = 0;
+    while n < pending.len() && n < MAX_BATCH as usize {
+        let len = pending[n].body.len() + pending[n].lease.lease_id.len() + 6;
+        if n > 0 && bytes + len > BATCH_BYTES {
+            break;
+        }
+        bytes += len;
+        n += 1;
+    }
+    let body = encode_result_batch(
+        pending[..n]
+            .iter()
+            .map(|d| (d.lease.lease_id.as_str(), d.body.as_slice())),
+    );
+    let path = format!(
+        "/v1/worker/results?worker_id={}&lease={want}",
+        w.reg.worker_id
+    );
+    let r = authed(w.http.post(url(&w.cfg.coordinator, &path)), &w.cfg.token)
+        .timeout(Duration::from_secs(60))
+        .header(reqwest::header::CONTENT_TYPE, RESULT_BATCH_MEDIA_TYPE)
+        .body(body)
+        .send()
+        .await;
+    match r {
+        Ok(r) if r.status().is_success() => {
+            let reply = r.json::<ResultBatchReply>().await.map_err(|e| {
+                // Cut on the way back: the results are durable or not; a
+                // resend is judged afresh (a duplicate at worst).
+                tracing::debug!(error = %e, "result answer lost; resending");
+                SendError::Retry
+            })?;
+            for item in &reply.results {
+                match item.status {
+                    BatchItemStatus::Rejected | BatchItemStatus::UnknownLease => tracing::warn!(
+                        lease = %item.lease_id,
+                        status = ?item.status,
+                        error = item.error.as_deref().unwrap_or(""),
+                        "result refused"
+                    ),
+                    st => tracing::debug!(lease = %item.lease_id, status = ?st, "result delivered"),
+                }
+            }
+            pending.drain(..n);
+            Ok(reply.leases)
+        }
+        Ok(r) if r.status() == StatusCode::UNAUTHORIZED => Err(SendError::Unauthorized),
+        Ok(r) if r.status().is_client_error() => {
+            tracing::warn!(status = %r.status(), results = n, "result batch refused");
+            pending.drain(..n);
+            Ok(Vec::new())
+        }
+        Ok(r) => {
+            tracing::debug!(status = %r.status(), "results not stored yet; retrying");
+            Err(SendError::Retry)
+        }
+        Err(e) => {
+            tracing::debug!(error = %e, "coordinator not reachable; retrying");
+            Err(SendError::Retry)
+        }
+    }
+}
+
+/// Renders one leased unit; `None` if it ended without a result (failed,
+/// cancelled, or given back at shutdown).
+async fn work(w: &Arc<Inner>, lease: Lease) -> Option<Done> {
     let mut stop = w.stop.clone();
     let scene = tokio::select! {
         s = scene_for(w, &lease.scene_hash) => s,
         _ = stopped(&mut stop) => {
             release(w, &lease.lease_id).await;
-            return;
+            return None;
         }
     };
     let scene = match scene {
@@ -217,7 +357,7 @@ async fn work(w: &Arc<Inner>, lease: Lease) {
         Err(e) => {
             tracing::warn!(job = %lease.job_id, error = %e, "scene unusable");
             report_failure(w, &lease.lease_id, &format!("scene: {e}")).await;
-            return;
+            return None;
         }
     };
     let (settings, rect) = (lease.settings.clone(), lease.rect);
@@ -263,16 +403,22 @@ async fn work(w: &Arc<Inner>, lease: Lease) {
                 join.to_string()
             };
             report_failure(w, &lease.lease_id, &msg).await;
-            return;
+            return None;
         }
-        Err(Abandon::Cancelled) => return,
+        Err(Abandon::Cancelled) => return None,
         Err(Abandon::Shutdown) => {
             release(w, &lease.lease_id).await;
-            return;
+            return None;
         }
     };
-    let body = tile.encode();
-    send_result(w, &lease, body).await;
+    let give_up = tokio::time::Instant::now()
+        + Duration::from_millis(lease.lease_ms.saturating_mul(4))
+        + Duration::from_secs(30);
+    Some(Done {
+        body: tile.encode(),
+        lease,
+        give_up,
+    })
 }
 
 /// Heartbeats a lease; `Some(reason)` when the worker should stop.
@@ -290,43 +436,6 @@ async fn heartbeat(w: &Inner, lease_id: &str) -> Option<String> {
         Ok(r) if r.status() == StatusCode::NOT_FOUND => Some("lease unknown".into()),
         // Coordinator away: keep rendering; the result may still land.
         _ => None,
-    }
-}
-
-async fn send_result(w: &Inner, lease: &Lease, body: Vec<u8>) {
-    let path = format!("/v1/worker/leases/{}/result", lease.lease_id);
-    let mut backoff = Duration::from_millis(100);
-    // Retry while the coordinator is away (a restart); give up after a few
-    // lease times, when the unit has surely been handed to someone else.
-    let give_up = tokio::time::Instant::now()
-        + Duration::from_millis(lease.lease_ms.saturating_mul(4))
-        + Duration::from_secs(30);
-    let mut stop = w.stop.clone();
-    loop {
-        let r = authed(w.http.put(url(&w.cfg.coordinator, &path)), &w.cfg.token)
-            .timeout(Duration::from_secs(60))
-            .header(reqwest::header::CONTENT_TYPE, RESULT_MEDIA_TYPE)
-            .body(body.clone())
-            .send()
-            .await;
-        match r {
-            Ok(r) if r.status().is_success() => {
-                if let Ok(rep) = r.json::<ResultReply>().await {
-                    tracing::debug!(lease = %lease.lease_id, status = ?rep.status, "result delivered");
-                }
-                return;
-            }
-            Ok(r) if r.status().is_client_error() => {
-                tracing::warn!(lease = %lease.lease_id, status = %r.status(), "result refused");
-                return;
-            }
-            Ok(r) => tracing::debug!(status = %r.status(), "result not stored yet; retrying"),
-            Err(e) => tracing::debug!(error = %e, "coordinator not reachable; retrying"),
-        }
-        if tokio::time::Instant::now() > give_up || nap(&mut stop, backoff).await {
-            return;
-        }
-        backoff = (backoff * 2).min(Duration::from_secs(2));
     }
 }
 

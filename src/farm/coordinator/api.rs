@@ -26,9 +26,10 @@ use super::{AppState, Shared};
 use crate::farm::image::{ImageFormat, encode};
 use crate::farm::metrics::Gauges;
 use crate::farm::protocol::{
-    BundledScene, FailureReport, Health, IDEMPOTENCY_HEADER, Job, JobEvent, JobList, JobState,
-    Lease, LeaseRequest, RegisterWorker, Registered, ResultReply, ResultStatus, SceneList,
-    SubmitJob, WorkerList, WorkerState,
+    BatchItemReply, BatchItemStatus, BundledScene, FailureReport, Health, IDEMPOTENCY_HEADER, Job,
+    JobEvent, JobList, JobState, Lease, LeaseBatch, LeaseBatchRequest, LeaseRequest, MAX_BATCH,
+    MAX_BATCH_BYTES, RESULT_BATCH_MEDIA_TYPE, RegisterWorker, Registered, ResultBatchReply,
+    ResultReply, ResultStatus, SceneList, SubmitJob, WorkerList, WorkerState, decode_result_batch,
 };
 use crate::farm::scene_io;
 use crate::farm::store::{JobRow, Op};
@@ -51,6 +52,8 @@ pub fn router(state: AppState) -> Router {
     let worker = Router::new()
         .route("/v1/worker/register", post(register))
         .route("/v1/worker/lease", post(lease))
+        .route("/v1/worker/leases", post(lease_batch))
+        .route("/v1/worker/results", post(submit_results))
         .route("/v1/worker/scenes/{hash}", get(get_scene))
         .route("/v1/worker/leases/{id}/heartbeat", post(heartbeat))
         .route("/v1/worker/leases/{id}/result", put(submit_result))
@@ -841,10 +844,36 @@ pub async fn lease(
     body: Body,
 ) -> ApiResult<Response> {
     let req: LeaseRequest = json_body(&headers, body).await?;
-    if req.worker_id.is_empty() || req.worker_id.len() > 100 {
+    check_worker_id(&req.worker_id)?;
+    match lease_units(&s, &req.worker_id, 1, true).await.pop() {
+        Some(l) => Ok(axum::Json(l).into_response()),
+        None => Ok(StatusCode::NO_CONTENT.into_response()),
+    }
+}
+
+fn check_worker_id(id: &str) -> ApiResult<()> {
+    if id.is_empty() || id.len() > 100 {
         return Err(ApiError::BadRequest(
             "worker_id must be 1..=100 bytes".into(),
         ));
+    }
+    Ok(())
+}
+
+fn check_batch_size(n: u32, what: &str) -> ApiResult<()> {
+    if n > MAX_BATCH {
+        return Err(ApiError::BadRequest(format!(
+            "{what} must be at most {MAX_BATCH}, not {n}"
+        )));
+    }
+    Ok(())
+}
+
+/// Leases up to `max` units for `worker_id`. With `wait`, long-polls up to
+/// the server's wait for the first unit; empty if none came up.
+async fn lease_units(s: &AppState, worker_id: &str, max: u32, wait: bool) -> Vec<Lease> {
+    if max == 0 {
+        return Vec::new();
     }
     let asked = Instant::now();
     let deadline = tokio::time::Instant::now() + s.cfg.poll_wait;
@@ -854,24 +883,29 @@ pub async fn lease(
         let notified = work.notified();
         tokio::pin!(notified);
         notified.as_mut().enable();
-        let granted = s.sched().lease(&req.worker_id, Instant::now());
-        if let Some(g) = granted {
-            if let Some((job_id, started_ms)) = g.started {
-                let s2 = s.clone();
-                // Best effort: a lost start time costs nothing but a timing.
-                tokio::spawn(async move {
-                    let _ = s2
-                        .store
-                        .write(vec![Op::Started {
-                            id: job_id,
-                            started_ms,
-                        }])
-                        .await;
-                });
+        let granted = s.sched().lease_many(worker_id, max, Instant::now());
+        if !granted.is_empty() || !wait {
+            let waited = asked.elapsed();
+            let mut leases = Vec::with_capacity(granted.len());
+            for g in granted {
+                if let Some((job_id, started_ms)) = g.started {
+                    let s2 = s.clone();
+                    // Best effort: a lost start time costs nothing but a timing.
+                    tokio::spawn(async move {
+                        let _ = s2
+                            .store
+                            .write(vec![Op::Started {
+                                id: job_id,
+                                started_ms,
+                            }])
+                            .await;
+                    });
+                }
+                s.metrics.lease_latency.observe(waited);
+                tracing::debug!(job = %g.lease.job_id, unit = g.lease.unit, worker = %worker_id, "unit leased");
+                leases.push(g.lease);
             }
-            s.metrics.lease_latency.observe(asked.elapsed());
-            tracing::debug!(job = %g.lease.job_id, unit = g.lease.unit, worker = %req.worker_id, "unit leased");
-            return Ok(axum::Json(g.lease).into_response());
+            return leases;
         }
         tokio::select! {
             _ = &mut notified => continue,
@@ -879,7 +913,34 @@ pub async fn lease(
             _ = stop.wait_for(|v| *v) => break,
         }
     }
-    Ok(StatusCode::NO_CONTENT.into_response())
+    Vec::new()
+}
+
+/// Lease up to `max` work units in one request, each with its own lease
+/// (fencing token and deadline). Long-polls up to the server's wait for the
+/// first; 204 if no work came up in that time.
+#[utoipa::path(post, path = "/v1/worker/leases", tag = "worker",
+    request_body = LeaseBatchRequest,
+    responses((status = 200, description = "1..=max units to render", body = LeaseBatch),
+              (status = 204, description = "No work right now; ask again"),
+              (status = 400, description = "Malformed body, or max outside 1..=256", body = crate::farm::protocol::ErrorBody)),
+    security(("worker_token" = [])))]
+pub async fn lease_batch(
+    State(s): State<AppState>,
+    headers: HeaderMap,
+    body: Body,
+) -> ApiResult<Response> {
+    let req: LeaseBatchRequest = json_body(&headers, body).await?;
+    check_worker_id(&req.worker_id)?;
+    if req.max == 0 {
+        return Err(ApiError::BadRequest("max must be at least 1".into()));
+    }
+    check_batch_size(req.max, "max")?;
+    let leases = lease_units(&s, &req.worker_id, req.max, true).await;
+    if leases.is_empty() {
+        return Ok(StatusCode::NO_CONTENT.into_response());
+    }
+    Ok(axum::Json(LeaseBatch { leases }).into_response())
 }
 
 /// A scene's canonical JSON description, by content hash.
@@ -1060,6 +1121,176 @@ fn validate_result(
         return Err("a non-finite sample lies outside the unit's sample range".into());
     }
     Ok(tile)
+}
+
+/// Submit finished results in one request, each for its own lease, and
+/// lease the next units in the same round trip (`?lease=N`, never waiting).
+/// Every item is judged on its own, exactly as `PUT
+/// /v1/worker/leases/{id}/result` would judge it; the accepted ones are
+/// made durable in one transaction before the answer.
+#[utoipa::path(post, path = "/v1/worker/results", tag = "worker",
+    params(("worker_id" = Option<String>, Query, description = "The worker; required with `lease`"),
+           ("lease" = Option<u32>, Query, description = "Also lease up to this many units, 0..=256 (default 0)")),
+    request_body(content = Vec<u8>, content_type = "application/x-portalfarm-results",
+        description = "Little-endian: magic `PFB1`, u32 count (1..=256), then per result a u16 lease-id length, the id, a u32 length and the `TileBuffer::encode` bytes"),
+    responses((status = 200, description = "One status per result, in order, and the new leases", body = ResultBatchReply),
+              (status = 400, description = "Malformed batch framing or query, or more than 256 items or leases", body = crate::farm::protocol::ErrorBody),
+              (status = 413, description = "Body larger than 64 MiB", body = crate::farm::protocol::ErrorBody),
+              (status = 415, description = "Not application/x-portalfarm-results", body = crate::farm::protocol::ErrorBody),
+              (status = 503, description = "Not durable yet; nothing was applied; retry", body = crate::farm::protocol::ErrorBody)),
+    security(("worker_token" = [])))]
+pub async fn submit_results(
+    State(s): State<AppState>,
+    RawQuery(q): RawQuery,
+    headers: HeaderMap,
+    body: Body,
+) -> ApiResult<axum::Json<ResultBatchReply>> {
+    let mut worker_id = None;
+    let mut want = 0u32;
+    for (k, v) in query_pairs(&q) {
+        match k.as_str() {
+            "worker_id" => worker_id = Some(v),
+            "lease" => {
+                want = v.parse().map_err(|_| {
+                    ApiError::BadRequest(format!("lease must be a number 0..={MAX_BATCH}"))
+                })?
+            }
+            _ => return Err(ApiError::BadRequest(format!("unknown query parameter {k}"))),
+        }
+    }
+    check_batch_size(want, "lease")?;
+    let worker_id = match worker_id {
+        Some(w) => {
+            check_worker_id(&w)?;
+            Some(w)
+        }
+        None if want > 0 => {
+            return Err(ApiError::BadRequest("lease needs worker_id".into()));
+        }
+        None => None,
+    };
+    match headers
+        .get(header::CONTENT_TYPE)
+        .and_then(|v| v.to_str().ok())
+    {
+        Some(ct) if ct.starts_with(RESULT_BATCH_MEDIA_TYPE) => {}
+        other => {
+            return Err(ApiError::UnsupportedMedia(format!(
+                "expected {RESULT_BATCH_MEDIA_TYPE}, got {}",
+                other.unwrap_or("nothing")
+            )));
+        }
+    }
+    let bytes = read_body(body, MAX_BATCH_BYTES).await?;
+    let items = decode_result_batch(&bytes).map_err(ApiError::BadRequest)?;
+    let targets: Vec<ResultTarget> = {
+        let sc = s.sched();
+        items.iter().map(|(id, _)| sc.result_target(id)).collect()
+    };
+
+    // Judge every item before anything changes, so a failed commit (503)
+    // leaves nothing applied and the worker's retry is judged afresh.
+    enum Verdict {
+        Done(BatchItemStatus),
+        Bad(String),
+        Good(String, u32, Box<TileBuffer>),
+    }
+    let mut seen = std::collections::HashSet::new();
+    let mut ops = Vec::new();
+    let verdicts: Vec<Verdict> = items
+        .iter()
+        .zip(targets)
+        .map(|((id, data), t)| match t {
+            ResultTarget::Unknown => Verdict::Done(BatchItemStatus::UnknownLease),
+            ResultTarget::Duplicate => Verdict::Done(BatchItemStatus::Duplicate),
+            ResultTarget::Discarded => Verdict::Done(BatchItemStatus::Discarded),
+            ResultTarget::Open {
+                job_id,
+                unit,
+                rect,
+                samples,
+            } => {
+                let per_unit = u64::from(samples.end - samples.start) * rect.area() as u64;
+                let max_nf = per_unit.min(1 << 20) as usize;
+                if data.len() > TileBuffer::encoded_len(rect, max_nf) {
+                    return Verdict::Bad("result body too large".into());
+                }
+                match validate_result(data, rect, samples) {
+                    Err(why) => {
+                        tracing::warn!(lease = %id, job = %job_id, unit, %why, "rejected result");
+                        Verdict::Bad(why)
+                    }
+                    // The same unit twice in one batch: the later copy is
+                    // a duplicate.
+                    Ok(_) if !seen.insert((job_id.clone(), unit)) => {
+                        Verdict::Done(BatchItemStatus::Duplicate)
+                    }
+                    Ok(tile) => {
+                        ops.push(Op::Unit {
+                            job_id: job_id.clone(),
+                            unit,
+                            data: data.to_vec(),
+                        });
+                        Verdict::Good(job_id, unit, Box::new(tile))
+                    }
+                }
+            }
+        })
+        .collect();
+    // Durable first (one transaction for the whole batch), then merged.
+    if !ops.is_empty() {
+        s.store
+            .write(ops)
+            .await
+            .map_err(|e| ApiError::Unavailable(e.to_string()))?;
+    }
+    let mut finished = Vec::new();
+    let results: Vec<BatchItemReply> = {
+        let mut sc = s.sched();
+        items
+            .iter()
+            .zip(verdicts)
+            .map(|((id, _), v)| {
+                let (status, error) = match v {
+                    Verdict::Done(st) => (st, None),
+                    Verdict::Bad(why) => {
+                        finished.extend(sc.bad_result(id, &why));
+                        (BatchItemStatus::Rejected, Some(why))
+                    }
+                    Verdict::Good(job_id, unit, tile) => {
+                        let st = match sc.merge(id, &job_id, unit, &tile) {
+                            MergeOutcome::Duplicate => BatchItemStatus::Duplicate,
+                            MergeOutcome::Discarded => BatchItemStatus::Discarded,
+                            MergeOutcome::Merged(fin) => {
+                                if fin.is_some() {
+                                    tracing::info!(job = %job_id, "job completed");
+                                }
+                                finished.extend(fin);
+                                BatchItemStatus::Accepted
+                            }
+                        };
+                        (st, None)
+                    }
+                };
+                BatchItemReply {
+                    lease_id: id.to_string(),
+                    status,
+                    error,
+                }
+            })
+            .collect()
+    };
+    tracing::debug!(results = results.len(), "result batch stored");
+    for f in finished {
+        s.persist_finished(f)
+            .await
+            .map_err(|e| ApiError::Unavailable(e.to_string()))?;
+    }
+    let leases = match &worker_id {
+        Some(w) => lease_units(&s, w, want, false).await,
+        None => Vec::new(),
+    };
+    Ok(axum::Json(ResultBatchReply { results, leases }))
 }
 
 /// Report that a unit failed to render; it returns to the queue. Repeated

@@ -554,6 +554,19 @@ impl Scheduler {
         Some(Granted { lease, started })
     }
 
+    /// Up to `max` units for `worker_id`, each with its own lease, in the
+    /// order [`Scheduler::lease`] hands them out.
+    pub fn lease_many(&mut self, worker_id: &str, max: u32, now: Instant) -> Vec<Granted> {
+        let mut out = Vec::new();
+        while out.len() < max as usize {
+            match self.lease(worker_id, now) {
+                Some(g) => out.push(g),
+                None => break,
+            }
+        }
+        out
+    }
+
     /// Extends a lease. An expired lease whose unit nobody else holds is
     /// taken back; otherwise the worker is told to stop.
     pub fn heartbeat(&mut self, lease_id: &str, now: Instant) -> Option<HeartbeatReply> {
