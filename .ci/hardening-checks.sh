@@ -9,7 +9,7 @@
 #     script says so and goes on).
 # Bounded: schemathesis runs under `timeout`, few examples per operation.
 # Environment: HARDENING_MAX_EXAMPLES (default 15), HARDENING_TIMEOUT
-# (seconds, default 300), HARDENING_FUZZ_SECONDS (default 0: build only).
+# (seconds, default 300), HARDENING_FUZZ_SECONDS (default 0: no fuzzing).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
@@ -100,18 +100,20 @@ echo "== fuzz target"
 #   RUSTC_BOOTSTRAP=1 cargo fuzz run decode_tile corpus/decode_tile seeds/decode_tile -- \
 #     -max_len=65536 -rss_limit_mb=2048 -max_total_time=600
 # With HARDENING_FUZZ_SECONDS=N each target runs N seconds here.
-if cargo fuzz --version >/dev/null 2>&1; then
+# The sanitizer build of every dependency takes 20+ CPU minutes, so nothing
+# is built unless a run is asked for.
+if [ "$FUZZ_SECONDS" -le 0 ]; then
+  echo "fuzzing skipped (HARDENING_FUZZ_SECONDS=N runs each target N seconds)"
+elif cargo fuzz --version >/dev/null 2>&1; then
   export RUSTC_BOOTSTRAP=1
-  (cd fuzz && cargo fuzz build)
-  if [ "$FUZZ_SECONDS" -gt 0 ]; then
-    (cd fuzz && mkdir -p corpus/parse_scene corpus/decode_tile &&
-      cargo fuzz run parse_scene corpus/parse_scene seeds/parse_scene ../scenes ../scenes/hard -- \
-        -max_total_time="$FUZZ_SECONDS" -max_len=65536 -rss_limit_mb=2048 &&
-      cargo fuzz run decode_tile corpus/decode_tile seeds/decode_tile -- \
-        -max_total_time="$FUZZ_SECONDS" -max_len=65536 -rss_limit_mb=2048)
-  fi
+  (cd fuzz && mkdir -p corpus/parse_scene corpus/decode_tile &&
+    cargo fuzz run parse_scene corpus/parse_scene seeds/parse_scene ../scenes ../scenes/hard -- \
+      -max_total_time="$FUZZ_SECONDS" -max_len=65536 -rss_limit_mb=2048 &&
+    cargo fuzz run decode_tile corpus/decode_tile seeds/decode_tile -- \
+      -max_total_time="$FUZZ_SECONDS" -max_len=65536 -rss_limit_mb=2048) || status=$?
 else
-  echo "cargo-fuzz not installed: fuzz/ not built (cargo install cargo-fuzz --version 0.13.2 --locked)"
+  echo "cargo-fuzz not installed (cargo install cargo-fuzz --version 0.13.2 --locked)"
+  status=1
 fi
 
 exit "$status"
