@@ -4,9 +4,9 @@
 #     `portalfarm coordinator` on 127.0.0.1 with a temporary --data folder and
 #     both bearer tokens, for the client (`jobs`) and worker endpoints, with
 #     the checks not_a_server_error and response_schema_conformance;
-#  2. the fuzz targets build, if cargo-fuzz is installed (stable toolchain
-#     with RUSTC_BOOTSTRAP=1; it is not installed here by default: the
-#     script says so and goes on).
+#  2. with HARDENING_FUZZ_SECONDS=N > 0, both cargo-fuzz targets run N
+#     seconds each (stable toolchain with RUSTC_BOOTSTRAP=1; cargo-fuzz must
+#     be installed by hand, see the fuzz section).
 # Bounded: schemathesis runs under `timeout`, few examples per operation.
 # Environment: HARDENING_MAX_EXAMPLES (default 15), HARDENING_TIMEOUT
 # (seconds, default 300), HARDENING_FUZZ_SECONDS (default 0: no fuzzing).
