@@ -97,6 +97,8 @@ pub struct Store {
     pub db_write: Histogram,
     tx: Mutex<Option<mpsc::Sender<Batch>>>,
     writer: Mutex<Option<JoinHandle<()>>>,
+    /// Dropping the sender stops the checkpointer.
+    checkpointer: Mutex<Option<(mpsc::Sender<()>, JoinHandle<()>)>>,
     read: Mutex<Connection>,
 }
 
@@ -151,6 +153,24 @@ impl Store {
         wconn.execute_batch(SCHEMA)?;
         let read = open_conn(&path)?;
         let (tx, rx) = mpsc::channel::<Batch>();
+        // A WAL checkpoint copies megabytes; done by the committing thread
+        // it stalls every commit waiting behind it (tens of ms at p99), so
+        // a thread of its own does it, passively, beside the writer.
+        wconn.pragma_update(None, "wal_autocheckpoint", 0)?;
+        let cconn = open_conn(&path)?;
+        let (ctx, crx) = mpsc::channel::<()>();
+        let checkpointer = std::thread::Builder::new()
+            .name("farm-checkpoint".into())
+            .spawn(move || {
+                while let Err(mpsc::RecvTimeoutError::Timeout) =
+                    crx.recv_timeout(std::time::Duration::from_millis(250))
+                {
+                    let r = cconn.query_row("PRAGMA wal_checkpoint(PASSIVE)", [], |_| Ok(()));
+                    if let Err(e) = r {
+                        tracing::warn!(error = %e, "WAL checkpoint failed");
+                    }
+                }
+            })?;
         let writer = std::thread::Builder::new()
             .name("farm-store".into())
             .spawn(move || writer_loop(wconn, rx))?;
@@ -158,6 +178,7 @@ impl Store {
             db_write: Histogram::new(FAST_BUCKETS),
             tx: Mutex::new(Some(tx)),
             writer: Mutex::new(Some(writer)),
+            checkpointer: Mutex::new(Some((ctx, checkpointer))),
             read: Mutex::new(read),
         })
     }
@@ -191,6 +212,11 @@ impl Store {
         }
         let handle = self.writer.lock().ok().and_then(|mut w| w.take());
         if let Some(h) = handle {
+            let _ = h.join();
+        }
+        let cp = self.checkpointer.lock().ok().and_then(|mut c| c.take());
+        if let Some((stop, h)) = cp {
+            drop(stop);
             let _ = h.join();
         }
     }
