@@ -66,7 +66,7 @@ impl Sphere {
     /// al., "Precision Improvements for Ray/Sphere Intersection" (Ray Tracing
     /// Gems, ch. 7): the discriminant is computed from the ray's closest
     /// approach, not from `b^2 - 4ac`, and the smaller root from `c / q`.
-    #[inline]
+    #[inline(always)]
     pub fn intersect(&self, ray: &Ray, t_max: f64) -> Option<f64> {
         let f = ray.o - self.center;
         let b = -f.dot(ray.d); // d is unit, a = 1
@@ -161,7 +161,7 @@ impl Quad {
             area: len2.sqrt(),
         }
     }
-    #[inline]
+    #[inline(always)]
     pub fn intersect(&self, ray: &Ray, t_max: f64) -> Option<f64> {
         let denom = ray.d.dot(self.normal);
         if denom == 0.0 {
@@ -214,7 +214,7 @@ impl Disc {
             t,
         }
     }
-    #[inline]
+    #[inline(always)]
     pub fn intersect(&self, ray: &Ray, t_max: f64) -> Option<f64> {
         let denom = ray.d.dot(self.normal);
         if denom == 0.0 {

@@ -150,6 +150,9 @@ pub struct Scene {
     pub planes: Vec<(Plane, u32)>,
     /// Built only when there are enough finite primitives to pay for it.
     bvh: Option<Bvh>,
+    /// Without a BVH: the finite primitives by type, so each type's test
+    /// is inlined in its own tight loop instead of dispatched per primitive.
+    flat: Flat,
     pub portals: Vec<Portal>,
     pub lights: Vec<Light>,
     pub light_table: LightTable,
@@ -157,6 +160,79 @@ pub struct Scene {
     /// `E_Q` per portal: direct irradiance at the portal's centre from the
     /// lights in front of it (for the `naive` estimator).
     pub portal_irradiance: Vec<DVec3>,
+}
+
+/// The finite primitives of a small scene grouped by type, each with its
+/// index into `surfaces` (ascending within a type).
+#[derive(Debug, Default)]
+struct Flat {
+    spheres: Vec<(Sphere, u32)>,
+    quads: Vec<(Quad, u32)>,
+    discs: Vec<(Disc, u32)>,
+    triangles: Vec<(Triangle, u32)>,
+}
+
+impl Flat {
+    fn new(surfaces: &[Surface]) -> Flat {
+        let mut f = Flat::default();
+        for (i, s) in surfaces.iter().enumerate() {
+            let i = i as u32;
+            match s.prim {
+                Prim::Sphere(p) => f.spheres.push((p, i)),
+                Prim::Quad(p) => f.quads.push((p, i)),
+                Prim::Disc(p) => f.discs.push((p, i)),
+                Prim::Triangle(p) => f.triangles.push((p, i)),
+            }
+        }
+        f
+    }
+
+    /// Index of the nearest hit nearer than `*best_t`, which it lowers to
+    /// that hit's distance. Equal distances go to the lower index, which is
+    /// what one loop over all surfaces in index order with `t < best_t`
+    /// picks.
+    #[inline(always)]
+    fn nearest(&self, ray: &Ray, best_t: &mut f64) -> Option<u32> {
+        let mut best: Option<u32> = None;
+        macro_rules! scan {
+            ($list:expr) => {
+                for &(ref prim, i) in $list {
+                    let limit = match best {
+                        Some(b) if i < b => best_t.next_up(),
+                        _ => *best_t,
+                    };
+                    if let Some(t) = prim.intersect(ray, limit) {
+                        *best_t = t;
+                        best = Some(i);
+                    }
+                }
+            };
+        }
+        scan!(&self.spheres);
+        scan!(&self.quads);
+        scan!(&self.discs);
+        scan!(&self.triangles);
+        best
+    }
+
+    #[inline(always)]
+    fn any(&self, ray: &Ray, t_max: f64) -> bool {
+        self.spheres
+            .iter()
+            .any(|(p, _)| p.intersect(ray, t_max).is_some())
+            || self
+                .quads
+                .iter()
+                .any(|(p, _)| p.intersect(ray, t_max).is_some())
+            || self
+                .discs
+                .iter()
+                .any(|(p, _)| p.intersect(ray, t_max).is_some())
+            || self
+                .triangles
+                .iter()
+                .any(|(p, _)| p.intersect(ray, t_max).is_some())
+    }
 }
 
 /// Below this many finite primitives a linear loop beats a BVH.
@@ -364,6 +440,11 @@ impl Scene {
             let bounds: Vec<Aabb> = surfaces.iter().map(|s| s.prim.bounds()).collect();
             Bvh::build(&bounds)
         });
+        let flat = if bvh.is_none() {
+            Flat::new(&surfaces)
+        } else {
+            Flat::default()
+        };
 
         let mut scene = Scene {
             camera,
@@ -373,6 +454,7 @@ impl Scene {
             surfaces,
             planes,
             bvh,
+            flat,
             portals,
             lights,
             light_table,
@@ -457,14 +539,11 @@ impl Scene {
                 }
             }
             None => {
-                for (i, s) in self.surfaces.iter().enumerate() {
-                    if let Some(t) = s.prim.intersect(ray, best_t) {
-                        best_t = t;
-                        best = Some(HitKind::Surface {
-                            index: i as u32,
-                            plane: false,
-                        });
-                    }
+                if let Some(index) = self.flat.nearest(ray, &mut best_t) {
+                    best = Some(HitKind::Surface {
+                        index,
+                        plane: false,
+                    });
                 }
             }
         }
@@ -543,10 +622,7 @@ impl Scene {
                 });
                 hit
             }
-            None => self
-                .surfaces
-                .iter()
-                .any(|s| s.prim.intersect(ray, t_max).is_some()),
+            None => self.flat.any(ray, t_max),
         }
     }
 
