@@ -110,20 +110,31 @@ static SOBOL_TABLES: std::sync::LazyLock<SobolTables> = std::sync::LazyLock::new
 
 /// Exactly `sobol_burley::sample_4d(index, set, seed)` for `set <
 /// SOBOL_SETS`, given the shuffled index and the set's hashed scramble.
+/// Plain integer lanes rather than the crate's `Int4`: without SSE4.1 its
+/// lane multiply is emulated in eight instructions, LLVM's own lowering of
+/// the same arithmetic is shorter.
 #[inline]
 fn sobol_4d(shuffled_rev: u32, set: usize, scramble: [u32; 4]) -> [f32; 4] {
-    use sobol_burley::parts::owen_scramble_int4_rev;
     let tables = &SOBOL_TABLES.0[set];
-    let mut sobol = [0u32; 4];
+    let mut n = [0u32; 4];
     for (k, table) in tables.iter().enumerate() {
         let e = table[((shuffled_rev >> (28 - 4 * k)) & 0xf) as usize];
-        for (s, v) in sobol.iter_mut().zip(e) {
+        for (s, v) in n.iter_mut().zip(e) {
             *s ^= v;
         }
     }
-    owen_scramble_int4_rev(sobol.into(), scramble.into())
-        .reverse_bits()
-        .to_f32_norm()
+    // `sobol_burley::parts::owen_scramble_int4_rev`, then `reverse_bits` and
+    // `to_f32_norm`, lane by lane.
+    let mut out = [0f32; 4];
+    for ((o, mut x), sc) in out.iter_mut().zip(n).zip(scramble) {
+        x ^= x.wrapping_mul(0x3d20_adea);
+        x = x.wrapping_add(sc);
+        x = x.wrapping_mul((sc >> 16) | 1);
+        x ^= x.wrapping_mul(0x0552_6c56);
+        x ^= x.wrapping_mul(0x53a2_2864);
+        *o = f32::from_bits((x.reverse_bits() >> 9) | 0x3f80_0000) - 1.0;
+    }
+    out
 }
 
 /// A 64-bit finaliser (SplitMix64 / Stafford variant 13).
