@@ -6,7 +6,8 @@ Run through run.sh (it makes the venv and builds portalfarm). Steps:
    --portal-light none`, Mitsuba `scalar_rgb`, and Mitsuba `llvm_ad_rgb`
    (after one untimed warm-up render of the same size, so JIT compilation is
    not counted), all to EXR. Times are of the render call alone (portalfarm
-   prints its own; scene loading is excluded for all three).
+   prints its own; scene loading is excluded for all three), the fastest of
+   --repeat rounds that alternate the three renderers.
 2. A high-spp reference from each renderer, as --ref-parts independent
    renders of --ref-spp samples with different seeds (portalfarm; Mitsuba
    llvm_ad_rgb, which computes the same estimator as scalar_rgb).
@@ -174,6 +175,8 @@ def main():
     p.add_argument("--ref-parts", type=int, default=4)
     p.add_argument("--block", type=int, default=8)
     p.add_argument("--threads", type=int, default=0, help="threads for both (0: all cores)")
+    p.add_argument("--repeat", type=int, default=3,
+                   help="timed rounds per renderer and spp, alternating renderers; the fastest counts")
     p.add_argument("--variants", default="scalar_rgb,llvm_ad_rgb")
     p.add_argument("--out", default="benches/results/peers")
     p.add_argument("--analyze-only", action="store_true",
@@ -194,15 +197,26 @@ def main():
         rows = [{k: v for k, v in r.items() if not k.startswith("rmse") and k != "mean"} for r in old["rows"]]
         spps = []
     for spp in spps:
-        out = os.path.join(args.out, f"portalfarm-{spp}spp.exr")
-        secs, wall = render_portalfarm(args, spp, 1, out)
-        rows.append({"renderer": "portalfarm", "spp": spp, "seconds": secs, "process_wall": wall, "out": out})
-        print(f"portalfarm {spp} spp: {secs:.3f} s", file=sys.stderr)
+        # Rounds alternate the renderers, so load from elsewhere on the
+        # machine falls on all of them alike; each keeps its fastest round.
+        times = {}
+        for rnd in range(args.repeat):
+            out = os.path.join(args.out, f"portalfarm-{spp}spp.exr")
+            secs, wall = render_portalfarm(args, spp, 1, out)
+            times.setdefault("portalfarm", []).append(secs)
+            print(f"round {rnd}: portalfarm {spp} spp: {secs:.3f} s", file=sys.stderr)
+            for v in variants:
+                out = os.path.join(args.out, f"mitsuba-{v}-{spp}spp.exr")
+                r = run_mitsuba(args, v, [[spp, 1, out]])[0]
+                times.setdefault(f"mitsuba {v}", []).append(r["seconds"])
+                print(f"round {rnd}: mitsuba {v} {spp} spp: {r['seconds']:.3f} s", file=sys.stderr)
+        rows.append({"renderer": "portalfarm", "spp": spp, "seconds": min(times["portalfarm"]),
+                     "seconds_rounds": times["portalfarm"], "process_wall": wall,
+                     "out": os.path.join(args.out, f"portalfarm-{spp}spp.exr")})
         for v in variants:
-            out = os.path.join(args.out, f"mitsuba-{v}-{spp}spp.exr")
-            r = run_mitsuba(args, v, [[spp, 1, out]])[0]
-            rows.append({"renderer": f"mitsuba {v}", "spp": spp, "seconds": r["seconds"], "out": out})
-            print(f"mitsuba {v} {spp} spp: {r['seconds']:.3f} s", file=sys.stderr)
+            rows.append({"renderer": f"mitsuba {v}", "spp": spp, "seconds": min(times[f"mitsuba {v}"]),
+                         "seconds_rounds": times[f"mitsuba {v}"],
+                         "out": os.path.join(args.out, f"mitsuba-{v}-{spp}spp.exr")})
 
     # References: independent parts with seeds 100, 101, ...
     ref_pf, ref_mi = [], []
@@ -244,6 +258,7 @@ def main():
         "max_depth_portalfarm": args.max_depth,
         "max_depth_mitsuba": mitsuba_scene.mitsuba_depth(args.max_depth),
         "mitsuba_version": mi.__version__, "threads": args.threads or os.cpu_count(),
+        "repeat": old.get("repeat", 1) if args.analyze_only else args.repeat,
         "rows": rows, "agreement": agree,
         "reference": {"spp_per_part": args.ref_spp, "parts": args.ref_parts,
                       "seconds_portalfarm": t_ref_pf, "seconds_mitsuba": t_ref_mi},
@@ -261,6 +276,9 @@ def table(r):
         f"### portalfarm beside Mitsuba {r['mitsuba_version']}: {r['scene']}, {r['width']}x{r['height']}, "
         f"path tracer, max depth {r['max_depth_portalfarm']} bounces (Mitsuba max_depth {r['max_depth_mitsuba']}), "
         f"{r['threads']} threads",
+        "",
+        f"Render seconds: the fastest of {r.get('repeat', 1)} rounds that alternate the renderers "
+        "(the same seed each round, so the same image).",
         "",
         "| renderer | spp | render seconds | portalfarm's time / this | RMSE vs shared reference "
         "| seconds to portalfarm's RMSE at this spp (t × (RMSE / RMSE_pf)²) |",
