@@ -19,6 +19,13 @@ pub struct Aabb {
     pub max: DVec3,
 }
 
+/// The empty box, which any union leaves unchanged.
+impl Default for Aabb {
+    fn default() -> Self {
+        Aabb::EMPTY
+    }
+}
+
 impl Aabb {
     pub const EMPTY: Aabb = Aabb {
         min: DVec3::splat(f64::INFINITY),

@@ -166,6 +166,9 @@ pub struct Scene {
 /// index into `surfaces` (ascending within a type).
 #[derive(Debug, Default)]
 struct Flat {
+    /// Bounds of them all, padded far past any rounding of a hit point, so
+    /// a ray that misses it (most rays to the sky) skips every test.
+    bounds: Aabb,
     spheres: Vec<(Sphere, u32)>,
     quads: Vec<(Quad, u32)>,
     discs: Vec<(Disc, u32)>,
@@ -176,6 +179,7 @@ impl Flat {
     fn new(surfaces: &[Surface]) -> Flat {
         let mut f = Flat::default();
         for (i, s) in surfaces.iter().enumerate() {
+            f.bounds = f.bounds.union(s.prim.bounds());
             let i = i as u32;
             match s.prim {
                 Prim::Sphere(p) => f.spheres.push((p, i)),
@@ -184,7 +188,29 @@ impl Flat {
                 Prim::Triangle(p) => f.triangles.push((p, i)),
             }
         }
+        if !surfaces.is_empty() {
+            let b = f.bounds;
+            let pad = DVec3::splat(
+                1e-6 * (b.max - b.min)
+                    .max(b.min.abs().max(b.max.abs()))
+                    .max_element()
+                    + 1e-9,
+            );
+            f.bounds = Aabb {
+                min: b.min - pad,
+                max: b.max + pad,
+            };
+        }
         f
+    }
+
+    /// Whether the ray may meet a primitive before `t_max`. Conservative: a
+    /// direction with a zero component (its inverse infinite, where the slab
+    /// test can make NaN) always may.
+    #[inline(always)]
+    fn may_hit(&self, ray: &Ray, t_max: f64) -> bool {
+        let inv = DVec3::ONE / ray.d;
+        !inv.is_finite() || self.bounds.hit(ray.o, inv, t_max)
     }
 
     /// Index of the nearest hit nearer than `*best_t`, which it lowers to
@@ -194,6 +220,9 @@ impl Flat {
     #[inline(always)]
     fn nearest(&self, ray: &Ray, best_t: &mut f64) -> Option<u32> {
         let mut best: Option<u32> = None;
+        if !self.may_hit(ray, *best_t) {
+            return None;
+        }
         macro_rules! scan {
             ($list:expr) => {
                 for &(ref prim, i) in $list {
@@ -217,21 +246,23 @@ impl Flat {
 
     #[inline(always)]
     fn any(&self, ray: &Ray, t_max: f64) -> bool {
+        // No box test: shadow rays end at lights, which are in the box.
+        let hits = |t: Option<f64>| t.is_some();
         self.spheres
             .iter()
-            .any(|(p, _)| p.intersect(ray, t_max).is_some())
+            .any(|(p, _)| hits(p.intersect(ray, t_max)))
             || self
                 .quads
                 .iter()
-                .any(|(p, _)| p.intersect(ray, t_max).is_some())
+                .any(|(p, _)| hits(p.intersect(ray, t_max)))
             || self
                 .discs
                 .iter()
-                .any(|(p, _)| p.intersect(ray, t_max).is_some())
+                .any(|(p, _)| hits(p.intersect(ray, t_max)))
             || self
                 .triangles
                 .iter()
-                .any(|(p, _)| p.intersect(ray, t_max).is_some())
+                .any(|(p, _)| hits(p.intersect(ray, t_max)))
     }
 }
 
@@ -825,5 +856,76 @@ impl Scene {
             }
         }
         e
+    }
+}
+
+#[cfg(test)]
+mod flat_tests {
+    use super::*;
+    use crate::render::sampler::mix64;
+
+    /// The per-type loops pick what one loop over every surface in index
+    /// order picks, ties included (duplicated primitives tie exactly), and
+    /// the bounding box never turns a hit away.
+    #[test]
+    fn per_type_loops_match_one_loop_in_index_order() {
+        let v = DVec3::new;
+        let quad = Prim::Quad(Quad::new(
+            v(-1.0, 0.5, -1.0),
+            v(2.0, 0.0, 0.0),
+            v(0.0, 0.0, 2.0),
+        ));
+        let tri = Triangle::new(v(-1.0, 0.5, -1.0), v(1.0, 0.5, -1.0), v(-1.0, 0.5, 1.0));
+        let prims = [
+            Prim::Sphere(Sphere {
+                center: v(0.3, 0.2, 0.0),
+                radius: 0.7,
+            }),
+            quad,
+            Prim::Disc(Disc::new(v(0.0, 0.5, 0.0), v(0.0, 1.0, 0.0), 1.0)),
+            Prim::Triangle(tri.expect("triangle")),
+            quad,
+            Prim::Sphere(Sphere {
+                center: v(0.3, 0.2, 0.0),
+                radius: 0.7,
+            }),
+        ];
+        let surfaces: Vec<Surface> = prims
+            .iter()
+            .map(|&prim| Surface {
+                prim,
+                material: 0,
+                light: None,
+            })
+            .collect();
+        let flat = Flat::new(&surfaces);
+        let mut z = 11u64;
+        let mut unit = || {
+            z = mix64(z);
+            (z >> 11) as f64 / (1u64 << 53) as f64 * 2.0 - 1.0
+        };
+        let (mut hits, mut ties) = (0, 0);
+        for _ in 0..20_000 {
+            let o = v(unit() * 3.0, unit() * 3.0, unit() * 3.0);
+            let d = v(unit(), unit(), unit()).normalize();
+            let ray = Ray::new(o, d);
+            let t_max = if unit() > 0.0 { f64::INFINITY } else { 2.0 };
+            let mut want = (t_max, None);
+            for (i, s) in surfaces.iter().enumerate() {
+                if let Some(t) = s.prim.intersect(&ray, want.0) {
+                    want = (t, Some(i as u32));
+                }
+            }
+            let mut got_t = t_max;
+            let got = flat.nearest(&ray, &mut got_t);
+            assert_eq!((got_t, got), want, "ray {ray:?}");
+            assert_eq!(flat.any(&ray, t_max), want.1.is_some());
+            if let Some(i) = got {
+                hits += 1;
+                // The duplicate of the winner hits at the same distance.
+                ties += usize::from(matches!(i, 0 | 1));
+            }
+        }
+        assert!(hits > 400 && ties > 300, "{hits} hits, {ties} ties");
     }
 }
