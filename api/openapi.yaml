@@ -669,7 +669,7 @@ paths:
       requestBody:
         description: 'Little-endian: magic `PFB1`, u32 count (1..=256), then per result a u16 lease-id length, the id, a u32 length and the `TileBuffer::encode` bytes'
         content:
-          application/x-portalfarm-results:
+          application/octet-stream:
             schema:
               type: array
               items:
@@ -697,7 +697,7 @@ paths:
               schema:
                 $ref: '#/components/schemas/ErrorBody'
         '415':
-          description: Not application/x-portalfarm-results
+          description: Not application/octet-stream
           content:
             application/json:
               schema:

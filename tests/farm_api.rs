@@ -1242,7 +1242,7 @@ async fn batch_limits_and_malformed_batches() {
     }
     let r = c
         .post(format!("{url}/v1/worker/results"))
-        .header("content-type", "application/octet-stream")
+        .header("content-type", "application/json")
         .body(one.clone())
         .send()
         .await

@@ -363,8 +363,10 @@ pub struct FailureReport {
 pub const MAX_BATCH: u32 = 256;
 /// Largest result batch body, in bytes (workers split larger ones).
 pub const MAX_BATCH_BYTES: usize = 64 << 20;
-/// Media type of a result batch body ([`encode_result_batch`]).
-pub const RESULT_BATCH_MEDIA_TYPE: &str = "application/x-portalfarm-results";
+/// Media type of a result batch body ([`encode_result_batch`]); the same as
+/// a single result's, so generic clients and tools can send it (the magic
+/// `PFB1` tells the framing).
+pub const RESULT_BATCH_MEDIA_TYPE: &str = "application/octet-stream";
 const BATCH_MAGIC: &[u8; 4] = b"PFB1";
 
 /// `POST /v1/worker/leases` body.

@@ -1131,12 +1131,12 @@ fn validate_result(
 #[utoipa::path(post, path = "/v1/worker/results", tag = "worker",
     params(("worker_id" = Option<String>, Query, description = "The worker; required with `lease`"),
            ("lease" = Option<u32>, Query, description = "Also lease up to this many units, 0..=256 (default 0)")),
-    request_body(content = Vec<u8>, content_type = "application/x-portalfarm-results",
+    request_body(content = Vec<u8>, content_type = "application/octet-stream",
         description = "Little-endian: magic `PFB1`, u32 count (1..=256), then per result a u16 lease-id length, the id, a u32 length and the `TileBuffer::encode` bytes"),
     responses((status = 200, description = "One status per result, in order, and the new leases", body = ResultBatchReply),
               (status = 400, description = "Malformed batch framing or query, or more than 256 items or leases", body = crate::farm::protocol::ErrorBody),
               (status = 413, description = "Body larger than 64 MiB", body = crate::farm::protocol::ErrorBody),
-              (status = 415, description = "Not application/x-portalfarm-results", body = crate::farm::protocol::ErrorBody),
+              (status = 415, description = "Not application/octet-stream", body = crate::farm::protocol::ErrorBody),
               (status = 503, description = "Not durable yet; nothing was applied; retry", body = crate::farm::protocol::ErrorBody)),
     security(("worker_token" = [])))]
 pub async fn submit_results(
