@@ -111,8 +111,9 @@ pub struct WorkerArgs {
     /// Units rendered at once (default: cores).
     #[arg(long)]
     pub threads: Option<usize>,
-    /// A name for this worker in the coordinator's logs.
-    #[arg(long)]
+    /// A name for this worker in the coordinator's logs and worker list
+    /// (default: `<hostname>-<pid>`, unique per container or machine).
+    #[arg(long, env = "PORTALFARM_WORKER_NAME")]
     pub name: Option<String>,
     /// Bearer token of the worker API.
     #[arg(long, env = "PORTALFARM_WORKER_TOKEN", hide_env_values = true)]
@@ -308,6 +309,18 @@ pub fn run_coordinator(args: CoordinatorArgs) -> CliResult {
     })
 }
 
+/// `<hostname>-<pid>`: the pid alone repeats across containers (every
+/// Compose replica is pid 1), the hostname alone across processes.
+fn default_worker_name() -> String {
+    let host = std::fs::read_to_string("/proc/sys/kernel/hostname")
+        .ok()
+        .or_else(|| std::env::var("HOSTNAME").ok())
+        .map(|h| h.trim().to_string())
+        .filter(|h| !h.is_empty())
+        .unwrap_or_else(|| "worker".into());
+    format!("{host}-{}", std::process::id())
+}
+
 pub fn run_worker(args: WorkerArgs) -> CliResult {
     init_tracing();
     let rt = runtime()?;
@@ -315,9 +328,7 @@ pub fn run_worker(args: WorkerArgs) -> CliResult {
         coordinator: args.coordinator,
         token: args.worker_token,
         threads: args.threads.unwrap_or_else(cores).max(1),
-        name: args
-            .name
-            .unwrap_or_else(|| format!("worker-{}", std::process::id())),
+        name: args.name.unwrap_or_else(default_worker_name),
     };
     rt.block_on(worker::run(cfg, terminate()))?;
     Ok(())
@@ -416,4 +427,15 @@ fn update_bar(bar: &ProgressBar, j: &Job) {
         j.progress.units_total,
         j.state.name()
     ));
+}
+
+#[cfg(test)]
+mod tests {
+    #[test]
+    fn default_worker_name_is_host_and_pid() {
+        let name = super::default_worker_name();
+        let pid = format!("-{}", std::process::id());
+        assert!(name.ends_with(&pid), "{name}");
+        assert!(name.len() > pid.len(), "{name}: no host part");
+    }
 }
