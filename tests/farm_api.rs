@@ -7,7 +7,7 @@ mod farm_support;
 use std::time::Duration;
 
 use farm_support::{SCENE, Server, http, local_render, pfm, small};
-use portalfarm::farm::image::film_from_bytes;
+use portalfarm::render::output::film_from_bytes;
 use portalfarm::farm::protocol::{
     BatchItemStatus, ErrorBody, HeartbeatReply, Job, JobList, JobState, Lease, LeaseBatch,
     RESULT_BATCH_MEDIA_TYPE, Registered, ResultBatchReply, ResultReply, ResultStatus,
@@ -1041,7 +1041,7 @@ async fn in_process_workers_match_local_render() {
         .expect("completed");
     assert_eq!(done.progress.units_done, done.progress.units_total);
     let img = client
-        .image(&j.id, portalfarm::farm::image::ImageFormat::Pfm)
+        .image(&j.id, portalfarm::render::output::ImageFormat::Pfm)
         .await
         .expect("image");
     let (_, film) = local_render(SCENE, &o);

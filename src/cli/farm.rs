@@ -10,10 +10,10 @@ use indicatif::{ProgressBar, ProgressStyle};
 
 use crate::farm::client::Client;
 use crate::farm::coordinator::{self, CoordinatorConfig};
-use crate::farm::image::ImageFormat;
 use crate::farm::protocol::{Job, SubmitJob};
 use crate::farm::worker::{self, WorkerConfig};
-use crate::render::{IntegratorKind, Limits, PortalLight, SettingsOverrides};
+use crate::render::Limits;
+use crate::render::output::ImageFormat;
 
 type CliResult = Result<(), Box<dyn Error>>;
 
@@ -120,54 +120,6 @@ pub struct WorkerArgs {
     pub worker_token: Option<String>,
 }
 
-/// Render options, as for `render`; unset ones take the scene's defaults.
-#[derive(Debug, Clone, Default, clap::Args)]
-pub struct FarmRenderOpts {
-    #[arg(long)]
-    pub width: Option<u32>,
-    #[arg(long)]
-    pub height: Option<u32>,
-    /// Samples per pixel.
-    #[arg(long)]
-    pub spp: Option<u32>,
-    #[arg(long)]
-    pub seed: Option<u64>,
-    /// Tile edge in pixels.
-    #[arg(long)]
-    pub tile: Option<u32>,
-    /// Samples per work unit (the first pass is a quick full preview).
-    #[arg(long)]
-    pub samples_per_pass: Option<u32>,
-    #[arg(long, value_enum)]
-    pub integrator: Option<IntegratorKind>,
-    #[arg(long, value_enum)]
-    pub portal_light: Option<PortalLight>,
-    #[arg(long)]
-    pub portal_samples: Option<u32>,
-    #[arg(long)]
-    pub max_depth: Option<u32>,
-    #[arg(long)]
-    pub max_portal_depth: Option<u32>,
-}
-
-impl FarmRenderOpts {
-    pub fn overrides(&self) -> SettingsOverrides {
-        SettingsOverrides {
-            width: self.width,
-            height: self.height,
-            spp: self.spp,
-            seed: self.seed,
-            tile: self.tile,
-            samples_per_pass: self.samples_per_pass,
-            integrator: self.integrator,
-            portal_light: self.portal_light,
-            portal_samples: self.portal_samples,
-            max_depth: self.max_depth,
-            max_portal_depth: self.max_portal_depth,
-        }
-    }
-}
-
 #[derive(Debug, Clone, clap::Args)]
 pub struct SubmitArgs {
     /// The scene file.
@@ -199,7 +151,7 @@ pub struct SubmitArgs {
     #[arg(long, env = "PORTALFARM_TOKEN", hide_env_values = true)]
     pub token: Option<String>,
     #[command(flatten)]
-    pub render: FarmRenderOpts,
+    pub render: super::RenderOpts,
 }
 
 fn runtime() -> Result<tokio::runtime::Runtime, Box<dyn Error>> {

@@ -16,10 +16,61 @@ use std::time::Instant;
 use clap::{Parser, Subcommand};
 use indicatif::{ProgressBar, ProgressStyle};
 
-use crate::farm::image::{self, ImageFormat};
 use crate::render::integrator::Context;
-use crate::render::{Limits, render_frame, render_sample};
+use crate::render::output::{self, ImageFormat};
+use crate::render::{
+    IntegratorKind, Limits, PortalLight, SettingsOverrides, render_frame, render_sample,
+};
 use crate::scene::{Scene, parse};
+
+/// Render settings on the command line (`render`, `serve`, `submit`);
+/// unset ones take the scene's defaults.
+#[derive(Debug, Clone, Default, clap::Args)]
+pub struct RenderOpts {
+    #[arg(long)]
+    pub width: Option<u32>,
+    #[arg(long)]
+    pub height: Option<u32>,
+    /// Samples per pixel.
+    #[arg(long)]
+    pub spp: Option<u32>,
+    #[arg(long)]
+    pub seed: Option<u64>,
+    /// Tile edge in pixels.
+    #[arg(long)]
+    pub tile: Option<u32>,
+    /// Samples per work unit (the first pass is a quick full preview).
+    #[arg(long)]
+    pub samples_per_pass: Option<u32>,
+    #[arg(long, value_enum)]
+    pub integrator: Option<IntegratorKind>,
+    #[arg(long, value_enum)]
+    pub portal_light: Option<PortalLight>,
+    #[arg(long)]
+    pub portal_samples: Option<u32>,
+    #[arg(long)]
+    pub max_depth: Option<u32>,
+    #[arg(long)]
+    pub max_portal_depth: Option<u32>,
+}
+
+impl RenderOpts {
+    pub fn overrides(&self) -> SettingsOverrides {
+        SettingsOverrides {
+            width: self.width,
+            height: self.height,
+            spp: self.spp,
+            seed: self.seed,
+            tile: self.tile,
+            samples_per_pass: self.samples_per_pass,
+            integrator: self.integrator,
+            portal_light: self.portal_light,
+            portal_samples: self.portal_samples,
+            max_depth: self.max_depth,
+            max_portal_depth: self.max_portal_depth,
+        }
+    }
+}
 
 #[derive(Debug, Parser)]
 #[command(
@@ -58,7 +109,7 @@ struct RenderArgs {
     #[arg(short, long)]
     output: Option<PathBuf>,
     #[command(flatten)]
-    opts: farm::FarmRenderOpts,
+    opts: RenderOpts,
     /// Worker threads (default: all cores). Never changes the image.
     #[arg(long)]
     threads: Option<usize>,
@@ -176,7 +227,7 @@ fn render(args: RenderArgs) -> Result<(), Box<dyn Error>> {
         pool.install(|| render_frame(&scene, &settings, &|done| bar.set_position(done)));
     let secs = start.elapsed().as_secs_f64();
     bar.finish_and_clear();
-    let bytes = image::encode(&film, format)?;
+    let bytes = output::encode(&film, format)?;
     std::fs::write(&output, bytes).map_err(|e| format!("{}: {e}", output.display()))?;
     for nf in stats.non_finite.iter().take(5) {
         eprintln!(

@@ -2,8 +2,8 @@
 
 use std::time::Duration;
 
-use crate::farm::image::ImageFormat;
 use crate::farm::protocol::{ErrorBody, IDEMPOTENCY_HEADER, Job, SubmitJob};
+use crate::render::output::ImageFormat;
 
 #[derive(Debug, thiserror::Error)]
 pub enum ClientError {

@@ -18,8 +18,6 @@
 //! - [`client`]: submit a job, follow it, fetch its image (the `submit`
 //!   command).
 //! - [`scene_io`]: parsing, content hash and building of submitted scenes.
-//! - [`image`]: PNG/PFM/EXR bytes of a film (or of a rectangle of it), and
-//!   films as stored bytes.
 //! - [`metrics`]: counters and histograms, and their Prometheus text
 //!   (`GET /metrics`).
 //! - [`scenes`]: the bundled `scenes/*.obj`, embedded at compile time
@@ -30,7 +28,6 @@
 
 pub mod client;
 pub mod coordinator;
-pub mod image;
 pub mod metrics;
 pub mod protocol;
 pub mod scene_io;

@@ -50,6 +50,44 @@ fn around(a: DVec3, x: f64, y: f64, z: f64) -> DVec3 {
     s * x + t * y + a * z
 }
 
+/// `(sin 2 pi u, cos 2 pi u)` for `u` in `[0, 1)`, within a few ulps and
+/// without libm: `4u` splits exactly into a quadrant and a remainder in
+/// `[-1/2, 1/2]`, whose angle (at most pi/4) takes Taylor series to the
+/// 15th and 16th powers (the next terms are below 1e-16). Several times
+/// cheaper than `sin_cos`, and the same on every CPU (glibc picks an FMA
+/// variant at run time).
+#[inline]
+pub fn sin_cos_2pi(u: f64) -> (f64, f64) {
+    let v = 4.0 * u;
+    let q = (v + 0.5).floor();
+    let x = (v - q) * std::f64::consts::FRAC_PI_2;
+    let x2 = x * x;
+    let s = x
+        * (1.0
+            + x2 * (-1.0 / 6.0
+                + x2 * (1.0 / 120.0
+                    + x2 * (-1.0 / 5040.0
+                        + x2 * (1.0 / 362_880.0
+                            + x2 * (-1.0 / 39_916_800.0
+                                + x2 * (1.0 / 6_227_020_800.0
+                                    + x2 * (-1.0 / 1_307_674_368_000.0))))))));
+    let c = 1.0
+        + x2 * (-0.5
+            + x2 * (1.0 / 24.0
+                + x2 * (-1.0 / 720.0
+                    + x2 * (1.0 / 40_320.0
+                        + x2 * (-1.0 / 3_628_800.0
+                            + x2 * (1.0 / 479_001_600.0
+                                + x2 * (-1.0 / 87_178_291_200.0
+                                    + x2 * (1.0 / 20_922_789_888_000.0))))))));
+    match (q as i64) & 3 {
+        0 => (s, c),
+        1 => (c, -s),
+        2 => (-s, -c),
+        _ => (-c, s),
+    }
+}
+
 impl Material {
     /// Phong exponent for a roughness in (0, 1]: rough 1 is a broad lobe.
     pub fn glossy_exponent(roughness: f64) -> f64 {
@@ -121,9 +159,9 @@ impl Material {
             Material::Diffuse { albedo } => {
                 // Cosine-weighted hemisphere (Malley's method).
                 let r = u[0].sqrt();
-                let phi = 2.0 * PI * u[1];
+                let (sin_phi, cos_phi) = sin_cos_2pi(u[1]);
                 let z = (1.0 - u[0]).max(0.0).sqrt();
-                let wi = around(n, r * phi.cos(), r * phi.sin(), z);
+                let wi = around(n, r * cos_phi, r * sin_phi, z);
                 let pdf = wi.dot(n) * FRAC_1_PI;
                 (pdf > 0.0).then_some(BsdfSample {
                     wi,
@@ -142,8 +180,8 @@ impl Material {
                 let r = reflect(wo, n);
                 let cos_a = u[0].powf(1.0 / (exponent + 1.0));
                 let sin_a = (1.0 - cos_a * cos_a).max(0.0).sqrt();
-                let phi = 2.0 * PI * u[1];
-                let wi = around(r, sin_a * phi.cos(), sin_a * phi.sin(), cos_a);
+                let (sin_phi, cos_phi) = sin_cos_2pi(u[1]);
+                let wi = around(r, sin_a * cos_phi, sin_a * sin_phi, cos_a);
                 let cos_i = wi.dot(n);
                 if cos_i <= 0.0 {
                     return None;
@@ -169,6 +207,26 @@ impl Material {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn sin_cos_2pi_matches_libm() {
+        let mut worst = 0f64;
+        for i in 0..=100_000u32 {
+            // A spread over [0, 1) and the quadrant edges, both sides.
+            let base = f64::from(i) / 100_000.0;
+            for u in [base, base.next_up(), base.next_down().max(0.0)] {
+                if u >= 1.0 {
+                    continue;
+                }
+                let (s, c) = sin_cos_2pi(u);
+                let (ws, wc) = (2.0 * PI * u).sin_cos();
+                worst = worst.max((s - ws).abs()).max((c - wc).abs());
+                assert!((s * s + c * c - 1.0).abs() < 1e-15, "u {u}");
+            }
+        }
+        // libm's own argument 2 pi u is rounded (about 1e-16 at 2 pi).
+        assert!(worst < 2e-15, "worst {worst:e}");
+    }
 
     #[test]
     fn sampled_weight_matches_eval_over_pdf() {

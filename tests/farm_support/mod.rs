@@ -10,7 +10,7 @@ use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
 use portalfarm::farm::coordinator::{self, CoordinatorConfig};
-use portalfarm::farm::image::{ImageFormat, encode};
+use portalfarm::render::output::{ImageFormat, encode};
 use portalfarm::render::{Film, RenderSettings, SettingsOverrides, render_frame};
 use portalfarm::scene::Scene;
 use tokio::sync::oneshot;

@@ -23,7 +23,6 @@ use tracing::Instrument;
 use super::error::ApiError;
 use super::scheduler::{JobEntry, MergeOutcome, NewJob, ResultTarget, new_id, now_ms};
 use super::{AppState, Shared};
-use crate::farm::image::{ImageFormat, encode};
 use crate::farm::metrics::Gauges;
 use crate::farm::protocol::{
     BatchItemReply, BatchItemStatus, BundledScene, FailureReport, Health, IDEMPOTENCY_HEADER, Job,
@@ -33,6 +32,7 @@ use crate::farm::protocol::{
 };
 use crate::farm::scene_io;
 use crate::farm::store::{JobRow, Op};
+use crate::render::output::{ImageFormat, encode};
 use crate::render::{Rect, SettingsOverrides, TileBuffer};
 
 type ApiResult<T> = Result<T, ApiError>;

@@ -19,9 +19,9 @@ use tokio::sync::watch;
 pub use error::ApiError;
 pub use scheduler::SchedConfig;
 
-use crate::farm::image::{crop, film_from_bytes, film_to_bytes};
 use crate::farm::protocol::JobState;
 use crate::farm::store::{Op, Store, StoreError};
+use crate::render::output::{crop, film_from_bytes, film_to_bytes};
 use crate::render::{Film, Limits, Rect, RenderSettings};
 use scheduler::{Finished, JobEntry, NewJob, Scheduler};
 

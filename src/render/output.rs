@@ -1,4 +1,5 @@
-//! Image bytes of a (possibly partial) film in the formats the API serves.
+//! Image bytes of a (possibly partial) film in the formats `render` writes
+//! and the farm serves, and films as stored bytes (the coordinator's store).
 //! Pixels with no sample yet are transparent (alpha 0) in PNG and EXR.
 
 use crate::render::{Film, Rect, TileBuffer};
