@@ -59,8 +59,9 @@ fn around(a: DVec3, x: f64, y: f64, z: f64) -> DVec3 {
 #[inline]
 pub fn sin_cos_2pi(u: f64) -> (f64, f64) {
     let v = 4.0 * u;
-    let q = (v + 0.5).floor();
-    let x = (v - q) * std::f64::consts::FRAC_PI_2;
+    // Truncation is the floor here (v + 0.5 > 0), and needs no libm call.
+    let q = (v + 0.5) as i64;
+    let x = (v - q as f64) * std::f64::consts::FRAC_PI_2;
     let x2 = x * x;
     let s = x
         * (1.0
@@ -80,7 +81,7 @@ pub fn sin_cos_2pi(u: f64) -> (f64, f64) {
                             + x2 * (1.0 / 479_001_600.0
                                 + x2 * (-1.0 / 87_178_291_200.0
                                     + x2 * (1.0 / 20_922_789_888_000.0))))))));
-    match (q as i64) & 3 {
+    match q & 3 {
         0 => (s, c),
         1 => (c, -s),
         2 => (-s, -c),
