@@ -285,8 +285,8 @@ async fn overhead(path: &str, scene_text: &str) -> Result<(), Error> {
     let bytes = client
         .image(&job.id, portalfarm::render::output::ImageFormat::Pfm)
         .await?;
-    let same =
-        bytes == portalfarm::render::output::encode(&film, portalfarm::render::output::ImageFormat::Pfm)?;
+    let same = bytes
+        == portalfarm::render::output::encode(&film, portalfarm::render::output::ImageFormat::Pfm)?;
     println!(
         "overhead: {path} {size}x{size} {spp} spp: render {local:.2} s, serve ({cores} in-process worker threads) {farm:.2} s, \
          ratio {:.3}; images identical: {same}",

@@ -7,13 +7,13 @@ mod farm_support;
 use std::time::Duration;
 
 use farm_support::{SCENE, Server, http, local_render, pfm, small};
-use portalfarm::render::output::film_from_bytes;
 use portalfarm::farm::protocol::{
     BatchItemStatus, ErrorBody, HeartbeatReply, Job, JobList, JobState, Lease, LeaseBatch,
     RESULT_BATCH_MEDIA_TYPE, Registered, ResultBatchReply, ResultReply, ResultStatus,
     encode_result_batch,
 };
 use portalfarm::farm::worker::{self, WorkerConfig};
+use portalfarm::render::output::film_from_bytes;
 use portalfarm::render::{Rect, SettingsOverrides, render_tile};
 use portalfarm::scene::{Scene, SceneDesc};
 use serde_json::json;

@@ -187,7 +187,8 @@ async fn workers_metrics_and_image_rectangles_after_a_job() {
     assert_eq!(metric(&text, "portalfarm_database_up"), 1.0);
     assert_eq!(metric(&text, "portalfarm_unit_render_seconds_count"), units);
     assert!(metric(&text, "portalfarm_lease_latency_seconds_count") >= units);
-    assert!(metric(&text, "portalfarm_db_write_seconds_count") >= units);
+    // One durable write per result batch (and per job record), not per unit.
+    assert!(metric(&text, "portalfarm_db_write_seconds_count") >= 1.0);
     assert_eq!(
         metric(&text, "portalfarm_unit_render_seconds_bucket{le=\"+Inf\"}"),
         units

@@ -2,12 +2,15 @@
 //! exact binary results back.
 //!
 //! One loop talks to the coordinator for all `threads` slots: when idle it
-//! long-polls for as many units as it has slots (one request, one lease per
-//! unit); each unit renders in its own task (the job's built scene comes from
-//! a cache, fetched by content hash and built once) while heartbeating its
-//! lease; finished results go back together in one request whose answer
-//! carries the next leases for the freed slots, retried while the
-//! coordinator is away. On shutdown every unit's lease is given back at
+//! long-polls for units (one request, one lease per unit); each unit runs in
+//! its own task (the job's built scene comes from a cache, fetched by content
+//! hash and built once) while heartbeating its lease; finished results go
+//! back together in one request whose answer carries the next leases,
+//! retried while the coordinator is away. The worker holds up to twice as
+//! many units as slots, and a semaphore lets `threads` of them render at
+//! once: a slot that finishes starts a held unit at once instead of idling
+//! for the result's round trip (units of a few milliseconds spent half their
+//! time waiting on it). On shutdown every unit's lease is given back at
 //! once; a killed worker costs at most the lease time.
 
 use std::collections::{HashMap, VecDeque};
@@ -16,7 +19,7 @@ use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
 use reqwest::StatusCode;
-use tokio::sync::{OnceCell, watch};
+use tokio::sync::{OnceCell, Semaphore, watch};
 use tokio::task::JoinSet;
 use tracing::Instrument;
 
@@ -62,6 +65,8 @@ struct Inner {
     reg: Registered,
     scenes: Mutex<(HashMap<String, SceneCell>, VecDeque<String>)>,
     stop: watch::Receiver<bool>,
+    /// One permit per slot: held while a unit renders.
+    slots: Semaphore,
 }
 
 /// Why a slot stopped working on a unit.
@@ -142,6 +147,7 @@ pub async fn run(
         reg,
         scenes: Mutex::new((HashMap::new(), VecDeque::new())),
         stop,
+        slots: Semaphore::new(threads.clamp(1, MAX_BATCH as usize)),
     });
     let result = pump(inner).await;
     tracing::info!("worker stopped");
@@ -166,6 +172,8 @@ enum SendError {
 /// The worker's one conversation with the coordinator, for all its slots.
 async fn pump(w: Arc<Inner>) -> Result<(), WorkerError> {
     let slots = w.cfg.threads.clamp(1, MAX_BATCH as usize);
+    // Units held at once: every slot busy plus one waiting per slot.
+    let held = (2 * slots).min(MAX_BATCH as usize);
     let mut stop = w.stop.clone();
     let mut units: JoinSet<Option<Done>> = JoinSet::new();
     let mut pending: Vec<Done> = Vec::new();
@@ -176,7 +184,11 @@ async fn pump(w: Arc<Inner>) -> Result<(), WorkerError> {
         }
         let stopping = *stop.borrow();
         if !pending.is_empty() {
-            let want = if stopping { 0 } else { slots - units.len() };
+            let want = if stopping {
+                0
+            } else {
+                held.saturating_sub(units.len())
+            };
             match send_results(&w, &mut pending, want).await {
                 Ok(leases) => {
                     backoff = Duration::from_millis(100);
@@ -201,9 +213,9 @@ async fn pump(w: Arc<Inner>) -> Result<(), WorkerError> {
             if stopping {
                 return Ok(());
             }
-            // Idle: long-poll for as many units as there are slots.
+            // Idle: long-poll for as many units as it holds.
             let leases = tokio::select! {
-                r = lease_batch(&w, slots) => r,
+                r = lease_batch(&w, held) => r,
                 _ = stopped(&mut stop) => continue,
             };
             match leases {
@@ -360,6 +372,31 @@ async fn work(w: &Arc<Inner>, lease: Lease) -> Option<Done> {
             return None;
         }
     };
+    let beat = Duration::from_millis(w.reg.heartbeat_ms.max(10));
+    let mut tick = tokio::time::interval_at(tokio::time::Instant::now() + beat, beat);
+    // Wait for a free slot, keeping the lease alive meanwhile.
+    let permit = loop {
+        tokio::select! {
+            p = w.slots.acquire() => match p {
+                Ok(p) => break p,
+                // The semaphore is never closed; treat it as a shutdown.
+                Err(_) => {
+                    release(w, &lease.lease_id).await;
+                    return None;
+                }
+            },
+            _ = tick.tick() => {
+                if let Some(why) = heartbeat(w, &lease.lease_id).await {
+                    tracing::info!(job = %lease.job_id, unit = lease.unit, %why, "unit dropped before it started");
+                    return None;
+                }
+            }
+            _ = stopped(&mut stop) => {
+                release(w, &lease.lease_id).await;
+                return None;
+            }
+        }
+    };
     let (settings, rect) = (lease.settings.clone(), lease.rect);
     let samples = lease.samples.start..lease.samples.end;
     let pixel_samples = rect.area() as u64 * u64::from(samples.end - samples.start);
@@ -371,8 +408,6 @@ async fn work(w: &Arc<Inner>, lease: Lease) -> Option<Done> {
     let t0 = std::time::Instant::now();
     let mut render =
         tokio::task::spawn_blocking(move || render_tile(&scene, &settings, rect, samples));
-    let beat = Duration::from_millis(w.reg.heartbeat_ms.max(10));
-    let mut tick = tokio::time::interval_at(tokio::time::Instant::now() + beat, beat);
     let outcome = loop {
         tokio::select! {
             r = &mut render => break Ok(r),
@@ -385,6 +420,7 @@ async fn work(w: &Arc<Inner>, lease: Lease) -> Option<Done> {
             _ = stopped(&mut stop) => break Err(Abandon::Shutdown),
         }
     };
+    drop(permit);
     let tile = match outcome {
         Ok(Ok(tile)) => {
             let secs = t0.elapsed().as_secs_f64();
