@@ -6,11 +6,12 @@ mod farm_support;
 
 use std::time::Duration;
 
-use farm_support::{SCENE, Server, http, local_render, pfm, small};
+use farm_support::{
+    SCENE, Server, http, lease, local_render, pfm, put_result, register, render_unit, small,
+};
 use portalfarm::farm::protocol::{
     BatchItemStatus, ErrorBody, HeartbeatReply, Job, JobList, JobState, Lease, LeaseBatch,
-    RESULT_BATCH_MEDIA_TYPE, Registered, ResultBatchReply, ResultReply, ResultStatus,
-    encode_result_batch,
+    RESULT_BATCH_MEDIA_TYPE, ResultBatchReply, ResultReply, ResultStatus, encode_result_batch,
 };
 use portalfarm::farm::worker::{self, WorkerConfig};
 use portalfarm::render::output::film_from_bytes;
@@ -46,40 +47,6 @@ async fn err(r: R, status: u16, code: &str) -> ErrorBody {
     b
 }
 
-async fn register(c: &reqwest::Client, url: &str) -> Registered {
-    c.post(format!("{url}/v1/worker/register"))
-        .json(&json!({"name": "test", "slots": 1}))
-        .send()
-        .await
-        .expect("send")
-        .json()
-        .await
-        .expect("registered")
-}
-
-async fn lease(c: &reqwest::Client, url: &str, worker: &str) -> Option<Lease> {
-    let r = c
-        .post(format!("{url}/v1/worker/lease"))
-        .json(&json!({"worker_id": worker}))
-        .send()
-        .await
-        .expect("send");
-    match r.status().as_u16() {
-        200 => Some(r.json().await.expect("lease")),
-        204 => None,
-        s => panic!("lease answered {s}"),
-    }
-}
-
-async fn put_result(c: &reqwest::Client, url: &str, lease_id: &str, body: Vec<u8>) -> R {
-    c.put(format!("{url}/v1/worker/leases/{lease_id}/result"))
-        .header("content-type", "application/octet-stream")
-        .body(body)
-        .send()
-        .await
-        .expect("send")
-}
-
 async fn job(c: &reqwest::Client, url: &str, id: &str) -> Job {
     c.get(format!("{url}/v1/jobs/{id}"))
         .send()
@@ -103,10 +70,6 @@ async fn scene_for(c: &reqwest::Client, url: &str, hash: &str) -> Scene {
     let desc: SceneDesc = serde_json::from_slice(&bytes).expect("scene json");
     assert_eq!(portalfarm::farm::scene_hash(&desc), hash);
     Scene::build(&desc).expect("builds")
-}
-
-fn render(scene: &Scene, l: &Lease) -> Vec<u8> {
-    render_tile(scene, &l.settings, l.rect, l.samples.start..l.samples.end).encode()
 }
 
 #[tokio::test]
@@ -446,7 +409,7 @@ async fn worker_protocol_results_fencing_and_image() {
 
     // Wrong content type, wrong rectangle, truncated, wrong sample count:
     // all refused, and none alters the image.
-    let good = render(&scene, &l);
+    let good = render_unit(&scene, &l);
     let r = c
         .put(format!("{url}/v1/worker/leases/{}/result", l.lease_id))
         .header("content-type", "application/json")
@@ -553,7 +516,7 @@ async fn worker_protocol_results_fencing_and_image() {
         .expect("send");
     assert_eq!(r.status(), 204);
     while let Some(l) = lease(&c, url, &w2.worker_id).await {
-        let r: ResultReply = put_result(&c, url, &l.lease_id, render(&scene, &l))
+        let r: ResultReply = put_result(&c, url, &l.lease_id, render_unit(&scene, &l))
             .await
             .json()
             .await
@@ -620,7 +583,7 @@ async fn lease_expiry_requeues_and_late_result_lands() {
         .expect("hb");
     assert!(hb.cancel);
     let scene = scene_for(&c, url, &l1.scene_hash).await;
-    let body = render(&scene, &l1);
+    let body = render_unit(&scene, &l1);
     let r: ResultReply = put_result(&c, url, &l1.lease_id, body.clone())
         .await
         .json()
@@ -757,7 +720,7 @@ async fn cancel_is_idempotent_and_stops_workers() {
         .await
         .expect("hb");
     assert!(hb.cancel);
-    let r: ResultReply = put_result(&c, url, &l.lease_id, render(&scene, &l))
+    let r: ResultReply = put_result(&c, url, &l.lease_id, render_unit(&scene, &l))
         .await
         .json()
         .await
@@ -931,7 +894,7 @@ async fn events_stream_state_units_and_progress() {
             Some(s) => s,
             None => scene.insert(scene_for(&c, url, &l.scene_hash).await),
         };
-        put_result(&c, url, &l.lease_id, render(sc, &l)).await;
+        put_result(&c, url, &l.lease_id, render_unit(sc, &l)).await;
     }
     let mut text = String::new();
     // The stream ends after the terminal state.
@@ -969,7 +932,7 @@ async fn restart_keeps_jobs_and_completed_units() {
             Some(s) => s,
             None => scene.insert(scene_for(&c, &s.url, &l.scene_hash).await),
         };
-        put_result(&c, &s.url, &l.lease_id, render(sc, &l)).await;
+        put_result(&c, &s.url, &l.lease_id, render_unit(sc, &l)).await;
     }
     // One more leased but unfinished: its lease dies with the server.
     let pending = lease(&c, &s.url, &w.worker_id).await.expect("unit");
@@ -983,7 +946,7 @@ async fn restart_keeps_jobs_and_completed_units() {
     err(r, 404, "unknown_lease").await;
     let sc = scene.expect("scene");
     while let Some(l) = lease(&c, url, &w.worker_id).await {
-        put_result(&c, url, &l.lease_id, render(&sc, &l)).await;
+        put_result(&c, url, &l.lease_id, render_unit(&sc, &l)).await;
     }
     let done = job(&c, url, &j.id).await;
     assert_eq!(done.state, JobState::Completed);
@@ -1098,9 +1061,9 @@ async fn batch_leases_results_fencing_and_image() {
 
     // One batch: good, bad (wrong sample count), unknown lease, good, and
     // the first result again. Each item is judged on its own.
-    let good0 = render(&scene, &ls[0]);
+    let good0 = render_unit(&scene, &ls[0]);
     let bad1 = render_tile(&scene, &ls[1].settings, ls[1].rect, 0..3).encode();
-    let good2 = render(&scene, &ls[2]);
+    let good2 = render_unit(&scene, &ls[2]);
     let body = encode_result_batch([
         (ls[0].lease_id.as_str(), good0.as_slice()),
         (ls[1].lease_id.as_str(), bad1.as_slice()),
@@ -1141,7 +1104,7 @@ async fn batch_leases_results_fencing_and_image() {
     assert!(!hb(ls[3].lease_id.clone()).await.cancel);
     assert!(hb(ls[1].lease_id.clone()).await.cancel, "unit re-leased");
     // A result under one lease for another lease's rectangle is rejected.
-    let wrong = render(&scene, &ls[3]);
+    let wrong = render_unit(&scene, &ls[3]);
     let r = post_results(
         &c,
         url,
@@ -1165,7 +1128,7 @@ async fn batch_leases_results_fencing_and_image() {
             .leases,
     );
     assert_eq!(held.len(), 12 - 2, "every open unit, and no more");
-    let bodies: Vec<Vec<u8>> = held.iter().map(|l| render(&scene, l)).collect();
+    let bodies: Vec<Vec<u8>> = held.iter().map(|l| render_unit(&scene, l)).collect();
     let body = encode_result_batch(
         held.iter()
             .zip(&bodies)

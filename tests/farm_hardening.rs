@@ -7,8 +7,10 @@ mod farm_support;
 
 use std::time::{Duration, Instant};
 
-use farm_support::{SCENE, Server, http, local_render, pfm, small};
-use portalfarm::farm::protocol::{Job, Lease, Registered, ResultReply, ResultStatus};
+use farm_support::{
+    SCENE, Server, http, lease, local_render, pfm, put_result, register, render_unit, small,
+};
+use portalfarm::farm::protocol::{Job, ResultReply, ResultStatus};
 use portalfarm::render::{SettingsOverrides, render_tile};
 use portalfarm::scene::Scene;
 use tokio::io::{AsyncReadExt, AsyncWriteExt};
@@ -63,45 +65,6 @@ async fn submit(c: &reqwest::Client, url: &str, o: &SettingsOverrides) -> Job {
     r.json().await.expect("job")
 }
 
-async fn register(c: &reqwest::Client, url: &str) -> Registered {
-    c.post(format!("{url}/v1/worker/register"))
-        .json(&serde_json::json!({"name": "h", "slots": 1}))
-        .send()
-        .await
-        .expect("send")
-        .json()
-        .await
-        .expect("registered")
-}
-
-async fn lease(c: &reqwest::Client, url: &str, worker: &str) -> Option<Lease> {
-    let r = c
-        .post(format!("{url}/v1/worker/lease"))
-        .json(&serde_json::json!({"worker_id": worker}))
-        .send()
-        .await
-        .expect("send");
-    if r.status() == 204 {
-        return None;
-    }
-    assert_eq!(r.status(), 200);
-    Some(r.json().await.expect("lease"))
-}
-
-async fn put_result(
-    c: &reqwest::Client,
-    url: &str,
-    lease_id: &str,
-    body: Vec<u8>,
-) -> reqwest::Response {
-    c.put(format!("{url}/v1/worker/leases/{lease_id}/result"))
-        .header("content-type", "application/octet-stream")
-        .body(body)
-        .send()
-        .await
-        .expect("send")
-}
-
 async fn image(c: &reqwest::Client, url: &str, id: &str) -> Vec<u8> {
     c.get(format!("{url}/v1/jobs/{id}/image?format=pfm"))
         .send()
@@ -116,10 +79,6 @@ async fn image(c: &reqwest::Client, url: &str, id: &str) -> Vec<u8> {
 fn scene() -> Scene {
     let desc = portalfarm::scene::parse::parse_str(SCENE, None).expect("parses");
     Scene::build(&desc).expect("builds")
-}
-
-fn render(scene: &Scene, l: &Lease) -> Vec<u8> {
-    render_tile(scene, &l.settings, l.rect, l.samples.start..l.samples.end).encode()
 }
 
 /// Sends `head` and `sent` body bytes of a body declared far larger than
@@ -376,7 +335,7 @@ async fn malformed_or_stale_results_change_no_image() {
 
     // Wrong length, both ways, on the live lease: 422, image unchanged.
     let l = lease(&c, url, &w1.worker_id).await.expect("unit");
-    let good = render(&sc, &l);
+    let good = render_unit(&sc, &l);
     let longer = [good.clone(), vec![0]].concat();
     let r = put_result(&c, url, &l.lease_id, longer).await;
     assert_eq!(r.status(), 422, "one byte too many");
@@ -401,7 +360,7 @@ async fn malformed_or_stale_results_change_no_image() {
     assert_eq!(r.status(), 422, "stale lease, truncated body");
     assert_eq!(image(&c, url, &j.id).await, empty);
     // The new holder completes the unit.
-    let r: ResultReply = put_result(&c, url, &new.lease_id, render(&sc, &new))
+    let r: ResultReply = put_result(&c, url, &new.lease_id, render_unit(&sc, &new))
         .await
         .json()
         .await
@@ -429,7 +388,7 @@ async fn malformed_or_stale_results_change_no_image() {
     // Finish the job; the image is exactly the local render.
     let mut stale = vec![old.lease_id.clone()];
     while let Some(l) = lease(&c, url, &w2.worker_id).await {
-        let r: ResultReply = put_result(&c, url, &l.lease_id, render(&sc, &l))
+        let r: ResultReply = put_result(&c, url, &l.lease_id, render_unit(&sc, &l))
             .await
             .json()
             .await

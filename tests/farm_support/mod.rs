@@ -1,6 +1,7 @@
 //! Helpers shared by the farm tests: an in-process coordinator on
-//! 127.0.0.1:0, a small scene, a local reference render, and coordinator
-//! and worker processes of the real binary.
+//! 127.0.0.1:0, a small scene, a local reference render, the worker
+//! protocol spoken by hand (register, lease, result), and coordinator and
+//! worker processes of the real binary.
 #![allow(dead_code)]
 
 use std::io::{BufRead, BufReader};
@@ -10,8 +11,9 @@ use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
 use portalfarm::farm::coordinator::{self, CoordinatorConfig};
+use portalfarm::farm::protocol::{Lease, Registered};
 use portalfarm::render::output::{ImageFormat, encode};
-use portalfarm::render::{Film, RenderSettings, SettingsOverrides, render_frame};
+use portalfarm::render::{Film, RenderSettings, SettingsOverrides, render_frame, render_tile};
 use portalfarm::scene::Scene;
 use tokio::sync::oneshot;
 
@@ -231,4 +233,51 @@ pub fn worker(url: &str, name: &str, log: Option<&Path>) -> Proc {
             .spawn()
             .expect("spawn worker"),
     )
+}
+
+// ------------------------------------------------ the worker protocol by hand
+
+pub async fn register(c: &reqwest::Client, url: &str) -> Registered {
+    c.post(format!("{url}/v1/worker/register"))
+        .json(&serde_json::json!({"name": "test", "slots": 1}))
+        .send()
+        .await
+        .expect("send")
+        .json()
+        .await
+        .expect("registered")
+}
+
+/// One unit, or `None` when the long poll found no work.
+pub async fn lease(c: &reqwest::Client, url: &str, worker: &str) -> Option<Lease> {
+    let r = c
+        .post(format!("{url}/v1/worker/lease"))
+        .json(&serde_json::json!({"worker_id": worker}))
+        .send()
+        .await
+        .expect("send");
+    match r.status().as_u16() {
+        200 => Some(r.json().await.expect("lease")),
+        204 => None,
+        s => panic!("lease answered {s}"),
+    }
+}
+
+pub async fn put_result(
+    c: &reqwest::Client,
+    url: &str,
+    lease_id: &str,
+    body: Vec<u8>,
+) -> reqwest::Response {
+    c.put(format!("{url}/v1/worker/leases/{lease_id}/result"))
+        .header("content-type", "application/octet-stream")
+        .body(body)
+        .send()
+        .await
+        .expect("send")
+}
+
+/// The exact result bytes a worker sends for `l`.
+pub fn render_unit(scene: &Scene, l: &Lease) -> Vec<u8> {
+    render_tile(scene, &l.settings, l.rect, l.samples.start..l.samples.end).encode()
 }
