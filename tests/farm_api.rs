@@ -7,7 +7,8 @@ mod farm_support;
 use std::time::Duration;
 
 use farm_support::{
-    SCENE, Server, http, lease, local_render, pfm, put_result, register, render_unit, small,
+    SCENE, Server, http, image_pfm, lease, local_render, pfm, put_result, register, render_unit,
+    small,
 };
 use portalfarm::farm::protocol::{
     BatchItemStatus, ErrorBody, HeartbeatReply, Job, JobList, JobState, Lease, LeaseBatch,
@@ -443,17 +444,10 @@ async fn worker_protocol_results_fencing_and_image() {
         "bad_result",
     )
     .await;
-    let img = c
-        .get(format!("{url}/v1/jobs/{}/image?format=pfm", j.id))
-        .send()
-        .await
-        .expect("send")
-        .bytes()
-        .await
-        .expect("bytes");
+    let img = image_pfm(&c, url, &j.id).await;
     let empty = pfm(&portalfarm::render::Film::new(24, 16));
     assert_eq!(
-        img.as_ref(),
+        img.as_slice(),
         empty.as_slice(),
         "bad results changed the image"
     );
@@ -527,17 +521,10 @@ async fn worker_protocol_results_fencing_and_image() {
     assert_eq!(done.state, JobState::Completed);
     assert_eq!(done.progress.units_done, 12);
     assert_eq!(done.progress.fraction, 1.0);
-    let img = c
-        .get(format!("{url}/v1/jobs/{}/image?format=pfm", j.id))
-        .send()
-        .await
-        .expect("send")
-        .bytes()
-        .await
-        .expect("bytes");
+    let img = image_pfm(&c, url, &j.id).await;
     let (_, film) = local_render(SCENE, &o);
     assert_eq!(
-        img.as_ref(),
+        img.as_slice(),
         pfm(&film).as_slice(),
         "farm image == local render"
     );
@@ -953,16 +940,9 @@ async fn restart_keeps_jobs_and_completed_units() {
     let dir = s.stop().await;
     // Finished jobs come back with their image.
     let s = Server::start_in(dir, |_| {}).await;
-    let img = c
-        .get(format!("{}/v1/jobs/{}/image?format=pfm", s.url, j.id))
-        .send()
-        .await
-        .expect("send")
-        .bytes()
-        .await
-        .expect("bytes");
+    let img = image_pfm(&c, &s.url, &j.id).await;
     let (settings, film) = local_render(SCENE, &o);
-    assert_eq!(img.as_ref(), pfm(&film).as_slice());
+    assert_eq!(img.as_slice(), pfm(&film).as_slice());
     let again = job(&c, &s.url, &j.id).await;
     assert_eq!(again.state, JobState::Completed);
     assert_eq!(again.progress.units_done, 12);
@@ -1143,16 +1123,9 @@ async fn batch_leases_results_fencing_and_image() {
     assert!(rep.leases.is_empty());
     let done = job(&c, url, &j.id).await;
     assert_eq!(done.state, JobState::Completed);
-    let img = c
-        .get(format!("{url}/v1/jobs/{}/image?format=pfm", j.id))
-        .send()
-        .await
-        .expect("send")
-        .bytes()
-        .await
-        .expect("bytes");
+    let img = image_pfm(&c, url, &j.id).await;
     let (_, film) = local_render(SCENE, &o);
-    assert_eq!(img.as_ref(), pfm(&film).as_slice());
+    assert_eq!(img.as_slice(), pfm(&film).as_slice());
     // Nothing left: a batch lease long-polls, then 204.
     assert_eq!(lease_many(&c, url, &w.worker_id, 8).await.status(), 204);
     s.stop().await;

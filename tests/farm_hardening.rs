@@ -8,7 +8,8 @@ mod farm_support;
 use std::time::{Duration, Instant};
 
 use farm_support::{
-    SCENE, Server, http, lease, local_render, pfm, put_result, register, render_unit, small,
+    SCENE, Server, http, image_pfm, lease, local_render, pfm, put_result, register, render_unit,
+    small,
 };
 use portalfarm::farm::protocol::{Job, ResultReply, ResultStatus};
 use portalfarm::render::{SettingsOverrides, render_tile};
@@ -63,17 +64,6 @@ async fn submit(c: &reqwest::Client, url: &str, o: &SettingsOverrides) -> Job {
         .expect("send");
     assert_eq!(r.status(), 201);
     r.json().await.expect("job")
-}
-
-async fn image(c: &reqwest::Client, url: &str, id: &str) -> Vec<u8> {
-    c.get(format!("{url}/v1/jobs/{id}/image?format=pfm"))
-        .send()
-        .await
-        .expect("send")
-        .bytes()
-        .await
-        .expect("bytes")
-        .to_vec()
 }
 
 fn scene() -> Scene {
@@ -343,7 +333,7 @@ async fn malformed_or_stale_results_change_no_image() {
     let r = put_result(&c, url, &l.lease_id, good[..good.len() - 1].to_vec()).await;
     assert_eq!(r.status(), 422, "one byte short");
     assert_eq!(
-        image(&c, url, &j.id).await,
+        image_pfm(&c, url, &j.id).await,
         empty,
         "malformed results changed the image"
     );
@@ -358,7 +348,7 @@ async fn malformed_or_stale_results_change_no_image() {
     assert_eq!(new.unit, old.unit);
     let r = put_result(&c, url, &old.lease_id, good[..good.len() / 2].to_vec()).await;
     assert_eq!(r.status(), 422, "stale lease, truncated body");
-    assert_eq!(image(&c, url, &j.id).await, empty);
+    assert_eq!(image_pfm(&c, url, &j.id).await, empty);
     // The new holder completes the unit.
     let r: ResultReply = put_result(&c, url, &new.lease_id, render_unit(&sc, &new))
         .await
@@ -366,7 +356,7 @@ async fn malformed_or_stale_results_change_no_image() {
         .await
         .expect("reply");
     assert_eq!(r.status, ResultStatus::Accepted);
-    let after_unit = image(&c, url, &j.id).await;
+    let after_unit = image_pfm(&c, url, &j.id).await;
     assert_ne!(after_unit, empty);
     // Now the stale lease sends a well-formed but different result (other
     // samples, same counts): a duplicate, merged nowhere.
@@ -380,7 +370,7 @@ async fn malformed_or_stale_results_change_no_image() {
         .expect("reply");
     assert_eq!(r.status, ResultStatus::Duplicate);
     assert_eq!(
-        image(&c, url, &j.id).await,
+        image_pfm(&c, url, &j.id).await,
         after_unit,
         "a stale result changed the image"
     );
@@ -397,13 +387,13 @@ async fn malformed_or_stale_results_change_no_image() {
         stale.push(l.lease_id);
     }
     let (_, film) = local_render(SCENE, &o);
-    let done = image(&c, url, &j.id).await;
+    let done = image_pfm(&c, url, &j.id).await;
     assert_eq!(done, pfm(&film), "farm image == local render");
     // Every lease of the finished job, sent garbage: nothing changes.
     for id in &stale {
         let r = put_result(&c, url, id, vec![0xAB; 64]).await;
         assert_eq!(r.status(), 200, "finished job: a duplicate");
     }
-    assert_eq!(image(&c, url, &j.id).await, done);
+    assert_eq!(image_pfm(&c, url, &j.id).await, done);
     s.stop().await;
 }

@@ -5,7 +5,7 @@ mod farm_support;
 
 use std::time::Duration;
 
-use farm_support::{SCENE, Server, http, small};
+use farm_support::{SCENE, Server, http, image_pfm, small};
 use portalfarm::farm::protocol::{ErrorBody, Job, JobState, SceneList, WorkerList, WorkerState};
 use portalfarm::farm::worker::{self, WorkerConfig};
 use serde_json::json;
@@ -211,14 +211,7 @@ async fn workers_metrics_and_image_rectangles_after_a_job() {
     }
 
     // A rectangle of the image is that part of the whole image.
-    let whole = c
-        .get(format!("{url}/v1/jobs/{}/image?format=pfm", job.id))
-        .send()
-        .await
-        .expect("send")
-        .bytes()
-        .await
-        .expect("bytes");
+    let whole = image_pfm(&c, url, &job.id).await;
     let part = c
         .get(format!(
             "{url}/v1/jobs/{}/image?format=pfm&x0=8&y0=4&x1=20&y1=16",

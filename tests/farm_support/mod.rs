@@ -235,6 +235,18 @@ pub fn worker(url: &str, name: &str, log: Option<&Path>) -> Proc {
     )
 }
 
+/// A job's image as PFM bytes (`GET /v1/jobs/{id}/image?format=pfm`).
+pub async fn image_pfm(c: &reqwest::Client, url: &str, id: &str) -> Vec<u8> {
+    c.get(format!("{url}/v1/jobs/{id}/image?format=pfm"))
+        .send()
+        .await
+        .expect("send")
+        .bytes()
+        .await
+        .expect("bytes")
+        .to_vec()
+}
+
 // ------------------------------------------------ the worker protocol by hand
 
 pub async fn register(c: &reqwest::Client, url: &str) -> Registered {
