@@ -13,7 +13,8 @@
 //! worker with that many slots does; default 8),
 //! `FARM_BENCH_UNITS` (tiles of the throughput job, default 16384),
 //! `FARM_BENCH_SIZE`/`FARM_BENCH_SPP` (overhead job, default 512 / 64),
-//! `FARM_BENCH_SCENE` (default scenes/spheres.obj).
+//! `FARM_BENCH_SCENE` (default scenes/spheres.obj),
+//! `FARM_BENCH_ONLY` (`throughput` or `overhead`: run one of the two).
 
 use std::sync::Arc;
 use std::time::{Duration, Instant};
@@ -305,8 +306,14 @@ fn main() -> Result<(), Error> {
     let rt = tokio::runtime::Builder::new_multi_thread()
         .enable_all()
         .build()?;
+    let only = std::env::var("FARM_BENCH_ONLY").unwrap_or_default();
     rt.block_on(async {
-        throughput(&text).await?;
-        overhead(&path, &text).await
+        if only != "overhead" {
+            throughput(&text).await?;
+        }
+        if only != "throughput" {
+            overhead(&path, &text).await?;
+        }
+        Ok(())
     })
 }

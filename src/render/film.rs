@@ -64,29 +64,29 @@ impl fmt::Display for Rect {
     }
 }
 
-/// `(c * FIXED_ONE).round() as i128` (half away from zero, saturating),
-/// computed without the library calls behind `round` and the f64-to-i128
-/// conversion, which were about a tenth of a sample's instructions on
+/// One sample's fixed-point value: `(c * FIXED_ONE).round() as i64` (half
+/// away from zero, saturating at the i64 range, i.e. radiance 2^31 per
+/// channel per sample), computed without the library calls behind `round`,
+/// which were about a tenth of a sample's instructions on
 /// `scenes/spheres.obj`.
 #[inline]
-pub fn to_fixed(c: f64) -> i128 {
+pub fn to_fixed(c: f64) -> i64 {
     let y = c * FIXED_ONE;
     if y.abs() < (1u64 << 62) as f64 {
         // Below 2^62 truncation fits an i64 (one instruction) and is exact,
         // and so is the fraction `y - t` (Sterbenz; 0 once |y| >= 2^52).
         let t = y as i64;
         let frac = y - t as f64;
-        let r = if frac >= 0.5 {
+        if frac >= 0.5 {
             t + 1
         } else if frac <= -0.5 {
             t - 1
         } else {
             t
-        };
-        i128::from(r)
+        }
     } else {
-        // `as` saturates; radiance is never negative, but stay exact for it.
-        y.round() as i128
+        // Past 2^62 every f64 is an integer; `as` saturates.
+        y as i64
     }
 }
 
@@ -106,8 +106,12 @@ impl PixelSum {
         if !rgb.iter().all(|c| c.is_finite()) {
             return false;
         }
+        // Each term is below 2^63 in magnitude and a pixel holds at most
+        // u32::MAX samples, so the sum stays below 2^95: no overflow, and
+        // no saturating arithmetic in the innermost loop. (Merging peers'
+        // sums, which may be anything, saturates.)
         for (s, c) in self.sum.iter_mut().zip(rgb) {
-            *s = s.saturating_add(to_fixed(c));
+            *s += i128::from(to_fixed(c));
         }
         true
     }
@@ -320,7 +324,7 @@ mod fixed_tests {
 
     #[test]
     fn to_fixed_is_round_then_saturating_cast() {
-        let reference = |c: f64| (c * FIXED_ONE).round() as i128;
+        let reference = |c: f64| (c * FIXED_ONE).round() as i64;
         // Exact halves, both signs, around every power of two up to past
         // 2^62 (where the fast path hands over), and a hashed spread.
         let mut values = vec![0.0, -0.0, 1e300, -1e300, f64::MIN_POSITIVE, 5e-324];
