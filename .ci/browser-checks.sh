@@ -3,7 +3,8 @@
 # missing, then runs tests/dashboard_browser.rs, which must not skip here.
 # The test drives headless Chromium over the DevTools protocol, submits a
 # scene through the form, waits for the live preview and the 100 % bar,
-# and saves src/farm/dashboard/screenshot.png.
+# and saves a screenshot under target/ (the README's picture is refreshed
+# on purpose: PORTALFARM_SCREENSHOT=src/farm/dashboard/screenshot.png).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 

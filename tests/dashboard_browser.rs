@@ -3,8 +3,10 @@
 //! 127.0.0.1:0; the page asks for the client token, a broken scene shows
 //! its line, a bundled scene is submitted through the form, the preview
 //! canvas fills in from unit events, the progress bar reaches 100 %, and a
-//! screenshot is saved (`src/farm/dashboard/screenshot.png`, or the path in
-//! `PORTALFARM_SCREENSHOT`).
+//! screenshot is saved under the target folder (`CARGO_TARGET_TMPDIR`), or to
+//! the path in `PORTALFARM_SCREENSHOT`: the README's picture is refreshed on
+//! purpose with `PORTALFARM_SCREENSHOT=src/farm/dashboard/screenshot.png`, so a
+//! test run never rewrites a file in the source tree.
 //!
 //! Without a `chromium` on PATH (or `PORTALFARM_CHROMIUM`) the test skips
 //! with a message, unless `PORTALFARM_REQUIRE_BROWSER=1` (as set by
@@ -399,9 +401,7 @@ async fn dashboard_renders_a_submitted_scene_live() {
     ));
     let shot = std::env::var_os("PORTALFARM_SCREENSHOT")
         .map(PathBuf::from)
-        .unwrap_or_else(|| {
-            Path::new(env!("CARGO_MANIFEST_DIR")).join("src/farm/dashboard/screenshot.png")
-        });
+        .unwrap_or_else(|| Path::new(env!("CARGO_TARGET_TMPDIR")).join("dashboard-screenshot.png"));
     let url = format!("{}/", s.url);
     let driven = tokio::task::spawn_blocking(move || {
         let browser = Browser::launch(&exe);
