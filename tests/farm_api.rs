@@ -764,72 +764,10 @@ async fn failing_units_fail_the_job_and_block_the_worker() {
 }
 
 #[tokio::test]
-async fn tokens_separate_clients_and_workers() {
-    let s = Server::start(|c| {
-        c.client_token = Some("client-secret".into());
-        c.worker_token = Some("worker-secret".into());
-    })
-    .await;
-    let c = http();
-    let url = &s.url;
-    let jobs = format!("{url}/v1/jobs");
-    let reg = format!("{url}/v1/worker/register");
-    err(
-        c.get(&jobs).send().await.expect("send"),
-        401,
-        "unauthorized",
-    )
-    .await;
-    let r = c
-        .get(&jobs)
-        .bearer_auth("worker-secret")
-        .send()
-        .await
-        .expect("send");
-    assert_eq!(r.headers()["www-authenticate"], "Bearer");
-    err(r, 401, "unauthorized").await;
-    err(
-        c.get(&jobs)
-            .bearer_auth("client-secreT")
-            .send()
-            .await
-            .expect("send"),
-        401,
-        "unauthorized",
-    )
-    .await;
-    let r = c
-        .get(&jobs)
-        .bearer_auth("client-secret")
-        .send()
-        .await
-        .expect("send");
-    assert_eq!(r.status(), 200);
-    let body = json!({"name": "w"});
-    err(
-        c.post(&reg)
-            .bearer_auth("client-secret")
-            .json(&body)
-            .send()
-            .await
-            .expect("send"),
-        401,
-        "unauthorized",
-    )
-    .await;
-    let r = c
-        .post(&reg)
-        .bearer_auth("worker-secret")
-        .json(&body)
-        .send()
-        .await
-        .expect("send");
-    assert_eq!(r.status(), 200);
-    // Health stays open.
-    let r = c.get(format!("{url}/healthz")).send().await.expect("send");
-    assert_eq!(r.status(), 200);
-    s.stop().await;
-
+/// Which token opens which endpoint is tested in `farm_observability`
+/// (`each_token_opens_only_its_own_endpoints`); here, the setups a
+/// coordinator refuses to start with.
+async fn coordinator_refuses_unsafe_token_setups() {
     // Off loopback without tokens: refuse to start.
     let dir = tempfile::tempdir().expect("tempdir");
     let listener = tokio::net::TcpListener::bind("0.0.0.0:0")

@@ -309,6 +309,8 @@ async fn each_token_opens_only_its_own_endpoints() {
     for (method, p) in [
         ("POST", "/v1/worker/register"),
         ("POST", "/v1/worker/lease"),
+        ("POST", "/v1/worker/leases"),
+        ("POST", "/v1/worker/results"),
         ("GET", "/v1/worker/scenes/abc"),
         ("POST", "/v1/worker/leases/l_x/heartbeat"),
         ("PUT", "/v1/worker/leases/l_x/result"),
