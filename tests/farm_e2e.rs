@@ -97,7 +97,7 @@ async fn farm_pfm(url: &str, id: &str) -> Vec<u8> {
 #[tokio::test]
 async fn coordinator_and_two_workers_match_local_render() {
     let dir = tempfile::tempdir().expect("tempdir");
-    let (_c, url) = coordinator(&dir.path().join("data"), "127.0.0.1:0", 5000);
+    let (_c, url) = coordinator(&dir.path().join("data"), "127.0.0.1:0", 5000, &[]);
     let _w1 = worker(&url, "w1", None);
     let _w2 = worker(&url, "w2", None);
     let out = dir.path().join("farm.pfm");
@@ -132,7 +132,7 @@ fn slow_settings() -> serde_json::Value {
 async fn worker_killed_or_stopped_mid_job() {
     let dir = tempfile::tempdir().expect("tempdir");
     // A long lease: only an explicit release on SIGTERM frees a unit fast.
-    let (_c, url) = coordinator(&dir.path().join("data"), "127.0.0.1:0", 1500);
+    let (_c, url) = coordinator(&dir.path().join("data"), "127.0.0.1:0", 1500, &[]);
     let local = local_pfm(dir.path(), &SLOW);
 
     // SIGKILL: the lost unit comes back after its lease (1.5 s).
@@ -160,7 +160,7 @@ async fn worker_killed_or_stopped_mid_job() {
 async fn worker_sigterm_releases_its_lease() {
     let dir = tempfile::tempdir().expect("tempdir");
     // With a 60 s lease, finishing quickly proves the lease was released.
-    let (_c, url) = coordinator(&dir.path().join("data"), "127.0.0.1:0", 60_000);
+    let (_c, url) = coordinator(&dir.path().join("data"), "127.0.0.1:0", 60_000, &[]);
     let mut a = worker(&url, "a", None);
     let job = submit(
         &url,
@@ -192,7 +192,7 @@ async fn worker_sigterm_releases_its_lease() {
 async fn coordinator_killed_and_restarted_mid_job() {
     let dir = tempfile::tempdir().expect("tempdir");
     let data = dir.path().join("data");
-    let (mut c1, url) = coordinator(&data, "127.0.0.1:0", 2000);
+    let (mut c1, url) = coordinator(&data, "127.0.0.1:0", 2000, &[]);
     let addr = url.trim_start_matches("http://").to_string();
     let _w1 = worker(&url, "w1", None);
     let _w2 = worker(&url, "w2", None);
@@ -204,7 +204,7 @@ async fn coordinator_killed_and_restarted_mid_job() {
     c1.sigkill();
     assert!(before.progress.units_done < before.progress.units_total);
     // Same address and data folder; the workers reconnect by themselves.
-    let (_c2, url2) = coordinator(&data, &addr, 2000);
+    let (_c2, url2) = coordinator(&data, &addr, 2000, &[]);
     assert_eq!(url2, url);
     let resumed = poll(&url, &job.id).await.expect("job survived the restart");
     assert!(

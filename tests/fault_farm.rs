@@ -34,6 +34,11 @@ const WORKERS: usize = 4;
 const PROXIED: usize = 2;
 /// Short, so a killed worker's unit comes back quickly.
 const LEASE_MS: u64 = 1000;
+/// A unit whose lease runs out on three killed workers would fail its job
+/// (right for a unit that keeps killing workers, a flake here, where the
+/// kills are random): this test is about losing nothing, so the limit is
+/// out of reach.
+const COORDINATOR_FLAGS: &[&str] = &["--max-unit-failures", "1000"];
 const STEPS: usize = 22;
 /// Unfinished jobs present before every fault, so each lands on running work.
 const BACKLOG: usize = 2;
@@ -344,7 +349,7 @@ impl Farm {
     fn restart_coordinator(&mut self, down: Duration) {
         self.coord.sigkill();
         std::thread::sleep(down);
-        let (c, url) = coordinator(&self.data, &self.addr, LEASE_MS);
+        let (c, url) = coordinator(&self.data, &self.addr, LEASE_MS, COORDINATOR_FLAGS);
         assert_eq!(url, self.url, "restarted coordinator on another address");
         self.coord = c;
     }
@@ -473,7 +478,7 @@ async fn jobs_survive_killed_workers_restarted_coordinator_and_cut_uploads() {
         None => tmp.path().to_path_buf(),
     };
     let data = dir.join("data");
-    let (coord, url) = coordinator(&data, "127.0.0.1:0", LEASE_MS);
+    let (coord, url) = coordinator(&data, "127.0.0.1:0", LEASE_MS, COORDINATOR_FLAGS);
     let addr = url.trim_start_matches("http://").to_string();
     let upstream: SocketAddr = addr.parse().expect("coordinator address");
     let cutter = Arc::new(Cutter::default());

@@ -9,7 +9,7 @@ use std::time::Duration;
 use indicatif::{ProgressBar, ProgressStyle};
 
 use crate::farm::client::Client;
-use crate::farm::coordinator::{self, CoordinatorConfig};
+use crate::farm::coordinator::{self, CoordinatorConfig, SchedConfig};
 use crate::farm::protocol::{Job, SubmitJob};
 use crate::farm::worker::{self, WorkerConfig};
 use crate::render::Limits;
@@ -54,6 +54,13 @@ pub struct CoordinatorOpts {
     /// Lease duration in milliseconds: a lost worker costs at most this.
     #[arg(long, default_value_t = 30_000)]
     pub lease_ms: u64,
+    /// Failures of one unit (reported, or its lease ran out) that fail its
+    /// job: a unit that keeps killing workers must not loop forever.
+    #[arg(long, default_value_t = SchedConfig::default().max_unit_failures)]
+    pub max_unit_failures: u32,
+    /// Failures of one worker on one job that keep it off that job.
+    #[arg(long, default_value_t = SchedConfig::default().max_worker_failures)]
+    pub max_worker_failures: u32,
     /// How long a worker's lease request waits for work, in milliseconds.
     #[arg(long, default_value_t = 20_000)]
     pub poll_wait_ms: u64,
@@ -80,6 +87,8 @@ impl CoordinatorOpts {
         c.max_scene_bytes = self.max_scene_bytes;
         c.max_units = self.max_units;
         c.sched.lease = Duration::from_millis(self.lease_ms.max(50));
+        c.sched.max_unit_failures = self.max_unit_failures.max(1);
+        c.sched.max_worker_failures = self.max_worker_failures.max(1);
         c.poll_wait = Duration::from_millis(self.poll_wait_ms.max(10));
         c.header_timeout = Duration::from_millis(self.header_timeout_ms.max(10));
         c.body_timeout = Duration::from_millis(self.body_timeout_ms.max(10));

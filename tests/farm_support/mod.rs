@@ -179,8 +179,9 @@ pub fn coordinator_log(data: &Path) -> PathBuf {
 }
 
 /// Starts a coordinator process (log level info, into
-/// [`coordinator_log`]); returns it and its base URL once it listens.
-pub fn coordinator(data: &Path, addr: &str, lease_ms: u64) -> (Proc, String) {
+/// [`coordinator_log`]) with `extra` flags; returns it and its base URL once
+/// it listens.
+pub fn coordinator(data: &Path, addr: &str, lease_ms: u64, extra: &[&str]) -> (Proc, String) {
     let log = std::fs::OpenOptions::new()
         .create(true)
         .append(true)
@@ -191,6 +192,7 @@ pub fn coordinator(data: &Path, addr: &str, lease_ms: u64) -> (Proc, String) {
         .args(["coordinator", "--addr", addr, "--data"])
         .arg(data)
         .args(["--lease-ms", &lease_ms.to_string(), "--poll-wait-ms", "500"])
+        .args(extra)
         .env("RUST_LOG", "info")
         .env("NO_COLOR", "1")
         .stdout(Stdio::piped())
