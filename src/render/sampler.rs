@@ -22,6 +22,9 @@ pub struct PixelSampler {
     index_scramble: u32,
     /// `hash_int4` of each Sobol set's scramble.
     set_scrambles: [[u32; 4]; SOBOL_SETS],
+    /// The nibble tables, looked up once per pixel (a `LazyLock` check is a
+    /// load and a branch at every use).
+    tables: &'static SobolTables,
 }
 
 impl PixelSampler {
@@ -52,25 +55,45 @@ impl PixelSampler {
             pixel_seed,
             index_scramble: hash(pixel_seed as u32 ^ 0x79c6_8e4a),
             set_scrambles,
+            tables: &SOBOL_TABLES,
         }
     }
 
-    /// The sampler of sample `index` of this pixel.
+    /// Out of line: inlined, LLVM splits the lanes into two halves of two
+    /// (for the scalar reads that follow), doubling the vector work.
+    #[inline(never)]
+    fn camera_set(&self, shuffled_rev: u32) -> [f32; 4] {
+        sobol_4d(self.tables, shuffled_rev, 0, self.set_scrambles[0])
+    }
+
+    /// The sampler of sample `index` of this pixel, with the camera's Sobol
+    /// set (dimensions 0 to 3) already computed: every sample reads it.
     #[inline]
     pub fn sample(&self, index: u32) -> Sampler {
+        let shuffled_rev =
+            sobol_burley::parts::owen_scramble_rev(index.reverse_bits(), self.index_scramble);
+        // Sobol supports 2^16 samples per pixel (settings enforce it); past
+        // that every dimension is hashed.
+        let sobol = index < (1 << 16);
+        let mut cache = [[0f32; 4]; CACHE_SETS];
+        if sobol {
+            cache[0] = self.camera_set(shuffled_rev);
+        }
         Sampler {
             pixel: *self,
             index,
-            shuffled_rev: sobol_burley::parts::owen_scramble_rev(
-                index.reverse_bits(),
-                self.index_scramble,
-            ),
+            shuffled_rev,
             dim: 0,
-            cache: [0.0; 4],
-            cache_set: u32::MAX,
+            filled: if sobol { 4 } else { 0 },
+            sobol_end: if sobol { SOBOL_DIMS } else { 0 },
+            cache,
         }
     }
 }
+
+/// Room for the Sobol sets, rounded up to a power of two so that a set
+/// index masked into it needs no bounds check.
+const CACHE_SETS: usize = SOBOL_SETS.next_power_of_two();
 
 #[derive(Debug, Clone)]
 pub struct Sampler {
@@ -80,10 +103,14 @@ pub struct Sampler {
     /// `sobol_burley` computes it at the start of every `sample_4d`.
     shuffled_rev: u32,
     dim: u32,
-    /// Sobol dimensions come four at a time (`sample_4d`, SIMD): the last
-    /// set computed, and which set it is (`u32::MAX`: none yet).
-    cache: [f32; 4],
-    cache_set: u32,
+    /// Dimensions `0..filled` are in `cache`: 4 from the start (the camera
+    /// set), [`SOBOL_DIMS`] once the first bounce asked for one (its sets
+    /// are computed together), 0 when the index is past the Sobol range.
+    filled: u32,
+    /// [`SOBOL_DIMS`], or 0 past the Sobol range.
+    sobol_end: u32,
+    /// Sobol dimensions as `sample_4d` returns them, by set.
+    cache: [[f32; 4]; CACHE_SETS],
 }
 
 /// Sets of four Sobol dimensions served by [`sobol_4d`].
@@ -93,6 +120,7 @@ const SOBOL_SETS: usize = SOBOL_DIMS.div_ceil(4) as usize;
 /// each nibble of the (reversed, top 16 bits of the) index: the product is
 /// linear over GF(2), so the XOR of four looked-up entries equals
 /// `sobol_burley`'s loop over every set bit of the index, in fewer steps.
+#[derive(Debug)]
 struct SobolTables([[[[u32; 4]; 16]; 4]; SOBOL_SETS]);
 
 static SOBOL_TABLES: std::sync::LazyLock<SobolTables> = std::sync::LazyLock::new(|| {
@@ -114,8 +142,8 @@ static SOBOL_TABLES: std::sync::LazyLock<SobolTables> = std::sync::LazyLock::new
 /// lane multiply is emulated in eight instructions, LLVM's own lowering of
 /// the same arithmetic is shorter.
 #[inline]
-fn sobol_4d(shuffled_rev: u32, set: usize, scramble: [u32; 4]) -> [f32; 4] {
-    let tables = &SOBOL_TABLES.0[set];
+fn sobol_4d(tables: &SobolTables, shuffled_rev: u32, set: usize, scramble: [u32; 4]) -> [f32; 4] {
+    let tables = &tables.0[set];
     let mut n = [0u32; 4];
     for (k, table) in tables.iter().enumerate() {
         let e = table[((shuffled_rev >> (28 - 4 * k)) & 0xf) as usize];
@@ -174,15 +202,15 @@ impl Sampler {
     pub fn next_1d(&mut self) -> f64 {
         let d = self.dim;
         self.dim = self.dim.wrapping_add(1);
-        // Sobol supports 2^16 samples per pixel (settings enforce it).
-        if d < SOBOL_DIMS && self.index < (1 << 16) {
-            let set = d / 4;
-            if set != self.cache_set {
-                self.refill(set);
+        if d < self.sobol_end {
+            if d >= self.filled {
+                self.fill_bounce();
             }
-            let v = f64::from(self.cache[(d % 4) as usize]);
-            // f32 in [0, 1) stays below 1 as f64.
-            v.min(1.0 - f64::EPSILON)
+            // An f32 in [0, 1) is at most 1 - 2^-24, so it stays below 1 as
+            // an f64. The mask is a no-op (d / 4 < SOBOL_SETS <= CACHE_SETS)
+            // that spares a bounds check.
+            let set = (d / 4) as usize & (CACHE_SETS - 1);
+            f64::from(self.cache[set][(d % 4) as usize])
         } else {
             unit(mix64(
                 self.pixel.pixel_seed ^ mix64((u64::from(self.index) << 32) | u64::from(d)),
@@ -190,13 +218,20 @@ impl Sampler {
         }
     }
 
-    /// Out of line, so the common path of [`Sampler::next_1d`] stays small
-    /// enough to inline at every call.
+    /// The Sobol sets after the camera's (the first bounce's), all at once:
+    /// a bounce reads from both. Out of line, so the common path of
+    /// [`Sampler::next_1d`] stays small enough to inline at every call.
     #[inline(never)]
-    fn refill(&mut self, set: u32) {
-        let i = set as usize;
-        self.cache = sobol_4d(self.shuffled_rev, i, self.pixel.set_scrambles[i]);
-        self.cache_set = set;
+    fn fill_bounce(&mut self) {
+        for set in 1..SOBOL_SETS {
+            self.cache[set] = sobol_4d(
+                self.pixel.tables,
+                self.shuffled_rev,
+                set,
+                self.pixel.set_scrambles[set],
+            );
+        }
+        self.filled = SOBOL_DIMS;
     }
 
     #[inline]
@@ -246,6 +281,7 @@ mod tests {
             for set in 0..SOBOL_SETS {
                 assert_eq!(
                     sobol_4d(
+                        pixel.tables,
                         pixel.sample(index).shuffled_rev,
                         set,
                         pixel.set_scrambles[set]
@@ -253,6 +289,33 @@ mod tests {
                     sobol_burley::sample_4d(index, set as u32, seed),
                     "index {index} set {set} seed {seed}"
                 );
+            }
+        }
+    }
+
+    /// Whatever order the dimensions are read in (the camera's, a jump into
+    /// the bounce's, back), each Sobol dimension is `sample_4d`'s lane.
+    #[test]
+    fn sobol_dimensions_equal_sample_4d_in_any_order() {
+        let mut z = 5u64;
+        for _ in 0..2_000 {
+            z = mix64(z);
+            let (x, y, index) = (
+                z as u32 & 0x3ff,
+                (z >> 10) as u32 & 0x3ff,
+                (z >> 20) as u32 & 0xffff,
+            );
+            let pixel = PixelSampler::new(9, x, y);
+            let seed = pixel.pixel_seed as u32;
+            let want: Vec<f64> = (0..SOBOL_DIMS)
+                .map(|d| f64::from(sobol_burley::sample_4d(index, d / 4, seed)[(d % 4) as usize]))
+                .collect();
+            let start = (z >> 40) as u32 % SOBOL_DIMS;
+            let mut smp = pixel.sample(index);
+            for k in 0..2 * SOBOL_DIMS {
+                let d = (start + 5 * k) % SOBOL_DIMS;
+                smp.set_dimension(d);
+                assert_eq!(smp.next_1d(), want[d as usize], "dim {d} index {index}");
             }
         }
     }
