@@ -3,8 +3,10 @@
 //!
 //! Contract: any body and any expected rectangle end in an error or in a
 //! buffer that covers exactly that rectangle, whose non-finite samples lie
-//! inside it, and that encodes back to the same bytes; merging it into a film
-//! never panics. Panics, aborts, timeouts and out-of-memory are findings.
+//! inside it, and that encodes back to the same bytes in the body's own
+//! format (PFT1 fixed-width; PFT2 numbers in their shortest form, so each
+//! value has one encoding); merging it into a film never panics. Panics,
+//! aborts, timeouts and out-of-memory are findings.
 //!
 //! Input layout: byte 0 picks where the expected rectangle comes from (even:
 //! the next 16 bytes, any values; odd: the body's own header, so the fuzzer
@@ -12,7 +14,7 @@
 #![no_main]
 
 use libfuzzer_sys::fuzz_target;
-use portalfarm::render::film::{Film, Rect, TileBuffer};
+use portalfarm::render::film::{Film, Rect, TileBuffer, TileEncoding};
 
 fn rect_at(b: &[u8]) -> Option<Rect> {
     let u = |i: usize| -> Option<u32> {
@@ -48,8 +50,13 @@ fuzz_target!(|data: &[u8]| {
             "non-finite sample {n:?} outside {expected}"
         );
     }
+    let format = if body.starts_with(b"PFT1") {
+        TileEncoding::Fixed
+    } else {
+        TileEncoding::Compact
+    };
     assert!(
-        tile.encode() == body,
+        tile.encode_as(format) == body,
         "decode then encode changed the bytes"
     );
     // A film the size of the rectangle's far corner (bounded: the body held

@@ -160,10 +160,137 @@ pub enum DecodeError {
     Length { expected: usize, got: usize },
     #[error("result body has a bad header")]
     Header,
+    /// A PFT2 number that is cut short, not in its shortest form, or too
+    /// wide for its field.
+    #[error("result body has a malformed number at byte {at}")]
+    Number { at: usize },
 }
 
-const MAGIC: &[u8; 4] = b"PFT1";
+/// The wire formats of a [`TileBuffer`]. Both share one 32-byte header
+/// (magic, rect as four u32, rays as u64, non-finite count as u32, all
+/// little-endian) and end with the non-finite samples, three u32 each; they
+/// differ in how the pixels between are written.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum TileEncoding {
+    /// `PFT1`: per pixel three i128 sums and a u32 count, fixed width (52
+    /// bytes a pixel).
+    Fixed,
+    /// `PFT2`: per pixel the count as an unsigned LEB128 varint, then each
+    /// of the three sums zigzag-mapped to u128 and written as a length byte
+    /// `n` (0..=16) and its low `n` bytes, little-endian; every number in its
+    /// shortest form (no high zero byte, zero as `n = 0`). A unit's sums are
+    /// below 2^95 in magnitude and a 64-sample sum of radiance near 1 takes
+    /// 5 bytes, so a pixel is about 19 bytes instead of 52. A length byte
+    /// rather than LEB128 for the sums: decoding is a bounds check and a
+    /// copy instead of a loop over 7-bit groups of a u128 (under callgrind,
+    /// a quarter of LEB128's instructions to decode).
+    Compact,
+}
+
+const MAGIC_V1: &[u8; 4] = b"PFT1";
+const MAGIC_V2: &[u8; 4] = b"PFT2";
+/// Magic, rect, rays, non-finite count.
+const HEADER_BYTES: usize = 4 + 16 + 8 + 4;
 const PIXEL_BYTES: usize = 3 * 16 + 4;
+const NON_FINITE_BYTES: usize = 12;
+/// The fewest bytes a PFT2 pixel takes: a count byte and three length bytes.
+const MIN_PIXEL_BYTES_V2: usize = 4;
+/// The most: a 5-byte count and three 17-byte sums.
+const MAX_PIXEL_BYTES_V2: usize = 5 + 3 * 17;
+
+/// Zigzag: small magnitudes of either sign become small unsigned numbers.
+#[inline]
+fn zigzag(v: i128) -> u128 {
+    ((v << 1) ^ (v >> 127)) as u128
+}
+
+#[inline]
+fn unzigzag(u: u128) -> i128 {
+    ((u >> 1) as i128) ^ -((u & 1) as i128)
+}
+
+/// Writes `v` as LEB128 at the start of `out` (room for 5 bytes); returns
+/// the bytes written.
+#[inline]
+fn put_varint(out: &mut [u8], mut v: u32) -> usize {
+    let mut n = 0;
+    while v >= 0x80 {
+        out[n] = v as u8 | 0x80;
+        v >>= 7;
+        n += 1;
+    }
+    out[n] = v as u8;
+    n + 1
+}
+
+#[inline]
+fn varint_len(v: u32) -> usize {
+    // Bits used, seven a byte; zero still takes one byte.
+    (32 - v.leading_zeros() as usize).div_ceil(7).max(1)
+}
+
+/// Bytes of a PFT2 sum after its length byte: the fewest that hold `z`.
+#[inline]
+fn sum_len(z: u128) -> usize {
+    16 - z.leading_zeros() as usize / 8
+}
+
+/// Writes a PFT2 sum at the start of `out` (room for 17 bytes); returns the
+/// bytes written.
+#[inline]
+fn put_sum(out: &mut [u8], s: i128) -> usize {
+    let z = zigzag(s);
+    let n = sum_len(z);
+    out[0] = n as u8;
+    out[1..1 + n].copy_from_slice(&z.to_le_bytes()[..n]);
+    1 + n
+}
+
+/// Reads a u32 LEB128 varint at `*i`, advancing `*i`. Only the shortest
+/// form is accepted (no trailing zero byte), so every value has exactly
+/// one encoding and decode-then-encode gives back the body; a number past
+/// 32 bits is refused, never truncated.
+#[inline]
+fn get_varint(bytes: &[u8], i: &mut usize) -> Result<u32, DecodeError> {
+    let at = *i;
+    let bad = || DecodeError::Number { at };
+    let mut v = 0u32;
+    let mut shift = 0u32;
+    loop {
+        let b = *bytes.get(*i).ok_or_else(bad)?;
+        *i += 1;
+        let low = u32::from(b & 0x7f);
+        // The fifth byte holds the top 4 bits.
+        if shift == 28 && (low >> 4 != 0 || b & 0x80 != 0) {
+            return Err(bad());
+        }
+        v |= low << shift;
+        if b & 0x80 == 0 {
+            if b == 0 && shift > 0 {
+                return Err(bad());
+            }
+            return Ok(v);
+        }
+        shift += 7;
+    }
+}
+
+/// Reads a PFT2 sum (length byte, then that many bytes) at `*i`.
+#[inline]
+fn get_sum(bytes: &[u8], i: &mut usize) -> Result<i128, DecodeError> {
+    let at = *i;
+    let bad = || DecodeError::Number { at };
+    let n = usize::from(*bytes.get(at).ok_or_else(bad)?);
+    let digits = bytes.get(at + 1..at + 1 + n).ok_or_else(bad)?;
+    let mut b = [0u8; 16];
+    // More than 16 bytes has no room in a u128.
+    b.get_mut(..n).ok_or_else(bad)?.copy_from_slice(digits);
+    if n > 0 && digits[n - 1] == 0 {
+        return Err(bad());
+    }
+    *i += 1 + n;
+    Ok(unzigzag(u128::from_le_bytes(b)))
+}
 
 impl TileBuffer {
     pub fn new(rect: Rect) -> TileBuffer {
@@ -175,31 +302,83 @@ impl TileBuffer {
         }
     }
 
-    /// Exact size of the encoding of a buffer over `rect` with `non_finite`
-    /// reported samples. Saturates: `decode` is given any rectangle, and no body is
-    /// `usize::MAX` bytes long, so an absurd one ends in a length error.
+    /// Exact size of the PFT1 encoding of a buffer over `rect` with
+    /// `non_finite` reported samples, and the most bytes [`encode`] ever
+    /// gives (it falls back to PFT1 rather than write a longer PFT2), so
+    /// receivers may refuse any longer body unread. Saturates: `decode` is
+    /// given any rectangle, and no body is `usize::MAX` bytes long, so an
+    /// absurd one ends in a length error.
+    ///
+    /// [`encode`]: TileBuffer::encode
     pub fn encoded_len(rect: Rect, non_finite: usize) -> usize {
         rect.area()
             .saturating_mul(PIXEL_BYTES)
-            .saturating_add(non_finite.saturating_mul(12))
-            .saturating_add(4 + 16 + 8 + 4)
+            .saturating_add(non_finite.saturating_mul(NON_FINITE_BYTES))
+            .saturating_add(HEADER_BYTES)
     }
 
-    /// Little-endian binary encoding: magic, rect, rays, non-finite count,
-    /// per pixel three i128 sums and a u32 count, then the non-finite list.
+    /// The compact encoding (PFT2), unless it would be longer than PFT1
+    /// (only sums far beyond what a unit can reach do that).
     pub fn encode(&self) -> Vec<u8> {
-        let mut out = Vec::with_capacity(Self::encoded_len(self.rect, self.non_finite.len()));
-        out.extend_from_slice(MAGIC);
+        let fixed = Self::encoded_len(self.rect, self.non_finite.len());
+        if self.varint_len() <= fixed {
+            self.encode_as(TileEncoding::Compact)
+        } else {
+            self.encode_as(TileEncoding::Fixed)
+        }
+    }
+
+    /// Size of the PFT2 encoding.
+    fn varint_len(&self) -> usize {
+        let pixels: usize = self
+            .pixels
+            .iter()
+            .map(|p| {
+                varint_len(p.count) + p.sum.iter().map(|&s| 1 + sum_len(zigzag(s))).sum::<usize>()
+            })
+            .sum();
+        HEADER_BYTES + pixels + self.non_finite.len() * NON_FINITE_BYTES
+    }
+
+    /// Little-endian binary encoding in the given format (see
+    /// [`TileEncoding`]).
+    pub fn encode_as(&self, encoding: TileEncoding) -> Vec<u8> {
+        let mut out = match encoding {
+            TileEncoding::Fixed => {
+                Vec::with_capacity(Self::encoded_len(self.rect, self.non_finite.len()))
+            }
+            TileEncoding::Compact => Vec::with_capacity(self.varint_len()),
+        };
+        out.extend_from_slice(match encoding {
+            TileEncoding::Fixed => MAGIC_V1,
+            TileEncoding::Compact => MAGIC_V2,
+        });
         for v in [self.rect.x0, self.rect.y0, self.rect.x1, self.rect.y1] {
             out.extend_from_slice(&v.to_le_bytes());
         }
         out.extend_from_slice(&self.rays.to_le_bytes());
         out.extend_from_slice(&(self.non_finite.len() as u32).to_le_bytes());
-        for p in &self.pixels {
-            for s in p.sum {
-                out.extend_from_slice(&s.to_le_bytes());
+        match encoding {
+            TileEncoding::Fixed => {
+                for p in &self.pixels {
+                    for s in p.sum {
+                        out.extend_from_slice(&s.to_le_bytes());
+                    }
+                    out.extend_from_slice(&p.count.to_le_bytes());
+                }
             }
-            out.extend_from_slice(&p.count.to_le_bytes());
+            TileEncoding::Compact => {
+                // A pixel goes together on the stack and into `out` in one
+                // copy: a push per byte checked capacity each time.
+                let mut px = [0u8; MAX_PIXEL_BYTES_V2];
+                for p in &self.pixels {
+                    let mut n = put_varint(&mut px, p.count);
+                    for s in p.sum {
+                        n += put_sum(&mut px[n..], s);
+                    }
+                    out.extend_from_slice(&px[..n]);
+                }
+            }
         }
         for n in &self.non_finite {
             for v in [n.x, n.y, n.sample] {
@@ -209,13 +388,19 @@ impl TileBuffer {
         out
     }
 
-    /// Decodes a buffer that must cover exactly `expected` (a peer's body is
-    /// never trusted to name its own rectangle).
+    /// Decodes a buffer in either format that must cover exactly `expected`
+    /// (a peer's body is never trusted to name its own rectangle). Every
+    /// byte must be used; nothing is allocated beyond what the body's
+    /// length can fill.
     pub fn decode(bytes: &[u8], expected: Rect) -> Result<TileBuffer, DecodeError> {
-        let header = 4 + 16 + 8 + 4;
-        if bytes.len() < header || &bytes[..4] != MAGIC {
+        if bytes.len() < HEADER_BYTES {
             return Err(DecodeError::Header);
         }
+        let encoding = match &bytes[..4] {
+            m if m == MAGIC_V1 => TileEncoding::Fixed,
+            m if m == MAGIC_V2 => TileEncoding::Compact,
+            _ => return Err(DecodeError::Header),
+        };
         let u32_at = |i: usize| {
             let mut b = [0u8; 4];
             b.copy_from_slice(&bytes[i..i + 4]);
@@ -229,26 +414,57 @@ impl TileBuffer {
         rays.copy_from_slice(&bytes[20..28]);
         let rays = u64::from_le_bytes(rays);
         let nf = u32_at(28) as usize;
-        let expected_len = Self::encoded_len(rect, nf);
-        if bytes.len() != expected_len {
-            return Err(DecodeError::Length {
-                expected: expected_len,
-                got: bytes.len(),
-            });
+        let tail = nf.saturating_mul(NON_FINITE_BYTES);
+        // The shortest body these counts allow; checked before allocating,
+        // so a huge rectangle or count costs nothing.
+        let least = match encoding {
+            TileEncoding::Fixed => Self::encoded_len(rect, nf),
+            TileEncoding::Compact => rect
+                .area()
+                .saturating_mul(MIN_PIXEL_BYTES_V2)
+                .saturating_add(tail)
+                .saturating_add(HEADER_BYTES),
+        };
+        let length_error = |expected: usize| DecodeError::Length {
+            expected,
+            got: bytes.len(),
+        };
+        if bytes.len() < least || (encoding == TileEncoding::Fixed && bytes.len() != least) {
+            return Err(length_error(least));
         }
         let mut pixels = Vec::with_capacity(rect.area());
-        let mut i = header;
-        for _ in 0..rect.area() {
-            let mut sum = [0i128; 3];
-            for s in &mut sum {
-                let mut b = [0u8; 16];
-                b.copy_from_slice(&bytes[i..i + 16]);
-                *s = i128::from_le_bytes(b);
-                i += 16;
+        let mut i = HEADER_BYTES;
+        match encoding {
+            TileEncoding::Fixed => {
+                for _ in 0..rect.area() {
+                    let mut sum = [0i128; 3];
+                    for s in &mut sum {
+                        let mut b = [0u8; 16];
+                        b.copy_from_slice(&bytes[i..i + 16]);
+                        *s = i128::from_le_bytes(b);
+                        i += 16;
+                    }
+                    let count = u32_at(i);
+                    i += 4;
+                    pixels.push(PixelSum { sum, count });
+                }
             }
-            let count = u32_at(i);
-            i += 4;
-            pixels.push(PixelSum { sum, count });
+            TileEncoding::Compact => {
+                // The non-finite list is fixed-width at the end: pixels may
+                // not run into it.
+                let pixel_bytes = &bytes[..bytes.len() - tail];
+                for _ in 0..rect.area() {
+                    let count = get_varint(pixel_bytes, &mut i)?;
+                    let mut sum = [0i128; 3];
+                    for s in &mut sum {
+                        *s = get_sum(pixel_bytes, &mut i)?;
+                    }
+                    pixels.push(PixelSum { sum, count });
+                }
+                if i != pixel_bytes.len() {
+                    return Err(length_error(i + tail));
+                }
+            }
         }
         let mut non_finite = Vec::with_capacity(nf);
         for _ in 0..nf {
@@ -257,7 +473,7 @@ impl TileBuffer {
                 y: u32_at(i + 4),
                 sample: u32_at(i + 8),
             };
-            i += 12;
+            i += NON_FINITE_BYTES;
             if nfs.x < rect.x0 || nfs.x >= rect.x1 || nfs.y < rect.y0 || nfs.y >= rect.y1 {
                 return Err(DecodeError::Header);
             }
@@ -373,5 +589,221 @@ mod tests {
         ));
         let t = TileBuffer::new(Rect::new(2, 3, 5, 4));
         assert_eq!(TileBuffer::decode(&t.encode(), t.rect), Ok(t));
+    }
+}
+
+#[cfg(test)]
+mod encoding_tests {
+    use super::*;
+
+    /// A buffer with sums of every size class: zero, +-1, the varint byte
+    /// boundaries, what a real unit holds, and both ends of i128.
+    fn varied(rect: Rect) -> TileBuffer {
+        let mut t = TileBuffer::new(rect);
+        let mut z = 7u64;
+        let edges = [
+            0i128,
+            1,
+            -1,
+            63,
+            64,
+            -64,
+            -65,
+            (1 << 95) - 1,
+            -(1 << 95),
+            i128::MAX,
+            i128::MIN,
+        ];
+        for (k, p) in t.pixels.iter_mut().enumerate() {
+            z = crate::render::sampler::mix64(z);
+            let real = ((z >> 24) as i128) * if z & 1 == 0 { 1 } else { -1 };
+            p.sum = [
+                edges[k % edges.len()],
+                real,
+                edges[(k * 7 + 3) % edges.len()],
+            ];
+            p.count = [0, 1, 127, 128, u32::MAX][k % 5];
+        }
+        t.non_finite = vec![
+            NonFinite {
+                x: rect.x0,
+                y: rect.y0,
+                sample: 3,
+            },
+            NonFinite {
+                x: rect.x1 - 1,
+                y: rect.y1 - 1,
+                sample: u32::MAX,
+            },
+        ];
+        t.rays = u64::MAX - 5;
+        t
+    }
+
+    #[test]
+    fn both_encodings_round_trip_every_value() {
+        let t = varied(Rect::new(3, 5, 14, 12));
+        for e in [TileEncoding::Fixed, TileEncoding::Compact] {
+            let body = t.encode_as(e);
+            assert_eq!(TileBuffer::decode(&body, t.rect).as_ref(), Ok(&t), "{e:?}");
+        }
+        assert_eq!(
+            t.encode_as(TileEncoding::Fixed).len(),
+            TileBuffer::encoded_len(t.rect, t.non_finite.len())
+        );
+    }
+
+    #[test]
+    fn a_rendered_unit_is_under_half_the_fixed_size() {
+        // 64 samples of radiance in [0, 2): what a unit of a lit scene sums.
+        let mut t = TileBuffer::new(Rect::new(0, 0, 32, 32));
+        let mut z = 1u64;
+        for p in &mut t.pixels {
+            for _ in 0..64 {
+                z = crate::render::sampler::mix64(z);
+                let c = (z >> 11) as f64 / (1u64 << 52) as f64;
+                p.add_sample([c, c * 0.5, c * 0.25]);
+            }
+        }
+        let compact = t.encode();
+        assert_eq!(&compact[..4], b"PFT2");
+        let fixed = TileBuffer::encoded_len(t.rect, 0);
+        assert!(compact.len() * 2 < fixed, "{} of {fixed}", compact.len());
+        assert_eq!(TileBuffer::decode(&compact, t.rect), Ok(t));
+    }
+
+    #[test]
+    fn encode_never_exceeds_encoded_len() {
+        // All sums at i128's ends: PFT2 would be 19 bytes a sum.
+        let mut t = TileBuffer::new(Rect::new(0, 0, 4, 4));
+        for p in &mut t.pixels {
+            p.sum = [i128::MIN, i128::MAX, i128::MIN];
+            p.count = u32::MAX;
+        }
+        let body = t.encode();
+        assert_eq!(&body[..4], b"PFT1");
+        assert_eq!(body.len(), TileBuffer::encoded_len(t.rect, 0));
+        let v = varied(Rect::new(0, 0, 9, 9));
+        assert!(v.encode().len() <= TileBuffer::encoded_len(v.rect, v.non_finite.len()));
+        assert_eq!(TileBuffer::decode(&t.encode(), t.rect), Ok(t));
+    }
+
+    /// A one-pixel PFT2 body with the given pixel bytes and no non-finite
+    /// samples.
+    fn one_pixel(pixel: &[u8]) -> Vec<u8> {
+        let mut b = TileBuffer::new(Rect::new(0, 0, 1, 1)).encode_as(TileEncoding::Compact);
+        b.truncate(HEADER_BYTES);
+        b.extend_from_slice(pixel);
+        b
+    }
+
+    #[test]
+    fn pft2_refuses_what_is_not_the_one_shortest_form() {
+        let r = Rect::new(0, 0, 1, 1);
+        let t = TileBuffer::decode(&one_pixel(&[1, 0, 1, 3, 2, 4, 1]), r).expect("valid");
+        // Zigzag: 3 is -2, 260 (4 + 256) is 130.
+        assert_eq!(t.pixels[0].sum, [0, -2, 130]);
+        let mut seventeen = vec![1u8, 17];
+        seventeen.extend([1; 17]);
+        seventeen.extend([0, 0]);
+        let bad: &[&[u8]] = &[
+            // Overlong count: 1 written as two bytes.
+            &[0x81, 0x00, 0, 0, 0],
+            // A sum with a high zero byte, and zero written as one byte.
+            &[1, 2, 5, 0, 0, 0],
+            &[1, 1, 0, 0, 0],
+            // Cut short inside a sum, and one sum missing.
+            &[1, 2, 5],
+            &[1, 0, 0],
+            // A count past u32 (five bytes, fifth above 4 bits).
+            &[0xff, 0xff, 0xff, 0xff, 0x10, 0, 0, 0],
+            // A sum of 17 bytes.
+            &seventeen,
+            // A byte after the last pixel.
+            &[1, 0, 0, 0, 5],
+        ];
+        for p in bad {
+            assert!(TileBuffer::decode(&one_pixel(p), r).is_err(), "{p:?}");
+        }
+        // The widest sums decode: i128::MIN zigzags to u128::MAX.
+        let mut widest = vec![0xff, 0xff, 0xff, 0xff, 0x0f, 16];
+        widest.extend([0xff; 16]);
+        widest.extend([0, 0]);
+        let t = TileBuffer::decode(&one_pixel(&widest), r).expect("u128::MAX is a valid sum");
+        assert_eq!(t.pixels[0].sum, [i128::MIN, 0, 0]);
+        assert_eq!(t.pixels[0].count, u32::MAX);
+    }
+
+    #[test]
+    fn pft2_pixels_may_not_run_into_the_non_finite_list() {
+        let mut t = TileBuffer::new(Rect::new(0, 0, 2, 1));
+        t.non_finite.push(NonFinite {
+            x: 1,
+            y: 0,
+            sample: 0,
+        });
+        let body = t.encode();
+        assert_eq!(TileBuffer::decode(&body, t.rect).as_ref(), Ok(&t));
+        // Drop one pixel byte: the last pixel would need the list's first.
+        let mut short = body.clone();
+        short.remove(HEADER_BYTES);
+        assert!(TileBuffer::decode(&short, t.rect).is_err());
+        // Claim more non-finite samples than there are bytes for.
+        let mut more = body;
+        more[28] = 9;
+        assert!(matches!(
+            TileBuffer::decode(&more, t.rect),
+            Err(DecodeError::Length { .. })
+        ));
+    }
+
+    #[test]
+    fn every_prefix_and_byte_change_decodes_or_errs_without_panic() {
+        let t = varied(Rect::new(0, 0, 3, 2));
+        for e in [TileEncoding::Fixed, TileEncoding::Compact] {
+            let body = t.encode_as(e);
+            for n in 0..body.len() {
+                assert!(TileBuffer::decode(&body[..n], t.rect).is_err(), "{e:?} {n}");
+            }
+            for i in 0..body.len() {
+                for x in [0x01u8, 0x80, 0xff] {
+                    let mut b = body.clone();
+                    b[i] ^= x;
+                    if let Ok(d) = TileBuffer::decode(&b, t.rect) {
+                        // Whatever decodes is the one reading of those bytes.
+                        assert_eq!(d.encode_as(e), b, "{e:?} byte {i} ^ {x:#x}");
+                    }
+                }
+            }
+        }
+    }
+
+    /// The fuzz target's PFT2 seeds stay valid bodies (they decode and
+    /// encode back to themselves), so fuzzing starts inside the pixel loop.
+    #[test]
+    fn fuzz_seeds_in_pft2_decode() {
+        let dir = concat!(env!("CARGO_MANIFEST_DIR"), "/fuzz/seeds/decode_tile");
+        let mut seen = 0;
+        for entry in std::fs::read_dir(dir).expect("fuzz seed folder") {
+            let path = entry.expect("seed entry").path();
+            let name = path.file_name().and_then(|n| n.to_str()).unwrap_or("");
+            if !name.starts_with("pft2-") {
+                continue;
+            }
+            let data = std::fs::read(&path).expect("seed file");
+            // Mode byte odd: the expected rectangle is the body's own.
+            assert_eq!(data[0] % 2, 1, "{name}");
+            let body = &data[1..];
+            let r = |i: usize| u32::from_le_bytes([body[i], body[i + 1], body[i + 2], body[i + 3]]);
+            let rect = Rect::new(r(4), r(8), r(12), r(16));
+            if name.contains("bad") {
+                assert!(TileBuffer::decode(body, rect).is_err(), "{name} decodes");
+                continue;
+            }
+            let t = TileBuffer::decode(body, rect).unwrap_or_else(|e| panic!("{name}: {e}"));
+            assert_eq!(t.encode_as(TileEncoding::Compact), body, "{name}");
+            seen += 1;
+        }
+        assert!(seen >= 2, "PFT2 seeds found: {seen}");
     }
 }
