@@ -209,17 +209,39 @@ impl SettingsOverrides {
             max_depth: self.max_depth.unwrap_or(8),
             max_portal_depth: self.max_portal_depth.unwrap_or(8),
         };
-        let spp = s.spp;
         let s = RenderSettings {
-            // Default: about eight passes, so the first one is a quick full
-            // preview while units stay large enough that their per-unit cost
-            // (a request, a database row, a merge) is small beside rendering.
-            samples_per_pass: self.samples_per_pass.unwrap_or((spp / 8).clamp(1, 64)),
+            samples_per_pass: self
+                .samples_per_pass
+                .unwrap_or_else(|| default_samples_per_pass(s.width, s.height, s.spp, s.tile)),
             ..s
         };
         s.validate(limits)?;
         Ok(s)
     }
+}
+
+/// Pixel samples (tile pixels x samples per pass) a default work unit holds
+/// at least: about 20 ms of one core on `scenes/spheres.obj`. A unit's
+/// fixed cost (lease and result round trips, a durable row, a merge, a
+/// wakeup) is then a few per cent of it; at 8 192 (a 32x32 tile x 8
+/// samples, 2-3 ms) it was a third.
+pub const MIN_UNIT_PIXEL_SAMPLES: u64 = 65_536;
+
+/// The default pass length: the fewest samples that fill a unit of a full
+/// tile to [`MIN_UNIT_PIXEL_SAMPLES`], never fewer than the old eighth of
+/// `spp` (at most 64), never more than `spp`. With the default 32-pixel tile
+/// that is 64 samples a pass: a job of up to 64 spp is one pass (its preview
+/// fills in tile by tile, each tile tens of milliseconds of one core), and a
+/// big one still shows a whole frame every 64 samples, first after
+/// 64/spp of its time. Only how work is split depends on it, never the
+/// image (DESIGN.md section 3).
+pub fn default_samples_per_pass(width: u32, height: u32, spp: u32, tile: u32) -> u32 {
+    let tile = u64::from(tile.max(1));
+    // A frame smaller than a tile has smaller units.
+    let pixels = tile.min(u64::from(width.max(1))) * tile.min(u64::from(height.max(1)));
+    let fill = MIN_UNIT_PIXEL_SAMPLES.div_ceil(pixels);
+    let eighth = u64::from((spp / 8).clamp(1, 64));
+    fill.max(eighth).min(u64::from(spp.max(1))) as u32
 }
 
 impl RenderSettings {
@@ -262,5 +284,58 @@ impl RenderSettings {
             );
         }
         Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn default_units_hold_the_pixel_sample_budget_or_the_whole_pixel() {
+        for (w, h, spp, tile) in [
+            (512, 512, 64, 32),
+            (512, 512, 1024, 32),
+            (512, 512, 16, 32),
+            (320, 240, 16, 8),
+            (1920, 1080, 4096, 64),
+            (10, 10, 100_000, 32),
+            (4096, 4096, 65_536, 1),
+            (1, 1, 1, 4096),
+        ] {
+            let p = default_samples_per_pass(w, h, spp, tile);
+            assert!(p >= 1 && p <= spp, "{w}x{h} {spp} spp tile {tile}: {p}");
+            let px = u64::from(tile.min(w)) * u64::from(tile.min(h));
+            assert!(
+                p == spp || px * u64::from(p) >= MIN_UNIT_PIXEL_SAMPLES,
+                "{w}x{h} {spp} spp tile {tile}: {p} x {px} pixels"
+            );
+            // Never smaller units than the eighth-of-spp rule gave.
+            assert!(p >= (spp / 8).clamp(1, 64), "{p}");
+        }
+        // The default tile: 64 samples a pass, so 1024 spp is 16 passes.
+        assert_eq!(default_samples_per_pass(512, 512, 64, 32), 64);
+        assert_eq!(default_samples_per_pass(512, 512, 1024, 32), 64);
+        assert_eq!(default_samples_per_pass(512, 512, 16, 32), 16);
+    }
+
+    #[test]
+    fn an_explicit_samples_per_pass_wins() {
+        let o = SettingsOverrides {
+            spp: Some(64),
+            samples_per_pass: Some(8),
+            ..Default::default()
+        };
+        let s = o
+            .resolve(&SceneDefaults::default(), &Limits::default())
+            .expect("valid settings");
+        assert_eq!(s.samples_per_pass, 8);
+        let d = SettingsOverrides {
+            spp: Some(64),
+            ..Default::default()
+        }
+        .resolve(&SceneDefaults::default(), &Limits::default())
+        .expect("valid settings");
+        assert_eq!(d.samples_per_pass, 64);
     }
 }
