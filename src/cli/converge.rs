@@ -15,8 +15,9 @@
 //! those settings, so later runs reuse them.
 //!
 //! Outputs: `convergence.csv` (scene, method, spp, seconds, rmse, relmse),
-//! `convergence.png` (RMSE against wall time, log-log, one line per method)
-//! and `convergence.md` (the table printed on standard output).
+//! `convergence.png` (RMSE against wall time, log-log, one line per method),
+//! `errors.png` (where each method's error is, at its last rung) and
+//! `convergence.md` (the tables printed on standard output).
 
 use std::error::Error;
 use std::fmt::Write as _;
@@ -403,6 +404,7 @@ pub fn run(args: ConvergeArgs) -> Result<(), Box<dyn Error>> {
     );
 
     let mut points = Vec::new();
+    let mut last_images = Vec::new();
     for m in &args.methods {
         let mut spent = 0.0;
         let mut spp = 1u32;
@@ -431,6 +433,7 @@ pub fn run(args: ConvergeArgs) -> Result<(), Box<dyn Error>> {
             });
             // The next rung takes about twice as long as this one.
             if spent + 2.0 * secs > args.budget || spp >= args.max_spp {
+                last_images.push((m.label.clone(), img));
                 break;
             }
             spp = spp.saturating_mul(2).min(args.max_spp);
@@ -447,20 +450,126 @@ pub fn run(args: ConvergeArgs) -> Result<(), Box<dyn Error>> {
     }
     write_file(&args.out.join("convergence.csv"), csv.as_bytes())?;
 
-    let table = table(&scene_name, &args, &reference, &points);
+    let mut table = table(&scene_name, &args, &reference, &points);
+    table.push_str(&error_share_table(&last_images, &reference.image));
     print!("{table}");
     write_file(&args.out.join("convergence.md"), table.as_bytes())?;
 
     let png = args.out.join("convergence.png");
     plot(&png, &scene_name, &args.methods, &points, reference.rmse)
         .map_err(|e| format!("{}: {e}", png.display()))?;
+    let maps = args.out.join("errors.png");
+    error_maps(&last_images, &reference.image)
+        .save(&maps)
+        .map_err(|e| format!("{}: {e}", maps.display()))?;
     eprintln!(
-        "wrote {}, {} and {}",
+        "wrote {}, {}, {} and {}",
         args.out.join("convergence.csv").display(),
         args.out.join("convergence.md").display(),
-        png.display()
+        png.display(),
+        maps.display()
     );
     Ok(())
+}
+
+/// Per-pixel squared error, the mean over the three channels.
+fn pixel_se(img: &Image, reference: &Image) -> Vec<f64> {
+    img.rgb
+        .chunks_exact(3)
+        .zip(reference.rgb.chunks_exact(3))
+        .map(|(a, r)| {
+            a.iter()
+                .zip(r)
+                .map(|(&x, &y)| (f64::from(x) - f64::from(y)).powi(2))
+                .sum::<f64>()
+                / 3.0
+        })
+        .collect()
+}
+
+/// How a method's squared error is spread over the image, at its last rung.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ErrorShare {
+    /// Share of the squared error in the 1 % of pixels with the most error.
+    pub worst_1pct: f64,
+    /// Share in the brightest 1 % of the reference's pixels (typically an
+    /// emitter the camera sees, whose edges are pixel-footprint noise that
+    /// no light-sampling estimator touches).
+    pub brightest_1pct: f64,
+    /// RMSE over the other 99 % of pixels (divided by all pixels, so it
+    /// adds to the brightest share's MSE).
+    pub rmse_without_brightest: f64,
+}
+
+pub fn error_share(img: &Image, reference: &Image) -> ErrorShare {
+    let se = pixel_se(img, reference);
+    let n = se.len().max(1);
+    let k = n.div_ceil(100);
+    let total: f64 = se.iter().sum();
+    let share = |part: f64| if total > 0.0 { part / total } else { 0.0 };
+    let mut sorted = se.clone();
+    sorted.sort_by(|a, b| b.total_cmp(a));
+    let worst: f64 = sorted.iter().take(k).sum();
+    let lum: Vec<f64> = reference
+        .rgb
+        .chunks_exact(3)
+        .map(|c| c.iter().map(|&v| f64::from(v)).sum::<f64>())
+        .collect();
+    let mut by_lum: Vec<usize> = (0..lum.len().min(se.len())).collect();
+    by_lum.sort_by(|&a, &b| lum[b].total_cmp(&lum[a]));
+    let bright: f64 = by_lum.iter().take(k).map(|&i| se[i]).sum();
+    ErrorShare {
+        worst_1pct: share(worst),
+        brightest_1pct: share(bright),
+        rmse_without_brightest: ((total - bright).max(0.0) / n as f64).sqrt(),
+    }
+}
+
+fn error_share_table(images: &[(String, Image)], reference: &Image) -> String {
+    let mut s = String::from(
+        "\nWhere the error is (each method's last rung; `errors.png` shows it, one row per method in this order: the image, then log10 of the per-pixel squared error from 1e-6, black, to 1, white):\n\n\
+         | method | squared error in the worst 1 % of pixels | in the brightest 1 % of the reference | RMSE without the brightest 1 % |\n\
+         |---|---:|---:|---:|\n",
+    );
+    for (label, img) in images {
+        let e = error_share(img, reference);
+        let _ = writeln!(
+            s,
+            "| {label} | {:.0} % | {:.0} % | {:.3e} |",
+            100.0 * e.worst_1pct,
+            100.0 * e.brightest_1pct,
+            e.rmse_without_brightest
+        );
+    }
+    s
+}
+
+/// One row per method: the image (tone-mapped `x / (1 + x)`, gamma 2.2)
+/// and its per-pixel squared error on a log scale (1e-6 black to 1 white).
+fn error_maps(images: &[(String, Image)], reference: &Image) -> image::RgbImage {
+    let (w, h) = (reference.width, reference.height);
+    let mut out = image::RgbImage::new(2 * w, h * images.len().max(1) as u32);
+    let tone = |v: f32| {
+        let v = f64::from(v.max(0.0));
+        ((v / (1.0 + v)).powf(1.0 / 2.2) * 255.0).round() as u8
+    };
+    for (row, (_, img)) in images.iter().enumerate() {
+        let se = pixel_se(img, reference);
+        for y in 0..h {
+            for x in 0..w {
+                let i = (y * w + x) as usize;
+                let oy = row as u32 * h + y;
+                if let Some(c) = img.rgb.get(3 * i..3 * i + 3) {
+                    out.put_pixel(x, oy, image::Rgb([tone(c[0]), tone(c[1]), tone(c[2])]));
+                }
+                let e = se.get(i).copied().unwrap_or(0.0);
+                let g = ((e.max(1e-12).log10() + 6.0) / 6.0).clamp(0.0, 1.0);
+                let g = (g * 255.0).round() as u8;
+                out.put_pixel(w + x, oy, image::Rgb([g, g, g]));
+            }
+        }
+    }
+    out
 }
 
 fn write_file(path: &Path, bytes: &[u8]) -> Result<(), Box<dyn Error>> {
@@ -491,10 +600,18 @@ fn reference(
         half,
         seed_b,
     )?;
+    // The cache key leaves out how the work is split (tile, pass length):
+    // it never changes a byte of the image (DESIGN.md section 3), so a new
+    // default split must not orphan a reference that took minutes.
+    let key = |s: &RenderSettings| RenderSettings {
+        tile: 0,
+        samples_per_pass: 0,
+        ..s.clone()
+    };
     let mut h = blake3::Hasher::new();
     h.update(scene_bytes);
-    h.update(serde_json::to_string(&sa)?.as_bytes());
-    h.update(serde_json::to_string(&sb)?.as_bytes());
+    h.update(serde_json::to_string(&key(&sa))?.as_bytes());
+    h.update(serde_json::to_string(&key(&sb))?.as_bytes());
     let hash = h.finalize().to_hex();
     let method = if sa.integrator == IntegratorKind::Reference {
         "bsdf".to_string()
@@ -535,7 +652,10 @@ fn reference(
             (a, b, seconds, true)
         }
         _ => {
-            eprintln!("rendering the reference: {description}");
+            eprintln!(
+                "rendering the reference: {description} -> {}",
+                path_a.display()
+            );
             let (a, ta, nfa) = r.render(&sa);
             let (b, tb, nfb) = r.render(&sb);
             warn_non_finite(nfa + nfb, "reference");
@@ -855,6 +975,34 @@ mod tests {
             ..a.clone()
         };
         assert!((error(&b, &a).rmse - 1.0).abs() < 1e-12);
+    }
+
+    #[test]
+    fn error_share_finds_where_the_error_is() {
+        // 10x20 pixels, pixels 0 and 1 bright in the reference (the
+        // brightest 1 % is 2 pixels).
+        let mut reference = Image {
+            width: 10,
+            height: 20,
+            rgb: vec![0.5; 600],
+        };
+        reference.rgb[..6].fill(20.0);
+        let mut img = reference.clone();
+        img.rgb[..3].fill(18.0);
+        let e = error_share(&img, &reference);
+        assert_eq!((e.worst_1pct, e.brightest_1pct), (1.0, 1.0));
+        assert_eq!(e.rmse_without_brightest, 0.0);
+        // The same error on every pixel (exact in f32): each 1 % holds 1 %.
+        let flat = Image {
+            rgb: reference.rgb.iter().map(|v| v + 0.125).collect(),
+            ..reference.clone()
+        };
+        let e = error_share(&flat, &reference);
+        assert!((e.worst_1pct - 0.01).abs() < 1e-9, "{e:?}");
+        assert!((e.brightest_1pct - 0.01).abs() < 1e-9, "{e:?}");
+        assert!((e.rmse_without_brightest - (0.99f64 * 0.015625).sqrt()).abs() < 1e-12);
+        let maps = error_maps(&[("a".into(), img), ("b".into(), flat)], &reference);
+        assert_eq!(maps.dimensions(), (20, 40));
     }
 
     #[test]
