@@ -83,7 +83,10 @@ impl Sphere {
         if disc < 0.0 {
             return None;
         }
-        let q = b + b.signum() * disc.sqrt();
+        // `copysign` is `signum() *` here (the root is not negative, a zero
+        // root makes `q` zero or `b` either way, NaN stays NaN) without
+        // signum's NaN test.
+        let q = b + disc.sqrt().copysign(b);
         if q == 0.0 {
             return None;
         }

@@ -81,12 +81,15 @@ pub fn sin_cos_2pi(u: f64) -> (f64, f64) {
                             + x2 * (1.0 / 479_001_600.0
                                 + x2 * (-1.0 / 87_178_291_200.0
                                     + x2 * (1.0 / 20_922_789_888_000.0))))))));
-    match q & 3 {
-        0 => (s, c),
-        1 => (c, -s),
-        2 => (-s, -c),
-        _ => (-c, s),
-    }
+    // Quadrant q & 3 is (s, c), (c, -s), (-s, -c), (-c, s): a swap on odd
+    // quadrants, then sign flips. Selected without a branch (a jump table on
+    // a random quadrant is mispredicted three times in four); flipping the
+    // sign bit is exactly negation.
+    let odd = (q as u64 & 1).wrapping_neg();
+    let (s, c) = (s.to_bits(), c.to_bits());
+    let (a, b) = ((s & !odd) | (c & odd), (c & !odd) | (s & odd));
+    let flip = |x: u64, neg: i64| f64::from_bits(x ^ ((neg as u64 & 1) << 63));
+    (flip(a, q >> 1), flip(b, (q + 1) >> 1))
 }
 
 impl Material {

@@ -34,7 +34,13 @@ fn render_pixel_sample(
     let mut stats = SampleStats::default();
     let mut sampler = pixel.sample(s);
     let [jx, jy] = sampler.next_2d();
-    let lens = sampler.next_2d();
+    // A pinhole never reads the lens dimensions (and the path sets its own
+    // dimension before it reads any).
+    let lens = if ctx.scene.camera.lens_radius <= 0.0 {
+        [0.0; 2]
+    } else {
+        sampler.next_2d()
+    };
     let ray = ctx.scene.camera.ray(
         f64::from(x) + jx,
         f64::from(y) + jy,

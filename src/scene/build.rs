@@ -81,6 +81,7 @@ impl Prim {
         }
     }
     /// Uniform point on the surface and its front normal.
+    #[inline]
     pub fn sample(&self, u: [f64; 2]) -> (DVec3, DVec3) {
         match self {
             Prim::Sphere(s) => s.sample(u),
@@ -156,6 +157,10 @@ pub struct Scene {
     pub portals: Vec<Portal>,
     pub lights: Vec<Light>,
     pub light_table: LightTable,
+    /// Per light: `1 / area` and the area density with the light choice,
+    /// `pmf / area` (0 for point lights), divided once here instead of at
+    /// every light sample.
+    light_densities: Vec<(f64, f64)>,
     pub chains: Chains,
     /// `E_Q` per portal: direct irradiance at the portal's centre from the
     /// lights in front of it (for the `naive` estimator).
@@ -434,6 +439,14 @@ impl Scene {
             });
         }
         let light_table = LightTable::new(&lights);
+        let light_densities = lights
+            .iter()
+            .enumerate()
+            .map(|(i, l)| match *l {
+                Light::Area { area, .. } => (1.0 / area, light_table.pmf(i) / area),
+                Light::Point { .. } => (0.0, 0.0),
+            })
+            .collect();
 
         let mut portals = Vec::with_capacity(desc.portals.len());
         for p in &desc.portals {
@@ -488,6 +501,7 @@ impl Scene {
             flat,
             portals,
             lights,
+            light_densities,
             light_table,
             chains: Chains::default(),
             portal_irradiance: Vec::new(),
@@ -662,16 +676,14 @@ impl Scene {
     pub fn sample_light(&self, light: usize, u: [f64; 2]) -> Option<LightPoint> {
         match *self.lights.get(light)? {
             Light::Area {
-                surface,
-                radiance,
-                area,
+                surface, radiance, ..
             } => {
                 let (p, n) = self.surfaces[surface as usize].prim.sample(u);
                 Some(LightPoint {
                     p,
                     n,
                     emission: radiance,
-                    pdf_area: 1.0 / area,
+                    pdf_area: self.light_densities[light].0,
                 })
             }
             Light::Point {
@@ -690,10 +702,9 @@ impl Scene {
     /// included).
     #[inline]
     pub fn light_pdf_area(&self, light: u32) -> f64 {
-        match self.lights.get(light as usize) {
-            Some(Light::Area { area, .. }) => self.light_table.pmf(light as usize) / area,
-            _ => 0.0,
-        }
+        self.light_densities
+            .get(light as usize)
+            .map_or(0.0, |&(_, pdf)| pdf)
     }
 
     /// Whether some point of the light may lie in front of portal `q`.

@@ -108,6 +108,17 @@ impl Segment {
         true
     }
 
+    /// [`Segment::new`] without rewriting the chain, which only
+    /// `chain[..len]` is ever read of.
+    #[inline]
+    pub fn reset(&mut self) {
+        self.len = 0;
+        self.first_dist = 0.0;
+        self.first_cos = 0.0;
+        self.virtual_len = 0.0;
+        self.scale = 1.0;
+    }
+
     #[inline]
     pub fn travel(&mut self, t: f64) {
         self.virtual_len += t * self.scale;

@@ -125,7 +125,7 @@ pub fn radiance(
             break;
         }
         prev = (ctx.tech.light_sampling && !bs.delta).then_some(Previous { vertex });
-        seg = Segment::new();
+        seg.reset();
         ray = spawn(hit.p, hit.n, bs.wi);
     }
     l
