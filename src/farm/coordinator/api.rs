@@ -266,6 +266,31 @@ fn lookup_job<T>(s: &Shared, id: &str, f: impl FnOnce(&JobEntry) -> T) -> ApiRes
         .ok_or_else(|| ApiError::NotFound(format!("no job {id}")))
 }
 
+/// A JSON answer serialised into a `Vec` of about the right size. axum's
+/// `Json` writes through a `BytesMut` writer that starts at 128 bytes and
+/// checks its capacity on every piece; the lease and result replies of the
+/// worker's hot path carry kilobytes of JSON per request.
+fn json_sized<T: serde::Serialize>(v: &T, size_hint: usize) -> Response {
+    let mut buf = Vec::with_capacity(size_hint);
+    match serde_json::to_writer(&mut buf, v) {
+        Ok(()) => (
+            [(
+                header::CONTENT_TYPE,
+                HeaderValue::from_static("application/json"),
+            )],
+            buf,
+        )
+            .into_response(),
+        Err(e) => {
+            ApiError::Unavailable(format!("could not encode the answer: {e}")).into_response()
+        }
+    }
+}
+
+/// Room for one lease's JSON (about 450 bytes with a 64-character scene
+/// hash; a guess only sizes the first allocation).
+const LEASE_JSON_BYTES: usize = 512;
+
 fn job_response(status: StatusCode, job: Job) -> Response {
     let loc = format!("/v1/jobs/{}", job.id);
     let mut r = (status, axum::Json(job)).into_response();
@@ -940,7 +965,8 @@ pub async fn lease_batch(
     if leases.is_empty() {
         return Ok(StatusCode::NO_CONTENT.into_response());
     }
-    Ok(axum::Json(LeaseBatch { leases }).into_response())
+    let hint = 16 + leases.len() * LEASE_JSON_BYTES;
+    Ok(json_sized(&LeaseBatch { leases }, hint))
 }
 
 /// A scene's canonical JSON description, by content hash.
@@ -1144,7 +1170,7 @@ pub async fn submit_results(
     RawQuery(q): RawQuery,
     headers: HeaderMap,
     body: Body,
-) -> ApiResult<axum::Json<ResultBatchReply>> {
+) -> ApiResult<Response> {
     let mut worker_id = None;
     let mut want = 0u32;
     for (k, v) in query_pairs(&q) {
@@ -1290,7 +1316,8 @@ pub async fn submit_results(
         Some(w) => lease_units(&s, w, want, false).await,
         None => Vec::new(),
     };
-    Ok(axum::Json(ResultBatchReply { results, leases }))
+    let hint = 32 + results.len() * 96 + leases.len() * LEASE_JSON_BYTES;
+    Ok(json_sized(&ResultBatchReply { results, leases }, hint))
 }
 
 /// Report that a unit failed to render; it returns to the queue. Repeated

@@ -7,7 +7,7 @@
 //! before any refinement (a quick full preview).
 
 use std::cmp::Reverse;
-use std::collections::{BTreeMap, BTreeSet, HashMap};
+use std::collections::{BTreeMap, BTreeSet, BinaryHeap, HashMap};
 use std::ops::Range;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicU64, Ordering};
@@ -47,7 +47,12 @@ pub fn new_id(prefix: &str) -> String {
     );
     h.update(&std::process::id().to_le_bytes());
     let hex = h.finalize().to_hex();
-    format!("{prefix}{}", &hex.as_str()[..20])
+    // Pushed, not `format!`ted: an id per lease, and the formatting
+    // machinery cost more than the hash.
+    let mut id = String::with_capacity(prefix.len() + 20);
+    id.push_str(prefix);
+    id.push_str(&hex.as_str()[..20]);
+    id
 }
 
 #[derive(Debug, Clone, Copy)]
@@ -409,6 +414,17 @@ pub struct Scheduler {
     pub cfg: SchedConfig,
     pub jobs: HashMap<String, JobEntry>,
     leases: HashMap<String, LeaseEntry>,
+    /// Every deadline a lease was given (at grant and at each heartbeat),
+    /// earliest first. An entry whose lease has since been extended, ended
+    /// or forgotten is dropped when it comes up, so [`Scheduler::reap`]
+    /// touches only the deadlines that passed instead of every lease record
+    /// (records of dead leases are kept for many minutes: hundreds of
+    /// thousands of them at thousands of units a second).
+    deadlines: BinaryHeap<Reverse<(Instant, String)>>,
+    /// When each lease record becomes forgettable (its issue time plus the
+    /// retention), earliest first; a record still live then is looked at
+    /// again one retention later.
+    forget: BinaryHeap<Reverse<(Instant, String)>>,
     pub workers: HashMap<String, WorkerEntry>,
     pub idempotency: HashMap<String, String>,
     pub next_seq: u64,
@@ -424,6 +440,8 @@ impl Scheduler {
             cfg,
             jobs: HashMap::new(),
             leases: HashMap::new(),
+            deadlines: BinaryHeap::new(),
+            forget: BinaryHeap::new(),
             workers: HashMap::new(),
             idempotency: HashMap::new(),
             next_seq: 1,
@@ -476,9 +494,14 @@ impl Scheduler {
         id
     }
 
-    /// Hands out the next unit for `worker_id`: highest priority first,
-    /// then oldest job, then lowest unit index (earliest pass).
-    pub fn lease(&mut self, worker_id: &str, now: Instant) -> Option<Granted> {
+    /// How long a dead lease's record is kept, so a late result for it
+    /// still finds its unit.
+    fn retention(&self) -> Duration {
+        self.cfg.lease * 20 + Duration::from_secs(60)
+    }
+
+    /// Notes that `worker_id` called.
+    fn touch_worker(&mut self, worker_id: &str, now: Instant) {
         match self.workers.get_mut(worker_id) {
             Some(w) => w.last_seen = now,
             // Workers survive a coordinator restart; take them back as is.
@@ -489,22 +512,33 @@ impl Scheduler {
                 );
             }
         }
+    }
+
+    /// The job `worker_id` should take its next unit from: highest
+    /// priority first, then oldest, among those with open units that have
+    /// not kept the worker off.
+    fn pick_job(&self, worker_id: &str) -> Option<String> {
         let max_wf = self.cfg.max_worker_failures;
-        let job_id = self
-            .jobs
-            .values()
-            .filter(|j| matches!(j.state, JobState::Queued | JobState::Running))
-            .filter(|j| {
-                j.run.as_ref().is_some_and(|r| {
-                    !r.open.is_empty()
-                        && r.worker_failures.get(worker_id).copied().unwrap_or(0) < max_wf
+        Some(
+            self.jobs
+                .values()
+                .filter(|j| matches!(j.state, JobState::Queued | JobState::Running))
+                .filter(|j| {
+                    j.run.as_ref().is_some_and(|r| {
+                        !r.open.is_empty()
+                            && r.worker_failures.get(worker_id).copied().unwrap_or(0) < max_wf
+                    })
                 })
-            })
-            .min_by_key(|j| (Reverse(j.priority), j.seq))?
-            .id
-            .clone();
+                .min_by_key(|j| (Reverse(j.priority), j.seq))?
+                .id
+                .clone(),
+        )
+    }
+
+    /// Leases the lowest open unit (earliest pass) of `job_id`.
+    fn grant(&mut self, job_id: &str, worker_id: &str, now: Instant) -> Option<Granted> {
         let lease_ms = self.cfg.lease.as_millis() as u64;
-        let job = self.jobs.get_mut(&job_id)?;
+        let job = self.jobs.get_mut(job_id)?;
         let run = job.run.as_mut()?;
         let unit = run.open.pop_first()?;
         let (rect, samples) = run.layout.unit(unit)?;
@@ -520,11 +554,11 @@ impl Scheduler {
             job.state = JobState::Running;
             let t = now_ms();
             job.started_ms.get_or_insert(t);
-            started = Some((job_id.clone(), t));
+            started = Some((job_id.to_string(), t));
         }
         let lease = Lease {
             lease_id: lease_id.clone(),
-            job_id: job_id.clone(),
+            job_id: job_id.to_string(),
             scene_hash: job.scene_hash.clone(),
             settings: job.settings.clone(),
             unit,
@@ -536,32 +570,51 @@ impl Scheduler {
             deadline_ms: now_ms() + lease_ms,
             lease_ms,
         };
+        let deadline = now + self.cfg.lease;
+        self.deadlines.push(Reverse((deadline, lease_id.clone())));
+        self.forget
+            .push(Reverse((now + self.retention(), lease_id.clone())));
         self.leases.insert(
             lease_id,
             LeaseEntry {
-                job_id: job_id.clone(),
+                job_id: job_id.to_string(),
                 unit,
                 worker_id: worker_id.to_string(),
-                deadline: now + self.cfg.lease,
+                deadline,
                 live: true,
                 issued: now,
             },
         );
         inc(&self.metrics.units_leased, 1);
         if started.is_some() {
-            self.emit_state(&job_id);
+            self.emit_state(job_id);
         }
         Some(Granted { lease, started })
     }
 
+    /// Hands out the next unit for `worker_id`: highest priority first,
+    /// then oldest job, then lowest unit index (earliest pass).
+    pub fn lease(&mut self, worker_id: &str, now: Instant) -> Option<Granted> {
+        self.lease_many(worker_id, 1, now).pop()
+    }
+
     /// Up to `max` units for `worker_id`, each with its own lease, in the
-    /// order [`Scheduler::lease`] hands them out.
+    /// order [`Scheduler::lease`] hands them out. The job is chosen once
+    /// and kept until it has no open unit left (granting a unit changes no
+    /// job's priority or age, so this is the order one-by-one leasing
+    /// gives).
     pub fn lease_many(&mut self, worker_id: &str, max: u32, now: Instant) -> Vec<Granted> {
-        let mut out = Vec::new();
+        self.touch_worker(worker_id, now);
+        let mut out = Vec::with_capacity((max as usize).min(256));
         while out.len() < max as usize {
-            match self.lease(worker_id, now) {
-                Some(g) => out.push(g),
-                None => break,
+            let Some(job_id) = self.pick_job(worker_id) else {
+                break;
+            };
+            while out.len() < max as usize {
+                match self.grant(&job_id, worker_id, now) {
+                    Some(g) => out.push(g),
+                    None => break,
+                }
             }
         }
         out
@@ -607,6 +660,8 @@ impl Scheduler {
         if let Some(e) = self.leases.get_mut(lease_id) {
             e.deadline = now + lease_dur;
             e.live = true;
+            self.deadlines
+                .push(Reverse((now + lease_dur, lease_id.to_string())));
         }
         Some(HeartbeatReply {
             deadline_ms: now_ms() + lease_dur.as_millis() as u64,
@@ -722,11 +777,12 @@ impl Scheduler {
         unit: u32,
         tile: &TileBuffer,
     ) -> MergeOutcome {
-        let mut by = None;
-        if let Some(l) = self.leases.get_mut(lease_id) {
+        // Borrowed beside `self.jobs` and `self.workers` (distinct fields),
+        // so the worker id is not copied per unit.
+        let lease = self.leases.get_mut(lease_id).map(|l| {
             l.live = false;
-            by = Some((l.worker_id.clone(), l.issued));
-        }
+            &*l
+        });
         let Some(job) = self.jobs.get_mut(job_id) else {
             return MergeOutcome::Discarded;
         };
@@ -745,10 +801,10 @@ impl Scheduler {
         inc(&m.units_completed, 1);
         inc(&m.samples, unit_samples);
         inc(&m.rays, tile.rays);
-        if let Some((worker_id, issued)) = by {
-            let took = issued.elapsed();
+        if let Some(l) = lease {
+            let took = l.issued.elapsed();
             m.unit_seconds.observe(took);
-            let name = match self.workers.get_mut(&worker_id) {
+            let name = match self.workers.get_mut(&l.worker_id) {
                 Some(w) => {
                     w.units_done += 1;
                     w.samples_done += unit_samples;
@@ -757,35 +813,45 @@ impl Scheduler {
                         let r = unit_samples as f64 / secs;
                         w.rate = Some(w.rate.map_or(r, |old| 0.7 * old + 0.3 * r));
                     }
-                    w.name.clone()
+                    Some(&w.name)
                 }
-                None => String::new(),
+                None => None,
             };
-            let e = job.rendered_by.entry(worker_id).or_insert((name, 0));
-            e.1 += 1;
+            match job.rendered_by.get_mut(&l.worker_id) {
+                Some(e) => e.1 += 1,
+                None => {
+                    let name = name.cloned().unwrap_or_default();
+                    job.rendered_by.insert(l.worker_id.clone(), (name, 1));
+                }
+            }
         }
         let complete = job.units_done >= job.units_total;
-        let progress = job.progress();
-        let rect = tile.rect;
-        let samples = job
-            .run
-            .as_ref()
-            .and_then(|r| r.layout.unit(unit))
-            .map(|(_, s)| SampleRange {
-                start: s.start,
-                end: s.end,
-            })
-            .unwrap_or(SampleRange { start: 0, end: 0 });
-        self.emit(JobEvent::Unit {
-            job_id: job_id.to_string(),
-            unit,
-            rect,
-            samples,
-        });
-        self.emit(JobEvent::Progress {
-            job_id: job_id.to_string(),
-            progress,
-        });
+        // Events are built only for someone to hear them (an event stream
+        // or the dashboard); with nobody listening they cost two
+        // allocations and a progress estimate per unit for nothing.
+        if self.events.receiver_count() > 0 {
+            let progress = job.progress();
+            let rect = tile.rect;
+            let samples = job
+                .run
+                .as_ref()
+                .and_then(|r| r.layout.unit(unit))
+                .map(|(_, s)| SampleRange {
+                    start: s.start,
+                    end: s.end,
+                })
+                .unwrap_or(SampleRange { start: 0, end: 0 });
+            self.emit(JobEvent::Unit {
+                job_id: job_id.to_string(),
+                unit,
+                rect,
+                samples,
+            });
+            self.emit(JobEvent::Progress {
+                job_id: job_id.to_string(),
+                progress,
+            });
+        }
         if complete {
             return MergeOutcome::Merged(self.finish(job_id, JobState::Completed, None));
         }
@@ -826,14 +892,28 @@ impl Scheduler {
     }
 
     /// Returns the units of expired leases to the queue; forgets lease
-    /// records long dead. Returns jobs failed by repeated expiry.
+    /// records long dead. Returns jobs failed by repeated expiry. Costs the
+    /// deadlines and records that came due, not every lease record.
     pub fn reap(&mut self, now: Instant) -> Vec<Finished> {
-        let expired: Vec<String> = self
-            .leases
-            .iter()
-            .filter(|(_, l)| l.live && l.deadline <= now)
-            .map(|(id, _)| id.clone())
-            .collect();
+        let mut expired = Vec::new();
+        while self
+            .deadlines
+            .peek()
+            .is_some_and(|Reverse((d, _))| *d <= now)
+        {
+            let Some(Reverse((_, id))) = self.deadlines.pop() else {
+                break;
+            };
+            // Extended since (a later entry stands for it), ended or
+            // forgotten: nothing to do.
+            if self
+                .leases
+                .get(&id)
+                .is_some_and(|l| l.live && l.deadline <= now)
+            {
+                expired.push(id);
+            }
+        }
         let mut out = Vec::new();
         for id in expired {
             if let Some(l) = self.end_lease(&id) {
@@ -845,9 +925,17 @@ impl Scheduler {
             }
         }
         // Dead leases are kept a while so late results still land.
-        let keep = self.cfg.lease * 20 + Duration::from_secs(60);
-        self.leases
-            .retain(|_, l| l.live || now.saturating_duration_since(l.issued) < keep);
+        let keep = self.retention();
+        while self.forget.peek().is_some_and(|Reverse((t, _))| *t <= now) {
+            let Some(Reverse((_, id))) = self.forget.pop() else {
+                break;
+            };
+            if self.leases.get(&id).is_some_and(|l| l.live) {
+                self.forget.push(Reverse((now + keep, id)));
+            } else {
+                self.leases.remove(&id);
+            }
+        }
         let stale = Duration::from_secs(3600);
         self.workers
             .retain(|_, w| now.saturating_duration_since(w.last_seen) < stale);
@@ -923,5 +1011,145 @@ impl Scheduler {
     /// Number of live leases (for tests and metrics).
     pub fn live_leases(&self) -> usize {
         self.leases.values().filter(|l| l.live).count()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::render::{Limits, SettingsOverrides};
+    use crate::scene::model::SceneDefaults;
+
+    /// A job of `w x h` pixels in 4x4 tiles, one pass.
+    fn job(sched: &Scheduler, id: &str, priority: i32, w: u32, h: u32) -> JobEntry {
+        let settings = SettingsOverrides {
+            width: Some(w),
+            height: Some(h),
+            tile: Some(4),
+            spp: Some(1),
+            ..Default::default()
+        }
+        .resolve(&SceneDefaults::default(), &Limits::default())
+        .expect("valid settings");
+        JobEntry::new(NewJob {
+            id: id.into(),
+            seq: sched.next_seq,
+            name: id.into(),
+            priority,
+            scene_hash: "h".into(),
+            scene_json: Arc::new(Vec::new()),
+            settings,
+            created_ms: 0,
+            idempotency_key: None,
+            request_hash: None,
+        })
+    }
+
+    fn sched(lease: Duration) -> Scheduler {
+        Scheduler::new(SchedConfig {
+            lease,
+            ..SchedConfig::default()
+        })
+    }
+
+    #[test]
+    fn a_batch_takes_units_in_the_order_single_leases_would() {
+        let now = Instant::now();
+        let mut a = sched(Duration::from_secs(30));
+        let mut b = sched(Duration::from_secs(30));
+        for s in [&mut a, &mut b] {
+            // Two units in the old low-priority job, three in the new high one.
+            let j = job(s, "low", 0, 8, 4);
+            s.add_job(j);
+            let j = job(s, "high", 5, 12, 4);
+            s.add_job(j);
+        }
+        let batch: Vec<(String, u32)> = a
+            .lease_many("w", 4, now)
+            .into_iter()
+            .map(|g| (g.lease.job_id, g.lease.unit))
+            .collect();
+        let singles: Vec<(String, u32)> = (0..4)
+            .filter_map(|_| b.lease("w", now))
+            .map(|g| (g.lease.job_id, g.lease.unit))
+            .collect();
+        assert_eq!(batch, singles);
+        let want: Vec<(String, u32)> = vec![
+            ("high".into(), 0),
+            ("high".into(), 1),
+            ("high".into(), 2),
+            ("low".into(), 0),
+        ];
+        assert_eq!(batch, want);
+        assert_eq!(a.lease_many("w", 4, now).len(), 1, "one unit was left");
+        assert!(a.lease("w", now).is_none());
+    }
+
+    #[test]
+    fn reap_expires_only_passed_deadlines_and_heartbeats_extend_them() {
+        let t0 = Instant::now();
+        let lease = Duration::from_secs(10);
+        let mut s = sched(lease);
+        let j = job(&s, "j", 0, 8, 4);
+        s.add_job(j);
+        let a = s.lease("w", t0).expect("unit 0").lease.lease_id;
+        let b = s.lease("w", t0).expect("unit 1").lease.lease_id;
+        // `a` is heartbeated half-way; `b` is not.
+        let hb = s.heartbeat(&a, t0 + lease / 2).expect("known lease");
+        assert!(!hb.cancel);
+        assert!(s.reap(t0 + lease - Duration::from_millis(1)).is_empty());
+        assert_eq!(s.live_leases(), 2);
+        s.reap(t0 + lease);
+        assert_eq!(s.live_leases(), 1, "b expired, a was extended");
+        assert_eq!(s.metrics.units_expired.load(Ordering::Relaxed), 1);
+        // b's unit is open again and leased next.
+        assert_eq!(s.lease("w2", t0 + lease).map(|g| g.lease.unit), Some(1));
+        s.reap(t0 + lease / 2 + lease);
+        assert_eq!(
+            s.metrics.units_expired.load(Ordering::Relaxed),
+            2,
+            "a expired at its extended deadline"
+        );
+        // An expired lease's record is kept, so its late result still lands.
+        assert!(matches!(s.result_target(&b), ResultTarget::Open { .. }));
+    }
+
+    #[test]
+    fn dead_lease_records_are_forgotten_after_the_retention_live_ones_are_not() {
+        let t0 = Instant::now();
+        let lease = Duration::from_secs(1);
+        let mut s = sched(lease);
+        let keep = s.retention();
+        let j = job(&s, "j", 0, 8, 4);
+        s.add_job(j);
+        let done = s.lease("w", t0).expect("unit 0").lease.lease_id;
+        let held = s.lease("w", t0).expect("unit 1").lease.lease_id;
+        let ResultTarget::Open {
+            job_id, unit, rect, ..
+        } = s.result_target(&done)
+        else {
+            panic!("open unit expected");
+        };
+        let mut tile = TileBuffer::new(rect);
+        for p in &mut tile.pixels {
+            p.count = 1;
+        }
+        assert!(matches!(
+            s.merge(&done, &job_id, unit, &tile),
+            MergeOutcome::Merged(None)
+        ));
+        // `held` stays live by heartbeats all along.
+        let mut t = t0;
+        while t < t0 + keep + keep / 2 {
+            t += lease / 2;
+            assert!(!s.heartbeat(&held, t).expect("still known").cancel);
+            s.reap(t);
+            if t < t0 + keep {
+                assert_eq!(s.result_target(&done), ResultTarget::Duplicate);
+            }
+        }
+        assert_eq!(s.result_target(&done), ResultTarget::Unknown, "forgotten");
+        assert!(matches!(s.result_target(&held), ResultTarget::Open { .. }));
+        assert_eq!(s.live_leases(), 1);
     }
 }
