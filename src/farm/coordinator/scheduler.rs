@@ -45,7 +45,10 @@ pub fn new_id(prefix: &str) -> String {
             .unwrap_or(0)
             .to_le_bytes(),
     );
-    h.update(&std::process::id().to_le_bytes());
+    // The process id once: `getpid` is a system call each time (glibc no
+    // longer caches it), and this runs once per lease.
+    static PID: std::sync::OnceLock<u32> = std::sync::OnceLock::new();
+    h.update(&PID.get_or_init(std::process::id).to_le_bytes());
     let hex = h.finalize().to_hex();
     // Pushed, not `format!`ted: an id per lease, and the formatting
     // machinery cost more than the hash.
