@@ -7,7 +7,7 @@
 //! before any refinement (a quick full preview).
 
 use std::cmp::Reverse;
-use std::collections::{BTreeMap, BTreeSet, BinaryHeap, HashMap};
+use std::collections::{BTreeMap, BTreeSet, BinaryHeap, HashMap, HashSet};
 use std::ops::Range;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicU64, Ordering};
@@ -417,6 +417,10 @@ pub struct Scheduler {
     pub cfg: SchedConfig,
     pub jobs: HashMap<String, JobEntry>,
     leases: HashMap<String, LeaseEntry>,
+    /// The ids of the leases whose record says `live`: what the worker
+    /// list, the live-lease gauge and a job's end look at, without walking
+    /// the records of dead leases (kept for minutes, see `forget`).
+    live_ids: HashSet<String>,
     /// Every deadline a lease was given (at grant and at each heartbeat),
     /// earliest first. An entry whose lease has since been extended, ended
     /// or forgotten is dropped when it comes up, so [`Scheduler::reap`]
@@ -443,6 +447,7 @@ impl Scheduler {
             cfg,
             jobs: HashMap::new(),
             leases: HashMap::new(),
+            live_ids: HashSet::new(),
             deadlines: BinaryHeap::new(),
             forget: BinaryHeap::new(),
             workers: HashMap::new(),
@@ -577,6 +582,7 @@ impl Scheduler {
         self.deadlines.push(Reverse((deadline, lease_id.clone())));
         self.forget
             .push(Reverse((now + self.retention(), lease_id.clone())));
+        self.live_ids.insert(lease_id.clone());
         self.leases.insert(
             lease_id,
             LeaseEntry {
@@ -663,6 +669,7 @@ impl Scheduler {
         if let Some(e) = self.leases.get_mut(lease_id) {
             e.deadline = now + lease_dur;
             e.live = true;
+            self.live_ids.insert(lease_id.to_string());
             self.deadlines
                 .push(Reverse((now + lease_dur, lease_id.to_string())));
         }
@@ -679,6 +686,7 @@ impl Scheduler {
         let was_live = l.live;
         l.live = false;
         let l = l.clone();
+        self.live_ids.remove(lease_id);
         if !was_live {
             return Some(l);
         }
@@ -782,6 +790,7 @@ impl Scheduler {
     ) -> MergeOutcome {
         // Borrowed beside `self.jobs` and `self.workers` (distinct fields),
         // so the worker id is not copied per unit.
+        self.live_ids.remove(lease_id);
         let lease = self.leases.get_mut(lease_id).map(|l| {
             l.live = false;
             &*l
@@ -883,9 +892,15 @@ impl Scheduler {
             film,
         };
         // Leases of the job are dead; results for them are discarded.
-        for l in self.leases.values_mut().filter(|l| l.job_id == id) {
-            l.live = false;
-        }
+        let leases = &mut self.leases;
+        self.live_ids.retain(|lid| match leases.get_mut(lid) {
+            Some(l) if l.job_id == id => {
+                l.live = false;
+                false
+            }
+            Some(_) => true,
+            None => false,
+        });
         self.emit_state(id);
         Some(fin)
     }
@@ -949,7 +964,7 @@ impl Scheduler {
     /// offline.
     pub fn worker_views(&self, now: Instant, offline_after: Duration) -> Vec<WorkerView> {
         let mut current: HashMap<&str, Vec<CurrentUnit>> = HashMap::new();
-        for l in self.leases.values().filter(|l| l.live) {
+        for l in self.live_ids.iter().filter_map(|id| self.leases.get(id)) {
             let Some((rect, samples)) = self
                 .jobs
                 .get(&l.job_id)
@@ -1013,7 +1028,7 @@ impl Scheduler {
 
     /// Number of live leases (for tests and metrics).
     pub fn live_leases(&self) -> usize {
-        self.leases.values().filter(|l| l.live).count()
+        self.live_ids.len()
     }
 }
 
@@ -1046,6 +1061,17 @@ mod tests {
             idempotency_key: None,
             request_hash: None,
         })
+    }
+
+    /// `live_ids` names exactly the records that say `live`.
+    fn check_live(s: &Scheduler) {
+        let live: HashSet<String> = s
+            .leases
+            .iter()
+            .filter(|(_, l)| l.live)
+            .map(|(id, _)| id.clone())
+            .collect();
+        assert_eq!(live, s.live_ids);
     }
 
     fn sched(lease: Duration) -> Scheduler {
@@ -1104,6 +1130,7 @@ mod tests {
         assert_eq!(s.live_leases(), 2);
         s.reap(t0 + lease);
         assert_eq!(s.live_leases(), 1, "b expired, a was extended");
+        check_live(&s);
         assert_eq!(s.metrics.units_expired.load(Ordering::Relaxed), 1);
         // b's unit is open again and leased next.
         assert_eq!(s.lease("w2", t0 + lease).map(|g| g.lease.unit), Some(1));
@@ -1115,6 +1142,16 @@ mod tests {
         );
         // An expired lease's record is kept, so its late result still lands.
         assert!(matches!(s.result_target(&b), ResultTarget::Open { .. }));
+        check_live(&s);
+        // The unit leased to w2 is held until its job ends.
+        let views = s.worker_views(t0 + lease, lease);
+        let current: usize = views.iter().map(|v| v.current.len()).sum();
+        assert_eq!(current, 1);
+        assert!(s.cancel("j").is_some());
+        assert_eq!(s.live_leases(), 0, "a job's end kills its leases");
+        check_live(&s);
+        let views = s.worker_views(t0 + lease, lease);
+        assert!(views.iter().all(|v| v.current.is_empty()));
     }
 
     #[test]
@@ -1154,5 +1191,6 @@ mod tests {
         assert_eq!(s.result_target(&done), ResultTarget::Unknown, "forgotten");
         assert!(matches!(s.result_target(&held), ResultTarget::Open { .. }));
         assert_eq!(s.live_leases(), 1);
+        check_live(&s);
     }
 }
