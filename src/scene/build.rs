@@ -210,12 +210,14 @@ impl Flat {
     }
 
     /// Whether the ray may meet a primitive before `t_max`. Conservative: a
-    /// direction with a zero component (its inverse infinite, where the slab
-    /// test can make NaN) always may.
+    /// direction with a zero, subnormal or NaN component (its inverse may be
+    /// infinite, where the slab test can make NaN) always may. Testing `d`
+    /// rather than the inverse keeps the test off the division's latency,
+    /// and every component at least `MIN_POSITIVE` has a finite inverse.
     #[inline(always)]
     fn may_hit(&self, ray: &Ray, t_max: f64) -> bool {
-        let inv = DVec3::ONE / ray.d;
-        !inv.is_finite() || self.bounds.hit(ray.o, inv, t_max)
+        let normal = ray.d.abs().cmpge(DVec3::splat(f64::MIN_POSITIVE)).all();
+        !normal || self.bounds.hit(ray.o, DVec3::ONE / ray.d, t_max)
     }
 
     /// Index of the nearest hit nearer than `*best_t`, which it lowers to
