@@ -77,13 +77,9 @@ pub fn to_fixed(c: f64) -> i64 {
         // and so is the fraction `y - t` (Sterbenz; 0 once |y| >= 2^52).
         let t = y as i64;
         let frac = y - t as f64;
-        if frac >= 0.5 {
-            t + 1
-        } else if frac <= -0.5 {
-            t - 1
-        } else {
-            t
-        }
+        // Branch-free: the fraction is random, and a branch on it was a
+        // third of the tracer's mispredictions.
+        t + i64::from(frac >= 0.5) - i64::from(frac <= -0.5)
     } else {
         // Past 2^62 every f64 is an integer; `as` saturates.
         y as i64
