@@ -552,9 +552,10 @@ paths:
       - worker
       summary: |-
         Submit a unit's result: the binary `TileBuffer` encoding (little-endian:
-        magic `PFT1`, rect, ray count, non-finite count, per pixel three i128
-        fixed-point sums and a u32 count, then the non-finite samples). Answered
-        only once the result is durable.
+        magic, rect, ray count, non-finite count, per pixel the fixed-point sums
+        and the sample count, then the non-finite samples; `PFT2` writes the
+        pixels compactly, `PFT1` at fixed width, see `render::film::TileEncoding`).
+        Answered only once the result is durable.
       operationId: submit_result
       parameters:
       - name: id

@@ -1011,9 +1011,10 @@ pub async fn heartbeat(
 }
 
 /// Submit a unit's result: the binary `TileBuffer` encoding (little-endian:
-/// magic `PFT1`, rect, ray count, non-finite count, per pixel three i128
-/// fixed-point sums and a u32 count, then the non-finite samples). Answered
-/// only once the result is durable.
+/// magic, rect, ray count, non-finite count, per pixel the fixed-point sums
+/// and the sample count, then the non-finite samples; `PFT2` writes the
+/// pixels compactly, `PFT1` at fixed width, see `render::film::TileEncoding`).
+/// Answered only once the result is durable.
 #[utoipa::path(put, path = "/v1/worker/leases/{id}/result", tag = "worker",
     params(("id" = String, Path, description = "Lease id")),
     request_body(content = Vec<u8>, content_type = "application/octet-stream", description = "TileBuffer::encode bytes"),
