@@ -416,7 +416,15 @@ pub enum MergeOutcome {
 pub struct Scheduler {
     pub cfg: SchedConfig,
     pub jobs: HashMap<String, JobEntry>,
-    leases: HashMap<String, LeaseEntry>,
+    /// Lease records, boxed and keyed with a fast hash: at thousands of
+    /// units a second the map holds hundreds of thousands of records (dead
+    /// ones are kept for late results), and each time it doubles every
+    /// entry is rehashed and moved under the scheduler lock. Unboxed
+    /// (~120-byte buckets, SipHash) that stalled every request for 10-30 ms
+    /// at 57 k records; boxed with foldhash a bucket is a key and a
+    /// pointer. Only the coordinator mints the keys a peer can insert, so a
+    /// hash that is not DoS-resistant costs nothing here.
+    leases: HashMap<String, Box<LeaseEntry>, foldhash::fast::RandomState>,
     /// The ids of the leases whose record says `live`: what the worker
     /// list, the live-lease gauge and a job's end look at, without walking
     /// the records of dead leases (kept for minutes, see `forget`).
@@ -446,7 +454,7 @@ impl Scheduler {
         Scheduler {
             cfg,
             jobs: HashMap::new(),
-            leases: HashMap::new(),
+            leases: HashMap::default(),
             live_ids: HashSet::new(),
             deadlines: BinaryHeap::new(),
             forget: BinaryHeap::new(),
@@ -585,14 +593,14 @@ impl Scheduler {
         self.live_ids.insert(lease_id.clone());
         self.leases.insert(
             lease_id,
-            LeaseEntry {
+            Box::new(LeaseEntry {
                 job_id: job_id.to_string(),
                 unit,
                 worker_id: worker_id.to_string(),
                 deadline,
                 live: true,
                 issued: now,
-            },
+            }),
         );
         inc(&self.metrics.units_leased, 1);
         if started.is_some() {
@@ -633,7 +641,7 @@ impl Scheduler {
     /// taken back; otherwise the worker is told to stop.
     pub fn heartbeat(&mut self, lease_id: &str, now: Instant) -> Option<HeartbeatReply> {
         let lease_dur = self.cfg.lease;
-        let l = self.leases.get(lease_id)?.clone();
+        let l = LeaseEntry::clone(self.leases.get(lease_id)?);
         if let Some(w) = self.workers.get_mut(&l.worker_id) {
             w.last_seen = now;
         }
@@ -685,7 +693,7 @@ impl Scheduler {
         let l = self.leases.get_mut(lease_id)?;
         let was_live = l.live;
         l.live = false;
-        let l = l.clone();
+        let l = LeaseEntry::clone(l);
         self.live_ids.remove(lease_id);
         if !was_live {
             return Some(l);
