@@ -352,8 +352,13 @@ fn drive(browser_ws: &str, dashboard: &str, shot: &Path) {
                    rects: e.filter(n => n.includes('x0=')).length}; })()",
     );
     eprintln!("image fetches: {fetches}");
+    // Whole fetches happen on selecting the job, at its end, and when more
+    // than MAX_QUEUED_RECTS (48, app.js) rectangles queue up because the
+    // browser falls behind (a loaded machine): at most one per 49 units.
     let whole = fetches["whole"].as_u64().unwrap_or(u64::MAX);
-    assert!(whole <= 3, "whole-image fetches: {fetches}");
+    let rects = fetches["rects"].as_u64().unwrap_or(0);
+    assert!(whole <= 2 + 320 / 49, "whole-image fetches: {fetches}");
+    assert!(rects > 4 * whole, "rectangles, not whole images: {fetches}");
 
     let shot_png = p.call(
         "Page.captureScreenshot",
