@@ -462,6 +462,14 @@ struct ClosedRun {
     busy: Duration,
 }
 
+async fn register_all(host: &str, workers: u32, slots: u32) -> Result<Vec<SimWorker>, Error> {
+    let mut sims = Vec::new();
+    for _ in 0..workers {
+        sims.push(SimWorker::register(host, slots).await?);
+    }
+    Ok(sims)
+}
+
 /// Closed loop: every worker leases, answers at once (after the simulated
 /// render time), and repeats until the queue stays empty.
 async fn closed_loop(
@@ -470,10 +478,7 @@ async fn closed_loop(
     slots: u32,
     render: Duration,
 ) -> Result<ClosedRun, Error> {
-    let mut sims = Vec::new();
-    for _ in 0..workers {
-        sims.push(SimWorker::register(&host, slots).await?);
-    }
+    let sims = register_all(&host, workers, slots).await?;
     let t0 = Instant::now();
     let tasks: Vec<_> = sims
         .into_iter()
@@ -551,11 +556,10 @@ async fn open_loop(
     warmup: Duration,
     measured: Duration,
 ) -> Result<OpenRun, Error> {
-    let mut sims = Vec::new();
-    for _ in 0..workers {
-        let mut w = SimWorker::register(&host, slots).await?;
+    let mut sims = register_all(&host, workers, slots).await?;
+    // Each holds its first leases before the schedule starts.
+    for w in &mut sims {
         w.step().await?;
-        sims.push(w);
     }
     let period = Duration::from_secs_f64(f64::from(workers * slots) / rate);
     let start = tokio::time::Instant::now() + Duration::from_millis(20);

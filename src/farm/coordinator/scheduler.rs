@@ -348,6 +348,65 @@ struct LeaseEntry {
     issued: Instant,
 }
 
+/// Lease records by id, in [`LeaseTable::SHARDS`] hash maps. At thousands
+/// of units a second there are hundreds of thousands of records (dead ones
+/// are kept for minutes for late results), and a map that doubles rehashes
+/// and moves every entry at once, under the scheduler lock: with one
+/// SipHash map of ~120-byte buckets that stalled every request for 10-30 ms
+/// at 57 k records (the open-loop benchmark's p99.9). In shards an insert
+/// doubles at most one shard, 1/64 of the records; the records are boxed so
+/// a bucket is a key and a pointer, and keyed with foldhash: only the
+/// coordinator mints the keys that get inserted, so a hash that is not
+/// DoS-resistant costs nothing here (a peer's made-up id only misses).
+#[derive(Debug)]
+struct LeaseTable {
+    shards: [HashMap<String, Box<LeaseEntry>, foldhash::fast::RandomState>; LeaseTable::SHARDS],
+}
+
+impl Default for LeaseTable {
+    fn default() -> Self {
+        LeaseTable {
+            shards: std::array::from_fn(|_| HashMap::default()),
+        }
+    }
+}
+
+impl LeaseTable {
+    const SHARDS: usize = 64;
+
+    fn shard(id: &str) -> usize {
+        // FNV-1a: the ids are random hex, any spread will do, and it must not
+        // depend on a map's own random state.
+        let h = id.bytes().fold(0xcbf2_9ce4_8422_2325u64, |h, b| {
+            (h ^ u64::from(b)).wrapping_mul(0x100_0000_01b3)
+        });
+        (h % Self::SHARDS as u64) as usize
+    }
+
+    fn get(&self, id: &str) -> Option<&LeaseEntry> {
+        self.shards[Self::shard(id)].get(id).map(|b| &**b)
+    }
+
+    fn get_mut(&mut self, id: &str) -> Option<&mut LeaseEntry> {
+        self.shards[Self::shard(id)].get_mut(id).map(|b| &mut **b)
+    }
+
+    fn insert(&mut self, id: String, entry: LeaseEntry) {
+        self.shards[Self::shard(&id)].insert(id, Box::new(entry));
+    }
+
+    fn remove(&mut self, id: &str) {
+        self.shards[Self::shard(id)].remove(id);
+    }
+
+    #[cfg(test)]
+    fn iter(&self) -> impl Iterator<Item = (&String, &LeaseEntry)> {
+        self.shards
+            .iter()
+            .flat_map(|m| m.iter().map(|(k, v)| (k, &**v)))
+    }
+}
+
 #[derive(Debug, Clone)]
 pub struct WorkerEntry {
     pub name: String,
@@ -416,15 +475,8 @@ pub enum MergeOutcome {
 pub struct Scheduler {
     pub cfg: SchedConfig,
     pub jobs: HashMap<String, JobEntry>,
-    /// Lease records, boxed and keyed with a fast hash: at thousands of
-    /// units a second the map holds hundreds of thousands of records (dead
-    /// ones are kept for late results), and each time it doubles every
-    /// entry is rehashed and moved under the scheduler lock. Unboxed
-    /// (~120-byte buckets, SipHash) that stalled every request for 10-30 ms
-    /// at 57 k records; boxed with foldhash a bucket is a key and a
-    /// pointer. Only the coordinator mints the keys a peer can insert, so a
-    /// hash that is not DoS-resistant costs nothing here.
-    leases: HashMap<String, Box<LeaseEntry>, foldhash::fast::RandomState>,
+    /// Every lease record, live or kept for late results (see `forget`).
+    leases: LeaseTable,
     /// The ids of the leases whose record says `live`: what the worker
     /// list, the live-lease gauge and a job's end look at, without walking
     /// the records of dead leases (kept for minutes, see `forget`).
@@ -454,7 +506,7 @@ impl Scheduler {
         Scheduler {
             cfg,
             jobs: HashMap::new(),
-            leases: HashMap::default(),
+            leases: LeaseTable::default(),
             live_ids: HashSet::new(),
             deadlines: BinaryHeap::new(),
             forget: BinaryHeap::new(),
@@ -593,14 +645,14 @@ impl Scheduler {
         self.live_ids.insert(lease_id.clone());
         self.leases.insert(
             lease_id,
-            Box::new(LeaseEntry {
+            LeaseEntry {
                 job_id: job_id.to_string(),
                 unit,
                 worker_id: worker_id.to_string(),
                 deadline,
                 live: true,
                 issued: now,
-            }),
+            },
         );
         inc(&self.metrics.units_leased, 1);
         if started.is_some() {
@@ -641,7 +693,7 @@ impl Scheduler {
     /// taken back; otherwise the worker is told to stop.
     pub fn heartbeat(&mut self, lease_id: &str, now: Instant) -> Option<HeartbeatReply> {
         let lease_dur = self.cfg.lease;
-        let l = LeaseEntry::clone(self.leases.get(lease_id)?);
+        let l = self.leases.get(lease_id)?.clone();
         if let Some(w) = self.workers.get_mut(&l.worker_id) {
             w.last_seen = now;
         }
@@ -693,7 +745,7 @@ impl Scheduler {
         let l = self.leases.get_mut(lease_id)?;
         let was_live = l.live;
         l.live = false;
-        let l = LeaseEntry::clone(l);
+        let l = l.clone();
         self.live_ids.remove(lease_id);
         if !was_live {
             return Some(l);
@@ -1069,6 +1121,41 @@ mod tests {
             idempotency_key: None,
             request_hash: None,
         })
+    }
+
+    #[test]
+    fn lease_table_finds_removes_and_spreads_records() {
+        let mut t = LeaseTable::default();
+        let now = Instant::now();
+        let entry = |unit| LeaseEntry {
+            job_id: "j".into(),
+            unit,
+            worker_id: "w".into(),
+            deadline: now,
+            live: true,
+            issued: now,
+        };
+        for i in 0..2000u32 {
+            t.insert(new_id("l_"), entry(i));
+        }
+        let ids: Vec<String> = t.iter().map(|(k, _)| k.clone()).collect();
+        assert_eq!(ids.len(), 2000);
+        let used = t.shards.iter().filter(|m| !m.is_empty()).count();
+        assert_eq!(used, LeaseTable::SHARDS, "every shard gets records");
+        for id in &ids {
+            assert!(t.get(id).is_some());
+            if let Some(l) = t.get_mut(id) {
+                l.live = false;
+            }
+        }
+        assert!(t.iter().all(|(_, l)| !l.live));
+        assert!(t.get("l_not-a-lease").is_none());
+        for id in &ids[..1000] {
+            t.remove(id);
+        }
+        assert_eq!(t.iter().count(), 1000);
+        assert!(ids[..1000].iter().all(|id| t.get(id).is_none()));
+        assert!(ids[1000..].iter().all(|id| t.get(id).is_some()));
     }
 
     /// `live_ids` names exactly the records that say `live`.
