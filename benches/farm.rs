@@ -526,6 +526,7 @@ async fn closed_loop(
 }
 
 /// What an open-loop run saw.
+#[derive(Default)]
 struct OpenRun {
     /// Per measured request: reply time minus intended send time, ms.
     latency_ms: Vec<f64>,
@@ -570,14 +571,7 @@ async fn open_loop(
         .map(|(i, mut w)| {
             let phase = period.mul_f64(i as f64 / f64::from(workers));
             tokio::spawn(async move {
-                let mut run = OpenRun {
-                    latency_ms: Vec::new(),
-                    at_s: Vec::new(),
-                    behind_ms: Vec::new(),
-                    accepted_in_window: 0,
-                    accepted_total: 0,
-                    starved: 0,
-                };
+                let mut run = OpenRun::default();
                 for k in 0u32.. {
                     let intended = start + phase + period * k;
                     if intended >= window.1 {
@@ -604,14 +598,7 @@ async fn open_loop(
             })
         })
         .collect();
-    let mut all = OpenRun {
-        latency_ms: Vec::new(),
-        at_s: Vec::new(),
-        behind_ms: Vec::new(),
-        accepted_in_window: 0,
-        accepted_total: 0,
-        starved: 0,
-    };
+    let mut all = OpenRun::default();
     for t in tasks {
         let r = t.await??;
         all.latency_ms.extend(r.latency_ms);
