@@ -7,8 +7,8 @@ mod farm_support;
 use std::time::Duration;
 
 use farm_support::{
-    SCENE, Server, http, image_pfm, lease, local_render, pfm, put_result, register, render_unit,
-    small,
+    SCENE, Server, http, image_pfm, lease, lenient_failures, local_render, pfm, put_result,
+    register, render_unit, small,
 };
 use portalfarm::farm::protocol::{
     BatchItemStatus, ErrorBody, HeartbeatReply, Job, JobList, JobState, Lease, LeaseBatch,
@@ -378,11 +378,7 @@ async fn bad_requests_get_json_errors() {
 #[tokio::test]
 async fn worker_protocol_results_fencing_and_image() {
     // Lenient failure limits: this test sends several bad results.
-    let s = Server::start(|c| {
-        c.sched.max_unit_failures = 10;
-        c.sched.max_worker_failures = 10;
-    })
-    .await;
+    let s = Server::start(lenient_failures).await;
     let c = http();
     let url = &s.url;
     let o = small();
@@ -956,11 +952,7 @@ async fn post_results(c: &reqwest::Client, url: &str, query: &str, body: Vec<u8>
 #[tokio::test]
 async fn batch_leases_results_fencing_and_image() {
     // Lenient failure limits: the batch carries a bad result.
-    let s = Server::start(|c| {
-        c.sched.max_unit_failures = 10;
-        c.sched.max_worker_failures = 10;
-    })
-    .await;
+    let s = Server::start(lenient_failures).await;
     let c = http();
     let url = &s.url;
     let o = small();

@@ -8,8 +8,8 @@ mod farm_support;
 use std::time::{Duration, Instant};
 
 use farm_support::{
-    SCENE, Server, http, image_pfm, lease, local_render, pfm, put_result, register, render_unit,
-    small,
+    SCENE, Server, http, image_pfm, lease, lenient_failures, local_render, pfm, put_result,
+    register, render_unit, small,
 };
 use portalfarm::farm::protocol::{Job, ResultReply, ResultStatus};
 use portalfarm::render::{SettingsOverrides, render_tile};
@@ -310,8 +310,7 @@ async fn malformed_or_stale_results_change_no_image() {
     let s = Server::start(|c| {
         c.sched.lease = Duration::from_millis(300);
         c.poll_wait = Duration::from_millis(50);
-        c.sched.max_unit_failures = 10;
-        c.sched.max_worker_failures = 10;
+        lenient_failures(c);
     })
     .await;
     let c = http();

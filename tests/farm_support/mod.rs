@@ -27,6 +27,13 @@ pub struct Server {
     handle: Option<tokio::task::JoinHandle<()>>,
 }
 
+/// Failure limits out of reach, for tests that send bad results on
+/// purpose and must not have their job failed or their worker kept off it.
+pub fn lenient_failures(c: &mut CoordinatorConfig) {
+    c.sched.max_unit_failures = 10;
+    c.sched.max_worker_failures = 10;
+}
+
 impl Server {
     pub async fn start(tweak: impl FnOnce(&mut CoordinatorConfig)) -> Server {
         let dir = tempfile::tempdir().expect("tempdir");
