@@ -23,8 +23,9 @@
 //!    whose CPU time is reported beside the coordinator's (the rest of the
 //!    process), per unit.
 //! 2. Farm overhead: the same job rendered by `render_frame` (local) and by
-//!    a coordinator with in-process workers (one per core), wall time of each
-//!    and their ratio, in one run.
+//!    a coordinator with one in-process worker (a slot per core), in rounds
+//!    that alternate the two; each round's ratio and the ratio of the
+//!    fastest of each, in one run.
 //!
 //! Environment: `FARM_BENCH_WORKERS` (simulated workers, default 64),
 //! `FARM_BENCH_SLOTS` (units each leases and answers per request, as a real
@@ -39,6 +40,7 @@
 //! `FARM_BENCH_TRACE` (open loop: write every measured request's intended
 //! send time and latency to `<value>-<rate>.csv`),
 //! `FARM_BENCH_SIZE`/`FARM_BENCH_SPP` (overhead job, default 512 / 64),
+//! `FARM_BENCH_ROUNDS` (overhead: alternating local/farm rounds, default 3),
 //! `FARM_BENCH_SCENE` (default scenes/spheres.obj),
 //! `FARM_BENCH_ONLY` (`throughput` or `overhead`: run one of the two).
 
@@ -47,8 +49,8 @@ use std::time::{Duration, Instant};
 use portalfarm::farm::client::Client;
 use portalfarm::farm::coordinator::{self, CoordinatorConfig};
 use portalfarm::farm::protocol::{
-    BatchItemStatus, JobState, LeaseBatchRequest, RESULT_BATCH_MEDIA_TYPE, RegisterWorker,
-    Registered, SampleRange, SubmitJob, encode_result_batch,
+    BatchItemStatus, LeaseBatchRequest, RESULT_BATCH_MEDIA_TYPE, RegisterWorker, Registered,
+    SampleRange, SubmitJob, encode_result_batch,
 };
 use portalfarm::farm::worker::{self, WorkerConfig};
 use portalfarm::render::{Limits, Rect, SettingsOverrides, TileBuffer, render_frame};
@@ -709,6 +711,7 @@ async fn throughput(scene_text: &str) -> Result<(), Error> {
 async fn overhead(path: &str, scene_text: &str) -> Result<(), Error> {
     let size = env_u32("FARM_BENCH_SIZE", 512);
     let spp = env_u32("FARM_BENCH_SPP", 64);
+    let rounds = env_u32("FARM_BENCH_ROUNDS", 3).max(1);
     let cores = std::thread::available_parallelism()
         .map(|n| n.get())
         .unwrap_or(1);
@@ -722,10 +725,8 @@ async fn overhead(path: &str, scene_text: &str) -> Result<(), Error> {
     let scene = Scene::build(&desc)?;
     let settings = overrides.resolve(&desc.defaults, &Limits::default())?;
 
-    let t = Instant::now();
-    let (film, _) = tokio::task::block_in_place(|| render_frame(&scene, &settings, &|_| {}));
-    let local = t.elapsed().as_secs_f64();
-
+    // One coordinator and one worker for all rounds, as a farm that stays up:
+    // the first round pays the worker's scene fetch, later ones find it cached.
     let dir = tempfile::tempdir()?;
     let (url, stop) = start(dir.path(), Duration::from_secs(2)).await?;
     let (wstop, wrx) = tokio::sync::oneshot::channel::<()>();
@@ -745,38 +746,63 @@ async fn overhead(path: &str, scene_text: &str) -> Result<(), Error> {
         .await
     });
     let client = Client::new(&url, None)?;
-    let t = Instant::now();
-    let job = client
-        .submit(
-            &SubmitJob {
-                scene: scene_text.to_string(),
-                settings: overrides,
-                name: Some("overhead".into()),
-                priority: 0,
-            },
-            None,
-        )
-        .await?;
-    loop {
-        let j = client.job(&job.id).await?;
-        if j.state == JobState::Completed {
-            break;
-        }
-        if j.state.is_terminal() {
-            return Err(format!("job ended {:?}: {:?}", j.state, j.error).into());
-        }
-        tokio::time::sleep(Duration::from_millis(20)).await;
+
+    // Rounds alternate local and farm so that load from elsewhere on a shared
+    // machine falls on both; the fastest of each is the figure least disturbed.
+    let (mut locals, mut farms, mut same) = (Vec::new(), Vec::new(), true);
+    for round in 0..rounds {
+        let (t, cpu) = (Instant::now(), process_cpu());
+        let (film, _) = tokio::task::block_in_place(|| render_frame(&scene, &settings, &|_| {}));
+        let local = t.elapsed().as_secs_f64();
+        let local_cpu = (process_cpu() - cpu).as_secs_f64();
+
+        let (t, cpu) = (Instant::now(), process_cpu());
+        let job = client
+            .submit(
+                &SubmitJob {
+                    scene: scene_text.to_string(),
+                    settings: overrides.clone(),
+                    name: Some(format!("overhead-{round}")),
+                    priority: 0,
+                },
+                None,
+            )
+            .await?;
+        // As `submit --wait` does: the job's event stream says when it ends.
+        client.wait(&job.id, |_| {}).await?;
+        let farm = t.elapsed().as_secs_f64();
+        let farm_cpu = (process_cpu() - cpu).as_secs_f64();
+        let bytes = client
+            .image(&job.id, portalfarm::render::output::ImageFormat::Pfm)
+            .await?;
+        same &= bytes
+            == portalfarm::render::output::encode(
+                &film,
+                portalfarm::render::output::ImageFormat::Pfm,
+            )?;
+        println!(
+            "overhead round {}: render {local:.3} s ({local_cpu:.2} s CPU), serve {farm:.3} s \
+             ({farm_cpu:.2} s CPU), ratio {:.3} (CPU {:.3})",
+            round + 1,
+            farm / local,
+            farm_cpu / local_cpu,
+        );
+        locals.push(local);
+        farms.push(farm);
     }
-    let farm = t.elapsed().as_secs_f64();
-    let bytes = client
-        .image(&job.id, portalfarm::render::output::ImageFormat::Pfm)
-        .await?;
-    let same = bytes
-        == portalfarm::render::output::encode(&film, portalfarm::render::output::ImageFormat::Pfm)?;
+    let fastest = |v: &[f64]| v.iter().copied().fold(f64::INFINITY, f64::min);
+    let mut ratios: Vec<f64> = locals.iter().zip(&farms).map(|(l, f)| f / l).collect();
+    ratios.sort_by(f64::total_cmp);
     println!(
-        "overhead: {path} {size}x{size} {spp} spp: render {local:.2} s, serve ({cores} in-process worker threads) {farm:.2} s, \
-         ratio {:.3}; images identical: {same}",
-        farm / local
+        "overhead: {path} {size}x{size} {spp} spp, {rounds} alternating rounds: fastest render {:.3} s, \
+         fastest serve ({cores} in-process worker threads) {:.3} s, ratio of fastest {:.3}; \
+         per-round ratios {:.3}..{:.3}, median {:.3}; images identical: {same}",
+        fastest(&locals),
+        fastest(&farms),
+        fastest(&farms) / fastest(&locals),
+        ratios[0],
+        ratios[ratios.len() - 1],
+        percentile(&ratios, 0.5),
     );
     let _ = wstop.send(());
     let _ = w.await;

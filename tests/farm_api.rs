@@ -930,6 +930,108 @@ async fn in_process_workers_match_local_render() {
     s.stop().await;
 }
 
+/// Starts `Client::wait` on `id` in a task recording every `units_done` it
+/// is shown; returns once the wait has heard from the server.
+async fn start_wait(
+    url: &str,
+    id: &str,
+) -> (
+    tokio::task::JoinHandle<Result<Job, portalfarm::farm::client::ClientError>>,
+    std::sync::Arc<std::sync::Mutex<Vec<u64>>>,
+) {
+    let client = portalfarm::farm::client::Client::new(url, None).expect("client");
+    let seen = std::sync::Arc::new(std::sync::Mutex::new(Vec::new()));
+    let (first_tx, first_rx) = tokio::sync::oneshot::channel();
+    let (id, rec) = (id.to_string(), seen.clone());
+    let h = tokio::spawn(async move {
+        let mut first = Some(first_tx);
+        client
+            .wait(&id, |j| {
+                rec.lock().expect("lock").push(j.progress.units_done);
+                if let Some(tx) = first.take() {
+                    let _ = tx.send(());
+                }
+            })
+            .await
+    });
+    tokio::time::timeout(Duration::from_secs(10), first_rx)
+        .await
+        .expect("first update in time")
+        .expect("first update");
+    (h, seen)
+}
+
+/// `Client::wait` follows the job's event stream: it is shown every unit's
+/// progress in order (a poll every 250 ms would see a few), and the end.
+#[tokio::test]
+async fn client_wait_follows_the_event_stream() {
+    let s = Server::start(|_| {}).await;
+    let j = submit_ok(&http(), &s.url, &small(), 0).await;
+    let (wait, seen) = start_wait(&s.url, &j.id).await;
+    let (stop_tx, stop_rx) = tokio::sync::watch::channel(false);
+    let workers = farm_support::spawn_workers(&s.url, 1, "w", &stop_rx);
+    let done = tokio::time::timeout(Duration::from_secs(30), wait)
+        .await
+        .expect("in time")
+        .expect("join")
+        .expect("completed");
+    let total = done.progress.units_total;
+    let seen = seen.lock().expect("lock").clone();
+    assert!(seen.windows(2).all(|w| w[0] <= w[1]), "{seen:?}");
+    for n in 1..=total {
+        assert!(
+            seen.contains(&n),
+            "no update with {n} of {total} units: {seen:?}"
+        );
+    }
+    let _ = stop_tx.send(true);
+    for h in workers {
+        h.await.expect("join").expect("worker ok");
+    }
+    s.stop().await;
+}
+
+/// Streams that end at once (here: a longest stream life of zero) leave
+/// `Client::wait` polling; it still sees a cancel, and a completion.
+#[tokio::test]
+async fn client_wait_polls_when_event_streams_end_at_once() {
+    let s = Server::start(|c| c.events_max = Duration::ZERO).await;
+    let client = portalfarm::farm::client::Client::new(&s.url, None).expect("client");
+    let j = submit_ok(&http(), &s.url, &small(), 0).await;
+    let (wait, _) = start_wait(&s.url, &j.id).await;
+    client.cancel(&j.id).await.expect("cancel");
+    let ended = tokio::time::timeout(Duration::from_secs(10), wait)
+        .await
+        .expect("in time")
+        .expect("join");
+    assert!(
+        matches!(
+            &ended,
+            Err(portalfarm::farm::client::ClientError::JobEnded {
+                state: "canceled",
+                ..
+            })
+        ),
+        "{ended:?}"
+    );
+
+    let j = submit_ok(&http(), &s.url, &small(), 0).await;
+    let (wait, _) = start_wait(&s.url, &j.id).await;
+    let (stop_tx, stop_rx) = tokio::sync::watch::channel(false);
+    let workers = farm_support::spawn_workers(&s.url, 1, "w", &stop_rx);
+    let done = tokio::time::timeout(Duration::from_secs(30), wait)
+        .await
+        .expect("in time")
+        .expect("join")
+        .expect("completed");
+    assert_eq!(done.state, JobState::Completed);
+    let _ = stop_tx.send(true);
+    for h in workers {
+        h.await.expect("join").expect("worker ok");
+    }
+    s.stop().await;
+}
+
 // ---------------------------------------------------------------- batches
 
 async fn lease_many(c: &reqwest::Client, url: &str, worker: &str, max: u32) -> R {

@@ -2,7 +2,7 @@
 
 use std::time::Duration;
 
-use crate::farm::protocol::{ErrorBody, IDEMPOTENCY_HEADER, Job, SubmitJob};
+use crate::farm::protocol::{ErrorBody, IDEMPOTENCY_HEADER, Job, JobEvent, JobState, SubmitJob};
 use crate::render::output::ImageFormat;
 
 #[derive(Debug, thiserror::Error)]
@@ -11,6 +11,8 @@ pub enum ClientError {
     Http(#[from] reqwest::Error),
     #[error("{}", api_message(*status, body))]
     Api { status: u16, body: ErrorBody },
+    #[error("event stream: {0}")]
+    Stream(String),
     #[error("job {id} {state}{}", error.as_ref().map(|e| format!(": {e}")).unwrap_or_default())]
     JobEnded {
         id: String,
@@ -102,9 +104,12 @@ impl Client {
         Ok(Self::check(r).await?.bytes().await?.to_vec())
     }
 
-    /// Polls the job until it ends, calling `on_update` with each state seen.
-    /// Rides out a restarting server (connection errors are retried for a
-    /// while). Errors unless the job completed.
+    /// Follows the job until it ends, calling `on_update` with each state
+    /// and progress seen; errors unless the job completed. Listens to the
+    /// job's event stream, so the end is seen the moment it happens rather
+    /// than at the next poll; while the stream is unavailable it polls every
+    /// 250 ms, riding out a restarting server (connection errors are retried
+    /// for a while).
     pub async fn wait(
         &self,
         id: &str,
@@ -112,19 +117,22 @@ impl Client {
     ) -> Result<Job, ClientError> {
         let mut failures = 0u32;
         loop {
+            let t = std::time::Instant::now();
+            match self.follow(id, &mut on_update).await {
+                Ok(Some(job)) => return Self::ended(job),
+                // The server's streams have a longest life: subscribe again,
+                // unless this one ended at once (a server shutting down).
+                Ok(None) if t.elapsed() > Duration::from_secs(1) => continue,
+                Ok(None) => {}
+                Err(e @ ClientError::Api { .. }) => return Err(e),
+                Err(e) => tracing::debug!(error = %e, "no event stream; polling"),
+            }
             match self.job(id).await {
                 Ok(job) => {
                     failures = 0;
                     on_update(&job);
                     if job.state.is_terminal() {
-                        if job.state == crate::farm::protocol::JobState::Completed {
-                            return Ok(job);
-                        }
-                        return Err(ClientError::JobEnded {
-                            id: job.id,
-                            state: job.state.name(),
-                            error: job.error,
-                        });
+                        return Self::ended(job);
                     }
                 }
                 Err(ClientError::Http(e)) if failures < 120 => {
@@ -135,5 +143,127 @@ impl Client {
             }
             tokio::time::sleep(Duration::from_millis(250)).await;
         }
+    }
+
+    fn ended(job: Job) -> Result<Job, ClientError> {
+        if job.state == JobState::Completed {
+            return Ok(job);
+        }
+        Err(ClientError::JobEnded {
+            id: job.id,
+            state: job.state.name(),
+            error: job.error,
+        })
+    }
+
+    /// Reads the job's event stream until it ends: `Some(job)` once the job
+    /// is in a terminal state, `None` when the server ended the stream or it
+    /// fell silent.
+    async fn follow(
+        &self,
+        id: &str,
+        on_update: &mut impl FnMut(&Job),
+    ) -> Result<Option<Job>, ClientError> {
+        let r = self
+            .req(reqwest::Method::GET, &format!("/v1/jobs/{id}/events"))
+            // The stream lasts as long as the job; the silence bound below
+            // guards it instead of the client's per-request limit.
+            .timeout(Duration::from_secs(7 * 24 * 3600))
+            .send()
+            .await?;
+        let mut r = Self::check(r).await?;
+        let mut events = SseReader::default();
+        let mut last: Option<Job> = None;
+        loop {
+            let Ok(chunk) = tokio::time::timeout(STREAM_SILENCE, r.chunk()).await else {
+                return Ok(None);
+            };
+            let Some(chunk) = chunk? else {
+                return Ok(None);
+            };
+            for data in events.push(&chunk)? {
+                let event: JobEvent = serde_json::from_str(&data)
+                    .map_err(|e| ClientError::Stream(format!("unreadable event: {e}")))?;
+                match event {
+                    JobEvent::State { job } => {
+                        on_update(&job);
+                        if job.state.is_terminal() {
+                            return Ok(Some(*job));
+                        }
+                        last = Some(*job);
+                    }
+                    JobEvent::Progress { progress, .. } => {
+                        if let Some(job) = &mut last {
+                            job.progress = progress;
+                            on_update(job);
+                        }
+                    }
+                    JobEvent::Unit { .. } => {}
+                }
+            }
+        }
+    }
+}
+
+/// Longest silence on an event stream before the client gives up on it; the
+/// server sends a keep-alive comment every 15 s.
+const STREAM_SILENCE: Duration = Duration::from_secs(45);
+
+/// Largest event the client buffers (a job's state is a few kilobytes).
+const MAX_EVENT_BYTES: usize = 4 << 20;
+
+/// Splits a `text/event-stream` body into the `data` of each event, across
+/// chunk boundaries. Comments (keep-alives) and other fields are skipped.
+#[derive(Debug, Default)]
+struct SseReader {
+    buf: Vec<u8>,
+}
+
+impl SseReader {
+    fn push(&mut self, chunk: &[u8]) -> Result<Vec<String>, ClientError> {
+        self.buf
+            .extend(chunk.iter().copied().filter(|&b| b != b'\r'));
+        let mut out = Vec::new();
+        while let Some(end) = self.buf.windows(2).position(|w| w == b"\n\n") {
+            let block: Vec<u8> = self.buf.drain(..end + 2).collect();
+            let text = String::from_utf8_lossy(&block);
+            let data: Vec<&str> = text
+                .lines()
+                .filter_map(|l| l.strip_prefix("data:"))
+                .map(|d| d.strip_prefix(' ').unwrap_or(d))
+                .collect();
+            if !data.is_empty() {
+                out.push(data.join("\n"));
+            }
+        }
+        if self.buf.len() > MAX_EVENT_BYTES {
+            return Err(ClientError::Stream("event too large".into()));
+        }
+        Ok(out)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn sse_reader_splits_events_across_chunks_and_skips_comments() {
+        let body = b": keep-alive\n\nevent: state\ndata: {\"a\":1}\n\nevent: unit\r\ndata: x\r\ndata: y\r\n\r\n";
+        // Every way of cutting the body in two gives the same events.
+        for cut in 0..=body.len() {
+            let mut r = SseReader::default();
+            let mut got = r.push(&body[..cut]).unwrap_or_default();
+            got.extend(r.push(&body[cut..]).unwrap_or_default());
+            assert_eq!(got, ["{\"a\":1}", "x\ny"], "cut at {cut}");
+            assert!(r.buf.is_empty());
+        }
+    }
+
+    #[test]
+    fn sse_reader_refuses_an_endless_event() {
+        let mut r = SseReader::default();
+        let line = vec![b'x'; MAX_EVENT_BYTES + 1];
+        assert!(matches!(r.push(&line), Err(ClientError::Stream(_))));
     }
 }

@@ -7,19 +7,21 @@
 //! hash and built once) while heartbeating its lease; finished results go
 //! back together in one request whose answer carries the next leases,
 //! retried while the coordinator is away. The worker holds up to twice as
-//! many units as slots, and a semaphore lets `threads` of them render at
-//! once: a slot that finishes starts a held unit at once instead of idling
-//! for the result's round trip (units of a few milliseconds spent half their
-//! time waiting on it). On shutdown every unit's lease is given back at
-//! once; a killed worker costs at most the lease time.
+//! many units as slots, queued on a pool of `threads` render threads: a
+//! thread that finishes a unit takes the next queued one at once instead of
+//! idling for the result's round trip, and without a hand-over through the
+//! async runtime (a wake-up per unit that cost milliseconds with every core
+//! busy). On shutdown every unit's lease is given back at once; a killed
+//! worker costs at most the lease time.
 
 use std::collections::{HashMap, VecDeque};
 use std::future::Future;
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
 use reqwest::StatusCode;
-use tokio::sync::{OnceCell, Semaphore, watch};
+use tokio::sync::{OnceCell, oneshot, watch};
 use tokio::task::JoinSet;
 use tracing::Instrument;
 
@@ -55,6 +57,8 @@ pub enum WorkerError {
     Unauthorized,
     #[error("http client: {0}")]
     Http(#[from] reqwest::Error),
+    #[error("render threads: {0}")]
+    Threads(#[from] rayon::ThreadPoolBuildError),
 }
 
 type SceneCell = Arc<OnceCell<Result<Arc<Scene>, String>>>;
@@ -65,8 +69,8 @@ struct Inner {
     reg: Registered,
     scenes: Mutex<(HashMap<String, SceneCell>, VecDeque<String>)>,
     stop: watch::Receiver<bool>,
-    /// One permit per slot: held while a unit renders.
-    slots: Semaphore,
+    /// One thread per slot; units queue on it in the order they came.
+    render: rayon::ThreadPool,
 }
 
 /// Why a slot stopped working on a unit.
@@ -147,7 +151,10 @@ pub async fn run(
         reg,
         scenes: Mutex::new((HashMap::new(), VecDeque::new())),
         stop,
-        slots: Semaphore::new(threads.clamp(1, MAX_BATCH as usize)),
+        render: rayon::ThreadPoolBuilder::new()
+            .num_threads(threads.clamp(1, MAX_BATCH as usize))
+            .thread_name(|i| format!("render-{i}"))
+            .build()?,
     });
     let result = pump(inner).await;
     tracing::info!("worker stopped");
@@ -374,43 +381,38 @@ async fn work(w: &Arc<Inner>, lease: Lease) -> Option<Done> {
     };
     let beat = Duration::from_millis(w.reg.heartbeat_ms.max(10));
     let mut tick = tokio::time::interval_at(tokio::time::Instant::now() + beat, beat);
-    // Wait for a free slot, keeping the lease alive meanwhile.
-    let permit = loop {
-        tokio::select! {
-            p = w.slots.acquire() => match p {
-                Ok(p) => break p,
-                // The semaphore is never closed; treat it as a shutdown.
-                Err(_) => {
-                    release(w, &lease.lease_id).await;
-                    return None;
-                }
-            },
-            _ = tick.tick() => {
-                if let Some(why) = heartbeat(w, &lease.lease_id).await {
-                    tracing::info!(job = %lease.job_id, unit = lease.unit, %why, "unit dropped before it started");
-                    return None;
-                }
-            }
-            _ = stopped(&mut stop) => {
-                release(w, &lease.lease_id).await;
-                return None;
-            }
-        }
-    };
     let (settings, rect) = (lease.settings.clone(), lease.rect);
     let samples = lease.samples.start..lease.samples.end;
     let pixel_samples = rect.area() as u64 * u64::from(samples.end - samples.start);
-    tracing::info!(
-        rect = %rect,
-        samples = %format!("{}..{}", samples.start, samples.end),
-        "rendering unit"
-    );
-    let t0 = std::time::Instant::now();
-    let mut render =
-        tokio::task::spawn_blocking(move || render_tile(&scene, &settings, rect, samples));
+    // Queued on the render threads now; set when the unit is given up, so a
+    // unit still queued then is skipped (one already rendering finishes, and
+    // its result is dropped).
+    let abandoned = Arc::new(AtomicBool::new(false));
+    let (done_tx, mut done_rx) = oneshot::channel();
+    {
+        let abandoned = abandoned.clone();
+        let span = tracing::Span::current();
+        w.render.spawn(move || {
+            if abandoned.load(Ordering::Relaxed) {
+                return;
+            }
+            let _enter = span.enter();
+            tracing::info!(
+                rect = %rect,
+                samples = %format!("{}..{}", samples.start, samples.end),
+                "rendering unit"
+            );
+            let t0 = std::time::Instant::now();
+            // A panic must not take a pool thread (rayon aborts on one).
+            let tile = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+                render_tile(&scene, &settings, rect, samples)
+            }));
+            let _ = done_tx.send((tile, t0.elapsed()));
+        });
+    }
     let outcome = loop {
         tokio::select! {
-            r = &mut render => break Ok(r),
+            r = &mut done_rx => break Ok(r),
             _ = tick.tick() => {
                 if let Some(why) = heartbeat(w, &lease.lease_id).await {
                     tracing::info!(job = %lease.job_id, unit = lease.unit, %why, "unit dropped");
@@ -420,10 +422,12 @@ async fn work(w: &Arc<Inner>, lease: Lease) -> Option<Done> {
             _ = stopped(&mut stop) => break Err(Abandon::Shutdown),
         }
     };
-    drop(permit);
+    if outcome.is_err() {
+        abandoned.store(true, Ordering::Relaxed);
+    }
     let tile = match outcome {
-        Ok(Ok(tile)) => {
-            let secs = t0.elapsed().as_secs_f64();
+        Ok(Ok((Ok(tile), took))) => {
+            let secs = took.as_secs_f64();
             tracing::info!(
                 ms = (secs * 1000.0).round() as u64,
                 samples_per_sec = (pixel_samples as f64 / secs.max(1e-9)).round() as u64,
@@ -432,13 +436,14 @@ async fn work(w: &Arc<Inner>, lease: Lease) -> Option<Done> {
             );
             tile
         }
-        Ok(Err(join)) => {
-            let msg = if join.is_panic() {
-                "the renderer panicked".to_string()
-            } else {
-                join.to_string()
-            };
-            report_failure(w, &lease.lease_id, &msg).await;
+        Ok(Ok((Err(_panic), _))) => {
+            report_failure(w, &lease.lease_id, "the renderer panicked").await;
+            return None;
+        }
+        // The render thread dropped the unit without a word: only a pool
+        // going away does that.
+        Ok(Err(_)) => {
+            release(w, &lease.lease_id).await;
             return None;
         }
         Err(Abandon::Cancelled) => return None,
