@@ -855,7 +855,9 @@ async fn restart_keeps_jobs_and_completed_units() {
         };
         put_result(&c, &s.url, &l.lease_id, render_unit(sc, &l)).await;
     }
-    // One more leased but unfinished: its lease dies with the server.
+    // One more leased but unfinished when the server stops: the lease id
+    // still names its unit after the restart (it is signed with the data
+    // folder's key), so its result is judged, and lands, as a late one.
     let pending = lease(&c, &s.url, &w.worker_id).await.expect("unit");
     let dir = s.stop().await;
     let s = Server::start_in(dir, |_| {}).await;
@@ -864,8 +866,19 @@ async fn restart_keeps_jobs_and_completed_units() {
     assert_eq!(back.progress.units_done, 5);
     assert!(!back.state.is_terminal());
     let r = put_result(&c, url, &pending.lease_id, vec![0; 8]).await;
-    err(r, 404, "unknown_lease").await;
+    err(r, 422, "bad_result").await;
     let sc = scene.expect("scene");
+    let r: ResultReply = put_result(&c, url, &pending.lease_id, render_unit(&sc, &pending))
+        .await
+        .json()
+        .await
+        .expect("reply");
+    assert_eq!(r.status, ResultStatus::Accepted);
+    assert_eq!(job(&c, url, &j.id).await.progress.units_done, 6);
+    // An id altered to name another unit is nobody's.
+    let forged = pending.lease_id.replacen("l_", "l_1", 1);
+    let r = put_result(&c, url, &forged, render_unit(&sc, &pending)).await;
+    err(r, 404, "unknown_lease").await;
     while let Some(l) = lease(&c, url, &w.worker_id).await {
         put_result(&c, url, &l.lease_id, render_unit(&sc, &l)).await;
     }

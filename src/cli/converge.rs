@@ -674,6 +674,10 @@ fn reference(
         cached,
         image,
     };
+    if cached {
+        // The metadata say how the cached halves were made; keep them.
+        return Ok(reference);
+    }
     let meta = serde_json::json!({
         "scene": args.scene.display().to_string(),
         "description": reference.description,

@@ -17,6 +17,7 @@ use std::thread::JoinHandle;
 use rusqlite::{Connection, OptionalExtension, params};
 use tokio::sync::oneshot;
 
+use crate::farm::coordinator::lease_id::LeaseKey;
 use crate::farm::metrics::{FAST_BUCKETS, Histogram};
 
 #[derive(Debug, thiserror::Error)]
@@ -100,6 +101,7 @@ pub struct Store {
     /// Dropping the sender stops the checkpointer.
     checkpointer: Mutex<Option<(mpsc::Sender<()>, JoinHandle<()>)>>,
     read: Mutex<Connection>,
+    lease_key: LeaseKey,
 }
 
 impl std::fmt::Debug for Store {
@@ -133,7 +135,29 @@ CREATE TABLE IF NOT EXISTS units(
   PRIMARY KEY(job_id, unit)
 );
 CREATE TABLE IF NOT EXISTS films(job_id TEXT PRIMARY KEY, data BLOB NOT NULL);
+CREATE TABLE IF NOT EXISTS meta(key TEXT PRIMARY KEY, value BLOB NOT NULL);
 ";
+
+/// The data folder's lease key: made once, kept in `meta`, so lease ids
+/// issued before a restart still verify after it.
+fn lease_key(c: &Connection) -> Result<LeaseKey, StoreError> {
+    let old: Option<Vec<u8>> = c
+        .query_row("SELECT value FROM meta WHERE key = 'lease_key'", [], |r| {
+            r.get(0)
+        })
+        .optional()?;
+    if let Some(v) = old {
+        return LeaseKey::try_from(v.as_slice())
+            .map_err(|_| StoreError::Corrupt(format!("lease key of {} bytes", v.len())));
+    }
+    let mut key = [0u8; 32];
+    getrandom::fill(&mut key).map_err(|e| StoreError::Io(std::io::Error::other(e.to_string())))?;
+    c.execute(
+        "INSERT INTO meta(key, value) VALUES('lease_key', ?1)",
+        [&key[..]],
+    )?;
+    Ok(key)
+}
 
 fn open_conn(path: &Path) -> Result<Connection, StoreError> {
     let conn = Connection::open(path)?;
@@ -151,6 +175,7 @@ impl Store {
         let path = dir.join("farm.sqlite3");
         let wconn = open_conn(&path)?;
         wconn.execute_batch(SCHEMA)?;
+        let lease_key = lease_key(&wconn)?;
         let read = open_conn(&path)?;
         let (tx, rx) = mpsc::channel::<Batch>();
         // A WAL checkpoint copies megabytes; done by the committing thread
@@ -180,7 +205,13 @@ impl Store {
             writer: Mutex::new(Some(writer)),
             checkpointer: Mutex::new(Some((ctx, checkpointer))),
             read: Mutex::new(read),
+            lease_key,
         })
+    }
+
+    /// The key that signs this data folder's lease ids.
+    pub fn lease_key(&self) -> LeaseKey {
+        self.lease_key
     }
 
     /// Commits `ops` atomically; resolves once they are durable.

@@ -5,6 +5,7 @@
 pub mod api;
 pub mod dashboard;
 pub mod error;
+pub mod lease_id;
 pub mod openapi;
 pub mod scheduler;
 
@@ -311,7 +312,7 @@ pub async fn run(
     let store = tokio::task::spawn_blocking(move || Store::open(&dir))
         .await
         .map_err(|e| ServeError::Config(e.to_string()))??;
-    let mut sched = Scheduler::new(cfg.sched);
+    let mut sched = Scheduler::new(cfg.sched, store.lease_key());
     let finished = restore(&store, &mut sched)?;
     let (stop_tx, stop_rx) = watch::channel(false);
     let metrics = sched.metrics.clone();

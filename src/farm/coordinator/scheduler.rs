@@ -7,7 +7,7 @@
 //! before any refinement (a quick full preview).
 
 use std::cmp::Reverse;
-use std::collections::{BTreeMap, BTreeSet, BinaryHeap, HashMap, HashSet};
+use std::collections::{BTreeMap, BTreeSet, BinaryHeap, HashMap};
 use std::ops::Range;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicU64, Ordering};
@@ -15,6 +15,7 @@ use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
 use tokio::sync::{Notify, broadcast};
 
+use super::lease_id::{self, LeaseKey};
 use crate::farm::metrics::{Metrics, inc};
 use crate::farm::protocol::{
     CurrentUnit, HeartbeatReply, Job, JobEvent, JobState, JobWorker, Lease, NonFiniteSample,
@@ -337,74 +338,17 @@ impl JobEntry {
     }
 }
 
+/// A live lease: granted and not yet ended (completed, expired, released,
+/// failed, or its job ended). Dead leases leave no record: their ids still
+/// name their unit (see [`lease_id`]).
 #[derive(Debug, Clone)]
 struct LeaseEntry {
     job_id: String,
     unit: u32,
-    worker_id: String,
+    /// `None` for a lease taken back by a heartbeat after a restart.
+    worker_id: Option<String>,
     deadline: Instant,
-    /// False once expired or released; a late result may still land.
-    live: bool,
     issued: Instant,
-}
-
-/// Lease records by id, in [`LeaseTable::SHARDS`] hash maps. At thousands
-/// of units a second there are hundreds of thousands of records (dead ones
-/// are kept for minutes for late results), and a map that doubles rehashes
-/// and moves every entry at once, under the scheduler lock: with one
-/// SipHash map of ~120-byte buckets that stalled every request for 10-30 ms
-/// at 57 k records (the open-loop benchmark's p99.9). In shards an insert
-/// doubles at most one shard, 1/64 of the records; the records are boxed so
-/// a bucket is a key and a pointer, and keyed with foldhash: only the
-/// coordinator mints the keys that get inserted, so a hash that is not
-/// DoS-resistant costs nothing here (a peer's made-up id only misses).
-#[derive(Debug)]
-struct LeaseTable {
-    shards: [HashMap<String, Box<LeaseEntry>, foldhash::fast::RandomState>; LeaseTable::SHARDS],
-}
-
-impl Default for LeaseTable {
-    fn default() -> Self {
-        LeaseTable {
-            shards: std::array::from_fn(|_| HashMap::default()),
-        }
-    }
-}
-
-impl LeaseTable {
-    const SHARDS: usize = 64;
-
-    fn shard(id: &str) -> usize {
-        // FNV-1a: the ids are random hex, any spread will do, and it must not
-        // depend on a map's own random state.
-        let h = id.bytes().fold(0xcbf2_9ce4_8422_2325u64, |h, b| {
-            (h ^ u64::from(b)).wrapping_mul(0x100_0000_01b3)
-        });
-        (h % Self::SHARDS as u64) as usize
-    }
-
-    fn get(&self, id: &str) -> Option<&LeaseEntry> {
-        self.shards[Self::shard(id)].get(id).map(|b| &**b)
-    }
-
-    fn get_mut(&mut self, id: &str) -> Option<&mut LeaseEntry> {
-        self.shards[Self::shard(id)].get_mut(id).map(|b| &mut **b)
-    }
-
-    fn insert(&mut self, id: String, entry: LeaseEntry) {
-        self.shards[Self::shard(&id)].insert(id, Box::new(entry));
-    }
-
-    fn remove(&mut self, id: &str) {
-        self.shards[Self::shard(id)].remove(id);
-    }
-
-    #[cfg(test)]
-    fn iter(&self) -> impl Iterator<Item = (&String, &LeaseEntry)> {
-        self.shards
-            .iter()
-            .flat_map(|m| m.iter().map(|(k, v)| (k, &**v)))
-    }
 }
 
 #[derive(Debug, Clone)]
@@ -475,23 +419,20 @@ pub enum MergeOutcome {
 pub struct Scheduler {
     pub cfg: SchedConfig,
     pub jobs: HashMap<String, JobEntry>,
-    /// Every lease record, live or kept for late results (see `forget`).
-    leases: LeaseTable,
-    /// The ids of the leases whose record says `live`: what the worker
-    /// list, the live-lease gauge and a job's end look at, without walking
-    /// the records of dead leases (kept for minutes, see `forget`).
-    live_ids: HashSet<String>,
+    /// The live leases by id: at most the units the workers hold. Keyed
+    /// with foldhash: only the coordinator mints the keys inserted (a made-up
+    /// id only misses), so a DoS-resistant hash buys nothing here.
+    leases: HashMap<String, LeaseEntry, foldhash::fast::RandomState>,
+    /// Signs lease ids ([`lease_id`]).
+    lease_key: LeaseKey,
+    /// Makes every lease id distinct; starts from the clock, so ids differ
+    /// across restarts too.
+    nonce: u64,
     /// Every deadline a lease was given (at grant and at each heartbeat),
-    /// earliest first. An entry whose lease has since been extended, ended
-    /// or forgotten is dropped when it comes up, so [`Scheduler::reap`]
-    /// touches only the deadlines that passed instead of every lease record
-    /// (records of dead leases are kept for many minutes: hundreds of
-    /// thousands of them at thousands of units a second).
+    /// earliest first. An entry whose lease has since been extended or ended
+    /// is dropped when it comes up, so [`Scheduler::reap`] touches only the
+    /// deadlines that passed.
     deadlines: BinaryHeap<Reverse<(Instant, String)>>,
-    /// When each lease record becomes forgettable (its issue time plus the
-    /// retention), earliest first; a record still live then is looked at
-    /// again one retention later.
-    forget: BinaryHeap<Reverse<(Instant, String)>>,
     pub workers: HashMap<String, WorkerEntry>,
     pub idempotency: HashMap<String, String>,
     pub next_seq: u64,
@@ -502,14 +443,20 @@ pub struct Scheduler {
 }
 
 impl Scheduler {
-    pub fn new(cfg: SchedConfig) -> Scheduler {
+    /// A scheduler whose lease ids are signed with `lease_key` (the store's,
+    /// so that they outlive a restart).
+    pub fn new(cfg: SchedConfig, lease_key: LeaseKey) -> Scheduler {
+        let nonce = SystemTime::now()
+            .duration_since(UNIX_EPOCH)
+            .map(|d| d.as_nanos() as u64)
+            .unwrap_or(0);
         Scheduler {
             cfg,
             jobs: HashMap::new(),
-            leases: LeaseTable::default(),
-            live_ids: HashSet::new(),
+            leases: HashMap::default(),
+            lease_key,
+            nonce,
             deadlines: BinaryHeap::new(),
-            forget: BinaryHeap::new(),
             workers: HashMap::new(),
             idempotency: HashMap::new(),
             next_seq: 1,
@@ -562,10 +509,13 @@ impl Scheduler {
         id
     }
 
-    /// How long a dead lease's record is kept, so a late result for it
-    /// still finds its unit.
-    fn retention(&self) -> Duration {
-        self.cfg.lease * 20 + Duration::from_secs(60)
+    /// The job and unit of lease `id`: from its record while it lives, else
+    /// from the id itself if it is one of ours.
+    fn unit_of<'a>(&'a self, id: &'a str) -> Option<(&'a str, u32)> {
+        match self.leases.get(id) {
+            Some(l) => Some((l.job_id.as_str(), l.unit)),
+            None => lease_id::open(&self.lease_key, id),
+        }
     }
 
     /// Notes that `worker_id` called.
@@ -610,7 +560,8 @@ impl Scheduler {
         let run = job.run.as_mut()?;
         let unit = run.open.pop_first()?;
         let (rect, samples) = run.layout.unit(unit)?;
-        let lease_id = new_id("l_");
+        self.nonce = self.nonce.wrapping_add(1);
+        let lease_id = lease_id::mint(&self.lease_key, job_id, unit, self.nonce);
         if let Some(u) = run.units.get_mut(unit as usize) {
             u.lease = Some(lease_id.clone());
         }
@@ -640,17 +591,13 @@ impl Scheduler {
         };
         let deadline = now + self.cfg.lease;
         self.deadlines.push(Reverse((deadline, lease_id.clone())));
-        self.forget
-            .push(Reverse((now + self.retention(), lease_id.clone())));
-        self.live_ids.insert(lease_id.clone());
         self.leases.insert(
             lease_id,
             LeaseEntry {
                 job_id: job_id.to_string(),
                 unit,
-                worker_id: worker_id.to_string(),
+                worker_id: Some(worker_id.to_string()),
                 deadline,
-                live: true,
                 issued: now,
             },
         );
@@ -689,12 +636,18 @@ impl Scheduler {
         out
     }
 
-    /// Extends a lease. An expired lease whose unit nobody else holds is
-    /// taken back; otherwise the worker is told to stop.
+    /// Extends a lease. A lease without a record (expired, or issued before
+    /// a restart) whose unit is open and held by nobody is taken back;
+    /// otherwise the worker is told to stop. `None` for an id that is not
+    /// one of ours.
     pub fn heartbeat(&mut self, lease_id: &str, now: Instant) -> Option<HeartbeatReply> {
         let lease_dur = self.cfg.lease;
-        let l = self.leases.get(lease_id)?.clone();
-        if let Some(w) = self.workers.get_mut(&l.worker_id) {
+        let live = self.leases.get(lease_id);
+        let worker = live.and_then(|l| l.worker_id.clone());
+        let is_live = live.is_some();
+        let (job_id, unit) = self.unit_of(lease_id)?;
+        let job_id = job_id.to_string();
+        if let Some(w) = worker.as_ref().and_then(|w| self.workers.get_mut(w)) {
             w.last_seen = now;
         }
         let stop = |reason: &str| HeartbeatReply {
@@ -702,7 +655,7 @@ impl Scheduler {
             cancel: true,
             reason: Some(reason.to_string()),
         };
-        let Some(job) = self.jobs.get_mut(&l.job_id) else {
+        let Some(job) = self.jobs.get_mut(&job_id) else {
             return Some(stop("job gone"));
         };
         if job.state.is_terminal() {
@@ -711,7 +664,7 @@ impl Scheduler {
         let Some(run) = job.run.as_mut() else {
             return Some(stop("job gone"));
         };
-        let Some(u) = run.units.get_mut(l.unit as usize) else {
+        let Some(u) = run.units.get_mut(unit as usize) else {
             return Some(stop("unit gone"));
         };
         if u.done {
@@ -719,20 +672,31 @@ impl Scheduler {
         }
         match &u.lease {
             Some(holder) if holder == lease_id => {}
-            None if !l.live => {
-                // Expired but nobody else took it: resume.
+            None if !is_live => {
+                // Ended but nobody else took it: resume.
                 u.lease = Some(lease_id.to_string());
-                run.open.remove(&l.unit);
+                run.open.remove(&unit);
             }
             _ => return Some(stop("unit re-leased")),
         }
-        if let Some(e) = self.leases.get_mut(lease_id) {
-            e.deadline = now + lease_dur;
-            e.live = true;
-            self.live_ids.insert(lease_id.to_string());
-            self.deadlines
-                .push(Reverse((now + lease_dur, lease_id.to_string())));
+        let deadline = now + lease_dur;
+        match self.leases.get_mut(lease_id) {
+            Some(e) => e.deadline = deadline,
+            None => {
+                self.leases.insert(
+                    lease_id.to_string(),
+                    LeaseEntry {
+                        job_id,
+                        unit,
+                        worker_id: None,
+                        deadline,
+                        issued: now,
+                    },
+                );
+            }
         }
+        self.deadlines
+            .push(Reverse((deadline, lease_id.to_string())));
         Some(HeartbeatReply {
             deadline_ms: now_ms() + lease_dur.as_millis() as u64,
             cancel: false,
@@ -740,16 +704,10 @@ impl Scheduler {
         })
     }
 
-    /// Ends a lease and reopens its unit if it still holds it.
+    /// Ends a live lease and reopens its unit if it still holds it; `None`
+    /// if the lease was not live.
     fn end_lease(&mut self, lease_id: &str) -> Option<LeaseEntry> {
-        let l = self.leases.get_mut(lease_id)?;
-        let was_live = l.live;
-        l.live = false;
-        let l = l.clone();
-        self.live_ids.remove(lease_id);
-        if !was_live {
-            return Some(l);
-        }
+        let l = self.leases.remove(lease_id)?;
         if let Some(run) = self.jobs.get_mut(&l.job_id).and_then(|j| j.run.as_mut())
             && let Some(u) = run.units.get_mut(l.unit as usize)
             && u.lease.as_deref() == Some(lease_id)
@@ -764,50 +722,66 @@ impl Scheduler {
     }
 
     /// A worker gives a lease back (shutting down): no failure is counted.
+    /// False for an id that is not one of ours; giving back a lease that
+    /// already ended changes nothing.
     pub fn release(&mut self, lease_id: &str) -> bool {
-        self.end_lease(lease_id).is_some()
+        self.end_lease(lease_id).is_some() || self.unit_of(lease_id).is_some()
     }
 
-    /// A unit failed on a worker. Returns `None` for an unknown lease, and
-    /// the job if this failure ended it.
+    /// A unit failed on a worker. Returns `None` for an id that is not one
+    /// of ours, and the job if this failure ended it. A lease that already
+    /// ended (expired, whose expiry was counted; released; completed) counts
+    /// nothing more.
     pub fn fail(&mut self, lease_id: &str, error: &str) -> Option<Option<Finished>> {
-        let l = self.end_lease(lease_id)?;
+        let Some(l) = self.end_lease(lease_id) else {
+            return self.unit_of(lease_id).map(|_| None);
+        };
         inc(&self.metrics.units_failed, 1);
-        Some(self.count_failure(&l, error))
+        Some(self.count_failure(&l.job_id, l.unit, l.worker_id.as_deref(), error))
     }
 
-    fn count_failure(&mut self, l: &LeaseEntry, error: &str) -> Option<Finished> {
+    fn count_failure(
+        &mut self,
+        job_id: &str,
+        unit: u32,
+        worker_id: Option<&str>,
+        error: &str,
+    ) -> Option<Finished> {
         let (max_u, max_w) = (self.cfg.max_unit_failures, self.cfg.max_worker_failures);
-        let job = self.jobs.get_mut(&l.job_id)?;
+        let job = self.jobs.get_mut(job_id)?;
         if job.state.is_terminal() {
             return None;
         }
         let run = job.run.as_mut()?;
-        *run.worker_failures.entry(l.worker_id.clone()).or_insert(0) += 1;
-        if run.worker_failures.get(&l.worker_id).copied().unwrap_or(0) >= max_w {
-            tracing::warn!(job = %l.job_id, worker = %l.worker_id, "worker kept off job");
+        if let Some(w) = worker_id {
+            let n = run.worker_failures.entry(w.to_string()).or_insert(0);
+            *n += 1;
+            if *n >= max_w {
+                tracing::warn!(job = %job_id, worker = %w, "worker kept off job");
+            }
         }
-        let u = run.units.get_mut(l.unit as usize)?;
+        let u = run.units.get_mut(unit as usize)?;
         if u.done {
             return None;
         }
         u.failures += 1;
         if u.failures >= max_u {
             let msg = format!(
-                "unit {} failed {} times; last error: {error}",
-                l.unit, u.failures
+                "unit {unit} failed {} times; last error: {error}",
+                u.failures
             );
-            return self.finish(&l.job_id, JobState::Failed, Some(msg));
+            return self.finish(job_id, JobState::Failed, Some(msg));
         }
         None
     }
 
-    /// Where a result for `lease_id` would go.
+    /// Where a result for `lease_id` would go. A lease that ended still
+    /// lands on its unit while the unit is open.
     pub fn result_target(&self, lease_id: &str) -> ResultTarget {
-        let Some(l) = self.leases.get(lease_id) else {
+        let Some((job_id, unit)) = self.unit_of(lease_id) else {
             return ResultTarget::Unknown;
         };
-        let Some(job) = self.jobs.get(&l.job_id) else {
+        let Some(job) = self.jobs.get(job_id) else {
             return ResultTarget::Discarded;
         };
         // Every unit of a completed job is complete.
@@ -817,12 +791,12 @@ impl Scheduler {
         let Some(run) = job.run.as_ref().filter(|_| !job.state.is_terminal()) else {
             return ResultTarget::Discarded;
         };
-        match run.units.get(l.unit as usize) {
+        match run.units.get(unit as usize) {
             Some(u) if u.done => ResultTarget::Duplicate,
-            Some(_) => match run.layout.unit(l.unit) {
+            Some(_) => match run.layout.unit(unit) {
                 Some((rect, samples)) => ResultTarget::Open {
-                    job_id: l.job_id.clone(),
-                    unit: l.unit,
+                    job_id: job_id.to_string(),
+                    unit,
                     rect,
                     samples,
                 },
@@ -833,11 +807,18 @@ impl Scheduler {
     }
 
     /// A result body that did not decode: the unit goes back to the queue
-    /// and the worker's failure is counted.
+    /// and a failure is counted against it (and its worker, if the lease
+    /// was live).
     pub fn bad_result(&mut self, lease_id: &str, why: &str) -> Option<Finished> {
-        let l = self.end_lease(lease_id)?;
+        let (job_id, unit, worker) = match self.end_lease(lease_id) {
+            Some(l) => (l.job_id, l.unit, l.worker_id),
+            None => {
+                let (j, u) = self.unit_of(lease_id)?;
+                (j.to_string(), u, None)
+            }
+        };
         inc(&self.metrics.units_failed, 1);
-        self.count_failure(&l, why)
+        self.count_failure(&job_id, unit, worker.as_deref(), why)
     }
 
     /// Merges a durable unit result into its job.
@@ -848,13 +829,8 @@ impl Scheduler {
         unit: u32,
         tile: &TileBuffer,
     ) -> MergeOutcome {
-        // Borrowed beside `self.jobs` and `self.workers` (distinct fields),
-        // so the worker id is not copied per unit.
-        self.live_ids.remove(lease_id);
-        let lease = self.leases.get_mut(lease_id).map(|l| {
-            l.live = false;
-            &*l
-        });
+        // The lease ends with its result, whatever the result's fate.
+        let lease = self.leases.remove(lease_id);
         let Some(job) = self.jobs.get_mut(job_id) else {
             return MergeOutcome::Discarded;
         };
@@ -873,10 +849,15 @@ impl Scheduler {
         inc(&m.units_completed, 1);
         inc(&m.samples, unit_samples);
         inc(&m.rays, tile.rays);
-        if let Some(l) = lease {
+        if let Some(l) = &lease {
+            m.unit_seconds.observe(l.issued.elapsed());
+        }
+        if let Some((l, worker_id)) = lease
+            .as_ref()
+            .and_then(|l| Some((l, l.worker_id.as_ref()?)))
+        {
             let took = l.issued.elapsed();
-            m.unit_seconds.observe(took);
-            let name = match self.workers.get_mut(&l.worker_id) {
+            let name = match self.workers.get_mut(worker_id) {
                 Some(w) => {
                     w.units_done += 1;
                     w.samples_done += unit_samples;
@@ -889,11 +870,11 @@ impl Scheduler {
                 }
                 None => None,
             };
-            match job.rendered_by.get_mut(&l.worker_id) {
+            match job.rendered_by.get_mut(worker_id) {
                 Some(e) => e.1 += 1,
                 None => {
                     let name = name.cloned().unwrap_or_default();
-                    job.rendered_by.insert(l.worker_id.clone(), (name, 1));
+                    job.rendered_by.insert(worker_id.clone(), (name, 1));
                 }
             }
         }
@@ -952,15 +933,7 @@ impl Scheduler {
             film,
         };
         // Leases of the job are dead; results for them are discarded.
-        let leases = &mut self.leases;
-        self.live_ids.retain(|lid| match leases.get_mut(lid) {
-            Some(l) if l.job_id == id => {
-                l.live = false;
-                false
-            }
-            Some(_) => true,
-            None => false,
-        });
+        self.leases.retain(|_, l| l.job_id != id);
         self.emit_state(id);
         Some(fin)
     }
@@ -969,9 +942,9 @@ impl Scheduler {
         self.finish(id, JobState::Canceled, None)
     }
 
-    /// Returns the units of expired leases to the queue; forgets lease
-    /// records long dead. Returns jobs failed by repeated expiry. Costs the
-    /// deadlines and records that came due, not every lease record.
+    /// Returns the units of expired leases to the queue. Returns jobs failed
+    /// by repeated expiry. Costs the deadlines that came due, not every
+    /// lease.
     pub fn reap(&mut self, now: Instant) -> Vec<Finished> {
         let mut expired = Vec::new();
         while self
@@ -982,13 +955,9 @@ impl Scheduler {
             let Some(Reverse((_, id))) = self.deadlines.pop() else {
                 break;
             };
-            // Extended since (a later entry stands for it), ended or
-            // forgotten: nothing to do.
-            if self
-                .leases
-                .get(&id)
-                .is_some_and(|l| l.live && l.deadline <= now)
-            {
+            // Extended since (a later entry stands for it) or ended: nothing
+            // to do.
+            if self.leases.get(&id).is_some_and(|l| l.deadline <= now) {
                 expired.push(id);
             }
         }
@@ -997,21 +966,12 @@ impl Scheduler {
             if let Some(l) = self.end_lease(&id) {
                 tracing::info!(lease = %id, job = %l.job_id, unit = l.unit, "lease expired");
                 inc(&self.metrics.units_expired, 1);
-                if let Some(f) = self.count_failure(&l, "lease expired (worker lost)") {
+                let w = l.worker_id.as_deref();
+                if let Some(f) =
+                    self.count_failure(&l.job_id, l.unit, w, "lease expired (worker lost)")
+                {
                     out.push(f);
                 }
-            }
-        }
-        // Dead leases are kept a while so late results still land.
-        let keep = self.retention();
-        while self.forget.peek().is_some_and(|Reverse((t, _))| *t <= now) {
-            let Some(Reverse((_, id))) = self.forget.pop() else {
-                break;
-            };
-            if self.leases.get(&id).is_some_and(|l| l.live) {
-                self.forget.push(Reverse((now + keep, id)));
-            } else {
-                self.leases.remove(&id);
             }
         }
         let stale = Duration::from_secs(3600);
@@ -1024,7 +984,10 @@ impl Scheduler {
     /// offline.
     pub fn worker_views(&self, now: Instant, offline_after: Duration) -> Vec<WorkerView> {
         let mut current: HashMap<&str, Vec<CurrentUnit>> = HashMap::new();
-        for l in self.live_ids.iter().filter_map(|id| self.leases.get(id)) {
+        for l in self.leases.values() {
+            let Some(worker_id) = &l.worker_id else {
+                continue;
+            };
             let Some((rect, samples)) = self
                 .jobs
                 .get(&l.job_id)
@@ -1033,7 +996,7 @@ impl Scheduler {
             else {
                 continue;
             };
-            current.entry(&l.worker_id).or_default().push(CurrentUnit {
+            current.entry(worker_id).or_default().push(CurrentUnit {
                 job_id: l.job_id.clone(),
                 unit: l.unit,
                 rect,
@@ -1088,7 +1051,7 @@ impl Scheduler {
 
     /// Number of live leases (for tests and metrics).
     pub fn live_leases(&self) -> usize {
-        self.live_ids.len()
+        self.leases.len()
     }
 }
 
@@ -1123,57 +1086,31 @@ mod tests {
         })
     }
 
-    #[test]
-    fn lease_table_finds_removes_and_spreads_records() {
-        let mut t = LeaseTable::default();
-        let now = Instant::now();
-        let entry = |unit| LeaseEntry {
-            job_id: "j".into(),
-            unit,
-            worker_id: "w".into(),
-            deadline: now,
-            live: true,
-            issued: now,
-        };
-        for i in 0..2000u32 {
-            t.insert(new_id("l_"), entry(i));
-        }
-        let ids: Vec<String> = t.iter().map(|(k, _)| k.clone()).collect();
-        assert_eq!(ids.len(), 2000);
-        let used = t.shards.iter().filter(|m| !m.is_empty()).count();
-        assert_eq!(used, LeaseTable::SHARDS, "every shard gets records");
-        for id in &ids {
-            assert!(t.get(id).is_some());
-            if let Some(l) = t.get_mut(id) {
-                l.live = false;
-            }
-        }
-        assert!(t.iter().all(|(_, l)| !l.live));
-        assert!(t.get("l_not-a-lease").is_none());
-        for id in &ids[..1000] {
-            t.remove(id);
-        }
-        assert_eq!(t.iter().count(), 1000);
-        assert!(ids[..1000].iter().all(|id| t.get(id).is_none()));
-        assert!(ids[1000..].iter().all(|id| t.get(id).is_some()));
-    }
-
-    /// `live_ids` names exactly the records that say `live`.
-    fn check_live(s: &Scheduler) {
-        let live: HashSet<String> = s
-            .leases
-            .iter()
-            .filter(|(_, l)| l.live)
-            .map(|(id, _)| id.clone())
-            .collect();
-        assert_eq!(live, s.live_ids);
-    }
+    const KEY: LeaseKey = [7; 32];
 
     fn sched(lease: Duration) -> Scheduler {
-        Scheduler::new(SchedConfig {
-            lease,
-            ..SchedConfig::default()
-        })
+        Scheduler::new(
+            SchedConfig {
+                lease,
+                ..SchedConfig::default()
+            },
+            KEY,
+        )
+    }
+
+    /// A tile for `lease_id`'s unit, every pixel with one sample.
+    fn tile_for(s: &Scheduler, lease_id: &str) -> (String, u32, TileBuffer) {
+        let ResultTarget::Open {
+            job_id, unit, rect, ..
+        } = s.result_target(lease_id)
+        else {
+            panic!("open unit expected");
+        };
+        let mut tile = TileBuffer::new(rect);
+        for p in &mut tile.pixels {
+            p.count = 1;
+        }
+        (job_id, unit, tile)
     }
 
     #[test]
@@ -1225,7 +1162,6 @@ mod tests {
         assert_eq!(s.live_leases(), 2);
         s.reap(t0 + lease);
         assert_eq!(s.live_leases(), 1, "b expired, a was extended");
-        check_live(&s);
         assert_eq!(s.metrics.units_expired.load(Ordering::Relaxed), 1);
         // b's unit is open again and leased next.
         assert_eq!(s.lease("w2", t0 + lease).map(|g| g.lease.unit), Some(1));
@@ -1235,57 +1171,100 @@ mod tests {
             2,
             "a expired at its extended deadline"
         );
-        // An expired lease's record is kept, so its late result still lands.
+        // An expired lease leaves no record; its late result still lands.
         assert!(matches!(s.result_target(&b), ResultTarget::Open { .. }));
-        check_live(&s);
         // The unit leased to w2 is held until its job ends.
         let views = s.worker_views(t0 + lease, lease);
         let current: usize = views.iter().map(|v| v.current.len()).sum();
         assert_eq!(current, 1);
         assert!(s.cancel("j").is_some());
         assert_eq!(s.live_leases(), 0, "a job's end kills its leases");
-        check_live(&s);
         let views = s.worker_views(t0 + lease, lease);
         assert!(views.iter().all(|v| v.current.is_empty()));
     }
 
     #[test]
-    fn dead_lease_records_are_forgotten_after_the_retention_live_ones_are_not() {
+    fn ended_leases_leave_no_record_and_their_ids_still_find_their_unit() {
         let t0 = Instant::now();
         let lease = Duration::from_secs(1);
         let mut s = sched(lease);
-        let keep = s.retention();
-        let j = job(&s, "j", 0, 8, 4);
+        let j = job(&s, "j", 0, 16, 4);
         s.add_job(j);
         let done = s.lease("w", t0).expect("unit 0").lease.lease_id;
         let held = s.lease("w", t0).expect("unit 1").lease.lease_id;
-        let ResultTarget::Open {
-            job_id, unit, rect, ..
-        } = s.result_target(&done)
-        else {
-            panic!("open unit expected");
-        };
-        let mut tile = TileBuffer::new(rect);
-        for p in &mut tile.pixels {
-            p.count = 1;
-        }
+        let lapsed = s.lease("w", t0).expect("unit 2").lease.lease_id;
+        let (job_id, unit, tile) = tile_for(&s, &done);
         assert!(matches!(
             s.merge(&done, &job_id, unit, &tile),
             MergeOutcome::Merged(None)
         ));
-        // `held` stays live by heartbeats all along.
-        let mut t = t0;
-        while t < t0 + keep + keep / 2 {
-            t += lease / 2;
-            assert!(!s.heartbeat(&held, t).expect("still known").cancel);
+        // `held` lives on by heartbeats; `lapsed` expires.
+        for k in 1..=100u32 {
+            let t = t0 + lease / 2 * k;
+            assert!(!s.heartbeat(&held, t).expect("ours").cancel);
             s.reap(t);
-            if t < t0 + keep {
-                assert_eq!(s.result_target(&done), ResultTarget::Duplicate);
-            }
         }
-        assert_eq!(s.result_target(&done), ResultTarget::Unknown, "forgotten");
-        assert!(matches!(s.result_target(&held), ResultTarget::Open { .. }));
+        assert_eq!(s.live_leases(), 1, "only the held lease has a record");
+        assert_eq!(s.leases.keys().collect::<Vec<_>>(), [&held]);
+        assert_eq!(s.result_target(&done), ResultTarget::Duplicate);
+        assert!(matches!(
+            s.result_target(&lapsed),
+            ResultTarget::Open { unit: 2, .. }
+        ));
+        // Ids not minted under this key name nothing.
+        let mut other = Scheduler::new(SchedConfig::default(), [8; 32]);
+        let j = job(&other, "j", 0, 12, 4);
+        other.add_job(j);
+        let foreign = other.lease("w", t0).expect("unit").lease.lease_id;
+        assert_eq!(s.result_target(&foreign), ResultTarget::Unknown);
+        assert!(s.heartbeat(&foreign, t0).is_none());
+        assert!(!s.release(&foreign));
+        assert!(s.fail(&foreign, "x").is_none());
+        // Giving back or failing an ended lease changes nothing.
+        assert!(s.release(&lapsed));
+        assert!(matches!(s.fail(&lapsed, "late"), Some(None)));
         assert_eq!(s.live_leases(), 1);
-        check_live(&s);
+        // The lapsed lease's heartbeat takes its open unit back ...
+        let t = t0 + lease * 60;
+        assert!(!s.heartbeat(&lapsed, t).expect("ours").cancel);
+        assert_eq!(s.live_leases(), 2);
+        // ... so it is not leased again, and its result completes it.
+        let next = s.lease("w2", t).expect("unit 3").lease;
+        assert_eq!(next.unit, 3);
+        let (job_id, unit, tile) = tile_for(&s, &lapsed);
+        assert!(matches!(
+            s.merge(&lapsed, &job_id, unit, &tile),
+            MergeOutcome::Merged(None)
+        ));
+        assert_eq!(s.result_target(&lapsed), ResultTarget::Duplicate);
+        assert!(s.heartbeat(&lapsed, t).expect("ours").cancel);
+    }
+
+    #[test]
+    fn leases_from_before_a_restart_land_after_it() {
+        let t0 = Instant::now();
+        let mut before = sched(Duration::from_secs(30));
+        let j = job(&before, "j", 0, 8, 4);
+        before.add_job(j);
+        let a = before.lease("w", t0).expect("unit 0").lease.lease_id;
+        let b = before.lease("w", t0).expect("unit 1").lease.lease_id;
+        // The restarted scheduler has the job (from the store), no leases,
+        // and the same key.
+        let mut after = sched(Duration::from_secs(30));
+        let j = job(&after, "j", 0, 8, 4);
+        after.add_job(j);
+        assert_eq!(after.live_leases(), 0);
+        let (job_id, unit, tile) = tile_for(&after, &a);
+        assert_eq!(unit, 0);
+        assert!(matches!(
+            after.merge(&a, &job_id, unit, &tile),
+            MergeOutcome::Merged(None)
+        ));
+        // b's worker heartbeats before anyone else takes unit 1: it resumes.
+        assert!(!after.heartbeat(&b, t0).expect("ours").cancel);
+        assert!(after.lease("w2", t0).is_none(), "both units are taken");
+        // Resumed without a known worker: listed under nobody.
+        let views = after.worker_views(t0, Duration::from_secs(30));
+        assert!(views.iter().all(|v| v.current.is_empty()));
     }
 }

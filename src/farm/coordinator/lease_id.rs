@@ -1,0 +1,139 @@
+//! Lease ids that prove which unit they are for.
+//!
+//! A lease id is `l_<unit hex>_<nonce, 16 hex><tag, 32 hex>_<job id>`: the
+//! tag is the first 128 bits of a keyed BLAKE3 hash of the job id, unit and
+//! nonce under the data folder's lease key ([`crate::farm::store::Store::lease_key`]).
+//! So a result or heartbeat for a lease the scheduler no longer holds
+//! (expired, ended, or issued before a restart) still names its unit beyond
+//! doubt, and DESIGN section 4's rule "an expired lease whose unit is still
+//! open is still accepted" needs no record of dead leases: the scheduler keeps
+//! only live ones. Nobody without the key can make up a lease for a unit.
+//! The nonce only makes every lease of one unit distinct.
+
+/// Key of the lease tags: 32 bytes, secret to the coordinator.
+pub type LeaseKey = [u8; 32];
+
+const TAG_HEX: usize = 32;
+const NONCE_HEX: usize = 16;
+
+fn tag(key: &LeaseKey, job_id: &str, unit: u32, nonce: u64) -> [u8; 16] {
+    let mut h = blake3::Hasher::new_keyed(key);
+    h.update(job_id.as_bytes());
+    h.update(&[0]);
+    h.update(&unit.to_le_bytes());
+    h.update(&nonce.to_le_bytes());
+    let mut out = [0u8; 16];
+    out.copy_from_slice(&h.finalize().as_bytes()[..16]);
+    out
+}
+
+fn push_hex(s: &mut String, bytes: &[u8]) {
+    const HEX: &[u8; 16] = b"0123456789abcdef";
+    for b in bytes {
+        s.push(char::from(HEX[usize::from(b >> 4)]));
+        s.push(char::from(HEX[usize::from(b & 15)]));
+    }
+}
+
+/// The id of lease `nonce` on unit `unit` of job `job_id`.
+pub fn mint(key: &LeaseKey, job_id: &str, unit: u32, nonce: u64) -> String {
+    let mut s = String::with_capacity(2 + 9 + NONCE_HEX + TAG_HEX + 1 + job_id.len());
+    s.push_str("l_");
+    s.push_str(&format!("{unit:x}_"));
+    push_hex(&mut s, &nonce.to_be_bytes());
+    push_hex(&mut s, &tag(key, job_id, unit, nonce));
+    s.push('_');
+    s.push_str(job_id);
+    s
+}
+
+fn unhex(s: &str, out: &mut [u8]) -> Option<()> {
+    let b = s.as_bytes();
+    if b.len() != 2 * out.len() {
+        return None;
+    }
+    let nib = |c: u8| match c {
+        b'0'..=b'9' => Some(c - b'0'),
+        b'a'..=b'f' => Some(c - b'a' + 10),
+        _ => None,
+    };
+    for (o, pair) in out.iter_mut().zip(b.chunks_exact(2)) {
+        *o = nib(pair[0])? << 4 | nib(pair[1])?;
+    }
+    Some(())
+}
+
+/// The job id and unit `id` was minted for under `key`, or `None` if it was
+/// not minted under this key (made up, altered, or from another farm).
+pub fn open<'a>(key: &LeaseKey, id: &'a str) -> Option<(&'a str, u32)> {
+    let rest = id.strip_prefix("l_")?;
+    let (unit_hex, rest) = rest.split_once('_')?;
+    if unit_hex.is_empty() || unit_hex.len() > 8 || unit_hex.starts_with('0') && unit_hex != "0" {
+        return None;
+    }
+    let unit = u32::from_str_radix(unit_hex, 16).ok()?;
+    let (mac, job_id) = rest.split_at_checked(NONCE_HEX + TAG_HEX)?;
+    let job_id = job_id.strip_prefix('_')?;
+    let mut nonce = [0u8; 8];
+    unhex(&mac[..NONCE_HEX], &mut nonce)?;
+    let mut got = [0u8; 16];
+    unhex(&mac[NONCE_HEX..], &mut got)?;
+    let want = tag(key, job_id, unit, u64::from_be_bytes(nonce));
+    // Compared without an early exit, so the time taken says nothing about
+    // how much of a guess was right.
+    let diff = want.iter().zip(&got).fold(0u8, |d, (a, b)| d | (a ^ b));
+    (diff == 0).then_some((job_id, unit))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const KEY: LeaseKey = [7; 32];
+
+    #[test]
+    fn a_minted_id_opens_to_its_job_and_unit() {
+        for (job, unit, nonce) in [
+            ("job_0a1b", 0, 0),
+            ("job_x_y", 17, 99),
+            ("j", u32::MAX, u64::MAX),
+        ] {
+            let id = mint(&KEY, job, unit, nonce);
+            assert_eq!(open(&KEY, &id), Some((job, unit)), "{id}");
+        }
+        assert_ne!(mint(&KEY, "j", 1, 1), mint(&KEY, "j", 1, 2));
+    }
+
+    #[test]
+    fn altered_foreign_or_made_up_ids_do_not_open() {
+        let id = mint(&KEY, "job_1", 5, 42);
+        assert_eq!(open(&[8; 32], &id), None, "another key");
+        // Every single-character change fails.
+        for i in 0..id.len() {
+            for c in ['0', '1', 'f', '_', 'x'] {
+                let mut b = id.clone().into_bytes();
+                if b[i] == c as u8 {
+                    continue;
+                }
+                b[i] = c as u8;
+                let s = String::from_utf8(b).expect("ascii");
+                assert_eq!(open(&KEY, &s), None, "{s}");
+            }
+        }
+        // The same tag on another unit or job.
+        let forged = id.replacen("l_5_", "l_6_", 1);
+        assert_eq!(open(&KEY, &forged), None);
+        assert_eq!(open(&KEY, &format!("{id}x")), None);
+        for s in [
+            "",
+            "l_",
+            "l_5_",
+            "l_nope",
+            "nope",
+            "l_05_",
+            &id[..id.len() - 1],
+        ] {
+            assert_eq!(open(&KEY, s), None, "{s}");
+        }
+    }
+}
