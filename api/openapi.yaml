@@ -477,9 +477,9 @@ paths:
           type: string
       responses:
         '204':
-          description: Released
+          description: Released (or had already ended)
         '404':
-          description: Unknown lease
+          description: Not a lease of this farm
           content:
             application/json:
               schema:
@@ -509,9 +509,9 @@ paths:
         required: true
       responses:
         '204':
-          description: Recorded
+          description: Recorded (a lease that already ended changes nothing)
         '404':
-          description: Unknown lease
+          description: Not a lease of this farm
           content:
             application/json:
               schema:
@@ -539,7 +539,7 @@ paths:
               schema:
                 $ref: '#/components/schemas/HeartbeatReply'
         '404':
-          description: Unknown lease
+          description: Not a lease of this farm
           content:
             application/json:
               schema:
@@ -583,7 +583,7 @@ paths:
               schema:
                 $ref: '#/components/schemas/ResultReply'
         '404':
-          description: Unknown lease
+          description: Not a lease of this farm
           content:
             application/json:
               schema:

@@ -998,7 +998,7 @@ pub async fn get_scene(State(s): State<AppState>, Path(hash): Path<String>) -> A
 #[utoipa::path(post, path = "/v1/worker/leases/{id}/heartbeat", tag = "worker",
     params(("id" = String, Path, description = "Lease id")),
     responses((status = 200, body = crate::farm::protocol::HeartbeatReply),
-              (status = 404, description = "Unknown lease", body = crate::farm::protocol::ErrorBody)),
+              (status = 404, description = "Not a lease of this farm", body = crate::farm::protocol::ErrorBody)),
     security(("worker_token" = [])))]
 pub async fn heartbeat(
     State(s): State<AppState>,
@@ -1019,7 +1019,7 @@ pub async fn heartbeat(
     params(("id" = String, Path, description = "Lease id")),
     request_body(content = Vec<u8>, content_type = "application/octet-stream", description = "TileBuffer::encode bytes"),
     responses((status = 200, body = ResultReply),
-              (status = 404, description = "Unknown lease", body = crate::farm::protocol::ErrorBody),
+              (status = 404, description = "Not a lease of this farm", body = crate::farm::protocol::ErrorBody),
               (status = 413, description = "Body larger than the unit allows", body = crate::farm::protocol::ErrorBody),
               (status = 415, description = "Not application/octet-stream", body = crate::farm::protocol::ErrorBody),
               (status = 422, description = "Wrong rectangle, size or sample counts", body = crate::farm::protocol::ErrorBody),
@@ -1326,8 +1326,8 @@ pub async fn submit_results(
 #[utoipa::path(post, path = "/v1/worker/leases/{id}/failure", tag = "worker",
     params(("id" = String, Path, description = "Lease id")),
     request_body = FailureReport,
-    responses((status = 204, description = "Recorded"),
-              (status = 404, description = "Unknown lease", body = crate::farm::protocol::ErrorBody)),
+    responses((status = 204, description = "Recorded (a lease that already ended changes nothing)"),
+              (status = 404, description = "Not a lease of this farm", body = crate::farm::protocol::ErrorBody)),
     security(("worker_token" = [])))]
 pub async fn report_failure(
     State(s): State<AppState>,
@@ -1353,8 +1353,8 @@ pub async fn report_failure(
 /// Give a lease back (the worker is stopping); its unit is requeued at once.
 #[utoipa::path(delete, path = "/v1/worker/leases/{id}", tag = "worker",
     params(("id" = String, Path, description = "Lease id")),
-    responses((status = 204, description = "Released"),
-              (status = 404, description = "Unknown lease", body = crate::farm::protocol::ErrorBody)),
+    responses((status = 204, description = "Released (or had already ended)"),
+              (status = 404, description = "Not a lease of this farm", body = crate::farm::protocol::ErrorBody)),
     security(("worker_token" = [])))]
 pub async fn release(State(s): State<AppState>, Path(id): Path<String>) -> ApiResult<StatusCode> {
     if s.sched().release(&id) {
