@@ -974,6 +974,26 @@ async fn start_wait(
     (h, seen)
 }
 
+/// Lets one in-process worker render until `wait` (from [`start_wait`])
+/// ends; the job it completed.
+async fn completed_by_a_worker(
+    url: &str,
+    wait: tokio::task::JoinHandle<Result<Job, portalfarm::farm::client::ClientError>>,
+) -> Job {
+    let (stop_tx, stop_rx) = tokio::sync::watch::channel(false);
+    let workers = farm_support::spawn_workers(url, 1, "w", &stop_rx);
+    let done = tokio::time::timeout(Duration::from_secs(30), wait)
+        .await
+        .expect("in time")
+        .expect("join")
+        .expect("completed");
+    let _ = stop_tx.send(true);
+    for h in workers {
+        h.await.expect("join").expect("worker ok");
+    }
+    done
+}
+
 /// `Client::wait` follows the job's event stream: it is shown every unit's
 /// progress in order (a poll every 250 ms would see a few), and the end.
 #[tokio::test]
@@ -981,13 +1001,7 @@ async fn client_wait_follows_the_event_stream() {
     let s = Server::start(|_| {}).await;
     let j = submit_ok(&http(), &s.url, &small(), 0).await;
     let (wait, seen) = start_wait(&s.url, &j.id).await;
-    let (stop_tx, stop_rx) = tokio::sync::watch::channel(false);
-    let workers = farm_support::spawn_workers(&s.url, 1, "w", &stop_rx);
-    let done = tokio::time::timeout(Duration::from_secs(30), wait)
-        .await
-        .expect("in time")
-        .expect("join")
-        .expect("completed");
+    let done = completed_by_a_worker(&s.url, wait).await;
     let total = done.progress.units_total;
     let seen = seen.lock().expect("lock").clone();
     assert!(seen.windows(2).all(|w| w[0] <= w[1]), "{seen:?}");
@@ -996,10 +1010,6 @@ async fn client_wait_follows_the_event_stream() {
             seen.contains(&n),
             "no update with {n} of {total} units: {seen:?}"
         );
-    }
-    let _ = stop_tx.send(true);
-    for h in workers {
-        h.await.expect("join").expect("worker ok");
     }
     s.stop().await;
 }
@@ -1030,18 +1040,8 @@ async fn client_wait_polls_when_event_streams_end_at_once() {
 
     let j = submit_ok(&http(), &s.url, &small(), 0).await;
     let (wait, _) = start_wait(&s.url, &j.id).await;
-    let (stop_tx, stop_rx) = tokio::sync::watch::channel(false);
-    let workers = farm_support::spawn_workers(&s.url, 1, "w", &stop_rx);
-    let done = tokio::time::timeout(Duration::from_secs(30), wait)
-        .await
-        .expect("in time")
-        .expect("join")
-        .expect("completed");
+    let done = completed_by_a_worker(&s.url, wait).await;
     assert_eq!(done.state, JobState::Completed);
-    let _ = stop_tx.send(true);
-    for h in workers {
-        h.await.expect("join").expect("worker ok");
-    }
     s.stop().await;
 }
 

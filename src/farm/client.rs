@@ -118,15 +118,22 @@ impl Client {
         let mut failures = 0u32;
         loop {
             let t = std::time::Instant::now();
-            match self.follow(id, &mut on_update).await {
+            let streamed = match self.follow(id, &mut on_update).await {
                 Ok(Some(job)) => return Self::ended(job),
-                // The server's streams have a longest life: subscribe again,
-                // unless this one ended at once (a server shutting down).
-                Ok(None) if t.elapsed() > Duration::from_secs(1) => continue,
-                Ok(None) => {}
-                Err(e @ ClientError::Api { .. }) => return Err(e),
-                Err(e) => tracing::debug!(error = %e, "no event stream; polling"),
-            }
+                // The server's streams have a longest life, and a silent one
+                // is given up: subscribe again at once, unless it ended at
+                // once (a server shutting down).
+                Ok(None) => t.elapsed() > Duration::from_secs(1),
+                // Whatever kept the stream away (an older server, a proxy's
+                // 502 while the server restarts), the poll below tells
+                // whether it matters.
+                Err(e) => {
+                    tracing::debug!(error = %e, "no event stream; polling");
+                    false
+                }
+            };
+            // Between streams, or without one: a poll, which also sees an
+            // end that no stream brought.
             match self.job(id).await {
                 Ok(job) => {
                     failures = 0;
@@ -141,7 +148,9 @@ impl Client {
                 }
                 Err(e) => return Err(e),
             }
-            tokio::time::sleep(Duration::from_millis(250)).await;
+            if !streamed {
+                tokio::time::sleep(Duration::from_millis(250)).await;
+            }
         }
     }
 
@@ -164,13 +173,16 @@ impl Client {
         id: &str,
         on_update: &mut impl FnMut(&Job),
     ) -> Result<Option<Job>, ClientError> {
-        let r = self
+        let send = self
             .req(reqwest::Method::GET, &format!("/v1/jobs/{id}/events"))
-            // The stream lasts as long as the job; the silence bound below
-            // guards it instead of the client's per-request limit.
+            // The stream lasts as long as the job; the silence bounds here
+            // and below guard it instead of the client's per-request limit.
             .timeout(Duration::from_secs(7 * 24 * 3600))
-            .send()
-            .await?;
+            .send();
+        let Ok(r) = tokio::time::timeout(STREAM_SILENCE, send).await else {
+            return Ok(None);
+        };
+        let r = r?;
         let mut r = Self::check(r).await?;
         let mut events = SseReader::default();
         let mut last: Option<Job> = None;
@@ -182,8 +194,15 @@ impl Client {
                 return Ok(None);
             };
             for data in events.push(&chunk)? {
-                let event: JobEvent = serde_json::from_str(&data)
-                    .map_err(|e| ClientError::Stream(format!("unreadable event: {e}")))?;
+                // An event this client does not know (a newer server) is
+                // skipped; the end is still seen, by a later state or poll.
+                let event: JobEvent = match serde_json::from_str(&data) {
+                    Ok(e) => e,
+                    Err(e) => {
+                        tracing::debug!(error = %e, "event skipped");
+                        continue;
+                    }
+                };
                 match event {
                     JobEvent::State { job } => {
                         on_update(&job);
@@ -217,6 +236,8 @@ const MAX_EVENT_BYTES: usize = 4 << 20;
 #[derive(Debug, Default)]
 struct SseReader {
     buf: Vec<u8>,
+    /// How much of `buf` is known to hold no event end.
+    scanned: usize,
 }
 
 impl SseReader {
@@ -224,8 +245,16 @@ impl SseReader {
         self.buf
             .extend(chunk.iter().copied().filter(|&b| b != b'\r'));
         let mut out = Vec::new();
-        while let Some(end) = self.buf.windows(2).position(|w| w == b"\n\n") {
+        loop {
+            // Resume one byte back: an end may straddle two chunks.
+            let from = self.scanned.saturating_sub(1);
+            let Some(at) = self.buf[from..].windows(2).position(|w| w == b"\n\n") else {
+                self.scanned = self.buf.len();
+                break;
+            };
+            let end = from + at;
             let block: Vec<u8> = self.buf.drain(..end + 2).collect();
+            self.scanned = 0;
             let text = String::from_utf8_lossy(&block);
             let data: Vec<&str> = text
                 .lines()

@@ -73,6 +73,15 @@ struct Inner {
     render: rayon::ThreadPool,
 }
 
+/// Sets its flag when dropped.
+struct SetOnDrop(Arc<AtomicBool>);
+
+impl Drop for SetOnDrop {
+    fn drop(&mut self) {
+        self.0.store(true, Ordering::Relaxed);
+    }
+}
+
 /// Why a slot stopped working on a unit.
 enum Abandon {
     Shutdown,
@@ -384,10 +393,12 @@ async fn work(w: &Arc<Inner>, lease: Lease) -> Option<Done> {
     let (settings, rect) = (lease.settings.clone(), lease.rect);
     let samples = lease.samples.start..lease.samples.end;
     let pixel_samples = rect.area() as u64 * u64::from(samples.end - samples.start);
-    // Queued on the render threads now; set when the unit is given up, so a
-    // unit still queued then is skipped (one already rendering finishes, and
-    // its result is dropped).
+    // Queued on the render threads now; set when this task ends, however it
+    // ends (a result, a cancel, shutdown, or the task dropped with the
+    // worker), so a unit still queued then is skipped (one already rendering
+    // finishes, and its result is dropped).
     let abandoned = Arc::new(AtomicBool::new(false));
+    let _skip_if_queued = SetOnDrop(abandoned.clone());
     let (done_tx, mut done_rx) = oneshot::channel();
     {
         let abandoned = abandoned.clone();
@@ -412,6 +423,8 @@ async fn work(w: &Arc<Inner>, lease: Lease) -> Option<Done> {
     }
     let outcome = loop {
         tokio::select! {
+            // A finished render wins over a stop that came at the same time.
+            biased;
             r = &mut done_rx => break Ok(r),
             _ = tick.tick() => {
                 if let Some(why) = heartbeat(w, &lease.lease_id).await {
@@ -422,9 +435,6 @@ async fn work(w: &Arc<Inner>, lease: Lease) -> Option<Done> {
             _ = stopped(&mut stop) => break Err(Abandon::Shutdown),
         }
     };
-    if outcome.is_err() {
-        abandoned.store(true, Ordering::Relaxed);
-    }
     let tile = match outcome {
         Ok(Ok((Ok(tile), took))) => {
             let secs = took.as_secs_f64();

@@ -894,6 +894,22 @@ fn check_batch_size(n: u32, what: &str) -> ApiResult<()> {
     Ok(())
 }
 
+/// Persists the start times of jobs that just started, off the request
+/// (best effort: a lost start time costs nothing but a timing).
+fn persist_started(s: &AppState, started: Vec<(String, u64)>) {
+    if started.is_empty() {
+        return;
+    }
+    let s2 = s.clone();
+    tokio::spawn(async move {
+        let ops = started
+            .into_iter()
+            .map(|(id, started_ms)| Op::Started { id, started_ms })
+            .collect();
+        let _ = s2.store.write(ops).await;
+    });
+}
+
 /// Leases up to `max` units for `worker_id`. With `wait`, long-polls up to
 /// the server's wait for the first unit; empty if none came up.
 async fn lease_units(s: &AppState, worker_id: &str, max: u32, wait: bool) -> Vec<Lease> {
@@ -908,27 +924,17 @@ async fn lease_units(s: &AppState, worker_id: &str, max: u32, wait: bool) -> Vec
         let notified = work.notified();
         tokio::pin!(notified);
         notified.as_mut().enable();
-        let granted = s.sched().lease_many(worker_id, max, Instant::now());
-        if !granted.is_empty() || !wait {
+        let (leases, started) = {
+            let mut sc = s.sched();
+            let leases = sc.lease_many(worker_id, max, Instant::now());
+            (leases, sc.take_started())
+        };
+        persist_started(s, started);
+        if !leases.is_empty() || !wait {
             let waited = asked.elapsed();
-            let mut leases = Vec::with_capacity(granted.len());
-            for g in granted {
-                if let Some((job_id, started_ms)) = g.started {
-                    let s2 = s.clone();
-                    // Best effort: a lost start time costs nothing but a timing.
-                    tokio::spawn(async move {
-                        let _ = s2
-                            .store
-                            .write(vec![Op::Started {
-                                id: job_id,
-                                started_ms,
-                            }])
-                            .await;
-                    });
-                }
+            for l in &leases {
                 s.metrics.lease_latency.observe(waited);
-                tracing::debug!(job = %g.lease.job_id, unit = g.lease.unit, worker = %worker_id, "unit leased");
-                leases.push(g.lease);
+                tracing::debug!(job = %l.job_id, unit = l.unit, worker = %worker_id, "unit leased");
             }
             return leases;
         }
@@ -1004,8 +1010,13 @@ pub async fn heartbeat(
     State(s): State<AppState>,
     Path(id): Path<String>,
 ) -> ApiResult<axum::Json<crate::farm::protocol::HeartbeatReply>> {
-    s.sched()
-        .heartbeat(&id, Instant::now())
+    let (reply, started) = {
+        let mut sc = s.sched();
+        let reply = sc.heartbeat(&id, Instant::now());
+        (reply, sc.take_started())
+    };
+    persist_started(&s, started);
+    reply
         .map(axum::Json)
         .ok_or_else(|| ApiError::UnknownLease(format!("no lease {id}")))
 }
@@ -1110,7 +1121,12 @@ async fn accept_result(
         }])
         .await
         .map_err(|e| ApiError::Unavailable(e.to_string()))?;
-    let outcome = s.sched().merge(&id, &job_id, unit, &tile);
+    let (outcome, started) = {
+        let mut sc = s.sched();
+        let outcome = sc.merge(&id, &job_id, unit, &tile);
+        (outcome, sc.take_started())
+    };
+    persist_started(&s, started);
     tracing::debug!(rays = tile.rays, outcome = ?std::mem::discriminant(&outcome), "unit result stored");
     match outcome {
         MergeOutcome::Duplicate => reply(ResultStatus::Duplicate),
@@ -1272,9 +1288,9 @@ pub async fn submit_results(
             .map_err(|e| ApiError::Unavailable(e.to_string()))?;
     }
     let mut finished = Vec::new();
-    let results: Vec<BatchItemReply> = {
+    let (results, started): (Vec<BatchItemReply>, _) = {
         let mut sc = s.sched();
-        items
+        let results = items
             .iter()
             .zip(verdicts)
             .map(|((id, _), v)| {
@@ -1305,8 +1321,10 @@ pub async fn submit_results(
                     error,
                 }
             })
-            .collect()
+            .collect();
+        (results, sc.take_started())
     };
+    persist_started(&s, started);
     tracing::debug!(results = results.len(), "result batch stored");
     for f in finished {
         s.persist_finished(f)

@@ -64,11 +64,22 @@ fn unhex(s: &str, out: &mut [u8]) -> Option<()> {
 }
 
 /// The job id and unit `id` was minted for under `key`, or `None` if it was
-/// not minted under this key (made up, altered, or from another farm).
+/// not minted under this key (made up, altered, or from another farm). Only
+/// the exact string [`mint`] made opens: the scheduler keys its records by
+/// the id, so one lease must not have two spellings.
 pub fn open<'a>(key: &LeaseKey, id: &'a str) -> Option<(&'a str, u32)> {
+    // Byte offsets below are character boundaries only in ASCII.
+    if !id.is_ascii() {
+        return None;
+    }
     let rest = id.strip_prefix("l_")?;
     let (unit_hex, rest) = rest.split_once('_')?;
-    if unit_hex.is_empty() || unit_hex.len() > 8 || unit_hex.starts_with('0') && unit_hex != "0" {
+    let lower_hex = |s: &str| s.bytes().all(|b| matches!(b, b'0'..=b'9' | b'a'..=b'f'));
+    if unit_hex.is_empty()
+        || unit_hex.len() > 8
+        || !lower_hex(unit_hex)
+        || unit_hex.starts_with('0') && unit_hex != "0"
+    {
         return None;
     }
     let unit = u32::from_str_radix(unit_hex, 16).ok()?;
@@ -123,6 +134,19 @@ mod tests {
         // The same tag on another unit or job.
         let forged = id.replacen("l_5_", "l_6_", 1);
         assert_eq!(open(&KEY, &forged), None);
+        // Other spellings of the same unit and nonce.
+        let big = mint(&KEY, "job_1", 0xab, 42);
+        for alt in [
+            big.replacen("l_ab_", "l_AB_", 1),
+            big.replacen("l_ab_", "l_+ab_", 1),
+            big.replacen("l_ab_", "l_0ab_", 1),
+            big.to_uppercase(),
+        ] {
+            assert_eq!(open(&KEY, &alt), None, "{alt}");
+        }
+        // Multi-byte characters where the hex fields are cut (must not panic).
+        let cut = format!("l_5_{}\u{e9}{}_job_1", "0".repeat(15), "0".repeat(31));
+        assert_eq!(open(&KEY, &cut), None);
         assert_eq!(open(&KEY, &format!("{id}x")), None);
         for s in [
             "",

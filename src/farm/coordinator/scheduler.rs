@@ -261,6 +261,20 @@ impl JobEntry {
         true
     }
 
+    /// Notes that a unit of the job is being worked on at `now`: a queued
+    /// job becomes running. Returns the start time when it did.
+    fn start(&mut self, now: Instant) -> Option<u64> {
+        let run = self.run.as_mut()?;
+        if run.rate_base.is_none() {
+            run.rate_base = Some((now, self.samples_done));
+        }
+        if self.state != JobState::Queued {
+            return None;
+        }
+        self.state = JobState::Running;
+        Some(*self.started_ms.get_or_insert(now_ms()))
+    }
+
     /// Restores a unit completed before a restart.
     pub fn restore_unit(&mut self, unit: u32, data: &[u8]) -> Result<(), String> {
         let (rect, _) = self
@@ -387,13 +401,6 @@ pub struct Finished {
     pub film: Arc<Film>,
 }
 
-#[derive(Debug)]
-pub struct Granted {
-    pub lease: Lease,
-    /// Set when this lease started its job (queued -> running).
-    pub started: Option<(String, u64)>,
-}
-
 /// Where a submitted result stands before it is decoded.
 #[derive(Debug, PartialEq, Eq)]
 pub enum ResultTarget {
@@ -425,14 +432,16 @@ pub struct Scheduler {
     leases: HashMap<String, LeaseEntry, foldhash::fast::RandomState>,
     /// Signs lease ids ([`lease_id`]).
     lease_key: LeaseKey,
-    /// Makes every lease id distinct; starts from the clock, so ids differ
-    /// across restarts too.
+    /// Makes every lease id distinct; starts at random, so ids differ across
+    /// restarts too.
     nonce: u64,
     /// Every deadline a lease was given (at grant and at each heartbeat),
     /// earliest first. An entry whose lease has since been extended or ended
     /// is dropped when it comes up, so [`Scheduler::reap`] touches only the
     /// deadlines that passed.
     deadlines: BinaryHeap<Reverse<(Instant, String)>>,
+    /// Jobs started and not yet handed to [`Scheduler::take_started`].
+    started: Vec<(String, u64)>,
     pub workers: HashMap<String, WorkerEntry>,
     pub idempotency: HashMap<String, String>,
     pub next_seq: u64,
@@ -446,10 +455,12 @@ impl Scheduler {
     /// A scheduler whose lease ids are signed with `lease_key` (the store's,
     /// so that they outlive a restart).
     pub fn new(cfg: SchedConfig, lease_key: LeaseKey) -> Scheduler {
-        let nonce = SystemTime::now()
-            .duration_since(UNIX_EPOCH)
-            .map(|d| d.as_nanos() as u64)
-            .unwrap_or(0);
+        let nonce = getrandom::u64().unwrap_or_else(|_| {
+            SystemTime::now()
+                .duration_since(UNIX_EPOCH)
+                .map(|d| d.as_nanos() as u64)
+                .unwrap_or(0)
+        });
         Scheduler {
             cfg,
             jobs: HashMap::new(),
@@ -457,6 +468,7 @@ impl Scheduler {
             lease_key,
             nonce,
             deadlines: BinaryHeap::new(),
+            started: Vec::new(),
             workers: HashMap::new(),
             idempotency: HashMap::new(),
             next_seq: 1,
@@ -554,7 +566,7 @@ impl Scheduler {
     }
 
     /// Leases the lowest open unit (earliest pass) of `job_id`.
-    fn grant(&mut self, job_id: &str, worker_id: &str, now: Instant) -> Option<Granted> {
+    fn grant(&mut self, job_id: &str, worker_id: &str, now: Instant) -> Option<Lease> {
         let lease_ms = self.cfg.lease.as_millis() as u64;
         let job = self.jobs.get_mut(job_id)?;
         let run = job.run.as_mut()?;
@@ -564,16 +576,6 @@ impl Scheduler {
         let lease_id = lease_id::mint(&self.lease_key, job_id, unit, self.nonce);
         if let Some(u) = run.units.get_mut(unit as usize) {
             u.lease = Some(lease_id.clone());
-        }
-        if run.rate_base.is_none() {
-            run.rate_base = Some((now, job.samples_done));
-        }
-        let mut started = None;
-        if job.state == JobState::Queued {
-            job.state = JobState::Running;
-            let t = now_ms();
-            job.started_ms.get_or_insert(t);
-            started = Some((job_id.to_string(), t));
         }
         let lease = Lease {
             lease_id: lease_id.clone(),
@@ -602,15 +604,29 @@ impl Scheduler {
             },
         );
         inc(&self.metrics.units_leased, 1);
-        if started.is_some() {
+        self.start_job(job_id, now);
+        Some(lease)
+    }
+
+    /// A unit of `job_id` is being worked on (leased, resumed, or a late
+    /// result landed): a queued job becomes running, which is announced and
+    /// queued for [`Scheduler::take_started`].
+    fn start_job(&mut self, job_id: &str, now: Instant) {
+        if let Some(t) = self.jobs.get_mut(job_id).and_then(|j| j.start(now)) {
+            self.started.push((job_id.to_string(), t));
             self.emit_state(job_id);
         }
-        Some(Granted { lease, started })
+    }
+
+    /// The jobs started since the last call, with their start times, for the
+    /// caller to persist.
+    pub fn take_started(&mut self) -> Vec<(String, u64)> {
+        std::mem::take(&mut self.started)
     }
 
     /// Hands out the next unit for `worker_id`: highest priority first,
     /// then oldest job, then lowest unit index (earliest pass).
-    pub fn lease(&mut self, worker_id: &str, now: Instant) -> Option<Granted> {
+    pub fn lease(&mut self, worker_id: &str, now: Instant) -> Option<Lease> {
         self.lease_many(worker_id, 1, now).pop()
     }
 
@@ -619,7 +635,7 @@ impl Scheduler {
     /// and kept until it has no open unit left (granting a unit changes no
     /// job's priority or age, so this is the order one-by-one leasing
     /// gives).
-    pub fn lease_many(&mut self, worker_id: &str, max: u32, now: Instant) -> Vec<Granted> {
+    pub fn lease_many(&mut self, worker_id: &str, max: u32, now: Instant) -> Vec<Lease> {
         self.touch_worker(worker_id, now);
         let mut out = Vec::with_capacity((max as usize).min(256));
         while out.len() < max as usize {
@@ -638,8 +654,8 @@ impl Scheduler {
 
     /// Extends a lease. A lease without a record (expired, or issued before
     /// a restart) whose unit is open and held by nobody is taken back;
-    /// otherwise the worker is told to stop. `None` for an id that is not
-    /// one of ours.
+    /// otherwise the worker is told to stop, and the lease ends. `None` for
+    /// an id that is not one of ours.
     pub fn heartbeat(&mut self, lease_id: &str, now: Instant) -> Option<HeartbeatReply> {
         let lease_dur = self.cfg.lease;
         let live = self.leases.get(lease_id);
@@ -650,34 +666,42 @@ impl Scheduler {
         if let Some(w) = worker.as_ref().and_then(|w| self.workers.get_mut(w)) {
             w.last_seen = now;
         }
-        let stop = |reason: &str| HeartbeatReply {
-            deadline_ms: now_ms(),
-            cancel: true,
-            reason: Some(reason.to_string()),
+        let verdict = match self.jobs.get_mut(&job_id) {
+            None => Err("job gone"),
+            Some(job) if job.state.is_terminal() => Err(job.state.name()),
+            Some(job) => match job.run.as_mut() {
+                None => Err("job gone"),
+                Some(run) => match run.units.get_mut(unit as usize) {
+                    None => Err("unit gone"),
+                    Some(u) if u.done => Err("unit already complete"),
+                    Some(u) => match &u.lease {
+                        Some(holder) if holder == lease_id => Ok(false),
+                        None if !is_live => {
+                            // Ended but nobody else took it: resume.
+                            u.lease = Some(lease_id.to_string());
+                            run.open.remove(&unit);
+                            Ok(true)
+                        }
+                        _ => Err("unit re-leased"),
+                    },
+                },
+            },
         };
-        let Some(job) = self.jobs.get_mut(&job_id) else {
-            return Some(stop("job gone"));
-        };
-        if job.state.is_terminal() {
-            return Some(stop(job.state.name()));
-        }
-        let Some(run) = job.run.as_mut() else {
-            return Some(stop("job gone"));
-        };
-        let Some(u) = run.units.get_mut(unit as usize) else {
-            return Some(stop("unit gone"));
-        };
-        if u.done {
-            return Some(stop("unit already complete"));
-        }
-        match &u.lease {
-            Some(holder) if holder == lease_id => {}
-            None if !is_live => {
-                // Ended but nobody else took it: resume.
-                u.lease = Some(lease_id.to_string());
-                run.open.remove(&unit);
+        let resumed = match verdict {
+            Ok(resumed) => resumed,
+            Err(reason) => {
+                // The worker drops the unit: its lease ends here, not at its
+                // deadline (which would count a failure against the worker).
+                self.leases.remove(lease_id);
+                return Some(HeartbeatReply {
+                    deadline_ms: now_ms(),
+                    cancel: true,
+                    reason: Some(reason.to_string()),
+                });
             }
-            _ => return Some(stop("unit re-leased")),
+        };
+        if resumed {
+            self.start_job(&job_id, now);
         }
         let deadline = now + lease_dur;
         match self.leases.get_mut(lease_id) {
@@ -806,19 +830,14 @@ impl Scheduler {
         }
     }
 
-    /// A result body that did not decode: the unit goes back to the queue
-    /// and a failure is counted against it (and its worker, if the lease
-    /// was live).
+    /// A result body that did not decode: a live lease ends, its unit goes
+    /// back to the queue and a failure is counted against the unit and the
+    /// worker. From a lease that already ended it changes nothing (else any
+    /// stale id could fail a job that others are rendering).
     pub fn bad_result(&mut self, lease_id: &str, why: &str) -> Option<Finished> {
-        let (job_id, unit, worker) = match self.end_lease(lease_id) {
-            Some(l) => (l.job_id, l.unit, l.worker_id),
-            None => {
-                let (j, u) = self.unit_of(lease_id)?;
-                (j.to_string(), u, None)
-            }
-        };
+        let l = self.end_lease(lease_id)?;
         inc(&self.metrics.units_failed, 1);
-        self.count_failure(&job_id, unit, worker.as_deref(), why)
+        self.count_failure(&l.job_id, l.unit, l.worker_id.as_deref(), why)
     }
 
     /// Merges a durable unit result into its job.
@@ -841,8 +860,23 @@ impl Scheduler {
             return MergeOutcome::Discarded;
         }
         let before = job.samples_done;
+        let holder = job
+            .run
+            .as_ref()
+            .and_then(|r| r.units.get(unit as usize))
+            .and_then(|u| u.lease.clone());
         if !job.merge(unit, tile) {
             return MergeOutcome::Duplicate;
+        }
+        // A late result completed a unit someone else holds: that lease is
+        // moot, and ends now rather than expire against its worker.
+        if let Some(h) = holder.filter(|h| h != lease_id) {
+            self.leases.remove(&h);
+        }
+        // A job restored queued can get its first unit from a lease issued
+        // before the restart.
+        if let Some(t) = job.start(Instant::now()) {
+            self.started.push((job_id.to_string(), t));
         }
         let unit_samples = job.samples_done - before;
         let m = &self.metrics;
@@ -1128,11 +1162,11 @@ mod tests {
         let batch: Vec<(String, u32)> = a
             .lease_many("w", 4, now)
             .into_iter()
-            .map(|g| (g.lease.job_id, g.lease.unit))
+            .map(|g| (g.job_id, g.unit))
             .collect();
         let singles: Vec<(String, u32)> = (0..4)
             .filter_map(|_| b.lease("w", now))
-            .map(|g| (g.lease.job_id, g.lease.unit))
+            .map(|g| (g.job_id, g.unit))
             .collect();
         assert_eq!(batch, singles);
         let want: Vec<(String, u32)> = vec![
@@ -1153,8 +1187,8 @@ mod tests {
         let mut s = sched(lease);
         let j = job(&s, "j", 0, 8, 4);
         s.add_job(j);
-        let a = s.lease("w", t0).expect("unit 0").lease.lease_id;
-        let b = s.lease("w", t0).expect("unit 1").lease.lease_id;
+        let a = s.lease("w", t0).expect("unit 0").lease_id;
+        let b = s.lease("w", t0).expect("unit 1").lease_id;
         // `a` is heartbeated half-way; `b` is not.
         let hb = s.heartbeat(&a, t0 + lease / 2).expect("known lease");
         assert!(!hb.cancel);
@@ -1164,7 +1198,7 @@ mod tests {
         assert_eq!(s.live_leases(), 1, "b expired, a was extended");
         assert_eq!(s.metrics.units_expired.load(Ordering::Relaxed), 1);
         // b's unit is open again and leased next.
-        assert_eq!(s.lease("w2", t0 + lease).map(|g| g.lease.unit), Some(1));
+        assert_eq!(s.lease("w2", t0 + lease).map(|g| g.unit), Some(1));
         s.reap(t0 + lease / 2 + lease);
         assert_eq!(
             s.metrics.units_expired.load(Ordering::Relaxed),
@@ -1190,9 +1224,9 @@ mod tests {
         let mut s = sched(lease);
         let j = job(&s, "j", 0, 16, 4);
         s.add_job(j);
-        let done = s.lease("w", t0).expect("unit 0").lease.lease_id;
-        let held = s.lease("w", t0).expect("unit 1").lease.lease_id;
-        let lapsed = s.lease("w", t0).expect("unit 2").lease.lease_id;
+        let done = s.lease("w", t0).expect("unit 0").lease_id;
+        let held = s.lease("w", t0).expect("unit 1").lease_id;
+        let lapsed = s.lease("w", t0).expect("unit 2").lease_id;
         let (job_id, unit, tile) = tile_for(&s, &done);
         assert!(matches!(
             s.merge(&done, &job_id, unit, &tile),
@@ -1215,21 +1249,28 @@ mod tests {
         let mut other = Scheduler::new(SchedConfig::default(), [8; 32]);
         let j = job(&other, "j", 0, 12, 4);
         other.add_job(j);
-        let foreign = other.lease("w", t0).expect("unit").lease.lease_id;
+        let foreign = other.lease("w", t0).expect("unit").lease_id;
         assert_eq!(s.result_target(&foreign), ResultTarget::Unknown);
         assert!(s.heartbeat(&foreign, t0).is_none());
         assert!(!s.release(&foreign));
         assert!(s.fail(&foreign, "x").is_none());
-        // Giving back or failing an ended lease changes nothing.
+        // Giving back, failing, or sending garbage on an ended lease changes
+        // nothing: the unit's one failure is its expiry.
         assert!(s.release(&lapsed));
         assert!(matches!(s.fail(&lapsed, "late"), Some(None)));
+        assert!(s.bad_result(&lapsed, "garbage").is_none());
         assert_eq!(s.live_leases(), 1);
+        let failures = |s: &Scheduler| {
+            let run = s.jobs["j"].run.as_ref().expect("running");
+            (run.units[2].failures, run.worker_failures.get("w").copied())
+        };
+        assert_eq!(failures(&s), (1, Some(1)));
         // The lapsed lease's heartbeat takes its open unit back ...
         let t = t0 + lease * 60;
         assert!(!s.heartbeat(&lapsed, t).expect("ours").cancel);
         assert_eq!(s.live_leases(), 2);
         // ... so it is not leased again, and its result completes it.
-        let next = s.lease("w2", t).expect("unit 3").lease;
+        let next = s.lease("w2", t).expect("unit 3");
         assert_eq!(next.unit, 3);
         let (job_id, unit, tile) = tile_for(&s, &lapsed);
         assert!(matches!(
@@ -1246,8 +1287,8 @@ mod tests {
         let mut before = sched(Duration::from_secs(30));
         let j = job(&before, "j", 0, 8, 4);
         before.add_job(j);
-        let a = before.lease("w", t0).expect("unit 0").lease.lease_id;
-        let b = before.lease("w", t0).expect("unit 1").lease.lease_id;
+        let a = before.lease("w", t0).expect("unit 0").lease_id;
+        let b = before.lease("w", t0).expect("unit 1").lease_id;
         // The restarted scheduler has the job (from the store), no leases,
         // and the same key.
         let mut after = sched(Duration::from_secs(30));
@@ -1266,5 +1307,37 @@ mod tests {
         // Resumed without a known worker: listed under nobody.
         let views = after.worker_views(t0, Duration::from_secs(30));
         assert!(views.iter().all(|v| v.current.is_empty()));
+        // The restored job was queued; its first late unit started it.
+        assert_eq!(after.jobs["j"].state, JobState::Running);
+        let started = after.take_started();
+        assert_eq!(started.len(), 1);
+        assert_eq!(started[0].0, "j");
+        assert!(after.take_started().is_empty());
+    }
+
+    #[test]
+    fn a_late_result_ends_the_lease_of_whoever_else_holds_its_unit() {
+        let t0 = Instant::now();
+        let lease = Duration::from_secs(1);
+        let mut s = sched(lease);
+        let j = job(&s, "j", 0, 8, 4);
+        s.add_job(j);
+        let late = s.lease("w1", t0).expect("unit 0").lease_id;
+        s.reap(t0 + lease);
+        let holder = s.lease("w2", t0 + lease).expect("unit 0 again");
+        assert_eq!(holder.unit, 0);
+        let (job_id, unit, tile) = tile_for(&s, &late);
+        assert!(matches!(
+            s.merge(&late, &job_id, unit, &tile),
+            MergeOutcome::Merged(None)
+        ));
+        assert_eq!(s.live_leases(), 0, "w2's lease is moot");
+        let hb = s.heartbeat(&holder.lease_id, t0 + lease).expect("ours");
+        assert!(hb.cancel);
+        // w2 is not blamed when its (ended) lease's deadline passes.
+        s.reap(t0 + lease * 3);
+        assert_eq!(s.metrics.units_expired.load(Ordering::Relaxed), 1);
+        let run = s.jobs["j"].run.as_ref().expect("running");
+        assert_eq!(run.worker_failures.get("w2"), None);
     }
 }
