@@ -194,8 +194,9 @@ async fn coordinator_killed_and_restarted_mid_job() {
     let data = dir.path().join("data");
     let (mut c1, url) = coordinator(&data, "127.0.0.1:0", 2000, &[]);
     let addr = url.trim_start_matches("http://").to_string();
-    let _w1 = worker(&url, "w1", None);
-    let _w2 = worker(&url, "w2", None);
+    let logs = [dir.path().join("w1.log"), dir.path().join("w2.log")];
+    let _w1 = worker(&url, "w1", Some(&logs[0]));
+    let _w2 = worker(&url, "w2", Some(&logs[1]));
     let job = submit(&url, slow_settings()).await;
     let before = wait_until(&url, &job.id, 30, "first units", |j| {
         j.progress.units_done >= 6
@@ -219,4 +220,13 @@ async fn coordinator_killed_and_restarted_mid_job() {
     .await;
     assert_eq!(done.progress.units_done, done.progress.units_total);
     assert_eq!(farm_pfm(&url, &job.id).await, local_pfm(dir.path(), &SLOW));
+    // Leases issued before the restart are still the restarted
+    // coordinator's (their ids are signed with the data folder's key): no
+    // worker had a result refused or was told its lease was unknown.
+    for log in &logs {
+        let text = std::fs::read_to_string(log).expect("worker log");
+        assert!(text.contains("worker registered"), "{text}");
+        assert!(!text.contains("result refused"), "{text}");
+        assert!(!text.contains("lease unknown"), "{text}");
+    }
 }
