@@ -738,6 +738,7 @@ async fn overhead(path: &str, scene_text: &str) -> Result<(), Error> {
                 token: None,
                 threads: cores,
                 name: "bench".into(),
+                ca_cert: None,
             },
             async move {
                 let _ = wrx.await;

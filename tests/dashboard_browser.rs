@@ -399,6 +399,7 @@ async fn dashboard_renders_a_submitted_scene_live() {
             token: Some(WORKER_TOKEN.into()),
             threads: 2,
             name: "browser-worker".into(),
+            ca_cert: None,
         },
         async move {
             let _ = stop_rx.await;

@@ -358,7 +358,8 @@ impl Http {
                 .enable_all()
                 .build()
                 .expect("runtime"),
-            client: reqwest::Client::builder()
+            client: portalfarm::farm::tls::client_builder(None)
+                .expect("http client")
                 .timeout(Duration::from_secs(5))
                 .build()
                 .expect("client"),

@@ -917,6 +917,7 @@ async fn in_process_workers_match_local_render() {
                 token: None,
                 threads: 2,
                 name: format!("w{i}"),
+                ca_cert: None,
             },
             async move {
                 let _ = rx.wait_for(|v| *v).await;

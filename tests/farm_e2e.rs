@@ -35,7 +35,8 @@ fn local_pfm(dir: &Path, opts: &[&str]) -> Vec<u8> {
 }
 
 fn client() -> reqwest::Client {
-    reqwest::Client::builder()
+    portalfarm::farm::tls::client_builder(None)
+        .expect("http client")
         .timeout(Duration::from_secs(10))
         .build()
         .expect("client")

@@ -249,7 +249,8 @@ async fn stalled_or_dripping_body_gets_408_while_others_are_served() {
     });
 
     // Meanwhile other clients are served, on fresh connections.
-    let c = reqwest::Client::builder()
+    let c = portalfarm::farm::tls::client_builder(None)
+        .expect("http client")
         .pool_max_idle_per_host(0)
         .timeout(PATIENCE)
         .build()

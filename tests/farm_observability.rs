@@ -35,6 +35,7 @@ fn spawn_worker(url: &str, token: Option<&str>) -> tokio::sync::oneshot::Sender<
         token: token.map(String::from),
         threads: 2,
         name: "obs-worker".into(),
+        ca_cert: None,
     };
     tokio::spawn(worker::run(cfg, async move {
         let _ = rx.await;
@@ -352,6 +353,7 @@ async fn each_token_opens_only_its_own_endpoints() {
             token: Some("client-secret".into()),
             threads: 1,
             name: "wrong".into(),
+            ca_cert: None,
         },
         async {
             tokio::time::sleep(Duration::from_secs(10)).await;

@@ -356,7 +356,8 @@ impl Farm {
 }
 
 fn client() -> reqwest::Client {
-    reqwest::Client::builder()
+    portalfarm::farm::tls::client_builder(None)
+        .expect("http client")
         .timeout(Duration::from_secs(10))
         .build()
         .expect("client")

@@ -60,7 +60,8 @@ async fn hundred_clients_submit_poll_and_get_correct_images() {
         let url = url.clone();
         let lat = latencies.clone();
         clients.push(tokio::spawn(async move {
-            let c = reqwest::Client::builder()
+            let c = portalfarm::farm::tls::client_builder(None)
+                .expect("http client")
                 .timeout(Duration::from_secs(20))
                 .build()
                 .expect("client");

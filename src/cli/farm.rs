@@ -9,7 +9,7 @@ use std::time::Duration;
 use indicatif::{ProgressBar, ProgressStyle};
 
 use crate::farm::client::Client;
-use crate::farm::coordinator::{self, CoordinatorConfig, SchedConfig};
+use crate::farm::coordinator::{self, CoordinatorConfig, SchedConfig, TlsFiles};
 use crate::farm::protocol::{Job, SubmitJob};
 use crate::farm::worker::{self, WorkerConfig};
 use crate::render::Limits;
@@ -75,6 +75,13 @@ pub struct CoordinatorOpts {
     /// reconnects and starts from a full `state` event.
     #[arg(long, default_value_t = 600)]
     pub events_max_secs: u64,
+    /// Serve HTTPS with this certificate chain (PEM, leaf first); needs
+    /// --tls-key.
+    #[arg(long, env = "PORTALFARM_TLS_CERT", requires = "tls_key")]
+    pub tls_cert: Option<PathBuf>,
+    /// The private key of --tls-cert (PEM).
+    #[arg(long, env = "PORTALFARM_TLS_KEY", requires = "tls_cert")]
+    pub tls_key: Option<PathBuf>,
 }
 
 impl CoordinatorOpts {
@@ -93,6 +100,13 @@ impl CoordinatorOpts {
         c.header_timeout = Duration::from_millis(self.header_timeout_ms.max(10));
         c.body_timeout = Duration::from_millis(self.body_timeout_ms.max(10));
         c.events_max = Duration::from_secs(self.events_max_secs.max(1));
+        c.tls = match (&self.tls_cert, &self.tls_key) {
+            (Some(cert), Some(key)) => Some(TlsFiles {
+                cert: cert.clone(),
+                key: key.clone(),
+            }),
+            _ => None,
+        };
         c
     }
 }
@@ -127,6 +141,10 @@ pub struct WorkerArgs {
     /// Bearer token of the worker API.
     #[arg(long, env = "PORTALFARM_WORKER_TOKEN", hide_env_values = true)]
     pub worker_token: Option<String>,
+    /// With an https:// coordinator: trust only the CA certificates in this
+    /// PEM file (default: the system's roots).
+    #[arg(long, env = "PORTALFARM_CA_CERT")]
+    pub ca_cert: Option<PathBuf>,
 }
 
 #[derive(Debug, Clone, clap::Args)]
@@ -159,6 +177,10 @@ pub struct SubmitArgs {
     /// Bearer token of the client API.
     #[arg(long, env = "PORTALFARM_TOKEN", hide_env_values = true)]
     pub token: Option<String>,
+    /// With an https:// server: trust only the CA certificates in this PEM
+    /// file (default: the system's roots).
+    #[arg(long, env = "PORTALFARM_CA_CERT")]
+    pub ca_cert: Option<PathBuf>,
     #[command(flatten)]
     pub render: super::RenderOpts,
 }
@@ -196,8 +218,8 @@ async fn terminate() {
     }
 }
 
-fn print_banner(addr: SocketAddr, token: bool) {
-    let url = format!("http://{addr}");
+fn print_banner(scheme: &str, addr: SocketAddr, token: bool) {
+    let url = format!("{scheme}://{addr}");
     let auth = if token {
         " -H \"authorization: Bearer $PORTALFARM_TOKEN\""
     } else {
@@ -221,18 +243,25 @@ pub fn run_serve(args: ServeArgs) -> CliResult {
         let listener = tokio::net::TcpListener::bind(args.coordinator.addr).await?;
         let addr = listener.local_addr()?;
         let cfg = args.coordinator.config();
-        print_banner(addr, cfg.client_token.is_some());
+        let scheme = if cfg.tls.is_some() { "https" } else { "http" };
+        print_banner(scheme, addr, cfg.client_token.is_some());
         let (stop_tx, stop_rx) = tokio::sync::watch::channel(false);
         let local = if addr.ip().is_unspecified() {
             SocketAddr::new(std::net::Ipv4Addr::LOCALHOST.into(), addr.port())
         } else {
             addr
         };
+        // With TLS the in-process workers trust the server's own
+        // certificate: right for a self-signed one naming `localhost`.
         let wcfg = WorkerConfig {
-            coordinator: format!("http://{local}"),
+            coordinator: match &cfg.tls {
+                Some(_) => format!("https://localhost:{}", local.port()),
+                None => format!("http://{local}"),
+            },
             token: cfg.worker_token.clone(),
             threads: args.workers.unwrap_or_else(cores).max(1),
             name: "serve".into(),
+            ca_cert: cfg.tls.as_ref().map(|t| t.cert.clone()),
         };
         let mut wstop = stop_rx.clone();
         let workers = tokio::spawn(worker::run(wcfg, async move {
@@ -290,6 +319,7 @@ pub fn run_worker(args: WorkerArgs) -> CliResult {
         token: args.worker_token,
         threads: args.threads.unwrap_or_else(cores).max(1),
         name: args.name.unwrap_or_else(default_worker_name),
+        ca_cert: args.ca_cert,
     };
     rt.block_on(worker::run(cfg, terminate()))?;
     Ok(())
@@ -322,7 +352,8 @@ pub fn run_submit(args: SubmitArgs) -> CliResult {
     let scene = scene_text(&args.scene)?;
     let rt = runtime()?;
     rt.block_on(async move {
-        let client = Client::new(&args.server, args.token.clone())?;
+        let client =
+            Client::with_ca_cert(&args.server, args.token.clone(), args.ca_cert.as_deref())?;
         let job = client
             .submit(
                 &SubmitJob {

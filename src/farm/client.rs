@@ -7,18 +7,34 @@ use crate::render::output::ImageFormat;
 
 #[derive(Debug, thiserror::Error)]
 pub enum ClientError {
-    #[error("cannot reach the server: {0}")]
+    #[error("cannot reach the server: {}", causes(.0))]
     Http(#[from] reqwest::Error),
     #[error("{}", api_message(*status, body))]
     Api { status: u16, body: ErrorBody },
     #[error("event stream: {0}")]
     Stream(String),
+    #[error("{0}")]
+    Tls(#[from] crate::farm::tls::TlsError),
     #[error("job {id} {state}{}", error.as_ref().map(|e| format!(": {e}")).unwrap_or_default())]
     JobEnded {
         id: String,
         state: &'static str,
         error: Option<String>,
     },
+}
+
+/// An error and its causes, outermost first: reqwest's own message ("error
+/// sending request") says nothing of a refused connection or a certificate
+/// the handshake rejected.
+fn causes(e: &dyn std::error::Error) -> String {
+    let mut out = e.to_string();
+    let mut next = e.source();
+    while let Some(c) = next {
+        out.push_str(": ");
+        out.push_str(&c.to_string());
+        next = c.source();
+    }
+    out
 }
 
 fn api_message(status: u16, b: &ErrorBody) -> String {
@@ -37,10 +53,20 @@ pub struct Client {
 
 impl Client {
     pub fn new(base: &str, token: Option<String>) -> Result<Client, ClientError> {
+        Client::with_ca_cert(base, token, None)
+    }
+
+    /// A client of an `https://` server whose certificate is vouched for by
+    /// the CA certificates in the PEM file `ca` (else by the system's roots).
+    pub fn with_ca_cert(
+        base: &str,
+        token: Option<String>,
+        ca: Option<&std::path::Path>,
+    ) -> Result<Client, ClientError> {
         Ok(Client {
             base: base.trim_end_matches('/').to_string(),
             token,
-            http: reqwest::Client::builder()
+            http: crate::farm::tls::client_builder(ca)?
                 .connect_timeout(Duration::from_secs(10))
                 .timeout(Duration::from_secs(120))
                 .build()?,

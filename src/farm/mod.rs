@@ -17,6 +17,8 @@
 //!   heartbeat, send the result; releases its leases on shutdown.
 //! - [`client`]: submit a job, follow it, fetch its image (the `submit`
 //!   command).
+//! - [`tls`]: HTTPS for the coordinator (certificate and key) and for
+//!   workers and clients (a trusted CA file, or the system's roots).
 //! - [`scene_io`]: parsing, content hash and building of submitted scenes.
 //! - [`metrics`]: counters and histograms, and their Prometheus text
 //!   (`GET /metrics`).
@@ -33,6 +35,7 @@ pub mod protocol;
 pub mod scene_io;
 pub mod scenes;
 pub mod store;
+pub mod tls;
 pub mod worker;
 
 pub use scene_io::scene_hash;

@@ -49,6 +49,9 @@ pub struct WorkerConfig {
     /// Units rendered at once.
     pub threads: usize,
     pub name: String,
+    /// With an `https://` coordinator: trust only the CA certificates in
+    /// this PEM file (else the system's roots).
+    pub ca_cert: Option<std::path::PathBuf>,
 }
 
 #[derive(Debug, thiserror::Error)]
@@ -59,6 +62,8 @@ pub enum WorkerError {
     Http(#[from] reqwest::Error),
     #[error("render threads: {0}")]
     Threads(#[from] rayon::ThreadPoolBuildError),
+    #[error("{0}")]
+    Tls(#[from] crate::farm::tls::TlsError),
 }
 
 type SceneCell = Arc<OnceCell<Result<Arc<Scene>, String>>>;
@@ -121,7 +126,7 @@ pub async fn run(
         shutdown.await;
         let _ = stop_tx.send(true);
     });
-    let http = reqwest::Client::builder()
+    let http = crate::farm::tls::client_builder(cfg.ca_cert.as_deref())?
         .connect_timeout(Duration::from_secs(5))
         .build()?;
     let threads = cfg.threads.max(1);

@@ -87,7 +87,8 @@ impl Server {
 }
 
 pub fn http() -> reqwest::Client {
-    reqwest::Client::builder()
+    portalfarm::farm::tls::client_builder(None)
+        .expect("http client")
         .timeout(Duration::from_secs(30))
         .build()
         .expect("client")
@@ -134,6 +135,7 @@ pub fn spawn_workers(
                 token: None,
                 threads: 1,
                 name: format!("{prefix}-{k}"),
+                ca_cert: None,
             };
             let mut rx = stop.clone();
             tokio::spawn(portalfarm::farm::worker::run(cfg, async move {

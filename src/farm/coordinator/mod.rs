@@ -54,6 +54,16 @@ pub struct CoordinatorConfig {
     /// abandoned stream holds and lets a stream of a job that never ends
     /// finish.
     pub events_max: Duration,
+    /// Serve HTTPS with this certificate chain and private key (PEM files);
+    /// `None` = plain HTTP.
+    pub tls: Option<TlsFiles>,
+}
+
+/// A certificate chain (leaf first) and its private key, PEM files.
+#[derive(Debug, Clone)]
+pub struct TlsFiles {
+    pub cert: PathBuf,
+    pub key: PathBuf,
 }
 
 impl CoordinatorConfig {
@@ -76,6 +86,7 @@ impl CoordinatorConfig {
             header_timeout: Duration::from_secs(10),
             body_timeout: Duration::from_secs(60),
             events_max: Duration::from_secs(600),
+            tls: None,
         }
     }
 }
@@ -308,6 +319,13 @@ pub async fn run(
 ) -> Result<(), ServeError> {
     let addr = listener.local_addr()?;
     tokens_ok(&cfg, addr)?;
+    let tls = match &cfg.tls {
+        Some(f) => Some(
+            crate::farm::tls::acceptor(&f.cert, &f.key)
+                .map_err(|e| ServeError::Config(e.to_string()))?,
+        ),
+        None => None,
+    };
     let dir = cfg.data_dir.clone();
     let store = tokio::task::spawn_blocking(move || Store::open(&dir))
         .await
@@ -328,13 +346,13 @@ pub async fn run(
     }
     let reaper = tokio::spawn(reap_loop(shared.clone()));
     let app = api::router(shared.clone());
-    tracing::info!(%addr, "coordinator listening");
+    tracing::info!(%addr, tls = tls.is_some(), "coordinator listening");
     let stop = tokio::spawn(async move {
         shutdown.await;
         tracing::info!("coordinator shutting down");
         let _ = stop_tx.send(true);
     });
-    serve(listener, app, &shared).await;
+    serve(listener, app, &shared, tls).await;
     stop.abort();
     reaper.abort();
     let s2 = shared.clone();
@@ -345,10 +363,16 @@ pub async fn run(
 /// Accepts HTTP/1.1 connections until the shutdown flag is set, then lets
 /// every open connection finish its request in flight (long polls and
 /// event streams end on the same flag) and returns once all have closed.
-/// hyper directly rather than `axum::serve`, for the header timeout.
-async fn serve(listener: tokio::net::TcpListener, app: axum::Router, shared: &AppState) {
-    use hyper_util::rt::{TokioIo, TokioTimer};
-    use hyper_util::service::TowerToHyperService;
+/// hyper directly rather than `axum::serve`, for the header timeout. With
+/// `tls`, each connection's handshake runs in its own task (bounded by the
+/// header timeout), so a slow one holds up no other.
+async fn serve(
+    listener: tokio::net::TcpListener,
+    app: axum::Router,
+    shared: &AppState,
+    tls: Option<tokio_rustls::TlsAcceptor>,
+) {
+    use hyper_util::rt::TokioTimer;
 
     let mut http = hyper::server::conn::http1::Builder::new();
     // The header timer also runs while a kept-alive connection waits for
@@ -375,12 +399,17 @@ async fn serve(listener: tokio::net::TcpListener, app: axum::Router, shared: &Ap
             }
         };
         let _ = tcp.set_nodelay(true);
-        let conn = http.serve_connection(TokioIo::new(tcp), TowerToHyperService::new(app.clone()));
-        let conn = graceful.watch(conn);
+        let (http, app, watcher) = (http.clone(), app.clone(), graceful.watcher());
+        let Some(tls) = tls.clone() else {
+            conns.spawn(serve_connection(http, tcp, app, watcher, peer));
+            continue;
+        };
+        let handshake = shared.cfg.header_timeout;
         conns.spawn(async move {
-            // Timeouts and resets are the peer's doing; nothing to answer.
-            if let Err(e) = conn.await {
-                tracing::debug!(%peer, error = %e, "connection ended with an error");
+            match tokio::time::timeout(handshake, tls.accept(tcp)).await {
+                Ok(Ok(stream)) => serve_connection(http, stream, app, watcher, peer).await,
+                Ok(Err(e)) => tracing::debug!(%peer, error = %e, "TLS handshake failed"),
+                Err(_) => tracing::debug!(%peer, "TLS handshake timed out"),
             }
         });
     }
@@ -400,6 +429,25 @@ async fn serve(listener: tokio::net::TcpListener, app: axum::Router, shared: &Ap
         );
     }
     conns.shutdown().await;
+}
+
+/// Serves one connection (plain or TLS) until it closes.
+async fn serve_connection<IO>(
+    http: hyper::server::conn::http1::Builder,
+    io: IO,
+    app: axum::Router,
+    watcher: hyper_util::server::graceful::Watcher,
+    peer: SocketAddr,
+) where
+    IO: tokio::io::AsyncRead + tokio::io::AsyncWrite + Unpin + Send + 'static,
+{
+    use hyper_util::rt::TokioIo;
+    use hyper_util::service::TowerToHyperService;
+    let conn = http.serve_connection(TokioIo::new(io), TowerToHyperService::new(app));
+    // Timeouts and resets are the peer's doing; nothing to answer.
+    if let Err(e) = watcher.watch(conn).await {
+        tracing::debug!(%peer, error = %e, "connection ended with an error");
+    }
 }
 
 async fn reap_loop(shared: AppState) {

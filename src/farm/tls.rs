@@ -1,0 +1,78 @@
+//! TLS for the farm's HTTP. The coordinator serves HTTPS when given a
+//! certificate chain and its key (PEM files); workers and clients speak
+//! HTTPS to an `https://` coordinator, trusting either one given CA
+//! certificate file (a farm's own CA, or a self-signed certificate) or the
+//! system's roots. One crypto provider for the whole process: ring
+//! (reqwest's default, aws-lc, needs cmake to build).
+
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+
+use rustls::pki_types::pem::PemObject;
+use rustls::pki_types::{CertificateDer, PrivateKeyDer};
+
+#[derive(Debug, thiserror::Error)]
+pub enum TlsError {
+    #[error("{}: {why}", path.display())]
+    File { path: PathBuf, why: String },
+    #[error("TLS set-up: {0}")]
+    Setup(String),
+}
+
+fn file_error(path: &Path, why: impl Into<String>) -> TlsError {
+    TlsError::File {
+        path: path.to_path_buf(),
+        why: why.into(),
+    }
+}
+
+fn read(path: &Path) -> Result<Vec<u8>, TlsError> {
+    std::fs::read(path).map_err(|e| file_error(path, e.to_string()))
+}
+
+/// Makes ring the process's TLS crypto provider (reqwest and rustls take it
+/// from there); calling it again does nothing.
+pub fn install_provider() {
+    // rustls deprecates ring's provider for its lack of post-quantum key
+    // exchange; the one that has it, aws-lc, needs cmake and a C toolchain
+    // to build, which this project's builds and images do not carry.
+    #[allow(deprecated)]
+    let provider = rustls::crypto::ring::default_provider();
+    let _ = provider.install_default();
+}
+
+/// The server side of TLS: `cert` holds the certificate chain, leaf first,
+/// and `key` its private key (PKCS#8, PKCS#1 or SEC1), both PEM.
+pub fn acceptor(cert: &Path, key: &Path) -> Result<tokio_rustls::TlsAcceptor, TlsError> {
+    install_provider();
+    let certs: Vec<CertificateDer<'static>> = CertificateDer::pem_slice_iter(&read(cert)?)
+        .collect::<Result<_, _>>()
+        .map_err(|e| file_error(cert, format!("not PEM certificates: {e}")))?;
+    if certs.is_empty() {
+        return Err(file_error(cert, "no certificate in the file"));
+    }
+    let key_der = PrivateKeyDer::from_pem_slice(&read(key)?)
+        .map_err(|e| file_error(key, format!("no PEM private key: {e}")))?;
+    let mut cfg = rustls::ServerConfig::builder()
+        .with_no_client_auth()
+        .with_single_cert(certs, key_der)
+        .map_err(|e| TlsError::Setup(e.to_string()))?;
+    cfg.alpn_protocols = vec![b"http/1.1".to_vec()];
+    Ok(tokio_rustls::TlsAcceptor::from(Arc::new(cfg)))
+}
+
+/// An HTTP client builder that can speak HTTPS: trusting only the
+/// certificates in `ca` (PEM) when given, else the system's roots.
+pub fn client_builder(ca: Option<&Path>) -> Result<reqwest::ClientBuilder, TlsError> {
+    install_provider();
+    let builder = reqwest::Client::builder();
+    let Some(ca) = ca else {
+        return Ok(builder);
+    };
+    let certs = reqwest::Certificate::from_pem_bundle(&read(ca)?)
+        .map_err(|e| file_error(ca, format!("not PEM certificates: {e}")))?;
+    if certs.is_empty() {
+        return Err(file_error(ca, "no certificate in the file"));
+    }
+    Ok(builder.tls_certs_only(certs))
+}
