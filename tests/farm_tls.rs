@@ -8,7 +8,7 @@ mod farm_support;
 use std::path::{Path, PathBuf};
 use std::time::Duration;
 
-use farm_support::{SCENE, local_render, pfm, small};
+use farm_support::{SCENE, Server, local_render, pfm, small};
 use portalfarm::farm::client::Client;
 use portalfarm::farm::coordinator::{self, CoordinatorConfig, TlsFiles};
 use portalfarm::farm::protocol::{JobState, SubmitJob};
@@ -24,32 +24,6 @@ fn certificate(dir: &Path) -> (PathBuf, PathBuf) {
     std::fs::write(&cert, ck.cert.pem()).expect("write cert");
     std::fs::write(&key, ck.signing_key.serialize_pem()).expect("write key");
     (cert, key)
-}
-
-/// Starts a TLS coordinator; its port and the stop sender.
-async fn start(dir: &Path, tls: TlsFiles) -> (u16, tokio::sync::oneshot::Sender<()>) {
-    let mut cfg = CoordinatorConfig::new(dir.join("data"));
-    cfg.poll_wait = Duration::from_millis(300);
-    cfg.tls = Some(tls);
-    let listener = tokio::net::TcpListener::bind("127.0.0.1:0")
-        .await
-        .expect("bind");
-    let port = listener.local_addr().expect("addr").port();
-    let (tx, rx) = tokio::sync::oneshot::channel::<()>();
-    tokio::spawn(async move {
-        let r = coordinator::run(
-            listener,
-            async move {
-                let _ = rx.await;
-            },
-            cfg,
-        )
-        .await;
-        if let Err(e) = r {
-            panic!("coordinator failed: {e}");
-        }
-    });
-    (port, tx)
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -117,7 +91,7 @@ async fn a_farm_over_https_matches_a_local_render() {
     let _ = wstop.send(true);
     w.await.expect("join").expect("worker ok");
     drop(wrx);
-    let _ = stop.send(());
+    s.stop().await;
 }
 
 #[tokio::test]
