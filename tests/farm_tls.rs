@@ -30,14 +30,12 @@ fn certificate(dir: &Path) -> (PathBuf, PathBuf) {
 async fn a_farm_over_https_matches_a_local_render() {
     let dir = tempfile::tempdir().expect("tempdir");
     let (cert, key) = certificate(dir.path());
-    let (port, stop) = start(
-        dir.path(),
-        TlsFiles {
-            cert: cert.clone(),
-            key,
-        },
-    )
-    .await;
+    let tls = TlsFiles {
+        cert: cert.clone(),
+        key,
+    };
+    let s = Server::start(|c| c.tls = Some(tls)).await;
+    let port = s.addr.port();
     let url = format!("https://localhost:{port}");
 
     let client = Client::with_ca_cert(&url, None, Some(&cert)).expect("client");
