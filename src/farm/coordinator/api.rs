@@ -21,7 +21,7 @@ use tower_http::trace::TraceLayer;
 use tracing::Instrument;
 
 use super::error::ApiError;
-use super::scheduler::{JobEntry, MergeOutcome, NewJob, ResultTarget, new_id, now_ms};
+use super::scheduler::{JobEntry, MergeOutcome, NewJob, ResultTarget, Scheduler, new_id, now_ms};
 use super::{AppState, Shared};
 use crate::farm::metrics::Gauges;
 use crate::farm::protocol::{
@@ -894,11 +894,18 @@ fn check_batch_size(n: u32, what: &str) -> ApiResult<()> {
     Ok(())
 }
 
-/// Persists the start times of jobs that just started, off the request
-/// (best effort: a lost start time costs nothing but a timing).
-fn persist_started(s: &AppState, started: Vec<(String, u64)>) {
+/// Runs `f` on the scheduler, then persists the start times of the jobs it
+/// started, off the request (best effort: a lost start time costs nothing but
+/// a timing). Every call that leases, resumes or merges a unit goes through
+/// here, since each can start a queued job.
+fn sched_starting<T>(s: &AppState, f: impl FnOnce(&mut Scheduler) -> T) -> T {
+    let (out, started) = {
+        let mut sc = s.sched();
+        let out = f(&mut sc);
+        (out, sc.take_started())
+    };
     if started.is_empty() {
-        return;
+        return out;
     }
     let s2 = s.clone();
     tokio::spawn(async move {
@@ -908,6 +915,7 @@ fn persist_started(s: &AppState, started: Vec<(String, u64)>) {
             .collect();
         let _ = s2.store.write(ops).await;
     });
+    out
 }
 
 /// Leases up to `max` units for `worker_id`. With `wait`, long-polls up to
@@ -924,12 +932,7 @@ async fn lease_units(s: &AppState, worker_id: &str, max: u32, wait: bool) -> Vec
         let notified = work.notified();
         tokio::pin!(notified);
         notified.as_mut().enable();
-        let (leases, started) = {
-            let mut sc = s.sched();
-            let leases = sc.lease_many(worker_id, max, Instant::now());
-            (leases, sc.take_started())
-        };
-        persist_started(s, started);
+        let leases = sched_starting(s, |sc| sc.lease_many(worker_id, max, Instant::now()));
         if !leases.is_empty() || !wait {
             let waited = asked.elapsed();
             for l in &leases {
@@ -1010,13 +1013,7 @@ pub async fn heartbeat(
     State(s): State<AppState>,
     Path(id): Path<String>,
 ) -> ApiResult<axum::Json<crate::farm::protocol::HeartbeatReply>> {
-    let (reply, started) = {
-        let mut sc = s.sched();
-        let reply = sc.heartbeat(&id, Instant::now());
-        (reply, sc.take_started())
-    };
-    persist_started(&s, started);
-    reply
+    sched_starting(&s, |sc| sc.heartbeat(&id, Instant::now()))
         .map(axum::Json)
         .ok_or_else(|| ApiError::UnknownLease(format!("no lease {id}")))
 }
@@ -1121,12 +1118,7 @@ async fn accept_result(
         }])
         .await
         .map_err(|e| ApiError::Unavailable(e.to_string()))?;
-    let (outcome, started) = {
-        let mut sc = s.sched();
-        let outcome = sc.merge(&id, &job_id, unit, &tile);
-        (outcome, sc.take_started())
-    };
-    persist_started(&s, started);
+    let outcome = sched_starting(&s, |sc| sc.merge(&id, &job_id, unit, &tile));
     tracing::debug!(rays = tile.rays, outcome = ?std::mem::discriminant(&outcome), "unit result stored");
     match outcome {
         MergeOutcome::Duplicate => reply(ResultStatus::Duplicate),
@@ -1288,9 +1280,8 @@ pub async fn submit_results(
             .map_err(|e| ApiError::Unavailable(e.to_string()))?;
     }
     let mut finished = Vec::new();
-    let (results, started): (Vec<BatchItemReply>, _) = {
-        let mut sc = s.sched();
-        let results = items
+    let results: Vec<BatchItemReply> = sched_starting(&s, |sc| {
+        items
             .iter()
             .zip(verdicts)
             .map(|((id, _), v)| {
@@ -1321,10 +1312,8 @@ pub async fn submit_results(
                     error,
                 }
             })
-            .collect();
-        (results, sc.take_started())
-    };
-    persist_started(&s, started);
+            .collect()
+    });
     tracing::debug!(results = results.len(), "result batch stored");
     for f in finished {
         s.persist_finished(f)
