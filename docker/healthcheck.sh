@@ -1,6 +1,7 @@
 #!/bin/bash
 # portalfarm-healthcheck: the health probe of the portalfarm image, for every
-# role, with nothing but bash (the slim image has no curl).
+# role, with nothing but bash (the slim image has no curl) for http://, and
+# `portalfarm health` (the binary's own client) for https://.
 #
 #   portalfarm-healthcheck          the role's own check (Docker HEALTHCHECK,
 #                                   worker readiness): serve and coordinator:
@@ -12,10 +13,14 @@
 #                                   liveness: it has no HTTP port of its own)
 #   portalfarm-healthcheck URL      GET URL answers 200
 #
-# The role and its --addr / --coordinator flags are read from the command
-# line of PID 1 (PORTALFARM_HEALTHCHECK_PID names another process); a flag
-# missing there falls back to PORTALFARM_ADDR / PORTALFARM_COORDINATOR and
-# then to the binary's defaults, as portalfarm itself resolves them.
+# The role and its --addr / --coordinator / --tls-cert / --ca-cert flags are
+# read from the command line of PID 1 (PORTALFARM_HEALTHCHECK_PID names
+# another process); a flag missing there falls back to PORTALFARM_ADDR /
+# PORTALFARM_COORDINATOR / PORTALFARM_TLS_CERT / PORTALFARM_CA_CERT and then
+# to the binary's defaults, as portalfarm itself resolves them. A server with
+# TLS is probed on https:// without checking its certificate (it is this
+# container's own process, on loopback: liveness, not identity); a worker's
+# https:// coordinator is checked against --ca-cert or the system's roots.
 # Exit status 0 = healthy, 1 = unhealthy (with the reason on stderr).
 set -euo pipefail
 
@@ -32,10 +37,26 @@ die() {
     exit 1
 }
 
-# http_get URL: succeeds when URL answers HTTP 200.
+# https_get URL [ARGS...]: `portalfarm health URL ARGS...` (bash has no TLS).
+https_get() {
+    local bin
+    if [[ ${cmdline[0]:-} == */portalfarm && -x ${cmdline[0]} ]]; then
+        bin=${cmdline[0]}
+    else
+        bin=$(command -v portalfarm) || die "an https:// probe needs the portalfarm binary: $1"
+    fi
+    RUST_LOG=off "$bin" health "$@" --timeout "$timeout_s" || exit 1
+}
+
+# http_get URL [ARGS...]: succeeds when URL answers HTTP 200 (ARGS: for an
+# https:// URL, `portalfarm health` flags).
 http_get() {
     local url=$1 rest hostport host port path status
-    [[ $url == http://* ]] || die "only http:// URLs are supported: $url"
+    if [[ $url == https://* ]]; then
+        https_get "$@"
+        return
+    fi
+    [[ $url == http://* ]] || die "only http:// and https:// URLs are supported: $url"
     rest=${url#http://}
     hostport=${rest%%/*}
     if [[ $rest == */* ]]; then path=/${rest#*/}; else path=/; fi
@@ -61,16 +82,17 @@ http_get() {
     [[ $status =~ ^HTTP/1\.[01]\ 200( |$) ]] || die "$url answered: $status"
 }
 
-# A listen address as a URL to reach it from inside the container.
+# local_url ADDR SCHEME: a listen address as a URL to reach it from inside
+# the container.
 local_url() {
-    local addr=$1 host port
+    local addr=$1 scheme=$2 host port
     port=${addr##*:}
     host=${addr%:*}
     case $host in
         0.0.0.0) host=127.0.0.1 ;;
         "[::]") host="[::1]" ;;
     esac
-    echo "http://$host:$port"
+    echo "$scheme://$host:$port"
 }
 
 cmdline=()
@@ -108,12 +130,21 @@ case ${1:-} in
         case $role in
             serve | coordinator)
                 addr=$(flag addr) || addr=${PORTALFARM_ADDR:-127.0.0.1:8080}
-                http_get "$(local_url "$addr")/healthz"
+                cert=$(flag tls-cert) || cert=${PORTALFARM_TLS_CERT:-}
+                if [[ -n $cert ]]; then
+                    http_get "$(local_url "$addr" https)/healthz" --insecure-loopback
+                else
+                    http_get "$(local_url "$addr" http)/healthz"
+                fi
                 ;;
             worker)
                 coord=$(flag coordinator) || coord=${PORTALFARM_COORDINATOR:-}
                 [[ -n $coord ]] || die "worker without --coordinator or PORTALFARM_COORDINATOR"
-                http_get "${coord%/}/healthz"
+                if ca=$(flag ca-cert); then
+                    http_get "${coord%/}/healthz" --ca-cert "$ca"
+                else
+                    http_get "${coord%/}/healthz"
+                fi
                 ;;
             "")
                 # No portalfarm process found: say so, unless it is not us.
@@ -134,7 +165,7 @@ case ${1:-} in
         [[ ${cmdline[0]:-} == *portalfarm* || ${cmdline[*]} == *" portalfarm "* ]] ||
             die "process $pid is not portalfarm: ${cmdline[*]}"
         ;;
-    http://*)
+    http://* | https://*)
         http_get "$1"
         ;;
     -h | --help)

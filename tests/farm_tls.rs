@@ -134,3 +134,110 @@ async fn unusable_certificate_files_stop_the_coordinator_with_the_path() {
     let msg = r.expect_err("refused").to_string();
     assert!(msg.contains("garbage.pem"), "{msg}");
 }
+
+/// `portalfarm health` and the image's probe script against a coordinator
+/// process serving TLS with a certificate that does not name 127.0.0.1:
+/// the script's own-process probe passes (liveness on loopback, no identity
+/// check), a probe that trusts nothing, or checks the name, fails, one that
+/// trusts the certificate passes, and the probe fails once the process is
+/// gone.
+#[test]
+fn the_health_probe_speaks_https() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let ck = rcgen::generate_simple_self_signed(vec!["coord.example".into(), "localhost".into()])
+        .expect("certificate");
+    let (cert, key) = (dir.path().join("cert.pem"), dir.path().join("key.pem"));
+    std::fs::write(&cert, ck.cert.pem()).expect("write cert");
+    std::fs::write(&key, ck.signing_key.serialize_pem()).expect("write key");
+    let port = std::net::TcpListener::bind("127.0.0.1:0")
+        .and_then(|l| l.local_addr())
+        .expect("free port")
+        .port();
+    let bin = env!("CARGO_BIN_EXE_portalfarm");
+    let mut coord = std::process::Command::new(bin)
+        .args([
+            "coordinator",
+            "--addr",
+            &format!("127.0.0.1:{port}"),
+            "--data",
+        ])
+        .arg(dir.path().join("data"))
+        .arg("--tls-cert")
+        .arg(&cert)
+        .arg("--tls-key")
+        .arg(&key)
+        .env_remove("PORTALFARM_TOKEN")
+        .env_remove("PORTALFARM_WORKER_TOKEN")
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .expect("start the coordinator");
+    let health = |args: &[&str]| {
+        let out = std::process::Command::new(bin)
+            .arg("health")
+            .args(args)
+            .env_remove("PORTALFARM_CA_CERT")
+            .output()
+            .expect("run portalfarm health");
+        (
+            out.status.success(),
+            String::from_utf8_lossy(&out.stderr).into_owned(),
+        )
+    };
+    let ip_url = format!("https://127.0.0.1:{port}/healthz");
+    let t0 = std::time::Instant::now();
+    while !health(&[&ip_url, "--insecure-loopback"]).0 {
+        assert!(
+            coord.try_wait().expect("poll").is_none(),
+            "the coordinator exited"
+        );
+        assert!(t0.elapsed() < Duration::from_secs(20), "never healthy");
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    let script = concat!(env!("CARGO_MANIFEST_DIR"), "/docker/healthcheck.sh");
+    let pid = coord.id().to_string();
+    let probe = |args: &[&str]| {
+        let out = std::process::Command::new("bash")
+            .arg(script)
+            .args(args)
+            .env("PORTALFARM_HEALTHCHECK_PID", &pid)
+            .env_remove("PORTALFARM_CA_CERT")
+            .env_remove("PORTALFARM_TLS_CERT")
+            .output()
+            .expect("run the probe script");
+        (
+            out.status.success(),
+            String::from_utf8_lossy(&out.stderr).into_owned(),
+        )
+    };
+    let (ok, err) = probe(&[]);
+    assert!(ok, "the role's own probe over https: {err}");
+
+    let (ok, err) = health(&[&ip_url]);
+    assert!(!ok && err.contains("UnknownIssuer"), "{err}");
+    let cert_s = cert.to_str().expect("utf-8 path");
+    let (ok, err) = health(&[&ip_url, "--ca-cert", cert_s]);
+    assert!(!ok && err.contains("not valid for name"), "{err}");
+    let name_url = format!("https://localhost:{port}/healthz");
+    let (ok, err) = health(&[&name_url, "--ca-cert", cert_s]);
+    assert!(ok, "{err}");
+    let (ok, err) = probe(&[&name_url]);
+    assert!(
+        !ok,
+        "the script's URL probe must check the certificate: {err}"
+    );
+    let (ok, err) = health(&[
+        &format!("https://127.0.0.1:{port}/nope"),
+        "--insecure-loopback",
+    ]);
+    assert!(!ok && err.contains("404"), "{err}");
+    let (ok, err) = health(&["https://coord.example/healthz", "--insecure-loopback"]);
+    assert!(!ok && err.contains("loopback URLs only"), "{err}");
+    let (ok, err) = health(&[&format!("http://127.0.0.1:{port}/healthz")]);
+    assert!(!ok, "plain HTTP to a TLS port: {err}");
+
+    coord.kill().expect("kill");
+    coord.wait().expect("wait");
+    let (ok, err) = probe(&[]);
+    assert!(!ok, "a gone process must be unhealthy: {err}");
+}

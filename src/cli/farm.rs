@@ -431,3 +431,71 @@ mod tests {
         assert!(name.len() > pid.len(), "{name}: no host part");
     }
 }
+
+#[derive(Debug, Clone, clap::Args)]
+pub struct HealthArgs {
+    /// The URL to GET (http:// or https://); healthy when it answers 200.
+    #[arg(default_value = "http://127.0.0.1:8080/healthz")]
+    pub url: String,
+    /// With an https:// URL: trust only the CA certificates in this PEM
+    /// file (default: the system's roots).
+    #[arg(long, env = "PORTALFARM_CA_CERT")]
+    pub ca_cert: Option<PathBuf>,
+    /// Accept any certificate, for a loopback URL only: a process probed
+    /// from its own container is checked for liveness, not identity, and
+    /// its certificate need not name 127.0.0.1.
+    #[arg(long)]
+    pub insecure_loopback: bool,
+    /// Seconds to wait for the answer.
+    #[arg(long, default_value_t = 4.0)]
+    pub timeout: f64,
+}
+
+/// Whether `url`'s host is this machine's loopback (`localhost`,
+/// 127.0.0.0/8, `::1`).
+fn is_loopback(url: &reqwest::Url) -> bool {
+    let Some(host) = url.host_str() else {
+        return false;
+    };
+    let bare = host.trim_start_matches('[').trim_end_matches(']');
+    host.eq_ignore_ascii_case("localhost")
+        || bare
+            .parse::<std::net::IpAddr>()
+            .is_ok_and(|ip| ip.is_loopback())
+}
+
+/// `portalfarm health`: the image's HTTPS probe (the bash probe speaks
+/// plain HTTP only). Exit status 0 when `url` answers 200, 1 with the
+/// reason on stderr otherwise.
+pub fn run_health(args: HealthArgs) -> CliResult {
+    let url = reqwest::Url::parse(&args.url).map_err(|e| format!("{}: {e}", args.url))?;
+    if !matches!(url.scheme(), "http" | "https") {
+        return Err(format!("{}: only http:// and https:// URLs", args.url).into());
+    }
+    if args.insecure_loopback && !is_loopback(&url) {
+        return Err(format!(
+            "{}: --insecure-loopback is for loopback URLs only (localhost, 127.0.0.1, [::1])",
+            args.url
+        )
+        .into());
+    }
+    if !(args.timeout.is_finite() && args.timeout > 0.0 && args.timeout <= 3600.0) {
+        return Err(format!("--timeout {}: must be in (0, 3600] seconds", args.timeout).into());
+    }
+    let client = crate::farm::tls::client_builder(args.ca_cert.as_deref())?
+        .danger_accept_invalid_certs(args.insecure_loopback)
+        .timeout(Duration::from_secs_f64(args.timeout))
+        .build()
+        .map_err(|e| crate::farm::client::causes(&e))?;
+    let rt = tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()?;
+    let status = rt
+        .block_on(async move { client.get(url).send().await })
+        .map_err(|e| format!("{}: {}", args.url, crate::farm::client::causes(&e)))?
+        .status();
+    if status != reqwest::StatusCode::OK {
+        return Err(format!("{} answered {status}", args.url).into());
+    }
+    Ok(())
+}

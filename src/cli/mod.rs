@@ -99,6 +99,8 @@ enum Command {
     Worker(farm::WorkerArgs),
     /// Submit a scene to a coordinator, optionally wait and save the image.
     Submit(farm::SubmitArgs),
+    /// Health probe: GET a URL (http or https), exit 0 when it answers 200.
+    Health(farm::HealthArgs),
 }
 
 #[derive(Debug, clap::Args)]
@@ -150,6 +152,7 @@ pub fn main() -> ExitCode {
         Command::Coordinator(a) => farm::run_coordinator(a),
         Command::Worker(a) => farm::run_worker(a),
         Command::Submit(a) => farm::run_submit(a),
+        Command::Health(a) => farm::run_health(a),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

@@ -26,7 +26,7 @@ pub enum ClientError {
 /// An error and its causes, outermost first: reqwest's own message ("error
 /// sending request") says nothing of a refused connection or a certificate
 /// the handshake rejected.
-fn causes(e: &dyn std::error::Error) -> String {
+pub(crate) fn causes(e: &dyn std::error::Error) -> String {
     let mut out = e.to_string();
     let mut next = e.source();
     while let Some(c) = next {
