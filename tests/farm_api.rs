@@ -740,13 +740,13 @@ async fn failing_units_fail_the_job_and_block_the_worker() {
         }
     };
     let w1 = register(&c, url).await;
+    let w2 = register(&c, url).await;
     fail(lease(&c, url, &w1.worker_id).await.expect("unit").lease_id).await;
     fail(lease(&c, url, &w1.worker_id).await.expect("unit").lease_id).await;
     assert!(
         lease(&c, url, &w1.worker_id).await.is_none(),
-        "a worker failing a job twice is kept off it"
+        "a worker failing a job twice is kept off it while another can take it"
     );
-    let w2 = register(&c, url).await;
     let l = lease(&c, url, &w2.worker_id).await.expect("unit");
     assert_eq!(l.unit, 0);
     fail(l.lease_id).await;

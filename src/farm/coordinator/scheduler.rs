@@ -547,8 +547,7 @@ impl Scheduler {
     /// The job `worker_id` should take its next unit from: highest
     /// priority first, then oldest, among those with open units that have
     /// not kept the worker off.
-    fn pick_job(&self, worker_id: &str) -> Option<String> {
-        let max_wf = self.cfg.max_worker_failures;
+    fn pick_job(&self, worker_id: &str, now: Instant) -> Option<String> {
         Some(
             self.jobs
                 .values()
@@ -556,13 +555,32 @@ impl Scheduler {
                 .filter(|j| {
                     j.run.as_ref().is_some_and(|r| {
                         !r.open.is_empty()
-                            && r.worker_failures.get(worker_id).copied().unwrap_or(0) < max_wf
+                            && (!self.kept_off(r, worker_id)
+                                || !self.another_may_take(r, worker_id, now))
                     })
                 })
                 .min_by_key(|j| (Reverse(j.priority), j.seq))?
                 .id
                 .clone(),
         )
+    }
+
+    /// Whether `worker_id` failed `run`'s job often enough to be kept off it.
+    fn kept_off(&self, run: &RunData, worker_id: &str) -> bool {
+        run.worker_failures.get(worker_id).copied().unwrap_or(0) >= self.cfg.max_worker_failures
+    }
+
+    /// Whether a worker other than `worker_id`, heard from within the lease
+    /// time, is not kept off `run`'s job. A worker is kept off a job only
+    /// while someone else can take it: else a farm of one worker (`serve`)
+    /// would hold a failing job running forever, where now its units go on
+    /// failing until `max_unit_failures` fails the job with their error.
+    fn another_may_take(&self, run: &RunData, worker_id: &str, now: Instant) -> bool {
+        self.workers.iter().any(|(id, w)| {
+            id != worker_id
+                && now.saturating_duration_since(w.last_seen) < self.cfg.lease
+                && !self.kept_off(run, id)
+        })
     }
 
     /// Leases the lowest open unit (earliest pass) of `job_id`.
@@ -639,7 +657,7 @@ impl Scheduler {
         self.touch_worker(worker_id, now);
         let mut out = Vec::with_capacity((max as usize).min(256));
         while out.len() < max as usize {
-            let Some(job_id) = self.pick_job(worker_id) else {
+            let Some(job_id) = self.pick_job(worker_id, now) else {
                 break;
             };
             while out.len() < max as usize {
@@ -781,7 +799,7 @@ impl Scheduler {
             let n = run.worker_failures.entry(w.to_string()).or_insert(0);
             *n += 1;
             if *n >= max_w {
-                tracing::warn!(job = %job_id, worker = %w, "worker kept off job");
+                tracing::warn!(job = %job_id, worker = %w, "worker kept off job while others can take it");
             }
         }
         let u = run.units.get_mut(unit as usize)?;
@@ -1178,6 +1196,59 @@ mod tests {
         assert_eq!(batch, want);
         assert_eq!(a.lease_many("w", 4, now).len(), 1, "one unit was left");
         assert!(a.lease("w", now).is_none());
+    }
+
+    #[test]
+    fn a_worker_is_kept_off_a_job_only_while_another_can_take_it() {
+        let t0 = Instant::now();
+        let lease = Duration::from_secs(10);
+        let mut s = sched(lease);
+        // max_worker_failures 2, max_unit_failures 3; leases are given back
+        // (release: no failure) unless failed, so unit 0 is always next.
+        let j = job(&s, "j", 0, 16, 4);
+        s.add_job(j);
+        let mut take = |s: &mut Scheduler, w: &str, t: Instant| {
+            let g = s.lease(w, t)?;
+            assert!(s.release(&g.lease_id));
+            Some(g.unit)
+        };
+        for _ in 0..2 {
+            let l = s.lease("a", t0).expect("a unit").lease_id;
+            assert!(matches!(s.fail(&l, "boom"), Some(None)));
+        }
+        // "a" alone: kept off, the job would never end; so it goes on.
+        assert_eq!(take(&mut s, "a", t0), Some(0), "the only worker");
+        // Another worker, heard from now, that may take the job: "a" waits.
+        assert_eq!(take(&mut s, "b", t0), Some(0));
+        assert_eq!(take(&mut s, "a", t0), None, "kept off while b can take it");
+        // b silent for a lease time: a takes the job up again.
+        assert_eq!(take(&mut s, "a", t0 + lease), Some(0));
+        // Unit 0's third failure, on a second worker, fails the job.
+        let l = s.lease("b", t0 + lease).expect("b").lease_id;
+        let f = s.fail(&l, "bang").flatten().expect("the job failed");
+        assert!(
+            f.error.as_deref().is_some_and(|e| e.contains("bang")),
+            "{f:?}"
+        );
+
+        // A farm of one worker (`serve`): its failures end the job too.
+        let mut s = sched(lease);
+        let j = job(&s, "j", 0, 16, 4);
+        s.add_job(j);
+        let f = std::iter::repeat_with(|| {
+            let g = s.lease("a", t0).expect("the only worker goes on");
+            s.fail(&g.lease_id, "boom").expect("our lease")
+        })
+        .take(3)
+        .flatten()
+        .next()
+        .expect("the job failed");
+        assert_eq!(f.state, JobState::Failed);
+        assert!(
+            f.error.as_deref().is_some_and(|e| e.contains("boom")),
+            "{f:?}"
+        );
+        assert!(s.lease("a", t0).is_none());
     }
 
     #[test]
