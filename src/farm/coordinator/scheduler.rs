@@ -1207,7 +1207,7 @@ mod tests {
         // (release: no failure) unless failed, so unit 0 is always next.
         let j = job(&s, "j", 0, 16, 4);
         s.add_job(j);
-        let mut take = |s: &mut Scheduler, w: &str, t: Instant| {
+        let take = |s: &mut Scheduler, w: &str, t: Instant| {
             let g = s.lease(w, t)?;
             assert!(s.release(&g.lease_id));
             Some(g.unit)
