@@ -315,6 +315,57 @@ fn estimators_agree_with_bsdf_only_reference_on_light_scenes() {
     }
 }
 
+/// Light through a portal pair that turns directions (the exit faces down,
+/// the entry faces +z), onto a glossy floor: the unbiased estimators agree
+/// with the BSDF-only reference. `mis` once weighted its BSDF hits with the
+/// BSDF's density of the direction after the turn, not of the one sampled
+/// at the floor, and came out 25 % dark here (6.6 % on a diffuse floor).
+#[test]
+fn estimators_agree_with_bsdf_only_reference_through_a_turning_portal_pair() {
+    const REPS: u64 = 24;
+    let sc = scene(
+        "camera 0 3 8  0 0.5 1  0 1 0  50
+         background 0 0 0
+         material white glossy 0.8 0.8 0.8 0.5
+         material light emissive 1 1 1
+         plane 0 0 0  0 1 0  white
+         portal P  0 2 0   0 0 0  2 Q
+         portal Q  1000 10 0  -1.5707963267948966 1.5707963267948966 0  2 P
+         quad 900 5 -100  0 0 200  200 0 0  light",
+    );
+    let unbiased = [
+        PortalLight::None,
+        PortalLight::Stochastic,
+        PortalLight::Image,
+        PortalLight::Mis,
+    ];
+    let mut reference = settings(16, 12, 64, IntegratorKind::Reference, PortalLight::None);
+    reference.max_depth = 1;
+    reference.seed = 1 << 40;
+    let r = block_stats(&sc, &reference, REPS, 4);
+    let alpha = 1e-3 / (unbiased.len() * r.len()) as f64;
+    for pl in unbiased {
+        let mut s = settings(16, 12, 32, IntegratorKind::Path, pl);
+        s.max_depth = 1;
+        let e = block_stats(&sc, &s, REPS, 4);
+        let ratios = welch(&e, &r, REPS as f64, alpha);
+        let (b, worst) = ratios
+            .iter()
+            .copied()
+            .enumerate()
+            .fold((0, 0.0), |m, v| if v.1 > m.1 { v } else { m });
+        assert!(
+            worst <= 1.0,
+            "{}: max |t|/t_crit = {worst:.2} (block {b}: {:.4} +- {:.4} vs reference {:.4} +- {:.4})",
+            pl.name(),
+            e[b].0,
+            e[b].1,
+            r[b].0,
+            r[b].1
+        );
+    }
+}
+
 /// No non-finite pixel anywhere: every bundled scene, every estimator, both
 /// integrators.
 #[test]

@@ -27,6 +27,9 @@ pub const BOUNCE_DIMS: u32 = 8;
 #[derive(Debug, Clone, Copy)]
 struct Previous<'m> {
     vertex: Vertex<'m>,
+    /// The direction sampled there, in the vertex's space: the BSDF's pdf
+    /// is of this direction, not of the ray's after portals turned it.
+    wi: DVec3,
 }
 
 /// Radiance arriving along the camera ray `ray` for one sample.
@@ -79,7 +82,7 @@ pub fn radiance(
                         &seg,
                         scene.light_of(&hit.kind),
                         cos_z,
-                        ray.d,
+                        pv.wi,
                         Technique::Bsdf,
                     ),
                 };
@@ -124,7 +127,7 @@ pub fn radiance(
         if beta == DVec3::ZERO {
             break;
         }
-        prev = (ctx.tech.light_sampling && !bs.delta).then_some(Previous { vertex });
+        prev = (ctx.tech.light_sampling && !bs.delta).then_some(Previous { vertex, wi: bs.wi });
         seg.reset();
         ray = spawn(hit.p, hit.n, bs.wi);
     }
