@@ -181,6 +181,25 @@ fn portal_links_must_be_mutual() {
 }
 
 #[test]
+fn glossy_roughness_must_be_in_range() {
+    // 1e-160 once passed and made every glossy sample NaN (the lobe's
+    // exponent 2 / r^2 overflows): a mirror is that material.
+    for r in ["0", "1e-160", "1e-7", "1.5", "-0.5"] {
+        assert_err(
+            &replace_line(6, &format!("material chrome glossy 0.9 0.9 0.9 {r}")),
+            6,
+            "roughness must be in [1e-6, 1]",
+        );
+    }
+    for r in ["1e-6", "0.3", "1"] {
+        ok(&replace_line(
+            6,
+            &format!("material chrome glossy 0.9 0.9 0.9 {r}"),
+        ));
+    }
+}
+
+#[test]
 fn radius_must_be_positive() {
     assert_err(
         &replace_line(8, "sphere 0 1 0  0 chrome"),
@@ -363,6 +382,10 @@ fn resolution_and_samples_bounds() {
         "samples must be at least 1",
     );
     assert_err(&replace_line(3, "samples 4000000000"), 3, "above the limit");
+    // One limit with the render settings': 100 000 passed here and was then
+    // refused by `render` without a line.
+    assert_err(&replace_line(3, "samples 100000"), 3, "above the limit");
+    ok(&replace_line(3, "samples 65536"));
     assert_err(&replace_line(3, "samples 99999999999"), 3, "whole number");
     assert_err(
         &format!("{BASE}samples 4\n"),

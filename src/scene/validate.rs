@@ -58,7 +58,9 @@ pub struct Limits {
     pub max_image_side: u32,
     /// Most pixels (`width * height`). Default 67 108 864 (8192 x 8192).
     pub max_pixels: u64,
-    /// Most samples per pixel. Default 1 048 576.
+    /// Most samples per pixel. Default 65 536, the render settings' own
+    /// default limit (`render::Limits::max_spp`), so a scene's `samples`
+    /// that passes here is never refused later without its line.
     pub max_samples: u32,
 }
 
@@ -81,7 +83,7 @@ impl Default for Limits {
             max_name_bytes: 256,
             max_image_side: 16_384,
             max_pixels: 1 << 26,
-            max_samples: 1 << 20,
+            max_samples: 1 << 16,
         }
     }
 }
@@ -256,6 +258,9 @@ struct Checker<'a> {
 /// Relative tolerance below which two directions count as parallel
 /// (`|a x b| <= PARALLEL_EPS * |a| |b|`, the sine of the angle between them).
 pub const PARALLEL_EPS: f64 = 1e-9;
+
+/// The smallest glossy roughness a scene may ask for.
+pub const MIN_ROUGHNESS: f64 = 1e-6;
 
 fn finite3(p: &Point) -> bool {
     p.iter().all(|x| x.is_finite())
@@ -462,10 +467,17 @@ impl Checker<'_> {
                 MaterialKind::Mirror { tint } => unit_rgb(tint, "mirror tint"),
                 MaterialKind::Glossy { tint, roughness } => {
                     unit_rgb(tint, "glossy tint").and_then(|()| {
-                        if roughness.is_finite() && *roughness > 0.0 && *roughness <= 1.0 {
+                        // Below the minimum the lobe's exponent (2 / r^2)
+                        // and its density overflow f64 on the way (at about
+                        // 1e-77 and 1e-154): a mirror is that material.
+                        if roughness.is_finite()
+                            && (MIN_ROUGHNESS..=1.0).contains(roughness)
+                        {
                             Ok(())
                         } else {
-                            Err(format!("roughness must be in (0, 1], found {roughness}"))
+                            Err(format!(
+                                "roughness must be in [{MIN_ROUGHNESS:e}, 1] (for a sharper reflection use `mirror`), found {roughness}"
+                            ))
                         }
                     })
                 }

@@ -125,14 +125,23 @@ impl Segment {
     }
 }
 
+/// The power heuristic (exponent 2): `own^2 / sum(all^2)`, `own` one of
+/// `all`; 0 when every density is 0.
 #[inline]
 fn power(own: f64, all: &[f64]) -> f64 {
     let den: f64 = all.iter().map(|p| p * p).sum();
     if den > 0.0 && den.is_finite() {
-        own * own / den
-    } else {
-        0.0
+        return own * own / den;
     }
+    // Squares past f64's range (a density above 1e154: a grazing portal
+    // crossing): scaled by the largest, so the dominant technique keeps
+    // its weight instead of every one getting 0.
+    let m = all.iter().copied().fold(0.0, f64::max);
+    if !(m > 0.0 && m.is_finite()) {
+        return 0.0;
+    }
+    let den: f64 = all.iter().map(|p| (p / m) * (p / m)).sum();
+    (own / m) * (own / m) / den
 }
 
 /// The weight of a contribution from `tech` for light from area light
@@ -195,5 +204,20 @@ pub fn weight(
             };
             power(own, &[p_bsdf, pl, p_disc])
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::power;
+
+    #[test]
+    fn power_heuristic_weights_sum_to_one_even_past_f64_squares() {
+        for all in [[1.0, 3.0, 0.0], [1e200, 1e-3, 2.0], [1e300, 1e300, 0.0]] {
+            let sum: f64 = all.iter().map(|&p| power(p, &all)).sum();
+            assert!((sum - 1.0).abs() < 1e-12, "{all:?}: {sum}");
+        }
+        assert_eq!(power(0.0, &[0.0, 0.0]), 0.0);
+        assert!((power(1e200, &[1e200, 1.0]) - 1.0).abs() < 1e-12);
     }
 }
