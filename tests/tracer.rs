@@ -315,24 +315,13 @@ fn estimators_agree_with_bsdf_only_reference_on_light_scenes() {
     }
 }
 
-/// Light through a portal pair that turns directions (the exit faces down,
-/// the entry faces +z), onto a glossy floor: the unbiased estimators agree
-/// with the BSDF-only reference. `mis` once weighted its BSDF hits with the
-/// BSDF's density of the direction after the turn, not of the one sampled
-/// at the floor, and came out 25 % dark here (6.6 % on a diffuse floor).
-#[test]
-fn estimators_agree_with_bsdf_only_reference_through_a_turning_portal_pair() {
+/// The unbiased estimators (`none`, `stochastic`, `image`, `mis`) agree
+/// with the BSDF-only reference on `text`, direct light only (depth 1),
+/// per 4x4 block within Welch bounds from 24 replicates (family-wise
+/// false-alarm rate 1e-3).
+fn assert_unbiased_on(text: &str) {
     const REPS: u64 = 24;
-    let sc = scene(
-        "camera 0 3 8  0 0.5 1  0 1 0  50
-         background 0 0 0
-         material white glossy 0.8 0.8 0.8 0.5
-         material light emissive 1 1 1
-         plane 0 0 0  0 1 0  white
-         portal P  0 2 0   0 0 0  2 Q
-         portal Q  1000 10 0  -1.5707963267948966 1.5707963267948966 0  2 P
-         quad 900 5 -100  0 0 200  200 0 0  light",
-    );
+    let sc = scene(text);
     let unbiased = [
         PortalLight::None,
         PortalLight::Stochastic,
@@ -364,6 +353,44 @@ fn estimators_agree_with_bsdf_only_reference_through_a_turning_portal_pair() {
             r[b].1
         );
     }
+}
+
+/// Light through a portal pair that turns directions (the exit faces down,
+/// the entry faces +z), onto a glossy floor. `mis` once weighted its BSDF
+/// hits with the BSDF's density of the direction after the turn, not of
+/// the one sampled at the floor, and came out 25 % dark here (6.6 % on a
+/// diffuse floor).
+#[test]
+fn estimators_agree_with_bsdf_only_reference_through_a_turning_portal_pair() {
+    assert_unbiased_on(
+        "camera 0 3 8  0 0.5 1  0 1 0  50
+         background 0 0 0
+         material white glossy 0.8 0.8 0.8 0.5
+         material light emissive 1 1 1
+         plane 0 0 0  0 1 0  white
+         portal P  0 2 0   0 0 0  2 Q
+         portal Q  1000 10 0  -1.5707963267948966 1.5707963267948966 0  2 P
+         quad 900 5 -100  0 0 200  200 0 0  light",
+    );
+}
+
+/// A portal set into an emissive ceiling panel covers the panel behind it
+/// (the portal wins over the coplanar surface): BSDF rays that reach the
+/// disc are teleported to a black sky, and light sampling must not count
+/// the panel under the disc either. It once did (shadow rays stopped short
+/// of the coplanar portal): every light-sampling method 68 % bright.
+#[test]
+fn estimators_agree_with_bsdf_only_reference_under_a_portal_set_into_a_light() {
+    assert_unbiased_on(
+        "camera 0 1.5 6  0 1 0  0 1 0  60
+         background 0 0 0
+         material white diffuse 0.8 0.8 0.8
+         material light emissive 2 2 2
+         plane 0 0 0  0 1 0  white
+         quad -2 3 -2  4 0 0  0 0 4  light
+         portal hole  0 3 0  -1.5707963267948966 1.5707963267948966 0  1.5 far
+         portal far   100 50 0  1.5707963267948966 1.5707963267948966 0  1.5 hole",
+    );
 }
 
 /// No non-finite pixel anywhere: every bundled scene, every estimator, both

@@ -642,6 +642,22 @@ impl Scene {
     /// path (the ray would have been teleported), so portals occlude.
     #[inline]
     pub fn occluded(&self, ray: &Ray, t_max: f64) -> bool {
+        self.occluded_split(ray, t_max, t_max)
+    }
+
+    /// A shadow ray to a point on a light at distance `t_light`: surfaces
+    /// occlude before `t_surfaces` (shortened so the light itself does
+    /// not), portal fronts up to the light and a hair past it, as in
+    /// [`Scene::intersect`]: a portal set into an emitter covers it (the
+    /// portal wins over the coplanar surface), so light sampling never
+    /// finds emitter area that no path can reach.
+    #[inline]
+    pub fn occluded_to_light(&self, ray: &Ray, t_surfaces: f64, t_light: f64) -> bool {
+        self.occluded_split(ray, t_surfaces, t_light * (1.0 + 2.0 * COPLANAR))
+    }
+
+    #[inline]
+    fn occluded_split(&self, ray: &Ray, t_max: f64, t_portals: f64) -> bool {
         if self
             .planes
             .iter()
@@ -652,7 +668,7 @@ impl Scene {
         if self
             .portals
             .iter()
-            .any(|p| p.intersect(ray, t_max).is_some())
+            .any(|p| p.intersect(ray, t_portals).is_some())
         {
             return true;
         }
@@ -833,7 +849,7 @@ impl Scene {
                 } => {
                     let cos = (position - x).normalize_or_zero().dot(portal.n);
                     let (ray, dist) = spawn_to(x, portal.n, position);
-                    if cos > 0.0 && !self.occluded(&ray, dist) {
+                    if cos > 0.0 && !self.occluded_to_light(&ray, dist, dist) {
                         e += intensity * cos / (position - x).length_squared();
                     }
                 }
@@ -859,7 +875,7 @@ impl Scene {
                                 continue;
                             }
                             let (ray, dist) = spawn_to(x, portal.n, z);
-                            if !self.occluded(&ray, dist) {
+                            if !self.occluded_to_light(&ray, dist, dist) {
                                 sum += radiance * (cos_x * cos_z / d2 * area);
                             }
                         }

@@ -187,7 +187,7 @@ fn connect(
         ray = p.teleport(q, &ray, &ph);
     }
     stats.rays += 1;
-    if scene.occluded(&ray, remaining * (1.0 - 1e-7)) {
+    if scene.occluded_to_light(&ray, remaining * (1.0 - 1e-7), remaining) {
         return DVec3::ZERO;
     }
     if lp.pdf_area == 0.0 {
