@@ -792,6 +792,7 @@ impl Scene {
             all.extend(useful.into_iter().cloned());
             chains.max_len = len;
             let mut grown = Vec::new();
+            let mut cut = false;
             for c in &frontier {
                 let Some(&last) = c.last() else { continue };
                 for &p in &next[self.portals[last as usize].link] {
@@ -800,8 +801,16 @@ impl Scene {
                     grown.push(g);
                 }
                 if grown.len() > 4 * MAX_CHAINS {
+                    cut = true;
                     break;
                 }
+            }
+            if cut {
+                // The next length's chains were not all grown: listing some
+                // of them would leave `chain_followed` (which checks only
+                // length and adjacency) accepting chains that are not
+                // sampled, so stop at this length.
+                break;
             }
             frontier = grown;
             len += 1;
@@ -956,5 +965,74 @@ mod flat_tests {
             }
         }
         assert!(hits > 400 && ties > 300, "{hits} hits, {ties} ties");
+    }
+}
+
+#[cfg(test)]
+mod chain_tests {
+    use super::*;
+
+    /// 16 pairs of tilted portals facing each other (every exit sees many
+    /// entries, so chains multiply past what is enumerated) and a pair
+    /// whose exit faces a light.
+    fn many_portals() -> Scene {
+        let mut text = String::from(
+            "camera 0 5 30  0 5 0  0 1 0  50\n\
+             material light emissive 10 10 10\n\
+             quad -5 -1000 0  10 0 0  0 0 10  light\n",
+        );
+        for i in 0..16 {
+            let x = 4 * i;
+            text += &format!(
+                "portal A{i} {x} 5 0  1.5707963267948966 0.2 0  1 B{i}\n\
+                 portal B{i} {x} 5 10  1.5707963267948966 2.941592653589793 0  1 A{i}\n"
+            );
+        }
+        text += "portal C -20 5 5  0 1.5707963267948966 0  1 D\n\
+                 portal D 0 -10 5  -1.5707963267948966 1.5707963267948966 0  1 C\n";
+        let desc = crate::scene::parse::parse_str(&text, None).expect("scene");
+        Scene::build(&desc).expect("build")
+    }
+
+    /// Every chain `chain_followed` accepts is one the image estimator
+    /// enumerates (else its light is weighted for a technique that never
+    /// samples it). The enumeration once stopped growing chains part-way
+    /// through a length and still counted that length as complete.
+    #[test]
+    fn followed_chains_are_exactly_the_listed_ones() {
+        let s = many_portals();
+        let c = &s.chains;
+        let listed: std::collections::HashSet<&[u16]> = c
+            .list
+            .iter()
+            .map(|&(start, len)| &c.portals[start as usize..start as usize + len as usize])
+            .collect();
+        assert!(c.max_len >= 1 && !listed.is_empty());
+        let mut frontier: Vec<Vec<u16>> = (0..s.portals.len() as u16).map(|p| vec![p]).collect();
+        let mut followed = 0;
+        for len in 1..=c.max_len + 1 {
+            for ch in &frontier {
+                if s.chain_followed(ch) {
+                    assert!(len <= c.max_len, "{ch:?} is longer than max_len");
+                    assert!(
+                        listed.contains(ch.as_slice()),
+                        "{ch:?} followed, not listed"
+                    );
+                    followed += 1;
+                }
+            }
+            frontier = frontier
+                .iter()
+                .flat_map(|ch| {
+                    let exit = s.portals[ch[ch.len() - 1] as usize].link;
+                    c.next[exit].iter().map(move |&p| {
+                        let mut g = ch.clone();
+                        g.push(p);
+                        g
+                    })
+                })
+                .collect();
+        }
+        assert_eq!(followed, listed.len());
     }
 }

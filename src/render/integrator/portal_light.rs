@@ -19,11 +19,17 @@ use crate::render::sampler::Sampler;
 use crate::render::settings::PortalLight;
 use crate::scene::build::HitKind;
 
+/// Dimensions each bounce's portal estimators may read: at most 2 per
+/// disc point (64 portals x 1024 points) plus 3 per listed chain, under
+/// the default limits (a test holds them to it).
+const PORTAL_DIMS_PER_BOUNCE: u32 = 1 << 18;
+
 /// Dimension where the portal estimators of bounce `b` start reading
 /// numbers: far past the Sobol dimensions, so their variable count never
-/// shifts the stratified dimensions of later bounces.
+/// shifts the stratified dimensions of later bounces, and far enough from
+/// the next bounce's that no two vertices of a path share a number.
 fn portal_dims(bounce: u32) -> u32 {
-    (1 << 20) + bounce * (1 << 16)
+    (1 << 20) + bounce * PORTAL_DIMS_PER_BOUNCE
 }
 
 /// What a light-seeking ray found.
@@ -317,4 +323,22 @@ fn naive(ctx: &Context, v: &Vertex, sampler: &mut Sampler, stats: &mut SampleSta
         }
     }
     l
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The most a bounce can read fits its share, and the last bounce's
+    /// share fits a `u32` dimension.
+    #[test]
+    fn bounces_never_share_portal_dimensions() {
+        let render = crate::render::Limits::default();
+        let scene = crate::scene::validate::Limits::default();
+        let most = 2 * scene.max_portals as u64 * u64::from(render.max_portal_samples)
+            + 3 * crate::scene::build::MAX_CHAINS as u64;
+        assert!(most <= u64::from(PORTAL_DIMS_PER_BOUNCE), "{most}");
+        let last = u64::from(portal_dims(render.max_depth)) + u64::from(PORTAL_DIMS_PER_BOUNCE);
+        assert!(last <= u64::from(u32::MAX));
+    }
 }
