@@ -720,6 +720,64 @@ async fn cancel_is_idempotent_and_stops_workers() {
     s.stop().await;
 }
 
+/// A cancel whose client hangs up before the answer (here: at once) is
+/// still made durable: the job does not come back after a restart. The
+/// final write (the film as bytes, then SQLite) once ran in the request's
+/// own future, which the disconnect dropped half-way.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_cancel_whose_client_hung_up_survives_a_restart() {
+    let s = Server::start(|_| {}).await;
+    let c = http();
+    // Big enough that encoding its film takes a while.
+    let o = SettingsOverrides {
+        width: Some(2048),
+        height: Some(2048),
+        spp: Some(1),
+        ..Default::default()
+    };
+    let j = submit_ok(&c, &s.url, &o, 0).await;
+    let hasty = portalfarm::farm::tls::client_builder(None)
+        .expect("client")
+        .timeout(Duration::from_millis(1))
+        .build()
+        .expect("client");
+    let r = hasty
+        .delete(format!("{}/v1/jobs/{}", s.url, j.id))
+        .send()
+        .await;
+    assert!(r.is_err(), "the request was meant to time out: {r:?}");
+    assert_eq!(job(&c, &s.url, &j.id).await.state, JobState::Canceled);
+    // Give the write its time (it no longer depends on the request).
+    let t0 = std::time::Instant::now();
+    let db = s.dir.path().join("farm.sqlite3");
+    loop {
+        let stored: Option<String> = rusqlite::Connection::open(&db)
+            .and_then(|c| {
+                c.query_row("SELECT state FROM jobs WHERE id = ?1", [&j.id], |r| {
+                    r.get(0)
+                })
+            })
+            .ok();
+        if stored.as_deref() == Some("canceled") {
+            break;
+        }
+        assert!(
+            t0.elapsed() < Duration::from_secs(20),
+            "never stored: {stored:?}"
+        );
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+    let dir = s.stop().await;
+    let s = Server::start_in(dir, |_| {}).await;
+    assert_eq!(job(&c, &s.url, &j.id).await.state, JobState::Canceled);
+    let w = register(&c, &s.url).await;
+    assert!(
+        lease(&c, &s.url, &w.worker_id).await.is_none(),
+        "nothing to lease"
+    );
+    s.stop().await;
+}
+
 #[tokio::test]
 async fn failing_units_fail_the_job_and_block_the_worker() {
     let s = Server::start(|_| {}).await;

@@ -594,8 +594,12 @@ pub async fn cancel_job(
         }
         sc.cancel(&id)
     };
-    if let Some(f) = fin {
+    if fin.is_some() {
         tracing::info!(job = %id, "job canceled");
+    }
+    // A job that ended before but whose end is not on disk yet (its write
+    // failed): a repeated cancel writes it again, and says so if it fails.
+    if let Some(f) = fin.or_else(|| s.unpersisted(&id)) {
         s.persist_finished(f)
             .await
             .map_err(|e| ApiError::Unavailable(e.to_string()))?;
@@ -1315,10 +1319,11 @@ pub async fn submit_results(
             .collect()
     });
     tracing::debug!(results = results.len(), "result batch stored");
+    // The results are durable, which is what the reply tells; a job end
+    // whose write fails is logged and retried (`persist_finished`), and
+    // one failure does not skip the other jobs' ends.
     for f in finished {
-        s.persist_finished(f)
-            .await
-            .map_err(|e| ApiError::Unavailable(e.to_string()))?;
+        let _ = s.persist_finished(f).await;
     }
     let leases = match &worker_id {
         Some(w) => lease_units(&s, w, want, false).await,

@@ -9,6 +9,7 @@ pub mod lease_id;
 pub mod openapi;
 pub mod scheduler;
 
+use std::collections::HashMap;
 use std::future::Future;
 use std::net::SocketAddr;
 use std::path::PathBuf;
@@ -106,6 +107,9 @@ pub enum ServeError {
 pub struct Shared {
     pub cfg: CoordinatorConfig,
     sched: Mutex<Scheduler>,
+    /// Jobs that ended in memory but whose final write failed: the reaper
+    /// retries them, and so does a repeated cancel.
+    unpersisted: Mutex<HashMap<String, Finished>>,
     pub store: Store,
     pub shutdown: watch::Receiver<bool>,
     pub metrics: Arc<crate::farm::metrics::Metrics>,
@@ -122,7 +126,49 @@ impl Shared {
     }
 
     /// Makes a finished job durable, then lets go of its in-memory film.
-    pub async fn persist_finished(&self, f: Finished) -> Result<(), StoreError> {
+    /// Runs in a task of its own, so a caller that goes away (a client
+    /// that hung up on its DELETE) cannot leave a job ended in memory and
+    /// not on disk, to come back after a restart; a failed write is kept
+    /// for [`Shared::retry_unpersisted`].
+    pub async fn persist_finished(self: &Arc<Self>, f: Finished) -> Result<(), StoreError> {
+        let me = self.clone();
+        tokio::spawn(async move {
+            let id = f.id.clone();
+            let r = me.write_finished(f.clone()).await;
+            let mut pending = me.unpersisted.lock().unwrap_or_else(|p| p.into_inner());
+            match &r {
+                Ok(()) => {
+                    pending.remove(&id);
+                }
+                Err(e) => {
+                    tracing::error!(job = %id, error = %e, "could not store a finished job; will retry");
+                    pending.insert(id, f);
+                }
+            }
+            r
+        })
+        .await
+        .map_err(|e| StoreError::Corrupt(format!("storing a finished job: {e}")))?
+    }
+
+    /// The unpersisted end of job `id`, if its write failed before.
+    pub fn unpersisted(&self, id: &str) -> Option<Finished> {
+        let pending = self.unpersisted.lock().unwrap_or_else(|p| p.into_inner());
+        pending.get(id).cloned()
+    }
+
+    /// Writes again every job end whose write failed.
+    pub async fn retry_unpersisted(self: &Arc<Self>) {
+        let pending: Vec<Finished> = {
+            let p = self.unpersisted.lock().unwrap_or_else(|p| p.into_inner());
+            p.values().cloned().collect()
+        };
+        for f in pending {
+            let _ = self.persist_finished(f).await;
+        }
+    }
+
+    async fn write_finished(&self, f: Finished) -> Result<(), StoreError> {
         let film = f.film.clone();
         let bytes = tokio::task::spawn_blocking(move || film_to_bytes(&film))
             .await
@@ -338,6 +384,7 @@ pub async fn run(
         metrics,
         cfg,
         sched: Mutex::new(sched),
+        unpersisted: Mutex::new(HashMap::new()),
         store,
         shutdown: stop_rx,
     });
@@ -459,9 +506,9 @@ async fn reap_loop(shared: AppState) {
         iv.tick().await;
         let finished = shared.sched().reap(Instant::now());
         for f in finished {
-            if let Err(e) = shared.persist_finished(f).await {
-                tracing::error!(error = %e, "could not store a failed job");
-            }
+            // A failed write is logged and kept for the retry below.
+            let _ = shared.persist_finished(f).await;
         }
+        shared.retry_unpersisted().await;
     }
 }

@@ -391,7 +391,7 @@ impl WorkerEntry {
 
 /// A job that reached a terminal state inside the scheduler; the caller
 /// persists it.
-#[derive(Debug)]
+#[derive(Debug, Clone)]
 pub struct Finished {
     pub id: String,
     pub state: JobState,
