@@ -423,6 +423,12 @@ pub struct ResultBatchReply {
 /// Frames results for `POST /v1/worker/results`, little-endian: magic
 /// `PFB1`, u32 item count, then per item a u16 lease-id length, the id's
 /// bytes, a u32 result length and the result (`TileBuffer::encode` bytes).
+/// The length of a result batch holding one result: the magic and count,
+/// then the id and data with their lengths.
+pub const fn encode_result_batch_len(id_len: usize, data_len: usize) -> usize {
+    BATCH_MAGIC.len() + 4 + 2 + id_len + 4 + data_len
+}
+
 pub fn encode_result_batch<'a>(items: impl IntoIterator<Item = (&'a str, &'a [u8])>) -> Vec<u8> {
     let items: Vec<_> = items.into_iter().collect();
     let len: usize = items.iter().map(|(id, d)| 6 + id.len() + d.len()).sum();
@@ -479,6 +485,14 @@ pub fn decode_result_batch(bytes: &[u8]) -> Result<Vec<(&str, &[u8])>, String> {
 
 #[cfg(test)]
 mod tests {
+
+    #[test]
+    fn one_result_batch_length_is_its_encoding_length() {
+        for (id, data) in [("l_1_x", vec![0u8; 0]), ("l_abc_0123_j", vec![7; 1000])] {
+            let enc = encode_result_batch([(id, data.as_slice())]);
+            assert_eq!(enc.len(), encode_result_batch_len(id.len(), data.len()));
+        }
+    }
     use super::*;
 
     #[test]

@@ -27,8 +27,8 @@ use tracing::Instrument;
 
 use crate::farm::protocol::{
     BatchItemStatus, FailureReport, HeartbeatReply, Lease, LeaseBatch, LeaseBatchRequest,
-    MAX_BATCH, RESULT_BATCH_MEDIA_TYPE, RegisterWorker, Registered, ResultBatchReply,
-    encode_result_batch,
+    MAX_BATCH, MAX_BATCH_BYTES, RESULT_BATCH_MEDIA_TYPE, RegisterWorker, Registered,
+    ResultBatchReply, encode_result_batch, encode_result_batch_len,
 };
 use crate::farm::scene_io;
 use crate::render::render_tile;
@@ -310,6 +310,11 @@ async fn send_results(
     pending: &mut Vec<Done>,
     want: usize,
 ) -> Result<Vec<Lease>, SendError> {
+    if let Some(first) = pending.first()
+        && too_big_for_a_batch(&first.lease.lease_id, first.body.len())
+    {
+        return send_one_result(w, pending).await.map(|()| Vec::new());
+    }
     let mut n = 0;
     let mut bytes = 0;
     while n < pending.len() && n < MAX_BATCH as usize {
@@ -365,6 +370,50 @@ async fn send_results(
         }
         Ok(r) => {
             tracing::debug!(status = %r.status(), "results not stored yet; retrying");
+            Err(SendError::Retry)
+        }
+        Err(e) => {
+            tracing::debug!(error = %e, "coordinator not reachable; retrying");
+            Err(SendError::Retry)
+        }
+    }
+}
+
+/// Whether a result with this lease id and body length would not fit a
+/// batch body alone (the coordinator refuses batches over
+/// [`MAX_BATCH_BYTES`]; a unit's result can be bigger).
+fn too_big_for_a_batch(lease_id: &str, body_len: usize) -> bool {
+    encode_result_batch_len(lease_id.len(), body_len) > MAX_BATCH_BYTES
+}
+
+/// Sends the first result of `pending` alone, by `PUT
+/// /v1/worker/leases/{id}/result`, whose limit is the unit's own largest
+/// encoding: for a result bigger than a batch may be (a 4096-pixel tile).
+async fn send_one_result(w: &Inner, pending: &mut Vec<Done>) -> Result<(), SendError> {
+    let Some(first) = pending.first() else {
+        return Ok(());
+    };
+    let path = format!("/v1/worker/leases/{}/result", first.lease.lease_id);
+    let r = authed(w.http.put(url(&w.cfg.coordinator, &path)), &w.cfg.token)
+        .timeout(Duration::from_secs(300))
+        .header(reqwest::header::CONTENT_TYPE, "application/octet-stream")
+        .body(first.body.clone())
+        .send()
+        .await;
+    match r {
+        Ok(r) if r.status().is_success() => {
+            tracing::debug!(lease = %first.lease.lease_id, "large result delivered");
+            pending.remove(0);
+            Ok(())
+        }
+        Ok(r) if r.status() == StatusCode::UNAUTHORIZED => Err(SendError::Unauthorized),
+        Ok(r) if r.status().is_client_error() => {
+            tracing::warn!(lease = %first.lease.lease_id, status = %r.status(), "result refused");
+            pending.remove(0);
+            Ok(())
+        }
+        Ok(r) => {
+            tracing::debug!(status = %r.status(), "result not stored yet; retrying");
             Err(SendError::Retry)
         }
         Err(e) => {
