@@ -175,6 +175,13 @@ impl Store {
         let path = dir.join("farm.sqlite3");
         let wconn = open_conn(&path)?;
         wconn.execute_batch(SCHEMA)?;
+        // Unit rows of ended jobs, left by versions that wrote a late
+        // result after its job's end.
+        wconn.execute(
+            "DELETE FROM units WHERE job_id IN
+               (SELECT id FROM jobs WHERE state IN ('completed', 'failed', 'canceled'))",
+            [],
+        )?;
         let lease_key = lease_key(&wconn)?;
         let read = open_conn(&path)?;
         let (tx, rx) = mpsc::channel::<Batch>();
@@ -385,8 +392,14 @@ fn apply(conn: &Connection, op: &Op) -> Result<(), rusqlite::Error> {
             .execute(params![id, *started_ms as i64])?;
         }
         Op::Unit { job_id, unit, data } => {
+            // Not for a job that has ended on disk: a result in flight when
+            // its job was canceled would commit after the end's `DELETE`
+            // and stay forever (`load` reads no units of ended jobs).
             conn.prepare_cached(
-                "INSERT OR IGNORE INTO units(job_id, unit, data) VALUES (?1, ?2, ?3)",
+                "INSERT OR IGNORE INTO units(job_id, unit, data)
+                 SELECT ?1, ?2, ?3 WHERE NOT EXISTS (
+                   SELECT 1 FROM jobs WHERE id = ?1
+                   AND state IN ('completed', 'failed', 'canceled'))",
             )?
             .execute(params![job_id, i64::from(*unit), data])?;
         }
@@ -457,5 +470,80 @@ fn writer_loop(mut conn: Connection, rx: mpsc::Receiver<Batch>) {
             });
             let _ = reply.send(r);
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn job_row(id: &str) -> JobRow {
+        JobRow {
+            id: id.into(),
+            seq: 1,
+            name: id.into(),
+            priority: 0,
+            scene_hash: "h".into(),
+            settings_json: "{}".into(),
+            state: "queued".into(),
+            created_ms: 0,
+            started_ms: None,
+            finished_ms: None,
+            error: None,
+            idempotency_key: None,
+            request_hash: None,
+            non_finite_json: None,
+        }
+    }
+
+    fn unit_rows(store: &Store) -> i64 {
+        store
+            .with_read(|c| c.query_row("SELECT COUNT(*) FROM units", [], |r| r.get(0)))
+            .expect("count")
+    }
+
+    /// A result committed after its job's end (in flight when the job was
+    /// canceled) leaves no row behind; rows left by older versions go at
+    /// the next open.
+    #[tokio::test]
+    async fn no_unit_rows_outlive_their_job() {
+        let dir = tempfile::tempdir().expect("tempdir");
+        let store = Store::open(dir.path()).expect("open");
+        let unit = |u: u32| Op::Unit {
+            job_id: "j".into(),
+            unit: u,
+            data: vec![1, 2, 3],
+        };
+        store
+            .write(vec![Op::Job(Box::new(job_row("j"))), unit(0)])
+            .await
+            .expect("write");
+        assert_eq!(unit_rows(&store), 1);
+        store
+            .write(vec![Op::Finish {
+                id: "j".into(),
+                state: "canceled".into(),
+                finished_ms: 1,
+                error: None,
+                non_finite_json: "{}".into(),
+                film: None,
+            }])
+            .await
+            .expect("finish");
+        store.write(vec![unit(1)]).await.expect("late unit");
+        assert_eq!(unit_rows(&store), 0, "a late result stays out");
+        // As an older version left it: a row of an ended job.
+        store
+            .with_read(|c| {
+                c.execute(
+                    "INSERT INTO units(job_id, unit, data) VALUES ('j', 2, x'00')",
+                    [],
+                )
+            })
+            .expect("insert");
+        assert_eq!(unit_rows(&store), 1);
+        drop(store);
+        let store = Store::open(dir.path()).expect("reopen");
+        assert_eq!(unit_rows(&store), 0, "cleaned at open");
     }
 }
