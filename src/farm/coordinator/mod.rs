@@ -169,10 +169,14 @@ impl Shared {
     }
 
     async fn write_finished(&self, f: Finished) -> Result<(), StoreError> {
-        let film = f.film.clone();
-        let bytes = tokio::task::spawn_blocking(move || film_to_bytes(&film))
-            .await
-            .map_err(|e| StoreError::Corrupt(e.to_string()))?;
+        let bytes = match f.film.clone() {
+            Some(film) => Some(
+                tokio::task::spawn_blocking(move || film_to_bytes(&film))
+                    .await
+                    .map_err(|e| StoreError::Corrupt(e.to_string()))?,
+            ),
+            None => None,
+        };
         let summary = {
             let s = self.sched();
             s.jobs
@@ -187,7 +191,7 @@ impl Shared {
                 finished_ms: f.finished_ms,
                 error: f.error.clone(),
                 non_finite_json: summary,
-                film: Some(bytes),
+                film: bytes,
             }])
             .await?;
         if let Some(j) = self.sched().jobs.get_mut(&f.id) {
@@ -221,8 +225,10 @@ impl Shared {
             let Some(j) = s.jobs.get(id) else {
                 return Ok(None);
             };
-            if let Some(run) = &j.run {
-                return cut(&run.film);
+            // A live job with no unit merged yet has no film: it reads as
+            // the empty one below (no stored film either).
+            if let Some(f) = j.run.as_ref().and_then(|r| r.film.as_ref()) {
+                return cut(f);
             }
             if let Some(f) = &j.final_film {
                 return match rect {

@@ -135,7 +135,9 @@ pub struct RunData {
     layout: Layout,
     units: Vec<UnitState>,
     open: BTreeSet<u32>,
-    pub film: Film,
+    /// Made at the first merged unit: a queued job costs no frame of
+    /// memory (64 bytes a pixel), however many are queued.
+    pub film: Option<Film>,
     worker_failures: HashMap<String, u32>,
     pub scene_json: Arc<Vec<u8>>,
     rate_base: Option<(Instant, u64)>,
@@ -198,7 +200,7 @@ impl JobEntry {
                 layout,
                 units,
                 open,
-                film: Film::new(s.width, s.height),
+                film: None,
                 worker_failures: HashMap::new(),
                 scene_json: n.scene_json,
                 rate_base: None,
@@ -239,7 +241,9 @@ impl JobEntry {
         u.done = true;
         u.lease = None;
         run.open.remove(&unit);
-        run.film.merge(tile);
+        run.film
+            .get_or_insert_with(|| Film::new(self.settings.width, self.settings.height))
+            .merge(tile);
         self.units_done += 1;
         let samples = run
             .layout
@@ -398,7 +402,8 @@ pub struct Finished {
     pub finished_ms: u64,
     pub error: Option<String>,
     pub non_finite_json: String,
-    pub film: Arc<Film>,
+    /// `None` when no unit was merged (the stored film is then empty).
+    pub film: Option<Arc<Film>>,
 }
 
 /// Where a submitted result stands before it is decoded.
@@ -974,8 +979,8 @@ impl Scheduler {
         job.error = error.clone();
         let t = now_ms();
         job.finished_ms = Some(t);
-        let film = Arc::new(job.run.take()?.film);
-        job.final_film = Some(film.clone());
+        let film = job.run.take()?.film.map(Arc::new);
+        job.final_film = film.clone();
         let fin = Finished {
             id: id.to_string(),
             state,
@@ -1196,6 +1201,33 @@ mod tests {
         assert_eq!(batch, want);
         assert_eq!(a.lease_many("w", 4, now).len(), 1, "one unit was left");
         assert!(a.lease("w", now).is_none());
+    }
+
+    /// A job's film (64 bytes a pixel) exists from its first merged unit
+    /// on: queued jobs, and jobs ended before any unit, hold none.
+    #[test]
+    fn a_film_is_made_at_the_first_merged_unit() {
+        let t0 = Instant::now();
+        let mut s = sched(Duration::from_secs(10));
+        for id in ["a", "b"] {
+            let j = job(&s, id, 0, 8, 4);
+            s.add_job(j);
+        }
+        let film = |s: &Scheduler, id: &str| s.jobs[id].run.as_ref().map(|r| r.film.is_some());
+        assert_eq!(film(&s, "a"), Some(false));
+        let g = s.lease("w", t0).expect("a unit");
+        assert_eq!(g.job_id, "a");
+        assert_eq!(film(&s, "a"), Some(false), "leased is not merged");
+        let (job_id, unit, tile) = tile_for(&s, &g.lease_id);
+        assert!(matches!(
+            s.merge(&g.lease_id, &job_id, unit, &tile),
+            MergeOutcome::Merged(None)
+        ));
+        assert_eq!(film(&s, "a"), Some(true));
+        let f = s.cancel("b").expect("b ends");
+        assert!(f.film.is_none() && s.jobs["b"].final_film.is_none());
+        let f = s.cancel("a").expect("a ends");
+        assert!(f.film.is_some());
     }
 
     #[test]
