@@ -736,6 +736,11 @@ async fn a_cancel_whose_client_hung_up_survives_a_restart() {
         ..Default::default()
     };
     let j = submit_ok(&c, &s.url, &o, 0).await;
+    // One unit merged, so the job has a film to store.
+    let w = register(&c, &s.url).await;
+    let l = lease(&c, &s.url, &w.worker_id).await.expect("unit");
+    let sc = scene_for(&c, &s.url, &l.scene_hash).await;
+    put_result(&c, &s.url, &l.lease_id, render_unit(&sc, &l)).await;
     let hasty = portalfarm::farm::tls::client_builder(None)
         .expect("client")
         .timeout(Duration::from_millis(1))
@@ -770,7 +775,6 @@ async fn a_cancel_whose_client_hung_up_survives_a_restart() {
     let dir = s.stop().await;
     let s = Server::start_in(dir, |_| {}).await;
     assert_eq!(job(&c, &s.url, &j.id).await.state, JobState::Canceled);
-    let w = register(&c, &s.url).await;
     assert!(
         lease(&c, &s.url, &w.worker_id).await.is_none(),
         "nothing to lease"
