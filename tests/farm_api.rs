@@ -1300,3 +1300,126 @@ async fn batch_limits_and_malformed_batches() {
     );
     s.stop().await;
 }
+
+/// A proxy to `upstream` that answers 503 to the first `fail` scene
+/// fetches and forwards everything else as is. Returns its URL and the
+/// count of fetches it failed.
+async fn proxy_failing_scene_fetches(
+    upstream: String,
+    fail: usize,
+) -> (String, std::sync::Arc<std::sync::atomic::AtomicUsize>) {
+    use std::sync::atomic::Ordering;
+    let failed = std::sync::Arc::new(std::sync::atomic::AtomicUsize::new(0));
+    let count = failed.clone();
+    let client = http();
+    let app = axum::Router::new().fallback(move |req: axum::extract::Request| {
+        let (client, upstream, count) = (client.clone(), upstream.clone(), count.clone());
+        async move {
+            let path = req
+                .uri()
+                .path_and_query()
+                .map(|p| p.as_str().to_string())
+                .unwrap_or_default();
+            if path.starts_with("/v1/worker/scenes/")
+                && count
+                    .fetch_update(Ordering::SeqCst, Ordering::SeqCst, |n| {
+                        (n < fail).then_some(n + 1)
+                    })
+                    .is_ok()
+            {
+                return axum::response::Response::builder()
+                    .status(503)
+                    .body(axum::body::Body::from("busy"))
+                    .expect("response");
+            }
+            let method = req.method().clone();
+            let headers = req.headers().clone();
+            let body = axum::body::to_bytes(req.into_body(), 256 << 20)
+                .await
+                .expect("body");
+            let mut rb = client.request(method, format!("{upstream}{path}"));
+            for (k, v) in &headers {
+                if k != "host" && k != "content-length" {
+                    rb = rb.header(k, v);
+                }
+            }
+            let r = rb.body(body).send().await.expect("upstream");
+            let mut out = axum::response::Response::builder().status(r.status().as_u16());
+            for (k, v) in r.headers() {
+                if k != "content-length" && k != "transfer-encoding" {
+                    out = out.header(k, v);
+                }
+            }
+            let bytes = r.bytes().await.expect("upstream body");
+            out.body(axum::body::Body::from(bytes)).expect("response")
+        }
+    });
+    let listener = tokio::net::TcpListener::bind("127.0.0.1:0")
+        .await
+        .expect("bind");
+    let url = format!("http://{}", listener.local_addr().expect("addr"));
+    tokio::spawn(async move {
+        let _ = axum::serve(listener, app).await;
+    });
+    (url, failed)
+}
+
+/// Scene fetches that fail for a while (a busy or unreachable
+/// coordinator) are retried, and then the units waiting on them given
+/// back, not failed: one blip used to count a failure on every unit the
+/// worker held (they share the fetch), and three failed the job.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn transient_scene_fetch_errors_fail_no_unit() {
+    let s = Server::start(|_| {}).await;
+    let c = http();
+    let j = submit_ok(&c, &s.url, &small(), 0).await;
+    // 6: the first fetch's four attempts all fail (its units are given
+    // back), the next one succeeds on its third.
+    let (proxy, failed) = proxy_failing_scene_fetches(s.url.clone(), 6).await;
+    let (stop, rx) = tokio::sync::watch::channel(false);
+    let mut rx2 = rx.clone();
+    let w = tokio::spawn(worker::run(
+        WorkerConfig {
+            coordinator: proxy,
+            token: None,
+            threads: 2,
+            name: "flaky-link".into(),
+            ca_cert: None,
+        },
+        async move {
+            let _ = rx2.changed().await;
+        },
+    ));
+    let t0 = std::time::Instant::now();
+    loop {
+        let now = job(&c, &s.url, &j.id).await;
+        if now.state.is_terminal() {
+            assert_eq!(now.state, JobState::Completed, "{now:?}");
+            break;
+        }
+        assert!(t0.elapsed() < Duration::from_secs(60), "{now:?}");
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+    assert_eq!(failed.load(std::sync::atomic::Ordering::SeqCst), 6);
+    let metrics = c
+        .get(format!("{}/metrics", s.url))
+        .send()
+        .await
+        .expect("metrics")
+        .text()
+        .await
+        .expect("text");
+    assert!(
+        metrics.contains("portalfarm_units_total{event=\"failed\"} 0"),
+        "{}",
+        metrics
+            .lines()
+            .filter(|l| l.starts_with("portalfarm_units_total"))
+            .collect::<Vec<_>>()
+            .join("\n")
+    );
+    let _ = stop.send(true);
+    let _ = w.await;
+    drop(rx);
+    s.stop().await;
+}

@@ -66,7 +66,21 @@ pub enum WorkerError {
     Tls(#[from] crate::farm::tls::TlsError),
 }
 
-type SceneCell = Arc<OnceCell<Result<Arc<Scene>, String>>>;
+/// Why a scene could not be had: `transient` when fetching it failed (the
+/// network, the coordinator busy), which says nothing about the job.
+#[derive(Debug, Clone)]
+struct SceneError {
+    transient: bool,
+    message: String,
+}
+
+impl std::fmt::Display for SceneError {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(&self.message)
+    }
+}
+
+type SceneCell = Arc<OnceCell<Result<Arc<Scene>, SceneError>>>;
 
 struct Inner {
     cfg: WorkerConfig,
@@ -436,6 +450,13 @@ async fn work(w: &Arc<Inner>, lease: Lease) -> Option<Done> {
     };
     let scene = match scene {
         Ok(s) => s,
+        // Every unit waiting on the fetch gets the same error: counted as
+        // failures, one network blip would fail all of them at once.
+        Err(e) if e.transient => {
+            tracing::warn!(job = %lease.job_id, error = %e, "scene not fetched; unit given back");
+            release(w, &lease.lease_id).await;
+            return None;
+        }
         Err(e) => {
             tracing::warn!(job = %lease.job_id, error = %e, "scene unusable");
             report_failure(w, &lease.lease_id, &format!("scene: {e}")).await;
@@ -565,7 +586,7 @@ async fn report_failure(w: &Inner, lease_id: &str, error: &str) {
 }
 
 /// The built scene for `hash`, fetched and built at most once at a time.
-async fn scene_for(w: &Inner, hash: &str) -> Result<Arc<Scene>, String> {
+async fn scene_for(w: &Inner, hash: &str) -> Result<Arc<Scene>, SceneError> {
     let cell = {
         let mut guard = w.scenes.lock().unwrap_or_else(|p| p.into_inner());
         let (map, order) = &mut *guard;
@@ -595,17 +616,45 @@ async fn scene_for(w: &Inner, hash: &str) -> Result<Arc<Scene>, String> {
     r
 }
 
-async fn fetch_and_build(w: &Inner, hash: String) -> Result<Arc<Scene>, String> {
+/// Fetches the scene, retrying what may be transient (a refused
+/// connection, a timeout, a 5xx) three times over about 1.5 s, then builds
+/// it (errors there are the scene's own).
+async fn fetch_and_build(w: &Inner, hash: String) -> Result<Arc<Scene>, SceneError> {
+    let transient = |message: String| SceneError {
+        transient: true,
+        message,
+    };
+    let lasting = |message: String| SceneError {
+        transient: false,
+        message,
+    };
     let path = format!("/v1/worker/scenes/{hash}");
-    let r = authed(w.http.get(url(&w.cfg.coordinator, &path)), &w.cfg.token)
-        .timeout(Duration::from_secs(60))
-        .send()
-        .await
-        .map_err(|e| e.to_string())?;
-    if !r.status().is_success() {
-        return Err(format!("fetching scene: HTTP {}", r.status()));
-    }
-    let bytes = r.bytes().await.map_err(|e| e.to_string())?;
+    let mut delay = Duration::from_millis(100);
+    let mut attempt = 0;
+    let bytes = loop {
+        attempt += 1;
+        let r = authed(w.http.get(url(&w.cfg.coordinator, &path)), &w.cfg.token)
+            .timeout(Duration::from_secs(60))
+            .send()
+            .await;
+        let err = match r {
+            Ok(r) if r.status().is_success() => match r.bytes().await {
+                Ok(b) => break b,
+                Err(e) => transient(format!("fetching scene: {e}")),
+            },
+            Ok(r) if r.status().is_server_error() => {
+                transient(format!("fetching scene: HTTP {}", r.status()))
+            }
+            Ok(r) => return Err(lasting(format!("fetching scene: HTTP {}", r.status()))),
+            Err(e) => transient(format!("fetching scene: {e}")),
+        };
+        if attempt >= 4 {
+            return Err(err);
+        }
+        tracing::debug!(error = %err, attempt, "scene fetch failed; retrying");
+        tokio::time::sleep(delay).await;
+        delay *= 2;
+    };
     tokio::task::spawn_blocking(move || {
         if scene_io::hash_bytes(&bytes) != hash {
             return Err("scene bytes do not match their hash".to_string());
@@ -615,5 +664,6 @@ async fn fetch_and_build(w: &Inner, hash: String) -> Result<Arc<Scene>, String> 
         Ok(Arc::new(scene))
     })
     .await
-    .map_err(|e| e.to_string())?
+    .map_err(|e| lasting(e.to_string()))?
+    .map_err(lasting)
 }
