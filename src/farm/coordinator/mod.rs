@@ -107,9 +107,10 @@ pub enum ServeError {
 pub struct Shared {
     pub cfg: CoordinatorConfig,
     sched: Mutex<Scheduler>,
-    /// Jobs that ended in memory but whose final write failed: the reaper
-    /// retries them, and so does a repeated cancel.
-    unpersisted: Mutex<HashMap<String, Finished>>,
+    /// Jobs that ended in memory but whose final write failed, with when
+    /// to try again and the back-off: the reaper retries them (encoding a
+    /// film is not free, so not every tick), and so does a repeated cancel.
+    unpersisted: Mutex<HashMap<String, (Finished, Instant, Duration)>>,
     pub store: Store,
     pub shutdown: watch::Receiver<bool>,
     pub metrics: Arc<crate::farm::metrics::Metrics>,
@@ -141,8 +142,11 @@ impl Shared {
                     pending.remove(&id);
                 }
                 Err(e) => {
-                    tracing::error!(job = %id, error = %e, "could not store a finished job; will retry");
-                    pending.insert(id, f);
+                    let wait = pending
+                        .get(&id)
+                        .map_or(Duration::from_secs(1), |p| (p.2 * 2).min(Duration::from_secs(60)));
+                    tracing::error!(job = %id, error = %e, retry_in = ?wait, "could not store a finished job");
+                    pending.insert(id, (f, Instant::now() + wait, wait));
                 }
             }
             r
@@ -154,14 +158,19 @@ impl Shared {
     /// The unpersisted end of job `id`, if its write failed before.
     pub fn unpersisted(&self, id: &str) -> Option<Finished> {
         let pending = self.unpersisted.lock().unwrap_or_else(|p| p.into_inner());
-        pending.get(id).cloned()
+        pending.get(id).map(|p| p.0.clone())
     }
 
-    /// Writes again every job end whose write failed.
+    /// Writes again the job ends whose write failed and whose back-off
+    /// has passed.
     pub async fn retry_unpersisted(self: &Arc<Self>) {
+        let now = Instant::now();
         let pending: Vec<Finished> = {
             let p = self.unpersisted.lock().unwrap_or_else(|p| p.into_inner());
-            p.values().cloned().collect()
+            p.values()
+                .filter(|p| p.1 <= now)
+                .map(|p| p.0.clone())
+                .collect()
         };
         for f in pending {
             let _ = self.persist_finished(f).await;
