@@ -616,9 +616,11 @@ async fn scene_for(w: &Inner, hash: &str) -> Result<Arc<Scene>, SceneError> {
     r
 }
 
-/// Fetches the scene, retrying what may be transient (a refused
-/// connection, a timeout, a 5xx) three times over about 1.5 s, then builds
-/// it (errors there are the scene's own).
+/// Fetches the scene, retrying quick transient failures (a refused or
+/// reset connection, a 5xx) three times over about 1.5 s, then builds it
+/// (errors there are the scene's own). A timeout is not retried: the
+/// leases waiting on the fetch get no heartbeat, and one 60 s attempt
+/// already outlasts the default lease.
 async fn fetch_and_build(w: &Inner, hash: String) -> Result<Arc<Scene>, SceneError> {
     let transient = |message: String| SceneError {
         transient: true,
@@ -640,12 +642,16 @@ async fn fetch_and_build(w: &Inner, hash: String) -> Result<Arc<Scene>, SceneErr
         let err = match r {
             Ok(r) if r.status().is_success() => match r.bytes().await {
                 Ok(b) => break b,
+                Err(e) if e.is_timeout() => {
+                    return Err(transient(format!("fetching scene: {e}")));
+                }
                 Err(e) => transient(format!("fetching scene: {e}")),
             },
             Ok(r) if r.status().is_server_error() => {
                 transient(format!("fetching scene: HTTP {}", r.status()))
             }
             Ok(r) => return Err(lasting(format!("fetching scene: HTTP {}", r.status()))),
+            Err(e) if e.is_timeout() => return Err(transient(format!("fetching scene: {e}"))),
             Err(e) => transient(format!("fetching scene: {e}")),
         };
         if attempt >= 4 {

@@ -33,7 +33,7 @@ use crate::farm::protocol::{
 use crate::farm::scene_io;
 use crate::farm::store::{JobRow, Op};
 use crate::render::output::{ImageFormat, encode};
-use crate::render::{Rect, SettingsOverrides, TileBuffer};
+use crate::render::{Film, Rect, SettingsOverrides, TileBuffer};
 
 type ApiResult<T> = Result<T, ApiError>;
 
@@ -898,6 +898,18 @@ fn check_batch_size(n: u32, what: &str) -> ApiResult<()> {
     Ok(())
 }
 
+/// Makes `job_id`'s film, if it has none yet, outside the scheduler lock:
+/// 64 bytes a pixel is seconds of work for the largest frames, which
+/// would hold up every lease, heartbeat and result behind the lock.
+async fn ensure_film(s: &AppState, job_id: &str) {
+    let Some((w, h)) = s.sched().film_needed(job_id) else {
+        return;
+    };
+    if let Ok(film) = tokio::task::spawn_blocking(move || Film::new(w, h)).await {
+        s.sched().provide_film(job_id, film);
+    }
+}
+
 /// Runs `f` on the scheduler, then persists the start times of the jobs it
 /// started, off the request (best effort: a lost start time costs nothing but
 /// a timing). Every call that leases, resumes or merges a unit goes through
@@ -1122,6 +1134,7 @@ async fn accept_result(
         }])
         .await
         .map_err(|e| ApiError::Unavailable(e.to_string()))?;
+    ensure_film(&s, &job_id).await;
     let outcome = sched_starting(&s, |sc| sc.merge(&id, &job_id, unit, &tile));
     tracing::debug!(rays = tile.rays, outcome = ?std::mem::discriminant(&outcome), "unit result stored");
     match outcome {
@@ -1130,9 +1143,9 @@ async fn accept_result(
         MergeOutcome::Merged(fin) => {
             if let Some(f) = fin {
                 tracing::info!(job = %job_id, "job completed");
-                s.persist_finished(f)
-                    .await
-                    .map_err(|e| ApiError::Unavailable(e.to_string()))?;
+                // The result is durable and merged, which is what the reply
+                // says; a failed end write is logged and retried.
+                let _ = s.persist_finished(f).await;
             }
             reply(ResultStatus::Accepted)
         }
@@ -1282,6 +1295,10 @@ pub async fn submit_results(
             .write(ops)
             .await
             .map_err(|e| ApiError::Unavailable(e.to_string()))?;
+    }
+    let jobs: std::collections::BTreeSet<&str> = seen.iter().map(|(j, _)| j.as_str()).collect();
+    for job_id in jobs {
+        ensure_film(&s, job_id).await;
     }
     let mut finished = Vec::new();
     let results: Vec<BatchItemReply> = sched_starting(&s, |sc| {

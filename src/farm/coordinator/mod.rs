@@ -111,6 +111,10 @@ pub struct Shared {
     /// to try again and the back-off: the reaper retries them (encoding a
     /// film is not free, so not every tick), and so does a repeated cancel.
     unpersisted: Mutex<HashMap<String, (Finished, Instant, Duration)>>,
+    /// Job-end writes in flight, and a wake-up when one ends: shutdown
+    /// waits for them before it closes the store.
+    persisting: std::sync::atomic::AtomicUsize,
+    persisted: tokio::sync::Notify,
     pub store: Store,
     pub shutdown: watch::Receiver<bool>,
     pub metrics: Arc<crate::farm::metrics::Metrics>,
@@ -133,7 +137,20 @@ impl Shared {
     /// for [`Shared::retry_unpersisted`].
     pub async fn persist_finished(self: &Arc<Self>, f: Finished) -> Result<(), StoreError> {
         let me = self.clone();
+        me.persisting
+            .fetch_add(1, std::sync::atomic::Ordering::SeqCst);
         tokio::spawn(async move {
+            // Counted down however the task ends.
+            struct Done<'a>(&'a Shared);
+            impl Drop for Done<'_> {
+                fn drop(&mut self) {
+                    self.0
+                        .persisting
+                        .fetch_sub(1, std::sync::atomic::Ordering::SeqCst);
+                    self.0.persisted.notify_waiters();
+                }
+            }
+            let _done = Done(&me);
             let id = f.id.clone();
             let r = me.write_finished(f.clone()).await;
             let mut pending = me.unpersisted.lock().unwrap_or_else(|p| p.into_inner());
@@ -161,10 +178,47 @@ impl Shared {
         pending.get(id).map(|p| p.0.clone())
     }
 
+    /// At shutdown: waits (up to `limit`) for the job-end writes in flight,
+    /// then tries once more every one that failed, whatever its back-off.
+    async fn drain_persists(self: &Arc<Self>, limit: Duration) {
+        let deadline = tokio::time::Instant::now() + limit;
+        let wait_idle = || async {
+            loop {
+                let woken = self.persisted.notified();
+                tokio::pin!(woken);
+                woken.as_mut().enable();
+                if self.persisting.load(std::sync::atomic::Ordering::SeqCst) == 0 {
+                    return true;
+                }
+                if tokio::time::timeout_at(deadline, woken).await.is_err() {
+                    return false;
+                }
+            }
+        };
+        if wait_idle().await {
+            self.retry_unpersisted_at(Instant::now() + Duration::from_secs(3600))
+                .await;
+        }
+        let left = self
+            .unpersisted
+            .lock()
+            .unwrap_or_else(|p| p.into_inner())
+            .len();
+        if left > 0 {
+            tracing::error!(
+                jobs = left,
+                "job ends not stored at shutdown: after a restart those jobs are as last stored"
+            );
+        }
+    }
+
     /// Writes again the job ends whose write failed and whose back-off
     /// has passed.
     pub async fn retry_unpersisted(self: &Arc<Self>) {
-        let now = Instant::now();
+        self.retry_unpersisted_at(Instant::now()).await;
+    }
+
+    async fn retry_unpersisted_at(self: &Arc<Self>, now: Instant) {
         let pending: Vec<Finished> = {
             let p = self.unpersisted.lock().unwrap_or_else(|p| p.into_inner());
             p.values()
@@ -229,13 +283,11 @@ impl Shared {
                 Some(r) => crop(f, r).map(|c| Some(Arc::new(c))).ok_or_else(outside),
             }
         };
-        let (w, h) = {
+        let (w, h, live) = {
             let s = self.sched();
             let Some(j) = s.jobs.get(id) else {
                 return Ok(None);
             };
-            // A live job with no unit merged yet has no film: it reads as
-            // the empty one below (no stored film either).
             if let Some(f) = j.run.as_ref().and_then(|r| r.film.as_ref()) {
                 return cut(f);
             }
@@ -245,13 +297,21 @@ impl Shared {
                     Some(_) => cut(f),
                 };
             }
-            (j.settings.width, j.settings.height)
+            (j.settings.width, j.settings.height, j.run.is_some())
         };
         // Refuse a bad rectangle before reading the stored film.
         if let Some(r) = rect
             && (r.x0 >= r.x1 || r.y0 >= r.y1 || r.x1 > w || r.y1 > h)
         {
             return Err(outside());
+        }
+        // A live job before its first unit has no film and none stored:
+        // empty, and only as big as asked for.
+        if live {
+            return Ok(Some(Arc::new(match rect {
+                Some(r) => Film::new(r.width(), r.height()),
+                None => Film::new(w, h),
+            })));
         }
         let store_bytes = self
             .store
@@ -400,6 +460,8 @@ pub async fn run(
         cfg,
         sched: Mutex::new(sched),
         unpersisted: Mutex::new(HashMap::new()),
+        persisting: std::sync::atomic::AtomicUsize::new(0),
+        persisted: tokio::sync::Notify::new(),
         store,
         shutdown: stop_rx,
     });
@@ -417,6 +479,7 @@ pub async fn run(
     serve(listener, app, &shared, tls).await;
     stop.abort();
     reaper.abort();
+    shared.drain_persists(Duration::from_secs(30)).await;
     let s2 = shared.clone();
     let _ = tokio::task::spawn_blocking(move || s2.store.close()).await;
     Ok(())

@@ -995,6 +995,31 @@ impl Scheduler {
         Some(fin)
     }
 
+    /// The frame size of `job_id`'s film if the job is live and has none
+    /// yet (see [`Scheduler::provide_film`]).
+    pub fn film_needed(&self, job_id: &str) -> Option<(u32, u32)> {
+        let j = self.jobs.get(job_id)?;
+        let run = j.run.as_ref()?;
+        run.film
+            .is_none()
+            .then_some((j.settings.width, j.settings.height))
+    }
+
+    /// Gives a live job the film made outside the lock, unless it got one
+    /// meanwhile.
+    pub fn provide_film(&mut self, job_id: &str, film: Film) {
+        let Some(j) = self.jobs.get_mut(job_id) else {
+            return;
+        };
+        let size = (j.settings.width, j.settings.height);
+        if let Some(run) = j.run.as_mut()
+            && run.film.is_none()
+            && (film.width, film.height) == size
+        {
+            run.film = Some(film);
+        }
+    }
+
     pub fn cancel(&mut self, id: &str) -> Option<Finished> {
         self.finish(id, JobState::Canceled, None)
     }
