@@ -251,6 +251,20 @@ fn welch(a: &[(f64, f64)], b: &[(f64, f64)], n: f64, alpha: f64) -> Vec<f64> {
         .collect()
 }
 
+/// The largest of [`welch`]'s ratios between block statistics `e` and the
+/// reference's `r` (`reps` replicates each), and a line naming its block.
+fn worst_block(e: &[(f64, f64)], r: &[(f64, f64)], reps: u64, alpha: f64) -> (f64, String) {
+    let (b, worst) = welch(e, r, reps as f64, alpha)
+        .into_iter()
+        .enumerate()
+        .fold((0, 0.0), |m, v| if v.1 > m.1 { v } else { m });
+    let what = format!(
+        "max |t|/t_crit = {worst:5.2} (block {b}: {:.4} +- {:.4} vs reference {:.4} +- {:.4})",
+        e[b].0, e[b].1, r[b].0, r[b].1
+    );
+    (worst, what)
+}
+
 /// On the paper's light scenes, the unbiased estimators agree with the
 /// BSDF-only reference within bounds computed from the replicates (Welch's
 /// t per image block, Bonferroni-corrected to a family-wise false-alarm
@@ -278,21 +292,8 @@ fn estimators_agree_with_bsdf_only_reference_on_light_scenes() {
             let mut s = settings(16, 12, 32, IntegratorKind::Path, pl);
             s.max_depth = 3;
             let e = block_stats(&sc, &s, REPS, 4);
-            let ratios = welch(&e, &r, REPS as f64, alpha);
-            let (worst, b) = ratios
-                .iter()
-                .copied()
-                .enumerate()
-                .map(|(i, v)| (v, i))
-                .fold((0.0, 0), |m, v| if v.0 > m.0 { v } else { m });
-            let line = format!(
-                "{file} {:>10}: max |t|/t_crit = {worst:5.2} (block {b}: {:.4} +- {:.4} vs reference {:.4} +- {:.4})",
-                pl.name(),
-                e[b].0,
-                e[b].1,
-                r[b].0,
-                r[b].1
-            );
+            let (worst, what) = worst_block(&e, &r, REPS, alpha);
+            let line = format!("{file} {:>10}: {what}", pl.name());
             println!("{line}");
             report.push((pl, worst, line));
         }
@@ -337,21 +338,8 @@ fn assert_unbiased_on(text: &str) {
         let mut s = settings(16, 12, 32, IntegratorKind::Path, pl);
         s.max_depth = 1;
         let e = block_stats(&sc, &s, REPS, 4);
-        let ratios = welch(&e, &r, REPS as f64, alpha);
-        let (b, worst) = ratios
-            .iter()
-            .copied()
-            .enumerate()
-            .fold((0, 0.0), |m, v| if v.1 > m.1 { v } else { m });
-        assert!(
-            worst <= 1.0,
-            "{}: max |t|/t_crit = {worst:.2} (block {b}: {:.4} +- {:.4} vs reference {:.4} +- {:.4})",
-            pl.name(),
-            e[b].0,
-            e[b].1,
-            r[b].0,
-            r[b].1
-        );
+        let (worst, what) = worst_block(&e, &r, REPS, alpha);
+        assert!(worst <= 1.0, "{}: {what}", pl.name());
     }
 }
 

@@ -354,34 +354,43 @@ async fn send_results(
         .body(body)
         .send()
         .await;
+    let r = match r {
+        Ok(r) if r.status().is_success() => r,
+        other => {
+            let status = refused(other)?;
+            tracing::warn!(%status, results = n, "result batch refused");
+            pending.drain(..n);
+            return Ok(Vec::new());
+        }
+    };
+    let reply = r.json::<ResultBatchReply>().await.map_err(|e| {
+        // Cut on the way back: the results are durable or not; a
+        // resend is judged afresh (a duplicate at worst).
+        tracing::debug!(error = %e, "result answer lost; resending");
+        SendError::Retry
+    })?;
+    for item in &reply.results {
+        match item.status {
+            BatchItemStatus::Rejected | BatchItemStatus::UnknownLease => tracing::warn!(
+                lease = %item.lease_id,
+                status = ?item.status,
+                error = item.error.as_deref().unwrap_or(""),
+                "result refused"
+            ),
+            st => tracing::debug!(lease = %item.lease_id, status = ?st, "result delivered"),
+        }
+    }
+    pending.drain(..n);
+    Ok(reply.leases)
+}
+
+/// A result upload's answer that is not a success: the status when the
+/// coordinator refused the results for good (the caller drops them), else
+/// the error that has the caller try again (or stop: unauthorized).
+fn refused(r: Result<reqwest::Response, reqwest::Error>) -> Result<StatusCode, SendError> {
     match r {
-        Ok(r) if r.status().is_success() => {
-            let reply = r.json::<ResultBatchReply>().await.map_err(|e| {
-                // Cut on the way back: the results are durable or not; a
-                // resend is judged afresh (a duplicate at worst).
-                tracing::debug!(error = %e, "result answer lost; resending");
-                SendError::Retry
-            })?;
-            for item in &reply.results {
-                match item.status {
-                    BatchItemStatus::Rejected | BatchItemStatus::UnknownLease => tracing::warn!(
-                        lease = %item.lease_id,
-                        status = ?item.status,
-                        error = item.error.as_deref().unwrap_or(""),
-                        "result refused"
-                    ),
-                    st => tracing::debug!(lease = %item.lease_id, status = ?st, "result delivered"),
-                }
-            }
-            pending.drain(..n);
-            Ok(reply.leases)
-        }
         Ok(r) if r.status() == StatusCode::UNAUTHORIZED => Err(SendError::Unauthorized),
-        Ok(r) if r.status().is_client_error() => {
-            tracing::warn!(status = %r.status(), results = n, "result batch refused");
-            pending.drain(..n);
-            Ok(Vec::new())
-        }
+        Ok(r) if r.status().is_client_error() => Ok(r.status()),
         Ok(r) => {
             tracing::debug!(status = %r.status(), "results not stored yet; retrying");
             Err(SendError::Retry)
@@ -417,24 +426,14 @@ async fn send_one_result(w: &Inner, pending: &mut Vec<Done>) -> Result<(), SendE
     match r {
         Ok(r) if r.status().is_success() => {
             tracing::debug!(lease = %first.lease.lease_id, "large result delivered");
-            pending.remove(0);
-            Ok(())
         }
-        Ok(r) if r.status() == StatusCode::UNAUTHORIZED => Err(SendError::Unauthorized),
-        Ok(r) if r.status().is_client_error() => {
-            tracing::warn!(lease = %first.lease.lease_id, status = %r.status(), "result refused");
-            pending.remove(0);
-            Ok(())
-        }
-        Ok(r) => {
-            tracing::debug!(status = %r.status(), "result not stored yet; retrying");
-            Err(SendError::Retry)
-        }
-        Err(e) => {
-            tracing::debug!(error = %e, "coordinator not reachable; retrying");
-            Err(SendError::Retry)
+        other => {
+            let status = refused(other)?;
+            tracing::warn!(lease = %first.lease.lease_id, %status, "result refused");
         }
     }
+    pending.remove(0);
+    Ok(())
 }
 
 /// Renders one leased unit; `None` if it ended without a result (failed,
