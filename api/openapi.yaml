@@ -639,6 +639,12 @@ paths:
             application/json:
               schema:
                 $ref: '#/components/schemas/ErrorBody'
+        '409':
+          description: The worker's renderer differs from the coordinator's
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/ErrorBody'
       security:
       - worker_token: []
   /v1/worker/results:
@@ -1206,6 +1212,12 @@ components:
         name:
           type: string
           description: A label for people (host name, ...).
+        renderer:
+          type: string
+          description: |-
+            The worker's [`crate::render::version::renderer_id`]: it must equal
+            the coordinator's, or the worker's samples would differ from the
+            other workers' (DESIGN section 3). Missing counts as different.
         slots:
           type: integer
           format: int32

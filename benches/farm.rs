@@ -240,6 +240,7 @@ impl SimWorker {
         let body = serde_json::to_vec(&RegisterWorker {
             name: "bench".into(),
             slots,
+            renderer: portalfarm::render::version::renderer_id().to_string(),
         })?;
         let (st, reply) = conn
             .post("/v1/worker/register", "application/json", &body)

@@ -34,7 +34,9 @@ RUN awk '/^\[\[(bench|test|example)\]\]/ { skip = 1; next } /^\[/ { skip = 0 } !
     && cargo build --release --locked --bin portalfarm \
     && rm -rf src target/release/.fingerprint/portalfarm-* target/release/portalfarm*
 
-# The crate itself (it embeds scenes/ at compile time).
+# The crate itself (it embeds scenes/ at compile time; build.rs fingerprints
+# the sources that decide a sample, see src/render/version.rs).
+COPY build.rs ./
 COPY src ./src
 COPY scenes ./scenes
 COPY api ./api

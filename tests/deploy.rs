@@ -697,6 +697,86 @@ fn compose_role(name: &str, svc: &Value, img: &Image) -> Role {
     }
 }
 
+/// Top-level repository entries the crate's build reads: the manifest, the
+/// sources, `build.rs` if there is one, and whatever `include_str!` /
+/// `include_bytes!` under src/ reach outside src/.
+fn build_inputs() -> Vec<String> {
+    let mut inputs: Vec<String> = ["Cargo.toml", "Cargo.lock", "src"].map(String::from).into();
+    if repo().join("build.rs").exists() {
+        inputs.push("build.rs".into());
+    }
+    let mut stack = vec![repo().join("src")];
+    while let Some(dir) = stack.pop() {
+        for entry in std::fs::read_dir(&dir).expect("read src") {
+            let path = entry.expect("entry").path();
+            if path.is_dir() {
+                stack.push(path);
+                continue;
+            }
+            let Ok(text) = std::fs::read_to_string(&path) else {
+                continue;
+            };
+            for m in ["include_str!(\"", "include_bytes!(\""] {
+                for (at, _) in text.match_indices(m) {
+                    let rest = &text[at + m.len()..];
+                    let rel = &rest[..rest.find('"').expect("closing quote")];
+                    let full = dir.join(rel);
+                    let mut norm = PathBuf::new();
+                    for c in full.components() {
+                        match c {
+                            std::path::Component::ParentDir => {
+                                norm.pop();
+                            }
+                            c => norm.push(c),
+                        }
+                    }
+                    let inside = norm.strip_prefix(repo()).expect("inside the repository");
+                    let top = inside.components().next().expect("a path");
+                    let top = top.as_os_str().to_string_lossy().into_owned();
+                    if !inputs.contains(&top) {
+                        inputs.push(top);
+                    }
+                }
+            }
+        }
+    }
+    inputs
+}
+
+/// No docker build runs in CI, so a build input the image leaves out
+/// (build.rs, an embedded folder) would be found at deploy time only: each
+/// must be copied into the builder and let through the .dockerignore.
+#[test]
+fn the_image_gets_every_build_input() {
+    let docker = read("docker/Dockerfile");
+    let ignore = read(".dockerignore");
+    let copied: Vec<&str> = docker
+        .lines()
+        .filter_map(|l| l.trim().strip_prefix("COPY "))
+        .flat_map(|l| {
+            let words: Vec<&str> = l
+                .split_whitespace()
+                .filter(|w| !w.starts_with("--"))
+                .collect();
+            // The last word is the destination.
+            words[..words.len().saturating_sub(1)].to_vec()
+        })
+        .map(|w| w.trim_end_matches('/'))
+        .collect();
+    let inputs = build_inputs();
+    assert!(inputs.iter().any(|i| i == "scenes"), "{inputs:?}");
+    for input in &inputs {
+        assert!(
+            copied.contains(&input.as_str()),
+            "docker/Dockerfile does not COPY `{input}` (copied: {copied:?})"
+        );
+        assert!(
+            ignore.lines().any(|l| l.trim() == format!("!{input}")),
+            ".dockerignore does not let `{input}` through"
+        );
+    }
+}
+
 #[test]
 fn compose_roles_run_the_real_binary() {
     let (_, img) = dockerfile();

@@ -1433,3 +1433,89 @@ async fn transient_scene_fetch_errors_fail_no_unit() {
     drop(rx);
     s.stop().await;
 }
+
+/// Samples of two renderers do not add up to one image (DESIGN section 3):
+/// a worker of another renderer, or one that names none, is refused at
+/// registration with both ids in the answer.
+#[tokio::test]
+async fn workers_of_another_renderer_are_refused() {
+    let s = Server::start(|_| {}).await;
+    let c = http();
+    let ours = portalfarm::render::version::renderer_id();
+    let reg = |body: serde_json::Value| {
+        c.post(format!("{}/v1/worker/register", s.url))
+            .json(&body)
+            .send()
+    };
+    for body in [
+        json!({"name": "old", "slots": 1, "renderer": "0.0.1+src.0000000000000000.libm.00000000"}),
+        json!({"name": "unnamed", "slots": 1}),
+    ] {
+        let r = reg(body.clone()).await.expect("send");
+        assert_eq!(r.status(), 409, "{body}");
+        let e: ErrorBody = r.json().await.expect("error body");
+        assert_eq!(e.error, "conflict");
+        assert!(e.detail.contains(ours), "{}", e.detail);
+        if let Some(theirs) = body["renderer"].as_str() {
+            assert!(e.detail.contains(theirs), "{}", e.detail);
+        }
+    }
+    let r = reg(json!({"name": "same", "slots": 1, "renderer": ours}))
+        .await
+        .expect("send");
+    assert_eq!(r.status(), 200);
+
+    // A real worker whose registration arrives with another renderer (a
+    // proxy rewrites it) stops with the coordinator's reason instead of
+    // asking again forever.
+    let upstream = s.url.clone();
+    let client = http();
+    let app = axum::Router::new().route(
+        "/v1/worker/register",
+        axum::routing::post(move |body: axum::body::Bytes| {
+            let (client, upstream) = (client.clone(), upstream.clone());
+            async move {
+                let mut v: serde_json::Value = serde_json::from_slice(&body).expect("json");
+                v["renderer"] = json!("0.0.1+src.ffffffffffffffff.libm.ffffffff");
+                let r = client
+                    .post(format!("{upstream}/v1/worker/register"))
+                    .json(&v)
+                    .send()
+                    .await
+                    .expect("upstream");
+                let status = r.status().as_u16();
+                let bytes = r.bytes().await.expect("upstream body");
+                axum::response::Response::builder()
+                    .status(status)
+                    .header("content-type", "application/json")
+                    .body(axum::body::Body::from(bytes))
+                    .expect("response")
+            }
+        }),
+    );
+    let listener = tokio::net::TcpListener::bind("127.0.0.1:0")
+        .await
+        .expect("bind");
+    let proxy = format!("http://{}", listener.local_addr().expect("addr"));
+    tokio::spawn(async move { axum::serve(listener, app).await });
+    let run = worker::run(
+        WorkerConfig {
+            coordinator: proxy,
+            token: None,
+            threads: 1,
+            name: "other-build".into(),
+            ca_cert: None,
+        },
+        std::future::pending(),
+    );
+    let err = tokio::time::timeout(Duration::from_secs(20), run)
+        .await
+        .expect("the worker gives up at once")
+        .expect_err("refused");
+    let msg = err.to_string();
+    assert!(
+        msg.contains("409") && msg.contains(ours) && msg.contains("ffffffffffffffff"),
+        "{msg}"
+    );
+    s.stop().await;
+}

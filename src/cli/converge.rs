@@ -12,7 +12,9 @@
 //! mean is the reference; half the RMSE between them estimates the
 //! reference's own RMSE. Both halves are cached under the output folder in
 //! files named by the reference's settings and a hash of the scene file and
-//! those settings, so later runs reuse them.
+//! those settings, so later runs reuse them. The metadata name the renderer
+//! that made them (`render::version`); a later run by another renderer says
+//! so, since a fix of an estimator's bias would make the cache wrong.
 //!
 //! Outputs: `convergence.csv` (scene, method, spp, seconds, rmse, relmse),
 //! `convergence.png` (RMSE against wall time, log-log, one line per method),
@@ -644,12 +646,26 @@ fn reference(
     };
     let (a, b, seconds, cached) = match (load(&path_a), load(&path_b)) {
         (Some(a), Some(b)) => {
-            let seconds = std::fs::read(&path_json)
+            let meta = std::fs::read(&path_json)
                 .ok()
                 .and_then(|j| serde_json::from_slice::<serde_json::Value>(&j).ok())
-                .and_then(|v| v["seconds"].as_f64())
-                .unwrap_or(f64::NAN);
-            (a, b, seconds, true)
+                .unwrap_or_default();
+            // Not part of the cache key: any comment edit in the tracer
+            // changes the renderer id, and a reference takes minutes. A
+            // change of the estimators' expectation (a bias fixed) does
+            // make a cached reference wrong, hence the warning.
+            let ours = crate::render::version::renderer_id();
+            let theirs = meta["renderer"]
+                .as_str()
+                .unwrap_or("an unrecorded renderer");
+            if theirs != ours {
+                eprintln!(
+                    "note: the cached reference {} was rendered by {theirs}, this is {ours}; \
+                     if the tracer's expectation changed since, delete it to render it again",
+                    path_a.display()
+                );
+            }
+            (a, b, meta["seconds"].as_f64().unwrap_or(f64::NAN), true)
         }
         _ => {
             eprintln!(
@@ -680,6 +696,7 @@ fn reference(
     }
     let meta = serde_json::json!({
         "scene": args.scene.display().to_string(),
+        "renderer": crate::render::version::renderer_id(),
         "description": reference.description,
         "settings_a": sa,
         "settings_b": sb,

@@ -13,7 +13,7 @@ use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 use std::time::Instant;
 
-use clap::{Parser, Subcommand};
+use clap::{CommandFactory, FromArgMatches, Parser, Subcommand};
 use indicatif::{ProgressBar, ProgressStyle};
 
 use crate::render::integrator::Context;
@@ -142,7 +142,15 @@ fn parse_debug_pixel(s: &str) -> Result<(u32, u32, u32), String> {
 }
 
 pub fn main() -> ExitCode {
-    let cli = Cli::parse();
+    // `--version` names the renderer too: processes of one farm must agree
+    // on it (render::version).
+    let matches = Cli::command()
+        .version(crate::render::version::renderer_id())
+        .get_matches();
+    let cli = match Cli::from_arg_matches(&matches) {
+        Ok(cli) => cli,
+        Err(e) => e.exit(),
+    };
     init_tracing();
     let result = match cli.command {
         Command::Render(a) => render(a),

@@ -273,6 +273,11 @@ pub struct RegisterWorker {
     /// Units the worker renders at once.
     #[serde(default = "one")]
     pub slots: u32,
+    /// The worker's [`crate::render::version::renderer_id`]: it must equal
+    /// the coordinator's, or the worker's samples would differ from the
+    /// other workers' (DESIGN section 3). Missing counts as different.
+    #[serde(default)]
+    pub renderer: String,
 }
 
 fn one() -> u32 {

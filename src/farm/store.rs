@@ -159,6 +159,54 @@ fn lease_key(c: &Connection) -> Result<LeaseKey, StoreError> {
     Ok(key)
 }
 
+/// Ties the data folder to `renderer` ([`crate::render::version`]). Under
+/// another renderer, or none recorded (a folder from before renderer ids),
+/// the completed units of unfinished jobs are dropped, to be rendered again
+/// (merged with the new renderer's samples they would make an image that
+/// neither renderer gives), and the lease key is replaced, so results of
+/// leases the old farm issued find no unit. Finished jobs keep their films:
+/// each was assembled from one renderer's samples. Runs before the lease
+/// key is read.
+fn adopt_renderer(c: &mut Connection, renderer: &str) -> Result<(), StoreError> {
+    let old: Option<Vec<u8>> = c
+        .query_row("SELECT value FROM meta WHERE key = 'renderer'", [], |r| {
+            r.get(0)
+        })
+        .optional()?;
+    if old.as_deref() == Some(renderer.as_bytes()) {
+        return Ok(());
+    }
+    let tx = c.transaction()?;
+    let dropped = tx.execute(
+        "DELETE FROM units WHERE job_id IN
+           (SELECT id FROM jobs WHERE state NOT IN ('completed', 'failed', 'canceled'))",
+        [],
+    )?;
+    tx.execute("DELETE FROM meta WHERE key = 'lease_key'", [])?;
+    tx.execute(
+        "INSERT OR REPLACE INTO meta(key, value) VALUES('renderer', ?1)",
+        [renderer.as_bytes()],
+    )?;
+    tx.commit()?;
+    if let Some(old) = old {
+        tracing::warn!(
+            previous = %String::from_utf8_lossy(&old),
+            renderer,
+            dropped_units = dropped,
+            "the data folder was written by another renderer: completed units of \
+             unfinished jobs will be rendered again, and its leases are void"
+        );
+    } else if dropped > 0 {
+        tracing::warn!(
+            renderer,
+            dropped_units = dropped,
+            "the data folder names no renderer: completed units of unfinished \
+             jobs will be rendered again"
+        );
+    }
+    Ok(())
+}
+
 fn open_conn(path: &Path) -> Result<Connection, StoreError> {
     let conn = Connection::open(path)?;
     // WAL survives a killed process; NORMAL sync keeps commits cheap.
@@ -169,11 +217,12 @@ fn open_conn(path: &Path) -> Result<Connection, StoreError> {
 }
 
 impl Store {
-    /// Opens (creating if needed) the database under `dir`.
-    pub fn open(dir: &Path) -> Result<Store, StoreError> {
+    /// Opens (creating if needed) the database under `dir`, for a farm whose
+    /// samples `renderer` computes (see [`adopt_renderer`]).
+    pub fn open(dir: &Path, renderer: &str) -> Result<Store, StoreError> {
         std::fs::create_dir_all(dir)?;
         let path = dir.join("farm.sqlite3");
-        let wconn = open_conn(&path)?;
+        let mut wconn = open_conn(&path)?;
         wconn.execute_batch(SCHEMA)?;
         // Unit rows of ended jobs, left by versions that wrote a late
         // result after its job's end.
@@ -182,6 +231,7 @@ impl Store {
                (SELECT id FROM jobs WHERE state IN ('completed', 'failed', 'canceled'))",
             [],
         )?;
+        adopt_renderer(&mut wconn, renderer)?;
         let lease_key = lease_key(&wconn)?;
         let read = open_conn(&path)?;
         let (tx, rx) = mpsc::channel::<Batch>();
@@ -508,7 +558,7 @@ mod tests {
     #[tokio::test]
     async fn no_unit_rows_outlive_their_job() {
         let dir = tempfile::tempdir().expect("tempdir");
-        let store = Store::open(dir.path()).expect("open");
+        let store = Store::open(dir.path(), "r1").expect("open");
         let unit = |u: u32| Op::Unit {
             job_id: "j".into(),
             unit: u,
@@ -543,7 +593,69 @@ mod tests {
             .expect("insert");
         assert_eq!(unit_rows(&store), 1);
         drop(store);
-        let store = Store::open(dir.path()).expect("reopen");
+        let store = Store::open(dir.path(), "r1").expect("reopen");
         assert_eq!(unit_rows(&store), 0, "cleaned at open");
+    }
+
+    /// Another renderer's units are not merged with this one's: reopening
+    /// under a new renderer drops the units of unfinished jobs and replaces
+    /// the lease key; the same renderer again changes nothing.
+    #[tokio::test]
+    async fn another_renderer_drops_unfinished_units_and_voids_leases() {
+        let dir = tempfile::tempdir().expect("tempdir");
+        let store = Store::open(dir.path(), "r1").expect("open");
+        let key1 = store.lease_key();
+        let unit = |job: &str, u: u32| Op::Unit {
+            job_id: job.into(),
+            unit: u,
+            data: vec![1, 2, 3],
+        };
+        store
+            .write(vec![
+                Op::Job(Box::new(job_row("running"))),
+                unit("running", 0),
+                unit("running", 1),
+                Op::Job(Box::new(JobRow {
+                    seq: 2,
+                    ..job_row("done")
+                })),
+            ])
+            .await
+            .expect("write");
+        store
+            .write(vec![Op::Finish {
+                id: "done".into(),
+                state: "completed".into(),
+                finished_ms: 1,
+                error: None,
+                non_finite_json: "{}".into(),
+                film: Some(vec![7; 5]),
+            }])
+            .await
+            .expect("finish");
+        store.close();
+        drop(store);
+
+        let store = Store::open(dir.path(), "r1").expect("same renderer");
+        assert_eq!(store.lease_key(), key1, "same renderer: same key");
+        assert_eq!(unit_rows(&store), 2, "same renderer: units kept");
+        store.close();
+        drop(store);
+
+        let store = Store::open(dir.path(), "r2").expect("another renderer");
+        assert_ne!(store.lease_key(), key1, "old leases must not verify");
+        assert_eq!(unit_rows(&store), 0, "old units are not merged");
+        let jobs = store.load().expect("load");
+        assert_eq!(jobs.len(), 2, "the jobs themselves stay");
+        assert_eq!(
+            store.film("done").expect("film"),
+            Some(vec![7; 5]),
+            "a finished job keeps its image"
+        );
+        let key2 = store.lease_key();
+        store.close();
+        drop(store);
+        let store = Store::open(dir.path(), "r2").expect("reopen");
+        assert_eq!(store.lease_key(), key2);
     }
 }

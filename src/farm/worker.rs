@@ -26,9 +26,9 @@ use tokio::task::JoinSet;
 use tracing::Instrument;
 
 use crate::farm::protocol::{
-    BatchItemStatus, FailureReport, HeartbeatReply, Lease, LeaseBatch, LeaseBatchRequest,
-    MAX_BATCH, MAX_BATCH_BYTES, RESULT_BATCH_MEDIA_TYPE, RegisterWorker, Registered,
-    ResultBatchReply, encode_result_batch, encode_result_batch_len,
+    BatchItemStatus, ErrorBody, FailureReport, HeartbeatReply, Lease, LeaseBatch,
+    LeaseBatchRequest, MAX_BATCH, MAX_BATCH_BYTES, RESULT_BATCH_MEDIA_TYPE, RegisterWorker,
+    Registered, ResultBatchReply, encode_result_batch, encode_result_batch_len,
 };
 use crate::farm::scene_io;
 use crate::render::render_tile;
@@ -58,6 +58,11 @@ pub struct WorkerConfig {
 pub enum WorkerError {
     #[error("the coordinator rejected this worker's token")]
     Unauthorized,
+    /// The coordinator answered the registration with a client error (a
+    /// different renderer, a request it cannot read): asking again cannot
+    /// change its mind.
+    #[error("the coordinator refused to register this worker ({status}): {detail}")]
+    Refused { status: u16, detail: String },
     #[error("http client: {0}")]
     Http(#[from] reqwest::Error),
     #[error("render threads: {0}")]
@@ -155,10 +160,19 @@ pub async fn run(
         .json(&RegisterWorker {
             name: cfg.name.clone(),
             slots: threads as u32,
+            renderer: crate::render::version::renderer_id().to_string(),
         });
         match req.send().await {
             Ok(r) if r.status() == StatusCode::UNAUTHORIZED => {
                 return Err(WorkerError::Unauthorized);
+            }
+            Ok(r) if final_refusal(r.status()) => {
+                let status = r.status().as_u16();
+                let detail = match r.json::<ErrorBody>().await {
+                    Ok(b) => b.detail,
+                    Err(e) => format!("(unreadable answer: {e})"),
+                };
+                return Err(WorkerError::Refused { status, detail });
             }
             Ok(r) if r.status().is_success() => match r.json::<Registered>().await {
                 Ok(reg) => break reg,
@@ -187,6 +201,16 @@ pub async fn run(
     let result = pump(inner).await;
     tracing::info!("worker stopped");
     result
+}
+
+/// Registration answers that say the request itself is wrong for this
+/// coordinator. Anything else (5xx, 404 from a proxy while the coordinator
+/// starts, 429) may pass, so registration is retried.
+fn final_refusal(status: StatusCode) -> bool {
+    matches!(
+        status,
+        StatusCode::BAD_REQUEST | StatusCode::CONFLICT | StatusCode::UNPROCESSABLE_ENTITY
+    )
 }
 
 /// A rendered unit waiting to be delivered.

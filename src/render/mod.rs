@@ -7,6 +7,8 @@
 //! - [`film`]: tile buffers and the frame they merge into.
 //! - [`tile`]: the tile loop (one integrator call per pixel sample) and the
 //!   local frame renderer. [`output`]: PNG, PFM and EXR.
+//! - [`version`]: the renderer's identity (sources and math library), which
+//!   every process of a farm must share.
 
 pub mod camera;
 pub mod film;
@@ -17,6 +19,7 @@ pub mod output;
 pub mod sampler;
 pub mod settings;
 pub mod tile;
+pub mod version;
 
 pub use film::{Film, Rect, TileBuffer};
 pub use settings::{IntegratorKind, Limits, PortalLight, RenderSettings, SettingsOverrides};

@@ -262,7 +262,11 @@ pub async fn image_pfm(c: &reqwest::Client, url: &str, id: &str) -> Vec<u8> {
 
 pub async fn register(c: &reqwest::Client, url: &str) -> Registered {
     c.post(format!("{url}/v1/worker/register"))
-        .json(&serde_json::json!({"name": "test", "slots": 1}))
+        .json(&serde_json::json!({
+            "name": "test",
+            "slots": 1,
+            "renderer": portalfarm::render::version::renderer_id(),
+        }))
         .send()
         .await
         .expect("send")

@@ -839,7 +839,9 @@ pub async fn job_events(
 #[utoipa::path(post, path = "/v1/worker/register", tag = "worker",
     request_body = RegisterWorker,
     responses((status = 200, body = Registered),
-              (status = 400, body = crate::farm::protocol::ErrorBody)),
+              (status = 400, body = crate::farm::protocol::ErrorBody),
+              (status = 409, description = "The worker's renderer differs from the coordinator's",
+               body = crate::farm::protocol::ErrorBody)),
     security(("worker_token" = [])))]
 pub async fn register(
     State(s): State<AppState>,
@@ -848,6 +850,17 @@ pub async fn register(
 ) -> ApiResult<axum::Json<Registered>> {
     let req: RegisterWorker = json_body(&headers, body).await?;
     let name: String = req.name.chars().take(200).collect();
+    let ours = crate::render::version::renderer_id();
+    if req.renderer != ours {
+        let theirs: String = req.renderer.chars().take(200).collect();
+        tracing::warn!(%name, worker_renderer = %theirs, renderer = %ours,
+            "worker refused: another renderer");
+        return Err(ApiError::Conflict(format!(
+            "this coordinator's renderer is `{ours}`, the worker's is `{theirs}`: \
+             samples of different renderers do not add up to one image; \
+             run the same portalfarm build (and C library) on every process of a farm"
+        )));
+    }
     let id = s.sched().register(name.clone(), req.slots.clamp(1, 4096));
     tracing::info!(worker = %id, %name, slots = req.slots, "worker registered");
     let lease_ms = s.cfg.sched.lease.as_millis() as u64;

@@ -448,9 +448,11 @@ pub async fn run(
         None => None,
     };
     let dir = cfg.data_dir.clone();
-    let store = tokio::task::spawn_blocking(move || Store::open(&dir))
-        .await
-        .map_err(|e| ServeError::Config(e.to_string()))??;
+    let store = tokio::task::spawn_blocking(move || {
+        Store::open(&dir, crate::render::version::renderer_id())
+    })
+    .await
+    .map_err(|e| ServeError::Config(e.to_string()))??;
     let mut sched = Scheduler::new(cfg.sched, store.lease_key());
     let finished = restore(&store, &mut sched)?;
     let (stop_tx, stop_rx) = watch::channel(false);
