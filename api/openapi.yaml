@@ -428,6 +428,12 @@ paths:
             application/json:
               schema:
                 $ref: '#/components/schemas/ErrorBody'
+        '404':
+          description: 'Unknown worker id (`unknown_worker`): register again'
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/ErrorBody'
       security:
       - worker_token: []
   /v1/worker/leases:
@@ -456,6 +462,12 @@ paths:
           description: No work right now; ask again
         '400':
           description: Malformed body, or max outside 1..=256
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/ErrorBody'
+        '404':
+          description: 'Unknown worker id (`unknown_worker`): register again'
           content:
             application/json:
               schema:

@@ -338,6 +338,24 @@ async fn bad_requests_get_json_errors() {
         .await
         .expect("send");
     err(r, 400, "bad_request").await;
+    // A worker id this coordinator did not make, and one of another farm.
+    let other = Server::start(|_| {}).await;
+    let foreign = register(&c, &other.url).await.worker_id;
+    other.stop().await;
+    for id in ["w_made_up", foreign.as_str()] {
+        for (path, body) in [
+            ("lease", json!({"worker_id": id})),
+            ("leases", json!({"worker_id": id, "max": 2})),
+        ] {
+            let r = c
+                .post(format!("{url}/v1/worker/{path}"))
+                .json(&body)
+                .send()
+                .await
+                .expect("send");
+            err(r, 404, "unknown_worker").await;
+        }
+    }
     let r = c
         .post(format!("{url}/v1/worker/leases/nope/heartbeat"))
         .send()
@@ -1517,5 +1535,93 @@ async fn workers_of_another_renderer_are_refused() {
         msg.contains("409") && msg.contains(ours) && msg.contains("ffffffffffffffff"),
         "{msg}"
     );
+    s.stop().await;
+}
+
+async fn wait_completed(c: &reqwest::Client, url: &str, id: &str) {
+    let t0 = std::time::Instant::now();
+    loop {
+        let now = job(c, url, id).await;
+        if now.state.is_terminal() {
+            assert_eq!(now.state, JobState::Completed, "{now:?}");
+            return;
+        }
+        assert!(t0.elapsed() < Duration::from_secs(60), "{now:?}");
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+}
+
+/// A coordinator restarted on a data folder written by another renderer
+/// voids its worker ids with its lease key: a running worker is told its id
+/// is unknown, registers again (and would be refused if its renderer
+/// differed) and goes on rendering under its new id.
+#[tokio::test]
+async fn a_worker_registers_again_when_the_coordinator_forgets_it() {
+    let s = Server::start(|_| {}).await;
+    let c = http();
+    let (stop, rx) = tokio::sync::watch::channel(false);
+    let mut rx2 = rx.clone();
+    let w = tokio::spawn(worker::run(
+        WorkerConfig {
+            coordinator: s.url.clone(),
+            token: None,
+            threads: 1,
+            name: "survivor".into(),
+            ca_cert: None,
+        },
+        async move {
+            let _ = rx2.changed().await;
+        },
+    ));
+    let j = submit_ok(&c, &s.url, &small(), 0).await;
+    wait_completed(&c, &s.url, &j.id).await;
+    let workers = |url: String| {
+        let c = c.clone();
+        async move {
+            let v: serde_json::Value = c
+                .get(format!("{url}/v1/workers"))
+                .send()
+                .await
+                .expect("send")
+                .json()
+                .await
+                .expect("workers");
+            v["workers"]
+                .as_array()
+                .expect("list")
+                .iter()
+                .map(|w| w["id"].as_str().expect("id").to_string())
+                .collect::<Vec<_>>()
+        }
+    };
+    let first = workers(s.url.clone()).await;
+    assert_eq!(first.len(), 1, "{first:?}");
+    let addr = s.addr;
+    let dir = s.stop().await;
+    // As another build would leave it.
+    let db = rusqlite::Connection::open(dir.path().join("farm.sqlite3")).expect("db");
+    db.execute(
+        "UPDATE meta SET value = CAST('0.0.1+src.0000000000000000.libm.00000000' AS BLOB) \
+         WHERE key = 'renderer'",
+        [],
+    )
+    .expect("update");
+    drop(db);
+    let s = Server::start_at(addr, dir, |_| {}).await;
+    let r = c
+        .post(format!("{}/v1/worker/leases", s.url))
+        .json(&json!({"worker_id": first[0], "max": 1}))
+        .send()
+        .await
+        .expect("send");
+    err(r, 404, "unknown_worker").await;
+    let j2 = submit_ok(&c, &s.url, &small(), 0).await;
+    wait_completed(&c, &s.url, &j2.id).await;
+    let second = workers(s.url.clone()).await;
+    assert_eq!(second.len(), 1, "{second:?}");
+    assert_ne!(second[0], first[0], "registered again, under a new id");
+    let _ = stop.send(true);
+    w.await.expect("task").expect("the worker ends cleanly");
+    drop(rx);
     s.stop().await;
 }

@@ -90,11 +90,29 @@ type SceneCell = Arc<OnceCell<Result<Arc<Scene>, SceneError>>>;
 struct Inner {
     cfg: WorkerConfig,
     http: reqwest::Client,
-    reg: Registered,
+    /// Replaced when the coordinator no longer knows this worker's id.
+    reg: std::sync::RwLock<Arc<Registered>>,
     scenes: Mutex<(HashMap<String, SceneCell>, VecDeque<String>)>,
     stop: watch::Receiver<bool>,
     /// One thread per slot; units queue on it in the order they came.
     render: rayon::ThreadPool,
+}
+
+impl Inner {
+    /// The current registration (its worker id and timings).
+    fn reg(&self) -> Arc<Registered> {
+        match self.reg.read() {
+            Ok(r) => r.clone(),
+            Err(poisoned) => poisoned.into_inner().clone(),
+        }
+    }
+
+    fn set_reg(&self, reg: Registered) {
+        match self.reg.write() {
+            Ok(mut r) => *r = Arc::new(reg),
+            Err(poisoned) => *poisoned.into_inner() = Arc::new(reg),
+        }
+    }
 }
 
 /// Sets its flag when dropped.
@@ -149,9 +167,35 @@ pub async fn run(
         .connect_timeout(Duration::from_secs(5))
         .build()?;
     let threads = cfg.threads.max(1);
-    // Register, waiting for the coordinator to come up.
+    let Some(reg) = register(&http, &cfg, &mut stop).await? else {
+        return Ok(());
+    };
+    tracing::info!(worker = %reg.worker_id, threads, "worker registered");
+    let inner = Arc::new(Inner {
+        cfg,
+        http,
+        reg: std::sync::RwLock::new(Arc::new(reg)),
+        scenes: Mutex::new((HashMap::new(), VecDeque::new())),
+        stop,
+        render: rayon::ThreadPoolBuilder::new()
+            .num_threads(threads.clamp(1, MAX_BATCH as usize))
+            .thread_name(|i| format!("render-{i}"))
+            .build()?,
+    });
+    let result = pump(inner).await;
+    tracing::info!("worker stopped");
+    result
+}
+
+/// Registers with the coordinator, waiting for it to come up; `None` if
+/// shutdown came first.
+async fn register(
+    http: &reqwest::Client,
+    cfg: &WorkerConfig,
+    stop: &mut watch::Receiver<bool>,
+) -> Result<Option<Registered>, WorkerError> {
     let mut backoff = Duration::from_millis(100);
-    let reg = loop {
+    loop {
         let req = authed(
             http.post(url(&cfg.coordinator, "/v1/worker/register")),
             &cfg.token,
@@ -159,7 +203,7 @@ pub async fn run(
         .timeout(Duration::from_secs(10))
         .json(&RegisterWorker {
             name: cfg.name.clone(),
-            slots: threads as u32,
+            slots: cfg.threads.max(1) as u32,
             renderer: crate::render::version::renderer_id().to_string(),
         });
         match req.send().await {
@@ -175,32 +219,17 @@ pub async fn run(
                 return Err(WorkerError::Refused { status, detail });
             }
             Ok(r) if r.status().is_success() => match r.json::<Registered>().await {
-                Ok(reg) => break reg,
+                Ok(reg) => return Ok(Some(reg)),
                 Err(e) => tracing::warn!(error = %e, "bad registration answer"),
             },
             Ok(r) => tracing::warn!(status = %r.status(), "registration refused; retrying"),
             Err(e) => tracing::debug!(error = %e, "coordinator not reachable; retrying"),
         }
-        if nap(&mut stop, backoff).await {
-            return Ok(());
+        if nap(stop, backoff).await {
+            return Ok(None);
         }
         backoff = (backoff * 2).min(Duration::from_secs(2));
-    };
-    tracing::info!(worker = %reg.worker_id, threads, "worker registered");
-    let inner = Arc::new(Inner {
-        cfg,
-        http,
-        reg,
-        scenes: Mutex::new((HashMap::new(), VecDeque::new())),
-        stop,
-        render: rayon::ThreadPoolBuilder::new()
-            .num_threads(threads.clamp(1, MAX_BATCH as usize))
-            .thread_name(|i| format!("render-{i}"))
-            .build()?,
-    });
-    let result = pump(inner).await;
-    tracing::info!("worker stopped");
-    result
+    }
 }
 
 /// Registration answers that say the request itself is wrong for this
@@ -224,6 +253,8 @@ struct Done {
 /// Why a result batch was not delivered.
 enum SendError {
     Unauthorized,
+    /// The coordinator does not know this worker's id: register again.
+    UnknownWorker,
     /// The coordinator is away or not durable yet: send again later.
     Retry,
 }
@@ -256,7 +287,9 @@ async fn pump(w: Arc<Inner>) -> Result<(), WorkerError> {
                     }
                 }
                 Err(SendError::Unauthorized) => return Err(WorkerError::Unauthorized),
-                Err(SendError::Retry) => {
+                // (Result uploads name leases, not the worker: only the
+                // idle lease request below learns of an unknown id.)
+                Err(SendError::Retry | SendError::UnknownWorker) => {
                     let now = tokio::time::Instant::now();
                     pending.retain(|d| d.give_up > now);
                     // Stopping: the units' leases lapse and others redo them.
@@ -286,6 +319,20 @@ async fn pump(w: Arc<Inner>) -> Result<(), WorkerError> {
                 }
                 Ok(None) => backoff = Duration::from_millis(100),
                 Err(SendError::Unauthorized) => return Err(WorkerError::Unauthorized),
+                Err(SendError::UnknownWorker) => {
+                    // Idle here, so nothing is held under the old id. A
+                    // coordinator of another renderer refuses this one.
+                    tracing::warn!("the coordinator does not know this worker; registering again");
+                    let Some(reg) = register(&w.http, &w.cfg, &mut stop).await? else {
+                        return Ok(());
+                    };
+                    tracing::info!(worker = %reg.worker_id, "worker registered");
+                    w.set_reg(reg);
+                    // Paced like a failure: a coordinator that forgets every
+                    // id at once (two behind one address) is not hammered.
+                    nap(&mut stop, backoff).await;
+                    backoff = (backoff * 2).min(Duration::from_secs(2));
+                }
                 Err(SendError::Retry) => {
                     nap(&mut stop, backoff).await;
                     backoff = (backoff * 2).min(Duration::from_secs(2));
@@ -308,13 +355,14 @@ fn start_unit(w: &Arc<Inner>, units: &mut JoinSet<Option<Done>>, lease: Lease) {
 
 /// `Ok(None)` when no work came up within the long poll.
 async fn lease_batch(w: &Inner, max: usize) -> Result<Option<Vec<Lease>>, SendError> {
+    let reg = w.reg();
     let r = authed(
         w.http.post(url(&w.cfg.coordinator, "/v1/worker/leases")),
         &w.cfg.token,
     )
-    .timeout(Duration::from_millis(w.reg.poll_wait_ms) + Duration::from_secs(15))
+    .timeout(Duration::from_millis(reg.poll_wait_ms) + Duration::from_secs(15))
     .json(&LeaseBatchRequest {
-        worker_id: w.reg.worker_id.clone(),
+        worker_id: reg.worker_id.clone(),
         max: max as u32,
     })
     .send()
@@ -329,6 +377,13 @@ async fn lease_batch(w: &Inner, max: usize) -> Result<Option<Vec<Lease>>, SendEr
         },
         Ok(r) if r.status() == StatusCode::NO_CONTENT => Ok(None),
         Ok(r) if r.status() == StatusCode::UNAUTHORIZED => Err(SendError::Unauthorized),
+        Ok(r) if r.status() == StatusCode::NOT_FOUND => match r.json::<ErrorBody>().await {
+            Ok(b) if b.error == "unknown_worker" => Err(SendError::UnknownWorker),
+            _ => {
+                tracing::warn!("lease request answered 404; retrying");
+                Err(SendError::Retry)
+            }
+        },
         Ok(r) => {
             tracing::warn!(status = %r.status(), "lease request refused");
             Err(SendError::Retry)
@@ -370,7 +425,7 @@ async fn send_results(
     );
     let path = format!(
         "/v1/worker/results?worker_id={}&lease={want}",
-        w.reg.worker_id
+        w.reg().worker_id
     );
     let r = authed(w.http.post(url(&w.cfg.coordinator, &path)), &w.cfg.token)
         .timeout(Duration::from_secs(60))
@@ -486,7 +541,7 @@ async fn work(w: &Arc<Inner>, lease: Lease) -> Option<Done> {
             return None;
         }
     };
-    let beat = Duration::from_millis(w.reg.heartbeat_ms.max(10));
+    let beat = Duration::from_millis(w.reg().heartbeat_ms.max(10));
     let mut tick = tokio::time::interval_at(tokio::time::Instant::now() + beat, beat);
     let (settings, rect) = (lease.settings.clone(), lease.rect);
     let samples = lease.samples.start..lease.samples.end;

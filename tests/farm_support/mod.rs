@@ -44,12 +44,31 @@ impl Server {
         dir: tempfile::TempDir,
         tweak: impl FnOnce(&mut CoordinatorConfig),
     ) -> Server {
-        let mut cfg = CoordinatorConfig::new(dir.path());
-        cfg.poll_wait = Duration::from_millis(300);
-        tweak(&mut cfg);
         let listener = tokio::net::TcpListener::bind("127.0.0.1:0")
             .await
             .expect("bind");
+        Self::start_on(listener, dir, tweak)
+    }
+
+    /// On the address a stopped server had, so workers that know only its
+    /// URL find the restarted one.
+    pub async fn start_at(
+        addr: SocketAddr,
+        dir: tempfile::TempDir,
+        tweak: impl FnOnce(&mut CoordinatorConfig),
+    ) -> Server {
+        let listener = tokio::net::TcpListener::bind(addr).await.expect("rebind");
+        Self::start_on(listener, dir, tweak)
+    }
+
+    fn start_on(
+        listener: tokio::net::TcpListener,
+        dir: tempfile::TempDir,
+        tweak: impl FnOnce(&mut CoordinatorConfig),
+    ) -> Server {
+        let mut cfg = CoordinatorConfig::new(dir.path());
+        cfg.poll_wait = Duration::from_millis(300);
+        tweak(&mut cfg);
         let addr = listener.local_addr().expect("addr");
         let (tx, rx) = oneshot::channel::<()>();
         let handle = tokio::spawn(async move {

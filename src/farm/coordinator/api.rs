@@ -878,7 +878,9 @@ pub async fn register(
     request_body = LeaseRequest,
     responses((status = 200, description = "A unit to render", body = Lease),
               (status = 204, description = "No work right now; ask again"),
-              (status = 400, body = crate::farm::protocol::ErrorBody)),
+              (status = 400, body = crate::farm::protocol::ErrorBody),
+              (status = 404, description = "Unknown worker id (`unknown_worker`): register again",
+               body = crate::farm::protocol::ErrorBody)),
     security(("worker_token" = [])))]
 pub async fn lease(
     State(s): State<AppState>,
@@ -887,7 +889,7 @@ pub async fn lease(
 ) -> ApiResult<Response> {
     let req: LeaseRequest = json_body(&headers, body).await?;
     check_worker_id(&req.worker_id)?;
-    match lease_units(&s, &req.worker_id, 1, true).await.pop() {
+    match lease_units(&s, &req.worker_id, 1, true).await?.pop() {
         Some(l) => Ok(axum::Json(l).into_response()),
         None => Ok(StatusCode::NO_CONTENT.into_response()),
     }
@@ -949,9 +951,10 @@ fn sched_starting<T>(s: &AppState, f: impl FnOnce(&mut Scheduler) -> T) -> T {
 
 /// Leases up to `max` units for `worker_id`. With `wait`, long-polls up to
 /// the server's wait for the first unit; empty if none came up.
-async fn lease_units(s: &AppState, worker_id: &str, max: u32, wait: bool) -> Vec<Lease> {
+/// [`ApiError::UnknownWorker`] for an id this coordinator did not make.
+async fn lease_units(s: &AppState, worker_id: &str, max: u32, wait: bool) -> ApiResult<Vec<Lease>> {
     if max == 0 {
-        return Vec::new();
+        return Ok(Vec::new());
     }
     let asked = Instant::now();
     let deadline = tokio::time::Instant::now() + s.cfg.poll_wait;
@@ -961,14 +964,23 @@ async fn lease_units(s: &AppState, worker_id: &str, max: u32, wait: bool) -> Vec
         let notified = work.notified();
         tokio::pin!(notified);
         notified.as_mut().enable();
-        let leases = sched_starting(s, |sc| sc.lease_many(worker_id, max, Instant::now()));
+        let leases = sched_starting(s, |sc| {
+            sc.knows_worker(worker_id)
+                .then(|| sc.lease_many(worker_id, max, Instant::now()))
+        })
+        .ok_or_else(|| {
+            ApiError::UnknownWorker(format!(
+                "worker `{worker_id}` is not registered with this coordinator \
+                 (another farm, or a data folder of another renderer): register again"
+            ))
+        })?;
         if !leases.is_empty() || !wait {
             let waited = asked.elapsed();
             for l in &leases {
                 s.metrics.lease_latency.observe(waited);
                 tracing::debug!(job = %l.job_id, unit = l.unit, worker = %worker_id, "unit leased");
             }
-            return leases;
+            return Ok(leases);
         }
         tokio::select! {
             _ = &mut notified => continue,
@@ -976,7 +988,7 @@ async fn lease_units(s: &AppState, worker_id: &str, max: u32, wait: bool) -> Vec
             _ = stop.wait_for(|v| *v) => break,
         }
     }
-    Vec::new()
+    Ok(Vec::new())
 }
 
 /// Lease up to `max` work units in one request, each with its own lease
@@ -986,7 +998,9 @@ async fn lease_units(s: &AppState, worker_id: &str, max: u32, wait: bool) -> Vec
     request_body = LeaseBatchRequest,
     responses((status = 200, description = "1..=max units to render", body = LeaseBatch),
               (status = 204, description = "No work right now; ask again"),
-              (status = 400, description = "Malformed body, or max outside 1..=256", body = crate::farm::protocol::ErrorBody)),
+              (status = 400, description = "Malformed body, or max outside 1..=256", body = crate::farm::protocol::ErrorBody),
+              (status = 404, description = "Unknown worker id (`unknown_worker`): register again",
+               body = crate::farm::protocol::ErrorBody)),
     security(("worker_token" = [])))]
 pub async fn lease_batch(
     State(s): State<AppState>,
@@ -999,7 +1013,7 @@ pub async fn lease_batch(
         return Err(ApiError::BadRequest("max must be at least 1".into()));
     }
     check_batch_size(req.max, "max")?;
-    let leases = lease_units(&s, &req.worker_id, req.max, true).await;
+    let leases = lease_units(&s, &req.worker_id, req.max, true).await?;
     if leases.is_empty() {
         return Ok(StatusCode::NO_CONTENT.into_response());
     }
@@ -1355,8 +1369,10 @@ pub async fn submit_results(
     for f in finished {
         let _ = s.persist_finished(f).await;
     }
+    // The results are in; a worker this coordinator does not know gets no
+    // units here and learns why at its next lease request.
     let leases = match &worker_id {
-        Some(w) => lease_units(&s, w, want, false).await,
+        Some(w) => lease_units(&s, w, want, false).await.unwrap_or_default(),
         None => Vec::new(),
     };
     let hint = 32 + results.len() * 96 + leases.len() * LEASE_JSON_BYTES;

@@ -27,6 +27,9 @@ pub enum ApiError {
     NotFound(String),
     #[error("unknown lease")]
     UnknownLease(String),
+    /// A worker id this coordinator did not make: register again.
+    #[error("unknown worker")]
+    UnknownWorker(String),
     #[error("bad result")]
     BadResult(String),
     #[error("conflict")]
@@ -51,7 +54,7 @@ impl ApiError {
             ApiError::Timeout(_) => StatusCode::REQUEST_TIMEOUT,
             ApiError::Unauthorized => StatusCode::UNAUTHORIZED,
             ApiError::NotFound(_) => StatusCode::NOT_FOUND,
-            ApiError::UnknownLease(_) => StatusCode::NOT_FOUND,
+            ApiError::UnknownLease(_) | ApiError::UnknownWorker(_) => StatusCode::NOT_FOUND,
             ApiError::BadResult(_) => StatusCode::UNPROCESSABLE_ENTITY,
             ApiError::Conflict(_) => StatusCode::CONFLICT,
             ApiError::UnsupportedMedia(_) => StatusCode::UNSUPPORTED_MEDIA_TYPE,
@@ -70,6 +73,7 @@ impl ApiError {
             ApiError::Unauthorized => "unauthorized",
             ApiError::NotFound(_) => "not_found",
             ApiError::UnknownLease(_) => "unknown_lease",
+            ApiError::UnknownWorker(_) => "unknown_worker",
             ApiError::BadResult(_) => "bad_result",
             ApiError::Conflict(_) => "conflict",
             ApiError::UnsupportedMedia(_) => "unsupported_media_type",
@@ -86,6 +90,7 @@ impl ApiError {
             | ApiError::Timeout(d)
             | ApiError::NotFound(d)
             | ApiError::UnknownLease(d)
+            | ApiError::UnknownWorker(d)
             | ApiError::BadResult(d)
             | ApiError::Conflict(d)
             | ApiError::UnsupportedMedia(d) => (d.clone(), None),

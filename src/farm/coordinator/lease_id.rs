@@ -96,6 +96,49 @@ pub fn open<'a>(key: &LeaseKey, id: &'a str) -> Option<(&'a str, u32)> {
     (diff == 0).then_some((job_id, unit))
 }
 
+/// Tag of worker id `nonce`: its own domain (a leading 0xff byte, which no
+/// job id has), so no worker tag is a lease tag.
+fn worker_tag(key: &LeaseKey, nonce: &[u8; 8]) -> [u8; 8] {
+    let mut h = blake3::Hasher::new_keyed(key);
+    h.update(&[0xff]);
+    h.update(b"worker");
+    h.update(nonce);
+    let mut out = [0u8; 8];
+    out.copy_from_slice(&h.finalize().as_bytes()[..8]);
+    out
+}
+
+/// A worker id, `w_<nonce, 16 hex><tag, 16 hex>`: the coordinator can tell
+/// its own workers' ids (made under this data folder's key) after a restart
+/// without having kept them, and a worker registered with another farm, or
+/// under another renderer (the key is replaced then, see
+/// [`crate::farm::store::Store::open`]), is told to register again.
+/// The tag tells ids apart; the worker token is what guards the endpoints.
+pub fn mint_worker(key: &LeaseKey, nonce: u64) -> String {
+    let nonce = nonce.to_be_bytes();
+    let mut s = String::with_capacity(2 + 32);
+    s.push_str("w_");
+    push_hex(&mut s, &nonce);
+    push_hex(&mut s, &worker_tag(key, &nonce));
+    s
+}
+
+/// Whether `id` is a worker id [`mint_worker`] made under `key`.
+pub fn is_worker(key: &LeaseKey, id: &str) -> bool {
+    let Some(hex) = id.strip_prefix("w_") else {
+        return false;
+    };
+    if !hex.is_ascii() || hex.len() != 32 {
+        return false;
+    }
+    let (mut nonce, mut got) = ([0u8; 8], [0u8; 8]);
+    if unhex(&hex[..16], &mut nonce).is_none() || unhex(&hex[16..], &mut got).is_none() {
+        return false;
+    }
+    let want = worker_tag(key, &nonce);
+    want.iter().zip(&got).fold(0u8, |d, (a, b)| d | (a ^ b)) == 0
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -159,5 +202,35 @@ mod tests {
         ] {
             assert_eq!(open(&KEY, s), None, "{s}");
         }
+    }
+
+    #[test]
+    fn worker_ids_are_known_under_their_key_only() {
+        let id = mint_worker(&KEY, 3);
+        assert!(is_worker(&KEY, &id), "{id}");
+        assert_eq!(id.len(), 34);
+        assert_ne!(mint_worker(&KEY, 4), id);
+        assert!(!is_worker(&[8; 32], &id), "another key");
+        for i in 0..id.len() {
+            let mut b = id.clone().into_bytes();
+            b[i] = if b[i] == b'0' { b'1' } else { b'0' };
+            let s = String::from_utf8(b).expect("ascii");
+            assert!(!is_worker(&KEY, &s), "{s}");
+        }
+        for s in [
+            "",
+            "w_",
+            "w_nope",
+            &id.to_uppercase(),
+            &format!("{id}0"),
+            &id[..33],
+        ] {
+            assert!(!is_worker(&KEY, s), "{s}");
+        }
+        // Multi-byte characters must not panic at the cut.
+        assert!(!is_worker(
+            &KEY,
+            &format!("w_{}\u{e9}{}", "0".repeat(15), "0".repeat(15))
+        ));
     }
 }

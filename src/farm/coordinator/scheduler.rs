@@ -520,10 +520,19 @@ impl Scheduler {
     }
 
     pub fn register(&mut self, name: String, slots: u32) -> String {
-        let id = new_id("w_");
+        self.nonce = self.nonce.wrapping_add(1);
+        let id = lease_id::mint_worker(&self.lease_key, self.nonce);
         self.workers
             .insert(id.clone(), WorkerEntry::new(name, slots, Instant::now()));
         id
+    }
+
+    /// Whether `id` registered here, or with this data folder's coordinator
+    /// before a restart (its id is made under the lease key). Anything else
+    /// (another farm's id, or one from before the key was replaced for a
+    /// new renderer) must register again.
+    pub fn knows_worker(&self, id: &str) -> bool {
+        self.workers.contains_key(id) || lease_id::is_worker(&self.lease_key, id)
     }
 
     /// The job and unit of lease `id`: from its record while it lives, else
