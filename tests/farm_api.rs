@@ -1625,3 +1625,63 @@ async fn a_worker_registers_again_when_the_coordinator_forgets_it() {
     drop(rx);
     s.stop().await;
 }
+
+/// The image of a running job bigger than one copy band (the coordinator
+/// copies a live film a band of rows at a time, outside its lock) is
+/// exactly the units merged so far: whole frame, a rectangle across a band
+/// edge, and a rectangle bigger than a band.
+#[tokio::test]
+async fn a_running_jobs_image_is_its_merged_units_band_by_band() {
+    let s = Server::start(|_| {}).await;
+    let c = http();
+    let url = &s.url;
+    let o = SettingsOverrides {
+        width: Some(200),
+        height: Some(130),
+        spp: Some(1),
+        tile: Some(64),
+        samples_per_pass: Some(1),
+        ..Default::default()
+    };
+    let j = submit_ok(&c, url, &o, 0).await;
+    let w = register(&c, url).await;
+    let (settings, _) = local_render(SCENE, &o);
+    let mut expected = portalfarm::render::Film::new(200, 130);
+    let mut scene = None;
+    for _ in 0..7 {
+        let l = lease(&c, url, &w.worker_id).await.expect("unit");
+        let sc = match &scene {
+            Some(s) => s,
+            None => scene.insert(scene_for(&c, url, &l.scene_hash).await),
+        };
+        let body = render_unit(sc, &l);
+        expected.merge(&portalfarm::render::TileBuffer::decode(&body, l.rect).expect("tile"));
+        put_result(&c, url, &l.lease_id, body).await;
+    }
+    assert_eq!(settings.width, 200);
+    assert!(!job(&c, url, &j.id).await.state.is_terminal());
+    let id = j.id.as_str();
+    let get = |q: String| {
+        let c = c.clone();
+        async move {
+            let r = c
+                .get(format!("{url}/v1/jobs/{id}/image?format=pfm{q}"))
+                .send()
+                .await
+                .expect("send");
+            assert_eq!(r.status(), 200);
+            r.bytes().await.expect("bytes").to_vec()
+        }
+    };
+    assert_eq!(get(String::new()).await, pfm(&expected), "whole frame");
+    for r in [
+        Rect::new(10, 70, 190, 100),
+        Rect::new(0, 0, 200, 120),
+        Rect::new(199, 0, 200, 130),
+    ] {
+        let q = format!("&x0={}&y0={}&x1={}&y1={}", r.x0, r.y0, r.x1, r.y1);
+        let want = portalfarm::render::output::crop(&expected, r).expect("crop");
+        assert_eq!(get(q).await, pfm(&want), "{r}");
+    }
+    s.stop().await;
+}

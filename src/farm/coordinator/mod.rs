@@ -122,6 +122,21 @@ pub struct Shared {
 
 pub type AppState = Arc<Shared>;
 
+/// Pixels of a live film copied per hold of the scheduler lock (1 MiB).
+const BAND_PIXELS: u32 = 16 * 1024;
+
+/// Copies `band` of `from` (frame coordinates) into `out`, which holds
+/// `rect` of the frame; `band` lies inside both.
+fn copy_rect(from: &Film, band: Rect, rect: Rect, out: &mut Film) {
+    let (fw, ow) = (from.width as usize, out.width as usize);
+    let (x0, x1) = (band.x0 as usize, band.x1 as usize);
+    for y in band.y0..band.y1 {
+        let src = y as usize * fw;
+        let dst = (y - rect.y0) as usize * ow + (band.x0 - rect.x0) as usize;
+        out.pixels[dst..dst + (x1 - x0)].copy_from_slice(&from.pixels[src + x0..src + x1]);
+    }
+}
+
 impl Shared {
     /// The scheduler lock. A panic while holding it cannot leave torn state
     /// worth refusing service over (every mutation is a few field writes),
@@ -264,15 +279,50 @@ impl Shared {
     }
 
     /// The film of a job: live, just finished, or from the store.
-    pub async fn film(&self, id: &str) -> Result<Option<Arc<Film>>, ApiError> {
+    pub async fn film(self: &Arc<Self>, id: &str) -> Result<Option<Arc<Film>>, ApiError> {
         self.film_region(id, None).await
     }
 
-    /// The film of a job, or only the part inside `rect` (cut under the
-    /// lock for a live job, so a small rectangle costs little). `Err` for a
-    /// rectangle outside the frame.
+    /// Copies `rect` of job `id`'s live film into `out` band by band, taking
+    /// the scheduler lock for one band at a time (about [`BAND_PIXELS`]
+    /// pixels, a fraction of a millisecond), so a copy of the biggest frame
+    /// (seconds) never holds the lock that every request and merge needs.
+    /// Units merged during the copy show in the bands copied after them: each
+    /// pixel is some moment's sum, as in any image of a running job. If the
+    /// job ends midway, the rest comes from its final film (a superset of
+    /// what was merged before); `false` if that is gone too (written to the
+    /// store), and the caller starts over from the store.
+    fn copy_live_film(&self, id: &str, rect: Rect, out: &mut Film) -> bool {
+        let rows = (BAND_PIXELS / rect.width().max(1)).max(1);
+        let mut y = rect.y0;
+        while y < rect.y1 {
+            let band = Rect::new(rect.x0, y, rect.x1, (y + rows).min(rect.y1));
+            let s = self.sched();
+            let Some(j) = s.jobs.get(id) else {
+                return false;
+            };
+            if let Some(f) = j.run.as_ref().and_then(|r| r.film.as_ref()) {
+                copy_rect(f, band, rect, out);
+                drop(s);
+                y = band.y1;
+                continue;
+            }
+            let Some(f) = j.final_film.clone() else {
+                return false;
+            };
+            drop(s);
+            copy_rect(&f, Rect::new(rect.x0, y, rect.x1, rect.y1), rect, out);
+            return true;
+        }
+        true
+    }
+
+    /// The film of a job, or only the part inside `rect`: a live job's is
+    /// copied outside the scheduler lock ([`Shared::copy_live_film`]), so a
+    /// small rectangle costs little and a whole frame stalls nobody. `Err`
+    /// for a rectangle outside the frame.
     pub async fn film_region(
-        &self,
+        self: &Arc<Self>,
         id: &str,
         rect: Option<Rect>,
     ) -> Result<Option<Arc<Film>>, ApiError> {
@@ -283,21 +333,26 @@ impl Shared {
                 Some(r) => crop(f, r).map(|c| Some(Arc::new(c))).ok_or_else(outside),
             }
         };
-        let (w, h, live) = {
+        let (w, h, live, has_film) = {
             let s = self.sched();
             let Some(j) = s.jobs.get(id) else {
                 return Ok(None);
             };
-            if let Some(f) = j.run.as_ref().and_then(|r| r.film.as_ref()) {
-                return cut(f);
-            }
             if let Some(f) = &j.final_film {
+                let f = f.clone();
+                drop(s);
                 return match rect {
-                    None => Ok(Some(f.clone())),
-                    Some(_) => cut(f),
+                    None => Ok(Some(f)),
+                    Some(_) => cut(&f),
                 };
             }
-            (j.settings.width, j.settings.height, j.run.is_some())
+            let run = j.run.as_ref();
+            (
+                j.settings.width,
+                j.settings.height,
+                run.is_some(),
+                run.is_some_and(|r| r.film.is_some()),
+            )
         };
         // Refuse a bad rectangle before reading the stored film.
         if let Some(r) = rect
@@ -305,13 +360,32 @@ impl Shared {
         {
             return Err(outside());
         }
+        let whole = rect.unwrap_or(Rect::new(0, 0, w, h));
+        if has_film {
+            let copied = if whole.area() <= BAND_PIXELS as usize {
+                // One band (a dashboard's tile): not worth a thread hop.
+                let mut out = Film::new(whole.width(), whole.height());
+                self.copy_live_film(id, whole, &mut out).then_some(out)
+            } else {
+                let me = self.clone();
+                let id2 = id.to_string();
+                tokio::task::spawn_blocking(move || {
+                    let mut out = Film::new(whole.width(), whole.height());
+                    me.copy_live_film(&id2, whole, &mut out).then_some(out)
+                })
+                .await
+                .map_err(|e| ApiError::Unavailable(e.to_string()))?
+            };
+            return match copied {
+                Some(f) => Ok(Some(Arc::new(f))),
+                // Ended and written meanwhile: from the store.
+                None => Box::pin(self.film_region(id, rect)).await,
+            };
+        }
         // A live job before its first unit has no film and none stored:
         // empty, and only as big as asked for.
         if live {
-            return Ok(Some(Arc::new(match rect {
-                Some(r) => Film::new(r.width(), r.height()),
-                None => Film::new(w, h),
-            })));
+            return Ok(Some(Arc::new(Film::new(whole.width(), whole.height()))));
         }
         let store_bytes = self
             .store
