@@ -1685,3 +1685,59 @@ async fn a_running_jobs_image_is_its_merged_units_band_by_band() {
     }
     s.stop().await;
 }
+
+fn stored_state(db: &std::path::Path, id: &str) -> Option<String> {
+    rusqlite::Connection::open(db)
+        .and_then(|c| c.query_row("SELECT state FROM jobs WHERE id = ?1", [id], |r| r.get(0)))
+        .ok()
+}
+
+/// A job end whose write fails (SQLite itself refuses it here: a trigger
+/// added from outside aborts the update) is not lost: the cancel answers
+/// 503, so does a repeated cancel while the store still refuses, and once
+/// the store takes writes again the reaper's retry lands it, so a restart
+/// finds the job canceled.
+#[tokio::test]
+async fn a_failed_job_end_write_is_retried_until_it_lands() {
+    let s = Server::start(|_| {}).await;
+    let c = http();
+    let j = submit_ok(&c, &s.url, &small(), 0).await;
+    let w = register(&c, &s.url).await;
+    let l = lease(&c, &s.url, &w.worker_id).await.expect("unit");
+    let sc = scene_for(&c, &s.url, &l.scene_hash).await;
+    put_result(&c, &s.url, &l.lease_id, render_unit(&sc, &l)).await;
+    let db = s.dir.path().join("farm.sqlite3");
+    let fault = rusqlite::Connection::open(&db).expect("db");
+    fault
+        .execute_batch(
+            "CREATE TRIGGER refuse_end BEFORE UPDATE OF state ON jobs
+             WHEN NEW.state = 'canceled'
+             BEGIN SELECT RAISE(ABORT, 'injected: disk refuses'); END;",
+        )
+        .expect("trigger");
+    let cancel = || c.delete(format!("{}/v1/jobs/{}", s.url, j.id)).send();
+    err(cancel().await.expect("send"), 503, "unavailable").await;
+    assert_eq!(job(&c, &s.url, &j.id).await.state, JobState::Canceled);
+    err(cancel().await.expect("send"), 503, "unavailable").await;
+    // Past the first back-off (1 s), the reaper's retries fail too.
+    tokio::time::sleep(Duration::from_millis(1500)).await;
+    assert_ne!(stored_state(&db, &j.id).as_deref(), Some("canceled"));
+    fault
+        .execute_batch("DROP TRIGGER refuse_end")
+        .expect("drop trigger");
+    drop(fault);
+    let t0 = std::time::Instant::now();
+    while stored_state(&db, &j.id).as_deref() != Some("canceled") {
+        // Back-off doubles from 1 s: the next retry is at most 4 s away.
+        assert!(
+            t0.elapsed() < Duration::from_secs(20),
+            "the retry never landed"
+        );
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    }
+    let dir = s.stop().await;
+    let s = Server::start_in(dir, |_| {}).await;
+    assert_eq!(job(&c, &s.url, &j.id).await.state, JobState::Canceled);
+    assert!(lease(&c, &s.url, &w.worker_id).await.is_none());
+    s.stop().await;
+}
