@@ -367,6 +367,8 @@ struct LeaseEntry {
     worker_id: Option<String>,
     deadline: Instant,
     issued: Instant,
+    /// Extended by a heartbeat at least once: its worker knew of it.
+    beaten: bool,
 }
 
 #[derive(Debug, Clone)]
@@ -633,6 +635,7 @@ impl Scheduler {
                 worker_id: Some(worker_id.to_string()),
                 deadline,
                 issued: now,
+                beaten: false,
             },
         );
         inc(&self.metrics.units_leased, 1);
@@ -737,7 +740,10 @@ impl Scheduler {
         }
         let deadline = now + lease_dur;
         match self.leases.get_mut(lease_id) {
-            Some(e) => e.deadline = deadline,
+            Some(e) => {
+                e.deadline = deadline;
+                e.beaten = true;
+            }
             None => {
                 self.leases.insert(
                     lease_id.to_string(),
@@ -747,6 +753,7 @@ impl Scheduler {
                         worker_id: None,
                         deadline,
                         issued: now,
+                        beaten: true,
                     },
                 );
             }
@@ -1033,6 +1040,22 @@ impl Scheduler {
         self.finish(id, JobState::Canceled, None)
     }
 
+    /// Whether expired lease `l` never reached its worker: never
+    /// heartbeated, while the worker was heard from half a lease after the
+    /// grant, when a heartbeat for every unit it knows of (each third of a
+    /// lease) was due. An expiry counts as a failure because a unit that
+    /// kills its workers must not loop; a worker that lives on after the
+    /// grant was not killed by this unit, and blaming a lost reply would
+    /// fail good units (three lost replies failed a job) and keep a healthy
+    /// worker off its job.
+    fn orphaned(&self, l: &LeaseEntry) -> bool {
+        !l.beaten
+            && l.worker_id
+                .as_ref()
+                .and_then(|w| self.workers.get(w))
+                .is_some_and(|w| w.last_seen >= l.issued + self.cfg.lease / 2)
+    }
+
     /// Returns the units of expired leases to the queue. Returns jobs failed
     /// by repeated expiry. Costs the deadlines that came due, not every
     /// lease.
@@ -1055,8 +1078,13 @@ impl Scheduler {
         let mut out = Vec::new();
         for id in expired {
             if let Some(l) = self.end_lease(&id) {
-                tracing::info!(lease = %id, job = %l.job_id, unit = l.unit, "lease expired");
                 inc(&self.metrics.units_expired, 1);
+                if self.orphaned(&l) {
+                    tracing::info!(lease = %id, job = %l.job_id, unit = l.unit,
+                        "lease expired unheard while its worker kept calling (the grant was lost on the way): requeued, nobody blamed");
+                    continue;
+                }
+                tracing::info!(lease = %id, job = %l.job_id, unit = l.unit, "lease expired");
                 let w = l.worker_id.as_deref();
                 if let Some(f) =
                     self.count_failure(&l.job_id, l.unit, w, "lease expired (worker lost)")
@@ -1354,6 +1382,39 @@ mod tests {
         assert!(views.iter().all(|v| v.current.is_empty()));
     }
 
+    /// An expired lease whose worker never heartbeated it but went on
+    /// calling (the grant's reply was lost) is requeued without a failure;
+    /// one whose worker fell silent, or that was heartbeated before its
+    /// worker went away, counts as before.
+    #[test]
+    fn a_lost_grant_blames_nobody() {
+        let t0 = Instant::now();
+        let lease = Duration::from_secs(30);
+        let mut s = sched(lease);
+        let j = job(&s, "j", 0, 16, 4);
+        s.add_job(j);
+        let lost = s.lease("alive", t0).expect("unit 0").lease_id;
+        let silent = s.lease("silent", t0).expect("unit 1").lease_id;
+        let known = s.lease("beat-then-gone", t0).expect("unit 2").lease_id;
+        assert!(!s.heartbeat(&known, t0 + lease / 3).expect("ours").cancel);
+        // "alive" asks for work again, past the time a heartbeat was due.
+        let other = s.lease("alive", t0 + lease / 2).expect("unit 3");
+        assert!(
+            !s.heartbeat(&other.lease_id, t0 + lease)
+                .expect("ours")
+                .cancel
+        );
+        s.reap(t0 + lease + lease / 3 + Duration::from_millis(1));
+        assert_eq!(s.live_leases(), 1, "three expired, `other` lives");
+        assert_eq!(s.metrics.units_expired.load(Ordering::Relaxed), 3);
+        let run = s.jobs["j"].run.as_ref().expect("running");
+        let f = |u: usize, w: &str| (run.units[u].failures, run.worker_failures.get(w).copied());
+        assert_eq!(f(0, "alive"), (0, None), "the lost grant: nobody blamed");
+        assert_eq!(f(1, "silent"), (1, Some(1)));
+        assert_eq!(f(2, "beat-then-gone"), (1, Some(1)));
+        let _ = (lost, silent);
+    }
+
     #[test]
     fn ended_leases_leave_no_record_and_their_ids_still_find_their_unit() {
         let t0 = Instant::now();
@@ -1363,7 +1424,9 @@ mod tests {
         s.add_job(j);
         let done = s.lease("w", t0).expect("unit 0").lease_id;
         let held = s.lease("w", t0).expect("unit 1").lease_id;
-        let lapsed = s.lease("w", t0).expect("unit 2").lease_id;
+        // Its worker is never heard from again (heard from, it would not
+        // be blamed: see `a_lost_grant_blames_nobody`).
+        let lapsed = s.lease("gone", t0).expect("unit 2").lease_id;
         let (job_id, unit, tile) = tile_for(&s, &done);
         assert!(matches!(
             s.merge(&done, &job_id, unit, &tile),
@@ -1399,7 +1462,10 @@ mod tests {
         assert_eq!(s.live_leases(), 1);
         let failures = |s: &Scheduler| {
             let run = s.jobs["j"].run.as_ref().expect("running");
-            (run.units[2].failures, run.worker_failures.get("w").copied())
+            (
+                run.units[2].failures,
+                run.worker_failures.get("gone").copied(),
+            )
         };
         assert_eq!(failures(&s), (1, Some(1)));
         // The lapsed lease's heartbeat takes its open unit back ...
