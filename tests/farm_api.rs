@@ -1418,16 +1418,7 @@ async fn transient_scene_fetch_errors_fail_no_unit() {
             let _ = rx2.changed().await;
         },
     ));
-    let t0 = std::time::Instant::now();
-    loop {
-        let now = job(&c, &s.url, &j.id).await;
-        if now.state.is_terminal() {
-            assert_eq!(now.state, JobState::Completed, "{now:?}");
-            break;
-        }
-        assert!(t0.elapsed() < Duration::from_secs(60), "{now:?}");
-        tokio::time::sleep(Duration::from_millis(50)).await;
-    }
+    wait_completed(&c, &s.url, &j.id).await;
     assert_eq!(failed.load(std::sync::atomic::Ordering::SeqCst), 6);
     let metrics = c
         .get(format!("{}/metrics", s.url))
