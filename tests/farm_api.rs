@@ -1618,9 +1618,9 @@ async fn a_worker_registers_again_when_the_coordinator_forgets_it() {
 }
 
 /// The image of a running job bigger than one copy band (the coordinator
-/// copies a live film a band of rows at a time, outside its lock) is
-/// exactly the units merged so far: whole frame, a rectangle across a band
-/// edge, and a rectangle bigger than a band.
+/// copies a live film a band of rows at a time, 16 384 pixels, outside its
+/// lock) is exactly the units merged so far: the whole frame (two bands),
+/// rectangles of two bands (one inset from every edge) and of one.
 #[tokio::test]
 async fn a_running_jobs_image_is_its_merged_units_band_by_band() {
     let s = Server::start(|_| {}).await;
@@ -1666,8 +1666,9 @@ async fn a_running_jobs_image_is_its_merged_units_band_by_band() {
     };
     assert_eq!(get(String::new()).await, pfm(&expected), "whole frame");
     for r in [
-        Rect::new(10, 70, 190, 100),
+        Rect::new(10, 5, 190, 125),
         Rect::new(0, 0, 200, 120),
+        Rect::new(10, 70, 190, 100),
         Rect::new(199, 0, 200, 130),
     ] {
         let q = format!("&x0={}&y0={}&x1={}&y1={}", r.x0, r.y0, r.x1, r.y1);

@@ -657,5 +657,19 @@ mod tests {
         drop(store);
         let store = Store::open(dir.path(), "r2").expect("reopen");
         assert_eq!(store.lease_key(), key2);
+        // A folder from before renderer ids (the first upgrade): no
+        // renderer recorded counts as another one.
+        store
+            .write(vec![unit("running", 0)])
+            .await
+            .expect("a unit of r2");
+        store
+            .with_read(|c| c.execute("DELETE FROM meta WHERE key = 'renderer'", []))
+            .expect("forget the renderer");
+        store.close();
+        drop(store);
+        let store = Store::open(dir.path(), "r2").expect("unrecorded renderer");
+        assert_eq!(unit_rows(&store), 0, "units of an unknown renderer");
+        assert_ne!(store.lease_key(), key2);
     }
 }

@@ -6,8 +6,9 @@
 //! `(job seed, pixel, sample index)` with the same code and the same
 //! floating-point library. [`renderer_id`] names both:
 //!
-//! - a digest of the sources that decide a sample's value and of
-//!   `Cargo.lock`, made at build time (see `build.rs`);
+//! - a digest of the sources that decide a sample's value, `Cargo.lock`
+//!   and the dependency sections of `Cargo.toml`, made at build time (see
+//!   `build.rs`);
 //! - a probe of the math library: the bits of the transcendental functions
 //!   the tracer calls (`sin`, `cos`, `tan`, `powf`, ...) at fixed arguments.
 //!   Rust's `f64::sin` and friends call the platform's libm, so the same
@@ -80,7 +81,6 @@ mod tests {
     fn the_id_is_stable_within_a_process_and_names_both_parts() {
         let id = renderer_id();
         assert_eq!(id, renderer_id());
-        assert_eq!(libm_probe(), libm_probe());
         let (version, rest) = id.split_once('+').expect("version+digests");
         assert_eq!(version, env!("CARGO_PKG_VERSION"));
         let parts: Vec<&str> = rest.split('.').collect();

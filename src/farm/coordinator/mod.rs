@@ -285,8 +285,9 @@ impl Shared {
 
     /// Copies `rect` of job `id`'s live film into `out` band by band, taking
     /// the scheduler lock for one band at a time (about [`BAND_PIXELS`]
-    /// pixels, a fraction of a millisecond), so a copy of the biggest frame
-    /// (seconds) never holds the lock that every request and merge needs.
+    /// pixels, a fraction of a millisecond) and pausing between bands, so a
+    /// copy of the biggest frame (seconds) never holds the lock that every
+    /// request and merge needs.
     /// Units merged during the copy show in the bands copied after them: each
     /// pixel is some moment's sum, as in any image of a running job. If the
     /// job ends midway, the rest comes from its final film (a superset of
@@ -305,6 +306,15 @@ impl Shared {
                 copy_rect(f, band, rect, out);
                 drop(s);
                 y = band.y1;
+                if y < rect.y1 {
+                    // std's mutex is not fair: relocked at once, the copier
+                    // wins it again before a woken waiter runs (a copy of
+                    // 512 MB kept others waiting 135-265 ms in a test of
+                    // this loop; yield_now did not help). A sleep of any
+                    // length lets them in: worst wait 0.56-0.84 ms, the
+                    // copy 5-15 % slower.
+                    std::thread::sleep(Duration::from_micros(1));
+                }
                 continue;
             }
             let Some(f) = j.final_film.clone() else {
