@@ -65,7 +65,7 @@ step "hadolint $("$hadolint" --version | head -n1)"
 "$hadolint" --failure-threshold style docker/Dockerfile || fail "hadolint docker/Dockerfile"
 
 step "shellcheck"
-"$shellcheck" docker/healthcheck.sh .ci/deploy-checks.sh || fail "shellcheck"
+"$shellcheck" docker/healthcheck.sh .ci/deploy-checks.sh benches/image_stall.sh || fail "shellcheck"
 
 # --- Compose -----------------------------------------------------------------
 tmp=$(mktemp -d)
