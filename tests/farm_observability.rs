@@ -186,6 +186,12 @@ async fn workers_metrics_and_image_rectangles_after_a_job() {
     assert!(metric(&text, "portalfarm_rays_total") >= done.progress.samples_total as f64);
     assert_eq!(metric(&text, "portalfarm_workers{state=\"idle\"}"), 1.0);
     assert_eq!(metric(&text, "portalfarm_database_up"), 1.0);
+    let info = format!(
+        "portalfarm_build_info{{version=\"{}\",renderer=\"{}\"}}",
+        env!("CARGO_PKG_VERSION"),
+        portalfarm::render::version::renderer_id()
+    );
+    assert_eq!(metric(&text, &info), 1.0);
     assert_eq!(metric(&text, "portalfarm_unit_render_seconds_count"), units);
     assert!(metric(&text, "portalfarm_lease_latency_seconds_count") >= units);
     // One durable write per result batch (and per job record), not per unit.

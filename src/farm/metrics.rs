@@ -137,6 +137,16 @@ impl Metrics {
     /// The Prometheus text exposition.
     pub fn render(&self, g: &Gauges, db_ok: bool, db_write: &Histogram) -> String {
         let mut out = String::new();
+        // Which renderer this farm's samples come from (render::version):
+        // after an upgrade, a dashboard shows every coordinator's at once.
+        let _ = writeln!(
+            out,
+            "# HELP portalfarm_build_info The coordinator's version and renderer id; workers must share the renderer.\n\
+             # TYPE portalfarm_build_info gauge\n\
+             portalfarm_build_info{{version=\"{}\",renderer=\"{}\"}} 1",
+            env!("CARGO_PKG_VERSION"),
+            crate::render::version::renderer_id()
+        );
         let gauge_family = |out: &mut String, name: &str, help: &str, rows: &[(&str, u64)]| {
             let _ = writeln!(out, "# HELP {name} {help}");
             let _ = writeln!(out, "# TYPE {name} gauge");
