@@ -1530,16 +1530,8 @@ async fn workers_of_another_renderer_are_refused() {
 }
 
 async fn wait_completed(c: &reqwest::Client, url: &str, id: &str) {
-    let t0 = std::time::Instant::now();
-    loop {
-        let now = job(c, url, id).await;
-        if now.state.is_terminal() {
-            assert_eq!(now.state, JobState::Completed, "{now:?}");
-            return;
-        }
-        assert!(t0.elapsed() < Duration::from_secs(60), "{now:?}");
-        tokio::time::sleep(Duration::from_millis(50)).await;
-    }
+    let end = farm_support::wait_ended(c, url, id).await;
+    assert_eq!(end.state, JobState::Completed, "{end:?}");
 }
 
 /// A coordinator restarted on a data folder written by another renderer

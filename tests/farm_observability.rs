@@ -5,28 +5,10 @@ mod farm_support;
 
 use std::time::Duration;
 
-use farm_support::{SCENE, Server, http, image_pfm, small};
+use farm_support::{SCENE, Server, http, image_pfm, small, wait_ended};
 use portalfarm::farm::protocol::{ErrorBody, Job, JobState, SceneList, WorkerList, WorkerState};
 use portalfarm::farm::worker::{self, WorkerConfig};
 use serde_json::json;
-
-async fn wait_done(c: &reqwest::Client, url: &str, id: &str) -> Job {
-    for _ in 0..600 {
-        let j: Job = c
-            .get(format!("{url}/v1/jobs/{id}"))
-            .send()
-            .await
-            .expect("send")
-            .json()
-            .await
-            .expect("job");
-        if j.state.is_terminal() {
-            return j;
-        }
-        tokio::time::sleep(Duration::from_millis(50)).await;
-    }
-    panic!("job {id} did not finish");
-}
 
 fn spawn_worker(url: &str, token: Option<&str>) -> tokio::sync::oneshot::Sender<()> {
     let (tx, rx) = tokio::sync::oneshot::channel::<()>();
@@ -131,7 +113,7 @@ async fn workers_metrics_and_image_rectangles_after_a_job() {
         .expect("send");
     assert_eq!(r.status(), 201);
     let job: Job = r.json().await.expect("job");
-    let done = wait_done(&c, url, &job.id).await;
+    let done = wait_ended(&c, url, &job.id).await;
     assert_eq!(done.state, JobState::Completed);
     assert_eq!(done.workers.len(), 1, "{:?}", done.workers);
     assert_eq!(done.workers[0].name, "obs-worker");

@@ -11,7 +11,7 @@ use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
 use portalfarm::farm::coordinator::{self, CoordinatorConfig};
-use portalfarm::farm::protocol::{Lease, Registered};
+use portalfarm::farm::protocol::{Job, Lease, Registered};
 use portalfarm::render::output::{ImageFormat, encode};
 use portalfarm::render::{Film, RenderSettings, SettingsOverrides, render_frame, render_tile};
 use portalfarm::scene::Scene;
@@ -275,6 +275,26 @@ pub async fn image_pfm(c: &reqwest::Client, url: &str, id: &str) -> Vec<u8> {
         .await
         .expect("bytes")
         .to_vec()
+}
+
+/// Polls job `id` until it ends (60 s at most: a guard against a hang) and
+/// returns it.
+pub async fn wait_ended(c: &reqwest::Client, url: &str, id: &str) -> Job {
+    for _ in 0..1200 {
+        let j: Job = c
+            .get(format!("{url}/v1/jobs/{id}"))
+            .send()
+            .await
+            .expect("send")
+            .json()
+            .await
+            .expect("job");
+        if j.state.is_terminal() {
+            return j;
+        }
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+    panic!("job {id} did not finish");
 }
 
 // ------------------------------------------------ the worker protocol by hand
