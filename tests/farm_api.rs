@@ -1457,7 +1457,7 @@ async fn workers_of_another_renderer_are_refused() {
             .send()
     };
     for body in [
-        json!({"name": "old", "slots": 1, "renderer": "0.0.1+src.0000000000000000.libm.00000000"}),
+        json!({"name": "old", "slots": 1, "renderer": "0.0.1+src.0000000000000000"}),
         json!({"name": "unnamed", "slots": 1}),
     ] {
         let r = reg(body.clone()).await.expect("send");
@@ -1485,7 +1485,7 @@ async fn workers_of_another_renderer_are_refused() {
             let (client, upstream) = (client.clone(), upstream.clone());
             async move {
                 let mut v: serde_json::Value = serde_json::from_slice(&body).expect("json");
-                v["renderer"] = json!("0.0.1+src.ffffffffffffffff.libm.ffffffff");
+                v["renderer"] = json!("0.0.1+src.ffffffffffffffff");
                 let r = client
                     .post(format!("{upstream}/v1/worker/register"))
                     .json(&v)
@@ -1584,7 +1584,7 @@ async fn a_worker_registers_again_when_the_coordinator_forgets_it() {
     // As another build would leave it.
     let db = rusqlite::Connection::open(dir.path().join("farm.sqlite3")).expect("db");
     db.execute(
-        "UPDATE meta SET value = CAST('0.0.1+src.0000000000000000.libm.00000000' AS BLOB) \
+        "UPDATE meta SET value = CAST('0.0.1+src.0000000000000000' AS BLOB) \
          WHERE key = 'renderer'",
         [],
     )

@@ -8,6 +8,10 @@
 //! - [`bvh`]: a SAH bounding-volume hierarchy over finite primitives.
 //! - [`portal`]: the portal frame, ray-portal hit, and the teleport transform.
 
+// Samples must be the same bits on every CPU and C library: no platform
+// libm here (clippy.toml).
+#![warn(clippy::disallowed_methods)]
+
 pub mod bvh;
 pub mod portal;
 pub mod ray;

@@ -43,9 +43,9 @@ pub struct PortalHit {
 /// The closed-form frame of DESIGN.md section 1: columns of
 /// `Rz(theta) Ry(phi) Rz(rho)` (baseline, tangent, normal).
 pub fn frame(theta: f64, phi: f64, rho: f64) -> (DVec3, DVec3, DVec3) {
-    let (st, ct) = theta.sin_cos();
-    let (sp, cp) = phi.sin_cos();
-    let (sr, cr) = rho.sin_cos();
+    let (st, ct) = libm::sincos(theta);
+    let (sp, cp) = libm::sincos(phi);
+    let (sr, cr) = libm::sincos(rho);
     let n = DVec3::new(sp * ct, sp * st, cp);
     let b = DVec3::new(cp * ct, cp * st, -sp) * cr + DVec3::new(-st, ct, 0.0) * sr;
     let t = n.cross(b);
@@ -241,7 +241,8 @@ mod tests {
             let a = k as f64 / 4096.0 * std::f64::consts::TAU;
             // Exactly at the rim, and one part in 1e12 either side.
             for s in [1.0 - 1e-12, 1.0, 1.0 + 1e-12] {
-                let target = p.point(s * a.cos(), s * a.sin());
+                let (sa, ca) = libm::sincos(a);
+                let target = p.point(s * ca, s * sa);
                 let ray = Ray::new(eye, (target - eye).normalize());
                 match p.intersect(&ray, f64::INFINITY) {
                     Some(h) => {
@@ -275,7 +276,7 @@ mod tests {
             let e = if k == 1999 {
                 0.0
             } else {
-                10f64.powf(-(k as f64) * 0.15)
+                libm::pow(10.0, -(k as f64) * 0.15)
             };
             let d = (p.b - p.n * e).normalize();
             let ray = Ray::new(p.center + p.n * e * 0.5 - p.b * 0.25, d);

@@ -120,7 +120,8 @@ impl Sphere {
         let z = 1.0 - 2.0 * u[0];
         let r = (1.0 - z * z).max(0.0).sqrt();
         let phi = 2.0 * std::f64::consts::PI * u[1];
-        let n = DVec3::new(r * phi.cos(), r * phi.sin(), z);
+        let (s, c) = libm::sincos(phi);
+        let n = DVec3::new(r * c, r * s, z);
         (self.center + n * self.radius, n)
     }
 }
@@ -340,7 +341,8 @@ pub fn concentric_disc(u: [f64; 2]) -> (f64, f64) {
             std::f64::consts::FRAC_PI_2 - std::f64::consts::FRAC_PI_4 * (a / b),
         )
     };
-    (r * theta.cos(), r * theta.sin())
+    let (s, c) = libm::sincos(theta);
+    (r * c, r * s)
 }
 
 #[cfg(test)]

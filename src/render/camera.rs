@@ -40,7 +40,7 @@ impl Camera {
         let forward = (target - eye).try_normalize()?;
         let right = forward.cross(up).try_normalize()?;
         let up = right.cross(forward);
-        let tan_half = (vfov_deg.to_radians() * 0.5).tan();
+        let tan_half = libm::tan(vfov_deg.to_radians() * 0.5);
         if !(tan_half > 0.0 && tan_half.is_finite()) {
             return None;
         }

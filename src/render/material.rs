@@ -43,6 +43,21 @@ pub fn reflect(wo: DVec3, n: DVec3) -> DVec3 {
     2.0 * wo.dot(n) * n - wo
 }
 
+/// `c^e` of a Phong lobe (`c` in `[0, 1]`, `e >= 0`) as `2^(e log2 c)`,
+/// from the pure-Rust libm like every transcendental of a sample. Its
+/// relative error is about `|e log2 c|` ulps (below 1e-12 wherever the lobe
+/// is not negligible), and it takes half the time of `libm::pow`, whose
+/// last-ulp accuracy a lobe does not need (30 against 68 ns a call here;
+/// glibc's `pow` takes 21 but rounds otherwise on CPUs without FMA).
+#[inline]
+fn lobe_pow(c: f64, e: f64) -> f64 {
+    if e == 0.0 {
+        // 0^0 = 1 (and 0 * log2 0 would be NaN).
+        return 1.0;
+    }
+    libm::exp2(e * libm::log2(c))
+}
+
 /// Builds an orthonormal frame around `a` and returns `x s + y t + z a`.
 #[inline]
 fn around(a: DVec3, x: f64, y: f64, z: f64) -> DVec3 {
@@ -51,11 +66,10 @@ fn around(a: DVec3, x: f64, y: f64, z: f64) -> DVec3 {
 }
 
 /// `(sin 2 pi u, cos 2 pi u)` for `u` in `[0, 1)`, within a few ulps and
-/// without libm: `4u` splits exactly into a quadrant and a remainder in
-/// `[-1/2, 1/2]`, whose angle (at most pi/4) takes Taylor series to the
-/// 15th and 16th powers (the next terms are below 1e-16). Several times
-/// cheaper than `sin_cos`, and the same on every CPU (glibc picks an FMA
-/// variant at run time).
+/// without a libm call: `4u` splits exactly into a quadrant and a
+/// remainder in `[-1/2, 1/2]`, whose angle (at most pi/4) takes Taylor
+/// series to the 15th and 16th powers (the next terms are below 1e-16).
+/// Several times cheaper than `libm::sincos` on the hottest sampling path.
 #[inline]
 pub fn sin_cos_2pi(u: f64) -> (f64, f64) {
     let v = 4.0 * u;
@@ -128,7 +142,7 @@ impl Material {
                 if c <= 0.0 {
                     DVec3::ZERO
                 } else {
-                    tint * ((exponent + 2.0) / (2.0 * PI) * c.powf(exponent))
+                    tint * ((exponent + 2.0) / (2.0 * PI) * lobe_pow(c, exponent))
                 }
             }
             Material::Mirror { .. } | Material::Emissive { .. } => DVec3::ZERO,
@@ -149,7 +163,7 @@ impl Material {
                 if c <= 0.0 {
                     0.0
                 } else {
-                    (exponent + 1.0) / (2.0 * PI) * c.powf(exponent)
+                    (exponent + 1.0) / (2.0 * PI) * lobe_pow(c, exponent)
                 }
             }
             Material::Mirror { .. } | Material::Emissive { .. } => 0.0,
@@ -182,7 +196,7 @@ impl Material {
             }),
             Material::Glossy { tint, exponent } => {
                 let r = reflect(wo, n);
-                let cos_a = u[0].powf(1.0 / (exponent + 1.0));
+                let cos_a = lobe_pow(u[0], 1.0 / (exponent + 1.0));
                 let sin_a = (1.0 - cos_a * cos_a).max(0.0).sqrt();
                 let (sin_phi, cos_phi) = sin_cos_2pi(u[1]);
                 let wi = around(r, sin_a * cos_phi, sin_a * sin_phi, cos_a);
@@ -190,7 +204,11 @@ impl Material {
                 if cos_i <= 0.0 {
                     return None;
                 }
-                let pdf = (exponent + 1.0) / (2.0 * PI) * cos_a.powf(exponent);
+                if cos_a <= 0.0 {
+                    return None;
+                }
+                // cos_a^e = u / cos_a, since cos_a^(e + 1) = u: no second power.
+                let pdf = (exponent + 1.0) / (2.0 * PI) * (u[0] / cos_a);
                 if pdf <= 0.0 {
                     return None;
                 }
@@ -223,13 +241,36 @@ mod tests {
                     continue;
                 }
                 let (s, c) = sin_cos_2pi(u);
-                let (ws, wc) = (2.0 * PI * u).sin_cos();
+                let (ws, wc) = libm::sincos(2.0 * PI * u);
                 worst = worst.max((s - ws).abs()).max((c - wc).abs());
                 assert!((s * s + c * c - 1.0).abs() < 1e-15, "u {u}");
             }
         }
         // libm's own argument 2 pi u is rounded (about 1e-16 at 2 pi).
         assert!(worst < 2e-15, "worst {worst:e}");
+    }
+
+    #[test]
+    fn lobe_pow_is_pow_within_its_error_bound() {
+        assert_eq!(lobe_pow(0.0, 0.0), 1.0);
+        assert_eq!(lobe_pow(0.0, 3.5), 0.0);
+        assert_eq!(lobe_pow(1.0, 1e4), 1.0);
+        assert_eq!(lobe_pow(0.3, 1.0), 0.3);
+        for i in 1..=2000u32 {
+            let c = f64::from(i) / 2000.0;
+            for e in [0.0, 1e-3, 0.5, 1.0 / 3.0, 2.0, 20.22, 100.0, 1998.0, 1e4] {
+                let want = libm::pow(c, e);
+                let got = lobe_pow(c, e);
+                // The rounding of e log2 c (|y| ulps of 2^y, times ln 2),
+                // plus a few ulps for log2 and exp2 themselves.
+                let y = e * libm::log2(c);
+                let bound = (y.abs() * std::f64::consts::LN_2 + 4.0) * f64::EPSILON;
+                assert!(
+                    (got - want).abs() <= bound * want,
+                    "{c}^{e}: {got} vs {want}"
+                );
+            }
+        }
     }
 
     #[test]

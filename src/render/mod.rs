@@ -7,8 +7,12 @@
 //! - [`film`]: tile buffers and the frame they merge into.
 //! - [`tile`]: the tile loop (one integrator call per pixel sample) and the
 //!   local frame renderer. [`output`]: PNG, PFM and EXR.
-//! - [`version`]: the renderer's identity (sources and math library), which
+//! - [`version`]: the renderer's identity (a digest of the sample-deciding sources), which
 //!   every process of a farm must share.
+
+// Samples must be the same bits on every CPU and C library: no platform
+// libm here (clippy.toml).
+#![warn(clippy::disallowed_methods)]
 
 pub mod camera;
 pub mod film;

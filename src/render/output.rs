@@ -100,7 +100,7 @@ mod fallback {
         let v = if c <= 0.003_130_8 {
             12.92 * c
         } else {
-            1.055 * c.powf(1.0 / 2.4) - 0.055
+            1.055 * libm::powf(c, 1.0 / 2.4) - 0.055
         };
         (v * 255.0).round() as u8
     }

@@ -3,74 +3,32 @@
 //!
 //! DESIGN section 3 promises that a farm's image equals a local render with
 //! the same settings. That holds only if every worker computes each sample
-//! `(job seed, pixel, sample index)` with the same code and the same
-//! floating-point library. [`renderer_id`] names both:
+//! `(job seed, pixel, sample index)` with the same code. [`renderer_id`]
+//! names a digest of the sources that decide a sample's value, `Cargo.lock`
+//! and the dependency sections of `Cargo.toml`, made at build time (see
+//! `build.rs`).
 //!
-//! - a digest of the sources that decide a sample's value, `Cargo.lock`
-//!   and the dependency sections of `Cargo.toml`, made at build time (see
-//!   `build.rs`);
-//! - a probe of the math library: the bits of the transcendental functions
-//!   the tracer calls (`sin`, `cos`, `tan`, `powf`, ...) at fixed arguments.
-//!   Rust's `f64::sin` and friends call the platform's libm, so the same
-//!   source built against another C library (another glibc, musl) can give
-//!   other bits. A probe cannot prove two libraries equal everywhere; it
-//!   does tell different implementations apart in practice.
+//! The platform is not part of it, because nothing platform-dependent
+//! decides a sample: the transcendental functions of the sample path come
+//! from the pure-Rust `libm` crate (clippy's `disallowed_methods` keeps
+//! `f64::sin` and friends out of `geometry`, `render` and `scene`), and the
+//! rest is IEEE 754 arithmetic, which Rust never contracts into FMA. So
+//! one source gives one id, and the same samples, on any CPU, C library or
+//! OS. (The platform's libm would not: glibc picks FMA variants at run
+//! time, so one binary rounds `sin` otherwise on a CPU without FMA.)
 //!
 //! The coordinator refuses workers whose id differs from its own, and its
 //! store drops the completed units of unfinished jobs when it restarts with
 //! another id (they would be merged with samples of another renderer).
 
-use std::sync::OnceLock;
-
-/// Digest of the sample-deciding sources (build time).
-const SAMPLE_SOURCES: &str = env!("PORTALFARM_SAMPLE_SOURCES");
-
-/// `<crate version>+src.<16 hex>.libm.<8 hex>`, the same for every process
-/// of one build on one C library.
+/// `<crate version>+src.<16 hex>` (the digest, made by `build.rs`), the
+/// same for every process built from one source tree.
 pub fn renderer_id() -> &'static str {
-    static ID: OnceLock<String> = OnceLock::new();
-    ID.get_or_init(|| {
-        format!(
-            "{}+src.{SAMPLE_SOURCES}.libm.{:08x}",
-            env!("CARGO_PKG_VERSION"),
-            libm_probe()
-        )
-    })
-}
-
-/// A digest of libm results over arguments spread across the ranges the
-/// tracer uses (angles in a few turns, cosines in [-1, 1], exponents of
-/// glossy lobes and of the power heuristic). `black_box` keeps the compiler
-/// from folding the calls at build time with its own math.
-fn libm_probe() -> u32 {
-    use std::hint::black_box;
-    let mut h: u64 = 0xcbf2_9ce4_8422_2325;
-    let mut mix = |v: f64| {
-        for b in v.to_bits().to_le_bytes() {
-            h ^= u64::from(b);
-            h = h.wrapping_mul(0x0000_0100_0000_01b3);
-        }
-    };
-    for i in 0..256u32 {
-        // Irrational steps, so the arguments are not round numbers where
-        // every library happens to be exact.
-        let t = black_box(f64::from(i) * 0.618_033_988_749_894_9 + 1e-3);
-        let angle = t * std::f64::consts::TAU / 16.0;
-        let c = (t / 160.0).fract() * 2.0 - 1.0;
-        mix(angle.sin());
-        mix(angle.cos());
-        let (s, co) = (angle * 3.7).sin_cos();
-        mix(s);
-        mix(co);
-        mix((angle * 0.24).tan());
-        mix(c.acos());
-        mix(c.atan2(t.fract() - 0.5));
-        mix((t.fract() + 1e-3).powf(1.0 / (1.0 + t)));
-        mix((c.abs() + 1e-3).powf(t * 40.0 + 1.0));
-        mix((c * 4.0).exp());
-        mix((t + 1e-3).ln());
-    }
-    (h ^ (h >> 32)) as u32
+    concat!(
+        env!("CARGO_PKG_VERSION"),
+        "+src.",
+        env!("PORTALFARM_SAMPLE_SOURCES")
+    )
 }
 
 #[cfg(test)]
@@ -78,21 +36,12 @@ mod tests {
     use super::*;
 
     #[test]
-    fn the_id_is_stable_within_a_process_and_names_both_parts() {
+    fn the_id_names_the_version_and_the_source_digest() {
         let id = renderer_id();
-        assert_eq!(id, renderer_id());
-        let (version, rest) = id.split_once('+').expect("version+digests");
+        let (version, digest) = id.split_once("+src.").expect("version+src.digest");
         assert_eq!(version, env!("CARGO_PKG_VERSION"));
-        let parts: Vec<&str> = rest.split('.').collect();
-        assert_eq!(parts.len(), 4, "{id}");
-        assert_eq!((parts[0], parts[2]), ("src", "libm"));
-        assert_eq!(parts[1].len(), 16);
-        assert_eq!(parts[3].len(), 8);
-        assert!(
-            parts[1]
-                .chars()
-                .chain(parts[3].chars())
-                .all(|c| c.is_ascii_hexdigit())
-        );
+        assert_eq!(digest, env!("PORTALFARM_SAMPLE_SOURCES"));
+        assert_eq!(digest.len(), 16, "{id}");
+        assert!(digest.chars().all(|c| c.is_ascii_hexdigit()), "{id}");
     }
 }

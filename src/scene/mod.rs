@@ -7,6 +7,10 @@
 //! - [`write`]: the description back as `.obj`-extended text.
 //! - [`build`]: turns a valid description into a traceable [`Scene`].
 
+// Samples must be the same bits on every CPU and C library: no platform
+// libm here (clippy.toml).
+#![warn(clippy::disallowed_methods)]
+
 pub mod build;
 pub mod model;
 pub mod parse;
