@@ -121,4 +121,28 @@ fn debug_pixel_prints_one_sample() {
         out.starts_with("pixel (20, 15) sample 0: radiance"),
         "{out}"
     );
+    // The exact bits of the three channels, equal to the rounded values.
+    let (rounded, bits) = out.split_once("\nbits ").expect("a bits line");
+    let rounded: Vec<f64> = rounded
+        .split("radiance ")
+        .nth(1)
+        .and_then(|r| r.split(',').next())
+        .expect("radiance values")
+        .split_whitespace()
+        .map(|v| v.parse().expect("a number"))
+        .collect();
+    let (bits, renderer) = bits.split_once(", renderer ").expect("renderer");
+    let exact: Vec<f64> = bits
+        .split_whitespace()
+        .map(|b| f64::from_bits(u64::from_str_radix(b, 16).expect("hex bits")))
+        .collect();
+    assert_eq!(exact.len(), 3, "{out}");
+    for (e, r) in exact.iter().zip(&rounded) {
+        assert!((e - r).abs() <= 5e-10 * e.abs().max(1.0), "{out}");
+    }
+    let version = portalfarm().arg("--version").output().expect("run");
+    assert_eq!(
+        String::from_utf8_lossy(&version.stdout).trim(),
+        format!("portalfarm {}", renderer.trim())
+    );
 }

@@ -205,9 +205,19 @@ fn render(args: RenderArgs) -> Result<(), Box<dyn Error>> {
         }
         let ctx = Context::new(&scene, &settings);
         let (l, stats) = render_sample(&ctx, x, y, s);
+        // The bits and the renderer too: two hosts that print the same
+        // renderer must print the same bits (DESIGN section 3).
         println!(
-            "pixel ({x}, {y}) sample {s}: radiance {:.9} {:.9} {:.9}, {} rays",
-            l.x, l.y, l.z, stats.rays
+            "pixel ({x}, {y}) sample {s}: radiance {:.9} {:.9} {:.9}, {} rays\n\
+             bits {:016x} {:016x} {:016x}, renderer {}",
+            l.x,
+            l.y,
+            l.z,
+            stats.rays,
+            l.x.to_bits(),
+            l.y.to_bits(),
+            l.z.to_bits(),
+            crate::render::version::renderer_id()
         );
         return Ok(());
     }
