@@ -42,7 +42,9 @@
 //! `FARM_BENCH_SIZE`/`FARM_BENCH_SPP` (overhead job, default 512 / 64),
 //! `FARM_BENCH_ROUNDS` (overhead: alternating local/farm rounds, default 3),
 //! `FARM_BENCH_SCENE` (default scenes/spheres.obj),
-//! `FARM_BENCH_ONLY` (`throughput` or `overhead`: run one of the two).
+//! `FARM_BENCH_ONLY` (`throughput` or `overhead`: run one of the two),
+//! `FARM_BENCH_DURABILITY` (`power`: an fsync per commit, see
+//! `--durability`; default `process`).
 
 use std::time::{Duration, Instant};
 
@@ -52,6 +54,7 @@ use portalfarm::farm::protocol::{
     BatchItemStatus, LeaseBatchRequest, RESULT_BATCH_MEDIA_TYPE, RegisterWorker, Registered,
     SampleRange, SubmitJob, encode_result_batch,
 };
+use portalfarm::farm::store::Durability;
 use portalfarm::farm::worker::{self, WorkerConfig};
 use portalfarm::render::{Limits, Rect, SettingsOverrides, TileBuffer, render_frame};
 use portalfarm::scene::{Scene, parse};
@@ -81,6 +84,9 @@ async fn start(
     let url = format!("http://{}", listener.local_addr()?);
     let mut cfg = CoordinatorConfig::new(dir);
     cfg.poll_wait = poll_wait;
+    if std::env::var("FARM_BENCH_DURABILITY").is_ok_and(|d| d == "power") {
+        cfg.durability = Durability::Power;
+    }
     let (tx, rx) = tokio::sync::oneshot::channel::<()>();
     tokio::spawn(async move {
         let _ = coordinator::run(

@@ -11,6 +11,7 @@ use indicatif::{ProgressBar, ProgressStyle};
 use crate::farm::client::Client;
 use crate::farm::coordinator::{self, CoordinatorConfig, SchedConfig, TlsFiles};
 use crate::farm::protocol::{Job, SubmitJob};
+use crate::farm::store::Durability;
 use crate::farm::worker::{self, WorkerConfig};
 use crate::render::Limits;
 use crate::render::output::ImageFormat;
@@ -82,6 +83,11 @@ pub struct CoordinatorOpts {
     /// The private key of --tls-cert (PEM).
     #[arg(long, env = "PORTALFARM_TLS_KEY", requires = "tls_cert")]
     pub tls_key: Option<PathBuf>,
+    /// What an acknowledged result survives: `process` (a killed
+    /// coordinator; no fsync per commit) or `power` (a power loss or kernel
+    /// crash too; an fsync per group commit).
+    #[arg(long, env = "PORTALFARM_DURABILITY", value_enum, default_value_t = Durability::Process)]
+    pub durability: Durability,
 }
 
 impl CoordinatorOpts {
@@ -100,6 +106,7 @@ impl CoordinatorOpts {
         c.header_timeout = Duration::from_millis(self.header_timeout_ms.max(10));
         c.body_timeout = Duration::from_millis(self.body_timeout_ms.max(10));
         c.events_max = Duration::from_secs(self.events_max_secs.max(1));
+        c.durability = self.durability;
         c.tls = match (&self.tls_cert, &self.tls_key) {
             (Some(cert), Some(key)) => Some(TlsFiles {
                 cert: cert.clone(),

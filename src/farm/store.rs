@@ -207,11 +207,37 @@ fn adopt_renderer(c: &mut Connection, renderer: &str) -> Result<(), StoreError> 
     Ok(())
 }
 
-fn open_conn(path: &Path) -> Result<Connection, StoreError> {
+/// What an acknowledged write survives. Either way a crash never corrupts
+/// the database (WAL); the difference is the last commits before a crash
+/// of the machine.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, clap::ValueEnum)]
+pub enum Durability {
+    /// A killed coordinator process (SIGKILL, OOM): SQLite's WAL with
+    /// `synchronous=NORMAL`, no fsync per commit. A power loss or kernel
+    /// crash may lose the last commits, which are then rendered again.
+    #[default]
+    Process,
+    /// A power loss or kernel crash too: `synchronous=FULL`, an fsync per
+    /// commit (one per group-committed batch, not one per result).
+    Power,
+}
+
+fn open_conn(path: &Path, durability: Durability) -> Result<Connection, StoreError> {
     let conn = Connection::open(path)?;
-    // WAL survives a killed process; NORMAL sync keeps commits cheap.
     conn.pragma_update(None, "journal_mode", "WAL")?;
-    conn.pragma_update(None, "synchronous", "NORMAL")?;
+    let (sync, level) = match durability {
+        Durability::Process => ("NORMAL", 1),
+        Durability::Power => ("FULL", 2),
+    };
+    conn.pragma_update(None, "synchronous", sync)?;
+    // SQLite ignores a setting it cannot apply; a promise of durability
+    // must not rest on that.
+    let got: i64 = conn.query_row("PRAGMA synchronous", [], |r| r.get(0))?;
+    if got != level {
+        return Err(StoreError::Corrupt(format!(
+            "synchronous={sync} did not take (SQLite reports level {got})"
+        )));
+    }
     conn.busy_timeout(std::time::Duration::from_secs(5))?;
     Ok(conn)
 }
@@ -219,10 +245,10 @@ fn open_conn(path: &Path) -> Result<Connection, StoreError> {
 impl Store {
     /// Opens (creating if needed) the database under `dir`, for a farm whose
     /// samples `renderer` computes (see [`adopt_renderer`]).
-    pub fn open(dir: &Path, renderer: &str) -> Result<Store, StoreError> {
+    pub fn open(dir: &Path, renderer: &str, durability: Durability) -> Result<Store, StoreError> {
         std::fs::create_dir_all(dir)?;
         let path = dir.join("farm.sqlite3");
-        let mut wconn = open_conn(&path)?;
+        let mut wconn = open_conn(&path, durability)?;
         wconn.execute_batch(SCHEMA)?;
         // Unit rows of ended jobs, left by versions that wrote a late
         // result after its job's end.
@@ -233,13 +259,13 @@ impl Store {
         )?;
         adopt_renderer(&mut wconn, renderer)?;
         let lease_key = lease_key(&wconn)?;
-        let read = open_conn(&path)?;
+        let read = open_conn(&path, durability)?;
         let (tx, rx) = mpsc::channel::<Batch>();
         // A WAL checkpoint copies megabytes; done by the committing thread
         // it stalls every commit waiting behind it (tens of ms at p99), so
         // a thread of its own does it, passively, beside the writer.
         wconn.pragma_update(None, "wal_autocheckpoint", 0)?;
-        let cconn = open_conn(&path)?;
+        let cconn = open_conn(&path, durability)?;
         let (ctx, crx) = mpsc::channel::<()>();
         let checkpointer = std::thread::Builder::new()
             .name("farm-checkpoint".into())
@@ -527,6 +553,21 @@ fn writer_loop(mut conn: Connection, rx: mpsc::Receiver<Batch>) {
 mod tests {
     use super::*;
 
+    #[test]
+    fn durability_sets_the_sqlite_sync_level() {
+        let dir = tempfile::tempdir().expect("tempdir");
+        let path = dir.path().join("x.sqlite3");
+        for (d, level) in [(Durability::Process, 1), (Durability::Power, 2)] {
+            let conn = open_conn(&path, d).expect("open");
+            let got: i64 = conn
+                .query_row("PRAGMA synchronous", [], |r| r.get(0))
+                .expect("pragma");
+            assert_eq!(got, level, "{d:?}");
+        }
+        let store = Store::open(dir.path(), "r1", Durability::Power).expect("open");
+        store.close();
+    }
+
     fn job_row(id: &str) -> JobRow {
         JobRow {
             id: id.into(),
@@ -558,7 +599,7 @@ mod tests {
     #[tokio::test]
     async fn no_unit_rows_outlive_their_job() {
         let dir = tempfile::tempdir().expect("tempdir");
-        let store = Store::open(dir.path(), "r1").expect("open");
+        let store = Store::open(dir.path(), "r1", Durability::Process).expect("open");
         let unit = |u: u32| Op::Unit {
             job_id: "j".into(),
             unit: u,
@@ -593,7 +634,7 @@ mod tests {
             .expect("insert");
         assert_eq!(unit_rows(&store), 1);
         drop(store);
-        let store = Store::open(dir.path(), "r1").expect("reopen");
+        let store = Store::open(dir.path(), "r1", Durability::Process).expect("reopen");
         assert_eq!(unit_rows(&store), 0, "cleaned at open");
     }
 
@@ -603,7 +644,7 @@ mod tests {
     #[tokio::test]
     async fn another_renderer_drops_unfinished_units_and_voids_leases() {
         let dir = tempfile::tempdir().expect("tempdir");
-        let store = Store::open(dir.path(), "r1").expect("open");
+        let store = Store::open(dir.path(), "r1", Durability::Process).expect("open");
         let key1 = store.lease_key();
         let unit = |job: &str, u: u32| Op::Unit {
             job_id: job.into(),
@@ -636,13 +677,13 @@ mod tests {
         store.close();
         drop(store);
 
-        let store = Store::open(dir.path(), "r1").expect("same renderer");
+        let store = Store::open(dir.path(), "r1", Durability::Process).expect("same renderer");
         assert_eq!(store.lease_key(), key1, "same renderer: same key");
         assert_eq!(unit_rows(&store), 2, "same renderer: units kept");
         store.close();
         drop(store);
 
-        let store = Store::open(dir.path(), "r2").expect("another renderer");
+        let store = Store::open(dir.path(), "r2", Durability::Process).expect("another renderer");
         assert_ne!(store.lease_key(), key1, "old leases must not verify");
         assert_eq!(unit_rows(&store), 0, "old units are not merged");
         let jobs = store.load().expect("load");
@@ -655,7 +696,7 @@ mod tests {
         let key2 = store.lease_key();
         store.close();
         drop(store);
-        let store = Store::open(dir.path(), "r2").expect("reopen");
+        let store = Store::open(dir.path(), "r2", Durability::Process).expect("reopen");
         assert_eq!(store.lease_key(), key2);
         // A folder from before renderer ids (the first upgrade): no
         // renderer recorded counts as another one.
@@ -668,7 +709,8 @@ mod tests {
             .expect("forget the renderer");
         store.close();
         drop(store);
-        let store = Store::open(dir.path(), "r2").expect("unrecorded renderer");
+        let store =
+            Store::open(dir.path(), "r2", Durability::Process).expect("unrecorded renderer");
         assert_eq!(unit_rows(&store), 0, "units of an unknown renderer");
         assert_ne!(store.lease_key(), key2);
     }

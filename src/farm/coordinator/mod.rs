@@ -22,7 +22,7 @@ pub use error::ApiError;
 pub use scheduler::SchedConfig;
 
 use crate::farm::protocol::JobState;
-use crate::farm::store::{Op, Store, StoreError};
+use crate::farm::store::{Durability, Op, Store, StoreError};
 use crate::render::output::{crop, film_from_bytes, film_to_bytes};
 use crate::render::{Film, Limits, Rect, RenderSettings};
 use scheduler::{Finished, JobEntry, NewJob, Scheduler};
@@ -58,6 +58,9 @@ pub struct CoordinatorConfig {
     /// Serve HTTPS with this certificate chain and private key (PEM files);
     /// `None` = plain HTTP.
     pub tls: Option<TlsFiles>,
+    /// What an acknowledged result survives: a killed process (default) or
+    /// a power loss too.
+    pub durability: Durability,
 }
 
 /// A certificate chain (leaf first) and its private key, PEM files.
@@ -88,6 +91,7 @@ impl CoordinatorConfig {
             body_timeout: Duration::from_secs(60),
             events_max: Duration::from_secs(600),
             tls: None,
+            durability: Durability::Process,
         }
     }
 }
@@ -532,8 +536,9 @@ pub async fn run(
         None => None,
     };
     let dir = cfg.data_dir.clone();
+    let durability = cfg.durability;
     let store = tokio::task::spawn_blocking(move || {
-        Store::open(&dir, crate::render::version::renderer_id())
+        Store::open(&dir, crate::render::version::renderer_id(), durability)
     })
     .await
     .map_err(|e| ServeError::Config(e.to_string()))??;
@@ -556,7 +561,7 @@ pub async fn run(
     }
     let reaper = tokio::spawn(reap_loop(shared.clone()));
     let app = api::router(shared.clone());
-    tracing::info!(%addr, tls = tls.is_some(), "coordinator listening");
+    tracing::info!(%addr, tls = tls.is_some(), ?durability, "coordinator listening");
     let stop = tokio::spawn(async move {
         shutdown.await;
         tracing::info!("coordinator shutting down");
