@@ -70,7 +70,8 @@ paths:
         schema:
           type: integer
           format: int32
-          minimum: 0
+          maximum: 500
+          minimum: 1
       - name: before
         in: query
         description: The `next` cursor of the previous page

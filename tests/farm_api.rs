@@ -1609,6 +1609,60 @@ async fn a_worker_registers_again_when_the_coordinator_forgets_it() {
     s.stop().await;
 }
 
+/// A worker keeps its id across a coordinator restart (it is made under
+/// the data folder's key), and the restarted coordinator shows it under the
+/// name and slots it registered with, not as a blank one-slot worker.
+#[tokio::test]
+async fn a_worker_keeps_its_name_across_a_coordinator_restart() {
+    let quick = |c: &mut portalfarm::farm::coordinator::CoordinatorConfig| {
+        c.poll_wait = Duration::from_millis(50);
+    };
+    let s = Server::start(quick).await;
+    let c = http();
+    let reg: serde_json::Value = c
+        .post(format!("{}/v1/worker/register", s.url))
+        .json(&json!({"name": "w-kept", "slots": 3,
+                      "renderer": portalfarm::render::version::renderer_id()}))
+        .send()
+        .await
+        .expect("send")
+        .json()
+        .await
+        .expect("registered");
+    let id = reg["worker_id"].as_str().expect("worker id").to_string();
+    let addr = s.addr;
+    let dir = s.stop().await;
+    let s = Server::start_at(addr, dir, quick).await;
+    let r = c
+        .post(format!("{}/v1/worker/leases", s.url))
+        .json(&json!({"worker_id": id, "max": 1}))
+        .send()
+        .await
+        .expect("send");
+    assert_eq!(r.status(), 204, "no work, but a known worker");
+    let v: serde_json::Value = c
+        .get(format!("{}/v1/workers", s.url))
+        .send()
+        .await
+        .expect("send")
+        .json()
+        .await
+        .expect("workers");
+    let w = v["workers"]
+        .as_array()
+        .expect("list")
+        .iter()
+        .find(|w| w["id"] == id.as_str())
+        .unwrap_or_else(|| panic!("{id} not listed: {v}"))
+        .clone();
+    assert_eq!(
+        (w["name"].as_str(), w["slots"].as_u64()),
+        (Some("w-kept"), Some(3)),
+        "{w}"
+    );
+    s.stop().await;
+}
+
 /// The image of a running job bigger than one copy band (the coordinator
 /// copies a live film a band of rows at a time, 16 384 pixels, outside its
 /// lock) is exactly the units merged so far: the whole frame (two bands),

@@ -225,6 +225,13 @@ async fn terminate() {
     }
 }
 
+/// The listening socket, or an error that names the address.
+async fn bind(addr: SocketAddr) -> Result<tokio::net::TcpListener, String> {
+    tokio::net::TcpListener::bind(addr)
+        .await
+        .map_err(|e| format!("cannot listen on {addr}: {e}"))
+}
+
 fn print_banner(scheme: &str, addr: SocketAddr, token: bool) {
     let url = format!("{scheme}://{addr}");
     let auth = if token {
@@ -247,11 +254,11 @@ pub fn run_serve(args: ServeArgs) -> CliResult {
     init_tracing();
     let rt = runtime()?;
     rt.block_on(async move {
-        let listener = tokio::net::TcpListener::bind(args.coordinator.addr).await?;
+        let listener = bind(args.coordinator.addr).await?;
         let addr = listener.local_addr()?;
         let cfg = args.coordinator.config();
         let scheme = if cfg.tls.is_some() { "https" } else { "http" };
-        print_banner(scheme, addr, cfg.client_token.is_some());
+        let token = cfg.client_token.is_some();
         let (stop_tx, stop_rx) = tokio::sync::watch::channel(false);
         let local = if addr.ip().is_unspecified() {
             SocketAddr::new(std::net::Ipv4Addr::LOCALHOST.into(), addr.port())
@@ -279,12 +286,13 @@ pub fn run_serve(args: ServeArgs) -> CliResult {
             terminate().await;
             let _ = stop_tx.send(true);
         });
-        let served = coordinator::run(
+        let served = coordinator::run_notify(
             listener,
             async move {
                 let _ = cstop.wait_for(|v| *v).await;
             },
             cfg,
+            || print_banner(scheme, addr, token),
         )
         .await;
         workers.abort();
@@ -297,11 +305,16 @@ pub fn run_coordinator(args: CoordinatorArgs) -> CliResult {
     init_tracing();
     let rt = runtime()?;
     rt.block_on(async move {
-        let listener = tokio::net::TcpListener::bind(args.coordinator.addr).await?;
+        let listener = bind(args.coordinator.addr).await?;
         let addr = listener.local_addr()?;
-        // Tests and scripts read the bound address (port 0 picks one).
-        println!("portalfarm coordinator listening on http://{addr}");
-        coordinator::run(listener, terminate(), args.coordinator.config()).await?;
+        let cfg = args.coordinator.config();
+        let scheme = if cfg.tls.is_some() { "https" } else { "http" };
+        // Tests and scripts read the bound address (port 0 picks one), once
+        // the coordinator serves.
+        coordinator::run_notify(listener, terminate(), cfg, || {
+            println!("portalfarm coordinator listening on {scheme}://{addr}");
+        })
+        .await?;
         Ok(())
     })
 }

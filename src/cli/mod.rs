@@ -27,13 +27,16 @@ use crate::scene::{Scene, parse};
 /// unset ones take the scene's defaults.
 #[derive(Debug, Clone, Default, clap::Args)]
 pub struct RenderOpts {
+    /// Image width in pixels (default: the scene's `resolution`, else 320).
     #[arg(long)]
     pub width: Option<u32>,
+    /// Image height in pixels (default: the scene's `resolution`, else 240).
     #[arg(long)]
     pub height: Option<u32>,
     /// Samples per pixel.
     #[arg(long)]
     pub spp: Option<u32>,
+    /// Seed of every sample's random numbers (same seed, same image).
     #[arg(long)]
     pub seed: Option<u64>,
     /// Tile edge in pixels.
@@ -42,14 +45,19 @@ pub struct RenderOpts {
     /// Samples per work unit (the first pass is a quick full preview).
     #[arg(long)]
     pub samples_per_pass: Option<u32>,
+    /// Light transport (default: path).
     #[arg(long, value_enum)]
     pub integrator: Option<IntegratorKind>,
+    /// How light through portals is estimated (default: mis; see README).
     #[arg(long, value_enum)]
     pub portal_light: Option<PortalLight>,
+    /// Points sampled per portal per shading point (stochastic, naive, mis).
     #[arg(long)]
     pub portal_samples: Option<u32>,
+    /// Surface bounces along a path.
     #[arg(long)]
     pub max_depth: Option<u32>,
+    /// Portal traversals along a path, counted apart from bounces.
     #[arg(long)]
     pub max_portal_depth: Option<u32>,
 }
@@ -108,11 +116,12 @@ struct RenderArgs {
     /// Scene file (.obj-extended or .json).
     scene: PathBuf,
     /// Output image: .png (8-bit sRGB), .pfm or .exr (linear float).
+    /// Default: the scene's path with .png (`scenes/x.obj` -> `scenes/x.png`).
     #[arg(short, long)]
     output: Option<PathBuf>,
     #[command(flatten)]
     opts: RenderOpts,
-    /// Worker threads (default: all cores). Never changes the image.
+    /// Worker threads (default, or 0: all cores). Never changes the image.
     #[arg(long)]
     threads: Option<usize>,
     /// Trace one sample `x,y,s` and print its radiance instead of rendering.
@@ -176,9 +185,12 @@ pub fn main() -> ExitCode {
 pub(crate) fn init_tracing() {
     let filter = tracing_subscriber::EnvFilter::try_from_default_env()
         .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info"));
+    use std::io::IsTerminal;
     let _ = tracing_subscriber::fmt()
         .with_env_filter(filter)
         .with_writer(std::io::stderr)
+        // Colour codes only for a person at a terminal, not in log files.
+        .with_ansi(std::io::stderr().is_terminal())
         .try_init();
 }
 

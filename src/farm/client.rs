@@ -7,6 +7,8 @@ use crate::render::output::ImageFormat;
 
 #[derive(Debug, thiserror::Error)]
 pub enum ClientError {
+    #[error("{0}")]
+    BadUrl(String),
     #[error("cannot reach the server: {}", causes(.0))]
     Http(#[from] reqwest::Error),
     #[error("{}", api_message(*status, body))]
@@ -21,6 +23,28 @@ pub enum ClientError {
         state: &'static str,
         error: Option<String>,
     },
+}
+
+/// `s` as a server's base URL (`http://host:port` or `https://...`, no
+/// query): an error names what is wrong, so a typo is not taken for a
+/// server that is down.
+pub(crate) fn server_url(s: &str) -> Result<String, String> {
+    let bad = |why: &str| {
+        format!(
+            "{s:?} is not a server URL ({why}): write it as http://HOST:PORT or https://HOST:PORT"
+        )
+    };
+    let url = reqwest::Url::parse(s).map_err(|e| bad(&e.to_string()))?;
+    if !matches!(url.scheme(), "http" | "https") {
+        return Err(bad("the scheme must be http or https"));
+    }
+    if url.host_str().is_none_or(str::is_empty) {
+        return Err(bad("no host"));
+    }
+    if url.query().is_some() || url.fragment().is_some() {
+        return Err(bad("no query or fragment"));
+    }
+    Ok(s.trim_end_matches('/').to_string())
 }
 
 /// An error and its causes, outermost first: reqwest's own message ("error
@@ -64,7 +88,7 @@ impl Client {
         ca: Option<&std::path::Path>,
     ) -> Result<Client, ClientError> {
         Ok(Client {
-            base: base.trim_end_matches('/').to_string(),
+            base: server_url(base).map_err(ClientError::BadUrl)?,
             token,
             http: crate::farm::tls::client_builder(ca)?
                 .connect_timeout(Duration::from_secs(10))
@@ -320,5 +344,33 @@ mod tests {
         let mut r = SseReader::default();
         let line = vec![b'x'; MAX_EVENT_BYTES + 1];
         assert!(matches!(r.push(&line), Err(ClientError::Stream(_))));
+    }
+
+    #[test]
+    fn server_urls_are_checked_before_any_request() {
+        for ok in [
+            "http://127.0.0.1:8080",
+            "https://farm-1:8443/",
+            "http://[::1]:80",
+        ] {
+            assert!(server_url(ok).is_ok(), "{ok}");
+        }
+        assert_eq!(server_url("http://h:1/").as_deref(), Ok("http://h:1"));
+        for bad in [
+            "127.0.0.1:8080",
+            "localhost:8080",
+            "farm-1",
+            "ftp://farm-1:21",
+            "http://",
+            "http://h:1/?x=1",
+            "",
+        ] {
+            let e = server_url(bad).expect_err(bad);
+            assert!(e.contains("http://HOST:PORT"), "{bad}: {e}");
+        }
+        assert!(matches!(
+            Client::new("localhost:8080", None),
+            Err(ClientError::BadUrl(_))
+        ));
     }
 }

@@ -30,6 +30,16 @@ pub enum StoreError {
     Closed,
     #[error("stored data is corrupt: {0}")]
     Corrupt(String),
+    #[error(
+        "data folder {0} is in use by another coordinator (two schedulers on one \
+         database would lease the same units); stop it or pick another --data"
+    )]
+    InUse(String),
+    #[error("data folder {path}: {source}")]
+    Folder {
+        path: String,
+        source: std::io::Error,
+    },
 }
 
 /// A job's durable row.
@@ -70,6 +80,14 @@ pub enum Op {
         unit: u32,
         data: Vec<u8>,
     },
+    /// A worker registered: its id keeps working after a restart (it is
+    /// made under the lease key), and this keeps its name and slots too.
+    Worker {
+        id: String,
+        name: String,
+        slots: u32,
+        registered_ms: u64,
+    },
     /// The job ended: its state, and its film replacing its unit rows.
     Finish {
         id: String,
@@ -102,6 +120,9 @@ pub struct Store {
     checkpointer: Mutex<Option<(mpsc::Sender<()>, JoinHandle<()>)>>,
     read: Mutex<Connection>,
     lease_key: LeaseKey,
+    /// An exclusive advisory lock on `farm.lock`, held until [`Store::close`]
+    /// (the OS releases it when the process dies, even by SIGKILL).
+    lock: Mutex<Option<std::fs::File>>,
 }
 
 impl std::fmt::Debug for Store {
@@ -136,7 +157,17 @@ CREATE TABLE IF NOT EXISTS units(
 );
 CREATE TABLE IF NOT EXISTS films(job_id TEXT PRIMARY KEY, data BLOB NOT NULL);
 CREATE TABLE IF NOT EXISTS meta(key TEXT PRIMARY KEY, value BLOB NOT NULL);
+CREATE TABLE IF NOT EXISTS workers(
+  id TEXT PRIMARY KEY,
+  name TEXT NOT NULL,
+  slots INTEGER NOT NULL,
+  registered_ms INTEGER NOT NULL
+);
 ";
+
+/// Registrations kept across restarts (a worker process registers once,
+/// so this bounds the table, not the farm).
+const REMEMBERED_WORKERS: i64 = 10_000;
 
 /// The data folder's lease key: made once, kept in `meta`, so lease ids
 /// issued before a restart still verify after it.
@@ -183,6 +214,8 @@ fn adopt_renderer(c: &mut Connection, renderer: &str) -> Result<(), StoreError> 
         [],
     )?;
     tx.execute("DELETE FROM meta WHERE key = 'lease_key'", [])?;
+    // Their ids were made under the key that goes.
+    tx.execute("DELETE FROM workers", [])?;
     tx.execute(
         "INSERT OR REPLACE INTO meta(key, value) VALUES('renderer', ?1)",
         [renderer.as_bytes()],
@@ -222,6 +255,31 @@ pub enum Durability {
     Power,
 }
 
+/// One coordinator per data folder: the scheduler's state is in memory, so
+/// a second process on the same database would resume the same jobs and
+/// lease their units again. An advisory lock (`flock`), so it needs a local
+/// file system (NFS may not honour it).
+fn lock_folder(dir: &Path) -> Result<std::fs::File, StoreError> {
+    let path = dir.join("farm.lock");
+    let file = std::fs::OpenOptions::new()
+        .create(true)
+        .truncate(false)
+        .write(true)
+        .open(&path)
+        .map_err(|source| StoreError::Folder {
+            path: path.display().to_string(),
+            source,
+        })?;
+    match file.try_lock() {
+        Ok(()) => Ok(file),
+        Err(std::fs::TryLockError::WouldBlock) => Err(StoreError::InUse(dir.display().to_string())),
+        Err(std::fs::TryLockError::Error(source)) => Err(StoreError::Folder {
+            path: path.display().to_string(),
+            source,
+        }),
+    }
+}
+
 fn open_conn(path: &Path, durability: Durability) -> Result<Connection, StoreError> {
     let conn = Connection::open(path)?;
     conn.pragma_update(None, "journal_mode", "WAL")?;
@@ -246,7 +304,12 @@ impl Store {
     /// Opens (creating if needed) the database under `dir`, for a farm whose
     /// samples `renderer` computes (see [`adopt_renderer`]).
     pub fn open(dir: &Path, renderer: &str, durability: Durability) -> Result<Store, StoreError> {
-        std::fs::create_dir_all(dir)?;
+        let folder = |source| StoreError::Folder {
+            path: dir.display().to_string(),
+            source,
+        };
+        std::fs::create_dir_all(dir).map_err(folder)?;
+        let lock = lock_folder(dir)?;
         let path = dir.join("farm.sqlite3");
         let mut wconn = open_conn(&path, durability)?;
         wconn.execute_batch(SCHEMA)?;
@@ -258,6 +321,11 @@ impl Store {
             [],
         )?;
         adopt_renderer(&mut wconn, renderer)?;
+        wconn.execute(
+            "DELETE FROM workers WHERE id NOT IN
+               (SELECT id FROM workers ORDER BY registered_ms DESC LIMIT ?1)",
+            [REMEMBERED_WORKERS],
+        )?;
         let lease_key = lease_key(&wconn)?;
         let read = open_conn(&path, durability)?;
         let (tx, rx) = mpsc::channel::<Batch>();
@@ -289,6 +357,7 @@ impl Store {
             checkpointer: Mutex::new(Some((ctx, checkpointer))),
             read: Mutex::new(read),
             lease_key,
+            lock: Mutex::new(Some(lock)),
         })
     }
 
@@ -333,6 +402,8 @@ impl Store {
             drop(stop);
             let _ = h.join();
         }
+        // Nothing writes any more: the next coordinator may take the folder.
+        drop(self.lock.lock().ok().and_then(|mut l| l.take()));
     }
 
     fn with_read<T>(
@@ -341,6 +412,19 @@ impl Store {
     ) -> Result<T, StoreError> {
         let conn = self.read.lock().map_err(|_| StoreError::Closed)?;
         Ok(f(&conn)?)
+    }
+
+    /// The registered workers (id, name, slots), newest first (at most
+    /// [`REMEMBERED_WORKERS`]: [`Store::open`] drops older rows).
+    pub fn load_workers(&self) -> Result<Vec<(String, String, u32)>, StoreError> {
+        self.with_read(|c| {
+            let mut stmt =
+                c.prepare("SELECT id, name, slots FROM workers ORDER BY registered_ms DESC")?;
+            let rows = stmt
+                .query_map([], |r| Ok((r.get(0)?, r.get(1)?, r.get(2)?)))?
+                .collect::<Result<Vec<_>, _>>()?;
+            Ok(rows)
+        })
     }
 
     /// Is the database usable?
@@ -479,6 +563,18 @@ fn apply(conn: &Connection, op: &Op) -> Result<(), rusqlite::Error> {
             )?
             .execute(params![job_id, i64::from(*unit), data])?;
         }
+        Op::Worker {
+            id,
+            name,
+            slots,
+            registered_ms,
+        } => {
+            conn.prepare_cached(
+                "INSERT OR REPLACE INTO workers(id, name, slots, registered_ms)
+                 VALUES (?1, ?2, ?3, ?4)",
+            )?
+            .execute(params![id, name, slots, *registered_ms as i64])?;
+        }
         Op::Finish {
             id,
             state,
@@ -566,6 +662,34 @@ mod tests {
         }
         let store = Store::open(dir.path(), "r1", Durability::Power).expect("open");
         store.close();
+    }
+
+    #[test]
+    fn a_data_folder_has_one_coordinator_at_a_time() {
+        let dir = tempfile::tempdir().expect("tempdir");
+        let first = Store::open(dir.path(), "r1", Durability::Process).expect("open");
+        match Store::open(dir.path(), "r1", Durability::Process) {
+            Err(e @ StoreError::InUse(_)) => {
+                let msg = e.to_string();
+                assert!(msg.contains(&dir.path().display().to_string()), "{msg}");
+            }
+            other => panic!("a second store opened: {other:?}"),
+        }
+        first.close();
+        // Released by close (a coordinator's shutdown), before the drop:
+        // the next coordinator may take over.
+        let again = Store::open(dir.path(), "r1", Durability::Process).expect("reopen");
+        again.close();
+        drop(first);
+    }
+
+    #[test]
+    fn a_data_folder_that_is_a_file_is_named_in_the_error() {
+        let dir = tempfile::tempdir().expect("tempdir");
+        let file = dir.path().join("afile");
+        std::fs::write(&file, b"x").expect("write");
+        let err = Store::open(&file, "r1", Durability::Process).expect_err("a file");
+        assert!(err.to_string().contains("afile"), "{err}");
     }
 
     fn job_row(id: &str) -> JobRow {
@@ -660,6 +784,12 @@ mod tests {
                     seq: 2,
                     ..job_row("done")
                 })),
+                Op::Worker {
+                    id: "w_1".into(),
+                    name: "w".into(),
+                    slots: 2,
+                    registered_ms: 1,
+                },
             ])
             .await
             .expect("write");
@@ -680,12 +810,21 @@ mod tests {
         let store = Store::open(dir.path(), "r1", Durability::Process).expect("same renderer");
         assert_eq!(store.lease_key(), key1, "same renderer: same key");
         assert_eq!(unit_rows(&store), 2, "same renderer: units kept");
+        assert_eq!(
+            store.load_workers().expect("workers"),
+            vec![("w_1".to_string(), "w".to_string(), 2)],
+            "same renderer: registrations kept"
+        );
         store.close();
         drop(store);
 
         let store = Store::open(dir.path(), "r2", Durability::Process).expect("another renderer");
         assert_ne!(store.lease_key(), key1, "old leases must not verify");
         assert_eq!(unit_rows(&store), 0, "old units are not merged");
+        assert!(
+            store.load_workers().expect("workers").is_empty(),
+            "their ids were made under the old key"
+        );
         let jobs = store.load().expect("load");
         assert_eq!(jobs.len(), 2, "the jobs themselves stay");
         assert_eq!(

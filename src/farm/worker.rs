@@ -56,8 +56,13 @@ pub struct WorkerConfig {
 
 #[derive(Debug, thiserror::Error)]
 pub enum WorkerError {
-    #[error("the coordinator rejected this worker's token")]
+    #[error(
+        "the coordinator rejected this worker's token (--worker-token or \
+         PORTALFARM_WORKER_TOKEN: the coordinator's --worker-token)"
+    )]
     Unauthorized,
+    #[error("--coordinator: {0}")]
+    BadUrl(String),
     /// The coordinator answered the registration with a client error (a
     /// different renderer, a request it cannot read): asking again cannot
     /// change its mind.
@@ -158,6 +163,7 @@ pub async fn run(
     cfg: WorkerConfig,
     shutdown: impl Future<Output = ()> + Send + 'static,
 ) -> Result<(), WorkerError> {
+    crate::farm::client::server_url(&cfg.coordinator).map_err(WorkerError::BadUrl)?;
     let (stop_tx, mut stop) = watch::channel(false);
     tokio::spawn(async move {
         shutdown.await;
@@ -195,6 +201,9 @@ async fn register(
     stop: &mut watch::Receiver<bool>,
 ) -> Result<Option<Registered>, WorkerError> {
     let mut backoff = Duration::from_millis(100);
+    // A coordinator not up yet is normal at start; one that stays away is
+    // worth a line now and then (a wrong --coordinator looks like this).
+    let mut warned: Option<std::time::Instant> = None;
     loop {
         let req = authed(
             http.post(url(&cfg.coordinator, "/v1/worker/register")),
@@ -223,6 +232,14 @@ async fn register(
                 Err(e) => tracing::warn!(error = %e, "bad registration answer"),
             },
             Ok(r) => tracing::warn!(status = %r.status(), "registration refused; retrying"),
+            Err(e) if warned.is_none_or(|t| t.elapsed() >= Duration::from_secs(30)) => {
+                warned = Some(std::time::Instant::now());
+                tracing::warn!(
+                    coordinator = %cfg.coordinator,
+                    error = %crate::farm::client::causes(&e),
+                    "coordinator not reachable; retrying (this repeats every 30 s)"
+                );
+            }
             Err(e) => tracing::debug!(error = %e, "coordinator not reachable; retrying"),
         }
         if nap(stop, backoff).await {

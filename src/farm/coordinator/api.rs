@@ -507,7 +507,7 @@ fn idempotent_replay(s: &Shared, key: &str, request_hash: &str) -> Option<ApiRes
 /// List jobs, newest first.
 #[utoipa::path(get, path = "/v1/jobs", tag = "jobs",
     params(
-        ("limit" = Option<u32>, Query, description = "Page size, 1..=500, default 50"),
+        ("limit" = Option<u32>, Query, minimum = 1, maximum = 500, description = "Page size, 1..=500, default 50"),
         ("before" = Option<String>, Query, description = "The `next` cursor of the previous page"),
         ("state" = Option<JobState>, Query, description = "Only jobs in this state"),
     ),
@@ -870,8 +870,20 @@ pub async fn register(
              run the same portalfarm build (and C library) on every process of a farm"
         )));
     }
-    let id = s.sched().register(name.clone(), req.slots.clamp(1, 4096));
+    let slots = req.slots.clamp(1, 4096);
+    let id = s.sched().register(name.clone(), slots);
     tracing::info!(worker = %id, %name, slots = req.slots, "worker registered");
+    // Only its name and slots after a restart depend on this row, so a
+    // failed write is logged, not refused: the worker can work without it.
+    let row = Op::Worker {
+        id: id.clone(),
+        name,
+        slots,
+        registered_ms: now_ms(),
+    };
+    if let Err(e) = s.store.write(vec![row]).await {
+        tracing::warn!(worker = %id, error = %e, "worker registration not stored");
+    }
     let lease_ms = s.cfg.sched.lease.as_millis() as u64;
     Ok(axum::Json(Registered {
         worker_id: id,

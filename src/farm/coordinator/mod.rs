@@ -433,6 +433,9 @@ fn summary_json(j: &JobEntry) -> String {
 
 /// Rebuilds the scheduler from the store after a (re)start.
 fn restore(store: &Store, sched: &mut Scheduler) -> Result<Vec<Finished>, StoreError> {
+    for (id, name, slots) in store.load_workers()? {
+        sched.remember_worker(id, name, slots);
+    }
     let mut finished = Vec::new();
     for lj in store.load()? {
         let row = lj.row;
@@ -526,6 +529,19 @@ pub async fn run(
     shutdown: impl Future<Output = ()> + Send + 'static,
     cfg: CoordinatorConfig,
 ) -> Result<(), ServeError> {
+    run_notify(listener, shutdown, cfg, || {}).await
+}
+
+/// [`run`], calling `ready` once the coordinator serves: after the checks
+/// of its configuration, the store's opening and the jobs' restoring, any
+/// of which may refuse to start (so a "listening" banner printed by
+/// `ready` is never followed by a refusal).
+pub async fn run_notify(
+    listener: tokio::net::TcpListener,
+    shutdown: impl Future<Output = ()> + Send + 'static,
+    cfg: CoordinatorConfig,
+    ready: impl FnOnce(),
+) -> Result<(), ServeError> {
     let addr = listener.local_addr()?;
     tokens_ok(&cfg, addr)?;
     let tls = match &cfg.tls {
@@ -562,6 +578,7 @@ pub async fn run(
     let reaper = tokio::spawn(reap_loop(shared.clone()));
     let app = api::router(shared.clone());
     tracing::info!(%addr, tls = tls.is_some(), ?durability, "coordinator listening");
+    ready();
     let stop = tokio::spawn(async move {
         shutdown.await;
         tracing::info!("coordinator shutting down");

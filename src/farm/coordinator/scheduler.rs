@@ -450,6 +450,9 @@ pub struct Scheduler {
     /// Jobs started and not yet handed to [`Scheduler::take_started`].
     started: Vec<(String, u64)>,
     pub workers: HashMap<String, WorkerEntry>,
+    /// Name and slots of workers registered before a restart, from the
+    /// store: a worker that calls again is taken back under them.
+    remembered: HashMap<String, (String, u32)>,
     pub idempotency: HashMap<String, String>,
     pub next_seq: u64,
     /// Wakes long-polling lease requests when work may have appeared.
@@ -477,6 +480,7 @@ impl Scheduler {
             deadlines: BinaryHeap::new(),
             started: Vec::new(),
             workers: HashMap::new(),
+            remembered: HashMap::new(),
             idempotency: HashMap::new(),
             next_seq: 1,
             work: Arc::new(Notify::new()),
@@ -529,6 +533,13 @@ impl Scheduler {
         id
     }
 
+    /// Remembers a worker registered before a restart ([`Store::load_workers`]).
+    ///
+    /// [`Store::load_workers`]: crate::farm::store::Store::load_workers
+    pub fn remember_worker(&mut self, id: String, name: String, slots: u32) {
+        self.remembered.insert(id, (name, slots));
+    }
+
     /// Whether `id` registered here, or with this data folder's coordinator
     /// before a restart (its id is made under the lease key). Anything else
     /// (another farm's id, or one from before the key was replaced for a
@@ -550,12 +561,15 @@ impl Scheduler {
     fn touch_worker(&mut self, worker_id: &str, now: Instant) {
         match self.workers.get_mut(worker_id) {
             Some(w) => w.last_seen = now,
-            // Workers survive a coordinator restart; take them back as is.
+            // Workers survive a coordinator restart; take them back under
+            // the name they registered with.
             None => {
-                self.workers.insert(
-                    worker_id.to_string(),
-                    WorkerEntry::new(String::new(), 1, now),
-                );
+                let (name, slots) = self
+                    .remembered
+                    .remove(worker_id)
+                    .unwrap_or_else(|| (String::new(), 1));
+                self.workers
+                    .insert(worker_id.to_string(), WorkerEntry::new(name, slots, now));
             }
         }
     }
