@@ -81,10 +81,12 @@ async fn a_farm_over_https_matches_a_local_render() {
     let other = tempfile::tempdir().expect("tempdir");
     let (stranger, _) = certificate(other.path());
     let untrusting = Client::with_ca_cert(&url, None, Some(&stranger)).expect("client");
-    assert!(untrusting.job(&job.id).await.is_err());
+    let e = untrusting.job(&job.id).await.expect_err("untrusted");
+    assert!(e.to_string().contains("--ca-cert"), "says what to do: {e}");
     // Plain HTTP on the TLS port gets no answer.
     let plain = Client::new(&format!("http://localhost:{port}"), None).expect("client");
-    assert!(plain.job(&job.id).await.is_err());
+    let e = plain.job(&job.id).await.expect_err("plain http");
+    assert!(e.to_string().contains("https://"), "says what to do: {e}");
 
     let _ = wstop.send(true);
     w.await.expect("join").expect("worker ok");

@@ -602,6 +602,8 @@ fn json_round_trip_and_errors() {
     let e = parse_json("{\n  \"camera\": {\n    \"eye\": [0, 1]\n  }\n}").expect_err("bad json");
     assert_eq!(e.line, Some(3), "{e}");
     assert!(e.message.contains("column"), "{e}");
+    // The line is the error's own field; the message does not repeat it.
+    assert!(!e.message.contains("line"), "{e}");
 
     let mut bad = d.clone();
     bad.portals[1].link = "nope".into();

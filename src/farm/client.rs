@@ -9,7 +9,7 @@ use crate::render::output::ImageFormat;
 pub enum ClientError {
     #[error("{0}")]
     BadUrl(String),
-    #[error("cannot reach the server: {}", causes(.0))]
+    #[error("cannot reach the server: {}", http_message(.0))]
     Http(#[from] reqwest::Error),
     #[error("{}", api_message(*status, body))]
     Api { status: u16, body: ErrorBody },
@@ -47,6 +47,20 @@ pub(crate) fn server_url(s: &str) -> Result<String, String> {
     Ok(s.trim_end_matches('/').to_string())
 }
 
+/// [`causes`], with what to do about the failures an operator meets first:
+/// a certificate the client does not trust, plain HTTP to a TLS port.
+fn http_message(e: &reqwest::Error) -> String {
+    let text = causes(e);
+    let hint = if text.contains("certificate") {
+        " (a self-signed or private-CA certificate needs --ca-cert FILE, the CA's PEM)"
+    } else if text.contains("invalid HTTP version") {
+        " (the server may speak HTTPS: use an https:// URL)"
+    } else {
+        ""
+    };
+    format!("{text}{hint}")
+}
+
 /// An error and its causes, outermost first: reqwest's own message ("error
 /// sending request") says nothing of a refused connection or a certificate
 /// the handshake rejected.
@@ -62,9 +76,14 @@ pub(crate) fn causes(e: &dyn std::error::Error) -> String {
 }
 
 fn api_message(status: u16, b: &ErrorBody) -> String {
-    match b.line {
+    let msg = match b.line {
         Some(l) => format!("server said {status} {}: {} (line {l})", b.error, b.detail),
         None => format!("server said {status} {}: {}", b.error, b.detail),
+    };
+    if status == 401 {
+        format!("{msg} (pass the coordinator's client token: --token or PORTALFARM_TOKEN)")
+    } else {
+        msg
     }
 }
 

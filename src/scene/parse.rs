@@ -172,7 +172,15 @@ pub fn parse_json_with_limits(text: &str, limits: &Limits) -> Result<SceneDesc, 
             .ok()
             .filter(|l| *l > 0),
         keyword: None,
-        message: format!("invalid JSON: {e}"),
+        // The line is reported beside the message; keep only the column.
+        message: {
+            let m = e.to_string();
+            let at = format!(" at line {} column {}", e.line(), e.column());
+            match m.strip_suffix(&at) {
+                Some(m) => format!("invalid JSON: {m} (column {})", e.column()),
+                None => format!("invalid JSON: {m}"),
+            }
+        },
     })?;
     validate_with(&desc, limits).map_err(|e| json_validation_error(&e))?;
     Ok(desc)
