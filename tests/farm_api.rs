@@ -1561,20 +1561,8 @@ async fn a_worker_registers_again_when_the_coordinator_forgets_it() {
     let workers = |url: String| {
         let c = c.clone();
         async move {
-            let v: serde_json::Value = c
-                .get(format!("{url}/v1/workers"))
-                .send()
-                .await
-                .expect("send")
-                .json()
-                .await
-                .expect("workers");
-            v["workers"]
-                .as_array()
-                .expect("list")
-                .iter()
-                .map(|w| w["id"].as_str().expect("id").to_string())
-                .collect::<Vec<_>>()
+            let list = farm_support::workers(&c, &url).await;
+            list.workers.into_iter().map(|w| w.id).collect::<Vec<_>>()
         }
     };
     let first = workers(s.url.clone()).await;
@@ -1640,26 +1628,13 @@ async fn a_worker_keeps_its_name_across_a_coordinator_restart() {
         .await
         .expect("send");
     assert_eq!(r.status(), 204, "no work, but a known worker");
-    let v: serde_json::Value = c
-        .get(format!("{}/v1/workers", s.url))
-        .send()
-        .await
-        .expect("send")
-        .json()
-        .await
-        .expect("workers");
-    let w = v["workers"]
-        .as_array()
-        .expect("list")
+    let list = farm_support::workers(&c, &s.url).await;
+    let w = list
+        .workers
         .iter()
-        .find(|w| w["id"] == id.as_str())
-        .unwrap_or_else(|| panic!("{id} not listed: {v}"))
-        .clone();
-    assert_eq!(
-        (w["name"].as_str(), w["slots"].as_u64()),
-        (Some("w-kept"), Some(3)),
-        "{w}"
-    );
+        .find(|w| w.id == id)
+        .unwrap_or_else(|| panic!("{id} not listed: {list:?}"));
+    assert_eq!((w.name.as_str(), w.slots), ("w-kept", 3), "{w:?}");
     s.stop().await;
 }
 

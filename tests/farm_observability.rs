@@ -6,7 +6,7 @@ mod farm_support;
 use std::time::Duration;
 
 use farm_support::{SCENE, Server, http, image_pfm, small, wait_ended};
-use portalfarm::farm::protocol::{ErrorBody, Job, JobState, SceneList, WorkerList, WorkerState};
+use portalfarm::farm::protocol::{ErrorBody, Job, JobState, SceneList, WorkerState};
 use portalfarm::farm::worker::{self, WorkerConfig};
 use serde_json::json;
 
@@ -119,14 +119,7 @@ async fn workers_metrics_and_image_rectangles_after_a_job() {
     assert_eq!(done.workers[0].name, "obs-worker");
     assert_eq!(done.workers[0].units, done.progress.units_total);
 
-    let wl: WorkerList = c
-        .get(format!("{url}/v1/workers"))
-        .send()
-        .await
-        .expect("send")
-        .json()
-        .await
-        .expect("workers");
+    let wl = farm_support::workers(&c, url).await;
     assert_eq!(wl.workers.len(), 1);
     let w = &wl.workers[0];
     assert_eq!(w.name, "obs-worker");

@@ -11,7 +11,7 @@ use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
 use portalfarm::farm::coordinator::{self, CoordinatorConfig};
-use portalfarm::farm::protocol::{Job, Lease, Registered};
+use portalfarm::farm::protocol::{Job, Lease, Registered, WorkerList};
 use portalfarm::render::output::{ImageFormat, encode};
 use portalfarm::render::{Film, RenderSettings, SettingsOverrides, render_frame, render_tile};
 use portalfarm::scene::Scene;
@@ -295,6 +295,17 @@ pub async fn wait_ended(c: &reqwest::Client, url: &str, id: &str) -> Job {
         tokio::time::sleep(Duration::from_millis(50)).await;
     }
     panic!("job {id} did not finish");
+}
+
+/// `GET /v1/workers` on an open (token-less) coordinator.
+pub async fn workers(c: &reqwest::Client, url: &str) -> WorkerList {
+    c.get(format!("{url}/v1/workers"))
+        .send()
+        .await
+        .expect("send")
+        .json()
+        .await
+        .expect("workers")
 }
 
 // ------------------------------------------------ the worker protocol by hand
