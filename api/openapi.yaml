@@ -1171,7 +1171,9 @@ components:
           format: double
           description: |-
             Estimated seconds until completion from the recent rate; absent until
-            there is a rate to go by, and once the job is terminal.
+            there is a rate to go by, while no unit has finished for twice the
+            time one takes at that rate plus a second (waiting for a lost
+            worker's lease to run out, say), and once the job is terminal.
         fraction:
           type: number
           format: double

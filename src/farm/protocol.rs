@@ -78,7 +78,9 @@ pub struct Progress {
     /// `samples_done / samples_total`, in [0, 1].
     pub fraction: f64,
     /// Estimated seconds until completion from the recent rate; absent until
-    /// there is a rate to go by, and once the job is terminal.
+    /// there is a rate to go by, while no unit has finished for twice the
+    /// time one takes at that rate plus a second (waiting for a lost
+    /// worker's lease to run out, say), and once the job is terminal.
     pub eta_seconds: Option<f64>,
 }
 

@@ -867,7 +867,7 @@ pub async fn register(
         return Err(ApiError::Conflict(format!(
             "this coordinator's renderer is `{ours}`, the worker's is `{theirs}`: \
              samples of different renderers do not add up to one image; \
-             run the same portalfarm build (and C library) on every process of a farm"
+             run the same portalfarm build on every process of a farm"
         )));
     }
     let slots = req.slots.clamp(1, 4096);

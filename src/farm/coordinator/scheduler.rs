@@ -141,6 +141,11 @@ pub struct RunData {
     worker_failures: HashMap<String, u32>,
     pub scene_json: Arc<Vec<u8>>,
     rate_base: Option<(Instant, u64)>,
+    /// When a unit last merged after `rate_base`: a job whose merges have
+    /// stopped has no ETA ([`JobEntry::progress`]).
+    last_merge: Option<Instant>,
+    /// Pixel samples of the largest unit (a full tile times a full pass).
+    unit_samples_max: u64,
 }
 
 #[derive(Debug)]
@@ -193,6 +198,18 @@ impl JobEntry {
         let units = vec![UnitState::default(); layout.len()];
         let open = (0..layout.len() as u32).collect();
         let s = &n.settings;
+        let unit_samples_max = layout
+            .tiles
+            .iter()
+            .map(|t| t.area() as u64)
+            .max()
+            .unwrap_or(0)
+            * layout
+                .passes
+                .iter()
+                .map(|p| u64::from(p.end - p.start))
+                .max()
+                .unwrap_or(0);
         JobEntry {
             samples_total: u64::from(s.width) * u64::from(s.height) * u64::from(s.spp),
             units_total: layout.len() as u64,
@@ -204,6 +221,8 @@ impl JobEntry {
                 worker_failures: HashMap::new(),
                 scene_json: n.scene_json,
                 rate_base: None,
+                last_merge: None,
+                unit_samples_max,
             }),
             id: n.id,
             seq: n.seq,
@@ -241,6 +260,9 @@ impl JobEntry {
         u.done = true;
         u.lease = None;
         run.open.remove(&unit);
+        if run.rate_base.is_some() {
+            run.last_merge = Some(Instant::now());
+        }
         run.film
             .get_or_insert_with(|| Film::new(self.settings.width, self.settings.height))
             .merge(tile);
@@ -304,8 +326,25 @@ impl JobEntry {
             if done == 0 || secs <= 0.0 || self.state.is_terminal() {
                 return None;
             }
+            let rate = done as f64 / secs;
+            // Stalled: no unit merged for twice the time one takes at this
+            // rate with as many in flight as are leased now, plus a second.
+            // The rate is then a promise nobody keeps (a lost worker's lease
+            // running out, every worker gone): no estimate, rather than
+            // "done in 0.1 s" for half a minute.
+            let leased = self
+                .units_total
+                .saturating_sub(self.units_done)
+                .saturating_sub(r.open.len() as u64)
+                .max(1);
+            let unit_secs = leased as f64 * r.unit_samples_max as f64 / rate;
+            if r.last_merge
+                .is_some_and(|t| t.elapsed().as_secs_f64() > 2.0 * unit_secs + 1.0)
+            {
+                return None;
+            }
             let remaining = self.samples_total.saturating_sub(self.samples_done) as f64;
-            Some(remaining / (done as f64 / secs))
+            Some(remaining / rate)
         });
         Progress {
             units_done: self.units_done,
@@ -1427,6 +1466,44 @@ mod tests {
         assert_eq!(f(1, "silent"), (1, Some(1)));
         assert_eq!(f(2, "beat-then-gone"), (1, Some(1)));
         let _ = (lost, silent);
+    }
+
+    /// A job whose merges stop (its last units held by a worker that died)
+    /// has no ETA, instead of one that says "done in a moment" until the
+    /// leases run out. (Sleeps past the one-second floor of the stall.)
+    #[test]
+    fn a_stalled_job_has_no_eta() {
+        let t0 = Instant::now();
+        let mut s = sched(Duration::from_secs(30));
+        // 16 x 16 pixels in 4 x 4 tiles: 16 units of 16 samples.
+        let j = job(&s, "j", 0, 16, 16);
+        s.add_job(j);
+        let ids: Vec<String> = (0..16)
+            .map(|u| {
+                s.lease("w", t0)
+                    .unwrap_or_else(|| panic!("unit {u}"))
+                    .lease_id
+            })
+            .collect();
+        assert_eq!(s.jobs["j"].progress().eta_seconds, None, "no rate yet");
+        for id in &ids[..15] {
+            let (job_id, unit, tile) = tile_for(&s, id);
+            assert!(matches!(
+                s.merge(id, &job_id, unit, &tile),
+                MergeOutcome::Merged(_)
+            ));
+        }
+        let eta = s.jobs["j"].progress().eta_seconds;
+        assert!(eta.is_some_and(|e| e >= 0.0), "merging: {eta:?}");
+        // One unit left, one in flight: at this rate it takes a fifteenth
+        // of the time so far, so the stall shows after about a second.
+        std::thread::sleep(Duration::from_millis(1500));
+        assert_eq!(s.jobs["j"].progress().eta_seconds, None, "stalled");
+        let (job_id, unit, tile) = tile_for(&s, &ids[15]);
+        assert!(matches!(
+            s.merge(&ids[15], &job_id, unit, &tile),
+            MergeOutcome::Merged(_)
+        ));
     }
 
     #[test]
