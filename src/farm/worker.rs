@@ -201,8 +201,8 @@ async fn register(
     stop: &mut watch::Receiver<bool>,
 ) -> Result<Option<Registered>, WorkerError> {
     let mut backoff = Duration::from_millis(100);
-    // A coordinator not up yet is normal at start; one that stays away is
-    // worth a line now and then (a wrong --coordinator looks like this).
+    // Said at once, then every 30 s: a wrong --coordinator looks exactly
+    // like a coordinator that is not up yet (one line in either case).
     let mut warned: Option<std::time::Instant> = None;
     loop {
         let req = authed(
