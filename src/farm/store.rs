@@ -255,6 +255,14 @@ pub enum Durability {
     Power,
 }
 
+/// An I/O error about `path` in the data folder, naming the path.
+fn folder_error(path: &Path) -> impl FnOnce(std::io::Error) -> StoreError + '_ {
+    move |source| StoreError::Folder {
+        path: path.display().to_string(),
+        source,
+    }
+}
+
 /// One coordinator per data folder: the scheduler's state is in memory, so
 /// a second process on the same database would resume the same jobs and
 /// lease their units again. An advisory lock (`flock`), so it needs a local
@@ -266,17 +274,11 @@ fn lock_folder(dir: &Path) -> Result<std::fs::File, StoreError> {
         .truncate(false)
         .write(true)
         .open(&path)
-        .map_err(|source| StoreError::Folder {
-            path: path.display().to_string(),
-            source,
-        })?;
+        .map_err(folder_error(&path))?;
     match file.try_lock() {
         Ok(()) => Ok(file),
         Err(std::fs::TryLockError::WouldBlock) => Err(StoreError::InUse(dir.display().to_string())),
-        Err(std::fs::TryLockError::Error(source)) => Err(StoreError::Folder {
-            path: path.display().to_string(),
-            source,
-        }),
+        Err(std::fs::TryLockError::Error(source)) => Err(folder_error(&path)(source)),
     }
 }
 
@@ -304,11 +306,7 @@ impl Store {
     /// Opens (creating if needed) the database under `dir`, for a farm whose
     /// samples `renderer` computes (see [`adopt_renderer`]).
     pub fn open(dir: &Path, renderer: &str, durability: Durability) -> Result<Store, StoreError> {
-        let folder = |source| StoreError::Folder {
-            path: dir.display().to_string(),
-            source,
-        };
-        std::fs::create_dir_all(dir).map_err(folder)?;
+        std::fs::create_dir_all(dir).map_err(folder_error(dir))?;
         let lock = lock_folder(dir)?;
         let path = dir.join("farm.sqlite3");
         let mut wconn = open_conn(&path, durability)?;

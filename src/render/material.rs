@@ -197,14 +197,14 @@ impl Material {
             Material::Glossy { tint, exponent } => {
                 let r = reflect(wo, n);
                 let cos_a = lobe_pow(u[0], 1.0 / (exponent + 1.0));
+                if cos_a <= 0.0 {
+                    return None;
+                }
                 let sin_a = (1.0 - cos_a * cos_a).max(0.0).sqrt();
                 let (sin_phi, cos_phi) = sin_cos_2pi(u[1]);
                 let wi = around(r, sin_a * cos_phi, sin_a * sin_phi, cos_a);
                 let cos_i = wi.dot(n);
                 if cos_i <= 0.0 {
-                    return None;
-                }
-                if cos_a <= 0.0 {
                     return None;
                 }
                 // cos_a^e = u / cos_a, since cos_a^(e + 1) = u: no second power.

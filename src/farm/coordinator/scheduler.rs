@@ -198,18 +198,11 @@ impl JobEntry {
         let units = vec![UnitState::default(); layout.len()];
         let open = (0..layout.len() as u32).collect();
         let s = &n.settings;
+        // Unit 0 is the largest: tiles and passes are cut from the top-left
+        // and from sample 0, so only the last ones are clipped.
         let unit_samples_max = layout
-            .tiles
-            .iter()
-            .map(|t| t.area() as u64)
-            .max()
-            .unwrap_or(0)
-            * layout
-                .passes
-                .iter()
-                .map(|p| u64::from(p.end - p.start))
-                .max()
-                .unwrap_or(0);
+            .unit(0)
+            .map_or(0, |(r, p)| r.area() as u64 * u64::from(p.end - p.start));
         JobEntry {
             samples_total: u64::from(s.width) * u64::from(s.height) * u64::from(s.spp),
             units_total: layout.len() as u64,
