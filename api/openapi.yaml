@@ -1170,7 +1170,8 @@ components:
           - 'null'
           format: double
           description: |-
-            Estimated seconds until completion from the recent rate; absent until
+            Estimated seconds until completion at the rate of the last 15 s or so
+            (so added or lost workers show within that time); absent until
             there is a rate to go by, while no unit has finished for twice the
             time one takes at that rate plus a second (waiting for a lost
             worker's lease to run out, say), and once the job is terminal.

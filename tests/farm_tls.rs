@@ -217,6 +217,8 @@ fn the_health_probe_speaks_https() {
 
     let (ok, err) = health(&[&ip_url]);
     assert!(!ok && err.contains("UnknownIssuer"), "{err}");
+    // Said once, by the command's error, not also by the verifier's log.
+    assert!(!err.contains("rustls_platform_verifier"), "{err}");
     let cert_s = cert.to_str().expect("utf-8 path");
     let (ok, err) = health(&[&ip_url, "--ca-cert", cert_s]);
     assert!(!ok && err.contains("not valid for name"), "{err}");

@@ -180,11 +180,14 @@ pub fn main() -> ExitCode {
     }
 }
 
-/// Logs to stderr, level from `RUST_LOG` (default `info`); a second call is
-/// a no-op.
+/// Logs to stderr, level from `RUST_LOG` (default `info`, without the
+/// certificate verifier's own ERROR line for an untrusted certificate,
+/// which the error the command returns already says, with what to do); a
+/// second call is a no-op.
 pub(crate) fn init_tracing() {
-    let filter = tracing_subscriber::EnvFilter::try_from_default_env()
-        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info"));
+    let filter = tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| {
+        tracing_subscriber::EnvFilter::new("info,rustls_platform_verifier=off")
+    });
     use std::io::IsTerminal;
     let _ = tracing_subscriber::fmt()
         .with_env_filter(filter)

@@ -77,7 +77,8 @@ pub struct Progress {
     pub samples_total: u64,
     /// `samples_done / samples_total`, in [0, 1].
     pub fraction: f64,
-    /// Estimated seconds until completion from the recent rate; absent until
+    /// Estimated seconds until completion at the rate of the last 15 s or so
+    /// (so added or lost workers show within that time); absent until
     /// there is a rate to go by, while no unit has finished for twice the
     /// time one takes at that rate plus a second (waiting for a lost
     /// worker's lease to run out, say), and once the job is terminal.

@@ -7,6 +7,7 @@ pub mod dashboard;
 pub mod error;
 pub mod lease_id;
 pub mod openapi;
+pub mod rate;
 pub mod scheduler;
 
 use std::collections::HashMap;

@@ -16,6 +16,7 @@ use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 use tokio::sync::{Notify, broadcast};
 
 use super::lease_id::{self, LeaseKey};
+use super::rate::RateWindow;
 use crate::farm::metrics::{Metrics, inc};
 use crate::farm::protocol::{
     CurrentUnit, HeartbeatReply, Job, JobEvent, JobState, JobWorker, Lease, NonFiniteSample,
@@ -140,10 +141,10 @@ pub struct RunData {
     pub film: Option<Film>,
     worker_failures: HashMap<String, u32>,
     pub scene_json: Arc<Vec<u8>>,
-    rate_base: Option<(Instant, u64)>,
-    /// When a unit last merged after `rate_base`: a job whose merges have
-    /// stopped has no ETA ([`JobEntry::progress`]).
-    last_merge: Option<Instant>,
+    /// The recent rate, from the first lease since the job was loaded;
+    /// also when a unit last merged: a job whose merges have stopped has no
+    /// ETA ([`JobEntry::progress`]).
+    rate: Option<RateWindow>,
     /// Pixel samples of the largest unit (a full tile times a full pass).
     unit_samples_max: u64,
 }
@@ -213,8 +214,7 @@ impl JobEntry {
                 film: None,
                 worker_failures: HashMap::new(),
                 scene_json: n.scene_json,
-                rate_base: None,
-                last_merge: None,
+                rate: None,
                 unit_samples_max,
             }),
             id: n.id,
@@ -253,9 +253,7 @@ impl JobEntry {
         u.done = true;
         u.lease = None;
         run.open.remove(&unit);
-        if run.rate_base.is_some() {
-            run.last_merge = Some(Instant::now());
-        }
+        let now = Instant::now();
         run.film
             .get_or_insert_with(|| Film::new(self.settings.width, self.settings.height))
             .merge(tile);
@@ -266,6 +264,9 @@ impl JobEntry {
             .map(|(r, s)| r.area() as u64 * u64::from(s.end - s.start))
             .unwrap_or(0);
         self.samples_done += samples;
+        if let Some(rate) = run.rate.as_mut() {
+            rate.record(now, self.samples_done);
+        }
         self.non_finite_count += tile.non_finite.len() as u64;
         for n in &tile.non_finite {
             if self.non_finite.len() >= NON_FINITE_KEEP {
@@ -284,8 +285,8 @@ impl JobEntry {
     /// job becomes running. Returns the start time when it did.
     fn start(&mut self, now: Instant) -> Option<u64> {
         let run = self.run.as_mut()?;
-        if run.rate_base.is_none() {
-            run.rate_base = Some((now, self.samples_done));
+        if run.rate.is_none() {
+            run.rate = Some(RateWindow::new(now, self.samples_done));
         }
         if self.state != JobState::Queued {
             return None;
@@ -313,13 +314,12 @@ impl JobEntry {
             self.samples_done as f64 / self.samples_total as f64
         };
         let eta_seconds = self.run.as_ref().and_then(|r| {
-            let (t0, base) = r.rate_base?;
-            let done = self.samples_done.checked_sub(base)?;
-            let secs = t0.elapsed().as_secs_f64();
-            if done == 0 || secs <= 0.0 || self.state.is_terminal() {
+            if self.state.is_terminal() {
                 return None;
             }
-            let rate = done as f64 / secs;
+            let window = r.rate.as_ref()?;
+            let now = Instant::now();
+            let rate = window.rate(now, self.samples_done)?;
             // Stalled: no unit merged for twice the time one takes at this
             // rate with as many in flight as are leased now, plus a second.
             // The rate is then a promise nobody keeps (a lost worker's lease
@@ -331,9 +331,9 @@ impl JobEntry {
                 .saturating_sub(r.open.len() as u64)
                 .max(1);
             let unit_secs = leased as f64 * r.unit_samples_max as f64 / rate;
-            if r.last_merge
-                .is_some_and(|t| t.elapsed().as_secs_f64() > 2.0 * unit_secs + 1.0)
-            {
+            if window.last_merge().is_some_and(|t| {
+                now.saturating_duration_since(t).as_secs_f64() > 2.0 * unit_secs + 1.0
+            }) {
                 return None;
             }
             let remaining = self.samples_total.saturating_sub(self.samples_done) as f64;
