@@ -738,6 +738,53 @@ async fn cancel_is_idempotent_and_stops_workers() {
     s.stop().await;
 }
 
+/// A canceled job's unit stops rendering within a heartbeat: the worker's
+/// only render thread is free for the next job long before the canceled
+/// unit (one 128x128 tile at 65 536 spp, minutes of work) could have ended.
+#[tokio::test]
+async fn a_canceled_unit_stops_rendering() {
+    let s = Server::start(|c| c.sched.lease = Duration::from_millis(600)).await;
+    let c = http();
+    let url = &s.url;
+    let long = SettingsOverrides {
+        width: Some(128),
+        height: Some(128),
+        tile: Some(128),
+        spp: Some(1 << 16),
+        samples_per_pass: Some(1 << 16),
+        ..Default::default()
+    };
+    let j = submit_ok(&c, url, &long, 0).await;
+    let (stop_tx, stop_rx) = tokio::sync::watch::channel(false);
+    let workers = farm_support::spawn_workers(url, 1, "w", &stop_rx);
+    let t0 = std::time::Instant::now();
+    while job(&c, url, &j.id).await.state != JobState::Running {
+        assert!(t0.elapsed() < Duration::from_secs(20), "never leased");
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+    let r = c
+        .delete(format!("{url}/v1/jobs/{}", j.id))
+        .send()
+        .await
+        .expect("send");
+    assert_eq!(r.status(), 200);
+    let next = submit_ok(&c, url, &small(), 0).await;
+    let t0 = std::time::Instant::now();
+    while !job(&c, url, &next.id).await.state.is_terminal() {
+        assert!(
+            t0.elapsed() < Duration::from_secs(30),
+            "the worker is still rendering the canceled unit"
+        );
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+    assert_eq!(job(&c, url, &next.id).await.state, JobState::Completed);
+    let _ = stop_tx.send(true);
+    for h in workers {
+        h.await.expect("join").expect("worker ok");
+    }
+    s.stop().await;
+}
+
 /// A cancel whose client hangs up before the answer (here: at once) is
 /// still made durable: the job does not come back after a restart. The
 /// final write (the film as bytes, then SQLite) once ran in the request's
@@ -1635,6 +1682,38 @@ async fn a_worker_keeps_its_name_across_a_coordinator_restart() {
         .find(|w| w.id == id)
         .unwrap_or_else(|| panic!("{id} not listed: {list:?}"));
     assert_eq!((w.name.as_str(), w.slots), ("w-kept", 3), "{w:?}");
+    s.stop().await;
+}
+
+/// Who rendered a finished job is kept with it: the same `workers` after a
+/// restart.
+#[tokio::test]
+async fn a_finished_jobs_workers_survive_a_restart() {
+    let s = Server::start(|_| {}).await;
+    let c = http();
+    let j = submit_ok(&c, &s.url, &small(), 0).await;
+    let w = register(&c, &s.url).await;
+    let mut scene = None;
+    while let Some(l) = lease(&c, &s.url, &w.worker_id).await {
+        let sc = match &scene {
+            Some(sc) => sc,
+            None => scene.insert(scene_for(&c, &s.url, &l.scene_hash).await),
+        };
+        assert_eq!(
+            put_result(&c, &s.url, &l.lease_id, render_unit(sc, &l))
+                .await
+                .status(),
+            200
+        );
+    }
+    let done = job(&c, &s.url, &j.id).await;
+    assert_eq!(done.state, JobState::Completed);
+    assert_eq!(done.workers.len(), 1, "{:?}", done.workers);
+    assert_eq!(done.workers[0].units, done.progress.units_total);
+    let addr = s.addr;
+    let dir = s.stop().await;
+    let s = Server::start_at(addr, dir, |_| {}).await;
+    assert_eq!(job(&c, &s.url, &j.id).await.workers, done.workers);
     s.stop().await;
 }
 

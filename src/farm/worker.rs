@@ -31,7 +31,7 @@ use crate::farm::protocol::{
     Registered, ResultBatchReply, encode_result_batch, encode_result_batch_len,
 };
 use crate::farm::scene_io;
-use crate::render::render_tile;
+use crate::render::render_tile_until;
 use crate::scene::{Scene, SceneDesc};
 
 /// Built scenes kept per worker.
@@ -558,15 +558,19 @@ async fn work(w: &Arc<Inner>, lease: Lease) -> Option<Done> {
             return None;
         }
     };
-    let beat = Duration::from_millis(w.reg().heartbeat_ms.max(10));
+    // The lease's own duration rules: a coordinator restarted with a
+    // shorter `--lease-ms` knows this worker's id, so no new registration
+    // brings a new heartbeat interval.
+    let beat_ms = w.reg().heartbeat_ms.min(lease.lease_ms / 3).max(10);
+    let beat = Duration::from_millis(beat_ms);
     let mut tick = tokio::time::interval_at(tokio::time::Instant::now() + beat, beat);
     let (settings, rect) = (lease.settings.clone(), lease.rect);
     let samples = lease.samples.start..lease.samples.end;
     let pixel_samples = rect.area() as u64 * u64::from(samples.end - samples.start);
     // Queued on the render threads now; set when this task ends, however it
     // ends (a result, a cancel, shutdown, or the task dropped with the
-    // worker), so a unit still queued then is skipped (one already rendering
-    // finishes, and its result is dropped).
+    // worker), so a unit still queued then is skipped and one rendering
+    // stops at its next pixel.
     let abandoned = Arc::new(AtomicBool::new(false));
     let _skip_if_queued = SetOnDrop(abandoned.clone());
     let (done_tx, mut done_rx) = oneshot::channel();
@@ -586,8 +590,14 @@ async fn work(w: &Arc<Inner>, lease: Lease) -> Option<Done> {
             let t0 = std::time::Instant::now();
             // A panic must not take a pool thread (rayon aborts on one).
             let tile = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
-                render_tile(&scene, &settings, rect, samples)
+                render_tile_until(&scene, &settings, rect, samples, &abandoned)
             }));
+            let tile = match tile {
+                Ok(Some(tile)) => Ok(tile),
+                // Given up: nobody waits for it any more.
+                Ok(None) => return,
+                Err(panic) => Err(panic),
+            };
             let _ = done_tx.send((tile, t0.elapsed()));
         });
     }

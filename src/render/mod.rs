@@ -27,4 +27,4 @@ pub mod version;
 
 pub use film::{Film, Rect, TileBuffer};
 pub use settings::{IntegratorKind, Limits, PortalLight, RenderSettings, SettingsOverrides};
-pub use tile::{render_frame, render_sample, render_tile};
+pub use tile::{render_frame, render_sample, render_tile, render_tile_until};

@@ -5,7 +5,7 @@
 //! itself, so any tile can be replayed anywhere (DESIGN.md section 3).
 
 use std::ops::Range;
-use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 
 use glam::DVec3;
 use rayon::prelude::*;
@@ -60,12 +60,30 @@ pub fn render_tile(
     rect: Rect,
     samples: Range<u32>,
 ) -> TileBuffer {
+    let never = AtomicBool::new(false);
+    let tile = render_tile_until(scene, settings, rect, samples, &never);
+    tile.unwrap_or_else(|| TileBuffer::new(rect))
+}
+
+/// [`render_tile`], given up (`None`) at the next pixel once `stop` is set:
+/// a farm worker's unit whose job was canceled, or whose lease was lost,
+/// stops costing CPU within one pixel's samples instead of the whole unit's.
+pub fn render_tile_until(
+    scene: &Scene,
+    settings: &RenderSettings,
+    rect: Rect,
+    samples: Range<u32>,
+    stop: &AtomicBool,
+) -> Option<TileBuffer> {
     let ctx = Context::new(scene, settings);
     let mut tile = TileBuffer::new(rect);
     let mut rays = 0;
     let mut i = 0;
     for y in rect.y0..rect.y1 {
         for x in rect.x0..rect.x1 {
+            if stop.load(Ordering::Relaxed) {
+                return None;
+            }
             let pixel = &mut tile.pixels[i];
             i += 1;
             let pixel_sampler = PixelSampler::new(settings.seed, x, y);
@@ -79,7 +97,7 @@ pub fn render_tile(
         }
     }
     tile.rays = rays;
-    tile
+    Some(tile)
 }
 
 /// What a local render did.

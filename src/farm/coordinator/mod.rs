@@ -22,7 +22,7 @@ use tokio::sync::watch;
 pub use error::ApiError;
 pub use scheduler::SchedConfig;
 
-use crate::farm::protocol::JobState;
+use crate::farm::protocol::{JobState, JobWorker};
 use crate::farm::store::{Durability, Op, Store, StoreError};
 use crate::render::output::{crop, film_from_bytes, film_to_bytes};
 use crate::render::{Film, Limits, Rect, RenderSettings};
@@ -428,6 +428,7 @@ fn summary_json(j: &JobEntry) -> String {
         "first": j.non_finite,
         "units_done": j.units_done,
         "samples_done": j.samples_done,
+        "workers": j.view().workers,
     })
     .to_string()
 }
@@ -473,6 +474,11 @@ fn restore(store: &Store, sched: &mut Scheduler) -> Result<Vec<Finished>, StoreE
                 job.non_finite = serde_json::from_value(v["first"].clone()).unwrap_or_default();
                 job.units_done = v["units_done"].as_u64().unwrap_or(0);
                 job.samples_done = v["samples_done"].as_u64().unwrap_or(0);
+                let workers: Vec<JobWorker> =
+                    serde_json::from_value(v["workers"].clone()).unwrap_or_default();
+                for w in workers {
+                    job.rendered_by.insert(w.worker_id, (w.name, w.units));
+                }
             }
             sched.add_job(job);
             continue;
@@ -689,9 +695,24 @@ async fn reap_loop(shared: AppState) {
     let tick = (lease / 4).clamp(Duration::from_millis(20), Duration::from_secs(1));
     let mut iv = tokio::time::interval(tick);
     iv.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
+    let mut last = Instant::now();
     loop {
         iv.tick().await;
-        let finished = shared.sched().reap(Instant::now());
+        let now = Instant::now();
+        // A tick a quarter lease late: the whole process stood still, so
+        // the workers' heartbeats went unheard meanwhile.
+        let stalled = now.saturating_duration_since(last) > tick + lease / 4;
+        last = now;
+        let finished = {
+            let mut sched = shared.sched();
+            if stalled {
+                tracing::warn!(
+                    "the coordinator stood still for longer than a quarter lease: every lease renewed, nobody blamed"
+                );
+                sched.renew_all_leases(now);
+            }
+            sched.reap(now)
+        };
         for f in finished {
             // A failed write is logged and kept for the retry below.
             let _ = shared.persist_finished(f).await;

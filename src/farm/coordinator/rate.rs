@@ -12,6 +12,9 @@ use std::time::{Duration, Instant};
 /// How far back the rate looks.
 pub const WINDOW: Duration = Duration::from_secs(15);
 
+/// A wait with nothing in flight after which the rate starts again.
+const IDLE: Duration = Duration::from_secs(1);
+
 /// The least time between two checkpoints.
 const SPACING: Duration = Duration::from_millis(250);
 
@@ -52,6 +55,28 @@ impl RateWindow {
             && now.saturating_duration_since(self.checkpoints[1].0) >= WINDOW
         {
             self.checkpoints.pop_front();
+        }
+    }
+
+    /// Leaves out `samples` just merged that were rendered before the
+    /// window began (a lease from before a restart): counted, they would
+    /// make the rate seem to be anything up to infinite.
+    pub fn exclude(&mut self, samples: u64) {
+        for c in &mut self.checkpoints {
+            c.1 += samples;
+        }
+    }
+
+    /// Starts again at `now` if nothing has happened for [`IDLE`]: the job
+    /// had nothing in flight (pre-empted, or every worker gone) and gets a
+    /// unit again; the wait is not its speed.
+    pub fn resume(&mut self, now: Instant, samples: u64) {
+        let last = self
+            .last_merge
+            .or(self.checkpoints.back().map(|c| c.0))
+            .unwrap_or(now);
+        if now.saturating_duration_since(last) >= IDLE {
+            *self = RateWindow::new(now, samples);
         }
     }
 
@@ -113,5 +138,38 @@ mod tests {
         let rate = r.rate(at(t0, 4.0), 1210).expect("a rate");
         assert!((rate - 210.0 / 4.0).abs() < 1e-9, "{rate}");
         assert_eq!(r.last_merge(), Some(at(t0, 2.1)));
+    }
+
+    /// A unit rendered before the window began (a lease from before a
+    /// restart) is not this run's speed: left out, the first fresh merges
+    /// alone make the rate.
+    #[test]
+    fn samples_from_before_the_window_are_left_out() {
+        let t0 = Instant::now();
+        let mut r = RateWindow::new(t0, 0);
+        r.record(at(t0, 0.001), 5000);
+        r.exclude(5000);
+        assert_eq!(r.rate(at(t0, 0.002), 5000), None, "no fresh progress yet");
+        r.record(at(t0, 2.0), 5200);
+        let rate = r.rate(at(t0, 2.0), 5200).expect("a rate");
+        assert!((rate - 100.0).abs() < 1e-9, "{rate}");
+    }
+
+    /// A job that waited with nothing in flight starts its rate again when
+    /// it gets a unit; a short gap between a merge and the next lease does
+    /// not.
+    #[test]
+    fn a_wait_with_nothing_in_flight_starts_the_rate_again() {
+        let t0 = Instant::now();
+        let mut r = RateWindow::new(t0, 0);
+        r.record(at(t0, 1.0), 1000);
+        r.resume(at(t0, 1.01), 1000);
+        assert_eq!(r.rate(at(t0, 2.0), 2000), Some(1000.0), "kept");
+        // Pre-empted from 2 s to 60 s: without the restart the rate would
+        // average in the wait (1000 samples over 61 s).
+        r.record(at(t0, 2.0), 2000);
+        r.resume(at(t0, 60.0), 2000);
+        r.record(at(t0, 61.0), 3000);
+        assert_eq!(r.rate(at(t0, 61.0), 3000), Some(1000.0));
     }
 }

@@ -650,6 +650,17 @@ impl Scheduler {
         let lease_ms = self.cfg.lease.as_millis() as u64;
         let job = self.jobs.get_mut(job_id)?;
         let run = job.run.as_mut()?;
+        // Nothing in flight: the job may have waited (pre-empted, or every
+        // worker gone), and that wait is not its speed.
+        let in_flight = job
+            .units_total
+            .saturating_sub(job.units_done)
+            .saturating_sub(run.open.len() as u64);
+        if in_flight == 0
+            && let Some(rate) = run.rate.as_mut()
+        {
+            rate.resume(now, job.samples_done);
+        }
         let unit = run.open.pop_first()?;
         let (rect, samples) = run.layout.unit(unit)?;
         self.nonce = self.nonce.wrapping_add(1);
@@ -950,18 +961,33 @@ impl Scheduler {
             .as_ref()
             .and_then(|r| r.units.get(unit as usize))
             .and_then(|u| u.lease.clone());
+        if job
+            .run
+            .as_ref()
+            .and_then(|r| r.units.get(unit as usize))
+            .is_none_or(|u| u.done)
+        {
+            return MergeOutcome::Duplicate;
+        }
+        // A job restored queued can get its first unit from a lease issued
+        // before the restart; started before the merge, so that the rate
+        // is measured from here.
+        let started = job.start(Instant::now());
         if !job.merge(unit, tile) {
             return MergeOutcome::Duplicate;
+        }
+        // Rendered (at least partly) before this process granted anything
+        // (a lease from before a restart, resumed by a heartbeat or not):
+        // not this run's speed.
+        if lease.as_ref().is_none_or(|l| l.worker_id.is_none())
+            && let Some(rate) = job.run.as_mut().and_then(|r| r.rate.as_mut())
+        {
+            rate.exclude(job.samples_done - before);
         }
         // A late result completed a unit someone else holds: that lease is
         // moot, and ends now rather than expire against its worker.
         if let Some(h) = holder.filter(|h| h != lease_id) {
             self.leases.remove(&h);
-        }
-        // A job restored queued can get its first unit from a lease issued
-        // before the restart.
-        if let Some(t) = job.start(Instant::now()) {
-            self.started.push((job_id.to_string(), t));
         }
         let unit_samples = job.samples_done - before;
         let m = &self.metrics;
@@ -998,6 +1024,13 @@ impl Scheduler {
             }
         }
         let complete = job.units_done >= job.units_total;
+        if let Some(t) = started {
+            self.started.push((job_id.to_string(), t));
+            self.emit_state(job_id);
+        }
+        let Some(job) = self.jobs.get(job_id) else {
+            return MergeOutcome::Merged(None);
+        };
         // Events are built only for someone to hear them (an event stream
         // or the dashboard); with nobody listening they cost two
         // allocations and a progress estimate per unit for nothing.
@@ -1100,6 +1133,22 @@ impl Scheduler {
                 .as_ref()
                 .and_then(|w| self.workers.get(w))
                 .is_some_and(|w| w.last_seen >= l.issued + self.cfg.lease / 2)
+    }
+
+    /// Gives every lease a full lease from `now`, after the coordinator
+    /// itself stood still (stopped, paused with its VM, starved of CPU) for
+    /// longer than a heartbeat may be missed: the heartbeats sent meanwhile
+    /// went unheard through no fault of the workers, and expiring their
+    /// leases would count failures against them (three pauses would fail
+    /// a job). A worker that died meanwhile costs one lease more.
+    pub fn renew_all_leases(&mut self, now: Instant) {
+        let deadline = now + self.cfg.lease;
+        for (id, l) in &mut self.leases {
+            if l.deadline < deadline {
+                l.deadline = deadline;
+                self.deadlines.push(Reverse((deadline, id.clone())));
+            }
+        }
     }
 
     /// Returns the units of expired leases to the queue. Returns jobs failed
@@ -1459,6 +1508,60 @@ mod tests {
         assert_eq!(f(1, "silent"), (1, Some(1)));
         assert_eq!(f(2, "beat-then-gone"), (1, Some(1)));
         let _ = (lost, silent);
+    }
+
+    /// A queued job whose first unit after a restart comes back on a lease
+    /// granted before it: announced as running before the unit, and with no
+    /// rate (and so no ETA) from a unit this run did not see rendered.
+    #[test]
+    fn a_result_from_before_a_restart_starts_the_job_without_a_rate() {
+        let mut s = sched(Duration::from_secs(30));
+        s.add_job(job(&s, "j", 0, 8, 4));
+        let mut rx = s.events.subscribe();
+        let old = lease_id::mint(&KEY, "j", 0, 12345);
+        let (job_id, unit, tile) = tile_for(&s, &old);
+        assert!(matches!(
+            s.merge(&old, &job_id, unit, &tile),
+            MergeOutcome::Merged(None)
+        ));
+        let first = rx.try_recv().expect("an event");
+        assert!(
+            matches!(&*first, JobEvent::State { job } if job.state == JobState::Running),
+            "{first:?}"
+        );
+        assert!(matches!(
+            &*rx.try_recv().expect("event"),
+            JobEvent::Unit { .. }
+        ));
+        let p = s.jobs["j"].progress();
+        assert_eq!((p.units_done, p.eta_seconds), (1, None));
+    }
+
+    /// After the coordinator stood still past its leases' deadlines, the
+    /// renewal gives each a full lease from then: nothing expires, nobody
+    /// is blamed, and a lease unheard for a whole lease after that expires.
+    #[test]
+    fn leases_outlive_a_stall_of_the_coordinator() {
+        let t0 = Instant::now();
+        let lease = Duration::from_secs(10);
+        let mut s = sched(lease);
+        s.add_job(job(&s, "j", 0, 8, 4));
+        let a = s.lease("w1", t0).expect("unit 0").lease_id;
+        s.lease("w2", t0).expect("unit 1");
+        let woke = t0 + 3 * lease;
+        s.renew_all_leases(woke);
+        assert!(s.reap(woke).is_empty());
+        assert_eq!(s.metrics.units_expired.load(Ordering::Relaxed), 0);
+        assert!(s.heartbeat(&a, woke + lease / 2).is_some_and(|h| !h.cancel));
+        s.reap(woke + lease + Duration::from_millis(1));
+        assert_eq!(
+            s.metrics.units_expired.load(Ordering::Relaxed),
+            1,
+            "unit 1's, unheard"
+        );
+        let run = s.jobs["j"].run.as_ref().expect("running");
+        assert_eq!(run.units[1].failures, 1);
+        assert_eq!(run.units[0].failures, 0);
     }
 
     /// A job whose merges stop (its last units held by a worker that died)
