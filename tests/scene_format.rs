@@ -224,6 +224,23 @@ fn radius_must_be_positive() {
 }
 
 #[test]
+fn emitters_of_infinite_power_are_refused_on_their_line() {
+    // The light table weighs lights by power; an infinite one once left
+    // every light a probability of 0, and the scene rendered dark.
+    assert_err(
+        &format!("{BASE}pointlight 30 50 -40 1e308 0 0\n"),
+        11,
+        "emitted power",
+    );
+    assert_err(
+        &format!("{BASE}material lamp emissive 1e300 1e300 1e300\nsphere 0 5 0 1e5 lamp\n"),
+        12,
+        "emitted power",
+    );
+    ok(&format!("{BASE}pointlight 30 50 -40 1e300 0 0\n"));
+}
+
+#[test]
 fn numbers_must_be_finite_present_single_and_well_formed() {
     assert_err(
         &replace_line(8, "sphere 0 nan 0  1 chrome"),

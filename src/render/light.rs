@@ -61,14 +61,19 @@ pub struct LightTable {
 impl LightTable {
     pub fn new(lights: &[Light]) -> LightTable {
         let powers: Vec<f64> = lights.iter().map(|l| l.power().max(0.0)).collect();
-        let total: f64 = powers.iter().sum();
-        if !(total > 0.0 && total.is_finite()) {
+        // Divided by the largest before summing: finite powers whose sum
+        // overflows (two lights of 1e308) must not all get probability 0.
+        // An infinite power (validation refuses it) leaves the table empty.
+        let largest = powers.iter().fold(0.0_f64, |m, &p| m.max(p));
+        if !(largest > 0.0 && largest.is_finite()) {
             return LightTable {
                 cdf: Vec::new(),
                 pmf: vec![0.0; lights.len()],
             };
         }
-        let pmf: Vec<f64> = powers.iter().map(|p| p / total).collect();
+        let scaled: Vec<f64> = powers.iter().map(|p| p / largest).collect();
+        let total: f64 = scaled.iter().sum();
+        let pmf: Vec<f64> = scaled.iter().map(|p| p / total).collect();
         let mut acc = 0.0;
         let mut cdf: Vec<f64> = pmf
             .iter()
@@ -98,5 +103,34 @@ impl LightTable {
     #[inline]
     pub fn pmf(&self, light: usize) -> f64 {
         self.pmf.get(light).copied().unwrap_or(0.0)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn point(intensity: f64) -> Light {
+        Light::Point {
+            position: DVec3::ZERO,
+            intensity: DVec3::splat(intensity),
+        }
+    }
+
+    #[test]
+    fn powers_whose_sum_overflows_keep_their_shares() {
+        // Each power is 4 pi 1e307, finite; their sum is not.
+        let table = LightTable::new(&[point(1e307), point(1e307), point(0.0)]);
+        assert_eq!((table.pmf(0), table.pmf(1), table.pmf(2)), (0.5, 0.5, 0.0));
+        assert_eq!(table.choose(0.25), Some(0));
+        assert_eq!(table.choose(0.75), Some(1));
+    }
+
+    #[test]
+    fn shares_follow_power() {
+        let table = LightTable::new(&[point(1.0), point(3.0)]);
+        assert!((table.pmf(0) - 0.25).abs() < 1e-15);
+        assert!((table.pmf(1) - 0.75).abs() < 1e-15);
+        assert_eq!(LightTable::new(&[point(0.0)]).choose(0.5), None);
     }
 }

@@ -14,12 +14,18 @@
 //!   (DESIGN.md 1), so a one-way link has no consistent way back.
 //! - Colours that reflect (diffuse albedo, mirror and glossy tints) must lie in
 //!   `[0, 1]` per channel (energy conservation). Radiances and intensities must
-//!   be finite and `>= 0`.
+//!   be finite and `>= 0`, and so must each emitter's power (the weight the
+//!   light table gives it: radiance x area x pi, or intensity x 4 pi), which
+//!   is checked on the shape, mesh triangle or point light.
 //! - Degenerate (zero-area) mesh triangles are allowed; they are never hit.
 
 use std::collections::HashMap;
 use std::fmt;
 
+use glam::DVec3;
+
+use crate::geometry::shapes::{Disc, Quad, Sphere, Triangle};
+use crate::render::light::Light;
 use crate::scene::model::{
     CameraDesc, MaterialKind, MeshDesc, Point, PortalDesc, Rgb, SceneDesc, ShapeDesc,
 };
@@ -510,10 +516,15 @@ impl Checker<'_> {
                 index,
                 kind: shape_kind(s),
             };
+            let material = shape_material(s);
             if let Err(m) = shape_check(s) {
                 self.push(item.clone(), m);
+            } else if let Some(radiance) = emission(desc, materials, material)
+                && let Some(area) = shape_area(s)
+                && let Err(m) = area_power_check(&radiance, area)
+            {
+                self.push(item.clone(), m);
             }
-            let material = shape_material(s);
             if !materials.contains_key(material) {
                 self.push(item, format!("unknown material `{material}`"));
             }
@@ -562,7 +573,7 @@ impl Checker<'_> {
                 );
                 return;
             }
-            if let Err((item, m)) = mesh_check(index, mesh, materials, self.limits) {
+            if let Err((item, m)) = mesh_check(index, mesh, desc, materials, self.limits) {
                 self.push(item, m);
             }
         }
@@ -578,7 +589,8 @@ impl Checker<'_> {
         }
         for (index, l) in desc.point_lights.iter().enumerate() {
             let r = point_check(&l.position, "position")
-                .and_then(|()| non_negative_rgb(&l.intensity, "intensity"));
+                .and_then(|()| non_negative_rgb(&l.intensity, "intensity"))
+                .and_then(|()| point_power_check(&l.intensity));
             if let Err(m) = r {
                 self.push(Item::PointLight { index }, m);
             }
@@ -761,6 +773,7 @@ pub fn portal_check(p: &PortalDesc) -> Result<(), String> {
 fn mesh_check(
     index: usize,
     mesh: &MeshDesc,
+    desc: &SceneDesc,
     materials: &HashMap<&str, usize>,
     limits: &Limits,
 ) -> Result<(), (Item, String)> {
@@ -819,13 +832,107 @@ fn mesh_check(
             ));
         }
     }
+    for (triangle, (t, m)) in mesh.triangles.iter().zip(&mesh.materials).enumerate() {
+        let Some(radiance) = emission(desc, materials, m) else {
+            continue;
+        };
+        let get = |i: u32| {
+            mesh.positions
+                .get(i as usize)
+                .map(|p| DVec3::from_array(*p))
+        };
+        let (Some(a), Some(b), Some(c)) = (get(t[0]), get(t[1]), get(t[2])) else {
+            continue;
+        };
+        // The build drops a degenerate triangle: it is no light.
+        if let Some(tri) = Triangle::new(a, b, c) {
+            area_power_check(&radiance, tri.area()).map_err(|msg| {
+                (
+                    Item::MeshTriangle {
+                        mesh: index,
+                        triangle,
+                    },
+                    msg,
+                )
+            })?;
+        }
+    }
     Ok(())
+}
+
+/// The radiance of material `name` when it is an emitter with finite
+/// channels (a non-finite one is reported on the material already).
+fn emission(desc: &SceneDesc, materials: &HashMap<&str, usize>, name: &str) -> Option<Rgb> {
+    match desc.materials.get(*materials.get(name)?)?.kind {
+        MaterialKind::Emissive { radiance } if finite3(&radiance) => Some(radiance),
+        _ => None,
+    }
+}
+
+/// The area the build gives a finite shape, from the same code (planes:
+/// none, they are never lights).
+fn shape_area(s: &ShapeDesc) -> Option<f64> {
+    let v = DVec3::from_array;
+    match s {
+        ShapeDesc::Sphere { center, radius, .. } => Some(
+            Sphere {
+                center: v(*center),
+                radius: *radius,
+            }
+            .area(),
+        ),
+        ShapeDesc::Quad {
+            origin,
+            edge1,
+            edge2,
+            ..
+        } => Some(Quad::new(v(*origin), v(*edge1), v(*edge2)).area()),
+        ShapeDesc::Disc {
+            center,
+            normal,
+            radius,
+            ..
+        } => Some(Disc::new(v(*center), v(*normal).try_normalize()?, *radius).area()),
+        ShapeDesc::Plane { .. } => None,
+    }
+}
+
+/// The light table weighs each light by [`Light::power`]; an infinite one
+/// would leave no share for any other light.
+fn area_power_check(radiance: &Rgb, area: f64) -> Result<(), String> {
+    let light = Light::Area {
+        surface: 0,
+        radiance: DVec3::from_array(*radiance),
+        area,
+    };
+    if light.power().is_finite() {
+        Ok(())
+    } else {
+        Err(format!(
+            "emitted power (radiance {radiance:?} over an area of {area:e}, times pi) is not finite: lower the radiance or the size"
+        ))
+    }
+}
+
+/// [`area_power_check`] for a point light.
+fn point_power_check(intensity: &Rgb) -> Result<(), String> {
+    let light = Light::Point {
+        position: DVec3::ZERO,
+        intensity: DVec3::from_array(*intensity),
+    };
+    if light.power().is_finite() {
+        Ok(())
+    } else {
+        Err(format!(
+            "emitted power (intensity {intensity:?} times 4 pi) is not finite: lower the intensity"
+        ))
+    }
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::scene::model::{MaterialDesc, SceneDefaults};
+    use crate::scene::model::{MaterialDesc, PointLightDesc, SceneDefaults};
 
     fn scene() -> SceneDesc {
         SceneDesc {
@@ -916,6 +1023,61 @@ mod tests {
             "{}",
             e.message
         );
+    }
+
+    #[test]
+    fn emitters_of_infinite_power_are_refused() {
+        // 4 pi x 2e307 overflows: the light table would give every light 0.
+        let mut s = scene();
+        s.point_lights = vec![PointLightDesc {
+            position: [0.0; 3],
+            intensity: [1e308, 0.0, 0.0],
+        }];
+        let e = validate(&s).expect_err("point light of infinite power");
+        assert_eq!(e.item, Item::PointLight { index: 0 });
+        assert!(e.message.contains("power"), "{}", e.message);
+        s.point_lights[0].intensity = [1e300, 0.0, 0.0];
+        assert_eq!(validate(&s), Ok(()));
+
+        let mut s = scene();
+        s.materials.push(MaterialDesc {
+            name: "lamp".into(),
+            kind: MaterialKind::Emissive {
+                radiance: [1e300; 3],
+            },
+        });
+        s.shapes.push(ShapeDesc::Sphere {
+            center: [0.0; 3],
+            radius: 1e5,
+            material: "lamp".into(),
+        });
+        let e = validate(&s).expect_err("sphere light of infinite power");
+        assert_eq!(
+            e.item,
+            Item::Shape {
+                index: 1,
+                kind: "sphere"
+            }
+        );
+        s.shapes.pop();
+        s.meshes = vec![MeshDesc {
+            name: "m".into(),
+            positions: vec![[0.0; 3], [1e5, 0.0, 0.0], [0.0, 1e5, 0.0]],
+            triangles: vec![[0, 1, 2], [0, 2, 1]],
+            materials: vec!["white".into(), "lamp".into()],
+        }];
+        let e = validate(&s).expect_err("triangle light of infinite power");
+        assert_eq!(
+            e.item,
+            Item::MeshTriangle {
+                mesh: 0,
+                triangle: 1
+            }
+        );
+        s.materials[1].kind = MaterialKind::Emissive {
+            radiance: [1e290; 3],
+        };
+        assert_eq!(validate(&s), Ok(()));
     }
 
     #[test]
