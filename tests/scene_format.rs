@@ -241,6 +241,20 @@ fn emitters_of_infinite_power_are_refused_on_their_line() {
 }
 
 #[test]
+fn mesh_names_cannot_add_scene_lines() {
+    let mesh = "o my box\nv 0 0 0\nv 1 0 0\nv 0 1 0\nusemtl white\nf 1 2 3\n";
+    let mut d = ok(&format!("{BASE}{mesh}"));
+    assert_eq!(d.meshes[0].name, "my box");
+    assert_eq!(ok(&portalfarm::scene::write::to_obj(&d)), d);
+    // `convert` would write this as two lines, the second a sphere.
+    d.meshes[0].name = "m\nsphere 0 1 3 0.5 white".into();
+    let json = serde_json::to_string(&d).expect("json");
+    let e = parse_json(&json).expect_err("a newline in a mesh name");
+    assert_eq!(e.keyword.as_deref(), Some("meshes[0]"), "{e}");
+    assert!(e.message.contains("control character"), "{e}");
+}
+
+#[test]
 fn numbers_must_be_finite_present_single_and_well_formed() {
     assert_err(
         &replace_line(8, "sphere 0 nan 0  1 chrome"),

@@ -376,6 +376,33 @@ pub fn name_check(name: &str, max: usize) -> Result<(), String> {
     Ok(())
 }
 
+/// Checks a mesh name, which the writer puts on an `o NAME` line: non-empty,
+/// at most `max` bytes, no control characters (a newline would start a new
+/// scene line), no `#` and no whitespace at either end (both would be lost
+/// on reading). Inner spaces are allowed: `o` names run to the end of the
+/// line, as in OBJ files (`o my box`).
+pub fn mesh_name_check(name: &str, max: usize) -> Result<(), String> {
+    if name.is_empty() {
+        return Err("name is empty".to_owned());
+    }
+    if name.len() > max {
+        return Err(format!("name is longer than {max} bytes"));
+    }
+    if name.chars().any(|c| c.is_control() || c == '#') {
+        return Err(format!(
+            "name `{}` contains a control character or `#`",
+            name.escape_debug()
+        ));
+    }
+    if name.trim() != name {
+        return Err(format!(
+            "name `{}` starts or ends with whitespace",
+            name.escape_debug()
+        ));
+    }
+    Ok(())
+}
+
 impl Checker<'_> {
     fn push(&mut self, item: Item, message: String) {
         self.push_related(item, message, None);
@@ -781,11 +808,8 @@ fn mesh_check(
         index,
         name: mesh.name.clone(),
     };
-    if mesh.name.len() > limits.max_name_bytes {
-        return Err((
-            whole(),
-            format!("name is longer than {} bytes", limits.max_name_bytes),
-        ));
+    if let Err(m) = mesh_name_check(&mesh.name, limits.max_name_bytes) {
+        return Err((whole(), m));
     }
     if mesh.materials.len() != mesh.triangles.len() {
         return Err((
@@ -1077,6 +1101,32 @@ mod tests {
         s.materials[1].kind = MaterialKind::Emissive {
             radiance: [1e290; 3],
         };
+        assert_eq!(validate(&s), Ok(()));
+    }
+
+    #[test]
+    fn mesh_names_are_checked() {
+        let mut s = scene();
+        let mesh = |name: &str| MeshDesc {
+            name: name.into(),
+            positions: vec![[0.0; 3], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]],
+            triangles: vec![[0, 1, 2]],
+            materials: vec!["white".into()],
+        };
+        // A newline would make the written `o NAME` line two scene lines.
+        for bad in ["m\nsphere 0 1 3 0.5 white", "", "a#b", " m", "m\r", "m\t"] {
+            s.meshes = vec![mesh(bad)];
+            let e = validate(&s).expect_err(bad);
+            assert_eq!(
+                e.item,
+                Item::Mesh {
+                    index: 0,
+                    name: bad.into()
+                },
+                "{bad:?}"
+            );
+        }
+        s.meshes = vec![mesh("my box.001")];
         assert_eq!(validate(&s), Ok(()));
     }
 
