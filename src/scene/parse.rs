@@ -421,6 +421,24 @@ fn parse_obj_float(t: &str) -> Result<f64, String> {
     parse_as(&tobj::Mesh::default().positions, t)
 }
 
+/// Whether `x / w` is finite as tobj computes it, in its `Float` type (see
+/// [`parse_obj_float`]): `1e30 / 1e-30` is finite in `f64`, not in `f32`.
+fn obj_quotient_finite(x: &str, w: &str) -> bool {
+    fn quotient<F>(_: &[F], x: &str, w: &str) -> bool
+    where
+        F: std::str::FromStr + std::ops::Div<Output = F> + Into<f64>,
+    {
+        match (x.parse::<F>(), w.parse::<F>()) {
+            (Ok(x), Ok(w)) => {
+                let q: f64 = (x / w).into();
+                q.is_finite()
+            }
+            _ => false,
+        }
+    }
+    quotient(&tobj::Mesh::default().positions, x, w)
+}
+
 /// A colour from tobj in `f64`.
 fn rgb_of<F: Into<f64> + Copy>(c: [F; 3]) -> Rgb {
     [c[0].into(), c[1].into(), c[2].into()]
@@ -698,6 +716,7 @@ impl<'a> Parser<'a> {
 
     /// `v x y z [w | r g b]`, `vt u v [w]`, `vn x y z`.
     fn vertex(&mut self, mut a: Args<'_>, text: &str) -> Result<(), SceneError> {
+        let mut tokens = Vec::with_capacity(6);
         let mut values = Vec::with_capacity(6);
         while let Some(t) = a.tokens.next() {
             if values.len() == 6 {
@@ -705,6 +724,7 @@ impl<'a> Parser<'a> {
             }
             let n = values.len() + 1;
             values.push(parse_obj_float(t).map_err(|m| a.err(format!("argument {n}: {m}")))?);
+            tokens.push(t);
         }
         let counter = match a.keyword {
             "v" => {
@@ -715,7 +735,12 @@ impl<'a> Parser<'a> {
                         if w == 0.0 {
                             return Err(a.err("the weight w is zero"));
                         }
-                        if values[..3].iter().any(|x| !(x / w).is_finite()) {
+                        // Divided as tobj divides (in f32), else the infinite
+                        // position surfaces later, without this line.
+                        if tokens[..3]
+                            .iter()
+                            .any(|x| !obj_quotient_finite(x, tokens[3]))
+                        {
                             return Err(a.err("position divided by w is not finite"));
                         }
                     }
@@ -753,7 +778,14 @@ impl<'a> Parser<'a> {
             )));
         }
         *counter += 1;
-        self.obj_text.push_str(text.trim());
+        if a.keyword == "v" && tokens.len() == 6 {
+            // Vertex colours are ignored, and tobj refuses faces once some
+            // vertices have a colour and others not: it gets no colours.
+            self.obj_text.push_str("v ");
+            self.obj_text.push_str(&tokens[..3].join(" "));
+        } else {
+            self.obj_text.push_str(text.trim());
+        }
         self.obj_text.push('\n');
         Ok(())
     }
@@ -1228,6 +1260,35 @@ mod tests {
         let text = format!("{MINI}v 0 0 0\nv 1 0 0\nv 0 1 0\nusemtl nope\nf 1 2 3\n");
         let e = parse_str(&text, None).err();
         assert_eq!(e.as_ref().and_then(|e| e.line), Some(7), "{e:?}");
+    }
+
+    #[test]
+    fn vertex_colours_may_be_on_some_vertices_only() {
+        // tobj failed with "face vertex color index out of bounds".
+        let text =
+            format!("{MINI}v 0 0 0 1 1 1\nv 1 0 0\nv 0 1 0 0.5 0.5 0.5\nusemtl w\nf 1 2 3\n");
+        let d = parse_str(&text, None);
+        assert!(d.as_ref().is_ok_and(|d| d.meshes.len() == 1), "{d:?}");
+        let text = format!("{MINI}v 1 0 0\nv 0 0 0 1 1 1\nv 0 1 0\nusemtl w\nf 1 2 3\n");
+        let d = parse_str(&text, None);
+        assert!(d.as_ref().is_ok_and(|d| d.meshes.len() == 1), "{d:?}");
+    }
+
+    #[test]
+    fn weight_is_divided_in_f32_on_the_v_line() {
+        // 1e60 is finite in f64 but not in tobj's f32.
+        let text = format!("{MINI}v 1e30 0 0 1e-30\nv 1 0 0\nv 0 1 0\nusemtl w\nf 1 2 3\n");
+        let e = parse_str(&text, None).err();
+        assert_eq!(e.as_ref().and_then(|e| e.line), Some(4), "{e:?}");
+        assert!(
+            e.as_ref()
+                .is_some_and(|e| e.message.contains("divided by w")),
+            "{e:?}"
+        );
+        let text = format!("{MINI}v 2 0 0 0.5\nv 1 0 0\nv 0 1 0\nusemtl w\nf 1 2 3\n");
+        let d = parse_str(&text, None);
+        let x = d.as_ref().ok().map(|d| d.meshes[0].positions[0][0]);
+        assert_eq!(x, Some(4.0), "{d:?}");
     }
 
     #[test]
