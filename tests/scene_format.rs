@@ -544,6 +544,27 @@ fn mtllib_materials_map_to_ours() {
 }
 
 #[test]
+fn byte_order_marks_are_skipped() {
+    // Editors on Windows may start a file with one; it was read as part of
+    // the first keyword ("unknown keyword `\u{feff}camera`").
+    let tmp = tempfile::tempdir().expect("tempdir");
+    write(tmp.path(), "m.mtl", "\u{feff}newmtl lamp\nKe 5 5 5\n");
+    let scene = write(
+        tmp.path(),
+        "s.obj",
+        &format!("\u{feff}{BASE}mtllib m.mtl\nsphere 0 5 0 1 lamp\n"),
+    );
+    let d = load_file(&scene).unwrap_or_else(|e| panic!("{e}"));
+    assert!(d.materials.iter().any(|m| m.name == "lamp"));
+    let json = write(
+        tmp.path(),
+        "s.json",
+        &format!("\u{feff}{}", serde_json::to_string(&d).expect("json")),
+    );
+    assert_eq!(load_file(&json).unwrap_or_else(|e| panic!("{e}")), d);
+}
+
+#[test]
 fn mtl_errors_point_into_the_mtl_file() {
     let tmp = tempfile::tempdir().expect("tempdir");
     // tobj itself would panic on a short `Kd`.

@@ -139,6 +139,7 @@ pub fn parse_str_with_limits(
             limits.max_scene_bytes
         )));
     }
+    let text = strip_bom(text);
     let mut p = Parser::new(base_dir, limits);
     for (i, raw) in text.lines().enumerate() {
         let line = u32::try_from(i + 1).unwrap_or(u32::MAX);
@@ -163,6 +164,7 @@ pub fn parse_json_with_limits(text: &str, limits: &Limits) -> Result<SceneDesc, 
             limits.max_scene_bytes
         )));
     }
+    let text = strip_bom(text);
     // serde_json puts an error at the very end of a text that ends in a
     // newline on the line after it (`{\n` fails at line 2): report the last
     // line instead, so the line is always one of the text's.
@@ -197,6 +199,12 @@ fn json_validation_error(e: &ValidationError) -> SceneError {
         keyword: Some(e.item.json_path()),
         message,
     }
+}
+
+/// The text without a leading UTF-8 byte order mark (some editors write
+/// one), which would otherwise be part of the first keyword.
+fn strip_bom(text: &str) -> &str {
+    text.strip_prefix('\u{feff}').unwrap_or(text)
 }
 
 /// Reads at most `max` bytes of UTF-8 text.
@@ -928,9 +936,10 @@ impl<'a> Parser<'a> {
             }
             e
         })?;
-        let newmtl = prescan_mtl(&text, &joined, a.line)?;
+        let body = strip_bom(&text);
+        let newmtl = prescan_mtl(body, &joined, a.line)?;
         let loaded = catch_unwind(AssertUnwindSafe(|| {
-            tobj::load_mtl_buf(&mut std::io::Cursor::new(text.as_bytes()))
+            tobj::load_mtl_buf(&mut std::io::Cursor::new(body.as_bytes()))
         }));
         let materials = match loaded {
             Ok(Ok((materials, _))) => materials,
@@ -1260,6 +1269,20 @@ mod tests {
         let text = format!("{MINI}v 0 0 0\nv 1 0 0\nv 0 1 0\nusemtl nope\nf 1 2 3\n");
         let e = parse_str(&text, None).err();
         assert_eq!(e.as_ref().and_then(|e| e.line), Some(7), "{e:?}");
+    }
+
+    #[test]
+    fn a_leading_byte_order_mark_is_skipped() {
+        // It was read as part of the first keyword: "unknown keyword
+        // '\u{feff}camera'".
+        let d = parse_str(&format!("\u{feff}{MINI}"), None);
+        assert!(d.is_ok(), "{d:?}");
+        let json = d.ok().and_then(|d| serde_json::to_string(&d).ok());
+        let d = json.map(|j| parse_json(&format!("\u{feff}{j}")));
+        assert!(d.as_ref().is_some_and(Result::is_ok), "{d:?}");
+        // Only at the start.
+        let e = parse_str(&format!("{MINI}\u{feff}sphere 0 1 0 1 w\n"), None).err();
+        assert_eq!(e.and_then(|e| e.line), Some(4));
     }
 
     #[test]
