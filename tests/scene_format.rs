@@ -505,6 +505,29 @@ fn mtllib_may_not_escape_the_scene_folder() {
 }
 
 #[test]
+fn mtllib_must_be_a_regular_file() {
+    let tmp = tempfile::tempdir().expect("tempdir");
+    std::fs::create_dir(tmp.path().join("dir.mtl")).expect("mkdir");
+    let scene = write(tmp.path(), "d.obj", &format!("{BASE}mtllib dir.mtl\n"));
+    let e = load_file(&scene).expect_err("a directory");
+    assert_eq!(e.line, Some(11), "{e}");
+    assert!(e.message.contains("not a regular file"), "{e}");
+    // A FIFO made the parser wait for a writer for ever.
+    let made = std::process::Command::new("mkfifo")
+        .arg(tmp.path().join("fifo.mtl"))
+        .status()
+        .is_ok_and(|s| s.success());
+    if made {
+        let scene = write(tmp.path(), "f.obj", &format!("{BASE}mtllib fifo.mtl\n"));
+        let e = load_file(&scene).expect_err("a FIFO");
+        assert_eq!(e.line, Some(11), "{e}");
+        assert!(e.message.contains("not a regular file"), "{e}");
+    } else {
+        eprintln!("mkfifo failed: the FIFO case is not tested");
+    }
+}
+
+#[test]
 fn mtllib_materials_map_to_ours() {
     let tmp = tempfile::tempdir().expect("tempdir");
     write(

@@ -926,6 +926,12 @@ impl<'a> Parser<'a> {
                 "`{file}` escapes the scene folder (through a symbolic link)"
             )));
         }
+        // Opening or reading a FIFO or a device can block for ever.
+        match std::fs::metadata(&canonical) {
+            Ok(m) if m.is_file() => {}
+            Ok(_) => return Err(a.err(format!("`{file}` is not a regular file"))),
+            Err(e) => return Err(a.err(format!("cannot open `{file}`: {e}"))),
+        }
         let text = read_text(&canonical, self.limits.max_mtl_bytes).map_err(|mut e| {
             e.message = format!("`{file}`: {}", e.message);
             if e.line.is_some() {
