@@ -39,6 +39,23 @@ fn tiles_and_threads_do_not_change_the_image() {
     }
 }
 
+/// `--threads 100000` once spent its time creating threads.
+#[test]
+fn too_many_threads_are_refused() {
+    for command in ["render", "converge"] {
+        let o = portalfarm()
+            .args([command, "scenes/basic.obj", "--threads", "100000"])
+            .output()
+            .expect("run portalfarm");
+        assert!(!o.status.success(), "{command}");
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert!(
+            err.contains("--threads") && err.contains("0..=256"),
+            "{command}: {err}"
+        );
+    }
+}
+
 #[test]
 fn every_output_format_is_written() {
     let dir = tempfile::tempdir().expect("tempdir");

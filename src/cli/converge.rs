@@ -83,8 +83,8 @@ pub struct ConvergeArgs {
     /// Largest spp of the ladder.
     #[arg(long, default_value_t = 65536)]
     pub max_spp: u32,
-    /// Worker threads (default: all cores).
-    #[arg(long)]
+    /// Worker threads (default, or 0: all cores; at most 256).
+    #[arg(long, value_parser = super::threads_parser())]
     pub threads: Option<usize>,
 }
 

@@ -121,8 +121,9 @@ struct RenderArgs {
     output: Option<PathBuf>,
     #[command(flatten)]
     opts: RenderOpts,
-    /// Worker threads (default, or 0: all cores). Never changes the image.
-    #[arg(long)]
+    /// Worker threads (default, or 0: all cores; at most 256). Never
+    /// changes the image.
+    #[arg(long, value_parser = threads_parser())]
     threads: Option<usize>,
     /// Trace one sample `x,y,s` and print its radiance instead of rendering.
     #[arg(long, value_parser = parse_debug_pixel)]
@@ -139,6 +140,16 @@ struct ConvertArgs {
     /// Output scene (.json or .obj).
     #[arg(short, long)]
     output: PathBuf,
+}
+
+/// Most `--threads` of `render` and `converge`, as many as a farm worker
+/// renders on; without a bound `--threads 100000` spends its time creating
+/// threads.
+pub const MAX_THREADS: u64 = 256;
+
+/// `--threads`: 0 (all cores) to [`MAX_THREADS`].
+fn threads_parser() -> clap::builder::RangedU64ValueParser<usize> {
+    clap::builder::RangedU64ValueParser::<usize>::new().range(0..=MAX_THREADS)
 }
 
 fn parse_debug_pixel(s: &str) -> Result<(u32, u32, u32), String> {
@@ -304,4 +315,21 @@ fn convert(args: ConvertArgs) -> Result<(), Box<dyn Error>> {
     };
     std::fs::write(&args.output, text).map_err(|e| format!("{}: {e}", args.output.display()))?;
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn threads_are_bounded() {
+        for command in ["render", "converge"] {
+            let parse =
+                |n: &str| Cli::try_parse_from(["portalfarm", command, "x.obj", "--threads", n]);
+            assert!(parse("0").is_ok(), "{command}");
+            assert!(parse("256").is_ok(), "{command}");
+            let e = parse("100000").expect_err(command);
+            assert!(e.to_string().contains("0..=256"), "{command}: {e}");
+        }
+    }
 }
