@@ -3,7 +3,7 @@
 
 use std::error::Error;
 use std::net::SocketAddr;
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::time::Duration;
 
 use indicatif::{ProgressBar, ProgressStyle};
@@ -406,12 +406,18 @@ pub fn run_submit(args: SubmitArgs) -> CliResult {
         );
         if let (Some(path), Some(format)) = (&args.output, format) {
             let bytes = client.image(&done.id, format).await?;
-            std::fs::write(path, bytes)?;
+            write_image(path, &bytes)?;
             eprintln!("wrote {}", path.display());
         }
         println!("{}", done.id);
         Ok(())
     })
+}
+
+/// Writes the image, the path in the error (a bare "No such file or
+/// directory" after a long wait does not say which file).
+fn write_image(path: &Path, bytes: &[u8]) -> Result<(), String> {
+    std::fs::write(path, bytes).map_err(|e| format!("{}: {e}", path.display()))
 }
 
 fn progress_bar(job: &Job) -> ProgressBar {
@@ -443,6 +449,14 @@ fn update_bar(bar: &ProgressBar, j: &Job) {
 
 #[cfg(test)]
 mod tests {
+    #[test]
+    fn image_write_errors_name_the_path() {
+        let dir = tempfile::tempdir().expect("tempdir");
+        let path = dir.path().join("missing").join("a.png");
+        let e = super::write_image(&path, b"png").expect_err("no such folder");
+        assert!(e.starts_with(&format!("{}: ", path.display())), "{e}");
+    }
+
     #[test]
     fn default_worker_name_is_host_and_pid() {
         let name = super::default_worker_name();
