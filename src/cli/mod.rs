@@ -142,6 +142,19 @@ struct ConvertArgs {
     output: PathBuf,
 }
 
+/// `desc` in the format `output`'s extension names, in any case (as
+/// `load_file` reads `.JSON`).
+fn converted(desc: &crate::scene::SceneDesc, output: &Path) -> Result<String, Box<dyn Error>> {
+    let ext = output.extension().and_then(|e| e.to_str()).unwrap_or("");
+    if ext.eq_ignore_ascii_case("json") {
+        Ok(serde_json::to_string_pretty(desc)? + "\n")
+    } else if ext.eq_ignore_ascii_case("obj") {
+        Ok(crate::scene::write::to_obj(desc))
+    } else {
+        Err(format!("{}: write .json or .obj", output.display()).into())
+    }
+}
+
 /// Most `--threads` of `render` and `converge`, as many as a farm worker
 /// renders on; without a bound `--threads 100000` spends its time creating
 /// threads.
@@ -303,16 +316,7 @@ fn render(args: RenderArgs) -> Result<(), Box<dyn Error>> {
 
 fn convert(args: ConvertArgs) -> Result<(), Box<dyn Error>> {
     let desc = parse::load_file(&args.input)?;
-    let ext = args
-        .output
-        .extension()
-        .and_then(|e| e.to_str())
-        .unwrap_or("");
-    let text = match ext {
-        "json" => serde_json::to_string_pretty(&desc)? + "\n",
-        "obj" => crate::scene::write::to_obj(&desc),
-        _ => return Err(format!("{}: write .json or .obj", args.output.display()).into()),
-    };
+    let text = converted(&desc, &args.output)?;
     std::fs::write(&args.output, text).map_err(|e| format!("{}: {e}", args.output.display()))?;
     Ok(())
 }
@@ -320,6 +324,24 @@ fn convert(args: ConvertArgs) -> Result<(), Box<dyn Error>> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn convert_output_extensions_match_in_any_case() {
+        let desc = parse::parse_str(
+            "camera 0 1 5  0 1 0  0 1 0  40\nmaterial w diffuse 0.8 0.8 0.8\nsphere 0 1 0 1 w\n",
+            None,
+        )
+        .expect("scene");
+        let json = converted(&desc, Path::new("x.JSON")).map_err(|e| e.to_string());
+        assert!(json.as_ref().is_ok_and(|t| t.starts_with('{')), "{json:?}");
+        let obj = converted(&desc, Path::new("x.Obj")).map_err(|e| e.to_string());
+        assert!(
+            obj.as_ref().is_ok_and(|t| t.starts_with("camera")),
+            "{obj:?}"
+        );
+        assert!(converted(&desc, Path::new("x.png")).is_err());
+        assert!(converted(&desc, Path::new("json")).is_err());
+    }
 
     #[test]
     fn threads_are_bounded() {
