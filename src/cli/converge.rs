@@ -29,6 +29,7 @@ use std::time::Instant;
 use crate::render::{
     Film, IntegratorKind, Limits, PortalLight, RenderSettings, SettingsOverrides, render_frame,
 };
+use crate::scene::model::SceneDefaults;
 use crate::scene::{Scene, SceneDesc};
 
 /// Denominator offset of the relative MSE: `(x - r)^2 / (r^2 + EPS)`.
@@ -317,14 +318,14 @@ impl Renderer<'_> {
         spp: u32,
         seed: u64,
     ) -> Result<RenderSettings, Box<dyn Error>> {
-        let o = SettingsOverrides {
-            spp: Some(spp),
-            seed: Some(seed),
-            integrator: Some(integrator),
-            portal_light: Some(portal_light),
-            portal_samples: portal_samples.or(self.base.portal_samples),
-            ..self.base.clone()
-        };
+        let o = overrides_for(
+            &self.base,
+            integrator,
+            portal_light,
+            portal_samples,
+            spp,
+            seed,
+        );
         Ok(o.resolve(&self.desc.defaults, &Limits::default())?)
     }
 
@@ -337,6 +338,58 @@ impl Renderer<'_> {
         let secs = start.elapsed().as_secs_f64();
         (Image::from_film(&film), secs, stats.non_finite.len())
     }
+}
+
+/// `base` with one render's method, sample count and seed.
+fn overrides_for(
+    base: &SettingsOverrides,
+    integrator: IntegratorKind,
+    portal_light: PortalLight,
+    portal_samples: Option<u32>,
+    spp: u32,
+    seed: u64,
+) -> SettingsOverrides {
+    SettingsOverrides {
+        spp: Some(spp),
+        seed: Some(seed),
+        integrator: Some(integrator),
+        portal_light: Some(portal_light),
+        portal_samples: portal_samples.or(base.portal_samples),
+        ..base.clone()
+    }
+}
+
+/// Checks every method's settings and the top of the spp ladder against the
+/// render limits, so that `mis:99999` is refused before the reference (which
+/// may take minutes) is rendered, not at that method's first rung. Only the
+/// spp changes along a ladder.
+fn check_ladders(
+    methods: &[Method],
+    base: &SettingsOverrides,
+    defaults: &SceneDefaults,
+    max_spp: u32,
+    seed: u64,
+) -> Result<(), String> {
+    let limits = Limits::default();
+    if max_spp > limits.max_spp {
+        return Err(format!(
+            "--max-spp {max_spp}: above the limit of {}",
+            limits.max_spp
+        ));
+    }
+    for m in methods {
+        overrides_for(
+            base,
+            m.integrator,
+            m.portal_light,
+            m.portal_samples,
+            1,
+            seed,
+        )
+        .resolve(defaults, &limits)
+        .map_err(|e| format!("--methods `{}`: {e}", m.label))?;
+    }
+    Ok(())
 }
 
 fn warn_non_finite(n: usize, what: &str) {
@@ -367,6 +420,20 @@ pub fn run(args: ConvergeArgs) -> Result<(), Box<dyn Error>> {
         return Err("--ref-portal-light: naive and center are biased; pick an unbiased one".into());
     }
     let (desc, scene) = super::load_scene(&args.scene)?;
+    let base = SettingsOverrides {
+        width: args.width,
+        height: args.height,
+        max_depth: args.max_depth,
+        portal_samples: args.portal_samples,
+        ..SettingsOverrides::default()
+    };
+    check_ladders(
+        &args.methods,
+        &base,
+        &desc.defaults,
+        args.max_spp,
+        args.seed,
+    )?;
     let scene_bytes =
         std::fs::read(&args.scene).map_err(|e| format!("{}: {e}", args.scene.display()))?;
     let scene_name = args
@@ -382,13 +449,7 @@ pub fn run(args: ConvergeArgs) -> Result<(), Box<dyn Error>> {
         scene: &scene,
         desc: &desc,
         pool,
-        base: SettingsOverrides {
-            width: args.width,
-            height: args.height,
-            max_depth: args.max_depth,
-            portal_samples: args.portal_samples,
-            ..SettingsOverrides::default()
-        },
+        base,
     };
 
     let reference = reference(&r, &args, &scene_name, &scene_bytes)?;
@@ -1042,6 +1103,27 @@ mod tests {
         );
         assert!(parse_method("stochastic:0").is_err());
         assert!(parse_method("stochastic:x").is_err());
+    }
+
+    #[test]
+    fn bad_methods_and_ladders_are_refused_before_any_render() {
+        let base = SettingsOverrides::default();
+        let defaults = SceneDefaults::default();
+        let methods = |list: &[&str]| -> Vec<Method> {
+            list.iter().filter_map(|m| parse_method(m).ok()).collect()
+        };
+        let all = methods(&["none", "mis", "stochastic:16", "reference"]);
+        assert_eq!(all.len(), 4);
+        assert_eq!(check_ladders(&all, &base, &defaults, 65536, 1), Ok(()));
+        let bad = methods(&["mis", "mis:99999"]);
+        let e = check_ladders(&bad, &base, &defaults, 64, 1);
+        assert!(
+            e.as_ref()
+                .is_err_and(|e| e.contains("`mis:99999`") && e.contains("portal_samples")),
+            "{e:?}"
+        );
+        let e = check_ladders(&all, &base, &defaults, 1 << 17, 1);
+        assert!(e.as_ref().is_err_and(|e| e.contains("--max-spp")), "{e:?}");
     }
 
     #[test]
