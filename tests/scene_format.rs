@@ -371,6 +371,42 @@ fn camera_checks() {
     assert_eq!(d.camera.focus_distance, Some(8.0));
 }
 
+/// Numbers the build squares (a quad's `|e1 x e2|`, a sphere's radius, the
+/// camera's `target - eye`) once passed validation and failed the build
+/// without a line ("shape #2 has a non-finite or non-positive size", "the
+/// camera is degenerate"), or made a sphere vanish.
+#[test]
+fn sizes_the_build_cannot_square_are_refused_on_their_line() {
+    assert_err(
+        &format!("{BASE}quad 0 0 0  1e100 0 0  0 0 1e100  white\n"),
+        11,
+        "area",
+    );
+    assert_err(
+        &format!("{BASE}sphere 0 1 0  1e155 white\n"),
+        11,
+        "outside 1e-150..1e150",
+    );
+    assert_err(
+        &replace_line(1, "camera 0 0 1e200  0 0 0  0 1 0  40"),
+        1,
+        "outside -1e150..1e150",
+    );
+    assert_err(
+        &replace_line(1, "camera 0 0 1e-200  0 0 0  0 1 0  40"),
+        1,
+        "apart",
+    );
+    let mut d = ok(BASE);
+    d.shapes.push(ShapeDesc::Sphere {
+        center: [1e160, 0.0, 0.0],
+        radius: 1.0,
+        material: "white".into(),
+    });
+    let e = parse_json(&serde_json::to_string(&d).expect("json")).expect_err("far away");
+    assert_eq!(e.keyword.as_deref(), Some("shapes[2]"), "{e}");
+}
+
 #[test]
 fn missing_and_extra_cameras() {
     let no_camera: String = BASE.lines().skip(1).map(|l| format!("{l}\n")).collect();

@@ -18,6 +18,9 @@
 //!   light table gives it: radiance x area x pi, or intensity x 4 pi), which
 //!   is checked on the shape, mesh triangle or point light.
 //! - Degenerate (zero-area) mesh triangles are allowed; they are never hit.
+//! - Coordinates, lengths, radii, quad areas and the eye-target distance lie
+//!   within `1e-150..1e150` ([`MAX_MAGNITUDE`]; coordinates may be 0), where
+//!   the build's and tracer's squares of them stay finite and non-zero.
 
 use std::collections::HashMap;
 use std::fmt;
@@ -302,7 +305,17 @@ fn parallel(a: &Point, b: &Point) -> bool {
     length(&cross(&ua, &ub)) <= PARALLEL_EPS
 }
 
-fn point_check(p: &Point, what: &str) -> Result<(), String> {
+/// Largest coordinate, length, radius or area a scene may hold, and (its
+/// inverse) the smallest non-zero length, radius or area. The build and
+/// the tracer square such numbers unscaled (a sphere's radius, a quad's
+/// `|e1 x e2|`, the camera's `target - eye`, a ray origin's offset from a
+/// sphere's centre): within these bounds the squares stay normal `f64`s,
+/// so what validates also builds and is seen.
+pub const MAX_MAGNITUDE: f64 = 1e150;
+/// See [`MAX_MAGNITUDE`].
+pub const MIN_MAGNITUDE: f64 = 1e-150;
+
+fn finite_check(p: &Point, what: &str) -> Result<(), String> {
     if finite3(p) {
         Ok(())
     } else {
@@ -310,15 +323,26 @@ fn point_check(p: &Point, what: &str) -> Result<(), String> {
     }
 }
 
+/// A position: finite, each coordinate within [`MAX_MAGNITUDE`].
+fn point_check(p: &Point, what: &str) -> Result<(), String> {
+    finite_check(p, what)?;
+    match p.iter().find(|x| x.abs() > MAX_MAGNITUDE) {
+        Some(x) => Err(format!(
+            "{what} has a coordinate {x:e}, outside -1e150..1e150"
+        )),
+        None => Ok(()),
+    }
+}
+
 fn direction_check(d: &Point, what: &str) -> Result<(), String> {
-    point_check(d, what)?;
+    finite_check(d, what)?;
     let l = length(d);
     if l == 0.0 {
         return Err(format!("{what} has zero length"));
     }
     // Products of two such vectors (cross products, normalisation) must
     // neither overflow nor underflow in f64.
-    if !(1e-150..=1e150).contains(&l) {
+    if !(MIN_MAGNITUDE..=MAX_MAGNITUDE).contains(&l) {
         return Err(format!("{what} has length {l:e}, outside 1e-150..1e150"));
     }
     Ok(())
@@ -329,6 +353,10 @@ fn radius_check(r: f64) -> Result<(), String> {
         Err(format!("radius must be finite, found {r}"))
     } else if r <= 0.0 {
         Err(format!("radius must be > 0, found {r}"))
+    } else if !(MIN_MAGNITUDE..=MAX_MAGNITUDE).contains(&r) {
+        // r^2 (hits, areas) would over- or underflow: a sphere of radius
+        // 1e200 is never hit.
+        Err(format!("radius {r:e} is outside 1e-150..1e150"))
     } else {
         Ok(())
     }
@@ -706,6 +734,12 @@ pub fn camera_check(c: &CameraDesc) -> Result<(), String> {
     if dist == 0.0 || dist <= 1e-12 * scale {
         return Err("eye and target are the same point".to_owned());
     }
+    // The build normalises `target - eye` through its squared length.
+    if dist < MIN_MAGNITUDE {
+        return Err(format!(
+            "eye and target are {dist:e} apart, less than 1e-150"
+        ));
+    }
     if parallel(&view, &c.up) {
         return Err("up vector is parallel to the view direction (target - eye)".to_owned());
     }
@@ -721,10 +755,18 @@ pub fn camera_check(c: &CameraDesc) -> Result<(), String> {
             c.aperture
         ));
     }
+    if c.aperture > MAX_MAGNITUDE {
+        return Err(format!("aperture {:e} is above 1e150", c.aperture));
+    }
     if let Some(f) = c.focus_distance
         && !(f.is_finite() && f > 0.0)
     {
         return Err(format!("focus distance must be finite and > 0, found {f}"));
+    }
+    if let Some(f) = c.focus_distance
+        && f > MAX_MAGNITUDE
+    {
+        return Err(format!("focus distance {f:e} is above 1e150"));
     }
     Ok(())
 }
@@ -770,6 +812,14 @@ pub fn shape_check(s: &ShapeDesc) -> Result<(), String> {
             direction_check(edge2, "edge2")?;
             if parallel(edge1, edge2) {
                 return Err("edge1 and edge2 are parallel (the quad has no area)".to_owned());
+            }
+            // The build squares it (`|e1 x e2|^2`): edges of 1e100 gave an
+            // infinite size there.
+            let area = length(&cross(edge1, edge2));
+            if !(MIN_MAGNITUDE..=MAX_MAGNITUDE).contains(&area) {
+                return Err(format!(
+                    "area |edge1 x edge2| = {area:e} is outside 1e-150..1e150"
+                ));
             }
             Ok(())
         }
@@ -821,14 +871,16 @@ fn mesh_check(
             ),
         ));
     }
-    if let Some(vertex) = mesh.positions.iter().position(|p| !finite3(p)) {
-        return Err((
-            Item::MeshVertex {
-                mesh: index,
-                vertex,
-            },
-            "position has a non-finite coordinate".to_owned(),
-        ));
+    for (vertex, p) in mesh.positions.iter().enumerate() {
+        if let Err(m) = point_check(p, "position") {
+            return Err((
+                Item::MeshVertex {
+                    mesh: index,
+                    vertex,
+                },
+                m,
+            ));
+        }
     }
     let n = mesh.positions.len();
     for (triangle, t) in mesh.triangles.iter().enumerate() {
@@ -1128,6 +1180,62 @@ mod tests {
         }
         s.meshes = vec![mesh("my box.001")];
         assert_eq!(validate(&s), Ok(()));
+    }
+
+    #[test]
+    fn sizes_the_build_would_square_out_of_range_are_refused() {
+        let quad = |edge1, edge2| ShapeDesc::Quad {
+            origin: [0.0; 3],
+            edge1,
+            edge2,
+            material: "white".into(),
+        };
+        let sphere = |center, radius| ShapeDesc::Sphere {
+            center,
+            radius,
+            material: "white".into(),
+        };
+        let shape_item = |kind| Item::Shape { index: 0, kind };
+        // Each edge passes on its own; |e1 x e2|^2 = 1e400 does not.
+        for bad in [
+            quad([1e100, 0.0, 0.0], [0.0, 0.0, 1e100]),
+            quad([1e-100, 0.0, 0.0], [0.0, 0.0, 1e-100]),
+            sphere([0.0; 3], 1e155),
+            sphere([0.0; 3], 1e-155),
+            sphere([1e200, 0.0, 0.0], 1.0),
+        ] {
+            let mut s = scene();
+            s.shapes = vec![bad.clone()];
+            let e = validate(&s).map_err(|e| e.item);
+            assert_eq!(e, Err(shape_item(shape_kind(&bad))), "{bad:?}");
+        }
+        let mut s = scene();
+        s.shapes = vec![
+            quad([1e70, 0.0, 0.0], [0.0, 0.0, 1e70]),
+            sphere([1e150, 0.0, 0.0], 1e150),
+        ];
+        assert_eq!(validate(&s), Ok(()));
+
+        for (eye, target) in [
+            ([0.0, 0.0, 1e200], [0.0; 3]),
+            ([0.0, 0.0, 1e-200], [0.0; 3]),
+        ] {
+            let mut s = scene();
+            s.camera.eye = eye;
+            s.camera.target = target;
+            assert_eq!(validate(&s).map_err(|e| e.item), Err(Item::Camera));
+        }
+        let mut s = scene();
+        s.meshes = vec![MeshDesc {
+            name: "m".into(),
+            positions: vec![[0.0; 3], [1e151, 0.0, 0.0], [0.0, 1.0, 0.0]],
+            triangles: vec![[0, 1, 2]],
+            materials: vec!["white".into()],
+        }];
+        assert_eq!(
+            validate(&s).map_err(|e| e.item),
+            Err(Item::MeshVertex { mesh: 0, vertex: 1 })
+        );
     }
 
     #[test]
