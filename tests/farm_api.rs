@@ -159,6 +159,16 @@ async fn submit_get_list_paginate() {
     assert_eq!(page2.jobs.len(), 1);
     assert_eq!(page2.jobs[0].id, ids[0]);
     assert!(page2.next.is_none());
+    // Query values are percent-decoded: %32 is 2.
+    let encoded: JobList = c
+        .get(format!("{}/v1/jobs?limit=%32", s.url))
+        .send()
+        .await
+        .expect("send")
+        .json()
+        .await
+        .expect("list");
+    assert_eq!(encoded.jobs.len(), 2);
     let r = c
         .get(format!("{}/v1/jobs?limit=0", s.url))
         .send()
@@ -180,6 +190,28 @@ async fn submit_get_list_paginate() {
         .await
         .expect("list");
     assert_eq!(queued.jobs.len(), 3);
+    s.stop().await;
+}
+
+/// A scene under the scene limit is never refused for its JSON escaping:
+/// `\u00e9` (Python's `json.dumps` default) makes six bytes of two.
+#[tokio::test]
+async fn an_escaped_scene_under_the_limit_is_read() {
+    let s = Server::start(|c| c.max_scene_bytes = 200_000).await;
+    let scene = format!("# {}\n{SCENE}", "é".repeat(95_000));
+    assert!(scene.len() < 200_000);
+    let escaped = json!({"scene": scene, "settings": small()})
+        .to_string()
+        .replace('é', "\\u00e9");
+    assert!(escaped.len() > 3 * 190_000, "{}", escaped.len());
+    let r = http()
+        .post(format!("{}/v1/jobs", s.url))
+        .header("content-type", "application/json")
+        .body(escaped)
+        .send()
+        .await
+        .expect("send");
+    assert_eq!(r.status(), 201, "{:?}", r.text().await);
     s.stop().await;
 }
 
@@ -296,14 +328,44 @@ async fn bad_requests_get_json_errors() {
         "bad_request",
     )
     .await;
-    let r = c
-        .post(format!("{url}/v1/jobs"))
-        .header("content-type", "text/plain")
-        .body(SCENE)
-        .send()
-        .await
+    for not_json in ["text/plain", "notjson", "application/jsonx", "text/json+x"] {
+        let r = c
+            .post(format!("{url}/v1/jobs"))
+            .header("content-type", not_json)
+            .body(json!({"scene": SCENE}).to_string())
+            .send()
+            .await
+            .expect("send");
+        err(r, 415, "unsupported_media_type").await;
+    }
+    for json_type in [
+        "application/json; charset=utf-8",
+        "Application/JSON",
+        "application/vnd.x+json",
+    ] {
+        let r = c
+            .post(format!("{url}/v1/jobs"))
+            .header("content-type", json_type)
+            .body(json!({"scene": SCENE, "settings": small()}).to_string())
+            .send()
+            .await
+            .expect("send");
+        assert_eq!(r.status(), 201, "{json_type}");
+    }
+    // A path segment that is not UTF-8 is answered in JSON like any error.
+    for path in [
+        "/v1/jobs/%ff",
+        "/v1/jobs/%ff/image",
+        "/v1/worker/leases/%ff/heartbeat",
+    ] {
+        let r = if path.ends_with("heartbeat") {
+            c.post(format!("{url}{path}")).send().await
+        } else {
+            c.get(format!("{url}{path}")).send().await
+        }
         .expect("send");
-    err(r, 415, "unsupported_media_type").await;
+        err(r, 400, "bad_request").await;
+    }
     // Unknown job, bad image format.
     let r = c
         .get(format!("{url}/v1/jobs/nope"))
@@ -674,6 +736,39 @@ async fn idempotent_submit() {
     assert_eq!(r3.status(), 200);
     let j3: Job = r3.json().await.expect("job");
     assert_eq!(j3.id, j1.id);
+    s.stop().await;
+}
+
+/// Retries of one submission racing each other get one job: a 201 for
+/// one of them, a 200 with the same job for the others (the loser of the
+/// race to the store once answered 503).
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn racing_retries_with_one_key_get_one_job() {
+    let s = Server::start(|_| {}).await;
+    let c = http();
+    let body = json!({"scene": SCENE, "settings": small()});
+    for k in 0..16 {
+        let key = format!("race-{k}");
+        let tries: Vec<_> = (0..8)
+            .map(|_| {
+                let (c, url, key, body) = (c.clone(), s.url.clone(), key.clone(), body.clone());
+                tokio::spawn(async move { post2(&c, &url, &key, &body).await })
+            })
+            .collect();
+        let mut ids = Vec::new();
+        let mut created = 0;
+        for t in tries {
+            let r = t.await.expect("join");
+            match r.status().as_u16() {
+                201 => created += 1,
+                200 => {}
+                other => panic!("{key}: {other} {:?}", r.text().await),
+            }
+            ids.push(r.json::<Job>().await.expect("job").id);
+        }
+        assert_eq!(created, 1, "{key}");
+        assert!(ids.windows(2).all(|w| w[0] == w[1]), "{key}: {ids:?}");
+    }
     s.stop().await;
 }
 

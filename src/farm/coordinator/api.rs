@@ -8,7 +8,7 @@ use std::time::{Duration, Instant};
 
 use axum::Router;
 use axum::body::{Body, Bytes};
-use axum::extract::{Path, RawQuery, Request, State};
+use axum::extract::{FromRequestParts, Path, RawQuery, Request, State};
 use axum::http::{HeaderMap, HeaderValue, StatusCode, header};
 use axum::middleware::{self, Next};
 use axum::response::sse::{Event, KeepAlive, Sse};
@@ -39,7 +39,7 @@ type ApiResult<T> = Result<T, ApiError>;
 
 /// Builds the whole API on `state`.
 pub fn router(state: AppState) -> Router {
-    let body_limit = state.cfg.max_scene_bytes.saturating_mul(2) + (1 << 20);
+    let body_limit = job_body_limit(state.cfg.max_scene_bytes) + (1 << 20);
     let client = Router::new()
         .route("/v1/jobs", post(create_job).get(list_jobs))
         .route("/v1/jobs/{id}", get(get_job).delete(cancel_job))
@@ -122,6 +122,27 @@ async fn worker_auth(State(s): State<AppState>, req: Request, next: Next) -> Res
         return ApiError::Unauthorized.into_response();
     }
     next.run(req).await
+}
+
+// ---------------------------------------------------------------- paths
+
+/// The one `{id}` (or `{hash}`) of a path. axum's own `Path` answers a bad
+/// one (`%ff`, not UTF-8) in plain text; this answers like every other
+/// error.
+pub struct PathId(pub String);
+
+impl<S: Send + Sync> FromRequestParts<S> for PathId {
+    type Rejection = ApiError;
+
+    async fn from_request_parts(
+        parts: &mut axum::http::request::Parts,
+        state: &S,
+    ) -> Result<Self, Self::Rejection> {
+        match Path::<String>::from_request_parts(parts, state).await {
+            Ok(Path(id)) => Ok(PathId(id)),
+            Err(e) => Err(ApiError::BadRequest(e.body_text())),
+        }
+    }
 }
 
 // ---------------------------------------------------------------- bodies
@@ -220,19 +241,37 @@ async fn body_deadline(State(s): State<AppState>, req: Request, next: Next) -> R
     next.run(req).await
 }
 
+/// The largest job submission read: a scene of `max_scene_bytes` as a JSON
+/// string, where `\uXXXX` escapes (Python's default for non-ASCII text)
+/// make up to three bytes of every byte of text, plus the other fields.
+pub fn job_body_limit(max_scene_bytes: usize) -> usize {
+    max_scene_bytes.saturating_mul(3).saturating_add(64 << 10)
+}
+
+/// A body said to be JSON: `application/json` or a `+json` type, any
+/// parameters; none said is taken as JSON.
 fn require_json(headers: &HeaderMap) -> ApiResult<()> {
-    match headers.get(header::CONTENT_TYPE) {
-        None => Ok(()),
-        Some(v) => {
-            let v = v.to_str().unwrap_or("");
-            if v.to_ascii_lowercase().contains("json") {
-                Ok(())
-            } else {
-                Err(ApiError::UnsupportedMedia(format!(
-                    "expected application/json, got {v}"
-                )))
-            }
-        }
+    let Some(v) = headers.get(header::CONTENT_TYPE) else {
+        return Ok(());
+    };
+    let text = v.to_str().unwrap_or("");
+    let essence = text
+        .split(';')
+        .next()
+        .unwrap_or("")
+        .trim()
+        .to_ascii_lowercase();
+    let json = essence == "application/json"
+        || essence
+            .strip_prefix("application/")
+            .is_some_and(|sub| sub.ends_with("+json") && sub.len() > "+json".len());
+    if json {
+        Ok(())
+    } else {
+        Err(ApiError::UnsupportedMedia(format!(
+            "expected application/json, got {}",
+            text.escape_debug()
+        )))
     }
 }
 
@@ -246,15 +285,12 @@ async fn json_body<T: DeserializeOwned>(headers: &HeaderMap, body: Body) -> ApiR
     parse_json(&bytes)
 }
 
-/// `key=value&...` into pairs (values percent-decoded enough for ids).
+/// `key=value&...` into pairs, keys and values percent-decoded as HTML
+/// forms encode them (`%35` is `5`, `+` a space).
 fn query_pairs(q: &Option<String>) -> Vec<(String, String)> {
     let Some(q) = q else { return Vec::new() };
-    q.split('&')
-        .filter(|p| !p.is_empty())
-        .map(|p| {
-            let (k, v) = p.split_once('=').unwrap_or((p, ""));
-            (k.to_string(), v.replace("%2C", ",").replace('+', " "))
-        })
+    form_urlencoded::parse(q.as_bytes())
+        .map(|(k, v)| (k.into_owned(), v.into_owned()))
         .collect()
 }
 
@@ -363,8 +399,7 @@ pub async fn create_job(
     body: Body,
 ) -> ApiResult<Response> {
     require_json(&headers)?;
-    let limit = s.cfg.max_scene_bytes.saturating_mul(2) + (64 << 10);
-    let bytes = read_body(body, limit).await?;
+    let bytes = read_body(body, job_body_limit(s.cfg.max_scene_bytes)).await?;
     let key = match headers.get(IDEMPOTENCY_HEADER) {
         None => None,
         Some(v) => match v.to_str() {
@@ -377,6 +412,12 @@ pub async fn create_job(
         },
     };
     let request_hash = scene_io::hash_bytes(&bytes);
+    // Retries racing each other wait here for the first to be queued, and
+    // are then answered with its job.
+    let _one_at_a_time = match &key {
+        Some(k) => Some(s.submitting.lock(k).await),
+        None => None,
+    };
     if let Some(k) = &key
         && let Some(r) = idempotent_replay(&s, k, &request_hash)
     {
@@ -570,10 +611,7 @@ pub async fn list_jobs(
     responses((status = 200, body = Job),
               (status = 404, body = crate::farm::protocol::ErrorBody)),
     security(("client_token" = [])))]
-pub async fn get_job(
-    State(s): State<AppState>,
-    Path(id): Path<String>,
-) -> ApiResult<axum::Json<Job>> {
+pub async fn get_job(State(s): State<AppState>, PathId(id): PathId) -> ApiResult<axum::Json<Job>> {
     lookup_job(&s, &id, |j| axum::Json(j.view()))
 }
 
@@ -585,7 +623,7 @@ pub async fn get_job(
     security(("client_token" = [])))]
 pub async fn cancel_job(
     State(s): State<AppState>,
-    Path(id): Path<String>,
+    PathId(id): PathId,
 ) -> ApiResult<axum::Json<Job>> {
     let fin = {
         let mut sc = s.sched();
@@ -624,7 +662,7 @@ pub async fn cancel_job(
     security(("client_token" = [])))]
 pub async fn get_image(
     State(s): State<AppState>,
-    Path(id): Path<String>,
+    PathId(id): PathId,
     RawQuery(q): RawQuery,
 ) -> ApiResult<Response> {
     let mut format = ImageFormat::Png;
@@ -764,7 +802,7 @@ fn sse_event(e: &JobEvent) -> Event {
     security(("client_token" = [])))]
 pub async fn job_events(
     State(s): State<AppState>,
-    Path(id): Path<String>,
+    PathId(id): PathId,
 ) -> ApiResult<Sse<impl Stream<Item = Result<Event, Infallible>>>> {
     // Subscribe before the snapshot so nothing falls between them.
     let (rx, snapshot) = {
@@ -1048,7 +1086,7 @@ pub async fn lease_batch(
     responses((status = 200, description = "The scene description (JSON); its blake3 is the hash", content_type = "application/json", body = Object),
               (status = 404, body = crate::farm::protocol::ErrorBody)),
     security(("worker_token" = [])))]
-pub async fn get_scene(State(s): State<AppState>, Path(hash): Path<String>) -> ApiResult<Response> {
+pub async fn get_scene(State(s): State<AppState>, PathId(hash): PathId) -> ApiResult<Response> {
     let live = {
         let sc = s.sched();
         sc.jobs
@@ -1075,7 +1113,7 @@ pub async fn get_scene(State(s): State<AppState>, Path(hash): Path<String>) -> A
     security(("worker_token" = [])))]
 pub async fn heartbeat(
     State(s): State<AppState>,
-    Path(id): Path<String>,
+    PathId(id): PathId,
 ) -> ApiResult<axum::Json<crate::farm::protocol::HeartbeatReply>> {
     sched_starting(&s, |sc| sc.heartbeat(&id, Instant::now()))
         .map(axum::Json)
@@ -1099,7 +1137,7 @@ pub async fn heartbeat(
     security(("worker_token" = [])))]
 pub async fn submit_result(
     State(s): State<AppState>,
-    Path(id): Path<String>,
+    PathId(id): PathId,
     headers: HeaderMap,
     body: Body,
 ) -> ApiResult<axum::Json<ResultReply>> {
@@ -1410,7 +1448,7 @@ pub async fn submit_results(
     security(("worker_token" = [])))]
 pub async fn report_failure(
     State(s): State<AppState>,
-    Path(id): Path<String>,
+    PathId(id): PathId,
     headers: HeaderMap,
     body: Body,
 ) -> ApiResult<StatusCode> {
@@ -1435,7 +1473,7 @@ pub async fn report_failure(
     responses((status = 204, description = "Released (or had already ended)"),
               (status = 404, description = "Not a lease of this farm", body = crate::farm::protocol::ErrorBody)),
     security(("worker_token" = [])))]
-pub async fn release(State(s): State<AppState>, Path(id): Path<String>) -> ApiResult<StatusCode> {
+pub async fn release(State(s): State<AppState>, PathId(id): PathId) -> ApiResult<StatusCode> {
     if s.sched().release(&id) {
         Ok(StatusCode::NO_CONTENT)
     } else {

@@ -5,6 +5,7 @@
 pub mod api;
 pub mod dashboard;
 pub mod error;
+pub mod key_locks;
 pub mod lease_id;
 pub mod openapi;
 pub mod rate;
@@ -123,6 +124,8 @@ pub struct Shared {
     pub store: Store,
     pub shutdown: watch::Receiver<bool>,
     pub metrics: Arc<crate::farm::metrics::Metrics>,
+    /// Idempotency keys with a submission in flight.
+    pub submitting: key_locks::KeyLocks,
 }
 
 pub type AppState = Arc<Shared>;
@@ -574,6 +577,7 @@ pub async fn run_notify(
         cfg,
         sched: Mutex::new(sched),
         unpersisted: Mutex::new(HashMap::new()),
+        submitting: key_locks::KeyLocks::default(),
         persisting: std::sync::atomic::AtomicUsize::new(0),
         persisted: tokio::sync::Notify::new(),
         store,
