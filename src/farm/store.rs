@@ -167,7 +167,7 @@ CREATE TABLE IF NOT EXISTS workers(
 
 /// Registrations kept across restarts (a worker process registers once,
 /// so this bounds the table, not the farm).
-const REMEMBERED_WORKERS: i64 = 10_000;
+pub const REMEMBERED_WORKERS: i64 = 10_000;
 
 /// The data folder's lease key: made once, kept in `meta`, so lease ids
 /// issued before a restart still verify after it.

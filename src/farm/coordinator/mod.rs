@@ -344,7 +344,12 @@ impl Shared {
         id: &str,
         rect: Option<Rect>,
     ) -> Result<Option<Arc<Film>>, ApiError> {
-        let outside = || ApiError::BadRequest("the rectangle must lie inside the image".into());
+        let outside = || {
+            ApiError::BadRequest(
+                "the rectangle must be non-empty (x0 < x1, y0 < y1) and lie inside the image"
+                    .into(),
+            )
+        };
         let cut = |f: &Film| -> Result<Option<Arc<Film>>, ApiError> {
             match rect {
                 None => Ok(Some(Arc::new(f.clone()))),

@@ -22,6 +22,7 @@ use crate::farm::protocol::{
     CurrentUnit, HeartbeatReply, Job, JobEvent, JobState, JobWorker, Lease, NonFiniteSample,
     Progress, SampleRange, Timings, WorkerState, WorkerView,
 };
+use crate::farm::store::REMEMBERED_WORKERS;
 use crate::render::{Film, Rect, RenderSettings, TileBuffer};
 
 /// How many non-finite samples a job keeps to report (all are counted).
@@ -1189,8 +1190,17 @@ impl Scheduler {
             }
         }
         let stale = Duration::from_secs(3600);
-        self.workers
-            .retain(|_, w| now.saturating_duration_since(w.last_seen) < stale);
+        let remembered = &mut self.remembered;
+        self.workers.retain(|id, w| {
+            let keep = now.saturating_duration_since(w.last_seen) < stale;
+            // Out of the list, not forgotten: one that calls again after
+            // a long silence (its coordinator unreachable, say) is taken
+            // back under its name, as after a restart.
+            if !keep && (remembered.len() as i64) < REMEMBERED_WORKERS {
+                remembered.insert(id.clone(), (std::mem::take(&mut w.name), w.slots));
+            }
+            keep
+        });
         out
     }
 
@@ -1508,6 +1518,21 @@ mod tests {
         assert_eq!(f(1, "silent"), (1, Some(1)));
         assert_eq!(f(2, "beat-then-gone"), (1, Some(1)));
         let _ = (lost, silent);
+    }
+
+    /// A worker silent for an hour leaves the list, and comes back under
+    /// its name when it calls again.
+    #[test]
+    fn a_worker_silent_for_an_hour_comes_back_under_its_name() {
+        let t0 = Instant::now();
+        let mut s = sched(Duration::from_secs(30));
+        let id = s.register("render-7".into(), 4);
+        let later = t0 + Duration::from_secs(3601);
+        s.reap(later);
+        assert!(!s.workers.contains_key(&id), "out of the list");
+        assert!(s.lease(&id, later).is_none(), "no work; it called");
+        let w = &s.workers[&id];
+        assert_eq!((w.name.as_str(), w.slots), ("render-7", 4));
     }
 
     /// A queued job whose first unit after a restart comes back on a lease
