@@ -58,6 +58,16 @@ async fn job(c: &reqwest::Client, url: &str, id: &str) -> Job {
         .expect("job")
 }
 
+async fn list(c: &reqwest::Client, url: &str) -> JobList {
+    c.get(url)
+        .send()
+        .await
+        .expect("send")
+        .json()
+        .await
+        .expect("list")
+}
+
 async fn scene_for(c: &reqwest::Client, url: &str, hash: &str) -> Scene {
     let bytes = c
         .get(format!("{url}/v1/worker/scenes/{hash}"))
@@ -134,40 +144,19 @@ async fn submit_get_list_paginate() {
     for _ in 0..2 {
         ids.push(submit_ok(&c, &s.url, &small(), 0).await.id);
     }
-    let page: JobList = c
-        .get(format!("{}/v1/jobs?limit=2", s.url))
-        .send()
-        .await
-        .expect("send")
-        .json()
-        .await
-        .expect("list");
+    let page = list(&c, &format!("{}/v1/jobs?limit=2", s.url)).await;
     assert_eq!(
         page.jobs.iter().map(|j| j.id.clone()).collect::<Vec<_>>(),
         vec![ids[2].clone(), ids[1].clone()],
         "newest first"
     );
     let next = page.next.expect("a second page");
-    let page2: JobList = c
-        .get(format!("{}/v1/jobs?limit=2&before={next}", s.url))
-        .send()
-        .await
-        .expect("send")
-        .json()
-        .await
-        .expect("list");
+    let page2 = list(&c, &format!("{}/v1/jobs?limit=2&before={next}", s.url)).await;
     assert_eq!(page2.jobs.len(), 1);
     assert_eq!(page2.jobs[0].id, ids[0]);
     assert!(page2.next.is_none());
     // Query values are percent-decoded: %32 is 2.
-    let encoded: JobList = c
-        .get(format!("{}/v1/jobs?limit=%32", s.url))
-        .send()
-        .await
-        .expect("send")
-        .json()
-        .await
-        .expect("list");
+    let encoded = list(&c, &format!("{}/v1/jobs?limit=%32", s.url)).await;
     assert_eq!(encoded.jobs.len(), 2);
     let r = c
         .get(format!("{}/v1/jobs?limit=0", s.url))
@@ -181,14 +170,7 @@ async fn submit_get_list_paginate() {
         .await
         .expect("send");
     err(r, 400, "bad_request").await;
-    let queued: JobList = c
-        .get(format!("{}/v1/jobs?state=queued", s.url))
-        .send()
-        .await
-        .expect("send")
-        .json()
-        .await
-        .expect("list");
+    let queued = list(&c, &format!("{}/v1/jobs?state=queued", s.url)).await;
     assert_eq!(queued.jobs.len(), 3);
     s.stop().await;
 }
