@@ -887,6 +887,16 @@ components:
           format: int64
           description: New deadline, milliseconds since the Unix epoch.
           minimum: 0
+        lease_ms:
+          type:
+          - integer
+          - 'null'
+          format: int64
+          description: |-
+            The lease's duration from now on; heartbeat well within it. It
+            differs from the grant's `lease_ms` when the coordinator restarted
+            with another `--lease-ms` since.
+          minimum: 0
         reason:
           type:
           - string

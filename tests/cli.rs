@@ -56,6 +56,29 @@ fn too_many_threads_are_refused() {
     }
 }
 
+/// `submit -o` into a folder that does not exist fails before anything is
+/// sent (here to a port nobody listens on), not after the render.
+#[test]
+fn submit_checks_the_image_folder_first() {
+    let o = portalfarm()
+        .args([
+            "submit",
+            "scenes/basic.obj",
+            "--server",
+            "http://127.0.0.1:9",
+            "-o",
+            "/nonexistent-portalfarm-dir/a.png",
+        ])
+        .output()
+        .expect("run portalfarm");
+    assert!(!o.status.success());
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        err.contains("/nonexistent-portalfarm-dir: no such folder"),
+        "{err}"
+    );
+}
+
 #[test]
 fn every_output_format_is_written() {
     let dir = tempfile::tempdir().expect("tempdir");

@@ -862,6 +862,67 @@ async fn a_canceled_unit_stops_rendering() {
     s.stop().await;
 }
 
+/// A worker rendering through a restart of its coordinator with a shorter
+/// `--lease-ms` heartbeats at the new lease's pace, which each heartbeat's
+/// answer gives: its lease, resumed by the first beat, never expires.
+#[tokio::test]
+async fn heartbeats_follow_a_lease_shortened_by_a_restart() {
+    let lease = |ms: u64| {
+        move |c: &mut portalfarm::farm::coordinator::CoordinatorConfig| {
+            c.sched.lease = Duration::from_millis(ms);
+        }
+    };
+    let s = Server::start(lease(6000)).await;
+    let c = http();
+    let long = SettingsOverrides {
+        width: Some(128),
+        height: Some(128),
+        tile: Some(128),
+        spp: Some(1 << 16),
+        samples_per_pass: Some(1 << 16),
+        ..Default::default()
+    };
+    let j = submit_ok(&c, &s.url, &long, 0).await;
+    let (stop_tx, stop_rx) = tokio::sync::watch::channel(false);
+    let workers = farm_support::spawn_workers(&s.url, 1, "w", &stop_rx);
+    let t0 = std::time::Instant::now();
+    while job(&c, &s.url, &j.id).await.state != JobState::Running {
+        assert!(t0.elapsed() < Duration::from_secs(20), "never leased");
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+    let addr = s.addr;
+    let dir = s.stop().await;
+    let s = Server::start_at(addr, dir, lease(300)).await;
+    // The old pace (2 s) brings the first beat, which resumes the lease;
+    // then 3 s of beats every 100 ms, or an expiry at the old pace.
+    let expired = || async {
+        let text = c
+            .get(format!("{}/metrics", s.url))
+            .send()
+            .await
+            .expect("send")
+            .text()
+            .await
+            .expect("text");
+        text.lines()
+            .find_map(|l| l.strip_prefix("portalfarm_units_total{event=\"expired\"} "))
+            .and_then(|n| n.parse::<u64>().ok())
+            .expect("the expired counter")
+    };
+    tokio::time::sleep(Duration::from_secs(5)).await;
+    assert_eq!(expired().await, 0, "a live worker's lease expired");
+    assert_eq!(job(&c, &s.url, &j.id).await.state, JobState::Running);
+    c.delete(format!("{}/v1/jobs/{}", s.url, j.id))
+        .send()
+        .await
+        .expect("cancel");
+    let _ = stop_tx.send(true);
+    for h in workers {
+        h.await.expect("join").expect("worker ok");
+    }
+    s.stop().await;
+}
+
 /// A cancel whose client hangs up before the answer (here: at once) is
 /// still made durable: the job does not come back after a restart. The
 /// final write (the film as bytes, then SQLite) once ran in the request's

@@ -335,6 +335,11 @@ pub struct HeartbeatReply {
     /// Why `cancel` is set.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub reason: Option<String>,
+    /// The lease's duration from now on; heartbeat well within it. It
+    /// differs from the grant's `lease_ms` when the coordinator restarted
+    /// with another `--lease-ms` since.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub lease_ms: Option<u64>,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, ToSchema)]

@@ -558,11 +558,12 @@ async fn work(w: &Arc<Inner>, lease: Lease) -> Option<Done> {
             return None;
         }
     };
-    // The lease's own duration rules: a coordinator restarted with a
-    // shorter `--lease-ms` knows this worker's id, so no new registration
-    // brings a new heartbeat interval.
-    let beat_ms = w.reg().heartbeat_ms.min(lease.lease_ms / 3).max(10);
-    let beat = Duration::from_millis(beat_ms);
+    // The lease's own duration rules, and each heartbeat's answer says it
+    // again: a coordinator restarted with a shorter `--lease-ms` knows this
+    // worker's id, so no new registration brings a new interval.
+    let beat_for =
+        |lease_ms: u64| Duration::from_millis(w.reg().heartbeat_ms.min(lease_ms / 3).max(10));
+    let mut beat = beat_for(lease.lease_ms);
     let mut tick = tokio::time::interval_at(tokio::time::Instant::now() + beat, beat);
     let (settings, rect) = (lease.settings.clone(), lease.rect);
     let samples = lease.samples.start..lease.samples.end;
@@ -606,12 +607,17 @@ async fn work(w: &Arc<Inner>, lease: Lease) -> Option<Done> {
             // A finished render wins over a stop that came at the same time.
             biased;
             r = &mut done_rx => break Ok(r),
-            _ = tick.tick() => {
-                if let Some(why) = heartbeat(w, &lease.lease_id).await {
+            _ = tick.tick() => match heartbeat(w, &lease.lease_id).await {
+                Beat::Stop(why) => {
                     tracing::info!(job = %lease.job_id, unit = lease.unit, %why, "unit dropped");
                     break Err(Abandon::Cancelled);
                 }
-            }
+                Beat::Extended(Some(lease_ms)) if beat_for(lease_ms) != beat => {
+                    beat = beat_for(lease_ms);
+                    tick = tokio::time::interval_at(tokio::time::Instant::now() + beat, beat);
+                }
+                Beat::Extended(_) | Beat::Unheard => {}
+            },
             _ = stopped(&mut stop) => break Err(Abandon::Shutdown),
         }
     };
@@ -652,8 +658,18 @@ async fn work(w: &Arc<Inner>, lease: Lease) -> Option<Done> {
     })
 }
 
-/// Heartbeats a lease; `Some(reason)` when the worker should stop.
-async fn heartbeat(w: &Inner, lease_id: &str) -> Option<String> {
+/// What a heartbeat came back with.
+enum Beat {
+    /// Stop working on the unit, and why.
+    Stop(String),
+    /// Extended; by this lease duration, when the coordinator says.
+    Extended(Option<u64>),
+    /// No usable answer (the coordinator away): keep rendering, the result
+    /// may still land.
+    Unheard,
+}
+
+async fn heartbeat(w: &Inner, lease_id: &str) -> Beat {
     let path = format!("/v1/worker/leases/{lease_id}/heartbeat");
     let r = authed(w.http.post(url(&w.cfg.coordinator, &path)), &w.cfg.token)
         .timeout(Duration::from_secs(10))
@@ -661,12 +677,12 @@ async fn heartbeat(w: &Inner, lease_id: &str) -> Option<String> {
         .await;
     match r {
         Ok(r) if r.status().is_success() => match r.json::<HeartbeatReply>().await {
-            Ok(h) if h.cancel => Some(h.reason.unwrap_or_else(|| "canceled".into())),
-            _ => None,
+            Ok(h) if h.cancel => Beat::Stop(h.reason.unwrap_or_else(|| "canceled".into())),
+            Ok(h) => Beat::Extended(h.lease_ms),
+            Err(_) => Beat::Unheard,
         },
-        Ok(r) if r.status() == StatusCode::NOT_FOUND => Some("lease unknown".into()),
-        // Coordinator away: keep rendering; the result may still land.
-        _ => None,
+        Ok(r) if r.status() == StatusCode::NOT_FOUND => Beat::Stop("lease unknown".into()),
+        _ => Beat::Unheard,
     }
 }
 

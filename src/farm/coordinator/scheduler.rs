@@ -790,6 +790,7 @@ impl Scheduler {
                     deadline_ms: now_ms(),
                     cancel: true,
                     reason: Some(reason.to_string()),
+                    lease_ms: None,
                 });
             }
         };
@@ -822,6 +823,7 @@ impl Scheduler {
             deadline_ms: now_ms() + lease_dur.as_millis() as u64,
             cancel: false,
             reason: None,
+            lease_ms: Some(lease_dur.as_millis() as u64),
         })
     }
 
