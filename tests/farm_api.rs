@@ -1855,6 +1855,45 @@ async fn a_finished_jobs_workers_survive_a_restart() {
     s.stop().await;
 }
 
+/// Units a worker rendered before a coordinator restart stay its units in
+/// the job's `workers`: each unit's row names its worker.
+#[tokio::test]
+async fn units_done_before_a_restart_stay_credited() {
+    let s = Server::start(|_| {}).await;
+    let c = http();
+    let j = submit_ok(&c, &s.url, &small(), 0).await;
+    let w = register(&c, &s.url).await;
+    let mut scene = None;
+    let mut deliver = async |url: &str, n: usize| {
+        for _ in 0..n {
+            let Some(l) = lease(&c, url, &w.worker_id).await else {
+                return;
+            };
+            let sc = match &scene {
+                Some(sc) => sc,
+                None => scene.insert(scene_for(&c, url, &l.scene_hash).await),
+            };
+            let r = put_result(&c, url, &l.lease_id, render_unit(sc, &l)).await;
+            assert_eq!(r.status(), 200);
+        }
+    };
+    deliver(&s.url, 5).await;
+    let addr = s.addr;
+    let dir = s.stop().await;
+    let s = Server::start_at(addr, dir, |_| {}).await;
+    deliver(&s.url, usize::MAX).await;
+    let done = job(&c, &s.url, &j.id).await;
+    assert_eq!(done.state, JobState::Completed);
+    assert_eq!(done.workers.len(), 1, "{:?}", done.workers);
+    assert_eq!(done.workers[0].worker_id, w.worker_id);
+    assert_eq!(
+        done.workers[0].units, done.progress.units_total,
+        "{:?}",
+        done.workers
+    );
+    s.stop().await;
+}
+
 /// The image of a running job bigger than one copy band (the coordinator
 /// copies a live film a band of rows at a time, 16 384 pixels, outside its
 /// lock) is exactly the units merged so far: the whole frame (two bands),

@@ -79,6 +79,8 @@ pub enum Op {
         job_id: String,
         unit: u32,
         data: Vec<u8>,
+        /// Who rendered it, for the job's `workers` after a restart.
+        worker_id: Option<String>,
     },
     /// A worker registered: its id keeps working after a restart (it is
     /// made under the lease key), and this keeps its name and slots too.
@@ -105,7 +107,9 @@ pub struct LoadedJob {
     pub row: JobRow,
     /// Present for jobs that had not ended.
     pub scene_json: Option<Vec<u8>>,
-    pub units: Vec<(u32, Vec<u8>)>,
+    /// Unit, its result, and the worker that sent it (absent in rows
+    /// written before workers were recorded).
+    pub units: Vec<(u32, Vec<u8>, Option<String>)>,
 }
 
 type Reply = oneshot::Sender<Result<(), String>>;
@@ -153,6 +157,7 @@ CREATE TABLE IF NOT EXISTS units(
   job_id TEXT NOT NULL,
   unit INTEGER NOT NULL,
   data BLOB NOT NULL,
+  worker_id TEXT,
   PRIMARY KEY(job_id, unit)
 );
 CREATE TABLE IF NOT EXISTS films(job_id TEXT PRIMARY KEY, data BLOB NOT NULL);
@@ -302,6 +307,18 @@ fn open_conn(path: &Path, durability: Durability) -> Result<Connection, StoreErr
     Ok(conn)
 }
 
+/// Gives the units table of a data folder made before units recorded
+/// their worker its `worker_id` column (empty in the old rows).
+fn add_unit_workers(conn: &Connection) -> Result<(), rusqlite::Error> {
+    let has = conn
+        .prepare("SELECT 1 FROM pragma_table_info('units') WHERE name = 'worker_id'")?
+        .exists([])?;
+    if !has {
+        conn.execute_batch("ALTER TABLE units ADD COLUMN worker_id TEXT")?;
+    }
+    Ok(())
+}
+
 impl Store {
     /// Opens (creating if needed) the database under `dir`, for a farm whose
     /// samples `renderer` computes (see [`adopt_renderer`]).
@@ -311,6 +328,7 @@ impl Store {
         let path = dir.join("farm.sqlite3");
         let mut wconn = open_conn(&path, durability)?;
         wconn.execute_batch(SCHEMA)?;
+        add_unit_workers(&wconn)?;
         // Unit rows of ended jobs, left by versions that wrote a late
         // result after its job's end.
         wconn.execute(
@@ -492,9 +510,12 @@ impl Store {
                             |r| r.get(0),
                         )
                         .optional()?;
-                    let mut us = c.prepare("SELECT unit, data FROM units WHERE job_id = ?1")?;
+                    let mut us =
+                        c.prepare("SELECT unit, data, worker_id FROM units WHERE job_id = ?1")?;
                     let units = us
-                        .query_map([&row.id], |r| Ok((r.get::<_, i64>(0)? as u32, r.get(1)?)))?
+                        .query_map([&row.id], |r| {
+                            Ok((r.get::<_, i64>(0)? as u32, r.get(1)?, r.get(2)?))
+                        })?
                         .collect::<Result<Vec<_>, _>>()?;
                     (scene, units)
                 } else {
@@ -549,17 +570,22 @@ fn apply(conn: &Connection, op: &Op) -> Result<(), rusqlite::Error> {
             )?
             .execute(params![id, *started_ms as i64])?;
         }
-        Op::Unit { job_id, unit, data } => {
+        Op::Unit {
+            job_id,
+            unit,
+            data,
+            worker_id,
+        } => {
             // Not for a job that has ended on disk: a result in flight when
             // its job was canceled would commit after the end's `DELETE`
             // and stay forever (`load` reads no units of ended jobs).
             conn.prepare_cached(
-                "INSERT OR IGNORE INTO units(job_id, unit, data)
-                 SELECT ?1, ?2, ?3 WHERE NOT EXISTS (
+                "INSERT OR IGNORE INTO units(job_id, unit, data, worker_id)
+                 SELECT ?1, ?2, ?3, ?4 WHERE NOT EXISTS (
                    SELECT 1 FROM jobs WHERE id = ?1
                    AND state IN ('completed', 'failed', 'canceled'))",
             )?
-            .execute(params![job_id, i64::from(*unit), data])?;
+            .execute(params![job_id, i64::from(*unit), data, worker_id])?;
         }
         Op::Worker {
             id,
@@ -715,6 +741,40 @@ mod tests {
             .expect("count")
     }
 
+    /// A data folder from before units named their worker gets the column,
+    /// and its old rows load with no worker.
+    #[tokio::test]
+    async fn old_unit_rows_load_without_a_worker() {
+        let dir = tempfile::tempdir().expect("tempdir");
+        {
+            let c = Connection::open(dir.path().join("farm.sqlite3")).expect("sqlite");
+            c.execute_batch(
+                "CREATE TABLE units(job_id TEXT NOT NULL, unit INTEGER NOT NULL,
+                   data BLOB NOT NULL, PRIMARY KEY(job_id, unit));",
+            )
+            .expect("old schema");
+        }
+        let store = Store::open(dir.path(), "r1", Durability::Process).expect("open");
+        let unit = |u: u32, w: Option<&str>| Op::Unit {
+            job_id: "j".into(),
+            unit: u,
+            data: vec![1],
+            worker_id: w.map(str::to_string),
+        };
+        store
+            .write(vec![
+                Op::Job(Box::new(job_row("j"))),
+                unit(0, Some("w")),
+                unit(1, None),
+            ])
+            .await
+            .expect("write");
+        let jobs = store.load().expect("load");
+        let mut units: Vec<_> = jobs[0].units.iter().map(|u| (u.0, u.2.clone())).collect();
+        units.sort();
+        assert_eq!(units, [(0, Some("w".to_string())), (1, None)]);
+    }
+
     /// A result committed after its job's end (in flight when the job was
     /// canceled) leaves no row behind; rows left by older versions go at
     /// the next open.
@@ -726,6 +786,7 @@ mod tests {
             job_id: "j".into(),
             unit: u,
             data: vec![1, 2, 3],
+            worker_id: Some("w".into()),
         };
         store
             .write(vec![Op::Job(Box::new(job_row("j"))), unit(0)])
@@ -772,6 +833,7 @@ mod tests {
             job_id: job.into(),
             unit: u,
             data: vec![1, 2, 3],
+            worker_id: None,
         };
         store
             .write(vec![

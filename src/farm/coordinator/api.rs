@@ -1143,7 +1143,7 @@ pub async fn submit_result(
 ) -> ApiResult<axum::Json<ResultReply>> {
     let target = s.sched().result_target(&id);
     let reply = |status| Ok(axum::Json(ResultReply { status }));
-    let (job_id, unit, rect, samples) = match target {
+    let open = match target {
         ResultTarget::Unknown => return Err(ApiError::UnknownLease(format!("no lease {id}"))),
         ResultTarget::Duplicate => return reply(ResultStatus::Duplicate),
         ResultTarget::Discarded => return reply(ResultStatus::Discarded),
@@ -1152,7 +1152,14 @@ pub async fn submit_result(
             unit,
             rect,
             samples,
-        } => (job_id, unit, rect, samples),
+            worker_id,
+        } => OpenUnit {
+            job_id,
+            unit,
+            rect,
+            samples,
+            worker_id,
+        },
     };
     match headers
         .get(header::CONTENT_TYPE)
@@ -1166,21 +1173,32 @@ pub async fn submit_result(
             )));
         }
     }
-    let span = tracing::info_span!("unit", job = %job_id, unit, lease = %id);
-    accept_result(s, id, body, job_id, unit, rect, samples)
-        .instrument(span)
-        .await
+    let span = tracing::info_span!("unit", job = %open.job_id, unit = open.unit, lease = %id);
+    accept_result(s, id, body, open).instrument(span).await
+}
+
+/// An open unit a result is for ([`ResultTarget::Open`]).
+struct OpenUnit {
+    job_id: String,
+    unit: u32,
+    rect: Rect,
+    samples: std::ops::Range<u32>,
+    worker_id: Option<String>,
 }
 
 async fn accept_result(
     s: AppState,
     id: String,
     body: Body,
-    job_id: String,
-    unit: u32,
-    rect: Rect,
-    samples: std::ops::Range<u32>,
+    open: OpenUnit,
 ) -> ApiResult<axum::Json<ResultReply>> {
+    let OpenUnit {
+        job_id,
+        unit,
+        rect,
+        samples,
+        worker_id,
+    } = open;
     let reply = |status| Ok(axum::Json(ResultReply { status }));
     let per_unit = u64::from(samples.end - samples.start) * rect.area() as u64;
     let max_nf = per_unit.min(1 << 20) as usize;
@@ -1217,6 +1235,7 @@ async fn accept_result(
             job_id: job_id.clone(),
             unit,
             data: bytes.to_vec(),
+            worker_id,
         }])
         .await
         .map_err(|e| ApiError::Unavailable(e.to_string()))?;
@@ -1347,6 +1366,7 @@ pub async fn submit_results(
                 unit,
                 rect,
                 samples,
+                worker_id: granted_to,
             } => {
                 let per_unit = u64::from(samples.end - samples.start) * rect.area() as u64;
                 let max_nf = per_unit.min(1 << 20) as usize;
@@ -1368,6 +1388,9 @@ pub async fn submit_results(
                             job_id: job_id.clone(),
                             unit,
                             data: data.to_vec(),
+                            // A lease from before a restart names nobody:
+                            // the sender rendered it.
+                            worker_id: granted_to.or_else(|| worker_id.clone()),
                         });
                         Verdict::Good(job_id, unit, Box::new(tile))
                     }
@@ -1399,7 +1422,8 @@ pub async fn submit_results(
                         (BatchItemStatus::Rejected, Some(why))
                     }
                     Verdict::Good(job_id, unit, tile) => {
-                        let st = match sc.merge(id, &job_id, unit, &tile) {
+                        let st = match sc.merge_from(id, &job_id, unit, &tile, worker_id.as_deref())
+                        {
                             MergeOutcome::Duplicate => BatchItemStatus::Duplicate,
                             MergeOutcome::Discarded => BatchItemStatus::Discarded,
                             MergeOutcome::Merged(fin) => {

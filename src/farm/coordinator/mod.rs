@@ -443,7 +443,9 @@ fn summary_json(j: &JobEntry) -> String {
 
 /// Rebuilds the scheduler from the store after a (re)start.
 fn restore(store: &Store, sched: &mut Scheduler) -> Result<Vec<Finished>, StoreError> {
+    let mut names = HashMap::new();
     for (id, name, slots) in store.load_workers()? {
+        names.insert(id.clone(), name.clone());
         sched.remember_worker(id, name, slots);
     }
     let mut finished = Vec::new();
@@ -500,9 +502,17 @@ fn restore(store: &Store, sched: &mut Scheduler) -> Result<Vec<Finished>, StoreE
             continue;
         }
         let restored = lj.units.len();
-        for (unit, data) in &lj.units {
+        for (unit, data, worker) in &lj.units {
             if let Err(e) = job.restore_unit(*unit, data) {
                 tracing::error!(job = %row.id, unit, error = %e, "stored unit unreadable; re-rendering it");
+                continue;
+            }
+            if let Some(w) = worker {
+                let e = job
+                    .rendered_by
+                    .entry(w.clone())
+                    .or_insert_with(|| (names.get(w).cloned().unwrap_or_default(), 0));
+                e.1 += 1;
             }
         }
         if job.started_ms.is_some() && job.units_done > 0 {

@@ -25,6 +25,19 @@ use crate::farm::protocol::{
 use crate::farm::store::REMEMBERED_WORKERS;
 use crate::render::{Film, Rect, RenderSettings, TileBuffer};
 
+/// Counts one more unit of a job for `worker_id`, named `name` if known.
+fn credit(by: &mut BTreeMap<String, (String, u64)>, worker_id: &str, name: Option<&String>) {
+    match by.get_mut(worker_id) {
+        Some(e) => e.1 += 1,
+        None => {
+            by.insert(
+                worker_id.to_string(),
+                (name.cloned().unwrap_or_default(), 1),
+            );
+        }
+    }
+}
+
 /// How many non-finite samples a job keeps to report (all are counted).
 const NON_FINITE_KEEP: usize = 16;
 
@@ -452,6 +465,9 @@ pub enum ResultTarget {
         unit: u32,
         rect: Rect,
         samples: Range<u32>,
+        /// The worker the live lease was granted to (none for a lease from
+        /// before a restart).
+        worker_id: Option<String>,
     },
 }
 
@@ -922,6 +938,7 @@ impl Scheduler {
                     unit,
                     rect,
                     samples,
+                    worker_id: self.leases.get(lease_id).and_then(|l| l.worker_id.clone()),
                 },
                 None => ResultTarget::Discarded,
             },
@@ -946,6 +963,20 @@ impl Scheduler {
         job_id: &str,
         unit: u32,
         tile: &TileBuffer,
+    ) -> MergeOutcome {
+        self.merge_from(lease_id, job_id, unit, tile, None)
+    }
+
+    /// [`Scheduler::merge`] of a result sent by `sender`, which is credited
+    /// with the unit when its lease names no worker (one from before a
+    /// restart).
+    pub fn merge_from(
+        &mut self,
+        lease_id: &str,
+        job_id: &str,
+        unit: u32,
+        tile: &TileBuffer,
+        sender: Option<&str>,
     ) -> MergeOutcome {
         // The lease ends with its result, whatever the result's fate.
         let lease = self.leases.remove(lease_id);
@@ -1018,13 +1049,15 @@ impl Scheduler {
                 }
                 None => None,
             };
-            match job.rendered_by.get_mut(worker_id) {
-                Some(e) => e.1 += 1,
-                None => {
-                    let name = name.cloned().unwrap_or_default();
-                    job.rendered_by.insert(worker_id.clone(), (name, 1));
-                }
-            }
+            credit(&mut job.rendered_by, worker_id, name);
+        } else if let Some(worker_id) = sender {
+            // Its time is unknown: counted, but not in the worker's rate.
+            let name = self.workers.get_mut(worker_id).map(|w| {
+                w.units_done += 1;
+                w.samples_done += unit_samples;
+                &w.name
+            });
+            credit(&mut job.rendered_by, worker_id, name);
         }
         let complete = job.units_done >= job.units_total;
         if let Some(t) = started {
