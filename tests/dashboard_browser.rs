@@ -195,7 +195,10 @@ impl Cdp {
                      pct: document.getElementById('job-pct')?.textContent, \
                      err: document.getElementById('scene-error')?.textContent, \
                      status: document.getElementById('submit-status')?.textContent, \
-                     conn: document.getElementById('conn')?.textContent})",
+                     conn: document.getElementById('conn')?.textContent, \
+                     dialog: !document.getElementById('token-dialog')?.hidden, \
+                     options: document.querySelectorAll('#scene-select option').length, \
+                     ready: !!(window.portalfarm && window.portalfarm.ready)})",
                 );
                 panic!("timed out after {limit:?} waiting for {what}; page: {state}");
             }
@@ -272,6 +275,17 @@ fn drive(browser_ws: &str, dashboard: &str, shot: &Path) {
     assert_eq!(kept, json!(CLIENT_TOKEN), "token kept in sessionStorage");
     let local = p.eval("localStorage.length");
     assert_eq!(local, json!(0), "nothing in localStorage");
+    // A request sent before the token was given, whose 401 comes back
+    // after: it tries the token given meanwhile, and the dialog stays shut
+    // (it came back and held the scene list, waiting for a second token).
+    let late = p.eval(&format!(
+        "(async () => {{ const a = window.portalfarm; a.token = null; \
+           const r = api('/v1/scenes'); a.token = '{CLIENT_TOKEN}'; \
+           const asked = new Promise((ok) => setTimeout(() => ok('asked again'), 5000)); \
+           const v = await Promise.race([r.then((x) => x.status), asked]); \
+           return [v, document.getElementById('token-dialog').hidden]; }})()"
+    ));
+    assert_eq!(late, json!([200, true]), "a 401 that crossed the token");
 
     // A broken scene: the error names its line beside the text.
     p.eval(

@@ -43,8 +43,13 @@ function askToken() {
 async function api(path, opts) {
   opts = opts || {};
   for (;;) {
+    const sent = app.token;
     const r = await fetch(path, Object.assign({}, opts, { headers: authHeaders(opts.headers) }));
     if (r.status !== 401) return r;
+    // A token given while this request was on its way (the page's first
+    // requests all meet a 401, not all at once): try it before asking
+    // again, or the dialog would come back for a token already given.
+    if (app.token !== sent) continue;
     await askToken();
   }
 }
