@@ -544,6 +544,12 @@ paths:
         required: true
         schema:
           type: string
+      - name: worker_id
+        in: query
+        description: 'The sender: named the renderer of a lease from before a coordinator restart, which this heartbeat takes back'
+        required: false
+        schema:
+          type: string
       responses:
         '200':
           description: ''
@@ -551,6 +557,12 @@ paths:
             application/json:
               schema:
                 $ref: '#/components/schemas/HeartbeatReply'
+        '400':
+          description: Unknown query parameter or bad worker_id
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/ErrorBody'
         '404':
           description: Not a lease of this farm
           content:
@@ -577,6 +589,12 @@ paths:
         required: true
         schema:
           type: string
+      - name: worker_id
+        in: query
+        description: 'The sender: credited with the unit when its lease is from before a coordinator restart'
+        required: false
+        schema:
+          type: string
       requestBody:
         description: TileBuffer::encode bytes
         content:
@@ -595,6 +613,12 @@ paths:
             application/json:
               schema:
                 $ref: '#/components/schemas/ResultReply'
+        '400':
+          description: Unknown query parameter or bad worker_id
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/ErrorBody'
         '404':
           description: Not a lease of this farm
           content:

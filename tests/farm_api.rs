@@ -1894,6 +1894,92 @@ async fn units_done_before_a_restart_stay_credited() {
     s.stop().await;
 }
 
+/// Leases from before a restart name their worker when it says who it is:
+/// a heartbeat that takes one back shows the worker rendering it (not
+/// idle) and credits it with the unit, and a result sent alone by `PUT`
+/// with no heartbeat first is credited to its sender. Without
+/// `?worker_id=` both units were credited to nobody.
+#[tokio::test]
+async fn leases_from_before_a_restart_are_credited_to_who_says_so() {
+    let s = Server::start(|_| {}).await;
+    let c = http();
+    let j = submit_ok(&c, &s.url, &small(), 0).await;
+    let w = register(&c, &s.url).await;
+    let beaten = lease(&c, &s.url, &w.worker_id).await.expect("unit");
+    let sent = lease(&c, &s.url, &w.worker_id).await.expect("unit");
+    let addr = s.addr;
+    let dir = s.stop().await;
+    let s = Server::start_at(addr, dir, |_| {}).await;
+    let url = &s.url;
+    let hb: HeartbeatReply = c
+        .post(format!(
+            "{url}/v1/worker/leases/{}/heartbeat?worker_id={}",
+            beaten.lease_id, w.worker_id
+        ))
+        .send()
+        .await
+        .expect("send")
+        .json()
+        .await
+        .expect("heartbeat");
+    assert!(!hb.cancel, "{hb:?}");
+    let list = farm_support::workers(&c, url).await;
+    let me = list
+        .workers
+        .iter()
+        .find(|v| v.id == w.worker_id)
+        .expect("the worker is listed");
+    assert_eq!(
+        me.state,
+        portalfarm::farm::protocol::WorkerState::Rendering,
+        "{me:?}"
+    );
+    assert_eq!(
+        me.current.iter().map(|u| u.unit).collect::<Vec<_>>(),
+        [beaten.unit],
+        "{me:?}"
+    );
+    let sc = scene_for(&c, url, &beaten.scene_hash).await;
+    let r = put_result(&c, url, &beaten.lease_id, render_unit(&sc, &beaten)).await;
+    assert_eq!(r.status(), 200);
+    let r = c
+        .put(format!(
+            "{url}/v1/worker/leases/{}/result?worker_id={}",
+            sent.lease_id, w.worker_id
+        ))
+        .header("content-type", "application/octet-stream")
+        .body(render_unit(&sc, &sent))
+        .send()
+        .await
+        .expect("send");
+    assert_eq!(r.status(), 200);
+    while let Some(l) = lease(&c, url, &w.worker_id).await {
+        let r = put_result(&c, url, &l.lease_id, render_unit(&sc, &l)).await;
+        assert_eq!(r.status(), 200);
+    }
+    let done = job(&c, url, &j.id).await;
+    assert_eq!(done.state, JobState::Completed);
+    assert_eq!(done.workers.len(), 1, "{:?}", done.workers);
+    assert_eq!(
+        done.workers[0].units, done.progress.units_total,
+        "{:?}",
+        done.workers
+    );
+    // Only `worker_id` may be asked, and only a valid one.
+    for q in ["worker=x", "worker_id="] {
+        let r = c
+            .post(format!(
+                "{url}/v1/worker/leases/{}/heartbeat?{q}",
+                sent.lease_id
+            ))
+            .send()
+            .await
+            .expect("send");
+        err(r, 400, "bad_request").await;
+    }
+    s.stop().await;
+}
+
 /// The image of a running job bigger than one copy band (the coordinator
 /// copies a live film a band of rows at a time, 16 384 pixels, outside its
 /// lock) is exactly the units merged so far: the whole frame (two bands),

@@ -440,10 +440,7 @@ async fn send_results(
             .iter()
             .map(|d| (d.lease.lease_id.as_str(), d.body.as_slice())),
     );
-    let path = format!(
-        "/v1/worker/results?worker_id={}&lease={want}",
-        w.reg().worker_id
-    );
+    let path = format!("/v1/worker/results?{}&lease={want}", sender(w));
     let r = authed(w.http.post(url(&w.cfg.coordinator, &path)), &w.cfg.token)
         .timeout(Duration::from_secs(60))
         .header(reqwest::header::CONTENT_TYPE, RESULT_BATCH_MEDIA_TYPE)
@@ -512,7 +509,11 @@ async fn send_one_result(w: &Inner, pending: &mut Vec<Done>) -> Result<(), SendE
     let Some(first) = pending.first() else {
         return Ok(());
     };
-    let path = format!("/v1/worker/leases/{}/result", first.lease.lease_id);
+    let path = format!(
+        "/v1/worker/leases/{}/result?{}",
+        first.lease.lease_id,
+        sender(w)
+    );
     let r = authed(w.http.put(url(&w.cfg.coordinator, &path)), &w.cfg.token)
         .timeout(Duration::from_secs(300))
         .header(reqwest::header::CONTENT_TYPE, "application/octet-stream")
@@ -669,8 +670,17 @@ enum Beat {
     Unheard,
 }
 
+/// The `worker_id=` query naming this worker (its id is the
+/// coordinator's to choose, so it is escaped).
+fn sender(w: &Inner) -> String {
+    form_urlencoded::Serializer::new(String::new())
+        .append_pair("worker_id", &w.reg().worker_id)
+        .finish()
+}
+
 async fn heartbeat(w: &Inner, lease_id: &str) -> Beat {
-    let path = format!("/v1/worker/leases/{lease_id}/heartbeat");
+    // Says who renders a lease from before a coordinator restart.
+    let path = format!("/v1/worker/leases/{lease_id}/heartbeat?{}", sender(w));
     let r = authed(w.http.post(url(&w.cfg.coordinator, &path)), &w.cfg.token)
         .timeout(Duration::from_secs(10))
         .send()

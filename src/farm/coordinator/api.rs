@@ -963,6 +963,22 @@ fn check_worker_id(id: &str) -> ApiResult<()> {
     Ok(())
 }
 
+/// The optional `worker_id` of a worker's call on one lease, its only
+/// query parameter.
+fn sender_query(q: &Option<String>) -> ApiResult<Option<String>> {
+    let mut sender = None;
+    for (k, v) in query_pairs(q) {
+        match k.as_str() {
+            "worker_id" => {
+                check_worker_id(&v)?;
+                sender = Some(v);
+            }
+            _ => return Err(ApiError::BadRequest(format!("unknown query parameter {k}"))),
+        }
+    }
+    Ok(sender)
+}
+
 fn check_batch_size(n: u32, what: &str) -> ApiResult<()> {
     if n > MAX_BATCH {
         return Err(ApiError::BadRequest(format!(
@@ -1107,17 +1123,23 @@ pub async fn get_scene(State(s): State<AppState>, PathId(hash): PathId) -> ApiRe
 
 /// Extend a lease. `cancel` tells the worker to drop the unit.
 #[utoipa::path(post, path = "/v1/worker/leases/{id}/heartbeat", tag = "worker",
-    params(("id" = String, Path, description = "Lease id")),
+    params(("id" = String, Path, description = "Lease id"),
+           ("worker_id" = Option<String>, Query, description = "The sender: named the renderer of a lease from before a coordinator restart, which this heartbeat takes back")),
     responses((status = 200, body = crate::farm::protocol::HeartbeatReply),
+              (status = 400, description = "Unknown query parameter or bad worker_id", body = crate::farm::protocol::ErrorBody),
               (status = 404, description = "Not a lease of this farm", body = crate::farm::protocol::ErrorBody)),
     security(("worker_token" = [])))]
 pub async fn heartbeat(
     State(s): State<AppState>,
     PathId(id): PathId,
+    RawQuery(q): RawQuery,
 ) -> ApiResult<axum::Json<crate::farm::protocol::HeartbeatReply>> {
-    sched_starting(&s, |sc| sc.heartbeat(&id, Instant::now()))
-        .map(axum::Json)
-        .ok_or_else(|| ApiError::UnknownLease(format!("no lease {id}")))
+    let sender = sender_query(&q)?;
+    sched_starting(&s, |sc| {
+        sc.heartbeat(&id, sender.as_deref(), Instant::now())
+    })
+    .map(axum::Json)
+    .ok_or_else(|| ApiError::UnknownLease(format!("no lease {id}")))
 }
 
 /// Submit a unit's result: the binary `TileBuffer` encoding (little-endian:
@@ -1126,9 +1148,11 @@ pub async fn heartbeat(
 /// pixels compactly, `PFT1` at fixed width, see `render::film::TileEncoding`).
 /// Answered only once the result is durable.
 #[utoipa::path(put, path = "/v1/worker/leases/{id}/result", tag = "worker",
-    params(("id" = String, Path, description = "Lease id")),
+    params(("id" = String, Path, description = "Lease id"),
+           ("worker_id" = Option<String>, Query, description = "The sender: credited with the unit when its lease is from before a coordinator restart")),
     request_body(content = Vec<u8>, content_type = "application/octet-stream", description = "TileBuffer::encode bytes"),
     responses((status = 200, body = ResultReply),
+              (status = 400, description = "Unknown query parameter or bad worker_id", body = crate::farm::protocol::ErrorBody),
               (status = 404, description = "Not a lease of this farm", body = crate::farm::protocol::ErrorBody),
               (status = 413, description = "Body larger than the unit allows", body = crate::farm::protocol::ErrorBody),
               (status = 415, description = "Not application/octet-stream", body = crate::farm::protocol::ErrorBody),
@@ -1138,9 +1162,11 @@ pub async fn heartbeat(
 pub async fn submit_result(
     State(s): State<AppState>,
     PathId(id): PathId,
+    RawQuery(q): RawQuery,
     headers: HeaderMap,
     body: Body,
 ) -> ApiResult<axum::Json<ResultReply>> {
+    let sender = sender_query(&q)?;
     let target = s.sched().result_target(&id);
     let reply = |status| Ok(axum::Json(ResultReply { status }));
     let open = match target {
@@ -1158,7 +1184,9 @@ pub async fn submit_result(
             unit,
             rect,
             samples,
-            worker_id,
+            // A lease from before a restart names nobody: the sender
+            // rendered it.
+            worker_id: worker_id.or(sender),
         },
     };
     match headers
@@ -1235,12 +1263,14 @@ async fn accept_result(
             job_id: job_id.clone(),
             unit,
             data: bytes.to_vec(),
-            worker_id,
+            worker_id: worker_id.clone(),
         }])
         .await
         .map_err(|e| ApiError::Unavailable(e.to_string()))?;
     ensure_film(&s, &job_id).await;
-    let outcome = sched_starting(&s, |sc| sc.merge(&id, &job_id, unit, &tile));
+    let outcome = sched_starting(&s, |sc| {
+        sc.merge_from(&id, &job_id, unit, &tile, worker_id.as_deref())
+    });
     tracing::debug!(rays = tile.rays, outcome = ?std::mem::discriminant(&outcome), "unit result stored");
     match outcome {
         MergeOutcome::Duplicate => reply(ResultStatus::Duplicate),

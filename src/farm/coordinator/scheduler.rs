@@ -409,12 +409,17 @@ impl JobEntry {
 struct LeaseEntry {
     job_id: String,
     unit: u32,
-    /// `None` for a lease taken back by a heartbeat after a restart.
+    /// Who renders it: its grantee, or for a resumed lease the worker
+    /// whose heartbeat resumed it (`None` if that heartbeat did not say).
     worker_id: Option<String>,
     deadline: Instant,
+    /// When granted, or when resumed.
     issued: Instant,
     /// Extended by a heartbeat at least once: its worker knew of it.
     beaten: bool,
+    /// Taken back by a heartbeat after a restart: rendered partly before
+    /// this process granted anything, so its time is no measure of speed.
+    resumed: bool,
 }
 
 #[derive(Debug, Clone)]
@@ -710,6 +715,7 @@ impl Scheduler {
                 deadline,
                 issued: now,
                 beaten: false,
+                resumed: false,
             },
         );
         inc(&self.metrics.units_leased, 1);
@@ -762,18 +768,26 @@ impl Scheduler {
     }
 
     /// Extends a lease. A lease without a record (expired, or issued before
-    /// a restart) whose unit is open and held by nobody is taken back;
-    /// otherwise the worker is told to stop, and the lease ends. `None` for
-    /// an id that is not one of ours.
-    pub fn heartbeat(&mut self, lease_id: &str, now: Instant) -> Option<HeartbeatReply> {
+    /// a restart) whose unit is open and held by nobody is taken back, for
+    /// `sender` if it said who it is; otherwise the worker is told to stop,
+    /// and the lease ends. `None` for an id that is not one of ours.
+    pub fn heartbeat(
+        &mut self,
+        lease_id: &str,
+        sender: Option<&str>,
+        now: Instant,
+    ) -> Option<HeartbeatReply> {
         let lease_dur = self.cfg.lease;
         let live = self.leases.get(lease_id);
-        let worker = live.and_then(|l| l.worker_id.clone());
+        // The grantee of a live lease is who renders it, whoever says else.
+        let worker = live
+            .and_then(|l| l.worker_id.clone())
+            .or_else(|| sender.map(str::to_string));
         let is_live = live.is_some();
         let (job_id, unit) = self.unit_of(lease_id)?;
         let job_id = job_id.to_string();
-        if let Some(w) = worker.as_ref().and_then(|w| self.workers.get_mut(w)) {
-            w.last_seen = now;
+        if let Some(w) = &worker {
+            self.touch_worker(w, now);
         }
         let verdict = match self.jobs.get_mut(&job_id) {
             None => Err("job gone"),
@@ -818,6 +832,10 @@ impl Scheduler {
             Some(e) => {
                 e.deadline = deadline;
                 e.beaten = true;
+                // Resumed by a heartbeat that did not say who sent it.
+                if e.worker_id.is_none() {
+                    e.worker_id = worker;
+                }
             }
             None => {
                 self.leases.insert(
@@ -825,10 +843,11 @@ impl Scheduler {
                     LeaseEntry {
                         job_id,
                         unit,
-                        worker_id: None,
+                        worker_id: worker,
                         deadline,
                         issued: now,
                         beaten: true,
+                        resumed: true,
                     },
                 );
             }
@@ -1013,7 +1032,7 @@ impl Scheduler {
         // Rendered (at least partly) before this process granted anything
         // (a lease from before a restart, resumed by a heartbeat or not):
         // not this run's speed.
-        if lease.as_ref().is_none_or(|l| l.worker_id.is_none())
+        if lease.as_ref().is_none_or(|l| l.resumed)
             && let Some(rate) = job.run.as_mut().and_then(|r| r.rate.as_mut())
         {
             rate.exclude(job.samples_done - before);
@@ -1033,6 +1052,7 @@ impl Scheduler {
         }
         if let Some((l, worker_id)) = lease
             .as_ref()
+            .filter(|l| !l.resumed)
             .and_then(|l| Some((l, l.worker_id.as_ref()?)))
         {
             let took = l.issued.elapsed();
@@ -1050,7 +1070,11 @@ impl Scheduler {
                 None => None,
             };
             credit(&mut job.rendered_by, worker_id, name);
-        } else if let Some(worker_id) = sender {
+        } else if let Some(worker_id) = lease
+            .as_ref()
+            .and_then(|l| l.worker_id.as_deref())
+            .or(sender)
+        {
             // Its time is unknown: counted, but not in the worker's rate.
             let name = self.workers.get_mut(worker_id).map(|w| {
                 w.units_done += 1;
@@ -1495,7 +1519,7 @@ mod tests {
         let a = s.lease("w", t0).expect("unit 0").lease_id;
         let b = s.lease("w", t0).expect("unit 1").lease_id;
         // `a` is heartbeated half-way; `b` is not.
-        let hb = s.heartbeat(&a, t0 + lease / 2).expect("known lease");
+        let hb = s.heartbeat(&a, None, t0 + lease / 2).expect("known lease");
         assert!(!hb.cancel);
         assert!(s.reap(t0 + lease - Duration::from_millis(1)).is_empty());
         assert_eq!(s.live_leases(), 2);
@@ -1536,11 +1560,15 @@ mod tests {
         let lost = s.lease("alive", t0).expect("unit 0").lease_id;
         let silent = s.lease("silent", t0).expect("unit 1").lease_id;
         let known = s.lease("beat-then-gone", t0).expect("unit 2").lease_id;
-        assert!(!s.heartbeat(&known, t0 + lease / 3).expect("ours").cancel);
+        assert!(
+            !s.heartbeat(&known, None, t0 + lease / 3)
+                .expect("ours")
+                .cancel
+        );
         // "alive" asks for work again, past the time a heartbeat was due.
         let other = s.lease("alive", t0 + lease / 2).expect("unit 3");
         assert!(
-            !s.heartbeat(&other.lease_id, t0 + lease)
+            !s.heartbeat(&other.lease_id, None, t0 + lease)
                 .expect("ours")
                 .cancel
         );
@@ -1612,7 +1640,10 @@ mod tests {
         s.renew_all_leases(woke);
         assert!(s.reap(woke).is_empty());
         assert_eq!(s.metrics.units_expired.load(Ordering::Relaxed), 0);
-        assert!(s.heartbeat(&a, woke + lease / 2).is_some_and(|h| !h.cancel));
+        assert!(
+            s.heartbeat(&a, None, woke + lease / 2)
+                .is_some_and(|h| !h.cancel)
+        );
         s.reap(woke + lease + Duration::from_millis(1));
         assert_eq!(
             s.metrics.units_expired.load(Ordering::Relaxed),
@@ -1682,7 +1713,7 @@ mod tests {
         // `held` lives on by heartbeats; `lapsed` expires.
         for k in 1..=100u32 {
             let t = t0 + lease / 2 * k;
-            assert!(!s.heartbeat(&held, t).expect("ours").cancel);
+            assert!(!s.heartbeat(&held, None, t).expect("ours").cancel);
             s.reap(t);
         }
         assert_eq!(s.live_leases(), 1, "only the held lease has a record");
@@ -1698,7 +1729,7 @@ mod tests {
         other.add_job(j);
         let foreign = other.lease("w", t0).expect("unit").lease_id;
         assert_eq!(s.result_target(&foreign), ResultTarget::Unknown);
-        assert!(s.heartbeat(&foreign, t0).is_none());
+        assert!(s.heartbeat(&foreign, None, t0).is_none());
         assert!(!s.release(&foreign));
         assert!(s.fail(&foreign, "x").is_none());
         // Giving back, failing, or sending garbage on an ended lease changes
@@ -1717,7 +1748,7 @@ mod tests {
         assert_eq!(failures(&s), (1, Some(1)));
         // The lapsed lease's heartbeat takes its open unit back ...
         let t = t0 + lease * 60;
-        assert!(!s.heartbeat(&lapsed, t).expect("ours").cancel);
+        assert!(!s.heartbeat(&lapsed, None, t).expect("ours").cancel);
         assert_eq!(s.live_leases(), 2);
         // ... so it is not leased again, and its result completes it.
         let next = s.lease("w2", t).expect("unit 3");
@@ -1728,7 +1759,7 @@ mod tests {
             MergeOutcome::Merged(None)
         ));
         assert_eq!(s.result_target(&lapsed), ResultTarget::Duplicate);
-        assert!(s.heartbeat(&lapsed, t).expect("ours").cancel);
+        assert!(s.heartbeat(&lapsed, None, t).expect("ours").cancel);
     }
 
     #[test]
@@ -1752,7 +1783,7 @@ mod tests {
             MergeOutcome::Merged(None)
         ));
         // b's worker heartbeats before anyone else takes unit 1: it resumes.
-        assert!(!after.heartbeat(&b, t0).expect("ours").cancel);
+        assert!(!after.heartbeat(&b, None, t0).expect("ours").cancel);
         assert!(after.lease("w2", t0).is_none(), "both units are taken");
         // Resumed without a known worker: listed under nobody.
         let views = after.worker_views(t0, Duration::from_secs(30));
@@ -1782,7 +1813,9 @@ mod tests {
             MergeOutcome::Merged(None)
         ));
         assert_eq!(s.live_leases(), 0, "w2's lease is moot");
-        let hb = s.heartbeat(&holder.lease_id, t0 + lease).expect("ours");
+        let hb = s
+            .heartbeat(&holder.lease_id, None, t0 + lease)
+            .expect("ours");
         assert!(hb.cancel);
         // w2 is not blamed when its (ended) lease's deadline passes.
         s.reap(t0 + lease * 3);
