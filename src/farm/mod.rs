@@ -7,6 +7,7 @@
 //!
 //! - [`protocol`]: the JSON wire types shared by all sides.
 //! - [`coordinator`]: the server: [`coordinator::run`], the router and its
+//!   handlers, one module per caller (jobs, worker, status), with their
 //!   [`coordinator::ApiError`] ([`coordinator::api`]), the in-memory
 //!   scheduler of jobs, units, leases and workers
 //!   ([`coordinator::scheduler`]), and the OpenAPI document

@@ -321,7 +321,7 @@ fn add_unit_workers(conn: &Connection) -> Result<(), rusqlite::Error> {
 
 impl Store {
     /// Opens (creating if needed) the database under `dir`, for a farm whose
-    /// samples `renderer` computes (see [`adopt_renderer`]).
+    /// samples `renderer` computes (see `adopt_renderer`).
     pub fn open(dir: &Path, renderer: &str, durability: Durability) -> Result<Store, StoreError> {
         std::fs::create_dir_all(dir).map_err(folder_error(dir))?;
         let lock = lock_folder(dir)?;

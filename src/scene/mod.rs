@@ -4,7 +4,7 @@
 //!   serde form.
 //! - [`parse`]: the paper's `.obj`-extended text format (`tobj` reads meshes).
 //! - [`validate`]: checks that every parser shares (links, radii, normals...).
-//! - [`write`]: the description back as `.obj`-extended text.
+//! - [`mod@write`]: the description back as `.obj`-extended text.
 //! - [`build`]: turns a valid description into a traceable [`Scene`].
 
 // Samples must be the same bits on every CPU and C library: no platform

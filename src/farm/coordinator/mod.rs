@@ -336,7 +336,7 @@ impl Shared {
     }
 
     /// The film of a job, or only the part inside `rect`: a live job's is
-    /// copied outside the scheduler lock ([`Shared::copy_live_film`]), so a
+    /// copied outside the scheduler lock (`Shared::copy_live_film`), so a
     /// small rectangle costs little and a whole frame stalls nobody. `Err`
     /// for a rectangle outside the frame.
     pub async fn film_region(

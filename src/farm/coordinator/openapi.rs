@@ -92,12 +92,12 @@ The web dashboard is served at `/` (not part of this document).",
         version = "1"
     ),
     paths(
-        api::healthz, api::readyz, api::openapi_yaml,
-        api::create_job, api::list_jobs, api::get_job, api::cancel_job, api::get_image,
-        api::job_events, api::list_scenes, api::list_workers, api::metrics,
-        api::register, api::lease, api::lease_batch, api::get_scene, api::heartbeat,
-        api::submit_result, api::submit_results,
-        api::report_failure, api::release,
+        api::status::healthz, api::status::readyz, api::status::openapi_yaml,
+        api::jobs::create_job, api::jobs::list_jobs, api::jobs::get_job, api::jobs::cancel_job, api::jobs::get_image,
+        api::jobs::job_events, api::jobs::list_scenes, api::status::list_workers, api::status::metrics,
+        api::worker::register, api::worker::lease, api::worker::lease_batch, api::worker::get_scene, api::worker::heartbeat,
+        api::worker::submit_result, api::worker::submit_results,
+        api::worker::report_failure, api::worker::release,
     ),
     components(schemas(
         protocol::SubmitJob, protocol::Job, protocol::JobState, protocol::JobList,

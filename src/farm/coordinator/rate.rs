@@ -13,10 +13,10 @@ use std::time::{Duration, Instant};
 pub const WINDOW: Duration = Duration::from_secs(15);
 
 /// A wait with nothing in flight after which the rate starts again.
-const IDLE: Duration = Duration::from_secs(1);
+pub const IDLE: Duration = Duration::from_secs(1);
 
 /// The least time between two checkpoints.
-const SPACING: Duration = Duration::from_millis(250);
+pub const SPACING: Duration = Duration::from_millis(250);
 
 /// Pixel samples done over time since the job (re)started running.
 ///

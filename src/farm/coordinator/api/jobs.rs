@@ -1,0 +1,496 @@
+//! The client's side: submit, list, get and cancel jobs, their images
+//! and event streams, and the bundled scenes.
+
+use std::convert::Infallible;
+use std::sync::Arc;
+use std::time::Duration;
+
+use axum::body::Body;
+use axum::extract::{RawQuery, State};
+use axum::http::{HeaderMap, HeaderValue, StatusCode, header};
+use axum::response::sse::{Event, KeepAlive, Sse};
+use axum::response::{IntoResponse, Response};
+use futures::{Stream, StreamExt};
+use tokio::sync::broadcast;
+
+use super::ApiResult;
+use super::request::{PathId, job_body_limit, parse_json, query_pairs, read_body, require_json};
+use crate::farm::coordinator::error::ApiError;
+use crate::farm::coordinator::scheduler::{JobEntry, NewJob, new_id, now_ms};
+use crate::farm::coordinator::{AppState, Shared};
+use crate::farm::protocol::{
+    BundledScene, IDEMPOTENCY_HEADER, Job, JobEvent, JobList, JobState, SceneList, SubmitJob,
+};
+use crate::farm::scene_io;
+use crate::farm::store::{JobRow, Op};
+use crate::render::output::{ImageFormat, encode};
+use crate::render::{Rect, SettingsOverrides};
+
+pub(super) fn lookup_job<T>(s: &Shared, id: &str, f: impl FnOnce(&JobEntry) -> T) -> ApiResult<T> {
+    s.sched()
+        .jobs
+        .get(id)
+        .map(f)
+        .ok_or_else(|| ApiError::NotFound(format!("no job {id}")))
+}
+
+pub(super) fn job_response(status: StatusCode, job: Job) -> Response {
+    let loc = format!("/v1/jobs/{}", job.id);
+    let mut r = (status, axum::Json(job)).into_response();
+    if let Ok(v) = HeaderValue::from_str(&loc) {
+        r.headers_mut().insert(header::LOCATION, v);
+    }
+    r
+}
+
+/// Submit a job.
+///
+/// The scene text is parsed and validated, the settings resolved against
+/// the scene's defaults and the server's limits. With an `Idempotency-Key`
+/// header a retried identical request returns the job it created (200).
+#[utoipa::path(post, path = "/v1/jobs", tag = "jobs",
+    request_body = SubmitJob,
+    params(("Idempotency-Key" = Option<String>, Header, description = "Makes retries safe")),
+    responses(
+        (status = 201, description = "Accepted", body = Job,
+         headers(("Location" = String, description = "The job's URL"))),
+        (status = 200, description = "Same Idempotency-Key and body as an earlier request: that job", body = Job),
+        (status = 400, description = "Malformed body", body = crate::farm::protocol::ErrorBody),
+        (status = 409, description = "Idempotency-Key reused with a different body", body = crate::farm::protocol::ErrorBody),
+        (status = 413, description = "Scene or body too large", body = crate::farm::protocol::ErrorBody),
+        (status = 415, description = "Not JSON", body = crate::farm::protocol::ErrorBody),
+        (status = 422, description = "Invalid scene (with line) or settings", body = crate::farm::protocol::ErrorBody),
+    ),
+    security(("client_token" = [])))]
+pub async fn create_job(
+    State(s): State<AppState>,
+    headers: HeaderMap,
+    body: Body,
+) -> ApiResult<Response> {
+    require_json(&headers)?;
+    let bytes = read_body(body, job_body_limit(s.cfg.max_scene_bytes)).await?;
+    let key = match headers.get(IDEMPOTENCY_HEADER) {
+        None => None,
+        Some(v) => match v.to_str() {
+            Ok(k) if !k.is_empty() && k.len() <= 200 => Some(k.to_string()),
+            _ => {
+                return Err(ApiError::BadRequest(
+                    "Idempotency-Key must be 1..=200 visible ASCII characters".into(),
+                ));
+            }
+        },
+    };
+    let request_hash = scene_io::hash_bytes(&bytes);
+    // Retries racing each other wait here for the first to be queued, and
+    // are then answered with its job.
+    let _one_at_a_time = match &key {
+        Some(k) => Some(s.submitting.lock(k).await),
+        None => None,
+    };
+    if let Some(k) = &key
+        && let Some(r) = idempotent_replay(&s, k, &request_hash)
+    {
+        return r;
+    }
+
+    // Settings are checked on their own so an unknown one is named as such.
+    let mut value: serde_json::Value = parse_json(&bytes)?;
+    let Some(obj) = value.as_object_mut() else {
+        return Err(ApiError::BadRequest("body must be a JSON object".into()));
+    };
+    let overrides: SettingsOverrides = match obj.remove("settings") {
+        None | Some(serde_json::Value::Null) => SettingsOverrides::default(),
+        Some(v) => serde_json::from_value(v)
+            .map_err(|e| ApiError::InvalidSettings(format!("settings: {e}")))?,
+    };
+    let submit: SubmitJob = serde_json::from_value(value)
+        .map_err(|e| ApiError::BadRequest(format!("invalid job: {e}")))?;
+    if submit.scene.len() > s.cfg.max_scene_bytes {
+        return Err(ApiError::TooLarge(format!(
+            "scene is {} bytes; the limit is {}",
+            submit.scene.len(),
+            s.cfg.max_scene_bytes
+        )));
+    }
+    let name = submit.name.unwrap_or_default();
+    if name.len() > 1000 {
+        return Err(ApiError::BadRequest("name longer than 1000 bytes".into()));
+    }
+
+    let scene_text = submit.scene;
+    let (desc, scene_json) = tokio::task::spawn_blocking(move || {
+        let desc = scene_io::parse_scene(&scene_text)?;
+        scene_io::build_scene(&desc)?;
+        let json = scene_io::canonical_json(&desc);
+        Ok::<_, scene_io::SceneProblem>((desc, json))
+    })
+    .await
+    .map_err(|e| ApiError::Unavailable(e.to_string()))?
+    .map_err(|p| ApiError::InvalidScene {
+        detail: p.message,
+        line: p.line,
+    })?;
+    let settings = overrides
+        .resolve(&desc.defaults, &s.cfg.limits)
+        .map_err(|e| ApiError::InvalidSettings(e.to_string()))?;
+    let units = crate::farm::coordinator::scheduler::Layout::count(&settings);
+    if units > s.cfg.max_units {
+        return Err(ApiError::InvalidSettings(format!(
+            "{units} work units exceed the limit of {}; raise tile or samples_per_pass",
+            s.cfg.max_units
+        )));
+    }
+    let scene_hash = scene_io::hash_bytes(&scene_json);
+    let scene_json = Arc::new(scene_json);
+    let id = new_id("job_");
+    let created_ms = now_ms();
+    let seq = {
+        let mut sc = s.sched();
+        let seq = sc.next_seq;
+        sc.next_seq += 1;
+        seq
+    };
+    let settings_json =
+        serde_json::to_string(&settings).map_err(|e| ApiError::Unavailable(e.to_string()))?;
+    let row = JobRow {
+        id: id.clone(),
+        seq,
+        name: name.clone(),
+        priority: submit.priority,
+        scene_hash: scene_hash.clone(),
+        settings_json,
+        state: JobState::Queued.name().into(),
+        created_ms,
+        started_ms: None,
+        finished_ms: None,
+        error: None,
+        idempotency_key: key.clone(),
+        request_hash: Some(request_hash.clone()),
+        non_finite_json: None,
+    };
+    let ops = vec![
+        Op::Scene {
+            hash: scene_hash.clone(),
+            json: scene_json.clone(),
+        },
+        Op::Job(Box::new(row)),
+    ];
+    if let Err(e) = s.store.write(ops).await {
+        // Lost a race on the same Idempotency-Key: answer with the winner.
+        if let Some(k) = &key
+            && let Some(r) = idempotent_replay(&s, k, &request_hash)
+        {
+            return r;
+        }
+        return Err(ApiError::Unavailable(e.to_string()));
+    }
+    let job = JobEntry::new(NewJob {
+        id: id.clone(),
+        seq,
+        name,
+        priority: submit.priority,
+        scene_hash,
+        scene_json,
+        settings,
+        created_ms,
+        idempotency_key: key,
+        request_hash: Some(request_hash),
+    });
+    let view = job.view();
+    s.sched().add_job(job);
+    tracing::info!(job = %id, units, "job accepted");
+    Ok(job_response(StatusCode::CREATED, view))
+}
+
+pub(super) fn idempotent_replay(
+    s: &Shared,
+    key: &str,
+    request_hash: &str,
+) -> Option<ApiResult<Response>> {
+    let sc = s.sched();
+    let id = sc.idempotency.get(key)?;
+    let job = sc.jobs.get(id)?;
+    if job.request_hash.as_deref() != Some(request_hash) {
+        return Some(Err(ApiError::Conflict(
+            "Idempotency-Key was used with a different request".into(),
+        )));
+    }
+    Some(Ok(job_response(StatusCode::OK, job.view())))
+}
+
+/// List jobs, newest first.
+#[utoipa::path(get, path = "/v1/jobs", tag = "jobs",
+    params(
+        ("limit" = Option<u32>, Query, minimum = 1, maximum = 500, description = "Page size, 1..=500, default 50"),
+        ("before" = Option<String>, Query, description = "The `next` cursor of the previous page"),
+        ("state" = Option<JobState>, Query, description = "Only jobs in this state"),
+    ),
+    responses((status = 200, body = JobList),
+              (status = 400, description = "Bad query", body = crate::farm::protocol::ErrorBody)),
+    security(("client_token" = [])))]
+pub async fn list_jobs(
+    State(s): State<AppState>,
+    RawQuery(q): RawQuery,
+) -> ApiResult<axum::Json<JobList>> {
+    let mut limit = 50usize;
+    let mut before = u64::MAX;
+    let mut state = None;
+    for (k, v) in query_pairs(&q) {
+        match k.as_str() {
+            "limit" => {
+                limit = v
+                    .parse::<usize>()
+                    .ok()
+                    .filter(|l| (1..=500).contains(l))
+                    .ok_or_else(|| ApiError::BadRequest("limit must be in 1..=500".into()))?;
+            }
+            "before" => {
+                before = v
+                    .parse()
+                    .map_err(|_| ApiError::BadRequest("bad `before` cursor".into()))?;
+            }
+            "state" => {
+                state = Some(
+                    JobState::from_name(&v)
+                        .ok_or_else(|| ApiError::BadRequest(format!("unknown state {v}")))?,
+                );
+            }
+            other => return Err(ApiError::BadRequest(format!("unknown parameter {other}"))),
+        }
+    }
+    let sc = s.sched();
+    let mut jobs: Vec<&JobEntry> = sc
+        .jobs
+        .values()
+        .filter(|j| j.seq < before && state.is_none_or(|st| j.state == st))
+        .collect();
+    jobs.sort_by_key(|j| std::cmp::Reverse(j.seq));
+    let more = jobs.len() > limit;
+    jobs.truncate(limit);
+    let next = if more {
+        jobs.last().map(|j| j.seq.to_string())
+    } else {
+        None
+    };
+    Ok(axum::Json(JobList {
+        jobs: jobs.iter().map(|j| j.view()).collect(),
+        next,
+    }))
+}
+
+/// A job's state and progress.
+#[utoipa::path(get, path = "/v1/jobs/{id}", tag = "jobs",
+    params(("id" = String, Path, description = "Job id")),
+    responses((status = 200, body = Job),
+              (status = 404, body = crate::farm::protocol::ErrorBody)),
+    security(("client_token" = [])))]
+pub async fn get_job(State(s): State<AppState>, PathId(id): PathId) -> ApiResult<axum::Json<Job>> {
+    lookup_job(&s, &id, |j| axum::Json(j.view()))
+}
+
+/// Cancel a job (idempotent; a finished job is returned unchanged).
+#[utoipa::path(delete, path = "/v1/jobs/{id}", tag = "jobs",
+    params(("id" = String, Path, description = "Job id")),
+    responses((status = 200, description = "The job, now canceled (or already ended)", body = Job),
+              (status = 404, body = crate::farm::protocol::ErrorBody)),
+    security(("client_token" = [])))]
+pub async fn cancel_job(
+    State(s): State<AppState>,
+    PathId(id): PathId,
+) -> ApiResult<axum::Json<Job>> {
+    let fin = {
+        let mut sc = s.sched();
+        if !sc.jobs.contains_key(&id) {
+            return Err(ApiError::NotFound(format!("no job {id}")));
+        }
+        sc.cancel(&id)
+    };
+    if fin.is_some() {
+        tracing::info!(job = %id, "job canceled");
+    }
+    // A job that ended before but whose end is not on disk yet (its write
+    // failed): a repeated cancel writes it again, and says so if it fails.
+    if let Some(f) = fin.or_else(|| s.unpersisted(&id)) {
+        s.persist_finished(f)
+            .await
+            .map_err(|e| ApiError::Unavailable(e.to_string()))?;
+    }
+    lookup_job(&s, &id, |j| axum::Json(j.view()))
+}
+
+/// The job's image. While it runs: finished units in place, the rest
+/// transparent (alpha 0). With `x0`, `y0`, `x1`, `y1` (all four): only that
+/// rectangle (half-open, inside the frame), e.g. the `rect` of a `unit`
+/// event, so a live view fetches what changed instead of the whole image.
+#[utoipa::path(get, path = "/v1/jobs/{id}/image", tag = "jobs",
+    params(("id" = String, Path, description = "Job id"),
+           ("format" = Option<String>, Query, description = "png (default, RGBA 8-bit sRGB), pfm (linear float RGB) or exr (linear float RGBA)"),
+           ("x0" = Option<u32>, Query, description = "Left edge of a rectangle (inclusive)"),
+           ("y0" = Option<u32>, Query, description = "Top edge of a rectangle (inclusive)"),
+           ("x1" = Option<u32>, Query, description = "Right edge of a rectangle (exclusive)"),
+           ("y1" = Option<u32>, Query, description = "Bottom edge of a rectangle (exclusive)")),
+    responses((status = 200, description = "The image", content((Vec<u8> = "image/png"), (Vec<u8> = "image/x-portable-floatmap"), (Vec<u8> = "image/x-exr"))),
+              (status = 400, body = crate::farm::protocol::ErrorBody),
+              (status = 404, body = crate::farm::protocol::ErrorBody)),
+    security(("client_token" = [])))]
+pub async fn get_image(
+    State(s): State<AppState>,
+    PathId(id): PathId,
+    RawQuery(q): RawQuery,
+) -> ApiResult<Response> {
+    let mut format = ImageFormat::Png;
+    let mut edges: [Option<u32>; 4] = [None; 4];
+    for (k, v) in query_pairs(&q) {
+        let edge = match k.as_str() {
+            "format" => {
+                format = ImageFormat::from_name(&v).ok_or_else(|| {
+                    ApiError::BadRequest(format!("unknown format {v}; use png, pfm or exr"))
+                })?;
+                continue;
+            }
+            "x0" => 0,
+            "y0" => 1,
+            "x1" => 2,
+            "y1" => 3,
+            other => return Err(ApiError::BadRequest(format!("unknown parameter {other}"))),
+        };
+        let n = v
+            .parse::<u32>()
+            .map_err(|_| ApiError::BadRequest(format!("{k} must be a pixel coordinate")))?;
+        edges[edge] = Some(n);
+    }
+    let rect = match edges {
+        [None, None, None, None] => None,
+        [Some(x0), Some(y0), Some(x1), Some(y1)] => Some(Rect::new(x0, y0, x1, y1)),
+        _ => {
+            return Err(ApiError::BadRequest(
+                "a rectangle needs all of x0, y0, x1 and y1".into(),
+            ));
+        }
+    };
+    let film = s
+        .film_region(&id, rect)
+        .await?
+        .ok_or_else(|| ApiError::NotFound(format!("no job {id}")))?;
+    let bytes = tokio::task::spawn_blocking(move || encode(&film, format))
+        .await
+        .map_err(|e| ApiError::Unavailable(e.to_string()))?
+        .map_err(ApiError::Unavailable)?;
+    Ok((
+        [
+            (header::CONTENT_TYPE, format.media_type()),
+            (header::CACHE_CONTROL, "no-store"),
+        ],
+        bytes,
+    )
+        .into_response())
+}
+
+/// The scenes bundled with the server (`scenes/*.obj`), by name.
+#[utoipa::path(get, path = "/v1/scenes", tag = "jobs",
+    responses((status = 200, body = SceneList)),
+    security(("client_token" = [])))]
+pub async fn list_scenes() -> axum::Json<SceneList> {
+    let scenes = crate::farm::scenes::BUNDLED
+        .iter()
+        .map(|(name, text)| BundledScene {
+            name: (*name).to_string(),
+            description: crate::farm::scenes::description(text),
+            text: (*text).to_string(),
+        })
+        .collect();
+    axum::Json(SceneList { scenes })
+}
+
+pub(super) fn event_job_id(e: &JobEvent) -> &str {
+    match e {
+        JobEvent::State { job } => &job.id,
+        JobEvent::Progress { job_id, .. } | JobEvent::Unit { job_id, .. } => job_id,
+    }
+}
+
+pub(super) fn sse_event(e: &JobEvent) -> Event {
+    let data = serde_json::to_string(e).unwrap_or_else(|_| "{}".into());
+    Event::default().event(e.kind()).data(data)
+}
+
+/// Server-sent events of one job: `state` (first, and on every change),
+/// `progress`, and `unit` (with its rectangle). Ends after a terminal state,
+/// and after the server's longest stream life (default 10 minutes): a
+/// client that still wants events reconnects and starts from a fresh
+/// `state`, so nothing is lost.
+#[utoipa::path(get, path = "/v1/jobs/{id}/events", tag = "jobs",
+    params(("id" = String, Path, description = "Job id")),
+    responses((status = 200, description = "A stream of events; each `data` is one JobEvent in JSON, and the event name is its `type`", content_type = "text/event-stream", body = JobEvent),
+              (status = 404, body = crate::farm::protocol::ErrorBody)),
+    security(("client_token" = [])))]
+pub async fn job_events(
+    State(s): State<AppState>,
+    PathId(id): PathId,
+) -> ApiResult<Sse<impl Stream<Item = Result<Event, Infallible>>>> {
+    // Subscribe before the snapshot so nothing falls between them.
+    let (rx, snapshot) = {
+        let sc = s.sched();
+        let rx = sc.events.subscribe();
+        let job = sc
+            .jobs
+            .get(&id)
+            .ok_or_else(|| ApiError::NotFound(format!("no job {id}")))?
+            .view();
+        (rx, job)
+    };
+    let terminal = snapshot.state.is_terminal();
+    let first = futures::stream::once(async move {
+        Ok(sse_event(&JobEvent::State {
+            job: Box::new(snapshot),
+        }))
+    });
+    struct St {
+        rx: broadcast::Receiver<Arc<JobEvent>>,
+        stop: tokio::sync::watch::Receiver<bool>,
+        id: String,
+        done: bool,
+        shared: AppState,
+    }
+    let st = St {
+        rx,
+        stop: s.shutdown.clone(),
+        id,
+        done: terminal,
+        shared: s.clone(),
+    };
+    let rest = futures::stream::unfold(st, |mut st| async move {
+        if st.done {
+            return None;
+        }
+        loop {
+            let got = tokio::select! {
+                r = st.rx.recv() => Some(r),
+                _ = st.stop.wait_for(|v| *v) => None,
+            };
+            match got? {
+                Ok(e) if event_job_id(&e) == st.id => {
+                    if let JobEvent::State { job } = &*e {
+                        st.done = job.state.is_terminal();
+                    }
+                    let ev = sse_event(&e);
+                    return Some((Ok(ev), st));
+                }
+                Ok(_) => continue,
+                Err(broadcast::error::RecvError::Lagged(_)) => {
+                    // Fell behind: resend the whole state instead.
+                    let job = st.shared.sched().jobs.get(&st.id).map(|j| j.view())?;
+                    st.done = job.state.is_terminal();
+                    let ev = sse_event(&JobEvent::State { job: Box::new(job) });
+                    return Some((Ok(ev), st));
+                }
+                Err(broadcast::error::RecvError::Closed) => return None,
+            }
+        }
+    });
+    // A stream of a job that never ends must end some time too.
+    let events = first
+        .chain(rest)
+        .take_until(tokio::time::sleep(s.cfg.events_max));
+    Ok(Sse::new(events).keep_alive(KeepAlive::new().interval(Duration::from_secs(15))))
+}

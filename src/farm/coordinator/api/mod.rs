@@ -1,0 +1,97 @@
+//! The HTTP router and its handlers. Bodies are read and parsed by hand so
+//! every rejection, including a malformed or oversized body, is an
+//! [`ApiError`] with the JSON error shape.
+//!
+//! # Layout
+//! - this file: the router, its fallbacks, and which token guards which route;
+//! - [`auth`]: bearer tokens, compared in constant time;
+//! - [`request`]: path ids, bodies (size limits, deadlines, JSON), query
+//!   strings, and sized JSON answers;
+//! - [`jobs`]: the client's jobs: submit, list, get, cancel, image, events,
+//!   and the bundled scenes;
+//! - [`worker`]: the worker protocol: register, lease, scene, heartbeat,
+//!   results, failure, release;
+//! - [`status`]: health, readiness, the OpenAPI document, the worker list
+//!   and metrics.
+
+pub mod auth;
+pub mod jobs;
+pub mod request;
+pub mod status;
+pub mod worker;
+
+use axum::Router;
+use axum::extract::Request;
+use axum::middleware;
+use axum::routing::{get, post, put};
+use tower_http::trace::TraceLayer;
+
+use crate::farm::coordinator::AppState;
+use crate::farm::coordinator::error::ApiError;
+
+use auth::{client_auth, worker_auth};
+use jobs::{cancel_job, create_job, get_image, get_job, job_events, list_jobs, list_scenes};
+use request::{body_deadline, job_body_limit};
+use status::{healthz, list_workers, metrics, openapi_yaml, readyz};
+use worker::{
+    get_scene, heartbeat, lease, lease_batch, register, release, report_failure, submit_result,
+    submit_results,
+};
+
+/// What every handler returns.
+pub(crate) type ApiResult<T> = Result<T, ApiError>;
+
+/// Builds the whole API on `state`.
+pub fn router(state: AppState) -> Router {
+    let body_limit = job_body_limit(state.cfg.max_scene_bytes) + (1 << 20);
+    let client = Router::new()
+        .route("/v1/jobs", post(create_job).get(list_jobs))
+        .route("/v1/jobs/{id}", get(get_job).delete(cancel_job))
+        .route("/v1/jobs/{id}/image", get(get_image))
+        .route("/v1/jobs/{id}/events", get(job_events))
+        .route("/v1/scenes", get(list_scenes))
+        .route("/v1/workers", get(list_workers))
+        .route("/metrics", get(metrics))
+        .route_layer(middleware::from_fn_with_state(state.clone(), client_auth));
+    let worker = Router::new()
+        .route("/v1/worker/register", post(register))
+        .route("/v1/worker/lease", post(lease))
+        .route("/v1/worker/leases", post(lease_batch))
+        .route("/v1/worker/results", post(submit_results))
+        .route("/v1/worker/scenes/{hash}", get(get_scene))
+        .route("/v1/worker/leases/{id}/heartbeat", post(heartbeat))
+        .route("/v1/worker/leases/{id}/result", put(submit_result))
+        .route("/v1/worker/leases/{id}/failure", post(report_failure))
+        .route("/v1/worker/leases/{id}", axum::routing::delete(release))
+        .route_layer(middleware::from_fn_with_state(state.clone(), worker_auth));
+    Router::new()
+        .route("/", get(crate::farm::coordinator::dashboard::index))
+        .route("/dashboard/app.js", get(crate::farm::coordinator::dashboard::script))
+        .route("/dashboard/app.css", get(crate::farm::coordinator::dashboard::style))
+        .route("/healthz", get(healthz))
+        .route("/readyz", get(readyz))
+        .route("/v1/openapi.yaml", get(openapi_yaml))
+        .merge(client)
+        .merge(worker)
+        .fallback(not_found)
+        .method_not_allowed_fallback(method_not_allowed)
+        // Handlers read bodies themselves, with their own limits.
+        .layer(axum::extract::DefaultBodyLimit::max(body_limit))
+        .layer(middleware::from_fn_with_state(state.clone(), body_deadline))
+        // One span per request: method and path only (never headers, so
+        // never a token; never the query).
+        .layer(
+            TraceLayer::new_for_http().make_span_with(|req: &Request| {
+                tracing::info_span!("request", method = %req.method(), path = %req.uri().path())
+            }),
+        )
+        .with_state(state)
+}
+
+async fn not_found() -> ApiError {
+    ApiError::NotFound("no such endpoint".into())
+}
+
+async fn method_not_allowed() -> ApiError {
+    ApiError::MethodNotAllowed
+}

@@ -1,0 +1,208 @@
+//! What every handler reads and answers with: the path's id, bodies
+//! under a size limit and a deadline, JSON, query strings, and JSON answers
+//! sized ahead.
+
+use std::time::Duration;
+
+use axum::body::{Body, Bytes};
+use axum::extract::{FromRequestParts, Path, Request, State};
+use axum::http::{HeaderMap, HeaderValue, header};
+use axum::middleware::Next;
+use axum::response::{IntoResponse, Response};
+use serde::de::DeserializeOwned;
+
+use super::ApiResult;
+use crate::farm::coordinator::AppState;
+use crate::farm::coordinator::error::ApiError;
+
+/// The one `{id}` (or `{hash}`) of a path. axum's own `Path` answers a bad
+/// one (`%ff`, not UTF-8) in plain text; this answers like every other
+/// error.
+pub struct PathId(pub String);
+
+impl<S: Send + Sync> FromRequestParts<S> for PathId {
+    type Rejection = ApiError;
+
+    async fn from_request_parts(
+        parts: &mut axum::http::request::Parts,
+        state: &S,
+    ) -> Result<Self, Self::Rejection> {
+        match Path::<String>::from_request_parts(parts, state).await {
+            Ok(Path(id)) => Ok(PathId(id)),
+            Err(e) => Err(ApiError::BadRequest(e.body_text())),
+        }
+    }
+}
+
+// ---------------------------------------------------------------- bodies
+
+/// Reads a whole body of at most `limit` bytes. A declared length over the
+/// limit is refused before a byte of it is read, and a chunked body stops
+/// being read at the limit: either way hyper then closes the connection
+/// rather than drain the rest.
+pub(super) async fn read_body(body: Body, limit: usize) -> ApiResult<Bytes> {
+    let too_large = || ApiError::TooLarge(format!("body larger than {limit} bytes"));
+    if http_body::Body::size_hint(&body).lower() > limit as u64 {
+        return Err(too_large());
+    }
+    axum::body::to_bytes(body, limit).await.map_err(|e| {
+        let e = e.into_inner();
+        let mut cause: Option<&(dyn std::error::Error + 'static)> = Some(&*e);
+        while let Some(c) = cause {
+            if c.is::<http_body_util::LengthLimitError>() {
+                return too_large();
+            }
+            if c.is::<BodyTimeout>() {
+                return ApiError::Timeout(c.to_string());
+            }
+            cause = c.source();
+        }
+        ApiError::BadRequest(format!("could not read body: {e}"))
+    })
+}
+
+/// The error a body past its deadline ends with.
+#[derive(Debug, thiserror::Error)]
+#[error("the request body did not arrive within {0:?}")]
+pub(super) struct BodyTimeout(Duration);
+
+/// A request body that fails with [`BodyTimeout`] once its deadline has
+/// passed, however the bytes trickle in.
+pub(super) struct DeadlineBody {
+    inner: Body,
+    deadline: tokio::time::Instant,
+    timeout: Duration,
+    // Made on the first read, so a body never read costs no timer.
+    sleep: Option<std::pin::Pin<Box<tokio::time::Sleep>>>,
+}
+
+impl http_body::Body for DeadlineBody {
+    type Data = Bytes;
+    type Error = axum::Error;
+
+    fn poll_frame(
+        mut self: std::pin::Pin<&mut Self>,
+        cx: &mut std::task::Context<'_>,
+    ) -> std::task::Poll<Option<Result<http_body::Frame<Bytes>, axum::Error>>> {
+        use std::future::Future;
+        let this = &mut *self;
+        // Bytes already here win over the deadline.
+        if let std::task::Poll::Ready(f) = std::pin::Pin::new(&mut this.inner).poll_frame(cx) {
+            return std::task::Poll::Ready(f);
+        }
+        let deadline = this.deadline;
+        let sleep = this
+            .sleep
+            .get_or_insert_with(|| Box::pin(tokio::time::sleep_until(deadline)));
+        match sleep.as_mut().poll(cx) {
+            std::task::Poll::Ready(()) => {
+                std::task::Poll::Ready(Some(Err(axum::Error::new(BodyTimeout(this.timeout)))))
+            }
+            std::task::Poll::Pending => std::task::Poll::Pending,
+        }
+    }
+
+    fn is_end_stream(&self) -> bool {
+        self.inner.is_end_stream()
+    }
+
+    fn size_hint(&self) -> http_body::SizeHint {
+        self.inner.size_hint()
+    }
+}
+
+/// Gives every request body the server's body deadline, counted from the
+/// end of its headers.
+pub(super) async fn body_deadline(State(s): State<AppState>, req: Request, next: Next) -> Response {
+    if http_body::Body::is_end_stream(req.body()) {
+        return next.run(req).await;
+    }
+    let timeout = s.cfg.body_timeout;
+    let deadline = tokio::time::Instant::now() + timeout;
+    let req = req.map(|inner| {
+        Body::new(DeadlineBody {
+            inner,
+            deadline,
+            timeout,
+            sleep: None,
+        })
+    });
+    next.run(req).await
+}
+
+/// The largest job submission read: a scene of `max_scene_bytes` as a JSON
+/// string, where `\uXXXX` escapes (Python's default for non-ASCII text)
+/// make up to three bytes of every byte of text, plus the other fields.
+pub fn job_body_limit(max_scene_bytes: usize) -> usize {
+    max_scene_bytes.saturating_mul(3).saturating_add(64 << 10)
+}
+
+/// A body said to be JSON: `application/json` or a `+json` type, any
+/// parameters; none said is taken as JSON.
+pub(super) fn require_json(headers: &HeaderMap) -> ApiResult<()> {
+    let Some(v) = headers.get(header::CONTENT_TYPE) else {
+        return Ok(());
+    };
+    let text = v.to_str().unwrap_or("");
+    let essence = text
+        .split(';')
+        .next()
+        .unwrap_or("")
+        .trim()
+        .to_ascii_lowercase();
+    let json = essence == "application/json"
+        || essence
+            .strip_prefix("application/")
+            .is_some_and(|sub| sub.ends_with("+json") && sub.len() > "+json".len());
+    if json {
+        Ok(())
+    } else {
+        Err(ApiError::UnsupportedMedia(format!(
+            "expected application/json, got {}",
+            text.escape_debug()
+        )))
+    }
+}
+
+pub(super) fn parse_json<T: DeserializeOwned>(bytes: &[u8]) -> ApiResult<T> {
+    serde_json::from_slice(bytes).map_err(|e| ApiError::BadRequest(format!("invalid JSON: {e}")))
+}
+
+pub(super) async fn json_body<T: DeserializeOwned>(
+    headers: &HeaderMap,
+    body: Body,
+) -> ApiResult<T> {
+    require_json(headers)?;
+    let bytes = read_body(body, 1 << 20).await?;
+    parse_json(&bytes)
+}
+
+/// `key=value&...` into pairs, keys and values percent-decoded as HTML
+/// forms encode them (`%35` is `5`, `+` a space).
+pub(super) fn query_pairs(q: &Option<String>) -> Vec<(String, String)> {
+    let Some(q) = q else { return Vec::new() };
+    form_urlencoded::parse(q.as_bytes())
+        .map(|(k, v)| (k.into_owned(), v.into_owned()))
+        .collect()
+}
+
+/// A JSON answer serialised into a `Vec` of about the right size. axum's
+/// `Json` writes through a `BytesMut` writer that starts at 128 bytes and
+/// checks its capacity on every piece; the lease and result replies of the
+/// worker's hot path carry kilobytes of JSON per request.
+pub(super) fn json_sized<T: serde::Serialize>(v: &T, size_hint: usize) -> Response {
+    let mut buf = Vec::with_capacity(size_hint);
+    match serde_json::to_writer(&mut buf, v) {
+        Ok(()) => (
+            [(
+                header::CONTENT_TYPE,
+                HeaderValue::from_static("application/json"),
+            )],
+            buf,
+        )
+            .into_response(),
+        Err(e) => {
+            ApiError::Unavailable(format!("could not encode the answer: {e}")).into_response()
+        }
+    }
+}

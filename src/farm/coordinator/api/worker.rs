@@ -1,0 +1,694 @@
+//! The worker protocol: register, lease (one or a batch), fetch a scene,
+//! heartbeat, send results (one or a batch), report a failure, release.
+
+use std::time::{Duration, Instant};
+
+use axum::body::Body;
+use axum::extract::{RawQuery, State};
+use axum::http::{HeaderMap, StatusCode, header};
+use axum::response::{IntoResponse, Response};
+use tracing::Instrument;
+
+use super::ApiResult;
+use super::request::{PathId, json_body, json_sized, query_pairs, read_body};
+use crate::farm::coordinator::AppState;
+use crate::farm::coordinator::error::ApiError;
+use crate::farm::coordinator::scheduler::{MergeOutcome, ResultTarget, Scheduler, now_ms};
+use crate::farm::protocol::{
+    BatchItemReply, BatchItemStatus, FailureReport, Lease, LeaseBatch, LeaseBatchRequest,
+    LeaseRequest, MAX_BATCH, MAX_BATCH_BYTES, RESULT_BATCH_MEDIA_TYPE, RegisterWorker, Registered,
+    ResultBatchReply, ResultReply, ResultStatus, decode_result_batch,
+};
+use crate::farm::store::Op;
+use crate::render::{Film, Rect, TileBuffer};
+
+/// Room for one lease's JSON (about 450 bytes with a 64-character scene
+/// hash; a guess only sizes the first allocation).
+pub(super) const LEASE_JSON_BYTES: usize = 512;
+
+/// Register a worker; the answer fixes the lease timings it must follow.
+#[utoipa::path(post, path = "/v1/worker/register", tag = "worker",
+    request_body = RegisterWorker,
+    responses((status = 200, body = Registered),
+              (status = 400, body = crate::farm::protocol::ErrorBody),
+              (status = 409, description = "The worker's renderer differs from the coordinator's",
+               body = crate::farm::protocol::ErrorBody)),
+    security(("worker_token" = [])))]
+pub async fn register(
+    State(s): State<AppState>,
+    headers: HeaderMap,
+    body: Body,
+) -> ApiResult<axum::Json<Registered>> {
+    let req: RegisterWorker = json_body(&headers, body).await?;
+    let name: String = req.name.chars().take(200).collect();
+    let ours = crate::render::version::renderer_id();
+    if req.renderer != ours {
+        let theirs: String = req.renderer.chars().take(200).collect();
+        // Workers from before renderer ids ask again every 2 s forever: one
+        // line a minute, with how many were refused since the last.
+        static REFUSED: std::sync::Mutex<(Option<Instant>, u64)> = std::sync::Mutex::new((None, 0));
+        let mut r = REFUSED.lock().unwrap_or_else(|p| p.into_inner());
+        r.1 += 1;
+        if r.0.is_none_or(|t| t.elapsed() >= Duration::from_secs(60)) {
+            tracing::warn!(%name, worker_renderer = %theirs, renderer = %ours,
+                refused_since_last_line = r.1, "worker refused: another renderer");
+            *r = (Some(Instant::now()), 0);
+        }
+        drop(r);
+        return Err(ApiError::Conflict(format!(
+            "this coordinator's renderer is `{ours}`, the worker's is `{theirs}`: \
+             samples of different renderers do not add up to one image; \
+             run the same portalfarm build on every process of a farm"
+        )));
+    }
+    let slots = req.slots.clamp(1, 4096);
+    let id = s.sched().register(name.clone(), slots);
+    tracing::info!(worker = %id, %name, slots = req.slots, "worker registered");
+    // Only its name and slots after a restart depend on this row, so a
+    // failed write is logged, not refused: the worker can work without it.
+    let row = Op::Worker {
+        id: id.clone(),
+        name,
+        slots,
+        registered_ms: now_ms(),
+    };
+    if let Err(e) = s.store.write(vec![row]).await {
+        tracing::warn!(worker = %id, error = %e, "worker registration not stored");
+    }
+    let lease_ms = s.cfg.sched.lease.as_millis() as u64;
+    Ok(axum::Json(Registered {
+        worker_id: id,
+        lease_ms,
+        heartbeat_ms: (lease_ms / 3).max(1),
+        poll_wait_ms: s.cfg.poll_wait.as_millis() as u64,
+    }))
+}
+
+/// Lease one work unit. Long-polls up to the server's wait; 204 if no work
+/// came up in that time.
+#[utoipa::path(post, path = "/v1/worker/lease", tag = "worker",
+    request_body = LeaseRequest,
+    responses((status = 200, description = "A unit to render", body = Lease),
+              (status = 204, description = "No work right now; ask again"),
+              (status = 400, body = crate::farm::protocol::ErrorBody),
+              (status = 404, description = "Unknown worker id (`unknown_worker`): register again",
+               body = crate::farm::protocol::ErrorBody)),
+    security(("worker_token" = [])))]
+pub async fn lease(
+    State(s): State<AppState>,
+    headers: HeaderMap,
+    body: Body,
+) -> ApiResult<Response> {
+    let req: LeaseRequest = json_body(&headers, body).await?;
+    check_worker_id(&req.worker_id)?;
+    match lease_units(&s, &req.worker_id, 1, true).await?.pop() {
+        Some(l) => Ok(axum::Json(l).into_response()),
+        None => Ok(StatusCode::NO_CONTENT.into_response()),
+    }
+}
+
+pub(super) fn check_worker_id(id: &str) -> ApiResult<()> {
+    if id.is_empty() || id.len() > 100 {
+        return Err(ApiError::BadRequest(
+            "worker_id must be 1..=100 bytes".into(),
+        ));
+    }
+    Ok(())
+}
+
+/// The optional `worker_id` of a worker's call on one lease, its only
+/// query parameter.
+pub(super) fn sender_query(q: &Option<String>) -> ApiResult<Option<String>> {
+    let mut sender = None;
+    for (k, v) in query_pairs(q) {
+        match k.as_str() {
+            "worker_id" => {
+                check_worker_id(&v)?;
+                sender = Some(v);
+            }
+            _ => return Err(ApiError::BadRequest(format!("unknown query parameter {k}"))),
+        }
+    }
+    Ok(sender)
+}
+
+pub(super) fn check_batch_size(n: u32, what: &str) -> ApiResult<()> {
+    if n > MAX_BATCH {
+        return Err(ApiError::BadRequest(format!(
+            "{what} must be at most {MAX_BATCH}, not {n}"
+        )));
+    }
+    Ok(())
+}
+
+/// Makes `job_id`'s film, if it has none yet, outside the scheduler lock:
+/// 64 bytes a pixel is seconds of work for the largest frames, which
+/// would hold up every lease, heartbeat and result behind the lock.
+pub(super) async fn ensure_film(s: &AppState, job_id: &str) {
+    let Some((w, h)) = s.sched().film_needed(job_id) else {
+        return;
+    };
+    if let Ok(film) = tokio::task::spawn_blocking(move || Film::new(w, h)).await {
+        s.sched().provide_film(job_id, film);
+    }
+}
+
+/// Runs `f` on the scheduler, then persists the start times of the jobs it
+/// started, off the request (best effort: a lost start time costs nothing but
+/// a timing). Every call that leases, resumes or merges a unit goes through
+/// here, since each can start a queued job.
+pub(super) fn sched_starting<T>(s: &AppState, f: impl FnOnce(&mut Scheduler) -> T) -> T {
+    let (out, started) = {
+        let mut sc = s.sched();
+        let out = f(&mut sc);
+        (out, sc.take_started())
+    };
+    if started.is_empty() {
+        return out;
+    }
+    let s2 = s.clone();
+    tokio::spawn(async move {
+        let ops = started
+            .into_iter()
+            .map(|(id, started_ms)| Op::Started { id, started_ms })
+            .collect();
+        let _ = s2.store.write(ops).await;
+    });
+    out
+}
+
+/// Leases up to `max` units for `worker_id`. With `wait`, long-polls up to
+/// the server's wait for the first unit; empty if none came up.
+/// [`ApiError::UnknownWorker`] for an id this coordinator did not make.
+pub(super) async fn lease_units(
+    s: &AppState,
+    worker_id: &str,
+    max: u32,
+    wait: bool,
+) -> ApiResult<Vec<Lease>> {
+    if max == 0 {
+        return Ok(Vec::new());
+    }
+    let asked = Instant::now();
+    let deadline = tokio::time::Instant::now() + s.cfg.poll_wait;
+    let mut stop = s.shutdown.clone();
+    let work = s.sched().work.clone();
+    loop {
+        let notified = work.notified();
+        tokio::pin!(notified);
+        notified.as_mut().enable();
+        let leases = sched_starting(s, |sc| {
+            sc.knows_worker(worker_id)
+                .then(|| sc.lease_many(worker_id, max, Instant::now()))
+        })
+        .ok_or_else(|| {
+            ApiError::UnknownWorker(format!(
+                "worker `{worker_id}` is not registered with this coordinator \
+                 (another farm, or a data folder of another renderer): register again"
+            ))
+        })?;
+        if !leases.is_empty() || !wait {
+            let waited = asked.elapsed();
+            for l in &leases {
+                s.metrics.lease_latency.observe(waited);
+                tracing::debug!(job = %l.job_id, unit = l.unit, worker = %worker_id, "unit leased");
+            }
+            return Ok(leases);
+        }
+        tokio::select! {
+            _ = &mut notified => continue,
+            _ = tokio::time::sleep_until(deadline) => break,
+            _ = stop.wait_for(|v| *v) => break,
+        }
+    }
+    Ok(Vec::new())
+}
+
+/// Lease up to `max` work units in one request, each with its own lease
+/// (fencing token and deadline). Long-polls up to the server's wait for the
+/// first; 204 if no work came up in that time.
+#[utoipa::path(post, path = "/v1/worker/leases", tag = "worker",
+    request_body = LeaseBatchRequest,
+    responses((status = 200, description = "1..=max units to render", body = LeaseBatch),
+              (status = 204, description = "No work right now; ask again"),
+              (status = 400, description = "Malformed body, or max outside 1..=256", body = crate::farm::protocol::ErrorBody),
+              (status = 404, description = "Unknown worker id (`unknown_worker`): register again",
+               body = crate::farm::protocol::ErrorBody)),
+    security(("worker_token" = [])))]
+pub async fn lease_batch(
+    State(s): State<AppState>,
+    headers: HeaderMap,
+    body: Body,
+) -> ApiResult<Response> {
+    let req: LeaseBatchRequest = json_body(&headers, body).await?;
+    check_worker_id(&req.worker_id)?;
+    if req.max == 0 {
+        return Err(ApiError::BadRequest("max must be at least 1".into()));
+    }
+    check_batch_size(req.max, "max")?;
+    let leases = lease_units(&s, &req.worker_id, req.max, true).await?;
+    if leases.is_empty() {
+        return Ok(StatusCode::NO_CONTENT.into_response());
+    }
+    let hint = 16 + leases.len() * LEASE_JSON_BYTES;
+    Ok(json_sized(&LeaseBatch { leases }, hint))
+}
+
+/// A scene's canonical JSON description, by content hash.
+#[utoipa::path(get, path = "/v1/worker/scenes/{hash}", tag = "worker",
+    params(("hash" = String, Path, description = "blake3 hex of the scene's canonical JSON")),
+    responses((status = 200, description = "The scene description (JSON); its blake3 is the hash", content_type = "application/json", body = Object),
+              (status = 404, body = crate::farm::protocol::ErrorBody)),
+    security(("worker_token" = [])))]
+pub async fn get_scene(State(s): State<AppState>, PathId(hash): PathId) -> ApiResult<Response> {
+    let live = {
+        let sc = s.sched();
+        sc.jobs
+            .values()
+            .filter(|j| j.scene_hash == hash)
+            .find_map(|j| j.run.as_ref().map(|r| r.scene_json.clone()))
+    };
+    let bytes = match live {
+        Some(b) => b.as_ref().clone(),
+        None => s
+            .store
+            .scene(&hash)
+            .map_err(|e| ApiError::Unavailable(e.to_string()))?
+            .ok_or_else(|| ApiError::NotFound(format!("no scene {hash}")))?,
+    };
+    Ok(([(header::CONTENT_TYPE, "application/json")], bytes).into_response())
+}
+
+/// Extend a lease. `cancel` tells the worker to drop the unit.
+#[utoipa::path(post, path = "/v1/worker/leases/{id}/heartbeat", tag = "worker",
+    params(("id" = String, Path, description = "Lease id"),
+           ("worker_id" = Option<String>, Query, description = "The sender: named the renderer of a lease from before a coordinator restart, which this heartbeat takes back")),
+    responses((status = 200, body = crate::farm::protocol::HeartbeatReply),
+              (status = 400, description = "Unknown query parameter or bad worker_id", body = crate::farm::protocol::ErrorBody),
+              (status = 404, description = "Not a lease of this farm", body = crate::farm::protocol::ErrorBody)),
+    security(("worker_token" = [])))]
+pub async fn heartbeat(
+    State(s): State<AppState>,
+    PathId(id): PathId,
+    RawQuery(q): RawQuery,
+) -> ApiResult<axum::Json<crate::farm::protocol::HeartbeatReply>> {
+    let sender = sender_query(&q)?;
+    sched_starting(&s, |sc| {
+        sc.heartbeat(&id, sender.as_deref(), Instant::now())
+    })
+    .map(axum::Json)
+    .ok_or_else(|| ApiError::UnknownLease(format!("no lease {id}")))
+}
+
+/// Submit a unit's result: the binary `TileBuffer` encoding (little-endian:
+/// magic, rect, ray count, non-finite count, per pixel the fixed-point sums
+/// and the sample count, then the non-finite samples; `PFT2` writes the
+/// pixels compactly, `PFT1` at fixed width, see `render::film::TileEncoding`).
+/// Answered only once the result is durable.
+#[utoipa::path(put, path = "/v1/worker/leases/{id}/result", tag = "worker",
+    params(("id" = String, Path, description = "Lease id"),
+           ("worker_id" = Option<String>, Query, description = "The sender: credited with the unit when its lease is from before a coordinator restart")),
+    request_body(content = Vec<u8>, content_type = "application/octet-stream", description = "TileBuffer::encode bytes"),
+    responses((status = 200, body = ResultReply),
+              (status = 400, description = "Unknown query parameter or bad worker_id", body = crate::farm::protocol::ErrorBody),
+              (status = 404, description = "Not a lease of this farm", body = crate::farm::protocol::ErrorBody),
+              (status = 413, description = "Body larger than the unit allows", body = crate::farm::protocol::ErrorBody),
+              (status = 415, description = "Not application/octet-stream", body = crate::farm::protocol::ErrorBody),
+              (status = 422, description = "Wrong rectangle, size or sample counts", body = crate::farm::protocol::ErrorBody),
+              (status = 503, description = "Not durable yet; retry", body = crate::farm::protocol::ErrorBody)),
+    security(("worker_token" = [])))]
+pub async fn submit_result(
+    State(s): State<AppState>,
+    PathId(id): PathId,
+    RawQuery(q): RawQuery,
+    headers: HeaderMap,
+    body: Body,
+) -> ApiResult<axum::Json<ResultReply>> {
+    let sender = sender_query(&q)?;
+    let target = s.sched().result_target(&id);
+    let reply = |status| Ok(axum::Json(ResultReply { status }));
+    let open = match target {
+        ResultTarget::Unknown => return Err(ApiError::UnknownLease(format!("no lease {id}"))),
+        ResultTarget::Duplicate => return reply(ResultStatus::Duplicate),
+        ResultTarget::Discarded => return reply(ResultStatus::Discarded),
+        ResultTarget::Open {
+            job_id,
+            unit,
+            rect,
+            samples,
+            worker_id,
+        } => OpenUnit {
+            job_id,
+            unit,
+            rect,
+            samples,
+            // A lease from before a restart names nobody: the sender
+            // rendered it.
+            worker_id: worker_id.or(sender),
+        },
+    };
+    match headers
+        .get(header::CONTENT_TYPE)
+        .and_then(|v| v.to_str().ok())
+    {
+        Some(ct) if ct.starts_with(crate::farm::protocol::RESULT_MEDIA_TYPE) => {}
+        other => {
+            return Err(ApiError::UnsupportedMedia(format!(
+                "expected application/octet-stream, got {}",
+                other.unwrap_or("nothing")
+            )));
+        }
+    }
+    let span = tracing::info_span!("unit", job = %open.job_id, unit = open.unit, lease = %id);
+    accept_result(s, id, body, open).instrument(span).await
+}
+
+/// An open unit a result is for ([`ResultTarget::Open`]).
+pub(super) struct OpenUnit {
+    job_id: String,
+    unit: u32,
+    rect: Rect,
+    samples: std::ops::Range<u32>,
+    worker_id: Option<String>,
+}
+
+pub(super) async fn accept_result(
+    s: AppState,
+    id: String,
+    body: Body,
+    open: OpenUnit,
+) -> ApiResult<axum::Json<ResultReply>> {
+    let OpenUnit {
+        job_id,
+        unit,
+        rect,
+        samples,
+        worker_id,
+    } = open;
+    let reply = |status| Ok(axum::Json(ResultReply { status }));
+    let per_unit = u64::from(samples.end - samples.start) * rect.area() as u64;
+    let max_nf = per_unit.min(1 << 20) as usize;
+    let limit = TileBuffer::encoded_len(rect, max_nf);
+    let bytes = match read_body(body, limit).await {
+        Ok(b) => b,
+        Err(e) => {
+            // Only an oversized body is the worker's fault. A body cut by the
+            // network says nothing about the unit: the lease stays, and the
+            // worker's retry delivers it.
+            if matches!(e, ApiError::TooLarge(_)) {
+                let fin = s.sched().bad_result(&id, "result body too large");
+                if let Some(f) = fin {
+                    let _ = s.persist_finished(f).await;
+                }
+            }
+            return Err(e);
+        }
+    };
+    let tile = match validate_result(&bytes, rect, samples.clone()) {
+        Ok(t) => t,
+        Err(why) => {
+            tracing::warn!(lease = %id, job = %job_id, unit, %why, "rejected result");
+            let fin = s.sched().bad_result(&id, &why);
+            if let Some(f) = fin {
+                let _ = s.persist_finished(f).await;
+            }
+            return Err(ApiError::BadResult(why));
+        }
+    };
+    // Durable first, then merged and acknowledged.
+    s.store
+        .write(vec![Op::Unit {
+            job_id: job_id.clone(),
+            unit,
+            data: bytes.to_vec(),
+            worker_id: worker_id.clone(),
+        }])
+        .await
+        .map_err(|e| ApiError::Unavailable(e.to_string()))?;
+    ensure_film(&s, &job_id).await;
+    let outcome = sched_starting(&s, |sc| {
+        sc.merge_from(&id, &job_id, unit, &tile, worker_id.as_deref())
+    });
+    tracing::debug!(rays = tile.rays, outcome = ?std::mem::discriminant(&outcome), "unit result stored");
+    match outcome {
+        MergeOutcome::Duplicate => reply(ResultStatus::Duplicate),
+        MergeOutcome::Discarded => reply(ResultStatus::Discarded),
+        MergeOutcome::Merged(fin) => {
+            if let Some(f) = fin {
+                tracing::info!(job = %job_id, "job completed");
+                // The result is durable and merged, which is what the reply
+                // says; a failed end write is logged and retried.
+                let _ = s.persist_finished(f).await;
+            }
+            reply(ResultStatus::Accepted)
+        }
+    }
+}
+
+/// Decodes a result and checks it is exactly the leased unit: its
+/// rectangle, its length, and every pixel's sample count.
+pub(super) fn validate_result(
+    bytes: &[u8],
+    rect: crate::render::Rect,
+    samples: std::ops::Range<u32>,
+) -> Result<TileBuffer, String> {
+    let tile =
+        TileBuffer::decode(bytes, rect).map_err(|e| format!("{e} (expected rect {rect})"))?;
+    let n = samples.end - samples.start;
+    if let Some(p) = tile.pixels.iter().find(|p| p.count != n) {
+        return Err(format!("a pixel has {} samples; the unit has {n}", p.count));
+    }
+    if tile
+        .non_finite
+        .iter()
+        .any(|f| f.sample < samples.start || f.sample >= samples.end)
+    {
+        return Err("a non-finite sample lies outside the unit's sample range".into());
+    }
+    Ok(tile)
+}
+
+/// Submit finished results in one request, each for its own lease, and
+/// lease the next units in the same round trip (`?lease=N`, never waiting).
+/// Every item is judged on its own, exactly as `PUT
+/// /v1/worker/leases/{id}/result` would judge it; the accepted ones are
+/// made durable in one transaction before the answer.
+#[utoipa::path(post, path = "/v1/worker/results", tag = "worker",
+    params(("worker_id" = Option<String>, Query, description = "The worker; required with `lease`"),
+           ("lease" = Option<u32>, Query, description = "Also lease up to this many units, 0..=256 (default 0)")),
+    request_body(content = Vec<u8>, content_type = "application/octet-stream",
+        description = "Little-endian: magic `PFB1`, u32 count (1..=256), then per result a u16 lease-id length, the id, a u32 length and the `TileBuffer::encode` bytes"),
+    responses((status = 200, description = "One status per result, in order, and the new leases", body = ResultBatchReply),
+              (status = 400, description = "Malformed batch framing or query, or more than 256 items or leases", body = crate::farm::protocol::ErrorBody),
+              (status = 413, description = "Body larger than 64 MiB", body = crate::farm::protocol::ErrorBody),
+              (status = 415, description = "Not application/octet-stream", body = crate::farm::protocol::ErrorBody),
+              (status = 503, description = "Not durable yet; nothing was applied; retry", body = crate::farm::protocol::ErrorBody)),
+    security(("worker_token" = [])))]
+pub async fn submit_results(
+    State(s): State<AppState>,
+    RawQuery(q): RawQuery,
+    headers: HeaderMap,
+    body: Body,
+) -> ApiResult<Response> {
+    let mut worker_id = None;
+    let mut want = 0u32;
+    for (k, v) in query_pairs(&q) {
+        match k.as_str() {
+            "worker_id" => worker_id = Some(v),
+            "lease" => {
+                want = v.parse().map_err(|_| {
+                    ApiError::BadRequest(format!("lease must be a number 0..={MAX_BATCH}"))
+                })?
+            }
+            _ => return Err(ApiError::BadRequest(format!("unknown query parameter {k}"))),
+        }
+    }
+    check_batch_size(want, "lease")?;
+    let worker_id = match worker_id {
+        Some(w) => {
+            check_worker_id(&w)?;
+            Some(w)
+        }
+        None if want > 0 => {
+            return Err(ApiError::BadRequest("lease needs worker_id".into()));
+        }
+        None => None,
+    };
+    match headers
+        .get(header::CONTENT_TYPE)
+        .and_then(|v| v.to_str().ok())
+    {
+        Some(ct) if ct.starts_with(RESULT_BATCH_MEDIA_TYPE) => {}
+        other => {
+            return Err(ApiError::UnsupportedMedia(format!(
+                "expected {RESULT_BATCH_MEDIA_TYPE}, got {}",
+                other.unwrap_or("nothing")
+            )));
+        }
+    }
+    let bytes = read_body(body, MAX_BATCH_BYTES).await?;
+    let items = decode_result_batch(&bytes).map_err(ApiError::BadRequest)?;
+    let targets: Vec<ResultTarget> = {
+        let sc = s.sched();
+        items.iter().map(|(id, _)| sc.result_target(id)).collect()
+    };
+
+    // Judge every item before anything changes, so a failed commit (503)
+    // leaves nothing applied and the worker's retry is judged afresh.
+    enum Verdict {
+        Done(BatchItemStatus),
+        Bad(String),
+        Good(String, u32, Box<TileBuffer>),
+    }
+    let mut seen = std::collections::HashSet::new();
+    let mut ops = Vec::new();
+    let verdicts: Vec<Verdict> = items
+        .iter()
+        .zip(targets)
+        .map(|((id, data), t)| match t {
+            ResultTarget::Unknown => Verdict::Done(BatchItemStatus::UnknownLease),
+            ResultTarget::Duplicate => Verdict::Done(BatchItemStatus::Duplicate),
+            ResultTarget::Discarded => Verdict::Done(BatchItemStatus::Discarded),
+            ResultTarget::Open {
+                job_id,
+                unit,
+                rect,
+                samples,
+                worker_id: granted_to,
+            } => {
+                let per_unit = u64::from(samples.end - samples.start) * rect.area() as u64;
+                let max_nf = per_unit.min(1 << 20) as usize;
+                if data.len() > TileBuffer::encoded_len(rect, max_nf) {
+                    return Verdict::Bad("result body too large".into());
+                }
+                match validate_result(data, rect, samples) {
+                    Err(why) => {
+                        tracing::warn!(lease = %id, job = %job_id, unit, %why, "rejected result");
+                        Verdict::Bad(why)
+                    }
+                    // The same unit twice in one batch: the later copy is
+                    // a duplicate.
+                    Ok(_) if !seen.insert((job_id.clone(), unit)) => {
+                        Verdict::Done(BatchItemStatus::Duplicate)
+                    }
+                    Ok(tile) => {
+                        ops.push(Op::Unit {
+                            job_id: job_id.clone(),
+                            unit,
+                            data: data.to_vec(),
+                            // A lease from before a restart names nobody:
+                            // the sender rendered it.
+                            worker_id: granted_to.or_else(|| worker_id.clone()),
+                        });
+                        Verdict::Good(job_id, unit, Box::new(tile))
+                    }
+                }
+            }
+        })
+        .collect();
+    // Durable first (one transaction for the whole batch), then merged.
+    if !ops.is_empty() {
+        s.store
+            .write(ops)
+            .await
+            .map_err(|e| ApiError::Unavailable(e.to_string()))?;
+    }
+    let jobs: std::collections::BTreeSet<&str> = seen.iter().map(|(j, _)| j.as_str()).collect();
+    for job_id in jobs {
+        ensure_film(&s, job_id).await;
+    }
+    let mut finished = Vec::new();
+    let results: Vec<BatchItemReply> = sched_starting(&s, |sc| {
+        items
+            .iter()
+            .zip(verdicts)
+            .map(|((id, _), v)| {
+                let (status, error) = match v {
+                    Verdict::Done(st) => (st, None),
+                    Verdict::Bad(why) => {
+                        finished.extend(sc.bad_result(id, &why));
+                        (BatchItemStatus::Rejected, Some(why))
+                    }
+                    Verdict::Good(job_id, unit, tile) => {
+                        let st = match sc.merge_from(id, &job_id, unit, &tile, worker_id.as_deref())
+                        {
+                            MergeOutcome::Duplicate => BatchItemStatus::Duplicate,
+                            MergeOutcome::Discarded => BatchItemStatus::Discarded,
+                            MergeOutcome::Merged(fin) => {
+                                if fin.is_some() {
+                                    tracing::info!(job = %job_id, "job completed");
+                                }
+                                finished.extend(fin);
+                                BatchItemStatus::Accepted
+                            }
+                        };
+                        (st, None)
+                    }
+                };
+                BatchItemReply {
+                    lease_id: id.to_string(),
+                    status,
+                    error,
+                }
+            })
+            .collect()
+    });
+    tracing::debug!(results = results.len(), "result batch stored");
+    // The results are durable, which is what the reply tells; a job end
+    // whose write fails is logged and retried (`persist_finished`), and
+    // one failure does not skip the other jobs' ends.
+    for f in finished {
+        let _ = s.persist_finished(f).await;
+    }
+    // The results are in; a worker this coordinator does not know gets no
+    // units here and learns why at its next lease request.
+    let leases = match &worker_id {
+        Some(w) => lease_units(&s, w, want, false).await.unwrap_or_default(),
+        None => Vec::new(),
+    };
+    let hint = 32 + results.len() * 96 + leases.len() * LEASE_JSON_BYTES;
+    Ok(json_sized(&ResultBatchReply { results, leases }, hint))
+}
+
+/// Report that a unit failed to render; it returns to the queue. Repeated
+/// failures keep the worker off the job, and fail the job.
+#[utoipa::path(post, path = "/v1/worker/leases/{id}/failure", tag = "worker",
+    params(("id" = String, Path, description = "Lease id")),
+    request_body = FailureReport,
+    responses((status = 204, description = "Recorded (a lease that already ended changes nothing)"),
+              (status = 404, description = "Not a lease of this farm", body = crate::farm::protocol::ErrorBody)),
+    security(("worker_token" = [])))]
+pub async fn report_failure(
+    State(s): State<AppState>,
+    PathId(id): PathId,
+    headers: HeaderMap,
+    body: Body,
+) -> ApiResult<StatusCode> {
+    let rep: FailureReport = json_body(&headers, body).await?;
+    let error: String = rep.error.chars().take(2000).collect();
+    let fin = s
+        .sched()
+        .fail(&id, &error)
+        .ok_or_else(|| ApiError::UnknownLease(format!("no lease {id}")))?;
+    tracing::warn!(lease = %id, %error, "worker reported a failed unit");
+    if let Some(f) = fin {
+        s.persist_finished(f)
+            .await
+            .map_err(|e| ApiError::Unavailable(e.to_string()))?;
+    }
+    Ok(StatusCode::NO_CONTENT)
+}
+
+/// Give a lease back (the worker is stopping); its unit is requeued at once.
+#[utoipa::path(delete, path = "/v1/worker/leases/{id}", tag = "worker",
+    params(("id" = String, Path, description = "Lease id")),
+    responses((status = 204, description = "Released (or had already ended)"),
+              (status = 404, description = "Not a lease of this farm", body = crate::farm::protocol::ErrorBody)),
+    security(("worker_token" = [])))]
+pub async fn release(State(s): State<AppState>, PathId(id): PathId) -> ApiResult<StatusCode> {
+    if s.sched().release(&id) {
+        Ok(StatusCode::NO_CONTENT)
+    } else {
+        Err(ApiError::UnknownLease(format!("no lease {id}")))
+    }
+}
