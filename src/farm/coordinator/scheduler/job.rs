@@ -1,0 +1,341 @@
+//! A job as the scheduler keeps it: its layout of units, their states,
+//! its film and progress, and what the API and the store are told of it.
+
+use std::collections::{BTreeMap, BTreeSet, HashMap};
+use std::ops::Range;
+use std::sync::Arc;
+use std::time::Instant;
+
+use super::now_ms;
+use crate::farm::coordinator::rate::RateWindow;
+use crate::farm::protocol::{Job, JobState, JobWorker, NonFiniteSample, Progress, Timings};
+use crate::render::{Film, Rect, RenderSettings, TileBuffer};
+
+/// Counts one more unit of a job for `worker_id`, named `name` if known.
+pub(super) fn credit(
+    by: &mut BTreeMap<String, (String, u64)>,
+    worker_id: &str,
+    name: Option<&String>,
+) {
+    match by.get_mut(worker_id) {
+        Some(e) => e.1 += 1,
+        None => {
+            by.insert(
+                worker_id.to_string(),
+                (name.cloned().unwrap_or_default(), 1),
+            );
+        }
+    }
+}
+
+/// How many non-finite samples a job keeps to report (all are counted).
+const NON_FINITE_KEEP: usize = 16;
+
+/// How a job's frame is cut into units.
+#[derive(Debug, Clone)]
+pub struct Layout {
+    pub tiles: Vec<Rect>,
+    pub passes: Vec<Range<u32>>,
+}
+
+impl Layout {
+    pub fn new(s: &RenderSettings) -> Layout {
+        let tiles = Rect::tiles(s.width, s.height, s.tile);
+        let step = s.samples_per_pass.max(1);
+        let mut passes = Vec::new();
+        let mut start = 0;
+        while start < s.spp {
+            let end = start.saturating_add(step).min(s.spp);
+            passes.push(start..end);
+            start = end;
+        }
+        Layout { tiles, passes }
+    }
+    /// Units in a job, computed without building the layout.
+    pub fn count(s: &RenderSettings) -> u64 {
+        let t = u64::from(s.tile.max(1));
+        let tiles = u64::from(s.width).div_ceil(t) * u64::from(s.height).div_ceil(t);
+        tiles * u64::from(s.spp).div_ceil(u64::from(s.samples_per_pass.max(1)))
+    }
+    pub fn len(&self) -> usize {
+        self.tiles.len() * self.passes.len()
+    }
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+    pub fn unit(&self, i: u32) -> Option<(Rect, Range<u32>)> {
+        let n = self.tiles.len();
+        if n == 0 {
+            return None;
+        }
+        let i = i as usize;
+        let rect = *self.tiles.get(i % n)?;
+        let pass = self.passes.get(i / n)?.clone();
+        Some((rect, pass))
+    }
+}
+
+#[derive(Debug, Clone, Default)]
+pub(super) struct UnitState {
+    pub(super) done: bool,
+    pub(super) lease: Option<String>,
+    pub(super) failures: u32,
+}
+
+/// What an unfinished job carries: its units and its accumulation buffer.
+#[derive(Debug)]
+pub struct RunData {
+    pub(super) layout: Layout,
+    pub(super) units: Vec<UnitState>,
+    pub(super) open: BTreeSet<u32>,
+    /// Made at the first merged unit: a queued job costs no frame of
+    /// memory (64 bytes a pixel), however many are queued.
+    pub film: Option<Film>,
+    pub(super) worker_failures: HashMap<String, u32>,
+    pub scene_json: Arc<Vec<u8>>,
+    /// The recent rate, from the first lease since the job was loaded;
+    /// also when a unit last merged: a job whose merges have stopped has no
+    /// ETA ([`JobEntry::progress`]).
+    pub(super) rate: Option<RateWindow>,
+    /// Pixel samples of the largest unit (a full tile times a full pass).
+    pub(super) unit_samples_max: u64,
+}
+
+#[derive(Debug)]
+pub struct JobEntry {
+    pub id: String,
+    pub seq: u64,
+    pub name: String,
+    pub priority: i32,
+    pub scene_hash: String,
+    pub settings: RenderSettings,
+    pub state: JobState,
+    pub created_ms: u64,
+    pub started_ms: Option<u64>,
+    pub finished_ms: Option<u64>,
+    pub error: Option<String>,
+    pub idempotency_key: Option<String>,
+    pub request_hash: Option<String>,
+    pub units_total: u64,
+    pub units_done: u64,
+    pub samples_total: u64,
+    pub samples_done: u64,
+    pub non_finite_count: u64,
+    pub non_finite: Vec<NonFiniteSample>,
+    pub run: Option<RunData>,
+    /// Worker id -> (name, units merged) of the workers that rendered it.
+    pub rendered_by: BTreeMap<String, (String, u64)>,
+    /// The final film between the job's end and its durable write; image
+    /// requests read it here until the store has it.
+    pub final_film: Option<Arc<Film>>,
+}
+
+/// Parameters of a newly accepted job.
+#[derive(Debug, Clone)]
+pub struct NewJob {
+    pub id: String,
+    pub seq: u64,
+    pub name: String,
+    pub priority: i32,
+    pub scene_hash: String,
+    pub scene_json: Arc<Vec<u8>>,
+    pub settings: RenderSettings,
+    pub created_ms: u64,
+    pub idempotency_key: Option<String>,
+    pub request_hash: Option<String>,
+}
+
+impl JobEntry {
+    pub fn new(n: NewJob) -> JobEntry {
+        let layout = Layout::new(&n.settings);
+        let units = vec![UnitState::default(); layout.len()];
+        let open = (0..layout.len() as u32).collect();
+        let s = &n.settings;
+        // Unit 0 is the largest: tiles and passes are cut from the top-left
+        // and from sample 0, so only the last ones are clipped.
+        let unit_samples_max = layout
+            .unit(0)
+            .map_or(0, |(r, p)| r.area() as u64 * u64::from(p.end - p.start));
+        JobEntry {
+            samples_total: u64::from(s.width) * u64::from(s.height) * u64::from(s.spp),
+            units_total: layout.len() as u64,
+            run: Some(RunData {
+                layout,
+                units,
+                open,
+                film: None,
+                worker_failures: HashMap::new(),
+                scene_json: n.scene_json,
+                rate: None,
+                unit_samples_max,
+            }),
+            id: n.id,
+            seq: n.seq,
+            name: n.name,
+            priority: n.priority,
+            scene_hash: n.scene_hash,
+            settings: n.settings,
+            state: JobState::Queued,
+            created_ms: n.created_ms,
+            started_ms: None,
+            finished_ms: None,
+            error: None,
+            idempotency_key: n.idempotency_key,
+            request_hash: n.request_hash,
+            units_done: 0,
+            samples_done: 0,
+            non_finite_count: 0,
+            non_finite: Vec::new(),
+            rendered_by: BTreeMap::new(),
+            final_film: None,
+        }
+    }
+
+    /// Merges a completed unit; `false` if it was done already.
+    pub(super) fn merge(&mut self, unit: u32, tile: &TileBuffer) -> bool {
+        let Some(run) = self.run.as_mut() else {
+            return false;
+        };
+        let Some(u) = run.units.get_mut(unit as usize) else {
+            return false;
+        };
+        if u.done {
+            return false;
+        }
+        u.done = true;
+        u.lease = None;
+        run.open.remove(&unit);
+        let now = Instant::now();
+        run.film
+            .get_or_insert_with(|| Film::new(self.settings.width, self.settings.height))
+            .merge(tile);
+        self.units_done += 1;
+        let samples = run
+            .layout
+            .unit(unit)
+            .map(|(r, s)| r.area() as u64 * u64::from(s.end - s.start))
+            .unwrap_or(0);
+        self.samples_done += samples;
+        if let Some(rate) = run.rate.as_mut() {
+            rate.record(now, self.samples_done);
+        }
+        self.non_finite_count += tile.non_finite.len() as u64;
+        for n in &tile.non_finite {
+            if self.non_finite.len() >= NON_FINITE_KEEP {
+                break;
+            }
+            self.non_finite.push(NonFiniteSample {
+                x: n.x,
+                y: n.y,
+                sample: n.sample,
+            });
+        }
+        true
+    }
+
+    /// Notes that a unit of the job is being worked on at `now`: a queued
+    /// job becomes running. Returns the start time when it did.
+    pub(super) fn start(&mut self, now: Instant) -> Option<u64> {
+        let run = self.run.as_mut()?;
+        if run.rate.is_none() {
+            run.rate = Some(RateWindow::new(now, self.samples_done));
+        }
+        if self.state != JobState::Queued {
+            return None;
+        }
+        self.state = JobState::Running;
+        Some(*self.started_ms.get_or_insert(now_ms()))
+    }
+
+    /// Restores a unit completed before a restart.
+    pub fn restore_unit(&mut self, unit: u32, data: &[u8]) -> Result<(), String> {
+        let (rect, _) = self
+            .run
+            .as_ref()
+            .and_then(|r| r.layout.unit(unit))
+            .ok_or_else(|| format!("unit {unit} out of range"))?;
+        let tile = TileBuffer::decode(data, rect).map_err(|e| e.to_string())?;
+        self.merge(unit, &tile);
+        Ok(())
+    }
+
+    pub fn progress(&self) -> Progress {
+        let fraction = if self.samples_total == 0 {
+            0.0
+        } else {
+            self.samples_done as f64 / self.samples_total as f64
+        };
+        let eta_seconds = self.run.as_ref().and_then(|r| {
+            if self.state.is_terminal() {
+                return None;
+            }
+            let window = r.rate.as_ref()?;
+            let now = Instant::now();
+            let rate = window.rate(now, self.samples_done)?;
+            // Stalled: no unit merged for twice the time one takes at this
+            // rate with as many in flight as are leased now, plus a second.
+            // The rate is then a promise nobody keeps (a lost worker's lease
+            // running out, every worker gone): no estimate, rather than
+            // "done in 0.1 s" for half a minute.
+            let leased = self
+                .units_total
+                .saturating_sub(self.units_done)
+                .saturating_sub(r.open.len() as u64)
+                .max(1);
+            let unit_secs = leased as f64 * r.unit_samples_max as f64 / rate;
+            if window.last_merge().is_some_and(|t| {
+                now.saturating_duration_since(t).as_secs_f64() > 2.0 * unit_secs + 1.0
+            }) {
+                return None;
+            }
+            let remaining = self.samples_total.saturating_sub(self.samples_done) as f64;
+            Some(remaining / rate)
+        });
+        Progress {
+            units_done: self.units_done,
+            units_total: self.units_total,
+            samples_done: self.samples_done,
+            samples_total: self.samples_total,
+            fraction,
+            eta_seconds,
+        }
+    }
+
+    pub fn view(&self) -> Job {
+        let render_seconds = self.started_ms.map(|s| {
+            let end = self.finished_ms.unwrap_or_else(now_ms);
+            end.saturating_sub(s) as f64 / 1000.0
+        });
+        Job {
+            id: self.id.clone(),
+            name: self.name.clone(),
+            state: self.state,
+            priority: self.priority,
+            scene_hash: self.scene_hash.clone(),
+            settings: self.settings.clone(),
+            progress: self.progress(),
+            timings: Timings {
+                created_ms: self.created_ms,
+                started_ms: self.started_ms,
+                finished_ms: self.finished_ms,
+                render_seconds,
+            },
+            error: self.error.clone(),
+            non_finite_count: self.non_finite_count,
+            non_finite: self.non_finite.clone(),
+            workers: self
+                .rendered_by
+                .iter()
+                .map(|(id, (name, units))| JobWorker {
+                    worker_id: id.clone(),
+                    name: name.clone(),
+                    units: *units,
+                })
+                .collect(),
+        }
+    }
+
+    pub fn non_finite_json(&self) -> String {
+        serde_json::json!({"count": self.non_finite_count, "first": self.non_finite}).to_string()
+    }
+}
