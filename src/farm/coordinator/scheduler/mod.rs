@@ -729,7 +729,8 @@ impl Scheduler {
         inc(&m.units_completed, 1);
         inc(&m.samples, unit_samples);
         inc(&m.rays, tile.rays);
-        if let Some(l) = &lease {
+        // A resumed lease's time since its resumption is not a unit's time.
+        if let Some(l) = lease.as_ref().filter(|l| !l.resumed) {
             m.unit_seconds.observe(l.issued.elapsed());
         }
         if let Some((l, worker_id)) = lease
@@ -1476,6 +1477,44 @@ mod tests {
         assert_eq!(started.len(), 1);
         assert_eq!(started[0].0, "j");
         assert!(after.take_started().is_empty());
+    }
+
+    /// A heartbeat that resumes a lease from before a restart and names its
+    /// sender lists that worker as rendering the unit and credits it with
+    /// the unit, but its time, which began before the restart, goes into
+    /// no rate and no unit-time histogram.
+    #[test]
+    fn a_resumed_lease_is_its_senders_without_its_time() {
+        let t0 = Instant::now();
+        let lease = Duration::from_secs(30);
+        let mut before = sched(lease);
+        before.add_job(job(&before, "j", 0, 8, 4));
+        let a = before.lease("w", t0).expect("unit 0").lease_id;
+        let mut after = sched(lease);
+        after.add_job(job(&after, "j", 0, 8, 4));
+        let t = t0 + Duration::from_secs(5);
+        assert!(!after.heartbeat(&a, Some("w"), t).expect("ours").cancel);
+        let views = after.worker_views(t, lease);
+        let w = views.iter().find(|v| v.id == "w").expect("w is listed");
+        assert_eq!(w.state, WorkerState::Rendering);
+        assert_eq!(w.current.iter().map(|u| u.unit).collect::<Vec<_>>(), [0]);
+        // Another worker's heartbeat on the live lease changes nothing.
+        assert!(!after.heartbeat(&a, Some("x"), t).expect("ours").cancel);
+        let (job_id, unit, tile) = tile_for(&after, &a);
+        assert!(matches!(
+            after.merge(&a, &job_id, unit, &tile),
+            MergeOutcome::Merged(None)
+        ));
+        let j = &after.jobs["j"];
+        assert_eq!(j.rendered_by.keys().collect::<Vec<_>>(), ["w"]);
+        assert_eq!(after.workers["w"].units_done, 1);
+        assert_eq!(after.workers["w"].rate, None, "no time, no rate");
+        assert_eq!(after.metrics.unit_seconds.count(), 0);
+        let rate = j.run.as_ref().and_then(|r| r.rate.as_ref());
+        assert!(
+            rate.is_none_or(|r| r.rate(t, j.samples_done).is_none()),
+            "the unit's samples are not this run's speed"
+        );
     }
 
     #[test]
