@@ -139,6 +139,15 @@ fn url(base: &str, path: &str) -> String {
     format!("{}{path}", base.trim_end_matches('/'))
 }
 
+/// A path segment from the coordinator (a lease id, a scene hash), escaped:
+/// its own ids are `[0-9a-z_]`, which pass unchanged, but a `/`, `?`, `#` or
+/// `..` from a broken or hostile peer must not make another URL.
+fn seg(id: &str) -> percent_encoding::PercentEncode<'_> {
+    const SEGMENT: &percent_encoding::AsciiSet =
+        &percent_encoding::NON_ALPHANUMERIC.remove(b'_').remove(b'-');
+    percent_encoding::utf8_percent_encode(id, SEGMENT)
+}
+
 fn authed(rb: reqwest::RequestBuilder, token: &Option<String>) -> reqwest::RequestBuilder {
     match token {
         Some(t) => rb.bearer_auth(t),
@@ -511,7 +520,7 @@ async fn send_one_result(w: &Inner, pending: &mut Vec<Done>) -> Result<(), SendE
     };
     let path = format!(
         "/v1/worker/leases/{}/result?{}",
-        first.lease.lease_id,
+        seg(&first.lease.lease_id),
         sender(w)
     );
     let r = authed(w.http.put(url(&w.cfg.coordinator, &path)), &w.cfg.token)
@@ -680,7 +689,11 @@ fn sender(w: &Inner) -> String {
 
 async fn heartbeat(w: &Inner, lease_id: &str) -> Beat {
     // Says who renders a lease from before a coordinator restart.
-    let path = format!("/v1/worker/leases/{lease_id}/heartbeat?{}", sender(w));
+    let path = format!(
+        "/v1/worker/leases/{}/heartbeat?{}",
+        seg(lease_id),
+        sender(w)
+    );
     let r = authed(w.http.post(url(&w.cfg.coordinator, &path)), &w.cfg.token)
         .timeout(Duration::from_secs(10))
         .send()
@@ -697,7 +710,7 @@ async fn heartbeat(w: &Inner, lease_id: &str) -> Beat {
 }
 
 async fn release(w: &Inner, lease_id: &str) {
-    let path = format!("/v1/worker/leases/{lease_id}");
+    let path = format!("/v1/worker/leases/{}", seg(lease_id));
     let _ = authed(w.http.delete(url(&w.cfg.coordinator, &path)), &w.cfg.token)
         .timeout(Duration::from_secs(5))
         .send()
@@ -706,7 +719,7 @@ async fn release(w: &Inner, lease_id: &str) {
 }
 
 async fn report_failure(w: &Inner, lease_id: &str, error: &str) {
-    let path = format!("/v1/worker/leases/{lease_id}/failure");
+    let path = format!("/v1/worker/leases/{}/failure", seg(lease_id));
     let _ = authed(w.http.post(url(&w.cfg.coordinator, &path)), &w.cfg.token)
         .timeout(Duration::from_secs(10))
         .json(&FailureReport {
@@ -761,7 +774,7 @@ async fn fetch_and_build(w: &Inner, hash: String) -> Result<Arc<Scene>, SceneErr
         transient: false,
         message,
     };
-    let path = format!("/v1/worker/scenes/{hash}");
+    let path = format!("/v1/worker/scenes/{}", seg(&hash));
     let mut delay = Duration::from_millis(100);
     let mut attempt = 0;
     let bytes = loop {
@@ -803,4 +816,17 @@ async fn fetch_and_build(w: &Inner, hash: String) -> Result<Arc<Scene>, SceneErr
     .await
     .map_err(|e| lasting(e.to_string()))?
     .map_err(lasting)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::seg;
+
+    #[test]
+    fn path_segments_from_the_coordinator_are_escaped() {
+        let ours = "l_3_0123456789abcdef_j-1";
+        assert_eq!(seg(ours).to_string(), ours, "the farm's own ids pass");
+        assert_eq!(seg("../jobs?x#y").to_string(), "%2E%2E%2Fjobs%3Fx%23y");
+        assert_eq!(seg("é").to_string(), "%C3%A9");
+    }
 }

@@ -324,8 +324,11 @@ pub async fn submit_result(
     headers: HeaderMap,
     body: Body,
 ) -> ApiResult<axum::Json<ResultReply>> {
-    let sender = sender_query(&q)?;
-    let target = s.sched().result_target(&id);
+    let (target, sender) = {
+        let sc = s.sched();
+        let sender = sender_query(&q)?.filter(|w| sc.knows_worker(w));
+        (sc.result_target(&id), sender)
+    };
     let reply = |status| Ok(axum::Json(ResultReply { status }));
     let open = match target {
         ResultTarget::Unknown => return Err(ApiError::UnknownLease(format!("no lease {id}"))),
@@ -528,9 +531,12 @@ pub async fn submit_results(
     }
     let bytes = read_body(body, MAX_BATCH_BYTES).await?;
     let items = decode_result_batch(&bytes).map_err(ApiError::BadRequest)?;
-    let targets: Vec<ResultTarget> = {
+    let (targets, known_sender): (Vec<ResultTarget>, _) = {
         let sc = s.sched();
-        items.iter().map(|(id, _)| sc.result_target(id)).collect()
+        (
+            items.iter().map(|(id, _)| sc.result_target(id)).collect(),
+            worker_id.clone().filter(|w| sc.knows_worker(w)),
+        )
     };
 
     // Judge every item before anything changes, so a failed commit (503)
@@ -578,7 +584,7 @@ pub async fn submit_results(
                             data: data.to_vec(),
                             // A lease from before a restart names nobody:
                             // the sender rendered it.
-                            worker_id: granted_to.or_else(|| worker_id.clone()),
+                            worker_id: granted_to.or_else(|| known_sender.clone()),
                         });
                         Verdict::Good(job_id, unit, Box::new(tile))
                     }

@@ -152,8 +152,9 @@ pub enum ResultTarget {
         unit: u32,
         rect: Rect,
         samples: Range<u32>,
-        /// The worker the live lease was granted to (none for a lease from
-        /// before a restart).
+        /// Who renders the live lease: its grantee, or the worker whose
+        /// heartbeat resumed it; none for a lease from before a restart
+        /// that no named heartbeat resumed.
         worker_id: Option<String>,
     },
 }
@@ -451,8 +452,9 @@ impl Scheduler {
 
     /// Extends a lease. A lease without a record (expired, or issued before
     /// a restart) whose unit is open and held by nobody is taken back, for
-    /// `sender` if it said who it is; otherwise the worker is told to stop,
-    /// and the lease ends. `None` for an id that is not one of ours.
+    /// `sender` if it is a worker this farm issued; otherwise the worker is
+    /// told to stop, and the lease ends. `None` for an id that is not one of
+    /// ours.
     pub fn heartbeat(
         &mut self,
         lease_id: &str,
@@ -460,6 +462,7 @@ impl Scheduler {
         now: Instant,
     ) -> Option<HeartbeatReply> {
         let lease_dur = self.cfg.lease;
+        let sender = sender.filter(|w| self.knows_worker(w));
         let live = self.leases.get(lease_id);
         // The grantee of a live lease is who renders it, whoever says else.
         let worker = live
@@ -670,7 +673,7 @@ impl Scheduler {
 
     /// [`Scheduler::merge`] of a result sent by `sender`, which is credited
     /// with the unit when its lease names no worker (one from before a
-    /// restart).
+    /// restart) and it is a worker this farm issued.
     pub fn merge_from(
         &mut self,
         lease_id: &str,
@@ -679,6 +682,7 @@ impl Scheduler {
         tile: &TileBuffer,
         sender: Option<&str>,
     ) -> MergeOutcome {
+        let sender = sender.filter(|w| self.knows_worker(w));
         // The lease ends with its result, whatever the result's fate.
         let lease = self.leases.remove(lease_id);
         let Some(job) = self.jobs.get_mut(job_id) else {
@@ -1482,33 +1486,52 @@ mod tests {
     /// A heartbeat that resumes a lease from before a restart and names its
     /// sender lists that worker as rendering the unit and credits it with
     /// the unit, but its time, which began before the restart, goes into
-    /// no rate and no unit-time histogram.
+    /// no rate and no unit-time histogram. A sender id the farm never
+    /// issued is ignored: it would list, credit and blame a phantom.
     #[test]
     fn a_resumed_lease_is_its_senders_without_its_time() {
         let t0 = Instant::now();
         let lease = Duration::from_secs(30);
         let mut before = sched(lease);
-        before.add_job(job(&before, "j", 0, 8, 4));
-        let a = before.lease("w", t0).expect("unit 0").lease_id;
+        before.add_job(job(&before, "j", 0, 16, 4));
+        let w = before.register("w".into(), 1);
+        let a = before.lease(&w, t0).expect("unit 0").lease_id;
+        let b = before.lease(&w, t0).expect("unit 1").lease_id;
         let mut after = sched(lease);
-        after.add_job(job(&after, "j", 0, 8, 4));
+        after.add_job(job(&after, "j", 0, 16, 4));
         let t = t0 + Duration::from_secs(5);
-        assert!(!after.heartbeat(&a, Some("w"), t).expect("ours").cancel);
+        // An id this farm never issued is nobody: the lease resumes unnamed.
+        assert!(
+            !after
+                .heartbeat(&b, Some("made-up"), t)
+                .expect("ours")
+                .cancel
+        );
+        assert!(!after.knows_worker("made-up"));
+        assert!(!after.workers.contains_key("made-up"));
+        assert!(!after.heartbeat(&a, Some(&w), t).expect("ours").cancel);
         let views = after.worker_views(t, lease);
-        let w = views.iter().find(|v| v.id == "w").expect("w is listed");
-        assert_eq!(w.state, WorkerState::Rendering);
-        assert_eq!(w.current.iter().map(|u| u.unit).collect::<Vec<_>>(), [0]);
+        let v = views.iter().find(|v| v.id == w).expect("w is listed");
+        assert_eq!(v.state, WorkerState::Rendering);
+        assert_eq!(v.current.iter().map(|u| u.unit).collect::<Vec<_>>(), [0]);
         // Another worker's heartbeat on the live lease changes nothing.
-        assert!(!after.heartbeat(&a, Some("x"), t).expect("ours").cancel);
+        let x = after.register("x".into(), 1);
+        assert!(!after.heartbeat(&a, Some(&x), t).expect("ours").cancel);
         let (job_id, unit, tile) = tile_for(&after, &a);
         assert!(matches!(
             after.merge(&a, &job_id, unit, &tile),
             MergeOutcome::Merged(None)
         ));
+        // A result for the unnamed lease sent by a made-up id: nobody's.
+        let (job_id, unit, tile) = tile_for(&after, &b);
+        assert!(matches!(
+            after.merge_from(&b, &job_id, unit, &tile, Some("made-up")),
+            MergeOutcome::Merged(None)
+        ));
         let j = &after.jobs["j"];
-        assert_eq!(j.rendered_by.keys().collect::<Vec<_>>(), ["w"]);
-        assert_eq!(after.workers["w"].units_done, 1);
-        assert_eq!(after.workers["w"].rate, None, "no time, no rate");
+        assert_eq!(j.rendered_by.keys().collect::<Vec<_>>(), [&w]);
+        assert_eq!(after.workers[&w].units_done, 1);
+        assert_eq!(after.workers[&w].rate, None, "no time, no rate");
         assert_eq!(after.metrics.unit_seconds.count(), 0);
         let rate = j.run.as_ref().and_then(|r| r.rate.as_ref());
         assert!(
