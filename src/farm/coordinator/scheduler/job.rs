@@ -11,14 +11,20 @@ use crate::farm::coordinator::rate::RateWindow;
 use crate::farm::protocol::{Job, JobState, JobWorker, NonFiniteSample, Progress, Timings};
 use crate::render::{Film, Rect, RenderSettings, TileBuffer};
 
-/// Counts one more unit of a job for `worker_id`, named `name` if known.
+/// Counts one more unit of a job for `worker_id`, named `name` if known
+/// (also when it was not known at its earlier units).
 pub(super) fn credit(
     by: &mut BTreeMap<String, (String, u64)>,
     worker_id: &str,
     name: Option<&String>,
 ) {
     match by.get_mut(worker_id) {
-        Some(e) => e.1 += 1,
+        Some(e) => {
+            e.1 += 1;
+            if let Some(n) = name.filter(|_| e.0.is_empty()) {
+                e.0.clone_from(n);
+            }
+        }
         None => {
             by.insert(
                 worker_id.to_string(),

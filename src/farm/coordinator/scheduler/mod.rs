@@ -683,6 +683,11 @@ impl Scheduler {
         sender: Option<&str>,
     ) -> MergeOutcome {
         let sender = sender.filter(|w| self.knows_worker(w));
+        // Called in: back in the list, under its registered name, before it
+        // is credited (its first call after a restart can be a result).
+        if let Some(w) = sender {
+            self.touch_worker(w, Instant::now());
+        }
         // The lease ends with its result, whatever the result's fate.
         let lease = self.leases.remove(lease_id);
         let Some(job) = self.jobs.get_mut(job_id) else {
@@ -1481,6 +1486,36 @@ mod tests {
         assert_eq!(started.len(), 1);
         assert_eq!(started[0].0, "j");
         assert!(after.take_started().is_empty());
+    }
+
+    /// A worker whose first call after a restart is a result (on a lease
+    /// from before it) is credited under the name it registered with, and
+    /// a name missing from a job's earlier credits is filled in.
+    #[test]
+    fn a_result_first_after_a_restart_credits_the_registered_name() {
+        let t0 = Instant::now();
+        let mut before = sched(Duration::from_secs(30));
+        before.add_job(job(&before, "j", 0, 16, 4));
+        let w = before.register("w-a".into(), 2);
+        let a = before.lease(&w, t0).expect("unit 0").lease_id;
+        let b = before.lease(&w, t0).expect("unit 1").lease_id;
+        let mut after = sched(Duration::from_secs(30));
+        let mut j = job(&after, "j", 0, 16, 4);
+        // Credited by an older build without the name.
+        j.rendered_by.insert(w.clone(), (String::new(), 1));
+        after.add_job(j);
+        after.remember_worker(w.clone(), "w-a".into(), 2);
+        for l in [&a, &b] {
+            let (job_id, unit, tile) = tile_for(&after, l);
+            assert!(matches!(
+                after.merge_from(l, &job_id, unit, &tile, Some(&w)),
+                MergeOutcome::Merged(None)
+            ));
+        }
+        assert_eq!(after.jobs["j"].rendered_by[&w], ("w-a".to_string(), 3));
+        let views = after.worker_views(t0, Duration::from_secs(30));
+        let v = views.iter().find(|v| v.id == w).expect("w is listed");
+        assert_eq!((v.name.as_str(), v.slots, v.units_done), ("w-a", 2, 2));
     }
 
     /// A heartbeat that resumes a lease from before a restart and names its
