@@ -444,8 +444,12 @@ fn summary_json(j: &JobEntry) -> String {
 /// Rebuilds the scheduler from the store after a (re)start.
 fn restore(store: &Store, sched: &mut Scheduler) -> Result<Vec<Finished>, StoreError> {
     let mut names = HashMap::new();
+    // As many units as the workers of before could hold (twice their
+    // slots), each job's lowest open ones, wait for their heartbeats.
+    let mut in_flight = 0usize;
     for (id, name, slots) in store.load_workers()? {
         names.insert(id.clone(), name.clone());
+        in_flight = in_flight.saturating_add(2 * slots as usize);
         sched.remember_worker(id, name, slots);
     }
     let mut finished = Vec::new();
@@ -518,6 +522,7 @@ fn restore(store: &Store, sched: &mut Scheduler) -> Result<Vec<Finished>, StoreE
         if job.started_ms.is_some() && job.units_done > 0 {
             job.state = JobState::Running;
         }
+        job.hold_back(in_flight);
         let complete = job.units_done >= job.units_total;
         tracing::info!(job = %row.id, restored, "job resumed");
         sched.add_job(job);

@@ -94,6 +94,11 @@ pub struct RunData {
     pub(super) layout: Layout,
     pub(super) units: Vec<UnitState>,
     pub(super) open: BTreeSet<u32>,
+    /// Open units that may still be rendering on a worker from before a
+    /// coordinator restart ([`JobEntry::hold_back`]): leased only when no
+    /// other unit is open, so that their workers' heartbeats can take them
+    /// back first instead of another worker rendering them again.
+    pub(super) held_back: BTreeSet<u32>,
     /// Made at the first merged unit: a queued job costs no frame of
     /// memory (64 bytes a pixel), however many are queued.
     pub film: Option<Film>,
@@ -169,6 +174,7 @@ impl JobEntry {
                 layout,
                 units,
                 open,
+                held_back: BTreeSet::new(),
                 film: None,
                 worker_failures: HashMap::new(),
                 scene_json: n.scene_json,
@@ -211,6 +217,7 @@ impl JobEntry {
         u.done = true;
         u.lease = None;
         run.open.remove(&unit);
+        run.held_back.remove(&unit);
         let now = Instant::now();
         run.film
             .get_or_insert_with(|| Film::new(self.settings.width, self.settings.height))
@@ -251,6 +258,22 @@ impl JobEntry {
         }
         self.state = JobState::Running;
         Some(*self.started_ms.get_or_insert(now_ms()))
+    }
+
+    /// After a restart, holds back the `n` lowest open units of a job that
+    /// had started: units are leased lowest first, so those are the ones
+    /// the workers of before the restart may still be rendering (a worker
+    /// holds up to twice its slots). Their heartbeats resume them within a
+    /// third of a lease; meanwhile other workers get other units, and get
+    /// these only when nothing else is open, so a farm whose workers died
+    /// with the coordinator waits for nothing.
+    pub fn hold_back(&mut self, n: usize) {
+        if self.started_ms.is_none() {
+            return;
+        }
+        if let Some(run) = self.run.as_mut() {
+            run.held_back = run.open.iter().take(n).copied().collect();
+        }
     }
 
     /// Restores a unit completed before a restart.

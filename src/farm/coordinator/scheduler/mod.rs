@@ -366,7 +366,15 @@ impl Scheduler {
         {
             rate.resume(now, job.samples_done);
         }
-        let unit = run.open.pop_first()?;
+        // The lowest unit not held back, else the lowest held back. The
+        // held-back units are among the lowest open ones, so this looks at
+        // no more of them than there are.
+        let unit = match run.open.iter().find(|u| !run.held_back.contains(u)) {
+            Some(&u) => u,
+            None => *run.open.first()?,
+        };
+        run.open.remove(&unit);
+        run.held_back.remove(&unit);
         let (rect, samples) = run.layout.unit(unit)?;
         self.nonce = self.nonce.wrapping_add(1);
         let lease_id = lease_id::mint(&self.lease_key, job_id, unit, self.nonce);
@@ -488,6 +496,7 @@ impl Scheduler {
                             // Ended but nobody else took it: resume.
                             u.lease = Some(lease_id.to_string());
                             run.open.remove(&unit);
+                            run.held_back.remove(&unit);
                             Ok(true)
                         }
                         _ => Err("unit re-leased"),
@@ -1486,6 +1495,40 @@ mod tests {
         assert_eq!(started.len(), 1);
         assert_eq!(started[0].0, "j");
         assert!(after.take_started().is_empty());
+    }
+
+    /// After a restart the lowest open units of a started job, the ones
+    /// the workers of before may still be rendering, go to other workers
+    /// last: their own heartbeats take them back first, and nobody renders
+    /// them twice. With nothing else open they are leased at once.
+    #[test]
+    fn units_held_back_after_a_restart_wait_for_their_heartbeats() {
+        let t0 = Instant::now();
+        let lease = Duration::from_secs(30);
+        let mut before = sched(lease);
+        before.add_job(job(&before, "j", 0, 16, 4));
+        let w = before.register("w".into(), 1);
+        let a = before.lease(&w, t0).expect("unit 0").lease_id;
+        let b = before.lease(&w, t0).expect("unit 1").lease_id;
+        let mut after = sched(lease);
+        let mut j = job(&after, "j", 0, 16, 4);
+        j.started_ms = Some(1);
+        j.hold_back(2);
+        after.add_job(j);
+        let x = after.register("x".into(), 1);
+        let unit = |l: Option<Lease>| l.expect("a unit").unit;
+        assert_eq!(unit(after.lease(&x, t0)), 2, "not a unit held back");
+        assert!(!after.heartbeat(&a, Some(&w), t0).expect("ours").cancel);
+        assert_eq!(unit(after.lease(&x, t0)), 3);
+        // Only a held-back unit is left: no waiting for it.
+        assert_eq!(unit(after.lease(&x, t0)), 1);
+        let hb = after.heartbeat(&b, Some(&w), t0).expect("ours");
+        assert!(hb.cancel, "{hb:?}");
+        assert!(after.lease(&x, t0).is_none());
+        // A job that never started had no units out: nothing held back.
+        let mut fresh = job(&after, "k", 0, 16, 4);
+        fresh.hold_back(2);
+        assert!(fresh.run.as_ref().is_some_and(|r| r.held_back.is_empty()));
     }
 
     /// A worker whose first call after a restart is a result (on a lease
