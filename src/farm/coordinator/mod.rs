@@ -512,11 +512,7 @@ fn restore(store: &Store, sched: &mut Scheduler) -> Result<Vec<Finished>, StoreE
                 continue;
             }
             if let Some(w) = worker {
-                let e = job
-                    .rendered_by
-                    .entry(w.clone())
-                    .or_insert_with(|| (names.get(w).cloned().unwrap_or_default(), 0));
-                e.1 += 1;
+                job.credit(w, names.get(w));
             }
         }
         if job.started_ms.is_some() && job.units_done > 0 {

@@ -11,29 +11,6 @@ use crate::farm::coordinator::rate::RateWindow;
 use crate::farm::protocol::{Job, JobState, JobWorker, NonFiniteSample, Progress, Timings};
 use crate::render::{Film, Rect, RenderSettings, TileBuffer};
 
-/// Counts one more unit of a job for `worker_id`, named `name` if known
-/// (also when it was not known at its earlier units).
-pub(super) fn credit(
-    by: &mut BTreeMap<String, (String, u64)>,
-    worker_id: &str,
-    name: Option<&String>,
-) {
-    match by.get_mut(worker_id) {
-        Some(e) => {
-            e.1 += 1;
-            if let Some(n) = name.filter(|_| e.0.is_empty()) {
-                e.0.clone_from(n);
-            }
-        }
-        None => {
-            by.insert(
-                worker_id.to_string(),
-                (name.cloned().unwrap_or_default(), 1),
-            );
-        }
-    }
-}
-
 /// How many non-finite samples a job keeps to report (all are counted).
 const NON_FINITE_KEEP: usize = 16;
 
@@ -273,6 +250,25 @@ impl JobEntry {
         }
         if let Some(run) = self.run.as_mut() {
             run.held_back = run.open.iter().take(n).copied().collect();
+        }
+    }
+
+    /// Counts one more unit for `worker_id`, named `name` if known (also
+    /// when it was not known at its earlier units).
+    pub fn credit(&mut self, worker_id: &str, name: Option<&String>) {
+        match self.rendered_by.get_mut(worker_id) {
+            Some(e) => {
+                e.1 += 1;
+                if let Some(n) = name.filter(|_| e.0.is_empty()) {
+                    e.0.clone_from(n);
+                }
+            }
+            None => {
+                self.rendered_by.insert(
+                    worker_id.to_string(),
+                    (name.cloned().unwrap_or_default(), 1),
+                );
+            }
         }
     }
 

@@ -29,7 +29,6 @@ use crate::render::{Film, Rect, TileBuffer};
 
 pub mod job;
 
-use job::credit;
 pub use job::{JobEntry, Layout, NewJob, RunData};
 
 pub fn now_ms() -> u64 {
@@ -729,10 +728,14 @@ impl Scheduler {
         if !job.merge(unit, tile) {
             return MergeOutcome::Duplicate;
         }
-        // Rendered (at least partly) before this process granted anything
-        // (a lease from before a restart, resumed by a heartbeat or not):
-        // not this run's speed.
-        if lease.as_ref().is_none_or(|l| l.resumed)
+        // The unit's time, when this process timed all of it: a lease it
+        // granted. One from before a restart (resumed by a heartbeat or
+        // not) was rendered partly before, and is not this run's speed.
+        let took = lease
+            .as_ref()
+            .filter(|l| !l.resumed)
+            .map(|l| l.issued.elapsed());
+        if took.is_none()
             && let Some(rate) = job.run.as_mut().and_then(|r| r.rate.as_mut())
         {
             rate.exclude(job.samples_done - before);
@@ -747,42 +750,26 @@ impl Scheduler {
         inc(&m.units_completed, 1);
         inc(&m.samples, unit_samples);
         inc(&m.rays, tile.rays);
-        // A resumed lease's time since its resumption is not a unit's time.
-        if let Some(l) = lease.as_ref().filter(|l| !l.resumed) {
-            m.unit_seconds.observe(l.issued.elapsed());
+        if let Some(t) = took {
+            m.unit_seconds.observe(t);
         }
-        if let Some((l, worker_id)) = lease
-            .as_ref()
-            .filter(|l| !l.resumed)
-            .and_then(|l| Some((l, l.worker_id.as_ref()?)))
-        {
-            let took = l.issued.elapsed();
-            let name = match self.workers.get_mut(worker_id) {
-                Some(w) => {
-                    w.units_done += 1;
-                    w.samples_done += unit_samples;
-                    let secs = took.as_secs_f64();
-                    if secs > 0.0 {
-                        let r = unit_samples as f64 / secs;
-                        w.rate = Some(w.rate.map_or(r, |old| 0.7 * old + 0.3 * r));
-                    }
-                    Some(&w.name)
-                }
-                None => None,
-            };
-            credit(&mut job.rendered_by, worker_id, name);
-        } else if let Some(worker_id) = lease
+        // Who rendered it: the lease's worker, else (a lease from before a
+        // restart that nobody named) the sender.
+        let renderer = lease
             .as_ref()
             .and_then(|l| l.worker_id.as_deref())
-            .or(sender)
-        {
-            // Its time is unknown: counted, but not in the worker's rate.
+            .or(sender);
+        if let Some(worker_id) = renderer {
             let name = self.workers.get_mut(worker_id).map(|w| {
                 w.units_done += 1;
                 w.samples_done += unit_samples;
+                if let Some(secs) = took.map(|t| t.as_secs_f64()).filter(|&s| s > 0.0) {
+                    let r = unit_samples as f64 / secs;
+                    w.rate = Some(w.rate.map_or(r, |old| 0.7 * old + 0.3 * r));
+                }
                 &w.name
             });
-            credit(&mut job.rendered_by, worker_id, name);
+            job.credit(worker_id, name);
         }
         let complete = job.units_done >= job.units_total;
         if let Some(t) = started {
