@@ -683,7 +683,9 @@ fn limits_are_enforced_while_parsing() {
     let text =
         format!("{BASE}v 0 0 0\nv 1 0 0\nv 1 1 0\nusemtl white\no a\nf 1 2 3\no b\nf 1 2 3\n");
     let e = parse_str_with_limits(&text, None, &limits).expect_err("too many meshes");
-    assert_eq!(e.line, Some(18), "{e}");
+    // At the `o` line that starts the mesh past the limit, and before tobj
+    // has built any mesh.
+    assert_eq!((e.line, e.keyword.as_deref()), (Some(17), Some("o")), "{e}");
     assert!(e.message.contains("more than 1 meshes"), "{e}");
 
     let limits = Limits {

@@ -7,6 +7,9 @@
 //! irradiance at each portal centre for `naive`). Building is deterministic:
 //! every worker that builds the same description traces the same scene.
 
+use std::collections::HashMap;
+use std::sync::OnceLock;
+
 use glam::DVec3;
 
 use crate::geometry::bvh::Bvh;
@@ -163,8 +166,11 @@ pub struct Scene {
     light_densities: Vec<(f64, f64)>,
     pub chains: Chains,
     /// `E_Q` per portal: direct irradiance at the portal's centre from the
-    /// lights in front of it (for the `naive` estimator).
-    pub portal_irradiance: Vec<DVec3>,
+    /// lights in front of it (for the `naive` estimator), computed at the
+    /// first call of [`Scene::portal_irradiance`]: it costs shadow rays per
+    /// portal and light, which a scene rendered another way (and every
+    /// scene the coordinator only checks) never pays.
+    portal_irradiance: OnceLock<Vec<DVec3>>,
 }
 
 /// The finite primitives of a small scene grouped by type, each with its
@@ -312,11 +318,16 @@ impl Scene {
                 },
             })
             .collect();
+        // Looked up per triangle: a linear search made 2M triangles of the
+        // last of 10 000 materials a minute's build.
+        let mut by_name: HashMap<&str, u32> = HashMap::with_capacity(desc.materials.len());
+        for (i, m) in desc.materials.iter().enumerate() {
+            by_name.entry(m.name.as_str()).or_insert(i as u32);
+        }
         let find_material = |name: &str| -> Result<u32, BuildError> {
-            desc.materials
-                .iter()
-                .position(|m| m.name == name)
-                .map(|i| i as u32)
+            by_name
+                .get(name)
+                .copied()
                 .ok_or_else(|| BuildError::UnknownMaterial(name.to_string()))
         };
 
@@ -506,12 +517,9 @@ impl Scene {
             light_densities,
             light_table,
             chains: Chains::default(),
-            portal_irradiance: Vec::new(),
+            portal_irradiance: OnceLock::new(),
         };
         scene.chains = scene.build_chains();
-        scene.portal_irradiance = (0..scene.portals.len())
-            .map(|q| scene.irradiance_at_portal(q))
-            .collect();
         Ok(scene)
     }
 
@@ -842,14 +850,35 @@ impl Scene {
         })
     }
 
+    /// `E_Q` of portal `q` (zero for an index out of range): the direct
+    /// irradiance at its centre, computed for every portal at the first
+    /// call (by one thread; the others wait for it).
+    pub fn portal_irradiance(&self, q: usize) -> DVec3 {
+        self.portal_irradiance
+            .get_or_init(|| {
+                (0..self.portals.len())
+                    .map(|q| self.irradiance_at_portal(q))
+                    .collect()
+            })
+            .get(q)
+            .copied()
+            .unwrap_or(DVec3::ZERO)
+    }
+
     /// Direct irradiance at portal `q`'s centre from lights in front of it,
-    /// by a fixed stratified quadrature (deterministic, so every worker
-    /// agrees).
+    /// by a fixed quadrature (deterministic, so every worker agrees): a
+    /// 24x24 grid on each light while that stays within
+    /// [`IRRADIANCE_RAYS`] shadow rays, else that many points chosen over
+    /// all lights in proportion to power (a 34 KB file of 4000 emissive
+    /// triangles and 64 portals took 12 s of grids).
     fn irradiance_at_portal(&self, q: usize) -> DVec3 {
+        const STRATA: usize = 24;
+        if self.lights.len() * STRATA * STRATA > IRRADIANCE_RAYS {
+            return self.sampled_irradiance_at_portal(q);
+        }
         let portal = &self.portals[q];
         let x = offset_origin(portal.center, portal.n);
         let mut e = DVec3::ZERO;
-        const STRATA: usize = 24;
         for light in &self.lights {
             match *light {
                 Light::Point {
@@ -895,7 +924,54 @@ impl Scene {
         }
         e
     }
+
+    /// [`Scene::irradiance_at_portal`] for many lights: [`IRRADIANCE_RAYS`]
+    /// points, the light of point `k` chosen by `(k + 1/2) / K` in the power
+    /// table and the point on it by the golden-ratio (R2) sequence, so the
+    /// cost is fixed and the result a pure function of the scene.
+    fn sampled_irradiance_at_portal(&self, q: usize) -> DVec3 {
+        const A1: f64 = 0.754_877_666_246_692_8;
+        const A2: f64 = 0.569_840_290_998_053_3;
+        let portal = &self.portals[q];
+        let x = offset_origin(portal.center, portal.n);
+        let fract = |v: f64| v - v.floor();
+        let mut e = DVec3::ZERO;
+        for k in 0..IRRADIANCE_RAYS {
+            let kf = k as f64;
+            let Some(i) = self.light_table.choose((kf + 0.5) / IRRADIANCE_RAYS as f64) else {
+                continue;
+            };
+            let pmf = self.light_table.pmf(i);
+            let Some(lp) = self.sample_light(i, [fract(0.5 + A1 * kf), fract(0.5 + A2 * kf)])
+            else {
+                continue;
+            };
+            let to = lp.p - x;
+            let d2 = to.length_squared();
+            let w = to / d2.sqrt();
+            let cos_x = w.dot(portal.n);
+            // A point light has no normal: its cosine is 1.
+            let cos_z = if lp.pdf_area > 0.0 { -w.dot(lp.n) } else { 1.0 };
+            if !(cos_x > 0.0 && cos_z > 0.0 && pmf > 0.0) {
+                continue;
+            }
+            let (ray, dist) = spawn_to(x, portal.n, lp.p);
+            if self.occluded_to_light(&ray, dist, dist) {
+                continue;
+            }
+            let density = if lp.pdf_area > 0.0 {
+                pmf * lp.pdf_area
+            } else {
+                pmf
+            };
+            e += lp.emission * (cos_x * cos_z / (d2 * density));
+        }
+        e / IRRADIANCE_RAYS as f64
+    }
 }
+
+/// Shadow rays per portal that the `naive` estimator's `E_Q` may cost.
+pub const IRRADIANCE_RAYS: usize = 16_384;
 
 #[cfg(test)]
 mod flat_tests {
@@ -1034,5 +1110,62 @@ mod chain_tests {
                 .collect();
         }
         assert_eq!(followed, listed.len());
+    }
+}
+
+#[cfg(test)]
+mod irradiance_tests {
+    use super::*;
+
+    /// Irradiance at the centre of a portal facing up, 1 below the centre of
+    /// a 2x2 emitter of radiance 1 facing down, made of `n x n` quads:
+    /// `E = 4 L A / sqrt(1 + A^2) atan(A / sqrt(1 + A^2))` with `A = 1`
+    /// (four corner rectangles' form factors, times pi L).
+    fn under_a_square_light(n: usize) -> Scene {
+        let mut text = String::from(
+            "camera 0 5 30  0 0 0  0 1 0  50\n\
+             material light emissive 1 1 1\n\
+             portal A 0 0 0  1.5707963267948966 1.5707963267948966 0  1 B\n\
+             portal B 20 0 0  1.5707963267948966 1.5707963267948966 0  1 A\n",
+        );
+        let side = 2.0 / n as f64;
+        for i in 0..n {
+            for j in 0..n {
+                let (x, z) = (-1.0 + side * i as f64, -1.0 + side * j as f64);
+                text += &format!("quad {x} 1 {z}  {side} 0 0  0 0 {side}  light\n");
+            }
+        }
+        let desc = crate::scene::parse::parse_str(&text, None).expect("scene");
+        Scene::build(&desc).expect("build")
+    }
+
+    fn exact() -> f64 {
+        let a = 1.0_f64;
+        let s = (1.0 + a * a).sqrt();
+        4.0 * a / s * libm::atan(a / s)
+    }
+
+    /// Both quadratures: the grid on each of few lights, and the fixed
+    /// number of power-sampled points over many (36 quads here, past the
+    /// grid's budget), which keeps the cost of `E_Q` independent of the
+    /// number of emitters.
+    #[test]
+    fn portal_irradiance_matches_the_form_factor_of_a_square() {
+        let e = exact();
+        for n in [1, 6] {
+            let scene = under_a_square_light(n);
+            assert_eq!(
+                scene.lights.len() * 576 > IRRADIANCE_RAYS,
+                n == 6,
+                "which quadrature"
+            );
+            let got = scene.portal_irradiance(0);
+            // Midpoint-type rules on a smooth integrand: O(h^2) error, here
+            // 4.6e-4 of E for the grid and 5e-5 for the sampled points.
+            for c in got.to_array() {
+                assert!((c - e).abs() < 1e-3 * e, "{n}x{n} quads: {got} against {e}");
+            }
+            assert_eq!(scene.portal_irradiance(2), DVec3::ZERO, "no such portal");
+        }
     }
 }

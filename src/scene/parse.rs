@@ -324,6 +324,12 @@ struct Parser<'a> {
     usemtl: Vec<(String, u32)>,
     current_usemtl: Option<usize>,
     material_runs: Vec<MaterialRun>,
+    /// `(line, keyword)` of the last `o`/`g` line, until a face starts its
+    /// mesh (tobj starts one at the first face after such a line).
+    group: Option<(u32, &'static str)>,
+    /// Where each mesh starts: its `o`/`g` line, or the first face of the
+    /// unnamed one.
+    mesh_lines: Vec<(u32, &'static str)>,
 }
 
 /// The arguments of one line, consumed left to right.
@@ -489,6 +495,8 @@ impl<'a> Parser<'a> {
             usemtl: Vec::new(),
             current_usemtl: None,
             material_runs: Vec::new(),
+            group: None,
+            mesh_lines: Vec::new(),
         }
     }
 
@@ -560,6 +568,7 @@ impl<'a> Parser<'a> {
             "v" | "vt" | "vn" => self.vertex(a, text),
             "f" => self.face(a, text),
             "o" | "g" => {
+                self.group = Some((line, if keyword == "o" { "o" } else { "g" }));
                 self.obj_text.push_str(text.trim());
                 self.obj_text.push('\n');
                 Ok(())
@@ -858,6 +867,19 @@ impl<'a> Parser<'a> {
                 self.limits.max_triangles
             )));
         }
+        if self.group.is_some() || self.mesh_lines.is_empty() {
+            // This face starts a mesh: count it now, not after tobj has
+            // built every one of them (48 bytes of model per 12-byte line).
+            let (at, kw) = self.group.take().unwrap_or((a.line, "f"));
+            if self.mesh_lines.len() >= self.limits.max_meshes {
+                return Err(SceneError::at(
+                    at,
+                    kw,
+                    format!("more than {} meshes (the limit)", self.limits.max_meshes),
+                ));
+            }
+            self.mesh_lines.push((at, kw));
+        }
         if self.material_runs.last().is_none_or(|r| r.usemtl != usemtl) {
             self.material_runs.push(MaterialRun {
                 first_triangle: self.n_triangles,
@@ -1046,10 +1068,10 @@ impl<'a> Parser<'a> {
             Item::Shape { index, kind } => at(&self.shape_lines, *index, kind),
             Item::PointLight { index } => at(&self.point_light_lines, *index, "pointlight"),
             Item::Portal { index, .. } => at(&self.portal_lines, *index, "portal"),
-            Item::Mesh { index, .. } => {
-                let first = mesh_offset(desc, *index);
-                self.face_origin(first)
-            }
+            Item::Mesh { index, .. } => self
+                .mesh_lines
+                .get(*index)
+                .map(|&(line, kw)| Origin::scene(line, kw)),
             Item::MeshTriangle { mesh, triangle } => {
                 self.face_origin(mesh_offset(desc, *mesh) + triangle)
             }
@@ -1275,6 +1297,34 @@ mod tests {
         let text = format!("{MINI}v 0 0 0\nv 1 0 0\nv 0 1 0\nusemtl nope\nf 1 2 3\n");
         let e = parse_str(&text, None).err();
         assert_eq!(e.as_ref().and_then(|e| e.line), Some(7), "{e:?}");
+    }
+
+    #[test]
+    fn the_mesh_limit_stops_at_the_line_that_passes_it() {
+        // Counted only after tobj had built every mesh: 230 MB for a
+        // 4.8 MB file of `o a` / `f 1 2 3` pairs before the error.
+        let limits = Limits {
+            max_meshes: 3,
+            ..Limits::default()
+        };
+        let mut text = format!("{MINI}v 0 0 0\nv 1 0 0\nv 0 1 0\nusemtl w\nf 1 2 3\n");
+        text.push_str("o a\nf 1 2 3\ng\ng b\nf 1 2 3\nf 1 2 3\n");
+        let d = parse_str_with_limits(&text, None, &limits);
+        // The unnamed mesh, `a` and `b` (an empty group makes none).
+        assert!(d.as_ref().is_ok_and(|d| d.meshes.len() == 3), "{d:?}");
+        text.push_str("o c\n# nothing yet\nf 1 2 3\n");
+        let e = parse_str_with_limits(&text, None, &limits).err();
+        let at = e.as_ref().map(|e| (e.line, e.keyword.as_deref()));
+        assert_eq!(at, Some((Some(15), Some("o"))), "{e:?}");
+    }
+
+    #[test]
+    fn a_mesh_is_reported_at_the_line_that_names_it() {
+        let long = "x".repeat(300);
+        let text = format!("{MINI}v 0 0 0\nv 1 0 0\nv 0 1 0\no {long}\nusemtl w\nf 1 2 3\n");
+        let e = parse_str(&text, None).err();
+        let at = e.as_ref().map(|e| (e.line, e.keyword.as_deref()));
+        assert_eq!(at, Some((Some(7), Some("o"))), "{e:?}");
     }
 
     #[test]

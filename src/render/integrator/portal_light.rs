@@ -304,7 +304,7 @@ fn naive(ctx: &Context, v: &Vertex, sampler: &mut Sampler, stats: &mut SampleSta
     let n = ctx.settings.portal_samples;
     let mut l = DVec3::ZERO;
     for portal in &scene.portals {
-        let radiance = scene.portal_irradiance[portal.link] / PI;
+        let radiance = scene.portal_irradiance(portal.link) / PI;
         if radiance == DVec3::ZERO || !portal.in_front(v.p) {
             continue;
         }
