@@ -2096,3 +2096,71 @@ async fn a_failed_job_end_write_is_retried_until_it_lands() {
     assert!(lease(&c, &s.url, &w.worker_id).await.is_none());
     s.stop().await;
 }
+
+/// The results that start a job arrive together; each used to make a whole
+/// film of its own before all but one were thrown away (32 results on a
+/// 2048x2048 job peaked at 6.7 GB for one 268 MB film). One is made.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn results_that_start_a_job_together_make_one_film() {
+    let s = Server::start(|_| {}).await;
+    let c = http();
+    let url = &s.url;
+    let o = SettingsOverrides {
+        width: Some(1024),
+        height: Some(1024),
+        spp: Some(1),
+        tile: Some(32),
+        ..Default::default()
+    };
+    submit_ok(&c, url, &o, 0).await;
+    let w = register(&c, url).await;
+    let r = lease_many(&c, url, &w.worker_id, 32).await;
+    let leases = r.json::<LeaseBatch>().await.expect("leases").leases;
+    assert_eq!(leases.len(), 32);
+    let scene = scene_for(&c, url, &leases[0].scene_hash).await;
+    let bodies: Vec<(String, Vec<u8>)> = leases
+        .iter()
+        .map(|l| (l.lease_id.clone(), render_unit(&scene, l)))
+        .collect();
+    let sent = futures::future::join_all(bodies.into_iter().map(|(id, body)| {
+        let c = &c;
+        async move { put_result(c, url, &id, body).await.status() }
+    }))
+    .await;
+    assert!(sent.iter().all(|st| st.as_u16() == 200), "{sent:?}");
+    let text = c
+        .get(format!("{url}/metrics"))
+        .send()
+        .await
+        .expect("send")
+        .text()
+        .await
+        .expect("text");
+    let made = text
+        .lines()
+        .find_map(|l| l.strip_prefix("portalfarm_films_made_total "))
+        .and_then(|n| n.parse::<u64>().ok());
+    assert_eq!(made, Some(1));
+    // Whole-frame images wait their turn for memory, and all are answered.
+    let fetched = futures::future::join_all((0..4).map(|_| async {
+        let r = c
+            .get(format!(
+                "{url}/v1/jobs/{}/image?format=pfm",
+                leases[0].job_id
+            ))
+            .send()
+            .await
+            .expect("send");
+        (
+            r.status().as_u16(),
+            r.bytes().await.map(|b| b.len()).unwrap_or(0),
+        )
+    }))
+    .await;
+    assert!(
+        fetched
+            .iter()
+            .all(|&(st, n)| st == 200 && n > 1024 * 1024 * 12),
+        "{fetched:?}"
+    );
+}

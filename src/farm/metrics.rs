@@ -93,6 +93,8 @@ pub struct Metrics {
     pub samples: AtomicU64,
     /// Rays traced by the merged units (as the workers counted them).
     pub rays: AtomicU64,
+    /// Accumulation films made (one per started job, 64 bytes a pixel).
+    pub films_made: AtomicU64,
     /// From a lease request's arrival to its grant (includes waiting for
     /// work); granted requests only.
     pub lease_latency: Histogram,
@@ -109,6 +111,7 @@ impl Default for Metrics {
             units_failed: AtomicU64::new(0),
             samples: AtomicU64::new(0),
             rays: AtomicU64::new(0),
+            films_made: AtomicU64::new(0),
             lease_latency: Histogram::new(FAST_BUCKETS),
             unit_seconds: Histogram::new(SLOW_BUCKETS),
         }
@@ -216,6 +219,12 @@ impl Metrics {
             "portalfarm_rays_total",
             "Rays traced (camera, bounce and shadow) by merged units.",
             get(&self.rays),
+        );
+        counter(
+            &mut out,
+            "portalfarm_films_made_total",
+            "Accumulation films made for started jobs (64 bytes a pixel; one per job).",
+            get(&self.films_made),
         );
         self.lease_latency.write(
             &mut out,

@@ -126,12 +126,27 @@ pub struct Shared {
     pub metrics: Arc<crate::farm::metrics::Metrics>,
     /// Idempotency keys with a submission in flight.
     pub submitting: key_locks::KeyLocks,
+    /// Held while a job's accumulation film is made: the results that start
+    /// a job arrive together, and each made a whole frame of its own (32
+    /// results on a 2048x2048 job peaked at 6.7 GB for one 268 MB film).
+    pub making_film: tokio::sync::Mutex<()>,
+    /// Pixels that image requests may hold at once (`--max-pixels`, at
+    /// least one band): each copies or decodes a film and encodes it, so N
+    /// fetches of a large frame would hold N frames.
+    pub image_pixels: tokio::sync::Semaphore,
 }
 
 pub type AppState = Arc<Shared>;
 
 /// Pixels of a live film copied per hold of the scheduler lock (1 MiB).
-const BAND_PIXELS: u32 = 16 * 1024;
+pub const BAND_PIXELS: u32 = 16 * 1024;
+
+/// Permits of [`Shared::image_pixels`]: the largest frame a job may have.
+pub fn image_budget(cfg: &CoordinatorConfig) -> usize {
+    cfg.limits
+        .max_pixels
+        .clamp(u64::from(BAND_PIXELS), u64::from(u32::MAX)) as usize
+}
 
 /// Copies `band` of `from` (frame coordinates) into `out`, which holds
 /// `rect` of the frame; `band` lies inside both.
@@ -588,12 +603,15 @@ pub async fn run_notify(
     let finished = restore(&store, &mut sched)?;
     let (stop_tx, stop_rx) = watch::channel(false);
     let metrics = sched.metrics.clone();
+    let image_pixels = tokio::sync::Semaphore::new(image_budget(&cfg));
     let shared = Arc::new(Shared {
         metrics,
         cfg,
         sched: Mutex::new(sched),
         unpersisted: Mutex::new(HashMap::new()),
         submitting: key_locks::KeyLocks::default(),
+        making_film: tokio::sync::Mutex::new(()),
+        image_pixels,
         persisting: std::sync::atomic::AtomicUsize::new(0),
         persisted: tokio::sync::Notify::new(),
         store,

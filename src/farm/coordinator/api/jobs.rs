@@ -17,7 +17,7 @@ use super::ApiResult;
 use super::request::{PathId, job_body_limit, parse_json, query_pairs, read_body, require_json};
 use crate::farm::coordinator::error::ApiError;
 use crate::farm::coordinator::scheduler::{JobEntry, NewJob, new_id, now_ms};
-use crate::farm::coordinator::{AppState, Shared};
+use crate::farm::coordinator::{AppState, BAND_PIXELS, Shared, image_budget};
 use crate::farm::protocol::{
     BundledScene, IDEMPOTENCY_HEADER, Job, JobEvent, JobList, JobState, SceneList, SubmitJob,
 };
@@ -367,6 +367,25 @@ pub async fn get_image(
                 "a rectangle needs all of x0, y0, x1 and y1".into(),
             ));
         }
+    };
+    // Large images wait their turn for memory (held through the encoding);
+    // a dashboard's tiles never wait.
+    let area = match rect {
+        Some(r) => u64::from(r.x1.saturating_sub(r.x0)) * u64::from(r.y1.saturating_sub(r.y0)),
+        None => s.sched().jobs.get(&id).map_or(0, |j| {
+            u64::from(j.settings.width) * u64::from(j.settings.height)
+        }),
+    };
+    let _memory = if area > u64::from(BAND_PIXELS) {
+        let want = area.min(image_budget(&s.cfg) as u64);
+        Some(
+            s.image_pixels
+                .acquire_many(u32::try_from(want).unwrap_or(u32::MAX))
+                .await
+                .map_err(|e| ApiError::Unavailable(e.to_string()))?,
+        )
+    } else {
+        None
     };
     let film = s
         .film_region(&id, rect)
