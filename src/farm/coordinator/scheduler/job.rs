@@ -70,11 +70,14 @@ pub(super) struct UnitState {
 pub struct RunData {
     pub(super) layout: Layout,
     pub(super) units: Vec<UnitState>,
+    /// Units waiting for a lease, except the held-back ones.
     pub(super) open: BTreeSet<u32>,
-    /// Open units that may still be rendering on a worker from before a
-    /// coordinator restart ([`JobEntry::hold_back`]): leased only when no
-    /// other unit is open, so that their workers' heartbeats can take them
-    /// back first instead of another worker rendering them again.
+    /// Units waiting for a lease that may still be rendering on a worker
+    /// from before a coordinator restart ([`JobEntry::hold_back`]): leased
+    /// only when `open` is empty, so that their workers' heartbeats can take
+    /// them back first instead of another worker rendering them again. Kept
+    /// apart from `open` so a lease finds its unit in O(log n), however
+    /// many are held.
     pub(super) held_back: BTreeSet<u32>,
     /// Made at the first merged unit: a queued job costs no frame of
     /// memory (64 bytes a pixel), however many are queued.
@@ -249,7 +252,11 @@ impl JobEntry {
             return;
         }
         if let Some(run) = self.run.as_mut() {
-            run.held_back = run.open.iter().take(n).copied().collect();
+            let keep = run
+                .open
+                .split_off(&run.open.iter().nth(n).copied().unwrap_or(u32::MAX));
+            let held = std::mem::replace(&mut run.open, keep);
+            run.held_back.extend(held);
         }
     }
 
@@ -305,7 +312,7 @@ impl JobEntry {
             let leased = self
                 .units_total
                 .saturating_sub(self.units_done)
-                .saturating_sub(r.open.len() as u64)
+                .saturating_sub(r.waiting() as u64)
                 .max(1);
             let unit_secs = leased as f64 * r.unit_samples_max as f64 / rate;
             if window.last_merge().is_some_and(|t| {
@@ -362,5 +369,12 @@ impl JobEntry {
 
     pub fn non_finite_json(&self) -> String {
         serde_json::json!({"count": self.non_finite_count, "first": self.non_finite}).to_string()
+    }
+}
+
+impl RunData {
+    /// Units waiting for a lease, held back or not.
+    pub(super) fn waiting(&self) -> usize {
+        self.open.len() + self.held_back.len()
     }
 }

@@ -320,7 +320,7 @@ impl Scheduler {
                 .filter(|j| matches!(j.state, JobState::Queued | JobState::Running))
                 .filter(|j| {
                     j.run.as_ref().is_some_and(|r| {
-                        !r.open.is_empty()
+                        r.waiting() > 0
                             && (!self.kept_off(r, worker_id)
                                 || !self.another_may_take(r, worker_id, now))
                     })
@@ -359,19 +359,14 @@ impl Scheduler {
         let in_flight = job
             .units_total
             .saturating_sub(job.units_done)
-            .saturating_sub(run.open.len() as u64);
+            .saturating_sub(run.waiting() as u64);
         if in_flight == 0
             && let Some(rate) = run.rate.as_mut()
         {
             rate.resume(now, job.samples_done);
         }
-        // The lowest unit not held back, else the lowest held back. The
-        // held-back units are among the lowest open ones, so this looks at
-        // no more of them than there are.
-        let unit = match run.open.iter().find(|u| !run.held_back.contains(u)) {
-            Some(&u) => u,
-            None => *run.open.first()?,
-        };
+        // The lowest unit not held back, else the lowest held back.
+        let unit = *run.open.first().or_else(|| run.held_back.first())?;
         run.open.remove(&unit);
         run.held_back.remove(&unit);
         let (rect, samples) = run.layout.unit(unit)?;
