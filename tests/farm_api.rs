@@ -7,7 +7,7 @@ mod farm_support;
 use std::time::Duration;
 
 use farm_support::{
-    SCENE, Server, http, image_pfm, lease, lenient_failures, local_render, pfm, put_result,
+    SCENE, Server, http, image_pfm, lease, lenient_failures, local_render, metric, pfm, put_result,
     register, render_unit, small,
 };
 use portalfarm::farm::protocol::{
@@ -610,7 +610,7 @@ async fn lease_expiry_requeues_and_late_result_lands() {
     let l1 = lease(&c, url, &w.worker_id).await.expect("unit");
     // Nothing left while it is leased.
     assert!(lease(&c, url, &w.worker_id).await.is_none());
-    tokio::time::sleep(Duration::from_millis(700)).await;
+    farm_support::wait_for_expiries(&c, url, 1).await;
     let w2 = register(&c, url).await;
     let l2 = lease(&c, url, &w2.worker_id)
         .await
@@ -2128,18 +2128,7 @@ async fn results_that_start_a_job_together_make_one_film() {
     }))
     .await;
     assert!(sent.iter().all(|st| st.as_u16() == 200), "{sent:?}");
-    let text = c
-        .get(format!("{url}/metrics"))
-        .send()
-        .await
-        .expect("send")
-        .text()
-        .await
-        .expect("text");
-    let made = text
-        .lines()
-        .find_map(|l| l.strip_prefix("portalfarm_films_made_total "))
-        .and_then(|n| n.parse::<u64>().ok());
+    let made = metric(&c, url, "portalfarm_films_made_total").await;
     assert_eq!(made, Some(1));
     // Whole-frame images wait their turn for memory, and all are answered.
     let fetched = futures::future::join_all((0..4).map(|_| async {

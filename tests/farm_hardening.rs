@@ -9,7 +9,7 @@ use std::time::{Duration, Instant};
 
 use farm_support::{
     SCENE, Server, http, image_pfm, lease, lenient_failures, local_render, pfm, put_result,
-    register, render_unit, small,
+    register, render_unit, small, wait_for_expiries,
 };
 use portalfarm::farm::protocol::{Job, ResultReply, ResultStatus};
 use portalfarm::render::{SettingsOverrides, render_tile};
@@ -341,7 +341,7 @@ async fn malformed_or_stale_results_change_no_image() {
     // A lease that expired and was re-leased: a malformed result from the
     // old holder is refused and leaves the image alone.
     let old = lease(&c, url, &w1.worker_id).await.expect("requeued");
-    tokio::time::sleep(Duration::from_millis(700)).await;
+    wait_for_expiries(&c, url, 1).await;
     let new = lease(&c, url, &w2.worker_id)
         .await
         .expect("expired unit re-leased");

@@ -358,3 +358,30 @@ pub async fn put_result(
 pub fn render_unit(scene: &Scene, l: &Lease) -> Vec<u8> {
     render_tile(scene, &l.settings, l.rect, l.samples.start..l.samples.end).encode()
 }
+
+/// The value of `series` (a whole series name, labels included) on the
+/// coordinator's `/metrics`, if it is there.
+pub async fn metric(c: &reqwest::Client, url: &str, series: &str) -> Option<u64> {
+    let text = c
+        .get(format!("{url}/metrics"))
+        .send()
+        .await
+        .ok()?
+        .text()
+        .await
+        .ok()?;
+    text.lines()
+        .find_map(|l| l.strip_prefix(series)?.strip_prefix(' ')?.parse().ok())
+}
+
+/// Waits (up to 20 s) until the coordinator has expired `n` leases in all.
+/// A sleep of a few lease times is not enough on a loaded machine: a
+/// reaper tick late by a quarter lease takes the coordinator for stalled,
+/// and it renews every lease instead of expiring them.
+pub async fn wait_for_expiries(c: &reqwest::Client, url: &str, n: u64) {
+    let t0 = Instant::now();
+    while metric(c, url, "portalfarm_units_total{event=\"expired\"}").await < Some(n) {
+        assert!(t0.elapsed() < Duration::from_secs(20), "no {n} expiries");
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+}

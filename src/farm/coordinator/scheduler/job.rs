@@ -83,6 +83,10 @@ pub struct RunData {
     /// memory (64 bytes a pixel), however many are queued.
     pub film: Option<Film>,
     pub(super) worker_failures: HashMap<String, u32>,
+    /// When each worker's last lease expiry on this job was counted
+    /// against it: a worker that drops off the network loses all its
+    /// leases (twice its slots) within one lease time, one outage.
+    pub(super) worker_expired: HashMap<String, Instant>,
     pub scene_json: Arc<Vec<u8>>,
     /// The recent rate, from the first lease since the job was loaded;
     /// also when a unit last merged: a job whose merges have stopped has no
@@ -157,6 +161,7 @@ impl JobEntry {
                 held_back: BTreeSet::new(),
                 film: None,
                 worker_failures: HashMap::new(),
+                worker_expired: HashMap::new(),
                 scene_json: n.scene_json,
                 rate: None,
                 unit_samples_max,

@@ -583,23 +583,41 @@ impl Scheduler {
             return self.unit_of(lease_id).map(|_| None);
         };
         inc(&self.metrics.units_failed, 1);
-        Some(self.count_failure(&l.job_id, l.unit, l.worker_id.as_deref(), error))
+        Some(self.count_failure(&l.job_id, l.unit, l.worker_id.as_deref(), error, None))
     }
 
+    /// Counts a failure of `unit` and of `worker_id` on the job. `expired_at`
+    /// says it is a lease expiry at that moment: the worker's expiries
+    /// within one lease time of the one last counted are the same outage,
+    /// so they count once against it (each still counts for its unit).
     fn count_failure(
         &mut self,
         job_id: &str,
         unit: u32,
         worker_id: Option<&str>,
         error: &str,
+        expired_at: Option<Instant>,
     ) -> Option<Finished> {
         let (max_u, max_w) = (self.cfg.max_unit_failures, self.cfg.max_worker_failures);
+        let lease = self.cfg.lease;
         let job = self.jobs.get_mut(job_id)?;
         if job.state.is_terminal() {
             return None;
         }
         let run = job.run.as_mut()?;
-        if let Some(w) = worker_id {
+        let same_outage = |run: &RunData, w: &str| {
+            expired_at.is_some_and(|now| {
+                run.worker_expired
+                    .get(w)
+                    .is_some_and(|&t| now.saturating_duration_since(t) < lease)
+            })
+        };
+        if let Some(w) = worker_id
+            && !same_outage(run, w)
+        {
+            if let Some(now) = expired_at {
+                run.worker_expired.insert(w.to_string(), now);
+            }
             let n = run.worker_failures.entry(w.to_string()).or_insert(0);
             *n += 1;
             if *n >= max_w {
@@ -660,7 +678,7 @@ impl Scheduler {
     pub fn bad_result(&mut self, lease_id: &str, why: &str) -> Option<Finished> {
         let l = self.end_lease(lease_id)?;
         inc(&self.metrics.units_failed, 1);
-        self.count_failure(&l.job_id, l.unit, l.worker_id.as_deref(), why)
+        self.count_failure(&l.job_id, l.unit, l.worker_id.as_deref(), why, None)
     }
 
     /// Merges a durable unit result into its job.
@@ -924,9 +942,13 @@ impl Scheduler {
                 }
                 tracing::info!(lease = %id, job = %l.job_id, unit = l.unit, "lease expired");
                 let w = l.worker_id.as_deref();
-                if let Some(f) =
-                    self.count_failure(&l.job_id, l.unit, w, "lease expired (worker lost)")
-                {
+                if let Some(f) = self.count_failure(
+                    &l.job_id,
+                    l.unit,
+                    w,
+                    "lease expired (worker lost)",
+                    Some(now),
+                ) {
                     out.push(f);
                 }
             }
@@ -1137,6 +1159,41 @@ mod tests {
         assert!(f.film.is_none() && s.jobs["b"].final_film.is_none());
         let f = s.cancel("a").expect("a ends");
         assert!(f.film.is_some());
+    }
+
+    /// A worker that drops off the network loses every lease it holds
+    /// within one lease time: that is one failure against it, not one per
+    /// lease (four expiries kept it off the job at max_worker_failures 2).
+    /// Each unit still counts its own.
+    #[test]
+    fn one_outage_is_one_failure_of_its_worker() {
+        let t0 = Instant::now();
+        let lease = Duration::from_secs(10);
+        let mut s = sched(lease);
+        s.add_job(job(&s, "j", 0, 16, 4));
+        let a = s.register("a".into(), 2);
+        let held: Vec<String> = (0..4)
+            .map(|_| s.lease(&a, t0).expect("unit").lease_id)
+            .collect();
+        // Two of them were extended a little before the worker went quiet.
+        for l in &held[2..] {
+            assert!(s.heartbeat(l, Some(&a), t0 + lease / 3).is_some());
+        }
+        assert!(s.reap(t0 + lease).is_empty());
+        assert!(s.reap(t0 + lease + lease / 3).is_empty());
+        let failures = |s: &Scheduler| {
+            let run = s.jobs["j"].run.as_ref().expect("running");
+            let units: Vec<u32> = run.units[..4].iter().map(|u| u.failures).collect();
+            (units, run.worker_failures.get(&a).copied())
+        };
+        assert_eq!(failures(&s), (vec![1; 4], Some(1)));
+        // It is back, and not kept off while another worker could render.
+        let b = s.register("b".into(), 1);
+        assert!(s.lease(&b, t0 + lease * 2).is_some());
+        assert!(s.lease(&a, t0 + lease * 2).is_some(), "a is kept off");
+        // Its next outage, a lease time later, is a second one.
+        assert!(s.reap(t0 + lease * 4).is_empty());
+        assert_eq!(failures(&s).1, Some(2));
     }
 
     #[test]
