@@ -56,6 +56,33 @@ fn too_many_threads_are_refused() {
     }
 }
 
+/// `render -o` into a folder that does not exist fails before the render
+/// (it failed writing the image, the render lost), as `submit -o` does.
+#[test]
+fn render_checks_the_image_folder_first() {
+    let o = portalfarm()
+        .args([
+            "render",
+            "scenes/basic.obj",
+            "--width",
+            "8",
+            "--height",
+            "8",
+            "--spp",
+            "1",
+            "-o",
+            "/nonexistent-portalfarm-dir/a.png",
+        ])
+        .output()
+        .expect("run portalfarm");
+    assert!(!o.status.success());
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        err.contains("/nonexistent-portalfarm-dir: no such folder"),
+        "{err}"
+    );
+}
+
 /// `submit -o` into a folder that does not exist fails before anything is
 /// sent (here to a port nobody listens on), not after the render.
 #[test]

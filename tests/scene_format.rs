@@ -240,12 +240,38 @@ fn emitters_of_infinite_power_are_refused_on_their_line() {
     ok(&format!("{BASE}pointlight 30 50 -40 1e300 0 0\n"));
 }
 
+/// What `.obj` text cannot say is refused, not dropped: a width alone (the
+/// OBJ `resolution` line needs both; it was left out, and the render came
+/// out 320 wide), and mesh positions that `f32` (tobj's `v`) cannot hold.
+#[test]
+fn to_obj_refuses_what_obj_cannot_say() {
+    let mesh = "o m\nv 0 0 0\nv 1 0 0\nv 0 1 0\nusemtl white\nf 1 2 3\n";
+    let d = ok(&format!("{BASE}{mesh}"));
+    let mut one = d.clone();
+    one.defaults.height = None;
+    one.defaults.width = Some(100);
+    let e = portalfarm::scene::write::to_obj(&one).expect_err("width alone");
+    assert!(e.contains("width and height"), "{e}");
+    for x in [1e100, -1e-46] {
+        let mut far = d.clone();
+        far.meshes[0].positions[1][0] = x;
+        let e = portalfarm::scene::write::to_obj(&far).expect_err("beyond f32");
+        assert!(e.contains("mesh `m` vertex 2"), "{e}");
+    }
+    // Rounding to f32 is what OBJ means; it converts.
+    let mut near = d.clone();
+    near.meshes[0].positions[1][0] = 0.1;
+    let back = ok(&portalfarm::scene::write::to_obj(&near).expect("obj"));
+    assert_eq!(back.meshes[0].positions[1][0], f64::from(0.1_f32));
+}
+
 #[test]
 fn mesh_names_cannot_add_scene_lines() {
     let mesh = "o my box\nv 0 0 0\nv 1 0 0\nv 0 1 0\nusemtl white\nf 1 2 3\n";
     let mut d = ok(&format!("{BASE}{mesh}"));
     assert_eq!(d.meshes[0].name, "my box");
-    assert_eq!(ok(&portalfarm::scene::write::to_obj(&d)), d);
+    let obj = portalfarm::scene::write::to_obj(&d).expect("obj");
+    assert_eq!(ok(&obj), d);
     // `convert` would write this as two lines, the second a sphere.
     d.meshes[0].name = "m\nsphere 0 1 3 0.5 white".into();
     let json = serde_json::to_string(&d).expect("json");

@@ -228,7 +228,13 @@ impl Image {
         let scale: f64 = fields[3]
             .parse()
             .map_err(|e| format!("PFM scale `{}`: {e}", fields[3]))?;
-        let n = width as usize * height as usize * 3;
+        // Checked: a damaged header's size must not wrap to a small one
+        // that passes the length check.
+        let n = (width as usize)
+            .checked_mul(height as usize)
+            .and_then(|p| p.checked_mul(3))
+            .filter(|n| n.checked_mul(4).is_some())
+            .ok_or_else(|| format!("PFM size {width}x{height} is too large"))?;
         let data = bytes.get(pos..).unwrap_or_default();
         if data.len() != n * 4 {
             return Err(format!(
@@ -1041,6 +1047,10 @@ mod tests {
         assert!(Image::from_pfm(b"P6\n1 1\n255\n").is_err());
         assert!(Image::from_pfm(b"PF\n2 2\n-1.0\n\0\0").is_err());
         assert!(Image::from_pfm(b"PF\n").is_err());
+        // A damaged cached reference: the size wrapped to 0 bytes, passed
+        // the length check, and the allocation panicked.
+        assert!(Image::from_pfm(b"PF\n2147483648 2147483648\n-1.0\n").is_err());
+        assert!(Image::from_pfm(b"PF\n4294967295 4294967295\n-1.0\n").is_err());
     }
 
     #[test]

@@ -370,11 +370,8 @@ pub fn run_submit(args: SubmitArgs) -> CliResult {
         None => None,
     };
     // Checked before the job is rendered, not after.
-    if let Some(dir) = args.output.as_deref().and_then(Path::parent)
-        && !dir.as_os_str().is_empty()
-        && !dir.is_dir()
-    {
-        return Err(format!("{}: no such folder for the image", dir.display()).into());
+    if let Some(out) = args.output.as_deref() {
+        super::check_output_folder(out)?;
     }
     let scene = scene_text(&args.scene)?;
     let rt = runtime()?;

@@ -149,7 +149,7 @@ fn converted(desc: &crate::scene::SceneDesc, output: &Path) -> Result<String, Bo
     if ext.eq_ignore_ascii_case("json") {
         Ok(serde_json::to_string_pretty(desc)? + "\n")
     } else if ext.eq_ignore_ascii_case("obj") {
-        Ok(crate::scene::write::to_obj(desc))
+        crate::scene::write::to_obj(desc).map_err(|e| format!("{}: {e}", output.display()).into())
     } else {
         Err(format!("{}: write .json or .obj", output.display()).into())
     }
@@ -269,6 +269,8 @@ fn render(args: RenderArgs) -> Result<(), Box<dyn Error>> {
             output.display()
         )
     })?;
+    // Before the render: a long one must not be lost to a typo.
+    check_output_folder(&output)?;
     let pool = rayon::ThreadPoolBuilder::new()
         .num_threads(args.threads.unwrap_or(0))
         .build()?;
@@ -319,6 +321,17 @@ fn convert(args: ConvertArgs) -> Result<(), Box<dyn Error>> {
     let text = converted(&desc, &args.output)?;
     std::fs::write(&args.output, text).map_err(|e| format!("{}: {e}", args.output.display()))?;
     Ok(())
+}
+
+/// An error naming the folder if `output`'s folder does not exist (checked
+/// before rendering, so the render is not lost when writing fails).
+pub(crate) fn check_output_folder(output: &Path) -> Result<(), String> {
+    match output.parent() {
+        Some(dir) if !dir.as_os_str().is_empty() && !dir.is_dir() => {
+            Err(format!("{}: no such folder for the image", dir.display()))
+        }
+        _ => Ok(()),
+    }
 }
 
 #[cfg(test)]
