@@ -233,9 +233,16 @@ fn emitters_of_infinite_power_are_refused_on_their_line() {
         "emitted power",
     );
     assert_err(
-        &format!("{BASE}material lamp emissive 1e300 1e300 1e300\nsphere 0 5 0 1e5 lamp\n"),
+        &format!("{BASE}material lamp emissive 1e9 1e9 1e9\nsphere 0 5 0 1e150 lamp\n"),
         12,
         "emitted power",
+    );
+    // Radiance itself is bounded by what the film sums exactly (a sample
+    // of background 1e10 was stored as 2^31, silently).
+    assert_err(
+        &format!("{BASE}material lamp emissive 2e9 0 0\n"),
+        11,
+        "above 1e9",
     );
     ok(&format!("{BASE}pointlight 30 50 -40 1e300 0 0\n"));
 }

@@ -247,7 +247,7 @@ pub fn validate_all(desc: &SceneDesc, limits: &Limits) -> Vec<ValidationError> {
     };
     v.camera(&desc.camera);
     v.defaults(desc);
-    if let Err(m) = non_negative_rgb(&desc.background, "background radiance") {
+    if let Err(m) = radiance_rgb(&desc.background, "background radiance") {
         v.push(Item::Background, m);
     }
     let materials = v.materials(desc);
@@ -368,6 +368,23 @@ fn non_negative_rgb(c: &Rgb, what: &str) -> Result<(), String> {
     }
     if c.iter().any(|x| *x < 0.0) {
         return Err(format!("{what} must be >= 0 per channel, found {c:?}"));
+    }
+    Ok(())
+}
+
+/// Largest radiance per channel of an emitter or the background: one
+/// sample that sees it carries that value, and the film sums samples in
+/// fixed point ([`crate::render::film::FIXED_ONE`] per unit, up to 2^31
+/// per sample), so brighter ones would be clipped without a word.
+pub const MAX_RADIANCE: f64 = 1e9;
+
+/// [`non_negative_rgb`] and at most [`MAX_RADIANCE`] per channel.
+fn radiance_rgb(c: &Rgb, what: &str) -> Result<(), String> {
+    non_negative_rgb(c, what)?;
+    if c.iter().any(|x| *x > MAX_RADIANCE) {
+        return Err(format!(
+            "{what} {c:?} is above {MAX_RADIANCE:e} per channel, which the film cannot sum exactly (samples are clipped at 2^31): scale the lights down (radiance is linear)"
+        ));
     }
     Ok(())
 }
@@ -542,9 +559,7 @@ impl Checker<'_> {
                         }
                     })
                 }
-                MaterialKind::Emissive { radiance } => {
-                    non_negative_rgb(radiance, "emitted radiance")
-                }
+                MaterialKind::Emissive { radiance } => radiance_rgb(radiance, "emitted radiance"),
             };
             if let Err(msg) = r {
                 self.push(item(), msg);
@@ -1119,12 +1134,12 @@ mod tests {
         s.materials.push(MaterialDesc {
             name: "lamp".into(),
             kind: MaterialKind::Emissive {
-                radiance: [1e300; 3],
+                radiance: [MAX_RADIANCE; 3],
             },
         });
         s.shapes.push(ShapeDesc::Sphere {
             center: [0.0; 3],
-            radius: 1e5,
+            radius: 1e150,
             material: "lamp".into(),
         });
         let e = validate(&s).expect_err("sphere light of infinite power");
@@ -1138,22 +1153,19 @@ mod tests {
         s.shapes.pop();
         s.meshes = vec![MeshDesc {
             name: "m".into(),
-            positions: vec![[0.0; 3], [1e5, 0.0, 0.0], [0.0, 1e5, 0.0]],
+            positions: vec![[0.0; 3], [1e140, 0.0, 0.0], [0.0, 1e140, 0.0]],
             triangles: vec![[0, 1, 2], [0, 2, 1]],
             materials: vec!["white".into(), "lamp".into()],
         }];
-        let e = validate(&s).expect_err("triangle light of infinite power");
-        assert_eq!(
-            e.item,
-            Item::MeshTriangle {
-                mesh: 0,
-                triangle: 1
-            }
-        );
-        s.materials[1].kind = MaterialKind::Emissive {
-            radiance: [1e290; 3],
-        };
+        // At most 1e9 of radiance, a triangle the build keeps (its normal
+        // must not overflow) has finite power.
         assert_eq!(validate(&s), Ok(()));
+        // Radiance past what the film sums exactly is refused on its own.
+        s.materials[1].kind = MaterialKind::Emissive {
+            radiance: [0.0, 2.0 * MAX_RADIANCE, 0.0],
+        };
+        let e = validate(&s).expect_err("radiance above the film's range");
+        assert!(e.message.contains("above 1e9"), "{}", e.message);
     }
 
     #[test]
