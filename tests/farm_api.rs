@@ -1521,6 +1521,16 @@ async fn proxy_failing_scene_fetches(
     upstream: String,
     fail: usize,
 ) -> (String, std::sync::Arc<std::sync::atomic::AtomicUsize>) {
+    proxy_scene_fetches(upstream, fail, Duration::ZERO).await
+}
+
+/// [`proxy_failing_scene_fetches`], and every scene fetch that gets through
+/// is held for `delay` first (a large scene on a slow link).
+async fn proxy_scene_fetches(
+    upstream: String,
+    fail: usize,
+    delay: Duration,
+) -> (String, std::sync::Arc<std::sync::atomic::AtomicUsize>) {
     use std::sync::atomic::Ordering;
     let failed = std::sync::Arc::new(std::sync::atomic::AtomicUsize::new(0));
     let count = failed.clone();
@@ -1544,6 +1554,9 @@ async fn proxy_failing_scene_fetches(
                     .status(503)
                     .body(axum::body::Body::from("busy"))
                     .expect("response");
+            }
+            if path.starts_with("/v1/worker/scenes/") {
+                tokio::time::sleep(delay).await;
             }
             let method = req.method().clone();
             let headers = req.headers().clone();
@@ -1622,6 +1635,38 @@ async fn transient_scene_fetch_errors_fail_no_unit() {
             .collect::<Vec<_>>()
             .join("\n")
     );
+    let _ = stop.send(true);
+    let _ = w.await;
+    drop(rx);
+    s.stop().await;
+}
+
+/// A scene fetch slower than a lease: the worker beats for the units that
+/// wait on it, so none expires (they all did, each a failure against the
+/// worker and its unit, and enough such workers failed the job).
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn leases_live_through_a_slow_scene_fetch() {
+    let s = Server::start(|c| c.sched.lease = Duration::from_millis(600)).await;
+    let c = http();
+    let j = submit_ok(&c, &s.url, &small(), 0).await;
+    let (proxy, _) = proxy_scene_fetches(s.url.clone(), 0, Duration::from_millis(1500)).await;
+    let (stop, rx) = tokio::sync::watch::channel(false);
+    let mut rx2 = rx.clone();
+    let w = tokio::spawn(worker::run(
+        WorkerConfig {
+            coordinator: proxy,
+            token: None,
+            threads: 2,
+            name: "slow-link".into(),
+            ca_cert: None,
+        },
+        async move {
+            let _ = rx2.changed().await;
+        },
+    ));
+    wait_completed(&c, &s.url, &j.id).await;
+    let expired = metric(&c, &s.url, "portalfarm_units_total{event=\"expired\"}").await;
+    assert_eq!(expired, Some(0));
     let _ = stop.send(true);
     let _ = w.await;
     drop(rx);

@@ -542,15 +542,69 @@ async fn send_one_result(w: &Inner, pending: &mut Vec<Done>) -> Result<(), SendE
     Ok(())
 }
 
+/// The heartbeats of one lease: every third of the lease, or the
+/// registration's interval if shorter. The lease's own duration rules, and
+/// each heartbeat's answer says it again: a coordinator restarted with a
+/// shorter `--lease-ms` knows this worker's id, so no new registration
+/// brings a new interval.
+struct Pace {
+    every: Duration,
+    tick: tokio::time::Interval,
+}
+
+impl Pace {
+    fn new(w: &Inner, lease_ms: u64) -> Pace {
+        let every = Pace::interval(w, lease_ms);
+        Pace {
+            every,
+            tick: tokio::time::interval_at(tokio::time::Instant::now() + every, every),
+        }
+    }
+
+    fn interval(w: &Inner, lease_ms: u64) -> Duration {
+        Duration::from_millis(w.reg().heartbeat_ms.min(lease_ms / 3).max(10))
+    }
+
+    /// Sends one heartbeat and follows the lease time it answers; why to
+    /// stop, if the coordinator says so.
+    async fn beat(&mut self, w: &Inner, lease_id: &str) -> Option<String> {
+        match heartbeat(w, lease_id).await {
+            Beat::Stop(why) => Some(why),
+            Beat::Extended(Some(lease_ms)) if Pace::interval(w, lease_ms) != self.every => {
+                *self = Pace::new(w, lease_ms);
+                None
+            }
+            Beat::Extended(_) | Beat::Unheard => None,
+        }
+    }
+}
+
 /// Renders one leased unit; `None` if it ended without a result (failed,
 /// cancelled, or given back at shutdown).
 async fn work(w: &Arc<Inner>, lease: Lease) -> Option<Done> {
     let mut stop = w.stop.clone();
-    let scene = tokio::select! {
-        s = scene_for(w, &lease.scene_hash) => s,
-        _ = stopped(&mut stop) => {
-            release(w, &lease.lease_id).await;
-            return None;
+    let mut pace = Pace::new(w, lease.lease_ms);
+    // Beating while the scene is fetched and built: that may take longer
+    // than a lease (a large scene, a slow link), and every unit waiting on
+    // it would expire and count a failure against this worker.
+    let scene = {
+        let fetch = scene_for(w, &lease.scene_hash);
+        tokio::pin!(fetch);
+        loop {
+            tokio::select! {
+                biased;
+                s = &mut fetch => break s,
+                _ = pace.tick.tick() => {
+                    if let Some(why) = pace.beat(w, &lease.lease_id).await {
+                        tracing::info!(job = %lease.job_id, unit = lease.unit, %why, "unit dropped");
+                        return None;
+                    }
+                }
+                _ = stopped(&mut stop) => {
+                    release(w, &lease.lease_id).await;
+                    return None;
+                }
+            }
         }
     };
     let scene = match scene {
@@ -568,13 +622,6 @@ async fn work(w: &Arc<Inner>, lease: Lease) -> Option<Done> {
             return None;
         }
     };
-    // The lease's own duration rules, and each heartbeat's answer says it
-    // again: a coordinator restarted with a shorter `--lease-ms` knows this
-    // worker's id, so no new registration brings a new interval.
-    let beat_for =
-        |lease_ms: u64| Duration::from_millis(w.reg().heartbeat_ms.min(lease_ms / 3).max(10));
-    let mut beat = beat_for(lease.lease_ms);
-    let mut tick = tokio::time::interval_at(tokio::time::Instant::now() + beat, beat);
     let (settings, rect) = (lease.settings.clone(), lease.rect);
     let samples = lease.samples.start..lease.samples.end;
     let pixel_samples = rect.area() as u64 * u64::from(samples.end - samples.start);
@@ -617,17 +664,12 @@ async fn work(w: &Arc<Inner>, lease: Lease) -> Option<Done> {
             // A finished render wins over a stop that came at the same time.
             biased;
             r = &mut done_rx => break Ok(r),
-            _ = tick.tick() => match heartbeat(w, &lease.lease_id).await {
-                Beat::Stop(why) => {
+            _ = pace.tick.tick() => {
+                if let Some(why) = pace.beat(w, &lease.lease_id).await {
                     tracing::info!(job = %lease.job_id, unit = lease.unit, %why, "unit dropped");
                     break Err(Abandon::Cancelled);
                 }
-                Beat::Extended(Some(lease_ms)) if beat_for(lease_ms) != beat => {
-                    beat = beat_for(lease_ms);
-                    tick = tokio::time::interval_at(tokio::time::Instant::now() + beat, beat);
-                }
-                Beat::Extended(_) | Beat::Unheard => {}
-            },
+            }
             _ = stopped(&mut stop) => break Err(Abandon::Shutdown),
         }
     };
