@@ -92,7 +92,12 @@ impl Bvh {
             2
         };
         let (cmin, cext) = (cb.min[axis], extent[axis]);
-        let mid = if cext > 0.0 && cext.is_finite() {
+        // Past the depth limit, halves (as the comment above promises): a
+        // binned split there may peel off a few primitives per level, and
+        // the traversal stack would not hold the depth.
+        let mid = if depth >= MAX_BUILD_DEPTH {
+            lo + count / 2
+        } else if cext > 0.0 && cext.is_finite() {
             // Binned SAH.
             let bin_of = |c: f64| (((c - cmin) / cext * BINS as f64) as usize).min(BINS - 1);
             let mut bin_bounds = [Aabb::EMPTY; BINS];
