@@ -568,6 +568,66 @@ fn mesh_with_degenerate_triangles() {
     );
 }
 
+/// Surfaces seen from far away: every pixel of `far-view.obj` (a floor at
+/// y = 0.04, 3000 from the camera, under one area light that nothing can
+/// hide) gets light from its single sample of direct light, for every
+/// method; and so it does with the floor at 0.7, and with the scene moved
+/// 1e5 along x and the camera 50 000 away.
+#[test]
+fn surfaces_seen_from_far_away_do_not_shadow_themselves() {
+    let near = load("far-view.obj");
+    let mut far = near.clone();
+    far.camera.eye = [1e5, 30_000.04, 40_000.0];
+    far.camera.target[0] = 1e5;
+    far.camera.vfov_deg = 0.018;
+    for s in &mut far.shapes {
+        match s {
+            ShapeDesc::Plane { point: c, .. }
+            | ShapeDesc::Sphere { center: c, .. }
+            | ShapeDesc::Quad { origin: c, .. } => c[0] += 1e5,
+            ShapeDesc::Disc { center: c, .. } => c[0] += 1e5,
+        }
+    }
+    let mut high = near.clone();
+    high.camera.eye[1] += 0.66;
+    high.camera.target[1] = 0.7;
+    if let Some(ShapeDesc::Plane { point, .. }) = high.shapes.first_mut() {
+        point[1] = 0.7;
+    }
+    let mut renders = 0;
+    let mut pixels = 0;
+    let cases = [
+        ("3000 away", &near),
+        ("3000 away, floor at 0.7", &high),
+        ("50 000 away, moved 1e5", &far),
+    ];
+    for (what, desc) in cases {
+        let scene = build(desc);
+        for (i, pl) in methods() {
+            let mut s = settings((32, 32), 1, i, pl);
+            s.max_depth = 1;
+            let px = render(&scene, &s, what);
+            renders += 1;
+            let dark: Vec<usize> = (0..px.len())
+                .filter(|&k| px[k].max_element() <= 0.0)
+                .collect();
+            assert!(
+                dark.is_empty(),
+                "{what} {i:?}/{pl:?}: {} of {} pixels unlit, first {:?}",
+                dark.len(),
+                px.len(),
+                &dark[..dark.len().min(5)]
+            );
+            pixels += px.len();
+        }
+    }
+    report(
+        "far-view",
+        renders,
+        &format!("{pixels} floor pixels seen from 3000 and 50 000 away, none unlit"),
+    );
+}
+
 /// The count of hard cases, for the record.
 #[test]
 fn count_of_hard_cases() {
@@ -580,8 +640,8 @@ fn count_of_hard_cases() {
         })
         .count();
     eprintln!(
-        "hard_scenes: 9 hard cases (grazing, rim, floor, facing, sizes, moved/rotated, chain, light-behind, degenerate) in {files} scene files, each with {} integrator x method pairs",
+        "hard_scenes: 10 hard cases (grazing, rim, floor, facing, sizes, moved/rotated, chain, light-behind, degenerate, far-view) in {files} scene files, each with {} integrator x method pairs",
         INTEGRATORS.len() * PortalLight::ALL.len()
     );
-    assert_eq!(files, 12);
+    assert_eq!(files, 13);
 }

@@ -57,6 +57,29 @@ impl Prim {
             Prim::Triangle(t) => t.intersect(ray, t_max),
         }
     }
+    /// `p`, computed as `o + t d` for a hit, moved back onto the surface.
+    /// That point's rounding error grows with the ray's length, as
+    /// `eps (|o| + t)`, which the spawn offset (ulps of the point's own
+    /// coordinates) does not cover: a floor at y = 0.04 seen from 3000 away shadowed
+    /// itself in 9 % of its pixels. Projected, the error is that of the
+    /// surface's own coordinates.
+    #[inline]
+    pub fn on_surface(&self, p: DVec3) -> DVec3 {
+        match self {
+            Prim::Sphere(s) => {
+                let r = p - s.center;
+                let len = r.length();
+                if len > 0.0 {
+                    s.center + r * (s.radius / len)
+                } else {
+                    p
+                }
+            }
+            Prim::Quad(q) => p - q.normal * (p - q.origin).dot(q.normal),
+            Prim::Disc(d) => p - d.normal * (p - d.center).dot(d.normal),
+            Prim::Triangle(t) => p - t.normal * (p - t.a).dot(t.normal),
+        }
+    }
     /// Unit geometric normal at `p`, pointing to the front side.
     #[inline]
     pub fn normal(&self, p: DVec3) -> DVec3 {
@@ -637,10 +660,17 @@ impl Scene {
         }
         let kind = surf?;
         let p = ray.at(t_s);
-        let n = match kind {
-            HitKind::Surface { index, plane: true } => self.planes[index as usize].0.normal,
-            HitKind::Surface { index, .. } => self.surfaces[index as usize].prim.normal(p),
-            HitKind::Portal { .. } => DVec3::ZERO,
+        let (p, n) = match kind {
+            HitKind::Surface { index, plane: true } => {
+                let pl = &self.planes[index as usize].0;
+                (p - pl.normal * (p - pl.point).dot(pl.normal), pl.normal)
+            }
+            HitKind::Surface { index, .. } => {
+                let prim = &self.surfaces[index as usize].prim;
+                let p = prim.on_surface(p);
+                (p, prim.normal(p))
+            }
+            HitKind::Portal { .. } => (p, DVec3::ZERO),
         };
         Some(Hit { t: t_s, p, n, kind })
     }
@@ -1166,6 +1196,61 @@ mod irradiance_tests {
                 assert!((c - e).abs() < 1e-3 * e, "{n}x{n} quads: {got} against {e}");
             }
             assert_eq!(scene.portal_irradiance(2), DVec3::ZERO, "no such portal");
+        }
+    }
+}
+
+#[cfg(test)]
+mod far_hit_tests {
+    use super::*;
+    use crate::geometry::ray::spawn;
+    use crate::render::sampler::mix64;
+
+    /// A ray leaving a convex or flat surface to the side of its normal
+    /// never meets that surface again. From 3000 away, a hit point where
+    /// `o + t d` rounds it lies up to ~1e-12 off the surface, more than the
+    /// spawn offset near small coordinates, and such rays met their own
+    /// surface; moved back onto it (`Prim::on_surface`), none does.
+    #[test]
+    fn rays_leaving_a_far_hit_never_meet_its_surface() {
+        let shapes = [
+            "sphere 0.3 0.04 0.1  0.5 w",
+            "quad -0.5 0.04 0.5  1 0 0.01  0 0.02 -1 w",
+            "disc 0.02 0.04 -0.03  0.1 1 0.2  0.7 w",
+        ];
+        let u = |k: &mut u64| {
+            *k = mix64(*k);
+            (*k >> 11) as f64 / (1u64 << 53) as f64
+        };
+        let mut key = 7u64;
+        for shape in shapes {
+            let text = format!(
+                "camera 0 1 5  0 0 0  0 1 0  40\nmaterial w diffuse 0.5 0.5 0.5\n{shape}\n"
+            );
+            let desc = crate::scene::parse::parse_str(&text, None).expect("scene");
+            let scene = Scene::build(&desc).expect("build");
+            let mut hits = 0;
+            for _ in 0..4000 {
+                // From a point ~3000 away towards a point near the shape.
+                let eye =
+                    DVec3::new(u(&mut key) - 0.5, 0.8, u(&mut key) - 0.2).normalize() * 3000.0;
+                let aim = DVec3::new(u(&mut key) - 0.5, 0.04, u(&mut key) - 0.5) * 0.6;
+                let ray = Ray::new(eye, (aim - eye).normalize());
+                let Some(hit) = scene.intersect(&ray, f64::INFINITY) else {
+                    continue;
+                };
+                hits += 1;
+                let n = hit.n * hit.n.dot(-ray.d).signum();
+                let (s, t) = n.any_orthonormal_pair();
+                let (a, b) = (u(&mut key) * 2.0 - 1.0, u(&mut key) * 2.0 - 1.0);
+                let d = (n * (0.05 + u(&mut key)) + s * a + t * b).normalize();
+                let again = scene.intersect(&spawn(hit.p, n, d), f64::INFINITY);
+                assert!(
+                    again.is_none(),
+                    "{shape}: {hit:?} met again by {d:?}: {again:?}"
+                );
+            }
+            assert!(hits > 1000, "{shape}: {hits} hits");
         }
     }
 }
