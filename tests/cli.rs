@@ -56,54 +56,41 @@ fn too_many_threads_are_refused() {
     }
 }
 
-/// `render -o` into a folder that does not exist fails before the render
-/// (it failed writing the image, the render lost), as `submit -o` does.
+/// `render -o` and `submit -o` into a folder that does not exist fail
+/// before the render (render failed writing the image, the render lost) or
+/// before anything is sent (here to a port nobody listens on).
 #[test]
-fn render_checks_the_image_folder_first() {
-    let o = portalfarm()
-        .args([
-            "render",
-            "scenes/basic.obj",
-            "--width",
-            "8",
-            "--height",
-            "8",
-            "--spp",
-            "1",
-            "-o",
-            "/nonexistent-portalfarm-dir/a.png",
-        ])
-        .output()
-        .expect("run portalfarm");
-    assert!(!o.status.success());
-    let err = String::from_utf8_lossy(&o.stderr);
-    assert!(
-        err.contains("/nonexistent-portalfarm-dir: no such folder"),
-        "{err}"
-    );
-}
-
-/// `submit -o` into a folder that does not exist fails before anything is
-/// sent (here to a port nobody listens on), not after the render.
-#[test]
-fn submit_checks_the_image_folder_first() {
-    let o = portalfarm()
-        .args([
-            "submit",
-            "scenes/basic.obj",
-            "--server",
-            "http://127.0.0.1:9",
-            "-o",
-            "/nonexistent-portalfarm-dir/a.png",
-        ])
-        .output()
-        .expect("run portalfarm");
-    assert!(!o.status.success());
-    let err = String::from_utf8_lossy(&o.stderr);
-    assert!(
-        err.contains("/nonexistent-portalfarm-dir: no such folder"),
-        "{err}"
-    );
+fn render_and_submit_check_the_image_folder_first() {
+    let out = ["-o", "/nonexistent-portalfarm-dir/a.png"];
+    let render = [
+        "render",
+        "scenes/basic.obj",
+        "--width",
+        "8",
+        "--height",
+        "8",
+        "--spp",
+        "1",
+    ];
+    let submit = [
+        "submit",
+        "scenes/basic.obj",
+        "--server",
+        "http://127.0.0.1:9",
+    ];
+    for args in [&render[..], &submit[..]] {
+        let o = portalfarm()
+            .args(args)
+            .args(out)
+            .output()
+            .expect("run portalfarm");
+        assert!(!o.status.success(), "{args:?}");
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert!(
+            err.contains("/nonexistent-portalfarm-dir: no such folder"),
+            "{args:?}: {err}"
+        );
+    }
 }
 
 #[test]

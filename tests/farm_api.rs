@@ -1602,43 +1602,34 @@ async fn transient_scene_fetch_errors_fail_no_unit() {
     // 6: the first fetch's four attempts all fail (its units are given
     // back), the next one succeeds on its third.
     let (proxy, failed) = proxy_failing_scene_fetches(s.url.clone(), 6).await;
+    render_through(&c, &s.url, &j.id, proxy, "flaky-link").await;
+    assert_eq!(failed.load(std::sync::atomic::Ordering::SeqCst), 6);
+    let failed_units = metric(&c, &s.url, "portalfarm_units_total{event=\"failed\"}").await;
+    assert_eq!(failed_units, Some(0));
+    s.stop().await;
+}
+
+/// Runs an in-process worker of two threads that talks to `coordinator`
+/// until job `id` at `url` completes, then stops it.
+async fn render_through(c: &reqwest::Client, url: &str, id: &str, coordinator: String, name: &str) {
     let (stop, rx) = tokio::sync::watch::channel(false);
     let mut rx2 = rx.clone();
     let w = tokio::spawn(worker::run(
         WorkerConfig {
-            coordinator: proxy,
+            coordinator,
             token: None,
             threads: 2,
-            name: "flaky-link".into(),
+            name: name.into(),
             ca_cert: None,
         },
         async move {
             let _ = rx2.changed().await;
         },
     ));
-    wait_completed(&c, &s.url, &j.id).await;
-    assert_eq!(failed.load(std::sync::atomic::Ordering::SeqCst), 6);
-    let metrics = c
-        .get(format!("{}/metrics", s.url))
-        .send()
-        .await
-        .expect("metrics")
-        .text()
-        .await
-        .expect("text");
-    assert!(
-        metrics.contains("portalfarm_units_total{event=\"failed\"} 0"),
-        "{}",
-        metrics
-            .lines()
-            .filter(|l| l.starts_with("portalfarm_units_total"))
-            .collect::<Vec<_>>()
-            .join("\n")
-    );
+    wait_completed(c, url, id).await;
     let _ = stop.send(true);
     let _ = w.await;
     drop(rx);
-    s.stop().await;
 }
 
 /// A scene fetch slower than a lease: the worker beats for the units that
@@ -1650,26 +1641,9 @@ async fn leases_live_through_a_slow_scene_fetch() {
     let c = http();
     let j = submit_ok(&c, &s.url, &small(), 0).await;
     let (proxy, _) = proxy_scene_fetches(s.url.clone(), 0, Duration::from_millis(1500)).await;
-    let (stop, rx) = tokio::sync::watch::channel(false);
-    let mut rx2 = rx.clone();
-    let w = tokio::spawn(worker::run(
-        WorkerConfig {
-            coordinator: proxy,
-            token: None,
-            threads: 2,
-            name: "slow-link".into(),
-            ca_cert: None,
-        },
-        async move {
-            let _ = rx2.changed().await;
-        },
-    ));
-    wait_completed(&c, &s.url, &j.id).await;
+    render_through(&c, &s.url, &j.id, proxy, "slow-link").await;
     let expired = metric(&c, &s.url, "portalfarm_units_total{event=\"expired\"}").await;
     assert_eq!(expired, Some(0));
-    let _ = stop.send(true);
-    let _ = w.await;
-    drop(rx);
     s.stop().await;
 }
 
