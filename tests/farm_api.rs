@@ -2121,7 +2121,9 @@ async fn a_failed_job_end_write_is_retried_until_it_lands() {
 /// 2048x2048 job peaked at 6.7 GB for one 268 MB film). One is made.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn results_that_start_a_job_together_make_one_film() {
-    let s = Server::start(|_| {}).await;
+    // Room for one whole frame of images at a time: the fetches below take
+    // turns.
+    let s = Server::start(|c| c.limits.max_pixels = 1024 * 1024).await;
     let c = http();
     let url = &s.url;
     let o = SettingsOverrides {
@@ -2171,4 +2173,5 @@ async fn results_that_start_a_job_together_make_one_film() {
             .all(|&(st, n)| st == 200 && n > 1024 * 1024 * 12),
         "{fetched:?}"
     );
+    s.stop().await;
 }

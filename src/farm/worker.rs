@@ -804,9 +804,10 @@ async fn scene_for(w: &Inner, hash: &str) -> Result<Arc<Scene>, SceneError> {
 
 /// Fetches the scene, retrying quick transient failures (a refused or
 /// reset connection, a 5xx) three times over about 1.5 s, then builds it
-/// (errors there are the scene's own). A timeout is not retried: the
-/// leases waiting on the fetch get no heartbeat, and one 60 s attempt
-/// already outlasts the default lease.
+/// (errors there are the scene's own). A timeout is not retried: one 60 s
+/// attempt is already two default leases, and a coordinator that slow is
+/// better served by the units going back (the leases waiting on the fetch
+/// are kept alive by their heartbeats meanwhile).
 async fn fetch_and_build(w: &Inner, hash: String) -> Result<Arc<Scene>, SceneError> {
     let transient = |message: String| SceneError {
         transient: true,

@@ -955,26 +955,26 @@ impl Scene {
         e
     }
 
-    /// [`Scene::irradiance_at_portal`] for many lights: [`IRRADIANCE_RAYS`]
-    /// points, the light of point `k` chosen by `(k + 1/2) / K` in the power
-    /// table and the point on it by the golden-ratio (R2) sequence, so the
-    /// cost is fixed and the result a pure function of the scene.
+    /// [`Scene::irradiance_at_portal`] for many lights, at a cost of about
+    /// [`IRRADIANCE_RAYS`] shadow rays: only the lights in front of the
+    /// portal count; each point light is one exact ray, and each area light
+    /// gets at least one point and the rest of its share of their power
+    /// (the golden-ratio (R2) sequence on it), weighted by the points it
+    /// got, so no light is dropped or counted twice by the rounding of its
+    /// share. Past [`IRRADIANCE_RAYS`] lights in front, the points are
+    /// spread over the power table instead (the light of point `k` chosen
+    /// by `(k + 1/2) / K`), a coarser rule at a fixed cost.
     fn sampled_irradiance_at_portal(&self, q: usize) -> DVec3 {
         const A1: f64 = 0.754_877_666_246_692_8;
         const A2: f64 = 0.569_840_290_998_053_3;
         let portal = &self.portals[q];
         let x = offset_origin(portal.center, portal.n);
         let fract = |v: f64| v - v.floor();
-        let mut e = DVec3::ZERO;
-        for k in 0..IRRADIANCE_RAYS {
-            let kf = k as f64;
-            let Some(i) = self.light_table.choose((kf + 0.5) / IRRADIANCE_RAYS as f64) else {
-                continue;
-            };
-            let pmf = self.light_table.pmf(i);
-            let Some(lp) = self.sample_light(i, [fract(0.5 + A1 * kf), fract(0.5 + A2 * kf)])
-            else {
-                continue;
+        let r2 = |k: usize| [fract(0.5 + A1 * k as f64), fract(0.5 + A2 * k as f64)];
+        // One point's irradiance over its density (area and choice).
+        let point = |light: usize, u: [f64; 2], density: f64| -> DVec3 {
+            let Some(lp) = self.sample_light(light, u) else {
+                return DVec3::ZERO;
             };
             let to = lp.p - x;
             let d2 = to.length_squared();
@@ -982,21 +982,43 @@ impl Scene {
             let cos_x = w.dot(portal.n);
             // A point light has no normal: its cosine is 1.
             let cos_z = if lp.pdf_area > 0.0 { -w.dot(lp.n) } else { 1.0 };
-            if !(cos_x > 0.0 && cos_z > 0.0 && pmf > 0.0) {
-                continue;
+            if !(cos_x > 0.0 && cos_z > 0.0 && density > 0.0) {
+                return DVec3::ZERO;
             }
             let (ray, dist) = spawn_to(x, portal.n, lp.p);
             if self.occluded_to_light(&ray, dist, dist) {
-                continue;
+                return DVec3::ZERO;
             }
-            let density = if lp.pdf_area > 0.0 {
-                pmf * lp.pdf_area
-            } else {
-                pmf
-            };
-            e += lp.emission * (cos_x * cos_z / (d2 * density));
+            let area_density = if lp.pdf_area > 0.0 { lp.pdf_area } else { 1.0 };
+            lp.emission * (cos_x * cos_z / (d2 * area_density * density))
+        };
+        let front: Vec<usize> = (0..self.lights.len())
+            .filter(|&i| self.light_table.pmf(i) > 0.0)
+            .filter(|&i| self.light_in_front_of(&self.lights[i], portal))
+            .collect();
+        if front.len() > IRRADIANCE_RAYS {
+            let k_all = IRRADIANCE_RAYS as f64;
+            return (0..IRRADIANCE_RAYS)
+                .filter_map(|k| {
+                    let i = self.light_table.choose((k as f64 + 0.5) / k_all)?;
+                    Some(point(i, r2(k), self.light_table.pmf(i) * k_all))
+                })
+                .sum();
         }
-        e / IRRADIANCE_RAYS as f64
+        let share: f64 = front.iter().map(|&i| self.light_table.pmf(i)).sum();
+        let mut e = DVec3::ZERO;
+        for &i in &front {
+            let n = if self.lights[i].is_delta() {
+                1
+            } else {
+                let of_budget = IRRADIANCE_RAYS as f64 * self.light_table.pmf(i) / share;
+                (of_budget as usize).clamp(1, IRRADIANCE_RAYS)
+            };
+            for k in 0..n {
+                e += point(i, r2(k), n as f64);
+            }
+        }
+        e
     }
 }
 
@@ -1182,16 +1204,18 @@ mod irradiance_tests {
     #[test]
     fn portal_irradiance_matches_the_form_factor_of_a_square() {
         let e = exact();
-        for n in [1, 6] {
+        // 1: a grid on one light; 6: points shared out per light; 130:
+        // more lights than points, spread over the power table.
+        for n in [1, 6, 130] {
             let scene = under_a_square_light(n);
             assert_eq!(
                 scene.lights.len() * 576 > IRRADIANCE_RAYS,
-                n == 6,
+                n > 1,
                 "which quadrature"
             );
             let got = scene.portal_irradiance(0);
-            // Midpoint-type rules on a smooth integrand: O(h^2) error, here
-            // 4.6e-4 of E for the grid and 5e-5 for the sampled points.
+            // Deterministic rules on a smooth integrand; here the error is
+            // 4.6e-4 of E for the grid, 1.8e-5 and 3e-6 for the points.
             for c in got.to_array() {
                 assert!((c - e).abs() < 1e-3 * e, "{n}x{n} quads: {got} against {e}");
             }

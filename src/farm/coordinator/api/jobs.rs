@@ -368,33 +368,35 @@ pub async fn get_image(
             ));
         }
     };
-    // Large images wait their turn for memory (held through the encoding);
-    // a dashboard's tiles never wait.
-    let area = match rect {
-        Some(r) => u64::from(r.x1.saturating_sub(r.x0)) * u64::from(r.y1.saturating_sub(r.y0)),
-        None => s.sched().jobs.get(&id).map_or(0, |j| {
-            u64::from(j.settings.width) * u64::from(j.settings.height)
-        }),
-    };
-    let _memory = if area > u64::from(BAND_PIXELS) {
-        let want = area.min(image_budget(&s.cfg) as u64);
-        Some(
-            s.image_pixels
-                .acquire_many(u32::try_from(want).unwrap_or(u32::MAX))
-                .await
-                .map_err(|e| ApiError::Unavailable(e.to_string()))?,
-        )
-    } else {
-        None
-    };
-    let film = s
-        .film_region(&id, rect)
-        .await?
-        .ok_or_else(|| ApiError::NotFound(format!("no job {id}")))?;
-    let bytes = tokio::task::spawn_blocking(move || encode(&film, format))
+    // Large images wait their turn for memory. The copy and the encoding
+    // run in a task of their own that holds the permit to the end: a
+    // client that hangs up must not free it while they go on.
+    let s2 = s.clone();
+    let work = tokio::spawn(async move {
+        let _memory = match image_area(&s2, &id, rect) {
+            Some(area) if area > u64::from(BAND_PIXELS) => {
+                let want = area.min(image_budget(&s2.cfg) as u64);
+                Some(
+                    s2.image_pixels
+                        .acquire_many(u32::try_from(want).unwrap_or(u32::MAX))
+                        .await
+                        .map_err(|e| ApiError::Unavailable(e.to_string()))?,
+                )
+            }
+            _ => None,
+        };
+        let film = s2
+            .film_region(&id, rect)
+            .await?
+            .ok_or_else(|| ApiError::NotFound(format!("no job {id}")))?;
+        tokio::task::spawn_blocking(move || encode(&film, format))
+            .await
+            .map_err(|e| ApiError::Unavailable(e.to_string()))?
+            .map_err(ApiError::Unavailable)
+    });
+    let bytes = work
         .await
-        .map_err(|e| ApiError::Unavailable(e.to_string()))?
-        .map_err(ApiError::Unavailable)?;
+        .map_err(|e| ApiError::Unavailable(e.to_string()))??;
     Ok((
         [
             (header::CONTENT_TYPE, format.media_type()),
@@ -403,6 +405,20 @@ pub async fn get_image(
         bytes,
     )
         .into_response())
+}
+
+/// Pixels an image request of job `id` will copy and encode: `None` for a
+/// job that does not exist or a rectangle outside its frame (answered with
+/// an error, so they wait for no memory).
+fn image_area(s: &Shared, id: &str, rect: Option<Rect>) -> Option<u64> {
+    let (w, h) = {
+        let sched = s.sched();
+        let j = sched.jobs.get(id)?;
+        (j.settings.width, j.settings.height)
+    };
+    let r = rect.unwrap_or(Rect::new(0, 0, w, h));
+    (r.x0 < r.x1 && r.y0 < r.y1 && r.x1 <= w && r.y1 <= h)
+        .then(|| u64::from(r.x1 - r.x0) * u64::from(r.y1 - r.y0))
 }
 
 /// The scenes bundled with the server (`scenes/*.obj`), by name.

@@ -145,19 +145,25 @@ pub(super) fn check_batch_size(n: u32, what: &str) -> ApiResult<()> {
 /// 64 bytes a pixel is seconds of work for the largest frames, which
 /// would hold up every lease, heartbeat and result behind the lock.
 /// One film is made at a time: a result that finds one in the making waits
-/// for it instead of making its own.
+/// for it instead of making its own. The making runs in a task of its own,
+/// so a request that goes away (a worker's timeout) does not let the next
+/// one start a second film while the first is still being made.
 pub(super) async fn ensure_film(s: &AppState, job_id: &str) {
     if s.sched().film_needed(job_id).is_none() {
         return;
     }
-    let _making = s.making_film.lock().await;
-    let Some((w, h)) = s.sched().film_needed(job_id) else {
-        return;
-    };
-    if let Ok(film) = tokio::task::spawn_blocking(move || Film::new(w, h)).await {
-        crate::farm::metrics::inc(&s.metrics.films_made, 1);
-        s.sched().provide_film(job_id, film);
-    }
+    let (s, job_id) = (s.clone(), job_id.to_string());
+    let making = tokio::spawn(async move {
+        let _making = s.making_film.lock().await;
+        let Some((w, h)) = s.sched().film_needed(&job_id) else {
+            return;
+        };
+        if let Ok(film) = tokio::task::spawn_blocking(move || Film::new(w, h)).await {
+            crate::farm::metrics::inc(&s.metrics.films_made, 1);
+            s.sched().provide_film(&job_id, film);
+        }
+    });
+    let _ = making.await;
 }
 
 /// Runs `f` on the scheduler, then persists the start times of the jobs it
