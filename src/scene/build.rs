@@ -906,49 +906,20 @@ impl Scene {
         if self.lights.len() * STRATA * STRATA > IRRADIANCE_RAYS {
             return self.sampled_irradiance_at_portal(q);
         }
-        let portal = &self.portals[q];
-        let x = offset_origin(portal.center, portal.n);
+        let (portal, n) = (&self.portals[q], (STRATA * STRATA) as f64);
         let mut e = DVec3::ZERO;
-        for light in &self.lights {
-            match *light {
-                Light::Point {
-                    position,
-                    intensity,
-                } => {
-                    let cos = (position - x).normalize_or_zero().dot(portal.n);
-                    let (ray, dist) = spawn_to(x, portal.n, position);
-                    if cos > 0.0 && !self.occluded_to_light(&ray, dist, dist) {
-                        e += intensity * cos / (position - x).length_squared();
-                    }
-                }
-                Light::Area {
-                    surface,
-                    radiance,
-                    area,
-                } => {
-                    let prim = &self.surfaces[surface as usize].prim;
-                    let mut sum = DVec3::ZERO;
-                    for i in 0..STRATA {
-                        for j in 0..STRATA {
-                            let u = [
-                                (i as f64 + 0.5) / STRATA as f64,
-                                (j as f64 + 0.5) / STRATA as f64,
-                            ];
-                            let (z, nz) = prim.sample(u);
-                            let to = z - x;
-                            let d2 = to.length_squared();
-                            let w = to / d2.sqrt();
-                            let (cos_x, cos_z) = (w.dot(portal.n), -w.dot(nz));
-                            if cos_x <= 0.0 || cos_z <= 0.0 {
-                                continue;
-                            }
-                            let (ray, dist) = spawn_to(x, portal.n, z);
-                            if !self.occluded_to_light(&ray, dist, dist) {
-                                sum += radiance * (cos_x * cos_z / d2 * area);
-                            }
-                        }
-                    }
-                    e += sum / (STRATA * STRATA) as f64;
+        for (light, l) in self.lights.iter().enumerate() {
+            if l.is_delta() {
+                e += self.irradiance_from(portal, light, [0.5; 2], 1.0);
+                continue;
+            }
+            for i in 0..STRATA {
+                for j in 0..STRATA {
+                    let u = [
+                        (i as f64 + 0.5) / STRATA as f64,
+                        (j as f64 + 0.5) / STRATA as f64,
+                    ];
+                    e += self.irradiance_from(portal, light, u, n);
                 }
             }
         }
@@ -968,30 +939,8 @@ impl Scene {
         const A1: f64 = 0.754_877_666_246_692_8;
         const A2: f64 = 0.569_840_290_998_053_3;
         let portal = &self.portals[q];
-        let x = offset_origin(portal.center, portal.n);
         let fract = |v: f64| v - v.floor();
         let r2 = |k: usize| [fract(0.5 + A1 * k as f64), fract(0.5 + A2 * k as f64)];
-        // One point's irradiance over its density (area and choice).
-        let point = |light: usize, u: [f64; 2], density: f64| -> DVec3 {
-            let Some(lp) = self.sample_light(light, u) else {
-                return DVec3::ZERO;
-            };
-            let to = lp.p - x;
-            let d2 = to.length_squared();
-            let w = to / d2.sqrt();
-            let cos_x = w.dot(portal.n);
-            // A point light has no normal: its cosine is 1.
-            let cos_z = if lp.pdf_area > 0.0 { -w.dot(lp.n) } else { 1.0 };
-            if !(cos_x > 0.0 && cos_z > 0.0 && density > 0.0) {
-                return DVec3::ZERO;
-            }
-            let (ray, dist) = spawn_to(x, portal.n, lp.p);
-            if self.occluded_to_light(&ray, dist, dist) {
-                return DVec3::ZERO;
-            }
-            let area_density = if lp.pdf_area > 0.0 { lp.pdf_area } else { 1.0 };
-            lp.emission * (cos_x * cos_z / (d2 * area_density * density))
-        };
         let front: Vec<usize> = (0..self.lights.len())
             .filter(|&i| self.light_table.pmf(i) > 0.0)
             .filter(|&i| self.light_in_front_of(&self.lights[i], portal))
@@ -1001,7 +950,8 @@ impl Scene {
             return (0..IRRADIANCE_RAYS)
                 .filter_map(|k| {
                     let i = self.light_table.choose((k as f64 + 0.5) / k_all)?;
-                    Some(point(i, r2(k), self.light_table.pmf(i) * k_all))
+                    let density = self.light_table.pmf(i) * k_all;
+                    Some(self.irradiance_from(portal, i, r2(k), density))
                 })
                 .sum();
         }
@@ -1015,10 +965,35 @@ impl Scene {
                 (of_budget as usize).clamp(1, IRRADIANCE_RAYS)
             };
             for k in 0..n {
-                e += point(i, r2(k), n as f64);
+                e += self.irradiance_from(portal, i, r2(k), n as f64);
             }
         }
         e
+    }
+
+    /// One quadrature point of `E_Q` at `portal`'s centre: the irradiance
+    /// from the point `u` picks on `light`, shadow-tested, over its area
+    /// density and `density` (the points given to the light, or the light's
+    /// choice); a point light is its own point, its cosine 1.
+    fn irradiance_from(&self, portal: &Portal, light: usize, u: [f64; 2], density: f64) -> DVec3 {
+        let Some(lp) = self.sample_light(light, u) else {
+            return DVec3::ZERO;
+        };
+        let x = offset_origin(portal.center, portal.n);
+        let to = lp.p - x;
+        let d2 = to.length_squared();
+        let w = to / d2.sqrt();
+        let cos_x = w.dot(portal.n);
+        let cos_z = if lp.pdf_area > 0.0 { -w.dot(lp.n) } else { 1.0 };
+        if !(cos_x > 0.0 && cos_z > 0.0 && density > 0.0) {
+            return DVec3::ZERO;
+        }
+        let (ray, dist) = spawn_to(x, portal.n, lp.p);
+        if self.occluded_to_light(&ray, dist, dist) {
+            return DVec3::ZERO;
+        }
+        let area_density = if lp.pdf_area > 0.0 { lp.pdf_area } else { 1.0 };
+        lp.emission * (cos_x * cos_z / (d2 * area_density * density))
     }
 }
 

@@ -17,7 +17,7 @@ use super::ApiResult;
 use super::request::{PathId, job_body_limit, parse_json, query_pairs, read_body, require_json};
 use crate::farm::coordinator::error::ApiError;
 use crate::farm::coordinator::scheduler::{JobEntry, NewJob, new_id, now_ms};
-use crate::farm::coordinator::{AppState, BAND_PIXELS, Shared, image_budget};
+use crate::farm::coordinator::{AppState, BAND_PIXELS, Shared, image_budget, in_frame};
 use crate::farm::protocol::{
     BundledScene, IDEMPOTENCY_HEADER, Job, JobEvent, JobList, JobState, SceneList, SubmitJob,
 };
@@ -417,8 +417,7 @@ fn image_area(s: &Shared, id: &str, rect: Option<Rect>) -> Option<u64> {
         (j.settings.width, j.settings.height)
     };
     let r = rect.unwrap_or(Rect::new(0, 0, w, h));
-    (r.x0 < r.x1 && r.y0 < r.y1 && r.x1 <= w && r.y1 <= h)
-        .then(|| u64::from(r.x1 - r.x0) * u64::from(r.y1 - r.y0))
+    in_frame(r, w, h).then(|| r.area() as u64)
 }
 
 /// The scenes bundled with the server (`scenes/*.obj`), by name.

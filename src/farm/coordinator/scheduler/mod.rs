@@ -1536,6 +1536,18 @@ mod tests {
         assert!(after.take_started().is_empty());
     }
 
+    /// A worker `name` with `slots` and its leases on units 0 and 1 of a
+    /// 16x4 job "j", granted at `t0` by a scheduler that then went away (a
+    /// restart): `(worker id, lease of unit 0, lease of unit 1)`.
+    fn leased_before_a_restart(name: &str, slots: u32, t0: Instant) -> (String, String, String) {
+        let mut before = sched(Duration::from_secs(30));
+        before.add_job(job(&before, "j", 0, 16, 4));
+        let w = before.register(name.into(), slots);
+        let a = before.lease(&w, t0).expect("unit 0").lease_id;
+        let b = before.lease(&w, t0).expect("unit 1").lease_id;
+        (w, a, b)
+    }
+
     /// After a restart the lowest open units of a started job, the ones
     /// the workers of before may still be rendering, go to other workers
     /// last: their own heartbeats take them back first, and nobody renders
@@ -1544,11 +1556,7 @@ mod tests {
     fn units_held_back_after_a_restart_wait_for_their_heartbeats() {
         let t0 = Instant::now();
         let lease = Duration::from_secs(30);
-        let mut before = sched(lease);
-        before.add_job(job(&before, "j", 0, 16, 4));
-        let w = before.register("w".into(), 1);
-        let a = before.lease(&w, t0).expect("unit 0").lease_id;
-        let b = before.lease(&w, t0).expect("unit 1").lease_id;
+        let (w, a, b) = leased_before_a_restart("w", 1, t0);
         let mut after = sched(lease);
         let mut j = job(&after, "j", 0, 16, 4);
         j.started_ms = Some(1);
@@ -1576,11 +1584,7 @@ mod tests {
     #[test]
     fn a_result_first_after_a_restart_credits_the_registered_name() {
         let t0 = Instant::now();
-        let mut before = sched(Duration::from_secs(30));
-        before.add_job(job(&before, "j", 0, 16, 4));
-        let w = before.register("w-a".into(), 2);
-        let a = before.lease(&w, t0).expect("unit 0").lease_id;
-        let b = before.lease(&w, t0).expect("unit 1").lease_id;
+        let (w, a, b) = leased_before_a_restart("w-a", 2, t0);
         let mut after = sched(Duration::from_secs(30));
         let mut j = job(&after, "j", 0, 16, 4);
         // Credited by an older build without the name.
@@ -1609,11 +1613,7 @@ mod tests {
     fn a_resumed_lease_is_its_senders_without_its_time() {
         let t0 = Instant::now();
         let lease = Duration::from_secs(30);
-        let mut before = sched(lease);
-        before.add_job(job(&before, "j", 0, 16, 4));
-        let w = before.register("w".into(), 1);
-        let a = before.lease(&w, t0).expect("unit 0").lease_id;
-        let b = before.lease(&w, t0).expect("unit 1").lease_id;
+        let (w, a, b) = leased_before_a_restart("w", 1, t0);
         let mut after = sched(lease);
         after.add_job(job(&after, "j", 0, 16, 4));
         let t = t0 + Duration::from_secs(5);
