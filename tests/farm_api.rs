@@ -1647,6 +1647,64 @@ async fn leases_live_through_a_slow_scene_fetch() {
     s.stop().await;
 }
 
+/// A worker whose slots are not all busy keeps asking for work while its
+/// units run: a job submitted behind a long one is rendered on the idle
+/// slot at once (it waited for the long unit to end: minutes here).
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn idle_slots_take_new_work_while_a_long_unit_runs() {
+    let s = Server::start(|_| {}).await;
+    let c = http();
+    // One unit of 4096 pixels at the most samples a job may have.
+    let long = SettingsOverrides {
+        width: Some(64),
+        height: Some(64),
+        tile: Some(64),
+        spp: Some(1 << 16),
+        samples_per_pass: Some(1 << 16),
+        ..Default::default()
+    };
+    let a = submit_ok(&c, &s.url, &long, 0).await;
+    let (stop, rx) = tokio::sync::watch::channel(false);
+    let mut rx2 = rx.clone();
+    let w = tokio::spawn(worker::run(
+        WorkerConfig {
+            coordinator: s.url.clone(),
+            token: None,
+            threads: 2,
+            name: "two-slots".into(),
+            ca_cert: None,
+        },
+        async move {
+            let _ = rx2.changed().await;
+        },
+    ));
+    for _ in 0..600 {
+        if job(&c, &s.url, &a.id).await.state == JobState::Running {
+            break;
+        }
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+    assert_eq!(job(&c, &s.url, &a.id).await.state, JobState::Running);
+    let b = submit_ok(&c, &s.url, &small(), 0).await;
+    wait_completed(&c, &s.url, &b.id).await;
+    let a_now = job(&c, &s.url, &a.id).await;
+    assert_eq!(
+        (a_now.state, a_now.progress.units_done),
+        (JobState::Running, 0),
+        "the long unit was still rendering"
+    );
+    let r = c
+        .delete(format!("{}/v1/jobs/{}", s.url, a.id))
+        .send()
+        .await
+        .expect("cancel");
+    assert_eq!(r.status(), 200);
+    let _ = stop.send(true);
+    let _ = w.await;
+    drop(rx);
+    s.stop().await;
+}
+
 /// Samples of two renderers do not add up to one image (DESIGN section 3):
 /// a worker of another renderer, or one that names none, is refused at
 /// registration with both ids in the answer.

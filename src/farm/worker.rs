@@ -1,8 +1,9 @@
 //! A worker: pulls work units from a coordinator, renders them, sends the
 //! exact binary results back.
 //!
-//! One loop talks to the coordinator for all `threads` slots: when idle it
-//! long-polls for units (one request, one lease per unit); each unit runs in
+//! One loop talks to the coordinator for all `threads` slots: while it holds
+//! fewer units than it may, a long poll asks for more (one request, one lease
+//! per unit), also while units run; each unit runs in
 //! its own task (the job's built scene comes from a cache, fetched by content
 //! hash and built once) while heartbeating its lease; finished results go
 //! back together in one request whose answer carries the next leases,
@@ -285,6 +286,46 @@ enum SendError {
     Retry,
 }
 
+/// The long poll for more units, running while the worker holds fewer than
+/// it may. A task of its own: a unit that ends while it waits must not
+/// cancel it, since a poll dropped mid-answer loses units the coordinator
+/// already granted (they wait out a lease before anyone else gets them).
+struct Poll {
+    /// Units it asks for; the results' replies ask for the rest.
+    asked: usize,
+    task: tokio::task::JoinHandle<Result<Option<Vec<Lease>>, SendError>>,
+}
+
+impl Poll {
+    /// Asks for `asked` units after `delay`, retrying (with backoff) while
+    /// the coordinator is away; ends with units, with `None` when none came
+    /// up within the long poll, or with an error retrying cannot mend.
+    fn start(w: &Arc<Inner>, asked: usize, delay: Duration) -> Poll {
+        let w = w.clone();
+        let task = tokio::spawn(async move {
+            tokio::time::sleep(delay).await;
+            let mut backoff = Duration::from_millis(100);
+            loop {
+                match lease_batch(&w, asked).await {
+                    Err(SendError::Retry) => {
+                        tokio::time::sleep(backoff).await;
+                        backoff = (backoff * 2).min(Duration::from_secs(2));
+                    }
+                    other => return other,
+                }
+            }
+        });
+        Poll { asked, task }
+    }
+}
+
+/// What the pump waited for.
+enum Woke {
+    Unit(Option<Done>),
+    Polled(Result<Option<Vec<Lease>>, SendError>),
+    Stop,
+}
+
 /// The worker's one conversation with the coordinator, for all its slots.
 async fn pump(w: Arc<Inner>) -> Result<(), WorkerError> {
     let slots = w.cfg.threads.clamp(1, MAX_BATCH as usize);
@@ -293,17 +334,26 @@ async fn pump(w: Arc<Inner>) -> Result<(), WorkerError> {
     let mut stop = w.stop.clone();
     let mut units: JoinSet<Option<Done>> = JoinSet::new();
     let mut pending: Vec<Done> = Vec::new();
+    let mut poll: Option<Poll> = None;
     let mut backoff = Duration::from_millis(100);
+    // Before the next poll: paces registering again, so a coordinator that
+    // forgets every id at once (two behind one address) is not hammered.
+    let mut poll_delay = Duration::ZERO;
     loop {
         while let Some(r) = units.try_join_next() {
             pending.extend(r.ok().flatten());
         }
         let stopping = *stop.borrow();
+        if stopping && let Some(p) = poll.take() {
+            // Units it was granted lapse with their leases.
+            p.task.abort();
+        }
         if !pending.is_empty() {
+            let asking = poll.as_ref().map_or(0, |p| p.asked);
             let want = if stopping {
                 0
             } else {
-                held.saturating_sub(units.len())
+                held.saturating_sub(units.len() + asking)
             };
             match send_results(&w, &mut pending, want).await {
                 Ok(leases) => {
@@ -314,7 +364,7 @@ async fn pump(w: Arc<Inner>) -> Result<(), WorkerError> {
                 }
                 Err(SendError::Unauthorized) => return Err(WorkerError::Unauthorized),
                 // (Result uploads name leases, not the worker: only the
-                // idle lease request below learns of an unknown id.)
+                // lease requests learn of an unknown id.)
                 Err(SendError::Retry | SendError::UnknownWorker) => {
                     let now = tokio::time::Instant::now();
                     pending.retain(|d| d.give_up > now);
@@ -327,48 +377,56 @@ async fn pump(w: Arc<Inner>) -> Result<(), WorkerError> {
             }
             continue;
         }
-        if units.is_empty() {
-            if stopping {
-                return Ok(());
-            }
-            // Idle: long-poll for as many units as it holds.
-            let leases = tokio::select! {
-                r = lease_batch(&w, held) => r,
-                _ = stopped(&mut stop) => continue,
-            };
-            match leases {
-                Ok(Some(leases)) => {
-                    backoff = Duration::from_millis(100);
-                    for l in leases {
-                        start_unit(&w, &mut units, l);
-                    }
-                }
-                Ok(None) => backoff = Duration::from_millis(100),
-                Err(SendError::Unauthorized) => return Err(WorkerError::Unauthorized),
-                Err(SendError::UnknownWorker) => {
-                    // Idle here, so nothing is held under the old id. A
-                    // coordinator of another renderer refuses this one.
-                    tracing::warn!("the coordinator does not know this worker; registering again");
-                    let Some(reg) = register(&w.http, &w.cfg, &mut stop).await? else {
-                        return Ok(());
-                    };
-                    tracing::info!(worker = %reg.worker_id, "worker registered");
-                    w.set_reg(reg);
-                    // Paced like a failure: a coordinator that forgets every
-                    // id at once (two behind one address) is not hammered.
-                    nap(&mut stop, backoff).await;
-                    backoff = (backoff * 2).min(Duration::from_secs(2));
-                }
-                Err(SendError::Retry) => {
-                    nap(&mut stop, backoff).await;
-                    backoff = (backoff * 2).min(Duration::from_secs(2));
-                }
-            }
-            continue;
+        if stopping && units.is_empty() {
+            return Ok(());
         }
-        // Rendering: wait for a unit to end (shutdown ends them all).
-        if let Some(r) = units.join_next().await {
-            pending.extend(r.ok().flatten());
+        // Room for more: ask while the units run, so a job submitted now
+        // (or the units a reply could not give) reach the idle slots
+        // without waiting for the last running unit to end.
+        if !stopping && poll.is_none() && units.len() < held {
+            poll = Some(Poll::start(&w, held - units.len(), poll_delay));
+        }
+        let woke = tokio::select! {
+            Some(r) = units.join_next(), if !units.is_empty() => Woke::Unit(r.ok().flatten()),
+            r = async { (&mut poll.as_mut()?.task).await.ok() }, if poll.is_some() => {
+                // A poll task ends only by its answer (it is aborted only
+                // once stopping, and then not awaited).
+                Woke::Polled(r.unwrap_or(Err(SendError::Retry)))
+            }
+            _ = stopped(&mut stop), if !stopping => Woke::Stop,
+        };
+        match woke {
+            Woke::Unit(done) => pending.extend(done),
+            Woke::Stop => {}
+            Woke::Polled(answer) => {
+                poll = None;
+                match answer {
+                    Ok(leases) => {
+                        poll_delay = Duration::ZERO;
+                        for l in leases.into_iter().flatten() {
+                            start_unit(&w, &mut units, l);
+                        }
+                    }
+                    Err(SendError::Unauthorized) => return Err(WorkerError::Unauthorized),
+                    Err(SendError::UnknownWorker) => {
+                        // Units held meanwhile carry on: their heartbeats and
+                        // results name their leases, and the new id as
+                        // their sender. A coordinator of another renderer
+                        // refuses this one.
+                        tracing::warn!(
+                            "the coordinator does not know this worker; registering again"
+                        );
+                        if let Some(reg) = register(&w.http, &w.cfg, &mut stop).await? {
+                            tracing::info!(worker = %reg.worker_id, "worker registered");
+                            w.set_reg(reg);
+                        }
+                        poll_delay = (poll_delay * 2)
+                            .clamp(Duration::from_millis(100), Duration::from_secs(2));
+                    }
+                    // The poll task retries these itself.
+                    Err(SendError::Retry) => {}
+                }
+            }
         }
     }
 }
