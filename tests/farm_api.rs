@@ -1517,32 +1517,42 @@ async fn batch_limits_and_malformed_batches() {
 /// A proxy to `upstream` that answers 503 to the first `fail` scene
 /// fetches and forwards everything else as is. Returns its URL and the
 /// count of fetches it failed.
-async fn proxy_failing_scene_fetches(
-    upstream: String,
-    fail: usize,
-) -> (String, std::sync::Arc<std::sync::atomic::AtomicUsize>) {
-    proxy_scene_fetches(upstream, fail, Duration::ZERO).await
+async fn proxy_failing_scene_fetches(upstream: String, fail: usize) -> (String, Counter) {
+    let (url, failed, _) = proxy_scene_fetches(upstream, fail, Duration::ZERO).await;
+    (url, failed)
 }
 
+type Counter = std::sync::Arc<std::sync::atomic::AtomicUsize>;
+
 /// [`proxy_failing_scene_fetches`], and every scene fetch that gets through
-/// is held for `delay` first (a large scene on a slow link).
+/// is held for `delay` first (a large scene on a slow link). Also returns
+/// the count of scene fetches asked for.
 async fn proxy_scene_fetches(
     upstream: String,
     fail: usize,
     delay: Duration,
-) -> (String, std::sync::Arc<std::sync::atomic::AtomicUsize>) {
+) -> (String, Counter, Counter) {
     use std::sync::atomic::Ordering;
-    let failed = std::sync::Arc::new(std::sync::atomic::AtomicUsize::new(0));
-    let count = failed.clone();
+    let failed = Counter::default();
+    let fetches = Counter::default();
+    let (count, asked) = (failed.clone(), fetches.clone());
     let client = http();
     let app = axum::Router::new().fallback(move |req: axum::extract::Request| {
-        let (client, upstream, count) = (client.clone(), upstream.clone(), count.clone());
+        let (client, upstream, count, asked) = (
+            client.clone(),
+            upstream.clone(),
+            count.clone(),
+            asked.clone(),
+        );
         async move {
             let path = req
                 .uri()
                 .path_and_query()
                 .map(|p| p.as_str().to_string())
                 .unwrap_or_default();
+            if path.starts_with("/v1/worker/scenes/") {
+                asked.fetch_add(1, Ordering::SeqCst);
+            }
             if path.starts_with("/v1/worker/scenes/")
                 && count
                     .fetch_update(Ordering::SeqCst, Ordering::SeqCst, |n| {
@@ -1587,7 +1597,7 @@ async fn proxy_scene_fetches(
     tokio::spawn(async move {
         let _ = axum::serve(listener, app).await;
     });
-    (url, failed)
+    (url, failed, fetches)
 }
 
 /// Scene fetches that fail for a while (a busy or unreachable
@@ -1606,6 +1616,64 @@ async fn transient_scene_fetch_errors_fail_no_unit() {
     assert_eq!(failed.load(std::sync::atomic::Ordering::SeqCst), 6);
     let failed_units = metric(&c, &s.url, "portalfarm_units_total{event=\"failed\"}").await;
     assert_eq!(failed_units, Some(0));
+    s.stop().await;
+}
+
+/// A scene fetch goes on when the units that started it are dropped: a
+/// unit that comes later for the same scene waits for it (it fetched the
+/// scene again: the first fetch ended with the task of the unit driving it).
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_scene_fetch_outlives_the_units_that_started_it() {
+    let s = Server::start(|c| c.sched.lease = Duration::from_millis(600)).await;
+    let c = http();
+    // Two units first (a one-thread worker holds two), then one of the
+    // same scene.
+    let two = SettingsOverrides {
+        width: Some(16),
+        height: Some(8),
+        tile: Some(8),
+        spp: Some(1),
+        ..Default::default()
+    };
+    let first = submit_ok(&c, &s.url, &two, 1).await;
+    let later = SettingsOverrides {
+        width: Some(8),
+        ..two.clone()
+    };
+    let then = submit_ok(&c, &s.url, &later, 0).await;
+    let (proxy, _, fetches) =
+        proxy_scene_fetches(s.url.clone(), 0, Duration::from_millis(2000)).await;
+    let (stop, rx) = tokio::sync::watch::channel(false);
+    let mut rx2 = rx.clone();
+    let w = tokio::spawn(worker::run(
+        WorkerConfig {
+            coordinator: proxy,
+            token: None,
+            threads: 1,
+            name: "dropped-fetch".into(),
+            ca_cert: None,
+        },
+        async move {
+            let _ = rx2.changed().await;
+        },
+    ));
+    for _ in 0..600 {
+        if fetches.load(std::sync::atomic::Ordering::SeqCst) > 0 {
+            break;
+        }
+        tokio::time::sleep(Duration::from_millis(10)).await;
+    }
+    let r = c
+        .delete(format!("{}/v1/jobs/{}", s.url, first.id))
+        .send()
+        .await
+        .expect("cancel");
+    assert_eq!(r.status(), 200);
+    wait_completed(&c, &s.url, &then.id).await;
+    assert_eq!(fetches.load(std::sync::atomic::Ordering::SeqCst), 1);
+    let _ = stop.send(true);
+    let _ = w.await;
+    drop(rx);
     s.stop().await;
 }
 
@@ -1640,7 +1708,7 @@ async fn leases_live_through_a_slow_scene_fetch() {
     let s = Server::start(|c| c.sched.lease = Duration::from_millis(600)).await;
     let c = http();
     let j = submit_ok(&c, &s.url, &small(), 0).await;
-    let (proxy, _) = proxy_scene_fetches(s.url.clone(), 0, Duration::from_millis(1500)).await;
+    let (proxy, ..) = proxy_scene_fetches(s.url.clone(), 0, Duration::from_millis(1500)).await;
     render_through(&c, &s.url, &j.id, proxy, "slow-link").await;
     let expired = metric(&c, &s.url, "portalfarm_units_total{event=\"expired\"}").await;
     assert_eq!(expired, Some(0));

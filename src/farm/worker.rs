@@ -22,7 +22,7 @@ use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
 use reqwest::StatusCode;
-use tokio::sync::{OnceCell, oneshot, watch};
+use tokio::sync::{oneshot, watch};
 use tokio::task::JoinSet;
 use tracing::Instrument;
 
@@ -91,7 +91,8 @@ impl std::fmt::Display for SceneError {
     }
 }
 
-type SceneCell = Arc<OnceCell<Result<Arc<Scene>, SceneError>>>;
+/// A scene being fetched and built (`None`), or the outcome.
+type SceneCell = watch::Receiver<Option<Result<Arc<Scene>, SceneError>>>;
 
 struct Inner {
     cfg: WorkerConfig,
@@ -830,34 +831,55 @@ async fn report_failure(w: &Inner, lease_id: &str, error: &str) {
 }
 
 /// The built scene for `hash`, fetched and built at most once at a time.
-async fn scene_for(w: &Inner, hash: &str) -> Result<Arc<Scene>, SceneError> {
-    let cell = {
+/// The fetch is a task of its own: the units that wait on it may be
+/// dropped (cancelled, given back) while others of the same scene are yet
+/// to come, and they would start it again.
+async fn scene_for(w: &Arc<Inner>, hash: &str) -> Result<Arc<Scene>, SceneError> {
+    let mut cell = {
         let mut guard = w.scenes.lock().unwrap_or_else(|p| p.into_inner());
         let (map, order) = &mut *guard;
         if let Some(c) = map.get(hash) {
             c.clone()
         } else {
-            let c: SceneCell = Arc::new(OnceCell::new());
-            map.insert(hash.to_string(), c.clone());
+            let (tx, rx) = watch::channel(None);
+            map.insert(hash.to_string(), rx.clone());
             order.push_back(hash.to_string());
             while order.len() > SCENE_CACHE {
                 if let Some(old) = order.pop_front() {
                     map.remove(&old);
                 }
             }
-            c
+            let (w, hash, mine) = (w.clone(), hash.to_string(), rx.clone());
+            tokio::spawn(async move {
+                let r = fetch_and_build(&w, hash.clone()).await;
+                if r.is_err() {
+                    // Not cached: the failure may be transient. (Unless
+                    // evicted meanwhile and fetched anew: that entry stays.)
+                    let mut guard = w.scenes.lock().unwrap_or_else(|p| p.into_inner());
+                    let (map, order) = &mut *guard;
+                    if map.get(&hash).is_some_and(|c| c.same_channel(&mine)) {
+                        map.remove(&hash);
+                        order.retain(|h| *h != hash);
+                    }
+                }
+                tx.send_replace(Some(r));
+            });
+            rx
         }
     };
-    let r = cell
-        .get_or_init(|| fetch_and_build(w, hash.to_string()))
-        .await
-        .clone();
-    if r.is_err() {
-        // Don't cache a failure that may be transient.
-        let mut guard = w.scenes.lock().unwrap_or_else(|p| p.into_inner());
-        guard.0.remove(hash);
+    match cell.wait_for(Option::is_some).await {
+        Ok(r) => r.clone().unwrap_or_else(|| Err(fetch_lost())),
+        Err(_) => Err(fetch_lost()),
     }
-    r
+}
+
+/// The fetch task ended without an answer (it panicked, or the runtime is
+/// shutting down).
+fn fetch_lost() -> SceneError {
+    SceneError {
+        transient: true,
+        message: "the scene fetch ended without an answer".into(),
+    }
 }
 
 /// Fetches the scene, retrying quick transient failures (a refused or
