@@ -577,9 +577,11 @@ paths:
       - worker
       summary: |-
         Submit a unit's result: the binary `TileBuffer` encoding (little-endian:
-        magic, rect, ray count, non-finite count, per pixel the fixed-point sums
-        and the sample count, then the non-finite samples; `PFT2` writes the
-        pixels compactly, `PFT1` at fixed width, see `render::film::TileEncoding`).
+        magic `PFT3`, rect, ray count, the length of the non-finite list and the
+        count of all non-finite samples, per pixel the sample count and the
+        fixed-point sums in their shortest form, then the first 16 non-finite
+        samples; `PFT1` and `PFT2` are still read, see
+        `render::film::TileEncoding`).
         Answered only once the result is durable.
       operationId: submit_result
       parameters:

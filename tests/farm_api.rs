@@ -1773,6 +1773,64 @@ async fn idle_slots_take_new_work_while_a_long_unit_runs() {
     s.stop().await;
 }
 
+/// A unit whose every sample is NaN is one small result: all its samples
+/// counted, the first 16 listed (each was listed: 12 bytes a sample, and
+/// past 2^20 of them the body was refused as too large and the job failed).
+/// A list that is not the first 16, or a count past the unit's samples, is
+/// refused.
+#[tokio::test]
+async fn a_unit_of_nan_is_counted_whole_and_listed_in_part() {
+    use portalfarm::render::TileBuffer;
+    use portalfarm::render::film::{NonFinite, NonFiniteSamples, PixelSum};
+    let s = Server::start(lenient_failures).await;
+    let (c, url) = (http(), s.url.as_str());
+    let j = submit_ok(&c, url, &small(), 0).await;
+    let w = register(&c, url).await;
+    let nan_unit = |l: &Lease, keep: usize, extra: u64| {
+        let mut t = TileBuffer::new(l.rect);
+        let n = l.samples.end - l.samples.start;
+        let mut nf = NonFiniteSamples::default();
+        for (k, p) in t.pixels.iter_mut().enumerate() {
+            *p = PixelSum {
+                sum: [0; 3],
+                count: n,
+            };
+            for sample in l.samples.start..l.samples.end {
+                nf.note(NonFinite {
+                    x: l.rect.x0 + k as u32 % l.rect.width(),
+                    y: l.rect.y0 + k as u32 / l.rect.width(),
+                    sample,
+                });
+            }
+        }
+        nf.first.truncate(keep);
+        nf.count += extra;
+        t.non_finite = nf;
+        t.encode()
+    };
+    let l = lease(&c, url, &w.worker_id).await.expect("unit");
+    let all = u64::from(l.samples.end - l.samples.start) * l.rect.area() as u64;
+    assert!(all > 16);
+    for (keep, extra) in [(15, 0), (16, 1)] {
+        err(
+            put_result(&c, url, &l.lease_id, nan_unit(&l, keep, extra)).await,
+            422,
+            "bad_result",
+        )
+        .await;
+    }
+    let l = lease(&c, url, &w.worker_id).await.expect("requeued unit");
+    let r: ResultReply = put_result(&c, url, &l.lease_id, nan_unit(&l, 16, 0))
+        .await
+        .json()
+        .await
+        .expect("reply");
+    assert_eq!(r.status, ResultStatus::Accepted);
+    let j = job(&c, url, &j.id).await;
+    assert_eq!((j.non_finite_count, j.non_finite.len()), (all, 16));
+    s.stop().await;
+}
+
 /// Samples of two renderers do not add up to one image (DESIGN section 3):
 /// a worker of another renderer, or one that names none, is refused at
 /// registration with both ids in the answer.

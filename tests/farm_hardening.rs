@@ -117,7 +117,8 @@ async fn declared_length_over_the_limit_is_refused_unread() {
     let w = register(&c, url).await;
     let l = lease(&c, url, &w.worker_id).await.expect("a unit");
     let n = u64::from(l.samples.end - l.samples.start) * l.rect.area() as u64;
-    let limit = portalfarm::render::TileBuffer::encoded_len(l.rect, n.min(1 << 20) as usize);
+    let listed = n.min(portalfarm::render::film::NON_FINITE_LISTED as u64) as usize;
+    let limit = portalfarm::render::TileBuffer::encoded_len(l.rect, listed);
     let head = format!(
         "PUT /v1/worker/leases/{}/result HTTP/1.1\r\nhost: {}\r\ncontent-type: application/octet-stream\r\ncontent-length: {}\r\n\r\n",
         l.lease_id,

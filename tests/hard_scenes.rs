@@ -49,11 +49,11 @@ fn settings(size: (u32, u32), spp: u32, i: IntegratorKind, pl: PortalLight) -> R
 fn render(scene: &Scene, s: &RenderSettings, what: &str) -> Vec<DVec3> {
     let (film, stats) = render_frame(scene, s, &|_| {});
     assert!(
-        stats.non_finite.is_empty(),
+        stats.non_finite.count == 0,
         "{what} {:?}/{:?}: non-finite samples {:?}",
         s.integrator,
         s.portal_light,
-        &stats.non_finite[..stats.non_finite.len().min(5)]
+        &stats.non_finite.first[..stats.non_finite.first.len().min(5)]
     );
     film.pixels
         .iter()

@@ -57,7 +57,7 @@ fn furnace_diffuse_sphere_returns_albedo_times_background() {
             for pl in PortalLight::ALL {
                 let s = settings(9, 9, 8, integrator, pl);
                 let (film, stats) = render_frame(&sc, &s, &|_| {});
-                assert!(stats.non_finite.is_empty());
+                assert!(stats.non_finite.count == 0);
                 // The centre pixel sees only the sphere (fov 10 deg at 5).
                 let c = mean_rgb(&film)[4 * 9 + 4];
                 for ch in c.to_array() {
@@ -169,7 +169,7 @@ fn infinite_hallway_terminates_and_stays_finite() {
             let mut s = settings(16, 12, 2, integrator, pl);
             s.max_portal_depth = 12;
             let (film, stats) = render_frame(&sc, &s, &|_| {});
-            assert!(stats.non_finite.is_empty(), "{pl:?}");
+            assert!(stats.non_finite.count == 0, "{pl:?}");
             assert!(mean_rgb(&film).iter().all(|c| c.is_finite()));
         }
     }
@@ -201,7 +201,7 @@ fn block_stats(sc: &Scene, base: &RenderSettings, reps: u64, block: u32) -> Vec<
             ..base.clone()
         };
         let (film, stats) = render_frame(sc, &s, &|_| {});
-        assert!(stats.non_finite.is_empty());
+        assert!(stats.non_finite.count == 0);
         let px = mean_rgb(&film);
         let mut blocks = vec![0.0; (bw * bh) as usize];
         for y in 0..base.height {
@@ -398,7 +398,7 @@ fn every_scene_and_estimator_stays_finite() {
                 let s = settings(12, 9, 2, integrator, pl);
                 let (film, stats) = render_frame(&sc, &s, &|_| {});
                 assert!(
-                    stats.non_finite.is_empty(),
+                    stats.non_finite.count == 0,
                     "{}: {integrator:?}/{pl:?}: {:?}",
                     path.display(),
                     stats.non_finite

@@ -4,8 +4,9 @@
 //! Contract: any body and any expected rectangle end in an error or in a
 //! buffer that covers exactly that rectangle, whose non-finite samples lie
 //! inside it, and that encodes back to the same bytes in the body's own
-//! format (PFT1 fixed-width; PFT2 numbers in their shortest form, so each
-//! value has one encoding); merging it into a film never panics. Panics,
+//! format (PFT1 fixed-width; PFT2 and PFT3 numbers in their shortest form,
+//! so each value has one encoding), and that counts at least the non-finite
+//! samples it lists; merging it into a film never panics. Panics,
 //! aborts, timeouts and out-of-memory are findings.
 //!
 //! Input layout: byte 0 picks where the expected rectangle comes from (even:
@@ -44,16 +45,17 @@ fuzz_target!(|data: &[u8]| {
     };
     assert_eq!(tile.rect, expected);
     assert_eq!(tile.pixels.len(), expected.area());
-    for n in &tile.non_finite {
+    assert!(tile.non_finite.count >= tile.non_finite.first.len() as u64);
+    for n in &tile.non_finite.first {
         assert!(
             n.x >= expected.x0 && n.x < expected.x1 && n.y >= expected.y0 && n.y < expected.y1,
             "non-finite sample {n:?} outside {expected}"
         );
     }
-    let format = if body.starts_with(b"PFT1") {
-        TileEncoding::Fixed
-    } else {
-        TileEncoding::Compact
+    let format = match &body[..4] {
+        b"PFT1" => TileEncoding::Fixed,
+        b"PFT2" => TileEncoding::Compact,
+        _ => TileEncoding::Counted,
     };
     assert!(
         tile.encode_as(format) == body,

@@ -336,13 +336,13 @@ impl Renderer<'_> {
     }
 
     /// Renders and times one image (tracing only: the scene is built once).
-    fn render(&self, settings: &RenderSettings) -> (Image, f64, usize) {
+    fn render(&self, settings: &RenderSettings) -> (Image, f64, u64) {
         let start = Instant::now();
         let (film, stats) = self
             .pool
             .install(|| render_frame(self.scene, settings, &|_| {}));
         let secs = start.elapsed().as_secs_f64();
-        (Image::from_film(&film), secs, stats.non_finite.len())
+        (Image::from_film(&film), secs, stats.non_finite.count)
     }
 }
 
@@ -398,7 +398,7 @@ fn check_ladders(
     Ok(())
 }
 
-fn warn_non_finite(n: usize, what: &str) {
+fn warn_non_finite(n: u64, what: &str) {
     if n > 0 {
         eprintln!("warning: {what}: {n} non-finite samples (counted as zero)");
     }

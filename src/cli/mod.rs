@@ -291,16 +291,16 @@ fn render(args: RenderArgs) -> Result<(), Box<dyn Error>> {
     bar.finish_and_clear();
     let bytes = output::encode(&film, format)?;
     std::fs::write(&output, bytes).map_err(|e| format!("{}: {e}", output.display()))?;
-    for nf in stats.non_finite.iter().take(5) {
+    for nf in stats.non_finite.first.iter().take(5) {
         eprintln!(
             "warning: non-finite sample at pixel ({}, {}) sample {} (counted as zero)",
             nf.x, nf.y, nf.sample
         );
     }
-    if stats.non_finite.len() > 5 {
+    if stats.non_finite.count > 5 {
         eprintln!(
             "warning: {} non-finite samples in all",
-            stats.non_finite.len()
+            stats.non_finite.count
         );
     }
     println!(

@@ -138,6 +138,37 @@ pub struct NonFinite {
     pub sample: u32,
 }
 
+/// How many non-finite samples are listed (the first, in pixel then sample
+/// order within a tile, tiles in order within a frame); all are counted. A
+/// scene that is NaN everywhere would otherwise list every sample: 12 bytes
+/// each, in memory and on the wire.
+pub const NON_FINITE_LISTED: usize = 16;
+
+/// The non-finite samples of a tile or a frame: all counted, the first
+/// [`NON_FINITE_LISTED`] listed (more only in what older versions stored).
+#[derive(Debug, Clone, Default, PartialEq, Eq)]
+pub struct NonFiniteSamples {
+    pub first: Vec<NonFinite>,
+    /// At least `first.len()`.
+    pub count: u64,
+}
+
+impl NonFiniteSamples {
+    pub fn note(&mut self, n: NonFinite) {
+        self.count += 1;
+        if self.first.len() < NON_FINITE_LISTED {
+            self.first.push(n);
+        }
+    }
+
+    /// Adds the samples of what comes after these.
+    pub fn extend(&mut self, later: &NonFiniteSamples) {
+        self.count = self.count.saturating_add(later.count);
+        let room = NON_FINITE_LISTED.saturating_sub(self.first.len());
+        self.first.extend(later.first.iter().take(room).copied());
+    }
+}
+
 /// The result of one work unit: a rectangle of pixel sums over a range of
 /// sample indices.
 #[derive(Debug, Clone, PartialEq)]
@@ -145,7 +176,7 @@ pub struct TileBuffer {
     pub rect: Rect,
     /// Row-major over `rect`.
     pub pixels: Vec<PixelSum>,
-    pub non_finite: Vec<NonFinite>,
+    pub non_finite: NonFiniteSamples,
     /// Rays traced while rendering this buffer (camera, bounce, shadow).
     pub rays: u64,
 }
@@ -162,10 +193,15 @@ pub enum DecodeError {
     Number { at: usize },
 }
 
-/// The wire formats of a [`TileBuffer`]. Both share one 32-byte header
-/// (magic, rect as four u32, rays as u64, non-finite count as u32, all
-/// little-endian) and end with the non-finite samples, three u32 each; they
-/// differ in how the pixels between are written.
+/// The wire formats of a [`TileBuffer`]. All start with a header of magic,
+/// rect as four u32, rays as u64 and the length of the non-finite list as
+/// u32 (all little-endian; `PFT3` adds the count of all non-finite samples
+/// as u64) and end with the listed non-finite samples, three u32 each; they
+/// differ in how the pixels between are written. [`TileBuffer::encode`]
+/// writes `PFT3`; `PFT1` and `PFT2` are read because older versions wrote
+/// them (stored units and films), and have no room for a count beyond the
+/// list: written from a buffer that counts more than it lists, they lose
+/// the difference.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum TileEncoding {
     /// `PFT1`: per pixel three i128 sums and a u32 count, fixed width (52
@@ -181,12 +217,19 @@ pub enum TileEncoding {
     /// copy instead of a loop over 7-bit groups of a u128 (under callgrind,
     /// a quarter of LEB128's instructions to decode).
     Compact,
+    /// `PFT3`: `PFT2`'s pixels, and the header's count of all non-finite
+    /// samples, so a unit that is NaN everywhere is 16 list entries and a
+    /// number, not 12 bytes a sample.
+    Counted,
 }
 
 const MAGIC_V1: &[u8; 4] = b"PFT1";
 const MAGIC_V2: &[u8; 4] = b"PFT2";
-/// Magic, rect, rays, non-finite count.
+const MAGIC_V3: &[u8; 4] = b"PFT3";
+/// Magic, rect, rays, length of the non-finite list (`PFT1`, `PFT2`).
 const HEADER_BYTES: usize = 4 + 16 + 8 + 4;
+/// And the count of all non-finite samples (`PFT3`).
+const HEADER_BYTES_V3: usize = HEADER_BYTES + 8;
 const PIXEL_BYTES: usize = 3 * 16 + 4;
 const NON_FINITE_BYTES: usize = 12;
 /// The fewest bytes a PFT2 pixel takes: a count byte and three length bytes.
@@ -293,39 +336,33 @@ impl TileBuffer {
         TileBuffer {
             rect,
             pixels: vec![PixelSum::default(); rect.area()],
-            non_finite: Vec::new(),
+            non_finite: NonFiniteSamples::default(),
             rays: 0,
         }
     }
 
-    /// Exact size of the PFT1 encoding of a buffer over `rect` with
-    /// `non_finite` reported samples, and the most bytes [`encode`] ever
-    /// gives (it falls back to PFT1 rather than write a longer PFT2), so
-    /// receivers may refuse any longer body unread. Saturates: `decode` is
-    /// given any rectangle, and no body is `usize::MAX` bytes long, so an
-    /// absurd one ends in a length error.
+    /// The most bytes [`encode`] gives for a buffer over `rect` that lists
+    /// `non_finite` samples (every pixel at its widest), and more than any
+    /// `PFT1` or `PFT2` body of that buffer, so receivers may refuse any
+    /// longer body unread. Saturates: `decode` is given any rectangle, and
+    /// no body is `usize::MAX` bytes long, so an absurd one ends in a length
+    /// error.
     ///
     /// [`encode`]: TileBuffer::encode
     pub fn encoded_len(rect: Rect, non_finite: usize) -> usize {
         rect.area()
-            .saturating_mul(PIXEL_BYTES)
+            .saturating_mul(MAX_PIXEL_BYTES_V2)
             .saturating_add(non_finite.saturating_mul(NON_FINITE_BYTES))
-            .saturating_add(HEADER_BYTES)
+            .saturating_add(HEADER_BYTES_V3)
     }
 
-    /// The compact encoding (PFT2), unless it would be longer than PFT1
-    /// (only sums far beyond what a unit can reach do that).
+    /// The encoding peers exchange and the store keeps (`PFT3`).
     pub fn encode(&self) -> Vec<u8> {
-        let fixed = Self::encoded_len(self.rect, self.non_finite.len());
-        if self.varint_len() <= fixed {
-            self.encode_as(TileEncoding::Compact)
-        } else {
-            self.encode_as(TileEncoding::Fixed)
-        }
+        self.encode_as(TileEncoding::Counted)
     }
 
-    /// Size of the PFT2 encoding.
-    fn varint_len(&self) -> usize {
+    /// Size of the `PFT2` (`PFT3`: with `header`) encoding.
+    fn varint_len(&self, header: usize) -> usize {
         let pixels: usize = self
             .pixels
             .iter()
@@ -333,27 +370,34 @@ impl TileBuffer {
                 varint_len(p.count) + p.sum.iter().map(|&s| 1 + sum_len(zigzag(s))).sum::<usize>()
             })
             .sum();
-        HEADER_BYTES + pixels + self.non_finite.len() * NON_FINITE_BYTES
+        header + pixels + self.non_finite.first.len() * NON_FINITE_BYTES
     }
 
     /// Little-endian binary encoding in the given format (see
     /// [`TileEncoding`]).
     pub fn encode_as(&self, encoding: TileEncoding) -> Vec<u8> {
-        let mut out = match encoding {
+        let mut out = Vec::with_capacity(match encoding {
             TileEncoding::Fixed => {
-                Vec::with_capacity(Self::encoded_len(self.rect, self.non_finite.len()))
+                HEADER_BYTES
+                    + self.pixels.len() * PIXEL_BYTES
+                    + self.non_finite.first.len() * NON_FINITE_BYTES
             }
-            TileEncoding::Compact => Vec::with_capacity(self.varint_len()),
-        };
+            TileEncoding::Compact => self.varint_len(HEADER_BYTES),
+            TileEncoding::Counted => self.varint_len(HEADER_BYTES_V3),
+        });
         out.extend_from_slice(match encoding {
             TileEncoding::Fixed => MAGIC_V1,
             TileEncoding::Compact => MAGIC_V2,
+            TileEncoding::Counted => MAGIC_V3,
         });
         for v in [self.rect.x0, self.rect.y0, self.rect.x1, self.rect.y1] {
             out.extend_from_slice(&v.to_le_bytes());
         }
         out.extend_from_slice(&self.rays.to_le_bytes());
-        out.extend_from_slice(&(self.non_finite.len() as u32).to_le_bytes());
+        out.extend_from_slice(&(self.non_finite.first.len() as u32).to_le_bytes());
+        if encoding == TileEncoding::Counted {
+            out.extend_from_slice(&self.non_finite.count.to_le_bytes());
+        }
         match encoding {
             TileEncoding::Fixed => {
                 for p in &self.pixels {
@@ -363,7 +407,7 @@ impl TileBuffer {
                     out.extend_from_slice(&p.count.to_le_bytes());
                 }
             }
-            TileEncoding::Compact => {
+            TileEncoding::Compact | TileEncoding::Counted => {
                 // A pixel goes together on the stack and into `out` in one
                 // copy: a push per byte checked capacity each time.
                 let mut px = [0u8; MAX_PIXEL_BYTES_V2];
@@ -376,7 +420,7 @@ impl TileBuffer {
                 }
             }
         }
-        for n in &self.non_finite {
+        for n in &self.non_finite.first {
             for v in [n.x, n.y, n.sample] {
                 out.extend_from_slice(&v.to_le_bytes());
             }
@@ -389,14 +433,15 @@ impl TileBuffer {
     /// byte must be used; nothing is allocated beyond what the body's
     /// length can fill.
     pub fn decode(bytes: &[u8], expected: Rect) -> Result<TileBuffer, DecodeError> {
-        if bytes.len() < HEADER_BYTES {
-            return Err(DecodeError::Header);
-        }
-        let encoding = match &bytes[..4] {
-            m if m == MAGIC_V1 => TileEncoding::Fixed,
-            m if m == MAGIC_V2 => TileEncoding::Compact,
+        let (encoding, header) = match bytes.get(..4) {
+            Some(m) if m == MAGIC_V1 => (TileEncoding::Fixed, HEADER_BYTES),
+            Some(m) if m == MAGIC_V2 => (TileEncoding::Compact, HEADER_BYTES),
+            Some(m) if m == MAGIC_V3 => (TileEncoding::Counted, HEADER_BYTES_V3),
             _ => return Err(DecodeError::Header),
         };
+        if bytes.len() < header {
+            return Err(DecodeError::Header);
+        }
         let u32_at = |i: usize| {
             let mut b = [0u8; 4];
             b.copy_from_slice(&bytes[i..i + 4]);
@@ -410,17 +455,27 @@ impl TileBuffer {
         rays.copy_from_slice(&bytes[20..28]);
         let rays = u64::from_le_bytes(rays);
         let nf = u32_at(28) as usize;
+        let count = if encoding == TileEncoding::Counted {
+            let mut c = [0u8; 8];
+            c.copy_from_slice(&bytes[32..40]);
+            u64::from_le_bytes(c)
+        } else {
+            nf as u64
+        };
+        if count < nf as u64 {
+            return Err(DecodeError::Header);
+        }
         let tail = nf.saturating_mul(NON_FINITE_BYTES);
         // The shortest body these counts allow; checked before allocating,
         // so a huge rectangle or count costs nothing.
         let least = match encoding {
-            TileEncoding::Fixed => Self::encoded_len(rect, nf),
-            TileEncoding::Compact => rect
-                .area()
-                .saturating_mul(MIN_PIXEL_BYTES_V2)
-                .saturating_add(tail)
-                .saturating_add(HEADER_BYTES),
-        };
+            TileEncoding::Fixed => rect.area().saturating_mul(PIXEL_BYTES),
+            TileEncoding::Compact | TileEncoding::Counted => {
+                rect.area().saturating_mul(MIN_PIXEL_BYTES_V2)
+            }
+        }
+        .saturating_add(tail)
+        .saturating_add(header);
         let length_error = |expected: usize| DecodeError::Length {
             expected,
             got: bytes.len(),
@@ -429,7 +484,7 @@ impl TileBuffer {
             return Err(length_error(least));
         }
         let mut pixels = Vec::with_capacity(rect.area());
-        let mut i = HEADER_BYTES;
+        let mut i = header;
         match encoding {
             TileEncoding::Fixed => {
                 for _ in 0..rect.area() {
@@ -445,7 +500,7 @@ impl TileBuffer {
                     pixels.push(PixelSum { sum, count });
                 }
             }
-            TileEncoding::Compact => {
+            TileEncoding::Compact | TileEncoding::Counted => {
                 // The non-finite list is fixed-width at the end: pixels may
                 // not run into it.
                 let pixel_bytes = &bytes[..bytes.len() - tail];
@@ -462,7 +517,7 @@ impl TileBuffer {
                 }
             }
         }
-        let mut non_finite = Vec::with_capacity(nf);
+        let mut first = Vec::with_capacity(nf);
         for _ in 0..nf {
             let nfs = NonFinite {
                 x: u32_at(i),
@@ -473,12 +528,12 @@ impl TileBuffer {
             if nfs.x < rect.x0 || nfs.x >= rect.x1 || nfs.y < rect.y0 || nfs.y >= rect.y1 {
                 return Err(DecodeError::Header);
             }
-            non_finite.push(nfs);
+            first.push(nfs);
         }
         Ok(TileBuffer {
             rect,
             pixels,
-            non_finite,
+            non_finite: NonFiniteSamples { first, count },
             rays,
         })
     }
@@ -620,33 +675,82 @@ mod encoding_tests {
             ];
             p.count = [0, 1, 127, 128, u32::MAX][k % 5];
         }
-        t.non_finite = vec![
-            NonFinite {
-                x: rect.x0,
-                y: rect.y0,
-                sample: 3,
-            },
-            NonFinite {
-                x: rect.x1 - 1,
-                y: rect.y1 - 1,
-                sample: u32::MAX,
-            },
-        ];
+        t.non_finite.note(NonFinite {
+            x: rect.x0,
+            y: rect.y0,
+            sample: 3,
+        });
+        t.non_finite.note(NonFinite {
+            x: rect.x1 - 1,
+            y: rect.y1 - 1,
+            sample: u32::MAX,
+        });
         t.rays = u64::MAX - 5;
         t
     }
 
+    const ALL: [TileEncoding; 3] = [
+        TileEncoding::Fixed,
+        TileEncoding::Compact,
+        TileEncoding::Counted,
+    ];
+
     #[test]
-    fn both_encodings_round_trip_every_value() {
+    fn every_encoding_round_trips_every_value() {
         let t = varied(Rect::new(3, 5, 14, 12));
-        for e in [TileEncoding::Fixed, TileEncoding::Compact] {
+        for e in ALL {
             let body = t.encode_as(e);
             assert_eq!(TileBuffer::decode(&body, t.rect).as_ref(), Ok(&t), "{e:?}");
+            assert!(body.len() <= TileBuffer::encoded_len(t.rect, 2), "{e:?}");
         }
+        // Only PFT3 says that more were seen than it lists.
+        let mut more = t.clone();
+        more.non_finite.count = u64::MAX;
+        assert_eq!(TileBuffer::decode(&more.encode(), t.rect), Ok(more));
+    }
+
+    /// A unit whose every sample is NaN: all counted, the first 16 listed,
+    /// and its body is no longer than one without them but for those 16.
+    #[test]
+    fn a_unit_of_nan_lists_sixteen_and_counts_all() {
+        let rect = Rect::new(0, 0, 16, 16);
+        let mut t = TileBuffer::new(rect);
+        for (k, p) in t.pixels.iter_mut().enumerate() {
+            for s in 0..64 {
+                assert!(!p.add_sample([f64::NAN, 0.0, 0.0]));
+                t.non_finite.note(NonFinite {
+                    x: k as u32 % 16,
+                    y: k as u32 / 16,
+                    sample: s,
+                });
+            }
+        }
+        assert_eq!(t.non_finite.count, 256 * 64);
+        assert_eq!(t.non_finite.first.len(), NON_FINITE_LISTED);
         assert_eq!(
-            t.encode_as(TileEncoding::Fixed).len(),
-            TileBuffer::encoded_len(t.rect, t.non_finite.len())
+            t.non_finite.first[15],
+            NonFinite {
+                x: 0,
+                y: 0,
+                sample: 15
+            }
         );
+        let body = t.encode();
+        assert!(body.len() <= TileBuffer::encoded_len(rect, NON_FINITE_LISTED));
+        let clean = TileBuffer {
+            non_finite: NonFiniteSamples::default(),
+            ..t.clone()
+        };
+        assert_eq!(body.len(), clean.encode().len() + 16 * NON_FINITE_BYTES);
+        assert_eq!(TileBuffer::decode(&body, rect), Ok(t));
+    }
+
+    #[test]
+    fn a_count_below_the_list_is_refused() {
+        let t = varied(Rect::new(0, 0, 2, 2));
+        let mut body = t.encode();
+        body[32..40].copy_from_slice(&1u64.to_le_bytes());
+        assert_eq!(TileBuffer::decode(&body, t.rect), Err(DecodeError::Header));
     }
 
     #[test]
@@ -662,25 +766,25 @@ mod encoding_tests {
             }
         }
         let compact = t.encode();
-        assert_eq!(&compact[..4], b"PFT2");
-        let fixed = TileBuffer::encoded_len(t.rect, 0);
+        assert_eq!(&compact[..4], b"PFT3");
+        let fixed = t.encode_as(TileEncoding::Fixed).len();
         assert!(compact.len() * 2 < fixed, "{} of {fixed}", compact.len());
         assert_eq!(TileBuffer::decode(&compact, t.rect), Ok(t));
     }
 
     #[test]
     fn encode_never_exceeds_encoded_len() {
-        // All sums at i128's ends: PFT2 would be 19 bytes a sum.
+        // Every number at its widest: 17 bytes a sum, 5 the count.
         let mut t = TileBuffer::new(Rect::new(0, 0, 4, 4));
         for p in &mut t.pixels {
             p.sum = [i128::MIN, i128::MAX, i128::MIN];
             p.count = u32::MAX;
         }
         let body = t.encode();
-        assert_eq!(&body[..4], b"PFT1");
         assert_eq!(body.len(), TileBuffer::encoded_len(t.rect, 0));
+        assert!(t.encode_as(TileEncoding::Fixed).len() < body.len());
         let v = varied(Rect::new(0, 0, 9, 9));
-        assert!(v.encode().len() <= TileBuffer::encoded_len(v.rect, v.non_finite.len()));
+        assert!(v.encode().len() <= TileBuffer::encoded_len(v.rect, v.non_finite.first.len()));
         assert_eq!(TileBuffer::decode(&t.encode(), t.rect), Ok(t));
     }
 
@@ -731,32 +835,44 @@ mod encoding_tests {
     }
 
     #[test]
-    fn pft2_pixels_may_not_run_into_the_non_finite_list() {
+    fn compact_pixels_may_not_run_into_the_non_finite_list() {
         let mut t = TileBuffer::new(Rect::new(0, 0, 2, 1));
-        t.non_finite.push(NonFinite {
+        t.non_finite.note(NonFinite {
             x: 1,
             y: 0,
             sample: 0,
         });
-        let body = t.encode();
-        assert_eq!(TileBuffer::decode(&body, t.rect).as_ref(), Ok(&t));
-        // Drop one pixel byte: the last pixel would need the list's first.
-        let mut short = body.clone();
-        short.remove(HEADER_BYTES);
-        assert!(TileBuffer::decode(&short, t.rect).is_err());
-        // Claim more non-finite samples than there are bytes for.
-        let mut more = body;
-        more[28] = 9;
-        assert!(matches!(
-            TileBuffer::decode(&more, t.rect),
-            Err(DecodeError::Length { .. })
-        ));
+        for (e, header) in [
+            (TileEncoding::Compact, HEADER_BYTES),
+            (TileEncoding::Counted, HEADER_BYTES_V3),
+        ] {
+            let body = t.encode_as(e);
+            assert_eq!(TileBuffer::decode(&body, t.rect).as_ref(), Ok(&t));
+            // Drop one pixel byte: the last pixel would need the list's first.
+            let mut short = body.clone();
+            short.remove(header);
+            assert!(TileBuffer::decode(&short, t.rect).is_err(), "{e:?}");
+            // List more non-finite samples than there are bytes for (and,
+            // in PFT3, count them).
+            let mut more = body;
+            more[28] = 9;
+            if e == TileEncoding::Counted {
+                more[32] = 9;
+            }
+            assert!(
+                matches!(
+                    TileBuffer::decode(&more, t.rect),
+                    Err(DecodeError::Length { .. })
+                ),
+                "{e:?}"
+            );
+        }
     }
 
     #[test]
     fn every_prefix_and_byte_change_decodes_or_errs_without_panic() {
         let t = varied(Rect::new(0, 0, 3, 2));
-        for e in [TileEncoding::Fixed, TileEncoding::Compact] {
+        for e in ALL {
             let body = t.encode_as(e);
             for n in 0..body.len() {
                 assert!(TileBuffer::decode(&body[..n], t.rect).is_err(), "{e:?} {n}");
@@ -774,18 +890,21 @@ mod encoding_tests {
         }
     }
 
-    /// The fuzz target's PFT2 seeds stay valid bodies (they decode and
-    /// encode back to themselves), so fuzzing starts inside the pixel loop.
+    /// The fuzz target's PFT2 and PFT3 seeds stay valid bodies (they decode
+    /// and encode back to themselves), so fuzzing starts inside the pixel
+    /// loop.
     #[test]
-    fn fuzz_seeds_in_pft2_decode() {
+    fn fuzz_seeds_in_compact_formats_decode() {
         let dir = concat!(env!("CARGO_MANIFEST_DIR"), "/fuzz/seeds/decode_tile");
         let mut seen = 0;
         for entry in std::fs::read_dir(dir).expect("fuzz seed folder") {
             let path = entry.expect("seed entry").path();
             let name = path.file_name().and_then(|n| n.to_str()).unwrap_or("");
-            if !name.starts_with("pft2-") {
-                continue;
-            }
+            let e = match name.get(..5) {
+                Some("pft2-") => TileEncoding::Compact,
+                Some("pft3-") => TileEncoding::Counted,
+                _ => continue,
+            };
             let data = std::fs::read(&path).expect("seed file");
             // Mode byte odd: the expected rectangle is the body's own.
             assert_eq!(data[0] % 2, 1, "{name}");
@@ -797,9 +916,9 @@ mod encoding_tests {
                 continue;
             }
             let t = TileBuffer::decode(body, rect).unwrap_or_else(|e| panic!("{name}: {e}"));
-            assert_eq!(t.encode_as(TileEncoding::Compact), body, "{name}");
+            assert_eq!(t.encode_as(e), body, "{name}");
             seen += 1;
         }
-        assert!(seen >= 2, "PFT2 seeds found: {seen}");
+        assert!(seen >= 4, "compact seeds found: {seen}");
     }
 }

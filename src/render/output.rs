@@ -75,7 +75,7 @@ pub fn film_to_bytes(film: &Film) -> Vec<u8> {
     TileBuffer {
         rect: Rect::new(0, 0, film.width, film.height),
         pixels: film.pixels.clone(),
-        non_finite: Vec::new(),
+        non_finite: Default::default(),
         rays: 0,
     }
     .encode()

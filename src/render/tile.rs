@@ -10,7 +10,7 @@ use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use glam::DVec3;
 use rayon::prelude::*;
 
-use crate::render::film::NonFinite;
+use crate::render::film::{NonFinite, NonFiniteSamples};
 use crate::render::integrator::{self, Context, SampleStats};
 use crate::render::sampler::PixelSampler;
 use crate::render::{Film, Rect, RenderSettings, TileBuffer};
@@ -91,7 +91,7 @@ pub fn render_tile_until(
                 let (l, st) = render_pixel_sample(&ctx, &pixel_sampler, x, y, s);
                 rays += st.rays;
                 if !pixel.add_sample(l.to_array()) {
-                    tile.non_finite.push(NonFinite { x, y, sample: s });
+                    tile.non_finite.note(NonFinite { x, y, sample: s });
                 }
             }
         }
@@ -104,7 +104,7 @@ pub fn render_tile_until(
 #[derive(Debug, Clone, Default)]
 pub struct FrameStats {
     pub rays: u64,
-    pub non_finite: Vec<NonFinite>,
+    pub non_finite: NonFiniteSamples,
 }
 
 /// Renders the whole frame locally: tiles in parallel on the current rayon
@@ -135,7 +135,7 @@ pub fn render_frame(
     for b in &buffers {
         film.merge(b);
         stats.rays += b.rays;
-        stats.non_finite.extend_from_slice(&b.non_finite);
+        stats.non_finite.extend(&b.non_finite);
     }
     (film, stats)
 }

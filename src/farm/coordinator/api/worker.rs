@@ -20,6 +20,7 @@ use crate::farm::protocol::{
     ResultBatchReply, ResultReply, ResultStatus, decode_result_batch,
 };
 use crate::farm::store::Op;
+use crate::render::film::NON_FINITE_LISTED;
 use crate::render::{Film, Rect, TileBuffer};
 
 /// Room for one lease's JSON (about 450 bytes with a 64-character scene
@@ -314,9 +315,11 @@ pub async fn heartbeat(
 }
 
 /// Submit a unit's result: the binary `TileBuffer` encoding (little-endian:
-/// magic, rect, ray count, non-finite count, per pixel the fixed-point sums
-/// and the sample count, then the non-finite samples; `PFT2` writes the
-/// pixels compactly, `PFT1` at fixed width, see `render::film::TileEncoding`).
+/// magic `PFT3`, rect, ray count, the length of the non-finite list and the
+/// count of all non-finite samples, per pixel the sample count and the
+/// fixed-point sums in their shortest form, then the first 16 non-finite
+/// samples; `PFT1` and `PFT2` are still read, see
+/// `render::film::TileEncoding`).
 /// Answered only once the result is durable.
 #[utoipa::path(put, path = "/v1/worker/leases/{id}/result", tag = "worker",
     params(("id" = String, Path, description = "Lease id"),
@@ -402,9 +405,7 @@ pub(super) async fn accept_result(
         worker_id,
     } = open;
     let reply = |status| Ok(axum::Json(ResultReply { status }));
-    let per_unit = u64::from(samples.end - samples.start) * rect.area() as u64;
-    let max_nf = per_unit.min(1 << 20) as usize;
-    let limit = TileBuffer::encoded_len(rect, max_nf);
+    let limit = result_limit(rect, &samples);
     let bytes = match read_body(body, limit).await {
         Ok(b) => b,
         Err(e) => {
@@ -461,6 +462,12 @@ pub(super) async fn accept_result(
     }
 }
 
+/// The longest result body a unit may have.
+fn result_limit(rect: Rect, samples: &std::ops::Range<u32>) -> usize {
+    let per_unit = u64::from(samples.end - samples.start) * rect.area() as u64;
+    TileBuffer::encoded_len(rect, per_unit.min(NON_FINITE_LISTED as u64) as usize)
+}
+
 /// Decodes a result and checks it is exactly the leased unit: its
 /// rectangle, its length, and every pixel's sample count.
 pub(super) fn validate_result(
@@ -474,8 +481,24 @@ pub(super) fn validate_result(
     if let Some(p) = tile.pixels.iter().find(|p| p.count != n) {
         return Err(format!("a pixel has {} samples; the unit has {n}", p.count));
     }
-    if tile
-        .non_finite
+    let nf = &tile.non_finite;
+    if nf.count > u64::from(n) * rect.area() as u64 {
+        return Err(format!(
+            "{} non-finite samples in a unit of {} samples",
+            nf.count,
+            u64::from(n) * rect.area() as u64
+        ));
+    }
+    // The first ones, as every worker lists them.
+    if nf.first.len() as u64 != nf.count.min(NON_FINITE_LISTED as u64) {
+        return Err(format!(
+            "{} non-finite samples listed of {} (the first {NON_FINITE_LISTED} are)",
+            nf.first.len(),
+            nf.count
+        ));
+    }
+    if nf
+        .first
         .iter()
         .any(|f| f.sample < samples.start || f.sample >= samples.end)
     {
@@ -575,9 +598,7 @@ pub async fn submit_results(
                 samples,
                 worker_id: granted_to,
             } => {
-                let per_unit = u64::from(samples.end - samples.start) * rect.area() as u64;
-                let max_nf = per_unit.min(1 << 20) as usize;
-                if data.len() > TileBuffer::encoded_len(rect, max_nf) {
+                if data.len() > result_limit(rect, &samples) {
                     return Verdict::Bad("result body too large".into());
                 }
                 match validate_result(data, rect, samples) {

@@ -217,8 +217,8 @@ impl JobEntry {
         if let Some(rate) = run.rate.as_mut() {
             rate.record(now, self.samples_done);
         }
-        self.non_finite_count += tile.non_finite.len() as u64;
-        for n in &tile.non_finite {
+        self.non_finite_count = self.non_finite_count.saturating_add(tile.non_finite.count);
+        for n in &tile.non_finite.first {
             if self.non_finite.len() >= NON_FINITE_KEEP {
                 break;
             }
