@@ -4,6 +4,7 @@
 
 mod farm_support;
 
+use std::sync::atomic::AtomicBool;
 use std::time::Duration;
 
 use farm_support::{
@@ -1536,37 +1537,80 @@ async fn proxy_scene_fetches(
     let failed = Counter::default();
     let fetches = Counter::default();
     let (count, asked) = (failed.clone(), fetches.clone());
+    let url = proxy(upstream, move |path| {
+        if !path.starts_with("/v1/worker/scenes/") {
+            return Hold::Pass;
+        }
+        asked.fetch_add(1, Ordering::SeqCst);
+        let failing = count
+            .fetch_update(Ordering::SeqCst, Ordering::SeqCst, |n| {
+                (n < fail).then_some(n + 1)
+            })
+            .is_ok();
+        if failing {
+            Hold::Fail
+        } else {
+            Hold::Delay(delay)
+        }
+    })
+    .await;
+    (url, failed, fetches)
+}
+
+/// A proxy to `upstream` that answers 503 to every result upload while its
+/// flag is set (a coordinator whose store is failing). Returns its URL, the
+/// flag, and the count of uploads it failed.
+async fn proxy_failing_results(upstream: String) -> (String, std::sync::Arc<AtomicBool>, Counter) {
+    use std::sync::atomic::Ordering;
+    let failing = std::sync::Arc::new(AtomicBool::new(false));
+    let failed = Counter::default();
+    let (on, count) = (failing.clone(), failed.clone());
+    let url = proxy(upstream, move |path| {
+        let result = path.starts_with("/v1/worker/results") || path.ends_with("/result");
+        if result && on.load(Ordering::SeqCst) {
+            count.fetch_add(1, Ordering::SeqCst);
+            Hold::Fail
+        } else {
+            Hold::Pass
+        }
+    })
+    .await;
+    (url, failing, failed)
+}
+
+/// What [`proxy`] does with a request.
+enum Hold {
+    Pass,
+    /// Answer 503 without forwarding.
+    Fail,
+    /// Forward after this long.
+    Delay(Duration),
+}
+
+/// A proxy to `upstream` that asks `rule` about each request's path and
+/// query. Returns its URL.
+async fn proxy(
+    upstream: String,
+    rule: impl Fn(&str) -> Hold + Clone + Send + Sync + 'static,
+) -> String {
     let client = http();
     let app = axum::Router::new().fallback(move |req: axum::extract::Request| {
-        let (client, upstream, count, asked) = (
-            client.clone(),
-            upstream.clone(),
-            count.clone(),
-            asked.clone(),
-        );
+        let (client, upstream, rule) = (client.clone(), upstream.clone(), rule.clone());
         async move {
             let path = req
                 .uri()
                 .path_and_query()
                 .map(|p| p.as_str().to_string())
                 .unwrap_or_default();
-            if path.starts_with("/v1/worker/scenes/") {
-                asked.fetch_add(1, Ordering::SeqCst);
-            }
-            if path.starts_with("/v1/worker/scenes/")
-                && count
-                    .fetch_update(Ordering::SeqCst, Ordering::SeqCst, |n| {
-                        (n < fail).then_some(n + 1)
-                    })
-                    .is_ok()
-            {
-                return axum::response::Response::builder()
-                    .status(503)
-                    .body(axum::body::Body::from("busy"))
-                    .expect("response");
-            }
-            if path.starts_with("/v1/worker/scenes/") {
-                tokio::time::sleep(delay).await;
+            match rule(&path) {
+                Hold::Pass => {}
+                Hold::Fail => {
+                    return axum::response::Response::builder()
+                        .status(503)
+                        .body(axum::body::Body::from("busy"))
+                        .expect("response");
+                }
+                Hold::Delay(d) => tokio::time::sleep(d).await,
             }
             let method = req.method().clone();
             let headers = req.headers().clone();
@@ -1597,7 +1641,7 @@ async fn proxy_scene_fetches(
     tokio::spawn(async move {
         let _ = axum::serve(listener, app).await;
     });
-    (url, failed, fetches)
+    url
 }
 
 /// Scene fetches that fail for a while (a busy or unreachable
@@ -1616,6 +1660,148 @@ async fn transient_scene_fetch_errors_fail_no_unit() {
     assert_eq!(failed.load(std::sync::atomic::Ordering::SeqCst), 6);
     let failed_units = metric(&c, &s.url, "portalfarm_units_total{event=\"failed\"}").await;
     assert_eq!(failed_units, Some(0));
+    s.stop().await;
+}
+
+/// A worker whose every thread is busy leaves new work to idle workers: a
+/// unit it took would wait behind its running one (units to queue come
+/// with its results' replies).
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_busy_worker_leaves_new_work_to_idle_ones() {
+    let s = Server::start(|_| {}).await;
+    let c = http();
+    let long = SettingsOverrides {
+        width: Some(64),
+        height: Some(64),
+        tile: Some(64),
+        spp: Some(1 << 16),
+        samples_per_pass: Some(1 << 16),
+        ..Default::default()
+    };
+    let a = submit_ok(&c, &s.url, &long, 0).await;
+    let (stop, rx) = tokio::sync::watch::channel(false);
+    let one_thread = |name: &str| {
+        let mut rx2 = rx.clone();
+        tokio::spawn(worker::run(
+            WorkerConfig {
+                coordinator: s.url.clone(),
+                token: None,
+                threads: 1,
+                name: name.into(),
+                ca_cert: None,
+            },
+            async move {
+                let _ = rx2.changed().await;
+            },
+        ))
+    };
+    let busy = one_thread("busy");
+    for _ in 0..500 {
+        if job(&c, &s.url, &a.id).await.state == JobState::Running {
+            break;
+        }
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+    assert_eq!(job(&c, &s.url, &a.id).await.state, JobState::Running);
+    let b = submit_ok(&c, &s.url, &small(), 0).await;
+    // Three long polls' time (300 ms each): nobody asked for it.
+    tokio::time::sleep(Duration::from_millis(900)).await;
+    assert_eq!(job(&c, &s.url, &b.id).await.state, JobState::Queued);
+    let idle = one_thread("idle");
+    wait_completed(&c, &s.url, &b.id).await;
+    let r = c
+        .delete(format!("{}/v1/jobs/{}", s.url, a.id))
+        .send()
+        .await
+        .expect("cancel");
+    assert_eq!(r.status(), 200);
+    let _ = stop.send(true);
+    let _ = (busy.await, idle.await);
+    drop(rx);
+    s.stop().await;
+}
+
+/// Units a poll brings while results wait to be delivered (a coordinator
+/// that cannot store them yet) start at once and are kept alive: they used
+/// to wait, unstarted and unheard, until every result was through, and
+/// their leases expired.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn units_a_poll_brings_start_while_results_wait() {
+    use std::sync::atomic::Ordering;
+    let s = Server::start(|c| {
+        c.sched.lease = Duration::from_millis(1200);
+        lenient_failures(c);
+    })
+    .await;
+    let c = http();
+    let long = SettingsOverrides {
+        width: Some(64),
+        height: Some(64),
+        tile: Some(64),
+        spp: Some(1 << 16),
+        samples_per_pass: Some(1 << 16),
+        ..Default::default()
+    };
+    let quick = SettingsOverrides {
+        width: Some(8),
+        height: Some(8),
+        tile: Some(8),
+        spp: Some(1),
+        ..Default::default()
+    };
+    // A three-thread worker takes both, and polls for its third thread.
+    let l = submit_ok(&c, &s.url, &long, 2).await;
+    let _q = submit_ok(&c, &s.url, &quick, 1).await;
+    let (proxy, failing, failed) = proxy_failing_results(s.url.clone()).await;
+    failing.store(true, Ordering::SeqCst);
+    let (stop, rx) = tokio::sync::watch::channel(false);
+    let mut rx2 = rx.clone();
+    let w = tokio::spawn(worker::run(
+        WorkerConfig {
+            coordinator: proxy,
+            token: None,
+            threads: 3,
+            name: "waiting-results".into(),
+            ca_cert: None,
+        },
+        async move {
+            let _ = rx2.changed().await;
+        },
+    ));
+    // The quick unit's result is refused: the worker retries it.
+    for _ in 0..1000 {
+        if failed.load(Ordering::SeqCst) > 0 {
+            break;
+        }
+        tokio::time::sleep(Duration::from_millis(10)).await;
+    }
+    assert!(failed.load(Ordering::SeqCst) > 0, "no result upload seen");
+    let r = submit_ok(&c, &s.url, &long, 0).await;
+    for _ in 0..500 {
+        if job(&c, &s.url, &r.id).await.state == JobState::Running {
+            break;
+        }
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+    assert_eq!(job(&c, &s.url, &r.id).await.state, JobState::Running);
+    // The quick unit's lease runs out (its result waits, unheard); the new
+    // unit's must not, however long the results wait.
+    farm_support::wait_for_expiries(&c, &s.url, 1).await;
+    tokio::time::sleep(Duration::from_millis(3600)).await;
+    let expired = metric(&c, &s.url, "portalfarm_units_total{event=\"expired\"}").await;
+    assert_eq!(expired, Some(1));
+    failing.store(false, Ordering::SeqCst);
+    for id in [&l.id, &r.id] {
+        let r = c
+            .delete(format!("{}/v1/jobs/{id}", s.url))
+            .send()
+            .await
+            .expect("cancel");
+        assert_eq!(r.status(), 200);
+    }
+    let _ = stop.send(true);
+    let _ = w.await;
+    drop(rx);
     s.stop().await;
 }
 

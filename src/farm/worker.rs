@@ -1,9 +1,9 @@
 //! A worker: pulls work units from a coordinator, renders them, sends the
 //! exact binary results back.
 //!
-//! One loop talks to the coordinator for all `threads` slots: while it holds
-//! fewer units than it may, a long poll asks for more (one request, one lease
-//! per unit), also while units run; each unit runs in
+//! One loop talks to the coordinator for all `threads` slots: a long poll
+//! asks for units (one request, one lease per unit) whenever a render
+//! thread has nothing to do, also while other units run; each unit runs in
 //! its own task (the job's built scene comes from a cache, fetched by content
 //! hash and built once) while heartbeating its lease; finished results go
 //! back together in one request whose answer carries the next leases,
@@ -287,14 +287,25 @@ enum SendError {
     Retry,
 }
 
-/// The long poll for more units, running while the worker holds fewer than
-/// it may. A task of its own: a unit that ends while it waits must not
+/// What a lease request came back with: units, `None` when none came up
+/// within the long poll, or an error.
+type Polled = Result<Option<Vec<Lease>>, SendError>;
+
+/// The long poll for more units, running while a render thread has nothing
+/// to do. A task of its own: a unit that ends while it waits must not
 /// cancel it, since a poll dropped mid-answer loses units the coordinator
 /// already granted (they wait out a lease before anyone else gets them).
+/// Dropped, it is aborted (the worker is stopping).
 struct Poll {
     /// Units it asks for; the results' replies ask for the rest.
     asked: usize,
-    task: tokio::task::JoinHandle<Result<Option<Vec<Lease>>, SendError>>,
+    task: tokio::task::JoinHandle<Polled>,
+}
+
+impl Drop for Poll {
+    fn drop(&mut self) {
+        self.task.abort();
+    }
 }
 
 impl Poll {
@@ -320,11 +331,17 @@ impl Poll {
     }
 }
 
-/// What the pump waited for.
-enum Woke {
-    Unit(Option<Done>),
-    Polled(Result<Option<Vec<Lease>>, SendError>),
-    Stop,
+/// The running poll's answer, once it has one (never, when none runs);
+/// the poll is then gone. Cancel-safe: dropped before the answer, the poll
+/// runs on.
+async fn answer(poll: &mut Option<Poll>) -> Polled {
+    let Some(p) = poll.as_mut() else {
+        return std::future::pending().await;
+    };
+    let r = (&mut p.task).await;
+    *poll = None;
+    // A poll task ends only by its answer: it is aborted only when dropped.
+    r.unwrap_or(Err(SendError::Retry))
 }
 
 /// The worker's one conversation with the coordinator, for all its slots.
@@ -345,9 +362,16 @@ async fn pump(w: Arc<Inner>) -> Result<(), WorkerError> {
             pending.extend(r.ok().flatten());
         }
         let stopping = *stop.borrow();
-        if stopping && let Some(p) = poll.take() {
-            // Units it was granted lapse with their leases.
-            p.task.abort();
+        if stopping && poll.as_ref().is_some_and(|p| p.task.is_finished()) {
+            // Its units start only to be given back at once: released, not
+            // left to lapse against this worker.
+            let a = answer(&mut poll).await;
+            take_answer(&w, a, &mut units, &mut stop, &mut poll_delay).await?;
+        }
+        if stopping {
+            // Aborted as it is dropped: units granted on the way lapse with
+            // their leases.
+            poll = None;
         }
         if !pending.is_empty() {
             let asking = poll.as_ref().map_or(0, |p| p.asked);
@@ -356,7 +380,22 @@ async fn pump(w: Arc<Inner>) -> Result<(), WorkerError> {
             } else {
                 held.saturating_sub(units.len() + asking)
             };
-            match send_results(&w, &mut pending, want).await {
+            // A poll that answers meanwhile has its units started at once:
+            // the upload may take long (retried, or a slow link), and their
+            // leases run from the grant.
+            let sent = {
+                let send = send_results(&w, &mut pending, want);
+                tokio::pin!(send);
+                loop {
+                    tokio::select! {
+                        r = &mut send => break r,
+                        a = answer(&mut poll) => {
+                            take_answer(&w, a, &mut units, &mut stop, &mut poll_delay).await?;
+                        }
+                    }
+                }
+            };
+            match sent {
                 Ok(leases) => {
                     backoff = Duration::from_millis(100);
                     for l in leases {
@@ -370,7 +409,21 @@ async fn pump(w: Arc<Inner>) -> Result<(), WorkerError> {
                     let now = tokio::time::Instant::now();
                     pending.retain(|d| d.give_up > now);
                     // Stopping: the units' leases lapse and others redo them.
-                    if stopping || nap(&mut stop, backoff).await {
+                    let stopped_now = stopping
+                        || {
+                            let mut napping = stop.clone();
+                            let nap = nap(&mut napping, backoff);
+                            tokio::pin!(nap);
+                            loop {
+                                tokio::select! {
+                                    s = &mut nap => break s,
+                                    a = answer(&mut poll) => {
+                                        take_answer(&w, a, &mut units, &mut stop, &mut poll_delay).await?;
+                                    }
+                                }
+                            }
+                        };
+                    if stopped_now {
                         pending.clear();
                     }
                     backoff = (backoff * 2).min(Duration::from_secs(2));
@@ -381,55 +434,63 @@ async fn pump(w: Arc<Inner>) -> Result<(), WorkerError> {
         if stopping && units.is_empty() {
             return Ok(());
         }
-        // Room for more: ask while the units run, so a job submitted now
-        // (or the units a reply could not give) reach the idle slots
-        // without waiting for the last running unit to end.
-        if !stopping && poll.is_none() && units.len() < held {
-            poll = Some(Poll::start(&w, held - units.len(), poll_delay));
-        }
-        let woke = tokio::select! {
-            Some(r) = units.join_next(), if !units.is_empty() => Woke::Unit(r.ok().flatten()),
-            r = async { (&mut poll.as_mut()?.task).await.ok() }, if poll.is_some() => {
-                // A poll task ends only by its answer (it is aborted only
-                // once stopping, and then not awaited).
-                Woke::Polled(r.unwrap_or(Err(SendError::Retry)))
-            }
-            _ = stopped(&mut stop), if !stopping => Woke::Stop,
+        // A render thread with nothing to do: ask for work while the other
+        // units run, so a job submitted now (or the units a reply could not
+        // give) reach it without waiting for the last running unit to end.
+        // Only for idle threads: a unit won here queues behind the running
+        // ones, where an idle worker could have started it at once. Units to
+        // queue come with the results' replies.
+        let room = if units.is_empty() {
+            held
+        } else {
+            slots.saturating_sub(units.len())
         };
-        match woke {
-            Woke::Unit(done) => pending.extend(done),
-            Woke::Stop => {}
-            Woke::Polled(answer) => {
-                poll = None;
-                match answer {
-                    Ok(leases) => {
-                        poll_delay = Duration::ZERO;
-                        for l in leases.into_iter().flatten() {
-                            start_unit(&w, &mut units, l);
-                        }
-                    }
-                    Err(SendError::Unauthorized) => return Err(WorkerError::Unauthorized),
-                    Err(SendError::UnknownWorker) => {
-                        // Units held meanwhile carry on: their heartbeats and
-                        // results name their leases, and the new id as
-                        // their sender. A coordinator of another renderer
-                        // refuses this one.
-                        tracing::warn!(
-                            "the coordinator does not know this worker; registering again"
-                        );
-                        if let Some(reg) = register(&w.http, &w.cfg, &mut stop).await? {
-                            tracing::info!(worker = %reg.worker_id, "worker registered");
-                            w.set_reg(reg);
-                        }
-                        poll_delay = (poll_delay * 2)
-                            .clamp(Duration::from_millis(100), Duration::from_secs(2));
-                    }
-                    // The poll task retries these itself.
-                    Err(SendError::Retry) => {}
-                }
+        if !stopping && poll.is_none() && room > 0 {
+            poll = Some(Poll::start(&w, room, poll_delay));
+        }
+        tokio::select! {
+            Some(r) = units.join_next(), if !units.is_empty() => pending.extend(r.ok().flatten()),
+            a = answer(&mut poll) => {
+                take_answer(&w, a, &mut units, &mut stop, &mut poll_delay).await?;
             }
+            _ = stopped(&mut stop), if !stopping => {}
         }
     }
+}
+
+/// Acts on a poll's answer: starts the units it brought, or registers
+/// again when the coordinator does not know this worker.
+async fn take_answer(
+    w: &Arc<Inner>,
+    answer: Polled,
+    units: &mut JoinSet<Option<Done>>,
+    stop: &mut watch::Receiver<bool>,
+    poll_delay: &mut Duration,
+) -> Result<(), WorkerError> {
+    match answer {
+        Ok(leases) => {
+            *poll_delay = Duration::ZERO;
+            for l in leases.into_iter().flatten() {
+                start_unit(w, units, l);
+            }
+        }
+        Err(SendError::Unauthorized) => return Err(WorkerError::Unauthorized),
+        Err(SendError::UnknownWorker) => {
+            // Units held meanwhile carry on: their heartbeats and results
+            // name their leases, and the new id as their sender. A
+            // coordinator of another renderer refuses this one.
+            tracing::warn!("the coordinator does not know this worker; registering again");
+            if let Some(reg) = register(&w.http, &w.cfg, stop).await? {
+                tracing::info!(worker = %reg.worker_id, "worker registered");
+                w.set_reg(reg);
+            }
+            *poll_delay =
+                (*poll_delay * 2).clamp(Duration::from_millis(100), Duration::from_secs(2));
+        }
+        // The poll task retries these itself.
+        Err(SendError::Retry) => {}
+    }
+    Ok(())
 }
 
 fn start_unit(w: &Arc<Inner>, units: &mut JoinSet<Option<Done>>, lease: Lease) {
@@ -851,7 +912,15 @@ async fn scene_for(w: &Arc<Inner>, hash: &str) -> Result<Arc<Scene>, SceneError>
             }
             let (w, hash, mine) = (w.clone(), hash.to_string(), rx.clone());
             tokio::spawn(async move {
-                let r = fetch_and_build(&w, hash.clone()).await;
+                // Not past the worker's end: it holds the worker's threads.
+                let mut stop = w.stop.clone();
+                let r = tokio::select! {
+                    r = fetch_and_build(&w, hash.clone()) => r,
+                    _ = stopped(&mut stop) => Err(SceneError {
+                        transient: true,
+                        message: "the worker is stopping".into(),
+                    }),
+                };
                 if r.is_err() {
                     // Not cached: the failure may be transient. (Unless
                     // evicted meanwhile and fetched anew: that entry stays.)
