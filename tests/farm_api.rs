@@ -1670,54 +1670,18 @@ async fn transient_scene_fetch_errors_fail_no_unit() {
 async fn a_busy_worker_leaves_new_work_to_idle_ones() {
     let s = Server::start(|_| {}).await;
     let c = http();
-    let long = SettingsOverrides {
-        width: Some(64),
-        height: Some(64),
-        tile: Some(64),
-        spp: Some(1 << 16),
-        samples_per_pass: Some(1 << 16),
-        ..Default::default()
-    };
-    let a = submit_ok(&c, &s.url, &long, 0).await;
-    let (stop, rx) = tokio::sync::watch::channel(false);
-    let one_thread = |name: &str| {
-        let mut rx2 = rx.clone();
-        tokio::spawn(worker::run(
-            WorkerConfig {
-                coordinator: s.url.clone(),
-                token: None,
-                threads: 1,
-                name: name.into(),
-                ca_cert: None,
-            },
-            async move {
-                let _ = rx2.changed().await;
-            },
-        ))
-    };
-    let busy = one_thread("busy");
-    for _ in 0..500 {
-        if job(&c, &s.url, &a.id).await.state == JobState::Running {
-            break;
-        }
-        tokio::time::sleep(Duration::from_millis(20)).await;
-    }
-    assert_eq!(job(&c, &s.url, &a.id).await.state, JobState::Running);
+    let a = submit_ok(&c, &s.url, &one_long_unit(), 0).await;
+    let busy = InProcessWorker::start(&s.url, 1, "busy");
+    wait_running(&c, &s.url, &a.id).await;
     let b = submit_ok(&c, &s.url, &small(), 0).await;
     // Three long polls' time (300 ms each): nobody asked for it.
     tokio::time::sleep(Duration::from_millis(900)).await;
     assert_eq!(job(&c, &s.url, &b.id).await.state, JobState::Queued);
-    let idle = one_thread("idle");
+    let idle = InProcessWorker::start(&s.url, 1, "idle");
     wait_completed(&c, &s.url, &b.id).await;
-    let r = c
-        .delete(format!("{}/v1/jobs/{}", s.url, a.id))
-        .send()
-        .await
-        .expect("cancel");
-    assert_eq!(r.status(), 200);
-    let _ = stop.send(true);
-    let _ = (busy.await, idle.await);
-    drop(rx);
+    cancel(&c, &s.url, &a.id).await;
+    busy.stop().await.expect("the worker ends cleanly");
+    idle.stop().await.expect("the worker ends cleanly");
     s.stop().await;
 }
 
@@ -1734,14 +1698,7 @@ async fn units_a_poll_brings_start_while_results_wait() {
     })
     .await;
     let c = http();
-    let long = SettingsOverrides {
-        width: Some(64),
-        height: Some(64),
-        tile: Some(64),
-        spp: Some(1 << 16),
-        samples_per_pass: Some(1 << 16),
-        ..Default::default()
-    };
+    let long = one_long_unit();
     let quick = SettingsOverrides {
         width: Some(8),
         height: Some(8),
@@ -1754,20 +1711,7 @@ async fn units_a_poll_brings_start_while_results_wait() {
     let _q = submit_ok(&c, &s.url, &quick, 1).await;
     let (proxy, failing, failed) = proxy_failing_results(s.url.clone()).await;
     failing.store(true, Ordering::SeqCst);
-    let (stop, rx) = tokio::sync::watch::channel(false);
-    let mut rx2 = rx.clone();
-    let w = tokio::spawn(worker::run(
-        WorkerConfig {
-            coordinator: proxy,
-            token: None,
-            threads: 3,
-            name: "waiting-results".into(),
-            ca_cert: None,
-        },
-        async move {
-            let _ = rx2.changed().await;
-        },
-    ));
+    let w = InProcessWorker::start(&proxy, 3, "waiting-results");
     // The quick unit's result is refused: the worker retries it.
     for _ in 0..1000 {
         if failed.load(Ordering::SeqCst) > 0 {
@@ -1777,13 +1721,7 @@ async fn units_a_poll_brings_start_while_results_wait() {
     }
     assert!(failed.load(Ordering::SeqCst) > 0, "no result upload seen");
     let r = submit_ok(&c, &s.url, &long, 0).await;
-    for _ in 0..500 {
-        if job(&c, &s.url, &r.id).await.state == JobState::Running {
-            break;
-        }
-        tokio::time::sleep(Duration::from_millis(20)).await;
-    }
-    assert_eq!(job(&c, &s.url, &r.id).await.state, JobState::Running);
+    wait_running(&c, &s.url, &r.id).await;
     // The quick unit's lease runs out (its result waits, unheard); the new
     // unit's must not, however long the results wait.
     farm_support::wait_for_expiries(&c, &s.url, 1).await;
@@ -1792,16 +1730,9 @@ async fn units_a_poll_brings_start_while_results_wait() {
     assert_eq!(expired, Some(1));
     failing.store(false, Ordering::SeqCst);
     for id in [&l.id, &r.id] {
-        let r = c
-            .delete(format!("{}/v1/jobs/{id}", s.url))
-            .send()
-            .await
-            .expect("cancel");
-        assert_eq!(r.status(), 200);
+        cancel(&c, &s.url, id).await;
     }
-    let _ = stop.send(true);
-    let _ = w.await;
-    drop(rx);
+    w.stop().await.expect("the worker ends cleanly");
     s.stop().await;
 }
 
@@ -1829,61 +1760,90 @@ async fn a_scene_fetch_outlives_the_units_that_started_it() {
     let then = submit_ok(&c, &s.url, &later, 0).await;
     let (proxy, _, fetches) =
         proxy_scene_fetches(s.url.clone(), 0, Duration::from_millis(2000)).await;
-    let (stop, rx) = tokio::sync::watch::channel(false);
-    let mut rx2 = rx.clone();
-    let w = tokio::spawn(worker::run(
-        WorkerConfig {
-            coordinator: proxy,
-            token: None,
-            threads: 1,
-            name: "dropped-fetch".into(),
-            ca_cert: None,
-        },
-        async move {
-            let _ = rx2.changed().await;
-        },
-    ));
+    let w = InProcessWorker::start(&proxy, 1, "dropped-fetch");
     for _ in 0..600 {
         if fetches.load(std::sync::atomic::Ordering::SeqCst) > 0 {
             break;
         }
         tokio::time::sleep(Duration::from_millis(10)).await;
     }
-    let r = c
-        .delete(format!("{}/v1/jobs/{}", s.url, first.id))
-        .send()
-        .await
-        .expect("cancel");
-    assert_eq!(r.status(), 200);
+    cancel(&c, &s.url, &first.id).await;
     wait_completed(&c, &s.url, &then.id).await;
     assert_eq!(fetches.load(std::sync::atomic::Ordering::SeqCst), 1);
-    let _ = stop.send(true);
-    let _ = w.await;
-    drop(rx);
+    w.stop().await.expect("the worker ends cleanly");
     s.stop().await;
 }
 
 /// Runs an in-process worker of two threads that talks to `coordinator`
 /// until job `id` at `url` completes, then stops it.
 async fn render_through(c: &reqwest::Client, url: &str, id: &str, coordinator: String, name: &str) {
-    let (stop, rx) = tokio::sync::watch::channel(false);
-    let mut rx2 = rx.clone();
-    let w = tokio::spawn(worker::run(
-        WorkerConfig {
-            coordinator,
-            token: None,
-            threads: 2,
-            name: name.into(),
-            ca_cert: None,
-        },
-        async move {
-            let _ = rx2.changed().await;
-        },
-    ));
+    let w = InProcessWorker::start(&coordinator, 2, name);
     wait_completed(c, url, id).await;
-    let _ = stop.send(true);
-    let _ = w.await;
-    drop(rx);
+    w.stop().await.expect("the worker ends cleanly");
+}
+
+/// An in-process worker (`worker::run`) of `threads` render threads.
+struct InProcessWorker {
+    stop: tokio::sync::watch::Sender<bool>,
+    task: tokio::task::JoinHandle<Result<(), worker::WorkerError>>,
+}
+
+impl InProcessWorker {
+    fn start(coordinator: &str, threads: usize, name: &str) -> InProcessWorker {
+        let (stop, mut rx) = tokio::sync::watch::channel(false);
+        let task = tokio::spawn(worker::run(
+            WorkerConfig {
+                coordinator: coordinator.to_string(),
+                token: None,
+                threads,
+                name: name.into(),
+                ca_cert: None,
+            },
+            async move {
+                let _ = rx.changed().await;
+            },
+        ));
+        InProcessWorker { stop, task }
+    }
+
+    /// Shuts it down as SIGTERM would (its units given back) and waits.
+    async fn stop(self) -> Result<(), worker::WorkerError> {
+        let _ = self.stop.send(true);
+        self.task.await.expect("worker task")
+    }
+}
+
+/// One unit of 4096 pixels at the most samples a job may have: minutes of
+/// rendering, so it is still running when a test is done with it.
+fn one_long_unit() -> SettingsOverrides {
+    SettingsOverrides {
+        width: Some(64),
+        height: Some(64),
+        tile: Some(64),
+        spp: Some(1 << 16),
+        samples_per_pass: Some(1 << 16),
+        ..Default::default()
+    }
+}
+
+/// Waits until job `id` runs (a unit of it was leased).
+async fn wait_running(c: &reqwest::Client, url: &str, id: &str) {
+    for _ in 0..500 {
+        if job(c, url, id).await.state == JobState::Running {
+            return;
+        }
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+    panic!("job {id} did not start");
+}
+
+async fn cancel(c: &reqwest::Client, url: &str, id: &str) {
+    let r = c
+        .delete(format!("{url}/v1/jobs/{id}"))
+        .send()
+        .await
+        .expect("cancel");
+    assert_eq!(r.status(), 200);
 }
 
 /// A scene fetch slower than a lease: the worker beats for the units that
@@ -1908,37 +1868,9 @@ async fn leases_live_through_a_slow_scene_fetch() {
 async fn idle_slots_take_new_work_while_a_long_unit_runs() {
     let s = Server::start(|_| {}).await;
     let c = http();
-    // One unit of 4096 pixels at the most samples a job may have.
-    let long = SettingsOverrides {
-        width: Some(64),
-        height: Some(64),
-        tile: Some(64),
-        spp: Some(1 << 16),
-        samples_per_pass: Some(1 << 16),
-        ..Default::default()
-    };
-    let a = submit_ok(&c, &s.url, &long, 0).await;
-    let (stop, rx) = tokio::sync::watch::channel(false);
-    let mut rx2 = rx.clone();
-    let w = tokio::spawn(worker::run(
-        WorkerConfig {
-            coordinator: s.url.clone(),
-            token: None,
-            threads: 2,
-            name: "two-slots".into(),
-            ca_cert: None,
-        },
-        async move {
-            let _ = rx2.changed().await;
-        },
-    ));
-    for _ in 0..600 {
-        if job(&c, &s.url, &a.id).await.state == JobState::Running {
-            break;
-        }
-        tokio::time::sleep(Duration::from_millis(20)).await;
-    }
-    assert_eq!(job(&c, &s.url, &a.id).await.state, JobState::Running);
+    let a = submit_ok(&c, &s.url, &one_long_unit(), 0).await;
+    let w = InProcessWorker::start(&s.url, 2, "two-slots");
+    wait_running(&c, &s.url, &a.id).await;
     let b = submit_ok(&c, &s.url, &small(), 0).await;
     wait_completed(&c, &s.url, &b.id).await;
     let a_now = job(&c, &s.url, &a.id).await;
@@ -1947,15 +1879,8 @@ async fn idle_slots_take_new_work_while_a_long_unit_runs() {
         (JobState::Running, 0),
         "the long unit was still rendering"
     );
-    let r = c
-        .delete(format!("{}/v1/jobs/{}", s.url, a.id))
-        .send()
-        .await
-        .expect("cancel");
-    assert_eq!(r.status(), 200);
-    let _ = stop.send(true);
-    let _ = w.await;
-    drop(rx);
+    cancel(&c, &s.url, &a.id).await;
+    w.stop().await.expect("the worker ends cleanly");
     s.stop().await;
 }
 
@@ -2116,20 +2041,7 @@ async fn wait_completed(c: &reqwest::Client, url: &str, id: &str) {
 async fn a_worker_registers_again_when_the_coordinator_forgets_it() {
     let s = Server::start(|_| {}).await;
     let c = http();
-    let (stop, rx) = tokio::sync::watch::channel(false);
-    let mut rx2 = rx.clone();
-    let w = tokio::spawn(worker::run(
-        WorkerConfig {
-            coordinator: s.url.clone(),
-            token: None,
-            threads: 1,
-            name: "survivor".into(),
-            ca_cert: None,
-        },
-        async move {
-            let _ = rx2.changed().await;
-        },
-    ));
+    let w = InProcessWorker::start(&s.url, 1, "survivor");
     let j = submit_ok(&c, &s.url, &small(), 0).await;
     wait_completed(&c, &s.url, &j.id).await;
     let workers = |url: String| {
@@ -2165,9 +2077,7 @@ async fn a_worker_registers_again_when_the_coordinator_forgets_it() {
     let second = workers(s.url.clone()).await;
     assert_eq!(second.len(), 1, "{second:?}");
     assert_ne!(second[0], first[0], "registered again, under a new id");
-    let _ = stop.send(true);
-    w.await.expect("task").expect("the worker ends cleanly");
-    drop(rx);
+    w.stop().await.expect("the worker ends cleanly");
     s.stop().await;
 }
 

@@ -383,18 +383,8 @@ async fn pump(w: Arc<Inner>) -> Result<(), WorkerError> {
             // A poll that answers meanwhile has its units started at once:
             // the upload may take long (retried, or a slow link), and their
             // leases run from the grant.
-            let sent = {
-                let send = send_results(&w, &mut pending, want);
-                tokio::pin!(send);
-                loop {
-                    tokio::select! {
-                        r = &mut send => break r,
-                        a = answer(&mut poll) => {
-                            take_answer(&w, a, &mut units, &mut stop, &mut poll_delay).await?;
-                        }
-                    }
-                }
-            };
+            let send = send_results(&w, &mut pending, want);
+            let sent = polling(&w, send, &mut poll, &mut units, &mut stop, &mut poll_delay).await?;
             match sent {
                 Ok(leases) => {
                     backoff = Duration::from_millis(100);
@@ -409,20 +399,11 @@ async fn pump(w: Arc<Inner>) -> Result<(), WorkerError> {
                     let now = tokio::time::Instant::now();
                     pending.retain(|d| d.give_up > now);
                     // Stopping: the units' leases lapse and others redo them.
-                    let stopped_now = stopping
-                        || {
-                            let mut napping = stop.clone();
-                            let nap = nap(&mut napping, backoff);
-                            tokio::pin!(nap);
-                            loop {
-                                tokio::select! {
-                                    s = &mut nap => break s,
-                                    a = answer(&mut poll) => {
-                                        take_answer(&w, a, &mut units, &mut stop, &mut poll_delay).await?;
-                                    }
-                                }
-                            }
-                        };
+                    let mut napping = stop.clone();
+                    let stopped_now = stopping || {
+                        let nap = nap(&mut napping, backoff);
+                        polling(&w, nap, &mut poll, &mut units, &mut stop, &mut poll_delay).await?
+                    };
                     if stopped_now {
                         pending.clear();
                     }
@@ -454,6 +435,25 @@ async fn pump(w: Arc<Inner>) -> Result<(), WorkerError> {
                 take_answer(&w, a, &mut units, &mut stop, &mut poll_delay).await?;
             }
             _ = stopped(&mut stop), if !stopping => {}
+        }
+    }
+}
+
+/// Drives `work` to its end, acting on the answer of a poll that comes
+/// meanwhile.
+async fn polling<T>(
+    w: &Arc<Inner>,
+    work: impl Future<Output = T>,
+    poll: &mut Option<Poll>,
+    units: &mut JoinSet<Option<Done>>,
+    stop: &mut watch::Receiver<bool>,
+    poll_delay: &mut Duration,
+) -> Result<T, WorkerError> {
+    tokio::pin!(work);
+    loop {
+        tokio::select! {
+            r = &mut work => return Ok(r),
+            a = answer(poll) => take_answer(w, a, units, stop, poll_delay).await?,
         }
     }
 }
