@@ -25,6 +25,7 @@ pub use scheduler::SchedConfig;
 
 use crate::farm::protocol::{JobState, JobWorker};
 use crate::farm::store::{Durability, Op, Store, StoreError};
+use crate::render::film::NonFiniteSamples;
 use crate::render::output::{crop, film_from_bytes, film_to_bytes};
 use crate::render::{Film, Limits, Rect, RenderSettings};
 use scheduler::{Finished, JobEntry, NewJob, Scheduler};
@@ -452,8 +453,8 @@ impl Shared {
 /// What a finished job's row keeps besides its state.
 fn summary_json(j: &JobEntry) -> String {
     serde_json::json!({
-        "count": j.non_finite_count,
-        "first": j.non_finite,
+        "count": j.non_finite.count,
+        "first": j.non_finite.first,
         "units_done": j.units_done,
         "samples_done": j.samples_done,
         "workers": j.view().workers,
@@ -504,8 +505,10 @@ fn restore(store: &Store, sched: &mut Scheduler) -> Result<Vec<Finished>, StoreE
                 .as_deref()
                 .and_then(|s| serde_json::from_str::<serde_json::Value>(s).ok())
             {
-                job.non_finite_count = v["count"].as_u64().unwrap_or(0);
-                job.non_finite = serde_json::from_value(v["first"].clone()).unwrap_or_default();
+                job.non_finite = NonFiniteSamples {
+                    first: serde_json::from_value(v["first"].clone()).unwrap_or_default(),
+                    count: v["count"].as_u64().unwrap_or(0),
+                };
                 job.units_done = v["units_done"].as_u64().unwrap_or(0);
                 job.samples_done = v["samples_done"].as_u64().unwrap_or(0);
                 let workers: Vec<JobWorker> =

@@ -482,11 +482,11 @@ pub(super) fn validate_result(
         return Err(format!("a pixel has {} samples; the unit has {n}", p.count));
     }
     let nf = &tile.non_finite;
-    if nf.count > u64::from(n) * rect.area() as u64 {
+    let all = u64::from(n) * rect.area() as u64;
+    if nf.count > all {
         return Err(format!(
-            "{} non-finite samples in a unit of {} samples",
-            nf.count,
-            u64::from(n) * rect.area() as u64
+            "{} non-finite samples in a unit of {all} samples",
+            nf.count
         ));
     }
     // The first ones, as every worker lists them.

@@ -9,10 +9,8 @@ use std::time::Instant;
 use super::now_ms;
 use crate::farm::coordinator::rate::RateWindow;
 use crate::farm::protocol::{Job, JobState, JobWorker, NonFiniteSample, Progress, Timings};
+use crate::render::film::NonFiniteSamples;
 use crate::render::{Film, Rect, RenderSettings, TileBuffer};
-
-/// How many non-finite samples a job keeps to report (all are counted).
-const NON_FINITE_KEEP: usize = 16;
 
 /// How a job's frame is cut into units.
 #[derive(Debug, Clone)]
@@ -115,8 +113,8 @@ pub struct JobEntry {
     pub units_done: u64,
     pub samples_total: u64,
     pub samples_done: u64,
-    pub non_finite_count: u64,
-    pub non_finite: Vec<NonFiniteSample>,
+    /// All counted, the first few kept to report.
+    pub non_finite: NonFiniteSamples,
     pub run: Option<RunData>,
     /// Worker id -> (name, units merged) of the workers that rendered it.
     pub rendered_by: BTreeMap<String, (String, u64)>,
@@ -181,8 +179,7 @@ impl JobEntry {
             request_hash: n.request_hash,
             units_done: 0,
             samples_done: 0,
-            non_finite_count: 0,
-            non_finite: Vec::new(),
+            non_finite: NonFiniteSamples::default(),
             rendered_by: BTreeMap::new(),
             final_film: None,
         }
@@ -217,17 +214,7 @@ impl JobEntry {
         if let Some(rate) = run.rate.as_mut() {
             rate.record(now, self.samples_done);
         }
-        self.non_finite_count = self.non_finite_count.saturating_add(tile.non_finite.count);
-        for n in &tile.non_finite.first {
-            if self.non_finite.len() >= NON_FINITE_KEEP {
-                break;
-            }
-            self.non_finite.push(NonFiniteSample {
-                x: n.x,
-                y: n.y,
-                sample: n.sample,
-            });
-        }
+        self.non_finite.extend(&tile.non_finite);
         true
     }
 
@@ -358,8 +345,17 @@ impl JobEntry {
                 render_seconds,
             },
             error: self.error.clone(),
-            non_finite_count: self.non_finite_count,
-            non_finite: self.non_finite.clone(),
+            non_finite_count: self.non_finite.count,
+            non_finite: self
+                .non_finite
+                .first
+                .iter()
+                .map(|n| NonFiniteSample {
+                    x: n.x,
+                    y: n.y,
+                    sample: n.sample,
+                })
+                .collect(),
             workers: self
                 .rendered_by
                 .iter()
@@ -373,7 +369,9 @@ impl JobEntry {
     }
 
     pub fn non_finite_json(&self) -> String {
-        serde_json::json!({"count": self.non_finite_count, "first": self.non_finite}).to_string()
+        // `first` as the API's `NonFiniteSample` list: the same fields.
+        serde_json::json!({"count": self.non_finite.count, "first": self.non_finite.first})
+            .to_string()
     }
 }
 
