@@ -1548,7 +1548,7 @@ async fn proxy_scene_fetches(
             })
             .is_ok();
         if failing {
-            Hold::Fail
+            Hold::Fail(503)
         } else {
             Hold::Delay(delay)
         }
@@ -1561,28 +1561,40 @@ async fn proxy_scene_fetches(
 /// flag is set (a coordinator whose store is failing). Returns its URL, the
 /// flag, and the count of uploads it failed.
 async fn proxy_failing_results(upstream: String) -> (String, std::sync::Arc<AtomicBool>, Counter) {
-    use std::sync::atomic::Ordering;
     let failing = std::sync::Arc::new(AtomicBool::new(false));
-    let failed = Counter::default();
-    let (on, count) = (failing.clone(), failed.clone());
+    let (url, failed) = proxy_refusing_results(upstream, 503, failing.clone()).await;
+    (url, failing, failed)
+}
+
+/// A proxy to `upstream` that answers `status` to every result upload while
+/// `on` is set. Returns its URL and the count of uploads it refused.
+async fn proxy_refusing_results(
+    upstream: String,
+    status: u16,
+    on: std::sync::Arc<AtomicBool>,
+) -> (String, Counter) {
+    use std::sync::atomic::Ordering;
+    let refused = Counter::default();
+    let count = refused.clone();
     let url = proxy(upstream, move |path| {
         let result = path.starts_with("/v1/worker/results") || path.ends_with("/result");
         if result && on.load(Ordering::SeqCst) {
             count.fetch_add(1, Ordering::SeqCst);
-            Hold::Fail
+            Hold::Fail(status)
         } else {
             Hold::Pass
         }
     })
     .await;
-    (url, failing, failed)
+    (url, refused)
 }
 
 /// What [`proxy`] does with a request.
 enum Hold {
     Pass,
-    /// Answer 503 without forwarding.
-    Fail,
+    /// Answer with this status and the coordinator's error body for it,
+    /// without forwarding.
+    Fail(u16),
     /// Forward after this long.
     Delay(Duration),
 }
@@ -1604,10 +1616,17 @@ async fn proxy(
                 .unwrap_or_default();
             match rule(&path) {
                 Hold::Pass => {}
-                Hold::Fail => {
+                Hold::Fail(status) => {
+                    let code = match status {
+                        408 => "timeout",
+                        404 => "not_found",
+                        _ => "unavailable",
+                    };
+                    let body = json!({"error": code, "detail": "from the test proxy"});
                     return axum::response::Response::builder()
-                        .status(503)
-                        .body(axum::body::Body::from("busy"))
+                        .status(status)
+                        .header("content-type", "application/json")
+                        .body(axum::body::Body::from(body.to_string()))
                         .expect("response");
                 }
                 Hold::Delay(d) => tokio::time::sleep(d).await,
@@ -1688,7 +1707,8 @@ async fn a_busy_worker_leaves_new_work_to_idle_ones() {
 /// Units a poll brings while results wait to be delivered (a coordinator
 /// that cannot store them yet) start at once and are kept alive: they used
 /// to wait, unstarted and unheard, until every result was through, and
-/// their leases expired.
+/// their leases expired. So are the leases of the results that wait: they
+/// expired, counting a failure and handing the unit to be rendered again.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn units_a_poll_brings_start_while_results_wait() {
     use std::sync::atomic::Ordering;
@@ -1708,7 +1728,7 @@ async fn units_a_poll_brings_start_while_results_wait() {
     };
     // A three-thread worker takes both, and polls for its third thread.
     let l = submit_ok(&c, &s.url, &long, 2).await;
-    let _q = submit_ok(&c, &s.url, &quick, 1).await;
+    let q = submit_ok(&c, &s.url, &quick, 1).await;
     let (proxy, failing, failed) = proxy_failing_results(s.url.clone()).await;
     failing.store(true, Ordering::SeqCst);
     let w = InProcessWorker::start(&proxy, 3, "waiting-results");
@@ -1722,18 +1742,67 @@ async fn units_a_poll_brings_start_while_results_wait() {
     assert!(failed.load(Ordering::SeqCst) > 0, "no result upload seen");
     let r = submit_ok(&c, &s.url, &long, 0).await;
     wait_running(&c, &s.url, &r.id).await;
-    // The quick unit's lease runs out (its result waits, unheard); the new
-    // unit's must not, however long the results wait.
-    farm_support::wait_for_expiries(&c, &s.url, 1).await;
+    // Three leases long, no lease runs out: not the new unit's, and not
+    // the quick unit's, whose result waits (its lease is kept alive).
     tokio::time::sleep(Duration::from_millis(3600)).await;
     let expired = metric(&c, &s.url, "portalfarm_units_total{event=\"expired\"}").await;
-    assert_eq!(expired, Some(1));
+    assert_eq!(expired, Some(0));
+    // Then the waiting result lands: rendered once, by this worker.
     failing.store(false, Ordering::SeqCst);
+    wait_completed(&c, &s.url, &q.id).await;
+    let leased = metric(&c, &s.url, "portalfarm_units_total{event=\"leased\"}").await;
+    assert_eq!(leased, Some(3), "a unit was leased again");
     for id in [&l.id, &r.id] {
         cancel(&c, &s.url, id).await;
     }
     w.stop().await.expect("the worker ends cleanly");
     s.stop().await;
+}
+
+/// A result upload answered 408 (the coordinator's body deadline: a large
+/// result on a slow link), or 404 by something that is not the coordinator
+/// judging the lease, is sent again, not dropped: the worker dropped every
+/// 4xx, the lease ran out and the unit was rendered again (and on the same
+/// slow link, again, until its failures failed the job).
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn results_answered_408_or_a_stray_404_are_sent_again() {
+    use std::sync::atomic::Ordering;
+    for status in [408, 404] {
+        let s = Server::start(|c| {
+            c.sched.lease = Duration::from_millis(600);
+            lenient_failures(c);
+        })
+        .await;
+        let c = http();
+        let j = submit_ok(&c, &s.url, &small(), 0).await;
+        let on = std::sync::Arc::new(AtomicBool::new(true));
+        let (proxy, refused) = proxy_refusing_results(s.url.clone(), status, on.clone()).await;
+        let w = InProcessWorker::start(&proxy, 2, "slow-link");
+        for _ in 0..1000 {
+            if refused.load(Ordering::SeqCst) >= 2 {
+                break;
+            }
+            tokio::time::sleep(Duration::from_millis(10)).await;
+        }
+        assert!(
+            refused.load(Ordering::SeqCst) >= 2,
+            "{status}: no upload refused"
+        );
+        // Two leases of refusals, then the link heals.
+        tokio::time::sleep(Duration::from_millis(1200)).await;
+        on.store(false, Ordering::SeqCst);
+        wait_completed(&c, &s.url, &j.id).await;
+        let units = j.progress.units_total;
+        let leased = metric(&c, &s.url, "portalfarm_units_total{event=\"leased\"}").await;
+        let expired = metric(&c, &s.url, "portalfarm_units_total{event=\"expired\"}").await;
+        assert_eq!(
+            (leased, expired),
+            (Some(units), Some(0)),
+            "{status}: units rendered again"
+        );
+        w.stop().await.expect("the worker ends cleanly");
+        s.stop().await;
+    }
 }
 
 /// A scene fetch goes on when the units that started it are dropped: a

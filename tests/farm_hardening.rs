@@ -281,6 +281,47 @@ async fn stalled_or_dripping_body_gets_408_while_others_are_served() {
     s.stop().await;
 }
 
+/// A body is given a second per MiB it declares past the base deadline, so
+/// a large upload on a slow link arrives (a result of a big tile; here a
+/// scene of 1 MB sent over 0.6 s against a 300 ms deadline). It got 408,
+/// and a worker's result, sent again, got 408 again.
+#[tokio::test]
+async fn a_large_body_has_time_for_its_size() {
+    let timeout = Duration::from_millis(300);
+    let s = Server::start(|c| c.body_timeout = timeout).await;
+    let padding = format!("# {}\n", "x".repeat(1021)).repeat(1000);
+    let job = serde_json::json!({"scene": format!("{SCENE}{padding}"), "settings": small()});
+    let body = job.to_string().into_bytes();
+    let mut st = TcpStream::connect(s.addr).await.expect("connect");
+    let head = format!(
+        "POST /v1/jobs HTTP/1.1\r\nhost: {}\r\ncontent-type: application/json\r\ncontent-length: {}\r\n\r\n",
+        s.addr,
+        body.len()
+    );
+    st.write_all(head.as_bytes()).await.expect("head");
+    let t = Instant::now();
+    for piece in body.chunks(body.len().div_ceil(10)) {
+        if st.write_all(piece).await.is_err() {
+            break;
+        }
+        tokio::time::sleep(Duration::from_millis(60)).await;
+    }
+    let took = t.elapsed();
+    let resp = read_head(&mut st).await;
+    assert!(took > timeout, "sent in {took:?}");
+    assert_eq!(
+        status_of(&resp),
+        Some(201),
+        "{} bytes in {took:?}: {resp}",
+        body.len()
+    );
+    println!(
+        "{} bytes sent in {took:?} against a {timeout:?} body timeout: accepted",
+        body.len()
+    );
+    s.stop().await;
+}
+
 #[tokio::test]
 async fn stalled_client_does_not_hold_the_shutdown() {
     // Long body timeout, short header timeout (which is also the grace).

@@ -69,7 +69,8 @@ pub struct CoordinatorOpts {
     /// idle kept-alive connection, in milliseconds; then the connection closes.
     #[arg(long, default_value_t = 10_000)]
     pub header_timeout_ms: u64,
-    /// Longest time to receive one request body, in milliseconds; then 408.
+    /// Longest time to receive one request body, in milliseconds, plus a
+    /// second per MiB the body declares; then 408.
     #[arg(long, default_value_t = 60_000)]
     pub body_timeout_ms: u64,
     /// Longest life of one job event stream, in seconds; the client

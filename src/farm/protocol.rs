@@ -376,6 +376,22 @@ pub struct FailureReport {
 pub const MAX_BATCH: u32 = 256;
 /// Largest result batch body, in bytes (workers split larger ones).
 pub const MAX_BATCH_BYTES: usize = 64 << 20;
+
+/// Bytes a second that buy a request body time past the coordinator's
+/// base deadline (`--body-timeout-ms`): a body declaring `n` bytes may take
+/// the base plus `n / MIN_BODY_RATE` seconds, so a large result on a slow
+/// link is not cut off while its bytes still flow, and a dripping client
+/// gets no more time than the size it declares (within the route's limit).
+pub const MIN_BODY_RATE: u64 = 1 << 20;
+
+/// How long a body of `len` bytes may take to arrive: `base`, plus the time
+/// its bytes take at [`MIN_BODY_RATE`]. The coordinator's deadline for a
+/// body, and a worker's timeout for an upload.
+pub fn time_for_body(base: std::time::Duration, len: u64) -> std::time::Duration {
+    base.saturating_add(std::time::Duration::from_secs_f64(
+        len as f64 / MIN_BODY_RATE as f64,
+    ))
+}
 /// Media type of a result batch body ([`encode_result_batch`]); the same as
 /// a single result's, so generic clients and tools can send it (the magic
 /// `PFB1` tells the framing).

@@ -29,7 +29,7 @@ use tracing::Instrument;
 use crate::farm::protocol::{
     BatchItemStatus, ErrorBody, FailureReport, HeartbeatReply, Lease, LeaseBatch,
     LeaseBatchRequest, MAX_BATCH, MAX_BATCH_BYTES, RESULT_BATCH_MEDIA_TYPE, RegisterWorker,
-    Registered, ResultBatchReply, encode_result_batch, encode_result_batch_len,
+    Registered, ResultBatchReply, encode_result_batch, encode_result_batch_len, time_for_body,
 };
 use crate::farm::scene_io;
 use crate::render::render_tile_until;
@@ -40,6 +40,9 @@ const SCENE_CACHE: usize = 8;
 /// Bytes of results sent in one request at most (well under the
 /// coordinator's 64 MiB limit).
 const BATCH_BYTES: usize = 16 << 20;
+/// A result upload's timeout before the time its bytes take (see
+/// [`time_for_body`]): the coordinator's default body deadline.
+const UPLOAD_BASE: Duration = Duration::from_secs(60);
 
 #[derive(Debug, Clone)]
 pub struct WorkerConfig {
@@ -276,6 +279,35 @@ struct Done {
     body: Vec<u8>,
     /// Past this the unit has surely been handed to someone else.
     give_up: tokio::time::Instant,
+    _alive: KeepAlive,
+}
+
+/// Heartbeats a finished unit's lease while its result waits: queued
+/// behind other uploads, retried while the coordinator cannot store it, or
+/// on a slow link. Left to lapse, the lease would count a failure against
+/// the unit and this worker for work that is done, and hand it to someone
+/// else to render again. Ends when dropped (the result delivered or given
+/// up) or when the coordinator says the lease is over.
+struct KeepAlive(tokio::task::JoinHandle<()>);
+
+impl Drop for KeepAlive {
+    fn drop(&mut self) {
+        self.0.abort();
+    }
+}
+
+impl KeepAlive {
+    fn start(w: &Arc<Inner>, lease_id: String, mut pace: Pace) -> KeepAlive {
+        let w = w.clone();
+        KeepAlive(tokio::spawn(async move {
+            loop {
+                pace.tick.tick().await;
+                if pace.beat(&w, &lease_id).await.is_some() {
+                    return;
+                }
+            }
+        }))
+    }
 }
 
 /// Why a result batch was not delivered.
@@ -571,7 +603,7 @@ async fn send_results(
     );
     let path = format!("/v1/worker/results?{}&lease={want}", sender(w));
     let r = authed(w.http.post(url(&w.cfg.coordinator, &path)), &w.cfg.token)
-        .timeout(Duration::from_secs(60))
+        .timeout(time_for_body(UPLOAD_BASE, body.len() as u64))
         .header(reqwest::header::CONTENT_TYPE, RESULT_BATCH_MEDIA_TYPE)
         .body(body)
         .send()
@@ -579,7 +611,7 @@ async fn send_results(
     let r = match r {
         Ok(r) if r.status().is_success() => r,
         other => {
-            let status = refused(other)?;
+            let status = refused(other).await?;
             tracing::warn!(%status, results = n, "result batch refused");
             pending.drain(..n);
             return Ok(Vec::new());
@@ -609,18 +641,35 @@ async fn send_results(
 /// A result upload's answer that is not a success: the status when the
 /// coordinator refused the results for good (the caller drops them), else
 /// the error that has the caller try again (or stop: unauthorized).
-fn refused(r: Result<reqwest::Response, reqwest::Error>) -> Result<StatusCode, SendError> {
-    match r {
-        Ok(r) if r.status() == StatusCode::UNAUTHORIZED => Err(SendError::Unauthorized),
-        Ok(r) if r.status().is_client_error() => Ok(r.status()),
-        Ok(r) => {
-            tracing::debug!(status = %r.status(), "results not stored yet; retrying");
-            Err(SendError::Retry)
-        }
+///
+/// For good means the results themselves were judged: malformed, too
+/// large, not a result, or of a lease it has never heard of. A body that
+/// did not arrive in time (408), a proxy's 429 and a 404 that is not about
+/// the lease say nothing about the results, so they are sent again: the
+/// coordinator's 408 keeps the lease for exactly that.
+async fn refused(r: Result<reqwest::Response, reqwest::Error>) -> Result<StatusCode, SendError> {
+    let r = match r {
+        Ok(r) => r,
         Err(e) => {
             tracing::debug!(error = %e, "coordinator not reachable; retrying");
-            Err(SendError::Retry)
+            return Err(SendError::Retry);
         }
+    };
+    let status = r.status();
+    let judged = match status {
+        StatusCode::UNAUTHORIZED => return Err(SendError::Unauthorized),
+        StatusCode::REQUEST_TIMEOUT | StatusCode::TOO_MANY_REQUESTS => false,
+        StatusCode::NOT_FOUND => matches!(
+            r.json::<ErrorBody>().await,
+            Ok(b) if b.error == "unknown_lease"
+        ),
+        s => s.is_client_error(),
+    };
+    if judged {
+        Ok(status)
+    } else {
+        tracing::debug!(%status, "results not stored yet; retrying");
+        Err(SendError::Retry)
     }
 }
 
@@ -644,7 +693,7 @@ async fn send_one_result(w: &Inner, pending: &mut Vec<Done>) -> Result<(), SendE
         sender(w)
     );
     let r = authed(w.http.put(url(&w.cfg.coordinator, &path)), &w.cfg.token)
-        .timeout(Duration::from_secs(300))
+        .timeout(time_for_body(UPLOAD_BASE, first.body.len() as u64))
         .header(reqwest::header::CONTENT_TYPE, "application/octet-stream")
         .body(first.body.clone())
         .send()
@@ -654,7 +703,7 @@ async fn send_one_result(w: &Inner, pending: &mut Vec<Done>) -> Result<(), SendE
             tracing::debug!(lease = %first.lease.lease_id, "large result delivered");
         }
         other => {
-            let status = refused(other)?;
+            let status = refused(other).await?;
             tracing::warn!(lease = %first.lease.lease_id, %status, "result refused");
         }
     }
@@ -825,6 +874,7 @@ async fn work(w: &Arc<Inner>, lease: Lease) -> Option<Done> {
         + Duration::from_secs(30);
     Some(Done {
         body: tile.encode(),
+        _alive: KeepAlive::start(w, lease.lease_id.clone(), pace),
         lease,
         give_up,
     })

@@ -49,9 +49,10 @@ pub struct CoordinatorConfig {
     /// the end of the previous request on a kept-alive connection); then
     /// the connection is closed (slowloris).
     pub header_timeout: Duration,
-    /// Longest time to read one request body, from the end of its headers;
-    /// then 408. A total, not an idle timeout, so dripping bytes does not
-    /// extend it.
+    /// Longest time to read one request body, from the end of its headers,
+    /// plus a second per [`MIN_BODY_RATE`](crate::farm::protocol::MIN_BODY_RATE)
+    /// bytes the body declares; then 408. A total, not an idle timeout, so
+    /// dripping bytes does not extend it.
     pub body_timeout: Duration,
     /// Longest life of one event stream; then it ends and the client
     /// reconnects, starting again from a full `state` event. Bounds what an

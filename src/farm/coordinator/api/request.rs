@@ -14,6 +14,7 @@ use serde::de::DeserializeOwned;
 use super::ApiResult;
 use crate::farm::coordinator::AppState;
 use crate::farm::coordinator::error::ApiError;
+use crate::farm::protocol::time_for_body;
 
 /// The one `{id}` (or `{hash}`) of a path. axum's own `Path` answers a bad
 /// one (`%ff`, not UTF-8) in plain text; this answers like every other
@@ -112,12 +113,16 @@ impl http_body::Body for DeadlineBody {
 }
 
 /// Gives every request body the server's body deadline, counted from the
-/// end of its headers.
+/// end of its headers, and a second more per
+/// [`MIN_BODY_RATE`](crate::farm::protocol::MIN_BODY_RATE) bytes it
+/// declares (a large result on a slow link; a declared length over the
+/// route's limit is refused before any of it is read).
 pub(super) async fn body_deadline(State(s): State<AppState>, req: Request, next: Next) -> Response {
     if http_body::Body::is_end_stream(req.body()) {
         return next.run(req).await;
     }
-    let timeout = s.cfg.body_timeout;
+    let declared = http_body::Body::size_hint(req.body()).exact().unwrap_or(0);
+    let timeout = time_for_body(s.cfg.body_timeout, declared);
     let deadline = tokio::time::Instant::now() + timeout;
     let req = req.map(|inner| {
         Body::new(DeadlineBody {
