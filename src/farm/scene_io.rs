@@ -15,7 +15,10 @@ pub struct SceneProblem {
 /// accepted too when the text is a JSON object). External files (`mtllib`)
 /// are refused: a scene received over the network must be self-contained.
 pub fn parse_scene(text: &str) -> Result<SceneDesc, SceneProblem> {
-    let r = if text.trim_start().starts_with('{') {
+    // A byte order mark (some editors write one) is skipped by both
+    // parsers, so it must not hide the JSON's brace either.
+    let start = text.strip_prefix('\u{feff}').unwrap_or(text).trim_start();
+    let r = if start.starts_with('{') {
         parse::parse_json(text)
     } else {
         parse::parse_str(text, None)
@@ -48,4 +51,29 @@ pub fn build_scene(desc: &SceneDesc) -> Result<Scene, SceneProblem> {
         message: e.to_string(),
         line: None,
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The same scene as `.obj` text and as JSON, with and without a byte
+    /// order mark, parses to one description (a JSON file with a mark
+    /// went to the `.obj` parser: "unknown keyword `{`").
+    #[test]
+    fn either_format_parses_with_a_byte_order_mark() {
+        let text =
+            "camera 0 1 5 0 1 0 0 1 0 45\nmaterial w diffuse 0.8 0.8 0.8\nsphere 0 1 0 1 w\n";
+        let desc = parse_scene(text).expect("obj");
+        let json = String::from_utf8(canonical_json(&desc)).expect("utf-8");
+        for t in [
+            format!("\u{feff}{text}"),
+            json.clone(),
+            format!("\u{feff}{json}"),
+            format!("\u{feff} \n{json}"),
+        ] {
+            let d = parse_scene(&t);
+            assert_eq!(d.as_ref().ok(), Some(&desc), "{t:?}: {d:?}");
+        }
+    }
 }
