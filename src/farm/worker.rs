@@ -32,7 +32,7 @@ use crate::farm::protocol::{
     Registered, ResultBatchReply, encode_result_batch, encode_result_batch_len, time_for_body,
 };
 use crate::farm::scene_io;
-use crate::render::render_tile_until;
+use crate::render::{Limits, render_tile_until};
 use crate::scene::{Scene, SceneDesc};
 
 /// Built scenes kept per worker.
@@ -40,6 +40,13 @@ const SCENE_CACHE: usize = 8;
 /// Bytes of results sent in one request at most (well under the
 /// coordinator's 64 MiB limit).
 const BATCH_BYTES: usize = 16 << 20;
+/// Most bytes of a scene read from the coordinator (its canonical JSON):
+/// far past any scene a worker could build and hold, short of a reply that
+/// never ends.
+const MAX_SCENE_REPLY: usize = 1 << 30;
+/// Most bytes of a lease request's answer: 256 leases of well under a KiB
+/// each, many times over.
+const MAX_LEASE_REPLY: usize = 16 << 20;
 /// A result upload's timeout before the time its bytes take (see
 /// [`time_for_body`]): the coordinator's default body deadline.
 const UPLOAD_BASE: Duration = Duration::from_secs(60);
@@ -546,13 +553,19 @@ async fn lease_batch(w: &Inner, max: usize) -> Result<Option<Vec<Lease>>, SendEr
     .send()
     .await;
     match r {
-        Ok(r) if r.status() == StatusCode::OK => match r.json::<LeaseBatch>().await {
-            Ok(b) => Ok(Some(b.leases)),
-            Err(e) => {
-                tracing::warn!(error = %e, "unreadable leases");
-                Err(SendError::Retry)
+        Ok(r) if r.status() == StatusCode::OK => {
+            let batch = match read_limited(r, MAX_LEASE_REPLY).await {
+                Ok(b) => serde_json::from_slice::<LeaseBatch>(&b).map_err(|e| e.to_string()),
+                Err(e) => Err(e.to_string()),
+            };
+            match batch {
+                Ok(b) => Ok(Some(b.leases)),
+                Err(e) => {
+                    tracing::warn!(error = %e, "unreadable leases");
+                    Err(SendError::Retry)
+                }
             }
-        },
+        }
         Ok(r) if r.status() == StatusCode::NO_CONTENT => Ok(None),
         Ok(r) if r.status() == StatusCode::UNAUTHORIZED => Err(SendError::Unauthorized),
         Ok(r) if r.status() == StatusCode::NOT_FOUND => match r.json::<ErrorBody>().await {
@@ -751,6 +764,11 @@ impl Pace {
 /// Renders one leased unit; `None` if it ended without a result (failed,
 /// cancelled, or given back at shutdown).
 async fn work(w: &Arc<Inner>, lease: Lease) -> Option<Done> {
+    if let Some(why) = lease_problem(&lease) {
+        tracing::warn!(job = %lease.job_id, %why, "lease not renderable");
+        report_failure(w, &lease.lease_id, &format!("lease not renderable: {why}")).await;
+        return None;
+    }
     let mut stop = w.stop.clone();
     let mut pace = Pace::new(w, lease.lease_ms);
     // Beating while the scene is fetched and built: that may take longer
@@ -1026,9 +1044,12 @@ async fn fetch_and_build(w: &Inner, hash: String) -> Result<Arc<Scene>, SceneErr
             .send()
             .await;
         let err = match r {
-            Ok(r) if r.status().is_success() => match r.bytes().await {
+            Ok(r) if r.status().is_success() => match read_limited(r, MAX_SCENE_REPLY).await {
                 Ok(b) => break b,
-                Err(e) if e.is_timeout() => {
+                Err(e @ ReadError::TooLong(_)) => {
+                    return Err(lasting(format!("fetching scene: {e}")));
+                }
+                Err(ReadError::Http(e)) if e.is_timeout() => {
                     return Err(transient(format!("fetching scene: {e}")));
                 }
                 Err(e) => transient(format!("fetching scene: {e}")),
@@ -1060,9 +1081,128 @@ async fn fetch_and_build(w: &Inner, hash: String) -> Result<Arc<Scene>, SceneErr
     .map_err(lasting)
 }
 
+/// Why a reply's body was not read.
+#[derive(Debug, thiserror::Error)]
+enum ReadError {
+    #[error("the reply is longer than {0} bytes")]
+    TooLong(usize),
+    #[error(transparent)]
+    Http(#[from] reqwest::Error),
+}
+
+/// A reply's body of at most `limit` bytes (a declared length over it is
+/// refused before any of it is read).
+async fn read_limited(mut r: reqwest::Response, limit: usize) -> Result<Vec<u8>, ReadError> {
+    if r.content_length().is_some_and(|n| n > limit as u64) {
+        return Err(ReadError::TooLong(limit));
+    }
+    let mut body = Vec::new();
+    while let Some(chunk) = r.chunk().await? {
+        if body.len() + chunk.len() > limit {
+            return Err(ReadError::TooLong(limit));
+        }
+        body.extend_from_slice(&chunk);
+    }
+    Ok(body)
+}
+
+/// Why this worker cannot render a lease, if it cannot: its settings past
+/// the renderer's limits (any frame size: that limit is the
+/// coordinator's), its rectangle not within one tile of the frame, or its
+/// samples not a range of the pixel's. A coordinator's bug or a forged
+/// reply must not have the worker allocate a tile of terabytes (a failed
+/// allocation aborts the process) or draw samples the sampler does not
+/// have.
+fn lease_problem(l: &Lease) -> Option<String> {
+    let limits = Limits {
+        max_pixels: u64::MAX,
+        ..Limits::default()
+    };
+    if let Err(e) = l.settings.validate(&limits) {
+        return Some(format!("settings: {e}"));
+    }
+    let (s, r) = (&l.settings, l.rect);
+    if r.x0 >= r.x1 || r.y0 >= r.y1 || r.x1 > s.width || r.y1 > s.height {
+        return Some(format!(
+            "rectangle {r} not within the {}x{} frame",
+            s.width, s.height
+        ));
+    }
+    if r.width() > s.tile || r.height() > s.tile {
+        return Some(format!("rectangle {r} larger than a {} tile", s.tile));
+    }
+    if l.samples.start >= l.samples.end || l.samples.end > s.spp {
+        return Some(format!(
+            "samples {}..{} not within 0..{}",
+            l.samples.start, l.samples.end, s.spp
+        ));
+    }
+    None
+}
+
 #[cfg(test)]
 mod tests {
-    use super::seg;
+    use super::{lease_problem, seg};
+    use crate::farm::protocol::{Lease, SampleRange};
+    use crate::render::{Limits, Rect, SettingsOverrides};
+
+    /// A 64x32 frame of 16-pixel tiles at 8 spp, leased as `rect` and
+    /// samples `start..end`.
+    fn lease(rect: Rect, start: u32, end: u32) -> Lease {
+        let o = SettingsOverrides {
+            width: Some(64),
+            height: Some(32),
+            tile: Some(16),
+            spp: Some(8),
+            ..Default::default()
+        };
+        Lease {
+            lease_id: "l".into(),
+            job_id: "j".into(),
+            scene_hash: "h".into(),
+            settings: o
+                .resolve(&Default::default(), &Limits::default())
+                .expect("settings"),
+            unit: 0,
+            rect,
+            samples: SampleRange { start, end },
+            deadline_ms: 0,
+            lease_ms: 1000,
+        }
+    }
+
+    #[test]
+    fn only_a_tile_of_the_frame_and_a_range_of_its_samples_is_rendered() {
+        let ok = [
+            lease(Rect::new(0, 0, 16, 16), 0, 8),
+            lease(Rect::new(48, 16, 64, 32), 7, 8),
+            lease(Rect::new(60, 30, 61, 31), 0, 1),
+        ];
+        for l in &ok {
+            assert_eq!(lease_problem(l), None, "{}", l.rect);
+        }
+        let bad = [
+            // A tile of terabytes, once allocated.
+            lease(Rect::new(0, 0, 1 << 20, 1 << 20), 0, 8),
+            lease(Rect::new(0, 0, 32, 16), 0, 8),
+            lease(Rect::new(56, 0, 72, 16), 0, 8),
+            lease(Rect::new(16, 0, 16, 16), 0, 8),
+            lease(Rect::new(16, 16, 0, 0), 0, 8),
+            lease(Rect::new(0, 0, 16, 16), 4, 4),
+            lease(Rect::new(0, 0, 16, 16), 0, 9),
+        ];
+        for l in &bad {
+            assert!(lease_problem(l).is_some(), "{} {:?}", l.rect, l.samples);
+        }
+        let mut deep = lease(Rect::new(0, 0, 16, 16), 0, 8);
+        deep.settings.max_depth = u32::MAX;
+        assert!(lease_problem(&deep).is_some_and(|p| p.contains("max_depth")));
+        // Any frame size: that limit is the coordinator's.
+        let mut wide = lease(Rect::new(0, 0, 16, 16), 0, 8);
+        wide.settings.width = 1 << 20;
+        wide.settings.height = 1 << 20;
+        assert_eq!(lease_problem(&wide), None);
+    }
 
     #[test]
     fn path_segments_from_the_coordinator_are_escaped() {
