@@ -432,18 +432,20 @@ impl Shared {
         if live {
             return Ok(Some(Arc::new(Film::new(whole.width(), whole.height()))));
         }
-        let store_bytes = self
-            .store
-            .film(id)
-            .map_err(|e| ApiError::Unavailable(e.to_string()))?;
-        let film = match store_bytes {
-            Some(b) => tokio::task::spawn_blocking(move || film_from_bytes(&b, w, h))
-                .await
-                .map_err(|e| ApiError::Unavailable(e.to_string()))?
-                .map_err(ApiError::Unavailable)?,
-            // A job that ended before any unit: an empty film.
-            None => Film::new(w, h),
-        };
+        // A read of up to gigabytes, and its decoding: off the runtime's
+        // threads.
+        let me = self.clone();
+        let id2 = id.to_string();
+        let film = tokio::task::spawn_blocking(move || {
+            match me.store.film(&id2).map_err(|e| e.to_string())? {
+                Some(b) => film_from_bytes(&b, w, h),
+                // A job that ended before any unit: an empty film.
+                None => Ok(Film::new(w, h)),
+            }
+        })
+        .await
+        .map_err(|e| ApiError::Unavailable(e.to_string()))?
+        .map_err(ApiError::Unavailable)?;
         match rect {
             None => Ok(Some(Arc::new(film))),
             Some(_) => cut(&film),

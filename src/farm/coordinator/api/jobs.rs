@@ -407,17 +407,28 @@ pub async fn get_image(
         .into_response())
 }
 
-/// Pixels an image request of job `id` will copy and encode: `None` for a
-/// job that does not exist or a rectangle outside its frame (answered with
-/// an error, so they wait for no memory).
+/// Pixels an image request of job `id` will hold: `None` for a job that
+/// does not exist or a rectangle outside its frame (answered with an
+/// error, so they wait for no memory).
 fn image_area(s: &Shared, id: &str, rect: Option<Rect>) -> Option<u64> {
-    let (w, h) = {
+    let (w, h, stored) = {
         let sched = s.sched();
         let j = sched.jobs.get(id)?;
-        (j.settings.width, j.settings.height)
+        let stored = j.run.is_none() && j.final_film.is_none();
+        (j.settings.width, j.settings.height, stored)
     };
-    let r = rect.unwrap_or(Rect::new(0, 0, w, h));
-    in_frame(r, w, h).then(|| r.area() as u64)
+    pixels_held(w, h, rect, stored)
+}
+
+/// Pixels a request for `rect` (or the whole `w` x `h` frame) holds: the
+/// rectangle's, copied from a film in memory; the whole frame's when the
+/// film is `stored` only, since it is decoded whole to be cut (a one-pixel
+/// crop of a finished 8192² job decoded 4 GB without a permit).
+fn pixels_held(w: u32, h: u32, rect: Option<Rect>, stored: bool) -> Option<u64> {
+    let whole = Rect::new(0, 0, w, h);
+    let r = rect.unwrap_or(whole);
+    let held = if stored { whole } else { r };
+    in_frame(r, w, h).then(|| held.area() as u64)
 }
 
 /// The scenes bundled with the server (`scenes/*.obj`), by name.
@@ -527,4 +538,24 @@ pub async fn job_events(
         .chain(rest)
         .take_until(tokio::time::sleep(s.cfg.events_max));
     Ok(Sse::new(events).keep_alive(KeepAlive::new().interval(Duration::from_secs(15))))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::pixels_held;
+    use crate::render::Rect;
+
+    #[test]
+    fn a_crop_of_a_stored_film_holds_the_whole_frame() {
+        let crop = Some(Rect::new(0, 0, 1, 1));
+        assert_eq!(pixels_held(8192, 4096, crop, false), Some(1));
+        assert_eq!(pixels_held(8192, 4096, crop, true), Some(8192 * 4096));
+        assert_eq!(pixels_held(64, 32, None, false), Some(64 * 32));
+        assert_eq!(pixels_held(64, 32, None, true), Some(64 * 32));
+        // Outside the frame: an error, which waits for no memory.
+        assert_eq!(
+            pixels_held(64, 32, Some(Rect::new(0, 0, 65, 1)), true),
+            None
+        );
+    }
 }
