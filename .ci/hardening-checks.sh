@@ -26,7 +26,9 @@ if ! "$VENV/bin/schemathesis" --version 2>/dev/null | grep -q "$SCHEMATHESIS_VER
 fi
 
 echo "== build portalfarm"
-cargo build --locked --quiet --bin portalfarm
+# The test profile: the binary `cargo test` built (the dev profile would
+# compile the library once more).
+cargo build --locked --quiet --profile test --bin portalfarm
 BIN="${CARGO_TARGET_DIR:-target}/debug/portalfarm"
 
 DATA=$(mktemp -d)

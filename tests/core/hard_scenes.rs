@@ -354,8 +354,7 @@ fn portals_of_very_different_sizes() {
     );
 }
 
-mod stats_support;
-use stats_support::t_critical;
+use crate::stats_support::t_critical;
 
 #[test]
 fn t_critical_matches_tables() {

@@ -3,7 +3,7 @@
 //! a local render; clients that do not trust it, or speak plain HTTP, get
 //! nowhere; unusable certificate files stop the coordinator at start-up.
 
-mod farm_support;
+use crate::farm_support;
 
 use std::path::{Path, PathBuf};
 use std::time::Duration;

@@ -3,7 +3,7 @@
 //! and no malformed or stale result changes an image. Raw TCP where the
 //! point is what the client has and has not sent.
 
-mod farm_support;
+use crate::farm_support;
 
 use std::time::{Duration, Instant};
 

@@ -1,7 +1,7 @@
 //! The dashboard's API and the operator's view: `/`, `/v1/scenes`,
 //! `/v1/workers`, `/metrics`, image rectangles, and which token opens what.
 
-mod farm_support;
+use crate::farm_support;
 
 use std::time::Duration;
 

@@ -1,6 +1,6 @@
 //! The checked-in `api/openapi.yaml` must be the document the code
 //! generates. To rewrite it after an API change:
-//! `PORTALFARM_REGENERATE_OPENAPI=1 cargo test --test farm_openapi`.
+//! `PORTALFARM_REGENERATE_OPENAPI=1 cargo test --test farm openapi::`.
 
 use std::path::Path;
 
@@ -14,7 +14,7 @@ fn openapi_yaml_is_current() {
     let checked_in = std::fs::read_to_string(&path).unwrap_or_default();
     assert!(
         checked_in == generated,
-        "api/openapi.yaml is stale; run PORTALFARM_REGENERATE_OPENAPI=1 cargo test --test farm_openapi"
+        "api/openapi.yaml is stale; run PORTALFARM_REGENERATE_OPENAPI=1 cargo test --test farm openapi::"
     );
     for needle in [
         "/v1/jobs:",

@@ -223,8 +223,7 @@ fn block_stats(sc: &Scene, base: &RenderSettings, reps: u64, block: u32) -> Vec<
         .collect()
 }
 
-mod stats_support;
-use stats_support::t_critical;
+use crate::stats_support::t_critical;
 
 #[test]
 fn t_critical_matches_tables() {

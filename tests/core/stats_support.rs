@@ -1,5 +1,5 @@
 //! Student's t critical values for the statistical tests (shared by
-//! `tests/tracer.rs` and `tests/hard_scenes.rs`).
+//! `tracer` and `hard_scenes`).
 
 /// ln Gamma (Lanczos, g = 7), for the t distribution below.
 pub fn ln_gamma(x: f64) -> f64 {

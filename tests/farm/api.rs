@@ -2,7 +2,7 @@
 //! leases, fencing, expiry, priorities, idempotency, cancel, auth, events,
 //! restart. Each test runs its own coordinator on 127.0.0.1:0.
 
-mod farm_support;
+use crate::farm_support;
 
 use std::sync::atomic::AtomicBool;
 use std::time::Duration;
@@ -1036,7 +1036,7 @@ async fn failing_units_fail_the_job_and_block_the_worker() {
 }
 
 #[tokio::test]
-/// Which token opens which endpoint is tested in `farm_observability`
+/// Which token opens which endpoint is tested in `observability`
 /// (`each_token_opens_only_its_own_endpoints`); here, the setups a
 /// coordinator refuses to start with.
 async fn coordinator_refuses_unsafe_token_setups() {
