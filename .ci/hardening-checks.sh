@@ -26,9 +26,10 @@ if ! "$VENV/bin/schemathesis" --version 2>/dev/null | grep -q "$SCHEMATHESIS_VER
 fi
 
 echo "== build portalfarm"
-# The test profile: the binary `cargo test` built (the dev profile would
-# compile the library once more).
-cargo build --locked --quiet --profile test --bin portalfarm
+# The binary `cargo test` builds for the integration tests: after the
+# README's test command, nothing to do. (`cargo build` would compile the
+# library again, without the dev-dependencies' features: two minutes.)
+cargo test --locked --quiet --no-run
 BIN="${CARGO_TARGET_DIR:-target}/debug/portalfarm"
 
 DATA=$(mktemp -d)
