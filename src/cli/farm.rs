@@ -62,6 +62,11 @@ pub struct CoordinatorOpts {
     /// Failures of one worker on one job that keep it off that job.
     #[arg(long, default_value_t = SchedConfig::default().max_worker_failures)]
     pub max_worker_failures: u32,
+    /// Most pixels the films of running jobs hold together (64 bytes a
+    /// pixel); a job starts when its film fits beside them, or when no job
+    /// holds one. Default: twice --max-pixels.
+    #[arg(long)]
+    pub max_film_pixels: Option<u64>,
     /// How long a worker's lease request waits for work, in milliseconds.
     #[arg(long, default_value_t = 20_000)]
     pub poll_wait_ms: u64,
@@ -103,6 +108,9 @@ impl CoordinatorOpts {
         c.sched.lease = Duration::from_millis(self.lease_ms.max(50));
         c.sched.max_unit_failures = self.max_unit_failures.max(1);
         c.sched.max_worker_failures = self.max_worker_failures.max(1);
+        c.sched.max_film_pixels = self
+            .max_film_pixels
+            .unwrap_or_else(|| self.max_pixels.saturating_mul(2));
         c.poll_wait = Duration::from_millis(self.poll_wait_ms.max(10));
         c.header_timeout = Duration::from_millis(self.header_timeout_ms.max(10));
         c.body_timeout = Duration::from_millis(self.body_timeout_ms.max(10));

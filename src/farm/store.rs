@@ -101,15 +101,13 @@ pub enum Op {
     },
 }
 
-/// A job as loaded at startup, with the units completed before the stop.
+/// A job as loaded at startup; its completed units are read one at a time
+/// with [`Store::for_each_unit`].
 #[derive(Debug)]
 pub struct LoadedJob {
     pub row: JobRow,
     /// Present for jobs that had not ended.
     pub scene_json: Option<Vec<u8>>,
-    /// Unit, its result, and the worker that sent it (absent in rows
-    /// written before workers were recorded).
-    pub units: Vec<(u32, Vec<u8>, Option<String>)>,
 }
 
 type Reply = oneshot::Sender<Result<(), String>>;
@@ -470,8 +468,8 @@ impl Store {
         })
     }
 
-    /// Everything needed to resume: all jobs, and for the unfinished ones
-    /// their scene and completed units.
+    /// Every job, and for the unfinished ones their scene: with
+    /// [`Store::for_each_unit`], everything needed to resume.
     pub fn load(&self) -> Result<Vec<LoadedJob>, StoreError> {
         self.with_read(|c| {
             let mut stmt = c.prepare(
@@ -502,32 +500,46 @@ impl Store {
             let mut out = Vec::with_capacity(rows.len());
             for row in rows {
                 let open = !matches!(row.state.as_str(), "completed" | "failed" | "canceled");
-                let (scene_json, units) = if open {
-                    let scene = c
-                        .query_row(
-                            "SELECT json FROM scenes WHERE hash = ?1",
-                            [&row.scene_hash],
-                            |r| r.get(0),
-                        )
-                        .optional()?;
-                    let mut us =
-                        c.prepare("SELECT unit, data, worker_id FROM units WHERE job_id = ?1")?;
-                    let units = us
-                        .query_map([&row.id], |r| {
-                            Ok((r.get::<_, i64>(0)? as u32, r.get(1)?, r.get(2)?))
-                        })?
-                        .collect::<Result<Vec<_>, _>>()?;
-                    (scene, units)
+                let scene_json = if open {
+                    c.query_row(
+                        "SELECT json FROM scenes WHERE hash = ?1",
+                        [&row.scene_hash],
+                        |r| r.get(0),
+                    )
+                    .optional()?
                 } else {
-                    (None, Vec::new())
+                    None
                 };
-                out.push(LoadedJob {
-                    row,
-                    scene_json,
-                    units,
-                });
+                out.push(LoadedJob { row, scene_json });
             }
             Ok(out)
+        })
+    }
+
+    /// Calls `f` with each stored unit of job `job_id`: the unit, its
+    /// result, and the worker that sent it (absent in rows written before
+    /// workers were recorded). One row at a time, borrowed from SQLite: a
+    /// job's units hold a result per tile and pass, many times its film
+    /// (10 GB for 4096 spp at 3840x2160), so a restart must not read them
+    /// all into memory first. Returns how many rows there were.
+    pub fn for_each_unit(
+        &self,
+        job_id: &str,
+        mut f: impl FnMut(u32, &[u8], Option<&str>),
+    ) -> Result<u64, StoreError> {
+        self.with_read(|c| {
+            let mut stmt =
+                c.prepare("SELECT unit, data, worker_id FROM units WHERE job_id = ?1")?;
+            let mut rows = stmt.query([job_id])?;
+            let mut n = 0;
+            while let Some(r) = rows.next()? {
+                let unit = r.get::<_, i64>(0)? as u32;
+                let data = r.get_ref(1)?.as_blob()?;
+                let worker = r.get_ref(2)?.as_str_or_null()?;
+                f(unit, data, worker);
+                n += 1;
+            }
+            Ok(n)
         })
     }
 }
@@ -769,8 +781,11 @@ mod tests {
             ])
             .await
             .expect("write");
-        let jobs = store.load().expect("load");
-        let mut units: Vec<_> = jobs[0].units.iter().map(|u| (u.0, u.2.clone())).collect();
+        let mut units = Vec::new();
+        let n = store
+            .for_each_unit("j", |u, _, w| units.push((u, w.map(str::to_string))))
+            .expect("units");
+        assert_eq!(n, 2);
         units.sort();
         assert_eq!(units, [(0, Some("w".to_string())), (1, None)]);
     }

@@ -136,7 +136,16 @@ pub struct Shared {
     /// least one band): each copies or decodes a film and encodes it, so N
     /// fetches of a large frame would hold N frames.
     pub image_pixels: tokio::sync::Semaphore,
+    /// Pixels of decoded results held at once ([`RESULT_PIXELS`]): a batch
+    /// decodes every tile it carries before any is merged (64 bytes a
+    /// pixel; a 64 MiB batch of dark tiles is 16 M pixels, 1 GiB), and so
+    /// would every upload at once.
+    pub result_pixels: tokio::sync::Semaphore,
 }
+
+/// Permits of [`Shared::result_pixels`]: the largest tile a unit may have
+/// (4096x4096), 1 GiB decoded.
+pub const RESULT_PIXELS: u32 = 1 << 24;
 
 pub type AppState = Arc<Shared>;
 
@@ -531,16 +540,15 @@ fn restore(store: &Store, sched: &mut Scheduler) -> Result<Vec<Finished>, StoreE
             finished.extend(sched.finish(&row.id, JobState::Failed, Some("scene lost".into())));
             continue;
         }
-        let restored = lj.units.len();
-        for (unit, data, worker) in &lj.units {
-            if let Err(e) = job.restore_unit(*unit, data) {
+        let restored = store.for_each_unit(&row.id, |unit, data, worker| {
+            if let Err(e) = job.restore_unit(unit, data) {
                 tracing::error!(job = %row.id, unit, error = %e, "stored unit unreadable; re-rendering it");
-                continue;
+                return;
             }
             if let Some(w) = worker {
                 job.credit(w, names.get(w));
             }
-        }
+        })?;
         if job.started_ms.is_some() && job.units_done > 0 {
             job.state = JobState::Running;
         }
@@ -623,6 +631,7 @@ pub async fn run_notify(
         submitting: key_locks::KeyLocks::default(),
         making_film: tokio::sync::Mutex::new(()),
         image_pixels,
+        result_pixels: tokio::sync::Semaphore::new(RESULT_PIXELS as usize),
         persisting: std::sync::atomic::AtomicUsize::new(0),
         persisted: tokio::sync::Notify::new(),
         store,

@@ -11,9 +11,9 @@ use tracing::Instrument;
 
 use super::ApiResult;
 use super::request::{PathId, json_body, json_sized, query_pairs, read_body};
-use crate::farm::coordinator::AppState;
 use crate::farm::coordinator::error::ApiError;
 use crate::farm::coordinator::scheduler::{MergeOutcome, ResultTarget, Scheduler, now_ms};
+use crate::farm::coordinator::{AppState, RESULT_PIXELS, Shared};
 use crate::farm::protocol::{
     BatchItemReply, BatchItemStatus, FailureReport, Lease, LeaseBatch, LeaseBatchRequest,
     LeaseRequest, MAX_BATCH, MAX_BATCH_BYTES, RESULT_BATCH_MEDIA_TYPE, RegisterWorker, Registered,
@@ -421,6 +421,7 @@ pub(super) async fn accept_result(
             return Err(e);
         }
     };
+    let _memory = result_permit(&s, rect.area() as u64).await?;
     let tile = match validate_result(&bytes, rect, samples.clone()) {
         Ok(t) => t,
         Err(why) => {
@@ -460,6 +461,17 @@ pub(super) async fn accept_result(
             reply(ResultStatus::Accepted)
         }
     }
+}
+
+/// Leave to decode results of `pixels` pixels: they wait while others'
+/// decoded tiles would pass [`RESULT_PIXELS`] (a batch larger than that
+/// waits for all of them).
+async fn result_permit(s: &Shared, pixels: u64) -> ApiResult<tokio::sync::SemaphorePermit<'_>> {
+    let want = pixels.min(u64::from(RESULT_PIXELS)) as u32;
+    s.result_pixels
+        .acquire_many(want)
+        .await
+        .map_err(|e| ApiError::Unavailable(e.to_string()))
 }
 
 /// The longest result body a unit may have.
@@ -575,6 +587,14 @@ pub async fn submit_results(
         )
     };
 
+    let pixels = targets
+        .iter()
+        .map(|t| match t {
+            ResultTarget::Open { rect, .. } => rect.area() as u64,
+            _ => 0,
+        })
+        .sum();
+    let _memory = result_permit(&s, pixels).await?;
     // Judge every item before anything changes, so a failed commit (503)
     // leaves nothing applied and the worker's retry is judged afresh.
     enum Verdict {

@@ -218,6 +218,20 @@ impl JobEntry {
         true
     }
 
+    /// Pixels of the job's frame: its film's size, at 64 bytes a pixel.
+    pub fn pixels(&self) -> u64 {
+        u64::from(self.settings.width) * u64::from(self.settings.height)
+    }
+
+    /// Whether the job holds a film, or will as soon as a leased unit's
+    /// result lands: it is running (a unit was leased), or it has one
+    /// (restored from stored units).
+    pub fn holds_film(&self) -> bool {
+        self.run
+            .as_ref()
+            .is_some_and(|r| self.state == JobState::Running || r.film.is_some())
+    }
+
     /// Notes that a unit of the job is being worked on at `now`: a queued
     /// job becomes running. Returns the start time when it did.
     pub(super) fn start(&mut self, now: Instant) -> Option<u64> {

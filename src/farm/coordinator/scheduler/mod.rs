@@ -71,6 +71,11 @@ pub struct SchedConfig {
     pub max_unit_failures: u32,
     /// Failures of one worker on one job that keep it off that job.
     pub max_worker_failures: u32,
+    /// Pixels of the films that running jobs may hold together (64 bytes
+    /// a pixel). A job that holds none yet starts only while its own fits
+    /// beside them, or when no job holds one: otherwise every job a
+    /// higher priority overtook would keep its film, without bound.
+    pub max_film_pixels: u64,
 }
 
 impl Default for SchedConfig {
@@ -79,6 +84,8 @@ impl Default for SchedConfig {
             lease: Duration::from_secs(30),
             max_unit_failures: 3,
             max_worker_failures: 2,
+            // Two frames of the largest size a job may have.
+            max_film_pixels: 2 * crate::render::Limits::default().max_pixels,
         }
     }
 }
@@ -313,11 +320,27 @@ impl Scheduler {
     /// The job `worker_id` should take its next unit from: highest
     /// priority first, then oldest, among those with open units that have
     /// not kept the worker off.
+    ///
+    /// A job that holds no film yet is passed over while its film would
+    /// not fit beside those of the jobs that do ([`SchedConfig::max_film_pixels`]):
+    /// it waits for one of them to end, whatever its priority.
     fn pick_job(&self, worker_id: &str, now: Instant) -> Option<String> {
+        let held: u64 = self
+            .jobs
+            .values()
+            .filter(|j| j.holds_film())
+            .map(JobEntry::pixels)
+            .sum();
+        let fits = |j: &JobEntry| {
+            j.holds_film()
+                || held == 0
+                || held.saturating_add(j.pixels()) <= self.cfg.max_film_pixels
+        };
         Some(
             self.jobs
                 .values()
                 .filter(|j| matches!(j.state, JobState::Queued | JobState::Running))
+                .filter(|j| fits(j))
                 .filter(|j| {
                     j.run.as_ref().is_some_and(|r| {
                         r.waiting() > 0
@@ -848,6 +871,9 @@ impl Scheduler {
         // Leases of the job are dead; results for them are discarded.
         self.leases.retain(|_, l| l.job_id != id);
         self.emit_state(id);
+        // Its film no longer counts against the budget: a job that waited
+        // for room may start.
+        self.work.notify_waiters();
         Some(fin)
     }
 
@@ -1132,6 +1158,52 @@ mod tests {
         assert_eq!(batch, want);
         assert_eq!(a.lease_many("w", 4, now).len(), 1, "one unit was left");
         assert!(a.lease("w", now).is_none());
+    }
+
+    /// The films of running jobs share a budget: a job that holds none
+    /// starts only while its own fits beside theirs, whatever its priority,
+    /// and once one of them ends (which wakes the long polls). Every job a
+    /// higher priority overtook kept its film, without bound.
+    #[test]
+    fn films_of_running_jobs_share_a_budget() {
+        use futures::FutureExt;
+        let t0 = Instant::now();
+        let mut s = Scheduler::new(
+            SchedConfig {
+                lease: Duration::from_secs(10),
+                // Two films of 8x4.
+                max_film_pixels: 64,
+                ..SchedConfig::default()
+            },
+            KEY,
+        );
+        let leased = |s: &mut Scheduler| s.lease("w", t0).map(|g| (g.job_id, g.unit));
+        // Each job: 8x4 pixels in two 4x4 tiles, one pass.
+        s.add_job(job(&s, "a", 0, 8, 4));
+        assert_eq!(leased(&mut s), Some(("a".into(), 0)));
+        s.add_job(job(&s, "b", 1, 8, 4));
+        assert_eq!(leased(&mut s), Some(("b".into(), 0)), "b overtakes a");
+        s.add_job(job(&s, "c", 2, 8, 4));
+        // c would be a third film: the running jobs go on instead.
+        assert_eq!(leased(&mut s), Some(("b".into(), 1)));
+        assert_eq!(leased(&mut s), Some(("a".into(), 1)));
+        assert_eq!(leased(&mut s), None, "c waits for room");
+        let work = s.work.clone();
+        let mut woken = std::pin::pin!(work.notified());
+        woken.as_mut().enable();
+        s.cancel("b").expect("b ends");
+        assert!(woken.now_or_never().is_some(), "the long polls are woken");
+        assert_eq!(leased(&mut s), Some(("c".into(), 0)));
+        // A film larger than the budget alone: it runs when no other is held.
+        let mut s = Scheduler::new(
+            SchedConfig {
+                max_film_pixels: 16,
+                ..SchedConfig::default()
+            },
+            KEY,
+        );
+        s.add_job(job(&s, "big", 0, 8, 4));
+        assert_eq!(leased(&mut s), Some(("big".into(), 0)));
     }
 
     /// A job's film (64 bytes a pixel) exists from its first merged unit
