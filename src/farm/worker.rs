@@ -47,9 +47,13 @@ const MAX_SCENE_REPLY: usize = 1 << 30;
 /// Most bytes of a lease request's answer: 256 leases of well under a KiB
 /// each, many times over.
 const MAX_LEASE_REPLY: usize = 16 << 20;
-/// A result upload's timeout before the time its bytes take (see
+/// A result batch's timeout before the time its bytes take (see
 /// [`time_for_body`]): the coordinator's default body deadline.
-const UPLOAD_BASE: Duration = Duration::from_secs(60);
+const BATCH_UPLOAD_BASE: Duration = Duration::from_secs(60);
+/// A single large result's: more, for a coordinator with a longer
+/// `--body-timeout-ms` and for the work after the body (a decoding permit,
+/// the durable write, a job's final film).
+const UPLOAD_BASE: Duration = Duration::from_secs(300);
 
 #[derive(Debug, Clone)]
 pub struct WorkerConfig {
@@ -284,9 +288,7 @@ fn final_refusal(status: StatusCode) -> bool {
 struct Done {
     lease: Lease,
     body: Vec<u8>,
-    /// Past this the unit has surely been handed to someone else.
-    give_up: tokio::time::Instant,
-    _alive: KeepAlive,
+    alive: KeepAlive,
 }
 
 /// Heartbeats a finished unit's lease while its result waits: queued
@@ -295,25 +297,47 @@ struct Done {
 /// the unit and this worker for work that is done, and hand it to someone
 /// else to render again. Ends when dropped (the result delivered or given
 /// up) or when the coordinator says the lease is over.
-struct KeepAlive(tokio::task::JoinHandle<()>);
+struct KeepAlive {
+    task: tokio::task::JoinHandle<()>,
+    /// When to give the result up: four leases and 30 s after the lease
+    /// was last extended (by then the unit has surely been handed to
+    /// someone else), or now once the coordinator said it is over.
+    give_up: Arc<Mutex<tokio::time::Instant>>,
+}
 
 impl Drop for KeepAlive {
     fn drop(&mut self) {
-        self.0.abort();
+        self.task.abort();
     }
 }
 
 impl KeepAlive {
-    fn start(w: &Arc<Inner>, lease_id: String, mut pace: Pace) -> KeepAlive {
-        let w = w.clone();
-        KeepAlive(tokio::spawn(async move {
+    fn start(w: &Arc<Inner>, lease: &Lease, mut pace: Pace) -> KeepAlive {
+        let grace = |lease_ms: u64| {
+            Duration::from_millis(lease_ms.saturating_mul(4)) + Duration::from_secs(30)
+        };
+        let give_up = Arc::new(Mutex::new(
+            tokio::time::Instant::now() + grace(lease.lease_ms),
+        ));
+        let (w, lease_id, until) = (w.clone(), lease.lease_id.clone(), give_up.clone());
+        let set = move |t| *until.lock().unwrap_or_else(|p| p.into_inner()) = t;
+        let task = tokio::spawn(async move {
             loop {
                 pace.tick.tick().await;
-                if pace.beat(&w, &lease_id).await.is_some() {
-                    return;
+                match pace.beat(&w, &lease_id).await {
+                    Beat::Stop(_) => return set(tokio::time::Instant::now()),
+                    Beat::Extended(ms) => {
+                        set(tokio::time::Instant::now() + grace(ms.unwrap_or(pace.lease_ms)));
+                    }
+                    Beat::Unheard => {}
                 }
             }
-        }))
+        });
+        KeepAlive { task, give_up }
+    }
+
+    fn give_up(&self) -> tokio::time::Instant {
+        *self.give_up.lock().unwrap_or_else(|p| p.into_inner())
     }
 }
 
@@ -436,7 +460,7 @@ async fn pump(w: Arc<Inner>) -> Result<(), WorkerError> {
                 // lease requests learn of an unknown id.)
                 Err(SendError::Retry | SendError::UnknownWorker) => {
                     let now = tokio::time::Instant::now();
-                    pending.retain(|d| d.give_up > now);
+                    pending.retain(|d| d.alive.give_up() > now);
                     // Stopping: the units' leases lapse and others redo them.
                     let mut napping = stop.clone();
                     let stopped_now = stopping || {
@@ -616,7 +640,7 @@ async fn send_results(
     );
     let path = format!("/v1/worker/results?{}&lease={want}", sender(w));
     let r = authed(w.http.post(url(&w.cfg.coordinator, &path)), &w.cfg.token)
-        .timeout(time_for_body(UPLOAD_BASE, body.len() as u64))
+        .timeout(time_for_body(BATCH_UPLOAD_BASE, body.len() as u64))
         .header(reqwest::header::CONTENT_TYPE, RESULT_BATCH_MEDIA_TYPE)
         .body(body)
         .send()
@@ -630,7 +654,11 @@ async fn send_results(
             return Ok(Vec::new());
         }
     };
-    let reply = r.json::<ResultBatchReply>().await.map_err(|e| {
+    let reply = match read_limited(r, MAX_LEASE_REPLY).await {
+        Ok(b) => serde_json::from_slice::<ResultBatchReply>(&b).map_err(|e| e.to_string()),
+        Err(e) => Err(e.to_string()),
+    };
+    let reply = reply.map_err(|e| {
         // Cut on the way back: the results are durable or not; a
         // resend is judged afresh (a duplicate at worst).
         tracing::debug!(error = %e, "result answer lost; resending");
@@ -732,6 +760,8 @@ async fn send_one_result(w: &Inner, pending: &mut Vec<Done>) -> Result<(), SendE
 struct Pace {
     every: Duration,
     tick: tokio::time::Interval,
+    /// The lease's duration, as the coordinator last said.
+    lease_ms: u64,
 }
 
 impl Pace {
@@ -740,6 +770,7 @@ impl Pace {
         Pace {
             every,
             tick: tokio::time::interval_at(tokio::time::Instant::now() + every, every),
+            lease_ms,
         }
     }
 
@@ -747,17 +778,16 @@ impl Pace {
         Duration::from_millis(w.reg().heartbeat_ms.min(lease_ms / 3).max(10))
     }
 
-    /// Sends one heartbeat and follows the lease time it answers; why to
-    /// stop, if the coordinator says so.
-    async fn beat(&mut self, w: &Inner, lease_id: &str) -> Option<String> {
-        match heartbeat(w, lease_id).await {
-            Beat::Stop(why) => Some(why),
-            Beat::Extended(Some(lease_ms)) if Pace::interval(w, lease_ms) != self.every => {
+    /// Sends one heartbeat and follows the lease time it answers.
+    async fn beat(&mut self, w: &Inner, lease_id: &str) -> Beat {
+        let beat = heartbeat(w, lease_id).await;
+        if let Beat::Extended(Some(lease_ms)) = beat {
+            if Pace::interval(w, lease_ms) != self.every {
                 *self = Pace::new(w, lease_ms);
-                None
             }
-            Beat::Extended(_) | Beat::Unheard => None,
+            self.lease_ms = lease_ms;
         }
+        beat
     }
 }
 
@@ -782,7 +812,7 @@ async fn work(w: &Arc<Inner>, lease: Lease) -> Option<Done> {
                 biased;
                 s = &mut fetch => break s,
                 _ = pace.tick.tick() => {
-                    if let Some(why) = pace.beat(w, &lease.lease_id).await {
+                    if let Beat::Stop(why) = pace.beat(w, &lease.lease_id).await {
                         tracing::info!(job = %lease.job_id, unit = lease.unit, %why, "unit dropped");
                         return None;
                     }
@@ -852,7 +882,7 @@ async fn work(w: &Arc<Inner>, lease: Lease) -> Option<Done> {
             biased;
             r = &mut done_rx => break Ok(r),
             _ = pace.tick.tick() => {
-                if let Some(why) = pace.beat(w, &lease.lease_id).await {
+                if let Beat::Stop(why) = pace.beat(w, &lease.lease_id).await {
                     tracing::info!(job = %lease.job_id, unit = lease.unit, %why, "unit dropped");
                     break Err(Abandon::Cancelled);
                 }
@@ -887,14 +917,10 @@ async fn work(w: &Arc<Inner>, lease: Lease) -> Option<Done> {
             return None;
         }
     };
-    let give_up = tokio::time::Instant::now()
-        + Duration::from_millis(lease.lease_ms.saturating_mul(4))
-        + Duration::from_secs(30);
     Some(Done {
         body: tile.encode(),
-        _alive: KeepAlive::start(w, lease.lease_id.clone(), pace),
+        alive: KeepAlive::start(w, &lease, pace),
         lease,
-        give_up,
     })
 }
 
@@ -934,7 +960,12 @@ async fn heartbeat(w: &Inner, lease_id: &str) -> Beat {
             Ok(h) => Beat::Extended(h.lease_ms),
             Err(_) => Beat::Unheard,
         },
-        Ok(r) if r.status() == StatusCode::NOT_FOUND => Beat::Stop("lease unknown".into()),
+        // The coordinator's own word, not a proxy's 404 (which says
+        // nothing about the lease: stopping on it would let the lease lapse).
+        Ok(r) if r.status() == StatusCode::NOT_FOUND => match r.json::<ErrorBody>().await {
+            Ok(b) if b.error == "unknown_lease" => Beat::Stop("lease unknown".into()),
+            _ => Beat::Unheard,
+        },
         _ => Beat::Unheard,
     }
 }
@@ -1107,15 +1138,18 @@ async fn read_limited(mut r: reqwest::Response, limit: usize) -> Result<Vec<u8>,
 }
 
 /// Why this worker cannot render a lease, if it cannot: its settings past
-/// the renderer's limits (any frame size: that limit is the
+/// the renderer's limits (any frame size and spp: those limits are the
 /// coordinator's), its rectangle not within one tile of the frame, or its
 /// samples not a range of the pixel's. A coordinator's bug or a forged
 /// reply must not have the worker allocate a tile of terabytes (a failed
 /// allocation aborts the process) or draw samples the sampler does not
 /// have.
 fn lease_problem(l: &Lease) -> Option<String> {
+    // Frame size and spp are the coordinator's to limit (--max-pixels,
+    // --max-spp); the rest is fixed by the renderer.
     let limits = Limits {
         max_pixels: u64::MAX,
+        max_spp: u32::MAX,
         ..Limits::default()
     };
     if let Err(e) = l.settings.validate(&limits) {

@@ -283,13 +283,14 @@ async fn stalled_or_dripping_body_gets_408_while_others_are_served() {
 
 /// A body is given a second per MiB it declares past the base deadline, so
 /// a large upload on a slow link arrives (a result of a big tile; here a
-/// scene of 1 MB sent over 0.6 s against a 300 ms deadline). It got 408,
-/// and a worker's result, sent again, got 408 again.
+/// scene of 3 MB sent over 0.6 s against a 300 ms deadline, which the
+/// size stretches to 3.3 s). It got 408, and a worker's result, sent
+/// again, got 408 again.
 #[tokio::test]
 async fn a_large_body_has_time_for_its_size() {
     let timeout = Duration::from_millis(300);
     let s = Server::start(|c| c.body_timeout = timeout).await;
-    let padding = format!("# {}\n", "x".repeat(1021)).repeat(1000);
+    let padding = format!("# {}\n", "x".repeat(1021)).repeat(3000);
     let job = serde_json::json!({"scene": format!("{SCENE}{padding}"), "settings": small()});
     let body = job.to_string().into_bytes();
     let mut st = TcpStream::connect(s.addr).await.expect("connect");

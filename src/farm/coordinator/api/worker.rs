@@ -421,7 +421,7 @@ pub(super) async fn accept_result(
             return Err(e);
         }
     };
-    let _memory = result_permit(&s, rect.area() as u64).await?;
+    let memory = result_permit(&s, rect.area() as u64).await?;
     let tile = match validate_result(&bytes, rect, samples.clone()) {
         Ok(t) => t,
         Err(why) => {
@@ -448,6 +448,10 @@ pub(super) async fn accept_result(
         sc.merge_from(&id, &job_id, unit, &tile, worker_id.as_deref())
     });
     tracing::debug!(rays = tile.rays, outcome = ?std::mem::discriminant(&outcome), "unit result stored");
+    // Merged: the decoded tile's memory is free for others (the job's end
+    // below may write a whole film).
+    drop(tile);
+    drop(memory);
     match outcome {
         MergeOutcome::Duplicate => reply(ResultStatus::Duplicate),
         MergeOutcome::Discarded => reply(ResultStatus::Discarded),
@@ -594,7 +598,7 @@ pub async fn submit_results(
             _ => 0,
         })
         .sum();
-    let _memory = result_permit(&s, pixels).await?;
+    let memory = result_permit(&s, pixels).await?;
     // Judge every item before anything changes, so a failed commit (503)
     // leaves nothing applied and the worker's retry is judged afresh.
     enum Verdict {
@@ -693,6 +697,9 @@ pub async fn submit_results(
             })
             .collect()
     });
+    // Merged: the decoded tiles are gone, and so is the need for their
+    // memory while job ends are written and the next leases chosen.
+    drop(memory);
     tracing::debug!(results = results.len(), "result batch stored");
     // The results are durable, which is what the reply tells; a job end
     // whose write fails is logged and retried (`persist_finished`), and

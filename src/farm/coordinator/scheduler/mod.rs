@@ -321,26 +321,34 @@ impl Scheduler {
     /// priority first, then oldest, among those with open units that have
     /// not kept the worker off.
     ///
-    /// A job that holds no film yet is passed over while its film would
-    /// not fit beside those of the jobs that do ([`SchedConfig::max_film_pixels`]):
-    /// it waits for one of them to end, whatever its priority.
+    /// Jobs that hold no film yet start in that order too, each only once
+    /// its film fits beside those of the jobs that do
+    /// ([`SchedConfig::max_film_pixels`]): while the first of them does not
+    /// fit, none starts (a smaller one behind it would keep the budget
+    /// full, and it would never start), and the running jobs go on.
     fn pick_job(&self, worker_id: &str, now: Instant) -> Option<String> {
+        let live = |j: &&JobEntry| matches!(j.state, JobState::Queued | JobState::Running);
+        let rank = |j: &&JobEntry| (Reverse(j.priority), j.seq);
         let held: u64 = self
             .jobs
             .values()
             .filter(|j| j.holds_film())
             .map(JobEntry::pixels)
             .sum();
-        let fits = |j: &JobEntry| {
-            j.holds_film()
-                || held == 0
-                || held.saturating_add(j.pixels()) <= self.cfg.max_film_pixels
-        };
+        let next_to_start = self
+            .jobs
+            .values()
+            .filter(live)
+            .filter(|j| !j.holds_film() && j.run.as_ref().is_some_and(|r| r.waiting() > 0))
+            .min_by_key(rank);
+        let may_start = next_to_start.is_none_or(|j| {
+            held == 0 || held.saturating_add(j.pixels()) <= self.cfg.max_film_pixels
+        });
         Some(
             self.jobs
                 .values()
-                .filter(|j| matches!(j.state, JobState::Queued | JobState::Running))
-                .filter(|j| fits(j))
+                .filter(live)
+                .filter(|j| j.holds_film() || may_start)
                 .filter(|j| {
                     j.run.as_ref().is_some_and(|r| {
                         r.waiting() > 0
@@ -348,7 +356,7 @@ impl Scheduler {
                                 || !self.another_may_take(r, worker_id, now))
                     })
                 })
-                .min_by_key(|j| (Reverse(j.priority), j.seq))?
+                .min_by_key(rank)?
                 .id
                 .clone(),
         )
@@ -1194,6 +1202,15 @@ mod tests {
         s.cancel("b").expect("b ends");
         assert!(woken.now_or_never().is_some(), "the long polls are woken");
         assert_eq!(leased(&mut s), Some(("c".into(), 0)));
+        // In order: with a's film (32) held, e (64) does not fit, and d
+        // (16), behind it, would, but waits: started, it would keep e out
+        // for as long as small jobs keep coming.
+        s.cancel("c").expect("c ends");
+        s.add_job(job(&s, "e", 5, 8, 8));
+        s.add_job(job(&s, "d", 0, 4, 4));
+        assert_eq!(leased(&mut s), None, "d waits behind e");
+        s.cancel("a").expect("a ends");
+        assert_eq!(leased(&mut s), Some(("e".into(), 0)));
         // A film larger than the budget alone: it runs when no other is held.
         let mut s = Scheduler::new(
             SchedConfig {
