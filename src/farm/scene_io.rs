@@ -15,10 +15,9 @@ pub struct SceneProblem {
 /// accepted too when the text is a JSON object). External files (`mtllib`)
 /// are refused: a scene received over the network must be self-contained.
 pub fn parse_scene(text: &str) -> Result<SceneDesc, SceneProblem> {
-    // A byte order mark (some editors write one) is skipped by both
-    // parsers, so it must not hide the JSON's brace either.
-    let start = text.strip_prefix('\u{feff}').unwrap_or(text).trim_start();
-    let r = if start.starts_with('{') {
+    // Both parsers skip a byte order mark, so it must not hide the JSON's
+    // brace either.
+    let r = if parse::strip_bom(text).trim_start().starts_with('{') {
         parse::parse_json(text)
     } else {
         parse::parse_str(text, None)

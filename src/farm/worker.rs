@@ -326,9 +326,8 @@ impl KeepAlive {
                 pace.tick.tick().await;
                 match pace.beat(&w, &lease_id).await {
                     Beat::Stop(_) => return set(tokio::time::Instant::now()),
-                    Beat::Extended(ms) => {
-                        set(tokio::time::Instant::now() + grace(ms.unwrap_or(pace.lease_ms)));
-                    }
+                    // (`beat` has followed a new lease time already.)
+                    Beat::Extended(_) => set(tokio::time::Instant::now() + grace(pace.lease_ms)),
                     Beat::Unheard => {}
                 }
             }
@@ -578,11 +577,7 @@ async fn lease_batch(w: &Inner, max: usize) -> Result<Option<Vec<Lease>>, SendEr
     .await;
     match r {
         Ok(r) if r.status() == StatusCode::OK => {
-            let batch = match read_limited(r, MAX_LEASE_REPLY).await {
-                Ok(b) => serde_json::from_slice::<LeaseBatch>(&b).map_err(|e| e.to_string()),
-                Err(e) => Err(e.to_string()),
-            };
-            match batch {
+            match read_json::<LeaseBatch>(r, MAX_LEASE_REPLY).await {
                 Ok(b) => Ok(Some(b.leases)),
                 Err(e) => {
                     tracing::warn!(error = %e, "unreadable leases");
@@ -592,13 +587,14 @@ async fn lease_batch(w: &Inner, max: usize) -> Result<Option<Vec<Lease>>, SendEr
         }
         Ok(r) if r.status() == StatusCode::NO_CONTENT => Ok(None),
         Ok(r) if r.status() == StatusCode::UNAUTHORIZED => Err(SendError::Unauthorized),
-        Ok(r) if r.status() == StatusCode::NOT_FOUND => match r.json::<ErrorBody>().await {
-            Ok(b) if b.error == "unknown_worker" => Err(SendError::UnknownWorker),
-            _ => {
+        Ok(r) if r.status() == StatusCode::NOT_FOUND => {
+            if answers(r, "unknown_worker").await {
+                Err(SendError::UnknownWorker)
+            } else {
                 tracing::warn!("lease request answered 404; retrying");
                 Err(SendError::Retry)
             }
-        },
+        }
         Ok(r) => {
             tracing::warn!(status = %r.status(), "lease request refused");
             Err(SendError::Retry)
@@ -654,16 +650,14 @@ async fn send_results(
             return Ok(Vec::new());
         }
     };
-    let reply = match read_limited(r, MAX_LEASE_REPLY).await {
-        Ok(b) => serde_json::from_slice::<ResultBatchReply>(&b).map_err(|e| e.to_string()),
-        Err(e) => Err(e.to_string()),
-    };
-    let reply = reply.map_err(|e| {
-        // Cut on the way back: the results are durable or not; a
-        // resend is judged afresh (a duplicate at worst).
-        tracing::debug!(error = %e, "result answer lost; resending");
-        SendError::Retry
-    })?;
+    let reply = read_json::<ResultBatchReply>(r, MAX_LEASE_REPLY)
+        .await
+        .map_err(|e| {
+            // Cut on the way back: the results are durable or not; a
+            // resend is judged afresh (a duplicate at worst).
+            tracing::debug!(error = %e, "result answer lost; resending");
+            SendError::Retry
+        })?;
     for item in &reply.results {
         match item.status {
             BatchItemStatus::Rejected | BatchItemStatus::UnknownLease => tracing::warn!(
@@ -700,10 +694,7 @@ async fn refused(r: Result<reqwest::Response, reqwest::Error>) -> Result<StatusC
     let judged = match status {
         StatusCode::UNAUTHORIZED => return Err(SendError::Unauthorized),
         StatusCode::REQUEST_TIMEOUT | StatusCode::TOO_MANY_REQUESTS => false,
-        StatusCode::NOT_FOUND => matches!(
-            r.json::<ErrorBody>().await,
-            Ok(b) if b.error == "unknown_lease"
-        ),
+        StatusCode::NOT_FOUND => answers(r, "unknown_lease").await,
         s => s.is_client_error(),
     };
     if judged {
@@ -962,10 +953,13 @@ async fn heartbeat(w: &Inner, lease_id: &str) -> Beat {
         },
         // The coordinator's own word, not a proxy's 404 (which says
         // nothing about the lease: stopping on it would let the lease lapse).
-        Ok(r) if r.status() == StatusCode::NOT_FOUND => match r.json::<ErrorBody>().await {
-            Ok(b) if b.error == "unknown_lease" => Beat::Stop("lease unknown".into()),
-            _ => Beat::Unheard,
-        },
+        Ok(r) if r.status() == StatusCode::NOT_FOUND => {
+            if answers(r, "unknown_lease").await {
+                Beat::Stop("lease unknown".into())
+            } else {
+                Beat::Unheard
+            }
+        }
         _ => Beat::Unheard,
     }
 }
@@ -1137,6 +1131,21 @@ async fn read_limited(mut r: reqwest::Response, limit: usize) -> Result<Vec<u8>,
     Ok(body)
 }
 
+/// A JSON reply of at most `limit` bytes.
+async fn read_json<T: serde::de::DeserializeOwned>(
+    r: reqwest::Response,
+    limit: usize,
+) -> Result<T, String> {
+    let body = read_limited(r, limit).await.map_err(|e| e.to_string())?;
+    serde_json::from_slice(&body).map_err(|e| e.to_string())
+}
+
+/// Whether an error answer is the coordinator's, with this `code` (a
+/// proxy's 404 has another body, or none).
+async fn answers(r: reqwest::Response, code: &str) -> bool {
+    matches!(r.json::<ErrorBody>().await, Ok(b) if b.error == code)
+}
+
 /// Why this worker cannot render a lease, if it cannot: its settings past
 /// the renderer's limits (any frame size and spp: those limits are the
 /// coordinator's), its rectangle not within one tile of the frame, or its
@@ -1156,7 +1165,7 @@ fn lease_problem(l: &Lease) -> Option<String> {
         return Some(format!("settings: {e}"));
     }
     let (s, r) = (&l.settings, l.rect);
-    if r.x0 >= r.x1 || r.y0 >= r.y1 || r.x1 > s.width || r.y1 > s.height {
+    if !r.in_frame(s.width, s.height) {
         return Some(format!(
             "rectangle {r} not within the {}x{} frame",
             s.width, s.height

@@ -40,6 +40,10 @@ impl Rect {
     pub fn area(&self) -> usize {
         self.width() as usize * self.height() as usize
     }
+    /// Whether the rectangle is non-empty and inside a `w x h` frame.
+    pub fn in_frame(&self, w: u32, h: u32) -> bool {
+        self.x0 < self.x1 && self.y0 < self.y1 && self.x1 <= w && self.y1 <= h
+    }
     /// Splits a `width x height` frame into tiles of `tile` pixels, row-major.
     pub fn tiles(width: u32, height: u32, tile: u32) -> Vec<Rect> {
         let tile = tile.max(1);

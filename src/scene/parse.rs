@@ -203,7 +203,7 @@ fn json_validation_error(e: &ValidationError) -> SceneError {
 
 /// The text without a leading UTF-8 byte order mark (some editors write
 /// one), which would otherwise be part of the first keyword.
-fn strip_bom(text: &str) -> &str {
+pub fn strip_bom(text: &str) -> &str {
     text.strip_prefix('\u{feff}').unwrap_or(text)
 }
 

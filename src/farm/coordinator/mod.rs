@@ -159,11 +159,6 @@ pub fn image_budget(cfg: &CoordinatorConfig) -> usize {
         .clamp(u64::from(BAND_PIXELS), u64::from(u32::MAX)) as usize
 }
 
-/// Whether `r` is non-empty and inside a `w x h` frame.
-pub fn in_frame(r: Rect, w: u32, h: u32) -> bool {
-    r.x0 < r.x1 && r.y0 < r.y1 && r.x1 <= w && r.y1 <= h
-}
-
 /// Copies `band` of `from` (frame coordinates) into `out`, which holds
 /// `rect` of the frame; `band` lies inside both.
 fn copy_rect(from: &Film, band: Rect, rect: Rect, out: &mut Film) {
@@ -410,7 +405,7 @@ impl Shared {
         };
         // Refuse a bad rectangle before reading the stored film.
         if let Some(r) = rect
-            && !in_frame(r, w, h)
+            && !r.in_frame(w, h)
         {
             return Err(outside());
         }

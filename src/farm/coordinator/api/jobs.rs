@@ -17,7 +17,7 @@ use super::ApiResult;
 use super::request::{PathId, job_body_limit, parse_json, query_pairs, read_body, require_json};
 use crate::farm::coordinator::error::ApiError;
 use crate::farm::coordinator::scheduler::{JobEntry, NewJob, new_id, now_ms};
-use crate::farm::coordinator::{AppState, BAND_PIXELS, Shared, image_budget, in_frame};
+use crate::farm::coordinator::{AppState, BAND_PIXELS, Shared, image_budget};
 use crate::farm::protocol::{
     BundledScene, IDEMPOTENCY_HEADER, Job, JobEvent, JobList, JobState, SceneList, SubmitJob,
 };
@@ -428,7 +428,7 @@ fn pixels_held(w: u32, h: u32, rect: Option<Rect>, stored: bool) -> Option<u64> 
     let whole = Rect::new(0, 0, w, h);
     let r = rect.unwrap_or(whole);
     let held = if stored { whole } else { r };
-    in_frame(r, w, h).then(|| held.area() as u64)
+    r.in_frame(w, h).then(|| held.area() as u64)
 }
 
 /// The scenes bundled with the server (`scenes/*.obj`), by name.
