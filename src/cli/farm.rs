@@ -94,6 +94,11 @@ pub struct CoordinatorOpts {
     /// crash too; an fsync per group commit).
     #[arg(long, env = "PORTALFARM_DURABILITY", value_enum, default_value_t = Durability::Process)]
     pub durability: Durability,
+    /// A running job's stored results fold into one partial film once they
+    /// pass this many bytes (or its film's 64 bytes a pixel, if more): the
+    /// most disk its results take beyond that film.
+    #[arg(long, default_value_t = coordinator::DEFAULT_FOLD_BYTES)]
+    pub fold_bytes: u64,
 }
 
 impl CoordinatorOpts {
@@ -116,6 +121,7 @@ impl CoordinatorOpts {
         c.body_timeout = Duration::from_millis(self.body_timeout_ms.max(10));
         c.events_max = Duration::from_secs(self.events_max_secs.max(1));
         c.durability = self.durability;
+        c.fold_bytes = self.fold_bytes;
         c.tls = match (&self.tls_cert, &self.tls_key) {
             (Some(cert), Some(key)) => Some(TlsFiles {
                 cert: cert.clone(),

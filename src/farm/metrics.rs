@@ -95,6 +95,8 @@ pub struct Metrics {
     pub rays: AtomicU64,
     /// Accumulation films made (one per started job, 64 bytes a pixel).
     pub films_made: AtomicU64,
+    /// Stored unit results folded into their job's partial film.
+    pub units_folded: AtomicU64,
     /// From a lease request's arrival to its grant (includes waiting for
     /// work); granted requests only.
     pub lease_latency: Histogram,
@@ -112,6 +114,7 @@ impl Default for Metrics {
             samples: AtomicU64::new(0),
             rays: AtomicU64::new(0),
             films_made: AtomicU64::new(0),
+            units_folded: AtomicU64::new(0),
             lease_latency: Histogram::new(FAST_BUCKETS),
             unit_seconds: Histogram::new(SLOW_BUCKETS),
         }
@@ -225,6 +228,12 @@ impl Metrics {
             "portalfarm_films_made_total",
             "Accumulation films made for started jobs (64 bytes a pixel; one per job).",
             get(&self.films_made),
+        );
+        counter(
+            &mut out,
+            "portalfarm_units_folded_total",
+            "Stored unit results folded into their running job's partial film (and deleted).",
+            get(&self.units_folded),
         );
         self.lease_latency.write(
             &mut out,

@@ -10,8 +10,9 @@
 //!   handlers, one module per caller (jobs, worker, status), with their
 //!   [`coordinator::ApiError`] ([`coordinator::api`]), the in-memory
 //!   scheduler of jobs, units, leases and workers
-//!   ([`coordinator::scheduler`]), and the OpenAPI document
-//!   ([`coordinator::openapi`]).
+//!   ([`coordinator::scheduler`]), the folding of a running job's stored
+//!   units into its partial film ([`coordinator::fold`]), and the OpenAPI
+//!   document ([`coordinator::openapi`]).
 //! - [`store`]: durable jobs and completed units in SQLite, written in
 //!   group-committed batches by one writer thread.
 //! - [`worker`]: the pull loop: lease, fetch and cache the scene, render,

@@ -1,16 +1,19 @@
 //! The coordinator's durable state in embedded SQLite (`<data>/farm.sqlite3`).
 //!
 //! What is stored: accepted jobs, their scenes, each completed unit's encoded
-//! [`crate::render::TileBuffer`] while the job runs, and the final film once
-//! it ends (the unit rows are then dropped). Scheduling state (leases,
-//! queues, workers) is memory only: it is rebuilt from this on restart.
+//! [`crate::render::TileBuffer`] while the job runs, now and then folded
+//! into the job's partial film (`partials`, see
+//! [`crate::farm::coordinator::fold`]), and the final film once it ends
+//! (the unit rows and the partial are then dropped). Scheduling state
+//! (leases, queues, workers) is memory only: it is rebuilt from this on
+//! restart.
 //!
 //! All writes go through one writer thread that gathers whatever batches are
 //! waiting into one transaction (group commit): callers await the commit, so
 //! an acknowledgement always follows durability, while the writing itself
 //! stays off the async runtime and off the scheduler lock.
 
-use std::path::Path;
+use std::path::{Path, PathBuf};
 use std::sync::{Arc, Mutex, mpsc};
 use std::thread::JoinHandle;
 
@@ -90,6 +93,14 @@ pub enum Op {
         slots: u32,
         registered_ms: u64,
     },
+    /// Job `job_id`'s unit rows `consumed` were folded into `partial`,
+    /// which replaces the job's partial and those rows (nothing, once the
+    /// job has ended).
+    Fold {
+        job_id: String,
+        partial: StoredPartial,
+        consumed: Vec<u32>,
+    },
     /// The job ended: its state, and its film replacing its unit rows.
     Finish {
         id: String,
@@ -110,6 +121,18 @@ pub struct LoadedJob {
     pub scene_json: Option<Vec<u8>>,
 }
 
+/// A running job's partial film as stored: the sums of the units it
+/// covers (a whole-frame `TileBuffer` encoding), which units those are (a
+/// bit per unit, unit `u` at bit `u % 8` of byte `u / 8`), and what the
+/// job's view needs of them (JSON). Made and read by
+/// [`crate::farm::coordinator::fold`].
+#[derive(Debug, Clone, PartialEq)]
+pub struct StoredPartial {
+    pub film: Vec<u8>,
+    pub done: Vec<u8>,
+    pub summary: String,
+}
+
 type Reply = oneshot::Sender<Result<(), String>>;
 type Batch = (Vec<Op>, Reply);
 
@@ -121,6 +144,9 @@ pub struct Store {
     /// Dropping the sender stops the checkpointer.
     checkpointer: Mutex<Option<(mpsc::Sender<()>, JoinHandle<()>)>>,
     read: Mutex<Connection>,
+    /// The database file and how it was opened, for [`Store::read_apart`].
+    path: PathBuf,
+    durability: Durability,
     lease_key: LeaseKey,
     /// An exclusive advisory lock on `farm.lock`, held until [`Store::close`]
     /// (the OS releases it when the process dies, even by SIGKILL).
@@ -159,6 +185,12 @@ CREATE TABLE IF NOT EXISTS units(
   PRIMARY KEY(job_id, unit)
 );
 CREATE TABLE IF NOT EXISTS films(job_id TEXT PRIMARY KEY, data BLOB NOT NULL);
+CREATE TABLE IF NOT EXISTS partials(
+  job_id TEXT PRIMARY KEY,
+  film BLOB NOT NULL,
+  done BLOB NOT NULL,
+  summary TEXT NOT NULL
+);
 CREATE TABLE IF NOT EXISTS meta(key TEXT PRIMARY KEY, value BLOB NOT NULL);
 CREATE TABLE IF NOT EXISTS workers(
   id TEXT PRIMARY KEY,
@@ -216,6 +248,12 @@ fn adopt_renderer(c: &mut Connection, renderer: &str) -> Result<(), StoreError> 
            (SELECT id FROM jobs WHERE state NOT IN ('completed', 'failed', 'canceled'))",
         [],
     )?;
+    // Folded units are completed units too.
+    tx.execute(
+        "DELETE FROM partials WHERE job_id IN
+           (SELECT id FROM jobs WHERE state NOT IN ('completed', 'failed', 'canceled'))",
+        [],
+    )?;
     tx.execute("DELETE FROM meta WHERE key = 'lease_key'", [])?;
     // Their ids were made under the key that goes.
     tx.execute("DELETE FROM workers", [])?;
@@ -239,6 +277,24 @@ fn adopt_renderer(c: &mut Connection, renderer: &str) -> Result<(), StoreError> 
             "the data folder names no renderer: completed units of unfinished \
              jobs will be rendered again"
         );
+    }
+    Ok(())
+}
+
+/// WAL pages past which a checkpoint also truncates the WAL (64 MiB).
+const WAL_LIMIT_BYTES: i64 = 64 << 20;
+
+/// Copies the WAL into the database without waiting for anyone. A WAL is
+/// reused from its start only once a checkpoint has copied all of it, and
+/// while results keep coming some frames are always newer than the last
+/// checkpoint: a 1024x1024 job at 64 passes grew it to 1.3 GB. So once it
+/// passes [`WAL_LIMIT_BYTES`], a `TRUNCATE` checkpoint waits for the
+/// readers and holds the writer (for the frames the passive ones left)
+/// and empties it.
+fn checkpoint(c: &Connection, page: i64, limit: i64) -> Result<(), rusqlite::Error> {
+    let frames: i64 = c.query_row("PRAGMA wal_checkpoint(PASSIVE)", [], |r| r.get(1))?;
+    if frames.saturating_mul(page) > limit {
+        c.query_row("PRAGMA wal_checkpoint(TRUNCATE)", [], |_| Ok(()))?;
     }
     Ok(())
 }
@@ -348,6 +404,7 @@ impl Store {
         // a thread of its own does it, passively, beside the writer.
         wconn.pragma_update(None, "wal_autocheckpoint", 0)?;
         let cconn = open_conn(&path, durability)?;
+        let page: i64 = cconn.query_row("PRAGMA page_size", [], |r| r.get(0))?;
         let (ctx, crx) = mpsc::channel::<()>();
         let checkpointer = std::thread::Builder::new()
             .name("farm-checkpoint".into())
@@ -355,8 +412,7 @@ impl Store {
                 while let Err(mpsc::RecvTimeoutError::Timeout) =
                     crx.recv_timeout(std::time::Duration::from_millis(250))
                 {
-                    let r = cconn.query_row("PRAGMA wal_checkpoint(PASSIVE)", [], |_| Ok(()));
-                    if let Err(e) = r {
+                    if let Err(e) = checkpoint(&cconn, page, WAL_LIMIT_BYTES) {
                         tracing::warn!(error = %e, "WAL checkpoint failed");
                     }
                 }
@@ -370,6 +426,8 @@ impl Store {
             writer: Mutex::new(Some(writer)),
             checkpointer: Mutex::new(Some((ctx, checkpointer))),
             read: Mutex::new(read),
+            path,
+            durability,
             lease_key,
             lock: Mutex::new(Some(lock)),
         })
@@ -516,31 +574,108 @@ impl Store {
         })
     }
 
+    /// Calls `f` with each stored unit of job `job_id` ([`Reader::for_each_unit`]).
+    pub fn for_each_unit(
+        &self,
+        job_id: &str,
+        f: impl FnMut(u32, &[u8], Option<&str>),
+    ) -> Result<u64, StoreError> {
+        self.with_read(|c| Reader(c).for_each_unit(job_id, f))
+    }
+
+    /// Job `job_id`'s partial film, if its units were ever folded.
+    pub fn partial(&self, job_id: &str) -> Result<Option<StoredPartial>, StoreError> {
+        self.with_read(|c| Reader(c).partial(job_id))
+    }
+
+    /// Runs `f` on a connection of its own: a long read (folding a job's
+    /// units) neither waits for nor holds up the shared reader that
+    /// `/readyz` and images use. Each statement is its own read
+    /// transaction, so reading in short statements
+    /// ([`Reader::units_from`]) keeps no snapshot open that would stop the
+    /// WAL from being checkpointed and reset.
+    pub fn read_apart<T>(
+        &self,
+        f: impl FnOnce(&Reader<'_>) -> Result<T, StoreError>,
+    ) -> Result<T, StoreError> {
+        let conn = open_conn(&self.path, self.durability)?;
+        f(&Reader(&conn))
+    }
+}
+
+/// Reads of a job's running state, on some connection.
+pub struct Reader<'a>(&'a Connection);
+
+impl Reader<'_> {
     /// Calls `f` with each stored unit of job `job_id`: the unit, its
     /// result, and the worker that sent it (absent in rows written before
-    /// workers were recorded). One row at a time, borrowed from SQLite: a
-    /// job's units hold a result per tile and pass, many times its film
-    /// (10 GB for 4096 spp at 3840x2160), so a restart must not read them
-    /// all into memory first. Returns how many rows there were.
+    /// workers were recorded). One row at a time, borrowed from SQLite:
+    /// unfolded rows can be many times the job's film, so a restart must
+    /// not read them all into memory first. Returns how many rows there
+    /// were.
     pub fn for_each_unit(
         &self,
         job_id: &str,
         mut f: impl FnMut(u32, &[u8], Option<&str>),
-    ) -> Result<u64, StoreError> {
-        self.with_read(|c| {
-            let mut stmt =
-                c.prepare("SELECT unit, data, worker_id FROM units WHERE job_id = ?1")?;
-            let mut rows = stmt.query([job_id])?;
-            let mut n = 0;
-            while let Some(r) = rows.next()? {
-                let unit = r.get::<_, i64>(0)? as u32;
-                let data = r.get_ref(1)?.as_blob()?;
-                let worker = r.get_ref(2)?.as_str_or_null()?;
-                f(unit, data, worker);
-                n += 1;
-            }
-            Ok(n)
-        })
+    ) -> Result<u64, rusqlite::Error> {
+        let mut stmt = self
+            .0
+            .prepare("SELECT unit, data, worker_id FROM units WHERE job_id = ?1")?;
+        let mut rows = stmt.query([job_id])?;
+        let mut n = 0;
+        while let Some(r) = rows.next()? {
+            let unit = r.get::<_, i64>(0)? as u32;
+            let data = r.get_ref(1)?.as_blob()?;
+            let worker = r.get_ref(2)?.as_str_or_null()?;
+            f(unit, data, worker);
+            n += 1;
+        }
+        Ok(n)
+    }
+
+    /// Up to `limit` of job `job_id`'s stored units from unit `first` on,
+    /// lowest first, each given to `f` as by [`Reader::for_each_unit`].
+    /// Returns how many there were and the last unit.
+    pub fn units_from(
+        &self,
+        job_id: &str,
+        first: u32,
+        limit: u32,
+        mut f: impl FnMut(u32, &[u8], Option<&str>),
+    ) -> Result<(u32, Option<u32>), rusqlite::Error> {
+        let mut stmt = self.0.prepare_cached(
+            "SELECT unit, data, worker_id FROM units WHERE job_id = ?1 AND unit >= ?2
+             ORDER BY unit LIMIT ?3",
+        )?;
+        let mut rows = stmt.query(params![job_id, i64::from(first), i64::from(limit)])?;
+        let (mut n, mut last) = (0, None);
+        while let Some(r) = rows.next()? {
+            let unit = r.get::<_, i64>(0)? as u32;
+            f(
+                unit,
+                r.get_ref(1)?.as_blob()?,
+                r.get_ref(2)?.as_str_or_null()?,
+            );
+            n += 1;
+            last = Some(unit);
+        }
+        Ok((n, last))
+    }
+
+    pub fn partial(&self, job_id: &str) -> Result<Option<StoredPartial>, rusqlite::Error> {
+        self.0
+            .query_row(
+                "SELECT film, done, summary FROM partials WHERE job_id = ?1",
+                [job_id],
+                |r| {
+                    Ok(StoredPartial {
+                        film: r.get(0)?,
+                        done: r.get(1)?,
+                        summary: r.get(2)?,
+                    })
+                },
+            )
+            .optional()
     }
 }
 
@@ -611,6 +746,29 @@ fn apply(conn: &Connection, op: &Op) -> Result<(), rusqlite::Error> {
             )?
             .execute(params![id, name, slots, *registered_ms as i64])?;
         }
+        Op::Fold {
+            job_id,
+            partial,
+            consumed,
+        } => {
+            // Only for a job still running on disk: one that ended has its
+            // film, and its rows are gone already.
+            let kept = conn
+                .prepare_cached(
+                    "INSERT OR REPLACE INTO partials(job_id, film, done, summary)
+                     SELECT ?1, ?2, ?3, ?4 WHERE EXISTS (
+                       SELECT 1 FROM jobs WHERE id = ?1
+                       AND state NOT IN ('completed', 'failed', 'canceled'))",
+                )?
+                .execute(params![job_id, partial.film, partial.done, partial.summary])?;
+            if kept > 0 {
+                let mut delete =
+                    conn.prepare_cached("DELETE FROM units WHERE job_id = ?1 AND unit = ?2")?;
+                for unit in consumed {
+                    delete.execute(params![job_id, i64::from(*unit)])?;
+                }
+            }
+        }
         Op::Finish {
             id,
             state,
@@ -635,6 +793,8 @@ fn apply(conn: &Connection, op: &Op) -> Result<(), rusqlite::Error> {
                     .execute(params![id, film])?;
             }
             conn.prepare_cached("DELETE FROM units WHERE job_id = ?1")?
+                .execute([id])?;
+            conn.prepare_cached("DELETE FROM partials WHERE job_id = ?1")?
                 .execute([id])?;
         }
     }
@@ -839,6 +999,118 @@ mod tests {
     /// Another renderer's units are not merged with this one's: reopening
     /// under a new renderer drops the units of unfinished jobs and replaces
     /// the lease key; the same renderer again changes nothing.
+    fn partial(tag: u8) -> StoredPartial {
+        StoredPartial {
+            film: vec![tag; 3],
+            done: vec![tag],
+            summary: "{}".into(),
+        }
+    }
+
+    fn unit_ids(store: &Store, job: &str) -> Vec<u32> {
+        let mut ids = Vec::new();
+        store
+            .for_each_unit(job, |u, _, _| ids.push(u))
+            .expect("units");
+        ids.sort_unstable();
+        ids
+    }
+
+    /// Past the limit a checkpoint empties the WAL; below it, it only
+    /// copies it.
+    #[tokio::test]
+    async fn a_wal_past_its_limit_is_emptied() {
+        let dir = tempfile::tempdir().expect("tempdir");
+        let store = Store::open(dir.path(), "r1", Durability::Process).expect("open");
+        store
+            .write(vec![
+                Op::Job(Box::new(job_row("j"))),
+                Op::Unit {
+                    job_id: "j".into(),
+                    unit: 0,
+                    data: vec![7; 1 << 20],
+                    worker_id: None,
+                },
+            ])
+            .await
+            .expect("write");
+        let wal = || {
+            std::fs::metadata(dir.path().join("farm.sqlite3-wal"))
+                .expect("wal")
+                .len()
+        };
+        let c = open_conn(&dir.path().join("farm.sqlite3"), Durability::Process).expect("conn");
+        let page: i64 = c
+            .query_row("PRAGMA page_size", [], |r| r.get(0))
+            .expect("page size");
+        checkpoint(&c, page, i64::MAX).expect("checkpoint");
+        assert!(wal() > 1 << 20, "{} bytes", wal());
+        checkpoint(&c, page, 1 << 20).expect("checkpoint");
+        assert_eq!(wal(), 0);
+    }
+
+    /// A fold replaces the partial and deletes exactly the rows it read:
+    /// one that commits after the read stays. A job's end removes its
+    /// partial, and a fold after the end stores nothing.
+    #[tokio::test]
+    async fn a_fold_takes_the_place_of_the_rows_it_read() {
+        let dir = tempfile::tempdir().expect("tempdir");
+        let store = Store::open(dir.path(), "r1", Durability::Process).expect("open");
+        let unit = |u: u32| Op::Unit {
+            job_id: "j".into(),
+            unit: u,
+            data: vec![u as u8; 4],
+            worker_id: None,
+        };
+        store
+            .write(vec![Op::Job(Box::new(job_row("j"))), unit(0), unit(1)])
+            .await
+            .expect("write");
+        // What a fold read: the rows there, no partial yet.
+        let read = store
+            .read_apart(|r| {
+                let mut ids = Vec::new();
+                r.for_each_unit("j", |u, _, _| ids.push(u))?;
+                Ok((ids, r.partial("j")?))
+            })
+            .expect("read");
+        assert_eq!(read.1, None);
+        store.write(vec![unit(2)]).await.expect("a later row");
+        let fold = |tag, consumed| Op::Fold {
+            job_id: "j".into(),
+            partial: partial(tag),
+            consumed,
+        };
+        store.write(vec![fold(1, read.0)]).await.expect("fold");
+        assert_eq!(unit_ids(&store, "j"), vec![2]);
+        assert_eq!(store.partial("j").expect("partial"), Some(partial(1)));
+        store.write(vec![fold(2, vec![2])]).await.expect("fold");
+        assert_eq!(unit_ids(&store, "j"), Vec::<u32>::new());
+        assert_eq!(store.partial("j").expect("partial"), Some(partial(2)));
+        store.write(vec![unit(3)]).await.expect("row");
+        store
+            .write(vec![Op::Finish {
+                id: "j".into(),
+                state: "completed".into(),
+                finished_ms: 1,
+                error: None,
+                non_finite_json: "{}".into(),
+                film: Some(vec![9]),
+            }])
+            .await
+            .expect("finish");
+        assert_eq!(store.partial("j").expect("partial"), None);
+        store
+            .write(vec![fold(3, vec![3])])
+            .await
+            .expect("late fold");
+        assert_eq!(
+            store.partial("j").expect("partial"),
+            None,
+            "a fold after the end"
+        );
+    }
+
     #[tokio::test]
     async fn another_renderer_drops_unfinished_units_and_voids_leases() {
         let dir = tempfile::tempdir().expect("tempdir");
@@ -855,6 +1127,11 @@ mod tests {
                 Op::Job(Box::new(job_row("running"))),
                 unit("running", 0),
                 unit("running", 1),
+                Op::Fold {
+                    job_id: "running".into(),
+                    partial: partial(1),
+                    consumed: vec![],
+                },
                 Op::Job(Box::new(JobRow {
                     seq: 2,
                     ..job_row("done")
@@ -885,6 +1162,7 @@ mod tests {
         let store = Store::open(dir.path(), "r1", Durability::Process).expect("same renderer");
         assert_eq!(store.lease_key(), key1, "same renderer: same key");
         assert_eq!(unit_rows(&store), 2, "same renderer: units kept");
+        assert!(store.partial("running").expect("partial").is_some());
         assert_eq!(
             store.load_workers().expect("workers"),
             vec![("w_1".to_string(), "w".to_string(), 2)],
@@ -896,6 +1174,11 @@ mod tests {
         let store = Store::open(dir.path(), "r2", Durability::Process).expect("another renderer");
         assert_ne!(store.lease_key(), key1, "old leases must not verify");
         assert_eq!(unit_rows(&store), 0, "old units are not merged");
+        assert_eq!(
+            store.partial("running").expect("partial"),
+            None,
+            "nor are folded ones"
+        );
         assert!(
             store.load_workers().expect("workers").is_empty(),
             "their ids were made under the old key"

@@ -2262,6 +2262,113 @@ async fn units_done_before_a_restart_stay_credited() {
     s.stop().await;
 }
 
+/// The rows of job `id` still in the store under `dir`, and whether it
+/// has a partial film.
+fn stored_rows(dir: &std::path::Path, id: &str) -> (i64, bool) {
+    let c = rusqlite::Connection::open(dir.join("farm.sqlite3")).expect("open the store");
+    let rows = c
+        .query_row("SELECT count(*) FROM units WHERE job_id = ?1", [id], |r| {
+            r.get(0)
+        })
+        .expect("count units");
+    let partial = c
+        .query_row(
+            "SELECT count(*) FROM partials WHERE job_id = ?1",
+            [id],
+            |r| r.get::<_, i64>(0),
+        )
+        .expect("count partials");
+    (rows, partial == 1)
+}
+
+/// A running job's stored results fold into its partial film, and their
+/// rows are deleted, so the store keeps about a film per job rather than a
+/// result per unit. A restart resumes from the partial: the units it holds
+/// stay done and credited, and the finished image is the local render's to
+/// the byte, rows and partial having been merged in another grouping.
+#[tokio::test]
+async fn a_restart_resumes_from_folded_results() {
+    // The threshold is then the film's 64 bytes a pixel (24 KiB), passed
+    // every 20 or so units.
+    let fold = |c: &mut portalfarm::farm::coordinator::CoordinatorConfig| c.fold_bytes = 0;
+    let s = Server::start(fold).await;
+    let c = http();
+    let o = SettingsOverrides {
+        spp: Some(24),
+        samples_per_pass: Some(1),
+        ..small()
+    };
+    let j = submit_ok(&c, &s.url, &o, 0).await;
+    let total = j.progress.units_total;
+    assert_eq!(total, 6 * 24);
+    let w = register(&c, &s.url).await;
+    let mut scene = None;
+    let delivered = total / 2;
+    for _ in 0..delivered {
+        let l = lease(&c, &s.url, &w.worker_id).await.expect("unit");
+        let sc = match &scene {
+            Some(sc) => sc,
+            None => scene.insert(scene_for(&c, &s.url, &l.scene_hash).await),
+        };
+        let r = put_result(&c, &s.url, &l.lease_id, render_unit(sc, &l)).await;
+        assert_eq!(r.status(), 200);
+    }
+    // Folds run beside the results; wait for those under way to land.
+    let folded = "portalfarm_units_folded_total";
+    let t0 = std::time::Instant::now();
+    let mut last = (0, std::time::Instant::now());
+    loop {
+        let n = metric(&c, &s.url, folded).await.unwrap_or(0);
+        if n != last.0 {
+            last = (n, std::time::Instant::now());
+        }
+        if n > 0 && last.1.elapsed() > Duration::from_millis(300) {
+            break;
+        }
+        assert!(t0.elapsed() < Duration::from_secs(20), "no folds: {n}");
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+    let addr = s.addr;
+    let dir = s.stop().await;
+    let (rows, partial) = stored_rows(dir.path(), &j.id);
+    assert!(partial, "a partial film was stored");
+    assert_eq!(
+        rows as u64 + last.0,
+        delivered,
+        "each row is folded or kept"
+    );
+    assert!(
+        rows * 2 < delivered as i64,
+        "{rows} of {delivered} rows are left"
+    );
+
+    let s = Server::start_at(addr, dir, fold).await;
+    let back = job(&c, &s.url, &j.id).await;
+    assert_eq!(back.progress.units_done, delivered);
+    assert_eq!(back.workers.len(), 1, "{:?}", back.workers);
+    assert_eq!(back.workers[0].units, delivered);
+    // The rest by real workers, whose results come in batches.
+    let (stop_tx, stop_rx) = tokio::sync::watch::channel(false);
+    let workers = farm_support::spawn_workers(&s.url, 2, "w", &stop_rx);
+    let done = farm_support::wait_ended(&c, &s.url, &j.id).await;
+    let _ = stop_tx.send(true);
+    for h in workers {
+        h.await.expect("join").expect("worker ok");
+    }
+    assert_eq!(done.state, JobState::Completed);
+    let credited: u64 = done.workers.iter().map(|w| w.units).sum();
+    assert_eq!(credited, total, "{:?}", done.workers);
+    let (_, film) = local_render(SCENE, &o);
+    let same = image_pfm(&c, &s.url, &j.id).await == pfm(&film);
+    assert!(same, "the farm's image differs from the local render");
+    let dir = s.stop().await;
+    assert_eq!(
+        stored_rows(dir.path(), &j.id),
+        (0, false),
+        "the end removes both"
+    );
+}
+
 /// Leases from before a restart name their worker when it says who it is:
 /// a heartbeat that takes one back shows the worker rendering it (not
 /// idle) and credits it with the unit, and a result sent alone by `PUT`

@@ -5,6 +5,7 @@
 pub mod api;
 pub mod dashboard;
 pub mod error;
+pub mod fold;
 pub mod key_locks;
 pub mod lease_id;
 pub mod openapi;
@@ -65,7 +66,14 @@ pub struct CoordinatorConfig {
     /// What an acknowledged result survives: a killed process (default) or
     /// a power loss too.
     pub durability: Durability,
+    /// A running job's stored results fold into its partial film once they
+    /// pass this many bytes, or its film's 64 bytes a pixel if more
+    /// ([`fold::fold_threshold`]): the most its unit rows take on disk.
+    pub fold_bytes: u64,
 }
+
+/// [`CoordinatorConfig::fold_bytes`] by default (256 MiB).
+pub const DEFAULT_FOLD_BYTES: u64 = 256 << 20;
 
 /// A certificate chain (leaf first) and its private key, PEM files.
 #[derive(Debug, Clone)]
@@ -96,6 +104,7 @@ impl CoordinatorConfig {
             events_max: Duration::from_secs(600),
             tls: None,
             durability: Durability::Process,
+            fold_bytes: DEFAULT_FOLD_BYTES,
         }
     }
 }
@@ -141,6 +150,8 @@ pub struct Shared {
     /// pixel; a 64 MiB batch of dark tiles is 16 M pixels, 1 GiB), and so
     /// would every upload at once.
     pub result_pixels: tokio::sync::Semaphore,
+    /// A fold of stored results is running ([`fold::fold_if_due`]).
+    pub folding: std::sync::atomic::AtomicBool,
 }
 
 /// Permits of [`Shared::result_pixels`]: the largest tile a unit may have
@@ -535,15 +546,31 @@ fn restore(store: &Store, sched: &mut Scheduler) -> Result<Vec<Finished>, StoreE
             finished.extend(sched.finish(&row.id, JobState::Failed, Some("scene lost".into())));
             continue;
         }
+        if let Some(p) = store.partial(&row.id)? {
+            let units = job.units_total as usize;
+            match fold::Partial::decode(&p, &job.settings, units) {
+                Ok(p) => job.restore_partial(p, &names),
+                Err(e) => {
+                    tracing::error!(job = %row.id, error = %e, "stored partial film unreadable; its units will be rendered again");
+                }
+            }
+        }
+        let mut unfolded = 0u64;
         let restored = store.for_each_unit(&row.id, |unit, data, worker| {
-            if let Err(e) = job.restore_unit(unit, data) {
-                tracing::error!(job = %row.id, unit, error = %e, "stored unit unreadable; re-rendering it");
-                return;
+            unfolded += data.len() as u64;
+            match job.restore_unit(unit, data) {
+                Ok(true) => {}
+                Ok(false) => return,
+                Err(e) => {
+                    tracing::error!(job = %row.id, unit, error = %e, "stored unit unreadable; re-rendering it");
+                    return;
+                }
             }
             if let Some(w) = worker {
                 job.credit(w, names.get(w));
             }
         })?;
+        job.note_stored(unfolded);
         if job.started_ms.is_some() && job.units_done > 0 {
             job.state = JobState::Running;
         }
@@ -627,6 +654,7 @@ pub async fn run_notify(
         making_film: tokio::sync::Mutex::new(()),
         image_pixels,
         result_pixels: tokio::sync::Semaphore::new(RESULT_PIXELS as usize),
+        folding: std::sync::atomic::AtomicBool::new(false),
         persisting: std::sync::atomic::AtomicUsize::new(0),
         persisted: tokio::sync::Notify::new(),
         store,

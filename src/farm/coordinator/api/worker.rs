@@ -13,7 +13,7 @@ use super::ApiResult;
 use super::request::{PathId, json_body, json_sized, query_pairs, read_body};
 use crate::farm::coordinator::error::ApiError;
 use crate::farm::coordinator::scheduler::{MergeOutcome, ResultTarget, Scheduler, now_ms};
-use crate::farm::coordinator::{AppState, RESULT_PIXELS, Shared};
+use crate::farm::coordinator::{AppState, RESULT_PIXELS, Shared, fold};
 use crate::farm::protocol::{
     BatchItemReply, BatchItemStatus, FailureReport, Lease, LeaseBatch, LeaseBatchRequest,
     LeaseRequest, MAX_BATCH, MAX_BATCH_BYTES, RESULT_BATCH_MEDIA_TYPE, RegisterWorker, Registered,
@@ -444,9 +444,16 @@ pub(super) async fn accept_result(
         .await
         .map_err(|e| ApiError::Unavailable(e.to_string()))?;
     ensure_film(&s, &job_id).await;
-    let outcome = sched_starting(&s, |sc| {
-        sc.merge_from(&id, &job_id, unit, &tile, worker_id.as_deref())
+    let (outcome, stored) = sched_starting(&s, |sc| {
+        let o = sc.merge_from(&id, &job_id, unit, &tile, worker_id.as_deref());
+        let stored = matches!(o, MergeOutcome::Merged(_))
+            .then(|| sc.note_stored(&job_id, bytes.len() as u64))
+            .flatten();
+        (o, stored)
     });
+    if let Some((unfolded, pixels)) = stored {
+        fold::fold_if_due(&s, &job_id, unfolded, pixels);
+    }
     tracing::debug!(rays = tile.rays, outcome = ?std::mem::discriminant(&outcome), "unit result stored");
     // Merged: the decoded tile's memory is free for others (the job's end
     // below may write a whole film).
@@ -604,7 +611,8 @@ pub async fn submit_results(
     enum Verdict {
         Done(BatchItemStatus),
         Bad(String),
-        Good(String, u32, Box<TileBuffer>),
+        /// The unit's job, the unit, its decoded result and its bytes.
+        Good(String, u32, Box<TileBuffer>, u64),
     }
     let mut seen = std::collections::HashSet::new();
     let mut ops = Vec::new();
@@ -644,7 +652,7 @@ pub async fn submit_results(
                             // the sender rendered it.
                             worker_id: granted_to.or_else(|| known_sender.clone()),
                         });
-                        Verdict::Good(job_id, unit, Box::new(tile))
+                        Verdict::Good(job_id, unit, Box::new(tile), data.len() as u64)
                     }
                 }
             }
@@ -662,6 +670,8 @@ pub async fn submit_results(
         ensure_film(&s, job_id).await;
     }
     let mut finished = Vec::new();
+    // Per job, its unfolded bytes and pixels after the last merge.
+    let mut stored = std::collections::HashMap::new();
     let results: Vec<BatchItemReply> = sched_starting(&s, |sc| {
         items
             .iter()
@@ -673,7 +683,7 @@ pub async fn submit_results(
                         finished.extend(sc.bad_result(id, &why));
                         (BatchItemStatus::Rejected, Some(why))
                     }
-                    Verdict::Good(job_id, unit, tile) => {
+                    Verdict::Good(job_id, unit, tile, len) => {
                         let st = match sc.merge_from(id, &job_id, unit, &tile, worker_id.as_deref())
                         {
                             MergeOutcome::Duplicate => BatchItemStatus::Duplicate,
@@ -683,6 +693,9 @@ pub async fn submit_results(
                                     tracing::info!(job = %job_id, "job completed");
                                 }
                                 finished.extend(fin);
+                                if let Some(due) = sc.note_stored(&job_id, len) {
+                                    stored.insert(job_id, due);
+                                }
                                 BatchItemStatus::Accepted
                             }
                         };
@@ -700,6 +713,9 @@ pub async fn submit_results(
     // Merged: the decoded tiles are gone, and so is the need for their
     // memory while job ends are written and the next leases chosen.
     drop(memory);
+    for (job_id, (unfolded, pixels)) in stored {
+        fold::fold_if_due(&s, &job_id, unfolded, pixels);
+    }
     tracing::debug!(results = results.len(), "result batch stored");
     // The results are durable, which is what the reply tells; a job end
     // whose write fails is logged and retried (`persist_finished`), and

@@ -7,6 +7,7 @@ use std::sync::Arc;
 use std::time::Instant;
 
 use super::now_ms;
+use crate::farm::coordinator::fold::Partial;
 use crate::farm::coordinator::rate::RateWindow;
 use crate::farm::protocol::{Job, JobState, JobWorker, NonFiniteSample, Progress, Timings};
 use crate::render::film::NonFiniteSamples;
@@ -92,6 +93,9 @@ pub struct RunData {
     pub(super) rate: Option<RateWindow>,
     /// Pixel samples of the largest unit (a full tile times a full pass).
     pub(super) unit_samples_max: u64,
+    /// Bytes of the job's unit rows in the store that are not folded into
+    /// its partial film ([`crate::farm::coordinator::fold`]).
+    pub(super) unfolded: u64,
 }
 
 #[derive(Debug)]
@@ -163,6 +167,7 @@ impl JobEntry {
                 scene_json: n.scene_json,
                 rate: None,
                 unit_samples_max,
+                unfolded: 0,
             }),
             id: n.id,
             seq: n.seq,
@@ -185,8 +190,9 @@ impl JobEntry {
         }
     }
 
-    /// Merges a completed unit; `false` if it was done already.
-    pub(super) fn merge(&mut self, unit: u32, tile: &TileBuffer) -> bool {
+    /// Marks a unit completed and counts its samples; `false` if it was
+    /// done already (or is not a unit of the job).
+    fn mark_done(&mut self, unit: u32) -> bool {
         let Some(run) = self.run.as_mut() else {
             return false;
         };
@@ -200,19 +206,28 @@ impl JobEntry {
         u.lease = None;
         run.open.remove(&unit);
         run.held_back.remove(&unit);
-        let now = Instant::now();
-        run.film
-            .get_or_insert_with(|| Film::new(self.settings.width, self.settings.height))
-            .merge(tile);
         self.units_done += 1;
-        let samples = run
+        self.samples_done += run
             .layout
             .unit(unit)
             .map(|(r, s)| r.area() as u64 * u64::from(s.end - s.start))
             .unwrap_or(0);
-        self.samples_done += samples;
+        true
+    }
+
+    /// Merges a completed unit; `false` if it was done already.
+    pub(super) fn merge(&mut self, unit: u32, tile: &TileBuffer) -> bool {
+        if !self.mark_done(unit) {
+            return false;
+        }
+        let Some(run) = self.run.as_mut() else {
+            return false;
+        };
+        run.film
+            .get_or_insert_with(|| Film::new(self.settings.width, self.settings.height))
+            .merge(tile);
         if let Some(rate) = run.rate.as_mut() {
-            rate.record(now, self.samples_done);
+            rate.record(Instant::now(), self.samples_done);
         }
         self.non_finite.extend(&tile.non_finite);
         true
@@ -285,16 +300,63 @@ impl JobEntry {
         }
     }
 
-    /// Restores a unit completed before a restart.
-    pub fn restore_unit(&mut self, unit: u32, data: &[u8]) -> Result<(), String> {
+    /// Restores a unit completed before a restart; `Ok(false)` if it was
+    /// restored already (a late copy stored after the first was folded).
+    pub fn restore_unit(&mut self, unit: u32, data: &[u8]) -> Result<bool, String> {
         let (rect, _) = self
             .run
             .as_ref()
             .and_then(|r| r.layout.unit(unit))
             .ok_or_else(|| format!("unit {unit} out of range"))?;
+        if self
+            .run
+            .as_ref()
+            .and_then(|r| r.units.get(unit as usize))
+            .is_some_and(|u| u.done)
+        {
+            return Ok(false);
+        }
         let tile = TileBuffer::decode(data, rect).map_err(|e| e.to_string())?;
-        self.merge(unit, &tile);
-        Ok(())
+        Ok(self.merge(unit, &tile))
+    }
+
+    /// Restores the units folded before a restart, before any other: their
+    /// sums become the job's film. `names` are the registered workers'.
+    pub fn restore_partial(&mut self, p: Partial, names: &HashMap<String, String>) {
+        let units: Vec<u32> = p.units().collect();
+        for unit in units {
+            self.mark_done(unit);
+        }
+        if let Some(run) = self.run.as_mut() {
+            run.film = Some(p.film);
+        }
+        self.non_finite.extend(&p.non_finite);
+        for (worker, n) in p.workers {
+            let name = names.get(&worker).cloned().unwrap_or_default();
+            let e = self.rendered_by.entry(worker).or_insert((name, 0));
+            e.1 += n;
+        }
+    }
+
+    /// The layout of an unfinished job.
+    pub fn layout(&self) -> Option<&Layout> {
+        self.run.as_ref().map(|r| &r.layout)
+    }
+
+    /// Counts `bytes` more of the job's unit rows in the store; returns its
+    /// unfolded bytes.
+    pub fn note_stored(&mut self, bytes: u64) -> u64 {
+        self.run.as_mut().map_or(0, |r| {
+            r.unfolded = r.unfolded.saturating_add(bytes);
+            r.unfolded
+        })
+    }
+
+    /// `bytes` of the job's rows were folded.
+    pub fn note_folded(&mut self, bytes: u64) {
+        if let Some(r) = self.run.as_mut() {
+            r.unfolded = r.unfolded.saturating_sub(bytes);
+        }
     }
 
     pub fn progress(&self) -> Progress {

@@ -723,6 +723,14 @@ impl Scheduler {
         self.merge_from(lease_id, job_id, unit, tile, None)
     }
 
+    /// Counts `bytes` more stored rows of job `job_id`; its unfolded bytes
+    /// and pixels, for [`crate::farm::coordinator::fold::fold_if_due`]
+    /// (`None` once it has ended).
+    pub fn note_stored(&mut self, job_id: &str, bytes: u64) -> Option<(u64, u64)> {
+        let job = self.jobs.get_mut(job_id).filter(|j| j.run.is_some())?;
+        Some((job.note_stored(bytes), job.pixels()))
+    }
+
     /// [`Scheduler::merge`] of a result sent by `sender`, which is credited
     /// with the unit when its lease names no worker (one from before a
     /// restart) and it is a worker this farm issued.

@@ -1,0 +1,378 @@
+//! Folding a running job's stored results into its partial film, so that
+//! what a job keeps on disk grows with its image, not with its samples.
+//!
+//! The store keeps every accepted unit's result until its job ends, and a
+//! restart merges them again. Unfolded, that is a result per tile and pass:
+//! 2.3 GB for a 1024x1024 job at 64 passes (its film is 64 MB), about 10 GB
+//! for 3840x2160 at 4096 spp. Once a job's unfolded rows pass
+//! [`fold_threshold`], they are folded into its *partial*: the sums of
+//! every unit folded so far, which units those are, and what the job's view
+//! needs of them (its non-finite samples, who rendered them). The write
+//! that stores the new partial deletes the rows it covers, in one
+//! transaction. A restart starts from the partial and merges the rows left.
+//!
+//! A fold reads only the store, never the live film (copying that would
+//! hold the scheduler lock): the partial, then the rows beside it a few at
+//! a time, and the write deletes exactly the rows read, so whatever
+//! commits meanwhile waits for the next fold.
+//! Sums are fixed-point integers (DESIGN.md section 3), so folding in any
+//! grouping or order changes no byte of the image.
+
+use std::collections::BTreeMap;
+use std::sync::atomic::Ordering;
+
+use super::AppState;
+use super::scheduler::Layout;
+use crate::farm::store::{Op, Reader, Store, StoreError, StoredPartial};
+use crate::render::film::NonFiniteSamples;
+use crate::render::output::{film_from_bytes, film_to_bytes};
+use crate::render::{Film, RenderSettings, TileBuffer};
+
+/// Unfolded bytes at which a job's rows fold: `--fold-bytes`, and at least
+/// the job's film in memory (64 bytes a pixel), so that writing the
+/// partial (20-30 bytes a pixel) costs less than the rows it replaces.
+pub fn fold_threshold(fold_bytes: u64, pixels: u64) -> u64 {
+    fold_bytes.max(pixels.saturating_mul(64))
+}
+
+/// The units of a job folded so far, decoded.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Partial {
+    pub film: Film,
+    /// A bit per unit of the job's layout: folded or not.
+    done: Vec<u8>,
+    pub non_finite: NonFiniteSamples,
+    /// Worker id -> units of the partial it rendered (rows that name no
+    /// worker are not counted).
+    pub workers: BTreeMap<String, u64>,
+}
+
+#[derive(serde::Serialize, serde::Deserialize)]
+struct Summary {
+    non_finite_count: u64,
+    non_finite: Vec<crate::render::film::NonFinite>,
+    workers: BTreeMap<String, u64>,
+}
+
+impl Partial {
+    /// Nothing folded yet, for a job of `units` units.
+    pub fn new(s: &RenderSettings, units: usize) -> Partial {
+        Partial {
+            film: Film::new(s.width, s.height),
+            done: vec![0; units.div_ceil(8)],
+            non_finite: NonFiniteSamples::default(),
+            workers: BTreeMap::new(),
+        }
+    }
+
+    pub fn is_done(&self, unit: u32) -> bool {
+        self.done
+            .get(unit as usize / 8)
+            .is_some_and(|b| b & (1 << (unit % 8)) != 0)
+    }
+
+    /// The folded units, lowest first.
+    pub fn units(&self) -> impl Iterator<Item = u32> + '_ {
+        (0..self.done.len() as u32 * 8).filter(|u| self.is_done(*u))
+    }
+
+    /// Folds one stored row in. `Ok(false)`: the unit was folded already (a
+    /// late duplicate stored after its first copy was folded).
+    pub fn add(
+        &mut self,
+        layout: &Layout,
+        unit: u32,
+        data: &[u8],
+        worker: Option<&str>,
+    ) -> Result<bool, String> {
+        let (rect, _) = layout
+            .unit(unit)
+            .ok_or_else(|| format!("unit {unit} out of range"))?;
+        if self.is_done(unit) {
+            return Ok(false);
+        }
+        let tile = TileBuffer::decode(data, rect).map_err(|e| e.to_string())?;
+        self.film.merge(&tile);
+        self.non_finite.extend(&tile.non_finite);
+        if let Some(byte) = self.done.get_mut(unit as usize / 8) {
+            *byte |= 1 << (unit % 8);
+        }
+        if let Some(w) = worker {
+            *self.workers.entry(w.to_string()).or_default() += 1;
+        }
+        Ok(true)
+    }
+
+    pub fn encode(&self) -> StoredPartial {
+        let summary = Summary {
+            non_finite_count: self.non_finite.count,
+            non_finite: self.non_finite.first.clone(),
+            workers: self.workers.clone(),
+        };
+        StoredPartial {
+            film: film_to_bytes(&self.film),
+            done: self.done.clone(),
+            // A struct of numbers, strings and maps: serializing cannot fail.
+            summary: serde_json::to_string(&summary).unwrap_or_default(),
+        }
+    }
+
+    /// Reads a stored partial of a job with these settings and `units`
+    /// units; an error if it does not fit them.
+    pub fn decode(p: &StoredPartial, s: &RenderSettings, units: usize) -> Result<Partial, String> {
+        if p.done.len() != units.div_ceil(8) {
+            return Err(format!(
+                "partial film marks {} bytes of units; the job has {units} units",
+                p.done.len()
+            ));
+        }
+        let film = film_from_bytes(&p.film, s.width, s.height)?;
+        let summary: Summary = serde_json::from_str(&p.summary).map_err(|e| e.to_string())?;
+        let out = Partial {
+            film,
+            done: p.done.clone(),
+            non_finite: NonFiniteSamples {
+                first: summary.non_finite,
+                count: summary.non_finite_count,
+            },
+            workers: summary.workers,
+        };
+        if out.units().any(|u| u as usize >= units) {
+            return Err("partial film marks a unit past the job's last".into());
+        }
+        Ok(out)
+    }
+}
+
+/// A fold ready to commit.
+#[derive(Debug)]
+pub struct Folded {
+    pub op: Op,
+    /// Bytes of the rows it folds.
+    pub bytes: u64,
+    /// The rows it folds.
+    pub rows: u64,
+}
+
+/// Folds job `job_id`'s stored rows into its stored partial (blocking: it
+/// decodes every row). `None` if there are no rows.
+pub fn fold(store: &Store, job_id: &str, s: &RenderSettings) -> Result<Option<Folded>, StoreError> {
+    store.read_apart(|r| fold_in(r, job_id, s))
+}
+
+/// Rows read per statement: each statement is a read transaction, and a
+/// long one keeps the WAL from being reset while results pour in.
+const ROWS_PER_READ: u32 = 64;
+
+fn fold_in(r: &Reader<'_>, job_id: &str, s: &RenderSettings) -> Result<Option<Folded>, StoreError> {
+    let layout = Layout::new(s);
+    // Folds of a job run one at a time, so its partial does not change
+    // while the rows are read.
+    let mut partial = match r.partial(job_id)? {
+        Some(p) => Partial::decode(&p, s, layout.len()).map_err(StoreError::Corrupt)?,
+        None => Partial::new(s, layout.len()),
+    };
+    let mut consumed = Vec::new();
+    let mut bytes = 0u64;
+    let mut first = 0;
+    loop {
+        let (n, last) = r.units_from(job_id, first, ROWS_PER_READ, |unit, data, worker| {
+            bytes += data.len() as u64;
+            consumed.push(unit);
+            // An unreadable row would be rendered again after a restart;
+            // folded away it still is (the partial does not mark it).
+            if let Err(e) = partial.add(&layout, unit, data, worker) {
+                tracing::error!(job = %job_id, unit, error = %e, "stored unit unreadable; dropped from the fold");
+            }
+        })?;
+        match last.and_then(|u| u.checked_add(1)) {
+            Some(next) if n == ROWS_PER_READ => first = next,
+            _ => break,
+        }
+    }
+    if consumed.is_empty() {
+        return Ok(None);
+    }
+    Ok(Some(Folded {
+        rows: consumed.len() as u64,
+        bytes,
+        op: Op::Fold {
+            job_id: job_id.to_string(),
+            partial: partial.encode(),
+            consumed,
+        },
+    }))
+}
+
+/// Starts a fold of job `job_id` if its `unfolded` bytes passed the
+/// threshold and no fold is running (one at a time: each holds a film).
+pub fn fold_if_due(s: &AppState, job_id: &str, unfolded: u64, pixels: u64) {
+    if unfolded < fold_threshold(s.cfg.fold_bytes, pixels) {
+        return;
+    }
+    if s.folding.swap(true, Ordering::AcqRel) {
+        return;
+    }
+    let (s, job_id) = (s.clone(), job_id.to_string());
+    tokio::spawn(async move {
+        if let Err(e) = fold_now(&s, &job_id).await {
+            tracing::warn!(job = %job_id, error = %e, "folding stored units failed; they stay as they are");
+        }
+        s.folding.store(false, Ordering::Release);
+    });
+}
+
+async fn fold_now(s: &AppState, job_id: &str) -> Result<(), StoreError> {
+    let Some(settings) = s
+        .sched()
+        .jobs
+        .get(job_id)
+        .filter(|j| j.run.is_some())
+        .map(|j| j.settings.clone())
+    else {
+        return Ok(());
+    };
+    // A fold holds a whole film, as an image request does.
+    let pixels = u64::from(settings.width) * u64::from(settings.height);
+    let want = pixels.min(super::image_budget(&s.cfg) as u64) as u32;
+    let _memory = s
+        .image_pixels
+        .acquire_many(want)
+        .await
+        .map_err(|_| StoreError::Closed)?;
+    let me = s.clone();
+    let id = job_id.to_string();
+    let folded = tokio::task::spawn_blocking(move || fold(&me.store, &id, &settings))
+        .await
+        .map_err(|e| StoreError::Corrupt(e.to_string()))??;
+    let Some(f) = folded else {
+        return Ok(());
+    };
+    s.store.write(vec![f.op]).await?;
+    if let Some(j) = s.sched().jobs.get_mut(job_id) {
+        j.note_folded(f.bytes);
+    }
+    crate::farm::metrics::inc(&s.metrics.units_folded, f.rows);
+    tracing::debug!(job = %job_id, rows = f.rows, bytes = f.bytes, "stored units folded");
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::render::film::PixelSum;
+
+    fn settings() -> RenderSettings {
+        crate::render::SettingsOverrides {
+            width: Some(10),
+            height: Some(7),
+            spp: Some(6),
+            samples_per_pass: Some(2),
+            tile: Some(4),
+            ..Default::default()
+        }
+        .resolve(&Default::default(), &Default::default())
+        .expect("settings")
+    }
+
+    /// A unit's result with sums that depend on the unit and the pixel.
+    fn row(layout: &Layout, unit: u32) -> Vec<u8> {
+        let (rect, pass) = layout.unit(unit).expect("unit");
+        let mut t = TileBuffer::new(rect);
+        for (i, p) in t.pixels.iter_mut().enumerate() {
+            let v = i128::from(unit) * 1_000_003 + i as i128 * 7 - 40;
+            *p = PixelSum {
+                sum: [v, -v, v << 40],
+                count: pass.end - pass.start,
+            };
+        }
+        if unit.is_multiple_of(5) {
+            t.non_finite.note(crate::render::film::NonFinite {
+                x: rect.x0,
+                y: rect.y0,
+                sample: pass.start,
+            });
+        }
+        t.encode()
+    }
+
+    /// Folding any split of a job's rows, in any order, then the rest,
+    /// gives the film of merging them all, and counts each unit once.
+    #[test]
+    fn folds_in_any_grouping_make_the_same_film() {
+        let s = settings();
+        let layout = Layout::new(&s);
+        let n = layout.len() as u32;
+        let mut whole = Film::new(s.width, s.height);
+        for u in 0..n {
+            let t = TileBuffer::decode(&row(&layout, u), layout.unit(u).expect("unit").0)
+                .expect("decode");
+            whole.merge(&t);
+        }
+        for split in [0, 1, n / 2, n - 1, n] {
+            let mut p = Partial::new(&s, layout.len());
+            for u in (0..split).rev() {
+                assert!(
+                    p.add(&layout, u, &row(&layout, u), Some("w1"))
+                        .expect("add")
+                );
+            }
+            // Stored and read back between folds, as the store does.
+            let mut p = Partial::decode(&p.encode(), &s, layout.len()).expect("decode");
+            for u in split..n {
+                assert!(
+                    p.add(&layout, u, &row(&layout, u), Some("w2"))
+                        .expect("add")
+                );
+            }
+            // A late duplicate of a folded unit changes nothing.
+            assert!(
+                !p.add(&layout, 0, &row(&layout, 0), Some("w3"))
+                    .expect("dup")
+            );
+            assert_eq!(p.film, whole, "split at {split}");
+            assert_eq!(p.units().count() as u32, n);
+            assert_eq!(p.workers.get("w1").copied().unwrap_or(0), u64::from(split));
+            assert_eq!(
+                p.workers.get("w2").copied().unwrap_or(0),
+                u64::from(n - split)
+            );
+            assert!(!p.workers.contains_key("w3"));
+            assert_eq!(p.non_finite.count, u64::from(n.div_ceil(5)));
+        }
+    }
+
+    #[test]
+    fn a_partial_that_does_not_fit_its_job_is_refused() {
+        let s = settings();
+        let layout = Layout::new(&s);
+        let mut p = Partial::new(&s, layout.len());
+        p.add(&layout, 3, &row(&layout, 3), None).expect("add");
+        let stored = p.encode();
+        assert!(Partial::decode(&stored, &s, layout.len() + 8).is_err());
+        let other = RenderSettings {
+            width: 11,
+            ..s.clone()
+        };
+        assert!(Partial::decode(&stored, &other, layout.len()).is_err());
+        // The last byte's spare bits name no unit.
+        let mut bad = stored.clone();
+        if let Some(b) = bad.done.last_mut() {
+            *b |= 0x80;
+        }
+        assert!(!layout.len().is_multiple_of(8), "the test needs spare bits");
+        assert!(Partial::decode(&bad, &s, layout.len()).is_err());
+        let garbled = StoredPartial {
+            summary: "{".into(),
+            ..stored.clone()
+        };
+        assert!(Partial::decode(&garbled, &s, layout.len()).is_err());
+        // Out of range and undecodable rows are errors, and fold nothing.
+        assert!(
+            p.add(&layout, layout.len() as u32, &row(&layout, 0), None)
+                .is_err()
+        );
+        assert!(p.add(&layout, 4, &row(&layout, 5), None).is_err());
+        assert_eq!(p.units().collect::<Vec<_>>(), vec![3]);
+    }
+}
