@@ -190,6 +190,11 @@ pub struct Scheduler {
     /// is dropped when it comes up, so [`Scheduler::reap`] touches only the
     /// deadlines that passed.
     deadlines: BinaryHeap<Reverse<(Instant, String)>>,
+    /// Leases their worker's own word ended (a reported failure, a rejected
+    /// result, a release), and when: a heartbeat already on its way must
+    /// not take the unit back, or the lease would expire unheard, a second
+    /// failure for one. Kept for two lease times.
+    closed: HashMap<String, Instant>,
     /// Jobs started and not yet handed to [`Scheduler::take_started`].
     started: Vec<(String, u64)>,
     pub workers: HashMap<String, WorkerEntry>,
@@ -221,6 +226,7 @@ impl Scheduler {
             lease_key,
             nonce,
             deadlines: BinaryHeap::new(),
+            closed: HashMap::new(),
             started: Vec::new(),
             workers: HashMap::new(),
             remembered: HashMap::new(),
@@ -517,6 +523,9 @@ impl Scheduler {
                     Some(u) if u.done => Err("unit already complete"),
                     Some(u) => match &u.lease {
                         Some(holder) if holder == lease_id => Ok(false),
+                        None if !is_live && self.closed.contains_key(lease_id) => {
+                            Err("lease ended by its worker")
+                        }
                         None if !is_live => {
                             // Ended but nobody else took it: resume.
                             u.lease = Some(lease_id.to_string());
@@ -602,7 +611,15 @@ impl Scheduler {
     /// False for an id that is not one of ours; giving back a lease that
     /// already ended changes nothing.
     pub fn release(&mut self, lease_id: &str) -> bool {
-        self.end_lease(lease_id).is_some() || self.unit_of(lease_id).is_some()
+        self.close_lease(lease_id).is_some() || self.unit_of(lease_id).is_some()
+    }
+
+    /// Ends a live lease at its worker's word ([`Scheduler::end_lease`]),
+    /// so that no heartbeat resumes it.
+    fn close_lease(&mut self, lease_id: &str) -> Option<LeaseEntry> {
+        let l = self.end_lease(lease_id)?;
+        self.closed.insert(lease_id.to_string(), Instant::now());
+        Some(l)
     }
 
     /// A unit failed on a worker. Returns `None` for an id that is not one
@@ -610,7 +627,7 @@ impl Scheduler {
     /// ended (expired, whose expiry was counted; released; completed) counts
     /// nothing more.
     pub fn fail(&mut self, lease_id: &str, error: &str) -> Option<Option<Finished>> {
-        let Some(l) = self.end_lease(lease_id) else {
+        let Some(l) = self.close_lease(lease_id) else {
             return self.unit_of(lease_id).map(|_| None);
         };
         inc(&self.metrics.units_failed, 1);
@@ -707,7 +724,7 @@ impl Scheduler {
     /// worker. From a lease that already ended it changes nothing (else any
     /// stale id could fail a job that others are rendering).
     pub fn bad_result(&mut self, lease_id: &str, why: &str) -> Option<Finished> {
-        let l = self.end_lease(lease_id)?;
+        let l = self.close_lease(lease_id)?;
         inc(&self.metrics.units_failed, 1);
         self.count_failure(&l.job_id, l.unit, l.worker_id.as_deref(), why, None)
     }
@@ -995,6 +1012,9 @@ impl Scheduler {
                 }
             }
         }
+        let keep = self.cfg.lease * 2;
+        self.closed
+            .retain(|_, t| now.saturating_duration_since(*t) < keep);
         let stale = Duration::from_secs(3600);
         let remembered = &mut self.remembered;
         self.workers.retain(|id, w| {
@@ -1291,6 +1311,62 @@ mod tests {
         // Its next outage, a lease time later, is a second one.
         assert!(s.reap(t0 + lease * 4).is_empty());
         assert_eq!(failures(&s).1, Some(2));
+    }
+
+    /// A heartbeat sent before its worker reported the unit failed (or
+    /// had its result rejected, or gave it back) arrives after: it must not
+    /// take the unit back, which then expired unheard as a second failure.
+    #[test]
+    fn a_heartbeat_after_its_worker_ended_the_lease_does_not_resume_it() {
+        let t0 = Instant::now();
+        let lease = Duration::from_secs(10);
+        let mut s = sched(lease);
+        s.add_job(job(&s, "j", 0, 16, 4));
+        let b = s.register("b".into(), 2);
+        type End = fn(&mut Scheduler, &str);
+        let ends: [(&str, End); 3] = [
+            ("bad result", |s, id| {
+                s.bad_result(id, "garbled");
+            }),
+            ("failure", |s, id| {
+                s.fail(id, "crashed");
+            }),
+            ("release", |s, id| {
+                s.release(id);
+            }),
+        ];
+        let failures = |s: &Scheduler, unit: u32| {
+            s.jobs["j"].run.as_ref().expect("running").units[unit as usize].failures
+        };
+        for (what, end) in ends {
+            // A worker of its own each time: failures keep one off the job.
+            let a = s.register(what.into(), 2);
+            let l = s.lease(&a, t0).expect("unit");
+            let before = failures(&s, l.unit);
+            end(&mut s, &l.lease_id);
+            let r = s
+                .heartbeat(&l.lease_id, Some(&a), t0 + lease / 3)
+                .expect("our lease");
+            assert!(r.cancel, "{what}: {r:?}");
+            assert!(s.reap(t0 + lease * 2).is_empty());
+            assert_eq!(s.metrics.units_expired.load(Ordering::Relaxed), 0, "{what}");
+            // The unit is open again, to anyone.
+            let again = s.lease(&b, t0 + lease * 2).expect("unit");
+            assert_eq!(again.unit, l.unit, "{what}");
+            s.release(&again.lease_id);
+            let counted = failures(&s, l.unit) - before;
+            assert_eq!(counted, u32::from(what != "release"), "{what}");
+        }
+        // Past two lease times the record is gone, and a heartbeat resumes
+        // an ended lease nobody took, as after a restart.
+        let a = s.register("a".into(), 2);
+        let l = s.lease(&a, t0).expect("unit");
+        s.release(&l.lease_id);
+        assert!(s.reap(t0 + lease * 3).is_empty());
+        let r = s
+            .heartbeat(&l.lease_id, Some(&a), t0 + lease * 3)
+            .expect("ours");
+        assert!(!r.cancel, "{r:?}");
     }
 
     #[test]
