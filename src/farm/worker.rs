@@ -47,6 +47,9 @@ const MAX_SCENE_REPLY: usize = 1 << 30;
 /// Most bytes of a lease request's answer: 256 leases of well under a KiB
 /// each, many times over.
 const MAX_LEASE_REPLY: usize = 16 << 20;
+/// Most bytes of a short answer (a registration, a heartbeat, an error):
+/// a few hundred each.
+const MAX_SHORT_REPLY: usize = 64 << 10;
 /// A result batch's timeout before the time its bytes take (see
 /// [`time_for_body`]): the coordinator's default body deadline.
 const BATCH_UPLOAD_BASE: Duration = Duration::from_secs(60);
@@ -246,16 +249,18 @@ async fn register(
             }
             Ok(r) if final_refusal(r.status()) => {
                 let status = r.status().as_u16();
-                let detail = match r.json::<ErrorBody>().await {
+                let detail = match read_json::<ErrorBody>(r, MAX_SHORT_REPLY).await {
                     Ok(b) => b.detail,
                     Err(e) => format!("(unreadable answer: {e})"),
                 };
                 return Err(WorkerError::Refused { status, detail });
             }
-            Ok(r) if r.status().is_success() => match r.json::<Registered>().await {
-                Ok(reg) => return Ok(Some(reg)),
-                Err(e) => tracing::warn!(error = %e, "bad registration answer"),
-            },
+            Ok(r) if r.status().is_success() => {
+                match read_json::<Registered>(r, MAX_SHORT_REPLY).await {
+                    Ok(reg) => return Ok(Some(reg)),
+                    Err(e) => tracing::warn!(error = %e, "bad registration answer"),
+                }
+            }
             Ok(r) => tracing::warn!(status = %r.status(), "registration refused; retrying"),
             Err(e) if warned.is_none_or(|t| t.elapsed() >= Duration::from_secs(30)) => {
                 warned = Some(std::time::Instant::now());
@@ -946,11 +951,13 @@ async fn heartbeat(w: &Inner, lease_id: &str) -> Beat {
         .send()
         .await;
     match r {
-        Ok(r) if r.status().is_success() => match r.json::<HeartbeatReply>().await {
-            Ok(h) if h.cancel => Beat::Stop(h.reason.unwrap_or_else(|| "canceled".into())),
-            Ok(h) => Beat::Extended(h.lease_ms),
-            Err(_) => Beat::Unheard,
-        },
+        Ok(r) if r.status().is_success() => {
+            match read_json::<HeartbeatReply>(r, MAX_SHORT_REPLY).await {
+                Ok(h) if h.cancel => Beat::Stop(h.reason.unwrap_or_else(|| "canceled".into())),
+                Ok(h) => Beat::Extended(h.lease_ms),
+                Err(_) => Beat::Unheard,
+            }
+        }
         // The coordinator's own word, not a proxy's 404 (which says
         // nothing about the lease: stopping on it would let the lease lapse).
         Ok(r) if r.status() == StatusCode::NOT_FOUND => {
@@ -1143,7 +1150,7 @@ async fn read_json<T: serde::de::DeserializeOwned>(
 /// Whether an error answer is the coordinator's, with this `code` (a
 /// proxy's 404 has another body, or none).
 async fn answers(r: reqwest::Response, code: &str) -> bool {
-    matches!(r.json::<ErrorBody>().await, Ok(b) if b.error == code)
+    matches!(read_json::<ErrorBody>(r, MAX_SHORT_REPLY).await, Ok(b) if b.error == code)
 }
 
 /// Why this worker cannot render a lease, if it cannot: its settings past
@@ -1185,7 +1192,7 @@ fn lease_problem(l: &Lease) -> Option<String> {
 
 #[cfg(test)]
 mod tests {
-    use super::{lease_problem, seg};
+    use super::{ReadError, lease_problem, read_limited, seg};
     use crate::farm::protocol::{Lease, SampleRange};
     use crate::render::{Limits, Rect, SettingsOverrides};
 
@@ -1253,5 +1260,61 @@ mod tests {
         assert_eq!(seg(ours).to_string(), ours, "the farm's own ids pass");
         assert_eq!(seg("../jobs?x#y").to_string(), "%2E%2E%2Fjobs%3Fx%23y");
         assert_eq!(seg("é").to_string(), "%C3%A9");
+    }
+
+    /// Answers one request on `listener` with `head`, then `chunks` of
+    /// 64 KiB until the client hangs up or they run out.
+    async fn answer(listener: tokio::net::TcpListener, head: &'static str, chunks: usize) {
+        use tokio::io::{AsyncReadExt, AsyncWriteExt};
+        let Ok((mut sock, _)) = listener.accept().await else {
+            return;
+        };
+        let mut req = [0u8; 4096];
+        let _ = sock.read(&mut req).await;
+        if sock.write_all(head.as_bytes()).await.is_err() {
+            return;
+        }
+        let chunk = format!("{:x}\r\n{}\r\n", 64 << 10, "x".repeat(64 << 10));
+        for _ in 0..chunks {
+            if sock.write_all(chunk.as_bytes()).await.is_err() {
+                return;
+            }
+        }
+        let _ = sock.write_all(b"0\r\n\r\n").await;
+    }
+
+    async fn fetch(head: &'static str, chunks: usize, limit: usize) -> Result<Vec<u8>, ReadError> {
+        let listener = tokio::net::TcpListener::bind("127.0.0.1:0")
+            .await
+            .expect("bind");
+        let addr = listener.local_addr().expect("addr");
+        let server = tokio::spawn(answer(listener, head, chunks));
+        let http = crate::farm::tls::client_builder(None)
+            .expect("client")
+            .build()
+            .expect("client");
+        let r = http
+            .get(format!("http://{addr}/"))
+            .send()
+            .await
+            .expect("answer");
+        let out = read_limited(r, limit).await;
+        server.abort();
+        out
+    }
+
+    /// A reply longer than its limit is refused: at once when its length is
+    /// declared, after the limit when it is not (a body without end).
+    #[tokio::test]
+    async fn replies_are_read_up_to_their_limit() {
+        const CHUNKED: &str = "HTTP/1.1 200 OK\r\ntransfer-encoding: chunked\r\n\r\n";
+        let declared = "HTTP/1.1 200 OK\r\ncontent-length: 1000000000\r\n\r\n";
+        let r = fetch(declared, 0, 1 << 20).await;
+        assert!(matches!(r, Err(ReadError::TooLong(_))), "{r:?}");
+        // Endless, as far as the reader can tell: 64 MiB offered.
+        let r = fetch(CHUNKED, 1024, 1 << 20).await;
+        assert!(matches!(r, Err(ReadError::TooLong(_))), "{r:?}");
+        let r = fetch(CHUNKED, 16, 1 << 20).await.expect("at the limit");
+        assert_eq!(r.len(), 1 << 20);
     }
 }

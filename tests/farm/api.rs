@@ -1760,14 +1760,15 @@ async fn units_a_poll_brings_start_while_results_wait() {
 }
 
 /// A result upload answered 408 (the coordinator's body deadline: a large
-/// result on a slow link), or 404 by something that is not the coordinator
-/// judging the lease, is sent again, not dropped: the worker dropped every
-/// 4xx, the lease ran out and the unit was rendered again (and on the same
-/// slow link, again, until its failures failed the job).
+/// result on a slow link), 429 (a proxy's rate limit), or 404 by something
+/// that is not the coordinator judging the lease, is sent again, not
+/// dropped: the worker dropped every 4xx, the lease ran out and the unit
+/// was rendered again (and on the same slow link, again, until its failures
+/// failed the job).
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn results_answered_408_or_a_stray_404_are_sent_again() {
+async fn results_answered_408_429_or_a_stray_404_are_sent_again() {
     use std::sync::atomic::Ordering;
-    for status in [408, 404] {
+    for status in [408, 429, 404] {
         let s = Server::start(|c| {
             c.sched.lease = Duration::from_millis(600);
             lenient_failures(c);
