@@ -291,13 +291,23 @@ const WAL_LIMIT_BYTES: i64 = 64 << 20;
 /// passes [`WAL_LIMIT_BYTES`], a `TRUNCATE` checkpoint waits for the
 /// readers and holds the writer (for the frames the passive ones left)
 /// and empties it.
+///
+/// The writer waits while the checkpoint waits for readers, so that wait is
+/// short ([`TRUNCATE_WAIT`]): a checkpoint that does not get its turn
+/// returns busy, and the next one (a quarter second later) tries again.
 fn checkpoint(c: &Connection, page: i64, limit: i64) -> Result<(), rusqlite::Error> {
     let frames: i64 = c.query_row("PRAGMA wal_checkpoint(PASSIVE)", [], |r| r.get(1))?;
     if frames.saturating_mul(page) > limit {
-        c.query_row("PRAGMA wal_checkpoint(TRUNCATE)", [], |_| Ok(()))?;
+        c.busy_timeout(TRUNCATE_WAIT)?;
+        let r = c.query_row("PRAGMA wal_checkpoint(TRUNCATE)", [], |_| Ok(()));
+        c.busy_timeout(std::time::Duration::from_secs(5))?;
+        r?;
     }
     Ok(())
 }
+
+/// Longest a `TRUNCATE` checkpoint waits for readers (and holds the writer).
+const TRUNCATE_WAIT: std::time::Duration = std::time::Duration::from_millis(100);
 
 /// What an acknowledged write survives. Either way a crash never corrupts
 /// the database (WAL); the difference is the last commits before a crash
@@ -387,6 +397,12 @@ impl Store {
         // result after its job's end.
         wconn.execute(
             "DELETE FROM units WHERE job_id IN
+               (SELECT id FROM jobs WHERE state IN ('completed', 'failed', 'canceled'))",
+            [],
+        )?;
+        // Likewise partials, if a version that did not fold ended the job.
+        wconn.execute(
+            "DELETE FROM partials WHERE job_id IN
                (SELECT id FROM jobs WHERE state IN ('completed', 'failed', 'canceled'))",
             [],
         )?;
@@ -624,7 +640,9 @@ impl Reader<'_> {
         let mut rows = stmt.query([job_id])?;
         let mut n = 0;
         while let Some(r) = rows.next()? {
-            let unit = r.get::<_, i64>(0)? as u32;
+            let Some(unit) = unit_of_row(r.get(0)?, job_id) else {
+                continue;
+            };
             let data = r.get_ref(1)?.as_blob()?;
             let worker = r.get_ref(2)?.as_str_or_null()?;
             f(unit, data, worker);
@@ -633,31 +651,33 @@ impl Reader<'_> {
         Ok(n)
     }
 
-    /// Up to `limit` of job `job_id`'s stored units from unit `first` on,
-    /// lowest first, each given to `f` as by [`Reader::for_each_unit`].
-    /// Returns how many there were and the last unit.
-    pub fn units_from(
+    /// Up to `limit` of job `job_id`'s stored rows after `after` (a unit
+    /// column value; -1 for all), lowest first, each given to `f` as by
+    /// [`Reader::for_each_unit`]. Returns how many rows there were and the
+    /// last one's unit column, to continue after.
+    pub fn units_after(
         &self,
         job_id: &str,
-        first: u32,
+        after: i64,
         limit: u32,
         mut f: impl FnMut(u32, &[u8], Option<&str>),
-    ) -> Result<(u32, Option<u32>), rusqlite::Error> {
+    ) -> Result<(u32, i64), rusqlite::Error> {
         let mut stmt = self.0.prepare_cached(
-            "SELECT unit, data, worker_id FROM units WHERE job_id = ?1 AND unit >= ?2
+            "SELECT unit, data, worker_id FROM units WHERE job_id = ?1 AND unit > ?2
              ORDER BY unit LIMIT ?3",
         )?;
-        let mut rows = stmt.query(params![job_id, i64::from(first), i64::from(limit)])?;
-        let (mut n, mut last) = (0, None);
+        let mut rows = stmt.query(params![job_id, after, i64::from(limit)])?;
+        let (mut n, mut last) = (0, after);
         while let Some(r) = rows.next()? {
-            let unit = r.get::<_, i64>(0)? as u32;
-            f(
-                unit,
-                r.get_ref(1)?.as_blob()?,
-                r.get_ref(2)?.as_str_or_null()?,
-            );
             n += 1;
-            last = Some(unit);
+            last = r.get(0)?;
+            if let Some(unit) = unit_of_row(last, job_id) {
+                f(
+                    unit,
+                    r.get_ref(1)?.as_blob()?,
+                    r.get_ref(2)?.as_str_or_null()?,
+                );
+            }
         }
         Ok((n, last))
     }
@@ -677,6 +697,16 @@ impl Reader<'_> {
             )
             .optional()
     }
+}
+
+/// A row's unit number, if it is one (a number past `u32` is not, and
+/// would alias another unit if cut).
+fn unit_of_row(v: i64, job_id: &str) -> Option<u32> {
+    let unit = u32::try_from(v).ok();
+    if unit.is_none() {
+        tracing::error!(job = %job_id, unit = v, "stored row names no unit; skipped");
+    }
+    unit
 }
 
 // Cached statements: parsing the SQL again per unit cost as much as the
@@ -1017,36 +1047,27 @@ mod tests {
     }
 
     /// Past the limit a checkpoint empties the WAL; below it, it only
-    /// copies it.
-    #[tokio::test]
-    async fn a_wal_past_its_limit_is_emptied() {
+    /// copies it. (On connections of its own: the store's checkpointer
+    /// would make these return busy.)
+    #[test]
+    fn a_wal_past_its_limit_is_emptied() {
         let dir = tempfile::tempdir().expect("tempdir");
-        let store = Store::open(dir.path(), "r1", Durability::Process).expect("open");
-        store
-            .write(vec![
-                Op::Job(Box::new(job_row("j"))),
-                Op::Unit {
-                    job_id: "j".into(),
-                    unit: 0,
-                    data: vec![7; 1 << 20],
-                    worker_id: None,
-                },
-            ])
-            .await
+        let path = dir.path().join("farm.sqlite3");
+        let w = open_conn(&path, Durability::Process).expect("writer");
+        w.pragma_update(None, "wal_autocheckpoint", 0)
+            .expect("no autocheckpoint");
+        w.execute_batch("CREATE TABLE t(b BLOB)").expect("table");
+        w.execute("INSERT INTO t VALUES (?1)", [vec![7u8; 1 << 20]])
             .expect("write");
-        let wal = || {
-            std::fs::metadata(dir.path().join("farm.sqlite3-wal"))
-                .expect("wal")
-                .len()
-        };
-        let c = open_conn(&dir.path().join("farm.sqlite3"), Durability::Process).expect("conn");
+        let wal = || std::fs::metadata(dir.path().join("farm.sqlite3-wal")).map(|m| m.len());
+        let c = open_conn(&path, Durability::Process).expect("conn");
         let page: i64 = c
             .query_row("PRAGMA page_size", [], |r| r.get(0))
             .expect("page size");
         checkpoint(&c, page, i64::MAX).expect("checkpoint");
-        assert!(wal() > 1 << 20, "{} bytes", wal());
+        assert!(wal().expect("wal") > 1 << 20, "{:?}", wal());
         checkpoint(&c, page, 1 << 20).expect("checkpoint");
-        assert_eq!(wal(), 0);
+        assert_eq!(wal().expect("wal"), 0);
     }
 
     /// A fold replaces the partial and deletes exactly the rows it read:

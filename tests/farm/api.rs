@@ -2263,23 +2263,22 @@ async fn units_done_before_a_restart_stay_credited() {
     s.stop().await;
 }
 
-/// The rows of job `id` still in the store under `dir`, and whether it
-/// has a partial film.
-fn stored_rows(dir: &std::path::Path, id: &str) -> (i64, bool) {
+/// The rows of job `id` still in the store under `dir`, and the units its
+/// partial film holds, if it has one.
+fn stored_rows(dir: &std::path::Path, id: &str) -> (u64, Option<u64>) {
     let c = rusqlite::Connection::open(dir.join("farm.sqlite3")).expect("open the store");
-    let rows = c
+    let rows: i64 = c
         .query_row("SELECT count(*) FROM units WHERE job_id = ?1", [id], |r| {
             r.get(0)
         })
         .expect("count units");
-    let partial = c
-        .query_row(
-            "SELECT count(*) FROM partials WHERE job_id = ?1",
-            [id],
-            |r| r.get::<_, i64>(0),
-        )
-        .expect("count partials");
-    (rows, partial == 1)
+    let done: Option<Vec<u8>> = c
+        .query_row("SELECT done FROM partials WHERE job_id = ?1", [id], |r| {
+            r.get(0)
+        })
+        .ok();
+    let folded = done.map(|d| d.iter().map(|b| u64::from(b.count_ones())).sum());
+    (rows as u64, folded)
 }
 
 /// A running job's stored results fold into its partial film, and their
@@ -2314,34 +2313,19 @@ async fn a_restart_resumes_from_folded_results() {
         let r = put_result(&c, &s.url, &l.lease_id, render_unit(sc, &l)).await;
         assert_eq!(r.status(), 200);
     }
-    // Folds run beside the results; wait for those under way to land.
-    let folded = "portalfarm_units_folded_total";
+    // Folds run beside the results: wait for one (whatever else is under
+    // way lands or not; the store's count is checked below).
     let t0 = std::time::Instant::now();
-    let mut last = (0, std::time::Instant::now());
-    loop {
-        let n = metric(&c, &s.url, folded).await.unwrap_or(0);
-        if n != last.0 {
-            last = (n, std::time::Instant::now());
-        }
-        if n > 0 && last.1.elapsed() > Duration::from_millis(300) {
-            break;
-        }
-        assert!(t0.elapsed() < Duration::from_secs(20), "no folds: {n}");
+    while metric(&c, &s.url, "portalfarm_units_folded_total").await < Some(1) {
+        assert!(t0.elapsed() < Duration::from_secs(20), "no folds");
         tokio::time::sleep(Duration::from_millis(20)).await;
     }
     let addr = s.addr;
     let dir = s.stop().await;
-    let (rows, partial) = stored_rows(dir.path(), &j.id);
-    assert!(partial, "a partial film was stored");
-    assert_eq!(
-        rows as u64 + last.0,
-        delivered,
-        "each row is folded or kept"
-    );
-    assert!(
-        rows * 2 < delivered as i64,
-        "{rows} of {delivered} rows are left"
-    );
+    let (rows, folded) = stored_rows(dir.path(), &j.id);
+    let folded = folded.expect("a partial film was stored");
+    assert_eq!(rows + folded, delivered, "each unit is folded or kept");
+    assert!(rows * 2 < delivered, "{rows} of {delivered} rows are left");
 
     let s = Server::start_at(addr, dir, fold).await;
     let back = job(&c, &s.url, &j.id).await;
@@ -2365,7 +2349,7 @@ async fn a_restart_resumes_from_folded_results() {
     let dir = s.stop().await;
     assert_eq!(
         stored_rows(dir.path(), &j.id),
-        (0, false),
+        (0, None),
         "the end removes both"
     );
 }

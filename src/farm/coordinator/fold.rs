@@ -25,8 +25,8 @@ use super::AppState;
 use super::scheduler::Layout;
 use crate::farm::store::{Op, Reader, Store, StoreError, StoredPartial};
 use crate::render::film::NonFiniteSamples;
-use crate::render::output::{film_from_bytes, film_to_bytes};
-use crate::render::{Film, RenderSettings, TileBuffer};
+use crate::render::output::film_from_bytes;
+use crate::render::{Film, Rect, RenderSettings, TileBuffer};
 
 /// Unfolded bytes at which a job's rows fold: `--fold-bytes`, and at least
 /// the job's film in memory (64 bytes a pixel), so that writing the
@@ -103,15 +103,24 @@ impl Partial {
         Ok(true)
     }
 
-    pub fn encode(&self) -> StoredPartial {
+    /// The stored form; the film's pixels move into the encoder rather than
+    /// being copied (a fold holds one film and its encoding, not two films).
+    pub fn encode(self) -> StoredPartial {
         let summary = Summary {
             non_finite_count: self.non_finite.count,
-            non_finite: self.non_finite.first.clone(),
-            workers: self.workers.clone(),
+            non_finite: self.non_finite.first,
+            workers: self.workers,
+        };
+        let film = TileBuffer {
+            rect: Rect::new(0, 0, self.film.width, self.film.height),
+            pixels: self.film.pixels,
+            non_finite: NonFiniteSamples::default(),
+            rays: 0,
         };
         StoredPartial {
-            film: film_to_bytes(&self.film),
-            done: self.done.clone(),
+            // As `output::film_to_bytes` writes a film.
+            film: film.encode(),
+            done: self.done,
             // A struct of numbers, strings and maps: serializing cannot fail.
             summary: serde_json::to_string(&summary).unwrap_or_default(),
         }
@@ -140,6 +149,16 @@ impl Partial {
         if out.units().any(|u| u as usize >= units) {
             return Err("partial film marks a unit past the job's last".into());
         }
+        let credited = out
+            .workers
+            .values()
+            .try_fold(0u64, |a, n| a.checked_add(*n));
+        if credited.is_none_or(|c| c > out.units().count() as u64) {
+            return Err("partial film credits more units than it holds".into());
+        }
+        if out.non_finite.count < out.non_finite.first.len() as u64 {
+            return Err("partial film lists more non-finite samples than it counts".into());
+        }
         Ok(out)
     }
 }
@@ -167,16 +186,20 @@ const ROWS_PER_READ: u32 = 64;
 fn fold_in(r: &Reader<'_>, job_id: &str, s: &RenderSettings) -> Result<Option<Folded>, StoreError> {
     let layout = Layout::new(s);
     // Folds of a job run one at a time, so its partial does not change
-    // while the rows are read.
+    // while the rows are read. One that does not read is started afresh,
+    // as a restart would: its units are not counted as stored.
     let mut partial = match r.partial(job_id)? {
-        Some(p) => Partial::decode(&p, s, layout.len()).map_err(StoreError::Corrupt)?,
+        Some(p) => Partial::decode(&p, s, layout.len()).unwrap_or_else(|e| {
+            tracing::error!(job = %job_id, error = %e, "stored partial film unreadable; folding afresh (its units would be rendered again after a restart)");
+            Partial::new(s, layout.len())
+        }),
         None => Partial::new(s, layout.len()),
     };
     let mut consumed = Vec::new();
     let mut bytes = 0u64;
-    let mut first = 0;
+    let mut after = -1;
     loop {
-        let (n, last) = r.units_from(job_id, first, ROWS_PER_READ, |unit, data, worker| {
+        let (n, last) = r.units_after(job_id, after, ROWS_PER_READ, |unit, data, worker| {
             bytes += data.len() as u64;
             consumed.push(unit);
             // An unreadable row would be rendered again after a restart;
@@ -185,10 +208,10 @@ fn fold_in(r: &Reader<'_>, job_id: &str, s: &RenderSettings) -> Result<Option<Fo
                 tracing::error!(job = %job_id, unit, error = %e, "stored unit unreadable; dropped from the fold");
             }
         })?;
-        match last.and_then(|u| u.checked_add(1)) {
-            Some(next) if n == ROWS_PER_READ => first = next,
-            _ => break,
+        if n < ROWS_PER_READ {
+            break;
         }
+        after = last;
     }
     if consumed.is_empty() {
         return Ok(None);
@@ -215,14 +238,23 @@ pub fn fold_if_due(s: &AppState, job_id: &str, unfolded: u64, pixels: u64) {
     }
     let (s, job_id) = (s.clone(), job_id.to_string());
     tokio::spawn(async move {
-        if let Err(e) = fold_now(&s, &job_id).await {
+        let folded = fold_now(&s, &job_id).await;
+        if let Err(e) = &folded {
             tracing::warn!(job = %job_id, error = %e, "folding stored units failed; they stay as they are");
+        }
+        // Folded, or nothing to fold, or failed: the job's next fold comes
+        // after another threshold of results (a failure is not retried at
+        // every result, each reading the rows again).
+        if let Some(j) = s.sched().jobs.get_mut(&job_id) {
+            j.note_folded(folded.unwrap_or(u64::MAX));
         }
         s.folding.store(false, Ordering::Release);
     });
 }
 
-async fn fold_now(s: &AppState, job_id: &str) -> Result<(), StoreError> {
+/// Folds job `job_id`'s rows now; the bytes folded (all the job's
+/// unfolded bytes when there was nothing to fold).
+async fn fold_now(s: &AppState, job_id: &str) -> Result<u64, StoreError> {
     let Some(settings) = s
         .sched()
         .jobs
@@ -230,11 +262,14 @@ async fn fold_now(s: &AppState, job_id: &str) -> Result<(), StoreError> {
         .filter(|j| j.run.is_some())
         .map(|j| j.settings.clone())
     else {
-        return Ok(());
+        return Ok(u64::MAX);
     };
-    // A fold holds a whole film, as an image request does.
+    // A fold holds a whole film and its encoding (up to 56 bytes a pixel),
+    // as image requests do.
     let pixels = u64::from(settings.width) * u64::from(settings.height);
-    let want = pixels.min(super::image_budget(&s.cfg) as u64) as u32;
+    let want = pixels
+        .saturating_mul(2)
+        .min(super::image_budget(&s.cfg) as u64) as u32;
     let _memory = s
         .image_pixels
         .acquire_many(want)
@@ -246,15 +281,12 @@ async fn fold_now(s: &AppState, job_id: &str) -> Result<(), StoreError> {
         .await
         .map_err(|e| StoreError::Corrupt(e.to_string()))??;
     let Some(f) = folded else {
-        return Ok(());
+        return Ok(u64::MAX);
     };
     s.store.write(vec![f.op]).await?;
-    if let Some(j) = s.sched().jobs.get_mut(job_id) {
-        j.note_folded(f.bytes);
-    }
     crate::farm::metrics::inc(&s.metrics.units_folded, f.rows);
     tracing::debug!(job = %job_id, rows = f.rows, bytes = f.bytes, "stored units folded");
-    Ok(())
+    Ok(f.bytes)
 }
 
 #[cfg(test)]
@@ -348,7 +380,7 @@ mod tests {
         let layout = Layout::new(&s);
         let mut p = Partial::new(&s, layout.len());
         p.add(&layout, 3, &row(&layout, 3), None).expect("add");
-        let stored = p.encode();
+        let stored = p.clone().encode();
         assert!(Partial::decode(&stored, &s, layout.len() + 8).is_err());
         let other = RenderSettings {
             width: 11,
@@ -362,11 +394,28 @@ mod tests {
         }
         assert!(!layout.len().is_multiple_of(8), "the test needs spare bits");
         assert!(Partial::decode(&bad, &s, layout.len()).is_err());
-        let garbled = StoredPartial {
-            summary: "{".into(),
+        for summary in [
+            "{",
+            // Credits past the units it holds, or past any count.
+            r#"{"non_finite_count":0,"non_finite":[],"workers":{"w":2}}"#,
+            r#"{"non_finite_count":0,"non_finite":[],"workers":{"w":18446744073709551615,"v":1}}"#,
+            // Lists more than it counts.
+            r#"{"non_finite_count":0,"non_finite":[{"x":0,"y":0,"sample":0}],"workers":{}}"#,
+        ] {
+            let bad = StoredPartial {
+                summary: summary.into(),
+                ..stored.clone()
+            };
+            assert!(
+                Partial::decode(&bad, &s, layout.len()).is_err(),
+                "{summary}"
+            );
+        }
+        let fine = StoredPartial {
+            summary: r#"{"non_finite_count":0,"non_finite":[],"workers":{"w":1}}"#.into(),
             ..stored.clone()
         };
-        assert!(Partial::decode(&garbled, &s, layout.len()).is_err());
+        assert!(Partial::decode(&fine, &s, layout.len()).is_ok());
         // Out of range and undecodable rows are errors, and fold nothing.
         assert!(
             p.add(&layout, layout.len() as u32, &row(&layout, 0), None)
@@ -374,5 +423,77 @@ mod tests {
         );
         assert!(p.add(&layout, 4, &row(&layout, 5), None).is_err());
         assert_eq!(p.units().collect::<Vec<_>>(), vec![3]);
+    }
+
+    /// A fold through the store: more rows than one read takes, a late
+    /// duplicate of a folded unit (dropped, not counted), and what is left
+    /// for the next fold; the folded rows are gone and the partial holds
+    /// each unit once.
+    #[tokio::test]
+    async fn a_fold_reads_every_row_in_short_reads() {
+        use crate::farm::store::{Durability, JobRow};
+        let s = crate::render::SettingsOverrides {
+            width: Some(40),
+            height: Some(8),
+            tile: Some(4),
+            spp: Some(8),
+            samples_per_pass: Some(1),
+            ..Default::default()
+        }
+        .resolve(&Default::default(), &Default::default())
+        .expect("settings");
+        let layout = Layout::new(&s);
+        let n = layout.len() as u32;
+        assert!(n > 2 * ROWS_PER_READ, "{n} units");
+        let dir = tempfile::tempdir().expect("tempdir");
+        let store = Store::open(dir.path(), "r1", Durability::Process).expect("open");
+        let unit = |u: u32| Op::Unit {
+            job_id: "j".into(),
+            unit: u,
+            data: row(&layout, u),
+            worker_id: Some(format!("w{}", u % 3)),
+        };
+        let job = JobRow {
+            id: "j".into(),
+            seq: 1,
+            name: "j".into(),
+            priority: 0,
+            scene_hash: "h".into(),
+            settings_json: "{}".into(),
+            state: "running".into(),
+            created_ms: 0,
+            started_ms: None,
+            finished_ms: None,
+            error: None,
+            idempotency_key: None,
+            request_hash: None,
+            non_finite_json: None,
+        };
+        let first: Vec<Op> = std::iter::once(Op::Job(Box::new(job)))
+            .chain((0..n - 10).map(unit))
+            .collect();
+        store.write(first).await.expect("rows");
+        let f = fold(&store, "j", &s).expect("fold").expect("rows to fold");
+        assert_eq!(f.rows, u64::from(n - 10));
+        store.write(vec![f.op]).await.expect("fold");
+        // The rest, and a late copy of unit 0 stored after it was folded.
+        let rest: Vec<Op> = (n - 10..n).chain([0]).map(unit).collect();
+        store.write(rest).await.expect("rows");
+        let f = fold(&store, "j", &s).expect("fold").expect("rows to fold");
+        assert_eq!(f.rows, 11);
+        store.write(vec![f.op]).await.expect("fold");
+        assert!(fold(&store, "j", &s).expect("fold").is_none(), "all folded");
+        let p = store.partial("j").expect("read").expect("a partial");
+        let p = Partial::decode(&p, &s, layout.len()).expect("decode");
+        let mut whole = Film::new(s.width, s.height);
+        for u in 0..n {
+            let t = TileBuffer::decode(&row(&layout, u), layout.unit(u).expect("unit").0)
+                .expect("decode");
+            whole.merge(&t);
+        }
+        assert_eq!(p.film, whole);
+        assert_eq!(p.units().count() as u32, n);
+        assert_eq!(p.workers.values().sum::<u64>(), u64::from(n));
+        store.close();
     }
 }

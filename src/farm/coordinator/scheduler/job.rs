@@ -334,7 +334,7 @@ impl JobEntry {
         for (worker, n) in p.workers {
             let name = names.get(&worker).cloned().unwrap_or_default();
             let e = self.rendered_by.entry(worker).or_insert((name, 0));
-            e.1 += n;
+            e.1 = e.1.saturating_add(n);
         }
     }
 
