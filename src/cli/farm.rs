@@ -99,10 +99,6 @@ pub struct CoordinatorOpts {
     /// most disk its results take beyond that film.
     #[arg(long, default_value_t = coordinator::DEFAULT_FOLD_BYTES)]
     pub fold_bytes: u64,
-    /// Bytes of result uploads read at once (each is read whole before it
-    /// is decoded); more wait their turn.
-    #[arg(long, default_value_t = 1 << 30)]
-    pub result_body_bytes: u64,
 }
 
 impl CoordinatorOpts {
@@ -126,7 +122,6 @@ impl CoordinatorOpts {
         c.events_max = Duration::from_secs(self.events_max_secs.max(1));
         c.durability = self.durability;
         c.fold_bytes = self.fold_bytes;
-        c.result_body_bytes = self.result_body_bytes;
         c.tls = match (&self.tls_cert, &self.tls_key) {
             (Some(cert), Some(key)) => Some(TlsFiles {
                 cert: cert.clone(),

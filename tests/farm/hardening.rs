@@ -323,53 +323,6 @@ async fn a_large_body_has_time_for_its_size() {
     s.stop().await;
 }
 
-/// Result bodies are read under a budget of bytes: one that declares more
-/// than what is left waits until the bodies before it are done with, so
-/// uploads at once hold at most the budget (each is read whole before it
-/// is decoded). Here the budget is 64 KiB, and a 60 000-byte batch that
-/// trickles in keeps a second one waiting until it has been answered.
-#[tokio::test]
-async fn result_bodies_wait_for_room_to_be_read() {
-    let s = Server::start(|c| c.result_body_bytes = 64 << 10).await;
-    let head = |n: usize| {
-        format!(
-            "POST /v1/worker/results HTTP/1.1\r\nhost: {}\r\ncontent-type: application/octet-stream\r\ncontent-length: {n}\r\n\r\n",
-            s.addr
-        )
-    };
-    let body = vec![0u8; 60_000];
-    let mut first = TcpStream::connect(s.addr).await.expect("connect");
-    first
-        .write_all(head(body.len()).as_bytes())
-        .await
-        .expect("head");
-    first.write_all(&body[..1]).await.expect("a byte");
-    // Its permit is taken once its headers are in.
-    tokio::time::sleep(Duration::from_millis(200)).await;
-    let mut second = TcpStream::connect(s.addr).await.expect("connect");
-    second
-        .write_all(head(body.len()).as_bytes())
-        .await
-        .expect("head");
-    second.write_all(&body).await.expect("body");
-    let early = tokio::time::timeout(Duration::from_millis(500), read_head(&mut second)).await;
-    assert!(
-        early.is_err(),
-        "answered while the first body was read: {early:?}"
-    );
-    first.write_all(&body[1..]).await.expect("the rest");
-    // Zeros are no batch: both are answered 400, the first one first.
-    let r = tokio::time::timeout(PATIENCE, read_head(&mut first))
-        .await
-        .expect("the first answer");
-    assert_eq!(status_of(&r), Some(400), "{r}");
-    let r = tokio::time::timeout(PATIENCE, read_head(&mut second))
-        .await
-        .expect("the second answer");
-    assert_eq!(status_of(&r), Some(400), "{r}");
-    s.stop().await;
-}
-
 #[tokio::test]
 async fn stalled_client_does_not_hold_the_shutdown() {
     // Long body timeout, short header timeout (which is also the grace).

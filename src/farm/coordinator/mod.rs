@@ -70,9 +70,6 @@ pub struct CoordinatorConfig {
     /// pass this many bytes, or its film's 64 bytes a pixel if more
     /// ([`fold::fold_threshold`]): the most its unit rows take on disk.
     pub fold_bytes: u64,
-    /// Bytes of result bodies read at once (a body larger than this waits
-    /// for all of them); 1 GiB.
-    pub result_body_bytes: u64,
 }
 
 /// [`CoordinatorConfig::fold_bytes`] by default (256 MiB).
@@ -108,7 +105,6 @@ impl CoordinatorConfig {
             tls: None,
             durability: Durability::Process,
             fold_bytes: DEFAULT_FOLD_BYTES,
-            result_body_bytes: 1 << 30,
         }
     }
 }
@@ -154,11 +150,6 @@ pub struct Shared {
     /// pixel; a 64 MiB batch of dark tiles is 16 M pixels, 1 GiB), and so
     /// would every upload at once.
     pub result_pixels: tokio::sync::Semaphore,
-    /// KiB of result bodies read or held at once
-    /// ([`CoordinatorConfig::result_body_bytes`]): each is read whole before
-    /// it is decoded (a 4096x4096 tile's is up to 940 MB, a batch's
-    /// 64 MiB), and every worker may be sending one.
-    pub body_kib: tokio::sync::Semaphore,
     /// A fold of stored results is running ([`fold::fold_if_due`]).
     pub folding: std::sync::atomic::AtomicBool,
 }
@@ -171,13 +162,6 @@ pub type AppState = Arc<Shared>;
 
 /// Pixels of a live film copied per hold of the scheduler lock (1 MiB).
 pub const BAND_PIXELS: u32 = 16 * 1024;
-
-/// Permits of [`Shared::body_kib`].
-pub fn body_kib(cfg: &CoordinatorConfig) -> u32 {
-    cfg.result_body_bytes
-        .div_ceil(1024)
-        .clamp(1, u64::from(u32::MAX >> 3)) as u32
-}
 
 /// Permits of [`Shared::image_pixels`]: the largest frame a job may have.
 pub fn image_budget(cfg: &CoordinatorConfig) -> usize {
@@ -661,7 +645,6 @@ pub async fn run_notify(
     let (stop_tx, stop_rx) = watch::channel(false);
     let metrics = sched.metrics.clone();
     let image_pixels = tokio::sync::Semaphore::new(image_budget(&cfg));
-    let body_permits = body_kib(&cfg);
     let shared = Arc::new(Shared {
         metrics,
         cfg,
@@ -671,7 +654,6 @@ pub async fn run_notify(
         making_film: tokio::sync::Mutex::new(()),
         image_pixels,
         result_pixels: tokio::sync::Semaphore::new(RESULT_PIXELS as usize),
-        body_kib: tokio::sync::Semaphore::new(body_permits as usize),
         folding: std::sync::atomic::AtomicBool::new(false),
         persisting: std::sync::atomic::AtomicUsize::new(0),
         persisted: tokio::sync::Notify::new(),

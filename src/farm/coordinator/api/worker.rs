@@ -13,7 +13,7 @@ use super::ApiResult;
 use super::request::{PathId, json_body, json_sized, query_pairs, read_body};
 use crate::farm::coordinator::error::ApiError;
 use crate::farm::coordinator::scheduler::{MergeOutcome, ResultTarget, Scheduler, now_ms};
-use crate::farm::coordinator::{AppState, RESULT_PIXELS, Shared, body_kib, fold};
+use crate::farm::coordinator::{AppState, RESULT_PIXELS, Shared, fold};
 use crate::farm::protocol::{
     BatchItemReply, BatchItemStatus, FailureReport, Lease, LeaseBatch, LeaseBatchRequest,
     LeaseRequest, MAX_BATCH, MAX_BATCH_BYTES, RESULT_BATCH_MEDIA_TYPE, RegisterWorker, Registered,
@@ -406,7 +406,6 @@ pub(super) async fn accept_result(
     } = open;
     let reply = |status| Ok(axum::Json(ResultReply { status }));
     let limit = result_limit(rect, &samples);
-    let raw = body_permit(&s, &body, limit).await?;
     let bytes = match read_body(body, limit).await {
         Ok(b) => b,
         Err(e) => {
@@ -460,7 +459,6 @@ pub(super) async fn accept_result(
     // below may write a whole film).
     drop(tile);
     drop(memory);
-    drop((bytes, raw));
     match outcome {
         MergeOutcome::Duplicate => reply(ResultStatus::Duplicate),
         MergeOutcome::Discarded => reply(ResultStatus::Discarded),
@@ -473,30 +471,6 @@ pub(super) async fn accept_result(
             }
             reply(ResultStatus::Accepted)
         }
-    }
-}
-
-/// Leave to read a result body of at most `limit` bytes: as many KiB of
-/// [`Shared::body_kib`] as it declares (`limit` if it declares no length),
-/// up to all of them. Held until the results are merged, past the
-/// decoding, so a body and its tiles are counted at once.
-fn body_permit<'a>(
-    s: &'a Shared,
-    body: &Body,
-    limit: usize,
-) -> impl Future<Output = ApiResult<tokio::sync::SemaphorePermit<'a>>> + Send + 'a {
-    // Sized here: a `Body` is not `Sync`, so the future holds no reference
-    // to it.
-    let bytes = http_body::Body::size_hint(body)
-        .exact()
-        .unwrap_or(limit as u64)
-        .min(limit as u64);
-    let kib = bytes.div_ceil(1024).clamp(1, u64::from(body_kib(&s.cfg))) as u32;
-    async move {
-        s.body_kib
-            .acquire_many(kib)
-            .await
-            .map_err(|e| ApiError::Unavailable(e.to_string()))
     }
 }
 
@@ -614,7 +588,6 @@ pub async fn submit_results(
             )));
         }
     }
-    let raw = body_permit(&s, &body, MAX_BATCH_BYTES).await?;
     let bytes = read_body(body, MAX_BATCH_BYTES).await?;
     let items = decode_result_batch(&bytes).map_err(ApiError::BadRequest)?;
     let (targets, known_sender): (Vec<ResultTarget>, _) = {
@@ -740,8 +713,6 @@ pub async fn submit_results(
     // Merged: the decoded tiles are gone, and so is the need for their
     // memory while job ends are written and the next leases chosen.
     drop(memory);
-    drop(items);
-    drop((bytes, raw));
     for (job_id, (unfolded, pixels)) in stored {
         fold::fold_if_due(&s, &job_id, unfolded, pixels);
     }
