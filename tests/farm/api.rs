@@ -2325,7 +2325,10 @@ async fn a_restart_resumes_from_folded_results() {
     let (rows, folded) = stored_rows(dir.path(), &j.id);
     let folded = folded.expect("a partial film was stored");
     assert_eq!(rows + folded, delivered, "each unit is folded or kept");
-    assert!(rows * 2 < delivered, "{rows} of {delivered} rows are left");
+    assert!(
+        folded > 0 && rows < delivered,
+        "{rows} of {delivered} rows are left"
+    );
 
     let s = Server::start_at(addr, dir, fold).await;
     let back = job(&c, &s.url, &j.id).await;

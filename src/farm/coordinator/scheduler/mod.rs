@@ -193,7 +193,7 @@ pub struct Scheduler {
     /// Leases their worker's own word ended (a reported failure, a rejected
     /// result, a release), and when: a heartbeat already on its way must
     /// not take the unit back, or the lease would expire unheard, a second
-    /// failure for one. Kept for two lease times.
+    /// failure for one. Kept for [`Scheduler::closed_for`].
     closed: HashMap<String, Instant>,
     /// Jobs started and not yet handed to [`Scheduler::take_started`].
     started: Vec<(String, u64)>,
@@ -508,6 +508,11 @@ impl Scheduler {
             .and_then(|l| l.worker_id.clone())
             .or_else(|| sender.map(str::to_string));
         let is_live = live.is_some();
+        let keep = self.closed_for();
+        let closed = self
+            .closed
+            .get(lease_id)
+            .is_some_and(|t| now.saturating_duration_since(*t) < keep);
         let (job_id, unit) = self.unit_of(lease_id)?;
         let job_id = job_id.to_string();
         if let Some(w) = &worker {
@@ -523,9 +528,7 @@ impl Scheduler {
                     Some(u) if u.done => Err("unit already complete"),
                     Some(u) => match &u.lease {
                         Some(holder) if holder == lease_id => Ok(false),
-                        None if !is_live && self.closed.contains_key(lease_id) => {
-                            Err("lease ended by its worker")
-                        }
+                        None if !is_live && closed => Err("lease ended by its worker"),
                         None if !is_live => {
                             // Ended but nobody else took it: resume.
                             u.lease = Some(lease_id.to_string());
@@ -614,12 +617,22 @@ impl Scheduler {
         self.close_lease(lease_id).is_some() || self.unit_of(lease_id).is_some()
     }
 
-    /// Ends a live lease at its worker's word ([`Scheduler::end_lease`]),
-    /// so that no heartbeat resumes it.
+    /// Ends a lease at its worker's word ([`Scheduler::end_lease`]), live
+    /// or not (one that expired may still be resumed by a heartbeat that
+    /// was on its way), so that no heartbeat resumes it.
     fn close_lease(&mut self, lease_id: &str) -> Option<LeaseEntry> {
-        let l = self.end_lease(lease_id)?;
-        self.closed.insert(lease_id.to_string(), Instant::now());
-        Some(l)
+        let l = self.end_lease(lease_id);
+        // Only ids this farm minted: the record stays bounded.
+        if l.is_some() || self.unit_of(lease_id).is_some() {
+            self.closed.insert(lease_id.to_string(), Instant::now());
+        }
+        l
+    }
+
+    /// How long a lease its worker ended stays so: two leases, and at least
+    /// 30 s, past the 10 s a worker's heartbeat request may take.
+    fn closed_for(&self) -> Duration {
+        (self.cfg.lease * 2).max(Duration::from_secs(30))
     }
 
     /// A unit failed on a worker. Returns `None` for an id that is not one
@@ -1012,7 +1025,7 @@ impl Scheduler {
                 }
             }
         }
-        let keep = self.cfg.lease * 2;
+        let keep = self.closed_for();
         self.closed
             .retain(|_, t| now.saturating_duration_since(*t) < keep);
         let stale = Duration::from_secs(3600);
@@ -1357,14 +1370,26 @@ mod tests {
             let counted = failures(&s, l.unit) - before;
             assert_eq!(counted, u32::from(what != "release"), "{what}");
         }
-        // Past two lease times the record is gone, and a heartbeat resumes
-        // an ended lease nobody took, as after a restart.
+        // So after a lease expired, too: its worker's failure report (or
+        // release) arriving before its late heartbeat. (A job of its own:
+        // unit 0 of the first has failed enough.)
+        s.add_job(job(&s, "k", 1, 16, 4));
         let a = s.register("a".into(), 2);
-        let l = s.lease(&a, t0).expect("unit");
-        s.release(&l.lease_id);
+        let l = s.lease(&a, t0 + lease * 2).expect("unit");
         assert!(s.reap(t0 + lease * 3).is_empty());
+        assert!(matches!(s.fail(&l.lease_id, "crashed"), Some(None)));
         let r = s
             .heartbeat(&l.lease_id, Some(&a), t0 + lease * 3)
+            .expect("ours");
+        assert!(r.cancel, "{r:?}");
+        // Past its time the record is gone, and a heartbeat resumes an
+        // ended lease nobody took, as after a restart.
+        let l = s.lease(&a, t0).expect("unit");
+        s.release(&l.lease_id);
+        assert!(s.reap(t0 + lease * 4).is_empty());
+        assert!(s.closed.is_empty(), "{:?}", s.closed);
+        let r = s
+            .heartbeat(&l.lease_id, Some(&a), t0 + lease * 4)
             .expect("ours");
         assert!(!r.cancel, "{r:?}");
     }
