@@ -14,6 +14,7 @@
 //! stays off the async runtime and off the scheduler lock.
 
 use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicI64, Ordering};
 use std::sync::{Arc, Mutex, mpsc};
 use std::thread::JoinHandle;
 
@@ -281,33 +282,34 @@ fn adopt_renderer(c: &mut Connection, renderer: &str) -> Result<(), StoreError> 
     Ok(())
 }
 
-/// WAL pages past which a checkpoint also truncates the WAL (64 MiB).
+/// WAL bytes past which the writer checkpoints it itself (64 MiB).
 const WAL_LIMIT_BYTES: i64 = 64 << 20;
 
-/// Copies the WAL into the database without waiting for anyone. A WAL is
-/// reused from its start only once a checkpoint has copied all of it, and
-/// while results keep coming some frames are always newer than the last
-/// checkpoint: a 1024x1024 job at 64 passes grew it to 1.3 GB. So once it
-/// passes [`WAL_LIMIT_BYTES`], a `TRUNCATE` checkpoint waits for the
-/// readers and holds the writer (for the frames the passive ones left)
-/// and empties it.
-///
-/// The writer waits while the checkpoint waits for readers, so that wait is
-/// short ([`TRUNCATE_WAIT`]): a checkpoint that does not get its turn
-/// returns busy, and the next one (a quarter second later) tries again.
-fn checkpoint(c: &Connection, page: i64, limit: i64) -> Result<(), rusqlite::Error> {
-    let frames: i64 = c.query_row("PRAGMA wal_checkpoint(PASSIVE)", [], |r| r.get(1))?;
-    if frames.saturating_mul(page) > limit {
-        c.busy_timeout(TRUNCATE_WAIT)?;
-        let r = c.query_row("PRAGMA wal_checkpoint(TRUNCATE)", [], |_| Ok(()));
-        c.busy_timeout(std::time::Duration::from_secs(5))?;
-        r?;
-    }
-    Ok(())
+/// Copies the WAL into the database without waiting for anyone, beside the
+/// writer; returns the frames the WAL holds.
+fn checkpoint(c: &Connection) -> Result<i64, rusqlite::Error> {
+    c.query_row("PRAGMA wal_checkpoint(PASSIVE)", [], |r| r.get(1))
 }
 
-/// Longest a `TRUNCATE` checkpoint waits for readers (and holds the writer).
-const TRUNCATE_WAIT: std::time::Duration = std::time::Duration::from_millis(100);
+/// The writer's checkpoint, between two commits, once the WAL the
+/// checkpointer last saw passes `limit` bytes. SQLite reuses a WAL from its
+/// start only once a checkpoint has copied all of it, and while results
+/// keep coming the checkpointer's never does (new frames land while it
+/// copies): a 1024x1024 job at 64 passes grew the WAL to 1.3 GB. With no
+/// commit in flight this one copies the rest (the frames since the
+/// checkpointer's last pass), so the next commit starts the WAL over, and
+/// `journal_size_limit` cuts the file back. A `TRUNCATE` checkpoint from the
+/// checkpointer did the same but held the writer through the WAL's
+/// truncation and sync: the lease benchmark's p99 went from 3.5 to 41 ms.
+fn rewind_wal(c: &Connection, frames: &AtomicI64, page: i64, limit: i64) {
+    if frames.load(Ordering::Relaxed).saturating_mul(page) <= limit {
+        return;
+    }
+    match checkpoint(c) {
+        Ok(_) => frames.store(0, Ordering::Relaxed),
+        Err(e) => tracing::warn!(error = %e, "WAL checkpoint failed"),
+    }
+}
 
 /// What an acknowledged write survives. Either way a crash never corrupts
 /// the database (WAL); the difference is the last commits before a crash
@@ -419,8 +421,11 @@ impl Store {
         // it stalls every commit waiting behind it (tens of ms at p99), so
         // a thread of its own does it, passively, beside the writer.
         wconn.pragma_update(None, "wal_autocheckpoint", 0)?;
+        wconn.pragma_update(None, "journal_size_limit", WAL_LIMIT_BYTES)?;
         let cconn = open_conn(&path, durability)?;
         let page: i64 = cconn.query_row("PRAGMA page_size", [], |r| r.get(0))?;
+        let frames = Arc::new(AtomicI64::new(0));
+        let seen = frames.clone();
         let (ctx, crx) = mpsc::channel::<()>();
         let checkpointer = std::thread::Builder::new()
             .name("farm-checkpoint".into())
@@ -428,14 +433,15 @@ impl Store {
                 while let Err(mpsc::RecvTimeoutError::Timeout) =
                     crx.recv_timeout(std::time::Duration::from_millis(250))
                 {
-                    if let Err(e) = checkpoint(&cconn, page, WAL_LIMIT_BYTES) {
-                        tracing::warn!(error = %e, "WAL checkpoint failed");
+                    match checkpoint(&cconn) {
+                        Ok(n) => seen.store(n, Ordering::Relaxed),
+                        Err(e) => tracing::warn!(error = %e, "WAL checkpoint failed"),
                     }
                 }
             })?;
         let writer = std::thread::Builder::new()
             .name("farm-store".into())
-            .spawn(move || writer_loop(wconn, rx))?;
+            .spawn(move || writer_loop(wconn, rx, &frames, page))?;
         Ok(Store {
             db_write: Histogram::new(FAST_BUCKETS),
             tx: Mutex::new(Some(tx)),
@@ -841,8 +847,9 @@ fn commit(conn: &mut Connection, batches: &[&[Op]]) -> Result<(), rusqlite::Erro
     tx.commit()
 }
 
-fn writer_loop(mut conn: Connection, rx: mpsc::Receiver<Batch>) {
+fn writer_loop(mut conn: Connection, rx: mpsc::Receiver<Batch>, frames: &AtomicI64, page: i64) {
     while let Ok(first) = rx.recv() {
+        rewind_wal(&conn, frames, page, WAL_LIMIT_BYTES);
         let mut pending = vec![first];
         // Group commit: whatever else is already waiting joins this
         // transaction (bounded so one commit never grows without end).
@@ -1046,28 +1053,44 @@ mod tests {
         ids
     }
 
-    /// Past the limit a checkpoint empties the WAL; below it, it only
-    /// copies it. (On connections of its own: the store's checkpointer
-    /// would make these return busy.)
+    /// Past the limit, the writer's checkpoint lets the next commit start
+    /// the WAL over, and the file is cut back to the limit; below it,
+    /// nothing happens. (On connections of its own: the store's
+    /// checkpointer would copy the WAL first.)
     #[test]
-    fn a_wal_past_its_limit_is_emptied() {
+    fn a_wal_past_its_limit_starts_over() {
         let dir = tempfile::tempdir().expect("tempdir");
         let path = dir.path().join("farm.sqlite3");
         let w = open_conn(&path, Durability::Process).expect("writer");
         w.pragma_update(None, "wal_autocheckpoint", 0)
             .expect("no autocheckpoint");
+        let limit = 256 << 10;
+        w.pragma_update(None, "journal_size_limit", limit)
+            .expect("limit");
         w.execute_batch("CREATE TABLE t(b BLOB)").expect("table");
-        w.execute("INSERT INTO t VALUES (?1)", [vec![7u8; 1 << 20]])
-            .expect("write");
-        let wal = || std::fs::metadata(dir.path().join("farm.sqlite3-wal")).map(|m| m.len());
-        let c = open_conn(&path, Durability::Process).expect("conn");
-        let page: i64 = c
+        let wal = || {
+            std::fs::metadata(dir.path().join("farm.sqlite3-wal"))
+                .expect("wal")
+                .len()
+        };
+        let page: i64 = w
             .query_row("PRAGMA page_size", [], |r| r.get(0))
             .expect("page size");
-        checkpoint(&c, page, i64::MAX).expect("checkpoint");
-        assert!(wal().expect("wal") > 1 << 20, "{:?}", wal());
-        checkpoint(&c, page, 1 << 20).expect("checkpoint");
-        assert_eq!(wal().expect("wal"), 0);
+        for i in 0..8 {
+            w.execute("INSERT INTO t VALUES (?1)", [vec![i as u8; 1 << 20]])
+                .expect("write");
+        }
+        // The frames as the checkpointer would have seen them.
+        let frames = AtomicI64::new(wal() as i64 / (page + 24));
+        let before = wal();
+        assert!(before > 4 << 20, "{before} bytes");
+        rewind_wal(&w, &frames, page, i64::MAX);
+        assert!(frames.load(Ordering::Relaxed) > 0, "below the limit");
+        rewind_wal(&w, &frames, page, limit);
+        assert_eq!(frames.load(Ordering::Relaxed), 0);
+        w.execute("INSERT INTO t VALUES (?1)", [vec![9u8; 1 << 10]])
+            .expect("write");
+        assert!(wal() <= limit as u64, "{} bytes, {before} before", wal());
     }
 
     /// A fold replaces the partial and deletes exactly the rows it read:
