@@ -879,7 +879,7 @@ fn writer_loop(mut conn: Connection, rx: mpsc::Receiver<Batch>, frames: &AtomicI
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
 
     #[test]
@@ -925,7 +925,8 @@ mod tests {
         assert!(err.to_string().contains("afile"), "{err}");
     }
 
-    fn job_row(id: &str) -> JobRow {
+    /// A queued job's row, for tests of what is stored with it.
+    pub(crate) fn job_row(id: &str) -> JobRow {
         JobRow {
             id: id.into(),
             seq: 1,

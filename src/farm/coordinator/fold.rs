@@ -431,7 +431,7 @@ mod tests {
     /// each unit once.
     #[tokio::test]
     async fn a_fold_reads_every_row_in_short_reads() {
-        use crate::farm::store::{Durability, JobRow};
+        use crate::farm::store::Durability;
         let s = crate::render::SettingsOverrides {
             width: Some(40),
             height: Some(8),
@@ -453,22 +453,7 @@ mod tests {
             data: row(&layout, u),
             worker_id: Some(format!("w{}", u % 3)),
         };
-        let job = JobRow {
-            id: "j".into(),
-            seq: 1,
-            name: "j".into(),
-            priority: 0,
-            scene_hash: "h".into(),
-            settings_json: "{}".into(),
-            state: "running".into(),
-            created_ms: 0,
-            started_ms: None,
-            finished_ms: None,
-            error: None,
-            idempotency_key: None,
-            request_hash: None,
-            non_finite_json: None,
-        };
+        let job = crate::farm::store::tests::job_row("j");
         let first: Vec<Op> = std::iter::once(Op::Job(Box::new(job)))
             .chain((0..n - 10).map(unit))
             .collect();
