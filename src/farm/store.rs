@@ -614,7 +614,7 @@ impl Store {
     /// units) neither waits for nor holds up the shared reader that
     /// `/readyz` and images use. Each statement is its own read
     /// transaction, so reading in short statements
-    /// ([`Reader::units_from`]) keeps no snapshot open that would stop the
+    /// ([`Reader::units_after`]) keeps no snapshot open that would stop the
     /// WAL from being checkpointed and reset.
     pub fn read_apart<T>(
         &self,
