@@ -37,8 +37,9 @@ const LEASE_MS: u64 = 1000;
 /// A unit whose lease runs out on three killed workers would fail its job
 /// (right for a unit that keeps killing workers, a flake here, where the
 /// kills are random): this test is about losing nothing, so the limit is
-/// out of reach.
-const COORDINATOR_FLAGS: &[&str] = &["--max-unit-failures", "1000"];
+/// out of reach. Stored results fold as soon as they pass the film's size
+/// (a few per job), so SIGKILLs land between, during and after folds.
+const COORDINATOR_FLAGS: &[&str] = &["--max-unit-failures", "1000", "--fold-bytes", "0"];
 const STEPS: usize = 22;
 /// Unfinished jobs present before every fault, so each lands on running work.
 const BACKLOG: usize = 2;
@@ -576,6 +577,7 @@ async fn jobs_survive_killed_workers_restarted_coordinator_and_cut_uploads() {
     let listening = lines_with(&clog, &["coordinator listening"]);
     let resumed = lines_with(&clog, &["job resumed"]);
     let expired = lines_with(&clog, &["lease expired"]);
+    let folds = lines_with(&clog, &["stored units folded"]);
     let last_start = clog.rfind("coordinator listening").unwrap_or(0);
     let expired_late = lines_with(&clog[last_start..], &["lease expired"]);
     let unreachable = lines_with(&plog, &["coordinator not reachable"])
@@ -596,7 +598,7 @@ async fn jobs_survive_killed_workers_restarted_coordinator_and_cut_uploads() {
         farm.started
     );
     eprintln!(
-        "fault_farm: logs: coordinator {listening} starts, {resumed} jobs resumed, {expired} leases expired ({expired_late} after the last restart); workers {unreachable} unreachable-coordinator retries, {upload_retries} upload retries behind the proxy, {duplicates} acknowledged as duplicates"
+        "fault_farm: logs: coordinator {listening} starts, {resumed} jobs resumed, {folds} folds, {expired} leases expired ({expired_late} after the last restart); workers {unreachable} unreachable-coordinator retries, {upload_retries} upload retries behind the proxy, {duplicates} acknowledged as duplicates"
     );
     assert!(
         kills > 0 && restarts > 0 && cuts > 0,
@@ -611,6 +613,7 @@ async fn jobs_survive_killed_workers_restarted_coordinator_and_cut_uploads() {
         resumed as u32 >= restarts,
         "each restart found unfinished jobs, but only {resumed} resumed"
     );
+    assert!(folds > 0, "no stored results were folded");
     assert!(
         expired_late > 0,
         "no killed worker's lease expired after the last restart"

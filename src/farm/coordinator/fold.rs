@@ -285,7 +285,7 @@ async fn fold_now(s: &AppState, job_id: &str) -> Result<u64, StoreError> {
     };
     s.store.write(vec![f.op]).await?;
     crate::farm::metrics::inc(&s.metrics.units_folded, f.rows);
-    tracing::debug!(job = %job_id, rows = f.rows, bytes = f.bytes, "stored units folded");
+    tracing::info!(job = %job_id, rows = f.rows, bytes = f.bytes, "stored units folded");
     Ok(f.bytes)
 }
 
