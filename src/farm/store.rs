@@ -396,17 +396,13 @@ impl Store {
         wconn.execute_batch(SCHEMA)?;
         add_unit_workers(&wconn)?;
         // Unit rows of ended jobs, left by versions that wrote a late
-        // result after its job's end.
-        wconn.execute(
+        // result after its job's end, and partials of jobs a version that
+        // did not fold ended.
+        wconn.execute_batch(
             "DELETE FROM units WHERE job_id IN
-               (SELECT id FROM jobs WHERE state IN ('completed', 'failed', 'canceled'))",
-            [],
-        )?;
-        // Likewise partials, if a version that did not fold ended the job.
-        wconn.execute(
-            "DELETE FROM partials WHERE job_id IN
-               (SELECT id FROM jobs WHERE state IN ('completed', 'failed', 'canceled'))",
-            [],
+               (SELECT id FROM jobs WHERE state IN ('completed', 'failed', 'canceled'));
+             DELETE FROM partials WHERE job_id IN
+               (SELECT id FROM jobs WHERE state IN ('completed', 'failed', 'canceled'));",
         )?;
         adopt_renderer(&mut wconn, renderer)?;
         wconn.execute(
@@ -634,27 +630,14 @@ impl Reader<'_> {
     /// workers were recorded). One row at a time, borrowed from SQLite:
     /// unfolded rows can be many times the job's film, so a restart must
     /// not read them all into memory first. Returns how many rows there
-    /// were.
+    /// were (rows naming no unit, skipped, too).
     pub fn for_each_unit(
         &self,
         job_id: &str,
-        mut f: impl FnMut(u32, &[u8], Option<&str>),
+        f: impl FnMut(u32, &[u8], Option<&str>),
     ) -> Result<u64, rusqlite::Error> {
-        let mut stmt = self
-            .0
-            .prepare("SELECT unit, data, worker_id FROM units WHERE job_id = ?1")?;
-        let mut rows = stmt.query([job_id])?;
-        let mut n = 0;
-        while let Some(r) = rows.next()? {
-            let Some(unit) = unit_of_row(r.get(0)?, job_id) else {
-                continue;
-            };
-            let data = r.get_ref(1)?.as_blob()?;
-            let worker = r.get_ref(2)?.as_str_or_null()?;
-            f(unit, data, worker);
-            n += 1;
-        }
-        Ok(n)
+        let (n, _) = self.units_after(job_id, -1, u32::MAX, f)?;
+        Ok(u64::from(n))
     }
 
     /// Up to `limit` of job `job_id`'s stored rows after `after` (a unit

@@ -72,9 +72,15 @@ pub fn crop(film: &Film, rect: Rect) -> Option<Film> {
 
 /// A whole film as one tile buffer (how the store keeps a finished film).
 pub fn film_to_bytes(film: &Film) -> Vec<u8> {
+    film_into_bytes(film.clone())
+}
+
+/// [`film_to_bytes`] of a film no longer needed: its pixels move into the
+/// encoder rather than being copied.
+pub fn film_into_bytes(film: Film) -> Vec<u8> {
     TileBuffer {
         rect: Rect::new(0, 0, film.width, film.height),
-        pixels: film.pixels.clone(),
+        pixels: film.pixels,
         non_finite: Default::default(),
         rays: 0,
     }

@@ -25,8 +25,8 @@ use super::AppState;
 use super::scheduler::Layout;
 use crate::farm::store::{Op, Reader, Store, StoreError, StoredPartial};
 use crate::render::film::NonFiniteSamples;
-use crate::render::output::film_from_bytes;
-use crate::render::{Film, Rect, RenderSettings, TileBuffer};
+use crate::render::output::{film_from_bytes, film_into_bytes};
+use crate::render::{Film, RenderSettings, TileBuffer};
 
 /// Unfolded bytes at which a job's rows fold: `--fold-bytes`, and at least
 /// the job's film in memory (64 bytes a pixel), so that writing the
@@ -111,15 +111,8 @@ impl Partial {
             non_finite: self.non_finite.first,
             workers: self.workers,
         };
-        let film = TileBuffer {
-            rect: Rect::new(0, 0, self.film.width, self.film.height),
-            pixels: self.film.pixels,
-            non_finite: NonFiniteSamples::default(),
-            rays: 0,
-        };
         StoredPartial {
-            // As `output::film_to_bytes` writes a film.
-            film: film.encode(),
+            film: film_into_bytes(self.film),
             done: self.done,
             // A struct of numbers, strings and maps: serializing cannot fail.
             summary: serde_json::to_string(&summary).unwrap_or_default(),

@@ -338,11 +338,6 @@ impl JobEntry {
         }
     }
 
-    /// The layout of an unfinished job.
-    pub fn layout(&self) -> Option<&Layout> {
-        self.run.as_ref().map(|r| &r.layout)
-    }
-
     /// Counts `bytes` more of the job's unit rows in the store; returns its
     /// unfolded bytes.
     pub fn note_stored(&mut self, bytes: u64) -> u64 {
