@@ -16,7 +16,7 @@ pub type Rgb = [f64; 3];
 pub type Point = [f64; 3];
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
+#[serde(deny_unknown_fields, expecting = "a scene object")]
 pub struct SceneDesc {
     pub camera: CameraDesc,
     /// Defaults the scene proposes; render options override them.
@@ -38,7 +38,7 @@ pub struct SceneDesc {
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
+#[serde(deny_unknown_fields, expecting = "a camera object")]
 pub struct CameraDesc {
     pub eye: Point,
     pub target: Point,
@@ -54,7 +54,7 @@ pub struct CameraDesc {
 }
 
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
+#[serde(deny_unknown_fields, expecting = "a defaults object")]
 pub struct SceneDefaults {
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub width: Option<u32>,
@@ -65,14 +65,19 @@ pub struct SceneDefaults {
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
+#[serde(deny_unknown_fields, expecting = "a material object")]
 pub struct MaterialDesc {
     pub name: String,
     pub kind: MaterialKind,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
-#[serde(tag = "type", rename_all = "lowercase", deny_unknown_fields)]
+#[serde(
+    tag = "type",
+    rename_all = "lowercase",
+    deny_unknown_fields,
+    expecting = "a material kind object with a `type`"
+)]
 pub enum MaterialKind {
     /// Lambertian reflection with this albedo (each channel in [0, 1]).
     Diffuse { albedo: Rgb },
@@ -86,7 +91,12 @@ pub enum MaterialKind {
 
 /// An analytic shape. `material` names a [`MaterialDesc`].
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(tag = "type", rename_all = "lowercase", deny_unknown_fields)]
+#[serde(
+    tag = "type",
+    rename_all = "lowercase",
+    deny_unknown_fields,
+    expecting = "a shape object with a `type`"
+)]
 pub enum ShapeDesc {
     Sphere {
         center: Point,
@@ -118,7 +128,7 @@ pub enum ShapeDesc {
 
 /// A triangle mesh, already resolved from OBJ (`v`/`f`, or an external file).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
+#[serde(deny_unknown_fields, expecting = "a mesh object")]
 pub struct MeshDesc {
     pub name: String,
     pub positions: Vec<Point>,
@@ -129,7 +139,7 @@ pub struct MeshDesc {
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
+#[serde(deny_unknown_fields, expecting = "a point light object")]
 pub struct PointLightDesc {
     pub position: Point,
     /// Radiant intensity per channel (W/sr).
@@ -138,7 +148,7 @@ pub struct PointLightDesc {
 
 /// A portal disc, exactly the paper's six parameters (DESIGN.md section 1).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
+#[serde(deny_unknown_fields, expecting = "a portal object")]
 pub struct PortalDesc {
     pub name: String,
     pub center: Point,

@@ -69,6 +69,73 @@ impl SceneError {
     }
 }
 
+/// Characters of one quoted piece of the input (a keyword, a name, a
+/// number) an error shows; the rest is counted, not echoed.
+const SHOWN_TOKEN: usize = 64;
+/// Characters of an error message past which it is cut whatever it holds.
+const SHOWN_MESSAGE: usize = 2048;
+
+impl SceneError {
+    /// The error as it is shown: each `quoted` piece of the input cut to
+    /// [`SHOWN_TOKEN`] characters, the message to [`SHOWN_MESSAGE`], and
+    /// control and invisible characters escaped. A 50 MB name was echoed
+    /// whole (twice) to a terminal or into an HTTP reply, and a NUL or a
+    /// byte order mark in a name made an error that looked wrong.
+    fn tidy(mut self) -> SceneError {
+        self.message = tidy_text(&self.message, SHOWN_MESSAGE);
+        self.keyword = self.keyword.map(|k| tidy_text(&k, SHOWN_TOKEN));
+        self
+    }
+}
+
+/// `s` with its backtick-quoted pieces cut to [`SHOWN_TOKEN`] characters,
+/// control and invisible characters escaped, and all of it cut to `max`
+/// characters as shown (backticks, escapes and the cut pieces' counts
+/// included, so no input gets past it).
+fn tidy_text(s: &str, max: usize) -> String {
+    let mut out = String::new();
+    let mut used = 0;
+    let mut quoted = false;
+    // Characters of the quoted piece so far.
+    let mut piece = 0usize;
+    let cut = |piece: usize| format!("… ({piece} characters)");
+    for c in s.chars() {
+        let mut shown = String::new();
+        if c == '`' {
+            if quoted && piece > SHOWN_TOKEN {
+                shown.push_str(&cut(piece));
+            }
+            shown.push('`');
+            quoted = !quoted;
+            piece = 0;
+        } else {
+            if quoted {
+                piece += 1;
+                if piece > SHOWN_TOKEN {
+                    continue;
+                }
+            }
+            if c.is_control() || matches!(c, '\u{feff}' | '\u{200b}'..='\u{200f}') {
+                shown.extend(c.escape_default());
+            } else {
+                shown.push(c);
+            }
+        }
+        let len = shown.chars().count();
+        if used + len > max {
+            out.push_str(" …");
+            return out;
+        }
+        used += len;
+        out.push_str(&shown);
+    }
+    // A quote left open (a backtick of the input's own).
+    if quoted && piece > SHOWN_TOKEN {
+        out.push_str(&cut(piece));
+    }
+    out
+}
+
 impl fmt::Display for SceneError {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
         match (&self.file, self.line) {
@@ -143,9 +210,9 @@ pub fn parse_str_with_limits(
     let mut p = Parser::new(base_dir, limits);
     for (i, raw) in text.lines().enumerate() {
         let line = u32::try_from(i + 1).unwrap_or(u32::MAX);
-        p.line(raw, line)?;
+        p.line(raw, line).map_err(SceneError::tidy)?;
     }
-    p.finish()
+    p.finish().map_err(SceneError::tidy)
 }
 
 /// Parses the JSON (serde) form of [`SceneDesc`] with the default limits, then
@@ -168,23 +235,26 @@ pub fn parse_json_with_limits(text: &str, limits: &Limits) -> Result<SceneDesc, 
     // serde_json puts an error at the very end of a text that ends in a
     // newline on the line after it (`{\n` fails at line 2): report the last
     // line instead, so the line is always one of the text's.
-    let desc: SceneDesc = serde_json::from_str(text).map_err(|e| SceneError {
-        file: None,
-        line: u32::try_from(e.line().min(text.lines().count().max(1)))
-            .ok()
-            .filter(|l| *l > 0),
-        keyword: None,
-        // The line is reported beside the message; keep only the column.
-        message: {
-            let m = e.to_string();
-            let at = format!(" at line {} column {}", e.line(), e.column());
-            match m.strip_suffix(&at) {
-                Some(m) => format!("invalid JSON: {m} (column {})", e.column()),
-                None => format!("invalid JSON: {m}"),
-            }
-        },
+    let desc: SceneDesc = serde_json::from_str(text).map_err(|e| {
+        SceneError {
+            file: None,
+            line: u32::try_from(e.line().min(text.lines().count().max(1)))
+                .ok()
+                .filter(|l| *l > 0),
+            keyword: None,
+            // The line is reported beside the message; keep only the column.
+            message: {
+                let m = e.to_string();
+                let at = format!(" at line {} column {}", e.line(), e.column());
+                match m.strip_suffix(&at) {
+                    Some(m) => format!("invalid JSON: {m} (column {})", e.column()),
+                    None => format!("invalid JSON: {m}"),
+                }
+            },
+        }
+        .tidy()
     })?;
-    validate_with(&desc, limits).map_err(|e| json_validation_error(&e))?;
+    validate_with(&desc, limits).map_err(|e| json_validation_error(&e).tidy())?;
     Ok(desc)
 }
 
@@ -752,7 +822,7 @@ impl<'a> Parser<'a> {
                         if w == 0.0 {
                             return Err(a.err("the weight w is zero"));
                         }
-                        // Divided as tobj divides (in f32), else the infinite
+                        // Divided as tobj divides, else the infinite
                         // position surfaces later, without this line.
                         if tokens[..3]
                             .iter()
@@ -1354,9 +1424,9 @@ mod tests {
     }
 
     #[test]
-    fn weight_is_divided_in_f32_on_the_v_line() {
-        // 1e60 is finite in f64 but not in tobj's f32.
-        let text = format!("{MINI}v 1e30 0 0 1e-30\nv 1 0 0\nv 0 1 0\nusemtl w\nf 1 2 3\n");
+    fn weight_is_divided_as_tobj_divides_on_the_v_line() {
+        // 1e600 is not finite (in tobj's f64).
+        let text = format!("{MINI}v 1e300 0 0 1e-300\nv 1 0 0\nv 0 1 0\nusemtl w\nf 1 2 3\n");
         let e = parse_str(&text, None).err();
         assert_eq!(e.as_ref().and_then(|e| e.line), Some(4), "{e:?}");
         assert!(

@@ -785,7 +785,27 @@ pub fn camera_check(c: &CameraDesc) -> Result<(), String> {
     {
         return Err(format!("focus distance {f:e} is above 1e150"));
     }
-    Ok(())
+    // The frame as the build computes it, for what passes the checks above
+    // and still cannot make one (a field of view of 5e-324 degrees, whose
+    // tangent underflows to 0): refused here, with its line, not by the
+    // build without one.
+    let v = |p: [f64; 3]| DVec3::from_array(p);
+    let frame = crate::render::camera::Camera::new(
+        v(c.eye),
+        v(c.target),
+        v(c.up),
+        c.vfov_deg,
+        c.aperture,
+        c.focus_distance,
+    );
+    match frame {
+        Some(_) => Ok(()),
+        None => Err(format!(
+            "no camera frame can be made of it (field of view {} degrees, up vector {:?}): \
+             too small to compute with",
+            c.vfov_deg, c.up
+        )),
+    }
 }
 
 /// `sphere`, `plane`, `quad` or `disc`: the OBJ keyword of a shape.

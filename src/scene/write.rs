@@ -1,10 +1,8 @@
 //! Writes a [`SceneDesc`] back as `.obj`-extended text, so `convert` goes
 //! both ways. Numbers are printed with Rust's shortest round-trip form, so
-//! parsing the text gives back the same description, except mesh
-//! positions: `v` lines are read (by tobj) in `f32`, so a JSON mesh's `f64`
-//! positions come back rounded to `f32`. What OBJ cannot say at all (a
-//! width without a height, a position `f32` turns infinite or zero) is an
-//! error, never a silently different scene.
+//! parsing the text gives back the same description (mesh positions too:
+//! tobj reads `v` lines in `f64`). What OBJ cannot say at all (a width
+//! without a height) is an error, never a silently different scene.
 
 use std::fmt::Write;
 
@@ -24,22 +22,6 @@ pub fn to_obj(d: &SceneDesc) -> Result<String, String> {
             );
         }
         _ => {}
-    }
-    for m in &d.meshes {
-        for (i, p) in m.positions.iter().enumerate() {
-            let lost = p.iter().any(|&x| {
-                let f = x as f32;
-                !f.is_finite() || (f == 0.0 && x != 0.0)
-            });
-            if lost {
-                return Err(format!(
-                    "mesh `{}` vertex {}: {:?} is beyond f32, in which OBJ `v` lines are read",
-                    m.name,
-                    i + 1,
-                    p
-                ));
-            }
-        }
     }
     let mut s = String::new();
     let c = &d.camera;

@@ -249,7 +249,7 @@ fn emitters_of_infinite_power_are_refused_on_their_line() {
 
 /// What `.obj` text cannot say is refused, not dropped: a width alone (the
 /// OBJ `resolution` line needs both; it was left out, and the render came
-/// out 320 wide), and mesh positions that `f32` (tobj's `v`) cannot hold.
+/// out 320 wide). Mesh positions it says exactly, in f64.
 #[test]
 fn to_obj_refuses_what_obj_cannot_say() {
     let mesh = "o m\nv 0 0 0\nv 1 0 0\nv 0 1 0\nusemtl white\nf 1 2 3\n";
@@ -259,17 +259,12 @@ fn to_obj_refuses_what_obj_cannot_say() {
     one.defaults.width = Some(100);
     let e = portalfarm::scene::write::to_obj(&one).expect_err("width alone");
     assert!(e.contains("width and height"), "{e}");
-    for x in [1e100, -1e-46] {
-        let mut far = d.clone();
-        far.meshes[0].positions[1][0] = x;
-        let e = portalfarm::scene::write::to_obj(&far).expect_err("beyond f32");
-        assert!(e.contains("mesh `m` vertex 2"), "{e}");
+    for x in [1e100, -1e-46, 0.1, 100000.001] {
+        let mut exact = d.clone();
+        exact.meshes[0].positions[1][0] = x;
+        let back = ok(&portalfarm::scene::write::to_obj(&exact).expect("obj"));
+        assert_eq!(back.meshes[0].positions[1][0], x);
     }
-    // Rounding to f32 is what OBJ means; it converts.
-    let mut near = d.clone();
-    near.meshes[0].positions[1][0] = 0.1;
-    let back = ok(&portalfarm::scene::write::to_obj(&near).expect("obj"));
-    assert_eq!(back.meshes[0].positions[1][0], f64::from(0.1_f32));
 }
 
 #[test]
@@ -326,7 +321,7 @@ fn numbers_must_be_finite_present_single_and_well_formed() {
         "missing background blue",
     );
     assert_err(&format!("{BASE}v 0 0 nan\n"), 11, "not a finite number");
-    assert_err(&format!("{BASE}v 0 0 1e39\n"), 11, "not a finite number");
+    assert_err(&format!("{BASE}v 0 0 1e309\n"), 11, "not a finite number");
     assert_err(&format!("{BASE}v 0 0\n"), 11, "expected 3 numbers");
     assert_err(&format!("{BASE}vn 0 0 1 1\n"), 11, "expected 3 numbers");
     assert_err(&replace_line(2, "resolution 320.5 240"), 2, "whole number");
@@ -399,6 +394,14 @@ fn camera_checks() {
         1,
         "missing FOCUS_DISTANCE",
     );
+    // In (0, 180), and still no frame: its tangent underflows to 0. It was
+    // refused by the build, without a line.
+    assert_err(
+        &replace_line(1, "camera 0 2 8  0 1 0  0 1 0  5e-324"),
+        1,
+        "no camera frame",
+    );
+    ok(&replace_line(1, "camera 0 2 8  0 1 0  0 1 0  1e-300"));
     let d = ok(&replace_line(1, "camera 0 2 8  0 1 0  0 1 0  45 0.1 8"));
     assert_eq!(d.camera.aperture, 0.1);
     assert_eq!(d.camera.focus_distance, Some(8.0));
@@ -622,7 +625,7 @@ fn mtllib_materials_map_to_ours() {
     assert_eq!(
         find("matte"),
         MaterialKind::Diffuse {
-            albedo: [0.2f32 as f64, 0.4f32 as f64, 0.6f32 as f64]
+            albedo: [0.2, 0.4, 0.6]
         }
     );
     assert!(matches!(find("shiny"), MaterialKind::Mirror { .. }));
@@ -750,6 +753,18 @@ fn json_round_trip_and_errors() {
     assert!(e.message.contains("column"), "{e}");
     // The line is the error's own field; the message does not repeat it.
     assert!(!e.message.contains("line"), "{e}");
+
+    // Errors name what the scene should hold, not the renderer's Rust types
+    // ("expected struct CameraDesc").
+    for (text, expected) in [
+        ("{\"camera\": null}", "a camera object"),
+        ("[]", "a scene object"),
+        ("{\"portals\": [3]}", "a portal object"),
+    ] {
+        let e = parse_json(text).expect_err("bad json");
+        assert!(e.message.contains(expected), "{e}");
+        assert!(!e.message.contains("Desc"), "{e}");
+    }
 
     let mut bad = d.clone();
     bad.portals[1].link = "nope".into();
@@ -931,4 +946,47 @@ proptest! {
         let _ = parse_str(&text, None);
         let _ = parse_json(&text);
     }
+}
+
+/// Mesh vertices keep every digit of f64, as the other shapes do: read in
+/// f32 (tobj's default), a millimetre triangle 1e5 from the origin
+/// collapsed to a line and rendered as nothing, with no error.
+#[test]
+fn mesh_vertices_far_from_the_origin_keep_their_digits() {
+    let d = ok(&format!(
+        "{BASE}v 100000.001 0 0\nv 100000.002 0 0\nv 100000.001 0.001 0\nusemtl white\nf 1 2 3\n"
+    ));
+    assert_eq!(
+        d.meshes[0].positions,
+        [
+            [100000.001, 0.0, 0.0],
+            [100000.002, 0.0, 0.0],
+            [100000.001, 0.001, 0.0]
+        ]
+    );
+}
+
+/// Errors show at most a few dozen characters of each piece of input they
+/// quote, and show control characters escaped: a 20-million-character
+/// keyword was echoed whole, twice, and a NUL in a name printed raw.
+#[test]
+fn errors_quote_input_briefly_and_visibly() {
+    let long = "x".repeat(20_000_000);
+    let e = err(&format!("{BASE}{long} 1\n"));
+    let shown = e.to_string();
+    assert!(shown.len() < 400, "{} bytes shown", shown.len());
+    assert!(shown.contains("20000000 characters"), "{shown}");
+    assert_eq!(e.line, Some(11));
+    // Backticks of the input's own are counted too.
+    let ticks = "`".repeat(1_000_000);
+    let e = err(&format!("{BASE}{ticks} 1\n"));
+    assert!(
+        e.to_string().len() < 4400,
+        "{} bytes shown",
+        e.to_string().len()
+    );
+    let e = err(&format!("{BASE}sphere 0 1 0  1 white\u{0}\n"));
+    let shown = e.to_string();
+    assert!(shown.contains("`white\\u{0}`"), "{shown}");
+    assert!(!shown.contains('\u{0}'), "{shown}");
 }
