@@ -111,7 +111,7 @@ paths:
       parameters:
       - name: Idempotency-Key
         in: header
-        description: Makes retries safe
+        description: 'Makes retries safe: 1 to 200 visible ASCII characters (no spaces), given once'
         required: false
         schema:
           type:
@@ -1146,7 +1146,8 @@ components:
           type: integer
           format: int32
           description: Most units to lease, `1..=256` (the worker's free slots).
-          minimum: 0
+          maximum: 256
+          minimum: 1
         worker_id:
           type: string
       additionalProperties: false
@@ -1263,7 +1264,9 @@ components:
       properties:
         name:
           type: string
-          description: A label for people (host name, ...).
+          description: |-
+            A label for people (host name, ...): at most 200 bytes, no control
+            characters.
         renderer:
           type: string
           description: |-
@@ -1499,7 +1502,9 @@ components:
           type:
           - string
           - 'null'
-          description: A label for people; defaults to empty.
+          description: |-
+            A label for people; defaults to empty. At most 1000 bytes, no
+            control characters.
         priority:
           type: integer
           format: int32

@@ -41,46 +41,51 @@ pub struct CoordinatorOpts {
     #[arg(long, env = "PORTALFARM_WORKER_TOKEN", hide_env_values = true)]
     pub worker_token: Option<String>,
     /// Most pixels (width x height) a job may ask for.
-    #[arg(long, default_value_t = Limits::default().max_pixels)]
+    #[arg(long, default_value_t = Limits::default().max_pixels, value_parser = at_least::<u64>(1))]
     pub max_pixels: u64,
     /// Most samples per pixel a job may ask for.
-    #[arg(long, default_value_t = Limits::default().max_spp)]
+    #[arg(long, default_value_t = Limits::default().max_spp,
+          value_parser = clap::value_parser!(u32).range(1..))]
     pub max_spp: u32,
     /// Longest scene text accepted, in bytes.
-    #[arg(long, default_value_t = 16 << 20)]
+    #[arg(long, default_value_t = 16 << 20, value_parser = at_least::<usize>(1))]
     pub max_scene_bytes: usize,
     /// Most work units (tiles x passes) one job may split into.
-    #[arg(long, default_value_t = 1 << 20)]
+    #[arg(long, default_value_t = 1 << 20, value_parser = at_least::<u64>(1))]
     pub max_units: u64,
-    /// Lease duration in milliseconds: a lost worker costs at most this.
-    #[arg(long, default_value_t = 30_000)]
+    /// Lease duration in milliseconds: a lost worker costs at most this
+    /// (100 ms to a day).
+    #[arg(long, default_value_t = 30_000, value_parser = within(100, 86_400_000))]
     pub lease_ms: u64,
     /// Failures of one unit (reported, or its lease ran out) that fail its
     /// job: a unit that keeps killing workers must not loop forever.
-    #[arg(long, default_value_t = SchedConfig::default().max_unit_failures)]
+    #[arg(long, default_value_t = SchedConfig::default().max_unit_failures,
+          value_parser = clap::value_parser!(u32).range(1..))]
     pub max_unit_failures: u32,
     /// Failures of one worker on one job that keep it off that job.
-    #[arg(long, default_value_t = SchedConfig::default().max_worker_failures)]
+    #[arg(long, default_value_t = SchedConfig::default().max_worker_failures,
+          value_parser = clap::value_parser!(u32).range(1..))]
     pub max_worker_failures: u32,
     /// Most pixels the films of running jobs hold together (64 bytes a
     /// pixel); a job starts when its film fits beside them, or when no job
     /// holds one. Default: twice --max-pixels.
-    #[arg(long)]
+    #[arg(long, value_parser = at_least::<u64>(1))]
     pub max_film_pixels: Option<u64>,
-    /// How long a worker's lease request waits for work, in milliseconds.
-    #[arg(long, default_value_t = 20_000)]
+    /// How long a worker's lease request waits for work, in milliseconds
+    /// (at most 10 minutes).
+    #[arg(long, default_value_t = 20_000, value_parser = within(0, 600_000))]
     pub poll_wait_ms: u64,
     /// Longest wait for a request's headers, and for the next request on an
     /// idle kept-alive connection, in milliseconds; then the connection closes.
-    #[arg(long, default_value_t = 10_000)]
+    #[arg(long, default_value_t = 10_000, value_parser = within(1, 86_400_000))]
     pub header_timeout_ms: u64,
     /// Longest time to receive one request body, in milliseconds, plus a
     /// second per MiB the body declares; then 408.
-    #[arg(long, default_value_t = 60_000)]
+    #[arg(long, default_value_t = 60_000, value_parser = within(1, 86_400_000))]
     pub body_timeout_ms: u64,
     /// Longest life of one job event stream, in seconds; the client
     /// reconnects and starts from a full `state` event.
-    #[arg(long, default_value_t = 600)]
+    #[arg(long, default_value_t = 600, value_parser = within(0, 86_400))]
     pub events_max_secs: u64,
     /// Serve HTTPS with this certificate chain (PEM, leaf first); needs
     /// --tls-key.
@@ -99,6 +104,20 @@ pub struct CoordinatorOpts {
     /// most disk its results take beyond that film.
     #[arg(long, default_value_t = coordinator::DEFAULT_FOLD_BYTES)]
     pub fold_bytes: u64,
+}
+
+/// A number option of at least `min`.
+fn at_least<T>(min: u64) -> clap::builder::RangedU64ValueParser<T>
+where
+    T: TryFrom<u64> + Clone + Send + Sync + 'static,
+    <T as TryFrom<u64>>::Error: std::fmt::Display + Send + Sync + 'static,
+{
+    clap::builder::RangedU64ValueParser::<T>::new().range(min..)
+}
+
+/// A number option in `min..=max`.
+fn within(min: u64, max: u64) -> clap::builder::RangedU64ValueParser<u64> {
+    clap::builder::RangedU64ValueParser::<u64>::new().range(min..=max)
 }
 
 impl CoordinatorOpts {
@@ -137,8 +156,9 @@ impl CoordinatorOpts {
 pub struct ServeArgs {
     #[command(flatten)]
     pub coordinator: CoordinatorOpts,
-    /// Units rendered at once by the in-process workers (default: cores).
-    #[arg(long)]
+    /// Units rendered at once by the in-process workers (default: cores;
+    /// at most 256).
+    #[arg(long, value_parser = clap::builder::RangedU64ValueParser::<usize>::new().range(1..=super::MAX_THREADS))]
     pub workers: Option<usize>,
 }
 
@@ -153,8 +173,8 @@ pub struct WorkerArgs {
     /// Base URL of the coordinator.
     #[arg(long, env = "PORTALFARM_COORDINATOR")]
     pub coordinator: String,
-    /// Units rendered at once (default: cores).
-    #[arg(long)]
+    /// Units rendered at once (default: cores; at most 256).
+    #[arg(long, value_parser = clap::builder::RangedU64ValueParser::<usize>::new().range(1..=super::MAX_THREADS))]
     pub threads: Option<usize>,
     /// A name for this worker in the coordinator's logs and worker list
     /// (default: `<hostname>-<pid>`, unique per container or machine).
@@ -265,6 +285,11 @@ fn print_banner(scheme: &str, addr: SocketAddr, token: bool) {
     println!("  (or: portalfarm submit scenes/hallway.obj --server {url} --wait -o hallway.png)");
 }
 
+/// How long `serve`'s shutdown waits for its workers to deliver what they
+/// hold before the coordinator stops anyway (one result upload's retry and
+/// the releases fit well within it on loopback).
+const SERVE_WORKERS_STOP: std::time::Duration = std::time::Duration::from_secs(20);
+
 pub fn run_serve(args: ServeArgs) -> CliResult {
     init_tracing();
     let rt = runtime()?;
@@ -292,13 +317,29 @@ pub fn run_serve(args: ServeArgs) -> CliResult {
             name: "serve".into(),
             ca_cert: cfg.tls.as_ref().map(|t| t.cert.clone()),
         };
-        let mut wstop = stop_rx.clone();
-        let workers = tokio::spawn(worker::run(wcfg, async move {
-            let _ = wstop.wait_for(|v| *v).await;
-        }));
+        let (wstop_tx, mut wstop) = tokio::sync::watch::channel(false);
+        let (workers_done, stopped) = tokio::sync::oneshot::channel::<()>();
+        let workers = tokio::spawn(async move {
+            let r = worker::run(wcfg, async move {
+                let _ = wstop.wait_for(|v| *v).await;
+            })
+            .await;
+            let _ = workers_done.send(());
+            r
+        });
         let mut cstop = stop_rx;
         tokio::spawn(async move {
             terminate().await;
+            // The workers first, while the coordinator still serves: the
+            // results they hold land, and the leases of the units they
+            // were rendering go back (stopped together, the results found
+            // the listener gone and were rendered again after a restart).
+            let _ = wstop_tx.send(true);
+            // A second signal does not wait.
+            tokio::select! {
+                _ = tokio::time::timeout(SERVE_WORKERS_STOP, stopped) => {}
+                _ = terminate() => {}
+            }
             let _ = stop_tx.send(true);
         });
         let served = coordinator::run_notify(

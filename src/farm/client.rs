@@ -215,6 +215,14 @@ impl Client {
                     failures += 1;
                     tracing::debug!(error = %e, "server unreachable; retrying");
                 }
+                // A proxy's word while the server behind it restarts, or
+                // the server's own while its store is away: not the job's.
+                Err(ClientError::Api { status, body })
+                    if matches!(status, 429 | 502 | 503 | 504) && failures < 120 =>
+                {
+                    failures += 1;
+                    tracing::debug!(status, error = %body.detail, "server unavailable; retrying");
+                }
                 Err(e) => return Err(e),
             }
             if !streamed {

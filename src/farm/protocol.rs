@@ -22,7 +22,8 @@ pub struct SubmitJob {
     /// Render options; missing ones take the scene's defaults.
     #[serde(default)]
     pub settings: SettingsOverrides,
-    /// A label for people; defaults to empty.
+    /// A label for people; defaults to empty. At most 1000 bytes, no
+    /// control characters.
     #[serde(default)]
     pub name: Option<String>,
     /// Higher is leased first; among equals the oldest job goes first.
@@ -270,7 +271,8 @@ pub struct SampleRange {
 #[derive(Debug, Clone, Serialize, Deserialize, ToSchema)]
 #[serde(deny_unknown_fields)]
 pub struct RegisterWorker {
-    /// A label for people (host name, ...).
+    /// A label for people (host name, ...): at most 200 bytes, no control
+    /// characters.
     #[serde(default)]
     pub name: String,
     /// Units the worker renders at once.
@@ -281,6 +283,23 @@ pub struct RegisterWorker {
     /// other workers' (DESIGN section 3). Missing counts as different.
     #[serde(default)]
     pub renderer: String,
+}
+
+/// Why `label`, a job's or a worker's name, is refused, if it is: longer
+/// than `max_bytes`, or with a control character (a newline or a NUL in a
+/// name forged log lines and broke the one-line views that show it).
+pub fn label_problem(label: &str, max_bytes: usize) -> Option<String> {
+    if label.len() > max_bytes {
+        return Some(format!(
+            "name is {} bytes, longer than {max_bytes}",
+            label.len()
+        ));
+    }
+    let (at, c) = label.char_indices().find(|(_, c)| c.is_control())?;
+    Some(format!(
+        "name has a control character ({}) at byte {at}: a name is one line of text",
+        c.escape_default()
+    ))
 }
 
 fn one() -> u32 {
@@ -405,6 +424,7 @@ pub struct LeaseBatchRequest {
     pub worker_id: String,
     /// Most units to lease, `1..=256` (the worker's free slots).
     #[serde(default = "one")]
+    #[schema(minimum = 1, maximum = 256)]
     pub max: u32,
 }
 

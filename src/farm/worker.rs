@@ -44,12 +44,29 @@ const BATCH_BYTES: usize = 16 << 20;
 /// far past any scene a worker could build and hold, short of a reply that
 /// never ends.
 const MAX_SCENE_REPLY: usize = 1 << 30;
+/// Fetches of a scene in a row that may fail for a reason that is not the
+/// scene's (the network, a busy coordinator, a proxy) before the units
+/// waiting on it are reported failed: a scene this worker can never get
+/// (too big for its link in the fetch's time, a proxy that always refuses
+/// it) would otherwise have its units given back and leased to it again,
+/// round after round, with no failure ever counted and the job stuck.
+const MAX_SCENE_FETCHES: u32 = 5;
+/// How long a scene reply may go without a byte (its whole transfer may
+/// take as long as its size needs).
+const SCENE_IDLE: Duration = Duration::from_secs(60);
 /// Most bytes of a lease request's answer: 256 leases of well under a KiB
 /// each, many times over.
 const MAX_LEASE_REPLY: usize = 16 << 20;
 /// Most bytes of a short answer (a registration, a heartbeat, an error):
 /// a few hundred each.
 const MAX_SHORT_REPLY: usize = 64 << 10;
+/// Uploads of one result, alone, that may run out of time before it is
+/// given up and reported failed. Each one waited the coordinator's whole
+/// body deadline (a minute and more): a link that cannot carry the result
+/// in that time will not on the ninth try, while the result's heartbeats,
+/// which get through, would keep its lease (and the unit) from everyone
+/// else for ever.
+const MAX_SLOW_SENDS: u32 = 8;
 /// A result batch's timeout before the time its bytes take (see
 /// [`time_for_body`]): the coordinator's default body deadline.
 const BATCH_UPLOAD_BASE: Duration = Duration::from_secs(60);
@@ -117,12 +134,67 @@ struct Inner {
     /// Replaced when the coordinator no longer knows this worker's id.
     reg: std::sync::RwLock<Arc<Registered>>,
     scenes: Mutex<(HashMap<String, SceneCell>, VecDeque<String>)>,
+    /// Fetches in a row that failed, per scene hash (see
+    /// [`MAX_SCENE_FETCHES`]); a scene leaves it when fetched.
+    scene_failures: Mutex<HashMap<String, u32>>,
     stop: watch::Receiver<bool>,
     /// One thread per slot; units queue on it in the order they came.
     render: rayon::ThreadPool,
 }
 
 impl Inner {
+    /// Fetches of scene `hash` that failed in a row; with `set`, sets that
+    /// count first (0 forgets the scene).
+    fn scene_failures(&self, hash: &str, set: Option<u32>) -> u32 {
+        let mut map = self
+            .scene_failures
+            .lock()
+            .unwrap_or_else(|p| p.into_inner());
+        match set {
+            Some(0) => {
+                map.remove(hash);
+                0
+            }
+            Some(n) => {
+                // Bounded whatever hashes a coordinator names.
+                if map.len() >= 4 * SCENE_CACHE && !map.contains_key(hash) {
+                    map.clear();
+                }
+                map.insert(hash.to_string(), n);
+                n
+            }
+            None => map.get(hash).copied().unwrap_or(0),
+        }
+    }
+
+    /// Counts a fetch of scene `hash`: the [`MAX_SCENE_FETCHES`]th
+    /// transient failure in a row is a lasting one, so that the units
+    /// waiting on it fail with its reason.
+    fn note_scene_fetch(
+        &self,
+        hash: &str,
+        r: Result<Arc<Scene>, SceneError>,
+    ) -> Result<Arc<Scene>, SceneError> {
+        match r {
+            Ok(scene) => {
+                self.scene_failures(hash, Some(0));
+                Ok(scene)
+            }
+            Err(e) if e.transient => {
+                let n = self.scene_failures(hash, None).saturating_add(1);
+                self.scene_failures(hash, Some(n));
+                if n < MAX_SCENE_FETCHES {
+                    return Err(e);
+                }
+                Err(SceneError {
+                    transient: false,
+                    message: format!("{e} ({n} fetches in a row failed)"),
+                })
+            }
+            Err(e) => Err(e),
+        }
+    }
+
     /// The current registration (its worker id and timings).
     fn reg(&self) -> Arc<Registered> {
         match self.reg.read() {
@@ -210,6 +282,7 @@ pub async fn run(
         http,
         reg: std::sync::RwLock::new(Arc::new(reg)),
         scenes: Mutex::new((HashMap::new(), VecDeque::new())),
+        scene_failures: Mutex::new(HashMap::new()),
         stop,
         render: rayon::ThreadPoolBuilder::new()
             .num_threads(threads.clamp(1, MAX_BATCH as usize))
@@ -240,7 +313,8 @@ async fn register(
         .timeout(Duration::from_secs(10))
         .json(&RegisterWorker {
             name: cfg.name.clone(),
-            slots: cfg.threads.max(1) as u32,
+            // As many as the pump takes units for.
+            slots: cfg.threads.clamp(1, MAX_BATCH as usize) as u32,
             renderer: crate::render::version::renderer_id().to_string(),
         });
         match req.send().await {
@@ -259,6 +333,22 @@ async fn register(
                 match read_json::<Registered>(r, MAX_SHORT_REPLY).await {
                     Ok(reg) => return Ok(Some(reg)),
                     Err(e) => tracing::warn!(error = %e, "bad registration answer"),
+                }
+            }
+            // The coordinator's own 404 (a proxy's is retried below): the
+            // URL has a path it does not serve, and always will.
+            Ok(r) if r.status() == StatusCode::NOT_FOUND => {
+                match read_json::<ErrorBody>(r, MAX_SHORT_REPLY).await {
+                    Ok(b) if b.error == "not_found" => {
+                        return Err(WorkerError::Refused {
+                            status: 404,
+                            detail: format!(
+                                "{} (--coordinator is the server's base URL, without a path)",
+                                b.detail
+                            ),
+                        });
+                    }
+                    _ => tracing::warn!("registration answered 404; retrying"),
                 }
             }
             Ok(r) => tracing::warn!(status = %r.status(), "registration refused; retrying"),
@@ -294,6 +384,9 @@ struct Done {
     lease: Lease,
     body: Vec<u8>,
     alive: KeepAlive,
+    /// Uploads of this result, sent alone, that ran out of time (see
+    /// [`MAX_SLOW_SENDS`]).
+    slow: u32,
 }
 
 /// Heartbeats a finished unit's lease while its result waits: queued
@@ -352,6 +445,9 @@ enum SendError {
     UnknownWorker,
     /// The coordinator is away or not durable yet: send again later.
     Retry,
+    /// The upload ran out of time (the coordinator's 408, or no answer
+    /// within the request's timeout): send again, fewer bytes at once.
+    Slow,
 }
 
 /// What a lease request came back with: units, `None` when none came up
@@ -421,6 +517,9 @@ async fn pump(w: Arc<Inner>) -> Result<(), WorkerError> {
     let mut pending: Vec<Done> = Vec::new();
     let mut poll: Option<Poll> = None;
     let mut backoff = Duration::from_millis(100);
+    // Result bytes sent in one request: halved when an upload runs out of
+    // time, doubled back (to `BATCH_BYTES`) by each one that does not.
+    let mut batch_bytes = BATCH_BYTES;
     // Before the next poll: paces registering again, so a coordinator that
     // forgets every id at once (two behind one address) is not hammered.
     let mut poll_delay = Duration::ZERO;
@@ -450,7 +549,7 @@ async fn pump(w: Arc<Inner>) -> Result<(), WorkerError> {
             // A poll that answers meanwhile has its units started at once:
             // the upload may take long (retried, or a slow link), and their
             // leases run from the grant.
-            let send = send_results(&w, &mut pending, want);
+            let send = send_results(&w, &mut pending, want, &mut batch_bytes);
             let sent = polling(&w, send, &mut poll, &mut units, &mut stop, &mut poll_delay).await?;
             match sent {
                 Ok(leases) => {
@@ -460,20 +559,47 @@ async fn pump(w: Arc<Inner>) -> Result<(), WorkerError> {
                     }
                 }
                 Err(SendError::Unauthorized) => return Err(WorkerError::Unauthorized),
+                // Stopping, and the last try (of the first batch) failed
+                // too: the coordinator is away or cannot store them, so
+                // every held result's lease is given back, and others redo
+                // the units now rather than a lease later, with a failure
+                // counted for each.
+                Err(_) if stopping => {
+                    let undelivered = std::mem::take(&mut pending);
+                    tracing::warn!(
+                        results = undelivered.len(),
+                        "results not delivered before stopping; leases given back"
+                    );
+                    let leases = undelivered.iter().map(|d| d.lease.lease_id.as_str());
+                    polling(
+                        &w,
+                        release_all(&w, leases),
+                        &mut poll,
+                        &mut units,
+                        &mut stop,
+                        &mut poll_delay,
+                    )
+                    .await?;
+                }
                 // (Result uploads name leases, not the worker: only the
                 // lease requests learn of an unknown id.)
-                Err(SendError::Retry | SendError::UnknownWorker) => {
+                Err(SendError::Retry | SendError::Slow | SendError::UnknownWorker) => {
                     let now = tokio::time::Instant::now();
                     pending.retain(|d| d.alive.give_up() > now);
-                    // Stopping: the units' leases lapse and others redo them.
+                    let too_slow = give_up_slow(&w, &mut pending);
+                    polling(
+                        &w,
+                        too_slow,
+                        &mut poll,
+                        &mut units,
+                        &mut stop,
+                        &mut poll_delay,
+                    )
+                    .await?;
+                    // A stop that comes meanwhile gets one more try above.
                     let mut napping = stop.clone();
-                    let stopped_now = stopping || {
-                        let nap = nap(&mut napping, backoff);
-                        polling(&w, nap, &mut poll, &mut units, &mut stop, &mut poll_delay).await?
-                    };
-                    if stopped_now {
-                        pending.clear();
-                    }
+                    let nap = nap(&mut napping, backoff);
+                    polling(&w, nap, &mut poll, &mut units, &mut stop, &mut poll_delay).await?;
                     backoff = (backoff * 2).min(Duration::from_secs(2));
                 }
             }
@@ -555,7 +681,7 @@ async fn take_answer(
                 (*poll_delay * 2).clamp(Duration::from_millis(100), Duration::from_secs(2));
         }
         // The poll task retries these itself.
-        Err(SendError::Retry) => {}
+        Err(SendError::Retry | SendError::Slow) => {}
     }
     Ok(())
 }
@@ -611,13 +737,48 @@ async fn lease_batch(w: &Inner, max: usize) -> Result<Option<Vec<Lease>>, SendEr
     }
 }
 
-/// Sends the first results of `pending` (up to the batch limits) in one
-/// request that also leases up to `want` units; removes what the
-/// coordinator answered for, or refused outright.
+/// Gives back the leases of results that were not delivered, all at once.
+async fn release_all(w: &Inner, leases: impl Iterator<Item = &str>) {
+    futures::future::join_all(leases.map(|id| release(w, id))).await;
+}
+
+/// Reports the leases of `dropped` results failed with `error`, all at
+/// once: a failure counted now, with its reason, where a lease left to
+/// lapse counts one later as "worker lost".
+async fn report_all(w: &Inner, dropped: &[Done], error: &str) {
+    let reports = dropped
+        .iter()
+        .map(|d| report_failure(w, &d.lease.lease_id, error));
+    futures::future::join_all(reports).await;
+}
+
+/// Drops, and reports failed, the results of `pending` that ran out of
+/// time [`MAX_SLOW_SENDS`] times.
+async fn give_up_slow(w: &Inner, pending: &mut Vec<Done>) {
+    let (slow, keep): (Vec<Done>, Vec<Done>) = std::mem::take(pending)
+        .into_iter()
+        .partition(|d| d.slow >= MAX_SLOW_SENDS);
+    *pending = keep;
+    for d in &slow {
+        let error = format!(
+            "result not delivered: its upload of {} bytes ran out of time {} times \
+             (a link too slow for the coordinator's --body-timeout-ms?)",
+            d.body.len(),
+            d.slow
+        );
+        tracing::warn!(lease = %d.lease.lease_id, %error, "result given up");
+        report_all(w, std::slice::from_ref(d), &error).await;
+    }
+}
+
+/// Sends the first results of `pending` (up to the batch limits and
+/// `batch_bytes`) in one request that also leases up to `want` units;
+/// removes what the coordinator answered for, or refused outright.
 async fn send_results(
     w: &Inner,
     pending: &mut Vec<Done>,
     want: usize,
+    batch_bytes: &mut usize,
 ) -> Result<Vec<Lease>, SendError> {
     if let Some(first) = pending.first()
         && too_big_for_a_batch(&first.lease.lease_id, first.body.len())
@@ -628,7 +789,7 @@ async fn send_results(
     let mut bytes = 0;
     while n < pending.len() && n < MAX_BATCH as usize {
         let len = pending[n].body.len() + pending[n].lease.lease_id.len() + 6;
-        if n > 0 && bytes + len > BATCH_BYTES {
+        if n > 0 && bytes + len > *batch_bytes {
             break;
         }
         bytes += len;
@@ -649,12 +810,34 @@ async fn send_results(
     let r = match r {
         Ok(r) if r.status().is_success() => r,
         other => {
-            let status = refused(other).await?;
-            tracing::warn!(%status, results = n, "result batch refused");
-            pending.drain(..n);
+            let refusal = match refused(other).await {
+                // Too large together (a proxy's body limit, say) says
+                // nothing of each: fewer at once, down to one, which is
+                // judged alone.
+                Ok(r) if r.status == StatusCode::PAYLOAD_TOO_LARGE && n > 1 => {
+                    tracing::debug!(results = n, "result batch too large; sending fewer");
+                    *batch_bytes = (bytes / 2).max(1);
+                    return Err(SendError::Retry);
+                }
+                Ok(refusal) => refusal,
+                Err(SendError::Slow) => {
+                    // Fewer bytes next time, down to one result, which
+                    // counts its own timeouts.
+                    *batch_bytes = (bytes / 2).max(1);
+                    if n == 1 {
+                        pending[0].slow += 1;
+                    }
+                    return Err(SendError::Slow);
+                }
+                Err(e) => return Err(e),
+            };
+            tracing::warn!(%refusal, results = n, "result batch refused");
+            let dropped: Vec<Done> = pending.drain(..n).collect();
+            report_all(w, &dropped, &format!("result refused: {refusal}")).await;
             return Ok(Vec::new());
         }
     };
+    *batch_bytes = batch_bytes.saturating_mul(2).min(BATCH_BYTES);
     let reply = read_json::<ResultBatchReply>(r, MAX_LEASE_REPLY)
         .await
         .map_err(|e| {
@@ -678,36 +861,66 @@ async fn send_results(
     Ok(reply.leases)
 }
 
-/// A result upload's answer that is not a success: the status when the
-/// coordinator refused the results for good (the caller drops them), else
-/// the error that has the caller try again (or stop: unauthorized).
+/// Results refused for good: the answer's status and what its body said.
+struct Refusal {
+    status: StatusCode,
+    detail: Option<String>,
+}
+
+impl std::fmt::Display for Refusal {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "HTTP {}", self.status)?;
+        match &self.detail {
+            Some(d) => write!(f, ": {d}"),
+            None => Ok(()),
+        }
+    }
+}
+
+/// A result upload's answer that is not a success: the refusal when the
+/// results were refused for good (the caller drops them and reports their
+/// leases failed), else the error that has the caller try again (or stop:
+/// unauthorized).
 ///
 /// For good means the results themselves were judged: malformed, too
-/// large, not a result, or of a lease it has never heard of. A body that
-/// did not arrive in time (408), a proxy's 429 and a 404 that is not about
-/// the lease say nothing about the results, so they are sent again: the
+/// large (by the coordinator, or by a proxy's body limit, which every
+/// retry meets again), not a result, or of a lease it has never heard of.
+/// A body that did not arrive in time (408, or no answer within the
+/// request's timeout), a proxy's 429 and a 404 that is not about the lease
+/// say nothing about the results, so they are sent again: the
 /// coordinator's 408 keeps the lease for exactly that.
-async fn refused(r: Result<reqwest::Response, reqwest::Error>) -> Result<StatusCode, SendError> {
+async fn refused(r: Result<reqwest::Response, reqwest::Error>) -> Result<Refusal, SendError> {
     let r = match r {
         Ok(r) => r,
+        // (A connect timeout is a coordinator away, not a slow upload.)
+        Err(e) if e.is_timeout() && !e.is_connect() => {
+            tracing::debug!(error = %e, "result upload timed out; retrying");
+            return Err(SendError::Slow);
+        }
         Err(e) => {
             tracing::debug!(error = %e, "coordinator not reachable; retrying");
             return Err(SendError::Retry);
         }
     };
     let status = r.status();
-    let judged = match status {
+    match status {
         StatusCode::UNAUTHORIZED => return Err(SendError::Unauthorized),
-        StatusCode::REQUEST_TIMEOUT | StatusCode::TOO_MANY_REQUESTS => false,
-        StatusCode::NOT_FOUND => answers(r, "unknown_lease").await,
-        s => s.is_client_error(),
-    };
-    if judged {
-        Ok(status)
-    } else {
-        tracing::debug!(%status, "results not stored yet; retrying");
-        Err(SendError::Retry)
+        StatusCode::REQUEST_TIMEOUT => return Err(SendError::Slow),
+        s if s == StatusCode::TOO_MANY_REQUESTS || !s.is_client_error() => {
+            tracing::debug!(%status, "results not stored yet; retrying");
+            return Err(SendError::Retry);
+        }
+        _ => {}
     }
+    let body = read_json::<ErrorBody>(r, MAX_SHORT_REPLY).await.ok();
+    if status == StatusCode::NOT_FOUND && body.as_ref().is_none_or(|b| b.error != "unknown_lease") {
+        tracing::debug!(%status, "results not stored yet; retrying");
+        return Err(SendError::Retry);
+    }
+    Ok(Refusal {
+        status,
+        detail: body.map(|b| b.detail),
+    })
 }
 
 /// Whether a result with this lease id and body length would not fit a
@@ -739,10 +952,20 @@ async fn send_one_result(w: &Inner, pending: &mut Vec<Done>) -> Result<(), SendE
         Ok(r) if r.status().is_success() => {
             tracing::debug!(lease = %first.lease.lease_id, "large result delivered");
         }
-        other => {
-            let status = refused(other).await?;
-            tracing::warn!(lease = %first.lease.lease_id, %status, "result refused");
-        }
+        other => match refused(other).await {
+            Ok(refusal) => {
+                tracing::warn!(lease = %first.lease.lease_id, %refusal, "result refused");
+                let error = format!("result refused: {refusal}");
+                report_all(w, std::slice::from_ref(first), &error).await;
+            }
+            Err(SendError::Slow) => {
+                if let Some(first) = pending.first_mut() {
+                    first.slow += 1;
+                }
+                return Err(SendError::Slow);
+            }
+            Err(e) => return Err(e),
+        },
     }
     pending.remove(0);
     Ok(())
@@ -909,6 +1132,9 @@ async fn work(w: &Arc<Inner>, lease: Lease) -> Option<Done> {
         }
         Err(Abandon::Cancelled) => return None,
         Err(Abandon::Shutdown) => {
+            // Stopped before the release's round trip: the render thread
+            // takes the next unit (or stops) now, not seconds later.
+            abandoned.store(true, Ordering::Relaxed);
             release(w, &lease.lease_id).await;
             return None;
         }
@@ -917,6 +1143,7 @@ async fn work(w: &Arc<Inner>, lease: Lease) -> Option<Done> {
         body: tile.encode(),
         alive: KeepAlive::start(w, &lease, pace),
         lease,
+        slow: 0,
     })
 }
 
@@ -1014,8 +1241,18 @@ async fn scene_for(w: &Arc<Inner>, hash: &str) -> Result<Arc<Scene>, SceneError>
             tokio::spawn(async move {
                 // Not past the worker's end: it holds the worker's threads.
                 let mut stop = w.stop.clone();
+                let failed = w.scene_failures(&hash, None);
+                let fetch = async {
+                    // After failures, a pause: the units are given back,
+                    // and come straight back to this worker.
+                    if failed > 0 {
+                        let pause = Duration::from_millis(100 << failed.min(7));
+                        tokio::time::sleep(pause).await;
+                    }
+                    fetch_and_build(&w, hash.clone()).await
+                };
                 let r = tokio::select! {
-                    r = fetch_and_build(&w, hash.clone()) => r,
+                    r = fetch => w.note_scene_fetch(&hash, r),
                     _ = stopped(&mut stop) => Err(SceneError {
                         transient: true,
                         message: "the worker is stopping".into(),
@@ -1071,26 +1308,43 @@ async fn fetch_and_build(w: &Inner, hash: String) -> Result<Arc<Scene>, SceneErr
     let mut attempt = 0;
     let bytes = loop {
         attempt += 1;
-        let r = authed(w.http.get(url(&w.cfg.coordinator, &path)), &w.cfg.token)
-            .timeout(Duration::from_secs(60))
-            .send()
-            .await;
-        let err = match r {
-            Ok(r) if r.status().is_success() => match read_limited(r, MAX_SCENE_REPLY).await {
-                Ok(b) => break b,
-                Err(e @ ReadError::TooLong(_)) => {
-                    return Err(lasting(format!("fetching scene: {e}")));
-                }
-                Err(ReadError::Http(e)) if e.is_timeout() => {
-                    return Err(transient(format!("fetching scene: {e}")));
-                }
-                Err(e) => transient(format!("fetching scene: {e}")),
-            },
-            Ok(r) if r.status().is_server_error() => {
-                transient(format!("fetching scene: HTTP {}", r.status()))
+        // The answer's head within a minute, then its bytes at any pace
+        // that does not stall for one: a big scene on a slow link takes
+        // what its size takes.
+        let req = authed(w.http.get(url(&w.cfg.coordinator, &path)), &w.cfg.token).send();
+        let r = match tokio::time::timeout(SCENE_IDLE, req).await {
+            Ok(r) => r,
+            Err(_) => {
+                let e = ReadError::Idle(SCENE_IDLE);
+                return Err(transient(format!("fetching scene: {e}")));
             }
-            Ok(r) => return Err(lasting(format!("fetching scene: HTTP {}", r.status()))),
-            Err(e) if e.is_timeout() => return Err(transient(format!("fetching scene: {e}"))),
+        };
+        let err = match r {
+            Ok(r) if r.status().is_success() => {
+                match read_limited(r, MAX_SCENE_REPLY, SCENE_IDLE).await {
+                    Ok(b) => break b,
+                    Err(e @ ReadError::TooLong(_)) => {
+                        return Err(lasting(format!("fetching scene: {e}")));
+                    }
+                    Err(e @ ReadError::Idle(_)) => {
+                        return Err(transient(format!("fetching scene: {e}")));
+                    }
+                    Err(e) => transient(format!("fetching scene: {e}")),
+                }
+            }
+            // Only the coordinator's own word that it has no such scene
+            // is the job's problem: a proxy's 404 while it restarts, a 408,
+            // a 429 or a 5xx say nothing about the scene.
+            Ok(r) => {
+                let status = r.status();
+                let ours = tokio::time::timeout(SCENE_IDLE, answers(r, "not_found"));
+                if status == StatusCode::NOT_FOUND && ours.await.unwrap_or(false) {
+                    return Err(lasting(
+                        "fetching scene: the coordinator has no such scene".into(),
+                    ));
+                }
+                transient(format!("fetching scene: HTTP {status}"))
+            }
             Err(e) => transient(format!("fetching scene: {e}")),
         };
         if attempt >= 4 {
@@ -1118,18 +1372,28 @@ async fn fetch_and_build(w: &Inner, hash: String) -> Result<Arc<Scene>, SceneErr
 enum ReadError {
     #[error("the reply is longer than {0} bytes")]
     TooLong(usize),
+    #[error("no byte of the reply for {0:?}")]
+    Idle(Duration),
     #[error(transparent)]
     Http(#[from] reqwest::Error),
 }
 
 /// A reply's body of at most `limit` bytes (a declared length over it is
-/// refused before any of it is read).
-async fn read_limited(mut r: reqwest::Response, limit: usize) -> Result<Vec<u8>, ReadError> {
+/// refused before any of it is read), each part of it within `idle` of
+/// the one before.
+async fn read_limited(
+    mut r: reqwest::Response,
+    limit: usize,
+    idle: Duration,
+) -> Result<Vec<u8>, ReadError> {
     if r.content_length().is_some_and(|n| n > limit as u64) {
         return Err(ReadError::TooLong(limit));
     }
     let mut body = Vec::new();
-    while let Some(chunk) = r.chunk().await? {
+    while let Some(chunk) = tokio::time::timeout(idle, r.chunk())
+        .await
+        .map_err(|_| ReadError::Idle(idle))??
+    {
         if body.len() + chunk.len() > limit {
             return Err(ReadError::TooLong(limit));
         }
@@ -1143,7 +1407,10 @@ async fn read_json<T: serde::de::DeserializeOwned>(
     r: reqwest::Response,
     limit: usize,
 ) -> Result<T, String> {
-    let body = read_limited(r, limit).await.map_err(|e| e.to_string())?;
+    // (Bounded by the request's own timeout, or the caller's.)
+    let body = read_limited(r, limit, Duration::MAX)
+        .await
+        .map_err(|e| e.to_string())?;
     serde_json::from_slice(&body).map_err(|e| e.to_string())
 }
 
@@ -1298,7 +1565,7 @@ mod tests {
             .send()
             .await
             .expect("answer");
-        let out = read_limited(r, limit).await;
+        let out = read_limited(r, limit, std::time::Duration::from_secs(60)).await;
         server.abort();
         out
     }

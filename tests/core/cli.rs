@@ -56,6 +56,61 @@ fn too_many_threads_are_refused() {
     }
 }
 
+/// The farm's numeric options outside what works are refused by name: a
+/// lease of u64::MAX ms was taken and answered heartbeat intervals of
+/// 6e18 ms, and zero failures allowed failed every job at once.
+#[test]
+fn farm_options_out_of_range_are_refused() {
+    let cases: [&[&str]; 9] = [
+        &["coordinator", "--lease-ms", "18446744073709551615"],
+        &["coordinator", "--lease-ms", "0"],
+        &["coordinator", "--max-unit-failures", "0"],
+        &["coordinator", "--max-spp", "0"],
+        &["coordinator", "--max-pixels", "0"],
+        &["coordinator", "--header-timeout-ms", "0"],
+        &["serve", "--workers", "0"],
+        &[
+            "worker",
+            "--coordinator",
+            "http://127.0.0.1:9",
+            "--threads",
+            "100000",
+        ],
+        &[
+            "worker",
+            "--coordinator",
+            "http://127.0.0.1:9",
+            "--threads",
+            "0",
+        ],
+    ];
+    let data = tempfile::tempdir().expect("tempdir");
+    for args in cases {
+        // Taken, the option would start a server that runs until killed.
+        let mut cmd = portalfarm();
+        cmd.args(args);
+        if args[0] != "worker" {
+            cmd.args(["--addr", "127.0.0.1:0", "--data"])
+                .arg(data.path());
+        }
+        let mut child = cmd
+            .stdout(std::process::Stdio::null())
+            .stderr(std::process::Stdio::piped())
+            .spawn()
+            .expect("run portalfarm");
+        let deadline = std::time::Instant::now() + std::time::Duration::from_secs(20);
+        while child.try_wait().expect("wait").is_none() && std::time::Instant::now() < deadline {
+            std::thread::sleep(std::time::Duration::from_millis(20));
+        }
+        let _ = child.kill();
+        let o = child.wait_with_output().expect("output");
+        assert_eq!(o.status.code(), Some(2), "{args:?}");
+        let err = String::from_utf8_lossy(&o.stderr);
+        let flag = args[args.len() - 2];
+        assert!(err.contains(flag), "{args:?}: {err}");
+    }
+}
+
 /// `render -o` and `submit -o` into a folder that does not exist fail
 /// before the render (render failed writing the image, the render lost) or
 /// before anything is sent (here to a port nobody listens on).

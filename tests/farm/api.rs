@@ -703,6 +703,19 @@ async fn idempotent_submit() {
     assert_eq!(j1.id, j2.id);
     let other = json!({"scene": SCENE, "settings": {"spp": 2}});
     err(post("k1", other).await, 409, "conflict").await;
+    // A key is one header of visible ASCII.
+    for key in ["a b", "tab\tkey", ""] {
+        err(post2(&c, url, key, &body).await, 400, "bad_request").await;
+    }
+    let r = c
+        .post(format!("{url}/v1/jobs"))
+        .header("idempotency-key", "k1")
+        .header("idempotency-key", "k2")
+        .json(&body)
+        .send()
+        .await
+        .expect("send");
+    err(r, 400, "bad_request").await;
     let list: JobList = c
         .get(format!("{url}/v1/jobs"))
         .send()
@@ -1291,6 +1304,41 @@ async fn client_wait_follows_the_event_stream() {
     s.stop().await;
 }
 
+/// `Client::wait` rides out a proxy's 502/503/504 while the server behind
+/// it restarts, as it does a refused connection: it gave up at the first,
+/// so `submit --wait -o` behind a proxy never saved the image.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn client_wait_rides_out_a_proxys_bad_gateway() {
+    use std::sync::atomic::Ordering;
+    // Streams end at once: the wait polls, every 250 ms.
+    let s = Server::start(|c| c.events_max = Duration::ZERO).await;
+    let j = submit_ok(&http(), &s.url, &small(), 0).await;
+    for status in [502, 503, 504] {
+        let on = std::sync::Arc::new(AtomicBool::new(false));
+        let gate = on.clone();
+        let proxied = proxy(s.url.clone(), move |path| {
+            if path.starts_with("/v1/jobs/") && gate.load(Ordering::SeqCst) {
+                Hold::Fail(status)
+            } else {
+                Hold::Pass
+            }
+        })
+        .await;
+        let (wait, _) = start_wait(&proxied, &j.id).await;
+        on.store(true, Ordering::SeqCst);
+        tokio::time::sleep(Duration::from_millis(1000)).await;
+        assert!(!wait.is_finished(), "{status}: the wait gave up");
+        on.store(false, Ordering::SeqCst);
+        if status == 504 {
+            let done = completed_by_a_worker(&s.url, wait).await;
+            assert_eq!(done.state, JobState::Completed);
+        } else {
+            wait.abort();
+        }
+    }
+    s.stop().await;
+}
+
 /// Streams that end at once (here: a longest stream life of zero) leave
 /// `Client::wait` polling; it still sees a cancel, and a completion.
 #[tokio::test]
@@ -1806,6 +1854,141 @@ async fn results_answered_408_429_or_a_stray_404_are_sent_again() {
     }
 }
 
+/// A worker stopped while its results cannot be delivered (the
+/// coordinator's store failing) tries once more, then gives their leases
+/// back: it dropped them, and each lease lapsed a lease later with a
+/// failure counted against the unit and the worker, its finished work
+/// rendered again only then.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_stopped_worker_gives_back_the_leases_of_results_it_holds() {
+    use std::sync::atomic::Ordering;
+    let s = Server::start(|c| {
+        c.sched.lease = Duration::from_millis(1500);
+        lenient_failures(c);
+    })
+    .await;
+    let c = http();
+    let j = submit_ok(&c, &s.url, &small(), 0).await;
+    let (proxy, failing, failed) = proxy_failing_results(s.url.clone()).await;
+    failing.store(true, Ordering::SeqCst);
+    let w = InProcessWorker::start(&proxy, 2, "stopping");
+    for _ in 0..1000 {
+        if failed.load(Ordering::SeqCst) > 0 {
+            break;
+        }
+        tokio::time::sleep(Duration::from_millis(10)).await;
+    }
+    assert!(failed.load(Ordering::SeqCst) > 0, "no result upload seen");
+    w.stop().await.expect("the worker ends cleanly");
+    // Another worker finishes the job; no lease ran out on the way (one
+    // that lapsed would have kept its unit for 1.5 s first).
+    render_through(&c, &s.url, &j.id, s.url.clone(), "after").await;
+    let expired = metric(&c, &s.url, "portalfarm_units_total{event=\"expired\"}").await;
+    assert_eq!(expired, Some(0), "a held result's lease was left to lapse");
+    s.stop().await;
+}
+
+/// Results refused for good by something in the way (a proxy's body
+/// limit answers 413 to every try) fail their units at once, with the
+/// refusal as the reason, and three such failures fail the job with it:
+/// the worker dropped them silently, each lease lapsed, and the job failed
+/// a lease time per unit later with "lease expired (worker lost)".
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn results_refused_for_good_fail_their_units_with_the_reason() {
+    let s = Server::start(|c| c.sched.lease = Duration::from_millis(1500)).await;
+    let c = http();
+    let one = SettingsOverrides {
+        width: Some(8),
+        height: Some(8),
+        tile: Some(8),
+        spp: Some(1),
+        ..Default::default()
+    };
+    let j = submit_ok(&c, &s.url, &one, 0).await;
+    let on = std::sync::Arc::new(AtomicBool::new(true));
+    let (proxy, _) = proxy_refusing_results(s.url.clone(), 413, on).await;
+    let w = InProcessWorker::start(&proxy, 1, "behind-a-proxy");
+    let end = farm_support::wait_ended(&c, &s.url, &j.id).await;
+    assert_eq!(end.state, JobState::Failed, "{end:?}");
+    let error = end.error.unwrap_or_default();
+    assert!(error.contains("result refused: HTTP 413"), "{error}");
+    let expired = metric(&c, &s.url, "portalfarm_units_total{event=\"expired\"}").await;
+    assert_eq!(expired, Some(0));
+    w.stop().await.expect("the worker ends cleanly");
+    s.stop().await;
+}
+
+/// A result whose uploads keep running out of time (408: a link too slow
+/// for the coordinator's body deadline) is given up after a few tries and
+/// its unit reported failed with why: its heartbeats, which do get
+/// through, kept its lease alive, so the unit was neither delivered nor
+/// ever handed to anyone else, and the job hung.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_result_that_never_arrives_in_time_is_given_up() {
+    use std::sync::atomic::Ordering;
+    let s = Server::start(|c| {
+        c.sched.lease = Duration::from_millis(600);
+        lenient_failures(c);
+    })
+    .await;
+    let c = http();
+    let one = SettingsOverrides {
+        width: Some(8),
+        height: Some(8),
+        tile: Some(8),
+        spp: Some(1),
+        ..Default::default()
+    };
+    submit_ok(&c, &s.url, &one, 0).await;
+    let on = std::sync::Arc::new(AtomicBool::new(true));
+    let (proxy, refused) = proxy_refusing_results(s.url.clone(), 408, on).await;
+    let w = InProcessWorker::start(&proxy, 1, "slow-link");
+    let failed = "portalfarm_units_total{event=\"failed\"}";
+    for _ in 0..600 {
+        if metric(&c, &s.url, failed).await > Some(0) {
+            break;
+        }
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+    assert_eq!(metric(&c, &s.url, failed).await, Some(1), "never given up");
+    assert!(refused.load(Ordering::SeqCst) >= 8);
+    let expired = metric(&c, &s.url, "portalfarm_units_total{event=\"expired\"}").await;
+    assert_eq!(expired, Some(0));
+    w.stop().await.expect("the worker ends cleanly");
+    s.stop().await;
+}
+
+/// A scene this worker can never fetch (a proxy that always refuses it)
+/// fails the units waiting on it after a few fetches in a row, with the
+/// reason: they were given back and leased to it again, round after
+/// round, no failure counted, and the job stuck.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_scene_that_can_never_be_fetched_fails_its_units() {
+    let s = Server::start(|c| {
+        c.sched.lease = Duration::from_millis(1500);
+        lenient_failures(c);
+    })
+    .await;
+    let c = http();
+    submit_ok(&c, &s.url, &small(), 0).await;
+    let (proxy, refused) = proxy_failing_scene_fetches(s.url.clone(), usize::MAX).await;
+    let w = InProcessWorker::start(&proxy, 1, "no-scene");
+    let failed = "portalfarm_units_total{event=\"failed\"}";
+    for _ in 0..600 {
+        if metric(&c, &s.url, failed).await > Some(0) {
+            break;
+        }
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+    assert!(metric(&c, &s.url, failed).await > Some(0), "no unit failed");
+    // Five fetches of four tries each.
+    assert!(refused.load(std::sync::atomic::Ordering::SeqCst) >= 20);
+    let expired = metric(&c, &s.url, "portalfarm_units_total{event=\"expired\"}").await;
+    assert_eq!(expired, Some(0));
+    w.stop().await.expect("the worker ends cleanly");
+    s.stop().await;
+}
+
 /// A scene fetch goes on when the units that started it are dropped: a
 /// unit that comes later for the same scene waits for it (it fetched the
 /// scene again: the first fetch ended with the task of the unit driving it).
@@ -2009,6 +2192,40 @@ async fn a_unit_of_nan_is_counted_whole_and_listed_in_part() {
     assert_eq!(r.status, ResultStatus::Accepted);
     let j = job(&c, url, &j.id).await;
     assert_eq!((j.non_finite_count, j.non_finite.len()), (all, 16));
+    s.stop().await;
+}
+
+/// Names of jobs and workers are one line of text of bounded length: a
+/// newline or a NUL in one forged the coordinator's log lines, and a long
+/// worker name was cut without a word.
+#[tokio::test]
+async fn names_with_control_characters_or_too_long_are_refused() {
+    let s = Server::start(|_| {}).await;
+    let c = http();
+    let ours = portalfarm::render::version::renderer_id();
+    for name in ["a\nb", "a\u{0}b", "tab\there", &"w".repeat(201)] {
+        let r = c
+            .post(format!("{}/v1/worker/register", s.url))
+            .json(&json!({"name": name, "slots": 1, "renderer": ours}))
+            .send()
+            .await
+            .expect("send");
+        err(r, 400, "bad_request").await;
+    }
+    for name in ["a\nb", "a\u{1b}[31mred", &"j".repeat(1001)] {
+        let r = submit(&c, &s.url, json!({"scene": SCENE, "name": name})).await;
+        err(r, 400, "bad_request").await;
+    }
+    let fine = "Ünïcode name, 200 bytes at most";
+    let r = submit(&c, &s.url, json!({"scene": SCENE, "name": fine})).await;
+    assert_eq!(r.status(), 201);
+    let r = c
+        .post(format!("{}/v1/worker/register", s.url))
+        .json(&json!({"name": fine, "slots": 1, "renderer": ours}))
+        .send()
+        .await
+        .expect("send");
+    assert_eq!(r.status(), 200);
     s.stop().await;
 }
 

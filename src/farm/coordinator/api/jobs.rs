@@ -50,7 +50,7 @@ pub(super) fn job_response(status: StatusCode, job: Job) -> Response {
 /// header a retried identical request returns the job it created (200).
 #[utoipa::path(post, path = "/v1/jobs", tag = "jobs",
     request_body = SubmitJob,
-    params(("Idempotency-Key" = Option<String>, Header, description = "Makes retries safe")),
+    params(("Idempotency-Key" = Option<String>, Header, description = "Makes retries safe: 1 to 200 visible ASCII characters (no spaces), given once")),
     responses(
         (status = 201, description = "Accepted", body = Job,
          headers(("Location" = String, description = "The job's URL"))),
@@ -69,16 +69,27 @@ pub async fn create_job(
 ) -> ApiResult<Response> {
     require_json(&headers)?;
     let bytes = read_body(body, job_body_limit(s.cfg.max_scene_bytes)).await?;
-    let key = match headers.get(IDEMPOTENCY_HEADER) {
-        None => None,
-        Some(v) => match v.to_str() {
-            Ok(k) if !k.is_empty() && k.len() <= 200 => Some(k.to_string()),
-            _ => {
-                return Err(ApiError::BadRequest(
-                    "Idempotency-Key must be 1..=200 visible ASCII characters".into(),
-                ));
-            }
-        },
+    // One key of visible characters (no spaces: a key with one was as
+    // likely a client's formatting slip as a key), said once (which of two
+    // would the retry repeat?).
+    let mut keys = headers.get_all(IDEMPOTENCY_HEADER).iter();
+    let key = match (keys.next(), keys.next()) {
+        (None, _) => None,
+        (Some(v), None)
+            if (1..=200).contains(&v.len()) && v.as_bytes().iter().all(u8::is_ascii_graphic) =>
+        {
+            v.to_str().ok().map(str::to_string)
+        }
+        (Some(_), None) => {
+            return Err(ApiError::BadRequest(
+                "Idempotency-Key must be 1..=200 visible ASCII characters".into(),
+            ));
+        }
+        (Some(_), Some(_)) => {
+            return Err(ApiError::BadRequest(
+                "Idempotency-Key is given more than once".into(),
+            ));
+        }
     };
     let request_hash = scene_io::hash_bytes(&bytes);
     // Retries racing each other wait here for the first to be queued, and
@@ -113,8 +124,8 @@ pub async fn create_job(
         )));
     }
     let name = submit.name.unwrap_or_default();
-    if name.len() > 1000 {
-        return Err(ApiError::BadRequest("name longer than 1000 bytes".into()));
+    if let Some(why) = crate::farm::protocol::label_problem(&name, 1000) {
+        return Err(ApiError::BadRequest(why));
     }
 
     let scene_text = submit.scene;

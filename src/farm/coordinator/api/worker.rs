@@ -41,7 +41,10 @@ pub async fn register(
     body: Body,
 ) -> ApiResult<axum::Json<Registered>> {
     let req: RegisterWorker = json_body(&headers, body).await?;
-    let name: String = req.name.chars().take(200).collect();
+    if let Some(why) = crate::farm::protocol::label_problem(&req.name, 200) {
+        return Err(ApiError::BadRequest(why));
+    }
+    let name = req.name;
     let ours = crate::render::version::renderer_id();
     if req.renderer != ours {
         let theirs: String = req.renderer.chars().take(200).collect();
