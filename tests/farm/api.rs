@@ -1767,13 +1767,7 @@ async fn units_a_poll_brings_start_while_results_wait() {
     .await;
     let c = http();
     let long = one_long_unit();
-    let quick = SettingsOverrides {
-        width: Some(8),
-        height: Some(8),
-        tile: Some(8),
-        spp: Some(1),
-        ..Default::default()
-    };
+    let quick = one_unit();
     // A three-thread worker takes both, and polls for its third thread.
     let l = submit_ok(&c, &s.url, &long, 2).await;
     let q = submit_ok(&c, &s.url, &quick, 1).await;
@@ -1897,13 +1891,7 @@ async fn a_stopped_worker_gives_back_the_leases_of_results_it_holds() {
 async fn results_refused_for_good_fail_their_units_with_the_reason() {
     let s = Server::start(|c| c.sched.lease = Duration::from_millis(1500)).await;
     let c = http();
-    let one = SettingsOverrides {
-        width: Some(8),
-        height: Some(8),
-        tile: Some(8),
-        spp: Some(1),
-        ..Default::default()
-    };
+    let one = one_unit();
     let j = submit_ok(&c, &s.url, &one, 0).await;
     let on = std::sync::Arc::new(AtomicBool::new(true));
     let (proxy, _) = proxy_refusing_results(s.url.clone(), 413, on).await;
@@ -1932,24 +1920,13 @@ async fn a_result_that_never_arrives_in_time_is_given_up() {
     })
     .await;
     let c = http();
-    let one = SettingsOverrides {
-        width: Some(8),
-        height: Some(8),
-        tile: Some(8),
-        spp: Some(1),
-        ..Default::default()
-    };
+    let one = one_unit();
     submit_ok(&c, &s.url, &one, 0).await;
     let on = std::sync::Arc::new(AtomicBool::new(true));
     let (proxy, refused) = proxy_refusing_results(s.url.clone(), 408, on).await;
     let w = InProcessWorker::start(&proxy, 1, "slow-link");
     let failed = "portalfarm_units_total{event=\"failed\"}";
-    for _ in 0..600 {
-        if metric(&c, &s.url, failed).await > Some(0) {
-            break;
-        }
-        tokio::time::sleep(Duration::from_millis(50)).await;
-    }
+    wait_for_metric(&c, &s.url, failed).await;
     assert_eq!(metric(&c, &s.url, failed).await, Some(1), "never given up");
     assert!(refused.load(Ordering::SeqCst) >= 8);
     let expired = metric(&c, &s.url, "portalfarm_units_total{event=\"expired\"}").await;
@@ -1974,12 +1951,7 @@ async fn a_scene_that_can_never_be_fetched_fails_its_units() {
     let (proxy, refused) = proxy_failing_scene_fetches(s.url.clone(), usize::MAX).await;
     let w = InProcessWorker::start(&proxy, 1, "no-scene");
     let failed = "portalfarm_units_total{event=\"failed\"}";
-    for _ in 0..600 {
-        if metric(&c, &s.url, failed).await > Some(0) {
-            break;
-        }
-        tokio::time::sleep(Duration::from_millis(50)).await;
-    }
+    wait_for_metric(&c, &s.url, failed).await;
     assert!(metric(&c, &s.url, failed).await > Some(0), "no unit failed");
     // Five fetches of four tries each.
     assert!(refused.load(std::sync::atomic::Ordering::SeqCst) >= 20);
@@ -2025,6 +1997,27 @@ async fn a_scene_fetch_outlives_the_units_that_started_it() {
     assert_eq!(fetches.load(std::sync::atomic::Ordering::SeqCst), 1);
     w.stop().await.expect("the worker ends cleanly");
     s.stop().await;
+}
+
+/// One unit of one sample of 8x8 pixels: a job done in a moment.
+fn one_unit() -> SettingsOverrides {
+    SettingsOverrides {
+        width: Some(8),
+        height: Some(8),
+        tile: Some(8),
+        spp: Some(1),
+        ..Default::default()
+    }
+}
+
+/// Waits up to 30 s for counter `series` at `url` to pass 0.
+async fn wait_for_metric(c: &reqwest::Client, url: &str, series: &str) {
+    for _ in 0..600 {
+        if metric(c, url, series).await > Some(0) {
+            return;
+        }
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
 }
 
 /// Runs an in-process worker of two threads that talks to `coordinator`

@@ -108,6 +108,10 @@ struct LeaseEntry {
     /// Taken back by a heartbeat after a restart: rendered partly before
     /// this process granted anything, so its time is no measure of speed.
     resumed: bool,
+    /// Taken back by a heartbeat after its expiry was counted as a failure
+    /// of its unit and worker: a failure its worker reports now is that
+    /// same one, not a second.
+    counted: bool,
 }
 
 #[derive(Debug, Clone)]
@@ -195,6 +199,10 @@ pub struct Scheduler {
     /// not take the unit back, or the lease would expire unheard, a second
     /// failure for one. Kept for [`Scheduler::closed_for`].
     closed: HashMap<String, Instant>,
+    /// Leases whose expiry counted a failure, and when: a heartbeat on its
+    /// way may still resume one ([`LeaseEntry::counted`]). Kept for
+    /// [`Scheduler::closed_for`].
+    expired: HashMap<String, Instant>,
     /// Jobs started and not yet handed to [`Scheduler::take_started`].
     started: Vec<(String, u64)>,
     pub workers: HashMap<String, WorkerEntry>,
@@ -227,6 +235,7 @@ impl Scheduler {
             nonce,
             deadlines: BinaryHeap::new(),
             closed: HashMap::new(),
+            expired: HashMap::new(),
             started: Vec::new(),
             workers: HashMap::new(),
             remembered: HashMap::new(),
@@ -438,6 +447,7 @@ impl Scheduler {
                 issued: now,
                 beaten: false,
                 resumed: false,
+                counted: false,
             },
         );
         inc(&self.metrics.units_leased, 1);
@@ -579,6 +589,7 @@ impl Scheduler {
                         issued: now,
                         beaten: true,
                         resumed: true,
+                        counted: self.expired.remove(lease_id).is_some(),
                     },
                 );
             }
@@ -644,6 +655,9 @@ impl Scheduler {
             return self.unit_of(lease_id).map(|_| None);
         };
         inc(&self.metrics.units_failed, 1);
+        if l.counted {
+            return Some(None);
+        }
         Some(self.count_failure(&l.job_id, l.unit, l.worker_id.as_deref(), error, None))
     }
 
@@ -739,6 +753,9 @@ impl Scheduler {
     pub fn bad_result(&mut self, lease_id: &str, why: &str) -> Option<Finished> {
         let l = self.close_lease(lease_id)?;
         inc(&self.metrics.units_failed, 1);
+        if l.counted {
+            return None;
+        }
         self.count_failure(&l.job_id, l.unit, l.worker_id.as_deref(), why, None)
     }
 
@@ -1013,6 +1030,7 @@ impl Scheduler {
                     continue;
                 }
                 tracing::info!(lease = %id, job = %l.job_id, unit = l.unit, "lease expired");
+                self.expired.insert(id.clone(), now);
                 let w = l.worker_id.as_deref();
                 if let Some(f) = self.count_failure(
                     &l.job_id,
@@ -1027,6 +1045,8 @@ impl Scheduler {
         }
         let keep = self.closed_for();
         self.closed
+            .retain(|_, t| now.saturating_duration_since(*t) < keep);
+        self.expired
             .retain(|_, t| now.saturating_duration_since(*t) < keep);
         let stale = Duration::from_secs(3600);
         let remembered = &mut self.remembered;
@@ -1392,6 +1412,67 @@ mod tests {
             .heartbeat(&l.lease_id, Some(&a), t0 + lease * 4)
             .expect("ours");
         assert!(!r.cancel, "{r:?}");
+    }
+
+    /// A lease whose expiry counted a failure, then resumed by its
+    /// worker's late heartbeat, counts nothing more when that worker reports
+    /// the unit failed: it counted twice for one failure, so a unit failed
+    /// its job after fewer real failures than `max_unit_failures`.
+    #[test]
+    fn a_resumed_lease_that_fails_counts_one_failure() {
+        let t0 = Instant::now();
+        let lease = Duration::from_secs(10);
+        let mut s = sched(lease);
+        s.cfg.max_unit_failures = 100;
+        s.add_job(job(&s, "j", 0, 16, 4));
+        let failures = |s: &Scheduler, unit: u32| {
+            let run = s.jobs["j"].run.as_ref().expect("running");
+            (
+                run.units[unit as usize].failures,
+                run.worker_failures.clone(),
+            )
+        };
+        type End = fn(&mut Scheduler, &str);
+        let ends: [(&str, End); 2] = [
+            ("failure", |s, id| {
+                s.fail(id, "crashed");
+            }),
+            ("bad result", |s, id| {
+                s.bad_result(id, "garbled");
+            }),
+        ];
+        for (k, (what, end)) in ends.into_iter().enumerate() {
+            let a = s.register(what.into(), 2);
+            let t = t0 + lease * (4 * k as u32);
+            let l = s.lease(&a, t).expect("unit");
+            // Heartbeated once (its worker knew of it), then silent.
+            s.heartbeat(&l.lease_id, Some(&a), t + lease / 3);
+            let before = failures(&s, l.unit).0;
+            assert!(s.reap(t + lease * 2).is_empty());
+            let after_expiry = failures(&s, l.unit);
+            assert_eq!(after_expiry.0, before + 1, "{what}: the expiry counts");
+            let r = s
+                .heartbeat(&l.lease_id, Some(&a), t + lease * 2)
+                .expect("ours");
+            assert!(!r.cancel, "{what}: resumed {r:?}");
+            end(&mut s, &l.lease_id);
+            assert_eq!(failures(&s, l.unit), after_expiry, "{what}");
+            // (Its record went with the resume.)
+            assert!(s.expired.is_empty());
+        }
+        // Past the record's time, a late heartbeat resumes it as after a
+        // restart, and a failure then counts.
+        let a = s.register("late".into(), 2);
+        let t = t0 + lease * 12;
+        let l = s.lease(&a, t).expect("unit");
+        s.heartbeat(&l.lease_id, Some(&a), t + lease / 3);
+        assert!(s.reap(t + lease * 2).is_empty());
+        let after_expiry = failures(&s, l.unit).0;
+        assert!(s.reap(t + lease * 6).is_empty());
+        assert!(s.expired.is_empty(), "{:?}", s.expired);
+        s.heartbeat(&l.lease_id, Some(&a), t + lease * 6);
+        s.fail(&l.lease_id, "crashed");
+        assert_eq!(failures(&s, l.unit).0, after_expiry + 1);
     }
 
     #[test]
