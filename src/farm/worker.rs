@@ -448,6 +448,8 @@ enum SendError {
     /// The upload ran out of time (the coordinator's 408, or no answer
     /// within the request's timeout): send again, fewer bytes at once.
     Slow,
+    /// The batch was refused as too large: send fewer at once, now.
+    Smaller,
 }
 
 /// What a lease request came back with: units, `None` when none came up
@@ -517,8 +519,10 @@ async fn pump(w: Arc<Inner>) -> Result<(), WorkerError> {
     let mut pending: Vec<Done> = Vec::new();
     let mut poll: Option<Poll> = None;
     let mut backoff = Duration::from_millis(100);
-    // Result bytes sent in one request: halved when an upload runs out of
-    // time, doubled back (to `BATCH_BYTES`) by each one that does not.
+    // Result bytes sent in one request: halved, for the rest of this
+    // worker's life, when an upload runs out of time or is refused as too
+    // large (a slow link stays slow, and a proxy's body limit stays put:
+    // growing back met them again, a minute's timeout or a refusal a time).
     let mut batch_bytes = BATCH_BYTES;
     // Before the next poll: paces registering again, so a coordinator that
     // forgets every id at once (two behind one address) is not hammered.
@@ -559,6 +563,9 @@ async fn pump(w: Arc<Inner>) -> Result<(), WorkerError> {
                     }
                 }
                 Err(SendError::Unauthorized) => return Err(WorkerError::Unauthorized),
+                // At once, stopping or not: each try halves the batch, down
+                // to one result, which is judged alone.
+                Err(SendError::Smaller) => {}
                 // Stopping, and the last try (of the first batch) failed
                 // too: the coordinator is away or cannot store them, so
                 // every held result's lease is given back, and others redo
@@ -681,7 +688,7 @@ async fn take_answer(
                 (*poll_delay * 2).clamp(Duration::from_millis(100), Duration::from_secs(2));
         }
         // The poll task retries these itself.
-        Err(SendError::Retry | SendError::Slow) => {}
+        Err(SendError::Retry | SendError::Slow | SendError::Smaller) => {}
     }
     Ok(())
 }
@@ -817,7 +824,7 @@ async fn send_results(
                 Ok(r) if r.status == StatusCode::PAYLOAD_TOO_LARGE && n > 1 => {
                     tracing::debug!(results = n, "result batch too large; sending fewer");
                     *batch_bytes = (bytes / 2).max(1);
-                    return Err(SendError::Retry);
+                    return Err(SendError::Smaller);
                 }
                 Ok(refusal) => refusal,
                 Err(SendError::Slow) => {
@@ -837,7 +844,6 @@ async fn send_results(
             return Ok(Vec::new());
         }
     };
-    *batch_bytes = batch_bytes.saturating_mul(2).min(BATCH_BYTES);
     let reply = read_json::<ResultBatchReply>(r, MAX_LEASE_REPLY)
         .await
         .map_err(|e| {

@@ -90,9 +90,12 @@ impl SceneError {
 
 /// `s` with its backtick-quoted pieces cut to [`SHOWN_TOKEN`] characters,
 /// control and invisible characters escaped, and all of it cut to `max`
-/// characters as shown (backticks, escapes and the cut pieces' counts
-/// included, so no input gets past it).
+/// characters as shown (backticks, escapes, the cut pieces' counts and the
+/// final mark included, so no input gets past it).
 fn tidy_text(s: &str, max: usize) -> String {
+    // Room kept for the marks: a cut piece's count, or the final " …".
+    const MARK: usize = 32;
+    let room = max.saturating_sub(MARK);
     let mut out = String::new();
     let mut used = 0;
     let mut quoted = false;
@@ -122,7 +125,7 @@ fn tidy_text(s: &str, max: usize) -> String {
             }
         }
         let len = shown.chars().count();
-        if used + len > max {
+        if used + len > room {
             out.push_str(" …");
             return out;
         }

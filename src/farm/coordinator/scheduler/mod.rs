@@ -108,10 +108,18 @@ struct LeaseEntry {
     /// Taken back by a heartbeat after a restart: rendered partly before
     /// this process granted anything, so its time is no measure of speed.
     resumed: bool,
-    /// Taken back by a heartbeat after its expiry was counted as a failure
-    /// of its unit and worker: a failure its worker reports now is that
-    /// same one, not a second.
-    counted: bool,
+    /// Taken back by a heartbeat after its expiry was counted as a failure:
+    /// a failure its worker reports now is that same one, and counts only
+    /// what the expiry did not.
+    counted: Counted,
+}
+
+/// What a count of a failure counted: its unit's failure, and its worker's
+/// (not when it was one of the worker's expiries in one outage).
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+struct Counted {
+    unit: bool,
+    worker: bool,
 }
 
 #[derive(Debug, Clone)]
@@ -199,10 +207,10 @@ pub struct Scheduler {
     /// not take the unit back, or the lease would expire unheard, a second
     /// failure for one. Kept for [`Scheduler::closed_for`].
     closed: HashMap<String, Instant>,
-    /// Leases whose expiry counted a failure, and when: a heartbeat on its
-    /// way may still resume one ([`LeaseEntry::counted`]). Kept for
-    /// [`Scheduler::closed_for`].
-    expired: HashMap<String, Instant>,
+    /// Leases whose expiry counted a failure, when, and whether it counted
+    /// against the worker too: a heartbeat on its way may still resume one
+    /// ([`LeaseEntry::counted`]). Kept for [`Scheduler::closed_for`].
+    expired: HashMap<String, (Instant, bool)>,
     /// Jobs started and not yet handed to [`Scheduler::take_started`].
     started: Vec<(String, u64)>,
     pub workers: HashMap<String, WorkerEntry>,
@@ -447,7 +455,7 @@ impl Scheduler {
                 issued: now,
                 beaten: false,
                 resumed: false,
-                counted: false,
+                counted: Counted::default(),
             },
         );
         inc(&self.metrics.units_leased, 1);
@@ -589,7 +597,10 @@ impl Scheduler {
                         issued: now,
                         beaten: true,
                         resumed: true,
-                        counted: self.expired.remove(lease_id).is_some(),
+                        counted: self.expired.remove(lease_id).map_or(
+                            Counted::default(),
+                            |(_, worker)| Counted { unit: true, worker },
+                        ),
                     },
                 );
             }
@@ -655,16 +666,19 @@ impl Scheduler {
             return self.unit_of(lease_id).map(|_| None);
         };
         inc(&self.metrics.units_failed, 1);
-        if l.counted {
-            return Some(None);
-        }
-        Some(self.count_failure(&l.job_id, l.unit, l.worker_id.as_deref(), error, None))
+        let w = l.worker_id.as_deref();
+        Some(
+            self.count_failure(&l.job_id, l.unit, w, error, None, l.counted)
+                .0,
+        )
     }
 
-    /// Counts a failure of `unit` and of `worker_id` on the job. `expired_at`
-    /// says it is a lease expiry at that moment: the worker's expiries
-    /// within one lease time of the one last counted are the same outage,
-    /// so they count once against it (each still counts for its unit).
+    /// Counts a failure of `unit` and of `worker_id` on the job, but what
+    /// `already` says was counted for it; returns the job if this ended it,
+    /// and what was counted. `expired_at` says it is a lease expiry at that
+    /// moment: the worker's expiries within one lease time of the one last
+    /// counted are the same outage, so they count once against it (each
+    /// still counts for its unit).
     fn count_failure(
         &mut self,
         job_id: &str,
@@ -672,14 +686,19 @@ impl Scheduler {
         worker_id: Option<&str>,
         error: &str,
         expired_at: Option<Instant>,
-    ) -> Option<Finished> {
+        already: Counted,
+    ) -> (Option<Finished>, Counted) {
         let (max_u, max_w) = (self.cfg.max_unit_failures, self.cfg.max_worker_failures);
         let lease = self.cfg.lease;
-        let job = self.jobs.get_mut(job_id)?;
-        if job.state.is_terminal() {
-            return None;
-        }
-        let run = job.run.as_mut()?;
+        let mut counted = Counted::default();
+        let Some(run) = self
+            .jobs
+            .get_mut(job_id)
+            .filter(|j| !j.state.is_terminal())
+            .and_then(|j| j.run.as_mut())
+        else {
+            return (None, counted);
+        };
         let same_outage = |run: &RunData, w: &str| {
             expired_at.is_some_and(|now| {
                 run.worker_expired
@@ -688,6 +707,7 @@ impl Scheduler {
             })
         };
         if let Some(w) = worker_id
+            && !already.worker
             && !same_outage(run, w)
         {
             if let Some(now) = expired_at {
@@ -695,23 +715,27 @@ impl Scheduler {
             }
             let n = run.worker_failures.entry(w.to_string()).or_insert(0);
             *n += 1;
+            counted.worker = true;
             if *n >= max_w {
                 tracing::warn!(job = %job_id, worker = %w, "worker kept off job while others can take it");
             }
         }
-        let u = run.units.get_mut(unit as usize)?;
-        if u.done {
-            return None;
+        let Some(u) = run.units.get_mut(unit as usize).filter(|u| !u.done) else {
+            return (None, counted);
+        };
+        if already.unit {
+            return (None, counted);
         }
         u.failures += 1;
+        counted.unit = true;
         if u.failures >= max_u {
             let msg = format!(
                 "unit {unit} failed {} times; last error: {error}",
                 u.failures
             );
-            return self.finish(job_id, JobState::Failed, Some(msg));
+            return (self.finish(job_id, JobState::Failed, Some(msg)), counted);
         }
-        None
+        (None, counted)
     }
 
     /// Where a result for `lease_id` would go. A lease that ended still
@@ -753,10 +777,9 @@ impl Scheduler {
     pub fn bad_result(&mut self, lease_id: &str, why: &str) -> Option<Finished> {
         let l = self.close_lease(lease_id)?;
         inc(&self.metrics.units_failed, 1);
-        if l.counted {
-            return None;
-        }
-        self.count_failure(&l.job_id, l.unit, l.worker_id.as_deref(), why, None)
+        let w = l.worker_id.as_deref();
+        self.count_failure(&l.job_id, l.unit, w, why, None, l.counted)
+            .0
     }
 
     /// Merges a durable unit result into its job.
@@ -1030,24 +1053,27 @@ impl Scheduler {
                     continue;
                 }
                 tracing::info!(lease = %id, job = %l.job_id, unit = l.unit, "lease expired");
-                self.expired.insert(id.clone(), now);
                 let w = l.worker_id.as_deref();
-                if let Some(f) = self.count_failure(
+                // A new expiry, whatever an earlier one of this lease counted.
+                let (f, counted) = self.count_failure(
                     &l.job_id,
                     l.unit,
                     w,
                     "lease expired (worker lost)",
                     Some(now),
-                ) {
-                    out.push(f);
+                    Counted::default(),
+                );
+                if counted.unit {
+                    self.expired.insert(id.clone(), (now, counted.worker));
                 }
+                out.extend(f);
             }
         }
         let keep = self.closed_for();
         self.closed
             .retain(|_, t| now.saturating_duration_since(*t) < keep);
         self.expired
-            .retain(|_, t| now.saturating_duration_since(*t) < keep);
+            .retain(|_, (t, _)| now.saturating_duration_since(*t) < keep);
         let stale = Duration::from_secs(3600);
         let remembered = &mut self.remembered;
         self.workers.retain(|id, w| {
@@ -1473,6 +1499,32 @@ mod tests {
         s.heartbeat(&l.lease_id, Some(&a), t + lease * 6);
         s.fail(&l.lease_id, "crashed");
         assert_eq!(failures(&s, l.unit).0, after_expiry + 1);
+        // One outage expires three leases of a worker: each unit counts, the
+        // worker once. Resumed and then failed, each unit counts nothing
+        // more, and the worker the two failures its outage did not count.
+        s.add_job(job(&s, "k", 1, 64, 64));
+        let w = s.register("outage".into(), 4);
+        let t = t0 + lease * 20;
+        let ls: Vec<Lease> = (0..3).map(|_| s.lease(&w, t).expect("unit")).collect();
+        for l in &ls {
+            assert_eq!(l.job_id, "k");
+            s.heartbeat(&l.lease_id, Some(&w), t + lease / 3);
+        }
+        assert!(s.reap(t + lease * 2).is_empty());
+        let of_k = |s: &Scheduler| {
+            let run = s.jobs["k"].run.as_ref().expect("running");
+            let units: Vec<u32> = ls
+                .iter()
+                .map(|l| run.units[l.unit as usize].failures)
+                .collect();
+            (units, run.worker_failures.get(&w).copied())
+        };
+        assert_eq!(of_k(&s), (vec![1, 1, 1], Some(1)));
+        for l in &ls {
+            s.heartbeat(&l.lease_id, Some(&w), t + lease * 2);
+            s.fail(&l.lease_id, "crashed");
+        }
+        assert_eq!(of_k(&s), (vec![1, 1, 1], Some(3)));
     }
 
     #[test]
