@@ -143,28 +143,13 @@ struct Inner {
 }
 
 impl Inner {
-    /// Fetches of scene `hash` that failed in a row; with `set`, sets that
-    /// count first (0 forgets the scene).
-    fn scene_failures(&self, hash: &str, set: Option<u32>) -> u32 {
-        let mut map = self
+    /// Fetches of scene `hash` that failed in a row.
+    fn failed_fetches(&self, hash: &str) -> u32 {
+        let map = self
             .scene_failures
             .lock()
             .unwrap_or_else(|p| p.into_inner());
-        match set {
-            Some(0) => {
-                map.remove(hash);
-                0
-            }
-            Some(n) => {
-                // Bounded whatever hashes a coordinator names.
-                if map.len() >= 4 * SCENE_CACHE && !map.contains_key(hash) {
-                    map.clear();
-                }
-                map.insert(hash.to_string(), n);
-                n
-            }
-            None => map.get(hash).copied().unwrap_or(0),
-        }
+        map.get(hash).copied().unwrap_or(0)
     }
 
     /// Counts a fetch of scene `hash`: the [`MAX_SCENE_FETCHES`]th
@@ -175,24 +160,31 @@ impl Inner {
         hash: &str,
         r: Result<Arc<Scene>, SceneError>,
     ) -> Result<Arc<Scene>, SceneError> {
-        match r {
+        let mut map = self
+            .scene_failures
+            .lock()
+            .unwrap_or_else(|p| p.into_inner());
+        let e = match r {
             Ok(scene) => {
-                self.scene_failures(hash, Some(0));
-                Ok(scene)
+                map.remove(hash);
+                return Ok(scene);
             }
-            Err(e) if e.transient => {
-                let n = self.scene_failures(hash, None).saturating_add(1);
-                self.scene_failures(hash, Some(n));
-                if n < MAX_SCENE_FETCHES {
-                    return Err(e);
-                }
-                Err(SceneError {
-                    transient: false,
-                    message: format!("{e} ({n} fetches in a row failed)"),
-                })
-            }
-            Err(e) => Err(e),
+            Err(e) if e.transient => e,
+            Err(e) => return Err(e),
+        };
+        // Bounded whatever hashes a coordinator names.
+        if map.len() >= 4 * SCENE_CACHE && !map.contains_key(hash) {
+            map.clear();
         }
+        let n = map.entry(hash.to_string()).or_insert(0);
+        *n = n.saturating_add(1);
+        if *n < MAX_SCENE_FETCHES {
+            return Err(e);
+        }
+        Err(SceneError {
+            transient: false,
+            message: format!("{e} ({n} fetches in a row failed)"),
+        })
     }
 
     /// The current registration (its worker id and timings).
@@ -766,7 +758,7 @@ async fn give_up_slow(w: &Inner, pending: &mut Vec<Done>) {
         .into_iter()
         .partition(|d| d.slow >= MAX_SLOW_SENDS);
     *pending = keep;
-    for d in &slow {
+    let reports = slow.iter().map(|d| {
         let error = format!(
             "result not delivered: its upload of {} bytes ran out of time {} times \
              (a link too slow for the coordinator's --body-timeout-ms?)",
@@ -774,8 +766,9 @@ async fn give_up_slow(w: &Inner, pending: &mut Vec<Done>) {
             d.slow
         );
         tracing::warn!(lease = %d.lease.lease_id, %error, "result given up");
-        report_all(w, std::slice::from_ref(d), &error).await;
-    }
+        async move { report_failure(w, &d.lease.lease_id, &error).await }
+    });
+    futures::future::join_all(reports).await;
 }
 
 /// Sends the first results of `pending` (up to the batch limits and
@@ -1247,7 +1240,7 @@ async fn scene_for(w: &Arc<Inner>, hash: &str) -> Result<Arc<Scene>, SceneError>
             tokio::spawn(async move {
                 // Not past the worker's end: it holds the worker's threads.
                 let mut stop = w.stop.clone();
-                let failed = w.scene_failures(&hash, None);
+                let failed = w.failed_fetches(&hash);
                 let fetch = async {
                     // After failures, a pause: the units are given back,
                     // and come straight back to this worker.
@@ -1343,8 +1336,11 @@ async fn fetch_and_build(w: &Inner, hash: String) -> Result<Arc<Scene>, SceneErr
             // a 429 or a 5xx say nothing about the scene.
             Ok(r) => {
                 let status = r.status();
-                let ours = tokio::time::timeout(SCENE_IDLE, answers(r, "not_found"));
-                if status == StatusCode::NOT_FOUND && ours.await.unwrap_or(false) {
+                if status == StatusCode::NOT_FOUND
+                    && tokio::time::timeout(SCENE_IDLE, answers(r, "not_found"))
+                        .await
+                        .unwrap_or(false)
+                {
                     return Err(lasting(
                         "fetching scene: the coordinator has no such scene".into(),
                     ));

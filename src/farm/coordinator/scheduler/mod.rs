@@ -207,10 +207,10 @@ pub struct Scheduler {
     /// not take the unit back, or the lease would expire unheard, a second
     /// failure for one. Kept for [`Scheduler::closed_for`].
     closed: HashMap<String, Instant>,
-    /// Leases whose expiry counted a failure, when, and whether it counted
-    /// against the worker too: a heartbeat on its way may still resume one
-    /// ([`LeaseEntry::counted`]). Kept for [`Scheduler::closed_for`].
-    expired: HashMap<String, (Instant, bool)>,
+    /// Leases whose expiry counted a failure, when, and what it counted: a
+    /// heartbeat on its way may still resume one ([`LeaseEntry::counted`]).
+    /// Kept for [`Scheduler::closed_for`].
+    expired: HashMap<String, (Instant, Counted)>,
     /// Jobs started and not yet handed to [`Scheduler::take_started`].
     started: Vec<(String, u64)>,
     pub workers: HashMap<String, WorkerEntry>,
@@ -597,10 +597,10 @@ impl Scheduler {
                         issued: now,
                         beaten: true,
                         resumed: true,
-                        counted: self.expired.remove(lease_id).map_or(
-                            Counted::default(),
-                            |(_, worker)| Counted { unit: true, worker },
-                        ),
+                        counted: self
+                            .expired
+                            .remove(lease_id)
+                            .map_or(Counted::default(), |(_, c)| c),
                     },
                 );
             }
@@ -720,12 +720,13 @@ impl Scheduler {
                 tracing::warn!(job = %job_id, worker = %w, "worker kept off job while others can take it");
             }
         }
-        let Some(u) = run.units.get_mut(unit as usize).filter(|u| !u.done) else {
+        let Some(u) = run
+            .units
+            .get_mut(unit as usize)
+            .filter(|u| !u.done && !already.unit)
+        else {
             return (None, counted);
         };
-        if already.unit {
-            return (None, counted);
-        }
         u.failures += 1;
         counted.unit = true;
         if u.failures >= max_u {
@@ -1064,7 +1065,7 @@ impl Scheduler {
                     Counted::default(),
                 );
                 if counted.unit {
-                    self.expired.insert(id.clone(), (now, counted.worker));
+                    self.expired.insert(id.clone(), (now, counted));
                 }
                 out.extend(f);
             }
