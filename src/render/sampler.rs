@@ -59,11 +59,9 @@ impl PixelSampler {
         }
     }
 
-    /// Out of line: inlined, LLVM splits the lanes into two halves of two
-    /// (for the scalar reads that follow), doubling the vector work.
-    #[inline(never)]
+    #[inline]
     fn camera_set(&self, shuffled_rev: u32) -> [f32; 4] {
-        sobol_4d(self.tables, shuffled_rev, 0, self.set_scrambles[0])
+        camera_set(self.tables, shuffled_rev, self.set_scrambles[0])
     }
 
     /// The sampler of sample `index` of this pixel, with the camera's Sobol
@@ -136,12 +134,38 @@ static SOBOL_TABLES: std::sync::LazyLock<SobolTables> = std::sync::LazyLock::new
     SobolTables(t)
 });
 
+// Both entry points are compiled twice, for plain x86-64 and for SSE4.1,
+// and pick the second at run time where the CPU has it (the check is a
+// cached load). Integer lanes give the same bits either way; with SSE4.1 a
+// lane multiply is one `pmulld`, without it about eight instructions, which
+// made these two functions 10 % of a path-traced sample's instructions.
+
+/// The camera's Sobol set (set 0) of a sample.
+#[multiversion::multiversion(targets("x86_64+sse4.1"))]
+fn camera_set(tables: &SobolTables, shuffled_rev: u32, scramble: [u32; 4]) -> [f32; 4] {
+    sobol_4d(tables, shuffled_rev, 0, scramble)
+}
+
+/// The first bounce's Sobol sets (1 to `SOBOL_SETS - 1`) into `cache`.
+#[multiversion::multiversion(targets("x86_64+sse4.1"))]
+fn bounce_sets(
+    tables: &SobolTables,
+    shuffled_rev: u32,
+    scrambles: &[[u32; 4]; SOBOL_SETS],
+    cache: &mut [[f32; 4]; CACHE_SETS],
+) {
+    for set in 1..SOBOL_SETS {
+        cache[set] = sobol_4d(tables, shuffled_rev, set, scrambles[set]);
+    }
+}
+
 /// Exactly `sobol_burley::sample_4d(index, set, seed)` for `set <
 /// SOBOL_SETS`, given the shuffled index and the set's hashed scramble.
 /// Plain integer lanes rather than the crate's `Int4`: without SSE4.1 its
 /// lane multiply is emulated in eight instructions, LLVM's own lowering of
-/// the same arithmetic is shorter.
-#[inline]
+/// the same arithmetic is shorter. Always inlined, so each version of its
+/// callers gets it compiled for that version's instructions.
+#[inline(always)]
 fn sobol_4d(tables: &SobolTables, shuffled_rev: u32, set: usize, scramble: [u32; 4]) -> [f32; 4] {
     let tables = &tables.0[set];
     let mut n = [0u32; 4];
@@ -223,14 +247,12 @@ impl Sampler {
     /// [`Sampler::next_1d`] stays small enough to inline at every call.
     #[inline(never)]
     fn fill_bounce(&mut self) {
-        for set in 1..SOBOL_SETS {
-            self.cache[set] = sobol_4d(
-                self.pixel.tables,
-                self.shuffled_rev,
-                set,
-                self.pixel.set_scrambles[set],
-            );
-        }
+        bounce_sets(
+            self.pixel.tables,
+            self.shuffled_rev,
+            &self.pixel.set_scrambles,
+            &mut self.cache,
+        );
         self.filled = SOBOL_DIMS;
     }
 
@@ -295,6 +317,8 @@ mod tests {
 
     /// Whatever order the dimensions are read in (the camera's, a jump into
     /// the bounce's, back), each Sobol dimension is `sample_4d`'s lane.
+    /// This reads the version dispatched at run time (SSE4.1 on a CPU that
+    /// has it); `sobol_tables_equal_sample_4d` checks the plain lanes.
     #[test]
     fn sobol_dimensions_equal_sample_4d_in_any_order() {
         let mut z = 5u64;
