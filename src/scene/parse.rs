@@ -375,7 +375,11 @@ struct Parser<'a> {
     samples: Option<(u32, u32)>,
     background: Option<(Rgb, u32)>,
     materials: Vec<MaterialDesc>,
+    /// Where each material is defined (its `material` or `newmtl` line).
     material_origins: Vec<Origin>,
+    /// Where each material's colour is given: the `material` line, or the
+    /// `.mtl` statement its kind was taken from (`Kd`, `Ks` or `Ke`).
+    material_value_origins: Vec<Origin>,
     shapes: Vec<ShapeDesc>,
     shape_lines: Vec<u32>,
     point_lights: Vec<PointLightDesc>,
@@ -552,6 +556,7 @@ impl<'a> Parser<'a> {
             background: None,
             materials: Vec::new(),
             material_origins: Vec::new(),
+            material_value_origins: Vec::new(),
             shapes: Vec::new(),
             shape_lines: Vec::new(),
             point_lights: Vec::new(),
@@ -658,8 +663,17 @@ impl<'a> Parser<'a> {
                 Ok(())
             }
             "mtllib" => {
-                let file = rest_of_line(text, keyword);
-                self.mtllib(&a, file)
+                let names = rest_of_line(text, keyword);
+                // OBJ lists several libraries on one line; some exporters
+                // write one name with spaces, taken whole when it is a file.
+                let whole = self.base_dir.is_some_and(|b| b.join(names).is_file());
+                if whole || !names.contains(char::is_whitespace) {
+                    self.mtllib(&a, names)
+                } else {
+                    names
+                        .split_whitespace()
+                        .try_for_each(|file| self.mtllib(&a, file))
+                }
             }
             "l" | "p" | "curv" | "curv2" | "surf" => Err(a.err(format!(
                 "OBJ `{keyword}` elements are not supported (only polygon faces `f`)"
@@ -740,6 +754,8 @@ impl<'a> Parser<'a> {
         a.end()?;
         self.materials.push(MaterialDesc { name, kind });
         self.material_origins.push(Origin::scene(line, "material"));
+        self.material_value_origins
+            .push(Origin::scene(line, "material"));
         Ok(())
     }
 
@@ -1038,7 +1054,7 @@ impl<'a> Parser<'a> {
             e
         })?;
         let body = strip_bom(&text);
-        let newmtl = prescan_mtl(body, &joined, a.line)?;
+        let blocks = prescan_mtl(body, &joined, a.line)?;
         let loaded = catch_unwind(AssertUnwindSafe(|| {
             tobj::load_mtl_buf(&mut std::io::Cursor::new(body.as_bytes()))
         }));
@@ -1047,7 +1063,7 @@ impl<'a> Parser<'a> {
             Ok(Err(e)) => return Err(a.err(format!("`{file}`: {e}"))),
             Err(_) => return Err(a.err(format!("`{file}`: the material reader failed"))),
         };
-        let mut lines = newmtl.into_iter();
+        let mut blocks = blocks.into_iter();
         for m in materials {
             if self.materials.len() >= self.limits.max_materials {
                 return Err(a.err(format!(
@@ -1056,16 +1072,23 @@ impl<'a> Parser<'a> {
                 )));
             }
             // tobj returns materials in file order, one per `newmtl`.
-            let mtl_line = lines.next().unwrap_or(0);
-            self.materials.push(MaterialDesc {
-                kind: mtl_kind(&m),
-                name: m.name,
-            });
-            self.material_origins.push(Origin {
+            let block = blocks.next().unwrap_or_default();
+            let (kind, from) = mtl_kind(&m);
+            self.materials.push(MaterialDesc { kind, name: m.name });
+            let at = |keyword: &str, line: u32| Origin {
                 line: a.line,
-                keyword: "newmtl".to_owned(),
-                mtl: Some((joined.clone(), mtl_line)),
-            });
+                keyword: keyword.to_owned(),
+                mtl: Some((joined.clone(), line)),
+            };
+            self.material_origins.push(at("newmtl", block.newmtl));
+            let value = match from {
+                MtlColour::Ke => block.ke.map(|l| ("Ke", l)),
+                MtlColour::Ks => block.ks.map(|l| ("Ks", l)),
+                MtlColour::Kd => block.kd.map(|l| ("Kd", l)),
+                MtlColour::Default => None,
+            };
+            let (keyword, line) = value.unwrap_or(("newmtl", block.newmtl));
+            self.material_value_origins.push(at(keyword, line));
         }
         Ok(())
     }
@@ -1138,6 +1161,7 @@ impl<'a> Parser<'a> {
             Item::Samples => self.samples.map(|s| Origin::scene(s.1, "samples")),
             Item::Background => self.background.map(|b| Origin::scene(b.1, "background")),
             Item::Material { index, .. } => self.material_origins.get(*index).cloned(),
+            Item::MaterialValue { index, .. } => self.material_value_origins.get(*index).cloned(),
             Item::Shape { index, kind } => at(&self.shape_lines, *index, kind),
             Item::PointLight { index } => at(&self.point_light_lines, *index, "pointlight"),
             Item::Portal { index, .. } => at(&self.portal_lines, *index, "portal"),
@@ -1264,26 +1288,50 @@ fn mesh_offset(desc: &SceneDesc, index: usize) -> usize {
         .sum()
 }
 
+/// The `.mtl` statement a material's kind and colour come from.
+#[derive(Debug, Clone, Copy)]
+enum MtlColour {
+    Ke,
+    Ks,
+    Kd,
+    /// No `Kd`: the MTL default grey.
+    Default,
+}
+
 /// How an `.mtl` material maps to ours: non-zero `Ke` is emissive, else
 /// non-zero `Ks` is a mirror tinted `Ks`, else diffuse with albedo `Kd`
 /// (0.8 grey when `Kd` is absent, the MTL default).
-fn mtl_kind(m: &tobj::Material) -> MaterialKind {
+fn mtl_kind(m: &tobj::Material) -> (MaterialKind, MtlColour) {
     let non_zero = |c: Rgb| c.iter().any(|x| *x != 0.0);
     if let Some(ke) = m.emissive.map(rgb_of).filter(|c| non_zero(*c)) {
-        MaterialKind::Emissive { radiance: ke }
+        (MaterialKind::Emissive { radiance: ke }, MtlColour::Ke)
     } else if let Some(ks) = m.specular.map(rgb_of).filter(|c| non_zero(*c)) {
-        MaterialKind::Mirror { tint: ks }
+        (MaterialKind::Mirror { tint: ks }, MtlColour::Ks)
+    } else if let Some(kd) = m.diffuse.map(rgb_of) {
+        (MaterialKind::Diffuse { albedo: kd }, MtlColour::Kd)
     } else {
-        MaterialKind::Diffuse {
-            albedo: m.diffuse.map_or([0.8; 3], rgb_of),
-        }
+        (
+            MaterialKind::Diffuse { albedo: [0.8; 3] },
+            MtlColour::Default,
+        )
     }
 }
 
-/// Checks the `.mtl` lines tobj would fail (or panic) on, with their line
-/// numbers; returns the line of each `newmtl`, in order.
-fn prescan_mtl(text: &str, file: &Path, mtllib_line: u32) -> Result<Vec<u32>, SceneError> {
-    let mut newmtl = Vec::new();
+/// One `newmtl` block of an `.mtl` file: its line, and the line of the last
+/// `Kd`, `Ks` and `Ke` in it (tobj keeps the last of each).
+#[derive(Debug, Clone, Copy, Default)]
+struct MtlBlock {
+    newmtl: u32,
+    kd: Option<u32>,
+    ks: Option<u32>,
+    ke: Option<u32>,
+}
+
+/// Checks the `.mtl` lines tobj would fail (or panic) on, or would ignore
+/// (statements before the first `newmtl`), with their line numbers; returns
+/// each `newmtl` block, in order.
+fn prescan_mtl(text: &str, file: &Path, mtllib_line: u32) -> Result<Vec<MtlBlock>, SceneError> {
+    let mut blocks: Vec<MtlBlock> = Vec::new();
     for (i, raw) in text.lines().enumerate() {
         let line = u32::try_from(i + 1).unwrap_or(u32::MAX);
         let mut words = raw.split_whitespace();
@@ -1296,12 +1344,23 @@ fn prescan_mtl(text: &str, file: &Path, mtllib_line: u32) -> Result<Vec<u32>, Sc
             keyword: Some(keyword.to_owned()),
             message: format!("{m} (material library of `mtllib` at line {mtllib_line})"),
         };
+        if keyword.starts_with('#') {
+            continue;
+        }
+        if blocks.is_empty() && keyword != "newmtl" {
+            return Err(err(
+                "statement before the first `newmtl`: each statement belongs to the material named above it".into(),
+            ));
+        }
         match keyword {
             "newmtl" => {
                 if rest_of_line(raw, keyword).is_empty() {
                     return Err(err("missing material name".into()));
                 }
-                newmtl.push(line);
+                blocks.push(MtlBlock {
+                    newmtl: line,
+                    ..MtlBlock::default()
+                });
             }
             "Ka" | "Kd" | "Ks" | "Ke" => {
                 for (n, what) in ["red", "green", "blue"].iter().enumerate() {
@@ -1309,6 +1368,14 @@ fn prescan_mtl(text: &str, file: &Path, mtllib_line: u32) -> Result<Vec<u32>, Sc
                         return Err(err(format!("missing {what} (argument {})", n + 1)));
                     };
                     parse_obj_float(t).map_err(|m| err(format!("{what}: {m}")))?;
+                }
+                if let Some(b) = blocks.last_mut() {
+                    match keyword {
+                        "Kd" => b.kd = Some(line),
+                        "Ks" => b.ks = Some(line),
+                        "Ke" => b.ke = Some(line),
+                        _ => {}
+                    }
                 }
             }
             "Ns" | "Ni" | "d" => {
@@ -1333,7 +1400,7 @@ fn prescan_mtl(text: &str, file: &Path, mtllib_line: u32) -> Result<Vec<u32>, Sc
             _ => {}
         }
     }
-    Ok(newmtl)
+    Ok(blocks)
 }
 
 #[cfg(test)]

@@ -111,7 +111,13 @@ pub enum Item {
     /// `defaults.samples`.
     Samples,
     Background,
+    /// A material's definition: its name.
     Material {
+        index: usize,
+        name: String,
+    },
+    /// A material's colour or roughness (in an `.mtl`, a line of its own).
+    MaterialValue {
         index: usize,
         name: String,
     },
@@ -157,7 +163,9 @@ impl Item {
             Item::Resolution => "defaults".to_owned(),
             Item::Samples => "defaults.samples".to_owned(),
             Item::Background => "background".to_owned(),
-            Item::Material { index, .. } => format!("materials[{index}]"),
+            Item::Material { index, .. } | Item::MaterialValue { index, .. } => {
+                format!("materials[{index}]")
+            }
             Item::Shape { index, .. } => format!("shapes[{index}]"),
             Item::Mesh { index, .. } => format!("meshes[{index}]"),
             Item::MeshVertex { mesh, vertex } => format!("meshes[{mesh}].positions[{vertex}]"),
@@ -181,7 +189,9 @@ impl fmt::Display for Item {
             Item::Resolution => write!(f, "resolution"),
             Item::Samples => write!(f, "samples"),
             Item::Background => write!(f, "background"),
-            Item::Material { index, name } => write!(f, "material #{index} `{name}`"),
+            Item::Material { index, name } | Item::MaterialValue { index, name } => {
+                write!(f, "material #{index} `{name}`")
+            }
             Item::Shape { index, kind } => write!(f, "{kind} (shape #{index})"),
             Item::Mesh { index, name } => write!(f, "mesh #{index} `{name}`"),
             Item::MeshVertex { mesh, vertex } => write!(f, "mesh #{mesh} vertex #{vertex}"),
@@ -564,7 +574,13 @@ impl Checker<'_> {
                 MaterialKind::Emissive { radiance } => radiance_rgb(radiance, "emitted radiance"),
             };
             if let Err(msg) = r {
-                self.push(item(), msg);
+                self.push(
+                    Item::MaterialValue {
+                        index,
+                        name: m.name.clone(),
+                    },
+                    msg,
+                );
             }
         }
         names

@@ -639,6 +639,33 @@ fn mtllib_materials_map_to_ours() {
 }
 
 #[test]
+fn mtllib_may_name_several_files() {
+    let tmp = tempfile::tempdir().expect("tempdir");
+    write(tmp.path(), "a.mtl", "newmtl lamp\nKe 5 5 5\n");
+    write(tmp.path(), "b.mtl", "newmtl grey\nKd 0.5 0.5 0.5\n");
+    // A name with a space is taken whole when such a file exists.
+    write(tmp.path(), "c d.mtl", "newmtl red\nKd 0.9 0.1 0.1\n");
+    let scene = write(
+        tmp.path(),
+        "s.obj",
+        &format!("{BASE}mtllib a.mtl  b.mtl\nmtllib c d.mtl\nsphere 0 5 0 1 lamp\n"),
+    );
+    let d = load_file(&scene).unwrap_or_else(|e| panic!("{e}"));
+    for name in ["lamp", "grey", "red"] {
+        assert!(d.materials.iter().any(|m| m.name == name), "{name}");
+    }
+    // Each name is checked like a lone one, on the `mtllib` line.
+    let scene = write(
+        tmp.path(),
+        "t.obj",
+        &format!("{BASE}mtllib a.mtl nowhere.mtl\n"),
+    );
+    let e = load_file(&scene).expect_err("missing second file");
+    assert_eq!(e.line, Some(11), "{e}");
+    assert!(e.message.contains("cannot open `nowhere.mtl`"), "{e}");
+}
+
+#[test]
 fn byte_order_marks_are_skipped() {
     // Editors on Windows may start a file with one; it was read as part of
     // the first keyword ("unknown keyword `\u{feff}camera`").
@@ -674,16 +701,43 @@ fn mtl_errors_point_into_the_mtl_file() {
     assert!(e.message.contains("missing blue"), "{e}");
     assert!(e.message.contains("line 11"), "{e}");
 
-    // A bright Kd is a validation error, reported at its line in the .mtl.
+    // A bright Kd is a validation error, reported at its line in the .mtl
+    // (it was reported at the `newmtl` line above it).
     write(
         tmp.path(),
         "bright.mtl",
-        "newmtl a\nKd 1 1 1\n\nnewmtl b\nKd 2 2 2\n",
+        "newmtl a\nKd 1 1 1\n\nnewmtl b\nNs 10\nKd 2 2 2\n",
     );
     let scene = write(tmp.path(), "t.obj", &format!("{BASE}mtllib bright.mtl\n"));
     let e = load_file(&scene).expect_err("bright Kd");
-    assert_eq!(e.line, Some(4), "{e}");
+    assert_eq!((e.line, e.keyword.as_deref()), (Some(6), Some("Kd")), "{e}");
     assert!(e.message.contains("[0, 1]"), "{e}");
+    // The statement the kind came from: the last `Ke` of an emitter, the
+    // `Ks` of a mirror; without one, the `newmtl` line.
+    for (text, line, keyword) in [
+        ("newmtl l\nKd 0.5 0.5 0.5\nKe 1 1 1\nKe -1 0 0\n", 4, "Ke"),
+        ("newmtl m\nKs 2 1 1\nKd 0.5 0.5 0.5\n", 2, "Ks"),
+    ] {
+        write(tmp.path(), "value.mtl", text);
+        let scene = write(tmp.path(), "v.obj", &format!("{BASE}mtllib value.mtl\n"));
+        let e = load_file(&scene).expect_err(text);
+        assert_eq!(
+            (e.line, e.keyword.as_deref()),
+            (Some(line), Some(keyword)),
+            "{text}: {e}"
+        );
+    }
+
+    // tobj ignores what comes before the first `newmtl`.
+    write(
+        tmp.path(),
+        "early.mtl",
+        "# colours\n\nKd 0.5 0.5 0.5\nnewmtl a\n",
+    );
+    let scene = write(tmp.path(), "w.obj", &format!("{BASE}mtllib early.mtl\n"));
+    let e = load_file(&scene).expect_err("Kd before newmtl");
+    assert_eq!((e.line, e.keyword.as_deref()), (Some(3), Some("Kd")), "{e}");
+    assert!(e.message.contains("before the first `newmtl`"), "{e}");
 
     // A material defined both in the scene and in the .mtl.
     write(tmp.path(), "dup.mtl", "newmtl white\nKd 1 1 1\n");
