@@ -35,6 +35,12 @@ paths:
             text/plain:
               schema:
                 type: string
+        '400':
+          description: A query parameter the route does not read
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/ErrorBody'
       security:
       - client_token: []
   /readyz:
@@ -193,6 +199,12 @@ paths:
             application/json:
               schema:
                 $ref: '#/components/schemas/Job'
+        '400':
+          description: A query parameter the route does not read, or a malformed id
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/ErrorBody'
         '404':
           description: ''
           content:
@@ -220,6 +232,12 @@ paths:
             application/json:
               schema:
                 $ref: '#/components/schemas/Job'
+        '400':
+          description: A query parameter the route does not read, or a malformed id
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/ErrorBody'
         '404':
           description: ''
           content:
@@ -270,6 +288,12 @@ paths:
                     - state
                     - progress
                     - unit
+        '400':
+          description: A query parameter the route does not read, or a malformed id
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/ErrorBody'
         '404':
           description: ''
           content:
@@ -385,6 +409,12 @@ paths:
             application/yaml:
               schema:
                 type: object
+        '400':
+          description: A query parameter the route does not read
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/ErrorBody'
   /v1/scenes:
     get:
       tags:
@@ -398,6 +428,12 @@ paths:
             application/json:
               schema:
                 $ref: '#/components/schemas/SceneList'
+        '400':
+          description: A query parameter the route does not read
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/ErrorBody'
       security:
       - client_token: []
   /v1/worker/lease:
@@ -491,6 +527,12 @@ paths:
       responses:
         '204':
           description: Released (or had already ended)
+        '400':
+          description: A query parameter the route does not read, or a malformed id
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/ErrorBody'
         '404':
           description: Not a lease of this farm
           content:
@@ -523,6 +565,12 @@ paths:
       responses:
         '204':
           description: Recorded (a lease that already ended changes nothing)
+        '400':
+          description: A query parameter the route does not read, or a malformed id
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/ErrorBody'
         '404':
           description: Not a lease of this farm
           content:
@@ -673,7 +721,7 @@ paths:
               schema:
                 $ref: '#/components/schemas/Registered'
         '400':
-          description: ''
+          description: Malformed body, a bad name, or slots outside 1..=4096
           content:
             application/json:
               schema:
@@ -776,6 +824,12 @@ paths:
             application/json:
               schema:
                 type: object
+        '400':
+          description: A query parameter the route does not read, or a malformed id
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/ErrorBody'
         '404':
           description: ''
           content:
@@ -797,6 +851,12 @@ paths:
             application/json:
               schema:
                 $ref: '#/components/schemas/WorkerList'
+        '400':
+          description: A query parameter the route does not read
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/ErrorBody'
       security:
       - client_token: []
 components:
@@ -1276,8 +1336,9 @@ components:
         slots:
           type: integer
           format: int32
-          description: Units the worker renders at once.
-          minimum: 0
+          description: Units the worker renders at once, 1 to 4096.
+          maximum: 4096
+          minimum: 1
       additionalProperties: false
     Registered:
       type: object
@@ -1434,7 +1495,8 @@ components:
           - integer
           - 'null'
           format: int32
-          minimum: 0
+          maximum: 16384
+          minimum: 1
         integrator:
           oneOf:
           - type: 'null'
@@ -1490,7 +1552,8 @@ components:
           - integer
           - 'null'
           format: int32
-          minimum: 0
+          maximum: 16384
+          minimum: 1
       additionalProperties: false
     SubmitJob:
       type: object

@@ -58,10 +58,10 @@ pub struct ConvergeArgs {
     #[arg(long, default_value = "converge-out")]
     pub out: PathBuf,
     /// Image width (default: the scene's, else the renderer's).
-    #[arg(long)]
+    #[arg(long, value_parser = super::image_side())]
     pub width: Option<u32>,
     /// Image height (default: the scene's, else the renderer's).
-    #[arg(long)]
+    #[arg(long, value_parser = super::image_side())]
     pub height: Option<u32>,
     /// Samples per pixel of the reference (in two halves of different seeds).
     #[arg(long, default_value_t = 4096)]

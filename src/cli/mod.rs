@@ -23,15 +23,15 @@ use crate::render::{
 };
 use crate::scene::{Scene, parse};
 
-/// Render settings on the command line (`render`, `serve`, `submit`);
+/// Render settings on the command line (`render`, `submit`);
 /// unset ones take the scene's defaults.
 #[derive(Debug, Clone, Default, clap::Args)]
 pub struct RenderOpts {
     /// Image width in pixels (default: the scene's `resolution`, else 320).
-    #[arg(long)]
+    #[arg(long, value_parser = image_side())]
     pub width: Option<u32>,
     /// Image height in pixels (default: the scene's `resolution`, else 240).
-    #[arg(long)]
+    #[arg(long, value_parser = image_side())]
     pub height: Option<u32>,
     /// Samples per pixel.
     #[arg(long)]
@@ -159,6 +159,13 @@ fn converted(desc: &crate::scene::SceneDesc, output: &Path) -> Result<String, Bo
 /// renders on; without a bound `--threads 100000` spends its time creating
 /// threads.
 pub const MAX_THREADS: u64 = 256;
+
+/// `--width`/`--height`: what a scene's `resolution` may be, refused here
+/// rather than after the scene is read (or, for `submit`, by the coordinator).
+pub(crate) fn image_side() -> clap::builder::RangedU64ValueParser<u32> {
+    clap::builder::RangedU64ValueParser::<u32>::new()
+        .range(1..=u64::from(crate::render::MAX_IMAGE_SIDE))
+}
 
 /// `--threads`: 0 (all cores) to [`MAX_THREADS`].
 fn threads_parser() -> clap::builder::RangedU64ValueParser<usize> {

@@ -275,8 +275,9 @@ pub struct RegisterWorker {
     /// characters.
     #[serde(default)]
     pub name: String,
-    /// Units the worker renders at once.
+    /// Units the worker renders at once, 1 to 4096.
     #[serde(default = "one")]
+    #[schema(minimum = 1, maximum = 4096)]
     pub slots: u32,
     /// The worker's [`crate::render::version::renderer_id`]: it must equal
     /// the coordinator's, or the worker's samples would differ from the
@@ -393,6 +394,9 @@ pub struct FailureReport {
 
 /// Most units one lease request, or one result batch, may carry.
 pub const MAX_BATCH: u32 = 256;
+/// Most slots a worker may register with (a worker of this crate sends at
+/// most [`MAX_BATCH`]; a coordinator sizes its restart wait by slots).
+pub const MAX_SLOTS: u32 = 4096;
 /// Largest result batch body, in bytes (workers split larger ones).
 pub const MAX_BATCH_BYTES: usize = 64 << 20;
 

@@ -1434,6 +1434,7 @@ fn lease_problem(l: &Lease) -> Option<String> {
     // --max-spp); the rest is fixed by the renderer.
     let limits = Limits {
         max_pixels: u64::MAX,
+        max_image_side: u32::MAX,
         max_spp: u32::MAX,
         ..Limits::default()
     };

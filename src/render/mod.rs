@@ -26,5 +26,7 @@ pub mod tile;
 pub mod version;
 
 pub use film::{Film, Rect, TileBuffer};
-pub use settings::{IntegratorKind, Limits, PortalLight, RenderSettings, SettingsOverrides};
+pub use settings::{
+    IntegratorKind, Limits, MAX_IMAGE_SIDE, PortalLight, RenderSettings, SettingsOverrides,
+};
 pub use tile::{render_frame, render_sample, render_tile, render_tile_until};

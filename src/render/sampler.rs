@@ -140,8 +140,12 @@ static SOBOL_TABLES: std::sync::LazyLock<SobolTables> = std::sync::LazyLock::new
 // lane multiply is one `pmulld`, without it about eight instructions, which
 // made these two functions 10 % of a path-traced sample's instructions.
 
-/// The camera's Sobol set (set 0) of a sample.
+/// The camera's Sobol set (set 0) of a sample. Out of line also where no
+/// dispatch is needed (a build for SSE4.1, another architecture): inlined
+/// into its caller, LLVM splits the lanes into two halves of two (for the
+/// scalar reads that follow), doubling the vector work.
 #[multiversion::multiversion(targets("x86_64+sse4.1"))]
+#[inline(never)]
 fn camera_set(tables: &SobolTables, shuffled_rev: u32, scramble: [u32; 4]) -> [f32; 4] {
     sobol_4d(tables, shuffled_rev, 0, scramble)
 }

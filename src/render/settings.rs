@@ -90,11 +90,18 @@ impl IntegratorKind {
     }
 }
 
+/// Most pixels on either side of an image, for every way a size arrives
+/// (a scene's `resolution`, job settings, `--width`/`--height`).
+pub const MAX_IMAGE_SIDE: u32 = 16_384;
+
 /// Upper bounds on what one job may ask for. The defaults keep a single
 /// request from exhausting a machine; servers may configure their own.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 pub struct Limits {
     pub max_pixels: u64,
+    /// Most pixels on either side; [`MAX_IMAGE_SIDE`] but for a worker,
+    /// which leaves frame sizes to its coordinator.
+    pub max_image_side: u32,
     pub max_spp: u32,
     pub max_depth: u32,
     pub max_portal_depth: u32,
@@ -105,6 +112,7 @@ impl Default for Limits {
     fn default() -> Self {
         Limits {
             max_pixels: 8192 * 8192,
+            max_image_side: MAX_IMAGE_SIDE,
             // sobol_burley supports 2^16 samples per pixel.
             max_spp: 1 << 16,
             max_depth: 64,
@@ -119,8 +127,10 @@ impl Default for Limits {
 #[serde(deny_unknown_fields)]
 pub struct SettingsOverrides {
     #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[schema(minimum = 1, maximum = 16384)]
     pub width: Option<u32>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[schema(minimum = 1, maximum = 16384)]
     pub height: Option<u32>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub spp: Option<u32>,
@@ -251,6 +261,16 @@ impl RenderSettings {
         }
         if self.width == 0 || self.height == 0 {
             return err("width/height", "must be at least 1".into());
+        }
+        let side = limits.max_image_side;
+        if self.width > side || self.height > side {
+            return err(
+                "width/height",
+                format!(
+                    "{}x{} is above the limit of {side} pixels a side",
+                    self.width, self.height
+                ),
+            );
         }
         let pixels = u64::from(self.width) * u64::from(self.height);
         if pixels > limits.max_pixels {

@@ -670,9 +670,17 @@ impl<'a> Parser<'a> {
                 if whole || !names.contains(char::is_whitespace) {
                     self.mtllib(&a, names)
                 } else {
-                    names
-                        .split_whitespace()
-                        .try_for_each(|file| self.mtllib(&a, file))
+                    names.split_whitespace().try_for_each(|file| {
+                        self.mtllib(&a, file).map_err(|mut e| {
+                            // On the `mtllib` line itself: say how it was read.
+                            if e.file.is_none() {
+                                e.message.push_str(&format!(
+                                    " (the line names several files; no file is named `{names}` either)"
+                                ));
+                            }
+                            e
+                        })
+                    })
                 }
             }
             "l" | "p" | "curv" | "curv2" | "surf" => Err(a.err(format!(

@@ -90,7 +90,7 @@ impl Default for Limits {
             max_portals: 64,
             max_materials: 10_000,
             max_name_bytes: 256,
-            max_image_side: 16_384,
+            max_image_side: crate::render::MAX_IMAGE_SIDE,
             max_pixels: 1 << 26,
             max_samples: 1 << 16,
         }

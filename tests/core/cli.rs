@@ -56,6 +56,27 @@ fn too_many_threads_are_refused() {
     }
 }
 
+/// Image sides past what a scene's `resolution` may be are refused by the
+/// option, on every command that takes one (a wide sliver passed the pixel
+/// limit and rendered, or for `submit` was sent to the coordinator).
+#[test]
+fn image_sides_past_the_limit_are_refused() {
+    for command in ["render", "converge", "submit"] {
+        for option in ["--width", "--height"] {
+            let o = portalfarm()
+                .args([command, "scenes/basic.obj", option, "16385"])
+                .output()
+                .expect("run portalfarm");
+            assert_eq!(o.status.code(), Some(2), "{command} {option}");
+            let err = String::from_utf8_lossy(&o.stderr);
+            assert!(
+                err.contains(option) && err.contains("1..=16384"),
+                "{command} {option}: {err}"
+            );
+        }
+    }
+}
+
 /// The farm's numeric options outside what works are refused by name: a
 /// lease of u64::MAX ms was taken and answered heartbeat intervals of
 /// 6e18 ms, and zero failures allowed failed every job at once.

@@ -663,6 +663,11 @@ fn mtllib_may_name_several_files() {
     let e = load_file(&scene).expect_err("missing second file");
     assert_eq!(e.line, Some(11), "{e}");
     assert!(e.message.contains("cannot open `nowhere.mtl`"), "{e}");
+    assert!(
+        e.message
+            .contains("no file is named `a.mtl nowhere.mtl` either"),
+        "{e}"
+    );
 }
 
 #[test]

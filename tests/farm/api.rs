@@ -235,6 +235,8 @@ async fn bad_requests_get_json_errors() {
     for settings in [
         json!({"width": 0}),
         json!({"width": 100000, "height": 100000}),
+        // Within the pixel limit, but wider than a scene may be.
+        json!({"width": 16385, "height": 1}),
         json!({"spp": 0}),
         json!({"spp": 10_000_000}),
         json!({"tile": 0}),
@@ -2188,6 +2190,69 @@ async fn a_unit_of_nan_is_counted_whole_and_listed_in_part() {
     s.stop().await;
 }
 
+/// A query parameter a route does not read is a 400 on every `/v1` route,
+/// with one message (some routes ignored them, others said "unknown
+/// parameter"); the health probes and the dashboard ignore them.
+#[tokio::test]
+async fn query_parameters_a_route_does_not_read_are_refused() {
+    let s = Server::start(|_| {}).await;
+    let c = http();
+    let url = &s.url;
+    let routes = [
+        ("POST", "/v1/jobs"),
+        ("GET", "/v1/jobs"),
+        ("GET", "/v1/jobs/nope"),
+        ("DELETE", "/v1/jobs/nope"),
+        ("GET", "/v1/jobs/nope/image"),
+        ("GET", "/v1/jobs/nope/events"),
+        ("GET", "/v1/scenes"),
+        ("GET", "/v1/workers"),
+        ("GET", "/metrics"),
+        ("GET", "/v1/openapi.yaml"),
+        ("POST", "/v1/worker/register"),
+        ("POST", "/v1/worker/lease"),
+        ("POST", "/v1/worker/leases"),
+        ("POST", "/v1/worker/results"),
+        ("GET", "/v1/worker/scenes/nope"),
+        ("POST", "/v1/worker/leases/nope/heartbeat"),
+        ("PUT", "/v1/worker/leases/nope/result"),
+        ("POST", "/v1/worker/leases/nope/failure"),
+        ("DELETE", "/v1/worker/leases/nope"),
+    ];
+    for (method, path) in routes {
+        let method = reqwest::Method::from_bytes(method.as_bytes()).expect("method");
+        let r = c
+            .request(method.clone(), format!("{url}{path}?bogus=1"))
+            .send()
+            .await
+            .expect("send");
+        let b = err(r, 400, "bad_request").await;
+        assert_eq!(
+            b.detail, r#"unknown query parameter "bogus""#,
+            "{method} {path}"
+        );
+    }
+    // The parameters a route does read still work, beside a bare method.
+    let r = c
+        .get(format!("{url}/v1/jobs?limit=5&"))
+        .send()
+        .await
+        .expect("send");
+    assert_eq!(r.status(), 200);
+    // An empty query has no parameters.
+    let r = c
+        .get(format!("{url}/v1/scenes?"))
+        .send()
+        .await
+        .expect("send");
+    assert_eq!(r.status(), 200);
+    for path in ["/healthz?probe=1", "/readyz?probe=1", "/?utm=x"] {
+        let r = c.get(format!("{url}{path}")).send().await.expect("send");
+        assert_eq!(r.status(), 200, "{path}");
+    }
+    s.stop().await;
+}
+
 /// Names of jobs and workers are one line of text of bounded length: a
 /// newline or a NUL in one forged the coordinator's log lines, and a long
 /// worker name was cut without a word.
@@ -2219,6 +2284,20 @@ async fn names_with_control_characters_or_too_long_are_refused() {
         .await
         .expect("send");
     assert_eq!(r.status(), 200);
+    // Slots out of range were clamped without a word.
+    for (slots, status) in [(0, 400), (4097, 400), (4096, 200)] {
+        let r = c
+            .post(format!("{}/v1/worker/register", s.url))
+            .json(&json!({"name": "w", "slots": slots, "renderer": ours}))
+            .send()
+            .await
+            .expect("send");
+        assert_eq!(r.status(), status, "slots {slots}");
+        if status == 400 {
+            let b = err(r, 400, "bad_request").await;
+            assert!(b.detail.contains("1..=4096"), "{b:?}");
+        }
+    }
     s.stop().await;
 }
 

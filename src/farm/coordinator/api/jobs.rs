@@ -14,7 +14,9 @@ use futures::{Stream, StreamExt};
 use tokio::sync::broadcast;
 
 use super::ApiResult;
-use super::request::{PathId, job_body_limit, parse_json, query_pairs, read_body, require_json};
+use super::request::{
+    PathId, job_body_limit, parse_json, query_pairs, read_body, require_json, unknown_query,
+};
 use crate::farm::coordinator::error::ApiError;
 use crate::farm::coordinator::scheduler::{JobEntry, NewJob, new_id, now_ms};
 use crate::farm::coordinator::{AppState, BAND_PIXELS, Shared, image_budget};
@@ -266,7 +268,7 @@ pub async fn list_jobs(
                         .ok_or_else(|| ApiError::BadRequest(format!("unknown state {v}")))?,
                 );
             }
-            other => return Err(ApiError::BadRequest(format!("unknown parameter {other}"))),
+            other => return Err(unknown_query(other)),
         }
     }
     let sc = s.sched();
@@ -292,7 +294,8 @@ pub async fn list_jobs(
 /// A job's state and progress.
 #[utoipa::path(get, path = "/v1/jobs/{id}", tag = "jobs",
     params(("id" = String, Path, description = "Job id")),
-    responses((status = 200, body = Job),
+    responses((status = 400, description = "A query parameter the route does not read, or a malformed id", body = crate::farm::protocol::ErrorBody),
+              (status = 200, body = Job),
               (status = 404, body = crate::farm::protocol::ErrorBody)),
     security(("client_token" = [])))]
 pub async fn get_job(State(s): State<AppState>, PathId(id): PathId) -> ApiResult<axum::Json<Job>> {
@@ -302,7 +305,8 @@ pub async fn get_job(State(s): State<AppState>, PathId(id): PathId) -> ApiResult
 /// Cancel a job (idempotent; a finished job is returned unchanged).
 #[utoipa::path(delete, path = "/v1/jobs/{id}", tag = "jobs",
     params(("id" = String, Path, description = "Job id")),
-    responses((status = 200, description = "The job, now canceled (or already ended)", body = Job),
+    responses((status = 400, description = "A query parameter the route does not read, or a malformed id", body = crate::farm::protocol::ErrorBody),
+              (status = 200, description = "The job, now canceled (or already ended)", body = Job),
               (status = 404, body = crate::farm::protocol::ErrorBody)),
     security(("client_token" = [])))]
 pub async fn cancel_job(
@@ -363,7 +367,7 @@ pub async fn get_image(
             "y0" => 1,
             "x1" => 2,
             "y1" => 3,
-            other => return Err(ApiError::BadRequest(format!("unknown parameter {other}"))),
+            other => return Err(unknown_query(other)),
         };
         let n = v
             .parse::<u32>()
@@ -444,7 +448,8 @@ fn pixels_held(w: u32, h: u32, rect: Option<Rect>, stored: bool) -> Option<u64> 
 
 /// The scenes bundled with the server (`scenes/*.obj`), by name.
 #[utoipa::path(get, path = "/v1/scenes", tag = "jobs",
-    responses((status = 200, body = SceneList)),
+    responses((status = 400, description = "A query parameter the route does not read", body = crate::farm::protocol::ErrorBody),
+              (status = 200, body = SceneList)),
     security(("client_token" = [])))]
 pub async fn list_scenes() -> axum::Json<SceneList> {
     let scenes = crate::farm::scenes::BUNDLED
@@ -477,7 +482,8 @@ pub(super) fn sse_event(e: &JobEvent) -> Event {
 /// `state`, so nothing is lost.
 #[utoipa::path(get, path = "/v1/jobs/{id}/events", tag = "jobs",
     params(("id" = String, Path, description = "Job id")),
-    responses((status = 200, description = "A stream of events; each `data` is one JobEvent in JSON, and the event name is its `type`", content_type = "text/event-stream", body = JobEvent),
+    responses((status = 400, description = "A query parameter the route does not read, or a malformed id", body = crate::farm::protocol::ErrorBody),
+              (status = 200, description = "A stream of events; each `data` is one JobEvent in JSON, and the event name is its `type`", content_type = "text/event-stream", body = JobEvent),
               (status = 404, body = crate::farm::protocol::ErrorBody)),
     security(("client_token" = [])))]
 pub async fn job_events(

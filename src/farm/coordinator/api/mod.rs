@@ -23,7 +23,7 @@ pub mod worker;
 use axum::Router;
 use axum::extract::Request;
 use axum::middleware;
-use axum::routing::{get, post, put};
+use axum::routing::{MethodRouter, get, post, put};
 use tower_http::trace::TraceLayer;
 
 use crate::farm::coordinator::AppState;
@@ -31,7 +31,7 @@ use crate::farm::coordinator::error::ApiError;
 
 use auth::{client_auth, worker_auth};
 use jobs::{cancel_job, create_job, get_image, get_job, job_events, list_jobs, list_scenes};
-use request::{body_deadline, job_body_limit};
+use request::{body_deadline, job_body_limit, no_query};
 use status::{healthz, list_workers, metrics, openapi_yaml, readyz};
 use worker::{
     get_scene, heartbeat, lease, lease_batch, register, release, report_failure, submit_result,
@@ -41,28 +41,39 @@ use worker::{
 /// What every handler returns.
 pub(crate) type ApiResult<T> = Result<T, ApiError>;
 
-/// Builds the whole API on `state`.
+/// A route's methods that read no query string (see [`no_query`]); methods
+/// added to it afterwards are not covered.
+fn bare(m: MethodRouter<AppState>) -> MethodRouter<AppState> {
+    m.route_layer(middleware::from_fn(no_query))
+}
+
+/// Builds the whole API on `state`. Every `/v1` and `/metrics` route
+/// refuses query parameters it does not read (the dashboard's pages and
+/// the health probes ignore them, as monitors and browsers may add some).
 pub fn router(state: AppState) -> Router {
     let body_limit = job_body_limit(state.cfg.max_scene_bytes) + (1 << 20);
     let client = Router::new()
-        .route("/v1/jobs", post(create_job).get(list_jobs))
-        .route("/v1/jobs/{id}", get(get_job).delete(cancel_job))
+        .route("/v1/jobs", bare(post(create_job)).get(list_jobs))
+        .route("/v1/jobs/{id}", bare(get(get_job).delete(cancel_job)))
         .route("/v1/jobs/{id}/image", get(get_image))
-        .route("/v1/jobs/{id}/events", get(job_events))
-        .route("/v1/scenes", get(list_scenes))
-        .route("/v1/workers", get(list_workers))
-        .route("/metrics", get(metrics))
+        .route("/v1/jobs/{id}/events", bare(get(job_events)))
+        .route("/v1/scenes", bare(get(list_scenes)))
+        .route("/v1/workers", bare(get(list_workers)))
+        .route("/metrics", bare(get(metrics)))
         .route_layer(middleware::from_fn_with_state(state.clone(), client_auth));
     let worker = Router::new()
-        .route("/v1/worker/register", post(register))
-        .route("/v1/worker/lease", post(lease))
-        .route("/v1/worker/leases", post(lease_batch))
+        .route("/v1/worker/register", bare(post(register)))
+        .route("/v1/worker/lease", bare(post(lease)))
+        .route("/v1/worker/leases", bare(post(lease_batch)))
         .route("/v1/worker/results", post(submit_results))
-        .route("/v1/worker/scenes/{hash}", get(get_scene))
+        .route("/v1/worker/scenes/{hash}", bare(get(get_scene)))
         .route("/v1/worker/leases/{id}/heartbeat", post(heartbeat))
         .route("/v1/worker/leases/{id}/result", put(submit_result))
-        .route("/v1/worker/leases/{id}/failure", post(report_failure))
-        .route("/v1/worker/leases/{id}", axum::routing::delete(release))
+        .route("/v1/worker/leases/{id}/failure", bare(post(report_failure)))
+        .route(
+            "/v1/worker/leases/{id}",
+            bare(axum::routing::delete(release)),
+        )
         .route_layer(middleware::from_fn_with_state(state.clone(), worker_auth));
     Router::new()
         .route("/", get(crate::farm::coordinator::dashboard::index))
@@ -70,7 +81,7 @@ pub fn router(state: AppState) -> Router {
         .route("/dashboard/app.css", get(crate::farm::coordinator::dashboard::style))
         .route("/healthz", get(healthz))
         .route("/readyz", get(readyz))
-        .route("/v1/openapi.yaml", get(openapi_yaml))
+        .route("/v1/openapi.yaml", bare(get(openapi_yaml)))
         .merge(client)
         .merge(worker)
         .fallback(not_found)

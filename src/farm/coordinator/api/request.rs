@@ -191,6 +191,31 @@ pub(super) fn query_pairs(q: &Option<String>) -> Vec<(String, String)> {
         .collect()
 }
 
+/// The answer to a query parameter a route does not read: the same 400 on
+/// every route, quoting at most 64 characters of the name.
+pub(super) fn unknown_query(name: &str) -> ApiError {
+    let mut shown: String = name.chars().take(64).collect();
+    if shown.len() < name.len() {
+        shown.push('…');
+    }
+    ApiError::BadRequest(format!("unknown query parameter {shown:?}"))
+}
+
+/// Middleware of the routes that read no query string: a parameter there
+/// is a mistake (misspelt, or meant for another route) and is refused like
+/// the unknown ones of the routes that read a query. An empty `?` has no
+/// parameters and passes.
+pub(super) async fn no_query(req: Request, next: Next) -> Response {
+    let first = req
+        .uri()
+        .query()
+        .and_then(|q| form_urlencoded::parse(q.as_bytes()).next());
+    match first {
+        Some((name, _)) => unknown_query(&name).into_response(),
+        None => next.run(req).await,
+    }
+}
+
 /// A JSON answer serialised into a `Vec` of about the right size. axum's
 /// `Json` writes through a `BytesMut` writer that starts at 128 bytes and
 /// checks its capacity on every piece; the lease and result replies of the

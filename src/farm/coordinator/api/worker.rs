@@ -10,7 +10,7 @@ use axum::response::{IntoResponse, Response};
 use tracing::Instrument;
 
 use super::ApiResult;
-use super::request::{PathId, json_body, json_sized, query_pairs, read_body};
+use super::request::{PathId, json_body, json_sized, query_pairs, read_body, unknown_query};
 use crate::farm::coordinator::error::ApiError;
 use crate::farm::coordinator::scheduler::{MergeOutcome, ResultTarget, Scheduler, now_ms};
 use crate::farm::coordinator::{AppState, RESULT_PIXELS, Shared, fold};
@@ -31,7 +31,8 @@ pub(super) const LEASE_JSON_BYTES: usize = 512;
 #[utoipa::path(post, path = "/v1/worker/register", tag = "worker",
     request_body = RegisterWorker,
     responses((status = 200, body = Registered),
-              (status = 400, body = crate::farm::protocol::ErrorBody),
+              (status = 400, description = "Malformed body, a bad name, or slots outside 1..=4096",
+               body = crate::farm::protocol::ErrorBody),
               (status = 409, description = "The worker's renderer differs from the coordinator's",
                body = crate::farm::protocol::ErrorBody)),
     security(("worker_token" = [])))]
@@ -43,6 +44,13 @@ pub async fn register(
     let req: RegisterWorker = json_body(&headers, body).await?;
     if let Some(why) = crate::farm::protocol::label_problem(&req.name, 200) {
         return Err(ApiError::BadRequest(why));
+    }
+    let max = crate::farm::protocol::MAX_SLOTS;
+    if !(1..=max).contains(&req.slots) {
+        return Err(ApiError::BadRequest(format!(
+            "slots must be in 1..={max}, not {}",
+            req.slots
+        )));
     }
     let name = req.name;
     let ours = crate::render::version::renderer_id();
@@ -65,9 +73,9 @@ pub async fn register(
              run the same portalfarm build on every process of a farm"
         )));
     }
-    let slots = req.slots.clamp(1, 4096);
+    let slots = req.slots;
     let id = s.sched().register(name.clone(), slots);
-    tracing::info!(worker = %id, %name, slots = req.slots, "worker registered");
+    tracing::info!(worker = %id, %name, slots, "worker registered");
     // Only its name and slots after a restart depend on this row, so a
     // failed write is logged, not refused: the worker can work without it.
     let row = Op::Worker {
@@ -130,7 +138,7 @@ pub(super) fn sender_query(q: &Option<String>) -> ApiResult<Option<String>> {
                 check_worker_id(&v)?;
                 sender = Some(v);
             }
-            _ => return Err(ApiError::BadRequest(format!("unknown query parameter {k}"))),
+            _ => return Err(unknown_query(&k)),
         }
     }
     Ok(sender)
@@ -274,7 +282,8 @@ pub async fn lease_batch(
 /// A scene's canonical JSON description, by content hash.
 #[utoipa::path(get, path = "/v1/worker/scenes/{hash}", tag = "worker",
     params(("hash" = String, Path, description = "blake3 hex of the scene's canonical JSON")),
-    responses((status = 200, description = "The scene description (JSON); its blake3 is the hash", content_type = "application/json", body = Object),
+    responses((status = 400, description = "A query parameter the route does not read, or a malformed id", body = crate::farm::protocol::ErrorBody),
+              (status = 200, description = "The scene description (JSON); its blake3 is the hash", content_type = "application/json", body = Object),
               (status = 404, body = crate::farm::protocol::ErrorBody)),
     security(("worker_token" = [])))]
 pub async fn get_scene(State(s): State<AppState>, PathId(hash): PathId) -> ApiResult<Response> {
@@ -565,7 +574,7 @@ pub async fn submit_results(
                     ApiError::BadRequest(format!("lease must be a number 0..={MAX_BATCH}"))
                 })?
             }
-            _ => return Err(ApiError::BadRequest(format!("unknown query parameter {k}"))),
+            _ => return Err(unknown_query(&k)),
         }
     }
     check_batch_size(want, "lease")?;
@@ -741,7 +750,8 @@ pub async fn submit_results(
 #[utoipa::path(post, path = "/v1/worker/leases/{id}/failure", tag = "worker",
     params(("id" = String, Path, description = "Lease id")),
     request_body = FailureReport,
-    responses((status = 204, description = "Recorded (a lease that already ended changes nothing)"),
+    responses((status = 400, description = "A query parameter the route does not read, or a malformed id", body = crate::farm::protocol::ErrorBody),
+              (status = 204, description = "Recorded (a lease that already ended changes nothing)"),
               (status = 404, description = "Not a lease of this farm", body = crate::farm::protocol::ErrorBody)),
     security(("worker_token" = [])))]
 pub async fn report_failure(
@@ -768,7 +778,8 @@ pub async fn report_failure(
 /// Give a lease back (the worker is stopping); its unit is requeued at once.
 #[utoipa::path(delete, path = "/v1/worker/leases/{id}", tag = "worker",
     params(("id" = String, Path, description = "Lease id")),
-    responses((status = 204, description = "Released (or had already ended)"),
+    responses((status = 400, description = "A query parameter the route does not read, or a malformed id", body = crate::farm::protocol::ErrorBody),
+              (status = 204, description = "Released (or had already ended)"),
               (status = 404, description = "Not a lease of this farm", body = crate::farm::protocol::ErrorBody)),
     security(("worker_token" = [])))]
 pub async fn release(State(s): State<AppState>, PathId(id): PathId) -> ApiResult<StatusCode> {
