@@ -36,11 +36,7 @@ paths:
               schema:
                 type: string
         '400':
-          description: A query parameter the route does not read
-          content:
-            application/json:
-              schema:
-                $ref: '#/components/schemas/ErrorBody'
+          $ref: '#/components/responses/BadQuery'
       security:
       - client_token: []
   /readyz:
@@ -200,11 +196,7 @@ paths:
               schema:
                 $ref: '#/components/schemas/Job'
         '400':
-          description: A query parameter the route does not read, or a malformed id
-          content:
-            application/json:
-              schema:
-                $ref: '#/components/schemas/ErrorBody'
+          $ref: '#/components/responses/BadQueryOrId'
         '404':
           description: ''
           content:
@@ -233,11 +225,7 @@ paths:
               schema:
                 $ref: '#/components/schemas/Job'
         '400':
-          description: A query parameter the route does not read, or a malformed id
-          content:
-            application/json:
-              schema:
-                $ref: '#/components/schemas/ErrorBody'
+          $ref: '#/components/responses/BadQueryOrId'
         '404':
           description: ''
           content:
@@ -289,11 +277,7 @@ paths:
                     - progress
                     - unit
         '400':
-          description: A query parameter the route does not read, or a malformed id
-          content:
-            application/json:
-              schema:
-                $ref: '#/components/schemas/ErrorBody'
+          $ref: '#/components/responses/BadQueryOrId'
         '404':
           description: ''
           content:
@@ -410,11 +394,7 @@ paths:
               schema:
                 type: object
         '400':
-          description: A query parameter the route does not read
-          content:
-            application/json:
-              schema:
-                $ref: '#/components/schemas/ErrorBody'
+          $ref: '#/components/responses/BadQuery'
   /v1/scenes:
     get:
       tags:
@@ -429,11 +409,7 @@ paths:
               schema:
                 $ref: '#/components/schemas/SceneList'
         '400':
-          description: A query parameter the route does not read
-          content:
-            application/json:
-              schema:
-                $ref: '#/components/schemas/ErrorBody'
+          $ref: '#/components/responses/BadQuery'
       security:
       - client_token: []
   /v1/worker/lease:
@@ -528,11 +504,7 @@ paths:
         '204':
           description: Released (or had already ended)
         '400':
-          description: A query parameter the route does not read, or a malformed id
-          content:
-            application/json:
-              schema:
-                $ref: '#/components/schemas/ErrorBody'
+          $ref: '#/components/responses/BadQueryOrId'
         '404':
           description: Not a lease of this farm
           content:
@@ -566,11 +538,7 @@ paths:
         '204':
           description: Recorded (a lease that already ended changes nothing)
         '400':
-          description: A query parameter the route does not read, or a malformed id
-          content:
-            application/json:
-              schema:
-                $ref: '#/components/schemas/ErrorBody'
+          $ref: '#/components/responses/BadQueryOrId'
         '404':
           description: Not a lease of this farm
           content:
@@ -825,11 +793,7 @@ paths:
               schema:
                 type: object
         '400':
-          description: A query parameter the route does not read, or a malformed id
-          content:
-            application/json:
-              schema:
-                $ref: '#/components/schemas/ErrorBody'
+          $ref: '#/components/responses/BadQueryOrId'
         '404':
           description: ''
           content:
@@ -852,11 +816,7 @@ paths:
               schema:
                 $ref: '#/components/schemas/WorkerList'
         '400':
-          description: A query parameter the route does not read
-          content:
-            application/json:
-              schema:
-                $ref: '#/components/schemas/ErrorBody'
+          $ref: '#/components/responses/BadQuery'
       security:
       - client_token: []
 components:
@@ -1675,6 +1635,55 @@ components:
           format: int64
           description: Units whose results were merged.
           minimum: 0
+  responses:
+    BadQuery:
+      description: A query parameter the route does not read
+      content:
+        application/json:
+          schema:
+            type: object
+            description: Body of every error answer.
+            required:
+            - error
+            - detail
+            properties:
+              detail:
+                type: string
+                description: What was wrong, for people.
+              error:
+                type: string
+                description: A stable machine-readable code, e.g. `invalid_scene`.
+              line:
+                type:
+                - integer
+                - 'null'
+                format: int32
+                description: Line of the scene text at fault, for scene errors.
+                minimum: 0
+    BadQueryOrId:
+      description: A query parameter the route does not read, or a malformed id
+      content:
+        application/json:
+          schema:
+            type: object
+            description: Body of every error answer.
+            required:
+            - error
+            - detail
+            properties:
+              detail:
+                type: string
+                description: What was wrong, for people.
+              error:
+                type: string
+                description: A stable machine-readable code, e.g. `invalid_scene`.
+              line:
+                type:
+                - integer
+                - 'null'
+                format: int32
+                description: Line of the scene text at fault, for scene errors.
+                minimum: 0
   securitySchemes:
     client_token:
       type: http

@@ -99,7 +99,7 @@ The web dashboard is served at `/` (not part of this document).",
         api::worker::submit_result, api::worker::submit_results,
         api::worker::report_failure, api::worker::release,
     ),
-    components(schemas(
+    components(responses(api::request::BadQuery, api::request::BadQueryOrId), schemas(
         protocol::SubmitJob, protocol::Job, protocol::JobState, protocol::JobList,
         protocol::Progress, protocol::Timings, protocol::NonFiniteSample, protocol::ErrorBody,
         protocol::Health, protocol::JobEvent, protocol::SampleRange, protocol::RegisterWorker,

@@ -294,7 +294,7 @@ pub async fn list_jobs(
 /// A job's state and progress.
 #[utoipa::path(get, path = "/v1/jobs/{id}", tag = "jobs",
     params(("id" = String, Path, description = "Job id")),
-    responses((status = 400, description = "A query parameter the route does not read, or a malformed id", body = crate::farm::protocol::ErrorBody),
+    responses((status = 400, response = super::request::BadQueryOrId),
               (status = 200, body = Job),
               (status = 404, body = crate::farm::protocol::ErrorBody)),
     security(("client_token" = [])))]
@@ -305,7 +305,7 @@ pub async fn get_job(State(s): State<AppState>, PathId(id): PathId) -> ApiResult
 /// Cancel a job (idempotent; a finished job is returned unchanged).
 #[utoipa::path(delete, path = "/v1/jobs/{id}", tag = "jobs",
     params(("id" = String, Path, description = "Job id")),
-    responses((status = 400, description = "A query parameter the route does not read, or a malformed id", body = crate::farm::protocol::ErrorBody),
+    responses((status = 400, response = super::request::BadQueryOrId),
               (status = 200, description = "The job, now canceled (or already ended)", body = Job),
               (status = 404, body = crate::farm::protocol::ErrorBody)),
     security(("client_token" = [])))]
@@ -448,7 +448,7 @@ fn pixels_held(w: u32, h: u32, rect: Option<Rect>, stored: bool) -> Option<u64> 
 
 /// The scenes bundled with the server (`scenes/*.obj`), by name.
 #[utoipa::path(get, path = "/v1/scenes", tag = "jobs",
-    responses((status = 400, description = "A query parameter the route does not read", body = crate::farm::protocol::ErrorBody),
+    responses((status = 400, response = super::request::BadQuery),
               (status = 200, body = SceneList)),
     security(("client_token" = [])))]
 pub async fn list_scenes() -> axum::Json<SceneList> {
@@ -482,7 +482,7 @@ pub(super) fn sse_event(e: &JobEvent) -> Event {
 /// `state`, so nothing is lost.
 #[utoipa::path(get, path = "/v1/jobs/{id}/events", tag = "jobs",
     params(("id" = String, Path, description = "Job id")),
-    responses((status = 400, description = "A query parameter the route does not read, or a malformed id", body = crate::farm::protocol::ErrorBody),
+    responses((status = 400, response = super::request::BadQueryOrId),
               (status = 200, description = "A stream of events; each `data` is one JobEvent in JSON, and the event name is its `type`", content_type = "text/event-stream", body = JobEvent),
               (status = 404, body = crate::farm::protocol::ErrorBody)),
     security(("client_token" = [])))]

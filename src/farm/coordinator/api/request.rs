@@ -201,6 +201,19 @@ pub(super) fn unknown_query(name: &str) -> ApiError {
     ApiError::BadRequest(format!("unknown query parameter {shown:?}"))
 }
 
+/// The 400 of a route that reads no query string (OpenAPI only).
+#[derive(utoipa::ToResponse)]
+#[response(description = "A query parameter the route does not read")]
+#[allow(dead_code)]
+pub struct BadQuery(#[to_schema] crate::farm::protocol::ErrorBody);
+
+/// The 400 of a route with a path id that reads no query string (OpenAPI
+/// only).
+#[derive(utoipa::ToResponse)]
+#[response(description = "A query parameter the route does not read, or a malformed id")]
+#[allow(dead_code)]
+pub struct BadQueryOrId(#[to_schema] crate::farm::protocol::ErrorBody);
+
 /// Middleware of the routes that read no query string: a parameter there
 /// is a mistake (misspelt, or meant for another route) and is refused like
 /// the unknown ones of the routes that read a query. An empty `?` has no

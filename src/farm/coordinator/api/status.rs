@@ -39,7 +39,7 @@ pub async fn readyz(State(s): State<AppState>) -> ApiResult<axum::Json<Health>> 
 
 /// This API's OpenAPI document.
 #[utoipa::path(get, path = "/v1/openapi.yaml", tag = "health",
-    responses((status = 400, description = "A query parameter the route does not read", body = crate::farm::protocol::ErrorBody),
+    responses((status = 400, response = super::request::BadQuery),
               (status = 200, description = "OpenAPI 3.1 document (a YAML mapping)", content_type = "application/yaml", body = Object)))]
 pub async fn openapi_yaml() -> Response {
     match crate::farm::coordinator::openapi::yaml() {
@@ -50,7 +50,7 @@ pub async fn openapi_yaml() -> Response {
 
 /// The workers seen in the last hour: state, current units, throughput.
 #[utoipa::path(get, path = "/v1/workers", tag = "jobs",
-    responses((status = 400, description = "A query parameter the route does not read", body = crate::farm::protocol::ErrorBody),
+    responses((status = 400, response = super::request::BadQuery),
               (status = 200, body = WorkerList)),
     security(("client_token" = [])))]
 pub async fn list_workers(State(s): State<AppState>) -> axum::Json<WorkerList> {
@@ -63,7 +63,7 @@ pub async fn list_workers(State(s): State<AppState>) -> axum::Json<WorkerList> {
 /// Prometheus metrics (text format 0.0.4). Protected by the client
 /// (operator) token.
 #[utoipa::path(get, path = "/metrics", tag = "health",
-    responses((status = 400, description = "A query parameter the route does not read", body = crate::farm::protocol::ErrorBody),
+    responses((status = 400, response = super::request::BadQuery),
               (status = 200, description = "Prometheus text exposition", content_type = "text/plain", body = String)),
     security(("client_token" = [])))]
 pub async fn metrics(State(s): State<AppState>) -> Response {

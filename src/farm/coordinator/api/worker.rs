@@ -282,7 +282,7 @@ pub async fn lease_batch(
 /// A scene's canonical JSON description, by content hash.
 #[utoipa::path(get, path = "/v1/worker/scenes/{hash}", tag = "worker",
     params(("hash" = String, Path, description = "blake3 hex of the scene's canonical JSON")),
-    responses((status = 400, description = "A query parameter the route does not read, or a malformed id", body = crate::farm::protocol::ErrorBody),
+    responses((status = 400, response = super::request::BadQueryOrId),
               (status = 200, description = "The scene description (JSON); its blake3 is the hash", content_type = "application/json", body = Object),
               (status = 404, body = crate::farm::protocol::ErrorBody)),
     security(("worker_token" = [])))]
@@ -750,7 +750,7 @@ pub async fn submit_results(
 #[utoipa::path(post, path = "/v1/worker/leases/{id}/failure", tag = "worker",
     params(("id" = String, Path, description = "Lease id")),
     request_body = FailureReport,
-    responses((status = 400, description = "A query parameter the route does not read, or a malformed id", body = crate::farm::protocol::ErrorBody),
+    responses((status = 400, response = super::request::BadQueryOrId),
               (status = 204, description = "Recorded (a lease that already ended changes nothing)"),
               (status = 404, description = "Not a lease of this farm", body = crate::farm::protocol::ErrorBody)),
     security(("worker_token" = [])))]
@@ -778,7 +778,7 @@ pub async fn report_failure(
 /// Give a lease back (the worker is stopping); its unit is requeued at once.
 #[utoipa::path(delete, path = "/v1/worker/leases/{id}", tag = "worker",
     params(("id" = String, Path, description = "Lease id")),
-    responses((status = 400, description = "A query parameter the route does not read, or a malformed id", body = crate::farm::protocol::ErrorBody),
+    responses((status = 400, response = super::request::BadQueryOrId),
               (status = 204, description = "Released (or had already ended)"),
               (status = 404, description = "Not a lease of this farm", body = crate::farm::protocol::ErrorBody)),
     security(("worker_token" = [])))]
