@@ -59,6 +59,18 @@ impl SceneError {
         }
     }
 
+    /// A carriage return that does not end its line: the file uses
+    /// classic Mac line endings (read as one line, a comment on its first
+    /// line would hide the rest), or has a stray one.
+    fn lone_carriage_return(file: Option<&Path>, line: u32) -> Self {
+        SceneError {
+            file: file.map(Path::to_path_buf),
+            line: Some(line),
+            keyword: None,
+            message: "carriage return not followed by a newline: lines end in \\n or \\r\\n (old Mac line endings? convert the file)".into(),
+        }
+    }
+
     fn at(line: u32, keyword: &str, message: impl Into<String>) -> Self {
         SceneError {
             file: None,
@@ -213,6 +225,10 @@ pub fn parse_str_with_limits(
     let mut p = Parser::new(base_dir, limits);
     for (i, raw) in text.lines().enumerate() {
         let line = u32::try_from(i + 1).unwrap_or(u32::MAX);
+        // `lines` takes a `\r` off only before `\n`: any left is lone.
+        if raw.contains('\r') {
+            return Err(SceneError::lone_carriage_return(None, line));
+        }
         p.line(raw, line).map_err(SceneError::tidy)?;
     }
     p.finish().map_err(SceneError::tidy)
@@ -1342,6 +1358,9 @@ fn prescan_mtl(text: &str, file: &Path, mtllib_line: u32) -> Result<Vec<MtlBlock
     let mut blocks: Vec<MtlBlock> = Vec::new();
     for (i, raw) in text.lines().enumerate() {
         let line = u32::try_from(i + 1).unwrap_or(u32::MAX);
+        if raw.contains('\r') {
+            return Err(SceneError::lone_carriage_return(Some(file), line));
+        }
         let mut words = raw.split_whitespace();
         let Some(keyword) = words.next() else {
             continue;

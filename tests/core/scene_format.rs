@@ -692,6 +692,37 @@ fn byte_order_marks_are_skipped() {
 }
 
 #[test]
+fn line_endings_are_newlines_or_crlf() {
+    // CRLF reads as LF, in scenes and .mtl files.
+    let tmp = tempfile::tempdir().expect("tempdir");
+    write(tmp.path(), "m.mtl", "newmtl lamp\r\nKe 5 5 5\r\n");
+    let lf = format!("{BASE}mtllib m.mtl\nsphere 0 5 0 1 lamp\n");
+    let crlf = write(tmp.path(), "s.obj", &lf.replace('\n', "\r\n"));
+    let unix = write(tmp.path(), "u.obj", &lf);
+    let d = load_file(&crlf).unwrap_or_else(|e| panic!("{e}"));
+    assert_eq!(d, load_file(&unix).unwrap_or_else(|e| panic!("{e}")));
+
+    // A lone CR (classic Mac line endings) was taken as whitespace, all in
+    // one line, and everything after a first line's comment was lost.
+    let mac = format!("# a scene\r{}", BASE.replace('\n', "\r"));
+    let e = err(&mac);
+    assert_eq!((e.line, e.keyword.as_deref()), (Some(1), None), "{e}");
+    assert!(e.message.contains("carriage return"), "{e}");
+    // Its line is the line it is on.
+    let stray = replace_line(4, "background 0 0 0\r 1");
+    assert_err(&stray, 4, "carriage return");
+    write(tmp.path(), "mac.mtl", "newmtl lamp\nKe 5 5 5\rKd 1 1 1\n");
+    let scene = write(tmp.path(), "t.obj", &format!("{BASE}mtllib mac.mtl\n"));
+    let e = load_file(&scene).expect_err("lone CR in the .mtl");
+    assert_eq!(e.line, Some(2), "{e}");
+    assert_eq!(
+        e.file.as_deref(),
+        Some(tmp.path().join("mac.mtl").as_path())
+    );
+    assert!(e.message.contains("carriage return"), "{e}");
+}
+
+#[test]
 fn mtl_errors_point_into_the_mtl_file() {
     let tmp = tempfile::tempdir().expect("tempdir");
     // tobj itself would panic on a short `Kd`.

@@ -13,7 +13,8 @@ use farm_support::{
 };
 use portalfarm::farm::protocol::{
     BatchItemStatus, ErrorBody, HeartbeatReply, Job, JobList, JobState, Lease, LeaseBatch,
-    RESULT_BATCH_MEDIA_TYPE, ResultBatchReply, ResultReply, ResultStatus, encode_result_batch,
+    RESULT_BATCH_MEDIA_TYPE, ResultBatchReply, ResultReply, ResultStatus, decode_result_batch,
+    encode_result_batch,
 };
 use portalfarm::farm::worker::{self, WorkerConfig};
 use portalfarm::render::output::film_from_bytes;
@@ -1655,6 +1656,14 @@ async fn proxy(
     upstream: String,
     rule: impl Fn(&str) -> Hold + Clone + Send + Sync + 'static,
 ) -> String {
+    proxy_seeing_bodies(upstream, move |path, _| rule(path)).await
+}
+
+/// [`proxy`], whose `rule` also sees each request's body.
+async fn proxy_seeing_bodies(
+    upstream: String,
+    rule: impl Fn(&str, &[u8]) -> Hold + Clone + Send + Sync + 'static,
+) -> String {
     let client = http();
     let app = axum::Router::new().fallback(move |req: axum::extract::Request| {
         let (client, upstream, rule) = (client.clone(), upstream.clone(), rule.clone());
@@ -1664,7 +1673,12 @@ async fn proxy(
                 .path_and_query()
                 .map(|p| p.as_str().to_string())
                 .unwrap_or_default();
-            match rule(&path) {
+            let method = req.method().clone();
+            let headers = req.headers().clone();
+            let body = axum::body::to_bytes(req.into_body(), 256 << 20)
+                .await
+                .expect("body");
+            match rule(&path, &body) {
                 Hold::Pass => {}
                 Hold::Fail(status) => {
                     let code = match status {
@@ -1681,11 +1695,6 @@ async fn proxy(
                 }
                 Hold::Delay(d) => tokio::time::sleep(d).await,
             }
-            let method = req.method().clone();
-            let headers = req.headers().clone();
-            let body = axum::body::to_bytes(req.into_body(), 256 << 20)
-                .await
-                .expect("body");
             let mut rb = client.request(method, format!("{upstream}{path}"));
             for (k, v) in &headers {
                 if k != "host" && k != "content-length" {
@@ -1905,6 +1914,51 @@ async fn results_refused_for_good_fail_their_units_with_the_reason() {
     let expired = metric(&c, &s.url, "portalfarm_units_total{event=\"expired\"}").await;
     assert_eq!(expired, Some(0));
     w.stop().await.expect("the worker ends cleanly");
+    s.stop().await;
+}
+
+/// A result batch refused as too large by something in the way (a
+/// proxy's body limit, here one result) is sent again at once in smaller
+/// batches, down to one result, which gets through: no unit fails, none
+/// is rendered twice, and the image is the local one.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_batch_refused_as_too_large_is_sent_in_smaller_ones() {
+    use std::sync::atomic::Ordering;
+    let s = Server::start(|_| {}).await;
+    let c = http();
+    let o = small();
+    let j = submit_ok(&c, &s.url, &o, 0).await;
+    let (refused, passed) = (Counter::default(), Counter::default());
+    let (big, one) = (refused.clone(), passed.clone());
+    let proxy = proxy_seeing_bodies(s.url.clone(), move |path, body| {
+        if !path.starts_with("/v1/worker/results") {
+            return Hold::Pass;
+        }
+        let results = decode_result_batch(body).map_or(0, |b| b.len());
+        if results > 1 {
+            big.fetch_add(1, Ordering::SeqCst);
+            Hold::Fail(413)
+        } else {
+            one.fetch_add(1, Ordering::SeqCst);
+            // A slow upload: results finished meanwhile wait for the next
+            // batch, so batches of several come up.
+            Hold::Delay(Duration::from_millis(150))
+        }
+    })
+    .await;
+    render_through(&c, &s.url, &j.id, proxy, "behind-a-body-limit").await;
+    let units = j.progress.units_total;
+    assert!(
+        refused.load(Ordering::SeqCst) > 0,
+        "no batch of several results was sent"
+    );
+    assert_eq!(passed.load(Ordering::SeqCst) as u64, units);
+    for (event, want) in [("failed", 0), ("expired", 0), ("leased", units)] {
+        let series = format!("portalfarm_units_total{{event=\"{event}\"}}");
+        assert_eq!(metric(&c, &s.url, &series).await, Some(want), "{event}");
+    }
+    let (_, film) = local_render(SCENE, &o);
+    assert_eq!(image_pfm(&c, &s.url, &j.id).await, pfm(&film));
     s.stop().await;
 }
 
