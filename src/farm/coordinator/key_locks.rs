@@ -19,9 +19,11 @@ pub struct KeyLocks {
 }
 
 /// Held while one submission with its key is checked, stored and queued.
+/// Owned, so the task that stores and queues the job holds it to the end
+/// even when the request that started it is dropped.
 #[derive(Debug)]
-pub struct KeyGuard<'a> {
-    locks: &'a KeyLocks,
+pub struct KeyGuard {
+    locks: Arc<KeyLocks>,
     key: String,
     mutex: KeyMutex,
     _held: OwnedMutexGuard<()>,
@@ -34,7 +36,7 @@ impl KeyLocks {
     }
 
     /// Waits until no other submission holds `key`.
-    pub async fn lock(&self, key: &str) -> KeyGuard<'_> {
+    pub async fn lock(self: &Arc<Self>, key: &str) -> KeyGuard {
         let mutex = {
             let mut held = self.map();
             // Entries left by submissions dropped while they waited (the
@@ -44,7 +46,7 @@ impl KeyLocks {
         };
         let held = mutex.clone().lock_owned().await;
         KeyGuard {
-            locks: self,
+            locks: self.clone(),
             key: key.to_string(),
             mutex,
             _held: held,
@@ -61,7 +63,7 @@ impl KeyLocks {
     }
 }
 
-impl Drop for KeyGuard<'_> {
+impl Drop for KeyGuard {
     fn drop(&mut self) {
         let mut held = self.locks.map();
         // The map's reference, this guard's and its lock's: nobody waits.

@@ -136,7 +136,7 @@ pub struct Shared {
     pub shutdown: watch::Receiver<bool>,
     pub metrics: Arc<crate::farm::metrics::Metrics>,
     /// Idempotency keys with a submission in flight.
-    pub submitting: key_locks::KeyLocks,
+    pub submitting: Arc<key_locks::KeyLocks>,
     /// Held while a job's accumulation film is made: the results that start
     /// a job arrive together, and each made a whole frame of its own (32
     /// results on a 2048x2048 job peaked at 6.7 GB for one 268 MB film).
@@ -633,6 +633,34 @@ pub async fn run_notify(
         ),
         None => None,
     };
+    let (shared, stop_tx, finished) = open_state(cfg).await?;
+    for f in finished {
+        shared.persist_finished(f).await?;
+    }
+    let reaper = tokio::spawn(reap_loop(shared.clone()));
+    let app = api::router(shared.clone());
+    tracing::info!(%addr, tls = tls.is_some(), durability = ?shared.cfg.durability, "coordinator listening");
+    ready();
+    let stop = tokio::spawn(async move {
+        shutdown.await;
+        tracing::info!("coordinator shutting down");
+        let _ = stop_tx.send(true);
+    });
+    serve(listener, app, &shared, tls).await;
+    stop.abort();
+    reaper.abort();
+    shared.drain_persists(Duration::from_secs(30)).await;
+    let s2 = shared.clone();
+    let _ = tokio::task::spawn_blocking(move || s2.store.close()).await;
+    Ok(())
+}
+
+/// The coordinator's state: its store opened and its jobs restored. Also
+/// the sender of its shutdown flag, and the jobs found ended on restoring,
+/// whose end is still to be written.
+async fn open_state(
+    cfg: CoordinatorConfig,
+) -> Result<(AppState, watch::Sender<bool>, Vec<Finished>), ServeError> {
     let dir = cfg.data_dir.clone();
     let durability = cfg.durability;
     let store = tokio::task::spawn_blocking(move || {
@@ -650,7 +678,7 @@ pub async fn run_notify(
         cfg,
         sched: Mutex::new(sched),
         unpersisted: Mutex::new(HashMap::new()),
-        submitting: key_locks::KeyLocks::default(),
+        submitting: Arc::default(),
         making_film: tokio::sync::Mutex::new(()),
         image_pixels,
         result_pixels: tokio::sync::Semaphore::new(RESULT_PIXELS as usize),
@@ -660,25 +688,7 @@ pub async fn run_notify(
         store,
         shutdown: stop_rx,
     });
-    for f in finished {
-        shared.persist_finished(f).await?;
-    }
-    let reaper = tokio::spawn(reap_loop(shared.clone()));
-    let app = api::router(shared.clone());
-    tracing::info!(%addr, tls = tls.is_some(), ?durability, "coordinator listening");
-    ready();
-    let stop = tokio::spawn(async move {
-        shutdown.await;
-        tracing::info!("coordinator shutting down");
-        let _ = stop_tx.send(true);
-    });
-    serve(listener, app, &shared, tls).await;
-    stop.abort();
-    reaper.abort();
-    shared.drain_persists(Duration::from_secs(30)).await;
-    let s2 = shared.clone();
-    let _ = tokio::task::spawn_blocking(move || s2.store.close()).await;
-    Ok(())
+    Ok((shared, stop_tx, finished))
 }
 
 /// Accepts HTTP/1.1 connections until the shutdown flag is set, then lets

@@ -96,7 +96,7 @@ pub async fn create_job(
     let request_hash = scene_io::hash_bytes(&bytes);
     // Retries racing each other wait here for the first to be queued, and
     // are then answered with its job.
-    let _one_at_a_time = match &key {
+    let one_at_a_time = match &key {
         Some(k) => Some(s.submitting.lock(k).await),
         None => None,
     };
@@ -188,15 +188,6 @@ pub async fn create_job(
         },
         Op::Job(Box::new(row)),
     ];
-    if let Err(e) = s.store.write(ops).await {
-        // Lost a race on the same Idempotency-Key: answer with the winner.
-        if let Some(k) = &key
-            && let Some(r) = idempotent_replay(&s, k, &request_hash)
-        {
-            return r;
-        }
-        return Err(ApiError::Unavailable(e.to_string()));
-    }
     let job = JobEntry::new(NewJob {
         id: id.clone(),
         seq,
@@ -206,13 +197,33 @@ pub async fn create_job(
         scene_json,
         settings,
         created_ms,
-        idempotency_key: key,
-        request_hash: Some(request_hash),
+        idempotency_key: key.clone(),
+        request_hash: Some(request_hash.clone()),
     });
-    let view = job.view();
-    s.sched().add_job(job);
-    tracing::info!(job = %id, units, "job accepted");
-    Ok(job_response(StatusCode::CREATED, view))
+    // Stored and queued by a task of its own, which holds the key's lock:
+    // a client that hung up while the row committed dropped this handler
+    // between the two, and the job was on disk but not queued (rendered
+    // only after a restart, its key's retries refused by the unique index
+    // until then).
+    let queue = tokio::spawn(async move {
+        let _one_at_a_time = one_at_a_time;
+        if let Err(e) = s.store.write(ops).await {
+            // Lost a race on the same Idempotency-Key: answer with the winner.
+            if let Some(k) = &key
+                && let Some(r) = idempotent_replay(&s, k, &request_hash)
+            {
+                return r;
+            }
+            return Err(ApiError::Unavailable(e.to_string()));
+        }
+        let view = job.view();
+        s.sched().add_job(job);
+        tracing::info!(job = %id, units, "job accepted");
+        Ok(job_response(StatusCode::CREATED, view))
+    });
+    queue
+        .await
+        .map_err(|e| ApiError::Unavailable(e.to_string()))?
 }
 
 pub(super) fn idempotent_replay(
@@ -561,6 +572,76 @@ pub async fn job_events(
 mod tests {
     use super::pixels_held;
     use crate::render::Rect;
+
+    /// A submission whose request is dropped (its client hung up) after
+    /// its row committed is still queued, and its key's retry is answered
+    /// with it: the job stayed on disk only, and every retry met the
+    /// key's unique index, a 503, until a restart.
+    #[tokio::test]
+    async fn a_submission_dropped_once_stored_is_still_queued() {
+        use axum::body::Body;
+        use axum::http::{Request, StatusCode};
+        use std::future::Future;
+        use std::task::Poll;
+        use tower::ServiceExt;
+
+        let dir = tempfile::tempdir().expect("tempdir");
+        let cfg = crate::farm::coordinator::CoordinatorConfig::new(dir.path());
+        let (s, _stop, _) = crate::farm::coordinator::open_state(cfg)
+            .await
+            .expect("state");
+        let app = crate::farm::coordinator::api::router(s.clone());
+        let scene = "camera 0 1 5  0 1 0  0 1 0  45\nresolution 8 8\n\
+                     material white diffuse 0.8 0.8 0.8\nplane 0 0 0  0 1 0  white\n";
+        let body = serde_json::json!({"scene": scene}).to_string();
+        let submit = |key: &str| {
+            let req = Request::post("/v1/jobs")
+                .header("content-type", "application/json")
+                .header("idempotency-key", key)
+                .body(Body::from(body.clone()))
+                .expect("request");
+            app.clone().oneshot(req)
+        };
+        // Polled by hand, so nothing runs between the row's commit and the
+        // drop: the handler is dropped where hyper drops it.
+        let mut dropped = None;
+        for attempt in 0..20 {
+            let key = format!("k{attempt}");
+            let mut handler = Box::pin(submit(&key));
+            let stored = loop {
+                let polled =
+                    std::future::poll_fn(|cx| Poll::Ready(handler.as_mut().poll(cx))).await;
+                if polled.is_ready() {
+                    break false;
+                }
+                tokio::time::sleep(std::time::Duration::from_millis(1)).await;
+                let rows = s.store.load().expect("load");
+                if rows
+                    .iter()
+                    .any(|j| j.row.idempotency_key.as_deref() == Some(&key))
+                {
+                    break true;
+                }
+            };
+            if stored {
+                drop(handler);
+                dropped = Some(key);
+                break;
+            }
+        }
+        let key = dropped.expect("the handler ended before its row was seen, 20 times");
+        let retry = submit(&key).await.expect("retry");
+        assert_eq!(
+            retry.status(),
+            StatusCode::OK,
+            "the retry gets the stored job"
+        );
+        let bytes = axum::body::to_bytes(retry.into_body(), 1 << 20)
+            .await
+            .expect("body");
+        let job: crate::farm::protocol::Job = serde_json::from_slice(&bytes).expect("job");
+        assert!(s.sched().jobs.contains_key(&job.id), "queued");
+    }
 
     #[test]
     fn a_crop_of_a_stored_film_holds_the_whole_frame() {
