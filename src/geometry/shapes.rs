@@ -9,7 +9,8 @@ use super::Ray;
 
 /// Smallest distance a hit may have. Spawned rays are already offset off
 /// their surface (see [`super::ray::offset_origin`]), so this only rejects
-/// hits at the origin itself.
+/// hits at the origin itself (a sphere also skips its skin, see
+/// [`Sphere::intersect`]).
 pub const T_MIN: f64 = 0.0;
 
 /// Axis-aligned bounding box.
@@ -95,13 +96,27 @@ impl Sphere {
             let b2 = q;
             if a < b2 { (a, b2) } else { (b2, a) }
         };
-        if t0 > T_MIN && t0 < t_max {
+        let skin = self.skin();
+        if t0 > skin && t0 < t_max {
             Some(t0)
-        } else if t1 > T_MIN && t1 < t_max {
+        } else if t1 > skin && t1 < t_max {
             Some(t1)
         } else {
             None
         }
+    }
+    /// Roots this near are the surface the ray starts on, not a hit. A
+    /// point on the sphere is known to about `ulp(|center| + radius)` (`c`
+    /// above cancels at `ulp(radius²)`), which the spawn offset, ulps of the
+    /// point's own coordinates, does not cover where a large sphere has
+    /// small coordinates: a ground sphere of radius 1e4 shadowed a quarter
+    /// of its points 30-120 units from the origin. 2^-36 of the sphere's
+    /// scale is 2^16 ulps of it, and a gap no scene can show (1.5e-7 on
+    /// that ground sphere).
+    #[inline(always)]
+    fn skin(&self) -> f64 {
+        const SKIN: f64 = 1.0 / 68_719_476_736.0; // 2^-36
+        SKIN * (self.center.abs().max_element() + self.radius)
     }
     pub fn normal_at(&self, p: DVec3) -> DVec3 {
         (p - self.center) / self.radius

@@ -627,6 +627,49 @@ fn surfaces_seen_from_far_away_do_not_shadow_themselves() {
     );
 }
 
+/// A ground sphere of radius 1e4 seen 42-67 units away (and one of 1e5,
+/// 70-190 away):
+/// every pixel of `planet.obj` gets light from its one sample of direct
+/// light, for every method. A point on such a sphere is known only to
+/// about ulp(1e4), and spawned rays found the sphere again at t near
+/// 1e-12: a quarter of the ground shadowed itself.
+#[test]
+fn a_planet_sized_ground_does_not_shadow_itself() {
+    let planet = load("planet.obj");
+    let mut larger = planet.clone();
+    // Its horizon is farther: the view too (70-190 away).
+    larger.camera.target = [0.0, -0.11, -110.0];
+    for s in &mut larger.shapes {
+        if let ShapeDesc::Sphere { center, radius, .. } = s {
+            (center[1], *radius) = (-1e5, 1e5);
+        }
+    }
+    let mut renders = 0;
+    let mut pixels = 0;
+    for (what, desc) in [("radius 1e4", &planet), ("radius 1e5", &larger)] {
+        let scene = build(desc);
+        for (i, pl) in methods() {
+            let mut s = settings((32, 32), 1, i, pl);
+            s.max_depth = 1;
+            let px = render(&scene, &s, what);
+            renders += 1;
+            let dark = px.iter().filter(|p| p.max_element() <= 0.0).count();
+            assert_eq!(
+                dark,
+                0,
+                "{what} {i:?}/{pl:?}: {dark} of {} pixels unlit",
+                px.len()
+            );
+            pixels += px.len();
+        }
+    }
+    report(
+        "planet",
+        renders,
+        &format!("{pixels} pixels of ground spheres of radius 1e4 and 1e5, none unlit"),
+    );
+}
+
 /// The count of hard cases, for the record.
 #[test]
 fn count_of_hard_cases() {
@@ -639,8 +682,8 @@ fn count_of_hard_cases() {
         })
         .count();
     eprintln!(
-        "hard_scenes: 10 hard cases (grazing, rim, floor, facing, sizes, moved/rotated, chain, light-behind, degenerate, far-view) in {files} scene files, each with {} integrator x method pairs",
+        "hard_scenes: 11 hard cases (grazing, rim, floor, facing, sizes, moved/rotated, chain, light-behind, degenerate, far-view, planet) in {files} scene files, each with {} integrator x method pairs",
         INTEGRATORS.len() * PortalLight::ALL.len()
     );
-    assert_eq!(files, 13);
+    assert_eq!(files, 14);
 }
