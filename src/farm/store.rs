@@ -4,7 +4,10 @@
 //! [`crate::render::TileBuffer`] while the job runs, now and then folded
 //! into the job's partial film (`partials`, see
 //! [`crate::farm::coordinator::fold`]), and the final film once it ends
-//! (the unit rows and the partial are then dropped). Scheduling state
+//! (the unit rows and the partial are then dropped). A film longer than
+//! SQLite's largest value (a billion bytes: an 8192x8192 frame is 1.3 GB
+//! encoded) is stored in parts, the first in its row and the rest in
+//! `blob_parts`. Scheduling state
 //! (leases, queues, workers) is memory only: it is rebuilt from this on
 //! restart.
 //!
@@ -192,6 +195,15 @@ CREATE TABLE IF NOT EXISTS partials(
   done BLOB NOT NULL,
   summary TEXT NOT NULL
 );
+-- The parts after the first of a film (blob 'film', of `films`) or a
+-- partial's film (blob 'partial', of `partials`) too long for one value.
+CREATE TABLE IF NOT EXISTS blob_parts(
+  job_id TEXT NOT NULL,
+  blob TEXT NOT NULL,
+  part INTEGER NOT NULL,
+  data BLOB NOT NULL,
+  PRIMARY KEY(job_id, blob, part)
+);
 CREATE TABLE IF NOT EXISTS meta(key TEXT PRIMARY KEY, value BLOB NOT NULL);
 CREATE TABLE IF NOT EXISTS workers(
   id TEXT PRIMARY KEY,
@@ -250,10 +262,11 @@ fn adopt_renderer(c: &mut Connection, renderer: &str) -> Result<(), StoreError> 
         [],
     )?;
     // Folded units are completed units too.
-    tx.execute(
+    tx.execute_batch(
         "DELETE FROM partials WHERE job_id IN
-           (SELECT id FROM jobs WHERE state NOT IN ('completed', 'failed', 'canceled'))",
-        [],
+           (SELECT id FROM jobs WHERE state NOT IN ('completed', 'failed', 'canceled'));
+         DELETE FROM blob_parts WHERE blob = 'partial' AND job_id IN
+           (SELECT id FROM jobs WHERE state NOT IN ('completed', 'failed', 'canceled'));",
     )?;
     tx.execute("DELETE FROM meta WHERE key = 'lease_key'", [])?;
     // Their ids were made under the key that goes.
@@ -402,6 +415,8 @@ impl Store {
             "DELETE FROM units WHERE job_id IN
                (SELECT id FROM jobs WHERE state IN ('completed', 'failed', 'canceled'));
              DELETE FROM partials WHERE job_id IN
+               (SELECT id FROM jobs WHERE state IN ('completed', 'failed', 'canceled'));
+             DELETE FROM blob_parts WHERE blob = 'partial' AND job_id IN
                (SELECT id FROM jobs WHERE state IN ('completed', 'failed', 'canceled'));",
         )?;
         adopt_renderer(&mut wconn, renderer)?;
@@ -528,10 +543,12 @@ impl Store {
 
     pub fn film(&self, job_id: &str) -> Result<Option<Vec<u8>>, StoreError> {
         self.with_read(|c| {
-            c.query_row("SELECT data FROM films WHERE job_id = ?1", [job_id], |r| {
-                r.get(0)
-            })
-            .optional()
+            let head: Option<Vec<u8>> = c
+                .query_row("SELECT data FROM films WHERE job_id = ?1", [job_id], |r| {
+                    r.get(0)
+                })
+                .optional()?;
+            head.map(|h| with_parts(c, job_id, FILM, h)).transpose()
         })
     }
 
@@ -672,7 +689,8 @@ impl Reader<'_> {
     }
 
     pub fn partial(&self, job_id: &str) -> Result<Option<StoredPartial>, rusqlite::Error> {
-        self.0
+        let head = self
+            .0
             .query_row(
                 "SELECT film, done, summary FROM partials WHERE job_id = ?1",
                 [job_id],
@@ -684,8 +702,81 @@ impl Reader<'_> {
                     })
                 },
             )
-            .optional()
+            .optional()?;
+        head.map(|mut p| {
+            p.film = with_parts(self.0, job_id, PARTIAL, std::mem::take(&mut p.film))?;
+            Ok(p)
+        })
+        .transpose()
     }
+}
+
+/// The `blob` column of `blob_parts` for a job's film, and for its
+/// partial's.
+const FILM: &str = "film";
+const PARTIAL: &str = "partial";
+
+/// The longest part a blob is stored in: well under SQLite's longest value
+/// and row (`SQLITE_LIMIT_LENGTH`, a billion bytes as built), which holds
+/// the row's other columns too.
+const PART_BYTES: usize = 1 << 28;
+
+/// `head` (a blob's first part) followed by its other parts, in order.
+fn with_parts(
+    c: &Connection,
+    job_id: &str,
+    blob: &str,
+    mut head: Vec<u8>,
+) -> Result<Vec<u8>, rusqlite::Error> {
+    // Room for all at once: growing by doubling held twice a large film.
+    let rest: i64 = c
+        .prepare_cached(
+            "SELECT COALESCE(SUM(LENGTH(data)), 0) FROM blob_parts WHERE job_id = ?1 AND blob = ?2",
+        )?
+        .query_row(params![job_id, blob], |r| r.get(0))?;
+    head.reserve_exact(usize::try_from(rest).unwrap_or(0));
+    let mut stmt = c.prepare_cached(
+        "SELECT data FROM blob_parts WHERE job_id = ?1 AND blob = ?2 ORDER BY part",
+    )?;
+    let mut rows = stmt.query(params![job_id, blob])?;
+    while let Some(r) = rows.next()? {
+        head.extend_from_slice(r.get_ref(0)?.as_blob()?);
+    }
+    Ok(head)
+}
+
+/// `bytes` cut into parts short enough for `conn` (half its longest value
+/// and row, at most [`PART_BYTES`]): the first, and the rest. An empty blob
+/// is one empty part.
+fn split_parts<'a>(
+    conn: &Connection,
+    bytes: &'a [u8],
+) -> Result<(&'a [u8], std::slice::Chunks<'a, u8>), rusqlite::Error> {
+    let longest = conn.limit(rusqlite::limits::Limit::SQLITE_LIMIT_LENGTH)?;
+    let part = usize::try_from(longest / 2)
+        .unwrap_or(0)
+        .clamp(1, PART_BYTES);
+    let (head, rest) = bytes.split_at(bytes.len().min(part));
+    Ok((head, rest.chunks(part)))
+}
+
+/// Replaces the parts after the first of job `job_id`'s `blob`.
+fn put_parts<'a>(
+    conn: &Connection,
+    job_id: &str,
+    blob: &str,
+    parts: impl Iterator<Item = &'a [u8]>,
+) -> Result<(), rusqlite::Error> {
+    conn.prepare_cached("DELETE FROM blob_parts WHERE job_id = ?1 AND blob = ?2")?
+        .execute(params![job_id, blob])?;
+    let mut insert = conn.prepare_cached(
+        "INSERT INTO blob_parts(job_id, blob, part, data) VALUES (?1, ?2, ?3, ?4)",
+    )?;
+    for (i, data) in parts.enumerate() {
+        let part = i64::try_from(i + 1).unwrap_or(i64::MAX);
+        insert.execute(params![job_id, blob, part, data])?;
+    }
+    Ok(())
 }
 
 /// A row's unit number, if it is one (a number past `u32` is not, and
@@ -772,6 +863,7 @@ fn apply(conn: &Connection, op: &Op) -> Result<(), rusqlite::Error> {
         } => {
             // Only for a job still running on disk: one that ended has its
             // film, and its rows are gone already.
+            let (head, rest) = split_parts(conn, &partial.film)?;
             let kept = conn
                 .prepare_cached(
                     "INSERT OR REPLACE INTO partials(job_id, film, done, summary)
@@ -779,8 +871,9 @@ fn apply(conn: &Connection, op: &Op) -> Result<(), rusqlite::Error> {
                        SELECT 1 FROM jobs WHERE id = ?1
                        AND state NOT IN ('completed', 'failed', 'canceled'))",
                 )?
-                .execute(params![job_id, partial.film, partial.done, partial.summary])?;
+                .execute(params![job_id, head, partial.done, partial.summary])?;
             if kept > 0 {
+                put_parts(conn, job_id, PARTIAL, rest)?;
                 let mut delete =
                     conn.prepare_cached("DELETE FROM units WHERE job_id = ?1 AND unit = ?2")?;
                 for unit in consumed {
@@ -808,13 +901,16 @@ fn apply(conn: &Connection, op: &Op) -> Result<(), rusqlite::Error> {
                 non_finite_json
             ])?;
             if let Some(film) = film {
+                let (head, rest) = split_parts(conn, film)?;
                 conn.prepare_cached("INSERT OR REPLACE INTO films(job_id, data) VALUES (?1, ?2)")?
-                    .execute(params![id, film])?;
+                    .execute(params![id, head])?;
+                put_parts(conn, id, FILM, rest)?;
             }
             conn.prepare_cached("DELETE FROM units WHERE job_id = ?1")?
                 .execute([id])?;
             conn.prepare_cached("DELETE FROM partials WHERE job_id = ?1")?
                 .execute([id])?;
+            put_parts(conn, id, PARTIAL, std::iter::empty())?;
         }
     }
     Ok(())
@@ -1136,6 +1232,81 @@ pub(crate) mod tests {
             store.partial("j").expect("partial"),
             None,
             "a fold after the end"
+        );
+    }
+
+    /// Films longer than SQLite's longest value (a billion bytes; an
+    /// 8192x8192 frame encodes to more) are stored in parts: the job's end
+    /// failed to write, every minute, and a restart that found the job
+    /// complete could not start. Here SQLite's limit is lowered to 1000
+    /// bytes, so the parts are 500.
+    #[test]
+    fn blobs_longer_than_sqlite_takes_are_stored_in_parts() {
+        use rusqlite::limits::Limit;
+        let conn = Connection::open_in_memory().expect("open");
+        conn.execute_batch(SCHEMA).expect("schema");
+        conn.set_limit(Limit::SQLITE_LIMIT_LENGTH, 1000)
+            .expect("limit");
+        let bytes = |n: usize, tag: u8| (0..n).map(|i| (i % 251) as u8 ^ tag).collect::<Vec<u8>>();
+        let too_long = conn.execute(
+            "INSERT INTO films(job_id, data) VALUES ('x', ?1)",
+            [bytes(2500, 0)],
+        );
+        assert!(too_long.is_err(), "the limit holds for one value");
+        let parts = |blob: &str| -> i64 {
+            conn.query_row(
+                "SELECT count(*) FROM blob_parts WHERE blob = ?1",
+                [blob],
+                |r| r.get(0),
+            )
+            .expect("count")
+        };
+        let fold = |film: Vec<u8>| Op::Fold {
+            job_id: "j".into(),
+            partial: StoredPartial {
+                film,
+                done: vec![1],
+                summary: "{}".into(),
+            },
+            consumed: vec![],
+        };
+        apply(&conn, &Op::Job(Box::new(job_row("j")))).expect("job");
+        for (n, in_parts) in [(4321, 8), (700, 1), (500, 0), (0, 0)] {
+            apply(&conn, &fold(bytes(n, 1))).expect("fold");
+            let read = Reader(&conn)
+                .partial("j")
+                .expect("read")
+                .expect("a partial");
+            assert_eq!(read.film, bytes(n, 1), "{n} bytes");
+            assert_eq!(
+                parts(PARTIAL),
+                in_parts,
+                "{n} bytes: old parts are replaced"
+            );
+        }
+        apply(&conn, &fold(bytes(1200, 1))).expect("fold");
+        apply(
+            &conn,
+            &Op::Finish {
+                id: "j".into(),
+                state: "completed".into(),
+                finished_ms: 1,
+                error: None,
+                non_finite_json: "{}".into(),
+                film: Some(bytes(2500, 3)),
+            },
+        )
+        .expect("finish");
+        assert_eq!(parts(PARTIAL), 0, "the partial went, parts and all");
+        assert_eq!(parts(FILM), 4);
+        let head: Vec<u8> = conn
+            .query_row("SELECT data FROM films WHERE job_id = 'j'", [], |r| {
+                r.get(0)
+            })
+            .expect("film");
+        assert_eq!(
+            with_parts(&conn, "j", FILM, head).expect("parts"),
+            bytes(2500, 3)
         );
     }
 
