@@ -60,7 +60,7 @@ impl PixelSampler {
     }
 
     #[inline]
-    fn camera_set(&self, shuffled_rev: u32) -> [f32; 4] {
+    fn camera_set(&self, shuffled_rev: u32) -> [u32; 4] {
         camera_set(self.tables, shuffled_rev, self.set_scrambles[0])
     }
 
@@ -73,7 +73,7 @@ impl PixelSampler {
         // Sobol supports 2^16 samples per pixel (settings enforce it); past
         // that every dimension is hashed.
         let sobol = index < (1 << 16);
-        let mut cache = [[0f32; 4]; CACHE_SETS];
+        let mut cache = [[0u32; 4]; CACHE_SETS];
         if sobol {
             cache[0] = self.camera_set(shuffled_rev);
         }
@@ -107,8 +107,8 @@ pub struct Sampler {
     filled: u32,
     /// [`SOBOL_DIMS`], or 0 past the Sobol range.
     sobol_end: u32,
-    /// Sobol dimensions as `sample_4d` returns them, by set.
-    cache: [[f32; 4]; CACHE_SETS],
+    /// Sobol dimensions as 32-bit fractions (of 2^32), by set.
+    cache: [[u32; 4]; CACHE_SETS],
 }
 
 /// Sets of four Sobol dimensions served by [`sobol_4d`].
@@ -146,7 +146,7 @@ static SOBOL_TABLES: std::sync::LazyLock<SobolTables> = std::sync::LazyLock::new
 /// scalar reads that follow), doubling the vector work.
 #[multiversion::multiversion(targets("x86_64+sse4.1"))]
 #[inline(never)]
-fn camera_set(tables: &SobolTables, shuffled_rev: u32, scramble: [u32; 4]) -> [f32; 4] {
+fn camera_set(tables: &SobolTables, shuffled_rev: u32, scramble: [u32; 4]) -> [u32; 4] {
     sobol_4d(tables, shuffled_rev, 0, scramble)
 }
 
@@ -156,21 +156,26 @@ fn bounce_sets(
     tables: &SobolTables,
     shuffled_rev: u32,
     scrambles: &[[u32; 4]; SOBOL_SETS],
-    cache: &mut [[f32; 4]; CACHE_SETS],
+    cache: &mut [[u32; 4]; CACHE_SETS],
 ) {
     for set in 1..SOBOL_SETS {
         cache[set] = sobol_4d(tables, shuffled_rev, set, scrambles[set]);
     }
 }
 
-/// Exactly `sobol_burley::sample_4d(index, set, seed)` for `set <
-/// SOBOL_SETS`, given the shuffled index and the set's hashed scramble.
+/// `sobol_burley::sample_4d(index, set, seed)` for `set < SOBOL_SETS`,
+/// given the shuffled index and the set's hashed scramble, as 32-bit
+/// fractions: `sample_4d`'s f32 keeps the top 23 bits of each. All 32 are
+/// kept because a choice among lights by one of them is only as fine as
+/// they are: at 2^-23 a light of pmf 1e-7 beside a bright one was never
+/// chosen at a first bounce, and each triangle of a 2-million-triangle
+/// emitter was chosen 0.95 or 1.19 times as often as its pmf says.
 /// Plain integer lanes rather than the crate's `Int4`: without SSE4.1 its
 /// lane multiply is emulated in eight instructions, LLVM's own lowering of
 /// the same arithmetic is shorter. Always inlined, so each version of its
 /// callers gets it compiled for that version's instructions.
 #[inline(always)]
-fn sobol_4d(tables: &SobolTables, shuffled_rev: u32, set: usize, scramble: [u32; 4]) -> [f32; 4] {
+fn sobol_4d(tables: &SobolTables, shuffled_rev: u32, set: usize, scramble: [u32; 4]) -> [u32; 4] {
     let tables = &tables.0[set];
     let mut n = [0u32; 4];
     for (k, table) in tables.iter().enumerate() {
@@ -179,16 +184,16 @@ fn sobol_4d(tables: &SobolTables, shuffled_rev: u32, set: usize, scramble: [u32;
             *s ^= v;
         }
     }
-    // `sobol_burley::parts::owen_scramble_int4_rev`, then `reverse_bits` and
-    // `to_f32_norm`, lane by lane.
-    let mut out = [0f32; 4];
+    // `sobol_burley::parts::owen_scramble_int4_rev`, then `reverse_bits`,
+    // lane by lane.
+    let mut out = [0u32; 4];
     for ((o, mut x), sc) in out.iter_mut().zip(n).zip(scramble) {
         x ^= x.wrapping_mul(0x3d20_adea);
         x = x.wrapping_add(sc);
         x = x.wrapping_mul((sc >> 16) | 1);
         x ^= x.wrapping_mul(0x0552_6c56);
         x ^= x.wrapping_mul(0x53a2_2864);
-        *o = f32::from_bits((x.reverse_bits() >> 9) | 0x3f80_0000) - 1.0;
+        *o = x.reverse_bits();
     }
     out
 }
@@ -234,11 +239,10 @@ impl Sampler {
             if d >= self.filled {
                 self.fill_bounce();
             }
-            // An f32 in [0, 1) is at most 1 - 2^-24, so it stays below 1 as
-            // an f64. The mask is a no-op (d / 4 < SOBOL_SETS <= CACHE_SETS)
-            // that spares a bounds check.
+            // Exact, and at most 1 - 2^-32. The mask is a no-op (d / 4 <
+            // SOBOL_SETS <= CACHE_SETS) that spares a bounds check.
             let set = (d / 4) as usize & (CACHE_SETS - 1);
-            f64::from(self.cache[set][(d % 4) as usize])
+            f64::from(self.cache[set][(d % 4) as usize]) * (1.0 / 4_294_967_296.0)
         } else {
             unit(mix64(
                 self.pixel.pixel_seed ^ mix64((u64::from(self.index) << 32) | u64::from(d)),
@@ -290,6 +294,11 @@ mod tests {
         assert_eq!(d.next_1d(), va[5]);
     }
 
+    /// `sobol_burley`'s `to_f32_norm`: the top 23 bits of a fraction.
+    fn to_f32_norm(bits: u32) -> f32 {
+        f32::from_bits((bits >> 9) | 0x3f80_0000) - 1.0
+    }
+
     #[test]
     fn sobol_tables_equal_sample_4d() {
         let mut z = 3u64;
@@ -311,7 +320,8 @@ mod tests {
                         pixel.sample(index).shuffled_rev,
                         set,
                         pixel.set_scrambles[set]
-                    ),
+                    )
+                    .map(to_f32_norm),
                     sobol_burley::sample_4d(index, set as u32, seed),
                     "index {index} set {set} seed {seed}"
                 );
@@ -335,17 +345,43 @@ mod tests {
             );
             let pixel = PixelSampler::new(9, x, y);
             let seed = pixel.pixel_seed as u32;
-            let want: Vec<f64> = (0..SOBOL_DIMS)
-                .map(|d| f64::from(sobol_burley::sample_4d(index, d / 4, seed)[(d % 4) as usize]))
+            let want: Vec<f32> = (0..SOBOL_DIMS)
+                .map(|d| sobol_burley::sample_4d(index, d / 4, seed)[(d % 4) as usize])
                 .collect();
             let start = (z >> 40) as u32 % SOBOL_DIMS;
             let mut smp = pixel.sample(index);
             for k in 0..2 * SOBOL_DIMS {
                 let d = (start + 5 * k) % SOBOL_DIMS;
                 smp.set_dimension(d);
-                assert_eq!(smp.next_1d(), want[d as usize], "dim {d} index {index}");
+                let bits = smp.next_1d() * 4_294_967_296.0;
+                assert_eq!(bits.fract(), 0.0, "a 32-bit fraction");
+                assert_eq!(
+                    to_f32_norm(bits as u32),
+                    want[d as usize],
+                    "dim {d} index {index}"
+                );
             }
         }
+    }
+
+    /// Sobol dimensions carry all 32 bits of the scrambled fraction, not
+    /// `sample_4d`'s 23: a light of pmf below 2^-23 is then still chosen at
+    /// a first bounce. The bits below 2^-23 are scrambled, so each value's
+    /// nine of them are zero with probability 1/512.
+    #[test]
+    fn sobol_dimensions_carry_32_bits() {
+        let (mut values, mut fine) = (0u32, 0u32);
+        for s in 0..1000 {
+            let mut smp = Sampler::new(3, 7, 11, s);
+            for _ in 0..SOBOL_DIMS {
+                let bits = (smp.next_1d() * 4_294_967_296.0) as u32;
+                values += 1;
+                fine += u32::from(bits & 0x1ff != 0);
+            }
+        }
+        let (n, p) = (f64::from(values), 511.0 / 512.0);
+        let bound = n * p - 6.0 * (n * p * (1.0 - p)).sqrt();
+        assert!(f64::from(fine) >= bound, "{fine} of {values} below {bound}");
     }
 
     #[test]
