@@ -543,12 +543,14 @@ impl Store {
 
     pub fn film(&self, job_id: &str) -> Result<Option<Vec<u8>>, StoreError> {
         self.with_read(|c| {
+            // One snapshot for the head and its parts.
+            let c = c.unchecked_transaction()?;
             let head: Option<Vec<u8>> = c
                 .query_row("SELECT data FROM films WHERE job_id = ?1", [job_id], |r| {
                     r.get(0)
                 })
                 .optional()?;
-            head.map(|h| with_parts(c, job_id, FILM, h)).transpose()
+            head.map(|h| with_parts(&c, job_id, FILM, h)).transpose()
         })
     }
 
@@ -689,8 +691,10 @@ impl Reader<'_> {
     }
 
     pub fn partial(&self, job_id: &str) -> Result<Option<StoredPartial>, rusqlite::Error> {
-        let head = self
-            .0
+        // One snapshot for the head and its parts: a job's end between the
+        // two left a head without its parts, unreadable.
+        let c = self.0.unchecked_transaction()?;
+        let head = c
             .query_row(
                 "SELECT film, done, summary FROM partials WHERE job_id = ?1",
                 [job_id],
@@ -704,7 +708,7 @@ impl Reader<'_> {
             )
             .optional()?;
         head.map(|mut p| {
-            p.film = with_parts(self.0, job_id, PARTIAL, std::mem::take(&mut p.film))?;
+            p.film = with_parts(&c, job_id, PARTIAL, std::mem::take(&mut p.film))?;
             Ok(p)
         })
         .transpose()

@@ -1,7 +1,9 @@
 //! Analytic shapes and triangles: intersection, area sampling, bounds.
 //!
 //! All functions take world-space rays with unit directions and return the
-//! parametric distance `t` of the nearest hit in `(t_min, t_max)`.
+//! parametric distance `t` of the nearest hit in `(t_min, t_max)`; a sphere
+//! skips the roots within its skin (see [`Sphere::intersect`]), so from its
+//! own surface inwards it returns the far one.
 
 use glam::DVec3;
 
@@ -109,13 +111,16 @@ impl Sphere {
     /// point on the sphere is known to about `ulp(|center| + radius)` (`c`
     /// above cancels at `ulp(radius²)`), which the spawn offset, ulps of the
     /// point's own coordinates, does not cover where a large sphere has
-    /// small coordinates: a ground sphere of radius 1e4 shadowed a quarter
-    /// of its points 30-120 units from the origin. 2^-36 of the sphere's
-    /// scale is 2^16 ulps of it, and a gap no scene can show (1.5e-7 on
-    /// that ground sphere).
+    /// small coordinates: a ground sphere of radius 1e4 shadowed a third
+    /// of its points 42-67 units from the origin. 2^-40 of the sphere's
+    /// scale is 2^12 ulps of it: the near root's error, about `ulp(scale) /
+    /// cos` for a ray at angle `acos(cos)` to the normal, stays inside it
+    /// down to grazing angles of cos 2^-12. The price is a gap: a ray
+    /// from another surface that close to the sphere passes it (1.8e-8 on
+    /// that ground sphere, 1.2e-5 on an Earth-sized one).
     #[inline(always)]
     fn skin(&self) -> f64 {
-        const SKIN: f64 = 1.0 / 68_719_476_736.0; // 2^-36
+        const SKIN: f64 = 1.0 / 1_099_511_627_776.0; // 2^-40
         SKIN * (self.center.abs().max_element() + self.radius)
     }
     pub fn normal_at(&self, p: DVec3) -> DVec3 {
