@@ -475,9 +475,23 @@ pub fn run_submit(args: SubmitArgs) -> CliResult {
 }
 
 /// Writes the image, the path in the error (a bare "No such file or
-/// directory" after a long wait does not say which file).
+/// directory" after a long wait does not say which file). Into a file
+/// beside it first, then renamed over it: interrupted, the write left a
+/// cut image at the path, or cut the one that was there.
 fn write_image(path: &Path, bytes: &[u8]) -> Result<(), String> {
-    std::fs::write(path, bytes).map_err(|e| format!("{}: {e}", path.display()))
+    let named = |e: std::io::Error| format!("{}: {e}", path.display());
+    let name = path
+        .file_name()
+        .ok_or_else(|| named(std::io::ErrorKind::InvalidInput.into()))?;
+    let mut part = std::ffi::OsString::from(".");
+    part.push(name);
+    part.push(format!(".{}.part", std::process::id()));
+    let part = path.with_file_name(part);
+    let written = std::fs::write(&part, bytes).and_then(|()| std::fs::rename(&part, path));
+    if written.is_err() {
+        let _ = std::fs::remove_file(&part);
+    }
+    written.map_err(named)
 }
 
 fn progress_bar(job: &Job) -> ProgressBar {
@@ -515,6 +529,29 @@ mod tests {
         let path = dir.path().join("missing").join("a.png");
         let e = super::write_image(&path, b"png").expect_err("no such folder");
         assert!(e.starts_with(&format!("{}: ", path.display())), "{e}");
+    }
+
+    /// The image replaces what was at the path whole, by a rename, and
+    /// leaves nothing beside it; a write that fails leaves the old file.
+    #[test]
+    fn images_are_written_beside_and_renamed() {
+        let dir = tempfile::tempdir().expect("tempdir");
+        let path = dir.path().join("a.png");
+        std::fs::write(&path, b"old").expect("old image");
+        super::write_image(&path, b"new").expect("write");
+        assert_eq!(std::fs::read(&path).expect("read"), b"new");
+        let names: Vec<_> = std::fs::read_dir(dir.path())
+            .expect("dir")
+            .map(|e| e.expect("entry").file_name())
+            .collect();
+        assert_eq!(names, ["a.png"], "nothing left beside it");
+        // A folder where the image should go: the rename fails, the part
+        // file goes.
+        let folder = dir.path().join("b.png");
+        std::fs::create_dir(&folder).expect("folder");
+        std::fs::write(folder.join("x"), b"x").expect("file in it");
+        super::write_image(&folder, b"new").expect_err("a folder is in the way");
+        assert_eq!(std::fs::read_dir(dir.path()).expect("dir").count(), 2);
     }
 
     #[test]

@@ -15,6 +15,8 @@ pub enum ClientError {
     Api { status: u16, body: ErrorBody },
     #[error("event stream: {0}")]
     Stream(String),
+    #[error("the server sent nothing for {} s", .0.as_secs())]
+    Silent(Duration),
     #[error("{0}")]
     Tls(#[from] crate::farm::tls::TlsError),
     #[error("job {id} {state}{}", error.as_ref().map(|e| format!(": {e}")).unwrap_or_default())]
@@ -167,10 +169,45 @@ impl Client {
         Ok(Self::check(r).await?.json().await?)
     }
 
+    /// The job's image, riding out what [`Client::wait`] rides out, for up
+    /// to 5 minutes: it had one try, so `submit --wait -o` could end in an
+    /// error after hours of rendering when the server restarted or a proxy
+    /// answered 502 just then. Not bound by the client's 120 s either (a
+    /// large frame on a slow link takes longer): its answer must start
+    /// within 10 minutes and never pause for 45 s.
     pub async fn image(&self, id: &str, format: ImageFormat) -> Result<Vec<u8>, ClientError> {
         let path = format!("/v1/jobs/{id}/image?format={}", format.name());
-        let r = self.req(reqwest::Method::GET, &path).send().await?;
-        Ok(Self::check(r).await?.bytes().await?.to_vec())
+        let mut outage = Outage::default();
+        loop {
+            match self.image_once(&path).await {
+                Err(e) if outage.rides_out(&e) => {
+                    tracing::debug!(error = %e, "image not fetched; retrying");
+                    outage.pause().await;
+                }
+                other => return other,
+            }
+        }
+    }
+
+    async fn image_once(&self, path: &str) -> Result<Vec<u8>, ClientError> {
+        let send = self
+            .req(reqwest::Method::GET, path)
+            .timeout(Duration::from_secs(7 * 24 * 3600))
+            .send();
+        let r = tokio::time::timeout(IMAGE_START, send)
+            .await
+            .map_err(|_| ClientError::Silent(IMAGE_START))??;
+        let mut r = Self::check(r).await?;
+        let mut bytes = Vec::with_capacity(r.content_length().unwrap_or(0).min(1 << 30) as usize);
+        loop {
+            let chunk = tokio::time::timeout(STREAM_SILENCE, r.chunk())
+                .await
+                .map_err(|_| ClientError::Silent(STREAM_SILENCE))??;
+            match chunk {
+                Some(c) => bytes.extend_from_slice(&c),
+                None => return Ok(bytes),
+            }
+        }
     }
 
     /// Follows the job until it ends, calling `on_update` with each state
@@ -184,7 +221,7 @@ impl Client {
         id: &str,
         mut on_update: impl FnMut(&Job),
     ) -> Result<Job, ClientError> {
-        let mut failures = 0u32;
+        let mut outage = Outage::default();
         loop {
             let t = std::time::Instant::now();
             let streamed = match self.follow(id, &mut on_update).await {
@@ -205,23 +242,14 @@ impl Client {
             // end that no stream brought.
             match self.job(id).await {
                 Ok(job) => {
-                    failures = 0;
+                    outage = Outage::default();
                     on_update(&job);
                     if job.state.is_terminal() {
                         return Self::ended(job);
                     }
                 }
-                Err(ClientError::Http(e)) if failures < 120 => {
-                    failures += 1;
-                    tracing::debug!(error = %e, "server unreachable; retrying");
-                }
-                // A proxy's word while the server behind it restarts, or
-                // the server's own while its store is away: not the job's.
-                Err(ClientError::Api { status, body })
-                    if matches!(status, 429 | 502 | 503 | 504) && failures < 120 =>
-                {
-                    failures += 1;
-                    tracing::debug!(status, error = %body.detail, "server unavailable; retrying");
+                Err(e) if outage.rides_out(&e) => {
+                    tracing::debug!(error = %e, "server unavailable; retrying");
                 }
                 Err(e) => return Err(e),
             }
@@ -302,8 +330,52 @@ impl Client {
 }
 
 /// Longest silence on an event stream before the client gives up on it; the
-/// server sends a keep-alive comment every 15 s.
+/// server sends a keep-alive comment every 15 s. Also the longest pause
+/// within an image.
 const STREAM_SILENCE: Duration = Duration::from_secs(45);
+
+/// How long the client rides out a server it cannot reach, or one that
+/// answers 429, 502, 503 or 504: a restart, with a proxy in front or not
+/// (`serve` alone may take a minute to stop: its workers, its connections,
+/// its store). It was 120 failed polls, 30 s when every poll failed at once.
+const OUTAGE: Duration = Duration::from_secs(300);
+
+/// Longest wait for an image's answer to begin: the server encodes the
+/// whole frame first, after any image fetches that hold its memory.
+const IMAGE_START: Duration = Duration::from_secs(600);
+
+/// A run of failures that say nothing about the request itself: a server
+/// away or restarting, a proxy's 502-504 meanwhile, a 429, the server's
+/// 503 while its store is away.
+#[derive(Debug, Default)]
+struct Outage {
+    since: Option<std::time::Instant>,
+    backoff: Duration,
+}
+
+impl Outage {
+    /// Whether to try again after `e`: an error of that kind, within
+    /// [`OUTAGE`] of the first one.
+    fn rides_out(&mut self, e: &ClientError) -> bool {
+        let transient = match e {
+            ClientError::Http(_) | ClientError::Silent(_) => true,
+            ClientError::Api { status, .. } => matches!(status, 429 | 502 | 503 | 504),
+            _ => false,
+        };
+        transient
+            && self
+                .since
+                .get_or_insert_with(std::time::Instant::now)
+                .elapsed()
+                < OUTAGE
+    }
+
+    /// Waits before the next try: 250 ms, doubling to 5 s.
+    async fn pause(&mut self) {
+        self.backoff = (self.backoff * 2).clamp(Duration::from_millis(250), Duration::from_secs(5));
+        tokio::time::sleep(self.backoff).await;
+    }
+}
 
 /// Largest event the client buffers (a job's state is a few kilobytes).
 const MAX_EVENT_BYTES: usize = 4 << 20;

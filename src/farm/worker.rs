@@ -389,9 +389,13 @@ struct Done {
 /// up) or when the coordinator says the lease is over.
 struct KeepAlive {
     task: tokio::task::JoinHandle<()>,
-    /// When to give the result up: four leases and 30 s after the lease
-    /// was last extended (by then the unit has surely been handed to
-    /// someone else), or now once the coordinator said it is over.
+    /// When to give the result up: now once the coordinator said the lease
+    /// is over, else four leases and 30 s after the last heartbeat, which
+    /// moves it on whether extended or unheard. A coordinator away
+    /// (restarting, or cut off) gave the unit to nobody, and takes the
+    /// result once back (an expired lease whose unit is open is accepted, a
+    /// unit done meanwhile acknowledged): counting unheard beats, an outage
+    /// of 2.5 minutes dropped every finished result the worker held.
     give_up: Arc<Mutex<tokio::time::Instant>>,
 }
 
@@ -417,8 +421,9 @@ impl KeepAlive {
                 match pace.beat(&w, &lease_id).await {
                     Beat::Stop(_) => return set(tokio::time::Instant::now()),
                     // (`beat` has followed a new lease time already.)
-                    Beat::Extended(_) => set(tokio::time::Instant::now() + grace(pace.lease_ms)),
-                    Beat::Unheard => {}
+                    Beat::Extended(_) | Beat::Unheard => {
+                        set(tokio::time::Instant::now() + grace(pace.lease_ms))
+                    }
                 }
             }
         });
@@ -545,8 +550,17 @@ async fn pump(w: Arc<Inner>) -> Result<(), WorkerError> {
             // A poll that answers meanwhile has its units started at once:
             // the upload may take long (retried, or a slow link), and their
             // leases run from the grant.
-            let send = send_results(&w, &mut pending, want, &mut batch_bytes);
+            let send = cut_at_stop(
+                send_results(&w, &mut pending, want, &mut batch_bytes),
+                w.stop.clone(),
+            );
             let sent = polling(&w, send, &mut poll, &mut units, &mut stop, &mut poll_delay).await?;
+            let (sent, stopping) = match sent {
+                Some(sent) => (sent, stopping),
+                // Cut short by the stop: the held results' leases go back
+                // now (below), without another try.
+                None => (Err(SendError::Retry), true),
+            };
             match sent {
                 Ok(leases) => {
                     backoff = Duration::from_millis(100);
@@ -629,6 +643,27 @@ async fn pump(w: Arc<Inner>) -> Result<(), WorkerError> {
             _ = stopped(&mut stop), if !stopping => {}
         }
     }
+}
+
+/// How long an upload may go on once the worker is told to stop (the one
+/// in flight, then the last try): it went on for its own timeout, a minute
+/// and more on a slow link or against a stalled coordinator, then tried
+/// once more, past any orchestrator's patience (Kubernetes kills after
+/// 30 s), and the results were lost with their leases left to lapse.
+const STOP_UPLOAD: Duration = Duration::from_secs(8);
+
+/// `work`'s output, or `None` once the worker has been told to stop (or
+/// was already) and [`STOP_UPLOAD`] more has passed without it.
+async fn cut_at_stop<T>(
+    work: impl Future<Output = T>,
+    mut stop: watch::Receiver<bool>,
+) -> Option<T> {
+    tokio::pin!(work);
+    tokio::select! {
+        r = &mut work => return Some(r),
+        _ = stopped(&mut stop) => {}
+    }
+    tokio::time::timeout(STOP_UPLOAD, work).await.ok()
 }
 
 /// Drives `work` to its end, acting on the answer of a poll that comes

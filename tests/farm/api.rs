@@ -1342,6 +1342,61 @@ async fn client_wait_rides_out_a_proxys_bad_gateway() {
     s.stop().await;
 }
 
+/// `Client::image` rides out a proxy's 502/503 and a server away, as
+/// `Client::wait` does: it had one try, so `submit --wait -o` lost the
+/// image of a job that had rendered for hours to one bad answer. An
+/// answer about the request (an unknown job) is final at once.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn client_image_rides_out_a_proxys_bad_gateway() {
+    use std::sync::atomic::Ordering;
+    let s = Server::start(|_| {}).await;
+    let c = http();
+    let o = small();
+    let j = submit_ok(&c, &s.url, &o, 0).await;
+    render_through(&c, &s.url, &j.id, s.url.clone(), "image").await;
+    let failed = Counter::default();
+    let count = failed.clone();
+    let proxied = proxy(s.url.clone(), move |path| {
+        if !path.contains("/image") {
+            return Hold::Pass;
+        }
+        match count.fetch_add(1, Ordering::SeqCst) {
+            1 => Hold::Fail(502),
+            0 | 2 => Hold::Fail(503),
+            _ => Hold::Pass,
+        }
+    })
+    .await;
+    let client = portalfarm::farm::client::Client::new(&proxied, None).expect("client");
+    let img = client
+        .image(&j.id, portalfarm::render::output::ImageFormat::Pfm)
+        .await
+        .expect("image after three refusals");
+    assert_eq!(
+        failed.load(Ordering::SeqCst),
+        4,
+        "three refused, one fetched"
+    );
+    assert_eq!(img, pfm(&local_render(SCENE, &o).1));
+    let unknown = tokio::time::timeout(
+        Duration::from_secs(10),
+        client.image("job_nope", portalfarm::render::output::ImageFormat::Pfm),
+    )
+    .await
+    .expect("answered at once");
+    assert!(
+        matches!(
+            unknown,
+            Err(portalfarm::farm::client::ClientError::Api {
+                status: 400 | 404,
+                ..
+            })
+        ),
+        "{unknown:?}"
+    );
+    s.stop().await;
+}
+
 /// Streams that end at once (here: a longest stream life of zero) leave
 /// `Client::wait` polling; it still sees a cancel, and a completion.
 #[tokio::test]
@@ -1857,6 +1912,105 @@ async fn results_answered_408_429_or_a_stray_404_are_sent_again() {
         w.stop().await.expect("the worker ends cleanly");
         s.stop().await;
     }
+}
+
+/// Results finished when the coordinator became unreachable are held
+/// through an outage longer than the keep-alive's give-up time (four
+/// leases and 30 s) and delivered once it is back: unheard heartbeats used
+/// to count towards giving them up, so they were dropped silently and
+/// their units rendered again.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn results_held_through_a_long_outage_are_delivered() {
+    use std::sync::atomic::Ordering;
+    let lease = Duration::from_millis(200);
+    let s = Server::start(|c| {
+        c.sched.lease = lease;
+        lenient_failures(c);
+    })
+    .await;
+    let c = http();
+    let j = submit_ok(&c, &s.url, &small(), 0).await;
+    // The first result upload cuts the worker off: everything it sends
+    // then gets a proxy's 503, heartbeats and polls too.
+    let down = std::sync::Arc::new(AtomicBool::new(false));
+    let (cut, tripped) = (down.clone(), AtomicBool::new(false));
+    let tripped = std::sync::Arc::new(tripped);
+    let proxy = proxy(s.url.clone(), move |path| {
+        if path.starts_with("/v1/worker/results") && !tripped.swap(true, Ordering::SeqCst) {
+            cut.store(true, Ordering::SeqCst);
+        }
+        if cut.load(Ordering::SeqCst) {
+            Hold::Fail(503)
+        } else {
+            Hold::Pass
+        }
+    })
+    .await;
+    let w = InProcessWorker::start(&proxy, 2, "cut-off");
+    for _ in 0..1000 {
+        if down.load(Ordering::SeqCst) {
+            break;
+        }
+        tokio::time::sleep(Duration::from_millis(10)).await;
+    }
+    assert!(down.load(Ordering::SeqCst), "no result upload seen");
+    tokio::time::sleep(lease * 4 + Duration::from_secs(32)).await;
+    down.store(false, Ordering::SeqCst);
+    wait_completed(&c, &s.url, &j.id).await;
+    let leased = metric(&c, &s.url, "portalfarm_units_total{event=\"leased\"}").await;
+    assert_eq!(
+        leased,
+        Some(j.progress.units_total),
+        "a unit was rendered again"
+    );
+    w.stop().await.expect("the worker ends cleanly");
+    s.stop().await;
+}
+
+/// A worker told to stop while an upload is held up (a slow link, a
+/// coordinator that has stalled) gives it a few seconds, then gives back
+/// the leases of the results it holds and ends: it waited out the upload's
+/// own timeout (a minute and more) and then tried once more, past any
+/// orchestrator's patience.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_stop_cuts_a_held_up_upload_short() {
+    use std::sync::atomic::Ordering;
+    let s = Server::start(|c| {
+        c.sched.lease = Duration::from_millis(1500);
+        lenient_failures(c);
+    })
+    .await;
+    let c = http();
+    let j = submit_ok(&c, &s.url, &small(), 0).await;
+    let uploads = Counter::default();
+    let seen = uploads.clone();
+    let proxy = proxy(s.url.clone(), move |path| {
+        if path.starts_with("/v1/worker/results") || path.ends_with("/result") {
+            seen.fetch_add(1, Ordering::SeqCst);
+            Hold::Delay(Duration::from_secs(300))
+        } else {
+            Hold::Pass
+        }
+    })
+    .await;
+    let w = InProcessWorker::start(&proxy, 2, "held-up");
+    for _ in 0..1000 {
+        if uploads.load(Ordering::SeqCst) > 0 {
+            break;
+        }
+        tokio::time::sleep(Duration::from_millis(10)).await;
+    }
+    assert!(uploads.load(Ordering::SeqCst) > 0, "no result upload seen");
+    tokio::time::timeout(Duration::from_secs(30), w.stop())
+        .await
+        .expect("stopped within 30 s")
+        .expect("the worker ends cleanly");
+    // Given back, not left to lapse: another worker finishes the job with
+    // no lease run out.
+    render_through(&c, &s.url, &j.id, s.url.clone(), "after").await;
+    let expired = metric(&c, &s.url, "portalfarm_units_total{event=\"expired\"}").await;
+    assert_eq!(expired, Some(0), "a held result's lease was left to lapse");
+    s.stop().await;
 }
 
 /// A worker stopped while its results cannot be delivered (the
