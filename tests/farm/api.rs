@@ -1695,6 +1695,17 @@ async fn proxy_refusing_results(
     (url, refused)
 }
 
+/// Waits until `ready` holds (10 s at most), else fails with `what`.
+async fn wait_until(ready: impl Fn() -> bool, what: &str) {
+    for _ in 0..1000 {
+        if ready() {
+            return;
+        }
+        tokio::time::sleep(Duration::from_millis(10)).await;
+    }
+    assert!(ready(), "{what}");
+}
+
 /// What [`proxy`] does with a request.
 enum Hold {
     Pass,
@@ -1841,13 +1852,11 @@ async fn units_a_poll_brings_start_while_results_wait() {
     failing.store(true, Ordering::SeqCst);
     let w = InProcessWorker::start(&proxy, 3, "waiting-results");
     // The quick unit's result is refused: the worker retries it.
-    for _ in 0..1000 {
-        if failed.load(Ordering::SeqCst) > 0 {
-            break;
-        }
-        tokio::time::sleep(Duration::from_millis(10)).await;
-    }
-    assert!(failed.load(Ordering::SeqCst) > 0, "no result upload seen");
+    wait_until(
+        || failed.load(Ordering::SeqCst) > 0,
+        "no result upload seen",
+    )
+    .await;
     let r = submit_ok(&c, &s.url, &long, 0).await;
     wait_running(&c, &s.url, &r.id).await;
     // Three leases long, no lease runs out: not the new unit's, and not
@@ -1887,16 +1896,8 @@ async fn results_answered_408_429_or_a_stray_404_are_sent_again() {
         let on = std::sync::Arc::new(AtomicBool::new(true));
         let (proxy, refused) = proxy_refusing_results(s.url.clone(), status, on.clone()).await;
         let w = InProcessWorker::start(&proxy, 2, "slow-link");
-        for _ in 0..1000 {
-            if refused.load(Ordering::SeqCst) >= 2 {
-                break;
-            }
-            tokio::time::sleep(Duration::from_millis(10)).await;
-        }
-        assert!(
-            refused.load(Ordering::SeqCst) >= 2,
-            "{status}: no upload refused"
-        );
+        let what = format!("{status}: no upload refused");
+        wait_until(|| refused.load(Ordering::SeqCst) >= 2, &what).await;
         // Two leases of refusals, then the link heals.
         tokio::time::sleep(Duration::from_millis(1200)).await;
         on.store(false, Ordering::SeqCst);
@@ -1947,13 +1948,7 @@ async fn results_held_through_a_long_outage_are_delivered() {
     })
     .await;
     let w = InProcessWorker::start(&proxy, 2, "cut-off");
-    for _ in 0..1000 {
-        if down.load(Ordering::SeqCst) {
-            break;
-        }
-        tokio::time::sleep(Duration::from_millis(10)).await;
-    }
-    assert!(down.load(Ordering::SeqCst), "no result upload seen");
+    wait_until(|| down.load(Ordering::SeqCst), "no result upload seen").await;
     tokio::time::sleep(lease * 4 + Duration::from_secs(32)).await;
     down.store(false, Ordering::SeqCst);
     wait_completed(&c, &s.url, &j.id).await;
@@ -1994,13 +1989,11 @@ async fn a_stop_cuts_a_held_up_upload_short() {
     })
     .await;
     let w = InProcessWorker::start(&proxy, 2, "held-up");
-    for _ in 0..1000 {
-        if uploads.load(Ordering::SeqCst) > 0 {
-            break;
-        }
-        tokio::time::sleep(Duration::from_millis(10)).await;
-    }
-    assert!(uploads.load(Ordering::SeqCst) > 0, "no result upload seen");
+    wait_until(
+        || uploads.load(Ordering::SeqCst) > 0,
+        "no result upload seen",
+    )
+    .await;
     tokio::time::timeout(Duration::from_secs(30), w.stop())
         .await
         .expect("stopped within 30 s")
@@ -2031,13 +2024,11 @@ async fn a_stopped_worker_gives_back_the_leases_of_results_it_holds() {
     let (proxy, failing, failed) = proxy_failing_results(s.url.clone()).await;
     failing.store(true, Ordering::SeqCst);
     let w = InProcessWorker::start(&proxy, 2, "stopping");
-    for _ in 0..1000 {
-        if failed.load(Ordering::SeqCst) > 0 {
-            break;
-        }
-        tokio::time::sleep(Duration::from_millis(10)).await;
-    }
-    assert!(failed.load(Ordering::SeqCst) > 0, "no result upload seen");
+    wait_until(
+        || failed.load(Ordering::SeqCst) > 0,
+        "no result upload seen",
+    )
+    .await;
     w.stop().await.expect("the worker ends cleanly");
     // Another worker finishes the job; no lease ran out on the way (one
     // that lapsed would have kept its unit for 1.5 s first).
