@@ -477,21 +477,23 @@ pub fn run_submit(args: SubmitArgs) -> CliResult {
 /// Writes the image, the path in the error (a bare "No such file or
 /// directory" after a long wait does not say which file). Into a file
 /// beside it first, then renamed over it: interrupted, the write left a
-/// cut image at the path, or cut the one that was there.
+/// cut image at the path, or cut the one that was there. Where that cannot
+/// be done (a folder this user may not write to, a file bind-mounted into
+/// a container), the path is written directly, as before.
 fn write_image(path: &Path, bytes: &[u8]) -> Result<(), String> {
-    let named = |e: std::io::Error| format!("{}: {e}", path.display());
-    let name = path
-        .file_name()
-        .ok_or_else(|| named(std::io::ErrorKind::InvalidInput.into()))?;
-    let mut part = std::ffi::OsString::from(".");
-    part.push(name);
-    part.push(format!(".{}.part", std::process::id()));
-    let part = path.with_file_name(part);
-    let written = std::fs::write(&part, bytes).and_then(|()| std::fs::rename(&part, path));
-    if written.is_err() {
-        let _ = std::fs::remove_file(&part);
+    if let Some(name) = path.file_name() {
+        let mut part = std::ffi::OsString::from(".");
+        part.push(name);
+        part.push(format!(".{}.part", std::process::id()));
+        let part = path.with_file_name(part);
+        match std::fs::write(&part, bytes).and_then(|()| std::fs::rename(&part, path)) {
+            Ok(()) => return Ok(()),
+            Err(_) => {
+                let _ = std::fs::remove_file(&part);
+            }
+        }
     }
-    written.map_err(named)
+    std::fs::write(path, bytes).map_err(|e| format!("{}: {e}", path.display()))
 }
 
 fn progress_bar(job: &Job) -> ProgressBar {
@@ -532,7 +534,7 @@ mod tests {
     }
 
     /// The image replaces what was at the path whole, by a rename, and
-    /// leaves nothing beside it; a write that fails leaves the old file.
+    /// leaves nothing beside it; a write that fails leaves nothing either.
     #[test]
     fn images_are_written_beside_and_renamed() {
         let dir = tempfile::tempdir().expect("tempdir");

@@ -224,7 +224,19 @@ impl Client {
         let mut outage = Outage::default();
         loop {
             let t = std::time::Instant::now();
-            let streamed = match self.follow(id, &mut on_update).await {
+            // A stream opens with the job's state: the server was there,
+            // and a failure after it is a new outage (counted from its
+            // first poll, the budget was spent by one long before).
+            let mut heard = false;
+            let mut seen = |j: &Job| {
+                heard = true;
+                on_update(j);
+            };
+            let followed = self.follow(id, &mut seen).await;
+            if heard {
+                outage = Outage::default();
+            }
+            let streamed = match followed {
                 Ok(Some(job)) => return Self::ended(job),
                 // The server's streams have a longest life, and a silent one
                 // is given up: subscribe again at once, unless it ended at
@@ -358,7 +370,12 @@ impl Outage {
     /// [`OUTAGE`] of the first one.
     fn rides_out(&mut self, e: &ClientError) -> bool {
         let transient = match e {
-            ClientError::Http(_) | ClientError::Silent(_) => true,
+            // Not an answer this client cannot read, nor a certificate it
+            // does not trust: trying again changes neither.
+            ClientError::Http(e) => {
+                !(e.is_decode() || e.is_builder() || causes(e).contains("certificate"))
+            }
+            ClientError::Silent(_) => true,
             ClientError::Api { status, .. } => matches!(status, 429 | 502 | 503 | 504),
             _ => false,
         };

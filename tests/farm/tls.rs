@@ -83,6 +83,13 @@ async fn a_farm_over_https_matches_a_local_render() {
     let untrusting = Client::with_ca_cert(&url, None, Some(&stranger)).expect("client");
     let e = untrusting.job(&job.id).await.expect_err("untrusted");
     assert!(e.to_string().contains("--ca-cert"), "says what to do: {e}");
+    // Not an outage to ride out: the image and the wait fail at once.
+    let at_once = Duration::from_secs(10);
+    let image = tokio::time::timeout(at_once, untrusting.image(&job.id, ImageFormat::Pfm));
+    let e = image.await.expect("at once").expect_err("untrusted");
+    assert!(e.to_string().contains("--ca-cert"), "{e}");
+    let wait = tokio::time::timeout(at_once, untrusting.wait(&job.id, |_| {}));
+    wait.await.expect("at once").expect_err("untrusted");
     // Plain HTTP on the TLS port gets no answer.
     let plain = Client::new(&format!("http://localhost:{port}"), None).expect("client");
     let e = plain.job(&job.id).await.expect_err("plain http");
