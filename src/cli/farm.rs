@@ -479,9 +479,13 @@ pub fn run_submit(args: SubmitArgs) -> CliResult {
 /// beside it first, then renamed over it: interrupted, the write left a
 /// cut image at the path, or cut the one that was there. Where that cannot
 /// be done (a folder this user may not write to, a file bind-mounted into
-/// a container), the path is written directly, as before.
+/// a container), the path is written directly, as before, and so is a
+/// symlink's target (a rename would replace the link).
 fn write_image(path: &Path, bytes: &[u8]) -> Result<(), String> {
-    if let Some(name) = path.file_name() {
+    let link = path
+        .symlink_metadata()
+        .is_ok_and(|m| m.file_type().is_symlink());
+    if let Some(name) = path.file_name().filter(|_| !link) {
         let mut part = std::ffi::OsString::from(".");
         part.push(name);
         part.push(format!(".{}.part", std::process::id()));
@@ -554,6 +558,21 @@ mod tests {
         std::fs::write(folder.join("x"), b"x").expect("file in it");
         super::write_image(&folder, b"new").expect_err("a folder is in the way");
         assert_eq!(std::fs::read_dir(dir.path()).expect("dir").count(), 2);
+    }
+
+    /// An image path that is a symlink is written through, not replaced.
+    #[cfg(unix)]
+    #[test]
+    fn an_image_path_that_is_a_link_is_written_through() {
+        let dir = tempfile::tempdir().expect("tempdir");
+        let path = dir.path().join("a.png");
+        std::fs::write(&path, b"old").expect("old image");
+        let link = dir.path().join("c.png");
+        std::os::unix::fs::symlink(&path, &link).expect("symlink");
+        super::write_image(&link, b"through").expect("write");
+        let kind = link.symlink_metadata().expect("link").file_type();
+        assert!(kind.is_symlink(), "the link was replaced");
+        assert_eq!(std::fs::read(&path).expect("read"), b"through");
     }
 
     #[test]
