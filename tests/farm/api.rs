@@ -1695,6 +1695,16 @@ async fn proxy_refusing_results(
     (url, refused)
 }
 
+/// [`lenient_failures`], and leases of `lease_ms`.
+fn lenient_with_lease(
+    lease_ms: u64,
+) -> impl FnOnce(&mut portalfarm::farm::coordinator::CoordinatorConfig) {
+    move |c| {
+        c.sched.lease = Duration::from_millis(lease_ms);
+        lenient_failures(c);
+    }
+}
+
 /// Waits until `ready` holds (10 s at most), else fails with `what`.
 async fn wait_until(ready: impl Fn() -> bool, what: &str) {
     for _ in 0..1000 {
@@ -1837,11 +1847,7 @@ async fn a_busy_worker_leaves_new_work_to_idle_ones() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn units_a_poll_brings_start_while_results_wait() {
     use std::sync::atomic::Ordering;
-    let s = Server::start(|c| {
-        c.sched.lease = Duration::from_millis(1200);
-        lenient_failures(c);
-    })
-    .await;
+    let s = Server::start(lenient_with_lease(1200)).await;
     let c = http();
     let long = one_long_unit();
     let quick = one_unit();
@@ -1886,11 +1892,7 @@ async fn units_a_poll_brings_start_while_results_wait() {
 async fn results_answered_408_429_or_a_stray_404_are_sent_again() {
     use std::sync::atomic::Ordering;
     for status in [408, 429, 404] {
-        let s = Server::start(|c| {
-            c.sched.lease = Duration::from_millis(600);
-            lenient_failures(c);
-        })
-        .await;
+        let s = Server::start(lenient_with_lease(600)).await;
         let c = http();
         let j = submit_ok(&c, &s.url, &small(), 0).await;
         let on = std::sync::Arc::new(AtomicBool::new(true));
@@ -1970,11 +1972,7 @@ async fn results_held_through_a_long_outage_are_delivered() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_stop_cuts_a_held_up_upload_short() {
     use std::sync::atomic::Ordering;
-    let s = Server::start(|c| {
-        c.sched.lease = Duration::from_millis(1500);
-        lenient_failures(c);
-    })
-    .await;
+    let s = Server::start(lenient_with_lease(1500)).await;
     let c = http();
     let j = submit_ok(&c, &s.url, &small(), 0).await;
     let uploads = Counter::default();
@@ -2014,11 +2012,7 @@ async fn a_stop_cuts_a_held_up_upload_short() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_stopped_worker_gives_back_the_leases_of_results_it_holds() {
     use std::sync::atomic::Ordering;
-    let s = Server::start(|c| {
-        c.sched.lease = Duration::from_millis(1500);
-        lenient_failures(c);
-    })
-    .await;
+    let s = Server::start(lenient_with_lease(1500)).await;
     let c = http();
     let j = submit_ok(&c, &s.url, &small(), 0).await;
     let (proxy, failing, failed) = proxy_failing_results(s.url.clone()).await;
@@ -2115,11 +2109,7 @@ async fn a_batch_refused_as_too_large_is_sent_in_smaller_ones() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_result_that_never_arrives_in_time_is_given_up() {
     use std::sync::atomic::Ordering;
-    let s = Server::start(|c| {
-        c.sched.lease = Duration::from_millis(600);
-        lenient_failures(c);
-    })
-    .await;
+    let s = Server::start(lenient_with_lease(600)).await;
     let c = http();
     let one = one_unit();
     submit_ok(&c, &s.url, &one, 0).await;
@@ -2142,11 +2132,7 @@ async fn a_result_that_never_arrives_in_time_is_given_up() {
 /// round, no failure counted, and the job stuck.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_scene_that_can_never_be_fetched_fails_its_units() {
-    let s = Server::start(|c| {
-        c.sched.lease = Duration::from_millis(1500);
-        lenient_failures(c);
-    })
-    .await;
+    let s = Server::start(lenient_with_lease(1500)).await;
     let c = http();
     submit_ok(&c, &s.url, &small(), 0).await;
     let (proxy, refused) = proxy_failing_scene_fetches(s.url.clone(), usize::MAX).await;
