@@ -567,6 +567,35 @@ fn mesh_with_degenerate_triangles() {
     );
 }
 
+/// Renders each case at 32x32, 1 spp and depth 1 with every integrator and
+/// method, and asserts that every pixel is lit: a scene whose one light
+/// nothing can hide gets light from each pixel's one direct-light sample.
+/// Returns the renders and the pixels checked.
+fn every_pixel_lit(cases: &[(&str, &SceneDesc)]) -> (usize, usize) {
+    let (mut renders, mut pixels) = (0, 0);
+    for &(what, desc) in cases {
+        let scene = build(desc);
+        for (i, pl) in methods() {
+            let mut s = settings((32, 32), 1, i, pl);
+            s.max_depth = 1;
+            let px = render(&scene, &s, what);
+            renders += 1;
+            let dark: Vec<usize> = (0..px.len())
+                .filter(|&k| px[k].max_element() <= 0.0)
+                .collect();
+            assert!(
+                dark.is_empty(),
+                "{what} {i:?}/{pl:?}: {} of {} pixels unlit, first {:?}",
+                dark.len(),
+                px.len(),
+                &dark[..dark.len().min(5)]
+            );
+            pixels += px.len();
+        }
+    }
+    (renders, pixels)
+}
+
 /// Surfaces seen from far away: every pixel of `far-view.obj` (a floor at
 /// y = 0.04, 3000 from the camera, under one area light that nothing can
 /// hide) gets light from its single sample of direct light, for every
@@ -593,33 +622,11 @@ fn surfaces_seen_from_far_away_do_not_shadow_themselves() {
     if let Some(ShapeDesc::Plane { point, .. }) = high.shapes.first_mut() {
         point[1] = 0.7;
     }
-    let mut renders = 0;
-    let mut pixels = 0;
-    let cases = [
+    let (renders, pixels) = every_pixel_lit(&[
         ("3000 away", &near),
         ("3000 away, floor at 0.7", &high),
         ("50 000 away, moved 1e5", &far),
-    ];
-    for (what, desc) in cases {
-        let scene = build(desc);
-        for (i, pl) in methods() {
-            let mut s = settings((32, 32), 1, i, pl);
-            s.max_depth = 1;
-            let px = render(&scene, &s, what);
-            renders += 1;
-            let dark: Vec<usize> = (0..px.len())
-                .filter(|&k| px[k].max_element() <= 0.0)
-                .collect();
-            assert!(
-                dark.is_empty(),
-                "{what} {i:?}/{pl:?}: {} of {} pixels unlit, first {:?}",
-                dark.len(),
-                px.len(),
-                &dark[..dark.len().min(5)]
-            );
-            pixels += px.len();
-        }
-    }
+    ]);
     report(
         "far-view",
         renders,
@@ -632,7 +639,7 @@ fn surfaces_seen_from_far_away_do_not_shadow_themselves() {
 /// every pixel of `planet.obj` gets light from its one sample of direct
 /// light, for every method. A point on such a sphere is known only to
 /// about ulp(1e4), and spawned rays found the sphere again at t near
-/// 1e-12: a quarter of the ground shadowed itself.
+/// 1e-12: 295 of 1024 pixels shadowed themselves.
 #[test]
 fn a_planet_sized_ground_does_not_shadow_itself() {
     let planet = load("planet.obj");
@@ -644,25 +651,7 @@ fn a_planet_sized_ground_does_not_shadow_itself() {
             (center[1], *radius) = (-1e5, 1e5);
         }
     }
-    let mut renders = 0;
-    let mut pixels = 0;
-    for (what, desc) in [("radius 1e4", &planet), ("radius 1e5", &larger)] {
-        let scene = build(desc);
-        for (i, pl) in methods() {
-            let mut s = settings((32, 32), 1, i, pl);
-            s.max_depth = 1;
-            let px = render(&scene, &s, what);
-            renders += 1;
-            let dark = px.iter().filter(|p| p.max_element() <= 0.0).count();
-            assert_eq!(
-                dark,
-                0,
-                "{what} {i:?}/{pl:?}: {dark} of {} pixels unlit",
-                px.len()
-            );
-            pixels += px.len();
-        }
-    }
+    let (renders, pixels) = every_pixel_lit(&[("radius 1e4", &planet), ("radius 1e5", &larger)]);
     report(
         "planet",
         renders,
