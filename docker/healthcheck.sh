@@ -7,7 +7,8 @@
 #                                   worker readiness): serve and coordinator:
 #                                   GET /healthz on the address they listen on;
 #                                   worker: GET /healthz of its coordinator;
-#                                   other commands (render, submit...): healthy
+#                                   one-off commands (render, submit,
+#                                   converge...): healthy
 #   portalfarm-healthcheck --alive  the portalfarm process exists and is
 #                                   neither stopped nor a zombie (worker
 #                                   liveness: it has no HTTP port of its own)
@@ -121,7 +122,7 @@ case ${1:-} in
         role=
         for a in "${cmdline[@]}"; do
             case $a in
-                serve | coordinator | worker | submit | render | convert)
+                serve | coordinator | worker | submit | render | convert | converge | health)
                     role=$a
                     break
                     ;;

@@ -9,13 +9,15 @@
 //! - [`geometry`]: rays, analytic shapes, triangles and the BVH, and the
 //!   portal frame, intersection and teleport transform.
 //! - [`scene`]: the scene description ([`scene::model`]), the `.obj`-extended
-//!   parser, JSON, validation, and [`scene::Scene`], the built, traceable
-//!   scene.
+//!   parser and writer, JSON, validation, and [`scene::Scene`], the built,
+//!   traceable scene.
 //! - [`render`]: camera, per-sample random numbers, materials, lights, the
 //!   integrators (one sample of transport each) and portal lighting, the film
-//!   that merges tile buffers, image output, and the tile loop that ties them.
-//! - [`farm`]: the render farm: protocol types, coordinator (HTTP API,
-//!   scheduler, SQLite store), workers and the client.
+//!   that merges tile buffers, image output, the tile loop that ties them,
+//!   and the render settings with their limits.
+//! - [`farm`]: the render farm: protocol types, the coordinator (HTTP API,
+//!   scheduler, dashboard), the SQLite store, workers, the client, TLS and
+//!   metrics.
 //! - [`cli`]: the `portalfarm` command line; `main.rs` only calls it.
 
 pub mod cli;

@@ -953,6 +953,85 @@ fn image_default_command_serves() {
     assert!(data.exists(), "the database went to PORTALFARM_DATA");
 }
 
+/// A container running a one-off command of the image (a render, a
+/// convergence study) has nothing to probe: the image's HEALTHCHECK calls
+/// it healthy rather than failing a container that works, and calls a
+/// process that is not portalfarm's unhealthy.
+#[test]
+fn one_off_commands_are_healthy_to_the_image_probe() {
+    let (_, img) = dockerfile();
+    let dir = tempfile::tempdir().expect("tempdir");
+    let scene = repo()
+        .join("scenes/light.obj")
+        .to_string_lossy()
+        .into_owned();
+    let out = dir.path().join("out").to_string_lossy().into_owned();
+    // Each runs for far longer than the probe takes; killed on drop.
+    let one_offs: [&[&str]; 2] = [
+        &[
+            "render",
+            &scene,
+            "-o",
+            "x.exr",
+            "--width",
+            "64",
+            "--height",
+            "64",
+            "--spp",
+            "65536",
+            "--threads",
+            "1",
+            "-q",
+        ],
+        &[
+            "converge",
+            &scene,
+            "--methods",
+            "none",
+            "--width",
+            "8",
+            "--height",
+            "8",
+            "--budget",
+            "600",
+            "--ref-spp",
+            "65536",
+            "--out",
+            &out,
+        ],
+    ];
+    for args in one_offs {
+        let role = Role {
+            what: format!("one-off {}", args[0]),
+            argv: std::iter::once("portalfarm")
+                .chain(args.iter().copied())
+                .map(String::from)
+                .collect(),
+            env: Env::new(),
+        };
+        let mut p = role.spawn(dir.path());
+        std::thread::sleep(Duration::from_millis(100));
+        p.assert_running();
+        role.assert_probe(&img.healthcheck, &p, true);
+    }
+    let role = Role {
+        what: "not portalfarm".into(),
+        argv: vec!["portalfarm".into()],
+        env: Env::new(),
+    };
+    let sleeper = std::process::Command::new("sleep")
+        .arg("30")
+        .spawn()
+        .expect("spawn sleep");
+    let other = Proc {
+        child: sleeper,
+        what: "sleep".into(),
+        log: dir.path().join("none.log"),
+    };
+    let (ok, err) = role.probe(&img.healthcheck, &other);
+    assert!(!ok && err.contains("not a portalfarm"), "{err}");
+}
+
 // --------------------------------------------------------- Kubernetes --
 
 fn kind_of(v: &Value) -> String {
