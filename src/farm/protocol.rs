@@ -288,7 +288,10 @@ pub struct RegisterWorker {
 
 /// Why `label`, a job's or a worker's name, is refused, if it is: longer
 /// than `max_bytes`, or with a control character (a newline or a NUL in a
-/// name forged log lines and broke the one-line views that show it).
+/// name forged log lines and broke the one-line views that show it), a
+/// line or paragraph separator, or a bidirectional override or isolate
+/// (which show text in another order than it is: `\u{202e}gnp.exe` reads
+/// as `exe.png`, and the dashboard names downloads after the job).
 pub fn label_problem(label: &str, max_bytes: usize) -> Option<String> {
     if label.len() > max_bytes {
         return Some(format!(
@@ -296,9 +299,19 @@ pub fn label_problem(label: &str, max_bytes: usize) -> Option<String> {
             label.len()
         ));
     }
-    let (at, c) = label.char_indices().find(|(_, c)| c.is_control())?;
+    let (at, c) = label.char_indices().find(|&(_, c)| {
+        c.is_control()
+            || matches!(c, '\u{2028}' | '\u{2029}' | '\u{202a}'..='\u{202e}' | '\u{2066}'..='\u{2069}')
+    })?;
+    let kind = if c.is_control() {
+        "a control character"
+    } else if matches!(c, '\u{2028}' | '\u{2029}') {
+        "a line separator"
+    } else {
+        "a bidirectional control"
+    };
     Some(format!(
-        "name has a control character ({}) at byte {at}: a name is one line of text",
+        "name has {kind} ({}) at byte {at}: a name is one line of text, shown as written",
         c.escape_default()
     ))
 }

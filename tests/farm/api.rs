@@ -324,6 +324,30 @@ async fn bad_requests_get_json_errors() {
             .expect("send");
         err(r, 415, "unsupported_media_type").await;
     }
+    // A content coding would be read as if plain: refused, not parsed.
+    let r = c
+        .post(format!("{url}/v1/jobs"))
+        .header("content-type", "application/json")
+        .header("content-encoding", "gzip")
+        .body(json!({"scene": SCENE}).to_string())
+        .send()
+        .await
+        .expect("send");
+    err(r, 415, "unsupported_media_type").await;
+    // Settings by position from an array, as serde would take them: refused.
+    for settings in [json!([8, 8, 2]), json!([])] {
+        let r = submit(&c, url, json!({"scene": SCENE, "settings": settings})).await;
+        err(r, 422, "invalid_settings").await;
+    }
+    // What a client sent is quoted, at most 64 characters of it.
+    let long = "a".repeat(5000);
+    let r = c
+        .get(format!("{url}/v1/jobs/{long}"))
+        .send()
+        .await
+        .expect("send");
+    let b = err(r, 404, "not_found").await;
+    assert!(b.detail.len() < 200, "{}", b.detail.len());
     for json_type in [
         "application/json; charset=utf-8",
         "Application/JSON",
@@ -1068,6 +1092,19 @@ async fn coordinator_refuses_unsafe_token_setups() {
     )
     .await;
     assert!(r.is_err());
+    // One token without the other, even on loopback: refused (the other
+    // API would be open to every local user).
+    for (client, worker) in [(Some("c"), None), (None, Some("w"))] {
+        let listener = tokio::net::TcpListener::bind("127.0.0.1:0")
+            .await
+            .expect("bind");
+        let mut cfg = portalfarm::farm::coordinator::CoordinatorConfig::new(dir.path());
+        cfg.client_token = client.map(String::from);
+        cfg.worker_token = worker.map(String::from);
+        let r = portalfarm::farm::coordinator::run(listener, async {}, cfg).await;
+        let e = r.err().map(|e| e.to_string()).unwrap_or_default();
+        assert!(e.contains("give both"), "{client:?} {worker:?}: {e}");
+    }
     // Same token for both roles: refused.
     let listener = tokio::net::TcpListener::bind("127.0.0.1:0")
         .await
@@ -1480,7 +1517,14 @@ async fn batch_leases_results_fencing_and_image() {
         (ls[0].lease_id.as_str(), good0.as_slice()),
     ]);
     let q = format!("worker_id={}&lease=2", w.worker_id);
-    let r = post_results(&c, url, &q, body).await;
+    // (Media types are case-insensitive.)
+    let r = c
+        .post(format!("{url}/v1/worker/results?{q}"))
+        .header("content-type", "Application/Octet-Stream")
+        .body(body)
+        .send()
+        .await
+        .expect("send");
     assert_eq!(r.status(), 200);
     let rep: ResultBatchReply = r.json().await.expect("reply");
     let st: Vec<_> = rep.results.iter().map(|r| r.status).collect();
@@ -1604,14 +1648,16 @@ async fn batch_limits_and_malformed_batches() {
     ] {
         err(post_results(&c, url, "", body).await, 400, "bad_request").await;
     }
-    let r = c
-        .post(format!("{url}/v1/worker/results"))
-        .header("content-type", "application/json")
-        .body(one.clone())
-        .send()
-        .await
-        .expect("send");
-    err(r, 415, "unsupported_media_type").await;
+    for wrong in ["application/json", "application/octet-streamx"] {
+        let r = c
+            .post(format!("{url}/v1/worker/results"))
+            .header("content-type", wrong)
+            .body(one.clone())
+            .send()
+            .await
+            .expect("send");
+        err(r, 415, "unsupported_media_type").await;
+    }
     // None of that leased or touched anything.
     let l = lease_many(&c, url, wid, 256).await;
     assert_eq!(
@@ -2438,9 +2484,10 @@ async fn query_parameters_a_route_does_not_read_are_refused() {
     s.stop().await;
 }
 
-/// Names of jobs and workers are one line of text of bounded length: a
-/// newline or a NUL in one forged the coordinator's log lines, and a long
-/// worker name was cut without a word.
+/// Names of jobs and workers are one line of text of bounded length,
+/// shown as written: a newline or a NUL in one forged the coordinator's
+/// log lines, a long worker name was cut without a word, and a
+/// right-to-left override made `\u{202e}gnp.exe` read as `exe.png`.
 #[tokio::test]
 async fn names_with_control_characters_or_too_long_are_refused() {
     let s = Server::start(|_| {}).await;
@@ -2455,7 +2502,14 @@ async fn names_with_control_characters_or_too_long_are_refused() {
             .expect("send");
         err(r, 400, "bad_request").await;
     }
-    for name in ["a\nb", "a\u{1b}[31mred", &"j".repeat(1001)] {
+    for name in [
+        "a\nb",
+        "a\u{1b}[31mred",
+        &"j".repeat(1001),
+        "\u{202e}gnp.exe",
+        "a\u{2028}b",
+        "x\u{2067}y",
+    ] {
         let r = submit(&c, &s.url, json!({"scene": SCENE, "name": name})).await;
         err(r, 400, "bad_request").await;
     }

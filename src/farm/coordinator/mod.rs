@@ -595,12 +595,23 @@ fn tokens_ok(cfg: &CoordinatorConfig, addr: SocketAddr) -> Result<(), ServeError
             "the client token and the worker token must differ".into(),
         ));
     }
-    if !addr.ip().is_loopback() && (cfg.client_token.is_none() || cfg.worker_token.is_none()) {
-        return Err(ServeError::Config(format!(
+    // One token alone would leave the other API open to every local user
+    // (a loopback coordinator is shared by all of a machine's users): the
+    // worker API serves every submitted scene and takes results.
+    match (&cfg.client_token, &cfg.worker_token) {
+        (Some(_), None) => Err(ServeError::Config(
+            "--token without --worker-token would leave the worker API (scenes, results) open: give both"
+                .into(),
+        )),
+        (None, Some(_)) => Err(ServeError::Config(
+            "--worker-token without --token would leave the client API (jobs, images) open: give both"
+                .into(),
+        )),
+        (None, None) if !addr.ip().is_loopback() => Err(ServeError::Config(format!(
             "refusing to listen on non-loopback address {addr} without both --token and --worker-token"
-        )));
+        ))),
+        _ => Ok(()),
     }
-    Ok(())
 }
 
 /// Serves the coordinator on `listener` until `shutdown` resolves, then

@@ -15,7 +15,7 @@ use tokio::sync::broadcast;
 
 use super::ApiResult;
 use super::request::{
-    PathId, job_body_limit, parse_json, query_pairs, read_body, require_json, unknown_query,
+    PathId, job_body_limit, parse_json, query_pairs, read_body, require_json, shown, unknown_query,
 };
 use crate::farm::coordinator::error::ApiError;
 use crate::farm::coordinator::scheduler::{JobEntry, NewJob, new_id, now_ms};
@@ -33,7 +33,7 @@ pub(super) fn lookup_job<T>(s: &Shared, id: &str, f: impl FnOnce(&JobEntry) -> T
         .jobs
         .get(id)
         .map(f)
-        .ok_or_else(|| ApiError::NotFound(format!("no job {id}")))
+        .ok_or_else(|| ApiError::NotFound(format!("no job {}", shown(id))))
 }
 
 pub(super) fn job_response(status: StatusCode, job: Job) -> Response {
@@ -113,6 +113,12 @@ pub async fn create_job(
     };
     let overrides: SettingsOverrides = match obj.remove("settings") {
         None | Some(serde_json::Value::Null) => SettingsOverrides::default(),
+        // (Not by position from an array, as serde would take them.)
+        Some(v) if !v.is_object() => {
+            return Err(ApiError::InvalidSettings(
+                "settings must be a JSON object".into(),
+            ));
+        }
         Some(v) => serde_json::from_value(v)
             .map_err(|e| ApiError::InvalidSettings(format!("settings: {e}")))?,
     };
@@ -274,10 +280,9 @@ pub async fn list_jobs(
                     .map_err(|_| ApiError::BadRequest("bad `before` cursor".into()))?;
             }
             "state" => {
-                state = Some(
-                    JobState::from_name(&v)
-                        .ok_or_else(|| ApiError::BadRequest(format!("unknown state {v}")))?,
-                );
+                state = Some(JobState::from_name(&v).ok_or_else(|| {
+                    ApiError::BadRequest(format!("unknown state {:?}", shown(&v)))
+                })?);
             }
             other => return Err(unknown_query(other)),
         }
@@ -327,7 +332,7 @@ pub async fn cancel_job(
     let fin = {
         let mut sc = s.sched();
         if !sc.jobs.contains_key(&id) {
-            return Err(ApiError::NotFound(format!("no job {id}")));
+            return Err(ApiError::NotFound(format!("no job {}", shown(&id))));
         }
         sc.cancel(&id)
     };
@@ -370,7 +375,10 @@ pub async fn get_image(
         let edge = match k.as_str() {
             "format" => {
                 format = ImageFormat::from_name(&v).ok_or_else(|| {
-                    ApiError::BadRequest(format!("unknown format {v}; use png, pfm or exr"))
+                    ApiError::BadRequest(format!(
+                        "unknown format {:?}; use png, pfm or exr",
+                        shown(&v)
+                    ))
                 })?;
                 continue;
             }
@@ -414,7 +422,7 @@ pub async fn get_image(
         let film = s2
             .film_region(&id, rect)
             .await?
-            .ok_or_else(|| ApiError::NotFound(format!("no job {id}")))?;
+            .ok_or_else(|| ApiError::NotFound(format!("no job {}", shown(&id))))?;
         tokio::task::spawn_blocking(move || encode(&film, format))
             .await
             .map_err(|e| ApiError::Unavailable(e.to_string()))?
@@ -508,7 +516,7 @@ pub async fn job_events(
         let job = sc
             .jobs
             .get(&id)
-            .ok_or_else(|| ApiError::NotFound(format!("no job {id}")))?
+            .ok_or_else(|| ApiError::NotFound(format!("no job {}", shown(&id))))?
             .view();
         (rx, job)
     };

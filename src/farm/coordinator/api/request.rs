@@ -142,11 +142,22 @@ pub fn job_body_limit(max_scene_bytes: usize) -> usize {
     max_scene_bytes.saturating_mul(3).saturating_add(64 << 10)
 }
 
-/// A body said to be JSON: `application/json` or a `+json` type, any
-/// parameters; none said is taken as JSON.
-pub(super) fn require_json(headers: &HeaderMap) -> ApiResult<()> {
+/// A body's media type without its parameters, lower-cased (media types
+/// are case-insensitive), and the header as sent; `None` when there is none.
+/// A body in a content coding (`Content-Encoding: gzip`) is refused: it
+/// would be read as if plain.
+fn media_type(headers: &HeaderMap) -> ApiResult<Option<(String, &str)>> {
+    if let Some(v) = headers.get(header::CONTENT_ENCODING) {
+        let coding = v.to_str().unwrap_or("").trim();
+        if !coding.eq_ignore_ascii_case("identity") {
+            return Err(ApiError::UnsupportedMedia(format!(
+                "content coding {:?} is not accepted; send the body as it is",
+                shown(coding)
+            )));
+        }
+    }
     let Some(v) = headers.get(header::CONTENT_TYPE) else {
-        return Ok(());
+        return Ok(None);
     };
     let text = v.to_str().unwrap_or("");
     let essence = text
@@ -155,6 +166,24 @@ pub(super) fn require_json(headers: &HeaderMap) -> ApiResult<()> {
         .unwrap_or("")
         .trim()
         .to_ascii_lowercase();
+    Ok(Some((essence, text)))
+}
+
+fn wrong_media(expected: &str, got: Option<&str>) -> ApiError {
+    ApiError::UnsupportedMedia(format!(
+        "expected {expected}, got {}",
+        got.map_or("nothing".to_string(), |t| shown(t)
+            .escape_debug()
+            .to_string())
+    ))
+}
+
+/// A body said to be JSON: `application/json` or a `+json` type, any
+/// parameters; none said is taken as JSON.
+pub(super) fn require_json(headers: &HeaderMap) -> ApiResult<()> {
+    let Some((essence, text)) = media_type(headers)? else {
+        return Ok(());
+    };
     let json = essence == "application/json"
         || essence
             .strip_prefix("application/")
@@ -162,14 +191,26 @@ pub(super) fn require_json(headers: &HeaderMap) -> ApiResult<()> {
     if json {
         Ok(())
     } else {
-        Err(ApiError::UnsupportedMedia(format!(
-            "expected application/json, got {}",
-            text.escape_debug()
-        )))
+        Err(wrong_media("application/json", Some(text)))
     }
 }
 
+/// A body said to be `media` (parameters allowed), as a result upload
+/// must be.
+pub(super) fn require_media(headers: &HeaderMap, media: &str) -> ApiResult<()> {
+    match media_type(headers)? {
+        Some((essence, _)) if essence == media => Ok(()),
+        got => Err(wrong_media(media, got.map(|(_, text)| text))),
+    }
+}
+
+/// Every body is a JSON object: serde would also take a struct's fields
+/// by position from an array (`[8, 8, 2]`), which no client means.
 pub(super) fn parse_json<T: DeserializeOwned>(bytes: &[u8]) -> ApiResult<T> {
+    let first = bytes.iter().find(|b| !b.is_ascii_whitespace());
+    if first.is_some_and(|&b| b != b'{') {
+        return Err(ApiError::BadRequest("body must be a JSON object".into()));
+    }
     serde_json::from_slice(bytes).map_err(|e| ApiError::BadRequest(format!("invalid JSON: {e}")))
 }
 
@@ -194,11 +235,18 @@ pub(super) fn query_pairs(q: &Option<String>) -> Vec<(String, String)> {
 /// The answer to a query parameter a route does not read: the same 400 on
 /// every route, quoting at most 64 characters of the name.
 pub(super) fn unknown_query(name: &str) -> ApiError {
-    let mut shown: String = name.chars().take(64).collect();
-    if shown.len() < name.len() {
+    let shown = shown(name);
+    ApiError::BadRequest(format!("unknown query parameter {shown:?}"))
+}
+
+/// At most 64 characters of what a client sent, for an error's detail: a
+/// 5000-character id is not echoed back whole.
+pub(super) fn shown(text: &str) -> String {
+    let mut shown: String = text.chars().take(64).collect();
+    if shown.len() < text.len() {
         shown.push('…');
     }
-    ApiError::BadRequest(format!("unknown query parameter {shown:?}"))
+    shown
 }
 
 /// The 400 of a route that reads no query string (OpenAPI only).

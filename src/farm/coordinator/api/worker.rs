@@ -10,7 +10,9 @@ use axum::response::{IntoResponse, Response};
 use tracing::Instrument;
 
 use super::ApiResult;
-use super::request::{PathId, json_body, json_sized, query_pairs, read_body, unknown_query};
+use super::request::{
+    PathId, json_body, json_sized, query_pairs, read_body, require_media, shown, unknown_query,
+};
 use crate::farm::coordinator::error::ApiError;
 use crate::farm::coordinator::scheduler::{MergeOutcome, ResultTarget, Scheduler, now_ms};
 use crate::farm::coordinator::{AppState, RESULT_PIXELS, Shared, fold};
@@ -323,7 +325,7 @@ pub async fn heartbeat(
         sc.heartbeat(&id, sender.as_deref(), Instant::now())
     })
     .map(axum::Json)
-    .ok_or_else(|| ApiError::UnknownLease(format!("no lease {id}")))
+    .ok_or_else(|| ApiError::UnknownLease(format!("no lease {}", shown(&id))))
 }
 
 /// Submit a unit's result: the binary `TileBuffer` encoding (little-endian:
@@ -359,7 +361,9 @@ pub async fn submit_result(
     };
     let reply = |status| Ok(axum::Json(ResultReply { status }));
     let open = match target {
-        ResultTarget::Unknown => return Err(ApiError::UnknownLease(format!("no lease {id}"))),
+        ResultTarget::Unknown => {
+            return Err(ApiError::UnknownLease(format!("no lease {}", shown(&id))));
+        }
         ResultTarget::Duplicate => return reply(ResultStatus::Duplicate),
         ResultTarget::Discarded => return reply(ResultStatus::Discarded),
         ResultTarget::Open {
@@ -378,18 +382,7 @@ pub async fn submit_result(
             worker_id: worker_id.or(sender),
         },
     };
-    match headers
-        .get(header::CONTENT_TYPE)
-        .and_then(|v| v.to_str().ok())
-    {
-        Some(ct) if ct.starts_with(crate::farm::protocol::RESULT_MEDIA_TYPE) => {}
-        other => {
-            return Err(ApiError::UnsupportedMedia(format!(
-                "expected application/octet-stream, got {}",
-                other.unwrap_or("nothing")
-            )));
-        }
-    }
+    require_media(&headers, crate::farm::protocol::RESULT_MEDIA_TYPE)?;
     let span = tracing::info_span!("unit", job = %open.job_id, unit = open.unit, lease = %id);
     accept_result(s, id, body, open).instrument(span).await
 }
@@ -588,18 +581,7 @@ pub async fn submit_results(
         }
         None => None,
     };
-    match headers
-        .get(header::CONTENT_TYPE)
-        .and_then(|v| v.to_str().ok())
-    {
-        Some(ct) if ct.starts_with(RESULT_BATCH_MEDIA_TYPE) => {}
-        other => {
-            return Err(ApiError::UnsupportedMedia(format!(
-                "expected {RESULT_BATCH_MEDIA_TYPE}, got {}",
-                other.unwrap_or("nothing")
-            )));
-        }
-    }
+    require_media(&headers, RESULT_BATCH_MEDIA_TYPE)?;
     let bytes = read_body(body, MAX_BATCH_BYTES).await?;
     let items = decode_result_batch(&bytes).map_err(ApiError::BadRequest)?;
     let (targets, known_sender): (Vec<ResultTarget>, _) = {
@@ -765,7 +747,7 @@ pub async fn report_failure(
     let fin = s
         .sched()
         .fail(&id, &error)
-        .ok_or_else(|| ApiError::UnknownLease(format!("no lease {id}")))?;
+        .ok_or_else(|| ApiError::UnknownLease(format!("no lease {}", shown(&id))))?;
     tracing::warn!(lease = %id, %error, "worker reported a failed unit");
     if let Some(f) = fin {
         s.persist_finished(f)
@@ -786,6 +768,6 @@ pub async fn release(State(s): State<AppState>, PathId(id): PathId) -> ApiResult
     if s.sched().release(&id) {
         Ok(StatusCode::NO_CONTENT)
     } else {
-        Err(ApiError::UnknownLease(format!("no lease {id}")))
+        Err(ApiError::UnknownLease(format!("no lease {}", shown(&id))))
     }
 }
