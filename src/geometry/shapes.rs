@@ -118,10 +118,19 @@ impl Sphere {
     /// down to grazing angles of cos 2^-12. The price is a gap: a ray
     /// from another surface that close to the sphere passes it (1.8e-8 on
     /// that ground sphere, 1.2e-5 on an Earth-sized one).
+    ///
+    /// At most 2^-20 of the radius, though: a small sphere far from the
+    /// origin (radius 1 at 1e13, a skin of 9) was seen through from 4 units
+    /// away. The cap applies only to spheres under 2^-20 of their scale,
+    /// whose points have coordinates as large as the centre's, so the spawn
+    /// offset (2^14 ulps of them) covers their error but for a part below
+    /// 2^-68 of the scale, inside the cap while the radius is above 2^-48
+    /// of the scale (16 ulps: no sphere to speak of).
     #[inline(always)]
     fn skin(&self) -> f64 {
         const SKIN: f64 = 1.0 / 1_099_511_627_776.0; // 2^-40
-        SKIN * (self.center.abs().max_element() + self.radius)
+        const OF_RADIUS: f64 = 1.0 / 1_048_576.0; // 2^-20
+        (SKIN * (self.center.abs().max_element() + self.radius)).min(OF_RADIUS * self.radius)
     }
     pub fn normal_at(&self, p: DVec3) -> DVec3 {
         (p - self.center) / self.radius

@@ -59,16 +59,33 @@ impl SceneError {
         }
     }
 
-    /// A carriage return that does not end its line: the file uses
-    /// classic Mac line endings (read as one line, a comment on its first
-    /// line would hide the rest), or has a stray one.
-    fn lone_carriage_return(file: Option<&Path>, line: u32) -> Self {
-        SceneError {
+    /// A line break other than `\n` and `\r\n` inside a line, if `raw`
+    /// has one: a carriage return alone (classic Mac line endings), or a
+    /// vertical tab, form feed, NEL or Unicode line or paragraph separator.
+    /// Each reads as a space to the words of a line but does not end it, so
+    /// a comment before one would hide what follows (a whole file, with Mac
+    /// line endings).
+    fn stray_line_break(file: Option<&Path>, line: u32, raw: &str) -> Option<Self> {
+        let c = raw.chars().find(|c| {
+            matches!(
+                c,
+                '\r' | '\u{0b}' | '\u{0c}' | '\u{85}' | '\u{2028}' | '\u{2029}'
+            )
+        })?;
+        let message = if c == '\r' {
+            "carriage return not followed by a newline: lines end in \\n or \\r\\n (old Mac line endings? convert the file)".to_string()
+        } else {
+            format!(
+                "a line break other than a newline (U+{:04X}) inside a line: lines end in \\n or \\r\\n only",
+                u32::from(c)
+            )
+        };
+        Some(SceneError {
             file: file.map(Path::to_path_buf),
             line: Some(line),
             keyword: None,
-            message: "carriage return not followed by a newline: lines end in \\n or \\r\\n (old Mac line endings? convert the file)".into(),
-        }
+            message,
+        })
     }
 
     fn at(line: u32, keyword: &str, message: impl Into<String>) -> Self {
@@ -226,8 +243,8 @@ pub fn parse_str_with_limits(
     for (i, raw) in text.lines().enumerate() {
         let line = u32::try_from(i + 1).unwrap_or(u32::MAX);
         // `lines` takes a `\r` off only before `\n`: any left is lone.
-        if raw.contains('\r') {
-            return Err(SceneError::lone_carriage_return(None, line));
+        if let Some(e) = SceneError::stray_line_break(None, line, raw) {
+            return Err(e);
         }
         p.line(raw, line).map_err(SceneError::tidy)?;
     }
@@ -413,9 +430,14 @@ struct Parser<'a> {
     obj_text: String,
     /// `(first triangle, line)` per face line, in order.
     face_lines: Vec<(usize, u32)>,
-    /// `(name, line)` per `usemtl` line.
+    /// `(name, line)` per `usemtl` line that a face uses, and the last one
+    /// (a `usemtl` no face used is overwritten by the next: a file of
+    /// nothing but `usemtl` lines held 2 GB for 255 MiB).
     usemtl: Vec<(String, u32)>,
     current_usemtl: Option<usize>,
+    /// Each name `usemtl` lines give, with its first line: at most as many
+    /// as the scene may have materials.
+    usemtl_names: std::collections::HashMap<String, u32>,
     material_runs: Vec<MaterialRun>,
     /// `(line, keyword)` of the last `o`/`g` line, until a face starts its
     /// mesh (tobj starts one at the first face after such a line).
@@ -588,6 +610,7 @@ impl<'a> Parser<'a> {
             face_lines: Vec::new(),
             usemtl: Vec::new(),
             current_usemtl: None,
+            usemtl_names: std::collections::HashMap::new(),
             material_runs: Vec::new(),
             group: None,
             mesh_lines: Vec::new(),
@@ -674,8 +697,26 @@ impl<'a> Parser<'a> {
                 if name.is_empty() {
                     return Err(a.err("missing material name"));
                 }
-                self.usemtl.push((name.to_owned(), line));
-                self.current_usemtl = Some(self.usemtl.len() - 1);
+                if !self.usemtl_names.contains_key(name) {
+                    // Any more and one of them names no material.
+                    if self.usemtl_names.len() >= self.limits.max_materials {
+                        return Err(a.err(format!(
+                            "more material names in usemtl lines than a scene may have materials ({})",
+                            self.limits.max_materials
+                        )));
+                    }
+                    self.usemtl_names.insert(name.to_owned(), line);
+                }
+                let unused = self
+                    .current_usemtl
+                    .filter(|&cur| self.material_runs.last().is_none_or(|r| r.usemtl != cur));
+                match unused {
+                    Some(cur) => self.usemtl[cur] = (name.to_owned(), line),
+                    None => {
+                        self.usemtl.push((name.to_owned(), line));
+                        self.current_usemtl = Some(self.usemtl.len() - 1);
+                    }
+                }
                 Ok(())
             }
             "mtllib" => {
@@ -688,8 +729,9 @@ impl<'a> Parser<'a> {
                 } else {
                     names.split_whitespace().try_for_each(|file| {
                         self.mtllib(&a, file).map_err(|mut e| {
-                            // On the `mtllib` line itself: say how it was read.
-                            if e.file.is_none() {
+                            // On the `mtllib` line itself: say how it was read
+                            // (with no folder, no file is looked up at all).
+                            if e.file.is_none() && self.base_dir.is_some() {
                                 e.message.push_str(&format!(
                                     " (the line names several files; no file is named `{names}` either)"
                                 ));
@@ -1078,7 +1120,11 @@ impl<'a> Parser<'a> {
             e
         })?;
         let body = strip_bom(&text);
-        let blocks = prescan_mtl(body, &joined, a.line)?;
+        let room = self
+            .limits
+            .max_materials
+            .saturating_sub(self.materials.len());
+        let blocks = prescan_mtl(body, &joined, a.line, room, self.limits.max_materials)?;
         let loaded = catch_unwind(AssertUnwindSafe(|| {
             tobj::load_mtl_buf(&mut std::io::Cursor::new(body.as_bytes()))
         }));
@@ -1144,9 +1190,10 @@ impl<'a> Parser<'a> {
         let known: std::collections::HashSet<&str> =
             desc.materials.iter().map(|m| m.name.as_str()).collect();
         if let Some((name, line)) = self
-            .usemtl
+            .usemtl_names
             .iter()
-            .find(|(n, _)| !known.contains(n.as_str()))
+            .filter(|(n, _)| !known.contains(n.as_str()))
+            .min_by_key(|(_, line)| **line)
         {
             problems.push((
                 Origin::scene(*line, "usemtl"),
@@ -1353,13 +1400,20 @@ struct MtlBlock {
 
 /// Checks the `.mtl` lines tobj would fail (or panic) on, or would ignore
 /// (statements before the first `newmtl`), with their line numbers; returns
-/// each `newmtl` block, in order.
-fn prescan_mtl(text: &str, file: &Path, mtllib_line: u32) -> Result<Vec<MtlBlock>, SceneError> {
+/// each `newmtl` block, in order, and refuses more than `room` of them (the
+/// materials the scene may still have, of `max_materials`).
+fn prescan_mtl(
+    text: &str,
+    file: &Path,
+    mtllib_line: u32,
+    room: usize,
+    max_materials: usize,
+) -> Result<Vec<MtlBlock>, SceneError> {
     let mut blocks: Vec<MtlBlock> = Vec::new();
     for (i, raw) in text.lines().enumerate() {
         let line = u32::try_from(i + 1).unwrap_or(u32::MAX);
-        if raw.contains('\r') {
-            return Err(SceneError::lone_carriage_return(Some(file), line));
+        if let Some(e) = SceneError::stray_line_break(Some(file), line, raw) {
+            return Err(e);
         }
         let mut words = raw.split_whitespace();
         let Some(keyword) = words.next() else {
@@ -1383,6 +1437,13 @@ fn prescan_mtl(text: &str, file: &Path, mtllib_line: u32) -> Result<Vec<MtlBlock
             "newmtl" => {
                 if rest_of_line(raw, keyword).is_empty() {
                     return Err(err("missing material name".into()));
+                }
+                // Counted here, before the reader builds every one of them
+                // (16 MiB of `newmtl` lines took 900 MB there).
+                if blocks.len() >= room {
+                    return Err(err(format!(
+                        "this material brings the scene's materials above the limit of {max_materials}"
+                    )));
                 }
                 blocks.push(MtlBlock {
                     newmtl: line,

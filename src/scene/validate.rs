@@ -764,8 +764,16 @@ pub fn camera_check(c: &CameraDesc) -> Result<(), String> {
     let view = sub(&c.target, &c.eye);
     let scale = length(&c.eye).max(length(&c.target));
     let dist = length(&view);
-    if dist == 0.0 || dist <= 1e-12 * scale {
+    if dist == 0.0 {
         return Err("eye and target are the same point".to_owned());
+    }
+    // Closer than that, rounding (an ulp of `scale`, 2^-52 of it) turns
+    // the view direction by more than about 2^-12 rad.
+    if dist <= 1e-12 * scale {
+        return Err(format!(
+            "eye and target are {dist:e} apart, too close for coordinates of {scale:e}: \
+             they must be more than 1e-12 of that apart"
+        ));
     }
     // The build normalises `target - eye` through its squared length.
     if dist < MIN_MAGNITUDE {
@@ -947,6 +955,21 @@ fn mesh_check(
                     triangle,
                 },
                 format!("vertex index {i} is out of range ({n} positions)"),
+            ));
+        }
+        // Zero area: dropped by the build, as meshes often hold such
+        // triangles. Any other size must be one the tracer can square and
+        // cube (its normal's length, Möller-Trumbore's `e2 . (s x e1)`): a
+        // triangle of edges 1e77 was silently dropped, an emitter with it.
+        let [a, b, c] = t.map(|i| mesh.positions[i as usize]);
+        let size = length(&cross(&sub(&b, &a), &sub(&c, &a)));
+        if size > 0.0 && !(MIN_MAGNITUDE..=MAX_MAGNITUDE).contains(&size) {
+            return Err((
+                Item::MeshTriangle {
+                    mesh: index,
+                    triangle,
+                },
+                format!("the triangle's |e1 x e2| = {size:e} is outside 1e-150..1e150"),
             ));
         }
     }
@@ -1191,12 +1214,12 @@ mod tests {
         s.shapes.pop();
         s.meshes = vec![MeshDesc {
             name: "m".into(),
-            positions: vec![[0.0; 3], [1e140, 0.0, 0.0], [0.0, 1e140, 0.0]],
+            positions: vec![[0.0; 3], [1e75, 0.0, 0.0], [0.0, 1e75, 0.0]],
             triangles: vec![[0, 1, 2], [0, 2, 1]],
             materials: vec!["white".into(), "lamp".into()],
         }];
-        // At most 1e9 of radiance, a triangle the build keeps (its normal
-        // must not overflow) has finite power.
+        // At most 1e9 of radiance, a triangle of the largest size allowed
+        // (|e1 x e2| = 1e150; the tracer cubes its edges) has finite power.
         assert_eq!(validate(&s), Ok(()));
         // Radiance past what the film sums exactly is refused on its own.
         s.materials[1].kind = MaterialKind::Emissive {

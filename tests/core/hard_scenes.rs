@@ -659,6 +659,32 @@ fn a_planet_sized_ground_does_not_shadow_itself() {
     );
 }
 
+/// A small sphere far from the origin is seen (`far-sphere.obj`): the skin
+/// that keeps a large sphere from shadowing itself was 2^-40 of `|centre| +
+/// radius`, 9 units for a sphere of radius 1 at 1e13, so a camera 4 units
+/// away saw through it. Now it is at most 2^-20 of the radius (such a
+/// sphere's points have coordinates as large as its centre's, whose spawn
+/// offset covers them).
+#[test]
+fn a_small_sphere_far_from_the_origin_is_seen() {
+    let far = load("far-sphere.obj");
+    let mut nearer = far.clone();
+    let at = |p: [f64; 3]| [p[0] * 1e-4, p[1], p[2]];
+    nearer.camera.eye = at(nearer.camera.eye);
+    nearer.camera.target = at(nearer.camera.target);
+    for s in &mut nearer.shapes {
+        if let ShapeDesc::Sphere { center, .. } = s {
+            *center = at(*center);
+        }
+    }
+    let (renders, pixels) = every_pixel_lit(&[("at 1e13", &far), ("at 1e9", &nearer)]);
+    report(
+        "far sphere",
+        renders,
+        &format!("{pixels} pixels of a sphere of radius 1 at 1e13 and 1e9, none unlit"),
+    );
+}
+
 /// The count of hard cases, for the record.
 #[test]
 fn count_of_hard_cases() {
@@ -671,8 +697,8 @@ fn count_of_hard_cases() {
         })
         .count();
     eprintln!(
-        "hard_scenes: 11 hard cases (grazing, rim, floor, facing, sizes, moved/rotated, chain, light-behind, degenerate, far-view, planet) in {files} scene files, each with {} integrator x method pairs",
+        "hard_scenes: 12 hard cases (grazing, rim, floor, facing, sizes, moved/rotated, chain, light-behind, degenerate, far-view, planet, far sphere) in {files} scene files, each with {} integrator x method pairs",
         INTEGRATORS.len() * PortalLight::ALL.len()
     );
-    assert_eq!(files, 14);
+    assert_eq!(files, 15);
 }

@@ -369,6 +369,12 @@ fn camera_checks() {
         1,
         "eye and target are the same point",
     );
+    // 5 apart at 1e13 is too close to tell a direction, and says so.
+    assert_err(
+        &replace_line(1, "camera 1e13 1 5  1e13 0 0  0 1 0  60"),
+        1,
+        "too close for coordinates of 1e13",
+    );
     assert_err(
         &replace_line(1, "camera 0 2 8  0 1 0  0 1 0  0"),
         1,
@@ -433,6 +439,27 @@ fn sizes_the_build_cannot_square_are_refused_on_their_line() {
         1,
         "apart",
     );
+    // A mesh triangle of edges 1e77 (or 1e-100) was dropped by the build
+    // without a word (its normal's squared length overflowed), an emitter
+    // with it; a zero-area one is still dropped.
+    for e in ["1e77", "1e-100"] {
+        let tri = format!("v -{e} 0 -{e}\nv {e} 0 -{e}\nv 0 0 {e}\nusemtl white\nf 3 2 1\n");
+        assert_err(&format!("{BASE}{tri}"), 15, "outside 1e-150..1e150");
+    }
+    let surfaces = |text: &str| {
+        portalfarm::scene::Scene::build(&ok(text))
+            .expect("builds")
+            .surfaces
+            .len()
+    };
+    let base = surfaces(BASE);
+    for e in ["1e74", "1e-70"] {
+        let tri = format!("v -{e} 0 -{e}\nv {e} 0 -{e}\nv 0 0 {e}\nusemtl white\nf 3 2 1\n");
+        assert_eq!(surfaces(&format!("{BASE}{tri}")), base + 1, "{e}");
+    }
+    ok(&format!(
+        "{BASE}v 0 0 0\nv 1 0 0\nv 2 0 0\nusemtl white\nf 1 2 3\n"
+    ));
     let mut d = ok(BASE);
     d.shapes.push(ShapeDesc::Sphere {
         center: [1e160, 0.0, 0.0],
@@ -534,6 +561,13 @@ fn external_files_need_a_folder() {
         11,
         "external files are not allowed here",
     );
+    // Several names: no file is looked up, and the error does not say one was.
+    let e = assert_err(
+        &format!("{BASE}mtllib a.mtl b.mtl\n"),
+        11,
+        "external files are not allowed here",
+    );
+    assert!(!e.message.contains("no file is named"), "{e}");
 }
 
 fn write(dir: &Path, name: &str, text: &str) -> PathBuf {
@@ -720,6 +754,64 @@ fn line_endings_are_newlines_or_crlf() {
         Some(tmp.path().join("mac.mtl").as_path())
     );
     assert!(e.message.contains("carriage return"), "{e}");
+    // Other line breaks that do not end a line read as spaces too, and a
+    // comment before one hid the sphere after it.
+    for sep in ['\u{2028}', '\u{2029}', '\u{85}', '\u{0b}', '\u{0c}'] {
+        let hidden = replace_line(4, &format!("# a note{sep}sphere 0 0 0 1 white"));
+        assert_err(&hidden, 4, "line break other than a newline");
+        let mtl = format!("newmtl lamp\nKe 5 5 5 # bright{sep}Kd 1 1 1\n");
+        write(tmp.path(), "sep.mtl", &mtl);
+        let scene = write(tmp.path(), "u.obj", &format!("{BASE}mtllib sep.mtl\n"));
+        let e = load_file(&scene).expect_err("separator in the .mtl");
+        assert_eq!(e.line, Some(2), "{e}");
+    }
+}
+
+/// Lines that cost memory without adding to the scene are bounded by the
+/// limits as they are read: a file of nothing but `usemtl` lines held 2 GB
+/// for 255 MiB, and 16 MiB of `newmtl` lines 900 MB, before any limit
+/// applied. What such lines mean is unchanged.
+#[test]
+fn usemtl_and_newmtl_lines_are_bounded_as_they_are_read() {
+    let limits = Limits {
+        max_materials: 50,
+        ..Limits::default()
+    };
+    let parse = |text: &str| parse_str_with_limits(text, None, &limits);
+    // One name over and over is one name.
+    let same = format!("{BASE}{}", "usemtl white\n".repeat(10_000));
+    parse(&same).unwrap_or_else(|e| panic!("{e}"));
+    // More names than a scene may have materials: one of them is unknown.
+    let many: String = (0..60).map(|i| format!("usemtl m{i}\n")).collect();
+    let e = parse(&format!("{BASE}{many}")).expect_err("60 names");
+    assert_eq!(e.line, Some(10 + 49 + 2), "{e}");
+    assert!(e.message.contains("more material names"), "{e}");
+    // A usemtl no face used still has its name checked, and a face's
+    // material error still names its own usemtl line.
+    let tri = "v 0 0 0\nv 1 0 0\nv 0 1 0\n";
+    let unused = format!("{BASE}{tri}usemtl nope\nusemtl white\nf 1 2 3\n");
+    let e = parse(&unused).expect_err("unknown unused");
+    assert_eq!(e.line, Some(14), "{e}");
+    assert!(e.message.contains("unknown material `nope`"), "{e}");
+    let used = format!("{BASE}{tri}usemtl white\nusemtl chrome\nusemtl nope\nf 1 2 3\n");
+    let e = parse(&used).expect_err("unknown used");
+    assert_eq!(e.line, Some(16), "{e}");
+    // A .mtl with more materials than the scene may still have: refused at
+    // the first one over, in the .mtl.
+    let tmp = tempfile::tempdir().expect("tempdir");
+    let mtl: String = (0..60)
+        .map(|i| format!("newmtl m{i}\nKd 1 1 1\n"))
+        .collect();
+    let lib = write(tmp.path(), "many.mtl", &mtl);
+    let scene = format!("{BASE}mtllib many.mtl\n");
+    let e = parse_str_with_limits(&scene, Some(tmp.path()), &limits).expect_err("too many");
+    // BASE has 2 materials: the 49th newmtl is the 51st material.
+    assert_eq!(
+        (e.line, e.file.as_deref()),
+        (Some(2 * 48 + 1), Some(lib.as_path())),
+        "{e}"
+    );
+    assert!(e.message.contains("above the limit of 50"), "{e}");
 }
 
 #[test]
@@ -837,6 +929,32 @@ fn json_round_trip_and_errors() {
     let d = ok(BASE);
     let json = serde_json::to_string_pretty(&d).expect("serialize");
     assert_eq!(parse_json(&json).expect("round trip"), d);
+    // Every float comes back to the bit: a farm's workers build the scene
+    // from its JSON, a local render from the .obj. serde_json's default
+    // parser was one ulp off for some numbers (these two, for one).
+    let mut exact = d.clone();
+    exact.camera.eye = [-242866.86951704838, 9.850868243521303, 0.1 + 0.2];
+    let json = serde_json::to_string(&exact).expect("serialize");
+    let back = parse_json(&json).expect("round trip");
+    assert_eq!(
+        back.camera.eye.map(f64::to_bits),
+        exact.camera.eye.map(f64::to_bits)
+    );
+    let mut rng = 0x9e37_79b9_7f4a_7c15_u64;
+    for _ in 0..2000 {
+        rng = rng
+            .wrapping_mul(6364136223846793005)
+            .wrapping_add(1442695040888963407);
+        // Finite, of any exponent within the scene's limits.
+        let x = f64::from_bits(rng >> 1) * if rng & 1 == 0 { 1.0 } else { -1.0 };
+        if !(x.is_finite() && x.abs() <= 1e150) {
+            continue;
+        }
+        exact.camera.eye = [x, 2.0, 8.0];
+        let json = serde_json::to_string(&exact).expect("serialize");
+        let back = parse_json(&json).expect("round trip");
+        assert_eq!(back.camera.eye[0].to_bits(), x.to_bits(), "{x:e}");
+    }
 
     let e = parse_json("{\n  \"camera\": {\n    \"eye\": [0, 1]\n  }\n}").expect_err("bad json");
     assert_eq!(e.line, Some(3), "{e}");
