@@ -1466,12 +1466,14 @@ components:
           - integer
           - 'null'
           format: int32
+          maximum: 64
           minimum: 0
         max_portal_depth:
           type:
           - integer
           - 'null'
           format: int32
+          maximum: 32
           minimum: 0
         portal_light:
           oneOf:
@@ -1482,13 +1484,14 @@ components:
           - integer
           - 'null'
           format: int32
-          minimum: 0
+          maximum: 1024
+          minimum: 1
         samples_per_pass:
           type:
           - integer
           - 'null'
           format: int32
-          minimum: 0
+          minimum: 1
         seed:
           type:
           - integer
@@ -1500,13 +1503,15 @@ components:
           - integer
           - 'null'
           format: int32
-          minimum: 0
+          description: At most the server's `--max-spp` (65536 by default).
+          minimum: 1
         tile:
           type:
           - integer
           - 'null'
           format: int32
-          minimum: 0
+          maximum: 4096
+          minimum: 1
         width:
           type:
           - integer

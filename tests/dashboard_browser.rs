@@ -385,6 +385,16 @@ fn drive(browser_ws: &str, dashboard: &str, shot: &Path) {
     }
     std::fs::write(shot, &bytes).expect("write screenshot");
     eprintln!("screenshot: {} ({} bytes)", shot.display(), bytes.len());
+
+    // A malformed link to a job opens none, and the page still starts: the
+    // decode threw inside start-up, which then never became ready.
+    p.eval("location.hash = '#job/%E0%A4%A'; location.reload(); true");
+    p.wait_for(
+        "the page started from a malformed job link",
+        "performance.getEntriesByType('navigation')[0].type === 'reload' && \
+         window.portalfarm && window.portalfarm.ready",
+        short,
+    );
     let _ = b.call("Target.closeTarget", json!({"targetId": id}));
 }
 

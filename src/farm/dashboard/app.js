@@ -501,7 +501,10 @@ function start() {
   renderGutter(0);
   Promise.all([loadScenes(), refreshJobs(), refreshWorkers()]).then(() => {
     const m = location.hash.match(/^#job\/(.+)$/);
-    if (m && app.jobs.has(decodeURIComponent(m[1]))) openJob(decodeURIComponent(m[1]));
+    // A malformed link (`#job/%E0%A4%A`) opens nothing, and the page still starts.
+    let id = null;
+    try { id = m && decodeURIComponent(m[1]); } catch (e) { id = null; }
+    if (id && app.jobs.has(id)) openJob(id);
     app.ready = true;
   });
   setInterval(refreshJobs, 2000);
