@@ -29,7 +29,7 @@ use crate::scene::model::{
     CameraDesc, MaterialDesc, MaterialKind, MeshDesc, PointLightDesc, PortalDesc, Rgb,
     SceneDefaults, SceneDesc, ShapeDesc,
 };
-use crate::scene::validate::{Item, Limits, ValidationError, validate_all, validate_with};
+use crate::scene::validate::{Item, Limits, ValidationError, validate_each, validate_with};
 
 /// A scene that could not be read, with where the problem is.
 ///
@@ -683,7 +683,7 @@ impl<'a> Parser<'a> {
             }
             "portal" => self.portal(a),
             "v" | "vt" | "vn" => self.vertex(a, text),
-            "f" => self.face(a, text),
+            "f" => self.face(a),
             "o" | "g" => {
                 self.group = Some((line, if keyword == "o" { "o" } else { "g" }));
                 self.obj_text.push_str(text.trim());
@@ -922,6 +922,15 @@ impl<'a> Parser<'a> {
                         )));
                     }
                 }
+                // Here, not at the first face that uses it (validation sees
+                // only the meshes' positions, each at its face's line).
+                let w = if values.len() == 4 { values[3] } else { 1.0 };
+                let max = crate::scene::validate::MAX_MAGNITUDE;
+                if let Some(x) = values[..3].iter().map(|x| x / w).find(|x| x.abs() > max) {
+                    return Err(a.err(format!(
+                        "position has a coordinate {x:e}, outside -1e150..1e150"
+                    )));
+                }
                 &mut self.n_v
             }
             "vt" => {
@@ -950,7 +959,12 @@ impl<'a> Parser<'a> {
             )));
         }
         *counter += 1;
-        if a.keyword == "v" && tokens.len() == 6 {
+        // Texture coordinates and normals are counted (a face's indices
+        // into them must be valid) but used by nothing: tobj gets neither.
+        if a.keyword != "v" {
+            return Ok(());
+        }
+        if tokens.len() == 6 {
             // Vertex colours are ignored, and tobj refuses faces once some
             // vertices have a colour and others not: it gets no colours.
             self.obj_text.push_str("v ");
@@ -963,7 +977,7 @@ impl<'a> Parser<'a> {
     }
 
     /// `f v1[/vt1[/vn1]] v2... v3...` (at least three corners).
-    fn face(&mut self, a: Args<'_>, text: &str) -> Result<(), SceneError> {
+    fn face(&mut self, a: Args<'_>) -> Result<(), SceneError> {
         let mut corners = 0usize;
         for (i, t) in a.tokens.clone().enumerate() {
             let parts: Vec<&str> = t.split('/').collect();
@@ -1043,7 +1057,15 @@ impl<'a> Parser<'a> {
         }
         self.face_lines.push((self.n_triangles, a.line));
         self.n_triangles += triangles;
-        self.obj_text.push_str(text.trim());
+        // Only the position index of each corner: with them, tobj made a
+        // vertex per distinct v/vt/vn triple, so a flat-shaded export (a
+        // normal per face) came out with three times its vertices, and
+        // could pass the vertex limit its positions are far under.
+        self.obj_text.push('f');
+        for t in a.tokens.clone() {
+            self.obj_text.push(' ');
+            self.obj_text.push_str(t.split('/').next().unwrap_or(t));
+        }
         self.obj_text.push('\n');
         Ok(())
     }
@@ -1200,9 +1222,19 @@ impl<'a> Parser<'a> {
                 format!("unknown material `{name}`"),
             ));
         }
-        for e in validate_all(&desc, self.limits) {
-            problems.push(self.locate(&desc, &e));
-        }
+        // The earliest of them all: the first hundred in the checker's
+        // order (camera, materials, shapes...) may all come after it.
+        let mut earliest: Option<(Origin, String)> = None;
+        validate_each(&desc, self.limits, &mut |e| {
+            let found = self.locate(&desc, &e);
+            if earliest
+                .as_ref()
+                .is_none_or(|(o, _)| found.0.sort_key() < o.sort_key())
+            {
+                earliest = Some(found);
+            }
+        });
+        problems.extend(earliest);
         match problems.into_iter().min_by_key(|(o, _)| o.sort_key()) {
             Some((origin, message)) => Err(origin.error(message)),
             None => Ok(desc),

@@ -251,10 +251,21 @@ pub const MAX_REPORTED: usize = 100;
 /// [`MAX_REPORTED`]; at most one per mesh), in the order camera, defaults,
 /// background, materials, shapes, meshes, point lights, portals.
 pub fn validate_all(desc: &SceneDesc, limits: &Limits) -> Vec<ValidationError> {
-    let mut v = Checker {
-        errors: Vec::new(),
-        limits,
-    };
+    let mut errors = Vec::new();
+    validate_each(desc, limits, &mut |e| {
+        if errors.len() < MAX_REPORTED {
+            errors.push(e);
+        }
+    });
+    errors
+}
+
+/// Checks `desc` against `limits` and hands every problem found to `found`
+/// (at most one per mesh), in [`validate_all`]'s order, with no cap: for a
+/// caller that keeps the one it ranks first (the parser keeps the earliest
+/// line, which the first hundred in this order need not hold).
+pub fn validate_each(desc: &SceneDesc, limits: &Limits, found: &mut dyn FnMut(ValidationError)) {
+    let mut v = Checker { found, limits };
     v.camera(&desc.camera);
     v.defaults(desc);
     if let Err(m) = radiance_rgb(&desc.background, "background radiance") {
@@ -265,12 +276,10 @@ pub fn validate_all(desc: &SceneDesc, limits: &Limits) -> Vec<ValidationError> {
     v.meshes(desc, &materials);
     v.point_lights(desc);
     v.portals(desc);
-    v.errors.truncate(MAX_REPORTED);
-    v.errors
 }
 
 struct Checker<'a> {
-    errors: Vec<ValidationError>,
+    found: &'a mut dyn FnMut(ValidationError),
     limits: &'a Limits,
 }
 
@@ -466,13 +475,11 @@ impl Checker<'_> {
     }
 
     fn push_related(&mut self, item: Item, message: String, related: Option<Item>) {
-        if self.errors.len() < MAX_REPORTED {
-            self.errors.push(ValidationError {
-                item,
-                message,
-                related,
-            });
-        }
+        (self.found)(ValidationError {
+            item,
+            message,
+            related,
+        });
     }
 
     fn camera(&mut self, c: &CameraDesc) {

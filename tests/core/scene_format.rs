@@ -814,6 +814,58 @@ fn usemtl_and_newmtl_lines_are_bounded_as_they_are_read() {
     assert!(e.message.contains("above the limit of 50"), "{e}");
 }
 
+/// The error reported is the earliest line's, however many follow: the
+/// validator kept its first hundred in its own order (shapes before
+/// portals), so 101 bad spheres after a bad portal hid the portal's line.
+/// A position out of range is reported at its `v` line, not at the first
+/// face that uses it.
+#[test]
+fn the_earliest_error_is_reported_at_its_own_line() {
+    let spheres = "sphere 0 0 0 -1 white\n".repeat(101);
+    let portal = "portal p 0 0 -3 0 0 0 1 nowhere\n";
+    let e = err(&format!("{BASE}{portal}{spheres}"));
+    assert_eq!(e.line, Some(11), "{e}");
+    assert!(e.message.contains("nowhere"), "{e}");
+    let far = "v 0 0 0\nv 1e151 0 0\nv 0 1 0\nv 1 0 0\nusemtl white\nf 4 2 3\n";
+    assert_err(&format!("{BASE}{far}"), 12, "coordinate 1e151");
+    // Divided by its weight, as the reader divides it.
+    let weighted = "v 1e100 0 0 1e-60\n";
+    assert_err(&format!("{BASE}{weighted}"), 11, "coordinate 1e160");
+    ok(&format!(
+        "{BASE}v 1e151 0 0 10\nv 0 0 0\nv 0 1 0\nusemtl white\nf 1 2 3\n"
+    ));
+}
+
+/// Texture coordinates and normals are unused: a face's corners give
+/// their positions only, so a flat-shaded export (a normal per face) has
+/// the vertices of its positions, not one per distinct v/vt/vn triple,
+/// which passed the vertex limit with positions far under it.
+#[test]
+fn face_normals_and_texture_coordinates_add_no_vertices() {
+    let limits = Limits {
+        max_vertices: 4,
+        ..Limits::default()
+    };
+    let quad = "v 0 0 0\nv 1 0 0\nv 1 1 0\nv 0 1 0\nvt 0 0\nvt 1 1\nvn 0 0 1\nvn 0 0 -1\n\
+                usemtl white\nf 1/1/1 2/2/1 3//1\nf 1//2 3/1/2 4/2/2\nf 4 3/2 2\n";
+    let d = parse_str_with_limits(&format!("{BASE}{quad}"), None, &limits)
+        .unwrap_or_else(|e| panic!("{e}"));
+    assert_eq!(d.meshes[0].positions.len(), 4);
+    assert_eq!(d.meshes[0].triangles.len(), 3);
+    // The same triangles as without the extra indices.
+    let plain = quad
+        .replace("1/1/1 2/2/1 3//1", "1 2 3")
+        .replace("1//2 3/1/2 4/2/2", "1 3 4")
+        .replace("3/2", "3");
+    assert_eq!(d, ok(&format!("{BASE}{plain}")));
+    // Their indices are still checked.
+    assert_err(
+        &format!("{BASE}v 0 0 0\nv 1 0 0\nv 0 1 0\nusemtl white\nf 1//1 2 3\n"),
+        15,
+        "normal index 1 is out of range",
+    );
+}
+
 #[test]
 fn mtl_errors_point_into_the_mtl_file() {
     let tmp = tempfile::tempdir().expect("tempdir");
