@@ -150,6 +150,11 @@ pub struct Shared {
     /// pixel; a 64 MiB batch of dark tiles is 16 M pixels, 1 GiB), and so
     /// would every upload at once.
     pub result_pixels: tokio::sync::Semaphore,
+    /// Bytes of submitted scene text being parsed and built at once
+    /// ([`scene_budget`]): parsing holds about 15 times its text (a 16 MiB
+    /// JSON scene peaked near 250 MB), and so would every submission at once.
+    /// (Shared, so a parse the client hung up on keeps its permit to the end.)
+    pub scene_bytes: Arc<tokio::sync::Semaphore>,
     /// A fold of stored results is running ([`fold::fold_if_due`]).
     pub folding: std::sync::atomic::AtomicBool,
 }
@@ -157,6 +162,12 @@ pub struct Shared {
 /// Permits of [`Shared::result_pixels`]: the largest tile a unit may have
 /// (4096x4096), 1 GiB decoded.
 pub const RESULT_PIXELS: u32 = 1 << 24;
+
+/// Permits of [`Shared::scene_bytes`]: two scenes of the largest size
+/// (`--max-scene-bytes`) at once, or many small ones.
+pub fn scene_budget(cfg: &CoordinatorConfig) -> u32 {
+    u32::try_from(cfg.max_scene_bytes.saturating_mul(2)).unwrap_or(u32::MAX)
+}
 
 pub type AppState = Arc<Shared>;
 
@@ -684,6 +695,7 @@ async fn open_state(
     let (stop_tx, stop_rx) = watch::channel(false);
     let metrics = sched.metrics.clone();
     let image_pixels = tokio::sync::Semaphore::new(image_budget(&cfg));
+    let scene_bytes = Arc::new(tokio::sync::Semaphore::new(scene_budget(&cfg) as usize));
     let shared = Arc::new(Shared {
         metrics,
         cfg,
@@ -693,6 +705,7 @@ async fn open_state(
         making_film: tokio::sync::Mutex::new(()),
         image_pixels,
         result_pixels: tokio::sync::Semaphore::new(RESULT_PIXELS as usize),
+        scene_bytes,
         folding: std::sync::atomic::AtomicBool::new(false),
         persisting: std::sync::atomic::AtomicUsize::new(0),
         persisted: tokio::sync::Notify::new(),

@@ -137,7 +137,18 @@ pub async fn create_job(
     }
 
     let scene_text = submit.scene;
+    // (At most the whole budget: a scene may be up to --max-scene-bytes.)
+    let cost = u32::try_from(scene_text.len())
+        .unwrap_or(u32::MAX)
+        .clamp(1, crate::farm::coordinator::scene_budget(&s.cfg));
+    let parsing = s
+        .scene_bytes
+        .clone()
+        .acquire_many_owned(cost)
+        .await
+        .map_err(|e| ApiError::Unavailable(e.to_string()))?;
     let (desc, scene_json) = tokio::task::spawn_blocking(move || {
+        let _parsing = parsing;
         let desc = scene_io::parse_scene(&scene_text)?;
         scene_io::build_scene(&desc)?;
         let json = scene_io::canonical_json(&desc);
@@ -649,6 +660,46 @@ mod tests {
             .expect("body");
         let job: crate::farm::protocol::Job = serde_json::from_slice(&bytes).expect("job");
         assert!(s.sched().jobs.contains_key(&job.id), "queued");
+    }
+
+    /// Scenes are parsed within a budget of bytes (two of the largest at
+    /// once): parsing holds about 15 times its text, and every submission
+    /// parsed at once. A submission waits while the budget is spent, and
+    /// goes on once it is given back.
+    #[tokio::test]
+    async fn scenes_are_parsed_within_a_budget_of_bytes() {
+        use axum::body::Body;
+        use axum::http::{Request, StatusCode};
+        use tower::ServiceExt;
+
+        let dir = tempfile::tempdir().expect("tempdir");
+        let cfg = crate::farm::coordinator::CoordinatorConfig::new(dir.path());
+        let budget = crate::farm::coordinator::scene_budget(&cfg);
+        assert_eq!(budget as usize, 2 * cfg.max_scene_bytes);
+        let (s, _stop, _) = crate::farm::coordinator::open_state(cfg)
+            .await
+            .expect("state");
+        let app = crate::farm::coordinator::api::router(s.clone());
+        let scene = "camera 0 1 5  0 1 0  0 1 0  45\nresolution 8 8\n\
+                     material white diffuse 0.8 0.8 0.8\nplane 0 0 0  0 1 0  white\n";
+        let body = serde_json::json!({"scene": scene}).to_string();
+        let req = Request::post("/v1/jobs")
+            .header("content-type", "application/json")
+            .body(Body::from(body))
+            .expect("request");
+        // All but fewer bytes than the scene has are taken.
+        let held = s
+            .scene_bytes
+            .acquire_many(budget - scene.len() as u32 + 1)
+            .await
+            .expect("permits");
+        let mut submit = Box::pin(app.oneshot(req));
+        let waited =
+            tokio::time::timeout(std::time::Duration::from_millis(300), submit.as_mut()).await;
+        assert!(waited.is_err(), "parsed beyond the budget");
+        drop(held);
+        let r = submit.await.expect("response");
+        assert_eq!(r.status(), StatusCode::CREATED);
     }
 
     #[test]
