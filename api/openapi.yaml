@@ -37,6 +37,8 @@ paths:
                 type: string
         '400':
           $ref: '#/components/responses/BadQuery'
+        '401':
+          $ref: '#/components/responses/Unauthorized'
       security:
       - client_token: []
   /readyz:
@@ -99,6 +101,8 @@ paths:
             application/json:
               schema:
                 $ref: '#/components/schemas/ErrorBody'
+        '401':
+          $ref: '#/components/responses/Unauthorized'
       security:
       - client_token: []
     post:
@@ -149,6 +153,10 @@ paths:
             application/json:
               schema:
                 $ref: '#/components/schemas/ErrorBody'
+        '401':
+          $ref: '#/components/responses/Unauthorized'
+        '408':
+          $ref: '#/components/responses/SlowBody'
         '409':
           description: Idempotency-Key reused with a different body
           content:
@@ -197,6 +205,8 @@ paths:
                 $ref: '#/components/schemas/Job'
         '400':
           $ref: '#/components/responses/BadQueryOrId'
+        '401':
+          $ref: '#/components/responses/Unauthorized'
         '404':
           description: ''
           content:
@@ -226,6 +236,8 @@ paths:
                 $ref: '#/components/schemas/Job'
         '400':
           $ref: '#/components/responses/BadQueryOrId'
+        '401':
+          $ref: '#/components/responses/Unauthorized'
         '404':
           description: ''
           content:
@@ -278,6 +290,8 @@ paths:
                     - unit
         '400':
           $ref: '#/components/responses/BadQueryOrId'
+        '401':
+          $ref: '#/components/responses/Unauthorized'
         '404':
           description: ''
           content:
@@ -372,6 +386,8 @@ paths:
             application/json:
               schema:
                 $ref: '#/components/schemas/ErrorBody'
+        '401':
+          $ref: '#/components/responses/Unauthorized'
         '404':
           description: ''
           content:
@@ -410,6 +426,8 @@ paths:
                 $ref: '#/components/schemas/SceneList'
         '400':
           $ref: '#/components/responses/BadQuery'
+        '401':
+          $ref: '#/components/responses/Unauthorized'
       security:
       - client_token: []
   /v1/worker/lease:
@@ -441,12 +459,20 @@ paths:
             application/json:
               schema:
                 $ref: '#/components/schemas/ErrorBody'
+        '401':
+          $ref: '#/components/responses/Unauthorized'
         '404':
           description: 'Unknown worker id (`unknown_worker`): register again'
           content:
             application/json:
               schema:
                 $ref: '#/components/schemas/ErrorBody'
+        '408':
+          $ref: '#/components/responses/SlowBody'
+        '413':
+          $ref: '#/components/responses/TooLarge'
+        '415':
+          $ref: '#/components/responses/UnsupportedMedia'
       security:
       - worker_token: []
   /v1/worker/leases:
@@ -479,12 +505,20 @@ paths:
             application/json:
               schema:
                 $ref: '#/components/schemas/ErrorBody'
+        '401':
+          $ref: '#/components/responses/Unauthorized'
         '404':
           description: 'Unknown worker id (`unknown_worker`): register again'
           content:
             application/json:
               schema:
                 $ref: '#/components/schemas/ErrorBody'
+        '408':
+          $ref: '#/components/responses/SlowBody'
+        '413':
+          $ref: '#/components/responses/TooLarge'
+        '415':
+          $ref: '#/components/responses/UnsupportedMedia'
       security:
       - worker_token: []
   /v1/worker/leases/{id}:
@@ -505,6 +539,8 @@ paths:
           description: Released (or had already ended)
         '400':
           $ref: '#/components/responses/BadQueryOrId'
+        '401':
+          $ref: '#/components/responses/Unauthorized'
         '404':
           description: Not a lease of this farm
           content:
@@ -539,12 +575,20 @@ paths:
           description: Recorded (a lease that already ended changes nothing)
         '400':
           $ref: '#/components/responses/BadQueryOrId'
+        '401':
+          $ref: '#/components/responses/Unauthorized'
         '404':
           description: Not a lease of this farm
           content:
             application/json:
               schema:
                 $ref: '#/components/schemas/ErrorBody'
+        '408':
+          $ref: '#/components/responses/SlowBody'
+        '413':
+          $ref: '#/components/responses/TooLarge'
+        '415':
+          $ref: '#/components/responses/UnsupportedMedia'
       security:
       - worker_token: []
   /v1/worker/leases/{id}/heartbeat:
@@ -579,6 +623,8 @@ paths:
             application/json:
               schema:
                 $ref: '#/components/schemas/ErrorBody'
+        '401':
+          $ref: '#/components/responses/Unauthorized'
         '404':
           description: Not a lease of this farm
           content:
@@ -637,12 +683,16 @@ paths:
             application/json:
               schema:
                 $ref: '#/components/schemas/ErrorBody'
+        '401':
+          $ref: '#/components/responses/Unauthorized'
         '404':
           description: Not a lease of this farm
           content:
             application/json:
               schema:
                 $ref: '#/components/schemas/ErrorBody'
+        '408':
+          $ref: '#/components/responses/SlowBody'
         '413':
           description: Body larger than the unit allows
           content:
@@ -694,12 +744,20 @@ paths:
             application/json:
               schema:
                 $ref: '#/components/schemas/ErrorBody'
+        '401':
+          $ref: '#/components/responses/Unauthorized'
+        '408':
+          $ref: '#/components/responses/SlowBody'
         '409':
           description: The worker's renderer differs from the coordinator's
           content:
             application/json:
               schema:
                 $ref: '#/components/schemas/ErrorBody'
+        '413':
+          $ref: '#/components/responses/TooLarge'
+        '415':
+          $ref: '#/components/responses/UnsupportedMedia'
       security:
       - worker_token: []
   /v1/worker/results:
@@ -752,6 +810,10 @@ paths:
             application/json:
               schema:
                 $ref: '#/components/schemas/ErrorBody'
+        '401':
+          $ref: '#/components/responses/Unauthorized'
+        '408':
+          $ref: '#/components/responses/SlowBody'
         '413':
           description: Body larger than 64 MiB
           content:
@@ -794,6 +856,8 @@ paths:
                 type: object
         '400':
           $ref: '#/components/responses/BadQueryOrId'
+        '401':
+          $ref: '#/components/responses/Unauthorized'
         '404':
           description: ''
           content:
@@ -817,6 +881,8 @@ paths:
                 $ref: '#/components/schemas/WorkerList'
         '400':
           $ref: '#/components/responses/BadQuery'
+        '401':
+          $ref: '#/components/responses/Unauthorized'
       security:
       - client_token: []
 components:
@@ -1667,6 +1733,102 @@ components:
                 minimum: 0
     BadQueryOrId:
       description: A query parameter the route does not read, or a malformed id
+      content:
+        application/json:
+          schema:
+            type: object
+            description: Body of every error answer.
+            required:
+            - error
+            - detail
+            properties:
+              detail:
+                type: string
+                description: What was wrong, for people.
+              error:
+                type: string
+                description: A stable machine-readable code, e.g. `invalid_scene`.
+              line:
+                type:
+                - integer
+                - 'null'
+                format: int32
+                description: Line of the scene text at fault, for scene errors.
+                minimum: 0
+    SlowBody:
+      description: The body did not arrive within the body deadline (`--body-timeout-ms`)
+      content:
+        application/json:
+          schema:
+            type: object
+            description: Body of every error answer.
+            required:
+            - error
+            - detail
+            properties:
+              detail:
+                type: string
+                description: What was wrong, for people.
+              error:
+                type: string
+                description: A stable machine-readable code, e.g. `invalid_scene`.
+              line:
+                type:
+                - integer
+                - 'null'
+                format: int32
+                description: Line of the scene text at fault, for scene errors.
+                minimum: 0
+    TooLarge:
+      description: The body is longer than this route takes
+      content:
+        application/json:
+          schema:
+            type: object
+            description: Body of every error answer.
+            required:
+            - error
+            - detail
+            properties:
+              detail:
+                type: string
+                description: What was wrong, for people.
+              error:
+                type: string
+                description: A stable machine-readable code, e.g. `invalid_scene`.
+              line:
+                type:
+                - integer
+                - 'null'
+                format: int32
+                description: Line of the scene text at fault, for scene errors.
+                minimum: 0
+    Unauthorized:
+      description: 'No token, or not this route''s (`WWW-Authenticate: Bearer`; the same body whatever was wrong)'
+      content:
+        application/json:
+          schema:
+            type: object
+            description: Body of every error answer.
+            required:
+            - error
+            - detail
+            properties:
+              detail:
+                type: string
+                description: What was wrong, for people.
+              error:
+                type: string
+                description: A stable machine-readable code, e.g. `invalid_scene`.
+              line:
+                type:
+                - integer
+                - 'null'
+                format: int32
+                description: Line of the scene text at fault, for scene errors.
+                minimum: 0
+    UnsupportedMedia:
+      description: The body is not of the media type this route reads, or comes in a content coding
       content:
         application/json:
           schema:

@@ -249,6 +249,65 @@ async fn workers_metrics_and_image_rectangles_after_a_job() {
     s.stop().await;
 }
 
+/// What the API document says of refusals is what the server does: every
+/// operation it lists a 401 for answers 401 without a token, and every one
+/// it lists a 415 for answers 415 to a body of another media type.
+#[tokio::test]
+async fn the_documented_refusals_are_the_servers() {
+    use portalfarm::farm::coordinator::openapi::ApiDoc;
+    use utoipa::OpenApi;
+    let s = Server::start(|c| {
+        c.client_token = Some("client-secret".into());
+        c.worker_token = Some("worker-secret".into());
+    })
+    .await;
+    let c = http();
+    let doc = ApiDoc::openapi();
+    let (mut unauthorized, mut unsupported) = (0, 0);
+    for (path, item) in &doc.paths.paths {
+        let concrete = path.replace("{id}", "x").replace("{hash}", "x");
+        let ops = [
+            ("GET", item.get.as_ref()),
+            ("PUT", item.put.as_ref()),
+            ("POST", item.post.as_ref()),
+            ("DELETE", item.delete.as_ref()),
+        ];
+        for (method, op) in ops {
+            let Some(op) = op else { continue };
+            let codes = &op.responses.responses;
+            let method = reqwest::Method::from_bytes(method.as_bytes()).expect("method");
+            let url = format!("{}{concrete}", s.url);
+            if codes.contains_key("401") {
+                let r = c.request(method.clone(), &url).send().await.expect("send");
+                assert_eq!(r.status(), 401, "{method} {path} without a token");
+                unauthorized += 1;
+            }
+            if codes.contains_key("415") {
+                let token = if path.starts_with("/v1/worker") {
+                    "worker-secret"
+                } else {
+                    "client-secret"
+                };
+                let r = c
+                    .request(method.clone(), &url)
+                    .bearer_auth(token)
+                    .header("content-type", "text/plain")
+                    .body("{}")
+                    .send()
+                    .await
+                    .expect("send");
+                assert_eq!(r.status(), 415, "{method} {path} with text/plain");
+                unsupported += 1;
+            }
+        }
+    }
+    assert!(
+        unauthorized >= 18 && unsupported >= 7,
+        "{unauthorized} {unsupported}"
+    );
+    s.stop().await;
+}
+
 #[tokio::test]
 async fn each_token_opens_only_its_own_endpoints() {
     let s = Server::start(|c| {

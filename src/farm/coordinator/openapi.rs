@@ -29,6 +29,46 @@ impl Modify for Security {
     }
 }
 
+/// The answers every route of a kind can give, wherever a handler's own
+/// list leaves them out: 401 on every route behind a token, and on every
+/// route that reads a body, 408 (it did not arrive within the body
+/// deadline), 413 (longer than the route takes) and 415 (not the media
+/// type the route reads, or in a content coding).
+struct CommonRefusals;
+
+impl Modify for CommonRefusals {
+    fn modify(&self, doc: &mut utoipa::openapi::OpenApi) {
+        use utoipa::openapi::{Ref, RefOr};
+        let refer = |name: &str| RefOr::Ref(Ref::from_response_name(name));
+        for item in doc.paths.paths.values_mut() {
+            let ops = [
+                item.get.as_mut(),
+                item.put.as_mut(),
+                item.post.as_mut(),
+                item.delete.as_mut(),
+            ];
+            for op in ops.into_iter().flatten() {
+                let mut add = |code: &str, name: &str| {
+                    op.responses
+                        .responses
+                        .entry(code.to_string())
+                        .or_insert_with(|| refer(name));
+                };
+                let secured = op.security.as_ref().is_some_and(|s| !s.is_empty());
+                let reads_body = op.request_body.is_some();
+                if secured {
+                    add("401", "Unauthorized");
+                }
+                if reads_body {
+                    add("408", "SlowBody");
+                    add("413", "TooLarge");
+                    add("415", "UnsupportedMedia");
+                }
+            }
+        }
+    }
+}
+
 /// The event stream's 200 as OpenAPI 3.1 describes a sequential media type:
 /// `schema` is one event (`event` name, `data` text), and `data` is JSON
 /// text whose `contentSchema` is a `JobEvent`. utoipa has no
@@ -99,7 +139,10 @@ The web dashboard is served at `/` (not part of this document).",
         api::worker::submit_result, api::worker::submit_results,
         api::worker::report_failure, api::worker::release,
     ),
-    components(responses(api::request::BadQuery, api::request::BadQueryOrId), schemas(
+    components(responses(
+        api::request::BadQuery, api::request::BadQueryOrId, api::request::Unauthorized,
+        api::request::SlowBody, api::request::TooLarge, api::request::UnsupportedMedia,
+    ), schemas(
         protocol::SubmitJob, protocol::Job, protocol::JobState, protocol::JobList,
         protocol::Progress, protocol::Timings, protocol::NonFiniteSample, protocol::ErrorBody,
         protocol::Health, protocol::JobEvent, protocol::SampleRange, protocol::RegisterWorker,
@@ -111,7 +154,7 @@ The web dashboard is served at `/` (not part of this document).",
         protocol::CurrentUnit, protocol::WorkerView, protocol::WorkerList,
         SettingsOverrides, RenderSettings, IntegratorKind, PortalLight, Rect,
     )),
-    modifiers(&Security, &EventStream),
+    modifiers(&Security, &EventStream, &CommonRefusals),
     tags(
         (name = "jobs", description = "Submitting, watching and fetching render jobs; bundled scenes; workers' status"),
         (name = "worker", description = "The worker protocol: register, lease, heartbeat, result, release"),

@@ -262,6 +262,34 @@ pub struct BadQuery(#[to_schema] crate::farm::protocol::ErrorBody);
 #[allow(dead_code)]
 pub struct BadQueryOrId(#[to_schema] crate::farm::protocol::ErrorBody);
 
+/// The 401 of every route behind a token (OpenAPI only).
+#[derive(utoipa::ToResponse)]
+#[response(
+    description = "No token, or not this route's (`WWW-Authenticate: Bearer`; the same body whatever was wrong)"
+)]
+#[allow(dead_code)]
+pub struct Unauthorized(#[to_schema] crate::farm::protocol::ErrorBody);
+
+/// The 408 of every route that reads a body (OpenAPI only).
+#[derive(utoipa::ToResponse)]
+#[response(description = "The body did not arrive within the body deadline (`--body-timeout-ms`)")]
+#[allow(dead_code)]
+pub struct SlowBody(#[to_schema] crate::farm::protocol::ErrorBody);
+
+/// The 413 of every route that reads a body (OpenAPI only).
+#[derive(utoipa::ToResponse)]
+#[response(description = "The body is longer than this route takes")]
+#[allow(dead_code)]
+pub struct TooLarge(#[to_schema] crate::farm::protocol::ErrorBody);
+
+/// The 415 of every route that reads a body (OpenAPI only).
+#[derive(utoipa::ToResponse)]
+#[response(
+    description = "The body is not of the media type this route reads, or comes in a content coding"
+)]
+#[allow(dead_code)]
+pub struct UnsupportedMedia(#[to_schema] crate::farm::protocol::ErrorBody);
+
 /// Middleware of the routes that read no query string: a parameter there
 /// is a mistake (misspelt, or meant for another route) and is refused like
 /// the unknown ones of the routes that read a query. An empty `?` has no

@@ -354,9 +354,14 @@ pub async fn submit_result(
     headers: HeaderMap,
     body: Body,
 ) -> ApiResult<axum::Json<ResultReply>> {
+    let sender = sender_query(&q)?;
+    // Before the lease: a body of another type is a malformed request
+    // whatever its lease (as the document says, and as the batch route
+    // answers).
+    require_media(&headers, crate::farm::protocol::RESULT_MEDIA_TYPE)?;
     let (target, sender) = {
         let sc = s.sched();
-        let sender = sender_query(&q)?.filter(|w| sc.knows_worker(w));
+        let sender = sender.filter(|w| sc.knows_worker(w));
         (sc.result_target(&id), sender)
     };
     let reply = |status| Ok(axum::Json(ResultReply { status }));
@@ -382,7 +387,6 @@ pub async fn submit_result(
             worker_id: worker_id.or(sender),
         },
     };
-    require_media(&headers, crate::farm::protocol::RESULT_MEDIA_TYPE)?;
     let span = tracing::info_span!("unit", job = %open.job_id, unit = open.unit, lease = %id);
     accept_result(s, id, body, open).instrument(span).await
 }
