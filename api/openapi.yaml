@@ -1143,7 +1143,7 @@ components:
           type:
           - string
           - 'null'
-          description: Pass as `before` to get the next (older) page; absent on the last page.
+          description: Pass as `before` to get the next (older) page; null on the last page.
     JobState:
       type: string
       enum:

@@ -140,7 +140,7 @@ pub struct JobWorker {
 #[derive(Debug, Clone, Serialize, Deserialize, ToSchema)]
 pub struct JobList {
     pub jobs: Vec<Job>,
-    /// Pass as `before` to get the next (older) page; absent on the last page.
+    /// Pass as `before` to get the next (older) page; null on the last page.
     pub next: Option<String>,
 }
 

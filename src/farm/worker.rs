@@ -40,6 +40,53 @@ const SCENE_CACHE: usize = 8;
 /// Bytes of results sent in one request at most (well under the
 /// coordinator's 64 MiB limit).
 const BATCH_BYTES: usize = 16 << 20;
+/// Result bytes a worker sends in one request: halved when an upload runs
+/// out of time or is refused as too large, down to one result.
+///
+/// A refusal as too large (a proxy's body limit, which stays put) also
+/// lowers the ceiling for good: growing back met it again, a refusal a
+/// time. A timeout does not: it may be a slow link, or a coordinator whose
+/// store stood still, so the size grows back (doubling, up to the ceiling)
+/// after each upload whose rate would carry twice the size in half its
+/// timeout. On a link that stays slow that never times out again; after a
+/// stall it brings batches back, where every worker had been sending one
+/// result per request for the rest of its life.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+struct BatchSize {
+    bytes: usize,
+    ceiling: usize,
+}
+
+impl BatchSize {
+    const fn new() -> BatchSize {
+        BatchSize {
+            bytes: BATCH_BYTES,
+            ceiling: BATCH_BYTES,
+        }
+    }
+    /// A batch of `sent` bytes was refused as too large.
+    fn too_large(&mut self, sent: usize) {
+        self.bytes = (sent / 2).max(1);
+        self.ceiling = self.bytes;
+    }
+    /// A batch of `sent` bytes ran out of time.
+    fn timed_out(&mut self, sent: usize) {
+        self.bytes = (sent / 2).max(1);
+    }
+    /// A batch of `sent` bytes was answered `took` after it was sent.
+    fn delivered(&mut self, sent: usize, took: Duration) {
+        if self.bytes >= self.ceiling || sent == 0 {
+            return;
+        }
+        let twice = self.bytes.saturating_mul(2).min(self.ceiling);
+        let projected = took.as_secs_f64() * twice as f64 / sent as f64;
+        let limit = time_for_body(BATCH_UPLOAD_BASE, twice as u64).as_secs_f64();
+        if projected < limit / 2.0 {
+            self.bytes = twice;
+        }
+    }
+}
+
 /// Most bytes of a scene read from the coordinator (its canonical JSON):
 /// far past any scene a worker could build and hold, short of a reply that
 /// never ends.
@@ -516,11 +563,7 @@ async fn pump(w: Arc<Inner>) -> Result<(), WorkerError> {
     let mut pending: Vec<Done> = Vec::new();
     let mut poll: Option<Poll> = None;
     let mut backoff = Duration::from_millis(100);
-    // Result bytes sent in one request: halved, for the rest of this
-    // worker's life, when an upload runs out of time or is refused as too
-    // large (a slow link stays slow, and a proxy's body limit stays put:
-    // growing back met them again, a minute's timeout or a refusal a time).
-    let mut batch_bytes = BATCH_BYTES;
+    let mut batch = BatchSize::new();
     // Before the next poll: paces registering again, so a coordinator that
     // forgets every id at once (two behind one address) is not hammered.
     let mut poll_delay = Duration::ZERO;
@@ -551,7 +594,7 @@ async fn pump(w: Arc<Inner>) -> Result<(), WorkerError> {
             // the upload may take long (retried, or a slow link), and their
             // leases run from the grant.
             let send = cut_at_stop(
-                send_results(&w, &mut pending, want, &mut batch_bytes),
+                send_results(&w, &mut pending, want, &mut batch),
                 w.stop.clone(),
             );
             let sent = polling(&w, send, &mut poll, &mut units, &mut stop, &mut poll_delay).await?;
@@ -807,13 +850,13 @@ async fn give_up_slow(w: &Inner, pending: &mut Vec<Done>) {
 }
 
 /// Sends the first results of `pending` (up to the batch limits and
-/// `batch_bytes`) in one request that also leases up to `want` units;
+/// `batch`'s size) in one request that also leases up to `want` units;
 /// removes what the coordinator answered for, or refused outright.
 async fn send_results(
     w: &Inner,
     pending: &mut Vec<Done>,
     want: usize,
-    batch_bytes: &mut usize,
+    batch: &mut BatchSize,
 ) -> Result<Vec<Lease>, SendError> {
     if let Some(first) = pending.first()
         && too_big_for_a_batch(&first.lease.lease_id, first.body.len())
@@ -824,7 +867,7 @@ async fn send_results(
     let mut bytes = 0;
     while n < pending.len() && n < MAX_BATCH as usize {
         let len = pending[n].body.len() + pending[n].lease.lease_id.len() + 6;
-        if n > 0 && bytes + len > *batch_bytes {
+        if n > 0 && bytes + len > batch.bytes {
             break;
         }
         bytes += len;
@@ -836,6 +879,7 @@ async fn send_results(
             .map(|d| (d.lease.lease_id.as_str(), d.body.as_slice())),
     );
     let path = format!("/v1/worker/results?{}&lease={want}", sender(w));
+    let sent_at = tokio::time::Instant::now();
     let r = authed(w.http.post(url(&w.cfg.coordinator, &path)), &w.cfg.token)
         .timeout(time_for_body(BATCH_UPLOAD_BASE, body.len() as u64))
         .header(reqwest::header::CONTENT_TYPE, RESULT_BATCH_MEDIA_TYPE)
@@ -851,14 +895,14 @@ async fn send_results(
                 // judged alone.
                 Ok(r) if r.status == StatusCode::PAYLOAD_TOO_LARGE && n > 1 => {
                     tracing::debug!(results = n, "result batch too large; sending fewer");
-                    *batch_bytes = (bytes / 2).max(1);
+                    batch.too_large(bytes);
                     return Err(SendError::Smaller);
                 }
                 Ok(refusal) => refusal,
                 Err(SendError::Slow) => {
                     // Fewer bytes next time, down to one result, which
                     // counts its own timeouts.
-                    *batch_bytes = (bytes / 2).max(1);
+                    batch.timed_out(bytes);
                     if n == 1 {
                         pending[0].slow += 1;
                     }
@@ -892,6 +936,7 @@ async fn send_results(
         }
     }
     pending.drain(..n);
+    batch.delivered(bytes, sent_at.elapsed());
     Ok(reply.leases)
 }
 
@@ -1497,7 +1542,8 @@ fn lease_problem(l: &Lease) -> Option<String> {
 
 #[cfg(test)]
 mod tests {
-    use super::{ReadError, lease_problem, read_limited, seg};
+    use super::{BATCH_BYTES, BatchSize, ReadError, lease_problem, read_limited, seg};
+    use std::time::Duration;
     use crate::farm::protocol::{Lease, SampleRange};
     use crate::render::{Limits, Rect, SettingsOverrides};
 
@@ -1557,6 +1603,49 @@ mod tests {
         wide.settings.width = 1 << 20;
         wide.settings.height = 1 << 20;
         assert_eq!(lease_problem(&wide), None);
+    }
+
+    /// Timeouts halve a batch and it grows back once uploads are quick
+    /// again (it stayed at one result for the worker's life after a store
+    /// stall); a refusal as too large lowers the ceiling for good; growth
+    /// never asks for more than the observed rate carries in half a
+    /// timeout, so a link that stays slow is not timed out again.
+    #[test]
+    fn batches_shrink_on_timeouts_and_grow_back_at_a_good_rate() {
+        let mut b = BatchSize::new();
+        for _ in 0..30 {
+            b.timed_out(b.bytes);
+        }
+        assert_eq!(b.bytes, 1, "down to one result");
+        assert_eq!(b.ceiling, BATCH_BYTES);
+        // Quick answers: back to the ceiling, doubling.
+        let mut steps = 0;
+        while b.bytes < BATCH_BYTES {
+            let before = b.bytes;
+            b.delivered(before, Duration::from_millis(20));
+            assert_eq!(b.bytes, (2 * before).min(BATCH_BYTES));
+            steps += 1;
+        }
+        assert_eq!(steps, 24);
+        b.delivered(b.bytes, Duration::from_millis(20));
+        assert_eq!(b.bytes, BATCH_BYTES, "never past the ceiling");
+        // A link that carried 1 MiB in 40 s: twice that would take 80 s,
+        // more than half of its timeout (60 s plus the size at the minimum
+        // rate): no growth.
+        let mut slow = BatchSize {
+            bytes: 1 << 20,
+            ceiling: BATCH_BYTES,
+        };
+        slow.delivered(1 << 20, Duration::from_secs(40));
+        assert_eq!(slow.bytes, 1 << 20);
+        // Too large: the ceiling comes down with it, and stays.
+        b.too_large(8 << 20);
+        assert_eq!((b.bytes, b.ceiling), (4 << 20, 4 << 20));
+        b.delivered(4 << 20, Duration::from_millis(20));
+        assert_eq!(b.bytes, 4 << 20);
+        b.timed_out(4 << 20);
+        b.delivered(2 << 20, Duration::from_millis(20));
+        assert_eq!(b.bytes, 4 << 20);
     }
 
     #[test]
