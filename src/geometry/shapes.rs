@@ -121,11 +121,17 @@ impl Sphere {
     ///
     /// At most 2^-20 of the radius, though: a small sphere far from the
     /// origin (radius 1 at 1e13, a skin of 9) was seen through from 4 units
-    /// away. The cap applies only to spheres under 2^-20 of their scale,
-    /// whose points have coordinates as large as the centre's, so the spawn
-    /// offset (2^14 ulps of them) covers their error but for a part below
-    /// 2^-68 of the scale, inside the cap while the radius is above 2^-48
-    /// of the scale (16 ulps: no sphere to speak of).
+    /// away. The cap applies only to spheres under 2^-20 of their scale.
+    /// Their points have coordinates as large as the centre's, so the spawn
+    /// offset, 2^14 ulps of each coordinate along the normal, is what keeps
+    /// a ray off its own sphere there, as on any surface far from the
+    /// origin; the skin is not needed for it. What the offset leaves
+    /// uncovered (where the normal barely leans into a large coordinate)
+    /// is a small multiple of 2^-66 of the scale, over the cosine, which
+    /// the cap covers while the radius is above about 2^-40 of the scale:
+    /// a sphere of a few thousand ulps, not one that renders anyway. The
+    /// hard cases far-sphere.obj and far-sphere-light.obj check both sides:
+    /// the sphere is seen, and its light does not shadow itself.
     #[inline(always)]
     fn skin(&self) -> f64 {
         const SKIN: f64 = 1.0 / 1_099_511_627_776.0; // 2^-40

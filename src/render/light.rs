@@ -33,6 +33,25 @@ pub struct LightPoint {
     pub pdf_area: f64,
 }
 
+impl LightPoint {
+    /// How far short of this point a shadow ray to it must stop, beyond
+    /// the ray's relative slack: the point is known to about an ulp of each
+    /// of its coordinates, so up to `sum ulp(p_i) |n_i|` off the emitter's
+    /// surface along its normal, and that much over `cos` along a ray in
+    /// direction `d` at `acos(cos)` to the normal (four times over, grazing
+    /// angles counted as 2^-10). Near the origin it is far below the
+    /// relative slack and changes nothing; a sphere light of radius 1 at
+    /// 1e13 (an ulp of 2e-3) shadowed its own samples about half the time
+    /// without it. Zero for a point light, which is its own exact point.
+    pub fn shadow_slack(&self, d: DVec3) -> f64 {
+        if self.pdf_area == 0.0 {
+            return 0.0;
+        }
+        let off = (self.p.abs() * f64::EPSILON).dot(self.n.abs());
+        4.0 * off / d.dot(self.n).abs().max(1.0 / 1024.0)
+    }
+}
+
 pub fn luminance(c: DVec3) -> f64 {
     0.2126 * c.x + 0.7152 * c.y + 0.0722 * c.z
 }

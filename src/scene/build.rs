@@ -989,7 +989,7 @@ impl Scene {
             return DVec3::ZERO;
         }
         let (ray, dist) = spawn_to(x, portal.n, lp.p);
-        if self.occluded_to_light(&ray, dist, dist) {
+        if self.occluded_to_light(&ray, dist - lp.shadow_slack(ray.d), dist) {
             return DVec3::ZERO;
         }
         let area_density = if lp.pdf_area > 0.0 { lp.pdf_area } else { 1.0 };

@@ -685,6 +685,59 @@ fn a_small_sphere_far_from_the_origin_is_seen() {
     );
 }
 
+/// A small sphere light far from the origin lights the floor under it as
+/// it does at the origin (`far-sphere-light.obj`): a point sampled on it
+/// is known to about an ulp of its coordinates (2e-3 at 1e13), far more
+/// than the shadow ray's relative slack, and the light shadowed its own
+/// samples about half the time. Per pixel, the difference of the two
+/// renders (the same random numbers) must average zero within 5 of its own
+/// standard errors.
+#[test]
+fn a_far_sphere_light_does_not_shadow_itself() {
+    let far = load("far-sphere-light.obj");
+    let mut near = far.clone();
+    let at = |p: [f64; 3]| [p[0] - 1e13, p[1], p[2]];
+    near.camera.eye = at(near.camera.eye);
+    near.camera.target = at(near.camera.target);
+    for s in &mut near.shapes {
+        match s {
+            ShapeDesc::Sphere { center, .. } => *center = at(*center),
+            ShapeDesc::Quad { origin, .. } => *origin = [-1e6, 0.0, -1e6],
+            _ => {}
+        }
+        if let ShapeDesc::Quad { edge1, edge2, .. } = s {
+            (*edge1, *edge2) = ([2e6, 0.0, 0.0], [0.0, 0.0, 2e6]);
+        }
+    }
+    let (far, near) = (build(&far), build(&near));
+    let mut renders = 0;
+    for i in INTEGRATORS {
+        let mut s = settings((24, 24), 16, i, PortalLight::None);
+        s.max_depth = 1;
+        let (a, b) = (render(&far, &s, "far"), render(&near, &s, "near"));
+        renders += 2;
+        let d: Vec<f64> = a.iter().zip(&b).map(|(a, b)| a.x - b.x).collect();
+        let n = d.len() as f64;
+        let mean = d.iter().sum::<f64>() / n;
+        let var = d.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / (n - 1.0);
+        let se = (var / n).sqrt();
+        let level = b.iter().map(|p| p.x).sum::<f64>() / n;
+        assert!(
+            level > 0.1,
+            "{i:?}: the floor is lit at the origin ({level})"
+        );
+        assert!(
+            mean.abs() <= 5.0 * se + 1e-9 * level,
+            "{i:?}: far minus near {mean:.4} (standard error {se:.4}), near {level:.4}"
+        );
+    }
+    report(
+        "far sphere light",
+        renders,
+        "a sphere light at 1e13 lights its floor as one at the origin does",
+    );
+}
+
 /// The count of hard cases, for the record.
 #[test]
 fn count_of_hard_cases() {
@@ -697,8 +750,8 @@ fn count_of_hard_cases() {
         })
         .count();
     eprintln!(
-        "hard_scenes: 12 hard cases (grazing, rim, floor, facing, sizes, moved/rotated, chain, light-behind, degenerate, far-view, planet, far sphere) in {files} scene files, each with {} integrator x method pairs",
+        "hard_scenes: 13 hard cases (grazing, rim, floor, facing, sizes, moved/rotated, chain, light-behind, degenerate, far-view, planet, far sphere, far sphere light) in {files} scene files, each with {} integrator x method pairs",
         INTEGRATORS.len() * PortalLight::ALL.len()
     );
-    assert_eq!(files, 15);
+    assert_eq!(files, 16);
 }

@@ -193,7 +193,8 @@ fn connect(
         ray = p.teleport(q, &ray, &ph);
     }
     stats.rays += 1;
-    if scene.occluded_to_light(&ray, remaining * (1.0 - 1e-7), remaining) {
+    let short = (remaining * (1.0 - 1e-7)).min(remaining - lp.shadow_slack(ray.d));
+    if scene.occluded_to_light(&ray, short, remaining) {
         return DVec3::ZERO;
     }
     if lp.pdf_area == 0.0 {
