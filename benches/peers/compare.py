@@ -182,6 +182,8 @@ def main():
     p.add_argument("--analyze-only", action="store_true",
                    help="reuse the renders of results.json in --out; only recompute the comparison")
     args = p.parse_args()
+    if args.repeat < 1:
+        p.error("--repeat must be at least 1")
     if args.worker:
         worker(args)
         return

@@ -25,7 +25,9 @@ if ! "$VENV/bin/python" -c "import mitsuba, sys; sys.exit(mitsuba.__version__ !=
 fi
 
 # llvm_ad_rgb loads LLVM at run time.
-find_llvm() { ls /usr/lib/x86_64-linux-gnu/libLLVM-19.so* /usr/lib/*/libLLVM.so.19* 2>/dev/null | head -n 1; }
+# (`ls` fails when a pattern matches nothing, which under pipefail ended the
+# script silently before the message below.)
+find_llvm() { { ls /usr/lib/x86_64-linux-gnu/libLLVM-19.so* /usr/lib/*/libLLVM.so.19* 2>/dev/null || true; } | head -n 1; }
 if [ -z "${DRJIT_LIBLLVM_PATH:-}" ]; then
     if [ -z "$(find_llvm)" ] && command -v apt-get >/dev/null && [ "$(id -u)" = 0 ]; then
         apt-get install -y -qq libllvm19 >/dev/null || { apt-get update -qq && apt-get install -y -qq libllvm19 >/dev/null; }

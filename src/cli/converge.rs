@@ -82,7 +82,7 @@ pub struct ConvergeArgs {
     #[arg(long, default_value_t = 1)]
     pub seed: u64,
     /// Largest spp of the ladder.
-    #[arg(long, default_value_t = 65536)]
+    #[arg(long, default_value_t = 65536, value_parser = clap::value_parser!(u32).range(1..))]
     pub max_spp: u32,
     /// Worker threads (default, or 0: all cores; at most 256).
     #[arg(long, value_parser = super::threads_parser())]
@@ -412,11 +412,22 @@ pub fn run(args: ConvergeArgs) -> Result<(), Box<dyn Error>> {
         )
         .into());
     }
-    if args.ref_spp < 2 {
-        return Err("--ref-spp: must be at least 2 (two halves)".into());
+    let most = 2 * Limits::default().max_spp;
+    if !(2..=most).contains(&args.ref_spp) || !args.ref_spp.is_multiple_of(2) {
+        return Err(format!(
+            "--ref-spp {}: must be an even number in 2..={most} (two halves)",
+            args.ref_spp
+        )
+        .into());
     }
     if args.methods.is_empty() {
         return Err("--methods: name at least one method".into());
+    }
+    // One curve per label: a method named twice ran two ladders into one.
+    for (i, m) in args.methods.iter().enumerate() {
+        if args.methods[..i].iter().any(|o| o.label == m.label) {
+            return Err(format!("--methods: `{}` is named twice", m.label).into());
+        }
     }
     if matches!(
         args.ref_portal_light,
@@ -424,6 +435,11 @@ pub fn run(args: ConvergeArgs) -> Result<(), Box<dyn Error>> {
     ) && args.ref_integrator != IntegratorKind::Reference
     {
         return Err("--ref-portal-light: naive and center are biased; pick an unbiased one".into());
+    }
+    // Whitted has no diffuse interreflection: every error would be
+    // measured against a biased image.
+    if args.ref_integrator == IntegratorKind::Whitted {
+        return Err("--ref-integrator: whitted is biased (no diffuse interreflection); use path or reference".into());
     }
     let (desc, scene) = super::load_scene(&args.scene)?;
     let base = SettingsOverrides {
@@ -440,8 +456,9 @@ pub fn run(args: ConvergeArgs) -> Result<(), Box<dyn Error>> {
         args.max_spp,
         args.seed,
     )?;
-    let scene_bytes =
-        std::fs::read(&args.scene).map_err(|e| format!("{}: {e}", args.scene.display()))?;
+    // The scene as parsed, not its file's bytes: a material library it
+    // names changes the image too (an edited .mtl reused a stale reference).
+    let scene_json = crate::farm::scene_io::canonical_json(&desc);
     let scene_name = args
         .scene
         .file_stem()
@@ -458,7 +475,7 @@ pub fn run(args: ConvergeArgs) -> Result<(), Box<dyn Error>> {
         base,
     };
 
-    let reference = reference(&r, &args, &scene_name, &scene_bytes)?;
+    let reference = reference(&r, &args, &scene_name, &scene_json)?;
     eprintln!(
         "reference: {} ({}; {:.1} s); its estimated RMSE {:.3e}, relMSE {:.3e}",
         reference.description,
@@ -642,7 +659,7 @@ fn error_maps(images: &[(String, Image)], reference: &Image) -> image::RgbImage 
 }
 
 fn write_file(path: &Path, bytes: &[u8]) -> Result<(), Box<dyn Error>> {
-    std::fs::write(path, bytes).map_err(|e| format!("{}: {e}", path.display()).into())
+    Ok(super::write_output(path, bytes)?)
 }
 
 /// Renders the reference as two halves (or loads them from the cache).
@@ -650,7 +667,7 @@ fn reference(
     r: &Renderer,
     args: &ConvergeArgs,
     scene_name: &str,
-    scene_bytes: &[u8],
+    scene_json: &[u8],
 ) -> Result<Reference, Box<dyn Error>> {
     let half = args.ref_spp / 2;
     let seed_a = args.seed.wrapping_add(0x9e37_79b9_7f4a_7c15);
@@ -678,7 +695,7 @@ fn reference(
         ..s.clone()
     };
     let mut h = blake3::Hasher::new();
-    h.update(scene_bytes);
+    h.update(scene_json);
     h.update(serde_json::to_string(&key(&sa))?.as_bytes());
     h.update(serde_json::to_string(&key(&sb))?.as_bytes());
     let hash = h.finalize().to_hex();

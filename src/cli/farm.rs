@@ -3,7 +3,7 @@
 
 use std::error::Error;
 use std::net::SocketAddr;
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 use std::time::Duration;
 
 use indicatif::{ProgressBar, ProgressStyle};
@@ -466,38 +466,12 @@ pub fn run_submit(args: SubmitArgs) -> CliResult {
         );
         if let (Some(path), Some(format)) = (&args.output, format) {
             let bytes = client.image(&done.id, format).await?;
-            write_image(path, &bytes)?;
+            super::write_output(path, &bytes)?;
             eprintln!("wrote {}", path.display());
         }
         println!("{}", done.id);
         Ok(())
     })
-}
-
-/// Writes the image, the path in the error (a bare "No such file or
-/// directory" after a long wait does not say which file). Into a file
-/// beside it first, then renamed over it: interrupted, the write left a
-/// cut image at the path, or cut the one that was there. Where that cannot
-/// be done (a folder this user may not write to, a file bind-mounted into
-/// a container), the path is written directly, as before, and so is a
-/// symlink's target (a rename would replace the link).
-fn write_image(path: &Path, bytes: &[u8]) -> Result<(), String> {
-    let link = path
-        .symlink_metadata()
-        .is_ok_and(|m| m.file_type().is_symlink());
-    if let Some(name) = path.file_name().filter(|_| !link) {
-        let mut part = std::ffi::OsString::from(".");
-        part.push(name);
-        part.push(format!(".{}.part", std::process::id()));
-        let part = path.with_file_name(part);
-        match std::fs::write(&part, bytes).and_then(|()| std::fs::rename(&part, path)) {
-            Ok(()) => return Ok(()),
-            Err(_) => {
-                let _ = std::fs::remove_file(&part);
-            }
-        }
-    }
-    std::fs::write(path, bytes).map_err(|e| format!("{}: {e}", path.display()))
 }
 
 fn progress_bar(job: &Job) -> ProgressBar {
@@ -533,7 +507,7 @@ mod tests {
     fn image_write_errors_name_the_path() {
         let dir = tempfile::tempdir().expect("tempdir");
         let path = dir.path().join("missing").join("a.png");
-        let e = super::write_image(&path, b"png").expect_err("no such folder");
+        let e = crate::cli::write_output(&path, b"png").expect_err("no such folder");
         assert!(e.starts_with(&format!("{}: ", path.display())), "{e}");
     }
 
@@ -544,7 +518,7 @@ mod tests {
         let dir = tempfile::tempdir().expect("tempdir");
         let path = dir.path().join("a.png");
         std::fs::write(&path, b"old").expect("old image");
-        super::write_image(&path, b"new").expect("write");
+        crate::cli::write_output(&path, b"new").expect("write");
         assert_eq!(std::fs::read(&path).expect("read"), b"new");
         let names: Vec<_> = std::fs::read_dir(dir.path())
             .expect("dir")
@@ -556,7 +530,7 @@ mod tests {
         let folder = dir.path().join("b.png");
         std::fs::create_dir(&folder).expect("folder");
         std::fs::write(folder.join("x"), b"x").expect("file in it");
-        super::write_image(&folder, b"new").expect_err("a folder is in the way");
+        crate::cli::write_output(&folder, b"new").expect_err("a folder is in the way");
         assert_eq!(std::fs::read_dir(dir.path()).expect("dir").count(), 2);
     }
 
@@ -569,7 +543,7 @@ mod tests {
         std::fs::write(&path, b"old").expect("old image");
         let link = dir.path().join("c.png");
         std::os::unix::fs::symlink(&path, &link).expect("symlink");
-        super::write_image(&link, b"through").expect("write");
+        crate::cli::write_output(&link, b"through").expect("write");
         let kind = link.symlink_metadata().expect("link").file_type();
         assert!(kind.is_symlink(), "the link was replaced");
         assert_eq!(std::fs::read(&path).expect("read"), b"through");

@@ -42,7 +42,9 @@ pub struct RenderOpts {
     /// Tile edge in pixels.
     #[arg(long)]
     pub tile: Option<u32>,
-    /// Samples per work unit (the first pass is a quick full preview).
+    /// Samples per work unit on a farm (the first pass is a quick full
+    /// preview there). A local render checks it and renders each tile's
+    /// samples at once; like `--tile`, it never changes the image.
     #[arg(long)]
     pub samples_per_pass: Option<u32>,
     /// Light transport (default: path).
@@ -297,7 +299,7 @@ fn render(args: RenderArgs) -> Result<(), Box<dyn Error>> {
     let secs = start.elapsed().as_secs_f64();
     bar.finish_and_clear();
     let bytes = output::encode(&film, format)?;
-    std::fs::write(&output, bytes).map_err(|e| format!("{}: {e}", output.display()))?;
+    write_output(&output, &bytes)?;
     for nf in stats.non_finite.first.iter().take(5) {
         eprintln!(
             "warning: non-finite sample at pixel ({}, {}) sample {} (counted as zero)",
@@ -326,18 +328,73 @@ fn render(args: RenderArgs) -> Result<(), Box<dyn Error>> {
 fn convert(args: ConvertArgs) -> Result<(), Box<dyn Error>> {
     let desc = parse::load_file(&args.input)?;
     let text = converted(&desc, &args.output)?;
-    std::fs::write(&args.output, text).map_err(|e| format!("{}: {e}", args.output.display()))?;
+    write_output(&args.output, text.as_bytes())?;
     Ok(())
 }
 
-/// An error naming the folder if `output`'s folder does not exist (checked
-/// before rendering, so the render is not lost when writing fails).
-pub(crate) fn check_output_folder(output: &Path) -> Result<(), String> {
-    match output.parent() {
-        Some(dir) if !dir.as_os_str().is_empty() && !dir.is_dir() => {
-            Err(format!("{}: no such folder for the image", dir.display()))
+/// Writes an output (an image, a converted scene, a table), the path in
+/// the error (a bare "No such file or directory" after a long render does
+/// not say which file). Into a file beside it first, then renamed over it:
+/// interrupted (Ctrl-C, a full disk), the write left a cut file at the
+/// path, or cut the one that was there. Where that cannot
+/// be done (a folder this user may not write to, a file bind-mounted into
+/// a container), the path is written directly, as before, and so is a
+/// symlink's target (a rename would replace the link).
+pub(crate) fn write_output(path: &Path, bytes: &[u8]) -> Result<(), String> {
+    let link = path
+        .symlink_metadata()
+        .is_ok_and(|m| m.file_type().is_symlink());
+    if let Some(name) = path.file_name().filter(|_| !link) {
+        let mut part = std::ffi::OsString::from(".");
+        part.push(name);
+        part.push(format!(".{}.part", std::process::id()));
+        let part = path.with_file_name(part);
+        match std::fs::write(&part, bytes).and_then(|()| std::fs::rename(&part, path)) {
+            Ok(()) => return Ok(()),
+            Err(_) => {
+                let _ = std::fs::remove_file(&part);
+            }
         }
-        _ => Ok(()),
+    }
+    std::fs::write(path, bytes).map_err(|e| format!("{}: {e}", path.display()))
+}
+
+/// An error naming the path if the output cannot be written there: its
+/// folder does not exist, the path is a folder, or neither a file beside it
+/// nor the path itself can be opened for writing. Checked before rendering,
+/// so a render is not lost when its write fails (`-o` a folder, or a
+/// read-only place, failed only once the render was done).
+pub(crate) fn check_output_folder(output: &Path) -> Result<(), String> {
+    let dir = output.parent().filter(|d| !d.as_os_str().is_empty());
+    if let Some(dir) = dir
+        && !dir.is_dir()
+    {
+        return Err(format!("{}: no such folder for the image", dir.display()));
+    }
+    if output.is_dir() {
+        return Err(format!("{}: is a folder", output.display()));
+    }
+    let mut probe = std::ffi::OsString::from(".portalfarm-probe.");
+    probe.push(std::process::id().to_string());
+    let probe = dir.map_or_else(|| PathBuf::from(&probe), |d| d.join(&probe));
+    let beside = std::fs::OpenOptions::new()
+        .write(true)
+        .create_new(true)
+        .open(&probe)
+        .map(|_| ());
+    let _ = std::fs::remove_file(&probe);
+    // (A file bind-mounted into a read-only folder is still written in
+    // place: opened to append, it is not changed.)
+    let in_place = || {
+        std::fs::OpenOptions::new()
+            .append(true)
+            .open(output)
+            .map(|_| ())
+    };
+    match beside {
+        Ok(()) => Ok(()),
+        Err(_) if output.exists() && in_place().is_ok() => Ok(()),
+        Err(e) => Err(format!("{}: cannot be written: {e}", output.display())),
     }
 }
 

@@ -301,7 +301,16 @@ pub fn label_problem(label: &str, max_bytes: usize) -> Option<String> {
     }
     let (at, c) = label.char_indices().find(|&(_, c)| {
         c.is_control()
-            || matches!(c, '\u{2028}' | '\u{2029}' | '\u{202a}'..='\u{202e}' | '\u{2066}'..='\u{2069}')
+            || matches!(
+                c,
+                '\u{2028}'
+                    | '\u{2029}'
+                    | '\u{200e}'
+                    | '\u{200f}'
+                    | '\u{061c}'
+                    | '\u{202a}'..='\u{202e}'
+                    | '\u{2066}'..='\u{2069}'
+            )
     })?;
     let kind = if c.is_control() {
         "a control character"

@@ -1543,9 +1543,9 @@ fn lease_problem(l: &Lease) -> Option<String> {
 #[cfg(test)]
 mod tests {
     use super::{BATCH_BYTES, BatchSize, ReadError, lease_problem, read_limited, seg};
-    use std::time::Duration;
     use crate::farm::protocol::{Lease, SampleRange};
     use crate::render::{Limits, Rect, SettingsOverrides};
+    use std::time::Duration;
 
     /// A 64x32 frame of 16-pixel tiles at 8 spp, leased as `rect` and
     /// samples `start..end`.

@@ -56,6 +56,93 @@ fn too_many_threads_are_refused() {
     }
 }
 
+/// `converge` refuses, by name and before it renders or makes its folder,
+/// what would measure nothing or the wrong thing: an odd or too large
+/// `--ref-spp` (5 became 4 unsaid, 200000 blamed `spp`), a method named
+/// twice (two ladders in one curve), the biased `whitted` as the
+/// reference, `--max-spp 0`.
+#[test]
+fn converge_refuses_settings_that_would_mismeasure() {
+    let tmp = tempfile::tempdir().expect("tempdir");
+    let out = tmp.path().join("out");
+    let out_s = out.to_string_lossy().into_owned();
+    for (args, needle) in [
+        (&["--ref-spp", "5"][..], "--ref-spp 5"),
+        (&["--ref-spp", "200000"], "--ref-spp 200000"),
+        (&["--methods", "mis,none,mis"], "`mis` is named twice"),
+        (&["--ref-integrator", "whitted"], "whitted is biased"),
+        (&["--max-spp", "0"], "--max-spp"),
+    ] {
+        let o = portalfarm()
+            .args(["converge", "scenes/basic.obj", "--out", &out_s])
+            .args(args)
+            .output()
+            .expect("run portalfarm");
+        assert!(!o.status.success(), "{args:?}");
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert!(err.contains(needle), "{args:?}: {err}");
+        assert!(!out.exists(), "{args:?}: made the folder");
+    }
+}
+
+/// A cached reference is the scene's as parsed: editing a material library
+/// the scene names makes a new one (the key hashed the scene file alone,
+/// so the old reference was reused).
+#[test]
+fn converge_references_follow_the_material_libraries() {
+    let tmp = tempfile::tempdir().expect("tempdir");
+    let dir = tmp.path();
+    std::fs::write(dir.join("m.mtl"), "newmtl grey\nKd 0.8 0.8 0.8\n").expect("mtl");
+    std::fs::write(
+        dir.join("s.obj"),
+        "camera 0 1 5  0 1 0  0 1 0  45\nbackground 1 1 1\nmtllib m.mtl\nplane 0 0 0  0 1 0  grey\n",
+    )
+    .expect("scene");
+    let run = || {
+        let o = portalfarm()
+            .current_dir(dir)
+            .args([
+                "converge",
+                "s.obj",
+                "--width",
+                "8",
+                "--height",
+                "8",
+                "--ref-spp",
+                "4",
+                "--budget",
+                "0.01",
+                "--max-spp",
+                "1",
+                "--methods",
+                "none",
+                "--out",
+                "out",
+            ])
+            .output()
+            .expect("run portalfarm");
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        let mut refs: Vec<String> = std::fs::read_dir(dir.join("out"))
+            .expect("out")
+            .filter_map(|e| e.ok())
+            .map(|e| e.file_name().to_string_lossy().into_owned())
+            .filter(|n| n.starts_with("reference-") && n.ends_with(".a.pfm"))
+            .collect();
+        refs.sort();
+        refs
+    };
+    let first = run();
+    assert_eq!(first.len(), 1, "{first:?}");
+    assert_eq!(run(), first, "the same scene reuses its reference");
+    std::fs::write(dir.join("m.mtl"), "newmtl grey\nKd 0.2 0.2 0.2\n").expect("mtl");
+    let second = run();
+    assert_eq!(
+        second.len(),
+        2,
+        "an edited .mtl reused the reference: {second:?}"
+    );
+}
+
 /// Image sides past what a scene's `resolution` may be are refused by the
 /// option, on every command that takes one (a wide sliver passed the pixel
 /// limit and rendered, or for `submit` was sent to the coordinator).
@@ -132,9 +219,10 @@ fn farm_options_out_of_range_are_refused() {
     }
 }
 
-/// `render -o` and `submit -o` into a folder that does not exist fail
-/// before the render (render failed writing the image, the render lost) or
-/// before anything is sent (here to a port nobody listens on).
+/// `render -o` and `submit -o` into a folder that does not exist, onto a
+/// folder, or where nothing may be written fail before the render (render
+/// failed writing the image, the render lost) or before anything is sent
+/// (here to a port nobody listens on).
 #[test]
 fn render_and_submit_check_the_image_folder_first() {
     let out = ["-o", "/nonexistent-portalfarm-dir/a.png"];
@@ -154,19 +242,49 @@ fn render_and_submit_check_the_image_folder_first() {
         "--server",
         "http://127.0.0.1:9",
     ];
-    for args in [&render[..], &submit[..]] {
-        let o = portalfarm()
-            .args(args)
-            .args(out)
-            .output()
-            .expect("run portalfarm");
-        assert!(!o.status.success(), "{args:?}");
-        let err = String::from_utf8_lossy(&o.stderr);
-        assert!(
-            err.contains("/nonexistent-portalfarm-dir: no such folder"),
-            "{args:?}: {err}"
-        );
+    let tmp = tempfile::tempdir().expect("tempdir");
+    let folder = tmp.path().join("dir.png");
+    std::fs::create_dir(&folder).expect("folder");
+    let folder = folder.to_string_lossy().into_owned();
+    for (path, needle) in [
+        (
+            out[1],
+            "/nonexistent-portalfarm-dir: no such folder".to_string(),
+        ),
+        // A folder in the way, and a place nothing may be written to
+        // (/proc refuses even root): the render was done, then lost.
+        (&folder, format!("{folder}: is a folder")),
+        (
+            "/proc/portalfarm.png",
+            "/proc/portalfarm.png: cannot be written".to_string(),
+        ),
+    ] {
+        for args in [&render[..], &submit[..]] {
+            let o = portalfarm()
+                .args(args)
+                .args(["-o", path])
+                .output()
+                .expect("run portalfarm");
+            assert!(!o.status.success(), "{args:?}");
+            let err = String::from_utf8_lossy(&o.stderr);
+            assert!(err.contains(&needle), "{args:?} -o {path}: {err}");
+        }
     }
+    // Nothing is left beside a path that can be written.
+    let png = tmp.path().join("a.png");
+    let o = portalfarm()
+        .args(render)
+        .args(["-o", &png.to_string_lossy()])
+        .output()
+        .expect("run portalfarm");
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let mut left: Vec<_> = std::fs::read_dir(tmp.path())
+        .expect("dir")
+        .filter_map(|e| e.ok())
+        .map(|e| e.file_name())
+        .collect();
+    left.sort();
+    assert_eq!(left, ["a.png", "dir.png"].map(std::ffi::OsString::from));
 }
 
 #[test]

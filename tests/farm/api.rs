@@ -324,16 +324,22 @@ async fn bad_requests_get_json_errors() {
             .expect("send");
         err(r, 415, "unsupported_media_type").await;
     }
-    // A content coding would be read as if plain: refused, not parsed.
-    let r = c
-        .post(format!("{url}/v1/jobs"))
-        .header("content-type", "application/json")
-        .header("content-encoding", "gzip")
-        .body(json!({"scene": SCENE}).to_string())
-        .send()
-        .await
-        .expect("send");
-    err(r, 415, "unsupported_media_type").await;
+    // A content coding would be read as if plain: refused, not parsed,
+    // however it is listed.
+    for codings in [&["gzip"][..], &["identity, gzip"], &["identity", "br"]] {
+        let mut rb = c
+            .post(format!("{url}/v1/jobs"))
+            .header("content-type", "application/json");
+        for coding in codings {
+            rb = rb.header("content-encoding", *coding);
+        }
+        let r = rb
+            .body(json!({"scene": SCENE}).to_string())
+            .send()
+            .await
+            .expect("send");
+        err(r, 415, "unsupported_media_type").await;
+    }
     // Settings by position from an array, as serde would take them: refused.
     for settings in [json!([8, 8, 2]), json!([])] {
         let r = submit(&c, url, json!({"scene": SCENE, "settings": settings})).await;
@@ -347,6 +353,14 @@ async fn bad_requests_get_json_errors() {
         .await
         .expect("send");
     let b = err(r, 404, "not_found").await;
+    assert!(b.detail.len() < 200, "{}", b.detail.len());
+    let r = c
+        .get(format!("{url}/v1/worker/scenes/{long}"))
+        .send()
+        .await
+        .expect("send");
+    assert_eq!(r.status(), 404);
+    let b: ErrorBody = r.json().await.expect("error body");
     assert!(b.detail.len() < 200, "{}", b.detail.len());
     for json_type in [
         "application/json; charset=utf-8",
@@ -2509,6 +2523,7 @@ async fn names_with_control_characters_or_too_long_are_refused() {
         "\u{202e}gnp.exe",
         "a\u{2028}b",
         "x\u{2067}y",
+        "\u{200f}abc",
     ] {
         let r = submit(&c, &s.url, json!({"scene": SCENE, "name": name})).await;
         err(r, 400, "bad_request").await;

@@ -166,7 +166,10 @@ pub const RESULT_PIXELS: u32 = 1 << 24;
 /// Permits of [`Shared::scene_bytes`]: two scenes of the largest size
 /// (`--max-scene-bytes`) at once, or many small ones.
 pub fn scene_budget(cfg: &CoordinatorConfig) -> u32 {
-    u32::try_from(cfg.max_scene_bytes.saturating_mul(2)).unwrap_or(u32::MAX)
+    // (At least one: an empty scene, under a limit of 0, still waits for none.)
+    u32::try_from(cfg.max_scene_bytes.saturating_mul(2))
+        .unwrap_or(u32::MAX)
+        .max(1)
 }
 
 pub type AppState = Arc<Shared>;
@@ -611,11 +614,11 @@ fn tokens_ok(cfg: &CoordinatorConfig, addr: SocketAddr) -> Result<(), ServeError
     // worker API serves every submitted scene and takes results.
     match (&cfg.client_token, &cfg.worker_token) {
         (Some(_), None) => Err(ServeError::Config(
-            "--token without --worker-token would leave the worker API (scenes, results) open: give both"
+            "--token (or PORTALFARM_TOKEN) without --worker-token (PORTALFARM_WORKER_TOKEN) would leave the worker API (scenes, results) open: give both"
                 .into(),
         )),
         (None, Some(_)) => Err(ServeError::Config(
-            "--worker-token without --token would leave the client API (jobs, images) open: give both"
+            "--worker-token (or PORTALFARM_WORKER_TOKEN) without --token (PORTALFARM_TOKEN) would leave the client API (jobs, images) open: give both"
                 .into(),
         )),
         (None, None) if !addr.ip().is_loopback() => Err(ServeError::Config(format!(

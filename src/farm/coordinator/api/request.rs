@@ -147,9 +147,15 @@ pub fn job_body_limit(max_scene_bytes: usize) -> usize {
 /// A body in a content coding (`Content-Encoding: gzip`) is refused: it
 /// would be read as if plain.
 fn media_type(headers: &HeaderMap) -> ApiResult<Option<(String, &str)>> {
-    if let Some(v) = headers.get(header::CONTENT_ENCODING) {
-        let coding = v.to_str().unwrap_or("").trim();
-        if !coding.eq_ignore_ascii_case("identity") {
+    // Every header and every coding listed in one: `identity, gzip` and a
+    // second header are codings too.
+    for v in headers.get_all(header::CONTENT_ENCODING) {
+        let codings = v.to_str().unwrap_or("?");
+        if let Some(coding) = codings
+            .split(',')
+            .map(str::trim)
+            .find(|c| !c.is_empty() && !c.eq_ignore_ascii_case("identity"))
+        {
             return Err(ApiError::UnsupportedMedia(format!(
                 "content coding {:?} is not accepted; send the body as it is",
                 shown(coding)

@@ -302,7 +302,7 @@ pub async fn get_scene(State(s): State<AppState>, PathId(hash): PathId) -> ApiRe
             .store
             .scene(&hash)
             .map_err(|e| ApiError::Unavailable(e.to_string()))?
-            .ok_or_else(|| ApiError::NotFound(format!("no scene {hash}")))?,
+            .ok_or_else(|| ApiError::NotFound(format!("no scene {}", shown(&hash))))?,
     };
     Ok(([(header::CONTENT_TYPE, "application/json")], bytes).into_response())
 }
