@@ -659,6 +659,20 @@ fn a_planet_sized_ground_does_not_shadow_itself() {
     );
 }
 
+/// `desc` with its camera's eye and target and its spheres' centres moved
+/// by `at`.
+fn moved(desc: &SceneDesc, at: impl Fn([f64; 3]) -> [f64; 3]) -> SceneDesc {
+    let mut d = desc.clone();
+    d.camera.eye = at(d.camera.eye);
+    d.camera.target = at(d.camera.target);
+    for s in &mut d.shapes {
+        if let ShapeDesc::Sphere { center, .. } = s {
+            *center = at(*center);
+        }
+    }
+    d
+}
+
 /// A small sphere far from the origin is seen (`far-sphere.obj`): the skin
 /// that keeps a large sphere from shadowing itself was 2^-40 of `|centre| +
 /// radius`, 9 units for a sphere of radius 1 at 1e13, so a camera 4 units
@@ -668,15 +682,7 @@ fn a_planet_sized_ground_does_not_shadow_itself() {
 #[test]
 fn a_small_sphere_far_from_the_origin_is_seen() {
     let far = load("far-sphere.obj");
-    let mut nearer = far.clone();
-    let at = |p: [f64; 3]| [p[0] * 1e-4, p[1], p[2]];
-    nearer.camera.eye = at(nearer.camera.eye);
-    nearer.camera.target = at(nearer.camera.target);
-    for s in &mut nearer.shapes {
-        if let ShapeDesc::Sphere { center, .. } = s {
-            *center = at(*center);
-        }
-    }
+    let nearer = moved(&far, |p| [p[0] * 1e-4, p[1], p[2]]);
     let (renders, pixels) = every_pixel_lit(&[("at 1e13", &far), ("at 1e9", &nearer)]);
     report(
         "far sphere",
@@ -695,18 +701,16 @@ fn a_small_sphere_far_from_the_origin_is_seen() {
 #[test]
 fn a_far_sphere_light_does_not_shadow_itself() {
     let far = load("far-sphere-light.obj");
-    let mut near = far.clone();
-    let at = |p: [f64; 3]| [p[0] - 1e13, p[1], p[2]];
-    near.camera.eye = at(near.camera.eye);
-    near.camera.target = at(near.camera.target);
+    let mut near = moved(&far, |p| [p[0] - 1e13, p[1], p[2]]);
     for s in &mut near.shapes {
-        match s {
-            ShapeDesc::Sphere { center, .. } => *center = at(*center),
-            ShapeDesc::Quad { origin, .. } => *origin = [-1e6, 0.0, -1e6],
-            _ => {}
-        }
-        if let ShapeDesc::Quad { edge1, edge2, .. } = s {
-            (*edge1, *edge2) = ([2e6, 0.0, 0.0], [0.0, 0.0, 2e6]);
+        if let ShapeDesc::Quad {
+            origin,
+            edge1,
+            edge2,
+            ..
+        } = s
+        {
+            (*origin, *edge1, *edge2) = ([-1e6, 0.0, -1e6], [2e6, 0.0, 0.0], [0.0, 0.0, 2e6]);
         }
     }
     let (far, near) = (build(&far), build(&near));

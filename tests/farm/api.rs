@@ -347,21 +347,15 @@ async fn bad_requests_get_json_errors() {
     }
     // What a client sent is quoted, at most 64 characters of it.
     let long = "a".repeat(5000);
-    let r = c
-        .get(format!("{url}/v1/jobs/{long}"))
-        .send()
-        .await
-        .expect("send");
-    let b = err(r, 404, "not_found").await;
-    assert!(b.detail.len() < 200, "{}", b.detail.len());
-    let r = c
-        .get(format!("{url}/v1/worker/scenes/{long}"))
-        .send()
-        .await
-        .expect("send");
-    assert_eq!(r.status(), 404);
-    let b: ErrorBody = r.json().await.expect("error body");
-    assert!(b.detail.len() < 200, "{}", b.detail.len());
+    for path in [
+        format!("/v1/jobs/{long}"),
+        format!("/v1/worker/scenes/{long}"),
+    ] {
+        let r = c.get(format!("{url}{path}")).send().await.expect("send");
+        assert_eq!(r.status(), 404);
+        let b: ErrorBody = r.json().await.expect("error body");
+        assert!(b.detail.len() < 200, "{}", b.detail.len());
+    }
     for json_type in [
         "application/json; charset=utf-8",
         "Application/JSON",

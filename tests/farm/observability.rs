@@ -31,13 +31,18 @@ fn metric(text: &str, series: &str) -> f64 {
         .unwrap_or_else(|| panic!("no series {series} in\n{text}"))
 }
 
-#[tokio::test]
-async fn dashboard_assets_are_served_without_a_token() {
-    let s = Server::start(|c| {
+/// A server with both tokens: `client-secret` and `worker-secret`.
+async fn tokened() -> Server {
+    Server::start(|c| {
         c.client_token = Some("client-secret".into());
         c.worker_token = Some("worker-secret".into());
     })
-    .await;
+    .await
+}
+
+#[tokio::test]
+async fn dashboard_assets_are_served_without_a_token() {
+    let s = tokened().await;
     let c = http();
     for (path, media, needle) in [
         ("/", "text/html", "portalfarm"),
@@ -256,11 +261,7 @@ async fn workers_metrics_and_image_rectangles_after_a_job() {
 async fn the_documented_refusals_are_the_servers() {
     use portalfarm::farm::coordinator::openapi::ApiDoc;
     use utoipa::OpenApi;
-    let s = Server::start(|c| {
-        c.client_token = Some("client-secret".into());
-        c.worker_token = Some("worker-secret".into());
-    })
-    .await;
+    let s = tokened().await;
     let c = http();
     let doc = ApiDoc::openapi();
     let (mut unauthorized, mut unsupported) = (0, 0);
@@ -310,11 +311,7 @@ async fn the_documented_refusals_are_the_servers() {
 
 #[tokio::test]
 async fn each_token_opens_only_its_own_endpoints() {
-    let s = Server::start(|c| {
-        c.client_token = Some("client-secret".into());
-        c.worker_token = Some("worker-secret".into());
-    })
-    .await;
+    let s = tokened().await;
     let c = http();
     let url = &s.url;
     let client_gets = [

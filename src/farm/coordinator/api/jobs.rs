@@ -592,6 +592,29 @@ mod tests {
     use super::pixels_held;
     use crate::render::Rect;
 
+    const SMALL_SCENE: &str = "camera 0 1 5  0 1 0  0 1 0  45\nresolution 8 8\n\
+                               material white diffuse 0.8 0.8 0.8\nplane 0 0 0  0 1 0  white\n";
+
+    /// A coordinator's state and router without a socket, in `dir`, the
+    /// body of a job request for a small scene, and the shutdown sender
+    /// (kept for the test's life: dropped, it would read as a shutdown).
+    async fn app_and_job(
+        dir: &std::path::Path,
+    ) -> (
+        crate::farm::coordinator::AppState,
+        axum::Router,
+        String,
+        tokio::sync::watch::Sender<bool>,
+    ) {
+        let cfg = crate::farm::coordinator::CoordinatorConfig::new(dir);
+        let (s, stop, _) = crate::farm::coordinator::open_state(cfg)
+            .await
+            .expect("state");
+        let app = crate::farm::coordinator::api::router(s.clone());
+        let body = serde_json::json!({ "scene": SMALL_SCENE }).to_string();
+        (s, app, body, stop)
+    }
+
     /// A submission whose request is dropped (its client hung up) after
     /// its row committed is still queued, and its key's retry is answered
     /// with it: the job stayed on disk only, and every retry met the
@@ -605,14 +628,7 @@ mod tests {
         use tower::ServiceExt;
 
         let dir = tempfile::tempdir().expect("tempdir");
-        let cfg = crate::farm::coordinator::CoordinatorConfig::new(dir.path());
-        let (s, _stop, _) = crate::farm::coordinator::open_state(cfg)
-            .await
-            .expect("state");
-        let app = crate::farm::coordinator::api::router(s.clone());
-        let scene = "camera 0 1 5  0 1 0  0 1 0  45\nresolution 8 8\n\
-                     material white diffuse 0.8 0.8 0.8\nplane 0 0 0  0 1 0  white\n";
-        let body = serde_json::json!({"scene": scene}).to_string();
+        let (s, app, body, _stop) = app_and_job(dir.path()).await;
         let submit = |key: &str| {
             let req = Request::post("/v1/jobs")
                 .header("content-type", "application/json")
@@ -673,16 +689,10 @@ mod tests {
         use tower::ServiceExt;
 
         let dir = tempfile::tempdir().expect("tempdir");
-        let cfg = crate::farm::coordinator::CoordinatorConfig::new(dir.path());
-        let budget = crate::farm::coordinator::scene_budget(&cfg);
-        assert_eq!(budget as usize, 2 * cfg.max_scene_bytes);
-        let (s, _stop, _) = crate::farm::coordinator::open_state(cfg)
-            .await
-            .expect("state");
-        let app = crate::farm::coordinator::api::router(s.clone());
-        let scene = "camera 0 1 5  0 1 0  0 1 0  45\nresolution 8 8\n\
-                     material white diffuse 0.8 0.8 0.8\nplane 0 0 0  0 1 0  white\n";
-        let body = serde_json::json!({"scene": scene}).to_string();
+        let (s, app, body, _stop) = app_and_job(dir.path()).await;
+        let budget = crate::farm::coordinator::scene_budget(&s.cfg);
+        assert_eq!(budget as usize, 2 * s.cfg.max_scene_bytes);
+        let scene_len = SMALL_SCENE.len() as u32;
         let req = Request::post("/v1/jobs")
             .header("content-type", "application/json")
             .body(Body::from(body))
@@ -690,7 +700,7 @@ mod tests {
         // All but fewer bytes than the scene has are taken.
         let held = s
             .scene_bytes
-            .acquire_many(budget - scene.len() as u32 + 1)
+            .acquire_many(budget - scene_len + 1)
             .await
             .expect("permits");
         let mut submit = Box::pin(app.oneshot(req));
