@@ -477,14 +477,14 @@ pub fn run(args: ConvergeArgs) -> Result<(), Box<dyn Error>> {
 
     let reference = reference(&r, &args, &scene_name, &scene_json)?;
     eprintln!(
-        "reference: {} ({}; {:.1} s); its estimated RMSE {:.3e}, relMSE {:.3e}",
+        "reference: {} ({}; {}); its estimated RMSE {:.3e}, relMSE {:.3e}",
         reference.description,
         if reference.cached {
             "cached"
         } else {
             "rendered"
         },
-        reference.seconds,
+        rendered_in(reference.seconds),
         reference.rmse,
         reference.relmse
     );
@@ -527,10 +527,11 @@ pub fn run(args: ConvergeArgs) -> Result<(), Box<dyn Error>> {
     }
 
     let mut csv = String::from("scene,method,spp,seconds,rmse,relmse\n");
+    let scene_field = csv_field(&scene_name);
     for p in &points {
         let _ = writeln!(
             csv,
-            "{scene_name},{},{},{:.6},{:.6e},{:.6e}",
+            "{scene_field},{},{},{:.6},{:.6e},{:.6e}",
             p.method, p.spp, p.seconds, p.rmse, p.relmse
         );
     }
@@ -656,6 +657,26 @@ fn error_maps(images: &[(String, Image)], reference: &Image) -> image::RgbImage 
         }
     }
     out
+}
+
+/// A CSV field: quoted (RFC 4180) when it holds a comma, a quote or a line
+/// break, as a scene's file name may.
+fn csv_field(text: &str) -> String {
+    if text.contains([',', '"', '\n', '\r']) {
+        format!("\"{}\"", text.replace('"', "\"\""))
+    } else {
+        text.to_string()
+    }
+}
+
+/// How long the reference took: unknown for one cached without its
+/// `.json` (which said "rendered in NaN s").
+fn rendered_in(seconds: f64) -> String {
+    if seconds.is_finite() {
+        format!("rendered in {seconds:.1} s")
+    } else {
+        "render time not recorded".to_string()
+    }
 }
 
 fn write_file(path: &Path, bytes: &[u8]) -> Result<(), Box<dyn Error>> {
@@ -859,9 +880,9 @@ fn table(scene: &str, args: &ConvergeArgs, reference: &Reference, points: &[Poin
     );
     let _ = writeln!(
         s,
-        "Reference: {}; rendered in {:.1} s; its own estimated RMSE {:.3e} and relMSE {:.3e} (from the difference of its two halves), mean radiance {:.4}.\n",
+        "Reference: {}; {}; its own estimated RMSE {:.3e} and relMSE {:.3e} (from the difference of its two halves), mean radiance {:.4}.\n",
         reference.description,
-        reference.seconds,
+        rendered_in(reference.seconds),
         reference.rmse,
         reference.relmse,
         reference.image.mean()
@@ -1112,6 +1133,15 @@ mod tests {
         assert!((e.rmse_without_brightest - (0.99f64 * 0.015625).sqrt()).abs() < 1e-12);
         let maps = error_maps(&[("a".into(), img), ("b".into(), flat)], &reference);
         assert_eq!(maps.dimensions(), (20, 40));
+    }
+
+    #[test]
+    fn csv_fields_and_unknown_times_are_written_as_meant() {
+        assert_eq!(csv_field("light-blocked"), "light-blocked");
+        assert_eq!(csv_field("a,b"), "\"a,b\"");
+        assert_eq!(csv_field("say \"hi\""), "\"say \"\"hi\"\"\"");
+        assert_eq!(rendered_in(23.46), "rendered in 23.5 s");
+        assert_eq!(rendered_in(f64::NAN), "render time not recorded");
     }
 
     #[test]

@@ -5,6 +5,7 @@
 //! itself, so any tile can be replayed anywhere (DESIGN.md section 3).
 
 use std::ops::Range;
+use std::sync::Mutex;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 
 use glam::DVec3;
@@ -108,9 +109,15 @@ pub struct FrameStats {
 }
 
 /// Renders the whole frame locally: tiles in parallel on the current rayon
-/// pool, each tile's samples split into the job's passes exactly as the farm
-/// would split them (it makes no difference to the bytes, by construction).
+/// pool, each tile's samples `0..spp` at once (how a farm splits them into
+/// passes makes no difference to the bytes, by construction).
 /// `progress` receives the number of pixel samples finished so far.
+///
+/// Each tile goes into the film as it finishes: pixel sums are exact
+/// integers, so the order of merging changes no byte, as on a farm. (The
+/// tile buffers were all held until the last one finished, a second film's
+/// memory.) Non-finite samples are listed in tile order, whatever order the
+/// tiles finish in.
 pub fn render_frame(
     scene: &Scene,
     settings: &RenderSettings,
@@ -118,7 +125,8 @@ pub fn render_frame(
 ) -> (Film, FrameStats) {
     let done = AtomicU64::new(0);
     let tiles = Rect::tiles(settings.width, settings.height, settings.tile);
-    let buffers: Vec<TileBuffer> = tiles
+    let film = Mutex::new(Film::new(settings.width, settings.height));
+    let per_tile: Vec<(u64, NonFiniteSamples)> = tiles
         .par_iter()
         .map(|&rect| {
             let t = render_tile(scene, settings, rect, 0..settings.spp);
@@ -127,15 +135,14 @@ pub fn render_frame(
                 Ordering::Relaxed,
             );
             progress(n + rect.area() as u64 * u64::from(settings.spp));
-            t
+            film.lock().unwrap_or_else(|p| p.into_inner()).merge(&t);
+            (t.rays, t.non_finite)
         })
         .collect();
-    let mut film = Film::new(settings.width, settings.height);
     let mut stats = FrameStats::default();
-    for b in &buffers {
-        film.merge(b);
-        stats.rays += b.rays;
-        stats.non_finite.extend(&b.non_finite);
+    for (rays, non_finite) in &per_tile {
+        stats.rays += rays;
+        stats.non_finite.extend(non_finite);
     }
-    (film, stats)
+    (film.into_inner().unwrap_or_else(|p| p.into_inner()), stats)
 }
