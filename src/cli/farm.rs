@@ -72,20 +72,20 @@ pub struct CoordinatorOpts {
     #[arg(long, value_parser = at_least::<u64>(1))]
     pub max_film_pixels: Option<u64>,
     /// How long a worker's lease request waits for work, in milliseconds
-    /// (at most 10 minutes).
-    #[arg(long, default_value_t = 20_000, value_parser = within(0, 600_000))]
+    /// (10 ms to 10 minutes).
+    #[arg(long, default_value_t = 20_000, value_parser = within(10, 600_000))]
     pub poll_wait_ms: u64,
     /// Longest wait for a request's headers, and for the next request on an
     /// idle kept-alive connection, in milliseconds; then the connection closes.
-    #[arg(long, default_value_t = 10_000, value_parser = within(1, 86_400_000))]
+    #[arg(long, default_value_t = 10_000, value_parser = within(10, 86_400_000))]
     pub header_timeout_ms: u64,
     /// Longest time to receive one request body, in milliseconds, plus a
     /// second per MiB the body declares; then 408.
-    #[arg(long, default_value_t = 60_000, value_parser = within(1, 86_400_000))]
+    #[arg(long, default_value_t = 60_000, value_parser = within(10, 86_400_000))]
     pub body_timeout_ms: u64,
     /// Longest life of one job event stream, in seconds; the client
     /// reconnects and starts from a full `state` event.
-    #[arg(long, default_value_t = 600, value_parser = within(0, 86_400))]
+    #[arg(long, default_value_t = 600, value_parser = within(1, 86_400))]
     pub events_max_secs: u64,
     /// Serve HTTPS with this certificate chain (PEM, leaf first); needs
     /// --tls-key.
@@ -129,16 +129,18 @@ impl CoordinatorOpts {
         c.limits.max_spp = self.max_spp;
         c.max_scene_bytes = self.max_scene_bytes;
         c.max_units = self.max_units;
-        c.sched.lease = Duration::from_millis(self.lease_ms.max(50));
-        c.sched.max_unit_failures = self.max_unit_failures.max(1);
-        c.sched.max_worker_failures = self.max_worker_failures.max(1);
+        // (Each option's range is checked by its parser: 0 ms was raised
+        // to a floor without a word.)
+        c.sched.lease = Duration::from_millis(self.lease_ms);
+        c.sched.max_unit_failures = self.max_unit_failures;
+        c.sched.max_worker_failures = self.max_worker_failures;
         c.sched.max_film_pixels = self
             .max_film_pixels
             .unwrap_or_else(|| self.max_pixels.saturating_mul(2));
-        c.poll_wait = Duration::from_millis(self.poll_wait_ms.max(10));
-        c.header_timeout = Duration::from_millis(self.header_timeout_ms.max(10));
-        c.body_timeout = Duration::from_millis(self.body_timeout_ms.max(10));
-        c.events_max = Duration::from_secs(self.events_max_secs.max(1));
+        c.poll_wait = Duration::from_millis(self.poll_wait_ms);
+        c.header_timeout = Duration::from_millis(self.header_timeout_ms);
+        c.body_timeout = Duration::from_millis(self.body_timeout_ms);
+        c.events_max = Duration::from_secs(self.events_max_secs);
         c.durability = self.durability;
         c.fold_bytes = self.fold_bytes;
         c.tls = match (&self.tls_cert, &self.tls_key) {

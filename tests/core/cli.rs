@@ -169,13 +169,17 @@ fn image_sides_past_the_limit_are_refused() {
 /// 6e18 ms, and zero failures allowed failed every job at once.
 #[test]
 fn farm_options_out_of_range_are_refused() {
-    let cases: [&[&str]; 9] = [
+    let cases: [&[&str]; 12] = [
         &["coordinator", "--lease-ms", "18446744073709551615"],
         &["coordinator", "--lease-ms", "0"],
         &["coordinator", "--max-unit-failures", "0"],
         &["coordinator", "--max-spp", "0"],
         &["coordinator", "--max-pixels", "0"],
         &["coordinator", "--header-timeout-ms", "0"],
+        // These were raised to a floor without a word.
+        &["coordinator", "--poll-wait-ms", "0"],
+        &["coordinator", "--events-max-secs", "0"],
+        &["coordinator", "--body-timeout-ms", "5"],
         &["serve", "--workers", "0"],
         &[
             "worker",
