@@ -429,7 +429,7 @@ pub fn run_submit(args: SubmitArgs) -> CliResult {
     };
     // Checked before the job is rendered, not after.
     if let Some(out) = args.output.as_deref() {
-        super::check_output_folder(out)?;
+        super::check_output_writable(out)?;
     }
     let scene = scene_text(&args.scene)?;
     let rt = runtime()?;

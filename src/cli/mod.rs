@@ -279,7 +279,7 @@ fn render(args: RenderArgs) -> Result<(), Box<dyn Error>> {
         )
     })?;
     // Before the render: a long one must not be lost to a typo.
-    check_output_folder(&output)?;
+    check_output_writable(&output)?;
     let pool = rayon::ThreadPoolBuilder::new()
         .num_threads(args.threads.unwrap_or(0))
         .build()?;
@@ -344,11 +344,7 @@ pub(crate) fn write_output(path: &Path, bytes: &[u8]) -> Result<(), String> {
     let link = path
         .symlink_metadata()
         .is_ok_and(|m| m.file_type().is_symlink());
-    if let Some(name) = path.file_name().filter(|_| !link) {
-        let mut part = std::ffi::OsString::from(".");
-        part.push(name);
-        part.push(format!(".{}.part", std::process::id()));
-        let part = path.with_file_name(part);
+    if let Some(part) = part_path(path).filter(|_| !link) {
         match std::fs::write(&part, bytes).and_then(|()| std::fs::rename(&part, path)) {
             Ok(()) => return Ok(()),
             Err(_) => {
@@ -359,12 +355,22 @@ pub(crate) fn write_output(path: &Path, bytes: &[u8]) -> Result<(), String> {
     std::fs::write(path, bytes).map_err(|e| format!("{}: {e}", path.display()))
 }
 
+/// The file beside `path` its bytes go to before the rename,
+/// `.NAME.PID.part`; `None` for a path with no file name.
+fn part_path(path: &Path) -> Option<PathBuf> {
+    let name = path.file_name()?;
+    let mut part = std::ffi::OsString::from(".");
+    part.push(name);
+    part.push(format!(".{}.part", std::process::id()));
+    Some(path.with_file_name(part))
+}
+
 /// An error naming the path if the output cannot be written there: its
 /// folder does not exist, the path is a folder, or neither a file beside it
 /// nor the path itself can be opened for writing. Checked before rendering,
 /// so a render is not lost when its write fails (`-o` a folder, or a
 /// read-only place, failed only once the render was done).
-pub(crate) fn check_output_folder(output: &Path) -> Result<(), String> {
+pub(crate) fn check_output_writable(output: &Path) -> Result<(), String> {
     let dir = output.parent().filter(|d| !d.as_os_str().is_empty());
     if let Some(dir) = dir
         && !dir.is_dir()
@@ -374,15 +380,19 @@ pub(crate) fn check_output_folder(output: &Path) -> Result<(), String> {
     if output.is_dir() {
         return Err(format!("{}: is a folder", output.display()));
     }
-    let mut probe = std::ffi::OsString::from(".portalfarm-probe.");
-    probe.push(std::process::id().to_string());
-    let probe = dir.map_or_else(|| PathBuf::from(&probe), |d| d.join(&probe));
-    let beside = std::fs::OpenOptions::new()
-        .write(true)
-        .create_new(true)
-        .open(&probe)
-        .map(|_| ());
-    let _ = std::fs::remove_file(&probe);
+    // The part file `write_output` will write, made and removed.
+    let beside = match part_path(output) {
+        Some(part) => {
+            let made = std::fs::OpenOptions::new()
+                .write(true)
+                .create_new(true)
+                .open(&part)
+                .map(|_| ());
+            let _ = std::fs::remove_file(&part);
+            made
+        }
+        None => Err(std::io::Error::other("no file name")),
+    };
     // (A file bind-mounted into a read-only folder is still written in
     // place: opened to append, it is not changed.)
     let in_place = || {

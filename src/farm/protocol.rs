@@ -299,30 +299,29 @@ pub fn label_problem(label: &str, max_bytes: usize) -> Option<String> {
             label.len()
         ));
     }
-    let (at, c) = label.char_indices().find(|&(_, c)| {
-        c.is_control()
-            || matches!(
-                c,
-                '\u{2028}'
-                    | '\u{2029}'
-                    | '\u{200e}'
-                    | '\u{200f}'
-                    | '\u{061c}'
-                    | '\u{202a}'..='\u{202e}'
-                    | '\u{2066}'..='\u{2069}'
-            )
-    })?;
-    let kind = if c.is_control() {
-        "a control character"
-    } else if matches!(c, '\u{2028}' | '\u{2029}') {
-        "a line separator"
-    } else {
-        "a bidirectional control"
-    };
+    let (at, c, kind) = label
+        .char_indices()
+        .find_map(|(at, c)| unshown(c).map(|kind| (at, c, kind)))?;
     Some(format!(
         "name has {kind} ({}) at byte {at}: a name is one line of text, shown as written",
         c.escape_default()
     ))
+}
+
+/// What `c` is, if a name may not hold it: a control character, a line or
+/// paragraph separator, or a bidirectional control (override, isolate or
+/// mark), none of which shows as written.
+fn unshown(c: char) -> Option<&'static str> {
+    match c {
+        c if c.is_control() => Some("a control character"),
+        '\u{2028}' | '\u{2029}' => Some("a line separator"),
+        '\u{200e}'
+        | '\u{200f}'
+        | '\u{061c}'
+        | '\u{202a}'..='\u{202e}'
+        | '\u{2066}'..='\u{2069}' => Some("a bidirectional control"),
+        _ => None,
+    }
 }
 
 fn one() -> u32 {
