@@ -80,7 +80,9 @@ pub struct CoordinatorOpts {
     #[arg(long, default_value_t = 10_000, value_parser = within(10, 86_400_000))]
     pub header_timeout_ms: u64,
     /// Longest time to receive one request body, in milliseconds, plus a
-    /// second per MiB the body declares; then 408.
+    /// second per MiB the body declares; then 408. Also how long a client
+    /// may leave an answer unread (plus a second per MiB it takes
+    /// meanwhile); then the connection closes.
     #[arg(long, default_value_t = 60_000, value_parser = within(10, 86_400_000))]
     pub body_timeout_ms: u64,
     /// Longest life of one job event stream, in seconds; the client

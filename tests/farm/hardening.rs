@@ -349,6 +349,69 @@ async fn stalled_client_does_not_hold_the_shutdown() {
     );
 }
 
+/// A client that asks for a large image and reads none of it held the
+/// encoded bytes, and with them the image memory, for as long as it kept
+/// the socket open. Now the bytes hold the memory until sent, and the
+/// connection is dropped once its output has waited past the body timeout
+/// (plus a second per MiB taken meanwhile), so the next fetch of a whole
+/// frame waits for that and is then answered.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn an_unread_image_holds_its_memory_until_the_send_deadline() {
+    let grace = Duration::from_millis(1000);
+    // Room for one whole frame of images at a time.
+    let s = Server::start(|c| {
+        c.body_timeout = grace;
+        c.limits.max_pixels = 1024 * 1024;
+    })
+    .await;
+    let c = http();
+    let o = SettingsOverrides {
+        width: Some(1024),
+        height: Some(1024),
+        spp: Some(1),
+        tile: Some(64),
+        ..Default::default()
+    };
+    let j = submit(&c, &s.url, &o).await;
+    // 12 MiB of PFM against a receive buffer of a few KiB: it backs up.
+    let sock = tokio::net::TcpSocket::new_v4().expect("socket");
+    sock.set_recv_buffer_size(4096).expect("buffer size");
+    let mut unread = sock.connect(s.addr).await.expect("connect");
+    let get = format!(
+        "GET /v1/jobs/{}/image?format=pfm HTTP/1.1\r\nhost: {}\r\n\r\n",
+        j.id, s.addr
+    );
+    unread.write_all(get.as_bytes()).await.expect("request");
+    let head = read_head(&mut unread).await;
+    assert_eq!(status_of(&head), Some(200), "{head}");
+
+    let t = Instant::now();
+    let r = c
+        .get(format!("{}/v1/jobs/{}/image?format=pfm", s.url, j.id))
+        .send()
+        .await
+        .expect("second fetch");
+    let waited = t.elapsed();
+    assert_eq!(r.status(), 200);
+    let whole = r.bytes().await.expect("second image").len();
+    assert!(whole > 12 << 20, "{whole} bytes");
+    // It waited for the unread response's memory, which the deadline
+    // freed (the stall began before the head was read, so a little less
+    // than the grace is possible).
+    assert!(waited >= grace * 3 / 4, "answered after {waited:?}");
+    let (got, closed) = read_all(&mut unread).await;
+    assert!(
+        closed && got.len() < whole,
+        "{} bytes, closed {closed}",
+        got.len()
+    );
+    println!(
+        "unread image dropped after {} of {whole} bytes; the next fetch waited {waited:?} (body timeout {grace:?})",
+        got.len()
+    );
+    s.stop().await;
+}
+
 #[tokio::test]
 async fn malformed_or_stale_results_change_no_image() {
     let s = Server::start(|c| {

@@ -11,6 +11,7 @@ pub mod lease_id;
 pub mod openapi;
 pub mod rate;
 pub mod scheduler;
+pub mod send_deadline;
 
 use std::collections::HashMap;
 use std::future::Future;
@@ -53,7 +54,8 @@ pub struct CoordinatorConfig {
     /// Longest time to read one request body, from the end of its headers,
     /// plus a second per [`MIN_BODY_RATE`](crate::farm::protocol::MIN_BODY_RATE)
     /// bytes the body declares; then 408. A total, not an idle timeout, so
-    /// dripping bytes does not extend it.
+    /// dripping bytes does not extend it. Also the base of the deadline for
+    /// sending ([`send_deadline`]).
     pub body_timeout: Duration,
     /// Longest life of one event stream; then it ends and the client
     /// reconnects, starting again from a full `state` event. Bounds what an
@@ -143,8 +145,10 @@ pub struct Shared {
     pub making_film: tokio::sync::Mutex<()>,
     /// Pixels that image requests may hold at once (`--max-pixels`, at
     /// least one band): each copies or decodes a film and encodes it, so N
-    /// fetches of a large frame would hold N frames.
-    pub image_pixels: tokio::sync::Semaphore,
+    /// fetches of a large frame would hold N frames. An image response
+    /// holds its permit until its bytes are sent or dropped. (Shared, so the
+    /// bytes can carry the permit.)
+    pub image_pixels: Arc<tokio::sync::Semaphore>,
     /// Pixels of decoded results held at once ([`RESULT_PIXELS`]): a batch
     /// decodes every tile it carries before any is merged (64 bytes a
     /// pixel; a 64 MiB batch of dark tiles is 16 M pixels, 1 GiB), and so
@@ -697,7 +701,7 @@ async fn open_state(
     let finished = restore(&store, &mut sched)?;
     let (stop_tx, stop_rx) = watch::channel(false);
     let metrics = sched.metrics.clone();
-    let image_pixels = tokio::sync::Semaphore::new(image_budget(&cfg));
+    let image_pixels = Arc::new(tokio::sync::Semaphore::new(image_budget(&cfg)));
     let scene_bytes = Arc::new(tokio::sync::Semaphore::new(scene_budget(&cfg) as usize));
     let shared = Arc::new(Shared {
         metrics,
@@ -740,6 +744,7 @@ async fn serve(
     let graceful = hyper_util::server::graceful::GracefulShutdown::new();
     let mut stopping = shared.shutdown.clone();
     let mut conns = tokio::task::JoinSet::new();
+    let send = shared.cfg.body_timeout;
     loop {
         while conns.try_join_next().is_some() {}
         let accepted = tokio::select! {
@@ -759,13 +764,13 @@ async fn serve(
         let _ = tcp.set_nodelay(true);
         let (http, app, watcher) = (http.clone(), app.clone(), graceful.watcher());
         let Some(tls) = tls.clone() else {
-            conns.spawn(serve_connection(http, tcp, app, watcher, peer));
+            conns.spawn(serve_connection(http, tcp, app, watcher, peer, send));
             continue;
         };
         let handshake = shared.cfg.header_timeout;
         conns.spawn(async move {
             match tokio::time::timeout(handshake, tls.accept(tcp)).await {
-                Ok(Ok(stream)) => serve_connection(http, stream, app, watcher, peer).await,
+                Ok(Ok(stream)) => serve_connection(http, stream, app, watcher, peer, send).await,
                 Ok(Err(e)) => tracing::debug!(%peer, error = %e, "TLS handshake failed"),
                 Err(_) => tracing::debug!(%peer, "TLS handshake timed out"),
             }
@@ -789,19 +794,22 @@ async fn serve(
     conns.shutdown().await;
 }
 
-/// Serves one connection (plain or TLS) until it closes.
+/// Serves one connection (plain or TLS) until it closes, or until the peer
+/// leaves its output unread past the `send` deadline ([`send_deadline`]).
 async fn serve_connection<IO>(
     http: hyper::server::conn::http1::Builder,
     io: IO,
     app: axum::Router,
     watcher: hyper_util::server::graceful::Watcher,
     peer: SocketAddr,
+    send: Duration,
 ) where
     IO: tokio::io::AsyncRead + tokio::io::AsyncWrite + Unpin + Send + 'static,
 {
     use hyper_util::rt::TokioIo;
     use hyper_util::service::TowerToHyperService;
-    let conn = http.serve_connection(TokioIo::new(io), TowerToHyperService::new(app));
+    let io = TokioIo::new(send_deadline::SendDeadline::new(io, send));
+    let conn = http.serve_connection(io, TowerToHyperService::new(app));
     // Timeouts and resets are the peer's doing; nothing to answer.
     if let Err(e) = watcher.watch(conn).await {
         tracing::debug!(%peer, error = %e, "connection ended with an error");

@@ -415,15 +415,18 @@ pub async fn get_image(
     };
     // Large images wait their turn for memory. The copy and the encoding
     // run in a task of their own that holds the permit to the end: a
-    // client that hangs up must not free it while they go on.
+    // client that hangs up must not free it while they go on. The encoded
+    // bytes then carry it until they are sent or dropped, which the send
+    // deadline bounds for a client that does not read them.
     let s2 = s.clone();
     let work = tokio::spawn(async move {
-        let _memory = match image_area(&s2, &id, rect) {
+        let memory = match image_area(&s2, &id, rect) {
             Some(area) if area > u64::from(BAND_PIXELS) => {
                 let want = area.min(image_budget(&s2.cfg) as u64);
                 Some(
                     s2.image_pixels
-                        .acquire_many(u32::try_from(want).unwrap_or(u32::MAX))
+                        .clone()
+                        .acquire_many_owned(u32::try_from(want).unwrap_or(u32::MAX))
                         .await
                         .map_err(|e| ApiError::Unavailable(e.to_string()))?,
                 )
@@ -434,10 +437,14 @@ pub async fn get_image(
             .film_region(&id, rect)
             .await?
             .ok_or_else(|| ApiError::NotFound(format!("no job {}", shown(&id))))?;
-        tokio::task::spawn_blocking(move || encode(&film, format))
+        let bytes = tokio::task::spawn_blocking(move || encode(&film, format))
             .await
             .map_err(|e| ApiError::Unavailable(e.to_string()))?
-            .map_err(ApiError::Unavailable)
+            .map_err(ApiError::Unavailable)?;
+        Ok::<_, ApiError>(bytes::Bytes::from_owner(Held {
+            bytes,
+            _memory: memory,
+        }))
     });
     let bytes = work
         .await
@@ -450,6 +457,19 @@ pub async fn get_image(
         bytes,
     )
         .into_response())
+}
+
+/// An encoded image with the memory permit it was made under, so the
+/// permit goes when the last of its bytes does.
+struct Held {
+    bytes: Vec<u8>,
+    _memory: Option<tokio::sync::OwnedSemaphorePermit>,
+}
+
+impl AsRef<[u8]> for Held {
+    fn as_ref(&self) -> &[u8] {
+        &self.bytes
+    }
 }
 
 /// Pixels an image request of job `id` will hold: `None` for a job that
