@@ -37,6 +37,10 @@ pub enum StoreError {
     Closed,
     #[error("stored data is corrupt: {0}")]
     Corrupt(String),
+    /// A write the writer thread could not commit (a full disk, a failed
+    /// fsync): the data on disk is as it was before.
+    #[error("could not write to the store: {0}")]
+    Write(String),
     #[error(
         "data folder {0} is in use by another coordinator (two schedulers on one \
          database would lease the same units); stop it or pick another --data"
@@ -488,7 +492,7 @@ impl Store {
         }
         match done.await {
             Ok(Ok(())) => Ok(()),
-            Ok(Err(e)) => Err(StoreError::Corrupt(e)),
+            Ok(Err(e)) => Err(StoreError::Write(e)),
             Err(_) => Err(StoreError::Closed),
         }
     }

@@ -9,7 +9,7 @@ use std::time::Duration;
 
 use farm_support::{
     SCENE, Server, http, image_pfm, lease, lenient_failures, local_render, metric, pfm, put_result,
-    register, render_unit, small,
+    register, render_unit, small, wait_for_expiries,
 };
 use portalfarm::farm::protocol::{
     BatchItemStatus, ErrorBody, HeartbeatReply, Job, JobList, JobState, Lease, LeaseBatch,
@@ -3094,6 +3094,101 @@ async fn a_failed_job_end_write_is_retried_until_it_lands() {
     let s = Server::start_in(dir, |_| {}).await;
     assert_eq!(job(&c, &s.url, &j.id).await.state, JobState::Canceled);
     assert!(lease(&c, &s.url, &w.worker_id).await.is_none());
+    s.stop().await;
+}
+
+/// A job found ended while the store is restored (here its scene is gone)
+/// whose end the store then refuses to write (a full disk, often why the
+/// end was not written before) does not keep the coordinator from
+/// starting: it serves, the job reads failed, and the reaper's retry lands
+/// the end once the store takes writes again. The failed write stopped
+/// the start with "stored data is corrupt".
+#[tokio::test]
+async fn a_job_end_the_store_refuses_at_start_does_not_stop_the_start() {
+    let s = Server::start(|_| {}).await;
+    let c = http();
+    let j = submit_ok(&c, &s.url, &small(), 0).await;
+    let dir = s.stop().await;
+    let db = dir.path().join("farm.sqlite3");
+    let fault = rusqlite::Connection::open(&db).expect("db");
+    fault
+        .execute_batch(
+            "DELETE FROM scenes;
+             CREATE TRIGGER refuse_end BEFORE UPDATE OF state ON jobs
+             BEGIN SELECT RAISE(ABORT, 'injected: disk refuses'); END;",
+        )
+        .expect("fault");
+    let s = Server::start_in(dir, |_| {}).await;
+    let ready = c
+        .get(format!("{}/readyz", s.url))
+        .send()
+        .await
+        .expect("the coordinator serves");
+    assert_eq!(ready.status(), 200);
+    assert_eq!(job(&c, &s.url, &j.id).await.state, JobState::Failed);
+    assert_ne!(stored_state(&db, &j.id).as_deref(), Some("failed"));
+    fault
+        .execute_batch("DROP TRIGGER refuse_end")
+        .expect("drop trigger");
+    drop(fault);
+    let t0 = std::time::Instant::now();
+    while stored_state(&db, &j.id).as_deref() != Some("failed") {
+        assert!(
+            t0.elapsed() < Duration::from_secs(20),
+            "the retry never landed"
+        );
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    }
+    s.stop().await;
+}
+
+/// The reaper does not wait for the job-end writes it starts. It did: a
+/// write held up by the store (here another connection holds the write
+/// lock, so the store's writer waits its 5 s busy timeout) stopped every
+/// other lease from expiring meanwhile, and the late tick that followed
+/// read as the whole process standing still, which renewed every lease,
+/// a silent worker's too.
+#[tokio::test]
+async fn leases_expire_on_time_while_a_job_end_write_waits() {
+    let lease_time = Duration::from_millis(400);
+    let s = Server::start(|c| {
+        c.sched.lease = lease_time;
+        c.sched.max_unit_failures = 1;
+        c.poll_wait = Duration::from_millis(50);
+    })
+    .await;
+    let c = http();
+    let one_unit = SettingsOverrides {
+        width: Some(8),
+        height: Some(8),
+        spp: Some(2),
+        tile: Some(8),
+        samples_per_pass: Some(2),
+        ..Default::default()
+    };
+    let a = submit_ok(&c, &s.url, &one_unit, 1).await;
+    let b = submit_ok(&c, &s.url, &one_unit, 0).await;
+    let (w1, w2) = (register(&c, &s.url).await, register(&c, &s.url).await);
+    let db = s.dir.path().join("farm.sqlite3");
+    let lock = rusqlite::Connection::open(&db).expect("db");
+    lock.execute_batch("BEGIN EXCLUSIVE").expect("write lock");
+    let t0 = std::time::Instant::now();
+    let la = lease(&c, &s.url, &w1.worker_id).await.expect("a unit");
+    assert_eq!(la.job_id, a.id);
+    tokio::time::sleep(lease_time / 2).await;
+    let lb = lease(&c, &s.url, &w2.worker_id).await.expect("b unit");
+    assert_eq!(lb.job_id, b.id);
+    // Neither worker is heard from again. A's lease expires first, which
+    // fails A, whose end's write waits for the lock; B's expires a half
+    // lease later.
+    wait_for_expiries(&c, &s.url, 2).await;
+    let took = t0.elapsed();
+    lock.execute_batch("ROLLBACK").expect("unlock");
+    assert!(
+        took < lease_time * 3,
+        "the second lease expired {took:?} after the first was granted (leases of {lease_time:?})"
+    );
+    assert_eq!(job(&c, &s.url, &b.id).await.state, JobState::Failed);
     s.stop().await;
 }
 

@@ -161,6 +161,8 @@ pub struct Shared {
     pub scene_bytes: Arc<tokio::sync::Semaphore>,
     /// A fold of stored results is running ([`fold::fold_if_due`]).
     pub folding: std::sync::atomic::AtomicBool,
+    /// The reaper's round of [`Shared::retry_unpersisted`] is running.
+    pub retrying: std::sync::atomic::AtomicBool,
 }
 
 /// Permits of [`Shared::result_pixels`]: the largest tile a unit may have
@@ -214,6 +216,31 @@ impl Shared {
     /// not on disk, to come back after a restart; a failed write is kept
     /// for [`Shared::retry_unpersisted`].
     pub async fn persist_finished(self: &Arc<Self>, f: Finished) -> Result<(), StoreError> {
+        self.spawn_persist(f)
+            .await
+            .map_err(|e| StoreError::Write(format!("storing a finished job: {e}")))?
+    }
+
+    /// Makes every job of `finished` durable, as [`Shared::persist_finished`]
+    /// does; all their writes start before any is awaited, so a caller that
+    /// goes away after the first leaves none of the others unwritten and
+    /// unrecorded. Failures are logged and kept for the retry.
+    pub async fn persist_all(self: &Arc<Self>, finished: Vec<Finished>) {
+        let writes: Vec<_> = finished
+            .into_iter()
+            .map(|f| self.spawn_persist(f))
+            .collect();
+        for w in writes {
+            let _ = w.await;
+        }
+    }
+
+    /// Starts the write of a job's end, at once (before the caller's next
+    /// await): the task that [`Shared::persist_finished`] awaits.
+    fn spawn_persist(
+        self: &Arc<Self>,
+        f: Finished,
+    ) -> tokio::task::JoinHandle<Result<(), StoreError>> {
         let me = self.clone();
         me.persisting
             .fetch_add(1, std::sync::atomic::Ordering::SeqCst);
@@ -237,17 +264,15 @@ impl Shared {
                     pending.remove(&id);
                 }
                 Err(e) => {
-                    let wait = pending
-                        .get(&id)
-                        .map_or(Duration::from_secs(1), |p| (p.2 * 2).min(Duration::from_secs(60)));
+                    let wait = pending.get(&id).map_or(Duration::from_secs(1), |p| {
+                        (p.2 * 2).min(Duration::from_secs(60))
+                    });
                     tracing::error!(job = %id, error = %e, retry_in = ?wait, "could not store a finished job");
                     pending.insert(id, (f, Instant::now() + wait, wait));
                 }
             }
             r
         })
-        .await
-        .map_err(|e| StoreError::Corrupt(format!("storing a finished job: {e}")))?
     }
 
     /// The unpersisted end of job `id`, if its write failed before.
@@ -314,7 +339,7 @@ impl Shared {
             Some(film) => Some(
                 tokio::task::spawn_blocking(move || film_to_bytes(&film))
                     .await
-                    .map_err(|e| StoreError::Corrupt(e.to_string()))?,
+                    .map_err(|e| StoreError::Write(e.to_string()))?,
             ),
             None => None,
         };
@@ -663,8 +688,11 @@ pub async fn run_notify(
         None => None,
     };
     let (shared, stop_tx, finished) = open_state(cfg).await?;
+    // Jobs found ended while restoring. A failed write (a full disk, often
+    // why the end was not written before) is logged and retried by the
+    // reaper; it does not keep the coordinator from serving.
     for f in finished {
-        shared.persist_finished(f).await?;
+        let _ = shared.persist_finished(f).await;
     }
     let reaper = tokio::spawn(reap_loop(shared.clone()));
     let app = api::router(shared.clone());
@@ -714,6 +742,7 @@ async fn open_state(
         result_pixels: tokio::sync::Semaphore::new(RESULT_PIXELS as usize),
         scene_bytes,
         folding: std::sync::atomic::AtomicBool::new(false),
+        retrying: std::sync::atomic::AtomicBool::new(false),
         persisting: std::sync::atomic::AtomicUsize::new(0),
         persisted: tokio::sync::Notify::new(),
         store,
@@ -839,10 +868,33 @@ async fn reap_loop(shared: AppState) {
             }
             sched.reap(now)
         };
+        // Writes are not awaited here: each copies and encodes a film and
+        // waits for the one store writer, and no lease may expire meanwhile
+        // (the wait also read as the whole process standing still, which
+        // renewed every lease, the dead workers' too). A failed write is
+        // logged and kept for the retry.
         for f in finished {
-            // A failed write is logged and kept for the retry below.
-            let _ = shared.persist_finished(f).await;
+            drop(shared.spawn_persist(f));
         }
-        shared.retry_unpersisted().await;
+        if !shared
+            .retrying
+            .swap(true, std::sync::atomic::Ordering::SeqCst)
+        {
+            let me = shared.clone();
+            tokio::spawn(async move {
+                // One round of retries at a time; the flag goes down however
+                // the round ends.
+                struct Round(AppState);
+                impl Drop for Round {
+                    fn drop(&mut self) {
+                        self.0
+                            .retrying
+                            .store(false, std::sync::atomic::Ordering::SeqCst);
+                    }
+                }
+                let round = Round(me);
+                round.0.retry_unpersisted().await;
+            });
+        }
     }
 }

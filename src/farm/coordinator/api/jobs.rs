@@ -698,6 +698,50 @@ mod tests {
         assert!(s.sched().jobs.contains_key(&job.id), "queued");
     }
 
+    /// The ends of jobs finished together (by one result batch) are all
+    /// written though the caller goes away after its first await: they
+    /// were written one after another, so a worker that hung up during the
+    /// first write left the others ended in memory, never written, and in
+    /// no list of writes to retry.
+    #[tokio::test]
+    async fn every_job_end_is_written_though_the_caller_goes_away() {
+        use axum::body::Body;
+        use axum::http::Request;
+        use std::future::Future;
+        use std::task::Poll;
+        use tower::ServiceExt;
+
+        let dir = tempfile::tempdir().expect("tempdir");
+        let (s, app, body, _stop) = app_and_job(dir.path()).await;
+        let mut ids = Vec::new();
+        for _ in 0..3 {
+            let req = Request::post("/v1/jobs")
+                .header("content-type", "application/json")
+                .body(Body::from(body.clone()))
+                .expect("request");
+            let r = app.clone().oneshot(req).await.expect("submit");
+            let bytes = axum::body::to_bytes(r.into_body(), 1 << 20)
+                .await
+                .expect("body");
+            let job: crate::farm::protocol::Job = serde_json::from_slice(&bytes).expect("job");
+            ids.push(job.id);
+        }
+        let ends: Vec<_> = ids
+            .iter()
+            .map(|id| s.sched().cancel(id).expect("queued"))
+            .collect();
+        let mut persist = Box::pin(s.persist_all(ends));
+        let polled = std::future::poll_fn(|cx| Poll::Ready(persist.as_mut().poll(cx))).await;
+        assert!(polled.is_pending(), "the writes were not awaited");
+        drop(persist);
+        s.drain_persists(std::time::Duration::from_secs(10)).await;
+        let rows = s.store.load().expect("load");
+        for id in &ids {
+            let row = rows.iter().find(|j| &j.row.id == id).expect("stored");
+            assert_eq!(row.row.state, "canceled", "{id}");
+        }
+    }
+
     /// Scenes are parsed within a budget of bytes (two of the largest at
     /// once): parsing holds about 15 times its text, and every submission
     /// parsed at once. A submission waits while the budget is spent, and

@@ -716,11 +716,10 @@ pub async fn submit_results(
     }
     tracing::debug!(results = results.len(), "result batch stored");
     // The results are durable, which is what the reply tells; a job end
-    // whose write fails is logged and retried (`persist_finished`), and
-    // one failure does not skip the other jobs' ends.
-    for f in finished {
-        let _ = s.persist_finished(f).await;
-    }
+    // whose write fails is logged and retried (`persist_finished`). Every
+    // end's write starts before any is awaited: a worker that hangs up
+    // meanwhile must not leave the later jobs ended in memory only.
+    s.persist_all(finished).await;
     // The results are in; a worker this coordinator does not know gets no
     // units here and learns why at its next lease request.
     let leases = match &worker_id {
