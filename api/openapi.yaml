@@ -181,6 +181,12 @@ paths:
             application/json:
               schema:
                 $ref: '#/components/schemas/ErrorBody'
+        '503':
+          description: Its store could not record the job; retry (with the same Idempotency-Key, the job is not made twice)
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/ErrorBody'
       security:
       - client_token: []
   /v1/jobs/{id}:
@@ -240,6 +246,12 @@ paths:
           $ref: '#/components/responses/Unauthorized'
         '404':
           description: ''
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/ErrorBody'
+        '503':
+          description: Its store could not record the end; the job is canceled in memory; retry
           content:
             application/json:
               schema:
@@ -390,6 +402,12 @@ paths:
           $ref: '#/components/responses/Unauthorized'
         '404':
           description: ''
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/ErrorBody'
+        '503':
+          description: Its store could not give the stored image; retry
           content:
             application/json:
               schema:
@@ -589,6 +607,12 @@ paths:
           $ref: '#/components/responses/TooLarge'
         '415':
           $ref: '#/components/responses/UnsupportedMedia'
+        '503':
+          description: Its store could not record the job's end; the failure is counted; retry
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/ErrorBody'
       security:
       - worker_token: []
   /v1/worker/leases/{id}/heartbeat:
@@ -860,6 +884,12 @@ paths:
           $ref: '#/components/responses/Unauthorized'
         '404':
           description: ''
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/ErrorBody'
+        '503':
+          description: Its store could not give the scene; retry
           content:
             application/json:
               schema:

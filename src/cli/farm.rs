@@ -50,8 +50,9 @@ pub struct CoordinatorOpts {
     /// Longest scene text accepted, in bytes.
     #[arg(long, default_value_t = 16 << 20, value_parser = at_least::<usize>(1))]
     pub max_scene_bytes: usize,
-    /// Most work units (tiles x passes) one job may split into.
-    #[arg(long, default_value_t = 1 << 20, value_parser = at_least::<u64>(1))]
+    /// Most work units (tiles x passes) one job may split into (at most
+    /// 2^32 - 1: units are numbered in 32 bits).
+    #[arg(long, default_value_t = 1 << 20, value_parser = within(1, u64::from(u32::MAX)))]
     pub max_units: u64,
     /// Lease duration in milliseconds: a lost worker costs at most this
     /// (100 ms to a day).

@@ -546,16 +546,18 @@ impl Store {
     }
 
     pub fn film(&self, job_id: &str) -> Result<Option<Vec<u8>>, StoreError> {
-        self.with_read(|c| {
-            // One snapshot for the head and its parts.
-            let c = c.unchecked_transaction()?;
-            let head: Option<Vec<u8>> = c
-                .query_row("SELECT data FROM films WHERE job_id = ?1", [job_id], |r| {
-                    r.get(0)
-                })
-                .optional()?;
-            head.map(|h| with_parts(&c, job_id, FILM, h)).transpose()
-        })
+        // On a connection of its own: a film is up to about 1.3 GB, and
+        // the shared read connection answers `/readyz` and scene lookups,
+        // which must not wait seconds behind it.
+        let conn = open_conn(&self.path, self.durability)?;
+        // One snapshot for the head and its parts.
+        let c = conn.unchecked_transaction()?;
+        let head: Option<Vec<u8>> = c
+            .query_row("SELECT data FROM films WHERE job_id = ?1", [job_id], |r| {
+                r.get(0)
+            })
+            .optional()?;
+        Ok(head.map(|h| with_parts(&c, job_id, FILM, h)).transpose()?)
     }
 
     pub fn scene(&self, hash: &str) -> Result<Option<Vec<u8>>, StoreError> {
@@ -981,6 +983,27 @@ pub(crate) mod tests {
             assert_eq!(got, level, "{d:?}");
         }
         let store = Store::open(dir.path(), "r1", Durability::Power).expect("open");
+        store.close();
+    }
+
+    /// A stored film (up to about 1.3 GB) is read beside the shared read
+    /// connection, not on it: `/readyz` and scene lookups waited behind
+    /// every image fetch of a finished job. Here the shared connection is
+    /// held throughout, and the film is read.
+    #[test]
+    fn films_are_read_beside_the_shared_read_connection() {
+        let dir = tempfile::tempdir().expect("tempdir");
+        let store =
+            std::sync::Arc::new(Store::open(dir.path(), "r1", Durability::Process).expect("open"));
+        let held = store.read.lock().expect("read connection");
+        let (tx, rx) = std::sync::mpsc::channel();
+        let s2 = store.clone();
+        std::thread::spawn(move || {
+            let _ = tx.send(s2.film("job_none").map_err(|e| e.to_string()));
+        });
+        let got = rx.recv_timeout(std::time::Duration::from_secs(10));
+        drop(held);
+        assert_eq!(got, Ok(Ok(None)));
         store.close();
     }
 

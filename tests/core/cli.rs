@@ -169,8 +169,10 @@ fn image_sides_past_the_limit_are_refused() {
 /// 6e18 ms, and zero failures allowed failed every job at once.
 #[test]
 fn farm_options_out_of_range_are_refused() {
-    let cases: [&[&str]; 12] = [
+    let cases: [&[&str]; 13] = [
         &["coordinator", "--lease-ms", "18446744073709551615"],
+        // Units are numbered in 32 bits: past that a job never completed.
+        &["coordinator", "--max-units", "4294967296"],
         &["coordinator", "--lease-ms", "0"],
         &["coordinator", "--max-unit-failures", "0"],
         &["coordinator", "--max-spp", "0"],

@@ -3142,6 +3142,25 @@ async fn a_job_end_the_store_refuses_at_start_does_not_stop_the_start() {
     s.stop().await;
 }
 
+/// A job whose stored settings cannot be read is skipped at restore, and
+/// its number stays taken: the next submission was given the same number,
+/// met the store's unique index and got 503.
+#[tokio::test]
+async fn a_job_skipped_at_restore_keeps_its_number() {
+    let s = Server::start(|_| {}).await;
+    let c = http();
+    submit_ok(&c, &s.url, &small(), 0).await;
+    let last = submit_ok(&c, &s.url, &small(), 0).await;
+    let dir = s.stop().await;
+    rusqlite::Connection::open(dir.path().join("farm.sqlite3"))
+        .and_then(|db| db.execute("UPDATE jobs SET settings = '{' WHERE id = ?1", [&last.id]))
+        .expect("settings broken");
+    let s = Server::start_in(dir, |_| {}).await;
+    let next = submit(&c, &s.url, json!({"scene": SCENE, "settings": small()})).await;
+    assert_eq!(next.status(), 201);
+    s.stop().await;
+}
+
 /// The reaper does not wait for the job-end writes it starts. It did: a
 /// write held up by the store (here another connection holds the write
 /// lock, so the store's writer waits its 5 s busy timeout) stopped every

@@ -537,6 +537,9 @@ fn restore(store: &Store, sched: &mut Scheduler) -> Result<Vec<Finished>, StoreE
     let mut finished = Vec::new();
     for lj in store.load()? {
         let row = lj.row;
+        // Its number stays taken, skipped or not: the next submission would
+        // meet it in the store's unique index.
+        sched.next_seq = sched.next_seq.max(row.seq.saturating_add(1));
         let Ok(settings) = serde_json::from_str::<RenderSettings>(&row.settings_json) else {
             tracing::error!(job = %row.id, "stored settings unreadable; job skipped");
             continue;

@@ -89,6 +89,12 @@ impl RateWindow {
         (secs > 0.0).then(|| done as f64 / secs)
     }
 
+    /// Samples done at the newest checkpoint.
+    #[cfg(test)]
+    pub fn newest(&self) -> Option<u64> {
+        self.checkpoints.back().map(|c| c.1)
+    }
+
     /// When the last merge was noted.
     pub fn last_merge(&self) -> Option<Instant> {
         self.last_merge

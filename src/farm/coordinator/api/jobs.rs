@@ -62,6 +62,7 @@ pub(super) fn job_response(status: StatusCode, job: Job) -> Response {
         (status = 413, description = "Scene or body too large", body = crate::farm::protocol::ErrorBody),
         (status = 415, description = "Not JSON", body = crate::farm::protocol::ErrorBody),
         (status = 422, description = "Invalid scene (with line) or settings", body = crate::farm::protocol::ErrorBody),
+        (status = 503, description = "Its store could not record the job; retry (with the same Idempotency-Key, the job is not made twice)", body = crate::farm::protocol::ErrorBody),
     ),
     security(("client_token" = [])))]
 pub async fn create_job(
@@ -164,10 +165,11 @@ pub async fn create_job(
         .resolve(&desc.defaults, &s.cfg.limits)
         .map_err(|e| ApiError::InvalidSettings(e.to_string()))?;
     let units = crate::farm::coordinator::scheduler::Layout::count(&settings);
-    if units > s.cfg.max_units {
+    // Units are numbered in 32 bits, whatever the configuration says.
+    let max_units = s.cfg.max_units.min(u64::from(u32::MAX));
+    if units > max_units {
         return Err(ApiError::InvalidSettings(format!(
-            "{units} work units exceed the limit of {}; raise tile or samples_per_pass",
-            s.cfg.max_units
+            "{units} work units exceed the limit of {max_units}; raise tile or samples_per_pass"
         )));
     }
     let scene_hash = scene_io::hash_bytes(&scene_json);
@@ -334,7 +336,8 @@ pub async fn get_job(State(s): State<AppState>, PathId(id): PathId) -> ApiResult
     params(("id" = String, Path, description = "Job id")),
     responses((status = 400, response = super::request::BadQueryOrId),
               (status = 200, description = "The job, now canceled (or already ended)", body = Job),
-              (status = 404, body = crate::farm::protocol::ErrorBody)),
+              (status = 404, body = crate::farm::protocol::ErrorBody),
+              (status = 503, description = "Its store could not record the end; the job is canceled in memory; retry", body = crate::farm::protocol::ErrorBody)),
     security(("client_token" = [])))]
 pub async fn cancel_job(
     State(s): State<AppState>,
@@ -373,7 +376,8 @@ pub async fn cancel_job(
            ("y1" = Option<u32>, Query, description = "Bottom edge of a rectangle (exclusive)")),
     responses((status = 200, description = "The image", content((Vec<u8> = "image/png"), (Vec<u8> = "image/x-portable-floatmap"), (Vec<u8> = "image/x-exr"))),
               (status = 400, body = crate::farm::protocol::ErrorBody),
-              (status = 404, body = crate::farm::protocol::ErrorBody)),
+              (status = 404, body = crate::farm::protocol::ErrorBody),
+              (status = 503, description = "Its store could not give the stored image; retry", body = crate::farm::protocol::ErrorBody)),
     security(("client_token" = [])))]
 pub async fn get_image(
     State(s): State<AppState>,

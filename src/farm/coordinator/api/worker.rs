@@ -286,7 +286,8 @@ pub async fn lease_batch(
     params(("hash" = String, Path, description = "blake3 hex of the scene's canonical JSON")),
     responses((status = 400, response = super::request::BadQueryOrId),
               (status = 200, description = "The scene description (JSON); its blake3 is the hash", content_type = "application/json", body = Object),
-              (status = 404, body = crate::farm::protocol::ErrorBody)),
+              (status = 404, body = crate::farm::protocol::ErrorBody),
+              (status = 503, description = "Its store could not give the scene; retry", body = crate::farm::protocol::ErrorBody)),
     security(("worker_token" = [])))]
 pub async fn get_scene(State(s): State<AppState>, PathId(hash): PathId) -> ApiResult<Response> {
     let live = {
@@ -737,7 +738,8 @@ pub async fn submit_results(
     request_body = FailureReport,
     responses((status = 400, response = super::request::BadQueryOrId),
               (status = 204, description = "Recorded (a lease that already ended changes nothing)"),
-              (status = 404, description = "Not a lease of this farm", body = crate::farm::protocol::ErrorBody)),
+              (status = 404, description = "Not a lease of this farm", body = crate::farm::protocol::ErrorBody),
+              (status = 503, description = "Its store could not record the job's end; the failure is counted; retry", body = crate::farm::protocol::ErrorBody)),
     security(("worker_token" = [])))]
 pub async fn report_failure(
     State(s): State<AppState>,

@@ -215,8 +215,11 @@ impl JobEntry {
         true
     }
 
-    /// Merges a completed unit; `false` if it was done already.
-    pub(super) fn merge(&mut self, unit: u32, tile: &TileBuffer) -> bool {
+    /// Merges a completed unit; `false` if it was done already. `timed`:
+    /// this run timed all of the unit's rendering (a lease it granted), so
+    /// its samples count towards the rate; otherwise they are left out.
+    pub(super) fn merge(&mut self, unit: u32, tile: &TileBuffer, timed: bool) -> bool {
+        let before = self.samples_done;
         if !self.mark_done(unit) {
             return false;
         }
@@ -227,6 +230,11 @@ impl JobEntry {
             .get_or_insert_with(|| Film::new(self.settings.width, self.settings.height))
             .merge(tile);
         if let Some(rate) = run.rate.as_mut() {
+            // Left out before the checkpoint is recorded: after, they were
+            // added to the new checkpoint, which had them already.
+            if !timed {
+                rate.exclude(self.samples_done - before);
+            }
             rate.record(Instant::now(), self.samples_done);
         }
         self.non_finite.extend(&tile.non_finite);
@@ -317,7 +325,7 @@ impl JobEntry {
             return Ok(false);
         }
         let tile = TileBuffer::decode(data, rect).map_err(|e| e.to_string())?;
-        Ok(self.merge(unit, &tile))
+        Ok(self.merge(unit, &tile, false))
     }
 
     /// Restores the units folded before a restart, before any other: their

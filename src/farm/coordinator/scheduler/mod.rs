@@ -848,9 +848,6 @@ impl Scheduler {
         // before the restart; started before the merge, so that the rate
         // is measured from here.
         let started = job.start(Instant::now());
-        if !job.merge(unit, tile) {
-            return MergeOutcome::Duplicate;
-        }
         // The unit's time, when this process timed all of it: a lease it
         // granted. One from before a restart (resumed by a heartbeat or
         // not) was rendered partly before, and is not this run's speed.
@@ -858,10 +855,8 @@ impl Scheduler {
             .as_ref()
             .filter(|l| !l.resumed)
             .map(|l| l.issued.elapsed());
-        if took.is_none()
-            && let Some(rate) = job.run.as_mut().and_then(|r| r.rate.as_mut())
-        {
-            rate.exclude(job.samples_done - before);
+        if !job.merge(unit, tile, took.is_some()) {
+            return MergeOutcome::Duplicate;
         }
         // A late result completed a unit someone else holds: that lease is
         // moot, and ends now rather than expire against its worker.
@@ -1730,6 +1725,36 @@ mod tests {
     /// A job whose merges stop (its last units held by a worker that died)
     /// has no ETA, instead of one that says "done in a moment" until the
     /// leases run out. (Sleeps past the one-second floor of the stall.)
+    /// A unit this run did not time (its lease is gone: from before a
+    /// restart, or expired) leaves the rate; no checkpoint counts more
+    /// samples than are done. Left out after its checkpoint was recorded,
+    /// it was counted in that checkpoint twice, and once that checkpoint
+    /// was the window's base the rate was too low, or none.
+    #[test]
+    fn an_untimed_unit_is_left_out_of_the_rate_once() {
+        let t0 = Instant::now();
+        let mut s = sched(Duration::from_secs(30));
+        s.add_job(job(&s, "j", 0, 16, 16));
+        let timed = s.lease("w", t0).expect("unit").lease_id;
+        let late = s.lease("w", t0).expect("unit").lease_id;
+        let (job_id, unit, tile) = tile_for(&s, &timed);
+        assert!(matches!(
+            s.merge(&timed, &job_id, unit, &tile),
+            MergeOutcome::Merged(_)
+        ));
+        // Past the checkpoint spacing, so the next merge records one.
+        std::thread::sleep(crate::farm::coordinator::rate::SPACING + Duration::from_millis(50));
+        let (job_id, unit, tile) = tile_for(&s, &late);
+        s.leases.remove(&late);
+        assert!(matches!(
+            s.merge(&late, &job_id, unit, &tile),
+            MergeOutcome::Merged(_)
+        ));
+        let j = &s.jobs["j"];
+        let window = j.run.as_ref().and_then(|r| r.rate.as_ref()).expect("rate");
+        assert_eq!(window.newest(), Some(j.samples_done));
+    }
+
     #[test]
     fn a_stalled_job_has_no_eta() {
         let t0 = Instant::now();
