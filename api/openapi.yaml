@@ -182,7 +182,14 @@ paths:
               schema:
                 $ref: '#/components/schemas/ErrorBody'
         '503':
-          description: Its store could not record the job; retry (with the same Idempotency-Key, the job is not made twice)
+          description: '`queue_full`: the unfinished jobs hold as many work units as `--max-open-units` allows (the detail says how many), or `unavailable`: its store could not record the job. Retry after `Retry-After` seconds (with the same Idempotency-Key, the job is not made twice)'
+          headers:
+            Retry-After:
+              schema:
+                type: integer
+                format: int32
+                minimum: 0
+              description: Seconds to wait before a retry
           content:
             application/json:
               schema:

@@ -54,6 +54,11 @@ pub struct CoordinatorOpts {
     /// 2^32 - 1: units are numbered in 32 bits).
     #[arg(long, default_value_t = 1 << 20, value_parser = within(1, u64::from(u32::MAX)))]
     pub max_units: u64,
+    /// Most work units of all unfinished jobs together (each holds about
+    /// 60 bytes from its submission on); a job past it is a 503
+    /// `queue_full` until jobs end.
+    #[arg(long, default_value_t = 4 << 20, value_parser = within(1, u64::MAX))]
+    pub max_open_units: u64,
     /// Lease duration in milliseconds: a lost worker costs at most this
     /// (100 ms to a day).
     #[arg(long, default_value_t = 30_000, value_parser = within(100, 86_400_000))]
@@ -132,6 +137,7 @@ impl CoordinatorOpts {
         c.limits.max_spp = self.max_spp;
         c.max_scene_bytes = self.max_scene_bytes;
         c.max_units = self.max_units;
+        c.max_open_units = self.max_open_units;
         // (Each option's range is checked by its parser: 0 ms was raised
         // to a floor without a word.)
         c.sched.lease = Duration::from_millis(self.lease_ms);

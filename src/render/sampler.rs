@@ -70,8 +70,8 @@ impl PixelSampler {
     pub fn sample(&self, index: u32) -> Sampler {
         let shuffled_rev =
             sobol_burley::parts::owen_scramble_rev(index.reverse_bits(), self.index_scramble);
-        // Sobol supports 2^16 samples per pixel (settings enforce it); past
-        // that every dimension is hashed.
+        // Sobol supports 2^16 samples per pixel; past that (a coordinator's
+        // --max-spp allows more) every dimension is hashed.
         let sobol = index < (1 << 16);
         let mut cache = [[0u32; 4]; CACHE_SETS];
         if sobol {

@@ -3142,6 +3142,45 @@ async fn a_job_end_the_store_refuses_at_start_does_not_stop_the_start() {
     s.stop().await;
 }
 
+/// Unfinished jobs hold at most `max_open_units` work units between them:
+/// each unit's state exists from the submission on, and any number of
+/// queued jobs used to be taken. Past the bound a job is a 503 with the
+/// count and a Retry-After; once a job ends there is room again. A job
+/// larger than the bound on its own could never be taken: a 422.
+#[tokio::test]
+async fn unfinished_jobs_hold_a_bounded_number_of_units() {
+    // small(): 3 x 2 tiles, 2 passes: 12 units.
+    let s = Server::start(|c| c.max_open_units = 20).await;
+    let c = http();
+    let first = submit_ok(&c, &s.url, &small(), 0).await;
+    assert_eq!(first.progress.units_total, 12);
+    let r = submit(&c, &s.url, json!({"scene": SCENE, "settings": small()})).await;
+    assert_eq!(
+        r.headers().get("retry-after").and_then(|v| v.to_str().ok()),
+        Some("30")
+    );
+    let e = err(r, 503, "queue_full").await;
+    assert!(e.detail.contains("12 work units"), "{}", e.detail);
+    let big = SettingsOverrides {
+        tile: Some(4),
+        ..small()
+    };
+    err(
+        submit(&c, &s.url, json!({"scene": SCENE, "settings": big})).await,
+        422,
+        "invalid_settings",
+    )
+    .await;
+    let r = c
+        .delete(format!("{}/v1/jobs/{}", s.url, first.id))
+        .send()
+        .await
+        .expect("cancel");
+    assert!(r.status().is_success());
+    submit_ok(&c, &s.url, &small(), 0).await;
+    s.stop().await;
+}
+
 /// A job whose stored settings cannot be read is skipped at restore, and
 /// its number stays taken: the next submission was given the same number,
 /// met the store's unique index and got 503.

@@ -38,6 +38,10 @@ pub enum ApiError {
     UnsupportedMedia(String),
     #[error("method not allowed")]
     MethodNotAllowed,
+    /// The unfinished jobs hold as many work units as they may
+    /// (`--max-open-units`); the detail says how many.
+    #[error("queue full")]
+    QueueFull(String),
     /// Storage or another internal part failed; the cause is logged only.
     #[error("unavailable")]
     Unavailable(String),
@@ -59,7 +63,7 @@ impl ApiError {
             ApiError::Conflict(_) => StatusCode::CONFLICT,
             ApiError::UnsupportedMedia(_) => StatusCode::UNSUPPORTED_MEDIA_TYPE,
             ApiError::MethodNotAllowed => StatusCode::METHOD_NOT_ALLOWED,
-            ApiError::Unavailable(_) => StatusCode::SERVICE_UNAVAILABLE,
+            ApiError::QueueFull(_) | ApiError::Unavailable(_) => StatusCode::SERVICE_UNAVAILABLE,
         }
     }
 
@@ -78,6 +82,7 @@ impl ApiError {
             ApiError::Conflict(_) => "conflict",
             ApiError::UnsupportedMedia(_) => "unsupported_media_type",
             ApiError::MethodNotAllowed => "method_not_allowed",
+            ApiError::QueueFull(_) => "queue_full",
             ApiError::Unavailable(_) => "unavailable",
         }
     }
@@ -93,7 +98,8 @@ impl ApiError {
             | ApiError::UnknownWorker(d)
             | ApiError::BadResult(d)
             | ApiError::Conflict(d)
-            | ApiError::UnsupportedMedia(d) => (d.clone(), None),
+            | ApiError::UnsupportedMedia(d)
+            | ApiError::QueueFull(d) => (d.clone(), None),
             ApiError::InvalidScene { detail, line } => (detail.clone(), *line),
             // Say nothing about which token or why.
             ApiError::Unauthorized => ("missing or invalid bearer token".to_string(), None),
@@ -120,6 +126,17 @@ impl IntoResponse for ApiError {
         if status == StatusCode::UNAUTHORIZED {
             resp.headers_mut()
                 .insert(header::WWW_AUTHENTICATE, HeaderValue::from_static("Bearer"));
+        }
+        // When a retry may work: a full queue drains as jobs end; a failed
+        // store is often back in seconds.
+        let retry = match self {
+            ApiError::QueueFull(_) => Some("30"),
+            ApiError::Unavailable(_) => Some("5"),
+            _ => None,
+        };
+        if let Some(secs) = retry {
+            resp.headers_mut()
+                .insert(header::RETRY_AFTER, HeaderValue::from_static(secs));
         }
         resp
     }

@@ -44,6 +44,10 @@ pub struct CoordinatorConfig {
     pub max_scene_bytes: usize,
     /// Most work units one job may split into.
     pub max_units: u64,
+    /// Most work units of all unfinished jobs together: each holds about
+    /// 60 bytes of scheduler state from its submission on (a queued job of
+    /// a million units is about 57 MB), so queued jobs need a bound too.
+    pub max_open_units: u64,
     pub sched: SchedConfig,
     /// How long a lease request waits for work before answering 204.
     pub poll_wait: Duration,
@@ -99,6 +103,7 @@ impl CoordinatorConfig {
             limits: Limits::default(),
             max_scene_bytes: 16 << 20,
             max_units: 1 << 20,
+            max_open_units: 4 << 20,
             sched: SchedConfig::default(),
             poll_wait: Duration::from_secs(20),
             header_timeout: Duration::from_secs(10),

@@ -145,7 +145,8 @@ fn power(own: f64, all: &[f64]) -> f64 {
 }
 
 /// The weight of a contribution from `tech` for light from area light
-/// `light` (`None`: an emitter no technique but BSDF sampling can find)
+/// `light` (`None`: an emitter not in the light table, such as an emissive
+/// plane, which BSDF sampling finds and, through portals, disc sampling)
 /// arriving at `v` along `wi` over `seg`, hitting the emitter at `cos_z`.
 pub fn weight(
     ctx: &Context,

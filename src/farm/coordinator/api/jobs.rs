@@ -62,7 +62,8 @@ pub(super) fn job_response(status: StatusCode, job: Job) -> Response {
         (status = 413, description = "Scene or body too large", body = crate::farm::protocol::ErrorBody),
         (status = 415, description = "Not JSON", body = crate::farm::protocol::ErrorBody),
         (status = 422, description = "Invalid scene (with line) or settings", body = crate::farm::protocol::ErrorBody),
-        (status = 503, description = "Its store could not record the job; retry (with the same Idempotency-Key, the job is not made twice)", body = crate::farm::protocol::ErrorBody),
+        (status = 503, description = "`queue_full`: the unfinished jobs hold as many work units as `--max-open-units` allows (the detail says how many), or `unavailable`: its store could not record the job. Retry after `Retry-After` seconds (with the same Idempotency-Key, the job is not made twice)", body = crate::farm::protocol::ErrorBody,
+         headers(("Retry-After" = u32, description = "Seconds to wait before a retry"))),
     ),
     security(("client_token" = [])))]
 pub async fn create_job(
@@ -165,8 +166,13 @@ pub async fn create_job(
         .resolve(&desc.defaults, &s.cfg.limits)
         .map_err(|e| ApiError::InvalidSettings(e.to_string()))?;
     let units = crate::farm::coordinator::scheduler::Layout::count(&settings);
-    // Units are numbered in 32 bits, whatever the configuration says.
-    let max_units = s.cfg.max_units.min(u64::from(u32::MAX));
+    // Units are numbered in 32 bits, whatever the configuration says, and
+    // a job must fit in the queue on its own.
+    let max_units = s
+        .cfg
+        .max_units
+        .min(s.cfg.max_open_units)
+        .min(u64::from(u32::MAX));
     if units > max_units {
         return Err(ApiError::InvalidSettings(format!(
             "{units} work units exceed the limit of {max_units}; raise tile or samples_per_pass"
@@ -178,6 +184,15 @@ pub async fn create_job(
     let created_ms = now_ms();
     let seq = {
         let mut sc = s.sched();
+        // (Submissions in flight are not counted: the scene budget bounds
+        // how many there are.)
+        let open = sc.open_units();
+        if open.saturating_add(units) > s.cfg.max_open_units {
+            return Err(ApiError::QueueFull(format!(
+                "{open} work units of unfinished jobs are held, and this job's {units} would pass the limit of {}; retry once jobs end",
+                s.cfg.max_open_units
+            )));
+        }
         let seq = sc.next_seq;
         sc.next_seq += 1;
         seq

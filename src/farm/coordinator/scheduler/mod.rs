@@ -984,6 +984,16 @@ impl Scheduler {
         }
     }
 
+    /// Work units of the jobs not ended yet, each of which holds its
+    /// units' state ([`crate::farm::coordinator::CoordinatorConfig::max_open_units`]).
+    pub fn open_units(&self) -> u64 {
+        self.jobs
+            .values()
+            .filter(|j| !j.state.is_terminal())
+            .map(|j| j.units_total)
+            .sum()
+    }
+
     pub fn cancel(&mut self, id: &str) -> Option<Finished> {
         self.finish(id, JobState::Canceled, None)
     }
