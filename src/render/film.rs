@@ -365,71 +365,16 @@ impl TileBuffer {
         self.encode_as(TileEncoding::Counted)
     }
 
-    /// Size of the `PFT2` (`PFT3`: with `header`) encoding.
-    fn varint_len(&self, header: usize) -> usize {
-        let pixels: usize = self
-            .pixels
-            .iter()
-            .map(|p| {
-                varint_len(p.count) + p.sum.iter().map(|&s| 1 + sum_len(zigzag(s))).sum::<usize>()
-            })
-            .sum();
-        header + pixels + self.non_finite.first.len() * NON_FINITE_BYTES
-    }
-
     /// Little-endian binary encoding in the given format (see
     /// [`TileEncoding`]).
     pub fn encode_as(&self, encoding: TileEncoding) -> Vec<u8> {
-        let mut out = Vec::with_capacity(match encoding {
-            TileEncoding::Fixed => {
-                HEADER_BYTES
-                    + self.pixels.len() * PIXEL_BYTES
-                    + self.non_finite.first.len() * NON_FINITE_BYTES
-            }
-            TileEncoding::Compact => self.varint_len(HEADER_BYTES),
-            TileEncoding::Counted => self.varint_len(HEADER_BYTES_V3),
-        });
-        out.extend_from_slice(match encoding {
-            TileEncoding::Fixed => MAGIC_V1,
-            TileEncoding::Compact => MAGIC_V2,
-            TileEncoding::Counted => MAGIC_V3,
-        });
-        for v in [self.rect.x0, self.rect.y0, self.rect.x1, self.rect.y1] {
-            out.extend_from_slice(&v.to_le_bytes());
+        TileView {
+            rect: self.rect,
+            pixels: &self.pixels,
+            non_finite: &self.non_finite,
+            rays: self.rays,
         }
-        out.extend_from_slice(&self.rays.to_le_bytes());
-        out.extend_from_slice(&(self.non_finite.first.len() as u32).to_le_bytes());
-        if encoding == TileEncoding::Counted {
-            out.extend_from_slice(&self.non_finite.count.to_le_bytes());
-        }
-        match encoding {
-            TileEncoding::Fixed => {
-                for p in &self.pixels {
-                    for s in p.sum {
-                        out.extend_from_slice(&s.to_le_bytes());
-                    }
-                    out.extend_from_slice(&p.count.to_le_bytes());
-                }
-            }
-            TileEncoding::Compact | TileEncoding::Counted => {
-                // A pixel goes together on the stack and into `out` in one
-                // copy: a push per byte checked capacity each time.
-                let mut px = [0u8; MAX_PIXEL_BYTES_V2];
-                for p in &self.pixels {
-                    let mut n = put_varint(&mut px, p.count);
-                    for s in p.sum {
-                        n += put_sum(&mut px[n..], s);
-                    }
-                    out.extend_from_slice(&px[..n]);
-                }
-            }
-        }
-        for n in &self.non_finite.first {
-            for v in [n.x, n.y, n.sample] {
-                out.extend_from_slice(&v.to_le_bytes());
-            }
-        }
-        out
+        .encode_as(encoding)
     }
 
     /// Decodes a buffer in either format that must cover exactly `expected`
@@ -589,6 +534,97 @@ impl Film {
     }
 }
 
+/// A tile buffer's parts, borrowed: what is encoded. (A whole film is
+/// encoded as one without copying its pixels, [`encode_film`].)
+struct TileView<'a> {
+    rect: Rect,
+    pixels: &'a [PixelSum],
+    non_finite: &'a NonFiniteSamples,
+    rays: u64,
+}
+
+impl TileView<'_> {
+    /// Size of the `PFT2` (`PFT3`: with `header`) encoding.
+    fn varint_len(&self, header: usize) -> usize {
+        let pixels: usize = self
+            .pixels
+            .iter()
+            .map(|p| {
+                varint_len(p.count) + p.sum.iter().map(|&s| 1 + sum_len(zigzag(s))).sum::<usize>()
+            })
+            .sum();
+        header + pixels + self.non_finite.first.len() * NON_FINITE_BYTES
+    }
+
+    /// Little-endian binary encoding in the given format (see
+    /// [`TileEncoding`]).
+    fn encode_as(&self, encoding: TileEncoding) -> Vec<u8> {
+        let mut out = Vec::with_capacity(match encoding {
+            TileEncoding::Fixed => {
+                HEADER_BYTES
+                    + self.pixels.len() * PIXEL_BYTES
+                    + self.non_finite.first.len() * NON_FINITE_BYTES
+            }
+            TileEncoding::Compact => self.varint_len(HEADER_BYTES),
+            TileEncoding::Counted => self.varint_len(HEADER_BYTES_V3),
+        });
+        out.extend_from_slice(match encoding {
+            TileEncoding::Fixed => MAGIC_V1,
+            TileEncoding::Compact => MAGIC_V2,
+            TileEncoding::Counted => MAGIC_V3,
+        });
+        for v in [self.rect.x0, self.rect.y0, self.rect.x1, self.rect.y1] {
+            out.extend_from_slice(&v.to_le_bytes());
+        }
+        out.extend_from_slice(&self.rays.to_le_bytes());
+        out.extend_from_slice(&(self.non_finite.first.len() as u32).to_le_bytes());
+        if encoding == TileEncoding::Counted {
+            out.extend_from_slice(&self.non_finite.count.to_le_bytes());
+        }
+        match encoding {
+            TileEncoding::Fixed => {
+                for p in self.pixels {
+                    for s in p.sum {
+                        out.extend_from_slice(&s.to_le_bytes());
+                    }
+                    out.extend_from_slice(&p.count.to_le_bytes());
+                }
+            }
+            TileEncoding::Compact | TileEncoding::Counted => {
+                // A pixel goes together on the stack and into `out` in one
+                // copy: a push per byte checked capacity each time.
+                let mut px = [0u8; MAX_PIXEL_BYTES_V2];
+                for p in self.pixels {
+                    let mut n = put_varint(&mut px, p.count);
+                    for s in p.sum {
+                        n += put_sum(&mut px[n..], s);
+                    }
+                    out.extend_from_slice(&px[..n]);
+                }
+            }
+        }
+        for n in &self.non_finite.first {
+            for v in [n.x, n.y, n.sample] {
+                out.extend_from_slice(&v.to_le_bytes());
+            }
+        }
+        out
+    }
+}
+
+/// A whole film as one tile buffer's encoding (how the store keeps a
+/// finished film), read in place: a copy was 64 bytes a pixel more, 4.3 GB
+/// for the largest frame.
+pub fn encode_film(film: &Film) -> Vec<u8> {
+    TileView {
+        rect: Rect::new(0, 0, film.width, film.height),
+        pixels: &film.pixels,
+        non_finite: &NonFiniteSamples::default(),
+        rays: 0,
+    }
+    .encode_as(TileEncoding::Counted)
+}
+
 #[cfg(test)]
 mod fixed_tests {
     use super::*;
@@ -650,6 +686,21 @@ mod tests {
 #[cfg(test)]
 mod encoding_tests {
     use super::*;
+
+    /// A film encoded in place is byte for byte the encoding of its pixels
+    /// moved into a tile buffer.
+    #[test]
+    fn a_film_encodes_in_place_as_its_tile_buffer_would() {
+        let mut t = varied(Rect::new(0, 0, 13, 7));
+        t.non_finite = NonFiniteSamples::default();
+        t.rays = 0;
+        let film = Film {
+            width: 13,
+            height: 7,
+            pixels: t.pixels.clone(),
+        };
+        assert!(encode_film(&film) == t.encode(), "encodings differ");
+    }
 
     /// A buffer with sums of every size class: zero, +-1, the varint byte
     /// boundaries, what a real unit holds, and both ends of i128.

@@ -72,7 +72,7 @@ pub fn crop(film: &Film, rect: Rect) -> Option<Film> {
 
 /// A whole film as one tile buffer (how the store keeps a finished film).
 pub fn film_to_bytes(film: &Film) -> Vec<u8> {
-    film_into_bytes(film.clone())
+    crate::render::film::encode_film(film)
 }
 
 /// [`film_to_bytes`] of a film no longer needed: its pixels move into the
