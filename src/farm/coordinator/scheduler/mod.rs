@@ -188,6 +188,11 @@ pub enum MergeOutcome {
 pub struct Scheduler {
     pub cfg: SchedConfig,
     pub jobs: HashMap<String, JobEntry>,
+    /// Ids of the jobs not ended (queued or running): what a lease and the
+    /// queue bound look at, so the jobs that ended before, which are never
+    /// forgotten, cost them nothing. Kept by [`Scheduler::add_job`],
+    /// [`Scheduler::finish`] and [`Scheduler::remove_job`].
+    unfinished: std::collections::BTreeSet<String>,
     /// The live leases by id: at most the units the workers hold. Keyed
     /// with foldhash: only the coordinator mints the keys inserted (a made-up
     /// id only misses), so a DoS-resistant hash buys nothing here.
@@ -238,6 +243,7 @@ impl Scheduler {
         Scheduler {
             cfg,
             jobs: HashMap::new(),
+            unfinished: Default::default(),
             leases: HashMap::default(),
             lease_key,
             nonce,
@@ -275,6 +281,9 @@ impl Scheduler {
         }
         let id = job.id.clone();
         let runnable = job.run.is_some() && !job.state.is_terminal();
+        if !job.state.is_terminal() {
+            self.unfinished.insert(id.clone());
+        }
         self.jobs.insert(id.clone(), job);
         self.emit_state(&id);
         if runnable {
@@ -284,6 +293,7 @@ impl Scheduler {
 
     /// Removes a job that could not be made durable.
     pub fn remove_job(&mut self, id: &str) {
+        self.unfinished.remove(id);
         if let Some(j) = self.jobs.remove(id)
             && let Some(k) = j.idempotency_key
         {
@@ -350,27 +360,21 @@ impl Scheduler {
     /// fit, none starts (a smaller one behind it would keep the budget
     /// full, and it would never start), and the running jobs go on.
     fn pick_job(&self, worker_id: &str, now: Instant) -> Option<String> {
-        let live = |j: &&JobEntry| matches!(j.state, JobState::Queued | JobState::Running);
         let rank = |j: &&JobEntry| (Reverse(j.priority), j.seq);
         let held: u64 = self
-            .jobs
-            .values()
+            .unfinished_jobs()
             .filter(|j| j.holds_film())
             .map(JobEntry::pixels)
             .sum();
         let next_to_start = self
-            .jobs
-            .values()
-            .filter(live)
+            .unfinished_jobs()
             .filter(|j| !j.holds_film() && j.run.as_ref().is_some_and(|r| r.waiting() > 0))
             .min_by_key(rank);
         let may_start = next_to_start.is_none_or(|j| {
             held == 0 || held.saturating_add(j.pixels()) <= self.cfg.max_film_pixels
         });
         Some(
-            self.jobs
-                .values()
-                .filter(live)
+            self.unfinished_jobs()
                 .filter(|j| j.holds_film() || may_start)
                 .filter(|j| {
                     j.run.as_ref().is_some_and(|r| {
@@ -938,6 +942,7 @@ impl Scheduler {
         }
         job.state = state;
         job.error = error.clone();
+        self.unfinished.remove(id);
         let t = now_ms();
         job.finished_ms = Some(t);
         let film = job.run.take()?.film.map(Arc::new);
@@ -987,11 +992,12 @@ impl Scheduler {
     /// Work units of the jobs not ended yet, each of which holds its
     /// units' state ([`crate::farm::coordinator::CoordinatorConfig::max_open_units`]).
     pub fn open_units(&self) -> u64 {
-        self.jobs
-            .values()
-            .filter(|j| !j.state.is_terminal())
-            .map(|j| j.units_total)
-            .sum()
+        self.unfinished_jobs().map(|j| j.units_total).sum()
+    }
+
+    /// The jobs queued or running.
+    fn unfinished_jobs(&self) -> impl Iterator<Item = &JobEntry> {
+        self.unfinished.iter().filter_map(|id| self.jobs.get(id))
     }
 
     pub fn cancel(&mut self, id: &str) -> Option<Finished> {
@@ -1735,6 +1741,28 @@ mod tests {
     /// A job whose merges stop (its last units held by a worker that died)
     /// has no ETA, instead of one that says "done in a moment" until the
     /// leases run out. (Sleeps past the one-second floor of the stall.)
+    /// Leases and the queue bound look at the unfinished jobs only, kept
+    /// as jobs are added, end and are removed; a job that ended is never
+    /// leased from again.
+    #[test]
+    fn only_unfinished_jobs_are_looked_at() {
+        let t0 = Instant::now();
+        let mut s = sched(Duration::from_secs(30));
+        for id in ["a", "b", "c"] {
+            s.add_job(job(&s, id, 0, 8, 8));
+        }
+        assert_eq!(s.open_units(), 12);
+        assert!(s.cancel("a").is_some());
+        s.remove_job("b");
+        let ids: Vec<&str> = s.unfinished.iter().map(String::as_str).collect();
+        assert_eq!(ids, ["c"]);
+        assert_eq!(s.open_units(), 4);
+        for _ in 0..4 {
+            assert_eq!(s.lease("w", t0).expect("a unit of c").job_id, "c");
+        }
+        assert!(s.lease("w", t0).is_none());
+    }
+
     /// A unit this run did not time (its lease is gone: from before a
     /// restart, or expired) leaves the rate; no checkpoint counts more
     /// samples than are done. Left out after its checkpoint was recorded,
