@@ -21,6 +21,14 @@ impl Ray {
     }
 }
 
+// 2^14 ulps of f64 is ~3.6e-12 relative: far above the rounding error of
+// the intersection routines here, far below any feature size of a scene.
+const OFFSET_INT_SCALE: f64 = 16384.0;
+/// The fixed step near the origin, where ulps vanish: 2^-36.
+const OFFSET_FLOAT_SCALE: f64 = 1.0 / 68_719_476_736.0;
+/// Below this magnitude a coordinate moves by the fixed step.
+const OFFSET_ORIGIN: f64 = 1.0 / 32.0;
+
 /// Moves `p` off its surface along `n` (the side the new ray leaves from) by
 /// an amount that scales with `|p|`, after Wächter and Binder, "A Fast and
 /// Robust Method for Avoiding Self-Intersection" (Ray Tracing Gems, ch. 6),
@@ -29,23 +37,30 @@ impl Ray {
 /// and a small absolute epsilon near the origin where ulps vanish.
 #[inline]
 pub fn offset_origin(p: DVec3, n: DVec3) -> DVec3 {
-    // 2^14 ulps of f64 is ~3.6e-12 relative: far above the rounding error of
-    // the intersection routines here, far below any feature size of a scene.
-    const INT_SCALE: f64 = 16384.0;
-    const FLOAT_SCALE: f64 = 1.0 / 68_719_476_736.0; // 2^-36
-    const ORIGIN: f64 = 1.0 / 32.0;
     let of = |pc: f64, nc: f64| -> f64 {
-        let ulps = (INT_SCALE * nc) as i64;
+        let ulps = (OFFSET_INT_SCALE * nc) as i64;
         let bits = pc.to_bits() as i64;
         let moved = if pc < 0.0 { bits - ulps } else { bits + ulps };
         let pi = f64::from_bits(moved as u64);
-        if pc.abs() < ORIGIN {
-            pc + FLOAT_SCALE * nc
+        if pc.abs() < OFFSET_ORIGIN {
+            pc + OFFSET_FLOAT_SCALE * nc
         } else {
             pi
         }
     };
     DVec3::new(of(p.x, n.x), of(p.y, n.y), of(p.z, n.z))
+}
+
+/// How far [`offset_origin`] moves a coordinate of magnitude `x` (along a
+/// unit normal's full component): its fixed step near the origin, else its
+/// ulps. What a scene's smallest features must be well above.
+pub fn offset_of(x: f64) -> f64 {
+    if x < OFFSET_ORIGIN {
+        OFFSET_FLOAT_SCALE
+    } else {
+        let up = f64::from_bits(x.to_bits().saturating_add(OFFSET_INT_SCALE as u64));
+        up - x
+    }
 }
 
 /// Spawns a ray from surface point `p` with geometric normal `n` in direction

@@ -912,7 +912,34 @@ pub fn portal_check(p: &PortalDesc) -> Result<(), String> {
             return Err(format!("{what} must be finite, found {a}"));
         }
     }
-    radius_check(p.radius)
+    radius_check(p.radius)?;
+    // A ray leaving a portal starts a little off the disc
+    // (`geometry::ray::offset_origin`), and what lies nearer than that is
+    // skipped: a portal not far larger than that offset shows nothing
+    // behind it (a radius of 1e-12 at the origin, or 1e-3 at 1e8, rendered
+    // empty).
+    let offset = exit_offset(&p.center, p.radius);
+    if p.radius < PORTAL_OFFSETS * offset {
+        return Err(format!(
+            "radius {:e} is too small for a portal here: rays leave it {offset:.1e} off the disc, \
+             so it needs a radius of at least {:.1e}; scale the scene up, or move it nearer the origin",
+            p.radius,
+            PORTAL_OFFSETS * offset
+        ));
+    }
+    Ok(())
+}
+
+/// How many exit offsets a portal's radius must span at least.
+const PORTAL_OFFSETS: f64 = 64.0;
+
+/// The largest distance [`crate::geometry::ray::offset_origin`] moves a
+/// point of a disc of radius `r` about `c` (what it moves a coordinate of
+/// the largest magnitude the disc reaches, or near zero its fixed step).
+fn exit_offset(c: &[f64; 3], r: f64) -> f64 {
+    c.iter()
+        .map(|&x| crate::geometry::ray::offset_of(x.abs() + r))
+        .fold(0.0, f64::max)
 }
 
 fn mesh_check(

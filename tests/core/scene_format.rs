@@ -168,6 +168,22 @@ fn portal_linked_to_missing() {
     );
 }
 
+/// A portal whose radius is not far above the offset rays leave it with
+/// showed nothing behind it: refused at its line, near the origin and far
+/// from it alike; a small portal with room to spare is taken.
+#[test]
+fn portals_too_small_for_their_place_are_refused() {
+    for (line, why) in [
+        ("portal b  0 3 -3  0 0 3.14159  1e-12 a", "near the origin"),
+        ("portal b  1e8 3 -3  0 0 3.14159  1e-3 a", "far from it"),
+    ] {
+        let e = assert_err(&replace_line(10, line), 10, "too small for a portal here");
+        assert!(e.message.contains("at least"), "{why}: {e}");
+    }
+    ok(&replace_line(10, "portal b  0 3 -3  0 0 3.14159  1e-9 a"));
+    ok(&replace_line(10, "portal b  1e8 3 -3  0 0 3.14159  1 a"));
+}
+
 #[test]
 fn portal_links_must_be_mutual() {
     // a -> b, b -> c, c -> b: a is the odd one out.
