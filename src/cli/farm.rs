@@ -241,26 +241,69 @@ fn init_tracing() {
     super::init_tracing();
 }
 
-/// Resolves on SIGTERM or Ctrl-C.
-async fn terminate() {
+/// SIGTERM and Ctrl-C, heard from the moment this is made (within the
+/// runtime), each one once.
+struct StopSignals {
+    /// SIGTERM and SIGINT; `None` if they could not be had (then Ctrl-C).
     #[cfg(unix)]
-    {
-        use tokio::signal::unix::{SignalKind, signal};
-        match signal(SignalKind::terminate()) {
-            Ok(mut term) => {
-                tokio::select! {
-                    _ = term.recv() => {}
-                    _ = tokio::signal::ctrl_c() => {}
-                }
-            }
-            Err(_) => {
-                let _ = tokio::signal::ctrl_c().await;
+    unix: Option<(tokio::signal::unix::Signal, tokio::signal::unix::Signal)>,
+}
+
+impl StopSignals {
+    fn new() -> StopSignals {
+        #[cfg(unix)]
+        {
+            use tokio::signal::unix::{SignalKind, signal};
+            let term = signal(SignalKind::terminate());
+            let int = signal(SignalKind::interrupt());
+            StopSignals {
+                unix: term.and_then(|t| Ok((t, int?))).ok(),
             }
         }
+        #[cfg(not(unix))]
+        StopSignals {}
     }
-    #[cfg(not(unix))]
-    {
+
+    /// The next signal.
+    async fn next(&mut self) {
+        #[cfg(unix)]
+        if let Some((term, int)) = &mut self.unix {
+            tokio::select! {
+                _ = term.recv() => {}
+                _ = int.recv() => {}
+            }
+            return;
+        }
         let _ = tokio::signal::ctrl_c().await;
+    }
+}
+
+/// Resolves on SIGTERM or Ctrl-C.
+async fn terminate() {
+    StopSignals::new().next().await;
+}
+
+/// Resolves on the first SIGTERM or Ctrl-C; a second one while the worker
+/// stops ends the process at once, with status 1. Stopping takes seconds at
+/// most (the last results' upload, the leases given back), but against a
+/// coordinator that hangs an operator must not need SIGKILL: tokio keeps a
+/// signal's handler once installed, so every later signal was swallowed.
+/// Called within the runtime, so that the second signal is heard from now.
+fn stop_then_exit() -> impl std::future::Future<Output = ()> + Send + 'static {
+    let mut signals = StopSignals::new();
+    let (first_tx, first_rx) = tokio::sync::oneshot::channel::<()>();
+    tokio::spawn(async move {
+        signals.next().await;
+        let _ = first_tx.send(());
+        signals.next().await;
+        tracing::warn!(
+            "second stop signal: exiting now (leases not given back lapse within the \
+             coordinator's --lease-ms, each counted as a failure)"
+        );
+        std::process::exit(1);
+    });
+    async move {
+        let _ = first_rx.await;
     }
 }
 
@@ -401,7 +444,7 @@ pub fn run_worker(args: WorkerArgs) -> CliResult {
         name: args.name.unwrap_or_else(default_worker_name),
         ca_cert: args.ca_cert,
     };
-    rt.block_on(worker::run(cfg, terminate()))?;
+    rt.block_on(async { worker::run(cfg, stop_then_exit()).await })?;
     Ok(())
 }
 

@@ -106,6 +106,11 @@ enum Command {
     /// The coordinator alone (REST API, scheduler, store).
     Coordinator(farm::CoordinatorArgs),
     /// A worker that renders units leased from a coordinator.
+    ///
+    /// SIGTERM or Ctrl-C stops it: it sends the results it holds (for a few
+    /// seconds at most) and gives its leases back. A second signal while it
+    /// stops exits at once (status 1); leases not given back then lapse
+    /// within the coordinator's --lease-ms.
     Worker(farm::WorkerArgs),
     /// Submit a scene to a coordinator, optionally wait and save the image.
     Submit(farm::SubmitArgs),

@@ -32,7 +32,7 @@ use crate::farm::protocol::{
     Registered, ResultBatchReply, encode_result_batch, encode_result_batch_len, time_for_body,
 };
 use crate::farm::scene_io;
-use crate::render::{Limits, render_tile_until};
+use crate::render::{Limits, TileBuffer, render_tile_until};
 use crate::scene::{Scene, SceneDesc};
 
 /// Built scenes kept per worker.
@@ -185,6 +185,10 @@ struct Inner {
     /// [`MAX_SCENE_FETCHES`]); a scene leaves it when fetched.
     scene_failures: Mutex<HashMap<String, u32>>,
     stop: watch::Receiver<bool>,
+    /// Set with `stop`, for the render threads: a unit still queued when the
+    /// worker is told to stop is skipped (its lease given back), even before
+    /// its own task has heard of the stop.
+    halt: Arc<AtomicBool>,
     /// One thread per slot; units queue on it in the order they came.
     render: rayon::ThreadPool,
 }
@@ -304,8 +308,11 @@ pub async fn run(
 ) -> Result<(), WorkerError> {
     crate::farm::client::server_url(&cfg.coordinator).map_err(WorkerError::BadUrl)?;
     let (stop_tx, mut stop) = watch::channel(false);
+    let halt = Arc::new(AtomicBool::new(false));
+    let halting = halt.clone();
     tokio::spawn(async move {
         shutdown.await;
+        halting.store(true, Ordering::Relaxed);
         let _ = stop_tx.send(true);
     });
     let http = crate::farm::tls::client_builder(cfg.ca_cert.as_deref())?
@@ -323,6 +330,7 @@ pub async fn run(
         scenes: Mutex::new((HashMap::new(), VecDeque::new())),
         scene_failures: Mutex::new(HashMap::new()),
         stop,
+        halt,
         render: rayon::ThreadPoolBuilder::new()
             .num_threads(threads.clamp(1, MAX_BATCH as usize))
             .thread_name(|i| format!("render-{i}"))
@@ -356,7 +364,13 @@ async fn register(
             slots: cfg.threads.clamp(1, MAX_BATCH as usize) as u32,
             renderer: crate::render::version::renderer_id().to_string(),
         });
-        match req.send().await {
+        // A coordinator that accepts and never answers held a stop for the
+        // request's whole timeout.
+        let sent = tokio::select! {
+            r = req.send() => r,
+            _ = stopped(stop) => return Ok(None),
+        };
+        match sent {
             Ok(r) if r.status() == StatusCode::UNAUTHORIZED => {
                 return Err(WorkerError::Unauthorized);
             }
@@ -1067,7 +1081,7 @@ impl Pace {
         let every = Pace::interval(w, lease_ms);
         Pace {
             every,
-            tick: tokio::time::interval_at(tokio::time::Instant::now() + every, every),
+            tick: ticker(every),
             lease_ms,
         }
     }
@@ -1089,6 +1103,18 @@ impl Pace {
     }
 }
 
+/// Ticks every `every`, the first one `every` from now. A tick missed (a
+/// heartbeat that hung for a while) is taken once, late, and the next one
+/// comes `every` after it: with the default, every tick missed came at once
+/// when the coordinator answered again, a burst of (stall / `every`)
+/// heartbeats per lease at the very moment it was recovering (it renews
+/// every lease after a stall anyway, so one heartbeat is enough).
+fn ticker(every: Duration) -> tokio::time::Interval {
+    let mut tick = tokio::time::interval_at(tokio::time::Instant::now() + every, every);
+    tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
+    tick
+}
+
 /// Renders one leased unit; `None` if it ended without a result (failed,
 /// cancelled, or given back at shutdown).
 async fn work(w: &Arc<Inner>, lease: Lease) -> Option<Done> {
@@ -1106,19 +1132,31 @@ async fn work(w: &Arc<Inner>, lease: Lease) -> Option<Done> {
         let fetch = scene_for(w, &lease.scene_hash);
         tokio::pin!(fetch);
         loop {
-            tokio::select! {
+            // The stop before the tick, and raced against the heartbeat: a
+            // coordinator that accepts and never answers held each beat for
+            // its whole timeout, and a tick always came due meanwhile, so
+            // the stop went unheard for as long as it hung.
+            let beat = tokio::select! {
                 biased;
                 s = &mut fetch => break s,
-                _ = pace.tick.tick() => {
-                    if let Beat::Stop(why) = pace.beat(w, &lease.lease_id).await {
-                        tracing::info!(job = %lease.job_id, unit = lease.unit, %why, "unit dropped");
-                        return None;
-                    }
-                }
-                _ = stopped(&mut stop) => {
+                _ = stopped(&mut stop) => None,
+                _ = pace.tick.tick() => tokio::select! {
+                    biased;
+                    s = &mut fetch => break s,
+                    _ = stopped(&mut stop) => None,
+                    b = pace.beat(w, &lease.lease_id) => Some(b),
+                },
+            };
+            match beat {
+                None => {
                     release(w, &lease.lease_id).await;
                     return None;
                 }
+                Some(Beat::Stop(why)) => {
+                    tracing::info!(job = %lease.job_id, unit = lease.unit, %why, "unit dropped");
+                    return None;
+                }
+                Some(Beat::Extended(_) | Beat::Unheard) => {}
             }
         }
     };
@@ -1137,55 +1175,34 @@ async fn work(w: &Arc<Inner>, lease: Lease) -> Option<Done> {
             return None;
         }
     };
-    let (settings, rect) = (lease.settings.clone(), lease.rect);
-    let samples = lease.samples.start..lease.samples.end;
-    let pixel_samples = rect.area() as u64 * u64::from(samples.end - samples.start);
+    let pixel_samples =
+        lease.rect.area() as u64 * u64::from(lease.samples.end - lease.samples.start);
     // Queued on the render threads now; set when this task ends, however it
     // ends (a result, a cancel, shutdown, or the task dropped with the
     // worker), so a unit still queued then is skipped and one rendering
     // stops at its next pixel.
     let abandoned = Arc::new(AtomicBool::new(false));
     let _skip_if_queued = SetOnDrop(abandoned.clone());
-    let (done_tx, mut done_rx) = oneshot::channel();
-    {
-        let abandoned = abandoned.clone();
-        let span = tracing::Span::current();
-        w.render.spawn(move || {
-            if abandoned.load(Ordering::Relaxed) {
-                return;
-            }
-            let _enter = span.enter();
-            tracing::info!(
-                rect = %rect,
-                samples = %format!("{}..{}", samples.start, samples.end),
-                "rendering unit"
-            );
-            let t0 = std::time::Instant::now();
-            // A panic must not take a pool thread (rayon aborts on one).
-            let tile = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
-                render_tile_until(&scene, &settings, rect, samples, &abandoned)
-            }));
-            let tile = match tile {
-                Ok(Some(tile)) => Ok(tile),
-                // Given up: nobody waits for it any more.
-                Ok(None) => return,
-                Err(panic) => Err(panic),
-            };
-            let _ = done_tx.send((tile, t0.elapsed()));
-        });
-    }
+    let mut done_rx = queue_render(w, scene, &lease, abandoned.clone());
     let outcome = loop {
+        // A finished render wins over a stop that came at the same time; the
+        // stop over a tick, and over a heartbeat in flight (as above).
         tokio::select! {
-            // A finished render wins over a stop that came at the same time.
             biased;
             r = &mut done_rx => break Ok(r),
+            _ = stopped(&mut stop) => break Err(Abandon::Shutdown),
             _ = pace.tick.tick() => {
-                if let Beat::Stop(why) = pace.beat(w, &lease.lease_id).await {
+                let beat = tokio::select! {
+                    biased;
+                    r = &mut done_rx => break Ok(r),
+                    _ = stopped(&mut stop) => break Err(Abandon::Shutdown),
+                    b = pace.beat(w, &lease.lease_id) => b,
+                };
+                if let Beat::Stop(why) = beat {
                     tracing::info!(job = %lease.job_id, unit = lease.unit, %why, "unit dropped");
                     break Err(Abandon::Cancelled);
                 }
             }
-            _ = stopped(&mut stop) => break Err(Abandon::Shutdown),
         }
     };
     let tile = match outcome {
@@ -1203,8 +1220,8 @@ async fn work(w: &Arc<Inner>, lease: Lease) -> Option<Done> {
             report_failure(w, &lease.lease_id, "the renderer panicked").await;
             return None;
         }
-        // The render thread dropped the unit without a word: only a pool
-        // going away does that.
+        // The render thread dropped the unit without a word: skipped as the
+        // worker stops, or the pool going away.
         Ok(Err(_)) => {
             release(w, &lease.lease_id).await;
             return None;
@@ -1224,6 +1241,51 @@ async fn work(w: &Arc<Inner>, lease: Lease) -> Option<Done> {
         lease,
         slow: 0,
     })
+}
+
+/// A render thread's answer: the tile (or the renderer's panic), and how
+/// long it took.
+type Rendered = (std::thread::Result<TileBuffer>, Duration);
+
+/// Queues `lease`'s unit on the render threads. The answer comes once it is
+/// rendered; the sender is dropped unsent when the unit is skipped (it was
+/// `abandoned`, or the worker halted, before it started), or given up at a
+/// pixel once `abandoned`.
+fn queue_render(
+    w: &Inner,
+    scene: Arc<Scene>,
+    lease: &Lease,
+    abandoned: Arc<AtomicBool>,
+) -> oneshot::Receiver<Rendered> {
+    let (settings, rect) = (lease.settings.clone(), lease.rect);
+    let samples = lease.samples.start..lease.samples.end;
+    let (done_tx, done_rx) = oneshot::channel();
+    let halt = w.halt.clone();
+    let span = tracing::Span::current();
+    w.render.spawn(move || {
+        if abandoned.load(Ordering::Relaxed) || halt.load(Ordering::Relaxed) {
+            return;
+        }
+        let _enter = span.enter();
+        tracing::info!(
+            rect = %rect,
+            samples = %format!("{}..{}", samples.start, samples.end),
+            "rendering unit"
+        );
+        let t0 = std::time::Instant::now();
+        // A panic must not take a pool thread (rayon aborts on one).
+        let tile = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+            render_tile_until(&scene, &settings, rect, samples, &abandoned)
+        }));
+        let tile = match tile {
+            Ok(Some(tile)) => Ok(tile),
+            // Given up: nobody waits for it any more.
+            Ok(None) => return,
+            Err(panic) => Err(panic),
+        };
+        let _ = done_tx.send((tile, t0.elapsed()));
+    });
+    done_rx
 }
 
 /// What a heartbeat came back with.
@@ -1542,10 +1604,236 @@ fn lease_problem(l: &Lease) -> Option<String> {
 
 #[cfg(test)]
 mod tests {
-    use super::{BATCH_BYTES, BatchSize, ReadError, lease_problem, read_limited, seg};
-    use crate::farm::protocol::{Lease, SampleRange};
-    use crate::render::{Limits, Rect, SettingsOverrides};
-    use std::time::Duration;
+    use super::*;
+    use crate::farm::protocol::SampleRange;
+    use crate::render::{Rect, SettingsOverrides};
+    use axum::routing::{delete, get, post};
+    use axum::{Json, Router};
+
+    /// Serves `router` on 127.0.0.1 for the rest of the test; its base URL.
+    async fn serve(router: Router) -> String {
+        let listener = tokio::net::TcpListener::bind("127.0.0.1:0")
+            .await
+            .expect("bind");
+        let addr = listener.local_addr().expect("addr");
+        tokio::spawn(async move {
+            let _ = axum::serve(listener, router).await;
+        });
+        format!("http://{addr}")
+    }
+
+    /// A tiny scene's canonical bytes and hash; each `r` (the sphere's
+    /// radius) is another scene.
+    fn scene(r: u32) -> (Vec<u8>, String) {
+        let text = format!(
+            "camera 0 1 5 0 1 0 0 1 0 45\nmaterial w diffuse 0.8 0.8 0.8\nsphere 0 1 0 {r} w\n"
+        );
+        let desc = scene_io::parse_scene(&text).expect("scene");
+        let bytes = scene_io::canonical_json(&desc);
+        let hash = scene_io::hash_bytes(&bytes);
+        (bytes, hash)
+    }
+
+    /// A `side`x`side` frame in one tile at `spp`, leased whole as `id`.
+    fn unit(id: &str, scene_hash: &str, side: u32, spp: u32, lease_ms: u64) -> Lease {
+        let o = SettingsOverrides {
+            width: Some(side),
+            height: Some(side),
+            tile: Some(side),
+            spp: Some(spp),
+            ..Default::default()
+        };
+        let limits = Limits {
+            max_spp: u32::MAX,
+            ..Limits::default()
+        };
+        Lease {
+            lease_id: id.into(),
+            job_id: "j".into(),
+            scene_hash: scene_hash.into(),
+            settings: o.resolve(&Default::default(), &limits).expect("settings"),
+            unit: 0,
+            rect: Rect::new(0, 0, side, side),
+            samples: SampleRange { start: 0, end: spp },
+            deadline_ms: 0,
+            lease_ms,
+        }
+    }
+
+    fn registered(lease_ms: u64) -> Registered {
+        Registered {
+            worker_id: "w_test".into(),
+            lease_ms,
+            heartbeat_ms: lease_ms / 3,
+            poll_wait_ms: 1000,
+        }
+    }
+
+    /// A worker's state for `coordinator`, registered, with `threads`
+    /// render threads; the sender stops it.
+    fn inner(coordinator: &str, threads: usize) -> (Arc<Inner>, watch::Sender<bool>) {
+        let (stop_tx, stop) = watch::channel(false);
+        let inner = Inner {
+            cfg: WorkerConfig {
+                coordinator: coordinator.into(),
+                token: None,
+                threads,
+                name: "test".into(),
+                ca_cert: None,
+            },
+            http: crate::farm::tls::client_builder(None)
+                .expect("client")
+                .connect_timeout(Duration::from_secs(5))
+                .build()
+                .expect("client"),
+            reg: std::sync::RwLock::new(Arc::new(registered(30_000))),
+            scenes: Mutex::new((HashMap::new(), VecDeque::new())),
+            scene_failures: Mutex::new(HashMap::new()),
+            stop,
+            halt: Arc::new(AtomicBool::new(false)),
+            render: rayon::ThreadPoolBuilder::new()
+                .num_threads(threads)
+                .build()
+                .expect("pool"),
+        };
+        (Arc::new(inner), stop_tx)
+    }
+
+    /// A heartbeat that hung for ten periods is followed by one more, a
+    /// period later, not by the ten ticks it missed at once.
+    #[tokio::test(start_paused = true)]
+    async fn missed_heartbeat_ticks_do_not_burst() {
+        use futures::FutureExt;
+        let mut tick = ticker(Duration::from_millis(100));
+        tokio::time::advance(Duration::from_secs(1)).await;
+        let mut ready = 0;
+        while ready < 20 && tick.tick().now_or_never().is_some() {
+            ready += 1;
+        }
+        assert_eq!(ready, 1, "ticks ready at once after a 1 s stall");
+        tokio::time::advance(Duration::from_millis(99)).await;
+        assert!(tick.tick().now_or_never().is_none());
+        tokio::time::advance(Duration::from_millis(1)).await;
+        assert!(tick.tick().now_or_never().is_some(), "a period after");
+    }
+
+    /// A coordinator that takes heartbeats and never answers them must not
+    /// hold a stop: the worker gives both its leases back at once and ends
+    /// (it went on heartbeating, each beat waiting out its timeout, for as
+    /// long as the coordinator hung, and no result was sent).
+    #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+    async fn a_stop_is_heard_while_heartbeats_hang() {
+        let (bytes, hash) = scene(1);
+        // Rendering takes seconds, a pixel milliseconds.
+        let leases = vec![unit("l_0", &hash, 64, 1 << 14, 300), {
+            let mut l = unit("l_1", &hash, 64, 1 << 14, 300);
+            l.unit = 1;
+            l
+        }];
+        let granted = Arc::new(AtomicBool::new(false));
+        let released = Arc::new(Mutex::new(Vec::<String>::new()));
+        let results = Arc::new(AtomicBool::new(false));
+        let (beat_tx, mut beat_rx) = watch::channel(false);
+        let router = Router::new()
+            .route(
+                "/v1/worker/register",
+                post(|| async { Json(registered(300)) }),
+            )
+            .route(
+                "/v1/worker/leases",
+                post(move || async move {
+                    if granted.swap(true, Ordering::Relaxed) {
+                        std::future::pending::<()>().await;
+                    }
+                    Json(LeaseBatch { leases })
+                }),
+            )
+            .route(
+                "/v1/worker/scenes/{hash}",
+                get(move || async move { bytes }),
+            )
+            .route(
+                "/v1/worker/leases/{id}/heartbeat",
+                post(move || async move {
+                    let _ = beat_tx.send(true);
+                    std::future::pending::<()>().await
+                }),
+            )
+            .route(
+                "/v1/worker/leases/{id}",
+                delete({
+                    let released = released.clone();
+                    move |axum::extract::Path(id): axum::extract::Path<String>| async move {
+                        released.lock().expect("lock").push(id);
+                        StatusCode::NO_CONTENT
+                    }
+                }),
+            )
+            .route(
+                "/v1/worker/results",
+                post({
+                    let results = results.clone();
+                    move || async move {
+                        results.store(true, Ordering::Relaxed);
+                        StatusCode::SERVICE_UNAVAILABLE
+                    }
+                }),
+            );
+        let url = serve(router).await;
+        let stopped_at = Arc::new(Mutex::new(None));
+        let at = stopped_at.clone();
+        let shutdown = async move {
+            let _ = beat_rx.wait_for(|b| *b).await;
+            tokio::time::sleep(Duration::from_millis(200)).await;
+            *at.lock().expect("lock") = Some(tokio::time::Instant::now());
+        };
+        let cfg = WorkerConfig {
+            coordinator: url,
+            token: None,
+            threads: 1,
+            name: "test".into(),
+            ca_cert: None,
+        };
+        let ran = tokio::time::timeout(Duration::from_secs(10), run(cfg, shutdown)).await;
+        let ended = tokio::time::Instant::now();
+        ran.expect("the worker ends while heartbeats hang")
+            .expect("worker ok");
+        let stopped_at = stopped_at.lock().expect("lock").expect("stopped");
+        assert!(
+            ended - stopped_at < Duration::from_secs(2),
+            "{:?} after the stop",
+            ended - stopped_at
+        );
+        let mut released = released.lock().expect("lock").clone();
+        released.sort();
+        assert_eq!(released, ["l_0", "l_1"], "both leases given back");
+        assert!(!results.load(Ordering::Relaxed), "nothing was rendered");
+    }
+
+    /// A unit still queued on the render threads when the worker is told to
+    /// stop is skipped, even if its task has not heard of the stop yet (it
+    /// started rendering after the stop).
+    #[tokio::test]
+    async fn a_queued_unit_is_skipped_after_a_stop() {
+        let (bytes, _) = scene(1);
+        let desc: SceneDesc = serde_json::from_slice(&bytes).expect("desc");
+        let scene = Arc::new(scene_io::build_scene(&desc).expect("scene"));
+        let (w, _stop) = inner("http://127.0.0.1:9", 1);
+        // The one render thread busy until the stop.
+        let (busy_tx, busy_rx) = std::sync::mpsc::channel::<()>();
+        w.render.spawn(move || {
+            let _ = busy_rx.recv();
+        });
+        let l = unit("l", "h", 4, 1, 1000);
+        let abandoned = Arc::new(AtomicBool::new(false));
+        let done = queue_render(&w, scene, &l, abandoned);
+        w.halt.store(true, Ordering::Relaxed);
+        drop(busy_tx);
+        let r = tokio::time::timeout(Duration::from_secs(10), done)
+            .await
+            .expect("in time");
+        assert!(r.is_err(), "the unit was skipped, not rendered");
+    }
 
     /// A 64x32 frame of 16-pixel tiles at 8 spp, leased as `rect` and
     /// samples `start..end`.

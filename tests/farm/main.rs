@@ -12,3 +12,4 @@ mod hardening;
 mod observability;
 mod openapi;
 mod tls;
+mod worker_stop;
