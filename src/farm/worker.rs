@@ -636,12 +636,8 @@ async fn pump(w: Arc<Inner>) -> Result<(), WorkerError> {
                 // counted for each.
                 Err(_) if stopping => {
                     let undelivered = std::mem::take(&mut pending);
-                    tracing::warn!(
-                        results = undelivered.len(),
-                        "results not delivered before stopping; leases given back"
-                    );
                     let leases = undelivered.iter().map(|d| d.lease.lease_id.as_str());
-                    polling(
+                    let given_back = polling(
                         &w,
                         release_all(&w, leases),
                         &mut poll,
@@ -650,6 +646,20 @@ async fn pump(w: Arc<Inner>) -> Result<(), WorkerError> {
                         &mut poll_delay,
                     )
                     .await?;
+                    let results = undelivered.len();
+                    if given_back == results {
+                        tracing::warn!(
+                            results,
+                            "results not delivered before stopping; leases given back"
+                        );
+                    } else {
+                        tracing::warn!(
+                            results,
+                            given_back,
+                            "results not delivered before stopping; the leases not given back \
+                             lapse within the lease time, each counted as a failure"
+                        );
+                    }
                 }
                 // (Result uploads name leases, not the worker: only the
                 // lease requests learn of an unknown id.)
@@ -828,9 +838,11 @@ async fn lease_batch(w: &Inner, max: usize) -> Result<Option<Vec<Lease>>, SendEr
     }
 }
 
-/// Gives back the leases of results that were not delivered, all at once.
-async fn release_all(w: &Inner, leases: impl Iterator<Item = &str>) {
-    futures::future::join_all(leases.map(|id| release(w, id))).await;
+/// Gives back the leases of results that were not delivered, all at once;
+/// how many the coordinator took.
+async fn release_all(w: &Inner, leases: impl Iterator<Item = &str>) -> usize {
+    let taken = futures::future::join_all(leases.map(|id| release(w, id))).await;
+    taken.into_iter().filter(|&t| t).count()
 }
 
 /// Reports the leases of `dropped` results failed with `error`, all at
@@ -1339,24 +1351,71 @@ async fn heartbeat(w: &Inner, lease_id: &str) -> Beat {
     }
 }
 
-async fn release(w: &Inner, lease_id: &str) {
+/// Gives a lease back; whether the coordinator took it (or had no such
+/// lease, so nothing is left to lapse). Not taken, the lease lapses within
+/// its lease time and counts as a failure of the unit and of this worker.
+async fn release(w: &Inner, lease_id: &str) -> bool {
     let path = format!("/v1/worker/leases/{}", seg(lease_id));
-    let _ = authed(w.http.delete(url(&w.cfg.coordinator, &path)), &w.cfg.token)
+    let r = authed(w.http.delete(url(&w.cfg.coordinator, &path)), &w.cfg.token)
         .timeout(Duration::from_secs(5))
         .send()
         .await;
-    tracing::info!(lease = %lease_id, "lease released");
+    match taken(r).await {
+        Ok(()) => {
+            tracing::info!(lease = %lease_id, "lease released");
+            true
+        }
+        Err(why) => {
+            tracing::warn!(
+                lease = %lease_id,
+                error = %why,
+                "lease not given back: it lapses within the lease time and counts as a failure"
+            );
+            false
+        }
+    }
 }
 
-async fn report_failure(w: &Inner, lease_id: &str, error: &str) {
+/// Reports a lease's unit failed with `error`; whether the coordinator
+/// took the report (as [`release`]).
+async fn report_failure(w: &Inner, lease_id: &str, error: &str) -> bool {
     let path = format!("/v1/worker/leases/{}/failure", seg(lease_id));
-    let _ = authed(w.http.post(url(&w.cfg.coordinator, &path)), &w.cfg.token)
+    let r = authed(w.http.post(url(&w.cfg.coordinator, &path)), &w.cfg.token)
         .timeout(Duration::from_secs(10))
         .json(&FailureReport {
             error: error.to_string(),
         })
         .send()
         .await;
+    match taken(r).await {
+        Ok(()) => true,
+        Err(why) => {
+            tracing::warn!(
+                lease = %lease_id,
+                error = %why,
+                "failure not reported: the lease lapses within the lease time and counts \
+                 as a failure without its reason"
+            );
+            false
+        }
+    }
+}
+
+/// Whether a release or a failure report was taken: a success, or the
+/// coordinator's own word that it has no such lease; else why not.
+async fn taken(r: Result<reqwest::Response, reqwest::Error>) -> Result<(), String> {
+    match r {
+        Ok(r) if r.status().is_success() => Ok(()),
+        Ok(r) if r.status() == StatusCode::NOT_FOUND => {
+            if answers(r, "unknown_lease").await {
+                Ok(())
+            } else {
+                Err(format!("HTTP {}", StatusCode::NOT_FOUND))
+            }
+        }
+        Ok(r) => Err(format!("HTTP {}", r.status())),
+        Err(e) => Err(crate::farm::client::causes(&e)),
+    }
 }
 
 /// The built scene for `hash`, fetched and built at most once at a time.
@@ -1697,6 +1756,106 @@ mod tests {
                 .expect("pool"),
         };
         (Arc::new(inner), stop_tx)
+    }
+
+    /// Log lines written while the guard lives, on this thread (a
+    /// current-thread runtime keeps a test's requests on it).
+    #[derive(Clone, Default)]
+    struct Captured(Arc<Mutex<Vec<u8>>>);
+
+    impl std::io::Write for Captured {
+        fn write(&mut self, b: &[u8]) -> std::io::Result<usize> {
+            self.0.lock().expect("lock").extend_from_slice(b);
+            Ok(b.len())
+        }
+        fn flush(&mut self) -> std::io::Result<()> {
+            Ok(())
+        }
+    }
+
+    impl<'a> tracing_subscriber::fmt::MakeWriter<'a> for Captured {
+        type Writer = Captured;
+        fn make_writer(&'a self) -> Captured {
+            self.clone()
+        }
+    }
+
+    impl Captured {
+        fn start() -> (Captured, tracing::subscriber::DefaultGuard) {
+            let c = Captured::default();
+            let sub = tracing_subscriber::fmt()
+                .with_writer(c.clone())
+                .with_ansi(false)
+                .with_max_level(tracing::Level::INFO)
+                .finish();
+            (c.clone(), tracing::subscriber::set_default(sub))
+        }
+        /// What was logged so far, and forgets it.
+        fn take(&self) -> String {
+            let bytes = std::mem::take(&mut *self.0.lock().expect("lock"));
+            String::from_utf8_lossy(&bytes).into_owned()
+        }
+    }
+
+    /// A release or failure report that did not reach the coordinator is
+    /// said to lapse, not logged as given back (it was, whatever the
+    /// answer); the coordinator's 204, and its 404 for a lease it does not
+    /// have, are taken.
+    #[tokio::test]
+    async fn a_release_that_failed_is_not_logged_as_given_back() {
+        let (log, _guard) = Captured::start();
+        // A port nobody listens on.
+        let closed = {
+            let l = std::net::TcpListener::bind("127.0.0.1:0").expect("bind");
+            format!("http://{}", l.local_addr().expect("addr"))
+        };
+        let unknown = || async {
+            let body = ErrorBody {
+                error: "unknown_lease".into(),
+                detail: "no lease l".into(),
+                line: None,
+            };
+            (StatusCode::NOT_FOUND, Json(body))
+        };
+        let router = Router::new()
+            .route(
+                "/ok/v1/worker/leases/{id}",
+                delete(|| async { StatusCode::NO_CONTENT }),
+            )
+            .route(
+                "/ok/v1/worker/leases/{id}/failure",
+                post(|| async { StatusCode::NO_CONTENT }),
+            )
+            .route("/gone/v1/worker/leases/{id}", delete(unknown))
+            .route("/gone/v1/worker/leases/{id}/failure", post(unknown))
+            .route(
+                "/busy/v1/worker/leases/{id}",
+                delete(|| async { StatusCode::SERVICE_UNAVAILABLE }),
+            )
+            .route(
+                "/busy/v1/worker/leases/{id}/failure",
+                post(|| async { StatusCode::SERVICE_UNAVAILABLE }),
+            );
+        let stub = serve(router).await;
+        for (base, ok) in [
+            (closed, false),
+            (format!("{stub}/busy"), false),
+            (format!("{stub}/ok"), true),
+            (format!("{stub}/gone"), true),
+        ] {
+            let (w, _stop) = inner(&base, 1);
+            assert_eq!(release(&w, "l_1").await, ok, "{base}");
+            let said = log.take();
+            assert_eq!(said.contains("lease released"), ok, "{base}: {said}");
+            assert_eq!(
+                said.contains("lapses within the lease time"),
+                !ok,
+                "{base}: {said}"
+            );
+            assert_eq!(report_failure(&w, "l_1", "boom").await, ok, "{base}");
+            let said = log.take();
+            assert_eq!(said.contains("failure not reported"), !ok, "{base}: {said}");
+        }
     }
 
     /// A heartbeat that hung for ten periods is followed by one more, a
