@@ -581,6 +581,8 @@ async fn pump(w: Arc<Inner>) -> Result<(), WorkerError> {
     // Before the next poll: paces registering again, so a coordinator that
     // forgets every id at once (two behind one address) is not hammered.
     let mut poll_delay = Duration::ZERO;
+    // When uploads end once stopping (see [`cut_at_stop`]).
+    let mut stop_deadline: Option<tokio::time::Instant> = None;
     loop {
         while let Some(r) = units.try_join_next() {
             pending.extend(r.ok().flatten());
@@ -610,6 +612,7 @@ async fn pump(w: Arc<Inner>) -> Result<(), WorkerError> {
             let send = cut_at_stop(
                 send_results(&w, &mut pending, want, &mut batch),
                 w.stop.clone(),
+                &mut stop_deadline,
             );
             let sent = polling(&w, send, &mut poll, &mut units, &mut stop, &mut poll_delay).await?;
             let (sent, stopping) = match sent {
@@ -712,25 +715,36 @@ async fn pump(w: Arc<Inner>) -> Result<(), WorkerError> {
     }
 }
 
-/// How long an upload may go on once the worker is told to stop (the one
-/// in flight, then the last try): it went on for its own timeout, a minute
-/// and more on a slow link or against a stalled coordinator, then tried
-/// once more, past any orchestrator's patience (Kubernetes kills after
-/// 30 s), and the results were lost with their leases left to lapse.
+/// How long uploads may go on once the worker is told to stop (the one in
+/// flight, then the last tries, every batch together): it went on for its
+/// own timeout, a minute and more on a slow link or against a stalled
+/// coordinator, then tried once more, past any orchestrator's patience
+/// (Kubernetes kills after 30 s), and the results were lost with their
+/// leases left to lapse. Per batch, a worker holding several batches'
+/// worth (large tiles, many threads) took as many times this.
 const STOP_UPLOAD: Duration = Duration::from_secs(8);
 
 /// `work`'s output, or `None` once the worker has been told to stop (or
-/// was already) and [`STOP_UPLOAD`] more has passed without it.
+/// was already) and `deadline` passed without it. The first call that sees
+/// the stop sets `deadline`, [`STOP_UPLOAD`] from then; later calls keep
+/// it, and past it do not start `work` at all.
 async fn cut_at_stop<T>(
     work: impl Future<Output = T>,
     mut stop: watch::Receiver<bool>,
+    deadline: &mut Option<tokio::time::Instant>,
 ) -> Option<T> {
     tokio::pin!(work);
-    tokio::select! {
-        r = &mut work => return Some(r),
-        _ = stopped(&mut stop) => {}
+    if deadline.is_none() {
+        tokio::select! {
+            r = &mut work => return Some(r),
+            _ = stopped(&mut stop) => {}
+        }
     }
-    tokio::time::timeout(STOP_UPLOAD, work).await.ok()
+    let at = *deadline.get_or_insert_with(|| tokio::time::Instant::now() + STOP_UPLOAD);
+    if tokio::time::Instant::now() >= at {
+        return None;
+    }
+    tokio::time::timeout_at(at, work).await.ok()
 }
 
 /// Drives `work` to its end, acting on the answer of a poll that comes
@@ -1856,6 +1870,39 @@ mod tests {
             let said = log.take();
             assert_eq!(said.contains("failure not reported"), !ok, "{base}: {said}");
         }
+    }
+
+    /// Once stopped, every upload shares one deadline, [`STOP_UPLOAD`] after
+    /// the stop was first seen (each batch had its own: three that hung took
+    /// three times as long), and one past it is not started.
+    #[tokio::test(start_paused = true)]
+    async fn uploads_after_a_stop_share_one_deadline() {
+        let (stop_tx, stop) = watch::channel(false);
+        let mut deadline = None;
+        let t0 = tokio::time::Instant::now();
+        let before = async { tokio::time::sleep(Duration::from_secs(1)).await };
+        assert_eq!(
+            cut_at_stop(before, stop.clone(), &mut deadline).await,
+            Some(())
+        );
+        assert_eq!(deadline, None, "no stop yet");
+        let _ = stop_tx.send(true);
+        let started = Arc::new(AtomicBool::new(false));
+        for _ in 0..3 {
+            let hung = async {
+                started.store(true, Ordering::Relaxed);
+                std::future::pending::<()>().await
+            };
+            assert_eq!(cut_at_stop(hung, stop.clone(), &mut deadline).await, None);
+        }
+        assert_eq!(t0.elapsed(), Duration::from_secs(1) + STOP_UPLOAD);
+        started.store(false, Ordering::Relaxed);
+        let late = async { started.store(true, Ordering::Relaxed) };
+        assert_eq!(cut_at_stop(late, stop.clone(), &mut deadline).await, None);
+        assert!(
+            !started.load(Ordering::Relaxed),
+            "not started past the deadline"
+        );
     }
 
     /// A heartbeat that hung for ten periods is followed by one more, a
