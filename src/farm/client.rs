@@ -28,8 +28,12 @@ pub enum ClientError {
 }
 
 /// `s` as a server's base URL (`http://host:port` or `https://...`, no
-/// query): an error names what is wrong, so a typo is not taken for a
-/// server that is down.
+/// query, no user or password): an error names what is wrong, so a typo is
+/// not taken for a server that is down.
+///
+/// A password in the URL would be logged with it (a worker names its
+/// coordinator in every warning), and the farm's tokens go in a header of
+/// their own, so a user or password is refused, and not echoed.
 pub(crate) fn server_url(s: &str) -> Result<String, String> {
     let bad = |why: &str| {
         format!(
@@ -37,6 +41,17 @@ pub(crate) fn server_url(s: &str) -> Result<String, String> {
         )
     };
     let url = reqwest::Url::parse(s).map_err(|e| bad(&e.to_string()))?;
+    if !url.username().is_empty() || url.password().is_some() {
+        let mut shown = url.clone();
+        let _ = shown.set_username("");
+        let _ = shown.set_password(None);
+        return Err(format!(
+            "{:?} is not a server URL (no user or password in it): pass a worker's \
+             token with --worker-token or PORTALFARM_WORKER_TOKEN, a client's with \
+             --token or PORTALFARM_TOKEN",
+            shown.as_str().trim_end_matches('/')
+        ));
+    }
     if !matches!(url.scheme(), "http" | "https") {
         return Err(bad("the scheme must be http or https"));
     }
@@ -488,5 +503,24 @@ mod tests {
             Client::new("localhost:8080", None),
             Err(ClientError::BadUrl(_))
         ));
+    }
+
+    /// A user or password in the URL is refused, naming where tokens go,
+    /// and the password is not repeated (a worker logged it every 30 s).
+    #[test]
+    fn server_urls_carry_no_credentials() {
+        for bad in [
+            "http://u:s3cret@h:1",
+            "https://:s3cret@h:1/",
+            "http://u@h:1",
+        ] {
+            let e = server_url(bad).expect_err(bad);
+            assert!(
+                e.contains("--worker-token") && e.contains("--token"),
+                "{bad}: {e}"
+            );
+            assert!(!e.contains("s3cret") && !e.contains("u@"), "{bad}: {e}");
+            assert!(e.contains("h:1"), "{bad}: {e}");
+        }
     }
 }
