@@ -65,17 +65,26 @@ pub(crate) fn server_url(s: &str) -> Result<String, String> {
 }
 
 /// [`causes`], with what to do about the failures an operator meets first:
-/// a certificate the client does not trust, plain HTTP to a TLS port.
-fn http_message(e: &reqwest::Error) -> String {
+/// a certificate the client does not trust, plain HTTP to a TLS port, TLS
+/// to a plain HTTP port.
+pub(crate) fn http_message(e: &reqwest::Error) -> String {
     let text = causes(e);
-    let hint = if text.contains("certificate") {
-        " (a self-signed or private-CA certificate needs --ca-cert FILE, the CA's PEM)"
+    format!("{text}{}", fix_hint(&text).unwrap_or(""))
+}
+
+/// What to do about an error whose text (with its causes) is `text`, when
+/// it is a certificate or a protocol mismatch rather than a server away.
+pub(crate) fn fix_hint(text: &str) -> Option<&'static str> {
+    if text.contains("certificate") {
+        Some(" (a self-signed or private-CA certificate needs --ca-cert FILE, the CA's PEM)")
     } else if text.contains("invalid HTTP version") {
-        " (the server may speak HTTPS: use an https:// URL)"
+        Some(" (the server may speak HTTPS: use an https:// URL)")
+    } else if text.contains("corrupt message") || text.contains("InvalidContentType") {
+        // rustls meeting an HTTP answer where a TLS record should be.
+        Some(" (the server may speak plain HTTP: use an http:// URL)")
     } else {
-        ""
-    };
-    format!("{text}{hint}")
+        None
+    }
 }
 
 /// An error and its causes, outermost first: reqwest's own message ("error

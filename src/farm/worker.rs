@@ -407,11 +407,23 @@ async fn register(
             Ok(r) => tracing::warn!(status = %r.status(), "registration refused; retrying"),
             Err(e) if warned.is_none_or(|t| t.elapsed() >= Duration::from_secs(30)) => {
                 warned = Some(std::time::Instant::now());
-                tracing::warn!(
-                    coordinator = %cfg.coordinator,
-                    error = %crate::farm::client::causes(&e),
-                    "coordinator not reachable; retrying (this repeats every 30 s)"
-                );
+                let text = crate::farm::client::causes(&e);
+                // A certificate or a protocol mismatch is not a coordinator
+                // that is down: said as what it is, with its fix. Still
+                // retried: a coordinator mid-deploy may change certificates.
+                match crate::farm::client::fix_hint(&text) {
+                    Some(hint) => tracing::warn!(
+                        coordinator = %cfg.coordinator,
+                        error = %text,
+                        "cannot speak to the coordinator, a TLS or protocol mismatch{hint}; \
+                         retrying (this repeats every 30 s)"
+                    ),
+                    None => tracing::warn!(
+                        coordinator = %cfg.coordinator,
+                        error = %text,
+                        "coordinator not reachable; retrying (this repeats every 30 s)"
+                    ),
+                }
             }
             Err(e) => tracing::debug!(error = %e, "coordinator not reachable; retrying"),
         }
@@ -1428,7 +1440,7 @@ async fn taken(r: Result<reqwest::Response, reqwest::Error>) -> Result<(), Strin
             }
         }
         Ok(r) => Err(format!("HTTP {}", r.status())),
-        Err(e) => Err(crate::farm::client::causes(&e)),
+        Err(e) => Err(crate::farm::client::http_message(&e)),
     }
 }
 
@@ -1903,6 +1915,59 @@ mod tests {
             !started.load(Ordering::Relaxed),
             "not started past the deadline"
         );
+    }
+
+    /// A coordinator whose certificate the worker does not trust, or that
+    /// speaks the other protocol, is said to be that, with the fix
+    /// (--ca-cert, an https:// or an http:// URL), not "not reachable" as
+    /// if it were down; registration goes on trying all the same.
+    #[tokio::test]
+    async fn registration_errors_say_what_to_fix() {
+        let (log, _guard) = Captured::start();
+        let dir = tempfile::tempdir().expect("tempdir");
+        let ck = rcgen::generate_simple_self_signed(vec!["127.0.0.1".into()]).expect("cert");
+        let (cert, key) = (dir.path().join("cert.pem"), dir.path().join("key.pem"));
+        std::fs::write(&cert, ck.cert.pem()).expect("write cert");
+        std::fs::write(&key, ck.signing_key.serialize_pem()).expect("write key");
+        let acceptor = crate::farm::tls::acceptor(&cert, &key).expect("acceptor");
+        let listener = tokio::net::TcpListener::bind("127.0.0.1:0")
+            .await
+            .expect("bind");
+        let tls = listener.local_addr().expect("addr");
+        tokio::spawn(async move {
+            while let Ok((sock, _)) = listener.accept().await {
+                let acceptor = acceptor.clone();
+                tokio::spawn(async move {
+                    let _ = acceptor.accept(sock).await;
+                });
+            }
+        });
+        let plain = serve(Router::new()).await;
+        let plain = plain.replace("http://", "https://");
+        for (coordinator, fix) in [
+            (format!("https://{tls}"), "--ca-cert"),
+            (format!("http://{tls}"), "https:// URL"),
+            (plain, "http:// URL"),
+        ] {
+            let cfg = WorkerConfig {
+                coordinator: coordinator.clone(),
+                token: None,
+                threads: 1,
+                name: "test".into(),
+                ca_cert: None,
+            };
+            let http = crate::farm::tls::client_builder(None)
+                .expect("client")
+                .build()
+                .expect("client");
+            let (_stop_tx, mut stop) = watch::channel(false);
+            let tried =
+                tokio::time::timeout(Duration::from_millis(500), register(&http, &cfg, &mut stop));
+            assert!(tried.await.is_err(), "{coordinator}: still trying");
+            let said = log.take();
+            assert!(said.contains(fix), "{coordinator}: {said}");
+            assert!(!said.contains("not reachable"), "{coordinator}: {said}");
+        }
     }
 
     /// A heartbeat that hung for ten periods is followed by one more, a
