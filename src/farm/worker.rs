@@ -37,6 +37,12 @@ use crate::scene::{Scene, SceneDesc};
 
 /// Built scenes kept per worker.
 const SCENE_CACHE: usize = 8;
+/// Scene text (the canonical JSON fetched, in bytes) of the built scenes
+/// kept per worker. The text is the measure of a built scene's memory (no
+/// closer one is kept): its primitives and BVH take a few times the text
+/// of their lines, so eight scenes near the 1 GiB a reply may have held
+/// gigabytes. One scene over it alone is still kept, for its next units.
+const SCENE_CACHE_BYTES: usize = 256 << 20;
 /// Bytes of results sent in one request at most (well under the
 /// coordinator's 64 MiB limit).
 const BATCH_BYTES: usize = 16 << 20;
@@ -175,12 +181,85 @@ impl std::fmt::Display for SceneError {
 /// A scene being fetched and built (`None`), or the outcome.
 type SceneCell = watch::Receiver<Option<Result<Arc<Scene>, SceneError>>>;
 
+/// Built scenes (and fetches in flight) by content hash. The least recently
+/// used goes first once more than [`SCENE_CACHE`] are held or their text
+/// passes [`SCENE_CACHE_BYTES`]: by insertion order, a long job's scene, used
+/// by nearly every unit, was evicted by a few small jobs' and fetched and
+/// built again.
+#[derive(Default)]
+struct SceneCache {
+    /// Each scene's cell, and its text's length in bytes (0 until built).
+    map: HashMap<String, (SceneCell, usize)>,
+    /// The hashes of `map`, least recently used first.
+    order: VecDeque<String>,
+    /// The sum of `map`'s lengths.
+    bytes: usize,
+}
+
+impl SceneCache {
+    /// The cell of `hash`, which becomes the most recently used.
+    fn get(&mut self, hash: &str) -> Option<SceneCell> {
+        let cell = self.map.get(hash)?.0.clone();
+        self.order.retain(|h| h != hash);
+        self.order.push_back(hash.to_string());
+        Some(cell)
+    }
+
+    /// Adds `hash` (not held), the most recently used.
+    fn insert(&mut self, hash: &str, cell: SceneCell) {
+        if let Some((_, old)) = self.map.insert(hash.to_string(), (cell, 0)) {
+            self.bytes = self.bytes.saturating_sub(old);
+            self.order.retain(|h| h != hash);
+        }
+        self.order.push_back(hash.to_string());
+        self.evict(hash);
+    }
+
+    /// Records the text length of `hash`'s built scene, if `cell` is still
+    /// its entry (it may have been evicted and fetched anew meanwhile).
+    fn built(&mut self, hash: &str, cell: &SceneCell, len: usize) {
+        if let Some(e) = self.map.get_mut(hash)
+            && e.0.same_channel(cell)
+        {
+            self.bytes = self.bytes.saturating_sub(e.1).saturating_add(len);
+            e.1 = len;
+        }
+        self.evict(hash);
+    }
+
+    /// Drops `hash` if `cell` is still its entry: its fetch failed, which
+    /// may be transient.
+    fn forget(&mut self, hash: &str, cell: &SceneCell) {
+        if self.map.get(hash).is_some_and(|e| e.0.same_channel(cell)) {
+            self.remove(hash);
+        }
+    }
+
+    fn remove(&mut self, hash: &str) {
+        if let Some((_, len)) = self.map.remove(hash) {
+            self.bytes = self.bytes.saturating_sub(len);
+        }
+        self.order.retain(|h| h != hash);
+    }
+
+    /// Evicts the least recently used scenes, never `keep` (the one just
+    /// added or built), until both limits hold or only `keep` is left.
+    fn evict(&mut self, keep: &str) {
+        while self.order.len() > SCENE_CACHE || self.bytes > SCENE_CACHE_BYTES {
+            let Some(old) = self.order.iter().find(|h| *h != keep).cloned() else {
+                break;
+            };
+            self.remove(&old);
+        }
+    }
+}
+
 struct Inner {
     cfg: WorkerConfig,
     http: reqwest::Client,
     /// Replaced when the coordinator no longer knows this worker's id.
     reg: std::sync::RwLock<Arc<Registered>>,
-    scenes: Mutex<(HashMap<String, SceneCell>, VecDeque<String>)>,
+    scenes: Mutex<SceneCache>,
     /// Fetches in a row that failed, per scene hash (see
     /// [`MAX_SCENE_FETCHES`]); a scene leaves it when fetched.
     scene_failures: Mutex<HashMap<String, u32>>,
@@ -327,7 +406,7 @@ pub async fn run(
         cfg,
         http,
         reg: std::sync::RwLock::new(Arc::new(reg)),
-        scenes: Mutex::new((HashMap::new(), VecDeque::new())),
+        scenes: Mutex::new(SceneCache::default()),
         scene_failures: Mutex::new(HashMap::new()),
         stop,
         halt,
@@ -1450,19 +1529,12 @@ async fn taken(r: Result<reqwest::Response, reqwest::Error>) -> Result<(), Strin
 /// to come, and they would start it again.
 async fn scene_for(w: &Arc<Inner>, hash: &str) -> Result<Arc<Scene>, SceneError> {
     let mut cell = {
-        let mut guard = w.scenes.lock().unwrap_or_else(|p| p.into_inner());
-        let (map, order) = &mut *guard;
-        if let Some(c) = map.get(hash) {
-            c.clone()
+        let mut cache = w.scenes.lock().unwrap_or_else(|p| p.into_inner());
+        if let Some(c) = cache.get(hash) {
+            c
         } else {
             let (tx, rx) = watch::channel(None);
-            map.insert(hash.to_string(), rx.clone());
-            order.push_back(hash.to_string());
-            while order.len() > SCENE_CACHE {
-                if let Some(old) = order.pop_front() {
-                    map.remove(&old);
-                }
-            }
+            cache.insert(hash, rx.clone());
             let (w, hash, mine) = (w.clone(), hash.to_string(), rx.clone());
             tokio::spawn(async move {
                 // Not past the worker's end: it holds the worker's threads.
@@ -1477,21 +1549,26 @@ async fn scene_for(w: &Arc<Inner>, hash: &str) -> Result<Arc<Scene>, SceneError>
                     }
                     fetch_and_build(&w, hash.clone()).await
                 };
+                let mut len = 0;
                 let r = tokio::select! {
-                    r = fetch => w.note_scene_fetch(&hash, r),
+                    r = fetch => {
+                        let r = r.map(|(scene, n)| {
+                            len = n;
+                            scene
+                        });
+                        w.note_scene_fetch(&hash, r)
+                    }
                     _ = stopped(&mut stop) => Err(SceneError {
                         transient: true,
                         message: "the worker is stopping".into(),
                     }),
                 };
-                if r.is_err() {
-                    // Not cached: the failure may be transient. (Unless
-                    // evicted meanwhile and fetched anew: that entry stays.)
-                    let mut guard = w.scenes.lock().unwrap_or_else(|p| p.into_inner());
-                    let (map, order) = &mut *guard;
-                    if map.get(&hash).is_some_and(|c| c.same_channel(&mine)) {
-                        map.remove(&hash);
-                        order.retain(|h| *h != hash);
+                {
+                    let mut cache = w.scenes.lock().unwrap_or_else(|p| p.into_inner());
+                    match &r {
+                        Ok(_) => cache.built(&hash, &mine, len),
+                        // Not cached: the failure may be transient.
+                        Err(_) => cache.forget(&hash, &mine),
                     }
                 }
                 tx.send_replace(Some(r));
@@ -1516,11 +1593,12 @@ fn fetch_lost() -> SceneError {
 
 /// Fetches the scene, retrying quick transient failures (a refused or
 /// reset connection, a 5xx) three times over about 1.5 s, then builds it
-/// (errors there are the scene's own). A timeout is not retried: one 60 s
+/// (errors there are the scene's own); the built scene and its text's
+/// length in bytes. A timeout is not retried: one 60 s
 /// attempt is already two default leases, and a coordinator that slow is
 /// better served by the units going back (the leases waiting on the fetch
 /// are kept alive by their heartbeats meanwhile).
-async fn fetch_and_build(w: &Inner, hash: String) -> Result<Arc<Scene>, SceneError> {
+async fn fetch_and_build(w: &Inner, hash: String) -> Result<(Arc<Scene>, usize), SceneError> {
     let transient = |message: String| SceneError {
         transient: true,
         message,
@@ -1589,7 +1667,7 @@ async fn fetch_and_build(w: &Inner, hash: String) -> Result<Arc<Scene>, SceneErr
         }
         let desc: SceneDesc = serde_json::from_slice(&bytes).map_err(|e| e.to_string())?;
         let scene = scene_io::build_scene(&desc).map_err(|p| p.message)?;
-        Ok(Arc::new(scene))
+        Ok((Arc::new(scene), bytes.len()))
     })
     .await
     .map_err(|e| lasting(e.to_string()))?
@@ -1772,7 +1850,7 @@ mod tests {
                 .build()
                 .expect("client"),
             reg: std::sync::RwLock::new(Arc::new(registered(30_000))),
-            scenes: Mutex::new((HashMap::new(), VecDeque::new())),
+            scenes: Mutex::new(SceneCache::default()),
             scene_failures: Mutex::new(HashMap::new()),
             stop,
             halt: Arc::new(AtomicBool::new(false)),
@@ -1968,6 +2046,82 @@ mod tests {
             assert!(said.contains(fix), "{coordinator}: {said}");
             assert!(!said.contains("not reachable"), "{coordinator}: {said}");
         }
+    }
+
+    /// A scene used again is kept over scenes used since: eight other
+    /// scenes after it, then one more, evicted it (by insertion order) and
+    /// it was fetched and built again.
+    #[tokio::test]
+    async fn the_scene_cache_evicts_the_least_recently_used() {
+        let scenes: HashMap<String, Vec<u8>> = (1..=10)
+            .map(|r| {
+                let (bytes, hash) = scene(r);
+                (hash, bytes)
+            })
+            .collect();
+        let hashes: Vec<String> = (1..=10).map(|r| scene(r).1).collect();
+        let fetches = Arc::new(Mutex::new(HashMap::<String, u32>::new()));
+        let counted = fetches.clone();
+        let router = Router::new().route(
+            "/v1/worker/scenes/{hash}",
+            get(
+                move |axum::extract::Path(hash): axum::extract::Path<String>| async move {
+                    *counted
+                        .lock()
+                        .expect("lock")
+                        .entry(hash.clone())
+                        .or_default() += 1;
+                    scenes.get(&hash).cloned().unwrap_or_default()
+                },
+            ),
+        );
+        let (w, _stop) = inner(&serve(router).await, 1);
+        let a = &hashes[0];
+        for h in &hashes[..SCENE_CACHE] {
+            scene_for(&w, h).await.expect("scene");
+        }
+        scene_for(&w, a).await.expect("hit");
+        scene_for(&w, &hashes[SCENE_CACHE]).await.expect("one more");
+        scene_for(&w, a).await.expect("still a hit");
+        let fetched_a = fetches.lock().expect("lock").get(a).copied();
+        assert_eq!(fetched_a, Some(1), "fetched once");
+        // The least recently used went instead.
+        scene_for(&w, &hashes[1]).await.expect("scene");
+        assert_eq!(w.scenes.lock().expect("lock").map.len(), SCENE_CACHE);
+    }
+
+    /// Scenes whose text passes [`SCENE_CACHE_BYTES`] together are evicted,
+    /// least recently used first, except the one just built, which stays
+    /// even alone over the budget.
+    #[test]
+    fn the_scene_cache_keeps_to_a_byte_budget() {
+        let mut c = SceneCache::default();
+        let cell = || watch::channel(None).1;
+        let half = SCENE_CACHE_BYTES / 2;
+        for h in ["a", "b"] {
+            let rx = cell();
+            c.insert(h, rx.clone());
+            c.built(h, &rx, half);
+        }
+        assert_eq!((c.map.len(), c.bytes), (2, 2 * half));
+        let rx = cell();
+        c.insert("c", rx.clone());
+        assert!(c.get("a").is_some(), "in flight, c takes no bytes yet");
+        c.built("c", &rx, half);
+        let mut held: Vec<&String> = c.map.keys().collect();
+        held.sort();
+        assert_eq!(held, ["a", "c"], "b was the least recently used");
+        let rx = cell();
+        c.insert("huge", rx.clone());
+        c.built("huge", &rx, 3 * SCENE_CACHE_BYTES);
+        assert_eq!(c.map.keys().collect::<Vec<_>>(), ["huge"]);
+        assert_eq!(c.bytes, 3 * SCENE_CACHE_BYTES);
+        // A stale cell (evicted, fetched anew) changes nothing.
+        c.built("huge", &cell(), 1);
+        c.forget("huge", &cell());
+        assert_eq!(c.bytes, 3 * SCENE_CACHE_BYTES);
+        c.forget("huge", &rx);
+        assert_eq!((c.map.len(), c.order.len(), c.bytes), (0, 0, 0));
     }
 
     /// A heartbeat that hung for ten periods is followed by one more, a
