@@ -1322,16 +1322,16 @@ async fn work(w: &Arc<Inner>, lease: Lease) -> Option<Done> {
             }
         }
     };
-    let tile = match outcome {
-        Ok(Ok((Ok(tile), took))) => {
+    let body = match outcome {
+        Ok(Ok((Ok((body, rays)), took))) => {
             let secs = took.as_secs_f64();
             tracing::info!(
                 ms = (secs * 1000.0).round() as u64,
                 samples_per_sec = (pixel_samples as f64 / secs.max(1e-9)).round() as u64,
-                rays = tile.rays,
+                rays,
                 "unit rendered"
             );
-            tile
+            body
         }
         Ok(Ok((Err(_panic), _))) => {
             report_failure(w, &lease.lease_id, "the renderer panicked").await;
@@ -1353,16 +1353,27 @@ async fn work(w: &Arc<Inner>, lease: Lease) -> Option<Done> {
         }
     };
     Some(Done {
-        body: tile.encode(),
+        body,
         alive: KeepAlive::start(w, &lease, pace),
         lease,
         slow: 0,
     })
 }
 
-/// A render thread's answer: the tile (or the renderer's panic), and how
-/// long it took.
-type Rendered = (std::thread::Result<TileBuffer>, Duration);
+/// A render thread's answer: the tile's encoded result and its rays (or the
+/// renderer's panic), and how long it took.
+type Rendered = (std::thread::Result<(Vec<u8>, u64)>, Duration);
+
+/// A finished tile's result bytes, encoded on the render thread that made
+/// it: on the async runtime, a large tile's encoding (tens to hundreds of
+/// milliseconds) held up heartbeats, the pump and other units.
+fn encode_tile(tile: &TileBuffer) -> Vec<u8> {
+    debug_assert!(
+        tokio::runtime::Handle::try_current().is_err(),
+        "a tile is encoded on a render thread, not on the async runtime"
+    );
+    tile.encode()
+}
 
 /// Queues `lease`'s unit on the render threads. The answer comes once it is
 /// rendered; the sender is dropped unsent when the unit is skipped (it was
@@ -1393,6 +1404,7 @@ fn queue_render(
         // A panic must not take a pool thread (rayon aborts on one).
         let tile = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
             render_tile_until(&scene, &settings, rect, samples, &abandoned)
+                .map(|tile| (encode_tile(&tile), tile.rays))
         }));
         let tile = match tile {
             Ok(Some(tile)) => Ok(tile),
@@ -2122,6 +2134,24 @@ mod tests {
         assert_eq!(c.bytes, 3 * SCENE_CACHE_BYTES);
         c.forget("huge", &rx);
         assert_eq!((c.map.len(), c.order.len(), c.bytes), (0, 0, 0));
+    }
+
+    /// A unit's result is encoded on the render thread (`encode_tile`
+    /// asserts it), and is the tile's encoding.
+    #[tokio::test]
+    async fn a_result_is_encoded_on_the_render_thread() {
+        let (bytes, hash) = scene(1);
+        let router = Router::new().route(
+            "/v1/worker/scenes/{hash}",
+            get(move || async move { bytes }),
+        );
+        let (w, _stop) = inner(&serve(router).await, 1);
+        let l = unit("l", &hash, 8, 2, 30_000);
+        let done = work(&w, l.clone()).await.expect("rendered");
+        let tile = TileBuffer::decode(&done.body, l.rect).expect("decodes");
+        let scene = scene_for(&w, &hash).await.expect("scene");
+        let again = crate::render::render_tile(&scene, &l.settings, l.rect, 0..2);
+        assert_eq!(tile.encode(), again.encode());
     }
 
     /// A heartbeat that hung for ten periods is followed by one more, a
