@@ -28,8 +28,12 @@ pub enum ClientError {
 }
 
 /// `s` as a server's base URL (`http://host:port` or `https://...`, no
-/// query): an error names what is wrong, so a typo is not taken for a
-/// server that is down.
+/// query, no user or password): an error names what is wrong, so a typo is
+/// not taken for a server that is down.
+///
+/// A password in the URL would be logged with it (a worker names its
+/// coordinator in every warning), and the farm's tokens go in a header of
+/// their own, so a user or password is refused, and not echoed.
 pub(crate) fn server_url(s: &str) -> Result<String, String> {
     let bad = |why: &str| {
         format!(
@@ -37,6 +41,17 @@ pub(crate) fn server_url(s: &str) -> Result<String, String> {
         )
     };
     let url = reqwest::Url::parse(s).map_err(|e| bad(&e.to_string()))?;
+    if !url.username().is_empty() || url.password().is_some() {
+        let mut shown = url.clone();
+        let _ = shown.set_username("");
+        let _ = shown.set_password(None);
+        return Err(format!(
+            "{:?} is not a server URL (no user or password in it): pass a worker's \
+             token with --worker-token or PORTALFARM_WORKER_TOKEN, a client's with \
+             --token or PORTALFARM_TOKEN",
+            shown.as_str().trim_end_matches('/')
+        ));
+    }
     if !matches!(url.scheme(), "http" | "https") {
         return Err(bad("the scheme must be http or https"));
     }
@@ -50,17 +65,26 @@ pub(crate) fn server_url(s: &str) -> Result<String, String> {
 }
 
 /// [`causes`], with what to do about the failures an operator meets first:
-/// a certificate the client does not trust, plain HTTP to a TLS port.
-fn http_message(e: &reqwest::Error) -> String {
+/// a certificate the client does not trust, plain HTTP to a TLS port, TLS
+/// to a plain HTTP port.
+pub(crate) fn http_message(e: &reqwest::Error) -> String {
     let text = causes(e);
-    let hint = if text.contains("certificate") {
-        " (a self-signed or private-CA certificate needs --ca-cert FILE, the CA's PEM)"
+    format!("{text}{}", fix_hint(&text).unwrap_or(""))
+}
+
+/// What to do about an error whose text (with its causes) is `text`, when
+/// it is a certificate or a protocol mismatch rather than a server away.
+pub(crate) fn fix_hint(text: &str) -> Option<&'static str> {
+    if text.contains("certificate") {
+        Some(" (a self-signed or private-CA certificate needs --ca-cert FILE, the CA's PEM)")
     } else if text.contains("invalid HTTP version") {
-        " (the server may speak HTTPS: use an https:// URL)"
+        Some(" (the server may speak HTTPS: use an https:// URL)")
+    } else if text.contains("corrupt message") || text.contains("InvalidContentType") {
+        // rustls meeting an HTTP answer where a TLS record should be.
+        Some(" (the server may speak plain HTTP: use an http:// URL)")
     } else {
-        ""
-    };
-    format!("{text}{hint}")
+        None
+    }
 }
 
 /// An error and its causes, outermost first: reqwest's own message ("error
@@ -488,5 +512,24 @@ mod tests {
             Client::new("localhost:8080", None),
             Err(ClientError::BadUrl(_))
         ));
+    }
+
+    /// A user or password in the URL is refused, naming where tokens go,
+    /// and the password is not repeated (a worker logged it every 30 s).
+    #[test]
+    fn server_urls_carry_no_credentials() {
+        for bad in [
+            "http://u:s3cret@h:1",
+            "https://:s3cret@h:1/",
+            "http://u@h:1",
+        ] {
+            let e = server_url(bad).expect_err(bad);
+            assert!(
+                e.contains("--worker-token") && e.contains("--token"),
+                "{bad}: {e}"
+            );
+            assert!(!e.contains("s3cret") && !e.contains("u@"), "{bad}: {e}");
+            assert!(e.contains("h:1"), "{bad}: {e}");
+        }
     }
 }

@@ -32,11 +32,17 @@ use crate::farm::protocol::{
     Registered, ResultBatchReply, encode_result_batch, encode_result_batch_len, time_for_body,
 };
 use crate::farm::scene_io;
-use crate::render::{Limits, render_tile_until};
+use crate::render::{Limits, TileBuffer, render_tile_until};
 use crate::scene::{Scene, SceneDesc};
 
 /// Built scenes kept per worker.
 const SCENE_CACHE: usize = 8;
+/// Scene text (the canonical JSON fetched, in bytes) of the built scenes
+/// kept per worker. The text is the measure of a built scene's memory (no
+/// closer one is kept): its primitives and BVH take a few times the text
+/// of their lines, so eight scenes near the 1 GiB a reply may have held
+/// gigabytes. One scene over it alone is still kept, for its next units.
+const SCENE_CACHE_BYTES: usize = 256 << 20;
 /// Bytes of results sent in one request at most (well under the
 /// coordinator's 64 MiB limit).
 const BATCH_BYTES: usize = 16 << 20;
@@ -175,16 +181,93 @@ impl std::fmt::Display for SceneError {
 /// A scene being fetched and built (`None`), or the outcome.
 type SceneCell = watch::Receiver<Option<Result<Arc<Scene>, SceneError>>>;
 
+/// Built scenes (and fetches in flight) by content hash. The least recently
+/// used goes first once more than [`SCENE_CACHE`] are held or their text
+/// passes [`SCENE_CACHE_BYTES`]: by insertion order, a long job's scene, used
+/// by nearly every unit, was evicted by a few small jobs' and fetched and
+/// built again.
+#[derive(Default)]
+struct SceneCache {
+    /// Each scene's cell, and its text's length in bytes (0 until built).
+    map: HashMap<String, (SceneCell, usize)>,
+    /// The hashes of `map`, least recently used first.
+    order: VecDeque<String>,
+    /// The sum of `map`'s lengths.
+    bytes: usize,
+}
+
+impl SceneCache {
+    /// The cell of `hash`, which becomes the most recently used.
+    fn get(&mut self, hash: &str) -> Option<SceneCell> {
+        let cell = self.map.get(hash)?.0.clone();
+        self.order.retain(|h| h != hash);
+        self.order.push_back(hash.to_string());
+        Some(cell)
+    }
+
+    /// Adds `hash` (not held), the most recently used.
+    fn insert(&mut self, hash: &str, cell: SceneCell) {
+        if let Some((_, old)) = self.map.insert(hash.to_string(), (cell, 0)) {
+            self.bytes = self.bytes.saturating_sub(old);
+            self.order.retain(|h| h != hash);
+        }
+        self.order.push_back(hash.to_string());
+        self.evict(hash);
+    }
+
+    /// Records the text length of `hash`'s built scene, if `cell` is still
+    /// its entry (it may have been evicted and fetched anew meanwhile).
+    fn built(&mut self, hash: &str, cell: &SceneCell, len: usize) {
+        if let Some(e) = self.map.get_mut(hash)
+            && e.0.same_channel(cell)
+        {
+            self.bytes = self.bytes.saturating_sub(e.1).saturating_add(len);
+            e.1 = len;
+        }
+        self.evict(hash);
+    }
+
+    /// Drops `hash` if `cell` is still its entry: its fetch failed, which
+    /// may be transient.
+    fn forget(&mut self, hash: &str, cell: &SceneCell) {
+        if self.map.get(hash).is_some_and(|e| e.0.same_channel(cell)) {
+            self.remove(hash);
+        }
+    }
+
+    fn remove(&mut self, hash: &str) {
+        if let Some((_, len)) = self.map.remove(hash) {
+            self.bytes = self.bytes.saturating_sub(len);
+        }
+        self.order.retain(|h| h != hash);
+    }
+
+    /// Evicts the least recently used scenes, never `keep` (the one just
+    /// added or built), until both limits hold or only `keep` is left.
+    fn evict(&mut self, keep: &str) {
+        while self.order.len() > SCENE_CACHE || self.bytes > SCENE_CACHE_BYTES {
+            let Some(old) = self.order.iter().find(|h| *h != keep).cloned() else {
+                break;
+            };
+            self.remove(&old);
+        }
+    }
+}
+
 struct Inner {
     cfg: WorkerConfig,
     http: reqwest::Client,
     /// Replaced when the coordinator no longer knows this worker's id.
     reg: std::sync::RwLock<Arc<Registered>>,
-    scenes: Mutex<(HashMap<String, SceneCell>, VecDeque<String>)>,
+    scenes: Mutex<SceneCache>,
     /// Fetches in a row that failed, per scene hash (see
     /// [`MAX_SCENE_FETCHES`]); a scene leaves it when fetched.
     scene_failures: Mutex<HashMap<String, u32>>,
     stop: watch::Receiver<bool>,
+    /// Set with `stop`, for the render threads: a unit still queued when the
+    /// worker is told to stop is skipped (its lease given back), even before
+    /// its own task has heard of the stop.
+    halt: Arc<AtomicBool>,
     /// One thread per slot; units queue on it in the order they came.
     render: rayon::ThreadPool,
 }
@@ -304,8 +387,11 @@ pub async fn run(
 ) -> Result<(), WorkerError> {
     crate::farm::client::server_url(&cfg.coordinator).map_err(WorkerError::BadUrl)?;
     let (stop_tx, mut stop) = watch::channel(false);
+    let halt = Arc::new(AtomicBool::new(false));
+    let halting = halt.clone();
     tokio::spawn(async move {
         shutdown.await;
+        halting.store(true, Ordering::Relaxed);
         let _ = stop_tx.send(true);
     });
     let http = crate::farm::tls::client_builder(cfg.ca_cert.as_deref())?
@@ -320,9 +406,10 @@ pub async fn run(
         cfg,
         http,
         reg: std::sync::RwLock::new(Arc::new(reg)),
-        scenes: Mutex::new((HashMap::new(), VecDeque::new())),
+        scenes: Mutex::new(SceneCache::default()),
         scene_failures: Mutex::new(HashMap::new()),
         stop,
+        halt,
         render: rayon::ThreadPoolBuilder::new()
             .num_threads(threads.clamp(1, MAX_BATCH as usize))
             .thread_name(|i| format!("render-{i}"))
@@ -356,7 +443,13 @@ async fn register(
             slots: cfg.threads.clamp(1, MAX_BATCH as usize) as u32,
             renderer: crate::render::version::renderer_id().to_string(),
         });
-        match req.send().await {
+        // A coordinator that accepts and never answers held a stop for the
+        // request's whole timeout.
+        let sent = tokio::select! {
+            r = req.send() => r,
+            _ = stopped(stop) => return Ok(None),
+        };
+        match sent {
             Ok(r) if r.status() == StatusCode::UNAUTHORIZED => {
                 return Err(WorkerError::Unauthorized);
             }
@@ -393,11 +486,23 @@ async fn register(
             Ok(r) => tracing::warn!(status = %r.status(), "registration refused; retrying"),
             Err(e) if warned.is_none_or(|t| t.elapsed() >= Duration::from_secs(30)) => {
                 warned = Some(std::time::Instant::now());
-                tracing::warn!(
-                    coordinator = %cfg.coordinator,
-                    error = %crate::farm::client::causes(&e),
-                    "coordinator not reachable; retrying (this repeats every 30 s)"
-                );
+                let text = crate::farm::client::causes(&e);
+                // A certificate or a protocol mismatch is not a coordinator
+                // that is down: said as what it is, with its fix. Still
+                // retried: a coordinator mid-deploy may change certificates.
+                match crate::farm::client::fix_hint(&text) {
+                    Some(hint) => tracing::warn!(
+                        coordinator = %cfg.coordinator,
+                        error = %text,
+                        "cannot speak to the coordinator, a TLS or protocol mismatch{hint}; \
+                         retrying (this repeats every 30 s)"
+                    ),
+                    None => tracing::warn!(
+                        coordinator = %cfg.coordinator,
+                        error = %text,
+                        "coordinator not reachable; retrying (this repeats every 30 s)"
+                    ),
+                }
             }
             Err(e) => tracing::debug!(error = %e, "coordinator not reachable; retrying"),
         }
@@ -567,6 +672,8 @@ async fn pump(w: Arc<Inner>) -> Result<(), WorkerError> {
     // Before the next poll: paces registering again, so a coordinator that
     // forgets every id at once (two behind one address) is not hammered.
     let mut poll_delay = Duration::ZERO;
+    // When uploads end once stopping (see [`cut_at_stop`]).
+    let mut stop_deadline: Option<tokio::time::Instant> = None;
     loop {
         while let Some(r) = units.try_join_next() {
             pending.extend(r.ok().flatten());
@@ -596,6 +703,7 @@ async fn pump(w: Arc<Inner>) -> Result<(), WorkerError> {
             let send = cut_at_stop(
                 send_results(&w, &mut pending, want, &mut batch),
                 w.stop.clone(),
+                &mut stop_deadline,
             );
             let sent = polling(&w, send, &mut poll, &mut units, &mut stop, &mut poll_delay).await?;
             let (sent, stopping) = match sent {
@@ -622,12 +730,8 @@ async fn pump(w: Arc<Inner>) -> Result<(), WorkerError> {
                 // counted for each.
                 Err(_) if stopping => {
                     let undelivered = std::mem::take(&mut pending);
-                    tracing::warn!(
-                        results = undelivered.len(),
-                        "results not delivered before stopping; leases given back"
-                    );
                     let leases = undelivered.iter().map(|d| d.lease.lease_id.as_str());
-                    polling(
+                    let given_back = polling(
                         &w,
                         release_all(&w, leases),
                         &mut poll,
@@ -636,6 +740,20 @@ async fn pump(w: Arc<Inner>) -> Result<(), WorkerError> {
                         &mut poll_delay,
                     )
                     .await?;
+                    let results = undelivered.len();
+                    if given_back == results {
+                        tracing::warn!(
+                            results,
+                            "results not delivered before stopping; leases given back"
+                        );
+                    } else {
+                        tracing::warn!(
+                            results,
+                            given_back,
+                            "results not delivered before stopping; the leases not given back \
+                             lapse within the lease time, each counted as a failure"
+                        );
+                    }
                 }
                 // (Result uploads name leases, not the worker: only the
                 // lease requests learn of an unknown id.)
@@ -688,25 +806,36 @@ async fn pump(w: Arc<Inner>) -> Result<(), WorkerError> {
     }
 }
 
-/// How long an upload may go on once the worker is told to stop (the one
-/// in flight, then the last try): it went on for its own timeout, a minute
-/// and more on a slow link or against a stalled coordinator, then tried
-/// once more, past any orchestrator's patience (Kubernetes kills after
-/// 30 s), and the results were lost with their leases left to lapse.
+/// How long uploads may go on once the worker is told to stop (the one in
+/// flight, then the last tries, every batch together): it went on for its
+/// own timeout, a minute and more on a slow link or against a stalled
+/// coordinator, then tried once more, past any orchestrator's patience
+/// (Kubernetes kills after 30 s), and the results were lost with their
+/// leases left to lapse. Per batch, a worker holding several batches'
+/// worth (large tiles, many threads) took as many times this.
 const STOP_UPLOAD: Duration = Duration::from_secs(8);
 
 /// `work`'s output, or `None` once the worker has been told to stop (or
-/// was already) and [`STOP_UPLOAD`] more has passed without it.
+/// was already) and `deadline` passed without it. The first call that sees
+/// the stop sets `deadline`, [`STOP_UPLOAD`] from then; later calls keep
+/// it, and past it do not start `work` at all.
 async fn cut_at_stop<T>(
     work: impl Future<Output = T>,
     mut stop: watch::Receiver<bool>,
+    deadline: &mut Option<tokio::time::Instant>,
 ) -> Option<T> {
     tokio::pin!(work);
-    tokio::select! {
-        r = &mut work => return Some(r),
-        _ = stopped(&mut stop) => {}
+    if deadline.is_none() {
+        tokio::select! {
+            r = &mut work => return Some(r),
+            _ = stopped(&mut stop) => {}
+        }
     }
-    tokio::time::timeout(STOP_UPLOAD, work).await.ok()
+    let at = *deadline.get_or_insert_with(|| tokio::time::Instant::now() + STOP_UPLOAD);
+    if tokio::time::Instant::now() >= at {
+        return None;
+    }
+    tokio::time::timeout_at(at, work).await.ok()
 }
 
 /// Drives `work` to its end, acting on the answer of a poll that comes
@@ -814,9 +943,11 @@ async fn lease_batch(w: &Inner, max: usize) -> Result<Option<Vec<Lease>>, SendEr
     }
 }
 
-/// Gives back the leases of results that were not delivered, all at once.
-async fn release_all(w: &Inner, leases: impl Iterator<Item = &str>) {
-    futures::future::join_all(leases.map(|id| release(w, id))).await;
+/// Gives back the leases of results that were not delivered, all at once;
+/// how many the coordinator took.
+async fn release_all(w: &Inner, leases: impl Iterator<Item = &str>) -> usize {
+    let taken = futures::future::join_all(leases.map(|id| release(w, id))).await;
+    taken.into_iter().filter(|&t| t).count()
 }
 
 /// Reports the leases of `dropped` results failed with `error`, all at
@@ -1067,7 +1198,7 @@ impl Pace {
         let every = Pace::interval(w, lease_ms);
         Pace {
             every,
-            tick: tokio::time::interval_at(tokio::time::Instant::now() + every, every),
+            tick: ticker(every),
             lease_ms,
         }
     }
@@ -1089,6 +1220,18 @@ impl Pace {
     }
 }
 
+/// Ticks every `every`, the first one `every` from now. A tick missed (a
+/// heartbeat that hung for a while) is taken once, late, and the next one
+/// comes `every` after it: with the default, every tick missed came at once
+/// when the coordinator answered again, a burst of (stall / `every`)
+/// heartbeats per lease at the very moment it was recovering (it renews
+/// every lease after a stall anyway, so one heartbeat is enough).
+fn ticker(every: Duration) -> tokio::time::Interval {
+    let mut tick = tokio::time::interval_at(tokio::time::Instant::now() + every, every);
+    tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
+    tick
+}
+
 /// Renders one leased unit; `None` if it ended without a result (failed,
 /// cancelled, or given back at shutdown).
 async fn work(w: &Arc<Inner>, lease: Lease) -> Option<Done> {
@@ -1106,19 +1249,31 @@ async fn work(w: &Arc<Inner>, lease: Lease) -> Option<Done> {
         let fetch = scene_for(w, &lease.scene_hash);
         tokio::pin!(fetch);
         loop {
-            tokio::select! {
+            // The stop before the tick, and raced against the heartbeat: a
+            // coordinator that accepts and never answers held each beat for
+            // its whole timeout, and a tick always came due meanwhile, so
+            // the stop went unheard for as long as it hung.
+            let beat = tokio::select! {
                 biased;
                 s = &mut fetch => break s,
-                _ = pace.tick.tick() => {
-                    if let Beat::Stop(why) = pace.beat(w, &lease.lease_id).await {
-                        tracing::info!(job = %lease.job_id, unit = lease.unit, %why, "unit dropped");
-                        return None;
-                    }
-                }
-                _ = stopped(&mut stop) => {
+                _ = stopped(&mut stop) => None,
+                _ = pace.tick.tick() => tokio::select! {
+                    biased;
+                    s = &mut fetch => break s,
+                    _ = stopped(&mut stop) => None,
+                    b = pace.beat(w, &lease.lease_id) => Some(b),
+                },
+            };
+            match beat {
+                None => {
                     release(w, &lease.lease_id).await;
                     return None;
                 }
+                Some(Beat::Stop(why)) => {
+                    tracing::info!(job = %lease.job_id, unit = lease.unit, %why, "unit dropped");
+                    return None;
+                }
+                Some(Beat::Extended(_) | Beat::Unheard) => {}
             }
         }
     };
@@ -1137,74 +1292,53 @@ async fn work(w: &Arc<Inner>, lease: Lease) -> Option<Done> {
             return None;
         }
     };
-    let (settings, rect) = (lease.settings.clone(), lease.rect);
-    let samples = lease.samples.start..lease.samples.end;
-    let pixel_samples = rect.area() as u64 * u64::from(samples.end - samples.start);
+    let pixel_samples =
+        lease.rect.area() as u64 * u64::from(lease.samples.end - lease.samples.start);
     // Queued on the render threads now; set when this task ends, however it
     // ends (a result, a cancel, shutdown, or the task dropped with the
     // worker), so a unit still queued then is skipped and one rendering
     // stops at its next pixel.
     let abandoned = Arc::new(AtomicBool::new(false));
     let _skip_if_queued = SetOnDrop(abandoned.clone());
-    let (done_tx, mut done_rx) = oneshot::channel();
-    {
-        let abandoned = abandoned.clone();
-        let span = tracing::Span::current();
-        w.render.spawn(move || {
-            if abandoned.load(Ordering::Relaxed) {
-                return;
-            }
-            let _enter = span.enter();
-            tracing::info!(
-                rect = %rect,
-                samples = %format!("{}..{}", samples.start, samples.end),
-                "rendering unit"
-            );
-            let t0 = std::time::Instant::now();
-            // A panic must not take a pool thread (rayon aborts on one).
-            let tile = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
-                render_tile_until(&scene, &settings, rect, samples, &abandoned)
-            }));
-            let tile = match tile {
-                Ok(Some(tile)) => Ok(tile),
-                // Given up: nobody waits for it any more.
-                Ok(None) => return,
-                Err(panic) => Err(panic),
-            };
-            let _ = done_tx.send((tile, t0.elapsed()));
-        });
-    }
+    let mut done_rx = queue_render(w, scene, &lease, abandoned.clone());
     let outcome = loop {
+        // A finished render wins over a stop that came at the same time; the
+        // stop over a tick, and over a heartbeat in flight (as above).
         tokio::select! {
-            // A finished render wins over a stop that came at the same time.
             biased;
             r = &mut done_rx => break Ok(r),
+            _ = stopped(&mut stop) => break Err(Abandon::Shutdown),
             _ = pace.tick.tick() => {
-                if let Beat::Stop(why) = pace.beat(w, &lease.lease_id).await {
+                let beat = tokio::select! {
+                    biased;
+                    r = &mut done_rx => break Ok(r),
+                    _ = stopped(&mut stop) => break Err(Abandon::Shutdown),
+                    b = pace.beat(w, &lease.lease_id) => b,
+                };
+                if let Beat::Stop(why) = beat {
                     tracing::info!(job = %lease.job_id, unit = lease.unit, %why, "unit dropped");
                     break Err(Abandon::Cancelled);
                 }
             }
-            _ = stopped(&mut stop) => break Err(Abandon::Shutdown),
         }
     };
-    let tile = match outcome {
-        Ok(Ok((Ok(tile), took))) => {
+    let body = match outcome {
+        Ok(Ok((Ok((body, rays)), took))) => {
             let secs = took.as_secs_f64();
             tracing::info!(
                 ms = (secs * 1000.0).round() as u64,
                 samples_per_sec = (pixel_samples as f64 / secs.max(1e-9)).round() as u64,
-                rays = tile.rays,
+                rays,
                 "unit rendered"
             );
-            tile
+            body
         }
         Ok(Ok((Err(_panic), _))) => {
             report_failure(w, &lease.lease_id, "the renderer panicked").await;
             return None;
         }
-        // The render thread dropped the unit without a word: only a pool
-        // going away does that.
+        // The render thread dropped the unit without a word: skipped as the
+        // worker stops, or the pool going away.
         Ok(Err(_)) => {
             release(w, &lease.lease_id).await;
             return None;
@@ -1219,11 +1353,68 @@ async fn work(w: &Arc<Inner>, lease: Lease) -> Option<Done> {
         }
     };
     Some(Done {
-        body: tile.encode(),
+        body,
         alive: KeepAlive::start(w, &lease, pace),
         lease,
         slow: 0,
     })
+}
+
+/// A render thread's answer: the tile's encoded result and its rays (or the
+/// renderer's panic), and how long it took.
+type Rendered = (std::thread::Result<(Vec<u8>, u64)>, Duration);
+
+/// A finished tile's result bytes, encoded on the render thread that made
+/// it: on the async runtime, a large tile's encoding (tens to hundreds of
+/// milliseconds) held up heartbeats, the pump and other units.
+fn encode_tile(tile: &TileBuffer) -> Vec<u8> {
+    debug_assert!(
+        tokio::runtime::Handle::try_current().is_err(),
+        "a tile is encoded on a render thread, not on the async runtime"
+    );
+    tile.encode()
+}
+
+/// Queues `lease`'s unit on the render threads. The answer comes once it is
+/// rendered; the sender is dropped unsent when the unit is skipped (it was
+/// `abandoned`, or the worker halted, before it started), or given up at a
+/// pixel once `abandoned`.
+fn queue_render(
+    w: &Inner,
+    scene: Arc<Scene>,
+    lease: &Lease,
+    abandoned: Arc<AtomicBool>,
+) -> oneshot::Receiver<Rendered> {
+    let (settings, rect) = (lease.settings.clone(), lease.rect);
+    let samples = lease.samples.start..lease.samples.end;
+    let (done_tx, done_rx) = oneshot::channel();
+    let halt = w.halt.clone();
+    let span = tracing::Span::current();
+    w.render.spawn(move || {
+        if abandoned.load(Ordering::Relaxed) || halt.load(Ordering::Relaxed) {
+            return;
+        }
+        let _enter = span.enter();
+        tracing::info!(
+            rect = %rect,
+            samples = %format!("{}..{}", samples.start, samples.end),
+            "rendering unit"
+        );
+        let t0 = std::time::Instant::now();
+        // A panic must not take a pool thread (rayon aborts on one).
+        let tile = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+            render_tile_until(&scene, &settings, rect, samples, &abandoned)
+                .map(|tile| (encode_tile(&tile), tile.rays))
+        }));
+        let tile = match tile {
+            Ok(Some(tile)) => Ok(tile),
+            // Given up: nobody waits for it any more.
+            Ok(None) => return,
+            Err(panic) => Err(panic),
+        };
+        let _ = done_tx.send((tile, t0.elapsed()));
+    });
+    done_rx
 }
 
 /// What a heartbeat came back with.
@@ -1277,24 +1468,71 @@ async fn heartbeat(w: &Inner, lease_id: &str) -> Beat {
     }
 }
 
-async fn release(w: &Inner, lease_id: &str) {
+/// Gives a lease back; whether the coordinator took it (or had no such
+/// lease, so nothing is left to lapse). Not taken, the lease lapses within
+/// its lease time and counts as a failure of the unit and of this worker.
+async fn release(w: &Inner, lease_id: &str) -> bool {
     let path = format!("/v1/worker/leases/{}", seg(lease_id));
-    let _ = authed(w.http.delete(url(&w.cfg.coordinator, &path)), &w.cfg.token)
+    let r = authed(w.http.delete(url(&w.cfg.coordinator, &path)), &w.cfg.token)
         .timeout(Duration::from_secs(5))
         .send()
         .await;
-    tracing::info!(lease = %lease_id, "lease released");
+    match taken(r).await {
+        Ok(()) => {
+            tracing::info!(lease = %lease_id, "lease released");
+            true
+        }
+        Err(why) => {
+            tracing::warn!(
+                lease = %lease_id,
+                error = %why,
+                "lease not given back: it lapses within the lease time and counts as a failure"
+            );
+            false
+        }
+    }
 }
 
-async fn report_failure(w: &Inner, lease_id: &str, error: &str) {
+/// Reports a lease's unit failed with `error`; whether the coordinator
+/// took the report (as [`release`]).
+async fn report_failure(w: &Inner, lease_id: &str, error: &str) -> bool {
     let path = format!("/v1/worker/leases/{}/failure", seg(lease_id));
-    let _ = authed(w.http.post(url(&w.cfg.coordinator, &path)), &w.cfg.token)
+    let r = authed(w.http.post(url(&w.cfg.coordinator, &path)), &w.cfg.token)
         .timeout(Duration::from_secs(10))
         .json(&FailureReport {
             error: error.to_string(),
         })
         .send()
         .await;
+    match taken(r).await {
+        Ok(()) => true,
+        Err(why) => {
+            tracing::warn!(
+                lease = %lease_id,
+                error = %why,
+                "failure not reported: the lease lapses within the lease time and counts \
+                 as a failure without its reason"
+            );
+            false
+        }
+    }
+}
+
+/// Whether a release or a failure report was taken: a success, or the
+/// coordinator's own word that it has no such lease; else why not.
+async fn taken(r: Result<reqwest::Response, reqwest::Error>) -> Result<(), String> {
+    match r {
+        Ok(r) if r.status().is_success() => Ok(()),
+        Ok(r) if r.status() == StatusCode::NOT_FOUND => {
+            if answers(r, "unknown_lease").await {
+                Ok(())
+            } else {
+                Err(format!("HTTP {}", StatusCode::NOT_FOUND))
+            }
+        }
+        Ok(r) => Err(format!("HTTP {}", r.status())),
+        Err(e) => Err(crate::farm::client::http_message(&e)),
+    }
 }
 
 /// The built scene for `hash`, fetched and built at most once at a time.
@@ -1303,19 +1541,12 @@ async fn report_failure(w: &Inner, lease_id: &str, error: &str) {
 /// to come, and they would start it again.
 async fn scene_for(w: &Arc<Inner>, hash: &str) -> Result<Arc<Scene>, SceneError> {
     let mut cell = {
-        let mut guard = w.scenes.lock().unwrap_or_else(|p| p.into_inner());
-        let (map, order) = &mut *guard;
-        if let Some(c) = map.get(hash) {
-            c.clone()
+        let mut cache = w.scenes.lock().unwrap_or_else(|p| p.into_inner());
+        if let Some(c) = cache.get(hash) {
+            c
         } else {
             let (tx, rx) = watch::channel(None);
-            map.insert(hash.to_string(), rx.clone());
-            order.push_back(hash.to_string());
-            while order.len() > SCENE_CACHE {
-                if let Some(old) = order.pop_front() {
-                    map.remove(&old);
-                }
-            }
+            cache.insert(hash, rx.clone());
             let (w, hash, mine) = (w.clone(), hash.to_string(), rx.clone());
             tokio::spawn(async move {
                 // Not past the worker's end: it holds the worker's threads.
@@ -1330,21 +1561,26 @@ async fn scene_for(w: &Arc<Inner>, hash: &str) -> Result<Arc<Scene>, SceneError>
                     }
                     fetch_and_build(&w, hash.clone()).await
                 };
+                let mut len = 0;
                 let r = tokio::select! {
-                    r = fetch => w.note_scene_fetch(&hash, r),
+                    r = fetch => {
+                        let r = r.map(|(scene, n)| {
+                            len = n;
+                            scene
+                        });
+                        w.note_scene_fetch(&hash, r)
+                    }
                     _ = stopped(&mut stop) => Err(SceneError {
                         transient: true,
                         message: "the worker is stopping".into(),
                     }),
                 };
-                if r.is_err() {
-                    // Not cached: the failure may be transient. (Unless
-                    // evicted meanwhile and fetched anew: that entry stays.)
-                    let mut guard = w.scenes.lock().unwrap_or_else(|p| p.into_inner());
-                    let (map, order) = &mut *guard;
-                    if map.get(&hash).is_some_and(|c| c.same_channel(&mine)) {
-                        map.remove(&hash);
-                        order.retain(|h| *h != hash);
+                {
+                    let mut cache = w.scenes.lock().unwrap_or_else(|p| p.into_inner());
+                    match &r {
+                        Ok(_) => cache.built(&hash, &mine, len),
+                        // Not cached: the failure may be transient.
+                        Err(_) => cache.forget(&hash, &mine),
                     }
                 }
                 tx.send_replace(Some(r));
@@ -1369,11 +1605,12 @@ fn fetch_lost() -> SceneError {
 
 /// Fetches the scene, retrying quick transient failures (a refused or
 /// reset connection, a 5xx) three times over about 1.5 s, then builds it
-/// (errors there are the scene's own). A timeout is not retried: one 60 s
+/// (errors there are the scene's own); the built scene and its text's
+/// length in bytes. A timeout is not retried: one 60 s
 /// attempt is already two default leases, and a coordinator that slow is
 /// better served by the units going back (the leases waiting on the fetch
 /// are kept alive by their heartbeats meanwhile).
-async fn fetch_and_build(w: &Inner, hash: String) -> Result<Arc<Scene>, SceneError> {
+async fn fetch_and_build(w: &Inner, hash: String) -> Result<(Arc<Scene>, usize), SceneError> {
     let transient = |message: String| SceneError {
         transient: true,
         message,
@@ -1442,7 +1679,7 @@ async fn fetch_and_build(w: &Inner, hash: String) -> Result<Arc<Scene>, SceneErr
         }
         let desc: SceneDesc = serde_json::from_slice(&bytes).map_err(|e| e.to_string())?;
         let scene = scene_io::build_scene(&desc).map_err(|p| p.message)?;
-        Ok(Arc::new(scene))
+        Ok((Arc::new(scene), bytes.len()))
     })
     .await
     .map_err(|e| lasting(e.to_string()))?
@@ -1542,10 +1779,516 @@ fn lease_problem(l: &Lease) -> Option<String> {
 
 #[cfg(test)]
 mod tests {
-    use super::{BATCH_BYTES, BatchSize, ReadError, lease_problem, read_limited, seg};
-    use crate::farm::protocol::{Lease, SampleRange};
-    use crate::render::{Limits, Rect, SettingsOverrides};
-    use std::time::Duration;
+    use super::*;
+    use crate::farm::protocol::SampleRange;
+    use crate::render::{Rect, SettingsOverrides};
+    use axum::routing::{delete, get, post};
+    use axum::{Json, Router};
+
+    /// Serves `router` on 127.0.0.1 for the rest of the test; its base URL.
+    async fn serve(router: Router) -> String {
+        let listener = tokio::net::TcpListener::bind("127.0.0.1:0")
+            .await
+            .expect("bind");
+        let addr = listener.local_addr().expect("addr");
+        tokio::spawn(async move {
+            let _ = axum::serve(listener, router).await;
+        });
+        format!("http://{addr}")
+    }
+
+    /// A tiny scene's canonical bytes and hash; each `r` (the sphere's
+    /// radius) is another scene.
+    fn scene(r: u32) -> (Vec<u8>, String) {
+        let text = format!(
+            "camera 0 1 5 0 1 0 0 1 0 45\nmaterial w diffuse 0.8 0.8 0.8\nsphere 0 1 0 {r} w\n"
+        );
+        let desc = scene_io::parse_scene(&text).expect("scene");
+        let bytes = scene_io::canonical_json(&desc);
+        let hash = scene_io::hash_bytes(&bytes);
+        (bytes, hash)
+    }
+
+    /// A `side`x`side` frame in one tile at `spp`, leased whole as `id`.
+    fn unit(id: &str, scene_hash: &str, side: u32, spp: u32, lease_ms: u64) -> Lease {
+        let o = SettingsOverrides {
+            width: Some(side),
+            height: Some(side),
+            tile: Some(side),
+            spp: Some(spp),
+            ..Default::default()
+        };
+        let limits = Limits {
+            max_spp: u32::MAX,
+            ..Limits::default()
+        };
+        Lease {
+            lease_id: id.into(),
+            job_id: "j".into(),
+            scene_hash: scene_hash.into(),
+            settings: o.resolve(&Default::default(), &limits).expect("settings"),
+            unit: 0,
+            rect: Rect::new(0, 0, side, side),
+            samples: SampleRange { start: 0, end: spp },
+            deadline_ms: 0,
+            lease_ms,
+        }
+    }
+
+    fn registered(lease_ms: u64) -> Registered {
+        Registered {
+            worker_id: "w_test".into(),
+            lease_ms,
+            heartbeat_ms: lease_ms / 3,
+            poll_wait_ms: 1000,
+        }
+    }
+
+    /// A worker's state for `coordinator`, registered, with `threads`
+    /// render threads; the sender stops it.
+    fn inner(coordinator: &str, threads: usize) -> (Arc<Inner>, watch::Sender<bool>) {
+        let (stop_tx, stop) = watch::channel(false);
+        let inner = Inner {
+            cfg: WorkerConfig {
+                coordinator: coordinator.into(),
+                token: None,
+                threads,
+                name: "test".into(),
+                ca_cert: None,
+            },
+            http: crate::farm::tls::client_builder(None)
+                .expect("client")
+                .connect_timeout(Duration::from_secs(5))
+                .build()
+                .expect("client"),
+            reg: std::sync::RwLock::new(Arc::new(registered(30_000))),
+            scenes: Mutex::new(SceneCache::default()),
+            scene_failures: Mutex::new(HashMap::new()),
+            stop,
+            halt: Arc::new(AtomicBool::new(false)),
+            render: rayon::ThreadPoolBuilder::new()
+                .num_threads(threads)
+                .build()
+                .expect("pool"),
+        };
+        (Arc::new(inner), stop_tx)
+    }
+
+    /// Log lines written while the guard lives, on this thread (a
+    /// current-thread runtime keeps a test's requests on it).
+    #[derive(Clone, Default)]
+    struct Captured(Arc<Mutex<Vec<u8>>>);
+
+    impl std::io::Write for Captured {
+        fn write(&mut self, b: &[u8]) -> std::io::Result<usize> {
+            self.0.lock().expect("lock").extend_from_slice(b);
+            Ok(b.len())
+        }
+        fn flush(&mut self) -> std::io::Result<()> {
+            Ok(())
+        }
+    }
+
+    impl<'a> tracing_subscriber::fmt::MakeWriter<'a> for Captured {
+        type Writer = Captured;
+        fn make_writer(&'a self) -> Captured {
+            self.clone()
+        }
+    }
+
+    impl Captured {
+        fn start() -> (Captured, tracing::subscriber::DefaultGuard) {
+            let c = Captured::default();
+            let sub = tracing_subscriber::fmt()
+                .with_writer(c.clone())
+                .with_ansi(false)
+                .with_max_level(tracing::Level::INFO)
+                .finish();
+            (c.clone(), tracing::subscriber::set_default(sub))
+        }
+        /// What was logged so far, and forgets it.
+        fn take(&self) -> String {
+            let bytes = std::mem::take(&mut *self.0.lock().expect("lock"));
+            String::from_utf8_lossy(&bytes).into_owned()
+        }
+    }
+
+    /// A release or failure report that did not reach the coordinator is
+    /// said to lapse, not logged as given back (it was, whatever the
+    /// answer); the coordinator's 204, and its 404 for a lease it does not
+    /// have, are taken.
+    #[tokio::test]
+    async fn a_release_that_failed_is_not_logged_as_given_back() {
+        let (log, _guard) = Captured::start();
+        // A port nobody listens on.
+        let closed = {
+            let l = std::net::TcpListener::bind("127.0.0.1:0").expect("bind");
+            format!("http://{}", l.local_addr().expect("addr"))
+        };
+        let unknown = || async {
+            let body = ErrorBody {
+                error: "unknown_lease".into(),
+                detail: "no lease l".into(),
+                line: None,
+            };
+            (StatusCode::NOT_FOUND, Json(body))
+        };
+        let router = Router::new()
+            .route(
+                "/ok/v1/worker/leases/{id}",
+                delete(|| async { StatusCode::NO_CONTENT }),
+            )
+            .route(
+                "/ok/v1/worker/leases/{id}/failure",
+                post(|| async { StatusCode::NO_CONTENT }),
+            )
+            .route("/gone/v1/worker/leases/{id}", delete(unknown))
+            .route("/gone/v1/worker/leases/{id}/failure", post(unknown))
+            .route(
+                "/busy/v1/worker/leases/{id}",
+                delete(|| async { StatusCode::SERVICE_UNAVAILABLE }),
+            )
+            .route(
+                "/busy/v1/worker/leases/{id}/failure",
+                post(|| async { StatusCode::SERVICE_UNAVAILABLE }),
+            );
+        let stub = serve(router).await;
+        for (base, ok) in [
+            (closed, false),
+            (format!("{stub}/busy"), false),
+            (format!("{stub}/ok"), true),
+            (format!("{stub}/gone"), true),
+        ] {
+            let (w, _stop) = inner(&base, 1);
+            assert_eq!(release(&w, "l_1").await, ok, "{base}");
+            let said = log.take();
+            assert_eq!(said.contains("lease released"), ok, "{base}: {said}");
+            assert_eq!(
+                said.contains("lapses within the lease time"),
+                !ok,
+                "{base}: {said}"
+            );
+            assert_eq!(report_failure(&w, "l_1", "boom").await, ok, "{base}");
+            let said = log.take();
+            assert_eq!(said.contains("failure not reported"), !ok, "{base}: {said}");
+        }
+    }
+
+    /// Once stopped, every upload shares one deadline, [`STOP_UPLOAD`] after
+    /// the stop was first seen (each batch had its own: three that hung took
+    /// three times as long), and one past it is not started.
+    #[tokio::test(start_paused = true)]
+    async fn uploads_after_a_stop_share_one_deadline() {
+        let (stop_tx, stop) = watch::channel(false);
+        let mut deadline = None;
+        let t0 = tokio::time::Instant::now();
+        let before = async { tokio::time::sleep(Duration::from_secs(1)).await };
+        assert_eq!(
+            cut_at_stop(before, stop.clone(), &mut deadline).await,
+            Some(())
+        );
+        assert_eq!(deadline, None, "no stop yet");
+        let _ = stop_tx.send(true);
+        let started = Arc::new(AtomicBool::new(false));
+        for _ in 0..3 {
+            let hung = async {
+                started.store(true, Ordering::Relaxed);
+                std::future::pending::<()>().await
+            };
+            assert_eq!(cut_at_stop(hung, stop.clone(), &mut deadline).await, None);
+        }
+        assert_eq!(t0.elapsed(), Duration::from_secs(1) + STOP_UPLOAD);
+        started.store(false, Ordering::Relaxed);
+        let late = async { started.store(true, Ordering::Relaxed) };
+        assert_eq!(cut_at_stop(late, stop.clone(), &mut deadline).await, None);
+        assert!(
+            !started.load(Ordering::Relaxed),
+            "not started past the deadline"
+        );
+    }
+
+    /// A coordinator whose certificate the worker does not trust, or that
+    /// speaks the other protocol, is said to be that, with the fix
+    /// (--ca-cert, an https:// or an http:// URL), not "not reachable" as
+    /// if it were down; registration goes on trying all the same.
+    #[tokio::test]
+    async fn registration_errors_say_what_to_fix() {
+        let (log, _guard) = Captured::start();
+        let dir = tempfile::tempdir().expect("tempdir");
+        let ck = rcgen::generate_simple_self_signed(vec!["127.0.0.1".into()]).expect("cert");
+        let (cert, key) = (dir.path().join("cert.pem"), dir.path().join("key.pem"));
+        std::fs::write(&cert, ck.cert.pem()).expect("write cert");
+        std::fs::write(&key, ck.signing_key.serialize_pem()).expect("write key");
+        let acceptor = crate::farm::tls::acceptor(&cert, &key).expect("acceptor");
+        let listener = tokio::net::TcpListener::bind("127.0.0.1:0")
+            .await
+            .expect("bind");
+        let tls = listener.local_addr().expect("addr");
+        tokio::spawn(async move {
+            while let Ok((sock, _)) = listener.accept().await {
+                let acceptor = acceptor.clone();
+                tokio::spawn(async move {
+                    let _ = acceptor.accept(sock).await;
+                });
+            }
+        });
+        let plain = serve(Router::new()).await;
+        let plain = plain.replace("http://", "https://");
+        for (coordinator, fix) in [
+            (format!("https://{tls}"), "--ca-cert"),
+            (format!("http://{tls}"), "https:// URL"),
+            (plain, "http:// URL"),
+        ] {
+            let cfg = WorkerConfig {
+                coordinator: coordinator.clone(),
+                token: None,
+                threads: 1,
+                name: "test".into(),
+                ca_cert: None,
+            };
+            let http = crate::farm::tls::client_builder(None)
+                .expect("client")
+                .build()
+                .expect("client");
+            let (_stop_tx, mut stop) = watch::channel(false);
+            let tried =
+                tokio::time::timeout(Duration::from_millis(500), register(&http, &cfg, &mut stop));
+            assert!(tried.await.is_err(), "{coordinator}: still trying");
+            let said = log.take();
+            assert!(said.contains(fix), "{coordinator}: {said}");
+            assert!(!said.contains("not reachable"), "{coordinator}: {said}");
+        }
+    }
+
+    /// A scene used again is kept over scenes used since: eight other
+    /// scenes after it, then one more, evicted it (by insertion order) and
+    /// it was fetched and built again.
+    #[tokio::test]
+    async fn the_scene_cache_evicts_the_least_recently_used() {
+        let scenes: HashMap<String, Vec<u8>> = (1..=10)
+            .map(|r| {
+                let (bytes, hash) = scene(r);
+                (hash, bytes)
+            })
+            .collect();
+        let hashes: Vec<String> = (1..=10).map(|r| scene(r).1).collect();
+        let fetches = Arc::new(Mutex::new(HashMap::<String, u32>::new()));
+        let counted = fetches.clone();
+        let router = Router::new().route(
+            "/v1/worker/scenes/{hash}",
+            get(
+                move |axum::extract::Path(hash): axum::extract::Path<String>| async move {
+                    *counted
+                        .lock()
+                        .expect("lock")
+                        .entry(hash.clone())
+                        .or_default() += 1;
+                    scenes.get(&hash).cloned().unwrap_or_default()
+                },
+            ),
+        );
+        let (w, _stop) = inner(&serve(router).await, 1);
+        let a = &hashes[0];
+        for h in &hashes[..SCENE_CACHE] {
+            scene_for(&w, h).await.expect("scene");
+        }
+        scene_for(&w, a).await.expect("hit");
+        scene_for(&w, &hashes[SCENE_CACHE]).await.expect("one more");
+        scene_for(&w, a).await.expect("still a hit");
+        let fetched_a = fetches.lock().expect("lock").get(a).copied();
+        assert_eq!(fetched_a, Some(1), "fetched once");
+        // The least recently used went instead.
+        scene_for(&w, &hashes[1]).await.expect("scene");
+        assert_eq!(w.scenes.lock().expect("lock").map.len(), SCENE_CACHE);
+    }
+
+    /// Scenes whose text passes [`SCENE_CACHE_BYTES`] together are evicted,
+    /// least recently used first, except the one just built, which stays
+    /// even alone over the budget.
+    #[test]
+    fn the_scene_cache_keeps_to_a_byte_budget() {
+        let mut c = SceneCache::default();
+        let cell = || watch::channel(None).1;
+        let half = SCENE_CACHE_BYTES / 2;
+        for h in ["a", "b"] {
+            let rx = cell();
+            c.insert(h, rx.clone());
+            c.built(h, &rx, half);
+        }
+        assert_eq!((c.map.len(), c.bytes), (2, 2 * half));
+        let rx = cell();
+        c.insert("c", rx.clone());
+        assert!(c.get("a").is_some(), "in flight, c takes no bytes yet");
+        c.built("c", &rx, half);
+        let mut held: Vec<&String> = c.map.keys().collect();
+        held.sort();
+        assert_eq!(held, ["a", "c"], "b was the least recently used");
+        let rx = cell();
+        c.insert("huge", rx.clone());
+        c.built("huge", &rx, 3 * SCENE_CACHE_BYTES);
+        assert_eq!(c.map.keys().collect::<Vec<_>>(), ["huge"]);
+        assert_eq!(c.bytes, 3 * SCENE_CACHE_BYTES);
+        // A stale cell (evicted, fetched anew) changes nothing.
+        c.built("huge", &cell(), 1);
+        c.forget("huge", &cell());
+        assert_eq!(c.bytes, 3 * SCENE_CACHE_BYTES);
+        c.forget("huge", &rx);
+        assert_eq!((c.map.len(), c.order.len(), c.bytes), (0, 0, 0));
+    }
+
+    /// A unit's result is encoded on the render thread (`encode_tile`
+    /// asserts it), and is the tile's encoding.
+    #[tokio::test]
+    async fn a_result_is_encoded_on_the_render_thread() {
+        let (bytes, hash) = scene(1);
+        let router = Router::new().route(
+            "/v1/worker/scenes/{hash}",
+            get(move || async move { bytes }),
+        );
+        let (w, _stop) = inner(&serve(router).await, 1);
+        let l = unit("l", &hash, 8, 2, 30_000);
+        let done = work(&w, l.clone()).await.expect("rendered");
+        let tile = TileBuffer::decode(&done.body, l.rect).expect("decodes");
+        let scene = scene_for(&w, &hash).await.expect("scene");
+        let again = crate::render::render_tile(&scene, &l.settings, l.rect, 0..2);
+        assert_eq!(tile.encode(), again.encode());
+    }
+
+    /// A heartbeat that hung for ten periods is followed by one more, a
+    /// period later, not by the ten ticks it missed at once.
+    #[tokio::test(start_paused = true)]
+    async fn missed_heartbeat_ticks_do_not_burst() {
+        use futures::FutureExt;
+        let mut tick = ticker(Duration::from_millis(100));
+        tokio::time::advance(Duration::from_secs(1)).await;
+        let mut ready = 0;
+        while ready < 20 && tick.tick().now_or_never().is_some() {
+            ready += 1;
+        }
+        assert_eq!(ready, 1, "ticks ready at once after a 1 s stall");
+        tokio::time::advance(Duration::from_millis(99)).await;
+        assert!(tick.tick().now_or_never().is_none());
+        tokio::time::advance(Duration::from_millis(1)).await;
+        assert!(tick.tick().now_or_never().is_some(), "a period after");
+    }
+
+    /// A coordinator that takes heartbeats and never answers them must not
+    /// hold a stop: the worker gives both its leases back at once and ends
+    /// (it went on heartbeating, each beat waiting out its timeout, for as
+    /// long as the coordinator hung, and no result was sent).
+    #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+    async fn a_stop_is_heard_while_heartbeats_hang() {
+        let (bytes, hash) = scene(1);
+        // Rendering takes seconds, a pixel milliseconds.
+        let leases = vec![unit("l_0", &hash, 64, 1 << 14, 300), {
+            let mut l = unit("l_1", &hash, 64, 1 << 14, 300);
+            l.unit = 1;
+            l
+        }];
+        let granted = Arc::new(AtomicBool::new(false));
+        let released = Arc::new(Mutex::new(Vec::<String>::new()));
+        let results = Arc::new(AtomicBool::new(false));
+        let (beat_tx, mut beat_rx) = watch::channel(false);
+        let router = Router::new()
+            .route(
+                "/v1/worker/register",
+                post(|| async { Json(registered(300)) }),
+            )
+            .route(
+                "/v1/worker/leases",
+                post(move || async move {
+                    if granted.swap(true, Ordering::Relaxed) {
+                        std::future::pending::<()>().await;
+                    }
+                    Json(LeaseBatch { leases })
+                }),
+            )
+            .route(
+                "/v1/worker/scenes/{hash}",
+                get(move || async move { bytes }),
+            )
+            .route(
+                "/v1/worker/leases/{id}/heartbeat",
+                post(move || async move {
+                    let _ = beat_tx.send(true);
+                    std::future::pending::<()>().await
+                }),
+            )
+            .route(
+                "/v1/worker/leases/{id}",
+                delete({
+                    let released = released.clone();
+                    move |axum::extract::Path(id): axum::extract::Path<String>| async move {
+                        released.lock().expect("lock").push(id);
+                        StatusCode::NO_CONTENT
+                    }
+                }),
+            )
+            .route(
+                "/v1/worker/results",
+                post({
+                    let results = results.clone();
+                    move || async move {
+                        results.store(true, Ordering::Relaxed);
+                        StatusCode::SERVICE_UNAVAILABLE
+                    }
+                }),
+            );
+        let url = serve(router).await;
+        let stopped_at = Arc::new(Mutex::new(None));
+        let at = stopped_at.clone();
+        let shutdown = async move {
+            let _ = beat_rx.wait_for(|b| *b).await;
+            tokio::time::sleep(Duration::from_millis(200)).await;
+            *at.lock().expect("lock") = Some(tokio::time::Instant::now());
+        };
+        let cfg = WorkerConfig {
+            coordinator: url,
+            token: None,
+            threads: 1,
+            name: "test".into(),
+            ca_cert: None,
+        };
+        let ran = tokio::time::timeout(Duration::from_secs(10), run(cfg, shutdown)).await;
+        let ended = tokio::time::Instant::now();
+        ran.expect("the worker ends while heartbeats hang")
+            .expect("worker ok");
+        let stopped_at = stopped_at.lock().expect("lock").expect("stopped");
+        assert!(
+            ended - stopped_at < Duration::from_secs(2),
+            "{:?} after the stop",
+            ended - stopped_at
+        );
+        let mut released = released.lock().expect("lock").clone();
+        released.sort();
+        assert_eq!(released, ["l_0", "l_1"], "both leases given back");
+        assert!(!results.load(Ordering::Relaxed), "nothing was rendered");
+    }
+
+    /// A unit still queued on the render threads when the worker is told to
+    /// stop is skipped, even if its task has not heard of the stop yet (it
+    /// started rendering after the stop).
+    #[tokio::test]
+    async fn a_queued_unit_is_skipped_after_a_stop() {
+        let (bytes, _) = scene(1);
+        let desc: SceneDesc = serde_json::from_slice(&bytes).expect("desc");
+        let scene = Arc::new(scene_io::build_scene(&desc).expect("scene"));
+        let (w, _stop) = inner("http://127.0.0.1:9", 1);
+        // The one render thread busy until the stop.
+        let (busy_tx, busy_rx) = std::sync::mpsc::channel::<()>();
+        w.render.spawn(move || {
+            let _ = busy_rx.recv();
+        });
+        let l = unit("l", "h", 4, 1, 1000);
+        let abandoned = Arc::new(AtomicBool::new(false));
+        let done = queue_render(&w, scene, &l, abandoned);
+        w.halt.store(true, Ordering::Relaxed);
+        drop(busy_tx);
+        let r = tokio::time::timeout(Duration::from_secs(10), done)
+            .await
+            .expect("in time");
+        assert!(r.is_err(), "the unit was skipped, not rendered");
+    }
 
     /// A 64x32 frame of 16-pixel tiles at 8 spp, leased as `rect` and
     /// samples `start..end`.
