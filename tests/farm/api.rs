@@ -3041,6 +3041,19 @@ async fn a_running_jobs_image_is_its_merged_units_band_by_band() {
     s.stop().await;
 }
 
+/// Waits (up to 20 s) until the store says job `id` is in `state`: a
+/// failed job-end write's retry has landed.
+async fn wait_stored(db: &std::path::Path, id: &str, state: &str) {
+    let t0 = std::time::Instant::now();
+    while stored_state(db, id).as_deref() != Some(state) {
+        assert!(
+            t0.elapsed() < Duration::from_secs(20),
+            "the retry never landed"
+        );
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    }
+}
+
 fn stored_state(db: &std::path::Path, id: &str) -> Option<String> {
     rusqlite::Connection::open(db)
         .and_then(|c| c.query_row("SELECT state FROM jobs WHERE id = ?1", [id], |r| r.get(0)))
@@ -3081,15 +3094,8 @@ async fn a_failed_job_end_write_is_retried_until_it_lands() {
         .execute_batch("DROP TRIGGER refuse_end")
         .expect("drop trigger");
     drop(fault);
-    let t0 = std::time::Instant::now();
-    while stored_state(&db, &j.id).as_deref() != Some("canceled") {
-        // Back-off doubles from 1 s: the next retry is at most 4 s away.
-        assert!(
-            t0.elapsed() < Duration::from_secs(20),
-            "the retry never landed"
-        );
-        tokio::time::sleep(Duration::from_millis(100)).await;
-    }
+    // Back-off doubles from 1 s: the next retry is at most 4 s away.
+    wait_stored(&db, &j.id, "canceled").await;
     let dir = s.stop().await;
     let s = Server::start_in(dir, |_| {}).await;
     assert_eq!(job(&c, &s.url, &j.id).await.state, JobState::Canceled);
@@ -3131,14 +3137,7 @@ async fn a_job_end_the_store_refuses_at_start_does_not_stop_the_start() {
         .execute_batch("DROP TRIGGER refuse_end")
         .expect("drop trigger");
     drop(fault);
-    let t0 = std::time::Instant::now();
-    while stored_state(&db, &j.id).as_deref() != Some("failed") {
-        assert!(
-            t0.elapsed() < Duration::from_secs(20),
-            "the retry never landed"
-        );
-        tokio::time::sleep(Duration::from_millis(100)).await;
-    }
+    wait_stored(&db, &j.id, "failed").await;
     s.stop().await;
 }
 
