@@ -3181,14 +3181,23 @@ async fn unfinished_jobs_hold_a_bounded_number_of_units() {
 }
 
 /// A job whose stored settings cannot be read is skipped at restore, and
-/// its number stays taken: the next submission was given the same number,
-/// met the store's unique index and got 503.
+/// its number and key stay taken: the next submission was given the same
+/// number, met the store's unique index and got 503, and so did every
+/// retry with the job's key. The key's retry is now a 409 that says why.
 #[tokio::test]
-async fn a_job_skipped_at_restore_keeps_its_number() {
+async fn a_job_skipped_at_restore_keeps_its_number_and_key() {
     let s = Server::start(|_| {}).await;
     let c = http();
     submit_ok(&c, &s.url, &small(), 0).await;
-    let last = submit_ok(&c, &s.url, &small(), 0).await;
+    let keyed = || {
+        c.post(format!("{}/v1/jobs", s.url))
+            .header("idempotency-key", "key-b")
+            .json(&json!({"scene": SCENE, "settings": small()}))
+            .send()
+    };
+    let r = keyed().await.expect("send");
+    assert_eq!(r.status(), 201);
+    let last: Job = r.json().await.expect("job");
     let dir = s.stop().await;
     rusqlite::Connection::open(dir.path().join("farm.sqlite3"))
         .and_then(|db| db.execute("UPDATE jobs SET settings = '{' WHERE id = ?1", [&last.id]))
@@ -3196,6 +3205,15 @@ async fn a_job_skipped_at_restore_keeps_its_number() {
     let s = Server::start_in(dir, |_| {}).await;
     let next = submit(&c, &s.url, json!({"scene": SCENE, "settings": small()})).await;
     assert_eq!(next.status(), 201);
+    let retry = c
+        .post(format!("{}/v1/jobs", s.url))
+        .header("idempotency-key", "key-b")
+        .json(&json!({"scene": SCENE, "settings": small()}))
+        .send()
+        .await
+        .expect("send");
+    let e = err(retry, 409, "conflict").await;
+    assert!(e.detail.contains("could not restore"), "{}", e.detail);
     s.stop().await;
 }
 

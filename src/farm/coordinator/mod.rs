@@ -547,6 +547,11 @@ fn restore(store: &Store, sched: &mut Scheduler) -> Result<Vec<Finished>, StoreE
         sched.next_seq = sched.next_seq.max(row.seq.saturating_add(1));
         let Ok(settings) = serde_json::from_str::<RenderSettings>(&row.settings_json) else {
             tracing::error!(job = %row.id, "stored settings unreadable; job skipped");
+            // Its key stays taken too, and says why (the store's unique
+            // index refused every retry with it as a 503).
+            if let Some(k) = row.idempotency_key {
+                sched.idempotency.insert(k, row.id);
+            }
             continue;
         };
         let state = JobState::from_name(&row.state).unwrap_or(JobState::Failed);

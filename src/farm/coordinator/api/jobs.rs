@@ -267,7 +267,12 @@ pub(super) fn idempotent_replay(
 ) -> Option<ApiResult<Response>> {
     let sc = s.sched();
     let id = sc.idempotency.get(key)?;
-    let job = sc.jobs.get(id)?;
+    let Some(job) = sc.jobs.get(id) else {
+        return Some(Err(ApiError::Conflict(format!(
+            "Idempotency-Key names job {}, which this coordinator could not restore (its stored settings are unreadable); use another key",
+            shown(id)
+        ))));
+    };
     if job.request_hash.as_deref() != Some(request_hash) {
         return Some(Err(ApiError::Conflict(
             "Idempotency-Key was used with a different request".into(),
