@@ -158,7 +158,7 @@ paths:
         '408':
           $ref: '#/components/responses/SlowBody'
         '409':
-          description: Idempotency-Key reused with a different body
+          description: Idempotency-Key reused with a different body, or naming a stored job that could not be restored
           content:
             application/json:
               schema:

@@ -58,7 +58,7 @@ pub(super) fn job_response(status: StatusCode, job: Job) -> Response {
          headers(("Location" = String, description = "The job's URL"))),
         (status = 200, description = "Same Idempotency-Key and body as an earlier request: that job", body = Job),
         (status = 400, description = "Malformed body", body = crate::farm::protocol::ErrorBody),
-        (status = 409, description = "Idempotency-Key reused with a different body", body = crate::farm::protocol::ErrorBody),
+        (status = 409, description = "Idempotency-Key reused with a different body, or naming a stored job that could not be restored", body = crate::farm::protocol::ErrorBody),
         (status = 413, description = "Scene or body too large", body = crate::farm::protocol::ErrorBody),
         (status = 415, description = "Not JSON", body = crate::farm::protocol::ErrorBody),
         (status = 422, description = "Invalid scene (with line) or settings", body = crate::farm::protocol::ErrorBody),
