@@ -546,18 +546,19 @@ impl Store {
     }
 
     pub fn film(&self, job_id: &str) -> Result<Option<Vec<u8>>, StoreError> {
-        // On a connection of its own: a film is up to about 1.3 GB, and
-        // the shared read connection answers `/readyz` and scene lookups,
+        // Apart from the shared read connection: a film is up to about
+        // 1.3 GB, and that connection answers `/readyz` and scene lookups,
         // which must not wait seconds behind it.
-        let conn = open_conn(&self.path, self.durability)?;
-        // One snapshot for the head and its parts.
-        let c = conn.unchecked_transaction()?;
-        let head: Option<Vec<u8>> = c
-            .query_row("SELECT data FROM films WHERE job_id = ?1", [job_id], |r| {
-                r.get(0)
-            })
-            .optional()?;
-        Ok(head.map(|h| with_parts(&c, job_id, FILM, h)).transpose()?)
+        self.read_apart(|r| {
+            // One snapshot for the head and its parts.
+            let c = r.0.unchecked_transaction()?;
+            let head: Option<Vec<u8>> = c
+                .query_row("SELECT data FROM films WHERE job_id = ?1", [job_id], |r| {
+                    r.get(0)
+                })
+                .optional()?;
+            Ok(head.map(|h| with_parts(&c, job_id, FILM, h)).transpose()?)
+        })
     }
 
     pub fn scene(&self, hash: &str) -> Result<Option<Vec<u8>>, StoreError> {
