@@ -221,7 +221,7 @@ paths:
         '401':
           $ref: '#/components/responses/Unauthorized'
         '404':
-          description: ''
+          description: No such job, or one forgotten after `--keep-finished-secs`
           content:
             application/json:
               schema:

@@ -112,6 +112,12 @@ pub struct CoordinatorOpts {
     /// most disk its results take beyond that film.
     #[arg(long, default_value_t = coordinator::DEFAULT_FOLD_BYTES)]
     pub fold_bytes: u64,
+    /// Forget ended jobs (completed, failed, canceled) this many seconds
+    /// after their end: their rows, films and unshared scenes leave the
+    /// store, `GET` answers 404, and their Idempotency-Keys are free again.
+    /// Default: keep every job.
+    #[arg(long, env = "PORTALFARM_KEEP_FINISHED_SECS", value_parser = within(1, 100 * 365 * 86_400))]
+    pub keep_finished_secs: Option<u64>,
 }
 
 /// A number option of at least `min`.
@@ -152,6 +158,7 @@ impl CoordinatorOpts {
         c.events_max = Duration::from_secs(self.events_max_secs);
         c.durability = self.durability;
         c.fold_bytes = self.fold_bytes;
+        c.keep_finished = self.keep_finished_secs.map(Duration::from_secs);
         c.tls = match (&self.tls_cert, &self.tls_key) {
             (Some(cert), Some(key)) => Some(TlsFiles {
                 cert: cert.clone(),

@@ -97,6 +97,9 @@ pub struct Metrics {
     pub films_made: AtomicU64,
     /// Stored unit results folded into their job's partial film.
     pub units_folded: AtomicU64,
+    /// Ended jobs forgotten after `--keep-finished-secs` (removed from the
+    /// store too).
+    pub jobs_forgotten: AtomicU64,
     /// From a lease request's arrival to its grant (includes waiting for
     /// work); granted requests only.
     pub lease_latency: Histogram,
@@ -115,6 +118,7 @@ impl Default for Metrics {
             rays: AtomicU64::new(0),
             films_made: AtomicU64::new(0),
             units_folded: AtomicU64::new(0),
+            jobs_forgotten: AtomicU64::new(0),
             lease_latency: Histogram::new(FAST_BUCKETS),
             unit_seconds: Histogram::new(SLOW_BUCKETS),
         }
@@ -234,6 +238,12 @@ impl Metrics {
             "portalfarm_units_folded_total",
             "Stored unit results folded into their running job's partial film (and deleted).",
             get(&self.units_folded),
+        );
+        counter(
+            &mut out,
+            "portalfarm_jobs_forgotten_total",
+            "Ended jobs forgotten, with their films, after --keep-finished-secs.",
+            get(&self.jobs_forgotten),
         );
         self.lease_latency.write(
             &mut out,

@@ -118,6 +118,14 @@ pub enum Op {
         non_finite_json: String,
         film: Option<Vec<u8>>,
     },
+    /// Ended jobs past their keeping time ([`CoordinatorConfig::keep_finished`]):
+    /// their rows, films and parts, and every scene no job left names.
+    /// A job not ended on disk is left alone.
+    ///
+    /// [`CoordinatorConfig::keep_finished`]: crate::farm::coordinator::CoordinatorConfig::keep_finished
+    Forget {
+        ids: Vec<String>,
+    },
 }
 
 /// A job as loaded at startup; its completed units are read one at a time
@@ -192,6 +200,8 @@ CREATE TABLE IF NOT EXISTS units(
   worker_id TEXT,
   PRIMARY KEY(job_id, unit)
 );
+-- For forgetting a scene once no job names it.
+CREATE INDEX IF NOT EXISTS jobs_scene ON jobs(scene_hash);
 CREATE TABLE IF NOT EXISTS films(job_id TEXT PRIMARY KEY, data BLOB NOT NULL);
 CREATE TABLE IF NOT EXISTS partials(
   job_id TEXT PRIMARY KEY,
@@ -912,16 +922,59 @@ fn apply(conn: &Connection, op: &Op) -> Result<(), rusqlite::Error> {
                 non_finite_json
             ])?;
             if let Some(film) = film {
+                // Not for a job forgotten meanwhile: its film would stay,
+                // named by no job.
                 let (head, rest) = split_parts(conn, film)?;
-                conn.prepare_cached("INSERT OR REPLACE INTO films(job_id, data) VALUES (?1, ?2)")?
+                let kept = conn
+                    .prepare_cached(
+                        "INSERT OR REPLACE INTO films(job_id, data)
+                         SELECT ?1, ?2 WHERE EXISTS (SELECT 1 FROM jobs WHERE id = ?1)",
+                    )?
                     .execute(params![id, head])?;
-                put_parts(conn, id, FILM, rest)?;
+                if kept > 0 {
+                    put_parts(conn, id, FILM, rest)?;
+                }
             }
             conn.prepare_cached("DELETE FROM units WHERE job_id = ?1")?
                 .execute([id])?;
             conn.prepare_cached("DELETE FROM partials WHERE job_id = ?1")?
                 .execute([id])?;
             put_parts(conn, id, PARTIAL, std::iter::empty())?;
+        }
+        Op::Forget { ids } => {
+            let mut scenes = Vec::new();
+            for id in ids {
+                let hash: Option<String> = conn
+                    .prepare_cached(
+                        "SELECT scene_hash FROM jobs WHERE id = ?1
+                         AND state IN ('completed', 'failed', 'canceled')",
+                    )?
+                    .query_row([id], |r| r.get(0))
+                    .optional()?;
+                let Some(hash) = hash else { continue };
+                scenes.push(hash);
+                for sql in [
+                    "DELETE FROM jobs WHERE id = ?1",
+                    "DELETE FROM films WHERE job_id = ?1",
+                    "DELETE FROM blob_parts WHERE job_id = ?1",
+                    "DELETE FROM units WHERE job_id = ?1",
+                    "DELETE FROM partials WHERE job_id = ?1",
+                ] {
+                    conn.prepare_cached(sql)?.execute([id])?;
+                }
+            }
+            // A scene is kept while any job names it: a job submitted
+            // meanwhile with the same scene committed before this did (one
+            // writer), and one submitted after puts it back.
+            scenes.sort_unstable();
+            scenes.dedup();
+            for hash in scenes {
+                conn.prepare_cached(
+                    "DELETE FROM scenes WHERE hash = ?1
+                     AND NOT EXISTS (SELECT 1 FROM jobs WHERE scene_hash = ?1)",
+                )?
+                .execute([hash])?;
+            }
         }
     }
     Ok(())
@@ -1272,6 +1325,63 @@ pub(crate) mod tests {
     /// failed to write, every minute, and a restart that found the job
     /// complete could not start. Here SQLite's limit is lowered to 1000
     /// bytes, so the parts are 500.
+    /// A forgotten job leaves nothing behind: row, film, film parts; its
+    /// scene goes with the last job that names it; a job not ended stays,
+    /// and an end written after the forgetting stores no film.
+    #[test]
+    fn a_forgotten_job_leaves_no_rows() {
+        use rusqlite::limits::Limit;
+        let conn = Connection::open_in_memory().expect("open");
+        conn.execute_batch(SCHEMA).expect("schema");
+        // Films of over 1000 bytes are stored in parts.
+        conn.set_limit(Limit::SQLITE_LIMIT_LENGTH, 1000)
+            .expect("limit");
+        let count = |sql: &str| -> i64 { conn.query_row(sql, [], |r| r.get(0)).expect("count") };
+        let finish = |id: &str, film: Option<Vec<u8>>| Op::Finish {
+            id: id.into(),
+            state: "completed".into(),
+            finished_ms: 1,
+            error: None,
+            non_finite_json: "{}".into(),
+            film,
+        };
+        for (id, seq, scene) in [("a", 1, "s1"), ("b", 2, "s1"), ("c", 3, "s2")] {
+            let mut row = job_row(id);
+            (row.seq, row.scene_hash) = (seq, scene.into());
+            let scene = Op::Scene {
+                hash: scene.into(),
+                json: Arc::new(b"{}".to_vec()),
+            };
+            apply(&conn, &scene).expect("scene");
+            apply(&conn, &Op::Job(Box::new(row))).expect("job");
+        }
+        apply(&conn, &finish("a", Some(vec![7; 2500]))).expect("finish a");
+        apply(&conn, &finish("b", None)).expect("finish b");
+        assert!(
+            count("SELECT count(*) FROM blob_parts") > 0,
+            "a film in parts"
+        );
+        let forget = |ids: &[&str]| Op::Forget {
+            ids: ids.iter().map(|s| s.to_string()).collect(),
+        };
+        apply(&conn, &forget(&["a", "c", "nobody"])).expect("forget");
+        assert_eq!(count("SELECT count(*) FROM jobs WHERE id = 'a'"), 0);
+        assert_eq!(count("SELECT count(*) FROM films"), 0);
+        assert_eq!(count("SELECT count(*) FROM blob_parts"), 0);
+        assert_eq!(
+            count("SELECT count(*) FROM jobs WHERE id = 'c'"),
+            1,
+            "not ended"
+        );
+        assert_eq!(count("SELECT count(*) FROM scenes"), 2, "b names s1, c s2");
+        apply(&conn, &forget(&["b"])).expect("forget b");
+        assert_eq!(count("SELECT count(*) FROM scenes WHERE hash = 's1'"), 0);
+        assert_eq!(count("SELECT count(*) FROM scenes WHERE hash = 's2'"), 1);
+        apply(&conn, &finish("a", Some(vec![7; 2500]))).expect("a late end");
+        assert_eq!(count("SELECT count(*) FROM films"), 0);
+        assert_eq!(count("SELECT count(*) FROM blob_parts"), 0);
+    }
+
     #[test]
     fn blobs_longer_than_sqlite_takes_are_stored_in_parts() {
         use rusqlite::limits::Limit;

@@ -11,5 +11,6 @@ mod api;
 mod hardening;
 mod observability;
 mod openapi;
+mod retention;
 mod tls;
 mod worker_stop;

@@ -76,6 +76,11 @@ pub struct CoordinatorConfig {
     /// pass this many bytes, or its film's 64 bytes a pixel if more
     /// ([`fold::fold_threshold`]): the most its unit rows take on disk.
     pub fold_bytes: u64,
+    /// How long an ended job (completed, failed or canceled) is kept after
+    /// its end; then it is forgotten, with its film and, once no job names
+    /// it, its scene: `GET` answers 404, and its Idempotency-Key may name a
+    /// new job. `None` keeps every job.
+    pub keep_finished: Option<Duration>,
 }
 
 /// [`CoordinatorConfig::fold_bytes`] by default (256 MiB).
@@ -112,6 +117,7 @@ impl CoordinatorConfig {
             tls: None,
             durability: Durability::Process,
             fold_bytes: DEFAULT_FOLD_BYTES,
+            keep_finished: None,
         }
     }
 }
@@ -168,7 +174,20 @@ pub struct Shared {
     pub folding: std::sync::atomic::AtomicBool,
     /// The reaper's round of [`Shared::retry_unpersisted`] is running.
     pub retrying: std::sync::atomic::AtomicBool,
+    /// Jobs forgotten in memory whose removal from the store failed, for
+    /// the next round of [`Shared::forget_old`].
+    unforgotten: Mutex<Vec<String>>,
+    /// A round of [`Shared::forget_old`] is running.
+    pub forgetting: std::sync::atomic::AtomicBool,
 }
+
+/// Jobs [`Shared::forget_old`] removes per transaction (and per hold of
+/// the scheduler lock).
+pub const FORGET_BATCH: usize = 256;
+
+/// How often the reaper looks for jobs to forget, at most: a job is kept
+/// at most this much longer than asked.
+const FORGET_EVERY: Duration = Duration::from_secs(10);
 
 /// Permits of [`Shared::result_pixels`]: the largest tile a unit may have
 /// (4096x4096), 1 GiB decoded.
@@ -339,6 +358,50 @@ impl Shared {
         }
     }
 
+    /// Forgets the ended jobs past [`CoordinatorConfig::keep_finished`]:
+    /// from memory first, so that nothing serves a job whose film is about
+    /// to go, then from the store, [`FORGET_BATCH`] at a time. A failed
+    /// removal is tried again by the next round (until then the job's row
+    /// also keeps its Idempotency-Key taken: a new job with it is a 503).
+    pub async fn forget_old(&self) {
+        let Some(keep) = self.cfg.keep_finished else {
+            return;
+        };
+        let cutoff = scheduler::now_ms().saturating_sub(keep.as_millis() as u64);
+        loop {
+            let mut ids =
+                std::mem::take(&mut *self.unforgotten.lock().unwrap_or_else(|p| p.into_inner()));
+            let fresh = self.sched().forget_ended_before(cutoff, FORGET_BATCH);
+            let more = fresh.len() == FORGET_BATCH;
+            ids.extend(fresh);
+            if ids.is_empty() {
+                return;
+            }
+            let n = ids.len() as u64;
+            if let Err(e) = self
+                .store
+                .write(vec![Op::Forget { ids: ids.clone() }])
+                .await
+            {
+                tracing::error!(jobs = n, error = %e, "could not remove forgotten jobs from the store; trying again later");
+                self.unforgotten
+                    .lock()
+                    .unwrap_or_else(|p| p.into_inner())
+                    .extend(ids);
+                return;
+            }
+            crate::farm::metrics::inc(&self.metrics.jobs_forgotten, n);
+            tracing::info!(
+                jobs = n,
+                keep_secs = keep.as_secs(),
+                "forgot jobs ended longer ago than they are kept"
+            );
+            if !more {
+                return;
+            }
+        }
+    }
+
     async fn write_finished(&self, f: Finished) -> Result<(), StoreError> {
         let bytes = match f.film.clone() {
             Some(film) => Some(
@@ -367,6 +430,7 @@ impl Shared {
             .await?;
         if let Some(j) = self.sched().jobs.get_mut(&f.id) {
             j.final_film = None;
+            j.end_stored = true;
         }
         Ok(())
     }
@@ -501,14 +565,19 @@ impl Shared {
         let id2 = id.to_string();
         let film = tokio::task::spawn_blocking(move || {
             match me.store.film(&id2).map_err(|e| e.to_string())? {
-                Some(b) => film_from_bytes(&b, w, h),
+                Some(b) => film_from_bytes(&b, w, h).map(Some),
+                // Forgotten meanwhile (`Shared::forget_old`): gone.
+                None if !me.sched().jobs.contains_key(&id2) => Ok(None),
                 // A job that ended before any unit: an empty film.
-                None => Ok(Film::new(w, h)),
+                None => Ok(Some(Film::new(w, h))),
             }
         })
         .await
         .map_err(|e| ApiError::Unavailable(e.to_string()))?
         .map_err(ApiError::Unavailable)?;
+        let Some(film) = film else {
+            return Ok(None);
+        };
         match rect {
             None => Ok(Some(Arc::new(film))),
             Some(_) => cut(&film),
@@ -571,6 +640,7 @@ fn restore(store: &Store, sched: &mut Scheduler) -> Result<Vec<Finished>, StoreE
         job.started_ms = row.started_ms;
         if state.is_terminal() {
             job.state = state;
+            job.end_stored = true;
             job.finished_ms = row.finished_ms;
             job.error = row.error;
             job.run = None;
@@ -756,6 +826,8 @@ async fn open_state(
         scene_bytes,
         folding: std::sync::atomic::AtomicBool::new(false),
         retrying: std::sync::atomic::AtomicBool::new(false),
+        unforgotten: Mutex::new(Vec::new()),
+        forgetting: std::sync::atomic::AtomicBool::new(false),
         persisting: std::sync::atomic::AtomicUsize::new(0),
         persisted: tokio::sync::Notify::new(),
         store,
@@ -864,6 +936,13 @@ async fn reap_loop(shared: AppState) {
     let mut iv = tokio::time::interval(tick);
     iv.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
     let mut last = Instant::now();
+    // At the first tick: jobs restored past their keeping go at once. Then
+    // four times a keeping (a short one is for tests), every tick at most.
+    let mut next_forget = last;
+    let forget_every = shared
+        .cfg
+        .keep_finished
+        .map_or(FORGET_EVERY, |k| (k / 4).clamp(tick, FORGET_EVERY));
     loop {
         iv.tick().await;
         let now = Instant::now();
@@ -889,25 +968,51 @@ async fn reap_loop(shared: AppState) {
         for f in finished {
             drop(shared.spawn_persist(f));
         }
-        if !shared
-            .retrying
-            .swap(true, std::sync::atomic::Ordering::SeqCst)
-        {
-            let me = shared.clone();
-            tokio::spawn(async move {
-                // One round of retries at a time; the flag goes down however
-                // the round ends.
-                struct Round(AppState);
-                impl Drop for Round {
-                    fn drop(&mut self) {
-                        self.0
-                            .retrying
-                            .store(false, std::sync::atomic::Ordering::SeqCst);
-                    }
-                }
-                let round = Round(me);
-                round.0.retry_unpersisted().await;
-            });
+        // One round of each at a time: a slow store must not pile them up.
+        spawn_round(
+            &shared,
+            |s| &s.retrying,
+            |s| async move {
+                s.retry_unpersisted().await;
+            },
+        );
+        if shared.cfg.keep_finished.is_some() && now >= next_forget {
+            next_forget = now + forget_every;
+            spawn_round(
+                &shared,
+                |s| &s.forgetting,
+                |s| async move {
+                    s.forget_old().await;
+                },
+            );
         }
     }
+}
+
+/// Runs `round` in a task of its own unless the previous round flagged by
+/// `busy` is still running; the flag goes down however the round ends.
+fn spawn_round<F, Fut>(
+    shared: &AppState,
+    busy: fn(&Shared) -> &std::sync::atomic::AtomicBool,
+    round: F,
+) where
+    F: FnOnce(AppState) -> Fut,
+    Fut: Future<Output = ()> + Send + 'static,
+{
+    use std::sync::atomic::Ordering::SeqCst;
+    if busy(shared).swap(true, SeqCst) {
+        return;
+    }
+    struct Lower(AppState, fn(&Shared) -> &std::sync::atomic::AtomicBool);
+    impl Drop for Lower {
+        fn drop(&mut self) {
+            (self.1)(&self.0).store(false, SeqCst);
+        }
+    }
+    let lower = Lower(shared.clone(), busy);
+    let fut = round(shared.clone());
+    tokio::spawn(async move {
+        let _lower = lower;
+        fut.await;
+    });
 }

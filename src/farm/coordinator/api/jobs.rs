@@ -345,7 +345,7 @@ pub async fn list_jobs(
     params(("id" = String, Path, description = "Job id")),
     responses((status = 400, response = super::request::BadQueryOrId),
               (status = 200, body = Job),
-              (status = 404, body = crate::farm::protocol::ErrorBody)),
+              (status = 404, description = "No such job, or one forgotten after `--keep-finished-secs`", body = crate::farm::protocol::ErrorBody)),
     security(("client_token" = [])))]
 pub async fn get_job(State(s): State<AppState>, PathId(id): PathId) -> ApiResult<axum::Json<Job>> {
     lookup_job(&s, &id, |j| axum::Json(j.view()))

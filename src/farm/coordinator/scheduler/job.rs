@@ -125,6 +125,10 @@ pub struct JobEntry {
     /// The final film between the job's end and its durable write; image
     /// requests read it here until the store has it.
     pub final_film: Option<Arc<Film>>,
+    /// Its end is in the store: only then may it be forgotten
+    /// ([`crate::farm::coordinator::CoordinatorConfig::keep_finished`]),
+    /// or the end's write would come after and find no job.
+    pub end_stored: bool,
 }
 
 /// Parameters of a newly accepted job.
@@ -187,6 +191,7 @@ impl JobEntry {
             non_finite: NonFiniteSamples::default(),
             rendered_by: BTreeMap::new(),
             final_film: None,
+            end_stored: false,
         }
     }
 

@@ -193,6 +193,10 @@ pub struct Scheduler {
     /// forgotten, cost them nothing. Kept by [`Scheduler::add_job`],
     /// [`Scheduler::finish`] and [`Scheduler::remove_job`].
     unfinished: std::collections::BTreeSet<String>,
+    /// The ended jobs by end time (ms since the epoch), earliest first:
+    /// what [`Scheduler::forget_ended_before`] looks at. Kept with
+    /// `unfinished`.
+    ended: std::collections::BTreeSet<(u64, String)>,
     /// The live leases by id: at most the units the workers hold. Keyed
     /// with foldhash: only the coordinator mints the keys inserted (a made-up
     /// id only misses), so a DoS-resistant hash buys nothing here.
@@ -244,6 +248,7 @@ impl Scheduler {
             cfg,
             jobs: HashMap::new(),
             unfinished: Default::default(),
+            ended: Default::default(),
             leases: HashMap::default(),
             lease_key,
             nonce,
@@ -281,7 +286,10 @@ impl Scheduler {
         }
         let id = job.id.clone();
         let runnable = job.run.is_some() && !job.state.is_terminal();
-        if !job.state.is_terminal() {
+        if job.state.is_terminal() {
+            self.ended
+                .insert((job.finished_ms.unwrap_or(0), id.clone()));
+        } else {
             self.unfinished.insert(id.clone());
         }
         self.jobs.insert(id.clone(), job);
@@ -294,11 +302,33 @@ impl Scheduler {
     /// Removes a job that could not be made durable.
     pub fn remove_job(&mut self, id: &str) {
         self.unfinished.remove(id);
-        if let Some(j) = self.jobs.remove(id)
-            && let Some(k) = j.idempotency_key
-        {
-            self.idempotency.remove(&k);
+        if let Some(j) = self.jobs.remove(id) {
+            if let Some(t) = j.finished_ms {
+                self.ended.remove(&(t, j.id));
+            }
+            if let Some(k) = j.idempotency_key {
+                self.idempotency.remove(&k);
+            }
         }
+    }
+
+    /// Forgets up to `max` of the jobs that ended before `cutoff_ms` (ms
+    /// since the epoch) and whose end is stored, earliest first, and
+    /// returns their ids: the caller removes them from the store. A job
+    /// whose end is not stored yet waits for a later call.
+    pub fn forget_ended_before(&mut self, cutoff_ms: u64, max: usize) -> Vec<String> {
+        let due: Vec<String> = self
+            .ended
+            .iter()
+            .take_while(|(t, _)| *t < cutoff_ms)
+            .filter(|(_, id)| self.jobs.get(id).is_some_and(|j| j.end_stored))
+            .take(max)
+            .map(|(_, id)| id.clone())
+            .collect();
+        for id in &due {
+            self.remove_job(id);
+        }
+        due
     }
 
     pub fn register(&mut self, name: String, slots: u32) -> String {
@@ -945,6 +975,7 @@ impl Scheduler {
         self.unfinished.remove(id);
         let t = now_ms();
         job.finished_ms = Some(t);
+        self.ended.insert((t, id.to_string()));
         let film = job.run.take()?.film.map(Arc::new);
         job.final_film = film.clone();
         let fin = Finished {
@@ -1738,9 +1769,6 @@ mod tests {
         assert_eq!(run.units[0].failures, 0);
     }
 
-    /// A job whose merges stop (its last units held by a worker that died)
-    /// has no ETA, instead of one that says "done in a moment" until the
-    /// leases run out. (Sleeps past the one-second floor of the stall.)
     /// Leases and the queue bound look at the unfinished jobs only, kept
     /// as jobs are added, end and are removed; a job that ended is never
     /// leased from again.
@@ -1761,6 +1789,49 @@ mod tests {
             assert_eq!(s.lease("w", t0).expect("a unit of c").job_id, "c");
         }
         assert!(s.lease("w", t0).is_none());
+    }
+
+    /// Only ended jobs whose end is stored are forgotten, those that ended
+    /// before the cutoff, earliest first and at most `max` at a time, with
+    /// their keys; a job not ended never is.
+    #[test]
+    fn ended_jobs_are_forgotten_once_stored_and_past_the_cutoff() {
+        let mut s = sched(Duration::from_secs(30));
+        for id in ["a", "b", "c", "d"] {
+            let mut j = job(&s, id, 0, 8, 8);
+            j.idempotency_key = Some(format!("k-{id}"));
+            s.add_job(j);
+        }
+        // As restored: ended at 5 ms, its end stored.
+        let mut e = job(&s, "e", 0, 8, 8);
+        (e.state, e.finished_ms, e.end_stored, e.run) = (JobState::Completed, Some(5), true, None);
+        s.add_job(e);
+        for id in ["a", "b", "c"] {
+            assert!(s.cancel(id).is_some());
+        }
+        assert_eq!(s.forget_ended_before(5, 10), Vec::<String>::new());
+        assert_eq!(s.forget_ended_before(6, 10), ["e"]);
+        assert_eq!(
+            s.forget_ended_before(u64::MAX, 10),
+            Vec::<String>::new(),
+            "no end stored"
+        );
+        for id in ["a", "c", "d"] {
+            s.jobs.get_mut(id).expect("job").end_stored = true;
+        }
+        let first = s.forget_ended_before(u64::MAX, 1);
+        assert_eq!(first.len(), 1);
+        let second = s.forget_ended_before(u64::MAX, 10);
+        let mut both = [first, second].concat();
+        both.sort();
+        assert_eq!(both, ["a", "c"]);
+        let mut kept: Vec<&String> = s.jobs.keys().collect();
+        kept.sort();
+        assert_eq!(kept, ["b", "d"]);
+        let mut keys: Vec<&String> = s.idempotency.keys().collect();
+        keys.sort();
+        assert_eq!(keys, ["k-b", "k-d"]);
+        assert_eq!(s.ended.len(), 1, "b's end, not stored");
     }
 
     /// A unit this run did not time (its lease is gone: from before a
@@ -1793,6 +1864,9 @@ mod tests {
         assert_eq!(window.newest(), Some(j.samples_done));
     }
 
+    /// A job whose merges stop (its last units held by a worker that died)
+    /// has no ETA, instead of one that says "done in a moment" until the
+    /// leases run out. (Sleeps past the one-second floor of the stall.)
     #[test]
     fn a_stalled_job_has_no_eta() {
         let t0 = Instant::now();
