@@ -350,7 +350,13 @@ pub(crate) fn write_output(path: &Path, bytes: &[u8]) -> Result<(), String> {
         .symlink_metadata()
         .is_ok_and(|m| m.file_type().is_symlink());
     if let Some(part) = part_path(path).filter(|_| !link) {
-        match std::fs::write(&part, bytes).and_then(|()| std::fs::rename(&part, path)) {
+        // Synced before the rename: after a power loss the path holds the
+        // old file or the whole new one, never a new name on empty blocks.
+        let written = std::fs::File::create(&part).and_then(|mut f| {
+            std::io::Write::write_all(&mut f, bytes)?;
+            f.sync_all()
+        });
+        match written.and_then(|()| std::fs::rename(&part, path)) {
             Ok(()) => return Ok(()),
             Err(_) => {
                 let _ = std::fs::remove_file(&part);

@@ -272,7 +272,7 @@ async fn fold_now(s: &AppState, job_id: &str) -> Result<u64, StoreError> {
     let id = job_id.to_string();
     let folded = tokio::task::spawn_blocking(move || fold(&me.store, &id, &settings))
         .await
-        .map_err(|e| StoreError::Corrupt(e.to_string()))??;
+        .map_err(|e| StoreError::Write(format!("the fold stopped: {e}")))??;
     let Some(f) = folded else {
         return Ok(u64::MAX);
     };
