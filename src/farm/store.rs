@@ -487,24 +487,33 @@ impl Store {
 
     /// Commits `ops` atomically; resolves once they are durable.
     pub async fn write(&self, ops: Vec<Op>) -> Result<(), StoreError> {
-        let t0 = std::time::Instant::now();
-        let r = self.write_inner(ops).await;
-        self.db_write.observe(t0.elapsed());
-        r
+        self.queue(ops).await
     }
 
-    async fn write_inner(&self, ops: Vec<Op>) -> Result<(), StoreError> {
+    /// [`Store::write`], with `ops` queued at once, before the caller's
+    /// next await: writes commit in the order they are queued, so one
+    /// queued under a lock comes before any queued after the lock's next
+    /// holder saw what it guards.
+    pub fn queue(&self, ops: Vec<Op>) -> impl Future<Output = Result<(), StoreError>> + '_ {
+        let t0 = std::time::Instant::now();
+        let sent = self.send(ops);
+        async move {
+            let r = match sent?.await {
+                Ok(Ok(())) => Ok(()),
+                Ok(Err(e)) => Err(StoreError::Write(e)),
+                Err(_) => Err(StoreError::Closed),
+            };
+            self.db_write.observe(t0.elapsed());
+            r
+        }
+    }
+
+    fn send(&self, ops: Vec<Op>) -> Result<oneshot::Receiver<Result<(), String>>, StoreError> {
         let (reply, done) = oneshot::channel();
-        {
-            let tx = self.tx.lock().map_err(|_| StoreError::Closed)?;
-            let tx = tx.as_ref().ok_or(StoreError::Closed)?;
-            tx.send((ops, reply)).map_err(|_| StoreError::Closed)?;
-        }
-        match done.await {
-            Ok(Ok(())) => Ok(()),
-            Ok(Err(e)) => Err(StoreError::Write(e)),
-            Err(_) => Err(StoreError::Closed),
-        }
+        let tx = self.tx.lock().map_err(|_| StoreError::Closed)?;
+        let tx = tx.as_ref().ok_or(StoreError::Closed)?;
+        tx.send((ops, reply)).map_err(|_| StoreError::Closed)?;
+        Ok(done)
     }
 
     /// Flushes pending writes and stops the writer (blocking).

@@ -371,18 +371,24 @@ impl Shared {
         loop {
             let mut ids =
                 std::mem::take(&mut *self.unforgotten.lock().unwrap_or_else(|p| p.into_inner()));
-            let fresh = self.sched().forget_ended_before(cutoff, FORGET_BATCH);
-            let more = fresh.len() == FORGET_BATCH;
-            ids.extend(fresh);
-            if ids.is_empty() {
-                return;
-            }
+            // Queued under the lock that forgets them: a submission that
+            // then finds a forgotten job's key free queues its job after
+            // this, so the key's old row is gone when the new one commits.
+            let (more, write) = {
+                let mut s = self.sched();
+                let fresh = s.forget_ended_before(cutoff, FORGET_BATCH);
+                let more = fresh.len() == FORGET_BATCH;
+                ids.extend(fresh);
+                if ids.is_empty() {
+                    return;
+                }
+                (
+                    more,
+                    self.store.queue(vec![Op::Forget { ids: ids.clone() }]),
+                )
+            };
             let n = ids.len() as u64;
-            if let Err(e) = self
-                .store
-                .write(vec![Op::Forget { ids: ids.clone() }])
-                .await
-            {
+            if let Err(e) = write.await {
                 tracing::error!(jobs = n, error = %e, "could not remove forgotten jobs from the store; trying again later");
                 self.unforgotten
                     .lock()
