@@ -7,6 +7,8 @@
 
 use glam::DVec3;
 
+use crate::geometry::Ray;
+
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub enum Light {
     /// Emissive surface `surface` (index into the scene's surfaces).
@@ -31,24 +33,61 @@ pub struct LightPoint {
     pub emission: DVec3,
     /// Area density of choosing `p` given this light; 0 for a point light.
     pub pdf_area: f64,
+    /// How much less exact than a plane's the emitter's own hit distance is
+    /// (at least 1): `|e1| |e2| / |e1 x e2|` for a triangle, whose
+    /// Möller-Trumbore distance loses `1 / sin` of its angle at `a`; 1 for
+    /// every other shape. Scales the flush gap of [`LightPoint::shadow_span`].
+    pub rounding: f64,
 }
 
+/// Shallowest cosine a flush gap is divided by: along rays more grazing
+/// than this, surfaces within `gap * 1024` along the ray count as flush.
+pub const GRAZING: f64 = 1.0 / 1024.0;
+
 impl LightPoint {
-    /// How far short of this point a shadow ray to it must stop, beyond
-    /// the ray's relative slack: the point is known to about an ulp of each
-    /// of its coordinates, so up to `sum ulp(p_i) |n_i|` off the emitter's
-    /// surface along its normal, and that much over `cos` along a ray in
-    /// direction `d` at `acos(cos)` to the normal (four times over, grazing
-    /// angles counted as 2^-10). Near the origin it is far below the
-    /// relative slack and changes nothing; a sphere light of radius 1 at
-    /// 1e13 (an ulp of 2e-3) shadowed its own samples about half the time
-    /// without it. Zero for a point light, which is its own exact point.
-    pub fn shadow_slack(&self, d: DVec3) -> f64 {
+    /// Where a shadow ray `ray` (unit direction, from any origin: a shading
+    /// point or a portal exit) meets this point's emitter, and where it must
+    /// stop testing surfaces: `Some((t_surfaces, t_light))`, both in units of
+    /// the ray's length; `None` if the emitter faces away from the ray.
+    ///
+    /// `t_light` is where the ray crosses the emitter's tangent plane at `p`
+    /// (for a point light, its closest approach to `p`), computed from the
+    /// ray itself: the spawn offset, the rounding of the direction and, after
+    /// teleports, of every mapped leg only move the ray sideways off `p`, and
+    /// this crossing is where the ray really meets the emitter, whatever the
+    /// path's bookkeeping of its length says. `gap` is how far apart along
+    /// their normal two surfaces may lie and still count as one plane
+    /// (`Scene::flush_gap`, already times [`LightPoint::rounding`]).
+    /// `t_surfaces = t_light - gap / cos`, `cos` the emitter's cosine
+    /// (at least [`GRAZING`]; a point light, which has none, takes
+    /// [`GRAZING`]).
+    ///
+    /// Why that is enough: `p` lies off the emitter's surface by a few
+    /// roundings of the coordinates it is made from, the emitter's own hit
+    /// distance is off by a few roundings of `(c - o) . n` over `cos` (times
+    /// `rounding`), and so is `t_light`: in all well under 64 ulps of
+    /// `|o|∞ + |c|∞`, over `cos`, against a gap of 2^10 ulps of `|o|∞` plus
+    /// the scene's largest coordinate. So the emitter never shadows its own
+    /// point, and neither does a surface flush with it (a light set into a
+    /// ceiling, a portal or panel coplanar with it), whose hit is off by as
+    /// much; a surface farther than `gap` in front of the light along its
+    /// normal is tested. Nothing depends on the length of the ray: the old
+    /// relative stop, 1e-7 of it, let a cover 5e-5 under a light 1000 away
+    /// pass light that no BSDF path could reach.
+    #[inline]
+    pub fn shadow_span(&self, ray: &Ray, gap: f64) -> Option<(f64, f64)> {
+        let to = self.p - ray.o;
         if self.pdf_area == 0.0 {
-            return 0.0;
+            let t = to.dot(ray.d);
+            return Some((t - gap / GRAZING, t));
         }
-        let off = (self.p.abs() * f64::EPSILON).dot(self.n.abs());
-        4.0 * off / d.dot(self.n).abs().max(1.0 / 1024.0)
+        let dn = ray.d.dot(self.n);
+        // A NaN direction must not reach the division either.
+        if dn >= 0.0 || dn.is_nan() {
+            return None;
+        }
+        let t = to.dot(self.n) / dn;
+        Some((t - gap / (-dn).max(GRAZING), t))
     }
 }
 

@@ -185,8 +185,13 @@ pub struct Scene {
     pub light_table: LightTable,
     /// Per light: `1 / area` and the area density with the light choice,
     /// `pmf / area` (0 for point lights), divided once here instead of at
-    /// every light sample.
-    light_densities: Vec<(f64, f64)>,
+    /// every light sample; and its [`LightPoint::rounding`].
+    light_densities: Vec<(f64, f64, f64)>,
+    /// Largest magnitude of any coordinate the geometry is given in (finite
+    /// primitives' and portals' bounds, planes' points), world units: what
+    /// the rounding of every hit distance scales with, beside the ray's
+    /// origin (see [`Scene::flush_gap`]).
+    coord_scale: f64,
     pub chains: Chains,
     /// `E_Q` per portal: direct irradiance at the portal's centre from the
     /// lights in front of it (for the `naive` estimator), computed at the
@@ -308,6 +313,11 @@ const BVH_THRESHOLD: usize = 12;
 /// Two surfaces closer than this fraction of the hit distance are coplanar;
 /// a portal then wins over the surface it is set into.
 const COPLANAR: f64 = 1e-9;
+
+/// Two surfaces closer than this, along their normal, per unit of the
+/// largest coordinate involved, are one plane (2^10 ulps, 2.3e-13): a light
+/// then wins over a surface it is flush with. See [`Scene::flush_gap`].
+const FLUSH: f64 = 1024.0 * f64::EPSILON;
 
 fn v3(p: [f64; 3]) -> DVec3 {
     DVec3::from_array(p)
@@ -479,8 +489,17 @@ impl Scene {
             .iter()
             .enumerate()
             .map(|(i, l)| match *l {
-                Light::Area { area, .. } => (1.0 / area, light_table.pmf(i) / area),
-                Light::Point { .. } => (0.0, 0.0),
+                Light::Area { area, surface, .. } => {
+                    let rounding = match surfaces[surface as usize].prim {
+                        Prim::Triangle(t) => {
+                            let k = t.e1.length() * t.e2.length() / t.e1.cross(t.e2).length();
+                            if k.is_finite() { k.max(1.0) } else { 1.0 }
+                        }
+                        _ => 1.0,
+                    };
+                    (1.0 / area, light_table.pmf(i) / area, rounding)
+                }
+                Light::Point { .. } => (0.0, 0.0, 1.0),
             })
             .collect();
 
@@ -516,6 +535,14 @@ impl Scene {
             ));
         }
 
+        let coord_scale = surfaces
+            .iter()
+            .map(|s| s.prim.bounds())
+            .chain(portals.iter().map(Portal::bounds))
+            .map(|b| b.min.abs().max(b.max.abs()).max_element())
+            .chain(planes.iter().map(|(pl, _)| pl.point.abs().max_element()))
+            .fold(0.0_f64, f64::max);
+
         let bvh = (surfaces.len() > BVH_THRESHOLD).then(|| {
             let bounds: Vec<Aabb> = surfaces.iter().map(|s| s.prim.bounds()).collect();
             Bvh::build(&bounds)
@@ -538,6 +565,7 @@ impl Scene {
             portals,
             lights,
             light_densities,
+            coord_scale,
             light_table,
             chains: Chains::default(),
             portal_irradiance: OnceLock::new(),
@@ -628,6 +656,24 @@ impl Scene {
         (best_t, best)
     }
 
+    /// How far apart along their normal (world units) two surfaces met by
+    /// a ray from `o` may lie and still be one plane: 2^10 ulps (`FLUSH`)
+    /// of `|o|∞` plus the scene's largest coordinate.
+    ///
+    /// A plane's hit distance `((c - o) . n) / (d . n)` is off by a few
+    /// roundings of `|c|∞ + |o|∞` over the cosine (a subtraction, a dot
+    /// product, a division; the plane's own normal and point add as much),
+    /// so two surfaces through the same points, both given in coordinates
+    /// within `coord_scale`, differ along the ray by under about 32 ulps of
+    /// `|o|∞ + coord_scale` over the cosine: 2^10 ulps leaves 30 times that
+    /// (and covers Möller-Trumbore's `1 / sin` of a triangle's angle up to
+    /// about 30). It depends on where the coordinates are, not on how far the
+    /// ray went.
+    #[inline]
+    pub fn flush_gap(&self, o: DVec3) -> f64 {
+        FLUSH * (o.abs().max_element() + self.coord_scale)
+    }
+
     /// Nearest hit: surfaces, and portals from the front. A portal wins over
     /// a surface it is coplanar with (set into a floor), deterministically.
     #[inline]
@@ -683,15 +729,21 @@ impl Scene {
         self.occluded_split(ray, t_max, t_max)
     }
 
-    /// A shadow ray to a point on a light at distance `t_light`: surfaces
-    /// occlude before `t_surfaces` (shortened so the light itself does
-    /// not), portal fronts up to the light and a hair past it, as in
-    /// [`Scene::intersect`]: a portal set into an emitter covers it (the
-    /// portal wins over the coplanar surface), so light sampling never
-    /// finds emitter area that no path can reach.
+    /// Whether a shadow ray `ray` (from a shading point, or the last leg
+    /// from a portal exit) to light point `lp` is blocked, or the emitter
+    /// faces away from it. Surfaces occlude up to
+    /// [`LightPoint::shadow_span`]'s stop, so neither the light nor a
+    /// surface flush with it does; portal fronts up to the light and as far
+    /// past it, as in [`Scene::intersect`]: a portal set into an emitter
+    /// covers it (the portal wins over the coplanar surface), so light
+    /// sampling never finds emitter area that no path can reach.
     #[inline]
-    pub fn occluded_to_light(&self, ray: &Ray, t_surfaces: f64, t_light: f64) -> bool {
-        self.occluded_split(ray, t_surfaces, t_light * (1.0 + 2.0 * COPLANAR))
+    pub fn occluded_to_light(&self, ray: &Ray, lp: &LightPoint) -> bool {
+        let gap = self.flush_gap(ray.o) * lp.rounding;
+        let Some((t_surfaces, t_light)) = lp.shadow_span(ray, gap) else {
+            return true;
+        };
+        self.occluded_split(ray, t_surfaces, 2.0 * t_light - t_surfaces)
     }
 
     #[inline]
@@ -740,6 +792,7 @@ impl Scene {
                     n,
                     emission: radiance,
                     pdf_area: self.light_densities[light].0,
+                    rounding: self.light_densities[light].2,
                 })
             }
             Light::Point {
@@ -750,6 +803,7 @@ impl Scene {
                 n: DVec3::ZERO,
                 emission: intensity,
                 pdf_area: 0.0,
+                rounding: 1.0,
             }),
         }
     }
@@ -760,7 +814,7 @@ impl Scene {
     pub fn light_pdf_area(&self, light: u32) -> f64 {
         self.light_densities
             .get(light as usize)
-            .map_or(0.0, |&(_, pdf)| pdf)
+            .map_or(0.0, |&(_, pdf, _)| pdf)
     }
 
     /// Whether some point of the light may lie in front of portal `q`.
@@ -988,8 +1042,8 @@ impl Scene {
         if !(cos_x > 0.0 && cos_z > 0.0 && density > 0.0) {
             return DVec3::ZERO;
         }
-        let (ray, dist) = spawn_to(x, portal.n, lp.p);
-        if self.occluded_to_light(&ray, dist - lp.shadow_slack(ray.d), dist) {
+        let (ray, _) = spawn_to(x, portal.n, lp.p);
+        if self.occluded_to_light(&ray, &lp) {
             return DVec3::ZERO;
         }
         let area_density = if lp.pdf_area > 0.0 { lp.pdf_area } else { 1.0 };

@@ -694,8 +694,8 @@ fn a_small_sphere_far_from_the_origin_is_seen() {
 /// A small sphere light far from the origin lights the floor under it as
 /// it does at the origin (`far-sphere-light.obj`): a point sampled on it
 /// is known to about an ulp of its coordinates (2e-3 at 1e13), far more
-/// than the shadow ray's relative slack, and the light shadowed its own
-/// samples about half the time. Per pixel, the difference of the two
+/// than the relative slack shadow rays once had, and the light shadowed
+/// its own samples about half the time. Per pixel, the difference of the two
 /// renders (the same random numbers) must average zero within 5 of its own
 /// standard errors.
 #[test]

@@ -413,3 +413,107 @@ fn every_scene_and_estimator_stays_finite() {
     }
     assert!(renders >= 8 * 12, "only {renders} renders");
 }
+
+/// An opaque black cover 5e-5 under a 400 x 400 light 1000 above a diffuse
+/// floor hides the light from every floor point, so with one bounce the
+/// image is black (a BSDF-only reference renders exactly 0). Shadow rays
+/// once stopped 1e-7 of their length short of the light, 1e-4 here, and
+/// next-event estimation saw the light through the cover: mean 0.029.
+#[test]
+fn nee_does_not_see_through_a_cover_in_front_of_a_light() {
+    let sc = scene(
+        "camera 0 2 8  0 0 0  0 1 0  50
+         background 0 0 0
+         material white diffuse 0.8 0.8 0.8
+         material black diffuse 0 0 0
+         material light emissive 1 1 1
+         plane 0 0 0  0 1 0  white
+         quad -200 1000 -200  400 0 0  0 0 400  light
+         quad -210 999.99995 -210  420 0 0  0 0 420  black",
+    );
+    for integrator in [IntegratorKind::Whitted, IntegratorKind::Path] {
+        let mut s = settings(32, 24, 64, integrator, PortalLight::Mis);
+        s.max_depth = 1;
+        let (film, stats) = render_frame(&sc, &s, &|_| {});
+        assert_eq!(stats.non_finite.count, 0);
+        let lit = mean_rgb(&film)
+            .iter()
+            .filter(|c| c.max_element() != 0.0)
+            .count();
+        assert_eq!(
+            lit, 0,
+            "{integrator:?}: {lit} of 768 pixels lit through the cover"
+        );
+    }
+}
+
+/// A light flush with a surface lights the scene as if the surface were
+/// not there: a 2 x 2 quad light (radiance 1) set into a 10 x 10 ceiling in
+/// the same tilted plane, and a point light (intensity 1) on such a
+/// ceiling, each 1 above a parallel diffuse floor (albedo 0.5), at the
+/// origin and 1e4 from it. A camera looks at the floor point under the
+/// light's centre through a 0.01 degree field (every sample within 1e-4
+/// of it). Radiance there: `rho E / pi`, with `E = 4 L A / sqrt(1 + A^2)
+/// atan(A / sqrt(1 + A^2))`, `A = 1` (four corner rectangles' form factors)
+/// for the quad and `E = I / h^2` for the point light. `whitted` samples
+/// only the light at a diffuse floor, so nothing else can hide it. The
+/// point light's estimate is exact; the quad's mean must lie within 5
+/// standard errors of its per-pixel means. Were shadow rays to stop at the
+/// light (no gap), the light and the ceiling would shadow about half of
+/// the samples, by the rounding of their tilted planes.
+#[test]
+fn a_light_flush_with_a_ceiling_lights_as_if_alone() {
+    let n_down = DVec3::new(0.3, -1.0, 0.2).normalize();
+    let u = n_down.cross(DVec3::Z).normalize();
+    // u x w = n_down: quads built on (u, w) face down, towards the floor.
+    let w = n_down.cross(u);
+    let albedo = 0.5;
+    let a = 1.0_f64 / 2.0_f64.sqrt();
+    let quad_exact = albedo / std::f64::consts::PI * 4.0 * a * libm::atan(a);
+    let point_exact = albedo / std::f64::consts::PI;
+    let v = |p: DVec3| format!("{:?} {:?} {:?}", p.x, p.y, p.z);
+    for off in [0.0, 1e4] {
+        let c = DVec3::new(0.4, 3.0, -0.2) + DVec3::splat(off);
+        let floor = c + n_down;
+        let base = format!(
+            "camera {}  {}  {}  0.01\nbackground 0 0 0\nmaterial white diffuse {albedo} {albedo} {albedo}\n\
+             material light emissive 1 1 1\nplane {}  {}  white\nquad {}  {}  {}  white\n",
+            v(floor - n_down * 0.5),
+            v(floor),
+            v(u),
+            v(floor),
+            v(-n_down),
+            v(c - u * 5.0 - w * 5.0),
+            v(u * 10.0),
+            v(w * 10.0),
+        );
+        let quad = format!(
+            "{base}quad {}  {}  {}  light\n",
+            v(c - u - w),
+            v(u * 2.0),
+            v(w * 2.0)
+        );
+        let point = format!("{base}pointlight {}  1 1 1\n", v(c));
+        let mut s = settings(16, 16, 64, IntegratorKind::Whitted, PortalLight::None);
+        s.max_depth = 1;
+        let px: Vec<f64> = mean_rgb(&render_frame(&scene(&quad), &s, &|_| {}).0)
+            .iter()
+            .map(|p| p.x)
+            .collect();
+        let k = px.len() as f64;
+        let mean = px.iter().sum::<f64>() / k;
+        let se = (px.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / (k - 1.0) / k).sqrt();
+        assert!(
+            (mean - quad_exact).abs() <= 5.0 * se,
+            "quad light at {off}: {mean} (standard error {se}) against {quad_exact}"
+        );
+        s.spp = 1;
+        for p in mean_rgb(&render_frame(&scene(&point), &s, &|_| {}).0) {
+            assert!(
+                (p.x - point_exact).abs() <= 1e-6 * point_exact,
+                "point light at {off}: {} against {point_exact}",
+                p.x
+            );
+        }
+    }
+}

@@ -193,8 +193,7 @@ fn connect(
         ray = p.teleport(q, &ray, &ph);
     }
     stats.rays += 1;
-    let short = (remaining * (1.0 - 1e-7)).min(remaining - lp.shadow_slack(ray.d));
-    if scene.occluded_to_light(&ray, short, remaining) {
+    if scene.occluded_to_light(&ray, &lp) {
         return DVec3::ZERO;
     }
     if lp.pdf_area == 0.0 {
