@@ -18,7 +18,7 @@ use crate::geometry::ray::{offset_origin, spawn_to};
 use crate::geometry::shapes::{Aabb, Disc, Plane, Quad, Sphere, Triangle};
 use crate::geometry::{Portal, Ray};
 use crate::render::camera::Camera;
-use crate::render::light::{Light, LightPoint, LightTable};
+use crate::render::light::{GRAZING, Light, LightPoint, LightTable};
 use crate::render::material::Material;
 use crate::scene::model::{MaterialKind, SceneDefaults, SceneDesc, ShapeDesc};
 
@@ -310,13 +310,10 @@ impl Flat {
 /// Below this many finite primitives a linear loop beats a BVH.
 const BVH_THRESHOLD: usize = 12;
 
-/// Two surfaces closer than this fraction of the hit distance are coplanar;
-/// a portal then wins over the surface it is set into.
-const COPLANAR: f64 = 1e-9;
-
 /// Two surfaces closer than this, along their normal, per unit of the
-/// largest coordinate involved, are one plane (2^10 ulps, 2.3e-13): a light
-/// then wins over a surface it is flush with. See [`Scene::flush_gap`].
+/// largest coordinate involved, are one plane (2^10 ulps, 2.3e-13): a portal
+/// then wins over the surface it is set into, and a light over a surface
+/// it is flush with. See [`Scene::flush_gap`].
 const FLUSH: f64 = 1024.0 * f64::EPSILON;
 
 fn v3(p: [f64; 3]) -> DVec3 {
@@ -668,26 +665,35 @@ impl Scene {
     /// `|o|∞ + coord_scale` over the cosine: 2^10 ulps leaves 30 times that
     /// (and covers Möller-Trumbore's `1 / sin` of a triangle's angle up to
     /// about 30). It depends on where the coordinates are, not on how far the
-    /// ray went.
+    /// ray went: a band of 1e-9 of the distance let a portal 5e-6 behind a
+    /// wall show through it from 1e4 away.
     #[inline]
     pub fn flush_gap(&self, o: DVec3) -> f64 {
         FLUSH * (o.abs().max_element() + self.coord_scale)
     }
 
     /// Nearest hit: surfaces, and portals from the front. A portal wins over
-    /// a surface it is coplanar with (set into a floor), deterministically.
+    /// a surface it is coplanar with (set into a floor), deterministically:
+    /// over one behind which it lies within [`Scene::flush_gap`] along the
+    /// portal's normal (that over [`GRAZING`] along rays more grazing).
     #[inline]
     pub fn intersect(&self, ray: &Ray, t_max: f64) -> Option<Hit> {
         let (t_s, surf) = self.nearest_surface(ray, t_max);
         let mut best: Option<Hit> = None;
         if !self.portals.is_empty() {
-            let mut limit = if surf.is_some() {
-                t_s * (1.0 + COPLANAR)
+            let (mut limit, gap) = if surf.is_some() {
+                let gap = self.flush_gap(ray.o);
+                (t_s + gap / GRAZING, gap)
             } else {
-                t_max
+                (t_max, 0.0)
             };
             for (i, portal) in self.portals.iter().enumerate() {
                 if let Some(h) = portal.intersect(ray, limit) {
+                    // Past the surface: only within the gap along the
+                    // portal's normal (a dot product on portal hits only).
+                    if h.t > t_s && (h.t - t_s) * -ray.d.dot(portal.n) > gap {
+                        continue;
+                    }
                     limit = h.t;
                     best = Some(Hit {
                         t: h.t,

@@ -517,3 +517,60 @@ fn a_light_flush_with_a_ceiling_lights_as_if_alone() {
         }
     }
 }
+
+/// A portal a resolvable 5e-6 behind a wall is hidden by it from any
+/// distance, and one set into the wall (coplanar) wins over it from any
+/// distance. The wall (z = 0, 2 x 2, albedo 0.5) is lit only by a glowing
+/// sphere (radiance 2, radius 1, at (50, 0, 3), wholly above its
+/// horizon), which gives it at most `rho L r^2 / D^2` with `D >= 49`:
+/// under 4.2e-4. Through the portal every ray that stays within the
+/// sphere's radius meets it: exactly 2. A band of 1e-9 of the hit distance for "coplanar"
+/// let the glow through the wall seen from 1e4 away (mean 1.46).
+#[test]
+fn a_portal_behind_a_wall_is_hidden_from_afar() {
+    let n = 24;
+    for dist in [10.0_f64, 1e4] {
+        // The same view of the wall from either distance.
+        let fov = 0.01 * 1e4 / dist;
+        let half = (fov.to_radians() / 2.0).tan() * dist;
+        let inside = |x: u32, y: u32| {
+            let px = 2.0 * half / f64::from(n);
+            let c = |i: u32| (f64::from(i) + 0.5) * px - half;
+            // Rays spread by r / dist per unit: past the exit they must
+            // still meet the sphere (at most 4 beyond it) inside radius 1.
+            (c(x).powi(2) + c(y).powi(2)).sqrt() * (1.0 + 4.0 / dist) < 1.0 - 1.5 * px
+        };
+        for (z, behind) in [(-5e-6, true), (0.0, false)] {
+            let sc = scene(&format!(
+                "camera 0 0 {dist}  0 0 0  0 1 0  {fov}
+                 background 0 0 0
+                 material grey diffuse 0.5 0.5 0.5
+                 material glow emissive 2 2 2
+                 quad -1 -1 0  2 0 0  0 2 0  grey
+                 portal p  0 0 {z}  0 0 0  1  q
+                 portal q  50 0 0  0 0 0  1  p
+                 sphere 50 0 3  1 glow"
+            ));
+            for integrator in [IntegratorKind::Whitted, IntegratorKind::Path] {
+                let s = settings(n, n, 4, integrator, PortalLight::Mis);
+                let px = mean_rgb(&render_frame(&sc, &s, &|_| {}).0);
+                for y in 0..n {
+                    for x in 0..n {
+                        let c = px[(y * n + x) as usize];
+                        if behind {
+                            assert!(
+                                c.max_element() < 4.2e-4,
+                                "{integrator:?} from {dist}: portal seen through the wall at {x},{y}: {c}"
+                            );
+                        } else if inside(x, y) {
+                            assert!(
+                                (c - DVec3::splat(2.0)).abs().max_element() <= 1e-9,
+                                "{integrator:?} from {dist}: coplanar portal lost at {x},{y}: {c}"
+                            );
+                        }
+                    }
+                }
+            }
+        }
+    }
+}
