@@ -65,9 +65,9 @@ impl LightPoint {
     /// Why that is enough: `p` lies off the emitter's surface by a few
     /// roundings of the coordinates it is made from, the emitter's own hit
     /// distance is off by a few roundings of `(c - o) . n` over `cos` (times
-    /// `rounding`), and so is `t_light`: in all well under 64 ulps of
-    /// `|o|∞ + |c|∞`, over `cos`, against a gap of 2^10 ulps of `|o|∞` plus
-    /// the scene's largest coordinate. So the emitter never shadows its own
+    /// `rounding`), and so is `t_light`: in all under about 50 ulps of
+    /// `|o|∞ + |c|∞`, over `cos`, with every rounding at its worst, against a
+    /// gap of 2^8 ulps of `|o|∞` plus the scene's largest coordinate. So the emitter never shadows its own
     /// point, and neither does a surface flush with it (a light set into a
     /// ceiling, a portal or panel coplanar with it), whose hit is off by as
     /// much; a surface farther than `gap` in front of the light along its

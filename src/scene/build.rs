@@ -311,10 +311,10 @@ impl Flat {
 const BVH_THRESHOLD: usize = 12;
 
 /// Two surfaces closer than this, along their normal, per unit of the
-/// largest coordinate involved, are one plane (2^10 ulps, 2.3e-13): a portal
+/// largest coordinate involved, are one plane (2^8 ulps, 5.7e-14): a portal
 /// then wins over the surface it is set into, and a light over a surface
 /// it is flush with. See [`Scene::flush_gap`].
-const FLUSH: f64 = 1024.0 * f64::EPSILON;
+const FLUSH: f64 = 256.0 * f64::EPSILON;
 
 fn v3(p: [f64; 3]) -> DVec3 {
     DVec3::from_array(p)
@@ -654,19 +654,25 @@ impl Scene {
     }
 
     /// How far apart along their normal (world units) two surfaces met by
-    /// a ray from `o` may lie and still be one plane: 2^10 ulps (`FLUSH`)
+    /// a ray from `o` may lie and still be one plane: 2^8 ulps (`FLUSH`)
     /// of `|o|∞` plus the scene's largest coordinate.
     ///
-    /// A plane's hit distance `((c - o) . n) / (d . n)` is off by a few
-    /// roundings of `|c|∞ + |o|∞` over the cosine (a subtraction, a dot
-    /// product, a division; the plane's own normal and point add as much),
-    /// so two surfaces through the same points, both given in coordinates
-    /// within `coord_scale`, differ along the ray by under about 32 ulps of
-    /// `|o|∞ + coord_scale` over the cosine: 2^10 ulps leaves 30 times that
-    /// (and covers Möller-Trumbore's `1 / sin` of a triangle's angle up to
-    /// about 30). It depends on where the coordinates are, not on how far the
-    /// ray went: a band of 1e-9 of the distance let a portal 5e-6 behind a
-    /// wall show through it from 1e4 away.
+    /// Why that is enough: a plane's hit distance `((c - o) . n) / (d . n)`
+    /// is off, to first order, by at most about 10 ulps of `|c|∞ + |o|∞`
+    /// over the cosine (a subtraction and a three-term dot product, each
+    /// rounding once per operation, and a division), and the plane's own
+    /// representation (its normal normalised or from `sincos`, a few ulps
+    /// per component, times `|p - c|`) adds about as much. Two surfaces
+    /// through the same points, both given in coordinates within
+    /// `coord_scale`, thus differ along the ray by under about 40 ulps of
+    /// `|o|∞ + coord_scale` over the cosine, even with every rounding at its
+    /// worst: 2^8 leaves 6 times that (and a triangle's Möller-Trumbore
+    /// distance, which loses `1 / sin` of its angle at `a`, up to that
+    /// factor); the hard cases and the flush tests pass even with 2^3. The
+    /// gap depends on where the coordinates are, not on how far the ray
+    /// went: a band of 1e-9 of the distance let a portal 5e-6 behind a wall
+    /// show through it from 1e4 away. Its price: surfaces within it count
+    /// as one plane, 5.7e-10 apart at coordinates of 1e4.
     #[inline]
     pub fn flush_gap(&self, o: DVec3) -> f64 {
         FLUSH * (o.abs().max_element() + self.coord_scale)
