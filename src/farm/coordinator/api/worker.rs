@@ -204,8 +204,25 @@ pub(super) fn sched_starting<T>(s: &AppState, f: impl FnOnce(&mut Scheduler) -> 
     out
 }
 
-/// Leases up to `max` units for `worker_id`. With `wait`, long-polls up to
-/// the server's wait for the first unit; empty if none came up.
+/// A long poll's wait, as counted by [`Scheduler::park`]; uncounted when
+/// dropped, also with a request that goes away mid-wait.
+struct Parked<'a> {
+    s: &'a AppState,
+    n: u64,
+}
+
+impl Drop for Parked<'_> {
+    fn drop(&mut self) {
+        if self.n > 0 {
+            self.s.sched().unpark(self.n);
+        }
+    }
+}
+
+/// Leases up to `max` units for `worker_id` ([`Scheduler::lease_for`]).
+/// With `wait` (a long poll, for idle render threads), long-polls up to
+/// the server's wait for the first unit; empty if none came up. Without,
+/// the units are to queue (a results reply's).
 /// [`ApiError::UnknownWorker`] for an id this coordinator did not make.
 pub(super) async fn lease_units(
     s: &AppState,
@@ -220,13 +237,22 @@ pub(super) async fn lease_units(
     let deadline = tokio::time::Instant::now() + s.cfg.poll_wait;
     let mut stop = s.shutdown.clone();
     let work = s.sched().work.clone();
+    let mut parked = Parked { s, n: 0 };
     loop {
         let notified = work.notified();
         tokio::pin!(notified);
         notified.as_mut().enable();
         let leases = sched_starting(s, |sc| {
-            sc.knows_worker(worker_id)
-                .then(|| sc.lease_many(worker_id, max, Instant::now()))
+            if !sc.knows_worker(worker_id) {
+                return None;
+            }
+            // Woken: this poll's own share is no longer held for it.
+            sc.unpark(std::mem::take(&mut parked.n));
+            let leases = sc.lease_for(worker_id, max, wait, Instant::now());
+            if leases.is_empty() && wait {
+                parked.n = sc.park(worker_id, max);
+            }
+            Some(leases)
         })
         .ok_or_else(|| {
             ApiError::UnknownWorker(format!(

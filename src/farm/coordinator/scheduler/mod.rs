@@ -226,6 +226,10 @@ pub struct Scheduler {
     pub next_seq: u64,
     /// Wakes long-polling lease requests when work may have appeared.
     pub work: Arc<Notify>,
+    /// Units the parked long polls wait for, for their workers' idle render
+    /// threads ([`Scheduler::park`]): units to queue go to others only
+    /// beyond them.
+    parked: u64,
     pub events: broadcast::Sender<Arc<JobEvent>>,
     pub metrics: Arc<Metrics>,
 }
@@ -256,6 +260,7 @@ impl Scheduler {
             idempotency: HashMap::new(),
             next_seq: 1,
             work: Arc::new(Notify::new()),
+            parked: 0,
             events: broadcast::channel(1024).0,
             metrics: Arc::new(Metrics::default()),
         }
@@ -509,6 +514,71 @@ impl Scheduler {
             }
         }
         out
+    }
+
+    /// Units for one lease request of `worker_id`: up to `max`, of which a
+    /// long poll's (`long_poll`) first ones, up to the worker's slots, are
+    /// for its render threads with nothing to do and are granted as
+    /// [`Scheduler::lease_many`] does. The rest, and all a results reply
+    /// asks for, are units to queue behind running ones: they hide the
+    /// round trip of the next lease, but an idle thread elsewhere would
+    /// start them at once, so they come only from the open units beyond
+    /// those the parked long polls wait for. When new work appears, every
+    /// parked poll is woken, and the first request served took it whole: a
+    /// small job, or a job's last units, rendered one after the other on
+    /// one worker while others idled.
+    ///
+    /// (Open units are counted over the unfinished jobs, also those a
+    /// worker is kept off or whose film does not fit yet: a poll parked for
+    /// want of units it may take holds back units to queue only when the
+    /// units left are that few.)
+    pub fn lease_for(
+        &mut self,
+        worker_id: &str,
+        max: u32,
+        long_poll: bool,
+        now: Instant,
+    ) -> Vec<Lease> {
+        let idle = if long_poll {
+            self.idle_part(worker_id, max)
+        } else {
+            0
+        };
+        let mut out = self.lease_many(worker_id, idle, now);
+        let queue = max.saturating_sub(idle);
+        if queue > 0 {
+            let open: u64 = self
+                .unfinished_jobs()
+                .filter_map(|j| j.run.as_ref())
+                .map(|r| r.waiting() as u64)
+                .sum();
+            let spare = open.saturating_sub(self.parked);
+            let n = u64::from(queue).min(spare) as u32;
+            out.extend(self.lease_many(worker_id, n, now));
+        }
+        out
+    }
+
+    /// How many of a long poll's `max` units are for idle render threads:
+    /// at most the worker's slots (a worker asks for more only to queue).
+    fn idle_part(&self, worker_id: &str, max: u32) -> u32 {
+        let slots = self.workers.get(worker_id).map_or(1, |w| w.slots.max(1));
+        max.min(slots)
+    }
+
+    /// A long poll of `worker_id` for `max` units found none and waits:
+    /// its idle threads' share is held for it against units to queue
+    /// ([`Scheduler::lease_for`]). Returns what to give to
+    /// [`Scheduler::unpark`] when it stops waiting, however it stops.
+    pub fn park(&mut self, worker_id: &str, max: u32) -> u64 {
+        let n = u64::from(self.idle_part(worker_id, max));
+        self.parked = self.parked.saturating_add(n);
+        n
+    }
+
+    /// Ends a wait that [`Scheduler::park`] counted `n` for.
+    pub fn unpark(&mut self, n: u64) {
+        self.parked = self.parked.saturating_sub(n);
     }
 
     /// Extends a lease. A lease without a record (expired, or issued before
@@ -1232,6 +1302,45 @@ mod tests {
             p.count = 1;
         }
         (job_id, unit, tile)
+    }
+
+    /// Units to queue (all a results reply asks for, and a long poll's past
+    /// its worker's slots) come only from the open units beyond those the
+    /// parked long polls wait for: new work goes to idle threads first.
+    /// The first poll woken took a small job whole, and another idle
+    /// worker, woken with it, got nothing.
+    #[test]
+    fn units_to_queue_leave_parked_polls_theirs() {
+        let now = Instant::now();
+        let mut s = sched(Duration::from_secs(30));
+        let a = s.register("a".into(), 1);
+        let b = s.register("b".into(), 1);
+        let c = s.register("c".into(), 2);
+        for w in [&a, &b] {
+            assert!(s.lease_for(w, 2, true, now).is_empty(), "no work yet");
+        }
+        let parked_a = s.park(&a, 2);
+        assert_eq!(parked_a, 1, "its one idle thread's share");
+        let parked_b = s.park(&b, 2);
+        let j = job(&s, "two", 0, 8, 4);
+        s.add_job(j);
+        // Both polls woken; a's served first, while b's still waits.
+        s.unpark(parked_a);
+        assert_eq!(s.lease_for(&a, 2, true, now).len(), 1, "a's slot's unit");
+        assert!(
+            s.lease_for(&c, 4, false, now).is_empty(),
+            "b's, not c's to queue"
+        );
+        s.unpark(parked_b);
+        assert_eq!(s.lease_for(&b, 2, true, now).len(), 1, "b's unit");
+        // With nobody waiting, units to queue are granted.
+        let j = job(&s, "six", 0, 24, 4);
+        s.add_job(j);
+        assert_eq!(s.lease_for(&a, 2, true, now).len(), 2);
+        let parked_b = s.park(&b, 1);
+        assert_eq!(s.lease_for(&c, 4, false, now).len(), 3, "all but b's");
+        s.unpark(parked_b);
+        assert_eq!(s.lease_for(&c, 4, false, now).len(), 1);
     }
 
     #[test]
