@@ -690,7 +690,22 @@ async fn pump(w: Arc<Inner>) -> Result<(), WorkerError> {
             // their leases.
             poll = None;
         }
+        // Render threads with nothing to do: a long poll asks for that many
+        // units, also while other units run or results wait to go, so a job
+        // submitted now (or the units a reply could not give) reach them
+        // without waiting for the last running unit or an upload to end.
+        // Only for idle threads, idle worker or not: a unit won here beyond
+        // them queues behind the running ones, where an idle worker could
+        // have started it at once (asking for twice its slots, the first
+        // idle worker served took a small job whole, and rendered it alone).
+        // Units to queue come with the results' replies.
+        let room = slots.saturating_sub(units.len());
+        if !stopping && poll.is_none() && room > 0 {
+            poll = Some(Poll::start(&w, room, poll_delay));
+        }
         if !pending.is_empty() {
+            // What the poll does not ask for: units to queue, which the
+            // coordinator grants only beyond what idle workers wait for.
             let asking = poll.as_ref().map_or(0, |p| p.asked);
             let want = if stopping {
                 0
@@ -781,20 +796,6 @@ async fn pump(w: Arc<Inner>) -> Result<(), WorkerError> {
         }
         if stopping && units.is_empty() {
             return Ok(());
-        }
-        // A render thread with nothing to do: ask for work while the other
-        // units run, so a job submitted now (or the units a reply could not
-        // give) reach it without waiting for the last running unit to end.
-        // Only for idle threads: a unit won here queues behind the running
-        // ones, where an idle worker could have started it at once. Units to
-        // queue come with the results' replies.
-        let room = if units.is_empty() {
-            held
-        } else {
-            slots.saturating_sub(units.len())
-        };
-        if !stopping && poll.is_none() && room > 0 {
-            poll = Some(Poll::start(&w, room, poll_delay));
         }
         tokio::select! {
             Some(r) = units.join_next(), if !units.is_empty() => pending.extend(r.ok().flatten()),

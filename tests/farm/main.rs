@@ -9,6 +9,7 @@ mod farm_support;
 
 mod api;
 mod hardening;
+mod idle_slots;
 mod observability;
 mod openapi;
 mod tls;
