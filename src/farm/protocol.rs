@@ -366,6 +366,15 @@ pub struct Lease {
     pub lease_ms: u64,
 }
 
+/// A heartbeat's `reason` when another worker holds the lease's unit now.
+/// The unit is still open, so a result on this lease is still taken
+/// (DESIGN section 4): a worker keeps a finished one.
+pub const REASON_RE_LEASED: &str = "unit re-leased";
+/// A heartbeat's `reason` when its worker ended the lease (released it,
+/// reported it failed); a result on it is still taken while its unit is
+/// open.
+pub const REASON_ENDED_BY_WORKER: &str = "lease ended by its worker";
+
 #[derive(Debug, Clone, Serialize, Deserialize, ToSchema)]
 pub struct HeartbeatReply {
     /// New deadline, milliseconds since the Unix epoch.

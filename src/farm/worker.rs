@@ -28,8 +28,9 @@ use tracing::Instrument;
 
 use crate::farm::protocol::{
     BatchItemStatus, ErrorBody, FailureReport, HeartbeatReply, Lease, LeaseBatch,
-    LeaseBatchRequest, MAX_BATCH, MAX_BATCH_BYTES, RESULT_BATCH_MEDIA_TYPE, RegisterWorker,
-    Registered, ResultBatchReply, encode_result_batch, encode_result_batch_len, time_for_body,
+    LeaseBatchRequest, MAX_BATCH, MAX_BATCH_BYTES, REASON_ENDED_BY_WORKER, REASON_RE_LEASED,
+    RESULT_BATCH_MEDIA_TYPE, RegisterWorker, Registered, ResultBatchReply, encode_result_batch,
+    encode_result_batch_len, time_for_body,
 };
 use crate::farm::scene_io;
 use crate::render::{Limits, TileBuffer, render_tile_until};
@@ -538,17 +539,24 @@ struct Done {
 /// on a slow link. Left to lapse, the lease would count a failure against
 /// the unit and this worker for work that is done, and hand it to someone
 /// else to render again. Ends when dropped (the result delivered or given
-/// up) or when the coordinator says the lease is over.
+/// up) or when the coordinator says the result is of no more use.
 struct KeepAlive {
     task: tokio::task::JoinHandle<()>,
-    /// When to give the result up: now once the coordinator said the lease
-    /// is over, else four leases and 30 s after the last heartbeat, which
-    /// moves it on whether extended or unheard. A coordinator away
-    /// (restarting, or cut off) gave the unit to nobody, and takes the
-    /// result once back (an expired lease whose unit is open is accepted, a
-    /// unit done meanwhile acknowledged): counting unheard beats, an outage
-    /// of 2.5 minutes dropped every finished result the worker held.
-    give_up: Arc<Mutex<tokio::time::Instant>>,
+    /// When to give the result up, and why.
+    give_up: Arc<Mutex<GiveUp>>,
+}
+
+/// When a waiting result is given up: now once the coordinator said it has
+/// no use for it, else four leases and 30 s after the last heartbeat,
+/// which moves it on whether extended or unheard. A coordinator away
+/// (restarting, or cut off) gave the unit to nobody, and takes the result
+/// once back (an expired lease whose unit is open is accepted, a unit done
+/// meanwhile acknowledged): counting unheard beats, an outage of 2.5
+/// minutes dropped every finished result the worker held.
+struct GiveUp {
+    at: tokio::time::Instant,
+    /// The coordinator's reason, once it said the result is of no use.
+    why: Option<String>,
 }
 
 impl Drop for KeepAlive {
@@ -557,33 +565,55 @@ impl Drop for KeepAlive {
     }
 }
 
+/// Whether a result whose lease a heartbeat stopped for `why` (the
+/// scheduler's reasons) is still worth delivering: the coordinator takes a
+/// result for a unit that is still open, whoever holds it now (DESIGN
+/// section 4), and the unit is done sooner than by the other worker's
+/// render. A complete unit, a job gone or ended, or a lease the
+/// coordinator does not know, make it useless.
+fn still_useful(why: &str) -> bool {
+    why == REASON_RE_LEASED || why == REASON_ENDED_BY_WORKER
+}
+
 impl KeepAlive {
     fn start(w: &Arc<Inner>, lease: &Lease, mut pace: Pace) -> KeepAlive {
         let grace = |lease_ms: u64| {
             Duration::from_millis(lease_ms.saturating_mul(4)) + Duration::from_secs(30)
         };
-        let give_up = Arc::new(Mutex::new(
-            tokio::time::Instant::now() + grace(lease.lease_ms),
-        ));
+        let give_up = Arc::new(Mutex::new(GiveUp {
+            at: tokio::time::Instant::now() + grace(lease.lease_ms),
+            why: None,
+        }));
         let (w, lease_id, until) = (w.clone(), lease.lease_id.clone(), give_up.clone());
-        let set = move |t| *until.lock().unwrap_or_else(|p| p.into_inner()) = t;
+        let set =
+            move |at, why| *until.lock().unwrap_or_else(|p| p.into_inner()) = GiveUp { at, why };
         let task = tokio::spawn(async move {
             loop {
                 pace.tick.tick().await;
-                match pace.beat(&w, &lease_id).await {
-                    Beat::Stop(_) => return set(tokio::time::Instant::now()),
-                    // (`beat` has followed a new lease time already.)
-                    Beat::Extended(_) | Beat::Unheard => {
-                        set(tokio::time::Instant::now() + grace(pace.lease_ms))
+                let beat = pace.beat(&w, &lease_id).await;
+                let next = tokio::time::Instant::now() + grace(pace.lease_ms);
+                match beat {
+                    // Beating on: a later answer says when it is of no use
+                    // (the other worker's result landed), and one resumes
+                    // the lease if its unit is let go meanwhile.
+                    Beat::Stop(why) if still_useful(&why) => {
+                        tracing::debug!(lease = %lease_id, %why, "result kept: still of use");
+                        set(next, None);
                     }
+                    Beat::Stop(why) => return set(tokio::time::Instant::now(), Some(why)),
+                    // (`beat` has followed a new lease time already.)
+                    Beat::Extended(_) | Beat::Unheard => set(next, None),
                 }
             }
         });
         KeepAlive { task, give_up }
     }
 
-    fn give_up(&self) -> tokio::time::Instant {
-        *self.give_up.lock().unwrap_or_else(|p| p.into_inner())
+    /// When to give the result up, and why (`None`: no heartbeat came back
+    /// in time).
+    fn give_up(&self) -> (tokio::time::Instant, Option<String>) {
+        let g = self.give_up.lock().unwrap_or_else(|p| p.into_inner());
+        (g.at, g.why.clone())
     }
 }
 
@@ -773,8 +803,7 @@ async fn pump(w: Arc<Inner>) -> Result<(), WorkerError> {
                 // (Result uploads name leases, not the worker: only the
                 // lease requests learn of an unknown id.)
                 Err(SendError::Retry | SendError::Slow | SendError::UnknownWorker) => {
-                    let now = tokio::time::Instant::now();
-                    pending.retain(|d| d.alive.give_up() > now);
+                    drop_given_up(&mut pending);
                     let too_slow = give_up_slow(&w, &mut pending);
                     polling(
                         &w,
@@ -959,6 +988,30 @@ async fn report_all(w: &Inner, dropped: &[Done], error: &str) {
         .iter()
         .map(|d| report_failure(w, &d.lease.lease_id, error));
     futures::future::join_all(reports).await;
+}
+
+/// Drops the results of `pending` whose give-up time has passed (see
+/// [`GiveUp`]), each with a warning: a finished render thrown away without
+/// a word left the operator nothing to go on. Not reported failed: the
+/// coordinator said the result is of no use (its unit complete, its job
+/// over), or stopped answering its heartbeats long ago.
+fn drop_given_up(pending: &mut Vec<Done>) {
+    let now = tokio::time::Instant::now();
+    pending.retain(|d| {
+        let (at, why) = d.alive.give_up();
+        if at > now {
+            return true;
+        }
+        let why = why.unwrap_or_else(|| "no heartbeat came back for four leases and 30 s".into());
+        tracing::warn!(
+            lease = %d.lease.lease_id,
+            job = %d.lease.job_id,
+            unit = d.lease.unit,
+            reason = %why,
+            "result dropped"
+        );
+        false
+    });
 }
 
 /// Drops, and reports failed, the results of `pending` that ran out of
@@ -2289,6 +2342,148 @@ mod tests {
             .await
             .expect("in time");
         assert!(r.is_err(), "the unit was skipped, not rendered");
+    }
+
+    /// A worker against a stub whose first heartbeat of the finished
+    /// result (the first upload is held until then) stops the lease with
+    /// `reason`, whose first upload is a 503 and whose later ones are
+    /// accepted: the uploads it saw, and the worker's log, once `done` says
+    /// the worker is through (or after 5 s).
+    async fn result_after_a_stop(
+        reason: &'static str,
+        done: fn(usize, &str) -> bool,
+    ) -> (usize, String) {
+        use axum::response::IntoResponse;
+        use std::sync::atomic::AtomicUsize;
+        let (log, _guard) = Captured::start();
+        let (bytes, hash) = scene(1);
+        let lease = unit("l_0", &hash, 8, 2, 300);
+        let granted = Arc::new(AtomicBool::new(false));
+        let uploads = Arc::new(AtomicUsize::new(0));
+        let (stopped_tx, stopped_rx) = watch::channel(false);
+        let stopped_tx = Arc::new(stopped_tx);
+        let router = Router::new()
+            .route(
+                "/v1/worker/register",
+                post(|| async { Json(registered(300)) }),
+            )
+            .route(
+                "/v1/worker/leases",
+                post(move || async move {
+                    if granted.swap(true, Ordering::Relaxed) {
+                        std::future::pending::<()>().await;
+                    }
+                    Json(LeaseBatch {
+                        leases: vec![lease],
+                    })
+                }),
+            )
+            .route(
+                "/v1/worker/scenes/{hash}",
+                get(move || async move { bytes }),
+            )
+            .route(
+                "/v1/worker/leases/{id}/heartbeat",
+                post({
+                    let uploads = uploads.clone();
+                    let stopped_tx = stopped_tx.clone();
+                    move || async move {
+                        let stop = uploads.load(Ordering::Relaxed) > 0 && !*stopped_tx.borrow();
+                        if stop {
+                            stopped_tx.send_replace(true);
+                        }
+                        Json(HeartbeatReply {
+                            deadline_ms: 0,
+                            cancel: stop,
+                            reason: stop.then(|| reason.to_string()),
+                            lease_ms: (!stop).then_some(300),
+                        })
+                    }
+                }),
+            )
+            .route(
+                "/v1/worker/results",
+                post({
+                    let uploads = uploads.clone();
+                    move || async move {
+                        if uploads.fetch_add(1, Ordering::Relaxed) == 0 {
+                            let mut rx = stopped_rx.clone();
+                            let _ = rx.wait_for(|s| *s).await;
+                            // The heartbeat's answer is in before this one.
+                            tokio::time::sleep(Duration::from_millis(100)).await;
+                            return StatusCode::SERVICE_UNAVAILABLE.into_response();
+                        }
+                        Json(ResultBatchReply {
+                            results: vec![crate::farm::protocol::BatchItemReply {
+                                lease_id: "l_0".into(),
+                                status: BatchItemStatus::Accepted,
+                                error: None,
+                            }],
+                            leases: Vec::new(),
+                        })
+                        .into_response()
+                    }
+                }),
+            );
+        let cfg = WorkerConfig {
+            coordinator: serve(router).await,
+            token: None,
+            threads: 1,
+            name: "test".into(),
+            ca_cert: None,
+        };
+        let (shutdown_tx, shutdown_rx) = oneshot::channel::<()>();
+        let worker = tokio::spawn(run(cfg, async move {
+            let _ = shutdown_rx.await;
+        }));
+        let t0 = tokio::time::Instant::now();
+        let mut said = String::new();
+        while t0.elapsed() < Duration::from_secs(5) {
+            said.push_str(&log.take());
+            if done(uploads.load(Ordering::Relaxed), &said) {
+                break;
+            }
+            tokio::time::sleep(Duration::from_millis(20)).await;
+        }
+        let _ = shutdown_tx.send(());
+        let ran = tokio::time::timeout(Duration::from_secs(10), worker).await;
+        ran.expect("the worker stops")
+            .expect("join")
+            .expect("worker ok");
+        said.push_str(&log.take());
+        (uploads.load(Ordering::Relaxed), said)
+    }
+
+    /// A heartbeat that says the unit was leased to another worker leaves
+    /// the finished result useful (the coordinator takes a result for a
+    /// unit that is still open): after a failed upload it is sent again,
+    /// where it was dropped without a word.
+    #[tokio::test]
+    async fn a_result_of_a_re_leased_unit_is_sent_again() {
+        let (uploads, said) = result_after_a_stop("unit re-leased", |n, _| n >= 2).await;
+        assert_eq!(uploads, 2, "uploaded again: {said}");
+        assert!(!said.contains("result dropped"), "{said}");
+    }
+
+    /// A result the coordinator has no use for (its unit complete) is
+    /// dropped after a failed upload, with a warning naming its lease and
+    /// why.
+    #[tokio::test]
+    async fn a_useless_result_is_dropped_with_a_warning() {
+        let (uploads, said) = result_after_a_stop("unit already complete", |_, said| {
+            said.contains("result dropped")
+        })
+        .await;
+        assert_eq!(uploads, 1, "not sent again: {said}");
+        let line = said
+            .lines()
+            .find(|l| l.contains("result dropped"))
+            .unwrap_or_else(|| panic!("no warning: {said}"));
+        assert!(line.contains("WARN"), "{line}");
+        assert!(
+            line.contains("l_0") && line.contains("unit already complete"),
+            "{line}"
+        );
     }
 
     /// A 64x32 frame of 16-pixel tiles at 8 spp, leased as `rect` and

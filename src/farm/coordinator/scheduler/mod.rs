@@ -22,7 +22,8 @@ use tokio::sync::{Notify, broadcast};
 use crate::farm::coordinator::lease_id::{self, LeaseKey};
 use crate::farm::metrics::{Metrics, inc};
 use crate::farm::protocol::{
-    CurrentUnit, HeartbeatReply, JobEvent, JobState, Lease, SampleRange, WorkerState, WorkerView,
+    CurrentUnit, HeartbeatReply, JobEvent, JobState, Lease, REASON_ENDED_BY_WORKER,
+    REASON_RE_LEASED, SampleRange, WorkerState, WorkerView,
 };
 use crate::farm::store::REMEMBERED_WORKERS;
 use crate::render::{Film, Rect, TileBuffer};
@@ -620,7 +621,7 @@ impl Scheduler {
                     Some(u) if u.done => Err("unit already complete"),
                     Some(u) => match &u.lease {
                         Some(holder) if holder == lease_id => Ok(false),
-                        None if !is_live && closed => Err("lease ended by its worker"),
+                        None if !is_live && closed => Err(REASON_ENDED_BY_WORKER),
                         None if !is_live => {
                             // Ended but nobody else took it: resume.
                             u.lease = Some(lease_id.to_string());
@@ -628,7 +629,7 @@ impl Scheduler {
                             run.held_back.remove(&unit);
                             Ok(true)
                         }
-                        _ => Err("unit re-leased"),
+                        _ => Err(REASON_RE_LEASED),
                     },
                 },
             },
