@@ -557,6 +557,30 @@ fn update_bar(bar: &ProgressBar, j: &Job) {
 
 #[cfg(test)]
 mod tests {
+    /// `health` refuses a user or password in its URL, as `--coordinator`
+    /// and `--server` do, and does not echo the password (a refused
+    /// connection's error printed the URL as typed).
+    #[test]
+    fn health_urls_carry_no_credentials() {
+        let closed = std::net::TcpListener::bind("127.0.0.1:0").expect("bind");
+        let port = closed.local_addr().expect("addr").port();
+        drop(closed);
+        for url in [
+            format!("http://u:s3cret@127.0.0.1:{port}/healthz"),
+            format!("http://u@127.0.0.1:{port}/healthz"),
+        ] {
+            let args = super::HealthArgs {
+                url: url.clone(),
+                ca_cert: None,
+                insecure_loopback: false,
+                timeout: 1.0,
+            };
+            let e = super::run_health(args).expect_err(&url).to_string();
+            assert!(e.contains("no user or password"), "{url}: {e}");
+            assert!(!e.contains("s3cret") && !e.contains("u@"), "{url}: {e}");
+        }
+    }
+
     #[test]
     fn image_write_errors_name_the_path() {
         let dir = tempfile::tempdir().expect("tempdir");
@@ -649,6 +673,14 @@ fn is_loopback(url: &reqwest::Url) -> bool {
 /// reason on stderr otherwise.
 pub fn run_health(args: HealthArgs) -> CliResult {
     let url = reqwest::Url::parse(&args.url).map_err(|e| format!("{}: {e}", args.url))?;
+    // Refused before anything echoes the URL as typed: the health
+    // endpoints take no credentials, and errors would print the password.
+    if let Some(shown) = crate::farm::client::with_credentials(&url) {
+        return Err(format!(
+            "{shown:?}: no user or password in the URL (the health endpoints need none)"
+        )
+        .into());
+    }
     if !matches!(url.scheme(), "http" | "https") {
         return Err(format!("{}: only http:// and https:// URLs", args.url).into());
     }

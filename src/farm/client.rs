@@ -41,15 +41,11 @@ pub(crate) fn server_url(s: &str) -> Result<String, String> {
         )
     };
     let url = reqwest::Url::parse(s).map_err(|e| bad(&e.to_string()))?;
-    if !url.username().is_empty() || url.password().is_some() {
-        let mut shown = url.clone();
-        let _ = shown.set_username("");
-        let _ = shown.set_password(None);
+    if let Some(shown) = with_credentials(&url) {
         return Err(format!(
-            "{:?} is not a server URL (no user or password in it): pass a worker's \
+            "{shown:?} is not a server URL (no user or password in it): pass a worker's \
              token with --worker-token or PORTALFARM_WORKER_TOKEN, a client's with \
-             --token or PORTALFARM_TOKEN",
-            shown.as_str().trim_end_matches('/')
+             --token or PORTALFARM_TOKEN"
         ));
     }
     if !matches!(url.scheme(), "http" | "https") {
@@ -62,6 +58,19 @@ pub(crate) fn server_url(s: &str) -> Result<String, String> {
         return Err(bad("no query or fragment"));
     }
     Ok(s.trim_end_matches('/').to_string())
+}
+
+/// `url` without its user and password, if it has either (else `None`):
+/// what to show when refusing it, since the URL as typed would echo the
+/// password.
+pub(crate) fn with_credentials(url: &reqwest::Url) -> Option<String> {
+    if url.username().is_empty() && url.password().is_none() {
+        return None;
+    }
+    let mut shown = url.clone();
+    let _ = shown.set_username("");
+    let _ = shown.set_password(None);
+    Some(shown.as_str().trim_end_matches('/').to_string())
 }
 
 /// [`causes`], with what to do about the failures an operator meets first:
