@@ -1699,7 +1699,10 @@ async fn fetch_and_build(w: &Inner, hash: String) -> Result<(Arc<Scene>, usize),
                     Err(e @ ReadError::Idle(_)) => {
                         return Err(transient(format!("fetching scene: {e}")));
                     }
-                    Err(e) => transient(format!("fetching scene: {e}")),
+                    Err(ReadError::Http(e)) => transient(format!(
+                        "fetching scene: {}",
+                        crate::farm::client::http_message(&e)
+                    )),
                 }
             }
             // Only the coordinator's own word that it has no such scene
@@ -1718,7 +1721,12 @@ async fn fetch_and_build(w: &Inner, hash: String) -> Result<(Arc<Scene>, usize),
                 }
                 transient(format!("fetching scene: HTTP {status}"))
             }
-            Err(e) => transient(format!("fetching scene: {e}")),
+            // With the fix for a certificate or protocol mismatch, as at
+            // registration: the coordinator may have changed its certificate.
+            Err(e) => transient(format!(
+                "fetching scene: {}",
+                crate::farm::client::http_message(&e)
+            )),
         };
         if attempt >= 4 {
             return Err(err);
@@ -2061,13 +2069,9 @@ mod tests {
         );
     }
 
-    /// A coordinator whose certificate the worker does not trust, or that
-    /// speaks the other protocol, is said to be that, with the fix
-    /// (--ca-cert, an https:// or an http:// URL), not "not reachable" as
-    /// if it were down; registration goes on trying all the same.
-    #[tokio::test]
-    async fn registration_errors_say_what_to_fix() {
-        let (log, _guard) = Captured::start();
+    /// A TLS listener on 127.0.0.1 with a self-signed certificate (which no
+    /// client trusts), for the rest of the test; its address.
+    async fn untrusted_tls() -> std::net::SocketAddr {
         let dir = tempfile::tempdir().expect("tempdir");
         let ck = rcgen::generate_simple_self_signed(vec!["127.0.0.1".into()]).expect("cert");
         let (cert, key) = (dir.path().join("cert.pem"), dir.path().join("key.pem"));
@@ -2086,6 +2090,36 @@ mod tests {
                 });
             }
         });
+        tls
+    }
+
+    /// A scene fetch that meets a certificate the worker does not trust, or
+    /// the other protocol, says so with the fix, as registration does (it
+    /// said only "error sending request").
+    #[tokio::test]
+    async fn scene_fetch_errors_say_what_to_fix() {
+        let tls = untrusted_tls().await;
+        for (coordinator, fix) in [
+            (format!("https://{tls}"), "--ca-cert"),
+            (format!("http://{tls}"), "https:// URL"),
+        ] {
+            let (w, _stop) = inner(&coordinator, 1);
+            let Err(e) = fetch_and_build(&w, scene(1).1).await else {
+                panic!("{coordinator}: fetched");
+            };
+            assert!(e.transient, "{coordinator}: {e}");
+            assert!(e.message.contains(fix), "{coordinator}: {e}");
+        }
+    }
+
+    /// A coordinator whose certificate the worker does not trust, or that
+    /// speaks the other protocol, is said to be that, with the fix
+    /// (--ca-cert, an https:// or an http:// URL), not "not reachable" as
+    /// if it were down; registration goes on trying all the same.
+    #[tokio::test]
+    async fn registration_errors_say_what_to_fix() {
+        let (log, _guard) = Captured::start();
+        let tls = untrusted_tls().await;
         let plain = serve(Router::new()).await;
         let plain = plain.replace("http://", "https://");
         for (coordinator, fix) in [
