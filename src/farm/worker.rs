@@ -1897,6 +1897,21 @@ mod tests {
         }
     }
 
+    /// A stub's `POST /v1/worker/leases`: grants `leases` once, then holds
+    /// every later poll open, as a coordinator with no more work does.
+    fn grant_once(leases: Vec<Lease>) -> axum::routing::MethodRouter {
+        let granted = Arc::new(AtomicBool::new(false));
+        post(move || {
+            let (granted, leases) = (granted.clone(), leases.clone());
+            async move {
+                if granted.swap(true, Ordering::Relaxed) {
+                    std::future::pending::<()>().await;
+                }
+                Json(LeaseBatch { leases })
+            }
+        })
+    }
+
     fn registered(lease_ms: u64) -> Registered {
         Registered {
             worker_id: "w_test".into(),
@@ -2273,7 +2288,6 @@ mod tests {
             l.unit = 1;
             l
         }];
-        let granted = Arc::new(AtomicBool::new(false));
         let released = Arc::new(Mutex::new(Vec::<String>::new()));
         let results = Arc::new(AtomicBool::new(false));
         let (beat_tx, mut beat_rx) = watch::channel(false);
@@ -2282,15 +2296,7 @@ mod tests {
                 "/v1/worker/register",
                 post(|| async { Json(registered(300)) }),
             )
-            .route(
-                "/v1/worker/leases",
-                post(move || async move {
-                    if granted.swap(true, Ordering::Relaxed) {
-                        std::future::pending::<()>().await;
-                    }
-                    Json(LeaseBatch { leases })
-                }),
-            )
+            .route("/v1/worker/leases", grant_once(leases))
             .route(
                 "/v1/worker/scenes/{hash}",
                 get(move || async move { bytes }),
@@ -2392,7 +2398,6 @@ mod tests {
         let (log, _guard) = Captured::start();
         let (bytes, hash) = scene(1);
         let lease = unit("l_0", &hash, 8, 2, 300);
-        let granted = Arc::new(AtomicBool::new(false));
         let uploads = Arc::new(AtomicUsize::new(0));
         let (stopped_tx, stopped_rx) = watch::channel(false);
         let stopped_tx = Arc::new(stopped_tx);
@@ -2401,17 +2406,7 @@ mod tests {
                 "/v1/worker/register",
                 post(|| async { Json(registered(300)) }),
             )
-            .route(
-                "/v1/worker/leases",
-                post(move || async move {
-                    if granted.swap(true, Ordering::Relaxed) {
-                        std::future::pending::<()>().await;
-                    }
-                    Json(LeaseBatch {
-                        leases: vec![lease],
-                    })
-                }),
-            )
+            .route("/v1/worker/leases", grant_once(vec![lease]))
             .route(
                 "/v1/worker/scenes/{hash}",
                 get(move || async move { bytes }),
