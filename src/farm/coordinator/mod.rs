@@ -409,12 +409,26 @@ impl Shared {
     }
 
     async fn write_finished(&self, f: Finished) -> Result<(), StoreError> {
+        // The encoding (about 20 bytes a pixel, gigabytes at the largest
+        // frame) lives until it is written: it waits for, and holds, image
+        // memory as an image request's does, so many jobs ending at once
+        // (a cancel of all, a restore) stay within the budget too.
+        let _memory;
         let bytes = match f.film.clone() {
-            Some(film) => Some(
-                tokio::task::spawn_blocking(move || film_to_bytes(&film))
+            Some(film) => {
+                let pixels = u64::from(film.width) * u64::from(film.height);
+                let want = pixels.clamp(1, image_budget(&self.cfg) as u64) as u32;
+                _memory = self
+                    .image_pixels
+                    .acquire_many(want)
                     .await
-                    .map_err(|e| StoreError::Write(e.to_string()))?,
-            ),
+                    .map_err(|_| StoreError::Closed)?;
+                Some(
+                    tokio::task::spawn_blocking(move || film_to_bytes(&film))
+                        .await
+                        .map_err(|e| StoreError::Write(e.to_string()))?,
+                )
+            }
             None => None,
         };
         let summary = {
@@ -1021,4 +1035,46 @@ fn spawn_round<F, Fut>(
         let _lower = lower;
         fut.await;
     });
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A job end's encoding waits for image memory, as an image request
+    /// does, and is written once the memory is free.
+    #[tokio::test]
+    async fn a_job_end_encodes_within_the_image_budget() {
+        let dir = tempfile::tempdir().expect("tempdir");
+        let (shared, _stop, _) = open_state(CoordinatorConfig::new(dir.path()))
+            .await
+            .expect("state");
+        let row = crate::farm::store::tests::job_row("j");
+        shared
+            .store
+            .write(vec![Op::Job(Box::new(row))])
+            .await
+            .expect("job row");
+        let budget = image_budget(&shared.cfg) as u32;
+        let all = shared
+            .image_pixels
+            .acquire_many(budget)
+            .await
+            .expect("the whole budget");
+        let write = shared.spawn_persist(Finished {
+            id: "j".into(),
+            state: JobState::Completed,
+            finished_ms: 1,
+            error: None,
+            non_finite_json: "{}".into(),
+            film: Some(Arc::new(Film::new(8, 8))),
+        });
+        // Unwritten while the budget is held (were it not waiting, 200 ms
+        // is ample for an 8x8 film; a slow machine can only hide that).
+        tokio::time::sleep(Duration::from_millis(200)).await;
+        assert_eq!(shared.store.film("j").expect("read"), None);
+        drop(all);
+        write.await.expect("task").expect("written");
+        assert!(shared.store.film("j").expect("read").is_some());
+    }
 }
