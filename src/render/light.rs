@@ -76,19 +76,28 @@ impl LightPoint {
     /// pass light that no BSDF path could reach.
     #[inline]
     pub fn shadow_span(&self, ray: &Ray, gap: f64) -> Option<(f64, f64)> {
-        let to = self.p - ray.o;
         if self.pdf_area == 0.0 {
-            let t = to.dot(ray.d);
+            let t = (self.p - ray.o).dot(ray.d);
             return Some((t - gap / GRAZING, t));
         }
-        let dn = ray.d.dot(self.n);
-        // A NaN direction must not reach the division either.
-        if dn >= 0.0 || dn.is_nan() {
-            return None;
-        }
-        let t = to.dot(self.n) / dn;
-        Some((t - gap / (-dn).max(GRAZING), t))
+        span_to_plane(ray, self.p, self.n, gap)
     }
+}
+
+/// [`LightPoint::shadow_span`] for a point `p` of a flat emitter, or of any
+/// disc or plane a shadow ray aims at (a portal, for `naive`), whose normal
+/// `n` faces the ray: `(t_surfaces, t_plane)`, where `ray` crosses the
+/// plane through `p` and where it must stop testing surfaces, `gap` (world
+/// units, along `n`) before that; `None` if the plane faces away.
+#[inline]
+pub fn span_to_plane(ray: &Ray, p: DVec3, n: DVec3, gap: f64) -> Option<(f64, f64)> {
+    let dn = ray.d.dot(n);
+    // A NaN direction must not reach the division either.
+    if dn >= 0.0 || dn.is_nan() {
+        return None;
+    }
+    let t = (p - ray.o).dot(n) / dn;
+    Some((t - gap / (-dn).max(GRAZING), t))
 }
 
 pub fn luminance(c: DVec3) -> f64 {

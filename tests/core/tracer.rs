@@ -574,3 +574,51 @@ fn a_portal_behind_a_wall_is_hidden_from_afar() {
         }
     }
 }
+
+/// `naive`'s shadow rays to a portal test every surface in front of its
+/// disc, however close: a black cover 5e-7 under a portal 1000 above a
+/// floor blocks the portal's light exactly as one 1e-2 under it does (the
+/// images are the same to the bit), and without a cover the portal lights
+/// the floor. Stopping 1e-9 of their length short, 1e-6 here, the rays
+/// passed the close cover.
+#[test]
+fn naive_portal_light_does_not_pass_a_cover_in_front_of_the_portal() {
+    let render = |cover: Option<f64>| {
+        let cover = cover.map_or(String::new(), |gap| {
+            format!("quad -60 {} -60  120 0 0  0 0 120  black\n", 1000.0 - gap)
+        });
+        let sc = scene(&format!(
+            "camera 0 5 20  0 0 0  0 1 0  20
+             background 0 0 0
+             material white diffuse 0.8 0.8 0.8
+             material black diffuse 0 0 0
+             material light emissive 5 5 5
+             plane 0 0 0  0 1 0  white
+             portal down  0 1000 0     -1.5707963267949 1.5707963267949 0  50  up
+             portal up    5000 10 0    1.5707963267949 1.5707963267949 0  1  down
+             quad 4990 20 -10  20 0 0  0 0 20  light
+             {cover}"
+        ));
+        let mut s = settings(16, 12, 4, IntegratorKind::Whitted, PortalLight::Naive);
+        s.max_depth = 1;
+        mean_rgb(&render_frame(&sc, &s, &|_| {}).0)
+    };
+    let open = render(None);
+    let far = render(Some(1e-2));
+    let close = render(Some(5e-7));
+    let mean = |px: &[DVec3]| px.iter().map(|p| p.x).sum::<f64>() / px.len() as f64;
+    assert!(
+        mean(&open) > 1e3 * mean(&far).max(1e-12),
+        "the portal lights the floor: {} against {} covered",
+        mean(&open),
+        mean(&far)
+    );
+    let differ = close.iter().zip(&far).filter(|(a, b)| a != b).count();
+    assert_eq!(
+        differ,
+        0,
+        "the close cover leaks: mean {} against {} (pixels differing)",
+        mean(&close),
+        mean(&far)
+    );
+}

@@ -14,6 +14,7 @@ use super::{Context, SampleStats};
 use crate::geometry::Ray;
 use crate::geometry::ray::{spawn, spawn_to};
 use crate::geometry::shapes::concentric_disc;
+use crate::render::light::span_to_plane;
 use crate::render::material::Material;
 use crate::render::sampler::Sampler;
 use crate::render::settings::PortalLight;
@@ -315,8 +316,16 @@ fn naive(ctx: &Context, v: &Vertex, sampler: &mut Sampler, stats: &mut SampleSta
                 continue;
             };
             stats.rays += 1;
-            let (ray, dist) = spawn_to(v.p, v.n, y);
-            if scene.occluded(&ray, dist) {
+            // Surfaces and other portals are tested up to the flush gap
+            // before the disc, as a shadow ray to a light is: a cover just
+            // in front of the portal blocks it (stopping 1e-9 of the
+            // length short, one 1e-6 in front of a portal 1000 away did
+            // not), the portal itself never does.
+            let (ray, _) = spawn_to(v.p, v.n, y);
+            let Some((stop, _)) = span_to_plane(&ray, y, portal.n, scene.flush_gap(ray.o)) else {
+                continue;
+            };
+            if scene.occluded(&ray, stop) {
                 continue;
             }
             l += f * radiance * (cos_x * cos_p * portal.area() / (d2 * f64::from(n)));
