@@ -190,8 +190,8 @@ pub struct Scheduler {
     pub cfg: SchedConfig,
     pub jobs: HashMap<String, JobEntry>,
     /// Ids of the jobs not ended (queued or running): what a lease and the
-    /// queue bound look at, so the jobs that ended before, which are never
-    /// forgotten, cost them nothing. Kept by [`Scheduler::add_job`],
+    /// queue bound look at, so the jobs that ended before, kept until
+    /// `--keep-finished-secs` (by default, always), cost them nothing. Kept by [`Scheduler::add_job`],
     /// [`Scheduler::finish`] and [`Scheduler::remove_job`].
     unfinished: std::collections::BTreeSet<String>,
     /// The ended jobs by end time (ms since the epoch), earliest first:
