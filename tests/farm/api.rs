@@ -60,7 +60,8 @@ async fn job(c: &reqwest::Client, url: &str, id: &str) -> Job {
         .expect("job")
 }
 
-async fn list(c: &reqwest::Client, url: &str) -> JobList {
+/// `GET url` (a job list, with its query) on an open coordinator.
+pub(crate) async fn list(c: &reqwest::Client, url: &str) -> JobList {
     c.get(url)
         .send()
         .await
@@ -751,14 +752,7 @@ async fn idempotent_submit() {
         .await
         .expect("send");
     err(r, 400, "bad_request").await;
-    let list: JobList = c
-        .get(format!("{url}/v1/jobs"))
-        .send()
-        .await
-        .expect("send")
-        .json()
-        .await
-        .expect("list");
+    let list = list(&c, &format!("{url}/v1/jobs")).await;
     assert_eq!(list.jobs.len(), 1);
     // The key survives a restart.
     let dir = s.stop().await;

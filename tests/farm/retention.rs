@@ -4,7 +4,7 @@
 use std::path::Path;
 use std::time::{Duration, Instant};
 
-use portalfarm::farm::protocol::{Job, JobList, JobState};
+use portalfarm::farm::protocol::{Job, JobState};
 use serde_json::json;
 
 use crate::farm_support::{SCENE, Server, http, metric, small, spawn_workers, wait_ended};
@@ -81,14 +81,7 @@ async fn ended_jobs_are_forgotten_after_their_keeping() {
         status_of(&c, &format!("{url}/v1/jobs/{}/image", done.id)).await,
         404
     );
-    let list: JobList = c
-        .get(format!("{url}/v1/jobs"))
-        .send()
-        .await
-        .expect("send")
-        .json()
-        .await
-        .expect("list");
+    let list = crate::api::list(&c, &format!("{url}/v1/jobs")).await;
     assert!(list.jobs.is_empty(), "{:?}", list.jobs);
     assert_eq!(
         metric(&c, &url, "portalfarm_jobs_forgotten_total").await,
