@@ -120,7 +120,8 @@ pub enum Op {
     },
     /// Ended jobs past their keeping time ([`CoordinatorConfig::keep_finished`]):
     /// their rows, films and parts, and every scene no job left names.
-    /// A job not ended on disk is left alone.
+    /// A job queued or running on disk is left alone (one of a state this
+    /// version does not know was restored as failed, and goes too).
     ///
     /// [`CoordinatorConfig::keep_finished`]: crate::farm::coordinator::CoordinatorConfig::keep_finished
     Forget {
@@ -863,14 +864,16 @@ fn apply(conn: &Connection, op: &Op) -> Result<(), rusqlite::Error> {
             data,
             worker_id,
         } => {
-            // Not for a job that has ended on disk: a result in flight when
-            // its job was canceled would commit after the end's `DELETE`
-            // and stay forever (`load` reads no units of ended jobs).
+            // Only for a job not ended on disk: a result in flight when its
+            // job was canceled, or forgotten, would commit after the end's
+            // `DELETE` and stay forever (`load` reads no units of ended
+            // jobs, and nothing reads those of a job without a row). A
+            // lease exists only once its job's row has committed.
             conn.prepare_cached(
                 "INSERT OR IGNORE INTO units(job_id, unit, data, worker_id)
-                 SELECT ?1, ?2, ?3, ?4 WHERE NOT EXISTS (
+                 SELECT ?1, ?2, ?3, ?4 WHERE EXISTS (
                    SELECT 1 FROM jobs WHERE id = ?1
-                   AND state IN ('completed', 'failed', 'canceled'))",
+                   AND state NOT IN ('completed', 'failed', 'canceled'))",
             )?
             .execute(params![job_id, i64::from(*unit), data, worker_id])?;
         }
@@ -956,7 +959,7 @@ fn apply(conn: &Connection, op: &Op) -> Result<(), rusqlite::Error> {
                 let hash: Option<String> = conn
                     .prepare_cached(
                         "SELECT scene_hash FROM jobs WHERE id = ?1
-                         AND state IN ('completed', 'failed', 'canceled')",
+                         AND state NOT IN ('queued', 'running')",
                     )?
                     .query_row([id], |r| r.get(0))
                     .optional()?;
@@ -1329,14 +1332,9 @@ pub(crate) mod tests {
         );
     }
 
-    /// Films longer than SQLite's longest value (a billion bytes; an
-    /// 8192x8192 frame encodes to more) are stored in parts: the job's end
-    /// failed to write, every minute, and a restart that found the job
-    /// complete could not start. Here SQLite's limit is lowered to 1000
-    /// bytes, so the parts are 500.
     /// A forgotten job leaves nothing behind: row, film, film parts; its
-    /// scene goes with the last job that names it; a job not ended stays,
-    /// and an end written after the forgetting stores no film.
+    /// scene goes with the last job that names it; a job not ended stays;
+    /// an end or a result written after the forgetting stores nothing.
     #[test]
     fn a_forgotten_job_leaves_no_rows() {
         use rusqlite::limits::Limit;
@@ -1389,8 +1387,36 @@ pub(crate) mod tests {
         apply(&conn, &finish("a", Some(vec![7; 2500]))).expect("a late end");
         assert_eq!(count("SELECT count(*) FROM films"), 0);
         assert_eq!(count("SELECT count(*) FROM blob_parts"), 0);
+        // A row of a state this version does not know (restored as
+        // failed, so forgotten in memory) goes from the store too.
+        let mut odd = job_row("d");
+        (odd.seq, odd.state) = (4, "paused".into());
+        apply(&conn, &Op::Job(Box::new(odd))).expect("job d");
+        apply(&conn, &forget(&["d"])).expect("forget d");
+        assert_eq!(count("SELECT count(*) FROM jobs WHERE id = 'd'"), 0);
+        // A result in flight when its job was forgotten leaves no row.
+        apply(
+            &conn,
+            &Op::Unit {
+                job_id: "a".into(),
+                unit: 0,
+                data: vec![1; 10],
+                worker_id: None,
+            },
+        )
+        .expect("late unit");
+        assert_eq!(
+            count("SELECT count(*) FROM units WHERE job_id = 'a'"),
+            0,
+            "orphan unit"
+        );
     }
 
+    /// Films longer than SQLite's longest value (a billion bytes; an
+    /// 8192x8192 frame encodes to more) are stored in parts: the job's end
+    /// failed to write, every minute, and a restart that found the job
+    /// complete could not start. Here SQLite's limit is lowered to 1000
+    /// bytes, so the parts are 500.
     #[test]
     fn blobs_longer_than_sqlite_takes_are_stored_in_parts() {
         use rusqlite::limits::Limit;

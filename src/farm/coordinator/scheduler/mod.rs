@@ -309,9 +309,8 @@ impl Scheduler {
     pub fn remove_job(&mut self, id: &str) {
         self.unfinished.remove(id);
         if let Some(j) = self.jobs.remove(id) {
-            if let Some(t) = j.finished_ms {
-                self.ended.remove(&(t, j.id));
-            }
+            // (Keyed as `add_job` and `finish` keyed it.)
+            self.ended.remove(&(j.finished_ms.unwrap_or(0), j.id));
             if let Some(k) = j.idempotency_key {
                 self.idempotency.remove(&k);
             }
@@ -570,6 +569,9 @@ impl Scheduler {
         long_poll: bool,
         now: Instant,
     ) -> Vec<Lease> {
+        // First: a worker known only from before a restart gets back its
+        // slots here, which its idle share is judged by.
+        self.touch_worker(worker_id, now);
         let idle = if long_poll {
             self.idle_part(worker_id, max)
         } else {
@@ -1373,6 +1375,36 @@ mod tests {
         assert_eq!(s.lease_for(&c, 4, false, now).len(), 3, "all but b's");
         s.unpark(parked_b);
         assert_eq!(s.lease_for(&c, 4, false, now).len(), 1);
+    }
+
+    /// A job restored ended without an end time is forgotten with its
+    /// `ended` entry, keyed (0, id) (it stayed behind).
+    #[test]
+    fn forgetting_a_job_without_an_end_time_leaves_no_ended_entry() {
+        let mut s = sched(Duration::from_secs(30));
+        let mut e = job(&s, "e", 0, 8, 8);
+        (e.state, e.finished_ms, e.end_stored, e.run) = (JobState::Failed, None, true, None);
+        s.add_job(e);
+        assert_eq!(s.forget_ended_before(u64::MAX, 10), ["e"]);
+        assert!(s.ended.is_empty(), "{:?}", s.ended);
+    }
+
+    /// A worker remembered from before a restart has its first long poll's
+    /// idle share judged by its own slots (it was judged by 1: the slots
+    /// were taken back after the share was computed).
+    #[test]
+    fn a_remembered_worker_gets_its_slots_on_its_first_poll() {
+        let now = Instant::now();
+        let mut s = sched(Duration::from_secs(30));
+        let b = s.register("b".into(), 1);
+        s.remember_worker("w_r".into(), "r".into(), 4);
+        let _parked_b = s.park(&b, 1);
+        s.add_job(job(&s, "four", 0, 16, 4));
+        assert_eq!(
+            s.lease_for("w_r", 4, true, now).len(),
+            4,
+            "its 4 idle threads"
+        );
     }
 
     #[test]
