@@ -260,9 +260,7 @@ async fn fold_now(s: &AppState, job_id: &str) -> Result<u64, StoreError> {
     // A fold holds a whole film and its encoding (up to 56 bytes a pixel),
     // as image requests do.
     let pixels = u64::from(settings.width) * u64::from(settings.height);
-    let want = pixels
-        .saturating_mul(2)
-        .min(super::image_budget(&s.cfg) as u64) as u32;
+    let want = super::image_share(&s.cfg, pixels.saturating_mul(2));
     let _memory = s
         .image_pixels
         .acquire_many(want)

@@ -214,6 +214,13 @@ pub fn image_budget(cfg: &CoordinatorConfig) -> usize {
         .clamp(u64::from(BAND_PIXELS), u64::from(u32::MAX)) as usize
 }
 
+/// Permits of [`Shared::image_pixels`] for work on `pixels` pixels: at
+/// most the whole budget, so the largest frame waits for all of it rather
+/// than for ever.
+pub fn image_share(cfg: &CoordinatorConfig, pixels: u64) -> u32 {
+    pixels.min(image_budget(cfg) as u64) as u32
+}
+
 /// Copies `band` of `from` (frame coordinates) into `out`, which holds
 /// `rect` of the frame; `band` lies inside both.
 fn copy_rect(from: &Film, band: Rect, rect: Rect, out: &mut Film) {
@@ -417,10 +424,9 @@ impl Shared {
         let bytes = match f.film.clone() {
             Some(film) => {
                 let pixels = u64::from(film.width) * u64::from(film.height);
-                let want = pixels.clamp(1, image_budget(&self.cfg) as u64) as u32;
                 _memory = self
                     .image_pixels
-                    .acquire_many(want)
+                    .acquire_many(image_share(&self.cfg, pixels))
                     .await
                     .map_err(|_| StoreError::Closed)?;
                 Some(

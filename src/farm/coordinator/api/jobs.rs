@@ -19,7 +19,7 @@ use super::request::{
 };
 use crate::farm::coordinator::error::ApiError;
 use crate::farm::coordinator::scheduler::{JobEntry, NewJob, new_id, now_ms};
-use crate::farm::coordinator::{AppState, BAND_PIXELS, Shared, image_budget};
+use crate::farm::coordinator::{AppState, BAND_PIXELS, Shared, image_share};
 use crate::farm::protocol::{
     BundledScene, IDEMPOTENCY_HEADER, Job, JobEvent, JobList, JobState, SceneList, SubmitJob,
 };
@@ -445,16 +445,13 @@ pub async fn get_image(
     let s2 = s.clone();
     let work = tokio::spawn(async move {
         let memory = match image_area(&s2, &id, rect) {
-            Some(area) if area > u64::from(BAND_PIXELS) => {
-                let want = area.min(image_budget(&s2.cfg) as u64);
-                Some(
-                    s2.image_pixels
-                        .clone()
-                        .acquire_many_owned(u32::try_from(want).unwrap_or(u32::MAX))
-                        .await
-                        .map_err(|e| ApiError::Unavailable(e.to_string()))?,
-                )
-            }
+            Some(area) if area > u64::from(BAND_PIXELS) => Some(
+                s2.image_pixels
+                    .clone()
+                    .acquire_many_owned(image_share(&s2.cfg, area))
+                    .await
+                    .map_err(|e| ApiError::Unavailable(e.to_string()))?,
+            ),
             _ => None,
         };
         let film = s2
