@@ -1,0 +1,84 @@
+//! HTTP plumbing shared by the worker's requests: URLs, path segments,
+//! tokens, and replies read within a byte limit.
+
+use super::*;
+
+/// Most bytes of a short answer (a registration, a heartbeat, an error):
+/// a few hundred each.
+pub(super) const MAX_SHORT_REPLY: usize = 64 << 10;
+
+pub(super) fn url(base: &str, path: &str) -> String {
+    format!("{}{path}", base.trim_end_matches('/'))
+}
+
+/// A path segment from the coordinator (a lease id, a scene hash), escaped:
+/// its own ids are `[0-9a-z_]`, which pass unchanged, but a `/`, `?`, `#` or
+/// `..` from a broken or hostile peer must not make another URL.
+pub(super) fn seg(id: &str) -> percent_encoding::PercentEncode<'_> {
+    const SEGMENT: &percent_encoding::AsciiSet =
+        &percent_encoding::NON_ALPHANUMERIC.remove(b'_').remove(b'-');
+    percent_encoding::utf8_percent_encode(id, SEGMENT)
+}
+
+pub(super) fn authed(
+    rb: reqwest::RequestBuilder,
+    token: &Option<String>,
+) -> reqwest::RequestBuilder {
+    match token {
+        Some(t) => rb.bearer_auth(t),
+        None => rb,
+    }
+}
+
+/// Why a reply's body was not read.
+#[derive(Debug, thiserror::Error)]
+pub(super) enum ReadError {
+    #[error("the reply is longer than {0} bytes")]
+    TooLong(usize),
+    #[error("no byte of the reply for {0:?}")]
+    Idle(Duration),
+    #[error(transparent)]
+    Http(#[from] reqwest::Error),
+}
+
+/// A reply's body of at most `limit` bytes (a declared length over it is
+/// refused before any of it is read), each part of it within `idle` of
+/// the one before.
+pub(super) async fn read_limited(
+    mut r: reqwest::Response,
+    limit: usize,
+    idle: Duration,
+) -> Result<Vec<u8>, ReadError> {
+    if r.content_length().is_some_and(|n| n > limit as u64) {
+        return Err(ReadError::TooLong(limit));
+    }
+    let mut body = Vec::new();
+    while let Some(chunk) = tokio::time::timeout(idle, r.chunk())
+        .await
+        .map_err(|_| ReadError::Idle(idle))??
+    {
+        if body.len() + chunk.len() > limit {
+            return Err(ReadError::TooLong(limit));
+        }
+        body.extend_from_slice(&chunk);
+    }
+    Ok(body)
+}
+
+/// A JSON reply of at most `limit` bytes.
+pub(super) async fn read_json<T: serde::de::DeserializeOwned>(
+    r: reqwest::Response,
+    limit: usize,
+) -> Result<T, String> {
+    // (Bounded by the request's own timeout, or the caller's.)
+    let body = read_limited(r, limit, Duration::MAX)
+        .await
+        .map_err(|e| e.to_string())?;
+    serde_json::from_slice(&body).map_err(|e| e.to_string())
+}
+
+/// Whether an error answer is the coordinator's, with this `code` (a
+/// proxy's 404 has another body, or none).
+pub(super) async fn answers(r: reqwest::Response, code: &str) -> bool {
+    matches!(read_json::<ErrorBody>(r, MAX_SHORT_REPLY).await, Ok(b) if b.error == code)
+}

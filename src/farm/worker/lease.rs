@@ -1,0 +1,150 @@
+//! Asking the coordinator for units: the long poll, kept in a task of its
+//! own, and the lease batch request it sends.
+
+use super::http::{answers, authed, read_json, url};
+use super::upload::SendError;
+use super::*;
+
+/// Most bytes of a lease request's answer: 256 leases of well under a KiB
+/// each, many times over.
+pub(super) const MAX_LEASE_REPLY: usize = 16 << 20;
+
+/// What a lease request came back with: units, `None` when none came up
+/// within the long poll, or an error.
+pub(super) type Polled = Result<Option<Vec<Lease>>, SendError>;
+
+/// The long poll for more units, running while a render thread has nothing
+/// to do. A task of its own: a unit that ends while it waits must not
+/// cancel it, since a poll dropped mid-answer loses units the coordinator
+/// already granted (they wait out a lease before anyone else gets them).
+/// Dropped, it is aborted (the worker is stopping).
+pub(super) struct Poll {
+    /// Units it asks for; the results' replies ask for the rest.
+    pub(super) asked: usize,
+    pub(super) task: tokio::task::JoinHandle<Polled>,
+}
+
+impl Drop for Poll {
+    fn drop(&mut self) {
+        self.task.abort();
+    }
+}
+
+impl Poll {
+    /// Asks for `asked` units after `delay`, retrying (with backoff) while
+    /// the coordinator is away; ends with units, with `None` when none came
+    /// up within the long poll, or with an error retrying cannot mend.
+    pub(super) fn start(w: &Arc<Inner>, asked: usize, delay: Duration) -> Poll {
+        let w = w.clone();
+        let task = tokio::spawn(async move {
+            tokio::time::sleep(delay).await;
+            let mut backoff = Duration::from_millis(100);
+            loop {
+                match lease_batch(&w, asked).await {
+                    Err(SendError::Retry) => {
+                        tokio::time::sleep(backoff).await;
+                        backoff = (backoff * 2).min(Duration::from_secs(2));
+                    }
+                    other => return other,
+                }
+            }
+        });
+        Poll { asked, task }
+    }
+}
+
+/// The running poll's answer, once it has one (never, when none runs);
+/// the poll is then gone. Cancel-safe: dropped before the answer, the poll
+/// runs on.
+pub(super) async fn answer(poll: &mut Option<Poll>) -> Polled {
+    let Some(p) = poll.as_mut() else {
+        return std::future::pending().await;
+    };
+    let r = (&mut p.task).await;
+    *poll = None;
+    // A poll task ends only by its answer: it is aborted only when dropped.
+    r.unwrap_or(Err(SendError::Retry))
+}
+
+/// `Ok(None)` when no work came up within the long poll.
+pub(super) async fn lease_batch(w: &Inner, max: usize) -> Result<Option<Vec<Lease>>, SendError> {
+    let reg = w.reg();
+    let r = authed(
+        w.http.post(url(&w.cfg.coordinator, "/v1/worker/leases")),
+        &w.cfg.token,
+    )
+    .timeout(Duration::from_millis(reg.poll_wait_ms) + Duration::from_secs(15))
+    .json(&LeaseBatchRequest {
+        worker_id: reg.worker_id.clone(),
+        max: max as u32,
+    })
+    .send()
+    .await;
+    match r {
+        Ok(r) if r.status() == StatusCode::OK => {
+            match read_json::<LeaseBatch>(r, MAX_LEASE_REPLY).await {
+                Ok(b) => Ok(Some(b.leases)),
+                Err(e) => {
+                    tracing::warn!(error = %e, "unreadable leases");
+                    Err(SendError::Retry)
+                }
+            }
+        }
+        Ok(r) if r.status() == StatusCode::NO_CONTENT => Ok(None),
+        Ok(r) if r.status() == StatusCode::UNAUTHORIZED => Err(SendError::Unauthorized),
+        Ok(r) if r.status() == StatusCode::NOT_FOUND => {
+            if answers(r, "unknown_worker").await {
+                Err(SendError::UnknownWorker)
+            } else {
+                tracing::warn!("lease request answered 404; retrying");
+                Err(SendError::Retry)
+            }
+        }
+        Ok(r) => {
+            tracing::warn!(status = %r.status(), "lease request refused");
+            Err(SendError::Retry)
+        }
+        Err(e) => {
+            tracing::debug!(error = %e, "coordinator not reachable");
+            Err(SendError::Retry)
+        }
+    }
+}
+
+/// Why this worker cannot render a lease, if it cannot: its settings past
+/// the renderer's limits (any frame size and spp: those limits are the
+/// coordinator's), its rectangle not within one tile of the frame, or its
+/// samples not a range of the pixel's. A coordinator's bug or a forged
+/// reply must not have the worker allocate a tile of terabytes (a failed
+/// allocation aborts the process) or draw samples the sampler does not
+/// have.
+pub(super) fn lease_problem(l: &Lease) -> Option<String> {
+    // Frame size and spp are the coordinator's to limit (--max-pixels,
+    // --max-spp); the rest is fixed by the renderer.
+    let limits = Limits {
+        max_pixels: u64::MAX,
+        max_image_side: u32::MAX,
+        max_spp: u32::MAX,
+        ..Limits::default()
+    };
+    if let Err(e) = l.settings.validate(&limits) {
+        return Some(format!("settings: {e}"));
+    }
+    let (s, r) = (&l.settings, l.rect);
+    if !r.in_frame(s.width, s.height) {
+        return Some(format!(
+            "rectangle {r} not within the {}x{} frame",
+            s.width, s.height
+        ));
+    }
+    if r.width() > s.tile || r.height() > s.tile {
+        return Some(format!("rectangle {r} larger than a {} tile", s.tile));
+    }
+    if l.samples.start >= l.samples.end || l.samples.end > s.spp {
+        return Some(format!(
+            "samples {}..{} not within 0..{}",
+            l.samples.start, l.samples.end, s.spp
+        ));
+    }
+    None
+}

@@ -1,0 +1,843 @@
+use super::http::{ReadError, read_limited, seg};
+use super::lease::lease_problem;
+use super::scenes::{SCENE_CACHE_BYTES, fetch_and_build, scene_for};
+use super::unit::{queue_render, release, report_failure, ticker};
+use super::upload::BATCH_BYTES;
+use super::*;
+use crate::farm::protocol::SampleRange;
+use crate::render::{Rect, SettingsOverrides};
+use axum::routing::{delete, get, post};
+use axum::{Json, Router};
+
+/// Serves `router` on 127.0.0.1 for the rest of the test; its base URL.
+async fn serve(router: Router) -> String {
+    let listener = tokio::net::TcpListener::bind("127.0.0.1:0")
+        .await
+        .expect("bind");
+    let addr = listener.local_addr().expect("addr");
+    tokio::spawn(async move {
+        let _ = axum::serve(listener, router).await;
+    });
+    format!("http://{addr}")
+}
+
+/// A tiny scene's canonical bytes and hash; each `r` (the sphere's
+/// radius) is another scene.
+fn scene(r: u32) -> (Vec<u8>, String) {
+    let text = format!(
+        "camera 0 1 5 0 1 0 0 1 0 45\nmaterial w diffuse 0.8 0.8 0.8\nsphere 0 1 0 {r} w\n"
+    );
+    let desc = scene_io::parse_scene(&text).expect("scene");
+    let bytes = scene_io::canonical_json(&desc);
+    let hash = scene_io::hash_bytes(&bytes);
+    (bytes, hash)
+}
+
+/// A `side`x`side` frame in one tile at `spp`, leased whole as `id`.
+fn unit(id: &str, scene_hash: &str, side: u32, spp: u32, lease_ms: u64) -> Lease {
+    let o = SettingsOverrides {
+        width: Some(side),
+        height: Some(side),
+        tile: Some(side),
+        spp: Some(spp),
+        ..Default::default()
+    };
+    let limits = Limits {
+        max_spp: u32::MAX,
+        ..Limits::default()
+    };
+    Lease {
+        lease_id: id.into(),
+        job_id: "j".into(),
+        scene_hash: scene_hash.into(),
+        settings: o.resolve(&Default::default(), &limits).expect("settings"),
+        unit: 0,
+        rect: Rect::new(0, 0, side, side),
+        samples: SampleRange { start: 0, end: spp },
+        deadline_ms: 0,
+        lease_ms,
+    }
+}
+
+/// A stub's `POST /v1/worker/leases`: grants `leases` once, then holds
+/// every later poll open, as a coordinator with no more work does.
+fn grant_once(leases: Vec<Lease>) -> axum::routing::MethodRouter {
+    let granted = Arc::new(AtomicBool::new(false));
+    post(move || {
+        let (granted, leases) = (granted.clone(), leases.clone());
+        async move {
+            if granted.swap(true, Ordering::Relaxed) {
+                std::future::pending::<()>().await;
+            }
+            Json(LeaseBatch { leases })
+        }
+    })
+}
+
+fn registered(lease_ms: u64) -> Registered {
+    Registered {
+        worker_id: "w_test".into(),
+        lease_ms,
+        heartbeat_ms: lease_ms / 3,
+        poll_wait_ms: 1000,
+    }
+}
+
+/// A worker's state for `coordinator`, registered, with `threads`
+/// render threads; the sender stops it.
+fn inner(coordinator: &str, threads: usize) -> (Arc<Inner>, watch::Sender<bool>) {
+    let (stop_tx, stop) = watch::channel(false);
+    let inner = Inner {
+        cfg: WorkerConfig {
+            coordinator: coordinator.into(),
+            token: None,
+            threads,
+            name: "test".into(),
+            ca_cert: None,
+        },
+        http: crate::farm::tls::client_builder(None)
+            .expect("client")
+            .connect_timeout(Duration::from_secs(5))
+            .build()
+            .expect("client"),
+        reg: std::sync::RwLock::new(Arc::new(registered(30_000))),
+        scenes: Mutex::new(SceneCache::default()),
+        scene_failures: Mutex::new(HashMap::new()),
+        stop,
+        halt: Arc::new(AtomicBool::new(false)),
+        render: rayon::ThreadPoolBuilder::new()
+            .num_threads(threads)
+            .build()
+            .expect("pool"),
+    };
+    (Arc::new(inner), stop_tx)
+}
+
+/// Log lines written while the guard lives, on this thread (a
+/// current-thread runtime keeps a test's requests on it).
+#[derive(Clone, Default)]
+struct Captured(Arc<Mutex<Vec<u8>>>);
+
+impl std::io::Write for Captured {
+    fn write(&mut self, b: &[u8]) -> std::io::Result<usize> {
+        self.0.lock().expect("lock").extend_from_slice(b);
+        Ok(b.len())
+    }
+    fn flush(&mut self) -> std::io::Result<()> {
+        Ok(())
+    }
+}
+
+impl<'a> tracing_subscriber::fmt::MakeWriter<'a> for Captured {
+    type Writer = Captured;
+    fn make_writer(&'a self) -> Captured {
+        self.clone()
+    }
+}
+
+impl Captured {
+    fn start() -> (Captured, tracing::subscriber::DefaultGuard) {
+        let c = Captured::default();
+        let sub = tracing_subscriber::fmt()
+            .with_writer(c.clone())
+            .with_ansi(false)
+            .with_max_level(tracing::Level::INFO)
+            .finish();
+        (c.clone(), tracing::subscriber::set_default(sub))
+    }
+    /// What was logged so far, and forgets it.
+    fn take(&self) -> String {
+        let bytes = std::mem::take(&mut *self.0.lock().expect("lock"));
+        String::from_utf8_lossy(&bytes).into_owned()
+    }
+}
+
+/// A release or failure report that did not reach the coordinator is
+/// said to lapse, not logged as given back (it was, whatever the
+/// answer); the coordinator's 204, and its 404 for a lease it does not
+/// have, are taken.
+#[tokio::test]
+async fn a_release_that_failed_is_not_logged_as_given_back() {
+    let (log, _guard) = Captured::start();
+    // A port nobody listens on.
+    let closed = {
+        let l = std::net::TcpListener::bind("127.0.0.1:0").expect("bind");
+        format!("http://{}", l.local_addr().expect("addr"))
+    };
+    let unknown = || async {
+        let body = ErrorBody {
+            error: "unknown_lease".into(),
+            detail: "no lease l".into(),
+            line: None,
+        };
+        (StatusCode::NOT_FOUND, Json(body))
+    };
+    let router = Router::new()
+        .route(
+            "/ok/v1/worker/leases/{id}",
+            delete(|| async { StatusCode::NO_CONTENT }),
+        )
+        .route(
+            "/ok/v1/worker/leases/{id}/failure",
+            post(|| async { StatusCode::NO_CONTENT }),
+        )
+        .route("/gone/v1/worker/leases/{id}", delete(unknown))
+        .route("/gone/v1/worker/leases/{id}/failure", post(unknown))
+        .route(
+            "/busy/v1/worker/leases/{id}",
+            delete(|| async { StatusCode::SERVICE_UNAVAILABLE }),
+        )
+        .route(
+            "/busy/v1/worker/leases/{id}/failure",
+            post(|| async { StatusCode::SERVICE_UNAVAILABLE }),
+        );
+    let stub = serve(router).await;
+    for (base, ok) in [
+        (closed, false),
+        (format!("{stub}/busy"), false),
+        (format!("{stub}/ok"), true),
+        (format!("{stub}/gone"), true),
+    ] {
+        let (w, _stop) = inner(&base, 1);
+        assert_eq!(release(&w, "l_1").await, ok, "{base}");
+        let said = log.take();
+        assert_eq!(said.contains("lease released"), ok, "{base}: {said}");
+        assert_eq!(
+            said.contains("lapses within the lease time"),
+            !ok,
+            "{base}: {said}"
+        );
+        assert_eq!(report_failure(&w, "l_1", "boom").await, ok, "{base}");
+        let said = log.take();
+        assert_eq!(said.contains("failure not reported"), !ok, "{base}: {said}");
+    }
+}
+
+/// Once stopped, every upload shares one deadline, [`STOP_UPLOAD`] after
+/// the stop was first seen (each batch had its own: three that hung took
+/// three times as long), and one past it is not started.
+#[tokio::test(start_paused = true)]
+async fn uploads_after_a_stop_share_one_deadline() {
+    let (stop_tx, stop) = watch::channel(false);
+    let mut deadline = None;
+    let t0 = tokio::time::Instant::now();
+    let before = async { tokio::time::sleep(Duration::from_secs(1)).await };
+    assert_eq!(
+        cut_at_stop(before, stop.clone(), &mut deadline).await,
+        Some(())
+    );
+    assert_eq!(deadline, None, "no stop yet");
+    let _ = stop_tx.send(true);
+    let started = Arc::new(AtomicBool::new(false));
+    for _ in 0..3 {
+        let hung = async {
+            started.store(true, Ordering::Relaxed);
+            std::future::pending::<()>().await
+        };
+        assert_eq!(cut_at_stop(hung, stop.clone(), &mut deadline).await, None);
+    }
+    assert_eq!(t0.elapsed(), Duration::from_secs(1) + STOP_UPLOAD);
+    started.store(false, Ordering::Relaxed);
+    let late = async { started.store(true, Ordering::Relaxed) };
+    assert_eq!(cut_at_stop(late, stop.clone(), &mut deadline).await, None);
+    assert!(
+        !started.load(Ordering::Relaxed),
+        "not started past the deadline"
+    );
+}
+
+/// A TLS listener on 127.0.0.1 with a self-signed certificate (which no
+/// client trusts), for the rest of the test; its address.
+async fn untrusted_tls() -> std::net::SocketAddr {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let ck = rcgen::generate_simple_self_signed(vec!["127.0.0.1".into()]).expect("cert");
+    let (cert, key) = (dir.path().join("cert.pem"), dir.path().join("key.pem"));
+    std::fs::write(&cert, ck.cert.pem()).expect("write cert");
+    std::fs::write(&key, ck.signing_key.serialize_pem()).expect("write key");
+    let acceptor = crate::farm::tls::acceptor(&cert, &key).expect("acceptor");
+    let listener = tokio::net::TcpListener::bind("127.0.0.1:0")
+        .await
+        .expect("bind");
+    let tls = listener.local_addr().expect("addr");
+    tokio::spawn(async move {
+        while let Ok((sock, _)) = listener.accept().await {
+            let acceptor = acceptor.clone();
+            tokio::spawn(async move {
+                let _ = acceptor.accept(sock).await;
+            });
+        }
+    });
+    tls
+}
+
+/// A scene fetch that meets a certificate the worker does not trust, or
+/// the other protocol, says so with the fix, as registration does (it
+/// said only "error sending request").
+#[tokio::test]
+async fn scene_fetch_errors_say_what_to_fix() {
+    let tls = untrusted_tls().await;
+    for (coordinator, fix) in [
+        (format!("https://{tls}"), "--ca-cert"),
+        (format!("http://{tls}"), "https:// URL"),
+    ] {
+        let (w, _stop) = inner(&coordinator, 1);
+        let Err(e) = fetch_and_build(&w, scene(1).1).await else {
+            panic!("{coordinator}: fetched");
+        };
+        assert!(e.transient, "{coordinator}: {e}");
+        assert!(e.message.contains(fix), "{coordinator}: {e}");
+    }
+}
+
+/// A coordinator whose certificate the worker does not trust, or that
+/// speaks the other protocol, is said to be that, with the fix
+/// (--ca-cert, an https:// or an http:// URL), not "not reachable" as
+/// if it were down; registration goes on trying all the same.
+#[tokio::test]
+async fn registration_errors_say_what_to_fix() {
+    let (log, _guard) = Captured::start();
+    let tls = untrusted_tls().await;
+    let plain = serve(Router::new()).await;
+    let plain = plain.replace("http://", "https://");
+    for (coordinator, fix) in [
+        (format!("https://{tls}"), "--ca-cert"),
+        (format!("http://{tls}"), "https:// URL"),
+        (plain, "http:// URL"),
+    ] {
+        let cfg = WorkerConfig {
+            coordinator: coordinator.clone(),
+            token: None,
+            threads: 1,
+            name: "test".into(),
+            ca_cert: None,
+        };
+        let http = crate::farm::tls::client_builder(None)
+            .expect("client")
+            .build()
+            .expect("client");
+        let (_stop_tx, mut stop) = watch::channel(false);
+        let tried =
+            tokio::time::timeout(Duration::from_millis(500), register(&http, &cfg, &mut stop));
+        assert!(tried.await.is_err(), "{coordinator}: still trying");
+        let said = log.take();
+        assert!(said.contains(fix), "{coordinator}: {said}");
+        assert!(!said.contains("not reachable"), "{coordinator}: {said}");
+    }
+}
+
+/// A scene used again is kept over scenes used since: eight other
+/// scenes after it, then one more, evicted it (by insertion order) and
+/// it was fetched and built again.
+#[tokio::test]
+async fn the_scene_cache_evicts_the_least_recently_used() {
+    let scenes: HashMap<String, Vec<u8>> = (1..=10)
+        .map(|r| {
+            let (bytes, hash) = scene(r);
+            (hash, bytes)
+        })
+        .collect();
+    let hashes: Vec<String> = (1..=10).map(|r| scene(r).1).collect();
+    let fetches = Arc::new(Mutex::new(HashMap::<String, u32>::new()));
+    let counted = fetches.clone();
+    let router = Router::new().route(
+        "/v1/worker/scenes/{hash}",
+        get(
+            move |axum::extract::Path(hash): axum::extract::Path<String>| async move {
+                *counted
+                    .lock()
+                    .expect("lock")
+                    .entry(hash.clone())
+                    .or_default() += 1;
+                scenes.get(&hash).cloned().unwrap_or_default()
+            },
+        ),
+    );
+    let (w, _stop) = inner(&serve(router).await, 1);
+    let a = &hashes[0];
+    for h in &hashes[..SCENE_CACHE] {
+        scene_for(&w, h).await.expect("scene");
+    }
+    scene_for(&w, a).await.expect("hit");
+    scene_for(&w, &hashes[SCENE_CACHE]).await.expect("one more");
+    scene_for(&w, a).await.expect("still a hit");
+    let fetched_a = fetches.lock().expect("lock").get(a).copied();
+    assert_eq!(fetched_a, Some(1), "fetched once");
+    // The least recently used went instead.
+    scene_for(&w, &hashes[1]).await.expect("scene");
+    assert_eq!(w.scenes.lock().expect("lock").map.len(), SCENE_CACHE);
+}
+
+/// Scenes whose text passes [`SCENE_CACHE_BYTES`] together are evicted,
+/// least recently used first, except the one just built, which stays
+/// even alone over the budget.
+#[test]
+fn the_scene_cache_keeps_to_a_byte_budget() {
+    let mut c = SceneCache::default();
+    let cell = || watch::channel(None).1;
+    let half = SCENE_CACHE_BYTES / 2;
+    for h in ["a", "b"] {
+        let rx = cell();
+        c.insert(h, rx.clone());
+        c.built(h, &rx, half);
+    }
+    assert_eq!((c.map.len(), c.bytes), (2, 2 * half));
+    let rx = cell();
+    c.insert("c", rx.clone());
+    assert!(c.get("a").is_some(), "in flight, c takes no bytes yet");
+    c.built("c", &rx, half);
+    let mut held: Vec<&String> = c.map.keys().collect();
+    held.sort();
+    assert_eq!(held, ["a", "c"], "b was the least recently used");
+    let rx = cell();
+    c.insert("huge", rx.clone());
+    c.built("huge", &rx, 3 * SCENE_CACHE_BYTES);
+    assert_eq!(c.map.keys().collect::<Vec<_>>(), ["huge"]);
+    assert_eq!(c.bytes, 3 * SCENE_CACHE_BYTES);
+    // A stale cell (evicted, fetched anew) changes nothing.
+    c.built("huge", &cell(), 1);
+    c.forget("huge", &cell());
+    assert_eq!(c.bytes, 3 * SCENE_CACHE_BYTES);
+    c.forget("huge", &rx);
+    assert_eq!((c.map.len(), c.order.len(), c.bytes), (0, 0, 0));
+}
+
+/// A unit's result is encoded on the render thread (`encode_tile`
+/// asserts it), and is the tile's encoding.
+#[tokio::test]
+async fn a_result_is_encoded_on_the_render_thread() {
+    let (bytes, hash) = scene(1);
+    let router = Router::new().route(
+        "/v1/worker/scenes/{hash}",
+        get(move || async move { bytes }),
+    );
+    let (w, _stop) = inner(&serve(router).await, 1);
+    let l = unit("l", &hash, 8, 2, 30_000);
+    let done = work(&w, l.clone()).await.expect("rendered");
+    let tile = TileBuffer::decode(&done.body, l.rect).expect("decodes");
+    let scene = scene_for(&w, &hash).await.expect("scene");
+    let again = crate::render::render_tile(&scene, &l.settings, l.rect, 0..2);
+    assert_eq!(tile.encode(), again.encode());
+}
+
+/// A heartbeat that hung for ten periods is followed by one more, a
+/// period later, not by the ten ticks it missed at once.
+#[tokio::test(start_paused = true)]
+async fn missed_heartbeat_ticks_do_not_burst() {
+    use futures::FutureExt;
+    let mut tick = ticker(Duration::from_millis(100));
+    tokio::time::advance(Duration::from_secs(1)).await;
+    let mut ready = 0;
+    while ready < 20 && tick.tick().now_or_never().is_some() {
+        ready += 1;
+    }
+    assert_eq!(ready, 1, "ticks ready at once after a 1 s stall");
+    tokio::time::advance(Duration::from_millis(99)).await;
+    assert!(tick.tick().now_or_never().is_none());
+    tokio::time::advance(Duration::from_millis(1)).await;
+    assert!(tick.tick().now_or_never().is_some(), "a period after");
+}
+
+/// A coordinator that takes heartbeats and never answers them must not
+/// hold a stop: the worker gives both its leases back at once and ends
+/// (it went on heartbeating, each beat waiting out its timeout, for as
+/// long as the coordinator hung, and no result was sent).
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_stop_is_heard_while_heartbeats_hang() {
+    let (bytes, hash) = scene(1);
+    // Rendering takes seconds, a pixel milliseconds.
+    let leases = vec![unit("l_0", &hash, 64, 1 << 14, 300), {
+        let mut l = unit("l_1", &hash, 64, 1 << 14, 300);
+        l.unit = 1;
+        l
+    }];
+    let released = Arc::new(Mutex::new(Vec::<String>::new()));
+    let results = Arc::new(AtomicBool::new(false));
+    let (beat_tx, mut beat_rx) = watch::channel(false);
+    let router = Router::new()
+        .route(
+            "/v1/worker/register",
+            post(|| async { Json(registered(300)) }),
+        )
+        .route("/v1/worker/leases", grant_once(leases))
+        .route(
+            "/v1/worker/scenes/{hash}",
+            get(move || async move { bytes }),
+        )
+        .route(
+            "/v1/worker/leases/{id}/heartbeat",
+            post(move || async move {
+                let _ = beat_tx.send(true);
+                std::future::pending::<()>().await
+            }),
+        )
+        .route(
+            "/v1/worker/leases/{id}",
+            delete({
+                let released = released.clone();
+                move |axum::extract::Path(id): axum::extract::Path<String>| async move {
+                    released.lock().expect("lock").push(id);
+                    StatusCode::NO_CONTENT
+                }
+            }),
+        )
+        .route(
+            "/v1/worker/results",
+            post({
+                let results = results.clone();
+                move || async move {
+                    results.store(true, Ordering::Relaxed);
+                    StatusCode::SERVICE_UNAVAILABLE
+                }
+            }),
+        );
+    let url = serve(router).await;
+    let stopped_at = Arc::new(Mutex::new(None));
+    let at = stopped_at.clone();
+    let shutdown = async move {
+        let _ = beat_rx.wait_for(|b| *b).await;
+        tokio::time::sleep(Duration::from_millis(200)).await;
+        *at.lock().expect("lock") = Some(tokio::time::Instant::now());
+    };
+    let cfg = WorkerConfig {
+        coordinator: url,
+        token: None,
+        threads: 1,
+        name: "test".into(),
+        ca_cert: None,
+    };
+    let ran = tokio::time::timeout(Duration::from_secs(10), run(cfg, shutdown)).await;
+    let ended = tokio::time::Instant::now();
+    ran.expect("the worker ends while heartbeats hang")
+        .expect("worker ok");
+    let stopped_at = stopped_at.lock().expect("lock").expect("stopped");
+    assert!(
+        ended - stopped_at < Duration::from_secs(2),
+        "{:?} after the stop",
+        ended - stopped_at
+    );
+    let mut released = released.lock().expect("lock").clone();
+    released.sort();
+    assert_eq!(released, ["l_0", "l_1"], "both leases given back");
+    assert!(!results.load(Ordering::Relaxed), "nothing was rendered");
+}
+
+/// A unit still queued on the render threads when the worker is told to
+/// stop is skipped, even if its task has not heard of the stop yet (it
+/// started rendering after the stop).
+#[tokio::test]
+async fn a_queued_unit_is_skipped_after_a_stop() {
+    let (bytes, _) = scene(1);
+    let desc: SceneDesc = serde_json::from_slice(&bytes).expect("desc");
+    let scene = Arc::new(scene_io::build_scene(&desc).expect("scene"));
+    let (w, _stop) = inner("http://127.0.0.1:9", 1);
+    // The one render thread busy until the stop.
+    let (busy_tx, busy_rx) = std::sync::mpsc::channel::<()>();
+    w.render.spawn(move || {
+        let _ = busy_rx.recv();
+    });
+    let l = unit("l", "h", 4, 1, 1000);
+    let abandoned = Arc::new(AtomicBool::new(false));
+    let done = queue_render(&w, scene, &l, abandoned);
+    w.halt.store(true, Ordering::Relaxed);
+    drop(busy_tx);
+    let r = tokio::time::timeout(Duration::from_secs(10), done)
+        .await
+        .expect("in time");
+    assert!(r.is_err(), "the unit was skipped, not rendered");
+}
+
+/// A worker against a stub whose first heartbeat of the finished
+/// result (the first upload is held until then) stops the lease with
+/// `reason`, whose first upload is a 503 and whose later ones are
+/// accepted: the uploads it saw, and the worker's log, once `done` says
+/// the worker is through (or after 5 s).
+async fn result_after_a_stop(
+    reason: &'static str,
+    done: fn(usize, &str) -> bool,
+) -> (usize, String) {
+    use axum::response::IntoResponse;
+    use std::sync::atomic::AtomicUsize;
+    let (log, _guard) = Captured::start();
+    let (bytes, hash) = scene(1);
+    let lease = unit("l_0", &hash, 8, 2, 300);
+    let uploads = Arc::new(AtomicUsize::new(0));
+    let (stopped_tx, stopped_rx) = watch::channel(false);
+    let stopped_tx = Arc::new(stopped_tx);
+    let router = Router::new()
+        .route(
+            "/v1/worker/register",
+            post(|| async { Json(registered(300)) }),
+        )
+        .route("/v1/worker/leases", grant_once(vec![lease]))
+        .route(
+            "/v1/worker/scenes/{hash}",
+            get(move || async move { bytes }),
+        )
+        .route(
+            "/v1/worker/leases/{id}/heartbeat",
+            post({
+                let uploads = uploads.clone();
+                let stopped_tx = stopped_tx.clone();
+                move || async move {
+                    let stop = uploads.load(Ordering::Relaxed) > 0 && !*stopped_tx.borrow();
+                    if stop {
+                        stopped_tx.send_replace(true);
+                    }
+                    Json(HeartbeatReply {
+                        deadline_ms: 0,
+                        cancel: stop,
+                        reason: stop.then(|| reason.to_string()),
+                        lease_ms: (!stop).then_some(300),
+                    })
+                }
+            }),
+        )
+        .route(
+            "/v1/worker/results",
+            post({
+                let uploads = uploads.clone();
+                move || async move {
+                    if uploads.fetch_add(1, Ordering::Relaxed) == 0 {
+                        let mut rx = stopped_rx.clone();
+                        let _ = rx.wait_for(|s| *s).await;
+                        // The heartbeat's answer is in before this one.
+                        tokio::time::sleep(Duration::from_millis(100)).await;
+                        return StatusCode::SERVICE_UNAVAILABLE.into_response();
+                    }
+                    Json(ResultBatchReply {
+                        results: vec![crate::farm::protocol::BatchItemReply {
+                            lease_id: "l_0".into(),
+                            status: BatchItemStatus::Accepted,
+                            error: None,
+                        }],
+                        leases: Vec::new(),
+                    })
+                    .into_response()
+                }
+            }),
+        );
+    let cfg = WorkerConfig {
+        coordinator: serve(router).await,
+        token: None,
+        threads: 1,
+        name: "test".into(),
+        ca_cert: None,
+    };
+    let (shutdown_tx, shutdown_rx) = oneshot::channel::<()>();
+    let worker = tokio::spawn(run(cfg, async move {
+        let _ = shutdown_rx.await;
+    }));
+    let t0 = tokio::time::Instant::now();
+    let mut said = String::new();
+    while t0.elapsed() < Duration::from_secs(5) {
+        said.push_str(&log.take());
+        if done(uploads.load(Ordering::Relaxed), &said) {
+            break;
+        }
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+    let _ = shutdown_tx.send(());
+    let ran = tokio::time::timeout(Duration::from_secs(10), worker).await;
+    ran.expect("the worker stops")
+        .expect("join")
+        .expect("worker ok");
+    said.push_str(&log.take());
+    (uploads.load(Ordering::Relaxed), said)
+}
+
+/// A heartbeat that says the unit was leased to another worker leaves
+/// the finished result useful (the coordinator takes a result for a
+/// unit that is still open): after a failed upload it is sent again,
+/// where it was dropped without a word.
+#[tokio::test]
+async fn a_result_of_a_re_leased_unit_is_sent_again() {
+    let (uploads, said) = result_after_a_stop("unit re-leased", |n, _| n >= 2).await;
+    assert_eq!(uploads, 2, "uploaded again: {said}");
+    assert!(!said.contains("result dropped"), "{said}");
+}
+
+/// A result the coordinator has no use for (its unit complete) is
+/// dropped after a failed upload, with a warning naming its lease and
+/// why.
+#[tokio::test]
+async fn a_useless_result_is_dropped_with_a_warning() {
+    let (uploads, said) = result_after_a_stop("unit already complete", |_, said| {
+        said.contains("result dropped")
+    })
+    .await;
+    assert_eq!(uploads, 1, "not sent again: {said}");
+    let line = said
+        .lines()
+        .find(|l| l.contains("result dropped"))
+        .unwrap_or_else(|| panic!("no warning: {said}"));
+    assert!(line.contains("WARN"), "{line}");
+    assert!(
+        line.contains("l_0") && line.contains("unit already complete"),
+        "{line}"
+    );
+}
+
+/// A 64x32 frame of 16-pixel tiles at 8 spp, leased as `rect` and
+/// samples `start..end`.
+fn lease(rect: Rect, start: u32, end: u32) -> Lease {
+    let o = SettingsOverrides {
+        width: Some(64),
+        height: Some(32),
+        tile: Some(16),
+        spp: Some(8),
+        ..Default::default()
+    };
+    Lease {
+        lease_id: "l".into(),
+        job_id: "j".into(),
+        scene_hash: "h".into(),
+        settings: o
+            .resolve(&Default::default(), &Limits::default())
+            .expect("settings"),
+        unit: 0,
+        rect,
+        samples: SampleRange { start, end },
+        deadline_ms: 0,
+        lease_ms: 1000,
+    }
+}
+
+#[test]
+fn only_a_tile_of_the_frame_and_a_range_of_its_samples_is_rendered() {
+    let ok = [
+        lease(Rect::new(0, 0, 16, 16), 0, 8),
+        lease(Rect::new(48, 16, 64, 32), 7, 8),
+        lease(Rect::new(60, 30, 61, 31), 0, 1),
+    ];
+    for l in &ok {
+        assert_eq!(lease_problem(l), None, "{}", l.rect);
+    }
+    let bad = [
+        // A tile of terabytes, once allocated.
+        lease(Rect::new(0, 0, 1 << 20, 1 << 20), 0, 8),
+        lease(Rect::new(0, 0, 32, 16), 0, 8),
+        lease(Rect::new(56, 0, 72, 16), 0, 8),
+        lease(Rect::new(16, 0, 16, 16), 0, 8),
+        lease(Rect::new(16, 16, 0, 0), 0, 8),
+        lease(Rect::new(0, 0, 16, 16), 4, 4),
+        lease(Rect::new(0, 0, 16, 16), 0, 9),
+    ];
+    for l in &bad {
+        assert!(lease_problem(l).is_some(), "{} {:?}", l.rect, l.samples);
+    }
+    let mut deep = lease(Rect::new(0, 0, 16, 16), 0, 8);
+    deep.settings.max_depth = u32::MAX;
+    assert!(lease_problem(&deep).is_some_and(|p| p.contains("max_depth")));
+    // Any frame size: that limit is the coordinator's.
+    let mut wide = lease(Rect::new(0, 0, 16, 16), 0, 8);
+    wide.settings.width = 1 << 20;
+    wide.settings.height = 1 << 20;
+    assert_eq!(lease_problem(&wide), None);
+}
+
+/// Timeouts halve a batch and it grows back once uploads are quick
+/// again (it stayed at one result for the worker's life after a store
+/// stall); a refusal as too large lowers the ceiling for good; growth
+/// never asks for more than the observed rate carries in half a
+/// timeout, so a link that stays slow is not timed out again.
+#[test]
+fn batches_shrink_on_timeouts_and_grow_back_at_a_good_rate() {
+    let mut b = BatchSize::new();
+    for _ in 0..30 {
+        b.timed_out(b.bytes);
+    }
+    assert_eq!(b.bytes, 1, "down to one result");
+    assert_eq!(b.ceiling, BATCH_BYTES);
+    // Quick answers: back to the ceiling, doubling.
+    let mut steps = 0;
+    while b.bytes < BATCH_BYTES {
+        let before = b.bytes;
+        b.delivered(before, Duration::from_millis(20));
+        assert_eq!(b.bytes, (2 * before).min(BATCH_BYTES));
+        steps += 1;
+    }
+    assert_eq!(steps, 24);
+    b.delivered(b.bytes, Duration::from_millis(20));
+    assert_eq!(b.bytes, BATCH_BYTES, "never past the ceiling");
+    // A link that carried 1 MiB in 40 s: twice that would take 80 s,
+    // more than half of its timeout (60 s plus the size at the minimum
+    // rate): no growth.
+    let mut slow = BatchSize {
+        bytes: 1 << 20,
+        ceiling: BATCH_BYTES,
+    };
+    slow.delivered(1 << 20, Duration::from_secs(40));
+    assert_eq!(slow.bytes, 1 << 20);
+    // Too large: the ceiling comes down with it, and stays.
+    b.too_large(8 << 20);
+    assert_eq!((b.bytes, b.ceiling), (4 << 20, 4 << 20));
+    b.delivered(4 << 20, Duration::from_millis(20));
+    assert_eq!(b.bytes, 4 << 20);
+    b.timed_out(4 << 20);
+    b.delivered(2 << 20, Duration::from_millis(20));
+    assert_eq!(b.bytes, 4 << 20);
+}
+
+#[test]
+fn path_segments_from_the_coordinator_are_escaped() {
+    let ours = "l_3_0123456789abcdef_j-1";
+    assert_eq!(seg(ours).to_string(), ours, "the farm's own ids pass");
+    assert_eq!(seg("../jobs?x#y").to_string(), "%2E%2E%2Fjobs%3Fx%23y");
+    assert_eq!(seg("é").to_string(), "%C3%A9");
+}
+
+/// Answers one request on `listener` with `head`, then `chunks` of
+/// 64 KiB until the client hangs up or they run out.
+async fn answer(listener: tokio::net::TcpListener, head: &'static str, chunks: usize) {
+    use tokio::io::{AsyncReadExt, AsyncWriteExt};
+    let Ok((mut sock, _)) = listener.accept().await else {
+        return;
+    };
+    let mut req = [0u8; 4096];
+    let _ = sock.read(&mut req).await;
+    if sock.write_all(head.as_bytes()).await.is_err() {
+        return;
+    }
+    let chunk = format!("{:x}\r\n{}\r\n", 64 << 10, "x".repeat(64 << 10));
+    for _ in 0..chunks {
+        if sock.write_all(chunk.as_bytes()).await.is_err() {
+            return;
+        }
+    }
+    let _ = sock.write_all(b"0\r\n\r\n").await;
+}
+
+async fn fetch(head: &'static str, chunks: usize, limit: usize) -> Result<Vec<u8>, ReadError> {
+    let listener = tokio::net::TcpListener::bind("127.0.0.1:0")
+        .await
+        .expect("bind");
+    let addr = listener.local_addr().expect("addr");
+    let server = tokio::spawn(answer(listener, head, chunks));
+    let http = crate::farm::tls::client_builder(None)
+        .expect("client")
+        .build()
+        .expect("client");
+    let r = http
+        .get(format!("http://{addr}/"))
+        .send()
+        .await
+        .expect("answer");
+    let out = read_limited(r, limit, std::time::Duration::from_secs(60)).await;
+    server.abort();
+    out
+}
+
+/// A reply longer than its limit is refused: at once when its length is
+/// declared, after the limit when it is not (a body without end).
+#[tokio::test]
+async fn replies_are_read_up_to_their_limit() {
+    const CHUNKED: &str = "HTTP/1.1 200 OK\r\ntransfer-encoding: chunked\r\n\r\n";
+    let declared = "HTTP/1.1 200 OK\r\ncontent-length: 1000000000\r\n\r\n";
+    let r = fetch(declared, 0, 1 << 20).await;
+    assert!(matches!(r, Err(ReadError::TooLong(_))), "{r:?}");
+    // Endless, as far as the reader can tell: 64 MiB offered.
+    let r = fetch(CHUNKED, 1024, 1 << 20).await;
+    assert!(matches!(r, Err(ReadError::TooLong(_))), "{r:?}");
+    let r = fetch(CHUNKED, 16, 1 << 20).await.expect("at the limit");
+    assert_eq!(r.len(), 1 << 20);
+}
