@@ -29,7 +29,9 @@ use crate::scene::model::{
     CameraDesc, MaterialDesc, MaterialKind, MeshDesc, PointLightDesc, PortalDesc, Rgb,
     SceneDefaults, SceneDesc, ShapeDesc,
 };
-use crate::scene::validate::{Item, Limits, ValidationError, validate_each, validate_with};
+use crate::scene::validate::{
+    Item, Limits, ValidationError, breaks_line, validate_each, validate_with,
+};
 
 /// A scene that could not be read, with where the problem is.
 ///
@@ -66,12 +68,7 @@ impl SceneError {
     /// a comment before one would hide what follows (a whole file, with Mac
     /// line endings).
     fn stray_line_break(file: Option<&Path>, line: u32, raw: &str) -> Option<Self> {
-        let c = raw.chars().find(|c| {
-            matches!(
-                c,
-                '\r' | '\u{0b}' | '\u{0c}' | '\u{85}' | '\u{2028}' | '\u{2029}'
-            )
-        })?;
+        let c = raw.chars().find(|&c| breaks_line(c))?;
         let message = if c == '\r' {
             "carriage return not followed by a newline: lines end in \\n or \\r\\n (old Mac line endings? convert the file)".to_string()
         } else {
@@ -1225,8 +1222,9 @@ impl<'a> Parser<'a> {
         // The earliest of them all: the first hundred in the checker's
         // order (camera, materials, shapes...) may all come after it.
         let mut earliest: Option<(Origin, String)> = None;
+        let starts = MeshStarts::of(&desc);
         validate_each(&desc, self.limits, &mut |e| {
-            let found = self.locate(&desc, &e);
+            let found = self.locate(&starts, &e);
             if earliest
                 .as_ref()
                 .is_none_or(|(o, _)| found.0.sort_key() < o.sort_key())
@@ -1242,12 +1240,12 @@ impl<'a> Parser<'a> {
     }
 
     /// Maps a validation error to the line of the item at fault.
-    fn locate(&self, desc: &SceneDesc, e: &ValidationError) -> (Origin, String) {
+    fn locate(&self, starts: &MeshStarts, e: &ValidationError) -> (Origin, String) {
         let mut message = e.message.clone();
-        if let Some(r) = e.related.as_ref().and_then(|r| self.origin(desc, r)) {
+        if let Some(r) = e.related.as_ref().and_then(|r| self.origin(starts, r)) {
             message.push_str(&format!(" (see {})", r.describe()));
         }
-        match self.origin(desc, &e.item) {
+        match self.origin(starts, &e.item) {
             Some(o) => (o, message),
             // Only whole-scene counts have no line; the parser enforces those
             // limits while reading, so this is a fallback.
@@ -1255,7 +1253,7 @@ impl<'a> Parser<'a> {
         }
     }
 
-    fn origin(&self, desc: &SceneDesc, item: &Item) -> Option<Origin> {
+    fn origin(&self, starts: &MeshStarts, item: &Item) -> Option<Origin> {
         let at = |lines: &[u32], i: usize, kw: &str| lines.get(i).map(|l| Origin::scene(*l, kw));
         match item {
             Item::Scene => None,
@@ -1273,16 +1271,16 @@ impl<'a> Parser<'a> {
                 .get(*index)
                 .map(|&(line, kw)| Origin::scene(line, kw)),
             Item::MeshTriangle { mesh, triangle } => {
-                self.face_origin(mesh_offset(desc, *mesh) + triangle)
+                self.face_origin(starts.first(*mesh)? + triangle)
             }
             Item::MeshVertex { mesh, vertex } => {
-                let m = desc.meshes.get(*mesh)?;
+                let m = starts.desc.meshes.get(*mesh)?;
                 let v = u32::try_from(*vertex).ok()?;
                 let t = m.triangles.iter().position(|t| t.contains(&v)).unwrap_or(0);
-                self.face_origin(mesh_offset(desc, *mesh) + t)
+                self.face_origin(starts.first(*mesh)? + t)
             }
             Item::MeshMaterial { mesh, triangle } => {
-                let g = mesh_offset(desc, *mesh) + triangle;
+                let g = starts.first(*mesh)? + triangle;
                 let i = self
                     .material_runs
                     .partition_point(|r| r.first_triangle <= g)
@@ -1382,13 +1380,33 @@ impl<'a> Parser<'a> {
     }
 }
 
-/// Global index of the first triangle of mesh `index`.
-fn mesh_offset(desc: &SceneDesc, index: usize) -> usize {
-    desc.meshes
-        .iter()
-        .take(index)
-        .map(|m| m.triangles.len())
-        .sum()
+/// A scene and the global index of each mesh's first triangle, summed
+/// once: a file of many meshes may have an error in every one, and summing
+/// per error made finding the first of them quadratic (100 000 one-triangle
+/// meshes took 14 s).
+struct MeshStarts<'a> {
+    desc: &'a SceneDesc,
+    starts: Vec<usize>,
+}
+
+impl<'a> MeshStarts<'a> {
+    fn of(desc: &'a SceneDesc) -> Self {
+        let starts = desc
+            .meshes
+            .iter()
+            .scan(0usize, |sum, m| {
+                let first = *sum;
+                *sum += m.triangles.len();
+                Some(first)
+            })
+            .collect();
+        MeshStarts { desc, starts }
+    }
+
+    /// Global index of the first triangle of mesh `index`.
+    fn first(&self, index: usize) -> Option<usize> {
+        self.starts.get(index).copied()
+    }
 }
 
 /// The `.mtl` statement a material's kind and colour come from.

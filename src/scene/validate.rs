@@ -442,10 +442,20 @@ pub fn name_check(name: &str, max: usize) -> Result<(), String> {
     Ok(())
 }
 
+/// Characters the scene reader refuses inside a line, as line breaks other
+/// than `\n` (and `\r\n`, whose `\r` never reaches a line).
+pub fn breaks_line(c: char) -> bool {
+    matches!(
+        c,
+        '\r' | '\u{0b}' | '\u{0c}' | '\u{85}' | '\u{2028}' | '\u{2029}'
+    )
+}
+
 /// Checks a mesh name, which the writer puts on an `o NAME` line: non-empty,
-/// at most `max` bytes, no control characters (a newline would start a new
-/// scene line), no `#` and no whitespace at either end (both would be lost
-/// on reading). Inner spaces are allowed: `o` names run to the end of the
+/// at most `max` bytes, no control characters and no other line break (a
+/// newline would start a new scene line, and the reader refuses U+2028 and
+/// U+2029), no `#` and no whitespace at either end (both would be lost on
+/// reading). Inner spaces are allowed: `o` names run to the end of the
 /// line, as in OBJ files (`o my box`).
 pub fn mesh_name_check(name: &str, max: usize) -> Result<(), String> {
     if name.is_empty() {
@@ -454,9 +464,12 @@ pub fn mesh_name_check(name: &str, max: usize) -> Result<(), String> {
     if name.len() > max {
         return Err(format!("name is longer than {max} bytes"));
     }
-    if name.chars().any(|c| c.is_control() || c == '#') {
+    if name
+        .chars()
+        .any(|c| c.is_control() || breaks_line(c) || c == '#')
+    {
         return Err(format!(
-            "name `{}` contains a control character or `#`",
+            "name `{}` contains a control character, a line break or `#`",
             name.escape_debug()
         ));
     }

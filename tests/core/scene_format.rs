@@ -296,6 +296,15 @@ fn mesh_names_cannot_add_scene_lines() {
     let e = parse_json(&json).expect_err("a newline in a mesh name");
     assert_eq!(e.keyword.as_deref(), Some("meshes[0]"), "{e}");
     assert!(e.message.contains("control character"), "{e}");
+    // Nor a break the reader refuses: `convert` wrote a file it could not
+    // read back.
+    for sep in ['\u{2028}', '\u{2029}'] {
+        d.meshes[0].name = format!("a{sep}b");
+        let json = serde_json::to_string(&d).expect("json");
+        let e = parse_json(&json).expect_err("a line separator in a mesh name");
+        assert_eq!(e.keyword.as_deref(), Some("meshes[0]"), "{e}");
+        assert!(e.message.contains("line break"), "{e}");
+    }
 }
 
 #[test]
@@ -427,6 +436,21 @@ fn camera_checks() {
     let d = ok(&replace_line(1, "camera 0 2 8  0 1 0  0 1 0  45 0.1 8"));
     assert_eq!(d.camera.aperture, 0.1);
     assert_eq!(d.camera.focus_distance, Some(8.0));
+}
+
+/// A mesh's error points at its own `f` line however many meshes come
+/// before it and whichever later meshes are wrong too: the first triangle
+/// of each mesh is found from sums made once per file.
+#[test]
+fn a_mesh_error_is_on_its_face_line_among_many_meshes() {
+    let mut text = format!(
+        "{BASE}v 0 0 0\nv 1e100 0 0\nv 0 1e100 0\nv 1 0 0\nv 0 1 0\nusemtl white\n\
+         o good\nf 1 4 5\nf 1 4 5\no bad1\nf 1 4 5\nf 1 2 3\n"
+    );
+    for _ in 0..50 {
+        text.push_str("o bad\nf 1 2 3\n");
+    }
+    assert_err(&text, 22, "outside 1e-150..1e150");
 }
 
 /// Numbers the build squares (a quad's `|e1 x e2|`, a sphere's radius, the
