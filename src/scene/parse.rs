@@ -417,6 +417,10 @@ struct Parser<'a> {
     portals: Vec<PortalDesc>,
     portal_lines: Vec<u32>,
     mtl_files: usize,
+    /// Libraries read, by canonical path: naming one again (files joined
+    /// with `cat`, exporters that write `mtllib` per object) reads nothing,
+    /// where its materials were "defined twice".
+    mtl_read: std::collections::HashSet<PathBuf>,
 
     // Mesh bookkeeping.
     n_v: usize,
@@ -599,6 +603,7 @@ impl<'a> Parser<'a> {
             portals: Vec::new(),
             portal_lines: Vec::new(),
             mtl_files: 0,
+            mtl_read: Default::default(),
             n_v: 0,
             n_vt: 0,
             n_vn: 0,
@@ -1074,13 +1079,6 @@ impl<'a> Parser<'a> {
         if file.is_empty() {
             return Err(a.err("missing file name"));
         }
-        if self.mtl_files >= self.limits.max_mtl_files {
-            return Err(a.err(format!(
-                "more than {} material libraries (the limit)",
-                self.limits.max_mtl_files
-            )));
-        }
-        self.mtl_files += 1;
         let rel = Path::new(file);
         let mut depth = 0i64;
         for c in rel.components() {
@@ -1128,6 +1126,17 @@ impl<'a> Parser<'a> {
             Ok(_) => return Err(a.err(format!("`{file}` is not a regular file"))),
             Err(e) => return Err(a.err(format!("cannot open `{file}`: {e}"))),
         }
+        if self.mtl_read.contains(&canonical) {
+            return Ok(());
+        }
+        if self.mtl_files >= self.limits.max_mtl_files {
+            return Err(a.err(format!(
+                "more than {} material libraries (the limit)",
+                self.limits.max_mtl_files
+            )));
+        }
+        self.mtl_files += 1;
+        self.mtl_read.insert(canonical.clone());
         let text = read_text(&canonical, self.limits.max_mtl_bytes).map_err(|mut e| {
             e.message = format!("`{file}`: {}", e.message);
             if e.line.is_some() {
@@ -1143,7 +1152,7 @@ impl<'a> Parser<'a> {
             .limits
             .max_materials
             .saturating_sub(self.materials.len());
-        let blocks = prescan_mtl(body, &joined, a.line, room, self.limits.max_materials)?;
+        let (blocks, body) = prescan_mtl(body, &joined, a.line, room, self.limits.max_materials)?;
         let loaded = catch_unwind(AssertUnwindSafe(|| {
             tobj::load_mtl_buf(&mut std::io::Cursor::new(body.as_bytes()))
         }));
@@ -1451,22 +1460,29 @@ struct MtlBlock {
 /// Checks the `.mtl` lines tobj would fail (or panic) on, or would ignore
 /// (statements before the first `newmtl`), with their line numbers; returns
 /// each `newmtl` block, in order, and refuses more than `room` of them (the
-/// materials the scene may still have, of `max_materials`).
+/// materials the scene may still have, of `max_materials`). Also returns
+/// the text to give tobj, line for line: comments cut off (`#` starts one
+/// anywhere, as in scene files; tobj kept `newmtl red # note` as the name)
+/// and a colour of one value written out as three (the MTL form `Kd r`
+/// means `Kd r r r`; tobj panics on it).
 fn prescan_mtl(
     text: &str,
     file: &Path,
     mtllib_line: u32,
     room: usize,
     max_materials: usize,
-) -> Result<Vec<MtlBlock>, SceneError> {
+) -> Result<(Vec<MtlBlock>, String), SceneError> {
     let mut blocks: Vec<MtlBlock> = Vec::new();
+    let mut clean = String::with_capacity(text.len());
     for (i, raw) in text.lines().enumerate() {
         let line = u32::try_from(i + 1).unwrap_or(u32::MAX);
         if let Some(e) = SceneError::stray_line_break(Some(file), line, raw) {
             return Err(e);
         }
+        let raw = raw.split('#').next().unwrap_or_default().trim_end();
         let mut words = raw.split_whitespace();
         let Some(keyword) = words.next() else {
+            clean.push('\n');
             continue;
         };
         let err = |m: String| SceneError {
@@ -1475,9 +1491,6 @@ fn prescan_mtl(
             keyword: Some(keyword.to_owned()),
             message: format!("{m} (material library of `mtllib` at line {mtllib_line})"),
         };
-        if keyword.starts_with('#') {
-            continue;
-        }
         if blocks.is_empty() && keyword != "newmtl" {
             return Err(err(
                 "statement before the first `newmtl`: each statement belongs to the material named above it".into(),
@@ -1501,20 +1514,20 @@ fn prescan_mtl(
                 });
             }
             "Ka" | "Kd" | "Ks" | "Ke" => {
+                let values: Vec<&str> = words.by_ref().take(3).collect();
+                if let [r] = values[..] {
+                    parse_obj_float(r).map_err(|m| err(format!("red: {m}")))?;
+                    clean.push_str(&format!("{keyword} {r} {r} {r}\n"));
+                    set_colour_line(&mut blocks, keyword, line);
+                    continue;
+                }
                 for (n, what) in ["red", "green", "blue"].iter().enumerate() {
-                    let Some(t) = words.next() else {
+                    let Some(t) = values.get(n) else {
                         return Err(err(format!("missing {what} (argument {})", n + 1)));
                     };
                     parse_obj_float(t).map_err(|m| err(format!("{what}: {m}")))?;
                 }
-                if let Some(b) = blocks.last_mut() {
-                    match keyword {
-                        "Kd" => b.kd = Some(line),
-                        "Ks" => b.ks = Some(line),
-                        "Ke" => b.ke = Some(line),
-                        _ => {}
-                    }
-                }
+                set_colour_line(&mut blocks, keyword, line);
             }
             "Ns" | "Ni" | "d" => {
                 let Some(t) = words.next() else {
@@ -1537,8 +1550,23 @@ fn prescan_mtl(
             }
             _ => {}
         }
+        clean.push_str(raw);
+        clean.push('\n');
     }
-    Ok(blocks)
+    Ok((blocks, clean))
+}
+
+/// Notes that the last block's `keyword` colour (tobj keeps the last of
+/// each) is given at `line`.
+fn set_colour_line(blocks: &mut [MtlBlock], keyword: &str, line: u32) {
+    if let Some(b) = blocks.last_mut() {
+        match keyword {
+            "Kd" => b.kd = Some(line),
+            "Ks" => b.ks = Some(line),
+            "Ke" => b.ke = Some(line),
+            _ => {}
+        }
+    }
 }
 
 #[cfg(test)]

@@ -744,6 +744,55 @@ fn mtllib_may_name_several_files() {
     );
 }
 
+/// `.mtl` forms other readers take: a comment after a name (the name was
+/// `red # the red one`), a colour of one value (MTL's `Kd r` is `Kd r r r`;
+/// it was "missing green"), and one library named twice, in one `mtllib`
+/// line, in two, or by another path (its materials were "defined twice").
+#[test]
+fn mtl_comments_one_value_colours_and_repeated_libraries_read() {
+    let tmp = tempfile::tempdir().expect("tempdir");
+    write(
+        tmp.path(),
+        "a.mtl",
+        "newmtl red # the red one\nKd 0.9 0.1 0.1 # red\nnewmtl grey\nKd 0.5\n\
+         newmtl lamp\nKe 4\n",
+    );
+    let scene = write(
+        tmp.path(),
+        "s.obj",
+        &format!("{BASE}mtllib a.mtl a.mtl\nmtllib ./a.mtl\nmtllib a.mtl\n"),
+    );
+    let d = load_file(&scene).unwrap_or_else(|e| panic!("{e}"));
+    let find = |n: &str| {
+        d.materials
+            .iter()
+            .find(|m| m.name == n)
+            .map(|m| m.kind)
+            .unwrap_or_else(|| panic!("no material {n}"))
+    };
+    assert_eq!(
+        find("red"),
+        MaterialKind::Diffuse {
+            albedo: [0.9, 0.1, 0.1]
+        }
+    );
+    assert_eq!(find("grey"), MaterialKind::Diffuse { albedo: [0.5; 3] });
+    assert_eq!(find("lamp"), MaterialKind::Emissive { radiance: [4.0; 3] });
+    assert_eq!(d.materials.len(), 5, "BASE's two and the library's three once");
+    // Two values are still an error, on their line.
+    write(tmp.path(), "b.mtl", "newmtl two\nKd 0.5 0.5\n");
+    let scene = write(tmp.path(), "t.obj", &format!("{BASE}mtllib b.mtl\n"));
+    let e = load_file(&scene).expect_err("two values");
+    assert_eq!(e.line, Some(2), "{e}");
+    assert!(e.message.contains("missing blue"), "{e}");
+    // A colour's errors still point at their line with a comment cut off.
+    write(tmp.path(), "c.mtl", "newmtl hot # note\nKd 2 # too bright\n");
+    let scene = write(tmp.path(), "u.obj", &format!("{BASE}mtllib c.mtl\n"));
+    let e = load_file(&scene).expect_err("albedo 2");
+    assert_eq!(e.line, Some(2), "{e}");
+    assert_eq!(e.keyword.as_deref(), Some("Kd"), "{e}");
+}
+
 #[test]
 fn byte_order_marks_are_skipped() {
     // Editors on Windows may start a file with one; it was read as part of
