@@ -670,10 +670,10 @@ paths:
       - worker
       summary: |-
         Submit a unit's result: the binary `TileBuffer` encoding (little-endian:
-        magic `PFT3`, rect, ray count, the length of the non-finite list and the
-        count of all non-finite samples, per pixel the sample count and the
-        fixed-point sums in their shortest form, then the first 16 non-finite
-        samples; `PFT1` and `PFT2` are still read, see
+        magic `PFT4`, rect, ray count, the length of the non-finite list, the
+        count of all non-finite samples and the count of clipped samples, per
+        pixel the sample count and the fixed-point sums in their shortest form,
+        then the first 16 non-finite samples; `PFT1` to `PFT3` are still read, see
         `render::film::TileEncoding`).
         Answered only once the result is durable.
       operationId: submit_result
@@ -1072,6 +1072,14 @@ components:
       - non_finite_count
       - non_finite
       properties:
+        clipped_count:
+          type: integer
+          format: int64
+          description: |-
+            How many samples had a channel past radiance 2^31 (the film's
+            fixed-point range): each was added at that bound, so the image is
+            darker there than the scene says.
+          minimum: 0
         error:
           type:
           - string

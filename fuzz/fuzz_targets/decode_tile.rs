@@ -4,7 +4,7 @@
 //! Contract: any body and any expected rectangle end in an error or in a
 //! buffer that covers exactly that rectangle, whose non-finite samples lie
 //! inside it, and that encodes back to the same bytes in the body's own
-//! format (PFT1 fixed-width; PFT2 and PFT3 numbers in their shortest form,
+//! format (PFT1 fixed-width; PFT2 to PFT4 numbers in their shortest form,
 //! so each value has one encoding), and that counts at least the non-finite
 //! samples it lists; merging it into a film never panics. Panics,
 //! aborts, timeouts and out-of-memory are findings.
@@ -55,7 +55,8 @@ fuzz_target!(|data: &[u8]| {
     let format = match &body[..4] {
         b"PFT1" => TileEncoding::Fixed,
         b"PFT2" => TileEncoding::Compact,
-        _ => TileEncoding::Counted,
+        b"PFT3" => TileEncoding::Counted,
+        _ => TileEncoding::Clipped,
     };
     assert!(
         tile.encode_as(format) == body,

@@ -317,6 +317,13 @@ fn render(args: RenderArgs) -> Result<(), Box<dyn Error>> {
             stats.non_finite.count
         );
     }
+    if stats.clipped > 0 {
+        eprintln!(
+            "warning: {} samples clipped at radiance 2^31 in some channel (added at that \
+             bound; the image is darker there than the scene)",
+            stats.clipped
+        );
+    }
     println!(
         "{}x{}, {} spp, {:.2} s, {:.1} M rays, {:.2} M rays/s -> {}",
         settings.width,

@@ -122,6 +122,11 @@ pub struct Job {
     /// How many non-finite samples were seen, and the first few of them.
     pub non_finite_count: u64,
     pub non_finite: Vec<NonFiniteSample>,
+    /// How many samples had a channel past radiance 2^31 (the film's
+    /// fixed-point range): each was added at that bound, so the image is
+    /// darker there than the scene says.
+    #[serde(default)]
+    pub clipped_count: u64,
     /// Workers whose results were merged into the image, with their unit
     /// counts (since the coordinator last started).
     #[serde(default)]

@@ -5,7 +5,8 @@
 //! is associative, so a pixel's sum is the same whatever splits the samples
 //! into tiles and passes and in whatever order the pieces arrive: a farm's
 //! image is byte-identical to a local one (DESIGN.md section 3). A non-finite
-//! sample contributes zero but is counted and reported.
+//! sample contributes zero but is counted and reported; so is a clipped one,
+//! which contributes its channels saturated at [`CLIP_RADIANCE`].
 
 use std::fmt;
 
@@ -14,6 +15,9 @@ use thiserror::Error;
 /// Fixed-point scale of accumulated radiance: 2^32 per unit.
 pub const FIXED_FRAC_BITS: u32 = 32;
 pub const FIXED_ONE: f64 = (1u64 << FIXED_FRAC_BITS) as f64;
+/// The radiance at which a sample's channel saturates the i64 of
+/// [`to_fixed`]: 2^63 / [`FIXED_ONE`] = 2^31.
+pub const CLIP_RADIANCE: f64 = (1u64 << (63 - FIXED_FRAC_BITS)) as f64;
 
 /// A pixel rectangle, half-open: `x0 <= x < x1`, `y0 <= y < y1`, with `y`
 /// growing downwards from the top row of the image.
@@ -90,6 +94,25 @@ pub fn to_fixed(c: f64) -> i64 {
     }
 }
 
+/// Whether `to_fixed(c)` saturated: `c * FIXED_ONE` (exact, a power of two)
+/// is outside the i64 range, whose low end -2^63 is itself exact.
+#[inline]
+fn saturates(c: f64) -> bool {
+    let end = (1u64 << 63) as f64;
+    !(-end..end).contains(&(c * FIXED_ONE))
+}
+
+/// What [`PixelSum::add_sample`] did with a sample.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Added {
+    /// Every channel summed as it is (rounded to the fixed point).
+    Exact,
+    /// Summed, but a channel saturated at [`CLIP_RADIANCE`] in magnitude.
+    Clipped,
+    /// NaN or infinite: counted in the pixel's samples, adds zero.
+    NonFinite,
+}
+
 /// One accumulated pixel: fixed-point sums per channel and the sample count.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
 pub struct PixelSum {
@@ -98,13 +121,20 @@ pub struct PixelSum {
 }
 
 impl PixelSum {
-    /// Adds one sample. Non-finite samples are counted but add zero; the
-    /// caller reports them.
+    /// Adds one sample. Non-finite samples are counted but add zero, and
+    /// clipped ones add their saturated value; the caller reports both.
     #[inline]
-    pub fn add_sample(&mut self, rgb: [f64; 3]) -> bool {
+    pub fn add_sample(&mut self, rgb: [f64; 3]) -> Added {
         self.count += 1;
-        if !rgb.iter().all(|c| c.is_finite()) {
-            return false;
+        // The test the finite check was, with a lower bound: below it a
+        // channel is finite and never saturates, so the common case costs
+        // what it did (no clipping check per sample).
+        let mut added = Added::Exact;
+        if !rgb.iter().all(|c| c.abs() < CLIP_RADIANCE) {
+            added = Self::unusual(rgb);
+            if added == Added::NonFinite {
+                return added;
+            }
         }
         // Each term is below 2^63 in magnitude and a pixel holds at most
         // u32::MAX samples, so the sum stays below 2^95: no overflow, and
@@ -113,7 +143,20 @@ impl PixelSum {
         for (s, c) in self.sum.iter_mut().zip(rgb) {
             *s += i128::from(to_fixed(c));
         }
-        true
+        added
+    }
+
+    /// A sample with a channel at or past [`CLIP_RADIANCE`] in magnitude, or
+    /// not finite: which of the two (-2^31 exactly still fits).
+    #[cold]
+    fn unusual(rgb: [f64; 3]) -> Added {
+        if !rgb.iter().all(|c| c.is_finite()) {
+            Added::NonFinite
+        } else if rgb.iter().any(|&c| saturates(c)) {
+            Added::Clipped
+        } else {
+            Added::Exact
+        }
     }
 
     #[inline]
@@ -181,6 +224,8 @@ pub struct TileBuffer {
     /// Row-major over `rect`.
     pub pixels: Vec<PixelSum>,
     pub non_finite: NonFiniteSamples,
+    /// Samples added with a channel saturated ([`Added::Clipped`]).
+    pub clipped: u64,
     /// Rays traced while rendering this buffer (camera, bounce, shadow).
     pub rays: u64,
 }
@@ -200,12 +245,14 @@ pub enum DecodeError {
 /// The wire formats of a [`TileBuffer`]. All start with a header of magic,
 /// rect as four u32, rays as u64 and the length of the non-finite list as
 /// u32 (all little-endian; `PFT3` adds the count of all non-finite samples
-/// as u64) and end with the listed non-finite samples, three u32 each; they
-/// differ in how the pixels between are written. [`TileBuffer::encode`]
-/// writes `PFT3`; `PFT1` and `PFT2` are read because older versions wrote
-/// them (stored units and films), and have no room for a count beyond the
-/// list: written from a buffer that counts more than it lists, they lose
-/// the difference.
+/// as u64, `PFT4` then the count of clipped samples as u64) and end with
+/// the listed non-finite samples, three u32 each; they differ in how the
+/// pixels between are written. [`TileBuffer::encode`] writes `PFT4`;
+/// `PFT1` to `PFT3` are read because older versions wrote them (stored
+/// units and films), and read as no clipped samples (those versions did not
+/// count them). `PFT1` and `PFT2` have no room for a count beyond the list:
+/// written from a buffer that counts more than it lists, they lose the
+/// difference; all but `PFT4` lose the clipped count.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum TileEncoding {
     /// `PFT1`: per pixel three i128 sums and a u32 count, fixed width (52
@@ -225,15 +272,28 @@ pub enum TileEncoding {
     /// samples, so a unit that is NaN everywhere is 16 list entries and a
     /// number, not 12 bytes a sample.
     Counted,
+    /// `PFT4`: `PFT3` and the header's count of clipped samples.
+    Clipped,
+}
+
+impl TileEncoding {
+    /// Header bytes: magic, rect, rays, the non-finite list's length, and
+    /// the counts the format has.
+    fn header_bytes(self) -> usize {
+        match self {
+            TileEncoding::Fixed | TileEncoding::Compact => HEADER_BYTES,
+            TileEncoding::Counted => HEADER_BYTES + 8,
+            TileEncoding::Clipped => HEADER_BYTES + 16,
+        }
+    }
 }
 
 const MAGIC_V1: &[u8; 4] = b"PFT1";
 const MAGIC_V2: &[u8; 4] = b"PFT2";
 const MAGIC_V3: &[u8; 4] = b"PFT3";
+const MAGIC_V4: &[u8; 4] = b"PFT4";
 /// Magic, rect, rays, length of the non-finite list (`PFT1`, `PFT2`).
 const HEADER_BYTES: usize = 4 + 16 + 8 + 4;
-/// And the count of all non-finite samples (`PFT3`).
-const HEADER_BYTES_V3: usize = HEADER_BYTES + 8;
 const PIXEL_BYTES: usize = 3 * 16 + 4;
 const NON_FINITE_BYTES: usize = 12;
 /// The fewest bytes a PFT2 pixel takes: a count byte and three length bytes.
@@ -341,6 +401,7 @@ impl TileBuffer {
             rect,
             pixels: vec![PixelSum::default(); rect.area()],
             non_finite: NonFiniteSamples::default(),
+            clipped: 0,
             rays: 0,
         }
     }
@@ -357,12 +418,12 @@ impl TileBuffer {
         rect.area()
             .saturating_mul(MAX_PIXEL_BYTES_V2)
             .saturating_add(non_finite.saturating_mul(NON_FINITE_BYTES))
-            .saturating_add(HEADER_BYTES_V3)
+            .saturating_add(TileEncoding::Clipped.header_bytes())
     }
 
-    /// The encoding peers exchange and the store keeps (`PFT3`).
+    /// The encoding peers exchange and the store keeps (`PFT4`).
     pub fn encode(&self) -> Vec<u8> {
-        self.encode_as(TileEncoding::Counted)
+        self.encode_as(TileEncoding::Clipped)
     }
 
     /// Little-endian binary encoding in the given format (see
@@ -372,6 +433,7 @@ impl TileBuffer {
             rect: self.rect,
             pixels: &self.pixels,
             non_finite: &self.non_finite,
+            clipped: self.clipped,
             rays: self.rays,
         }
         .encode_as(encoding)
@@ -382,12 +444,14 @@ impl TileBuffer {
     /// byte must be used; nothing is allocated beyond what the body's
     /// length can fill.
     pub fn decode(bytes: &[u8], expected: Rect) -> Result<TileBuffer, DecodeError> {
-        let (encoding, header) = match bytes.get(..4) {
-            Some(m) if m == MAGIC_V1 => (TileEncoding::Fixed, HEADER_BYTES),
-            Some(m) if m == MAGIC_V2 => (TileEncoding::Compact, HEADER_BYTES),
-            Some(m) if m == MAGIC_V3 => (TileEncoding::Counted, HEADER_BYTES_V3),
+        let encoding = match bytes.get(..4) {
+            Some(m) if m == MAGIC_V1 => TileEncoding::Fixed,
+            Some(m) if m == MAGIC_V2 => TileEncoding::Compact,
+            Some(m) if m == MAGIC_V3 => TileEncoding::Counted,
+            Some(m) if m == MAGIC_V4 => TileEncoding::Clipped,
             _ => return Err(DecodeError::Header),
         };
+        let header = encoding.header_bytes();
         if bytes.len() < header {
             return Err(DecodeError::Header);
         }
@@ -400,16 +464,20 @@ impl TileBuffer {
         if rect != expected {
             return Err(DecodeError::Header);
         }
-        let mut rays = [0u8; 8];
-        rays.copy_from_slice(&bytes[20..28]);
-        let rays = u64::from_le_bytes(rays);
+        let u64_at = |i: usize| {
+            let mut b = [0u8; 8];
+            b.copy_from_slice(&bytes[i..i + 8]);
+            u64::from_le_bytes(b)
+        };
+        let rays = u64_at(20);
         let nf = u32_at(28) as usize;
-        let count = if encoding == TileEncoding::Counted {
-            let mut c = [0u8; 8];
-            c.copy_from_slice(&bytes[32..40]);
-            u64::from_le_bytes(c)
-        } else {
-            nf as u64
+        let count = match encoding {
+            TileEncoding::Fixed | TileEncoding::Compact => nf as u64,
+            TileEncoding::Counted | TileEncoding::Clipped => u64_at(32),
+        };
+        let clipped = match encoding {
+            TileEncoding::Clipped => u64_at(40),
+            _ => 0,
         };
         if count < nf as u64 {
             return Err(DecodeError::Header);
@@ -419,7 +487,7 @@ impl TileBuffer {
         // so a huge rectangle or count costs nothing.
         let least = match encoding {
             TileEncoding::Fixed => rect.area().saturating_mul(PIXEL_BYTES),
-            TileEncoding::Compact | TileEncoding::Counted => {
+            TileEncoding::Compact | TileEncoding::Counted | TileEncoding::Clipped => {
                 rect.area().saturating_mul(MIN_PIXEL_BYTES_V2)
             }
         }
@@ -449,7 +517,7 @@ impl TileBuffer {
                     pixels.push(PixelSum { sum, count });
                 }
             }
-            TileEncoding::Compact | TileEncoding::Counted => {
+            TileEncoding::Compact | TileEncoding::Counted | TileEncoding::Clipped => {
                 // The non-finite list is fixed-width at the end: pixels may
                 // not run into it.
                 let pixel_bytes = &bytes[..bytes.len() - tail];
@@ -483,6 +551,7 @@ impl TileBuffer {
             rect,
             pixels,
             non_finite: NonFiniteSamples { first, count },
+            clipped,
             rays,
         })
     }
@@ -540,11 +609,12 @@ struct TileView<'a> {
     rect: Rect,
     pixels: &'a [PixelSum],
     non_finite: &'a NonFiniteSamples,
+    clipped: u64,
     rays: u64,
 }
 
 impl TileView<'_> {
-    /// Size of the `PFT2` (`PFT3`: with `header`) encoding.
+    /// Size of the `PFT2` encoding (`PFT3`, `PFT4`: with their `header`).
     fn varint_len(&self, header: usize) -> usize {
         let pixels: usize = self
             .pixels
@@ -565,21 +635,24 @@ impl TileView<'_> {
                     + self.pixels.len() * PIXEL_BYTES
                     + self.non_finite.first.len() * NON_FINITE_BYTES
             }
-            TileEncoding::Compact => self.varint_len(HEADER_BYTES),
-            TileEncoding::Counted => self.varint_len(HEADER_BYTES_V3),
+            e => self.varint_len(e.header_bytes()),
         });
         out.extend_from_slice(match encoding {
             TileEncoding::Fixed => MAGIC_V1,
             TileEncoding::Compact => MAGIC_V2,
             TileEncoding::Counted => MAGIC_V3,
+            TileEncoding::Clipped => MAGIC_V4,
         });
         for v in [self.rect.x0, self.rect.y0, self.rect.x1, self.rect.y1] {
             out.extend_from_slice(&v.to_le_bytes());
         }
         out.extend_from_slice(&self.rays.to_le_bytes());
         out.extend_from_slice(&(self.non_finite.first.len() as u32).to_le_bytes());
-        if encoding == TileEncoding::Counted {
+        if matches!(encoding, TileEncoding::Counted | TileEncoding::Clipped) {
             out.extend_from_slice(&self.non_finite.count.to_le_bytes());
+        }
+        if encoding == TileEncoding::Clipped {
+            out.extend_from_slice(&self.clipped.to_le_bytes());
         }
         match encoding {
             TileEncoding::Fixed => {
@@ -590,7 +663,7 @@ impl TileView<'_> {
                     out.extend_from_slice(&p.count.to_le_bytes());
                 }
             }
-            TileEncoding::Compact | TileEncoding::Counted => {
+            TileEncoding::Compact | TileEncoding::Counted | TileEncoding::Clipped => {
                 // A pixel goes together on the stack and into `out` in one
                 // copy: a push per byte checked capacity each time.
                 let mut px = [0u8; MAX_PIXEL_BYTES_V2];
@@ -620,9 +693,10 @@ pub fn encode_film(film: &Film) -> Vec<u8> {
         rect: Rect::new(0, 0, film.width, film.height),
         pixels: &film.pixels,
         non_finite: &NonFiniteSamples::default(),
+        clipped: 0,
         rays: 0,
     }
-    .encode_as(TileEncoding::Counted)
+    .encode_as(TileEncoding::Clipped)
 }
 
 #[cfg(test)]
@@ -653,6 +727,43 @@ mod fixed_tests {
         }
         for v in values {
             assert_eq!(to_fixed(v), reference(v), "{v:e}");
+        }
+    }
+}
+
+#[cfg(test)]
+mod clip_tests {
+    use super::*;
+
+    /// A sample is clipped exactly when `to_fixed` saturates a channel
+    /// (at 2^31, and past -2^31, which itself fits), and still adds the
+    /// saturated value; a non-finite one is that, whatever else it holds.
+    #[test]
+    fn a_sample_is_clipped_exactly_when_a_channel_saturates() {
+        let up = |v: f64| f64::from_bits(v.to_bits() + 1);
+        let c = CLIP_RADIANCE;
+        for (rgb, want) in [
+            ([0.5, 1.0, 2.0], Added::Exact),
+            ([c / 2.0, 0.0, 0.0], Added::Exact),
+            ([0.0, c.next_down(), 0.0], Added::Exact),
+            ([0.0, 0.0, -c], Added::Exact),
+            ([c, 0.0, 0.0], Added::Clipped),
+            ([0.0, 0.0, -up(c)], Added::Clipped),
+            ([1e300, 1.0, -1e300], Added::Clipped),
+            ([f64::NAN, 0.0, 1e300], Added::NonFinite),
+            ([1.0, f64::INFINITY, 0.0], Added::NonFinite),
+        ] {
+            let mut p = PixelSum::default();
+            assert_eq!(p.add_sample(rgb), want, "{rgb:?}");
+            if want == Added::NonFinite {
+                assert_eq!(p.sum, [0; 3], "{rgb:?}");
+                continue;
+            }
+            let saturated = rgb
+                .iter()
+                .any(|&v| i128::from(to_fixed(v)) != (v * FIXED_ONE).round() as i128);
+            assert_eq!(saturated, want == Added::Clipped, "{rgb:?}");
+            assert_eq!(p.sum, rgb.map(|v| i128::from(to_fixed(v))), "{rgb:?}");
         }
     }
 }
@@ -744,10 +855,11 @@ mod encoding_tests {
         t
     }
 
-    const ALL: [TileEncoding; 3] = [
+    const ALL: [TileEncoding; 4] = [
         TileEncoding::Fixed,
         TileEncoding::Compact,
         TileEncoding::Counted,
+        TileEncoding::Clipped,
     ];
 
     #[test]
@@ -758,10 +870,68 @@ mod encoding_tests {
             assert_eq!(TileBuffer::decode(&body, t.rect).as_ref(), Ok(&t), "{e:?}");
             assert!(body.len() <= TileBuffer::encoded_len(t.rect, 2), "{e:?}");
         }
-        // Only PFT3 says that more were seen than it lists.
+        // Only PFT3 and PFT4 say that more were seen than they list.
         let mut more = t.clone();
         more.non_finite.count = u64::MAX;
         assert_eq!(TileBuffer::decode(&more.encode(), t.rect), Ok(more));
+    }
+
+    /// PFT4 carries the clipped count; the older formats, which stored
+    /// units and films were written in, read as none clipped, the rest of
+    /// the buffer as it was.
+    #[test]
+    fn only_pft4_carries_the_clipped_count() {
+        let mut t = varied(Rect::new(3, 5, 14, 12));
+        t.clipped = u64::MAX - 1;
+        let body = t.encode();
+        assert_eq!(&body[..4], b"PFT4");
+        assert_eq!(TileBuffer::decode(&body, t.rect).as_ref(), Ok(&t));
+        let unclipped = TileBuffer {
+            clipped: 0,
+            ..t.clone()
+        };
+        for e in [TileEncoding::Compact, TileEncoding::Counted] {
+            let old = t.encode_as(e);
+            assert_eq!(TileBuffer::decode(&old, t.rect).as_ref(), Ok(&unclipped));
+        }
+    }
+
+    /// A 1x1 PFT3 body as the previous version wrote it (the bytes spelled
+    /// out, not made by this encoder): 7 rays, one of 2 samples non-finite
+    /// at sample 1, sums 1, -1 and 2^32.
+    #[test]
+    fn a_pft3_body_of_the_previous_version_decodes() {
+        let mut body = b"PFT3".to_vec();
+        for v in [4u32, 9, 5, 10] {
+            body.extend(v.to_le_bytes());
+        }
+        body.extend(7u64.to_le_bytes());
+        body.extend(1u32.to_le_bytes());
+        body.extend(1u64.to_le_bytes());
+        // Count 2; zigzag 1 -> 2, -1 -> 1, 2^32 -> 2^33 (five bytes).
+        body.extend([2, 1, 2, 1, 1, 5, 0, 0, 0, 0, 2]);
+        for v in [4u32, 9, 1] {
+            body.extend(v.to_le_bytes());
+        }
+        let r = Rect::new(4, 9, 5, 10);
+        let t = TileBuffer::decode(&body, r).expect("a PFT3 body decodes");
+        assert_eq!(
+            t.pixels,
+            vec![PixelSum {
+                sum: [1, -1, 1 << 32],
+                count: 2
+            }]
+        );
+        assert_eq!((t.rays, t.clipped, t.non_finite.count), (7, 0, 1));
+        assert_eq!(
+            t.non_finite.first,
+            vec![NonFinite {
+                x: 4,
+                y: 9,
+                sample: 1
+            }]
+        );
+        assert_eq!(t.encode_as(TileEncoding::Counted), body);
     }
 
     /// A unit whose every sample is NaN: all counted, the first 16 listed,
@@ -772,7 +942,7 @@ mod encoding_tests {
         let mut t = TileBuffer::new(rect);
         for (k, p) in t.pixels.iter_mut().enumerate() {
             for s in 0..64 {
-                assert!(!p.add_sample([f64::NAN, 0.0, 0.0]));
+                assert_eq!(p.add_sample([f64::NAN, 0.0, 0.0]), Added::NonFinite);
                 t.non_finite.note(NonFinite {
                     x: k as u32 % 16,
                     y: k as u32 / 16,
@@ -821,7 +991,7 @@ mod encoding_tests {
             }
         }
         let compact = t.encode();
-        assert_eq!(&compact[..4], b"PFT3");
+        assert_eq!(&compact[..4], b"PFT4");
         let fixed = t.encode_as(TileEncoding::Fixed).len();
         assert!(compact.len() * 2 < fixed, "{} of {fixed}", compact.len());
         assert_eq!(TileBuffer::decode(&compact, t.rect), Ok(t));
@@ -897,10 +1067,12 @@ mod encoding_tests {
             y: 0,
             sample: 0,
         });
-        for (e, header) in [
-            (TileEncoding::Compact, HEADER_BYTES),
-            (TileEncoding::Counted, HEADER_BYTES_V3),
+        for e in [
+            TileEncoding::Compact,
+            TileEncoding::Counted,
+            TileEncoding::Clipped,
         ] {
+            let header = e.header_bytes();
             let body = t.encode_as(e);
             assert_eq!(TileBuffer::decode(&body, t.rect).as_ref(), Ok(&t));
             // Drop one pixel byte: the last pixel would need the list's first.
@@ -908,10 +1080,10 @@ mod encoding_tests {
             short.remove(header);
             assert!(TileBuffer::decode(&short, t.rect).is_err(), "{e:?}");
             // List more non-finite samples than there are bytes for (and,
-            // in PFT3, count them).
+            // in PFT3 and PFT4, count them).
             let mut more = body;
             more[28] = 9;
-            if e == TileEncoding::Counted {
+            if e != TileEncoding::Compact {
                 more[32] = 9;
             }
             assert!(
@@ -945,7 +1117,7 @@ mod encoding_tests {
         }
     }
 
-    /// The fuzz target's PFT2 and PFT3 seeds stay valid bodies (they decode
+    /// The fuzz target's PFT2, PFT3 and PFT4 seeds stay valid bodies (they decode
     /// and encode back to themselves), so fuzzing starts inside the pixel
     /// loop.
     #[test]
@@ -958,6 +1130,7 @@ mod encoding_tests {
             let e = match name.get(..5) {
                 Some("pft2-") => TileEncoding::Compact,
                 Some("pft3-") => TileEncoding::Counted,
+                Some("pft4-") => TileEncoding::Clipped,
                 _ => continue,
             };
             let data = std::fs::read(&path).expect("seed file");

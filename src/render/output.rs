@@ -82,6 +82,7 @@ pub fn film_into_bytes(film: Film) -> Vec<u8> {
         rect: Rect::new(0, 0, film.width, film.height),
         pixels: film.pixels,
         non_finite: Default::default(),
+        clipped: 0,
         rays: 0,
     }
     .encode()

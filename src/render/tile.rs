@@ -11,7 +11,7 @@ use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use glam::DVec3;
 use rayon::prelude::*;
 
-use crate::render::film::{NonFinite, NonFiniteSamples};
+use crate::render::film::{Added, NonFinite, NonFiniteSamples};
 use crate::render::integrator::{self, Context, SampleStats};
 use crate::render::sampler::PixelSampler;
 use crate::render::{Film, Rect, RenderSettings, TileBuffer};
@@ -79,6 +79,7 @@ pub fn render_tile_until(
     let ctx = Context::new(scene, settings);
     let mut tile = TileBuffer::new(rect);
     let mut rays = 0;
+    let mut clipped = 0;
     let mut i = 0;
     for y in rect.y0..rect.y1 {
         for x in rect.x0..rect.x1 {
@@ -91,13 +92,16 @@ pub fn render_tile_until(
             for s in samples.clone() {
                 let (l, st) = render_pixel_sample(&ctx, &pixel_sampler, x, y, s);
                 rays += st.rays;
-                if !pixel.add_sample(l.to_array()) {
-                    tile.non_finite.note(NonFinite { x, y, sample: s });
+                match pixel.add_sample(l.to_array()) {
+                    Added::Exact => {}
+                    Added::Clipped => clipped += 1,
+                    Added::NonFinite => tile.non_finite.note(NonFinite { x, y, sample: s }),
                 }
             }
         }
     }
     tile.rays = rays;
+    tile.clipped = clipped;
     Some(tile)
 }
 
@@ -106,6 +110,8 @@ pub fn render_tile_until(
 pub struct FrameStats {
     pub rays: u64,
     pub non_finite: NonFiniteSamples,
+    /// Samples with a channel saturated at the film's fixed-point range.
+    pub clipped: u64,
 }
 
 /// Renders the whole frame locally: tiles in parallel on the current rayon
@@ -126,7 +132,7 @@ pub fn render_frame(
     let done = AtomicU64::new(0);
     let tiles = Rect::tiles(settings.width, settings.height, settings.tile);
     let film = Mutex::new(Film::new(settings.width, settings.height));
-    let per_tile: Vec<(u64, NonFiniteSamples)> = tiles
+    let per_tile: Vec<(u64, u64, NonFiniteSamples)> = tiles
         .par_iter()
         .map(|&rect| {
             let t = render_tile(scene, settings, rect, 0..settings.spp);
@@ -136,12 +142,13 @@ pub fn render_frame(
             );
             progress(n + rect.area() as u64 * u64::from(settings.spp));
             film.lock().unwrap_or_else(|p| p.into_inner()).merge(&t);
-            (t.rays, t.non_finite)
+            (t.rays, t.clipped, t.non_finite)
         })
         .collect();
     let mut stats = FrameStats::default();
-    for (rays, non_finite) in &per_tile {
+    for (rays, clipped, non_finite) in &per_tile {
         stats.rays += rays;
+        stats.clipped += clipped;
         stats.non_finite.extend(non_finite);
     }
     (film.into_inner().unwrap_or_else(|p| p.into_inner()), stats)

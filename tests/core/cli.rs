@@ -400,3 +400,44 @@ fn debug_pixel_prints_one_sample() {
         format!("portalfarm {}", renderer.trim())
     );
 }
+
+/// `render` says how many samples were clipped at the film's fixed-point
+/// bound (a floor just under a point light of 1e9 W/sr), and says nothing
+/// of clipping when none were (1e7 W/sr).
+#[test]
+fn render_warns_of_clipped_samples() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let run = |i: &str| {
+        let scene = dir.path().join("lamp.obj");
+        std::fs::write(
+            &scene,
+            format!(
+                "camera 0 1 0  0 0 0  0 0 -1  60\nmaterial w diffuse 0.8 0.8 0.8\n\
+                 plane 0 0 0  0 1 0  w\npointlight 0 0.15 0  {i} {i} {i}\n"
+            ),
+        )
+        .expect("scene");
+        let o = portalfarm()
+            .arg("render")
+            .arg(&scene)
+            .args(["-q", "--width", "8", "--height", "6", "--spp", "2", "-o"])
+            .arg(dir.path().join("lamp.pfm"))
+            .output()
+            .expect("run portalfarm");
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        String::from_utf8_lossy(&o.stderr).into_owned()
+    };
+    let bright = run("1e9");
+    let n: u64 = bright
+        .split("warning: ")
+        .nth(1)
+        .and_then(|w| w.strip_suffix('\n').unwrap_or(w).split(' ').next())
+        .and_then(|n| n.parse().ok())
+        .unwrap_or_else(|| panic!("no count of clipped samples: {bright}"));
+    assert!(
+        n > 0 && n < 8 * 6 * 2 && bright.contains("samples clipped at radiance 2^31"),
+        "{bright}"
+    );
+    let dim = run("1e7");
+    assert!(!dim.contains("clipped"), "{dim}");
+}

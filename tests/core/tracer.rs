@@ -622,3 +622,36 @@ fn naive_portal_light_does_not_pass_a_cover_in_front_of_the_portal() {
         mean(&far)
     );
 }
+
+/// A sample past radiance 2^31 in a channel saturates the film's fixed
+/// point: it is counted as clipped, by the frame and by each tile. What
+/// is seen directly is at most 1e9, but not direct light close to a point
+/// light: 1e9 W/sr 0.15 above a white floor lights the floor within about
+/// 0.2 of its foot past 2^31. Seen from 1 above at 2 degrees that is every
+/// sample, at 60 degrees some; at 1e7 W/sr none.
+#[test]
+fn samples_past_the_fixed_point_range_are_counted_clipped() {
+    let s = settings(8, 6, 3, IntegratorKind::Path, PortalLight::None);
+    let lit = |fov: u32, intensity: &str| {
+        scene(&format!(
+            "camera 0 1 0  0 0 0  0 0 -1  {fov}\nmaterial w diffuse 0.8 0.8 0.8\n\
+             plane 0 0 0  0 1 0  w\npointlight 0 0.15 0  {intensity} {intensity} {intensity}\n"
+        ))
+    };
+    let (_, all) = render_frame(&lit(2, "1e9"), &s, &|_| {});
+    assert_eq!(all.clipped, 8 * 6 * 3);
+    assert_eq!(all.non_finite.count, 0);
+    let (_, some) = render_frame(&lit(60, "1e9"), &s, &|_| {});
+    assert!(
+        some.clipped > 0 && some.clipped < 8 * 6 * 3,
+        "{}",
+        some.clipped
+    );
+    let tiles: u64 = portalfarm::render::Rect::tiles(8, 6, 4)
+        .into_iter()
+        .map(|r| portalfarm::render::render_tile(&lit(60, "1e9"), &s, r, 0..3).clipped)
+        .sum();
+    assert_eq!(tiles, some.clipped);
+    let (_, none) = render_frame(&lit(60, "1e7"), &s, &|_| {});
+    assert_eq!(none.clipped, 0);
+}

@@ -2368,8 +2368,8 @@ async fn idle_slots_take_new_work_while_a_long_unit_runs() {
 /// A unit whose every sample is NaN is one small result: all its samples
 /// counted, the first 16 listed (each was listed: 12 bytes a sample, and
 /// past 2^20 of them the body was refused as too large and the job failed).
-/// A list that is not the first 16, or a count past the unit's samples, is
-/// refused.
+/// A list that is not the first 16, a count past the unit's samples, or
+/// clipped samples past those the non-finite ones leave, is refused.
 #[tokio::test]
 async fn a_unit_of_nan_is_counted_whole_and_listed_in_part() {
     use portalfarm::render::TileBuffer;
@@ -2411,6 +2411,17 @@ async fn a_unit_of_nan_is_counted_whole_and_listed_in_part() {
         )
         .await;
     }
+    let l = lease(&c, url, &w.worker_id).await.expect("requeued unit");
+    // A sample is non-finite or clipped, not both: one clipped sample more
+    // than the unit has room for beside its non-finite ones is refused.
+    let mut over = TileBuffer::decode(&nan_unit(&l, 16, 0), l.rect).expect("decode");
+    over.clipped = 1;
+    err(
+        put_result(&c, url, &l.lease_id, over.encode()).await,
+        422,
+        "bad_result",
+    )
+    .await;
     let l = lease(&c, url, &w.worker_id).await.expect("requeued unit");
     let r: ResultReply = put_result(&c, url, &l.lease_id, nan_unit(&l, 16, 0))
         .await
@@ -2886,6 +2897,82 @@ async fn a_restart_resumes_from_folded_results() {
         (0, None),
         "the end removes both"
     );
+}
+
+/// Clipped samples (the ball lit from 0.15 in front by a point light of
+/// 1e9 W/sr, past the film's 2^31) are counted by the farm as by a local
+/// render: from results,
+/// from the stored rows and folded partial a restart resumes from, and from
+/// a finished job's stored summary after another restart. The farm's own
+/// scene counts none.
+#[tokio::test]
+async fn clipped_samples_are_counted_through_folds_and_restarts() {
+    use portalfarm::render::{Limits, TileBuffer, render_frame};
+    let bright = format!("{SCENE}pointlight 0 1 0.65  1e9 1e9 1e9\n");
+    let fold = |c: &mut portalfarm::farm::coordinator::CoordinatorConfig| c.fold_bytes = 0;
+    let o = SettingsOverrides {
+        spp: Some(24),
+        samples_per_pass: Some(1),
+        ..small()
+    };
+    let c = http();
+    for (text, clips) in [(bright.as_str(), true), (SCENE, false)] {
+        let desc = portalfarm::scene::parse::parse_str(text, None).expect("scene");
+        let settings = o
+            .resolve(&desc.defaults, &Limits::default())
+            .expect("settings");
+        let scene = Scene::build(&desc).expect("builds");
+        let local = render_frame(&scene, &settings, &|_| {}).1.clipped;
+        assert_eq!(local > 0, clips, "{local} clipped locally");
+
+        let s = Server::start(fold).await;
+        let r = submit(&c, &s.url, json!({"scene": text, "settings": o})).await;
+        assert_eq!(r.status(), 201);
+        let j: Job = r.json().await.expect("job");
+        let w = register(&c, &s.url).await;
+        let mut sent = 0;
+        for _ in 0..j.progress.units_total / 2 {
+            let l = lease(&c, &s.url, &w.worker_id).await.expect("unit");
+            let body = render_unit(&scene, &l);
+            sent += TileBuffer::decode(&body, l.rect).expect("decode").clipped;
+            let r = put_result(&c, &s.url, &l.lease_id, body).await;
+            assert_eq!(r.status(), 200);
+        }
+        assert_eq!(job(&c, &s.url, &j.id).await.clipped_count, sent);
+        let t0 = std::time::Instant::now();
+        while metric(&c, &s.url, "portalfarm_units_folded_total").await < Some(1) {
+            assert!(t0.elapsed() < Duration::from_secs(20), "no folds");
+            tokio::time::sleep(Duration::from_millis(20)).await;
+        }
+        let addr = s.addr;
+        let dir = s.stop().await;
+        let (rows, folded) = stored_rows(dir.path(), &j.id);
+        let half = j.progress.units_total / 2;
+        assert!(
+            folded.is_some_and(|f| f > 0 && rows + f == half),
+            "{rows} rows and {folded:?} folded of {half}"
+        );
+
+        let s = Server::start_at(addr, dir, fold).await;
+        assert_eq!(job(&c, &s.url, &j.id).await.clipped_count, sent);
+        let w = register(&c, &s.url).await;
+        while let Some(l) = lease(&c, &s.url, &w.worker_id).await {
+            let r = put_result(&c, &s.url, &l.lease_id, render_unit(&scene, &l)).await;
+            assert_eq!(r.status(), 200);
+        }
+        let done = farm_support::wait_ended(&c, &s.url, &j.id).await;
+        assert_eq!(done.state, JobState::Completed);
+        assert_eq!(done.clipped_count, local);
+        let dir = s.stop().await;
+
+        let s = Server::start_at(addr, dir, |_| {}).await;
+        let ended = job(&c, &s.url, &j.id).await;
+        assert_eq!(
+            (ended.state, ended.clipped_count),
+            (JobState::Completed, local)
+        );
+        s.stop().await;
+    }
 }
 
 /// Leases from before a restart name their worker when it says who it is:

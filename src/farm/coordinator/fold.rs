@@ -42,6 +42,8 @@ pub struct Partial {
     /// A bit per unit of the job's layout: folded or not.
     done: Vec<u8>,
     pub non_finite: NonFiniteSamples,
+    /// Samples of the folded units that were clipped.
+    pub clipped: u64,
     /// Worker id -> units of the partial it rendered (rows that name no
     /// worker are not counted).
     pub workers: BTreeMap<String, u64>,
@@ -51,6 +53,9 @@ pub struct Partial {
 struct Summary {
     non_finite_count: u64,
     non_finite: Vec<crate::render::film::NonFinite>,
+    /// Absent from partials stored before clipped samples were counted.
+    #[serde(default)]
+    clipped: u64,
     workers: BTreeMap<String, u64>,
 }
 
@@ -61,6 +66,7 @@ impl Partial {
             film: Film::new(s.width, s.height),
             done: vec![0; units.div_ceil(8)],
             non_finite: NonFiniteSamples::default(),
+            clipped: 0,
             workers: BTreeMap::new(),
         }
     }
@@ -94,6 +100,7 @@ impl Partial {
         let tile = TileBuffer::decode(data, rect).map_err(|e| e.to_string())?;
         self.film.merge(&tile);
         self.non_finite.extend(&tile.non_finite);
+        self.clipped = self.clipped.saturating_add(tile.clipped);
         if let Some(byte) = self.done.get_mut(unit as usize / 8) {
             *byte |= 1 << (unit % 8);
         }
@@ -109,6 +116,7 @@ impl Partial {
         let summary = Summary {
             non_finite_count: self.non_finite.count,
             non_finite: self.non_finite.first,
+            clipped: self.clipped,
             workers: self.workers,
         };
         StoredPartial {
@@ -137,6 +145,7 @@ impl Partial {
                 first: summary.non_finite,
                 count: summary.non_finite_count,
             },
+            clipped: summary.clipped,
             workers: summary.workers,
         };
         if out.units().any(|u| u as usize >= units) {
@@ -316,7 +325,13 @@ mod tests {
                 sample: pass.start,
             });
         }
+        t.clipped = clipped(unit);
         t.encode()
+    }
+
+    /// The clipped samples `row` gives unit `unit`.
+    fn clipped(unit: u32) -> u64 {
+        u64::from(unit % 3 + 1) << 20
     }
 
     /// Folding any split of a job's rows, in any order, then the rest,
@@ -362,6 +377,7 @@ mod tests {
             );
             assert!(!p.workers.contains_key("w3"));
             assert_eq!(p.non_finite.count, u64::from(n.div_ceil(5)));
+            assert_eq!(p.clipped, (0..n).map(clipped).sum::<u64>());
         }
     }
 
@@ -402,11 +418,15 @@ mod tests {
                 "{summary}"
             );
         }
+        // As stored before clipped samples were counted: none clipped.
         let fine = StoredPartial {
             summary: r#"{"non_finite_count":0,"non_finite":[],"workers":{"w":1}}"#.into(),
             ..stored.clone()
         };
-        assert!(Partial::decode(&fine, &s, layout.len()).is_ok());
+        let old = Partial::decode(&fine, &s, layout.len()).expect("an older partial");
+        assert_eq!(old.clipped, 0);
+        assert_eq!(Partial::decode(&stored, &s, layout.len()), Ok(p.clone()));
+        assert_eq!(p.clipped, clipped(3));
         // Out of range and undecodable rows are errors, and fold nothing.
         assert!(
             p.add(&layout, layout.len() as u32, &row(&layout, 0), None)
@@ -469,6 +489,7 @@ mod tests {
         }
         assert_eq!(p.film, whole);
         assert_eq!(p.units().count() as u32, n);
+        assert_eq!(p.clipped, (0..n).map(clipped).sum::<u64>());
         assert_eq!(p.workers.values().sum::<u64>(), u64::from(n));
         store.close();
     }

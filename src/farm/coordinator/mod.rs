@@ -616,6 +616,7 @@ fn summary_json(j: &JobEntry) -> String {
     serde_json::json!({
         "count": j.non_finite.count,
         "first": j.non_finite.first,
+        "clipped": j.clipped,
         "units_done": j.units_done,
         "samples_done": j.samples_done,
         "workers": j.view().workers,
@@ -679,6 +680,8 @@ fn restore(store: &Store, sched: &mut Scheduler) -> Result<Vec<Finished>, StoreE
                     first: serde_json::from_value(v["first"].clone()).unwrap_or_default(),
                     count: v["count"].as_u64().unwrap_or(0),
                 };
+                // Absent from rows stored before clipped samples were counted.
+                job.clipped = v["clipped"].as_u64().unwrap_or(0);
                 job.units_done = v["units_done"].as_u64().unwrap_or(0);
                 job.samples_done = v["samples_done"].as_u64().unwrap_or(0);
                 let workers: Vec<JobWorker> =

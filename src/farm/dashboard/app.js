@@ -283,6 +283,7 @@ function renderJobView(job) {
     const first = job.non_finite.map((n) => '(' + n.x + ', ' + n.y + ') sample ' + n.sample).join(', ');
     errs.push(job.non_finite_count + ' non-finite samples (counted as zero): ' + first);
   }
+  if (job.clipped_count) errs.push(job.clipped_count + ' samples clipped at radiance 2^31 (the image is darker there)');
   if (app.current && app.current.streamError) errs.push(app.current.streamError);
   $('job-errors').textContent = errs.length ? errs.join('\n') : 'none';
   $('job-errors').className = errs.length ? 'error' : 'muted';

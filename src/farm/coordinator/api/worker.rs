@@ -356,10 +356,10 @@ pub async fn heartbeat(
 }
 
 /// Submit a unit's result: the binary `TileBuffer` encoding (little-endian:
-/// magic `PFT3`, rect, ray count, the length of the non-finite list and the
-/// count of all non-finite samples, per pixel the sample count and the
-/// fixed-point sums in their shortest form, then the first 16 non-finite
-/// samples; `PFT1` and `PFT2` are still read, see
+/// magic `PFT4`, rect, ray count, the length of the non-finite list, the
+/// count of all non-finite samples and the count of clipped samples, per
+/// pixel the sample count and the fixed-point sums in their shortest form,
+/// then the first 16 non-finite samples; `PFT1` to `PFT3` are still read, see
 /// `render::film::TileEncoding`).
 /// Answered only once the result is durable.
 #[utoipa::path(put, path = "/v1/worker/leases/{id}/result", tag = "worker",
@@ -546,6 +546,13 @@ pub(super) fn validate_result(
         return Err(format!(
             "{} non-finite samples in a unit of {all} samples",
             nf.count
+        ));
+    }
+    // A sample is clipped or non-finite, never both.
+    if tile.clipped > all - nf.count {
+        return Err(format!(
+            "{} clipped and {} non-finite samples in a unit of {all} samples",
+            tile.clipped, nf.count
         ));
     }
     // The first ones, as every worker lists them.

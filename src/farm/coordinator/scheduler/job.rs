@@ -119,6 +119,8 @@ pub struct JobEntry {
     pub samples_done: u64,
     /// All counted, the first few kept to report.
     pub non_finite: NonFiniteSamples,
+    /// Samples with a channel saturated at the film's fixed-point range.
+    pub clipped: u64,
     pub run: Option<RunData>,
     /// Worker id -> (name, units merged) of the workers that rendered it.
     pub rendered_by: BTreeMap<String, (String, u64)>,
@@ -189,6 +191,7 @@ impl JobEntry {
             units_done: 0,
             samples_done: 0,
             non_finite: NonFiniteSamples::default(),
+            clipped: 0,
             rendered_by: BTreeMap::new(),
             final_film: None,
             end_stored: false,
@@ -243,6 +246,7 @@ impl JobEntry {
             rate.record(Instant::now(), self.samples_done);
         }
         self.non_finite.extend(&tile.non_finite);
+        self.clipped = self.clipped.saturating_add(tile.clipped);
         true
     }
 
@@ -344,6 +348,7 @@ impl JobEntry {
             run.film = Some(p.film);
         }
         self.non_finite.extend(&p.non_finite);
+        self.clipped = self.clipped.saturating_add(p.clipped);
         for (worker, n) in p.workers {
             let name = names.get(&worker).cloned().unwrap_or_default();
             let e = self.rendered_by.entry(worker).or_insert((name, 0));
@@ -440,6 +445,7 @@ impl JobEntry {
                     sample: n.sample,
                 })
                 .collect(),
+            clipped_count: self.clipped,
             workers: self
                 .rendered_by
                 .iter()
@@ -454,8 +460,12 @@ impl JobEntry {
 
     pub fn non_finite_json(&self) -> String {
         // `first` as the API's `NonFiniteSample` list: the same fields.
-        serde_json::json!({"count": self.non_finite.count, "first": self.non_finite.first})
-            .to_string()
+        serde_json::json!({
+            "count": self.non_finite.count,
+            "first": self.non_finite.first,
+            "clipped": self.clipped,
+        })
+        .to_string()
     }
 }
 
