@@ -133,7 +133,8 @@ struct RenderArgs {
     #[arg(long, value_parser = threads_parser())]
     threads: Option<usize>,
     /// Trace one sample `x,y,s` and print its radiance instead of rendering.
-    #[arg(long, value_parser = parse_debug_pixel)]
+    /// No image is written, so `-o` with it is an error (it was ignored).
+    #[arg(long, value_parser = parse_debug_pixel, conflicts_with = "output")]
     debug_pixel: Option<(u32, u32, u32)>,
     /// No progress bar.
     #[arg(long, short)]

@@ -441,3 +441,29 @@ fn render_warns_of_clipped_samples() {
     let dim = run("1e7");
     assert!(!dim.contains("clipped"), "{dim}");
 }
+
+/// `--debug-pixel` writes no image, so `-o` with it is refused, naming
+/// both, before anything is traced (it was ignored: the user waited for a
+/// file that never came).
+#[test]
+fn debug_pixel_with_an_output_is_refused() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let out = dir.path().join("x.png");
+    let o = portalfarm()
+        .args(["render", "scenes/basic.obj", "--debug-pixel", "1,1,0", "-o"])
+        .arg(&out)
+        .output()
+        .expect("run");
+    assert!(!o.status.success());
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        err.contains("--debug-pixel") && err.contains("--output"),
+        "{err}"
+    );
+    assert!(
+        o.stdout.is_empty(),
+        "{}",
+        String::from_utf8_lossy(&o.stdout)
+    );
+    assert!(!out.exists());
+}
