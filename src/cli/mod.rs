@@ -1,12 +1,14 @@
 //! The `portalfarm` command line. `main.rs` only calls [`main`].
 //!
-//! - `render`: a local render with a progress bar and a one-line summary.
+//! - `render`: a local render with a progress bar and a one-line summary,
+//!   refused first if it would not fit in memory ([`memory`]).
 //! - `convert`: scene files between the `.obj`-extended format and JSON.
 //! - `converge`: error against wall time per portal-light method ([`converge`]).
 //! - `serve`, `coordinator`, `worker`, `submit`: the farm roles ([`farm`]).
 
 pub mod converge;
 pub mod farm;
+pub mod memory;
 
 use std::error::Error;
 use std::path::{Path, PathBuf};
@@ -139,6 +141,10 @@ struct RenderArgs {
     /// No progress bar.
     #[arg(long, short)]
     quiet: bool,
+    /// Render even if the film and image seem not to fit in the memory
+    /// that is free (checked before the render starts).
+    #[arg(long)]
+    no_memory_check: bool,
 }
 
 #[derive(Debug, clap::Args)]
@@ -286,6 +292,20 @@ fn render(args: RenderArgs) -> Result<(), Box<dyn Error>> {
     })?;
     // Before the render: a long one must not be lost to a typo.
     check_output_writable(&output)?;
+    // Nor to an allocation that fails (or the OOM killer) minutes in.
+    if !args.no_memory_check {
+        let pixels = u64::from(settings.width) * u64::from(settings.height);
+        memory::check(
+            memory::render_peak(pixels, format),
+            memory::free(),
+            &format!(
+                "rendering {}x{} to {}",
+                settings.width,
+                settings.height,
+                format.name()
+            ),
+        )?;
+    }
     let pool = rayon::ThreadPoolBuilder::new()
         .num_threads(args.threads.unwrap_or(0))
         .build()?;

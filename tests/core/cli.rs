@@ -467,3 +467,39 @@ fn debug_pixel_with_an_output_is_refused() {
     );
     assert!(!out.exists());
 }
+
+/// A frame that does not fit in the memory that is free is refused before
+/// it renders, with what it needs and what is free: under `ulimit -v` of
+/// 1 GB, 8192x8192 (a 4.3 GB film) fails at once, and nothing is
+/// allocated. With `--no-memory-check` it is not refused, and dies at the
+/// film's allocation instead, as every such render did.
+#[test]
+fn a_render_that_does_not_fit_in_memory_is_refused_first() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let out = dir.path().join("big.exr");
+    let run = |extra: &str| {
+        Command::new("sh")
+            .arg("-c")
+            .arg(format!(
+                "ulimit -v 1000000 && exec \"$0\" render scenes/basic.obj -q \
+                 --width 8192 --height 8192 --spp 1 --threads 1 -o \"$1\" {extra}"
+            ))
+            .arg(env!("CARGO_BIN_EXE_portalfarm"))
+            .arg(&out)
+            .output()
+            .expect("run portalfarm under sh")
+    };
+    let o = run("");
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success(), "{err}");
+    assert!(
+        err.contains("rendering 8192x8192 to exr needs about 6.4 GB")
+            && err.contains("--no-memory-check"),
+        "{err}"
+    );
+    assert!(!out.exists());
+    let o = run("--no-memory-check");
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success(), "{err}");
+    assert!(!err.contains("--no-memory-check"), "{err}");
+}

@@ -1,0 +1,188 @@
+//! Whether a local render fits in memory, checked before it starts. The
+//! largest frame's film alone is 4.3 GB (64 bytes a pixel); a render that
+//! did not fit was OOM-killed, or aborted at an allocation, minutes in.
+//!
+//! What is free is the least of what Linux says is available
+//! (`MemAvailable`), what the process's cgroup may still use (a container
+//! sees the host's `MemAvailable`) and what its address-space limit
+//! (`ulimit -v`) leaves. Where none of these can be read (not Linux) there
+//! is no check.
+
+use std::path::Path;
+
+use crate::render::film::PixelSum;
+use crate::render::output::ImageFormat;
+
+/// Bytes a pixel of the output's encoding holds beside the film, at the
+/// encoding's peak (`output::encode`): the RGBA floats (16 bytes) and what
+/// each format builds from them. Measured: peak RSS of a 2048x2048 render
+/// at 1 spp less a 16x16 one's and the film's.
+fn encoding_bytes_per_pixel(format: ImageFormat) -> u64 {
+    match format {
+        ImageFormat::Png => 20,
+        ImageFormat::Pfm => 28,
+        ImageFormat::Exr => 32,
+    }
+}
+
+/// About the most a render of `pixels` pixels, written as `format`, holds
+/// at once: its film and the image's encoding.
+pub fn render_peak(pixels: u64, format: ImageFormat) -> u64 {
+    let film = std::mem::size_of::<PixelSum>() as u64;
+    pixels.saturating_mul(film + encoding_bytes_per_pixel(format))
+}
+
+/// An error if `need` bytes are more than `free` (`None`: unknown, no
+/// check), naming both and the ways out.
+pub fn check(need: u64, free: Option<u64>, what: &str) -> Result<(), String> {
+    match free {
+        Some(free) if need > free => Err(format!(
+            "{what} needs about {} of memory and {} is free (the least of \
+             MemAvailable, the cgroup's limit and ulimit -v): render a smaller \
+             frame or free memory, or pass --no-memory-check to try anyway",
+            gb(need),
+            gb(free)
+        )),
+        _ => Ok(()),
+    }
+}
+
+fn gb(bytes: u64) -> String {
+    format!("{:.1} GB", bytes as f64 / 1e9)
+}
+
+/// Bytes this process may still allocate, as far as Linux says.
+pub fn free() -> Option<u64> {
+    let read = |p: &str| std::fs::read_to_string(Path::new(p)).ok();
+    let available = read("/proc/meminfo").and_then(|t| kib_field(&t, "MemAvailable:"));
+    let cgroup = read("/proc/self/cgroup").and_then(|t| cgroup_room(&t, read));
+    let address_space = read("/proc/self/limits")
+        .zip(read("/proc/self/status"))
+        .and_then(|(l, s)| address_space_room(&l, &s));
+    [available, cgroup, address_space]
+        .into_iter()
+        .flatten()
+        .min()
+}
+
+/// A `Key:   123 kB` line of `/proc/meminfo` or `/proc/self/status`, in
+/// bytes.
+fn kib_field(text: &str, key: &str) -> Option<u64> {
+    let line = text.lines().find_map(|l| l.strip_prefix(key))?;
+    let mut words = line.split_whitespace();
+    let kib: u64 = words.next()?.parse().ok()?;
+    (words.next() == Some("kB")).then_some(kib.saturating_mul(1024))
+}
+
+/// What the soft address-space limit (`/proc/self/limits`) leaves beyond
+/// the process's mapped size (`VmSize` of `/proc/self/status`); `None`
+/// when unlimited.
+fn address_space_room(limits: &str, status: &str) -> Option<u64> {
+    let soft = limits
+        .lines()
+        .find_map(|l| l.strip_prefix("Max address space"))?
+        .split_whitespace()
+        .next()?;
+    let soft: u64 = soft.parse().ok()?;
+    Some(soft.saturating_sub(kib_field(status, "VmSize:")?))
+}
+
+/// What the process's own cgroup may still use: its limit less its usage,
+/// cgroup v2 (`0::/path`: `memory.max`, `memory.current`) or v1
+/// (`N:memory:/path`); `None` without a limit or where the files are not
+/// visible. `read` reads a file.
+fn cgroup_room(cgroups: &str, read: impl Fn(&str) -> Option<String>) -> Option<u64> {
+    let number = |p: String| read(&p)?.trim().parse::<u64>().ok();
+    cgroups
+        .lines()
+        .filter_map(|l| {
+            let mut parts = l.splitn(3, ':');
+            let (_, controllers, path) = (parts.next()?, parts.next()?, parts.next()?);
+            let path = path.trim_end_matches('/');
+            // "max" (v2) is no number: no limit.
+            let (limit, usage) = match controllers {
+                "" => (
+                    number(format!("/sys/fs/cgroup{path}/memory.max"))?,
+                    number(format!("/sys/fs/cgroup{path}/memory.current"))?,
+                ),
+                c if c.split(',').any(|c| c == "memory") => (
+                    number(format!("/sys/fs/cgroup/memory{path}/memory.limit_in_bytes"))?,
+                    number(format!("/sys/fs/cgroup/memory{path}/memory.usage_in_bytes"))?,
+                ),
+                _ => return None,
+            };
+            Some(limit.saturating_sub(usage))
+        })
+        .min()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_largest_frame_needs_its_film_and_encoding() {
+        let pixels = 8192 * 8192;
+        assert_eq!(std::mem::size_of::<PixelSum>(), 64);
+        assert_eq!(render_peak(pixels, ImageFormat::Exr), pixels * (64 + 32));
+        assert_eq!(render_peak(u64::MAX, ImageFormat::Png), u64::MAX);
+    }
+
+    #[test]
+    fn more_than_is_free_is_refused_with_the_numbers() {
+        let e =
+            check(4_300_000_000, Some(3_000_000_000), "an 8192x8192 render").expect_err("too big");
+        assert!(
+            e.starts_with("an 8192x8192 render needs about 4.3 GB")
+                && e.contains("3.0 GB is free")
+                && e.contains("--no-memory-check"),
+            "{e}"
+        );
+        assert!(check(3_000_000_000, Some(3_000_000_000), "x").is_ok());
+        assert!(check(u64::MAX, None, "x").is_ok());
+    }
+
+    #[test]
+    fn proc_files_are_read_in_bytes() {
+        let meminfo = "MemTotal:       24000000 kB\nMemFree:  1 kB\nMemAvailable:    3000000 kB\n";
+        assert_eq!(kib_field(meminfo, "MemAvailable:"), Some(3_072_000_000));
+        assert_eq!(kib_field("MemAvailable: 12\n", "MemAvailable:"), None);
+        assert_eq!(kib_field("MemAvailable: x kB\n", "MemAvailable:"), None);
+        let status = "Name:\tportalfarm\nVmPeak:\t  9000 kB\nVmSize:\t    4000 kB\n";
+        let limits = |soft: &str| {
+            format!(
+                "Limit                     Soft Limit           Hard Limit           Units     \n\
+                 Max stack size            8388608              unlimited            bytes     \n\
+                 Max address space         {soft:<20} unlimited            bytes     \n"
+            )
+        };
+        assert_eq!(
+            address_space_room(&limits("1000000000"), status),
+            Some(1_000_000_000 - 4000 * 1024)
+        );
+        assert_eq!(address_space_room(&limits("unlimited"), status), None);
+        assert_eq!(address_space_room(&limits("1000"), status), Some(0));
+    }
+
+    #[test]
+    fn cgroup_limits_less_usage_v1_and_v2() {
+        let files = |p: &str| {
+            match p {
+                "/sys/fs/cgroup/a/memory.max" => Some("2000\n"),
+                "/sys/fs/cgroup/a/memory.current" => Some("500\n"),
+                "/sys/fs/cgroup/memory.max" => Some("max\n"),
+                "/sys/fs/cgroup/memory.current" => Some("7\n"),
+                "/sys/fs/cgroup/memory/b/memory.limit_in_bytes" => Some("900"),
+                "/sys/fs/cgroup/memory/b/memory.usage_in_bytes" => Some("100"),
+                _ => None,
+            }
+            .map(String::from)
+        };
+        assert_eq!(cgroup_room("0::/a\n", files), Some(1500));
+        assert_eq!(cgroup_room("0::/\n", files), None, "no limit");
+        assert_eq!(cgroup_room("4:memory:/b\n0::/\n", files), Some(800));
+        assert_eq!(cgroup_room("4:cpu,memory:/b/\n0::/a\n", files), Some(800));
+        assert_eq!(cgroup_room("4:memory:/gone\n3:cpu:/b\n", files), None);
+        assert_eq!(cgroup_room("garbage", files), None);
+    }
+}
