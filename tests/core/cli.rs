@@ -400,3 +400,106 @@ fn debug_pixel_prints_one_sample() {
         format!("portalfarm {}", renderer.trim())
     );
 }
+
+/// `render` says how many samples were clipped at the film's fixed-point
+/// bound (a floor just under a point light of 1e9 W/sr), and says nothing
+/// of clipping when none were (1e7 W/sr).
+#[test]
+fn render_warns_of_clipped_samples() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let run = |i: &str| {
+        let scene = dir.path().join("lamp.obj");
+        std::fs::write(
+            &scene,
+            format!(
+                "camera 0 1 0  0 0 0  0 0 -1  60\nmaterial w diffuse 0.8 0.8 0.8\n\
+                 plane 0 0 0  0 1 0  w\npointlight 0 0.15 0  {i} {i} {i}\n"
+            ),
+        )
+        .expect("scene");
+        let o = portalfarm()
+            .arg("render")
+            .arg(&scene)
+            .args(["-q", "--width", "8", "--height", "6", "--spp", "2", "-o"])
+            .arg(dir.path().join("lamp.pfm"))
+            .output()
+            .expect("run portalfarm");
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        String::from_utf8_lossy(&o.stderr).into_owned()
+    };
+    let bright = run("1e9");
+    let n: u64 = bright
+        .split("warning: ")
+        .nth(1)
+        .and_then(|w| w.strip_suffix('\n').unwrap_or(w).split(' ').next())
+        .and_then(|n| n.parse().ok())
+        .unwrap_or_else(|| panic!("no count of clipped samples: {bright}"));
+    assert!(
+        n > 0 && n < 8 * 6 * 2 && bright.contains("samples clipped at radiance 2^31"),
+        "{bright}"
+    );
+    let dim = run("1e7");
+    assert!(!dim.contains("clipped"), "{dim}");
+}
+
+/// `--debug-pixel` writes no image, so `-o` with it is refused, naming
+/// both, before anything is traced (it was ignored: the user waited for a
+/// file that never came).
+#[test]
+fn debug_pixel_with_an_output_is_refused() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let out = dir.path().join("x.png");
+    let o = portalfarm()
+        .args(["render", "scenes/basic.obj", "--debug-pixel", "1,1,0", "-o"])
+        .arg(&out)
+        .output()
+        .expect("run");
+    assert!(!o.status.success());
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        err.contains("--debug-pixel") && err.contains("--output"),
+        "{err}"
+    );
+    assert!(
+        o.stdout.is_empty(),
+        "{}",
+        String::from_utf8_lossy(&o.stdout)
+    );
+    assert!(!out.exists());
+}
+
+/// A frame that does not fit in the memory that is free is refused before
+/// it renders, with what it needs and what is free: under `ulimit -v` of
+/// 1 GB, 8192x8192 (a 4.3 GB film) fails at once, and nothing is
+/// allocated. With `--no-memory-check` it is not refused, and dies at the
+/// film's allocation instead, as every such render did.
+#[test]
+fn a_render_that_does_not_fit_in_memory_is_refused_first() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let out = dir.path().join("big.exr");
+    let run = |extra: &str| {
+        Command::new("sh")
+            .arg("-c")
+            .arg(format!(
+                "ulimit -v 1000000 && exec \"$0\" render scenes/basic.obj -q \
+                 --width 8192 --height 8192 --spp 1 --threads 1 -o \"$1\" {extra}"
+            ))
+            .arg(env!("CARGO_BIN_EXE_portalfarm"))
+            .arg(&out)
+            .output()
+            .expect("run portalfarm under sh")
+    };
+    let o = run("");
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success(), "{err}");
+    assert!(
+        err.contains("rendering 8192x8192 to exr needs about 6.4 GB")
+            && err.contains("--no-memory-check"),
+        "{err}"
+    );
+    assert!(!out.exists());
+    let o = run("--no-memory-check");
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success(), "{err}");
+    assert!(!err.contains("--no-memory-check"), "{err}");
+}
