@@ -634,6 +634,28 @@ mod tests {
         assert_eq!(std::fs::read(&path).expect("read"), b"through");
     }
 
+    /// An output path that is a named pipe is written into, not replaced
+    /// by a file (its reader got nothing, and the command said it wrote).
+    #[cfg(unix)]
+    #[test]
+    fn an_output_path_that_is_a_pipe_is_written_into() {
+        use std::os::unix::fs::FileTypeExt;
+        let dir = tempfile::tempdir().expect("tempdir");
+        let fifo = dir.path().join("out.png");
+        let made = std::process::Command::new("mkfifo").arg(&fifo).status();
+        assert!(made.is_ok_and(|s| s.success()), "mkfifo");
+        let reader = {
+            let fifo = fifo.clone();
+            std::thread::spawn(move || std::fs::read(&fifo).expect("read the pipe"))
+        };
+        crate::cli::write_output(&fifo, b"through the pipe").expect("write");
+        // Before the join: a reader still waiting on a replaced pipe never
+        // returns.
+        let kind = fifo.symlink_metadata().expect("pipe").file_type();
+        assert!(kind.is_fifo(), "the pipe was replaced");
+        assert_eq!(reader.join().expect("reader"), b"through the pipe");
+    }
+
     #[test]
     fn default_worker_name_is_host_and_pid() {
         let name = super::default_worker_name();

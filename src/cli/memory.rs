@@ -90,7 +90,10 @@ fn address_space_room(limits: &str, status: &str) -> Option<u64> {
 /// What the process's own cgroup may still use: its limit less its usage,
 /// cgroup v2 (`0::/path`: `memory.max`, `memory.current`) or v1
 /// (`N:memory:/path`); `None` without a limit or where the files are not
-/// visible. `read` reads a file.
+/// visible. `read` reads a file. The usage counts page cache, of which the
+/// inactive part (`memory.stat`'s `inactive_file`, v1 `total_inactive_file`)
+/// is reclaimed before the cgroup runs out: it is left out, as kubelet and
+/// `docker stats` do, so a container that read big files is not refused.
 fn cgroup_room(cgroups: &str, read: impl Fn(&str) -> Option<String>) -> Option<u64> {
     let number = |p: String| read(&p)?.trim().parse::<u64>().ok();
     cgroups
@@ -100,20 +103,37 @@ fn cgroup_room(cgroups: &str, read: impl Fn(&str) -> Option<String>) -> Option<u
             let (_, controllers, path) = (parts.next()?, parts.next()?, parts.next()?);
             let path = path.trim_end_matches('/');
             // "max" (v2) is no number: no limit.
-            let (limit, usage) = match controllers {
+            let (limit, usage, inactive) = match controllers {
                 "" => (
                     number(format!("/sys/fs/cgroup{path}/memory.max"))?,
                     number(format!("/sys/fs/cgroup{path}/memory.current"))?,
+                    read(&format!("/sys/fs/cgroup{path}/memory.stat"))
+                        .and_then(|s| stat_field(&s, "inactive_file")),
                 ),
                 c if c.split(',').any(|c| c == "memory") => (
                     number(format!("/sys/fs/cgroup/memory{path}/memory.limit_in_bytes"))?,
                     number(format!("/sys/fs/cgroup/memory{path}/memory.usage_in_bytes"))?,
+                    read(&format!("/sys/fs/cgroup/memory{path}/memory.stat"))
+                        .and_then(|s| stat_field(&s, "total_inactive_file")),
                 ),
                 _ => return None,
             };
-            Some(limit.saturating_sub(usage))
+            let working_set = usage.saturating_sub(inactive.unwrap_or(0));
+            Some(limit.saturating_sub(working_set))
         })
         .min()
+}
+
+/// A `key N` line of a cgroup's `memory.stat`.
+fn stat_field(text: &str, key: &str) -> Option<u64> {
+    text.lines().find_map(|l| {
+        let (k, v) = l.split_once(' ')?;
+        if k == key {
+            v.trim().parse().ok()
+        } else {
+            None
+        }
+    })
 }
 
 #[cfg(test)]
@@ -174,6 +194,14 @@ mod tests {
                 "/sys/fs/cgroup/memory.current" => Some("7\n"),
                 "/sys/fs/cgroup/memory/b/memory.limit_in_bytes" => Some("900"),
                 "/sys/fs/cgroup/memory/b/memory.usage_in_bytes" => Some("100"),
+                "/sys/fs/cgroup/c/memory.max" => Some("2000\n"),
+                "/sys/fs/cgroup/c/memory.current" => Some("1500\n"),
+                "/sys/fs/cgroup/c/memory.stat" => Some("active_file 9\ninactive_file 1000\n"),
+                "/sys/fs/cgroup/memory/d/memory.limit_in_bytes" => Some("900"),
+                "/sys/fs/cgroup/memory/d/memory.usage_in_bytes" => Some("800"),
+                "/sys/fs/cgroup/memory/d/memory.stat" => {
+                    Some("inactive_file 1\ntotal_inactive_file 600\n")
+                }
                 _ => None,
             }
             .map(String::from)
@@ -184,5 +212,8 @@ mod tests {
         assert_eq!(cgroup_room("4:cpu,memory:/b/\n0::/a\n", files), Some(800));
         assert_eq!(cgroup_room("4:memory:/gone\n3:cpu:/b\n", files), None);
         assert_eq!(cgroup_room("garbage", files), None);
+        // Inactive page cache is reclaimed before the limit bites.
+        assert_eq!(cgroup_room("0::/c\n", files), Some(1500));
+        assert_eq!(cgroup_room("4:memory:/d\n", files), Some(700));
     }
 }

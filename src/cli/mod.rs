@@ -157,16 +157,28 @@ struct ConvertArgs {
 }
 
 /// `desc` in the format `output`'s extension names, in any case (as
-/// `load_file` reads `.JSON`).
+/// `load_file` reads `.JSON`); an error for a text too large to be read
+/// back as a scene (a file no command could open).
 fn converted(desc: &crate::scene::SceneDesc, output: &Path) -> Result<String, Box<dyn Error>> {
     let ext = output.extension().and_then(|e| e.to_str()).unwrap_or("");
-    if ext.eq_ignore_ascii_case("json") {
-        Ok(serde_json::to_string_pretty(desc)? + "\n")
+    let text = if ext.eq_ignore_ascii_case("json") {
+        crate::scene::write::to_json(desc)?
     } else if ext.eq_ignore_ascii_case("obj") {
-        crate::scene::write::to_obj(desc).map_err(|e| format!("{}: {e}", output.display()).into())
+        crate::scene::write::to_obj(desc).map_err(|e| format!("{}: {e}", output.display()))?
     } else {
-        Err(format!("{}: write .json or .obj", output.display()).into())
+        return Err(format!("{}: write .json or .obj", output.display()).into());
+    };
+    let max = crate::scene::validate::Limits::default().max_scene_bytes;
+    if text.len() > max {
+        return Err(format!(
+            "{}: the scene would be {} bytes, above the {max} a scene file may have \
+             (it could not be read back); nothing written",
+            output.display(),
+            text.len()
+        )
+        .into());
     }
+    Ok(text)
 }
 
 /// Most `--threads` of `render` and `converge`, as many as a farm worker
@@ -371,13 +383,15 @@ fn convert(args: ConvertArgs) -> Result<(), Box<dyn Error>> {
 /// interrupted (Ctrl-C, a full disk), the write left a cut file at the
 /// path, or cut the one that was there. Where that cannot
 /// be done (a folder this user may not write to, a file bind-mounted into
-/// a container), the path is written directly, as before, and so is a
-/// symlink's target (a rename would replace the link).
+/// a container), the path is written directly, as before, and so is
+/// anything there that is not a regular file: a symlink's target (a rename
+/// would replace the link), a named pipe or a device (a rename replaced a
+/// pipe with a file, and its reader got nothing).
 pub(crate) fn write_output(path: &Path, bytes: &[u8]) -> Result<(), String> {
-    let link = path
+    let in_place = path
         .symlink_metadata()
-        .is_ok_and(|m| m.file_type().is_symlink());
-    if let Some(part) = part_path(path).filter(|_| !link) {
+        .is_ok_and(|m| !m.file_type().is_file());
+    if let Some(part) = part_path(path).filter(|_| !in_place) {
         // Synced before the rename: after a power loss the path holds the
         // old file or the whole new one, never a new name on empty blocks.
         let written = std::fs::File::create(&part).and_then(|mut f| {

@@ -394,9 +394,10 @@ fn non_negative_rgb(c: &Rgb, what: &str) -> Result<(), String> {
 /// Largest radiance per channel of an emitter or the background: one
 /// sample that sees it carries that value, and the film sums samples in
 /// fixed point ([`crate::render::film::FIXED_ONE`] per unit, up to 2^31
-/// per sample), so brighter ones would be clipped without a word. It bounds
-/// what is seen directly; a sample of direct light very close to a small
-/// emitter or a point light can still pass 2^31 and is clipped.
+/// per sample), so brighter ones would be clipped in every sample that sees
+/// them. It bounds what is seen directly; a sample of direct light very
+/// close to a small emitter or a point light can still pass 2^31: it is
+/// clipped, counted and reported (`clipped` in tiles, jobs and `render`).
 pub const MAX_RADIANCE: f64 = 1e9;
 
 /// [`non_negative_rgb`] and at most [`MAX_RADIANCE`] per channel.

@@ -778,7 +778,11 @@ fn mtl_comments_one_value_colours_and_repeated_libraries_read() {
     );
     assert_eq!(find("grey"), MaterialKind::Diffuse { albedo: [0.5; 3] });
     assert_eq!(find("lamp"), MaterialKind::Emissive { radiance: [4.0; 3] });
-    assert_eq!(d.materials.len(), 5, "BASE's two and the library's three once");
+    assert_eq!(
+        d.materials.len(),
+        5,
+        "BASE's two and the library's three once"
+    );
     // Two values are still an error, on their line.
     write(tmp.path(), "b.mtl", "newmtl two\nKd 0.5 0.5\n");
     let scene = write(tmp.path(), "t.obj", &format!("{BASE}mtllib b.mtl\n"));
@@ -786,7 +790,11 @@ fn mtl_comments_one_value_colours_and_repeated_libraries_read() {
     assert_eq!(e.line, Some(2), "{e}");
     assert!(e.message.contains("missing blue"), "{e}");
     // A colour's errors still point at their line with a comment cut off.
-    write(tmp.path(), "c.mtl", "newmtl hot # note\nKd 2 # too bright\n");
+    write(
+        tmp.path(),
+        "c.mtl",
+        "newmtl hot # note\nKd 2 # too bright\n",
+    );
     let scene = write(tmp.path(), "u.obj", &format!("{BASE}mtllib c.mtl\n"));
     let e = load_file(&scene).expect_err("albedo 2");
     assert_eq!(e.line, Some(2), "{e}");
