@@ -4,6 +4,7 @@
 //!   serde form.
 //! - [`parse`]: the paper's `.obj`-extended text format (`tobj` reads meshes).
 //! - [`validate`]: checks that every parser shares (links, radii, normals...).
+//! - [`bounded`]: the counts a JSON scene may hold, checked while it is read.
 //! - [`mod@write`]: the description back as `.obj`-extended text.
 //! - [`build`]: turns a valid description into a traceable [`Scene`].
 
@@ -11,6 +12,7 @@
 // libm here (clippy.toml).
 #![warn(clippy::disallowed_methods)]
 
+pub mod bounded;
 pub mod build;
 pub mod model;
 pub mod parse;

@@ -10,6 +10,8 @@
 
 use serde::{Deserialize, Serialize};
 
+use super::bounded;
+
 /// Linear RGB triple as written in scene files.
 pub type Rgb = [f64; 3];
 /// A point or direction in world space.
@@ -25,15 +27,15 @@ pub struct SceneDesc {
     /// Radiance of every ray that escapes the scene.
     #[serde(default)]
     pub background: Rgb,
-    #[serde(default)]
+    #[serde(default, deserialize_with = "bounded::materials")]
     pub materials: Vec<MaterialDesc>,
-    #[serde(default)]
+    #[serde(default, deserialize_with = "bounded::shapes")]
     pub shapes: Vec<ShapeDesc>,
-    #[serde(default)]
+    #[serde(default, deserialize_with = "bounded::meshes")]
     pub meshes: Vec<MeshDesc>,
-    #[serde(default)]
+    #[serde(default, deserialize_with = "bounded::point_lights")]
     pub point_lights: Vec<PointLightDesc>,
-    #[serde(default)]
+    #[serde(default, deserialize_with = "bounded::portals")]
     pub portals: Vec<PortalDesc>,
 }
 
@@ -131,10 +133,13 @@ pub enum ShapeDesc {
 #[serde(deny_unknown_fields, expecting = "a mesh object")]
 pub struct MeshDesc {
     pub name: String,
+    #[serde(deserialize_with = "bounded::vertices")]
     pub positions: Vec<Point>,
     /// Vertex indices, three per triangle, into `positions`.
+    #[serde(deserialize_with = "bounded::triangles")]
     pub triangles: Vec<[u32; 3]>,
     /// Material name per triangle (same length as `triangles`).
+    #[serde(deserialize_with = "bounded::triangle_materials")]
     pub materials: Vec<String>,
 }
 

@@ -268,25 +268,26 @@ pub fn parse_json_with_limits(text: &str, limits: &Limits) -> Result<SceneDesc, 
     // serde_json puts an error at the very end of a text that ends in a
     // newline on the line after it (`{\n` fails at line 2): report the last
     // line instead, so the line is always one of the text's.
-    let desc: SceneDesc = serde_json::from_str(text).map_err(|e| {
-        SceneError {
-            file: None,
-            line: u32::try_from(e.line().min(text.lines().count().max(1)))
-                .ok()
-                .filter(|l| *l > 0),
-            keyword: None,
-            // The line is reported beside the message; keep only the column.
-            message: {
-                let m = e.to_string();
-                let at = format!(" at line {} column {}", e.line(), e.column());
-                match m.strip_suffix(&at) {
-                    Some(m) => format!("invalid JSON: {m} (column {})", e.column()),
-                    None => format!("invalid JSON: {m}"),
-                }
-            },
-        }
-        .tidy()
-    })?;
+    let desc: SceneDesc =
+        super::bounded::limited(limits, || serde_json::from_str(text)).map_err(|e| {
+            SceneError {
+                file: None,
+                line: u32::try_from(e.line().min(text.lines().count().max(1)))
+                    .ok()
+                    .filter(|l| *l > 0),
+                keyword: None,
+                // The line is reported beside the message; keep only the column.
+                message: {
+                    let m = e.to_string();
+                    let at = format!(" at line {} column {}", e.line(), e.column());
+                    match m.strip_suffix(&at) {
+                        Some(m) => format!("invalid JSON: {m} (column {})", e.column()),
+                        None => format!("invalid JSON: {m}"),
+                    }
+                },
+            }
+            .tidy()
+        })?;
     validate_with(&desc, limits).map_err(|e| json_validation_error(&e).tidy())?;
     Ok(desc)
 }

@@ -6,7 +6,7 @@ use std::path::{Path, PathBuf};
 
 use portalfarm::scene::model::{MaterialKind, SceneDesc, ShapeDesc};
 use portalfarm::scene::parse::{
-    SceneError, load_file, parse_json, parse_str, parse_str_with_limits,
+    SceneError, load_file, parse_json, parse_json_with_limits, parse_str, parse_str_with_limits,
 };
 use portalfarm::scene::validate::Limits;
 use proptest::prelude::*;
@@ -281,6 +281,59 @@ fn to_obj_refuses_what_obj_cannot_say() {
         let back = ok(&portalfarm::scene::write::to_obj(&exact).expect("obj"));
         assert_eq!(back.meshes[0].positions[1][0], x);
     }
+}
+
+/// A JSON scene's counts stop at their limits while it is read, not after
+/// it is built: per-triangle material names (4 bytes of text, a `String`
+/// each) made a 240 MB file hold 3.5 GB before validation refused them.
+#[test]
+fn json_counts_are_refused_while_reading() {
+    let limits = Limits {
+        max_triangles: 3,
+        max_vertices: 4,
+        max_portals: 2,
+        ..Limits::default()
+    };
+    let camera = r#""camera":{"eye":[0,1,5],"target":[0,1,0],"up":[0,1,0],"vfov_deg":40}"#;
+    let names = [r#""a""#; 4].join(",");
+    let mesh = |positions: &str, triangles: &str, materials: &str| {
+        format!(
+            r#"{{{camera},"meshes":[{{"name":"m","positions":[{positions}],"triangles":[{triangles}],"materials":[{materials}]}}]}}"#
+        )
+    };
+    let e = parse_json_with_limits(&mesh("", "", &names), &limits).expect_err("4 names");
+    assert!(
+        e.message
+            .contains("more mesh material names (one per triangle) than the limit of 3"),
+        "{e}"
+    );
+    let e = parse_json_with_limits(&mesh(&["[0,0,0]"; 5].join(","), "", ""), &limits)
+        .expect_err("5 vertices");
+    assert!(
+        e.message.contains("more mesh vertices than the limit of 4"),
+        "{e}"
+    );
+    // Counted over the whole scene: two meshes of three triangles each.
+    let tri = ["[0,1,2]"; 3].join(",");
+    let one = format!(r#"{{"name":"m","positions":[],"triangles":[{tri}],"materials":[]}}"#);
+    let two = format!(r#"{{{camera},"meshes":[{one},{one}]}}"#);
+    let e = parse_json_with_limits(&two, &limits).expect_err("6 triangles");
+    assert!(
+        e.message
+            .contains("more mesh triangles than the limit of 3"),
+        "{e}"
+    );
+    // Exactly at the limit reads (and fails later, for its own reasons).
+    let e = parse_json_with_limits(&mesh("", "", &[r#""a""#; 3].join(",")), &limits)
+        .expect_err("3 names for 0 triangles");
+    assert!(
+        e.message.contains("3 material names for 0 triangles"),
+        "{e}"
+    );
+    // Outside a parse nothing is counted: a description is deserialized
+    // whole (as the coordinator's stored scenes are).
+    let d: SceneDesc = serde_json::from_str(&mesh("", "", &names)).expect("unbounded");
+    assert_eq!(d.meshes[0].materials.len(), 4);
 }
 
 #[test]
