@@ -122,3 +122,53 @@ async fn ended_jobs_are_forgotten_after_their_keeping() {
     );
     s.stop().await;
 }
+
+/// A job whose removal the store refuses (a trigger added from outside
+/// aborts it) keeps its key's row, so a new job with that key is a 503
+/// until the retry lands; the client sees a plain message, never the
+/// store's (a unique index, a table, SQLite's words), which is logged.
+#[tokio::test]
+async fn a_key_whose_job_the_store_keeps_is_refused_in_plain_words() {
+    let s = Server::start(|c| c.keep_finished = Some(Duration::from_secs(1))).await;
+    let c = http();
+    let (st, first) = submit(&c, &s.url, "k-kept").await;
+    assert_eq!(st, 201);
+    let fault = rusqlite::Connection::open(s.dir.path().join("farm.sqlite3")).expect("db");
+    fault
+        .execute_batch(
+            "CREATE TRIGGER refuse_forget BEFORE DELETE ON jobs
+             BEGIN SELECT RAISE(ABORT, 'injected: disk refuses'); END;",
+        )
+        .expect("trigger");
+    let r = c
+        .delete(format!("{}/v1/jobs/{}", s.url, first.id))
+        .send()
+        .await
+        .expect("cancel");
+    assert_eq!(r.status(), 200);
+    // Forgotten in memory; its row stays.
+    wait_forgotten(&c, &s.url, &first.id).await;
+    let r = c
+        .post(format!("{}/v1/jobs", s.url))
+        .header("idempotency-key", "k-kept")
+        .json(&json!({"scene": SCENE, "settings": small()}))
+        .send()
+        .await
+        .expect("send");
+    assert_eq!(r.status(), 503);
+    let body = r.text().await.expect("body");
+    let e: portalfarm::farm::protocol::ErrorBody =
+        serde_json::from_str(&body).expect("an error body");
+    assert_eq!(e.error, "unavailable", "{body}");
+    for word in [
+        "sqlite",
+        "constraint",
+        "unique",
+        "idem_key",
+        "jobs.",
+        "injected",
+    ] {
+        assert!(!body.to_lowercase().contains(word), "{word:?} in {body}");
+    }
+    s.stop().await;
+}
