@@ -136,6 +136,8 @@ pub struct LoadedJob {
     pub row: JobRow,
     /// Present for jobs that had not ended.
     pub scene_json: Option<Vec<u8>>,
+    /// Bytes of an ended job's film, its parts included.
+    pub film_bytes: u64,
 }
 
 /// A running job's partial film as stored: the sums of the units it
@@ -622,17 +624,31 @@ impl Store {
             let mut out = Vec::with_capacity(rows.len());
             for row in rows {
                 let open = !matches!(row.state.as_str(), "completed" | "failed" | "canceled");
-                let scene_json = if open {
-                    c.query_row(
-                        "SELECT json FROM scenes WHERE hash = ?1",
-                        [&row.scene_hash],
-                        |r| r.get(0),
-                    )
-                    .optional()?
+                let (scene_json, film_bytes) = if open {
+                    let scene = c
+                        .query_row(
+                            "SELECT json FROM scenes WHERE hash = ?1",
+                            [&row.scene_hash],
+                            |r| r.get(0),
+                        )
+                        .optional()?;
+                    (scene, 0)
                 } else {
-                    None
+                    // (SQLite's LENGTH of a blob column reads none of it.)
+                    let n: i64 = c
+                        .prepare_cached(
+                            "SELECT COALESCE((SELECT LENGTH(data) FROM films WHERE job_id = ?1), 0)
+                                  + (SELECT COALESCE(SUM(LENGTH(data)), 0) FROM blob_parts
+                                     WHERE job_id = ?1)",
+                        )?
+                        .query_row([&row.id], |r| r.get(0))?;
+                    (None, u64::try_from(n).unwrap_or(0))
                 };
-                out.push(LoadedJob { row, scene_json });
+                out.push(LoadedJob {
+                    row,
+                    scene_json,
+                    film_bytes,
+                });
             }
             Ok(out)
         })
@@ -1561,6 +1577,15 @@ pub(crate) mod tests {
         );
         let jobs = store.load().expect("load");
         assert_eq!(jobs.len(), 2, "the jobs themselves stay");
+        let film_bytes: Vec<(&str, u64)> = jobs
+            .iter()
+            .map(|j| (j.row.id.as_str(), j.film_bytes))
+            .collect();
+        assert_eq!(
+            film_bytes,
+            [("running", 0), ("done", 5)],
+            "what forgetting deletes"
+        );
         assert_eq!(
             store.film("done").expect("film"),
             Some(vec![7; 5]),

@@ -185,6 +185,13 @@ pub struct Shared {
 /// the scheduler lock).
 pub const FORGET_BATCH: usize = 256;
 
+/// Stored film bytes [`Shared::forget_old`] removes per transaction, past
+/// its first job: the store's one writer walks every page of a deleted
+/// film, 1.1 to 1.4 ms a MiB on this project's 2-core machine, so 32 MiB
+/// holds results' commits back some 40 ms (256 films of 4 MiB held them
+/// over a second).
+pub const FORGET_BATCH_BYTES: u64 = 32 << 20;
+
 /// How often the reaper looks for jobs to forget, at most: a job is kept
 /// at most this much longer than asked.
 const FORGET_EVERY: Duration = Duration::from_secs(10);
@@ -367,9 +374,10 @@ impl Shared {
 
     /// Forgets the ended jobs past [`CoordinatorConfig::keep_finished`]:
     /// from memory first, so that nothing serves a job whose film is about
-    /// to go, then from the store, [`FORGET_BATCH`] at a time. A failed
-    /// removal is tried again by the next round (until then the job's row
-    /// also keeps its Idempotency-Key taken: a new job with it is a 503).
+    /// to go, then from the store, [`FORGET_BATCH`] at a time and at most
+    /// [`FORGET_BATCH_BYTES`] of films past the first. A failed removal is
+    /// tried again by the next round (until then the job's row also keeps
+    /// its Idempotency-Key taken: a new job with it is a 503).
     pub async fn forget_old(&self) {
         let Some(keep) = self.cfg.keep_finished else {
             return;
@@ -383,8 +391,7 @@ impl Shared {
             // this, so the key's old row is gone when the new one commits.
             let (more, write) = {
                 let mut s = self.sched();
-                let fresh = s.forget_ended_before(cutoff, FORGET_BATCH);
-                let more = fresh.len() == FORGET_BATCH;
+                let (fresh, more) = s.forget_ended_before(cutoff, FORGET_BATCH, FORGET_BATCH_BYTES);
                 ids.extend(fresh);
                 if ids.is_empty() {
                     return;
@@ -444,6 +451,7 @@ impl Shared {
                 .map(summary_json)
                 .unwrap_or_else(|| f.non_finite_json.clone())
         };
+        let film_bytes = bytes.as_ref().map_or(0, |b| b.len() as u64);
         self.store
             .write(vec![Op::Finish {
                 id: f.id.clone(),
@@ -457,6 +465,7 @@ impl Shared {
         if let Some(j) = self.sched().jobs.get_mut(&f.id) {
             j.final_film = None;
             j.end_stored = true;
+            j.stored_film_bytes = film_bytes;
         }
         Ok(())
     }
@@ -667,6 +676,7 @@ fn restore(store: &Store, sched: &mut Scheduler) -> Result<Vec<Finished>, StoreE
         if state.is_terminal() {
             job.state = state;
             job.end_stored = true;
+            job.stored_film_bytes = lj.film_bytes;
             job.finished_ms = row.finished_ms;
             job.error = row.error;
             job.run = None;

@@ -129,6 +129,9 @@ pub struct JobEntry {
     /// ([`crate::farm::coordinator::CoordinatorConfig::keep_finished`]),
     /// or the end's write would come after and find no job.
     pub end_stored: bool,
+    /// Bytes of its film in the store, parts included, once its end is
+    /// stored: what forgetting it deletes.
+    pub stored_film_bytes: u64,
 }
 
 /// Parameters of a newly accepted job.
@@ -192,6 +195,7 @@ impl JobEntry {
             rendered_by: BTreeMap::new(),
             final_film: None,
             end_stored: false,
+            stored_film_bytes: 0,
         }
     }
 

@@ -318,22 +318,34 @@ impl Scheduler {
     }
 
     /// Forgets up to `max` of the jobs that ended before `cutoff_ms` (ms
-    /// since the epoch) and whose end is stored, earliest first, and
-    /// returns their ids: the caller removes them from the store. A job
-    /// whose end is not stored yet waits for a later call.
-    pub fn forget_ended_before(&mut self, cutoff_ms: u64, max: usize) -> Vec<String> {
-        let due: Vec<String> = self
-            .ended
-            .iter()
-            .take_while(|(t, _)| *t < cutoff_ms)
-            .filter(|(_, id)| self.jobs.get(id).is_some_and(|j| j.end_stored))
-            .take(max)
-            .map(|(_, id)| id.clone())
-            .collect();
+    /// since the epoch) and whose end is stored, earliest first, whose
+    /// stored films add up to at most `max_bytes` (always at least one
+    /// job), and returns their ids, and whether more were due: the caller
+    /// removes them from the store. A job whose end is not stored yet waits
+    /// for a later call.
+    pub fn forget_ended_before(
+        &mut self,
+        cutoff_ms: u64,
+        max: usize,
+        max_bytes: u64,
+    ) -> (Vec<String>, bool) {
+        let (mut due, mut bytes, mut more) = (Vec::new(), 0u64, false);
+        for (_, id) in self.ended.iter().take_while(|(t, _)| *t < cutoff_ms) {
+            let Some(j) = self.jobs.get(id).filter(|j| j.end_stored) else {
+                continue;
+            };
+            let with = bytes.saturating_add(j.stored_film_bytes);
+            if due.len() == max || (!due.is_empty() && with > max_bytes) {
+                more = true;
+                break;
+            }
+            bytes = with;
+            due.push(id.clone());
+        }
         for id in &due {
             self.remove_job(id);
         }
-        due
+        (due, more)
     }
 
     pub fn register(&mut self, name: String, slots: u32) -> String {
@@ -1385,7 +1397,7 @@ mod tests {
         let mut e = job(&s, "e", 0, 8, 8);
         (e.state, e.finished_ms, e.end_stored, e.run) = (JobState::Failed, None, true, None);
         s.add_job(e);
-        assert_eq!(s.forget_ended_before(u64::MAX, 10), ["e"]);
+        assert_eq!(s.forget_ended_before(u64::MAX, 10, u64::MAX).0, ["e"]);
         assert!(s.ended.is_empty(), "{:?}", s.ended);
     }
 
@@ -1951,19 +1963,24 @@ mod tests {
         for id in ["a", "b", "c"] {
             assert!(s.cancel(id).is_some());
         }
-        assert_eq!(s.forget_ended_before(5, 10), Vec::<String>::new());
-        assert_eq!(s.forget_ended_before(6, 10), ["e"]);
         assert_eq!(
-            s.forget_ended_before(u64::MAX, 10),
+            s.forget_ended_before(5, 10, u64::MAX).0,
+            Vec::<String>::new()
+        );
+        assert_eq!(s.forget_ended_before(6, 10, u64::MAX).0, ["e"]);
+        assert_eq!(
+            s.forget_ended_before(u64::MAX, 10, u64::MAX).0,
             Vec::<String>::new(),
             "no end stored"
         );
         for id in ["a", "c", "d"] {
             s.jobs.get_mut(id).expect("job").end_stored = true;
         }
-        let first = s.forget_ended_before(u64::MAX, 1);
+        let (first, more) = s.forget_ended_before(u64::MAX, 1, u64::MAX);
+        assert!(more);
         assert_eq!(first.len(), 1);
-        let second = s.forget_ended_before(u64::MAX, 10);
+        let (second, more) = s.forget_ended_before(u64::MAX, 10, u64::MAX);
+        assert!(!more);
         let mut both = [first, second].concat();
         both.sort();
         assert_eq!(both, ["a", "c"]);
@@ -1974,6 +1991,34 @@ mod tests {
         keys.sort();
         assert_eq!(keys, ["k-b", "k-d"]);
         assert_eq!(s.ended.len(), 1, "b's end, not stored");
+    }
+
+    /// A batch of jobs to forget stops at its stored film bytes too, the
+    /// rest left for the next: one transaction deleted 256 jobs' films
+    /// whatever they weighed, holding the store's one writer. A film
+    /// larger than the cap still goes, alone.
+    #[test]
+    fn a_forget_batch_stops_at_its_film_bytes() {
+        let mut s = sched(Duration::from_secs(30));
+        for (t, (id, bytes)) in [("a", 40), ("b", 50), ("c", 200), ("d", 10), ("e", 0)]
+            .into_iter()
+            .enumerate()
+        {
+            let mut j = job(&s, id, 0, 8, 8);
+            (j.state, j.finished_ms, j.end_stored, j.run) =
+                (JobState::Completed, Some(t as u64), true, None);
+            j.stored_film_bytes = bytes;
+            s.add_job(j);
+        }
+        let mut batch = || s.forget_ended_before(u64::MAX, 10, 100);
+        assert_eq!(
+            batch(),
+            (vec!["a".into(), "b".into()], true),
+            "c would pass 100"
+        );
+        assert_eq!(batch(), (vec!["c".into()], true), "alone, past the cap");
+        assert_eq!(batch(), (vec!["d".into(), "e".into()], false));
+        assert_eq!(batch(), (vec![], false));
     }
 
     /// A unit this run did not time (its lease is gone: from before a
