@@ -408,6 +408,22 @@ impl Scheduler {
     /// full, and it would never start), and the running jobs go on.
     fn pick_job(&self, worker_id: &str, now: Instant) -> Option<String> {
         let rank = |j: &&JobEntry| (Reverse(j.priority), j.seq);
+        Some(
+            self.leasable_jobs(worker_id, now)
+                .min_by_key(rank)?
+                .id
+                .clone(),
+        )
+    }
+
+    /// The unfinished jobs [`Scheduler::pick_job`] chooses among: those
+    /// with units waiting that `worker_id` may take now.
+    fn leasable_jobs<'a>(
+        &'a self,
+        worker_id: &'a str,
+        now: Instant,
+    ) -> impl Iterator<Item = &'a JobEntry> + 'a {
+        let rank = |j: &&JobEntry| (Reverse(j.priority), j.seq);
         let held: u64 = self
             .unfinished_jobs()
             .filter(|j| j.holds_film())
@@ -420,20 +436,15 @@ impl Scheduler {
         let may_start = next_to_start.is_none_or(|j| {
             held == 0 || held.saturating_add(j.pixels()) <= self.cfg.max_film_pixels
         });
-        Some(
-            self.unfinished_jobs()
-                .filter(|j| j.holds_film() || may_start)
-                .filter(|j| {
-                    j.run.as_ref().is_some_and(|r| {
-                        r.waiting() > 0
-                            && (!self.kept_off(r, worker_id)
-                                || !self.another_may_take(r, worker_id, now))
-                    })
+        self.unfinished_jobs()
+            .filter(move |j| j.holds_film() || may_start)
+            .filter(move |j| {
+                j.run.as_ref().is_some_and(|r| {
+                    r.waiting() > 0
+                        && (!self.kept_off(r, worker_id)
+                            || !self.another_may_take(r, worker_id, now))
                 })
-                .min_by_key(rank)?
-                .id
-                .clone(),
-        )
+            })
     }
 
     /// Whether `worker_id` failed `run`'s job often enough to be kept off it.
@@ -570,10 +581,10 @@ impl Scheduler {
     /// small job, or a job's last units, rendered one after the other on
     /// one worker while others idled.
     ///
-    /// (Open units are counted over the unfinished jobs, also those a
-    /// worker is kept off or whose film does not fit yet: a poll parked for
-    /// want of units it may take holds back units to queue only when the
-    /// units left are that few.)
+    /// Only the units this worker could be granted now count as open: a
+    /// job it is kept off, or one whose film does not fit yet, has units
+    /// nobody may take, and counting them let a results reply take the
+    /// unit a parked idle worker waited for.
     pub fn lease_for(
         &mut self,
         worker_id: &str,
@@ -593,7 +604,7 @@ impl Scheduler {
         let queue = max.saturating_sub(idle);
         if queue > 0 {
             let open: u64 = self
-                .unfinished_jobs()
+                .leasable_jobs(worker_id, now)
                 .filter_map(|j| j.run.as_ref())
                 .map(|r| r.waiting() as u64)
                 .sum();
@@ -1387,6 +1398,42 @@ mod tests {
         assert_eq!(s.lease_for(&c, 4, false, now).len(), 3, "all but b's");
         s.unpark(parked_b);
         assert_eq!(s.lease_for(&c, 4, false, now).len(), 1);
+    }
+
+    /// Units of a job that cannot start (its film does not fit beside the
+    /// running ones) are no units to queue: a results reply took the unit
+    /// a parked idle worker waited for while such a job was queued.
+    #[test]
+    fn units_that_cannot_start_do_not_count_as_units_to_queue() {
+        let now = Instant::now();
+        let mut s = Scheduler::new(
+            SchedConfig {
+                // One film of 8x4.
+                max_film_pixels: 32,
+                ..SchedConfig::default()
+            },
+            KEY,
+        );
+        let busy = s.register("busy".into(), 2);
+        let idle = s.register("idle".into(), 1);
+        s.add_job(job(&s, "a", 0, 8, 4));
+        let held = s.lease_for(&busy, 2, true, now);
+        assert_eq!(held.len(), 2, "a's two units");
+        // 4 units whose film would be a second one: it waits.
+        s.add_job(job(&s, "big", 0, 8, 8));
+        assert!(s.lease_for(&idle, 1, true, now).is_empty(), "big waits");
+        let parked = s.park(&idle, 1);
+        // A unit of a comes back (a release); the idle worker's poll is
+        // woken, but the busy worker's results reply comes first.
+        assert!(s.release(&held[1].lease_id));
+        assert!(
+            s.lease_for(&busy, 2, false, now).is_empty(),
+            "the idle worker's, not one to queue"
+        );
+        s.unpark(parked);
+        let got = s.lease_for(&idle, 1, true, now);
+        assert_eq!(got.len(), 1);
+        assert_eq!((got[0].job_id.as_str(), got[0].unit), ("a", 1));
     }
 
     /// A job restored ended without an end time is forgotten with its
