@@ -141,6 +141,8 @@ pub struct Gauges {
     /// `(state, count)` for every worker state, zeros included.
     pub workers: Vec<(&'static str, u64)>,
     pub live_leases: u64,
+    /// Long polls waiting for work now.
+    pub parked_polls: u64,
 }
 
 impl Metrics {
@@ -186,6 +188,12 @@ impl Metrics {
             "portalfarm_leases_live",
             "Leases currently held by workers.",
             g.live_leases,
+        );
+        gauge(
+            &mut out,
+            "portalfarm_parked_polls",
+            "Workers' long polls waiting for work now.",
+            g.parked_polls,
         );
         gauge(
             &mut out,

@@ -400,3 +400,38 @@ async fn each_token_opens_only_its_own_endpoints() {
     assert!(matches!(r, Err(worker::WorkerError::Unauthorized)));
     s.stop().await;
 }
+
+/// `portalfarm_parked_polls` counts the long polls waiting for work: one
+/// while a worker's poll finds none, none once a job's unit answers it.
+#[tokio::test]
+async fn the_parked_polls_gauge_counts_waiting_long_polls() {
+    // A wait longer than the test: the poll ends only with a unit.
+    let s = Server::start(|c| c.poll_wait = Duration::from_secs(60)).await;
+    let c = http();
+    let url = s.url.clone();
+    let parked = || farm_support::metric(&c, &url, "portalfarm_parked_polls");
+    assert_eq!(parked().await, Some(0));
+    let w = farm_support::register(&c, &url).await;
+    let poll = tokio::spawn({
+        let (c, url) = (c.clone(), url.clone());
+        async move { farm_support::lease(&c, &url, &w.worker_id).await }
+    });
+    let t0 = std::time::Instant::now();
+    while parked().await != Some(1) {
+        assert!(
+            t0.elapsed() < Duration::from_secs(20),
+            "the poll never parked"
+        );
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+    let r = c
+        .post(format!("{url}/v1/jobs"))
+        .json(&json!({"scene": SCENE, "settings": small()}))
+        .send()
+        .await
+        .expect("send");
+    assert_eq!(r.status(), 201);
+    assert!(poll.await.expect("poll task").is_some(), "a unit");
+    assert_eq!(parked().await, Some(0));
+    s.stop().await;
+}

@@ -82,6 +82,7 @@ pub async fn metrics(State(s): State<AppState>) -> Response {
             jobs: sc.job_counts(),
             workers,
             live_leases: sc.live_leases() as u64,
+            parked_polls: sc.parked_polls(),
         }
     };
     let s2 = s.clone();

@@ -235,6 +235,8 @@ pub struct Scheduler {
     /// threads ([`Scheduler::park`]): units to queue go to others only
     /// beyond them.
     parked: u64,
+    /// Long polls parked now, for `/metrics`.
+    parked_polls: u64,
     pub events: broadcast::Sender<Arc<JobEvent>>,
     pub metrics: Arc<Metrics>,
 }
@@ -267,6 +269,7 @@ impl Scheduler {
             next_seq: 1,
             work: Arc::new(Notify::new()),
             parked: 0,
+            parked_polls: 0,
             events: broadcast::channel(1024).0,
             metrics: Arc::new(Metrics::default()),
         }
@@ -629,12 +632,24 @@ impl Scheduler {
     pub fn park(&mut self, worker_id: &str, max: u32) -> u64 {
         let n = u64::from(self.idle_part(worker_id, max));
         self.parked = self.parked.saturating_add(n);
+        // (A poll counts while it holds units: `unpark(0)` ends none.)
+        if n > 0 {
+            self.parked_polls += 1;
+        }
         n
     }
 
     /// Ends a wait that [`Scheduler::park`] counted `n` for.
     pub fn unpark(&mut self, n: u64) {
         self.parked = self.parked.saturating_sub(n);
+        if n > 0 {
+            self.parked_polls = self.parked_polls.saturating_sub(1);
+        }
+    }
+
+    /// Long polls waiting for units now ([`Scheduler::park`]).
+    pub fn parked_polls(&self) -> u64 {
+        self.parked_polls
     }
 
     /// Extends a lease. A lease without a record (expired, or issued before
