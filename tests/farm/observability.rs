@@ -435,3 +435,61 @@ async fn the_parked_polls_gauge_counts_waiting_long_polls() {
     assert_eq!(parked().await, Some(0));
     s.stop().await;
 }
+
+/// A guarded path asked with a method it does not take is a 401 without
+/// its token, as with one it takes: the 405 told anyone that the route
+/// exists. With the token it is a 405; the open paths answer 405 to
+/// anyone, and a path that does not exist is a 404.
+#[tokio::test]
+async fn a_wrong_method_without_a_token_is_refused_before_it_is_judged() {
+    let s = tokened().await;
+    let c = http();
+    let url = &s.url;
+    let send = |method: &str, path: &str, token: Option<&str>| {
+        let m = reqwest::Method::from_bytes(method.as_bytes()).expect("method");
+        let mut rb = c.request(m, format!("{url}{path}"));
+        if let Some(t) = token {
+            rb = rb.bearer_auth(t);
+        }
+        async move { rb.send().await.expect("send").status().as_u16() }
+    };
+    for (method, path, token) in [
+        ("PATCH", "/v1/jobs", "client-secret"),
+        ("POST", "/v1/jobs/x/image", "client-secret"),
+        ("PUT", "/metrics", "client-secret"),
+        ("DELETE", "/v1/workers", "client-secret"),
+        ("GET", "/v1/worker/register", "worker-secret"),
+        ("GET", "/v1/worker/leases/l_x/result", "worker-secret"),
+        ("PATCH", "/v1/worker/leases/l_x", "worker-secret"),
+    ] {
+        assert_eq!(send(method, path, None).await, 401, "{method} {path}");
+        let other = if token == "client-secret" {
+            "worker-secret"
+        } else {
+            "client-secret"
+        };
+        assert_eq!(
+            send(method, path, Some(other)).await,
+            401,
+            "{method} {path} with the other token"
+        );
+        assert_eq!(
+            send(method, path, Some(token)).await,
+            405,
+            "{method} {path} with its token"
+        );
+    }
+    for path in [
+        "/",
+        "/dashboard/app.js",
+        "/healthz",
+        "/readyz",
+        "/v1/openapi.yaml",
+    ] {
+        assert_eq!(send("POST", path, None).await, 405, "POST {path}");
+    }
+    for path in ["/nope", "/v1/nope", "/v1/jobs/x/nope"] {
+        assert_eq!(send("GET", path, None).await, 404, "GET {path}");
+    }
+    s.stop().await;
+}

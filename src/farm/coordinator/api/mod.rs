@@ -52,6 +52,10 @@ fn bare(m: MethodRouter<AppState>) -> MethodRouter<AppState> {
 /// the health probes ignore them, as monitors and browsers may add some).
 pub fn router(state: AppState) -> Router {
     let body_limit = job_body_limit(state.cfg.max_scene_bytes) + (1 << 20);
+    // A token guards every method of its paths: their 405 is set before the
+    // auth layer wraps them (a route layer left it outside, and the 405
+    // told a caller without the token that the route exists). The outer
+    // fallback replaces these routers' own, so an unknown path is a 404.
     let client = Router::new()
         .route("/v1/jobs", bare(post(create_job)).get(list_jobs))
         .route("/v1/jobs/{id}", bare(get(get_job).delete(cancel_job)))
@@ -60,7 +64,8 @@ pub fn router(state: AppState) -> Router {
         .route("/v1/scenes", bare(get(list_scenes)))
         .route("/v1/workers", bare(get(list_workers)))
         .route("/metrics", bare(get(metrics)))
-        .route_layer(middleware::from_fn_with_state(state.clone(), client_auth));
+        .method_not_allowed_fallback(method_not_allowed)
+        .layer(middleware::from_fn_with_state(state.clone(), client_auth));
     let worker = Router::new()
         .route("/v1/worker/register", bare(post(register)))
         .route("/v1/worker/lease", bare(post(lease)))
@@ -74,7 +79,8 @@ pub fn router(state: AppState) -> Router {
             "/v1/worker/leases/{id}",
             bare(axum::routing::delete(release)),
         )
-        .route_layer(middleware::from_fn_with_state(state.clone(), worker_auth));
+        .method_not_allowed_fallback(method_not_allowed)
+        .layer(middleware::from_fn_with_state(state.clone(), worker_auth));
     Router::new()
         .route("/", get(crate::farm::coordinator::dashboard::index))
         .route("/dashboard/app.js", get(crate::farm::coordinator::dashboard::script))
