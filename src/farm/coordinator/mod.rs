@@ -187,9 +187,9 @@ pub const FORGET_BATCH: usize = 256;
 
 /// Stored film bytes [`Shared::forget_old`] removes per transaction, past
 /// its first job: the store's one writer walks every page of a deleted
-/// film, 1.1 to 1.4 ms a MiB on this project's 2-core machine, so 32 MiB
-/// holds results' commits back some 40 ms (256 films of 4 MiB held them
-/// over a second).
+/// film, 0.9 to 2 ms a MiB on this project's 2-core machine, so 32 MiB
+/// holds results' commits back some 30 to 60 ms (256 films of 4 MiB held
+/// them a second or two).
 pub const FORGET_BATCH_BYTES: u64 = 32 << 20;
 
 /// How often the reaper looks for jobs to forget, at most: a job is kept
