@@ -235,6 +235,8 @@ pub struct Scheduler {
     /// threads ([`Scheduler::park`]): units to queue go to others only
     /// beyond them.
     parked: u64,
+    /// Long polls parked now, for `/metrics`.
+    parked_polls: u64,
     pub events: broadcast::Sender<Arc<JobEvent>>,
     pub metrics: Arc<Metrics>,
 }
@@ -267,6 +269,7 @@ impl Scheduler {
             next_seq: 1,
             work: Arc::new(Notify::new()),
             parked: 0,
+            parked_polls: 0,
             events: broadcast::channel(1024).0,
             metrics: Arc::new(Metrics::default()),
         }
@@ -318,22 +321,34 @@ impl Scheduler {
     }
 
     /// Forgets up to `max` of the jobs that ended before `cutoff_ms` (ms
-    /// since the epoch) and whose end is stored, earliest first, and
-    /// returns their ids: the caller removes them from the store. A job
-    /// whose end is not stored yet waits for a later call.
-    pub fn forget_ended_before(&mut self, cutoff_ms: u64, max: usize) -> Vec<String> {
-        let due: Vec<String> = self
-            .ended
-            .iter()
-            .take_while(|(t, _)| *t < cutoff_ms)
-            .filter(|(_, id)| self.jobs.get(id).is_some_and(|j| j.end_stored))
-            .take(max)
-            .map(|(_, id)| id.clone())
-            .collect();
+    /// since the epoch) and whose end is stored, earliest first, whose
+    /// stored films add up to at most `max_bytes` (always at least one
+    /// job), and returns their ids, and whether more were due: the caller
+    /// removes them from the store. A job whose end is not stored yet waits
+    /// for a later call.
+    pub fn forget_ended_before(
+        &mut self,
+        cutoff_ms: u64,
+        max: usize,
+        max_bytes: u64,
+    ) -> (Vec<String>, bool) {
+        let (mut due, mut bytes, mut more) = (Vec::new(), 0u64, false);
+        for (_, id) in self.ended.iter().take_while(|(t, _)| *t < cutoff_ms) {
+            let Some(j) = self.jobs.get(id).filter(|j| j.end_stored) else {
+                continue;
+            };
+            let with = bytes.saturating_add(j.stored_film_bytes);
+            if due.len() == max || (!due.is_empty() && with > max_bytes) {
+                more = true;
+                break;
+            }
+            bytes = with;
+            due.push(id.clone());
+        }
         for id in &due {
             self.remove_job(id);
         }
-        due
+        (due, more)
     }
 
     pub fn register(&mut self, name: String, slots: u32) -> String {
@@ -396,6 +411,22 @@ impl Scheduler {
     /// full, and it would never start), and the running jobs go on.
     fn pick_job(&self, worker_id: &str, now: Instant) -> Option<String> {
         let rank = |j: &&JobEntry| (Reverse(j.priority), j.seq);
+        Some(
+            self.leasable_jobs(worker_id, now)
+                .min_by_key(rank)?
+                .id
+                .clone(),
+        )
+    }
+
+    /// The unfinished jobs [`Scheduler::pick_job`] chooses among: those
+    /// with units waiting that `worker_id` may take now.
+    fn leasable_jobs<'a>(
+        &'a self,
+        worker_id: &'a str,
+        now: Instant,
+    ) -> impl Iterator<Item = &'a JobEntry> + 'a {
+        let rank = |j: &&JobEntry| (Reverse(j.priority), j.seq);
         let held: u64 = self
             .unfinished_jobs()
             .filter(|j| j.holds_film())
@@ -408,20 +439,15 @@ impl Scheduler {
         let may_start = next_to_start.is_none_or(|j| {
             held == 0 || held.saturating_add(j.pixels()) <= self.cfg.max_film_pixels
         });
-        Some(
-            self.unfinished_jobs()
-                .filter(|j| j.holds_film() || may_start)
-                .filter(|j| {
-                    j.run.as_ref().is_some_and(|r| {
-                        r.waiting() > 0
-                            && (!self.kept_off(r, worker_id)
-                                || !self.another_may_take(r, worker_id, now))
-                    })
+        self.unfinished_jobs()
+            .filter(move |j| j.holds_film() || may_start)
+            .filter(move |j| {
+                j.run.as_ref().is_some_and(|r| {
+                    r.waiting() > 0
+                        && (!self.kept_off(r, worker_id)
+                            || !self.another_may_take(r, worker_id, now))
                 })
-                .min_by_key(rank)?
-                .id
-                .clone(),
-        )
+            })
     }
 
     /// Whether `worker_id` failed `run`'s job often enough to be kept off it.
@@ -558,10 +584,10 @@ impl Scheduler {
     /// small job, or a job's last units, rendered one after the other on
     /// one worker while others idled.
     ///
-    /// (Open units are counted over the unfinished jobs, also those a
-    /// worker is kept off or whose film does not fit yet: a poll parked for
-    /// want of units it may take holds back units to queue only when the
-    /// units left are that few.)
+    /// Only the units this worker could be granted now count as open: a
+    /// job it is kept off, or one whose film does not fit yet, has units
+    /// nobody may take, and counting them let a results reply take the
+    /// unit a parked idle worker waited for.
     pub fn lease_for(
         &mut self,
         worker_id: &str,
@@ -581,7 +607,7 @@ impl Scheduler {
         let queue = max.saturating_sub(idle);
         if queue > 0 {
             let open: u64 = self
-                .unfinished_jobs()
+                .leasable_jobs(worker_id, now)
                 .filter_map(|j| j.run.as_ref())
                 .map(|r| r.waiting() as u64)
                 .sum();
@@ -606,12 +632,24 @@ impl Scheduler {
     pub fn park(&mut self, worker_id: &str, max: u32) -> u64 {
         let n = u64::from(self.idle_part(worker_id, max));
         self.parked = self.parked.saturating_add(n);
+        // (A poll counts while it holds units: `unpark(0)` ends none.)
+        if n > 0 {
+            self.parked_polls += 1;
+        }
         n
     }
 
     /// Ends a wait that [`Scheduler::park`] counted `n` for.
     pub fn unpark(&mut self, n: u64) {
         self.parked = self.parked.saturating_sub(n);
+        if n > 0 {
+            self.parked_polls = self.parked_polls.saturating_sub(1);
+        }
+    }
+
+    /// Long polls waiting for units now ([`Scheduler::park`]).
+    pub fn parked_polls(&self) -> u64 {
+        self.parked_polls
     }
 
     /// Extends a lease. A lease without a record (expired, or issued before
@@ -1377,6 +1415,42 @@ mod tests {
         assert_eq!(s.lease_for(&c, 4, false, now).len(), 1);
     }
 
+    /// Units of a job that cannot start (its film does not fit beside the
+    /// running ones) are no units to queue: a results reply took the unit
+    /// a parked idle worker waited for while such a job was queued.
+    #[test]
+    fn units_that_cannot_start_do_not_count_as_units_to_queue() {
+        let now = Instant::now();
+        let mut s = Scheduler::new(
+            SchedConfig {
+                // One film of 8x4.
+                max_film_pixels: 32,
+                ..SchedConfig::default()
+            },
+            KEY,
+        );
+        let busy = s.register("busy".into(), 2);
+        let idle = s.register("idle".into(), 1);
+        s.add_job(job(&s, "a", 0, 8, 4));
+        let held = s.lease_for(&busy, 2, true, now);
+        assert_eq!(held.len(), 2, "a's two units");
+        // 4 units whose film would be a second one: it waits.
+        s.add_job(job(&s, "big", 0, 8, 8));
+        assert!(s.lease_for(&idle, 1, true, now).is_empty(), "big waits");
+        let parked = s.park(&idle, 1);
+        // A unit of a comes back (a release); the idle worker's poll is
+        // woken, but the busy worker's results reply comes first.
+        assert!(s.release(&held[1].lease_id));
+        assert!(
+            s.lease_for(&busy, 2, false, now).is_empty(),
+            "the idle worker's, not one to queue"
+        );
+        s.unpark(parked);
+        let got = s.lease_for(&idle, 1, true, now);
+        assert_eq!(got.len(), 1);
+        assert_eq!((got[0].job_id.as_str(), got[0].unit), ("a", 1));
+    }
+
     /// A job restored ended without an end time is forgotten with its
     /// `ended` entry, keyed (0, id) (it stayed behind).
     #[test]
@@ -1385,7 +1459,7 @@ mod tests {
         let mut e = job(&s, "e", 0, 8, 8);
         (e.state, e.finished_ms, e.end_stored, e.run) = (JobState::Failed, None, true, None);
         s.add_job(e);
-        assert_eq!(s.forget_ended_before(u64::MAX, 10), ["e"]);
+        assert_eq!(s.forget_ended_before(u64::MAX, 10, u64::MAX).0, ["e"]);
         assert!(s.ended.is_empty(), "{:?}", s.ended);
     }
 
@@ -1951,19 +2025,24 @@ mod tests {
         for id in ["a", "b", "c"] {
             assert!(s.cancel(id).is_some());
         }
-        assert_eq!(s.forget_ended_before(5, 10), Vec::<String>::new());
-        assert_eq!(s.forget_ended_before(6, 10), ["e"]);
         assert_eq!(
-            s.forget_ended_before(u64::MAX, 10),
+            s.forget_ended_before(5, 10, u64::MAX).0,
+            Vec::<String>::new()
+        );
+        assert_eq!(s.forget_ended_before(6, 10, u64::MAX).0, ["e"]);
+        assert_eq!(
+            s.forget_ended_before(u64::MAX, 10, u64::MAX).0,
             Vec::<String>::new(),
             "no end stored"
         );
         for id in ["a", "c", "d"] {
             s.jobs.get_mut(id).expect("job").end_stored = true;
         }
-        let first = s.forget_ended_before(u64::MAX, 1);
+        let (first, more) = s.forget_ended_before(u64::MAX, 1, u64::MAX);
+        assert!(more);
         assert_eq!(first.len(), 1);
-        let second = s.forget_ended_before(u64::MAX, 10);
+        let (second, more) = s.forget_ended_before(u64::MAX, 10, u64::MAX);
+        assert!(!more);
         let mut both = [first, second].concat();
         both.sort();
         assert_eq!(both, ["a", "c"]);
@@ -1974,6 +2053,34 @@ mod tests {
         keys.sort();
         assert_eq!(keys, ["k-b", "k-d"]);
         assert_eq!(s.ended.len(), 1, "b's end, not stored");
+    }
+
+    /// A batch of jobs to forget stops at its stored film bytes too, the
+    /// rest left for the next: one transaction deleted 256 jobs' films
+    /// whatever they weighed, holding the store's one writer. A film
+    /// larger than the cap still goes, alone.
+    #[test]
+    fn a_forget_batch_stops_at_its_film_bytes() {
+        let mut s = sched(Duration::from_secs(30));
+        for (t, (id, bytes)) in [("a", 40), ("b", 50), ("c", 200), ("d", 10), ("e", 0)]
+            .into_iter()
+            .enumerate()
+        {
+            let mut j = job(&s, id, 0, 8, 8);
+            (j.state, j.finished_ms, j.end_stored, j.run) =
+                (JobState::Completed, Some(t as u64), true, None);
+            j.stored_film_bytes = bytes;
+            s.add_job(j);
+        }
+        let mut batch = || s.forget_ended_before(u64::MAX, 10, 100);
+        assert_eq!(
+            batch(),
+            (vec!["a".into(), "b".into()], true),
+            "c would pass 100"
+        );
+        assert_eq!(batch(), (vec!["c".into()], true), "alone, past the cap");
+        assert_eq!(batch(), (vec!["d".into(), "e".into()], false));
+        assert_eq!(batch(), (vec![], false));
     }
 
     /// A unit this run did not time (its lease is gone: from before a
