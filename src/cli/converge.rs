@@ -335,14 +335,16 @@ impl Renderer<'_> {
         Ok(o.resolve(&self.desc.defaults, &Limits::default())?)
     }
 
-    /// Renders and times one image (tracing only: the scene is built once).
-    fn render(&self, settings: &RenderSettings) -> (Image, f64, u64) {
+    /// Renders and times one image (tracing only: the scene is built once),
+    /// with its count of non-finite and of clipped samples.
+    fn render(&self, settings: &RenderSettings) -> (Image, f64, [u64; 2]) {
         let start = Instant::now();
         let (film, stats) = self
             .pool
             .install(|| render_frame(self.scene, settings, &|_| {}));
         let secs = start.elapsed().as_secs_f64();
-        (Image::from_film(&film), secs, stats.non_finite.count)
+        let unusual = [stats.non_finite.count, stats.clipped];
+        (Image::from_film(&film), secs, unusual)
     }
 }
 
@@ -398,9 +400,14 @@ fn check_ladders(
     Ok(())
 }
 
-fn warn_non_finite(n: u64, what: &str) {
-    if n > 0 {
-        eprintln!("warning: {what}: {n} non-finite samples (counted as zero)");
+/// Warns of a render's `[non-finite, clipped]` samples, which its error
+/// against the reference would include without a word.
+fn warn_unusual([non_finite, clipped]: [u64; 2], what: &str) {
+    if non_finite > 0 {
+        eprintln!("warning: {what}: {non_finite} non-finite samples (counted as zero)");
+    }
+    if clipped > 0 {
+        eprintln!("warning: {what}: {clipped} samples clipped at radiance 2^31 in some channel");
     }
 }
 
@@ -502,8 +509,8 @@ pub fn run(args: ConvergeArgs) -> Result<(), Box<dyn Error>> {
                 spp,
                 args.seed,
             )?;
-            let (img, secs, nf) = r.render(&s);
-            warn_non_finite(nf, &format!("{} at {spp} spp", m.label));
+            let (img, secs, unusual) = r.render(&s);
+            warn_unusual(unusual, &format!("{} at {spp} spp", m.label));
             spent += secs;
             let e = error(&img, &reference.image);
             eprintln!(
@@ -777,9 +784,9 @@ fn reference(
                 "rendering the reference: {description} -> {}",
                 path_a.display()
             );
-            let (a, ta, nfa) = r.render(&sa);
-            let (b, tb, nfb) = r.render(&sb);
-            warn_non_finite(nfa + nfb, "reference");
+            let (a, ta, ua) = r.render(&sa);
+            let (b, tb, ub) = r.render(&sb);
+            warn_unusual([ua[0] + ub[0], ua[1] + ub[1]], "reference");
             write_file(&path_a, &a.to_pfm())?;
             write_file(&path_b, &b.to_pfm())?;
             (a, b, ta + tb, false)

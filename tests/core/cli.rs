@@ -442,6 +442,37 @@ fn render_warns_of_clipped_samples() {
     assert!(!dim.contains("clipped"), "{dim}");
 }
 
+/// `converge` warns of clipped samples in its renders and its reference
+/// too, as `render` does: their error against the reference would say
+/// nothing of them.
+#[test]
+fn converge_warns_of_clipped_samples() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    std::fs::write(
+        dir.path().join("lamp.obj"),
+        "camera 0 1 0  0 0 0  0 0 -1  60\nmaterial w diffuse 0.8 0.8 0.8\n\
+         plane 0 0 0  0 1 0  w\npointlight 0 0.15 0  1e9 1e9 1e9\n",
+    )
+    .expect("scene");
+    let o = portalfarm()
+        .current_dir(dir.path())
+        .args(["converge", "lamp.obj", "--width", "8", "--height", "6"])
+        .args(["--ref-spp", "4", "--budget", "0.01", "--max-spp", "1"])
+        .args(["--methods", "none", "--out", "out"])
+        .output()
+        .expect("run portalfarm");
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(o.status.success(), "{err}");
+    for what in ["reference", "none at 1 spp"] {
+        assert!(
+            err.lines()
+                .any(|l| l.starts_with(&format!("warning: {what}: "))
+                    && l.ends_with("samples clipped at radiance 2^31 in some channel")),
+            "no clipped warning for {what}: {err}"
+        );
+    }
+}
+
 /// `--debug-pixel` writes no image, so `-o` with it is refused, naming
 /// both, before anything is traced (it was ignored: the user waited for a
 /// file that never came).

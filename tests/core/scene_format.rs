@@ -726,6 +726,15 @@ fn mtllib_must_be_a_regular_file() {
     }
 }
 
+/// The kind of `d`'s material `name`.
+#[track_caller]
+fn material_kind(d: &SceneDesc, name: &str) -> MaterialKind {
+    match d.materials.iter().find(|m| m.name == name) {
+        Some(m) => m.kind,
+        None => panic!("no material {name}"),
+    }
+}
+
 #[test]
 fn mtllib_materials_map_to_ours() {
     let tmp = tempfile::tempdir().expect("tempdir");
@@ -742,13 +751,7 @@ fn mtllib_materials_map_to_ours() {
         ),
     );
     let d = load_file(&scene).unwrap_or_else(|e| panic!("{e}"));
-    let find = |n: &str| {
-        d.materials
-            .iter()
-            .find(|m| m.name == n)
-            .map(|m| m.kind)
-            .unwrap_or_else(|| panic!("no material {n}"))
-    };
+    let find = |n: &str| material_kind(&d, n);
     assert_eq!(
         find("matte"),
         MaterialKind::Diffuse {
@@ -816,13 +819,7 @@ fn mtl_comments_one_value_colours_and_repeated_libraries_read() {
         &format!("{BASE}mtllib a.mtl a.mtl\nmtllib ./a.mtl\nmtllib a.mtl\n"),
     );
     let d = load_file(&scene).unwrap_or_else(|e| panic!("{e}"));
-    let find = |n: &str| {
-        d.materials
-            .iter()
-            .find(|m| m.name == n)
-            .map(|m| m.kind)
-            .unwrap_or_else(|| panic!("no material {n}"))
-    };
+    let find = |n: &str| material_kind(&d, n);
     assert_eq!(
         find("red"),
         MaterialKind::Diffuse {

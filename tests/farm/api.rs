@@ -2823,6 +2823,17 @@ fn stored_rows(dir: &std::path::Path, id: &str) -> (u64, Option<u64>) {
     (rows as u64, folded)
 }
 
+/// Waits until the coordinator has folded a unit into a partial film
+/// (folds run beside the results), for at most 20 s: a guard against a
+/// hang, not a measure of speed.
+async fn wait_for_a_fold(c: &reqwest::Client, url: &str) {
+    let t0 = std::time::Instant::now();
+    while metric(c, url, "portalfarm_units_folded_total").await < Some(1) {
+        assert!(t0.elapsed() < Duration::from_secs(20), "no folds");
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+}
+
 /// A running job's stored results fold into its partial film, and their
 /// rows are deleted, so the store keeps about a film per job rather than a
 /// result per unit. A restart resumes from the partial: the units it holds
@@ -2857,11 +2868,7 @@ async fn a_restart_resumes_from_folded_results() {
     }
     // Folds run beside the results: wait for one (whatever else is under
     // way lands or not; the store's count is checked below).
-    let t0 = std::time::Instant::now();
-    while metric(&c, &s.url, "portalfarm_units_folded_total").await < Some(1) {
-        assert!(t0.elapsed() < Duration::from_secs(20), "no folds");
-        tokio::time::sleep(Duration::from_millis(20)).await;
-    }
+    wait_for_a_fold(&c, &s.url).await;
     let addr = s.addr;
     let dir = s.stop().await;
     let (rows, folded) = stored_rows(dir.path(), &j.id);
@@ -2939,11 +2946,7 @@ async fn clipped_samples_are_counted_through_folds_and_restarts() {
             assert_eq!(r.status(), 200);
         }
         assert_eq!(job(&c, &s.url, &j.id).await.clipped_count, sent);
-        let t0 = std::time::Instant::now();
-        while metric(&c, &s.url, "portalfarm_units_folded_total").await < Some(1) {
-            assert!(t0.elapsed() < Duration::from_secs(20), "no folds");
-            tokio::time::sleep(Duration::from_millis(20)).await;
-        }
+        wait_for_a_fold(&c, &s.url).await;
         let addr = s.addr;
         let dir = s.stop().await;
         let (rows, folded) = stored_rows(dir.path(), &j.id);
