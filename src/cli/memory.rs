@@ -90,10 +90,11 @@ fn address_space_room(limits: &str, status: &str) -> Option<u64> {
 /// What the process's own cgroup may still use: its limit less its usage,
 /// cgroup v2 (`0::/path`: `memory.max`, `memory.current`) or v1
 /// (`N:memory:/path`); `None` without a limit or where the files are not
-/// visible. `read` reads a file. The usage counts page cache, of which the
-/// inactive part (`memory.stat`'s `inactive_file`, v1 `total_inactive_file`)
-/// is reclaimed before the cgroup runs out: it is left out, as kubelet and
-/// `docker stats` do, so a container that read big files is not refused.
+/// visible. `read` reads a file. The usage counts page cache, which the
+/// kernel reclaims before the cgroup runs out: it is left out
+/// (`memory.stat`'s `file`, v1 `total_cache`), so a container that read or
+/// wrote big files is not refused a render that fits (a refusal of one
+/// that fits is worse than no check).
 fn cgroup_room(cgroups: &str, read: impl Fn(&str) -> Option<String>) -> Option<u64> {
     let number = |p: String| read(&p)?.trim().parse::<u64>().ok();
     cgroups
@@ -103,23 +104,23 @@ fn cgroup_room(cgroups: &str, read: impl Fn(&str) -> Option<String>) -> Option<u
             let (_, controllers, path) = (parts.next()?, parts.next()?, parts.next()?);
             let path = path.trim_end_matches('/');
             // "max" (v2) is no number: no limit.
-            let (limit, usage, inactive) = match controllers {
+            let (limit, usage, cache) = match controllers {
                 "" => (
                     number(format!("/sys/fs/cgroup{path}/memory.max"))?,
                     number(format!("/sys/fs/cgroup{path}/memory.current"))?,
                     read(&format!("/sys/fs/cgroup{path}/memory.stat"))
-                        .and_then(|s| stat_field(&s, "inactive_file")),
+                        .and_then(|s| stat_field(&s, "file")),
                 ),
                 c if c.split(',').any(|c| c == "memory") => (
                     number(format!("/sys/fs/cgroup/memory{path}/memory.limit_in_bytes"))?,
                     number(format!("/sys/fs/cgroup/memory{path}/memory.usage_in_bytes"))?,
                     read(&format!("/sys/fs/cgroup/memory{path}/memory.stat"))
-                        .and_then(|s| stat_field(&s, "total_inactive_file")),
+                        .and_then(|s| stat_field(&s, "total_cache")),
                 ),
                 _ => return None,
             };
-            let working_set = usage.saturating_sub(inactive.unwrap_or(0));
-            Some(limit.saturating_sub(working_set))
+            let held = usage.saturating_sub(cache.unwrap_or(0));
+            Some(limit.saturating_sub(held))
         })
         .min()
 }
@@ -196,11 +197,13 @@ mod tests {
                 "/sys/fs/cgroup/memory/b/memory.usage_in_bytes" => Some("100"),
                 "/sys/fs/cgroup/c/memory.max" => Some("2000\n"),
                 "/sys/fs/cgroup/c/memory.current" => Some("1500\n"),
-                "/sys/fs/cgroup/c/memory.stat" => Some("active_file 9\ninactive_file 1000\n"),
+                "/sys/fs/cgroup/c/memory.stat" => {
+                    Some("anon 400\nfile 1000\nactive_file 700\ninactive_file 300\n")
+                }
                 "/sys/fs/cgroup/memory/d/memory.limit_in_bytes" => Some("900"),
                 "/sys/fs/cgroup/memory/d/memory.usage_in_bytes" => Some("800"),
                 "/sys/fs/cgroup/memory/d/memory.stat" => {
-                    Some("inactive_file 1\ntotal_inactive_file 600\n")
+                    Some("cache 1\nrss 200\ntotal_cache 600\ntotal_inactive_file 100\n")
                 }
                 _ => None,
             }
@@ -212,7 +215,7 @@ mod tests {
         assert_eq!(cgroup_room("4:cpu,memory:/b/\n0::/a\n", files), Some(800));
         assert_eq!(cgroup_room("4:memory:/gone\n3:cpu:/b\n", files), None);
         assert_eq!(cgroup_room("garbage", files), None);
-        // Inactive page cache is reclaimed before the limit bites.
+        // Page cache, active or not, is reclaimed before the limit bites.
         assert_eq!(cgroup_room("0::/c\n", files), Some(1500));
         assert_eq!(cgroup_room("4:memory:/d\n", files), Some(700));
     }

@@ -461,6 +461,8 @@ async fn a_wrong_method_without_a_token_is_refused_before_it_is_judged() {
         ("GET", "/v1/worker/register", "worker-secret"),
         ("GET", "/v1/worker/leases/l_x/result", "worker-secret"),
         ("PATCH", "/v1/worker/leases/l_x", "worker-secret"),
+        ("OPTIONS", "/v1/jobs", "client-secret"),
+        ("HEAD", "/v1/worker/register", "worker-secret"),
     ] {
         assert_eq!(send(method, path, None).await, 401, "{method} {path}");
         let other = if token == "client-secret" {

@@ -376,30 +376,33 @@ impl Shared {
     /// from memory first, so that nothing serves a job whose film is about
     /// to go, then from the store, [`FORGET_BATCH`] at a time and at most
     /// [`FORGET_BATCH_BYTES`] of films past the first. A failed removal is
-    /// tried again by the next round (until then the job's row also keeps
-    /// its Idempotency-Key taken: a new job with it is a 503).
+    /// tried again by the next round, that batch alone before any other
+    /// (so rounds that fail while the store refuses do not pile up into one
+    /// transaction past both bounds); until then the job's row also keeps
+    /// its Idempotency-Key taken: a new job with it is a 503.
     pub async fn forget_old(&self) {
         let Some(keep) = self.cfg.keep_finished else {
             return;
         };
         let cutoff = scheduler::now_ms().saturating_sub(keep.as_millis() as u64);
         loop {
-            let mut ids =
+            let retry =
                 std::mem::take(&mut *self.unforgotten.lock().unwrap_or_else(|p| p.into_inner()));
             // Queued under the lock that forgets them: a submission that
             // then finds a forgotten job's key free queues its job after
             // this, so the key's old row is gone when the new one commits.
-            let (more, write) = {
+            let (ids, more, write) = {
                 let mut s = self.sched();
-                let (fresh, more) = s.forget_ended_before(cutoff, FORGET_BATCH, FORGET_BATCH_BYTES);
-                ids.extend(fresh);
+                let (ids, more) = if retry.is_empty() {
+                    s.forget_ended_before(cutoff, FORGET_BATCH, FORGET_BATCH_BYTES)
+                } else {
+                    (retry, true)
+                };
                 if ids.is_empty() {
                     return;
                 }
-                (
-                    more,
-                    self.store.queue(vec![Op::Forget { ids: ids.clone() }]),
-                )
+                let write = self.store.queue(vec![Op::Forget { ids: ids.clone() }]);
+                (ids, more, write)
             };
             let n = ids.len() as u64;
             if let Err(e) = write.await {
