@@ -123,6 +123,36 @@ async fn coordinator_and_two_workers_match_local_render() {
     assert_eq!(farm, local, "farm image differs from local render");
 }
 
+/// `submit --wait` warns of a job's clipped samples, as `render` does for
+/// its own (it said only that the job completed).
+#[tokio::test]
+async fn submit_warns_of_clipped_samples() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let (_c, url) = coordinator(&dir.path().join("data"), "127.0.0.1:0", 5000, &[]);
+    let _w = worker(&url, "w1", None);
+    let scene = dir.path().join("lamp.obj");
+    std::fs::write(
+        &scene,
+        "camera 0 1 0  0 0 0  0 0 -1  60\nmaterial w diffuse 0.8 0.8 0.8\n\
+         plane 0 0 0  0 1 0  w\npointlight 0 0.15 0  1e9 1e9 1e9\n",
+    )
+    .expect("scene");
+    let o = Command::new(BIN)
+        .arg("submit")
+        .arg(&scene)
+        .args(["--server", &url, "--wait"])
+        .args(["--width", "8", "--height", "6", "--spp", "2"])
+        .output()
+        .expect("submit");
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(o.status.success(), "{err}");
+    assert!(
+        err.lines()
+            .any(|l| l.starts_with("warning: ") && l.contains("samples clipped at radiance 2^31")),
+        "{err}"
+    );
+}
+
 const SLOW: [&str; 6] = ["--width", "48", "--height", "32", "--spp", "96"];
 
 fn slow_settings() -> serde_json::Value {

@@ -525,6 +525,8 @@ pub fn run_submit(args: SubmitArgs) -> CliResult {
             done.id,
             done.timings.render_seconds.unwrap_or(0.0)
         );
+        let first = done.non_finite.iter().map(|n| [n.x, n.y, n.sample]);
+        super::warn_samples(first, done.non_finite_count, done.clipped_count);
         if let (Some(path), Some(format)) = (&args.output, format) {
             let bytes = client.image(&done.id, format).await?;
             super::write_output(path, &bytes)?;

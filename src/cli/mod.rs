@@ -338,25 +338,8 @@ fn render(args: RenderArgs) -> Result<(), Box<dyn Error>> {
     bar.finish_and_clear();
     let bytes = output::encode(&film, format)?;
     write_output(&output, &bytes)?;
-    for nf in stats.non_finite.first.iter().take(5) {
-        eprintln!(
-            "warning: non-finite sample at pixel ({}, {}) sample {} (counted as zero)",
-            nf.x, nf.y, nf.sample
-        );
-    }
-    if stats.non_finite.count > 5 {
-        eprintln!(
-            "warning: {} non-finite samples in all",
-            stats.non_finite.count
-        );
-    }
-    if stats.clipped > 0 {
-        eprintln!(
-            "warning: {} samples clipped at radiance 2^31 in some channel (added at that \
-             bound; the image is darker there than the scene)",
-            stats.clipped
-        );
-    }
+    let first = stats.non_finite.first.iter().map(|n| [n.x, n.y, n.sample]);
+    warn_samples(first, stats.non_finite.count, stats.clipped);
     println!(
         "{}x{}, {} spp, {:.2} s, {:.1} M rays, {:.2} M rays/s -> {}",
         settings.width,
@@ -375,6 +358,24 @@ fn convert(args: ConvertArgs) -> Result<(), Box<dyn Error>> {
     let text = converted(&desc, &args.output)?;
     write_output(&args.output, text.as_bytes())?;
     Ok(())
+}
+
+/// Warns of an image's unusual samples, locally rendered or a farm job's:
+/// the first few non-finite ones by `[x, y, sample]`, how many in all, and
+/// how many were clipped.
+pub(crate) fn warn_samples(first: impl Iterator<Item = [u32; 3]>, non_finite: u64, clipped: u64) {
+    for [x, y, s] in first.take(5) {
+        eprintln!("warning: non-finite sample at pixel ({x}, {y}) sample {s} (counted as zero)");
+    }
+    if non_finite > 5 {
+        eprintln!("warning: {non_finite} non-finite samples in all");
+    }
+    if clipped > 0 {
+        eprintln!(
+            "warning: {clipped} samples clipped at radiance 2^31 in some channel (added at that \
+             bound; the image is darker there than the scene)"
+        );
+    }
 }
 
 /// Writes an output (an image, a converted scene, a table), the path in
