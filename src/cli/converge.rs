@@ -822,7 +822,9 @@ fn reference(
 }
 
 /// `log(y)` at `log(x)` on the piecewise-linear log-log curve through
-/// `pts` (sorted by x), or `None` outside it.
+/// `pts` (sorted by x), or `None` outside it. A segment that reaches
+/// `y = 0` (a black scene renders with no error) has no logarithm: it is
+/// linear in `y` (the table printed NaN).
 fn interp_loglog(pts: &[(f64, f64)], x: f64) -> Option<f64> {
     pts.windows(2).find_map(|w| {
         let ((x0, y0), (x1, y1)) = (w[0], w[1]);
@@ -834,6 +836,9 @@ fn interp_loglog(pts: &[(f64, f64)], x: f64) -> Option<f64> {
             return Some(y0);
         }
         let f = (x.ln() - x0.ln()) / (x1.ln() - x0.ln());
+        if y0 <= 0.0 || y1 <= 0.0 {
+            return Some(y0 + f * (y1 - y0));
+        }
         Some((y0.ln() + f * (y1.ln() - y0.ln())).exp())
     })
 }
@@ -860,6 +865,11 @@ fn rmse_at(c: &[&Point], t: f64) -> Option<(f64, bool)> {
 /// curve, else extrapolated with `t ~ rmse^-2` (flagged).
 fn time_to(c: &[&Point], target: f64) -> Option<(f64, bool)> {
     let first = c.first()?;
+    if target <= 0.0 {
+        // No error at all: reached at once if this curve has none either,
+        // else never (the rate cannot extrapolate to zero).
+        return (first.rmse <= 0.0).then_some((first.seconds, false));
+    }
     if first.rmse <= target {
         return Some((
             first.seconds * (first.rmse / target).powi(2),
@@ -1207,5 +1217,11 @@ mod tests {
         assert!(x && (t - 16.0).abs() < 1e-9);
         let (v, x) = rmse_at(&c, 2.0).unwrap_or((0.0, true));
         assert!(!x && (v - 0.5f64.sqrt()).abs() < 1e-9);
+        // A black scene: no error anywhere, and no NaN in the table.
+        let black = [mk(1, 1.0, 0.0), mk(4, 4.0, 0.0)];
+        let b: Vec<&Point> = black.iter().collect();
+        assert_eq!(rmse_at(&b, 2.0), Some((0.0, false)));
+        assert_eq!(time_to(&b, 0.0), Some((1.0, false)));
+        assert_eq!(time_to(&c, 0.0), None, "a noisy curve never reaches 0");
     }
 }
