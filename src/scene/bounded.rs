@@ -37,7 +37,18 @@ pub enum Count {
 }
 
 impl Count {
-    const ALL: usize = 8;
+    /// Every count, in declaration order: `index` is a place in it.
+    const EVERY: [Count; 8] = [
+        Count::Vertices,
+        Count::Triangles,
+        Count::TriangleMaterials,
+        Count::Meshes,
+        Count::Shapes,
+        Count::PointLights,
+        Count::Portals,
+        Count::Materials,
+    ];
+    const ALL: usize = Count::EVERY.len();
 
     fn index(self) -> usize {
         self as usize
@@ -89,17 +100,7 @@ pub fn limited<T>(limits: &Limits, read: impl FnOnce() -> T) -> T {
             BUDGET.with(|b| b.set(self.0));
         }
     }
-    let limit = [
-        Count::Vertices,
-        Count::Triangles,
-        Count::TriangleMaterials,
-        Count::Meshes,
-        Count::Shapes,
-        Count::PointLights,
-        Count::Portals,
-        Count::Materials,
-    ]
-    .map(|c| c.limit(limits));
+    let limit = Count::EVERY.map(|c| c.limit(limits));
     let budget = Budget { limit, left: limit };
     // Restored however `read` ends (a panic too).
     let _reset = Reset(BUDGET.with(|b| b.replace(Some(budget))));

@@ -152,6 +152,12 @@ pub struct NewJob {
 }
 
 impl JobEntry {
+    /// The order jobs are served and started in: highest priority first,
+    /// then oldest (smallest key first).
+    pub fn rank(&self) -> (std::cmp::Reverse<i32>, u64) {
+        (std::cmp::Reverse(self.priority), self.seq)
+    }
+
     pub fn new(n: NewJob) -> JobEntry {
         let layout = Layout::new(&n.settings);
         let units = vec![UnitState::default(); layout.len()];

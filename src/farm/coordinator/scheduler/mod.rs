@@ -410,10 +410,9 @@ impl Scheduler {
     /// fit, none starts (a smaller one behind it would keep the budget
     /// full, and it would never start), and the running jobs go on.
     fn pick_job(&self, worker_id: &str, now: Instant) -> Option<String> {
-        let rank = |j: &&JobEntry| (Reverse(j.priority), j.seq);
         Some(
             self.leasable_jobs(worker_id, now)
-                .min_by_key(rank)?
+                .min_by_key(|j| j.rank())?
                 .id
                 .clone(),
         )
@@ -426,7 +425,6 @@ impl Scheduler {
         worker_id: &'a str,
         now: Instant,
     ) -> impl Iterator<Item = &'a JobEntry> + 'a {
-        let rank = |j: &&JobEntry| (Reverse(j.priority), j.seq);
         let held: u64 = self
             .unfinished_jobs()
             .filter(|j| j.holds_film())
@@ -435,7 +433,7 @@ impl Scheduler {
         let next_to_start = self
             .unfinished_jobs()
             .filter(|j| !j.holds_film() && j.run.as_ref().is_some_and(|r| r.waiting() > 0))
-            .min_by_key(rank);
+            .min_by_key(|j| j.rank());
         let may_start = next_to_start.is_none_or(|j| {
             held == 0 || held.saturating_add(j.pixels()) <= self.cfg.max_film_pixels
         });
