@@ -31,6 +31,9 @@ services:
       PORTALFARM_DATA: /data
       PORTALFARM_TOKEN: ${PORTALFARM_TOKEN:?set PORTALFARM_TOKEN in docker/.env (see docker/.env.example)}
       PORTALFARM_WORKER_TOKEN: ${PORTALFARM_WORKER_TOKEN:?set PORTALFARM_WORKER_TOKEN in docker/.env (see docker/.env.example)}
+      # Ended jobs (their rows, films and scenes) are forgotten this long
+      # after they end, so the database volume does not grow forever.
+      PORTALFARM_KEEP_FINISHED_SECS: ${PORTALFARM_KEEP_FINISHED_SECS:-2592000}
       RUST_LOG: ${RUST_LOG:-info}
     volumes:
       - coordinator-data:/data

@@ -55,6 +55,10 @@ spec:
                 secretKeyRef:
                   name: portalfarm-tokens
                   key: worker-token
+            # Ended jobs are forgotten 30 days after they end, so the
+            # 5Gi volume below does not fill with old films.
+            - name: PORTALFARM_KEEP_FINISHED_SECS
+              value: "2592000"
             - name: RUST_LOG
               value: info
           ports:
