@@ -1650,7 +1650,9 @@ components:
           description: Higher is leased first; among equals the oldest job goes first.
         scene:
           type: string
-          description: The scene in the `.obj`-extended text format.
+          description: |-
+            The scene: the `.obj`-extended text format, or its JSON form
+            (`portalfarm convert`: what a scene with external files is sent as).
         settings:
           $ref: '#/components/schemas/SettingsOverrides'
           description: Render options; missing ones take the scene's defaults.

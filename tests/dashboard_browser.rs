@@ -424,6 +424,7 @@ async fn dashboard_renders_a_submitted_scene_live() {
             threads: 2,
             name: "browser-worker".into(),
             ca_cert: None,
+            connect_to: None,
         },
         async move {
             let _ = stop_rx.await;

@@ -11,7 +11,7 @@ resources:
   - coordinator-statefulset.yaml
   - worker-deployment.yaml
   - worker-hpa.yaml
-# Point at your registry: kustomize edit set image portalfarm:local=registry.example.com/portalfarm:0.1.0
+# Point at your registry: kustomize edit set image portalfarm=registry.example.com/portalfarm:0.1.0
 images:
   - name: portalfarm
     newName: portalfarm

@@ -3,7 +3,7 @@
 
 use std::error::Error;
 use std::net::SocketAddr;
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::time::Duration;
 
 use indicatif::{ProgressBar, ProgressStyle};
@@ -328,22 +328,38 @@ async fn bind(addr: SocketAddr) -> Result<tokio::net::TcpListener, String> {
         .map_err(|e| format!("cannot listen on {addr}: {e}"))
 }
 
-fn print_banner(scheme: &str, addr: SocketAddr, token: bool) {
-    let url = format!("{scheme}://{addr}");
+/// What `serve` prints once it serves: where the dashboard and API are,
+/// and two commands that submit a scene to it.
+fn banner(addr: SocketAddr, token: bool, tls_cert: Option<&Path>) -> String {
+    // Under TLS the commands trust the certificate, and name `localhost`
+    // (which the certificate `serve` is given names, README "TLS") where
+    // that reaches the listener.
+    let (url, curl_ca, submit_ca) = match tls_cert {
+        Some(cert) => (
+            if addr.ip().is_unspecified() || addr.ip() == std::net::Ipv4Addr::LOCALHOST {
+                format!("https://localhost:{}", addr.port())
+            } else {
+                format!("https://{addr}")
+            },
+            format!(" --cacert {}", cert.display()),
+            format!(" --ca-cert {}", cert.display()),
+        ),
+        None => (format!("http://{addr}"), String::new(), String::new()),
+    };
     let auth = if token {
         " -H \"authorization: Bearer $PORTALFARM_TOKEN\""
     } else {
         ""
     };
-    println!("portalfarm dashboard: {url}/");
-    println!("portalfarm API: {url}/v1/jobs  (OpenAPI document: {url}/v1/openapi.yaml)");
-    println!("metrics: {url}/metrics (Prometheus text; needs the client token when one is set)");
-    println!("submit the bundled hallway scene:");
-    println!(
-        "  jq -Rs '{{scene: ., settings: {{width: 320, height: 240, spp: 16}}}}' scenes/hallway.obj \
-| curl -sS -X POST{auth} -H 'content-type: application/json' --data-binary @- {url}/v1/jobs"
-    );
-    println!("  (or: portalfarm submit scenes/hallway.obj --server {url} --wait -o hallway.png)");
+    format!(
+        "portalfarm dashboard: {url}/\n\
+         portalfarm API: {url}/v1/jobs  (OpenAPI document: {url}/v1/openapi.yaml)\n\
+         metrics: {url}/metrics (Prometheus text; needs the client token when one is set)\n\
+         submit the bundled hallway scene:\n  \
+         jq -Rs '{{scene: ., settings: {{width: 320, height: 240, spp: 16}}}}' scenes/hallway.obj \
+         | curl -sS -X POST{auth}{curl_ca} -H 'content-type: application/json' --data-binary @- {url}/v1/jobs\n  \
+         (or: portalfarm submit scenes/hallway.obj --server {url}{submit_ca} --wait -o hallway.png)"
+    )
 }
 
 /// How long `serve`'s shutdown waits for its workers to deliver what they
@@ -358,7 +374,7 @@ pub fn run_serve(args: ServeArgs) -> CliResult {
         let listener = bind(args.coordinator.addr).await?;
         let addr = listener.local_addr()?;
         let cfg = args.coordinator.config();
-        let scheme = if cfg.tls.is_some() { "https" } else { "http" };
+        let tls_cert = cfg.tls.as_ref().map(|t| t.cert.clone());
         let token = cfg.client_token.is_some();
         let (stop_tx, stop_rx) = tokio::sync::watch::channel(false);
         let local = if addr.ip().is_unspecified() {
@@ -367,7 +383,9 @@ pub fn run_serve(args: ServeArgs) -> CliResult {
             addr
         };
         // With TLS the in-process workers trust the server's own
-        // certificate: right for a self-signed one naming `localhost`.
+        // certificate, right for a self-signed one naming `localhost`, and
+        // ask for that name at the address served (a listener on one
+        // interface does not answer on loopback).
         let wcfg = WorkerConfig {
             coordinator: match &cfg.tls {
                 Some(_) => format!("https://localhost:{}", local.port()),
@@ -377,6 +395,7 @@ pub fn run_serve(args: ServeArgs) -> CliResult {
             threads: args.workers.unwrap_or_else(cores).max(1),
             name: "serve".into(),
             ca_cert: cfg.tls.as_ref().map(|t| t.cert.clone()),
+            connect_to: cfg.tls.as_ref().map(|_| local.ip()),
         };
         let (wstop_tx, mut wstop) = tokio::sync::watch::channel(false);
         let (workers_done, stopped) = tokio::sync::oneshot::channel::<()>();
@@ -409,7 +428,7 @@ pub fn run_serve(args: ServeArgs) -> CliResult {
                 let _ = cstop.wait_for(|v| *v).await;
             },
             cfg,
-            || print_banner(scheme, addr, token),
+            || println!("{}", banner(addr, token, tls_cert.as_deref())),
         )
         .await;
         workers.abort();
@@ -457,6 +476,7 @@ pub fn run_worker(args: WorkerArgs) -> CliResult {
         threads: args.threads.unwrap_or_else(cores).max(1),
         name: args.name.unwrap_or_else(default_worker_name),
         ca_cert: args.ca_cert,
+        connect_to: None,
     };
     rt.block_on(async { worker::run(cfg, stop_then_exit()).await })?;
     Ok(())
@@ -566,6 +586,35 @@ fn update_bar(bar: &ProgressBar, j: &Job) {
 
 #[cfg(test)]
 mod tests {
+    /// The commands `serve` prints work as printed: under TLS they name
+    /// `localhost` where that reaches the listener (the name its
+    /// certificate holds) and trust the certificate.
+    #[test]
+    fn the_banner_commands_fit_the_listener() {
+        let cert = std::path::Path::new("/etc/farm/cert.pem");
+        let b = super::banner("0.0.0.0:8443".parse().expect("addr"), true, Some(cert));
+        assert!(
+            b.contains("--server https://localhost:8443 --ca-cert /etc/farm/cert.pem"),
+            "{b}"
+        );
+        assert!(b.contains("--cacert /etc/farm/cert.pem"), "{b}");
+        assert!(b.contains("Bearer $PORTALFARM_TOKEN"), "{b}");
+        assert!(!b.contains("0.0.0.0"), "{b}");
+        let b = super::banner("127.0.0.1:8443".parse().expect("addr"), false, Some(cert));
+        assert!(b.contains("https://localhost:8443/v1/jobs"), "{b}");
+        let b = super::banner("192.0.2.7:8443".parse().expect("addr"), false, Some(cert));
+        assert!(
+            b.contains("--server https://192.0.2.7:8443 --ca-cert"),
+            "{b}"
+        );
+        let b = super::banner("127.0.0.1:8080".parse().expect("addr"), false, None);
+        assert!(b.contains("--server http://127.0.0.1:8080 --wait"), "{b}");
+        assert!(
+            !b.contains("-cacert") && !b.contains("--ca-cert") && !b.contains("Bearer"),
+            "{b}"
+        );
+    }
+
     /// `health` refuses a user or password in its URL, as `--coordinator`
     /// and `--server` do, and does not echo the password (a refused
     /// connection's error printed the URL as typed).

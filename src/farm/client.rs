@@ -2,13 +2,18 @@
 
 use std::time::Duration;
 
-use crate::farm::protocol::{ErrorBody, IDEMPOTENCY_HEADER, Job, JobEvent, JobState, SubmitJob};
+use crate::farm::protocol::{
+    ErrorBody, IDEMPOTENCY_HEADER, Job, JobEvent, JobState, SubmitJob, token_problem,
+};
 use crate::render::output::ImageFormat;
 
 #[derive(Debug, thiserror::Error)]
 pub enum ClientError {
     #[error("{0}")]
     BadUrl(String),
+    /// The client token cannot be sent (see [`token_problem`]).
+    #[error("--token (PORTALFARM_TOKEN): {0}")]
+    BadToken(&'static str),
     #[error("cannot reach the server: {}", http_message(.0))]
     Http(#[from] reqwest::Error),
     #[error("{}", api_message(*status, body))]
@@ -84,7 +89,16 @@ pub(crate) fn http_message(e: &reqwest::Error) -> String {
 /// What to do about an error whose text (with its causes) is `text`, when
 /// it is a certificate or a protocol mismatch rather than a server away.
 pub(crate) fn fix_hint(text: &str) -> Option<&'static str> {
-    if text.contains("certificate") {
+    if text.contains("not valid for name") {
+        // Trusted, but for other names: --ca-cert cannot help.
+        Some(
+            " (the certificate does not name the URL's host: use a host it names, e.g. https://localhost:PORT for a certificate made for localhost)",
+        )
+    } else if text.contains("CaUsedAsEndEntity") {
+        Some(
+            " (the server's certificate is a CA's (CA:TRUE), which clients refuse from a server: make it with basicConstraints=critical,CA:FALSE, README \"TLS\")",
+        )
+    } else if text.contains("certificate") {
         Some(" (a self-signed or private-CA certificate needs --ca-cert FILE, the CA's PEM)")
     } else if text.contains("invalid HTTP version") {
         Some(" (the server may speak HTTPS: use an https:// URL)")
@@ -141,6 +155,9 @@ impl Client {
         token: Option<String>,
         ca: Option<&std::path::Path>,
     ) -> Result<Client, ClientError> {
+        if let Some(why) = token.as_deref().and_then(token_problem) {
+            return Err(ClientError::BadToken(why));
+        }
         Ok(Client {
             base: server_url(base).map_err(ClientError::BadUrl)?,
             token,
@@ -493,6 +510,41 @@ mod tests {
         let mut r = SseReader::default();
         let line = vec![b'x'; MAX_EVENT_BYTES + 1];
         assert!(matches!(r.push(&line), Err(ClientError::Stream(_))));
+    }
+
+    /// rustls's words for the certificate failures an operator meets, as
+    /// they came through reqwest, and the fix each is told.
+    #[test]
+    fn certificate_errors_are_told_their_own_fix() {
+        let hint = |t: &str| fix_hint(t).unwrap_or_default();
+        let name = "error sending request: client error (Connect): invalid peer certificate: \
+                    certificate not valid for name \"127.0.0.1\"; certificate is only valid for \
+                    DnsName(\"farm-host\")";
+        assert!(
+            hint(name).contains("does not name the URL's host"),
+            "{}",
+            hint(name)
+        );
+        assert!(!hint(name).contains("--ca-cert"));
+        let ca = "invalid peer certificate: Other(OtherError(CaUsedAsEndEntity))";
+        assert!(hint(ca).contains("CA:FALSE"), "{}", hint(ca));
+        let unknown = "invalid peer certificate: UnknownIssuer";
+        assert!(hint(unknown).contains("--ca-cert"), "{}", hint(unknown));
+        assert_eq!(fix_hint("connection refused"), None);
+    }
+
+    #[test]
+    fn a_token_http_cannot_carry_is_refused_before_any_request() {
+        for bad in ["tok\n", "tok ", " tok", "t\tok", "t\u{f6}k", ""] {
+            let e = Client::new("http://127.0.0.1:1", Some(bad.into())).expect_err(bad);
+            assert!(matches!(e, ClientError::BadToken(_)), "{bad:?}: {e}");
+            assert!(
+                e.to_string().starts_with("--token (PORTALFARM_TOKEN): "),
+                "{e}"
+            );
+        }
+        assert!(Client::new("http://127.0.0.1:1", Some("a-Z_0.9~+/=".into())).is_ok());
+        assert!(Client::new("http://127.0.0.1:1", None).is_ok());
     }
 
     #[test]

@@ -17,7 +17,8 @@ pub const IDEMPOTENCY_HEADER: &str = "idempotency-key";
 #[derive(Debug, Clone, Serialize, Deserialize, ToSchema)]
 #[serde(deny_unknown_fields)]
 pub struct SubmitJob {
-    /// The scene in the `.obj`-extended text format.
+    /// The scene: the `.obj`-extended text format, or its JSON form
+    /// (`portalfarm convert`: what a scene with external files is sent as).
     pub scene: String,
     /// Render options; missing ones take the scene's defaults.
     #[serde(default)]
@@ -316,7 +317,7 @@ pub fn label_problem(label: &str, max_bytes: usize) -> Option<String> {
 /// What `c` is, if a name may not hold it: a control character, a line or
 /// paragraph separator, or a bidirectional control (override, isolate or
 /// mark), none of which shows as written.
-fn unshown(c: char) -> Option<&'static str> {
+pub(crate) fn unshown(c: char) -> Option<&'static str> {
     match c {
         c if c.is_control() => Some("a control character"),
         '\u{2028}' | '\u{2029}' => Some("a line separator"),
@@ -369,6 +370,27 @@ pub struct Lease {
     pub deadline_ms: u64,
     /// The lease's duration; heartbeat well within it.
     pub lease_ms: u64,
+}
+
+/// Why `token` cannot be one of the farm's bearer tokens, if it cannot.
+///
+/// HTTP trims the spaces around a header's value and refuses control
+/// characters in it, so a token ending in a newline (a secret read from a
+/// file) or a space could be configured but never sent or matched: every
+/// request would be a 401, or fail to be built at all. A token is therefore
+/// printable ASCII without spaces, which every random or base64 token is.
+pub fn token_problem(token: &str) -> Option<&'static str> {
+    if token.is_empty() {
+        Some("the token is empty")
+    } else if token.bytes().all(|b| b.is_ascii_graphic()) {
+        None
+    } else {
+        Some(
+            "the token holds a space, a control character (a newline at the end of a \
+             secret file?) or a non-ASCII character, which HTTP headers trim or refuse: \
+             a token is printable ASCII without spaces",
+        )
+    }
 }
 
 /// A heartbeat's `reason` when another worker holds the lease's unit now.

@@ -56,7 +56,14 @@ pub fn acceptor(cert: &Path, key: &Path) -> Result<tokio_rustls::TlsAcceptor, Tl
     let mut cfg = rustls::ServerConfig::builder()
         .with_no_client_auth()
         .with_single_cert(certs, key_der)
-        .map_err(|e| TlsError::Setup(e.to_string()))?;
+        .map_err(|e| match e {
+            rustls::Error::InconsistentKeys(_) => TlsError::Setup(format!(
+                "the private key in {} is not the key of the certificate in {}",
+                key.display(),
+                cert.display()
+            )),
+            e => TlsError::Setup(format!("{} with {}: {e}", cert.display(), key.display())),
+        })?;
     cfg.alpn_protocols = vec![b"http/1.1".to_vec()];
     Ok(tokio_rustls::TlsAcceptor::from(Arc::new(cfg)))
 }

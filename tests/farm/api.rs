@@ -1119,6 +1119,40 @@ async fn coordinator_refuses_unsafe_token_setups() {
             .await
             .is_err()
     );
+    // Tokens HTTP cannot carry: a client sending the same text would get
+    // 401 (headers are trimmed) or could not send it at all. Each is
+    // refused naming its flag, and the token itself is not echoed.
+    for (client, worker, flag) in [
+        ("hunter2\n", "w", "--token"),
+        ("c", "hunter2 ", "--worker-token"),
+        (" ", "w", "--token"),
+        ("c", "", "--worker-token"),
+        ("c", "h\u{fc}nter2", "--worker-token"),
+    ] {
+        let listener = tokio::net::TcpListener::bind("127.0.0.1:0")
+            .await
+            .expect("bind");
+        let mut cfg = portalfarm::farm::coordinator::CoordinatorConfig::new(dir.path());
+        cfg.client_token = Some(client.into());
+        cfg.worker_token = Some(worker.into());
+        let r = portalfarm::farm::coordinator::run(listener, async {}, cfg).await;
+        let e = r.err().map(|e| e.to_string()).unwrap_or_default();
+        assert!(
+            e.contains(&format!("{flag} (")),
+            "{client:?} {worker:?}: {e}"
+        );
+        assert!(!e.contains("hunter2") && !e.contains("nter2"), "{e}");
+    }
+    // Printable ASCII of every kind is a token.
+    let listener = tokio::net::TcpListener::bind("127.0.0.1:0")
+        .await
+        .expect("bind");
+    let mut cfg = portalfarm::farm::coordinator::CoordinatorConfig::new(dir.path());
+    cfg.client_token = Some("a-Z_0.9~+/=!".into());
+    cfg.worker_token = Some("w".into());
+    portalfarm::farm::coordinator::run(listener, async {}, cfg)
+        .await
+        .expect("printable tokens are taken");
 }
 
 #[tokio::test]
@@ -1249,6 +1283,7 @@ async fn in_process_workers_match_local_render() {
                 threads: 2,
                 name: format!("w{i}"),
                 ca_cert: None,
+                connect_to: None,
             },
             async move {
                 let _ = rx.wait_for(|v| *v).await;
@@ -2279,6 +2314,7 @@ impl InProcessWorker {
                 threads,
                 name: name.into(),
                 ca_cert: None,
+                connect_to: None,
             },
             async move {
                 let _ = rx.changed().await;
@@ -2625,6 +2661,7 @@ async fn workers_of_another_renderer_are_refused() {
             threads: 1,
             name: "other-build".into(),
             ca_cert: None,
+            connect_to: None,
         },
         std::future::pending(),
     );

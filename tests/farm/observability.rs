@@ -18,6 +18,7 @@ fn spawn_worker(url: &str, token: Option<&str>) -> tokio::sync::oneshot::Sender<
         threads: 2,
         name: "obs-worker".into(),
         ca_cert: None,
+        connect_to: None,
     };
     tokio::spawn(worker::run(cfg, async move {
         let _ = rx.await;
@@ -391,6 +392,7 @@ async fn each_token_opens_only_its_own_endpoints() {
             threads: 1,
             name: "wrong".into(),
             ca_cert: None,
+            connect_to: None,
         },
         async {
             tokio::time::sleep(Duration::from_secs(10)).await;

@@ -60,6 +60,7 @@ async fn a_farm_over_https_matches_a_local_render() {
             threads: 1,
             name: "tls".into(),
             ca_cert: Some(cert.clone()),
+            connect_to: None,
         },
         async move {
             let _ = wrx2.wait_for(|v| *v).await;
@@ -108,7 +109,16 @@ async fn unusable_certificate_files_stop_the_coordinator_with_the_path() {
     let garbage = dir.path().join("garbage.pem");
     std::fs::write(&garbage, "not a certificate").expect("write");
     let missing = dir.path().join("missing.pem");
+    // A key, but another certificate's: both files are named.
+    let other = tempfile::tempdir().expect("tempdir");
+    let (_, other_key) = certificate(other.path());
+    let mismatch = format!(
+        "the private key in {} is not the key of the certificate in {}",
+        other_key.display(),
+        cert.display()
+    );
     for (c, k, want) in [
+        (&cert, &other_key, mismatch.as_str()),
         (&missing, &key, "missing.pem"),
         (&garbage, &key, "garbage.pem"),
         (&cert, &garbage, "garbage.pem"),
@@ -136,6 +146,7 @@ async fn unusable_certificate_files_stop_the_coordinator_with_the_path() {
             threads: 1,
             name: "w".into(),
             ca_cert: Some(garbage.clone()),
+            connect_to: None,
         },
         async {},
     )
@@ -251,4 +262,76 @@ fn the_health_probe_speaks_https() {
     coord.wait().expect("wait");
     let (ok, err) = probe(&[]);
     assert!(!ok, "a gone process must be unhealthy: {err}");
+}
+
+/// `serve` with TLS on one address that is not where `localhost` goes
+/// (127.0.0.2 here; a LAN address in use): its in-process workers ask for
+/// `https://localhost:PORT`, the name its certificate holds, at the address
+/// it serves. They used to dial `localhost` itself, found nothing there and
+/// retried forever, while every job stayed queued.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn serve_over_tls_on_one_address_renders_with_its_own_workers() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let ck = rcgen::generate_simple_self_signed(vec!["localhost".into(), "127.0.0.2".into()])
+        .expect("certificate");
+    let (cert, key) = (dir.path().join("cert.pem"), dir.path().join("key.pem"));
+    std::fs::write(&cert, ck.cert.pem()).expect("write cert");
+    std::fs::write(&key, ck.signing_key.serialize_pem()).expect("write key");
+    let port = std::net::TcpListener::bind("127.0.0.2:0")
+        .and_then(|l| l.local_addr())
+        .expect("free port on 127.0.0.2")
+        .port();
+    let mut serve = tokio::process::Command::new(env!("CARGO_BIN_EXE_portalfarm"))
+        .args([
+            "serve",
+            "--workers",
+            "1",
+            "--addr",
+            &format!("127.0.0.2:{port}"),
+        ])
+        .arg("--data")
+        .arg(dir.path().join("data"))
+        .arg("--tls-cert")
+        .arg(&cert)
+        .arg("--tls-key")
+        .arg(&key)
+        .env_remove("PORTALFARM_TOKEN")
+        .env_remove("PORTALFARM_WORKER_TOKEN")
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::null())
+        .kill_on_drop(true)
+        .spawn()
+        .expect("start serve");
+    let client = Client::with_ca_cert(&format!("https://127.0.0.2:{port}"), None, Some(&cert))
+        .expect("client");
+    let submission = SubmitJob {
+        scene: SCENE.to_string(),
+        settings: small(),
+        name: None,
+        priority: 0,
+    };
+    let t0 = std::time::Instant::now();
+    let job = loop {
+        match client.submit(&submission, None).await {
+            Ok(job) => break job,
+            Err(e) => {
+                assert!(t0.elapsed() < Duration::from_secs(30), "never served: {e}");
+                assert!(serve.try_wait().expect("poll").is_none(), "serve exited");
+                tokio::time::sleep(Duration::from_millis(50)).await;
+            }
+        }
+    };
+    let done = tokio::time::timeout(Duration::from_secs(60), client.wait(&job.id, |_| {}))
+        .await
+        .expect("rendered by serve's own workers in time")
+        .expect("completed");
+    assert_eq!(done.state, JobState::Completed);
+    let img = client
+        .image(&job.id, ImageFormat::Pfm)
+        .await
+        .expect("image");
+    let (_, film) = local_render(SCENE, &small());
+    assert_eq!(img, pfm(&film));
+    let _ = serve.start_kill();
+    let _ = serve.wait().await;
 }

@@ -155,6 +155,7 @@ pub fn spawn_workers(
                 threads: 1,
                 name: format!("{prefix}-{k}"),
                 ca_cert: None,
+                connect_to: None,
             };
             let mut rx = stop.clone();
             tokio::spawn(portalfarm::farm::worker::run(cfg, async move {

@@ -25,7 +25,7 @@ use tokio::sync::watch;
 pub use error::ApiError;
 pub use scheduler::SchedConfig;
 
-use crate::farm::protocol::{JobState, JobWorker};
+use crate::farm::protocol::{self, JobState, JobWorker};
 use crate::farm::store::{Durability, Op, Store, StoreError};
 use crate::render::film::NonFiniteSamples;
 use crate::render::output::{crop, film_from_bytes, film_to_bytes};
@@ -754,9 +754,16 @@ fn restore(store: &Store, sched: &mut Scheduler) -> Result<Vec<Finished>, StoreE
 }
 
 fn tokens_ok(cfg: &CoordinatorConfig, addr: SocketAddr) -> Result<(), ServeError> {
-    let empty = |t: &Option<String>| t.as_deref().is_some_and(str::is_empty);
-    if empty(&cfg.client_token) || empty(&cfg.worker_token) {
-        return Err(ServeError::Config("access tokens must not be empty".into()));
+    for (token, flag) in [
+        (&cfg.client_token, "--token (PORTALFARM_TOKEN)"),
+        (
+            &cfg.worker_token,
+            "--worker-token (PORTALFARM_WORKER_TOKEN)",
+        ),
+    ] {
+        if let Some(why) = token.as_deref().and_then(protocol::token_problem) {
+            return Err(ServeError::Config(format!("{flag}: {why}")));
+        }
     }
     if cfg.client_token.is_some() && cfg.client_token == cfg.worker_token {
         return Err(ServeError::Config(

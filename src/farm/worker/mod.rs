@@ -69,6 +69,11 @@ pub struct WorkerConfig {
     /// With an `https://` coordinator: trust only the CA certificates in
     /// this PEM file (else the system's roots).
     pub ca_cert: Option<std::path::PathBuf>,
+    /// Dial this address whatever the coordinator URL's host resolves to
+    /// (the URL's port is kept). `serve` with TLS on one interface: its
+    /// workers ask for `https://localhost:PORT`, the name its certificate
+    /// holds, but `localhost` is not where it listens.
+    pub connect_to: Option<std::net::IpAddr>,
 }
 
 #[derive(Debug, thiserror::Error)]
@@ -80,6 +85,10 @@ pub enum WorkerError {
     Unauthorized,
     #[error("--coordinator: {0}")]
     BadUrl(String),
+    /// The worker token cannot be sent (see
+    /// [`crate::farm::protocol::token_problem`]).
+    #[error("--worker-token (PORTALFARM_WORKER_TOKEN): {0}")]
+    BadToken(&'static str),
     /// The coordinator answered the registration with a client error (a
     /// different renderer, a request it cannot read): asking again cannot
     /// change its mind.
@@ -205,6 +214,13 @@ pub async fn run(
     shutdown: impl Future<Output = ()> + Send + 'static,
 ) -> Result<(), WorkerError> {
     crate::farm::client::server_url(&cfg.coordinator).map_err(WorkerError::BadUrl)?;
+    if let Some(why) = cfg
+        .token
+        .as_deref()
+        .and_then(crate::farm::protocol::token_problem)
+    {
+        return Err(WorkerError::BadToken(why));
+    }
     let (stop_tx, mut stop) = watch::channel(false);
     let halt = Arc::new(AtomicBool::new(false));
     let halting = halt.clone();
@@ -213,9 +229,15 @@ pub async fn run(
         halting.store(true, Ordering::Relaxed);
         let _ = stop_tx.send(true);
     });
-    let http = crate::farm::tls::client_builder(cfg.ca_cert.as_deref())?
-        .connect_timeout(Duration::from_secs(5))
-        .build()?;
+    let mut http = crate::farm::tls::client_builder(cfg.ca_cert.as_deref())?
+        .connect_timeout(Duration::from_secs(5));
+    if let (Some(ip), Ok(url)) = (cfg.connect_to, reqwest::Url::parse(&cfg.coordinator))
+        && let Some(host) = url.host_str()
+    {
+        // (reqwest takes the port from the URL, not from this address.)
+        http = http.resolve(host, std::net::SocketAddr::new(ip, 0));
+    }
+    let http = http.build()?;
     let threads = cfg.threads.max(1);
     let Some(reg) = register(&http, &cfg, &mut stop).await? else {
         return Ok(());

@@ -94,6 +94,7 @@ fn inner(coordinator: &str, threads: usize) -> (Arc<Inner>, watch::Sender<bool>)
             threads,
             name: "test".into(),
             ca_cert: None,
+            connect_to: None,
         },
         http: crate::farm::tls::client_builder(None)
             .expect("client")
@@ -310,6 +311,7 @@ async fn registration_errors_say_what_to_fix() {
             threads: 1,
             name: "test".into(),
             ca_cert: None,
+            connect_to: None,
         };
         let http = crate::farm::tls::client_builder(None)
             .expect("client")
@@ -323,6 +325,33 @@ async fn registration_errors_say_what_to_fix() {
         assert!(said.contains(fix), "{coordinator}: {said}");
         assert!(!said.contains("not reachable"), "{coordinator}: {said}");
     }
+}
+
+/// A worker token that HTTP cannot carry ends the worker at once with
+/// what is wrong, not as a coordinator that cannot be reached, retried
+/// forever.
+#[tokio::test]
+async fn a_worker_token_http_cannot_carry_is_refused_at_start() {
+    let cfg = WorkerConfig {
+        coordinator: "http://127.0.0.1:1".into(),
+        token: Some("worker-secret\n".into()),
+        threads: 1,
+        name: "test".into(),
+        ca_cert: None,
+        connect_to: None,
+    };
+    let run = tokio::time::timeout(
+        Duration::from_secs(5),
+        super::run(cfg, std::future::pending()),
+    );
+    let e = run.await.expect("refused at once").expect_err("refused");
+    assert!(matches!(e, WorkerError::BadToken(_)), "{e}");
+    let said = e.to_string();
+    assert!(
+        said.starts_with("--worker-token (PORTALFARM_WORKER_TOKEN): "),
+        "{said}"
+    );
+    assert!(!said.contains("worker-secret"), "{said}");
 }
 
 /// A scene used again is kept over scenes used since: eight other
@@ -504,6 +533,7 @@ async fn a_stop_is_heard_while_heartbeats_hang() {
         threads: 1,
         name: "test".into(),
         ca_cert: None,
+        connect_to: None,
     };
     let ran = tokio::time::timeout(Duration::from_secs(10), run(cfg, shutdown)).await;
     let ended = tokio::time::Instant::now();
@@ -622,6 +652,7 @@ async fn result_after_a_stop(
         threads: 1,
         name: "test".into(),
         ca_cert: None,
+        connect_to: None,
     };
     let (shutdown_tx, shutdown_rx) = oneshot::channel::<()>();
     let worker = tokio::spawn(run(cfg, async move {

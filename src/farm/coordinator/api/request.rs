@@ -246,10 +246,19 @@ pub(super) fn unknown_query(name: &str) -> ApiError {
 }
 
 /// At most 64 characters of what a client sent, for an error's detail: a
-/// 5000-character id is not echoed back whole.
+/// 5000-character id is not echoed back whole, and characters that do not
+/// show as written (controls, line separators, bidirectional controls,
+/// which reorder the text around them) are escaped (`\u{202e}`).
 pub(super) fn shown(text: &str) -> String {
-    let mut shown: String = text.chars().take(64).collect();
-    if shown.len() < text.len() {
+    let mut shown = String::new();
+    for c in text.chars().take(64) {
+        if crate::farm::protocol::unshown(c).is_some() {
+            shown.extend(c.escape_default());
+        } else {
+            shown.push(c);
+        }
+    }
+    if text.chars().nth(64).is_some() {
         shown.push('…');
     }
     shown
@@ -329,5 +338,26 @@ pub(super) fn json_sized<T: serde::Serialize>(v: &T, size_hint: usize) -> Respon
         Err(e) => {
             ApiError::Unavailable(format!("could not encode the answer: {e}")).into_response()
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::shown;
+
+    /// An echoed id shows as what was sent: no bidirectional control
+    /// reorders the detail around it, no newline breaks it, and a long one
+    /// is cut at 64 characters.
+    #[test]
+    fn echoed_text_is_escaped_and_cut() {
+        assert_eq!(shown("j_12ab"), "j_12ab");
+        assert_eq!(shown("\u{202e}gnp.exe"), "\\u{202e}gnp.exe");
+        assert_eq!(shown("a\nb\u{2028}"), "a\\nb\\u{2028}");
+        assert_eq!(shown("é✓"), "é✓");
+        let long = "x".repeat(65);
+        assert_eq!(shown(&long), format!("{}…", "x".repeat(64)));
+        assert_eq!(shown(&long[..64]), "x".repeat(64));
+        // Cut by characters, not bytes: 64 two-byte characters are whole.
+        assert_eq!(shown(&"é".repeat(64)), "é".repeat(64));
     }
 }
