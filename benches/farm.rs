@@ -746,6 +746,7 @@ async fn overhead(path: &str, scene_text: &str) -> Result<(), Error> {
                 threads: cores,
                 name: "bench".into(),
                 ca_cert: None,
+                connect_to: None,
             },
             async move {
                 let _ = wrx.await;

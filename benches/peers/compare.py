@@ -3,11 +3,14 @@
 Run through run.sh (it makes the venv and builds portalfarm). Steps:
 
 1. At each spp of --spp, render with `portalfarm render --integrator path
-   --portal-light none`, Mitsuba `scalar_rgb`, and Mitsuba `llvm_ad_rgb`
-   (after one untimed warm-up render of the same size, so JIT compilation is
-   not counted), all to EXR. Times are of the render call alone (portalfarm
-   prints its own; scene loading is excluded for all three), the fastest of
-   --repeat rounds that alternate the three renderers.
+   --portal-light none` and with each Mitsuba variant of --variants:
+   `scalar_rgb`, `llvm_ad_rgb` (after one untimed warm-up render of the
+   same size, so JIT compilation is not counted), and `llvm_ad_rgb` with
+   the stratified samplers `ldsampler` and `multijitter` (Mitsuba's default
+   `independent` is not stratified; portalfarm's Owen-scrambled Sobol is,
+   so only those errors compare at equal spp), all to EXR. Times are of the
+   render call alone (portalfarm prints its own; scene loading is excluded
+   for all), the fastest of --repeat rounds that alternate the renderers.
 2. A high-spp reference from each renderer, as --ref-parts independent
    renders of --ref-spp samples with different seeds (portalfarm; Mitsuba
    llvm_ad_rgb, which computes the same estimator as scalar_rgb).
@@ -68,6 +71,7 @@ def worker(a):
     import mitsuba as mi
 
     mi.set_variant(a.variant)
+    sampler = a.sampler
     if a.threads:
         mi.set_log_level(mi.LogLevel.Warn)
     desc = mitsuba_scene.parse(a.scene)
@@ -77,7 +81,7 @@ def worker(a):
     for spp, seed, out in jobs:
         scene = mi.load_dict(
             mitsuba_scene.to_mitsuba(desc, a.width, a.height, spp,
-                                     mitsuba_scene.mitsuba_depth(a.max_depth), mi)
+                                     mitsuba_scene.mitsuba_depth(a.max_depth), mi, sampler)
         )
         if warm:
             img = mi.render(scene, spp=spp, seed=seed + 7919)
@@ -93,9 +97,12 @@ def worker(a):
     print(json.dumps(results))
 
 
-def run_mitsuba(args, variant, jobs):
+def run_mitsuba(args, spec, jobs):
+    """Renders `jobs` with Mitsuba; `spec` is VARIANT or VARIANT:SAMPLER."""
+    variant, _, sampler = spec.partition(":")
     cmd = [
         sys.executable, os.path.abspath(__file__), "--worker", "--variant", variant,
+        "--sampler", sampler or "independent",
         "--scene", args.scene, "--width", str(args.width), "--height", str(args.height),
         "--max-depth", str(args.max_depth), "--jobs", json.dumps(jobs),
     ]
@@ -177,7 +184,11 @@ def main():
     p.add_argument("--threads", type=int, default=0, help="threads for both (0: all cores)")
     p.add_argument("--repeat", type=int, default=3,
                    help="timed rounds per renderer and spp, alternating renderers; the fastest counts")
-    p.add_argument("--variants", default="scalar_rgb,llvm_ad_rgb")
+    p.add_argument("--variants",
+                   default="scalar_rgb,llvm_ad_rgb,llvm_ad_rgb:ldsampler,llvm_ad_rgb:multijitter",
+                   help="Mitsuba variants to time, each VARIANT or VARIANT:SAMPLER "
+                        "(sampler plugin, default independent; e.g. llvm_ad_rgb:ldsampler)")
+    p.add_argument("--sampler", default="independent", help=argparse.SUPPRESS)
     p.add_argument("--out", default="benches/results/peers")
     p.add_argument("--analyze-only", action="store_true",
                    help="reuse the renders of results.json in --out; only recompute the comparison")
@@ -208,7 +219,7 @@ def main():
             times.setdefault("portalfarm", []).append(secs)
             print(f"round {rnd}: portalfarm {spp} spp: {secs:.3f} s", file=sys.stderr)
             for v in variants:
-                out = os.path.join(args.out, f"mitsuba-{v}-{spp}spp.exr")
+                out = os.path.join(args.out, f"mitsuba-{v.replace(':', '-')}-{spp}spp.exr")
                 r = run_mitsuba(args, v, [[spp, 1, out]])[0]
                 times.setdefault(f"mitsuba {v}", []).append(r["seconds"])
                 print(f"round {rnd}: mitsuba {v} {spp} spp: {r['seconds']:.3f} s", file=sys.stderr)
@@ -218,7 +229,7 @@ def main():
         for v in variants:
             rows.append({"renderer": f"mitsuba {v}", "spp": spp, "seconds": min(times[f"mitsuba {v}"]),
                          "seconds_rounds": times[f"mitsuba {v}"],
-                         "out": os.path.join(args.out, f"mitsuba-{v}-{spp}spp.exr")})
+                         "out": os.path.join(args.out, f"mitsuba-{v.replace(':', '-')}-{spp}spp.exr")})
 
     # References: independent parts with seeds 100, 101, ...
     ref_pf, ref_mi = [], []
@@ -233,7 +244,10 @@ def main():
             for i in range(args.ref_parts)]
     t0 = time.perf_counter()
     if not args.analyze_only:
-        run_mitsuba(args, "llvm_ad_rgb" if "llvm_ad_rgb" in variants else variants[0], jobs)
+        # Independent samples, whichever samplers are timed: the parts'
+        # spread is the noise estimate of the agreement test.
+        ref_variant = "llvm_ad_rgb" if any(v.startswith("llvm_ad_rgb") for v in variants) else variants[0]
+        run_mitsuba(args, ref_variant.partition(":")[0], jobs)
     t_ref_mi = time.perf_counter() - t0
     if args.analyze_only:
         t_ref_pf = old["reference"]["seconds_portalfarm"]

@@ -127,8 +127,10 @@ def parse(path):
     return desc
 
 
-def to_mitsuba(desc, width, height, spp, max_depth, mi):
-    """The Mitsuba scene dict. `max_depth` is already in Mitsuba's count."""
+def to_mitsuba(desc, width, height, spp, max_depth, mi, sampler="independent"):
+    """The Mitsuba scene dict. `max_depth` is already in Mitsuba's count;
+    `sampler` is a Mitsuba sampler plugin (independent, stratified,
+    multijitter, orthogonal, ldsampler)."""
     cam = desc["camera"]
     scene = {
         "type": "scene",
@@ -148,7 +150,7 @@ def to_mitsuba(desc, width, height, spp, max_depth, mi):
                 "component_format": "float32",
                 "rfilter": {"type": "box"},
             },
-            "sampler": {"type": "independent", "sample_count": spp},
+            "sampler": {"type": sampler, "sample_count": spp},
         },
         "sky": {"type": "constant", "radiance": {"type": "rgb", "value": desc["background"]}},
     }
