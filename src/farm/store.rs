@@ -403,6 +403,20 @@ fn open_conn(path: &Path, durability: Durability) -> Result<Connection, StoreErr
     Ok(conn)
 }
 
+/// The schema did not fit the database at `path`: another program's
+/// SQLite file where `farm.sqlite3` should be. SQLite's own message quotes
+/// the whole statement (the schema, many lines), so only its reason is
+/// kept; other errors (a full disk, a damaged file) stay as they are.
+fn not_ours(path: &Path, e: rusqlite::Error) -> StoreError {
+    match e {
+        rusqlite::Error::SqlInputError { msg, .. } => StoreError::Corrupt(format!(
+            "{} is not a portalfarm database ({msg}): move it away or pick another --data",
+            path.display()
+        )),
+        e => StoreError::Sqlite(e),
+    }
+}
+
 /// Gives the units table of a data folder made before units recorded
 /// their worker its `worker_id` column (empty in the old rows).
 fn add_unit_workers(conn: &Connection) -> Result<(), rusqlite::Error> {
@@ -419,12 +433,21 @@ impl Store {
     /// Opens (creating if needed) the database under `dir`, for a farm whose
     /// samples `renderer` computes (see `adopt_renderer`).
     pub fn open(dir: &Path, renderer: &str, durability: Durability) -> Result<Store, StoreError> {
+        // (create_dir_all on a file said "File exists", as if the folder did.)
+        if dir.exists() && !dir.is_dir() {
+            return Err(folder_error(dir)(std::io::Error::new(
+                std::io::ErrorKind::NotADirectory,
+                "not a folder",
+            )));
+        }
         std::fs::create_dir_all(dir).map_err(folder_error(dir))?;
         let lock = lock_folder(dir)?;
         let path = dir.join("farm.sqlite3");
         let mut wconn = open_conn(&path, durability)?;
-        wconn.execute_batch(SCHEMA)?;
-        add_unit_workers(&wconn)?;
+        wconn
+            .execute_batch(SCHEMA)
+            .and_then(|()| add_unit_workers(&wconn))
+            .map_err(|e| not_ours(&path, e))?;
         // Unit rows of ended jobs, left by versions that wrote a late
         // result after its job's end, and partials of jobs a version that
         // did not fold ended.
@@ -1052,6 +1075,31 @@ fn writer_loop(mut conn: Connection, rx: mpsc::Receiver<Batch>, frames: &AtomicI
 #[cfg(test)]
 pub(crate) mod tests {
     use super::*;
+
+    /// A data folder that is a file, or a database another program made,
+    /// is refused in a few words: "File exists", and the whole schema
+    /// quoted in SQLite's message, before.
+    #[test]
+    fn a_folder_that_is_not_one_of_ours_is_refused_plainly() {
+        let dir = tempfile::tempdir().expect("tempdir");
+        let file = dir.path().join("afile");
+        std::fs::write(&file, "x").expect("write");
+        let e = Store::open(&file, "r1", Durability::Process).expect_err("a file");
+        assert!(e.to_string().ends_with("afile: not a folder"), "{e}");
+        let other = dir.path().join("other");
+        std::fs::create_dir(&other).expect("mkdir");
+        let conn = Connection::open(other.join("farm.sqlite3")).expect("open");
+        conn.execute_batch("CREATE TABLE jobs (x INTEGER); CREATE TABLE units (y INTEGER);")
+            .expect("another program's tables");
+        drop(conn);
+        let e = Store::open(&other, "r1", Durability::Process).expect_err("not ours");
+        let said = e.to_string();
+        assert!(
+            said.contains("farm.sqlite3 is not a portalfarm database ("),
+            "{said}"
+        );
+        assert!(!said.contains("CREATE") && !said.contains('\n'), "{said}");
+    }
 
     #[test]
     fn durability_sets_the_sqlite_sync_level() {

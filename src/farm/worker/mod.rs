@@ -116,11 +116,27 @@ struct Inner {
     /// worker is told to stop is skipped (its lease given back), even before
     /// its own task has heard of the stop.
     halt: Arc<AtomicBool>,
+    /// When the worker was told to stop: releases and failure reports end
+    /// [`STOP_UPLOAD`] + [`STOP_RELEASE`] after it ([`Inner::bounded`]).
+    stopped_at: Arc<std::sync::OnceLock<tokio::time::Instant>>,
     /// One thread per slot; units queue on it in the order they came.
     render: rayon::ThreadPool,
 }
 
 impl Inner {
+    /// `usual`, the timeout of a release or failure report, cut to what is
+    /// left of the stop's time for them once the worker is stopping (at
+    /// least a millisecond: past it a request fails at once).
+    pub(super) fn bounded(&self, usual: Duration) -> Duration {
+        match self.stopped_at.get() {
+            None => usual,
+            Some(&at) => (at + STOP_UPLOAD + STOP_RELEASE)
+                .saturating_duration_since(tokio::time::Instant::now())
+                .min(usual)
+                .max(Duration::from_millis(1)),
+        }
+    }
+
     /// Fetches of scene `hash` that failed in a row.
     fn failed_fetches(&self, hash: &str) -> u32 {
         let map = self
@@ -224,8 +240,11 @@ pub async fn run(
     let (stop_tx, mut stop) = watch::channel(false);
     let halt = Arc::new(AtomicBool::new(false));
     let halting = halt.clone();
+    let stopped_at = Arc::new(std::sync::OnceLock::new());
+    let stopping_at = stopped_at.clone();
     tokio::spawn(async move {
         shutdown.await;
+        let _ = stopping_at.set(tokio::time::Instant::now());
         halting.store(true, Ordering::Relaxed);
         let _ = stop_tx.send(true);
     });
@@ -251,6 +270,7 @@ pub async fn run(
         scene_failures: Mutex::new(HashMap::new()),
         stop,
         halt,
+        stopped_at,
         render: rayon::ThreadPoolBuilder::new()
             .num_threads(threads.clamp(1, MAX_BATCH as usize))
             .thread_name(|i| format!("render-{i}"))
@@ -520,6 +540,13 @@ async fn pump(w: Arc<Inner>) -> Result<(), WorkerError> {
 /// leases left to lapse. Per batch, a worker holding several batches'
 /// worth (large tiles, many threads) took as many times this.
 const STOP_UPLOAD: Duration = Duration::from_secs(8);
+
+/// How long releases and failure reports may go on past [`STOP_UPLOAD`]
+/// once the worker is told to stop, all of them together: each had its own
+/// timeout, so results that finished after the first release round began
+/// another, and a worker stopped against a hung coordinator took 18-20 s
+/// instead of 13.
+const STOP_RELEASE: Duration = Duration::from_secs(5);
 
 /// `work`'s output, or `None` once the worker has been told to stop (or
 /// was already) and `deadline` passed without it. The first call that sees

@@ -106,6 +106,7 @@ fn inner(coordinator: &str, threads: usize) -> (Arc<Inner>, watch::Sender<bool>)
         scene_failures: Mutex::new(HashMap::new()),
         stop,
         halt: Arc::new(AtomicBool::new(false)),
+        stopped_at: Arc::new(std::sync::OnceLock::new()),
         render: rayon::ThreadPoolBuilder::new()
             .num_threads(threads)
             .build()
@@ -245,6 +246,42 @@ async fn uploads_after_a_stop_share_one_deadline() {
         !started.load(Ordering::Relaxed),
         "not started past the deadline"
     );
+}
+
+/// Releases and failure reports after a stop end together,
+/// [`STOP_UPLOAD`] + [`STOP_RELEASE`] after it: each had its own timeout,
+/// so against a hung coordinator every round of results that finished
+/// meanwhile added 5 s (a stopped worker took 18-20 s to exit, not 13).
+#[tokio::test(start_paused = true)]
+async fn releases_after_a_stop_end_within_its_time() {
+    // Connections are taken into the backlog and never answered.
+    let hung = std::net::TcpListener::bind("127.0.0.1:0").expect("bind");
+    let base = format!("http://{}", hung.local_addr().expect("addr"));
+    let (w, _stop) = inner(&base, 1);
+    let t0 = tokio::time::Instant::now();
+    assert!(!release(&w, "l_1").await);
+    assert_eq!(
+        t0.elapsed(),
+        Duration::from_secs(5),
+        "not stopping: its own timeout"
+    );
+    let stop = tokio::time::Instant::now();
+    let _ = w.stopped_at.set(stop);
+    tokio::time::advance(STOP_UPLOAD + Duration::from_secs(3)).await;
+    let t1 = tokio::time::Instant::now();
+    assert!(!release(&w, "l_1").await);
+    assert!(!report_failure(&w, "l_2", "boom").await);
+    // (The report, past the end, fails within its millisecond.)
+    let end = STOP_UPLOAD + STOP_RELEASE;
+    let took = stop.elapsed();
+    assert!(
+        took >= end && took <= end + Duration::from_millis(1),
+        "{:?}",
+        t1.elapsed()
+    );
+    let t2 = tokio::time::Instant::now();
+    assert!(!release(&w, "l_3").await);
+    assert!(t2.elapsed() <= Duration::from_millis(1), "past it: at once");
 }
 
 /// A TLS listener on 127.0.0.1 with a self-signed certificate (which no

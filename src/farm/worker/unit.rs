@@ -307,7 +307,7 @@ pub(super) async fn heartbeat(w: &Inner, lease_id: &str) -> Beat {
 pub(super) async fn release(w: &Inner, lease_id: &str) -> bool {
     let path = format!("/v1/worker/leases/{}", seg(lease_id));
     let r = authed(w.http.delete(url(&w.cfg.coordinator, &path)), &w.cfg.token)
-        .timeout(Duration::from_secs(5))
+        .timeout(w.bounded(Duration::from_secs(5)))
         .send()
         .await;
     match taken(r).await {
@@ -331,7 +331,7 @@ pub(super) async fn release(w: &Inner, lease_id: &str) -> bool {
 pub(super) async fn report_failure(w: &Inner, lease_id: &str, error: &str) -> bool {
     let path = format!("/v1/worker/leases/{}/failure", seg(lease_id));
     let r = authed(w.http.post(url(&w.cfg.coordinator, &path)), &w.cfg.token)
-        .timeout(Duration::from_secs(10))
+        .timeout(w.bounded(Duration::from_secs(10)))
         .json(&FailureReport {
             error: error.to_string(),
         })

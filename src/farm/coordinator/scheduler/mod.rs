@@ -109,10 +109,6 @@ struct LeaseEntry {
     /// Taken back by a heartbeat after a restart: rendered partly before
     /// this process granted anything, so its time is no measure of speed.
     resumed: bool,
-    /// Taken back by a heartbeat after its expiry was counted as a failure:
-    /// a failure its worker reports now is that same one, and counts only
-    /// what the expiry did not.
-    counted: Counted,
 }
 
 /// What a count of a failure counted: its unit's failure, and its worker's
@@ -217,10 +213,10 @@ pub struct Scheduler {
     /// not take the unit back, or the lease would expire unheard, a second
     /// failure for one. Kept for [`Scheduler::closed_for`].
     closed: HashMap<String, Instant>,
-    /// Leases whose expiry counted a failure, when, and what it counted: a
-    /// heartbeat on its way may still resume one ([`LeaseEntry::counted`]).
-    /// Kept for [`Scheduler::closed_for`].
-    expired: HashMap<String, (Instant, Counted)>,
+    /// Leases whose expiry counted a failure, when, what it counted and
+    /// against which worker: a heartbeat on its way may still resume one,
+    /// which takes the count back. Kept for [`Scheduler::closed_for`].
+    expired: HashMap<String, (Instant, Counted, Option<String>)>,
     /// Jobs started and not yet handed to [`Scheduler::take_started`].
     started: Vec<(String, u64)>,
     pub workers: HashMap<String, WorkerEntry>,
@@ -518,7 +514,6 @@ impl Scheduler {
                 issued: now,
                 beaten: false,
                 resumed: false,
-                counted: Counted::default(),
             },
         );
         inc(&self.metrics.units_leased, 1);
@@ -730,6 +725,16 @@ impl Scheduler {
                 }
             }
             None => {
+                // Its worker is back (a lease id is known to its grantee
+                // alone): the expiry was a pause (a stopped process, a host
+                // that stood still, a stalled network), not a lost worker,
+                // and what it counted is taken back. Three pauses failed a
+                // job its worker went on rendering; a worker that is lost
+                // never beats again, so a unit that kills workers still
+                // fails its job.
+                if let Some((_, counted, expired_worker)) = self.expired.remove(lease_id) {
+                    self.forgive(&job_id, unit, expired_worker.as_deref(), counted);
+                }
                 self.leases.insert(
                     lease_id.to_string(),
                     LeaseEntry {
@@ -740,10 +745,6 @@ impl Scheduler {
                         issued: now,
                         beaten: true,
                         resumed: true,
-                        counted: self
-                            .expired
-                            .remove(lease_id)
-                            .map_or(Counted::default(), |(_, c)| c),
                     },
                 );
             }
@@ -810,15 +811,29 @@ impl Scheduler {
         };
         inc(&self.metrics.units_failed, 1);
         let w = l.worker_id.as_deref();
-        Some(
-            self.count_failure(&l.job_id, l.unit, w, error, None, l.counted)
-                .0,
-        )
+        Some(self.count_failure(&l.job_id, l.unit, w, error, None).0)
     }
 
-    /// Counts a failure of `unit` and of `worker_id` on the job, but what
-    /// `already` says was counted for it; returns the job if this ended it,
-    /// and what was counted. `expired_at` says it is a lease expiry at that
+    /// Takes back what an expiry `counted` against `unit` and `worker_id`
+    /// on the job.
+    fn forgive(&mut self, job_id: &str, unit: u32, worker_id: Option<&str>, counted: Counted) {
+        let Some(run) = self.jobs.get_mut(job_id).and_then(|j| j.run.as_mut()) else {
+            return;
+        };
+        if counted.unit
+            && let Some(u) = run.units.get_mut(unit as usize)
+        {
+            u.failures = u.failures.saturating_sub(1);
+        }
+        if counted.worker
+            && let Some(n) = worker_id.and_then(|w| run.worker_failures.get_mut(w))
+        {
+            *n = n.saturating_sub(1);
+        }
+    }
+
+    /// Counts a failure of `unit` and of `worker_id` on the job; returns the
+    /// job if this ended it, and what was counted. `expired_at` says it is a lease expiry at that
     /// moment: the worker's expiries within one lease time of the one last
     /// counted are the same outage, so they count once against it (each
     /// still counts for its unit).
@@ -829,7 +844,6 @@ impl Scheduler {
         worker_id: Option<&str>,
         error: &str,
         expired_at: Option<Instant>,
-        already: Counted,
     ) -> (Option<Finished>, Counted) {
         let (max_u, max_w) = (self.cfg.max_unit_failures, self.cfg.max_worker_failures);
         let lease = self.cfg.lease;
@@ -850,7 +864,6 @@ impl Scheduler {
             })
         };
         if let Some(w) = worker_id
-            && !already.worker
             && !same_outage(run, w)
         {
             if let Some(now) = expired_at {
@@ -863,11 +876,7 @@ impl Scheduler {
                 tracing::warn!(job = %job_id, worker = %w, "worker kept off job while others can take it");
             }
         }
-        let Some(u) = run
-            .units
-            .get_mut(unit as usize)
-            .filter(|u| !u.done && !already.unit)
-        else {
+        let Some(u) = run.units.get_mut(unit as usize).filter(|u| !u.done) else {
             return (None, counted);
         };
         u.failures += 1;
@@ -922,8 +931,7 @@ impl Scheduler {
         let l = self.close_lease(lease_id)?;
         inc(&self.metrics.units_failed, 1);
         let w = l.worker_id.as_deref();
-        self.count_failure(&l.job_id, l.unit, w, why, None, l.counted)
-            .0
+        self.count_failure(&l.job_id, l.unit, w, why, None).0
     }
 
     /// Merges a durable unit result into its job.
@@ -1206,17 +1214,16 @@ impl Scheduler {
                 }
                 tracing::info!(lease = %id, job = %l.job_id, unit = l.unit, "lease expired");
                 let w = l.worker_id.as_deref();
-                // A new expiry, whatever an earlier one of this lease counted.
                 let (f, counted) = self.count_failure(
                     &l.job_id,
                     l.unit,
                     w,
                     "lease expired (worker lost)",
                     Some(now),
-                    Counted::default(),
                 );
                 if counted.unit {
-                    self.expired.insert(id.clone(), (now, counted));
+                    self.expired
+                        .insert(id.clone(), (now, counted, l.worker_id.clone()));
                 }
                 out.extend(f);
             }
@@ -1225,7 +1232,7 @@ impl Scheduler {
         self.closed
             .retain(|_, t| now.saturating_duration_since(*t) < keep);
         self.expired
-            .retain(|_, (t, _)| now.saturating_duration_since(*t) < keep);
+            .retain(|_, (t, ..)| now.saturating_duration_since(*t) < keep);
         let stale = Duration::from_secs(3600);
         let remembered = &mut self.remembered;
         self.workers.retain(|id, w| {
@@ -1782,6 +1789,53 @@ mod tests {
             s.fail(&l.lease_id, "crashed");
         }
         assert_eq!(of_k(&s), (vec![1, 1, 1], Some(3)));
+    }
+
+    /// A worker that stands still past its lease (SIGSTOP, a host paused,
+    /// a swap storm) and comes back is not a lost worker: each expiry counts
+    /// until its heartbeat resumes the lease, then no more. Three such
+    /// pauses failed a one-unit job its worker went on rendering, with
+    /// `max_unit_failures` 3; a worker that never comes back still fails it.
+    #[test]
+    fn a_worker_that_comes_back_after_its_lease_ran_out_is_not_blamed() {
+        let t0 = Instant::now();
+        let lease = Duration::from_secs(10);
+        let mut s = sched(lease);
+        assert_eq!(s.cfg.max_unit_failures, 3);
+        // One unit (4x4 pixels in tiles of 4).
+        s.add_job(job(&s, "j", 0, 4, 4));
+        let count = |s: &Scheduler| {
+            let run = s.jobs["j"].run.as_ref().expect("running");
+            (
+                run.units[0].failures,
+                run.worker_failures.values().sum::<u32>(),
+            )
+        };
+        let w = s.register("paused".into(), 1);
+        let l = s.lease(&w, t0).expect("unit");
+        let mut t = t0;
+        for pause in 0..5 {
+            s.heartbeat(&l.lease_id, Some(&w), t + lease / 3);
+            t += lease * 2;
+            assert!(s.reap(t).is_empty(), "pause {pause} failed the job");
+            assert_eq!(count(&s), (1, 1), "pause {pause}: the expiry counts");
+            let r = s.heartbeat(&l.lease_id, Some(&w), t).expect("ours");
+            assert!(!r.cancel, "pause {pause}: resumed {r:?}");
+            assert_eq!(count(&s), (0, 0), "pause {pause}: taken back");
+        }
+        // Then it is lost for good: its lease and the next two run out
+        // unheard, and the third expiry fails the job.
+        t += lease * 2;
+        let mut ended = s.reap(t);
+        for _ in 0..2 {
+            assert!(ended.is_empty());
+            let l = s.lease(&w, t).expect("the unit again");
+            s.heartbeat(&l.lease_id, Some(&w), t + lease / 3);
+            t += lease * 2;
+            ended.extend(s.reap(t));
+        }
+        assert_eq!(ended.len(), 1, "failed at the third loss");
+        assert_eq!(s.jobs["j"].state, JobState::Failed);
     }
 
     #[test]
