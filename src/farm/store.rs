@@ -312,8 +312,30 @@ fn adopt_renderer(c: &mut Connection, renderer: &str) -> Result<(), StoreError> 
     Ok(())
 }
 
-/// WAL bytes past which the writer checkpoints it itself (64 MiB).
+/// WAL bytes past which the writer checkpoints it itself (64 MiB), at
+/// most: see [`wal_limit`].
 const WAL_LIMIT_BYTES: i64 = 64 << 20;
+
+/// The WAL bytes past which the writer rewinds the WAL, for a data folder
+/// whose volume has `room` bytes free: [`WAL_LIMIT_BYTES`], or a quarter
+/// of the room where that is less. On a volume with less room than the
+/// bound the WAL took all of it, and then no checkpoint could grow the
+/// database to copy it in: every write failed until the volume grew.
+fn wal_limit_for_room(room: u64) -> i64 {
+    WAL_LIMIT_BYTES.min(i64::try_from(room / 4).unwrap_or(i64::MAX))
+}
+
+/// The size of the WAL file in `dir` (0 when there is none).
+fn wal_bytes(dir: &Path) -> i64 {
+    std::fs::metadata(dir.join("farm.sqlite3-wal")).map_or(0, |m| m.len() as i64)
+}
+
+/// [`wal_limit_for_room`] for the volume `dir` is on (the bound itself
+/// when the volume cannot be asked).
+fn wal_limit(dir: &Path) -> i64 {
+    let room = rustix::fs::statvfs(dir).map_or(u64::MAX, |s| s.f_bavail.saturating_mul(s.f_frsize));
+    wal_limit_for_room(room)
+}
 
 /// Copies the WAL into the database without waiting for anyone, beside the
 /// writer; returns the frames the WAL holds.
@@ -468,6 +490,7 @@ impl Store {
         let lease_key = lease_key(&wconn)?;
         let read = open_conn(&path, durability)?;
         let (tx, rx) = mpsc::channel::<Batch>();
+        let folder = dir.to_path_buf();
         // A WAL checkpoint copies megabytes; done by the committing thread
         // it stalls every commit waiting behind it (tens of ms at p99), so
         // a thread of its own does it, passively, beside the writer.
@@ -492,7 +515,7 @@ impl Store {
             })?;
         let writer = std::thread::Builder::new()
             .name("farm-store".into())
-            .spawn(move || writer_loop(wconn, rx, &frames, page))?;
+            .spawn(move || writer_loop(wconn, rx, &frames, page, &folder))?;
         Ok(Store {
             db_write: Histogram::new(FAST_BUCKETS),
             tx: Mutex::new(Some(tx)),
@@ -1041,9 +1064,32 @@ fn commit(conn: &mut Connection, batches: &[&[Op]]) -> Result<(), rusqlite::Erro
     tx.commit()
 }
 
-fn writer_loop(mut conn: Connection, rx: mpsc::Receiver<Batch>, frames: &AtomicI64, page: i64) {
+fn writer_loop(
+    mut conn: Connection,
+    rx: mpsc::Receiver<Batch>,
+    frames: &AtomicI64,
+    page: i64,
+    dir: &Path,
+) {
     while let Ok(first) = rx.recv() {
-        rewind_wal(&conn, frames, page, WAL_LIMIT_BYTES);
+        // (The volume is asked only when there is a WAL; a few
+        // microseconds a commit.)
+        let wal = wal_bytes(dir);
+        if wal > 0 {
+            let limit = wal_limit(dir);
+            if limit >= WAL_LIMIT_BYTES {
+                rewind_wal(&conn, frames, page, limit);
+            } else if wal > limit {
+                // A volume short of room: the WAL's bytes go back to it now
+                // (a passive rewind reuses the file, and did not even do
+                // that while a reader held an old snapshot).
+                match truncate_wal(&conn, frames) {
+                    Ok(true) => {}
+                    Ok(false) => tracing::debug!("readers kept the WAL from being emptied"),
+                    Err(e) => tracing::warn!(error = %e, "WAL checkpoint failed"),
+                }
+            }
+        }
         let mut pending = vec![first];
         // Group commit: whatever else is already waiting joins this
         // transaction (bounded so one commit never grows without end).
@@ -1062,14 +1108,54 @@ fn writer_loop(mut conn: Connection, rx: mpsc::Receiver<Batch>, frames: &AtomicI
         }
         // Something in the group failed: commit each batch on its own so
         // one bad batch cannot fail the others.
+        let mut full = false;
         for (ops, reply) in pending {
             let r = commit(&mut conn, &[ops.as_slice()]).map_err(|e| {
+                full |= is_full(&e);
                 tracing::error!(error = %e, "store write failed");
                 e.to_string()
             });
             let _ = reply.send(r);
         }
+        if full {
+            empty_wal(&conn, frames);
+        }
     }
+}
+
+/// Whether `e` is SQLite's "database or disk is full".
+fn is_full(e: &rusqlite::Error) -> bool {
+    e.sqlite_error_code() == Some(rusqlite::ErrorCode::DiskFull)
+}
+
+/// After a write the disk refused: copies the WAL into the database and
+/// cuts it to nothing, giving the volume back what the WAL held. The WAL
+/// grows up to [`WAL_LIMIT_BYTES`] before the writer rewinds it, so on a
+/// small volume it took all the room left, and then every checkpoint
+/// (which grows the database) failed too: the coordinator answered 503
+/// until the volume grew, and room freed by hand was filled by the WAL
+/// again within seconds. This fails while the database has no room to
+/// grow; the next refused write tries again.
+fn empty_wal(c: &Connection, frames: &AtomicI64) {
+    match truncate_wal(c, frames) {
+        Ok(true) => {
+            tracing::warn!("the disk was full: the WAL is copied into the database and emptied");
+        }
+        Ok(false) => {
+            tracing::warn!("the disk is full, and readers keep the WAL from being emptied")
+        }
+        Err(e) => tracing::warn!(error = %e, "the disk is full, and the WAL could not be emptied"),
+    }
+}
+
+/// Copies the whole WAL into the database and cuts the file to nothing,
+/// waiting for readers (the busy timeout); whether it got that far.
+fn truncate_wal(c: &Connection, frames: &AtomicI64) -> Result<bool, rusqlite::Error> {
+    let busy: i64 = c.query_row("PRAGMA wal_checkpoint(TRUNCATE)", [], |r| r.get(0))?;
+    if busy == 0 {
+        frames.store(0, Ordering::Relaxed);
+    }
+    Ok(busy == 0)
 }
 
 #[cfg(test)]
@@ -1332,6 +1418,56 @@ pub(crate) mod tests {
         w.execute("INSERT INTO t VALUES (?1)", [vec![9u8; 1 << 10]])
             .expect("write");
         assert!(wal() <= limit as u64, "{} bytes, {before} before", wal());
+    }
+
+    #[test]
+    fn the_wal_bound_is_a_quarter_of_a_small_volume_s_room() {
+        assert_eq!(wal_limit_for_room(8 << 20), 2 << 20);
+        assert_eq!(wal_limit_for_room(0), 0);
+        assert_eq!(wal_limit_for_room(1 << 40), WAL_LIMIT_BYTES);
+        assert_eq!(wal_limit_for_room(u64::MAX), WAL_LIMIT_BYTES);
+        let dir = tempfile::tempdir().expect("tempdir");
+        let here = wal_limit(dir.path());
+        assert!(here > 0 && here <= WAL_LIMIT_BYTES, "{here}");
+    }
+
+    /// A write the database cannot take (here: past `max_page_count`, as
+    /// a full volume refuses it) is known as such, and then the WAL is
+    /// copied in and cut to nothing, which is what frees a full volume.
+    #[test]
+    fn a_full_database_empties_its_wal() {
+        let dir = tempfile::tempdir().expect("tempdir");
+        let path = dir.path().join("farm.sqlite3");
+        let w = open_conn(&path, Durability::Process).expect("writer");
+        w.pragma_update(None, "wal_autocheckpoint", 0)
+            .expect("no autocheckpoint");
+        w.execute_batch("CREATE TABLE t(b BLOB)").expect("table");
+        let pages: i64 = w
+            .query_row("PRAGMA page_count", [], |r| r.get(0))
+            .expect("pages");
+        w.pragma_update(None, "max_page_count", pages + 64)
+            .expect("cap");
+        let wal = || std::fs::metadata(dir.path().join("farm.sqlite3-wal")).map_or(0, |m| m.len());
+        let mut refused = None;
+        for i in 0..64 {
+            if let Err(e) = w.execute("INSERT INTO t VALUES (?1)", [vec![i as u8; 64 << 10]]) {
+                refused = Some(e);
+                break;
+            }
+        }
+        let e = refused.expect("the cap refuses a write");
+        assert!(is_full(&e), "{e}");
+        assert!(!is_full(&rusqlite::Error::InvalidQuery));
+        assert!(wal() > 64 << 10, "{} bytes of WAL", wal());
+        let frames = AtomicI64::new(123);
+        empty_wal(&w, &frames);
+        assert_eq!(wal(), 0);
+        assert_eq!(frames.load(Ordering::Relaxed), 0);
+        // What was written is in the database.
+        let n: i64 = w
+            .query_row("SELECT count(*) FROM t", [], |r| r.get(0))
+            .expect("count");
+        assert!(n > 0);
     }
 
     /// A fold replaces the partial and deletes exactly the rows it read:
