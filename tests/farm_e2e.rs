@@ -153,6 +153,57 @@ async fn submit_warns_of_clipped_samples() {
     );
 }
 
+/// `submit --wait` against a full queue waits for room, as it waits out a
+/// coordinator that is away (it failed at once on the 503 `queue_full`);
+/// without `--wait` it still fails at once.
+#[tokio::test]
+async fn submit_wait_waits_for_room_in_a_full_queue() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let (_c, url) = coordinator(
+        &dir.path().join("data"),
+        "127.0.0.1:0",
+        5000,
+        &["--max-open-units", "4"],
+    );
+    // Four units hold the whole queue while no worker runs.
+    let first = submit(
+        &url,
+        json!({"width": 16, "height": 16, "tile": 8, "spp": 1}),
+    )
+    .await;
+    let submit_one = |wait: bool| {
+        let mut c = Command::new(BIN);
+        c.arg("submit")
+            .arg(hallway())
+            .args(["--server", &url])
+            .args(["--width", "8", "--height", "8", "--spp", "1"])
+            .stdout(Stdio::null())
+            .stderr(Stdio::piped());
+        if wait {
+            c.arg("--wait");
+        }
+        c
+    };
+    let o = submit_one(false).output().expect("submit");
+    assert!(!o.status.success());
+    assert!(String::from_utf8_lossy(&o.stderr).contains("queue_full"));
+    let waiting = submit_one(true).spawn().expect("submit --wait");
+    tokio::time::sleep(Duration::from_millis(500)).await;
+    let _w = worker(&url, "w1", None);
+    wait_until(&url, &first.id, 60, "the first job ends", |j| {
+        j.state == JobState::Completed
+    })
+    .await;
+    let o = tokio::task::spawn_blocking(move || waiting.wait_with_output())
+        .await
+        .expect("join")
+        .expect("submit --wait");
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(o.status.success(), "{err}");
+    assert!(err.contains("the server's queue is full"), "{err}");
+    assert!(err.contains("completed"), "{err}");
+}
+
 const SLOW: [&str; 6] = ["--width", "48", "--height", "32", "--spp", "96"];
 
 fn slow_settings() -> serde_json::Value {

@@ -8,7 +8,7 @@ use std::time::Duration;
 
 use indicatif::{ProgressBar, ProgressStyle};
 
-use crate::farm::client::Client;
+use crate::farm::client::{Client, ClientError};
 use crate::farm::coordinator::{self, CoordinatorConfig, SchedConfig, TlsFiles};
 use crate::farm::protocol::{Job, SubmitJob};
 use crate::farm::store::Durability;
@@ -362,6 +362,9 @@ fn banner(addr: SocketAddr, token: bool, tls_cert: Option<&Path>) -> String {
     )
 }
 
+/// How often `submit --wait` asks again while the server's queue is full.
+const QUEUE_FULL_RETRY: std::time::Duration = std::time::Duration::from_secs(3);
+
 /// How long `serve`'s shutdown waits for its workers to deliver what they
 /// hold before the coordinator stops anyway (one result upload's retry and
 /// the releases fit well within it on loopback).
@@ -515,22 +518,44 @@ pub fn run_submit(args: SubmitArgs) -> CliResult {
     rt.block_on(async move {
         let client =
             Client::with_ca_cert(&args.server, args.token.clone(), args.ca_cert.as_deref())?;
-        let job = client
-            .submit(
-                &SubmitJob {
-                    scene,
-                    settings: args.render.overrides(),
-                    name: Some(args.name.clone().unwrap_or_else(|| {
-                        args.scene
-                            .file_name()
-                            .map(|n| n.to_string_lossy().into_owned())
-                            .unwrap_or_default()
-                    })),
-                    priority: args.priority,
-                },
-                args.idempotency_key.as_deref(),
-            )
-            .await?;
+        let submission = SubmitJob {
+            scene,
+            settings: args.render.overrides(),
+            name: Some(args.name.clone().unwrap_or_else(|| {
+                args.scene
+                    .file_name()
+                    .map(|n| n.to_string_lossy().into_owned())
+                    .unwrap_or_default()
+            })),
+            priority: args.priority,
+        };
+        let waits = args.wait || format.is_some();
+        let mut told = false;
+        let job = loop {
+            match client
+                .submit(&submission, args.idempotency_key.as_deref())
+                .await
+            {
+                // A queue full of unfinished jobs makes no job (so asking
+                // again is safe, key or not): a submission that waits for
+                // its image waits for room as well.
+                Err(ClientError::Api { status: 503, body })
+                    if waits && body.error == "queue_full" =>
+                {
+                    if !told {
+                        eprintln!(
+                            "the server's queue is full ({}); asking again every {} s \
+                             (Ctrl-C to stop)",
+                            body.detail,
+                            QUEUE_FULL_RETRY.as_secs()
+                        );
+                        told = true;
+                    }
+                    tokio::time::sleep(QUEUE_FULL_RETRY).await;
+                }
+                r => break r?,
+            }
+        };
         eprintln!("job {} {}", job.id, job.state.name());
         if !args.wait && format.is_none() {
             println!("{}", job.id);
