@@ -26,6 +26,19 @@ fn certificate(dir: &Path) -> (PathBuf, PathBuf) {
     (cert, key)
 }
 
+/// Job `id` of [`SCENE`] at [`small`] completes within `secs` and its
+/// image is the local render's, byte for byte.
+async fn completes_as_local(client: &Client, id: &str, secs: u64) {
+    let done = tokio::time::timeout(Duration::from_secs(secs), client.wait(id, |_| {}))
+        .await
+        .expect("in time")
+        .expect("completed");
+    assert_eq!(done.state, JobState::Completed);
+    let img = client.image(id, ImageFormat::Pfm).await.expect("image");
+    let (_, film) = local_render(SCENE, &small());
+    assert_eq!(img, pfm(&film));
+}
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_farm_over_https_matches_a_local_render() {
     let dir = tempfile::tempdir().expect("tempdir");
@@ -66,17 +79,7 @@ async fn a_farm_over_https_matches_a_local_render() {
             let _ = wrx2.wait_for(|v| *v).await;
         },
     ));
-    let done = tokio::time::timeout(Duration::from_secs(30), client.wait(&job.id, |_| {}))
-        .await
-        .expect("in time")
-        .expect("completed");
-    assert_eq!(done.state, JobState::Completed);
-    let img = client
-        .image(&job.id, ImageFormat::Pfm)
-        .await
-        .expect("image");
-    let (_, film) = local_render(SCENE, &small());
-    assert_eq!(img, pfm(&film));
+    completes_as_local(&client, &job.id, 30).await;
 
     // Trusting only another CA: the handshake fails, nothing is served.
     let other = tempfile::tempdir().expect("tempdir");
@@ -321,17 +324,8 @@ async fn serve_over_tls_on_one_address_renders_with_its_own_workers() {
             }
         }
     };
-    let done = tokio::time::timeout(Duration::from_secs(60), client.wait(&job.id, |_| {}))
-        .await
-        .expect("rendered by serve's own workers in time")
-        .expect("completed");
-    assert_eq!(done.state, JobState::Completed);
-    let img = client
-        .image(&job.id, ImageFormat::Pfm)
-        .await
-        .expect("image");
-    let (_, film) = local_render(SCENE, &small());
-    assert_eq!(img, pfm(&film));
+    // (Rendered by serve's own workers.)
+    completes_as_local(&client, &job.id, 60).await;
     let _ = serve.start_kill();
     let _ = serve.wait().await;
 }
