@@ -143,6 +143,8 @@ pub struct Gauges {
     pub live_leases: u64,
     /// Long polls waiting for work now.
     pub parked_polls: u64,
+    /// The store's last commit was refused for a full disk.
+    pub disk_full: bool,
 }
 
 impl Metrics {
@@ -200,6 +202,12 @@ impl Metrics {
             "portalfarm_database_up",
             "1 if the database answered this scrape, else 0.",
             u64::from(db_ok),
+        );
+        gauge(
+            &mut out,
+            "portalfarm_disk_full",
+            "1 while the database's last write was refused for a full disk (every write is a 503 until one commits), else 0.",
+            u64::from(g.disk_full),
         );
         let counter = |out: &mut String, name: &str, help: &str, v: u64| {
             let _ = writeln!(out, "# HELP {name} {help}");

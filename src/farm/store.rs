@@ -17,7 +17,7 @@
 //! stays off the async runtime and off the scheduler lock.
 
 use std::path::{Path, PathBuf};
-use std::sync::atomic::{AtomicI64, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicI64, Ordering};
 use std::sync::{Arc, Mutex, mpsc};
 use std::thread::JoinHandle;
 
@@ -170,6 +170,8 @@ pub struct Store {
     /// An exclusive advisory lock on `farm.lock`, held until [`Store::close`]
     /// (the OS releases it when the process dies, even by SIGKILL).
     lock: Mutex<Option<std::fs::File>>,
+    /// Whether the last commit the writer tried was refused for a full disk.
+    disk_full: Arc<AtomicBool>,
 }
 
 impl std::fmt::Debug for Store {
@@ -491,6 +493,8 @@ impl Store {
         let read = open_conn(&path, durability)?;
         let (tx, rx) = mpsc::channel::<Batch>();
         let folder = dir.to_path_buf();
+        let disk_full = Arc::new(AtomicBool::new(false));
+        let full = disk_full.clone();
         // A WAL checkpoint copies megabytes; done by the committing thread
         // it stalls every commit waiting behind it (tens of ms at p99), so
         // a thread of its own does it, passively, beside the writer.
@@ -515,7 +519,7 @@ impl Store {
             })?;
         let writer = std::thread::Builder::new()
             .name("farm-store".into())
-            .spawn(move || writer_loop(wconn, rx, &frames, page, &folder))?;
+            .spawn(move || writer_loop(wconn, rx, &frames, page, &folder, &full))?;
         Ok(Store {
             db_write: Histogram::new(FAST_BUCKETS),
             tx: Mutex::new(Some(tx)),
@@ -526,6 +530,7 @@ impl Store {
             durability,
             lease_key,
             lock: Mutex::new(Some(lock)),
+            disk_full,
         })
     }
 
@@ -602,6 +607,12 @@ impl Store {
                 .collect::<Result<Vec<_>, _>>()?;
             Ok(rows)
         })
+    }
+
+    /// Whether the last commit the writer tried was refused for a full disk
+    /// (until one commits again).
+    pub fn disk_full(&self) -> bool {
+        self.disk_full.load(Ordering::Relaxed)
     }
 
     /// Is the database usable?
@@ -1070,6 +1081,7 @@ fn writer_loop(
     frames: &AtomicI64,
     page: i64,
     dir: &Path,
+    disk_full: &AtomicBool,
 ) {
     while let Ok(first) = rx.recv() {
         // (The volume is asked only when there is a WAL; a few
@@ -1101,6 +1113,7 @@ fn writer_loop(
         }
         let all: Vec<&[Op]> = pending.iter().map(|(ops, _)| ops.as_slice()).collect();
         if commit(&mut conn, &all).is_ok() {
+            disk_full.store(false, Ordering::Relaxed);
             for (_, reply) in pending {
                 let _ = reply.send(Ok(()));
             }
@@ -1115,8 +1128,12 @@ fn writer_loop(
                 tracing::error!(error = %e, "store write failed");
                 e.to_string()
             });
+            if r.is_ok() {
+                full = false;
+            }
             let _ = reply.send(r);
         }
+        disk_full.store(full, Ordering::Relaxed);
         if full {
             empty_wal(&conn, frames);
         }
@@ -1418,6 +1435,44 @@ pub(crate) mod tests {
         w.execute("INSERT INTO t VALUES (?1)", [vec![9u8; 1 << 10]])
             .expect("write");
         assert!(wal() <= limit as u64, "{} bytes, {before} before", wal());
+    }
+
+    /// The writer says whether its last commit was refused for a full disk
+    /// (here: past `max_page_count`), and stops saying so once one commits.
+    #[test]
+    fn the_writer_tells_a_full_disk_until_a_commit_lands() {
+        let dir = tempfile::tempdir().expect("tempdir");
+        Store::open(dir.path(), "r1", Durability::Process)
+            .expect("schema")
+            .close();
+        let conn = open_conn(&dir.path().join("farm.sqlite3"), Durability::Process).expect("open");
+        let pages: i64 = conn
+            .query_row("PRAGMA page_count", [], |r| r.get(0))
+            .expect("pages");
+        conn.pragma_update(None, "max_page_count", pages + 16)
+            .expect("cap");
+        let (tx, rx) = mpsc::channel::<Batch>();
+        let full = Arc::new(AtomicBool::new(false));
+        let writer_full = full.clone();
+        let folder = dir.path().to_path_buf();
+        let writer = std::thread::spawn(move || {
+            writer_loop(conn, rx, &AtomicI64::new(0), 4096, &folder, &writer_full)
+        });
+        let write = |bytes: usize| {
+            let (reply, answer) = oneshot::channel();
+            let scene = Op::Scene {
+                hash: format!("h{bytes}"),
+                json: Arc::new(vec![b'x'; bytes]),
+            };
+            tx.send((vec![scene], reply)).expect("send");
+            answer.blocking_recv().expect("answer")
+        };
+        assert!(write(1 << 20).is_err(), "past the cap");
+        assert!(full.load(Ordering::Relaxed));
+        assert!(write(16).is_ok());
+        assert!(!full.load(Ordering::Relaxed));
+        drop(tx);
+        writer.join().expect("writer");
     }
 
     #[test]

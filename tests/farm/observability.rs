@@ -167,6 +167,7 @@ async fn workers_metrics_and_image_rectangles_after_a_job() {
     assert!(metric(&text, "portalfarm_rays_total") >= done.progress.samples_total as f64);
     assert_eq!(metric(&text, "portalfarm_workers{state=\"idle\"}"), 1.0);
     assert_eq!(metric(&text, "portalfarm_database_up"), 1.0);
+    assert_eq!(metric(&text, "portalfarm_disk_full"), 0.0);
     let info = format!(
         "portalfarm_build_info{{version=\"{}\",renderer=\"{}\"}}",
         env!("CARGO_PKG_VERSION"),

@@ -83,6 +83,7 @@ pub async fn metrics(State(s): State<AppState>) -> Response {
             workers,
             live_leases: sc.live_leases() as u64,
             parked_polls: sc.parked_polls(),
+            disk_full: s.store.disk_full(),
         }
     };
     let s2 = s.clone();
