@@ -1122,6 +1122,7 @@ fn writer_loop(
         // Something in the group failed: commit each batch on its own so
         // one bad batch cannot fail the others.
         let mut full = false;
+        let mut replies = Vec::with_capacity(pending.len());
         for (ops, reply) in pending {
             let r = commit(&mut conn, &[ops.as_slice()]).map_err(|e| {
                 full |= is_full(&e);
@@ -1131,9 +1132,14 @@ fn writer_loop(
             if r.is_ok() {
                 full = false;
             }
+            replies.push((reply, r));
+        }
+        // Told before anyone hears of the writes: a scrape after a refusal
+        // shows it.
+        disk_full.store(full, Ordering::Relaxed);
+        for (reply, r) in replies {
             let _ = reply.send(r);
         }
-        disk_full.store(full, Ordering::Relaxed);
         if full {
             empty_wal(&conn, frames);
         }

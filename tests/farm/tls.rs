@@ -18,8 +18,13 @@ use portalfarm::render::output::ImageFormat;
 /// A self-signed certificate for `localhost` and 127.0.0.1, as PEM files
 /// in `dir`: `(cert, key)`.
 fn certificate(dir: &Path) -> (PathBuf, PathBuf) {
-    let ck = rcgen::generate_simple_self_signed(vec!["localhost".into(), "127.0.0.1".into()])
-        .expect("certificate");
+    certificate_for(dir, &["localhost", "127.0.0.1"])
+}
+
+/// A self-signed certificate for `names`, as PEM files in `dir`.
+fn certificate_for(dir: &Path, names: &[&str]) -> (PathBuf, PathBuf) {
+    let names: Vec<String> = names.iter().map(|n| n.to_string()).collect();
+    let ck = rcgen::generate_simple_self_signed(names).expect("certificate");
     let (cert, key) = (dir.join("cert.pem"), dir.join("key.pem"));
     std::fs::write(&cert, ck.cert.pem()).expect("write cert");
     std::fs::write(&key, ck.signing_key.serialize_pem()).expect("write key");
@@ -167,11 +172,7 @@ async fn unusable_certificate_files_stop_the_coordinator_with_the_path() {
 #[test]
 fn the_health_probe_speaks_https() {
     let dir = tempfile::tempdir().expect("tempdir");
-    let ck = rcgen::generate_simple_self_signed(vec!["coord.example".into(), "localhost".into()])
-        .expect("certificate");
-    let (cert, key) = (dir.path().join("cert.pem"), dir.path().join("key.pem"));
-    std::fs::write(&cert, ck.cert.pem()).expect("write cert");
-    std::fs::write(&key, ck.signing_key.serialize_pem()).expect("write key");
+    let (cert, key) = certificate_for(dir.path(), &["coord.example", "localhost"]);
     let port = std::net::TcpListener::bind("127.0.0.1:0")
         .and_then(|l| l.local_addr())
         .expect("free port")
@@ -275,11 +276,7 @@ fn the_health_probe_speaks_https() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn serve_over_tls_on_one_address_renders_with_its_own_workers() {
     let dir = tempfile::tempdir().expect("tempdir");
-    let ck = rcgen::generate_simple_self_signed(vec!["localhost".into(), "127.0.0.2".into()])
-        .expect("certificate");
-    let (cert, key) = (dir.path().join("cert.pem"), dir.path().join("key.pem"));
-    std::fs::write(&cert, ck.cert.pem()).expect("write cert");
-    std::fs::write(&key, ck.signing_key.serialize_pem()).expect("write key");
+    let (cert, key) = certificate_for(dir.path(), &["localhost", "127.0.0.2"]);
     let port = std::net::TcpListener::bind("127.0.0.2:0")
         .and_then(|l| l.local_addr())
         .expect("free port on 127.0.0.2")
