@@ -276,13 +276,7 @@ pub async fn run(
             .thread_name(|i| format!("render-{i}"))
             .build()?,
     });
-    let result = pump(inner.clone()).await;
-    if result.is_ok() {
-        // Its leases given back: the coordinator lists it offline now, not
-        // as idle for a long poll and a lease (phantom capacity after
-        // every scale-down).
-        unit::leave(&inner).await;
-    }
+    let result = pump(inner).await;
     tracing::info!("worker stopped");
     result
 }

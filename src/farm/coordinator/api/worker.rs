@@ -795,23 +795,6 @@ pub async fn report_failure(
     Ok(StatusCode::NO_CONTENT)
 }
 
-/// A worker says it stopped (after giving its leases back): it is listed
-/// offline from now on, until it calls again.
-#[utoipa::path(delete, path = "/v1/worker/workers/{id}", tag = "worker",
-    params(("id" = String, Path, description = "Worker id, from the registration")),
-    responses((status = 400, response = super::request::BadQueryOrId),
-              (status = 204, description = "Listed offline"),
-              (status = 404, description = "Not a worker this coordinator knows", body = crate::farm::protocol::ErrorBody)),
-    security(("worker_token" = [])))]
-pub async fn leave(State(s): State<AppState>, PathId(id): PathId) -> ApiResult<StatusCode> {
-    if s.sched().leave(&id) {
-        tracing::info!(worker = %id, "worker stopped");
-        Ok(StatusCode::NO_CONTENT)
-    } else {
-        Err(ApiError::UnknownWorker(format!("no worker {}", shown(&id))))
-    }
-}
-
 /// Give a lease back (the worker is stopping); its unit is requeued at once.
 #[utoipa::path(delete, path = "/v1/worker/leases/{id}", tag = "worker",
     params(("id" = String, Path, description = "Lease id")),

@@ -128,9 +128,6 @@ pub struct WorkerEntry {
     pub samples_done: u64,
     /// Smoothed pixel samples per second over its recent units.
     pub rate: Option<f64>,
-    /// Said it stopped ([`Scheduler::leave`]): offline, and not one who may
-    /// take a job, until it calls again.
-    pub left: bool,
 }
 
 impl WorkerEntry {
@@ -142,7 +139,6 @@ impl WorkerEntry {
             units_done: 0,
             samples_done: 0,
             rate: None,
-            left: false,
         }
     }
 }
@@ -386,10 +382,7 @@ impl Scheduler {
     /// Notes that `worker_id` called.
     fn touch_worker(&mut self, worker_id: &str, now: Instant) {
         match self.workers.get_mut(worker_id) {
-            Some(w) => {
-                w.last_seen = now;
-                w.left = false;
-            }
+            Some(w) => w.last_seen = now,
             // Workers survive a coordinator restart; take them back under
             // the name they registered with.
             None => {
@@ -464,7 +457,6 @@ impl Scheduler {
     fn another_may_take(&self, run: &RunData, worker_id: &str, now: Instant) -> bool {
         self.workers.iter().any(|(id, w)| {
             id != worker_id
-                && !w.left
                 && now.saturating_duration_since(w.last_seen) < self.cfg.lease
                 && !self.kept_off(run, id)
         })
@@ -782,19 +774,6 @@ impl Scheduler {
             }
         }
         Some(l)
-    }
-
-    /// A worker says it stopped, its leases given back: it shows offline at
-    /// once, where it counted as idle for a long poll and a lease after
-    /// every scale-down. False for an id this coordinator does not know.
-    pub fn leave(&mut self, worker_id: &str) -> bool {
-        match self.workers.get_mut(worker_id) {
-            Some(w) => {
-                w.left = true;
-                true
-            }
-            None => false,
-        }
     }
 
     /// A worker gives a lease back (shutting down): no failure is counted.
@@ -1302,7 +1281,7 @@ impl Scheduler {
                 let mut cur = current.remove(id.as_str()).unwrap_or_default();
                 cur.sort_by(|a, b| (&a.job_id, a.unit).cmp(&(&b.job_id, b.unit)));
                 let age = now.saturating_duration_since(w.last_seen);
-                let state = if w.left || age > offline_after {
+                let state = if age > offline_after {
                     WorkerState::Offline
                 } else if cur.is_empty() {
                     WorkerState::Idle
@@ -1810,36 +1789,6 @@ mod tests {
             s.fail(&l.lease_id, "crashed");
         }
         assert_eq!(of_k(&s), (vec![1, 1, 1], Some(3)));
-    }
-
-    /// A worker that says it stopped is offline at once, and no longer one
-    /// who may take a job; calling again makes it idle again.
-    #[test]
-    fn a_worker_that_left_is_offline_until_it_calls_again() {
-        let t0 = Instant::now();
-        let lease = Duration::from_secs(10);
-        let mut s = sched(lease);
-        s.add_job(job(&s, "j", 0, 4, 4));
-        let a = s.register("a".into(), 1);
-        let b = s.register("b".into(), 1);
-        let state = |s: &Scheduler, w: &str| {
-            s.worker_views(t0, Duration::from_secs(60))
-                .into_iter()
-                .find(|v| v.id == w)
-                .map(|v| v.state)
-        };
-        assert_eq!(state(&s, &b), Some(WorkerState::Idle));
-        let run = s.jobs["j"].run.as_ref().expect("running");
-        assert!(s.another_may_take(run, &a, t0));
-        assert!(s.leave(&b));
-        assert!(!s.leave("w_nobody"));
-        assert_eq!(state(&s, &b), Some(WorkerState::Offline));
-        let run = s.jobs["j"].run.as_ref().expect("running");
-        assert!(!s.another_may_take(run, &a, t0), "b left");
-        assert_eq!(state(&s, &a), Some(WorkerState::Idle));
-        let l = s.lease(&b, t0).expect("b is back");
-        assert_eq!(state(&s, &b), Some(WorkerState::Rendering));
-        assert!(s.release(&l.lease_id));
     }
 
     /// A worker that stands still past its lease (SIGSTOP, a host paused,
