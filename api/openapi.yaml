@@ -903,6 +903,37 @@ paths:
                 $ref: '#/components/schemas/ErrorBody'
       security:
       - worker_token: []
+  /v1/worker/workers/{id}:
+    delete:
+      tags:
+      - worker
+      summary: |-
+        A worker says it stopped, after giving back the leases it knows of: it
+        is listed offline, its id is retired, and any lease still under it (a
+        grant its dropped long poll never delivered) is requeued.
+      operationId: leave
+      parameters:
+      - name: id
+        in: path
+        description: Worker id, from the registration
+        required: true
+        schema:
+          type: string
+      responses:
+        '204':
+          description: Listed offline
+        '400':
+          $ref: '#/components/responses/BadQueryOrId'
+        '401':
+          $ref: '#/components/responses/Unauthorized'
+        '404':
+          description: Not a worker this coordinator knows
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/ErrorBody'
+      security:
+      - worker_token: []
   /v1/workers:
     get:
       tags:
@@ -1911,6 +1942,6 @@ tags:
 - name: jobs
   description: Submitting, watching and fetching render jobs; bundled scenes; workers' status
 - name: worker
-  description: 'The worker protocol: register, lease, heartbeat, result, release'
+  description: 'The worker protocol: register, lease, heartbeat, result, release, leave'
 - name: health
   description: Liveness, readiness, Prometheus metrics and this document

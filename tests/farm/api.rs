@@ -1807,6 +1807,8 @@ enum Hold {
     Fail(u16),
     /// Forward after this long.
     Delay(Duration),
+    /// Forward at once, and pass the answer on after this long.
+    DelayAnswer(Duration),
 }
 
 /// A proxy to `upstream` that asks `rule` about each request's path and
@@ -1837,7 +1839,12 @@ async fn proxy_seeing_bodies(
             let body = axum::body::to_bytes(req.into_body(), 256 << 20)
                 .await
                 .expect("body");
-            match rule(&path, &body) {
+            let hold = rule(&path, &body);
+            let answer_after = match hold {
+                Hold::DelayAnswer(d) => d,
+                _ => Duration::ZERO,
+            };
+            match hold {
                 Hold::Pass => {}
                 Hold::Fail(status) => {
                     let code = match status {
@@ -1853,6 +1860,7 @@ async fn proxy_seeing_bodies(
                         .expect("response");
                 }
                 Hold::Delay(d) => tokio::time::sleep(d).await,
+                Hold::DelayAnswer(_) => {}
             }
             let mut rb = client.request(method, format!("{upstream}{path}"));
             for (k, v) in &headers {
@@ -1868,6 +1876,7 @@ async fn proxy_seeing_bodies(
                 }
             }
             let bytes = r.bytes().await.expect("upstream body");
+            tokio::time::sleep(answer_after).await;
             out.body(axum::body::Body::from(bytes)).expect("response")
         }
     });
@@ -2112,6 +2121,47 @@ async fn a_stopped_worker_gives_back_the_leases_of_results_it_holds() {
     render_through(&c, &s.url, &j.id, s.url.clone(), "after").await;
     let expired = metric(&c, &s.url, "portalfarm_units_total{event=\"expired\"}").await;
     assert_eq!(expired, Some(0), "a held result's lease was left to lapse");
+    s.stop().await;
+}
+
+/// A unit granted to a worker's long poll as the worker stops never
+/// reaches it (the answer is on its way; the stop drops the poll). The
+/// worker's goodbye requeues it at once: it was left to lapse, a lease
+/// later, counted as a failure against the unit.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_grant_lost_to_a_stop_is_requeued_when_the_worker_leaves() {
+    use std::sync::atomic::Ordering;
+    let s = Server::start(lenient_with_lease(1500)).await;
+    let c = http();
+    let polls = Counter::default();
+    let seen = polls.clone();
+    // Every lease answer is held up: the worker never gets its units.
+    let proxy = proxy(s.url.clone(), move |path| {
+        if path.starts_with("/v1/worker/leases") {
+            seen.fetch_add(1, Ordering::SeqCst);
+            Hold::DelayAnswer(Duration::from_secs(300))
+        } else {
+            Hold::Pass
+        }
+    })
+    .await;
+    let w = InProcessWorker::start(&proxy, 2, "stopping");
+    wait_until(|| polls.load(Ordering::SeqCst) > 0, "no long poll seen").await;
+    let j = submit_ok(&c, &s.url, &small(), 0).await;
+    for _ in 0..500 {
+        if metric(&c, &s.url, "portalfarm_units_total{event=\"leased\"}").await > Some(0) {
+            break;
+        }
+        tokio::time::sleep(Duration::from_millis(10)).await;
+    }
+    let leased = metric(&c, &s.url, "portalfarm_units_total{event=\"leased\"}").await;
+    assert!(leased > Some(0), "the parked poll was granted nothing");
+    w.stop().await.expect("the worker ends cleanly");
+    render_through(&c, &s.url, &j.id, s.url.clone(), "after").await;
+    for event in ["expired", "failed"] {
+        let series = format!("portalfarm_units_total{{event=\"{event}\"}}");
+        assert_eq!(metric(&c, &s.url, &series).await, Some(0), "{event}");
+    }
     s.stop().await;
 }
 

@@ -252,7 +252,42 @@ async fn workers_metrics_and_image_rectangles_after_a_job() {
         let b: ErrorBody = r.json().await.expect("error body");
         assert_eq!(b.error, "bad_request");
     }
+    // A worker that stops says so, and is listed offline at once (it was
+    // idle for a long poll and a lease after it was gone).
+    // (Silence alone would take the default long poll and lease.)
+    let silence = portalfarm::farm::coordinator::CoordinatorConfig::new("unused").offline_after();
+    assert!(silence >= Duration::from_secs(10), "{silence:?}");
     let _ = stop.send(());
+    let t0 = std::time::Instant::now();
+    loop {
+        let wl = farm_support::workers(&c, url).await;
+        if wl.workers[0].state == WorkerState::Offline {
+            break;
+        }
+        assert!(
+            t0.elapsed() < Duration::from_secs(5),
+            "still {:?}",
+            wl.workers[0].state
+        );
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+    let text = c
+        .get(format!("{url}/metrics"))
+        .send()
+        .await
+        .expect("send")
+        .text()
+        .await
+        .expect("text");
+    assert_eq!(metric(&text, "portalfarm_workers{state=\"offline\"}"), 1.0);
+    assert_eq!(metric(&text, "portalfarm_workers{state=\"idle\"}"), 0.0);
+    // An id it does not know is a 404.
+    let r = c
+        .delete(format!("{url}/v1/worker/workers/w_nobody"))
+        .send()
+        .await
+        .expect("send");
+    assert_eq!(r.status(), 404);
     s.stop().await;
 }
 

@@ -137,7 +137,7 @@ The web dashboard is served at `/` (not part of this document).",
         api::jobs::job_events, api::jobs::list_scenes, api::status::list_workers, api::status::metrics,
         api::worker::register, api::worker::lease, api::worker::lease_batch, api::worker::get_scene, api::worker::heartbeat,
         api::worker::submit_result, api::worker::submit_results,
-        api::worker::report_failure, api::worker::release,
+        api::worker::report_failure, api::worker::release, api::worker::leave,
     ),
     components(responses(
         api::request::BadQuery, api::request::BadQueryOrId, api::request::Unauthorized,
@@ -157,7 +157,7 @@ The web dashboard is served at `/` (not part of this document).",
     modifiers(&Security, &EventStream, &CommonRefusals),
     tags(
         (name = "jobs", description = "Submitting, watching and fetching render jobs; bundled scenes; workers' status"),
-        (name = "worker", description = "The worker protocol: register, lease, heartbeat, result, release"),
+        (name = "worker", description = "The worker protocol: register, lease, heartbeat, result, release, leave"),
         (name = "health", description = "Liveness, readiness, Prometheus metrics and this document"),
     )
 )]

@@ -276,7 +276,13 @@ pub async fn run(
             .thread_name(|i| format!("render-{i}"))
             .build()?,
     });
-    let result = pump(inner).await;
+    let result = pump(inner.clone()).await;
+    if result.is_ok() {
+        // Its leases given back: the coordinator lists it offline now, not
+        // as idle for a long poll and a lease (phantom capacity after
+        // every scale-down), and requeues what a dropped poll was granted.
+        unit::leave(&inner).await;
+    }
     tracing::info!("worker stopped");
     result
 }
@@ -412,8 +418,9 @@ async fn pump(w: Arc<Inner>) -> Result<(), WorkerError> {
             take_answer(&w, a, &mut units, &mut stop, &mut poll_delay).await?;
         }
         if stopping {
-            // Aborted as it is dropped: units granted on the way lapse with
-            // their leases.
+            // Aborted as it is dropped: units granted on the way never reach
+            // this worker, and are requeued when it says it stopped
+            // ([`unit::leave`]).
             poll = None;
         }
         // Render threads with nothing to do: a long poll asks for that many

@@ -326,6 +326,28 @@ pub(super) async fn release(w: &Inner, lease_id: &str) -> bool {
     }
 }
 
+/// Tells the coordinator this worker stopped, once its leases are given
+/// back; the coordinator requeues any unit still leased to it (a grant
+/// the stop's dropped poll never received). Unheard, the worker goes
+/// offline after a long poll and a lease anyway, and such a unit waits out
+/// its lease.
+pub(super) async fn leave(w: &Inner) {
+    let path = format!("/v1/worker/workers/{}", seg(&w.reg().worker_id));
+    let r = authed(w.http.delete(url(&w.cfg.coordinator, &path)), &w.cfg.token)
+        .timeout(w.bounded(Duration::from_secs(5)))
+        .send()
+        .await;
+    match r {
+        Ok(r) if r.status().is_success() => {
+            tracing::debug!("told the coordinator this worker stopped")
+        }
+        Ok(r) => {
+            tracing::debug!(status = %r.status(), "the coordinator did not take this worker's stop")
+        }
+        Err(e) => tracing::debug!(error = %e, "could not tell the coordinator this worker stopped"),
+    }
+}
+
 /// Reports a lease's unit failed with `error`; whether the coordinator
 /// took the report (as [`release`]).
 pub(super) async fn report_failure(w: &Inner, lease_id: &str, error: &str) -> bool {

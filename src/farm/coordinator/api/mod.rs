@@ -34,8 +34,8 @@ use jobs::{cancel_job, create_job, get_image, get_job, job_events, list_jobs, li
 use request::{body_deadline, job_body_limit, no_query};
 use status::{healthz, list_workers, metrics, openapi_yaml, readyz};
 use worker::{
-    get_scene, heartbeat, lease, lease_batch, register, release, report_failure, submit_result,
-    submit_results,
+    get_scene, heartbeat, lease, lease_batch, leave, register, release, report_failure,
+    submit_result, submit_results,
 };
 
 /// What every handler returns.
@@ -78,6 +78,10 @@ pub fn router(state: AppState) -> Router {
         .route(
             "/v1/worker/leases/{id}",
             bare(axum::routing::delete(release)),
+        )
+        .route(
+            "/v1/worker/workers/{id}",
+            bare(axum::routing::delete(leave)),
         )
         .method_not_allowed_fallback(method_not_allowed)
         .layer(middleware::from_fn_with_state(state.clone(), worker_auth));

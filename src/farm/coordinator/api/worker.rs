@@ -795,6 +795,25 @@ pub async fn report_failure(
     Ok(StatusCode::NO_CONTENT)
 }
 
+/// A worker says it stopped, after giving back the leases it knows of: it
+/// is listed offline, its id is retired, and any lease still under it (a
+/// grant its dropped long poll never delivered) is requeued.
+#[utoipa::path(delete, path = "/v1/worker/workers/{id}", tag = "worker",
+    params(("id" = String, Path, description = "Worker id, from the registration")),
+    responses((status = 400, response = super::request::BadQueryOrId),
+              (status = 204, description = "Listed offline"),
+              (status = 404, description = "Not a worker this coordinator knows", body = crate::farm::protocol::ErrorBody)),
+    security(("worker_token" = [])))]
+pub async fn leave(State(s): State<AppState>, PathId(id): PathId) -> ApiResult<StatusCode> {
+    match s.sched().leave(&id) {
+        Some(0) => tracing::info!(worker = %id, "worker stopped"),
+        Some(requeued) => tracing::info!(worker = %id, requeued,
+            "worker stopped; units of leases it never received requeued"),
+        None => return Err(ApiError::UnknownWorker(format!("no worker {}", shown(&id)))),
+    }
+    Ok(StatusCode::NO_CONTENT)
+}
+
 /// Give a lease back (the worker is stopping); its unit is requeued at once.
 #[utoipa::path(delete, path = "/v1/worker/leases/{id}", tag = "worker",
     params(("id" = String, Path, description = "Lease id")),

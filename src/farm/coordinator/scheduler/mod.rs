@@ -128,6 +128,9 @@ pub struct WorkerEntry {
     pub samples_done: u64,
     /// Smoothed pixel samples per second over its recent units.
     pub rate: Option<f64>,
+    /// Said it stopped ([`Scheduler::leave`]): offline, and its id retired
+    /// (a call under it is an unknown worker's).
+    pub left: bool,
 }
 
 impl WorkerEntry {
@@ -139,6 +142,7 @@ impl WorkerEntry {
             units_done: 0,
             samples_done: 0,
             rate: None,
+            left: false,
         }
     }
 }
@@ -367,7 +371,10 @@ impl Scheduler {
     /// (another farm's id, or one from before the key was replaced for a
     /// new renderer) must register again.
     pub fn knows_worker(&self, id: &str) -> bool {
-        self.workers.contains_key(id) || lease_id::is_worker(&self.lease_key, id)
+        match self.workers.get(id) {
+            Some(w) => !w.left,
+            None => lease_id::is_worker(&self.lease_key, id),
+        }
     }
 
     /// The job and unit of lease `id`: from its record while it lives, else
@@ -457,6 +464,7 @@ impl Scheduler {
     fn another_may_take(&self, run: &RunData, worker_id: &str, now: Instant) -> bool {
         self.workers.iter().any(|(id, w)| {
             id != worker_id
+                && !w.left
                 && now.saturating_duration_since(w.last_seen) < self.cfg.lease
                 && !self.kept_off(run, id)
         })
@@ -549,6 +557,10 @@ impl Scheduler {
     /// job's priority or age, so this is the order one-by-one leasing
     /// gives).
     pub fn lease_many(&mut self, worker_id: &str, max: u32, now: Instant) -> Vec<Lease> {
+        // Retired ([`Scheduler::leave`]); the API answers it as unknown.
+        if self.workers.get(worker_id).is_some_and(|w| w.left) {
+            return Vec::new();
+        }
         self.touch_worker(worker_id, now);
         let mut out = Vec::with_capacity((max as usize).min(256));
         while out.len() < max as usize {
@@ -774,6 +786,34 @@ impl Scheduler {
             }
         }
         Some(l)
+    }
+
+    /// A worker says it stopped, having given back every lease it knows
+    /// of. It shows offline at once (it counted as idle for a long poll and
+    /// a lease after every scale-down), and its id is retired, so a long
+    /// poll of its still parked here (behind a proxy that kept the
+    /// connection) is granted nothing. The leases still under its name are
+    /// ones it never heard of (granted to a poll it dropped as it
+    /// stopped): their units are requeued now, nobody blamed, where each
+    /// waited out a lease and counted as a failure. Returns how many, or
+    /// `None` for an id this farm did not issue.
+    pub fn leave(&mut self, worker_id: &str) -> Option<usize> {
+        match self.workers.get_mut(worker_id) {
+            Some(w) => w.left = true,
+            // Known from before a restart, which ended its leases.
+            None if lease_id::is_worker(&self.lease_key, worker_id) => return Some(0),
+            None => return None,
+        }
+        let held: Vec<String> = self
+            .leases
+            .iter()
+            .filter(|(_, l)| l.worker_id.as_deref() == Some(worker_id))
+            .map(|(id, _)| id.clone())
+            .collect();
+        for id in &held {
+            self.close_lease(id);
+        }
+        Some(held.len())
     }
 
     /// A worker gives a lease back (shutting down): no failure is counted.
@@ -1281,7 +1321,7 @@ impl Scheduler {
                 let mut cur = current.remove(id.as_str()).unwrap_or_default();
                 cur.sort_by(|a, b| (&a.job_id, a.unit).cmp(&(&b.job_id, b.unit)));
                 let age = now.saturating_duration_since(w.last_seen);
-                let state = if age > offline_after {
+                let state = if w.left || age > offline_after {
                     WorkerState::Offline
                 } else if cur.is_empty() {
                     WorkerState::Idle
@@ -1789,6 +1829,44 @@ mod tests {
             s.fail(&l.lease_id, "crashed");
         }
         assert_eq!(of_k(&s), (vec![1, 1, 1], Some(3)));
+    }
+
+    /// A worker that says it stopped is offline at once and no longer one
+    /// who may take a job; the lease still under it (granted to a poll it
+    /// dropped) is requeued with nobody blamed, and its id is retired.
+    #[test]
+    fn a_worker_that_left_is_offline_and_its_lost_grants_requeued() {
+        let t0 = Instant::now();
+        let lease = Duration::from_secs(10);
+        let mut s = sched(lease);
+        s.add_job(job(&s, "j", 0, 4, 4));
+        let a = s.register("a".into(), 1);
+        let b = s.register("b".into(), 1);
+        let state = |s: &Scheduler, w: &str| {
+            s.worker_views(t0, Duration::from_secs(60))
+                .into_iter()
+                .find(|v| v.id == w)
+                .map(|v| v.state)
+        };
+        assert_eq!(state(&s, &b), Some(WorkerState::Idle));
+        let run = s.jobs["j"].run.as_ref().expect("running");
+        assert!(s.another_may_take(run, &a, t0));
+        let lost = s.lease(&b, t0).expect("a unit for b");
+        assert_eq!(s.leave(&b), Some(1), "the lease b never heard of");
+        assert_eq!(s.leave("w_nobody"), None);
+        assert_eq!(state(&s, &b), Some(WorkerState::Offline));
+        let run = s.jobs["j"].run.as_ref().expect("running");
+        assert!(!s.another_may_take(run, &a, t0), "b left");
+        assert!(run.open.contains(&lost.unit), "requeued at once");
+        assert_eq!(s.metrics.units_failed.load(Ordering::Relaxed), 0);
+        assert_eq!(s.metrics.units_expired.load(Ordering::Relaxed), 0);
+        let beat = s.heartbeat(&lost.lease_id, Some(b.as_str()), t0);
+        assert!(beat.is_some_and(|r| r.cancel), "no resuming it");
+        // Retired: nothing more under its id; another worker takes the unit.
+        assert!(!s.knows_worker(&b));
+        assert!(s.lease(&b, t0).is_none());
+        assert_eq!(state(&s, &b), Some(WorkerState::Offline));
+        assert_eq!(s.lease(&a, t0).map(|l| l.unit), Some(lost.unit));
     }
 
     /// A worker that stands still past its lease (SIGSTOP, a host paused,
