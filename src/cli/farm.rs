@@ -18,10 +18,13 @@ use crate::render::output::ImageFormat;
 
 type CliResult = Result<(), Box<dyn Error>>;
 
-fn cores() -> usize {
-    std::thread::available_parallelism()
-        .map(|n| n.get())
-        .unwrap_or(1)
+/// `--threads` / `--workers` as given, or all cores for none or 0 (as for
+/// `render`).
+fn threads_or_cores(n: Option<usize>) -> usize {
+    match n {
+        Some(n) if n > 0 => n,
+        _ => std::thread::available_parallelism().map_or(1, |n| n.get()),
+    }
 }
 
 /// Options of the coordinator, shared by `serve` and `coordinator`.
@@ -174,9 +177,9 @@ impl CoordinatorOpts {
 pub struct ServeArgs {
     #[command(flatten)]
     pub coordinator: CoordinatorOpts,
-    /// Units rendered at once by the in-process workers (default: cores;
-    /// at most 256).
-    #[arg(long, value_parser = clap::builder::RangedU64ValueParser::<usize>::new().range(1..=super::MAX_THREADS))]
+    /// Units rendered at once by the in-process workers (default, or 0:
+    /// all cores; at most 256).
+    #[arg(long, value_parser = super::threads_parser())]
     pub workers: Option<usize>,
 }
 
@@ -191,8 +194,8 @@ pub struct WorkerArgs {
     /// Base URL of the coordinator.
     #[arg(long, env = "PORTALFARM_COORDINATOR")]
     pub coordinator: String,
-    /// Units rendered at once (default: cores; at most 256).
-    #[arg(long, value_parser = clap::builder::RangedU64ValueParser::<usize>::new().range(1..=super::MAX_THREADS))]
+    /// Units rendered at once (default, or 0: all cores; at most 256).
+    #[arg(long, value_parser = super::threads_parser())]
     pub threads: Option<usize>,
     /// A name for this worker in the coordinator's logs and worker list
     /// (default: `<hostname>-<pid>`, unique per container or machine).
@@ -395,7 +398,7 @@ pub fn run_serve(args: ServeArgs) -> CliResult {
                 None => format!("http://{local}"),
             },
             token: cfg.worker_token.clone(),
-            threads: args.workers.unwrap_or_else(cores).max(1),
+            threads: threads_or_cores(args.workers),
             name: "serve".into(),
             ca_cert: cfg.tls.as_ref().map(|t| t.cert.clone()),
             connect_to: cfg.tls.as_ref().map(|_| local.ip()),
@@ -476,7 +479,7 @@ pub fn run_worker(args: WorkerArgs) -> CliResult {
     let cfg = WorkerConfig {
         coordinator: args.coordinator,
         token: args.worker_token,
-        threads: args.threads.unwrap_or_else(cores).max(1),
+        threads: threads_or_cores(args.threads),
         name: args.name.unwrap_or_else(default_worker_name),
         ca_cert: args.ca_cert,
         connect_to: None,
@@ -611,6 +614,19 @@ fn update_bar(bar: &ProgressBar, j: &Job) {
 
 #[cfg(test)]
 mod tests {
+    /// `worker --threads 0` and `serve --workers 0` mean all cores, as
+    /// `render --threads 0` does (they were refused).
+    #[test]
+    fn zero_threads_means_all_cores() {
+        let all = std::thread::available_parallelism().map_or(1, |n| n.get());
+        assert_eq!(super::threads_or_cores(Some(0)), all);
+        assert_eq!(super::threads_or_cores(None), all);
+        assert_eq!(super::threads_or_cores(Some(3)), 3);
+        let parsed = <super::WorkerArgs as clap::Args>::augment_args(clap::Command::new("w"))
+            .try_get_matches_from(["w", "--coordinator", "http://x", "--threads", "0"]);
+        assert!(parsed.is_ok(), "{parsed:?}");
+    }
+
     /// The commands `serve` prints work as printed: under TLS they name
     /// `localhost` where that reaches the listener (the name its
     /// certificate holds) and trust the certificate.

@@ -194,7 +194,7 @@ pub(crate) fn image_side() -> clap::builder::RangedU64ValueParser<u32> {
 }
 
 /// `--threads`: 0 (all cores) to [`MAX_THREADS`].
-fn threads_parser() -> clap::builder::RangedU64ValueParser<usize> {
+pub(crate) fn threads_parser() -> clap::builder::RangedU64ValueParser<usize> {
     clap::builder::RangedU64ValueParser::<usize>::new().range(0..=MAX_THREADS)
 }
 

@@ -169,7 +169,7 @@ fn image_sides_past_the_limit_are_refused() {
 /// 6e18 ms, and zero failures allowed failed every job at once.
 #[test]
 fn farm_options_out_of_range_are_refused() {
-    let cases: [&[&str]; 13] = [
+    let cases: [&[&str]; 11] = [
         &["coordinator", "--lease-ms", "18446744073709551615"],
         // Units are numbered in 32 bits: past that a job never completed.
         &["coordinator", "--max-units", "4294967296"],
@@ -182,20 +182,12 @@ fn farm_options_out_of_range_are_refused() {
         &["coordinator", "--poll-wait-ms", "0"],
         &["coordinator", "--events-max-secs", "0"],
         &["coordinator", "--body-timeout-ms", "5"],
-        &["serve", "--workers", "0"],
         &[
             "worker",
             "--coordinator",
             "http://127.0.0.1:9",
             "--threads",
             "100000",
-        ],
-        &[
-            "worker",
-            "--coordinator",
-            "http://127.0.0.1:9",
-            "--threads",
-            "0",
         ],
     ];
     let data = tempfile::tempdir().expect("tempdir");
