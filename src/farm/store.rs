@@ -101,6 +101,12 @@ pub enum Op {
         slots: u32,
         registered_ms: u64,
     },
+    /// A worker said it stopped (or was told to, by hand): its id stays
+    /// retired after a restart.
+    WorkerLeft {
+        id: String,
+        left_ms: u64,
+    },
     /// Job `job_id`'s unit rows `consumed` were folded into `partial`,
     /// which replaces the job's partial and those rows (nothing, once the
     /// job has ended).
@@ -228,9 +234,20 @@ CREATE TABLE IF NOT EXISTS workers(
   id TEXT PRIMARY KEY,
   name TEXT NOT NULL,
   slots INTEGER NOT NULL,
-  registered_ms INTEGER NOT NULL
+  registered_ms INTEGER NOT NULL,
+  left_ms INTEGER
 );
 ";
+
+/// A worker's row ([`Store::load_workers`]).
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct StoredWorker {
+    pub id: String,
+    pub name: String,
+    pub slots: u32,
+    /// It said it stopped: its id is retired.
+    pub left: bool,
+}
 
 /// Registrations kept across restarts (a worker process registers once,
 /// so this bounds the table, not the farm).
@@ -444,11 +461,27 @@ fn not_ours(path: &Path, e: rusqlite::Error) -> StoreError {
 /// Gives the units table of a data folder made before units recorded
 /// their worker its `worker_id` column (empty in the old rows).
 fn add_unit_workers(conn: &Connection) -> Result<(), rusqlite::Error> {
+    add_column(conn, "units", "worker_id", "TEXT")
+}
+
+/// Gives the workers table of a data folder made before workers could
+/// leave its `left_ms` column (empty: none left).
+fn add_worker_left(conn: &Connection) -> Result<(), rusqlite::Error> {
+    add_column(conn, "workers", "left_ms", "INTEGER")
+}
+
+/// Adds `column` to `table` unless it is there.
+fn add_column(
+    conn: &Connection,
+    table: &str,
+    column: &str,
+    kind: &str,
+) -> Result<(), rusqlite::Error> {
     let has = conn
-        .prepare("SELECT 1 FROM pragma_table_info('units') WHERE name = 'worker_id'")?
-        .exists([])?;
+        .prepare("SELECT 1 FROM pragma_table_info(?1) WHERE name = ?2")?
+        .exists([table, column])?;
     if !has {
-        conn.execute_batch("ALTER TABLE units ADD COLUMN worker_id TEXT")?;
+        conn.execute_batch(&format!("ALTER TABLE {table} ADD COLUMN {column} {kind}"))?;
     }
     Ok(())
 }
@@ -471,6 +504,7 @@ impl Store {
         wconn
             .execute_batch(SCHEMA)
             .and_then(|()| add_unit_workers(&wconn))
+            .and_then(|()| add_worker_left(&wconn))
             .map_err(|e| not_ours(&path, e))?;
         // Unit rows of ended jobs, left by versions that wrote a late
         // result after its job's end, and partials of jobs a version that
@@ -596,14 +630,23 @@ impl Store {
         Ok(f(&conn)?)
     }
 
-    /// The registered workers (id, name, slots), newest first (at most
+    /// The registered workers, newest first (at most
     /// [`REMEMBERED_WORKERS`]: [`Store::open`] drops older rows).
-    pub fn load_workers(&self) -> Result<Vec<(String, String, u32)>, StoreError> {
+    pub fn load_workers(&self) -> Result<Vec<StoredWorker>, StoreError> {
         self.with_read(|c| {
-            let mut stmt =
-                c.prepare("SELECT id, name, slots FROM workers ORDER BY registered_ms DESC")?;
+            let mut stmt = c.prepare(
+                "SELECT id, name, slots, left_ms IS NOT NULL FROM workers
+                 ORDER BY registered_ms DESC",
+            )?;
             let rows = stmt
-                .query_map([], |r| Ok((r.get(0)?, r.get(1)?, r.get(2)?)))?
+                .query_map([], |r| {
+                    Ok(StoredWorker {
+                        id: r.get(0)?,
+                        name: r.get(1)?,
+                        slots: r.get(2)?,
+                        left: r.get(3)?,
+                    })
+                })?
                 .collect::<Result<Vec<_>, _>>()?;
             Ok(rows)
         })
@@ -961,6 +1004,16 @@ fn apply(conn: &Connection, op: &Op) -> Result<(), rusqlite::Error> {
                  VALUES (?1, ?2, ?3, ?4)",
             )?
             .execute(params![id, name, slots, *registered_ms as i64])?;
+        }
+        Op::WorkerLeft { id, left_ms } => {
+            // A worker whose registration was not stored has no row: one
+            // is made, so its retirement holds all the same.
+            conn.prepare_cached(
+                "INSERT INTO workers(id, name, slots, registered_ms, left_ms)
+                 VALUES (?1, '', 1, ?2, ?2)
+                 ON CONFLICT(id) DO UPDATE SET left_ms = ?2",
+            )?
+            .execute(params![id, *left_ms as i64])?;
         }
         Op::Fold {
             job_id,
@@ -1335,6 +1388,48 @@ pub(crate) mod tests {
         assert_eq!(n, 2);
         units.sort();
         assert_eq!(units, [(0, Some("w".to_string())), (1, None)]);
+    }
+
+    /// A data folder from before workers could leave gets the column; its
+    /// workers load as not left, and a leave (also of a worker with no
+    /// row) is kept.
+    #[tokio::test]
+    async fn old_worker_rows_load_as_not_left() {
+        let dir = tempfile::tempdir().expect("tempdir");
+        let store = Store::open(dir.path(), "r1", Durability::Process).expect("open");
+        store.close();
+        drop(store);
+        {
+            let c = Connection::open(dir.path().join("farm.sqlite3")).expect("sqlite");
+            c.execute_batch(
+                "ALTER TABLE workers DROP COLUMN left_ms;
+                 INSERT INTO workers VALUES ('w_old', 'old', 2, 1), ('w_gone', 'gone', 1, 2);",
+            )
+            .expect("old schema");
+        }
+        let store = Store::open(dir.path(), "r1", Durability::Process).expect("open");
+        let left = |id: &str| Op::WorkerLeft {
+            id: id.into(),
+            left_ms: 3,
+        };
+        store
+            .write(vec![left("w_gone"), left("w_unstored")])
+            .await
+            .expect("write");
+        let mut rows = store.load_workers().expect("workers");
+        rows.sort_by(|a, b| a.id.cmp(&b.id));
+        let got: Vec<(&str, &str, u32, bool)> = rows
+            .iter()
+            .map(|w| (w.id.as_str(), w.name.as_str(), w.slots, w.left))
+            .collect();
+        assert_eq!(
+            got,
+            [
+                ("w_gone", "gone", 1, true),
+                ("w_old", "old", 2, false),
+                ("w_unstored", "", 1, true)
+            ]
+        );
     }
 
     /// A result committed after its job's end (in flight when the job was
@@ -1802,7 +1897,12 @@ pub(crate) mod tests {
         assert!(store.partial("running").expect("partial").is_some());
         assert_eq!(
             store.load_workers().expect("workers"),
-            vec![("w_1".to_string(), "w".to_string(), 2)],
+            vec![StoredWorker {
+                id: "w_1".into(),
+                name: "w".into(),
+                slots: 2,
+                left: false
+            }],
             "same renderer: registrations kept"
         );
         store.close();

@@ -2165,6 +2165,89 @@ async fn a_grant_lost_to_a_stop_is_requeued_when_the_worker_leaves() {
     s.stop().await;
 }
 
+/// The status of one long poll of worker `id` for a unit.
+async fn poll_status(c: &reqwest::Client, url: &str, id: &str) -> u16 {
+    c.post(format!("{url}/v1/worker/leases"))
+        .json(&json!({"worker_id": id, "max": 1}))
+        .send()
+        .await
+        .expect("send")
+        .status()
+        .as_u16()
+}
+
+/// `DELETE /v1/worker/workers/{id}`'s status.
+async fn leave_status(c: &reqwest::Client, url: &str, id: &str) -> u16 {
+    c.delete(format!("{url}/v1/worker/workers/{id}"))
+        .send()
+        .await
+        .expect("send")
+        .status()
+        .as_u16()
+}
+
+/// A worker that left (or was made to leave, by hand) is retired: its
+/// parked long poll is answered 404 at once, not granted work nor left to
+/// wait out the poll, and its id stays retired after a restart, for ids
+/// retired before it and for one whose leave is the first call after it.
+/// The restart holds back no units for workers that had left.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_worker_that_left_stays_retired_after_a_restart() {
+    let long_poll = |c: &mut portalfarm::farm::coordinator::CoordinatorConfig| {
+        c.poll_wait = Duration::from_secs(30);
+    };
+    let s = Server::start(long_poll).await;
+    let c = http();
+    let mut ids = Vec::new();
+    for _ in 0..3 {
+        ids.push(farm_support::register(&c, &s.url).await.worker_id);
+    }
+    let [a, b, late] = [&ids[0], &ids[1], &ids[2]];
+    let parked = tokio::spawn({
+        let (c, url, a) = (c.clone(), s.url.clone(), a.clone());
+        async move { poll_status(&c, &url, &a).await }
+    });
+    for _ in 0..500 {
+        if metric(&c, &s.url, "portalfarm_parked_polls").await == Some(1) {
+            break;
+        }
+        tokio::time::sleep(Duration::from_millis(10)).await;
+    }
+    assert_eq!(leave_status(&c, &s.url, a).await, 204);
+    let woken = tokio::time::timeout(Duration::from_secs(5), parked).await;
+    assert_eq!(
+        woken.ok().and_then(|r| r.ok()),
+        Some(404),
+        "the parked poll"
+    );
+    assert_eq!(leave_status(&c, &s.url, b).await, 204);
+    assert_eq!(leave_status(&c, &s.url, "w_nobody").await, 404);
+    let j = submit_ok(&c, &s.url, &small(), 0).await;
+    // Started (a unit leased), so the restart holds units back.
+    let first = farm_support::lease(&c, &s.url, late).await.expect("a unit");
+    assert_eq!(first.unit, 0);
+    let addr = s.addr;
+    let dir = s.stop().await;
+    let s = Server::start_at(addr, dir, |_| {}).await;
+    assert_eq!(
+        leave_status(&c, &s.url, late).await,
+        204,
+        "first call after"
+    );
+    for id in [a, b, late] {
+        assert_eq!(poll_status(&c, &s.url, id).await, 404, "{id} retired");
+    }
+    // The restart held back twice the slots of each worker that had not
+    // left (`late`, one slot): units 0 and 1, which wait for heartbeats
+    // that will not come. Counting `a` and `b` held back 0..6.
+    let fresh = farm_support::register(&c, &s.url).await.worker_id;
+    let l = farm_support::lease(&c, &s.url, &fresh)
+        .await
+        .expect("a unit");
+    assert_eq!((l.job_id, l.unit), (j.id, 2));
+    s.stop().await;
+}
+
 /// Results refused for good by something in the way (a proxy's body
 /// limit answers 413 to every try) fail their units at once, with the
 /// refusal as the reason, and three such failures fail the job with it:

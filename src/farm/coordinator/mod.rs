@@ -642,10 +642,15 @@ fn restore(store: &Store, sched: &mut Scheduler) -> Result<Vec<Finished>, StoreE
     // As many units as the workers of before could hold (twice their
     // slots), each job's lowest open ones, wait for their heartbeats.
     let mut in_flight = 0usize;
-    for (id, name, slots) in store.load_workers()? {
-        names.insert(id.clone(), name.clone());
-        in_flight = in_flight.saturating_add(2 * slots as usize);
-        sched.remember_worker(id, name, slots);
+    for w in store.load_workers()? {
+        names.insert(w.id.clone(), w.name.clone());
+        if w.left {
+            // Gave back what it held before it left.
+            sched.retire_worker(w.id);
+        } else {
+            in_flight = in_flight.saturating_add(2 * w.slots as usize);
+            sched.remember_worker(w.id, w.name, w.slots);
+        }
     }
     let mut finished = Vec::new();
     for lj in store.load()? {

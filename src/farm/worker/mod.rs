@@ -499,7 +499,8 @@ async fn pump(w: Arc<Inner>) -> Result<(), WorkerError> {
                             results,
                             given_back,
                             "results not delivered before stopping; the leases not given back \
-                             lapse within the lease time, each counted as a failure"
+                             are requeued when this worker's goodbye reaches the coordinator, \
+                             else they lapse within the lease time, each counted as a failure"
                         );
                     }
                 }

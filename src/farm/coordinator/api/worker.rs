@@ -805,12 +805,24 @@ pub async fn report_failure(
               (status = 404, description = "Not a worker this coordinator knows", body = crate::farm::protocol::ErrorBody)),
     security(("worker_token" = [])))]
 pub async fn leave(State(s): State<AppState>, PathId(id): PathId) -> ApiResult<StatusCode> {
-    match s.sched().leave(&id) {
+    let requeued = s.sched().leave(&id);
+    match requeued {
         Some(0) => tracing::info!(worker = %id, "worker stopped"),
         Some(requeued) => tracing::info!(worker = %id, requeued,
-            "worker stopped; units of leases it never received requeued"),
+            "worker stopped; units of leases still under it requeued (grants it never \
+             received, or releases that never arrived)"),
         None => return Err(ApiError::UnknownWorker(format!("no worker {}", shown(&id)))),
     }
+    // Retired in memory already; stored so that it stays so after a
+    // restart. Asking again is safe.
+    let row = Op::WorkerLeft {
+        id,
+        left_ms: now_ms(),
+    };
+    s.store
+        .write(vec![row])
+        .await
+        .map_err(|e| ApiError::Unavailable(e.to_string()))?;
     Ok(StatusCode::NO_CONTENT)
 }
 

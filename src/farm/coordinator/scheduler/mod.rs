@@ -11,7 +11,7 @@
 //! is reported of it.
 
 use std::cmp::Reverse;
-use std::collections::{BinaryHeap, HashMap};
+use std::collections::{BinaryHeap, HashMap, HashSet};
 use std::ops::Range;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicU64, Ordering};
@@ -227,6 +227,10 @@ pub struct Scheduler {
     /// Name and slots of workers registered before a restart, from the
     /// store: a worker that calls again is taken back under them.
     remembered: HashMap<String, (String, u32)>,
+    /// Ids of workers that left ([`Scheduler::leave`]) and are no longer
+    /// listed (an hour on, or before a restart): still retired. At most
+    /// [`REMEMBERED_WORKERS`], as the store's rows.
+    retired: HashSet<String>,
     pub idempotency: HashMap<String, String>,
     pub next_seq: u64,
     /// Wakes long-polling lease requests when work may have appeared.
@@ -265,6 +269,7 @@ impl Scheduler {
             started: Vec::new(),
             workers: HashMap::new(),
             remembered: HashMap::new(),
+            retired: HashSet::new(),
             idempotency: HashMap::new(),
             next_seq: 1,
             work: Arc::new(Notify::new()),
@@ -373,7 +378,17 @@ impl Scheduler {
     pub fn knows_worker(&self, id: &str) -> bool {
         match self.workers.get(id) {
             Some(w) => !w.left,
-            None => lease_id::is_worker(&self.lease_key, id),
+            None => !self.retired.contains(id) && lease_id::is_worker(&self.lease_key, id),
+        }
+    }
+
+    /// Retires the id of a worker that left before a restart
+    /// ([`Store::load_workers`]).
+    ///
+    /// [`Store::load_workers`]: crate::farm::store::Store::load_workers
+    pub fn retire_worker(&mut self, id: String) {
+        if (self.retired.len() as i64) < REMEMBERED_WORKERS {
+            self.retired.insert(id);
         }
     }
 
@@ -558,7 +573,7 @@ impl Scheduler {
     /// gives).
     pub fn lease_many(&mut self, worker_id: &str, max: u32, now: Instant) -> Vec<Lease> {
         // Retired ([`Scheduler::leave`]); the API answers it as unknown.
-        if self.workers.get(worker_id).is_some_and(|w| w.left) {
+        if self.workers.get(worker_id).is_some_and(|w| w.left) || self.retired.contains(worker_id) {
             return Vec::new();
         }
         self.touch_worker(worker_id, now);
@@ -789,21 +804,29 @@ impl Scheduler {
     }
 
     /// A worker says it stopped, having given back every lease it knows
-    /// of. It shows offline at once (it counted as idle for a long poll and
-    /// a lease after every scale-down), and its id is retired, so a long
-    /// poll of its still parked here (behind a proxy that kept the
-    /// connection) is granted nothing. The leases still under its name are
-    /// ones it never heard of (granted to a poll it dropped as it
-    /// stopped): their units are requeued now, nobody blamed, where each
-    /// waited out a lease and counted as a failure. Returns how many, or
-    /// `None` for an id this farm did not issue.
+    /// of (or an operator says so for it). It shows offline at once (it
+    /// counted as idle for a long poll and a lease after every scale-down),
+    /// and its id is retired (the caller stores that, for after a
+    /// restart): a long poll of its still parked here (behind a proxy that
+    /// kept the connection) is woken and granted nothing, and a process
+    /// still running under it must register again. The leases still under
+    /// its name are ones the worker never heard of (granted to a poll it
+    /// dropped as it stopped) or whose release never arrived: their units
+    /// are requeued now, nobody blamed, where each waited out a lease and
+    /// counted as a failure. Returns how many, or `None` for an id this
+    /// farm did not issue.
     pub fn leave(&mut self, worker_id: &str) -> Option<usize> {
         match self.workers.get_mut(worker_id) {
             Some(w) => w.left = true,
             // Known from before a restart, which ended its leases.
-            None if lease_id::is_worker(&self.lease_key, worker_id) => return Some(0),
+            None if lease_id::is_worker(&self.lease_key, worker_id) => {
+                self.remembered.remove(worker_id);
+                self.retire_worker(worker_id.to_string());
+                return Some(0);
+            }
             None => return None,
         }
+        self.work.notify_waiters();
         let held: Vec<String> = self
             .leases
             .iter()
@@ -1274,13 +1297,16 @@ impl Scheduler {
         self.expired
             .retain(|_, (t, ..)| now.saturating_duration_since(*t) < keep);
         let stale = Duration::from_secs(3600);
-        let remembered = &mut self.remembered;
+        let (remembered, retired) = (&mut self.remembered, &mut self.retired);
         self.workers.retain(|id, w| {
             let keep = now.saturating_duration_since(w.last_seen) < stale;
             // Out of the list, not forgotten: one that calls again after
             // a long silence (its coordinator unreachable, say) is taken
-            // back under its name, as after a restart.
-            if !keep && (remembered.len() as i64) < REMEMBERED_WORKERS {
+            // back under its name, as after a restart; one that left stays
+            // retired.
+            if !keep && w.left && (retired.len() as i64) < REMEMBERED_WORKERS {
+                retired.insert(id.clone());
+            } else if !keep && (remembered.len() as i64) < REMEMBERED_WORKERS {
                 remembered.insert(id.clone(), (std::mem::take(&mut w.name), w.slots));
             }
             keep
@@ -1867,6 +1893,14 @@ mod tests {
         assert!(s.lease(&b, t0).is_none());
         assert_eq!(state(&s, &b), Some(WorkerState::Offline));
         assert_eq!(s.lease(&a, t0).map(|l| l.unit), Some(lost.unit));
+        // Out of the list after an hour's silence, and still retired (a
+        // silent one that did not leave is taken back).
+        let later = t0 + Duration::from_secs(7200);
+        s.reap(later);
+        assert_eq!(state(&s, &b), None);
+        assert!(!s.knows_worker(&b));
+        assert!(s.lease(&b, later).is_none());
+        assert!(s.knows_worker(&a));
     }
 
     /// A worker that stands still past its lease (SIGSTOP, a host paused,
