@@ -319,7 +319,8 @@ pub(super) async fn release(w: &Inner, lease_id: &str) -> bool {
             tracing::warn!(
                 lease = %lease_id,
                 error = %why,
-                "lease not given back: it lapses within the lease time and counts as a failure"
+                "lease not given back: requeued if this worker's goodbye gets through, else it \
+                 lapses within the lease time and counts as a failure"
             );
             false
         }
