@@ -18,6 +18,26 @@ use crate::render::output::ImageFormat;
 
 type CliResult = Result<(), Box<dyn Error>>;
 
+/// `--addr`: IP:port as it is; host:port resolved now, its first IPv4
+/// address first (`localhost` is 127.0.0.1, which the banner and the
+/// workers of `serve` reach). Resolving at start keeps the loopback rule
+/// about one address.
+fn listen_addr(s: &str) -> Result<SocketAddr, String> {
+    if let Ok(a) = s.parse() {
+        return Ok(a);
+    }
+    use std::net::ToSocketAddrs;
+    let all: Vec<SocketAddr> = s
+        .to_socket_addrs()
+        .map_err(|e| format!("not IP:port or host:port ({e})"))?
+        .collect();
+    all.iter()
+        .find(|a| a.is_ipv4())
+        .or(all.first())
+        .copied()
+        .ok_or_else(|| format!("`{s}` resolves to no address"))
+}
+
 /// `--threads` / `--workers` as given, or all cores for none or 0 (as for
 /// `render`).
 fn threads_or_cores(n: Option<usize>) -> usize {
@@ -30,8 +50,9 @@ fn threads_or_cores(n: Option<usize>) -> usize {
 /// Options of the coordinator, shared by `serve` and `coordinator`.
 #[derive(Debug, Clone, clap::Args)]
 pub struct CoordinatorOpts {
-    /// Address to listen on. A non-loopback address requires both tokens.
-    #[arg(long, env = "PORTALFARM_ADDR", default_value = "127.0.0.1:8080")]
+    /// Address to listen on: IP:port, or host:port (`localhost:8080`),
+    /// resolved once at start. A non-loopback address requires both tokens.
+    #[arg(long, env = "PORTALFARM_ADDR", default_value = "127.0.0.1:8080", value_parser = listen_addr)]
     pub addr: SocketAddr,
     /// Folder of the SQLite database (created if missing).
     #[arg(long, env = "PORTALFARM_DATA", default_value = "./portalfarm-data")]
@@ -614,6 +635,26 @@ fn update_bar(bar: &ProgressBar, j: &Job) {
 
 #[cfg(test)]
 mod tests {
+    /// `--addr` takes a host name as well as an IP (`localhost:8080` was
+    /// refused as "invalid socket address syntax"), and says what it wants
+    /// otherwise.
+    #[test]
+    fn listen_addresses_may_name_a_host() {
+        let a = super::listen_addr("localhost:8080").expect("localhost");
+        assert_eq!(a, "127.0.0.1:8080".parse().expect("addr"));
+        assert_eq!(
+            super::listen_addr("[::1]:9").expect("v6"),
+            "[::1]:9".parse().expect("addr")
+        );
+        for bad in ["localhost", "8080", "localhost:notaport"] {
+            let e = super::listen_addr(bad).expect_err(bad);
+            assert!(
+                e.contains("host:port") || e.contains("resolves"),
+                "{bad}: {e}"
+            );
+        }
+    }
+
     /// `worker --threads 0` and `serve --workers 0` mean all cores, as
     /// `render --threads 0` does (they were refused).
     #[test]
