@@ -271,16 +271,14 @@ async fn workers_metrics_and_image_rectangles_after_a_job() {
         );
         tokio::time::sleep(Duration::from_millis(20)).await;
     }
-    let text = c
-        .get(format!("{url}/metrics"))
-        .send()
-        .await
-        .expect("send")
-        .text()
-        .await
-        .expect("text");
-    assert_eq!(metric(&text, "portalfarm_workers{state=\"offline\"}"), 1.0);
-    assert_eq!(metric(&text, "portalfarm_workers{state=\"idle\"}"), 0.0);
+    for (state, want) in [("offline", 1), ("idle", 0)] {
+        let series = format!("portalfarm_workers{{state=\"{state}\"}}");
+        assert_eq!(
+            farm_support::metric(&c, url, &series).await,
+            Some(want),
+            "{state}"
+        );
+    }
     // An id it does not know is a 404.
     let r = c
         .delete(format!("{url}/v1/worker/workers/w_nobody"))

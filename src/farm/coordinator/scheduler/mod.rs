@@ -376,10 +376,15 @@ impl Scheduler {
     /// (another farm's id, or one from before the key was replaced for a
     /// new renderer) must register again.
     pub fn knows_worker(&self, id: &str) -> bool {
-        match self.workers.get(id) {
-            Some(w) => !w.left,
-            None => !self.retired.contains(id) && lease_id::is_worker(&self.lease_key, id),
-        }
+        !self.is_retired(id)
+            && (self.workers.contains_key(id) || lease_id::is_worker(&self.lease_key, id))
+    }
+
+    /// Whether worker `id` left ([`Scheduler::leave`]), listed still or not.
+    fn is_retired(&self, id: &str) -> bool {
+        self.workers
+            .get(id)
+            .map_or_else(|| self.retired.contains(id), |w| w.left)
     }
 
     /// Retires the id of a worker that left before a restart
@@ -573,7 +578,7 @@ impl Scheduler {
     /// gives).
     pub fn lease_many(&mut self, worker_id: &str, max: u32, now: Instant) -> Vec<Lease> {
         // Retired ([`Scheduler::leave`]); the API answers it as unknown.
-        if self.workers.get(worker_id).is_some_and(|w| w.left) || self.retired.contains(worker_id) {
+        if self.is_retired(worker_id) {
             return Vec::new();
         }
         self.touch_worker(worker_id, now);
@@ -1297,20 +1302,24 @@ impl Scheduler {
         self.expired
             .retain(|_, (t, ..)| now.saturating_duration_since(*t) < keep);
         let stale = Duration::from_secs(3600);
-        let (remembered, retired) = (&mut self.remembered, &mut self.retired);
+        let remembered = &mut self.remembered;
+        let mut left = Vec::new();
         self.workers.retain(|id, w| {
             let keep = now.saturating_duration_since(w.last_seen) < stale;
             // Out of the list, not forgotten: one that calls again after
             // a long silence (its coordinator unreachable, say) is taken
             // back under its name, as after a restart; one that left stays
             // retired.
-            if !keep && w.left && (retired.len() as i64) < REMEMBERED_WORKERS {
-                retired.insert(id.clone());
+            if !keep && w.left {
+                left.push(id.clone());
             } else if !keep && (remembered.len() as i64) < REMEMBERED_WORKERS {
                 remembered.insert(id.clone(), (std::mem::take(&mut w.name), w.slots));
             }
             keep
         });
+        for id in left {
+            self.retire_worker(id);
+        }
         out
     }
 
