@@ -115,12 +115,6 @@ impl Portal {
         q.center + (q.b * rel.dot(self.b) - q.t * rel.dot(self.t) - q.n * rel.dot(self.n)) * s
     }
 
-    /// Scale from this portal's side to the linked side: `r_Q / r_P`.
-    #[inline]
-    pub fn scale_to(&self, q: &Portal) -> f64 {
-        q.radius / self.radius
-    }
-
     /// Continues a ray that hit this portal's front at `hit` out of `q`'s
     /// front. The exit point is mapped from the snapped local `(u, v)`, not
     /// from the world hit point, and starts on `q`'s plane offset along `+n_q`

@@ -117,11 +117,6 @@ impl Material {
         matches!(self, Material::Mirror { .. })
     }
 
-    #[inline]
-    pub fn is_emissive(&self) -> bool {
-        matches!(self, Material::Emissive { .. })
-    }
-
     /// Whether a light-sampling estimate at this surface makes sense.
     #[inline]
     pub fn wants_light_sampling(&self) -> bool {

@@ -7,8 +7,10 @@
 //! - [`film`]: tile buffers and the frame they merge into.
 //! - [`tile`]: the tile loop (one integrator call per pixel sample) and the
 //!   local frame renderer. [`output`]: PNG, PFM and EXR.
-//! - [`version`]: the renderer's identity (a digest of the sample-deciding sources), which
-//!   every process of a farm must share.
+//! - [`settings`]: what a render is asked for (integrator, portal light,
+//!   samples, size, seed), its defaults, and the limits that refuse it.
+//! - [`version`]: the renderer's identity (a digest of the sample-deciding
+//!   sources), which every process of a farm must share.
 
 // Samples must be the same bits on every CPU and C library: no platform
 // libm here (clippy.toml).

@@ -43,16 +43,16 @@ impl ImageFormat {
 /// Encodes `film`; the same bytes the local `render` command writes.
 pub fn encode(film: &Film, format: ImageFormat) -> Result<Vec<u8>, String> {
     match format {
-        ImageFormat::Png => Ok(fallback::png(film)),
-        ImageFormat::Pfm => Ok(fallback::pfm(film)),
-        ImageFormat::Exr => fallback::exr(film),
+        ImageFormat::Png => encoders::png(film),
+        ImageFormat::Pfm => Ok(encoders::pfm(film)),
+        ImageFormat::Exr => encoders::exr(film),
     }
 }
 
 /// The part of `film` inside `rect` (which must lie within it) as a film
 /// of its own: what `GET /v1/jobs/{id}/image?x0=..` encodes.
 pub fn crop(film: &Film, rect: Rect) -> Option<Film> {
-    if rect.x0 >= rect.x1 || rect.y0 >= rect.y1 || rect.x1 > film.width || rect.y1 > film.height {
+    if !rect.in_frame(film.width, film.height) {
         return None;
     }
     let w = film.width as usize;
@@ -97,7 +97,8 @@ pub fn film_from_bytes(bytes: &[u8], width: u32, height: u32) -> Result<Film, St
     })
 }
 
-mod fallback {
+/// The encoders behind [`encode`], by format.
+mod encoders {
     use std::io::Cursor;
 
     use crate::render::Film;
@@ -112,7 +113,7 @@ mod fallback {
         (v * 255.0).round() as u8
     }
 
-    pub fn png(film: &Film) -> Vec<u8> {
+    pub fn png(film: &Film) -> Result<Vec<u8>, String> {
         let mut buf = Vec::with_capacity(film.pixels.len() * 4);
         for [r, g, b, a] in film.to_rgba() {
             buf.extend_from_slice(&[srgb(r), srgb(g), srgb(b), (a * 255.0) as u8]);
@@ -120,13 +121,14 @@ mod fallback {
         let mut out = Vec::new();
         let enc = image::codecs::png::PngEncoder::new(&mut out);
         use image::ImageEncoder;
-        let _ = enc.write_image(
+        enc.write_image(
             &buf,
             film.width,
             film.height,
             image::ExtendedColorType::Rgba8,
-        );
-        out
+        )
+        .map_err(|e| e.to_string())?;
+        Ok(out)
     }
 
     pub fn pfm(film: &Film) -> Vec<u8> {

@@ -571,10 +571,6 @@ impl Scene {
         Ok(scene)
     }
 
-    pub fn has_portals(&self) -> bool {
-        !self.portals.is_empty()
-    }
-
     #[inline]
     pub fn material_of(&self, kind: &HitKind) -> Option<&Material> {
         match *kind {

@@ -73,9 +73,6 @@ pub struct Limits {
     pub max_samples: u32,
 }
 
-/// The name the task brief uses for [`Limits`].
-pub type SceneLimits = Limits;
-
 impl Default for Limits {
     fn default() -> Self {
         Limits {
