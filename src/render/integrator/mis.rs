@@ -14,7 +14,9 @@
 //! - portal-disc sampling (`stochastic`, `N` points per portal):
 //!   `N |x - y|^2 / (pi r_P1^2 cos_P1)` with `y` the crossing of `P1`.
 //!
-//! In `mis` mode they are combined with the power heuristic. In the paper's
+//! In `mis` mode they are combined with the power heuristic, and the discs
+//! are sampled at a random [`DISC_SHARE`] of the vertices only, so their
+//! density counts `DISC_SHARE * N` points. In the paper's
 //! modes (`naive`, `center`, `stochastic`) the estimator alone owns every
 //! emitter reached through a portal, so BSDF sampling counts none of them;
 //! in `image` mode it owns the chains it follows and BSDF sampling keeps the
@@ -125,6 +127,21 @@ impl Segment {
     }
 }
 
+/// The chance that `mis` samples the portal discs at a vertex (it always
+/// samples the light's images). An unbiased Bernoulli split: the disc
+/// contribution is divided by it, and the disc density in the weights is
+/// multiplied by it (the expected number of disc samples per vertex).
+///
+/// Why not 1: at equal samples per pixel the disc technique added nothing
+/// measurable to `image` on the paper's scenes, yet its rays made `mis`
+/// cost 1.4x `image`. Where it matters (a window much smaller than the
+/// light's virtual image, `benches/scenes/light-window.obj`) a quarter of
+/// the vertices keep most of its gain. Session 23, callgrind instructions
+/// and RMSE at 256 spp against the cached references (README, "The
+/// targets"): light-blocked 0.80x the cost of sampling the discs at every
+/// vertex at 0.994x its RMSE; light-window 0.80x at 1.006x.
+pub const DISC_SHARE: f64 = 0.25;
+
 /// The power heuristic (exponent 2): `own^2 / sum(all^2)`, `own` one of
 /// `all`; 0 when every density is 0.
 #[inline]
@@ -197,6 +214,7 @@ pub fn weight(
             } else {
                 0.0
             };
+            let p_disc = p_disc * DISC_SHARE;
             let pl = p_light(followed());
             let own = match tech {
                 Technique::Bsdf => p_bsdf,

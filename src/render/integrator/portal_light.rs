@@ -21,7 +21,8 @@ use crate::render::settings::PortalLight;
 use crate::scene::build::HitKind;
 
 /// Dimensions each bounce's portal estimators may read: at most 2 per
-/// disc point (64 portals x 1024 points) plus 3 per listed chain, under
+/// disc point (64 portals x 1024 points), 3 per listed chain and `mis`'s
+/// choice whether to sample the discs, under
 /// the default limits (a test holds them to it).
 const PORTAL_DIMS_PER_BOUNCE: u32 = 1 << 18;
 
@@ -109,7 +110,16 @@ pub fn gather(
         PortalLight::Center => center(ctx, v, stats),
         PortalLight::Stochastic => disc_samples(ctx, v, sampler, stats),
         PortalLight::Image => image(ctx, v, sampler, stats),
-        PortalLight::Mis => disc_samples(ctx, v, sampler, stats) + image(ctx, v, sampler, stats),
+        PortalLight::Mis => {
+            // Read before either technique, so the choice never depends
+            // on how many numbers `image` took.
+            let sample_discs = sampler.next_1d() < mis::DISC_SHARE;
+            let mut l = image(ctx, v, sampler, stats);
+            if sample_discs {
+                l += disc_samples(ctx, v, sampler, stats) / mis::DISC_SHARE;
+            }
+            l
+        }
     };
     sampler.set_dimension(next);
     l
@@ -345,7 +355,8 @@ mod tests {
         let render = crate::render::Limits::default();
         let scene = crate::scene::validate::Limits::default();
         let most = 2 * scene.max_portals as u64 * u64::from(render.max_portal_samples)
-            + 3 * crate::scene::build::MAX_CHAINS as u64;
+            + 3 * crate::scene::build::MAX_CHAINS as u64
+            + 1;
         assert!(most <= u64::from(PORTAL_DIMS_PER_BOUNCE), "{most}");
         let last = u64::from(portal_dims(render.max_depth)) + u64::from(PORTAL_DIMS_PER_BOUNCE);
         assert!(last <= u64::from(u32::MAX));
