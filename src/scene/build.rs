@@ -20,7 +20,7 @@ use crate::geometry::{Portal, Ray};
 use crate::render::camera::Camera;
 use crate::render::light::{GRAZING, Light, LightPoint, LightTable};
 use crate::render::material::Material;
-use crate::scene::model::{MaterialKind, SceneDefaults, SceneDesc, ShapeDesc};
+use crate::scene::model::{MaterialKind, PointLightDesc, SceneDefaults, SceneDesc, ShapeDesc};
 
 #[derive(Debug, thiserror::Error, PartialEq)]
 pub enum BuildError {
@@ -320,6 +320,237 @@ fn v3(p: [f64; 3]) -> DVec3 {
     DVec3::from_array(p)
 }
 
+/// The scene's materials, and each name's index (the first of a name wins).
+fn build_materials(desc: &SceneDesc) -> (Vec<Material>, HashMap<&str, u32>) {
+    let materials = desc
+        .materials
+        .iter()
+        .map(|m| match m.kind {
+            MaterialKind::Diffuse { albedo } => Material::Diffuse { albedo: v3(albedo) },
+            MaterialKind::Mirror { tint } => Material::Mirror { tint: v3(tint) },
+            MaterialKind::Glossy { tint, roughness } => Material::Glossy {
+                tint: v3(tint),
+                exponent: Material::glossy_exponent(roughness),
+            },
+            MaterialKind::Emissive { radiance } => Material::Emissive {
+                radiance: v3(radiance),
+            },
+        })
+        .collect();
+    // Looked up per triangle: a linear search made 2M triangles of the
+    // last of 10 000 materials a minute's build.
+    let mut by_name: HashMap<&str, u32> = HashMap::with_capacity(desc.materials.len());
+    for (i, m) in desc.materials.iter().enumerate() {
+        by_name.entry(m.name.as_str()).or_insert(i as u32);
+    }
+    (materials, by_name)
+}
+
+/// Finite primitives and infinite planes with their material indices.
+type Prims = (Vec<(Prim, u32)>, Vec<(Plane, u32)>);
+
+/// The shapes and mesh triangles as primitives, shapes first, in file
+/// order (a primitive's index is its surface index); degenerate
+/// triangles are dropped, any other degenerate shape is an error.
+fn build_prims(
+    desc: &SceneDesc,
+    find_material: impl Fn(&str) -> Result<u32, BuildError>,
+) -> Result<Prims, BuildError> {
+    let mut surfaces = Vec::new();
+    let mut planes = Vec::new();
+    for (i, s) in desc.shapes.iter().enumerate() {
+        let bad = || BuildError::Degenerate(format!("shape #{}", i + 1));
+        match s {
+            ShapeDesc::Sphere {
+                center,
+                radius,
+                material,
+            } => {
+                if !(*radius > 0.0 && radius.is_finite()) {
+                    return Err(bad());
+                }
+                surfaces.push((
+                    Prim::Sphere(Sphere {
+                        center: v3(*center),
+                        radius: *radius,
+                    }),
+                    find_material(material)?,
+                ));
+            }
+            ShapeDesc::Plane {
+                point,
+                normal,
+                material,
+            } => {
+                let n = v3(*normal).try_normalize().ok_or_else(bad)?;
+                planes.push((
+                    Plane {
+                        point: v3(*point),
+                        normal: n,
+                    },
+                    find_material(material)?,
+                ));
+            }
+            ShapeDesc::Quad {
+                origin,
+                edge1,
+                edge2,
+                material,
+            } => {
+                let (e1, e2) = (v3(*edge1), v3(*edge2));
+                let a = e1.cross(e2).length();
+                if !(a > 0.0 && a.is_finite()) {
+                    return Err(bad());
+                }
+                surfaces.push((
+                    Prim::Quad(Quad::new(v3(*origin), e1, e2)),
+                    find_material(material)?,
+                ));
+            }
+            ShapeDesc::Disc {
+                center,
+                normal,
+                radius,
+                material,
+            } => {
+                let n = v3(*normal).try_normalize().ok_or_else(bad)?;
+                if !(*radius > 0.0 && radius.is_finite()) {
+                    return Err(bad());
+                }
+                surfaces.push((
+                    Prim::Disc(Disc::new(v3(*center), n, *radius)),
+                    find_material(material)?,
+                ));
+            }
+        }
+    }
+    for mesh in &desc.meshes {
+        let mats: Vec<u32> = mesh
+            .materials
+            .iter()
+            .map(|m| find_material(m))
+            .collect::<Result<_, _>>()?;
+        for (k, tri) in mesh.triangles.iter().enumerate() {
+            let get = |i: u32| mesh.positions.get(i as usize).map(|p| v3(*p));
+            let (Some(a), Some(b), Some(c)) = (get(tri[0]), get(tri[1]), get(tri[2])) else {
+                return Err(BuildError::Degenerate(format!(
+                    "mesh `{}` face #{}",
+                    mesh.name,
+                    k + 1
+                )));
+            };
+            // Degenerate triangles cover no area: drop them.
+            if let Some(t) = Triangle::new(a, b, c) {
+                let m = mats.get(k).or(mats.first()).copied().unwrap_or(0);
+                surfaces.push((Prim::Triangle(t), m));
+            }
+        }
+    }
+    Ok((surfaces, planes))
+}
+
+/// Surfaces from primitives, with an area light for each that glows, then
+/// the point lights after them.
+fn build_lights(
+    prims: Vec<(Prim, u32)>,
+    materials: &[Material],
+    point_lights: &[PointLightDesc],
+) -> (Vec<Surface>, Vec<Light>) {
+    let mut lights = Vec::new();
+    let surfaces = prims
+        .into_iter()
+        .enumerate()
+        .map(|(i, (prim, material))| {
+            let light = match materials.get(material as usize) {
+                Some(Material::Emissive { radiance }) if radiance.max_element() > 0.0 => {
+                    lights.push(Light::Area {
+                        surface: i as u32,
+                        radiance: *radiance,
+                        area: prim.area(),
+                    });
+                    Some(lights.len() as u32 - 1)
+                }
+                _ => None,
+            };
+            Surface {
+                prim,
+                material,
+                light,
+            }
+        })
+        .collect();
+    for pl in point_lights {
+        lights.push(Light::Point {
+            position: v3(pl.position),
+            intensity: v3(pl.intensity),
+        });
+    }
+    (surfaces, lights)
+}
+
+/// Per light: `1 / area`, its choice probability over its area, and the
+/// rounding bound of a point sampled on it (`Scene::light_densities`).
+fn light_densities(
+    lights: &[Light],
+    surfaces: &[Surface],
+    table: &LightTable,
+) -> Vec<(f64, f64, f64)> {
+    lights
+        .iter()
+        .enumerate()
+        .map(|(i, l)| match *l {
+            Light::Area { area, surface, .. } => {
+                let rounding = match surfaces[surface as usize].prim {
+                    Prim::Triangle(t) => {
+                        let k = t.e1.length() * t.e2.length() / t.e1.cross(t.e2).length();
+                        if k.is_finite() { k.max(1.0) } else { 1.0 }
+                    }
+                    _ => 1.0,
+                };
+                (1.0 / area, table.pmf(i) / area, rounding)
+            }
+            Light::Point { .. } => (0.0, 0.0, 1.0),
+        })
+        .collect()
+}
+
+/// The portals, each with its link's index; a missing or self link, or a
+/// non-finite or non-positive number, is an error.
+fn build_portals(desc: &SceneDesc) -> Result<Vec<Portal>, BuildError> {
+    let mut portals = Vec::with_capacity(desc.portals.len());
+    for p in &desc.portals {
+        let link = desc
+            .portals
+            .iter()
+            .position(|q| q.name == p.link)
+            .ok_or_else(|| BuildError::UnknownLink(p.name.clone(), p.link.clone()))?;
+        if desc.portals[link].name == p.name {
+            return Err(BuildError::SelfLink(p.name.clone()));
+        }
+        let numbers = [
+            p.center[0],
+            p.center[1],
+            p.center[2],
+            p.theta,
+            p.phi,
+            p.rho,
+            p.radius,
+        ];
+        if !numbers.iter().all(|v| v.is_finite()) || p.radius <= 0.0 {
+            return Err(BuildError::Degenerate(format!("portal `{}`", p.name)));
+        }
+        portals.push(Portal::new(
+            v3(p.center),
+            p.theta,
+            p.phi,
+            p.rho,
+            p.radius,
+            link,
+        ));
+    }
+    Ok(portals)
+}
+
 impl Scene {
     pub fn build(desc: &SceneDesc) -> Result<Scene, BuildError> {
         let c = &desc.camera;
@@ -332,205 +563,17 @@ impl Scene {
             c.focus_distance,
         )
         .ok_or(BuildError::Camera)?;
-
-        let materials: Vec<Material> = desc
-            .materials
-            .iter()
-            .map(|m| match m.kind {
-                MaterialKind::Diffuse { albedo } => Material::Diffuse { albedo: v3(albedo) },
-                MaterialKind::Mirror { tint } => Material::Mirror { tint: v3(tint) },
-                MaterialKind::Glossy { tint, roughness } => Material::Glossy {
-                    tint: v3(tint),
-                    exponent: Material::glossy_exponent(roughness),
-                },
-                MaterialKind::Emissive { radiance } => Material::Emissive {
-                    radiance: v3(radiance),
-                },
-            })
-            .collect();
-        // Looked up per triangle: a linear search made 2M triangles of the
-        // last of 10 000 materials a minute's build.
-        let mut by_name: HashMap<&str, u32> = HashMap::with_capacity(desc.materials.len());
-        for (i, m) in desc.materials.iter().enumerate() {
-            by_name.entry(m.name.as_str()).or_insert(i as u32);
-        }
-        let find_material = |name: &str| -> Result<u32, BuildError> {
+        let (materials, by_name) = build_materials(desc);
+        let (prims, planes) = build_prims(desc, |name| {
             by_name
                 .get(name)
                 .copied()
                 .ok_or_else(|| BuildError::UnknownMaterial(name.to_string()))
-        };
-
-        let mut surfaces = Vec::new();
-        let mut planes = Vec::new();
-        for (i, s) in desc.shapes.iter().enumerate() {
-            let bad = || BuildError::Degenerate(format!("shape #{}", i + 1));
-            match s {
-                ShapeDesc::Sphere {
-                    center,
-                    radius,
-                    material,
-                } => {
-                    if !(*radius > 0.0 && radius.is_finite()) {
-                        return Err(bad());
-                    }
-                    surfaces.push((
-                        Prim::Sphere(Sphere {
-                            center: v3(*center),
-                            radius: *radius,
-                        }),
-                        find_material(material)?,
-                    ));
-                }
-                ShapeDesc::Plane {
-                    point,
-                    normal,
-                    material,
-                } => {
-                    let n = v3(*normal).try_normalize().ok_or_else(bad)?;
-                    planes.push((
-                        Plane {
-                            point: v3(*point),
-                            normal: n,
-                        },
-                        find_material(material)?,
-                    ));
-                }
-                ShapeDesc::Quad {
-                    origin,
-                    edge1,
-                    edge2,
-                    material,
-                } => {
-                    let (e1, e2) = (v3(*edge1), v3(*edge2));
-                    let a = e1.cross(e2).length();
-                    if !(a > 0.0 && a.is_finite()) {
-                        return Err(bad());
-                    }
-                    surfaces.push((
-                        Prim::Quad(Quad::new(v3(*origin), e1, e2)),
-                        find_material(material)?,
-                    ));
-                }
-                ShapeDesc::Disc {
-                    center,
-                    normal,
-                    radius,
-                    material,
-                } => {
-                    let n = v3(*normal).try_normalize().ok_or_else(bad)?;
-                    if !(*radius > 0.0 && radius.is_finite()) {
-                        return Err(bad());
-                    }
-                    surfaces.push((
-                        Prim::Disc(Disc::new(v3(*center), n, *radius)),
-                        find_material(material)?,
-                    ));
-                }
-            }
-        }
-        for mesh in &desc.meshes {
-            let mats: Vec<u32> = mesh
-                .materials
-                .iter()
-                .map(|m| find_material(m))
-                .collect::<Result<_, _>>()?;
-            for (k, tri) in mesh.triangles.iter().enumerate() {
-                let get = |i: u32| mesh.positions.get(i as usize).map(|p| v3(*p));
-                let (Some(a), Some(b), Some(c)) = (get(tri[0]), get(tri[1]), get(tri[2])) else {
-                    return Err(BuildError::Degenerate(format!(
-                        "mesh `{}` face #{}",
-                        mesh.name,
-                        k + 1
-                    )));
-                };
-                // Degenerate triangles cover no area: drop them.
-                if let Some(t) = Triangle::new(a, b, c) {
-                    let m = mats.get(k).or(mats.first()).copied().unwrap_or(0);
-                    surfaces.push((Prim::Triangle(t), m));
-                }
-            }
-        }
-
-        let mut lights = Vec::new();
-        let surfaces: Vec<Surface> = surfaces
-            .into_iter()
-            .enumerate()
-            .map(|(i, (prim, material))| {
-                let light = match materials.get(material as usize) {
-                    Some(Material::Emissive { radiance }) if radiance.max_element() > 0.0 => {
-                        lights.push(Light::Area {
-                            surface: i as u32,
-                            radiance: *radiance,
-                            area: prim.area(),
-                        });
-                        Some(lights.len() as u32 - 1)
-                    }
-                    _ => None,
-                };
-                Surface {
-                    prim,
-                    material,
-                    light,
-                }
-            })
-            .collect();
-        for pl in &desc.point_lights {
-            lights.push(Light::Point {
-                position: v3(pl.position),
-                intensity: v3(pl.intensity),
-            });
-        }
+        })?;
+        let (surfaces, lights) = build_lights(prims, &materials, &desc.point_lights);
         let light_table = LightTable::new(&lights);
-        let light_densities = lights
-            .iter()
-            .enumerate()
-            .map(|(i, l)| match *l {
-                Light::Area { area, surface, .. } => {
-                    let rounding = match surfaces[surface as usize].prim {
-                        Prim::Triangle(t) => {
-                            let k = t.e1.length() * t.e2.length() / t.e1.cross(t.e2).length();
-                            if k.is_finite() { k.max(1.0) } else { 1.0 }
-                        }
-                        _ => 1.0,
-                    };
-                    (1.0 / area, light_table.pmf(i) / area, rounding)
-                }
-                Light::Point { .. } => (0.0, 0.0, 1.0),
-            })
-            .collect();
-
-        let mut portals = Vec::with_capacity(desc.portals.len());
-        for p in &desc.portals {
-            let link = desc
-                .portals
-                .iter()
-                .position(|q| q.name == p.link)
-                .ok_or_else(|| BuildError::UnknownLink(p.name.clone(), p.link.clone()))?;
-            if desc.portals[link].name == p.name {
-                return Err(BuildError::SelfLink(p.name.clone()));
-            }
-            let numbers = [
-                p.center[0],
-                p.center[1],
-                p.center[2],
-                p.theta,
-                p.phi,
-                p.rho,
-                p.radius,
-            ];
-            if !numbers.iter().all(|v| v.is_finite()) || p.radius <= 0.0 {
-                return Err(BuildError::Degenerate(format!("portal `{}`", p.name)));
-            }
-            portals.push(Portal::new(
-                v3(p.center),
-                p.theta,
-                p.phi,
-                p.rho,
-                p.radius,
-                link,
-            ));
-        }
+        let light_densities = light_densities(&lights, &surfaces, &light_table);
+        let portals = build_portals(desc)?;
 
         let coord_scale = surfaces
             .iter()
