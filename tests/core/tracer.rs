@@ -361,6 +361,24 @@ fn estimators_agree_with_bsdf_only_reference_through_a_turning_portal_pair() {
     );
 }
 
+/// An emissive plane is not in the light table, so through a portal only
+/// disc sampling and BSDF sampling find it: `mis` then lights the floor by
+/// its disc samples alone, taken at a random quarter of the vertices and
+/// divided by that chance (without the division it came out dark here).
+#[test]
+fn estimators_agree_with_bsdf_only_reference_on_an_emissive_plane_through_a_portal() {
+    assert_unbiased_on(
+        "camera 0 3 8  0 0.5 1  0 1 0  50
+         background 0 0 0
+         material white diffuse 0.8 0.8 0.8
+         material glow emissive 1 1 1
+         plane 0 0 0  0 1 0  white
+         plane 0 5 0  0 1 0  glow
+         portal P  0 2 0   0 0 0  2 Q
+         portal Q  1000 10 0  -1.5707963267948966 1.5707963267948966 0  2 P",
+    );
+}
+
 /// A portal set into an emissive ceiling panel covers the panel behind it
 /// (the portal wins over the coplanar surface): BSDF rays that reach the
 /// disc are teleported to a black sky, and light sampling must not count
