@@ -63,6 +63,8 @@ impl Histogram {
         h.count += 1;
     }
 
+    /// Observations so far; only the tests read it.
+    #[cfg(test)]
     pub fn count(&self) -> u64 {
         self.inner.lock().unwrap_or_else(|p| p.into_inner()).count
     }

@@ -473,11 +473,6 @@ impl Shared {
         Ok(())
     }
 
-    /// The film of a job: live, just finished, or from the store.
-    pub async fn film(self: &Arc<Self>, id: &str) -> Result<Option<Arc<Film>>, ApiError> {
-        self.film_region(id, None).await
-    }
-
     /// Copies `rect` of job `id`'s live film into `out` band by band, taking
     /// the scheduler lock for one band at a time (about [`BAND_PIXELS`]
     /// pixels, a fraction of a millisecond) and pausing between bands, so a

@@ -565,17 +565,18 @@ impl Scheduler {
         std::mem::take(&mut self.started)
     }
 
-    /// Hands out the next unit for `worker_id`: highest priority first,
-    /// then oldest job, then lowest unit index (earliest pass).
+    /// Hands out the next unit for `worker_id`, as [`Scheduler::lease_many`]
+    /// does; the tests' one-unit lease.
+    #[cfg(test)]
     pub fn lease(&mut self, worker_id: &str, now: Instant) -> Option<Lease> {
         self.lease_many(worker_id, 1, now).pop()
     }
 
-    /// Up to `max` units for `worker_id`, each with its own lease, in the
-    /// order [`Scheduler::lease`] hands them out. The job is chosen once
-    /// and kept until it has no open unit left (granting a unit changes no
-    /// job's priority or age, so this is the order one-by-one leasing
-    /// gives).
+    /// Up to `max` units for `worker_id`, each with its own lease: highest
+    /// priority first, then oldest job, then lowest unit index (earliest
+    /// pass). The job is chosen once and kept until it has no open unit
+    /// left (granting a unit changes no job's priority or age, so this is
+    /// the order one-by-one leasing gives).
     pub fn lease_many(&mut self, worker_id: &str, max: u32, now: Instant) -> Vec<Lease> {
         // Retired ([`Scheduler::leave`]); the API answers it as unknown.
         if self.is_retired(worker_id) {
@@ -1002,7 +1003,8 @@ impl Scheduler {
         self.count_failure(&l.job_id, l.unit, w, why, None).0
     }
 
-    /// Merges a durable unit result into its job.
+    /// [`Scheduler::merge_from`] with no sender; the tests' merge.
+    #[cfg(test)]
     pub fn merge(
         &mut self,
         lease_id: &str,
@@ -1021,7 +1023,7 @@ impl Scheduler {
         Some((job.note_stored(bytes), job.pixels()))
     }
 
-    /// [`Scheduler::merge`] of a result sent by `sender`, which is credited
+    /// Merges a durable unit result into its job. `sender` is credited
     /// with the unit when its lease names no worker (one from before a
     /// restart) and it is a worker this farm issued.
     pub fn merge_from(
