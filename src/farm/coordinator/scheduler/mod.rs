@@ -39,8 +39,9 @@ pub fn now_ms() -> u64 {
         .unwrap_or(0)
 }
 
-/// A fresh unguessable-enough id: job and lease ids only need to be unique
-/// and not collide across restarts.
+/// A fresh job id, `prefix` and 20 hex digits: a counter, the time and the
+/// process id, hashed, so ids do not collide across restarts. (Lease and
+/// worker ids come from [`lease_id`].)
 pub fn new_id(prefix: &str) -> String {
     static COUNTER: AtomicU64 = AtomicU64::new(0);
     let mut h = blake3::Hasher::new();
@@ -52,17 +53,8 @@ pub fn new_id(prefix: &str) -> String {
             .unwrap_or(0)
             .to_le_bytes(),
     );
-    // The process id once: `getpid` is a system call each time (glibc no
-    // longer caches it), and this runs once per lease.
-    static PID: std::sync::OnceLock<u32> = std::sync::OnceLock::new();
-    h.update(&PID.get_or_init(std::process::id).to_le_bytes());
-    let hex = h.finalize().to_hex();
-    // Pushed, not `format!`ted: an id per lease, and the formatting
-    // machinery cost more than the hash.
-    let mut id = String::with_capacity(prefix.len() + 20);
-    id.push_str(prefix);
-    id.push_str(&hex.as_str()[..20]);
-    id
+    h.update(&std::process::id().to_le_bytes());
+    format!("{prefix}{}", &h.finalize().to_hex().as_str()[..20])
 }
 
 #[derive(Debug, Clone, Copy)]
