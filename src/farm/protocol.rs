@@ -530,19 +530,30 @@ pub struct ResultBatchReply {
     pub leases: Vec<Lease>,
 }
 
+/// A result batch's magic and u32 item count.
+const BATCH_HEADER_LEN: usize = BATCH_MAGIC.len() + 4;
+
+/// The bytes one item takes in a result batch: its u16 lease-id length,
+/// the id, its u32 result length and the result.
+pub const fn framed_item_len(id_len: usize, data_len: usize) -> usize {
+    2 + id_len + 4 + data_len
+}
+
+/// The length of a result batch holding one result.
+pub const fn encode_result_batch_len(id_len: usize, data_len: usize) -> usize {
+    BATCH_HEADER_LEN + framed_item_len(id_len, data_len)
+}
+
 /// Frames results for `POST /v1/worker/results`, little-endian: magic
 /// `PFB1`, u32 item count, then per item a u16 lease-id length, the id's
 /// bytes, a u32 result length and the result (`TileBuffer::encode` bytes).
-/// The length of a result batch holding one result: the magic and count,
-/// then the id and data with their lengths.
-pub const fn encode_result_batch_len(id_len: usize, data_len: usize) -> usize {
-    BATCH_MAGIC.len() + 4 + 2 + id_len + 4 + data_len
-}
-
 pub fn encode_result_batch<'a>(items: impl IntoIterator<Item = (&'a str, &'a [u8])>) -> Vec<u8> {
     let items: Vec<_> = items.into_iter().collect();
-    let len: usize = items.iter().map(|(id, d)| 6 + id.len() + d.len()).sum();
-    let mut out = Vec::with_capacity(8 + len);
+    let len: usize = items
+        .iter()
+        .map(|(id, d)| framed_item_len(id.len(), d.len()))
+        .sum();
+    let mut out = Vec::with_capacity(BATCH_HEADER_LEN + len);
     out.extend_from_slice(BATCH_MAGIC);
     out.extend_from_slice(&(items.len() as u32).to_le_bytes());
     for (id, data) in items {

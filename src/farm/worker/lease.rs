@@ -111,14 +111,26 @@ pub(super) async fn lease_batch(w: &Inner, max: usize) -> Result<Option<Vec<Leas
     }
 }
 
-/// Why this worker cannot render a lease, if it cannot: its settings past
-/// the renderer's limits (any frame size and spp: those limits are the
-/// coordinator's), its rectangle not within one tile of the frame, or its
-/// samples not a range of the pixel's. A coordinator's bug or a forged
-/// reply must not have the worker allocate a tile of terabytes (a failed
-/// allocation aborts the process) or draw samples the sampler does not
-/// have.
+/// Longest lease id taken. The coordinator's are about a hundred bytes
+/// (`lease_id::mint`); a result batch frames an id's length in 16 bits, so
+/// one past 64 KiB corrupted the whole batch it was sent in.
+pub(super) const MAX_LEASE_ID_BYTES: usize = 1024;
+
+/// Why this worker cannot render a lease, if it cannot: its id past
+/// [`MAX_LEASE_ID_BYTES`], its settings past the renderer's limits (any
+/// frame size and spp: those limits are the coordinator's), its rectangle
+/// not within one tile of the frame, or its samples not a range of the
+/// pixel's. A coordinator's bug or a forged reply must not have the worker
+/// allocate a tile of terabytes (a failed allocation aborts the process),
+/// draw samples the sampler does not have, or send a batch that fails
+/// every result in it.
 pub(super) fn lease_problem(l: &Lease) -> Option<String> {
+    if l.lease_id.len() > MAX_LEASE_ID_BYTES {
+        return Some(format!(
+            "lease id of {} bytes, above {MAX_LEASE_ID_BYTES}",
+            l.lease_id.len()
+        ));
+    }
     // Frame size and spp are the coordinator's to limit (--max-pixels,
     // --max-spp); the rest is fixed by the renderer.
     let limits = Limits {

@@ -39,7 +39,7 @@ use crate::farm::protocol::{
     BatchItemStatus, ErrorBody, FailureReport, HeartbeatReply, Lease, LeaseBatch,
     LeaseBatchRequest, MAX_BATCH, MAX_BATCH_BYTES, REASON_ENDED_BY_WORKER, REASON_RE_LEASED,
     RESULT_BATCH_MEDIA_TYPE, RegisterWorker, Registered, ResultBatchReply, encode_result_batch,
-    encode_result_batch_len, time_for_body,
+    encode_result_batch_len, framed_item_len, time_for_body,
 };
 use crate::farm::scene_io;
 use crate::render::{Limits, TileBuffer, render_tile_until};

@@ -803,6 +803,18 @@ fn only_a_tile_of_the_frame_and_a_range_of_its_samples_is_rendered() {
     assert_eq!(lease_problem(&wide), None);
 }
 
+/// A lease id too long for a result batch's 16-bit length is refused
+/// before any work: sent, it would corrupt the batch and fail every
+/// result in it.
+#[test]
+fn a_lease_id_too_long_for_a_batch_is_refused() {
+    let mut l = lease(Rect::new(0, 0, 16, 16), 0, 8);
+    l.lease_id = "l".repeat(super::lease::MAX_LEASE_ID_BYTES);
+    assert_eq!(lease_problem(&l), None);
+    l.lease_id = "l".repeat(usize::from(u16::MAX) + 1);
+    assert!(lease_problem(&l).is_some_and(|p| p.contains("lease id")));
+}
+
 /// Timeouts halve a batch and it grows back once uploads are quick
 /// again (it stayed at one result for the worker's life after a store
 /// stall); a refusal as too large lowers the ceiling for good; growth

@@ -253,7 +253,7 @@ pub(super) async fn send_results(
     let mut n = 0;
     let mut bytes = 0;
     while n < pending.len() && n < MAX_BATCH as usize {
-        let len = pending[n].body.len() + pending[n].lease.lease_id.len() + 6;
+        let len = framed_item_len(pending[n].lease.lease_id.len(), pending[n].body.len());
         if n > 0 && bytes + len > batch.bytes {
             break;
         }
