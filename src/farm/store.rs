@@ -693,7 +693,8 @@ impl Store {
     }
 
     /// Every job, and for the unfinished ones their scene: with
-    /// [`Store::for_each_unit`], everything needed to resume.
+    /// [`Store::for_each_unit`], everything needed to resume. A row with a
+    /// negative seq is logged and skipped.
     pub fn load(&self) -> Result<Vec<LoadedJob>, StoreError> {
         self.with_read(|c| {
             let mut stmt = c.prepare(
@@ -703,9 +704,13 @@ impl Store {
             )?;
             let rows = stmt
                 .query_map([], |r| {
-                    Ok(JobRow {
-                        id: r.get(0)?,
-                        seq: r.get::<_, i64>(1)? as u64,
+                    let id: String = r.get(0)?;
+                    let Some(seq) = seq_of_row(r.get(1)?, &id) else {
+                        return Ok(None);
+                    };
+                    Ok(Some(JobRow {
+                        id,
+                        seq,
                         name: r.get(2)?,
                         priority: r.get(3)?,
                         scene_hash: r.get(4)?,
@@ -718,11 +723,11 @@ impl Store {
                         idempotency_key: r.get(11)?,
                         request_hash: r.get(12)?,
                         non_finite_json: r.get(13)?,
-                    })
+                    }))
                 })?
                 .collect::<Result<Vec<_>, _>>()?;
             let mut out = Vec::with_capacity(rows.len());
-            for row in rows {
+            for row in rows.into_iter().flatten() {
                 let open = !matches!(row.state.as_str(), "completed" | "failed" | "canceled");
                 let (scene_json, film_bytes) = if open {
                     let scene = c
@@ -924,6 +929,17 @@ fn put_parts<'a>(
         insert.execute(params![job_id, blob, part, data])?;
     }
     Ok(())
+}
+
+/// A job row's sequence number, if it is one: a negative one (a damaged
+/// or hand-edited row) read as a `u64` near `u64::MAX`, and the next
+/// submission's number overflowed.
+fn seq_of_row(v: i64, job_id: &str) -> Option<u64> {
+    let seq = u64::try_from(v).ok();
+    if seq.is_none() {
+        tracing::error!(job = %job_id, seq = v, "stored job has no valid seq; skipped");
+    }
+    seq
 }
 
 /// A row's unit number, if it is one (a number past `u32` is not, and
@@ -1430,6 +1446,35 @@ pub(crate) mod tests {
                 ("w_unstored", "", 1, true)
             ]
         );
+    }
+
+    /// A job row with a negative seq (damaged, or edited by hand) is
+    /// skipped at load: read as a `u64` it was near `u64::MAX`, and the
+    /// next submission's number overflowed. The other jobs load.
+    #[tokio::test]
+    async fn a_job_with_a_negative_seq_is_skipped_at_load() {
+        let dir = tempfile::tempdir().expect("tempdir");
+        let store = Store::open(dir.path(), "r1", Durability::Process).expect("open");
+        let mut b = job_row("b");
+        b.seq = 2;
+        store
+            .write(vec![Op::Job(Box::new(job_row("a"))), Op::Job(Box::new(b))])
+            .await
+            .expect("write");
+        store.close();
+        drop(store);
+        Connection::open(dir.path().join("farm.sqlite3"))
+            .expect("sqlite")
+            .execute("UPDATE jobs SET seq = -1 WHERE id = 'a'", [])
+            .expect("damage");
+        let store = Store::open(dir.path(), "r1", Durability::Process).expect("open");
+        let loaded: Vec<(String, u64)> = store
+            .load()
+            .expect("load")
+            .into_iter()
+            .map(|j| (j.row.id, j.row.seq))
+            .collect();
+        assert_eq!(loaded, [("b".to_string(), 2)]);
     }
 
     /// A result committed after its job's end (in flight when the job was

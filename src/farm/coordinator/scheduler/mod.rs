@@ -286,7 +286,8 @@ impl Scheduler {
     }
 
     pub fn add_job(&mut self, job: JobEntry) {
-        self.next_seq = self.next_seq.max(job.seq + 1);
+        // Saturating: a seq is a stored number, and `u64::MAX + 1` panicked.
+        self.next_seq = self.next_seq.max(job.seq.saturating_add(1));
         if let Some(k) = &job.idempotency_key {
             self.idempotency.insert(k.clone(), job.id.clone());
         }
@@ -1448,6 +1449,17 @@ mod tests {
             p.count = 1;
         }
         (job_id, unit, tile)
+    }
+
+    /// A job of the largest seq (a stored number) is added without an
+    /// overflow: `seq + 1` panicked in a debug build.
+    #[test]
+    fn a_job_of_the_largest_seq_is_added() {
+        let mut s = sched(Duration::from_secs(30));
+        let mut j = job(&s, "last", 0, 4, 4);
+        j.seq = u64::MAX;
+        s.add_job(j);
+        assert_eq!(s.next_seq, u64::MAX);
     }
 
     /// Units to queue (all a results reply asks for, and a long poll's past
