@@ -103,7 +103,8 @@ pub struct Metrics {
     /// store too).
     pub jobs_forgotten: AtomicU64,
     /// From a lease request's arrival to its grant (includes waiting for
-    /// work); granted requests only.
+    /// work), once per unit granted; not the units a results reply grants
+    /// (they never wait).
     pub lease_latency: Histogram,
     /// From a unit's lease to its accepted result.
     pub unit_seconds: Histogram,
@@ -266,7 +267,7 @@ impl Metrics {
         self.lease_latency.write(
             &mut out,
             "portalfarm_lease_latency_seconds",
-            "Time from a worker's lease request to the grant of a unit, waiting for work included.",
+            "Time from a worker's lease request to the grant of a unit, waiting for work included (not units granted with results).",
         );
         self.unit_seconds.write(
             &mut out,

@@ -1572,6 +1572,9 @@ async fn batch_leases_results_fencing_and_image() {
     // The rejected unit went back to the queue and is leased first.
     let next: Vec<u32> = rep.leases.iter().map(|l| l.unit).collect();
     assert_eq!(next, [1, 4]);
+    // Only the lease request's units are timed, not the reply's two.
+    let timed = metric(&c, url, "portalfarm_lease_latency_seconds_count").await;
+    assert_eq!(timed, Some(4));
     assert_eq!(job(&c, url, &j.id).await.progress.units_done, 2);
 
     // Fencing, per lease: the completed units' leases are told to stop,

@@ -175,7 +175,10 @@ async fn workers_metrics_and_image_rectangles_after_a_job() {
     );
     assert_eq!(metric(&text, &info), 1.0);
     assert_eq!(metric(&text, "portalfarm_unit_render_seconds_count"), units);
-    assert!(metric(&text, "portalfarm_lease_latency_seconds_count") >= units);
+    // Units granted with results are not timed: at most every unit leased.
+    let timed = metric(&text, "portalfarm_lease_latency_seconds_count");
+    assert!(timed >= 1.0, "{timed}");
+    assert!(timed <= metric(&text, "portalfarm_units_total{event=\"leased\"}"));
     // One durable write per result batch (and per job record), not per unit.
     assert!(metric(&text, "portalfarm_db_write_seconds_count") >= 1.0);
     assert_eq!(

@@ -263,7 +263,11 @@ pub(super) async fn lease_units(
         if !leases.is_empty() || !wait {
             let waited = asked.elapsed();
             for l in &leases {
-                s.metrics.lease_latency.observe(waited);
+                // Lease requests only: a results reply's units never wait,
+                // and their microseconds outnumbered the long polls' times.
+                if wait {
+                    s.metrics.lease_latency.observe(waited);
+                }
                 tracing::debug!(job = %l.job_id, unit = l.unit, worker = %worker_id, "unit leased");
             }
             return Ok(leases);
