@@ -35,6 +35,27 @@ pub fn canonical_json(desc: &SceneDesc) -> Vec<u8> {
     serde_json::to_vec(desc).unwrap_or_default()
 }
 
+/// The description in canonical JSON fetched from a coordinator (at most
+/// `max_bytes` of it), read as a submitted JSON scene is: its counts
+/// bounded while it is read, then validated. The hash proves only that the
+/// bytes are the ones the coordinator named. The byte limit is the
+/// caller's: a text within the scene limit may have a longer canonical
+/// JSON.
+pub fn parse_canonical(bytes: &[u8], max_bytes: usize) -> Result<SceneDesc, SceneProblem> {
+    let text = std::str::from_utf8(bytes).map_err(|e| SceneProblem {
+        message: format!("scene is not UTF-8: {e}"),
+        line: None,
+    })?;
+    let limits = crate::scene::validate::Limits {
+        max_scene_bytes: max_bytes,
+        ..Default::default()
+    };
+    parse::parse_json_with_limits(text, &limits).map_err(|e| SceneProblem {
+        line: e.line,
+        message: e.to_string(),
+    })
+}
+
 /// blake3 hex of the description's canonical JSON.
 pub fn scene_hash(desc: &SceneDesc) -> String {
     hash_bytes(&canonical_json(desc))
@@ -74,5 +95,39 @@ mod tests {
             let d = parse_scene(&t);
             assert_eq!(d.as_ref().ok(), Some(&desc), "{t:?}: {d:?}");
         }
+    }
+
+    /// What a coordinator serves of every bundled scene reads back on a
+    /// worker as the same description, so the two sides agree on them.
+    #[test]
+    fn every_bundled_scene_s_canonical_json_reads_back() {
+        for (name, text) in crate::farm::scenes::BUNDLED {
+            let desc = parse_scene(text).expect(name);
+            let json = canonical_json(&desc);
+            let back = parse_canonical(&json, json.len());
+            assert_eq!(back.as_ref().ok(), Some(&desc), "{name}: {back:?}");
+        }
+    }
+
+    /// Canonical JSON that does not validate is refused, though it builds
+    /// (the build takes a negative background radiance), and so is one
+    /// past its byte limit.
+    #[test]
+    fn canonical_json_is_validated_and_bounded() {
+        let mut desc = parse_scene(crate::farm::scenes::BUNDLED[0].1).expect("scene");
+        let background = desc.background;
+        desc.background = [-1.0, 0.0, 0.0];
+        assert!(build_scene(&desc).is_ok());
+        let json = canonical_json(&desc);
+        let r = parse_canonical(&json, json.len());
+        assert!(
+            r.as_ref().is_err_and(|p| p.message.contains("background")),
+            "{r:?}"
+        );
+        desc.background = background;
+        let json = canonical_json(&desc);
+        assert!(parse_canonical(&json, json.len()).is_ok());
+        assert!(parse_canonical(&json, json.len() - 1).is_err());
+        assert!(parse_canonical(b"{\xff}", 8).is_err());
     }
 }

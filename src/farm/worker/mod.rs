@@ -43,7 +43,7 @@ use crate::farm::protocol::{
 };
 use crate::farm::scene_io;
 use crate::render::{Limits, TileBuffer, render_tile_until};
-use crate::scene::{Scene, SceneDesc};
+use crate::scene::Scene;
 
 mod http;
 mod lease;

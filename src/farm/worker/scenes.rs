@@ -274,7 +274,9 @@ pub(super) async fn fetch_and_build(
         if scene_io::hash_bytes(&bytes) != hash {
             return Err("scene bytes do not match their hash".to_string());
         }
-        let desc: SceneDesc = serde_json::from_slice(&bytes).map_err(|e| e.to_string())?;
+        // Bounded and validated as the coordinator reads a submission: a
+        // coordinator's bug or a forged reply is no more trusted than that.
+        let desc = scene_io::parse_canonical(&bytes, MAX_SCENE_REPLY).map_err(|p| p.message)?;
         let scene = scene_io::build_scene(&desc).map_err(|p| p.message)?;
         Ok((Arc::new(scene), bytes.len()))
     })

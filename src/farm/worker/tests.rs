@@ -6,6 +6,7 @@ use super::upload::BATCH_BYTES;
 use super::*;
 use crate::farm::protocol::SampleRange;
 use crate::render::{Rect, SettingsOverrides};
+use crate::scene::SceneDesc;
 use axum::routing::{delete, get, post};
 use axum::{Json, Router};
 
