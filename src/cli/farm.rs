@@ -1,5 +1,6 @@
 //! Command-line front ends of the farm roles: `serve` (coordinator plus
-//! in-process workers), `coordinator`, `worker` and `submit`.
+//! in-process workers), `coordinator`, `worker` and `submit`; and `health`,
+//! the probe for container health checks.
 
 use std::error::Error;
 use std::net::SocketAddr;

@@ -5,6 +5,7 @@
 //! - `convert`: scene files between the `.obj`-extended format and JSON.
 //! - `converge`: error against wall time per portal-light method ([`converge`]).
 //! - `serve`, `coordinator`, `worker`, `submit`: the farm roles ([`farm`]).
+//! - `health`: a health probe, GET a URL and exit 0 on 200 ([`farm`]).
 
 pub mod converge;
 pub mod farm;

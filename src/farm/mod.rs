@@ -7,12 +7,18 @@
 //!
 //! - [`protocol`]: the JSON wire types shared by all sides.
 //! - [`coordinator`]: the server: [`coordinator::run`], the router and its
-//!   handlers, one module per caller (jobs, worker, status), with their
-//!   [`coordinator::ApiError`] ([`coordinator::api`]), the in-memory
+//!   handlers, one module per caller (jobs, worker, status)
+//!   ([`coordinator::api`]), with their one error type,
+//!   [`coordinator::ApiError`] ([`coordinator::error`]), the in-memory
 //!   scheduler of jobs, units, leases and workers
-//!   ([`coordinator::scheduler`]), the folding of a running job's stored
-//!   units into its partial film ([`coordinator::fold`]), and the OpenAPI
-//!   document ([`coordinator::openapi`]).
+//!   ([`coordinator::scheduler`]), lease and worker ids that prove what
+//!   they name under a key ([`coordinator::lease_id`]), the folding of a
+//!   running job's stored units into its partial film
+//!   ([`coordinator::fold`]), a job's recent render rate for its ETA
+//!   ([`coordinator::rate`]), one submission at a time per
+//!   `Idempotency-Key` ([`coordinator::key_locks`]), a deadline on sending
+//!   a reply ([`coordinator::send_deadline`]), and the OpenAPI document
+//!   ([`coordinator::openapi`]).
 //! - [`store`]: durable jobs and completed units in SQLite, written in
 //!   group-committed batches by one writer thread.
 //! - [`worker`]: the pull loop: lease, fetch and cache the scene, render,

@@ -191,7 +191,8 @@ pub enum WorkerState {
     Idle,
     /// Holding at least one live lease.
     Rendering,
-    /// Not heard from for longer than a lease plus a long poll.
+    /// Not heard from for longer than a lease plus a long poll, or said it
+    /// stopped (`DELETE /v1/worker/workers/{id}`).
     Offline,
 }
 

@@ -10,7 +10,7 @@
 //! - [`jobs`]: the client's jobs: submit, list, get, cancel, image, events,
 //!   and the bundled scenes;
 //! - [`worker`]: the worker protocol: register, lease, scene, heartbeat,
-//!   results, failure, release;
+//!   results, failure, release, leave;
 //! - [`status`]: health, readiness, the OpenAPI document, the worker list
 //!   and metrics.
 

@@ -1,5 +1,6 @@
 //! The worker protocol: register, lease (one or a batch), fetch a scene,
-//! heartbeat, send results (one or a batch), report a failure, release.
+//! heartbeat, send results (one or a batch), report a failure, release,
+//! leave (a worker that stops).
 
 use std::time::{Duration, Instant};
 
