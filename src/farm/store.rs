@@ -251,7 +251,7 @@ pub struct StoredWorker {
 
 /// Registrations kept across restarts (a worker process registers once,
 /// so this bounds the table, not the farm).
-pub const REMEMBERED_WORKERS: i64 = 10_000;
+pub const REMEMBERED_WORKERS: usize = 10_000;
 
 /// The data folder's lease key: made once, kept in `meta`, so lease ids
 /// issued before a restart still verify after it.
@@ -521,7 +521,7 @@ impl Store {
         wconn.execute(
             "DELETE FROM workers WHERE id NOT IN
                (SELECT id FROM workers ORDER BY registered_ms DESC LIMIT ?1)",
-            [REMEMBERED_WORKERS],
+            [REMEMBERED_WORKERS as i64],
         )?;
         let lease_key = lease_key(&wconn)?;
         let read = open_conn(&path, durability)?;

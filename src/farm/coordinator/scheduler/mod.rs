@@ -385,7 +385,7 @@ impl Scheduler {
     ///
     /// [`Store::load_workers`]: crate::farm::store::Store::load_workers
     pub fn retire_worker(&mut self, id: String) {
-        if (self.retired.len() as i64) < REMEMBERED_WORKERS {
+        if self.retired.len() < REMEMBERED_WORKERS {
             self.retired.insert(id);
         }
     }
@@ -1307,7 +1307,7 @@ impl Scheduler {
             // retired.
             if !keep && w.left {
                 left.push(id.clone());
-            } else if !keep && (remembered.len() as i64) < REMEMBERED_WORKERS {
+            } else if !keep && remembered.len() < REMEMBERED_WORKERS {
                 remembered.insert(id.clone(), (std::mem::take(&mut w.name), w.slots));
             }
             keep
