@@ -1,5 +1,5 @@
 //! Command-line front ends of the farm roles: `serve` (coordinator plus
-//! in-process workers), `coordinator`, `worker` and `submit`; and `health`,
+//! in-process worker), `coordinator`, `worker` and `submit`; and `health`,
 //! the probe for container health checks.
 
 use std::error::Error;
@@ -199,9 +199,9 @@ impl CoordinatorOpts {
 pub struct ServeArgs {
     #[command(flatten)]
     pub coordinator: CoordinatorOpts,
-    /// Units rendered at once by the in-process workers (default, or 0:
-    /// all cores; at most 256).
-    #[arg(long, value_parser = super::threads_parser())]
+    /// Units the in-process worker renders at once, like `worker
+    /// --threads` (default, or 0: all cores; at most 256).
+    #[arg(long, visible_alias = "threads", value_parser = super::threads_parser())]
     pub workers: Option<usize>,
 }
 

@@ -36,18 +36,21 @@ pub struct RenderOpts {
     /// Image height in pixels (default: the scene's `resolution`, else 240).
     #[arg(long, value_parser = image_side())]
     pub height: Option<u32>,
-    /// Samples per pixel.
+    /// Samples per pixel (default: the scene's `samples`, else 16).
     #[arg(long)]
     pub spp: Option<u32>,
-    /// Seed of every sample's random numbers (same seed, same image).
+    /// Seed of every sample's random numbers (same seed, same image;
+    /// default 0).
     #[arg(long)]
     pub seed: Option<u64>,
-    /// Tile edge in pixels.
+    /// Tile edge in pixels (default 32).
     #[arg(long)]
     pub tile: Option<u32>,
-    /// Samples per work unit on a farm (the first pass is a quick full
-    /// preview there). A local render checks it and renders each tile's
-    /// samples at once; like `--tile`, it never changes the image.
+    /// Samples per pixel in one work unit on a farm, where the first pass
+    /// is a quick full preview (default: spp/8 within 1 to 64, raised until
+    /// a unit holds 65,536 pixel samples, at most spp). `render` only
+    /// checks it: a local render takes each tile's samples at once. Like
+    /// `--tile`, it never changes the image.
     #[arg(long)]
     pub samples_per_pass: Option<u32>,
     /// Light transport (default: path).
@@ -56,13 +59,15 @@ pub struct RenderOpts {
     /// How light through portals is estimated (default: mis; see README).
     #[arg(long, value_enum)]
     pub portal_light: Option<PortalLight>,
-    /// Points sampled per portal per shading point (stochastic, naive, mis).
+    /// Points sampled per portal per shading point (stochastic, naive, mis;
+    /// default 1).
     #[arg(long)]
     pub portal_samples: Option<u32>,
-    /// Surface bounces along a path.
+    /// Surface bounces along a path (default 8).
     #[arg(long)]
     pub max_depth: Option<u32>,
-    /// Portal traversals along a path, counted apart from bounces.
+    /// Portal traversals along a path, counted apart from bounces
+    /// (default 8).
     #[arg(long)]
     pub max_portal_depth: Option<u32>,
 }
@@ -104,7 +109,7 @@ enum Command {
     Convert(ConvertArgs),
     /// Error against wall time for each portal-lighting method.
     Converge(converge::ConvergeArgs),
-    /// Coordinator plus in-process workers, in one process.
+    /// Coordinator plus one in-process worker, in one process.
     Serve(farm::ServeArgs),
     /// The coordinator alone (REST API, scheduler, store).
     Coordinator(farm::CoordinatorArgs),
@@ -136,7 +141,7 @@ struct RenderArgs {
     #[arg(long, value_parser = threads_parser())]
     threads: Option<usize>,
     /// Trace one sample `x,y,s` and print its radiance instead of rendering.
-    /// No image is written, so `-o` with it is an error (it was ignored).
+    /// No image is written, so `-o` with it is an error.
     #[arg(long, value_parser = parse_debug_pixel, conflicts_with = "output")]
     debug_pixel: Option<(u32, u32, u32)>,
     /// No progress bar.
@@ -495,5 +500,27 @@ mod tests {
             let e = parse("100000").expect_err(command);
             assert!(e.to_string().contains("0..=256"), "{command}: {e}");
         }
+    }
+
+    /// `serve --workers` is the in-process worker's `worker --threads`, so
+    /// it answers to that name too, with the same bound.
+    #[test]
+    fn serve_takes_threads_for_workers() {
+        let workers = |args: &[&str]| match Cli::try_parse_from(args).map(|c| c.command) {
+            Ok(Command::Serve(a)) => Ok(a.workers),
+            Ok(other) => panic!("parsed as {other:?}"),
+            Err(e) => Err(e.to_string()),
+        };
+        assert_eq!(
+            workers(&["portalfarm", "serve", "--threads", "3"]),
+            Ok(Some(3))
+        );
+        assert_eq!(
+            workers(&["portalfarm", "serve", "--workers", "2"]),
+            Ok(Some(2))
+        );
+        assert_eq!(workers(&["portalfarm", "serve"]), Ok(None));
+        let e = workers(&["portalfarm", "serve", "--threads", "100000"]).expect_err("bound");
+        assert!(e.contains("0..=256"), "{e}");
     }
 }
