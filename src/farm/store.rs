@@ -70,8 +70,11 @@ pub struct JobRow {
     pub error: Option<String>,
     pub idempotency_key: Option<String>,
     pub request_hash: Option<String>,
-    /// `{"count": N, "first": [...]}` once the job has ended.
-    pub non_finite_json: Option<String>,
+    /// The job's end summary as JSON ([`EndSummary`]) once it has ended,
+    /// in the column `non_finite`, named for what it first held.
+    ///
+    /// [`EndSummary`]: crate::farm::coordinator::scheduler::EndSummary
+    pub end_summary_json: Option<String>,
 }
 
 /// One write; a batch of them commits atomically.
@@ -121,7 +124,8 @@ pub enum Op {
         state: String,
         finished_ms: u64,
         error: Option<String>,
-        non_finite_json: String,
+        /// As [`JobRow::end_summary_json`].
+        end_summary_json: String,
         film: Option<Vec<u8>>,
     },
     /// Ended jobs past their keeping time ([`CoordinatorConfig::keep_finished`]):
@@ -722,7 +726,7 @@ impl Store {
                         error: r.get(10)?,
                         idempotency_key: r.get(11)?,
                         request_hash: r.get(12)?,
-                        non_finite_json: r.get(13)?,
+                        end_summary_json: r.get(13)?,
                     }))
                 })?
                 .collect::<Result<Vec<_>, _>>()?;
@@ -980,7 +984,7 @@ fn apply(conn: &Connection, op: &Op) -> Result<(), rusqlite::Error> {
                     j.error,
                     j.idempotency_key,
                     j.request_hash,
-                    j.non_finite_json,
+                    j.end_summary_json,
                 ])?;
         }
         Op::Started { id, started_ms } => {
@@ -1061,7 +1065,7 @@ fn apply(conn: &Connection, op: &Op) -> Result<(), rusqlite::Error> {
             state,
             finished_ms,
             error,
-            non_finite_json,
+            end_summary_json,
             film,
         } => {
             conn.prepare_cached(
@@ -1073,7 +1077,7 @@ fn apply(conn: &Connection, op: &Op) -> Result<(), rusqlite::Error> {
                 state,
                 *finished_ms as i64,
                 error,
-                non_finite_json
+                end_summary_json
             ])?;
             if let Some(film) = film {
                 // Not for a job forgotten meanwhile: its film would stay,
@@ -1359,7 +1363,7 @@ pub(crate) mod tests {
             error: None,
             idempotency_key: None,
             request_hash: None,
-            non_finite_json: None,
+            end_summary_json: None,
         }
     }
 
@@ -1501,7 +1505,7 @@ pub(crate) mod tests {
                 state: "canceled".into(),
                 finished_ms: 1,
                 error: None,
-                non_finite_json: "{}".into(),
+                end_summary_json: "{}".into(),
                 film: None,
             }])
             .await
@@ -1716,7 +1720,7 @@ pub(crate) mod tests {
                 state: "completed".into(),
                 finished_ms: 1,
                 error: None,
-                non_finite_json: "{}".into(),
+                end_summary_json: "{}".into(),
                 film: Some(vec![9]),
             }])
             .await
@@ -1750,7 +1754,7 @@ pub(crate) mod tests {
             state: "completed".into(),
             finished_ms: 1,
             error: None,
-            non_finite_json: "{}".into(),
+            end_summary_json: "{}".into(),
             film,
         };
         for (id, seq, scene) in [("a", 1, "s1"), ("b", 2, "s1"), ("c", 3, "s2")] {
@@ -1870,7 +1874,7 @@ pub(crate) mod tests {
                 state: "completed".into(),
                 finished_ms: 1,
                 error: None,
-                non_finite_json: "{}".into(),
+                end_summary_json: "{}".into(),
                 film: Some(bytes(2500, 3)),
             },
         )
@@ -1928,7 +1932,7 @@ pub(crate) mod tests {
                 state: "completed".into(),
                 finished_ms: 1,
                 error: None,
-                non_finite_json: "{}".into(),
+                end_summary_json: "{}".into(),
                 film: Some(vec![7; 5]),
             }])
             .await

@@ -25,12 +25,11 @@ use tokio::sync::watch;
 pub use error::ApiError;
 pub use scheduler::SchedConfig;
 
-use crate::farm::protocol::{self, JobState, JobWorker};
+use crate::farm::protocol::{self, JobState};
 use crate::farm::store::{Durability, Op, Store, StoreError};
-use crate::render::film::NonFiniteSamples;
 use crate::render::output::{crop, film_from_bytes, film_to_bytes};
 use crate::render::{Film, Limits, Rect, RenderSettings};
-use scheduler::{Finished, JobEntry, NewJob, Scheduler};
+use scheduler::{EndSummary, Finished, JobEntry, NewJob, Scheduler};
 
 #[derive(Debug, Clone)]
 pub struct CoordinatorConfig {
@@ -447,13 +446,8 @@ impl Shared {
             }
             None => None,
         };
-        let summary = {
-            let s = self.sched();
-            s.jobs
-                .get(&f.id)
-                .map(summary_json)
-                .unwrap_or_else(|| f.non_finite_json.clone())
-        };
+        let summary =
+            serde_json::to_string(&f.end_summary).map_err(|e| StoreError::Write(e.to_string()))?;
         let film_bytes = bytes.as_ref().map_or(0, |b| b.len() as u64);
         self.store
             .write(vec![Op::Finish {
@@ -461,7 +455,7 @@ impl Shared {
                 state: f.state.name().to_string(),
                 finished_ms: f.finished_ms,
                 error: f.error.clone(),
-                non_finite_json: summary,
+                end_summary_json: summary,
                 film: bytes,
             }])
             .await?;
@@ -618,19 +612,6 @@ impl Shared {
     }
 }
 
-/// What a finished job's row keeps besides its state.
-fn summary_json(j: &JobEntry) -> String {
-    serde_json::json!({
-        "count": j.non_finite.count,
-        "first": j.non_finite.first,
-        "clipped": j.clipped,
-        "units_done": j.units_done,
-        "samples_done": j.samples_done,
-        "workers": j.view().workers,
-    })
-    .to_string()
-}
-
 /// Rebuilds the scheduler from the store after a (re)start.
 fn restore(store: &Store, sched: &mut Scheduler) -> Result<Vec<Finished>, StoreError> {
     let mut names = HashMap::new();
@@ -684,23 +665,14 @@ fn restore(store: &Store, sched: &mut Scheduler) -> Result<Vec<Finished>, StoreE
             job.finished_ms = row.finished_ms;
             job.error = row.error;
             job.run = None;
-            if let Some(v) = row
-                .non_finite_json
-                .as_deref()
-                .and_then(|s| serde_json::from_str::<serde_json::Value>(s).ok())
-            {
-                job.non_finite = NonFiniteSamples {
-                    first: serde_json::from_value(v["first"].clone()).unwrap_or_default(),
-                    count: v["count"].as_u64().unwrap_or(0),
-                };
-                // Absent from rows stored before clipped samples were counted.
-                job.clipped = v["clipped"].as_u64().unwrap_or(0);
-                job.units_done = v["units_done"].as_u64().unwrap_or(0);
-                job.samples_done = v["samples_done"].as_u64().unwrap_or(0);
-                let workers: Vec<JobWorker> =
-                    serde_json::from_value(v["workers"].clone()).unwrap_or_default();
-                for w in workers {
-                    job.rendered_by.insert(w.worker_id, (w.name, w.units));
+            if let Some(text) = row.end_summary_json.as_deref() {
+                match serde_json::from_str::<EndSummary>(text) {
+                    Ok(summary) => job.restore_end_summary(summary),
+                    // The job stays, its counts zero: its state and film
+                    // are what matter.
+                    Err(e) => {
+                        tracing::error!(job = %row.id, error = %e, "stored end summary unreadable; the job's counts read as zero");
+                    }
                 }
             }
             sched.add_job(job);
@@ -1095,7 +1067,7 @@ mod tests {
             state: JobState::Completed,
             finished_ms: 1,
             error: None,
-            non_finite_json: "{}".into(),
+            end_summary: EndSummary::default(),
             film: Some(Arc::new(Film::new(8, 8))),
         });
         // Unwritten while the budget is held (were it not waiting, 200 ms
@@ -1105,5 +1077,74 @@ mod tests {
         drop(all);
         write.await.expect("task").expect("written");
         assert!(shared.store.film("j").expect("read").is_some());
+    }
+
+    /// Ended jobs' summaries load as stored: a row of the first shape (no
+    /// clipped or unit counts) with zeros for the rest, one of the shape
+    /// written before `EndSummary` in full, and a row whose summary is not
+    /// one (a key renamed, or not JSON) with its counts zero, not a panic
+    /// nor half its fields.
+    #[tokio::test]
+    async fn ended_jobs_restore_their_stored_summary() {
+        let dir = tempfile::tempdir().expect("tempdir");
+        let cfg = CoordinatorConfig::new(dir.path());
+        let store = Store::open(dir.path(), "test", cfg.durability).expect("store");
+        let settings = crate::render::SettingsOverrides::default()
+            .resolve(&Default::default(), &Default::default())
+            .expect("settings");
+        let rows = [
+            ("first", r#"{"count":3,"first":[{"x":1,"y":2,"sample":4}]}"#),
+            (
+                "full",
+                r#"{"clipped":5,"count":3,"first":[],"samples_done":70,"units_done":7,"workers":[{"name":"a","units":7,"worker_id":"w1"}]}"#,
+            ),
+            ("renamed", r#"{"counts":3,"first":[],"units_done":7}"#),
+            ("garbage", "not json"),
+        ];
+        for (seq, (id, summary)) in rows.into_iter().enumerate() {
+            let mut row = crate::farm::store::tests::job_row(id);
+            row.seq = seq as u64 + 1;
+            row.settings_json = serde_json::to_string(&settings).expect("settings json");
+            row.state = "completed".into();
+            row.finished_ms = Some(1);
+            row.end_summary_json = Some(summary.into());
+            store
+                .write(vec![Op::Job(Box::new(row))])
+                .await
+                .expect("job row");
+        }
+        let mut sched = Scheduler::new(cfg.sched, store.lease_key());
+        restore(&store, &mut sched).expect("restore");
+        let first = &sched.jobs["first"];
+        assert_eq!(first.non_finite.count, 3);
+        assert_eq!(
+            first.non_finite.first,
+            [crate::render::film::NonFinite {
+                x: 1,
+                y: 2,
+                sample: 4
+            }]
+        );
+        assert_eq!(
+            (first.clipped, first.units_done, first.samples_done),
+            (0, 0, 0)
+        );
+        assert!(first.rendered_by.is_empty());
+        let full = &sched.jobs["full"];
+        assert_eq!(full.end_summary().count, 3);
+        assert_eq!(
+            (full.clipped, full.units_done, full.samples_done),
+            (5, 7, 70)
+        );
+        assert_eq!(full.rendered_by["w1"], ("a".to_string(), 7));
+        // What is written now reads back the same.
+        let text = serde_json::to_string(&full.end_summary()).expect("json");
+        let back: EndSummary = serde_json::from_str(&text).expect("read back");
+        assert_eq!(back, full.end_summary());
+        for id in ["renamed", "garbage"] {
+            let j = &sched.jobs[id];
+            assert_eq!(j.state, JobState::Completed, "{id}");
+            assert_eq!(j.end_summary(), EndSummary::default(), "{id}");
+        }
     }
 }

@@ -213,7 +213,7 @@ pub async fn create_job(
         error: None,
         idempotency_key: key.clone(),
         request_hash: Some(request_hash.clone()),
-        non_finite_json: None,
+        end_summary_json: None,
     };
     let ops = vec![
         Op::Scene {

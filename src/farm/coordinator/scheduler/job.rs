@@ -10,7 +10,9 @@ use super::now_ms;
 use crate::farm::coordinator::fold::Partial;
 use crate::farm::coordinator::rate::RateWindow;
 use crate::farm::protocol::{Job, JobState, JobWorker, NonFiniteSample, Progress, Timings};
-use crate::render::film::NonFiniteSamples;
+use serde::{Deserialize, Serialize};
+
+use crate::render::film::{NonFinite, NonFiniteSamples};
 use crate::render::{Film, Rect, RenderSettings, TileBuffer};
 
 /// How a job's frame is cut into units.
@@ -468,15 +470,63 @@ impl JobEntry {
         }
     }
 
-    pub fn non_finite_json(&self) -> String {
-        // `first` as the API's `NonFiniteSample` list: the same fields.
-        serde_json::json!({
-            "count": self.non_finite.count,
-            "first": self.non_finite.first,
-            "clipped": self.clipped,
-        })
-        .to_string()
+    /// What the job's row keeps of it once it has ended.
+    pub fn end_summary(&self) -> EndSummary {
+        EndSummary {
+            count: self.non_finite.count,
+            first: self.non_finite.first.clone(),
+            clipped: self.clipped,
+            units_done: self.units_done,
+            samples_done: self.samples_done,
+            workers: self
+                .rendered_by
+                .iter()
+                .map(|(id, (name, units))| JobWorker {
+                    worker_id: id.clone(),
+                    name: name.clone(),
+                    units: *units,
+                })
+                .collect(),
+        }
     }
+
+    /// Takes back what [`JobEntry::end_summary`] kept, for an ended job
+    /// restored from the store.
+    pub fn restore_end_summary(&mut self, s: EndSummary) {
+        self.non_finite = NonFiniteSamples {
+            first: s.first,
+            count: s.count,
+        };
+        self.clipped = s.clipped;
+        self.units_done = s.units_done;
+        self.samples_done = s.samples_done;
+        for w in s.workers {
+            self.rendered_by.insert(w.worker_id, (w.name, w.units));
+        }
+    }
+}
+
+/// An ended job's summary as its store row keeps it (JSON, in the column
+/// `non_finite`, named for what it first held). The counts a running job
+/// rebuilds from its units, an ended one has only here.
+#[derive(Debug, Clone, Default, PartialEq, Eq, Serialize, Deserialize)]
+pub struct EndSummary {
+    /// Non-finite samples, all counted.
+    pub count: u64,
+    /// The first of them, with the fields of the API's `NonFiniteSample`.
+    pub first: Vec<NonFinite>,
+    // The rest are absent from rows stored by older versions (only the two
+    // above at first): such rows load with zeros, as before.
+    /// Samples added with a channel saturated.
+    #[serde(default)]
+    pub clipped: u64,
+    #[serde(default)]
+    pub units_done: u64,
+    #[serde(default)]
+    pub samples_done: u64,
+    /// Who rendered the job's units, as `Job::workers`.
+    #[serde(default)]
+    pub workers: Vec<JobWorker>,
 }
 
 impl RunData {

@@ -30,7 +30,7 @@ use crate::render::{Film, Rect, TileBuffer};
 
 pub mod job;
 
-pub use job::{JobEntry, Layout, NewJob, RunData};
+pub use job::{EndSummary, JobEntry, Layout, NewJob, RunData};
 
 pub fn now_ms() -> u64 {
     SystemTime::now()
@@ -147,7 +147,8 @@ pub struct Finished {
     pub state: JobState,
     pub finished_ms: u64,
     pub error: Option<String>,
-    pub non_finite_json: String,
+    /// Taken as the job ended; nothing changes it after.
+    pub end_summary: EndSummary,
     /// `None` when no unit was merged (the stored film is then empty).
     pub film: Option<Arc<Film>>,
 }
@@ -1163,7 +1164,7 @@ impl Scheduler {
             state,
             finished_ms: t,
             error,
-            non_finite_json: job.non_finite_json(),
+            end_summary: job.end_summary(),
             film,
         };
         // Leases of the job are dead; results for them are discarded.
