@@ -15,7 +15,9 @@ use super::request::{
     PathId, json_body, json_sized, query_pairs, read_body, require_media, shown, unknown_query,
 };
 use crate::farm::coordinator::error::ApiError;
-use crate::farm::coordinator::scheduler::{MergeOutcome, ResultTarget, Scheduler, now_ms};
+use crate::farm::coordinator::scheduler::{
+    Finished, MergeOutcome, ResultTarget, Scheduler, now_ms,
+};
 use crate::farm::coordinator::{AppState, RESULT_PIXELS, Shared, fold};
 use crate::farm::protocol::{
     BatchItemReply, BatchItemStatus, FailureReport, Lease, LeaseBatch, LeaseBatchRequest,
@@ -396,57 +398,40 @@ pub async fn submit_result(
         let sender = sender.filter(|w| sc.knows_worker(w));
         (sc.result_target(&id), sender)
     };
-    let reply = |status| Ok(axum::Json(ResultReply { status }));
-    let open = match target {
+    let span = match &target {
         ResultTarget::Unknown => {
             return Err(ApiError::UnknownLease(format!("no lease {}", shown(&id))));
         }
-        ResultTarget::Duplicate => return reply(ResultStatus::Duplicate),
-        ResultTarget::Discarded => return reply(ResultStatus::Discarded),
-        ResultTarget::Open {
-            job_id,
-            unit,
-            rect,
-            samples,
-            worker_id,
-        } => OpenUnit {
-            job_id,
-            unit,
-            rect,
-            samples,
-            // A lease from before a restart names nobody: the sender
-            // rendered it.
-            worker_id: worker_id.or(sender),
-        },
+        ResultTarget::Duplicate => return result_reply(ResultStatus::Duplicate),
+        ResultTarget::Discarded => return result_reply(ResultStatus::Discarded),
+        ResultTarget::Open { job_id, unit, .. } => {
+            tracing::info_span!("unit", job = %job_id, unit = *unit, lease = %id)
+        }
     };
-    let span = tracing::info_span!("unit", job = %open.job_id, unit = open.unit, lease = %id);
-    accept_result(s, id, body, open).instrument(span).await
+    accept_result(s, id, body, target, sender)
+        .instrument(span)
+        .await
 }
 
-/// An open unit a result is for ([`ResultTarget::Open`]).
-pub(super) struct OpenUnit {
-    job_id: String,
-    unit: u32,
-    rect: Rect,
-    samples: std::ops::Range<u32>,
-    worker_id: Option<String>,
+/// The single route's answer for a result that changed nothing, or was
+/// merged.
+fn result_reply(status: ResultStatus) -> ApiResult<axum::Json<ResultReply>> {
+    Ok(axum::Json(ResultReply { status }))
 }
 
-pub(super) async fn accept_result(
+/// Reads, judges, stores and merges the result for lease `id`, whose
+/// target is open; `sender` is the known sender of the request.
+async fn accept_result(
     s: AppState,
     id: String,
     body: Body,
-    open: OpenUnit,
+    target: ResultTarget,
+    sender: Option<String>,
 ) -> ApiResult<axum::Json<ResultReply>> {
-    let OpenUnit {
-        job_id,
-        unit,
-        rect,
-        samples,
-        worker_id,
-    } = open;
-    let reply = |status| Ok(axum::Json(ResultReply { status }));
-    let limit = result_limit(rect, &samples);
+    let ResultTarget::Open { rect, samples, .. } = &target else {
+        return Err(ApiError::UnknownLease(format!("no lease {}", shown(&id))));
+    };
+    let (rect, limit) = (*rect, result_limit(*rect, samples));
     let bytes = match read_body(body, limit).await {
         Ok(b) => b,
         Err(e) => {
@@ -463,56 +448,195 @@ pub(super) async fn accept_result(
         }
     };
     let memory = result_permit(&s, rect.area() as u64).await?;
-    let tile = match validate_result(&bytes, rect, samples.clone()) {
-        Ok(t) => t,
-        Err(why) => {
-            tracing::warn!(lease = %id, job = %job_id, unit, %why, "rejected result");
-            let fin = s.sched().bad_result(&id, &why);
-            if let Some(f) = fin {
-                let _ = s.persist_finished(f).await;
-            }
-            return Err(ApiError::BadResult(why));
-        }
+    let verdict = judge(&id, target, &bytes, sender.as_deref());
+    let (rays, merge_as) = match &verdict {
+        Verdict::Good {
+            tile, worker_id, ..
+        } => (Some(tile.rays), worker_id.clone()),
+        _ => (None, None),
     };
-    // Durable first, then merged and acknowledged.
-    s.store
-        .write(vec![Op::Unit {
-            job_id: job_id.clone(),
-            unit,
-            data: bytes.to_vec(),
-            worker_id: worker_id.clone(),
-        }])
-        .await
-        .map_err(|e| ApiError::Unavailable(e.to_string()))?;
-    ensure_film(&s, &job_id).await;
-    let (outcome, stored) = sched_starting(&s, |sc| {
-        let o = sc.merge_from(&id, &job_id, unit, &tile, worker_id.as_deref());
-        let stored = matches!(o, MergeOutcome::Merged(_))
-            .then(|| sc.note_stored(&job_id, bytes.len() as u64))
-            .flatten();
-        (o, stored)
-    });
-    if let Some((unfolded, pixels)) = stored {
-        fold::fold_if_due(&s, &job_id, unfolded, pixels);
+    // `merge_from` is told the lease's worker (the sender for a lease that
+    // names none), as this route always told it; the batch route tells it
+    // its sender.
+    let items = [(id.as_str(), &bytes[..])];
+    let (mut replies, finished) =
+        store_and_merge(&s, &items, vec![verdict], merge_as.as_deref(), memory).await?;
+    let Some(item) = replies.pop() else {
+        return Err(ApiError::Unavailable("no reply for the result".into()));
+    };
+    if let Some(rays) = rays {
+        tracing::debug!(rays, outcome = ?item.status, "unit result stored");
     }
-    tracing::debug!(rays = tile.rays, outcome = ?std::mem::discriminant(&outcome), "unit result stored");
-    // Merged: the decoded tile's memory is free for others (the job's end
-    // below may write a whole film).
-    drop(tile);
-    drop(memory);
-    match outcome {
-        MergeOutcome::Duplicate => reply(ResultStatus::Duplicate),
-        MergeOutcome::Discarded => reply(ResultStatus::Discarded),
-        MergeOutcome::Merged(fin) => {
-            if let Some(f) = fin {
-                tracing::info!(job = %job_id, "job completed");
-                // The result is durable and merged, which is what the reply
-                // says; a failed end write is logged and retried.
-                let _ = s.persist_finished(f).await;
-            }
-            reply(ResultStatus::Accepted)
+    // Durable and merged (or rejected), which is what the reply says; a
+    // failed end write is logged and retried.
+    s.persist_all(finished).await;
+    match item.status {
+        BatchItemStatus::Accepted => result_reply(ResultStatus::Accepted),
+        BatchItemStatus::Duplicate => result_reply(ResultStatus::Duplicate),
+        BatchItemStatus::Discarded => result_reply(ResultStatus::Discarded),
+        BatchItemStatus::Rejected => Err(ApiError::BadResult(item.error.unwrap_or_default())),
+        BatchItemStatus::UnknownLease => {
+            Err(ApiError::UnknownLease(format!("no lease {}", shown(&id))))
         }
     }
+}
+
+/// What a result is worth, judged before anything changes: a batch's
+/// failed commit (503) then leaves nothing applied, and the worker's retry
+/// is judged afresh.
+enum Verdict {
+    /// Answered with this status as it is: no such lease, a duplicate, or
+    /// discarded.
+    Done(BatchItemStatus),
+    /// Not the leased unit: its lease fails, for this reason.
+    Bad(String),
+    /// The leased unit, decoded: to store, then merge.
+    Good {
+        job_id: String,
+        unit: u32,
+        tile: Box<TileBuffer>,
+        /// Its encoded length: what its unit row adds to the store.
+        len: u64,
+        /// Who rendered it, as its unit row says: the lease's worker, else
+        /// the sender.
+        worker_id: Option<String>,
+    },
+}
+
+/// Judges `data`, the result sent for lease `lease_id`, by its `target`;
+/// `sender` (a worker this farm knows) is credited when the lease names no
+/// worker (one from before a restart).
+fn judge(lease_id: &str, target: ResultTarget, data: &[u8], sender: Option<&str>) -> Verdict {
+    let (job_id, unit, rect, samples, granted_to) = match target {
+        ResultTarget::Unknown => return Verdict::Done(BatchItemStatus::UnknownLease),
+        ResultTarget::Duplicate => return Verdict::Done(BatchItemStatus::Duplicate),
+        ResultTarget::Discarded => return Verdict::Done(BatchItemStatus::Discarded),
+        ResultTarget::Open {
+            job_id,
+            unit,
+            rect,
+            samples,
+            worker_id,
+        } => (job_id, unit, rect, samples, worker_id),
+    };
+    if data.len() > result_limit(rect, &samples) {
+        return Verdict::Bad("result body too large".into());
+    }
+    match validate_result(data, rect, samples) {
+        Err(why) => {
+            tracing::warn!(lease = %lease_id, job = %job_id, unit, %why, "rejected result");
+            Verdict::Bad(why)
+        }
+        Ok(tile) => Verdict::Good {
+            job_id,
+            unit,
+            tile: Box::new(tile),
+            len: data.len() as u64,
+            // A lease from before a restart names nobody: the sender
+            // rendered it.
+            worker_id: granted_to.or_else(|| sender.map(str::to_string)),
+        },
+    }
+}
+
+/// Applies judged results, `verdicts[i]` for `items[i]` (lease id, body):
+/// the good ones are made durable in one transaction, then merged, and the
+/// bad ones' leases failed, under one lock; `sender` is the worker each
+/// merge is from ([`Scheduler::merge_from`]). `memory`, the decoded tiles'
+/// permit, is freed once they are merged, before the jobs that are due are
+/// folded. A failed write is a 503 with nothing applied. Returns the
+/// replies, in order, and the jobs that ended, for the caller to persist.
+async fn store_and_merge(
+    s: &AppState,
+    items: &[(&str, &[u8])],
+    verdicts: Vec<Verdict>,
+    sender: Option<&str>,
+    memory: tokio::sync::SemaphorePermit<'_>,
+) -> ApiResult<(Vec<BatchItemReply>, Vec<Finished>)> {
+    let mut ops = Vec::new();
+    // The jobs with a result to merge, each once.
+    let mut jobs = std::collections::BTreeSet::new();
+    for ((_, data), v) in items.iter().zip(&verdicts) {
+        if let Verdict::Good {
+            job_id,
+            unit,
+            worker_id,
+            ..
+        } = v
+        {
+            ops.push(Op::Unit {
+                job_id: job_id.clone(),
+                unit: *unit,
+                data: data.to_vec(),
+                worker_id: worker_id.clone(),
+            });
+            jobs.insert(job_id.as_str());
+        }
+    }
+    // Durable first, then merged.
+    if !ops.is_empty() {
+        s.store
+            .write(ops)
+            .await
+            .map_err(|e| ApiError::Unavailable(e.to_string()))?;
+    }
+    for job_id in jobs {
+        ensure_film(s, job_id).await;
+    }
+    let mut finished = Vec::new();
+    // Per job, its unfolded bytes and pixels after the last merge.
+    let mut stored = std::collections::HashMap::new();
+    let replies: Vec<BatchItemReply> = sched_starting(s, |sc| {
+        items
+            .iter()
+            .zip(verdicts)
+            .map(|((id, _), v)| {
+                let (status, error) = match v {
+                    Verdict::Done(st) => (st, None),
+                    Verdict::Bad(why) => {
+                        finished.extend(sc.bad_result(id, &why));
+                        (BatchItemStatus::Rejected, Some(why))
+                    }
+                    Verdict::Good {
+                        job_id,
+                        unit,
+                        tile,
+                        len,
+                        ..
+                    } => {
+                        let st = match sc.merge_from(id, &job_id, unit, &tile, sender) {
+                            MergeOutcome::Duplicate => BatchItemStatus::Duplicate,
+                            MergeOutcome::Discarded => BatchItemStatus::Discarded,
+                            MergeOutcome::Merged(fin) => {
+                                if fin.is_some() {
+                                    tracing::info!(job = %job_id, "job completed");
+                                }
+                                finished.extend(fin);
+                                if let Some(due) = sc.note_stored(&job_id, len) {
+                                    stored.insert(job_id, due);
+                                }
+                                BatchItemStatus::Accepted
+                            }
+                        };
+                        (st, None)
+                    }
+                };
+                BatchItemReply {
+                    lease_id: id.to_string(),
+                    status,
+                    error,
+                }
+            })
+            .collect()
+    });
+    // Merged: the decoded tiles are gone, and so is the need for their
+    // memory while job ends are written (the largest a whole film) and the
+    // next leases chosen.
+    drop(memory);
+    for (job_id, (unfolded, pixels)) in stored {
+        fold::fold_if_due(s, &job_id, unfolded, pixels);
+    }
+    Ok((replies, finished))
 }
 
 /// Leave to decode results of `pixels` pixels: they wait while others'
@@ -600,9 +724,66 @@ pub async fn submit_results(
     headers: HeaderMap,
     body: Body,
 ) -> ApiResult<Response> {
+    let (worker_id, want) = results_query(&q)?;
+    require_media(&headers, RESULT_BATCH_MEDIA_TYPE)?;
+    let bytes = read_body(body, MAX_BATCH_BYTES).await?;
+    let items = decode_result_batch(&bytes).map_err(ApiError::BadRequest)?;
+    let (targets, known_sender): (Vec<ResultTarget>, _) = {
+        let sc = s.sched();
+        (
+            items.iter().map(|(id, _)| sc.result_target(id)).collect(),
+            worker_id.clone().filter(|w| sc.knows_worker(w)),
+        )
+    };
+
+    let pixels = targets
+        .iter()
+        .map(|t| match t {
+            ResultTarget::Open { rect, .. } => rect.area() as u64,
+            _ => 0,
+        })
+        .sum();
+    let memory = result_permit(&s, pixels).await?;
+    // Every item is judged before anything changes (see `Verdict`).
+    let mut seen = std::collections::HashSet::new();
+    let verdicts: Vec<Verdict> = items
+        .iter()
+        .zip(targets)
+        .map(
+            |((id, data), t)| match judge(id, t, data, known_sender.as_deref()) {
+                // The same unit twice in one batch: the later copy is a
+                // duplicate.
+                Verdict::Good { job_id, unit, .. } if !seen.insert((job_id.clone(), unit)) => {
+                    Verdict::Done(BatchItemStatus::Duplicate)
+                }
+                v => v,
+            },
+        )
+        .collect();
+    let (results, finished) =
+        store_and_merge(&s, &items, verdicts, worker_id.as_deref(), memory).await?;
+    tracing::debug!(results = results.len(), "result batch stored");
+    // The results are durable, which is what the reply tells; a job end
+    // whose write fails is logged and retried (`persist_finished`). Every
+    // end's write starts before any is awaited: a worker that hangs up
+    // meanwhile must not leave the later jobs ended in memory only.
+    s.persist_all(finished).await;
+    // The results are in; a worker this coordinator does not know gets no
+    // units here and learns why at its next lease request.
+    let leases = match &worker_id {
+        Some(w) => lease_units(&s, w, want, false).await.unwrap_or_default(),
+        None => Vec::new(),
+    };
+    let hint = 32 + results.len() * 96 + leases.len() * LEASE_JSON_BYTES;
+    Ok(json_sized(&ResultBatchReply { results, leases }, hint))
+}
+
+/// The batch route's query: the sender's `worker_id` (required with
+/// `lease`) and how many units to lease.
+fn results_query(q: &Option<String>) -> ApiResult<(Option<String>, u32)> {
     let mut worker_id = None;
     let mut want = 0u32;
-    for (k, v) in query_pairs(&q) {
+    for (k, v) in query_pairs(q) {
         match k.as_str() {
             "worker_id" => worker_id = Some(v),
             "lease" => {
@@ -624,149 +805,7 @@ pub async fn submit_results(
         }
         None => None,
     };
-    require_media(&headers, RESULT_BATCH_MEDIA_TYPE)?;
-    let bytes = read_body(body, MAX_BATCH_BYTES).await?;
-    let items = decode_result_batch(&bytes).map_err(ApiError::BadRequest)?;
-    let (targets, known_sender): (Vec<ResultTarget>, _) = {
-        let sc = s.sched();
-        (
-            items.iter().map(|(id, _)| sc.result_target(id)).collect(),
-            worker_id.clone().filter(|w| sc.knows_worker(w)),
-        )
-    };
-
-    let pixels = targets
-        .iter()
-        .map(|t| match t {
-            ResultTarget::Open { rect, .. } => rect.area() as u64,
-            _ => 0,
-        })
-        .sum();
-    let memory = result_permit(&s, pixels).await?;
-    // Judge every item before anything changes, so a failed commit (503)
-    // leaves nothing applied and the worker's retry is judged afresh.
-    enum Verdict {
-        Done(BatchItemStatus),
-        Bad(String),
-        /// The unit's job, the unit, its decoded result and its bytes.
-        Good(String, u32, Box<TileBuffer>, u64),
-    }
-    let mut seen = std::collections::HashSet::new();
-    let mut ops = Vec::new();
-    let verdicts: Vec<Verdict> = items
-        .iter()
-        .zip(targets)
-        .map(|((id, data), t)| match t {
-            ResultTarget::Unknown => Verdict::Done(BatchItemStatus::UnknownLease),
-            ResultTarget::Duplicate => Verdict::Done(BatchItemStatus::Duplicate),
-            ResultTarget::Discarded => Verdict::Done(BatchItemStatus::Discarded),
-            ResultTarget::Open {
-                job_id,
-                unit,
-                rect,
-                samples,
-                worker_id: granted_to,
-            } => {
-                if data.len() > result_limit(rect, &samples) {
-                    return Verdict::Bad("result body too large".into());
-                }
-                match validate_result(data, rect, samples) {
-                    Err(why) => {
-                        tracing::warn!(lease = %id, job = %job_id, unit, %why, "rejected result");
-                        Verdict::Bad(why)
-                    }
-                    // The same unit twice in one batch: the later copy is
-                    // a duplicate.
-                    Ok(_) if !seen.insert((job_id.clone(), unit)) => {
-                        Verdict::Done(BatchItemStatus::Duplicate)
-                    }
-                    Ok(tile) => {
-                        ops.push(Op::Unit {
-                            job_id: job_id.clone(),
-                            unit,
-                            data: data.to_vec(),
-                            // A lease from before a restart names nobody:
-                            // the sender rendered it.
-                            worker_id: granted_to.or_else(|| known_sender.clone()),
-                        });
-                        Verdict::Good(job_id, unit, Box::new(tile), data.len() as u64)
-                    }
-                }
-            }
-        })
-        .collect();
-    // Durable first (one transaction for the whole batch), then merged.
-    if !ops.is_empty() {
-        s.store
-            .write(ops)
-            .await
-            .map_err(|e| ApiError::Unavailable(e.to_string()))?;
-    }
-    let jobs: std::collections::BTreeSet<&str> = seen.iter().map(|(j, _)| j.as_str()).collect();
-    for job_id in jobs {
-        ensure_film(&s, job_id).await;
-    }
-    let mut finished = Vec::new();
-    // Per job, its unfolded bytes and pixels after the last merge.
-    let mut stored = std::collections::HashMap::new();
-    let results: Vec<BatchItemReply> = sched_starting(&s, |sc| {
-        items
-            .iter()
-            .zip(verdicts)
-            .map(|((id, _), v)| {
-                let (status, error) = match v {
-                    Verdict::Done(st) => (st, None),
-                    Verdict::Bad(why) => {
-                        finished.extend(sc.bad_result(id, &why));
-                        (BatchItemStatus::Rejected, Some(why))
-                    }
-                    Verdict::Good(job_id, unit, tile, len) => {
-                        let st = match sc.merge_from(id, &job_id, unit, &tile, worker_id.as_deref())
-                        {
-                            MergeOutcome::Duplicate => BatchItemStatus::Duplicate,
-                            MergeOutcome::Discarded => BatchItemStatus::Discarded,
-                            MergeOutcome::Merged(fin) => {
-                                if fin.is_some() {
-                                    tracing::info!(job = %job_id, "job completed");
-                                }
-                                finished.extend(fin);
-                                if let Some(due) = sc.note_stored(&job_id, len) {
-                                    stored.insert(job_id, due);
-                                }
-                                BatchItemStatus::Accepted
-                            }
-                        };
-                        (st, None)
-                    }
-                };
-                BatchItemReply {
-                    lease_id: id.to_string(),
-                    status,
-                    error,
-                }
-            })
-            .collect()
-    });
-    // Merged: the decoded tiles are gone, and so is the need for their
-    // memory while job ends are written and the next leases chosen.
-    drop(memory);
-    for (job_id, (unfolded, pixels)) in stored {
-        fold::fold_if_due(&s, &job_id, unfolded, pixels);
-    }
-    tracing::debug!(results = results.len(), "result batch stored");
-    // The results are durable, which is what the reply tells; a job end
-    // whose write fails is logged and retried (`persist_finished`). Every
-    // end's write starts before any is awaited: a worker that hangs up
-    // meanwhile must not leave the later jobs ended in memory only.
-    s.persist_all(finished).await;
-    // The results are in; a worker this coordinator does not know gets no
-    // units here and learns why at its next lease request.
-    let leases = match &worker_id {
-        Some(w) => lease_units(&s, w, want, false).await.unwrap_or_default(),
-        None => Vec::new(),
-    };
-    let hint = 32 + results.len() * 96 + leases.len() * LEASE_JSON_BYTES;
-    Ok(json_sized(&ResultBatchReply { results, leases }, hint))
+    Ok((worker_id, want))
 }
 
 /// Report that a unit failed to render; it returns to the queue. Repeated
