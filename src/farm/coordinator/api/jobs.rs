@@ -18,6 +18,7 @@ use super::request::{
     PathId, job_body_limit, parse_json, query_pairs, read_body, require_json, shown, unknown_query,
 };
 use crate::farm::coordinator::error::ApiError;
+use crate::farm::coordinator::key_locks::KeyGuard;
 use crate::farm::coordinator::scheduler::{JobEntry, NewJob, new_id, now_ms};
 use crate::farm::coordinator::{AppState, BAND_PIXELS, Shared, image_share};
 use crate::farm::protocol::{
@@ -73,28 +74,7 @@ pub async fn create_job(
 ) -> ApiResult<Response> {
     require_json(&headers)?;
     let bytes = read_body(body, job_body_limit(s.cfg.max_scene_bytes)).await?;
-    // One key of visible characters (no spaces: a key with one was as
-    // likely a client's formatting slip as a key), said once (which of two
-    // would the retry repeat?).
-    let mut keys = headers.get_all(IDEMPOTENCY_HEADER).iter();
-    let key = match (keys.next(), keys.next()) {
-        (None, _) => None,
-        (Some(v), None)
-            if (1..=200).contains(&v.len()) && v.as_bytes().iter().all(u8::is_ascii_graphic) =>
-        {
-            v.to_str().ok().map(str::to_string)
-        }
-        (Some(_), None) => {
-            return Err(ApiError::BadRequest(
-                "Idempotency-Key must be 1..=200 visible ASCII characters".into(),
-            ));
-        }
-        (Some(_), Some(_)) => {
-            return Err(ApiError::BadRequest(
-                "Idempotency-Key is given more than once".into(),
-            ));
-        }
-    };
+    let key = idempotency_key(&headers)?;
     let request_hash = scene_io::hash_bytes(&bytes);
     // Retries racing each other wait here for the first to be queued, and
     // are then answered with its job.
@@ -107,9 +87,57 @@ pub async fn create_job(
     {
         return r;
     }
+    let (overrides, submit) = parse_submission(&s, &bytes)?;
+    let (desc, scene_json) = parse_scene_in_budget(&s, submit.scene).await?;
+    let settings = overrides
+        .resolve(&desc.defaults, &s.cfg.limits)
+        .map_err(|e| ApiError::InvalidSettings(e.to_string()))?;
+    let units = crate::farm::coordinator::scheduler::Layout::count(&settings);
+    let seq = check_units_and_take_seq(&s, units)?;
+    let scene_hash = scene_io::hash_bytes(&scene_json);
+    let scene_json = Arc::new(scene_json);
+    let job = JobEntry::new(NewJob {
+        id: new_id("job_"),
+        seq,
+        name: submit.name.unwrap_or_default(),
+        priority: submit.priority,
+        scene_hash,
+        scene_json: scene_json.clone(),
+        settings,
+        created_ms: now_ms(),
+        idempotency_key: key,
+        request_hash: Some(request_hash),
+    });
+    store_and_queue(s, job, scene_json, one_at_a_time, units).await
+}
 
+/// The request's `Idempotency-Key`, if it has one: one key of visible
+/// characters (no spaces: a key with one was as likely a client's
+/// formatting slip as a key), said once (which of two would the retry
+/// repeat?).
+fn idempotency_key(headers: &HeaderMap) -> ApiResult<Option<String>> {
+    let mut keys = headers.get_all(IDEMPOTENCY_HEADER).iter();
+    match (keys.next(), keys.next()) {
+        (None, _) => Ok(None),
+        (Some(v), None)
+            if (1..=200).contains(&v.len()) && v.as_bytes().iter().all(u8::is_ascii_graphic) =>
+        {
+            Ok(v.to_str().ok().map(str::to_string))
+        }
+        (Some(_), None) => Err(ApiError::BadRequest(
+            "Idempotency-Key must be 1..=200 visible ASCII characters".into(),
+        )),
+        (Some(_), Some(_)) => Err(ApiError::BadRequest(
+            "Idempotency-Key is given more than once".into(),
+        )),
+    }
+}
+
+/// The submission's settings and the rest of it, its scene within
+/// `--max-scene-bytes` and its name a valid label.
+fn parse_submission(s: &Shared, bytes: &[u8]) -> ApiResult<(SettingsOverrides, SubmitJob)> {
     // Settings are checked on their own so an unknown one is named as such.
-    let mut value: serde_json::Value = parse_json(&bytes)?;
+    let mut value: serde_json::Value = parse_json(bytes)?;
     let Some(obj) = value.as_object_mut() else {
         return Err(ApiError::BadRequest("body must be a JSON object".into()));
     };
@@ -133,12 +161,21 @@ pub async fn create_job(
             s.cfg.max_scene_bytes
         )));
     }
-    let name = submit.name.unwrap_or_default();
-    if let Some(why) = crate::farm::protocol::label_problem(&name, 1000) {
+    if let Some(why) =
+        crate::farm::protocol::label_problem(submit.name.as_deref().unwrap_or_default(), 1000)
+    {
         return Err(ApiError::BadRequest(why));
     }
+    Ok((overrides, submit))
+}
 
-    let scene_text = submit.scene;
+/// Parses, builds (to validate) and canonicalizes a scene off the
+/// runtime's threads, holding its share of the scene budget while it does:
+/// the description and its canonical JSON.
+async fn parse_scene_in_budget(
+    s: &Shared,
+    scene_text: String,
+) -> ApiResult<(crate::scene::SceneDesc, Vec<u8>)> {
     // (At most the whole budget: a scene may be up to --max-scene-bytes.)
     let cost = u32::try_from(scene_text.len())
         .unwrap_or(u32::MAX)
@@ -149,7 +186,7 @@ pub async fn create_job(
         .acquire_many_owned(cost)
         .await
         .map_err(|e| ApiError::Unavailable(e.to_string()))?;
-    let (desc, scene_json) = tokio::task::spawn_blocking(move || {
+    tokio::task::spawn_blocking(move || {
         let _parsing = parsing;
         let desc = scene_io::parse_scene(&scene_text)?;
         scene_io::build_scene(&desc)?;
@@ -161,11 +198,12 @@ pub async fn create_job(
     .map_err(|p| ApiError::InvalidScene {
         detail: p.message,
         line: p.line,
-    })?;
-    let settings = overrides
-        .resolve(&desc.defaults, &s.cfg.limits)
-        .map_err(|e| ApiError::InvalidSettings(e.to_string()))?;
-    let units = crate::farm::coordinator::scheduler::Layout::count(&settings);
+    })
+}
+
+/// Checks that a job of `units` units fits, alone and beside the
+/// unfinished jobs, and takes its sequence number.
+fn check_units_and_take_seq(s: &Shared, units: u64) -> ApiResult<u64> {
     // Units are numbered in 32 bits, whatever the configuration says, and
     // a job must fit in the queue on its own.
     let max_units = s
@@ -178,62 +216,56 @@ pub async fn create_job(
             "{units} work units exceed the limit of {max_units}; raise tile or samples_per_pass"
         )));
     }
-    let scene_hash = scene_io::hash_bytes(&scene_json);
-    let scene_json = Arc::new(scene_json);
-    let id = new_id("job_");
-    let created_ms = now_ms();
-    let seq = {
-        let mut sc = s.sched();
-        // (Submissions in flight are not counted: the scene budget bounds
-        // how many there are.)
-        let open = sc.open_units();
-        if open.saturating_add(units) > s.cfg.max_open_units {
-            return Err(ApiError::QueueFull(format!(
-                "{open} work units of unfinished jobs are held, and this job's {units} would pass the limit of {}; retry once jobs end",
-                s.cfg.max_open_units
-            )));
-        }
-        let seq = sc.next_seq;
-        sc.next_seq += 1;
-        seq
-    };
+    let mut sc = s.sched();
+    // (Submissions in flight are not counted: the scene budget bounds
+    // how many there are.)
+    let open = sc.open_units();
+    if open.saturating_add(units) > s.cfg.max_open_units {
+        return Err(ApiError::QueueFull(format!(
+            "{open} work units of unfinished jobs are held, and this job's {units} would pass the limit of {}; retry once jobs end",
+            s.cfg.max_open_units
+        )));
+    }
+    let seq = sc.next_seq;
+    sc.next_seq += 1;
+    Ok(seq)
+}
+
+/// Stores the new job (its scene, `scene_json`, and its row) and queues
+/// it, answering 201 with its view. `one_at_a_time` is its
+/// Idempotency-Key's lock, held until the job is queued.
+async fn store_and_queue(
+    s: AppState,
+    job: JobEntry,
+    scene_json: Arc<Vec<u8>>,
+    one_at_a_time: Option<KeyGuard>,
+    units: u64,
+) -> ApiResult<Response> {
     let settings_json =
-        serde_json::to_string(&settings).map_err(|e| ApiError::Unavailable(e.to_string()))?;
+        serde_json::to_string(&job.settings).map_err(|e| ApiError::Unavailable(e.to_string()))?;
     let row = JobRow {
-        id: id.clone(),
-        seq,
-        name: name.clone(),
-        priority: submit.priority,
-        scene_hash: scene_hash.clone(),
+        id: job.id.clone(),
+        seq: job.seq,
+        name: job.name.clone(),
+        priority: job.priority,
+        scene_hash: job.scene_hash.clone(),
         settings_json,
         state: JobState::Queued.name().into(),
-        created_ms,
+        created_ms: job.created_ms,
         started_ms: None,
         finished_ms: None,
         error: None,
-        idempotency_key: key.clone(),
-        request_hash: Some(request_hash.clone()),
+        idempotency_key: job.idempotency_key.clone(),
+        request_hash: job.request_hash.clone(),
         end_summary_json: None,
     };
     let ops = vec![
         Op::Scene {
-            hash: scene_hash.clone(),
-            json: scene_json.clone(),
+            hash: job.scene_hash.clone(),
+            json: scene_json,
         },
         Op::Job(Box::new(row)),
     ];
-    let job = JobEntry::new(NewJob {
-        id: id.clone(),
-        seq,
-        name,
-        priority: submit.priority,
-        scene_hash,
-        scene_json,
-        settings,
-        created_ms,
-        idempotency_key: key.clone(),
-        request_hash: Some(request_hash.clone()),
-    });
     // Stored and queued by a task of its own, which holds the key's lock:
     // a client that hung up while the row committed dropped this handler
     // between the two, and the job was on disk but not queued (rendered
@@ -243,14 +275,15 @@ pub async fn create_job(
         let _one_at_a_time = one_at_a_time;
         if let Err(e) = s.store.write(ops).await {
             // Lost a race on the same Idempotency-Key: answer with the winner.
-            if let Some(k) = &key
-                && let Some(r) = idempotent_replay(&s, k, &request_hash)
+            if let (Some(k), Some(h)) = (&job.idempotency_key, &job.request_hash)
+                && let Some(r) = idempotent_replay(&s, k, h)
             {
                 return r;
             }
             return Err(ApiError::Unavailable(e.to_string()));
         }
         let view = job.view();
+        let id = job.id.clone();
         s.sched().add_job(job);
         tracing::info!(job = %id, units, "job accepted");
         Ok(job_response(StatusCode::CREATED, view))
