@@ -612,22 +612,11 @@ impl Shared {
     }
 }
 
-/// Rebuilds the scheduler from the store after a (re)start.
+/// Rebuilds the scheduler from the store after a (re)start. Returns the
+/// jobs that end on restoring (complete, or their scene lost), whose end
+/// is still to be written.
 fn restore(store: &Store, sched: &mut Scheduler) -> Result<Vec<Finished>, StoreError> {
-    let mut names = HashMap::new();
-    // As many units as the workers of before could hold (twice their
-    // slots), each job's lowest open ones, wait for their heartbeats.
-    let mut in_flight = 0usize;
-    for w in store.load_workers()? {
-        names.insert(w.id.clone(), w.name.clone());
-        if w.left {
-            // Gave back what it held before it left.
-            sched.retire_worker(w.id);
-        } else {
-            in_flight = in_flight.saturating_add(2 * w.slots as usize);
-            sched.remember_worker(w.id, w.name, w.slots);
-        }
-    }
+    let (names, in_flight) = restore_workers(store, sched)?;
     let mut finished = Vec::new();
     for lj in store.load()? {
         let row = lj.row;
@@ -659,70 +648,133 @@ fn restore(store: &Store, sched: &mut Scheduler) -> Result<Vec<Finished>, StoreE
         });
         job.started_ms = row.started_ms;
         if state.is_terminal() {
-            job.state = state;
-            job.end_stored = true;
-            job.stored_film_bytes = lj.film_bytes;
-            job.finished_ms = row.finished_ms;
-            job.error = row.error;
-            job.run = None;
-            if let Some(text) = row.end_summary_json.as_deref() {
-                match serde_json::from_str::<EndSummary>(text) {
-                    Ok(summary) => job.restore_end_summary(summary),
-                    // The job stays, its counts zero: its state and film
-                    // are what matter.
-                    Err(e) => {
-                        tracing::error!(job = %row.id, error = %e, "stored end summary unreadable; the job's counts read as zero");
-                    }
-                }
-            }
+            let end = StoredEnd {
+                state,
+                finished_ms: row.finished_ms,
+                error: row.error,
+                summary: row.end_summary_json,
+                film_bytes: lj.film_bytes,
+            };
+            restore_ended(&mut job, end);
             sched.add_job(job);
             continue;
         }
-        // Running jobs go back to queued until a unit is leased again.
-        job.state = JobState::Queued;
-        if job.run.as_ref().is_some_and(|r| r.scene_json.is_empty()) {
-            tracing::error!(job = %row.id, "stored scene missing; job failed");
-            sched.add_job(job);
-            finished.extend(sched.finish(&row.id, JobState::Failed, Some("scene lost".into())));
-            continue;
-        }
-        if let Some(p) = store.partial(&row.id)? {
-            let units = job.units_total as usize;
-            match fold::Partial::decode(&p, &job.settings, units) {
-                Ok(p) => job.restore_partial(p, &names),
-                Err(e) => {
-                    tracing::error!(job = %row.id, error = %e, "stored partial film unreadable; its units will be rendered again");
-                }
-            }
-        }
-        let mut unfolded = 0u64;
-        let restored = store.for_each_unit(&row.id, |unit, data, worker| {
-            unfolded += data.len() as u64;
-            match job.restore_unit(unit, data) {
-                Ok(true) => {}
-                Ok(false) => return,
-                Err(e) => {
-                    tracing::error!(job = %row.id, unit, error = %e, "stored unit unreadable; re-rendering it");
-                    return;
-                }
-            }
-            if let Some(w) = worker {
-                job.credit(w, names.get(w));
-            }
-        })?;
-        job.note_stored(unfolded);
-        if job.started_ms.is_some() && job.units_done > 0 {
-            job.state = JobState::Running;
-        }
-        job.hold_back(in_flight);
-        let complete = job.units_done >= job.units_total;
-        tracing::info!(job = %row.id, restored, "job resumed");
-        sched.add_job(job);
-        if complete {
-            finished.extend(sched.finish(&row.id, JobState::Completed, None));
-        }
+        finished.extend(restore_open(store, sched, job, &names, in_flight)?);
     }
     Ok(finished)
+}
+
+/// Restores the registered workers: those that left stay retired, the
+/// others are remembered until they call in. Returns every worker's name
+/// by id, and how many units the workers of before could hold (twice
+/// their slots): as many of each job's lowest open units wait for their
+/// heartbeats.
+fn restore_workers(
+    store: &Store,
+    sched: &mut Scheduler,
+) -> Result<(HashMap<String, String>, usize), StoreError> {
+    let mut names = HashMap::new();
+    let mut in_flight = 0usize;
+    for w in store.load_workers()? {
+        names.insert(w.id.clone(), w.name.clone());
+        if w.left {
+            // Gave back what it held before it left.
+            sched.retire_worker(w.id);
+        } else {
+            in_flight = in_flight.saturating_add(2 * w.slots as usize);
+            sched.remember_worker(w.id, w.name, w.slots);
+        }
+    }
+    Ok((names, in_flight))
+}
+
+/// What an ended job's row keeps of its end.
+struct StoredEnd {
+    state: JobState,
+    finished_ms: Option<u64>,
+    error: Option<String>,
+    /// [`EndSummary`] as JSON.
+    summary: Option<String>,
+    /// Bytes of its stored film.
+    film_bytes: u64,
+}
+
+/// Makes `job` the ended job it was: no units, its end and film stored,
+/// and its counts those of its end summary.
+fn restore_ended(job: &mut JobEntry, end: StoredEnd) {
+    job.state = end.state;
+    job.finished_ms = end.finished_ms;
+    job.error = end.error;
+    job.end_stored = true;
+    job.stored_film_bytes = end.film_bytes;
+    job.run = None;
+    if let Some(text) = end.summary.as_deref() {
+        match serde_json::from_str::<EndSummary>(text) {
+            Ok(summary) => job.restore_end_summary(summary),
+            // The job stays, its counts zero: its state and film
+            // are what matter.
+            Err(e) => {
+                tracing::error!(job = %job.id, error = %e, "stored end summary unreadable; the job's counts read as zero");
+            }
+        }
+    }
+}
+
+/// Queues again `job`, which had not ended: its partial film and unit rows
+/// are merged back, and it ends at once if they complete it (or if its
+/// scene is lost). `names` and `in_flight` are [`restore_workers`]'.
+fn restore_open(
+    store: &Store,
+    sched: &mut Scheduler,
+    mut job: JobEntry,
+    names: &HashMap<String, String>,
+    in_flight: usize,
+) -> Result<Option<Finished>, StoreError> {
+    let id = job.id.clone();
+    // Running jobs go back to queued until a unit is leased again.
+    job.state = JobState::Queued;
+    if job.run.as_ref().is_some_and(|r| r.scene_json.is_empty()) {
+        tracing::error!(job = %id, "stored scene missing; job failed");
+        sched.add_job(job);
+        return Ok(sched.finish(&id, JobState::Failed, Some("scene lost".into())));
+    }
+    if let Some(p) = store.partial(&id)? {
+        let units = job.units_total as usize;
+        match fold::Partial::decode(&p, &job.settings, units) {
+            Ok(p) => job.restore_partial(p, names),
+            Err(e) => {
+                tracing::error!(job = %id, error = %e, "stored partial film unreadable; its units will be rendered again");
+            }
+        }
+    }
+    let mut unfolded = 0u64;
+    let restored = store.for_each_unit(&id, |unit, data, worker| {
+        unfolded += data.len() as u64;
+        match job.restore_unit(unit, data) {
+            Ok(true) => {}
+            Ok(false) => return,
+            Err(e) => {
+                tracing::error!(job = %id, unit, error = %e, "stored unit unreadable; re-rendering it");
+                return;
+            }
+        }
+        if let Some(w) = worker {
+            job.credit(w, names.get(w));
+        }
+    })?;
+    job.note_stored(unfolded);
+    if job.started_ms.is_some() && job.units_done > 0 {
+        job.state = JobState::Running;
+    }
+    job.hold_back(in_flight);
+    let complete = job.units_done >= job.units_total;
+    tracing::info!(job = %id, restored, "job resumed");
+    sched.add_job(job);
+    Ok(if complete {
+        sched.finish(&id, JobState::Completed, None)
+    } else {
+        None
+    })
 }
 
 fn tokens_ok(cfg: &CoordinatorConfig, addr: SocketAddr) -> Result<(), ServeError> {
