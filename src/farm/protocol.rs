@@ -43,6 +43,15 @@ pub enum JobState {
 }
 
 impl JobState {
+    /// Every state, in the order the metrics list them.
+    pub const ALL: [JobState; 5] = [
+        JobState::Queued,
+        JobState::Running,
+        JobState::Completed,
+        JobState::Failed,
+        JobState::Canceled,
+    ];
+
     pub fn is_terminal(self) -> bool {
         matches!(
             self,
@@ -59,14 +68,7 @@ impl JobState {
         }
     }
     pub fn from_name(s: &str) -> Option<JobState> {
-        Some(match s {
-            "queued" => JobState::Queued,
-            "running" => JobState::Running,
-            "completed" => JobState::Completed,
-            "failed" => JobState::Failed,
-            "canceled" => JobState::Canceled,
-            _ => return None,
-        })
+        JobState::ALL.into_iter().find(|st| st.name() == s)
     }
 }
 
@@ -194,6 +196,24 @@ pub enum WorkerState {
     /// Not heard from for longer than a lease plus a long poll, or said it
     /// stopped (`DELETE /v1/worker/workers/{id}`).
     Offline,
+}
+
+impl WorkerState {
+    /// Every state, in the order the metrics list them.
+    pub const ALL: [WorkerState; 3] = [
+        WorkerState::Idle,
+        WorkerState::Rendering,
+        WorkerState::Offline,
+    ];
+
+    /// Its name, as in JSON and in the metrics' `state` label.
+    pub fn name(self) -> &'static str {
+        match self {
+            WorkerState::Idle => "idle",
+            WorkerState::Rendering => "rendering",
+            WorkerState::Offline => "offline",
+        }
+    }
 }
 
 /// A unit a worker holds a live lease on.
@@ -607,6 +627,25 @@ pub fn decode_result_batch(bytes: &[u8]) -> Result<Vec<(&str, &[u8])>, String> {
 
 #[cfg(test)]
 mod tests {
+    use super::{JobState, WorkerState};
+
+    /// A state's name is its JSON, every state is listed once, and a job
+    /// state's name reads back as it.
+    #[test]
+    fn state_names_are_their_json() {
+        for st in JobState::ALL {
+            let json = serde_json::to_string(&st).expect("json");
+            assert_eq!(json, format!("\"{}\"", st.name()));
+            assert_eq!(JobState::from_name(st.name()), Some(st));
+            assert_eq!(JobState::ALL.iter().filter(|&&o| o == st).count(), 1);
+        }
+        assert_eq!(JobState::from_name("done"), None);
+        for st in WorkerState::ALL {
+            let json = serde_json::to_string(&st).expect("json");
+            assert_eq!(json, format!("\"{}\"", st.name()));
+            assert_eq!(WorkerState::ALL.iter().filter(|&&o| o == st).count(), 1);
+        }
+    }
 
     #[test]
     fn one_result_batch_length_is_its_encoding_length() {

@@ -90,10 +90,14 @@ pub fn open<'a>(key: &LeaseKey, id: &'a str) -> Option<(&'a str, u32)> {
     let mut got = [0u8; 16];
     unhex(&mac[NONCE_HEX..], &mut got)?;
     let want = tag(key, job_id, unit, u64::from_be_bytes(nonce));
-    // Compared without an early exit, so the time taken says nothing about
-    // how much of a guess was right.
-    let diff = want.iter().zip(&got).fold(0u8, |d, (a, b)| d | (a ^ b));
-    (diff == 0).then_some((job_id, unit))
+    ct_eq(&want, &got).then_some((job_id, unit))
+}
+
+/// Whether tags `a` and `b` are equal, compared without an early exit
+/// (but for their lengths, which are fixed), so the time taken says
+/// nothing about how much of a guess was right.
+fn ct_eq(a: &[u8], b: &[u8]) -> bool {
+    a.len() == b.len() && a.iter().zip(b).fold(0u8, |d, (x, y)| d | (x ^ y)) == 0
 }
 
 /// Tag of worker id `nonce`: its own domain (a leading 0xff byte, which no
@@ -135,8 +139,7 @@ pub fn is_worker(key: &LeaseKey, id: &str) -> bool {
     if unhex(&hex[..16], &mut nonce).is_none() || unhex(&hex[16..], &mut got).is_none() {
         return false;
     }
-    let want = worker_tag(key, &nonce);
-    want.iter().zip(&got).fold(0u8, |d, (a, b)| d | (a ^ b)) == 0
+    ct_eq(&worker_tag(key, &nonce), &got)
 }
 
 #[cfg(test)]

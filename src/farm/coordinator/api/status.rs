@@ -70,14 +70,17 @@ pub async fn metrics(State(s): State<AppState>) -> Response {
     let gauges = {
         let sc = s.sched();
         let views = sc.worker_views(Instant::now(), s.cfg.offline_after());
-        let workers = [
-            (WorkerState::Idle, "idle"),
-            (WorkerState::Rendering, "rendering"),
-            (WorkerState::Offline, "offline"),
-        ]
-        .into_iter()
-        .map(|(st, name)| (name, views.iter().filter(|w| w.state == st).count() as u64))
-        .collect();
+        let mut counts = [0u64; WorkerState::ALL.len()];
+        for w in &views {
+            if let Some(i) = WorkerState::ALL.iter().position(|&st| st == w.state) {
+                counts[i] += 1;
+            }
+        }
+        let workers = WorkerState::ALL
+            .into_iter()
+            .zip(counts)
+            .map(|(st, n)| (st.name(), n))
+            .collect();
         Gauges {
             jobs: sc.job_counts(),
             workers,

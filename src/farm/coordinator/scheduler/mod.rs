@@ -1376,15 +1376,19 @@ impl Scheduler {
         out
     }
 
-    /// `(state, jobs)` for every job state.
+    /// `(state, jobs)` for every job state, zeros included, counted in one
+    /// walk over the jobs (a scrape holds the lock meanwhile).
     pub fn job_counts(&self) -> Vec<(&'static str, u64)> {
-        use JobState::*;
-        [Queued, Running, Completed, Failed, Canceled]
+        let mut counts = [0u64; JobState::ALL.len()];
+        for j in self.jobs.values() {
+            if let Some(i) = JobState::ALL.iter().position(|&st| st == j.state) {
+                counts[i] += 1;
+            }
+        }
+        JobState::ALL
             .into_iter()
-            .map(|st| {
-                let n = self.jobs.values().filter(|j| j.state == st).count() as u64;
-                (st.name(), n)
-            })
+            .zip(counts)
+            .map(|(st, n)| (st.name(), n))
             .collect()
     }
 
@@ -1461,6 +1465,36 @@ mod tests {
         j.seq = u64::MAX;
         s.add_job(j);
         assert_eq!(s.next_seq, u64::MAX);
+    }
+
+    /// The metrics' job counts name every state, in order, zeros included.
+    #[test]
+    fn job_counts_list_every_state() {
+        let mut s = sched(Duration::from_secs(30));
+        for (i, (id, state)) in [
+            ("a", JobState::Queued),
+            ("b", JobState::Completed),
+            ("c", JobState::Completed),
+            ("d", JobState::Canceled),
+        ]
+        .into_iter()
+        .enumerate()
+        {
+            let mut j = job(&s, id, 0, 4, 4);
+            j.seq = i as u64;
+            j.state = state;
+            s.add_job(j);
+        }
+        assert_eq!(
+            s.job_counts(),
+            [
+                ("queued", 1),
+                ("running", 0),
+                ("completed", 2),
+                ("failed", 0),
+                ("canceled", 1)
+            ]
+        );
     }
 
     /// Units to queue (all a results reply asks for, and a long poll's past
