@@ -83,10 +83,15 @@ async fn ended_jobs_are_forgotten_after_their_keeping() {
     );
     let list = crate::api::list(&c, &format!("{url}/v1/jobs")).await;
     assert!(list.jobs.is_empty(), "{:?}", list.jobs);
-    assert_eq!(
-        metric(&c, &url, "portalfarm_jobs_forgotten_total").await,
-        Some(1)
-    );
+    // The counter moves once the store's delete commits, after the job has
+    // left memory (and the API): wait for it, then check it counted one.
+    let deadline = Instant::now() + Duration::from_secs(30);
+    let mut forgotten = None;
+    while forgotten.is_none_or(|n| n < 1) && Instant::now() < deadline {
+        forgotten = metric(&c, &url, "portalfarm_jobs_forgotten_total").await;
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+    assert_eq!(forgotten, Some(1));
 
     // Its key is free: the same submission is a new job (201, not the old
     // job's 200), and, queued with no worker, it is never forgotten.
