@@ -764,6 +764,36 @@ async fn idempotent_submit() {
     s.stop().await;
 }
 
+/// A store whose last job has seq `i64::MAX` (edited by hand) cannot number
+/// another: the next submission is refused (503) and stores nothing, where
+/// it was once accepted with a seq the store keeps as negative, and a job
+/// with a negative seq is skipped at load: accepted, then lost.
+#[tokio::test]
+async fn a_submission_past_the_last_sequence_number_is_refused_not_lost() {
+    let s = Server::start(|_| {}).await;
+    let c = http();
+    let body = json!({"scene": SCENE, "settings": small()});
+    let r = post2(&c, &s.url, "first", &body).await;
+    assert_eq!(r.status(), 201);
+    let first: Job = r.json().await.expect("job");
+    let dir = s.stop().await;
+    let db = dir.path().join("farm.sqlite3");
+    rusqlite::Connection::open(&db)
+        .and_then(|db| db.execute("UPDATE jobs SET seq = ?1", [i64::MAX]))
+        .expect("edit the store");
+
+    let s = Server::start_in(dir, |_| {}).await;
+    err(post2(&c, &s.url, "second", &body).await, 503, "unavailable").await;
+    let jobs = list(&c, &format!("{}/v1/jobs", s.url)).await.jobs;
+    let ids: Vec<_> = jobs.iter().map(|j| j.id.as_str()).collect();
+    assert_eq!(ids, [first.id.as_str()]);
+    let dir = s.stop().await;
+    let s = Server::start_in(dir, |_| {}).await;
+    let jobs = list(&c, &format!("{}/v1/jobs", s.url)).await.jobs;
+    assert_eq!(jobs.len(), 1, "{jobs:?}");
+    s.stop().await;
+}
+
 /// Retries of one submission racing each other get one job: a 201 for
 /// one of them, a 200 with the same job for the others (the loser of the
 /// race to the store once answered 503).

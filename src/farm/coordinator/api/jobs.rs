@@ -226,7 +226,16 @@ fn check_units_and_take_seq(s: &Shared, units: u64) -> ApiResult<u64> {
             s.cfg.max_open_units
         )));
     }
+    // The store keeps seq as SQLite's i64, and a row with a negative one is
+    // skipped at load: past i64::MAX a job would be accepted, then lost.
+    // Only a hand-edited database gets here (one job a microsecond takes
+    // 290 000 years).
     let seq = sc.next_seq;
+    if i64::try_from(seq).is_err() {
+        return Err(ApiError::Unavailable(format!(
+            "job sequence number {seq} does not fit the store's i64"
+        )));
+    }
     sc.next_seq += 1;
     Ok(seq)
 }
