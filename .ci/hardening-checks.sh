@@ -4,7 +4,7 @@
 #     `portalfarm coordinator` on 127.0.0.1 with a temporary --data folder and
 #     both bearer tokens, for the client (`jobs`) and worker endpoints, with
 #     the checks not_a_server_error and response_schema_conformance;
-#  2. with HARDENING_FUZZ_SECONDS=N > 0, both cargo-fuzz targets run N
+#  2. with HARDENING_FUZZ_SECONDS=N > 0, the three cargo-fuzz targets run N
 #     seconds each (stable toolchain with RUSTC_BOOTSTRAP=1; cargo-fuzz must
 #     be installed by hand, see the fuzz section).
 # Bounded: schemathesis runs under `timeout`, few examples per operation.
@@ -97,11 +97,13 @@ echo "== fuzz target"
 # them with RUSTC_BOOTSTRAP=1, so no nightly is needed. CI does not install
 # cargo-fuzz (minutes of build); to run the fuzzers by hand:
 #   cargo install cargo-fuzz --version 0.13.2 --locked
-#   cd fuzz && mkdir -p corpus/parse_scene corpus/decode_tile
+#   cd fuzz && mkdir -p corpus/parse_scene corpus/decode_tile corpus/decode_result_batch
 #   RUSTC_BOOTSTRAP=1 cargo fuzz run parse_scene corpus/parse_scene seeds/parse_scene \
 #     ../scenes ../scenes/hard -- -max_len=65536 -rss_limit_mb=2048 -max_total_time=600
 #   RUSTC_BOOTSTRAP=1 cargo fuzz run decode_tile corpus/decode_tile seeds/decode_tile -- \
 #     -max_len=65536 -rss_limit_mb=2048 -max_total_time=600
+#   RUSTC_BOOTSTRAP=1 cargo fuzz run decode_result_batch corpus/decode_result_batch \
+#     seeds/decode_result_batch -- -max_len=65536 -rss_limit_mb=2048 -max_total_time=600
 # With HARDENING_FUZZ_SECONDS=N each target runs N seconds here.
 # The sanitizer build of every dependency takes 20+ CPU minutes, so nothing
 # is built unless a run is asked for.
@@ -109,10 +111,12 @@ if [ "$FUZZ_SECONDS" -le 0 ]; then
   echo "fuzzing skipped (HARDENING_FUZZ_SECONDS=N runs each target N seconds)"
 elif cargo fuzz --version >/dev/null 2>&1; then
   export RUSTC_BOOTSTRAP=1
-  (cd fuzz && mkdir -p corpus/parse_scene corpus/decode_tile &&
+  (cd fuzz && mkdir -p corpus/parse_scene corpus/decode_tile corpus/decode_result_batch &&
     cargo fuzz run parse_scene corpus/parse_scene seeds/parse_scene ../scenes ../scenes/hard -- \
       -max_total_time="$FUZZ_SECONDS" -max_len=65536 -rss_limit_mb=2048 &&
     cargo fuzz run decode_tile corpus/decode_tile seeds/decode_tile -- \
+      -max_total_time="$FUZZ_SECONDS" -max_len=65536 -rss_limit_mb=2048 &&
+    cargo fuzz run decode_result_batch corpus/decode_result_batch seeds/decode_result_batch -- \
       -max_total_time="$FUZZ_SECONDS" -max_len=65536 -rss_limit_mb=2048) || status=$?
 else
   echo "cargo-fuzz not installed (cargo install cargo-fuzz --version 0.13.2 --locked)"
