@@ -458,16 +458,21 @@ impl JobEntry {
                 })
                 .collect(),
             clipped_count: self.clipped,
-            workers: self
-                .rendered_by
-                .iter()
-                .map(|(id, (name, units))| JobWorker {
-                    worker_id: id.clone(),
-                    name: name.clone(),
-                    units: *units,
-                })
-                .collect(),
+            workers: self.workers(),
         }
+    }
+
+    /// Who rendered the job's units, as the API and the end summary list
+    /// them.
+    fn workers(&self) -> Vec<JobWorker> {
+        self.rendered_by
+            .iter()
+            .map(|(id, (name, units))| JobWorker {
+                worker_id: id.clone(),
+                name: name.clone(),
+                units: *units,
+            })
+            .collect()
     }
 
     /// What the job's row keeps of it once it has ended.
@@ -478,15 +483,7 @@ impl JobEntry {
             clipped: self.clipped,
             units_done: self.units_done,
             samples_done: self.samples_done,
-            workers: self
-                .rendered_by
-                .iter()
-                .map(|(id, (name, units))| JobWorker {
-                    worker_id: id.clone(),
-                    name: name.clone(),
-                    units: *units,
-                })
-                .collect(),
+            workers: self.workers(),
         }
     }
 
