@@ -422,12 +422,7 @@ fn unit_rgb(c: &Rgb, what: &str) -> Result<(), String> {
 /// whitespace, control characters or `#` (so it can be written in a scene
 /// file).
 pub fn name_check(name: &str, max: usize) -> Result<(), String> {
-    if name.is_empty() {
-        return Err("name is empty".to_owned());
-    }
-    if name.len() > max {
-        return Err(format!("name is longer than {max} bytes"));
-    }
+    name_len_check(name, max)?;
     if name
         .chars()
         .any(|c| c.is_whitespace() || c.is_control() || c == '#')
@@ -436,6 +431,17 @@ pub fn name_check(name: &str, max: usize) -> Result<(), String> {
             "name `{}` contains whitespace, a control character or `#`",
             name.escape_debug()
         ));
+    }
+    Ok(())
+}
+
+/// The checks every name shares: not empty, at most `max` bytes.
+fn name_len_check(name: &str, max: usize) -> Result<(), String> {
+    if name.is_empty() {
+        return Err("name is empty".to_owned());
+    }
+    if name.len() > max {
+        return Err(format!("name is longer than {max} bytes"));
     }
     Ok(())
 }
@@ -456,12 +462,7 @@ pub fn breaks_line(c: char) -> bool {
 /// reading). Inner spaces are allowed: `o` names run to the end of the
 /// line, as in OBJ files (`o my box`).
 pub fn mesh_name_check(name: &str, max: usize) -> Result<(), String> {
-    if name.is_empty() {
-        return Err("name is empty".to_owned());
-    }
-    if name.len() > max {
-        return Err(format!("name is longer than {max} bytes"));
-    }
+    name_len_check(name, max)?;
     if name
         .chars()
         .any(|c| c.is_control() || breaks_line(c) || c == '#')
