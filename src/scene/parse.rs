@@ -190,7 +190,7 @@ pub fn load_file(path: &Path) -> Result<SceneDesc, SceneError> {
 }
 
 /// [`load_file`] with explicit limits.
-pub fn load_file_with_limits(path: &Path, limits: &Limits) -> Result<SceneDesc, SceneError> {
+fn load_file_with_limits(path: &Path, limits: &Limits) -> Result<SceneDesc, SceneError> {
     let in_file = |mut e: SceneError| {
         if e.file.is_none() {
             e.file = Some(path.to_path_buf());

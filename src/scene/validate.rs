@@ -421,7 +421,7 @@ fn unit_rgb(c: &Rgb, what: &str) -> Result<(), String> {
 /// Checks a material or portal name: non-empty, at most `max` bytes, no
 /// whitespace, control characters or `#` (so it can be written in a scene
 /// file).
-pub fn name_check(name: &str, max: usize) -> Result<(), String> {
+fn name_check(name: &str, max: usize) -> Result<(), String> {
     name_len_check(name, max)?;
     if name
         .chars()
@@ -448,7 +448,7 @@ fn name_len_check(name: &str, max: usize) -> Result<(), String> {
 
 /// Characters the scene reader refuses inside a line, as line breaks other
 /// than `\n` (and `\r\n`, whose `\r` never reaches a line).
-pub fn breaks_line(c: char) -> bool {
+pub(crate) fn breaks_line(c: char) -> bool {
     matches!(
         c,
         '\r' | '\u{0b}' | '\u{0c}' | '\u{85}' | '\u{2028}' | '\u{2029}'
@@ -461,7 +461,7 @@ pub fn breaks_line(c: char) -> bool {
 /// U+2029), no `#` and no whitespace at either end (both would be lost on
 /// reading). Inner spaces are allowed: `o` names run to the end of the
 /// line, as in OBJ files (`o my box`).
-pub fn mesh_name_check(name: &str, max: usize) -> Result<(), String> {
+fn mesh_name_check(name: &str, max: usize) -> Result<(), String> {
     name_len_check(name, max)?;
     if name
         .chars()
@@ -776,7 +776,7 @@ impl Checker<'_> {
 /// Checks a camera: finite numbers, `eye != target`, a non-zero up vector not
 /// parallel to the view direction, `vfov_deg` in (0, 180), `aperture >= 0`,
 /// and a focus distance `> 0` when given.
-pub fn camera_check(c: &CameraDesc) -> Result<(), String> {
+fn camera_check(c: &CameraDesc) -> Result<(), String> {
     point_check(&c.eye, "eye")?;
     point_check(&c.target, "target")?;
     direction_check(&c.up, "up vector")?;
@@ -852,7 +852,7 @@ pub fn camera_check(c: &CameraDesc) -> Result<(), String> {
 }
 
 /// `sphere`, `plane`, `quad` or `disc`: the OBJ keyword of a shape.
-pub fn shape_kind(s: &ShapeDesc) -> &'static str {
+fn shape_kind(s: &ShapeDesc) -> &'static str {
     match s {
         ShapeDesc::Sphere { .. } => "sphere",
         ShapeDesc::Plane { .. } => "plane",
@@ -871,7 +871,7 @@ fn shape_material(s: &ShapeDesc) -> &str {
 }
 
 /// Checks a shape's geometry (not its material name).
-pub fn shape_check(s: &ShapeDesc) -> Result<(), String> {
+fn shape_check(s: &ShapeDesc) -> Result<(), String> {
     match s {
         ShapeDesc::Sphere { center, radius, .. } => {
             point_check(center, "centre")?;
@@ -917,7 +917,7 @@ pub fn shape_check(s: &ShapeDesc) -> Result<(), String> {
 }
 
 /// Checks a portal's numbers (not its name or link).
-pub fn portal_check(p: &PortalDesc) -> Result<(), String> {
+fn portal_check(p: &PortalDesc) -> Result<(), String> {
     point_check(&p.center, "centre")?;
     for (what, a) in [("theta", p.theta), ("phi", p.phi), ("rho", p.rho)] {
         if !a.is_finite() {
