@@ -11,7 +11,7 @@
 //! about the baseline, so nothing is mirrored), and
 //! `T(p) = c_Q + (r_Q / r_P) B_Q F B_P^T (p - c_P)`, `R(d) = B_Q F B_P^T d`.
 
-use glam::{DMat3, DVec3};
+use glam::DVec3;
 
 use super::Ray;
 use super::ray::offset_origin;
@@ -63,11 +63,6 @@ impl Portal {
             n,
             link,
         }
-    }
-
-    /// `B = [b t n]` as a matrix (columns).
-    pub fn basis(&self) -> DMat3 {
-        DMat3::from_cols(self.b, self.t, self.n)
     }
 
     pub fn area(&self) -> f64 {
@@ -156,7 +151,7 @@ impl Portal {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use glam::DQuat;
+    use glam::{DMat3, DQuat};
 
     fn pair() -> (Portal, Portal) {
         let p = Portal::new(DVec3::new(1.0, 2.0, 3.0), 0.3, 1.1, -0.4, 0.5, 1);

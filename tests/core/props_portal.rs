@@ -205,7 +205,8 @@ fn transform_round_trip_is_identity_within_rounding() {
         let q = qp.portal(0);
         // Frames: orthonormal, right-handed, within the derived bound.
         for port in [&p, &q] {
-            let m = port.basis();
+            // B = [b t n], from the fields the transforms use.
+            let m = DMat3::from_cols(port.b, port.t, port.n);
             check(
                 ((m.transpose() * m) - DMat3::IDENTITY).abs_diff_eq(DMat3::ZERO, K * U),
                 || format!("frame not orthonormal: {m:?}"),
