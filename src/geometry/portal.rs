@@ -277,4 +277,19 @@ mod tests {
             }
         }
     }
+
+    /// The hit interval is open at both ends, as for every shape: a ray
+    /// starting on the disc does not meet it again at t = 0 (a path would
+    /// cross it a second time in place), and a hit at exactly `t_max` is
+    /// not nearer than what set `t_max`.
+    #[test]
+    fn hits_lie_strictly_between_zero_and_t_max() {
+        let p = Portal::new(DVec3::ZERO, 0.0, 0.0, 0.0, 1.0, 0);
+        let down = Ray::new(DVec3::new(0.25, 0.0, 0.0), -DVec3::Z);
+        assert_eq!(p.intersect(&down, f64::INFINITY), None);
+        let from_two = Ray::new(DVec3::new(0.25, 0.5, 2.0), -DVec3::Z);
+        assert_eq!(p.intersect(&from_two, 2.0), None);
+        let h = p.intersect(&from_two, 2.0f64.next_up()).expect("hit at 2");
+        assert_eq!((h.t, h.u, h.v), (2.0, 0.25, 0.5));
+    }
 }
