@@ -211,6 +211,9 @@ mod tests {
         let o = p.center + p.n * 2.0 + p.b * 0.1;
         let ray = Ray::new(o, (p.point(0.2, -0.3) - o).normalize());
         let hit = p.intersect(&ray, f64::INFINITY).expect("front hit");
+        // `point` and `intersect` use the same disc coordinates.
+        assert!((hit.u - 0.2).abs() < 1e-12 && (hit.v + 0.3).abs() < 1e-12);
+        assert!((ray.at(hit.t) - p.point(hit.u, hit.v)).length() < 1e-12);
         let out = p.teleport(&q, &ray, &hit);
         assert!(out.d.dot(q.n) > 0.0);
         assert!((out.d.dot(q.n) + ray.d.dot(p.n)).abs() < 1e-12);
