@@ -1358,3 +1358,53 @@ mod far_hit_tests {
         }
     }
 }
+
+#[cfg(test)]
+mod flush_tests {
+    use super::*;
+
+    /// A surface parallel to an area light and `h` in front of it along
+    /// its normal, and whether it shadows the light's centre from `o`.
+    fn covered(o: DVec3, h: f64) -> (bool, f64) {
+        let text = format!(
+            "camera 0 1 5  0 0 0  0 1 0  40\nmaterial w diffuse 0.5 0.5 0.5\n\
+             material light emissive 1 1 1\n\
+             quad -1 6 -1  2 0 0  0 0 2  light\n\
+             quad -2 {} -2  4 0 0  0 0 4  w\n",
+            6.0 - h
+        );
+        let desc = crate::scene::parse::parse_str(&text, None).expect("scene");
+        let scene = Scene::build(&desc).expect("build");
+        let lp = scene.sample_light(0, [0.5, 0.5]).expect("light point");
+        assert_eq!(lp.p, DVec3::new(0.0, 6.0, 0.0));
+        let ray = Ray::new(o, (lp.p - o).normalize());
+        (scene.occluded_to_light(&ray, &lp), scene.flush_gap(o))
+    }
+
+    /// A surface within the flush gap of a light along the light's normal
+    /// is one plane with it and does not shadow it; one farther in front
+    /// does. Along a grazing shadow ray (cosine 0.01) the same gap spans
+    /// 100 times as much of the ray: a stop that did not divide the gap by
+    /// the cosine would let the flush cover shadow the light.
+    #[test]
+    fn a_cover_shadows_a_light_only_beyond_the_flush_gap_at_any_angle() {
+        for o in [DVec3::new(0.0, 0.0, 0.0), DVec3::new(-100.0, 5.0, 0.0)] {
+            // The gap without a cover: the cover's coordinates (at most 6)
+            // leave the scene's largest coordinate as it is.
+            let (_, gap) = covered(o, 1.0);
+            let (flush, gap_flush) = covered(o, 0.5 * gap);
+            let (apart, gap_apart) = covered(o, 2.0 * gap);
+            assert_eq!((gap_flush, gap_apart), (gap, gap), "from {o}");
+            assert!(
+                !flush,
+                "a cover {:e} under the light shadows it from {o}",
+                0.5 * gap
+            );
+            assert!(
+                apart,
+                "a cover {:e} under the light lets light pass from {o}",
+                2.0 * gap
+            );
+        }
+    }
+}
