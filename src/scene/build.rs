@@ -1363,13 +1363,16 @@ mod far_hit_tests {
 mod flush_tests {
     use super::*;
 
-    /// A surface parallel to an area light and `h` in front of it along
-    /// its normal, and whether it shadows the light's centre from `o`.
-    fn covered(o: DVec3, h: f64) -> (bool, f64) {
+    const AREA: &str = "quad -1 6 -1  2 0 0  0 0 2  light";
+    const POINT: &str = "pointlight 0 6 0  1 1 1";
+
+    /// A surface parallel to the ceiling light `light` (area or point, at
+    /// (0, 6, 0), facing down) and `h` under it, and whether it shadows the
+    /// light's centre from `o`; with the flush gap at `o`.
+    fn covered(light: &str, o: DVec3, h: f64) -> (bool, f64) {
         let text = format!(
             "camera 0 1 5  0 0 0  0 1 0  40\nmaterial w diffuse 0.5 0.5 0.5\n\
-             material light emissive 1 1 1\n\
-             quad -1 6 -1  2 0 0  0 0 2  light\n\
+             material light emissive 1 1 1\n{light}\n\
              quad -2 {} -2  4 0 0  0 0 4  w\n",
             6.0 - h
         );
@@ -1381,19 +1384,19 @@ mod flush_tests {
         (scene.occluded_to_light(&ray, &lp), scene.flush_gap(o))
     }
 
-    /// A surface within the flush gap of a light along the light's normal
-    /// is one plane with it and does not shadow it; one farther in front
-    /// does. Along a grazing shadow ray (cosine 0.01) the same gap spans
-    /// 100 times as much of the ray: a stop that did not divide the gap by
-    /// the cosine would let the flush cover shadow the light.
+    /// A surface within the flush gap of an area light along the light's
+    /// normal is one plane with it and does not shadow it; one farther in
+    /// front does. Along a grazing shadow ray (cosine 0.01) the same gap
+    /// spans 100 times as much of the ray: a stop that did not divide the
+    /// gap by the cosine would let the flush cover shadow the light.
     #[test]
     fn a_cover_shadows_a_light_only_beyond_the_flush_gap_at_any_angle() {
         for o in [DVec3::new(0.0, 0.0, 0.0), DVec3::new(-100.0, 5.0, 0.0)] {
             // The gap without a cover: the cover's coordinates (at most 6)
             // leave the scene's largest coordinate as it is.
-            let (_, gap) = covered(o, 1.0);
-            let (flush, gap_flush) = covered(o, 0.5 * gap);
-            let (apart, gap_apart) = covered(o, 2.0 * gap);
+            let (_, gap) = covered(AREA, o, 1.0);
+            let (flush, gap_flush) = covered(AREA, o, 0.5 * gap);
+            let (apart, gap_apart) = covered(AREA, o, 2.0 * gap);
             assert_eq!((gap_flush, gap_apart), (gap, gap), "from {o}");
             assert!(
                 !flush,
@@ -1406,5 +1409,33 @@ mod flush_tests {
                 2.0 * gap
             );
         }
+    }
+
+    /// A point light has no surface to take a cosine from, so its band is
+    /// the widest, `gap / GRAZING` along the shadow ray (a point light set
+    /// into a grazed ceiling is not shadowed by the ceiling's rounding).
+    /// Within it a cover does not shadow the light; beyond it, or 1e-3
+    /// under the light, it does.
+    #[test]
+    fn a_cover_shadows_a_point_light_only_beyond_its_band() {
+        let o = DVec3::ZERO;
+        let (_, gap) = covered(POINT, o, 1.0);
+        let band = gap / GRAZING;
+        assert!(
+            !covered(POINT, o, 0.5 * band).0,
+            "a cover within the band shadows"
+        );
+        assert!(
+            covered(POINT, o, 2.0 * band).0,
+            "a cover past the band lets light pass"
+        );
+        assert!(
+            covered(POINT, o, 1e-3).0,
+            "a cover 1e-3 under the light lets light pass"
+        );
+        assert!(
+            !covered(POINT, o, -1e-3).0,
+            "a ceiling 1e-3 over the light shadows it"
+        );
     }
 }
