@@ -200,4 +200,18 @@ mod tests {
         assert!((table.pmf(1) - 0.75).abs() < 1e-15);
         assert_eq!(LightTable::new(&[point(0.0)]).choose(0.5), None);
     }
+
+    /// The span's contract at its edges: a plane that faces away from the
+    /// ray, or is met edge-on, or a NaN direction, has no span (its callers
+    /// count that as a shadow).
+    #[test]
+    fn no_span_to_a_plane_facing_away_or_edge_on() {
+        let ray = Ray::new(DVec3::ZERO, DVec3::Y);
+        let p = DVec3::new(0.0, 2.0, 0.0);
+        assert_eq!(span_to_plane(&ray, p, -DVec3::Y, 0.5), Some((1.5, 2.0)));
+        assert_eq!(span_to_plane(&ray, p, DVec3::Y, 0.5), None);
+        assert_eq!(span_to_plane(&ray, p, DVec3::X, 0.5), None);
+        let nan = Ray::new(DVec3::ZERO, DVec3::new(f64::NAN, 1.0, 0.0));
+        assert_eq!(span_to_plane(&nan, p, -DVec3::Y, 0.5), None);
+    }
 }
