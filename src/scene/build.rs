@@ -1438,4 +1438,50 @@ mod flush_tests {
             "a ceiling 1e-3 over the light shadows it"
         );
     }
+
+    /// A wall facing +z at z = 0 with a portal (also facing +z) set `h`
+    /// behind it, and whether the ray from `o` to the wall's origin meets
+    /// the portal; with the flush gap at `o`.
+    fn portal_wins(o: DVec3, h: f64) -> (bool, f64) {
+        let text = format!(
+            "camera 0 0 5  0 0 0  0 1 0  40\nmaterial w diffuse 0.5 0.5 0.5\n\
+             quad -2 -2 0  4 0 0  0 4 0  w\n\
+             portal a  0 0 {}  0 0 0  1  b\nportal b  10 0 0  0 0 0  1  a\n",
+            -h
+        );
+        let desc = crate::scene::parse::parse_str(&text, None).expect("scene");
+        let scene = Scene::build(&desc).expect("build");
+        let ray = Ray::new(o, (-o).normalize());
+        let hit = scene.intersect(&ray, f64::INFINITY).expect("a hit");
+        (
+            matches!(hit.kind, HitKind::Portal { index: 0, .. }),
+            scene.flush_gap(o),
+        )
+    }
+
+    /// A portal set into a wall within the flush gap behind it, along its
+    /// normal, wins over the wall; one at twice the gap does not. Along a
+    /// ray of cosine 0.01 the gap spans 100 times as much of the ray: a
+    /// search that stopped one gap past the wall, or a test that measured
+    /// the gap along the ray, would let the wall hide the flush portal.
+    #[test]
+    fn a_portal_wins_over_a_wall_only_within_the_flush_gap_at_any_angle() {
+        let grazing = DVec3::new(-(1.0f64 - 1e-4).sqrt(), 0.0, 0.01) * 100.0;
+        for o in [DVec3::new(0.0, 0.0, 5.0), grazing] {
+            let (_, gap) = portal_wins(o, 0.0);
+            let (flush, gap_flush) = portal_wins(o, 0.5 * gap);
+            let (apart, gap_apart) = portal_wins(o, 2.0 * gap);
+            assert_eq!((gap_flush, gap_apart), (gap, gap), "from {o}");
+            assert!(
+                flush,
+                "the wall hides a portal {:e} behind it from {o}",
+                0.5 * gap
+            );
+            assert!(
+                !apart,
+                "a portal {:e} behind the wall shows from {o}",
+                2.0 * gap
+            );
+        }
+    }
 }
