@@ -763,6 +763,19 @@ impl Store {
         })
     }
 
+    /// The Idempotency-Keys of the job rows [`Store::load`] skips for a
+    /// negative seq, each with its job id: the store's unique index keeps
+    /// them taken, so the coordinator keeps them too, to answer their
+    /// retries with why (a 503 from the index otherwise).
+    pub fn skipped_keys(&self) -> Result<Vec<(String, String)>, StoreError> {
+        self.with_read(|c| {
+            let mut stmt =
+                c.prepare("SELECT idem_key, id FROM jobs WHERE seq < 0 AND idem_key IS NOT NULL")?;
+            stmt.query_map([], |r| Ok((r.get(0)?, r.get(1)?)))?
+                .collect()
+        })
+    }
+
     /// Calls `f` with each stored unit of job `job_id` ([`Reader::for_each_unit`]).
     pub fn for_each_unit(
         &self,

@@ -3473,6 +3473,20 @@ async fn unfinished_jobs_hold_a_bounded_number_of_units() {
 /// retry with the job's key. The key's retry is now a 409 that says why.
 #[tokio::test]
 async fn a_job_skipped_at_restore_keeps_its_number_and_key() {
+    skipped_job_keeps_its_key("UPDATE jobs SET settings = '{' WHERE id = ?1").await;
+}
+
+/// So does a job skipped at load for a negative seq (its key's retries
+/// got the unique index's 503).
+#[tokio::test]
+async fn a_job_skipped_for_its_seq_keeps_its_key() {
+    skipped_job_keeps_its_key("UPDATE jobs SET seq = -1 WHERE id = ?1").await;
+}
+
+/// Submits two jobs, the second with a key; damages the second's row with
+/// `damage` (its id as `?1`) and restarts; then expects a new job to be
+/// accepted and the key's retry to get a 409 that says why.
+async fn skipped_job_keeps_its_key(damage: &str) {
     let s = Server::start(|_| {}).await;
     let c = http();
     submit_ok(&c, &s.url, &small(), 0).await;
@@ -3487,8 +3501,8 @@ async fn a_job_skipped_at_restore_keeps_its_number_and_key() {
     let last: Job = r.json().await.expect("job");
     let dir = s.stop().await;
     rusqlite::Connection::open(dir.path().join("farm.sqlite3"))
-        .and_then(|db| db.execute("UPDATE jobs SET settings = '{' WHERE id = ?1", [&last.id]))
-        .expect("settings broken");
+        .and_then(|db| db.execute(damage, [&last.id]))
+        .expect("row damaged");
     let s = Server::start_in(dir, |_| {}).await;
     let next = submit(&c, &s.url, json!({"scene": SCENE, "settings": small()})).await;
     assert_eq!(next.status(), 201);

@@ -618,6 +618,9 @@ impl Shared {
 fn restore(store: &Store, sched: &mut Scheduler) -> Result<Vec<Finished>, StoreError> {
     let (names, in_flight) = restore_workers(store, sched)?;
     let mut finished = Vec::new();
+    for (k, id) in store.skipped_keys()? {
+        sched.idempotency.insert(k, id);
+    }
     for lj in store.load()? {
         let row = lj.row;
         // Its number stays taken, skipped or not: the next submission would

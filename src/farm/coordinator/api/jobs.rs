@@ -311,7 +311,7 @@ pub(super) fn idempotent_replay(
     let id = sc.idempotency.get(key)?;
     let Some(job) = sc.jobs.get(id) else {
         return Some(Err(ApiError::Conflict(format!(
-            "Idempotency-Key names job {}, which this coordinator could not restore (its stored settings are unreadable); use another key",
+            "Idempotency-Key names job {}, which this coordinator could not restore (its stored row is damaged); use another key",
             shown(id)
         ))));
     };
