@@ -649,7 +649,7 @@ paths:
               schema:
                 $ref: '#/components/schemas/HeartbeatReply'
         '400':
-          description: Unknown query parameter or bad worker_id
+          description: Unknown or repeated query parameter, or bad worker_id
           content:
             application/json:
               schema:
@@ -709,7 +709,7 @@ paths:
               schema:
                 $ref: '#/components/schemas/ResultReply'
         '400':
-          description: Unknown query parameter or bad worker_id
+          description: Unknown or repeated query parameter, or bad worker_id
           content:
             application/json:
               schema:

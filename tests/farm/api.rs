@@ -2699,6 +2699,41 @@ async fn query_parameters_a_route_does_not_read_are_refused() {
     s.stop().await;
 }
 
+/// A query parameter given twice is a 400 on every route that reads a
+/// query (the last one silently won: `limit=5&limit=500` listed 500).
+#[tokio::test]
+async fn query_parameters_given_twice_are_refused() {
+    let s = Server::start(|_| {}).await;
+    let c = http();
+    let url = &s.url;
+    let routes = [
+        ("GET", "/v1/jobs?limit=5&state=queued&limit=500", "limit"),
+        ("GET", "/v1/jobs/nope/image?format=png&format=exr", "format"),
+        ("GET", "/v1/jobs/nope/image?x0=1&x0=2", "x0"),
+        (
+            "POST",
+            "/v1/worker/leases/nope/heartbeat?worker_id=a&worker_id=b",
+            "worker_id",
+        ),
+        ("POST", "/v1/worker/results?lease=1&lease=2", "lease"),
+    ];
+    for (method, path, name) in routes {
+        let method = reqwest::Method::from_bytes(method.as_bytes()).expect("method");
+        let r = c
+            .request(method.clone(), format!("{url}{path}"))
+            .send()
+            .await
+            .expect("send");
+        let b = err(r, 400, "bad_request").await;
+        assert_eq!(
+            b.detail,
+            format!("query parameter {name:?} is given more than once"),
+            "{method} {path}"
+        );
+    }
+    s.stop().await;
+}
+
 /// Names of jobs and workers are one line of text of bounded length,
 /// shown as written: a newline or a NUL in one forged the coordinator's
 /// log lines, a long worker name was cut without a word, and a

@@ -340,7 +340,7 @@ pub async fn list_jobs(
     let mut limit = 50usize;
     let mut before = u64::MAX;
     let mut state = None;
-    for (k, v) in query_pairs(&q) {
+    for (k, v) in query_pairs(&q)? {
         match k.as_str() {
             "limit" => {
                 limit = v
@@ -448,7 +448,7 @@ pub async fn get_image(
 ) -> ApiResult<Response> {
     let mut format = ImageFormat::Png;
     let mut edges: [Option<u32>; 4] = [None; 4];
-    for (k, v) in query_pairs(&q) {
+    for (k, v) in query_pairs(&q)? {
         let edge = match k.as_str() {
             "format" => {
                 format = ImageFormat::from_name(&v).ok_or_else(|| {

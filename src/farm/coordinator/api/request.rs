@@ -230,12 +230,22 @@ pub(super) async fn json_body<T: DeserializeOwned>(
 }
 
 /// `key=value&...` into pairs, keys and values percent-decoded as HTML
-/// forms encode them (`%35` is `5`, `+` a space).
-pub(super) fn query_pairs(q: &Option<String>) -> Vec<(String, String)> {
-    let Some(q) = q else { return Vec::new() };
-    form_urlencoded::parse(q.as_bytes())
+/// forms encode them (`%35` is `5`, `+` a space). A key given twice is a
+/// 400: which of the two was meant is the client's to say (the last one
+/// silently won).
+pub(super) fn query_pairs(q: &Option<String>) -> ApiResult<Vec<(String, String)>> {
+    let Some(q) = q else { return Ok(Vec::new()) };
+    let pairs: Vec<(String, String)> = form_urlencoded::parse(q.as_bytes())
         .map(|(k, v)| (k.into_owned(), v.into_owned()))
-        .collect()
+        .collect();
+    let mut seen = std::collections::HashSet::with_capacity(pairs.len());
+    if let Some((k, _)) = pairs.iter().find(|(k, _)| !seen.insert(k.as_str())) {
+        return Err(ApiError::BadRequest(format!(
+            "query parameter {:?} is given more than once",
+            shown(k)
+        )));
+    }
+    Ok(pairs)
 }
 
 /// The answer to a query parameter a route does not read: the same 400 on

@@ -137,7 +137,7 @@ pub(super) fn check_worker_id(id: &str) -> ApiResult<()> {
 /// query parameter.
 pub(super) fn sender_query(q: &Option<String>) -> ApiResult<Option<String>> {
     let mut sender = None;
-    for (k, v) in query_pairs(q) {
+    for (k, v) in query_pairs(q)? {
         match k.as_str() {
             "worker_id" => {
                 check_worker_id(&v)?;
@@ -346,7 +346,7 @@ pub async fn get_scene(State(s): State<AppState>, PathId(hash): PathId) -> ApiRe
     params(("id" = String, Path, description = "Lease id"),
            ("worker_id" = Option<String>, Query, description = "The sender: named the renderer of a lease from before a coordinator restart, which this heartbeat takes back")),
     responses((status = 200, body = crate::farm::protocol::HeartbeatReply),
-              (status = 400, description = "Unknown query parameter or bad worker_id", body = crate::farm::protocol::ErrorBody),
+              (status = 400, description = "Unknown or repeated query parameter, or bad worker_id", body = crate::farm::protocol::ErrorBody),
               (status = 404, description = "Not a lease of this farm", body = crate::farm::protocol::ErrorBody)),
     security(("worker_token" = [])))]
 pub async fn heartbeat(
@@ -374,7 +374,7 @@ pub async fn heartbeat(
            ("worker_id" = Option<String>, Query, description = "The sender: credited with the unit when its lease is from before a coordinator restart")),
     request_body(content = Vec<u8>, content_type = "application/octet-stream", description = "TileBuffer::encode bytes"),
     responses((status = 200, body = ResultReply),
-              (status = 400, description = "Unknown query parameter or bad worker_id", body = crate::farm::protocol::ErrorBody),
+              (status = 400, description = "Unknown or repeated query parameter, or bad worker_id", body = crate::farm::protocol::ErrorBody),
               (status = 404, description = "Not a lease of this farm", body = crate::farm::protocol::ErrorBody),
               (status = 413, description = "Body larger than the unit allows", body = crate::farm::protocol::ErrorBody),
               (status = 415, description = "Not application/octet-stream", body = crate::farm::protocol::ErrorBody),
@@ -783,7 +783,7 @@ pub async fn submit_results(
 fn results_query(q: &Option<String>) -> ApiResult<(Option<String>, u32)> {
     let mut worker_id = None;
     let mut want = 0u32;
-    for (k, v) in query_pairs(q) {
+    for (k, v) in query_pairs(q)? {
         match k.as_str() {
             "worker_id" => worker_id = Some(v),
             "lease" => {
