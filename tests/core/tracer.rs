@@ -361,6 +361,33 @@ fn estimators_agree_with_bsdf_only_reference_through_a_turning_portal_pair() {
     );
 }
 
+/// A light in front of one portal of a pair only: the chain into the
+/// other (the exit it faces) is the only one the image estimator follows,
+/// so BSDF hits through it are the image estimator's and the reverse chain
+/// is not listed. Both orders of the pair, so the followed chain is
+/// portal 0 once and portal 1 once: a weight that looked up the wrong
+/// chain counted the light twice in one of them. The light is small and
+/// close to its portal, so the image estimator is precise enough for the
+/// doubling to show (with a light far larger than the window its noise
+/// hid it).
+#[test]
+fn estimators_agree_with_bsdf_only_reference_through_a_pair_lit_on_one_side() {
+    let p = "portal P  0 2 0   0 0 0  2 Q";
+    let q = "portal Q  1000 10 0  -1.5707963267948966 1.5707963267948966 0  2 P";
+    for (first, second) in [(p, q), (q, p)] {
+        assert_unbiased_on(&format!(
+            "camera 0 3 8  0 0.5 1  0 1 0  50
+             background 0 0 0
+             material white diffuse 0.8 0.8 0.8
+             material light emissive 1 1 1
+             plane 0 0 0  0 1 0  white
+             {first}
+             {second}
+             quad 997 7 -5  0 0 4  6 0 0  light"
+        ));
+    }
+}
+
 /// An emissive plane is not in the light table, so through a portal only
 /// disc sampling and BSDF sampling find it: `mis` then lights the floor by
 /// its disc samples alone, taken at a random quarter of the vertices and
