@@ -228,7 +228,71 @@ pub fn weight(
 
 #[cfg(test)]
 mod tests {
-    use super::power;
+    use super::{Segment, power};
+    use crate::geometry::{Portal, Ray};
+    use glam::DVec3;
+
+    /// A portal of radius `r` centred at `c` whose front faces `n` (unit).
+    fn facing(c: DVec3, n: DVec3, r: f64, link: usize) -> Portal {
+        Portal::new(
+            c,
+            libm::atan2(n.y, n.x),
+            libm::acos(n.z.clamp(-1.0, 1.0)),
+            0.0,
+            r,
+            link,
+        )
+    }
+
+    /// The segment a path records crossing a chain of two portal pairs of
+    /// unequal radii (0 -> 1 halves lengths, 2 -> 3 triples them), as the
+    /// path loop records it, against the chain's analytic virtual image:
+    /// its length is the distance from the vertex to the end point mapped
+    /// back through both pairs, its scale the product of the radius ratios,
+    /// and its first crossing the one at portal 0. MIS weighs BSDF and disc
+    /// samples with these and light samples with the analytic ones, so a
+    /// segment that drifted from them biased `mis` without failing a render
+    /// test (the paper's scenes pair equal radii, where the scale is 1).
+    #[test]
+    fn a_segment_measures_the_virtual_path_through_its_chain() {
+        let x = DVec3::new(0.3, -0.2, 4.0);
+        let a = Portal::new(DVec3::ZERO, 0.0, 0.0, 0.0, 1.0, 1);
+        let b = Portal::new(DVec3::new(10.0, 0.0, 0.0), 0.7, 0.4, 0.2, 2.0, 0);
+        let d_portal = Portal::new(DVec3::new(20.0, 0.0, 0.0), -0.5, 2.0, 1.0, 1.0, 2);
+        let mut seg = Segment::new();
+        let ray = Ray::new(x, (DVec3::new(0.1, 0.2, 0.0) - x).normalize());
+        let ha = a.intersect(&ray, f64::INFINITY).expect("portal 0 ahead");
+        let cos_a = -ray.d.dot(a.n);
+        assert!(seg.cross(0, ha.t, cos_a, a.radius, b.radius));
+        let ray = a.teleport(&b, &ray, &ha);
+        // Portal 2 faces the ray 6 units on, so the ray meets its centre.
+        let c = facing(ray.at(6.0), -ray.d, 3.0, 3);
+        let hc = c.intersect(&ray, f64::INFINITY).expect("portal 2 ahead");
+        assert!(seg.cross(2, hc.t, -ray.d.dot(c.n), c.radius, d_portal.radius));
+        let ray = c.teleport(&d_portal, &ray, &hc);
+        seg.travel(2.0);
+        let z = ray.at(2.0);
+        let zv = b.map_point(&a, d_portal.map_point(&c, z));
+        let want = DVec3::new(0.2, 0.4, 4.0).length() + 6.0 * 0.5 + 2.0 * 1.5;
+        assert!(
+            ((zv - x).length() - want).abs() < 1e-9,
+            "{}",
+            (zv - x).length()
+        );
+        assert!((seg.virtual_len - want).abs() < 1e-9, "{}", seg.virtual_len);
+        assert!((seg.scale - 1.5).abs() < 1e-15, "{}", seg.scale);
+        assert_eq!(seg.chain(), [0, 2]);
+        assert_eq!((seg.first_dist, seg.first_cos), (ha.t, cos_a));
+        assert!(
+            cos_a > 0.0 && cos_a < 0.999,
+            "an oblique first crossing: {cos_a}"
+        );
+        seg.reset();
+        assert_eq!(
+            (seg.chain(), seg.virtual_len, seg.scale),
+            (&[][..], 0.0, 1.0)
+        );
+    }
 
     #[test]
     fn power_heuristic_weights_sum_to_one_even_past_f64_squares() {
