@@ -2666,15 +2666,9 @@ async fn query_parameters_a_route_does_not_read_are_refused() {
         ("DELETE", "/v1/worker/leases/nope"),
     ];
     for (method, path) in routes {
-        let method = reqwest::Method::from_bytes(method.as_bytes()).expect("method");
-        let r = c
-            .request(method.clone(), format!("{url}{path}?bogus=1"))
-            .send()
-            .await
-            .expect("send");
-        let b = err(r, 400, "bad_request").await;
+        let detail = refused_query(&c, method, &format!("{url}{path}?bogus=1")).await;
         assert_eq!(
-            b.detail, r#"unknown query parameter "bogus""#,
+            detail, r#"unknown query parameter "bogus""#,
             "{method} {path}"
         );
     }
@@ -2718,20 +2712,21 @@ async fn query_parameters_given_twice_are_refused() {
         ("POST", "/v1/worker/results?lease=1&lease=2", "lease"),
     ];
     for (method, path, name) in routes {
-        let method = reqwest::Method::from_bytes(method.as_bytes()).expect("method");
-        let r = c
-            .request(method.clone(), format!("{url}{path}"))
-            .send()
-            .await
-            .expect("send");
-        let b = err(r, 400, "bad_request").await;
+        let detail = refused_query(&c, method, &format!("{url}{path}")).await;
         assert_eq!(
-            b.detail,
+            detail,
             format!("query parameter {name:?} is given more than once"),
             "{method} {path}"
         );
     }
     s.stop().await;
+}
+
+/// The detail of the 400 `bad_request` that `method url` must get.
+async fn refused_query(c: &reqwest::Client, method: &str, url: &str) -> String {
+    let method = reqwest::Method::from_bytes(method.as_bytes()).expect("method");
+    let r = c.request(method, url).send().await.expect("send");
+    err(r, 400, "bad_request").await.detail
 }
 
 /// Names of jobs and workers are one line of text of bounded length,
