@@ -175,6 +175,39 @@ fn infinite_hallway_terminates_and_stays_finite() {
     }
 }
 
+/// Every ray traced is counted once: a camera ray that meets nothing is
+/// one ray, and one that crosses a portal pair into empty space two (the
+/// ray to the portal and its continuation), for every integrator.
+#[test]
+fn every_ray_traced_is_counted_once() {
+    let camera = "camera 0 0 0  0 0 -1  0 1 0  40\nbackground 0.5 0.5 0.5\n";
+    let empty = scene(&format!(
+        "{camera}material w diffuse 0.5 0.5 0.5\nsphere 0 0 5 1 w\n"
+    ));
+    let window = scene(&format!(
+        "{camera}portal p  0 0 -1  0 0 0  1000 q\n\
+         portal q  0 0 -5000  0 3.14159265358979 0  1000 p\n"
+    ));
+    for integrator in [
+        IntegratorKind::Whitted,
+        IntegratorKind::Path,
+        IntegratorKind::Reference,
+    ] {
+        let s = settings(8, 6, 3, integrator, PortalLight::Mis);
+        let camera_rays = 8 * 6 * 3;
+        assert_eq!(
+            render_frame(&empty, &s, &|_| {}).1.rays,
+            camera_rays,
+            "{integrator:?}"
+        );
+        assert_eq!(
+            render_frame(&window, &s, &|_| {}).1.rays,
+            2 * camera_rays,
+            "{integrator:?}"
+        );
+    }
+}
+
 /// `--debug-pixel` replays exactly the sample the tile loop computed.
 #[test]
 fn one_sample_replays_exactly() {
