@@ -208,6 +208,37 @@ fn every_ray_traced_is_counted_once() {
     }
 }
 
+/// A surface is shaded on the side it is seen from: a diffuse quad lit by
+/// a point light on the camera's side gives the same image whichever way
+/// its normal faces (its two edge orders), for both integrators that
+/// sample lights and every estimator, and is not black.
+#[test]
+fn a_quad_seen_from_its_back_is_shaded_like_its_front() {
+    let quad = |edges: &str| {
+        scene(&format!(
+            "camera 0 0 4  0 0 0  0 1 0  40\nbackground 0 0 0\n\
+             material w diffuse 0.5 0.5 0.5\npointlight 0.5 0.5 2  3 3 3\n\
+             quad -1 -1 0  {edges}  w\n"
+        ))
+    };
+    let (front, back) = (quad("2 0 0  0 2 0"), quad("0 2 0  2 0 0"));
+    for integrator in [IntegratorKind::Whitted, IntegratorKind::Path] {
+        for pl in PortalLight::ALL {
+            let s = settings(8, 6, 4, integrator, pl);
+            let mean = |sc: &Scene| {
+                let px = mean_rgb(&render_frame(sc, &s, &|_| {}).0);
+                px.iter().map(|c| c.x).sum::<f64>() / px.len() as f64
+            };
+            let (f, b) = (mean(&front), mean(&back));
+            assert!(f > 0.0, "{integrator:?}/{pl:?}: black");
+            assert!(
+                (f - b).abs() <= 1e-9 * f,
+                "{integrator:?}/{pl:?}: front {f}, back {b}"
+            );
+        }
+    }
+}
+
 /// `--debug-pixel` replays exactly the sample the tile loop computed.
 #[test]
 fn one_sample_replays_exactly() {
