@@ -239,6 +239,38 @@ fn a_quad_seen_from_its_back_is_shaded_like_its_front() {
     }
 }
 
+/// The portal budget (`max_portal_depth`) is the whole path's: the camera
+/// sees a floor only through one portal pair, and the floor is lit only
+/// through a second. With a budget of one traversal the camera's crossing
+/// spends it, so no estimator may light the floor through the second pair
+/// (the image is exactly black); with two, every estimator lights it.
+#[test]
+fn the_portal_budget_is_spent_by_the_camera_path_too() {
+    let sc = scene(
+        "camera 0 0 5  0 0 0  0 1 0  40
+         background 0 0 0
+         material w diffuse 0.8 0.8 0.8
+         material light emissive 20 20 20
+         portal view  0 0 0  0 0 0  100 room
+         portal room  0 0 -1000  3.14159265358979 3.14159265358979 0  100 view
+         quad -20 -3 -1100  40 0 0  0 0 99  w
+         portal sky  0 5 -1010  -1.5707963267948966 1.5707963267948966 0  5 lamp
+         portal lamp  5003 0 0  3.14159265358979 1.5707963267948966 0  5 sky
+         quad 5000 -5 -5  0 10 0  0 0 10  light",
+    );
+    for pl in PortalLight::ALL {
+        let mut s = settings(16, 12, 4, IntegratorKind::Path, pl);
+        let mean = |s: &RenderSettings| {
+            let px = mean_rgb(&render_frame(&sc, s, &|_| {}).0);
+            px.iter().map(|c| c.x + c.y + c.z).sum::<f64>() / px.len() as f64
+        };
+        s.max_portal_depth = 1;
+        assert_eq!(mean(&s), 0.0, "{pl:?}: lit past the budget");
+        s.max_portal_depth = 2;
+        assert!(mean(&s) > 0.0, "{pl:?}: black within the budget");
+    }
+}
+
 /// `--debug-pixel` replays exactly the sample the tile loop computed.
 #[test]
 fn one_sample_replays_exactly() {
