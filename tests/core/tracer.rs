@@ -68,6 +68,31 @@ fn furnace_diffuse_sphere_returns_albedo_times_background() {
     }
 }
 
+/// A diffuse floor of albedo `a` under an emissive plane of radiance `L`
+/// (the plane fills its upper hemisphere) returns exactly `a L`, as the
+/// furnace does: the plane is not in the light table, so BSDF sampling is
+/// the only technique that finds it and its hits keep their whole weight.
+#[test]
+fn furnace_floor_under_an_emissive_plane_returns_albedo_times_radiance() {
+    let sc = scene(
+        "camera 0 1 0  0 0 0  0 0 -1  40\nbackground 0 0 0\n\
+         material m diffuse 0.5 0.5 0.5\nmaterial glow emissive 0.7 0.7 0.7\n\
+         plane 0 0 0  0 1 0  m\nplane 0 2 0  0 -1 0  glow\n",
+    );
+    for integrator in [IntegratorKind::Path, IntegratorKind::Reference] {
+        for pl in PortalLight::ALL {
+            let mut s = settings(6, 4, 4, integrator, pl);
+            s.max_depth = 1;
+            let (film, _) = render_frame(&sc, &s, &|_| {});
+            for c in mean_rgb(&film) {
+                for ch in c.to_array() {
+                    assert!((ch - 0.35).abs() < 1e-6, "{integrator:?}/{pl:?}: {c}");
+                }
+            }
+        }
+    }
+}
+
 /// A point light seen only through a portal lights a diffuse floor with the
 /// irradiance of its virtual image: `E = I s^2 cos / D^2` with `s = r_P/r_Q`
 /// (here 2), `D` the distance to the image.
