@@ -93,6 +93,40 @@ fn furnace_floor_under_an_emissive_plane_returns_albedo_times_radiance() {
     }
 }
 
+/// White furnace with interreflection: an open white box (albedo 1) in a
+/// uniform background returns the background, whatever its shape, so the
+/// frame's mean over independent replicates must be 1 within the bound
+/// their spread gives (Student's t at 1e-3). Paths bounce in the box many
+/// times, so Russian roulette (from the fourth bounce) decides most of
+/// them: it must divide what survives by its chance exactly.
+#[test]
+fn white_furnace_open_box_returns_the_background_through_roulette() {
+    const REPS: u64 = 16;
+    let sc = scene(
+        "camera 0 4 3  0 0 0  0 1 0  40\nbackground 1 1 1\nmaterial w diffuse 1 1 1\n\
+         quad -1 0 -1  2 0 0  0 0 2  w\nquad -1 0 -1  0 2 0  2 0 0  w\n\
+         quad -1 0 1  2 0 0  0 2 0  w\nquad -1 0 -1  0 0 2  0 2 0  w\n\
+         quad 1 0 -1  0 2 0  0 0 2  w\n",
+    );
+    for integrator in [IntegratorKind::Path, IntegratorKind::Reference] {
+        let means: Vec<f64> = (0..REPS)
+            .map(|r| {
+                let mut s = settings(8, 6, 8, integrator, PortalLight::None);
+                s.max_depth = 1000;
+                s.seed = 7 + r;
+                let px = mean_rgb(&render_frame(&sc, &s, &|_| {}).0);
+                px.iter().map(|c| c.x).sum::<f64>() / px.len() as f64
+            })
+            .collect();
+        let k = REPS as f64;
+        let m = means.iter().sum::<f64>() / k;
+        let se = (means.iter().map(|x| (x - m).powi(2)).sum::<f64>() / (k - 1.0) / k).sqrt();
+        let bound = t_critical(k - 1.0, 1e-3) * se;
+        assert!(se > 0.0, "{integrator:?}: roulette decided no path");
+        assert!((m - 1.0).abs() <= bound, "{integrator:?}: {m} +- {se}");
+    }
+}
+
 /// A point light seen only through a portal lights a diffuse floor with the
 /// irradiance of its virtual image: `E = I s^2 cos / D^2` with `s = r_P/r_Q`
 /// (here 2), `D` the distance to the image.
