@@ -1105,6 +1105,13 @@ impl Scene {
 /// Shadow rays per portal that the `naive` estimator's `E_Q` may cost.
 pub const IRRADIANCE_RAYS: usize = 16_384;
 
+/// The scene of scene-file text `text`, for the tests below.
+#[cfg(test)]
+fn test_scene(text: &str) -> Scene {
+    let desc = crate::scene::parse::parse_str(text, None).expect("scene");
+    Scene::build(&desc).expect("build")
+}
+
 #[cfg(test)]
 mod flat_tests {
     use super::*;
@@ -1198,8 +1205,7 @@ mod chain_tests {
         }
         text += "portal C -20 5 5  0 1.5707963267948966 0  1 D\n\
                  portal D 0 -10 5  -1.5707963267948966 1.5707963267948966 0  1 C\n";
-        let desc = crate::scene::parse::parse_str(&text, None).expect("scene");
-        Scene::build(&desc).expect("build")
+        test_scene(&text)
     }
 
     /// Every chain `chain_followed` accepts is one the image estimator
@@ -1267,8 +1273,7 @@ mod irradiance_tests {
                 text += &format!("quad {x} 1 {z}  {side} 0 0  0 0 {side}  light\n");
             }
         }
-        let desc = crate::scene::parse::parse_str(&text, None).expect("scene");
-        Scene::build(&desc).expect("build")
+        test_scene(&text)
     }
 
     fn exact() -> f64 {
@@ -1331,8 +1336,7 @@ mod far_hit_tests {
             let text = format!(
                 "camera 0 1 5  0 0 0  0 1 0  40\nmaterial w diffuse 0.5 0.5 0.5\n{shape}\n"
             );
-            let desc = crate::scene::parse::parse_str(&text, None).expect("scene");
-            let scene = Scene::build(&desc).expect("build");
+            let scene = test_scene(&text);
             let mut hits = 0;
             for _ in 0..4000 {
                 // From a point ~3000 away towards a point near the shape.
@@ -1376,8 +1380,7 @@ mod flush_tests {
              quad -2 {} -2  4 0 0  0 0 4  w\n",
             6.0 - h
         );
-        let desc = crate::scene::parse::parse_str(&text, None).expect("scene");
-        let scene = Scene::build(&desc).expect("build");
+        let scene = test_scene(&text);
         let lp = scene.sample_light(0, [0.5, 0.5]).expect("light point");
         assert_eq!(lp.p, DVec3::new(0.0, 6.0, 0.0));
         let ray = Ray::new(o, (lp.p - o).normalize());
@@ -1449,8 +1452,7 @@ mod flush_tests {
              portal a  0 0 {}  0 0 0  1  b\nportal b  10 0 0  0 0 0  1  a\n",
             -h
         );
-        let desc = crate::scene::parse::parse_str(&text, None).expect("scene");
-        let scene = Scene::build(&desc).expect("build");
+        let scene = test_scene(&text);
         let ray = Ray::new(o, (-o).normalize());
         let hit = scene.intersect(&ray, f64::INFINITY).expect("a hit");
         (

@@ -42,6 +42,12 @@ fn mean_rgb(film: &Film) -> Vec<DVec3> {
         .collect()
 }
 
+/// The frame's mean radiance (per channel) of `sc` rendered with `s`.
+fn frame_mean(sc: &Scene, s: &RenderSettings) -> DVec3 {
+    let px = mean_rgb(&render_frame(sc, s, &|_| {}).0);
+    px.iter().sum::<DVec3>() / px.len() as f64
+}
+
 /// A diffuse sphere of albedo `a` in a uniform background `L` returns
 /// exactly `a L`: one bounce, then every path escapes. With a pair of
 /// portals beside it the environment seen through them is still uniform,
@@ -114,8 +120,7 @@ fn white_furnace_open_box_returns_the_background_through_roulette() {
                 let mut s = settings(8, 6, 8, integrator, PortalLight::None);
                 s.max_depth = 1000;
                 s.seed = 7 + r;
-                let px = mean_rgb(&render_frame(&sc, &s, &|_| {}).0);
-                px.iter().map(|c| c.x).sum::<f64>() / px.len() as f64
+                frame_mean(&sc, &s).x
             })
             .collect();
         let k = REPS as f64;
@@ -284,11 +289,7 @@ fn a_quad_seen_from_its_back_is_shaded_like_its_front() {
     for integrator in [IntegratorKind::Whitted, IntegratorKind::Path] {
         for pl in PortalLight::ALL {
             let s = settings(8, 6, 4, integrator, pl);
-            let mean = |sc: &Scene| {
-                let px = mean_rgb(&render_frame(sc, &s, &|_| {}).0);
-                px.iter().map(|c| c.x).sum::<f64>() / px.len() as f64
-            };
-            let (f, b) = (mean(&front), mean(&back));
+            let (f, b) = (frame_mean(&front, &s).x, frame_mean(&back, &s).x);
             assert!(f > 0.0, "{integrator:?}/{pl:?}: black");
             assert!(
                 (f - b).abs() <= 1e-9 * f,
@@ -319,14 +320,12 @@ fn the_portal_budget_is_spent_by_the_camera_path_too() {
     );
     for pl in PortalLight::ALL {
         let mut s = settings(16, 12, 4, IntegratorKind::Path, pl);
-        let mean = |s: &RenderSettings| {
-            let px = mean_rgb(&render_frame(&sc, s, &|_| {}).0);
-            px.iter().map(|c| c.x + c.y + c.z).sum::<f64>() / px.len() as f64
-        };
         s.max_portal_depth = 1;
-        assert_eq!(mean(&s), 0.0, "{pl:?}: lit past the budget");
+        let lit = frame_mean(&sc, &s).element_sum();
+        assert_eq!(lit, 0.0, "{pl:?}: lit past the budget");
         s.max_portal_depth = 2;
-        assert!(mean(&s) > 0.0, "{pl:?}: black within the budget");
+        let lit = frame_mean(&sc, &s).element_sum();
+        assert!(lit > 0.0, "{pl:?}: black within the budget");
     }
 }
 
