@@ -13,7 +13,7 @@ use rayon::prelude::*;
 
 use crate::render::film::{Added, NonFinite, NonFiniteSamples};
 use crate::render::integrator::{self, Context, SampleStats};
-use crate::render::sampler::PixelSampler;
+use crate::render::sampler::{PixelSampler, SampleSource};
 use crate::render::{Film, Rect, RenderSettings, TileBuffer};
 use crate::scene::Scene;
 
@@ -32,8 +32,19 @@ fn render_pixel_sample(
     y: u32,
     s: u32,
 ) -> (DVec3, SampleStats) {
+    trace_sample(ctx, &mut pixel.sample(s), x, y)
+}
+
+/// One sample of pixel `(x, y)` with its numbers drawn from `sampler`:
+/// the camera ray, then the integrator.
+#[inline]
+fn trace_sample(
+    ctx: &Context,
+    sampler: &mut impl SampleSource,
+    x: u32,
+    y: u32,
+) -> (DVec3, SampleStats) {
     let mut stats = SampleStats::default();
-    let mut sampler = pixel.sample(s);
     let [jx, jy] = sampler.next_2d();
     // A pinhole never reads the lens dimensions (and the path sets its own
     // dimension before it reads any).
@@ -49,7 +60,7 @@ fn render_pixel_sample(
         ctx.settings.height,
         lens,
     );
-    let l = integrator::radiance(ctx, ray, &mut sampler, &mut stats);
+    let l = integrator::radiance(ctx, ray, sampler, &mut stats);
     (l, stats)
 }
 
@@ -152,4 +163,145 @@ pub fn render_frame(
         stats.non_finite.extend(non_finite);
     }
     (film.into_inner().unwrap_or_else(|p| p.into_inner()), stats)
+}
+
+#[cfg(test)]
+mod dimension_tests {
+    //! Which dimensions a sample reads: the layout that keeps the numbers
+    //! of its camera, bounces and portal estimators independent, and puts
+    //! the camera's and the first bounce's on the stratified Sobol ones.
+    //! No image shows a layout where two bounces share numbers (each
+    //! bounce's numbers stay uniform, so renders and farms agree), so it is
+    //! pinned here by recording the reads.
+
+    use std::collections::HashSet;
+
+    use super::*;
+    use crate::render::sampler::{SOBOL_DIMS, Sampler};
+    use crate::render::settings::{Limits, PortalLight, SettingsOverrides};
+
+    /// A [`Sampler`] that lists the dimensions read from it, in order.
+    struct Recording {
+        inner: Sampler,
+        reads: Vec<u32>,
+    }
+
+    impl SampleSource for Recording {
+        fn set_dimension(&mut self, dim: u32) {
+            self.inner.set_dimension(dim);
+        }
+
+        fn dimension(&self) -> u32 {
+            self.inner.dimension()
+        }
+
+        fn next_1d(&mut self) -> f64 {
+            self.reads.push(self.inner.dimension());
+            self.inner.next_1d()
+        }
+    }
+
+    /// Where the portal estimators' dimensions begin (portal_light.rs).
+    const PORTAL_BASE: u32 = 1 << 20;
+
+    // The first bounce's six numbers, dimensions 4 to 9, are Sobol's.
+    const _: () = assert!(SOBOL_DIMS >= 10);
+
+    /// A closed diffuse room lit by a ceiling quad, with a portal pair in
+    /// it, seen through a lens: every pixel sees the floor first, and paths
+    /// bounce until roulette or the depth limit ends them.
+    const ROOM: &str = "\
+camera 0 1 2.5  0 0 0  0 1 0  30  0.05 2.7
+material white diffuse 0.7 0.7 0.7
+material light emissive 4 4 4
+plane 0 0 0  0 1 0  white
+quad -2 3 -2  4 0 0  0 0 4  white
+quad -2 0 -2  0 3 0  0 0 4  white
+quad 2 0 -2  0 3 0  0 0 4  white
+quad -2 0 -2  4 0 0  0 3 0  white
+quad -2 0 3  4 0 0  0 3 0  white
+quad -0.5 2.99 -0.5  1 0 0  0 0 1  light
+portal a  -1.5 1.5 -1  1.5707963267949 0 0  0.4 b
+portal b  1.5 1.5 -1  1.5707963267949 3.14159265358979 0  0.4 a
+";
+
+    /// The dimensions each sample of an 8x8 frame reads, for every
+    /// portal-lighting method.
+    fn recorded_reads() -> Vec<(PortalLight, Vec<u32>)> {
+        let scene = crate::scene::build::test_scene(ROOM);
+        let mut out = Vec::new();
+        for pl in [
+            PortalLight::None,
+            PortalLight::Naive,
+            PortalLight::Center,
+            PortalLight::Stochastic,
+            PortalLight::Image,
+            PortalLight::Mis,
+        ] {
+            let settings = SettingsOverrides {
+                width: Some(8),
+                height: Some(8),
+                portal_light: Some(pl),
+                portal_samples: Some(2),
+                ..SettingsOverrides::default()
+            }
+            .resolve(&scene.defaults, &Limits::default())
+            .expect("settings");
+            let ctx = Context::new(&scene, &settings);
+            for (x, y) in (0..8).flat_map(|y| (0..8).map(move |x| (x, y))) {
+                for s in 0..8 {
+                    let mut rec = Recording {
+                        inner: Sampler::new(settings.seed, x, y, s),
+                        reads: Vec::new(),
+                    };
+                    trace_sample(&ctx, &mut rec, x, y);
+                    out.push((pl, rec.reads));
+                }
+            }
+        }
+        out
+    }
+
+    #[test]
+    fn a_sample_reads_each_dimension_once_in_its_bounces_order() {
+        let mut bounces_seen = 0;
+        let mut portal_reads = 0;
+        for (pl, reads) in recorded_reads() {
+            // The camera: pixel jitter, then the lens.
+            assert_eq!(reads[..4], [0, 1, 2, 3], "{pl:?}: {reads:?}");
+            // Every diffuse vertex reads direct light (3), then its BSDF
+            // sample (2) and roulette (1), from its own eight dimensions;
+            // and the first bounce's are Sobol's, where strata pay.
+            let path: Vec<u32> = reads[4..]
+                .iter()
+                .copied()
+                .filter(|&d| d < PORTAL_BASE)
+                .collect();
+            assert_eq!(path[..6], [4, 5, 6, 7, 8, 9], "{pl:?}: {reads:?}");
+            assert!(
+                path.windows(2).all(|w| w[0] < w[1]),
+                "{pl:?}: the path reads out of order or twice: {path:?}"
+            );
+            for &d in &path {
+                assert!((d - 4) % 8 < 6, "{pl:?}: {d} is padding: {path:?}");
+            }
+            bounces_seen = bounces_seen.max(path.last().map_or(0, |d| (d - 4) / 8 + 1));
+            // The portal estimators' numbers: never one read twice, and
+            // each bounce's run of them in order.
+            let mut seen = HashSet::new();
+            for &d in reads.iter().filter(|&&d| d >= PORTAL_BASE) {
+                assert!(
+                    seen.insert(d),
+                    "{pl:?}: portal dimension {d} read twice: {reads:?}"
+                );
+            }
+            portal_reads += seen.len();
+            for run in reads.split(|&d| d < PORTAL_BASE) {
+                assert!(run.windows(2).all(|w| w[0] < w[1]), "{pl:?}: {run:?}");
+            }
+        }
+        // The assertions saw long paths and portal estimators at work.
+        assert!(bounces_seen >= 5, "{bounces_seen}");
+        assert!(portal_reads > 0);
+    }
 }

@@ -1105,9 +1105,10 @@ impl Scene {
 /// Shadow rays per portal that the `naive` estimator's `E_Q` may cost.
 pub const IRRADIANCE_RAYS: usize = 16_384;
 
-/// The scene of scene-file text `text`, for the tests below.
+/// The scene of scene-file text `text`, for the tests below and the
+/// renderer's.
 #[cfg(test)]
-fn test_scene(text: &str) -> Scene {
+pub(crate) fn test_scene(text: &str) -> Scene {
     let desc = crate::scene::parse::parse_str(text, None).expect("scene");
     Scene::build(&desc).expect("build")
 }

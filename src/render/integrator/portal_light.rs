@@ -16,7 +16,7 @@ use crate::geometry::ray::{spawn, spawn_to};
 use crate::geometry::shapes::concentric_disc;
 use crate::render::light::span_to_plane;
 use crate::render::material::Material;
-use crate::render::sampler::Sampler;
+use crate::render::sampler::SampleSource;
 use crate::render::settings::PortalLight;
 use crate::scene::build::HitKind;
 
@@ -92,7 +92,7 @@ pub fn gather(
     ctx: &Context,
     v: &Vertex,
     bounce: u32,
-    sampler: &mut Sampler,
+    sampler: &mut impl SampleSource,
     stats: &mut SampleStats,
 ) -> DVec3 {
     let mut l = DVec3::ZERO;
@@ -126,7 +126,12 @@ pub fn gather(
 }
 
 /// The `image` estimator over every followed chain the path's budget allows.
-fn image(ctx: &Context, v: &Vertex, sampler: &mut Sampler, stats: &mut SampleStats) -> DVec3 {
+fn image(
+    ctx: &Context,
+    v: &Vertex,
+    sampler: &mut impl SampleSource,
+    stats: &mut SampleStats,
+) -> DVec3 {
     let scene = ctx.scene;
     let mut l = DVec3::ZERO;
     for &(start, len) in &scene.chains.list {
@@ -148,7 +153,7 @@ fn connect(
     ctx: &Context,
     v: &Vertex,
     chain: &[u16],
-    sampler: &mut Sampler,
+    sampler: &mut impl SampleSource,
     stats: &mut SampleStats,
 ) -> DVec3 {
     let scene = ctx.scene;
@@ -244,7 +249,7 @@ fn towards(v: &Vertex, y: DVec3, portal_n: DVec3) -> Option<(DVec3, f64, DVec3, 
 fn disc_samples(
     ctx: &Context,
     v: &Vertex,
-    sampler: &mut Sampler,
+    sampler: &mut impl SampleSource,
     stats: &mut SampleStats,
 ) -> DVec3 {
     let scene = ctx.scene;
@@ -310,7 +315,12 @@ fn center(ctx: &Context, v: &Vertex, stats: &mut SampleStats) -> DVec3 {
 
 /// Paper method 1 (`naive`): each portal is a diffuse area light of
 /// radiance `E_Q / pi`, shadow-tested like one.
-fn naive(ctx: &Context, v: &Vertex, sampler: &mut Sampler, stats: &mut SampleStats) -> DVec3 {
+fn naive(
+    ctx: &Context,
+    v: &Vertex,
+    sampler: &mut impl SampleSource,
+    stats: &mut SampleStats,
+) -> DVec3 {
     let scene = ctx.scene;
     let n = ctx.settings.portal_samples;
     let mut l = DVec3::ZERO;

@@ -14,7 +14,7 @@ use super::{Context, SampleStats};
 use crate::geometry::Ray;
 use crate::geometry::ray::spawn;
 use crate::render::material::Material;
-use crate::render::sampler::Sampler;
+use crate::render::sampler::SampleSource;
 use crate::scene::build::HitKind;
 
 /// Sobol dimensions used by the camera (pixel jitter, lens).
@@ -36,7 +36,7 @@ struct Previous<'m> {
 pub fn radiance(
     ctx: &Context,
     mut ray: Ray,
-    sampler: &mut Sampler,
+    sampler: &mut impl SampleSource,
     stats: &mut SampleStats,
 ) -> DVec3 {
     let scene = ctx.scene;
