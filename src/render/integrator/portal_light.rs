@@ -357,6 +357,128 @@ fn naive(
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::render::sampler::Sampler;
+    use crate::render::settings::{Limits, SettingsOverrides};
+
+    /// Portal `p` (radius 1/2) two units above the origin faces down at
+    /// it. Its link `q` faces up five units under the floor, two units
+    /// below a 2.4x2.4 light of radiance 2 facing down: every line from near
+    /// the origin through `p`'s disc lands on the light's virtual image (a
+    /// disc of radius 1 of it), and the light is behind points near the
+    /// origin.
+    const UNDER_A_PORTAL: &str = "\
+camera 0 0.5 -3  0 0.5 0  0 1 0  40
+material light emissive 2 2 2
+quad 8.8 -3 -1.2  2.4 0 0  0 0 2.4  light
+portal p  0 2 0  -1.5707963267949 1.5707963267949 0  0.5 q
+portal q  10 -5 0  1.5707963267949 1.5707963267949 0  0.5 p
+";
+
+    const ALBEDO: f64 = 0.5;
+    const L: f64 = 2.0;
+    const R: f64 = 0.5;
+    const H: f64 = 2.0;
+
+    /// The portal-light estimates of `pl` for samples `0..n` at a diffuse
+    /// point `x` of [`UNDER_A_PORTAL`] facing `n`, and the scene's `E_Q`
+    /// at `q`'s centre.
+    fn estimates(pl: PortalLight, x: DVec3, n: DVec3, samples: u32) -> (Vec<f64>, f64) {
+        let scene = crate::scene::build::test_scene(UNDER_A_PORTAL);
+        let settings = SettingsOverrides {
+            portal_light: Some(pl),
+            ..SettingsOverrides::default()
+        }
+        .resolve(&scene.defaults, &Limits::default())
+        .expect("settings");
+        let ctx = Context::new(&scene, &settings);
+        let material = Material::Diffuse {
+            albedo: DVec3::splat(ALBEDO),
+        };
+        let v = Vertex {
+            p: x,
+            n,
+            wo: n,
+            material: &material,
+            budget: 8,
+            // BSDF sampling is not a technique here, so light arriving
+            // through `p` is weighted between light and disc sampling
+            // alone and the estimate has the whole of it.
+            bsdf_continues: false,
+        };
+        let mut stats = SampleStats::default();
+        let estimates = (0..samples)
+            .map(|s| {
+                let mut sampler = Sampler::new(settings.seed, 0, 0, s);
+                let l = gather(&ctx, &v, 0, &mut sampler, &mut stats);
+                assert!(l.x == l.y && l.y == l.z, "{pl:?}: {l}");
+                l.x
+            })
+            .collect();
+        let q = scene
+            .portals
+            .iter()
+            .position(|p| p.center.x > 5.0)
+            .expect("q");
+        (estimates, scene.portal_irradiance(q).x)
+    }
+
+    /// A unit normal tilted from +y by `a` radians towards -x.
+    fn tilted(a: f64) -> DVec3 {
+        DVec3::new(-libm::sin(a), libm::cos(a), 0.0)
+    }
+
+    /// `center` is one ray to the disc's centre `c`: the disc's area at the
+    /// cosines and distance of that ray, with no variance.
+    #[test]
+    fn center_gives_the_discs_area_seen_at_its_centre() {
+        let (x, n) = (DVec3::new(0.5, 0.0, -0.25), tilted(0.3));
+        let (got, _) = estimates(PortalLight::Center, x, n, 1);
+        let to = DVec3::new(0.0, H, 0.0) - x;
+        let w = to.normalize();
+        let (cos_x, cos_p) = (w.dot(n), w.y);
+        let want = ALBEDO / PI * L * cos_x * cos_p * PI * R * R / to.length_squared();
+        assert!(
+            (got[0] - want).abs() <= 1e-12 * want,
+            "center {} vs {want}",
+            got[0]
+        );
+    }
+
+    /// On the disc's axis, at a point whose normal is tilted by `a`, the
+    /// disc subtends a projected solid angle of `cos a pi r^2 / (h^2 +
+    /// r^2)` (the tilt's sideways part cancels over the round cone). The
+    /// unbiased estimators must average `f L` times that, and `naive` `f
+    /// E_Q / pi` times it (the disc as a diffuse light), within bounds from
+    /// their samples.
+    #[test]
+    fn disc_estimators_give_the_closed_form_on_the_axis() {
+        let a = 0.4;
+        let f = ALBEDO / PI;
+        let disc = libm::cos(a) * PI * R * R / (H * H + R * R);
+        // Two-sided normal quantile of 1e-3 / 4 (Bonferroni over the four
+        // estimators); 16 384 samples of a bounded integrand each.
+        let z = 3.48;
+        let samples = 16_384;
+        let (_, e_q) = estimates(PortalLight::Naive, DVec3::ZERO, tilted(a), 1);
+        assert!(e_q > 0.0);
+        for (pl, want) in [
+            (PortalLight::Stochastic, f * L * disc),
+            (PortalLight::Image, f * L * disc),
+            (PortalLight::Mis, f * L * disc),
+            (PortalLight::Naive, f * (e_q / PI) * disc),
+        ] {
+            let (x, _) = estimates(pl, DVec3::ZERO, tilted(a), samples);
+            let n = f64::from(samples);
+            let mean = x.iter().sum::<f64>() / n;
+            let var = x.iter().map(|v| (v - mean) * (v - mean)).sum::<f64>() / (n - 1.0);
+            let se = (var / n).sqrt();
+            assert!(se > 0.0 && se < 0.05 * want, "{pl:?}: {se} of {want}");
+            assert!(
+                (mean - want).abs() <= z * se,
+                "{pl:?}: mean {mean} +- {se}, closed form {want}"
+            );
+        }
+    }
 
     /// The most a bounce can read fits its share, and the last bounce's
     /// share fits a `u32` dimension.
