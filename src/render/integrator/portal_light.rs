@@ -361,17 +361,17 @@ mod tests {
     use crate::render::settings::{Limits, SettingsOverrides};
 
     /// Portal `p` (radius 1/2) two units above the origin faces down at
-    /// it. Its link `q` faces up five units under the floor, two units
-    /// below a 2.4x2.4 light of radiance 2 facing down: every line from near
-    /// the origin through `p`'s disc lands on the light's virtual image (a
-    /// disc of radius 1 of it), and the light is behind points near the
-    /// origin.
+    /// it. Its link `q`, five units under the floor and ten aside, faces
+    /// down too, two units above a 2.4x2.4 light of radiance 2 facing up:
+    /// every line from near the origin through `p`'s disc lands on the
+    /// light's virtual image (a disc of radius 1 of it), and points near
+    /// the origin are behind `q` and see the light below their horizon.
     const UNDER_A_PORTAL: &str = "\
 camera 0 0.5 -3  0 0.5 0  0 1 0  40
 material light emissive 2 2 2
-quad 8.8 -3 -1.2  2.4 0 0  0 0 2.4  light
+quad 8.8 -7 -1.2  0 0 2.4  2.4 0 0  light
 portal p  0 2 0  -1.5707963267949 1.5707963267949 0  0.5 q
-portal q  10 -5 0  1.5707963267949 1.5707963267949 0  0.5 p
+portal q  10 -5 0  -1.5707963267949 1.5707963267949 0  0.5 p
 ";
 
     const ALBEDO: f64 = 0.5;
@@ -379,10 +379,19 @@ portal q  10 -5 0  1.5707963267949 1.5707963267949 0  0.5 p
     const R: f64 = 0.5;
     const H: f64 = 2.0;
 
-    /// The portal-light estimates of `pl` for samples `0..n` at a diffuse
-    /// point `x` of [`UNDER_A_PORTAL`] facing `n`, and the scene's `E_Q`
-    /// at `q`'s centre.
-    fn estimates(pl: PortalLight, x: DVec3, n: DVec3, samples: u32) -> (Vec<f64>, f64) {
+    /// What [`estimates`] found.
+    struct Estimates {
+        /// One estimate per sample (the three channels are equal).
+        l: Vec<f64>,
+        /// The rays the estimates traced.
+        rays: u64,
+        /// The scene's `E_Q` at `q`'s centre.
+        e_q: f64,
+    }
+
+    /// The portal-light estimates of `pl` for samples `0..samples` at a
+    /// diffuse point `x` of [`UNDER_A_PORTAL`] facing `n`.
+    fn estimates(pl: PortalLight, x: DVec3, n: DVec3, samples: u32) -> Estimates {
         let scene = crate::scene::build::test_scene(UNDER_A_PORTAL);
         let settings = SettingsOverrides {
             portal_light: Some(pl),
@@ -406,7 +415,7 @@ portal q  10 -5 0  1.5707963267949 1.5707963267949 0  0.5 p
             bsdf_continues: false,
         };
         let mut stats = SampleStats::default();
-        let estimates = (0..samples)
+        let l = (0..samples)
             .map(|s| {
                 let mut sampler = Sampler::new(settings.seed, 0, 0, s);
                 let l = gather(&ctx, &v, 0, &mut sampler, &mut stats);
@@ -419,7 +428,11 @@ portal q  10 -5 0  1.5707963267949 1.5707963267949 0  0.5 p
             .iter()
             .position(|p| p.center.x > 5.0)
             .expect("q");
-        (estimates, scene.portal_irradiance(q).x)
+        Estimates {
+            l,
+            rays: stats.rays,
+            e_q: scene.portal_irradiance(q).x,
+        }
     }
 
     /// A unit normal tilted from +y by `a` radians towards -x.
@@ -427,12 +440,15 @@ portal q  10 -5 0  1.5707963267949 1.5707963267949 0  0.5 p
         DVec3::new(-libm::sin(a), libm::cos(a), 0.0)
     }
 
-    /// `center` is one ray to the disc's centre `c`: the disc's area at the
-    /// cosines and distance of that ray, with no variance.
+    /// `center` is one ray to the disc's centre (and its continuation from
+    /// `q`): the disc's area at the cosines and distance of that ray, with
+    /// no variance.
     #[test]
     fn center_gives_the_discs_area_seen_at_its_centre() {
         let (x, n) = (DVec3::new(0.5, 0.0, -0.25), tilted(0.3));
-        let (got, _) = estimates(PortalLight::Center, x, n, 1);
+        let got = estimates(PortalLight::Center, x, n, 1);
+        assert_eq!(got.rays, 2);
+        let got = got.l;
         let to = DVec3::new(0.0, H, 0.0) - x;
         let w = to.normalize();
         let (cos_x, cos_p) = (w.dot(n), w.y);
@@ -459,7 +475,7 @@ portal q  10 -5 0  1.5707963267949 1.5707963267949 0  0.5 p
         // estimators); 16 384 samples of a bounded integrand each.
         let z = 3.48;
         let samples = 16_384;
-        let (_, e_q) = estimates(PortalLight::Naive, DVec3::ZERO, tilted(a), 1);
+        let e_q = estimates(PortalLight::Naive, DVec3::ZERO, tilted(a), 1).e_q;
         assert!(e_q > 0.0);
         for (pl, want) in [
             (PortalLight::Stochastic, f * L * disc),
@@ -467,7 +483,20 @@ portal q  10 -5 0  1.5707963267949 1.5707963267949 0  0.5 p
             (PortalLight::Mis, f * L * disc),
             (PortalLight::Naive, f * (e_q / PI) * disc),
         ] {
-            let (x, _) = estimates(pl, DVec3::ZERO, tilted(a), samples);
+            let got = estimates(pl, DVec3::ZERO, tilted(a), samples);
+            // Rays: a disc point's to `p` and its continuation from `q`; a
+            // shadow ray to `p`'s disc; a light point's line to `p` and on
+            // from `q` if it crosses `p`, else only the first. (Direct
+            // light traces none: the light is behind the point.)
+            let hits = got.l.iter().filter(|&&l| l > 0.0).count() as u64;
+            let rays = u64::from(samples);
+            match pl {
+                PortalLight::Stochastic => assert_eq!(got.rays, 2 * rays),
+                PortalLight::Naive => assert_eq!(got.rays, rays),
+                PortalLight::Image => assert_eq!(got.rays, rays + hits),
+                _ => {}
+            }
+            let x = got.l;
             let n = f64::from(samples);
             let mean = x.iter().sum::<f64>() / n;
             let var = x.iter().map(|v| (v - mean) * (v - mean)).sum::<f64>() / (n - 1.0);
