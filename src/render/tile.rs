@@ -230,14 +230,7 @@ portal b  1.5 1.5 -1  1.5707963267949 3.14159265358979 0  0.4 a
     fn recorded_reads() -> Vec<(PortalLight, Vec<u32>)> {
         let scene = crate::scene::build::test_scene(ROOM);
         let mut out = Vec::new();
-        for pl in [
-            PortalLight::None,
-            PortalLight::Naive,
-            PortalLight::Center,
-            PortalLight::Stochastic,
-            PortalLight::Image,
-            PortalLight::Mis,
-        ] {
+        for pl in PortalLight::ALL {
             let settings = SettingsOverrides {
                 width: Some(8),
                 height: Some(8),
