@@ -389,10 +389,16 @@ portal q  10 -5 0  -1.5707963267949 1.5707963267949 0  0.5 p
         e_q: f64,
     }
 
-    /// The portal-light estimates of `pl` for samples `0..samples` at a
-    /// diffuse point `x` of [`UNDER_A_PORTAL`] facing `n`.
+    /// The light gathered with `pl` for samples `0..samples` at a diffuse
+    /// point `x` of [`UNDER_A_PORTAL`] facing `n`.
     fn estimates(pl: PortalLight, x: DVec3, n: DVec3, samples: u32) -> Estimates {
-        let scene = crate::scene::build::test_scene(UNDER_A_PORTAL);
+        estimates_in(UNDER_A_PORTAL, pl, x, n, samples)
+    }
+
+    /// [`estimates`] in the scene of `text`; `e_q` is 0 without a portal
+    /// past `x = 5`.
+    fn estimates_in(text: &str, pl: PortalLight, x: DVec3, n: DVec3, samples: u32) -> Estimates {
+        let scene = crate::scene::build::test_scene(text);
         let settings = SettingsOverrides {
             portal_light: Some(pl),
             ..SettingsOverrides::default()
@@ -423,16 +429,21 @@ portal q  10 -5 0  -1.5707963267949 1.5707963267949 0  0.5 p
                 l.x
             })
             .collect();
-        let q = scene
-            .portals
-            .iter()
-            .position(|p| p.center.x > 5.0)
-            .expect("q");
+        let q = scene.portals.iter().position(|p| p.center.x > 5.0);
         Estimates {
             l,
             rays: stats.rays,
-            e_q: scene.portal_irradiance(q).x,
+            e_q: q.map_or(0.0, |q| scene.portal_irradiance(q).x),
         }
+    }
+
+    /// A point light on the shading point itself (set on a floor, the
+    /// floor's point under it) adds nothing, not a NaN.
+    #[test]
+    fn a_point_light_on_the_shading_point_adds_nothing() {
+        let text = "camera 0 1 3  0 0 0  0 1 0  40\npointlight 0 0 0  1 1 1\n";
+        let got = estimates_in(text, PortalLight::Mis, DVec3::ZERO, DVec3::Y, 4);
+        assert_eq!(got.l, [0.0; 4]);
     }
 
     /// A unit normal tilted from +y by `a` radians towards -x.
