@@ -507,16 +507,55 @@ portal q  10 -5 0  -1.5707963267949 1.5707963267949 0  0.5 p
                 PortalLight::Image => assert_eq!(got.rays, rays + hits),
                 _ => {}
             }
-            let x = got.l;
-            let n = f64::from(samples);
-            let mean = x.iter().sum::<f64>() / n;
-            let var = x.iter().map(|v| (v - mean) * (v - mean)).sum::<f64>() / (n - 1.0);
-            let se = (var / n).sqrt();
-            assert!(se > 0.0 && se < 0.05 * want, "{pl:?}: {se} of {want}");
-            assert!(
-                (mean - want).abs() <= z * se,
-                "{pl:?}: mean {mean} +- {se}, closed form {want}"
-            );
+            assert_mean(pl, &got.l, want, z);
+        }
+    }
+
+    /// The mean of `x` is within `z` of its standard errors of `want`, and
+    /// that error is small enough (5 %) for the bound to mean something.
+    fn assert_mean(pl: PortalLight, x: &[f64], want: f64, z: f64) {
+        let n = x.len() as f64;
+        let mean = x.iter().sum::<f64>() / n;
+        let var = x.iter().map(|v| (v - mean) * (v - mean)).sum::<f64>() / (n - 1.0);
+        let se = (var / n).sqrt();
+        assert!(se > 0.0 && se < 0.05 * want, "{pl:?}: {se} of {want}");
+        assert!(
+            (mean - want).abs() <= z * se,
+            "{pl:?}: mean {mean} +- {se}, closed form {want}"
+        );
+    }
+
+    /// The point of [`UNDER_A_PORTAL`] under `p` (radius 1/4), now linked
+    /// to `q` (radius 1, scale 1/4) twelve units above `p2` (radius 2), so
+    /// that `p2` looks like a disc of radius 1/2 three units past `p`, and
+    /// is narrower: `q2` (radius 2) lies two units above a 6x6 light. Through
+    /// the chain `p, p2` the light is seen in `p2`'s virtual disc, the same
+    /// closed form with its radius and distance, `rho = 1/2` and `D = 5`.
+    /// (A light sample's search for `p2` past `q` is measured in `q`'s
+    /// space: 12.8 units, of 3.2 virtual ones.)
+    #[test]
+    fn disc_estimators_give_the_closed_form_through_a_chain_of_two() {
+        let text = "\
+camera 0 0.5 -3  0 0.5 0  0 1 0  40
+material light emissive 2 2 2
+quad 17 -7 -3  0 0 6  6 0 0  light
+portal p   0 2 0    -1.5707963267949 1.5707963267949 0  0.25 q
+portal q   10 -5 0  -1.5707963267949 1.5707963267949 0  1 p
+portal p2  10 -17 0  1.5707963267949 1.5707963267949 0  2 q2
+portal q2  20 -5 0  -1.5707963267949 1.5707963267949 0  2 p2
+";
+        let a = 0.4;
+        let (rho, d) = (0.5, 5.0);
+        let want = ALBEDO / PI * L * libm::cos(a) * PI * rho * rho / (d * d + rho * rho);
+        // Two-sided normal quantile of 1e-3 / 3 (Bonferroni).
+        let z = 3.42;
+        for pl in [
+            PortalLight::Stochastic,
+            PortalLight::Image,
+            PortalLight::Mis,
+        ] {
+            let got = estimates_in(text, pl, DVec3::ZERO, tilted(a), 16_384);
+            assert_mean(pl, &got.l, want, z);
         }
     }
 
