@@ -559,6 +559,31 @@ portal q2  20 -5 0  -1.5707963267949 1.5707963267949 0  2 p2
         }
     }
 
+    /// A point light one unit in front of `q` (radius 1/4, so `p`, radius
+    /// 1/2, doubles it) has its virtual image `2 + 2 x 1` units above the
+    /// point, of intensity `I s^2`: `E = I s^2 cos a / D^2` through
+    /// `image` and `mis`. A second light, below the point's horizon and
+    /// seen through no portal, halves each light's choice, which the
+    /// estimates must undo.
+    #[test]
+    fn a_point_light_through_a_pair_gives_its_virtual_images_irradiance() {
+        let text = "\
+camera 0 0.5 -3  0 0.5 0  0 1 0  40
+pointlight 10 -6 0  3 3 3
+pointlight 0 -10 0  3 3 3
+portal p  0 2 0   -1.5707963267949 1.5707963267949 0  0.5 q
+portal q  10 -5 0  -1.5707963267949 1.5707963267949 0  0.25 p
+";
+        let (a, i, s, d) = (0.4, 3.0, 2.0, 4.0);
+        let want = ALBEDO / PI * i * s * s * libm::cos(a) / (d * d);
+        // Two-sided normal quantile of 1e-3 / 2 (Bonferroni).
+        let z = 3.48;
+        for pl in [PortalLight::Image, PortalLight::Mis] {
+            let got = estimates_in(text, pl, DVec3::ZERO, tilted(a), 4096);
+            assert_mean(pl, &got.l, want, z);
+        }
+    }
+
     /// The most a bounce can read fits its share, and the last bounce's
     /// share fits a `u32` dimension.
     #[test]
