@@ -365,11 +365,14 @@ mod tests {
     /// down too, two units above a 2.4x2.4 light of radiance 2 facing up:
     /// every line from near the origin through `p`'s disc lands on the
     /// light's virtual image (a disc of radius 1 of it), and points near
-    /// the origin are behind `q` and see the light below their horizon.
+    /// the origin are behind `q` and see the light below their horizon. A
+    /// second, smaller light below the origin is seen through no portal
+    /// and lights no point near the origin, but shares the light choice.
     const UNDER_A_PORTAL: &str = "\
 camera 0 0.5 -3  0 0.5 0  0 1 0  40
 material light emissive 2 2 2
 quad 8.8 -7 -1.2  0 0 2.4  2.4 0 0  light
+quad -0.5 -10 -0.5  0 0 1  1 0 0  light
 portal p  0 2 0  -1.5707963267949 1.5707963267949 0  0.5 q
 portal q  10 -5 0  -1.5707963267949 1.5707963267949 0  0.5 p
 ";
