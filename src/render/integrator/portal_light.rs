@@ -587,6 +587,22 @@ portal q  10 -5 0  -1.5707963267949 1.5707963267949 0  0.25 p
         }
     }
 
+    /// With a light between the point and `p`, covering all of `p`, the
+    /// portal estimators add nothing: what their rays find is that light,
+    /// which direct light sampling counts already. Each sample equals the
+    /// one without portal light (the direct light reads the same numbers;
+    /// it is 0 where it chose another light).
+    #[test]
+    fn a_portal_behind_a_light_adds_nothing_through_it() {
+        let text = format!("{UNDER_A_PORTAL}quad -0.5 1 -0.5  1 0 0  0 0 1  light\n");
+        let (x, n) = (DVec3::ZERO, tilted(0.4));
+        let direct = estimates_in(&text, PortalLight::None, x, n, 64).l;
+        assert!(direct.iter().any(|&l| l > 0.0));
+        for pl in PortalLight::ALL {
+            assert_eq!(estimates_in(&text, pl, x, n, 64).l, direct, "{pl:?}");
+        }
+    }
+
     /// The most a bounce can read fits its share, and the last bounce's
     /// share fits a `u32` dimension.
     #[test]
