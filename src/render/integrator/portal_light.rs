@@ -381,6 +381,8 @@ portal q  10 -5 0  -1.5707963267949 1.5707963267949 0  0.5 p
     const L: f64 = 2.0;
     const R: f64 = 0.5;
     const H: f64 = 2.0;
+    /// Disc points per portal per estimate.
+    const PORTAL_SAMPLES: u32 = 3;
 
     /// What [`estimates`] found.
     struct Estimates {
@@ -404,6 +406,7 @@ portal q  10 -5 0  -1.5707963267949 1.5707963267949 0  0.5 p
         let scene = crate::scene::build::test_scene(text);
         let settings = SettingsOverrides {
             portal_light: Some(pl),
+            portal_samples: Some(PORTAL_SAMPLES),
             ..SettingsOverrides::default()
         }
         .resolve(&scene.defaults, &Limits::default())
@@ -505,8 +508,10 @@ portal q  10 -5 0  -1.5707963267949 1.5707963267949 0  0.5 p
             let hits = got.l.iter().filter(|&&l| l > 0.0).count() as u64;
             let rays = u64::from(samples);
             match pl {
-                PortalLight::Stochastic => assert_eq!(got.rays, 2 * rays),
-                PortalLight::Naive => assert_eq!(got.rays, rays),
+                PortalLight::Stochastic => {
+                    assert_eq!(got.rays, 2 * u64::from(PORTAL_SAMPLES) * rays);
+                }
+                PortalLight::Naive => assert_eq!(got.rays, u64::from(PORTAL_SAMPLES) * rays),
                 PortalLight::Image => assert_eq!(got.rays, rays + hits),
                 _ => {}
             }
