@@ -286,8 +286,8 @@ impl SampleSource for Sampler {
         }
     }
 
-    // Always inlined, as it was before transport became generic over the
-    // source: since, `#[inline]` left it out of line (renders 4 % slower).
+    // Overrides the default to force inlining: with `#[inline]` alone the
+    // generic transport code called it out of line (renders 4 % slower).
     #[inline(always)]
     fn next_2d(&mut self) -> [f64; 2] {
         [self.next_1d(), self.next_1d()]

@@ -177,6 +177,7 @@ mod dimension_tests {
     use std::collections::HashSet;
 
     use super::*;
+    use crate::render::integrator::portal_light::portal_dims;
     use crate::render::sampler::{SOBOL_DIMS, Sampler};
     use crate::render::settings::{Limits, PortalLight, SettingsOverrides};
 
@@ -201,8 +202,8 @@ mod dimension_tests {
         }
     }
 
-    /// Where the portal estimators' dimensions begin (portal_light.rs).
-    const PORTAL_BASE: u32 = 1 << 20;
+    /// Where the portal estimators' dimensions begin.
+    const PORTAL_BASE: u32 = portal_dims(0);
 
     // The first bounce's six numbers, dimensions 4 to 9, are Sobol's.
     const _: () = assert!(SOBOL_DIMS >= 10);

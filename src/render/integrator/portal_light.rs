@@ -30,7 +30,7 @@ const PORTAL_DIMS_PER_BOUNCE: u32 = 1 << 18;
 /// numbers: far past the Sobol dimensions, so their variable count never
 /// shifts the stratified dimensions of later bounces, and far enough from
 /// the next bounce's that no two vertices of a path share a number.
-fn portal_dims(bounce: u32) -> u32 {
+pub(crate) const fn portal_dims(bounce: u32) -> u32 {
     (1 << 20) + bounce * PORTAL_DIMS_PER_BOUNCE
 }
 
@@ -488,9 +488,9 @@ portal q  10 -5 0  -1.5707963267949 1.5707963267949 0  0.5 p
         let a = 0.4;
         let f = ALBEDO / PI;
         let disc = libm::cos(a) * PI * R * R / (H * H + R * R);
-        // Two-sided normal quantile of 1e-3 / 4 (Bonferroni over the four
-        // estimators); 16 384 samples of a bounded integrand each.
-        let z = 3.48;
+        // A false alarm of 1e-3 over the four estimators (Bonferroni);
+        // 16 384 samples of a bounded integrand each.
+        let alpha = 1e-3 / 4.0;
         let samples = 16_384;
         let e_q = estimates(PortalLight::Naive, DVec3::ZERO, tilted(a), 1).e_q;
         assert!(e_q > 0.0);
@@ -515,13 +515,31 @@ portal q  10 -5 0  -1.5707963267949 1.5707963267949 0  0.5 p
                 PortalLight::Image => assert_eq!(got.rays, rays + hits),
                 _ => {}
             }
-            assert_mean(pl, &got.l, want, z);
+            assert_mean(pl, &got.l, want, alpha);
         }
     }
 
-    /// The mean of `x` is within `z` of its standard errors of `want`, and
-    /// that error is small enough (5 %) for the bound to mean something.
-    fn assert_mean(pl: PortalLight, x: &[f64], want: f64, z: f64) {
+    /// The two-sided normal quantile of `alpha`: `z` with `P(|Z| > z) =
+    /// alpha`, by bisection on `erfc(z / sqrt 2) = alpha`.
+    fn z_two_sided(alpha: f64) -> f64 {
+        let (mut lo, mut hi) = (0.0, 40.0);
+        for _ in 0..100 {
+            let mid = 0.5 * (lo + hi);
+            if libm::erfc(mid / std::f64::consts::SQRT_2) > alpha {
+                lo = mid;
+            } else {
+                hi = mid;
+            }
+        }
+        lo
+    }
+
+    /// The mean of `x` differs from `want` by less than its standard error
+    /// times the two-sided normal quantile of `alpha` (the samples are
+    /// many and bounded), and that error is small enough (5 %) for the
+    /// bound to mean something.
+    fn assert_mean(pl: PortalLight, x: &[f64], want: f64, alpha: f64) {
+        let z = z_two_sided(alpha);
         let n = x.len() as f64;
         let mean = x.iter().sum::<f64>() / n;
         let var = x.iter().map(|v| (v - mean) * (v - mean)).sum::<f64>() / (n - 1.0);
@@ -555,15 +573,15 @@ portal q2  20 -5 0  -1.5707963267949 1.5707963267949 0  2 p2
         let a = 0.4;
         let (rho, d) = (0.5, 5.0);
         let want = ALBEDO / PI * L * libm::cos(a) * PI * rho * rho / (d * d + rho * rho);
-        // Two-sided normal quantile of 1e-3 / 3 (Bonferroni).
-        let z = 3.42;
+        // A false alarm of 1e-3 over the three estimators (Bonferroni).
+        let alpha = 1e-3 / 3.0;
         for pl in [
             PortalLight::Stochastic,
             PortalLight::Image,
             PortalLight::Mis,
         ] {
             let got = estimates_in(text, pl, DVec3::ZERO, tilted(a), 16_384);
-            assert_mean(pl, &got.l, want, z);
+            assert_mean(pl, &got.l, want, alpha);
         }
     }
 
@@ -584,11 +602,11 @@ portal q  10 -5 0  -1.5707963267949 1.5707963267949 0  0.25 p
 ";
         let (a, i, s, d) = (0.4, 3.0, 2.0, 4.0);
         let want = ALBEDO / PI * i * s * s * libm::cos(a) / (d * d);
-        // Two-sided normal quantile of 1e-3 / 2 (Bonferroni).
-        let z = 3.48;
+        // A false alarm of 1e-3 over the two estimators (Bonferroni).
+        let alpha = 1e-3 / 2.0;
         for pl in [PortalLight::Image, PortalLight::Mis] {
             let got = estimates_in(text, pl, DVec3::ZERO, tilted(a), 4096);
-            assert_mean(pl, &got.l, want, z);
+            assert_mean(pl, &got.l, want, alpha);
         }
     }
 
@@ -605,6 +623,14 @@ portal q  10 -5 0  -1.5707963267949 1.5707963267949 0  0.25 p
         assert!(direct.iter().any(|&l| l > 0.0));
         for pl in PortalLight::ALL {
             assert_eq!(estimates_in(&text, pl, x, n, 64).l, direct, "{pl:?}");
+        }
+    }
+
+    /// The bisection gives the tables' quantiles.
+    #[test]
+    fn normal_quantiles_match_tables() {
+        for (alpha, z) in [(0.05, 1.959_964), (1e-3, 3.290_527), (5e-4, 3.480_756)] {
+            assert!((z_two_sided(alpha) - z).abs() < 1e-5, "{alpha}");
         }
     }
 
