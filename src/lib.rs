@@ -25,9 +25,13 @@
 //!   metrics, the farm's parsing and hashing of scenes ([`farm::scene_io`])
 //!   and the bundled scenes ([`farm::scenes`]).
 //! - [`cli`]: the `portalfarm` command line; `main.rs` only calls it.
+//! - `test_stats` (tests only): the normal quantile and standard error
+//!   that the unit tests' Monte Carlo bounds are derived from.
 
 pub mod cli;
 pub mod farm;
 pub mod geometry;
 pub mod render;
 pub mod scene;
+#[cfg(test)]
+mod test_stats;

@@ -293,4 +293,150 @@ mod tests {
             }
         }
     }
+
+    /// `integral of h(w) dw` over the hemisphere about `n = +y`, by the
+    /// midpoint rule in `(cos theta, phi)` (equal solid angles), with a
+    /// bound on its error: the change from the rule on a grid half as fine.
+    /// The rule's error falls fourfold when the grid is halved (it is `d^2
+    /// / 24` times the change of the integrand's slope along `cos theta`;
+    /// along `phi` the integrands are periodic, where it converges faster),
+    /// so the change is about three times the fine rule's error. (Callers
+    /// add 1e-12 for the rounding of a sum of 1.6 million terms.)
+    fn hemisphere(h: impl Fn(DVec3) -> f64) -> (f64, f64) {
+        let rule = |mus: usize, phis: usize| {
+            let mut sum = 0.0;
+            for i in 0..mus {
+                let mu = (i as f64 + 0.5) / mus as f64;
+                let sin = (1.0 - mu * mu).sqrt();
+                for j in 0..phis {
+                    let phi = 2.0 * PI * (j as f64 + 0.5) / phis as f64;
+                    let (sp, cp) = libm::sincos(phi);
+                    sum += h(DVec3::new(sin * cp, mu, sin * sp));
+                }
+            }
+            sum * 2.0 * PI / (mus * phis) as f64
+        };
+        let fine = rule(4000, 400);
+        (fine, (fine - rule(2000, 200)).abs())
+    }
+
+    /// At normal incidence each lobe's pdf integrates to 1 over the
+    /// hemisphere and its `f cos` to its albedo or tint: both normalised
+    /// Phong lobes (`(e + 1) / 2 pi` for the pdf, `(e + 2) / 2 pi` for `f`)
+    /// and the Lambertian one.
+    #[test]
+    fn lobes_are_normalised_at_normal_incidence() {
+        let n = DVec3::Y;
+        for m in [
+            Material::Diffuse {
+                albedo: DVec3::splat(0.7),
+            },
+            Material::Glossy {
+                tint: DVec3::splat(0.9),
+                exponent: 0.0,
+            },
+            Material::Glossy {
+                tint: DVec3::splat(0.9),
+                exponent: 20.0,
+            },
+        ] {
+            let want = match m {
+                Material::Diffuse { albedo } => albedo.x,
+                Material::Glossy { tint, .. } => tint.x,
+                _ => unreachable!("only rough lobes here"),
+            };
+            let (pdf, pdf_err) = hemisphere(|wi| m.pdf(n, n, wi));
+            let (energy, energy_err) = hemisphere(|wi| m.eval(n, n, wi).x * wi.y);
+            assert!(
+                pdf_err < 1e-5 && energy_err < 1e-5,
+                "{m:?}: the grid is too coarse"
+            );
+            assert!(
+                (pdf - 1.0).abs() <= pdf_err + 1e-12,
+                "{m:?}: pdf integrates to {pdf} +- {pdf_err}"
+            );
+            assert!(
+                (energy - want).abs() <= energy_err + 1e-12,
+                "{m:?}: f cos integrates to {energy} +- {energy_err}"
+            );
+        }
+    }
+
+    /// [`Material::sample`]'s directions follow [`Material::pdf`]: for a
+    /// few functions of the direction (its three components and its cosine
+    /// squared), their mean over sampled directions is their integral
+    /// against the pdf, and the share of samples that end the path (a
+    /// glossy lobe's directions below the horizon) is the pdf's mass below
+    /// it. The bound is the mean's standard error times the normal quantile
+    /// of a 1e-3 false-alarm rate over all the checks (Bonferroni), plus
+    /// the quadrature's error bound. The
+    /// pdf is checked against `eval` and the weights by
+    /// `sampled_weight_matches_eval_over_pdf`; this checks that the sampler
+    /// draws from it.
+    #[test]
+    fn sampled_directions_follow_the_pdf() {
+        use crate::render::sampler::mix64;
+        use crate::test_stats::{mean_and_error, z_two_sided};
+        const SAMPLES: u64 = 200_000;
+        let n = DVec3::Y;
+        let cases = [
+            (
+                Material::Diffuse {
+                    albedo: DVec3::splat(0.7),
+                },
+                DVec3::new(0.3, 0.8, 0.1).normalize(),
+            ),
+            (
+                Material::Glossy {
+                    tint: DVec3::splat(0.9),
+                    exponent: 20.0,
+                },
+                DVec3::new(0.3, 0.8, 0.1).normalize(),
+            ),
+            // A broad lobe at a grazing view: a third of it lies below
+            // the horizon.
+            (
+                Material::Glossy {
+                    tint: DVec3::splat(0.9),
+                    exponent: 2.0,
+                },
+                DVec3::new(0.9, 0.25, -0.2).normalize(),
+            ),
+        ];
+        let moments: [fn(DVec3) -> f64; 4] = [|w| w.x, |w| w.y, |w| w.z, |w| w.y * w.y];
+        let z = z_two_sided(1e-3 / (cases.len() * (moments.len() + 1)) as f64);
+        let unit = |k: u64| (mix64(k) >> 11) as f64 / (1u64 << 53) as f64;
+        for (m, wo) in cases {
+            let drawn: Vec<Option<DVec3>> = (0..SAMPLES)
+                .map(|k| {
+                    let u = [unit(2 * k), unit(2 * k + 1)];
+                    m.sample(n, wo, u).map(|s| s.wi)
+                })
+                .collect();
+            let (mass, err) = hemisphere(|wi| m.pdf(n, wo, wi));
+            let ended: Vec<f64> = drawn
+                .iter()
+                .map(|w| f64::from(u8::from(w.is_none())))
+                .collect();
+            let (share, se) = mean_and_error(&ended);
+            assert!(
+                (share - (1.0 - mass)).abs() <= z * se + err + 1e-12,
+                "{m:?}: {share} +- {se} of samples end, the pdf leaves {} +- {err}",
+                1.0 - mass
+            );
+            for (k, g) in moments.iter().enumerate() {
+                let x: Vec<f64> = drawn.iter().map(|w| w.map_or(0.0, g)).collect();
+                let (mean, se) = mean_and_error(&x);
+                let (want, err) = hemisphere(|wi| m.pdf(n, wo, wi) * g(wi));
+                assert!(
+                    se > 0.0 && se < 0.01 && err < 0.1 * se,
+                    "{m:?}, moment {k}: {se}"
+                );
+                assert!(
+                    (mean - want).abs() <= z * se + err + 1e-12,
+                    "{m:?}, moment {k}: {mean} +- {se} against {want} +- {err}"
+                );
+            }
+        }
+    }
 }

@@ -228,9 +228,13 @@ pub fn weight(
 
 #[cfg(test)]
 mod tests {
-    use super::{Segment, power};
+    use super::{DISC_SHARE, Segment, Technique, Vertex, power, weight};
     use crate::geometry::{Portal, Ray};
+    use crate::render::integrator::Context;
+    use crate::render::material::Material;
+    use crate::render::settings::{IntegratorKind, Limits, PortalLight, SettingsOverrides};
     use glam::DVec3;
+    use std::f64::consts::PI;
 
     /// A portal of radius `r` centred at `c` whose front faces `n` (unit).
     fn facing(c: DVec3, n: DVec3, r: f64, link: usize) -> Portal {
@@ -302,5 +306,185 @@ mod tests {
         }
         assert_eq!(power(0.0, &[0.0, 0.0]), 0.0);
         assert!((power(1e200, &[1e200, 1.0]) - 1.0).abs() < 1e-12);
+    }
+
+    /// Portal `p` (radius 1/2) faces down at the origin; its link `q`
+    /// (radius 1, so lengths past it count half in `p`'s space) faces
+    /// down at the one light, 2.4 x 2.4, so the chain `[p]` is followed.
+    const HALF_SCALE_PAIR: &str = "\
+camera 0 0.5 -3  0 0.5 0  0 1 0  40
+material light emissive 2 2 2
+quad 8.8 -7 -1.2  0 0 2.4  2.4 0 0  light
+portal p  0 2 0  -1.5707963267949 1.5707963267949 0  0.5 q
+portal q  10 -5 0  -1.5707963267949 1.5707963267949 0  1 p
+";
+
+    /// The weights of the three techniques at one vertex for one path,
+    /// under `pl` with `integrator`.
+    struct Weights {
+        bsdf: f64,
+        light: f64,
+        disc: f64,
+    }
+
+    impl Weights {
+        fn sum(&self) -> f64 {
+            self.bsdf + self.light + self.disc
+        }
+    }
+
+    /// What [`weight`] gives each technique for the path `seg` from a
+    /// diffuse vertex at the origin facing +y, in [`HALF_SCALE_PAIR`].
+    #[allow(clippy::too_many_arguments)]
+    fn weights(
+        pl: PortalLight,
+        integrator: IntegratorKind,
+        seg: &Segment,
+        light: Option<u32>,
+        cos_z: f64,
+        wi: DVec3,
+        budget: u32,
+        bsdf_continues: bool,
+    ) -> Weights {
+        let scene = crate::scene::build::test_scene(HALF_SCALE_PAIR);
+        let settings = SettingsOverrides {
+            portal_light: Some(pl),
+            portal_samples: Some(3),
+            integrator: Some(integrator),
+            ..SettingsOverrides::default()
+        }
+        .resolve(&scene.defaults, &Limits::default())
+        .expect("settings");
+        let ctx = Context::new(&scene, &settings);
+        let material = Material::Diffuse {
+            albedo: DVec3::splat(0.5),
+        };
+        let v = Vertex {
+            p: DVec3::ZERO,
+            n: DVec3::Y,
+            wo: DVec3::Y,
+            material: &material,
+            budget,
+            bsdf_continues,
+        };
+        let w = |tech| weight(&ctx, &v, seg, light, cos_z, wi, tech);
+        Weights {
+            bsdf: w(Technique::Bsdf),
+            light: w(Technique::Light),
+            disc: w(Technique::PortalDisc),
+        }
+    }
+
+    /// `x` against `want` to 1e-12 relative (exactly, for 0).
+    fn close(x: f64, want: f64, what: &str) {
+        assert!(
+            (x - want).abs() <= 1e-12 * want.abs(),
+            "{what}: {x} vs {want}"
+        );
+    }
+
+    /// Each technique's weight is the power heuristic of the three
+    /// densities worked out here by hand (per unit solid angle at the
+    /// vertex): the diffuse BSDF's `cos / pi`; the light's area density
+    /// carried to the vertex along the virtual path, `D^2 / (s^2 cos_z A)`
+    /// with `D` = 0.6 + 0.8 / 2 and `s` = 1/2; and the share of vertices
+    /// that sample `p`'s disc times its 3 points' density
+    /// `3 d^2 / (pi r^2 cos_p)`. So the weights of the techniques that can
+    /// make a path sum to 1 (each path is counted once), and a technique
+    /// that cannot make it (the light below its horizon or past the
+    /// path's portal budget, BSDF sampling that does not continue the
+    /// path, an emitter outside the light table, a crossing edge-on) has
+    /// weight 0 and hands its share to the others. The other modes give
+    /// each path to one technique whole.
+    #[test]
+    fn weights_are_the_power_heuristic_of_every_techniques_density() {
+        use IntegratorKind::{Path, Reference};
+        use PortalLight::{Center, Image, Mis, Naive, Stochastic};
+        let mut seg = Segment::new();
+        assert!(seg.cross(0, 0.6, 0.6, 0.5, 1.0));
+        seg.travel(0.8);
+        let wi = DVec3::new(0.3, 1.0, 0.2).normalize();
+        let cos_z = 0.8;
+        let p_bsdf = wi.y / PI;
+        let p_light = (0.6_f64 + 0.8 * 0.5).powi(2) / (0.25 * cos_z * 2.4 * 2.4);
+        let p_disc = DISC_SHARE * 3.0 * 0.6 * 0.6 / (PI * 0.25 * 0.6);
+        let heuristic = |ps: [f64; 3]| {
+            let den: f64 = ps.iter().map(|p| p * p).sum();
+            ps.map(|p| p * p / den)
+        };
+        let check = |got: Weights, want: [f64; 3], case: &str| {
+            close(got.bsdf, want[0], &format!("{case}: bsdf"));
+            close(got.light, want[1], &format!("{case}: light"));
+            close(got.disc, want[2], &format!("{case}: disc"));
+        };
+        let light = Some(0);
+        let all = |seg: &Segment, light, cos_z, budget, bsdf| {
+            weights(Mis, Path, seg, light, cos_z, wi, budget, bsdf)
+        };
+
+        let got = all(&seg, light, cos_z, 8, true);
+        close(got.sum(), 1.0, "mis: the sum");
+        assert!(got.bsdf > 0.05 && got.light > 0.05 && got.disc > 0.05);
+        check(got, heuristic([p_bsdf, p_light, p_disc]), "mis");
+        let cases = [
+            (
+                "mis, no bsdf",
+                all(&seg, light, cos_z, 8, false),
+                [0.0, p_light, p_disc],
+            ),
+            (
+                "mis, below the horizon",
+                all(&seg, light, -cos_z, 8, true),
+                [p_bsdf, 0.0, p_disc],
+            ),
+            (
+                "mis, past the budget",
+                all(&seg, light, cos_z, 0, true),
+                [p_bsdf, 0.0, p_disc],
+            ),
+            (
+                "mis, no light",
+                all(&seg, None, cos_z, 8, true),
+                [p_bsdf, 0.0, p_disc],
+            ),
+        ];
+        for (case, got, ps) in cases {
+            close(got.sum(), 1.0, case);
+            check(got, heuristic(ps), case);
+        }
+        let mut edge_on = Segment::new();
+        assert!(edge_on.cross(0, 0.6, 0.0, 0.5, 1.0));
+        edge_on.travel(0.8);
+        let got = all(&edge_on, light, cos_z, 8, true);
+        check(got, heuristic([p_bsdf, p_light, 0.0]), "mis, edge-on");
+
+        // Direct light: BSDF and light sampling, the light's density at
+        // the distance itself.
+        let mut direct = Segment::new();
+        direct.travel(2.5);
+        let p_direct = 2.5 * 2.5 / (cos_z * 2.4 * 2.4);
+        for pl in PortalLight::ALL {
+            let got = weights(pl, Path, &direct, light, cos_z, wi, 8, true);
+            check(
+                got,
+                heuristic([p_bsdf, p_direct, 0.0]),
+                &format!("{pl:?}, direct"),
+            );
+            let got = weights(pl, Reference, &direct, light, cos_z, wi, 8, true);
+            check(got, [1.0, 0.0, 0.0], &format!("{pl:?}, direct, bsdf only"));
+        }
+
+        for pl in [Naive, Center, Stochastic] {
+            let got = weights(pl, Path, &seg, light, cos_z, wi, 8, true);
+            check(got, [0.0, 1.0, 1.0], &format!("{pl:?}"));
+        }
+        let got = weights(PortalLight::None, Path, &seg, light, cos_z, wi, 8, true);
+        check(got, [1.0, 0.0, 0.0], "none");
+        let got = weights(Image, Path, &seg, light, cos_z, wi, 8, true);
+        check(got, [0.0, 1.0, 1.0], "image");
+        for (case, light, budget) in [("no light", None, 8), ("past the budget", light, 0)] {
+            let got = weights(Image, Path, &seg, light, cos_z, wi, budget, true);
+            check(got, [1.0, 1.0, 1.0], &format!("image, {case}"));
+        }
     }
 }

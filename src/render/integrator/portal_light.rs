@@ -359,6 +359,7 @@ mod tests {
     use super::*;
     use crate::render::sampler::Sampler;
     use crate::render::settings::{Limits, SettingsOverrides};
+    use crate::test_stats::{mean_and_error, z_two_sided};
 
     /// Portal `p` (radius 1/2) two units above the origin faces down at
     /// it. Its link `q`, five units under the floor and ten aside, faces
@@ -519,31 +520,13 @@ portal q  10 -5 0  -1.5707963267949 1.5707963267949 0  0.5 p
         }
     }
 
-    /// The two-sided normal quantile of `alpha`: `z` with `P(|Z| > z) =
-    /// alpha`, by bisection on `erfc(z / sqrt 2) = alpha`.
-    fn z_two_sided(alpha: f64) -> f64 {
-        let (mut lo, mut hi) = (0.0, 40.0);
-        for _ in 0..100 {
-            let mid = 0.5 * (lo + hi);
-            if libm::erfc(mid / std::f64::consts::SQRT_2) > alpha {
-                lo = mid;
-            } else {
-                hi = mid;
-            }
-        }
-        lo
-    }
-
     /// The mean of `x` differs from `want` by less than its standard error
     /// times the two-sided normal quantile of `alpha` (the samples are
     /// many and bounded), and that error is small enough (5 %) for the
     /// bound to mean something.
     fn assert_mean(pl: PortalLight, x: &[f64], want: f64, alpha: f64) {
         let z = z_two_sided(alpha);
-        let n = x.len() as f64;
-        let mean = x.iter().sum::<f64>() / n;
-        let var = x.iter().map(|v| (v - mean) * (v - mean)).sum::<f64>() / (n - 1.0);
-        let se = (var / n).sqrt();
+        let (mean, se) = mean_and_error(x);
         assert!(se > 0.0 && se < 0.05 * want, "{pl:?}: {se} of {want}");
         assert!(
             (mean - want).abs() <= z * se,
@@ -623,14 +606,6 @@ portal q  10 -5 0  -1.5707963267949 1.5707963267949 0  0.25 p
         assert!(direct.iter().any(|&l| l > 0.0));
         for pl in PortalLight::ALL {
             assert_eq!(estimates_in(&text, pl, x, n, 64).l, direct, "{pl:?}");
-        }
-    }
-
-    /// The bisection gives the tables' quantiles.
-    #[test]
-    fn normal_quantiles_match_tables() {
-        for (alpha, z) in [(0.05, 1.959_964), (1e-3, 3.290_527), (5e-4, 3.480_756)] {
-            assert!((z_two_sided(alpha) - z).abs() < 1e-5, "{alpha}");
         }
     }
 
