@@ -391,8 +391,8 @@ portal q  10 -5 0  -1.5707963267949 1.5707963267949 0  1 p
     /// that sample `p`'s disc times its 3 points' density
     /// `3 d^2 / (pi r^2 cos_p)`. So the weights of the techniques that can
     /// make a path sum to 1 (each path is counted once), and a technique
-    /// that cannot make it (the light below its horizon or past the
-    /// path's portal budget, BSDF sampling that does not continue the
+    /// that cannot make it (the light edge-on or below its horizon, the
+    /// path past its portal budget, BSDF sampling that does not continue the
     /// path, an emitter outside the light table, a crossing edge-on) has
     /// weight 0 and hands its share to the others. The other modes give
     /// each path to one technique whole.
@@ -435,6 +435,11 @@ portal q  10 -5 0  -1.5707963267949 1.5707963267949 0  1 p
             (
                 "mis, below the horizon",
                 all(&seg, light, -cos_z, 8, true),
+                [p_bsdf, 0.0, p_disc],
+            ),
+            (
+                "mis, the light edge-on",
+                all(&seg, light, 0.0, 8, true),
                 [p_bsdf, 0.0, p_disc],
             ),
             (
