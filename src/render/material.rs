@@ -439,4 +439,46 @@ mod tests {
             }
         }
     }
+
+    /// A scene's roughness `r` names the Phong exponent `2 / r^2 - 2`
+    /// (Walter et al.'s match of a Phong lobe to a Beckmann one of
+    /// roughness `r`): `r = 1` is the flat lobe, and rougher is no
+    /// flatter.
+    #[test]
+    fn roughness_names_its_phong_exponent() {
+        for (r, e) in [(1.0, 0.0), (0.5, 6.0), (0.1, 198.0), (1.5, 0.0)] {
+            let got = Material::glossy_exponent(r);
+            assert!(
+                (got - e).abs() <= 1e-12 * e,
+                "roughness {r}: {got}, not {e}"
+            );
+        }
+    }
+
+    /// Only a mirror is a delta lobe, and only the rough lobes take light
+    /// samples (a mirror's pdf is a delta, an emitter reflects nothing).
+    #[test]
+    fn which_lobes_are_deltas_and_take_light_samples() {
+        let c = DVec3::splat(0.5);
+        let cases = [
+            (Material::Diffuse { albedo: c }, false, true),
+            (Material::Mirror { tint: c }, true, false),
+            (
+                Material::Glossy {
+                    tint: c,
+                    exponent: 3.0,
+                },
+                false,
+                true,
+            ),
+            (Material::Emissive { radiance: c }, false, false),
+        ];
+        for (m, delta, light) in cases {
+            assert_eq!(
+                (m.is_delta(), m.wants_light_sampling()),
+                (delta, light),
+                "{m:?}"
+            );
+        }
+    }
 }
