@@ -83,11 +83,12 @@ mod tests {
     const W: u32 = 200;
     const H: u32 = 100;
     const VFOV: f64 = 50.0;
+    const EYE: DVec3 = DVec3::new(1.0, 2.0, 3.0);
+    const TARGET: DVec3 = DVec3::new(4.0, 0.0, -1.0);
 
     /// An oblique camera: looking down and to the side, up +y.
     fn oblique(aperture: f64, focus: Option<f64>) -> Camera {
-        let (eye, target) = (DVec3::new(1.0, 2.0, 3.0), DVec3::new(4.0, 0.0, -1.0));
-        Camera::new(eye, target, DVec3::Y, VFOV, aperture, focus).expect("a camera")
+        Camera::new(EYE, TARGET, DVec3::Y, VFOV, aperture, focus).expect("a camera")
     }
 
     /// The raster position a direction `d` from the eye lands on, worked
@@ -95,7 +96,7 @@ mod tests {
     /// given up as is orthogonal to `forward`, `y` grows downwards, and the
     /// vertical field of view spans the height.
     fn raster_of(c: &Camera, d: DVec3) -> (f64, f64) {
-        let forward = (DVec3::new(4.0, 0.0, -1.0) - DVec3::new(1.0, 2.0, 3.0)).normalize();
+        let forward = (TARGET - EYE).normalize();
         let right = forward.cross(DVec3::Y).normalize();
         let up = right.cross(forward);
         assert!((c.forward - forward).length() < 1e-15 && (c.right - right).length() < 1e-15);
@@ -173,7 +174,7 @@ mod tests {
         }
         assert!(widest > 0.24, "the lens is used to its rim: {widest}");
         let default_focus = oblique(0.5, None).focus_distance;
-        assert!((default_focus - DVec3::new(3.0, -2.0, -4.0).length()).abs() < 1e-15);
+        assert!((default_focus - (TARGET - EYE).length()).abs() < 1e-15);
         assert_eq!(oblique(-1.0, None).lens_radius, 0.0);
     }
 

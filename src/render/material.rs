@@ -375,7 +375,7 @@ mod tests {
     /// draws from it.
     #[test]
     fn sampled_directions_follow_the_pdf() {
-        use crate::render::sampler::mix64;
+        use crate::render::sampler::{mix64, unit};
         use crate::test_stats::{mean_and_error, z_two_sided};
         const SAMPLES: u64 = 200_000;
         let n = DVec3::Y;
@@ -405,11 +405,10 @@ mod tests {
         ];
         let moments: [fn(DVec3) -> f64; 4] = [|w| w.x, |w| w.y, |w| w.z, |w| w.y * w.y];
         let z = z_two_sided(1e-3 / (cases.len() * (moments.len() + 1)) as f64);
-        let unit = |k: u64| (mix64(k) >> 11) as f64 / (1u64 << 53) as f64;
         for (m, wo) in cases {
             let drawn: Vec<Option<DVec3>> = (0..SAMPLES)
                 .map(|k| {
-                    let u = [unit(2 * k), unit(2 * k + 1)];
+                    let u = [unit(mix64(2 * k)), unit(mix64(2 * k + 1))];
                     m.sample(n, wo, u).map(|s| s.wi)
                 })
                 .collect();
