@@ -228,7 +228,7 @@ mod tests {
             h ^= h << 13;
             h ^= h >> 7;
             h ^= h << 17;
-            (h >> 11) as f64 / (1u64 << 53) as f64
+            crate::render::sampler::unit(h)
         };
         for _ in 0..500 {
             spheres.push(Sphere {

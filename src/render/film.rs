@@ -723,7 +723,7 @@ mod fixed_tests {
         for _ in 0..100_000 {
             z = crate::render::sampler::mix64(z);
             let mag = 2f64.powi((z % 128) as i32 - 64);
-            values.push(((z >> 11) as f64 / (1u64 << 53) as f64 - 0.5) * mag);
+            values.push((crate::render::sampler::unit(z) - 0.5) * mag);
         }
         for v in values {
             assert_eq!(to_fixed(v), reference(v), "{v:e}");
@@ -986,7 +986,7 @@ mod encoding_tests {
         for p in &mut t.pixels {
             for _ in 0..64 {
                 z = crate::render::sampler::mix64(z);
-                let c = (z >> 11) as f64 / (1u64 << 52) as f64;
+                let c = 2.0 * crate::render::sampler::unit(z);
                 p.add_sample([c, c * 0.5, c * 0.25]);
             }
         }

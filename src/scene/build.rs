@@ -1156,7 +1156,7 @@ mod flat_tests {
         let mut z = 11u64;
         let mut unit = || {
             z = mix64(z);
-            (z >> 11) as f64 / (1u64 << 53) as f64 * 2.0 - 1.0
+            crate::render::sampler::unit(z) * 2.0 - 1.0
         };
         let (mut hits, mut ties) = (0, 0);
         for _ in 0..20_000 {
@@ -1330,7 +1330,7 @@ mod far_hit_tests {
         ];
         let u = |k: &mut u64| {
             *k = mix64(*k);
-            (*k >> 11) as f64 / (1u64 << 53) as f64
+            crate::render::sampler::unit(*k)
         };
         let mut key = 7u64;
         for shape in shapes {

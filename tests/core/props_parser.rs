@@ -225,13 +225,10 @@ fn check_outcome(text: &str) -> Result<bool, TestCaseError> {
                 prop_assert!(s <= limits.max_samples);
             }
             if let Err(e) = Scene::build(&desc) {
-                // Known bug (see `extreme_vectors_are_rejected_on_their_line`):
-                // finite vectors whose length over- or underflows pass
-                // validation and fail only in `Scene::build`, without a line.
-                if has_extreme_number(text) {
-                    KNOWN_BUILD_BUG.with(|c| c.set(c.get() + 1));
-                    return Ok(false);
-                }
+                // Validation must catch whatever `Scene::build` refuses
+                // (such as a vector whose length over- or underflows, see
+                // `extreme_vectors_are_rejected_on_their_line`): build's
+                // errors carry no line.
                 return Err(TestCaseError::fail(format!(
                     "parsed and validated but does not build: {e}\n{text}"
                 )));
@@ -253,17 +250,6 @@ fn check_outcome(text: &str) -> Result<bool, TestCaseError> {
             Ok(false)
         }
     }
-}
-
-thread_local! {
-    static KNOWN_BUILD_BUG: Cell<u64> = const { Cell::new(0) };
-}
-
-/// Whether the text holds a finite number whose square over- or underflows.
-fn has_extreme_number(text: &str) -> bool {
-    text.split_whitespace()
-        .filter_map(|t| t.parse::<f64>().ok())
-        .any(|x| x.is_finite() && x != 0.0 && !(1e-150..=1e150).contains(&x.abs()))
 }
 
 fn runner(cases: u32) -> TestRunner {
@@ -296,10 +282,6 @@ fn mutated_scene_files_end_in_a_model_or_a_located_error() {
         seeds.len(),
         ok.get(),
         tried.get() - ok.get()
-    );
-    eprintln!(
-        "props_parser: {} of them parsed but failed Scene::build without a line (known bug: extreme vectors)",
-        KNOWN_BUILD_BUG.with(Cell::get)
     );
 }
 
@@ -354,12 +336,10 @@ fn mutated_json_scenes_end_in_a_model_or_an_error() {
             }
             if let Ok(desc) = parse::parse_json(&s) {
                 prop_assert!(validate_with(&desc, &Limits::default()).is_ok());
-                if Scene::build(&desc).is_err() {
-                    // The same known bug as in the text format.
-                    prop_assert!(
-                        has_extreme_number(&s.replace([',', ':', '[', ']'], " ")),
-                        "JSON model does not build: {s}"
-                    );
+                if let Err(e) = Scene::build(&desc) {
+                    return Err(TestCaseError::fail(format!(
+                        "JSON model validates but does not build: {e}\n{s}"
+                    )));
                 }
             }
             Ok(())
