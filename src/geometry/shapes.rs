@@ -161,7 +161,8 @@ impl Sphere {
     }
 }
 
-/// Infinite plane; `normal` is unit and marks the front side.
+/// Infinite plane through `point`; `normal` is unit and marks the front
+/// side. Scenes build it with `point` the plane's foot from the origin.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Plane {
     pub point: DVec3,

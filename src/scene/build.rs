@@ -188,7 +188,7 @@ pub struct Scene {
     /// every light sample; and its [`LightPoint::rounding`].
     light_densities: Vec<(f64, f64, f64)>,
     /// Largest magnitude of any coordinate the geometry is given in (finite
-    /// primitives' and portals' bounds, planes' points), world units: what
+    /// primitives' and portals' bounds, planes' feet from the origin), world units: what
     /// the rounding of every hit distance scales with, beside the ray's
     /// origin (see [`Scene::flush_gap`]).
     coord_scale: f64,
@@ -385,7 +385,12 @@ fn build_prims(
                 let n = v3(*normal).try_normalize().ok_or_else(bad)?;
                 planes.push((
                     Plane {
-                        point: v3(*point),
+                        // The plane's foot from the origin, not the point as
+                        // given: a point far along the plane would grow
+                        // `coord_scale`, and with it the flush gap (a floor
+                        // given at x = 1e11 stopped shadow rays metres short
+                        // of a point light), and the rounding of every hit.
+                        point: n * v3(*point).dot(n),
                         normal: n,
                     },
                     find_material(material)?,

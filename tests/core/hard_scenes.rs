@@ -742,6 +742,47 @@ fn a_far_sphere_light_does_not_shadow_itself() {
     );
 }
 
+/// A plane is the same plane whatever point on it the file names: the
+/// floor of `point-light.obj` given at `1e11 0 -3e10` instead of the origin
+/// renders the same bytes, for every method. The point once set the scene's
+/// coordinate scale, and with it a flush gap of 5.7e-3: shadow rays to the
+/// point light stopped testing surfaces 5.8 units short of it, and the box
+/// around the light let it shine straight onto the floor.
+#[test]
+fn a_plane_named_by_a_far_point_is_the_same_plane() {
+    let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("scenes/point-light.obj");
+    let near = parse::load_file(&path).unwrap_or_else(|e| panic!("point-light.obj: {e}"));
+    let mut far = near.clone();
+    let mut floors = 0;
+    for s in &mut far.shapes {
+        if let ShapeDesc::Plane { point, .. } = s {
+            assert_eq!(*point, [0.0; 3], "the floor passes through the origin");
+            *point = [1e11, 0.0, -3e10];
+            floors += 1;
+        }
+    }
+    assert_eq!(floors, 1);
+    let (near, far) = (build(&near), build(&far));
+    let mut renders = 0;
+    for (i, pl) in methods() {
+        let s = settings((16, 12), 2, i, pl);
+        let (a, b) = (render(&near, &s, "origin"), render(&far, &s, "far point"));
+        renders += 2;
+        let differ = a.iter().zip(&b).filter(|(a, b)| a != b).count();
+        assert_eq!(
+            differ,
+            0,
+            "{i:?}/{pl:?}: {differ} of {} pixels differ",
+            a.len()
+        );
+    }
+    report(
+        "far plane point",
+        renders,
+        "a floor named by a point 1e11 away renders as one named at the origin",
+    );
+}
+
 /// The count of hard cases, for the record.
 #[test]
 fn count_of_hard_cases() {
@@ -754,7 +795,7 @@ fn count_of_hard_cases() {
         })
         .count();
     eprintln!(
-        "hard_scenes: 13 hard cases (grazing, rim, floor, facing, sizes, moved/rotated, chain, light-behind, degenerate, far-view, planet, far sphere, far sphere light) in {files} scene files, each with {} integrator x method pairs",
+        "hard_scenes: 14 hard cases (grazing, rim, floor, facing, sizes, moved/rotated, chain, light-behind, degenerate, far-view, planet, far sphere, far sphere light, far plane point) in {files} scene files, each with {} integrator x method pairs",
         INTEGRATORS.len() * PortalLight::ALL.len()
     );
     assert_eq!(files, 16);
