@@ -1036,6 +1036,13 @@ impl Scheduler {
         }
         // The lease ends with its result, whatever the result's fate.
         let lease = self.leases.remove(lease_id);
+        // A result of a lease that expired: its worker was paused, not lost
+        // (as when a heartbeat resumes the lease), and what the expiry
+        // counted is taken back, or two pauses would keep a worker that
+        // delivered both units off the job.
+        if let Some((_, counted, expired_worker)) = self.expired.remove(lease_id) {
+            self.forgive(job_id, unit, expired_worker.as_deref(), counted);
+        }
         let Some(job) = self.jobs.get_mut(job_id) else {
             return MergeOutcome::Discarded;
         };
@@ -1998,6 +2005,43 @@ mod tests {
         }
         assert_eq!(ended.len(), 1, "failed at the third loss");
         assert_eq!(s.jobs["j"].state, JobState::Failed);
+    }
+
+    /// The same when what comes back after the expiry is the result, not a
+    /// heartbeat: a worker whose link dropped for longer than a lease, twice,
+    /// and delivered both units is not kept off the job (two failures would
+    /// do it while another worker is live).
+    #[test]
+    fn a_worker_whose_late_results_land_is_not_blamed() {
+        let t0 = Instant::now();
+        let lease = Duration::from_secs(10);
+        let mut s = sched(lease);
+        assert_eq!(s.cfg.max_worker_failures, 2);
+        // Four units (16x4 pixels in tiles of 4).
+        s.add_job(job(&s, "j", 0, 16, 4));
+        let blamed = |s: &Scheduler| {
+            let run = s.jobs["j"].run.as_ref().expect("running");
+            run.worker_failures.values().sum::<u32>()
+        };
+        let w = s.register("paused".into(), 1);
+        let other = s.register("other".into(), 1);
+        let mut t = t0;
+        for outage in 0..2 {
+            let l = s.lease(&w, t).expect("a unit");
+            s.heartbeat(&l.lease_id, Some(&w), t + lease / 3);
+            t += lease * 2;
+            assert!(s.reap(t).is_empty());
+            assert_eq!(blamed(&s), 1, "outage {outage}: the expiry counts");
+            let (job_id, unit, tile) = tile_for(&s, &l.lease_id);
+            let got = s.merge_from(&l.lease_id, &job_id, unit, &tile, Some(&w));
+            assert!(matches!(got, MergeOutcome::Merged(None)), "{got:?}");
+            assert_eq!(blamed(&s), 0, "outage {outage}: taken back");
+        }
+        // `other` is live (it takes a unit and gives it back), and `paused`
+        // still gets the job's units.
+        let g = s.lease(&other, t).expect("a unit");
+        assert!(s.release(&g.lease_id));
+        assert!(s.lease(&w, t).is_some(), "not kept off");
     }
 
     #[test]
