@@ -13,8 +13,8 @@ use farm_support::{
 };
 use portalfarm::farm::protocol::{
     BatchItemStatus, ErrorBody, HeartbeatReply, Job, JobList, JobState, Lease, LeaseBatch,
-    RESULT_BATCH_MEDIA_TYPE, ResultBatchReply, ResultReply, ResultStatus, decode_result_batch,
-    encode_result_batch,
+    RESULT_BATCH_MEDIA_TYPE, Registered, ResultBatchReply, ResultReply, ResultStatus,
+    decode_result_batch, encode_result_batch,
 };
 use portalfarm::farm::worker::{self, WorkerConfig};
 use portalfarm::render::output::film_from_bytes;
@@ -996,30 +996,23 @@ async fn heartbeats_follow_a_lease_shortened_by_a_restart() {
     s.stop().await;
 }
 
-/// A cancel whose client hangs up before the answer (here: at once) is
-/// still made durable: the job does not come back after a restart. The
-/// final write (the film as bytes, then SQLite) once ran in the request's
-/// own future, which the disconnect dropped half-way.
-#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn a_cancel_whose_client_hung_up_survives_a_restart() {
-    let s = Server::start(|_| {}).await;
-    let c = http();
-    // Big enough that encoding its film takes a while.
+/// A job whose film is big enough (2048x2048, 268 MB to store) that
+/// encoding it takes a while, with one unit merged so that it has a film,
+/// and a client that gives up on its DELETE after 50 ms, while the film is
+/// still being encoded (had it waited, the callers' tests would still check
+/// what they check, only not the hang-up). Returns the job and the worker.
+async fn cancel_a_big_job_and_hang_up(c: &reqwest::Client, s: &Server) -> (Job, Registered) {
     let o = SettingsOverrides {
         width: Some(2048),
         height: Some(2048),
         spp: Some(1),
         ..Default::default()
     };
-    let j = submit_ok(&c, &s.url, &o, 0).await;
-    // One unit merged, so the job has a film to store.
-    let w = register(&c, &s.url).await;
-    let l = lease(&c, &s.url, &w.worker_id).await.expect("unit");
-    let sc = scene_for(&c, &s.url, &l.scene_hash).await;
-    put_result(&c, &s.url, &l.lease_id, render_unit(&sc, &l)).await;
-    // A client that gives up after 50 ms, while the film (268 MB) is
-    // still being encoded for the store. (Had it waited, the test would
-    // still check what it checks, only not the hang-up.)
+    let j = submit_ok(c, &s.url, &o, 0).await;
+    let w = register(c, &s.url).await;
+    let l = lease(c, &s.url, &w.worker_id).await.expect("unit");
+    let sc = scene_for(c, &s.url, &l.scene_hash).await;
+    put_result(c, &s.url, &l.lease_id, render_unit(&sc, &l)).await;
     let hasty = portalfarm::farm::tls::client_builder(None)
         .expect("client")
         .timeout(Duration::from_millis(50))
@@ -1032,6 +1025,18 @@ async fn a_cancel_whose_client_hung_up_survives_a_restart() {
     if r.is_ok() {
         eprintln!("the DELETE was answered within 50 ms: no hang-up tested");
     }
+    (j, w)
+}
+
+/// A cancel whose client hangs up before the answer (here: at once) is
+/// still made durable: the job does not come back after a restart. The
+/// final write (the film as bytes, then SQLite) once ran in the request's
+/// own future, which the disconnect dropped half-way.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_cancel_whose_client_hung_up_survives_a_restart() {
+    let s = Server::start(|_| {}).await;
+    let c = http();
+    let (j, w) = cancel_a_big_job_and_hang_up(&c, &s).await;
     let t0 = std::time::Instant::now();
     while job(&c, &s.url, &j.id).await.state != JobState::Canceled {
         assert!(t0.elapsed() < Duration::from_secs(20), "never canceled");
@@ -1042,13 +1047,7 @@ async fn a_cancel_whose_client_hung_up_survives_a_restart() {
     let t0 = std::time::Instant::now();
     let db = s.dir.path().join("farm.sqlite3");
     loop {
-        let stored: Option<String> = rusqlite::Connection::open(&db)
-            .and_then(|c| {
-                c.query_row("SELECT state FROM jobs WHERE id = ?1", [&j.id], |r| {
-                    r.get(0)
-                })
-            })
-            .ok();
+        let stored = stored_state(&db, &j.id);
         if stored.as_deref() == Some("canceled") {
             break;
         }
@@ -1065,6 +1064,28 @@ async fn a_cancel_whose_client_hung_up_survives_a_restart() {
         lease(&c, &s.url, &w.worker_id).await.is_none(),
         "nothing to lease"
     );
+    s.stop().await;
+}
+
+/// The retry of that DELETE, while the first one's write still runs, is
+/// answered "canceled" only once the store says so: it used to answer at
+/// once, and a crash then brought the acknowledged cancel back as a queued
+/// job.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_repeated_cancel_answers_once_the_end_is_stored() {
+    let s = Server::start(|_| {}).await;
+    let c = http();
+    let (j, _) = cancel_a_big_job_and_hang_up(&c, &s).await;
+    let r = c
+        .delete(format!("{}/v1/jobs/{}", s.url, j.id))
+        .send()
+        .await
+        .expect("send");
+    assert_eq!(r.status(), 200);
+    let view: Job = r.json().await.expect("job");
+    assert_eq!(view.state, JobState::Canceled);
+    let db = s.dir.path().join("farm.sqlite3");
+    assert_eq!(stored_state(&db, &j.id).as_deref(), Some("canceled"));
     s.stop().await;
 }
 

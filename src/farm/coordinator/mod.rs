@@ -312,6 +312,37 @@ impl Shared {
         })
     }
 
+    /// Returns once job `id`'s end is in the store, if it has ended: a
+    /// write still running (started by an earlier request, whose client may
+    /// have given up on it) is waited for, and one that failed is made
+    /// again. A job that has not ended, or is forgotten, returns at once;
+    /// so does one whose end no write is making (none is in flight at all),
+    /// rather than wait for nothing.
+    pub async fn end_durable(self: &Arc<Self>, id: &str) -> Result<(), StoreError> {
+        loop {
+            // Enabled before the checks, so a write that ends between them
+            // and the await still wakes it.
+            let woken = self.persisted.notified();
+            tokio::pin!(woken);
+            woken.as_mut().enable();
+            let stored = self
+                .sched()
+                .jobs
+                .get(id)
+                .is_none_or(|j| !j.state.is_terminal() || j.end_stored);
+            if stored {
+                return Ok(());
+            }
+            if let Some(f) = self.unpersisted(id) {
+                return self.persist_finished(f).await;
+            }
+            if self.persisting.load(std::sync::atomic::Ordering::SeqCst) == 0 {
+                return Ok(());
+            }
+            woken.await;
+        }
+    }
+
     /// The unpersisted end of job `id`, if its write failed before.
     pub fn unpersisted(&self, id: &str) -> Option<Finished> {
         let pending = self.unpersisted.lock().unwrap_or_else(|p| p.into_inner());

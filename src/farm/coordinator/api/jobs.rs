@@ -415,13 +415,15 @@ pub async fn cancel_job(
     if fin.is_some() {
         tracing::info!(job = %id, "job canceled");
     }
-    // A job that ended before but whose end is not on disk yet (its write
-    // failed): a repeated cancel writes it again, and says so if it fails.
-    if let Some(f) = fin.or_else(|| s.unpersisted(&id)) {
-        s.persist_finished(f)
-            .await
-            .map_err(|e| ApiError::Unavailable(e.to_string()))?;
-    }
+    // A job that ended before but whose end is not on disk yet: a repeated
+    // cancel (its first client gave up waiting) answers once the write in
+    // flight is done, writes the end again if that failed, and says so if
+    // it fails again.
+    let durable = match fin {
+        Some(f) => s.persist_finished(f).await,
+        None => s.end_durable(&id).await,
+    };
+    durable.map_err(|e| ApiError::Unavailable(e.to_string()))?;
     lookup_job(&s, &id, |j| axum::Json(j.view()))
 }
 
