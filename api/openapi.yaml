@@ -1127,7 +1127,9 @@ components:
         non_finite_count:
           type: integer
           format: int64
-          description: How many non-finite samples were seen, and the first few of them.
+          description: |-
+            How many non-finite samples were seen, and the first 16 of them in
+            frame order (row, column, sample index).
           minimum: 0
         priority:
           type: integer

@@ -122,7 +122,8 @@ pub struct Job {
     pub timings: Timings,
     /// Why the job failed.
     pub error: Option<String>,
-    /// How many non-finite samples were seen, and the first few of them.
+    /// How many non-finite samples were seen, and the first 16 of them in
+    /// frame order (row, column, sample index).
     pub non_finite_count: u64,
     pub non_finite: Vec<NonFiniteSample>,
     /// How many samples had a channel past radiance 2^31 (the film's

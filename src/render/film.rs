@@ -185,10 +185,10 @@ pub struct NonFinite {
     pub sample: u32,
 }
 
-/// How many non-finite samples are listed (the first, in pixel then sample
-/// order within a tile, tiles in order within a frame); all are counted. A
-/// scene that is NaN everywhere would otherwise list every sample: 12 bytes
-/// each, in memory and on the wire.
+/// How many non-finite samples are listed (the first in frame order: by
+/// row, then column, then sample index); all are counted. A scene that is
+/// NaN everywhere would otherwise list every sample: 12 bytes each, in
+/// memory and on the wire.
 pub const NON_FINITE_LISTED: usize = 16;
 
 /// The non-finite samples of a tile or a frame: all counted, the first
@@ -208,11 +208,18 @@ impl NonFiniteSamples {
         }
     }
 
-    /// Adds the samples of what comes after these.
-    pub fn extend(&mut self, later: &NonFiniteSamples) {
-        self.count = self.count.saturating_add(later.count);
-        let room = NON_FINITE_LISTED.saturating_sub(self.first.len());
-        self.first.extend(later.first.iter().take(room).copied());
+    /// Adds the samples of another part of the frame. The list keeps the
+    /// first of both in frame order, so a frame's list is the same whatever
+    /// order its parts are added in (a farm's units arrive as they finish,
+    /// and after a restart come back folded first): each part's list is its
+    /// own first in frame order, as a tile notes them (row by row, samples
+    /// innermost), and the first of a union are among the first of its
+    /// parts.
+    pub fn extend(&mut self, other: &NonFiniteSamples) {
+        self.count = self.count.saturating_add(other.count);
+        self.first.extend_from_slice(&other.first);
+        self.first.sort_unstable_by_key(|n| (n.y, n.x, n.sample));
+        self.first.truncate(NON_FINITE_LISTED);
     }
 }
 
@@ -932,6 +939,66 @@ mod encoding_tests {
             }]
         );
         assert_eq!(t.encode_as(TileEncoding::Counted), body);
+    }
+
+    /// A frame's list of non-finite samples is the same whatever order its
+    /// parts are added in, and it is the first of them in frame order: the
+    /// farm adds units as they finish (they used to be listed in that
+    /// order, so the same job reported different samples run to run).
+    #[test]
+    fn non_finite_samples_list_the_same_in_any_merge_order() {
+        // Four units of a frame (two tiles side by side, two passes each),
+        // with NaN at every sample of some pixels, noted as a tile notes.
+        let unit = |x0: u32, samples: std::ops::Range<u32>, nan: &dyn Fn(u32, u32) -> bool| {
+            let mut part = NonFiniteSamples::default();
+            for y in 0..4 {
+                for x in x0..x0 + 4 {
+                    for sample in samples.clone() {
+                        if nan(x, y) {
+                            part.note(NonFinite { x, y, sample });
+                        }
+                    }
+                }
+            }
+            part
+        };
+        let nan = |x: u32, y: u32| (x + 3 * y) % 4 == 1;
+        let parts = [
+            unit(0, 0..3, &nan),
+            unit(4, 0..3, &nan),
+            unit(0, 3..6, &nan),
+            unit(4, 3..6, &nan),
+        ];
+        let mut all: Vec<NonFinite> = parts.iter().flat_map(|p| p.first.clone()).collect();
+        let count: u64 = parts.iter().map(|p| p.count).sum();
+        assert!(all.len() as u64 == count && count > NON_FINITE_LISTED as u64);
+        all.sort_unstable_by_key(|n| (n.y, n.x, n.sample));
+        all.truncate(NON_FINITE_LISTED);
+        // Every order of the four (Heap's algorithm's 24).
+        let mut order = [0, 1, 2, 3];
+        let mut c = [0; 4];
+        let mut orders = vec![order];
+        let mut i = 0;
+        while i < 4 {
+            if c[i] < i {
+                order.swap(if i % 2 == 0 { 0 } else { c[i] }, i);
+                orders.push(order);
+                c[i] += 1;
+                i = 0;
+            } else {
+                c[i] = 0;
+                i += 1;
+            }
+        }
+        assert_eq!(orders.len(), 24);
+        for order in orders {
+            let mut frame = NonFiniteSamples::default();
+            for k in order {
+                frame.extend(&parts[k]);
+            }
+            assert_eq!(frame.count, count, "{order:?}");
+            assert_eq!(frame.first, all, "{order:?}");
+        }
     }
 
     /// A unit whose every sample is NaN: all counted, the first 16 listed,

@@ -133,8 +133,8 @@ pub struct FrameStats {
 /// Each tile goes into the film as it finishes: pixel sums are exact
 /// integers, so the order of merging changes no byte, as on a farm. (The
 /// tile buffers were all held until the last one finished, a second film's
-/// memory.) Non-finite samples are listed in tile order, whatever order the
-/// tiles finish in.
+/// memory.) Non-finite samples are listed in frame order, whatever order
+/// the tiles finish in.
 pub fn render_frame(
     scene: &Scene,
     settings: &RenderSettings,
