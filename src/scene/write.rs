@@ -1,7 +1,11 @@
 //! Writes a [`SceneDesc`] back as `.obj`-extended text or as JSON, so
-//! `convert` goes both ways. Numbers are printed with Rust's shortest round-trip form, so
-//! parsing the text gives back the same description (mesh positions too:
-//! tobj reads `v` lines in `f64`). What OBJ cannot say at all (a width
+//! `convert` goes both ways. Numbers are printed with Rust's shortest
+//! round-trip form, so parsing the text gives back the same description
+//! for one read from `.obj` text (mesh positions too: tobj reads `v` lines
+//! in `f64`), and the same image for any: a JSON mesh comes back with its
+//! vertices in the order its faces first use them, unused ones and meshes
+//! of no triangles dropped (how tobj reads a mesh), and a thin lens with
+//! its default focus written out. What OBJ cannot say at all (a width
 //! without a height) is an error, never a silently different scene.
 
 use std::fmt::Write;

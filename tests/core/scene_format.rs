@@ -283,6 +283,62 @@ fn to_obj_refuses_what_obj_cannot_say() {
     }
 }
 
+/// `convert` keeps a JSON scene's image, if not every detail of its
+/// description: tobj numbers an OBJ mesh's vertices in the order its faces
+/// first use them and drops the unused ones (and a mesh of no triangles),
+/// and a thin lens's default focus is written out. A JSON scene with all
+/// three renders the same bytes after JSON -> OBJ -> parse, and a second
+/// round trip changes nothing more.
+#[test]
+fn converting_json_to_obj_keeps_the_image() {
+    use portalfarm::render::{SettingsOverrides, render_frame};
+    use portalfarm::scene::Scene;
+    use portalfarm::scene::model::MeshDesc;
+    use portalfarm::scene::write::to_obj;
+
+    let mut d = ok(BASE);
+    d.camera.aperture = 0.2;
+    d.camera.focus_distance = None;
+    d.meshes.push(MeshDesc {
+        name: "m".into(),
+        positions: vec![[9.0; 3], [-2.0, 0.5, 1.0], [2.0, 0.5, 1.0], [0.0, 3.0, 1.0]],
+        triangles: vec![[3, 1, 2], [1, 3, 0]],
+        materials: vec!["white".into(), "chrome".into()],
+    });
+    d.meshes.push(MeshDesc {
+        name: "empty".into(),
+        positions: vec![[0.0; 3]],
+        triangles: vec![],
+        materials: vec![],
+    });
+    let d = parse_json(&serde_json::to_string(&d).expect("json")).expect("a valid JSON scene");
+    let back = ok(&to_obj(&d).expect("obj"));
+    assert_eq!(
+        ok(&to_obj(&back).expect("obj")),
+        back,
+        "a second trip changes nothing"
+    );
+    let settings = SettingsOverrides {
+        width: Some(32),
+        height: Some(24),
+        spp: Some(2),
+        ..Default::default()
+    }
+    .resolve(&d.defaults, &portalfarm::render::Limits::default())
+    .expect("settings");
+    let render = |d: &SceneDesc| {
+        let scene = Scene::build(d).expect("builds");
+        render_frame(&scene, &settings, &|_| {}).0.pixels
+    };
+    let (a, b) = (render(&d), render(&back));
+    let differ = a.iter().zip(&b).filter(|(a, b)| a != b).count();
+    assert_eq!(differ, 0, "{differ} of {} pixels differ", a.len());
+    // The mesh is in the picture: without it the image changes.
+    let mut bare = d.clone();
+    bare.meshes.clear();
+    assert_ne!(render(&bare), a);
+}
+
 /// A JSON scene's counts stop at their limits while it is read, not after
 /// it is built: per-triangle material names (4 bytes of text, a `String`
 /// each) made a 240 MB file hold 3.5 GB before validation refused them.
