@@ -52,10 +52,6 @@ impl Bvh {
         bvh
     }
 
-    pub fn is_empty(&self) -> bool {
-        self.nodes.is_empty()
-    }
-
     fn build_node(
         &mut self,
         bounds: &[Aabb],
@@ -219,6 +215,210 @@ mod tests {
     use super::*;
     use crate::geometry::Ray;
     use crate::geometry::shapes::Sphere;
+    use crate::render::sampler::{mix64, unit};
+
+    /// `spheres` in an order fixed by `key` but unrelated to where they are,
+    /// so a split that does not sort cannot pass for one that does.
+    fn shuffled(mut spheres: Vec<Sphere>, key: u64) -> Vec<Sphere> {
+        let mut keyed: Vec<(u64, Sphere)> = spheres
+            .drain(..)
+            .enumerate()
+            .map(|(i, s)| (mix64(key ^ i as u64), s))
+            .collect();
+        keyed.sort_by_key(|k| k.0);
+        keyed.into_iter().map(|k| k.1).collect()
+    }
+
+    fn build(spheres: &[Sphere]) -> Bvh {
+        let bounds: Vec<Aabb> = spheres.iter().map(Sphere::bounds).collect();
+        Bvh::build(&bounds)
+    }
+
+    /// The nearest hit along `ray` by traversal, and how many primitives the
+    /// traversal tested.
+    fn traced(bvh: &Bvh, spheres: &[Sphere], ray: &Ray) -> (f64, usize) {
+        let mut tested = 0;
+        let t = bvh.traverse(ray.o, ray.d, f64::INFINITY, |p, t| {
+            tested += 1;
+            Some(spheres[p as usize].intersect(ray, t).unwrap_or(t))
+        });
+        (t, tested)
+    }
+
+    fn brute(spheres: &[Sphere], ray: &Ray) -> f64 {
+        spheres
+            .iter()
+            .filter_map(|s| s.intersect(ray, f64::INFINITY))
+            .fold(f64::INFINITY, f64::min)
+    }
+
+    /// Checks the tree's shape and returns its depth (1 for a lone leaf):
+    /// every primitive in exactly one leaf, every node's box the union of
+    /// what is under it, the left child next and the right one after it,
+    /// and above the depth limit (where any leaf may be large) no leaf past
+    /// `max_leaf` or `MAX_LEAF * 4` (a leaf the SAH prefers).
+    fn check(bvh: &Bvh, bounds: &[Aabb], max_leaf: usize) -> usize {
+        struct Walk<'a> {
+            bvh: &'a Bvh,
+            bounds: &'a [Aabb],
+            seen: Vec<u32>,
+            max_leaf: usize,
+        }
+        impl Walk<'_> {
+            /// The box of `node` at `level` (the root's is 0) and the depth
+            /// under it.
+            fn node(&mut self, node: usize, level: usize) -> (Aabb, usize) {
+                let n = self.bvh.nodes[node];
+                let (b, depth) = if n.count > 0 {
+                    let (first, count) = (n.offset as usize, n.count as usize);
+                    if level < MAX_BUILD_DEPTH {
+                        assert!(
+                            count <= self.max_leaf.min(MAX_LEAF * 4),
+                            "a leaf of {count} at level {level}"
+                        );
+                    }
+                    let mut b = Aabb::EMPTY;
+                    for &p in &self.bvh.order[first..first + count] {
+                        self.seen[p as usize] += 1;
+                        b = b.union(self.bounds[p as usize]);
+                    }
+                    (b, 1)
+                } else {
+                    let right = n.offset as usize;
+                    assert!(right > node + 1, "node {node}: right child {right}");
+                    let (l, dl) = self.node(node + 1, level + 1);
+                    let (r, dr) = self.node(right, level + 1);
+                    (l.union(r), 1 + dl.max(dr))
+                };
+                assert_eq!(n.bounds, b, "node {node}");
+                (b, depth)
+            }
+        }
+        let mut walk = Walk {
+            bvh,
+            bounds,
+            seen: vec![0; bounds.len()],
+            max_leaf,
+        };
+        let (_, depth) = walk.node(0, 0);
+        assert!(
+            walk.seen.iter().all(|&k| k == 1),
+            "leaves hold each primitive once"
+        );
+        assert!(depth <= STACK, "depth {depth}");
+        depth
+    }
+
+    /// A ray along a row of 64 spheres (shuffled), from either end, along
+    /// each axis: the nearest-first traversal finds the first sphere and
+    /// then tests nothing beyond its leaf, at most `MAX_LEAF` primitives.
+    /// A tree that splits on the wrong axis, fails to sort, or visits the far
+    /// child first tests dozens.
+    #[test]
+    fn a_ray_along_a_row_tests_one_leaf() {
+        for axis in 0..3 {
+            let e = DVec3::AXES[axis];
+            let row: Vec<Sphere> = (0..64)
+                .map(|i| Sphere {
+                    center: e * f64::from(i),
+                    radius: 0.4,
+                })
+                .collect();
+            let row = shuffled(row, axis as u64);
+            let bvh = build(&row);
+            let bounds: Vec<Aabb> = row.iter().map(Sphere::bounds).collect();
+            check(&bvh, &bounds, MAX_LEAF);
+            for (o, d) in [(e * -5.0, e), (e * 68.0, -e)] {
+                let ray = Ray::new(o, d);
+                let (t, tested) = traced(&bvh, &row, &ray);
+                assert_eq!(t, brute(&row, &ray), "axis {axis}, {d}");
+                assert!(
+                    tested <= MAX_LEAF,
+                    "axis {axis}, along {d}: {tested} primitives tested"
+                );
+            }
+        }
+    }
+
+    /// 40 spheres about (-50, 0, 0) and 10 about (50, 0, 0), shuffled: the
+    /// surface-area heuristic splits the root between the clusters, where
+    /// a split at the median (or a cost that did not weigh count by area)
+    /// would cut the larger one.
+    #[test]
+    fn the_root_splits_between_two_clusters() {
+        let mut z = 5u64;
+        let mut rnd = || {
+            z = mix64(z);
+            unit(z) * 2.0 - 1.0
+        };
+        let mut spheres = Vec::new();
+        for (x, n) in [(-50.0, 40), (50.0, 10)] {
+            for _ in 0..n {
+                spheres.push(Sphere {
+                    center: DVec3::new(x + rnd(), rnd(), rnd()),
+                    radius: 0.05,
+                });
+            }
+        }
+        let spheres = shuffled(spheres, 9);
+        let bvh = build(&spheres);
+        let bounds: Vec<Aabb> = spheres.iter().map(Sphere::bounds).collect();
+        check(&bvh, &bounds, MAX_LEAF * 4);
+        let root = &bvh.nodes[0];
+        assert_eq!(root.count, 0, "the root splits");
+        for child in [1, root.offset as usize] {
+            let b = bvh.nodes[child].bounds;
+            assert!(
+                b.max.x < 0.0 || b.min.x > 0.0,
+                "child {child} spans both clusters: {b:?}"
+            );
+        }
+    }
+
+    /// Trees of awkward sets keep their shape and their answers: 100
+    /// spheres at one point (no axis to split on: halved until leaves are
+    /// small), and 600 at x = 2^i, which a binned split peels a few at a
+    /// time until the depth limit makes leaves of the rest. Rays cross each
+    /// seventh sphere along y and z; from about 2^48 a sphere's radius of 0.01
+    /// is lost in its box's x, so those rays run in the planes of its box's
+    /// faces (the slab test missed them).
+    #[test]
+    fn degenerate_sets_build_sound_trees() {
+        let same: Vec<Sphere> = (0..100)
+            .map(|_| Sphere {
+                center: DVec3::new(1.0, 2.0, 3.0),
+                radius: 0.5,
+            })
+            .collect();
+        let spread: Vec<Sphere> = (0..600)
+            .map(|i| Sphere {
+                center: DVec3::new(2f64.powi(i), 0.0, 0.0),
+                radius: 0.01,
+            })
+            .collect();
+        for (what, spheres, max_leaf) in
+            [("same", same, MAX_LEAF), ("spread", spread, MAX_LEAF * 4)]
+        {
+            let spheres = shuffled(spheres, 3);
+            let bvh = build(&spheres);
+            let bounds: Vec<Aabb> = spheres.iter().map(Sphere::bounds).collect();
+            let depth = check(&bvh, &bounds, max_leaf);
+            if what == "spread" {
+                assert!(depth > MAX_BUILD_DEPTH, "{what}: depth {depth}");
+            }
+            for s in spheres.iter().step_by(7) {
+                for d in [DVec3::Y, DVec3::NEG_Y, DVec3::Z] {
+                    let ray = Ray::new(s.center - d * 2.0, d);
+                    assert_eq!(
+                        traced(&bvh, &spheres, &ray).0,
+                        brute(&spheres, &ray),
+                        "{what}: from {:?}, along {d}",
+                        ray.o
+                    );
+                }
+            }
+        }
+    }
 
     #[test]
     fn bvh_finds_the_same_nearest_hit_as_brute_force() {

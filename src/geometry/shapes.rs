@@ -53,15 +53,37 @@ impl Aabb {
         let e = (self.max - self.min).max(DVec3::ZERO);
         2.0 * (e.x * e.y + e.y * e.z + e.z * e.x)
     }
-    /// Slab test against a ray with precomputed inverse direction.
+    /// Slab test against a ray with precomputed inverse direction: whether
+    /// the ray meets the closed box at some `t` in `[0, t_max]` (within a
+    /// slack of 4 ulps of the exit).
     #[inline]
     pub fn hit(&self, o: DVec3, inv_d: DVec3, t_max: f64) -> bool {
-        let t0 = (self.min - o) * inv_d;
-        let t1 = (self.max - o) * inv_d;
-        let tmin = t0.min(t1).max_element().max(0.0);
+        // Per axis the face met first is chosen by the direction's sign bit
+        // (a direction of -0.0 has the inverse -inf), so the crossings come
+        // in order without comparing them. A ray parallel to a face and in
+        // its plane (the direction's component zero, the origin's coordinate
+        // the face's) makes 0 * inf = NaN for that face, and the
+        // comparisons below are false for NaN: that axis leaves the span
+        // alone, as it should, the ray lying in the slab. (`f64::min` took
+        // the other face's infinity instead, and the box was missed.)
+        let (mut tmin, mut tmax) = (0.0, t_max);
+        for a in 0..3 {
+            let (first, last) = if inv_d[a].is_sign_negative() {
+                (self.max[a], self.min[a])
+            } else {
+                (self.min[a], self.max[a])
+            };
+            let near = (first - o[a]) * inv_d[a];
+            let far = (last - o[a]) * inv_d[a];
+            if near > tmin {
+                tmin = near;
+            }
+            if far < tmax {
+                tmax = far;
+            }
+        }
         // A tiny relative slack keeps rays along a face from slipping through.
-        let tmax = t0.max(t1).min_element().min(t_max) * (1.0 + 4.0 * f64::EPSILON);
-        tmin <= tmax
+        tmin <= tmax * (1.0 + 4.0 * f64::EPSILON)
     }
 }
 
@@ -384,6 +406,49 @@ pub fn concentric_disc(u: [f64; 2]) -> (f64, f64) {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// The slab test on the unit box, from outside, inside, along and in the
+    /// planes of its faces (where 0 * inf = NaN), with both signs of a zero
+    /// direction component, and on a flat box.
+    #[test]
+    fn box_hits_include_rays_in_a_face_plane() {
+        let unit = Aabb {
+            min: DVec3::ZERO,
+            max: DVec3::ONE,
+        };
+        let flat = Aabb {
+            min: DVec3::ZERO,
+            max: DVec3::new(1.0, 0.0, 1.0),
+        };
+        let hit = |b: &Aabb, o: [f64; 3], d: [f64; 3], t_max: f64| {
+            b.hit(DVec3::from(o), DVec3::ONE / DVec3::from(d), t_max)
+        };
+        let inf = f64::INFINITY;
+        for zero in [0.0, -0.0] {
+            // Along y, in the planes x = 0 and x = 1, from below, inside and
+            // from above looking down; and along a face's edge.
+            for x in [0.0, 1.0] {
+                assert!(hit(&unit, [x, -2.0, 0.5], [zero, 1.0, zero], inf), "x {x}");
+                assert!(hit(&unit, [x, 0.5, 0.5], [zero, 1.0, zero], inf), "x {x}");
+                assert!(hit(&unit, [x, 3.0, 0.5], [zero, -1.0, zero], inf), "x {x}");
+                assert!(hit(&unit, [x, -2.0, 1.0], [zero, 1.0, zero], inf), "x {x}");
+            }
+            // In the plane of a flat box, from its side, and across it.
+            assert!(hit(&flat, [-1.0, 0.0, 0.5], [1.0, zero, zero], inf));
+            assert!(hit(&flat, [0.5, 2.0, 0.5], [zero, -1.0, zero], inf));
+            // Parallel to the faces and outside the slab: a miss.
+            assert!(!hit(&unit, [1.5, -2.0, 0.5], [zero, 1.0, zero], inf));
+            assert!(!hit(&unit, [-1e-300, -2.0, 0.5], [zero, 1.0, zero], inf));
+            assert!(!hit(&flat, [0.5, 1e-300, -2.0], [zero, zero, 1.0], inf));
+        }
+        // The span: behind the origin, short of `t_max`, and just reaching it.
+        assert!(!hit(&unit, [0.5, 2.0, 0.5], [0.0, 1.0, 0.0], inf));
+        assert!(!hit(&unit, [0.5, -2.0, 0.5], [0.0, 1.0, 0.0], 1.5));
+        assert!(hit(&unit, [0.5, -2.0, 0.5], [0.0, 1.0, 0.0], 2.0));
+        let d = DVec3::new(1.0, 1.0, 0.0).normalize();
+        assert!(hit(&unit, [-0.5, -0.5, 0.5], d.into(), inf));
+        assert!(!hit(&unit, [-0.5, -1.6, 0.5], d.into(), inf));
+    }
 
     #[test]
     fn stable_sphere_hit_far_away_is_accurate() {
