@@ -2277,9 +2277,17 @@ async fn a_worker_that_left_stays_retired_after_a_restart() {
     assert_eq!(leave_status(&c, &s.url, b).await, 204);
     assert_eq!(leave_status(&c, &s.url, "w_nobody").await, 404);
     let j = submit_ok(&c, &s.url, &small(), 0).await;
-    // Started (a unit leased), so the restart holds units back.
+    // Started (a unit leased), so the restart holds units back, once the
+    // start is stored: it is written off the request, and a stop before it
+    // lands restores the job as never started (nothing held back).
     let first = farm_support::lease(&c, &s.url, late).await.expect("a unit");
     assert_eq!(first.unit, 0);
+    let db = s.dir.path().join("farm.sqlite3");
+    let t0 = std::time::Instant::now();
+    while stored_state(&db, &j.id).as_deref() != Some("running") {
+        assert!(t0.elapsed() < Duration::from_secs(20), "start never stored");
+        tokio::time::sleep(Duration::from_millis(10)).await;
+    }
     let addr = s.addr;
     let dir = s.stop().await;
     let s = Server::start_at(addr, dir, |_| {}).await;

@@ -184,9 +184,11 @@ pub(super) async fn ensure_film(s: &AppState, job_id: &str) {
 }
 
 /// Runs `f` on the scheduler, then persists the start times of the jobs it
-/// started, off the request (best effort: a lost start time costs nothing but
-/// a timing). Every call that leases, resumes or merges a unit goes through
-/// here, since each can start a queued job.
+/// started, off the request (best effort: a start time lost to a crash costs
+/// a timing, and after the restart the job's units in flight are not held
+/// back for their workers, so some may be rendered twice). Every call that
+/// leases, resumes or merges a unit goes through here, since each can start
+/// a queued job.
 pub(super) fn sched_starting<T>(s: &AppState, f: impl FnOnce(&mut Scheduler) -> T) -> T {
     let (out, started) = {
         let mut sc = s.sched();
