@@ -90,6 +90,42 @@ impl Prim {
             Prim::Triangle(t) => t.normal,
         }
     }
+    /// A flat primitive's front normal and the points that span it
+    /// (corners; a disc's centre and four rim points); `None` for a sphere.
+    fn flat_extent(&self) -> Option<(DVec3, Vec<DVec3>)> {
+        match self {
+            Prim::Sphere(_) => None,
+            Prim::Quad(q) => Some((
+                q.normal,
+                vec![
+                    q.origin,
+                    q.origin + q.e1,
+                    q.origin + q.e2,
+                    q.origin + q.e1 + q.e2,
+                ],
+            )),
+            Prim::Disc(d) => Some((
+                d.normal,
+                vec![
+                    d.center,
+                    d.center + d.s * d.radius,
+                    d.center - d.s * d.radius,
+                    d.center + d.t * d.radius,
+                    d.center - d.t * d.radius,
+                ],
+            )),
+            Prim::Triangle(t) => Some((t.normal, vec![t.a, t.a + t.e1, t.a + t.e2])),
+        }
+    }
+    /// Moves a flat primitive by `v` (its shape unchanged).
+    fn translate(&mut self, v: DVec3) {
+        match self {
+            Prim::Sphere(s) => s.center += v,
+            Prim::Quad(q) => q.origin += v,
+            Prim::Disc(d) => d.center += v,
+            Prim::Triangle(t) => t.a += v,
+        }
+    }
     pub fn bounds(&self) -> Aabb {
         match self {
             Prim::Sphere(s) => s.bounds(),
@@ -315,6 +351,60 @@ const BVH_THRESHOLD: usize = 12;
 /// then wins over the surface it is set into, and a light over a surface
 /// it is flush with. See [`Scene::flush_gap`].
 const FLUSH: f64 = 256.0 * f64::EPSILON;
+
+/// Lifts each flat area light that lies in the plane of a surface that is
+/// not a light (a light set into a ceiling, or a floor) to half a flush gap
+/// in front of that surface; returns how many moved. Shadow rays already
+/// take such a light over the surface (they stop testing surfaces a gap
+/// short of it), but BSDF rays met the light or the surface by the rounding
+/// of their planes: the light's direct view speckled, and in MIS the BSDF
+/// technique's share of its light was lost where the surface won (`path`
+/// 15 % dark under a tilted one). Half a gap (128 ulps of the coordinates)
+/// is 3 times the planes' worst rounding ([`Scene::flush_gap`]), so every
+/// ray from in front now meets the light first, and a portal set into the
+/// light still wins over it. `gap` is the widest flush gap of the scene's
+/// rays (origins out to the camera or the geometry); a light counts as in a
+/// surface's plane when all its points lie within it.
+fn lift_flush_lights(surfaces: &mut [Surface], planes: &[(Plane, u32)], gap: f64) -> usize {
+    // How far to move the light (points `pts`, normal `n`) so that it lies
+    // half a gap in front of the plane through `p` with normal `m`, if it
+    // lies in that plane; 0 otherwise.
+    let lift = |pts: &[DVec3], n: DVec3, p: DVec3, m: DVec3| {
+        let along = n.dot(m);
+        if along.abs() < 0.5 || !pts.iter().all(|&x| (x - p).dot(m).abs() <= gap) {
+            return 0.0;
+        }
+        let nearest = pts
+            .iter()
+            .map(|&x| (x - p).dot(m) / along)
+            .fold(f64::INFINITY, f64::min);
+        (0.5 * gap - nearest).max(0.0)
+    };
+    let mut moved = 0;
+    for i in 0..surfaces.len() {
+        if surfaces[i].light.is_none() {
+            continue;
+        }
+        let Some((n, pts)) = surfaces[i].prim.flat_extent() else {
+            continue;
+        };
+        let b = surfaces[i].prim.bounds();
+        let near = |o: Aabb| (b.min - gap).cmple(o.max).all() && (o.min - gap).cmple(b.max).all();
+        let by_planes = planes
+            .iter()
+            .map(|(pl, _)| lift(&pts, n, pl.point, pl.normal));
+        let by_surfaces = surfaces.iter().filter_map(|s| {
+            let (m, q) = s.prim.flat_extent()?;
+            (s.light.is_none() && near(s.prim.bounds())).then(|| lift(&pts, n, q[0], m))
+        });
+        let shift = by_planes.chain(by_surfaces).fold(0.0, f64::max);
+        if shift > 0.0 {
+            surfaces[i].prim.translate(n * shift);
+            moved += 1;
+        }
+    }
+    moved
+}
 
 fn v3(p: [f64; 3]) -> DVec3 {
     DVec3::from_array(p)
@@ -575,9 +665,7 @@ impl Scene {
                 .copied()
                 .ok_or_else(|| BuildError::UnknownMaterial(name.to_string()))
         })?;
-        let (surfaces, lights) = build_lights(prims, &materials, &desc.point_lights);
-        let light_table = LightTable::new(&lights);
-        let light_densities = light_densities(&lights, &surfaces, &light_table);
+        let (mut surfaces, lights) = build_lights(prims, &materials, &desc.point_lights);
         let portals = build_portals(desc)?;
 
         let coord_scale = surfaces
@@ -587,6 +675,11 @@ impl Scene {
             .map(|b| b.min.abs().max(b.max.abs()).max_element())
             .chain(planes.iter().map(|(pl, _)| pl.point.abs().max_element()))
             .fold(0.0_f64, f64::max);
+        // Rays start at the camera or on the geometry.
+        let reach = v3(c.eye).abs().max_element().max(coord_scale);
+        lift_flush_lights(&mut surfaces, &planes, FLUSH * (reach + coord_scale));
+        let light_table = LightTable::new(&lights);
+        let light_densities = light_densities(&lights, &surfaces, &light_table);
 
         let bvh = (surfaces.len() > BVH_THRESHOLD).then(|| {
             let bounds: Vec<Aabb> = surfaces.iter().map(|s| s.prim.bounds()).collect();
@@ -1378,16 +1471,25 @@ mod flush_tests {
 
     /// A surface parallel to the ceiling light `light` (area or point, at
     /// (0, 6, 0), facing down) and `h` under it, and whether it shadows the
-    /// light's centre from `o`; with the flush gap at `o`.
+    /// light's centre from `o`; with the flush gap at `o`. The cover is a
+    /// light itself (a dim one), so that the build does not lift the light
+    /// over it ([`lift_flush_lights`]): these tests are of the shadow ray's
+    /// own rule, which is what portals and curved surfaces get.
     fn covered(light: &str, o: DVec3, h: f64) -> (bool, f64) {
         let text = format!(
-            "camera 0 1 5  0 0 0  0 1 0  40\nmaterial w diffuse 0.5 0.5 0.5\n\
+            "camera 0 1 5  0 0 0  0 1 0  40\nmaterial w emissive 1e-9 1e-9 1e-9\n\
              material light emissive 1 1 1\n{light}\n\
              quad -2 {} -2  4 0 0  0 0 4  w\n",
             6.0 - h
         );
         let scene = test_scene(&text);
-        let lp = scene.sample_light(0, [0.5, 0.5]).expect("light point");
+        // Area lights come first, point lights after them.
+        let k = if light.starts_with("pointlight") {
+            scene.lights.len() - 1
+        } else {
+            0
+        };
+        let lp = scene.sample_light(k, [0.5, 0.5]).expect("light point");
         assert_eq!(lp.p, DVec3::new(0.0, 6.0, 0.0));
         let ray = Ray::new(o, (lp.p - o).normalize());
         (scene.occluded_to_light(&ray, &lp), scene.flush_gap(o))
@@ -1417,6 +1519,47 @@ mod flush_tests {
                 "a cover {:e} under the light lets light pass from {o}",
                 2.0 * gap
             );
+        }
+    }
+
+    /// A quad light in the plane of a ceiling, or recessed behind it within
+    /// the flush gap, is lifted half a gap in front of it, where every ray
+    /// from below meets the light first; one a gap and a half behind it is
+    /// left where it is, shadowed by the ceiling.
+    #[test]
+    fn a_light_in_a_ceilings_plane_is_lifted_in_front_of_it() {
+        // Coordinates out to 6, and the camera within them: the widest gap.
+        let gap = FLUSH * (6.0 + 6.0);
+        for (recess, lifted) in [(0.0, true), (0.5 * gap, true), (1.5 * gap, false)] {
+            let text = format!(
+                "camera 0 1 5  0 0 0  0 1 0  40\nmaterial w diffuse 0.5 0.5 0.5\n\
+                 material light emissive 1 1 1\nquad -1 {} -1  2 0 0  0 0 2  light\n\
+                 quad -2 6 -2  4 0 0  0 0 4  w\n",
+                6.0 + recess
+            );
+            let scene = test_scene(&text);
+            let y = scene.sample_light(0, [0.5, 0.5]).expect("light point").p.y;
+            let want = if lifted {
+                6.0 - 0.5 * gap
+            } else {
+                6.0 + recess
+            };
+            assert!(
+                (y - want).abs() <= 4.0 * f64::EPSILON * 6.0,
+                "recessed {recess:e}: light at y = {y}, want {want}"
+            );
+            for x in [-0.9, -0.3, 0.0, 0.5, 0.99] {
+                let o = DVec3::new(x * 0.5, 0.0, 0.3);
+                let aim = DVec3::new(x, 6.0, -0.7 * x);
+                let hit = scene
+                    .intersect(&Ray::new(o, (aim - o).normalize()), f64::INFINITY)
+                    .expect("the ceiling or the light");
+                assert_eq!(
+                    scene.light_of(&hit.kind).is_some(),
+                    lifted,
+                    "recessed {recess:e}, towards {aim}"
+                );
+            }
         }
     }
 

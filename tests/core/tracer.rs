@@ -693,19 +693,53 @@ fn a_light_flush_with_a_ceiling_lights_as_if_alone() {
             v(w * 2.0)
         );
         let point = format!("{base}pointlight {}  1 1 1\n", v(c));
-        let mut s = settings(16, 16, 64, IntegratorKind::Whitted, PortalLight::None);
-        s.max_depth = 1;
-        let px: Vec<f64> = mean_rgb(&render_frame(&scene(&quad), &s, &|_| {}).0)
-            .iter()
-            .map(|p| p.x)
-            .collect();
-        let k = px.len() as f64;
-        let mean = px.iter().sum::<f64>() / k;
-        let se = (px.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / (k - 1.0) / k).sqrt();
-        assert!(
-            (mean - quad_exact).abs() <= 5.0 * se,
-            "quad light at {off}: {mean} (standard error {se}) against {quad_exact}"
+        // Every integrator: `path` weighs next-event and BSDF samples by
+        // MIS, `reference` has BSDF samples alone, so both need the rays
+        // that meet the light's plane to find the light, not the ceiling.
+        for i in [
+            IntegratorKind::Whitted,
+            IntegratorKind::Path,
+            IntegratorKind::Reference,
+        ] {
+            let mut s = settings(16, 16, 64, i, PortalLight::None);
+            s.max_depth = 1;
+            let px: Vec<f64> = mean_rgb(&render_frame(&scene(&quad), &s, &|_| {}).0)
+                .iter()
+                .map(|p| p.x)
+                .collect();
+            let k = px.len() as f64;
+            let mean = px.iter().sum::<f64>() / k;
+            let se = (px.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / (k - 1.0) / k).sqrt();
+            assert!(
+                (mean - quad_exact).abs() <= 5.0 * se,
+                "{i:?}, quad light at {off}: {mean} (standard error {se}) against {quad_exact}"
+            );
+        }
+        // Seen straight on from the floor, the light is exactly its
+        // radiance in every sample.
+        let view = base.replacen(
+            &format!(
+                "camera {}  {}  {}  0.01",
+                v(floor - n_down * 0.5),
+                v(floor),
+                v(u)
+            ),
+            &format!("camera {}  {}  {}  0.01", v(floor), v(c), v(u)),
+            1,
         );
+        assert_ne!(view, base);
+        let view = format!(
+            "{view}quad {}  {}  {}  light\n",
+            v(c - u - w),
+            v(u * 2.0),
+            v(w * 2.0)
+        );
+        let mut s = settings(16, 16, 16, IntegratorKind::Path, PortalLight::None);
+        let lit = mean_rgb(&render_frame(&scene(&view), &s, &|_| {}).0);
+        let dark = lit.iter().filter(|p| p.x != 1.0).count();
+        assert_eq!(dark, 0, "quad light at {off}: {dark} of 256 pixels not 1");
+        s.max_depth = 1;
+        s.integrator = IntegratorKind::Whitted;
         s.spp = 1;
         for p in mean_rgb(&render_frame(&scene(&point), &s, &|_| {}).0) {
             assert!(
