@@ -375,6 +375,27 @@ mod tests {
         }
     }
 
+    /// Ten boxes that are points on a line have no area, so no split can
+    /// save any: the surface-area heuristic keeps them one leaf (it splits
+    /// only what costs less split). Seventeen, past the largest leaf it
+    /// keeps, are split.
+    #[test]
+    fn boxes_without_area_stay_one_leaf() {
+        let points = |n: u32| -> Vec<Aabb> {
+            (0..n)
+                .map(|i| {
+                    let p = DVec3::new(f64::from(i), 0.0, 0.0);
+                    Aabb { min: p, max: p }
+                })
+                .collect()
+        };
+        let bvh = Bvh::build(&points(10));
+        assert_eq!((bvh.nodes.len(), bvh.nodes[0].count), (1, 10));
+        let bvh = Bvh::build(&points(17));
+        assert_eq!(bvh.nodes[0].count, 0, "17 points split");
+        check(&bvh, &points(17), MAX_LEAF * 4);
+    }
+
     /// Trees of awkward sets keep their shape and their answers: 100
     /// spheres at one point (no axis to split on: halved until leaves are
     /// small), and 600 at x = 2^i, which a binned split peels a few at a
@@ -390,20 +411,26 @@ mod tests {
                 radius: 0.5,
             })
             .collect();
-        let spread: Vec<Sphere> = (0..600)
-            .map(|i| Sphere {
-                center: DVec3::new(2f64.powi(i), 0.0, 0.0),
-                radius: 0.01,
-            })
-            .collect();
-        for (what, spheres, max_leaf) in
-            [("same", same, MAX_LEAF), ("spread", spread, MAX_LEAF * 4)]
-        {
+        let spread = |sign: f64| -> Vec<Sphere> {
+            (0..600)
+                .map(|i| Sphere {
+                    center: DVec3::new(sign * 2f64.powi(i), 0.0, 0.0),
+                    radius: 0.01,
+                })
+                .collect()
+        };
+        // The split peels the far end off, so the deep spine is the left
+        // children one way and the right children the other.
+        for (what, spheres, max_leaf) in [
+            ("same", same, MAX_LEAF),
+            ("spread", spread(1.0), MAX_LEAF * 4),
+            ("spread the other way", spread(-1.0), MAX_LEAF * 4),
+        ] {
             let spheres = shuffled(spheres, 3);
             let bvh = build(&spheres);
             let bounds: Vec<Aabb> = spheres.iter().map(Sphere::bounds).collect();
             let depth = check(&bvh, &bounds, max_leaf);
-            if what == "spread" {
+            if what != "same" {
                 assert!(depth > MAX_BUILD_DEPTH, "{what}: depth {depth}");
             }
             for s in spheres.iter().step_by(7) {
