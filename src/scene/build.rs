@@ -393,10 +393,15 @@ fn lift_flush_lights(surfaces: &mut [Surface], planes: &[(Plane, u32)], gap: f64
         let by_planes = planes
             .iter()
             .map(|(pl, _)| lift(&pts, n, pl.point, pl.normal));
-        let by_surfaces = surfaces.iter().filter_map(|s| {
-            let (m, q) = s.prim.flat_extent()?;
-            (s.light.is_none() && near(s.prim.bounds())).then(|| lift(&pts, n, q[0], m))
-        });
+        // Only surfaces near the light get their points listed (an
+        // allocation each): a mesh's other triangles cost a box test.
+        let by_surfaces = surfaces
+            .iter()
+            .filter(|s| s.light.is_none() && near(s.prim.bounds()))
+            .filter_map(|s| {
+                let (m, q) = s.prim.flat_extent()?;
+                Some(lift(&pts, n, q[0], m))
+            });
         let shift = by_planes.chain(by_surfaces).fold(0.0, f64::max);
         if shift > 0.0 {
             surfaces[i].prim.translate(n * shift);
