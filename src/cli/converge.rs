@@ -87,6 +87,10 @@ pub struct ConvergeArgs {
     /// Worker threads (default, or 0: all cores; at most 256).
     #[arg(long, value_parser = super::threads_parser())]
     pub threads: Option<usize>,
+    /// Run even if the films and images seem not to fit in the memory that
+    /// is free (checked before the reference renders).
+    #[arg(long)]
+    pub no_memory_check: bool,
 }
 
 /// One line of the plot: an integrator and a portal-light method.
@@ -144,6 +148,14 @@ fn parse_method(s: &str) -> Result<Method, String> {
             })?
     };
     if let Some(n) = portal_samples {
+        // `image:16` would draw a second curve of the same renders.
+        if m.integrator == IntegratorKind::Reference || !m.portal_light.draws_disc_points() {
+            return Err(format!(
+                "method `{s}`: {} draws no points on the portals, so `:N` would change nothing \
+                 (only naive, stochastic and mis take a count)",
+                m.label
+            ));
+        }
         m.label = format!("{}:{n}", m.label);
         m.portal_samples = Some(n);
     }
@@ -305,6 +317,10 @@ pub struct Reference {
     /// Estimated relative MSE of the reference: relMSE(a, b) / 4.
     pub relmse: f64,
     pub seconds: f64,
+    /// The renderer id that made it (`None`: a cached one without its
+    /// metadata), so a table measured against another tracer's
+    /// reference says so.
+    pub renderer: Option<String>,
     pub cached: bool,
 }
 
@@ -482,6 +498,26 @@ pub fn run(args: ConvergeArgs) -> Result<(), Box<dyn Error>> {
         base,
     };
 
+    if !args.no_memory_check {
+        let s = r.settings(
+            args.ref_integrator,
+            args.ref_portal_light,
+            None,
+            2,
+            args.seed,
+        )?;
+        let pixels = u64::from(s.width) * u64::from(s.height);
+        super::memory::check(
+            super::memory::converge_peak(pixels, args.methods.len() as u64),
+            super::memory::free(),
+            &format!(
+                "a convergence study of {} methods at {}x{}",
+                args.methods.len(),
+                s.width,
+                s.height
+            ),
+        )?;
+    }
     let reference = reference(&r, &args, &scene_name, &scene_json)?;
     eprintln!(
         "reference: {} ({}; {}); its estimated RMSE {:.3e}, relMSE {:.3e}",
@@ -717,9 +753,16 @@ fn reference(
     // The cache key leaves out how the work is split (tile, pass length):
     // it never changes a byte of the image (DESIGN.md section 3), so a new
     // default split must not orphan a reference that took minutes.
+    // Nor the portal-light method under the BSDF-only integrator, which
+    // ignores it: each `--ref-portal-light` rendered the same image again.
     let key = |s: &RenderSettings| RenderSettings {
         tile: 0,
         samples_per_pass: 0,
+        portal_light: if s.integrator == IntegratorKind::Reference {
+            PortalLight::None
+        } else {
+            s.portal_light
+        },
         ..s.clone()
     };
     let mut h = blake3::Hasher::new();
@@ -767,17 +810,21 @@ fn reference(
             // change of the estimators' expectation (a bias fixed) does
             // make a cached reference wrong, hence the warning.
             let ours = crate::render::version::renderer_id();
-            let theirs = meta["renderer"]
-                .as_str()
-                .unwrap_or("an unrecorded renderer");
-            if theirs != ours {
+            let theirs = meta["renderer"].as_str().map(str::to_string);
+            if theirs.as_deref() != Some(ours) {
                 eprintln!(
-                    "note: the cached reference {} was rendered by {theirs}, this is {ours}; \
+                    "note: the cached reference {} was rendered by {}, this is {ours}; \
                      if the tracer's expectation changed since, delete it to render it again",
-                    path_a.display()
+                    path_a.display(),
+                    theirs.as_deref().unwrap_or("an unrecorded renderer")
                 );
             }
-            (a, b, meta["seconds"].as_f64().unwrap_or(f64::NAN), true)
+            (
+                a,
+                b,
+                meta["seconds"].as_f64().unwrap_or(f64::NAN),
+                Some(theirs),
+            )
         }
         _ => {
             eprintln!(
@@ -789,7 +836,7 @@ fn reference(
             warn_unusual([ua[0] + ub[0], ua[1] + ub[1]], "reference");
             write_file(&path_a, &a.to_pfm())?;
             write_file(&path_b, &b.to_pfm())?;
-            (a, b, ta + tb, false)
+            (a, b, ta + tb, None)
         }
     };
     let e = error(&a, &b);
@@ -799,10 +846,14 @@ fn reference(
         rmse: e.rmse / 2.0,
         relmse: e.relmse / 4.0,
         seconds,
-        cached,
+        renderer: match &cached {
+            Some(theirs) => theirs.clone(),
+            None => Some(crate::render::version::renderer_id().to_string()),
+        },
+        cached: cached.is_some(),
         image,
     };
-    if cached {
+    if reference.cached {
         // The metadata say how the cached halves were made; keep them.
         return Ok(reference);
     }
@@ -843,14 +894,38 @@ fn interp_loglog(pts: &[(f64, f64)], x: f64) -> Option<f64> {
     })
 }
 
+/// Which renderer made the reference, and whether it is this one: a
+/// cached reference from a tracer whose expectation has since changed
+/// makes every curve plateau at the difference.
+fn made_by(theirs: Option<&str>, ours: &str) -> String {
+    match theirs {
+        Some(t) if t == ours => format!("rendered by this renderer, `{ours}`"),
+        Some(t) => format!("rendered by `{t}`, not by this run's `{ours}`"),
+        None => format!("rendered by an unrecorded renderer, not known to be this run's `{ours}`"),
+    }
+}
+
 /// A method's error/time curve, in ladder order.
 fn curve<'p>(points: &'p [Point], method: &str) -> Vec<&'p Point> {
     points.iter().filter(|p| p.method == method).collect()
 }
 
+/// What the Monte Carlo rate predicts at `scale` times the cost of a
+/// point whose measured RMSE is `rmse`: the measured MSE is the method's
+/// own, which falls as 1/cost, plus the reference's `floor`, which does
+/// not. A point at or below the floor has no own error left to scale.
+fn scaled_rmse(rmse: f64, floor: f64, scale: f64) -> f64 {
+    let own = rmse * rmse - floor;
+    if own <= 0.0 {
+        return rmse;
+    }
+    (own / scale + floor).sqrt()
+}
+
 /// RMSE of a method at wall time `t`: interpolated on its curve, else
-/// extrapolated with the Monte Carlo rate `rmse ~ t^-1/2` (flagged).
-fn rmse_at(c: &[&Point], t: f64) -> Option<(f64, bool)> {
+/// extrapolated with the Monte Carlo rate (flagged), the reference's own
+/// MSE `floor` held out of the scaling.
+fn rmse_at(c: &[&Point], t: f64, floor: f64) -> Option<(f64, bool)> {
     let pts: Vec<(f64, f64)> = c.iter().map(|p| (p.seconds, p.rmse)).collect();
     if let Some(v) = interp_loglog(&pts, t) {
         return Some((v, false));
@@ -858,23 +933,35 @@ fn rmse_at(c: &[&Point], t: f64) -> Option<(f64, bool)> {
     let first = c.first()?;
     let last = c.last()?;
     let anchor = if t < first.seconds { first } else { last };
-    Some((anchor.rmse * (anchor.seconds / t).sqrt(), true))
+    Some((scaled_rmse(anchor.rmse, floor, t / anchor.seconds), true))
 }
 
 /// Time a method needs to reach RMSE `target`: the first crossing of its
-/// curve, else extrapolated with `t ~ rmse^-2` (flagged).
-fn time_to(c: &[&Point], target: f64) -> Option<(f64, bool)> {
+/// curve, else extrapolated with the Monte Carlo rate (flagged): its own
+/// MSE, the measured one less the reference's `floor`, falls as 1/time.
+/// A target at or below the floor is reached only by a curve already
+/// there (the rate cannot extrapolate through the reference's noise).
+fn time_to(c: &[&Point], target: f64, floor: f64) -> Option<(f64, bool)> {
     let first = c.first()?;
+    // Seconds at which the rate takes point `p` to the target.
+    let rate = |p: &Point| {
+        let (own, want) = (p.rmse * p.rmse - floor, target * target - floor);
+        if own > 0.0 && want > 0.0 {
+            Some(p.seconds * own / want)
+        } else {
+            None
+        }
+    };
     if target <= 0.0 {
         // No error at all: reached at once if this curve has none either,
         // else never (the rate cannot extrapolate to zero).
         return (first.rmse <= 0.0).then_some((first.seconds, false));
     }
     if first.rmse <= target {
-        return Some((
-            first.seconds * (first.rmse / target).powi(2),
-            first.rmse < target,
-        ));
+        if first.rmse == target {
+            return Some((first.seconds, false));
+        }
+        return Some((rate(first).unwrap_or(first.seconds), true));
     }
     // Crossings on the (error, time) curve: error falls as time grows.
     let pts: Vec<(f64, f64)> = c.iter().map(|p| (p.rmse, p.seconds)).collect();
@@ -885,7 +972,7 @@ fn time_to(c: &[&Point], target: f64) -> Option<(f64, bool)> {
         }
     }
     let last = c.last()?;
-    Some((last.seconds * (last.rmse / target).powi(2), true))
+    rate(last).map(|t| (t, true))
 }
 
 fn table(scene: &str, args: &ConvergeArgs, reference: &Reference, points: &[Point]) -> String {
@@ -897,12 +984,16 @@ fn table(scene: &str, args: &ConvergeArgs, reference: &Reference, points: &[Poin
     );
     let _ = writeln!(
         s,
-        "Reference: {}; {}; its own estimated RMSE {:.3e} and relMSE {:.3e} (from the difference of its two halves), mean radiance {:.4}.\n",
+        "Reference: {}; {}; its own estimated RMSE {:.3e} and relMSE {:.3e} (from the difference of its two halves), mean radiance {:.4}; {}.\n",
         reference.description,
         rendered_in(reference.seconds),
         reference.rmse,
         reference.relmse,
-        reference.image.mean()
+        reference.image.mean(),
+        made_by(
+            reference.renderer.as_deref(),
+            crate::render::version::renderer_id()
+        )
     );
     let stoch = curve(points, "stochastic");
     let stoch_last = stoch.last().copied();
@@ -912,7 +1003,8 @@ fn table(scene: &str, args: &ConvergeArgs, reference: &Reference, points: &[Poin
         .iter()
         .filter_map(|m| curve(points, &m.label).last().map(|p| p.seconds))
         .fold(f64::INFINITY, f64::min);
-    let stoch_eq = rmse_at(&stoch, t_eq).map(|v| v.0);
+    let floor = reference.rmse * reference.rmse;
+    let stoch_eq = rmse_at(&stoch, t_eq, floor);
     let _ = writeln!(
         s,
         "| method | spp reached | seconds | ms per spp | RMSE | relMSE | RMSE at {t_eq:.2} s (equal time) | RMSE / stochastic's at equal time | time to stochastic's RMSE{} | time vs stochastic |",
@@ -924,15 +1016,21 @@ fn table(scene: &str, args: &ConvergeArgs, reference: &Reference, points: &[Poin
     for m in &args.methods {
         let c = curve(points, &m.label);
         let Some(last) = c.last() else { continue };
-        let eq = rmse_at(&c, t_eq);
+        let eq = rmse_at(&c, t_eq, floor);
         let eq_s = eq
             .map(|(v, x)| format!("{}{v:.3e}", if x { "~" } else { "" }))
             .unwrap_or_else(|| "-".into());
+        // Extrapolated if either side of it is.
         let ratio = match (eq, stoch_eq) {
-            (Some((v, _)), Some(st)) if st > 0.0 => format!("{:.3}", v / st),
+            (Some((v, x)), Some((st, xs))) if st > 0.0 => {
+                format!("{}{:.3}", if x || xs { "~" } else { "" }, v / st)
+            }
             _ => "-".into(),
         };
-        let (tt, tr) = match (stoch_last, time_to(&c, stoch_last.map_or(0.0, |p| p.rmse))) {
+        let (tt, tr) = match (
+            stoch_last,
+            time_to(&c, stoch_last.map_or(0.0, |p| p.rmse), floor),
+        ) {
             (Some(sl), Some((t, extrapolated))) => {
                 if m.biased() && extrapolated && last.rmse > sl.rmse {
                     ("not reached (biased)".to_string(), "-".to_string())
@@ -960,8 +1058,7 @@ fn table(scene: &str, args: &ConvergeArgs, reference: &Reference, points: &[Poin
     }
     let _ = writeln!(
         s,
-        "\n`~`: extrapolated beyond the measured curve with the Monte Carlo rate (RMSE proportional to time^-1/2). Errors include the reference's own (measured MSE = true MSE + about {:.3e}).",
-        reference.rmse * reference.rmse
+        "\n`~`: extrapolated beyond the measured curve with the Monte Carlo rate: the measured MSE less the reference's own falls as 1/time. Errors include the reference's own (measured MSE = true MSE + about {floor:.3e})."
     );
     s
 }
@@ -1177,6 +1274,23 @@ mod tests {
         );
         assert!(parse_method("stochastic:0").is_err());
         assert!(parse_method("stochastic:x").is_err());
+        for counted in ["naive:4", "stochastic:4", "mis:4"] {
+            assert!(parse_method(counted).is_ok(), "{counted}");
+        }
+        for uncounted in [
+            "none:4",
+            "center:4",
+            "image:4",
+            "reference:4",
+            "bsdf-only:4",
+        ] {
+            let e = parse_method(uncounted);
+            assert!(
+                e.as_ref()
+                    .is_err_and(|e| e.contains("would change nothing")),
+                "{uncounted}: {e:?}"
+            );
+        }
     }
 
     #[test]
@@ -1211,17 +1325,52 @@ mod tests {
         };
         let pts = [mk(1, 1.0, 1.0), mk(4, 4.0, 0.5)];
         let c: Vec<&Point> = pts.iter().collect();
-        let (t, x) = time_to(&c, 0.5).unwrap_or((0.0, true));
+        let (t, x) = time_to(&c, 0.5, 0.0).unwrap_or((0.0, true));
         assert!(!x && (t - 4.0).abs() < 1e-9);
-        let (t, x) = time_to(&c, 0.25).unwrap_or((0.0, false));
+        let (t, x) = time_to(&c, 0.25, 0.0).unwrap_or((0.0, false));
         assert!(x && (t - 16.0).abs() < 1e-9);
-        let (v, x) = rmse_at(&c, 2.0).unwrap_or((0.0, true));
+        let (v, x) = rmse_at(&c, 2.0, 0.0).unwrap_or((0.0, true));
         assert!(!x && (v - 0.5f64.sqrt()).abs() < 1e-9);
         // A black scene: no error anywhere, and no NaN in the table.
         let black = [mk(1, 1.0, 0.0), mk(4, 4.0, 0.0)];
         let b: Vec<&Point> = black.iter().collect();
-        assert_eq!(rmse_at(&b, 2.0), Some((0.0, false)));
-        assert_eq!(time_to(&b, 0.0), Some((1.0, false)));
-        assert_eq!(time_to(&c, 0.0), None, "a noisy curve never reaches 0");
+        assert_eq!(rmse_at(&b, 2.0, 0.0), Some((0.0, false)));
+        assert_eq!(time_to(&b, 0.0, 0.0), Some((1.0, false)));
+        assert_eq!(time_to(&c, 0.0, 0.0), None, "a noisy curve never reaches 0");
+    }
+
+    /// Measured MSE = own MSE (falling as 1/time) + the reference's; only
+    /// the own part is scaled. Own MSE 1 at 1 s, 0.25 at 4 s, reference
+    /// 0.09: own 0.0625 takes 16 s (scaling the measured 0.34 would say
+    /// 8.9 s).
+    #[test]
+    fn extrapolation_holds_the_references_error_out() {
+        let floor = 0.09;
+        let mk = |spp, seconds: f64, own: f64| Point {
+            method: "m".into(),
+            spp,
+            seconds,
+            rmse: (own + floor).sqrt(),
+            relmse: 0.0,
+        };
+        let pts = [mk(1, 1.0, 1.0), mk(4, 4.0, 0.25)];
+        let c: Vec<&Point> = pts.iter().collect();
+        let (t, x) = time_to(&c, (0.0625f64 + floor).sqrt(), floor).unwrap_or((0.0, false));
+        assert!(x && (t - 16.0).abs() < 1e-9, "{t}");
+        let (v, x) = rmse_at(&c, 16.0, floor).unwrap_or((0.0, false));
+        assert!(x && (v - (0.0625f64 + floor).sqrt()).abs() < 1e-12, "{v}");
+        // Backwards from the first rung: own MSE 4 at 0.25 s.
+        let (v, x) = rmse_at(&c, 0.25, floor).unwrap_or((0.0, false));
+        assert!(x && (v - (4.0f64 + floor).sqrt()).abs() < 1e-12, "{v}");
+        // Below the reference's own error no rate reaches.
+        assert_eq!(time_to(&c, 0.3, floor), None);
+        assert_eq!(time_to(&c, 0.2, floor), None);
+    }
+
+    #[test]
+    fn the_table_says_which_renderer_made_the_reference() {
+        assert_eq!(made_by(Some("a"), "a"), "rendered by this renderer, `a`");
+        assert!(made_by(Some("b"), "a").contains("not by this run's `a`"));
+        assert!(made_by(None, "a").contains("unrecorded"));
     }
 }

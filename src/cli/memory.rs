@@ -32,6 +32,17 @@ pub fn render_peak(pixels: u64, format: ImageFormat) -> u64 {
     pixels.saturating_mul(film + encoding_bytes_per_pixel(format))
 }
 
+/// About the most a convergence study of `methods` methods at `pixels`
+/// pixels holds at once (`converge`): a film being rendered, that render's
+/// image, the reference's two halves and their mean, and per method its
+/// last image (12 bytes a pixel each) and its two panels of the error map
+/// (6 bytes). Every image it keeps until the end is linear f32 RGB.
+pub fn converge_peak(pixels: u64, methods: u64) -> u64 {
+    let film = std::mem::size_of::<PixelSum>() as u64;
+    let kept = methods.saturating_mul(12 + 6).saturating_add(4 * 12);
+    pixels.saturating_mul(film.saturating_add(kept))
+}
+
 /// An error if `need` bytes are more than `free` (`None`: unknown, no
 /// check), naming both and the ways out.
 pub fn check(need: u64, free: Option<u64>, what: &str) -> Result<(), String> {
@@ -147,6 +158,14 @@ mod tests {
         assert_eq!(std::mem::size_of::<PixelSum>(), 64);
         assert_eq!(render_peak(pixels, ImageFormat::Exr), pixels * (64 + 32));
         assert_eq!(render_peak(u64::MAX, ImageFormat::Png), u64::MAX);
+    }
+
+    #[test]
+    fn a_convergence_study_keeps_an_image_per_method() {
+        let pixels = 8192 * 8192;
+        // 64 (film) + 48 (render, halves, mean) + 7 x 18: 15.7 GB.
+        assert_eq!(converge_peak(pixels, 7), pixels * 238);
+        assert_eq!(converge_peak(pixels, u64::MAX), u64::MAX);
     }
 
     #[test]

@@ -78,6 +78,16 @@ impl PortalLight {
             PortalLight::Mis => "mis",
         }
     }
+
+    /// Whether `portal_samples` changes what this method computes: the ones
+    /// that draw points on the portals' discs (`mis` for its disc
+    /// technique). The others ignore it.
+    pub fn draws_disc_points(self) -> bool {
+        matches!(
+            self,
+            PortalLight::Naive | PortalLight::Stochastic | PortalLight::Mis
+        )
+    }
 }
 
 impl IntegratorKind {
