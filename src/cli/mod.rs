@@ -395,24 +395,71 @@ pub(crate) fn warn_samples(first: impl Iterator<Item = [u32; 3]>, non_finite: u6
 /// would replace the link), a named pipe or a device (a rename replaced a
 /// pipe with a file, and its reader got nothing).
 pub(crate) fn write_output(path: &Path, bytes: &[u8]) -> Result<(), String> {
+    write_output_via(path, bytes, write_part)
+}
+
+/// How writing the file beside the output failed.
+#[derive(Debug)]
+enum PartError {
+    /// It could not be made: the folder is not this user's to write to
+    /// (or does not exist, which the direct write reports).
+    Create(std::io::Error),
+    /// Made, but its bytes or their sync failed: a full disk or an I/O
+    /// error, which a direct write would meet too, after truncating the
+    /// file that is there.
+    Write(std::io::Error),
+}
+
+/// Writes and syncs the part file. Synced before the rename: after a power
+/// loss the path holds the old file or the whole new one, never a new name
+/// on empty blocks.
+fn write_part(part: &Path, bytes: &[u8]) -> Result<(), PartError> {
+    let mut f = std::fs::File::create(part).map_err(PartError::Create)?;
+    std::io::Write::write_all(&mut f, bytes).map_err(PartError::Write)?;
+    f.sync_all().map_err(PartError::Write)
+}
+
+/// [`write_output`] with the part file written by `write` (tests inject a
+/// full disk).
+fn write_output_via(
+    path: &Path,
+    bytes: &[u8],
+    write: impl FnOnce(&Path, &[u8]) -> Result<(), PartError>,
+) -> Result<(), String> {
+    let named = |e: std::io::Error| format!("{}: {e}", path.display());
     let in_place = path
         .symlink_metadata()
         .is_ok_and(|m| !m.file_type().is_file());
     if let Some(part) = part_path(path).filter(|_| !in_place) {
-        // Synced before the rename: after a power loss the path holds the
-        // old file or the whole new one, never a new name on empty blocks.
-        let written = std::fs::File::create(&part).and_then(|mut f| {
-            std::io::Write::write_all(&mut f, bytes)?;
-            f.sync_all()
-        });
-        match written.and_then(|()| std::fs::rename(&part, path)) {
-            Ok(()) => return Ok(()),
-            Err(_) => {
+        match write(&part, bytes) {
+            Ok(()) => match std::fs::rename(&part, path) {
+                Ok(()) => return Ok(()),
+                // A bind-mounted file, a folder in the way: written
+                // directly (or refused there, with the path).
+                Err(_) => {
+                    let _ = std::fs::remove_file(&part);
+                }
+            },
+            Err(PartError::Create(e)) if no_space(&e) => return Err(named(e)),
+            Err(PartError::Create(_)) => {}
+            // Not the direct write: it would empty the file there first
+            // and fail the same way, losing the image it held.
+            Err(PartError::Write(e)) => {
                 let _ = std::fs::remove_file(&part);
+                return Err(named(e));
             }
         }
     }
-    std::fs::write(path, bytes).map_err(|e| format!("{}: {e}", path.display()))
+    std::fs::write(path, bytes).map_err(named)
+}
+
+/// A full disk or quota: writing the path directly would fail too, after
+/// truncating it.
+fn no_space(e: &std::io::Error) -> bool {
+    matches!(
+        e.kind(),
+        std::io::ErrorKind::StorageFull | std::io::ErrorKind::QuotaExceeded
+    )
 }
 
 /// The file beside `path` its bytes go to before the rename,
@@ -471,6 +518,38 @@ pub(crate) fn check_output_writable(output: &Path) -> Result<(), String> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// A disk that fills while the image is written beside the old one:
+    /// the old one stays whole, nothing is left beside it, and the error
+    /// names the path (the direct write it fell back to emptied the old
+    /// image and left a cut one).
+    #[test]
+    fn a_full_disk_keeps_the_image_that_was_there() {
+        let dir = tempfile::tempdir().expect("tempdir");
+        let path = dir.path().join("a.png");
+        std::fs::write(&path, b"old image").expect("old image");
+        let full = |part: &Path, bytes: &[u8]| {
+            let _ = std::fs::write(part, &bytes[..bytes.len() / 2]);
+            Err(PartError::Write(std::io::ErrorKind::StorageFull.into()))
+        };
+        let e = write_output_via(&path, b"the new image", full).expect_err("disk full");
+        assert!(e.starts_with(&format!("{}: ", path.display())), "{e}");
+        assert_eq!(std::fs::read(&path).expect("read"), b"old image");
+        assert_eq!(std::fs::read_dir(dir.path()).expect("dir").count(), 1);
+        // No room for the part file's name either: refused the same way.
+        let no_inode =
+            |_: &Path, _: &[u8]| Err(PartError::Create(std::io::ErrorKind::StorageFull.into()));
+        assert!(write_output_via(&path, b"new", no_inode).is_err());
+        assert_eq!(std::fs::read(&path).expect("read"), b"old image");
+        // A folder this user may not write to: the path itself is written.
+        let denied = |_: &Path, _: &[u8]| {
+            Err(PartError::Create(
+                std::io::ErrorKind::PermissionDenied.into(),
+            ))
+        };
+        assert_eq!(write_output_via(&path, b"new", denied), Ok(()));
+        assert_eq!(std::fs::read(&path).expect("read"), b"new");
+    }
 
     #[test]
     fn convert_output_extensions_match_in_any_case() {
