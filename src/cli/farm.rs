@@ -427,15 +427,20 @@ pub fn run_serve(args: ServeArgs) -> CliResult {
         };
         let (wstop_tx, mut wstop) = tokio::sync::watch::channel(false);
         let (workers_done, stopped) = tokio::sync::oneshot::channel::<()>();
+        let (workers_failed, failed) = tokio::sync::oneshot::channel::<()>();
         let workers = tokio::spawn(async move {
             let r = worker::run(wcfg, async move {
                 let _ = wstop.wait_for(|v| *v).await;
             })
             .await;
             let _ = workers_done.send(());
+            if let Err(e) = &r {
+                tracing::error!("the in-process worker stopped: {e}; stopping the coordinator");
+                let _ = workers_failed.send(());
+            }
             r
         });
-        let mut cstop = stop_rx;
+        let cstop = stop_rx;
         tokio::spawn(async move {
             terminate().await;
             // The workers first, while the coordinator still serves: the
@@ -450,19 +455,39 @@ pub fn run_serve(args: ServeArgs) -> CliResult {
             }
             let _ = stop_tx.send(true);
         });
-        let served = coordinator::run_notify(
-            listener,
-            async move {
-                let _ = cstop.wait_for(|v| *v).await;
-            },
-            cfg,
-            || println!("{}", banner(addr, token, tls_cert.as_deref())),
-        )
-        .await;
-        workers.abort();
+        let served =
+            coordinator::run_notify(listener, until_stop_or_failed(cstop, failed), cfg, || {
+                println!("{}", banner(addr, token, tls_cert.as_deref()))
+            })
+            .await;
+        let worker_result = if workers.is_finished() {
+            workers.await.ok()
+        } else {
+            workers.abort();
+            None
+        };
         served?;
+        // The workers' error is the reason `serve` stopped (or, after a
+        // stop, what went wrong in it): the exit status says so.
+        if let Some(Err(e)) = worker_result {
+            return Err(e.into());
+        }
         Ok(())
     })
+}
+
+/// `serve`'s coordinator runs until a stop is asked for, or until its
+/// in-process workers fail (`failed` is sent; dropped unsent when they end
+/// well): without them nothing renders, and serving on would keep every
+/// job queued for ever with no error anywhere.
+async fn until_stop_or_failed(
+    mut stop: tokio::sync::watch::Receiver<bool>,
+    failed: tokio::sync::oneshot::Receiver<()>,
+) {
+    tokio::select! {
+        _ = stop.wait_for(|v| *v) => {}
+        Ok(()) = failed => {}
+    }
 }
 
 pub fn run_coordinator(args: CoordinatorArgs) -> CliResult {
@@ -506,7 +531,12 @@ pub fn run_worker(args: WorkerArgs) -> CliResult {
         ca_cert: args.ca_cert,
         connect_to: None,
     };
-    rt.block_on(async { worker::run(cfg, stop_then_exit()).await })?;
+    let r = rt.block_on(async { worker::run(cfg, stop_then_exit()).await });
+    // Leases are given back and the goodbye said: what may still run is a
+    // scene build no unit waits for, which dropping the runtime would wait
+    // out (with the second-signal exit already gone).
+    rt.shutdown_background();
+    r?;
     Ok(())
 }
 
@@ -788,6 +818,31 @@ mod tests {
         let kind = fifo.symlink_metadata().expect("pipe").file_type();
         assert!(kind.is_fifo(), "the pipe was replaced");
         assert_eq!(reader.join().expect("reader"), b"through the pipe");
+    }
+
+    /// The coordinator of `serve` stops when its workers fail, not only on
+    /// a signal, and does not when they end well.
+    #[test]
+    fn serve_stops_when_its_workers_fail() {
+        let rt = super::runtime().expect("runtime");
+        rt.block_on(async {
+            let wait = std::time::Duration::from_secs(5);
+            let (_stop_tx, stop) = tokio::sync::watch::channel(false);
+            let (failed_tx, failed) = tokio::sync::oneshot::channel();
+            let _ = failed_tx.send(());
+            let ended = tokio::time::timeout(wait, super::until_stop_or_failed(stop, failed));
+            assert!(ended.await.is_ok(), "a failure stops it");
+
+            let (stop_tx, stop) = tokio::sync::watch::channel(false);
+            let (failed_tx, failed) = tokio::sync::oneshot::channel::<()>();
+            drop(failed_tx);
+            let run = super::until_stop_or_failed(stop, failed);
+            tokio::pin!(run);
+            let early = tokio::time::timeout(std::time::Duration::from_millis(50), &mut run);
+            assert!(early.await.is_err(), "workers that ended well stop nothing");
+            let _ = stop_tx.send(true);
+            assert!(tokio::time::timeout(wait, run).await.is_ok(), "a stop does");
+        });
     }
 
     #[test]
