@@ -264,8 +264,9 @@ impl Client {
     /// and progress seen; errors unless the job completed. Listens to the
     /// job's event stream, so the end is seen the moment it happens rather
     /// than at the next poll; while the stream is unavailable it polls every
-    /// 250 ms, riding out a restarting server (connection errors are retried
-    /// for a while).
+    /// 250 ms, riding out a restarting server (connection errors and a
+    /// proxy's 502-504 are retried for a while, backing off from 250 ms to
+    /// 5 s).
     pub async fn wait(
         &self,
         id: &str,
@@ -312,6 +313,10 @@ impl Client {
                 }
                 Err(e) if outage.rides_out(&e) => {
                     tracing::debug!(error = %e, "server unavailable; retrying");
+                    // Backing off: every client waiting on a restarting
+                    // server asked eight times a second for five minutes.
+                    outage.pause().await;
+                    continue;
                 }
                 Err(e) => return Err(e),
             }

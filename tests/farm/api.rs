@@ -1444,8 +1444,11 @@ async fn client_wait_rides_out_a_proxys_bad_gateway() {
     for status in [502, 503, 504] {
         let on = std::sync::Arc::new(AtomicBool::new(false));
         let gate = on.clone();
+        let refused = Counter::default();
+        let count = refused.clone();
         let proxied = proxy(s.url.clone(), move |path| {
             if path.starts_with("/v1/jobs/") && gate.load(Ordering::SeqCst) {
+                count.fetch_add(1, Ordering::SeqCst);
                 Hold::Fail(status)
             } else {
                 Hold::Pass
@@ -1454,9 +1457,15 @@ async fn client_wait_rides_out_a_proxys_bad_gateway() {
         .await;
         let (wait, _) = start_wait(&proxied, &j.id).await;
         on.store(true, Ordering::SeqCst);
-        tokio::time::sleep(Duration::from_millis(1000)).await;
+        let outage = Duration::from_millis(2500);
+        tokio::time::sleep(outage).await;
         assert!(!wait.is_finished(), "{status}: the wait gave up");
         on.store(false, Ordering::SeqCst);
+        // Backing off (pauses of 0.25, 0.5, 1 and 2 s after each refused
+        // poll): at most 5 rounds of a stream request and a poll in the
+        // outage. Polling every 250 ms made 20.
+        let asked = refused.load(Ordering::SeqCst);
+        assert!(asked <= 10, "{status}: {asked} requests in {outage:?}");
         if status == 504 {
             let done = completed_by_a_worker(&s.url, wait).await;
             assert_eq!(done.state, JobState::Completed);
