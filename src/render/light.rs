@@ -36,7 +36,9 @@ pub struct LightPoint {
     /// How much less exact than a plane's the emitter's own hit distance is
     /// (at least 1): `|e1| |e2| / |e1 x e2|` for a triangle, whose
     /// Möller-Trumbore distance loses `1 / sin` of its angle at `a`; 1 for
-    /// every other shape. Scales the flush gap of [`LightPoint::shadow_span`].
+    /// every other shape; for a point light `1 / GRAZING` if a surface is
+    /// flush with it, else 1. Scales the flush gap of
+    /// [`LightPoint::shadow_span`].
     pub rounding: f64,
 }
 
@@ -59,8 +61,9 @@ impl LightPoint {
     /// their normal two surfaces may lie and still count as one plane
     /// (`Scene::flush_gap`, already times [`LightPoint::rounding`]).
     /// `t_surfaces = t_light - gap / cos`, `cos` the emitter's cosine
-    /// (at least [`GRAZING`]; a point light, which has none, takes
-    /// [`GRAZING`]).
+    /// (at least [`GRAZING`]). A point light, which has none, stops one
+    /// `gap` short: its `rounding` is `1 / GRAZING` if a surface comes
+    /// within the scene's widest gap of it, else 1 (`Scene::build`).
     ///
     /// Why that is enough: `p` lies off the emitter's surface by a few
     /// roundings of the coordinates it is made from, the emitter's own hit
@@ -78,7 +81,7 @@ impl LightPoint {
     pub fn shadow_span(&self, ray: &Ray, gap: f64) -> Option<(f64, f64)> {
         if self.pdf_area == 0.0 {
             let t = (self.p - ray.o).dot(ray.d);
-            return Some((t - gap / GRAZING, t));
+            return Some((t - gap, t));
         }
         span_to_plane(ray, self.p, self.n, gap)
     }

@@ -90,6 +90,21 @@ impl Prim {
             Prim::Triangle(t) => t.normal,
         }
     }
+    /// Whether some point of the primitive may lie within `gap` of `p`
+    /// (world units): its box grown by `gap` holds `p`, and so does the
+    /// shell of a sphere or the slab of a flat one. A near miss may say
+    /// yes; a primitive that does come that close never says no.
+    fn may_come_within(&self, p: DVec3, gap: f64) -> bool {
+        let b = self.bounds();
+        let in_box = (b.min - gap).cmple(p).all() && p.cmple(b.max + gap).all();
+        in_box
+            && match self {
+                Prim::Sphere(s) => ((p - s.center).length() - s.radius).abs() <= gap,
+                _ => self
+                    .flat_extent()
+                    .is_some_and(|(n, pts)| pts.iter().any(|&c| (p - c).dot(n).abs() <= gap)),
+            }
+    }
     /// A flat primitive's front normal and the points that span it
     /// (corners; a disc's centre and four rim points); `None` for a sphere.
     fn flat_extent(&self) -> Option<(DVec3, Vec<DVec3>)> {
@@ -590,10 +605,21 @@ fn build_lights(
 
 /// Per light: `1 / area`, its choice probability over its area, and the
 /// rounding bound of a point sampled on it (`Scene::light_densities`).
+///
+/// A point light has no surface whose cosine would say how far before it a
+/// flush surface is met, so one that something comes within `gap` of (set
+/// into a ceiling, on a portal) takes the widest band, `1 / GRAZING` gaps
+/// along the shadow ray. Any other is at least `gap` from every surface,
+/// so a hit farther than a gap before it is really in front of it, and its
+/// band is one gap: the widest one let a cover 11 units under a point light
+/// pass its light in a scene placed at 1e11, where a gap is 0.011.
 fn light_densities(
     lights: &[Light],
     surfaces: &[Surface],
+    planes: &[(Plane, u32)],
+    portals: &[Portal],
     table: &LightTable,
+    gap: f64,
 ) -> Vec<(f64, f64, f64)> {
     lights
         .iter()
@@ -609,7 +635,19 @@ fn light_densities(
                 };
                 (1.0 / area, table.pmf(i) / area, rounding)
             }
-            Light::Point { .. } => (0.0, 0.0, 1.0),
+            Light::Point { position, .. } => {
+                let flush = surfaces
+                    .iter()
+                    .any(|s| s.prim.may_come_within(position, gap))
+                    || planes
+                        .iter()
+                        .any(|(pl, _)| (position - pl.point).dot(pl.normal).abs() <= gap)
+                    || portals.iter().any(|q| {
+                        (position - q.center).length() <= q.radius + gap
+                            && (position - q.center).dot(q.n).abs() <= gap
+                    });
+                (0.0, 0.0, if flush { 1.0 / GRAZING } else { 1.0 })
+            }
         })
         .collect()
 }
@@ -682,9 +720,17 @@ impl Scene {
             .fold(0.0_f64, f64::max);
         // Rays start at the camera or on the geometry.
         let reach = v3(c.eye).abs().max_element().max(coord_scale);
-        lift_flush_lights(&mut surfaces, &planes, FLUSH * (reach + coord_scale));
+        let widest_gap = FLUSH * (reach + coord_scale);
+        lift_flush_lights(&mut surfaces, &planes, widest_gap);
         let light_table = LightTable::new(&lights);
-        let light_densities = light_densities(&lights, &surfaces, &light_table);
+        let light_densities = light_densities(
+            &lights,
+            &surfaces,
+            &planes,
+            &portals,
+            &light_table,
+            widest_gap,
+        );
 
         let bvh = (surfaces.len() > BVH_THRESHOLD).then(|| {
             let bounds: Vec<Aabb> = surfaces.iter().map(|s| s.prim.bounds()).collect();
@@ -957,7 +1003,7 @@ impl Scene {
                 n: DVec3::ZERO,
                 emission: intensity,
                 pdf_area: 0.0,
-                rounding: 1.0,
+                rounding: self.light_densities[light].2,
             }),
         }
     }
@@ -1568,32 +1614,96 @@ mod flush_tests {
         }
     }
 
-    /// A point light has no surface to take a cosine from, so its band is
-    /// the widest, `gap / GRAZING` along the shadow ray (a point light set
-    /// into a grazed ceiling is not shadowed by the ceiling's rounding).
-    /// Within it a cover does not shadow the light; beyond it, or 1e-3
-    /// under the light, it does.
+    /// A point light has no surface to take a cosine from. One that a
+    /// surface comes within the scene's widest flush gap of (here, at
+    /// coordinates up to 6, `FLUSH * 12`) takes the widest band, `1 /
+    /// GRAZING` gaps along the shadow ray, so a ceiling it is set into does
+    /// not shadow it even from a grazing ray; one a cover passes farther
+    /// from is shadowed by it from a gap on (the widest band let a cover
+    /// 4 gaps under the light, and 1024, pass light).
     #[test]
-    fn a_cover_shadows_a_point_light_only_beyond_its_band() {
+    fn a_cover_shadows_a_point_light_beyond_the_flush_gap() {
         let o = DVec3::ZERO;
         let (_, gap) = covered(POINT, o, 1.0);
-        let band = gap / GRAZING;
+        let widest = 2.0 * gap;
+        assert!(!covered(POINT, o, 0.25 * widest).0, "a flush cover shadows");
+        let grazing =
+            DVec3::new(-(1.0f64 - 1e-4).sqrt(), 0.0, 0.0) * 100.0 + DVec3::new(0.0, 5.0, 0.0);
         assert!(
-            !covered(POINT, o, 0.5 * band).0,
-            "a cover within the band shadows"
+            !covered(POINT, grazing, 0.25 * widest).0,
+            "a flush cover shadows along a grazing ray"
         );
-        assert!(
-            covered(POINT, o, 2.0 * band).0,
-            "a cover past the band lets light pass"
-        );
-        assert!(
-            covered(POINT, o, 1e-3).0,
-            "a cover 1e-3 under the light lets light pass"
-        );
+        for h in [2.0 * widest, 0.5 * gap / GRAZING, 2.0 * gap / GRAZING, 1e-3] {
+            assert!(
+                covered(POINT, o, h).0,
+                "a cover {h:e} under the light lets light pass"
+            );
+        }
         assert!(
             !covered(POINT, o, -1e-3).0,
             "a ceiling 1e-3 over the light shadows it"
         );
+    }
+
+    /// A point light set into an infinite plane, or into a portal a ray
+    /// would cross just past it, is flush with it: from a grazing ray the
+    /// plane (met 25 gaps before the light, with the light 1/4 gap behind
+    /// it) does not shadow it, and the portal (1/4 gap past it) covers it.
+    #[test]
+    fn a_point_light_in_a_plane_or_on_a_portal_takes_the_widest_band() {
+        let grazing = DVec3::new(-100.0, 6.0 - 1.0, 0.0);
+        let run = |cover: &str| {
+            let scene = test_scene(&format!(
+                "camera 0 1 5  0 0 0  0 1 0  40\nmaterial w diffuse 0.5 0.5 0.5\n\
+                 pointlight 0 6 0  1 1 1\n{cover}\n"
+            ));
+            let lp = scene.sample_light(0, [0.5, 0.5]).expect("light point");
+            let widest = 2.0 * scene.flush_gap(DVec3::ZERO);
+            (scene, lp, widest)
+        };
+        let (_, _, widest) = run("sphere 0 0 0 6 w");
+        let h = 0.25 * widest;
+        let (scene, lp, _) = run(&format!("plane 0 {} 0  0 -1 0  w", 6.0 - h));
+        let ray = Ray::new(grazing, (lp.p - grazing).normalize());
+        assert!(!scene.occluded_to_light(&ray, &lp), "the plane shadows");
+        let (scene, lp, _) = run(&format!(
+            "portal a  0 {} 0  -1.5707963267949 1.5707963267949 0  3  b\nportal b  0 -20 0  0 0 0  1  a",
+            6.0 + h
+        ));
+        assert!(scene.portals[0].n.y < -0.99, "{}", scene.portals[0].n);
+        let ray = Ray::new(grazing, (lp.p - grazing).normalize());
+        assert!(
+            scene.occluded_to_light(&ray, &lp),
+            "the portal does not cover it"
+        );
+    }
+
+    /// The same far from the origin: a scene at 1e11, where a flush gap is
+    /// 0.011 and the widest band 11.7. A cover 2 under a point light 5
+    /// over the floor shadows it (it did not: the floor under it was lit).
+    #[test]
+    fn a_cover_shadows_a_point_light_in_a_scene_far_from_the_origin() {
+        let x = 1e11;
+        let text = format!(
+            "camera {x} 2 10  {x} 0 0  0 1 0  40\nmaterial w diffuse 0.5 0.5 0.5\n\
+             plane {x} 0 0  0 1 0  w\npointlight {x} 5 0  1 1 1\n\
+             quad {} 3 -2  4 0 0  0 0 4  w\n",
+            x - 2.0
+        );
+        let scene = test_scene(&text);
+        let lp = scene.sample_light(0, [0.5, 0.5]).expect("light point");
+        assert_eq!(lp.p, DVec3::new(x, 5.0, 0.0));
+        for o in [DVec3::new(x, 0.0, 0.0), DVec3::new(x + 1.0, 0.0, 0.5)] {
+            let ray = Ray::new(o, (lp.p - o).normalize());
+            assert!(
+                scene.occluded_to_light(&ray, &lp),
+                "lit under the cover at {o}"
+            );
+        }
+        // Beside the cover the floor is lit.
+        let o = DVec3::new(x + 6.0, 0.0, 0.0);
+        let ray = Ray::new(o, (lp.p - o).normalize());
+        assert!(!scene.occluded_to_light(&ray, &lp), "dark beside the cover");
     }
 
     /// A wall facing +z at z = 0 with a portal (also facing +z) set `h`
