@@ -1,8 +1,8 @@
 //! Materials and their BSDFs.
 //!
 //! Directions are world space, unit, and point away from the surface: `wo`
-//! towards the viewer, `wi` towards the light. `n` is the unit shading normal
-//! turned to `wo`'s side. Values are per-channel linear RGB; pdfs are per unit
+//! towards the viewer, `wi` towards the light. `n` is the surface's unit
+//! geometric normal turned to `wo`'s side (there are no shading normals). Values are per-channel linear RGB; pdfs are per unit
 //! solid angle. All materials only reflect.
 
 use std::f64::consts::{FRAC_1_PI, PI};
