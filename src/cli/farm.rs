@@ -256,7 +256,9 @@ pub struct SubmitArgs {
     /// Higher priority jobs are rendered first.
     #[arg(long, default_value_t = 0, allow_hyphen_values = true)]
     pub priority: i32,
-    /// Makes a retried submission return the job the first one created.
+    /// Makes a retried submission return the job the first one created
+    /// (default: a fresh key for this command, so that its own retries of
+    /// a lost answer never make a second job).
     #[arg(long)]
     pub idempotency_key: Option<String>,
     /// Bearer token of the client API.
@@ -585,12 +587,16 @@ pub fn run_submit(args: SubmitArgs) -> CliResult {
             priority: args.priority,
         };
         let waits = args.wait || format.is_some();
+        // A key of its own when none is given: a submission whose answer
+        // is lost is asked again under it, and finds the job it made.
+        let key = args.idempotency_key.clone().or_else(fresh_idempotency_key);
         let mut told = false;
         let job = loop {
-            match client
-                .submit(&submission, args.idempotency_key.as_deref())
-                .await
-            {
+            let submitted = match &key {
+                Some(k) => client.submit_keyed(&submission, k).await,
+                None => client.submit(&submission, None).await,
+            };
+            match submitted {
                 // A queue full of unfinished jobs makes no job (so asking
                 // again is safe, key or not): a submission that waits for
                 // its image waits for room as well.
@@ -635,6 +641,13 @@ pub fn run_submit(args: SubmitArgs) -> CliResult {
         println!("{}", done.id);
         Ok(())
     })
+}
+
+/// `submit-` and 128 random bits; `None` where the system has no random
+/// numbers (the submission is then sent once, unkeyed, as before).
+fn fresh_idempotency_key() -> Option<String> {
+    let (a, b) = (getrandom::u64().ok()?, getrandom::u64().ok()?);
+    Some(format!("submit-{a:016x}{b:016x}"))
 }
 
 fn progress_bar(job: &Job) -> ProgressBar {

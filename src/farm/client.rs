@@ -14,7 +14,7 @@ pub enum ClientError {
     /// The client token cannot be sent (see [`token_problem`]).
     #[error("--token (PORTALFARM_TOKEN): {0}")]
     BadToken(&'static str),
-    #[error("cannot reach the server: {}", http_message(.0))]
+    #[error("{}: {}", http_failure(.0), http_message(.0))]
     Http(#[from] reqwest::Error),
     #[error("{}", api_message(*status, body))]
     Api { status: u16, body: ErrorBody },
@@ -81,6 +81,21 @@ pub(crate) fn with_credentials(url: &reqwest::Url) -> Option<String> {
 /// [`causes`], with what to do about the failures an operator meets first:
 /// a certificate the client does not trust, plain HTTP to a TLS port, TLS
 /// to a plain HTTP port.
+/// What failed, in the words a user acts on: only a connection that was
+/// never made means the request did not arrive (a submission timed out or
+/// answered unreadably may have made its job).
+fn http_failure(e: &reqwest::Error) -> &'static str {
+    if e.is_connect() {
+        "cannot reach the server"
+    } else if e.is_timeout() {
+        "no answer from the server in time (the request may have taken effect)"
+    } else if e.is_decode() {
+        "the server's answer could not be read (the request may have taken effect)"
+    } else {
+        "the request to the server failed (it may have taken effect)"
+    }
+}
+
 pub(crate) fn http_message(e: &reqwest::Error) -> String {
     let text = causes(e);
     format!("{text}{}", fix_hint(&text).unwrap_or(""))
@@ -203,6 +218,25 @@ impl Client {
         Ok(Self::check(rb.send().await?).await?.json().await?)
     }
 
+    /// [`Client::submit`] under Idempotency-Key `key`, riding out what
+    /// [`Client::wait`] rides out: a submission whose answer was lost (a
+    /// timeout, a proxy's 502 after the job was made, a restart) is asked
+    /// again under the same key, which answers with the job the first
+    /// request made rather than making a second. A full queue is an
+    /// answer, not an outage: it is returned at once.
+    pub async fn submit_keyed(&self, job: &SubmitJob, key: &str) -> Result<Job, ClientError> {
+        let mut outage = Outage::default();
+        loop {
+            match self.submit(job, Some(key)).await {
+                Err(e) if !queue_full(&e) && outage.rides_out(&e) => {
+                    tracing::debug!(error = %e, "submission not answered; asking again");
+                    outage.pause().await;
+                }
+                other => return other,
+            }
+        }
+    }
+
     pub async fn job(&self, id: &str) -> Result<Job, ClientError> {
         let r = self
             .req(reqwest::Method::GET, &format!("/v1/jobs/{id}"))
@@ -248,7 +282,9 @@ impl Client {
             .await
             .map_err(|_| ClientError::Silent(IMAGE_START))??;
         let mut r = Self::check(r).await?;
-        let mut bytes = Vec::with_capacity(r.content_length().unwrap_or(0).min(1 << 30) as usize);
+        // The length is the server's word: reserve no more than a large frame's
+        // worth up front, and grow past it as the bytes arrive.
+        let mut bytes = Vec::with_capacity(r.content_length().unwrap_or(0).min(64 << 20) as usize);
         loop {
             let chunk = tokio::time::timeout(STREAM_SILENCE, r.chunk())
                 .await
@@ -449,6 +485,12 @@ impl Outage {
     }
 }
 
+/// The server's answer that its queue is full (503 `queue_full`): no job
+/// was made, and asking again at once cannot make room.
+pub fn queue_full(e: &ClientError) -> bool {
+    matches!(e, ClientError::Api { status: 503, body } if body.error == "queue_full")
+}
+
 /// Largest event the client buffers (a job's state is a few kilobytes).
 const MAX_EVENT_BYTES: usize = 4 << 20;
 
@@ -496,6 +538,73 @@ impl SseReader {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// Only a connection never made says the server was not reached; a
+    /// request that timed out, or whose answer could not be read, may have
+    /// taken effect (a submission made its job), and says so.
+    #[tokio::test]
+    async fn http_errors_say_whether_the_request_may_have_arrived() {
+        let text = |e: reqwest::Error| ClientError::Http(e).to_string();
+        let closed = tokio::net::TcpListener::bind("127.0.0.1:0")
+            .await
+            .expect("bind");
+        let addr = closed.local_addr().expect("addr");
+        drop(closed);
+        let http = crate::farm::tls::client_builder(None)
+            .expect("builder")
+            .build()
+            .expect("client");
+        let e = http
+            .get(format!("http://{addr}/"))
+            .send()
+            .await
+            .expect_err("refused");
+        assert!(text(e).starts_with("cannot reach the server: "));
+
+        // A server that reads the request and never answers.
+        let silent = tokio::net::TcpListener::bind("127.0.0.1:0")
+            .await
+            .expect("bind");
+        let addr = silent.local_addr().expect("addr");
+        let held = tokio::spawn(async move {
+            let mut conns = Vec::new();
+            while let Ok((c, _)) = silent.accept().await {
+                conns.push(c);
+            }
+        });
+        let e = http
+            .get(format!("http://{addr}/"))
+            .timeout(Duration::from_millis(100))
+            .send()
+            .await
+            .expect_err("silent");
+        let t = text(e);
+        assert!(
+            t.starts_with("no answer from the server in time (the request may"),
+            "{t}"
+        );
+        held.abort();
+
+        // An answer that is not the JSON asked for.
+        let app = axum::Router::new().route("/", axum::routing::get(|| async { "not json" }));
+        let listener = tokio::net::TcpListener::bind("127.0.0.1:0")
+            .await
+            .expect("bind");
+        let addr = listener.local_addr().expect("addr");
+        let served = tokio::spawn(async move { axum::serve(listener, app).await });
+        let r = http
+            .get(format!("http://{addr}/"))
+            .send()
+            .await
+            .expect("answer");
+        let e = r.json::<Job>().await.expect_err("not a job");
+        let t = text(e);
+        assert!(
+            t.starts_with("the server's answer could not be read (the request may"),
+            "{t}"
+        );
+        served.abort();
+    }
 
     #[test]
     fn sse_reader_splits_events_across_chunks_and_skips_comments() {

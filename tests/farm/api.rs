@@ -13,7 +13,7 @@ use farm_support::{
 };
 use portalfarm::farm::protocol::{
     BatchItemStatus, ErrorBody, HeartbeatReply, Job, JobList, JobState, Lease, LeaseBatch,
-    RESULT_BATCH_MEDIA_TYPE, Registered, ResultBatchReply, ResultReply, ResultStatus,
+    RESULT_BATCH_MEDIA_TYPE, Registered, ResultBatchReply, ResultReply, ResultStatus, SubmitJob,
     decode_result_batch, encode_result_batch,
 };
 use portalfarm::farm::worker::{self, WorkerConfig};
@@ -1476,6 +1476,64 @@ async fn client_wait_rides_out_a_proxys_bad_gateway() {
     s.stop().await;
 }
 
+/// `Client::submit_keyed` asks again, under the same Idempotency-Key,
+/// when the answer to a submission is lost (a proxy's 502 after the job
+/// was made): one job, the one the first request made, not an error that
+/// sent its user to submit a second one. A full queue is an answer.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_submission_whose_answer_is_lost_is_asked_again_under_its_key() {
+    use std::sync::atomic::Ordering;
+    // small(): 12 units; room for one such job.
+    let s = Server::start(|c| c.max_open_units = 20).await;
+    let posts = Counter::default();
+    let count = posts.clone();
+    let proxied = proxy(s.url.clone(), move |path| {
+        if path != "/v1/jobs" {
+            return Hold::Pass;
+        }
+        match count.fetch_add(1, Ordering::SeqCst) {
+            0 => Hold::LoseAnswer(502),
+            1 => Hold::Fail(503),
+            _ => Hold::Pass,
+        }
+    })
+    .await;
+    let client = portalfarm::farm::client::Client::new(&proxied, None).expect("client");
+    let job = SubmitJob {
+        scene: SCENE.into(),
+        settings: small(),
+        name: None,
+        priority: 0,
+    };
+    let got = client
+        .submit_keyed(&job, "lost-answer-1")
+        .await
+        .expect("the job after a lost answer and a refusal");
+    assert_eq!(posts.load(Ordering::SeqCst), 3);
+    let list: JobList = http()
+        .get(format!("{}/v1/jobs", s.url))
+        .send()
+        .await
+        .expect("list")
+        .json()
+        .await
+        .expect("json");
+    assert_eq!(list.jobs.len(), 1, "{:?}", list.jobs);
+    assert_eq!(list.jobs[0].id, got.id);
+    // Full: answered at once, not ridden out.
+    let full = tokio::time::timeout(
+        Duration::from_secs(5),
+        client.submit_keyed(&SubmitJob { priority: 1, ..job }, "second"),
+    )
+    .await
+    .expect("a full queue is answered at once");
+    assert!(
+        matches!(&full, Err(portalfarm::farm::client::ClientError::Api { status: 503, body }) if body.error == "queue_full"),
+        "{full:?}"
+    );
+    s.stop().await;
+}
+
 /// `Client::image` rides out a proxy's 502/503 and a server away, as
 /// `Client::wait` does: it had one try, so `submit --wait -o` lost the
 /// image of a job that had rendered for hours to one bad answer. An
@@ -1872,6 +1930,9 @@ enum Hold {
     Delay(Duration),
     /// Forward at once, and pass the answer on after this long.
     DelayAnswer(Duration),
+    /// Forward, then lose the answer: answer this status instead (the
+    /// request took effect, its client cannot know).
+    LoseAnswer(u16),
 }
 
 /// A proxy to `upstream` that asks `rule` about each request's path and
@@ -1907,23 +1968,23 @@ async fn proxy_seeing_bodies(
                 Hold::DelayAnswer(d) => d,
                 _ => Duration::ZERO,
             };
+            let refusal = |status: u16| {
+                let code = match status {
+                    408 => "timeout",
+                    404 => "not_found",
+                    _ => "unavailable",
+                };
+                let body = json!({"error": code, "detail": "from the test proxy"});
+                axum::response::Response::builder()
+                    .status(status)
+                    .header("content-type", "application/json")
+                    .body(axum::body::Body::from(body.to_string()))
+                    .expect("response")
+            };
             match hold {
-                Hold::Pass => {}
-                Hold::Fail(status) => {
-                    let code = match status {
-                        408 => "timeout",
-                        404 => "not_found",
-                        _ => "unavailable",
-                    };
-                    let body = json!({"error": code, "detail": "from the test proxy"});
-                    return axum::response::Response::builder()
-                        .status(status)
-                        .header("content-type", "application/json")
-                        .body(axum::body::Body::from(body.to_string()))
-                        .expect("response");
-                }
+                Hold::Pass | Hold::DelayAnswer(_) | Hold::LoseAnswer(_) => {}
+                Hold::Fail(status) => return refusal(status),
                 Hold::Delay(d) => tokio::time::sleep(d).await,
-                Hold::DelayAnswer(_) => {}
             }
             let mut rb = client.request(method, format!("{upstream}{path}"));
             for (k, v) in &headers {
@@ -1932,6 +1993,9 @@ async fn proxy_seeing_bodies(
                 }
             }
             let r = rb.body(body).send().await.expect("upstream");
+            if let Hold::LoseAnswer(status) = hold {
+                return refusal(status);
+            }
             let mut out = axum::response::Response::builder().status(r.status().as_u16());
             for (k, v) in r.headers() {
                 if k != "content-length" && k != "transfer-encoding" {

@@ -1,7 +1,7 @@
 //! Asking the coordinator for units: the long poll, kept in a task of its
 //! own, and the lease batch request it sends.
 
-use super::http::{answers, authed, read_json, url};
+use super::http::{answers, authed, read_json, refusal_detail, url};
 use super::upload::SendError;
 use super::*;
 
@@ -101,7 +101,9 @@ pub(super) async fn lease_batch(w: &Inner, max: usize) -> Result<Option<Vec<Leas
             }
         }
         Ok(r) => {
-            tracing::warn!(status = %r.status(), "lease request refused");
+            let status = r.status();
+            let detail = refusal_detail(r).await;
+            tracing::warn!(%status, detail, "lease request refused; retrying");
             Err(SendError::Retry)
         }
         Err(e) => {

@@ -51,7 +51,7 @@ mod scenes;
 mod unit;
 mod upload;
 
-use http::{MAX_SHORT_REPLY, authed, read_json, url};
+use http::{MAX_SHORT_REPLY, authed, read_json, refusal_detail, url};
 use lease::{Poll, Polled, answer};
 use scenes::{MAX_SCENE_FETCHES, SCENE_CACHE, SceneCache, SceneError};
 use unit::{release_all, work};
@@ -350,7 +350,22 @@ async fn register(
                     _ => tracing::warn!("registration answered 404; retrying"),
                 }
             }
-            Ok(r) => tracing::warn!(status = %r.status(), "registration refused; retrying"),
+            Ok(r) => {
+                let status = r.status();
+                let detail = refusal_detail(r).await;
+                // Every 2 s for as long as the coordinator is busy: said
+                // once per 30 s, as an unreachable one is.
+                if warned.is_none_or(|t| t.elapsed() >= Duration::from_secs(30)) {
+                    warned = Some(std::time::Instant::now());
+                    tracing::warn!(
+                        %status,
+                        detail,
+                        "registration refused; retrying (this repeats every 30 s)"
+                    );
+                } else {
+                    tracing::debug!(%status, detail, "registration refused; retrying");
+                }
+            }
             Err(e) if warned.is_none_or(|t| t.elapsed() >= Duration::from_secs(30)) => {
                 warned = Some(std::time::Instant::now());
                 let text = crate::farm::client::causes(&e);
