@@ -9,6 +9,7 @@ use std::f64::consts::PI;
 use std::path::Path;
 
 use glam::{DMat3, DVec3};
+use portalfarm::render::film::FIXED_ONE;
 use portalfarm::render::integrator::{Context, SampleStats, radiance};
 use portalfarm::render::sampler::Sampler;
 use portalfarm::render::{
@@ -58,6 +59,21 @@ fn render(scene: &Scene, s: &RenderSettings, what: &str) -> Vec<DVec3> {
     film.pixels
         .iter()
         .map(|p| DVec3::from_array(p.mean().expect("pixel sampled").map(f64::from)))
+        .collect()
+}
+
+/// [`render`]'s pixel means in f64, from the film's sums: the f32 of an
+/// image rounds a difference of 1e-12 into one of an ulp of f32 (6e-8 of
+/// the value), the same sign in every seed when the difference is.
+fn render_f64(scene: &Scene, s: &RenderSettings, what: &str) -> Vec<DVec3> {
+    let (film, stats) = render_frame(scene, s, &|_| {});
+    assert_eq!(stats.non_finite.count, 0, "{what}: non-finite samples");
+    film.pixels
+        .iter()
+        .map(|p| {
+            let n = f64::from(p.count.max(1));
+            DVec3::from_array(p.sum.map(|v| v as f64 / FIXED_ONE / n))
+        })
         .collect()
 }
 
@@ -382,14 +398,24 @@ fn blocks(px: &[DVec3], w: u32, h: u32, block: u32) -> Vec<f64> {
 }
 
 /// The whole scene moved 1e5 from the origin, and also rotated, renders the
-/// same as the original within the noise. The bound per block is Welch's
-/// two-sample t with the variances measured from `R` replicate renders of
-/// each scene (different seeds), Bonferroni-corrected over blocks, plus an
-/// allowance of two samples per block flipping across an edge (camera rays
-/// of the moved scene differ from the original's by rounding).
+/// same as the original within the noise. Each of `R` seeds renders both,
+/// so the two share their random numbers and differ only where rounding
+/// sends a path another way: the test is on the per-seed differences of
+/// each block (a paired t test, its variance measured from the seeds),
+/// Bonferroni-corrected over every block, method and variant. An unpaired
+/// test (Welch's, as if the renders were independent) has the noise of
+/// both renders in its bound, and passed a 20 % bias (this one fails at
+/// 0.01 %).
+///
+/// Beside the noise, a difference the same in every seed: the moved scene
+/// computes its geometry from coordinates known to ulp(1e5) = 1.5e-11, so
+/// deterministic parts (`naive`'s quadrature of the portal's irradiance,
+/// a shading point's cosines) differ by rounding, found up to 6e-9 of a
+/// block's value. `ROUNDING` allows 1e-6 of it, a hundred times more.
 #[test]
 fn scene_moved_far_and_rotated_matches_original() {
-    const R: u64 = 4;
+    const R: usize = 12;
+    const ROUNDING: f64 = 1e-6;
     const ALPHA: f64 = 1e-3;
     let (w, h, spp, block) = (16u32, 12u32, 8u32, 4u32);
     let base = load("moved-base.obj");
@@ -405,44 +431,38 @@ fn scene_moved_far_and_rotated_matches_original() {
     ];
     let orig = build(&base);
     let moved: Vec<(&str, Scene)> = variants.iter().map(|(n, d)| (*n, build(d))).collect();
-    let mut renders = 0;
-    let mut worst = 0.0f64;
-    let stats = |xs: &[Vec<f64>], b: usize| {
-        let m = xs.iter().map(|x| x[b]).sum::<f64>() / xs.len() as f64;
-        let v = xs.iter().map(|x| (x[b] - m).powi(2)).sum::<f64>() / (xs.len() as f64 - 1.0);
-        (m, v)
-    };
-    for (i, pl) in methods() {
-        let rep = |scene: &Scene| -> (Vec<Vec<f64>>, f64) {
-            let mut out = Vec::new();
-            let mut max_px = 0.0f64;
-            for seed in 0..R {
+    let nb = (w.div_ceil(block) * h.div_ceil(block)) as usize;
+    let tests = methods().count() * moved.len() * nb;
+    let t = t_critical(R as f64 - 1.0, ALPHA / tests as f64);
+    // Per seed, the block means of one render.
+    let rep = |scene: &Scene, i, pl| -> Vec<Vec<f64>> {
+        (0..R as u64)
+            .map(|seed| {
                 let mut s = settings((w, h), spp, i, pl);
                 s.seed = 1000 + seed;
-                let px = render(scene, &s, "moved");
-                max_px = px.iter().fold(max_px, |a, c| a.max(c.max_element()));
-                out.push(blocks(&px, w, h, block));
-            }
-            (out, max_px)
-        };
-        let (o, o_max) = rep(&orig);
-        renders += R as usize;
-        let nb = o[0].len();
-        let t = t_critical(2.0 * (R as f64) - 2.0, ALPHA / nb as f64);
+                blocks(&render_f64(scene, &s, "moved"), w, h, block)
+            })
+            .collect()
+    };
+    let mut renders = 0;
+    let mut worst = 0.0f64;
+    for (i, pl) in methods() {
+        let o = rep(&orig, i, pl);
+        renders += R;
         for (name, scene) in &moved {
-            let (m, m_max) = rep(scene);
-            renders += R as usize;
+            let m = rep(scene, i, pl);
+            renders += R;
             for b in 0..nb {
-                let (mo, vo) = stats(&o, b);
-                let (mm, vm) = stats(&m, b);
-                let se = ((vo + vm) / R as f64).sqrt();
-                let flip = 2.0 * o_max.max(m_max) / f64::from(spp * block * block);
-                let bound = t * se + flip + FIXED;
-                let diff = (mm - mo).abs();
-                worst = worst.max(diff / bound);
+                let d: Vec<f64> = m.iter().zip(&o).map(|(m, o)| m[b] - o[b]).collect();
+                let mean = d.iter().sum::<f64>() / R as f64;
+                let var = d.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / (R as f64 - 1.0);
+                let se = (var / R as f64).sqrt();
+                let bound = t * se + FIXED + ROUNDING * o[0][b].abs().max(m[0][b].abs());
+                worst = worst.max(mean.abs() / bound);
                 assert!(
-                    diff <= bound,
-                    "{name} {i:?}/{pl:?}: block {b}: {mm} vs {mo} (bound {bound}: t {t:.1} se {se:e} flip {flip:e})"
+                    mean.abs() <= bound,
+                    "{name} {i:?}/{pl:?}: block {b} (original {}): mean difference {mean:e} (bound {bound:e}: t {t:.1} se {se:e}; per seed {d:?})",
+                    o[0][b]
                 );
             }
         }
@@ -450,7 +470,7 @@ fn scene_moved_far_and_rotated_matches_original() {
     report(
         "moved/rotated",
         renders,
-        &format!("worst block difference {worst:.2} of its bound"),
+        &format!("worst block difference {worst:.2} of its bound (t {t:.1}, {tests} tests)"),
     );
 }
 
