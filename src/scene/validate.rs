@@ -273,6 +273,7 @@ pub fn validate_each(desc: &SceneDesc, limits: &Limits, found: &mut dyn FnMut(Va
     v.meshes(desc, &materials);
     v.point_lights(desc);
     v.portals(desc);
+    v.brightness(desc);
 }
 
 struct Checker<'a> {
@@ -396,6 +397,16 @@ fn non_negative_rgb(c: &Rgb, what: &str) -> Result<(), String> {
 /// close to a small emitter or a point light can still pass 2^31: it is
 /// clipped, counted and reported (`clipped` in tiles, jobs and `render`).
 pub const MAX_RADIANCE: f64 = 1e9;
+
+/// The least the brightest light source of a scene may be (its largest
+/// channel), if it has one: the background, an emissive material or a
+/// point light's intensity. The film sums samples in steps of 2^-32 of
+/// radiance ([`crate::render::film::FIXED_ONE`]), each rounded to the
+/// nearest, so a step must be small against the scene's light: at this
+/// floor it is 2^-20 of the brightest source. Dimmer scenes rendered with
+/// rounding that does not average out (one lit only by 1e-10 rendered
+/// black, one by 1e-9 7 % dark).
+pub const MIN_BRIGHTEST: f64 = 1.0 / 4096.0;
 
 /// [`non_negative_rgb`] and at most [`MAX_RADIANCE`] per channel.
 fn radiance_rgb(c: &Rgb, what: &str) -> Result<(), String> {
@@ -701,6 +712,42 @@ impl Checker<'_> {
             if let Err(m) = r {
                 self.push(Item::PointLight { index }, m);
             }
+        }
+    }
+
+    /// A scene whose brightest source is below [`MIN_BRIGHTEST`] (a black
+    /// one, with none at all, renders exactly).
+    fn brightness(&mut self, desc: &SceneDesc) {
+        let top = |c: &Rgb| c.iter().fold(0.0_f64, |m, &x| m.max(x));
+        let mut brightest = (top(&desc.background), Item::Background);
+        let mut see = |v: f64, item: Item| {
+            if v > brightest.0 {
+                brightest = (v, item);
+            }
+        };
+        for (index, m) in desc.materials.iter().enumerate() {
+            if let MaterialKind::Emissive { radiance } = &m.kind {
+                let item = Item::MaterialValue {
+                    index,
+                    name: m.name.clone(),
+                };
+                see(top(radiance), item);
+            }
+        }
+        for (index, l) in desc.point_lights.iter().enumerate() {
+            see(top(&l.intensity), Item::PointLight { index });
+        }
+        let (v, item) = brightest;
+        if v > 0.0 && v < MIN_BRIGHTEST {
+            self.push(
+                item,
+                format!(
+                    "is the scene's brightest light at {v:e}, below {MIN_BRIGHTEST:e}: the film \
+                     sums samples in steps of 2^-32 (2.3e-10) of radiance, too coarse for a scene \
+                     this dim (one lit by 1e-10 renders black): scale the lights and background up \
+                     (radiance is linear)"
+                ),
+            );
         }
     }
 
@@ -1221,6 +1268,44 @@ mod tests {
             "{}",
             e.message
         );
+    }
+
+    /// A scene whose brightest source is below the film's floor is refused,
+    /// naming that source (with its line, in a scene file); a dim emitter
+    /// beside a bright light, and a black scene, are not.
+    #[test]
+    fn scenes_too_dim_for_the_film_are_refused_at_their_brightest_light() {
+        let text = |bg: f64, lamp: f64, point: f64| {
+            format!(
+                "camera 0 1 5  0 1 0  0 1 0  40\nbackground {bg} {bg} {bg}\n\
+                 material w diffuse 0.8 0.8 0.8\nmaterial lamp emissive {lamp} 0 0\n\
+                 sphere 0 1 0 1 lamp\npointlight 0 4 0  {point} {point} {point}\n"
+            )
+        };
+        let err = |t: String| {
+            crate::scene::parse::parse_str(&t, None)
+                .err()
+                .map(|e| e.to_string())
+        };
+        let e = err(text(1e-9, 1e-6, 1e-8)).unwrap_or_default();
+        assert!(
+            e.starts_with("line 4: ") && e.contains("brightest light at 1e-6"),
+            "{e}"
+        );
+        let e = err(text(1e-9, 1e-10, 1e-8)).unwrap_or_default();
+        assert!(
+            e.starts_with("line 6: ") && e.contains("brightest light at 1e-8"),
+            "{e}"
+        );
+        let e = err(text(1e-4, 0.0, 0.0)).unwrap_or_default();
+        assert!(e.starts_with("line 2: ") && e.contains("below"), "{e}");
+        assert_eq!(err(text(MIN_BRIGHTEST, 1e-9, 0.0)), None, "at the floor");
+        assert_eq!(
+            err(text(0.0, 1e-9, 1.0)),
+            None,
+            "a dim emitter beside a bright light"
+        );
+        assert_eq!(err(text(0.0, 0.0, 0.0)), None, "a black scene");
     }
 
     #[test]
