@@ -93,7 +93,7 @@ pub async fn create_job(
         .resolve(&desc.defaults, &s.cfg.limits)
         .map_err(|e| ApiError::InvalidSettings(e.to_string()))?;
     let units = crate::farm::coordinator::scheduler::Layout::count(&settings);
-    let seq = check_units_and_take_seq(&s, units)?;
+    let (seq, reserved) = check_units_and_take_seq(&s, units)?;
     let scene_hash = scene_io::hash_bytes(&scene_json);
     let scene_json = Arc::new(scene_json);
     let job = JobEntry::new(NewJob {
@@ -108,7 +108,23 @@ pub async fn create_job(
         idempotency_key: key,
         request_hash: Some(request_hash),
     });
-    store_and_queue(s, job, scene_json, one_at_a_time, units).await
+    store_and_queue(s, job, scene_json, one_at_a_time, reserved).await
+}
+
+/// A submission's units, held in [`Scheduler::reserved_units`] from its
+/// check until it is queued or fails (dropped: given back).
+///
+/// [`Scheduler::reserved_units`]: crate::farm::coordinator::scheduler::Scheduler::reserved_units
+struct Reserved {
+    s: AppState,
+    units: u64,
+}
+
+impl Drop for Reserved {
+    fn drop(&mut self) {
+        let mut sc = self.s.sched();
+        sc.reserved_units = sc.reserved_units.saturating_sub(self.units);
+    }
 }
 
 /// The request's `Idempotency-Key`, if it has one: one key of visible
@@ -202,8 +218,9 @@ async fn parse_scene_in_budget(
 }
 
 /// Checks that a job of `units` units fits, alone and beside the
-/// unfinished jobs, and takes its sequence number.
-fn check_units_and_take_seq(s: &Shared, units: u64) -> ApiResult<u64> {
+/// unfinished jobs and the submissions in flight, and takes its sequence
+/// number and its units' place in the bound.
+fn check_units_and_take_seq(s: &AppState, units: u64) -> ApiResult<(u64, Reserved)> {
     // Units are numbered in 32 bits, whatever the configuration says, and
     // a job must fit in the queue on its own.
     let max_units = s
@@ -217,9 +234,9 @@ fn check_units_and_take_seq(s: &Shared, units: u64) -> ApiResult<u64> {
         )));
     }
     let mut sc = s.sched();
-    // (Submissions in flight are not counted: the scene budget bounds
-    // how many there are.)
-    let open = sc.open_units();
+    // With the submissions in flight: 50 parallel ones of a million units
+    // each all passed a bound of 4 Mi while their writes committed.
+    let open = sc.open_units().saturating_add(sc.reserved_units);
     if open.saturating_add(units) > s.cfg.max_open_units {
         return Err(ApiError::QueueFull(format!(
             "{open} work units of unfinished jobs are held, and this job's {units} would pass the limit of {}; retry once jobs end",
@@ -237,7 +254,15 @@ fn check_units_and_take_seq(s: &Shared, units: u64) -> ApiResult<u64> {
         )));
     }
     sc.next_seq += 1;
-    Ok(seq)
+    sc.reserved_units = sc.reserved_units.saturating_add(units);
+    drop(sc);
+    Ok((
+        seq,
+        Reserved {
+            s: s.clone(),
+            units,
+        },
+    ))
 }
 
 /// Stores the new job (its scene, `scene_json`, and its row) and queues
@@ -248,8 +273,9 @@ async fn store_and_queue(
     job: JobEntry,
     scene_json: Arc<Vec<u8>>,
     one_at_a_time: Option<KeyGuard>,
-    units: u64,
+    reserved: Reserved,
 ) -> ApiResult<Response> {
+    let units = reserved.units;
     let settings_json =
         serde_json::to_string(&job.settings).map_err(|e| ApiError::Unavailable(e.to_string()))?;
     let row = JobRow {
@@ -282,6 +308,8 @@ async fn store_and_queue(
     // until then).
     let queue = tokio::spawn(async move {
         let _one_at_a_time = one_at_a_time;
+        // Given back once queued (then counted as open) or failed.
+        let _reserved = reserved;
         if let Err(e) = s.store.write(ops).await {
             // Lost a race on the same Idempotency-Key: answer with the winner.
             if let (Some(k), Some(h)) = (&job.idempotency_key, &job.request_hash)

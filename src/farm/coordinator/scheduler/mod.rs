@@ -226,6 +226,11 @@ pub struct Scheduler {
     retired: HashSet<String>,
     pub idempotency: HashMap<String, String>,
     pub next_seq: u64,
+    /// Work units of submissions checked against `--max-open-units` but
+    /// not yet queued (their store write in flight): counted with the
+    /// unfinished jobs' so that concurrent submissions cannot all pass the
+    /// bound at once.
+    pub reserved_units: u64,
     /// Wakes long-polling lease requests when work may have appeared.
     pub work: Arc<Notify>,
     /// Units the parked long polls wait for, for their workers' idle render
@@ -265,6 +270,7 @@ impl Scheduler {
             retired: HashSet::new(),
             idempotency: HashMap::new(),
             next_seq: 1,
+            reserved_units: 0,
             work: Arc::new(Notify::new()),
             parked: 0,
             parked_polls: 0,
