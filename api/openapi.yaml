@@ -39,6 +39,8 @@ paths:
           $ref: '#/components/responses/BadQuery'
         '401':
           $ref: '#/components/responses/Unauthorized'
+        '403':
+          $ref: '#/components/responses/Foreign'
       security:
       - client_token: []
   /readyz:
@@ -103,6 +105,8 @@ paths:
                 $ref: '#/components/schemas/ErrorBody'
         '401':
           $ref: '#/components/responses/Unauthorized'
+        '403':
+          $ref: '#/components/responses/Foreign'
       security:
       - client_token: []
     post:
@@ -155,6 +159,8 @@ paths:
                 $ref: '#/components/schemas/ErrorBody'
         '401':
           $ref: '#/components/responses/Unauthorized'
+        '403':
+          $ref: '#/components/responses/Foreign'
         '408':
           $ref: '#/components/responses/SlowBody'
         '409':
@@ -220,6 +226,8 @@ paths:
           $ref: '#/components/responses/BadQueryOrId'
         '401':
           $ref: '#/components/responses/Unauthorized'
+        '403':
+          $ref: '#/components/responses/Foreign'
         '404':
           description: No such job, or one forgotten after `--keep-finished-secs`
           content:
@@ -251,6 +259,8 @@ paths:
           $ref: '#/components/responses/BadQueryOrId'
         '401':
           $ref: '#/components/responses/Unauthorized'
+        '403':
+          $ref: '#/components/responses/Foreign'
         '404':
           description: ''
           content:
@@ -311,6 +321,8 @@ paths:
           $ref: '#/components/responses/BadQueryOrId'
         '401':
           $ref: '#/components/responses/Unauthorized'
+        '403':
+          $ref: '#/components/responses/Foreign'
         '404':
           description: ''
           content:
@@ -407,6 +419,8 @@ paths:
                 $ref: '#/components/schemas/ErrorBody'
         '401':
           $ref: '#/components/responses/Unauthorized'
+        '403':
+          $ref: '#/components/responses/Foreign'
         '404':
           description: ''
           content:
@@ -453,6 +467,8 @@ paths:
           $ref: '#/components/responses/BadQuery'
         '401':
           $ref: '#/components/responses/Unauthorized'
+        '403':
+          $ref: '#/components/responses/Foreign'
       security:
       - client_token: []
   /v1/worker/lease:
@@ -486,6 +502,8 @@ paths:
                 $ref: '#/components/schemas/ErrorBody'
         '401':
           $ref: '#/components/responses/Unauthorized'
+        '403':
+          $ref: '#/components/responses/Foreign'
         '404':
           description: 'Unknown worker id (`unknown_worker`): register again'
           content:
@@ -532,6 +550,8 @@ paths:
                 $ref: '#/components/schemas/ErrorBody'
         '401':
           $ref: '#/components/responses/Unauthorized'
+        '403':
+          $ref: '#/components/responses/Foreign'
         '404':
           description: 'Unknown worker id (`unknown_worker`): register again'
           content:
@@ -566,6 +586,8 @@ paths:
           $ref: '#/components/responses/BadQueryOrId'
         '401':
           $ref: '#/components/responses/Unauthorized'
+        '403':
+          $ref: '#/components/responses/Foreign'
         '404':
           description: Not a lease of this farm
           content:
@@ -602,6 +624,8 @@ paths:
           $ref: '#/components/responses/BadQueryOrId'
         '401':
           $ref: '#/components/responses/Unauthorized'
+        '403':
+          $ref: '#/components/responses/Foreign'
         '404':
           description: Not a lease of this farm
           content:
@@ -656,6 +680,8 @@ paths:
                 $ref: '#/components/schemas/ErrorBody'
         '401':
           $ref: '#/components/responses/Unauthorized'
+        '403':
+          $ref: '#/components/responses/Foreign'
         '404':
           description: Not a lease of this farm
           content:
@@ -716,6 +742,8 @@ paths:
                 $ref: '#/components/schemas/ErrorBody'
         '401':
           $ref: '#/components/responses/Unauthorized'
+        '403':
+          $ref: '#/components/responses/Foreign'
         '404':
           description: Not a lease of this farm
           content:
@@ -777,6 +805,8 @@ paths:
                 $ref: '#/components/schemas/ErrorBody'
         '401':
           $ref: '#/components/responses/Unauthorized'
+        '403':
+          $ref: '#/components/responses/Foreign'
         '408':
           $ref: '#/components/responses/SlowBody'
         '409':
@@ -843,6 +873,8 @@ paths:
                 $ref: '#/components/schemas/ErrorBody'
         '401':
           $ref: '#/components/responses/Unauthorized'
+        '403':
+          $ref: '#/components/responses/Foreign'
         '408':
           $ref: '#/components/responses/SlowBody'
         '413':
@@ -889,6 +921,8 @@ paths:
           $ref: '#/components/responses/BadQueryOrId'
         '401':
           $ref: '#/components/responses/Unauthorized'
+        '403':
+          $ref: '#/components/responses/Foreign'
         '404':
           description: ''
           content:
@@ -926,6 +960,8 @@ paths:
           $ref: '#/components/responses/BadQueryOrId'
         '401':
           $ref: '#/components/responses/Unauthorized'
+        '403':
+          $ref: '#/components/responses/Foreign'
         '404':
           description: Not a worker this coordinator knows
           content:
@@ -951,6 +987,8 @@ paths:
           $ref: '#/components/responses/BadQuery'
         '401':
           $ref: '#/components/responses/Unauthorized'
+        '403':
+          $ref: '#/components/responses/Foreign'
       security:
       - client_token: []
 components:
@@ -1813,6 +1851,30 @@ components:
                 minimum: 0
     BadQueryOrId:
       description: A query parameter the route does not read, or a malformed id
+      content:
+        application/json:
+          schema:
+            type: object
+            description: Body of every error answer.
+            required:
+            - error
+            - detail
+            properties:
+              detail:
+                type: string
+                description: What was wrong, for people.
+              error:
+                type: string
+                description: A stable machine-readable code, e.g. `invalid_scene`.
+              line:
+                type:
+                - integer
+                - 'null'
+                format: int32
+                description: Line of the scene text at fault, for scene errors.
+                minimum: 0
+    Foreign:
+      description: 'Only while the coordinator runs without tokens (on loopback): a browser request from another site (`Sec-Fetch-Site` other than `same-origin` or `none`), or a `Host` that is neither an IP address nor `localhost` (DNS rebinding; a proxy)'
       content:
         application/json:
           schema:

@@ -3700,6 +3700,95 @@ async fn leases_expire_on_time_while_a_job_end_write_waits() {
     s.stop().await;
 }
 
+/// Without tokens a page on another site cannot submit (a `POST` without
+/// a media type needs no preflight), nor a DNS name rebound to loopback
+/// read or register: 403 on both APIs, while a local client passes.
+#[tokio::test]
+async fn without_tokens_other_sites_and_host_names_are_refused() {
+    let s = Server::start(|_| {}).await;
+    let c = http();
+    let body = json!({"scene": SCENE, "settings": small()}).to_string();
+    let r = c
+        .post(format!("{}/v1/jobs", s.url))
+        .header("sec-fetch-site", "cross-site")
+        .body(body.clone())
+        .send()
+        .await
+        .expect("send");
+    err(r, 403, "forbidden").await;
+    for path in ["/v1/jobs", "/v1/worker/scenes/x"] {
+        let r = c
+            .get(format!("{}{path}", s.url))
+            .header("host", "rebind.example.com")
+            .send()
+            .await
+            .expect("send");
+        err(r, 403, "forbidden").await;
+    }
+    assert!(
+        list(&c, &format!("{}/v1/jobs", s.url))
+            .await
+            .jobs
+            .is_empty()
+    );
+    let r = c
+        .post(format!("{}/v1/jobs", s.url))
+        .body(body)
+        .send()
+        .await
+        .expect("send");
+    assert_eq!(
+        r.status().as_u16(),
+        201,
+        "a local client without a media type"
+    );
+    s.stop().await;
+}
+
+/// Submissions whose store writes are in flight count against
+/// `--max-open-units`: two that fit one at a time only, sent together while
+/// the store is locked, get one 503 `queue_full` at once (both passed the
+/// check, which counted only queued jobs, and both were queued: 50 such of
+/// a million units each held 50 Mi against a bound of 4 Mi), and the
+/// other its job once the write lands.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn submissions_in_flight_count_against_the_queue_bound() {
+    // small(): 12 units; room for one.
+    let s = Server::start(|c| c.max_open_units = 20).await;
+    let c = http();
+    let db = s.dir.path().join("farm.sqlite3");
+    let lock = rusqlite::Connection::open(&db).expect("db");
+    lock.execute_batch("BEGIN EXCLUSIVE").expect("write lock");
+    let body = json!({"scene": SCENE, "settings": small()});
+    let mut both: futures::stream::FuturesUnordered<_> =
+        (0..2).map(|_| submit(&c, &s.url, body.clone())).collect();
+    use futures::StreamExt;
+    let first = tokio::time::timeout(Duration::from_secs(10), both.next())
+        .await
+        .expect("one answered while the store is locked")
+        .expect("an answer");
+    err(first, 503, "queue_full").await;
+    lock.execute_batch("ROLLBACK").expect("unlock");
+    let second = tokio::time::timeout(Duration::from_secs(30), both.next())
+        .await
+        .expect("the other answered")
+        .expect("an answer");
+    assert_eq!(second.status().as_u16(), 201);
+    let jobs = list(&c, &format!("{}/v1/jobs", s.url)).await.jobs;
+    assert_eq!(jobs.len(), 1);
+    // The queued job's units are its own now, not reserved as well: once
+    // it ends there is room again.
+    let r = c
+        .delete(format!("{}/v1/jobs/{}", s.url, jobs[0].id))
+        .send()
+        .await
+        .expect("cancel");
+    assert_eq!(r.status().as_u16(), 200);
+    assert_eq!(submit(&c, &s.url, body).await.status().as_u16(), 201);
+    drop(both);
+    s.stop().await;
+}
+
 /// The results that start a job arrive together; each used to make a whole
 /// film of its own before all but one were thrown away (32 results on a
 /// 2048x2048 job peaked at 6.7 GB for one 268 MB film). One is made.

@@ -23,6 +23,10 @@ pub enum ApiError {
     Timeout(String),
     #[error("unauthorized")]
     Unauthorized,
+    /// Without tokens: a browser request from another site, or under a
+    /// host name (DNS rebinding); see `api::auth`.
+    #[error("forbidden")]
+    Forbidden(String),
     #[error("not found")]
     NotFound(String),
     #[error("unknown lease")]
@@ -57,6 +61,7 @@ impl ApiError {
             ApiError::TooLarge(_) => StatusCode::PAYLOAD_TOO_LARGE,
             ApiError::Timeout(_) => StatusCode::REQUEST_TIMEOUT,
             ApiError::Unauthorized => StatusCode::UNAUTHORIZED,
+            ApiError::Forbidden(_) => StatusCode::FORBIDDEN,
             ApiError::NotFound(_) => StatusCode::NOT_FOUND,
             ApiError::UnknownLease(_) | ApiError::UnknownWorker(_) => StatusCode::NOT_FOUND,
             ApiError::BadResult(_) => StatusCode::UNPROCESSABLE_ENTITY,
@@ -75,6 +80,7 @@ impl ApiError {
             ApiError::TooLarge(_) => "too_large",
             ApiError::Timeout(_) => "timeout",
             ApiError::Unauthorized => "unauthorized",
+            ApiError::Forbidden(_) => "forbidden",
             ApiError::NotFound(_) => "not_found",
             ApiError::UnknownLease(_) => "unknown_lease",
             ApiError::UnknownWorker(_) => "unknown_worker",
@@ -99,6 +105,7 @@ impl ApiError {
             | ApiError::BadResult(d)
             | ApiError::Conflict(d)
             | ApiError::UnsupportedMedia(d)
+            | ApiError::Forbidden(d)
             | ApiError::QueueFull(d) => (d.clone(), None),
             ApiError::InvalidScene { detail, line } => (detail.clone(), *line),
             // Say nothing about which token or why.

@@ -30,7 +30,7 @@ impl Modify for Security {
 }
 
 /// The answers every route of a kind can give, wherever a handler's own
-/// list leaves them out: 401 on every route behind a token, and on every
+/// list leaves them out: 401 and 403 on every route behind a token, and on every
 /// route that reads a body, 408 (it did not arrive within the body
 /// deadline), 413 (longer than the route takes) and 415 (not the media
 /// type the route reads, or in a content coding).
@@ -58,6 +58,7 @@ impl Modify for CommonRefusals {
                 let reads_body = op.request_body.is_some();
                 if secured {
                     add("401", "Unauthorized");
+                    add("403", "Foreign");
                 }
                 if reads_body {
                     add("408", "SlowBody");
@@ -140,7 +141,7 @@ The web dashboard is served at `/` (not part of this document).",
         api::worker::report_failure, api::worker::release, api::worker::leave,
     ),
     components(responses(
-        api::request::BadQuery, api::request::BadQueryOrId, api::request::Unauthorized,
+        api::request::BadQuery, api::request::BadQueryOrId, api::request::Unauthorized, api::request::Foreign,
         api::request::SlowBody, api::request::TooLarge, api::request::UnsupportedMedia,
     ), schemas(
         protocol::SubmitJob, protocol::Job, protocol::JobState, protocol::JobList,

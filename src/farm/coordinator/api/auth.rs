@@ -26,15 +26,130 @@ pub(super) fn token_matches(expected: &Option<String>, headers: &HeaderMap) -> b
 }
 
 pub(super) async fn client_auth(State(s): State<AppState>, req: Request, next: Next) -> Response {
-    if !token_matches(&s.cfg.client_token, req.headers()) {
-        return ApiError::Unauthorized.into_response();
+    if let Err(e) = admit(&s.cfg.client_token, req.headers()) {
+        return e.into_response();
     }
     next.run(req).await
 }
 
 pub(super) async fn worker_auth(State(s): State<AppState>, req: Request, next: Next) -> Response {
-    if !token_matches(&s.cfg.worker_token, req.headers()) {
-        return ApiError::Unauthorized.into_response();
+    if let Err(e) = admit(&s.cfg.worker_token, req.headers()) {
+        return e.into_response();
     }
     next.run(req).await
+}
+
+/// The token, or without tokens (which only a loopback listener may run
+/// with) a request that is not a browser's from elsewhere: the user's
+/// loopback access is not every web page's. A page on another site may
+/// send a `POST` no preflight stops (a body without a media type is read
+/// as JSON), and one under a DNS name that resolves to this host (DNS
+/// rebinding) may read and cancel jobs. So, without tokens, a request must
+/// not say it comes from another site (`Sec-Fetch-Site`, which browsers
+/// send and other clients do not: absent, `same-origin` or `none`), and
+/// its `Host`, when it has one, must be an IP address or `localhost`.
+fn admit(expected: &Option<String>, headers: &HeaderMap) -> Result<(), ApiError> {
+    if expected.is_some() {
+        return match token_matches(expected, headers) {
+            true => Ok(()),
+            false => Err(ApiError::Unauthorized),
+        };
+    }
+    if let Some(site) = headers.get("sec-fetch-site")
+        && !matches!(site.as_bytes(), b"same-origin" | b"none")
+    {
+        return Err(ApiError::Forbidden(
+            "a request from another site, to a coordinator without tokens (set --token and \
+             --worker-token to serve pages elsewhere)"
+                .into(),
+        ));
+    }
+    if let Some(host) = headers.get(header::HOST)
+        && !local_host(host.as_bytes())
+    {
+        return Err(ApiError::Forbidden(
+            "a host name other than localhost or an IP address, to a coordinator without \
+             tokens (behind a proxy or under a DNS name, set --token and --worker-token)"
+                .into(),
+        ));
+    }
+    Ok(())
+}
+
+/// Whether a `Host` header names an IP address or `localhost` (with or
+/// without a port).
+fn local_host(value: &[u8]) -> bool {
+    let Ok(a) = std::str::from_utf8(value).map(str::parse::<axum::http::uri::Authority>) else {
+        return false;
+    };
+    let Ok(a) = a else { return false };
+    let host = a.host();
+    host.eq_ignore_ascii_case("localhost")
+        || host
+            .trim_start_matches('[')
+            .trim_end_matches(']')
+            .parse::<std::net::IpAddr>()
+            .is_ok()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn headers(pairs: &[(&'static str, &'static str)]) -> HeaderMap {
+        let mut h = HeaderMap::new();
+        for (k, v) in pairs {
+            h.insert(*k, axum::http::HeaderValue::from_static(v));
+        }
+        h
+    }
+
+    /// Without tokens, browsers from elsewhere and DNS names are refused;
+    /// local clients, the dashboard's own page and every request with a
+    /// token's check are not affected.
+    #[test]
+    fn without_tokens_only_local_non_cross_site_requests_pass() {
+        let none = None;
+        for ok in [
+            &[][..],
+            &[("host", "127.0.0.1:8080")],
+            &[("host", "[::1]:8080"), ("sec-fetch-site", "same-origin")],
+            &[("host", "localhost:8080"), ("sec-fetch-site", "none")],
+            &[("host", "LOCALHOST")],
+            &[("host", "10.1.2.3")],
+        ] {
+            assert_eq!(
+                admit(&none, &headers(ok)).map_err(|e| e.code()),
+                Ok(()),
+                "{ok:?}"
+            );
+        }
+        for refused in [
+            &[("host", "127.0.0.1:8080"), ("sec-fetch-site", "cross-site")][..],
+            &[("host", "127.0.0.1:8080"), ("sec-fetch-site", "same-site")],
+            &[
+                ("host", "rebind.example.com:8080"),
+                ("sec-fetch-site", "same-origin"),
+            ],
+            &[("host", "farm.local")],
+            &[("host", "bad host")],
+        ] {
+            assert_eq!(
+                admit(&none, &headers(refused)).map_err(|e| e.code()),
+                Err("forbidden"),
+                "{refused:?}"
+            );
+        }
+        let token = Some("secret".to_string());
+        let cross = headers(&[
+            ("host", "farm.example.com"),
+            ("sec-fetch-site", "cross-site"),
+            ("authorization", "Bearer secret"),
+        ]);
+        assert_eq!(admit(&token, &cross).map_err(|e| e.code()), Ok(()));
+        assert_eq!(
+            admit(&token, &headers(&[])).map_err(|e| e.code()),
+            Err("unauthorized")
+        );
+    }
 }

@@ -295,6 +295,15 @@ pub struct BadQueryOrId(#[to_schema] crate::farm::protocol::ErrorBody);
 #[allow(dead_code)]
 pub struct Unauthorized(#[to_schema] crate::farm::protocol::ErrorBody);
 
+/// The 403 of every route behind a token, while tokens are off (OpenAPI
+/// only).
+#[derive(utoipa::ToResponse)]
+#[response(
+    description = "Only while the coordinator runs without tokens (on loopback): a browser request from another site (`Sec-Fetch-Site` other than `same-origin` or `none`), or a `Host` that is neither an IP address nor `localhost` (DNS rebinding; a proxy)"
+)]
+#[allow(dead_code)]
+pub struct Foreign(#[to_schema] crate::farm::protocol::ErrorBody);
+
 /// The 408 of every route that reads a body (OpenAPI only).
 #[derive(utoipa::ToResponse)]
 #[response(description = "The body did not arrive within the body deadline (`--body-timeout-ms`)")]
