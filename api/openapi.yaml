@@ -968,6 +968,12 @@ paths:
             application/json:
               schema:
                 $ref: '#/components/schemas/ErrorBody'
+        '503':
+          description: Its store could not record the leave (it is retired in memory already); retry
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/ErrorBody'
       security:
       - worker_token: []
   /v1/workers:

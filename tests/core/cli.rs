@@ -30,12 +30,22 @@ fn tiles_and_threads_do_not_change_the_image() {
     let dir = tempfile::tempdir().expect("tempdir");
     for scene in ["scenes/hallway.obj", "scenes/light.obj"] {
         let a = dir.path().join("a.pfm");
-        let b = dir.path().join("b.pfm");
         render(scene, &a, &["--tile", "8", "--threads", "1"]);
-        render(scene, &b, &["--tile", "64", "--threads", "2"]);
-        let (a, b) = (std::fs::read(a).expect("a"), std::fs::read(b).expect("b"));
+        let a = std::fs::read(a).expect("a");
         assert_eq!(a.len(), 3 * 4 * 40 * 30 + "PF\n40 30\n-1.0\n".len());
-        assert!(a == b, "{scene}: images differ");
+        // 20 tiles of 8 shared by 2 and 4 threads (merged in whatever order
+        // they finish), and one tile of 64.
+        for split in [["8", "2"], ["8", "4"], ["64", "2"]] {
+            let b = dir.path().join("b.pfm");
+            render(scene, &b, &["--tile", split[0], "--threads", split[1]]);
+            let b = std::fs::read(b).expect("b");
+            assert!(
+                a == b,
+                "{scene}: images differ with tile {} and {} threads",
+                split[0],
+                split[1]
+            );
+        }
     }
 }
 

@@ -329,19 +329,35 @@ fn the_portal_budget_is_spent_by_the_camera_path_too() {
     }
 }
 
-/// `--debug-pixel` replays exactly the sample the tile loop computed.
+/// `--debug-pixel` replays exactly the samples the tile loop computed:
+/// every pixel's sum of `render_sample` over its sample indices is the
+/// film's (with one sample only, a replay that ignored the index passed).
 #[test]
 fn one_sample_replays_exactly() {
     let sc = scene(
         "camera 0 1 5  0 0 0  0 1 0  40\nbackground 0.5 0.5 0.5\nmaterial m diffuse 0.5 0.5 0.5\nmaterial l emissive 4 4 4\nplane 0 0 0 0 1 0 m\nsphere 0 1 0 0.5 l\n",
     );
-    let s = settings(4, 4, 1, IntegratorKind::Path, PortalLight::Mis);
+    let spp = 4;
+    let s = settings(4, 4, spp, IntegratorKind::Path, PortalLight::Mis);
     let (film, _) = render_frame(&sc, &s, &|_| {});
     let ctx = Context::new(&sc, &s);
-    let (l, _) = render_sample(&ctx, 2, 3, 0);
-    let mut p = portalfarm::render::film::PixelSum::default();
-    p.add_sample(l.to_array());
-    assert_eq!(film.pixels[3 * 4 + 2], p);
+    let mut distinct = 0;
+    for y in 0..4 {
+        for x in 0..4 {
+            let mut p = portalfarm::render::film::PixelSum::default();
+            let first = render_sample(&ctx, x, y, 0).0;
+            for i in 0..spp {
+                let (l, _) = render_sample(&ctx, x, y, i);
+                distinct += usize::from(i > 0 && l != first);
+                p.add_sample(l.to_array());
+            }
+            assert_eq!(film.pixels[(y * 4 + x) as usize], p, "pixel ({x}, {y})");
+        }
+    }
+    assert!(
+        distinct > 0,
+        "every sample of every pixel alike: no index was tested"
+    );
 }
 
 /// Per-block means of `reps` independent renders (different seeds), and
@@ -620,28 +636,37 @@ fn every_scene_and_estimator_stays_finite() {
 /// next-event estimation saw the light through the cover: mean 0.029.
 #[test]
 fn nee_does_not_see_through_a_cover_in_front_of_a_light() {
-    let sc = scene(
-        "camera 0 2 8  0 0 0  0 1 0  50
+    let text = "camera 0 2 8  0 0 0  0 1 0  50
          background 0 0 0
          material white diffuse 0.8 0.8 0.8
          material black diffuse 0 0 0
          material light emissive 1 1 1
          plane 0 0 0  0 1 0  white
          quad -200 1000 -200  400 0 0  0 0 400  light
-         quad -210 999.99995 -210  420 0 0  0 0 420  black",
-    );
+         quad -210 999.99995 -210  420 0 0  0 0 420  black";
+    let covered = scene(text);
+    // The control: without the cover the floor is lit (a light never
+    // sampled would pass the covered test too).
+    let open = scene(text.rsplit_once('\n').map_or(text, |t| t.0));
     for integrator in [IntegratorKind::Whitted, IntegratorKind::Path] {
         let mut s = settings(32, 24, 64, integrator, PortalLight::Mis);
         s.max_depth = 1;
-        let (film, stats) = render_frame(&sc, &s, &|_| {});
-        assert_eq!(stats.non_finite.count, 0);
-        let lit = mean_rgb(&film)
-            .iter()
-            .filter(|c| c.max_element() != 0.0)
-            .count();
+        let lit = |sc: &Scene| {
+            let (film, stats) = render_frame(sc, &s, &|_| {});
+            assert_eq!(stats.non_finite.count, 0);
+            mean_rgb(&film)
+                .iter()
+                .filter(|c| c.max_element() != 0.0)
+                .count()
+        };
+        let (shut, bare) = (lit(&covered), lit(&open));
         assert_eq!(
-            lit, 0,
-            "{integrator:?}: {lit} of 768 pixels lit through the cover"
+            shut, 0,
+            "{integrator:?}: {shut} of 768 pixels lit through the cover"
+        );
+        assert!(
+            bare > 384,
+            "{integrator:?}: only {bare} of 768 pixels lit without the cover"
         );
     }
 }

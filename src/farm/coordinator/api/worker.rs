@@ -60,7 +60,7 @@ pub async fn register(
     let name = req.name;
     let ours = crate::render::version::renderer_id();
     if req.renderer != ours {
-        let theirs: String = req.renderer.chars().take(200).collect();
+        let theirs = shown(&req.renderer.chars().take(200).collect::<String>());
         // Workers from before renderer ids ask again every 2 s forever: one
         // line a minute, with how many were refused since the last.
         static REFUSED: std::sync::Mutex<(Option<Instant>, u64)> = std::sync::Mutex::new((None, 0));
@@ -261,8 +261,9 @@ pub(super) async fn lease_units(
         })
         .ok_or_else(|| {
             ApiError::UnknownWorker(format!(
-                "worker `{worker_id}` is not registered with this coordinator \
-                 (another farm, or a data folder of another renderer): register again"
+                "worker `{}` is not registered with this coordinator \
+                 (another farm, or a data folder of another renderer): register again",
+                shown(worker_id)
             ))
         })?;
         if !leases.is_empty() || !wait {
@@ -827,12 +828,14 @@ pub async fn report_failure(
     body: Body,
 ) -> ApiResult<StatusCode> {
     let rep: FailureReport = json_body(&headers, body).await?;
+    // Escaped for the log line (a newline in it would forge another).
     let error: String = rep.error.chars().take(2000).collect();
+    let logged = error.escape_debug().to_string();
     let fin = s
         .sched()
         .fail(&id, &error)
         .ok_or_else(|| ApiError::UnknownLease(format!("no lease {}", shown(&id))))?;
-    tracing::warn!(lease = %id, %error, "worker reported a failed unit");
+    tracing::warn!(lease = %id, error = %logged, "worker reported a failed unit");
     if let Some(f) = fin {
         s.persist_finished(f)
             .await
@@ -848,7 +851,8 @@ pub async fn report_failure(
     params(("id" = String, Path, description = "Worker id, from the registration")),
     responses((status = 400, response = super::request::BadQueryOrId),
               (status = 204, description = "Listed offline"),
-              (status = 404, description = "Not a worker this coordinator knows", body = crate::farm::protocol::ErrorBody)),
+              (status = 404, description = "Not a worker this coordinator knows", body = crate::farm::protocol::ErrorBody),
+              (status = 503, description = "Its store could not record the leave (it is retired in memory already); retry", body = crate::farm::protocol::ErrorBody)),
     security(("worker_token" = [])))]
 pub async fn leave(State(s): State<AppState>, PathId(id): PathId) -> ApiResult<StatusCode> {
     let requeued = s.sched().leave(&id);
