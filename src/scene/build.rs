@@ -797,7 +797,9 @@ impl Scene {
         let mut best_t = t_max;
         let mut best = None;
         for (i, (pl, _)) in self.planes.iter().enumerate() {
-            if let Some(t) = pl.intersect(ray, best_t) {
+            if let Some(t) = pl.intersect(ray, best_t)
+                && !self.starts_on(pl, ray, t)
+            {
                 best_t = t;
                 best = Some(HitKind::Surface {
                     index: i as u32,
@@ -946,13 +948,24 @@ impl Scene {
         self.occluded_split(ray, t_surfaces, 2.0 * t_light - t_surfaces)
     }
 
+    /// Whether `ray`, which meets plane `pl` at `t`, starts on it: within
+    /// the flush gap of its origin, along the normal. Such a ray left that
+    /// plane (or a surface flush with it), and its hit is the rounding of
+    /// the plane's own points: a point far from the origin is known to
+    /// about `ε Σ |p_i n_i|` along the normal, with terms up to `|p|`, which
+    /// for a normal close to an axis passes the spawn offset (at 1e10, a
+    /// plane tilted by 4e-5 met 9 % of its own bounces again).
+    #[inline]
+    fn starts_on(&self, pl: &Plane, ray: &Ray, t: f64) -> bool {
+        t * ray.d.dot(pl.normal).abs() <= self.flush_gap(ray.o)
+    }
+
     #[inline]
     fn occluded_split(&self, ray: &Ray, t_max: f64, t_portals: f64) -> bool {
-        if self
-            .planes
-            .iter()
-            .any(|(pl, _)| pl.intersect(ray, t_max).is_some())
-        {
+        if self.planes.iter().any(|(pl, _)| {
+            pl.intersect(ray, t_max)
+                .is_some_and(|t| !self.starts_on(pl, ray, t))
+        }) {
             return true;
         }
         if self
@@ -1509,6 +1522,50 @@ mod far_hit_tests {
                 );
             }
             assert!(hits > 1000, "{shape}: {hits} hits");
+        }
+    }
+
+    /// The same for a slightly tilted infinite plane far from the origin,
+    /// seen from 3 above it: its foot from the origin is 8e5 away, so a
+    /// hit point projected onto it is off it by ~ulp(8e5) = 1.2e-10, ten
+    /// times the spawn offset along a normal this close to an axis, and 9 %
+    /// of the bounces met the plane again (and its shadow rays shadowed).
+    #[test]
+    fn rays_leaving_a_far_tilted_plane_never_meet_it_again() {
+        let u = |k: &mut u64| {
+            *k = mix64(*k);
+            crate::render::sampler::unit(*k)
+        };
+        let mut key = 11u64;
+        for (x, z, n) in [
+            (1e10, 1e10, "4e-5 1 4e-5"),
+            (3e9, -7e8, "1e-4 1 2e-5"),
+        ] {
+            let text = format!(
+                "camera {x} 3 {z}  {x} 0 {}  0 1 0  40\nmaterial w diffuse 0.5 0.5 0.5\n\
+                 plane {x} 0.01 {z}  {n}  w\n",
+                z - 1.0
+            );
+            let scene = test_scene(&text);
+            let eye = DVec3::new(x, 3.0, z);
+            let mut hits = 0;
+            for _ in 0..4000 {
+                let aim = DVec3::new(x + u(&mut key) - 0.5, 0.0, z + u(&mut key) - 0.5);
+                let ray = Ray::new(eye, (aim - eye).normalize());
+                let Some(hit) = scene.intersect(&ray, f64::INFINITY) else {
+                    continue;
+                };
+                hits += 1;
+                let n = hit.n * hit.n.dot(-ray.d).signum();
+                let (s, t) = n.any_orthonormal_pair();
+                let (a, b) = (u(&mut key) * 2.0 - 1.0, u(&mut key) * 2.0 - 1.0);
+                let d = (n * (0.05 + u(&mut key)) + s * a + t * b).normalize();
+                let out = spawn(hit.p, n, d);
+                let again = scene.intersect(&out, f64::INFINITY);
+                assert!(again.is_none(), "plane {n} at {x}: {hit:?} met again by {d:?}: {again:?}");
+                assert!(!scene.occluded(&out, 1e3), "plane {n} at {x}: shadowed by itself");
+            }
+            assert!(hits > 3000, "{hits} hits");
         }
     }
 }
