@@ -1537,10 +1537,7 @@ mod far_hit_tests {
             crate::render::sampler::unit(*k)
         };
         let mut key = 11u64;
-        for (x, z, n) in [
-            (1e10, 1e10, "4e-5 1 4e-5"),
-            (3e9, -7e8, "1e-4 1 2e-5"),
-        ] {
+        for (x, z, n) in [(1e10, 1e10, "4e-5 1 4e-5"), (3e9, -7e8, "1e-4 1 2e-5")] {
             let text = format!(
                 "camera {x} 3 {z}  {x} 0 {}  0 1 0  40\nmaterial w diffuse 0.5 0.5 0.5\n\
                  plane {x} 0.01 {z}  {n}  w\n",
@@ -1562,8 +1559,14 @@ mod far_hit_tests {
                 let d = (n * (0.05 + u(&mut key)) + s * a + t * b).normalize();
                 let out = spawn(hit.p, n, d);
                 let again = scene.intersect(&out, f64::INFINITY);
-                assert!(again.is_none(), "plane {n} at {x}: {hit:?} met again by {d:?}: {again:?}");
-                assert!(!scene.occluded(&out, 1e3), "plane {n} at {x}: shadowed by itself");
+                assert!(
+                    again.is_none(),
+                    "plane {n} at {x}: {hit:?} met again by {d:?}: {again:?}"
+                );
+                assert!(
+                    !scene.occluded(&out, 1e3),
+                    "plane {n} at {x}: shadowed by itself"
+                );
             }
             assert!(hits > 3000, "{hits} hits");
         }

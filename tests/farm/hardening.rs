@@ -239,14 +239,19 @@ async fn stalled_or_dripping_body_gets_408_while_others_are_served() {
     // One byte every 50 ms: never idle for long, never done in time.
     let mut drip = TcpStream::connect(s.addr).await.expect("connect");
     drip.write_all(head.as_bytes()).await.expect("head");
+    // Until the server hangs up on it, which it must do at the deadline: a
+    // deadline reset by every byte (an idle timeout) would let all 150
+    // bytes in, and its 408 would still come, 600 ms after the last one.
     let dripper = tokio::spawn(async move {
+        let mut sent = 0;
         for _ in 0..150 {
             if drip.write_all(b" ").await.is_err() {
                 break;
             }
+            sent += 1;
             tokio::time::sleep(Duration::from_millis(50)).await;
         }
-        drip
+        (drip, sent)
     });
 
     // Meanwhile other clients are served, on fresh connections.
@@ -272,9 +277,15 @@ async fn stalled_or_dripping_body_gets_408_while_others_are_served() {
     let waited = t.elapsed();
     assert_eq!(status_of(&resp), Some(408), "stalled body: {resp}");
     assert!(waited >= timeout, "408 before the timeout: {waited:?}");
-    let mut drip = dripper.await.expect("dripper");
+    let (mut drip, sent) = dripper.await.expect("dripper");
     let resp = read_head(&mut drip).await;
     assert_eq!(status_of(&resp), Some(408), "dripping body: {resp}");
+    // 12 bytes fit in the deadline; 60 (3 s) leave room for a loaded machine.
+    assert!(
+        sent < 60,
+        "the dripping body was read for {sent} bytes, {:?}",
+        Duration::from_millis(50) * sent
+    );
     println!(
         "half body and dripping body: 408 after {waited:?} (body timeout {timeout:?}); {served} other requests served meanwhile"
     );
