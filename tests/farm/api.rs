@@ -998,9 +998,10 @@ async fn heartbeats_follow_a_lease_shortened_by_a_restart() {
 
 /// A job whose film is big enough (2048x2048, 268 MB to store) that
 /// encoding it takes a while, with one unit merged so that it has a film,
-/// and a client that gives up on its DELETE after 50 ms, while the film is
-/// still being encoded (had it waited, the callers' tests would still check
-/// what they check, only not the hang-up). Returns the job and the worker.
+/// and a client that gives up on its DELETE after 50 ms, while the store
+/// is locked (so the end cannot be written in time, on any machine: a
+/// DELETE answered in time tested no hang-up, and the callers passed with
+/// the write back in the request). Returns the job and the worker.
 async fn cancel_a_big_job_and_hang_up(c: &reqwest::Client, s: &Server) -> (Job, Registered) {
     let o = SettingsOverrides {
         width: Some(2048),
@@ -1018,13 +1019,17 @@ async fn cancel_a_big_job_and_hang_up(c: &reqwest::Client, s: &Server) -> (Job, 
         .timeout(Duration::from_millis(50))
         .build()
         .expect("client");
+    let lock = rusqlite::Connection::open(s.dir.path().join("farm.sqlite3")).expect("db");
+    lock.execute_batch("BEGIN EXCLUSIVE").expect("write lock");
     let r = hasty
         .delete(format!("{}/v1/jobs/{}", s.url, j.id))
         .send()
         .await;
-    if r.is_ok() {
-        eprintln!("the DELETE was answered within 50 ms: no hang-up tested");
-    }
+    lock.execute_batch("ROLLBACK").expect("unlock");
+    assert!(
+        r.as_ref().is_err_and(|e| e.is_timeout()),
+        "the DELETE was answered while its end could not be stored: {r:?}"
+    );
     (j, w)
 }
 
