@@ -404,15 +404,23 @@ fn huge_counts_are_rejected_on_their_line() {
         ("primitives", rep("sphere {i} 0 0 1 m", 20)),
         ("point lights", rep("pointlight {i} 1 1 1 1 1", 10)),
         ("materials", rep("material m{i} diffuse 0.5 0.5 0.5", 10)),
-        ("portals", rep("portal p{i} {i} 0 0 0 0 0 1 p{i}x", 10)),
+        // Linked in pairs (p0 with p1, ...), so only the count is wrong.
+        (
+            "portals",
+            (0..10).fold(head.to_owned(), |t, i| {
+                t + &format!("portal p{i} {i} 0 0 0 0 0 1 p{}\n", i ^ 1)
+            }),
+        ),
     ];
-    for (what, text) in counted {
+    // The first line past each limit: the head's 2 lines, then the 101st
+    // vertex, the 51st triangle (after 3 vertices and `usemtl`), the face
+    // of 88 triangles, the 11th sphere, the 4th point light, the 6th
+    // material (the head has one) and the 5th portal.
+    let first_past = [103, 57, 7, 13, 6, 7, 7];
+    for ((what, text), want) in counted.into_iter().zip(first_past) {
         let e = parse::parse_str_with_limits(&text, None, &limits).expect_err(what);
-        let line = e.line.unwrap_or_else(|| panic!("{what}: no line: {e}"));
-        assert!(
-            line as usize <= text.lines().count(),
-            "{what}: line {line}: {e}"
-        );
+        assert_eq!(e.line, Some(want), "{what}: {e}");
+        assert!(e.message.contains("limit"), "{what}: {e}");
     }
     // The scene-text cap itself.
     let small = Limits {
