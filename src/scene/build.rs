@@ -1478,6 +1478,22 @@ mod far_hit_tests {
     use crate::geometry::ray::spawn;
     use crate::render::sampler::mix64;
 
+    /// The next uniform number of the stream `k`.
+    fn uniform(k: &mut u64) -> f64 {
+        *k = mix64(*k);
+        crate::render::sampler::unit(*k)
+    }
+
+    /// A random direction to the side of `hit`'s normal that `ray` came
+    /// from, and the ray spawned along it.
+    fn bounce(hit: &Hit, ray: &Ray, key: &mut u64) -> (DVec3, Ray) {
+        let n = hit.n * hit.n.dot(-ray.d).signum();
+        let (s, t) = n.any_orthonormal_pair();
+        let (a, b) = (uniform(key) * 2.0 - 1.0, uniform(key) * 2.0 - 1.0);
+        let d = (n * (0.05 + uniform(key)) + s * a + t * b).normalize();
+        (d, spawn(hit.p, n, d))
+    }
+
     /// A ray leaving a convex or flat surface to the side of its normal
     /// never meets that surface again. From 3000 away, a hit point where
     /// `o + t d` rounds it lies up to ~1e-12 off the surface, more than the
@@ -1490,10 +1506,7 @@ mod far_hit_tests {
             "quad -0.5 0.04 0.5  1 0 0.01  0 0.02 -1 w",
             "disc 0.02 0.04 -0.03  0.1 1 0.2  0.7 w",
         ];
-        let u = |k: &mut u64| {
-            *k = mix64(*k);
-            crate::render::sampler::unit(*k)
-        };
+        let u = uniform;
         let mut key = 7u64;
         for shape in shapes {
             let text = format!(
@@ -1511,11 +1524,8 @@ mod far_hit_tests {
                     continue;
                 };
                 hits += 1;
-                let n = hit.n * hit.n.dot(-ray.d).signum();
-                let (s, t) = n.any_orthonormal_pair();
-                let (a, b) = (u(&mut key) * 2.0 - 1.0, u(&mut key) * 2.0 - 1.0);
-                let d = (n * (0.05 + u(&mut key)) + s * a + t * b).normalize();
-                let again = scene.intersect(&spawn(hit.p, n, d), f64::INFINITY);
+                let (d, out) = bounce(&hit, &ray, &mut key);
+                let again = scene.intersect(&out, f64::INFINITY);
                 assert!(
                     again.is_none(),
                     "{shape}: {hit:?} met again by {d:?}: {again:?}"
@@ -1532,10 +1542,7 @@ mod far_hit_tests {
     /// of the bounces met the plane again (and its shadow rays shadowed).
     #[test]
     fn rays_leaving_a_far_tilted_plane_never_meet_it_again() {
-        let u = |k: &mut u64| {
-            *k = mix64(*k);
-            crate::render::sampler::unit(*k)
-        };
+        let u = uniform;
         let mut key = 11u64;
         for (x, z, n) in [(1e10, 1e10, "4e-5 1 4e-5"), (3e9, -7e8, "1e-4 1 2e-5")] {
             let text = format!(
@@ -1553,11 +1560,7 @@ mod far_hit_tests {
                     continue;
                 };
                 hits += 1;
-                let n = hit.n * hit.n.dot(-ray.d).signum();
-                let (s, t) = n.any_orthonormal_pair();
-                let (a, b) = (u(&mut key) * 2.0 - 1.0, u(&mut key) * 2.0 - 1.0);
-                let d = (n * (0.05 + u(&mut key)) + s * a + t * b).normalize();
-                let out = spawn(hit.p, n, d);
+                let (d, out) = bounce(&hit, &ray, &mut key);
                 let again = scene.intersect(&out, f64::INFINITY);
                 assert!(
                     again.is_none(),
