@@ -236,11 +236,15 @@ impl Quad {
         if denom == 0.0 {
             return None;
         }
-        let t = (self.origin - ray.o).dot(self.normal) / denom;
+        let rel = self.origin - ray.o;
+        let t = rel.dot(self.normal) / denom;
         if !(t > T_MIN && t < t_max) {
             return None;
         }
-        let q = ray.at(t) - self.origin;
+        // Relative to the quad, not through the world point `o + t d`,
+        // which far from the origin is rounded to ulp(|o|) (at 1e13 an edge
+        // moved by 1e-3 whatever the quad's size).
+        let q = ray.d * t - rel;
         let a = self.w.dot(q.cross(self.e2));
         let b = self.w.dot(self.e1.cross(q));
         ((0.0..=1.0).contains(&a) && (0.0..=1.0).contains(&b)).then_some(t)
@@ -289,11 +293,13 @@ impl Disc {
         if denom == 0.0 {
             return None;
         }
-        let t = (self.center - ray.o).dot(self.normal) / denom;
+        let rel = self.center - ray.o;
+        let t = rel.dot(self.normal) / denom;
         if !(t > T_MIN && t < t_max) {
             return None;
         }
-        let q = ray.at(t) - self.center;
+        // Relative to the disc, as for a quad.
+        let q = ray.d * t - rel;
         let (u, v) = (q.dot(self.s), q.dot(self.t));
         (u * u + v * v <= self.radius * self.radius).then_some(t)
     }
@@ -406,6 +412,37 @@ pub fn concentric_disc(u: [f64; 2]) -> (f64, f64) {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// A unit quad and a disc of radius 1/2 at 1e13 (where ulp is 2^-9),
+    /// seen from 4 in front: a ray whose crossing is 5e-4 past an edge
+    /// misses, one inside hits. Through the world point `o + t d`, rounded
+    /// to 2^-9, the first two hit (edge coordinates 1.0 and 0.0).
+    #[test]
+    fn far_quads_and_discs_keep_their_edges() {
+        let x = 1e13;
+        let quad = Quad::new(DVec3::new(x, 0.0, 0.0), DVec3::X, DVec3::Y);
+        let disc = Disc::new(DVec3::new(x + 0.5, 0.5, 0.0), DVec3::Z, 0.5);
+        let o = DVec3::new(x + 0.5, 0.5, 4.0);
+        // (lateral offset at the plane, inside?)
+        for (dx, inside) in [
+            (0.5005, false),
+            (-0.5004, false),
+            (0.4, true),
+            (-0.4999, true),
+        ] {
+            let ray = Ray::new(o, DVec3::new(dx, 0.0, -4.0).normalize());
+            assert_eq!(
+                quad.intersect(&ray, f64::INFINITY).is_some(),
+                inside,
+                "quad, {dx}"
+            );
+            assert_eq!(
+                disc.intersect(&ray, f64::INFINITY).is_some(),
+                inside,
+                "disc, {dx}"
+            );
+        }
+    }
 
     /// The slab test on the unit box, from outside, inside, along and in the
     /// planes of its faces (where 0 * inf = NaN), with both signs of a zero
