@@ -429,7 +429,8 @@ pub fn run_serve(args: ServeArgs) -> CliResult {
         };
         let (wstop_tx, mut wstop) = tokio::sync::watch::channel(false);
         let (workers_done, stopped) = tokio::sync::oneshot::channel::<()>();
-        let (workers_failed, failed) = tokio::sync::oneshot::channel::<()>();
+        // `true` when they ended well; dropped unsent by a panic.
+        let (workers_ended, ended) = tokio::sync::oneshot::channel::<bool>();
         let workers = tokio::spawn(async move {
             let r = worker::run(wcfg, async move {
                 let _ = wstop.wait_for(|v| *v).await;
@@ -438,8 +439,8 @@ pub fn run_serve(args: ServeArgs) -> CliResult {
             let _ = workers_done.send(());
             if let Err(e) = &r {
                 tracing::error!("the in-process worker stopped: {e}; stopping the coordinator");
-                let _ = workers_failed.send(());
             }
+            let _ = workers_ended.send(r.is_ok());
             r
         });
         let cstop = stop_rx;
@@ -458,12 +459,12 @@ pub fn run_serve(args: ServeArgs) -> CliResult {
             let _ = stop_tx.send(true);
         });
         let served =
-            coordinator::run_notify(listener, until_stop_or_failed(cstop, failed), cfg, || {
+            coordinator::run_notify(listener, until_stop_or_failed(cstop, ended), cfg, || {
                 println!("{}", banner(addr, token, tls_cert.as_deref()))
             })
             .await;
         let worker_result = if workers.is_finished() {
-            workers.await.ok()
+            Some(workers.await)
         } else {
             workers.abort();
             None
@@ -471,24 +472,30 @@ pub fn run_serve(args: ServeArgs) -> CliResult {
         served?;
         // The workers' error is the reason `serve` stopped (or, after a
         // stop, what went wrong in it): the exit status says so.
-        if let Some(Err(e)) = worker_result {
-            return Err(e.into());
+        match worker_result {
+            Some(Ok(Err(e))) => return Err(e.into()),
+            Some(Err(e)) => return Err(format!("the in-process worker panicked: {e}").into()),
+            _ => {}
         }
         Ok(())
     })
 }
 
 /// `serve`'s coordinator runs until a stop is asked for, or until its
-/// in-process workers fail (`failed` is sent; dropped unsent when they end
-/// well): without them nothing renders, and serving on would keep every
+/// in-process workers fail (`ended` says `false`, or is dropped unsent by
+/// a panic): without them nothing renders, and serving on would keep every
 /// job queued for ever with no error anywhere.
 async fn until_stop_or_failed(
     mut stop: tokio::sync::watch::Receiver<bool>,
-    failed: tokio::sync::oneshot::Receiver<()>,
+    ended: tokio::sync::oneshot::Receiver<bool>,
 ) {
-    tokio::select! {
-        _ = stop.wait_for(|v| *v) => {}
-        Ok(()) = failed => {}
+    let well = tokio::select! {
+        _ = stop.wait_for(|v| *v) => return,
+        well = ended => well,
+    };
+    if well == Ok(true) {
+        // Ended well (only after a stop): wait for that stop.
+        let _ = stop.wait_for(|v| *v).await;
     }
 }
 
@@ -840,16 +847,21 @@ mod tests {
         let rt = super::runtime().expect("runtime");
         rt.block_on(async {
             let wait = std::time::Duration::from_secs(5);
-            let (_stop_tx, stop) = tokio::sync::watch::channel(false);
-            let (failed_tx, failed) = tokio::sync::oneshot::channel();
-            let _ = failed_tx.send(());
-            let ended = tokio::time::timeout(wait, super::until_stop_or_failed(stop, failed));
-            assert!(ended.await.is_ok(), "a failure stops it");
+            for (how, said) in [("a failure", Some(false)), ("a panic", None)] {
+                let (_stop_tx, stop) = tokio::sync::watch::channel(false);
+                let (ended_tx, ended) = tokio::sync::oneshot::channel();
+                match said {
+                    Some(v) => drop(ended_tx.send(v)),
+                    None => drop(ended_tx),
+                }
+                let run = tokio::time::timeout(wait, super::until_stop_or_failed(stop, ended));
+                assert!(run.await.is_ok(), "{how} stops it");
+            }
 
             let (stop_tx, stop) = tokio::sync::watch::channel(false);
-            let (failed_tx, failed) = tokio::sync::oneshot::channel::<()>();
-            drop(failed_tx);
-            let run = super::until_stop_or_failed(stop, failed);
+            let (ended_tx, ended) = tokio::sync::oneshot::channel();
+            let _ = ended_tx.send(true);
+            let run = super::until_stop_or_failed(stop, ended);
             tokio::pin!(run);
             let early = tokio::time::timeout(std::time::Duration::from_millis(50), &mut run);
             assert!(early.await.is_err(), "workers that ended well stop nothing");

@@ -416,7 +416,19 @@ enum PartError {
 fn write_part(part: &Path, bytes: &[u8]) -> Result<(), PartError> {
     let mut f = std::fs::File::create(part).map_err(PartError::Create)?;
     std::io::Write::write_all(&mut f, bytes).map_err(PartError::Write)?;
-    f.sync_all().map_err(PartError::Write)
+    match f.sync_all() {
+        // A file system that cannot sync (some FUSE and network ones): the
+        // rename still replaces the file whole.
+        Err(e)
+            if matches!(
+                e.kind(),
+                std::io::ErrorKind::Unsupported | std::io::ErrorKind::InvalidInput
+            ) =>
+        {
+            Ok(())
+        }
+        r => r.map_err(PartError::Write),
+    }
 }
 
 /// [`write_output`] with the part file written by `write` (tests inject a
@@ -430,6 +442,11 @@ fn write_output_via(
     let in_place = path
         .symlink_metadata()
         .is_ok_and(|m| !m.file_type().is_file());
+    // Room for the new bytes where the old file is, though not beside it:
+    // writing over it frees its blocks first (no new inode either).
+    let fits_over_old = path
+        .metadata()
+        .is_ok_and(|m| m.is_file() && m.len() >= bytes.len() as u64);
     if let Some(part) = part_path(path).filter(|_| !in_place) {
         match write(&part, bytes) {
             Ok(()) => match std::fs::rename(&part, path) {
@@ -440,8 +457,13 @@ fn write_output_via(
                     let _ = std::fs::remove_file(&part);
                 }
             },
-            Err(PartError::Create(e)) if no_space(&e) => return Err(named(e)),
+            Err(PartError::Create(e)) if no_space(&e) && !fits_over_old => {
+                return Err(named(e));
+            }
             Err(PartError::Create(_)) => {}
+            Err(PartError::Write(e)) if no_space(&e) && fits_over_old => {
+                let _ = std::fs::remove_file(&part);
+            }
             // Not the direct write: it would empty the file there first
             // and fail the same way, losing the image it held.
             Err(PartError::Write(e)) => {
@@ -533,22 +555,28 @@ mod tests {
             Err(PartError::Write(std::io::ErrorKind::StorageFull.into()))
         };
         let e = write_output_via(&path, b"the new image", full).expect_err("disk full");
+        // (The old image is shorter: writing over it would not fit either.)
         assert!(e.starts_with(&format!("{}: ", path.display())), "{e}");
         assert_eq!(std::fs::read(&path).expect("read"), b"old image");
         assert_eq!(std::fs::read_dir(dir.path()).expect("dir").count(), 1);
         // No room for the part file's name either: refused the same way.
         let no_inode =
             |_: &Path, _: &[u8]| Err(PartError::Create(std::io::ErrorKind::StorageFull.into()));
-        assert!(write_output_via(&path, b"new", no_inode).is_err());
+        assert!(write_output_via(&path, b"a longer new image", no_inode).is_err());
         assert_eq!(std::fs::read(&path).expect("read"), b"old image");
+        // Room for a copy only over the old one: written over it.
+        assert_eq!(write_output_via(&path, b"new", full), Ok(()));
+        assert_eq!(std::fs::read(&path).expect("read"), b"new");
+        assert_eq!(write_output_via(&path, b"old", no_inode), Ok(()));
+        assert_eq!(std::fs::read(&path).expect("read"), b"old");
         // A folder this user may not write to: the path itself is written.
         let denied = |_: &Path, _: &[u8]| {
             Err(PartError::Create(
                 std::io::ErrorKind::PermissionDenied.into(),
             ))
         };
-        assert_eq!(write_output_via(&path, b"new", denied), Ok(()));
-        assert_eq!(std::fs::read(&path).expect("read"), b"new");
+        assert_eq!(write_output_via(&path, b"denied", denied), Ok(()));
+        assert_eq!(std::fs::read(&path).expect("read"), b"denied");
     }
 
     #[test]

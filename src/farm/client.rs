@@ -78,9 +78,6 @@ pub(crate) fn with_credentials(url: &reqwest::Url) -> Option<String> {
     Some(shown.as_str().trim_end_matches('/').to_string())
 }
 
-/// [`causes`], with what to do about the failures an operator meets first:
-/// a certificate the client does not trust, plain HTTP to a TLS port, TLS
-/// to a plain HTTP port.
 /// What failed, in the words a user acts on: only a connection that was
 /// never made means the request did not arrive (a submission timed out or
 /// answered unreadably may have made its job).
@@ -96,6 +93,9 @@ fn http_failure(e: &reqwest::Error) -> &'static str {
     }
 }
 
+/// [`causes`], with what to do about the failures an operator meets first:
+/// a certificate the client does not trust, plain HTTP to a TLS port, TLS
+/// to a plain HTTP port.
 pub(crate) fn http_message(e: &reqwest::Error) -> String {
     let text = causes(e);
     format!("{text}{}", fix_hint(&text).unwrap_or(""))

@@ -621,6 +621,9 @@ fn light_densities(
     table: &LightTable,
     gap: f64,
 ) -> Vec<(f64, f64, f64)> {
+    let points = lights.iter().filter(|l| l.is_delta()).count();
+    let pairs = points.saturating_mul(surfaces.len() + planes.len() + portals.len());
+    let too_many = pairs > 100_000_000;
     lights
         .iter()
         .enumerate()
@@ -636,9 +639,13 @@ fn light_densities(
                 (1.0 / area, table.pmf(i) / area, rounding)
             }
             Light::Point { position, .. } => {
-                let flush = surfaces
-                    .iter()
-                    .any(|s| s.prim.may_come_within(position, gap))
+                // Past 1e8 pairs (10 000 point lights beside a large mesh)
+                // every point light takes the widest band, as all did
+                // before: the test of every surface per light is quadratic.
+                let flush = too_many
+                    || surfaces
+                        .iter()
+                        .any(|s| s.prim.may_come_within(position, gap))
                     || planes
                         .iter()
                         .any(|(pl, _)| (position - pl.point).dot(pl.normal).abs() <= gap)

@@ -399,8 +399,9 @@ fn non_negative_rgb(c: &Rgb, what: &str) -> Result<(), String> {
 pub const MAX_RADIANCE: f64 = 1e9;
 
 /// The least the brightest light source of a scene may be (its largest
-/// channel), if it has one: the background, an emissive material or a
-/// point light's intensity. The film sums samples in steps of 2^-32 of
+/// channel), if it has one: the background or an emissive material (a
+/// scene with a point light is not judged: its radiance depends on the
+/// distances, which the scene's units set). The film sums samples in steps of 2^-32 of
 /// radiance ([`crate::render::film::FIXED_ONE`]), each rounded to the
 /// nearest, so a step must be small against the scene's light: at this
 /// floor it is 2^-20 of the brightest source. Dimmer scenes rendered with
@@ -734,11 +735,11 @@ impl Checker<'_> {
                 see(top(radiance), item);
             }
         }
-        for (index, l) in desc.point_lights.iter().enumerate() {
-            see(top(&l.intensity), Item::PointLight { index });
-        }
+        // A point light's radiance is its intensity over the square of a
+        // distance, which a scene's units set: no floor can judge it.
+        let point_lit = desc.point_lights.iter().any(|l| top(&l.intensity) > 0.0);
         let (v, item) = brightest;
-        if v > 0.0 && v < MIN_BRIGHTEST {
+        if !point_lit && v > 0.0 && v < MIN_BRIGHTEST {
             self.push(
                 item,
                 format!(
@@ -1287,16 +1288,19 @@ mod tests {
                 .err()
                 .map(|e| e.to_string())
         };
-        let e = err(text(1e-9, 1e-6, 1e-8)).unwrap_or_default();
+        let e = err(text(1e-9, 1e-6, 0.0)).unwrap_or_default();
         assert!(
             e.starts_with("line 4: ") && e.contains("brightest light at 1e-6"),
             "{e}"
         );
-        let e = err(text(1e-9, 1e-10, 1e-8)).unwrap_or_default();
+        let e = err(text(1e-9, 1e-10, 0.0)).unwrap_or_default();
         assert!(
-            e.starts_with("line 6: ") && e.contains("brightest light at 1e-8"),
+            e.starts_with("line 2: ") && e.contains("brightest light at 1e-9"),
             "{e}"
         );
+        // Any point light: its radiance is its intensity over a squared
+        // distance in the scene's units (1e-4 lights a floor 0.01 away at 1).
+        assert_eq!(err(text(1e-9, 1e-10, 1e-4)), None, "a point light");
         let e = err(text(1e-4, 0.0, 0.0)).unwrap_or_default();
         assert!(e.starts_with("line 2: ") && e.contains("below"), "{e}");
         assert_eq!(err(text(MIN_BRIGHTEST, 1e-9, 0.0)), None, "at the floor");

@@ -77,8 +77,6 @@ pub(super) async fn read_json<T: serde::de::DeserializeOwned>(
     serde_json::from_slice(&body).map_err(|e| e.to_string())
 }
 
-/// Whether an error answer is the coordinator's, with this `code` (a
-/// proxy's 404 has another body, or none).
 /// The detail of a refusal's error body, for a log line (empty when the
 /// answer is not the coordinator's: a proxy's page says nothing useful).
 pub(super) async fn refusal_detail(r: reqwest::Response) -> String {
@@ -88,6 +86,8 @@ pub(super) async fn refusal_detail(r: reqwest::Response) -> String {
         .unwrap_or_default()
 }
 
+/// Whether an error answer is the coordinator's, with this `code` (a
+/// proxy's 404 has another body, or none).
 pub(super) async fn answers(r: reqwest::Response, code: &str) -> bool {
     matches!(read_json::<ErrorBody>(r, MAX_SHORT_REPLY).await, Ok(b) if b.error == code)
 }

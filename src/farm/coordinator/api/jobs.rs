@@ -120,10 +120,22 @@ struct Reserved {
     units: u64,
 }
 
+impl Reserved {
+    /// Gives the units back under the lock the job is queued with, so they
+    /// are never counted as both open and reserved (a submission beside
+    /// it got a spurious `queue_full`).
+    fn release(&mut self, sc: &mut crate::farm::coordinator::scheduler::Scheduler) {
+        sc.reserved_units = sc.reserved_units.saturating_sub(self.units);
+        self.units = 0;
+    }
+}
+
 impl Drop for Reserved {
     fn drop(&mut self) {
-        let mut sc = self.s.sched();
-        sc.reserved_units = sc.reserved_units.saturating_sub(self.units);
+        if self.units > 0 {
+            let mut sc = self.s.sched();
+            sc.reserved_units = sc.reserved_units.saturating_sub(self.units);
+        }
     }
 }
 
@@ -309,7 +321,7 @@ async fn store_and_queue(
     let queue = tokio::spawn(async move {
         let _one_at_a_time = one_at_a_time;
         // Given back once queued (then counted as open) or failed.
-        let _reserved = reserved;
+        let mut reserved = reserved;
         if let Err(e) = s.store.write(ops).await {
             // Lost a race on the same Idempotency-Key: answer with the winner.
             if let (Some(k), Some(h)) = (&job.idempotency_key, &job.request_hash)
@@ -321,7 +333,11 @@ async fn store_and_queue(
         }
         let view = job.view();
         let id = job.id.clone();
-        s.sched().add_job(job);
+        {
+            let mut sc = s.sched();
+            sc.add_job(job);
+            reserved.release(&mut sc);
+        }
         tracing::info!(job = %id, units, "job accepted");
         Ok(job_response(StatusCode::CREATED, view))
     });
