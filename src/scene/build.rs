@@ -1501,6 +1501,36 @@ mod far_hit_tests {
         (d, spawn(hit.p, n, d))
     }
 
+    /// Shoots 4000 rays made by `aim` at `scene`, bounces each hit off its
+    /// surface, and checks that the bounce meets nothing, nor is shadowed
+    /// (the scenes hold one surface); how many rays hit.
+    fn bounces_meet_nothing(
+        scene: &Scene,
+        key: &mut u64,
+        what: &str,
+        mut aim: impl FnMut(&mut u64) -> Ray,
+    ) -> usize {
+        let mut hits = 0;
+        for _ in 0..4000 {
+            let ray = aim(key);
+            let Some(hit) = scene.intersect(&ray, f64::INFINITY) else {
+                continue;
+            };
+            hits += 1;
+            let (d, out) = bounce(&hit, &ray, key);
+            let again = scene.intersect(&out, f64::INFINITY);
+            assert!(
+                again.is_none(),
+                "{what}: {hit:?} met again by {d:?}: {again:?}"
+            );
+            assert!(
+                !scene.occluded(&out, 1e3),
+                "{what}: {hit:?} shadowed by itself"
+            );
+        }
+        hits
+    }
+
     /// A ray leaving a convex or flat surface to the side of its normal
     /// never meets that surface again. From 3000 away, a hit point where
     /// `o + t d` rounds it lies up to ~1e-12 off the surface, more than the
@@ -1520,24 +1550,12 @@ mod far_hit_tests {
                 "camera 0 1 5  0 0 0  0 1 0  40\nmaterial w diffuse 0.5 0.5 0.5\n{shape}\n"
             );
             let scene = test_scene(&text);
-            let mut hits = 0;
-            for _ in 0..4000 {
+            let hits = bounces_meet_nothing(&scene, &mut key, shape, |k| {
                 // From a point ~3000 away towards a point near the shape.
-                let eye =
-                    DVec3::new(u(&mut key) - 0.5, 0.8, u(&mut key) - 0.2).normalize() * 3000.0;
-                let aim = DVec3::new(u(&mut key) - 0.5, 0.04, u(&mut key) - 0.5) * 0.6;
-                let ray = Ray::new(eye, (aim - eye).normalize());
-                let Some(hit) = scene.intersect(&ray, f64::INFINITY) else {
-                    continue;
-                };
-                hits += 1;
-                let (d, out) = bounce(&hit, &ray, &mut key);
-                let again = scene.intersect(&out, f64::INFINITY);
-                assert!(
-                    again.is_none(),
-                    "{shape}: {hit:?} met again by {d:?}: {again:?}"
-                );
-            }
+                let eye = DVec3::new(u(k) - 0.5, 0.8, u(k) - 0.2).normalize() * 3000.0;
+                let aim = DVec3::new(u(k) - 0.5, 0.04, u(k) - 0.5) * 0.6;
+                Ray::new(eye, (aim - eye).normalize())
+            });
             assert!(hits > 1000, "{shape}: {hits} hits");
         }
     }
@@ -1559,25 +1577,10 @@ mod far_hit_tests {
             );
             let scene = test_scene(&text);
             let eye = DVec3::new(x, 3.0, z);
-            let mut hits = 0;
-            for _ in 0..4000 {
-                let aim = DVec3::new(x + u(&mut key) - 0.5, 0.0, z + u(&mut key) - 0.5);
-                let ray = Ray::new(eye, (aim - eye).normalize());
-                let Some(hit) = scene.intersect(&ray, f64::INFINITY) else {
-                    continue;
-                };
-                hits += 1;
-                let (d, out) = bounce(&hit, &ray, &mut key);
-                let again = scene.intersect(&out, f64::INFINITY);
-                assert!(
-                    again.is_none(),
-                    "plane {n} at {x}: {hit:?} met again by {d:?}: {again:?}"
-                );
-                assert!(
-                    !scene.occluded(&out, 1e3),
-                    "plane {n} at {x}: shadowed by itself"
-                );
-            }
+            let hits = bounces_meet_nothing(&scene, &mut key, &format!("plane {n} at {x}"), |k| {
+                let aim = DVec3::new(x + u(k) - 0.5, 0.0, z + u(k) - 0.5);
+                Ray::new(eye, (aim - eye).normalize())
+            });
             assert!(hits > 3000, "{hits} hits");
         }
     }
