@@ -7,6 +7,8 @@
 //! the path in `PORTALFARM_SCREENSHOT`: the README's picture is refreshed on
 //! purpose with `PORTALFARM_SCREENSHOT=src/farm/dashboard/screenshot.png`, so a
 //! test run never rewrites a file in the source tree.
+//! Then, on a second coordinator with no worker, a job queued behind a
+//! hundred newer ones keeps its row, and its Cancel cancels it (only it).
 //!
 //! Without a `chromium` on PATH (or `PORTALFARM_CHROMIUM`) the test skips
 //! with a message, unless `PORTALFARM_REQUIRE_BROWSER=1` (as set by
@@ -236,7 +238,7 @@ const OPAQUE_PIXELS: &str = "(() => { const c = document.getElementById('preview
     const d = c.getContext('2d').getImageData(0, 0, c.width, c.height).data; \
     let n = 0; for (let i = 3; i < d.length; i += 4) if (d[i] > 0) n++; return n; })()";
 
-fn drive(browser_ws: &str, dashboard: &str, shot: &Path) {
+fn drive(browser_ws: &str, dashboard: &str, shot: &Path, backlog: &Backlog) {
     let long = Duration::from_secs(120);
     let short = Duration::from_secs(20);
     // A fresh page target, then a connection to it.
@@ -395,7 +397,66 @@ fn drive(browser_ws: &str, dashboard: &str, shot: &Path) {
          window.portalfarm && window.portalfarm.ready",
         short,
     );
+
+    // A coordinator without workers and a job queued behind a hundred
+    // newer ones: its row is there, and its Cancel cancels it.
+    p.call("Page.navigate", json!({"url": backlog.url}));
+    let rows = p.wait_for(
+        "every queued job in the list",
+        &format!(
+            "window.portalfarm && window.portalfarm.ready && \
+             document.querySelectorAll('#job-rows tr').length === {} && \
+             document.querySelectorAll('#job-rows tr').length",
+            BACKLOG_NEWER + 1
+        ),
+        short,
+    );
+    eprintln!("job rows with a backlog: {rows}");
+    let old = &backlog.oldest;
+    p.eval(&format!(
+        "document.querySelector('#job-rows tr[data-job=\"{old}\"] button[data-cancel=\"{old}\"]').click(); true"
+    ));
+    p.wait_for(
+        "the oldest job's row canceled",
+        &format!(
+            "[...document.querySelectorAll('#job-rows tr[data-job=\"{old}\"]')].some(r => \
+               r.textContent.includes('canceled'))"
+        ),
+        short,
+    );
     let _ = b.call("Target.closeTarget", json!({"targetId": id}));
+}
+
+/// Jobs queued after the oldest one, more than the dashboard's newest page.
+const BACKLOG_NEWER: usize = 100;
+
+/// A coordinator with `BACKLOG_NEWER + 1` queued jobs and no worker.
+struct Backlog {
+    url: String,
+    oldest: String,
+}
+
+async fn queue_backlog(s: &Server) -> Backlog {
+    let c = farm_support::http();
+    let mut oldest = None;
+    for k in 0..=BACKLOG_NEWER {
+        let r = c
+            .post(format!("{}/v1/jobs", s.url))
+            .json(
+                &json!({"scene": farm_support::SCENE, "settings": farm_support::small(),
+                          "name": format!("backlog-{k}")}),
+            )
+            .send()
+            .await
+            .expect("submit");
+        assert_eq!(r.status(), 201, "backlog job {k}");
+        let job: Value = r.json().await.expect("job");
+        oldest.get_or_insert_with(|| job["id"].as_str().expect("id").to_string());
+    }
+    Backlog {
+        url: format!("{}/", s.url),
+        oldest: oldest.expect("a job"),
+    }
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 4)]
@@ -433,16 +494,38 @@ async fn dashboard_renders_a_submitted_scene_live() {
     let shot = std::env::var_os("PORTALFARM_SCREENSHOT")
         .map(PathBuf::from)
         .unwrap_or_else(|| Path::new(env!("CARGO_TARGET_TMPDIR")).join("dashboard-screenshot.png"));
+    let idle = Server::start(|_| {}).await;
+    let backlog = queue_backlog(&idle).await;
     let url = format!("{}/", s.url);
+    let oldest = backlog.oldest.clone();
     let driven = tokio::task::spawn_blocking(move || {
         let browser = Browser::launch(&exe);
-        drive(&browser.ws_url, &url, &shot);
+        drive(&browser.ws_url, &url, &shot, &backlog);
         drop(browser);
     })
     .await;
     let _ = stop_tx.send(());
     let _ = w.await;
     s.stop().await;
+    if driven.is_ok() {
+        let c = farm_support::http();
+        let list: Value = c
+            .get(format!("{}/v1/jobs?state=canceled", idle.url))
+            .send()
+            .await
+            .expect("list")
+            .json()
+            .await
+            .expect("job list");
+        let canceled: Vec<&str> = list["jobs"]
+            .as_array()
+            .expect("jobs")
+            .iter()
+            .filter_map(|j| j["id"].as_str())
+            .collect();
+        assert_eq!(canceled, [oldest.as_str()], "only the oldest job canceled");
+    }
+    idle.stop().await;
     if let Err(e) = driven {
         std::panic::resume_unwind(e.into_panic());
     }

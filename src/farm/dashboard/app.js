@@ -216,13 +216,37 @@ async function submitJob(ev) {
 
 // ------------------------------------------------------------ job list
 
+// Pages of unfinished jobs followed past the newest hundred: a dashboard
+// with more than this many queued or running jobs shows the newest of them.
+const MAX_UNFINISHED_PAGES = 10;
+
+// The newest hundred jobs, and every unfinished one: a job still queued or
+// running behind a hundred newer ones keeps its row and its Cancel button.
+async function listJobs() {
+  const r = await apiJson('/v1/jobs?limit=100');
+  if (!r.ok || !r.body) return { status: r.status };
+  let jobs = r.body.jobs;
+  if (r.body.next) {
+    for (const st of ['running', 'queued']) {
+      let before = r.body.next;
+      for (let page = 0; before && page < MAX_UNFINISHED_PAGES; page++) {
+        const m = await apiJson('/v1/jobs?state=' + st + '&limit=500&before=' + encodeURIComponent(before));
+        if (!m.ok || !m.body) return { status: m.status };
+        jobs = jobs.concat(m.body.jobs);
+        before = m.body.next;
+      }
+    }
+  }
+  return { status: r.status, jobs };
+}
+
 async function refreshJobs() {
   try {
-    const r = await apiJson('/v1/jobs?limit=100');
-    if (!r.ok || !r.body) { setConn('coordinator answered ' + r.status); return; }
+    const r = await listJobs();
+    if (!r.jobs) { setConn('coordinator answered ' + r.status); return; }
     setConn('connected · ' + new Date().toLocaleTimeString());
     const seen = new Set();
-    for (const j of r.body.jobs) {
+    for (const j of r.jobs) {
       seen.add(j.id);
       // The open job's live events are fresher than a poll.
       if (!(app.current && app.current.id === j.id && app.jobs.has(j.id) && !terminal(j.state) && (app.jobs.get(j.id).progress.samples_done > j.progress.samples_done))) {
