@@ -160,8 +160,15 @@ impl Sphere {
         const OF_RADIUS: f64 = 1.0 / 1_048_576.0; // 2^-20
         (SKIN * (self.center.abs().max_element() + self.radius)).min(OF_RADIUS * self.radius)
     }
+    /// Unit outward normal at `p`, a point on the sphere. Normalised, not
+    /// just divided by the radius: far from the origin `p` is known only to
+    /// ulps of its coordinates, and `|p - c| / r` strays from 1 by their
+    /// ratio to the radius (7e-4 for radius 1 at 1e13). Divided first, so
+    /// a tiny radius does not underflow the length.
+    #[inline]
     pub fn normal_at(&self, p: DVec3) -> DVec3 {
-        (p - self.center) / self.radius
+        let n = (p - self.center) / self.radius;
+        n / n.length()
     }
     pub fn area(&self) -> f64 {
         4.0 * std::f64::consts::PI * self.radius * self.radius
@@ -321,12 +328,15 @@ impl Disc {
     }
 }
 
-/// Triangle with vertices `a, b, c`; front is `(b - a) x (c - a)`.
+/// Triangle with vertices `a, b, c`; front is `(b - a) x (c - a)`. The
+/// vertices are kept as given, not as edges from `a`: triangles of a mesh
+/// that share a vertex then hold the same bits for it, which the watertight
+/// intersection relies on.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Triangle {
     pub a: DVec3,
-    pub e1: DVec3,
-    pub e2: DVec3,
+    pub b: DVec3,
+    pub c: DVec3,
     pub normal: DVec3,
     area: f64,
 }
@@ -335,56 +345,88 @@ impl Triangle {
     /// `None` for a degenerate (zero-area or non-finite) triangle, which a
     /// scene then simply does not contain.
     pub fn new(a: DVec3, b: DVec3, c: DVec3) -> Option<Triangle> {
-        let e1 = b - a;
-        let e2 = c - a;
-        let n = e1.cross(e2);
+        let n = (b - a).cross(c - a);
         let len = n.length();
         if !(len > 0.0 && len.is_finite()) {
             return None;
         }
         Some(Triangle {
             a,
-            e1,
-            e2,
+            b,
+            c,
             normal: n / len,
             area: 0.5 * len,
         })
     }
-    /// Möller-Trumbore, in `f64`.
+    /// The edge `b - a`.
+    #[inline]
+    pub fn e1(&self) -> DVec3 {
+        self.b - self.a
+    }
+    /// The edge `c - a`.
+    #[inline]
+    pub fn e2(&self) -> DVec3 {
+        self.c - self.a
+    }
+    /// Watertight ray-triangle intersection (Woop, Benthin and Wald 2013,
+    /// as in pbrt-v4), in `f64`. The vertices are moved to the ray's origin
+    /// and sheared so the ray runs along +z; which side of an edge the ray
+    /// passes is then a 2-D cross product of the edge's two transformed
+    /// vertices. That value depends only on those vertices and the ray, and
+    /// `x y' - y x'` rounds to exactly the negation of `x' y - y' x`, so two
+    /// triangles sharing an edge see the ray on opposite sides of it, or
+    /// both on it (a hit for both): no ray passes between them.
+    /// Möller-Trumbore computes each triangle's barycentrics from its own
+    /// edge vectors, and 0.35 % of rays aimed at a shared diagonal missed
+    /// both triangles.
     #[inline]
     pub fn intersect(&self, ray: &Ray, t_max: f64) -> Option<f64> {
-        let p = ray.d.cross(self.e2);
-        let det = self.e1.dot(p);
-        if det == 0.0 {
+        // The axis along which the direction is largest becomes z.
+        let ad = ray.d.abs();
+        let kz = if ad.x > ad.y {
+            if ad.x > ad.z { 0 } else { 2 }
+        } else if ad.y > ad.z {
+            1
+        } else {
+            2
+        };
+        let (kx, ky) = ((kz + 1) % 3, (kz + 2) % 3);
+        let sz = 1.0 / ray.d[kz];
+        let (sx, sy) = (-ray.d[kx] * sz, -ray.d[ky] * sz);
+        let sheared = |v: DVec3| {
+            let p = v - ray.o;
+            let z = p[kz];
+            (p[kx] + sx * z, p[ky] + sy * z, z)
+        };
+        let (x0, y0, z0) = sheared(self.a);
+        let (x1, y1, z1) = sheared(self.b);
+        let (x2, y2, z2) = sheared(self.c);
+        // Edge functions: twice the signed areas the ray's (0, 0) makes
+        // with each edge, zero on it.
+        let e0 = x1 * y2 - y1 * x2;
+        let e1 = x2 * y0 - y2 * x0;
+        let e2 = x0 * y1 - y0 * x1;
+        if (e0 < 0.0 || e1 < 0.0 || e2 < 0.0) && (e0 > 0.0 || e1 > 0.0 || e2 > 0.0) {
             return None;
         }
-        let inv = 1.0 / det;
-        let s = ray.o - self.a;
-        let u = s.dot(p) * inv;
-        if !(0.0..=1.0).contains(&u) {
+        let det = e0 + e1 + e2;
+        if det == 0.0 || !det.is_finite() {
             return None;
         }
-        let q = s.cross(self.e1);
-        let v = ray.d.dot(q) * inv;
-        if v < 0.0 || u + v > 1.0 {
-            return None;
-        }
-        let t = self.e2.dot(q) * inv;
+        // The barycentric mean of the vertices' z, over the ray's z speed.
+        let t = (e0 * z0 + e1 * z1 + e2 * z2) / det * sz;
         (t > T_MIN && t < t_max).then_some(t)
     }
     pub fn area(&self) -> f64 {
         self.area
     }
     pub fn bounds(&self) -> Aabb {
-        Aabb::EMPTY
-            .grow(self.a)
-            .grow(self.a + self.e1)
-            .grow(self.a + self.e2)
+        Aabb::EMPTY.grow(self.a).grow(self.b).grow(self.c)
     }
     pub fn sample(&self, u: [f64; 2]) -> DVec3 {
         // Uniform barycentrics: (1 - sqrt u0, sqrt u0 (1 - u1), sqrt u0 u1).
         let su = u[0].sqrt();
-        self.a + self.e1 * (su * (1.0 - u[1])) + self.e2 * (su * u[1])
+        self.a + self.e1() * (su * (1.0 - u[1])) + self.e2() * (su * u[1])
     }
 }
 
@@ -532,6 +574,100 @@ mod tests {
                 .is_none()
         );
         assert!(Triangle::new(DVec3::ZERO, DVec3::X, DVec3::X * 2.0).is_none());
+    }
+
+    /// An octahedron's eight triangles, sharing their six vertices, tilted
+    /// and moved off the axes so no coordinate is round.
+    fn octahedron() -> Vec<Triangle> {
+        let (s, c) = libm::sincos(0.37);
+        let turn = |v: DVec3| DVec3::new(c * v.x - s * v.z, v.y, s * v.x + c * v.z);
+        let at = DVec3::new(0.31, -0.17, 0.73);
+        let v = [
+            DVec3::X * 1.3,
+            -DVec3::X * 0.7,
+            DVec3::Y * 1.1,
+            -DVec3::Y * 0.9,
+            DVec3::Z * 1.7,
+            -DVec3::Z * 0.6,
+        ]
+        .map(|p| {
+            let p = turn(p);
+            turn(DVec3::new(p.z, p.x, p.y)) + at
+        });
+        let faces = [
+            [0, 2, 4],
+            [2, 1, 4],
+            [1, 3, 4],
+            [3, 0, 4],
+            [2, 0, 5],
+            [1, 2, 5],
+            [3, 1, 5],
+            [0, 3, 5],
+        ];
+        faces
+            .iter()
+            .map(|f| Triangle::new(v[f[0]], v[f[1]], v[f[2]]).expect("face"))
+            .collect()
+    }
+
+    /// A closed mesh has no cracks: a ray aimed at a point of an edge two
+    /// faces share, or at a vertex, hits, from inside the mesh or from
+    /// outside where every face around the point faces it (past a
+    /// silhouette, a point rounded off the edge may miss by right). Möller-Trumbore judges each
+    /// triangle by its own edge vectors, and such rays slipped between the
+    /// faces.
+    #[test]
+    fn a_closed_mesh_lets_no_ray_through_its_edges() {
+        let mesh = octahedron();
+        let centre = DVec3::new(0.31, -0.17, 0.73);
+        let mut key = 3u64;
+        let mut u = || {
+            key = crate::render::sampler::mix64(key);
+            crate::render::sampler::unit(key)
+        };
+        let first_hit = |ray: &Ray| {
+            mesh.iter()
+                .filter_map(|t| t.intersect(ray, f64::INFINITY))
+                .reduce(f64::min)
+        };
+        let (mut inside, mut outside) = (0, 0);
+        for k in 0..40_000 {
+            let t = mesh[(u() * 8.0) as usize % 8];
+            let (p, q) = match (u() * 3.0) as usize {
+                0 => (t.a, t.b),
+                1 => (t.b, t.c),
+                _ => (t.c, t.a),
+            };
+            // A point of the edge (its end, a vertex, one time in ten).
+            let f = if u() < 0.1 { 0.0 } else { u() };
+            let aim = p + (q - p) * f;
+            // The faces around that point: the edge's two, or the vertex's.
+            let has = |f: &Triangle, v: DVec3| f.a == v || f.b == v || f.c == v;
+            let around: Vec<&Triangle> = mesh
+                .iter()
+                .filter(|m| has(m, p) && (f == 0.0 || has(m, q)))
+                .collect();
+            assert!(around.len() >= 2);
+            let eye = if k % 2 == 0 {
+                inside += 1;
+                centre + DVec3::new(u() - 0.5, u() - 0.5, u() - 0.5) * 0.2
+            } else {
+                let eye =
+                    DVec3::new(u() - 0.5, u() - 0.5, u() - 0.5).normalize() * (3.0 + 30.0 * u());
+                if around.iter().any(|m| (eye - aim).dot(m.normal) <= 0.0) {
+                    continue;
+                }
+                outside += 1;
+                eye
+            };
+            let hit = first_hit(&Ray::new(eye, (aim - eye).normalize()));
+            let dist = (aim - eye).length();
+            assert!(
+                hit.is_some_and(|t| (t - dist).abs() <= dist * 1e-12),
+                "a ray from {eye:?} to {aim:?} ({dist}) slipped through: {hit:?}"
+            );
+        }
+        assert!(inside == 20_000 && outside > 5_000, "{inside} {outside}");
     }
 
     #[test]

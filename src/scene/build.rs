@@ -129,7 +129,7 @@ impl Prim {
                     d.center - d.t * d.radius,
                 ],
             )),
-            Prim::Triangle(t) => Some((t.normal, vec![t.a, t.a + t.e1, t.a + t.e2])),
+            Prim::Triangle(t) => Some((t.normal, vec![t.a, t.b, t.c])),
         }
     }
     /// Moves a flat primitive by `v` (its shape unchanged).
@@ -631,7 +631,8 @@ fn light_densities(
             Light::Area { area, surface, .. } => {
                 let rounding = match surfaces[surface as usize].prim {
                     Prim::Triangle(t) => {
-                        let k = t.e1.length() * t.e2.length() / t.e1.cross(t.e2).length();
+                        let (e1, e2) = (t.e1(), t.e2());
+                        let k = e1.length() * e2.length() / e1.cross(e2).length();
                         if k.is_finite() { k.max(1.0) } else { 1.0 }
                     }
                     _ => 1.0,
@@ -1582,6 +1583,34 @@ mod far_hit_tests {
                 Ray::new(eye, (aim - eye).normalize())
             });
             assert!(hits > 3000, "{hits} hits");
+        }
+    }
+
+    /// A hit's normal is unit length wherever the sphere is. Far from the
+    /// origin the projected hit point is known to ulps of its coordinates
+    /// (2^-9 at 1e13), so `(p - c) / r` for a sphere of radius 1 there was
+    /// up to 7e-4 short of unit length, which scaled every cosine and BSDF
+    /// that used it.
+    #[test]
+    fn sphere_normals_are_unit_far_from_the_origin() {
+        let u = uniform;
+        let mut key = 5u64;
+        for x in [0.0, 1e9, 1e13] {
+            let text = format!(
+                "camera 0 1 5  0 0 0  0 1 0  40\nmaterial w diffuse 0.5 0.5 0.5\n\
+                 sphere {x} 0 0  1 w\n"
+            );
+            let scene = test_scene(&text);
+            let eye = DVec3::new(x, 0.0, 5.0);
+            let mut worst = 0.0f64;
+            for _ in 0..2000 {
+                let aim = DVec3::new(x + 1.6 * u(&mut key) - 0.8, 1.6 * u(&mut key) - 0.8, 0.0);
+                let ray = Ray::new(eye, (aim - eye).normalize());
+                if let Some(hit) = scene.intersect(&ray, f64::INFINITY) {
+                    worst = worst.max((hit.n.length() - 1.0).abs());
+                }
+            }
+            assert!(worst < 1e-14, "sphere at {x}: |n| off unit by {worst:e}");
         }
     }
 }
