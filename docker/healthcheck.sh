@@ -170,7 +170,7 @@ case ${1:-} in
         http_get "$1"
         ;;
     -h | --help)
-        sed -n '2,19s/^# \{0,1\}//p' "$0"
+        sed -n '2,25s/^# \{0,1\}//p' "$0"
         ;;
     *)
         die "usage: portalfarm-healthcheck [--alive | URL]"

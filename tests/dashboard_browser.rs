@@ -263,6 +263,10 @@ fn drive(browser_ws: &str, dashboard: &str, shot: &Path, backlog: &Backlog) {
         "document.readyState === 'complete' && !document.getElementById('token-dialog').hidden",
         short,
     );
+    // Two poll ticks with the dialog open: each poll waits for the token
+    // and the next tick skips, so the list and the workers meet one 401
+    // each, not one per tick (they piled up and all fired on the token).
+    std::thread::sleep(Duration::from_millis(4500));
     p.eval(&format!(
         "document.getElementById('token-input').value = '{CLIENT_TOKEN}'; \
          document.getElementById('token-form').requestSubmit(); true"
@@ -272,6 +276,15 @@ fn drive(browser_ws: &str, dashboard: &str, shot: &Path, backlog: &Backlog) {
         "window.portalfarm && window.portalfarm.ready && \
          document.querySelectorAll('#scene-select option').length > 2",
         short,
+    );
+    let refused = p.eval(
+        "['/v1/jobs', '/v1/workers'].map((path) => performance.getEntriesByType('resource') \
+           .filter((e) => new URL(e.name).pathname === path && e.responseStatus === 401).length)",
+    );
+    assert_eq!(
+        refused,
+        json!([1, 1]),
+        "401s of the job list and the workers"
     );
     let kept = p.eval("sessionStorage.getItem('portalfarm.clientToken')");
     assert_eq!(kept, json!(CLIENT_TOKEN), "token kept in sessionStorage");

@@ -7,7 +7,8 @@
 // Fetches are coalesced (one per distinct rectangle, at most 4 at once);
 // if more than 48 rectangles queue up, they are replaced by a single
 // whole-image fetch. The whole image is fetched only when a job is opened
-// (if it has units already) and once when it ends.
+// (if it has units already), when the stream reconnects, and once when it
+// ends; rectangles drawn while one is on its way are drawn again over it.
 'use strict';
 
 const TOKEN_KEY = 'portalfarm.clientToken';
@@ -87,11 +88,13 @@ function pct(p) { return Math.floor((p.fraction || 0) * 1000) / 10; }
 function unitPct(p) { return p.units_total ? Math.floor(p.units_done / p.units_total * 1000) / 10 : 0; }
 function terminal(state) { return state === 'completed' || state === 'failed' || state === 'canceled'; }
 
-function elapsed(job) {
+// The server's render time once a job has started; a queued job shows how
+// long it has waited instead (by this browser's clock), labelled so.
+function elapsedText(job) {
   const t = job.timings;
-  if (t.render_seconds != null) return t.render_seconds;
-  if (!terminal(job.state)) return (Date.now() - t.created_ms) / 1000;
-  return null;
+  if (t.render_seconds != null) return fmtSeconds(t.render_seconds);
+  if (job.state === 'queued') return 'queued ' + fmtSeconds((Date.now() - t.created_ms) / 1000);
+  return fmtSeconds(null);
 }
 
 function el(tag, attrs, ...kids) {
@@ -227,7 +230,8 @@ async function listJobs() {
   if (!r.ok || !r.body) return { status: r.status };
   let jobs = r.body.jobs;
   if (r.body.next) {
-    for (const st of ['running', 'queued']) {
+    // Queued first: a job that starts between the two lists is in both.
+    for (const st of ['queued', 'running']) {
       let before = r.body.next;
       for (let page = 0; before && page < MAX_UNFINISHED_PAGES; page++) {
         const m = await apiJson('/v1/jobs?state=' + st + '&limit=500&before=' + encodeURIComponent(before));
@@ -273,7 +277,7 @@ function renderJobs() {
       el('td', {}, el('div', { class: 'progress-cell' },
         bar(pct(p)), bar(unitPct(p), 'units'),
         el('small', {}, pct(p) + ' % samples · units ' + p.units_done + '/' + p.units_total))),
-      el('td', {}, fmtSeconds(elapsed(j))),
+      el('td', {}, elapsedText(j)),
       el('td', {}, terminal(j.state) ? '–' : fmtSeconds(p.eta_seconds)),
       el('td', {}, String(j.priority)),
       el('td', {}, cancel));
@@ -296,7 +300,7 @@ function renderJobView(job) {
   st.className = 'state ' + job.state;
   renderProgress(job.progress);
   const t = job.timings;
-  const bits = ['id ' + job.id, 'elapsed ' + fmtSeconds(elapsed(job))];
+  const bits = ['id ' + job.id, 'elapsed ' + elapsedText(job)];
   if (!terminal(job.state) && job.progress.eta_seconds != null) bits.push('ETA ' + fmtSeconds(job.progress.eta_seconds));
   if (t.finished_ms) bits.push('finished ' + new Date(t.finished_ms).toLocaleTimeString());
   $('job-times').textContent = bits.join(' · ');
@@ -336,6 +340,8 @@ function openJob(id) {
     inflight: 0,
     seq: 0,
     fullDrawnSeq: 0,
+    fullsInflight: 0,
+    newerRects: [],
     ended: false,
     streamError: '',
   };
@@ -364,12 +370,22 @@ function onJob(cur, job) {
 }
 
 // Reads the SSE stream with fetch (EventSource cannot send a bearer token).
+// A refused stream is asked again after a pause doubling from 1 s to 30 s
+// (a 503 is the coordinator's "retry"); only a job gone (404) ends it.
 async function followEvents(cur) {
   let first = true;
+  let pause = 1000;
   while (!cur.abort.signal.aborted && !cur.ended) {
     try {
       const r = await api('/v1/jobs/' + encodeURIComponent(cur.id) + '/events', { signal: cur.abort.signal });
-      if (!r.ok) { cur.streamError = 'event stream: HTTP ' + r.status; return; }
+      if (r.status === 404) { cur.streamError = 'event stream: the job is gone'; return; }
+      if (!r.ok) {
+        cur.streamError = 'event stream: HTTP ' + r.status + '; retrying';
+        await new Promise((res) => setTimeout(res, pause));
+        pause = Math.min(pause * 2, 30000);
+        continue;
+      }
+      pause = 1000;
       cur.streamError = '';
       const reader = r.body.getReader();
       const dec = new TextDecoder();
@@ -443,7 +459,12 @@ function pump(cur) {
     }
     const seq = ++cur.seq;
     cur.inflight++;
-    drawImage(cur, rect, seq).finally(() => { cur.inflight--; pump(cur); });
+    if (!rect) cur.fullsInflight++;
+    drawImage(cur, rect, seq).finally(() => {
+      cur.inflight--;
+      if (!rect && --cur.fullsInflight === 0) cur.newerRects = [];
+      pump(cur);
+    });
   }
 }
 
@@ -457,10 +478,19 @@ async function drawImage(cur, rect, seq) {
     // A fetch started before the last whole image drawn holds older pixels.
     if (app.current !== cur || seq < cur.fullDrawnSeq) return;
     const ctx = $('preview').getContext('2d');
-    const x = rect ? rect.x0 : 0, y = rect ? rect.y0 : 0;
-    ctx.clearRect(x, y, bmp.width, bmp.height);
-    ctx.drawImage(bmp, x, y);
-    if (!rect) cur.fullDrawnSeq = seq;
+    const put = (b, x, y) => { ctx.clearRect(x, y, b.width, b.height); ctx.drawImage(b, x, y); };
+    if (rect) {
+      put(bmp, rect.x0, rect.y0);
+      // Kept while a whole image is on its way: it may be older than this.
+      if (cur.fullsInflight > 0) cur.newerRects.push({ seq, bmp, x: rect.x0, y: rect.y0 });
+    } else {
+      put(bmp, 0, 0);
+      cur.fullDrawnSeq = seq;
+      // Rectangles fetched after this image was asked for hold newer
+      // pixels than it: drawn again over it.
+      cur.newerRects = cur.newerRects.filter((d) => d.seq > seq);
+      for (const d of cur.newerRects) put(d.bmp, d.x, d.y);
+    }
     cur.drawn = (cur.drawn || 0) + 1;
   } catch (_) {
     // Aborted or unreachable: the next event or the final fetch redraws.
@@ -482,6 +512,20 @@ async function download(format) {
 }
 
 // ------------------------------------------------------------ workers
+
+// Polls one at a time: a tick that finds the last poll still waiting (on a
+// slow coordinator, or on the token dialog after a 401) skips, so requests
+// neither pile up behind the dialog nor land out of order.
+function oneAtATime(fn) {
+  let running = null;
+  return () => {
+    if (!running) running = fn().finally(() => { running = null; });
+    return running;
+  };
+}
+
+const pollJobs = oneAtATime(refreshJobs);
+const pollWorkers = oneAtATime(refreshWorkers);
 
 async function refreshWorkers() {
   try {
@@ -524,7 +568,7 @@ function start() {
     b.addEventListener('click', () => download(b.dataset.format));
   }
   renderGutter(0);
-  Promise.all([loadScenes(), refreshJobs(), refreshWorkers()]).then(() => {
+  Promise.all([loadScenes(), pollJobs(), pollWorkers()]).then(() => {
     const m = location.hash.match(/^#job\/(.+)$/);
     // A malformed link (`#job/%E0%A4%A`) opens nothing, and the page still starts.
     let id = null;
@@ -532,9 +576,9 @@ function start() {
     if (id && app.jobs.has(id)) openJob(id);
     app.ready = true;
   });
-  setInterval(refreshJobs, 2000);
-  setInterval(refreshWorkers, 2000);
-  // Elapsed times tick between polls.
+  setInterval(pollJobs, 2000);
+  setInterval(pollWorkers, 2000);
+  // A queued job's waiting time ticks between polls.
   setInterval(() => { const c = app.current && app.jobs.get(app.current.id); if (c && !terminal(c.state)) renderJobView(c); }, 1000);
 }
 
