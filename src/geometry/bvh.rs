@@ -208,6 +208,44 @@ impl Bvh {
             node = stack[sp] as usize;
         }
     }
+
+    /// Visits every primitive whose bounds meet `query` (boxes that touch
+    /// count), and perhaps others of the same leaves: the caller tests
+    /// each. For queries by region (which surfaces lie near a light), at
+    /// the cost of the leaves that region meets rather than of every
+    /// primitive.
+    pub fn overlapping(&self, query: Aabb, mut visit: impl FnMut(u32)) {
+        if self.nodes.is_empty() {
+            return;
+        }
+        let meets = |b: &Aabb| b.min.cmple(query.max).all() && query.min.cmple(b.max).all();
+        let mut stack = [0u32; STACK];
+        let mut sp = 0usize;
+        let mut node = 0usize;
+        loop {
+            let n = &self.nodes[node];
+            if meets(&n.bounds) {
+                if n.count > 0 {
+                    let first = n.offset as usize;
+                    for &p in &self.order[first..first + n.count as usize] {
+                        visit(p);
+                    }
+                } else {
+                    if sp < STACK {
+                        stack[sp] = n.offset;
+                        sp += 1;
+                    }
+                    node += 1;
+                    continue;
+                }
+            }
+            if sp == 0 {
+                return;
+            }
+            sp -= 1;
+            node = stack[sp] as usize;
+        }
+    }
 }
 
 #[cfg(test)]
@@ -338,6 +376,58 @@ mod tests {
                 );
             }
         }
+    }
+
+    /// A query by region visits every primitive whose box meets it (a
+    /// touching box included), and the leaves it meets are a small part
+    /// of a large tree.
+    #[test]
+    fn a_region_query_finds_every_box_it_meets() {
+        let mut z = 17u64;
+        let mut rnd = || {
+            z = mix64(z);
+            unit(z)
+        };
+        let spheres: Vec<Sphere> = (0..2000)
+            .map(|_| Sphere {
+                center: DVec3::new(rnd(), rnd(), rnd()) * 100.0,
+                radius: 0.2 + rnd(),
+            })
+            .collect();
+        let bvh = build(&spheres);
+        let bounds: Vec<Aabb> = spheres.iter().map(Sphere::bounds).collect();
+        let meets = |a: &Aabb, b: &Aabb| a.min.cmple(b.max).all() && b.min.cmple(a.max).all();
+        let mut visited_all = 0;
+        for k in 0..200 {
+            let c = DVec3::new(rnd(), rnd(), rnd()) * 100.0;
+            let h = DVec3::new(rnd(), rnd(), rnd()) * 4.0;
+            // Every fourth query touches a box exactly, face to face.
+            let query = if k % 4 == 0 {
+                let b = bounds[k];
+                Aabb {
+                    min: b.max,
+                    max: b.max + h,
+                }
+            } else {
+                Aabb {
+                    min: c - h,
+                    max: c + h,
+                }
+            };
+            let mut visited = vec![false; spheres.len()];
+            bvh.overlapping(query, |p| visited[p as usize] = true);
+            for (i, b) in bounds.iter().enumerate() {
+                assert!(
+                    visited[i] || !meets(b, &query),
+                    "query {k}: box {i} meets it and was not visited"
+                );
+            }
+            visited_all += visited.iter().filter(|&&v| v).count();
+        }
+        assert!(
+            visited_all < 200 * 40,
+            "{visited_all} visits for 200 queries"
+        );
     }
 
     /// 40 spheres about (-50, 0, 0) and 10 about (50, 0, 0), shuffled: the

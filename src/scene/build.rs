@@ -395,35 +395,54 @@ fn lift_flush_lights(surfaces: &mut [Surface], planes: &[(Plane, u32)], gap: f64
             .fold(f64::INFINITY, f64::min);
         (0.5 * gap - nearest).max(0.0)
     };
-    let mut moved = 0;
-    for i in 0..surfaces.len() {
-        if surfaces[i].light.is_none() {
+    // The flat surfaces that are not lights, found by region: testing each
+    // against every light took quadratic time (13.5 s for 80 000 emissive
+    // triangles).
+    let others: Vec<u32> = (0..surfaces.len() as u32)
+        .filter(|&k| {
+            let s = &surfaces[k as usize];
+            s.light.is_none() && !matches!(s.prim, Prim::Sphere(_))
+        })
+        .collect();
+    let index = Bvh::build(
+        &others
+            .iter()
+            .map(|&k| surfaces[k as usize].prim.bounds())
+            .collect::<Vec<_>>(),
+    );
+    let mut shifts = Vec::new();
+    for (i, s) in surfaces.iter().enumerate() {
+        if s.light.is_none() {
             continue;
         }
-        let Some((n, pts)) = surfaces[i].prim.flat_extent() else {
+        let Some((n, pts)) = s.prim.flat_extent() else {
             continue;
         };
-        let b = surfaces[i].prim.bounds();
-        let near = |o: Aabb| (b.min - gap).cmple(o.max).all() && (o.min - gap).cmple(b.max).all();
-        let by_planes = planes
+        let b = s.prim.bounds();
+        let mut shift = planes
             .iter()
-            .map(|(pl, _)| lift(&pts, n, pl.point, pl.normal));
-        // Only surfaces near the light get their points listed (an
-        // allocation each): a mesh's other triangles cost a box test.
-        let by_surfaces = surfaces
-            .iter()
-            .filter(|s| s.light.is_none() && near(s.prim.bounds()))
-            .filter_map(|s| {
-                let (m, q) = s.prim.flat_extent()?;
-                Some(lift(&pts, n, q[0], m))
-            });
-        let shift = by_planes.chain(by_surfaces).fold(0.0, f64::max);
+            .map(|(pl, _)| lift(&pts, n, pl.point, pl.normal))
+            .fold(0.0, f64::max);
+        let near = Aabb {
+            min: b.min - gap,
+            max: b.max + gap,
+        };
+        index.overlapping(near, |j| {
+            let other = &surfaces[others[j as usize] as usize].prim;
+            let o = other.bounds();
+            let meets = near.min.cmple(o.max).all() && o.min.cmple(near.max).all();
+            if let Some((m, q)) = other.flat_extent().filter(|_| meets) {
+                shift = shift.max(lift(&pts, n, q[0], m));
+            }
+        });
         if shift > 0.0 {
-            surfaces[i].prim.translate(n * shift);
-            moved += 1;
+            shifts.push((i, n * shift));
         }
     }
-    moved
+    for &(i, by) in &shifts {
+        surfaces[i].prim.translate(by);
+    }
+    shifts.len()
 }
 
 fn v3(p: [f64; 3]) -> DVec3 {
