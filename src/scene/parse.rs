@@ -100,6 +100,9 @@ impl SceneError {
 const SHOWN_TOKEN: usize = 64;
 /// Characters of an error message past which it is cut whatever it holds.
 const SHOWN_MESSAGE: usize = 2048;
+/// How many names (spellings) `mtllib` lines may use per library allowed
+/// (`Limits::max_mtl_files`); a name repeated is counted once.
+const MTL_NAMES_PER_FILE: usize = 4;
 
 impl SceneError {
     /// The error as it is shown: each `quoted` piece of the input cut to
@@ -422,6 +425,9 @@ struct Parser<'a> {
     /// with `cat`, exporters that write `mtllib` per object) reads nothing,
     /// where its materials were "defined twice".
     mtl_read: std::collections::HashSet<PathBuf>,
+    /// Library names as written, each resolved once: a name repeated a
+    /// million times cost a million path lookups (6 s for 6 MB).
+    mtl_names: std::collections::HashSet<String>,
 
     // Mesh bookkeeping.
     n_v: usize,
@@ -605,6 +611,7 @@ impl<'a> Parser<'a> {
             portal_lines: Vec::new(),
             mtl_files: 0,
             mtl_read: Default::default(),
+            mtl_names: Default::default(),
             n_v: 0,
             n_vt: 0,
             n_vn: 0,
@@ -699,6 +706,13 @@ impl<'a> Parser<'a> {
                 let name = rest_of_line(text, keyword);
                 if name.is_empty() {
                     return Err(a.err("missing material name"));
+                }
+                // Checked here, not only with the materials: every triangle
+                // of the faces that follow keeps a copy of the name until
+                // the scene is validated (a 50 kB name over 20 000 corners
+                // took a gigabyte before it was found to name nothing).
+                if let Err(m) = super::validate::name_check(name, self.limits.max_name_bytes) {
+                    return Err(a.err(m));
                 }
                 if !self.usemtl_names.contains_key(name) {
                     // Any more and one of them names no material.
@@ -1080,6 +1094,18 @@ impl<'a> Parser<'a> {
         if file.is_empty() {
             return Err(a.err("missing file name"));
         }
+        if self.mtl_names.contains(file) {
+            return Ok(());
+        }
+        // Other spellings of the same files (`./a.mtl`, `b/../a.mtl`) each
+        // cost a lookup too: a few per library allowed.
+        let max_names = MTL_NAMES_PER_FILE.saturating_mul(self.limits.max_mtl_files);
+        if self.mtl_names.len() >= max_names {
+            return Err(a.err(format!(
+                "more than {max_names} material library names ({MTL_NAMES_PER_FILE} per library)"
+            )));
+        }
+        self.mtl_names.insert(file.to_owned());
         let rel = Path::new(file);
         let mut depth = 0i64;
         for c in rel.components() {
@@ -1528,6 +1554,7 @@ fn prescan_mtl(
                     };
                     parse_obj_float(t).map_err(|m| err(format!("{what}: {m}")))?;
                 }
+                no_extra(&mut words).map_err(err)?;
                 set_colour_line(&mut blocks, keyword, line);
             }
             "Ns" | "Ni" | "d" => {
@@ -1535,6 +1562,7 @@ fn prescan_mtl(
                     return Err(err("missing value (argument 1)".into()));
                 };
                 parse_obj_float(t).map_err(err)?;
+                no_extra(&mut words).map_err(err)?;
             }
             "illum" => {
                 let t = words.next().unwrap_or("");
@@ -1543,6 +1571,7 @@ fn prescan_mtl(
                         "expected an illumination model 0..255, found `{t}`"
                     )));
                 }
+                no_extra(&mut words).map_err(err)?;
             }
             k if (k.starts_with("map_") || k == "bump")
                 && rest_of_line(raw, keyword).is_empty() =>
@@ -1555,6 +1584,15 @@ fn prescan_mtl(
         clean.push('\n');
     }
     Ok((blocks, clean))
+}
+
+/// An error for a value past the statement's last (`Kd 0.5 0.5 0.5 9`): it
+/// was ignored, where the same on a scene's `material` line is refused.
+fn no_extra<'t>(words: &mut impl Iterator<Item = &'t str>) -> Result<(), String> {
+    match words.next() {
+        Some(t) => Err(format!("unexpected extra argument `{t}`")),
+        None => Ok(()),
+    }
 }
 
 /// Notes that the last block's `keyword` colour (tobj keeps the last of
@@ -1604,6 +1642,22 @@ mod tests {
         let text = format!("{MINI}v 0 0 0\nv 1 0 0\nv 0 1 0\nusemtl nope\nf 1 2 3\n");
         let e = parse_str(&text, None).err();
         assert_eq!(e.as_ref().and_then(|e| e.line), Some(7), "{e:?}");
+    }
+
+    /// A name no material can have is refused on its `usemtl` line, before
+    /// the faces that follow copy it per triangle.
+    #[test]
+    fn usemtl_names_are_checked_on_their_line() {
+        for (name, says) in [
+            ("m".repeat(300), "longer than 256 bytes"),
+            ("two words".to_owned(), "whitespace"),
+        ] {
+            let text = format!("{MINI}v 0 0 0\nv 1 0 0\nv 0 1 0\nusemtl {name}\nf 1 2 3\n");
+            let e = parse_str(&text, None).err();
+            let at = e.as_ref().map(|e| (e.line, e.keyword.as_deref()));
+            assert_eq!(at, Some((Some(7), Some("usemtl"))), "{e:?}");
+            assert!(e.is_some_and(|e| e.message.contains(says)), "{name}");
+        }
     }
 
     #[test]

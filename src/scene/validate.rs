@@ -331,6 +331,10 @@ fn parallel(a: &Point, b: &Point) -> bool {
 pub const MAX_MAGNITUDE: f64 = 1e150;
 /// See [`MAX_MAGNITUDE`].
 pub const MIN_MAGNITUDE: f64 = 1e-150;
+/// The largest focus distance: above the farthest an eye and a target
+/// within [`MAX_MAGNITUDE`] can be apart, which a scene without a focus
+/// distance focuses at.
+pub const MAX_FOCUS_DISTANCE: f64 = 4e150;
 
 fn finite_check(p: &Point, what: &str) -> Result<(), String> {
     if finite3(p) {
@@ -433,7 +437,7 @@ fn unit_rgb(c: &Rgb, what: &str) -> Result<(), String> {
 /// Checks a material or portal name: non-empty, at most `max` bytes, no
 /// whitespace, control characters or `#` (so it can be written in a scene
 /// file).
-fn name_check(name: &str, max: usize) -> Result<(), String> {
+pub(super) fn name_check(name: &str, max: usize) -> Result<(), String> {
     name_len_check(name, max)?;
     if name
         .chars()
@@ -524,6 +528,15 @@ impl Checker<'_> {
                 ),
                 _ => {}
             }
+        }
+        // One alone would pair with the renderer's default of the other, a
+        // silent change of aspect (and the `.obj` `resolution` line cannot
+        // say it).
+        if d.width.is_some() != d.height.is_some() {
+            self.push(
+                Item::Resolution,
+                "width and height are given together or not at all".to_owned(),
+            );
         }
         if let (Some(w), Some(h)) = (d.width, d.height) {
             let pixels = u64::from(w) * u64::from(h);
@@ -726,8 +739,22 @@ impl Checker<'_> {
                 brightest = (v, item);
             }
         };
+        // Only what some shape or mesh uses glows: an unused bright
+        // material let a too-dim scene pass.
+        let used: std::collections::HashSet<&str> = desc
+            .shapes
+            .iter()
+            .map(shape_material)
+            .chain(
+                desc.meshes
+                    .iter()
+                    .flat_map(|m| m.materials.iter().map(String::as_str)),
+            )
+            .collect();
         for (index, m) in desc.materials.iter().enumerate() {
-            if let MaterialKind::Emissive { radiance } = &m.kind {
+            if let MaterialKind::Emissive { radiance } = &m.kind
+                && used.contains(m.name.as_str())
+            {
                 let item = Item::MaterialValue {
                     index,
                     name: m.name.clone(),
@@ -871,10 +898,13 @@ fn camera_check(c: &CameraDesc) -> Result<(), String> {
     {
         return Err(format!("focus distance must be finite and > 0, found {f}"));
     }
+    // As far as the eye and target can be apart (2 sqrt(3) 1e150): a scene
+    // without a focus distance focuses at the target, and `convert` writes
+    // that distance out.
     if let Some(f) = c.focus_distance
-        && f > MAX_MAGNITUDE
+        && f > MAX_FOCUS_DISTANCE
     {
-        return Err(format!("focus distance {f:e} is above 1e150"));
+        return Err(format!("focus distance {f:e} is above 4e150"));
     }
     // The frame as the build computes it, for what passes the checks above
     // and still cannot make one (a field of view of 5e-324 degrees, whose
@@ -1310,6 +1340,13 @@ mod tests {
             "a dim emitter beside a bright light"
         );
         assert_eq!(err(text(0.0, 0.0, 0.0)), None, "a black scene");
+        // A bright material nothing uses lights nothing; an emissive plane,
+        // seen, does reach the film.
+        let unused = format!("{}material spare emissive 1 1 1\n", text(1e-5, 0.0, 0.0));
+        let e = err(unused.clone()).unwrap_or_default();
+        assert!(e.starts_with("line 2: ") && e.contains("below"), "{e}");
+        let glow = format!("{unused}plane 0 -1 0  0 1 0  spare\n");
+        assert_eq!(err(glow), None, "an emissive plane");
     }
 
     #[test]

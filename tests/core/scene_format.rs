@@ -283,6 +283,49 @@ fn to_obj_refuses_what_obj_cannot_say() {
     }
 }
 
+/// A JSON scene with a width and no height (or the reverse) is refused at
+/// `defaults`: it rendered at the width given and the renderer's default
+/// height, and `convert` then refused it.
+#[test]
+fn json_defaults_give_width_and_height_together() {
+    let d = ok(BASE);
+    for (w, h) in [(Some(100), None), (None, Some(100))] {
+        let mut one = d.clone();
+        one.defaults.width = w;
+        one.defaults.height = h;
+        let json = serde_json::to_string(&one).expect("json");
+        let e = parse_json(&json).expect_err("one side alone");
+        assert!(
+            e.message.contains("width and height") && e.to_string().contains("defaults"),
+            "{e}"
+        );
+    }
+}
+
+/// A JSON thin-lens camera without a focus distance focuses at its target;
+/// `convert` writes that distance, which must load again, however far the
+/// target is (it was refused above 1e150, the largest coordinate, where
+/// eye and target can be 3.5e150 apart).
+#[test]
+fn a_far_focus_written_by_convert_loads() {
+    let mut d = ok(BASE);
+    d.camera.eye = [1e150, 1.0, 1e150];
+    d.camera.target = [-1e150, 1.0, -1e150];
+    d.camera.aperture = 0.1;
+    d.camera.focus_distance = None;
+    let json = serde_json::to_string(&d).expect("json");
+    let desc = parse_json(&json).expect("the JSON scene loads");
+    let obj = portalfarm::scene::write::to_obj(&desc).expect("obj");
+    let back = ok(&obj);
+    let f = back.camera.focus_distance.expect("a written focus");
+    assert!((f / (2e150 * 2f64.sqrt()) - 1.0).abs() < 1e-12, "{f:e}");
+    assert_err(
+        &replace_line(1, "camera 0 2 8  0 1 0  0 1 0  45 0.1 5e150"),
+        1,
+        "above 4e150",
+    );
+}
+
 /// `convert` keeps a JSON scene's image, if not every detail of its
 /// description: tobj numbers an OBJ mesh's vertices in the order its faces
 /// first use them and drops the unused ones (and a mesh of no triangles),
@@ -854,6 +897,25 @@ fn mtllib_may_name_several_files() {
             .contains("no file is named `a.mtl nowhere.mtl` either"),
         "{e}"
     );
+    // A name repeated is looked up once (a million cost a million path
+    // lookups); 256 spellings of one file pass, the 257th is refused.
+    let repeated = format!("{BASE}{}", "mtllib a.mtl a.mtl\n".repeat(5000));
+    let scene = write(tmp.path(), "r.obj", &repeated);
+    assert!(load_file(&scene).is_ok(), "a name repeated");
+    let spellings = |n: usize| -> String {
+        (0..n)
+            .map(|k| format!("mtllib {}a.mtl\n", "./".repeat(k)))
+            .collect()
+    };
+    let scene = write(tmp.path(), "p.obj", &format!("{BASE}{}", spellings(256)));
+    assert!(load_file(&scene).is_ok(), "256 spellings");
+    let scene = write(tmp.path(), "q.obj", &format!("{BASE}{}", spellings(257)));
+    let e = load_file(&scene).expect_err("257 spellings");
+    assert_eq!(e.line, Some(10 + 257), "{e}");
+    assert!(
+        e.message.contains("more than 256 material library names"),
+        "{e}"
+    );
 }
 
 /// `.mtl` forms other readers take: a comment after a name (the name was
@@ -1121,6 +1183,24 @@ fn mtl_errors_point_into_the_mtl_file() {
     let e = load_file(&scene).expect_err("Kd before newmtl");
     assert_eq!((e.line, e.keyword.as_deref()), (Some(3), Some("Kd")), "{e}");
     assert!(e.message.contains("before the first `newmtl`"), "{e}");
+
+    // A value past a statement's last is refused, as on a `material` line
+    // (it was ignored).
+    for (text, line, keyword) in [
+        ("newmtl a\nKd 0.5 0.5 0.5 9\n", 2, "Kd"),
+        ("newmtl a\nKd 0.5\nNs 10 20\n", 3, "Ns"),
+        ("newmtl a\nillum 2 3\n", 2, "illum"),
+    ] {
+        write(tmp.path(), "extra.mtl", text);
+        let scene = write(tmp.path(), "x.obj", &format!("{BASE}mtllib extra.mtl\n"));
+        let e = load_file(&scene).expect_err(text);
+        assert_eq!(
+            (e.line, e.keyword.as_deref()),
+            (Some(line), Some(keyword)),
+            "{text}: {e}"
+        );
+        assert!(e.message.contains("unexpected extra argument"), "{e}");
+    }
 
     // A material defined both in the scene and in the .mtl.
     write(tmp.path(), "dup.mtl", "newmtl white\nKd 1 1 1\n");
