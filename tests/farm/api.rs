@@ -1033,6 +1033,56 @@ async fn cancel_a_big_job_and_hang_up(c: &reqwest::Client, s: &Server) -> (Job, 
     (j, w)
 }
 
+/// A result whose worker hangs up while it is stored (the store locked,
+/// the client giving up after 50 ms) is still merged once the write lands.
+/// The merge ran in the request's own future, which the hang-up dropped:
+/// the result was durable but not merged, its lease live, to be charged
+/// as a failure and rendered again when the worker gave up on it.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_result_whose_worker_hung_up_is_merged() {
+    let s = Server::start(|_| {}).await;
+    let c = http();
+    let j = submit_ok(&c, &s.url, &small(), 0).await;
+    let w = register(&c, &s.url).await;
+    let l = lease(&c, &s.url, &w.worker_id).await.expect("unit");
+    let sc = scene_for(&c, &s.url, &l.scene_hash).await;
+    let body = render_unit(&sc, &l);
+    let hasty = portalfarm::farm::tls::client_builder(None)
+        .expect("client")
+        .timeout(Duration::from_millis(50))
+        .build()
+        .expect("client");
+    let lock = rusqlite::Connection::open(s.dir.path().join("farm.sqlite3")).expect("db");
+    lock.execute_batch("BEGIN EXCLUSIVE").expect("write lock");
+    let r = hasty
+        .put(format!("{}/v1/worker/leases/{}/result", s.url, l.lease_id))
+        .header("content-type", "application/octet-stream")
+        .body(body.clone())
+        .send()
+        .await;
+    lock.execute_batch("ROLLBACK").expect("unlock");
+    assert!(
+        r.as_ref().is_err_and(|e| e.is_timeout()),
+        "the result was answered while the store was locked: {r:?}"
+    );
+    let t0 = std::time::Instant::now();
+    while job(&c, &s.url, &j.id).await.progress.units_done < 1 {
+        assert!(
+            t0.elapsed() < Duration::from_secs(20),
+            "the stored result was never merged"
+        );
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+    // Its lease is done with: the worker's retry is a duplicate.
+    let again: ResultReply = put_result(&c, &s.url, &l.lease_id, body)
+        .await
+        .json()
+        .await
+        .expect("reply");
+    assert_eq!(again.status, ResultStatus::Duplicate);
+    s.stop().await;
+}
+
 /// A cancel whose client hangs up before the answer (here: at once) is
 /// still made durable: the job does not come back after a restart. The
 /// final write (the film as bytes, then SQLite) once ran in the request's
@@ -3761,6 +3811,9 @@ async fn submissions_in_flight_count_against_the_queue_bound() {
     // small(): 12 units; room for one.
     let s = Server::start(|c| c.max_open_units = 20).await;
     let c = http();
+    // Answered once the coordinator has opened its store: locked before
+    // that, on a loaded machine, its start failed on the lock.
+    assert!(list(&c, &format!("{}/v1/jobs", s.url)).await.jobs.is_empty());
     let db = s.dir.path().join("farm.sqlite3");
     let lock = rusqlite::Connection::open(&db).expect("db");
     lock.execute_batch("BEGIN EXCLUSIVE").expect("write lock");

@@ -462,7 +462,7 @@ async fn accept_result(
     // names none), as this route always told it; the batch route tells it
     // its sender.
     let items = [(id.as_str(), &bytes[..])];
-    let (mut replies, finished) =
+    let mut replies =
         store_and_merge(&s, &items, vec![verdict], merge_as.as_deref(), memory).await?;
     let Some(item) = replies.pop() else {
         return Err(ApiError::Unavailable("no reply for the result".into()));
@@ -470,9 +470,7 @@ async fn accept_result(
     if let Some(rays) = rays {
         tracing::debug!(rays, outcome = ?item.status, "unit result stored");
     }
-    // Durable and merged (or rejected), which is what the reply says; a
-    // failed end write is logged and retried.
-    s.persist_all(finished).await;
+    // Durable and merged (or rejected), which is what the reply says.
     match item.status {
         BatchItemStatus::Accepted => result_reply(ResultStatus::Accepted),
         BatchItemStatus::Duplicate => result_reply(ResultStatus::Duplicate),
@@ -547,15 +545,22 @@ fn judge(lease_id: &str, target: ResultTarget, data: &[u8], sender: Option<&str>
 /// bad ones' leases failed, under one lock; `sender` is the worker each
 /// merge is from ([`Scheduler::merge_from`]). `memory`, the decoded tiles'
 /// permit, is freed once they are merged, before the jobs that are due are
-/// folded. A failed write is a 503 with nothing applied. Returns the
-/// replies, in order, and the jobs that ended, for the caller to persist.
+/// folded, and the jobs that ended are made durable. A failed write is a
+/// 503 with nothing applied. Returns the replies, in order.
+///
+/// The work runs in a task of its own, awaited here: a worker that hangs
+/// up drops the request's future, and results made durable but then not
+/// merged (the future dropped in the write, or while the job's film was
+/// made) kept their leases live, to be charged as failures and rendered
+/// again when the worker gave up on them.
 async fn store_and_merge(
     s: &AppState,
     items: &[(&str, &[u8])],
     verdicts: Vec<Verdict>,
     sender: Option<&str>,
     memory: tokio::sync::SemaphorePermit<'_>,
-) -> ApiResult<(Vec<BatchItemReply>, Vec<Finished>)> {
+) -> ApiResult<Vec<BatchItemReply>> {
+    let ids: Vec<String> = items.iter().map(|(id, _)| (*id).to_owned()).collect();
     let mut ops = Vec::new();
     // The jobs with a result to merge, each once.
     let mut jobs = std::collections::BTreeSet::new();
@@ -573,9 +578,59 @@ async fn store_and_merge(
                 data: data.to_vec(),
                 worker_id: worker_id.clone(),
             });
-            jobs.insert(job_id.as_str());
+            jobs.insert(job_id.clone());
         }
     }
+    let memory = HeldPixels::take(s, memory);
+    let (s, sender) = (s.clone(), sender.map(str::to_owned));
+    tokio::spawn(async move {
+        let (replies, finished) =
+            merge_durably(&s, ids, ops, jobs, verdicts, sender.as_deref(), memory).await?;
+        // The jobs that ended, durable before the reply says so (a failed
+        // write is logged and retried), in this task too.
+        s.persist_all(finished).await;
+        Ok(replies)
+    })
+    .await
+    .map_err(|e| ApiError::Unavailable(format!("merging results: {e}")))?
+}
+
+/// Permits of [`Shared::result_pixels`](super::super::Shared) moved into a
+/// task (a `SemaphorePermit` borrows the semaphore): given back on drop.
+struct HeldPixels {
+    s: AppState,
+    permits: usize,
+}
+
+impl HeldPixels {
+    fn take(s: &AppState, permit: tokio::sync::SemaphorePermit<'_>) -> HeldPixels {
+        let permits = permit.num_permits();
+        permit.forget();
+        HeldPixels {
+            s: s.clone(),
+            permits,
+        }
+    }
+}
+
+impl Drop for HeldPixels {
+    fn drop(&mut self) {
+        self.s.result_pixels.add_permits(self.permits);
+    }
+}
+
+/// [`store_and_merge`]'s work: `ops` written, then each of `jobs` given
+/// its film, then every verdict applied under one lock; the replies and
+/// the jobs that ended.
+async fn merge_durably(
+    s: &AppState,
+    ids: Vec<String>,
+    ops: Vec<Op>,
+    jobs: std::collections::BTreeSet<String>,
+    verdicts: Vec<Verdict>,
+    sender: Option<&str>,
+    memory: HeldPixels,
+) -> ApiResult<(Vec<BatchItemReply>, Vec<Finished>)> {
     // Durable first, then merged.
     if !ops.is_empty() {
         s.store
@@ -583,17 +638,16 @@ async fn store_and_merge(
             .await
             .map_err(|e| ApiError::Unavailable(e.to_string()))?;
     }
-    for job_id in jobs {
+    for job_id in &jobs {
         ensure_film(s, job_id).await;
     }
     let mut finished = Vec::new();
     // Per job, its unfolded bytes and pixels after the last merge.
     let mut stored = std::collections::HashMap::new();
     let replies: Vec<BatchItemReply> = sched_starting(s, |sc| {
-        items
-            .iter()
+        ids.iter()
             .zip(verdicts)
-            .map(|((id, _), v)| {
+            .map(|(id, v)| {
                 let (status, error) = match v {
                     Verdict::Done(st) => (st, None),
                     Verdict::Bad(why) => {
@@ -763,14 +817,9 @@ pub async fn submit_results(
             },
         )
         .collect();
-    let (results, finished) =
-        store_and_merge(&s, &items, verdicts, worker_id.as_deref(), memory).await?;
+    // Durable, and the jobs they ended too, which is what the reply tells.
+    let results = store_and_merge(&s, &items, verdicts, worker_id.as_deref(), memory).await?;
     tracing::debug!(results = results.len(), "result batch stored");
-    // The results are durable, which is what the reply tells; a job end
-    // whose write fails is logged and retried (`persist_finished`). Every
-    // end's write starts before any is awaited: a worker that hangs up
-    // meanwhile must not leave the later jobs ended in memory only.
-    s.persist_all(finished).await;
     // The results are in; a worker this coordinator does not know gets no
     // units here and learns why at its next lease request.
     let leases = match &worker_id {
