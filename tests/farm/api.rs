@@ -3813,7 +3813,12 @@ async fn submissions_in_flight_count_against_the_queue_bound() {
     let c = http();
     // Answered once the coordinator has opened its store: locked before
     // that, on a loaded machine, its start failed on the lock.
-    assert!(list(&c, &format!("{}/v1/jobs", s.url)).await.jobs.is_empty());
+    assert!(
+        list(&c, &format!("{}/v1/jobs", s.url))
+            .await
+            .jobs
+            .is_empty()
+    );
     let db = s.dir.path().join("farm.sqlite3");
     let lock = rusqlite::Connection::open(&db).expect("db");
     lock.execute_batch("BEGIN EXCLUSIVE").expect("write lock");

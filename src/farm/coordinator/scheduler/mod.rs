@@ -62,7 +62,8 @@ pub struct SchedConfig {
     pub lease: Duration,
     /// Failures (reported or expired leases) of one unit that fail its job.
     pub max_unit_failures: u32,
-    /// Failures of one worker on one job that keep it off that job.
+    /// Failures of one worker on one job, with no unit of the job merged
+    /// from it since, that keep it off that job.
     pub max_worker_failures: u32,
     /// Pixels of the films that running jobs may hold together (64 bytes
     /// a pixel). A job that holds none yet starts only while its own fits
@@ -101,6 +102,19 @@ struct LeaseEntry {
     /// Taken back by a heartbeat after a restart: rendered partly before
     /// this process granted anything, so its time is no measure of speed.
     resumed: bool,
+}
+
+/// A lease whose expiry counted a failure, kept a while in case its worker
+/// turns out to have been paused ([`Scheduler::expired`]).
+#[derive(Debug, Clone)]
+struct Expiry {
+    at: Instant,
+    counted: Counted,
+    worker_id: Option<String>,
+    /// When it was granted, if this process timed all of its rendering (a
+    /// lease it granted, not one resumed): a late result's time, so its
+    /// samples count towards the job's rate and its worker's speed.
+    issued: Option<Instant>,
 }
 
 /// What a count of a failure counted: its unit's failure, and its worker's
@@ -213,7 +227,7 @@ pub struct Scheduler {
     /// Leases whose expiry counted a failure, when, what it counted and
     /// against which worker: a heartbeat on its way may still resume one,
     /// which takes the count back. Kept for [`Scheduler::closed_for`].
-    expired: HashMap<String, (Instant, Counted, Option<String>)>,
+    expired: HashMap<String, Expiry>,
     /// Jobs started and not yet handed to [`Scheduler::take_started`].
     started: Vec<(String, u64)>,
     pub workers: HashMap<String, WorkerEntry>,
@@ -765,8 +779,8 @@ impl Scheduler {
                 // job its worker went on rendering; a worker that is lost
                 // never beats again, so a unit that kills workers still
                 // fails its job.
-                if let Some((_, counted, expired_worker)) = self.expired.remove(lease_id) {
-                    self.forgive(&job_id, unit, expired_worker.as_deref(), counted);
+                if let Some(e) = self.expired.remove(lease_id) {
+                    self.forgive(&job_id, unit, e.worker_id.as_deref(), e.counted);
                 }
                 self.leases.insert(
                     lease_id.to_string(),
@@ -1046,8 +1060,9 @@ impl Scheduler {
         // (as when a heartbeat resumes the lease), and what the expiry
         // counted is taken back, or two pauses would keep a worker that
         // delivered both units off the job.
-        if let Some((_, counted, expired_worker)) = self.expired.remove(lease_id) {
-            self.forgive(job_id, unit, expired_worker.as_deref(), counted);
+        let expiry = self.expired.remove(lease_id);
+        if let Some(e) = &expiry {
+            self.forgive(job_id, unit, e.worker_id.as_deref(), e.counted);
         }
         let Some(job) = self.jobs.get_mut(job_id) else {
             return MergeOutcome::Discarded;
@@ -1079,10 +1094,14 @@ impl Scheduler {
         // The unit's time, when this process timed all of it: a lease it
         // granted. One from before a restart (resumed by a heartbeat or
         // not) was rendered partly before, and is not this run's speed.
+        // A result that outlived its lease was timed too: rendered here,
+        // late (its samples left out, the rate read low and the ETA long).
         let took = lease
             .as_ref()
             .filter(|l| !l.resumed)
-            .map(|l| l.issued.elapsed());
+            .map(|l| l.issued)
+            .or_else(|| expiry.and_then(|e| e.issued))
+            .map(|issued| issued.elapsed());
         if !job.merge(unit, tile, took.is_some()) {
             return MergeOutcome::Duplicate;
         }
@@ -1116,6 +1135,12 @@ impl Scheduler {
                 &w.name
             });
             job.credit(worker_id, name);
+            // It renders this job after all: its failures on it were
+            // outages or bad luck, and no longer count (two blips hours
+            // apart kept it off a long job for good).
+            if let Some(run) = job.run.as_mut() {
+                run.worker_failures.remove(worker_id);
+            }
         }
         let complete = job.units_done >= job.units_total;
         if let Some(t) = started {
@@ -1299,8 +1324,13 @@ impl Scheduler {
                     Some(now),
                 );
                 if counted.unit {
-                    self.expired
-                        .insert(id.clone(), (now, counted, l.worker_id.clone()));
+                    let e = Expiry {
+                        at: now,
+                        counted,
+                        worker_id: l.worker_id.clone(),
+                        issued: (!l.resumed).then_some(l.issued),
+                    };
+                    self.expired.insert(id.clone(), e);
                 }
                 out.extend(f);
             }
@@ -1309,7 +1339,7 @@ impl Scheduler {
         self.closed
             .retain(|_, t| now.saturating_duration_since(*t) < keep);
         self.expired
-            .retain(|_, (t, ..)| now.saturating_duration_since(*t) < keep);
+            .retain(|_, e| now.saturating_duration_since(e.at) < keep);
         let stale = Duration::from_secs(3600);
         let remembered = &mut self.remembered;
         let mut left = Vec::new();
@@ -2042,12 +2072,41 @@ mod tests {
             let got = s.merge_from(&l.lease_id, &job_id, unit, &tile, Some(&w));
             assert!(matches!(got, MergeOutcome::Merged(None)), "{got:?}");
             assert_eq!(blamed(&s), 0, "outage {outage}: taken back");
+            // Rendered under a lease this process granted: timed, late or
+            // not (its samples were left out of the job's rate).
+            assert_eq!(s.metrics.unit_seconds.count(), outage + 1, "timed");
         }
         // `other` is live (it takes a unit and gives it back), and `paused`
         // still gets the job's units.
         let g = s.lease(&other, t).expect("a unit");
         assert!(s.release(&g.lease_id));
         assert!(s.lease(&w, t).is_some(), "not kept off");
+    }
+
+    /// A worker's failures on a job count until it delivers one of the
+    /// job's units: a failure, a unit merged, and a failure again leave it
+    /// on the job (the two failures kept it off, for good).
+    #[test]
+    fn a_unit_delivered_clears_a_workers_failures_on_the_job() {
+        let t0 = Instant::now();
+        let mut s = sched(Duration::from_secs(10));
+        assert_eq!(s.cfg.max_worker_failures, 2);
+        s.add_job(job(&s, "j", 0, 16, 4));
+        let (a, b) = (s.register("a".into(), 1), s.register("b".into(), 1));
+        let fail = |s: &mut Scheduler| {
+            let l = s.lease(&a, t0).expect("a unit").lease_id;
+            assert!(matches!(s.fail(&l, "boom"), Some(None)));
+        };
+        fail(&mut s);
+        let l = s.lease(&a, t0).expect("a unit");
+        let (job_id, unit, tile) = tile_for(&s, &l.lease_id);
+        let got = s.merge_from(&l.lease_id, &job_id, unit, &tile, Some(&a));
+        assert!(matches!(got, MergeOutcome::Merged(None)), "{got:?}");
+        fail(&mut s);
+        // `b` is live and could take the job: `a` still gets its units.
+        let g = s.lease(&b, t0).expect("a unit");
+        assert!(s.release(&g.lease_id));
+        assert!(s.lease(&a, t0).is_some(), "kept off after one failure");
     }
 
     #[test]
