@@ -668,7 +668,7 @@ fn restore(store: &Store, sched: &mut Scheduler) -> Result<Vec<Finished>, StoreE
         };
         let state = JobState::from_name(&row.state).unwrap_or(JobState::Failed);
         let scene_json = Arc::new(lj.scene_json.unwrap_or_default());
-        let mut job = JobEntry::new(NewJob {
+        let new = NewJob {
             id: row.id.clone(),
             seq: row.seq,
             name: row.name,
@@ -679,7 +679,12 @@ fn restore(store: &Store, sched: &mut Scheduler) -> Result<Vec<Finished>, StoreE
             created_ms: row.created_ms,
             idempotency_key: row.idempotency_key,
             request_hash: row.request_hash,
-        });
+        };
+        let mut job = if state.is_terminal() {
+            JobEntry::without_units(new)
+        } else {
+            JobEntry::new(new)
+        };
         job.started_ms = row.started_ms;
         if state.is_terminal() {
             let end = StoredEnd {

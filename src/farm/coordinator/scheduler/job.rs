@@ -160,32 +160,45 @@ impl JobEntry {
         (std::cmp::Reverse(self.priority), self.seq)
     }
 
+    /// A job with every unit open.
     pub fn new(n: NewJob) -> JobEntry {
         let layout = Layout::new(&n.settings);
         let units = vec![UnitState::default(); layout.len()];
         let open = (0..layout.len() as u32).collect();
-        let s = &n.settings;
         // Unit 0 is the largest: tiles and passes are cut from the top-left
         // and from sample 0, so only the last ones are clipped.
         let unit_samples_max = layout
             .unit(0)
             .map_or(0, |(r, p)| r.area() as u64 * u64::from(p.end - p.start));
+        let run = RunData {
+            layout,
+            units,
+            open,
+            held_back: BTreeSet::new(),
+            film: None,
+            worker_failures: HashMap::new(),
+            worker_expired: HashMap::new(),
+            scene_json: n.scene_json.clone(),
+            rate: None,
+            unit_samples_max,
+            unfolded: 0,
+        };
+        JobEntry {
+            run: Some(run),
+            ..JobEntry::without_units(n)
+        }
+    }
+
+    /// A job without the unit state a running one keeps (`run` is `None`),
+    /// for one that ended before a restart: building the units' vector and
+    /// open set (a million entries each for a large job) for every ended
+    /// job of the history, to throw them away, made restarts slow.
+    pub fn without_units(n: NewJob) -> JobEntry {
+        let s = &n.settings;
         JobEntry {
             samples_total: u64::from(s.width) * u64::from(s.height) * u64::from(s.spp),
-            units_total: layout.len() as u64,
-            run: Some(RunData {
-                layout,
-                units,
-                open,
-                held_back: BTreeSet::new(),
-                film: None,
-                worker_failures: HashMap::new(),
-                worker_expired: HashMap::new(),
-                scene_json: n.scene_json,
-                rate: None,
-                unit_samples_max,
-                unfolded: 0,
-            }),
+            units_total: Layout::count(s),
+            run: None,
             id: n.id,
             seq: n.seq,
             name: n.name,

@@ -239,6 +239,10 @@ pub struct Scheduler {
     /// [`REMEMBERED_WORKERS`], as the store's rows.
     retired: HashSet<String>,
     pub idempotency: HashMap<String, String>,
+    /// The scene texts jobs hold, by hash ([`Scheduler::share_scene`]).
+    scenes: HashMap<String, std::sync::Weak<Vec<u8>>>,
+    /// Entries left at the last sweep of `scenes`.
+    scenes_kept: usize,
     pub next_seq: u64,
     /// Work units of submissions checked against `--max-open-units` but
     /// not yet queued (their store write in flight): counted with the
@@ -283,6 +287,8 @@ impl Scheduler {
             remembered: HashMap::new(),
             retired: HashSet::new(),
             idempotency: HashMap::new(),
+            scenes: HashMap::new(),
+            scenes_kept: 0,
             next_seq: 1,
             reserved_units: 0,
             work: Arc::new(Notify::new()),
@@ -306,7 +312,10 @@ impl Scheduler {
         }
     }
 
-    pub fn add_job(&mut self, job: JobEntry) {
+    pub fn add_job(&mut self, mut job: JobEntry) {
+        if let Some(run) = job.run.as_mut() {
+            self.share_scene(&job.scene_hash, &mut run.scene_json);
+        }
         // Saturating: a seq is a stored number, and `u64::MAX + 1` panicked.
         self.next_seq = self.next_seq.max(job.seq.saturating_add(1));
         if let Some(k) = &job.idempotency_key {
@@ -325,6 +334,26 @@ impl Scheduler {
         if runnable {
             self.work.notify_waiters();
         }
+    }
+
+    /// Points `json` at the copy of scene `hash` that another job holds,
+    /// if one does, else makes it the copy to share: jobs of one scene hold
+    /// one (a client queuing many small jobs of a 1 MiB scene held a
+    /// mebibyte per job). A lost scene (empty) is left alone. Entries
+    /// whose jobs are all gone are dropped each time the map doubles.
+    fn share_scene(&mut self, hash: &str, json: &mut Arc<Vec<u8>>) {
+        if json.is_empty() {
+            return;
+        }
+        if let Some(live) = self.scenes.get(hash).and_then(std::sync::Weak::upgrade) {
+            *json = live;
+            return;
+        }
+        if self.scenes.len() >= 2 * self.scenes_kept.max(64) {
+            self.scenes.retain(|_, w| w.strong_count() > 0);
+            self.scenes_kept = self.scenes.len();
+        }
+        self.scenes.insert(hash.to_owned(), Arc::downgrade(json));
     }
 
     /// Removes a job that could not be made durable.
@@ -1470,6 +1499,87 @@ mod tests {
             idempotency_key: None,
             request_hash: None,
         })
+    }
+
+    /// Jobs of one scene hold one copy of its text, however each arrived;
+    /// the index of copies does not outgrow the jobs that hold them.
+    #[test]
+    fn jobs_of_one_scene_share_its_text() {
+        let mut s = sched(Duration::from_secs(10));
+        let with_scene = |s: &Scheduler, id: &str, hash: &str| {
+            let mut j = job(s, id, 0, 16, 4);
+            j.scene_hash = hash.into();
+            if let Some(run) = j.run.as_mut() {
+                // A fresh allocation each time, as each submission's is.
+                run.scene_json = Arc::new(format!("scene {hash}").into_bytes());
+            }
+            j
+        };
+        for (id, hash) in [("a", "x"), ("b", "x"), ("c", "y")] {
+            let j = with_scene(&s, id, hash);
+            s.add_job(j);
+        }
+        let text = |s: &Scheduler, id: &str| s.jobs[id].run.as_ref().map(|r| r.scene_json.clone());
+        let (a, b, c) = (text(&s, "a"), text(&s, "b"), text(&s, "c"));
+        assert!(
+            matches!((&a, &b), (Some(a), Some(b)) if Arc::ptr_eq(a, b)),
+            "one copy"
+        );
+        assert!(matches!((&a, &c), (Some(a), Some(c)) if !Arc::ptr_eq(a, c)));
+        assert_eq!(c.as_deref().map(Vec::as_slice), Some(&b"scene y"[..]));
+        for k in 0..1000 {
+            let id = format!("gone{k}");
+            let j = with_scene(&s, &id, &format!("h{k}"));
+            s.add_job(j);
+            s.remove_job(&id);
+        }
+        assert!(
+            s.scenes.len() <= 128,
+            "{} entries for 2 scenes",
+            s.scenes.len()
+        );
+    }
+
+    /// An ended job restored without its unit state reads as the same job:
+    /// its unit and sample totals are the full job's, for sizes whose last
+    /// tiles and passes are cut short.
+    #[test]
+    fn a_job_without_units_counts_as_the_full_job() {
+        for (w, h, tile, spp, pass) in [(16, 4, 4, 1, 1), (17, 5, 4, 7, 3), (1, 1, 64, 9, 4)] {
+            let settings = SettingsOverrides {
+                width: Some(w),
+                height: Some(h),
+                tile: Some(tile),
+                spp: Some(spp),
+                samples_per_pass: Some(pass),
+                ..Default::default()
+            }
+            .resolve(&SceneDefaults::default(), &Limits::default())
+            .expect("valid settings");
+            let n = || NewJob {
+                id: "j".into(),
+                seq: 0,
+                name: "j".into(),
+                priority: 0,
+                scene_hash: "h".into(),
+                scene_json: Arc::new(Vec::new()),
+                settings: settings.clone(),
+                created_ms: 0,
+                idempotency_key: None,
+                request_hash: None,
+            };
+            let (full, bare) = (JobEntry::new(n()), JobEntry::without_units(n()));
+            assert!(bare.run.is_none());
+            assert_eq!(
+                (bare.units_total, bare.samples_total),
+                (full.units_total, full.samples_total),
+                "{w}x{h}, tile {tile}, {spp} spp in passes of {pass}"
+            );
+            assert_eq!(
+                full.units_total as usize,
+                full.run.as_ref().map_or(0, |r| r.units.len())
+            );
+        }
     }
 
     const KEY: LeaseKey = [7; 32];
