@@ -73,13 +73,10 @@ pub struct MaterialDesc {
     pub kind: MaterialKind,
 }
 
+/// Written tagged by `type`; read as one flat object, then by its type
+/// (see the end of this file).
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
-#[serde(
-    tag = "type",
-    rename_all = "lowercase",
-    deny_unknown_fields,
-    expecting = "a material kind object with a `type`"
-)]
+#[serde(tag = "type", rename_all = "lowercase", try_from = "RawKind")]
 pub enum MaterialKind {
     /// Lambertian reflection with this albedo (each channel in [0, 1]).
     Diffuse { albedo: Rgb },
@@ -91,14 +88,11 @@ pub enum MaterialKind {
     Emissive { radiance: Rgb },
 }
 
-/// An analytic shape. `material` names a [`MaterialDesc`].
+/// An analytic shape. `material` names a [`MaterialDesc`]. Written tagged
+/// by `type`; read as one flat object, then by its type (see the end of
+/// this file).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(
-    tag = "type",
-    rename_all = "lowercase",
-    deny_unknown_fields,
-    expecting = "a shape object with a `type`"
-)]
+#[serde(tag = "type", rename_all = "lowercase", try_from = "RawShape")]
 pub enum ShapeDesc {
     Sphere {
         center: Point,
@@ -166,4 +160,216 @@ pub struct PortalDesc {
     pub radius: f64,
     /// Name of the linked portal (not itself).
     pub link: String,
+}
+
+// Shapes and material kinds are read as one flat object each, then sorted
+// by `type`: serde reads an internally tagged enum by buffering the whole
+// object first (17 times the text of a field of junk, 1.3 GB for 80 MB,
+// before the unknown field was refused). Flat, an unknown field fails
+// where it is read; a field of another type is refused by name.
+
+#[derive(Deserialize)]
+#[serde(rename_all = "lowercase")]
+enum ShapeType {
+    Sphere,
+    Plane,
+    Quad,
+    Disc,
+}
+
+/// Every field a shape of any type may have.
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields, expecting = "a shape object with a `type`")]
+struct RawShape {
+    #[serde(rename = "type")]
+    kind: ShapeType,
+    center: Option<Point>,
+    radius: Option<f64>,
+    point: Option<Point>,
+    normal: Option<Point>,
+    origin: Option<Point>,
+    edge1: Option<Point>,
+    edge2: Option<Point>,
+    material: Option<String>,
+}
+
+/// The field `name`, present for a shape or kind of type `what`.
+fn needed<T>(v: Option<T>, name: &str) -> Result<T, String> {
+    v.ok_or_else(|| format!("missing field `{name}`"))
+}
+
+/// An error naming the first of `fields` (name, present) that is given
+/// though a `what` has no such field.
+fn none_of(what: &str, fields: &[(&str, bool)]) -> Result<(), String> {
+    match fields.iter().find(|(_, given)| *given) {
+        Some((name, _)) => Err(format!("unknown field `{name}` for a {what}")),
+        None => Ok(()),
+    }
+}
+
+impl TryFrom<RawShape> for ShapeDesc {
+    type Error = String;
+    fn try_from(r: RawShape) -> Result<ShapeDesc, String> {
+        let material = needed(r.material, "material")?;
+        let (center, radius, point, normal) = (
+            r.center.is_some(),
+            r.radius.is_some(),
+            r.point.is_some(),
+            r.normal.is_some(),
+        );
+        let (origin, edge1, edge2) = (r.origin.is_some(), r.edge1.is_some(), r.edge2.is_some());
+        Ok(match r.kind {
+            ShapeType::Sphere => {
+                none_of(
+                    "sphere",
+                    &[
+                        ("point", point),
+                        ("normal", normal),
+                        ("origin", origin),
+                        ("edge1", edge1),
+                        ("edge2", edge2),
+                    ],
+                )?;
+                ShapeDesc::Sphere {
+                    center: needed(r.center, "center")?,
+                    radius: needed(r.radius, "radius")?,
+                    material,
+                }
+            }
+            ShapeType::Plane => {
+                none_of(
+                    "plane",
+                    &[
+                        ("center", center),
+                        ("radius", radius),
+                        ("origin", origin),
+                        ("edge1", edge1),
+                        ("edge2", edge2),
+                    ],
+                )?;
+                ShapeDesc::Plane {
+                    point: needed(r.point, "point")?,
+                    normal: needed(r.normal, "normal")?,
+                    material,
+                }
+            }
+            ShapeType::Quad => {
+                none_of(
+                    "quad",
+                    &[
+                        ("center", center),
+                        ("radius", radius),
+                        ("point", point),
+                        ("normal", normal),
+                    ],
+                )?;
+                ShapeDesc::Quad {
+                    origin: needed(r.origin, "origin")?,
+                    edge1: needed(r.edge1, "edge1")?,
+                    edge2: needed(r.edge2, "edge2")?,
+                    material,
+                }
+            }
+            ShapeType::Disc => {
+                none_of(
+                    "disc",
+                    &[
+                        ("point", point),
+                        ("origin", origin),
+                        ("edge1", edge1),
+                        ("edge2", edge2),
+                    ],
+                )?;
+                ShapeDesc::Disc {
+                    center: needed(r.center, "center")?,
+                    normal: needed(r.normal, "normal")?,
+                    radius: needed(r.radius, "radius")?,
+                    material,
+                }
+            }
+        })
+    }
+}
+
+#[derive(Deserialize)]
+#[serde(rename_all = "lowercase")]
+enum KindType {
+    Diffuse,
+    Mirror,
+    Glossy,
+    Emissive,
+}
+
+/// Every field a material kind of any type may have.
+#[derive(Deserialize)]
+#[serde(
+    deny_unknown_fields,
+    expecting = "a material kind object with a `type`"
+)]
+struct RawKind {
+    #[serde(rename = "type")]
+    kind: KindType,
+    albedo: Option<Rgb>,
+    tint: Option<Rgb>,
+    roughness: Option<f64>,
+    radiance: Option<Rgb>,
+}
+
+impl TryFrom<RawKind> for MaterialKind {
+    type Error = String;
+    fn try_from(r: RawKind) -> Result<MaterialKind, String> {
+        let (albedo, tint, roughness, radiance) = (
+            r.albedo.is_some(),
+            r.tint.is_some(),
+            r.roughness.is_some(),
+            r.radiance.is_some(),
+        );
+        Ok(match r.kind {
+            KindType::Diffuse => {
+                none_of(
+                    "diffuse material",
+                    &[
+                        ("tint", tint),
+                        ("roughness", roughness),
+                        ("radiance", radiance),
+                    ],
+                )?;
+                MaterialKind::Diffuse {
+                    albedo: needed(r.albedo, "albedo")?,
+                }
+            }
+            KindType::Mirror => {
+                none_of(
+                    "mirror material",
+                    &[
+                        ("albedo", albedo),
+                        ("roughness", roughness),
+                        ("radiance", radiance),
+                    ],
+                )?;
+                MaterialKind::Mirror {
+                    tint: needed(r.tint, "tint")?,
+                }
+            }
+            KindType::Glossy => {
+                none_of(
+                    "glossy material",
+                    &[("albedo", albedo), ("radiance", radiance)],
+                )?;
+                MaterialKind::Glossy {
+                    tint: needed(r.tint, "tint")?,
+                    roughness: needed(r.roughness, "roughness")?,
+                }
+            }
+            KindType::Emissive => {
+                none_of(
+                    "emissive material",
+                    &[("albedo", albedo), ("tint", tint), ("roughness", roughness)],
+                )?;
+                MaterialKind::Emissive {
+                    radiance: needed(r.radiance, "radiance")?,
+                }
+            }
+        })
+    }
 }

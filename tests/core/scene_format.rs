@@ -283,6 +283,70 @@ fn to_obj_refuses_what_obj_cannot_say() {
     }
 }
 
+/// JSON shapes and material kinds are read flat, then by `type`: an
+/// unknown field, one of another type, a missing one and an unknown type
+/// are refused by name, with a line. (Read as internally tagged enums they
+/// were buffered whole first: 17 times the text of a field of junk.)
+#[test]
+fn json_shapes_and_kinds_refuse_fields_by_name() {
+    let d = ok(BASE);
+    let json = serde_json::to_string_pretty(&d).expect("json");
+    assert_eq!(parse_json(&json).expect("round trip"), d);
+    let sphere = r#""type": "sphere""#;
+    let diffuse = r#""type": "diffuse""#;
+    for (from, to, says) in [
+        (
+            sphere,
+            r#""type": "sphere", "junk": [0, 0, 0]"#,
+            "unknown field `junk`",
+        ),
+        (
+            sphere,
+            r#""type": "sphere", "normal": [0, 1, 0]"#,
+            "unknown field `normal` for a sphere",
+        ),
+        (sphere, r#""type": "cube""#, "unknown variant `cube`"),
+        (
+            diffuse,
+            r#""type": "glossy""#,
+            "unknown field `albedo` for a glossy material",
+        ),
+        (
+            diffuse,
+            r#""type": "emissive", "albedo2": 1"#,
+            "unknown field `albedo2`",
+        ),
+        (
+            diffuse,
+            r#""type": "mirror", "albedo": null, "tint": [1, 1, 1]"#,
+            "duplicate field `albedo`",
+        ),
+    ] {
+        assert_eq!(json.matches(from).count(), 1, "{from}");
+        let bad = json.replace(from, to);
+        let e = parse_json(&bad).expect_err(to);
+        assert!(e.message.contains(says) && e.line.is_some(), "{to}: {e}");
+    }
+    // A field left out, and a type left out.
+    for (text, says) in [
+        (
+            r#"{"type": "plane", "normal": [0, 1, 0], "material": "w"}"#,
+            "missing field `point`",
+        ),
+        (
+            r#"{"point": [0, 0, 0], "normal": [0, 1, 0], "material": "w"}"#,
+            "missing field `type`",
+        ),
+        (
+            r#"{"type": "disc", "center": [0, 0, 0], "normal": [0, 1, 0], "radius": 1}"#,
+            "missing field `material`",
+        ),
+    ] {
+        let e = serde_json::from_str::<ShapeDesc>(text).expect_err(text);
+        assert!(e.to_string().contains(says), "{text}: {e}");
+    }
+}
+
 /// A JSON scene with a width and no height (or the reverse) is refused at
 /// `defaults`: it rendered at the width given and the renderer's default
 /// height, and `convert` then refused it.
