@@ -475,13 +475,18 @@ impl Scheduler {
     /// ([`SchedConfig::max_film_pixels`]): while the first of them does not
     /// fit, none starts (a smaller one behind it would keep the budget
     /// full, and it would never start), and the running jobs go on.
-    fn pick_job(&self, worker_id: &str, now: Instant) -> Option<String> {
-        Some(
-            self.leasable_jobs(worker_id, now)
-                .min_by_key(|j| j.rank())?
-                .id
-                .clone(),
-        )
+    ///
+    /// Units held back after a restart ([`JobEntry::hold_back`]) go last
+    /// of all, after every job's open units: a job with only those is
+    /// picked only when no job has an open unit, and then says so (`true`).
+    /// A higher-priority job's held-back units went first, to be told
+    /// "re-leased" at the next heartbeat of the worker rendering them.
+    fn pick_job(&self, worker_id: &str, now: Instant) -> Option<(String, bool)> {
+        let held_only = |j: &JobEntry| j.run.as_ref().is_none_or(|r| r.open.is_empty());
+        let j = self
+            .leasable_jobs(worker_id, now)
+            .min_by_key(|j| (held_only(j), j.rank()))?;
+        Some((j.id.clone(), held_only(j)))
     }
 
     /// The unfinished jobs [`Scheduler::pick_job`] chooses among: those
@@ -533,8 +538,9 @@ impl Scheduler {
         })
     }
 
-    /// Leases the lowest open unit (earliest pass) of `job_id`.
-    fn grant(&mut self, job_id: &str, worker_id: &str, now: Instant) -> Option<Lease> {
+    /// Leases the lowest open unit (earliest pass) of `job_id`, or with
+    /// `held` the lowest held back.
+    fn grant(&mut self, job_id: &str, worker_id: &str, held: bool, now: Instant) -> Option<Lease> {
         let lease_ms = self.cfg.lease.as_millis() as u64;
         let job = self.jobs.get_mut(job_id)?;
         let run = job.run.as_mut()?;
@@ -549,8 +555,11 @@ impl Scheduler {
         {
             rate.resume(now, job.samples_done);
         }
-        // The lowest unit not held back, else the lowest held back.
-        let unit = *run.open.first().or_else(|| run.held_back.first())?;
+        let unit = *if held {
+            run.held_back.first()
+        } else {
+            run.open.first()
+        }?;
         run.open.remove(&unit);
         run.held_back.remove(&unit);
         let (rect, samples) = run.layout.unit(unit)?;
@@ -628,11 +637,11 @@ impl Scheduler {
         self.touch_worker(worker_id, now);
         let mut out = Vec::with_capacity((max as usize).min(256));
         while out.len() < max as usize {
-            let Some(job_id) = self.pick_job(worker_id, now) else {
+            let Some((job_id, held)) = self.pick_job(worker_id, now) else {
                 break;
             };
             while out.len() < max as usize {
-                match self.grant(&job_id, worker_id, now) {
+                match self.grant(&job_id, worker_id, held, now) {
                     Some(g) => out.push(g),
                     None => break,
                 }
@@ -2727,6 +2736,31 @@ mod tests {
         let mut fresh = job(&after, "k", 0, 16, 4);
         fresh.hold_back(2);
         assert!(fresh.run.as_ref().is_some_and(|r| r.held_back.is_empty()));
+    }
+
+    /// Held-back units go after every job's open units, a lower-priority
+    /// job's included: a job whose units are all held back gives them
+    /// only when no job has an open unit left.
+    #[test]
+    fn held_back_units_wait_behind_other_jobs_open_units() {
+        let t0 = Instant::now();
+        let mut s = sched(Duration::from_secs(30));
+        let mut j = job(&s, "j", 1, 16, 4);
+        j.started_ms = Some(1);
+        j.hold_back(4);
+        s.add_job(j);
+        s.add_job(job(&s, "k", 0, 8, 4));
+        let x = s.register("x".into(), 1);
+        let got: Vec<(String, u32)> = s
+            .lease_many(&x, 6, t0)
+            .into_iter()
+            .map(|l| (l.job_id, l.unit))
+            .collect();
+        let want: Vec<(String, u32)> = [("k", 0), ("k", 1), ("j", 0), ("j", 1), ("j", 2), ("j", 3)]
+            .iter()
+            .map(|&(j, u)| (j.to_string(), u))
+            .collect();
+        assert_eq!(got, want);
     }
 
     /// A worker whose first call after a restart is a result (on a lease
