@@ -138,8 +138,9 @@ impl Sphere {
     /// scale is 2^12 ulps of it: the near root's error, about `ulp(scale) /
     /// cos` for a ray at angle `acos(cos)` to the normal, stays inside it
     /// down to grazing angles of cos 2^-12. The price is a gap: a ray
-    /// from another surface that close to the sphere passes it (1.8e-8 on
-    /// that ground sphere, 1.2e-5 on an Earth-sized one).
+    /// from another surface that close to the sphere (1.8e-8 on that
+    /// ground sphere, 1.2e-5 on an Earth-sized one) skips the near side
+    /// and, heading in, meets the far side from within.
     ///
     /// At most 2^-20 of the radius, though: a small sphere far from the
     /// origin (radius 1 at 1e13, a skin of 9) was seen through from 4 units

@@ -502,6 +502,23 @@ fn assert_unbiased_on(text: &str) {
     reference.max_depth = 1;
     reference.seed = 1 << 40;
     let r = block_stats(&sc, &reference, REPS, 4);
+    // The control: the portals shape this image (without them some block
+    // of the reference moves by more than 6 standard errors), so agreeing
+    // here is agreeing on the light through them, not on a black frame.
+    let bare: Vec<&str> = text
+        .lines()
+        .filter(|l| !l.trim_start().starts_with("portal"))
+        .collect();
+    let without = block_stats(&scene(&bare.join("\n")), &reference, REPS, 4);
+    let moved = r
+        .iter()
+        .zip(&without)
+        .map(|(&(m1, e1), &(m2, e2))| (m1 - m2).abs() / e1.hypot(e2).max(f64::MIN_POSITIVE))
+        .fold(0.0, f64::max);
+    assert!(
+        moved > 6.0,
+        "the portals barely change the image: {moved:.1} standard errors"
+    );
     let alpha = 1e-3 / (unbiased.len() * r.len()) as f64;
     for pl in unbiased {
         let mut s = settings(16, 12, 32, IntegratorKind::Path, pl);
