@@ -138,7 +138,11 @@ impl Prim {
             Prim::Sphere(s) => s.center += v,
             Prim::Quad(q) => q.origin += v,
             Prim::Disc(d) => d.center += v,
-            Prim::Triangle(t) => t.a += v,
+            Prim::Triangle(t) => {
+                t.a += v;
+                t.b += v;
+                t.c += v;
+            }
         }
     }
     pub fn bounds(&self) -> Aabb {
@@ -398,6 +402,10 @@ fn lift_flush_lights(surfaces: &mut [Surface], planes: &[(Plane, u32)], gap: f64
     // The flat surfaces that are not lights, found by region: testing each
     // against every light took quadratic time (13.5 s for 80 000 emissive
     // triangles).
+    let flat_light = |s: &Surface| s.light.is_some() && !matches!(s.prim, Prim::Sphere(_));
+    if !surfaces.iter().any(flat_light) {
+        return 0;
+    }
     let others: Vec<u32> = (0..surfaces.len() as u32)
         .filter(|&k| {
             let s = &surfaces[k as usize];
@@ -1702,35 +1710,51 @@ mod flush_tests {
     fn a_light_in_a_ceilings_plane_is_lifted_in_front_of_it() {
         // Coordinates out to 6, and the camera within them: the widest gap.
         let gap = FLUSH * (6.0 + 6.0);
+        let shapes = |y: f64| {
+            [
+                format!("quad -1 {y} -1  2 0 0  0 0 2  light\n"),
+                // The same square as two mesh triangles, facing down.
+                format!(
+                    "v -1 {y} -1\nv 1 {y} -1\nv 1 {y} 1\nv -1 {y} 1\nusemtl light\n\
+                     f 1 2 3\nf 1 3 4\n"
+                ),
+            ]
+        };
         for (recess, lifted) in [(0.0, true), (0.5 * gap, true), (1.5 * gap, false)] {
-            let text = format!(
-                "camera 0 1 5  0 0 0  0 1 0  40\nmaterial w diffuse 0.5 0.5 0.5\n\
-                 material light emissive 1 1 1\nquad -1 {} -1  2 0 0  0 0 2  light\n\
-                 quad -2 6 -2  4 0 0  0 0 4  w\n",
-                6.0 + recess
-            );
-            let scene = test_scene(&text);
-            let y = scene.sample_light(0, [0.5, 0.5]).expect("light point").p.y;
-            let want = if lifted {
-                6.0 - 0.5 * gap
-            } else {
-                6.0 + recess
-            };
-            assert!(
-                (y - want).abs() <= 4.0 * f64::EPSILON * 6.0,
-                "recessed {recess:e}: light at y = {y}, want {want}"
-            );
-            for x in [-0.9, -0.3, 0.0, 0.5, 0.99] {
-                let o = DVec3::new(x * 0.5, 0.0, 0.3);
-                let aim = DVec3::new(x, 6.0, -0.7 * x);
-                let hit = scene
-                    .intersect(&Ray::new(o, (aim - o).normalize()), f64::INFINITY)
-                    .expect("the ceiling or the light");
-                assert_eq!(
-                    scene.light_of(&hit.kind).is_some(),
-                    lifted,
-                    "recessed {recess:e}, towards {aim}"
+            for light in shapes(6.0 + recess) {
+                let text = format!(
+                    "camera 0 1 5  0 0 0  0 1 0  40\nmaterial w diffuse 0.5 0.5 0.5\n\
+                 material light emissive 1 1 1\n{light}\
+                 quad -2 6 -2  4 0 0  0 0 4  w\n"
                 );
+                let scene = test_scene(&text);
+                let y = scene.sample_light(0, [0.5, 0.5]).expect("light point").p.y;
+                let want = if lifted {
+                    6.0 - 0.5 * gap
+                } else {
+                    6.0 + recess
+                };
+                assert!(
+                    (y - want).abs() <= 4.0 * f64::EPSILON * 6.0,
+                    "recessed {recess:e}: light at y = {y}, want {want}"
+                );
+                for x in [-0.9, -0.3, 0.0, 0.5, 0.99] {
+                    let o = DVec3::new(x * 0.5, 0.0, 0.3);
+                    let aim = DVec3::new(x, 6.0, -0.7 * x);
+                    let hit = scene
+                        .intersect(&Ray::new(o, (aim - o).normalize()), f64::INFINITY)
+                        .expect("the ceiling or the light");
+                    assert_eq!(
+                        scene.light_of(&hit.kind).is_some(),
+                        lifted,
+                        "{light}recessed {recess:e}, towards {aim}"
+                    );
+                }
+                // Every corner moved, not one: the light stays flat.
+                for u in [[0.02, 0.5], [0.98, 0.03], [0.5, 0.97]] {
+                    let p = scene.sample_light(0, u).expect("light point").p;
+                    assert!((p.y - y).abs() <= 4.0 * f64::EPSILON * 6.0, "{light}{p}");
+                }
             }
         }
     }

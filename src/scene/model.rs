@@ -183,14 +183,32 @@ enum ShapeType {
 struct RawShape {
     #[serde(rename = "type")]
     kind: ShapeType,
+    #[serde(default, deserialize_with = "present")]
     center: Option<Point>,
+    #[serde(default, deserialize_with = "present")]
     radius: Option<f64>,
+    #[serde(default, deserialize_with = "present")]
     point: Option<Point>,
+    #[serde(default, deserialize_with = "present")]
     normal: Option<Point>,
+    #[serde(default, deserialize_with = "present")]
     origin: Option<Point>,
+    #[serde(default, deserialize_with = "present")]
     edge1: Option<Point>,
+    #[serde(default, deserialize_with = "present")]
     edge2: Option<Point>,
+    #[serde(default, deserialize_with = "present")]
     material: Option<String>,
+}
+
+/// A field that is given: `null` is no value of it (read as absent, a
+/// `"normal": null` on a sphere passed), only a missing key is `None`.
+fn present<'de, D, T>(d: D) -> Result<Option<T>, D::Error>
+where
+    D: serde::Deserializer<'de>,
+    T: Deserialize<'de>,
+{
+    T::deserialize(d).map(Some)
 }
 
 /// The field `name`, present for a shape or kind of type `what`.
@@ -309,9 +327,13 @@ enum KindType {
 struct RawKind {
     #[serde(rename = "type")]
     kind: KindType,
+    #[serde(default, deserialize_with = "present")]
     albedo: Option<Rgb>,
+    #[serde(default, deserialize_with = "present")]
     tint: Option<Rgb>,
+    #[serde(default, deserialize_with = "present")]
     roughness: Option<f64>,
+    #[serde(default, deserialize_with = "present")]
     radiance: Option<Rgb>,
 }
 

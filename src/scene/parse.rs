@@ -738,11 +738,18 @@ impl<'a> Parser<'a> {
             }
             "mtllib" => {
                 let names = rest_of_line(text, keyword);
+                if !names.contains(char::is_whitespace) {
+                    return self.mtllib(&a, names);
+                }
+                // A line of several names met before is not looked at again
+                // (the test below for a file of the whole name is a lookup).
+                if !self.new_mtl_name(&a, names)? {
+                    return Ok(());
+                }
                 // OBJ lists several libraries on one line; some exporters
                 // write one name with spaces, taken whole when it is a file.
-                let whole = self.base_dir.is_some_and(|b| b.join(names).is_file());
-                if whole || !names.contains(char::is_whitespace) {
-                    self.mtllib(&a, names)
+                if self.base_dir.is_some_and(|b| b.join(names).is_file()) {
+                    self.read_mtllib(&a, names)
                 } else {
                     names.split_whitespace().try_for_each(|file| {
                         self.mtllib(&a, file).map_err(|mut e| {
@@ -1087,25 +1094,47 @@ impl<'a> Parser<'a> {
         Ok(())
     }
 
-    fn mtllib(&mut self, a: &Args<'_>, file: &str) -> Result<(), SceneError> {
-        let Some(base) = self.base_dir else {
+    /// Whether `name` (a library's name, or a whole `mtllib` line of
+    /// several) is met for the first time, noting it if so; an error past
+    /// the limit of names. Other spellings of the same files (`./a.mtl`,
+    /// `b/../a.mtl`) each cost a lookup too: a few per library allowed.
+    fn new_mtl_name(&mut self, a: &Args<'_>, name: &str) -> Result<bool, SceneError> {
+        if self.base_dir.is_none() {
             return Err(a.err("external files are not allowed here"));
-        };
-        if file.is_empty() {
-            return Err(a.err("missing file name"));
         }
-        if self.mtl_names.contains(file) {
-            return Ok(());
+        if self.mtl_names.contains(name) {
+            return Ok(false);
         }
-        // Other spellings of the same files (`./a.mtl`, `b/../a.mtl`) each
-        // cost a lookup too: a few per library allowed.
         let max_names = MTL_NAMES_PER_FILE.saturating_mul(self.limits.max_mtl_files);
         if self.mtl_names.len() >= max_names {
             return Err(a.err(format!(
                 "more than {max_names} material library names ({MTL_NAMES_PER_FILE} per library)"
             )));
         }
-        self.mtl_names.insert(file.to_owned());
+        self.mtl_names.insert(name.to_owned());
+        Ok(true)
+    }
+
+    /// A library named by `file`, read unless it was named so before.
+    fn mtllib(&mut self, a: &Args<'_>, file: &str) -> Result<(), SceneError> {
+        if self.base_dir.is_none() {
+            return Err(a.err("external files are not allowed here"));
+        }
+        if file.is_empty() {
+            return Err(a.err("missing file name"));
+        }
+        if !self.new_mtl_name(a, file)? {
+            return Ok(());
+        }
+        self.read_mtllib(a, file)
+    }
+
+    /// Reads the library `file` (inside the scene's folder) once, by its
+    /// canonical path, and adds its materials.
+    fn read_mtllib(&mut self, a: &Args<'_>, file: &str) -> Result<(), SceneError> {
+        let Some(base) = self.base_dir else {
+            return Err(a.err("external files are not allowed here"));
+        };
         let rel = Path::new(file);
         let mut depth = 0i64;
         for c in rel.components() {

@@ -318,8 +318,20 @@ fn json_shapes_and_kinds_refuse_fields_by_name() {
         ),
         (
             diffuse,
-            r#""type": "mirror", "albedo": null, "tint": [1, 1, 1]"#,
+            r#""type": "mirror", "albedo": [1, 1, 1], "tint": [1, 1, 1]"#,
             "duplicate field `albedo`",
+        ),
+        // `null` is a value of the wrong type, not a field left out (a
+        // `"normal": null` on a sphere passed).
+        (
+            sphere,
+            r#""type": "sphere", "normal": null"#,
+            "invalid type: null",
+        ),
+        (
+            diffuse,
+            r#""type": "glossy", "roughness": null, "tint": [1, 1, 1]"#,
+            "invalid type: null",
         ),
     ] {
         assert_eq!(json.matches(from).count(), 1, "{from}");
