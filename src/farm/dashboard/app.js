@@ -14,6 +14,8 @@
 const TOKEN_KEY = 'portalfarm.clientToken';
 const MAX_INFLIGHT = 4;
 const MAX_QUEUED_RECTS = 48;
+// Options of a poll's requests (see oneAtATime).
+const POLL = { timeoutMs: 15000 };
 const $ = (id) => document.getElementById(id);
 
 const app = {
@@ -41,11 +43,15 @@ function askToken() {
 }
 
 // fetch with the client token; on 401 asks for the token once and retries.
+// `opts.timeoutMs` bounds each request (not the wait for a token).
 async function api(path, opts) {
   opts = opts || {};
   for (;;) {
     const sent = app.token;
-    const r = await fetch(path, Object.assign({}, opts, { headers: authHeaders(opts.headers) }));
+    const o = Object.assign({}, opts, { headers: authHeaders(opts.headers) });
+    delete o.timeoutMs;
+    if (opts.timeoutMs) o.signal = AbortSignal.timeout(opts.timeoutMs);
+    const r = await fetch(path, o);
     if (r.status !== 401) return r;
     // A token given while this request was on its way (the page's first
     // requests all meet a 401, not all at once): try it before asking
@@ -226,7 +232,7 @@ const MAX_UNFINISHED_PAGES = 10;
 // The newest hundred jobs, and every unfinished one: a job still queued or
 // running behind a hundred newer ones keeps its row and its Cancel button.
 async function listJobs() {
-  const r = await apiJson('/v1/jobs?limit=100');
+  const r = await apiJson('/v1/jobs?limit=100', POLL);
   if (!r.ok || !r.body) return { status: r.status };
   let jobs = r.body.jobs;
   if (r.body.next) {
@@ -234,7 +240,7 @@ async function listJobs() {
     for (const st of ['queued', 'running']) {
       let before = r.body.next;
       for (let page = 0; before && page < MAX_UNFINISHED_PAGES; page++) {
-        const m = await apiJson('/v1/jobs?state=' + st + '&limit=500&before=' + encodeURIComponent(before));
+        const m = await apiJson('/v1/jobs?state=' + st + '&limit=500&before=' + encodeURIComponent(before), POLL);
         if (!m.ok || !m.body) return { status: m.status };
         jobs = jobs.concat(m.body.jobs);
         before = m.body.next;
@@ -515,7 +521,9 @@ async function download(format) {
 
 // Polls one at a time: a tick that finds the last poll still waiting (on a
 // slow coordinator, or on the token dialog after a 401) skips, so requests
-// neither pile up behind the dialog nor land out of order.
+// neither pile up behind the dialog nor land out of order. Each request
+// gives up after 15 s (POLL): one that never settles (a half-open
+// connection after a laptop's sleep) would stop the polling for good.
 function oneAtATime(fn) {
   let running = null;
   return () => {
@@ -529,7 +537,7 @@ const pollWorkers = oneAtATime(refreshWorkers);
 
 async function refreshWorkers() {
   try {
-    const r = await apiJson('/v1/workers');
+    const r = await apiJson('/v1/workers', POLL);
     if (!r.ok || !r.body) return;
     const ws = r.body.workers;
     $('workers-empty').hidden = ws.length > 0;
