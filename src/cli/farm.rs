@@ -93,8 +93,7 @@ pub struct CoordinatorOpts {
     #[arg(long, default_value_t = SchedConfig::default().max_unit_failures,
           value_parser = clap::value_parser!(u32).range(1..))]
     pub max_unit_failures: u32,
-    /// Failures of one worker on one job that keep it off that job (a unit
-    /// of the job it delivers clears its count).
+    /// Failures of one worker on one job that keep it off that job.
     #[arg(long, default_value_t = SchedConfig::default().max_worker_failures,
           value_parser = clap::value_parser!(u32).range(1..))]
     pub max_worker_failures: u32,

@@ -144,8 +144,9 @@ pub enum Op {
 #[derive(Debug)]
 pub struct LoadedJob {
     pub row: JobRow,
-    /// Present for jobs that had not ended.
-    pub scene_json: Option<Vec<u8>>,
+    /// Present for jobs that had not ended; one copy per scene, shared by
+    /// the jobs of that scene.
+    pub scene_json: Option<std::sync::Arc<Vec<u8>>>,
     /// Bytes of an ended job's film, its parts included.
     pub film_bytes: u64,
 }
@@ -731,16 +732,28 @@ impl Store {
                 })?
                 .collect::<Result<Vec<_>, _>>()?;
             let mut out = Vec::with_capacity(rows.len());
+            // Each scene read once: a thousand queued jobs of one 1 MiB
+            // scene held a gigabyte here at a restart.
+            let mut scenes: std::collections::HashMap<String, Option<std::sync::Arc<Vec<u8>>>> =
+                std::collections::HashMap::new();
             for row in rows.into_iter().flatten() {
                 let open = !matches!(row.state.as_str(), "completed" | "failed" | "canceled");
                 let (scene_json, film_bytes) = if open {
-                    let scene = c
-                        .query_row(
-                            "SELECT json FROM scenes WHERE hash = ?1",
-                            [&row.scene_hash],
-                            |r| r.get(0),
-                        )
-                        .optional()?;
+                    let scene = match scenes.get(&row.scene_hash) {
+                        Some(known) => known.clone(),
+                        None => {
+                            let read: Option<Vec<u8>> = c
+                                .query_row(
+                                    "SELECT json FROM scenes WHERE hash = ?1",
+                                    [&row.scene_hash],
+                                    |r| r.get(0),
+                                )
+                                .optional()?;
+                            let read = read.map(std::sync::Arc::new);
+                            scenes.insert(row.scene_hash.clone(), read.clone());
+                            read
+                        }
+                    };
                     (scene, 0)
                 } else {
                     // (SQLite's LENGTH of a blob column reads none of it.)
@@ -1329,6 +1342,40 @@ pub(crate) mod tests {
         let got = rx.recv_timeout(std::time::Duration::from_secs(10));
         drop(held);
         assert_eq!(got, Ok(Ok(None)));
+        store.close();
+    }
+
+    /// Jobs of one scene are loaded with one copy of its text between them.
+    #[test]
+    fn jobs_of_one_scene_load_one_copy_of_it() {
+        let dir = tempfile::tempdir().expect("tempdir");
+        let store = Store::open(dir.path(), "r1", Durability::Process).expect("open");
+        let rt = tokio::runtime::Builder::new_current_thread()
+            .enable_all()
+            .build()
+            .expect("runtime");
+        for (id, seq, scene) in [("a", 1, "s1"), ("b", 2, "s1"), ("c", 3, "s2")] {
+            let mut row = job_row(id);
+            (row.seq, row.scene_hash) = (seq, scene.into());
+            let ops = vec![
+                Op::Scene {
+                    hash: scene.into(),
+                    json: Arc::new(scene.as_bytes().to_vec()),
+                },
+                Op::Job(Box::new(row)),
+            ];
+            rt.block_on(store.write(ops)).expect("write");
+        }
+        let jobs = store.load().expect("load");
+        let scene = |id: &str| {
+            jobs.iter()
+                .find(|j| j.row.id == id)
+                .and_then(|j| j.scene_json.clone())
+                .expect("a scene")
+        };
+        assert!(Arc::ptr_eq(&scene("a"), &scene("b")), "one copy");
+        assert!(!Arc::ptr_eq(&scene("a"), &scene("c")));
+        assert_eq!(scene("c").as_slice(), b"s2");
         store.close();
     }
 

@@ -140,8 +140,8 @@ pub struct Shared {
     /// to try again and the back-off: the reaper retries them (encoding a
     /// film is not free, so not every tick), and so does a repeated cancel.
     unpersisted: Mutex<HashMap<String, (Finished, Instant, Duration)>>,
-    /// Job-end writes in flight, and a wake-up when one ends: shutdown
-    /// waits for them before it closes the store.
+    /// Writes in flight ([`Shared::writing`]), and a wake-up when one
+    /// ends: shutdown waits for them before it closes the store.
     persisting: std::sync::atomic::AtomicUsize,
     persisted: tokio::sync::Notify,
     pub store: Store,
@@ -210,6 +210,18 @@ pub fn scene_budget(cfg: &CoordinatorConfig) -> u32 {
 
 pub type AppState = Arc<Shared>;
 
+/// A write in flight ([`Shared::writing`]); counted down on drop.
+pub(crate) struct Writing(AppState);
+
+impl Drop for Writing {
+    fn drop(&mut self) {
+        self.0
+            .persisting
+            .fetch_sub(1, std::sync::atomic::Ordering::SeqCst);
+        self.0.persisted.notify_waiters();
+    }
+}
+
 /// Pixels of a live film copied per hold of the scheduler lock (1 MiB).
 pub const BAND_PIXELS: u32 = 16 * 1024;
 
@@ -272,6 +284,16 @@ impl Shared {
         }
     }
 
+    /// Counts a write in flight that shutdown must wait for before it
+    /// closes the store (a job's end, or results being stored and merged,
+    /// which may end jobs), until the guard is dropped, however its task
+    /// ends.
+    pub(crate) fn writing(self: &Arc<Self>) -> Writing {
+        self.persisting
+            .fetch_add(1, std::sync::atomic::Ordering::SeqCst);
+        Writing(self.clone())
+    }
+
     /// Starts the write of a job's end, at once (before the caller's next
     /// await): the task that [`Shared::persist_finished`] awaits.
     fn spawn_persist(
@@ -279,20 +301,9 @@ impl Shared {
         f: Finished,
     ) -> tokio::task::JoinHandle<Result<(), StoreError>> {
         let me = self.clone();
-        me.persisting
-            .fetch_add(1, std::sync::atomic::Ordering::SeqCst);
+        let writing = self.writing();
         tokio::spawn(async move {
-            // Counted down however the task ends.
-            struct Done<'a>(&'a Shared);
-            impl Drop for Done<'_> {
-                fn drop(&mut self) {
-                    self.0
-                        .persisting
-                        .fetch_sub(1, std::sync::atomic::Ordering::SeqCst);
-                    self.0.persisted.notify_waiters();
-                }
-            }
-            let _done = Done(&me);
+            let _writing = writing;
             let id = f.id.clone();
             let r = me.write_finished(f.clone()).await;
             let mut pending = me.unpersisted.lock().unwrap_or_else(|p| p.into_inner());
@@ -667,7 +678,7 @@ fn restore(store: &Store, sched: &mut Scheduler) -> Result<Vec<Finished>, StoreE
             continue;
         };
         let state = JobState::from_name(&row.state).unwrap_or(JobState::Failed);
-        let scene_json = Arc::new(lj.scene_json.unwrap_or_default());
+        let scene_json = lj.scene_json.unwrap_or_default();
         let new = NewJob {
             id: row.id.clone(),
             seq: row.seq,

@@ -582,17 +582,22 @@ async fn store_and_merge(
         }
     }
     let memory = HeldPixels::take(s, memory);
+    // Shutdown waits for it: it may end jobs, whose writes need the store.
+    let writing = s.writing();
     let (s, sender) = (s.clone(), sender.map(str::to_owned));
-    tokio::spawn(async move {
+    let work = async move {
+        let _writing = writing;
         let (replies, finished) =
             merge_durably(&s, ids, ops, jobs, verdicts, sender.as_deref(), memory).await?;
         // The jobs that ended, durable before the reply says so (a failed
         // write is logged and retried), in this task too.
         s.persist_all(finished).await;
         Ok(replies)
-    })
-    .await
-    .map_err(|e| ApiError::Unavailable(format!("merging results: {e}")))?
+    };
+    // In the request's span, as its logs were before the task.
+    tokio::spawn(work.in_current_span())
+        .await
+        .map_err(|e| ApiError::Unavailable(format!("merging results: {e}")))?
 }
 
 /// Permits of [`Shared::result_pixels`](super::super::Shared) moved into a

@@ -62,8 +62,7 @@ pub struct SchedConfig {
     pub lease: Duration,
     /// Failures (reported or expired leases) of one unit that fail its job.
     pub max_unit_failures: u32,
-    /// Failures of one worker on one job, with no unit of the job merged
-    /// from it since, that keep it off that job.
+    /// Failures of one worker on one job that keep it off that job.
     pub max_worker_failures: u32,
     /// Pixels of the films that running jobs may hold together (64 bytes
     /// a pixel). A job that holds none yet starts only while its own fits
@@ -239,6 +238,9 @@ pub struct Scheduler {
     /// [`REMEMBERED_WORKERS`], as the store's rows.
     retired: HashSet<String>,
     pub idempotency: HashMap<String, String>,
+    /// Since when units are held back ([`JobEntry::hold_back`]); a lease
+    /// later they are open again ([`Scheduler::reap`]).
+    held_since: Option<Instant>,
     /// The scene texts jobs hold, by hash ([`Scheduler::share_scene`]).
     scenes: HashMap<String, std::sync::Weak<Vec<u8>>>,
     /// Entries left at the last sweep of `scenes`.
@@ -289,6 +291,7 @@ impl Scheduler {
             idempotency: HashMap::new(),
             scenes: HashMap::new(),
             scenes_kept: 0,
+            held_since: None,
             next_seq: 1,
             reserved_units: 0,
             work: Arc::new(Notify::new()),
@@ -315,6 +318,9 @@ impl Scheduler {
     pub fn add_job(&mut self, mut job: JobEntry) {
         if let Some(run) = job.run.as_mut() {
             self.share_scene(&job.scene_hash, &mut run.scene_json);
+            if !run.held_back.is_empty() {
+                self.held_since.get_or_insert_with(Instant::now);
+            }
         }
         // Saturating: a seq is a stored number, and `u64::MAX + 1` panicked.
         self.next_seq = self.next_seq.max(job.seq.saturating_add(1));
@@ -332,6 +338,33 @@ impl Scheduler {
         self.jobs.insert(id.clone(), job);
         self.emit_state(&id);
         if runnable {
+            self.work.notify_waiters();
+        }
+    }
+
+    /// A lease after units were held back at a restart, their workers of
+    /// before have resumed what they still render (their heartbeats come
+    /// every third of a lease): the rest are open like any other unit.
+    /// Held back for good, a high-priority job restored with units whose
+    /// workers died with the coordinator waited behind every other job's
+    /// units, its film held meanwhile.
+    fn release_held(&mut self, now: Instant) {
+        let Some(since) = self.held_since else {
+            return;
+        };
+        if now.saturating_duration_since(since) < self.cfg.lease {
+            return;
+        }
+        self.held_since = None;
+        let mut any = false;
+        for id in &self.unfinished {
+            if let Some(run) = self.jobs.get_mut(id).and_then(|j| j.run.as_mut()) {
+                any |= !run.held_back.is_empty();
+                let held = std::mem::take(&mut run.held_back);
+                run.open.extend(held);
+            }
+        }
+        if any {
             self.work.notify_waiters();
         }
     }
@@ -1173,12 +1206,6 @@ impl Scheduler {
                 &w.name
             });
             job.credit(worker_id, name);
-            // It renders this job after all: its failures on it were
-            // outages or bad luck, and no longer count (two blips hours
-            // apart kept it off a long job for good).
-            if let Some(run) = job.run.as_mut() {
-                run.worker_failures.remove(worker_id);
-            }
         }
         let complete = job.units_done >= job.units_total;
         if let Some(t) = started {
@@ -1328,6 +1355,7 @@ impl Scheduler {
     /// by repeated expiry. Costs the deadlines that came due, not every
     /// lease.
     pub fn reap(&mut self, now: Instant) -> Vec<Finished> {
+        self.release_held(now);
         let mut expired = Vec::new();
         while self
             .deadlines
@@ -2202,32 +2230,6 @@ mod tests {
         assert!(s.lease(&w, t).is_some(), "not kept off");
     }
 
-    /// A worker's failures on a job count until it delivers one of the
-    /// job's units: a failure, a unit merged, and a failure again leave it
-    /// on the job (the two failures kept it off, for good).
-    #[test]
-    fn a_unit_delivered_clears_a_workers_failures_on_the_job() {
-        let t0 = Instant::now();
-        let mut s = sched(Duration::from_secs(10));
-        assert_eq!(s.cfg.max_worker_failures, 2);
-        s.add_job(job(&s, "j", 0, 16, 4));
-        let (a, b) = (s.register("a".into(), 1), s.register("b".into(), 1));
-        let fail = |s: &mut Scheduler| {
-            let l = s.lease(&a, t0).expect("a unit").lease_id;
-            assert!(matches!(s.fail(&l, "boom"), Some(None)));
-        };
-        fail(&mut s);
-        let l = s.lease(&a, t0).expect("a unit");
-        let (job_id, unit, tile) = tile_for(&s, &l.lease_id);
-        let got = s.merge_from(&l.lease_id, &job_id, unit, &tile, Some(&a));
-        assert!(matches!(got, MergeOutcome::Merged(None)), "{got:?}");
-        fail(&mut s);
-        // `b` is live and could take the job: `a` still gets its units.
-        let g = s.lease(&b, t0).expect("a unit");
-        assert!(s.release(&g.lease_id));
-        assert!(s.lease(&a, t0).is_some(), "kept off after one failure");
-    }
-
     #[test]
     fn a_worker_is_kept_off_a_job_only_while_another_can_take_it() {
         let t0 = Instant::now();
@@ -2761,6 +2763,31 @@ mod tests {
             .map(|&(j, u)| (j.to_string(), u))
             .collect();
         assert_eq!(got, want);
+    }
+
+    /// A lease after a restart, units still held back are open again:
+    /// the workers that held them would have resumed them by then.
+    #[test]
+    fn held_back_units_are_open_again_a_lease_later() {
+        let lease = Duration::from_secs(30);
+        let mut s = sched(lease);
+        let mut j = job(&s, "j", 1, 16, 4);
+        j.started_ms = Some(1);
+        j.hold_back(4);
+        s.add_job(j);
+        s.add_job(job(&s, "k", 0, 8, 4));
+        let x = s.register("x".into(), 1);
+        let half = Instant::now() + lease / 2;
+        assert!(s.reap(half).is_empty());
+        assert_eq!(s.lease(&x, half).map(|l| l.job_id), Some("k".into()));
+        let later = Instant::now() + lease;
+        assert!(s.reap(later).is_empty());
+        let got: Vec<String> = s
+            .lease_many(&x, 2, later)
+            .into_iter()
+            .map(|l| l.job_id)
+            .collect();
+        assert_eq!(got, ["j", "j"], "the higher priority first again");
     }
 
     /// A worker whose first call after a restart is a result (on a lease
