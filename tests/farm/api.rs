@@ -996,6 +996,22 @@ async fn heartbeats_follow_a_lease_shortened_by_a_restart() {
     s.stop().await;
 }
 
+/// A client that gives up after 50 ms.
+fn hasty_client() -> reqwest::Client {
+    portalfarm::farm::tls::client_builder(None)
+        .expect("client")
+        .timeout(Duration::from_millis(50))
+        .build()
+        .expect("client")
+}
+
+/// A connection holding `s`'s store locked for writing until it rolls back.
+fn lock_store(s: &Server) -> rusqlite::Connection {
+    let lock = rusqlite::Connection::open(s.dir.path().join("farm.sqlite3")).expect("db");
+    lock.execute_batch("BEGIN EXCLUSIVE").expect("write lock");
+    lock
+}
+
 /// A job whose film is big enough (2048x2048, 268 MB to store) that
 /// encoding it takes a while, with one unit merged so that it has a film,
 /// and a client that gives up on its DELETE after 50 ms, while the store
@@ -1014,13 +1030,7 @@ async fn cancel_a_big_job_and_hang_up(c: &reqwest::Client, s: &Server) -> (Job, 
     let l = lease(c, &s.url, &w.worker_id).await.expect("unit");
     let sc = scene_for(c, &s.url, &l.scene_hash).await;
     put_result(c, &s.url, &l.lease_id, render_unit(&sc, &l)).await;
-    let hasty = portalfarm::farm::tls::client_builder(None)
-        .expect("client")
-        .timeout(Duration::from_millis(50))
-        .build()
-        .expect("client");
-    let lock = rusqlite::Connection::open(s.dir.path().join("farm.sqlite3")).expect("db");
-    lock.execute_batch("BEGIN EXCLUSIVE").expect("write lock");
+    let (hasty, lock) = (hasty_client(), lock_store(s));
     let r = hasty
         .delete(format!("{}/v1/jobs/{}", s.url, j.id))
         .send()
@@ -1047,13 +1057,7 @@ async fn a_result_whose_worker_hung_up_is_merged() {
     let l = lease(&c, &s.url, &w.worker_id).await.expect("unit");
     let sc = scene_for(&c, &s.url, &l.scene_hash).await;
     let body = render_unit(&sc, &l);
-    let hasty = portalfarm::farm::tls::client_builder(None)
-        .expect("client")
-        .timeout(Duration::from_millis(50))
-        .build()
-        .expect("client");
-    let lock = rusqlite::Connection::open(s.dir.path().join("farm.sqlite3")).expect("db");
-    lock.execute_batch("BEGIN EXCLUSIVE").expect("write lock");
+    let (hasty, lock) = (hasty_client(), lock_store(&s));
     let r = hasty
         .put(format!("{}/v1/worker/leases/{}/result", s.url, l.lease_id))
         .header("content-type", "application/octet-stream")

@@ -2740,6 +2740,17 @@ mod tests {
         assert!(fresh.run.as_ref().is_some_and(|r| r.held_back.is_empty()));
     }
 
+    /// A job `j` of priority 1 restored with its 4 units held back, a job
+    /// `k` of priority 0 with 2 open units, and a worker's id.
+    fn restored_with_held_units(s: &mut Scheduler) -> String {
+        let mut j = job(s, "j", 1, 16, 4);
+        j.started_ms = Some(1);
+        j.hold_back(4);
+        s.add_job(j);
+        s.add_job(job(s, "k", 0, 8, 4));
+        s.register("x".into(), 1)
+    }
+
     /// Held-back units go after every job's open units, a lower-priority
     /// job's included: a job whose units are all held back gives them
     /// only when no job has an open unit left.
@@ -2747,12 +2758,7 @@ mod tests {
     fn held_back_units_wait_behind_other_jobs_open_units() {
         let t0 = Instant::now();
         let mut s = sched(Duration::from_secs(30));
-        let mut j = job(&s, "j", 1, 16, 4);
-        j.started_ms = Some(1);
-        j.hold_back(4);
-        s.add_job(j);
-        s.add_job(job(&s, "k", 0, 8, 4));
-        let x = s.register("x".into(), 1);
+        let x = restored_with_held_units(&mut s);
         let got: Vec<(String, u32)> = s
             .lease_many(&x, 6, t0)
             .into_iter()
@@ -2771,12 +2777,7 @@ mod tests {
     fn held_back_units_are_open_again_a_lease_later() {
         let lease = Duration::from_secs(30);
         let mut s = sched(lease);
-        let mut j = job(&s, "j", 1, 16, 4);
-        j.started_ms = Some(1);
-        j.hold_back(4);
-        s.add_job(j);
-        s.add_job(job(&s, "k", 0, 8, 4));
-        let x = s.register("x".into(), 1);
+        let x = restored_with_held_units(&mut s);
         let half = Instant::now() + lease / 2;
         assert!(s.reap(half).is_empty());
         assert_eq!(s.lease(&x, half).map(|l| l.job_id), Some("k".into()));
