@@ -347,7 +347,7 @@ function openJob(id) {
     seq: 0,
     fullDrawnSeq: 0,
     fullsInflight: 0,
-    newerRects: [],
+    newerRects: new Map(),
     ended: false,
     streamError: '',
   };
@@ -468,7 +468,7 @@ function pump(cur) {
     if (!rect) cur.fullsInflight++;
     drawImage(cur, rect, seq).finally(() => {
       cur.inflight--;
-      if (!rect && --cur.fullsInflight === 0) cur.newerRects = [];
+      if (!rect && --cur.fullsInflight === 0) cur.newerRects.clear();
       pump(cur);
     });
   }
@@ -488,14 +488,19 @@ async function drawImage(cur, rect, seq) {
     if (rect) {
       put(bmp, rect.x0, rect.y0);
       // Kept while a whole image is on its way: it may be older than this.
-      if (cur.fullsInflight > 0) cur.newerRects.push({ seq, bmp, x: rect.x0, y: rect.y0 });
+      // (The latest per rectangle, in the order they were fetched.)
+      if (cur.fullsInflight > 0) {
+        const k = rect.x0 + ',' + rect.y0 + ',' + rect.x1 + ',' + rect.y1;
+        cur.newerRects.delete(k);
+        cur.newerRects.set(k, { seq, bmp, x: rect.x0, y: rect.y0 });
+      }
     } else {
       put(bmp, 0, 0);
       cur.fullDrawnSeq = seq;
       // Rectangles fetched after this image was asked for hold newer
       // pixels than it: drawn again over it.
-      cur.newerRects = cur.newerRects.filter((d) => d.seq > seq);
-      for (const d of cur.newerRects) put(d.bmp, d.x, d.y);
+      for (const [k, d] of cur.newerRects) if (d.seq <= seq) cur.newerRects.delete(k);
+      for (const d of cur.newerRects.values()) put(d.bmp, d.x, d.y);
     }
     cur.drawn = (cur.drawn || 0) + 1;
   } catch (_) {

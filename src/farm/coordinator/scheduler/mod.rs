@@ -1199,7 +1199,10 @@ impl Scheduler {
             let name = self.workers.get_mut(worker_id).map(|w| {
                 w.units_done += 1;
                 w.samples_done += unit_samples;
-                if let Some(secs) = took.map(|t| t.as_secs_f64()).filter(|&s| s > 0.0) {
+                // Its speed from results in time only: a late one's time
+                // holds the pause that made it late.
+                let in_time = lease.as_ref().and(took);
+                if let Some(secs) = in_time.map(|t| t.as_secs_f64()).filter(|&s| s > 0.0) {
                     let r = unit_samples as f64 / secs;
                     w.rate = Some(w.rate.map_or(r, |old| 0.7 * old + 0.3 * r));
                 }
