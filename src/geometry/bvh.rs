@@ -218,13 +218,12 @@ impl Bvh {
         if self.nodes.is_empty() {
             return;
         }
-        let meets = |b: &Aabb| b.min.cmple(query.max).all() && query.min.cmple(b.max).all();
         let mut stack = [0u32; STACK];
         let mut sp = 0usize;
         let mut node = 0usize;
         loop {
             let n = &self.nodes[node];
-            if meets(&n.bounds) {
+            if n.bounds.overlaps(&query) {
                 if n.count > 0 {
                     let first = n.offset as usize;
                     for &p in &self.order[first..first + n.count as usize] {
@@ -396,7 +395,6 @@ mod tests {
             .collect();
         let bvh = build(&spheres);
         let bounds: Vec<Aabb> = spheres.iter().map(Sphere::bounds).collect();
-        let meets = |a: &Aabb, b: &Aabb| a.min.cmple(b.max).all() && b.min.cmple(a.max).all();
         let mut visited_all = 0;
         for k in 0..200 {
             let c = DVec3::new(rnd(), rnd(), rnd()) * 100.0;
@@ -418,7 +416,7 @@ mod tests {
             bvh.overlapping(query, |p| visited[p as usize] = true);
             for (i, b) in bounds.iter().enumerate() {
                 assert!(
-                    visited[i] || !meets(b, &query),
+                    visited[i] || !b.overlaps(&query),
                     "query {k}: box {i} meets it and was not visited"
                 );
             }

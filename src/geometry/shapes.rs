@@ -49,6 +49,11 @@ impl Aabb {
     pub fn centroid(&self) -> DVec3 {
         (self.min + self.max) * 0.5
     }
+    /// Whether the two closed boxes share a point (touching counts).
+    #[inline]
+    pub fn overlaps(&self, o: &Aabb) -> bool {
+        self.min.cmple(o.max).all() && o.min.cmple(self.max).all()
+    }
     pub fn surface_area(&self) -> f64 {
         let e = (self.max - self.min).max(DVec3::ZERO);
         2.0 * (e.x * e.y + e.y * e.z + e.z * e.x)

@@ -437,8 +437,7 @@ fn lift_flush_lights(surfaces: &mut [Surface], planes: &[(Plane, u32)], gap: f64
         };
         index.overlapping(near, |j| {
             let other = &surfaces[others[j as usize] as usize].prim;
-            let o = other.bounds();
-            let meets = near.min.cmple(o.max).all() && o.min.cmple(near.max).all();
+            let meets = near.overlaps(&other.bounds());
             if let Some((m, q)) = other.flat_extent().filter(|_| meets) {
                 shift = shift.max(lift(&pts, n, q[0], m));
             }

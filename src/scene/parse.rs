@@ -737,6 +737,9 @@ impl<'a> Parser<'a> {
                 Ok(())
             }
             "mtllib" => {
+                if self.base_dir.is_none() {
+                    return Err(a.err("external files are not allowed here"));
+                }
                 let names = rest_of_line(text, keyword);
                 if !names.contains(char::is_whitespace) {
                     return self.mtllib(&a, names);
@@ -1099,9 +1102,6 @@ impl<'a> Parser<'a> {
     /// the limit of names. Other spellings of the same files (`./a.mtl`,
     /// `b/../a.mtl`) each cost a lookup too: a few per library allowed.
     fn new_mtl_name(&mut self, a: &Args<'_>, name: &str) -> Result<bool, SceneError> {
-        if self.base_dir.is_none() {
-            return Err(a.err("external files are not allowed here"));
-        }
         if self.mtl_names.contains(name) {
             return Ok(false);
         }
@@ -1117,9 +1117,6 @@ impl<'a> Parser<'a> {
 
     /// A library named by `file`, read unless it was named so before.
     fn mtllib(&mut self, a: &Args<'_>, file: &str) -> Result<(), SceneError> {
-        if self.base_dir.is_none() {
-            return Err(a.err("external files are not allowed here"));
-        }
         if file.is_empty() {
             return Err(a.err("missing file name"));
         }

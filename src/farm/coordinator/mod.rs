@@ -163,7 +163,7 @@ pub struct Shared {
     /// decodes every tile it carries before any is merged (64 bytes a
     /// pixel; a 64 MiB batch of dark tiles is 16 M pixels, 1 GiB), and so
     /// would every upload at once.
-    pub result_pixels: tokio::sync::Semaphore,
+    pub result_pixels: Arc<tokio::sync::Semaphore>,
     /// Bytes of submitted scene text being parsed and built at once
     /// ([`scene_budget`]): parsing holds about 15 times its text (a 16 MiB
     /// JSON scene peaked near 250 MB), and so would every submission at once.
@@ -945,7 +945,7 @@ async fn open_state(
         submitting: Arc::default(),
         making_film: tokio::sync::Mutex::new(()),
         image_pixels,
-        result_pixels: tokio::sync::Semaphore::new(RESULT_PIXELS as usize),
+        result_pixels: Arc::new(tokio::sync::Semaphore::new(RESULT_PIXELS as usize)),
         scene_bytes,
         folding: std::sync::atomic::AtomicBool::new(false),
         retrying: std::sync::atomic::AtomicBool::new(false),

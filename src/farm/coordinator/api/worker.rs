@@ -558,7 +558,7 @@ async fn store_and_merge(
     items: &[(&str, &[u8])],
     verdicts: Vec<Verdict>,
     sender: Option<&str>,
-    memory: tokio::sync::SemaphorePermit<'_>,
+    memory: tokio::sync::OwnedSemaphorePermit,
 ) -> ApiResult<Vec<BatchItemReply>> {
     let ids: Vec<String> = items.iter().map(|(id, _)| (*id).to_owned()).collect();
     let mut ops = Vec::new();
@@ -581,7 +581,6 @@ async fn store_and_merge(
             jobs.insert(job_id.clone());
         }
     }
-    let memory = HeldPixels::take(s, memory);
     // Shutdown waits for it: it may end jobs, whose writes need the store.
     let writing = s.writing();
     let (s, sender) = (s.clone(), sender.map(str::to_owned));
@@ -600,30 +599,6 @@ async fn store_and_merge(
         .map_err(|e| ApiError::Unavailable(format!("merging results: {e}")))?
 }
 
-/// Permits of [`Shared::result_pixels`](super::super::Shared) moved into a
-/// task (a `SemaphorePermit` borrows the semaphore): given back on drop.
-struct HeldPixels {
-    s: AppState,
-    permits: usize,
-}
-
-impl HeldPixels {
-    fn take(s: &AppState, permit: tokio::sync::SemaphorePermit<'_>) -> HeldPixels {
-        let permits = permit.num_permits();
-        permit.forget();
-        HeldPixels {
-            s: s.clone(),
-            permits,
-        }
-    }
-}
-
-impl Drop for HeldPixels {
-    fn drop(&mut self) {
-        self.s.result_pixels.add_permits(self.permits);
-    }
-}
-
 /// [`store_and_merge`]'s work: `ops` written, then each of `jobs` given
 /// its film, then every verdict applied under one lock; the replies and
 /// the jobs that ended.
@@ -634,7 +609,7 @@ async fn merge_durably(
     jobs: std::collections::BTreeSet<String>,
     verdicts: Vec<Verdict>,
     sender: Option<&str>,
-    memory: HeldPixels,
+    memory: tokio::sync::OwnedSemaphorePermit,
 ) -> ApiResult<(Vec<BatchItemReply>, Vec<Finished>)> {
     // Durable first, then merged.
     if !ops.is_empty() {
@@ -704,10 +679,11 @@ async fn merge_durably(
 /// Leave to decode results of `pixels` pixels: they wait while others'
 /// decoded tiles would pass [`RESULT_PIXELS`] (a batch larger than that
 /// waits for all of them).
-async fn result_permit(s: &Shared, pixels: u64) -> ApiResult<tokio::sync::SemaphorePermit<'_>> {
+async fn result_permit(s: &Shared, pixels: u64) -> ApiResult<tokio::sync::OwnedSemaphorePermit> {
     let want = pixels.min(u64::from(RESULT_PIXELS)) as u32;
     s.result_pixels
-        .acquire_many(want)
+        .clone()
+        .acquire_many_owned(want)
         .await
         .map_err(|e| ApiError::Unavailable(e.to_string()))
 }
