@@ -97,6 +97,11 @@ pub struct CoordinatorOpts {
     #[arg(long, default_value_t = SchedConfig::default().max_worker_failures,
           value_parser = clap::value_parser!(u32).range(1..))]
     pub max_worker_failures: u32,
+    /// Seconds a worker's failure on a job counts towards
+    /// --max-worker-failures (1 s to a week).
+    #[arg(long, default_value_t = SchedConfig::default().worker_failure_window.as_secs(),
+          value_parser = within(1, 604_800))]
+    pub worker_failure_window_secs: u64,
     /// Most pixels the films of running jobs hold together (64 bytes a
     /// pixel); a job starts when its film fits beside them, or when no job
     /// holds one. Default: twice --max-pixels.
@@ -174,6 +179,7 @@ impl CoordinatorOpts {
         c.sched.lease = Duration::from_millis(self.lease_ms);
         c.sched.max_unit_failures = self.max_unit_failures;
         c.sched.max_worker_failures = self.max_worker_failures;
+        c.sched.worker_failure_window = Duration::from_secs(self.worker_failure_window_secs);
         c.sched.max_film_pixels = self
             .max_film_pixels
             .unwrap_or_else(|| self.max_pixels.saturating_mul(2));

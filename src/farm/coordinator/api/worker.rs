@@ -442,7 +442,9 @@ async fn accept_result(
             // network says nothing about the unit: the lease stays, and the
             // worker's retry delivers it.
             if matches!(e, ApiError::TooLarge(_)) {
-                let fin = s.sched().bad_result(&id, "result body too large");
+                let fin = s
+                    .sched()
+                    .bad_result(&id, "result body too large", Instant::now());
                 if let Some(f) = fin {
                     let _ = s.persist_finished(f).await;
                 }
@@ -631,7 +633,7 @@ async fn merge_durably(
                 let (status, error) = match v {
                     Verdict::Done(st) => (st, None),
                     Verdict::Bad(why) => {
-                        finished.extend(sc.bad_result(id, &why));
+                        finished.extend(sc.bad_result(id, &why, Instant::now()));
                         (BatchItemStatus::Rejected, Some(why))
                     }
                     Verdict::Good {
@@ -863,7 +865,7 @@ pub async fn report_failure(
     let logged = error.escape_debug().to_string();
     let fin = s
         .sched()
-        .fail(&id, &error)
+        .fail(&id, &error, Instant::now())
         .ok_or_else(|| ApiError::UnknownLease(format!("no lease {}", shown(&id))))?;
     tracing::warn!(lease = %id, error = %logged, "worker reported a failed unit");
     if let Some(f) = fin {

@@ -83,7 +83,10 @@ pub struct RunData {
     /// Made at the first merged unit: a queued job costs no frame of
     /// memory (64 bytes a pixel), however many are queued.
     pub film: Option<Film>,
-    pub(super) worker_failures: HashMap<String, u32>,
+    /// When each worker's counted failures on this job happened, oldest
+    /// first; only those within [`super::SchedConfig::worker_failure_window`]
+    /// of now count.
+    pub(super) worker_failures: HashMap<String, Vec<Instant>>,
     /// When each worker's last lease expiry on this job was counted
     /// against it: a worker that drops off the network loses all its
     /// leases (twice its slots) within one lease time, one outage.

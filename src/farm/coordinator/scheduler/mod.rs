@@ -62,8 +62,13 @@ pub struct SchedConfig {
     pub lease: Duration,
     /// Failures (reported or expired leases) of one unit that fail its job.
     pub max_unit_failures: u32,
-    /// Failures of one worker on one job that keep it off that job.
+    /// Failures of one worker on one job, within `worker_failure_window`
+    /// of each other, that keep it off that job.
     pub max_worker_failures: u32,
+    /// How long a worker's failure on a job counts towards
+    /// `max_worker_failures`: two blips hours apart say nothing about the
+    /// worker, and kept it off a long job for good.
+    pub worker_failure_window: Duration,
     /// Pixels of the films that running jobs may hold together (64 bytes
     /// a pixel). A job that holds none yet starts only while its own fits
     /// beside them, or when no job holds one: otherwise every job a
@@ -77,6 +82,7 @@ impl Default for SchedConfig {
             lease: Duration::from_secs(30),
             max_unit_failures: 3,
             max_worker_failures: 2,
+            worker_failure_window: Duration::from_secs(600),
             // Two frames of the largest size a job may have.
             max_film_pixels: 2 * crate::render::Limits::default().max_pixels,
         }
@@ -546,15 +552,22 @@ impl Scheduler {
             .filter(move |j| {
                 j.run.as_ref().is_some_and(|r| {
                     r.waiting() > 0
-                        && (!self.kept_off(r, worker_id)
+                        && (!self.kept_off(r, worker_id, now)
                             || !self.another_may_take(r, worker_id, now))
                 })
             })
     }
 
-    /// Whether `worker_id` failed `run`'s job often enough to be kept off it.
-    fn kept_off(&self, run: &RunData, worker_id: &str) -> bool {
-        run.worker_failures.get(worker_id).copied().unwrap_or(0) >= self.cfg.max_worker_failures
+    /// Whether `worker_id` failed `run`'s job often enough, lately, to be
+    /// kept off it.
+    fn kept_off(&self, run: &RunData, worker_id: &str, now: Instant) -> bool {
+        let window = self.cfg.worker_failure_window;
+        run.worker_failures.get(worker_id).is_some_and(|times| {
+            let recent = times
+                .iter()
+                .filter(|&&t| now.saturating_duration_since(t) < window);
+            recent.count() >= self.cfg.max_worker_failures as usize
+        })
     }
 
     /// Whether a worker other than `worker_id`, heard from within the lease
@@ -567,7 +580,7 @@ impl Scheduler {
             id != worker_id
                 && !w.left
                 && now.saturating_duration_since(w.last_seen) < self.cfg.lease
-                && !self.kept_off(run, id)
+                && !self.kept_off(run, id, now)
         })
     }
 
@@ -851,7 +864,7 @@ impl Scheduler {
                 // never beats again, so a unit that kills workers still
                 // fails its job.
                 if let Some(e) = self.expired.remove(lease_id) {
-                    self.forgive(&job_id, unit, e.worker_id.as_deref(), e.counted);
+                    self.forgive(&job_id, unit, &e);
                 }
                 self.leases.insert(
                     lease_id.to_string(),
@@ -959,18 +972,22 @@ impl Scheduler {
     /// of ours, and the job if this failure ended it. A lease that already
     /// ended (expired, whose expiry was counted; released; completed) counts
     /// nothing more.
-    pub fn fail(&mut self, lease_id: &str, error: &str) -> Option<Option<Finished>> {
+    pub fn fail(&mut self, lease_id: &str, error: &str, now: Instant) -> Option<Option<Finished>> {
         let Some(l) = self.close_lease(lease_id) else {
             return self.unit_of(lease_id).map(|_| None);
         };
         inc(&self.metrics.units_failed, 1);
         let w = l.worker_id.as_deref();
-        Some(self.count_failure(&l.job_id, l.unit, w, error, None).0)
+        Some(
+            self.count_failure(&l.job_id, l.unit, w, error, now, false)
+                .0,
+        )
     }
 
-    /// Takes back what an expiry `counted` against `unit` and `worker_id`
-    /// on the job.
-    fn forgive(&mut self, job_id: &str, unit: u32, worker_id: Option<&str>, counted: Counted) {
+    /// Takes back what the expiry of `e` counted against its unit and
+    /// worker on the job.
+    fn forgive(&mut self, job_id: &str, unit: u32, e: &Expiry) {
+        let counted = e.counted;
         let Some(run) = self.jobs.get_mut(job_id).and_then(|j| j.run.as_mut()) else {
             return;
         };
@@ -979,28 +996,35 @@ impl Scheduler {
         {
             u.failures = u.failures.saturating_sub(1);
         }
+        // (Gone if it aged out of the window meanwhile.)
         if counted.worker
-            && let Some(n) = worker_id.and_then(|w| run.worker_failures.get_mut(w))
+            && let Some(times) = e
+                .worker_id
+                .as_ref()
+                .and_then(|w| run.worker_failures.get_mut(w))
+            && let Some(i) = times.iter().position(|&t| t == e.at)
         {
-            *n = n.saturating_sub(1);
+            times.remove(i);
         }
     }
 
-    /// Counts a failure of `unit` and of `worker_id` on the job; returns the
-    /// job if this ended it, and what was counted. `expired_at` says it is a lease expiry at that
-    /// moment: the worker's expiries within one lease time of the one last
-    /// counted are the same outage, so they count once against it (each
-    /// still counts for its unit).
+    /// Counts a failure of `unit` and of `worker_id` on the job at `now`;
+    /// returns the job if this ended it, and what was counted. `expiry`
+    /// says it is a lease expiry: the worker's expiries within one lease
+    /// time of the one last counted are the same outage, so they count
+    /// once against it (each still counts for its unit).
     fn count_failure(
         &mut self,
         job_id: &str,
         unit: u32,
         worker_id: Option<&str>,
         error: &str,
-        expired_at: Option<Instant>,
+        now: Instant,
+        expiry: bool,
     ) -> (Option<Finished>, Counted) {
-        let (max_u, max_w) = (self.cfg.max_unit_failures, self.cfg.max_worker_failures);
+        let max_u = self.cfg.max_unit_failures;
         let lease = self.cfg.lease;
+        let window = self.cfg.worker_failure_window;
         let mut counted = Counted::default();
         let Some(run) = self
             .jobs
@@ -1011,22 +1035,25 @@ impl Scheduler {
             return (None, counted);
         };
         let same_outage = |run: &RunData, w: &str| {
-            expired_at.is_some_and(|now| {
-                run.worker_expired
+            expiry
+                && run
+                    .worker_expired
                     .get(w)
                     .is_some_and(|&t| now.saturating_duration_since(t) < lease)
-            })
         };
         if let Some(w) = worker_id
             && !same_outage(run, w)
         {
-            if let Some(now) = expired_at {
+            if expiry {
                 run.worker_expired.insert(w.to_string(), now);
             }
-            let n = run.worker_failures.entry(w.to_string()).or_insert(0);
-            *n += 1;
+            let times = run.worker_failures.entry(w.to_string()).or_default();
+            // Those out of the window count no more: what is kept is
+            // bounded by the failures of one window.
+            times.retain(|&t| now.saturating_duration_since(t) < window);
+            times.push(now);
             counted.worker = true;
-            if *n >= max_w {
+            if times.len() >= self.cfg.max_worker_failures as usize {
                 tracing::warn!(job = %job_id, worker = %w, "worker kept off job while others can take it");
             }
         }
@@ -1081,11 +1108,11 @@ impl Scheduler {
     /// back to the queue and a failure is counted against the unit and the
     /// worker. From a lease that already ended it changes nothing (else any
     /// stale id could fail a job that others are rendering).
-    pub fn bad_result(&mut self, lease_id: &str, why: &str) -> Option<Finished> {
+    pub fn bad_result(&mut self, lease_id: &str, why: &str, now: Instant) -> Option<Finished> {
         let l = self.close_lease(lease_id)?;
         inc(&self.metrics.units_failed, 1);
         let w = l.worker_id.as_deref();
-        self.count_failure(&l.job_id, l.unit, w, why, None).0
+        self.count_failure(&l.job_id, l.unit, w, why, now, false).0
     }
 
     /// [`Scheduler::merge_from`] with no sender; the tests' merge.
@@ -1133,7 +1160,7 @@ impl Scheduler {
         // delivered both units off the job.
         let expiry = self.expired.remove(lease_id);
         if let Some(e) = &expiry {
-            self.forgive(job_id, unit, e.worker_id.as_deref(), e.counted);
+            self.forgive(job_id, unit, e);
         }
         let Some(job) = self.jobs.get_mut(job_id) else {
             return MergeOutcome::Discarded;
@@ -1390,7 +1417,8 @@ impl Scheduler {
                     l.unit,
                     w,
                     "lease expired (worker lost)",
-                    Some(now),
+                    now,
+                    true,
                 );
                 if counted.unit {
                     let e = Expiry {
@@ -1623,6 +1651,11 @@ mod tests {
     }
 
     const KEY: LeaseKey = [7; 32];
+
+    /// The failures counted against worker `w` on the job of `run`.
+    fn failed(run: &RunData, w: &str) -> Option<u32> {
+        run.worker_failures.get(w).map(|t| t.len() as u32)
+    }
 
     fn sched(lease: Duration) -> Scheduler {
         Scheduler::new(
@@ -1933,7 +1966,7 @@ mod tests {
         let failures = |s: &Scheduler| {
             let run = s.jobs["j"].run.as_ref().expect("running");
             let units: Vec<u32> = run.units[..4].iter().map(|u| u.failures).collect();
-            (units, run.worker_failures.get(&a).copied())
+            (units, failed(run, &a))
         };
         assert_eq!(failures(&s), (vec![1; 4], Some(1)));
         // It is back, and not kept off while another worker could render.
@@ -1955,15 +1988,15 @@ mod tests {
         let mut s = sched(lease);
         s.add_job(job(&s, "j", 0, 16, 4));
         let b = s.register("b".into(), 2);
-        type End = fn(&mut Scheduler, &str);
+        type End = fn(&mut Scheduler, &str, Instant);
         let ends: [(&str, End); 3] = [
-            ("bad result", |s, id| {
-                s.bad_result(id, "garbled");
+            ("bad result", |s, id, t| {
+                s.bad_result(id, "garbled", t);
             }),
-            ("failure", |s, id| {
-                s.fail(id, "crashed");
+            ("failure", |s, id, t| {
+                s.fail(id, "crashed", t);
             }),
-            ("release", |s, id| {
+            ("release", |s, id, _| {
                 s.release(id);
             }),
         ];
@@ -1975,7 +2008,7 @@ mod tests {
             let a = s.register(what.into(), 2);
             let l = s.lease(&a, t0).expect("unit");
             let before = failures(&s, l.unit);
-            end(&mut s, &l.lease_id);
+            end(&mut s, &l.lease_id, t0);
             let r = s
                 .heartbeat(&l.lease_id, Some(&a), t0 + lease / 3)
                 .expect("our lease");
@@ -1996,7 +2029,10 @@ mod tests {
         let a = s.register("a".into(), 2);
         let l = s.lease(&a, t0 + lease * 2).expect("unit");
         assert!(s.reap(t0 + lease * 3).is_empty());
-        assert!(matches!(s.fail(&l.lease_id, "crashed"), Some(None)));
+        assert!(matches!(
+            s.fail(&l.lease_id, "crashed", t0 + lease * 3),
+            Some(None)
+        ));
         let r = s
             .heartbeat(&l.lease_id, Some(&a), t0 + lease * 3)
             .expect("ours");
@@ -2028,16 +2064,19 @@ mod tests {
             let run = s.jobs["j"].run.as_ref().expect("running");
             (
                 run.units[unit as usize].failures,
-                run.worker_failures.clone(),
+                run.worker_failures
+                    .iter()
+                    .map(|(w, t)| (w.clone(), t.len()))
+                    .collect::<HashMap<_, _>>(),
             )
         };
-        type End = fn(&mut Scheduler, &str);
+        type End = fn(&mut Scheduler, &str, Instant);
         let ends: [(&str, End); 2] = [
-            ("failure", |s, id| {
-                s.fail(id, "crashed");
+            ("failure", |s, id, t| {
+                s.fail(id, "crashed", t);
             }),
-            ("bad result", |s, id| {
-                s.bad_result(id, "garbled");
+            ("bad result", |s, id, t| {
+                s.bad_result(id, "garbled", t);
             }),
         ];
         for (k, (what, end)) in ends.into_iter().enumerate() {
@@ -2054,7 +2093,7 @@ mod tests {
                 .heartbeat(&l.lease_id, Some(&a), t + lease * 2)
                 .expect("ours");
             assert!(!r.cancel, "{what}: resumed {r:?}");
-            end(&mut s, &l.lease_id);
+            end(&mut s, &l.lease_id, t + lease * 2);
             assert_eq!(failures(&s, l.unit), after_expiry, "{what}");
             // (Its record went with the resume.)
             assert!(s.expired.is_empty());
@@ -2070,7 +2109,7 @@ mod tests {
         assert!(s.reap(t + lease * 6).is_empty());
         assert!(s.expired.is_empty(), "{:?}", s.expired);
         s.heartbeat(&l.lease_id, Some(&a), t + lease * 6);
-        s.fail(&l.lease_id, "crashed");
+        s.fail(&l.lease_id, "crashed", t + lease * 6);
         assert_eq!(failures(&s, l.unit).0, after_expiry + 1);
         // One outage expires three leases of a worker: each unit counts, the
         // worker once. Resumed and then failed, each unit counts nothing
@@ -2090,12 +2129,12 @@ mod tests {
                 .iter()
                 .map(|l| run.units[l.unit as usize].failures)
                 .collect();
-            (units, run.worker_failures.get(&w).copied())
+            (units, failed(run, &w))
         };
         assert_eq!(of_k(&s), (vec![1, 1, 1], Some(1)));
         for l in &ls {
             s.heartbeat(&l.lease_id, Some(&w), t + lease * 2);
-            s.fail(&l.lease_id, "crashed");
+            s.fail(&l.lease_id, "crashed", t + lease * 2);
         }
         assert_eq!(of_k(&s), (vec![1, 1, 1], Some(3)));
     }
@@ -2163,7 +2202,10 @@ mod tests {
             let run = s.jobs["j"].run.as_ref().expect("running");
             (
                 run.units[0].failures,
-                run.worker_failures.values().sum::<u32>(),
+                run.worker_failures
+                    .values()
+                    .map(|t| t.len() as u32)
+                    .sum::<u32>(),
             )
         };
         let w = s.register("paused".into(), 1);
@@ -2207,7 +2249,10 @@ mod tests {
         s.add_job(job(&s, "j", 0, 16, 4));
         let blamed = |s: &Scheduler| {
             let run = s.jobs["j"].run.as_ref().expect("running");
-            run.worker_failures.values().sum::<u32>()
+            run.worker_failures
+                .values()
+                .map(|t| t.len() as u32)
+                .sum::<u32>()
         };
         let w = s.register("paused".into(), 1);
         let other = s.register("other".into(), 1);
@@ -2249,7 +2294,7 @@ mod tests {
         };
         for _ in 0..2 {
             let l = s.lease("a", t0).expect("a unit").lease_id;
-            assert!(matches!(s.fail(&l, "boom"), Some(None)));
+            assert!(matches!(s.fail(&l, "boom", t0), Some(None)));
         }
         // "a" alone: kept off, the job would never end; so it goes on.
         assert_eq!(take(&mut s, "a", t0), Some(0), "the only worker");
@@ -2260,7 +2305,10 @@ mod tests {
         assert_eq!(take(&mut s, "a", t0 + lease), Some(0));
         // Unit 0's third failure, on a second worker, fails the job.
         let l = s.lease("b", t0 + lease).expect("b").lease_id;
-        let f = s.fail(&l, "bang").flatten().expect("the job failed");
+        let f = s
+            .fail(&l, "bang", t0 + lease)
+            .flatten()
+            .expect("the job failed");
         assert!(
             f.error.as_deref().is_some_and(|e| e.contains("bang")),
             "{f:?}"
@@ -2272,7 +2320,7 @@ mod tests {
         s.add_job(j);
         let f = std::iter::repeat_with(|| {
             let g = s.lease("a", t0).expect("the only worker goes on");
-            s.fail(&g.lease_id, "boom").expect("our lease")
+            s.fail(&g.lease_id, "boom", t0).expect("our lease")
         })
         .take(3)
         .flatten()
@@ -2284,6 +2332,49 @@ mod tests {
             "{f:?}"
         );
         assert!(s.lease("a", t0).is_none());
+    }
+
+    /// A worker's failures on a job count only within the window: two
+    /// blips hours apart kept it off a long job for good.
+    #[test]
+    fn a_workers_failures_on_a_job_wear_off() {
+        let t0 = Instant::now();
+        let lease = Duration::from_secs(10);
+        let mut s = sched(lease);
+        s.cfg.max_unit_failures = 100;
+        let window = s.cfg.worker_failure_window;
+        s.add_job(job(&s, "j", 0, 16, 4));
+        let take = |s: &mut Scheduler, w: &str, t: Instant| {
+            let g = s.lease(w, t)?;
+            assert!(s.release(&g.lease_id));
+            Some(g.unit)
+        };
+        let fail = |s: &mut Scheduler, t: Instant| {
+            let l = s.lease("a", t).expect("a unit").lease_id;
+            assert!(matches!(s.fail(&l, "blip", t), Some(None)));
+        };
+        // "b" is heard from just before "a" asks, each time: "a" is kept
+        // off whenever its failures say so.
+        fail(&mut s, t0);
+        let later = t0 + window;
+        fail(&mut s, later);
+        assert_eq!(take(&mut s, "b", later), Some(0));
+        assert_eq!(
+            take(&mut s, "a", later),
+            Some(0),
+            "its first is a window old"
+        );
+        fail(&mut s, later + lease);
+        assert_eq!(take(&mut s, "b", later + lease), Some(0));
+        assert_eq!(
+            take(&mut s, "a", later + lease),
+            None,
+            "two within the window"
+        );
+        // Until the older of those two is a window old.
+        let t = later + window;
+        assert_eq!(take(&mut s, "b", t), Some(0));
+        assert_eq!(take(&mut s, "a", t), Some(0));
     }
 
     #[test]
@@ -2353,7 +2444,7 @@ mod tests {
         assert_eq!(s.live_leases(), 1, "three expired, `other` lives");
         assert_eq!(s.metrics.units_expired.load(Ordering::Relaxed), 3);
         let run = s.jobs["j"].run.as_ref().expect("running");
-        let f = |u: usize, w: &str| (run.units[u].failures, run.worker_failures.get(w).copied());
+        let f = |u: usize, w: &str| (run.units[u].failures, failed(run, w));
         assert_eq!(f(0, "alive"), (0, None), "the lost grant: nobody blamed");
         assert_eq!(f(1, "silent"), (1, Some(1)));
         assert_eq!(f(2, "beat-then-gone"), (1, Some(1)));
@@ -2636,19 +2727,16 @@ mod tests {
         assert_eq!(s.result_target(&foreign), ResultTarget::Unknown);
         assert!(s.heartbeat(&foreign, None, t0).is_none());
         assert!(!s.release(&foreign));
-        assert!(s.fail(&foreign, "x").is_none());
+        assert!(s.fail(&foreign, "x", t0).is_none());
         // Giving back, failing, or sending garbage on an ended lease changes
         // nothing: the unit's one failure is its expiry.
         assert!(s.release(&lapsed));
-        assert!(matches!(s.fail(&lapsed, "late"), Some(None)));
-        assert!(s.bad_result(&lapsed, "garbage").is_none());
+        assert!(matches!(s.fail(&lapsed, "late", t0), Some(None)));
+        assert!(s.bad_result(&lapsed, "garbage", t0).is_none());
         assert_eq!(s.live_leases(), 1);
         let failures = |s: &Scheduler| {
             let run = s.jobs["j"].run.as_ref().expect("running");
-            (
-                run.units[2].failures,
-                run.worker_failures.get("gone").copied(),
-            )
+            (run.units[2].failures, failed(run, "gone"))
         };
         assert_eq!(failures(&s), (1, Some(1)));
         // The lapsed lease's heartbeat takes its open unit back ...
@@ -2898,6 +2986,6 @@ mod tests {
         s.reap(t0 + lease * 3);
         assert_eq!(s.metrics.units_expired.load(Ordering::Relaxed), 1);
         let run = s.jobs["j"].run.as_ref().expect("running");
-        assert_eq!(run.worker_failures.get("w2"), None);
+        assert_eq!(failed(run, "w2"), None);
     }
 }
