@@ -474,6 +474,36 @@ async fn bad_requests_get_json_errors() {
     s.stop().await;
 }
 
+/// A scene is fetched by hash while a job of it runs (the copy the jobs
+/// share), and after the job ended (from the store), the same bytes.
+#[tokio::test]
+async fn a_scene_is_served_while_and_after_its_job_runs() {
+    let s = Server::start(|_| {}).await;
+    let c = http();
+    let j = submit_ok(&c, &s.url, &small(), 0).await;
+    let w = register(&c, &s.url).await;
+    let l = lease(&c, &s.url, &w.worker_id).await.expect("unit");
+    let fetch = || async {
+        let r = c
+            .get(format!("{}/v1/worker/scenes/{}", s.url, l.scene_hash))
+            .send()
+            .await
+            .expect("send");
+        assert_eq!(r.status(), 200);
+        r.bytes().await.expect("bytes")
+    };
+    let live = fetch().await;
+    assert_eq!(portalfarm::farm::scene_io::hash_bytes(&live), l.scene_hash);
+    let r = c
+        .delete(format!("{}/v1/jobs/{}", s.url, j.id))
+        .send()
+        .await
+        .expect("send");
+    assert!(r.status().is_success(), "{}", r.status());
+    assert_eq!(fetch().await, live);
+    s.stop().await;
+}
+
 #[tokio::test]
 async fn worker_protocol_results_fencing_and_image() {
     // Lenient failure limits: this test sends several bad results.

@@ -55,7 +55,10 @@ use http::{MAX_SHORT_REPLY, authed, read_json, refusal_detail, url};
 use lease::{Poll, Polled, answer};
 use scenes::{MAX_SCENE_FETCHES, SCENE_CACHE, SceneCache, SceneError};
 use unit::{release_all, work};
-use upload::{BatchSize, Done, SendError, drop_given_up, give_up_slow, send_results};
+use upload::{
+    BatchSize, Done, Refusals, SendError, drop_given_up, give_up_refused, give_up_slow,
+    send_results,
+};
 
 #[derive(Debug, Clone)]
 pub struct WorkerConfig {
@@ -419,6 +422,7 @@ async fn pump(w: Arc<Inner>) -> Result<(), WorkerError> {
     let mut poll: Option<Poll> = None;
     let mut backoff = Duration::from_millis(100);
     let mut batch = BatchSize::new();
+    let mut refusals = Refusals::default();
     // Before the next poll: paces registering again, so a coordinator that
     // forgets every id at once (two behind one address) is not hammered.
     let mut poll_delay = Duration::ZERO;
@@ -449,8 +453,13 @@ async fn pump(w: Arc<Inner>) -> Result<(), WorkerError> {
         // them queues behind the running ones, where an idle worker could
         // have started it at once (asking for twice its slots, the first
         // idle worker served took a small job whole, and rendered it alone).
-        // Units to queue come with the results' replies.
-        let room = slots.saturating_sub(units.len());
+        // Units to queue come with the results' replies. Results waiting
+        // to go count as held: a worker whose uploads kept failing (a
+        // proxy refusing them, a coordinator that cannot store) leased
+        // unit after unit, their heartbeats keeping them from everyone.
+        let room = slots
+            .saturating_sub(units.len())
+            .min(held.saturating_sub(units.len() + pending.len()));
         if !stopping && poll.is_none() && room > 0 {
             poll = Some(Poll::start(&w, room, poll_delay));
         }
@@ -480,6 +489,7 @@ async fn pump(w: Arc<Inner>) -> Result<(), WorkerError> {
             };
             match sent {
                 Ok(leases) => {
+                    refusals = Refusals::default();
                     backoff = Duration::from_millis(100);
                     for l in leases {
                         start_unit(&w, &mut units, l);
@@ -524,7 +534,29 @@ async fn pump(w: Arc<Inner>) -> Result<(), WorkerError> {
                 }
                 // (Result uploads name leases, not the worker: only the
                 // lease requests learn of an unknown id.)
-                Err(SendError::Retry | SendError::Slow | SendError::UnknownWorker) => {
+                Err(
+                    e @ (SendError::Retry
+                    | SendError::Slow
+                    | SendError::UnknownWorker
+                    | SendError::NotStored { .. }),
+                ) => {
+                    if let SendError::NotStored { status, waits } = e {
+                        let give_up = refusals.refused(status, waits, w.reg().lease_ms);
+                        let refused = give_up.then(|| std::mem::take(&mut pending));
+                        if let Some(refused) = refused {
+                            refusals = Refusals::default();
+                            let given_up = give_up_refused(&w, &refused, status);
+                            polling(
+                                &w,
+                                given_up,
+                                &mut poll,
+                                &mut units,
+                                &mut stop,
+                                &mut poll_delay,
+                            )
+                            .await?;
+                        }
+                    }
                     drop_given_up(&mut pending);
                     let too_slow = give_up_slow(&w, &mut pending);
                     polling(
@@ -646,7 +678,9 @@ async fn take_answer(
                 (*poll_delay * 2).clamp(Duration::from_millis(100), Duration::from_secs(2));
         }
         // The poll task retries these itself.
-        Err(SendError::Retry | SendError::Slow | SendError::Smaller) => {}
+        Err(
+            SendError::Retry | SendError::Slow | SendError::Smaller | SendError::NotStored { .. },
+        ) => {}
     }
     Ok(())
 }

@@ -922,3 +922,128 @@ async fn replies_are_read_up_to_their_limit() {
     let r = fetch(CHUNKED, 16, 1 << 20).await.expect("at the limit");
     assert_eq!(r.len(), 1 << 20);
 }
+
+/// A stub coordinator whose lease route grants a new small unit at each
+/// poll and whose results route answers `results` (a 503), with `lease_ms`
+/// leases; the units it granted and the failure reports it heard, until
+/// `done` says so (or 5 s passed), then the worker is stopped.
+async fn refusing_stub(
+    lease_ms: u64,
+    results: fn() -> axum::response::Response,
+    done: fn(usize, &[String]) -> bool,
+) -> (usize, Vec<String>) {
+    use std::sync::atomic::AtomicUsize;
+    let (bytes, hash) = scene(1);
+    let granted = Arc::new(AtomicUsize::new(0));
+    let failures = Arc::new(Mutex::new(Vec::<String>::new()));
+    let router = Router::new()
+        .route(
+            "/v1/worker/register",
+            post(move || async move { Json(registered(lease_ms)) }),
+        )
+        .route(
+            "/v1/worker/leases",
+            post({
+                let granted = granted.clone();
+                move || async move {
+                    let n = granted.fetch_add(1, Ordering::Relaxed);
+                    Json(LeaseBatch {
+                        leases: vec![unit(&format!("l_{n}"), &hash, 4, 1, lease_ms)],
+                    })
+                }
+            }),
+        )
+        .route(
+            "/v1/worker/scenes/{hash}",
+            get(move || async move { bytes }),
+        )
+        .route(
+            "/v1/worker/leases/{id}/heartbeat",
+            post(move || async move {
+                Json(HeartbeatReply {
+                    deadline_ms: 0,
+                    cancel: false,
+                    reason: None,
+                    lease_ms: Some(lease_ms),
+                })
+            }),
+        )
+        .route(
+            "/v1/worker/leases/{id}/failure",
+            post({
+                let failures = failures.clone();
+                move |body: String| async move {
+                    failures.lock().expect("lock").push(body);
+                    StatusCode::NO_CONTENT
+                }
+            }),
+        )
+        .route("/v1/worker/results", post(move || async move { results() }));
+    let cfg = WorkerConfig {
+        coordinator: serve(router).await,
+        token: None,
+        threads: 1,
+        name: "test".into(),
+        ca_cert: None,
+        connect_to: None,
+    };
+    let (shutdown_tx, shutdown_rx) = oneshot::channel::<()>();
+    let worker = tokio::spawn(run(cfg, async move {
+        let _ = shutdown_rx.await;
+    }));
+    let t0 = tokio::time::Instant::now();
+    let seen = || {
+        let f = failures.lock().expect("lock").clone();
+        (granted.load(Ordering::Relaxed), f)
+    };
+    while t0.elapsed() < Duration::from_secs(5) {
+        let (g, f) = seen();
+        if done(g, &f) {
+            break;
+        }
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+    let out = seen();
+    let _ = shutdown_tx.send(());
+    let ran = tokio::time::timeout(Duration::from_secs(20), worker).await;
+    ran.expect("the worker stops")
+        .expect("join")
+        .expect("worker ok");
+    out
+}
+
+/// The coordinator's own 503 "unavailable" (its store cannot write):
+/// results wait, and count as held, so the worker stops asking for
+/// units at twice its slots. It leased unit after unit, their heartbeats
+/// keeping them from every other worker.
+#[tokio::test]
+async fn results_that_cannot_be_stored_count_as_held_units() {
+    use axum::response::IntoResponse;
+    let unavailable = || {
+        let body = crate::farm::protocol::ErrorBody {
+            error: "unavailable".into(),
+            detail: "the server cannot serve this right now".into(),
+            line: None,
+        };
+        (StatusCode::SERVICE_UNAVAILABLE, Json(body)).into_response()
+    };
+    // 5 s to see no third lease come (each unit renders in microseconds).
+    let (granted, failures) = refusing_stub(30_000, unavailable, |g, _| g > 2).await;
+    assert_eq!(granted, 2, "one slot: one unit rendering, one queued");
+    assert!(failures.is_empty(), "{failures:?}");
+}
+
+/// Uploads answered 503 by something other than the coordinator (a proxy
+/// in front of it), while heartbeats pass: after four leases the results
+/// are given up, reported failed with the status, so other workers render
+/// their units and a job nobody can deliver fails with the reason.
+#[tokio::test]
+async fn results_refused_by_a_proxy_are_given_up_after_four_leases() {
+    use axum::response::IntoResponse;
+    let proxy = || StatusCode::SERVICE_UNAVAILABLE.into_response();
+    let (_, failures) = refusing_stub(300, proxy, |_, f| !f.is_empty()).await;
+    assert!(
+        failures.first().is_some_and(|f| f.contains("HTTP 503")),
+        "{failures:?}"
+    );
+}

@@ -175,11 +175,83 @@ pub(super) enum SendError {
     UnknownWorker,
     /// The coordinator is away or not durable yet: send again later.
     Retry,
+    /// Answered, but not stored: a 5xx, a 429 or a 404 that is not about
+    /// the lease. Sent again later; `waits` says the coordinator itself
+    /// said it cannot store now (its `unavailable`), where waiting loses
+    /// nothing, else (a proxy in the way, say) the results are given up
+    /// after a while ([`super::REFUSED_FOR`]).
+    NotStored {
+        status: StatusCode,
+        waits: bool,
+    },
     /// The upload ran out of time (the coordinator's 408, or no answer
     /// within the request's timeout): send again, fewer bytes at once.
     Slow,
     /// The batch was refused as too large: send fewer at once, now.
     Smaller,
+}
+
+/// How long uploads may be answered and not stored (see
+/// [`SendError::NotStored`]) before the results waiting are given up:
+/// four leases, while their heartbeats keep the units from every other
+/// worker. A proxy that refused every upload stalled the job for good,
+/// without a word above debug level.
+pub(super) fn refused_for(lease_ms: u64) -> Duration {
+    Duration::from_millis(lease_ms.saturating_mul(4))
+}
+
+/// Uploads answered and not stored, in a row.
+#[derive(Debug, Default)]
+pub(super) struct Refusals {
+    /// Since when, unless the coordinator itself said it cannot store.
+    since: Option<tokio::time::Instant>,
+    warned: Option<tokio::time::Instant>,
+}
+
+impl Refusals {
+    /// One more, answered `status`; whether the results waiting are to be
+    /// given up now. Warns every 30 s meanwhile.
+    pub(super) fn refused(&mut self, status: StatusCode, waits: bool, lease_ms: u64) -> bool {
+        let now = tokio::time::Instant::now();
+        let warn = self
+            .warned
+            .is_none_or(|t| now.duration_since(t) >= Duration::from_secs(30));
+        if warn {
+            self.warned = Some(now);
+        }
+        if waits {
+            // Nothing is lost by waiting, and the coordinator leases no
+            // unit meanwhile.
+            self.since = None;
+            if warn {
+                tracing::warn!(%status, "the coordinator cannot store results now; they wait (this repeats every 30 s)");
+            }
+            return false;
+        }
+        let since = *self.since.get_or_insert(now);
+        let limit = refused_for(lease_ms);
+        if warn {
+            tracing::warn!(
+                %status,
+                refused_for_s = now.duration_since(since).as_secs(),
+                give_up_after_s = limit.as_secs(),
+                "result uploads answered and not stored (a proxy in front of the coordinator?); retrying (this repeats every 30 s)"
+            );
+        }
+        now.duration_since(since) >= limit
+    }
+}
+
+/// Reports `refused` failed ([`Refusals`]): their units go to other
+/// workers, and a job no worker can deliver fails with the reason.
+pub(super) async fn give_up_refused(w: &Inner, refused: &[Done], status: StatusCode) {
+    let secs = refused_for(w.reg().lease_ms).as_secs();
+    let error = format!(
+        "result not delivered: its uploads were answered HTTP {status} and not stored for {secs} s \
+             (a proxy in front of the coordinator?)"
+    );
+    tracing::warn!(results = refused.len(), %error, "results given up");
+    report_all(w, refused, &error).await;
 }
 
 /// Reports the leases of `dropped` results failed with `error`, all at
@@ -374,16 +446,17 @@ pub(super) async fn refused(
     match status {
         StatusCode::UNAUTHORIZED => return Err(SendError::Unauthorized),
         StatusCode::REQUEST_TIMEOUT => return Err(SendError::Slow),
-        s if s == StatusCode::TOO_MANY_REQUESTS || !s.is_client_error() => {
-            tracing::debug!(%status, "results not stored yet; retrying");
-            return Err(SendError::Retry);
-        }
         _ => {}
     }
     let body = read_json::<ErrorBody>(r, MAX_SHORT_REPLY).await.ok();
-    if status == StatusCode::NOT_FOUND && body.as_ref().is_none_or(|b| b.error != "unknown_lease") {
+    let not_stored = status == StatusCode::TOO_MANY_REQUESTS
+        || !status.is_client_error()
+        || status == StatusCode::NOT_FOUND
+            && body.as_ref().is_none_or(|b| b.error != "unknown_lease");
+    if not_stored {
         tracing::debug!(%status, "results not stored yet; retrying");
-        return Err(SendError::Retry);
+        let waits = body.is_some_and(|b| b.error == "unavailable");
+        return Err(SendError::NotStored { status, waits });
     }
     Ok(Refusal {
         status,

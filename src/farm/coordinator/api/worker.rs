@@ -253,7 +253,14 @@ pub(super) async fn lease_units(
             }
             // Woken: this poll's own share is no longer held for it.
             sc.unpark(std::mem::take(&mut parked.n));
-            let leases = sc.lease_for(worker_id, max, wait, Instant::now());
+            // A store refusing writes for a full disk cannot take results:
+            // units leased now are rendered for nothing, each worker
+            // holding their results until it can (and asking for more).
+            let leases = if s.store.disk_full() {
+                Vec::new()
+            } else {
+                sc.lease_for(worker_id, max, wait, Instant::now())
+            };
             if leases.is_empty() && wait {
                 parked.n = sc.park(worker_id, max);
             }
@@ -326,22 +333,33 @@ pub async fn lease_batch(
               (status = 503, description = "Its store could not give the scene; retry", body = crate::farm::protocol::ErrorBody)),
     security(("worker_token" = [])))]
 pub async fn get_scene(State(s): State<AppState>, PathId(hash): PathId) -> ApiResult<Response> {
-    let live = {
-        let sc = s.sched();
-        sc.jobs
-            .values()
-            .filter(|j| j.scene_hash == hash)
-            .find_map(|j| j.run.as_ref().map(|r| r.scene_json.clone()))
-    };
+    // Every answer shares the one copy the jobs hold: N workers fetching
+    // a 16 MiB scene at once held N copies, one per answer.
+    let live = s.sched().live_scene(&hash);
     let bytes = match live {
-        Some(b) => b.as_ref().clone(),
-        None => s
-            .store
-            .scene(&hash)
-            .map_err(|e| ApiError::Unavailable(e.to_string()))?
-            .ok_or_else(|| ApiError::NotFound(format!("no scene {}", shown(&hash))))?,
+        Some(b) => bytes::Bytes::from_owner(SceneText(b)),
+        // An ended job's (a late worker's fetch): off the runtime's threads.
+        None => {
+            let s2 = s.clone();
+            let h = hash.clone();
+            tokio::task::spawn_blocking(move || s2.store.scene(&h))
+                .await
+                .map_err(|e| ApiError::Unavailable(e.to_string()))?
+                .map_err(|e| ApiError::Unavailable(e.to_string()))?
+                .ok_or_else(|| ApiError::NotFound(format!("no scene {}", shown(&hash))))?
+                .into()
+        }
     };
     Ok(([(header::CONTENT_TYPE, "application/json")], bytes).into_response())
+}
+
+/// A scene's text as the jobs share it, for a response body.
+struct SceneText(std::sync::Arc<Vec<u8>>);
+
+impl AsRef<[u8]> for SceneText {
+    fn as_ref(&self) -> &[u8] {
+        &self.0
+    }
 }
 
 /// Extend a lease. `cancel` tells the worker to drop the unit.
@@ -920,5 +938,43 @@ pub async fn release(State(s): State<AppState>, PathId(id): PathId) -> ApiResult
         Ok(StatusCode::NO_CONTENT)
     } else {
         Err(ApiError::UnknownLease(format!("no lease {}", shown(&id))))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use axum::body::Body;
+    use axum::http::{Request, StatusCode};
+    use tower::ServiceExt;
+
+    /// No unit is leased while the store refuses writes for a full disk
+    /// (its results could not be stored: workers held them, and went on
+    /// leasing, rendering the whole queue for nothing); once a write
+    /// lands, units go out again.
+    #[tokio::test]
+    async fn no_unit_is_leased_while_the_disk_is_full() {
+        let dir = tempfile::tempdir().expect("tempdir");
+        let cfg = crate::farm::coordinator::CoordinatorConfig::new(dir.path());
+        let (s, _stop, _) = crate::farm::coordinator::open_state(cfg)
+            .await
+            .expect("state");
+        let app = crate::farm::coordinator::api::router(s.clone());
+        let scene = "camera 0 1 5  0 1 0  0 1 0  45\nresolution 8 8\n\
+                     material white diffuse 0.8 0.8 0.8\nplane 0 0 0  0 1 0  white\n";
+        let req = Request::post("/v1/jobs")
+            .header("content-type", "application/json")
+            .body(Body::from(
+                serde_json::json!({ "scene": scene }).to_string(),
+            ))
+            .expect("request");
+        let r = app.oneshot(req).await.expect("submit");
+        assert_eq!(r.status(), StatusCode::CREATED);
+        let w = s.sched().register("w".into(), 1);
+        s.store.set_disk_full(true);
+        let none = super::lease_units(&s, &w, 1, false).await.expect("leases");
+        assert!(none.is_empty(), "{none:?}");
+        s.store.set_disk_full(false);
+        let some = super::lease_units(&s, &w, 1, false).await.expect("leases");
+        assert_eq!(some.len(), 1);
     }
 }

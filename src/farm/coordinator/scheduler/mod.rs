@@ -395,6 +395,13 @@ impl Scheduler {
         self.scenes.insert(hash.to_owned(), Arc::downgrade(json));
     }
 
+    /// The text of scene `hash` that unfinished jobs hold, if any does
+    /// ([`Scheduler::share_scene`]): found by hash, not by walking every
+    /// job.
+    pub fn live_scene(&self, hash: &str) -> Option<Arc<Vec<u8>>> {
+        self.scenes.get(hash).and_then(std::sync::Weak::upgrade)
+    }
+
     /// Removes a job that could not be made durable.
     pub fn remove_job(&mut self, id: &str) {
         self.unfinished.remove(id);
@@ -1595,6 +1602,15 @@ mod tests {
         );
         assert!(matches!((&a, &c), (Some(a), Some(c)) if !Arc::ptr_eq(a, c)));
         assert_eq!(c.as_deref().map(Vec::as_slice), Some(&b"scene y"[..]));
+        // What a worker's fetch answers with: the same copy, while a job
+        // that holds it is unfinished.
+        let live = s.live_scene("x");
+        assert!(matches!((&live, &a), (Some(l), Some(a)) if Arc::ptr_eq(l, a)));
+        drop((live, a, b));
+        s.cancel("a");
+        assert!(s.live_scene("x").is_some(), "b holds it");
+        s.cancel("b");
+        assert!(s.live_scene("x").is_none());
         for k in 0..1000 {
             let id = format!("gone{k}");
             let j = with_scene(&s, &id, &format!("h{k}"));
