@@ -396,7 +396,7 @@ impl Scheduler {
     }
 
     /// The text of scene `hash` that unfinished jobs hold, if any does
-    /// ([`Scheduler::share_scene`]): found by hash, not by walking every
+    /// (as `share_scene` keeps them): found by hash, not by walking every
     /// job.
     pub fn live_scene(&self, hash: &str) -> Option<Arc<Vec<u8>>> {
         self.scenes.get(hash).and_then(std::sync::Weak::upgrade)
