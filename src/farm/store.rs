@@ -663,13 +663,6 @@ impl Store {
         self.disk_full.load(Ordering::Relaxed)
     }
 
-    /// Says the disk is full (or not) as the writer would, for tests of
-    /// what the coordinator does meanwhile.
-    #[cfg(test)]
-    pub(crate) fn set_disk_full(&self, full: bool) {
-        self.disk_full.store(full, Ordering::Relaxed);
-    }
-
     /// Is the database usable?
     pub fn ping(&self) -> Result<(), StoreError> {
         self.with_read(|c| c.query_row("SELECT count(*) FROM jobs", [], |r| r.get::<_, i64>(0)))?;

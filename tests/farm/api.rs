@@ -1199,15 +1199,26 @@ async fn failing_units_fail_the_job_and_block_the_worker() {
     };
     let w1 = register(&c, url).await;
     let w2 = register(&c, url).await;
-    fail(lease(&c, url, &w1.worker_id).await.expect("unit").lease_id).await;
-    fail(lease(&c, url, &w1.worker_id).await.expect("unit").lease_id).await;
+    let w3 = register(&c, url).await;
+    let first = lease(&c, url, &w1.worker_id).await.expect("unit");
+    assert_eq!(first.unit, 0);
+    fail(first.lease_id).await;
+    let second = lease(&c, url, &w1.worker_id).await.expect("unit");
+    assert_eq!(
+        second.unit, 1,
+        "not the unit it failed, while others may take it"
+    );
+    fail(second.lease_id).await;
     assert!(
         lease(&c, url, &w1.worker_id).await.is_none(),
         "a worker failing a job twice is kept off it while another can take it"
     );
-    let l = lease(&c, url, &w2.worker_id).await.expect("unit");
-    assert_eq!(l.unit, 0);
-    fail(l.lease_id).await;
+    // Unit 0's second and third failures, on two other workers.
+    for w in [&w2, &w3] {
+        let l = lease(&c, url, &w.worker_id).await.expect("unit");
+        assert_eq!(l.unit, 0);
+        fail(l.lease_id).await;
+    }
     let done = job(&c, url, &j.id).await;
     assert_eq!(done.state, JobState::Failed);
     assert!(

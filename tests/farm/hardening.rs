@@ -436,8 +436,9 @@ async fn malformed_or_stale_results_change_no_image() {
     let o = small();
     let j = submit(&c, url, &o).await;
     let sc = scene();
+    // One worker at first, so that it is given back the unit it failed
+    // (with another at hand, it would get the next one).
     let w1 = register(&c, url).await;
-    let w2 = register(&c, url).await;
     let empty = pfm(&portalfarm::render::Film::new(24, 16));
 
     // Wrong length, both ways, on the live lease: 422, image unchanged.
@@ -459,6 +460,7 @@ async fn malformed_or_stale_results_change_no_image() {
     // old holder is refused and leaves the image alone.
     let old = lease(&c, url, &w1.worker_id).await.expect("requeued");
     wait_for_expiries(&c, url, 1).await;
+    let w2 = register(&c, url).await;
     let new = lease(&c, url, &w2.worker_id)
         .await
         .expect("expired unit re-leased");

@@ -164,6 +164,10 @@ pub struct Shared {
     /// pixel; a 64 MiB batch of dark tiles is 16 M pixels, 1 GiB), and so
     /// would every upload at once.
     pub result_pixels: Arc<tokio::sync::Semaphore>,
+    /// KiB of result bodies being read and held at once
+    /// ([`RESULT_BODY_KIB`]): every upload read its body whole before any
+    /// budget (12 uploads of 64 MiB at once peaked near 1 GB).
+    pub result_body_kib: Arc<tokio::sync::Semaphore>,
     /// Bytes of submitted scene text being parsed and built at once
     /// ([`scene_budget`]): parsing holds about 15 times its text (a 16 MiB
     /// JSON scene peaked near 250 MB), and so would every submission at once.
@@ -198,6 +202,10 @@ const FORGET_EVERY: Duration = Duration::from_secs(10);
 /// Permits of [`Shared::result_pixels`]: the largest tile a unit may have
 /// (4096x4096), 1 GiB decoded.
 pub const RESULT_PIXELS: u32 = 1 << 24;
+
+/// Permits of [`Shared::result_body_kib`]: four batches of the largest
+/// size (64 MiB) at once, or many smaller uploads.
+pub const RESULT_BODY_KIB: u32 = 256 << 10;
 
 /// Permits of [`Shared::scene_bytes`]: two scenes of the largest size
 /// (`--max-scene-bytes`) at once, or many small ones.
@@ -946,6 +954,7 @@ async fn open_state(
         making_film: tokio::sync::Mutex::new(()),
         image_pixels,
         result_pixels: Arc::new(tokio::sync::Semaphore::new(RESULT_PIXELS as usize)),
+        result_body_kib: Arc::new(tokio::sync::Semaphore::new(RESULT_BODY_KIB as usize)),
         scene_bytes,
         folding: std::sync::atomic::AtomicBool::new(false),
         retrying: std::sync::atomic::AtomicBool::new(false),

@@ -432,6 +432,11 @@ async fn pump(w: Arc<Inner>) -> Result<(), WorkerError> {
         while let Some(r) = units.try_join_next() {
             pending.extend(r.ok().flatten());
         }
+        // Refusals count for the results that met them: those gone
+        // (delivered, dropped, given up) leave none to a later one.
+        if pending.is_empty() {
+            refusals = Refusals::default();
+        }
         let stopping = *stop.borrow();
         if stopping && poll.as_ref().is_some_and(|p| p.task.is_finished()) {
             // Its units start only to be given back at once: released, not
@@ -465,9 +470,10 @@ async fn pump(w: Arc<Inner>) -> Result<(), WorkerError> {
         }
         if !pending.is_empty() {
             // What the poll does not ask for: units to queue, which the
-            // coordinator grants only beyond what idle workers wait for.
+            // coordinator grants only beyond what idle workers wait for
+            // (less the results this upload leaves waiting).
             let asking = poll.as_ref().map_or(0, |p| p.asked);
-            let want = if stopping {
+            let room = if stopping {
                 0
             } else {
                 held.saturating_sub(units.len() + asking)
@@ -476,7 +482,7 @@ async fn pump(w: Arc<Inner>) -> Result<(), WorkerError> {
             // the upload may take long (retried, or a slow link), and their
             // leases run from the grant.
             let send = cut_at_stop(
-                send_results(&w, &mut pending, want, &mut batch),
+                send_results(&w, &mut pending, room, &mut batch),
                 w.stop.clone(),
                 &mut stop_deadline,
             );
@@ -541,7 +547,8 @@ async fn pump(w: Arc<Inner>) -> Result<(), WorkerError> {
                     | SendError::NotStored { .. }),
                 ) => {
                     if let SendError::NotStored { status, waits } = e {
-                        let give_up = refusals.refused(status, waits, w.reg().lease_ms);
+                        let heard = pending.iter().all(|d| d.alive.heard());
+                        let give_up = refusals.refused(status, waits, heard, w.reg().lease_ms);
                         let refused = give_up.then(|| std::mem::take(&mut pending));
                         if let Some(refused) = refused {
                             refusals = Refusals::default();

@@ -925,13 +925,16 @@ async fn replies_are_read_up_to_their_limit() {
 
 /// A stub coordinator whose lease route grants a new small unit at each
 /// poll and whose results route answers `results` (a 503), with `lease_ms`
-/// leases; the units it granted and the failure reports it heard, until
-/// `done` says so (or 5 s passed), then the worker is stopped.
+/// leases, extended by every heartbeat unless `beats_fail`; the units it
+/// granted and the failure reports it heard, until `done` says so (or 5 s
+/// passed), then the worker is stopped.
 async fn refusing_stub(
     lease_ms: u64,
     results: fn() -> axum::response::Response,
+    beats_fail: bool,
     done: fn(usize, &[String]) -> bool,
 ) -> (usize, Vec<String>) {
+    use axum::response::IntoResponse;
     use std::sync::atomic::AtomicUsize;
     let (bytes, hash) = scene(1);
     let granted = Arc::new(AtomicUsize::new(0));
@@ -960,12 +963,16 @@ async fn refusing_stub(
         .route(
             "/v1/worker/leases/{id}/heartbeat",
             post(move || async move {
+                if beats_fail {
+                    return StatusCode::BAD_GATEWAY.into_response();
+                }
                 Json(HeartbeatReply {
                     deadline_ms: 0,
                     cancel: false,
                     reason: None,
                     lease_ms: Some(lease_ms),
                 })
+                .into_response()
             }),
         )
         .route(
@@ -1028,7 +1035,7 @@ async fn results_that_cannot_be_stored_count_as_held_units() {
         (StatusCode::SERVICE_UNAVAILABLE, Json(body)).into_response()
     };
     // 5 s to see no third lease come (each unit renders in microseconds).
-    let (granted, failures) = refusing_stub(30_000, unavailable, |g, _| g > 2).await;
+    let (granted, failures) = refusing_stub(30_000, unavailable, false, |g, _| g > 2).await;
     assert_eq!(granted, 2, "one slot: one unit rendering, one queued");
     assert!(failures.is_empty(), "{failures:?}");
 }
@@ -1041,9 +1048,22 @@ async fn results_that_cannot_be_stored_count_as_held_units() {
 async fn results_refused_by_a_proxy_are_given_up_after_four_leases() {
     use axum::response::IntoResponse;
     let proxy = || StatusCode::SERVICE_UNAVAILABLE.into_response();
-    let (_, failures) = refusing_stub(300, proxy, |_, f| !f.is_empty()).await;
+    let (_, failures) = refusing_stub(300, proxy, false, |_, f| !f.is_empty()).await;
     assert!(
         failures.first().is_some_and(|f| f.contains("HTTP 503")),
         "{failures:?}"
     );
+}
+
+/// The same refusals while heartbeats go unheard too: the coordinator
+/// is away (restarting behind its proxy), and the results wait for it,
+/// for the give-up time of unheard heartbeats (four leases and 30 s).
+/// They were given up after four leases, lost.
+#[tokio::test]
+async fn results_refused_while_the_coordinator_is_away_wait() {
+    use axum::response::IntoResponse;
+    let proxy = || StatusCode::BAD_GATEWAY.into_response();
+    // 5 s: more than four leases of 300 ms.
+    let (_, failures) = refusing_stub(300, proxy, true, |_, f| !f.is_empty()).await;
+    assert!(failures.is_empty(), "{failures:?}");
 }

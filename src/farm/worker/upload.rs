@@ -108,6 +108,10 @@ pub(super) struct GiveUp {
     at: tokio::time::Instant,
     /// The coordinator's reason, once it said the result is of no use.
     why: Option<String>,
+    /// The last heartbeat was answered by the coordinator (extended, or
+    /// stopped with the result still of use): it is up, whatever its
+    /// uploads meet ([`Refusals`]).
+    heard: bool,
 }
 
 impl Drop for KeepAlive {
@@ -134,10 +138,12 @@ impl KeepAlive {
         let give_up = Arc::new(Mutex::new(GiveUp {
             at: tokio::time::Instant::now() + grace(lease.lease_ms),
             why: None,
+            heard: false,
         }));
         let (w, lease_id, until) = (w.clone(), lease.lease_id.clone(), give_up.clone());
-        let set =
-            move |at, why| *until.lock().unwrap_or_else(|p| p.into_inner()) = GiveUp { at, why };
+        let set = move |at, why, heard| {
+            *until.lock().unwrap_or_else(|p| p.into_inner()) = GiveUp { at, why, heard }
+        };
         let task = tokio::spawn(async move {
             loop {
                 pace.tick.tick().await;
@@ -149,11 +155,12 @@ impl KeepAlive {
                     // the lease if its unit is let go meanwhile.
                     Beat::Stop(why) if still_useful(&why) => {
                         tracing::debug!(lease = %lease_id, %why, "result kept: still of use");
-                        set(next, None);
+                        set(next, None, true);
                     }
-                    Beat::Stop(why) => return set(tokio::time::Instant::now(), Some(why)),
+                    Beat::Stop(why) => return set(tokio::time::Instant::now(), Some(why), true),
                     // (`beat` has followed a new lease time already.)
-                    Beat::Extended(_) | Beat::Unheard => set(next, None),
+                    Beat::Extended(_) => set(next, None, true),
+                    Beat::Unheard => set(next, None, false),
                 }
             }
         });
@@ -165,6 +172,11 @@ impl KeepAlive {
     pub(super) fn give_up(&self) -> (tokio::time::Instant, Option<String>) {
         let g = self.give_up.lock().unwrap_or_else(|p| p.into_inner());
         (g.at, g.why.clone())
+    }
+
+    /// Whether the last heartbeat was answered by the coordinator.
+    pub(super) fn heard(&self) -> bool {
+        self.give_up.lock().unwrap_or_else(|p| p.into_inner()).heard
     }
 }
 
@@ -179,7 +191,7 @@ pub(super) enum SendError {
     /// the lease. Sent again later; `waits` says the coordinator itself
     /// said it cannot store now (its `unavailable`), where waiting loses
     /// nothing, else (a proxy in the way, say) the results are given up
-    /// after a while ([`super::REFUSED_FOR`]).
+    /// after a while ([`refused_for`]).
     NotStored {
         status: StatusCode,
         waits: bool,
@@ -192,10 +204,13 @@ pub(super) enum SendError {
 }
 
 /// How long uploads may be answered and not stored (see
-/// [`SendError::NotStored`]) before the results waiting are given up:
-/// four leases, while their heartbeats keep the units from every other
-/// worker. A proxy that refused every upload stalled the job for good,
-/// without a word above debug level.
+/// [`SendError::NotStored`]) while the coordinator answers every waiting
+/// result's heartbeats, before those results are given up: four leases,
+/// the heartbeats keeping the units from every other worker meanwhile. A
+/// proxy that refused every upload stalled the job for good, without a
+/// word above debug level. While heartbeats go unheard too, the
+/// coordinator is away (restarting behind its proxy, say): the results
+/// wait for it, as [`GiveUp`] says.
 pub(super) fn refused_for(lease_ms: u64) -> Duration {
     Duration::from_millis(lease_ms.saturating_mul(4))
 }
@@ -209,9 +224,16 @@ pub(super) struct Refusals {
 }
 
 impl Refusals {
-    /// One more, answered `status`; whether the results waiting are to be
-    /// given up now. Warns every 30 s meanwhile.
-    pub(super) fn refused(&mut self, status: StatusCode, waits: bool, lease_ms: u64) -> bool {
+    /// One more, answered `status`, while the coordinator answered (`heard`)
+    /// or not the last heartbeats of every result waiting; whether those
+    /// are to be given up now. Warns every 30 s meanwhile.
+    pub(super) fn refused(
+        &mut self,
+        status: StatusCode,
+        waits: bool,
+        heard: bool,
+        lease_ms: u64,
+    ) -> bool {
         let now = tokio::time::Instant::now();
         let warn = self
             .warned
@@ -219,12 +241,12 @@ impl Refusals {
         if warn {
             self.warned = Some(now);
         }
-        if waits {
-            // Nothing is lost by waiting, and the coordinator leases no
-            // unit meanwhile.
+        if waits || !heard {
+            // Nothing is lost by waiting, and the worker leases no more
+            // while its results wait (they count as held).
             self.since = None;
             if warn {
-                tracing::warn!(%status, "the coordinator cannot store results now; they wait (this repeats every 30 s)");
+                tracing::warn!(%status, "results not stored: the coordinator cannot store them now, or is away; they wait (this repeats every 30 s)");
             }
             return false;
         }
@@ -309,12 +331,13 @@ pub(super) async fn give_up_slow(w: &Inner, pending: &mut Vec<Done>) {
 }
 
 /// Sends the first results of `pending` (up to the batch limits and
-/// `batch`'s size) in one request that also leases up to `want` units;
-/// removes what the coordinator answered for, or refused outright.
+/// `batch`'s size) in one request that also leases units, up to `room`
+/// less the results that stay waiting; removes what the coordinator
+/// answered for, or refused outright.
 pub(super) async fn send_results(
     w: &Inner,
     pending: &mut Vec<Done>,
-    want: usize,
+    room: usize,
     batch: &mut BatchSize,
 ) -> Result<Vec<Lease>, SendError> {
     if let Some(first) = pending.first()
@@ -337,6 +360,8 @@ pub(super) async fn send_results(
             .iter()
             .map(|d| (d.lease.lease_id.as_str(), d.body.as_slice())),
     );
+    // Those not sent now still count as held.
+    let want = room.saturating_sub(pending.len() - n);
     let path = format!("/v1/worker/results?{}&lease={want}", sender(w));
     let sent_at = tokio::time::Instant::now();
     let r = authed(w.http.post(url(&w.cfg.coordinator, &path)), &w.cfg.token)

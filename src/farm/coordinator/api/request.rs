@@ -67,13 +67,17 @@ pub(super) async fn read_body(body: Body, limit: usize) -> ApiResult<Bytes> {
 #[error("the request body did not arrive within {0:?}")]
 pub(super) struct BodyTimeout(Duration);
 
-/// A request body that fails with [`BodyTimeout`] once its deadline has
-/// passed, however the bytes trickle in.
+/// A request body that fails with [`BodyTimeout`] once `timeout` has
+/// passed since it was first read (waited for), however the bytes trickle
+/// in. Not since its headers: a handler that waits for memory before it
+/// reads (a result upload, [`super::worker`]) would spend the client's
+/// time, and a long wait answered 408, which a worker takes for a slow
+/// link.
 pub(super) struct DeadlineBody {
     inner: Body,
-    deadline: tokio::time::Instant,
     timeout: Duration,
-    // Made on the first read, so a body never read costs no timer.
+    // Made on the first read that waits, so a body never read costs no
+    // timer.
     sleep: Option<std::pin::Pin<Box<tokio::time::Sleep>>>,
 }
 
@@ -91,10 +95,10 @@ impl http_body::Body for DeadlineBody {
         if let std::task::Poll::Ready(f) = std::pin::Pin::new(&mut this.inner).poll_frame(cx) {
             return std::task::Poll::Ready(f);
         }
-        let deadline = this.deadline;
+        let timeout = this.timeout;
         let sleep = this
             .sleep
-            .get_or_insert_with(|| Box::pin(tokio::time::sleep_until(deadline)));
+            .get_or_insert_with(|| Box::pin(tokio::time::sleep(timeout)));
         match sleep.as_mut().poll(cx) {
             std::task::Poll::Ready(()) => {
                 std::task::Poll::Ready(Some(Err(axum::Error::new(BodyTimeout(this.timeout)))))
@@ -112,8 +116,8 @@ impl http_body::Body for DeadlineBody {
     }
 }
 
-/// Gives every request body the server's body deadline, counted from the
-/// end of its headers, and a second more per
+/// Gives every request body the server's body deadline, counted from its
+/// first read ([`DeadlineBody`]), and a second more per
 /// [`MIN_BODY_RATE`](crate::farm::protocol::MIN_BODY_RATE) bytes it
 /// declares (a large result on a slow link; a declared length over the
 /// route's limit is refused before any of it is read).
@@ -123,11 +127,9 @@ pub(super) async fn body_deadline(State(s): State<AppState>, req: Request, next:
     }
     let declared = http_body::Body::size_hint(req.body()).exact().unwrap_or(0);
     let timeout = time_for_body(s.cfg.body_timeout, declared);
-    let deadline = tokio::time::Instant::now() + timeout;
     let req = req.map(|inner| {
         Body::new(DeadlineBody {
             inner,
-            deadline,
             timeout,
             sleep: None,
         })

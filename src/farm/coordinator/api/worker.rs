@@ -253,14 +253,7 @@ pub(super) async fn lease_units(
             }
             // Woken: this poll's own share is no longer held for it.
             sc.unpark(std::mem::take(&mut parked.n));
-            // A store refusing writes for a full disk cannot take results:
-            // units leased now are rendered for nothing, each worker
-            // holding their results until it can (and asking for more).
-            let leases = if s.store.disk_full() {
-                Vec::new()
-            } else {
-                sc.lease_for(worker_id, max, wait, Instant::now())
-            };
+            let leases = sc.lease_for(worker_id, max, wait, Instant::now());
             if leases.is_empty() && wait {
                 parked.n = sc.park(worker_id, max);
             }
@@ -453,6 +446,7 @@ async fn accept_result(
         return Err(ApiError::UnknownLease(format!("no lease {}", shown(&id))));
     };
     let (rect, limit) = (*rect, result_limit(*rect, samples));
+    let _body_memory = body_permit(&s, declared_len(&body), limit).await?;
     let bytes = match read_body(body, limit).await {
         Ok(b) => b,
         Err(e) => {
@@ -708,6 +702,35 @@ async fn result_permit(s: &Shared, pixels: u64) -> ApiResult<tokio::sync::OwnedS
         .map_err(|e| ApiError::Unavailable(e.to_string()))
 }
 
+/// A body's declared length (its `Content-Length`), if it has one.
+fn declared_len(body: &Body) -> Option<u64> {
+    http_body::Body::size_hint(body).upper()
+}
+
+/// Leave to read and hold a result body of at most `limit` bytes: its
+/// `declared` length if it has one, else `limit`, within
+/// [`crate::farm::coordinator::RESULT_BODY_KIB`] (a larger one waits for
+/// all of it). Held while the request is served.
+async fn body_permit(
+    s: &Shared,
+    declared: Option<u64>,
+    limit: usize,
+) -> ApiResult<tokio::sync::OwnedSemaphorePermit> {
+    let bytes = match declared {
+        // Refused unread (`read_body`), not after a wait.
+        Some(n) if n > limit as u64 => 0,
+        Some(n) => n,
+        None => limit as u64,
+    };
+    let kib = bytes.div_ceil(1024);
+    let want = kib.min(u64::from(crate::farm::coordinator::RESULT_BODY_KIB)) as u32;
+    s.result_body_kib
+        .clone()
+        .acquire_many_owned(want)
+        .await
+        .map_err(|e| ApiError::Unavailable(e.to_string()))
+}
+
 /// The longest result body a unit may have.
 fn result_limit(rect: Rect, samples: &std::ops::Range<u32>) -> usize {
     let per_unit = u64::from(samples.end - samples.start) * rect.area() as u64;
@@ -784,6 +807,7 @@ pub async fn submit_results(
 ) -> ApiResult<Response> {
     let (worker_id, want) = results_query(&q)?;
     require_media(&headers, RESULT_BATCH_MEDIA_TYPE)?;
+    let _body_memory = body_permit(&s, declared_len(&body), MAX_BATCH_BYTES).await?;
     let bytes = read_body(body, MAX_BATCH_BYTES).await?;
     let items = decode_result_batch(&bytes).map_err(ApiError::BadRequest)?;
     let (targets, known_sender): (Vec<ResultTarget>, _) = {
@@ -947,34 +971,48 @@ mod tests {
     use axum::http::{Request, StatusCode};
     use tower::ServiceExt;
 
-    /// No unit is leased while the store refuses writes for a full disk
-    /// (its results could not be stored: workers held them, and went on
-    /// leasing, rendering the whole queue for nothing); once a write
-    /// lands, units go out again.
+    /// A result body is read only within the bodies' memory budget: every
+    /// upload read its body whole before any budget counted it (12 uploads
+    /// of 64 MiB at once peaked near 1 GB). The wait is not the client's:
+    /// its body time starts at the first read (counted from its headers,
+    /// a wait past the body timeout was answered 408, which a worker takes
+    /// for a slow link).
     #[tokio::test]
-    async fn no_unit_is_leased_while_the_disk_is_full() {
+    async fn result_bodies_wait_for_memory_on_the_servers_time() {
+        use std::time::Duration;
         let dir = tempfile::tempdir().expect("tempdir");
-        let cfg = crate::farm::coordinator::CoordinatorConfig::new(dir.path());
+        let mut cfg = crate::farm::coordinator::CoordinatorConfig::new(dir.path());
+        cfg.body_timeout = Duration::from_millis(300);
         let (s, _stop, _) = crate::farm::coordinator::open_state(cfg)
             .await
             .expect("state");
         let app = crate::farm::coordinator::api::router(s.clone());
-        let scene = "camera 0 1 5  0 1 0  0 1 0  45\nresolution 8 8\n\
-                     material white diffuse 0.8 0.8 0.8\nplane 0 0 0  0 1 0  white\n";
-        let req = Request::post("/v1/jobs")
-            .header("content-type", "application/json")
-            .body(Body::from(
-                serde_json::json!({ "scene": scene }).to_string(),
-            ))
+        let all = s
+            .result_body_kib
+            .clone()
+            .acquire_many_owned(crate::farm::coordinator::RESULT_BODY_KIB)
+            .await
+            .expect("the whole budget");
+        // Its bytes come 100 ms after the first read.
+        let body = futures::stream::once(async {
+            tokio::time::sleep(Duration::from_millis(100)).await;
+            Ok::<_, std::io::Error>(bytes::Bytes::from(vec![0u8; 4096]))
+        });
+        let req = Request::post("/v1/worker/results")
+            .header(
+                "content-type",
+                crate::farm::protocol::RESULT_BATCH_MEDIA_TYPE,
+            )
+            .body(Body::from_stream(body))
             .expect("request");
-        let r = app.oneshot(req).await.expect("submit");
-        assert_eq!(r.status(), StatusCode::CREATED);
-        let w = s.sched().register("w".into(), 1);
-        s.store.set_disk_full(true);
-        let none = super::lease_units(&s, &w, 1, false).await.expect("leases");
-        assert!(none.is_empty(), "{none:?}");
-        s.store.set_disk_full(false);
-        let some = super::lease_units(&s, &w, 1, false).await.expect("leases");
-        assert_eq!(some.len(), 1);
+        let answer = tokio::spawn(app.oneshot(req));
+        // Unanswered while the budget is held, twice the body time (a 4 KiB
+        // body that is not a batch is refused in microseconds; a slow
+        // machine can only hide that).
+        tokio::time::sleep(Duration::from_millis(600)).await;
+        assert!(!answer.is_finished(), "read without memory");
+        drop(all);
+        let r = answer.await.expect("task").expect("answer");
+        assert_eq!(r.status(), StatusCode::BAD_REQUEST, "not a batch");
     }
 }

@@ -87,6 +87,11 @@ pub struct RunData {
     /// first; only those within [`super::SchedConfig::worker_failure_window`]
     /// of now count.
     pub(super) worker_failures: HashMap<String, Vec<Instant>>,
+    /// By unit, the worker of each counted failure of it (forgiven ones
+    /// taken out): none of them is given the unit again while another
+    /// worker may take it (`Scheduler::grant`). Only failed units have an
+    /// entry: a field of every unit cost a million-unit job 24 MB.
+    pub(super) failed_by: HashMap<u32, Vec<String>>,
     /// When each worker's last lease expiry on this job was counted
     /// against it: a worker that drops off the network loses all its
     /// leases (twice its slots) within one lease time, one outage.
@@ -180,6 +185,7 @@ impl JobEntry {
             held_back: BTreeSet::new(),
             film: None,
             worker_failures: HashMap::new(),
+            failed_by: HashMap::new(),
             worker_expired: HashMap::new(),
             scene_json: n.scene_json.clone(),
             rate: None,

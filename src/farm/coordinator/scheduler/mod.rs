@@ -527,10 +527,14 @@ impl Scheduler {
     /// picked only when no job has an open unit, and then says so (`true`).
     /// A higher-priority job's held-back units went first, to be told
     /// "re-leased" at the next heartbeat of the worker rendering them.
-    fn pick_job(&self, worker_id: &str, now: Instant) -> Option<(String, bool)> {
+    ///
+    /// `skip` lists jobs whose waiting units `worker_id` all failed, while
+    /// another worker may take them ([`Scheduler::grant`]).
+    fn pick_job(&self, worker_id: &str, now: Instant, skip: &[String]) -> Option<(String, bool)> {
         let held_only = |j: &JobEntry| j.run.as_ref().is_none_or(|r| r.open.is_empty());
         let j = self
             .leasable_jobs(worker_id, now)
+            .filter(|j| !skip.contains(&j.id))
             .min_by_key(|j| (held_only(j), j.rank()))?;
         Some((j.id.clone(), held_only(j)))
     }
@@ -592,9 +596,18 @@ impl Scheduler {
     }
 
     /// Leases the lowest open unit (earliest pass) of `job_id`, or with
-    /// `held` the lowest held back.
+    /// `held` the lowest held back, that `worker_id` has not failed, while
+    /// another worker may take those: a worker that fails a unit (out of
+    /// memory, say) took it straight back, the lowest open, and once its
+    /// failures on the job wore off it failed that unit a third time,
+    /// failing the job that another worker could render.
     fn grant(&mut self, job_id: &str, worker_id: &str, held: bool, now: Instant) -> Option<Lease> {
         let lease_ms = self.cfg.lease.as_millis() as u64;
+        let avoid = self
+            .jobs
+            .get(job_id)
+            .and_then(|j| j.run.as_ref())
+            .is_some_and(|r| self.another_may_take(r, worker_id, now));
         let job = self.jobs.get_mut(job_id)?;
         let run = job.run.as_mut()?;
         // Nothing in flight: the job may have waited (pre-empted, or every
@@ -608,11 +621,14 @@ impl Scheduler {
         {
             rate.resume(now, job.samples_done);
         }
-        let unit = *if held {
-            run.held_back.first()
-        } else {
-            run.open.first()
-        }?;
+        let failed_here = |u: u32| {
+            run.failed_by
+                .get(&u)
+                .is_some_and(|by| by.iter().any(|w| w == worker_id))
+        };
+        let pool = if held { &run.held_back } else { &run.open };
+        // (Past only the units this worker failed, a few.)
+        let unit = pool.iter().copied().find(|&u| !avoid || !failed_here(u))?;
         run.open.remove(&unit);
         run.held_back.remove(&unit);
         let (rect, samples) = run.layout.unit(unit)?;
@@ -689,14 +705,23 @@ impl Scheduler {
         }
         self.touch_worker(worker_id, now);
         let mut out = Vec::with_capacity((max as usize).min(256));
+        let mut skip = Vec::new();
         while out.len() < max as usize {
-            let Some((job_id, held)) = self.pick_job(worker_id, now) else {
+            let Some((job_id, held)) = self.pick_job(worker_id, now, &skip) else {
                 break;
             };
             while out.len() < max as usize {
                 match self.grant(&job_id, worker_id, held, now) {
                     Some(g) => out.push(g),
-                    None => break,
+                    None => {
+                        // Units left that this worker failed: another job.
+                        let left = self.jobs.get(&job_id).and_then(|j| j.run.as_ref());
+                        let pool = left.map(|r| if held { &r.held_back } else { &r.open });
+                        if pool.is_some_and(|p| !p.is_empty()) {
+                            skip.push(job_id);
+                        }
+                        break;
+                    }
                 }
             }
         }
@@ -1002,6 +1027,12 @@ impl Scheduler {
             && let Some(u) = run.units.get_mut(unit as usize)
         {
             u.failures = u.failures.saturating_sub(1);
+            let w = e.worker_id.as_deref();
+            if let Some(by) = run.failed_by.get_mut(&unit)
+                && let Some(i) = by.iter().position(|f| Some(f.as_str()) == w)
+            {
+                by.swap_remove(i);
+            }
         }
         // (Gone if it aged out of the window meanwhile.)
         if counted.worker
@@ -1069,6 +1100,11 @@ impl Scheduler {
         };
         u.failures += 1;
         counted.unit = true;
+        // One entry a counted failure (at most `max_unit_failures`), so
+        // that forgiving one of two leaves the worker listed.
+        if let Some(w) = worker_id {
+            run.failed_by.entry(unit).or_default().push(w.to_string());
+        }
         if u.failures >= max_u {
             let msg = format!(
                 "unit {unit} failed {} times; last error: {error}",
@@ -1968,7 +2004,8 @@ mod tests {
         let t0 = Instant::now();
         let lease = Duration::from_secs(10);
         let mut s = sched(lease);
-        s.add_job(job(&s, "j", 0, 16, 4));
+        // Eight units: it is not given the four it lost while "b" may take them.
+        s.add_job(job(&s, "j", 0, 32, 4));
         let a = s.register("a".into(), 2);
         let held: Vec<String> = (0..4)
             .map(|_| s.lease(&a, t0).expect("unit").lease_id)
@@ -2370,14 +2407,15 @@ mod tests {
             assert!(matches!(s.fail(&l, "blip", t), Some(None)));
         };
         // "b" is heard from just before "a" asks, each time: "a" is kept
-        // off whenever its failures say so.
+        // off whenever its failures say so. (Else it gets unit 1: unit 0,
+        // which it failed, is for "b".)
         fail(&mut s, t0);
         let later = t0 + window;
         fail(&mut s, later);
         assert_eq!(take(&mut s, "b", later), Some(0));
         assert_eq!(
             take(&mut s, "a", later),
-            Some(0),
+            Some(1),
             "its first is a window old"
         );
         fail(&mut s, later + lease);
@@ -2390,7 +2428,57 @@ mod tests {
         // Until the older of those two is a window old.
         let t = later + window;
         assert_eq!(take(&mut s, "b", t), Some(0));
-        assert_eq!(take(&mut s, "a", t), Some(0));
+        assert_eq!(take(&mut s, "a", t), Some(1));
+    }
+
+    /// A worker that fails every unit of a job (out of memory, say) is
+    /// not given a unit it failed while another worker may take it: it
+    /// took the same unit straight back (the lowest open), and once its
+    /// failures on the job wore off it failed that unit a third time,
+    /// failing the job while another worker, busy, would have rendered it.
+    #[test]
+    fn a_worker_is_not_given_a_unit_it_failed_while_another_may_take_it() {
+        let t0 = Instant::now();
+        let lease = Duration::from_secs(10);
+        let mut s = sched(lease);
+        let window = s.cfg.worker_failure_window;
+        s.add_job(job(&s, "j", 0, 16, 4));
+        // "busy" renders unit 0 throughout, heard from by its heartbeats.
+        let busy = s.lease("busy", t0).expect("unit 0");
+        let mut failed = Vec::new();
+        for round in 0..4 {
+            let t = t0 + window * round;
+            assert!(
+                !s.heartbeat(&busy.lease_id, Some("busy"), t)
+                    .expect("ours")
+                    .cancel
+            );
+            while let Some(l) = s.lease("bad", t) {
+                assert!(
+                    !failed.contains(&l.unit),
+                    "unit {} again, round {round}",
+                    l.unit
+                );
+                failed.push(l.unit);
+                assert!(matches!(
+                    s.fail(&l.lease_id, "out of memory", t),
+                    Some(None)
+                ));
+            }
+        }
+        assert_eq!(failed, [1, 2, 3], "two, then one a window later");
+        assert_eq!(s.jobs["j"].state, JobState::Running);
+        // Alone, it is given them again: a failing job still fails.
+        let t = t0 + window * 4 + lease;
+        let f = std::iter::repeat_with(|| {
+            let l = s.lease("bad", t).expect("the only worker goes on");
+            s.fail(&l.lease_id, "out of memory", t).expect("ours")
+        })
+        .take(6)
+        .flatten()
+        .next()
+        .expect("the job failed");
+        assert_eq!(f.state, JobState::Failed);
     }
 
     #[test]
