@@ -89,6 +89,14 @@ impl Default for SchedConfig {
     }
 }
 
+/// An unfinished job's place in the order jobs are served
+/// ([`JobEntry::rank`]), its id last so that every key is its own.
+type Ranked = ((std::cmp::Reverse<i32>, u64), String);
+
+fn ranked(j: &JobEntry) -> Ranked {
+    (j.rank(), j.id.clone())
+}
+
 /// A live lease: granted and not yet ended (completed, expired, released,
 /// failed, or its job ended). Dead leases leave no record: their ids still
 /// name their unit (see [`lease_id`]).
@@ -201,11 +209,21 @@ pub enum MergeOutcome {
 pub struct Scheduler {
     pub cfg: SchedConfig,
     pub jobs: HashMap<String, JobEntry>,
-    /// Ids of the jobs not ended (queued or running): what a lease and the
-    /// queue bound look at, so the jobs that ended before, kept until
-    /// `--keep-finished-secs` (by default, always), cost them nothing. Kept by [`Scheduler::add_job`],
+    /// The jobs not ended (queued or running), in the order they are
+    /// served ([`JobEntry::rank`]): what a lease and the queue bound look
+    /// at, so the jobs that ended before, kept until `--keep-finished-secs`
+    /// (by default, always), cost them nothing, and a lease looks at the
+    /// jobs ahead of the one it takes, not at every job queued (clearing N
+    /// one-unit jobs was O(N²)). Kept by [`Scheduler::add_job`],
     /// [`Scheduler::finish`] and [`Scheduler::remove_job`].
-    unfinished: std::collections::BTreeSet<String>,
+    unfinished: std::collections::BTreeSet<Ranked>,
+    /// Work units of the jobs in `unfinished` ([`Scheduler::open_units`]).
+    unfinished_units: u64,
+    /// The unfinished jobs that hold a film, or will
+    /// ([`JobEntry::holds_film`]), and their pixels: the film budget's use,
+    /// without a walk of every job ([`Scheduler::note_film`]).
+    filmed: HashSet<String>,
+    filmed_pixels: u64,
     /// The ended jobs by end time (ms since the epoch), earliest first:
     /// what [`Scheduler::forget_ended_before`] looks at. Kept with
     /// `unfinished`.
@@ -283,6 +301,9 @@ impl Scheduler {
             cfg,
             jobs: HashMap::new(),
             unfinished: Default::default(),
+            unfinished_units: 0,
+            filmed: HashSet::new(),
+            filmed_pixels: 0,
             ended: Default::default(),
             leases: HashMap::default(),
             lease_key,
@@ -338,10 +359,13 @@ impl Scheduler {
         if job.state.is_terminal() {
             self.ended
                 .insert((job.finished_ms.unwrap_or(0), id.clone()));
-        } else {
-            self.unfinished.insert(id.clone());
+        } else if self.unfinished.insert(ranked(&job)) {
+            self.unfinished_units = self.unfinished_units.saturating_add(job.units_total);
         }
         self.jobs.insert(id.clone(), job);
+        self.note_film(&id);
+        #[cfg(test)]
+        self.check_index();
         self.emit_state(&id);
         if runnable {
             self.work.notify_waiters();
@@ -363,7 +387,7 @@ impl Scheduler {
         }
         self.held_since = None;
         let mut any = false;
-        for id in &self.unfinished {
+        for (_, id) in &self.unfinished {
             if let Some(run) = self.jobs.get_mut(id).and_then(|j| j.run.as_mut()) {
                 any |= !run.held_back.is_empty();
                 let held = std::mem::take(&mut run.held_back);
@@ -402,9 +426,61 @@ impl Scheduler {
         self.scenes.get(hash).and_then(std::sync::Weak::upgrade)
     }
 
+    /// Notes that job `id` holds a film now, or will, if it is unfinished
+    /// ([`Scheduler::filmed`]): when it is added, started, or given a film.
+    fn note_film(&mut self, id: &str) {
+        if self.filmed.contains(id) {
+            return;
+        }
+        if let Some(j) = self.jobs.get(id)
+            && !j.state.is_terminal()
+            && j.holds_film()
+        {
+            self.filmed.insert(id.to_string());
+            self.filmed_pixels = self.filmed_pixels.saturating_add(j.pixels());
+        }
+    }
+
+    /// Takes job `id` out of the unfinished jobs' indexes, as it ends or
+    /// is removed.
+    fn unlist(&mut self, id: &str) {
+        let Some(j) = self.jobs.get(id) else {
+            return;
+        };
+        if self.unfinished.remove(&ranked(j)) {
+            self.unfinished_units = self.unfinished_units.saturating_sub(j.units_total);
+        }
+        if self.filmed.remove(id) {
+            self.filmed_pixels = self.filmed_pixels.saturating_sub(j.pixels());
+        }
+    }
+
+    /// The indexes of the unfinished jobs agree with the jobs: the tests
+    /// check after every change.
+    #[cfg(test)]
+    fn check_index(&self) {
+        let live = || self.jobs.values().filter(|j| !j.state.is_terminal());
+        let unfinished: std::collections::BTreeSet<Ranked> = live().map(ranked).collect();
+        assert_eq!(self.unfinished, unfinished);
+        assert_eq!(
+            self.unfinished_units,
+            live().map(|j| j.units_total).sum::<u64>()
+        );
+        let filmed: HashSet<String> = live()
+            .filter(|j| j.holds_film())
+            .map(|j| j.id.clone())
+            .collect();
+        assert_eq!(self.filmed, filmed);
+        let pixels: u64 = live()
+            .filter(|j| j.holds_film())
+            .map(JobEntry::pixels)
+            .sum();
+        assert_eq!(self.filmed_pixels, pixels);
+    }
+
     /// Removes a job that could not be made durable.
     pub fn remove_job(&mut self, id: &str) {
-        self.unfinished.remove(id);
+        self.unlist(id);
         if let Some(j) = self.jobs.remove(id) {
             // (Keyed as `add_job` and `finish` keyed it.)
             self.ended.remove(&(j.finished_ms.unwrap_or(0), j.id));
@@ -412,6 +488,8 @@ impl Scheduler {
                 self.idempotency.remove(&k);
             }
         }
+        #[cfg(test)]
+        self.check_index();
     }
 
     /// Forgets up to `max` of the jobs that ended before `cutoff_ms` (ms
@@ -532,33 +610,53 @@ impl Scheduler {
     /// another worker may take them ([`Scheduler::grant`]).
     fn pick_job(&self, worker_id: &str, now: Instant, skip: &[String]) -> Option<(String, bool)> {
         let held_only = |j: &JobEntry| j.run.as_ref().is_none_or(|r| r.open.is_empty());
-        let j = self
+        // In rank order: the first with open units, else the first with
+        // held-back ones.
+        let mut first_held = None;
+        for j in self
             .leasable_jobs(worker_id, now)
             .filter(|j| !skip.contains(&j.id))
-            .min_by_key(|j| (held_only(j), j.rank()))?;
-        Some((j.id.clone(), held_only(j)))
+        {
+            if !held_only(j) {
+                return Some((j.id.clone(), false));
+            }
+            first_held.get_or_insert(j);
+        }
+        first_held.map(|j| (j.id.clone(), true))
     }
 
-    /// The unfinished jobs [`Scheduler::pick_job`] chooses among: those
-    /// with units waiting that `worker_id` may take now.
+    /// The unfinished jobs [`Scheduler::pick_job`] chooses among, in rank
+    /// order: those with units waiting that `worker_id` may take now. Lazy:
+    /// who stops at the first costs the jobs ahead of it (running ones with
+    /// every unit leased, ones the worker is kept off), not every job.
     fn leasable_jobs<'a>(
         &'a self,
         worker_id: &'a str,
         now: Instant,
     ) -> impl Iterator<Item = &'a JobEntry> + 'a {
-        let held: u64 = self
-            .unfinished_jobs()
-            .filter(|j| j.holds_film())
-            .map(JobEntry::pixels)
-            .sum();
+        let held = self.filmed_pixels;
+        // (Past the film holders ahead of it.)
         let next_to_start = self
             .unfinished_jobs()
-            .filter(|j| !j.holds_film() && j.run.as_ref().is_some_and(|r| r.waiting() > 0))
-            .min_by_key(|j| j.rank());
+            .find(|j| !j.holds_film() && j.run.as_ref().is_some_and(|r| r.waiting() > 0));
         let may_start = next_to_start.is_none_or(|j| {
             held == 0 || held.saturating_add(j.pixels()) <= self.cfg.max_film_pixels
         });
-        self.unfinished_jobs()
+        // While none may start, only the film holders lease: those alone,
+        // not every job queued behind them.
+        let all = may_start.then(|| self.unfinished_jobs());
+        let filmed = (!may_start).then(|| {
+            let mut v: Vec<&JobEntry> = self
+                .filmed
+                .iter()
+                .filter_map(|id| self.jobs.get(id))
+                .collect();
+            v.sort_by_key(|j| j.rank());
+            v.into_iter()
+        });
+        all.into_iter()
+            .flatten()
+            .chain(filmed.into_iter().flatten())
             .filter(move |j| j.holds_film() || may_start)
             .filter(move |j| {
                 j.run.as_ref().is_some_and(|r| {
@@ -676,6 +774,7 @@ impl Scheduler {
     fn start_job(&mut self, job_id: &str, now: Instant) {
         if let Some(t) = self.jobs.get_mut(job_id).and_then(|j| j.start(now)) {
             self.started.push((job_id.to_string(), t));
+            self.note_film(job_id);
             self.emit_state(job_id);
         }
     }
@@ -725,6 +824,8 @@ impl Scheduler {
                 }
             }
         }
+        #[cfg(test)]
+        self.check_index();
         out
     }
 
@@ -762,11 +863,18 @@ impl Scheduler {
         let mut out = self.lease_many(worker_id, idle, now);
         let queue = max.saturating_sub(idle);
         if queue > 0 {
-            let open: u64 = self
+            // Counted only as far as needed.
+            let need = self.parked.saturating_add(u64::from(queue));
+            let mut open = 0u64;
+            for r in self
                 .leasable_jobs(worker_id, now)
                 .filter_map(|j| j.run.as_ref())
-                .map(|r| r.waiting() as u64)
-                .sum();
+            {
+                open = open.saturating_add(r.waiting() as u64);
+                if open >= need {
+                    break;
+                }
+            }
             let spare = open.saturating_sub(self.parked);
             let n = u64::from(queue).min(spare) as u32;
             out.extend(self.lease_many(worker_id, n, now));
@@ -1283,6 +1391,7 @@ impl Scheduler {
         let complete = job.units_done >= job.units_total;
         if let Some(t) = started {
             self.started.push((job_id.to_string(), t));
+            self.note_film(job_id);
             self.emit_state(job_id);
         }
         let Some(job) = self.jobs.get(job_id) else {
@@ -1323,13 +1432,13 @@ impl Scheduler {
     /// Ends a job: drops its units and leases, keeps its film until the
     /// caller has stored it.
     pub fn finish(&mut self, id: &str, state: JobState, error: Option<String>) -> Option<Finished> {
-        let job = self.jobs.get_mut(id)?;
-        if job.state.is_terminal() {
+        if self.jobs.get(id)?.state.is_terminal() {
             return None;
         }
+        self.unlist(id);
+        let job = self.jobs.get_mut(id)?;
         job.state = state;
         job.error = error.clone();
-        self.unfinished.remove(id);
         let t = now_ms();
         job.finished_ms = Some(t);
         self.ended.insert((t, id.to_string()));
@@ -1349,6 +1458,8 @@ impl Scheduler {
         // Its film no longer counts against the budget: a job that waited
         // for room may start.
         self.work.notify_waiters();
+        #[cfg(test)]
+        self.check_index();
         Some(fin)
     }
 
@@ -1374,18 +1485,21 @@ impl Scheduler {
             && (film.width, film.height) == size
         {
             run.film = Some(film);
+            self.note_film(job_id);
         }
     }
 
     /// Work units of the jobs not ended yet, each of which holds its
     /// units' state ([`crate::farm::coordinator::CoordinatorConfig::max_open_units`]).
     pub fn open_units(&self) -> u64 {
-        self.unfinished_jobs().map(|j| j.units_total).sum()
+        self.unfinished_units
     }
 
-    /// The jobs queued or running.
+    /// The jobs queued or running, in rank order.
     fn unfinished_jobs(&self) -> impl Iterator<Item = &JobEntry> {
-        self.unfinished.iter().filter_map(|id| self.jobs.get(id))
+        self.unfinished
+            .iter()
+            .filter_map(|(_, id)| self.jobs.get(id))
     }
 
     pub fn cancel(&mut self, id: &str) -> Option<Finished> {
@@ -1499,6 +1613,8 @@ impl Scheduler {
         for id in left {
             self.retire_worker(id);
         }
+        #[cfg(test)]
+        self.check_index();
         out
     }
 
@@ -2640,7 +2756,7 @@ mod tests {
         assert_eq!(s.open_units(), 12);
         assert!(s.cancel("a").is_some());
         s.remove_job("b");
-        let ids: Vec<&str> = s.unfinished.iter().map(String::as_str).collect();
+        let ids: Vec<&str> = s.unfinished.iter().map(|(_, id)| id.as_str()).collect();
         assert_eq!(ids, ["c"]);
         assert_eq!(s.open_units(), 4);
         for _ in 0..4 {
