@@ -614,6 +614,29 @@ async fn a_queued_unit_is_skipped_after_a_stop() {
     assert!(r.is_err(), "the unit was skipped, not rendered");
 }
 
+/// A one-thread worker against a stub serving `router`, running; the
+/// sender stops it.
+async fn one_thread_worker(
+    router: Router,
+) -> (
+    oneshot::Sender<()>,
+    tokio::task::JoinHandle<Result<(), WorkerError>>,
+) {
+    let cfg = WorkerConfig {
+        coordinator: serve(router).await,
+        token: None,
+        threads: 1,
+        name: "test".into(),
+        ca_cert: None,
+        connect_to: None,
+    };
+    let (shutdown_tx, shutdown_rx) = oneshot::channel::<()>();
+    let worker = tokio::spawn(run(cfg, async move {
+        let _ = shutdown_rx.await;
+    }));
+    (shutdown_tx, worker)
+}
+
 /// A worker against a stub whose first heartbeat of the finished
 /// result (the first upload is held until then) stops the lease with
 /// `reason`, whose first upload is a 503 and whose later ones are
@@ -684,18 +707,7 @@ async fn result_after_a_stop(
                 }
             }),
         );
-    let cfg = WorkerConfig {
-        coordinator: serve(router).await,
-        token: None,
-        threads: 1,
-        name: "test".into(),
-        ca_cert: None,
-        connect_to: None,
-    };
-    let (shutdown_tx, shutdown_rx) = oneshot::channel::<()>();
-    let worker = tokio::spawn(run(cfg, async move {
-        let _ = shutdown_rx.await;
-    }));
+    let (shutdown_tx, worker) = one_thread_worker(router).await;
     let t0 = tokio::time::Instant::now();
     let mut said = String::new();
     while t0.elapsed() < Duration::from_secs(5) {
@@ -986,18 +998,7 @@ async fn refusing_stub(
             }),
         )
         .route("/v1/worker/results", post(move || async move { results() }));
-    let cfg = WorkerConfig {
-        coordinator: serve(router).await,
-        token: None,
-        threads: 1,
-        name: "test".into(),
-        ca_cert: None,
-        connect_to: None,
-    };
-    let (shutdown_tx, shutdown_rx) = oneshot::channel::<()>();
-    let worker = tokio::spawn(run(cfg, async move {
-        let _ = shutdown_rx.await;
-    }));
+    let (shutdown_tx, worker) = one_thread_worker(router).await;
     let t0 = tokio::time::Instant::now();
     let seen = || {
         let f = failures.lock().expect("lock").clone();
