@@ -685,27 +685,56 @@ impl Scheduler {
     /// would hold a failing job running forever, where now its units go on
     /// failing until `max_unit_failures` fails the job with their error.
     fn another_may_take(&self, run: &RunData, worker_id: &str, now: Instant) -> bool {
-        self.workers.iter().any(|(id, w)| {
-            id != worker_id
-                && !w.left
-                && now.saturating_duration_since(w.last_seen) < self.cfg.lease
-                && !self.kept_off(run, id, now)
-        })
+        self.others_who_may_take(run, worker_id, now)
+            .next()
+            .is_some()
+    }
+
+    /// The workers other than `worker_id`, heard from within the lease
+    /// time, that are not kept off `run`'s job: who may take its units
+    /// instead.
+    fn others_who_may_take<'a>(
+        &'a self,
+        run: &'a RunData,
+        worker_id: &'a str,
+        now: Instant,
+    ) -> impl Iterator<Item = &'a String> + 'a {
+        self.workers
+            .iter()
+            .filter(move |(id, w)| {
+                id.as_str() != worker_id
+                    && !w.left
+                    && now.saturating_duration_since(w.last_seen) < self.cfg.lease
+                    && !self.kept_off(run, id, now)
+            })
+            .map(|(id, _)| id)
     }
 
     /// Leases the lowest open unit (earliest pass) of `job_id`, or with
-    /// `held` the lowest held back, that `worker_id` has not failed, while
-    /// another worker may take those: a worker that fails a unit (out of
-    /// memory, say) took it straight back, the lowest open, and once its
-    /// failures on the job wore off it failed that unit a third time,
-    /// failing the job that another worker could render.
+    /// `held` the lowest held back, except one that `worker_id` failed
+    /// while another worker that has not may take it: a worker that fails
+    /// a unit (out of memory, say) took it straight back, the lowest open,
+    /// and once its failures on the job wore off it failed that unit a
+    /// third time, failing the job that another worker could render. (A
+    /// unit that every worker at hand failed goes to any of them: else it
+    /// waited for ever, and its job with it.)
     fn grant(&mut self, job_id: &str, worker_id: &str, held: bool, now: Instant) -> Option<Lease> {
         let lease_ms = self.cfg.lease.as_millis() as u64;
-        let avoid = self
-            .jobs
-            .get(job_id)
-            .and_then(|j| j.run.as_ref())
-            .is_some_and(|r| self.another_may_take(r, worker_id, now));
+        let others = self.jobs.get(job_id).and_then(|j| j.run.as_ref()).map(|r| {
+            // Only if this worker failed a unit of the job: a few entries.
+            let failed_any = r
+                .failed_by
+                .values()
+                .any(|by| by.iter().any(|w| w == worker_id));
+            if failed_any {
+                self.others_who_may_take(r, worker_id, now)
+                    .cloned()
+                    .collect()
+            } else {
+                Vec::new()
+            }
+        });
+        let others = others.unwrap_or_default();
         let job = self.jobs.get_mut(job_id)?;
         let run = job.run.as_mut()?;
         // Nothing in flight: the job may have waited (pre-empted, or every
@@ -719,14 +748,15 @@ impl Scheduler {
         {
             rate.resume(now, job.samples_done);
         }
-        let failed_here = |u: u32| {
-            run.failed_by
-                .get(&u)
-                .is_some_and(|by| by.iter().any(|w| w == worker_id))
+        let for_another = |u: u32| {
+            run.failed_by.get(&u).is_some_and(|by| {
+                by.iter().any(|w| w == worker_id)
+                    && others.iter().any(|o| by.iter().all(|w| w != o))
+            })
         };
         let pool = if held { &run.held_back } else { &run.open };
         // (Past only the units this worker failed, a few.)
-        let unit = pool.iter().copied().find(|&u| !avoid || !failed_here(u))?;
+        let unit = pool.iter().copied().find(|&u| !for_another(u))?;
         run.open.remove(&unit);
         run.held_back.remove(&unit);
         let (rect, samples) = run.layout.unit(unit)?;
@@ -777,6 +807,8 @@ impl Scheduler {
             self.note_film(job_id);
             self.emit_state(job_id);
         }
+        #[cfg(test)]
+        self.check_index();
     }
 
     /// The jobs started since the last call, with their start times, for the
@@ -1487,6 +1519,8 @@ impl Scheduler {
             run.film = Some(film);
             self.note_film(job_id);
         }
+        #[cfg(test)]
+        self.check_index();
     }
 
     /// Work units of the jobs not ended yet, each of which holds its
@@ -2584,6 +2618,26 @@ mod tests {
         }
         assert_eq!(failed, [1, 2, 3], "two, then one a window later");
         assert_eq!(s.jobs["j"].state, JobState::Running);
+        // A unit every worker at hand failed goes to one of them: "busy"
+        // fails unit 0, which "bad" failed too (it never had it: give it
+        // a failure of its own, by hand, as if it had), and each of them may
+        // then take it. It waited for ever, its job with it.
+        let t = t0 + window * 3;
+        if let Some(by) = s.jobs.get_mut("j").and_then(|j| j.run.as_mut()) {
+            by.failed_by.entry(0).or_default().push("bad".into());
+        }
+        assert!(matches!(
+            s.fail(&busy.lease_id, "out of memory", t),
+            Some(None)
+        ));
+        let again = s.lease("busy", t).expect("a unit");
+        assert_eq!(again.unit, 0, "both failed it: it is for either");
+        assert!(s.release(&again.lease_id));
+        // Unless a third worker that has not failed it is at hand.
+        let fresh = s.lease("fresh", t).expect("unit 0");
+        assert_eq!(fresh.unit, 0);
+        assert!(s.release(&fresh.lease_id));
+        assert_ne!(s.lease("busy", t).map(|l| l.unit), Some(0));
         // Alone, it is given them again: a failing job still fails.
         let t = t0 + window * 4 + lease;
         let f = std::iter::repeat_with(|| {
