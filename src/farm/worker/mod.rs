@@ -548,10 +548,9 @@ async fn pump(w: Arc<Inner>) -> Result<(), WorkerError> {
                 ) => {
                     if let SendError::NotStored { status, waits } = e {
                         let heard = pending.iter().all(|d| d.alive.heard());
-                        let give_up = refusals.refused(status, waits, heard, w.reg().lease_ms);
-                        let refused = give_up.then(|| std::mem::take(&mut pending));
-                        if let Some(refused) = refused {
-                            refusals = Refusals::default();
+                        // (Emptied, `pending` resets the refusals above.)
+                        if refusals.refused(status, waits, heard, w.reg().lease_ms) {
+                            let refused = std::mem::take(&mut pending);
                             let given_up = give_up_refused(&w, &refused, status);
                             polling(
                                 &w,
