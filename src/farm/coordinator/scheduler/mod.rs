@@ -221,8 +221,10 @@ pub struct Scheduler {
     unfinished_units: u64,
     /// The unfinished jobs that hold a film, or will
     /// ([`JobEntry::holds_film`]), and their pixels: the film budget's use,
-    /// without a walk of every job ([`Scheduler::note_film`]).
-    filmed: HashSet<String>,
+    /// without a walk of every job ([`Scheduler::note_film`]). In rank
+    /// order, as `unfinished`: while the budget is full, a lease walks
+    /// these alone.
+    filmed: std::collections::BTreeSet<Ranked>,
     filmed_pixels: u64,
     /// The ended jobs by end time (ms since the epoch), earliest first:
     /// what [`Scheduler::forget_ended_before`] looks at. Kept with
@@ -302,7 +304,7 @@ impl Scheduler {
             jobs: HashMap::new(),
             unfinished: Default::default(),
             unfinished_units: 0,
-            filmed: HashSet::new(),
+            filmed: std::collections::BTreeSet::new(),
             filmed_pixels: 0,
             ended: Default::default(),
             leases: HashMap::default(),
@@ -429,14 +431,11 @@ impl Scheduler {
     /// Notes that job `id` holds a film now, or will, if it is unfinished
     /// ([`Scheduler::filmed`]): when it is added, started, or given a film.
     fn note_film(&mut self, id: &str) {
-        if self.filmed.contains(id) {
-            return;
-        }
         if let Some(j) = self.jobs.get(id)
             && !j.state.is_terminal()
             && j.holds_film()
+            && self.filmed.insert(ranked(j))
         {
-            self.filmed.insert(id.to_string());
             self.filmed_pixels = self.filmed_pixels.saturating_add(j.pixels());
         }
     }
@@ -450,7 +449,7 @@ impl Scheduler {
         if self.unfinished.remove(&ranked(j)) {
             self.unfinished_units = self.unfinished_units.saturating_sub(j.units_total);
         }
-        if self.filmed.remove(id) {
+        if self.filmed.remove(&ranked(j)) {
             self.filmed_pixels = self.filmed_pixels.saturating_sub(j.pixels());
         }
     }
@@ -466,10 +465,8 @@ impl Scheduler {
             self.unfinished_units,
             live().map(|j| j.units_total).sum::<u64>()
         );
-        let filmed: HashSet<String> = live()
-            .filter(|j| j.holds_film())
-            .map(|j| j.id.clone())
-            .collect();
+        let filmed: std::collections::BTreeSet<Ranked> =
+            live().filter(|j| j.holds_film()).map(ranked).collect();
         assert_eq!(self.filmed, filmed);
         let pixels: u64 = live()
             .filter(|j| j.holds_film())
@@ -645,15 +642,8 @@ impl Scheduler {
         // While none may start, only the film holders lease: those alone,
         // not every job queued behind them.
         let all = may_start.then(|| self.unfinished_jobs());
-        let filmed = (!may_start).then(|| {
-            let mut v: Vec<&JobEntry> = self
-                .filmed
-                .iter()
-                .filter_map(|id| self.jobs.get(id))
-                .collect();
-            v.sort_by_key(|j| j.rank());
-            v.into_iter()
-        });
+        let filmed =
+            (!may_start).then(|| self.filmed.iter().filter_map(|(_, id)| self.jobs.get(id)));
         all.into_iter()
             .flatten()
             .chain(filmed.into_iter().flatten())
