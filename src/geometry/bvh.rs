@@ -5,6 +5,8 @@
 //! The BVH knows primitives only by index and bounds; the caller's closure
 //! intersects a leaf's primitives and shrinks `t_max` as it finds hits.
 
+use std::ops::ControlFlow;
+
 use glam::DVec3;
 
 use super::shapes::Aabb;
@@ -213,8 +215,8 @@ impl Bvh {
     /// count), and perhaps others of the same leaves: the caller tests
     /// each. For queries by region (which surfaces lie near a light), at
     /// the cost of the leaves that region meets rather than of every
-    /// primitive.
-    pub fn overlapping(&self, query: Aabb, mut visit: impl FnMut(u32)) {
+    /// primitive. Stops where `visit` breaks.
+    pub fn overlapping(&self, query: Aabb, mut visit: impl FnMut(u32) -> ControlFlow<()>) {
         if self.nodes.is_empty() {
             return;
         }
@@ -227,7 +229,9 @@ impl Bvh {
                 if n.count > 0 {
                     let first = n.offset as usize;
                     for &p in &self.order[first..first + n.count as usize] {
-                        visit(p);
+                        if visit(p).is_break() {
+                            return;
+                        }
                     }
                 } else {
                     if sp < STACK {
@@ -413,7 +417,10 @@ mod tests {
                 }
             };
             let mut visited = vec![false; spheres.len()];
-            bvh.overlapping(query, |p| visited[p as usize] = true);
+            bvh.overlapping(query, |p| {
+                visited[p as usize] = true;
+                ControlFlow::Continue(())
+            });
             for (i, b) in bounds.iter().enumerate() {
                 assert!(
                     visited[i] || !b.overlaps(&query),

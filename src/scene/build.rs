@@ -8,6 +8,7 @@
 //! every worker that builds the same description traces the same scene.
 
 use std::collections::HashMap;
+use std::ops::ControlFlow;
 use std::sync::OnceLock;
 
 use glam::DVec3;
@@ -371,9 +372,20 @@ const BVH_THRESHOLD: usize = 12;
 /// it is flush with. See [`Scene::flush_gap`].
 const FLUSH: f64 = 256.0 * f64::EPSILON;
 
+/// Surfaces a light is tested against by [`lift_flush_lights`], at most:
+/// planes first, then the flat surfaces whose boxes meet the light's. Each
+/// light tested against every surface it met took hours for a 16 MB scene
+/// of lights stacked on surfaces (10 000 of each, in one place: 4.7 s).
+/// Real scenes come nowhere near it: a light flush with a finely meshed
+/// ceiling meets its neighbouring triangles, which lie in one plane, so the
+/// first of them give its lift.
+const FLUSH_CANDIDATES: usize = 64;
+
 /// Lifts each flat area light that lies in the plane of a surface that is
 /// not a light (a light set into a ceiling, or a floor) to half a flush gap
-/// in front of that surface; returns how many moved. Shadow rays already
+/// in front of that surface; returns how many moved, and how many lights
+/// met more than [`FLUSH_CANDIDATES`] surfaces (tested against those
+/// first only). Shadow rays already
 /// take such a light over the surface (they stop testing surfaces a gap
 /// short of it), but BSDF rays met the light or the surface by the rounding
 /// of their planes: the light's direct view speckled, and in MIS the BSDF
@@ -384,7 +396,11 @@ const FLUSH: f64 = 256.0 * f64::EPSILON;
 /// light still wins over it. `gap` is the widest flush gap of the scene's
 /// rays (origins out to the camera or the geometry); a light counts as in a
 /// surface's plane when all its points lie within it.
-fn lift_flush_lights(surfaces: &mut [Surface], planes: &[(Plane, u32)], gap: f64) -> usize {
+fn lift_flush_lights(
+    surfaces: &mut [Surface],
+    planes: &[(Plane, u32)],
+    gap: f64,
+) -> (usize, usize) {
     // How far to move the light (points `pts`, normal `n`) so that it lies
     // half a gap in front of the plane through `p` with normal `m`, if it
     // lies in that plane; 0 otherwise.
@@ -401,24 +417,22 @@ fn lift_flush_lights(surfaces: &mut [Surface], planes: &[(Plane, u32)], gap: f64
     };
     // The flat surfaces that are not lights, found by region: testing each
     // against every light took quadratic time (13.5 s for 80 000 emissive
-    // triangles).
+    // triangles). Each with its box, normal and a point of its plane.
     let flat_light = |s: &Surface| s.light.is_some() && !matches!(s.prim, Prim::Sphere(_));
     if !surfaces.iter().any(flat_light) {
-        return 0;
+        return (0, 0);
     }
-    let others: Vec<u32> = (0..surfaces.len() as u32)
-        .filter(|&k| {
-            let s = &surfaces[k as usize];
-            s.light.is_none() && !matches!(s.prim, Prim::Sphere(_))
+    let others: Vec<(Aabb, DVec3, DVec3)> = surfaces
+        .iter()
+        .filter(|s| s.light.is_none())
+        .filter_map(|s| {
+            let (m, q) = s.prim.flat_extent()?;
+            Some((s.prim.bounds(), m, q[0]))
         })
         .collect();
-    let index = Bvh::build(
-        &others
-            .iter()
-            .map(|&k| surfaces[k as usize].prim.bounds())
-            .collect::<Vec<_>>(),
-    );
+    let index = Bvh::build(&others.iter().map(|o| o.0).collect::<Vec<_>>());
     let mut shifts = Vec::new();
+    let mut crowded = 0;
     for (i, s) in surfaces.iter().enumerate() {
         if s.light.is_none() {
             continue;
@@ -429,19 +443,29 @@ fn lift_flush_lights(surfaces: &mut [Surface], planes: &[(Plane, u32)], gap: f64
         let b = s.prim.bounds();
         let mut shift = planes
             .iter()
+            .take(FLUSH_CANDIDATES)
             .map(|(pl, _)| lift(&pts, n, pl.point, pl.normal))
             .fold(0.0, f64::max);
+        let mut left = FLUSH_CANDIDATES.saturating_sub(planes.len());
         let near = Aabb {
             min: b.min - gap,
             max: b.max + gap,
         };
+        let mut cut_short = planes.len() > FLUSH_CANDIDATES;
         index.overlapping(near, |j| {
-            let other = &surfaces[others[j as usize] as usize].prim;
-            let meets = near.overlaps(&other.bounds());
-            if let Some((m, q)) = other.flat_extent().filter(|_| meets) {
-                shift = shift.max(lift(&pts, n, q[0], m));
+            let (bounds, m, q) = others[j as usize];
+            if !near.overlaps(&bounds) {
+                return ControlFlow::Continue(());
             }
+            if left == 0 {
+                cut_short = true;
+                return ControlFlow::Break(());
+            }
+            left -= 1;
+            shift = shift.max(lift(&pts, n, q, m));
+            ControlFlow::Continue(())
         });
+        crowded += usize::from(cut_short);
         if shift > 0.0 {
             shifts.push((i, n * shift));
         }
@@ -449,7 +473,7 @@ fn lift_flush_lights(surfaces: &mut [Surface], planes: &[(Plane, u32)], gap: f64
     for &(i, by) in &shifts {
         surfaces[i].prim.translate(by);
     }
-    shifts.len()
+    (shifts.len(), crowded)
 }
 
 fn v3(p: [f64; 3]) -> DVec3 {
@@ -755,7 +779,13 @@ impl Scene {
         // Rays start at the camera or on the geometry.
         let reach = v3(c.eye).abs().max_element().max(coord_scale);
         let widest_gap = FLUSH * (reach + coord_scale);
-        lift_flush_lights(&mut surfaces, &planes, widest_gap);
+        let (_, crowded) = lift_flush_lights(&mut surfaces, &planes, widest_gap);
+        if crowded > 0 {
+            tracing::warn!(
+                "{crowded} area lights each meet more than {FLUSH_CANDIDATES} surfaces; \
+                 each is lifted off the first {FLUSH_CANDIDATES} it lies flush with only"
+            );
+        }
         let light_table = LightTable::new(&lights);
         let light_densities = light_densities(
             &lights,
@@ -1697,6 +1727,41 @@ mod flush_tests {
                 apart,
                 "a cover {:e} under the light lets light pass from {o}",
                 2.0 * gap
+            );
+        }
+    }
+
+    /// A light on a ceiling laid many times over (one quad, copied) is
+    /// lifted off it after testing [`FLUSH_CANDIDATES`] of the copies, and
+    /// counted as crowded; under fewer copies, after testing them all. Each
+    /// light was tested against every surface it met: hours for a scene of
+    /// a million lights stacked on a million surfaces.
+    #[test]
+    fn a_light_on_a_ceiling_laid_many_times_over_is_lifted_after_a_bounded_search() {
+        let gap = FLUSH * (6.0 + 6.0);
+        for (copies, crowded) in [(10, 0), (FLUSH_CANDIDATES, 0), (FLUSH_CANDIDATES + 1, 1)] {
+            let text = format!(
+                "camera 0 1 5  0 0 0  0 1 0  40\nmaterial w diffuse 0.5 0.5 0.5\n\
+                 material light emissive 1 1 1\nquad -1 6 -1  2 0 0  0 0 2  light\n{}",
+                "quad -2 6 -2  4 0 0  0 0 4  w\n".repeat(copies)
+            );
+            let desc = crate::scene::parse::parse_str(&text, None).expect("scene");
+            let (materials, by_name) = build_materials(&desc);
+            let (prims, planes) = build_prims(&desc, |name| Ok(by_name[name])).expect("primitives");
+            let (mut surfaces, _) = build_lights(prims, &materials, &desc.point_lights);
+            assert_eq!(
+                lift_flush_lights(&mut surfaces, &planes, gap),
+                (1, crowded),
+                "{copies} copies"
+            );
+            let light = surfaces.iter().find(|s| s.light.is_some()).expect("light");
+            let Prim::Quad(q) = light.prim else {
+                panic!("a quad light");
+            };
+            assert!(
+                (q.origin.y - (6.0 - 0.5 * gap)).abs() <= 4.0 * f64::EPSILON * 6.0,
+                "{copies} copies: light at y = {}",
+                q.origin.y
             );
         }
     }

@@ -686,7 +686,8 @@ impl Checker<'_> {
                         name: mesh.name.clone(),
                     },
                     format!(
-                        "the scene's meshes have more than {} vertices (the limit)",
+                        "the scene's meshes hold more than {} vertex positions in all (the limit): \
+                         each object or group keeps its own copy of the positions its faces use",
                         self.limits.max_vertices
                     ),
                 );

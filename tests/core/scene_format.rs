@@ -1177,6 +1177,30 @@ fn the_earliest_error_is_reported_at_its_own_line() {
     ));
 }
 
+/// Meshes copy the positions their faces use, so three `v` lines used by
+/// two objects are six positions: past the limit, the error says so (it
+/// said "more than N vertices" of a file with far fewer `v` lines).
+#[test]
+fn positions_copied_by_each_mesh_count_and_the_error_says_so() {
+    let limits = Limits {
+        max_vertices: 5,
+        ..Limits::default()
+    };
+    let tri = "v 0 0 0\nv 1 0 0\nv 0 1 0\nusemtl white\no a\nf 1 2 3\n";
+    let d = parse_str_with_limits(&format!("{BASE}{tri}"), None, &limits)
+        .unwrap_or_else(|e| panic!("{e}"));
+    assert_eq!(d.meshes[0].positions.len(), 3);
+    let e = parse_str_with_limits(&format!("{BASE}{tri}o b\nf 1 2 3\n"), None, &limits)
+        .expect_err("6 positions");
+    assert_eq!(e.line, Some(17), "at `o b`: {e}");
+    assert!(
+        e.message.contains("more than 5 vertex positions in all")
+            && e.message
+                .contains("keeps its own copy of the positions its faces use"),
+        "{e}"
+    );
+}
+
 /// Texture coordinates and normals are unused: a face's corners give
 /// their positions only, so a flat-shaded export (a normal per face) has
 /// the vertices of its positions, not one per distinct v/vt/vn triple,
