@@ -477,7 +477,8 @@ async fn the_parked_polls_gauge_counts_waiting_long_polls() {
 
 /// A guarded path asked with a method it does not take is a 401 without
 /// its token, as with one it takes: the 405 told anyone that the route
-/// exists. With the token it is a 405; the open paths answer 405 to
+/// exists, and so did its `Allow` header, which only the 405 with the
+/// token carries. With the token it is a 405; the open paths answer 405 to
 /// anyone, and a path that does not exist is a 404.
 #[tokio::test]
 async fn a_wrong_method_without_a_token_is_refused_before_it_is_judged() {
@@ -490,8 +491,16 @@ async fn a_wrong_method_without_a_token_is_refused_before_it_is_judged() {
         if let Some(t) = token {
             rb = rb.bearer_auth(t);
         }
-        async move { rb.send().await.expect("send").status().as_u16() }
+        async move {
+            let r = rb.send().await.expect("send");
+            let allow = r
+                .headers()
+                .get("allow")
+                .map(|v| v.to_str().unwrap_or("?").to_owned());
+            (r.status().as_u16(), allow)
+        }
     };
+    let status = |r: (u16, Option<String>)| r.0;
     for (method, path, token) in [
         ("PATCH", "/v1/jobs", "client-secret"),
         ("POST", "/v1/jobs/x/image", "client-secret"),
@@ -503,7 +512,11 @@ async fn a_wrong_method_without_a_token_is_refused_before_it_is_judged() {
         ("OPTIONS", "/v1/jobs", "client-secret"),
         ("HEAD", "/v1/worker/register", "worker-secret"),
     ] {
-        assert_eq!(send(method, path, None).await, 401, "{method} {path}");
+        assert_eq!(
+            send(method, path, None).await,
+            (401, None),
+            "{method} {path}"
+        );
         let other = if token == "client-secret" {
             "worker-secret"
         } else {
@@ -511,13 +524,14 @@ async fn a_wrong_method_without_a_token_is_refused_before_it_is_judged() {
         };
         assert_eq!(
             send(method, path, Some(other)).await,
-            401,
+            (401, None),
             "{method} {path} with the other token"
         );
-        assert_eq!(
-            send(method, path, Some(token)).await,
-            405,
-            "{method} {path} with its token"
+        let (code, allow) = send(method, path, Some(token)).await;
+        assert_eq!(code, 405, "{method} {path} with its token");
+        assert!(
+            allow.is_some_and(|a| !a.is_empty() && !a.contains(method)),
+            "{method} {path} with its token: the methods it takes"
         );
     }
     for path in [
@@ -527,10 +541,10 @@ async fn a_wrong_method_without_a_token_is_refused_before_it_is_judged() {
         "/readyz",
         "/v1/openapi.yaml",
     ] {
-        assert_eq!(send("POST", path, None).await, 405, "POST {path}");
+        assert_eq!(status(send("POST", path, None).await), 405, "POST {path}");
     }
     for path in ["/nope", "/v1/nope", "/v1/jobs/x/nope"] {
-        assert_eq!(send("GET", path, None).await, 404, "GET {path}");
+        assert_eq!(send("GET", path, None).await, (404, None), "GET {path}");
     }
     s.stop().await;
 }

@@ -22,7 +22,9 @@ pub mod worker;
 
 use axum::Router;
 use axum::extract::Request;
+use axum::http::{StatusCode, header};
 use axum::middleware;
+use axum::response::Response;
 use axum::routing::{MethodRouter, get, post, put};
 use tower_http::trace::TraceLayer;
 
@@ -51,6 +53,23 @@ fn bare(m: MethodRouter<AppState>) -> MethodRouter<AppState> {
 /// refuses query parameters it does not read (the dashboard's pages and
 /// the health probes ignore them, as monitors and browsers may add some).
 pub fn router(state: AppState) -> Router {
+    // Outside every route: axum's method routers add `Allow` to whatever
+    // their routes answer with a method they lack, so a 401 named the
+    // methods of a path to a caller without its token.
+    Router::new()
+        .fallback_service(routes(state))
+        .layer(middleware::map_response(allow_only_with_405))
+}
+
+/// `Allow` belongs to a 405, which comes only past the token check.
+async fn allow_only_with_405(mut res: Response) -> Response {
+    if res.status() != StatusCode::METHOD_NOT_ALLOWED {
+        res.headers_mut().remove(header::ALLOW);
+    }
+    res
+}
+
+fn routes(state: AppState) -> Router {
     let body_limit = job_body_limit(state.cfg.max_scene_bytes) + (1 << 20);
     // A token guards every method of its paths: their 405 is set before the
     // auth layer wraps them (a route layer left it outside, and the 405
