@@ -1196,7 +1196,7 @@ components:
             $ref: '#/components/schemas/JobWorker'
           description: |-
             Workers whose results were merged into the image, with their unit
-            counts (since the coordinator last started).
+            counts (stored with the units, so kept across restarts).
     JobEvent:
       oneOf:
       - type: object

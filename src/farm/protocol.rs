@@ -132,7 +132,7 @@ pub struct Job {
     #[serde(default)]
     pub clipped_count: u64,
     /// Workers whose results were merged into the image, with their unit
-    /// counts (since the coordinator last started).
+    /// counts (stored with the units, so kept across restarts).
     #[serde(default)]
     pub workers: Vec<JobWorker>,
 }

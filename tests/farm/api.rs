@@ -1355,6 +1355,33 @@ async fn events_stream_state_units_and_progress() {
     s.stop().await;
 }
 
+/// A job with a unit leased and none done when the coordinator stops is
+/// running after the restart, its start time kept: it read as queued while
+/// its render time went on counting. A job never leased stays queued.
+#[tokio::test]
+async fn a_started_job_is_running_after_a_restart() {
+    let s = Server::start(|_| {}).await;
+    let c = http();
+    let o = small();
+    let started = submit_ok(&c, &s.url, &o, 1).await;
+    let waiting = submit_ok(&c, &s.url, &o, 0).await;
+    let w = register(&c, &s.url).await;
+    let l = lease(&c, &s.url, &w.worker_id).await.expect("unit");
+    assert_eq!(l.job_id, started.id, "the higher priority first");
+    let before = job(&c, &s.url, &started.id).await;
+    assert_eq!(before.state, JobState::Running);
+    let dir = s.stop().await;
+    let s = Server::start_in(dir, |_| {}).await;
+    let after = job(&c, &s.url, &started.id).await;
+    assert_eq!(after.state, JobState::Running);
+    assert_eq!(after.progress.units_done, 0);
+    assert_eq!(after.timings.started_ms, before.timings.started_ms);
+    let queued = job(&c, &s.url, &waiting.id).await;
+    assert_eq!(queued.state, JobState::Queued);
+    assert_eq!(queued.timings.started_ms, None);
+    s.stop().await;
+}
+
 #[tokio::test]
 async fn restart_keeps_jobs_and_completed_units() {
     let s = Server::start(|_| {}).await;

@@ -789,8 +789,14 @@ fn restore_open(
     in_flight: usize,
 ) -> Result<Option<Finished>, StoreError> {
     let id = job.id.clone();
-    // Running jobs go back to queued until a unit is leased again.
-    job.state = JobState::Queued;
+    // A job that had started is running still: the workers of before may
+    // be rendering its units (their heartbeats resume them), and its clock
+    // (`started_ms`, `render_seconds`) runs on. Put back to queued until a
+    // unit merged, it read as queued with its clock running.
+    job.state = match job.started_ms {
+        Some(_) => JobState::Running,
+        None => JobState::Queued,
+    };
     if job.run.as_ref().is_some_and(|r| r.scene_json.is_empty()) {
         tracing::error!(job = %id, "stored scene missing; job failed");
         sched.add_job(job);
@@ -821,9 +827,6 @@ fn restore_open(
         }
     })?;
     job.note_stored(unfolded);
-    if job.started_ms.is_some() && job.units_done > 0 {
-        job.state = JobState::Running;
-    }
     job.hold_back(in_flight);
     let complete = job.units_done >= job.units_total;
     tracing::info!(job = %id, restored, "job resumed");
