@@ -229,7 +229,7 @@ impl Client {
         loop {
             match self.submit(job, Some(key)).await {
                 Err(e) if !queue_full(&e) && outage.rides_out(&e) => {
-                    tracing::debug!(error = %e, "submission not answered; asking again");
+                    outage.tell("submission not answered", &e);
                     outage.pause().await;
                 }
                 other => return other,
@@ -265,7 +265,7 @@ impl Client {
         loop {
             match self.image_once(&path).await {
                 Err(e) if outage.rides_out(&e) => {
-                    tracing::debug!(error = %e, "image not fetched; retrying");
+                    outage.tell("image not fetched", &e);
                     outage.pause().await;
                 }
                 other => return other,
@@ -348,7 +348,7 @@ impl Client {
                     }
                 }
                 Err(e) if outage.rides_out(&e) => {
-                    tracing::debug!(error = %e, "server unavailable; retrying");
+                    outage.tell("the job's state not fetched", &e);
                     // Backing off: every client waiting on a restarting
                     // server asked eight times a second for five minutes.
                     outage.pause().await;
@@ -454,6 +454,8 @@ const IMAGE_START: Duration = Duration::from_secs(600);
 struct Outage {
     since: Option<std::time::Instant>,
     backoff: Duration,
+    /// When the user was last told of it ([`Outage::tell`]).
+    told: Option<std::time::Instant>,
 }
 
 impl Outage {
@@ -463,8 +465,12 @@ impl Outage {
         let transient = match e {
             // Not an answer this client cannot read, nor a certificate it
             // does not trust: trying again changes neither.
+            // Nor a certificate it does not trust, nor TLS spoken to a plain
+            // HTTP port or the other way round ([`fix_hint`]'s cases): a
+            // `submit` to an https:// URL of a plain server waited 5 minutes
+            // in silence.
             ClientError::Http(e) => {
-                !(e.is_decode() || e.is_builder() || causes(e).contains("certificate"))
+                !(e.is_decode() || e.is_builder() || fix_hint(&causes(e)).is_some())
             }
             ClientError::Silent(_) => true,
             ClientError::Api { status, .. } => matches!(status, 429 | 502 | 503 | 504),
@@ -476,6 +482,28 @@ impl Outage {
                 .get_or_insert_with(std::time::Instant::now)
                 .elapsed()
                 < OUTAGE
+    }
+
+    /// Tells the user, at the first failure and every 30 s after, that
+    /// `doing` failed with `e` and is tried again: the waits were silent
+    /// (debug logs only), so a server that was never there looked like a
+    /// hung client for 5 minutes.
+    fn tell(&mut self, doing: &str, e: &ClientError) {
+        let now = std::time::Instant::now();
+        if self
+            .told
+            .is_some_and(|t| now.duration_since(t) < Duration::from_secs(30))
+        {
+            return;
+        }
+        self.told = Some(now);
+        let left = self
+            .since
+            .map_or(OUTAGE, |t| OUTAGE.saturating_sub(now.duration_since(t)));
+        tracing::warn!(
+            "{doing}: {e}; trying again for up to {} s more (Ctrl-C to stop)",
+            left.as_secs()
+        );
     }
 
     /// Waits before the next try: 250 ms, doubling to 5 s.

@@ -99,14 +99,42 @@ async fn a_farm_over_https_matches_a_local_render() {
     assert!(e.to_string().contains("--ca-cert"), "{e}");
     let wait = tokio::time::timeout(at_once, untrusting.wait(&job.id, |_| {}));
     wait.await.expect("at once").expect_err("untrusted");
-    // Plain HTTP on the TLS port gets no answer.
+    // Plain HTTP on the TLS port gets no answer, and waits for none.
     let plain = Client::new(&format!("http://localhost:{port}"), None).expect("client");
     let e = plain.job(&job.id).await.expect_err("plain http");
     assert!(e.to_string().contains("https://"), "says what to do: {e}");
+    let wait = tokio::time::timeout(at_once, plain.wait(&job.id, |_| {}));
+    let e = wait.await.expect("at once").expect_err("plain http");
+    assert!(e.to_string().contains("https://"), "{e}");
 
     let _ = wstop.send(true);
     w.await.expect("join").expect("worker ok");
     drop(wrx);
+    s.stop().await;
+}
+
+/// TLS spoken to a plain HTTP coordinator fails at once, saying to use
+/// http://: it is no outage to ride out (a `submit` to such a URL waited
+/// 5 minutes in silence before it said anything).
+#[tokio::test]
+async fn tls_to_a_plain_port_is_no_outage_to_ride_out() {
+    let s = Server::start(|_| {}).await;
+    let https = Client::new(&format!("https://localhost:{}", s.addr.port()), None).expect("client");
+    let job = SubmitJob {
+        scene: SCENE.to_string(),
+        settings: small(),
+        name: None,
+        priority: 0,
+    };
+    let submit = tokio::time::timeout(Duration::from_secs(10), https.submit_keyed(&job, "k"));
+    let e = submit
+        .await
+        .expect("at once")
+        .expect_err("TLS to plain HTTP");
+    assert!(
+        e.to_string().contains("use an http:// URL"),
+        "says what to do: {e}"
+    );
     s.stop().await;
 }
 
