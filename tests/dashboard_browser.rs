@@ -425,6 +425,13 @@ fn drive(browser_ws: &str, dashboard: &str, shot: &Path, backlog: &Backlog) {
         short,
     );
     eprintln!("job rows with a backlog: {rows}");
+    // Rows are built once and kept while what they show stays (their
+    // elapsed time is set in place): every event and poll rebuilt every row,
+    // which froze the page with a thousand jobs listed.
+    p.eval(
+        "{ const r = document.querySelector('#job-rows tr'); r.dataset.probe = r.dataset.job; \
+           window.probeElapsed = r.cells[3].textContent; true; }",
+    );
     let old = &backlog.oldest;
     p.eval(&format!(
         "document.querySelector('#job-rows tr[data-job=\"{old}\"] button[data-cancel=\"{old}\"]').click(); true"
@@ -435,6 +442,13 @@ fn drive(browser_ws: &str, dashboard: &str, shot: &Path, backlog: &Backlog) {
             "[...document.querySelectorAll('#job-rows tr[data-job=\"{old}\"]')].some(r => \
                r.textContent.includes('canceled'))"
         ),
+        short,
+    );
+    p.wait_for(
+        "the newest job's row kept through polls, its elapsed time ticking",
+        "(() => { const r = document.querySelector('#job-rows tr[data-probe]'); \
+           return !!r && r === document.querySelector('#job-rows tr') && \
+             r.dataset.probe === r.dataset.job && r.cells[3].textContent !== window.probeElapsed; })()",
         short,
     );
     let _ = b.call("Target.closeTarget", json!({"targetId": id}));

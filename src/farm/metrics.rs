@@ -128,8 +128,14 @@ impl Default for Metrics {
     }
 }
 
+/// Adds `by` to counter `c`, saturating: a counter never goes down within a
+/// process (Prometheus reads a decrease as a restart). `by` may be a peer's
+/// number: a worker's result that said it traced 2^64 - 16 rays wrapped
+/// `portalfarm_rays_total` round.
 pub fn inc(c: &AtomicU64, by: u64) {
-    c.fetch_add(by, Ordering::Relaxed);
+    let _ = c.fetch_update(Ordering::Relaxed, Ordering::Relaxed, |v| {
+        Some(v.saturating_add(by))
+    });
 }
 
 fn get(c: &AtomicU64) -> u64 {
@@ -302,5 +308,17 @@ mod tests {
         assert!(text.contains("portalfarm_db_write_seconds_bucket{le=\"+Inf\"} 3\n"));
         assert!(text.contains("portalfarm_db_write_seconds_count 3\n"));
         assert!(text.contains("portalfarm_units_total{event=\"leased\"} 2\n"));
+    }
+
+    /// A counter fed huge numbers stops at the largest, never wrapping
+    /// round below what it read before.
+    #[test]
+    fn counters_saturate() {
+        let m = Metrics::default();
+        inc(&m.rays, u64::MAX - 15);
+        inc(&m.rays, 10);
+        assert_eq!(get(&m.rays), u64::MAX - 5);
+        inc(&m.rays, u64::MAX - 15);
+        assert_eq!(get(&m.rays), u64::MAX);
     }
 }

@@ -24,6 +24,9 @@ const app = {
   scenes: [],
   jobs: new Map(),
   current: null,
+  // The job table's rows by job id, and their order (see renderJobs).
+  rows: new Map(),
+  rowOrder: '',
   ready: false,
 };
 window.portalfarm = app;
@@ -153,9 +156,16 @@ function showSceneError(msg, line) {
   }
 }
 
+// Asked again until it is answered, after a pause doubling from 1 s to
+// 30 s: one failure (a coordinator restarting as the page loaded) left
+// the list empty, and the page never started.
 async function loadScenes() {
-  const r = await apiJson('/v1/scenes');
-  if (!r.ok || !r.body) return;
+  let r = null;
+  for (let pause = 1000; ; pause = Math.min(pause * 2, 30000)) {
+    try { r = await apiJson('/v1/scenes', POLL); } catch (_) { r = null; }
+    if (r && r.ok && r.body) break;
+    await new Promise((res) => setTimeout(res, pause));
+  }
   app.scenes = r.body.scenes;
   const sel = $('scene-select');
   for (const s of app.scenes) sel.append(el('option', { value: s.name }, s.name));
@@ -270,24 +280,52 @@ async function refreshJobs() {
   }
 }
 
+// The job table, row by row: a row is built again only when what it shows
+// changed (its elapsed time is set in place), and the rows are put back in
+// the table only when their order did. Every progress event of the open
+// job rebuilt every row: 60-80 ms with 1200 jobs listed, the page frozen
+// for as long as a job rendered.
 function renderJobs() {
   const rows = [...app.jobs.values()].sort((a, b) => b.timings.created_ms - a.timings.created_ms);
   $('jobs-empty').hidden = rows.length > 0;
-  $('job-rows').replaceChildren(...rows.map((j) => {
-    const p = j.progress;
-    const cancel = terminal(j.state) ? '' :
-      el('button', { type: 'button', class: 'danger', 'data-cancel': j.id, onclick: () => cancelJob(j.id) }, 'Cancel');
-    return el('tr', { 'data-job': j.id, class: app.current && app.current.id === j.id ? 'selected' : '' },
-      el('td', {}, el('a', { onclick: () => openJob(j.id), title: j.id }, j.name || j.id)),
-      el('td', {}, el('span', { class: 'state ' + j.state }, j.state)),
-      el('td', {}, el('div', { class: 'progress-cell' },
-        bar(pct(p)), bar(unitPct(p), 'units'),
-        el('small', {}, pct(p) + ' % samples · units ' + p.units_done + '/' + p.units_total))),
-      el('td', {}, elapsedText(j)),
-      el('td', {}, terminal(j.state) ? '–' : fmtSeconds(p.eta_seconds)),
-      el('td', {}, String(j.priority)),
-      el('td', {}, cancel));
-  }));
+  const kept = new Map();
+  const trs = rows.map((j) => {
+    const selected = !!(app.current && app.current.id === j.id);
+    const key = JSON.stringify([j.name, j.state, j.priority, j.progress, selected]);
+    let row = app.rows.get(j.id);
+    if (!row || row.key !== key) row = jobRow(j, selected, key);
+    const elapsed = elapsedText(j);
+    if (row.elapsed.textContent !== elapsed) row.elapsed.textContent = elapsed;
+    kept.set(j.id, row);
+    return row.tr;
+  });
+  app.rows = kept;
+  const body = $('job-rows');
+  const order = rows.map((j) => j.id).join('\n');
+  if (order !== app.rowOrder || body.children.length !== trs.length) {
+    body.replaceChildren(...trs);
+    app.rowOrder = order;
+    return;
+  }
+  trs.forEach((tr, i) => { if (body.children[i] !== tr) body.children[i].replaceWith(tr); });
+}
+
+function jobRow(j, selected, key) {
+  const p = j.progress;
+  const cancel = terminal(j.state) ? '' :
+    el('button', { type: 'button', class: 'danger', 'data-cancel': j.id, onclick: () => cancelJob(j.id) }, 'Cancel');
+  const elapsed = el('td', {});
+  const tr = el('tr', { 'data-job': j.id, class: selected ? 'selected' : '' },
+    el('td', {}, el('a', { onclick: () => openJob(j.id), title: j.id }, j.name || j.id)),
+    el('td', {}, el('span', { class: 'state ' + j.state }, j.state)),
+    el('td', {}, el('div', { class: 'progress-cell' },
+      bar(pct(p)), bar(unitPct(p), 'units'),
+      el('small', {}, pct(p) + ' % samples · units ' + p.units_done + '/' + p.units_total))),
+    elapsed,
+    el('td', {}, terminal(j.state) ? '–' : fmtSeconds(p.eta_seconds)),
+    el('td', {}, String(j.priority)),
+    el('td', {}, cancel));
+  return { key, tr, elapsed };
 }
 
 async function cancelJob(id) {

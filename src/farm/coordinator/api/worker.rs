@@ -67,7 +67,7 @@ pub async fn register(
         let mut r = REFUSED.lock().unwrap_or_else(|p| p.into_inner());
         r.1 += 1;
         if r.0.is_none_or(|t| t.elapsed() >= Duration::from_secs(60)) {
-            tracing::warn!(%name, worker_renderer = %theirs, renderer = %ours,
+            tracing::warn!(?name, worker_renderer = ?theirs, renderer = %ours,
                 refused_since_last_line = r.1, "worker refused: another renderer");
             *r = (Some(Instant::now()), 0);
         }
@@ -80,7 +80,7 @@ pub async fn register(
     }
     let slots = req.slots;
     let id = s.sched().register(name.clone(), slots);
-    tracing::info!(worker = %id, %name, slots, "worker registered");
+    tracing::info!(worker = %id, ?name, slots, "worker registered");
     // Only its name and slots after a restart depend on this row, so a
     // failed write is logged, not refused: the worker can work without it.
     let row = Op::Worker {
