@@ -401,8 +401,21 @@ fn check_ladders(
             limits.max_spp
         ));
     }
+    // The options every method shares first: a bad --max-depth was blamed
+    // on the first method.
+    let shared = SettingsOverrides {
+        spp: Some(1),
+        seed: Some(seed),
+        ..base.clone()
+    };
+    shared
+        .resolve(defaults, &limits)
+        .map_err(|e| e.to_string())?;
+    // Each method's label, and what decides its renders.
+    type Renders = (IntegratorKind, PortalLight, Option<u32>);
+    let mut renders: Vec<(&str, Renders)> = Vec::new();
     for m in methods {
-        overrides_for(
+        let settings = overrides_for(
             base,
             m.integrator,
             m.portal_light,
@@ -412,6 +425,19 @@ fn check_ladders(
         )
         .resolve(defaults, &limits)
         .map_err(|e| format!("--methods `{}`: {e}", m.label))?;
+        // What decides the renders: `stochastic` and `stochastic:1` are
+        // one curve, drawn twice.
+        let samples = (m.integrator != IntegratorKind::Reference
+            && m.portal_light.draws_disc_points())
+        .then_some(settings.portal_samples);
+        let key = (m.integrator, m.portal_light, samples);
+        if let Some((other, _)) = renders.iter().find(|(_, k)| *k == key) {
+            return Err(format!(
+                "--methods: `{other}` and `{}` are the same renders",
+                m.label
+            ));
+        }
+        renders.push((&m.label, key));
     }
     Ok(())
 }
@@ -465,6 +491,16 @@ pub fn run(args: ConvergeArgs) -> Result<(), Box<dyn Error>> {
         return Err("--ref-integrator: whitted is biased (no diffuse interreflection); use path or reference".into());
     }
     let (desc, scene) = super::load_scene(&args.scene)?;
+    // BSDF sampling never meets a point light: such a reference lacks its
+    // light, and every method would be measured against the wrong image.
+    if args.ref_integrator == IntegratorKind::Reference && !desc.point_lights.is_empty() {
+        return Err(format!(
+            "--ref-integrator reference: {} has point lights, which BSDF sampling never \
+             finds; use path (with --ref-portal-light mis)",
+            args.scene.display()
+        )
+        .into());
+    }
     let base = SettingsOverrides {
         width: args.width,
         height: args.height,
@@ -487,6 +523,9 @@ pub fn run(args: ConvergeArgs) -> Result<(), Box<dyn Error>> {
         .file_stem()
         .map(|s| s.to_string_lossy().into_owned())
         .unwrap_or_else(|| "scene".into());
+    if args.out.exists() && !args.out.is_dir() {
+        return Err(format!("--out {}: not a folder", args.out.display()).into());
+    }
     std::fs::create_dir_all(&args.out).map_err(|e| format!("{}: {e}", args.out.display()))?;
     let pool = rayon::ThreadPoolBuilder::new()
         .num_threads(args.threads.unwrap_or(0))
@@ -755,13 +794,20 @@ fn reference(
     // default split must not orphan a reference that took minutes.
     // Nor the portal-light method under the BSDF-only integrator, which
     // ignores it: each `--ref-portal-light` rendered the same image again.
+    // Nor the points per portal where no method draws any.
+    let bsdf_only = |s: &RenderSettings| s.integrator == IntegratorKind::Reference;
     let key = |s: &RenderSettings| RenderSettings {
         tile: 0,
         samples_per_pass: 0,
-        portal_light: if s.integrator == IntegratorKind::Reference {
+        portal_light: if bsdf_only(s) {
             PortalLight::None
         } else {
             s.portal_light
+        },
+        portal_samples: if bsdf_only(s) || !s.portal_light.draws_disc_points() {
+            0
+        } else {
+            s.portal_samples
         },
         ..s.clone()
     };
@@ -936,11 +982,15 @@ fn rmse_at(c: &[&Point], t: f64, floor: f64) -> Option<(f64, bool)> {
     Some((scaled_rmse(anchor.rmse, floor, t / anchor.seconds), true))
 }
 
-/// Time a method needs to reach RMSE `target`: the first crossing of its
-/// curve, else extrapolated with the Monte Carlo rate (flagged): its own
-/// MSE, the measured one less the reference's `floor`, falls as 1/time.
-/// A target at or below the floor is reached only by a curve already
-/// there (the rate cannot extrapolate through the reference's noise).
+/// Time a method needs to reach RMSE `target` for good: where its curve
+/// crosses the target for the last time, from which on it stays at or
+/// below it (the first crossing took a rung that dipped under the target
+/// by chance, near the reference's noise, for a speed-up of 20x), else
+/// extrapolated from its last rung with the Monte Carlo rate (flagged):
+/// its own MSE, the measured one less the reference's `floor`, falls as
+/// 1/time. `None` where no rate reaches: a target at or below the floor
+/// (the rate cannot extrapolate through the reference's noise), or a curve
+/// that has stopped falling ([`stopped_falling`]).
 fn time_to(c: &[&Point], target: f64, floor: f64) -> Option<(f64, bool)> {
     let first = c.first()?;
     // Seconds at which the rate takes point `p` to the target.
@@ -957,22 +1007,33 @@ fn time_to(c: &[&Point], target: f64, floor: f64) -> Option<(f64, bool)> {
         // else never (the rate cannot extrapolate to zero).
         return (first.rmse <= 0.0).then_some((first.seconds, false));
     }
-    if first.rmse <= target {
-        if first.rmse == target {
-            return Some((first.seconds, false));
+    match c.iter().rposition(|p| p.rmse > target) {
+        // At or below it from the first rung on.
+        None if first.rmse == target => Some((first.seconds, false)),
+        None => Some((rate(first).unwrap_or(first.seconds), true)),
+        // On the (error, time) curve, between the last rung above and the
+        // next.
+        Some(k) if k + 1 < c.len() => {
+            let w = [(c[k].rmse, c[k].seconds), (c[k + 1].rmse, c[k + 1].seconds)];
+            interp_loglog(&w, target).map(|t| (t, false))
         }
-        return Some((rate(first).unwrap_or(first.seconds), true));
+        Some(_) if stopped_falling(c, floor) => None,
+        Some(_) => rate(c.last()?).map(|t| (t, true)),
     }
-    // Crossings on the (error, time) curve: error falls as time grows.
-    let pts: Vec<(f64, f64)> = c.iter().map(|p| (p.rmse, p.seconds)).collect();
-    for w in pts.windows(2) {
-        let ((e0, _), (e1, _)) = (w[0], w[1]);
-        if e1 <= target && target <= e0 {
-            return interp_loglog(w, target).map(|t| (t, false));
-        }
-    }
-    let last = c.last()?;
-    rate(last).map(|t| (t, true))
+}
+
+/// Whether a curve's own MSE (less the reference's `floor`) has stopped
+/// falling as 1/time over its last three rungs: own MSE times seconds, the
+/// same all along for an unbiased method, grew by 1.6x or more at each of
+/// the last two steps (a rung takes about twice its predecessor's time,
+/// so a plateau doubles it). Such a curve (BSDF sampling on a point light,
+/// a biased method) was extrapolated to targets it can never reach.
+fn stopped_falling(c: &[&Point], floor: f64) -> bool {
+    let cost = |p: &Point| (p.rmse * p.rmse - floor) * p.seconds;
+    c.len() >= 3
+        && c[c.len() - 3..]
+            .windows(2)
+            .all(|w| cost(w[1]) >= 1.6 * cost(w[0]) && cost(w[0]) > 0.0)
 }
 
 fn table(scene: &str, args: &ConvergeArgs, reference: &Reference, points: &[Point]) -> String {
@@ -1005,6 +1066,13 @@ fn table(scene: &str, args: &ConvergeArgs, reference: &Reference, points: &[Poin
         .fold(f64::INFINITY, f64::min);
     let floor = reference.rmse * reference.rmse;
     let stoch_eq = rmse_at(&stoch, t_eq, floor);
+    // Stochastic's own time to its last error, which the other times are
+    // put against (its last render's time put its own row below 1).
+    let target = stoch_last.map_or(0.0, |p| p.rmse);
+    let stoch_to = time_to(&stoch, target, floor);
+    // Past half the target's MSE, the reference's own error decides which
+    // rung crosses the target, not the method's.
+    let noisy = floor >= 0.5 * target * target && target > 0.0;
     let _ = writeln!(
         s,
         "| method | spp reached | seconds | ms per spp | RMSE | relMSE | RMSE at {t_eq:.2} s (equal time) | RMSE / stochastic's at equal time | time to stochastic's RMSE{} | time vs stochastic |",
@@ -1027,20 +1095,23 @@ fn table(scene: &str, args: &ConvergeArgs, reference: &Reference, points: &[Poin
             }
             _ => "-".into(),
         };
-        let (tt, tr) = match (
-            stoch_last,
-            time_to(&c, stoch_last.map_or(0.0, |p| p.rmse), floor),
-        ) {
-            (Some(sl), Some((t, extrapolated))) => {
-                if m.biased() && extrapolated && last.rmse > sl.rmse {
-                    ("not reached (biased)".to_string(), "-".to_string())
-                } else {
-                    let mark = if extrapolated { "~" } else { "" };
-                    (
-                        format!("{mark}{t:.3} s"),
-                        format!("{mark}{:.3}", t / sl.seconds),
-                    )
-                }
+        let (tt, tr) = match (stoch_last, time_to(&c, target, floor)) {
+            _ if noisy => ("within the reference's noise".into(), "-".into()),
+            (Some(sl), Some((_, true))) if m.biased() && last.rmse > sl.rmse => {
+                ("not reached (biased)".into(), "-".into())
+            }
+            (Some(_), Some((t, extrapolated))) => {
+                let mark = |x: bool| if x { "~" } else { "" };
+                let ratio = match stoch_to {
+                    Some((st, xs)) if st > 0.0 => {
+                        format!("{}{:.3}", mark(extrapolated || xs), t / st)
+                    }
+                    _ => "-".into(),
+                };
+                (format!("{}{t:.3} s", mark(extrapolated)), ratio)
+            }
+            (Some(_), None) if target > 0.0 && stopped_falling(&c, floor) => {
+                ("not reached (stopped falling)".into(), "-".into())
             }
             _ => ("-".into(), "-".into()),
         };
@@ -1058,8 +1129,14 @@ fn table(scene: &str, args: &ConvergeArgs, reference: &Reference, points: &[Poin
     }
     let _ = writeln!(
         s,
-        "\n`~`: extrapolated beyond the measured curve with the Monte Carlo rate: the measured MSE less the reference's own falls as 1/time. Errors include the reference's own (measured MSE = true MSE + about {floor:.3e})."
+        "\n`~`: extrapolated beyond the measured curve with the Monte Carlo rate: the measured MSE less the reference's own falls as 1/time. Errors include the reference's own (measured MSE = true MSE + about {floor:.3e}). A time to stochastic's RMSE is where a curve crosses it for the last time; \"stopped falling\": its own MSE times its time grew 1.6x or more at each of its last two rungs, so no rate reaches it."
     );
+    if noisy {
+        let _ = writeln!(
+            s,
+            "\nNo times to stochastic's RMSE: the reference's own MSE is at least half of it; render the reference with more samples (--ref-spp)."
+        );
+    }
     s
 }
 
@@ -1134,7 +1211,14 @@ pub fn plot(
         .configure_mesh()
         .x_desc("wall time of one render (s)")
         .y_desc("RMSE of linear radiance")
-        .x_label_formatter(&|v| format!("{v:.3}"))
+        // Renders under a millisecond all read 0.000 in fixed point.
+        .x_label_formatter(&|v| {
+            if *v >= 0.01 {
+                format!("{v:.3}")
+            } else {
+                format!("{v:.1e}")
+            }
+        })
         .y_label_formatter(&|v| format!("{v:.1e}"))
         .label_style(("sans-serif", 14))
         .draw()?;
@@ -1312,6 +1396,35 @@ mod tests {
         );
         let e = check_ladders(&all, &base, &defaults, 1 << 17, 1);
         assert!(e.as_ref().is_err_and(|e| e.contains("--max-spp")), "{e:?}");
+        // One render under two names: one count per portal is the default.
+        let twice = methods(&["none", "stochastic", "stochastic:1"]);
+        let e = check_ladders(&twice, &base, &defaults, 64, 1);
+        assert!(
+            e.as_ref()
+                .is_err_and(|e| e.contains("`stochastic` and `stochastic:1` are the same")),
+            "{e:?}"
+        );
+        assert_eq!(
+            check_ladders(
+                &methods(&["stochastic", "stochastic:2"]),
+                &base,
+                &defaults,
+                64,
+                1
+            ),
+            Ok(())
+        );
+        // A shared option's error is not a method's.
+        let deep = SettingsOverrides {
+            max_depth: Some(65),
+            ..SettingsOverrides::default()
+        };
+        let e = check_ladders(&all, &deep, &defaults, 64, 1);
+        assert!(
+            e.as_ref()
+                .is_err_and(|e| e.contains("max_depth") && !e.contains("--methods")),
+            "{e:?}"
+        );
     }
 
     #[test]
@@ -1337,6 +1450,40 @@ mod tests {
         assert_eq!(rmse_at(&b, 2.0, 0.0), Some((0.0, false)));
         assert_eq!(time_to(&b, 0.0, 0.0), Some((1.0, false)));
         assert_eq!(time_to(&c, 0.0, 0.0), None, "a noisy curve never reaches 0");
+    }
+
+    /// The time to a target is where the curve crosses it for the last
+    /// time: a rung that dipped under it by chance (noise near the
+    /// reference's) made the first crossing 3x too early. A curve that has
+    /// stopped falling is not extrapolated; one falling at the Monte Carlo
+    /// rate is.
+    #[test]
+    fn time_to_takes_the_last_crossing_and_no_plateau() {
+        let mk = |seconds: f64, rmse: f64| Point {
+            method: "m".into(),
+            spp: 1,
+            seconds,
+            rmse,
+            relmse: 0.0,
+        };
+        let noisy = [mk(1.0, 1.0), mk(2.0, 0.4), mk(4.0, 0.6), mk(8.0, 0.45)];
+        let c: Vec<&Point> = noisy.iter().collect();
+        let (t, x) = time_to(&c, 0.5, 0.0).unwrap_or((0.0, true));
+        assert!(!x && t > 4.0 && t < 8.0, "{t}");
+        let flat = [
+            mk(1.0, 0.36),
+            mk(2.0, 0.357),
+            mk(4.0, 0.357),
+            mk(8.0, 0.357),
+        ];
+        let c: Vec<&Point> = flat.iter().collect();
+        assert!(stopped_falling(&c, 0.0));
+        assert_eq!(time_to(&c, 0.17, 0.0), None);
+        let falling = [mk(1.0, 1.0), mk(2.0, 0.5f64.sqrt()), mk(4.0, 0.5)];
+        let c: Vec<&Point> = falling.iter().collect();
+        assert!(!stopped_falling(&c, 0.0));
+        let (t, x) = time_to(&c, 0.25, 0.0).unwrap_or((0.0, false));
+        assert!(x && (t - 16.0).abs() < 1e-9, "{t}");
     }
 
     /// Measured MSE = own MSE (falling as 1/time) + the reference's; only

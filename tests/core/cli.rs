@@ -70,7 +70,7 @@ fn too_many_threads_are_refused() {
 /// what would measure nothing or the wrong thing: an odd or too large
 /// `--ref-spp` (5 became 4 unsaid, 200000 blamed `spp`), a method named
 /// twice (two ladders in one curve), the biased `whitted` as the
-/// reference, `--max-spp 0`.
+/// reference, `--max-spp 0`, a BSDF-only reference of a point light.
 #[test]
 fn converge_refuses_settings_that_would_mismeasure() {
     let tmp = tempfile::tempdir().expect("tempdir");
@@ -93,6 +93,16 @@ fn converge_refuses_settings_that_would_mismeasure() {
         assert!(err.contains(needle), "{args:?}: {err}");
         assert!(!out.exists(), "{args:?}: made the folder");
     }
+    // BSDF sampling never finds a point light: no reference of it.
+    let o = portalfarm()
+        .args(["converge", "scenes/point-light.obj", "--out", &out_s])
+        .args(["--ref-integrator", "reference"])
+        .output()
+        .expect("run portalfarm");
+    assert!(!o.status.success());
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(err.contains("has point lights"), "{err}");
+    assert!(!out.exists(), "made the folder");
 }
 
 /// A cached reference is the scene's as parsed: editing a material library
@@ -108,7 +118,7 @@ fn converge_references_follow_the_material_libraries() {
         "camera 0 1 5  0 1 0  0 1 0  45\nbackground 1 1 1\nmtllib m.mtl\nplane 0 0 0  0 1 0  grey\n",
     )
     .expect("scene");
-    let run = || {
+    let run_with = |extra: &[&str]| {
         let o = portalfarm()
             .current_dir(dir)
             .args([
@@ -129,6 +139,7 @@ fn converge_references_follow_the_material_libraries() {
                 "--out",
                 "out",
             ])
+            .args(extra)
             .output()
             .expect("run portalfarm");
         assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
@@ -141,6 +152,7 @@ fn converge_references_follow_the_material_libraries() {
         refs.sort();
         refs
     };
+    let run = || run_with(&[]);
     let first = run();
     assert_eq!(first.len(), 1, "{first:?}");
     assert_eq!(run(), first, "the same scene reuses its reference");
@@ -151,6 +163,11 @@ fn converge_references_follow_the_material_libraries() {
         2,
         "an edited .mtl reused the reference: {second:?}"
     );
+    // A BSDF-only reference draws no points on portals: one for any count.
+    let bsdf = ["--ref-integrator", "reference", "--portal-samples"];
+    let third = run_with(&[&bsdf[..], &["2"]].concat());
+    assert_eq!(third.len(), 3, "{third:?}");
+    assert_eq!(run_with(&[&bsdf[..], &["3"]].concat()), third);
 }
 
 /// Image sides past what a scene's `resolution` may be are refused by the
