@@ -301,6 +301,22 @@ fn drive(browser_ws: &str, dashboard: &str, shot: &Path, backlog: &Backlog) {
            return [v, document.getElementById('token-dialog').hidden]; }})()"
     ));
     assert_eq!(late, json!([200, true]), "a 401 that crossed the token");
+    // A scene list whose fetch fails (a coordinator restarting as the page
+    // loads) is asked again: the list stayed empty until a reload.
+    let options = p.eval("document.querySelectorAll('#scene-select option').length");
+    p.eval(
+        "(() => { const sel = document.getElementById('scene-select'); \
+           sel.replaceChildren(sel.options[0]); \
+           const real = window.fetch; let failed = 0; \
+           window.fetch = (u, o) => String(u).endsWith('/v1/scenes') && failed++ === 0 \
+             ? Promise.reject(new TypeError('Failed to fetch')) : real(u, o); \
+           loadScenes(); return true; })()",
+    );
+    p.wait_for(
+        "the scene list, asked again after a failed fetch",
+        &format!("document.querySelectorAll('#scene-select option').length === {options}"),
+        short,
+    );
 
     // A broken scene: the error names its line beside the text.
     p.eval(

@@ -156,21 +156,29 @@ function showSceneError(msg, line) {
   }
 }
 
-// Asked again until it is answered, after a pause doubling from 1 s to
-// 30 s: one failure (a coordinator restarting as the page loaded) left
-// the list empty, and the page never started.
+// The bundled scenes. Start-up waits for the first try only; a failed one
+// (a coordinator restarting as the page loaded) is asked again in the
+// background, after a pause doubling from 1 s to 30 s, until answered:
+// one failure left the list empty and the page never started.
 async function loadScenes() {
-  let r = null;
-  for (let pause = 1000; ; pause = Math.min(pause * 2, 30000)) {
+  const once = async () => {
+    let r = null;
     try { r = await apiJson('/v1/scenes', POLL); } catch (_) { r = null; }
-    if (r && r.ok && r.body) break;
-    await new Promise((res) => setTimeout(res, pause));
-  }
-  app.scenes = r.body.scenes;
-  const sel = $('scene-select');
-  for (const s of app.scenes) sel.append(el('option', { value: s.name }, s.name));
-  const pick = app.scenes.find((s) => s.name === 'hallway') || app.scenes[0];
-  if (pick) { sel.value = pick.name; pickScene(); }
+    if (!(r && r.ok && r.body)) return false;
+    app.scenes = r.body.scenes;
+    const sel = $('scene-select');
+    for (const s of app.scenes) sel.append(el('option', { value: s.name }, s.name));
+    const pick = app.scenes.find((s) => s.name === 'hallway') || app.scenes[0];
+    if (pick) { sel.value = pick.name; pickScene(); }
+    return true;
+  };
+  if (await once()) return;
+  (async () => {
+    for (let pause = 1000; ; pause = Math.min(pause * 2, 30000)) {
+      await new Promise((res) => setTimeout(res, pause));
+      if (await once()) return;
+    }
+  })();
 }
 
 function pickScene() {
