@@ -454,7 +454,7 @@ impl Http {
 /// when `None`) registered.
 fn registered(coordinator: &Proc, name: Option<&str>) -> bool {
     coordinator.log().lines().any(|l| {
-        l.contains("worker registered") && name.is_none_or(|n| l.contains(&format!("name={n} ")))
+        l.contains("worker registered") && name.is_none_or(|n| l.contains(&format!("name={n:?} ")))
     })
 }
 
