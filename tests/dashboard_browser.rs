@@ -302,11 +302,13 @@ fn drive(browser_ws: &str, dashboard: &str, shot: &Path, backlog: &Backlog) {
     ));
     assert_eq!(late, json!([200, true]), "a 401 that crossed the token");
     // A scene list whose fetch fails (a coordinator restarting as the page
-    // loads) is asked again: the list stayed empty until a reload.
+    // loads) is asked again: the list stayed empty until a reload. When it
+    // comes, a scene typed meanwhile stays.
     let options = p.eval("document.querySelectorAll('#scene-select option').length");
     p.eval(
         "(() => { const sel = document.getElementById('scene-select'); \
            sel.replaceChildren(sel.options[0]); \
+           document.getElementById('scene-text').value = 'typed meanwhile'; \
            const real = window.fetch; let failed = 0; \
            window.fetch = (u, o) => String(u).endsWith('/v1/scenes') && failed++ === 0 \
              ? Promise.reject(new TypeError('Failed to fetch')) : real(u, o); \
@@ -316,6 +318,12 @@ fn drive(browser_ws: &str, dashboard: &str, shot: &Path, backlog: &Backlog) {
         "the scene list, asked again after a failed fetch",
         &format!("document.querySelectorAll('#scene-select option').length === {options}"),
         short,
+    );
+    let typed = p.eval("document.getElementById('scene-text').value");
+    assert_eq!(
+        typed,
+        json!("typed meanwhile"),
+        "a late list replaced the scene typed"
     );
 
     // A broken scene: the error names its line beside the text.

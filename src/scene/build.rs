@@ -372,20 +372,29 @@ const BVH_THRESHOLD: usize = 12;
 /// it is flush with. See [`Scene::flush_gap`].
 const FLUSH: f64 = 256.0 * f64::EPSILON;
 
-/// Surfaces a light is tested against by [`lift_flush_lights`], at most:
-/// planes first, then the flat surfaces whose boxes meet the light's. Each
-/// light tested against every surface it met took hours for a 16 MB scene
-/// of lights stacked on surfaces (10 000 of each, in one place: 4.7 s).
-/// Real scenes come nowhere near it: a light flush with a finely meshed
-/// ceiling meets its neighbouring triangles, which lie in one plane, so the
-/// first of them give its lift.
-const FLUSH_CANDIDATES: usize = 64;
+/// Surfaces near a light that [`lift_flush_lights`] looks at, at most
+/// (their boxes meet the light's), and of those, the ones in its plane it
+/// takes a lift from. Each light looked at every surface it met: hours for
+/// a 16 MB scene of lights stacked on surfaces (10 000 of each, in one
+/// place: 4.7 s). Surfaces across the light's plane (walls meeting a
+/// ceiling light's edge) cost a look, not a lift: a cap on all of them left
+/// a light flush with its ceiling unlifted behind 64 wall triangles. Real
+/// scenes come nowhere near either: a light in a finely meshed ceiling
+/// meets its neighbouring triangles, which lie in one plane, so the first
+/// of them give its lift.
+const FLUSH_LOOKS: usize = 4096;
+const FLUSH_LIFTS: usize = 64;
+
+/// Light-plane pairs past which [`lift_flush_lights`] tests each light
+/// against the first [`FLUSH_LOOKS`] planes only (planes are infinite, so
+/// every light meets every plane).
+const FLUSH_PLANE_PAIRS: usize = 100_000_000;
 
 /// Lifts each flat area light that lies in the plane of a surface that is
 /// not a light (a light set into a ceiling, or a floor) to half a flush gap
 /// in front of that surface; returns how many moved, and how many lights
-/// met more than [`FLUSH_CANDIDATES`] surfaces (tested against those
-/// first only). Shadow rays already
+/// met more surfaces than it looks at ([`FLUSH_LOOKS`], [`FLUSH_LIFTS`],
+/// [`FLUSH_PLANE_PAIRS`]). Shadow rays already
 /// take such a light over the surface (they stop testing surfaces a gap
 /// short of it), but BSDF rays met the light or the surface by the rounding
 /// of their planes: the light's direct view speckled, and in MIS the BSDF
@@ -403,23 +412,24 @@ fn lift_flush_lights(
 ) -> (usize, usize) {
     // How far to move the light (points `pts`, normal `n`) so that it lies
     // half a gap in front of the plane through `p` with normal `m`, if it
-    // lies in that plane; 0 otherwise.
+    // lies in that plane (`None` if not).
     let lift = |pts: &[DVec3], n: DVec3, p: DVec3, m: DVec3| {
         let along = n.dot(m);
         if along.abs() < 0.5 || !pts.iter().all(|&x| (x - p).dot(m).abs() <= gap) {
-            return 0.0;
+            return None;
         }
         let nearest = pts
             .iter()
             .map(|&x| (x - p).dot(m) / along)
             .fold(f64::INFINITY, f64::min);
-        (0.5 * gap - nearest).max(0.0)
+        Some((0.5 * gap - nearest).max(0.0))
     };
     // The flat surfaces that are not lights, found by region: testing each
     // against every light took quadratic time (13.5 s for 80 000 emissive
     // triangles). Each with its box, normal and a point of its plane.
     let flat_light = |s: &Surface| s.light.is_some() && !matches!(s.prim, Prim::Sphere(_));
-    if !surfaces.iter().any(flat_light) {
+    let lights = surfaces.iter().filter(|s| flat_light(s)).count();
+    if lights == 0 {
         return (0, 0);
     }
     let others: Vec<(Aabb, DVec3, DVec3)> = surfaces
@@ -431,6 +441,11 @@ fn lift_flush_lights(
         })
         .collect();
     let index = Bvh::build(&others.iter().map(|o| o.0).collect::<Vec<_>>());
+    let plane_looks = if lights.saturating_mul(planes.len()) <= FLUSH_PLANE_PAIRS {
+        planes.len()
+    } else {
+        FLUSH_LOOKS.min(planes.len())
+    };
     let mut shifts = Vec::new();
     let mut crowded = 0;
     for (i, s) in surfaces.iter().enumerate() {
@@ -441,28 +456,30 @@ fn lift_flush_lights(
             continue;
         };
         let b = s.prim.bounds();
-        let mut shift = planes
+        let mut shift = planes[..plane_looks]
             .iter()
-            .take(FLUSH_CANDIDATES)
-            .map(|(pl, _)| lift(&pts, n, pl.point, pl.normal))
+            .filter_map(|(pl, _)| lift(&pts, n, pl.point, pl.normal))
             .fold(0.0, f64::max);
-        let mut left = FLUSH_CANDIDATES.saturating_sub(planes.len());
+        let (mut looks, mut lifts) = (FLUSH_LOOKS, FLUSH_LIFTS);
         let near = Aabb {
             min: b.min - gap,
             max: b.max + gap,
         };
-        let mut cut_short = planes.len() > FLUSH_CANDIDATES;
+        let mut cut_short = plane_looks < planes.len();
         index.overlapping(near, |j| {
             let (bounds, m, q) = others[j as usize];
             if !near.overlaps(&bounds) {
                 return ControlFlow::Continue(());
             }
-            if left == 0 {
+            if looks == 0 || lifts == 0 {
                 cut_short = true;
                 return ControlFlow::Break(());
             }
-            left -= 1;
-            shift = shift.max(lift(&pts, n, q, m));
+            looks -= 1;
+            if let Some(by) = lift(&pts, n, q, m) {
+                lifts -= 1;
+                shift = shift.max(by);
+            }
             ControlFlow::Continue(())
         });
         crowded += usize::from(cut_short);
@@ -782,8 +799,9 @@ impl Scene {
         let (_, crowded) = lift_flush_lights(&mut surfaces, &planes, widest_gap);
         if crowded > 0 {
             tracing::warn!(
-                "{crowded} area lights each meet more than {FLUSH_CANDIDATES} surfaces; \
-                 each is lifted off the first {FLUSH_CANDIDATES} it lies flush with only"
+                "{crowded} area lights each meet more surfaces than the build looks at \
+                 ({FLUSH_LOOKS} near it, {FLUSH_LIFTS} in its plane); each is lifted \
+                 off the surfaces it lies flush with among those only"
             );
         }
         let light_table = LightTable::new(&lights);
@@ -1732,18 +1750,34 @@ mod flush_tests {
     }
 
     /// A light on a ceiling laid many times over (one quad, copied) is
-    /// lifted off it after testing [`FLUSH_CANDIDATES`] of the copies, and
+    /// lifted off it after testing [`FLUSH_LIFTS`] of the copies, and
     /// counted as crowded; under fewer copies, after testing them all. Each
     /// light was tested against every surface it met: hours for a scene of
-    /// a million lights stacked on a million surfaces.
+    /// a million lights stacked on a million surfaces. Surfaces across its
+    /// plane cost no lift: 200 upright slivers standing on the light (walls
+    /// meeting it, in a room) left it unlifted when every surface counted.
     #[test]
     fn a_light_on_a_ceiling_laid_many_times_over_is_lifted_after_a_bounded_search() {
         let gap = FLUSH * (6.0 + 6.0);
-        for (copies, crowded) in [(10, 0), (FLUSH_CANDIDATES, 0), (FLUSH_CANDIDATES + 1, 1)] {
+        let ceiling = |copies: usize| "quad -2 6 -2  4 0 0  0 0 4  w\n".repeat(copies);
+        let slivers: String = (0..200)
+            .map(|k| {
+                let x = -0.99 + 0.0099 * f64::from(k);
+                format!("v {x} 6 -0.5\nv {x} 6.5 -0.5\nv {x} 6 0.5\n")
+            })
+            .chain(std::iter::once("usemtl w\n".to_string()))
+            .chain((0..200).map(|k| format!("f {} {} {}\n", 3 * k + 1, 3 * k + 2, 3 * k + 3)))
+            .collect();
+        for (shapes, crowded) in [
+            (ceiling(10), 0),
+            (ceiling(FLUSH_LIFTS), 0),
+            (ceiling(FLUSH_LIFTS + 1), 1),
+            (format!("{slivers}{}", ceiling(1)), 0),
+        ] {
+            let copies = shapes.lines().count();
             let text = format!(
                 "camera 0 1 5  0 0 0  0 1 0  40\nmaterial w diffuse 0.5 0.5 0.5\n\
-                 material light emissive 1 1 1\nquad -1 6 -1  2 0 0  0 0 2  light\n{}",
-                "quad -2 6 -2  4 0 0  0 0 4  w\n".repeat(copies)
+                 material light emissive 1 1 1\nquad -1 6 -1  2 0 0  0 0 2  light\n{shapes}"
             );
             let desc = crate::scene::parse::parse_str(&text, None).expect("scene");
             let (materials, by_name) = build_materials(&desc);
@@ -1752,7 +1786,7 @@ mod flush_tests {
             assert_eq!(
                 lift_flush_lights(&mut surfaces, &planes, gap),
                 (1, crowded),
-                "{copies} copies"
+                "{copies} lines of shapes"
             );
             let light = surfaces.iter().find(|s| s.light.is_some()).expect("light");
             let Prim::Quad(q) = light.prim else {

@@ -161,7 +161,8 @@ function showSceneError(msg, line) {
 // background, after a pause doubling from 1 s to 30 s, until answered:
 // one failure left the list empty and the page never started.
 async function loadScenes() {
-  const once = async () => {
+  // A late list leaves a scene typed meanwhile alone.
+  const once = async (late) => {
     let r = null;
     try { r = await apiJson('/v1/scenes', POLL); } catch (_) { r = null; }
     if (!(r && r.ok && r.body)) return false;
@@ -169,14 +170,14 @@ async function loadScenes() {
     const sel = $('scene-select');
     for (const s of app.scenes) sel.append(el('option', { value: s.name }, s.name));
     const pick = app.scenes.find((s) => s.name === 'hallway') || app.scenes[0];
-    if (pick) { sel.value = pick.name; pickScene(); }
+    if (pick && !(late && $('scene-text').value)) { sel.value = pick.name; pickScene(); }
     return true;
   };
-  if (await once()) return;
+  if (await once(false)) return;
   (async () => {
     for (let pause = 1000; ; pause = Math.min(pause * 2, 30000)) {
       await new Promise((res) => setTimeout(res, pause));
-      if (await once()) return;
+      if (await once(true)) return;
     }
   })();
 }

@@ -60,14 +60,15 @@ pub async fn register(
     let name = req.name;
     let ours = crate::render::version::renderer_id();
     if req.renderer != ours {
-        let theirs = shown(&req.renderer.chars().take(200).collect::<String>());
+        let raw: String = req.renderer.chars().take(200).collect();
+        let theirs = shown(&raw);
         // Workers from before renderer ids ask again every 2 s forever: one
         // line a minute, with how many were refused since the last.
         static REFUSED: std::sync::Mutex<(Option<Instant>, u64)> = std::sync::Mutex::new((None, 0));
         let mut r = REFUSED.lock().unwrap_or_else(|p| p.into_inner());
         r.1 += 1;
         if r.0.is_none_or(|t| t.elapsed() >= Duration::from_secs(60)) {
-            tracing::warn!(?name, worker_renderer = ?theirs, renderer = %ours,
+            tracing::warn!(?name, worker_renderer = ?raw, renderer = %ours,
                 refused_since_last_line = r.1, "worker refused: another renderer");
             *r = (Some(Instant::now()), 0);
         }

@@ -91,6 +91,11 @@ impl Default for SchedConfig {
 
 /// An unfinished job's place in the order jobs are served
 /// ([`JobEntry::rank`]), its id last so that every key is its own.
+/// Rays a sample can trace, at most, as `/metrics` counts them: far past
+/// any path's (64 bounces, each with its light connection through the
+/// portal chains and its disc points).
+const RAYS_PER_SAMPLE_MAX: u64 = 1 << 24;
+
 type Ranked = ((std::cmp::Reverse<i32>, u64), String);
 
 fn ranked(j: &JobEntry) -> Ranked {
@@ -1385,7 +1390,13 @@ impl Scheduler {
         let m = &self.metrics;
         inc(&m.units_completed, 1);
         inc(&m.samples, unit_samples);
-        inc(&m.rays, tile.rays);
+        // The worker's count, bounded by what its samples could trace: one
+        // result that said 2^64 rays held the counter at its top for good.
+        inc(
+            &m.rays,
+            tile.rays
+                .min(unit_samples.saturating_mul(RAYS_PER_SAMPLE_MAX)),
+        );
         if let Some(t) = took {
             m.unit_seconds.observe(t);
         }

@@ -1530,3 +1530,26 @@ fn a_late_result_ends_the_lease_of_whoever_else_holds_its_unit() {
     let run = s.jobs["j"].run.as_ref().expect("running");
     assert_eq!(failed(run, "w2"), None);
 }
+
+/// A result's ray count goes into `/metrics` bounded by what its samples
+/// could trace: one that said 2^64 - 16 rays wrapped the counter round, or,
+/// saturating, held it at its top for good.
+#[test]
+fn a_results_rays_count_at_most_what_its_samples_could_trace() {
+    let t0 = Instant::now();
+    let mut s = sched(Duration::from_secs(30));
+    s.add_job(job(&s, "j", 0, 8, 4));
+    let rays = |s: &Scheduler| s.metrics.rays.load(Ordering::Relaxed);
+    for (n, claimed) in [(0, u64::MAX - 15), (1, 100)] {
+        let id = s.lease("w", t0).expect("a unit").lease_id;
+        let (job_id, unit, mut tile) = tile_for(&s, &id);
+        assert_eq!(unit, n);
+        tile.rays = claimed;
+        assert!(matches!(
+            s.merge(&id, &job_id, unit, &tile),
+            MergeOutcome::Merged(_)
+        ));
+    }
+    // Two 4x4 tiles of one sample a pixel.
+    assert_eq!(rays(&s), 16 * RAYS_PER_SAMPLE_MAX + 100);
+}
