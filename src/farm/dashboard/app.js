@@ -299,12 +299,7 @@ function renderJobs() {
   $('jobs-empty').hidden = rows.length > 0;
   const kept = new Map();
   const trs = rows.map((j) => {
-    const selected = !!(app.current && app.current.id === j.id);
-    const key = JSON.stringify([j.name, j.state, j.priority, j.progress, selected]);
-    let row = app.rows.get(j.id);
-    if (!row || row.key !== key) row = jobRow(j, selected, key);
-    const elapsed = elapsedText(j);
-    if (row.elapsed.textContent !== elapsed) row.elapsed.textContent = elapsed;
+    const row = freshRow(j);
     kept.set(j.id, row);
     return row.tr;
   });
@@ -317,6 +312,29 @@ function renderJobs() {
     return;
   }
   trs.forEach((tr, i) => { if (body.children[i] !== tr) body.children[i].replaceWith(tr); });
+}
+
+// Job `j`'s row: the one shown if what it shows is unchanged (its elapsed
+// time set in place), else a new one.
+function freshRow(j) {
+  const selected = !!(app.current && app.current.id === j.id);
+  const key = JSON.stringify([j.name, j.state, j.priority, j.progress, selected]);
+  let row = app.rows.get(j.id);
+  if (!row || row.key !== key) row = jobRow(j, selected, key);
+  const elapsed = elapsedText(j);
+  if (row.elapsed.textContent !== elapsed) row.elapsed.textContent = elapsed;
+  return row;
+}
+
+// The open job's row alone, for its progress events (which come as fast as
+// its units merge): the whole table, even kept, cost 5 ms an event with 1200
+// jobs listed.
+function renderJobRow(id) {
+  const j = app.jobs.get(id);
+  const old = app.rows.get(id);
+  if (!j || !old || !old.tr.isConnected) { renderJobs(); return; }
+  const row = freshRow(j);
+  if (row !== old) { old.tr.replaceWith(row.tr); app.rows.set(id, row); }
 }
 
 function jobRow(j, selected, key) {
@@ -480,7 +498,7 @@ function handleEvent(cur, ev, first) {
     if (terminal(job.state)) { cur.ended = true; requestFull(cur); }
   } else if (ev.type === 'progress') {
     const job = app.jobs.get(cur.id);
-    if (job) { job.progress = ev.progress; renderProgress(ev.progress); renderJobs(); }
+    if (job) { job.progress = ev.progress; renderProgress(ev.progress); renderJobRow(cur.id); }
   } else if (ev.type === 'unit') {
     requestRect(cur, ev.rect);
   }
