@@ -103,6 +103,13 @@ pub struct Method {
     pub portal_samples: Option<u32>,
 }
 
+/// Whether renders of `integrator` with `portal_light` draw points on the
+/// portal discs, so that their count per portal changes them: the
+/// BSDF-only integrator ignores the portal-light method.
+fn draws_portal_points(integrator: IntegratorKind, portal_light: PortalLight) -> bool {
+    integrator != IntegratorKind::Reference && portal_light.draws_disc_points()
+}
+
 impl Method {
     /// `naive` and `center` are biased by design (DESIGN.md section 2).
     pub fn biased(&self) -> bool {
@@ -149,7 +156,7 @@ fn parse_method(s: &str) -> Result<Method, String> {
     };
     if let Some(n) = portal_samples {
         // `image:16` would draw a second curve of the same renders.
-        if m.integrator == IntegratorKind::Reference || !m.portal_light.draws_disc_points() {
+        if !draws_portal_points(m.integrator, m.portal_light) {
             return Err(format!(
                 "method `{s}`: {} draws no points on the portals, so `:N` would change nothing \
                  (only naive, stochastic and mis take a count)",
@@ -427,9 +434,8 @@ fn check_ladders(
         .map_err(|e| format!("--methods `{}`: {e}", m.label))?;
         // What decides the renders: `stochastic` and `stochastic:1` are
         // one curve, drawn twice.
-        let samples = (m.integrator != IntegratorKind::Reference
-            && m.portal_light.draws_disc_points())
-        .then_some(settings.portal_samples);
+        let samples =
+            draws_portal_points(m.integrator, m.portal_light).then_some(settings.portal_samples);
         let key = (m.integrator, m.portal_light, samples);
         if let Some((other, _)) = renders.iter().find(|(_, k)| *k == key) {
             return Err(format!(
@@ -804,10 +810,10 @@ fn reference(
         } else {
             s.portal_light
         },
-        portal_samples: if bsdf_only(s) || !s.portal_light.draws_disc_points() {
-            0
-        } else {
+        portal_samples: if draws_portal_points(s.integrator, s.portal_light) {
             s.portal_samples
+        } else {
+            0
         },
         ..s.clone()
     };
