@@ -524,8 +524,9 @@ paths:
       - worker
       summary: |-
         Lease up to `max` work units in one request, each with its own lease
-        (fencing token and deadline). Long-polls up to the server's wait for the
-        first; 204 if no work came up in that time.
+        (fencing token and deadline). Long-polls for the first up to the
+        server's wait, or the request's `wait_ms` if shorter; 204 if no work
+        came up in that time.
       operationId: lease_batch
       requestBody:
         content:
@@ -1356,6 +1357,19 @@ components:
           description: Most units to lease, `1..=256` (the worker's free slots).
           maximum: 256
           minimum: 1
+        wait_ms:
+          type:
+          - integer
+          - 'null'
+          format: int64
+          description: |-
+            How long the worker waits for the answer, in milliseconds: the poll
+            is held at most this long (and at most the coordinator's
+            `--poll-wait-ms`). Without it, the coordinator's wait. A worker
+            keeps its registration (and the wait it was told) across a
+            coordinator restart with a longer wait, and timed its polls out
+            first: a unit granted at that moment waited out a lease.
+          minimum: 0
         worker_id:
           type: string
       additionalProperties: false
@@ -1514,6 +1528,14 @@ components:
           format: int64
           description: How long `POST /v1/worker/lease` waits for work before answering 204.
           minimum: 0
+        takes_wait_ms:
+          type: boolean
+          description: |-
+            Whether lease requests may carry `wait_ms`. A coordinator built
+            before the field refuses it (lease requests deny unknown fields),
+            and its answer lacks this one, so a worker sends `wait_ms` only
+            when told: a newer worker got 400 to every lease request from an
+            older coordinator of the same renderer, and never rendered.
         worker_id:
           type: string
     RenderSettings:

@@ -261,6 +261,7 @@ impl SimWorker {
             lease_body: serde_json::to_vec(&LeaseBatchRequest {
                 worker_id: reg.worker_id.clone(),
                 max: slots,
+                wait_ms: None,
             })?,
             results_path: format!(
                 "/v1/worker/results?worker_id={}&lease={slots}",

@@ -367,6 +367,13 @@ pub struct Registered {
     pub heartbeat_ms: u64,
     /// How long `POST /v1/worker/lease` waits for work before answering 204.
     pub poll_wait_ms: u64,
+    /// Whether lease requests may carry `wait_ms`. A coordinator built
+    /// before the field refuses it (lease requests deny unknown fields),
+    /// and its answer lacks this one, so a worker sends `wait_ms` only
+    /// when told: a newer worker got 400 to every lease request from an
+    /// older coordinator of the same renderer, and never rendered.
+    #[serde(default)]
+    pub takes_wait_ms: bool,
 }
 
 #[derive(Debug, Clone, Serialize, Deserialize, ToSchema)]
@@ -509,6 +516,14 @@ pub struct LeaseBatchRequest {
     #[serde(default = "one")]
     #[schema(minimum = 1, maximum = 256)]
     pub max: u32,
+    /// How long the worker waits for the answer, in milliseconds: the poll
+    /// is held at most this long (and at most the coordinator's
+    /// `--poll-wait-ms`). Without it, the coordinator's wait. A worker
+    /// keeps its registration (and the wait it was told) across a
+    /// coordinator restart with a longer wait, and timed its polls out
+    /// first: a unit granted at that moment waited out a lease.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub wait_ms: Option<u64>,
 }
 
 /// Units leased in one request, each with its own lease.

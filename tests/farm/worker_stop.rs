@@ -79,6 +79,7 @@ async fn a_second_sigterm_ends_a_stopping_worker_at_once() {
                     lease_ms: 30_000,
                     heartbeat_ms: 10_000,
                     poll_wait_ms: 1_000,
+                    takes_wait_ms: true,
                 })
             }),
         )

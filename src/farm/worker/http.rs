@@ -91,3 +91,37 @@ pub(super) async fn refusal_detail(r: reqwest::Response) -> String {
 pub(super) async fn answers(r: reqwest::Response, code: &str) -> bool {
     matches!(read_json::<ErrorBody>(r, MAX_SHORT_REPLY).await, Ok(b) if b.error == code)
 }
+
+/// Longest `Retry-After` followed: a peer must not park a worker for
+/// hours. (The nap it sets is jittered like any other, so it may last up
+/// to half again: 90 s.)
+pub(super) const MAX_RETRY_AFTER: Duration = Duration::from_secs(60);
+
+/// An answer's `Retry-After` in seconds (the coordinator's form; a date
+/// is ignored), at most [`MAX_RETRY_AFTER`].
+pub(super) fn retry_after(r: &reqwest::Response) -> Option<Duration> {
+    let secs: u64 = r
+        .headers()
+        .get(reqwest::header::RETRY_AFTER)?
+        .to_str()
+        .ok()?
+        .trim()
+        .parse()
+        .ok()?;
+    Some(Duration::from_secs(secs).min(MAX_RETRY_AFTER))
+}
+
+/// `d` lengthened by a random part of up to half of it, so that workers
+/// that failed together (a coordinator restart, a full disk) do not retry
+/// together, in lockstep, for as long as the outage lasts. Not for
+/// anything an image depends on: those numbers come from the sampler.
+pub(super) fn jittered(d: Duration) -> Duration {
+    use std::hash::{BuildHasher, Hasher};
+    // Each `RandomState` is keyed afresh (randomly per thread, then
+    // stepped), so an empty hash is a cheap random number.
+    let r = std::collections::hash_map::RandomState::new()
+        .build_hasher()
+        .finish();
+    let frac = (r >> 11) as f64 / (1u64 << 53) as f64;
+    d + d.mul_f64(frac / 2.0)
+}

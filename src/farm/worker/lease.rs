@@ -1,7 +1,7 @@
 //! Asking the coordinator for units: the long poll, kept in a task of its
 //! own, and the lease batch request it sends.
 
-use super::http::{answers, authed, read_json, refusal_detail, url};
+use super::http::{answers, authed, jittered, read_json, refusal_detail, url};
 use super::upload::SendError;
 use super::*;
 
@@ -12,6 +12,22 @@ pub(super) const MAX_LEASE_REPLY: usize = 16 << 20;
 /// What a lease request came back with: units, `None` when none came up
 /// within the long poll, or an error.
 pub(super) type Polled = Result<Option<Vec<Lease>>, SendError>;
+
+/// Longest pause after an empty answer that came too soon (see
+/// [`too_soon`]); the pauses double from 100 ms up to it.
+pub(super) const QUICK_POLL_PAUSE: Duration = Duration::from_secs(1);
+
+/// Whether an empty answer to a lease request `took` too little for a long
+/// poll of `poll_wait_ms` (the registration's): under half of it, that
+/// half kept within 20..=50 ms. Then the next poll
+/// waits a little: it came at once, hundreds a second (a proxy's or a
+/// buggy server's instant answer, a coordinator stopping, or
+/// `--poll-wait-ms 10`). Not half of any wait: a coordinator restarted
+/// with a shorter `--poll-wait-ms` than the registration says answers
+/// every poll in its own wait, and each was paused up to 1.5 s.
+pub(super) fn too_soon(took: Duration, poll_wait_ms: u64) -> bool {
+    took < Duration::from_millis((poll_wait_ms / 2).clamp(20, 50))
+}
 
 /// The long poll for more units, running while a render thread has nothing
 /// to do. A task of its own: a unit that ends while it waits must not
@@ -39,10 +55,20 @@ impl Poll {
         let task = tokio::spawn(async move {
             tokio::time::sleep(delay).await;
             let mut backoff = Duration::from_millis(100);
+            let mut quick = Duration::from_millis(100);
             loop {
+                let sent = tokio::time::Instant::now();
                 match lease_batch(&w, asked).await {
+                    Ok(Some(leases)) if !leases.is_empty() => {
+                        return Ok(Some(keep_asked(&w, leases, asked)));
+                    }
+                    Ok(_) if too_soon(sent.elapsed(), w.reg().poll_wait_ms) => {
+                        tokio::time::sleep(jittered(quick)).await;
+                        quick = (quick * 2).min(QUICK_POLL_PAUSE);
+                    }
+                    Ok(_) => return Ok(None),
                     Err(SendError::Retry) => {
-                        tokio::time::sleep(backoff).await;
+                        tokio::time::sleep(jittered(backoff)).await;
                         backoff = (backoff * 2).min(Duration::from_secs(2));
                     }
                     other => return other,
@@ -51,6 +77,33 @@ impl Poll {
         });
         Poll { asked, task }
     }
+}
+
+/// The first `asked` of the `leases` a reply granted; any past them are
+/// given back (in a task of its own, a few at a time). A worker started
+/// every lease a reply carried: a coordinator's bug or a forged reply
+/// granting thousands had it heartbeat them all, keeping their units from
+/// every other worker, and queue results without bound.
+pub(super) fn keep_asked(w: &Arc<Inner>, mut leases: Vec<Lease>, asked: usize) -> Vec<Lease> {
+    if leases.len() <= asked {
+        return leases;
+    }
+    let extra = leases.split_off(asked);
+    tracing::warn!(
+        asked,
+        granted = asked + extra.len(),
+        "the coordinator granted more units than asked for; the rest are given back"
+    );
+    let w = w.clone();
+    tokio::spawn(async move {
+        use futures::StreamExt;
+        futures::stream::iter(&extra)
+            .for_each_concurrent(8, |l| async {
+                super::unit::release(&w, &l.lease_id).await;
+            })
+            .await;
+    });
+    leases
 }
 
 /// The running poll's answer, once it has one (never, when none runs);
@@ -77,6 +130,8 @@ pub(super) async fn lease_batch(w: &Inner, max: usize) -> Result<Option<Vec<Leas
     .json(&LeaseBatchRequest {
         worker_id: reg.worker_id.clone(),
         max: max as u32,
+        // (The timeout above gives the answer 15 s more.)
+        wait_ms: reg.takes_wait_ms.then_some(reg.poll_wait_ms),
     })
     .send()
     .await;

@@ -8,7 +8,8 @@
 //! hash and built once) while heartbeating its lease; finished results go
 //! back together in one request whose answer carries the next leases,
 //! retried while the coordinator is away. The worker holds up to twice as
-//! many units as slots, queued on a pool of `threads` render threads: a
+//! many units as slots (at most 256), queued on a pool of `threads` render
+//! threads: a
 //! thread that finishes a unit takes the next queued one at once instead of
 //! idling for the result's round trip, and without a hand-over through the
 //! async runtime (a wake-up per unit that cost milliseconds with every core
@@ -51,7 +52,7 @@ mod scenes;
 mod unit;
 mod upload;
 
-use http::{MAX_SHORT_REPLY, authed, read_json, refusal_detail, url};
+use http::{MAX_SHORT_REPLY, authed, jittered, read_json, refusal_detail, url};
 use lease::{Poll, Polled, answer};
 use scenes::{MAX_SCENE_FETCHES, SCENE_CACHE, SceneCache, SceneError};
 use unit::{release_all, work};
@@ -391,7 +392,7 @@ async fn register(
             }
             Err(e) => tracing::debug!(error = %e, "coordinator not reachable; retrying"),
         }
-        if nap(stop, backoff).await {
+        if nap(stop, jittered(backoff)).await {
             return Ok(None);
         }
         backoff = (backoff * 2).min(Duration::from_secs(2));
@@ -432,10 +433,12 @@ async fn pump(w: Arc<Inner>) -> Result<(), WorkerError> {
         while let Some(r) = units.try_join_next() {
             pending.extend(r.ok().flatten());
         }
-        // Refusals count for the results that met them: those gone
-        // (delivered, dropped, given up) leave none to a later one.
+        // Refusals count for the results that met them, and probe for
+        // them: those gone (delivered, dropped, given up) leave neither to
+        // a later one.
         if pending.is_empty() {
             refusals = Refusals::default();
+            batch.probe = false;
         }
         let stopping = *stop.borrow();
         if stopping && poll.as_ref().is_some_and(|p| p.task.is_finished()) {
@@ -546,7 +549,17 @@ async fn pump(w: Arc<Inner>) -> Result<(), WorkerError> {
                     | SendError::UnknownWorker
                     | SendError::NotStored { .. }),
                 ) => {
-                    if let SendError::NotStored { status, waits } = e {
+                    // At least as long as the coordinator asked (a full
+                    // disk: 5 s), not every 2 s.
+                    let mut pause = backoff;
+                    if let SendError::NotStored {
+                        status,
+                        waits,
+                        retry_after,
+                    } = e
+                    {
+                        pause = pause.max(retry_after.unwrap_or_default());
+                        batch.probe = true;
                         let heard = pending.iter().all(|d| d.alive.heard());
                         // (Emptied, `pending` resets the refusals above.)
                         if refusals.refused(status, waits, heard, w.reg().lease_ms) {
@@ -576,7 +589,7 @@ async fn pump(w: Arc<Inner>) -> Result<(), WorkerError> {
                     .await?;
                     // A stop that comes meanwhile gets one more try above.
                     let mut napping = stop.clone();
-                    let nap = nap(&mut napping, backoff);
+                    let nap = nap(&mut napping, jittered(pause));
                     polling(&w, nap, &mut poll, &mut units, &mut stop, &mut poll_delay).await?;
                     backoff = (backoff * 2).min(Duration::from_secs(2));
                 }

@@ -64,9 +64,17 @@ pub(super) struct SceneCache {
 }
 
 impl SceneCache {
-    /// The cell of `hash`, which becomes the most recently used.
+    /// The cell of `hash`, which becomes the most recently used; `None`
+    /// for a fetch that died (see [`lost`]), which is dropped: it was
+    /// never evicted, and every unit of its scene failed on it.
     pub(super) fn get(&mut self, hash: &str) -> Option<SceneCell> {
-        let cell = self.map.get(hash)?.0.clone();
+        let (cell, len) = self.map.get(hash)?;
+        let cell = cell.clone();
+        // (Built, it is no fetch: its answer is on its way.)
+        if *len == 0 && lost(&cell) {
+            self.remove(hash);
+            return None;
+        }
         self.order.retain(|h| h != hash);
         self.order.push_back(hash.to_string());
         Some(cell)
@@ -109,16 +117,30 @@ impl SceneCache {
         self.order.retain(|h| h != hash);
     }
 
-    /// Evicts the least recently used scenes, never `keep` (the one just
-    /// added or built), until both limits hold or only `keep` is left.
+    /// Evicts the least recently used built scenes, never `keep` (the one
+    /// just added or built) and never a fetch in flight, until both limits
+    /// hold or nothing else may go. An evicted fetch was not cached when
+    /// it landed, and the next unit of its scene fetched and built it
+    /// again beside it (a worker holding units of more than
+    /// [`SCENE_CACHE`] scenes at once); fetches in flight are as many as
+    /// the scenes of the units held, and take no bytes until built.
     pub(super) fn evict(&mut self, keep: &str) {
         while self.order.len() > SCENE_CACHE || self.bytes > SCENE_CACHE_BYTES {
-            let Some(old) = self.order.iter().find(|h| *h != keep).cloned() else {
+            // (A scene's text is never empty: 0 is a fetch in flight.)
+            let built =
+                |h: &String| h != keep && self.map.get(h).is_some_and(|e| e.1 > 0 || lost(&e.0));
+            let Some(old) = self.order.iter().find(|h| built(h)).cloned() else {
                 break;
             };
             self.remove(&old);
         }
     }
+}
+
+/// Whether `cell`'s fetch ended without an answer: its task is gone (it
+/// panicked) and the cell still empty.
+fn lost(cell: &SceneCell) -> bool {
+    cell.borrow().is_none() && cell.has_changed().is_err()
 }
 
 /// The built scene for `hash`, fetched and built at most once at a time.

@@ -81,6 +81,7 @@ fn registered(lease_ms: u64) -> Registered {
         lease_ms,
         heartbeat_ms: lease_ms / 3,
         poll_wait_ms: 1000,
+        takes_wait_ms: true,
     }
 }
 
@@ -468,6 +469,47 @@ fn the_scene_cache_keeps_to_a_byte_budget() {
     assert_eq!((c.map.len(), c.order.len(), c.bytes), (0, 0, 0));
 }
 
+/// Fetches in flight are not evicted: past [`SCENE_CACHE`] scenes held at
+/// once, the oldest fetch went, was not cached when it landed, and its
+/// next unit fetched and built the scene a second time.
+#[test]
+fn the_scene_cache_keeps_fetches_in_flight() {
+    let mut c = SceneCache::default();
+    let (mut fetches, mut fetching) = (Vec::new(), Vec::new());
+    for i in 0..=SCENE_CACHE {
+        let (tx, rx) = watch::channel(None);
+        c.insert(&format!("f{i}"), rx.clone());
+        fetches.push(rx);
+        fetching.push(Some(tx));
+    }
+    assert_eq!(c.map.len(), SCENE_CACHE + 1, "every fetch in flight kept");
+    let land = |c: &mut SceneCache, i: usize| c.built(&format!("f{i}"), &fetches[i], 1);
+    land(&mut c, 0);
+    assert_eq!(
+        c.map.len(),
+        SCENE_CACHE + 1,
+        "the others are still in flight"
+    );
+    // Once another lands, the least recently used built one goes.
+    land(&mut c, 1);
+    assert_eq!(c.map.len(), SCENE_CACHE);
+    assert!(!c.map.contains_key("f0"), "f0 was the least recently used");
+    // A fetch whose task died without an answer is no fetch in flight: the
+    // next unit of its scene starts another, and it may be evicted.
+    fetching[2] = None;
+    assert!(c.get("f2").is_none(), "a lost fetch is dropped");
+    assert!(c.get("f3").is_some(), "one in flight is kept");
+    fetching[4] = None;
+    assert!(c.get("f1").is_some(), "f1 is used again");
+    // Two more (nine held): f4 goes, where f1, built, went before it.
+    let more: Vec<_> = ["g", "h"].map(|h| (h, watch::channel(None))).into();
+    for (h, (_, rx)) in &more {
+        c.insert(h, rx.clone());
+    }
+    assert!(!c.map.contains_key("f4"), "a lost fetch is evicted");
+    assert!(c.map.contains_key("f1"), "{:?}", c.order);
+}
+
 /// A unit's result is encoded on the render thread (`encode_tile`
 /// asserts it), and is the tile's encoding.
 #[tokio::test]
@@ -737,6 +779,156 @@ async fn a_result_of_a_re_leased_unit_is_sent_again() {
     assert!(!said.contains("result dropped"), "{said}");
 }
 
+/// A unit whose lease is given to another worker while it renders (it
+/// lapsed in a pause, say) is rendered on and its result sent: the
+/// coordinator takes it while the unit is open. It was dropped at the
+/// heartbeat, and the unit, often a job's last, rendered again from the
+/// start.
+#[tokio::test]
+async fn a_unit_re_leased_while_it_renders_is_finished_and_sent() {
+    use std::sync::atomic::AtomicUsize;
+    let (log, _guard) = Captured::start();
+    let (bytes, hash) = scene(1);
+    // Long enough to render (a million samples) that heartbeats, every
+    // 10 ms, come meanwhile.
+    let lease = unit("l_0", &hash, 64, 256, 30);
+    let beats = Arc::new(AtomicUsize::new(0));
+    let (results_tx, mut results_rx) = watch::channel(None::<usize>);
+    let router = Router::new()
+        .route(
+            "/v1/worker/register",
+            post(|| async { Json(registered(30)) }),
+        )
+        .route("/v1/worker/leases", grant_once(vec![lease]))
+        .route(
+            "/v1/worker/scenes/{hash}",
+            get(move || async move { bytes }),
+        )
+        .route(
+            "/v1/worker/leases/{id}/heartbeat",
+            post({
+                let beats = beats.clone();
+                move || async move {
+                    beats.fetch_add(1, Ordering::Relaxed);
+                    Json(HeartbeatReply {
+                        deadline_ms: 0,
+                        cancel: true,
+                        reason: Some(REASON_RE_LEASED.into()),
+                        lease_ms: None,
+                    })
+                }
+            }),
+        )
+        .route(
+            "/v1/worker/results",
+            post({
+                let beats = beats.clone();
+                move || async move {
+                    results_tx.send_replace(Some(beats.load(Ordering::Relaxed)));
+                    Json(ResultBatchReply {
+                        results: vec![crate::farm::protocol::BatchItemReply {
+                            lease_id: "l_0".into(),
+                            status: BatchItemStatus::Accepted,
+                            error: None,
+                        }],
+                        leases: Vec::new(),
+                    })
+                }
+            }),
+        );
+    let (shutdown_tx, worker) = one_thread_worker(router).await;
+    let sent = tokio::time::timeout(
+        Duration::from_secs(20),
+        results_rx.wait_for(Option::is_some),
+    )
+    .await
+    .map(|r| r.map(|b| *b));
+    let _ = shutdown_tx.send(());
+    let said = log.take();
+    let beats_before = sent
+        .unwrap_or_else(|_| panic!("no result sent: {said}"))
+        .expect("sender kept")
+        .expect("some");
+    assert!(beats_before > 0, "a heartbeat came while it rendered");
+    assert!(!said.contains("unit dropped"), "{said}");
+    let ran = tokio::time::timeout(Duration::from_secs(10), worker).await;
+    ran.expect("the worker stops")
+        .expect("join")
+        .expect("worker ok");
+}
+
+/// A reply granting more units than were asked for has only those asked
+/// for started; the rest are given back at once. The worker started
+/// every one (2000 asked for one: it rendered them all).
+#[tokio::test]
+async fn units_granted_past_what_was_asked_for_are_given_back() {
+    use std::sync::atomic::AtomicUsize;
+    let (bytes, hash) = scene(1);
+    let leases: Vec<Lease> = (0..50)
+        .map(|i| unit(&format!("l_{i}"), &hash, 4, 1, 30_000))
+        .collect();
+    let (released, rendered) = (Arc::new(AtomicUsize::new(0)), Arc::new(AtomicUsize::new(0)));
+    let router = Router::new()
+        .route(
+            "/v1/worker/register",
+            post(|| async { Json(registered(30_000)) }),
+        )
+        .route("/v1/worker/leases", grant_once(leases))
+        .route(
+            "/v1/worker/scenes/{hash}",
+            get(move || async move { bytes }),
+        )
+        .route(
+            "/v1/worker/leases/{id}",
+            delete({
+                let released = released.clone();
+                move || async move {
+                    released.fetch_add(1, Ordering::Relaxed);
+                    StatusCode::NO_CONTENT
+                }
+            }),
+        )
+        .route(
+            "/v1/worker/results",
+            post({
+                let rendered = rendered.clone();
+                move |body: axum::body::Bytes| async move {
+                    let items = crate::farm::protocol::decode_result_batch(&body).expect("batch");
+                    rendered.fetch_add(items.len(), Ordering::Relaxed);
+                    let results = items
+                        .iter()
+                        .map(|(id, _)| crate::farm::protocol::BatchItemReply {
+                            lease_id: id.to_string(),
+                            status: BatchItemStatus::Accepted,
+                            error: None,
+                        })
+                        .collect();
+                    Json(ResultBatchReply {
+                        results,
+                        leases: Vec::new(),
+                    })
+                }
+            }),
+        );
+    let (shutdown_tx, worker) = one_thread_worker(router).await;
+    let t0 = tokio::time::Instant::now();
+    while t0.elapsed() < Duration::from_secs(5)
+        && (released.load(Ordering::Relaxed) < 49 || rendered.load(Ordering::Relaxed) < 1)
+    {
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+    let _ = shutdown_tx.send(());
+    let ran = tokio::time::timeout(Duration::from_secs(10), worker).await;
+    ran.expect("the worker stops")
+        .expect("join")
+        .expect("worker ok");
+    let (released, rendered) = (
+        released.load(Ordering::Relaxed),
+        rendered.load(Ordering::Relaxed),
+    );
+    assert_eq!((rendered, released), (1, 49), "one asked for, one rendered");
+}
+
 /// A result the coordinator has no use for (its unit complete) is
 /// dropped after a failed upload, with a warning naming its lease and
 /// why.
@@ -857,7 +1049,7 @@ fn batches_shrink_on_timeouts_and_grow_back_at_a_good_rate() {
     // rate): no growth.
     let mut slow = BatchSize {
         bytes: 1 << 20,
-        ceiling: BATCH_BYTES,
+        ..BatchSize::new()
     };
     slow.delivered(1 << 20, Duration::from_secs(40));
     assert_eq!(slow.bytes, 1 << 20);
@@ -1039,6 +1231,239 @@ async fn results_that_cannot_be_stored_count_as_held_units() {
     let (granted, failures) = refusing_stub(30_000, unavailable, false, |g, _| g > 2).await;
     assert_eq!(granted, 2, "one slot: one unit rendering, one queued");
     assert!(failures.is_empty(), "{failures:?}");
+}
+
+/// A heartbeat that hangs is given up after half a lease, and the next
+/// one goes: with a fixed 10 s, one hung beat let any shorter lease
+/// lapse (the beats of a lease go one at a time).
+#[tokio::test]
+async fn a_hung_heartbeat_is_given_up_within_its_lease() {
+    use std::sync::atomic::AtomicUsize;
+    let (_, hash) = scene(1);
+    let beats = Arc::new(AtomicUsize::new(0));
+    let router = Router::new()
+        .route(
+            "/v1/worker/register",
+            post(|| async { Json(registered(600)) }),
+        )
+        .route(
+            "/v1/worker/leases",
+            grant_once(vec![unit("l_0", &hash, 4, 1, 600)]),
+        )
+        // The scene never comes: the unit heartbeats while it waits.
+        .route("/v1/worker/scenes/{hash}", get(std::future::pending::<()>))
+        .route(
+            "/v1/worker/leases/{id}/heartbeat",
+            post({
+                let beats = beats.clone();
+                move || async move {
+                    if beats.fetch_add(1, Ordering::Relaxed) == 0 {
+                        std::future::pending::<()>().await;
+                    }
+                    Json(HeartbeatReply {
+                        deadline_ms: 0,
+                        cancel: false,
+                        reason: None,
+                        lease_ms: Some(600),
+                    })
+                }
+            }),
+        )
+        .route(
+            "/v1/worker/leases/{id}",
+            delete(|| async { StatusCode::NO_CONTENT }),
+        );
+    let (shutdown_tx, worker) = one_thread_worker(router).await;
+    tokio::time::sleep(Duration::from_secs(2)).await;
+    let _ = shutdown_tx.send(());
+    let ran = tokio::time::timeout(Duration::from_secs(10), worker).await;
+    ran.expect("the worker stops")
+        .expect("join")
+        .expect("worker ok");
+    // Every 200 ms, the first given up at 300 ms.
+    let beats = beats.load(Ordering::Relaxed);
+    assert!(beats >= 4, "{beats} heartbeats in 2 s");
+    assert_eq!(super::unit::beat_timeout(100), Duration::from_millis(100));
+    assert_eq!(super::unit::beat_timeout(30_000), Duration::from_secs(10));
+}
+
+/// Empty answers that come at once (a proxy's, a buggy server's) are
+/// followed by a pause before the next poll: it came at once, hundreds a
+/// second. One that waited as a long poll does is followed at once.
+#[tokio::test]
+async fn empty_answers_that_did_not_wait_slow_the_polls_down() {
+    use std::sync::atomic::AtomicUsize;
+    assert!(super::lease::too_soon(Duration::from_millis(49), 1000));
+    assert!(
+        !super::lease::too_soon(Duration::from_millis(50), 1000),
+        "a ceiling of 50 ms"
+    );
+    assert!(super::lease::too_soon(Duration::from_millis(29), 60));
+    assert!(!super::lease::too_soon(Duration::from_millis(30), 60));
+    assert!(
+        super::lease::too_soon(Duration::from_millis(19), 10),
+        "a floor of 20 ms"
+    );
+    assert!(!super::lease::too_soon(Duration::from_millis(20), 10));
+    let polls = Arc::new(AtomicUsize::new(0));
+    let router = Router::new()
+        .route(
+            "/v1/worker/register",
+            post(|| async { Json(registered(30_000)) }),
+        )
+        .route(
+            "/v1/worker/leases",
+            post({
+                let polls = polls.clone();
+                move || async move {
+                    polls.fetch_add(1, Ordering::Relaxed);
+                    StatusCode::NO_CONTENT
+                }
+            }),
+        );
+    let (shutdown_tx, worker) = one_thread_worker(router).await;
+    tokio::time::sleep(Duration::from_secs(2)).await;
+    let _ = shutdown_tx.send(());
+    let ran = tokio::time::timeout(Duration::from_secs(10), worker).await;
+    ran.expect("the worker stops")
+        .expect("join")
+        .expect("worker ok");
+    // Pauses of 0.1, 0.2, 0.4, 0.8 s and more (each up to half again).
+    let polls = polls.load(Ordering::Relaxed);
+    assert!((2..=6).contains(&polls), "{polls} polls in 2 s");
+}
+
+/// Lease requests carry `wait_ms` only to a coordinator that says it takes
+/// it: one built before the field refuses requests that have it (400, to
+/// every poll, for ever).
+#[tokio::test]
+async fn lease_requests_carry_wait_ms_only_when_the_coordinator_takes_it() {
+    for takes in [false, true] {
+        let seen = Arc::new(Mutex::new(Vec::<serde_json::Value>::new()));
+        let mut reg = serde_json::to_value(registered(30_000)).expect("json");
+        if !takes {
+            // An older coordinator's answer has no such field.
+            reg.as_object_mut().expect("object").remove("takes_wait_ms");
+        }
+        let router = Router::new()
+            .route(
+                "/v1/worker/register",
+                post(move || async move { Json(reg) }),
+            )
+            .route(
+                "/v1/worker/leases",
+                post({
+                    let seen = seen.clone();
+                    move |Json(body): Json<serde_json::Value>| async move {
+                        seen.lock().expect("lock").push(body);
+                        tokio::time::sleep(Duration::from_millis(200)).await;
+                        StatusCode::NO_CONTENT
+                    }
+                }),
+            );
+        let (shutdown_tx, worker) = one_thread_worker(router).await;
+        tokio::time::sleep(Duration::from_millis(300)).await;
+        let _ = shutdown_tx.send(());
+        let ran = tokio::time::timeout(Duration::from_secs(10), worker).await;
+        ran.expect("the worker stops")
+            .expect("join")
+            .expect("worker ok");
+        let seen = seen.lock().expect("lock");
+        assert!(!seen.is_empty(), "no lease request");
+        for body in seen.iter() {
+            let wait = body.get("wait_ms");
+            if takes {
+                assert_eq!(wait, Some(&serde_json::json!(1000)), "{body}");
+            } else {
+                assert_eq!(wait, None, "{body}");
+            }
+        }
+    }
+}
+
+/// Uploads the coordinator cannot store (503 `unavailable`, `Retry-After:
+/// 1`) are sent again no sooner than it asked, one result at a time until
+/// one is stored. They came every 2 s (100 ms at first), each with the
+/// whole batch again.
+#[tokio::test]
+async fn uploads_not_stored_wait_as_asked_and_probe_with_one_result() {
+    use axum::response::IntoResponse;
+    use std::sync::atomic::AtomicUsize;
+    let (bytes, hash) = scene(1);
+    let granted = Arc::new(AtomicUsize::new(0));
+    // (When, and how many results.)
+    let uploads = Arc::new(Mutex::new(Vec::<(tokio::time::Instant, usize)>::new()));
+    let router = Router::new()
+        .route(
+            "/v1/worker/register",
+            post(|| async { Json(registered(30_000)) }),
+        )
+        .route(
+            "/v1/worker/leases",
+            post(move || async move {
+                let n = granted.fetch_add(1, Ordering::Relaxed);
+                Json(LeaseBatch {
+                    leases: vec![unit(&format!("l_{n}"), &hash, 4, 1, 30_000)],
+                })
+            }),
+        )
+        .route(
+            "/v1/worker/scenes/{hash}",
+            get(move || async move { bytes }),
+        )
+        .route(
+            "/v1/worker/leases/{id}/heartbeat",
+            post(|| async {
+                Json(HeartbeatReply {
+                    deadline_ms: 0,
+                    cancel: false,
+                    reason: None,
+                    lease_ms: Some(30_000),
+                })
+            }),
+        )
+        .route(
+            "/v1/worker/results",
+            post({
+                let uploads = uploads.clone();
+                move |body: axum::body::Bytes| async move {
+                    let n = crate::farm::protocol::decode_result_batch(&body)
+                        .map_or(0, |items| items.len());
+                    uploads
+                        .lock()
+                        .expect("lock")
+                        .push((tokio::time::Instant::now(), n));
+                    let body = crate::farm::protocol::ErrorBody {
+                        error: "unavailable".into(),
+                        detail: "the server cannot serve this right now".into(),
+                        line: None,
+                    };
+                    (
+                        StatusCode::SERVICE_UNAVAILABLE,
+                        [(axum::http::header::RETRY_AFTER, "1")],
+                        Json(body),
+                    )
+                        .into_response()
+                }
+            }),
+        );
+    let (shutdown_tx, worker) = one_thread_worker(router).await;
+    tokio::time::sleep(Duration::from_millis(3300)).await;
+    let stopped_at = tokio::time::Instant::now();
+    let _ = shutdown_tx.send(());
+    let ran = tokio::time::timeout(Duration::from_secs(20), worker).await;
+    ran.expect("the worker stops")
+        .expect("join")
+        .expect("worker ok");
+    let uploads = uploads.lock().expect("lock").clone();
+    assert!(uploads.len() >= 3, "{uploads:?}");
+    // (The stop's last try comes when it comes.)
+    let before_stop: Vec<_> = uploads.iter().filter(|u| u.0 < stopped_at).collect();
+    for pair in before_stop.windows(2) {
+        let gap = pair[1].0 - pair[0].0;
+        assert!(gap >= Duration::from_secs(1), "{gap:?} apart: {uploads:?}");
+    }
+    assert!(uploads[1..].iter().all(|u| u.1 == 1), "probes: {uploads:?}");
 }
 
 /// Uploads answered 503 by something other than the coordinator (a proxy

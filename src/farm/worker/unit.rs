@@ -4,7 +4,7 @@
 use super::http::{MAX_SHORT_REPLY, answers, authed, read_json, seg, url};
 use super::lease::lease_problem;
 use super::scenes::scene_for;
-use super::upload::{Done, KeepAlive};
+use super::upload::{Done, KeepAlive, still_useful};
 use super::*;
 
 /// Gives back the leases of results that were not delivered, all at once;
@@ -42,7 +42,7 @@ impl Pace {
 
     /// Sends one heartbeat and follows the lease time it answers.
     pub(super) async fn beat(&mut self, w: &Inner, lease_id: &str) -> Beat {
-        let beat = heartbeat(w, lease_id).await;
+        let beat = heartbeat(w, lease_id, beat_timeout(self.lease_ms)).await;
         if let Beat::Extended(Some(lease_ms)) = beat {
             if Pace::interval(w, lease_ms) != self.every {
                 *self = Pace::new(w, lease_ms);
@@ -51,6 +51,14 @@ impl Pace {
         }
         beat
     }
+}
+
+/// How long one heartbeat may wait for its answer: half the lease, from
+/// 100 ms up to 10 s. Beats of a lease go one at a time, and with a fixed
+/// 10 s one that hung outlasted any lease under 10 s (`--lease-ms` may be
+/// as short as 100 ms), which lapsed however the next beats fared.
+pub(super) fn beat_timeout(lease_ms: u64) -> Duration {
+    Duration::from_millis(lease_ms / 2).clamp(Duration::from_millis(100), Duration::from_secs(10))
 }
 
 /// Ticks every `every`, the first one `every` from now. A tick missed (a
@@ -102,10 +110,11 @@ pub(super) async fn work(w: &Arc<Inner>, lease: Lease) -> Option<Done> {
                     release(w, &lease.lease_id).await;
                     return None;
                 }
-                Some(Beat::Stop(why)) => {
+                Some(Beat::Stop(why)) if !still_useful(&why) => {
                     tracing::info!(job = %lease.job_id, unit = lease.unit, %why, "unit dropped");
                     return None;
                 }
+                Some(Beat::Stop(why)) => rendering_on(&lease, &why),
                 Some(Beat::Extended(_) | Beat::Unheard) => {}
             }
         }
@@ -148,9 +157,13 @@ pub(super) async fn work(w: &Arc<Inner>, lease: Lease) -> Option<Done> {
                     _ = stopped(&mut stop) => break Err(Abandon::Shutdown),
                     b = pace.beat(w, &lease.lease_id) => b,
                 };
-                if let Beat::Stop(why) = beat {
-                    tracing::info!(job = %lease.job_id, unit = lease.unit, %why, "unit dropped");
-                    break Err(Abandon::Cancelled);
+                match beat {
+                    Beat::Stop(why) if !still_useful(&why) => {
+                        tracing::info!(job = %lease.job_id, unit = lease.unit, %why, "unit dropped");
+                        break Err(Abandon::Cancelled);
+                    }
+                    Beat::Stop(why) => rendering_on(&lease, &why),
+                    Beat::Extended(_) | Beat::Unheard => {}
                 }
             }
         }
@@ -186,11 +199,23 @@ pub(super) async fn work(w: &Arc<Inner>, lease: Lease) -> Option<Done> {
         }
     };
     Some(Done {
-        body,
+        body: body.into(),
         alive: KeepAlive::start(w, &lease, pace),
         lease,
         slow: 0,
     })
+}
+
+/// Logs that a unit whose lease a heartbeat stopped for `why` goes on:
+/// its result is still of use ([`still_useful`]: the coordinator takes a
+/// result for a unit that is still open, whoever holds it now). Dropped,
+/// a unit nearly rendered when its lease lapsed (a pause of this host, a
+/// coordinator restart) was rendered again from the start by the worker
+/// it went to, and its job, often waiting on that last unit, waited a
+/// whole render longer. The heartbeats go on, and say when another
+/// worker's result made it useless.
+fn rendering_on(lease: &Lease, why: &str) {
+    tracing::debug!(job = %lease.job_id, unit = lease.unit, %why, "unit kept: its result is still of use");
 }
 
 /// A render thread's answer: the tile's encoded result and its rays (or the
@@ -269,7 +294,7 @@ pub(super) fn sender(w: &Inner) -> String {
         .finish()
 }
 
-pub(super) async fn heartbeat(w: &Inner, lease_id: &str) -> Beat {
+pub(super) async fn heartbeat(w: &Inner, lease_id: &str, timeout: Duration) -> Beat {
     // Says who renders a lease from before a coordinator restart.
     let path = format!(
         "/v1/worker/leases/{}/heartbeat?{}",
@@ -277,7 +302,7 @@ pub(super) async fn heartbeat(w: &Inner, lease_id: &str) -> Beat {
         sender(w)
     );
     let r = authed(w.http.post(url(&w.cfg.coordinator, &path)), &w.cfg.token)
-        .timeout(Duration::from_secs(10))
+        .timeout(timeout)
         .send()
         .await;
     match r {

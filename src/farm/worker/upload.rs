@@ -2,8 +2,8 @@
 //! while they wait, retries while the coordinator is away, and when to give
 //! one up.
 
-use super::http::{MAX_SHORT_REPLY, authed, read_json, seg, url};
-use super::lease::MAX_LEASE_REPLY;
+use super::http::{MAX_SHORT_REPLY, authed, read_json, retry_after, seg, url};
+use super::lease::{MAX_LEASE_REPLY, keep_asked};
 use super::unit::{Beat, Pace, report_failure, sender};
 use super::*;
 
@@ -22,10 +22,17 @@ pub(super) const BATCH_BYTES: usize = 16 << 20;
 /// timeout. On a link that stays slow that never times out again; after a
 /// stall it brings batches back, where every worker had been sending one
 /// result per request for the rest of its life.
+///
+/// After an upload answered and not stored, the next one carries a single
+/// result (a probe), until one is delivered: each retry sent the whole
+/// batch again, up to 16 MiB from every worker every few seconds, into a
+/// coordinator that reads each body before it can refuse it.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub(super) struct BatchSize {
     pub(super) bytes: usize,
     pub(super) ceiling: usize,
+    /// The next upload carries one result.
+    pub(super) probe: bool,
 }
 
 impl BatchSize {
@@ -33,6 +40,7 @@ impl BatchSize {
         BatchSize {
             bytes: BATCH_BYTES,
             ceiling: BATCH_BYTES,
+            probe: false,
         }
     }
     /// A batch of `sent` bytes was refused as too large.
@@ -46,6 +54,7 @@ impl BatchSize {
     }
     /// A batch of `sent` bytes was answered `took` after it was sent.
     pub(super) fn delivered(&mut self, sent: usize, took: Duration) {
+        self.probe = false;
         if self.bytes >= self.ceiling || sent == 0 {
             return;
         }
@@ -78,7 +87,9 @@ pub(super) const UPLOAD_BASE: Duration = Duration::from_secs(300);
 /// A rendered unit waiting to be delivered.
 pub(super) struct Done {
     pub(super) lease: Lease,
-    pub(super) body: Vec<u8>,
+    /// Its encoding: shared, not copied, by each upload that sends it
+    /// alone (a 4096-pixel tile's is up to about 940 MB).
+    pub(super) body: bytes::Bytes,
     pub(super) alive: KeepAlive,
     /// Uploads of this result, sent alone, that ran out of time (see
     /// [`MAX_SLOW_SENDS`]).
@@ -195,6 +206,8 @@ pub(super) enum SendError {
     NotStored {
         status: StatusCode,
         waits: bool,
+        /// The answer's `Retry-After`, if it had one.
+        retry_after: Option<Duration>,
     },
     /// The upload ran out of time (the coordinator's 408, or no answer
     /// within the request's timeout): send again, fewer bytes at once.
@@ -290,7 +303,9 @@ pub(super) async fn report_all(w: &Inner, dropped: &[Done], error: &str) {
 /// [`GiveUp`]), each with a warning: a finished render thrown away without
 /// a word left the operator nothing to go on. Not reported failed: the
 /// coordinator said the result is of no use (its unit complete, its job
-/// over), or stopped answering its heartbeats long ago.
+/// over). (Every heartbeat, answered or not, moves the give-up time on,
+/// so the other way, no heartbeat for four leases and 30 s, needs the
+/// heartbeats themselves to have stopped.)
 pub(super) fn drop_given_up(pending: &mut Vec<Done>) {
     let now = tokio::time::Instant::now();
     pending.retain(|d| {
@@ -298,7 +313,7 @@ pub(super) fn drop_given_up(pending: &mut Vec<Done>) {
         if at > now {
             return true;
         }
-        let why = why.unwrap_or_else(|| "no heartbeat came back for four leases and 30 s".into());
+        let why = why.unwrap_or_else(|| "no heartbeat was sent for four leases and 30 s".into());
         tracing::warn!(
             lease = %d.lease.lease_id,
             job = %d.lease.job_id,
@@ -332,10 +347,10 @@ pub(super) async fn give_up_slow(w: &Inner, pending: &mut Vec<Done>) {
 
 /// Sends the first results of `pending` (up to the batch limits and
 /// `batch`'s size) in one request that also leases units, up to `room`
-/// less the results that stay waiting; removes what the coordinator
-/// answered for, or refused outright.
+/// less the results that stay waiting (any granted past that are given
+/// back); removes what the coordinator answered for, or refused outright.
 pub(super) async fn send_results(
-    w: &Inner,
+    w: &Arc<Inner>,
     pending: &mut Vec<Done>,
     room: usize,
     batch: &mut BatchSize,
@@ -347,7 +362,8 @@ pub(super) async fn send_results(
     }
     let mut n = 0;
     let mut bytes = 0;
-    while n < pending.len() && n < MAX_BATCH as usize {
+    let most = if batch.probe { 1 } else { MAX_BATCH as usize };
+    while n < pending.len() && n < most {
         let len = framed_item_len(pending[n].lease.lease_id.len(), pending[n].body.len());
         if n > 0 && bytes + len > batch.bytes {
             break;
@@ -358,7 +374,7 @@ pub(super) async fn send_results(
     let body = encode_result_batch(
         pending[..n]
             .iter()
-            .map(|d| (d.lease.lease_id.as_str(), d.body.as_slice())),
+            .map(|d| (d.lease.lease_id.as_str(), &d.body[..])),
     );
     // Those not sent now still count as held.
     let want = room.saturating_sub(pending.len() - n);
@@ -421,7 +437,7 @@ pub(super) async fn send_results(
     }
     pending.drain(..n);
     batch.delivered(bytes, sent_at.elapsed());
-    Ok(reply.leases)
+    Ok(keep_asked(w, reply.leases, want))
 }
 
 /// Results refused for good: the answer's status and what its body said.
@@ -473,6 +489,7 @@ pub(super) async fn refused(
         StatusCode::REQUEST_TIMEOUT => return Err(SendError::Slow),
         _ => {}
     }
+    let retry_after = retry_after(&r);
     let body = read_json::<ErrorBody>(r, MAX_SHORT_REPLY).await.ok();
     let not_stored = status == StatusCode::TOO_MANY_REQUESTS
         || !status.is_client_error()
@@ -481,7 +498,11 @@ pub(super) async fn refused(
     if not_stored {
         tracing::debug!(%status, "results not stored yet; retrying");
         let waits = body.is_some_and(|b| b.error == "unavailable");
-        return Err(SendError::NotStored { status, waits });
+        return Err(SendError::NotStored {
+            status,
+            waits,
+            retry_after,
+        });
     }
     Ok(Refusal {
         status,

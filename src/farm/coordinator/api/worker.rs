@@ -99,6 +99,7 @@ pub async fn register(
         lease_ms,
         heartbeat_ms: (lease_ms / 3).max(1),
         poll_wait_ms: s.cfg.poll_wait.as_millis() as u64,
+        takes_wait_ms: true,
     }))
 }
 
@@ -119,7 +120,10 @@ pub async fn lease(
 ) -> ApiResult<Response> {
     let req: LeaseRequest = json_body(&headers, body).await?;
     check_worker_id(&req.worker_id)?;
-    match lease_units(&s, &req.worker_id, 1, true).await?.pop() {
+    match lease_units(&s, &req.worker_id, 1, Some(s.cfg.poll_wait))
+        .await?
+        .pop()
+    {
         Some(l) => Ok(axum::Json(l).into_response()),
         None => Ok(StatusCode::NO_CONTENT.into_response()),
     }
@@ -227,20 +231,21 @@ impl Drop for Parked<'_> {
 
 /// Leases up to `max` units for `worker_id` ([`Scheduler::lease_for`]).
 /// With `wait` (a long poll, for idle render threads), long-polls up to
-/// the server's wait for the first unit; empty if none came up. Without,
-/// the units are to queue (a results reply's).
+/// that long for the first unit; empty if none came up. Without, the
+/// units are to queue (a results reply's).
 /// [`ApiError::UnknownWorker`] for an id this coordinator did not make.
 pub(super) async fn lease_units(
     s: &AppState,
     worker_id: &str,
     max: u32,
-    wait: bool,
+    wait: Option<Duration>,
 ) -> ApiResult<Vec<Lease>> {
     if max == 0 {
         return Ok(Vec::new());
     }
     let asked = Instant::now();
-    let deadline = tokio::time::Instant::now() + s.cfg.poll_wait;
+    let deadline = tokio::time::Instant::now() + wait.unwrap_or_default();
+    let wait = wait.is_some();
     let mut stop = s.shutdown.clone();
     let work = s.sched().work.clone();
     let mut parked = Parked { s, n: 0 };
@@ -289,8 +294,9 @@ pub(super) async fn lease_units(
 }
 
 /// Lease up to `max` work units in one request, each with its own lease
-/// (fencing token and deadline). Long-polls up to the server's wait for the
-/// first; 204 if no work came up in that time.
+/// (fencing token and deadline). Long-polls for the first up to the
+/// server's wait, or the request's `wait_ms` if shorter; 204 if no work
+/// came up in that time.
 #[utoipa::path(post, path = "/v1/worker/leases", tag = "worker",
     request_body = LeaseBatchRequest,
     responses((status = 200, description = "1..=max units to render", body = LeaseBatch),
@@ -310,7 +316,11 @@ pub async fn lease_batch(
         return Err(ApiError::BadRequest("max must be at least 1".into()));
     }
     check_batch_size(req.max, "max")?;
-    let leases = lease_units(&s, &req.worker_id, req.max, true).await?;
+    let wait = match req.wait_ms {
+        Some(ms) => s.cfg.poll_wait.min(Duration::from_millis(ms)),
+        None => s.cfg.poll_wait,
+    };
+    let leases = lease_units(&s, &req.worker_id, req.max, Some(wait)).await?;
     if leases.is_empty() {
         return Ok(StatusCode::NO_CONTENT.into_response());
     }
@@ -849,7 +859,7 @@ pub async fn submit_results(
     // The results are in; a worker this coordinator does not know gets no
     // units here and learns why at its next lease request.
     let leases = match &worker_id {
-        Some(w) => lease_units(&s, w, want, false).await.unwrap_or_default(),
+        Some(w) => lease_units(&s, w, want, None).await.unwrap_or_default(),
         None => Vec::new(),
     };
     let hint = 32 + results.len() * 96 + leases.len() * LEASE_JSON_BYTES;
