@@ -18,9 +18,11 @@ x-portalfarm: &portalfarm
     dockerfile: docker/Dockerfile
   restart: unless-stopped
   # SIGTERM first: the coordinator finishes requests and flushes its
-  # database, a worker gives its leases back; SIGKILL only after this.
+  # database (usually 2 s; up to its header timeout, 10 s, and its writes'
+  # drain, 30 s, on a stalled disk), a worker gives its leases back;
+  # SIGKILL only after this.
   stop_signal: SIGTERM
-  stop_grace_period: 30s
+  stop_grace_period: 60s
 
 services:
   coordinator:

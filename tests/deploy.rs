@@ -572,6 +572,27 @@ fn duration(s: &str) -> Duration {
 
 // ------------------------------------------------------------ Compose --
 
+/// `docker/.env.example` as a user's `docker/.env` after they set the
+/// tokens: its placeholders (which the coordinator refuses to start with)
+/// replaced by two tokens of the test's own.
+fn example_env() -> Env {
+    let mut vars = env_file("docker/.env.example");
+    for (k, fresh) in [
+        ("PORTALFARM_TOKEN", "test-client-token-0123"),
+        ("PORTALFARM_WORKER_TOKEN", "test-worker-token-4567"),
+    ] {
+        let v = vars
+            .get_mut(k)
+            .unwrap_or_else(|| panic!("docker/.env.example must set {k}"));
+        assert!(
+            v.starts_with("replace-me"),
+            "docker/.env.example's {k} is a placeholder the coordinator refuses, not a usable token: {v}"
+        );
+        *v = fresh.into();
+    }
+    vars
+}
+
 fn env_file(rel: &str) -> Env {
     read(rel)
         .lines()
@@ -780,10 +801,7 @@ fn the_image_gets_every_build_input() {
 #[test]
 fn compose_roles_run_the_real_binary() {
     let (_, img) = dockerfile();
-    let vars = env_file("docker/.env.example");
-    for k in ["PORTALFARM_TOKEN", "PORTALFARM_WORKER_TOKEN"] {
-        assert!(vars.contains_key(k), "docker/.env.example must set {k}");
-    }
+    let vars = example_env();
     let mut doc = yaml("docker/compose.yaml").remove(0);
     interpolate_tree(&mut doc, &vars);
     let services = at(&doc, &["services"]);
@@ -919,7 +937,7 @@ fn image_default_command_serves() {
         "the image installs {PROBE_SOURCE} as {PROBE_IN_IMAGE}"
     );
     // `docker run -e PORTALFARM_TOKEN=... -e PORTALFARM_WORKER_TOKEN=... image`.
-    let vars = env_file("docker/.env.example");
+    let vars = example_env();
     let mut env = img.env.clone();
     for k in ["PORTALFARM_TOKEN", "PORTALFARM_WORKER_TOKEN"] {
         env.insert(k.into(), vars[k].clone());
@@ -1135,7 +1153,14 @@ impl K8s {
                     "{what}: {name} from another Secret than secret.example.yaml"
                 );
                 let key = text(at(sk, &["key"]), "secretKeyRef.key");
-                text(at(&self.secret, &["stringData", &key]), &key)
+                let v = text(at(&self.secret, &["stringData", &key]), &key);
+                // As a user's Secret after they set it: the example's
+                // placeholders are refused by the coordinator.
+                assert!(
+                    v.to_ascii_lowercase().starts_with("replace-me"),
+                    "secret.example.yaml's {key} is a placeholder, not a usable token: {v}"
+                );
+                format!("test-{key}-0123456789")
             } else if let Value::String(path) = at(e, &["valueFrom", "fieldRef", "fieldPath"]) {
                 match path.as_str() {
                     "metadata.name" => pod_name.to_string(),

@@ -25,8 +25,10 @@ spec:
         app.kubernetes.io/component: coordinator
     spec:
       # On SIGTERM the coordinator finishes in-flight requests, ends long
-      # polls and event streams and flushes its database.
-      terminationGracePeriodSeconds: 30
+      # polls and event streams and flushes its database: usually 2 s, but
+      # up to the header timeout (10 s) and its writes' drain (30 s) with
+      # a stalled disk.
+      terminationGracePeriodSeconds: 60
       automountServiceAccountToken: false
       securityContext:
         runAsNonRoot: true
@@ -39,7 +41,15 @@ spec:
         - name: coordinator
           image: portalfarm:local
           imagePullPolicy: IfNotPresent
-          args: ["coordinator"]
+          # Frames of at most 2048x2048, two such films at once: the memory
+          # limit below holds them (64 bytes a pixel, 537 MB) beside the
+          # decoded-results budget (1 GiB) and the upload bodies' (256 MiB).
+          # The defaults (8192x8192, 8.6 GB of films) would have a large job
+          # killed for memory at every restart. Raise all three together.
+          args:
+            - coordinator
+            - --max-pixels=4194304
+            - --max-film-pixels=8388608
           env:
             - name: PORTALFARM_ADDR
               value: "0.0.0.0:8080"
@@ -90,10 +100,10 @@ spec:
           resources:
             requests:
               cpu: 250m
-              memory: 256Mi
+              memory: 512Mi
             limits:
               cpu: "1"
-              memory: 1Gi
+              memory: 3Gi
           securityContext:
             allowPrivilegeEscalation: false
             readOnlyRootFilesystem: true

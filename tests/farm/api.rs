@@ -1276,6 +1276,9 @@ async fn coordinator_refuses_unsafe_token_setups() {
     for (client, worker, flag) in [
         ("hunter2\n", "w", "--token"),
         ("c", "hunter2 ", "--worker-token"),
+        // The examples' placeholders (docker/.env.example, the Secret's).
+        ("replace-me-client-token", "w", "--token"),
+        ("c", "REPLACE-ME-worker-token", "--worker-token"),
         (" ", "w", "--token"),
         ("c", "", "--worker-token"),
         ("c", "h\u{fc}nter2", "--worker-token"),
@@ -2438,6 +2441,31 @@ async fn leave_status(c: &reqwest::Client, url: &str, id: &str) -> u16 {
         .expect("send")
         .status()
         .as_u16()
+}
+
+/// A long poll is held at most as long as its worker says it waits
+/// (`wait_ms`), which a worker registered before a restart with a longer
+/// `--poll-wait-ms` would otherwise time out first, losing a unit granted
+/// at that moment for a lease.
+#[tokio::test]
+async fn a_long_poll_ends_within_the_workers_own_wait() {
+    let s = Server::start(|c| c.poll_wait = Duration::from_secs(30)).await;
+    let c = http();
+    let id = farm_support::register(&c, &s.url).await.worker_id;
+    let t0 = std::time::Instant::now();
+    let r = c
+        .post(format!("{}/v1/worker/leases", s.url))
+        .json(&json!({"worker_id": id, "max": 1, "wait_ms": 200}))
+        .timeout(Duration::from_secs(10))
+        .send()
+        .await
+        .expect("answered before the client's own timeout");
+    assert_eq!(r.status().as_u16(), 204);
+    let took = t0.elapsed();
+    assert!(
+        took >= Duration::from_millis(200) && took < Duration::from_secs(5),
+        "{took:?}"
+    );
 }
 
 /// A worker that left (or was made to leave, by hand) is retired: its

@@ -849,6 +849,18 @@ fn tokens_ok(cfg: &CoordinatorConfig, addr: SocketAddr) -> Result<(), ServeError
         if let Some(why) = token.as_deref().and_then(protocol::token_problem) {
             return Err(ServeError::Config(format!("{flag}: {why}")));
         }
+        // The examples' values (docker/.env.example, the Kubernetes
+        // Secret's) pass every other check, and a copy used unedited put
+        // a farm on 0.0.0.0 behind tokens anyone can read.
+        if token
+            .as_deref()
+            .is_some_and(|t| t.to_ascii_lowercase().starts_with("replace-me"))
+        {
+            return Err(ServeError::Config(format!(
+                "{flag}: this is the example's placeholder; set a secret of your own \
+                 (say `openssl rand -hex 32`)"
+            )));
+        }
     }
     if cfg.client_token.is_some() && cfg.client_token == cfg.worker_token {
         return Err(ServeError::Config(
