@@ -74,6 +74,11 @@ def worker(a):
     sampler = a.sampler
     if a.threads:
         mi.set_log_level(mi.LogLevel.Warn)
+        # DRJIT_NUM_THREADS (set by the caller) is not heeded by every
+        # Dr.Jit release; the pool's own setter is.
+        if hasattr(dr, "set_thread_count"):
+            dr.set_thread_count(a.threads)
+    threads = dr.thread_count() if hasattr(dr, "thread_count") else None
     desc = mitsuba_scene.parse(a.scene)
     jobs = json.loads(a.jobs)
     results = []
@@ -93,7 +98,7 @@ def worker(a):
         dr.sync_thread()
         secs = time.perf_counter() - t0
         mi.Bitmap(img).write(out)
-        results.append({"spp": spp, "seed": seed, "seconds": secs, "out": out})
+        results.append({"spp": spp, "seed": seed, "seconds": secs, "out": out, "threads": threads})
     print(json.dumps(results))
 
 
@@ -105,6 +110,7 @@ def run_mitsuba(args, spec, jobs):
         "--sampler", sampler or "independent",
         "--scene", args.scene, "--width", str(args.width), "--height", str(args.height),
         "--max-depth", str(args.max_depth), "--jobs", json.dumps(jobs),
+        "--threads", str(args.threads),
     ]
     env = dict(os.environ)
     if args.threads:
@@ -139,7 +145,17 @@ def agreement(parts_a, parts_b, k):
     # Pixels without noise (the sky seen directly is exactly the background
     # in both) differ only by float rounding: floor the variance there.
     scale = np.maximum(np.abs(ba.mean(axis=0)), np.abs(bb.mean(axis=0)))
-    z = diff / np.sqrt(va + vb + (1e-5 * scale) ** 2 + 1e-30)
+    floor = (1e-5 * scale) ** 2 + 1e-30
+    z = diff / np.sqrt(va + vb + floor)
+    # Blocks at the floor (40 % of this frame is flat sky) have z near 0 by
+    # construction: counted in, they pulled the mean of z² to about 0.6
+    # where agreement gives 1, hiding a variance excess or a small bias.
+    # The test is over each channel's blocks with noise in that channel.
+    noisy_c = (va + vb) > floor
+    noisy = noisy_c.any(axis=2)
+    zn = np.where(noisy_c, z, 0.0)[noisy]
+    n_noisy = int(noisy.sum())
+    n_c = noisy_c.sum(axis=(0, 1))
     mean_a = a.reshape(-1, 3).mean(axis=0)
     mean_b = b.reshape(-1, 3).mean(axis=0)
     se_a = np.array([p.reshape(-1, 3).mean(axis=0) for p in parts_a]).std(axis=0, ddof=1) / np.sqrt(len(parts_a))
@@ -153,8 +169,13 @@ def agreement(parts_a, parts_b, k):
         "mean_z": ((mean_a - mean_b) / np.sqrt(se_a**2 + se_b**2)).tolist(),
         "block": k,
         "blocks": int(z.shape[0] * z.shape[1]),
-        "mean_z2": float(np.mean(z**2)),
-        "frac_abs_z_gt_4": float(np.mean(np.abs(z) > 4)),
+        "blocks_noisy": n_noisy,
+        # Per channel, over its noisy blocks; with n blocks, agreement gives
+        # 1 within about sqrt(2 / n) (z² of one z has variance 2).
+        "mean_z2": [float(np.mean(z[..., c][noisy_c[..., c]] ** 2)) if n_c[c] else 0.0 for c in range(3)],
+        "mean_z2_se": [float(np.sqrt(2.0 / max(int(n), 1))) for n in n_c],
+        # Blocks past 4 in a noisy channel, of those noisy in any.
+        "frac_abs_z_gt_4": float(np.mean(np.abs(zn).max(axis=1) > 4)) if n_noisy else 0.0,
         "worst_blocks": [
             {"bx": int(x), "by": int(y), "pixels": f"x {x*k}..{x*k+k-1}, y {y*k}..{y*k+k-1}",
              "z": z[y, x].tolist(), "portalfarm": ba.mean(axis=0)[y, x].tolist(),
@@ -212,7 +233,7 @@ def main():
     for spp in spps:
         # Rounds alternate the renderers, so load from elsewhere on the
         # machine falls on all of them alike; each keeps its fastest round.
-        times = {}
+        times, threads = {}, {}
         for rnd in range(args.repeat):
             out = os.path.join(args.out, f"portalfarm-{spp}spp.exr")
             secs, wall = render_portalfarm(args, spp, 1, out)
@@ -222,13 +243,14 @@ def main():
                 out = os.path.join(args.out, f"mitsuba-{v.replace(':', '-')}-{spp}spp.exr")
                 r = run_mitsuba(args, v, [[spp, 1, out]])[0]
                 times.setdefault(f"mitsuba {v}", []).append(r["seconds"])
+                threads[v] = r.get("threads")
                 print(f"round {rnd}: mitsuba {v} {spp} spp: {r['seconds']:.3f} s", file=sys.stderr)
         rows.append({"renderer": "portalfarm", "spp": spp, "seconds": min(times["portalfarm"]),
                      "seconds_rounds": times["portalfarm"], "process_wall": wall,
                      "out": os.path.join(args.out, f"portalfarm-{spp}spp.exr")})
         for v in variants:
             rows.append({"renderer": f"mitsuba {v}", "spp": spp, "seconds": min(times[f"mitsuba {v}"]),
-                         "seconds_rounds": times[f"mitsuba {v}"],
+                         "seconds_rounds": times[f"mitsuba {v}"], "threads": threads[v],
                          "out": os.path.join(args.out, f"mitsuba-{v.replace(':', '-')}-{spp}spp.exr")})
 
     # References: independent parts with seeds 100, 101, ...
@@ -318,8 +340,10 @@ def table(r):
         "",
         f"- mean radiance: portalfarm {fmt(a['mean_portalfarm'])} ± {fmt(a['mean_portalfarm_se'])}, "
         f"Mitsuba {fmt(a['mean_mitsuba'])} ± {fmt(a['mean_mitsuba_se'])}; z = {fmt(a['mean_z'])}",
-        f"- {a['blocks']} blocks of {a['block']}x{a['block']} pixels: mean z² = {a['mean_z2']:.2f} "
-        f"(1 when both converge to the same image), |z| > 4 in {100 * a['frac_abs_z_gt_4']:.2f}% of blocks",
+        f"- {a['blocks']} blocks of {a['block']}x{a['block']} pixels, {a['blocks_noisy']} of them with noise "
+        f"(the rest, flat sky, are exact in both and left out): mean z² per channel = {fmt(a['mean_z2'])} "
+        f"(1 ± {fmt(a['mean_z2_se'])} when both converge to the same image), |z| > 4 in "
+        f"{100 * a['frac_abs_z_gt_4']:.2f}% of those blocks",
         "- worst blocks: " + "; ".join(
             f"{w['pixels']}: z {fmt(w['z'])}, portalfarm {fmt(w['portalfarm'])}, Mitsuba {fmt(w['mitsuba'])}"
             for w in a["worst_blocks"][:3]),

@@ -40,5 +40,9 @@ if [ -z "$DRJIT_LIBLLVM_PATH" ]; then
 fi
 
 cargo build --release --quiet --bin portalfarm
+# The binary just built, wherever CARGO_TARGET_DIR puts it (compare.py's
+# default, target/release, may hold an older one); a --portalfarm given
+# below comes later and wins.
+TARGET="${CARGO_TARGET_DIR:-$ROOT/target}"
 
-exec "$VENV/bin/python" benches/peers/compare.py "$@"
+exec "$VENV/bin/python" benches/peers/compare.py --portalfarm "$TARGET/release/portalfarm" "$@"

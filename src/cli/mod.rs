@@ -347,7 +347,7 @@ fn render(args: RenderArgs) -> Result<(), Box<dyn Error>> {
     let first = stats.non_finite.first.iter().map(|n| [n.x, n.y, n.sample]);
     warn_samples(first, stats.non_finite.count, stats.clipped);
     println!(
-        "{}x{}, {} spp, {:.2} s, {:.1} M rays, {:.2} M rays/s -> {}",
+        "{}x{}, {} spp, {:.3} s, {:.1} M rays, {:.2} M rays/s -> {}",
         settings.width,
         settings.height,
         settings.spp,
