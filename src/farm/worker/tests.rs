@@ -75,6 +75,22 @@ fn grant_once(leases: Vec<Lease>) -> axum::routing::MethodRouter {
     })
 }
 
+/// A stub coordinator that registers workers with `lease_ms`, grants
+/// `leases` to the first poll (later ones wait for ever) and serves the
+/// scene `bytes`; a test adds the heartbeat and result routes it watches.
+fn granting(lease_ms: u64, leases: Vec<Lease>, bytes: Vec<u8>) -> Router {
+    Router::new()
+        .route(
+            "/v1/worker/register",
+            post(move || async move { Json(registered(lease_ms)) }),
+        )
+        .route("/v1/worker/leases", grant_once(leases))
+        .route(
+            "/v1/worker/scenes/{hash}",
+            get(move || async move { bytes }),
+        )
+}
+
 fn registered(lease_ms: u64) -> Registered {
     Registered {
         worker_id: "w_test".into(),
@@ -696,16 +712,7 @@ async fn result_after_a_stop(
     let uploads = Arc::new(AtomicUsize::new(0));
     let (stopped_tx, stopped_rx) = watch::channel(false);
     let stopped_tx = Arc::new(stopped_tx);
-    let router = Router::new()
-        .route(
-            "/v1/worker/register",
-            post(|| async { Json(registered(300)) }),
-        )
-        .route("/v1/worker/leases", grant_once(vec![lease]))
-        .route(
-            "/v1/worker/scenes/{hash}",
-            get(move || async move { bytes }),
-        )
+    let router = granting(300, vec![lease], bytes)
         .route(
             "/v1/worker/leases/{id}/heartbeat",
             post({
@@ -794,16 +801,7 @@ async fn a_unit_re_leased_while_it_renders_is_finished_and_sent() {
     let lease = unit("l_0", &hash, 64, 256, 30);
     let beats = Arc::new(AtomicUsize::new(0));
     let (results_tx, mut results_rx) = watch::channel(None::<usize>);
-    let router = Router::new()
-        .route(
-            "/v1/worker/register",
-            post(|| async { Json(registered(30)) }),
-        )
-        .route("/v1/worker/leases", grant_once(vec![lease]))
-        .route(
-            "/v1/worker/scenes/{hash}",
-            get(move || async move { bytes }),
-        )
+    let router = granting(30, vec![lease], bytes)
         .route(
             "/v1/worker/leases/{id}/heartbeat",
             post({
