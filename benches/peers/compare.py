@@ -160,6 +160,13 @@ def agreement(parts_a, parts_b, k):
     mean_b = b.reshape(-1, 3).mean(axis=0)
     se_a = np.array([p.reshape(-1, 3).mean(axis=0) for p in parts_a]).std(axis=0, ddof=1) / np.sqrt(len(parts_a))
     se_b = np.array([p.reshape(-1, 3).mean(axis=0) for p in parts_b]).std(axis=0, ddof=1) / np.sqrt(len(parts_b))
+    # The block row holding most of the disagreement (the horizon, where
+    # Mitsuba's floor is a finite rectangle), and the test without it.
+    wr = int(np.argmax((np.where(noisy_c, z, 0.0) ** 2).sum(axis=(1, 2))))
+    keep_c = noisy_c.copy()
+    keep_c[wr] = False
+    keep = keep_c.any(axis=2)
+    n_k = keep_c.sum(axis=(0, 1))
     worst = np.dstack(np.unravel_index(np.argsort(-np.abs(z).max(axis=2), axis=None)[:5], z.shape[:2]))[0]
     return {
         "mean_portalfarm": mean_a.tolist(),
@@ -176,6 +183,15 @@ def agreement(parts_a, parts_b, k):
         "mean_z2_se": [float(np.sqrt(2.0 / max(int(n), 1))) for n in n_c],
         # Blocks past 4 in a noisy channel, of those noisy in any.
         "frac_abs_z_gt_4": float(np.mean(np.abs(zn).max(axis=1) > 4)) if n_noisy else 0.0,
+        "without_worst_row": {
+            "row": wr,
+            "pixels_y": f"{wr * k}..{wr * k + k - 1}",
+            "blocks_noisy": int(keep.sum()),
+            "mean_z2": [float(np.mean(z[..., c][keep_c[..., c]] ** 2)) if n_k[c] else 0.0 for c in range(3)],
+            "mean_z2_se": [float(np.sqrt(2.0 / max(int(n), 1))) for n in n_k],
+            "frac_abs_z_gt_4": float(np.mean(np.abs(np.where(keep_c, z, 0.0)).max(axis=2)[keep] > 4))
+            if keep.any() else 0.0,
+        },
         "worst_blocks": [
             {"bx": int(x), "by": int(y), "pixels": f"x {x*k}..{x*k+k-1}, y {y*k}..{y*k+k-1}",
              "z": z[y, x].tolist(), "portalfarm": ba.mean(axis=0)[y, x].tolist(),
@@ -344,6 +360,14 @@ def table(r):
         f"(the rest, flat sky, are exact in both and left out): mean z² per channel = {fmt(a['mean_z2'])} "
         f"(1 ± {fmt(a['mean_z2_se'])} when both converge to the same image), |z| > 4 in "
         f"{100 * a['frac_abs_z_gt_4']:.2f}% of those blocks",
+    ]
+    if "without_worst_row" in a:
+        w = a["without_worst_row"]
+        lines.append(
+            f"- without the block row that disagrees most (y {w['pixels_y']}): {w['blocks_noisy']} blocks with "
+            f"noise, mean z² per channel = {fmt(w['mean_z2'])} (1 ± {fmt(w['mean_z2_se'])}), |z| > 4 in "
+            f"{100 * w['frac_abs_z_gt_4']:.2f}% of them")
+    lines += [
         "- worst blocks: " + "; ".join(
             f"{w['pixels']}: z {fmt(w['z'])}, portalfarm {fmt(w['portalfarm'])}, Mitsuba {fmt(w['mitsuba'])}"
             for w in a["worst_blocks"][:3]),
