@@ -161,7 +161,8 @@ def agreement(parts_a, parts_b, k):
     se_a = np.array([p.reshape(-1, 3).mean(axis=0) for p in parts_a]).std(axis=0, ddof=1) / np.sqrt(len(parts_a))
     se_b = np.array([p.reshape(-1, 3).mean(axis=0) for p in parts_b]).std(axis=0, ddof=1) / np.sqrt(len(parts_b))
     # The block row holding most of the disagreement (the horizon, where
-    # Mitsuba's floor is a finite rectangle), and the test without it.
+    # Mitsuba's floor is a finite rectangle), and the test without it: a
+    # row picked after the fact, so its mean z² runs a percent or two low.
     wr = int(np.argmax((np.where(noisy_c, z, 0.0) ** 2).sum(axis=(1, 2))))
     keep_c = noisy_c.copy()
     keep_c[wr] = False

@@ -158,7 +158,14 @@ pub(super) async fn lease_batch(w: &Inner, max: usize) -> Result<Option<Vec<Leas
         Ok(r) => {
             let status = r.status();
             let detail = refusal_detail(r).await;
-            tracing::warn!(%status, detail, "lease request refused; retrying");
+            if status == StatusCode::BAD_REQUEST && reg.takes_wait_ms {
+                // A coordinator rolled back past `wait_ms` on the same data
+                // folder knows this worker's id, and refused every poll.
+                tracing::warn!(detail, "lease request refused; asking without wait_ms");
+                w.drop_wait_ms(&reg);
+            } else {
+                tracing::warn!(%status, detail, "lease request refused; retrying");
+            }
             Err(SendError::Retry)
         }
         Err(e) => {

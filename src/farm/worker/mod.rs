@@ -193,6 +193,18 @@ impl Inner {
         }
     }
 
+    /// Stops sending `wait_ms` under the registration `seen` (a newer one
+    /// says anew): the coordinator refused a request that had it.
+    fn drop_wait_ms(&self, seen: &Arc<Registered>) {
+        let mut r = self.reg.write().unwrap_or_else(|p| p.into_inner());
+        if Arc::ptr_eq(&r, seen) {
+            *r = Arc::new(Registered {
+                takes_wait_ms: false,
+                ..(**seen).clone()
+            });
+        }
+    }
+
     fn set_reg(&self, reg: Registered) {
         match self.reg.write() {
             Ok(mut r) => *r = Arc::new(reg),

@@ -457,7 +457,14 @@ async fn the_scene_cache_evicts_the_least_recently_used() {
 #[test]
 fn the_scene_cache_keeps_to_a_byte_budget() {
     let mut c = SceneCache::default();
-    let cell = || watch::channel(None).1;
+    // (Their senders kept: a cell whose sender is gone unanswered is a
+    // lost fetch.)
+    let mut senders = Vec::new();
+    let mut cell = || {
+        let (tx, rx) = watch::channel(None);
+        senders.push(tx);
+        rx
+    };
     let half = SCENE_CACHE_BYTES / 2;
     for h in ["a", "b"] {
         let rx = cell();
@@ -866,55 +873,66 @@ async fn units_granted_past_what_was_asked_for_are_given_back() {
         .map(|i| unit(&format!("l_{i}"), &hash, 4, 1, 30_000))
         .collect();
     let (released, rendered) = (Arc::new(AtomicUsize::new(0)), Arc::new(AtomicUsize::new(0)));
-    let router = Router::new()
-        .route(
-            "/v1/worker/register",
-            post(|| async { Json(registered(30_000)) }),
-        )
-        .route("/v1/worker/leases", grant_once(leases))
-        .route(
-            "/v1/worker/scenes/{hash}",
-            get(move || async move { bytes }),
-        )
-        .route(
-            "/v1/worker/leases/{id}",
-            delete({
-                let released = released.clone();
-                move || async move {
-                    released.fetch_add(1, Ordering::Relaxed);
-                    StatusCode::NO_CONTENT
-                }
-            }),
-        )
-        .route(
-            "/v1/worker/results",
-            post({
-                let rendered = rendered.clone();
-                move |body: axum::body::Bytes| async move {
-                    let items = crate::farm::protocol::decode_result_batch(&body).expect("batch");
-                    rendered.fetch_add(items.len(), Ordering::Relaxed);
-                    let results = items
-                        .iter()
-                        .map(|(id, _)| crate::farm::protocol::BatchItemReply {
-                            lease_id: id.to_string(),
-                            status: BatchItemStatus::Accepted,
-                            error: None,
-                        })
-                        .collect();
-                    Json(ResultBatchReply {
-                        results,
-                        leases: Vec::new(),
-                    })
-                }
-            }),
-        );
+    // The first results reply grants 30 units past the `lease=N` it was
+    // asked for (and N was recorded).
+    let wanted = Arc::new(Mutex::new(None::<usize>));
+    let more: Vec<Lease> = (0..256)
+        .map(|i| unit(&format!("m_{i}"), &hash, 4, 1, 30_000))
+        .collect();
+    let router =
+        granting(30_000, leases, bytes)
+            .route(
+                "/v1/worker/leases/{id}",
+                delete({
+                    let released = released.clone();
+                    move || async move {
+                        released.fetch_add(1, Ordering::Relaxed);
+                        StatusCode::NO_CONTENT
+                    }
+                }),
+            )
+            .route(
+                "/v1/worker/results",
+                post({
+                    let (rendered, wanted) = (rendered.clone(), wanted.clone());
+                    move |q: axum::extract::Query<HashMap<String, String>>,
+                          body: axum::body::Bytes| async move {
+                        let items =
+                            crate::farm::protocol::decode_result_batch(&body).expect("batch");
+                        rendered.fetch_add(items.len(), Ordering::Relaxed);
+                        let mut wanted = wanted.lock().expect("lock");
+                        let leases = if wanted.is_none() {
+                            let n: usize = q
+                                .get("lease")
+                                .and_then(|n| n.parse().ok())
+                                .expect("lease=N");
+                            *wanted = Some(n);
+                            more[..n + 30].to_vec()
+                        } else {
+                            Vec::new()
+                        };
+                        let results = items
+                            .iter()
+                            .map(|(id, _)| crate::farm::protocol::BatchItemReply {
+                                lease_id: id.to_string(),
+                                status: BatchItemStatus::Accepted,
+                                error: None,
+                            })
+                            .collect();
+                        Json(ResultBatchReply { results, leases })
+                    }
+                }),
+            );
     let (shutdown_tx, worker) = one_thread_worker(router).await;
     let t0 = tokio::time::Instant::now();
-    while t0.elapsed() < Duration::from_secs(5)
-        && (released.load(Ordering::Relaxed) < 49 || rendered.load(Ordering::Relaxed) < 1)
+    let want = || wanted.lock().expect("lock").unwrap_or(0);
+    while t0.elapsed() < Duration::from_secs(10)
+        && (released.load(Ordering::Relaxed) < 49 + 30
+            || rendered.load(Ordering::Relaxed) < 1 + want())
     {
         tokio::time::sleep(Duration::from_millis(20)).await;
     }
+    let want = want();
     let _ = shutdown_tx.send(());
     let ran = tokio::time::timeout(Duration::from_secs(10), worker).await;
     ran.expect("the worker stops")
@@ -924,7 +942,11 @@ async fn units_granted_past_what_was_asked_for_are_given_back() {
         released.load(Ordering::Relaxed),
         rendered.load(Ordering::Relaxed),
     );
-    assert_eq!((rendered, released), (1, 49), "one asked for, one rendered");
+    assert_eq!(
+        (rendered, released),
+        (1 + want, 49 + 30),
+        "one asked for by the poll, {want} by the results"
+    );
 }
 
 /// A result the coordinator has no use for (its unit complete) is
@@ -1333,11 +1355,15 @@ async fn empty_answers_that_did_not_wait_slow_the_polls_down() {
 
 /// Lease requests carry `wait_ms` only to a coordinator that says it takes
 /// it: one built before the field refuses requests that have it (400, to
-/// every poll, for ever).
+/// every poll, for ever). One that takes it and then refuses it (rolled
+/// back on the same data folder, where the worker's id still stands) is
+/// asked without it from then on: the worker sat idle.
 #[tokio::test]
 async fn lease_requests_carry_wait_ms_only_when_the_coordinator_takes_it() {
-    for takes in [false, true] {
-        let seen = Arc::new(Mutex::new(Vec::<serde_json::Value>::new()));
+    use axum::response::IntoResponse;
+    // (Says it takes `wait_ms`, refuses it.)
+    for (takes, refuses) in [(false, false), (true, false), (true, true)] {
+        let (seen_tx, mut seen_rx) = watch::channel(Vec::<serde_json::Value>::new());
         let mut reg = serde_json::to_value(registered(30_000)).expect("json");
         if !takes {
             // An older coordinator's answer has no such field.
@@ -1350,32 +1376,45 @@ async fn lease_requests_carry_wait_ms_only_when_the_coordinator_takes_it() {
             )
             .route(
                 "/v1/worker/leases",
-                post({
-                    let seen = seen.clone();
-                    move |Json(body): Json<serde_json::Value>| async move {
-                        seen.lock().expect("lock").push(body);
-                        tokio::time::sleep(Duration::from_millis(200)).await;
-                        StatusCode::NO_CONTENT
+                post(move |Json(body): Json<serde_json::Value>| async move {
+                    let waits = body.get("wait_ms").is_some();
+                    seen_tx.send_modify(|s| s.push(body));
+                    if refuses && waits {
+                        let body = crate::farm::protocol::ErrorBody {
+                            error: "bad_request".into(),
+                            detail: "invalid JSON: unknown field `wait_ms`".into(),
+                            line: None,
+                        };
+                        return (StatusCode::BAD_REQUEST, Json(body)).into_response();
                     }
+                    tokio::time::sleep(Duration::from_millis(100)).await;
+                    StatusCode::NO_CONTENT.into_response()
                 }),
             );
         let (shutdown_tx, worker) = one_thread_worker(router).await;
-        tokio::time::sleep(Duration::from_millis(300)).await;
+        let two = seen_rx.wait_for(|s| s.len() >= 2);
+        let got = tokio::time::timeout(Duration::from_secs(20), two).await;
+        let seen = got
+            .expect("two lease requests")
+            .expect("sender kept")
+            .clone();
         let _ = shutdown_tx.send(());
         let ran = tokio::time::timeout(Duration::from_secs(10), worker).await;
         ran.expect("the worker stops")
             .expect("join")
             .expect("worker ok");
-        let seen = seen.lock().expect("lock");
-        assert!(!seen.is_empty(), "no lease request");
-        for body in seen.iter() {
-            let wait = body.get("wait_ms");
-            if takes {
-                assert_eq!(wait, Some(&serde_json::json!(1000)), "{body}");
-            } else {
-                assert_eq!(wait, None, "{body}");
-            }
-        }
+        let waits: Vec<_> = seen.iter().map(|b| b.get("wait_ms").cloned()).collect();
+        let asked = Some(serde_json::json!(1000));
+        let expected = match (takes, refuses) {
+            (false, _) => [None, None],
+            (true, false) => [asked.clone(), asked],
+            (true, true) => [asked, None],
+        };
+        assert_eq!(
+            waits[..2],
+            expected,
+            "takes {takes}, refuses {refuses}: {seen:?}"
+        );
     }
 }
 
