@@ -702,6 +702,19 @@ async fn one_thread_worker(
     (shutdown_tx, worker)
 }
 
+/// Stops a worker from [`one_thread_worker`] and waits (10 s at most)
+/// for it to end without an error.
+async fn stop_worker(
+    shutdown_tx: oneshot::Sender<()>,
+    worker: tokio::task::JoinHandle<Result<(), WorkerError>>,
+) {
+    let _ = shutdown_tx.send(());
+    let ran = tokio::time::timeout(Duration::from_secs(10), worker).await;
+    ran.expect("the worker stops")
+        .expect("join")
+        .expect("worker ok");
+}
+
 /// A worker against a stub whose first heartbeat of the finished
 /// result (the first upload is held until then) stops the lease with
 /// `reason`, whose first upload is a 503 and whose later ones are
@@ -773,11 +786,7 @@ async fn result_after_a_stop(
         }
         tokio::time::sleep(Duration::from_millis(20)).await;
     }
-    let _ = shutdown_tx.send(());
-    let ran = tokio::time::timeout(Duration::from_secs(10), worker).await;
-    ran.expect("the worker stops")
-        .expect("join")
-        .expect("worker ok");
+    stop_worker(shutdown_tx, worker).await;
     said.push_str(&log.take());
     (uploads.load(Ordering::Relaxed), said)
 }
@@ -933,11 +942,7 @@ async fn units_granted_past_what_was_asked_for_are_given_back() {
         tokio::time::sleep(Duration::from_millis(20)).await;
     }
     let want = want();
-    let _ = shutdown_tx.send(());
-    let ran = tokio::time::timeout(Duration::from_secs(10), worker).await;
-    ran.expect("the worker stops")
-        .expect("join")
-        .expect("worker ok");
+    stop_worker(shutdown_tx, worker).await;
     let (released, rendered) = (
         released.load(Ordering::Relaxed),
         rendered.load(Ordering::Relaxed),
@@ -1295,11 +1300,7 @@ async fn a_hung_heartbeat_is_given_up_within_its_lease() {
         );
     let (shutdown_tx, worker) = one_thread_worker(router).await;
     tokio::time::sleep(Duration::from_secs(2)).await;
-    let _ = shutdown_tx.send(());
-    let ran = tokio::time::timeout(Duration::from_secs(10), worker).await;
-    ran.expect("the worker stops")
-        .expect("join")
-        .expect("worker ok");
+    stop_worker(shutdown_tx, worker).await;
     // Every 200 ms, the first given up at 300 ms.
     let beats = beats.load(Ordering::Relaxed);
     assert!(beats >= 4, "{beats} heartbeats in 2 s");
@@ -1343,11 +1344,7 @@ async fn empty_answers_that_did_not_wait_slow_the_polls_down() {
         );
     let (shutdown_tx, worker) = one_thread_worker(router).await;
     tokio::time::sleep(Duration::from_secs(2)).await;
-    let _ = shutdown_tx.send(());
-    let ran = tokio::time::timeout(Duration::from_secs(10), worker).await;
-    ran.expect("the worker stops")
-        .expect("join")
-        .expect("worker ok");
+    stop_worker(shutdown_tx, worker).await;
     // Pauses of 0.1, 0.2, 0.4, 0.8 s and more (each up to half again).
     let polls = polls.load(Ordering::Relaxed);
     assert!((2..=6).contains(&polls), "{polls} polls in 2 s");
@@ -1398,11 +1395,7 @@ async fn lease_requests_carry_wait_ms_only_when_the_coordinator_takes_it() {
             .expect("two lease requests")
             .expect("sender kept")
             .clone();
-        let _ = shutdown_tx.send(());
-        let ran = tokio::time::timeout(Duration::from_secs(10), worker).await;
-        ran.expect("the worker stops")
-            .expect("join")
-            .expect("worker ok");
+        stop_worker(shutdown_tx, worker).await;
         let waits: Vec<_> = seen.iter().map(|b| b.get("wait_ms").cloned()).collect();
         let asked = Some(serde_json::json!(1000));
         let expected = match (takes, refuses) {
