@@ -116,12 +116,8 @@ pub(super) fn retry_after(r: &reqwest::Response) -> Option<Duration> {
 /// together, in lockstep, for as long as the outage lasts. Not for
 /// anything an image depends on: those numbers come from the sampler.
 pub(super) fn jittered(d: Duration) -> Duration {
-    use std::hash::{BuildHasher, Hasher};
-    // Each `RandomState` is keyed afresh (randomly per thread, then
-    // stepped), so an empty hash is a cheap random number.
-    let r = std::collections::hash_map::RandomState::new()
-        .build_hasher()
-        .finish();
+    // (Without the OS's randomness, no jitter: the nap still happens.)
+    let r = getrandom::u64().unwrap_or(0);
     let frac = (r >> 11) as f64 / (1u64 << 53) as f64;
     d + d.mul_f64(frac / 2.0)
 }

@@ -19,10 +19,9 @@ pub(super) const QUICK_POLL_PAUSE: Duration = Duration::from_secs(1);
 
 /// Whether an empty answer to a lease request `took` too little for a long
 /// poll of `poll_wait_ms` (the registration's): under half of it, that
-/// half kept within 20..=50 ms. Then the next poll
-/// waits a little: it came at once, hundreds a second (a proxy's or a
-/// buggy server's instant answer, a coordinator stopping, or
-/// `--poll-wait-ms 10`). Not half of any wait: a coordinator restarted
+/// half kept within 20..=50 ms. Then the next poll waits a little: it
+/// came at once, hundreds a second (a proxy's or a buggy server's instant
+/// answer, a coordinator stopping, or `--poll-wait-ms 10`). Not half of any wait: a coordinator restarted
 /// with a shorter `--poll-wait-ms` than the registration says answers
 /// every poll in its own wait, and each was paused up to 1.5 s.
 pub(super) fn too_soon(took: Duration, poll_wait_ms: u64) -> bool {

@@ -9,11 +9,10 @@
 //! back together in one request whose answer carries the next leases,
 //! retried while the coordinator is away. The worker holds up to twice as
 //! many units as slots (at most 256), queued on a pool of `threads` render
-//! threads: a
-//! thread that finishes a unit takes the next queued one at once instead of
-//! idling for the result's round trip, and without a hand-over through the
-//! async runtime (a wake-up per unit that cost milliseconds with every core
-//! busy). On shutdown every unit's lease is given back at once; a killed
+//! threads: a thread that finishes a unit takes the next queued one at once
+//! instead of idling for the result's round trip, and without a hand-over
+//! through the async runtime (a wake-up per unit that cost milliseconds
+//! with every core busy). On shutdown every unit's lease is given back at once; a killed
 //! worker costs at most the lease time.
 //!
 //! # Layout
