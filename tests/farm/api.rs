@@ -303,12 +303,26 @@ async fn bad_requests_get_json_errors() {
         "bad_request",
     )
     .await;
-    err(
-        submit(&c, url, json!({"scene": SCENE, "extra": 1})).await,
+    let b = err(
+        submit(&c, url, json!({"scene": SCENE, "extra": [0, 0, 0]})).await,
         400,
         "bad_request",
     )
     .await;
+    assert!(b.detail.contains("extra"), "{b:?}");
+    // A key said twice: which one was meant is the client's to say (a
+    // generic JSON tree kept the last).
+    let text = json!(SCENE).to_string();
+    let twice = format!(r#"{{"scene": {text}, "scene": {text}}}"#);
+    let r = c
+        .post(format!("{url}/v1/jobs"))
+        .header("content-type", "application/json")
+        .body(twice)
+        .send()
+        .await
+        .expect("send");
+    let b = err(r, 400, "bad_request").await;
+    assert!(b.detail.contains("duplicate field"), "{b:?}");
     err(
         submit(&c, url, json!({"scene": SCENE, "priority": "high"})).await,
         400,

@@ -168,9 +168,10 @@ pub struct Shared {
     /// ([`RESULT_BODY_KIB`]): every upload read its body whole before any
     /// budget (12 uploads of 64 MiB at once peaked near 1 GB).
     pub result_body_kib: Arc<tokio::sync::Semaphore>,
-    /// Bytes of submitted scene text being parsed and built at once
-    /// ([`scene_budget`]): parsing holds about 15 times its text (a 16 MiB
-    /// JSON scene peaked near 250 MB), and so would every submission at once.
+    /// Bytes of job submissions being read, parsed and built at once
+    /// ([`scene_budget`]), each from before its body is read: parsing holds
+    /// about 15 times its text (a 16 MiB JSON scene peaked near 250 MB), and
+    /// so would every submission at once.
     /// (Shared, so a parse the client hung up on keeps its permit to the end.)
     pub scene_bytes: Arc<tokio::sync::Semaphore>,
     /// A fold of stored results is running ([`fold::fold_if_due`]).

@@ -73,7 +73,9 @@ pub async fn create_job(
     body: Body,
 ) -> ApiResult<Response> {
     require_json(&headers)?;
-    let bytes = read_body(body, job_body_limit(s.cfg.max_scene_bytes)).await?;
+    let limit = job_body_limit(s.cfg.max_scene_bytes);
+    let parsing = submission_permit(&s, http_body::Body::size_hint(&body).upper(), limit).await?;
+    let bytes = read_body(body, limit).await?;
     let key = idempotency_key(&headers)?;
     let request_hash = scene_io::hash_bytes(&bytes);
     // Retries racing each other wait here for the first to be queued, and
@@ -87,9 +89,10 @@ pub async fn create_job(
     {
         return r;
     }
-    let (overrides, submit) = parse_submission(&s, &bytes)?;
-    let (desc, scene_json) = parse_scene_in_budget(&s, submit.scene).await?;
-    let settings = overrides
+    let submit = parse_submission(&s, &bytes)?;
+    let (desc, scene_json) = parse_scene_in_budget(parsing, submit.scene).await?;
+    let settings = submit
+        .settings
         .resolve(&desc.defaults, &s.cfg.limits)
         .map_err(|e| ApiError::InvalidSettings(e.to_string()))?;
     let units = crate::farm::coordinator::scheduler::Layout::count(&settings);
@@ -161,59 +164,91 @@ fn idempotency_key(headers: &HeaderMap) -> ApiResult<Option<String>> {
     }
 }
 
+/// `POST /v1/jobs` as it is read: [`SubmitJob`] with its settings left as
+/// text, so they are checked on their own (a 422 that names an unknown
+/// setting) and no part of the body is built as a generic JSON tree, at
+/// 32 bytes a value (a 48 MiB body of `0,` padding was 1.5 GB before its
+/// unknown field was refused).
+#[derive(serde::Deserialize)]
+#[serde(deny_unknown_fields)]
+struct Submission {
+    scene: String,
+    #[serde(default)]
+    settings: Option<Box<serde_json::value::RawValue>>,
+    #[serde(default)]
+    name: Option<String>,
+    #[serde(default)]
+    priority: i32,
+}
+
 /// The submission's settings and the rest of it, its scene within
 /// `--max-scene-bytes` and its name a valid label.
-fn parse_submission(s: &Shared, bytes: &[u8]) -> ApiResult<(SettingsOverrides, SubmitJob)> {
-    // Settings are checked on their own so an unknown one is named as such.
-    let mut value: serde_json::Value = parse_json(bytes)?;
-    let Some(obj) = value.as_object_mut() else {
-        return Err(ApiError::BadRequest("body must be a JSON object".into()));
-    };
-    let overrides: SettingsOverrides = match obj.remove("settings") {
-        None | Some(serde_json::Value::Null) => SettingsOverrides::default(),
+fn parse_submission(s: &Shared, bytes: &[u8]) -> ApiResult<SubmitJob> {
+    let sub: Submission = parse_json(bytes)?;
+    let overrides: SettingsOverrides = match sub.settings {
+        None => SettingsOverrides::default(),
         // (Not by position from an array, as serde would take them.)
-        Some(v) if !v.is_object() => {
+        Some(raw) if !raw.get().starts_with('{') => {
             return Err(ApiError::InvalidSettings(
                 "settings must be a JSON object".into(),
             ));
         }
-        Some(v) => serde_json::from_value(v)
+        Some(raw) => serde_json::from_str(raw.get())
             .map_err(|e| ApiError::InvalidSettings(format!("settings: {e}")))?,
     };
-    let submit: SubmitJob = serde_json::from_value(value)
-        .map_err(|e| ApiError::BadRequest(format!("invalid job: {e}")))?;
-    if submit.scene.len() > s.cfg.max_scene_bytes {
+    if sub.scene.len() > s.cfg.max_scene_bytes {
         return Err(ApiError::TooLarge(format!(
             "scene is {} bytes; the limit is {}",
-            submit.scene.len(),
+            sub.scene.len(),
             s.cfg.max_scene_bytes
         )));
     }
     if let Some(why) =
-        crate::farm::protocol::label_problem(submit.name.as_deref().unwrap_or_default(), 1000)
+        crate::farm::protocol::label_problem(sub.name.as_deref().unwrap_or_default(), 1000)
     {
         return Err(ApiError::BadRequest(why));
     }
-    Ok((overrides, submit))
+    Ok(SubmitJob {
+        scene: sub.scene,
+        settings: overrides,
+        name: sub.name,
+        priority: sub.priority,
+    })
 }
 
-/// Parses, builds (to validate) and canonicalizes a scene off the
-/// runtime's threads, holding its share of the scene budget while it does:
-/// the description and its canonical JSON.
-async fn parse_scene_in_budget(
+/// Leave to read, parse and build a submission of at most `limit` bytes:
+/// its `declared` length if it has one, else `limit`, within
+/// [`crate::farm::coordinator::scene_budget`] (a larger one waits for all
+/// of it). Taken before the body is read, as a result upload's is: a
+/// hundred 48 MiB bodies read at once were 4.8 GB outside any budget.
+async fn submission_permit(
     s: &Shared,
-    scene_text: String,
-) -> ApiResult<(crate::scene::SceneDesc, Vec<u8>)> {
-    // (At most the whole budget: a scene may be up to --max-scene-bytes.)
-    let cost = u32::try_from(scene_text.len())
+    declared: Option<u64>,
+    limit: usize,
+) -> ApiResult<tokio::sync::OwnedSemaphorePermit> {
+    let bytes = match declared {
+        // Refused unread (`read_body`), not after a wait.
+        Some(n) if n > limit as u64 => 1,
+        Some(n) => n,
+        None => limit as u64,
+    };
+    let cost = u32::try_from(bytes)
         .unwrap_or(u32::MAX)
         .clamp(1, crate::farm::coordinator::scene_budget(&s.cfg));
-    let parsing = s
-        .scene_bytes
+    s.scene_bytes
         .clone()
         .acquire_many_owned(cost)
         .await
-        .map_err(|e| ApiError::Unavailable(e.to_string()))?;
+        .map_err(|e| ApiError::Unavailable(e.to_string()))
+}
+
+/// Parses, builds (to validate) and canonicalizes a scene off the
+/// runtime's threads, holding the submission's share of the scene budget
+/// (`parsing`) while it does: the description and its canonical JSON.
+async fn parse_scene_in_budget(
+    parsing: tokio::sync::OwnedSemaphorePermit,
+    scene_text: String,
+) -> ApiResult<(crate::scene::SceneDesc, Vec<u8>)> {
     tokio::task::spawn_blocking(move || {
         let _parsing = parsing;
         let desc = scene_io::parse_scene(&scene_text)?;
