@@ -15,6 +15,19 @@ use super::Ray;
 /// [`Sphere::intersect`]).
 pub const T_MIN: f64 = 0.0;
 
+/// A flat primitive's skin: a hit is refused when the ray starts within
+/// this many units of `f64::EPSILON` of its plane, relative to the
+/// magnitudes its distance was computed from (the corner's or vertices'
+/// offsets from the ray's origin), where the sign of that distance is
+/// rounding. The spawn offset scales with the hit point's coordinates
+/// instead, and on a quad or triangle whose corners lie 1e4 from a hit
+/// near the origin it was 10 times below the rounding: up to 39 % of the
+/// bounces met their own surface again (pbrt-v4 refuses `t` below its
+/// error bound the same way). 64 covers the distance's own rounding (a
+/// few ulps of those magnitudes) and the hit point's, moved back onto the
+/// plane from the same far reference point ([`Quad::intersect`]).
+const FLAT_SKIN: f64 = 64.0 * f64::EPSILON;
+
 /// Axis-aligned bounding box.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Aabb {
@@ -250,8 +263,10 @@ impl Quad {
             return None;
         }
         let rel = self.origin - ray.o;
-        let t = rel.dot(self.normal) / denom;
-        if !(t > T_MIN && t < t_max) {
+        let across = rel.dot(self.normal);
+        let t = across / denom;
+        if !(t > T_MIN && t < t_max) || across.abs() <= FLAT_SKIN * rel.abs().dot(self.normal.abs())
+        {
             return None;
         }
         // Relative to the quad, not through the world point `o + t d`,
@@ -307,11 +322,13 @@ impl Disc {
             return None;
         }
         let rel = self.center - ray.o;
-        let t = rel.dot(self.normal) / denom;
-        if !(t > T_MIN && t < t_max) {
+        let across = rel.dot(self.normal);
+        let t = across / denom;
+        if !(t > T_MIN && t < t_max) || across.abs() <= FLAT_SKIN * rel.abs().dot(self.normal.abs())
+        {
             return None;
         }
-        // Relative to the disc, as for a quad.
+        // Relative to the disc, as for a quad (and with its skin).
         let q = ray.d * t - rel;
         let (u, v) = (q.dot(self.s), q.dot(self.t));
         (u * u + v * v <= self.radius * self.radius).then_some(t)
@@ -421,7 +438,15 @@ impl Triangle {
         }
         // The barycentric mean of the vertices' z, over the ray's z speed.
         let t = (e0 * z0 + e1 * z1 + e2 * z2) / det * sz;
-        (t > T_MIN && t < t_max).then_some(t)
+        if !(t > T_MIN && t < t_max) {
+            return None;
+        }
+        // The skin, across the plane: the distance is rounded to ulps of
+        // the sheared vertices (within twice their offsets from the origin).
+        let scale = [x0, y0, z0, x1, y1, z1, x2, y2, z2]
+            .into_iter()
+            .fold(0.0f64, |m, v| m.max(v.abs()));
+        (t * ray.d.dot(self.normal).abs() > FLAT_SKIN * scale).then_some(t)
     }
     pub fn area(&self) -> f64 {
         self.area

@@ -1635,6 +1635,77 @@ mod far_hit_tests {
         }
     }
 
+    /// The same for flat primitives far larger than where they are hit:
+    /// corners 1e4 away from hit points within 2 of the origin. A hit's
+    /// distance is rounded to ulps of the corners' offsets from the ray
+    /// (~1e-12 here), not of the hit point's coordinates (the spawn offset
+    /// at 0.04 is 1e-13), and up to 39 % of the bounces (a tilted triangle)
+    /// met their own surface again, lit from below.
+    #[test]
+    fn rays_leaving_a_large_flat_primitive_never_meet_it_again() {
+        let (s, c) = (libm::sin(0.3), libm::cos(0.3));
+        let (h, y) = (1e4, 0.04);
+        let shapes = [
+            // Corners (-h, -h), (3h, -h), (-h, 3h) in the plane's own
+            // coordinates, so the hits lie well inside.
+            format!(
+                "v {} {y} {}\nv {} {y} {}\nv {} {y} {}\nf 1 2 3",
+                -h,
+                -h,
+                3.0 * h,
+                -h,
+                -h,
+                3.0 * h
+            ),
+            // The same, tilted by 0.3 rad about x.
+            format!(
+                "v {} {} {}\nv {} {} {}\nv {} {} {}\nf 1 2 3",
+                -h,
+                y - h * s,
+                h * c,
+                3.0 * h,
+                y - h * s,
+                h * c,
+                -h,
+                y + 3.0 * h * s,
+                -3.0 * h * c
+            ),
+            format!(
+                "quad {} {} {}  0 {} {}  {} 0 0 w",
+                -h,
+                y + h * s,
+                -h * c,
+                -2.0 * h * s,
+                2.0 * h * c,
+                2.0 * h
+            ),
+            // Its centre 1e4 away along the plane, which is tilted about
+            // both x and z (about x only, the large offset meets a zero
+            // normal component and the distance is exact).
+            format!(
+                "disc 0 {} {}  {} {c} {s}  {} w",
+                y + h * s,
+                -h * c,
+                0.2 * c,
+                1.5 * h
+            ),
+        ];
+        let u = uniform;
+        let mut key = 13u64;
+        for shape in &shapes {
+            let text = format!(
+                "camera 0 1 5  0 0 0  0 1 0  40\nmaterial w diffuse 0.5 0.5 0.5\nusemtl w\n{shape}\n"
+            );
+            let scene = test_scene(&text);
+            let hits = bounces_meet_nothing(&scene, &mut key, shape, |k| {
+                let eye = DVec3::new(u(k) - 0.5, 5.0, u(k) + 3.0);
+                let aim = DVec3::new(u(k) - 0.5, 0.0, u(k) - 0.5) * 4.0;
+                Ray::new(eye, (aim - eye).normalize())
+            });
+            assert!(hits > 3000, "{shape}: {hits} hits");
+        }
+    }
+
     /// The same for a slightly tilted infinite plane far from the origin,
     /// seen from 3 above it: its foot from the origin is 8e5 away, so a
     /// hit point projected onto it is off it by ~ulp(8e5) = 1.2e-10, ten
