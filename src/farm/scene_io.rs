@@ -109,6 +109,31 @@ mod tests {
         }
     }
 
+    /// A scene's canonical JSON is a small multiple of its text, whatever
+    /// its material names: with a name per triangle, one 200-byte name on
+    /// 20 000 triangles of a 40 kB fan made 4.3 MB (107 times the text),
+    /// and a 4 MB one half a gigabyte held with its job.
+    #[test]
+    fn canonical_json_does_not_repeat_material_names_per_triangle() {
+        let name = "m".repeat(200);
+        let fan = " 2 3".repeat(10_000);
+        let text = format!(
+            "camera 0 0 5  0 0 0  0 1 0  40\nmaterial {name} diffuse 0.5 0.5 0.5\n\
+             v 0 0 0\nv 1 0 0\nv 0 1 0\nusemtl {name}\nf 1{fan}\n"
+        );
+        let desc = parse_scene(&text).expect("scene");
+        assert_eq!(desc.meshes[0].triangles.len(), 19_999);
+        let json = canonical_json(&desc);
+        assert!(
+            json.len() <= 8 * text.len(),
+            "{} bytes of JSON for {} of text",
+            json.len(),
+            text.len()
+        );
+        let back = parse_canonical(&json, json.len());
+        assert_eq!(back.as_ref().ok(), Some(&desc), "{back:?}");
+    }
+
     /// Canonical JSON that does not validate is refused, though it builds
     /// (the build takes a negative background radiance), and so is one
     /// past its byte limit.

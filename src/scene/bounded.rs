@@ -26,9 +26,11 @@ pub enum Count {
     Vertices,
     /// Mesh triangles, all meshes together.
     Triangles,
-    /// Per-triangle material names, all meshes together (as many as
-    /// triangles at most).
+    /// Mesh material names, all meshes together (as many as triangles at
+    /// most: the earlier JSON form has one per triangle).
     TriangleMaterials,
+    /// Mesh triangles' material indices, all meshes together.
+    MaterialOf,
     Meshes,
     Shapes,
     PointLights,
@@ -38,10 +40,11 @@ pub enum Count {
 
 impl Count {
     /// Every count, in declaration order: `index` is a place in it.
-    const EVERY: [Count; 8] = [
+    const EVERY: [Count; 9] = [
         Count::Vertices,
         Count::Triangles,
         Count::TriangleMaterials,
+        Count::MaterialOf,
         Count::Meshes,
         Count::Shapes,
         Count::PointLights,
@@ -57,7 +60,7 @@ impl Count {
     fn limit(self, l: &Limits) -> usize {
         match self {
             Count::Vertices => l.max_vertices,
-            Count::Triangles | Count::TriangleMaterials => l.max_triangles,
+            Count::Triangles | Count::TriangleMaterials | Count::MaterialOf => l.max_triangles,
             Count::Meshes => l.max_meshes,
             Count::Shapes => l.max_primitives,
             Count::PointLights => l.max_point_lights,
@@ -70,7 +73,8 @@ impl Count {
         match self {
             Count::Vertices => "mesh vertices",
             Count::Triangles => "mesh triangles",
-            Count::TriangleMaterials => "mesh material names (one per triangle)",
+            Count::TriangleMaterials => "mesh material names",
+            Count::MaterialOf => "mesh material indices (one per triangle)",
             Count::Meshes => "meshes",
             Count::Shapes => "shapes",
             Count::PointLights => "point lights",
@@ -176,4 +180,10 @@ bounded_fields! {
     point_lights => PointLights,
     portals => Portals,
     materials => Materials,
+}
+
+/// `deserialize_with` for a mesh's optional `material_of`, counted as
+/// [`Count::MaterialOf`].
+pub fn material_of<'de, D: Deserializer<'de>>(d: D) -> Result<Option<Vec<u32>>, D::Error> {
+    seq(d, Count::MaterialOf).map(Some)
 }

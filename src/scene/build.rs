@@ -623,7 +623,19 @@ fn build_prims(
             };
             // Degenerate triangles cover no area: drop them.
             if let Some(t) = Triangle::new(a, b, c) {
-                let m = mats.get(k).or(mats.first()).copied().unwrap_or(0);
+                let m = mesh
+                    .material_of
+                    .get(k)
+                    .and_then(|&i| mats.get(i as usize))
+                    .copied()
+                    .ok_or_else(|| {
+                        BuildError::UnknownMaterial(format!(
+                            "#{} of mesh `{}` face #{}",
+                            mesh.material_of.get(k).copied().unwrap_or(0),
+                            mesh.name,
+                            k + 1
+                        ))
+                    })?;
                 surfaces.push((Prim::Triangle(t), m));
             }
         }

@@ -123,18 +123,82 @@ pub enum ShapeDesc {
 }
 
 /// A triangle mesh, already resolved from OBJ (`v`/`f`, or an external file).
+///
+/// Its triangles name their materials through a palette, each name once:
+/// a name per triangle made a 4 MB scene of one 256-byte name and two
+/// million triangles 534 MB of JSON, held with its job and sent to every
+/// worker. The JSON form of earlier versions, `materials` with one name per
+/// triangle and no `material_of`, still reads (stored jobs, saved files).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields, expecting = "a mesh object")]
+#[serde(from = "MeshWire")]
 pub struct MeshDesc {
     pub name: String,
-    #[serde(deserialize_with = "bounded::vertices")]
     pub positions: Vec<Point>,
     /// Vertex indices, three per triangle, into `positions`.
-    #[serde(deserialize_with = "bounded::triangles")]
     pub triangles: Vec<[u32; 3]>,
-    /// Material name per triangle (same length as `triangles`).
-    #[serde(deserialize_with = "bounded::triangle_materials")]
+    /// The names of the materials its triangles use.
     pub materials: Vec<String>,
+    /// Each triangle's material, an index into `materials` (one per
+    /// triangle; validation checks both).
+    pub material_of: Vec<u32>,
+}
+
+/// [`MeshDesc`] as JSON has it, in either form.
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields, expecting = "a mesh object")]
+struct MeshWire {
+    name: String,
+    #[serde(deserialize_with = "bounded::vertices")]
+    positions: Vec<Point>,
+    #[serde(deserialize_with = "bounded::triangles")]
+    triangles: Vec<[u32; 3]>,
+    #[serde(deserialize_with = "bounded::triangle_materials")]
+    materials: Vec<String>,
+    #[serde(default, deserialize_with = "bounded::material_of")]
+    material_of: Option<Vec<u32>>,
+}
+
+impl From<MeshWire> for MeshDesc {
+    fn from(w: MeshWire) -> MeshDesc {
+        let (materials, material_of) = match w.material_of {
+            Some(of) => (w.materials, of),
+            None => MeshDesc::palette(w.materials),
+        };
+        MeshDesc {
+            name: w.name,
+            positions: w.positions,
+            triangles: w.triangles,
+            materials,
+            material_of,
+        }
+    }
+}
+
+impl MeshDesc {
+    /// A palette and each triangle's index into it, from one material name
+    /// per triangle (the names in order of first use).
+    pub fn palette(per_triangle: Vec<String>) -> (Vec<String>, Vec<u32>) {
+        let mut index: std::collections::HashMap<String, u32> = std::collections::HashMap::new();
+        let mut names = Vec::new();
+        let of = per_triangle
+            .into_iter()
+            .map(|name| {
+                *index.entry(name).or_insert_with_key(|name| {
+                    names.push(name.clone());
+                    // At most one name per triangle, and triangles are
+                    // indexed in 32 bits.
+                    u32::try_from(names.len() - 1).unwrap_or(u32::MAX)
+                })
+            })
+            .collect();
+        (names, of)
+    }
+
+    /// The material name of triangle `k`, if `k` and its index are in range.
+    pub fn material_name(&self, k: usize) -> Option<&str> {
+        let i = *self.material_of.get(k)?;
+        self.materials.get(i as usize).map(String::as_str)
+    }
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]

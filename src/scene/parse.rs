@@ -1341,7 +1341,7 @@ impl<'a> Parser<'a> {
                 let t = m.triangles.iter().position(|t| t.contains(&v)).unwrap_or(0);
                 self.face_origin(starts.first(*mesh)? + t)
             }
-            Item::MeshMaterial { mesh, triangle } => {
+            Item::MeshMaterial { mesh, triangle, .. } | Item::MeshMaterialOf { mesh, triangle } => {
                 let g = starts.first(*mesh)? + triangle;
                 let i = self
                     .material_runs
@@ -1403,7 +1403,12 @@ impl<'a> Parser<'a> {
                 .chunks_exact(3)
                 .map(|t| [t[0], t[1], t[2]])
                 .collect();
-            let mut materials = Vec::with_capacity(triangles.len());
+            // The mesh's palette: each `usemtl` name once, in order of first
+            // use ("" for faces before any, which validation refuses).
+            let mut materials: Vec<String> = Vec::new();
+            let mut palette_of: std::collections::HashMap<&str, u32> =
+                std::collections::HashMap::new();
+            let mut material_of = Vec::with_capacity(triangles.len());
             for _ in 0..triangles.len() {
                 while self
                     .material_runs
@@ -1416,8 +1421,13 @@ impl<'a> Parser<'a> {
                     .material_runs
                     .get(run)
                     .and_then(|r| self.usemtl.get(r.usemtl))
-                    .map_or_else(String::new, |u| u.0.clone());
-                materials.push(name);
+                    .map_or("", |u| u.0.as_str());
+                let index = *palette_of.entry(name).or_insert_with(|| {
+                    materials.push(name.to_owned());
+                    // At most one name per triangle, counted in 32 bits.
+                    u32::try_from(materials.len() - 1).unwrap_or(u32::MAX)
+                });
+                material_of.push(index);
                 global += 1;
             }
             let name = if model.name.is_empty() {
@@ -1430,6 +1440,7 @@ impl<'a> Parser<'a> {
                 positions,
                 triangles,
                 materials,
+                material_of,
             });
         }
         if global != self.n_triangles {
@@ -1768,7 +1779,8 @@ mod tests {
         };
         assert_eq!(d.meshes.len(), 1);
         assert_eq!(d.meshes[0].triangles.len(), 3);
-        assert_eq!(d.meshes[0].materials, vec!["w"; 3]);
+        assert_eq!(d.meshes[0].materials, vec!["w"]);
+        assert_eq!(d.meshes[0].material_of, vec![0; 3]);
         assert_eq!(d.meshes[0].name, "box");
     }
 }

@@ -137,8 +137,15 @@ pub enum Item {
         mesh: usize,
         triangle: usize,
     },
-    /// The material name of a mesh triangle.
+    /// A mesh's material name `material`, which `triangle` is the first
+    /// to use (where an `.obj` scene's error is reported).
     MeshMaterial {
+        mesh: usize,
+        material: usize,
+        triangle: usize,
+    },
+    /// A mesh triangle's material index.
+    MeshMaterialOf {
         mesh: usize,
         triangle: usize,
     },
@@ -169,8 +176,11 @@ impl Item {
             Item::MeshTriangle { mesh, triangle } => {
                 format!("meshes[{mesh}].triangles[{triangle}]")
             }
-            Item::MeshMaterial { mesh, triangle } => {
-                format!("meshes[{mesh}].materials[{triangle}]")
+            Item::MeshMaterial { mesh, material, .. } => {
+                format!("meshes[{mesh}].materials[{material}]")
+            }
+            Item::MeshMaterialOf { mesh, triangle } => {
+                format!("meshes[{mesh}].material_of[{triangle}]")
             }
             Item::PointLight { index } => format!("point_lights[{index}]"),
             Item::Portal { index, .. } => format!("portals[{index}]"),
@@ -195,7 +205,7 @@ impl fmt::Display for Item {
             Item::MeshTriangle { mesh, triangle } => {
                 write!(f, "mesh #{mesh} triangle #{triangle}")
             }
-            Item::MeshMaterial { mesh, triangle } => {
+            Item::MeshMaterial { mesh, triangle, .. } | Item::MeshMaterialOf { mesh, triangle } => {
                 write!(f, "mesh #{mesh} triangle #{triangle} material")
             }
             Item::PointLight { index } => write!(f, "point light #{index}"),
@@ -1047,14 +1057,29 @@ fn mesh_check(
     if let Err(m) = mesh_name_check(&mesh.name, limits.max_name_bytes) {
         return Err((whole(), m));
     }
-    if mesh.materials.len() != mesh.triangles.len() {
+    if mesh.material_of.len() != mesh.triangles.len() {
         return Err((
             whole(),
             format!(
-                "{} material names for {} triangles (need one per triangle)",
-                mesh.materials.len(),
+                "{} material indices for {} triangles (need one per triangle)",
+                mesh.material_of.len(),
                 mesh.triangles.len()
             ),
+        ));
+    }
+    let used = mesh.materials.len();
+    if let Some((triangle, i)) = mesh
+        .material_of
+        .iter()
+        .enumerate()
+        .find(|(_, i)| usize::try_from(**i).map_or(true, |i| i >= used))
+    {
+        return Err((
+            Item::MeshMaterialOf {
+                mesh: index,
+                triangle,
+            },
+            format!("material index {i} is out of range ({used} material names)"),
         ));
     }
     for (vertex, p) in mesh.positions.iter().enumerate() {
@@ -1098,19 +1123,30 @@ fn mesh_check(
             ));
         }
     }
-    for (triangle, m) in mesh.materials.iter().enumerate() {
+    for (material, m) in mesh.materials.iter().enumerate() {
         if !materials.contains_key(m.as_str()) {
+            let first = mesh
+                .material_of
+                .iter()
+                .position(|&i| i as usize == material)
+                .unwrap_or(0);
             return Err((
                 Item::MeshMaterial {
                     mesh: index,
-                    triangle,
+                    material,
+                    triangle: first,
                 },
                 format!("unknown material `{m}`"),
             ));
         }
     }
-    for (triangle, (t, m)) in mesh.triangles.iter().zip(&mesh.materials).enumerate() {
-        let Some(radiance) = emission(desc, materials, m) else {
+    let emissions: Vec<Option<Rgb>> = mesh
+        .materials
+        .iter()
+        .map(|m| emission(desc, materials, m))
+        .collect();
+    for (triangle, (t, &m)) in mesh.triangles.iter().zip(&mesh.material_of).enumerate() {
+        let Some(radiance) = emissions.get(m as usize).copied().flatten() else {
             continue;
         };
         let get = |i: u32| {
@@ -1390,6 +1426,7 @@ mod tests {
             positions: vec![[0.0; 3], [1e75, 0.0, 0.0], [0.0, 1e75, 0.0]],
             triangles: vec![[0, 1, 2], [0, 2, 1]],
             materials: vec!["white".into(), "lamp".into()],
+            material_of: vec![0, 1],
         }];
         // At most 1e9 of radiance, a triangle of the largest size allowed
         // (|e1 x e2| = 1e150; the tracer cubes its edges) has finite power.
@@ -1410,6 +1447,7 @@ mod tests {
             positions: vec![[0.0; 3], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]],
             triangles: vec![[0, 1, 2]],
             materials: vec!["white".into()],
+            material_of: vec![0],
         };
         // A newline would make the written `o NAME` line two scene lines.
         for bad in ["m\nsphere 0 1 3 0.5 white", "", "a#b", " m", "m\r", "m\t"] {
@@ -1477,6 +1515,7 @@ mod tests {
             positions: vec![[0.0; 3], [1e151, 0.0, 0.0], [0.0, 1.0, 0.0]],
             triangles: vec![[0, 1, 2]],
             materials: vec!["white".into()],
+            material_of: vec![0],
         }];
         assert_eq!(
             validate(&s).map_err(|e| e.item),
@@ -1491,7 +1530,8 @@ mod tests {
             name: "m".into(),
             positions: vec![[0.0; 3]; 3],
             triangles: vec![[0, 1, 2], [0, 1, 3]],
-            materials: vec!["white".into(), "white".into()],
+            materials: vec!["white".into()],
+            material_of: vec![0, 0],
         }];
         let e = validate(&s).err();
         assert_eq!(

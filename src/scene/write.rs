@@ -148,11 +148,11 @@ pub fn to_obj(d: &SceneDesc) -> Result<String, String> {
         }
         let mut current: Option<&str> = None;
         for (k, t) in m.triangles.iter().enumerate() {
-            if let Some(mat) = m.materials.get(k)
-                && current != Some(mat.as_str())
+            if let Some(mat) = m.material_name(k)
+                && current != Some(mat)
             {
                 let _ = writeln!(s, "usemtl {mat}");
-                current = Some(mat.as_str());
+                current = Some(mat);
             }
             let i = |x: u32| u64::from(x) + base;
             let _ = writeln!(s, "f {} {} {}", i(t[0]), i(t[1]), i(t[2]));

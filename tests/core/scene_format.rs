@@ -423,12 +423,14 @@ fn converting_json_to_obj_keeps_the_image() {
         positions: vec![[9.0; 3], [-2.0, 0.5, 1.0], [2.0, 0.5, 1.0], [0.0, 3.0, 1.0]],
         triangles: vec![[3, 1, 2], [1, 3, 0]],
         materials: vec!["white".into(), "chrome".into()],
+        material_of: vec![0, 1],
     });
     d.meshes.push(MeshDesc {
         name: "empty".into(),
         positions: vec![[0.0; 3]],
         triangles: vec![],
         materials: vec![],
+        material_of: vec![],
     });
     let d = parse_json(&serde_json::to_string(&d).expect("json")).expect("a valid JSON scene");
     let back = ok(&to_obj(&d).expect("obj"));
@@ -479,7 +481,7 @@ fn json_counts_are_refused_while_reading() {
     let e = parse_json_with_limits(&mesh("", "", &names), &limits).expect_err("4 names");
     assert!(
         e.message
-            .contains("more mesh material names (one per triangle) than the limit of 3"),
+            .contains("more mesh material names than the limit of 3"),
         "{e}"
     );
     let e = parse_json_with_limits(&mesh(&["[0,0,0]"; 5].join(","), "", ""), &limits)
@@ -502,13 +504,48 @@ fn json_counts_are_refused_while_reading() {
     let e = parse_json_with_limits(&mesh("", "", &[r#""a""#; 3].join(",")), &limits)
         .expect_err("3 names for 0 triangles");
     assert!(
-        e.message.contains("3 material names for 0 triangles"),
+        e.message.contains("3 material indices for 0 triangles"),
         "{e}"
     );
     // Outside a parse nothing is counted: a description is deserialized
     // whole (as the coordinator's stored scenes are).
     let d: SceneDesc = serde_json::from_str(&mesh("", "", &names)).expect("unbounded");
-    assert_eq!(d.meshes[0].materials.len(), 4);
+    // (In the earlier form, one name per triangle: a palette of one.)
+    assert_eq!(d.meshes[0].materials, vec!["a".to_owned()]);
+    assert_eq!(d.meshes[0].material_of, vec![0; 4]);
+}
+
+/// A mesh's triangles name their materials through its palette: an index
+/// past it, a name no material has, and a count unlike the triangles' are
+/// each refused at their JSON path.
+#[test]
+fn mesh_material_indices_are_checked() {
+    let text = |materials: &str, of: &str| {
+        format!(
+            r#"{{"camera":{{"eye":[0,1,5],"target":[0,1,0],"up":[0,1,0],"vfov_deg":40}},
+            "materials":[{{"name":"w","kind":{{"type":"diffuse","albedo":[0.5,0.5,0.5]}}}}],
+            "meshes":[{{"name":"m","positions":[[0,0,0],[1,0,0],[0,1,0]],
+            "triangles":[[0,1,2],[0,2,1]],"materials":[{materials}],"material_of":[{of}]}}]}}"#
+        )
+    };
+    let d = parse_json(&text(r#""w""#, "0,0")).expect("valid");
+    assert_eq!(d.meshes[0].material_name(1), Some("w"));
+    for (materials, of, want) in [
+        (
+            r#""w""#,
+            "0,1",
+            "meshes[0].material_of[1]: material index 1 is out of range",
+        ),
+        (
+            r#""w","x""#,
+            "0,1",
+            "meshes[0].materials[1]: unknown material `x`",
+        ),
+        (r#""w""#, "0", "1 material indices for 2 triangles"),
+    ] {
+        let e = parse_json(&text(materials, of)).expect_err(want);
+        assert!(e.to_string().contains(want), "{e}");
+    }
 }
 
 #[test]
