@@ -924,6 +924,7 @@ pub async fn run_notify(
     for f in finished {
         let _ = shared.persist_finished(f).await;
     }
+    shared.sched().serving_started(std::time::Instant::now());
     let reaper = tokio::spawn(reap_loop(shared.clone()));
     let app = api::router(shared.clone());
     tracing::info!(%addr, tls = tls.is_some(), durability = ?shared.cfg.durability, "coordinator listening");

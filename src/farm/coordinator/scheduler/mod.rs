@@ -379,6 +379,17 @@ impl Scheduler {
         }
     }
 
+    /// Serving begins: the hold-back of restored units runs from now, not
+    /// from the restore. Restoring a big store and writing the ends it
+    /// found can take longer than a lease, and every held unit was then
+    /// open at the first reap, before a worker of before could say it
+    /// still renders it.
+    pub fn serving_started(&mut self, now: Instant) {
+        if self.held_since.is_some() {
+            self.held_since = Some(now);
+        }
+    }
+
     /// A lease after units were held back at a restart, their workers of
     /// before have resumed what they still render (their heartbeats come
     /// every third of a lease): the rest are open like any other unit.

@@ -1424,6 +1424,24 @@ fn held_back_units_are_open_again_a_lease_later() {
     assert_eq!(got, ["j", "j"], "the higher priority first again");
 }
 
+/// The hold-back runs a lease from when serving starts: a restore that
+/// took a lease or more (a big store, the ends it found written) left no
+/// time for the workers of before to be heard.
+#[test]
+fn held_back_units_wait_a_lease_from_when_serving_starts() {
+    let lease = Duration::from_secs(30);
+    let mut s = sched(lease);
+    let x = restored_with_held_units(&mut s);
+    let serving = Instant::now() + lease;
+    s.serving_started(serving);
+    let half = serving + lease / 2;
+    assert!(s.reap(half).is_empty());
+    assert_eq!(s.lease(&x, half).map(|l| l.job_id), Some("k".into()));
+    let later = serving + lease;
+    assert!(s.reap(later).is_empty());
+    assert_eq!(s.lease(&x, later).map(|l| l.job_id), Some("j".into()));
+}
+
 /// A worker whose first call after a restart is a result (on a lease
 /// from before it) is credited under the name it registered with, and
 /// a name missing from a job's earlier credits is filled in.
