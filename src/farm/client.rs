@@ -9,7 +9,7 @@ use crate::render::output::ImageFormat;
 
 #[derive(Debug, thiserror::Error)]
 pub enum ClientError {
-    #[error("{0}")]
+    #[error("--server (PORTALFARM_SERVER): {0}")]
     BadUrl(String),
     /// The client token cannot be sent (see [`token_problem`]).
     #[error("--token (PORTALFARM_TOKEN): {0}")]

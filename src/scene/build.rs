@@ -217,6 +217,10 @@ pub struct Chains {
     /// into `portals`.
     pub list: Vec<(u32, u16)>,
     pub portals: Vec<u16>,
+    /// `lit_exit[q]`: some light lies in front of portal `q`, so a chain
+    /// leaving by it can reach one (kept for [`Scene::chain_followed`],
+    /// which otherwise walked every light at every `mis` weight).
+    pub lit_exit: Vec<bool>,
 }
 
 /// Most chains the image estimator enumerates per shading point.
@@ -1172,6 +1176,7 @@ impl Scene {
         let mut frontier: Vec<Vec<u16>> = (0..n as u16).map(|p| vec![p]).collect();
         let mut chains = Chains {
             next: next.clone(),
+            lit_exit: lit_exit.clone(),
             ..Chains::default()
         };
         let limit = crate::render::Limits::default().max_portal_depth as usize;
@@ -1232,9 +1237,11 @@ impl Scene {
             return false;
         };
         let lit = self
-            .lights
-            .iter()
-            .any(|l| self.light_in_front_of(l, &self.portals[self.portals[last as usize].link]));
+            .portals
+            .get(last as usize)
+            .and_then(|p| self.chains.lit_exit.get(p.link))
+            .copied()
+            .unwrap_or(false);
         lit && chain.windows(2).all(|w| {
             let exit = self.portals[w[0] as usize].link;
             self.chains.next[exit].contains(&w[1])

@@ -778,10 +778,14 @@ impl Checker<'_> {
         let point_lit = desc.point_lights.iter().any(|l| top(&l.intensity) > 0.0);
         let (v, item) = brightest;
         if !point_lit && v > 0.0 && v < MIN_BRIGHTEST {
+            let what = match &item {
+                Item::MaterialValue { name, .. } => format!("emissive material `{name}`"),
+                _ => "the background".to_owned(),
+            };
             self.push(
                 item,
                 format!(
-                    "is the scene's brightest light at {v:e}, below {MIN_BRIGHTEST:e}: the film \
+                    "{what} is the scene's brightest light at {v:e}, below {MIN_BRIGHTEST:e}: the film \
                      sums samples in steps of 2^-32 (2.3e-10) of radiance, too coarse for a scene \
                      this dim (one lit by 1e-10 renders black): scale the lights and background up \
                      (radiance is linear)"
