@@ -170,7 +170,7 @@ paths:
               schema:
                 $ref: '#/components/schemas/ErrorBody'
         '413':
-          description: Scene or body too large
+          description: Scene or body too large (a scene's canonical JSON larger than `--max-open-scene-bytes` too)
           content:
             application/json:
               schema:
@@ -188,7 +188,7 @@ paths:
               schema:
                 $ref: '#/components/schemas/ErrorBody'
         '503':
-          description: '`queue_full`: the unfinished jobs hold as many work units as `--max-open-units` allows (the detail says how many), or `unavailable`: its store could not record the job. Retry after `Retry-After` seconds (with the same Idempotency-Key, the job is not made twice)'
+          description: '`queue_full`: the unfinished jobs hold as many work units as `--max-open-units` allows, are as many as `--max-open-jobs` allows, or hold as many bytes of scenes as `--max-open-scene-bytes` allows (the detail says which and how many), or `unavailable`: its store could not record the job. Retry after `Retry-After` seconds (with the same Idempotency-Key, the job is not made twice)'
           headers:
             Retry-After:
               schema:

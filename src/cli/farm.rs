@@ -84,6 +84,15 @@ pub struct CoordinatorOpts {
     /// `queue_full` until jobs end.
     #[arg(long, default_value_t = 4 << 20, value_parser = within(1, u64::MAX))]
     pub max_open_units: u64,
+    /// Most unfinished jobs (each holds a kilobyte or two, however few its
+    /// units); a job past it is a 503 `queue_full` until jobs end.
+    #[arg(long, default_value_t = 100_000, value_parser = within(1, u64::MAX))]
+    pub max_open_jobs: u64,
+    /// Most bytes of scene (canonical JSON) the unfinished jobs hold in
+    /// memory, each scene once; a job of a new scene past it is a 503
+    /// `queue_full`, one whose scene alone is larger a 413.
+    #[arg(long, default_value_t = 1 << 30, value_parser = within(1, u64::MAX))]
+    pub max_open_scene_bytes: u64,
     /// Lease duration in milliseconds: a lost worker costs at most this
     /// (100 ms to a day).
     #[arg(long, default_value_t = 30_000, value_parser = within(100, 86_400_000))]
@@ -174,6 +183,8 @@ impl CoordinatorOpts {
         c.max_scene_bytes = self.max_scene_bytes;
         c.max_units = self.max_units;
         c.max_open_units = self.max_open_units;
+        c.max_open_jobs = self.max_open_jobs;
+        c.max_open_scene_bytes = self.max_open_scene_bytes;
         // (Each option's range is checked by its parser: 0 ms was raised
         // to a floor without a word.)
         c.sched.lease = Duration::from_millis(self.lease_ms);

@@ -3768,6 +3768,44 @@ async fn unfinished_jobs_hold_a_bounded_number_of_units() {
     s.stop().await;
 }
 
+/// Unfinished jobs are bounded in number (a one-unit job still holds its
+/// entry) and in the scene bytes they hold, each scene once: jobs of a
+/// scene already held add nothing, a new scene past the bound is a 503
+/// until jobs end, and one larger than the bound alone a 413.
+#[tokio::test]
+async fn unfinished_jobs_are_bounded_in_number_and_scene_bytes() {
+    use portalfarm::farm::scene_io::{canonical_json, parse_scene};
+    let c = http();
+    let s = Server::start(|c| c.max_open_jobs = 2).await;
+    let first = submit_ok(&c, &s.url, &small(), 0).await;
+    submit_ok(&c, &s.url, &small(), 0).await;
+    let r = submit(&c, &s.url, json!({"scene": SCENE, "settings": small()})).await;
+    let e = err(r, 503, "queue_full").await;
+    assert!(e.detail.contains("2 jobs are unfinished"), "{}", e.detail);
+    let r = c
+        .delete(format!("{}/v1/jobs/{}", s.url, first.id))
+        .send()
+        .await
+        .expect("cancel");
+    assert!(r.status().is_success());
+    submit_ok(&c, &s.url, &small(), 0).await;
+    s.stop().await;
+
+    let bytes = canonical_json(&parse_scene(SCENE).expect("scene")).len() as u64;
+    let s = Server::start(|c| c.max_open_scene_bytes = bytes * 3 / 2).await;
+    submit_ok(&c, &s.url, &small(), 0).await;
+    submit_ok(&c, &s.url, &small(), 0).await;
+    let other = format!("{SCENE}\nsphere 9 9 9 0.5 white\n");
+    let r = submit(&c, &s.url, json!({"scene": other, "settings": small()})).await;
+    let e = err(r, 503, "queue_full").await;
+    assert!(e.detail.contains("bytes of scenes"), "{}", e.detail);
+    s.stop().await;
+    let s = Server::start(|c| c.max_open_scene_bytes = bytes - 1).await;
+    let r = submit(&c, &s.url, json!({"scene": SCENE, "settings": small()})).await;
+    err(r, 413, "too_large").await;
+    s.stop().await;
+}
+
 /// A job whose stored settings cannot be read is skipped at restore, and
 /// its number and key stay taken: the next submission was given the same
 /// number, met the store's unique index and got 503, and so did every

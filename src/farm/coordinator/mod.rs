@@ -47,6 +47,13 @@ pub struct CoordinatorConfig {
     /// 60 bytes of scheduler state from its submission on (a queued job of
     /// a million units is about 57 MB), so queued jobs need a bound too.
     pub max_open_units: u64,
+    /// Most unfinished jobs: each holds its entry (a kilobyte or two),
+    /// however few units it has.
+    pub max_open_jobs: u64,
+    /// Most bytes of scene (canonical JSON) the unfinished jobs hold, each
+    /// scene once: one-unit jobs of distinct large scenes held them all in
+    /// memory, outside any other bound.
+    pub max_open_scene_bytes: u64,
     pub sched: SchedConfig,
     /// How long a lease request waits for work before answering 204.
     pub poll_wait: Duration,
@@ -108,6 +115,8 @@ impl CoordinatorConfig {
             max_scene_bytes: 16 << 20,
             max_units: 1 << 20,
             max_open_units: 4 << 20,
+            max_open_jobs: 100_000,
+            max_open_scene_bytes: 1 << 30,
             sched: SchedConfig::default(),
             poll_wait: Duration::from_secs(20),
             header_timeout: Duration::from_secs(10),

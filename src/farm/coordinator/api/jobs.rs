@@ -60,10 +60,10 @@ pub(super) fn job_response(status: StatusCode, job: Job) -> Response {
         (status = 200, description = "Same Idempotency-Key and body as an earlier request: that job", body = Job),
         (status = 400, description = "Malformed body", body = crate::farm::protocol::ErrorBody),
         (status = 409, description = "Idempotency-Key reused with a different body, or naming a stored job that could not be restored", body = crate::farm::protocol::ErrorBody),
-        (status = 413, description = "Scene or body too large", body = crate::farm::protocol::ErrorBody),
+        (status = 413, description = "Scene or body too large (a scene's canonical JSON larger than `--max-open-scene-bytes` too)", body = crate::farm::protocol::ErrorBody),
         (status = 415, description = "Not JSON", body = crate::farm::protocol::ErrorBody),
         (status = 422, description = "Invalid scene (with line) or settings", body = crate::farm::protocol::ErrorBody),
-        (status = 503, description = "`queue_full`: the unfinished jobs hold as many work units as `--max-open-units` allows (the detail says how many), or `unavailable`: its store could not record the job. Retry after `Retry-After` seconds (with the same Idempotency-Key, the job is not made twice)", body = crate::farm::protocol::ErrorBody,
+        (status = 503, description = "`queue_full`: the unfinished jobs hold as many work units as `--max-open-units` allows, are as many as `--max-open-jobs` allows, or hold as many bytes of scenes as `--max-open-scene-bytes` allows (the detail says which and how many), or `unavailable`: its store could not record the job. Retry after `Retry-After` seconds (with the same Idempotency-Key, the job is not made twice)", body = crate::farm::protocol::ErrorBody,
          headers(("Retry-After" = u32, description = "Seconds to wait before a retry"))),
     ),
     security(("client_token" = [])))]
@@ -96,8 +96,8 @@ pub async fn create_job(
         .resolve(&desc.defaults, &s.cfg.limits)
         .map_err(|e| ApiError::InvalidSettings(e.to_string()))?;
     let units = crate::farm::coordinator::scheduler::Layout::count(&settings);
-    let (seq, reserved) = check_units_and_take_seq(&s, units)?;
     let scene_hash = scene_io::hash_bytes(&scene_json);
+    let (seq, reserved) = check_room_and_take_seq(&s, units, &scene_hash, scene_json.len())?;
     let scene_json = Arc::new(scene_json);
     let job = JobEntry::new(NewJob {
         id: new_id("job_"),
@@ -114,30 +114,38 @@ pub async fn create_job(
     store_and_queue(s, job, scene_json, one_at_a_time, reserved).await
 }
 
-/// A submission's units, held in [`Scheduler::reserved_units`] from its
-/// check until it is queued or fails (dropped: given back).
+/// A submission's place in the queue's bounds, held in
+/// [`Scheduler::reserved_units`] and beside it from its check until it is
+/// queued or fails (dropped: given back).
 ///
 /// [`Scheduler::reserved_units`]: crate::farm::coordinator::scheduler::Scheduler::reserved_units
 struct Reserved {
     s: AppState,
     units: u64,
+    /// Its scene's bytes, when no unfinished job held that scene.
+    scene_bytes: u64,
+    /// Whether it is still held (one job of `reserved_jobs`).
+    held: bool,
 }
 
 impl Reserved {
-    /// Gives the units back under the lock the job is queued with, so they
-    /// are never counted as both open and reserved (a submission beside
+    /// Gives the place back under the lock the job is queued with, so it
+    /// is never counted as both open and reserved (a submission beside
     /// it got a spurious `queue_full`).
     fn release(&mut self, sc: &mut crate::farm::coordinator::scheduler::Scheduler) {
-        sc.reserved_units = sc.reserved_units.saturating_sub(self.units);
-        self.units = 0;
+        if std::mem::take(&mut self.held) {
+            sc.reserved_units = sc.reserved_units.saturating_sub(self.units);
+            sc.reserved_jobs = sc.reserved_jobs.saturating_sub(1);
+            sc.reserved_scene_bytes = sc.reserved_scene_bytes.saturating_sub(self.scene_bytes);
+        }
     }
 }
 
 impl Drop for Reserved {
     fn drop(&mut self) {
-        if self.units > 0 {
-            let mut sc = self.s.sched();
-            sc.reserved_units = sc.reserved_units.saturating_sub(self.units);
+        if self.held {
+            let s = self.s.clone();
+            self.release(&mut s.sched());
         }
     }
 }
@@ -264,10 +272,23 @@ async fn parse_scene_in_budget(
     })
 }
 
-/// Checks that a job of `units` units fits, alone and beside the
-/// unfinished jobs and the submissions in flight, and takes its sequence
-/// number and its units' place in the bound.
-fn check_units_and_take_seq(s: &AppState, units: u64) -> ApiResult<(u64, Reserved)> {
+/// Checks that a job of `units` units and a scene of `scene_bytes` fits,
+/// alone and beside the unfinished jobs and the submissions in flight
+/// (their units, their count, their scenes' bytes), and takes its
+/// sequence number and its place in the bounds.
+fn check_room_and_take_seq(
+    s: &AppState,
+    units: u64,
+    scene_hash: &str,
+    scene_bytes: usize,
+) -> ApiResult<(u64, Reserved)> {
+    let scene_bytes = scene_bytes as u64;
+    if scene_bytes > s.cfg.max_open_scene_bytes {
+        return Err(ApiError::TooLarge(format!(
+            "the scene's canonical JSON is {scene_bytes} bytes, more than the {} the unfinished jobs may hold (--max-open-scene-bytes)",
+            s.cfg.max_open_scene_bytes
+        )));
+    }
     // Units are numbered in 32 bits, whatever the configuration says, and
     // a job must fit in the queue on its own.
     let max_units = s
@@ -290,6 +311,27 @@ fn check_units_and_take_seq(s: &AppState, units: u64) -> ApiResult<(u64, Reserve
             s.cfg.max_open_units
         )));
     }
+    let jobs = sc.open_jobs().saturating_add(sc.reserved_jobs);
+    if jobs >= s.cfg.max_open_jobs {
+        return Err(ApiError::QueueFull(format!(
+            "{jobs} jobs are unfinished, the limit of {}; retry once jobs end",
+            s.cfg.max_open_jobs
+        )));
+    }
+    let new_scene = if sc.holds_scene(scene_hash) {
+        0
+    } else {
+        scene_bytes
+    };
+    let held = sc
+        .open_scene_bytes()
+        .saturating_add(sc.reserved_scene_bytes);
+    if new_scene > 0 && held.saturating_add(new_scene) > s.cfg.max_open_scene_bytes {
+        return Err(ApiError::QueueFull(format!(
+            "the unfinished jobs hold {held} bytes of scenes, and this job's new scene of {new_scene} would pass the limit of {}; retry once jobs end",
+            s.cfg.max_open_scene_bytes
+        )));
+    }
     // The store keeps seq as SQLite's i64, and a row with a negative one is
     // skipped at load: past i64::MAX a job would be accepted, then lost.
     // Only a hand-edited database gets here (one job a microsecond takes
@@ -302,12 +344,16 @@ fn check_units_and_take_seq(s: &AppState, units: u64) -> ApiResult<(u64, Reserve
     }
     sc.next_seq += 1;
     sc.reserved_units = sc.reserved_units.saturating_add(units);
+    sc.reserved_jobs = sc.reserved_jobs.saturating_add(1);
+    sc.reserved_scene_bytes = sc.reserved_scene_bytes.saturating_add(new_scene);
     drop(sc);
     Ok((
         seq,
         Reserved {
             s: s.clone(),
             units,
+            scene_bytes: new_scene,
+            held: true,
         },
     ))
 }

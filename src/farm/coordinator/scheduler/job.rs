@@ -124,6 +124,9 @@ pub struct JobEntry {
     pub idempotency_key: Option<String>,
     pub request_hash: Option<String>,
     pub units_total: u64,
+    /// Bytes of its scene's canonical JSON (what an unfinished job holds,
+    /// shared with the other jobs of that scene).
+    pub scene_bytes: u64,
     pub units_done: u64,
     pub samples_total: u64,
     pub samples_done: u64,
@@ -207,6 +210,7 @@ impl JobEntry {
         JobEntry {
             samples_total: u64::from(s.width) * u64::from(s.height) * u64::from(s.spp),
             units_total: Layout::count(s),
+            scene_bytes: n.scene_json.len() as u64,
             run: None,
             id: n.id,
             seq: n.seq,

@@ -224,6 +224,11 @@ pub struct Scheduler {
     unfinished: std::collections::BTreeSet<Ranked>,
     /// Work units of the jobs in `unfinished` ([`Scheduler::open_units`]).
     unfinished_units: u64,
+    /// The scenes of the jobs in `unfinished`, by hash: how many jobs
+    /// hold each, and its bytes.
+    unfinished_scenes: HashMap<String, (u64, u64)>,
+    /// The bytes of those scenes, each once ([`Scheduler::open_scene_bytes`]).
+    unfinished_scene_bytes: u64,
     /// The unfinished jobs that hold a film, or will
     /// ([`JobEntry::holds_film`]), and their pixels: the film budget's use,
     /// without a walk of every job ([`Scheduler::note_film`]). In rank
@@ -282,6 +287,12 @@ pub struct Scheduler {
     /// unfinished jobs' so that concurrent submissions cannot all pass the
     /// bound at once.
     pub reserved_units: u64,
+    /// Submissions checked against `--max-open-jobs` but not queued yet.
+    pub reserved_jobs: u64,
+    /// Scene bytes of submissions checked against
+    /// `--max-open-scene-bytes` but not queued yet (of scenes no
+    /// unfinished job held at their check).
+    pub reserved_scene_bytes: u64,
     /// Wakes long-polling lease requests when work may have appeared.
     pub work: Arc<Notify>,
     /// Units the parked long polls wait for, for their workers' idle render
@@ -309,6 +320,8 @@ impl Scheduler {
             jobs: HashMap::new(),
             unfinished: Default::default(),
             unfinished_units: 0,
+            unfinished_scenes: HashMap::new(),
+            unfinished_scene_bytes: 0,
             filmed: std::collections::BTreeSet::new(),
             filmed_pixels: 0,
             ended: Default::default(),
@@ -328,6 +341,8 @@ impl Scheduler {
             held_since: None,
             next_seq: 1,
             reserved_units: 0,
+            reserved_jobs: 0,
+            reserved_scene_bytes: 0,
             work: Arc::new(Notify::new()),
             parked: 0,
             parked_polls: 0,
@@ -368,6 +383,15 @@ impl Scheduler {
                 .insert((job.finished_ms.unwrap_or(0), id.clone()));
         } else if self.unfinished.insert(ranked(&job)) {
             self.unfinished_units = self.unfinished_units.saturating_add(job.units_total);
+            let held = self
+                .unfinished_scenes
+                .entry(job.scene_hash.clone())
+                .or_insert((0, job.scene_bytes));
+            if held.0 == 0 {
+                self.unfinished_scene_bytes =
+                    self.unfinished_scene_bytes.saturating_add(job.scene_bytes);
+            }
+            held.0 += 1;
         }
         self.jobs.insert(id.clone(), job);
         self.note_film(&id);
@@ -464,6 +488,14 @@ impl Scheduler {
         };
         if self.unfinished.remove(&ranked(j)) {
             self.unfinished_units = self.unfinished_units.saturating_sub(j.units_total);
+            if let Some(held) = self.unfinished_scenes.get_mut(&j.scene_hash) {
+                held.0 = held.0.saturating_sub(1);
+                if held.0 == 0 {
+                    let bytes = held.1;
+                    self.unfinished_scenes.remove(&j.scene_hash);
+                    self.unfinished_scene_bytes = self.unfinished_scene_bytes.saturating_sub(bytes);
+                }
+            }
         }
         if self.filmed.remove(&ranked(j)) {
             self.filmed_pixels = self.filmed_pixels.saturating_sub(j.pixels());
@@ -481,6 +513,11 @@ impl Scheduler {
             self.unfinished_units,
             live().map(|j| j.units_total).sum::<u64>()
         );
+        let scenes: HashMap<&str, u64> = live()
+            .map(|j| (j.scene_hash.as_str(), j.scene_bytes))
+            .collect();
+        assert_eq!(self.unfinished_scenes.len(), scenes.len());
+        assert_eq!(self.unfinished_scene_bytes, scenes.values().sum::<u64>());
         let filmed: std::collections::BTreeSet<Ranked> =
             live().filter(|j| j.holds_film()).map(ranked).collect();
         assert_eq!(self.filmed, filmed);
@@ -1539,6 +1576,23 @@ impl Scheduler {
     /// units' state ([`crate::farm::coordinator::CoordinatorConfig::max_open_units`]).
     pub fn open_units(&self) -> u64 {
         self.unfinished_units
+    }
+
+    /// Jobs not ended yet ([`crate::farm::coordinator::CoordinatorConfig::max_open_jobs`]).
+    pub fn open_jobs(&self) -> u64 {
+        self.unfinished.len() as u64
+    }
+
+    /// Bytes of the scenes unfinished jobs hold, each scene once
+    /// ([`crate::farm::coordinator::CoordinatorConfig::max_open_scene_bytes`]).
+    pub fn open_scene_bytes(&self) -> u64 {
+        self.unfinished_scene_bytes
+    }
+
+    /// Whether an unfinished job holds scene `hash` (a job of it adds no
+    /// scene bytes).
+    pub fn holds_scene(&self, hash: &str) -> bool {
+        self.unfinished_scenes.contains_key(hash)
     }
 
     /// The jobs queued or running, in rank order.
