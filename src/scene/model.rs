@@ -161,7 +161,7 @@ struct MeshWire {
 impl From<MeshWire> for MeshDesc {
     fn from(w: MeshWire) -> MeshDesc {
         let (materials, material_of) = match w.material_of {
-            Some(of) => (w.materials, of),
+            Some(of) => MeshDesc::normalized(w.materials, of),
             None => MeshDesc::palette(w.materials),
         };
         MeshDesc {
@@ -192,6 +192,40 @@ impl MeshDesc {
             })
             .collect();
         (names, of)
+    }
+
+    /// `names` and `of` as [`MeshDesc::palette`] would make them from the
+    /// names the triangles use: each name once, in order of first use, none
+    /// unused. So one mesh has one JSON form, and one hash (a palette
+    /// listed in another order was another scene to every cache and
+    /// bound), and a name no triangle uses cannot pass as a light the
+    /// scene has. An index past `names` is left for validation to refuse.
+    fn normalized(names: Vec<String>, of: Vec<u32>) -> (Vec<String>, Vec<u32>) {
+        if of.iter().any(|&i| i as usize >= names.len()) {
+            return (names, of);
+        }
+        let mut remap: Vec<Option<u32>> = vec![None; names.len()];
+        let mut by_name: std::collections::HashMap<&str, u32> = std::collections::HashMap::new();
+        let mut kept: Vec<String> = Vec::new();
+        let mut new_of = Vec::with_capacity(of.len());
+        for &i in &of {
+            let i = i as usize;
+            let index = match remap[i] {
+                Some(index) => index,
+                None => {
+                    let name = names[i].as_str();
+                    let index = *by_name.entry(name).or_insert_with(|| {
+                        kept.push(name.to_owned());
+                        // At most one name per triangle.
+                        u32::try_from(kept.len() - 1).unwrap_or(u32::MAX)
+                    });
+                    remap[i] = Some(index);
+                    index
+                }
+            };
+            new_of.push(index);
+        }
+        (kept, new_of)
     }
 
     /// The material name of triangle `k`, if `k` and its index are in range.

@@ -1140,7 +1140,7 @@ fn mesh_check(
                     material,
                     triangle: first,
                 },
-                format!("unknown material `{m}`"),
+                format!("unknown material `{m}` (first used by triangle {first})"),
             ));
         }
     }

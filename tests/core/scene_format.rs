@@ -530,6 +530,11 @@ fn mesh_material_indices_are_checked() {
     };
     let d = parse_json(&text(r#""w""#, "0,0")).expect("valid");
     assert_eq!(d.meshes[0].material_name(1), Some("w"));
+    // One mesh, one form: names once, in order of first use, none unused
+    // (so the same scene hashes the same, and an unused light is no light).
+    let d = parse_json(&text(r#""x","w","w""#, "2,1")).expect("valid");
+    assert_eq!(d.meshes[0].materials, vec!["w".to_owned()]);
+    assert_eq!(d.meshes[0].material_of, vec![0, 0]);
     for (materials, of, want) in [
         (
             r#""w""#,

@@ -73,17 +73,25 @@ pub async fn create_job(
     body: Body,
 ) -> ApiResult<Response> {
     require_json(&headers)?;
-    let limit = job_body_limit(s.cfg.max_scene_bytes);
-    let parsing = submission_permit(&s, http_body::Body::size_hint(&body).upper(), limit).await?;
-    let bytes = read_body(body, limit).await?;
     let key = idempotency_key(&headers)?;
-    let request_hash = scene_io::hash_bytes(&bytes);
+    let limit = job_body_limit(s.cfg.max_scene_bytes);
+    let declared = http_body::Body::size_hint(&body).upper();
+    if declared.is_some_and(|n| n > limit as u64) {
+        // Refused unread, without waiting for the budget.
+        return Err(ApiError::TooLarge(format!(
+            "body larger than {limit} bytes"
+        )));
+    }
     // Retries racing each other wait here for the first to be queued, and
-    // are then answered with its job.
+    // are then answered with its job. Before the budget: a retry waiting
+    // for its key held budget the first one's store write did not need.
     let one_at_a_time = match &key {
         Some(k) => Some(s.submitting.lock(k).await),
         None => None,
     };
+    let parsing = submission_permit(&s, declared, limit).await?;
+    let bytes = read_body(body, limit).await?;
+    let request_hash = scene_io::hash_bytes(&bytes);
     if let Some(k) = &key
         && let Some(r) = idempotent_replay(&s, k, &request_hash)
     {
@@ -122,8 +130,10 @@ pub async fn create_job(
 struct Reserved {
     s: AppState,
     units: u64,
-    /// Its scene's bytes, when no unfinished job held that scene.
-    scene_bytes: u64,
+    /// Its scene, in [`Scheduler::reserved_scenes`].
+    ///
+    /// [`Scheduler::reserved_scenes`]: crate::farm::coordinator::scheduler::Scheduler::reserved_scenes
+    scene_hash: String,
     /// Whether it is still held (one job of `reserved_jobs`).
     held: bool,
 }
@@ -136,7 +146,12 @@ impl Reserved {
         if std::mem::take(&mut self.held) {
             sc.reserved_units = sc.reserved_units.saturating_sub(self.units);
             sc.reserved_jobs = sc.reserved_jobs.saturating_sub(1);
-            sc.reserved_scene_bytes = sc.reserved_scene_bytes.saturating_sub(self.scene_bytes);
+            if let Some(r) = sc.reserved_scenes.get_mut(&self.scene_hash) {
+                r.0 = r.0.saturating_sub(1);
+                if r.0 == 0 {
+                    sc.reserved_scenes.remove(&self.scene_hash);
+                }
+            }
         }
     }
 }
@@ -234,12 +249,8 @@ async fn submission_permit(
     declared: Option<u64>,
     limit: usize,
 ) -> ApiResult<tokio::sync::OwnedSemaphorePermit> {
-    let bytes = match declared {
-        // Refused unread (`read_body`), not after a wait.
-        Some(n) if n > limit as u64 => 1,
-        Some(n) => n,
-        None => limit as u64,
-    };
+    // (A body with no declared length may be as long as the limit.)
+    let bytes = declared.unwrap_or(limit as u64);
     let cost = u32::try_from(bytes)
         .unwrap_or(u32::MAX)
         .clamp(1, crate::farm::coordinator::scene_budget(&s.cfg));
@@ -283,7 +294,13 @@ fn check_room_and_take_seq(
     scene_bytes: usize,
 ) -> ApiResult<(u64, Reserved)> {
     let scene_bytes = scene_bytes as u64;
-    if scene_bytes > s.cfg.max_open_scene_bytes {
+    let mut sc = s.sched();
+    let new_scene = if sc.holds_scene(scene_hash) {
+        0
+    } else {
+        scene_bytes
+    };
+    if new_scene > s.cfg.max_open_scene_bytes {
         return Err(ApiError::TooLarge(format!(
             "the scene's canonical JSON is {scene_bytes} bytes, more than the {} the unfinished jobs may hold (--max-open-scene-bytes)",
             s.cfg.max_open_scene_bytes
@@ -301,7 +318,6 @@ fn check_room_and_take_seq(
             "{units} work units exceed the limit of {max_units}; raise tile or samples_per_pass"
         )));
     }
-    let mut sc = s.sched();
     // With the submissions in flight: 50 parallel ones of a million units
     // each all passed a bound of 4 Mi while their writes committed.
     let open = sc.open_units().saturating_add(sc.reserved_units);
@@ -318,14 +334,7 @@ fn check_room_and_take_seq(
             s.cfg.max_open_jobs
         )));
     }
-    let new_scene = if sc.holds_scene(scene_hash) {
-        0
-    } else {
-        scene_bytes
-    };
-    let held = sc
-        .open_scene_bytes()
-        .saturating_add(sc.reserved_scene_bytes);
+    let held = sc.scene_bytes_with_reserved();
     if new_scene > 0 && held.saturating_add(new_scene) > s.cfg.max_open_scene_bytes {
         return Err(ApiError::QueueFull(format!(
             "the unfinished jobs hold {held} bytes of scenes, and this job's new scene of {new_scene} would pass the limit of {}; retry once jobs end",
@@ -345,14 +354,17 @@ fn check_room_and_take_seq(
     sc.next_seq += 1;
     sc.reserved_units = sc.reserved_units.saturating_add(units);
     sc.reserved_jobs = sc.reserved_jobs.saturating_add(1);
-    sc.reserved_scene_bytes = sc.reserved_scene_bytes.saturating_add(new_scene);
+    sc.reserved_scenes
+        .entry(scene_hash.to_owned())
+        .or_insert((0, scene_bytes))
+        .0 += 1;
     drop(sc);
     Ok((
         seq,
         Reserved {
             s: s.clone(),
             units,
-            scene_bytes: new_scene,
+            scene_hash: scene_hash.to_owned(),
             held: true,
         },
     ))
@@ -964,6 +976,24 @@ mod tests {
         drop(held);
         let r = submit.await.expect("response");
         assert_eq!(r.status(), StatusCode::CREATED);
+    }
+
+    /// Submissions in flight of one new scene reserve its bytes once, as
+    /// queued jobs of one scene hold them once; another scene past the
+    /// bound waits, and the place is given back when they are dropped.
+    #[tokio::test]
+    async fn submissions_in_flight_of_one_scene_reserve_it_once() {
+        let dir = tempfile::tempdir().expect("tempdir");
+        let (s, _app, _body, _stop) = app_and_job(dir.path()).await;
+        let bound = s.cfg.max_open_scene_bytes;
+        let size = (bound / 3 * 2) as usize;
+        let a = super::check_room_and_take_seq(&s, 1, "scene-a", size).expect("first");
+        let b = super::check_room_and_take_seq(&s, 1, "scene-a", size).expect("same scene");
+        let c = super::check_room_and_take_seq(&s, 1, "scene-b", size).map(|_| ());
+        assert!(matches!(c, Err(super::ApiError::QueueFull(_))), "{c:?}");
+        drop((a, b));
+        assert!(s.sched().reserved_scenes.is_empty());
+        super::check_room_and_take_seq(&s, 1, "scene-b", size).expect("room again");
     }
 
     #[test]

@@ -219,7 +219,13 @@ pub(super) fn parse_json<T: DeserializeOwned>(bytes: &[u8]) -> ApiResult<T> {
     if first.is_some_and(|&b| b != b'{') {
         return Err(ApiError::BadRequest("body must be a JSON object".into()));
     }
-    serde_json::from_slice(bytes).map_err(|e| ApiError::BadRequest(format!("invalid JSON: {e}")))
+    serde_json::from_slice(bytes).map_err(|e| {
+        ApiError::BadRequest(match e.classify() {
+            // Well-formed JSON that is not what the route takes.
+            serde_json::error::Category::Data => format!("invalid body: {e}"),
+            _ => format!("invalid JSON: {e}"),
+        })
+    })
 }
 
 pub(super) async fn json_body<T: DeserializeOwned>(

@@ -289,10 +289,11 @@ pub struct Scheduler {
     pub reserved_units: u64,
     /// Submissions checked against `--max-open-jobs` but not queued yet.
     pub reserved_jobs: u64,
-    /// Scene bytes of submissions checked against
-    /// `--max-open-scene-bytes` but not queued yet (of scenes no
-    /// unfinished job held at their check).
-    pub reserved_scene_bytes: u64,
+    /// The scenes of submissions checked against `--max-open-scene-bytes`
+    /// but not queued yet, by hash: how many submissions, and its bytes
+    /// (counted once with the unfinished jobs' scenes,
+    /// [`Scheduler::scene_bytes_with_reserved`]).
+    pub reserved_scenes: HashMap<String, (u64, u64)>,
     /// Wakes long-polling lease requests when work may have appeared.
     pub work: Arc<Notify>,
     /// Units the parked long polls wait for, for their workers' idle render
@@ -342,7 +343,7 @@ impl Scheduler {
             next_seq: 1,
             reserved_units: 0,
             reserved_jobs: 0,
-            reserved_scene_bytes: 0,
+            reserved_scenes: HashMap::new(),
             work: Arc::new(Notify::new()),
             parked: 0,
             parked_polls: 0,
@@ -1589,10 +1590,23 @@ impl Scheduler {
         self.unfinished_scene_bytes
     }
 
-    /// Whether an unfinished job holds scene `hash` (a job of it adds no
-    /// scene bytes).
+    /// Whether an unfinished job or a submission in flight holds scene
+    /// `hash` (another job of it adds no scene bytes).
     pub fn holds_scene(&self, hash: &str) -> bool {
-        self.unfinished_scenes.contains_key(hash)
+        self.unfinished_scenes.contains_key(hash) || self.reserved_scenes.contains_key(hash)
+    }
+
+    /// Bytes of the scenes unfinished jobs and submissions in flight hold,
+    /// each scene once (parallel submissions of one new scene reserved it
+    /// once each, and a bound of 1.5 times it refused the second).
+    pub fn scene_bytes_with_reserved(&self) -> u64 {
+        let reserved: u64 = self
+            .reserved_scenes
+            .iter()
+            .filter(|(hash, _)| !self.unfinished_scenes.contains_key(*hash))
+            .map(|(_, &(_, bytes))| bytes)
+            .sum();
+        self.unfinished_scene_bytes.saturating_add(reserved)
     }
 
     /// The jobs queued or running, in rank order.
