@@ -3758,12 +3758,7 @@ async fn unfinished_jobs_hold_a_bounded_number_of_units() {
         "invalid_settings",
     )
     .await;
-    let r = c
-        .delete(format!("{}/v1/jobs/{}", s.url, first.id))
-        .send()
-        .await
-        .expect("cancel");
-    assert!(r.status().is_success());
+    cancel(&c, &s.url, &first.id).await;
     submit_ok(&c, &s.url, &small(), 0).await;
     s.stop().await;
 }
@@ -3782,12 +3777,7 @@ async fn unfinished_jobs_are_bounded_in_number_and_scene_bytes() {
     let r = submit(&c, &s.url, json!({"scene": SCENE, "settings": small()})).await;
     let e = err(r, 503, "queue_full").await;
     assert!(e.detail.contains("2 jobs are unfinished"), "{}", e.detail);
-    let r = c
-        .delete(format!("{}/v1/jobs/{}", s.url, first.id))
-        .send()
-        .await
-        .expect("cancel");
-    assert!(r.status().is_success());
+    cancel(&c, &s.url, &first.id).await;
     submit_ok(&c, &s.url, &small(), 0).await;
     s.stop().await;
 
