@@ -162,7 +162,13 @@ impl From<MeshWire> for MeshDesc {
     fn from(w: MeshWire) -> MeshDesc {
         let (materials, material_of) = match w.material_of {
             Some(of) => MeshDesc::normalized(w.materials, of),
-            None => MeshDesc::palette(w.materials),
+            // One name per triangle: each its own entry, folded.
+            None => {
+                let of = (0..w.materials.len())
+                    .map(|i| u32::try_from(i).unwrap_or(u32::MAX))
+                    .collect();
+                MeshDesc::normalized(w.materials, of)
+            }
         };
         MeshDesc {
             name: w.name,
@@ -175,30 +181,10 @@ impl From<MeshWire> for MeshDesc {
 }
 
 impl MeshDesc {
-    /// A palette and each triangle's index into it, from one material name
-    /// per triangle (the names in order of first use).
-    pub fn palette(per_triangle: Vec<String>) -> (Vec<String>, Vec<u32>) {
-        let mut index: std::collections::HashMap<String, u32> = std::collections::HashMap::new();
-        let mut names = Vec::new();
-        let of = per_triangle
-            .into_iter()
-            .map(|name| {
-                *index.entry(name).or_insert_with_key(|name| {
-                    names.push(name.clone());
-                    // At most one name per triangle, and triangles are
-                    // indexed in 32 bits.
-                    u32::try_from(names.len() - 1).unwrap_or(u32::MAX)
-                })
-            })
-            .collect();
-        (names, of)
-    }
-
-    /// `names` and `of` as [`MeshDesc::palette`] would make them from the
-    /// names the triangles use: each name once, in order of first use, none
-    /// unused. So one mesh has one JSON form, and one hash (a palette
-    /// listed in another order was another scene to every cache and
-    /// bound), and a name no triangle uses cannot pass as a light the
+    /// `names` and `of` with each name once, in order of first use by the
+    /// triangles, none unused. So one mesh has one JSON form, and one hash
+    /// (a palette listed in another order was another scene to every cache
+    /// and bound), and a name no triangle uses cannot pass as a light the
     /// scene has. An index past `names` is left for validation to refuse.
     fn normalized(names: Vec<String>, of: Vec<u32>) -> (Vec<String>, Vec<u32>) {
         if of.iter().any(|&i| i as usize >= names.len()) {

@@ -134,7 +134,7 @@ struct Reserved {
     ///
     /// [`Scheduler::reserved_scenes`]: crate::farm::coordinator::scheduler::Scheduler::reserved_scenes
     scene_hash: String,
-    /// Whether it is still held (one job of `reserved_jobs`).
+    /// Whether it is still held.
     held: bool,
 }
 
@@ -145,13 +145,7 @@ impl Reserved {
     fn release(&mut self, sc: &mut crate::farm::coordinator::scheduler::Scheduler) {
         if std::mem::take(&mut self.held) {
             sc.reserved_units = sc.reserved_units.saturating_sub(self.units);
-            sc.reserved_jobs = sc.reserved_jobs.saturating_sub(1);
-            if let Some(r) = sc.reserved_scenes.get_mut(&self.scene_hash) {
-                r.0 = r.0.saturating_sub(1);
-                if r.0 == 0 {
-                    sc.reserved_scenes.remove(&self.scene_hash);
-                }
-            }
+            sc.reserved_scenes.remove(&self.scene_hash);
         }
     }
 }
@@ -327,7 +321,7 @@ fn check_room_and_take_seq(
             s.cfg.max_open_units
         )));
     }
-    let jobs = sc.open_jobs().saturating_add(sc.reserved_jobs);
+    let jobs = sc.open_jobs().saturating_add(sc.reserved_scenes.jobs);
     if jobs >= s.cfg.max_open_jobs {
         return Err(ApiError::QueueFull(format!(
             "{jobs} jobs are unfinished, the limit of {}; retry once jobs end",
@@ -353,11 +347,7 @@ fn check_room_and_take_seq(
     }
     sc.next_seq += 1;
     sc.reserved_units = sc.reserved_units.saturating_add(units);
-    sc.reserved_jobs = sc.reserved_jobs.saturating_add(1);
-    sc.reserved_scenes
-        .entry(scene_hash.to_owned())
-        .or_insert((0, scene_bytes))
-        .0 += 1;
+    sc.reserved_scenes.add(scene_hash, scene_bytes);
     drop(sc);
     Ok((
         seq,

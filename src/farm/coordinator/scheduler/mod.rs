@@ -224,11 +224,8 @@ pub struct Scheduler {
     unfinished: std::collections::BTreeSet<Ranked>,
     /// Work units of the jobs in `unfinished` ([`Scheduler::open_units`]).
     unfinished_units: u64,
-    /// The scenes of the jobs in `unfinished`, by hash: how many jobs
-    /// hold each, and its bytes.
-    unfinished_scenes: HashMap<String, (u64, u64)>,
-    /// The bytes of those scenes, each once ([`Scheduler::open_scene_bytes`]).
-    unfinished_scene_bytes: u64,
+    /// The scenes of the jobs in `unfinished` ([`Scheduler::open_scene_bytes`]).
+    unfinished_scenes: SceneRefs,
     /// The unfinished jobs that hold a film, or will
     /// ([`JobEntry::holds_film`]), and their pixels: the film budget's use,
     /// without a walk of every job ([`Scheduler::note_film`]). In rank
@@ -287,13 +284,10 @@ pub struct Scheduler {
     /// unfinished jobs' so that concurrent submissions cannot all pass the
     /// bound at once.
     pub reserved_units: u64,
-    /// Submissions checked against `--max-open-jobs` but not queued yet.
-    pub reserved_jobs: u64,
-    /// The scenes of submissions checked against `--max-open-scene-bytes`
-    /// but not queued yet, by hash: how many submissions, and its bytes
-    /// (counted once with the unfinished jobs' scenes,
-    /// [`Scheduler::scene_bytes_with_reserved`]).
-    pub reserved_scenes: HashMap<String, (u64, u64)>,
+    /// The scenes of submissions checked against `--max-open-jobs` and
+    /// `--max-open-scene-bytes` but not queued yet (counted once with the
+    /// unfinished jobs' scenes, [`Scheduler::scene_bytes_with_reserved`]).
+    pub reserved_scenes: SceneRefs,
     /// Wakes long-polling lease requests when work may have appeared.
     pub work: Arc<Notify>,
     /// Units the parked long polls wait for, for their workers' idle render
@@ -304,6 +298,50 @@ pub struct Scheduler {
     parked_polls: u64,
     pub events: broadcast::Sender<Arc<JobEvent>>,
     pub metrics: Arc<Metrics>,
+}
+
+/// The scenes a set of jobs holds, by hash: how many jobs hold each and its
+/// bytes, and the totals (every job, each scene's bytes once).
+#[derive(Debug, Default)]
+pub struct SceneRefs {
+    by_hash: HashMap<String, (u64, u64)>,
+    /// The jobs in the set.
+    pub jobs: u64,
+    /// The bytes of its scenes, each once.
+    pub bytes: u64,
+}
+
+impl SceneRefs {
+    /// A job of scene `hash`, of `bytes`, joins the set.
+    pub fn add(&mut self, hash: &str, bytes: u64) {
+        let held = self.by_hash.entry(hash.to_owned()).or_insert((0, bytes));
+        if held.0 == 0 {
+            self.bytes = self.bytes.saturating_add(bytes);
+        }
+        held.0 += 1;
+        self.jobs += 1;
+    }
+
+    /// A job of scene `hash` leaves the set (none of it: nothing changes).
+    pub fn remove(&mut self, hash: &str) {
+        let Some(held) = self.by_hash.get_mut(hash) else {
+            return;
+        };
+        held.0 -= 1;
+        self.jobs = self.jobs.saturating_sub(1);
+        if held.0 == 0 {
+            self.bytes = self.bytes.saturating_sub(held.1);
+            self.by_hash.remove(hash);
+        }
+    }
+
+    pub fn contains(&self, hash: &str) -> bool {
+        self.by_hash.contains_key(hash)
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.by_hash.is_empty()
+    }
 }
 
 impl Scheduler {
@@ -321,8 +359,7 @@ impl Scheduler {
             jobs: HashMap::new(),
             unfinished: Default::default(),
             unfinished_units: 0,
-            unfinished_scenes: HashMap::new(),
-            unfinished_scene_bytes: 0,
+            unfinished_scenes: SceneRefs::default(),
             filmed: std::collections::BTreeSet::new(),
             filmed_pixels: 0,
             ended: Default::default(),
@@ -342,8 +379,7 @@ impl Scheduler {
             held_since: None,
             next_seq: 1,
             reserved_units: 0,
-            reserved_jobs: 0,
-            reserved_scenes: HashMap::new(),
+            reserved_scenes: SceneRefs::default(),
             work: Arc::new(Notify::new()),
             parked: 0,
             parked_polls: 0,
@@ -384,15 +420,7 @@ impl Scheduler {
                 .insert((job.finished_ms.unwrap_or(0), id.clone()));
         } else if self.unfinished.insert(ranked(&job)) {
             self.unfinished_units = self.unfinished_units.saturating_add(job.units_total);
-            let held = self
-                .unfinished_scenes
-                .entry(job.scene_hash.clone())
-                .or_insert((0, job.scene_bytes));
-            if held.0 == 0 {
-                self.unfinished_scene_bytes =
-                    self.unfinished_scene_bytes.saturating_add(job.scene_bytes);
-            }
-            held.0 += 1;
+            self.unfinished_scenes.add(&job.scene_hash, job.scene_bytes);
         }
         self.jobs.insert(id.clone(), job);
         self.note_film(&id);
@@ -489,14 +517,7 @@ impl Scheduler {
         };
         if self.unfinished.remove(&ranked(j)) {
             self.unfinished_units = self.unfinished_units.saturating_sub(j.units_total);
-            if let Some(held) = self.unfinished_scenes.get_mut(&j.scene_hash) {
-                held.0 = held.0.saturating_sub(1);
-                if held.0 == 0 {
-                    let bytes = held.1;
-                    self.unfinished_scenes.remove(&j.scene_hash);
-                    self.unfinished_scene_bytes = self.unfinished_scene_bytes.saturating_sub(bytes);
-                }
-            }
+            self.unfinished_scenes.remove(&j.scene_hash);
         }
         if self.filmed.remove(&ranked(j)) {
             self.filmed_pixels = self.filmed_pixels.saturating_sub(j.pixels());
@@ -517,8 +538,9 @@ impl Scheduler {
         let scenes: HashMap<&str, u64> = live()
             .map(|j| (j.scene_hash.as_str(), j.scene_bytes))
             .collect();
-        assert_eq!(self.unfinished_scenes.len(), scenes.len());
-        assert_eq!(self.unfinished_scene_bytes, scenes.values().sum::<u64>());
+        assert_eq!(self.unfinished_scenes.by_hash.len(), scenes.len());
+        assert_eq!(self.unfinished_scenes.bytes, scenes.values().sum::<u64>());
+        assert_eq!(self.unfinished_scenes.jobs, live().count() as u64);
         let filmed: std::collections::BTreeSet<Ranked> =
             live().filter(|j| j.holds_film()).map(ranked).collect();
         assert_eq!(self.filmed, filmed);
@@ -1587,13 +1609,13 @@ impl Scheduler {
     /// Bytes of the scenes unfinished jobs hold, each scene once
     /// ([`crate::farm::coordinator::CoordinatorConfig::max_open_scene_bytes`]).
     pub fn open_scene_bytes(&self) -> u64 {
-        self.unfinished_scene_bytes
+        self.unfinished_scenes.bytes
     }
 
     /// Whether an unfinished job or a submission in flight holds scene
     /// `hash` (another job of it adds no scene bytes).
     pub fn holds_scene(&self, hash: &str) -> bool {
-        self.unfinished_scenes.contains_key(hash) || self.reserved_scenes.contains_key(hash)
+        self.unfinished_scenes.contains(hash) || self.reserved_scenes.contains(hash)
     }
 
     /// Bytes of the scenes unfinished jobs and submissions in flight hold,
@@ -1602,11 +1624,12 @@ impl Scheduler {
     pub fn scene_bytes_with_reserved(&self) -> u64 {
         let reserved: u64 = self
             .reserved_scenes
+            .by_hash
             .iter()
-            .filter(|(hash, _)| !self.unfinished_scenes.contains_key(*hash))
+            .filter(|(hash, _)| !self.unfinished_scenes.contains(hash))
             .map(|(_, &(_, bytes))| bytes)
             .sum();
-        self.unfinished_scene_bytes.saturating_add(reserved)
+        self.unfinished_scenes.bytes.saturating_add(reserved)
     }
 
     /// The jobs queued or running, in rank order.
