@@ -490,14 +490,7 @@ pub async fn list_jobs(
         }
     }
     let sc = s.sched();
-    let mut jobs: Vec<&JobEntry> = sc
-        .jobs
-        .values()
-        .filter(|j| j.seq < before && state.is_none_or(|st| j.state == st))
-        .collect();
-    jobs.sort_by_key(|j| std::cmp::Reverse(j.seq));
-    let more = jobs.len() > limit;
-    jobs.truncate(limit);
+    let (jobs, more) = sc.page(before, state, limit);
     let next = if more {
         jobs.last().map(|j| j.seq.to_string())
     } else {

@@ -28,6 +28,7 @@ use crate::farm::protocol::{
 use crate::farm::store::REMEMBERED_WORKERS;
 use crate::render::{Film, Rect, TileBuffer};
 
+pub mod by_seq;
 pub mod job;
 
 pub use job::{EndSummary, JobEntry, Layout, NewJob, RunData};
@@ -237,6 +238,10 @@ pub struct Scheduler {
     /// what [`Scheduler::forget_ended_before`] looks at. Kept with
     /// `unfinished`.
     ended: std::collections::BTreeSet<(u64, String)>,
+    /// Every job by state and sequence number: a page of the job list and
+    /// the metrics' counts, without a walk of every job. Kept wherever a
+    /// job's state changes.
+    by_seq: by_seq::BySeq,
     /// The live leases by id: at most the units the workers hold. Keyed
     /// with foldhash: only the coordinator mints the keys inserted (a made-up
     /// id only misses), so a DoS-resistant hash buys nothing here.
@@ -378,6 +383,7 @@ impl Scheduler {
             scenes_kept: 0,
             held_since: None,
             next_seq: 1,
+            by_seq: by_seq::BySeq::default(),
             reserved_units: 0,
             reserved_scenes: SceneRefs::default(),
             work: Arc::new(Notify::new()),
@@ -414,6 +420,7 @@ impl Scheduler {
             self.idempotency.insert(k.clone(), job.id.clone());
         }
         let id = job.id.clone();
+        self.by_seq.insert(job.seq, &id, job.state);
         let runnable = job.run.is_some() && !job.state.is_terminal();
         if job.state.is_terminal() {
             self.ended
@@ -549,12 +556,19 @@ impl Scheduler {
             .map(JobEntry::pixels)
             .sum();
         assert_eq!(self.filmed_pixels, pixels);
+        let by_seq: std::collections::BTreeSet<(u64, String, &str)> = self
+            .jobs
+            .values()
+            .map(|j| (j.seq, j.id.clone(), j.state.name()))
+            .collect();
+        assert_eq!(self.by_seq.entries(), by_seq);
     }
 
     /// Removes a job that could not be made durable.
     pub fn remove_job(&mut self, id: &str) {
         self.unlist(id);
         if let Some(j) = self.jobs.remove(id) {
+            self.by_seq.remove(j.seq, &j.id, j.state);
             // (Keyed as `add_job` and `finish` keyed it.)
             self.ended.remove(&(j.finished_ms.unwrap_or(0), j.id));
             if let Some(k) = j.idempotency_key {
@@ -868,7 +882,12 @@ impl Scheduler {
     /// result landed): a queued job becomes running, which is announced and
     /// queued for [`Scheduler::take_started`].
     fn start_job(&mut self, job_id: &str, now: Instant) {
-        if let Some(t) = self.jobs.get_mut(job_id).and_then(|j| j.start(now)) {
+        let Some(job) = self.jobs.get_mut(job_id) else {
+            return;
+        };
+        if let Some(t) = job.start(now) {
+            self.by_seq
+                .moved(job.seq, job_id, JobState::Queued, JobState::Running);
             self.started.push((job_id.to_string(), t));
             self.note_film(job_id);
             self.emit_state(job_id);
@@ -1438,6 +1457,10 @@ impl Scheduler {
         // before the restart; started before the merge, so that the rate
         // is measured from here.
         let started = job.start(Instant::now());
+        if started.is_some() {
+            self.by_seq
+                .moved(job.seq, job_id, JobState::Queued, JobState::Running);
+        }
         // The unit's time, when this process timed all of it: a lease it
         // granted. One from before a restart (resumed by a heartbeat or
         // not) was rendered partly before, and is not this run's speed.
@@ -1541,6 +1564,7 @@ impl Scheduler {
         }
         self.unlist(id);
         let job = self.jobs.get_mut(id)?;
+        self.by_seq.moved(job.seq, id, job.state, state);
         job.state = state;
         job.error = error.clone();
         let t = now_ms();
@@ -1812,20 +1836,30 @@ impl Scheduler {
         out
     }
 
-    /// `(state, jobs)` for every job state, zeros included, counted in one
-    /// walk over the jobs (a scrape holds the lock meanwhile).
+    /// `(state, jobs)` for every job state, zeros included.
     pub fn job_counts(&self) -> Vec<(&'static str, u64)> {
-        let mut counts = [0u64; JobState::ALL.len()];
-        for j in self.jobs.values() {
-            if let Some(i) = JobState::ALL.iter().position(|&st| st == j.state) {
-                counts[i] += 1;
-            }
-        }
         JobState::ALL
             .into_iter()
-            .zip(counts)
-            .map(|(st, n)| (st.name(), n))
+            .map(|st| (st.name(), self.by_seq.count(st)))
             .collect()
+    }
+
+    /// Up to `limit` jobs with a sequence number below `before`, newest
+    /// first, of `state` or of any; and whether more follow. Reads the
+    /// jobs it returns and one more, however many are kept.
+    pub fn page(
+        &self,
+        before: u64,
+        state: Option<JobState>,
+        limit: usize,
+    ) -> (Vec<&JobEntry>, bool) {
+        let mut ids = self.by_seq.newest_before(before, state);
+        let jobs: Vec<&JobEntry> = ids
+            .by_ref()
+            .take(limit)
+            .filter_map(|id| self.jobs.get(id))
+            .collect();
+        (jobs, ids.next().is_some())
     }
 
     /// Number of live leases (for tests and metrics).
