@@ -56,6 +56,7 @@ impl Poll {
             let mut backoff = Duration::from_millis(100);
             let mut quick = Duration::from_millis(100);
             loop {
+                super::unit::all_heard(&w).await;
                 let sent = tokio::time::Instant::now();
                 match lease_batch(&w, asked).await {
                     Ok(Some(leases)) if !leases.is_empty() => {

@@ -124,6 +124,13 @@ struct Inner {
     stopped_at: Arc<std::sync::OnceLock<tokio::time::Instant>>,
     /// One thread per slot; units queue on it in the order they came.
     render: rayon::ThreadPool,
+    /// Leases held (units rendering, results waiting) whose last heartbeat
+    /// went unheard ([`unit::Hearing`]). While any is, the worker asks for
+    /// no units: one may have lapsed, its unit open again, and the first
+    /// request to reach a coordinator back from an outage was granted it,
+    /// a second render of a unit this worker had done, before the held
+    /// lease's heartbeat resumed it.
+    unheard: watch::Sender<usize>,
 }
 
 impl Inner {
@@ -290,6 +297,7 @@ pub async fn run(
             .num_threads(threads.clamp(1, MAX_BATCH as usize))
             .thread_name(|i| format!("render-{i}"))
             .build()?,
+        unheard: watch::Sender::new(0),
     });
     let result = pump(inner.clone()).await;
     if result.is_ok() {

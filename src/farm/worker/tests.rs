@@ -129,6 +129,7 @@ fn inner(coordinator: &str, threads: usize) -> (Arc<Inner>, watch::Sender<bool>)
             .num_threads(threads)
             .build()
             .expect("pool"),
+        unheard: watch::Sender::new(0),
     };
     (Arc::new(inner), stop_tx)
 }
@@ -1522,4 +1523,115 @@ async fn results_refused_while_the_coordinator_is_away_wait() {
     // 5 s: more than four leases of 300 ms.
     let (_, failures) = refusing_stub(300, proxy, true, |_, f| !f.is_empty()).await;
     assert!(failures.is_empty(), "{failures:?}");
+}
+
+/// A worker asks for no units while a lease it holds went unheard at its
+/// last heartbeat: back from an outage, a coordinator that heard a poll
+/// (or a results batch asking for units) before the held result's
+/// heartbeat granted that lapsed unit again, and the worker rendered it a
+/// second time. Phases of the stub: 0, everything but the first grant
+/// refused (the result held, its heartbeats unheard); 1, polls answered
+/// (empty, at once) while heartbeats and uploads are still refused; 2,
+/// heartbeats answered too. No poll may arrive in phase 1 and no upload
+/// there may ask for units; one must arrive in phase 2.
+#[tokio::test]
+async fn no_units_are_asked_for_while_a_held_lease_is_unheard() {
+    use axum::response::IntoResponse;
+    use std::sync::atomic::{AtomicU8, AtomicUsize};
+    let (bytes, hash) = scene(1);
+    let lease = unit("l_0", &hash, 8, 2, 600);
+    let phase = Arc::new(AtomicU8::new(0));
+    let refused_beats = Arc::new(AtomicUsize::new(0));
+    // Requests for units by phase: polls, and uploads asking for some.
+    let asked = Arc::new(Mutex::new([0usize; 3]));
+    let granted = Arc::new(AtomicBool::new(false));
+    let router = Router::new()
+        .route(
+            "/v1/worker/register",
+            post(|| async { Json(registered(600)) }),
+        )
+        .route(
+            "/v1/worker/scenes/{hash}",
+            get(move || async move { bytes }),
+        )
+        .route(
+            "/v1/worker/leases",
+            post({
+                let (phase, asked) = (phase.clone(), asked.clone());
+                move || async move {
+                    if !granted.swap(true, Ordering::Relaxed) {
+                        return Json(LeaseBatch {
+                            leases: vec![lease],
+                        })
+                        .into_response();
+                    }
+                    let p = phase.load(Ordering::Relaxed);
+                    if p == 0 {
+                        return StatusCode::SERVICE_UNAVAILABLE.into_response();
+                    }
+                    asked.lock().expect("lock")[p as usize] += 1;
+                    if p == 2 {
+                        std::future::pending::<()>().await;
+                    }
+                    Json(LeaseBatch { leases: Vec::new() }).into_response()
+                }
+            }),
+        )
+        .route(
+            "/v1/worker/leases/{id}/heartbeat",
+            post({
+                let (phase, refused_beats) = (phase.clone(), refused_beats.clone());
+                move || async move {
+                    if phase.load(Ordering::Relaxed) < 2 {
+                        refused_beats.fetch_add(1, Ordering::Relaxed);
+                        return StatusCode::SERVICE_UNAVAILABLE.into_response();
+                    }
+                    Json(HeartbeatReply {
+                        deadline_ms: 0,
+                        cancel: false,
+                        reason: None,
+                        lease_ms: Some(600),
+                    })
+                    .into_response()
+                }
+            }),
+        )
+        .route(
+            "/v1/worker/results",
+            post({
+                let (phase, asked) = (phase.clone(), asked.clone());
+                move |q: axum::extract::Query<HashMap<String, String>>| async move {
+                    let p = phase.load(Ordering::Relaxed) as usize;
+                    if q.get("lease").is_some_and(|n| n != "0") {
+                        asked.lock().expect("lock")[p] += 1;
+                    }
+                    StatusCode::SERVICE_UNAVAILABLE
+                }
+            }),
+        );
+    let (shutdown_tx, worker) = one_thread_worker(router).await;
+    let t0 = tokio::time::Instant::now();
+    while refused_beats.load(Ordering::Relaxed) < 2 {
+        assert!(
+            t0.elapsed() < Duration::from_secs(10),
+            "no heartbeat refused"
+        );
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+    phase.store(1, Ordering::Relaxed);
+    // Longer than the poll's longest pause after an empty answer, with its
+    // jitter (1.5 s), and than its backoff after the refusals (3 s).
+    tokio::time::sleep(Duration::from_millis(3500)).await;
+    phase.store(2, Ordering::Relaxed);
+    let t2 = tokio::time::Instant::now();
+    while asked.lock().expect("lock")[2] == 0 && t2.elapsed() < Duration::from_secs(10) {
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+    stop_worker(shutdown_tx, worker).await;
+    let asked = *asked.lock().expect("lock");
+    assert_eq!(
+        asked[1], 0,
+        "units asked for while the held lease was unheard"
+    );
+    assert!(asked[2] > 0, "no units asked for once it was heard");
 }

@@ -24,6 +24,45 @@ pub(super) struct Pace {
     pub(super) tick: tokio::time::Interval,
     /// The lease's duration, as the coordinator last said.
     pub(super) lease_ms: u64,
+    hearing: Hearing,
+}
+
+/// Whether a held lease's last heartbeat went unheard, counted in
+/// [`Inner::unheard`] while it did and the lease is held (until dropped).
+/// A lease starts heard: its grant was an answer.
+struct Hearing {
+    unheard: bool,
+    count: watch::Sender<usize>,
+}
+
+impl Hearing {
+    fn set(&mut self, unheard: bool) {
+        if unheard != self.unheard {
+            self.unheard = unheard;
+            self.count.send_modify(|n| {
+                *n = if unheard {
+                    n.saturating_add(1)
+                } else {
+                    n.saturating_sub(1)
+                }
+            });
+        }
+    }
+}
+
+impl Drop for Hearing {
+    fn drop(&mut self) {
+        self.set(false);
+    }
+}
+
+/// Until every lease the worker holds was heard at its last heartbeat
+/// ([`Inner::unheard`]): what a request for units waits for. Not a
+/// deadlock: an unheard lease is heard again, or ends (delivered, given up,
+/// its render stopped), so the wait ends with the worker's hold on it.
+pub(super) async fn all_heard(w: &Inner) {
+    let mut rx = w.unheard.subscribe();
+    let _ = rx.wait_for(|&n| n == 0).await;
 }
 
 impl Pace {
@@ -33,6 +72,10 @@ impl Pace {
             every,
             tick: ticker(every),
             lease_ms,
+            hearing: Hearing {
+                unheard: false,
+                count: w.unheard.clone(),
+            },
         }
     }
 
@@ -43,9 +86,11 @@ impl Pace {
     /// Sends one heartbeat and follows the lease time it answers.
     pub(super) async fn beat(&mut self, w: &Inner, lease_id: &str) -> Beat {
         let beat = heartbeat(w, lease_id, beat_timeout(self.lease_ms)).await;
+        self.hearing.set(matches!(beat, Beat::Unheard));
         if let Beat::Extended(Some(lease_ms)) = beat {
             if Pace::interval(w, lease_ms) != self.every {
-                *self = Pace::new(w, lease_ms);
+                self.every = Pace::interval(w, lease_ms);
+                self.tick = ticker(self.every);
             }
             self.lease_ms = lease_ms;
         }

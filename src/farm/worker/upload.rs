@@ -376,8 +376,14 @@ pub(super) async fn send_results(
             .iter()
             .map(|d| (d.lease.lease_id.as_str(), &d.body[..])),
     );
-    // Those not sent now still count as held.
-    let want = room.saturating_sub(pending.len() - n);
+    // Those not sent now still count as held; none while a held lease
+    // went unheard ([`Inner::unheard`]; this batch's own are merged before
+    // anything is granted, but which those are is not counted apart).
+    let want = if *w.unheard.borrow() > 0 {
+        0
+    } else {
+        room.saturating_sub(pending.len() - n)
+    };
     let path = format!("/v1/worker/results?{}&lease={want}", sender(w));
     let sent_at = tokio::time::Instant::now();
     let r = authed(w.http.post(url(&w.cfg.coordinator, &path)), &w.cfg.token)
