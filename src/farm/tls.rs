@@ -68,11 +68,17 @@ pub fn acceptor(cert: &Path, key: &Path) -> Result<tokio_rustls::TlsAcceptor, Tl
     Ok(tokio_rustls::TlsAcceptor::from(Arc::new(cfg)))
 }
 
+/// How long a client keeps an idle connection for its next request.
+pub const POOL_IDLE: std::time::Duration = std::time::Duration::from_secs(5);
+
 /// An HTTP client builder that can speak HTTPS: trusting only the
 /// certificates in `ca` (PEM) when given, else the system's roots.
 pub fn client_builder(ca: Option<&Path>) -> Result<reqwest::ClientBuilder, TlsError> {
     install_provider();
-    let builder = reqwest::Client::builder();
+    // Idle connections closed before the coordinator's idle timeout
+    // (`--header-timeout-ms`, 10 s by default) closes them: a request sent
+    // on one as it closes fails unanswered.
+    let builder = reqwest::Client::builder().pool_idle_timeout(POOL_IDLE);
     let Some(ca) = ca else {
         return Ok(builder);
     };

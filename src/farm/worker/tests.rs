@@ -1635,3 +1635,58 @@ async fn no_units_are_asked_for_while_a_held_lease_is_unheard() {
     );
     assert!(asked[2] > 0, "no units asked for once it was heard");
 }
+
+/// A heartbeat sent on a kept-alive connection that the coordinator
+/// closes unanswered (its idle timeout firing as the beat goes out) is
+/// sent again on a new one, and heard.
+#[tokio::test]
+async fn a_heartbeat_on_a_connection_closed_under_it_is_sent_again() {
+    use tokio::io::{AsyncReadExt, AsyncWriteExt};
+    let listener = tokio::net::TcpListener::bind("127.0.0.1:0")
+        .await
+        .expect("bind");
+    let addr = listener.local_addr().expect("addr");
+    let reply = serde_json::to_string(&HeartbeatReply {
+        deadline_ms: 0,
+        cancel: false,
+        reason: None,
+        lease_ms: Some(30_000),
+    })
+    .expect("json");
+    // Each connection's first request is answered, kept alive; its second
+    // is read and the connection closed without a word.
+    let server = tokio::spawn(async move {
+        loop {
+            let Ok((mut sock, _)) = listener.accept().await else {
+                return;
+            };
+            let reply = reply.clone();
+            tokio::spawn(async move {
+                let mut buf = [0u8; 4096];
+                for n in 0.. {
+                    match sock.read(&mut buf).await {
+                        Ok(0) | Err(_) => return,
+                        Ok(_) if n > 0 => return,
+                        Ok(_) => {}
+                    }
+                    let head = format!(
+                        "HTTP/1.1 200 OK\r\ncontent-type: application/json\r\ncontent-length: {}\r\n\r\n{reply}",
+                        reply.len()
+                    );
+                    if sock.write_all(head.as_bytes()).await.is_err() {
+                        return;
+                    }
+                }
+            });
+        }
+    });
+    let (w, _stop) = inner(&format!("http://{addr}"), 1);
+    for beat in 0..3 {
+        let b = super::unit::heartbeat(&w, "l_0", Duration::from_secs(5)).await;
+        assert!(
+            matches!(b, super::unit::Beat::Extended(Some(30_000))),
+            "beat {beat}: {b:?}"
+        );
+    }
+    server.abort();
+}

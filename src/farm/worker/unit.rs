@@ -321,6 +321,7 @@ pub(super) fn queue_render(
 }
 
 /// What a heartbeat came back with.
+#[derive(Debug)]
 pub(super) enum Beat {
     /// Stop working on the unit, and why.
     Stop(String),
@@ -346,10 +347,21 @@ pub(super) async fn heartbeat(w: &Inner, lease_id: &str, timeout: Duration) -> B
         seg(lease_id),
         sender(w)
     );
-    let r = authed(w.http.post(url(&w.cfg.coordinator, &path)), &w.cfg.token)
-        .timeout(timeout)
-        .send()
-        .await;
+    let send = || {
+        authed(w.http.post(url(&w.cfg.coordinator, &path)), &w.cfg.token)
+            .timeout(timeout)
+            .send()
+    };
+    let mut r = send().await;
+    // Once more at once when it failed short of an answer and not for
+    // time: a kept-alive connection the coordinator closed as idle (its
+    // `--header-timeout-ms`) just as this beat went out on it fails the
+    // beat, and the default heartbeat (10 s) is that idle timeout: a
+    // one-slot worker's beats raced it on every tick, two lost in a row
+    // left the third at the lease's end.
+    if r.as_ref().is_err_and(|e| !e.is_timeout()) {
+        r = send().await;
+    }
     match r {
         Ok(r) if r.status().is_success() => {
             match read_json::<HeartbeatReply>(r, MAX_SHORT_REPLY).await {
