@@ -417,7 +417,7 @@ const SERVE_WORKERS_STOP: std::time::Duration = std::time::Duration::from_secs(2
 pub fn run_serve(args: ServeArgs) -> CliResult {
     init_tracing();
     let rt = runtime()?;
-    rt.block_on(async move {
+    let r = rt.block_on(async move {
         let listener = bind(args.coordinator.addr).await?;
         let addr = listener.local_addr()?;
         let cfg = args.coordinator.config();
@@ -495,7 +495,12 @@ pub fn run_serve(args: ServeArgs) -> CliResult {
             _ => {}
         }
         Ok(())
-    })
+    });
+    // The store is closed and the workers' leases given back: what may
+    // still run is a scene build no unit waits for, which dropping the
+    // runtime would wait out (as `run_worker` says).
+    rt.shutdown_background();
+    r
 }
 
 /// `serve`'s coordinator runs until a stop is asked for, or until its

@@ -3,7 +3,7 @@
 use std::time::Duration;
 
 use crate::farm::protocol::{
-    ErrorBody, IDEMPOTENCY_HEADER, Job, JobEvent, JobState, SubmitJob, token_problem,
+    ErrorBody, IDEMPOTENCY_HEADER, Job, JobEvent, JobState, SubmitJob, time_for_body, token_problem,
 };
 use crate::render::output::ImageFormat;
 
@@ -24,12 +24,32 @@ pub enum ClientError {
     Silent(Duration),
     #[error("{0}")]
     Tls(#[from] crate::farm::tls::TlsError),
+    #[error("encoding the request: {0}")]
+    Encode(String),
     #[error("job {id} {state}{}", error.as_ref().map(|e| format!(": {e}")).unwrap_or_default())]
     JobEnded {
         id: String,
         state: &'static str,
         error: Option<String>,
     },
+}
+
+/// Most bytes of an error answer read: the server's are a few hundred; a
+/// proxy's page may be anything, endless included.
+const MAX_ERROR_BODY: usize = 64 << 10;
+
+/// The start of an error answer's body (up to [`MAX_ERROR_BODY`]), as text;
+/// what could not be read is left out.
+async fn error_text(mut r: reqwest::Response) -> String {
+    let mut bytes = Vec::new();
+    while bytes.len() < MAX_ERROR_BODY {
+        match tokio::time::timeout(STREAM_SILENCE, r.chunk()).await {
+            Ok(Ok(Some(c))) => bytes.extend_from_slice(&c),
+            _ => break,
+        }
+    }
+    bytes.truncate(MAX_ERROR_BODY);
+    String::from_utf8_lossy(&bytes).into_owned()
 }
 
 /// `s` as a server's base URL (`http://host:port` or `https://...`, no
@@ -196,7 +216,7 @@ impl Client {
             return Ok(r);
         }
         let status = r.status().as_u16();
-        let text = r.text().await.unwrap_or_default();
+        let text = error_text(r).await;
         let body = serde_json::from_str(&text).unwrap_or(ErrorBody {
             error: "http".into(),
             detail: text,
@@ -211,7 +231,15 @@ impl Client {
         job: &SubmitJob,
         idempotency_key: Option<&str>,
     ) -> Result<Job, ClientError> {
-        let mut rb = self.req(reqwest::Method::POST, "/v1/jobs").json(job);
+        // Given the time its body needs, as the server gives it (the
+        // client's 120 s cut a large scene's upload on a slow link that
+        // the server would have taken, and every retry sent it whole again).
+        let body = serde_json::to_vec(job).map_err(|e| ClientError::Encode(e.to_string()))?;
+        let mut rb = self
+            .req(reqwest::Method::POST, "/v1/jobs")
+            .timeout(time_for_body(Duration::from_secs(120), body.len() as u64))
+            .header(reqwest::header::CONTENT_TYPE, "application/json")
+            .body(body);
         if let Some(k) = idempotency_key {
             rb = rb.header(IDEMPOTENCY_HEADER, k);
         }
@@ -734,5 +762,37 @@ mod tests {
             assert!(!e.contains("s3cret") && !e.contains("u@"), "{bad}: {e}");
             assert!(e.contains("h:1"), "{bad}: {e}");
         }
+    }
+
+    /// An error answer's body is read up to its cap: a proxy's endless
+    /// page held the client, and its memory grew, for as long as it went on.
+    #[tokio::test]
+    async fn an_endless_error_page_is_read_to_its_cap() {
+        use tokio::io::{AsyncReadExt, AsyncWriteExt};
+        let listener = tokio::net::TcpListener::bind("127.0.0.1:0")
+            .await
+            .expect("bind");
+        let addr = listener.local_addr().expect("addr");
+        let server = tokio::spawn(async move {
+            let Ok((mut sock, _)) = listener.accept().await else {
+                return;
+            };
+            let mut req = [0u8; 4096];
+            let _ = sock.read(&mut req).await;
+            let head = "HTTP/1.1 502 Bad Gateway\r\ntransfer-encoding: chunked\r\n\r\n";
+            if sock.write_all(head.as_bytes()).await.is_err() {
+                return;
+            }
+            let chunk = format!("{:x}\r\n{}\r\n", 4096, "x".repeat(4096));
+            while sock.write_all(chunk.as_bytes()).await.is_ok() {}
+        });
+        let c = Client::new(&format!("http://{addr}"), None).expect("client");
+        let r = tokio::time::timeout(Duration::from_secs(20), c.job("j_1")).await;
+        server.abort();
+        let Ok(Err(ClientError::Api { status, body })) = r else {
+            panic!("not a capped error: {r:?}");
+        };
+        assert_eq!(status, 502);
+        assert_eq!(body.detail.len(), MAX_ERROR_BODY);
     }
 }

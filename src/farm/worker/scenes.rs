@@ -293,16 +293,23 @@ pub(super) async fn fetch_and_build(
         delay *= 2;
     };
     tokio::task::spawn_blocking(move || {
+        // Transient: bytes that are not the scene came from something in
+        // the way (a proxy's or captive portal's page during a restart),
+        // not from the scene, and count towards `MAX_SCENE_FETCHES` like
+        // any fetch that failed; failed at once, three such blips failed
+        // the job.
         if scene_io::hash_bytes(&bytes) != hash {
-            return Err("scene bytes do not match their hash".to_string());
+            return Err(transient(
+                "fetching scene: the bytes do not match its hash".into(),
+            ));
         }
         // Bounded and validated as the coordinator reads a submission: a
         // coordinator's bug or a forged reply is no more trusted than that.
-        let desc = scene_io::parse_canonical(&bytes, MAX_SCENE_REPLY).map_err(|p| p.message)?;
-        let scene = scene_io::build_scene(&desc).map_err(|p| p.message)?;
+        let desc =
+            scene_io::parse_canonical(&bytes, MAX_SCENE_REPLY).map_err(|p| lasting(p.message))?;
+        let scene = scene_io::build_scene(&desc).map_err(|p| lasting(p.message))?;
         Ok((Arc::new(scene), bytes.len()))
     })
     .await
     .map_err(|e| lasting(e.to_string()))?
-    .map_err(lasting)
 }

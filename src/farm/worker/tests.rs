@@ -1690,3 +1690,30 @@ async fn a_heartbeat_on_a_connection_closed_under_it_is_sent_again() {
     }
     server.abort();
 }
+
+/// Scene bytes that are not the scene of their hash (a proxy's page in
+/// the way) are a fetch that failed, counted towards the fifth; bytes that
+/// are the scene and cannot be used are the scene's problem at once.
+#[tokio::test]
+async fn scene_bytes_unlike_their_hash_are_a_failed_fetch() {
+    let (_, hash) = scene(1);
+    let router = Router::new().route(
+        "/v1/worker/scenes/{hash}",
+        get(|| async { "<html>captive portal</html>" }),
+    );
+    let (w, _stop) = inner(&serve(router).await, 1);
+    let Err(e) = fetch_and_build(&w, hash).await else {
+        panic!("a page taken for the scene");
+    };
+    assert!(e.transient, "{e}");
+    assert!(e.message.contains("do not match"), "{e}");
+    // Bytes of their hash that do not parse: lasting.
+    let junk = b"{\"not\": \"a scene\"}".to_vec();
+    let junk_hash = scene_io::hash_bytes(&junk);
+    let router = Router::new().route("/v1/worker/scenes/{hash}", get(move || async move { junk }));
+    let (w, _stop) = inner(&serve(router).await, 1);
+    let Err(e) = fetch_and_build(&w, junk_hash).await else {
+        panic!("junk built");
+    };
+    assert!(!e.transient, "{e}");
+}
