@@ -571,6 +571,7 @@ async fn pump(w: Arc<Inner>) -> Result<(), WorkerError> {
                     // At least as long as the coordinator asked (a full
                     // disk: 5 s), not every 2 s.
                     let mut pause = backoff;
+                    let slow = matches!(e, SendError::Slow);
                     if let SendError::NotStored {
                         status,
                         waits,
@@ -594,6 +595,15 @@ async fn pump(w: Arc<Inner>) -> Result<(), WorkerError> {
                             )
                             .await?;
                         }
+                    }
+                    // A probe that failed goes to the back: the next tries
+                    // another result. Always the first, one result the
+                    // coordinator cannot take (a slow link for its size, a
+                    // merge that fails on it alone) held back every other,
+                    // and the worker, its results counted as held, leased
+                    // nothing more.
+                    if (batch.probe || slow) && pending.len() > 1 {
+                        pending.rotate_left(1);
                     }
                     drop_given_up(&mut pending);
                     let too_slow = give_up_slow(&w, &mut pending);

@@ -1717,3 +1717,92 @@ async fn scene_bytes_unlike_their_hash_are_a_failed_fetch() {
     };
     assert!(!e.transient, "{e}");
 }
+
+/// One result the coordinator keeps refusing (its own 503, so the worker
+/// waits for it) does not hold back the others: each probe tries the next
+/// result. Always the first, the worker delivered nothing more.
+#[tokio::test]
+async fn a_result_refused_again_and_again_holds_back_no_other() {
+    use axum::response::IntoResponse;
+    use std::sync::atomic::AtomicUsize;
+    let (bytes, hash) = scene(1);
+    let granted = Arc::new(AtomicUsize::new(0));
+    let delivered = Arc::new(Mutex::new(Vec::<String>::new()));
+    let router = Router::new()
+        .route(
+            "/v1/worker/register",
+            post(|| async { Json(registered(30_000)) }),
+        )
+        .route(
+            "/v1/worker/leases",
+            post({
+                let granted = granted.clone();
+                move || async move {
+                    let n = granted.fetch_add(1, Ordering::Relaxed);
+                    if n >= 2 {
+                        std::future::pending::<()>().await;
+                    }
+                    Json(LeaseBatch {
+                        leases: vec![unit(&format!("l_{n}"), &hash, 4, 1, 30_000)],
+                    })
+                }
+            }),
+        )
+        .route(
+            "/v1/worker/scenes/{hash}",
+            get(move || async move { bytes }),
+        )
+        .route(
+            "/v1/worker/leases/{id}/heartbeat",
+            post(|| async {
+                Json(HeartbeatReply {
+                    deadline_ms: 0,
+                    cancel: false,
+                    reason: None,
+                    lease_ms: Some(30_000),
+                })
+            }),
+        )
+        .route(
+            "/v1/worker/results",
+            post({
+                let delivered = delivered.clone();
+                move |body: axum::body::Bytes| async move {
+                    let Ok(items) = crate::farm::protocol::decode_result_batch(&body) else {
+                        return StatusCode::BAD_REQUEST.into_response();
+                    };
+                    if items.iter().any(|(id, _)| *id == "l_0") {
+                        let body = crate::farm::protocol::ErrorBody {
+                            error: "unavailable".into(),
+                            detail: "the server cannot serve this right now".into(),
+                            line: None,
+                        };
+                        return (StatusCode::SERVICE_UNAVAILABLE, Json(body)).into_response();
+                    }
+                    let mut d = delivered.lock().expect("lock");
+                    d.extend(items.iter().map(|(id, _)| id.to_string()));
+                    Json(ResultBatchReply {
+                        results: items
+                            .iter()
+                            .map(|(id, _)| crate::farm::protocol::BatchItemReply {
+                                lease_id: id.to_string(),
+                                status: BatchItemStatus::Accepted,
+                                error: None,
+                            })
+                            .collect(),
+                        leases: Vec::new(),
+                    })
+                    .into_response()
+                }
+            }),
+        );
+    let (shutdown_tx, worker) = one_thread_worker(router).await;
+    let t0 = tokio::time::Instant::now();
+    while delivered.lock().expect("lock").is_empty() && t0.elapsed() < Duration::from_secs(10) {
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+    let _ = shutdown_tx.send(());
+    let _ = tokio::time::timeout(Duration::from_secs(20), worker).await;
+    assert!(granted.load(Ordering::Relaxed) >= 2, "both units leased");
+    assert_eq!(*delivered.lock().expect("lock"), ["l_1"]);
+}
