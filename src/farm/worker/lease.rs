@@ -158,9 +158,13 @@ pub(super) async fn lease_batch(w: &Inner, max: usize) -> Result<Option<Vec<Leas
         Ok(r) => {
             let status = r.status();
             let detail = refusal_detail(r).await;
-            if status == StatusCode::BAD_REQUEST && reg.takes_wait_ms {
+            if status == StatusCode::BAD_REQUEST && reg.takes_wait_ms && detail.contains("wait_ms")
+            {
                 // A coordinator rolled back past `wait_ms` on the same data
                 // folder knows this worker's id, and refused every poll.
+                // (Only its word naming the field: a proxy's 400 is not
+                // that, and long polls without it wait out a lease for a
+                // unit granted as the worker's side times them out.)
                 tracing::warn!(detail, "lease request refused; asking without wait_ms");
                 w.drop_wait_ms(&reg);
             } else {

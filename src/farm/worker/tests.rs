@@ -1355,12 +1355,15 @@ async fn empty_answers_that_did_not_wait_slow_the_polls_down() {
 /// it: one built before the field refuses requests that have it (400, to
 /// every poll, for ever). One that takes it and then refuses it (rolled
 /// back on the same data folder, where the worker's id still stands) is
-/// asked without it from then on: the worker sat idle.
+/// asked without it from then on: the worker sat idle. A 400 that does
+/// not name `wait_ms` (a proxy's) is not that, and changes nothing.
 #[tokio::test]
 async fn lease_requests_carry_wait_ms_only_when_the_coordinator_takes_it() {
     use axum::response::IntoResponse;
-    // (Says it takes `wait_ms`, refuses it.)
-    for (takes, refuses) in [(false, false), (true, false), (true, true)] {
+    // (Says it takes `wait_ms`, refuses it with this detail.)
+    let unknown = Some("invalid JSON: unknown field `wait_ms`");
+    let other = Some("bad request");
+    for (takes, refuses) in [(false, None), (true, None), (true, unknown), (true, other)] {
         let (seen_tx, mut seen_rx) = watch::channel(Vec::<serde_json::Value>::new());
         let mut reg = serde_json::to_value(registered(30_000)).expect("json");
         if !takes {
@@ -1377,10 +1380,10 @@ async fn lease_requests_carry_wait_ms_only_when_the_coordinator_takes_it() {
                 post(move |Json(body): Json<serde_json::Value>| async move {
                     let waits = body.get("wait_ms").is_some();
                     seen_tx.send_modify(|s| s.push(body));
-                    if refuses && waits {
+                    if let Some(detail) = refuses.filter(|_| waits) {
                         let body = crate::farm::protocol::ErrorBody {
                             error: "bad_request".into(),
-                            detail: "invalid JSON: unknown field `wait_ms`".into(),
+                            detail: detail.into(),
                             line: None,
                         };
                         return (StatusCode::BAD_REQUEST, Json(body)).into_response();
@@ -1401,13 +1404,13 @@ async fn lease_requests_carry_wait_ms_only_when_the_coordinator_takes_it() {
         let asked = Some(serde_json::json!(1000));
         let expected = match (takes, refuses) {
             (false, _) => [None, None],
-            (true, false) => [asked.clone(), asked],
-            (true, true) => [asked, None],
+            (true, d) if d == unknown => [asked, None],
+            (true, _) => [asked.clone(), asked],
         };
         assert_eq!(
             waits[..2],
             expected,
-            "takes {takes}, refuses {refuses}: {seen:?}"
+            "takes {takes}, refuses {refuses:?}: {seen:?}"
         );
     }
 }
