@@ -542,6 +542,17 @@ pub fn run(args: ConvergeArgs) -> Result<(), Box<dyn Error>> {
         pool,
         base,
     };
+    // `naive`'s irradiance at each portal is computed at its first use, on
+    // one thread while the others wait: a setup, not a sample's cost, kept
+    // out of its first rung's time (with many portals and lights, the whole
+    // of it).
+    if args
+        .methods
+        .iter()
+        .any(|m| m.integrator != IntegratorKind::Reference && m.portal_light == PortalLight::Naive)
+    {
+        scene.portal_irradiance(0);
+    }
 
     if !args.no_memory_check {
         let s = r.settings(
