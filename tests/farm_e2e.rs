@@ -187,19 +187,40 @@ async fn submit_wait_waits_for_room_in_a_full_queue() {
     let o = submit_one(false).output().expect("submit");
     assert!(!o.status.success());
     assert!(String::from_utf8_lossy(&o.stderr).contains("queue_full"));
-    let waiting = submit_one(true).spawn().expect("submit --wait");
-    tokio::time::sleep(Duration::from_millis(500)).await;
+    let mut waiting = submit_one(true).spawn().expect("submit --wait");
+    // Its stderr, read as it comes: the worker starts once it said it
+    // waits (started after a fixed pause, a slow start of `submit` found
+    // the queue already drained, and never waited).
+    let stderr = waiting.stderr.take().expect("piped stderr");
+    let (said_tx, said_rx) = std::sync::mpsc::channel();
+    let reader = std::thread::spawn(move || {
+        use std::io::BufRead;
+        let mut all = String::new();
+        for line in std::io::BufReader::new(stderr).lines() {
+            let Ok(line) = line else { break };
+            if line.contains("the server's queue is full") {
+                let _ = said_tx.send(());
+            }
+            all.push_str(&line);
+            all.push('\n');
+        }
+        all
+    });
+    let said = tokio::task::spawn_blocking(move || said_rx.recv_timeout(Duration::from_secs(30)))
+        .await
+        .expect("join");
+    assert!(said.is_ok(), "submit --wait never said it waits");
     let _w = worker(&url, "w1", None);
     wait_until(&url, &first.id, 60, "the first job ends", |j| {
         j.state == JobState::Completed
     })
     .await;
-    let o = tokio::task::spawn_blocking(move || waiting.wait_with_output())
+    let status = tokio::task::spawn_blocking(move || waiting.wait())
         .await
         .expect("join")
         .expect("submit --wait");
-    let err = String::from_utf8_lossy(&o.stderr);
-    assert!(o.status.success(), "{err}");
+    let err = reader.join().expect("stderr reader");
+    assert!(status.success(), "{err}");
     assert!(err.contains("the server's queue is full"), "{err}");
     assert!(err.contains("completed"), "{err}");
 }

@@ -1009,9 +1009,11 @@ async fn heartbeats_follow_a_lease_shortened_by_a_restart() {
     }
     let addr = s.addr;
     let dir = s.stop().await;
-    let s = Server::start_at(addr, dir, lease(300)).await;
+    // (900 ms: a beat every 300 ms, against the old pace's 2 s, with room
+    // for a beat late on a loaded machine while the render takes the cores.)
+    let s = Server::start_at(addr, dir, lease(900)).await;
     // The old pace (2 s) brings the first beat, which resumes the lease;
-    // then 3 s of beats every 100 ms, or an expiry at the old pace.
+    // then 3 s of beats every 300 ms, or an expiry at the old pace.
     let expired = || async {
         let text = c
             .get(format!("{}/metrics", s.url))
@@ -3855,7 +3857,9 @@ async fn skipped_job_keeps_its_key(damage: &str) {
 /// a silent worker's too.
 #[tokio::test]
 async fn leases_expire_on_time_while_a_job_end_write_waits() {
-    let lease_time = Duration::from_millis(400);
+    // Long enough that a reaper tick late under load (which renews every
+    // lease, as after a stall) is rare, short against the 5 s wait.
+    let lease_time = Duration::from_secs(1);
     let s = Server::start(|c| {
         c.sched.lease = lease_time;
         c.sched.max_unit_failures = 1;
@@ -3889,8 +3893,11 @@ async fn leases_expire_on_time_while_a_job_end_write_waits() {
     wait_for_expiries(&c, &s.url, 2).await;
     let took = t0.elapsed();
     lock.execute_batch("ROLLBACK").expect("unlock");
+    // 1.5 leases when on time; the reaper waiting for the write made it
+    // at least the store's 5 s busy timeout past the first expiry. The
+    // margin is two stall renewals.
     assert!(
-        took < lease_time * 3,
+        took < lease_time * 7 / 2,
         "the second lease expired {took:?} after the first was granted (leases of {lease_time:?})"
     );
     assert_eq!(job(&c, &s.url, &b.id).await.state, JobState::Failed);

@@ -392,11 +392,12 @@ async fn an_unread_image_holds_its_memory_until_the_send_deadline() {
         "GET /v1/jobs/{}/image?format=pfm HTTP/1.1\r\nhost: {}\r\n\r\n",
         j.id, s.addr
     );
+    // Before the request: the stall, and its deadline, begin after it.
+    let t = Instant::now();
     unread.write_all(get.as_bytes()).await.expect("request");
     let head = read_head(&mut unread).await;
     assert_eq!(status_of(&head), Some(200), "{head}");
 
-    let t = Instant::now();
     let r = c
         .get(format!("{}/v1/jobs/{}/image?format=pfm", s.url, j.id))
         .send()
@@ -407,9 +408,8 @@ async fn an_unread_image_holds_its_memory_until_the_send_deadline() {
     let whole = r.bytes().await.expect("second image").len();
     assert!(whole > 12 << 20, "{whole} bytes");
     // It waited for the unread response's memory, which the deadline
-    // freed (the stall began before the head was read, so a little less
-    // than the grace is possible).
-    assert!(waited >= grace * 3 / 4, "answered after {waited:?}");
+    // freed, a grace after the stall began at the earliest.
+    assert!(waited >= grace, "answered after {waited:?}");
     let (got, closed) = read_all(&mut unread).await;
     assert!(
         closed && got.len() < whole,

@@ -1346,9 +1346,13 @@ async fn empty_answers_that_did_not_wait_slow_the_polls_down() {
     let (shutdown_tx, worker) = one_thread_worker(router).await;
     tokio::time::sleep(Duration::from_secs(2)).await;
     stop_worker(shutdown_tx, worker).await;
-    // Pauses of 0.1, 0.2, 0.4, 0.8 s and more (each up to half again).
+    // Pauses of 0.1, 0.2, 0.4, 0.8 s and more (each up to half again):
+    // about 5 polls. Unpaused, one a round trip: hundreds. An answer
+    // slowed past 50 ms by a loaded machine reads as a long poll and
+    // starts the pauses again (4 polls more each), so the bound leaves
+    // room for three of those and is still far below the unpaused rate.
     let polls = polls.load(Ordering::Relaxed);
-    assert!((2..=6).contains(&polls), "{polls} polls in 2 s");
+    assert!((2..=20).contains(&polls), "{polls} polls in 2 s");
 }
 
 /// Lease requests carry `wait_ms` only to a coordinator that says it takes
