@@ -320,6 +320,8 @@ struct Farm {
     proxy_url: String,
     coord: Proc,
     workers: Vec<Proc>,
+    /// The name of each slot's worker now.
+    names: Vec<String>,
     started: usize,
 }
 
@@ -334,6 +336,10 @@ impl Farm {
         };
         let name = format!("w{slot}-{}", self.started);
         self.started += 1;
+        match self.names.get_mut(slot) {
+            Some(n) => *n = name.clone(),
+            None => self.names.push(name.clone()),
+        }
         worker(via, &name, Some(&self.dir.join(format!("{name}.log"))))
     }
 
@@ -353,6 +359,24 @@ impl Farm {
         let (c, url) = coordinator(&self.data, &self.addr, LEASE_MS, COORDINATOR_FLAGS);
         assert_eq!(url, self.url, "restarted coordinator on another address");
         self.coord = c;
+    }
+}
+
+/// Until worker `name` holds a unit (10 s at most: then the kill goes on,
+/// and the expiry check at the end says what came of it).
+async fn wait_holding(c: &reqwest::Client, url: &str, name: &str) {
+    let t0 = Instant::now();
+    while t0.elapsed() < Duration::from_secs(10) {
+        if let Ok(r) = c.get(format!("{url}/v1/workers")).send().await
+            && let Ok(list) = r.json::<portalfarm::farm::protocol::WorkerList>().await
+            && list
+                .workers
+                .iter()
+                .any(|w| w.name == name && !w.current.is_empty())
+        {
+            return;
+        }
+        tokio::time::sleep(Duration::from_millis(20)).await;
     }
 }
 
@@ -495,6 +519,7 @@ async fn jobs_survive_killed_workers_restarted_coordinator_and_cut_uploads() {
         proxy_url,
         coord,
         workers: Vec::new(),
+        names: Vec::new(),
         started: 0,
     };
     for slot in 0..WORKERS {
@@ -506,11 +531,21 @@ async fn jobs_survive_killed_workers_restarted_coordinator_and_cut_uploads() {
     let mut jobs = Vec::new();
     let (mut kills, mut restarts) = (0u32, 0u32);
     let t0 = Instant::now();
-    for step in &plan {
+    let last_restart = plan
+        .iter()
+        .rposition(|s| matches!(s.fault, Fault::RestartCoordinator(_)));
+    for (i, step) in plan.iter().enumerate() {
         tokio::time::sleep(Duration::from_millis(step.wait_ms)).await;
         keep_backlog(&c, &url, &mut jobs).await;
         match step.fault {
             Fault::KillWorker(slot) => {
+                // After the last restart, a kill must leave a lease to
+                // expire (what the test checks there): the victim is
+                // killed once it holds one (a replacement started a
+                // moment before may hold none yet).
+                if last_restart.is_some_and(|r| i > r) {
+                    wait_holding(&c, &url, &farm.names[slot]).await;
+                }
                 tokio::task::block_in_place(|| farm.kill_worker(slot));
                 kills += 1;
             }
