@@ -517,7 +517,13 @@ async fn pump(w: Arc<Inner>) -> Result<(), WorkerError> {
             };
             match sent {
                 Ok(leases) => {
-                    refusals = Refusals::default();
+                    // Another result landed; one refused alone still waits,
+                    // alone, and its refusals go on counting.
+                    if pending.iter().any(|d| d.suspect) {
+                        batch.probe = true;
+                    } else {
+                        refusals = Refusals::default();
+                    }
                     backoff = Duration::from_millis(100);
                     for l in leases {
                         start_unit(&w, &mut units, l);
@@ -583,7 +589,11 @@ async fn pump(w: Arc<Inner>) -> Result<(), WorkerError> {
                         let heard = pending.iter().all(|d| d.alive.heard());
                         // (Emptied, `pending` resets the refusals above.)
                         if refusals.refused(status, waits, heard, w.reg().lease_ms) {
-                            let refused = std::mem::take(&mut pending);
+                            // Those refused alone; the others get their try.
+                            let (refused, kept) = std::mem::take(&mut pending)
+                                .into_iter()
+                                .partition::<Vec<Done>, _>(|d| d.suspect);
+                            pending = kept;
                             let given_up = give_up_refused(&w, &refused, status);
                             polling(
                                 &w,

@@ -688,10 +688,22 @@ async fn one_thread_worker(
     oneshot::Sender<()>,
     tokio::task::JoinHandle<Result<(), WorkerError>>,
 ) {
+    worker_of(router, 1).await
+}
+
+/// A worker of `threads` render threads against a stub serving `router`,
+/// running; the sender stops it.
+async fn worker_of(
+    router: Router,
+    threads: usize,
+) -> (
+    oneshot::Sender<()>,
+    tokio::task::JoinHandle<Result<(), WorkerError>>,
+) {
     let cfg = WorkerConfig {
         coordinator: serve(router).await,
         token: None,
-        threads: 1,
+        threads,
         name: "test".into(),
         ca_cert: None,
         connect_to: None,
@@ -1625,6 +1637,9 @@ async fn no_units_are_asked_for_while_a_held_lease_is_unheard() {
         );
         tokio::time::sleep(Duration::from_millis(20)).await;
     }
+    // A request that passed before the first refused beat is answered by
+    // now, even late on a loaded machine: not counted against phase 1.
+    tokio::time::sleep(Duration::from_millis(500)).await;
     phase.store(1, Ordering::Relaxed);
     // Longer than the poll's longest pause after an empty answer, with its
     // jitter (1.5 s), and than its backoff after the refusals (3 s).
@@ -1727,7 +1742,9 @@ async fn scene_bytes_unlike_their_hash_are_a_failed_fetch() {
 
 /// One result the coordinator keeps refusing (its own 503, so the worker
 /// waits for it) does not hold back the others: each probe tries the next
-/// result. Always the first, the worker delivered nothing more.
+/// result. Always the first, the worker delivered nothing more. Nor does
+/// it go back into a batch once another lands: every upload after the
+/// first refusal carries one result.
 #[tokio::test]
 async fn a_result_refused_again_and_again_holds_back_no_other() {
     use axum::response::IntoResponse;
@@ -1735,6 +1752,7 @@ async fn a_result_refused_again_and_again_holds_back_no_other() {
     let (bytes, hash) = scene(1);
     let granted = Arc::new(AtomicUsize::new(0));
     let delivered = Arc::new(Mutex::new(Vec::<String>::new()));
+    let batched = Arc::new(AtomicUsize::new(0));
     let router = Router::new()
         .route(
             "/v1/worker/register",
@@ -1746,7 +1764,7 @@ async fn a_result_refused_again_and_again_holds_back_no_other() {
                 let granted = granted.clone();
                 move || async move {
                     let n = granted.fetch_add(1, Ordering::Relaxed);
-                    if n >= 2 {
+                    if n >= 4 {
                         std::future::pending::<()>().await;
                     }
                     Json(LeaseBatch {
@@ -1773,11 +1791,14 @@ async fn a_result_refused_again_and_again_holds_back_no_other() {
         .route(
             "/v1/worker/results",
             post({
-                let delivered = delivered.clone();
+                let (delivered, batched) = (delivered.clone(), batched.clone());
                 move |body: axum::body::Bytes| async move {
                     let Ok(items) = crate::farm::protocol::decode_result_batch(&body) else {
                         return StatusCode::BAD_REQUEST.into_response();
                     };
+                    if items.len() > 1 {
+                        batched.fetch_add(1, Ordering::Relaxed);
+                    }
                     if items.iter().any(|(id, _)| *id == "l_0") {
                         let body = crate::farm::protocol::ErrorBody {
                             error: "unavailable".into(),
@@ -1803,13 +1824,20 @@ async fn a_result_refused_again_and_again_holds_back_no_other() {
                 }
             }),
         );
-    let (shutdown_tx, worker) = one_thread_worker(router).await;
+    let (shutdown_tx, worker) = worker_of(router, 3).await;
     let t0 = tokio::time::Instant::now();
-    while delivered.lock().expect("lock").is_empty() && t0.elapsed() < Duration::from_secs(10) {
+    while delivered.lock().expect("lock").len() < 3 && t0.elapsed() < Duration::from_secs(10) {
         tokio::time::sleep(Duration::from_millis(20)).await;
     }
     let _ = shutdown_tx.send(());
     let _ = tokio::time::timeout(Duration::from_secs(20), worker).await;
-    assert!(granted.load(Ordering::Relaxed) >= 2, "both units leased");
-    assert_eq!(*delivered.lock().expect("lock"), ["l_1"]);
+    assert!(granted.load(Ordering::Relaxed) >= 4, "four units leased");
+    let mut got = delivered.lock().expect("lock").clone();
+    got.sort();
+    assert_eq!(got, ["l_1", "l_2", "l_3"]);
+    // (The first upload may carry l_0 with others.)
+    assert!(
+        batched.load(Ordering::Relaxed) <= 1,
+        "the refused result went back into batches"
+    );
 }

@@ -57,13 +57,23 @@ impl Drop for Hearing {
 }
 
 /// Until every lease the worker holds was heard at its last heartbeat
-/// ([`Inner::unheard`]): what a request for units waits for. Not a
-/// deadlock: an unheard lease is heard again, or ends (delivered, given up,
-/// its render stopped), so the wait ends with the worker's hold on it.
+/// ([`Inner::unheard`]): what a request for units waits for. An unheard
+/// lease is heard again, or ends (delivered, given up, its render
+/// stopped), so the wait ends with the worker's hold on it; and after
+/// [`UNHEARD_WAIT`] whatever came of it: heartbeats that fail while the
+/// coordinator takes requests for units (a proxy refusing only them, with
+/// the uploads) held a result for ever, and the worker asked for nothing.
 pub(super) async fn all_heard(w: &Inner) {
     let mut rx = w.unheard.subscribe();
-    let _ = rx.wait_for(|&n| n == 0).await;
+    let most = UNHEARD_WAIT.max(Duration::from_millis(w.reg().lease_ms.saturating_mul(2)));
+    let _ = tokio::time::timeout(most, rx.wait_for(|&n| n == 0)).await;
 }
+
+/// Longest wait of a request for units for the leases held to be heard
+/// (or two leases, if longer): far past any heartbeat round, so that back
+/// from an outage of minutes the first heartbeats, not a poll, reach the
+/// coordinator first.
+const UNHEARD_WAIT: Duration = Duration::from_secs(300);
 
 impl Pace {
     pub(super) fn new(w: &Inner, lease_ms: u64) -> Pace {
@@ -248,6 +258,7 @@ pub(super) async fn work(w: &Arc<Inner>, lease: Lease) -> Option<Done> {
         alive: KeepAlive::start(w, &lease, pace),
         lease,
         slow: 0,
+        suspect: false,
     })
 }
 
@@ -347,20 +358,23 @@ pub(super) async fn heartbeat(w: &Inner, lease_id: &str, timeout: Duration) -> B
         seg(lease_id),
         sender(w)
     );
-    let send = || {
+    let send = |timeout| {
         authed(w.http.post(url(&w.cfg.coordinator, &path)), &w.cfg.token)
             .timeout(timeout)
             .send()
     };
-    let mut r = send().await;
+    let sent = tokio::time::Instant::now();
+    let mut r = send(timeout).await;
     // Once more at once when it failed short of an answer and not for
     // time: a kept-alive connection the coordinator closed as idle (its
     // `--header-timeout-ms`) just as this beat went out on it fails the
     // beat, and the default heartbeat (10 s) is that idle timeout: a
     // one-slot worker's beats raced it on every tick, two lost in a row
-    // left the third at the lease's end.
-    if r.as_ref().is_err_and(|e| !e.is_timeout()) {
-        r = send().await;
+    // left the third at the lease's end. Within the beat's own time: the
+    // beats of a lease go one at a time.
+    let left = timeout.saturating_sub(sent.elapsed());
+    if r.as_ref().is_err_and(|e| !e.is_timeout()) && left >= Duration::from_millis(10) {
+        r = send(left).await;
     }
     match r {
         Ok(r) if r.status().is_success() => {

@@ -94,6 +94,12 @@ pub(super) struct Done {
     /// Uploads of this result, sent alone, that ran out of time (see
     /// [`MAX_SLOW_SENDS`]).
     pub(super) slow: u32,
+    /// Sent alone, and not stored or out of time: while any result is,
+    /// uploads carry one result each (it went back into whole batches
+    /// refused with it as soon as another result landed), and the results
+    /// given up when refusals last ([`Refusals`]) are these, not those
+    /// never tried alone.
+    pub(super) suspect: bool,
 }
 
 /// Heartbeats a finished unit's lease while its result waits: queued
@@ -411,10 +417,16 @@ pub(super) async fn send_results(
                     batch.timed_out(bytes);
                     if n == 1 {
                         pending[0].slow += 1;
+                        pending[0].suspect = true;
                     }
                     return Err(SendError::Slow);
                 }
-                Err(e) => return Err(e),
+                Err(e) => {
+                    if n == 1 && matches!(e, SendError::NotStored { .. }) {
+                        pending[0].suspect = true;
+                    }
+                    return Err(e);
+                }
             };
             tracing::warn!(%refusal, results = n, "result batch refused");
             let dropped: Vec<Done> = pending.drain(..n).collect();
@@ -554,10 +566,16 @@ pub(super) async fn send_one_result(w: &Inner, pending: &mut Vec<Done>) -> Resul
             Err(SendError::Slow) => {
                 if let Some(first) = pending.first_mut() {
                     first.slow += 1;
+                    first.suspect = true;
                 }
                 return Err(SendError::Slow);
             }
-            Err(e) => return Err(e),
+            Err(e) => {
+                if let (Some(first), SendError::NotStored { .. }) = (pending.first_mut(), &e) {
+                    first.suspect = true;
+                }
+                return Err(e);
+            }
         },
     }
     pending.remove(0);
