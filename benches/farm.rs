@@ -26,6 +26,11 @@
 //!    a coordinator with one in-process worker (a slot per core), in rounds
 //!    that alternate the two; each round's ratio and the ratio of the
 //!    fastest of each, in one run.
+//! 3. Job listing under the scheduler's lock: a page of `GET /v1/jobs`
+//!    (every state, and `state=queued`) and the metrics' job counts, with
+//!    1 000 and with `FARM_BENCH_KEPT` (default 200 000) jobs kept, 99.9 %
+//!    of them ended; each a mean over repeated calls, and the ratio of the
+//!    two sizes (a page should cost the same however many jobs are kept).
 //!
 //! Environment: `FARM_BENCH_WORKERS` (simulated workers, default 64),
 //! `FARM_BENCH_SLOTS` (units each leases and answers per request, as a real
@@ -42,21 +47,23 @@
 //! `FARM_BENCH_SIZE`/`FARM_BENCH_SPP` (overhead job, default 512 / 64),
 //! `FARM_BENCH_ROUNDS` (overhead: alternating local/farm rounds, default 3),
 //! `FARM_BENCH_SCENE` (default scenes/spheres.obj),
-//! `FARM_BENCH_ONLY` (`throughput` or `overhead`: run one of the two),
+//! `FARM_BENCH_ONLY` (`throughput`, `overhead` or `listing`: run one),
 //! `FARM_BENCH_DURABILITY` (`power`: an fsync per commit, see
 //! `--durability`; default `process`).
 
 use std::time::{Duration, Instant};
 
 use portalfarm::farm::client::Client;
+use portalfarm::farm::coordinator::scheduler::{JobEntry, NewJob, SchedConfig, Scheduler};
 use portalfarm::farm::coordinator::{self, CoordinatorConfig};
 use portalfarm::farm::protocol::{
-    BatchItemStatus, LeaseBatchRequest, RESULT_BATCH_MEDIA_TYPE, RegisterWorker, Registered,
-    SampleRange, SubmitJob, encode_result_batch,
+    BatchItemStatus, JobState, LeaseBatchRequest, RESULT_BATCH_MEDIA_TYPE, RegisterWorker,
+    Registered, SampleRange, SubmitJob, encode_result_batch,
 };
 use portalfarm::farm::store::Durability;
 use portalfarm::farm::worker::{self, WorkerConfig};
 use portalfarm::render::{Limits, Rect, SettingsOverrides, TileBuffer, render_frame};
+use portalfarm::scene::model::SceneDefaults;
 use portalfarm::scene::{Scene, parse};
 
 type Error = Box<dyn std::error::Error + Send + Sync>;
@@ -828,13 +835,96 @@ fn main() -> Result<(), Error> {
         .enable_all()
         .build()?;
     let only = std::env::var("FARM_BENCH_ONLY").unwrap_or_default();
+    let runs = |part: &str| only.is_empty() || only == part;
+    if runs("listing") {
+        listing()?;
+    }
     rt.block_on(async {
-        if only != "overhead" {
+        if runs("throughput") {
             throughput(&text).await?;
         }
-        if only != "throughput" {
+        if runs("overhead") {
             overhead(&path, &text).await?;
         }
         Ok(())
     })
+}
+
+/// A scheduler holding `n` jobs of one 4x4 unit, every thousandth still
+/// queued and the rest completed, as a coordinator that keeps ended jobs
+/// (the default) holds them after a long run.
+fn scheduler_with_jobs(n: u64) -> Result<Scheduler, Error> {
+    let mut s = Scheduler::new(SchedConfig::default(), [7; 32]);
+    let settings = SettingsOverrides {
+        width: Some(4),
+        height: Some(4),
+        tile: Some(4),
+        spp: Some(1),
+        ..Default::default()
+    }
+    .resolve(&SceneDefaults::default(), &Limits::default())?;
+    let scene = std::sync::Arc::new(Vec::new());
+    for i in 0..n {
+        let mut j = JobEntry::new(NewJob {
+            id: format!("j_{i:09}"),
+            seq: i + 1,
+            name: String::new(),
+            priority: 0,
+            scene_hash: "h".into(),
+            scene_json: scene.clone(),
+            settings: settings.clone(),
+            created_ms: i,
+            idempotency_key: None,
+            request_hash: None,
+        });
+        if i % 1000 != 0 {
+            j.state = JobState::Completed;
+            j.run = None;
+            j.finished_ms = Some(i);
+        }
+        s.add_job(j);
+    }
+    Ok(s)
+}
+
+/// Mean seconds of one call of `f`, over enough calls to fill 0.2 s.
+fn mean_secs(mut f: impl FnMut() -> usize) -> f64 {
+    let mut sink = 0;
+    let (mut calls, t0) = (0u64, Instant::now());
+    while calls < 10 || t0.elapsed() < Duration::from_millis(200) {
+        sink += f();
+        calls += 1;
+    }
+    std::hint::black_box(sink);
+    t0.elapsed().as_secs_f64() / calls as f64
+}
+
+fn listing() -> Result<(), Error> {
+    let kept = u64::from(env_u32("FARM_BENCH_KEPT", 200_000));
+    let small = scheduler_with_jobs(1000)?;
+    let large = scheduler_with_jobs(kept)?;
+    println!("job listing (one thread, the scheduler's calls alone):");
+    type Case<'a> = (&'a str, &'a dyn Fn(&Scheduler) -> usize);
+    let cases: [Case; 3] = [
+        ("page of 100, every state", &|s| {
+            s.page(u64::MAX, None, 100).0.len()
+        }),
+        ("page of 100, state=queued", &|s| {
+            s.page(u64::MAX, Some(JobState::Queued), 100).0.len()
+        }),
+        ("job counts (/metrics)", &|s| s.job_counts().len()),
+    ];
+    for (what, f) in cases {
+        let a = mean_secs(|| f(&small));
+        let b = mean_secs(|| f(&large));
+        println!(
+            "  {what}: {:.2} us with 1000 jobs kept ({} listed), {:.2} us with {kept} ({} listed); ratio {:.2}",
+            a * 1e6,
+            f(&small),
+            b * 1e6,
+            f(&large),
+            b / a
+        );
+    }
+    Ok(())
 }
