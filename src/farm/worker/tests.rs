@@ -1431,19 +1431,13 @@ async fn lease_requests_carry_wait_ms_only_when_the_coordinator_takes_it() {
     }
 }
 
-/// Uploads the coordinator cannot store (503 `unavailable`, `Retry-After:
-/// 1`) are sent again no sooner than it asked, one result at a time until
-/// one is stored. They came every 2 s (100 ms at first), each with the
-/// whole batch again.
-#[tokio::test]
-async fn uploads_not_stored_wait_as_asked_and_probe_with_one_result() {
-    use axum::response::IntoResponse;
-    use std::sync::atomic::AtomicUsize;
+/// A stub coordinator that registers workers with 30 s leases, grants a
+/// new 4x4 one-sample unit `l_N` at each of the first `units` polls
+/// (later ones wait for ever), counted in `granted`, serves its scene and
+/// extends every heartbeat; a test adds the results route it watches.
+fn granting_each_poll(units: usize, granted: Arc<std::sync::atomic::AtomicUsize>) -> Router {
     let (bytes, hash) = scene(1);
-    let granted = Arc::new(AtomicUsize::new(0));
-    // (When, and how many results.)
-    let uploads = Arc::new(Mutex::new(Vec::<(tokio::time::Instant, usize)>::new()));
-    let router = Router::new()
+    Router::new()
         .route(
             "/v1/worker/register",
             post(|| async { Json(registered(30_000)) }),
@@ -1452,6 +1446,9 @@ async fn uploads_not_stored_wait_as_asked_and_probe_with_one_result() {
             "/v1/worker/leases",
             post(move || async move {
                 let n = granted.fetch_add(1, Ordering::Relaxed);
+                if n >= units {
+                    std::future::pending::<()>().await;
+                }
                 Json(LeaseBatch {
                     leases: vec![unit(&format!("l_{n}"), &hash, 4, 1, 30_000)],
                 })
@@ -1472,31 +1469,44 @@ async fn uploads_not_stored_wait_as_asked_and_probe_with_one_result() {
                 })
             }),
         )
-        .route(
-            "/v1/worker/results",
-            post({
-                let uploads = uploads.clone();
-                move |body: axum::body::Bytes| async move {
-                    let n = crate::farm::protocol::decode_result_batch(&body)
-                        .map_or(0, |items| items.len());
-                    uploads
-                        .lock()
-                        .expect("lock")
-                        .push((tokio::time::Instant::now(), n));
-                    let body = crate::farm::protocol::ErrorBody {
-                        error: "unavailable".into(),
-                        detail: "the server cannot serve this right now".into(),
-                        line: None,
-                    };
-                    (
-                        StatusCode::SERVICE_UNAVAILABLE,
-                        [(axum::http::header::RETRY_AFTER, "1")],
-                        Json(body),
-                    )
-                        .into_response()
-                }
-            }),
-        );
+}
+
+/// Uploads the coordinator cannot store (503 `unavailable`, `Retry-After:
+/// 1`) are sent again no sooner than it asked, one result at a time until
+/// one is stored. They came every 2 s (100 ms at first), each with the
+/// whole batch again.
+#[tokio::test]
+async fn uploads_not_stored_wait_as_asked_and_probe_with_one_result() {
+    use axum::response::IntoResponse;
+    use std::sync::atomic::AtomicUsize;
+    let granted = Arc::new(AtomicUsize::new(0));
+    // (When, and how many results.)
+    let uploads = Arc::new(Mutex::new(Vec::<(tokio::time::Instant, usize)>::new()));
+    let router = granting_each_poll(usize::MAX, granted).route(
+        "/v1/worker/results",
+        post({
+            let uploads = uploads.clone();
+            move |body: axum::body::Bytes| async move {
+                let n = crate::farm::protocol::decode_result_batch(&body)
+                    .map_or(0, |items| items.len());
+                uploads
+                    .lock()
+                    .expect("lock")
+                    .push((tokio::time::Instant::now(), n));
+                let body = crate::farm::protocol::ErrorBody {
+                    error: "unavailable".into(),
+                    detail: "the server cannot serve this right now".into(),
+                    line: None,
+                };
+                (
+                    StatusCode::SERVICE_UNAVAILABLE,
+                    [(axum::http::header::RETRY_AFTER, "1")],
+                    Json(body),
+                )
+                    .into_response()
+            }
+        }),
+    );
     let (shutdown_tx, worker) = one_thread_worker(router).await;
     tokio::time::sleep(Duration::from_millis(3300)).await;
     let stopped_at = tokio::time::Instant::now();
@@ -1749,81 +1759,45 @@ async fn scene_bytes_unlike_their_hash_are_a_failed_fetch() {
 async fn a_result_refused_again_and_again_holds_back_no_other() {
     use axum::response::IntoResponse;
     use std::sync::atomic::AtomicUsize;
-    let (bytes, hash) = scene(1);
     let granted = Arc::new(AtomicUsize::new(0));
     let delivered = Arc::new(Mutex::new(Vec::<String>::new()));
     let batched = Arc::new(AtomicUsize::new(0));
-    let router = Router::new()
-        .route(
-            "/v1/worker/register",
-            post(|| async { Json(registered(30_000)) }),
-        )
-        .route(
-            "/v1/worker/leases",
-            post({
-                let granted = granted.clone();
-                move || async move {
-                    let n = granted.fetch_add(1, Ordering::Relaxed);
-                    if n >= 4 {
-                        std::future::pending::<()>().await;
-                    }
-                    Json(LeaseBatch {
-                        leases: vec![unit(&format!("l_{n}"), &hash, 4, 1, 30_000)],
-                    })
+    let router = granting_each_poll(4, granted.clone()).route(
+        "/v1/worker/results",
+        post({
+            let (delivered, batched) = (delivered.clone(), batched.clone());
+            move |body: axum::body::Bytes| async move {
+                let Ok(items) = crate::farm::protocol::decode_result_batch(&body) else {
+                    return StatusCode::BAD_REQUEST.into_response();
+                };
+                if items.len() > 1 {
+                    batched.fetch_add(1, Ordering::Relaxed);
                 }
-            }),
-        )
-        .route(
-            "/v1/worker/scenes/{hash}",
-            get(move || async move { bytes }),
-        )
-        .route(
-            "/v1/worker/leases/{id}/heartbeat",
-            post(|| async {
-                Json(HeartbeatReply {
-                    deadline_ms: 0,
-                    cancel: false,
-                    reason: None,
-                    lease_ms: Some(30_000),
-                })
-            }),
-        )
-        .route(
-            "/v1/worker/results",
-            post({
-                let (delivered, batched) = (delivered.clone(), batched.clone());
-                move |body: axum::body::Bytes| async move {
-                    let Ok(items) = crate::farm::protocol::decode_result_batch(&body) else {
-                        return StatusCode::BAD_REQUEST.into_response();
+                if items.iter().any(|(id, _)| *id == "l_0") {
+                    let body = crate::farm::protocol::ErrorBody {
+                        error: "unavailable".into(),
+                        detail: "the server cannot serve this right now".into(),
+                        line: None,
                     };
-                    if items.len() > 1 {
-                        batched.fetch_add(1, Ordering::Relaxed);
-                    }
-                    if items.iter().any(|(id, _)| *id == "l_0") {
-                        let body = crate::farm::protocol::ErrorBody {
-                            error: "unavailable".into(),
-                            detail: "the server cannot serve this right now".into(),
-                            line: None,
-                        };
-                        return (StatusCode::SERVICE_UNAVAILABLE, Json(body)).into_response();
-                    }
-                    let mut d = delivered.lock().expect("lock");
-                    d.extend(items.iter().map(|(id, _)| id.to_string()));
-                    Json(ResultBatchReply {
-                        results: items
-                            .iter()
-                            .map(|(id, _)| crate::farm::protocol::BatchItemReply {
-                                lease_id: id.to_string(),
-                                status: BatchItemStatus::Accepted,
-                                error: None,
-                            })
-                            .collect(),
-                        leases: Vec::new(),
-                    })
-                    .into_response()
+                    return (StatusCode::SERVICE_UNAVAILABLE, Json(body)).into_response();
                 }
-            }),
-        );
+                let mut d = delivered.lock().expect("lock");
+                d.extend(items.iter().map(|(id, _)| id.to_string()));
+                Json(ResultBatchReply {
+                    results: items
+                        .iter()
+                        .map(|(id, _)| crate::farm::protocol::BatchItemReply {
+                            lease_id: id.to_string(),
+                            status: BatchItemStatus::Accepted,
+                            error: None,
+                        })
+                        .collect(),
+                    leases: Vec::new(),
+                })
+                .into_response()
+            }
+        }),
+    );
     let (shutdown_tx, worker) = worker_of(router, 3).await;
     let t0 = tokio::time::Instant::now();
     while delivered.lock().expect("lock").len() < 3 && t0.elapsed() < Duration::from_secs(10) {
