@@ -2257,7 +2257,10 @@ async fn units_a_poll_brings_start_while_results_wait() {
 async fn results_answered_408_429_or_a_stray_404_are_sent_again() {
     use std::sync::atomic::Ordering;
     for status in [408, 429, 404] {
-        let s = Server::start(lenient_with_lease(600)).await;
+        // (A lease of 1 s: a heartbeat late on a loaded machine is no
+        // expiry, while two leases of refusals are still long enough for
+        // results dropped to show as units leased again.)
+        let s = Server::start(lenient_with_lease(1000)).await;
         let c = http();
         let j = submit_ok(&c, &s.url, &small(), 0).await;
         let on = std::sync::Arc::new(AtomicBool::new(true));
@@ -2266,7 +2269,7 @@ async fn results_answered_408_429_or_a_stray_404_are_sent_again() {
         let what = format!("{status}: no upload refused");
         wait_until(|| refused.load(Ordering::SeqCst) >= 2, &what).await;
         // Two leases of refusals, then the link heals.
-        tokio::time::sleep(Duration::from_millis(1200)).await;
+        tokio::time::sleep(Duration::from_millis(2000)).await;
         on.store(false, Ordering::SeqCst);
         wait_completed(&c, &s.url, &j.id).await;
         let units = j.progress.units_total;
@@ -2631,7 +2634,9 @@ async fn a_batch_refused_as_too_large_is_sent_in_smaller_ones() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_result_that_never_arrives_in_time_is_given_up() {
     use std::sync::atomic::Ordering;
-    let s = Server::start(lenient_with_lease(600)).await;
+    // (The tries' pauses, not the lease, set its length; 1.5 s leases leave
+    // room for a heartbeat late on a loaded machine.)
+    let s = Server::start(lenient_with_lease(1500)).await;
     let c = http();
     let one = one_unit();
     submit_ok(&c, &s.url, &one, 0).await;
@@ -2807,10 +2812,12 @@ async fn cancel(c: &reqwest::Client, url: &str, id: &str) {
 /// worker and its unit, and enough such workers failed the job).
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn leases_live_through_a_slow_scene_fetch() {
-    let s = Server::start(|c| c.sched.lease = Duration::from_millis(600)).await;
+    // A fetch of 2.5 leases of 1 s (leases of 600 ms were a late heartbeat
+    // away from an expiry on a loaded machine).
+    let s = Server::start(|c| c.sched.lease = Duration::from_secs(1)).await;
     let c = http();
     let j = submit_ok(&c, &s.url, &small(), 0).await;
-    let (proxy, ..) = proxy_scene_fetches(s.url.clone(), 0, Duration::from_millis(1500)).await;
+    let (proxy, ..) = proxy_scene_fetches(s.url.clone(), 0, Duration::from_millis(2500)).await;
     render_through(&c, &s.url, &j.id, proxy, "slow-link").await;
     let expired = metric(&c, &s.url, "portalfarm_units_total{event=\"expired\"}").await;
     assert_eq!(expired, Some(0));
