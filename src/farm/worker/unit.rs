@@ -98,9 +98,10 @@ impl Pace {
         let beat = heartbeat(w, lease_id, beat_timeout(self.lease_ms)).await;
         self.hearing.set(matches!(beat, Beat::Unheard));
         if let Beat::Extended(Some(lease_ms)) = beat {
-            if Pace::interval(w, lease_ms) != self.every {
-                self.every = Pace::interval(w, lease_ms);
-                self.tick = ticker(self.every);
+            let every = Pace::interval(w, lease_ms);
+            if every != self.every {
+                self.every = every;
+                self.tick = ticker(every);
             }
             self.lease_ms = lease_ms;
         }

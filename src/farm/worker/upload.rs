@@ -102,6 +102,21 @@ pub(super) struct Done {
     pub(super) suspect: bool,
 }
 
+impl Done {
+    /// Its upload alone failed with `e`: out of time, counted towards
+    /// [`MAX_SLOW_SENDS`]; that or not stored makes it suspect.
+    fn failed_alone(&mut self, e: &SendError) {
+        match e {
+            SendError::Slow => {
+                self.slow += 1;
+                self.suspect = true;
+            }
+            SendError::NotStored { .. } => self.suspect = true,
+            _ => {}
+        }
+    }
+}
+
 /// Heartbeats a finished unit's lease while its result waits: queued
 /// behind other uploads, retried while the coordinator cannot store it, or
 /// on a slow link. Left to lapse, the lease would count a failure against
@@ -411,19 +426,14 @@ pub(super) async fn send_results(
                     return Err(SendError::Smaller);
                 }
                 Ok(refusal) => refusal,
-                Err(SendError::Slow) => {
+                Err(e) => {
                     // Fewer bytes next time, down to one result, which
                     // counts its own timeouts.
-                    batch.timed_out(bytes);
-                    if n == 1 {
-                        pending[0].slow += 1;
-                        pending[0].suspect = true;
+                    if matches!(e, SendError::Slow) {
+                        batch.timed_out(bytes);
                     }
-                    return Err(SendError::Slow);
-                }
-                Err(e) => {
-                    if n == 1 && matches!(e, SendError::NotStored { .. }) {
-                        pending[0].suspect = true;
+                    if n == 1 {
+                        pending[0].failed_alone(&e);
                     }
                     return Err(e);
                 }
@@ -563,16 +573,9 @@ pub(super) async fn send_one_result(w: &Inner, pending: &mut Vec<Done>) -> Resul
                 let error = format!("result refused: {refusal}");
                 report_all(w, std::slice::from_ref(first), &error).await;
             }
-            Err(SendError::Slow) => {
-                if let Some(first) = pending.first_mut() {
-                    first.slow += 1;
-                    first.suspect = true;
-                }
-                return Err(SendError::Slow);
-            }
             Err(e) => {
-                if let (Some(first), SendError::NotStored { .. }) = (pending.first_mut(), &e) {
-                    first.suspect = true;
+                if let Some(first) = pending.first_mut() {
+                    first.failed_alone(&e);
                 }
                 return Err(e);
             }
