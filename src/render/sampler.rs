@@ -18,7 +18,8 @@ pub const SOBOL_DIMS: u32 = 12;
 #[derive(Debug, Clone, Copy)]
 pub struct PixelSampler {
     pixel_seed: u64,
-    /// `hash(seed ^ 0x79c68e4a)`: the scramble of the sample index.
+    /// `hash(high word of the seed ^ 0x79c68e4a)`: the scramble of the
+    /// sample index (`sample_4d`'s shuffle).
     index_scramble: u32,
     /// `hash_int4` of each Sobol set's scramble.
     set_scrambles: [[u32; 4]; SOBOL_SETS],
@@ -37,8 +38,15 @@ impl PixelSampler {
     #[inline]
     fn from_seed(pixel_seed: u64) -> PixelSampler {
         use sobol_burley::parts::{Int4, hash, hash_int4};
+        // `sample_4d` takes one 32-bit seed for both its index shuffle and
+        // its scrambles; here the shuffle takes the seed's high word and the
+        // scrambles its low word, so two pixels share their Sobol points only
+        // if all 64 bits agree. With one word, pixels whose seeds met in it
+        // (birthday odds: ~500 pairs in a 1080p frame) drew the same points
+        // for every sample: correlated noise between unrelated pixels.
+        let (shuffle_seed, scramble_seed) = ((pixel_seed >> 32) as u32, pixel_seed as u32);
         // The constants and mixing of `sample_4d`'s scramble, per set.
-        let s = (pixel_seed as u32).wrapping_mul(0x9c8f_2d3b);
+        let s = scramble_seed.wrapping_mul(0x9c8f_2d3b);
         let mut set_scrambles = [[0u32; 4]; SOBOL_SETS];
         for (set, out) in set_scrambles.iter_mut().enumerate() {
             let d = set as u32;
@@ -53,7 +61,7 @@ impl PixelSampler {
         }
         PixelSampler {
             pixel_seed,
-            index_scramble: hash(pixel_seed as u32 ^ 0x79c6_8e4a),
+            index_scramble: hash(shuffle_seed ^ 0x79c6_8e4a),
             set_scrambles,
             tables: &SOBOL_TABLES,
         }
@@ -335,8 +343,9 @@ mod tests {
                 (z >> 40) as u32 & 0xffff
             };
             let seed = z as u32;
-            // `sample_4d` takes the low 32 bits of the pixel seed.
-            let pixel = PixelSampler::from_seed(u64::from(seed) | (z << 32));
+            // `sample_4d` takes one seed for its shuffle (here the pixel
+            // seed's high word) and its scrambles (the low word).
+            let pixel = PixelSampler::from_seed(u64::from(seed) * 0x1_0000_0001);
             for set in 0..SOBOL_SETS {
                 assert_eq!(
                     sobol_4d(
@@ -353,8 +362,43 @@ mod tests {
         }
     }
 
+    /// `sobol_burley::sample_4d` with its index shuffle and its scrambles
+    /// seeded apart, composed from the crate's parts as `sample_4d` composes
+    /// them (checked against it with one seed for both).
+    fn sample_4d_split(index: u32, set: u32, shuffle_seed: u32, scramble_seed: u32) -> [f32; 4] {
+        use sobol_burley::parts::{
+            Int4, hash, hash_int4, owen_scramble_int4_rev, owen_scramble_rev, sobol_int4_rev,
+        };
+        let shuffled_rev =
+            owen_scramble_rev(index.reverse_bits(), hash(shuffle_seed ^ 0x79c6_8e4a));
+        let seed: Int4 = [scramble_seed.wrapping_mul(0x9c8f_2d3b); 4].into();
+        let scramble =
+            seed ^ [set; 4].into() ^ [0x912f_69ba, 0x174f_18ab, 0x691e_72ca, 0xb40c_c1b8].into();
+        owen_scramble_int4_rev(sobol_int4_rev(shuffled_rev, set), hash_int4(scramble))
+            .reverse_bits()
+            .to_f32_norm()
+    }
+
+    #[test]
+    fn sample_4d_split_is_sample_4d_with_one_seed() {
+        let mut z = 11u64;
+        for _ in 0..2_000 {
+            z = mix64(z);
+            let (index, set, seed) = (
+                (z >> 48) as u32,
+                (z >> 32) as u32 % SOBOL_SETS as u32,
+                z as u32,
+            );
+            assert_eq!(
+                sample_4d_split(index, set, seed, seed),
+                sobol_burley::sample_4d(index, set, seed)
+            );
+        }
+    }
+
     /// Whatever order the dimensions are read in (the camera's, a jump into
-    /// the bounce's, back), each Sobol dimension is `sample_4d`'s lane.
+    /// the bounce's, back), each Sobol dimension is the lane of `sample_4d`
+    /// shuffled by the pixel seed's high word and scrambled by its low word.
     /// This reads the version dispatched at run time (SSE4.1 on a CPU that
     /// has it); `sobol_tables_equal_sample_4d` checks the plain lanes.
     #[test]
@@ -368,9 +412,9 @@ mod tests {
                 (z >> 20) as u32 & 0xffff,
             );
             let pixel = PixelSampler::new(9, x, y);
-            let seed = pixel.pixel_seed as u32;
+            let (high, low) = ((pixel.pixel_seed >> 32) as u32, pixel.pixel_seed as u32);
             let want: Vec<f32> = (0..SOBOL_DIMS)
-                .map(|d| sobol_burley::sample_4d(index, d / 4, seed)[(d % 4) as usize])
+                .map(|d| sample_4d_split(index, d / 4, high, low)[(d % 4) as usize])
                 .collect();
             let start = (z >> 40) as u32 % SOBOL_DIMS;
             let mut smp = pixel.sample(index);
@@ -406,6 +450,28 @@ mod tests {
         let (n, p) = (f64::from(values), 511.0 / 512.0);
         let bound = n * p - 6.0 * (n * p * (1.0 - p)).sqrt();
         assert!(f64::from(fine) >= bound, "{fine} of {values} below {bound}");
+    }
+
+    /// Two pixels whose seeds share a low word (about 500 pairs of a 1080p
+    /// frame's) still draw different Sobol points: each 32-bit value of the
+    /// first 64 samples differs. Seeded by the low word alone, every value
+    /// was equal, so their noise was one noise.
+    #[test]
+    fn pixels_sharing_half_their_seed_draw_different_points() {
+        let mut z = 17u64;
+        for _ in 0..50 {
+            z = mix64(z);
+            let a = PixelSampler::from_seed(z);
+            let b = PixelSampler::from_seed(z ^ ((mix64(z) | 1) << 32));
+            let mut equal = 0;
+            for s in 0..64 {
+                let (mut sa, mut sb) = (a.sample(s), b.sample(s));
+                for _ in 0..SOBOL_DIMS {
+                    equal += u32::from(sa.next_1d() == sb.next_1d());
+                }
+            }
+            assert_eq!(equal, 0, "seeds {z:#x} and {:#x}", b.pixel_seed);
+        }
     }
 
     #[test]
