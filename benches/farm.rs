@@ -789,8 +789,14 @@ async fn overhead(path: &str, scene_text: &str) -> Result<(), Error> {
         client.wait(&job.id, |_| {}).await?;
         let farm = t.elapsed().as_secs_f64();
         let farm_cpu = (process_cpu() - cpu).as_secs_f64();
+        let (w, h) = (job.settings.width, job.settings.height);
+        let max_len = portalfarm::render::output::max_encoded_len(w, h);
         let bytes = client
-            .image(&job.id, portalfarm::render::output::ImageFormat::Pfm)
+            .image(
+                &job.id,
+                portalfarm::render::output::ImageFormat::Pfm,
+                max_len,
+            )
             .await?;
         same &= bytes
             == portalfarm::render::output::encode(

@@ -16,6 +16,7 @@ use crate::farm::store::Durability;
 use crate::farm::worker::{self, WorkerConfig};
 use crate::render::Limits;
 use crate::render::output::ImageFormat;
+use crate::render::output::max_encoded_len;
 
 type CliResult = Result<(), Box<dyn Error>>;
 
@@ -663,7 +664,8 @@ pub fn run_submit(args: SubmitArgs) -> CliResult {
         let first = done.non_finite.iter().map(|n| [n.x, n.y, n.sample]);
         super::warn_samples(first, done.non_finite_count, done.clipped_count);
         if let (Some(path), Some(format)) = (&args.output, format) {
-            let bytes = client.image(&done.id, format).await?;
+            let max_len = max_encoded_len(done.settings.width, done.settings.height);
+            let bytes = client.image(&done.id, format, max_len).await?;
             super::write_output(path, &bytes)?;
             eprintln!("wrote {}", path.display());
         }

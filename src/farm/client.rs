@@ -26,6 +26,12 @@ pub enum ClientError {
     Tls(#[from] crate::farm::tls::TlsError),
     #[error("encoding the request: {0}")]
     Encode(String),
+    /// An image answer longer than any encoding of its frame can be
+    /// ([`crate::render::output::max_encoded_len`]): not the coordinator's.
+    #[error(
+        "the image went past {0} bytes, more than any encoding of its frame: not portalfarm's answer"
+    )]
+    TooLarge(u64),
     #[error("job {id} {state}{}", error.as_ref().map(|e| format!(": {e}")).unwrap_or_default())]
     JobEnded {
         id: String,
@@ -286,12 +292,20 @@ impl Client {
     /// error after hours of rendering when the server restarted or a proxy
     /// answered 502 just then. Not bound by the client's 120 s either (a
     /// large frame on a slow link takes longer): its answer must start
-    /// within 10 minutes and never pause for 45 s.
-    pub async fn image(&self, id: &str, format: ImageFormat) -> Result<Vec<u8>, ClientError> {
+    /// within 10 minutes and never pause for 45 s. Nor may it be longer
+    /// than `max_len` bytes (for the job's frame,
+    /// [`crate::render::output::max_encoded_len`]), so an endless answer
+    /// from something in between fails rather than filling memory.
+    pub async fn image(
+        &self,
+        id: &str,
+        format: ImageFormat,
+        max_len: u64,
+    ) -> Result<Vec<u8>, ClientError> {
         let path = format!("/v1/jobs/{id}/image?format={}", format.name());
         let mut outage = Outage::default();
         loop {
-            match self.image_once(&path).await {
+            match self.image_once(&path, max_len).await {
                 Err(e) if outage.rides_out(&e) => {
                     outage.tell("image not fetched", &e);
                     outage.pause().await;
@@ -301,7 +315,7 @@ impl Client {
         }
     }
 
-    async fn image_once(&self, path: &str) -> Result<Vec<u8>, ClientError> {
+    async fn image_once(&self, path: &str, max_len: u64) -> Result<Vec<u8>, ClientError> {
         let send = self
             .req(reqwest::Method::GET, path)
             .timeout(Duration::from_secs(7 * 24 * 3600))
@@ -310,14 +324,21 @@ impl Client {
             .await
             .map_err(|_| ClientError::Silent(IMAGE_START))??;
         let mut r = Self::check(r).await?;
+        let declared = r.content_length().unwrap_or(0);
+        if declared > max_len {
+            return Err(ClientError::TooLarge(max_len));
+        }
         // The length is the server's word: reserve no more than a large frame's
         // worth up front, and grow past it as the bytes arrive.
-        let mut bytes = Vec::with_capacity(r.content_length().unwrap_or(0).min(64 << 20) as usize);
+        let mut bytes = Vec::with_capacity(declared.min(64 << 20) as usize);
         loop {
             let chunk = tokio::time::timeout(STREAM_SILENCE, r.chunk())
                 .await
                 .map_err(|_| ClientError::Silent(STREAM_SILENCE))??;
             match chunk {
+                Some(c) if (bytes.len() + c.len()) as u64 > max_len => {
+                    return Err(ClientError::TooLarge(max_len));
+                }
                 Some(c) => bytes.extend_from_slice(&c),
                 None => return Ok(bytes),
             }
@@ -492,11 +513,10 @@ impl Outage {
     fn rides_out(&mut self, e: &ClientError) -> bool {
         let transient = match e {
             // Not an answer this client cannot read, nor a certificate it
-            // does not trust: trying again changes neither.
-            // Nor a certificate it does not trust, nor TLS spoken to a plain
-            // HTTP port or the other way round ([`fix_hint`]'s cases): a
-            // `submit` to an https:// URL of a plain server waited 5 minutes
-            // in silence.
+            // does not trust, nor TLS spoken to a plain HTTP port or the
+            // other way round ([`fix_hint`]'s cases): trying again changes
+            // none of them (a `submit` to an https:// URL of a plain server
+            // waited 5 minutes in silence).
             ClientError::Http(e) => {
                 !(e.is_decode() || e.is_builder() || fix_hint(&causes(e)).is_some())
             }
@@ -768,6 +788,44 @@ mod tests {
     /// page held the client, and its memory grew, for as long as it went on.
     #[tokio::test]
     async fn an_endless_error_page_is_read_to_its_cap() {
+        let (addr, server) = endless_answer("502 Bad Gateway").await;
+        let c = Client::new(&format!("http://{addr}"), None).expect("client");
+        let r = tokio::time::timeout(Duration::from_secs(20), c.job("j_1")).await;
+        server.abort();
+        let Ok(Err(ClientError::Api { status, body })) = r else {
+            panic!("not a capped error: {r:?}");
+        };
+        assert_eq!(status, 502);
+        assert_eq!(body.detail.len(), MAX_ERROR_BODY);
+    }
+
+    /// An image answer stops at its cap, whether it runs on past it or says
+    /// up front that it will (then before any wait for its bytes).
+    #[tokio::test]
+    async fn an_endless_image_is_read_to_its_cap() {
+        let cap = 1 << 20;
+        for head in ["200 OK", "200 OK\r\ncontent-length: 1048577"] {
+            let (addr, server) = endless_answer(head).await;
+            let c = Client::new(&format!("http://{addr}"), None).expect("client");
+            let r = tokio::time::timeout(
+                Duration::from_secs(20),
+                c.image("j_1", ImageFormat::Pfm, cap),
+            )
+            .await;
+            server.abort();
+            assert!(
+                matches!(r, Ok(Err(ClientError::TooLarge(n))) if n == cap),
+                "{head}: {r:?}"
+            );
+        }
+    }
+
+    /// A server answering one request with `status` (a status line's code
+    /// and reason, and any headers after it) and an endless chunked body;
+    /// with a `content-length` among the headers, nothing after the head.
+    async fn endless_answer(
+        status: &'static str,
+    ) -> (std::net::SocketAddr, tokio::task::JoinHandle<()>) {
         use tokio::io::{AsyncReadExt, AsyncWriteExt};
         let listener = tokio::net::TcpListener::bind("127.0.0.1:0")
             .await
@@ -779,20 +837,20 @@ mod tests {
             };
             let mut req = [0u8; 4096];
             let _ = sock.read(&mut req).await;
-            let head = "HTTP/1.1 502 Bad Gateway\r\ntransfer-encoding: chunked\r\n\r\n";
+            if status.contains("content-length") {
+                let head = format!("HTTP/1.1 {status}\r\n\r\n");
+                if sock.write_all(head.as_bytes()).await.is_ok() {
+                    std::future::pending::<()>().await;
+                }
+                return;
+            }
+            let head = format!("HTTP/1.1 {status}\r\ntransfer-encoding: chunked\r\n\r\n");
             if sock.write_all(head.as_bytes()).await.is_err() {
                 return;
             }
             let chunk = format!("{:x}\r\n{}\r\n", 4096, "x".repeat(4096));
             while sock.write_all(chunk.as_bytes()).await.is_ok() {}
         });
-        let c = Client::new(&format!("http://{addr}"), None).expect("client");
-        let r = tokio::time::timeout(Duration::from_secs(20), c.job("j_1")).await;
-        server.abort();
-        let Ok(Err(ClientError::Api { status, body })) = r else {
-            panic!("not a capped error: {r:?}");
-        };
-        assert_eq!(status, 502);
-        assert_eq!(body.detail.len(), MAX_ERROR_BODY);
+        (addr, server)
     }
 }

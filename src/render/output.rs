@@ -49,6 +49,15 @@ pub fn encode(film: &Film, format: ImageFormat) -> Result<Vec<u8>, String> {
     }
 }
 
+/// More bytes than any format's encoding of a `width` x `height` film:
+/// twice the largest uncompressed one (EXR's four f32 channels, 16 bytes a
+/// pixel, and a row's offsets and framing) and a MiB of headers. A reader of
+/// an image from elsewhere stops there (a proxy's endless answer).
+pub fn max_encoded_len(width: u32, height: u32) -> u64 {
+    let (w, h) = (u64::from(width), u64::from(height));
+    2 * (16 * w * h + 64 * h) + (1 << 20)
+}
+
 /// The part of `film` inside `rect` (which must lie within it) as a film
 /// of its own: what `GET /v1/jobs/{id}/image?x0=..` encodes.
 pub fn crop(film: &Film, rect: Rect) -> Option<Film> {
@@ -155,5 +164,42 @@ mod encoders {
             .write_to(&mut out, image::ImageFormat::OpenExr)
             .map_err(|e| e.to_string())?;
         Ok(out.into_inner())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::render::sampler::mix64;
+
+    /// Noise compresses worst: every format's encoding of a noisy film, with
+    /// unsampled pixels and values that are not finite among them, stays
+    /// under the bound.
+    #[test]
+    fn encodings_fit_their_bound() {
+        for (w, h) in [(1, 1), (3, 700), (257, 5), (128, 96)] {
+            let mut film = Film::new(w, h);
+            let mut z = u64::from(w * 131 + h);
+            for p in &mut film.pixels {
+                z = mix64(z);
+                if z % 7 != 0 {
+                    let v = [z as f32, (z >> 20) as f32, f32::from_bits((z >> 32) as u32)];
+                    p.add_sample([
+                        f64::from(v[0]) * 1e-12,
+                        f64::from(v[1]) * 1e-9,
+                        f64::from(v[2]),
+                    ]);
+                }
+            }
+            let bound = max_encoded_len(w, h);
+            for format in [ImageFormat::Png, ImageFormat::Pfm, ImageFormat::Exr] {
+                let len = encode(&film, format).expect("encodes").len() as u64;
+                assert!(
+                    len <= bound,
+                    "{} of {w}x{h}: {len} > {bound}",
+                    format.name()
+                );
+            }
+        }
     }
 }

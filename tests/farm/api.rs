@@ -1495,7 +1495,11 @@ async fn in_process_workers_match_local_render() {
         .expect("completed");
     assert_eq!(done.progress.units_done, done.progress.units_total);
     let img = client
-        .image(&j.id, portalfarm::render::output::ImageFormat::Pfm)
+        .image(
+            &j.id,
+            portalfarm::render::output::ImageFormat::Pfm,
+            u64::MAX,
+        )
         .await
         .expect("image");
     let (_, film) = local_render(SCENE, &o);
@@ -1707,7 +1711,11 @@ async fn client_image_rides_out_a_proxys_bad_gateway() {
     .await;
     let client = portalfarm::farm::client::Client::new(&proxied, None).expect("client");
     let img = client
-        .image(&j.id, portalfarm::render::output::ImageFormat::Pfm)
+        .image(
+            &j.id,
+            portalfarm::render::output::ImageFormat::Pfm,
+            u64::MAX,
+        )
         .await
         .expect("image after three refusals");
     assert_eq!(
@@ -1718,7 +1726,11 @@ async fn client_image_rides_out_a_proxys_bad_gateway() {
     assert_eq!(img, pfm(&local_render(SCENE, &o).1));
     let unknown = tokio::time::timeout(
         Duration::from_secs(10),
-        client.image("job_nope", portalfarm::render::output::ImageFormat::Pfm),
+        client.image(
+            "job_nope",
+            portalfarm::render::output::ImageFormat::Pfm,
+            u64::MAX,
+        ),
     )
     .await
     .expect("answered at once");

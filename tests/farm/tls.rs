@@ -39,7 +39,10 @@ async fn completes_as_local(client: &Client, id: &str, secs: u64) {
         .expect("in time")
         .expect("completed");
     assert_eq!(done.state, JobState::Completed);
-    let img = client.image(id, ImageFormat::Pfm).await.expect("image");
+    let img = client
+        .image(id, ImageFormat::Pfm, u64::MAX)
+        .await
+        .expect("image");
     let (_, film) = local_render(SCENE, &small());
     assert_eq!(img, pfm(&film));
 }
@@ -94,7 +97,10 @@ async fn a_farm_over_https_matches_a_local_render() {
     assert!(e.to_string().contains("--ca-cert"), "says what to do: {e}");
     // Not an outage to ride out: the image and the wait fail at once.
     let at_once = Duration::from_secs(10);
-    let image = tokio::time::timeout(at_once, untrusting.image(&job.id, ImageFormat::Pfm));
+    let image = tokio::time::timeout(
+        at_once,
+        untrusting.image(&job.id, ImageFormat::Pfm, u64::MAX),
+    );
     let e = image.await.expect("at once").expect_err("untrusted");
     assert!(e.to_string().contains("--ca-cert"), "{e}");
     let wait = tokio::time::timeout(at_once, untrusting.wait(&job.id, |_| {}));
