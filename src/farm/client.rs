@@ -29,7 +29,7 @@ pub enum ClientError {
     /// An image answer longer than any encoding of its frame can be
     /// ([`crate::render::output::max_encoded_len`]): not the coordinator's.
     #[error(
-        "the image went past {0} bytes, more than any encoding of its frame: not portalfarm's answer"
+        "the image is longer than {0} bytes, more than any encoding of its frame: not portalfarm's answer"
     )]
     TooLarge(u64),
     #[error("job {id} {state}{}", error.as_ref().map(|e| format!(": {e}")).unwrap_or_default())]

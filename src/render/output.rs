@@ -51,11 +51,13 @@ pub fn encode(film: &Film, format: ImageFormat) -> Result<Vec<u8>, String> {
 
 /// More bytes than any format's encoding of a `width` x `height` film:
 /// twice the largest uncompressed one (EXR's four f32 channels, 16 bytes a
-/// pixel, and a row's offsets and framing) and a MiB of headers. A reader of
-/// an image from elsewhere stops there (a proxy's endless answer).
+/// pixel, with its tiles' headers and offsets well inside 64 bytes a row)
+/// and a MiB of headers. A reader of an image from elsewhere stops there (a
+/// proxy's endless answer). Saturates rather than wrapping for any sizes.
 pub fn max_encoded_len(width: u32, height: u32) -> u64 {
     let (w, h) = (u64::from(width), u64::from(height));
-    2 * (16 * w * h + 64 * h) + (1 << 20)
+    let raw = (16 * w).saturating_mul(h).saturating_add(64 * h);
+    raw.saturating_mul(2).saturating_add(1 << 20)
 }
 
 /// The part of `film` inside `rect` (which must lie within it) as a film

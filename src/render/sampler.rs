@@ -18,8 +18,8 @@ pub const SOBOL_DIMS: u32 = 12;
 #[derive(Debug, Clone, Copy)]
 pub struct PixelSampler {
     pixel_seed: u64,
-    /// `hash(high word of the seed ^ 0x79c68e4a)`: the scramble of the
-    /// sample index (`sample_4d`'s shuffle).
+    /// `hash(shuffle seed ^ 0x79c68e4a)` ([`sobol_seeds`]): the scramble of
+    /// the sample index (`sample_4d`'s shuffle).
     index_scramble: u32,
     /// `hash_int4` of each Sobol set's scramble.
     set_scrambles: [[u32; 4]; SOBOL_SETS],
@@ -37,27 +37,11 @@ impl PixelSampler {
 
     #[inline]
     fn from_seed(pixel_seed: u64) -> PixelSampler {
-        use sobol_burley::parts::{Int4, hash, hash_int4};
-        // `sample_4d` takes one 32-bit seed for both its index shuffle and
-        // its scrambles; here the shuffle takes the seed's high word and the
-        // scrambles its low word, so two pixels share their Sobol points only
-        // if all 64 bits agree. With one word, pixels whose seeds met in it
-        // (birthday odds: ~500 pairs in a 1080p frame) drew the same points
-        // for every sample: correlated noise between unrelated pixels.
-        let (shuffle_seed, scramble_seed) = ((pixel_seed >> 32) as u32, pixel_seed as u32);
-        // The constants and mixing of `sample_4d`'s scramble, per set.
-        let s = scramble_seed.wrapping_mul(0x9c8f_2d3b);
+        use sobol_burley::parts::{hash, hash_int4};
+        let (shuffle_seed, words) = sobol_seeds(pixel_seed);
         let mut set_scrambles = [[0u32; 4]; SOBOL_SETS];
         for (set, out) in set_scrambles.iter_mut().enumerate() {
-            let d = set as u32;
-            let scramble: Int4 = [
-                s ^ d ^ 0x912f_69ba,
-                s ^ d ^ 0x174f_18ab,
-                s ^ d ^ 0x691e_72ca,
-                s ^ d ^ 0xb40c_c1b8,
-            ]
-            .into();
-            *out = hash_int4(scramble).into();
+            *out = hash_int4(set_words(words, set as u32).into()).into();
         }
         PixelSampler {
             pixel_seed,
@@ -206,6 +190,35 @@ fn sobol_4d(tables: &SobolTables, shuffled_rev: u32, set: usize, scramble: [u32;
     out
 }
 
+/// What a pixel's Sobol points are seeded by: its index shuffle's seed (the
+/// pixel seed's high word) and one scramble word per lane, all from the
+/// 64-bit pixel seed. `sample_4d` seeds its shuffle and all four lanes by one
+/// 32-bit word, which pixels meet in at birthday odds (~500 pairs in a 1080p
+/// frame): those drew the same points for every sample, one noise in two
+/// places. Nor may the scrambles take one word while the shuffle takes
+/// another: a pixel's first 2^k samples are one aligned block of 2^k Sobol
+/// indices, chosen by the shuffle among 2^(16-k), so pixels sharing the
+/// scramble word would still share their point set (permuted) whenever their
+/// blocks met, always at 2^16 samples. Here two pixels share a dimension's
+/// points only if that lane's word and the shuffle's both meet (2^-64 a pair).
+fn sobol_seeds(pixel_seed: u64) -> (u32, [u32; 4]) {
+    let (a, b) = (
+        mix64(pixel_seed ^ 0x2545_f491_4f6c_dd1d),
+        mix64(pixel_seed ^ 0x94d0_49bb_1331_11eb),
+    );
+    (
+        (pixel_seed >> 32) as u32,
+        [a as u32, (a >> 32) as u32, b as u32, (b >> 32) as u32],
+    )
+}
+
+/// Sobol set `set`'s Owen scramble before hashing: the lanes' words keyed
+/// by the set (`hash_int4` of it is the scramble, as in `sample_4d`).
+fn set_words(words: [u32; 4], set: u32) -> [u32; 4] {
+    let key = set.wrapping_mul(0x9e37_79b9);
+    words.map(|w| w ^ key)
+}
+
 /// A 64-bit finaliser (SplitMix64 / Stafford variant 13).
 #[inline]
 pub fn mix64(mut z: u64) -> u64 {
@@ -343,62 +356,48 @@ mod tests {
                 (z >> 40) as u32 & 0xffff
             };
             let seed = z as u32;
-            // `sample_4d` takes one seed for its shuffle (here the pixel
-            // seed's high word) and its scrambles (the low word).
-            let pixel = PixelSampler::from_seed(u64::from(seed) * 0x1_0000_0001);
-            for set in 0..SOBOL_SETS {
+            // `sample_4d`'s shuffle and per-set scramble words for `seed`.
+            let shuffle = sobol_burley::parts::hash(seed ^ 0x79c6_8e4a);
+            let shuffled_rev =
+                sobol_burley::parts::owen_scramble_rev(index.reverse_bits(), shuffle);
+            for set in 0..SOBOL_SETS as u32 {
+                let s = seed.wrapping_mul(0x9c8f_2d3b) ^ set;
+                let words = [
+                    s ^ 0x912f_69ba,
+                    s ^ 0x174f_18ab,
+                    s ^ 0x691e_72ca,
+                    s ^ 0xb40c_c1b8,
+                ];
+                let want = sobol_burley::sample_4d(index, set, seed);
+                let scramble = sobol_burley::parts::hash_int4(words.into()).into();
                 assert_eq!(
-                    sobol_4d(
-                        pixel.tables,
-                        pixel.sample(index).shuffled_rev,
-                        set,
-                        pixel.set_scrambles[set]
-                    )
-                    .map(to_f32_norm),
-                    sobol_burley::sample_4d(index, set as u32, seed),
+                    sobol_4d(&SOBOL_TABLES, shuffled_rev, set as usize, scramble).map(to_f32_norm),
+                    want,
                     "index {index} set {set} seed {seed}"
                 );
+                assert_eq!(crate_point(index, set, seed, words), want, "crate_point");
             }
         }
     }
 
-    /// `sobol_burley::sample_4d` with its index shuffle and its scrambles
-    /// seeded apart, composed from the crate's parts as `sample_4d` composes
-    /// them (checked against it with one seed for both).
-    fn sample_4d_split(index: u32, set: u32, shuffle_seed: u32, scramble_seed: u32) -> [f32; 4] {
+    /// A point of `sobol_burley`'s sequence composed from the crate's parts
+    /// as `sample_4d` composes them, with the shuffle seeded by
+    /// `shuffle_seed` and set `set` scrambled by `hash_int4(words)`
+    /// (checked against `sample_4d` in `sobol_tables_equal_sample_4d`).
+    fn crate_point(index: u32, set: u32, shuffle_seed: u32, words: [u32; 4]) -> [f32; 4] {
         use sobol_burley::parts::{
-            Int4, hash, hash_int4, owen_scramble_int4_rev, owen_scramble_rev, sobol_int4_rev,
+            hash, hash_int4, owen_scramble_int4_rev, owen_scramble_rev, sobol_int4_rev,
         };
         let shuffled_rev =
             owen_scramble_rev(index.reverse_bits(), hash(shuffle_seed ^ 0x79c6_8e4a));
-        let seed: Int4 = [scramble_seed.wrapping_mul(0x9c8f_2d3b); 4].into();
-        let scramble =
-            seed ^ [set; 4].into() ^ [0x912f_69ba, 0x174f_18ab, 0x691e_72ca, 0xb40c_c1b8].into();
-        owen_scramble_int4_rev(sobol_int4_rev(shuffled_rev, set), hash_int4(scramble))
+        owen_scramble_int4_rev(sobol_int4_rev(shuffled_rev, set), hash_int4(words.into()))
             .reverse_bits()
             .to_f32_norm()
     }
 
-    #[test]
-    fn sample_4d_split_is_sample_4d_with_one_seed() {
-        let mut z = 11u64;
-        for _ in 0..2_000 {
-            z = mix64(z);
-            let (index, set, seed) = (
-                (z >> 48) as u32,
-                (z >> 32) as u32 % SOBOL_SETS as u32,
-                z as u32,
-            );
-            assert_eq!(
-                sample_4d_split(index, set, seed, seed),
-                sobol_burley::sample_4d(index, set, seed)
-            );
-        }
-    }
-
     /// Whatever order the dimensions are read in (the camera's, a jump into
-    /// the bounce's, back), each Sobol dimension is the lane of `sample_4d`
-    /// shuffled by the pixel seed's high word and scrambled by its low word.
+    /// the bounce's, back), each Sobol dimension is the lane of the crate's
+    /// point for the pixel's [`sobol_seeds`].
     /// This reads the version dispatched at run time (SSE4.1 on a CPU that
     /// has it); `sobol_tables_equal_sample_4d` checks the plain lanes.
     #[test]
@@ -412,9 +411,12 @@ mod tests {
                 (z >> 20) as u32 & 0xffff,
             );
             let pixel = PixelSampler::new(9, x, y);
-            let (high, low) = ((pixel.pixel_seed >> 32) as u32, pixel.pixel_seed as u32);
+            let (shuffle_seed, words) = sobol_seeds(pixel.pixel_seed);
             let want: Vec<f32> = (0..SOBOL_DIMS)
-                .map(|d| sample_4d_split(index, d / 4, high, low)[(d % 4) as usize])
+                .map(|d| {
+                    let set = d / 4;
+                    crate_point(index, set, shuffle_seed, set_words(words, set))[(d % 4) as usize]
+                })
                 .collect();
             let start = (z >> 40) as u32 % SOBOL_DIMS;
             let mut smp = pixel.sample(index);
@@ -452,25 +454,39 @@ mod tests {
         assert!(f64::from(fine) >= bound, "{fine} of {values} below {bound}");
     }
 
-    /// Two pixels whose seeds share a low word (about 500 pairs of a 1080p
-    /// frame's) still draw different Sobol points: each 32-bit value of the
-    /// first 64 samples differs. Seeded by the low word alone, every value
-    /// was equal, so their noise was one noise.
+    /// Two pixels whose seeds share a word (about 500 pairs of a 1080p
+    /// frame's share each) still draw different point sets in every Sobol
+    /// dimension, even over all 2^16 samples, where any two pixels of one
+    /// scramble draw the same set. Seeded by the low word alone, the pairs
+    /// sharing it drew the same values; with the shuffle from the high word
+    /// and the scrambles from the low, the same sets in another order.
     #[test]
-    fn pixels_sharing_half_their_seed_draw_different_points() {
-        let mut z = 17u64;
-        for _ in 0..50 {
-            z = mix64(z);
-            let a = PixelSampler::from_seed(z);
-            let b = PixelSampler::from_seed(z ^ ((mix64(z) | 1) << 32));
-            let mut equal = 0;
-            for s in 0..64 {
-                let (mut sa, mut sb) = (a.sample(s), b.sample(s));
-                for _ in 0..SOBOL_DIMS {
-                    equal += u32::from(sa.next_1d() == sb.next_1d());
+    fn pixels_sharing_half_their_seed_draw_different_point_sets() {
+        let points = |p: PixelSampler| -> Vec<Vec<f64>> {
+            let mut dims = vec![Vec::with_capacity(1 << 16); SOBOL_DIMS as usize];
+            for s in 0..1 << 16 {
+                let mut smp = p.sample(s);
+                for d in &mut dims {
+                    d.push(smp.next_1d());
                 }
             }
-            assert_eq!(equal, 0, "seeds {z:#x} and {:#x}", b.pixel_seed);
+            dims.iter_mut().for_each(|d| d.sort_by(f64::total_cmp));
+            dims
+        };
+        let mut z = 17u64;
+        for shared in [0xffff_ffff_u64, 0xffff_ffff << 32] {
+            for _ in 0..2 {
+                z = mix64(z);
+                let other = (z & shared) | (mix64(z) & !shared);
+                assert_ne!(other, z);
+                let (a, b) = (
+                    points(PixelSampler::from_seed(z)),
+                    points(PixelSampler::from_seed(other)),
+                );
+                for d in 0..SOBOL_DIMS as usize {
+                    assert_ne!(a[d], b[d], "dim {d} of seeds {z:#x} and {other:#x}");
+                }
+            }
         }
     }
 
