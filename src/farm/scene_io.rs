@@ -15,12 +15,20 @@ pub struct SceneProblem {
 /// accepted too when the text is a JSON object). External files (`mtllib`)
 /// are refused: a scene received over the network must be self-contained.
 pub fn parse_scene(text: &str) -> Result<SceneDesc, SceneProblem> {
+    parse_scene_with_limits(text, &crate::scene::validate::Limits::default())
+}
+
+/// [`parse_scene`] with explicit limits.
+pub fn parse_scene_with_limits(
+    text: &str,
+    limits: &crate::scene::validate::Limits,
+) -> Result<SceneDesc, SceneProblem> {
     // Both parsers skip a byte order mark, so it must not hide the JSON's
     // brace either.
     let r = if parse::strip_bom(text).trim_start().starts_with('{') {
-        parse::parse_json(text)
+        parse::parse_json_with_limits(text, limits)
     } else {
-        parse::parse_str(text, None)
+        parse::parse_str_with_limits(text, None, limits)
     };
     r.map_err(|e| SceneProblem {
         line: e.line,

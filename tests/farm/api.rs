@@ -200,6 +200,41 @@ async fn an_escaped_scene_under_the_limit_is_read() {
     s.stop().await;
 }
 
+/// A scene's own `samples` and `resolution` past this server's `--max-spp`
+/// and `--max-pixels` are refused at their line (as settings they had no
+/// line to name); settings that replace them are judged instead.
+#[tokio::test]
+async fn scene_lines_past_the_servers_limits_are_refused_at_their_line() {
+    let s = Server::start(|c| {
+        c.limits.max_spp = 100;
+        c.limits.max_pixels = 64 * 64;
+    })
+    .await;
+    let c = http();
+    let url = &s.url;
+    for (line, asks, replaced) in [
+        ("samples 4", "samples 200", json!({"spp": 50})),
+        (
+            "resolution 24 16",
+            "resolution 128 128",
+            json!({"width": 32, "height": 32}),
+        ),
+    ] {
+        let at = SCENE.lines().position(|l| l == line).expect("line") as u32 + 1;
+        let scene = SCENE.replace(line, asks);
+        let b = err(
+            submit(&c, url, json!({"scene": scene})).await,
+            422,
+            "invalid_scene",
+        )
+        .await;
+        assert_eq!(b.line, Some(at), "{asks}: {b:?}");
+        let r = submit(&c, url, json!({"scene": scene, "settings": replaced})).await;
+        assert_eq!(r.status(), 201, "{asks}, replaced: {:?}", r.text().await);
+    }
+    s.stop().await;
+}
+
 #[tokio::test]
 async fn bad_requests_get_json_errors() {
     let s = Server::start(|c| {

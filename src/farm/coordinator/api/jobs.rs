@@ -98,7 +98,8 @@ pub async fn create_job(
         return r;
     }
     let submit = parse_submission(&s, &bytes)?;
-    let (desc, scene_json) = parse_scene_in_budget(parsing, submit.scene).await?;
+    let limits = scene_limits(&s.cfg.limits, &submit.settings);
+    let (desc, scene_json) = parse_scene_in_budget(parsing, submit.scene, limits).await?;
     let settings = submit
         .settings
         .resolve(&desc.defaults, &s.cfg.limits)
@@ -255,16 +256,37 @@ async fn submission_permit(
         .map_err(|e| ApiError::Unavailable(e.to_string()))
 }
 
-/// Parses, builds (to validate) and canonicalizes a scene off the
-/// runtime's threads, holding the submission's share of the scene budget
-/// (`parsing`) while it does: the description and its canonical JSON.
+/// The limits a submitted scene is read with: the scene defaults, and this
+/// server's own samples and pixel limits (`--max-spp`, `--max-pixels`) for
+/// the scene's `samples` and `resolution` where the submission's settings do
+/// not replace them, so that a scene asking for more is refused at its line
+/// (the settings, checked after, have no line to name).
+fn scene_limits(
+    server: &crate::render::settings::Limits,
+    overrides: &SettingsOverrides,
+) -> crate::scene::validate::Limits {
+    let mut limits = crate::scene::validate::Limits::default();
+    if overrides.spp.is_none() {
+        limits.max_samples = limits.max_samples.min(server.max_spp);
+    }
+    if overrides.width.is_none() && overrides.height.is_none() {
+        limits.max_pixels = limits.max_pixels.min(server.max_pixels);
+        limits.max_image_side = limits.max_image_side.min(server.max_image_side);
+    }
+    limits
+}
+
+/// Parses (within `limits`), builds (to validate) and canonicalizes a scene
+/// off the runtime's threads, holding the submission's share of the scene
+/// budget (`parsing`) while it does: the description and its canonical JSON.
 async fn parse_scene_in_budget(
     parsing: tokio::sync::OwnedSemaphorePermit,
     scene_text: String,
+    limits: crate::scene::validate::Limits,
 ) -> ApiResult<(crate::scene::SceneDesc, Vec<u8>)> {
     tokio::task::spawn_blocking(move || {
         let _parsing = parsing;
-        let desc = scene_io::parse_scene(&scene_text)?;
+        let desc = scene_io::parse_scene_with_limits(&scene_text, &limits)?;
         scene_io::build_scene(&desc)?;
         let json = scene_io::canonical_json(&desc);
         Ok::<_, scene_io::SceneProblem>((desc, json))
