@@ -32,6 +32,10 @@ pub enum ClientError {
         "the image is longer than {0} bytes, more than any encoding of its frame: not portalfarm's answer"
     )]
     TooLarge(u64),
+    /// A success answer that is not the JSON asked for, or longer than
+    /// any such answer can be (16 MiB).
+    #[error("the server's answer could not be read (the request may have taken effect): {0}")]
+    Unreadable(String),
     #[error("job {id} {state}{}", error.as_ref().map(|e| format!(": {e}")).unwrap_or_default())]
     JobEnded {
         id: String,
@@ -43,6 +47,12 @@ pub enum ClientError {
 /// Most bytes of an error answer read: the server's are a few hundred; a
 /// proxy's page may be anything, endless included.
 const MAX_ERROR_BODY: usize = 64 << 10;
+
+/// Most bytes of a job answer read (`submit`, `job`, `cancel`): a job is a
+/// few KB, its list of workers a few hundred bytes a worker; an endless 200
+/// from something in between (a proxy, a captive portal, the wrong port)
+/// grew memory at link speed for the whole 120 s of the request.
+const MAX_JOB_ANSWER: u64 = 16 << 20;
 
 /// The start of an error answer's body (up to [`MAX_ERROR_BODY`]), as text;
 /// what could not be read is left out.
@@ -165,6 +175,46 @@ pub(crate) fn causes(e: &dyn std::error::Error) -> String {
     out
 }
 
+/// The body of a success answer, at most `max_len` bytes (else
+/// [`ClientError::TooLarge`], before any wait for them when its declared
+/// length says so), never silent for [`STREAM_SILENCE`].
+async fn read_body(mut r: reqwest::Response, max_len: u64) -> Result<Vec<u8>, ClientError> {
+    let declared = r.content_length().unwrap_or(0);
+    if declared > max_len {
+        return Err(ClientError::TooLarge(max_len));
+    }
+    // The length is the server's word: reserve no more than a large frame's
+    // worth up front, and grow past it as the bytes arrive.
+    let mut bytes = Vec::with_capacity(declared.min(64 << 20) as usize);
+    loop {
+        let chunk = tokio::time::timeout(STREAM_SILENCE, r.chunk())
+            .await
+            .map_err(|_| ClientError::Silent(STREAM_SILENCE))??;
+        match chunk {
+            Some(c) if (bytes.len() + c.len()) as u64 > max_len => {
+                return Err(ClientError::TooLarge(max_len));
+            }
+            Some(c) => bytes.extend_from_slice(&c),
+            None => return Ok(bytes),
+        }
+    }
+}
+
+/// The job a `submit`, `job` or `cancel` answered with: its error answer
+/// as [`ClientError::Api`], a body past [`MAX_JOB_ANSWER`] or not a job as
+/// [`ClientError::Unreadable`].
+async fn job_answer(r: reqwest::Response) -> Result<Job, ClientError> {
+    let bytes = match read_body(Client::check(r).await?, MAX_JOB_ANSWER).await {
+        Err(ClientError::TooLarge(n)) => {
+            return Err(ClientError::Unreadable(format!(
+                "longer than {n} bytes, more than any job's"
+            )));
+        }
+        other => other?,
+    };
+    serde_json::from_slice(&bytes).map_err(|e| ClientError::Unreadable(format!("not a job: {e}")))
+}
+
 fn api_message(status: u16, b: &ErrorBody) -> String {
     let msg = match b.line {
         Some(l) => format!("server said {status} {}: {} (line {l})", b.error, b.detail),
@@ -249,7 +299,7 @@ impl Client {
         if let Some(k) = idempotency_key {
             rb = rb.header(IDEMPOTENCY_HEADER, k);
         }
-        Ok(Self::check(rb.send().await?).await?.json().await?)
+        job_answer(rb.send().await?).await
     }
 
     /// [`Client::submit`] under Idempotency-Key `key`, riding out what
@@ -276,7 +326,7 @@ impl Client {
             .req(reqwest::Method::GET, &format!("/v1/jobs/{id}"))
             .send()
             .await?;
-        Ok(Self::check(r).await?.json().await?)
+        job_answer(r).await
     }
 
     pub async fn cancel(&self, id: &str) -> Result<Job, ClientError> {
@@ -284,7 +334,7 @@ impl Client {
             .req(reqwest::Method::DELETE, &format!("/v1/jobs/{id}"))
             .send()
             .await?;
-        Ok(Self::check(r).await?.json().await?)
+        job_answer(r).await
     }
 
     /// The job's image, riding out what [`Client::wait`] rides out, for up
@@ -323,26 +373,7 @@ impl Client {
         let r = tokio::time::timeout(IMAGE_START, send)
             .await
             .map_err(|_| ClientError::Silent(IMAGE_START))??;
-        let mut r = Self::check(r).await?;
-        let declared = r.content_length().unwrap_or(0);
-        if declared > max_len {
-            return Err(ClientError::TooLarge(max_len));
-        }
-        // The length is the server's word: reserve no more than a large frame's
-        // worth up front, and grow past it as the bytes arrive.
-        let mut bytes = Vec::with_capacity(declared.min(64 << 20) as usize);
-        loop {
-            let chunk = tokio::time::timeout(STREAM_SILENCE, r.chunk())
-                .await
-                .map_err(|_| ClientError::Silent(STREAM_SILENCE))??;
-            match chunk {
-                Some(c) if (bytes.len() + c.len()) as u64 > max_len => {
-                    return Err(ClientError::TooLarge(max_len));
-                }
-                Some(c) => bytes.extend_from_slice(&c),
-                None => return Ok(bytes),
-            }
-        }
+        read_body(Self::check(r).await?, max_len).await
     }
 
     /// Follows the job until it ends, calling `on_update` with each state
@@ -818,6 +849,39 @@ mod tests {
                 "{head}: {r:?}"
             );
         }
+    }
+
+    /// A job answer is read to its cap too (`submit --wait` asks for the
+    /// job at every poll), and one that is not a job says it may have
+    /// taken effect, and is not asked again.
+    #[tokio::test]
+    async fn an_endless_job_answer_is_read_to_its_cap() {
+        for head in ["200 OK", "200 OK\r\ncontent-length: 16777217"] {
+            let (addr, server) = endless_answer(head).await;
+            let c = Client::new(&format!("http://{addr}"), None).expect("client");
+            let r = tokio::time::timeout(Duration::from_secs(20), c.job("j_1")).await;
+            server.abort();
+            let Ok(Err(e @ ClientError::Unreadable(_))) = r else {
+                panic!("{head}: not a capped answer: {r:?}");
+            };
+            assert!(e.to_string().contains("longer than 16777216 bytes"), "{e}");
+            assert!(!Outage::default().rides_out(&e));
+        }
+
+        let app = axum::Router::new().route("/v1/jobs/j_1", axum::routing::get(|| async { "{}" }));
+        let listener = tokio::net::TcpListener::bind("127.0.0.1:0")
+            .await
+            .expect("bind");
+        let addr = listener.local_addr().expect("addr");
+        let served = tokio::spawn(async move { axum::serve(listener, app).await });
+        let c = Client::new(&format!("http://{addr}"), None).expect("client");
+        let e = c.job("j_1").await.expect_err("not a job");
+        served.abort();
+        assert!(
+            e.to_string()
+                .starts_with("the server's answer could not be read (the request may have taken effect): not a job"),
+            "{e}"
+        );
     }
 
     /// A server answering one request with `status` (a status line's code

@@ -257,6 +257,15 @@ pub fn image_share(cfg: &CoordinatorConfig, pixels: u64) -> u32 {
     pixels.min(image_budget(cfg) as u64) as u32
 }
 
+/// What an image request holds of [`Shared::image_pixels`]: a share for
+/// `pixels` pixels ([`image_share`]); none for work of at most
+/// [`BAND_PIXELS`].
+#[derive(Debug, Default)]
+pub struct ImageMemory {
+    _permit: Option<tokio::sync::OwnedSemaphorePermit>,
+    pixels: u64,
+}
+
 /// Copies `band` of `from` (frame coordinates) into `out`, which holds
 /// `rect` of the frame; `band` lies inside both.
 fn copy_rect(from: &Film, band: Rect, rect: Rect, out: &mut Film) {
@@ -527,6 +536,31 @@ impl Shared {
         Ok(())
     }
 
+    /// Makes `held` cover work on `pixels` pixels, waiting for the memory.
+    /// A smaller share is let go first: requests each holding part of the
+    /// budget while they wait for the rest could wait for ever.
+    pub async fn hold_image_memory(
+        &self,
+        held: &mut ImageMemory,
+        pixels: u64,
+    ) -> Result<(), ApiError> {
+        if pixels <= u64::from(BAND_PIXELS) || pixels <= held.pixels {
+            return Ok(());
+        }
+        *held = ImageMemory::default();
+        let permit = self
+            .image_pixels
+            .clone()
+            .acquire_many_owned(image_share(&self.cfg, pixels))
+            .await
+            .map_err(|e| ApiError::Unavailable(e.to_string()))?;
+        *held = ImageMemory {
+            _permit: Some(permit),
+            pixels,
+        };
+        Ok(())
+    }
+
     /// Copies `rect` of job `id`'s live film into `out` band by band, taking
     /// the scheduler lock for one band at a time (about [`BAND_PIXELS`]
     /// pixels, a fraction of a millisecond) and pausing between bands, so a
@@ -575,10 +609,17 @@ impl Shared {
     /// copied outside the scheduler lock (`Shared::copy_live_film`), so a
     /// small rectangle costs little and a whole frame stalls nobody. `Err`
     /// for a rectangle outside the frame.
+    ///
+    /// `memory` is what the caller holds for the rectangle; a film found
+    /// only in the store is decoded whole to be cut, so it is first grown
+    /// to the whole frame. (Sized beforehand, a request that found the film
+    /// in memory and waited while the job's end was written decoded the
+    /// whole stored frame under a rectangle's share.)
     pub async fn film_region(
         self: &Arc<Self>,
         id: &str,
         rect: Option<Rect>,
+        memory: &mut ImageMemory,
     ) -> Result<Option<Arc<Film>>, ApiError> {
         let outside = || {
             ApiError::BadRequest(
@@ -638,7 +679,7 @@ impl Shared {
             return match copied {
                 Some(f) => Ok(Some(Arc::new(f))),
                 // Ended and written meanwhile: from the store.
-                None => Box::pin(self.film_region(id, rect)).await,
+                None => Box::pin(self.film_region(id, rect, memory)).await,
             };
         }
         // A live job before its first unit has no film and none stored:
@@ -647,7 +688,9 @@ impl Shared {
             return Ok(Some(Arc::new(Film::new(whole.width(), whole.height()))));
         }
         // A read of up to gigabytes, and its decoding: off the runtime's
-        // threads.
+        // threads, and within the image budget.
+        self.hold_image_memory(memory, u64::from(w) * u64::from(h))
+            .await?;
         let me = self.clone();
         let id2 = id.to_string();
         let film = tokio::task::spawn_blocking(move || {
@@ -1214,6 +1257,79 @@ mod tests {
         drop(all);
         write.await.expect("task").expect("written");
         assert!(shared.store.film("j").expect("read").is_some());
+    }
+
+    /// A rectangle of a job whose film is only in the store waits for the
+    /// whole frame's image memory, however little its caller held: the
+    /// stored film is decoded whole to be cut. (The share was sized before
+    /// the wait, so a request that saw the film in memory, and waited while
+    /// the job's end was written, decoded the whole frame under its
+    /// rectangle's share, or under none.)
+    #[tokio::test]
+    async fn a_stored_films_rectangle_waits_for_the_whole_frames_memory() {
+        let dir = tempfile::tempdir().expect("tempdir");
+        let mut cfg = CoordinatorConfig::new(dir.path());
+        cfg.limits.max_pixels = 256 * 256;
+        {
+            let store = Store::open(dir.path(), "test", cfg.durability).expect("store");
+            let mut settings = crate::render::SettingsOverrides::default()
+                .resolve(&Default::default(), &Default::default())
+                .expect("settings");
+            (settings.width, settings.height) = (256, 256);
+            let mut row = crate::farm::store::tests::job_row("j");
+            row.settings_json = serde_json::to_string(&settings).expect("settings json");
+            store
+                .write(vec![Op::Job(Box::new(row))])
+                .await
+                .expect("job row");
+            let mut film = Film::new(256, 256);
+            film.pixels[257].add_sample([1.0, 2.0, 3.0]);
+            store
+                .write(vec![Op::Finish {
+                    id: "j".into(),
+                    state: "completed".into(),
+                    finished_ms: 1,
+                    error: None,
+                    end_summary_json: "{}".into(),
+                    film: Some(crate::render::output::film_to_bytes(&film)),
+                }])
+                .await
+                .expect("end");
+        }
+        let (shared, _stop, _) = open_state(cfg).await.expect("state");
+        let budget = image_budget(&shared.cfg) as u32;
+        let most = shared
+            .image_pixels
+            .acquire_many(budget - 200 * 100)
+            .await
+            .expect("all but a rectangle's share");
+        let me = shared.clone();
+        let read = tokio::spawn(async move {
+            // A rectangle's share, as a caller that found the film in
+            // memory took.
+            let mut memory = ImageMemory::default();
+            let rect = Rect::new(0, 0, 200, 100);
+            me.hold_image_memory(&mut memory, rect.area() as u64)
+                .await
+                .expect("a rectangle's share");
+            me.film_region("j", Some(rect), &mut memory).await
+        });
+        // Unread while the frame's memory is held (the read and decoding
+        // of a 256x256 film take milliseconds; a slow machine can only
+        // hide that).
+        tokio::time::sleep(Duration::from_millis(300)).await;
+        assert!(
+            !read.is_finished(),
+            "decoded the whole frame without its memory"
+        );
+        drop(most);
+        let film = read
+            .await
+            .expect("task")
+            .expect("read")
+            .expect("the job's film");
+        assert_eq!((film.width, film.height), (200, 100));
+        assert_eq!(film.pixels[201].count, 1);
     }
 
     /// Ended jobs' summaries load as stored: a row of the first shape (no

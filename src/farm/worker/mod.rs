@@ -446,8 +446,6 @@ async fn pump(w: Arc<Inner>) -> Result<(), WorkerError> {
     // Before the next poll: paces registering again, so a coordinator that
     // forgets every id at once (two behind one address) is not hammered.
     let mut poll_delay = Duration::ZERO;
-    // When uploads end once stopping (see [`cut_at_stop`]).
-    let mut stop_deadline: Option<tokio::time::Instant> = None;
     loop {
         while let Some(r) = units.try_join_next() {
             pending.extend(r.ok().flatten());
@@ -506,7 +504,7 @@ async fn pump(w: Arc<Inner>) -> Result<(), WorkerError> {
             let send = cut_at_stop(
                 send_results(&w, &mut pending, room, &mut batch),
                 w.stop.clone(),
-                &mut stop_deadline,
+                &w.stopped_at,
             );
             let sent = polling(&w, send, &mut poll, &mut units, &mut stop, &mut poll_delay).await?;
             let (sent, stopping) = match sent {
@@ -665,22 +663,26 @@ const STOP_UPLOAD: Duration = Duration::from_secs(8);
 const STOP_RELEASE: Duration = Duration::from_secs(5);
 
 /// `work`'s output, or `None` once the worker has been told to stop (or
-/// was already) and `deadline` passed without it. The first call that sees
-/// the stop sets `deadline`, [`STOP_UPLOAD`] from then; later calls keep
-/// it, and past it do not start `work` at all.
+/// was already) and [`STOP_UPLOAD`] has passed since `stopped_at` without
+/// it: every upload after the stop shares that deadline, and one past it
+/// is not started. (Counted from when the upload first saw the stop, a stop
+/// during a round of failure reports moved it as late as the reports'
+/// own 10 s, and the releases after it had 1 ms.)
 async fn cut_at_stop<T>(
     work: impl Future<Output = T>,
     mut stop: watch::Receiver<bool>,
-    deadline: &mut Option<tokio::time::Instant>,
+    stopped_at: &std::sync::OnceLock<tokio::time::Instant>,
 ) -> Option<T> {
     tokio::pin!(work);
-    if deadline.is_none() {
+    if stopped_at.get().is_none() {
         tokio::select! {
             r = &mut work => return Some(r),
             _ = stopped(&mut stop) => {}
         }
     }
-    let at = *deadline.get_or_insert_with(|| tokio::time::Instant::now() + STOP_UPLOAD);
+    // (Set before the stop is sent: the fallback serves tests that only
+    // send it.)
+    let at = *stopped_at.get_or_init(tokio::time::Instant::now) + STOP_UPLOAD;
     if tokio::time::Instant::now() >= at {
         return None;
     }

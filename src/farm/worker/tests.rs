@@ -235,32 +235,36 @@ async fn a_release_that_failed_is_not_logged_as_given_back() {
 }
 
 /// Once stopped, every upload shares one deadline, [`STOP_UPLOAD`] after
-/// the stop was first seen (each batch had its own: three that hung took
-/// three times as long), and one past it is not started.
+/// the stop (each batch had its own: three that hung took three times as
+/// long), however late the first upload sees it (counted from then, a stop
+/// during a round of failure reports left the releases after it 1 ms), and
+/// one past it is not started.
 #[tokio::test(start_paused = true)]
 async fn uploads_after_a_stop_share_one_deadline() {
     let (stop_tx, stop) = watch::channel(false);
-    let mut deadline = None;
-    let t0 = tokio::time::Instant::now();
+    let stopped_at = std::sync::OnceLock::new();
     let before = async { tokio::time::sleep(Duration::from_secs(1)).await };
     assert_eq!(
-        cut_at_stop(before, stop.clone(), &mut deadline).await,
+        cut_at_stop(before, stop.clone(), &stopped_at).await,
         Some(())
     );
-    assert_eq!(deadline, None, "no stop yet");
+    let t0 = tokio::time::Instant::now();
+    let _ = stopped_at.set(t0);
     let _ = stop_tx.send(true);
+    // Busy elsewhere (a failure report) when the stop came.
+    tokio::time::advance(Duration::from_secs(2)).await;
     let started = Arc::new(AtomicBool::new(false));
     for _ in 0..3 {
         let hung = async {
             started.store(true, Ordering::Relaxed);
             std::future::pending::<()>().await
         };
-        assert_eq!(cut_at_stop(hung, stop.clone(), &mut deadline).await, None);
+        assert_eq!(cut_at_stop(hung, stop.clone(), &stopped_at).await, None);
     }
-    assert_eq!(t0.elapsed(), Duration::from_secs(1) + STOP_UPLOAD);
+    assert_eq!(t0.elapsed(), STOP_UPLOAD);
     started.store(false, Ordering::Relaxed);
     let late = async { started.store(true, Ordering::Relaxed) };
-    assert_eq!(cut_at_stop(late, stop.clone(), &mut deadline).await, None);
+    assert_eq!(cut_at_stop(late, stop.clone(), &stopped_at).await, None);
     assert!(
         !started.load(Ordering::Relaxed),
         "not started past the deadline"

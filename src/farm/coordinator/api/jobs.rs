@@ -20,7 +20,7 @@ use super::request::{
 use crate::farm::coordinator::error::ApiError;
 use crate::farm::coordinator::key_locks::KeyGuard;
 use crate::farm::coordinator::scheduler::{JobEntry, NewJob, new_id, now_ms};
-use crate::farm::coordinator::{AppState, BAND_PIXELS, Shared, image_share};
+use crate::farm::coordinator::{AppState, ImageMemory, Shared};
 use crate::farm::protocol::{
     BundledScene, IDEMPOTENCY_HEADER, Job, JobEvent, JobList, JobState, SceneList, SubmitJob,
 };
@@ -630,18 +630,12 @@ pub async fn get_image(
     // deadline bounds for a client that does not read them.
     let s2 = s.clone();
     let work = tokio::spawn(async move {
-        let memory = match image_area(&s2, &id, rect) {
-            Some(area) if area > u64::from(BAND_PIXELS) => Some(
-                s2.image_pixels
-                    .clone()
-                    .acquire_many_owned(image_share(&s2.cfg, area))
-                    .await
-                    .map_err(|e| ApiError::Unavailable(e.to_string()))?,
-            ),
-            _ => None,
-        };
+        let mut memory = ImageMemory::default();
+        if let Some(area) = image_area(&s2, &id, rect) {
+            s2.hold_image_memory(&mut memory, area).await?;
+        }
         let film = s2
-            .film_region(&id, rect)
+            .film_region(&id, rect, &mut memory)
             .await?
             .ok_or_else(|| ApiError::NotFound(format!("no job {}", shown(&id))))?;
         let bytes = tokio::task::spawn_blocking(move || encode(&film, format))
@@ -670,7 +664,7 @@ pub async fn get_image(
 /// permit goes when the last of its bytes does.
 struct Held {
     bytes: Vec<u8>,
-    _memory: Option<tokio::sync::OwnedSemaphorePermit>,
+    _memory: ImageMemory,
 }
 
 impl AsRef<[u8]> for Held {
