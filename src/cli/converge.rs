@@ -563,8 +563,10 @@ pub fn run(args: ConvergeArgs) -> Result<(), Box<dyn Error>> {
             args.seed,
         )?;
         let pixels = u64::from(s.width) * u64::from(s.height);
+        let in_flight =
+            super::memory::tiles_in_flight(s.width, s.height, s.tile, r.pool.current_num_threads());
         super::memory::check(
-            super::memory::converge_peak(pixels, args.methods.len() as u64),
+            super::memory::converge_peak(pixels, in_flight, args.methods.len() as u64),
             super::memory::free(),
             &format!(
                 "a convergence study of {} methods at {}x{}",

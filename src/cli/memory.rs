@@ -25,22 +25,45 @@ fn encoding_bytes_per_pixel(format: ImageFormat) -> u64 {
     }
 }
 
-/// About the most a render of `pixels` pixels, written as `format`, holds
-/// at once: its film and the image's encoding.
-pub fn render_peak(pixels: u64, format: ImageFormat) -> u64 {
+/// Pixels of the tile buffers a render of a `width` x `height` frame in
+/// `tile`-pixel tiles holds at once on `threads` threads: one tile each
+/// (`render::tile::render_frame` merges a tile as it finishes), at most
+/// the frame. 64 bytes a pixel, as the film: at `--tile 4096` two threads
+/// held a second film's worth, which the check did not count.
+pub fn tiles_in_flight(width: u32, height: u32, tile: u32, threads: usize) -> u64 {
+    let tile = u64::from(tile.max(1));
+    let (w, h) = (u64::from(width), u64::from(height));
+    let tiles = w.div_ceil(tile).saturating_mul(h.div_ceil(tile));
+    let at_once = tiles.min(threads as u64);
+    at_once.saturating_mul(tile.min(w) * tile.min(h)).min(w * h)
+}
+
+/// About the most a render of `pixels` pixels with `in_flight` pixels of
+/// tiles at once ([`tiles_in_flight`]), written as `format`, holds at
+/// once: its film, and the tiles while it renders or the image's encoding
+/// after.
+pub fn render_peak(pixels: u64, in_flight: u64, format: ImageFormat) -> u64 {
     let film = std::mem::size_of::<PixelSum>() as u64;
-    pixels.saturating_mul(film + encoding_bytes_per_pixel(format))
+    let tiles = in_flight.saturating_mul(film);
+    let encoding = pixels.saturating_mul(encoding_bytes_per_pixel(format));
+    pixels
+        .saturating_mul(film)
+        .saturating_add(tiles.max(encoding))
 }
 
 /// About the most a convergence study of `methods` methods at `pixels`
 /// pixels holds at once (`converge`): a film being rendered, that render's
 /// image, the reference's two halves and their mean, and per method its
 /// last image (12 bytes a pixel each) and its two panels of the error map
-/// (6 bytes). Every image it keeps until the end is linear f32 RGB.
-pub fn converge_peak(pixels: u64, methods: u64) -> u64 {
+/// (6 bytes), and the tiles in flight of a render (`in_flight` pixels,
+/// [`tiles_in_flight`]). Every image it keeps until the end is linear f32
+/// RGB.
+pub fn converge_peak(pixels: u64, in_flight: u64, methods: u64) -> u64 {
     let film = std::mem::size_of::<PixelSum>() as u64;
     let kept = methods.saturating_mul(12 + 6).saturating_add(4 * 12);
-    pixels.saturating_mul(film.saturating_add(kept))
+    pixels
+        .saturating_mul(film.saturating_add(kept))
+        .saturating_add(in_flight.saturating_mul(film))
 }
 
 /// An error if `need` bytes are more than `free` (`None`: unknown, no
@@ -156,16 +179,42 @@ mod tests {
     fn the_largest_frame_needs_its_film_and_encoding() {
         let pixels = 8192 * 8192;
         assert_eq!(std::mem::size_of::<PixelSum>(), 64);
-        assert_eq!(render_peak(pixels, ImageFormat::Exr), pixels * (64 + 32));
-        assert_eq!(render_peak(u64::MAX, ImageFormat::Png), u64::MAX);
+        let small_tiles = tiles_in_flight(8192, 8192, 32, 64);
+        assert_eq!(small_tiles, 64 * 32 * 32);
+        assert_eq!(
+            render_peak(pixels, small_tiles, ImageFormat::Exr),
+            pixels * (64 + 32)
+        );
+        assert_eq!(render_peak(u64::MAX, 0, ImageFormat::Png), u64::MAX);
+    }
+
+    /// Large tiles hold a film's worth beside the film while they render:
+    /// 8192x4096 in tiles of 4096 on two threads needs 4.3 GB, not the 2.8
+    /// GB of its film and encoding.
+    #[test]
+    fn large_tiles_count_beside_the_film() {
+        let (w, h) = (8192, 4096);
+        let pixels = u64::from(w) * u64::from(h);
+        let in_flight = tiles_in_flight(w, h, 4096, 2);
+        assert_eq!(in_flight, 2 * 4096 * 4096);
+        assert_eq!(
+            render_peak(pixels, in_flight, ImageFormat::Png),
+            pixels * 128
+        );
+        // Never more than the frame, however many threads or large tiles.
+        assert_eq!(tiles_in_flight(w, h, 4096, 256), pixels);
+        assert_eq!(tiles_in_flight(100, 50, 4096, 8), 5000);
+        assert_eq!(tiles_in_flight(100, 50, 32, 1), 32 * 32);
+        assert_eq!(tiles_in_flight(100, 50, 0, 1), 1);
     }
 
     #[test]
     fn a_convergence_study_keeps_an_image_per_method() {
         let pixels = 8192 * 8192;
         // 64 (film) + 48 (render, halves, mean) + 7 x 18: 15.7 GB.
-        assert_eq!(converge_peak(pixels, 7), pixels * 238);
-        assert_eq!(converge_peak(pixels, u64::MAX), u64::MAX);
+        assert_eq!(converge_peak(pixels, 0, 7), pixels * 238);
+        assert_eq!(converge_peak(pixels, 1024, 7), pixels * 238 + 1024 * 64);
+        assert_eq!(converge_peak(pixels, 0, u64::MAX), u64::MAX);
     }
 
     #[test]

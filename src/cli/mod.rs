@@ -310,11 +310,20 @@ fn render(args: RenderArgs) -> Result<(), Box<dyn Error>> {
     })?;
     // Before the render: a long one must not be lost to a typo.
     check_output_writable(&output)?;
+    let pool = rayon::ThreadPoolBuilder::new()
+        .num_threads(args.threads.unwrap_or(0))
+        .build()?;
     // Nor to an allocation that fails (or the OOM killer) minutes in.
     if !args.no_memory_check {
         let pixels = u64::from(settings.width) * u64::from(settings.height);
+        let in_flight = memory::tiles_in_flight(
+            settings.width,
+            settings.height,
+            settings.tile,
+            pool.current_num_threads(),
+        );
         memory::check(
-            memory::render_peak(pixels, format),
+            memory::render_peak(pixels, in_flight, format),
             memory::free(),
             &format!(
                 "rendering {}x{} to {}",
@@ -324,9 +333,6 @@ fn render(args: RenderArgs) -> Result<(), Box<dyn Error>> {
             ),
         )?;
     }
-    let pool = rayon::ThreadPoolBuilder::new()
-        .num_threads(args.threads.unwrap_or(0))
-        .build()?;
     let total = u64::from(settings.width) * u64::from(settings.height) * u64::from(settings.spp);
     let bar = if args.quiet {
         ProgressBar::hidden()
@@ -512,12 +518,26 @@ pub(crate) fn check_output_writable(output: &Path) -> Result<(), String> {
     // The part file `write_output` will write, made and removed.
     let beside = match part_path(output) {
         Some(part) => {
-            let made = std::fs::OpenOptions::new()
-                .write(true)
-                .create_new(true)
-                .open(&part)
-                .map(|_| ());
-            let _ = std::fs::remove_file(&part);
+            let probe = || {
+                std::fs::OpenOptions::new()
+                    .write(true)
+                    .create_new(true)
+                    .open(&part)
+                    .map(|_| ())
+            };
+            let made = match probe() {
+                // Left by an earlier process of this pid, killed while it
+                // wrote (in a container every run is pid 1), which
+                // `write_output` would replace: refused as "File exists",
+                // and removed, so only the first run after was refused.
+                Err(e) if e.kind() == std::io::ErrorKind::AlreadyExists => {
+                    std::fs::remove_file(&part).and_then(|()| probe())
+                }
+                other => other,
+            };
+            if made.is_ok() {
+                let _ = std::fs::remove_file(&part);
+            }
             made
         }
         None => Err(std::io::Error::other("no file name")),
@@ -540,6 +560,20 @@ pub(crate) fn check_output_writable(output: &Path) -> Result<(), String> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// A part file of this pid left by a process killed while it wrote (in
+    /// a container every run is pid 1) does not make a writable folder
+    /// look unwritable, and is gone after the check.
+    #[test]
+    fn a_stale_part_file_does_not_refuse_the_output() {
+        let dir = tempfile::tempdir().expect("tempdir");
+        let out = dir.path().join("x.png");
+        let part = part_path(&out).expect("a part path");
+        std::fs::write(&part, b"cut image").expect("stale part");
+        assert_eq!(check_output_writable(&out), Ok(()));
+        assert!(!part.exists());
+        assert!(!out.exists());
+    }
 
     /// A disk that fills while the image is written beside the old one:
     /// the old one stays whole, nothing is left beside it, and the error

@@ -552,4 +552,27 @@ fn a_render_that_does_not_fit_in_memory_is_refused_first() {
     let err = String::from_utf8_lossy(&o.stderr);
     assert!(!o.status.success(), "{err}");
     assert!(!err.contains("--no-memory-check"), "{err}");
+
+    // Tiles count too: 8192x4096 to PNG is 2.8 GB of film and encoding,
+    // which 3.5 GB of address space holds, but two threads' 4096x4096
+    // tiles beside the film need 4.3 GB (the render passed the check and
+    // aborted at the second tile's allocation).
+    let png = dir.path().join("big.png");
+    let o = Command::new("sh")
+        .arg("-c")
+        .arg(
+            "ulimit -v 3500000 && exec \"$0\" render scenes/basic.obj -q \
+             --width 8192 --height 4096 --spp 1 --tile 4096 --threads 2 -o \"$1\"",
+        )
+        .arg(env!("CARGO_BIN_EXE_portalfarm"))
+        .arg(&png)
+        .output()
+        .expect("run portalfarm under sh");
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success(), "{err}");
+    assert!(
+        err.contains("rendering 8192x4096 to png needs about 4.3 GB"),
+        "{err}"
+    );
+    assert!(!png.exists());
 }
