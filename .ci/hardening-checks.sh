@@ -18,6 +18,13 @@ MAX_EXAMPLES=${HARDENING_MAX_EXAMPLES:-15}
 TIMEOUT=${HARDENING_TIMEOUT:-300}
 FUZZ_SECONDS=${HARDENING_FUZZ_SECONDS:-0}
 
+# curl seeds a job and waits for health below (a slim image has none).
+if ! command -v curl >/dev/null 2>&1; then
+  echo "== curl (apt)"
+  apt-get update -qq
+  DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends curl ca-certificates >/dev/null
+fi
+
 VENV=target/hardening-venv
 if ! "$VENV/bin/schemathesis" --version 2>/dev/null | grep -q "$SCHEMATHESIS_VERSION"; then
   echo "== schemathesis $SCHEMATHESIS_VERSION into $VENV"

@@ -716,8 +716,10 @@ fn a_small_sphere_far_from_the_origin_is_seen() {
 /// is known to about an ulp of its coordinates (2e-3 at 1e13), far more
 /// than the relative slack shadow rays once had, and the light shadowed
 /// its own samples about half the time. Per pixel, the difference of the two
-/// renders (the same random numbers) must average zero within 5 of its own
-/// standard errors.
+/// renders (the same random numbers) must average zero within the t bound
+/// of its own standard error for a false alarm of 1e-3 over the
+/// integrators, plus a billionth of the level (renders that agree to their
+/// rounding have no spread to bound them).
 #[test]
 fn a_far_sphere_light_does_not_shadow_itself() {
     let far = load("far-sphere-light.obj");
@@ -751,7 +753,7 @@ fn a_far_sphere_light_does_not_shadow_itself() {
             "{i:?}: the floor is lit at the origin ({level})"
         );
         assert!(
-            mean.abs() <= 5.0 * se + 1e-9 * level,
+            mean.abs() <= t_critical(n - 1.0, 1e-3 / INTEGRATORS.len() as f64) * se + 1e-9 * level,
             "{i:?}: far minus near {mean:.4} (standard error {se:.4}), near {level:.4}"
         );
     }

@@ -283,6 +283,15 @@ fn mutated_scene_files_end_in_a_model_or_a_located_error() {
         ok.get(),
         tried.get() - ok.get()
     );
+    // The half that checks what parses must not go vacuous as mutations or
+    // seeds change: about 14 % parse, so a twentieth is 14 standard
+    // deviations below that share.
+    assert!(
+        ok.get() * 20 >= tried.get(),
+        "only {} of {} mutated files parsed",
+        ok.get(),
+        tried.get()
+    );
 }
 
 #[test]
@@ -310,7 +319,7 @@ fn mutated_json_scenes_end_in_a_model_or_an_error() {
         .filter_map(|t| parse::parse_str(t, None).ok())
         .map(|d| serde_json::to_string(&d).expect("json"))
         .collect();
-    let tried = Cell::new(0u64);
+    let (tried, ok) = (Cell::new(0u64), Cell::new(0u64));
     let strategy = (
         0..seeds.len(),
         prop::collection::vec((any::<usize>(), any::<u8>(), token()), 1..4),
@@ -335,6 +344,7 @@ fn mutated_json_scenes_end_in_a_model_or_an_error() {
                 }
             }
             if let Ok(desc) = parse::parse_json(&s) {
+                ok.set(ok.get() + 1);
                 prop_assert!(validate_with(&desc, &Limits::default()).is_ok());
                 if let Err(e) = Scene::build(&desc) {
                     return Err(TestCaseError::fail(format!(
@@ -345,7 +355,113 @@ fn mutated_json_scenes_end_in_a_model_or_an_error() {
             Ok(())
         })
         .unwrap_or_else(|e| panic!("{e}"));
-    eprintln!("props_parser: {} mutated JSON scenes", tried.get());
+    eprintln!(
+        "props_parser: {} mutated JSON scenes, {} parsed to a model",
+        tried.get(),
+        ok.get()
+    );
+}
+
+/// The `k`-th number (in document order, counted modulo their number) of
+/// `v` replaced by `to`; `false` if `v` has none.
+fn replace_number(v: &mut serde_json::Value, k: usize, to: &serde_json::Value) -> bool {
+    fn count(v: &serde_json::Value) -> usize {
+        match v {
+            serde_json::Value::Number(_) => 1,
+            serde_json::Value::Array(a) => a.iter().map(count).sum(),
+            serde_json::Value::Object(o) => o.values().map(count).sum(),
+            _ => 0,
+        }
+    }
+    /// Replaces the `left`-th number from here; counts down past others.
+    fn nth(v: &mut serde_json::Value, left: &mut usize, to: &serde_json::Value) -> bool {
+        match v {
+            serde_json::Value::Number(_) if *left == 0 => {
+                *v = to.clone();
+                true
+            }
+            serde_json::Value::Number(_) => {
+                *left -= 1;
+                false
+            }
+            serde_json::Value::Array(a) => a.iter_mut().any(|x| nth(x, left, to)),
+            serde_json::Value::Object(o) => o.values_mut().any(|x| nth(x, left, to)),
+            _ => false,
+        }
+    }
+    let n = count(v);
+    n > 0 && nth(v, &mut (k % n), to)
+}
+
+/// JSON scenes that stay JSON, each with a few of its numbers made
+/// extreme (zero, negative, subnormal, past f64's squares or u32, a
+/// fraction where a count goes): every one that parses validates and
+/// builds. (Byte edits, above, leave 1 % of the scenes parseable.)
+#[test]
+fn json_scenes_with_extreme_numbers_end_in_a_model_or_an_error() {
+    let seeds: Vec<serde_json::Value> = seeds()
+        .iter()
+        .filter_map(|t| parse::parse_str(t, None).ok())
+        .map(|d| serde_json::to_value(&d).expect("json"))
+        .collect();
+    let extremes: Vec<serde_json::Value> = [
+        "0",
+        "-0.0",
+        "-1",
+        "0.5",
+        "3",
+        "1e-320",
+        "1e-160",
+        "1e160",
+        "1e300",
+        "-1e300",
+        "1.7976931348623157e308",
+        "4294967296",
+        "65536",
+        "1e20",
+        "-2147483649",
+    ]
+    .iter()
+    .map(|t| serde_json::from_str(t).expect("a number"))
+    .collect();
+    let (tried, ok) = (Cell::new(0u64), Cell::new(0u64));
+    let strategy = (
+        0..seeds.len(),
+        prop::collection::vec((any::<usize>(), 0..extremes.len()), 1..3),
+    );
+    runner(1500)
+        .run(&strategy, |(k, edits)| {
+            tried.set(tried.get() + 1);
+            let mut v = seeds[k].clone();
+            for (at, x) in edits {
+                prop_assert!(replace_number(&mut v, at, &extremes[x]));
+            }
+            let text = v.to_string();
+            if let Ok(desc) = parse::parse_json(&text) {
+                ok.set(ok.get() + 1);
+                prop_assert!(validate_with(&desc, &Limits::default()).is_ok());
+                if let Err(e) = Scene::build(&desc) {
+                    return Err(TestCaseError::fail(format!(
+                        "JSON model validates but does not build: {e}\n{text}"
+                    )));
+                }
+            }
+            Ok(())
+        })
+        .unwrap_or_else(|e| panic!("{e}"));
+    eprintln!(
+        "props_parser: {} JSON scenes with extreme numbers, {} parsed to a model",
+        tried.get(),
+        ok.get()
+    );
+    // About half parse (the rest are refused): a quarter is far below
+    // that share, and keeps the check from going vacuous.
+    assert!(
+        ok.get() * 4 >= tried.get(),
+        "only {} of {} parsed",
+        ok.get(),
+        tried.get()
+    );
 }
 
 /// Every count a scene can make large is capped, and the error is on the

@@ -698,8 +698,9 @@ fn nee_does_not_see_through_a_cover_in_front_of_a_light() {
 /// atan(A / sqrt(1 + A^2))`, `A = 1` (four corner rectangles' form factors)
 /// for the quad and `E = I / h^2` for the point light. `whitted` samples
 /// only the light at a diffuse floor, so nothing else can hide it. The
-/// point light's estimate is exact; the quad's mean must lie within 5
-/// standard errors of its per-pixel means. Were shadow rays to stop at the
+/// point light's estimate is exact; the quad's mean must lie within the
+/// t bound of its per-pixel means for a false alarm of 1e-3 over its six
+/// checks (two places, three integrators). Were shadow rays to stop at the
 /// light (no gap), the light and the ceiling would shadow about half of
 /// the samples, by the rounding of their tilted planes.
 #[test]
@@ -753,7 +754,7 @@ fn a_light_flush_with_a_ceiling_lights_as_if_alone() {
             let mean = px.iter().sum::<f64>() / k;
             let se = (px.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / (k - 1.0) / k).sqrt();
             assert!(
-                (mean - quad_exact).abs() <= 5.0 * se,
+                (mean - quad_exact).abs() <= t_critical(k - 1.0, 1e-3 / 6.0) * se,
                 "{i:?}, quad light at {off}: {mean} (standard error {se}) against {quad_exact}"
             );
         }

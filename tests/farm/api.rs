@@ -2340,7 +2340,10 @@ async fn results_answered_408_429_or_a_stray_404_are_sent_again() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn results_held_through_a_long_outage_are_delivered() {
     use std::sync::atomic::Ordering;
-    let lease = Duration::from_millis(200);
+    // Not shorter: the count below is exact, and a heartbeat late by a
+    // third of a 200 ms lease on a loaded machine reopened a unit before
+    // the outage, for an idle slot to lease again.
+    let lease = Duration::from_secs(1);
     let s = Server::start(|c| {
         c.sched.lease = lease;
         lenient_failures(c);
@@ -3948,10 +3951,10 @@ async fn leases_expire_on_time_while_a_job_end_write_waits() {
     let took = t0.elapsed();
     lock.execute_batch("ROLLBACK").expect("unlock");
     // 1.5 leases when on time; the reaper waiting for the write made it
-    // at least the store's 5 s busy timeout past the first expiry. The
-    // margin is two stall renewals.
+    // at least the store's 5 s busy timeout past the first expiry (6 s).
+    // The bound lies between the two, with room for three stall renewals.
     assert!(
-        took < lease_time * 7 / 2,
+        took < lease_time * 5,
         "the second lease expired {took:?} after the first was granted (leases of {lease_time:?})"
     );
     assert_eq!(job(&c, &s.url, &b.id).await.state, JobState::Failed);

@@ -568,6 +568,60 @@ portal q2  20 -5 0  -1.5707963267949 1.5707963267949 0  2 p2
         }
     }
 
+    /// Off the axis, through an oblique pair that magnifies: `p` (radius
+    /// `r`) faces down `h` above the origin and the point lies `a` aside
+    /// with its normal up, so `p`'s disc subtends the view factor of a
+    /// parallel disc seen off its axis, `F = (1 - (a^2 + h^2 - r^2) /
+    /// sqrt((a^2 + h^2 + r^2)^2 - 4 a^2 r^2)) / 2`, a projected solid angle
+    /// of `pi F`. `q` (radius `r / 3`) is turned every way (no angle of its
+    /// frame zero or a right angle), under the floor, with a small light
+    /// facing it just in front of it that every line through `p` meets:
+    /// what the pair passes is radiance, so the estimators must average
+    /// `f L pi F` whatever the frames and the scale.
+    #[test]
+    fn disc_estimators_give_the_closed_form_off_the_axis_of_an_oblique_magnifying_pair() {
+        let (a, h, r): (f64, f64, f64) = (0.6, 1.0, 0.3);
+        let (theta, phi, rho) = (0.7, 2.1, 0.4);
+        let (b, t, n) = crate::geometry::portal::frame(theta, phi, rho);
+        let q = DVec3::new(20.0, -5.0, -3.0);
+        // Lines through `p` leave `q` at most 42 degrees off its normal
+        // (`atan((a + r) / h)`), so 0.05 in front of `q` they lie within
+        // `r / 3 + 0.05 tan 42` = 0.145 of its centre: a light of half
+        // side 0.3 takes them all and stays below the floor.
+        let side = 0.3;
+        let corner = q + 0.05 * n - side * (b + t);
+        let (e1, e2) = (2.0 * side * t, 2.0 * side * b);
+        let v = |v: DVec3| format!("{:?} {:?} {:?}", v.x, v.y, v.z);
+        let text = format!(
+            "camera 0 0.5 -3  0 0.5 0  0 1 0  40\n\
+             material light emissive 2 2 2\n\
+             quad {}  {}  {}  light\n\
+             portal p  0 {h:?} 0  -1.5707963267949 1.5707963267949 0  {r:?} q\n\
+             portal q  {}  {theta:?} {phi:?} {rho:?}  {:?} p\n",
+            v(corner),
+            v(e1),
+            v(e2),
+            v(q),
+            r / 3.0,
+        );
+        // (`t x b = -n`: the light faces `q`.)
+        assert!((e1.cross(e2).normalize() + n).length() < 1e-12);
+        let (a2, h2, r2) = (a * a, h * h, r * r);
+        let view = 0.5 * (1.0 - (a2 + h2 - r2) / ((a2 + h2 + r2).powi(2) - 4.0 * a2 * r2).sqrt());
+        let want = ALBEDO / PI * L * PI * view;
+        // A false alarm of 1e-3 over the three estimators (Bonferroni).
+        let alpha = 1e-3 / 3.0;
+        let x = DVec3::new(a, 0.0, 0.0);
+        for pl in [
+            PortalLight::Stochastic,
+            PortalLight::Image,
+            PortalLight::Mis,
+        ] {
+            let got = estimates_in(&text, pl, x, DVec3::Y, 16_384);
+            assert_mean(pl, &got.l, want, alpha);
+        }
+    }
+
     /// A point light one unit in front of `q` (radius 1/4, so `p`, radius
     /// 1/2, doubles it) has its virtual image `2 + 2 x 1` units above the
     /// point, of intensity `I s^2`: `E = I s^2 cos a / D^2` through
