@@ -21,6 +21,7 @@ FUZZ_SECONDS=${HARDENING_FUZZ_SECONDS:-0}
 # curl seeds a job and waits for health below (a slim image has none).
 if ! command -v curl >/dev/null 2>&1; then
   echo "== curl (apt)"
+  [ "$(id -u)" = 0 ] || { echo "curl is needed: install it (apt-get install curl)" >&2; exit 1; }
   apt-get update -qq
   DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends curl ca-certificates >/dev/null
 fi

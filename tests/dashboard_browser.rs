@@ -475,6 +475,62 @@ fn drive(browser_ws: &str, dashboard: &str, shot: &Path, backlog: &Backlog) {
              r.dataset.probe === r.dataset.job && r.cells[3].textContent !== window.probeElapsed; })()",
         short,
     );
+
+    // A stalled event stream (a stub that never sends a byte, as a
+    // half-open connection) is given up and subscribed again; and an end
+    // the poll sees first shows in the job view: a job canceled behind the
+    // page's back read "queued" for ever.
+    let mid = &backlog.middle;
+    p.eval(&format!(
+        "{{ window.realFetch = window.fetch; window.eventsAsked = 0; \
+           portalfarm.streamSilenceMs = 500; \
+           window.fetch = (u, o) => String(u).includes('/events') \
+             ? (window.eventsAsked++, Promise.resolve(new Response(new ReadableStream({{}})))) \
+             : window.realFetch(u, o); \
+           openJob('{mid}'); true; }}"
+    ));
+    p.wait_for(
+        "the job view open on a queued job",
+        "document.getElementById('job-state').textContent === 'queued'",
+        short,
+    );
+    p.wait_for(
+        "a silent event stream subscribed again",
+        "window.eventsAsked >= 2",
+        short,
+    );
+    p.eval(&format!(
+        "window.realFetch('/v1/jobs/{mid}', {{method: 'DELETE'}}); true"
+    ));
+    p.wait_for(
+        "the job view canceled without its event stream",
+        "document.getElementById('job-state').textContent === 'canceled' && \
+         portalfarm.current.ended",
+        short,
+    );
+
+    // One whole-image fetch at a time, however many rectangles overflow
+    // the queue while it is slow: each overflow started another, until all
+    // four slots held whole images. (Units arrive in bursts for 3 s; a
+    // whole image takes 2 s, a rectangle 50 ms, both answered 503.)
+    let most = p.eval(
+        "new Promise((done) => { \
+           window.fullNow = 0; window.fullMax = 0; \
+           const f = window.fetch; \
+           const later = (ms) => new Promise((res) => setTimeout(() => res(new Response('', {status: 503})), ms)); \
+           window.fetch = (u, o) => { const s = String(u); \
+             if (!s.includes('/image')) return f(u, o); \
+             if (s.includes('x0=')) return later(50); \
+             window.fullMax = Math.max(window.fullMax, ++window.fullNow); \
+             return later(2000).then((r) => { window.fullNow--; return r; }); }; \
+           (async () => { \
+             for (let i = 0; i < 3000; i++) { \
+               handleEvent(portalfarm.current, {type: 'unit', rect: {x0: i % 8, y0: i >> 3, x1: i % 8 + 1, y1: (i >> 3) + 1}}); \
+               if (i % 20 === 19) await new Promise((r) => setTimeout(r, 20)); } \
+             const idle = () => portalfarm.current.inflight === 0 ? done(window.fullMax) : setTimeout(idle, 50); \
+             idle(); })(); })",
+    );
+    assert_eq!(most, json!(1), "whole-image fetches at once");
     let _ = b.call("Target.closeTarget", json!({"targetId": id}));
 }
 
@@ -485,11 +541,13 @@ const BACKLOG_NEWER: usize = 100;
 struct Backlog {
     url: String,
     oldest: String,
+    /// Halfway down the list: canceled behind the page's back.
+    middle: String,
 }
 
 async fn queue_backlog(s: &Server) -> Backlog {
     let c = farm_support::http();
-    let mut oldest = None;
+    let (mut oldest, mut middle) = (None, None);
     for k in 0..=BACKLOG_NEWER {
         let r = c
             .post(format!("{}/v1/jobs", s.url))
@@ -502,11 +560,16 @@ async fn queue_backlog(s: &Server) -> Backlog {
             .expect("submit");
         assert_eq!(r.status(), 201, "backlog job {k}");
         let job: Value = r.json().await.expect("job");
-        oldest.get_or_insert_with(|| job["id"].as_str().expect("id").to_string());
+        let id = job["id"].as_str().expect("id").to_string();
+        if k == BACKLOG_NEWER / 2 {
+            middle = Some(id.clone());
+        }
+        oldest.get_or_insert(id);
     }
     Backlog {
         url: format!("{}/", s.url),
         oldest: oldest.expect("a job"),
+        middle: middle.expect("a job"),
     }
 }
 
@@ -548,7 +611,7 @@ async fn dashboard_renders_a_submitted_scene_live() {
     let idle = Server::start(|_| {}).await;
     let backlog = queue_backlog(&idle).await;
     let url = format!("{}/", s.url);
-    let oldest = backlog.oldest.clone();
+    let (oldest, middle) = (backlog.oldest.clone(), backlog.middle.clone());
     let driven = tokio::task::spawn_blocking(move || {
         let browser = Browser::launch(&exe);
         drive(&browser.ws_url, &url, &shot, &backlog);
@@ -574,7 +637,12 @@ async fn dashboard_renders_a_submitted_scene_live() {
             .iter()
             .filter_map(|j| j["id"].as_str())
             .collect();
-        assert_eq!(canceled, [oldest.as_str()], "only the oldest job canceled");
+        // (Newest first.)
+        assert_eq!(
+            canceled,
+            [middle.as_str(), oldest.as_str()],
+            "only the oldest job canceled by its row, the middle one by hand"
+        );
     }
     idle.stop().await;
     if let Err(e) = driven {

@@ -49,7 +49,8 @@ pub enum ClientError {
 const MAX_ERROR_BODY: usize = 64 << 10;
 
 /// Most bytes of a job answer read (`submit`, `job`, `cancel`): a job is a
-/// few KB, its list of workers a few hundred bytes a worker; an endless 200
+/// few KB and its list of workers at most about 280 bytes a worker, so the
+/// cap is reached past some 60 000 workers on one job; an endless 200
 /// from something in between (a proxy, a captive portal, the wrong port)
 /// grew memory at link speed for the whole 120 s of the request.
 const MAX_JOB_ANSWER: u64 = 16 << 20;

@@ -449,8 +449,8 @@ mod tests {
                 fine += u32::from(bits & 0x1ff != 0);
             }
         }
-        // One-sided, a false alarm of 1e-6 (the normal approximation: 23
-        // expected misses of 12 000 values).
+        // One-sided, the normal quantile of 1e-6: 46 misses allowed where
+        // 23.4 are expected, whose exact binomial tail is 1.2e-5.
         let (n, p) = (f64::from(values), 511.0 / 512.0);
         let bound = n * p - crate::test_stats::z_two_sided(2e-6) * (n * p * (1.0 - p)).sqrt();
         assert!(f64::from(fine) >= bound, "{fine} of {values} below {bound}");

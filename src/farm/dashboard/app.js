@@ -16,6 +16,9 @@ const MAX_INFLIGHT = 4;
 const MAX_QUEUED_RECTS = 48;
 // Options of a poll's requests (see oneAtATime).
 const POLL = { timeoutMs: 15000 };
+// An image fetch given up after this: four that hung (a half-open
+// connection) held every slot, and the view drew nothing more.
+const IMAGE_TIMEOUT_MS = 120000;
 const $ = (id) => document.getElementById(id);
 
 const app = {
@@ -28,6 +31,9 @@ const app = {
   rows: new Map(),
   rowOrder: '',
   ready: false,
+  // How long an event stream may say nothing (the server's keep-alive
+  // comes every 15 s); a test shortens it.
+  streamSilenceMs: 45000,
 };
 window.portalfarm = app;
 
@@ -53,7 +59,12 @@ async function api(path, opts) {
     const sent = app.token;
     const o = Object.assign({}, opts, { headers: authHeaders(opts.headers) });
     delete o.timeoutMs;
-    if (opts.timeoutMs) o.signal = AbortSignal.timeout(opts.timeoutMs);
+    if (opts.timeoutMs) {
+      const t = AbortSignal.timeout(opts.timeoutMs);
+      // The caller's signal and the time's, where the browser can join
+      // them (else the caller's alone, as before).
+      o.signal = !opts.signal ? t : (AbortSignal.any ? AbortSignal.any([opts.signal, t]) : opts.signal);
+    }
     const r = await fetch(path, o);
     if (r.status !== 401) return r;
     // A token given while this request was on its way (the page's first
@@ -102,7 +113,8 @@ function terminal(state) { return state === 'completed' || state === 'failed' ||
 function elapsedText(job) {
   const t = job.timings;
   if (t.render_seconds != null) return fmtSeconds(t.render_seconds);
-  if (job.state === 'queued') return 'queued ' + fmtSeconds((Date.now() - t.created_ms) / 1000);
+  // (A browser clock behind the server's showed "queued -3.0 s".)
+  if (job.state === 'queued') return 'queued ' + fmtSeconds(Math.max(0, Date.now() - t.created_ms) / 1000);
   return fmtSeconds(null);
 }
 
@@ -275,11 +287,26 @@ async function refreshJobs() {
     if (!r.jobs) { setConn('coordinator answered ' + r.status); return; }
     setConn('connected · ' + new Date().toLocaleTimeString());
     const seen = new Set();
+    const cur = app.current;
     for (const j of r.jobs) {
       seen.add(j.id);
-      // The open job's live events are fresher than a poll.
-      if (!(app.current && app.current.id === j.id && app.jobs.has(j.id) && !terminal(j.state) && (app.jobs.get(j.id).progress.samples_done > j.progress.samples_done))) {
-        app.jobs.set(j.id, j);
+      const had = app.jobs.get(j.id);
+      // An end is final: a poll answered before the stream brought it
+      // does not undo it.
+      if (had && terminal(had.state) && !terminal(j.state)) continue;
+      // The open job's live progress is fresher than a poll's; the rest
+      // of the poll (timings, workers, counts) is kept, which progress
+      // events do not bring.
+      if (cur && cur.id === j.id && had && !terminal(j.state) && had.progress.samples_done > j.progress.samples_done) {
+        j.progress = had.progress;
+      }
+      app.jobs.set(j.id, j);
+      // An end the poll saw first (the stream stalled, or was refused):
+      // the job view shows it, and its last image, as the stream's would.
+      if (cur && cur.id === j.id && !cur.ended && terminal(j.state)) {
+        onJob(cur, j);
+        cur.ended = true;
+        requestFull(cur);
       }
     }
     for (const id of [...app.jobs.keys()]) if (!seen.has(id) && !(app.current && app.current.id === id)) app.jobs.delete(id);
@@ -462,7 +489,19 @@ async function followEvents(cur) {
       const dec = new TextDecoder();
       let buf = '';
       for (;;) {
-        const { value, done } = await reader.read();
+        // The server sends a keep-alive every 15 s: a stream silent for
+        // longer is a connection gone half-open (a laptop asleep, a
+        // proxy), read for ever. Given up, and subscribed again.
+        let timer;
+        const silence = new Promise((res) => { timer = setTimeout(() => res(null), app.streamSilenceMs); });
+        const got = await Promise.race([reader.read(), silence]);
+        clearTimeout(timer);
+        if (!got) {
+          reader.cancel().catch(() => {});
+          cur.streamError = 'event stream silent; reconnecting';
+          break;
+        }
+        const { value, done } = got;
         if (done) break;
         buf += dec.decode(value, { stream: true }).replace(/\r\n/g, '\n');
         let i;
@@ -521,6 +560,11 @@ function pump(cur) {
   while (cur.inflight < MAX_INFLIGHT && app.current === cur) {
     let rect = null;
     if (cur.wantFull) {
+      // One whole image at a time: one asked for meanwhile waits for it
+      // (as rectangles do), and starts when it returns. Each holds a
+      // frame's memory and encoding on the server, and the slower they
+      // were, the more overflowing rectangles asked for: all four slots.
+      if (cur.fullsInflight > 0) return;
       cur.wantFull = false;
     } else {
       const next = cur.queue.entries().next();
@@ -543,7 +587,7 @@ async function drawImage(cur, rect, seq) {
   let url = '/v1/jobs/' + encodeURIComponent(cur.id) + '/image?format=png';
   if (rect) url += '&x0=' + rect.x0 + '&y0=' + rect.y0 + '&x1=' + rect.x1 + '&y1=' + rect.y1;
   try {
-    const r = await api(url, { signal: cur.abort.signal });
+    const r = await api(url, { signal: cur.abort.signal, timeoutMs: IMAGE_TIMEOUT_MS });
     if (!r.ok) return;
     const bmp = await createImageBitmap(await r.blob());
     // A fetch started before the last whole image drawn holds older pixels.

@@ -624,7 +624,9 @@ async fn pump(w: Arc<Inner>) -> Result<(), WorkerError> {
                         &mut poll_delay,
                     )
                     .await?;
-                    // A stop that comes meanwhile gets one more try above.
+                    // A stop that comes meanwhile gets one more try above,
+                    // unless STOP_UPLOAD has passed since it (a failure
+                    // report begun before the stop keeps its own 10 s).
                     let mut napping = stop.clone();
                     let nap = nap(&mut napping, jittered(pause));
                     polling(&w, nap, &mut poll, &mut units, &mut stop, &mut poll_delay).await?;

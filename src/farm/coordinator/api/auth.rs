@@ -46,8 +46,11 @@ pub(super) async fn worker_auth(State(s): State<AppState>, req: Request, next: N
 /// as JSON), and one under a DNS name that resolves to this host (DNS
 /// rebinding) may read and cancel jobs. So, without tokens, a request must
 /// not say it comes from another site (`Sec-Fetch-Site`, which browsers
-/// send and other clients do not: absent, `same-origin` or `none`), and
-/// its `Host`, when it has one, must be an IP address or `localhost`.
+/// send and other clients do not: absent, `same-origin` or `none`), nor
+/// name an `Origin` other than its `Host` (browsers without
+/// `Sec-Fetch-Site`, Safari before 16.4, still send `Origin` with such a
+/// `POST`), and its `Host`, when it has one, must be an IP address or
+/// `localhost`.
 fn admit(expected: &Option<String>, headers: &HeaderMap) -> Result<(), ApiError> {
     if expected.is_some() {
         return match token_matches(expected, headers) {
@@ -64,8 +67,18 @@ fn admit(expected: &Option<String>, headers: &HeaderMap) -> Result<(), ApiError>
                 .into(),
         ));
     }
-    if let Some(host) = headers.get(header::HOST)
-        && !local_host(host.as_bytes())
+    let host = headers.get(header::HOST).map(|h| h.as_bytes());
+    if let Some(origin) = headers.get(header::ORIGIN)
+        && !same_origin(origin.as_bytes(), host)
+    {
+        return Err(ApiError::Forbidden(
+            "a request from another origin, to a coordinator without tokens (set --token \
+             and --worker-token to serve pages elsewhere)"
+                .into(),
+        ));
+    }
+    if let Some(host) = host
+        && !local_host(host)
     {
         return Err(ApiError::Forbidden(
             "a host name other than localhost or an IP address, to a coordinator without \
@@ -74,6 +87,17 @@ fn admit(expected: &Option<String>, headers: &HeaderMap) -> Result<(), ApiError>
         ));
     }
     Ok(())
+}
+
+/// Whether an `Origin` header (`scheme://host[:port]`) names the
+/// authority of the request's `Host` (absent: never; nor `null`, a
+/// sandboxed frame's or a file's).
+fn same_origin(origin: &[u8], host: Option<&[u8]>) -> bool {
+    let authority = std::str::from_utf8(origin)
+        .ok()
+        .and_then(|o| o.split_once("://"))
+        .map(|(_, a)| a.as_bytes());
+    matches!((authority, host), (Some(a), Some(h)) if a.eq_ignore_ascii_case(h))
 }
 
 /// Whether a `Host` header names an IP address or `localhost` (with or
@@ -117,6 +141,11 @@ mod tests {
             &[("host", "localhost:8080"), ("sec-fetch-site", "none")],
             &[("host", "LOCALHOST")],
             &[("host", "10.1.2.3")],
+            &[
+                ("host", "127.0.0.1:8080"),
+                ("origin", "http://127.0.0.1:8080"),
+            ],
+            &[("host", "LOCALHOST:80"), ("origin", "http://localhost:80")],
         ] {
             assert_eq!(
                 admit(&none, &headers(ok)).map_err(|e| e.code()),
@@ -133,6 +162,17 @@ mod tests {
             ],
             &[("host", "farm.local")],
             &[("host", "bad host")],
+            // A browser without Sec-Fetch-Site, from a page elsewhere.
+            &[
+                ("host", "127.0.0.1:8080"),
+                ("origin", "http://evil.example"),
+            ],
+            &[
+                ("host", "127.0.0.1:8080"),
+                ("origin", "http://127.0.0.1:9090"),
+            ],
+            &[("host", "127.0.0.1:8080"), ("origin", "null")],
+            &[("origin", "http://127.0.0.1:8080")],
         ] {
             assert_eq!(
                 admit(&none, &headers(refused)).map_err(|e| e.code()),
