@@ -485,7 +485,8 @@ fn drive(browser_ws: &str, dashboard: &str, shot: &Path, backlog: &Backlog) {
         "{{ window.realFetch = window.fetch; window.eventsAsked = 0; \
            portalfarm.streamSilenceMs = 500; \
            window.fetch = (u, o) => String(u).includes('/events') \
-             ? (window.eventsAsked++, Promise.resolve(new Response(new ReadableStream({{}})))) \
+             ? (window.eventsAsked++, window.lastEventsSignal = o && o.signal, \
+                Promise.resolve(new Response(new ReadableStream({{}})))) \
              : window.realFetch(u, o); \
            openJob('{mid}'); true; }}"
     ));
@@ -497,6 +498,31 @@ fn drive(browser_ws: &str, dashboard: &str, shot: &Path, backlog: &Backlog) {
     p.wait_for(
         "a silent event stream subscribed again",
         "window.eventsAsked >= 2",
+        short,
+    );
+    // A hidden tab lets its stream go (a browser gives one host six
+    // connections, and six tabs with a job open held them all), and
+    // subscribes again when shown.
+    let visible = |p: &mut Cdp, hidden: bool| {
+        p.eval(&format!(
+            "{{ Object.defineProperty(document, 'hidden', {{configurable: true, get: () => {hidden}}}); \
+               document.dispatchEvent(new Event('visibilitychange')); true; }}"
+        ));
+    };
+    visible(&mut p, true);
+    p.wait_for(
+        "the hidden tab's stream let go",
+        "window.lastEventsSignal.aborted",
+        short,
+    );
+    // (Past a silence and a pause: 1.5 s, the next subscription's time.)
+    let asked = p.eval("new Promise((r) => setTimeout(() => r(window.eventsAsked), 600))");
+    let later = p.eval("new Promise((r) => setTimeout(() => r(window.eventsAsked), 2500))");
+    assert_eq!(asked, later, "a subscription while hidden");
+    visible(&mut p, false);
+    p.wait_for(
+        "a stream again once shown",
+        &format!("window.eventsAsked > {asked} && !window.lastEventsSignal.aborted"),
         short,
     );
     p.eval(&format!(

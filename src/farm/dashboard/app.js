@@ -428,7 +428,7 @@ function renderProgress(p) {
 }
 
 function openJob(id) {
-  if (app.current) app.current.abort.abort();
+  if (app.current) { app.current.abort.abort(); app.current.stream.abort(); }
   const job = app.jobs.get(id);
   const cur = {
     id,
@@ -442,6 +442,9 @@ function openJob(id) {
     newerRects: new Map(),
     ended: false,
     streamError: '',
+    // The event stream's own: let go while the tab is hidden.
+    stream: new AbortController(),
+    following: false,
   };
   app.current = cur;
   history.replaceState(null, '', '#job/' + encodeURIComponent(id));
@@ -471,12 +474,37 @@ function onJob(cur, job) {
 // A refused stream is asked again after a pause doubling from 1 s to 30 s
 // (a 503 is the coordinator's "retry"); only a job gone (404) ends it.
 async function followEvents(cur) {
+  if (cur.following) return;
+  cur.following = true;
+  try {
+    // Shown again while the last subscription was ending: another.
+    while (!cur.abort.signal.aborted && !cur.ended && !document.hidden) {
+      if (await followEventsWhileShown(cur) === 'gone') return;
+    }
+  } finally { cur.following = false; }
+}
+
+// A hidden tab holds no stream: browsers give a host six HTTP/1.1
+// connections across all tabs, and each tab with a job open held one for
+// up to --events-max-secs, so the sixth tab's polls and images waited
+// behind them. Shown again, it subscribes again (whose first state event
+// fetches the whole image so far).
+function onVisibility() {
+  const cur = app.current;
+  if (!cur || cur.ended) return;
+  if (document.hidden) cur.stream.abort();
+  else followEvents(cur);
+}
+
+async function followEventsWhileShown(cur) {
   let first = true;
   let pause = 1000;
-  while (!cur.abort.signal.aborted && !cur.ended) {
+  cur.stream = new AbortController();
+  const stopped = () => cur.abort.signal.aborted || cur.stream.signal.aborted;
+  while (!stopped() && !cur.ended && !document.hidden) {
     try {
-      const r = await api('/v1/jobs/' + encodeURIComponent(cur.id) + '/events', { signal: cur.abort.signal });
-      if (r.status === 404) { cur.streamError = 'event stream: the job is gone'; return; }
+      const r = await api('/v1/jobs/' + encodeURIComponent(cur.id) + '/events', { signal: cur.stream.signal });
+      if (r.status === 404) { cur.streamError = 'event stream: the job is gone'; return 'gone'; }
       if (!r.ok) {
         cur.streamError = 'event stream: HTTP ' + r.status + '; retrying';
         await new Promise((res) => setTimeout(res, pause));
@@ -518,7 +546,7 @@ async function followEvents(cur) {
         }
       }
     } catch (e) {
-      if (cur.abort.signal.aborted) return;
+      if (stopped()) return;
       cur.streamError = 'event stream interrupted; reconnecting';
     }
     if (!cur.ended) await new Promise((res) => setTimeout(res, 1000));
@@ -686,6 +714,7 @@ function start() {
   $('scene-text').addEventListener('scroll', () => { $('gutter').scrollTop = $('scene-text').scrollTop; });
   $('submit-form').addEventListener('submit', submitJob);
   $('job-cancel').addEventListener('click', () => { if (app.current) cancelJob(app.current.id); });
+  document.addEventListener('visibilitychange', onVisibility);
   for (const b of document.querySelectorAll('.downloads button[data-format]')) {
     b.addEventListener('click', () => download(b.dataset.format));
   }
