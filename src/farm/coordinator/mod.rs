@@ -262,7 +262,7 @@ pub fn image_share(cfg: &CoordinatorConfig, pixels: u64) -> u32 {
 /// [`BAND_PIXELS`].
 #[derive(Debug, Default)]
 pub struct ImageMemory {
-    _permit: Option<tokio::sync::OwnedSemaphorePermit>,
+    permit: Option<tokio::sync::OwnedSemaphorePermit>,
     pixels: u64,
 }
 
@@ -555,10 +555,26 @@ impl Shared {
             .await
             .map_err(|e| ApiError::Unavailable(e.to_string()))?;
         *held = ImageMemory {
-            _permit: Some(permit),
+            permit: Some(permit),
             pixels,
         };
         Ok(())
+    }
+
+    /// Lets go of what `held` holds past work on `pixels` pixels: a stored
+    /// frame, decoded whole, once cut to a small rectangle (a slow client
+    /// reading that rectangle held the whole frame's share until its send
+    /// deadline).
+    pub fn shrink_image_memory(&self, held: &mut ImageMemory, pixels: u64) {
+        let keep = if pixels <= u64::from(BAND_PIXELS) {
+            0
+        } else {
+            image_share(&self.cfg, pixels) as usize
+        };
+        if let Some(p) = held.permit.as_mut() {
+            drop(p.split(p.num_permits().saturating_sub(keep)));
+            held.pixels = held.pixels.min(pixels);
+        }
     }
 
     /// Copies `rect` of job `id`'s live film into `out` band by band, taking
@@ -1312,7 +1328,10 @@ mod tests {
             me.hold_image_memory(&mut memory, rect.area() as u64)
                 .await
                 .expect("a rectangle's share");
-            me.film_region("j", Some(rect), &mut memory).await
+            let film = me.film_region("j", Some(rect), &mut memory).await;
+            // Cut, it holds the rectangle's share again.
+            me.shrink_image_memory(&mut memory, rect.area() as u64);
+            (film, memory)
         });
         // Unread while the frame's memory is held (the read and decoding
         // of a 256x256 film take milliseconds; a slow machine can only
@@ -1323,11 +1342,14 @@ mod tests {
             "decoded the whole frame without its memory"
         );
         drop(most);
-        let film = read
-            .await
-            .expect("task")
-            .expect("read")
-            .expect("the job's film");
+        let (film, memory) = read.await.expect("task");
+        let film = film.expect("read").expect("the job's film");
+        assert_eq!(
+            shared.image_pixels.available_permits(),
+            budget as usize - 200 * 100
+        );
+        drop(memory);
+        assert_eq!(shared.image_pixels.available_permits(), budget as usize);
         assert_eq!((film.width, film.height), (200, 100));
         assert_eq!(film.pixels[201].count, 1);
     }

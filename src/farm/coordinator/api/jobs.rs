@@ -638,6 +638,7 @@ pub async fn get_image(
             .film_region(&id, rect, &mut memory)
             .await?
             .ok_or_else(|| ApiError::NotFound(format!("no job {}", shown(&id))))?;
+        s2.shrink_image_memory(&mut memory, u64::from(film.width) * u64::from(film.height));
         let bytes = tokio::task::spawn_blocking(move || encode(&film, format))
             .await
             .map_err(|e| ApiError::Unavailable(e.to_string()))?
