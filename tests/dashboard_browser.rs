@@ -525,6 +525,21 @@ fn drive(browser_ws: &str, dashboard: &str, shot: &Path, backlog: &Backlog) {
         &format!("window.eventsAsked > {asked} && !window.lastEventsSignal.aborted"),
         short,
     );
+    // A poll of the open job keeps what only polls bring (its priority,
+    // timings, workers) beside live progress fresher than its own: the
+    // whole poll was dropped then, so those lagged while units merged.
+    p.eval(&format!(
+        "{{ const j = portalfarm.jobs.get('{mid}'); j.priority = 12345; \
+           j.progress.samples_done = 1e15; true; }}"
+    ));
+    p.wait_for(
+        "a poll's priority beside the live progress",
+        &format!(
+            "(() => {{ const j = portalfarm.jobs.get('{mid}'); \
+               return j.priority !== 12345 && j.progress.samples_done === 1e15; }})()"
+        ),
+        short,
+    );
     p.eval(&format!(
         "window.realFetch('/v1/jobs/{mid}', {{method: 'DELETE'}}); true"
     ));
