@@ -252,6 +252,21 @@ fn check_outcome(text: &str) -> Result<bool, TestCaseError> {
     }
 }
 
+/// Whether JSON scene `text` parsed; one that parsed must validate and
+/// build (JSON errors name a path, not a line).
+fn json_outcome(text: &str) -> Result<bool, TestCaseError> {
+    let Ok(desc) = parse::parse_json(text) else {
+        return Ok(false);
+    };
+    prop_assert!(validate_with(&desc, &Limits::default()).is_ok());
+    if let Err(e) = Scene::build(&desc) {
+        return Err(TestCaseError::fail(format!(
+            "JSON model validates but does not build: {e}\n{text}"
+        )));
+    }
+    Ok(true)
+}
+
 fn runner(cases: u32) -> TestRunner {
     TestRunner::new(Config {
         cases,
@@ -343,14 +358,8 @@ fn mutated_json_scenes_end_in_a_model_or_an_error() {
                     s.replace_range(cut..end, &tok);
                 }
             }
-            if let Ok(desc) = parse::parse_json(&s) {
+            if json_outcome(&s)? {
                 ok.set(ok.get() + 1);
-                prop_assert!(validate_with(&desc, &Limits::default()).is_ok());
-                if let Err(e) = Scene::build(&desc) {
-                    return Err(TestCaseError::fail(format!(
-                        "JSON model validates but does not build: {e}\n{s}"
-                    )));
-                }
             }
             Ok(())
         })
@@ -436,15 +445,8 @@ fn json_scenes_with_extreme_numbers_end_in_a_model_or_an_error() {
             for (at, x) in edits {
                 prop_assert!(replace_number(&mut v, at, &extremes[x]));
             }
-            let text = v.to_string();
-            if let Ok(desc) = parse::parse_json(&text) {
+            if json_outcome(&v.to_string())? {
                 ok.set(ok.get() + 1);
-                prop_assert!(validate_with(&desc, &Limits::default()).is_ok());
-                if let Err(e) = Scene::build(&desc) {
-                    return Err(TestCaseError::fail(format!(
-                        "JSON model validates but does not build: {e}\n{text}"
-                    )));
-                }
             }
             Ok(())
         })
