@@ -30,9 +30,16 @@ use crate::render::{Film, RenderSettings, TileBuffer};
 
 /// Unfolded bytes at which a job's rows fold: `--fold-bytes`, and at least
 /// the job's film in memory (64 bytes a pixel), so that writing the
-/// partial (20-30 bytes a pixel) costs less than the rows it replaces.
-pub fn fold_threshold(fold_bytes: u64, pixels: u64) -> u64 {
-    fold_bytes.max(pixels.saturating_mul(64))
+/// partial (20-30 bytes a pixel) costs less than the rows it replaces; but
+/// at most a quarter of the `room` left on the store's volume, down to 32
+/// bytes a pixel (about the partial's own size, below which a fold saves
+/// nothing). Without the room, a large frame's rows on a small volume
+/// (8192^2 on the Kubernetes manifest's 5 GiB: 4.3 GB of rows) filled it
+/// before their first fold, whose partial then did not fit either, and
+/// every result after was refused.
+pub fn fold_threshold(fold_bytes: u64, pixels: u64, room: u64) -> u64 {
+    let usual = fold_bytes.max(pixels.saturating_mul(64));
+    usual.min((room / 4).max(pixels.saturating_mul(32)))
 }
 
 /// The units of a job folded so far, decoded.
@@ -232,7 +239,11 @@ fn fold_in(r: &Reader<'_>, job_id: &str, s: &RenderSettings) -> Result<Option<Fo
 /// Starts a fold of job `job_id` if its `unfolded` bytes passed the
 /// threshold and no fold is running (one at a time: each holds a film).
 pub fn fold_if_due(s: &AppState, job_id: &str, unfolded: u64, pixels: u64) {
-    if unfolded < fold_threshold(s.cfg.fold_bytes, pixels) {
+    // The volume is asked only past the least threshold its room can make:
+    // not once per merged result.
+    if unfolded < fold_threshold(s.cfg.fold_bytes, pixels, 0)
+        || unfolded < fold_threshold(s.cfg.fold_bytes, pixels, s.store.room())
+    {
         return;
     }
     if s.folding.swap(true, Ordering::AcqRel) {
@@ -293,6 +304,29 @@ async fn fold_now(s: &AppState, job_id: &str) -> Result<u64, StoreError> {
 mod tests {
     use super::*;
     use crate::render::film::PixelSum;
+
+    /// The threshold is `--fold-bytes` or the film's 64 bytes a pixel, and
+    /// a quarter of the volume's room when that is less, but never below
+    /// the partial's 32 bytes a pixel.
+    #[test]
+    fn the_fold_threshold_fits_the_volume() {
+        const MIB: u64 = 1 << 20;
+        let big = 8192 * 8192;
+        // Room to spare: as before.
+        assert_eq!(fold_threshold(256 * MIB, 1000, u64::MAX), 256 * MIB);
+        assert_eq!(fold_threshold(256 * MIB, big, u64::MAX), big * 64);
+        // The manifest's 5 GiB volume and the largest frame: the first fold
+        // at 2.1 GB of rows (its partial, ~1.3 GB, then fits beside them),
+        // not at 4.3 GB.
+        assert_eq!(fold_threshold(256 * MIB, big, 5 << 30), big * 32);
+        // A volume with a quarter of its room past the partial's size.
+        assert_eq!(fold_threshold(256 * MIB, 1 << 20, 512 * MIB), 128 * MIB);
+        // Folding off (`--fold-bytes` past any job) folds at a quarter of
+        // the room.
+        assert_eq!(fold_threshold(u64::MAX, 1000, 100 << 30), 25 << 30);
+        // The least the room can make it: what `fold_if_due` asks first.
+        assert_eq!(fold_threshold(256 * MIB, big, 0), big * 32);
+    }
 
     fn settings() -> RenderSettings {
         crate::render::SettingsOverrides {

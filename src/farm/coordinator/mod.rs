@@ -79,8 +79,9 @@ pub struct CoordinatorConfig {
     /// a power loss too.
     pub durability: Durability,
     /// A running job's stored results fold into its partial film once they
-    /// pass this many bytes, or its film's 64 bytes a pixel if more
-    /// ([`fold::fold_threshold`]): the most its unit rows take on disk.
+    /// pass this many bytes, or its film's 64 bytes a pixel if more, or a
+    /// quarter of the volume's room if less ([`fold::fold_threshold`]): the
+    /// most its unit rows take on disk.
     pub fold_bytes: u64,
     /// How long an ended job (completed, failed or canceled) is kept after
     /// its end; then it is forgotten, with its film and, once no job names

@@ -357,8 +357,13 @@ fn wal_bytes(dir: &Path) -> i64 {
 /// [`wal_limit_for_room`] for the volume `dir` is on (the bound itself
 /// when the volume cannot be asked).
 fn wal_limit(dir: &Path) -> i64 {
-    let room = rustix::fs::statvfs(dir).map_or(u64::MAX, |s| s.f_bavail.saturating_mul(s.f_frsize));
-    wal_limit_for_room(room)
+    wal_limit_for_room(room_in(dir))
+}
+
+/// Bytes free to this process on the volume `dir` is on (`u64::MAX` when
+/// the volume cannot be asked).
+fn room_in(dir: &Path) -> u64 {
+    rustix::fs::statvfs(dir).map_or(u64::MAX, |s| s.f_bavail.saturating_mul(s.f_frsize))
 }
 
 /// Copies the WAL into the database without waiting for anyone, beside the
@@ -576,6 +581,12 @@ impl Store {
     /// The key that signs this data folder's lease ids.
     pub fn lease_key(&self) -> LeaseKey {
         self.lease_key
+    }
+
+    /// Bytes free on the data folder's volume (`u64::MAX` when it cannot
+    /// be asked).
+    pub fn room(&self) -> u64 {
+        self.path.parent().map_or(u64::MAX, room_in)
     }
 
     /// Commits `ops` atomically; resolves once they are durable.

@@ -454,6 +454,19 @@ fn a_full_database_empties_its_wal() {
     assert!(n > 0);
 }
 
+/// The room the fold threshold is bounded by is the data folder's
+/// volume's: known (a real folder's), and no more than the volume holds.
+#[test]
+fn the_room_is_the_data_folders_volumes() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let store = Store::open(dir.path(), "r1", Durability::Process).expect("open");
+    let room = store.room();
+    let total = rustix::fs::statvfs(dir.path())
+        .map(|s| s.f_blocks.saturating_mul(s.f_frsize))
+        .expect("statvfs");
+    assert!(room > 0 && room <= total, "{room} of {total}");
+}
+
 /// A fold replaces the partial and deletes exactly the rows it read:
 /// one that commits after the read stays. A job's end removes its
 /// partial, and a fold after the end stores nothing.
