@@ -179,26 +179,16 @@ pub(crate) fn causes(e: &dyn std::error::Error) -> String {
 /// The body of a success answer, at most `max_len` bytes (else
 /// [`ClientError::TooLarge`], before any wait for them when its declared
 /// length says so), never silent for [`STREAM_SILENCE`].
-async fn read_body(mut r: reqwest::Response, max_len: u64) -> Result<Vec<u8>, ClientError> {
-    let declared = r.content_length().unwrap_or(0);
-    if declared > max_len {
-        return Err(ClientError::TooLarge(max_len));
-    }
-    // The length is the server's word: reserve no more than a large frame's
-    // worth up front, and grow past it as the bytes arrive.
-    let mut bytes = Vec::with_capacity(declared.min(64 << 20) as usize);
-    loop {
-        let chunk = tokio::time::timeout(STREAM_SILENCE, r.chunk())
-            .await
-            .map_err(|_| ClientError::Silent(STREAM_SILENCE))??;
-        match chunk {
-            Some(c) if (bytes.len() + c.len()) as u64 > max_len => {
-                return Err(ClientError::TooLarge(max_len));
-            }
-            Some(c) => bytes.extend_from_slice(&c),
-            None => return Ok(bytes),
-        }
-    }
+async fn read_body(r: reqwest::Response, max_len: u64) -> Result<Vec<u8>, ClientError> {
+    use crate::farm::body::{ReadError, read_limited};
+    let limit = usize::try_from(max_len).unwrap_or(usize::MAX);
+    read_limited(r, limit, STREAM_SILENCE)
+        .await
+        .map_err(|e| match e {
+            ReadError::TooLong(_) => ClientError::TooLarge(max_len),
+            ReadError::Idle(d) => ClientError::Silent(d),
+            ReadError::Http(e) => ClientError::Http(e),
+        })
 }
 
 /// The job a `submit`, `job` or `cancel` answered with: its error answer

@@ -25,6 +25,8 @@
 //!   heartbeat, send the result; releases its leases on shutdown.
 //! - [`client`]: submit a job, follow it, fetch its image (the `submit`
 //!   command).
+//! - `body`: answers' bodies read within a byte limit and an idle time
+//!   (worker and client).
 //! - [`tls`]: HTTPS for the coordinator (certificate and key) and for
 //!   workers and clients (a trusted CA file, or the system's roots).
 //! - [`scene_io`]: parsing, content hash and building of submitted scenes.
@@ -36,6 +38,7 @@
 //!   embedded with `include_str!`; no build step), routed by
 //!   [`coordinator::dashboard`].
 
+pub(crate) mod body;
 pub mod client;
 pub mod coordinator;
 pub mod metrics;

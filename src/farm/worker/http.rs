@@ -1,5 +1,5 @@
 //! HTTP plumbing shared by the worker's requests: URLs, path segments,
-//! tokens, and replies read within a byte limit.
+//! tokens, and replies read within a byte limit ([`crate::farm::body`]).
 
 use super::*;
 
@@ -30,40 +30,7 @@ pub(super) fn authed(
     }
 }
 
-/// Why a reply's body was not read.
-#[derive(Debug, thiserror::Error)]
-pub(super) enum ReadError {
-    #[error("the reply is longer than {0} bytes")]
-    TooLong(usize),
-    #[error("no byte of the reply for {0:?}")]
-    Idle(Duration),
-    #[error(transparent)]
-    Http(#[from] reqwest::Error),
-}
-
-/// A reply's body of at most `limit` bytes (a declared length over it is
-/// refused before any of it is read), each part of it within `idle` of
-/// the one before.
-pub(super) async fn read_limited(
-    mut r: reqwest::Response,
-    limit: usize,
-    idle: Duration,
-) -> Result<Vec<u8>, ReadError> {
-    if r.content_length().is_some_and(|n| n > limit as u64) {
-        return Err(ReadError::TooLong(limit));
-    }
-    let mut body = Vec::new();
-    while let Some(chunk) = tokio::time::timeout(idle, r.chunk())
-        .await
-        .map_err(|_| ReadError::Idle(idle))??
-    {
-        if body.len() + chunk.len() > limit {
-            return Err(ReadError::TooLong(limit));
-        }
-        body.extend_from_slice(&chunk);
-    }
-    Ok(body)
-}
+pub(super) use crate::farm::body::{ReadError, read_limited};
 
 /// A JSON reply of at most `limit` bytes.
 pub(super) async fn read_json<T: serde::de::DeserializeOwned>(
