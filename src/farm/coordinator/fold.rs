@@ -491,7 +491,7 @@ mod tests {
         let n = layout.len() as u32;
         assert!(n > 2 * ROWS_PER_READ, "{n} units");
         let dir = tempfile::tempdir().expect("tempdir");
-        let store = Store::open(dir.path(), "r1", Durability::Process).expect("open");
+        let store = Store::open(dir.path(), "r1", "l1", Durability::Process).expect("open");
         let unit = |u: u32| Op::Unit {
             job_id: "j".into(),
             unit: u,

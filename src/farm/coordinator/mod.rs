@@ -29,7 +29,7 @@ use crate::farm::protocol::{self, JobState};
 use crate::farm::store::{Durability, Op, Store, StoreError};
 use crate::render::output::{crop, film_from_bytes, film_to_bytes};
 use crate::render::{Film, Limits, Rect, RenderSettings};
-use scheduler::{EndSummary, Finished, JobEntry, NewJob, Scheduler};
+use scheduler::{EndSummary, Finished, JobEntry, Layout, NewJob, Scheduler};
 
 #[derive(Debug, Clone)]
 pub struct CoordinatorConfig {
@@ -1021,7 +1021,12 @@ async fn open_state(
     let dir = cfg.data_dir.clone();
     let durability = cfg.durability;
     let store = tokio::task::spawn_blocking(move || {
-        Store::open(&dir, crate::render::version::renderer_id(), durability)
+        Store::open(
+            &dir,
+            crate::render::version::renderer_id(),
+            &Layout::fingerprint(),
+            durability,
+        )
     })
     .await
     .map_err(|e| ServeError::Config(e.to_string()))??;
@@ -1288,7 +1293,7 @@ mod tests {
         let mut cfg = CoordinatorConfig::new(dir.path());
         cfg.limits.max_pixels = 256 * 256;
         {
-            let store = Store::open(dir.path(), "test", cfg.durability).expect("store");
+            let store = Store::open(dir.path(), "test", "l1", cfg.durability).expect("store");
             let mut settings = crate::render::SettingsOverrides::default()
                 .resolve(&Default::default(), &Default::default())
                 .expect("settings");
@@ -1364,7 +1369,7 @@ mod tests {
     async fn ended_jobs_restore_their_stored_summary() {
         let dir = tempfile::tempdir().expect("tempdir");
         let cfg = CoordinatorConfig::new(dir.path());
-        let store = Store::open(dir.path(), "test", cfg.durability).expect("store");
+        let store = Store::open(dir.path(), "test", "l1", cfg.durability).expect("store");
         let settings = crate::render::SettingsOverrides::default()
             .resolve(&Default::default(), &Default::default())
             .expect("settings");

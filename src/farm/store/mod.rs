@@ -279,21 +279,35 @@ fn lease_key(c: &Connection) -> Result<LeaseKey, StoreError> {
     Ok(key)
 }
 
-/// Ties the data folder to `renderer` ([`crate::render::version`]). Under
-/// another renderer, or none recorded (a folder from before renderer ids),
-/// the completed units of unfinished jobs are dropped, to be rendered again
-/// (merged with the new renderer's samples they would make an image that
-/// neither renderer gives), and the lease key is replaced, so results of
-/// leases the old farm issued find no unit. Finished jobs keep their films:
-/// each was assembled from one renderer's samples. Runs before the lease
-/// key is read.
-fn adopt_renderer(c: &mut Connection, renderer: &str) -> Result<(), StoreError> {
-    let old: Option<Vec<u8>> = c
-        .query_row("SELECT value FROM meta WHERE key = 'renderer'", [], |r| {
-            r.get(0)
-        })
-        .optional()?;
-    if old.as_deref() == Some(renderer.as_bytes()) {
+/// The unit layout of data folders that record none: every version before
+/// layouts were recorded cut jobs this way (the coordinator's
+/// `Layout::fingerprint` then, renderer `0.1.0+src.fd167a388f2829a9`).
+/// Fixed for good: it names what those folders hold.
+pub const UNRECORDED_LAYOUT: &str = "5b765259664f734c";
+
+/// A `meta` value, if set.
+fn meta(c: &Connection, key: &str) -> Result<Option<Vec<u8>>, StoreError> {
+    Ok(
+        c.query_row("SELECT value FROM meta WHERE key = ?1", [key], |r| r.get(0))
+            .optional()?,
+    )
+}
+
+/// Ties the data folder to `renderer` ([`crate::render::version`]) and to
+/// `layout`, the digest of how unit numbers map to a tile and a sample
+/// range (the coordinator's `Layout::fingerprint`). Under another
+/// renderer, or none recorded (a folder from before renderer ids), or
+/// another layout, the completed units of unfinished jobs are dropped, to
+/// be rendered again (merged with the new renderer's samples they would
+/// make an image that neither renderer gives; read under another layout
+/// they would be other tiles and samples), and the lease key is replaced,
+/// so results of leases the old farm issued find no unit. Finished jobs
+/// keep their films: each was assembled from one renderer's samples. Runs
+/// before the lease key is read.
+fn adopt_renderer(c: &mut Connection, renderer: &str, layout: &str) -> Result<(), StoreError> {
+    let old = meta(c, "renderer")?;
+    let old_layout = meta(c, "layout")?.unwrap_or_else(|| UNRECORDED_LAYOUT.into());
+    if old.as_deref() == Some(renderer.as_bytes()) && old_layout == layout.as_bytes() {
         return Ok(());
     }
     let tx = c.transaction()?;
@@ -313,25 +327,32 @@ fn adopt_renderer(c: &mut Connection, renderer: &str) -> Result<(), StoreError> 
     // Their ids were made under the key that goes.
     tx.execute("DELETE FROM workers", [])?;
     tx.execute(
-        "INSERT OR REPLACE INTO meta(key, value) VALUES('renderer', ?1)",
-        [renderer.as_bytes()],
+        "INSERT OR REPLACE INTO meta(key, value) VALUES('renderer', ?1), ('layout', ?2)",
+        [renderer.as_bytes(), layout.as_bytes()],
     )?;
     tx.commit()?;
-    if let Some(old) = old {
-        tracing::warn!(
+    match old {
+        Some(old) if old != renderer.as_bytes() => tracing::warn!(
             previous = %String::from_utf8_lossy(&old),
             renderer,
             dropped_units = dropped,
             "the data folder was written by another renderer: completed units of \
              unfinished jobs will be rendered again, and its leases are void"
-        );
-    } else if dropped > 0 {
-        tracing::warn!(
+        ),
+        Some(_) => tracing::warn!(
+            previous = %String::from_utf8_lossy(&old_layout),
+            layout,
+            dropped_units = dropped,
+            "the data folder's units were cut in another layout: completed units \
+             of unfinished jobs will be rendered again, and its leases are void"
+        ),
+        None if dropped > 0 => tracing::warn!(
             renderer,
             dropped_units = dropped,
             "the data folder names no renderer: completed units of unfinished \
              jobs will be rendered again"
-        );
+        ),
+        None => {}
     }
     Ok(())
 }
@@ -498,8 +519,14 @@ fn add_column(
 
 impl Store {
     /// Opens (creating if needed) the database under `dir`, for a farm whose
-    /// samples `renderer` computes (see `adopt_renderer`).
-    pub fn open(dir: &Path, renderer: &str, durability: Durability) -> Result<Store, StoreError> {
+    /// samples `renderer` computes, in units cut as `layout` says (see
+    /// `adopt_renderer`).
+    pub fn open(
+        dir: &Path,
+        renderer: &str,
+        layout: &str,
+        durability: Durability,
+    ) -> Result<Store, StoreError> {
         // (create_dir_all on a file said "File exists", as if the folder did.)
         if dir.exists() && !dir.is_dir() {
             return Err(folder_error(dir)(std::io::Error::new(
@@ -527,7 +554,7 @@ impl Store {
              DELETE FROM blob_parts WHERE blob = 'partial' AND job_id IN
                (SELECT id FROM jobs WHERE state IN ('completed', 'failed', 'canceled'));",
         )?;
-        adopt_renderer(&mut wconn, renderer)?;
+        adopt_renderer(&mut wconn, renderer, layout)?;
         wconn.execute(
             "DELETE FROM workers WHERE id NOT IN
                (SELECT id FROM workers ORDER BY registered_ms DESC LIMIT ?1)",

@@ -11,7 +11,7 @@ fn a_folder_that_is_not_one_of_ours_is_refused_plainly() {
     let dir = tempfile::tempdir().expect("tempdir");
     let file = dir.path().join("afile");
     std::fs::write(&file, "x").expect("write");
-    let e = Store::open(&file, "r1", Durability::Process).expect_err("a file");
+    let e = Store::open(&file, "r1", "l1", Durability::Process).expect_err("a file");
     assert!(e.to_string().ends_with("afile: not a folder"), "{e}");
     let other = dir.path().join("other");
     std::fs::create_dir(&other).expect("mkdir");
@@ -19,7 +19,7 @@ fn a_folder_that_is_not_one_of_ours_is_refused_plainly() {
     conn.execute_batch("CREATE TABLE jobs (x INTEGER); CREATE TABLE units (y INTEGER);")
         .expect("another program's tables");
     drop(conn);
-    let e = Store::open(&other, "r1", Durability::Process).expect_err("not ours");
+    let e = Store::open(&other, "r1", "l1", Durability::Process).expect_err("not ours");
     let said = e.to_string();
     assert!(
         said.contains("farm.sqlite3 is not a portalfarm database ("),
@@ -39,7 +39,7 @@ fn durability_sets_the_sqlite_sync_level() {
             .expect("pragma");
         assert_eq!(got, level, "{d:?}");
     }
-    let store = Store::open(dir.path(), "r1", Durability::Power).expect("open");
+    let store = Store::open(dir.path(), "r1", "l1", Durability::Power).expect("open");
     store.close();
 }
 
@@ -50,8 +50,9 @@ fn durability_sets_the_sqlite_sync_level() {
 #[test]
 fn films_are_read_beside_the_shared_read_connection() {
     let dir = tempfile::tempdir().expect("tempdir");
-    let store =
-        std::sync::Arc::new(Store::open(dir.path(), "r1", Durability::Process).expect("open"));
+    let store = std::sync::Arc::new(
+        Store::open(dir.path(), "r1", "l1", Durability::Process).expect("open"),
+    );
     let held = store.read.lock().expect("read connection");
     let (tx, rx) = std::sync::mpsc::channel();
     let s2 = store.clone();
@@ -68,7 +69,7 @@ fn films_are_read_beside_the_shared_read_connection() {
 #[test]
 fn jobs_of_one_scene_load_one_copy_of_it() {
     let dir = tempfile::tempdir().expect("tempdir");
-    let store = Store::open(dir.path(), "r1", Durability::Process).expect("open");
+    let store = Store::open(dir.path(), "r1", "l1", Durability::Process).expect("open");
     let rt = tokio::runtime::Builder::new_current_thread()
         .enable_all()
         .build()
@@ -101,8 +102,8 @@ fn jobs_of_one_scene_load_one_copy_of_it() {
 #[test]
 fn a_data_folder_has_one_coordinator_at_a_time() {
     let dir = tempfile::tempdir().expect("tempdir");
-    let first = Store::open(dir.path(), "r1", Durability::Process).expect("open");
-    match Store::open(dir.path(), "r1", Durability::Process) {
+    let first = Store::open(dir.path(), "r1", "l1", Durability::Process).expect("open");
+    match Store::open(dir.path(), "r1", "l1", Durability::Process) {
         Err(e @ StoreError::InUse(_)) => {
             let msg = e.to_string();
             assert!(msg.contains(&dir.path().display().to_string()), "{msg}");
@@ -112,7 +113,7 @@ fn a_data_folder_has_one_coordinator_at_a_time() {
     first.close();
     // Released by close (a coordinator's shutdown), before the drop:
     // the next coordinator may take over.
-    let again = Store::open(dir.path(), "r1", Durability::Process).expect("reopen");
+    let again = Store::open(dir.path(), "r1", "l1", Durability::Process).expect("reopen");
     again.close();
     drop(first);
 }
@@ -122,7 +123,7 @@ fn a_data_folder_that_is_a_file_is_named_in_the_error() {
     let dir = tempfile::tempdir().expect("tempdir");
     let file = dir.path().join("afile");
     std::fs::write(&file, b"x").expect("write");
-    let err = Store::open(&file, "r1", Durability::Process).expect_err("a file");
+    let err = Store::open(&file, "r1", "l1", Durability::Process).expect_err("a file");
     assert!(err.to_string().contains("afile"), "{err}");
 }
 
@@ -165,7 +166,7 @@ async fn old_unit_rows_load_without_a_worker() {
         )
         .expect("old schema");
     }
-    let store = Store::open(dir.path(), "r1", Durability::Process).expect("open");
+    let store = Store::open(dir.path(), "r1", "l1", Durability::Process).expect("open");
     let unit = |u: u32, w: Option<&str>| Op::Unit {
         job_id: "j".into(),
         unit: u,
@@ -195,7 +196,7 @@ async fn old_unit_rows_load_without_a_worker() {
 #[tokio::test]
 async fn old_worker_rows_load_as_not_left() {
     let dir = tempfile::tempdir().expect("tempdir");
-    let store = Store::open(dir.path(), "r1", Durability::Process).expect("open");
+    let store = Store::open(dir.path(), "r1", "l1", Durability::Process).expect("open");
     store.close();
     drop(store);
     {
@@ -206,7 +207,7 @@ async fn old_worker_rows_load_as_not_left() {
         )
         .expect("old schema");
     }
-    let store = Store::open(dir.path(), "r1", Durability::Process).expect("open");
+    let store = Store::open(dir.path(), "r1", "l1", Durability::Process).expect("open");
     let left = |id: &str| Op::WorkerLeft {
         id: id.into(),
         left_ms: 3,
@@ -237,7 +238,7 @@ async fn old_worker_rows_load_as_not_left() {
 #[tokio::test]
 async fn a_job_with_a_negative_seq_is_skipped_at_load() {
     let dir = tempfile::tempdir().expect("tempdir");
-    let store = Store::open(dir.path(), "r1", Durability::Process).expect("open");
+    let store = Store::open(dir.path(), "r1", "l1", Durability::Process).expect("open");
     let mut b = job_row("b");
     b.seq = 2;
     store
@@ -250,7 +251,7 @@ async fn a_job_with_a_negative_seq_is_skipped_at_load() {
         .expect("sqlite")
         .execute("UPDATE jobs SET seq = -1 WHERE id = 'a'", [])
         .expect("damage");
-    let store = Store::open(dir.path(), "r1", Durability::Process).expect("open");
+    let store = Store::open(dir.path(), "r1", "l1", Durability::Process).expect("open");
     let loaded: Vec<(String, u64)> = store
         .load()
         .expect("load")
@@ -266,7 +267,7 @@ async fn a_job_with_a_negative_seq_is_skipped_at_load() {
 #[tokio::test]
 async fn no_unit_rows_outlive_their_job() {
     let dir = tempfile::tempdir().expect("tempdir");
-    let store = Store::open(dir.path(), "r1", Durability::Process).expect("open");
+    let store = Store::open(dir.path(), "r1", "l1", Durability::Process).expect("open");
     let unit = |u: u32| Op::Unit {
         job_id: "j".into(),
         unit: u,
@@ -302,7 +303,7 @@ async fn no_unit_rows_outlive_their_job() {
         .expect("insert");
     assert_eq!(unit_rows(&store), 1);
     drop(store);
-    let store = Store::open(dir.path(), "r1", Durability::Process).expect("reopen");
+    let store = Store::open(dir.path(), "r1", "l1", Durability::Process).expect("reopen");
     assert_eq!(unit_rows(&store), 0, "cleaned at open");
 }
 
@@ -371,7 +372,7 @@ fn a_wal_past_its_limit_starts_over() {
 #[test]
 fn the_writer_tells_a_full_disk_until_a_commit_lands() {
     let dir = tempfile::tempdir().expect("tempdir");
-    Store::open(dir.path(), "r1", Durability::Process)
+    Store::open(dir.path(), "r1", "l1", Durability::Process)
         .expect("schema")
         .close();
     let conn = open_conn(&dir.path().join("farm.sqlite3"), Durability::Process).expect("open");
@@ -459,7 +460,7 @@ fn a_full_database_empties_its_wal() {
 #[test]
 fn the_room_is_the_data_folders_volumes() {
     let dir = tempfile::tempdir().expect("tempdir");
-    let store = Store::open(dir.path(), "r1", Durability::Process).expect("open");
+    let store = Store::open(dir.path(), "r1", "l1", Durability::Process).expect("open");
     let room = store.room();
     let total = rustix::fs::statvfs(dir.path())
         .map(|s| s.f_blocks.saturating_mul(s.f_frsize))
@@ -473,7 +474,7 @@ fn the_room_is_the_data_folders_volumes() {
 #[tokio::test]
 async fn a_fold_takes_the_place_of_the_rows_it_read() {
     let dir = tempfile::tempdir().expect("tempdir");
-    let store = Store::open(dir.path(), "r1", Durability::Process).expect("open");
+    let store = Store::open(dir.path(), "r1", "l1", Durability::Process).expect("open");
     let unit = |u: u32| Op::Unit {
         job_id: "j".into(),
         unit: u,
@@ -687,7 +688,7 @@ fn blobs_longer_than_sqlite_takes_are_stored_in_parts() {
 #[tokio::test]
 async fn another_renderer_drops_unfinished_units_and_voids_leases() {
     let dir = tempfile::tempdir().expect("tempdir");
-    let store = Store::open(dir.path(), "r1", Durability::Process).expect("open");
+    let store = Store::open(dir.path(), "r1", "l1", Durability::Process).expect("open");
     let key1 = store.lease_key();
     let unit = |job: &str, u: u32| Op::Unit {
         job_id: job.into(),
@@ -732,7 +733,7 @@ async fn another_renderer_drops_unfinished_units_and_voids_leases() {
     store.close();
     drop(store);
 
-    let store = Store::open(dir.path(), "r1", Durability::Process).expect("same renderer");
+    let store = Store::open(dir.path(), "r1", "l1", Durability::Process).expect("same renderer");
     assert_eq!(store.lease_key(), key1, "same renderer: same key");
     assert_eq!(unit_rows(&store), 2, "same renderer: units kept");
     assert!(store.partial("running").expect("partial").is_some());
@@ -749,7 +750,7 @@ async fn another_renderer_drops_unfinished_units_and_voids_leases() {
     store.close();
     drop(store);
 
-    let store = Store::open(dir.path(), "r2", Durability::Process).expect("another renderer");
+    let store = Store::open(dir.path(), "r2", "l1", Durability::Process).expect("another renderer");
     assert_ne!(store.lease_key(), key1, "old leases must not verify");
     assert_eq!(unit_rows(&store), 0, "old units are not merged");
     assert_eq!(
@@ -780,7 +781,7 @@ async fn another_renderer_drops_unfinished_units_and_voids_leases() {
     let key2 = store.lease_key();
     store.close();
     drop(store);
-    let store = Store::open(dir.path(), "r2", Durability::Process).expect("reopen");
+    let store = Store::open(dir.path(), "r2", "l1", Durability::Process).expect("reopen");
     assert_eq!(store.lease_key(), key2);
     // A folder from before renderer ids (the first upgrade): no
     // renderer recorded counts as another one.
@@ -793,7 +794,55 @@ async fn another_renderer_drops_unfinished_units_and_voids_leases() {
         .expect("forget the renderer");
     store.close();
     drop(store);
-    let store = Store::open(dir.path(), "r2", Durability::Process).expect("unrecorded renderer");
+    let store =
+        Store::open(dir.path(), "r2", "l1", Durability::Process).expect("unrecorded renderer");
     assert_eq!(unit_rows(&store), 0, "units of an unknown renderer");
     assert_ne!(store.lease_key(), key2);
+}
+
+/// Unit rows are numbers in the coordinator's layout: another layout
+/// drops the completed units of unfinished jobs and voids leases, as
+/// another renderer does; a folder that records none was written in
+/// [`UNRECORDED_LAYOUT`], so under that one it keeps them.
+#[tokio::test]
+async fn another_layout_drops_unfinished_units_and_an_unrecorded_one_is_the_first() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let open = |layout: &str| Store::open(dir.path(), "r1", layout, Durability::Process);
+    let store = open(UNRECORDED_LAYOUT).expect("open");
+    let key = store.lease_key();
+    store
+        .write(vec![
+            Op::Job(Box::new(job_row("running"))),
+            Op::Unit {
+                job_id: "running".into(),
+                unit: 0,
+                data: vec![1, 2, 3],
+                worker_id: None,
+            },
+        ])
+        .await
+        .expect("write");
+    // As a version before layouts were recorded left it.
+    store
+        .with_read(|c| c.execute("DELETE FROM meta WHERE key = 'layout'", []))
+        .expect("forget the layout");
+    store.close();
+    drop(store);
+
+    let store = open(UNRECORDED_LAYOUT).expect("unrecorded layout");
+    assert_eq!(unit_rows(&store), 1, "written in the first layout: kept");
+    assert_eq!(store.lease_key(), key);
+    store.close();
+    drop(store);
+
+    let store = open("l2").expect("another layout");
+    assert_eq!(unit_rows(&store), 0, "units of another layout are not read");
+    assert_ne!(store.lease_key(), key, "old leases must not verify");
+    assert_eq!(store.load().expect("load").len(), 1, "the job stays");
+    let key2 = store.lease_key();
+    store.close();
+    drop(store);
+
+    let store = open("l2").expect("reopen");
+    assert_eq!(store.lease_key(), key2, "the new layout is recorded");
 }

@@ -24,16 +24,49 @@ pub struct Layout {
 
 impl Layout {
     pub fn new(s: &RenderSettings) -> Layout {
-        let tiles = Rect::tiles(s.width, s.height, s.tile);
-        let step = s.samples_per_pass.max(1);
+        Layout::of(s.width, s.height, s.tile, s.spp, s.samples_per_pass)
+    }
+
+    /// The layout of a `width x height` frame in tiles of `tile` pixels,
+    /// `spp` samples a pixel in passes of `samples_per_pass`.
+    fn of(width: u32, height: u32, tile: u32, spp: u32, samples_per_pass: u32) -> Layout {
+        let tiles = Rect::tiles(width, height, tile);
+        let step = samples_per_pass.max(1);
         let mut passes = Vec::new();
         let mut start = 0;
-        while start < s.spp {
-            let end = start.saturating_add(step).min(s.spp);
+        while start < spp {
+            let end = start.saturating_add(step).min(spp);
             passes.push(start..end);
             start = end;
         }
         Layout { tiles, passes }
+    }
+
+    /// A digest (16 hex digits) of how unit numbers map to a rectangle and
+    /// a sample range, over frames that take every branch (edge tiles, a
+    /// short last pass, one unit, a pass past the samples). The store
+    /// keeps unit rows by number; a data folder written under another
+    /// mapping must not have them read as this one's, so the store drops
+    /// the completed units of unfinished jobs when it differs, as it does
+    /// for another renderer. The renderer id does not cover this file.
+    pub fn fingerprint() -> String {
+        let mut h = blake3::Hasher::new();
+        for (w, ht, tile, spp, step) in [
+            (1, 1, 1, 1, 1),
+            (100, 60, 16, 10, 3),
+            (7, 300, 64, 1000, 64),
+            (64, 64, 64, 5, 8),
+            (33, 17, 8, 4, 0),
+        ] {
+            let layout = Layout::of(w, ht, tile, spp, step);
+            h.update(&(layout.len() as u64).to_le_bytes());
+            for (rect, pass) in (0..layout.len() as u32).filter_map(|u| layout.unit(u)) {
+                for v in [rect.x0, rect.y0, rect.x1, rect.y1, pass.start, pass.end] {
+                    h.update(&v.to_le_bytes());
+                }
+            }
+        }
+        h.finalize().to_hex()[..16].to_string()
     }
     /// Units in a job, computed without building the layout.
     pub fn count(s: &RenderSettings) -> u64 {
@@ -556,5 +589,38 @@ impl RunData {
     /// Units waiting for a lease, held back or not.
     pub(super) fn waiting(&self) -> usize {
         self.open.len() + self.held_back.len()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The unit layout, pinned. If this fails, the mapping of unit numbers
+    /// changed: a data folder's stored units of unfinished jobs will be
+    /// dropped at the upgrade (the store sees another layout), which is
+    /// right. Update the value here; never `store::UNRECORDED_LAYOUT`,
+    /// which names what older folders hold.
+    #[test]
+    fn the_unit_layout_is_pinned() {
+        assert_eq!(Layout::fingerprint(), "5b765259664f734c");
+        assert_eq!(
+            crate::farm::store::UNRECORDED_LAYOUT,
+            "5b765259664f734c",
+            "the layout before layouts were recorded is this one"
+        );
+    }
+
+    /// Units run tile-major within a pass, passes in order; the last pass
+    /// is short.
+    #[test]
+    fn units_are_tiles_within_passes() {
+        let l = Layout::of(3, 2, 2, 5, 2);
+        assert_eq!(l.len(), 2 * 3);
+        assert_eq!(l.unit(0), Some((Rect::new(0, 0, 2, 2), 0..2)));
+        assert_eq!(l.unit(1), Some((Rect::new(2, 0, 3, 2), 0..2)));
+        assert_eq!(l.unit(2), Some((Rect::new(0, 0, 2, 2), 2..4)));
+        assert_eq!(l.unit(5), Some((Rect::new(2, 0, 3, 2), 4..5)));
+        assert_eq!(l.unit(6), None);
     }
 }
