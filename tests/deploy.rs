@@ -11,7 +11,6 @@
 //! kustomization's resource list) is checked on the way.
 
 use std::collections::BTreeMap;
-use std::net::TcpListener;
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, ExitStatus, Stdio};
 use std::time::{Duration, Instant};
@@ -175,6 +174,8 @@ struct Proc {
     child: Child,
     what: String,
     log: PathBuf,
+    /// Its standard output (where a server prints the address it bound).
+    out: PathBuf,
 }
 
 impl Drop for Proc {
@@ -191,6 +192,40 @@ impl Proc {
 
     fn log(&self) -> String {
         strip_ansi(&std::fs::read_to_string(&self.log).unwrap_or_default())
+    }
+
+    /// The port the process says it listens on (`portalfarm coordinator
+    /// listening on http://0.0.0.0:P`, or `serve`'s `dashboard:
+    /// http://0.0.0.0:P/`), once it serves. Started on port 0, a server
+    /// picks its own: a port the test found free and then handed over
+    /// could be taken by another test in between.
+    fn bound_port(&mut self) -> u16 {
+        let t0 = Instant::now();
+        loop {
+            let out = std::fs::read_to_string(&self.out).unwrap_or_default();
+            let port = out
+                .lines()
+                .filter(|l| l.contains("listening on") || l.contains("dashboard:"))
+                .find_map(|l| {
+                    l.trim_end()
+                        .trim_end_matches('/')
+                        .rsplit(':')
+                        .next()?
+                        .parse()
+                        .ok()
+                });
+            if let Some(p) = port {
+                return p;
+            }
+            self.assert_running();
+            assert!(
+                t0.elapsed() < Duration::from_secs(20),
+                "{} never said where it listens; its output:\n{out}\nits log:\n{}",
+                self.what,
+                self.log()
+            );
+            std::thread::sleep(Duration::from_millis(20));
+        }
     }
 
     fn assert_running(&mut self) {
@@ -270,12 +305,14 @@ impl Role {
             self.argv
         );
         let log = dir.join(format!("{}.log", self.what.replace([' ', '/'], "-")));
+        let out = log.with_extension("out");
         let file = std::fs::File::create(&log).expect("log file");
+        let out_file = std::fs::File::create(&out).expect("output file");
         let child = base_command(BIN, &self.env)
             .args(&self.argv[1..])
             .current_dir(dir)
             .stdin(Stdio::null())
-            .stdout(Stdio::null())
+            .stdout(out_file)
             .stderr(file)
             .spawn()
             .unwrap_or_else(|e| panic!("{}: spawn: {e}", self.what));
@@ -283,6 +320,7 @@ impl Role {
             child,
             what: self.what.clone(),
             log,
+            out,
         }
     }
 
@@ -336,12 +374,17 @@ fn substitute(role: &mut Role, subst: &[(String, String)]) {
     role.env.values_mut().for_each(swap);
 }
 
-/// A loopback port free right now (the coordinator binds it on 0.0.0.0).
-fn free_port() -> u16 {
-    TcpListener::bind("127.0.0.1:0")
-        .and_then(|l| l.local_addr())
-        .expect("free port")
-        .port()
+/// Starts `role`, a server whose address is `addr` (`0.0.0.0:<port>`, as
+/// its deployment gives it), on a port of its own choosing; returns it
+/// running and the port. `role` then names that port, so its probes aim
+/// at it.
+fn spawn_on_any_port(role: &mut Role, addr: &str, dir: &Path) -> (Proc, u16) {
+    let any = "0.0.0.0:0".to_string();
+    substitute(role, &[(addr.to_string(), any.clone())]);
+    let mut p = role.spawn(dir);
+    let port = p.bound_port();
+    substitute(role, &[(any, format!("0.0.0.0:{port}"))]);
+    (p, port)
 }
 
 // --------------------------------------------------------------- HTTP --
@@ -511,20 +554,20 @@ fn start_farm(
         "{}: a container must listen on 0.0.0.0, not {addr}",
         coord.what
     );
-    let port = free_port();
     let data = dir.join(format!("data-{}", coord.what.replace([' ', '/'], "-")));
+    let data_subst = [(
+        coord.env["PORTALFARM_DATA"].clone(),
+        data.to_string_lossy().into_owned(),
+    )];
+    substitute(&mut coord, &data_subst);
+    substitute(&mut worker, &data_subst);
+    let (mut coordinator, port) = spawn_on_any_port(&mut coord, &addr, dir);
     let base = format!("http://127.0.0.1:{port}");
-    let subst = vec![
+    let subst = [
         (addr.clone(), format!("0.0.0.0:{port}")),
-        (
-            coord.env["PORTALFARM_DATA"].clone(),
-            data.to_string_lossy().into_owned(),
-        ),
         (coordinator_url.to_string(), base.clone()),
     ];
-    substitute(&mut coord, &subst);
     substitute(&mut worker, &subst);
-    let mut coordinator = coord.spawn(dir);
     http.wait_ok(&format!("{base}/healthz"), &mut coordinator);
     http.wait_ok(&format!("{base}/readyz"), &mut coordinator);
     let worker_proc = worker.spawn(dir);
@@ -947,22 +990,18 @@ fn image_default_command_serves() {
         argv: img.entrypoint.iter().chain(&img.cmd).cloned().collect(),
         env,
     };
-    let port = free_port();
     let dir = tempfile::tempdir().expect("tempdir");
     let data = dir.path().join("data");
     let addr = role.env["PORTALFARM_ADDR"].clone();
     assert!(addr.starts_with("0.0.0.0:"), "image listens on 0.0.0.0");
-    let subst = [
-        (addr, format!("0.0.0.0:{port}")),
-        (
-            role.env["PORTALFARM_DATA"].clone(),
-            data.to_string_lossy().into_owned(),
-        ),
-    ];
+    let subst = [(
+        role.env["PORTALFARM_DATA"].clone(),
+        data.to_string_lossy().into_owned(),
+    )];
     substitute(&mut role, &subst);
     let http = Http::new();
+    let (mut serve, port) = spawn_on_any_port(&mut role, &addr, dir.path());
     let base = format!("http://127.0.0.1:{port}");
-    let mut serve = role.spawn(dir.path());
     http.wait_ok(&format!("{base}/healthz"), &mut serve);
     role.assert_probe(&img.healthcheck, &serve, true);
     let token = role.env["PORTALFARM_TOKEN"].clone();
@@ -1045,6 +1084,7 @@ fn one_off_commands_are_healthy_to_the_image_probe() {
         child: sleeper,
         what: "sleep".into(),
         log: dir.path().join("none.log"),
+        out: dir.path().join("none.out"),
     };
     let (ok, err) = role.probe(&img.healthcheck, &other);
     assert!(!ok && err.contains("not a portalfarm"), "{err}");

@@ -2259,7 +2259,10 @@ async fn a_busy_worker_leaves_new_work_to_idle_ones() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn units_a_poll_brings_start_while_results_wait() {
     use std::sync::atomic::Ordering;
-    let s = Server::start(lenient_with_lease(1200)).await;
+    // Leases of 2.5 s: the two long units keep both cores busy, and a
+    // heartbeat delayed past a shorter lease by a loaded machine would
+    // read as the bug.
+    let s = Server::start(lenient_with_lease(2500)).await;
     let c = http();
     let long = one_long_unit();
     let quick = one_unit();
@@ -2279,7 +2282,7 @@ async fn units_a_poll_brings_start_while_results_wait() {
     wait_running(&c, &s.url, &r.id).await;
     // Three leases long, no lease runs out: not the new unit's, and not
     // the quick unit's, whose result waits (its lease is kept alive).
-    tokio::time::sleep(Duration::from_millis(3600)).await;
+    tokio::time::sleep(Duration::from_millis(7500)).await;
     let expired = metric(&c, &s.url, "portalfarm_units_total{event=\"expired\"}").await;
     assert_eq!(expired, Some(0));
     // Then the waiting result lands: rendered once, by this worker.

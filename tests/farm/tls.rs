@@ -207,29 +207,27 @@ async fn unusable_certificate_files_stop_the_coordinator_with_the_path() {
 fn the_health_probe_speaks_https() {
     let dir = tempfile::tempdir().expect("tempdir");
     let (cert, key) = certificate_for(dir.path(), &["coord.example", "localhost"]);
-    let port = std::net::TcpListener::bind("127.0.0.1:0")
-        .and_then(|l| l.local_addr())
-        .expect("free port")
-        .port();
     let bin = env!("CARGO_BIN_EXE_portalfarm");
+    // The address by environment, not `--addr`: the probe script reads the
+    // process's `--addr` first, and port 0 is not where it listens.
     let mut coord = std::process::Command::new(bin)
-        .args([
-            "coordinator",
-            "--addr",
-            &format!("127.0.0.1:{port}"),
-            "--data",
-        ])
+        .args(["coordinator", "--data"])
         .arg(dir.path().join("data"))
         .arg("--tls-cert")
         .arg(&cert)
         .arg("--tls-key")
         .arg(&key)
+        .env("PORTALFARM_ADDR", "127.0.0.1:0")
         .env_remove("PORTALFARM_TOKEN")
         .env_remove("PORTALFARM_WORKER_TOKEN")
-        .stdout(std::process::Stdio::null())
+        .stdout(std::process::Stdio::piped())
         .stderr(std::process::Stdio::null())
         .spawn()
         .expect("start the coordinator");
+    let port = announced_port(
+        coord.stdout.take().expect("stdout"),
+        "listening on https://",
+    );
     let health = |args: &[&str]| {
         let out = std::process::Command::new(bin)
             .arg("health")
@@ -259,6 +257,7 @@ fn the_health_probe_speaks_https() {
             .arg(script)
             .args(args)
             .env("PORTALFARM_HEALTHCHECK_PID", &pid)
+            .env("PORTALFARM_ADDR", format!("127.0.0.1:{port}"))
             .env_remove("PORTALFARM_CA_CERT")
             .env_remove("PORTALFARM_TLS_CERT")
             .output()
@@ -311,18 +310,8 @@ fn the_health_probe_speaks_https() {
 async fn serve_over_tls_on_one_address_renders_with_its_own_workers() {
     let dir = tempfile::tempdir().expect("tempdir");
     let (cert, key) = certificate_for(dir.path(), &["localhost", "127.0.0.2"]);
-    let port = std::net::TcpListener::bind("127.0.0.2:0")
-        .and_then(|l| l.local_addr())
-        .expect("free port on 127.0.0.2")
-        .port();
     let mut serve = tokio::process::Command::new(env!("CARGO_BIN_EXE_portalfarm"))
-        .args([
-            "serve",
-            "--workers",
-            "1",
-            "--addr",
-            &format!("127.0.0.2:{port}"),
-        ])
+        .args(["serve", "--workers", "1", "--addr", "127.0.0.2:0"])
         .arg("--data")
         .arg(dir.path().join("data"))
         .arg("--tls-cert")
@@ -331,11 +320,22 @@ async fn serve_over_tls_on_one_address_renders_with_its_own_workers() {
         .arg(&key)
         .env_remove("PORTALFARM_TOKEN")
         .env_remove("PORTALFARM_WORKER_TOKEN")
-        .stdout(std::process::Stdio::null())
+        .stdout(std::process::Stdio::piped())
         .stderr(std::process::Stdio::null())
         .kill_on_drop(true)
         .spawn()
         .expect("start serve");
+    let stdout = serve
+        .stdout
+        .take()
+        .expect("stdout")
+        .into_owned_fd()
+        .expect("fd");
+    let port = tokio::task::spawn_blocking(move || {
+        announced_port(std::fs::File::from(stdout), "dashboard: https://")
+    })
+    .await
+    .expect("read the banner");
     let client = Client::with_ca_cert(&format!("https://127.0.0.2:{port}"), None, Some(&cert))
         .expect("client");
     let submission = SubmitJob {
@@ -359,4 +359,32 @@ async fn serve_over_tls_on_one_address_renders_with_its_own_workers() {
     completes_as_local(&client, &job.id, 60).await;
     let _ = serve.start_kill();
     let _ = serve.wait().await;
+}
+
+/// The port a server process started on port 0 announces on the first
+/// line of its output containing `marker` (`...marker<host>:<port>[/]`),
+/// within 30 s. Its output is read on a thread to the end, so the process
+/// never blocks writing it. Reading the port a server picked leaves no
+/// window in which another test could take a port found free and handed
+/// over.
+fn announced_port(out: impl std::io::Read + Send + 'static, marker: &str) -> u16 {
+    use std::io::BufRead;
+    let (tx, rx) = std::sync::mpsc::channel();
+    let m = marker.to_string();
+    std::thread::spawn(move || {
+        let mut lines = std::io::BufReader::new(out).lines().map_while(Result::ok);
+        if let Some(line) = lines.by_ref().find(|l| l.contains(&m)) {
+            let _ = tx.send(line);
+        }
+        lines.for_each(drop);
+    });
+    let line = rx
+        .recv_timeout(Duration::from_secs(30))
+        .unwrap_or_else(|e| panic!("the server never said {marker}...: {e}"));
+    line.trim_end()
+        .trim_end_matches('/')
+        .rsplit(':')
+        .next()
+        .and_then(|p| p.parse().ok())
+        .unwrap_or_else(|| panic!("no port in {line:?}"))
 }

@@ -156,8 +156,18 @@ impl<'a> tracing_subscriber::fmt::MakeWriter<'a> for Captured {
     }
 }
 
+/// A dispatcher alive for the whole test run, beside each test's own.
+/// With one dispatcher registered, tracing decides whether a call site is
+/// enabled from the thread that reaches it first and caches the answer: a
+/// test on another thread that logged "lease released" while a capturing
+/// test's subscriber was the only one cached it as never, and the capture
+/// then saw nothing. With two, every site is asked again at each event.
+static SECOND_DISPATCH: std::sync::LazyLock<tracing::Dispatch> =
+    std::sync::LazyLock::new(|| tracing::Dispatch::new(tracing::subscriber::NoSubscriber::new()));
+
 impl Captured {
     fn start() -> (Captured, tracing::subscriber::DefaultGuard) {
+        std::sync::LazyLock::force(&SECOND_DISPATCH);
         let c = Captured::default();
         let sub = tracing_subscriber::fmt()
             .with_writer(c.clone())
@@ -171,6 +181,17 @@ impl Captured {
         let bytes = std::mem::take(&mut *self.0.lock().expect("lock"));
         String::from_utf8_lossy(&bytes).into_owned()
     }
+}
+
+/// A log line first reached by a thread that captures nothing is still
+/// captured where a test captures it (see [`SECOND_DISPATCH`]).
+#[test]
+fn a_site_first_reached_on_another_thread_is_still_captured() {
+    let (log, _guard) = Captured::start();
+    let site = || tracing::info!("reached from two threads");
+    std::thread::spawn(site).join().expect("thread");
+    site();
+    assert!(log.take().contains("reached from two threads"));
 }
 
 /// A release or failure report that did not reach the coordinator is
@@ -1316,11 +1337,16 @@ async fn a_hung_heartbeat_is_given_up_within_its_lease() {
             delete(|| async { StatusCode::NO_CONTENT }),
         );
     let (shutdown_tx, worker) = one_thread_worker(router).await;
-    tokio::time::sleep(Duration::from_secs(2)).await;
+    // Every 200 ms, the first given up at 300 ms: the fourth about 0.9 s
+    // after the grant. With the old fixed 10 s, the second came at 10 s;
+    // 5 s leaves the rest for the worker's start on a loaded machine.
+    let t0 = tokio::time::Instant::now();
+    while beats.load(Ordering::Relaxed) < 4 && t0.elapsed() < Duration::from_secs(5) {
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
     stop_worker(shutdown_tx, worker).await;
-    // Every 200 ms, the first given up at 300 ms.
     let beats = beats.load(Ordering::Relaxed);
-    assert!(beats >= 4, "{beats} heartbeats in 2 s");
+    assert!(beats >= 4, "{beats} heartbeats in 5 s");
     assert_eq!(super::unit::beat_timeout(100), Duration::from_millis(100));
     assert_eq!(super::unit::beat_timeout(30_000), Duration::from_secs(10));
 }
@@ -1360,6 +1386,12 @@ async fn empty_answers_that_did_not_wait_slow_the_polls_down() {
             }),
         );
     let (shutdown_tx, worker) = one_thread_worker(router).await;
+    // Counted over the 2 s from the first poll (the worker's start is not
+    // part of what is timed).
+    let t0 = tokio::time::Instant::now();
+    while polls.load(Ordering::Relaxed) == 0 && t0.elapsed() < Duration::from_secs(20) {
+        tokio::time::sleep(Duration::from_millis(5)).await;
+    }
     tokio::time::sleep(Duration::from_secs(2)).await;
     stop_worker(shutdown_tx, worker).await;
     // Pauses of 0.1, 0.2, 0.4, 0.8 s and more (each up to half again):
@@ -1512,7 +1544,12 @@ async fn uploads_not_stored_wait_as_asked_and_probe_with_one_result() {
         }),
     );
     let (shutdown_tx, worker) = one_thread_worker(router).await;
-    tokio::time::sleep(Duration::from_millis(3300)).await;
+    // Three uploads refused (about 2.3 s from the first: 1 s asked, each
+    // up to half again), however long the worker took to start.
+    let t0 = tokio::time::Instant::now();
+    while uploads.lock().expect("lock").len() < 3 && t0.elapsed() < Duration::from_secs(20) {
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
     let stopped_at = tokio::time::Instant::now();
     let _ = shutdown_tx.send(());
     let ran = tokio::time::timeout(Duration::from_secs(20), worker).await;
