@@ -572,6 +572,29 @@ fn drive(browser_ws: &str, dashboard: &str, shot: &Path, backlog: &Backlog) {
              idle(); })(); })",
     );
     assert_eq!(most, json!(1), "whole-image fetches at once");
+
+    // Two fetches of one rectangle that come back out of order: the
+    // newer (blue, answered at once) stays, not the older (red, 600 ms).
+    let pixel = p.eval(
+        "new Promise((done) => { \
+           const png = (color) => { const c = new OffscreenCanvas(1, 1); const g = c.getContext('2d'); \
+             g.fillStyle = color; g.fillRect(0, 0, 1, 1); return c.convertToBlob(); }; \
+           let n = 0; \
+           window.fetch = (u, o) => { const s = String(u); \
+             if (!s.includes('/image')) return window.realFetch(u, o); \
+             if (!s.includes('x0=')) return Promise.resolve(new Response('', {status: 503})); \
+             const first = n++ === 0; \
+             return png(first ? '#ff0000' : '#0000ff').then((b) => \
+               new Promise((res) => setTimeout(() => res(new Response(b)), first ? 600 : 0))); }; \
+           const cur = portalfarm.current; \
+           const unit = () => handleEvent(cur, {type: 'unit', rect: {x0: 0, y0: 0, x1: 1, y1: 1}}); \
+           unit(); setTimeout(unit, 100); \
+           const idle = () => n === 2 && cur.inflight === 0 \
+             ? done(Array.from(document.getElementById('preview').getContext('2d').getImageData(0, 0, 1, 1).data)) \
+             : setTimeout(idle, 50); \
+           setTimeout(idle, 200); })",
+    );
+    assert_eq!(pixel, json!([0, 0, 255, 255]), "the newer fetch's pixel");
     let _ = b.call("Target.closeTarget", json!({"targetId": id}));
 }
 

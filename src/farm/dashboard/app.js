@@ -440,6 +440,8 @@ function openJob(id) {
     fullDrawnSeq: 0,
     fullsInflight: 0,
     newerRects: new Map(),
+    // Per rectangle, the fetch (seq) last drawn there.
+    rectSeq: new Map(),
     ended: false,
     streamError: '',
     // The event stream's own: let go while the tab is hidden.
@@ -623,11 +625,16 @@ async function drawImage(cur, rect, seq) {
     const ctx = $('preview').getContext('2d');
     const put = (b, x, y) => { ctx.clearRect(x, y, b.width, b.height); ctx.drawImage(b, x, y); };
     if (rect) {
+      const k = rect.x0 + ',' + rect.y0 + ',' + rect.x1 + ',' + rect.y1;
+      // Two fetches of one rectangle (a tile's next pass merged while its
+      // last was on its way) can come back out of order: the older is not
+      // drawn over the newer.
+      if ((cur.rectSeq.get(k) || 0) > seq) return;
+      cur.rectSeq.set(k, seq);
       put(bmp, rect.x0, rect.y0);
       // Kept while a whole image is on its way: it may be older than this.
       // (The latest per rectangle, in the order they were fetched.)
       if (cur.fullsInflight > 0) {
-        const k = rect.x0 + ',' + rect.y0 + ',' + rect.x1 + ',' + rect.y1;
         cur.newerRects.delete(k);
         cur.newerRects.set(k, { seq, bmp, x: rect.x0, y: rect.y0 });
       }
