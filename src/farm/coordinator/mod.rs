@@ -529,11 +529,7 @@ impl Shared {
                 film: bytes,
             }])
             .await?;
-        if let Some(j) = self.sched().jobs.get_mut(&f.id) {
-            j.final_film = None;
-            j.end_stored = true;
-            j.stored_film_bytes = film_bytes;
-        }
+        self.sched().end_stored(&f.id, film_bytes);
         Ok(())
     }
 

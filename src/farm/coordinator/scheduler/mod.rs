@@ -234,6 +234,11 @@ pub struct Scheduler {
     /// these alone.
     filmed: std::collections::BTreeSet<Ranked>,
     filmed_pixels: u64,
+    /// Pixels of the films of ended jobs kept until their end is stored
+    /// ([`JobEntry::final_film`], [`Scheduler::end_stored`]): in the budget
+    /// too. Out of it, a disk refusing the ends' writes kept them in memory
+    /// while new jobs started films beside them.
+    ending_pixels: u64,
     /// The ended jobs by end time (ms since the epoch), earliest first:
     /// what [`Scheduler::forget_ended_before`] looks at. Kept with
     /// `unfinished`.
@@ -367,6 +372,7 @@ impl Scheduler {
             unfinished_scenes: SceneRefs::default(),
             filmed: std::collections::BTreeSet::new(),
             filmed_pixels: 0,
+            ending_pixels: 0,
             ended: Default::default(),
             leases: HashMap::default(),
             lease_key,
@@ -556,6 +562,13 @@ impl Scheduler {
             .map(JobEntry::pixels)
             .sum();
         assert_eq!(self.filmed_pixels, pixels);
+        let ending: u64 = self
+            .jobs
+            .values()
+            .filter(|j| j.final_film.is_some())
+            .map(JobEntry::pixels)
+            .sum();
+        assert_eq!(self.ending_pixels, ending);
         let by_seq: std::collections::BTreeSet<(u64, String, &str)> = self
             .jobs
             .values()
@@ -568,6 +581,9 @@ impl Scheduler {
     pub fn remove_job(&mut self, id: &str) {
         self.unlist(id);
         if let Some(j) = self.jobs.remove(id) {
+            if j.final_film.is_some() {
+                self.ending_pixels = self.ending_pixels.saturating_sub(j.pixels());
+            }
             self.by_seq.remove(j.seq, &j.id, j.state);
             // (Keyed as `add_job` and `finish` keyed it.)
             self.ended.remove(&(j.finished_ms.unwrap_or(0), j.id));
@@ -721,7 +737,7 @@ impl Scheduler {
         worker_id: &'a str,
         now: Instant,
     ) -> impl Iterator<Item = &'a JobEntry> + 'a {
-        let held = self.filmed_pixels;
+        let held = self.filmed_pixels.saturating_add(self.ending_pixels);
         // (Past the film holders ahead of it.)
         let next_to_start = self
             .unfinished_jobs()
@@ -1572,6 +1588,9 @@ impl Scheduler {
         self.ended.insert((t, id.to_string()));
         let film = job.run.take()?.film.map(Arc::new);
         job.final_film = film.clone();
+        if film.is_some() {
+            self.ending_pixels = self.ending_pixels.saturating_add(job.pixels());
+        }
         let fin = Finished {
             id: id.to_string(),
             state,
@@ -1583,12 +1602,30 @@ impl Scheduler {
         // Leases of the job are dead; results for them are discarded.
         self.leases.retain(|_, l| l.job_id != id);
         self.emit_state(id);
-        // Its film no longer counts against the budget: a job that waited
-        // for room may start.
+        // Its units are no longer leased: polls may find others'. (Its
+        // film leaves the budget once stored: `end_stored`.)
         self.work.notify_waiters();
         #[cfg(test)]
         self.check_index();
         Some(fin)
+    }
+
+    /// Notes that job `id`'s end is stored, its film taking `film_bytes`:
+    /// the film kept in memory until then goes, and with it its share of
+    /// the film budget, so a job that waited for room may start.
+    pub fn end_stored(&mut self, id: &str, film_bytes: u64) {
+        let Some(j) = self.jobs.get_mut(id) else {
+            return;
+        };
+        j.end_stored = true;
+        j.stored_film_bytes = film_bytes;
+        if j.final_film.take().is_some() {
+            let pixels = j.pixels();
+            self.ending_pixels = self.ending_pixels.saturating_sub(pixels);
+            self.work.notify_waiters();
+        }
+        #[cfg(test)]
+        self.check_index();
     }
 
     /// The frame size of `job_id`'s film if the job is live and has none

@@ -386,6 +386,53 @@ fn films_of_running_jobs_share_a_budget() {
     assert_eq!(leased(&mut s), Some(("big".into(), 0)));
 }
 
+/// An ended job's film stays in the budget until its end is stored: a
+/// disk refusing those writes kept every such film in memory while new
+/// jobs started films beside them.
+#[test]
+fn an_ended_jobs_film_counts_until_its_end_is_stored() {
+    use futures::FutureExt;
+    let t0 = Instant::now();
+    let mut s = Scheduler::new(
+        SchedConfig {
+            lease: Duration::from_secs(10),
+            // Two films of 8x4.
+            max_film_pixels: 64,
+            ..SchedConfig::default()
+        },
+        KEY,
+    );
+    // One priority: oldest first.
+    for id in ["a", "b", "c"] {
+        s.add_job(job(&s, id, 0, 8, 4));
+    }
+    let g = s.lease("w", t0).expect("a unit of a");
+    let (job_id, unit, tile) = tile_for(&s, &g.lease_id);
+    assert!(matches!(
+        s.merge(&g.lease_id, &job_id, unit, &tile),
+        MergeOutcome::Merged(None)
+    ));
+    assert_eq!(s.lease("w", t0).map(|g| g.job_id), Some("a".into()));
+    assert_eq!(s.lease("w", t0).map(|g| g.job_id), Some("b".into()));
+    assert!(s.cancel("a").expect("a ends").film.is_some());
+    assert_eq!(
+        s.lease("w", t0).map(|g| g.job_id),
+        Some("b".into()),
+        "a's film is held still"
+    );
+    assert!(
+        s.lease("w", t0).is_none(),
+        "c waits for a's end to be stored"
+    );
+    let work = s.work.clone();
+    let mut woken = std::pin::pin!(work.notified());
+    woken.as_mut().enable();
+    s.end_stored("a", 100);
+    assert!(woken.now_or_never().is_some(), "the long polls are woken");
+    assert!(s.jobs["a"].final_film.is_none() && s.jobs["a"].end_stored);
+    assert_eq!(s.lease("w", t0).map(|g| g.job_id), Some("c".into()));
+}
+
 /// A job's film (64 bytes a pixel) exists from its first merged unit
 /// on: queued jobs, and jobs ended before any unit, hold none.
 #[test]
