@@ -1106,22 +1106,32 @@ fn apply(conn: &Connection, op: &Op) -> Result<(), rusqlite::Error> {
         } => {
             // Only for a job still running on disk: one that ended has its
             // film, and its rows are gone already.
-            let (head, rest) = split_parts(conn, &partial.film)?;
-            let kept = conn
+            let running: bool = conn
                 .prepare_cached(
-                    "INSERT OR REPLACE INTO partials(job_id, film, done, summary)
-                     SELECT ?1, ?2, ?3, ?4 WHERE EXISTS (
-                       SELECT 1 FROM jobs WHERE id = ?1
+                    "SELECT EXISTS (SELECT 1 FROM jobs WHERE id = ?1
                        AND state NOT IN ('completed', 'failed', 'canceled'))",
                 )?
-                .execute(params![job_id, head, partial.done, partial.summary])?;
-            if kept > 0 {
-                put_parts(conn, job_id, PARTIAL, rest)?;
+                .query_row([job_id], |r| r.get(0))?;
+            if running {
+                // What the new partial replaces goes first, the rows and
+                // the old partial: SQLite reuses the pages freed for it in
+                // the same transaction, and the file does not grow by a
+                // partial (20-30 bytes a pixel) at each fold, on a volume
+                // that may be nearly full.
                 let mut delete =
                     conn.prepare_cached("DELETE FROM units WHERE job_id = ?1 AND unit = ?2")?;
                 for unit in consumed {
                     delete.execute(params![job_id, i64::from(*unit)])?;
                 }
+                conn.prepare_cached("DELETE FROM partials WHERE job_id = ?1")?
+                    .execute([job_id])?;
+                put_parts(conn, job_id, PARTIAL, std::iter::empty())?;
+                let (head, rest) = split_parts(conn, &partial.film)?;
+                conn.prepare_cached(
+                    "INSERT INTO partials(job_id, film, done, summary) VALUES (?1, ?2, ?3, ?4)",
+                )?
+                .execute(params![job_id, head, partial.done, partial.summary])?;
+                put_parts(conn, job_id, PARTIAL, rest)?;
             }
         }
         Op::Finish {
@@ -1143,6 +1153,13 @@ fn apply(conn: &Connection, op: &Op) -> Result<(), rusqlite::Error> {
                 error,
                 end_summary_json
             ])?;
+            // The rows the film replaces go first (their pages are reused
+            // for it, as in a fold).
+            conn.prepare_cached("DELETE FROM units WHERE job_id = ?1")?
+                .execute([id])?;
+            conn.prepare_cached("DELETE FROM partials WHERE job_id = ?1")?
+                .execute([id])?;
+            put_parts(conn, id, PARTIAL, std::iter::empty())?;
             if let Some(film) = film {
                 // Not for a job forgotten meanwhile: its film would stay,
                 // named by no job.
@@ -1157,11 +1174,6 @@ fn apply(conn: &Connection, op: &Op) -> Result<(), rusqlite::Error> {
                     put_parts(conn, id, FILM, rest)?;
                 }
             }
-            conn.prepare_cached("DELETE FROM units WHERE job_id = ?1")?
-                .execute([id])?;
-            conn.prepare_cached("DELETE FROM partials WHERE job_id = ?1")?
-                .execute([id])?;
-            put_parts(conn, id, PARTIAL, std::iter::empty())?;
         }
         Op::Forget { ids } => {
             let mut scenes = Vec::new();

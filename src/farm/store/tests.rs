@@ -846,3 +846,69 @@ async fn another_layout_drops_unfinished_units_and_an_unrecorded_one_is_the_firs
     let store = open("l2").expect("reopen");
     assert_eq!(store.lease_key(), key2, "the new layout is recorded");
 }
+
+/// A fold, and a job's end, delete the rows they replace before writing
+/// the partial or the film, so SQLite reuses those pages: the database
+/// does not grow by the new blob (it grew by a partial at every fold,
+/// 1.3 GB for the largest frame, on a volume that may be nearly full).
+#[tokio::test]
+async fn a_fold_and_an_end_reuse_the_pages_of_what_they_replace() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let store = Store::open(dir.path(), "r1", "l1", Durability::Process).expect("open");
+    let pages = || -> i64 {
+        store
+            .with_read(|c| c.query_row("PRAGMA page_count", [], |r| r.get(0)))
+            .expect("pages")
+    };
+    let rows = |from: u32| {
+        (from..from + 32).map(|u| Op::Unit {
+            job_id: "j".into(),
+            unit: u,
+            data: vec![u as u8; 32 << 10],
+            worker_id: None,
+        })
+    };
+    let mut ops = vec![Op::Job(Box::new(job_row("j")))];
+    ops.extend(rows(0));
+    store.write(ops).await.expect("rows");
+    let before = pages();
+    // A partial half the size of the rows it replaces (1 MiB).
+    let fold = Op::Fold {
+        job_id: "j".into(),
+        partial: StoredPartial {
+            film: vec![7; 512 << 10],
+            done: vec![0xff; 4],
+            summary: "{}".into(),
+        },
+        consumed: (0..32).collect(),
+    };
+    store.write(vec![fold]).await.expect("fold");
+    assert!(
+        pages() <= before,
+        "{} pages after the fold, {before} before",
+        pages()
+    );
+    // More rows, then the end: its film in the pages of the rows and the
+    // partial.
+    store.write(rows(32).collect()).await.expect("rows");
+    let before = pages();
+    store
+        .write(vec![Op::Finish {
+            id: "j".into(),
+            state: "completed".into(),
+            finished_ms: 1,
+            error: None,
+            end_summary_json: "{}".into(),
+            film: Some(vec![9; 1 << 20]),
+        }])
+        .await
+        .expect("finish");
+    assert!(
+        pages() <= before,
+        "{} pages after the end, {before} before",
+        pages()
+    );
+    assert_eq!(unit_rows(&store), 0);
+    assert_eq!(store.partial("j").expect("partial"), None);
+    assert_eq!(store.film("j").expect("film"), Some(vec![9; 1 << 20]));
+}
