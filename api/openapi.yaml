@@ -1176,6 +1176,13 @@ components:
             How many non-finite samples were seen, and the first 16 of them in
             frame order (row, column, sample index).
           minimum: 0
+        other_workers:
+          oneOf:
+          - type: 'null'
+          - $ref: '#/components/schemas/OtherWorkers'
+            description: |-
+              The workers left out of `workers`, and the units they rendered;
+              null when none is.
         priority:
           type: integer
           format: int32
@@ -1197,7 +1204,8 @@ components:
             $ref: '#/components/schemas/JobWorker'
           description: |-
             Workers whose results were merged into the image, with their unit
-            counts (stored with the units, so kept across restarts).
+            counts (stored with the units, so kept across restarts), by id: the
+            [`JOB_WORKERS_SHOWN`] that rendered the most units, when more did.
     JobEvent:
       oneOf:
       - type: object
@@ -1400,6 +1408,21 @@ components:
         y:
           type: integer
           format: int32
+          minimum: 0
+    OtherWorkers:
+      type: object
+      description: The workers of a job past [`JOB_WORKERS_SHOWN`].
+      required:
+      - workers
+      - units
+      properties:
+        units:
+          type: integer
+          format: int64
+          minimum: 0
+        workers:
+          type: integer
+          format: int64
           minimum: 0
     PortalLight:
       type: string

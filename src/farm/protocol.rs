@@ -132,9 +132,27 @@ pub struct Job {
     #[serde(default)]
     pub clipped_count: u64,
     /// Workers whose results were merged into the image, with their unit
-    /// counts (stored with the units, so kept across restarts).
+    /// counts (stored with the units, so kept across restarts), by id: the
+    /// [`JOB_WORKERS_SHOWN`] that rendered the most units, when more did.
     #[serde(default)]
     pub workers: Vec<JobWorker>,
+    /// The workers left out of `workers`, and the units they rendered;
+    /// null when none is.
+    #[serde(default)]
+    pub other_workers: Option<OtherWorkers>,
+}
+
+/// Workers a job answer lists by name, at most: an autoscaled farm gives
+/// every new process a new id, and a long job's list (about 90 bytes a
+/// worker) grew without bound, in every answer and every page of the job
+/// list.
+pub const JOB_WORKERS_SHOWN: usize = 32;
+
+/// The workers of a job past [`JOB_WORKERS_SHOWN`].
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize, ToSchema)]
+pub struct OtherWorkers {
+    pub workers: u64,
+    pub units: u64,
 }
 
 /// A worker's share of a job.

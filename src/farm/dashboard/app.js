@@ -416,6 +416,9 @@ function renderJobView(job) {
   $('job-workers').replaceChildren(...(job.workers || []).map((w) =>
     el('li', { title: w.worker_id }, (w.name || w.worker_id) + ' — ' + w.units + (w.units === 1 ? ' unit' : ' units'))));
   if (!(job.workers || []).length) $('job-workers').append(el('li', { class: 'muted' }, 'nobody yet'));
+  const others = job.other_workers;
+  if (others) $('job-workers').append(el('li', { class: 'muted' },
+    'and ' + others.workers + ' more — ' + others.units + (others.units === 1 ? ' unit' : ' units')));
   $('job-settings').replaceChildren(...Object.entries(job.settings).map(([k, v]) =>
     el('tr', {}, el('td', {}, k), el('td', {}, typeof v === 'object' ? JSON.stringify(v) : String(v)))));
 }

@@ -9,7 +9,9 @@ use std::time::Instant;
 use super::now_ms;
 use crate::farm::coordinator::fold::Partial;
 use crate::farm::coordinator::rate::RateWindow;
-use crate::farm::protocol::{Job, JobState, JobWorker, NonFiniteSample, Progress, Timings};
+use crate::farm::protocol::{
+    JOB_WORKERS_SHOWN, Job, JobState, JobWorker, NonFiniteSample, OtherWorkers, Progress, Timings,
+};
 use serde::{Deserialize, Serialize};
 
 use crate::render::film::{NonFinite, NonFiniteSamples};
@@ -486,6 +488,7 @@ impl JobEntry {
     }
 
     pub fn view(&self) -> Job {
+        let (workers, other_workers) = self.workers_shown();
         let render_seconds = self.started_ms.map(|s| {
             let end = self.finished_ms.unwrap_or_else(now_ms);
             end.saturating_sub(s) as f64 / 1000.0
@@ -517,8 +520,35 @@ impl JobEntry {
                 })
                 .collect(),
             clipped_count: self.clipped,
-            workers: self.workers(),
+            workers,
+            other_workers,
         }
+    }
+
+    /// The workers a job answer names ([`JOB_WORKERS_SHOWN`] at most: those
+    /// with the most units, the lowest id first among equals), by id, and
+    /// what the others rendered.
+    fn workers_shown(&self) -> (Vec<JobWorker>, Option<OtherWorkers>) {
+        if self.rendered_by.len() <= JOB_WORKERS_SHOWN {
+            return (self.workers(), None);
+        }
+        let mut all: Vec<(&String, &(String, u64))> = self.rendered_by.iter().collect();
+        all.sort_by(|a, b| b.1.1.cmp(&a.1.1).then_with(|| a.0.cmp(b.0)));
+        let rest = all.split_off(JOB_WORKERS_SHOWN);
+        all.sort_by(|a, b| a.0.cmp(b.0));
+        let shown = all
+            .into_iter()
+            .map(|(id, (name, units))| JobWorker {
+                worker_id: id.clone(),
+                name: name.clone(),
+                units: *units,
+            })
+            .collect();
+        let others = OtherWorkers {
+            workers: rest.len() as u64,
+            units: rest.iter().map(|(_, (_, u))| *u).sum(),
+        };
+        (shown, Some(others))
     }
 
     /// Who rendered the job's units, as the API and the end summary list

@@ -1618,3 +1618,49 @@ fn a_results_rays_count_at_most_what_its_samples_could_trace() {
     // Two 4x4 tiles of one sample a pixel.
     assert_eq!(rays(&s), 16 * RAYS_PER_SAMPLE_MAX + 100);
 }
+
+/// A job answer names at most `JOB_WORKERS_SHOWN` workers, those with the
+/// most units (the lowest ids among equals), and counts the others; its
+/// end summary keeps them all, so a restart restores every count.
+#[test]
+fn a_job_answer_names_the_workers_that_rendered_most() {
+    use crate::farm::protocol::{JOB_WORKERS_SHOWN, OtherWorkers};
+    let s = sched(Duration::from_secs(10));
+    let mut j = job(&s, "a", 0, 8, 4);
+    let credit = |j: &mut JobEntry, i: usize, units: usize| {
+        for _ in 0..units {
+            j.credit(&format!("w{i:02}"), None);
+        }
+    };
+    for i in 0..JOB_WORKERS_SHOWN {
+        credit(&mut j, i, 1);
+    }
+    let v = j.view();
+    assert_eq!(v.workers.len(), JOB_WORKERS_SHOWN);
+    assert_eq!(v.other_workers, None, "all named");
+    // Worker i renders i + 1 units, for 40 workers.
+    for i in 0..40 {
+        credit(&mut j, i, i + 1 - usize::from(i < JOB_WORKERS_SHOWN));
+    }
+    let v = j.view();
+    let ids: Vec<&str> = v.workers.iter().map(|w| w.worker_id.as_str()).collect();
+    let most: Vec<String> = (8..40).map(|i| format!("w{i:02}")).collect();
+    assert_eq!(ids, most, "the 32 with the most units, by id");
+    assert!(v.workers.iter().all(|w| w.units >= 9));
+    assert_eq!(
+        v.other_workers,
+        Some(OtherWorkers {
+            workers: 8,
+            units: (1..=8).sum()
+        })
+    );
+    // Among equals, the lowest ids.
+    let mut e = job(&s, "b", 0, 8, 4);
+    for i in 0..40 {
+        credit(&mut e, i, 2);
+    }
+    let v = e.view();
+    assert_eq!(v.workers.first().map(|w| w.worker_id.as_str()), Some("w00"));
+    assert_eq!(v.workers.last().map(|w| w.worker_id.as_str()), Some("w31"));
+    assert_eq!(j.end_summary().workers.len(), 40, "the summary keeps all");
+}
