@@ -223,9 +223,10 @@ fn the_health_probe_speaks_https() {
         .stdout(std::process::Stdio::piped())
         .stderr(std::process::Stdio::null())
         .spawn()
+        .map(KillOnDrop)
         .expect("start the coordinator");
     let port = announced_port(
-        coord.stdout.take().expect("stdout"),
+        coord.0.stdout.take().expect("stdout"),
         "listening on https://",
     );
     let health = |args: &[&str]| {
@@ -244,14 +245,14 @@ fn the_health_probe_speaks_https() {
     let t0 = std::time::Instant::now();
     while !health(&[&ip_url, "--insecure-loopback"]).0 {
         assert!(
-            coord.try_wait().expect("poll").is_none(),
+            coord.0.try_wait().expect("poll").is_none(),
             "the coordinator exited"
         );
         assert!(t0.elapsed() < Duration::from_secs(20), "never healthy");
         std::thread::sleep(Duration::from_millis(50));
     }
     let script = concat!(env!("CARGO_MANIFEST_DIR"), "/docker/healthcheck.sh");
-    let pid = coord.id().to_string();
+    let pid = coord.0.id().to_string();
     let probe = |args: &[&str]| {
         let out = std::process::Command::new("bash")
             .arg(script)
@@ -295,8 +296,8 @@ fn the_health_probe_speaks_https() {
     let (ok, err) = health(&[&format!("http://127.0.0.1:{port}/healthz")]);
     assert!(!ok, "plain HTTP to a TLS port: {err}");
 
-    coord.kill().expect("kill");
-    coord.wait().expect("wait");
+    coord.0.kill().expect("kill");
+    coord.0.wait().expect("wait");
     let (ok, err) = probe(&[]);
     assert!(!ok, "a gone process must be unhealthy: {err}");
 }
@@ -387,4 +388,15 @@ fn announced_port(out: impl std::io::Read + Send + 'static, marker: &str) -> u16
         .next()
         .and_then(|p| p.parse().ok())
         .unwrap_or_else(|| panic!("no port in {line:?}"))
+}
+
+/// A child process killed when the test ends, passed or not (a std
+/// `Child` dropped keeps running).
+struct KillOnDrop(std::process::Child);
+
+impl Drop for KillOnDrop {
+    fn drop(&mut self) {
+        let _ = self.0.kill();
+        let _ = self.0.wait();
+    }
 }

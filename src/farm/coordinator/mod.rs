@@ -338,6 +338,15 @@ impl Shared {
             match &r {
                 Ok(()) => {
                     pending.remove(&id);
+                    // The store takes writes again (a full disk freed, say):
+                    // the others' back-off is over, so the reaper's next
+                    // round writes them. Each holds its film in memory and
+                    // in the film budget until then, and a back-off grown
+                    // to 60 s kept new jobs from starting that long.
+                    let now = Instant::now();
+                    for p in pending.values_mut() {
+                        p.1 = p.1.min(now);
+                    }
                 }
                 Err(e) => {
                     let wait = pending.get(&id).map_or(Duration::from_secs(1), |p| {
@@ -1239,6 +1248,45 @@ fn spawn_round<F, Fut>(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// A job end written ends the back-off of the ends whose writes failed
+    /// before: the store takes writes again, and each of them holds its film
+    /// in the film budget until written.
+    #[tokio::test]
+    async fn a_write_that_lands_ends_the_others_back_off() {
+        let dir = tempfile::tempdir().expect("tempdir");
+        let (shared, _stop, _) = open_state(CoordinatorConfig::new(dir.path()))
+            .await
+            .expect("state");
+        let end = |id: &str| Finished {
+            id: id.into(),
+            state: JobState::Canceled,
+            finished_ms: 1,
+            error: None,
+            end_summary: EndSummary::default(),
+            film: None,
+        };
+        let later = Instant::now() + Duration::from_secs(60);
+        shared
+            .unpersisted
+            .lock()
+            .expect("lock")
+            .insert("a".into(), (end("a"), later, Duration::from_secs(60)));
+        shared
+            .store
+            .write(vec![Op::Job(Box::new(crate::farm::store::tests::job_row(
+                "b",
+            )))])
+            .await
+            .expect("job row");
+        shared
+            .spawn_persist(end("b"))
+            .await
+            .expect("task")
+            .expect("b written");
+        let due = shared.unpersisted.lock().expect("lock")["a"].1;
+        assert!(due <= Instant::now(), "a's retry is due at once");
+    }
 
     /// A job end's encoding waits for image memory, as an image request
     /// does, and is written once the memory is free.

@@ -283,31 +283,41 @@ fn lease_key(c: &Connection) -> Result<LeaseKey, StoreError> {
 /// layouts were recorded cut jobs this way (the coordinator's
 /// `Layout::fingerprint` then, renderer `0.1.0+src.fd167a388f2829a9`).
 /// Fixed for good: it names what those folders hold.
-pub const UNRECORDED_LAYOUT: &str = "5b765259664f734c";
+pub const UNRECORDED_LAYOUT: &str = "e889da758d6721b4";
 
-/// A `meta` value, if set.
-fn meta(c: &Connection, key: &str) -> Result<Option<Vec<u8>>, StoreError> {
-    Ok(
-        c.query_row("SELECT value FROM meta WHERE key = ?1", [key], |r| r.get(0))
-            .optional()?,
-    )
+/// What a data folder's `meta` records as the origin of its unit rows:
+/// the renderer id, and the unit layout after it unless that is
+/// [`UNRECORDED_LAYOUT`]. One value, so a version from before layouts were
+/// recorded, which compares the renderer id alone, sees a folder written
+/// under another layout as another renderer's and drops its units too
+/// (kept, they would be read as other tiles and samples).
+fn units_origin(renderer: &str, layout: &str) -> String {
+    if layout == UNRECORDED_LAYOUT {
+        renderer.to_string()
+    } else {
+        format!("{renderer} layout {layout}")
+    }
 }
 
 /// Ties the data folder to `renderer` ([`crate::render::version`]) and to
 /// `layout`, the digest of how unit numbers map to a tile and a sample
-/// range (the coordinator's `Layout::fingerprint`). Under another
-/// renderer, or none recorded (a folder from before renderer ids), or
-/// another layout, the completed units of unfinished jobs are dropped, to
-/// be rendered again (merged with the new renderer's samples they would
-/// make an image that neither renderer gives; read under another layout
-/// they would be other tiles and samples), and the lease key is replaced,
-/// so results of leases the old farm issued find no unit. Finished jobs
-/// keep their films: each was assembled from one renderer's samples. Runs
-/// before the lease key is read.
+/// range (the coordinator's `Layout::fingerprint`), recorded as
+/// [`units_origin`]. Under another origin, or none recorded (a folder from
+/// before renderer ids), the completed units of unfinished jobs are
+/// dropped, to be rendered again (merged with another renderer's samples
+/// they would make an image that neither renderer gives; read under
+/// another layout they would be other tiles and samples), and the lease
+/// key is replaced, so results of leases the old farm issued find no unit.
+/// Finished jobs keep their films: each was assembled from one renderer's
+/// samples. Runs before the lease key is read.
 fn adopt_renderer(c: &mut Connection, renderer: &str, layout: &str) -> Result<(), StoreError> {
-    let old = meta(c, "renderer")?;
-    let old_layout = meta(c, "layout")?.unwrap_or_else(|| UNRECORDED_LAYOUT.into());
-    if old.as_deref() == Some(renderer.as_bytes()) && old_layout == layout.as_bytes() {
+    let origin = units_origin(renderer, layout);
+    let old: Option<Vec<u8>> = c
+        .query_row("SELECT value FROM meta WHERE key = 'renderer'", [], |r| {
+            r.get(0)
+        })
+        .optional()?;
+    if old.as_deref() == Some(origin.as_bytes()) {
         return Ok(());
     }
     let tx = c.transaction()?;
@@ -327,32 +337,25 @@ fn adopt_renderer(c: &mut Connection, renderer: &str, layout: &str) -> Result<()
     // Their ids were made under the key that goes.
     tx.execute("DELETE FROM workers", [])?;
     tx.execute(
-        "INSERT OR REPLACE INTO meta(key, value) VALUES('renderer', ?1), ('layout', ?2)",
-        [renderer.as_bytes(), layout.as_bytes()],
+        "INSERT OR REPLACE INTO meta(key, value) VALUES('renderer', ?1)",
+        [origin.as_bytes()],
     )?;
     tx.commit()?;
-    match old {
-        Some(old) if old != renderer.as_bytes() => tracing::warn!(
+    if let Some(old) = old {
+        tracing::warn!(
             previous = %String::from_utf8_lossy(&old),
-            renderer,
+            now = %origin,
             dropped_units = dropped,
-            "the data folder was written by another renderer: completed units of \
-             unfinished jobs will be rendered again, and its leases are void"
-        ),
-        Some(_) => tracing::warn!(
-            previous = %String::from_utf8_lossy(&old_layout),
-            layout,
-            dropped_units = dropped,
-            "the data folder's units were cut in another layout: completed units \
-             of unfinished jobs will be rendered again, and its leases are void"
-        ),
-        None if dropped > 0 => tracing::warn!(
-            renderer,
+            "the data folder was written by another renderer or unit layout: completed \
+             units of unfinished jobs will be rendered again, and its leases are void"
+        );
+    } else if dropped > 0 {
+        tracing::warn!(
+            now = %origin,
             dropped_units = dropped,
             "the data folder names no renderer: completed units of unfinished \
              jobs will be rendered again"
-        ),
-        None => {}
+        );
     }
     Ok(())
 }

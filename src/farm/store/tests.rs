@@ -802,13 +802,25 @@ async fn another_renderer_drops_unfinished_units_and_voids_leases() {
 
 /// Unit rows are numbers in the coordinator's layout: another layout
 /// drops the completed units of unfinished jobs and voids leases, as
-/// another renderer does; a folder that records none was written in
-/// [`UNRECORDED_LAYOUT`], so under that one it keeps them.
+/// another renderer does. A folder that records the renderer alone was
+/// written in [`UNRECORDED_LAYOUT`] (kept under it), and one written in
+/// another layout records a renderer value that older versions, which
+/// compare the renderer alone, take for another renderer's.
 #[tokio::test]
-async fn another_layout_drops_unfinished_units_and_an_unrecorded_one_is_the_first() {
+async fn another_layout_drops_unfinished_units_as_another_renderer_does() {
     let dir = tempfile::tempdir().expect("tempdir");
     let open = |layout: &str| Store::open(dir.path(), "r1", layout, Durability::Process);
+    let recorded = |s: &Store| -> String {
+        s.with_read(|c| {
+            c.query_row("SELECT value FROM meta WHERE key = 'renderer'", [], |r| {
+                r.get::<_, Vec<u8>>(0)
+            })
+        })
+        .map(|v| String::from_utf8_lossy(&v).into_owned())
+        .expect("recorded")
+    };
     let store = open(UNRECORDED_LAYOUT).expect("open");
+    assert_eq!(recorded(&store), "r1", "as versions before layouts did");
     let key = store.lease_key();
     store
         .write(vec![
@@ -822,14 +834,10 @@ async fn another_layout_drops_unfinished_units_and_an_unrecorded_one_is_the_firs
         ])
         .await
         .expect("write");
-    // As a version before layouts were recorded left it.
-    store
-        .with_read(|c| c.execute("DELETE FROM meta WHERE key = 'layout'", []))
-        .expect("forget the layout");
     store.close();
     drop(store);
 
-    let store = open(UNRECORDED_LAYOUT).expect("unrecorded layout");
+    let store = open(UNRECORDED_LAYOUT).expect("the first layout");
     assert_eq!(unit_rows(&store), 1, "written in the first layout: kept");
     assert_eq!(store.lease_key(), key);
     store.close();
@@ -839,12 +847,32 @@ async fn another_layout_drops_unfinished_units_and_an_unrecorded_one_is_the_firs
     assert_eq!(unit_rows(&store), 0, "units of another layout are not read");
     assert_ne!(store.lease_key(), key, "old leases must not verify");
     assert_eq!(store.load().expect("load").len(), 1, "the job stays");
+    assert_ne!(
+        recorded(&store),
+        "r1",
+        "not r1's to a version that reads r1"
+    );
     let key2 = store.lease_key();
+    store
+        .write(vec![Op::Unit {
+            job_id: "running".into(),
+            unit: 0,
+            data: vec![1, 2, 3],
+            worker_id: None,
+        }])
+        .await
+        .expect("a unit in l2");
     store.close();
     drop(store);
 
     let store = open("l2").expect("reopen");
     assert_eq!(store.lease_key(), key2, "the new layout is recorded");
+    assert_eq!(unit_rows(&store), 1);
+    store.close();
+    drop(store);
+    // Back to the first layout: l2's units are not read either.
+    let store = open(UNRECORDED_LAYOUT).expect("the first layout again");
+    assert_eq!(unit_rows(&store), 0);
 }
 
 /// A fold, and a job's end, delete the rows they replace before writing

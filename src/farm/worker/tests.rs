@@ -1563,6 +1563,11 @@ async fn uploads_not_stored_wait_as_asked_and_probe_with_one_result() {
     for pair in before_stop.windows(2) {
         let gap = pair[1].0 - pair[0].0;
         assert!(gap >= Duration::from_secs(1), "{gap:?} apart: {uploads:?}");
+        // 1 s asked, up to half again, and a second for a loaded machine.
+        assert!(
+            gap <= Duration::from_millis(2500),
+            "{gap:?} apart: {uploads:?}"
+        );
     }
     assert!(uploads[1..].iter().all(|u| u.1 == 1), "probes: {uploads:?}");
 }

@@ -62,6 +62,7 @@ impl Layout {
         ] {
             let layout = Layout::of(w, ht, tile, spp, step);
             h.update(&(layout.len() as u64).to_le_bytes());
+            h.update(&Layout::count_of(w, ht, tile, spp, step).to_le_bytes());
             for (rect, pass) in (0..layout.len() as u32).filter_map(|u| layout.unit(u)) {
                 for v in [rect.x0, rect.y0, rect.x1, rect.y1, pass.start, pass.end] {
                     h.update(&v.to_le_bytes());
@@ -72,9 +73,14 @@ impl Layout {
     }
     /// Units in a job, computed without building the layout.
     pub fn count(s: &RenderSettings) -> u64 {
-        let t = u64::from(s.tile.max(1));
-        let tiles = u64::from(s.width).div_ceil(t) * u64::from(s.height).div_ceil(t);
-        tiles * u64::from(s.spp).div_ceil(u64::from(s.samples_per_pass.max(1)))
+        Layout::count_of(s.width, s.height, s.tile, s.spp, s.samples_per_pass)
+    }
+
+    /// [`Layout::count`] of a frame given as [`Layout::of`]'s is.
+    fn count_of(width: u32, height: u32, tile: u32, spp: u32, samples_per_pass: u32) -> u64 {
+        let t = u64::from(tile.max(1));
+        let tiles = u64::from(width).div_ceil(t) * u64::from(height).div_ceil(t);
+        tiles * u64::from(spp).div_ceil(u64::from(samples_per_pass.max(1)))
     }
     pub fn len(&self) -> usize {
         self.tiles.len() * self.passes.len()
@@ -633,12 +639,36 @@ mod tests {
     /// which names what older folders hold.
     #[test]
     fn the_unit_layout_is_pinned() {
-        assert_eq!(Layout::fingerprint(), "5b765259664f734c");
+        assert_eq!(Layout::fingerprint(), "e889da758d6721b4");
         assert_eq!(
             crate::farm::store::UNRECORDED_LAYOUT,
-            "5b765259664f734c",
+            "e889da758d6721b4",
             "the layout before layouts were recorded is this one"
         );
+    }
+
+    /// A job's layout is its settings' frame, tile, samples and pass size
+    /// (what the fingerprint hashes), and its count is its length.
+    #[test]
+    fn a_jobs_layout_is_the_one_its_settings_name() {
+        let s = crate::render::SettingsOverrides {
+            width: Some(100),
+            height: Some(60),
+            tile: Some(16),
+            spp: Some(10),
+            samples_per_pass: Some(3),
+            ..Default::default()
+        }
+        .resolve(
+            &crate::scene::model::SceneDefaults::default(),
+            &crate::render::Limits::default(),
+        )
+        .expect("settings");
+        let l = Layout::new(&s);
+        let of = Layout::of(100, 60, 16, 10, 3);
+        assert_eq!((l.tiles.clone(), l.passes.clone()), (of.tiles, of.passes));
+        assert_eq!(Layout::count(&s), l.len() as u64);
+        assert_eq!(l.len(), 7 * 4 * 4);
     }
 
     /// Units run tile-major within a pass, passes in order; the last pass
