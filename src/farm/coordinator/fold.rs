@@ -262,7 +262,22 @@ pub fn fold_if_due(s: &AppState, job_id: &str, unfolded: u64, pixels: u64) {
             j.note_folded(folded.unwrap_or(u64::MAX));
         }
         s.folding.store(false, Ordering::Release);
+        // A job that came due meanwhile was turned away.
+        fold_the_most_unfolded(&s);
     });
+}
+
+/// Starts a fold of the running job with the most unfolded bytes, if it
+/// is due: after a fold ends (a job that came due while it ran was turned
+/// away, and waited for its next stored result), and when the store
+/// refuses results for a full disk (none is stored then, and a fold is
+/// the room the farm can make itself: it deletes the rows it folds before
+/// writing the partial, in their pages).
+pub fn fold_the_most_unfolded(s: &AppState) {
+    let most = s.sched().most_unfolded();
+    if let Some((job_id, unfolded, pixels)) = most {
+        fold_if_due(s, &job_id, unfolded, pixels);
+    }
 }
 
 /// Folds job `job_id`'s rows now; the bytes folded (all the job's
@@ -468,6 +483,63 @@ mod tests {
         );
         assert!(p.add(&layout, 4, &row(&layout, 5), None).is_err());
         assert_eq!(p.units().collect::<Vec<_>>(), vec![3]);
+    }
+
+    /// A job that came due while another's fold ran is folded once that
+    /// one ends: turned away then, it waited for its next stored result,
+    /// and on a disk that refuses results none came.
+    #[tokio::test]
+    async fn a_job_due_while_another_folds_is_folded_next() {
+        use crate::farm::store::{Durability, tests::job_row};
+        let s = settings();
+        let layout = Layout::new(&s);
+        let n = layout.len() as u32;
+        let dir = tempfile::tempdir().expect("tempdir");
+        {
+            let renderer = crate::render::version::renderer_id();
+            let store = Store::open(
+                dir.path(),
+                renderer,
+                &Layout::fingerprint(),
+                Durability::Process,
+            )
+            .expect("open");
+            let mut ops = vec![Op::Scene {
+                hash: "h".into(),
+                json: std::sync::Arc::new(b"{}".to_vec()),
+            }];
+            for (seq, id) in [(1, "a"), (2, "b")] {
+                let mut job = job_row(id);
+                (job.seq, job.state, job.started_ms) = (seq, "running".into(), Some(1));
+                job.settings_json = serde_json::to_string(&s).expect("settings");
+                ops.push(Op::Job(Box::new(job)));
+                // All but one unit: running still.
+                ops.extend((0..n - 1).map(|u| Op::Unit {
+                    job_id: id.into(),
+                    unit: u,
+                    data: row(&layout, u),
+                    worker_id: None,
+                }));
+            }
+            store.write(ops).await.expect("rows");
+            store.close();
+        }
+        let mut cfg = super::super::CoordinatorConfig::new(dir.path());
+        cfg.fold_bytes = 0;
+        let (state, _stop, _) = super::super::open_state(cfg).await.expect("state");
+        let (unfolded, pixels) = state.sched().note_stored("a", 0).expect("a runs");
+        assert!(unfolded >= fold_threshold(0, pixels, u64::MAX), "a is due");
+        // b is due too, but only a is asked (as a result of a's would).
+        fold_if_due(&state, "a", unfolded, pixels);
+        let t0 = std::time::Instant::now();
+        let folded = |id| state.store.partial(id).expect("read").is_some();
+        while !(folded("a") && folded("b")) {
+            assert!(
+                t0.elapsed() < std::time::Duration::from_secs(20),
+                "b was never folded"
+            );
+            tokio::time::sleep(std::time::Duration::from_millis(20)).await;
+        }
     }
 
     /// A fold through the store: more rows than one read takes, a late

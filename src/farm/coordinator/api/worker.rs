@@ -637,11 +637,13 @@ async fn merge_durably(
     memory: tokio::sync::OwnedSemaphorePermit,
 ) -> ApiResult<(Vec<BatchItemReply>, Vec<Finished>)> {
     // Durable first, then merged.
-    if !ops.is_empty() {
-        s.store
-            .write(ops)
-            .await
-            .map_err(|e| ApiError::Unavailable(e.to_string()))?;
+    if !ops.is_empty()
+        && let Err(e) = s.store.write(ops).await
+    {
+        if s.store.disk_full() {
+            fold::fold_the_most_unfolded(s);
+        }
+        return Err(ApiError::Unavailable(e.to_string()));
     }
     for job_id in &jobs {
         ensure_film(s, job_id).await;

@@ -1411,6 +1411,16 @@ impl Scheduler {
         self.merge_from(lease_id, job_id, unit, tile, None)
     }
 
+    /// The unfinished job with the most stored rows not yet folded, if any
+    /// has some: its id, those rows' bytes, and its pixels.
+    pub fn most_unfolded(&self) -> Option<(String, u64, u64)> {
+        self.unfinished_jobs()
+            .filter_map(|j| Some((j, j.run.as_ref()?.unfolded)))
+            .filter(|(_, u)| *u > 0)
+            .max_by_key(|(_, u)| *u)
+            .map(|(j, u)| (j.id.clone(), u, j.pixels()))
+    }
+
     /// Counts `bytes` more stored rows of job `job_id`; its unfolded bytes
     /// and pixels, for [`crate::farm::coordinator::fold::fold_if_due`]
     /// (`None` once it has ended).
