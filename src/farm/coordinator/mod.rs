@@ -1351,14 +1351,10 @@ mod tests {
             let mut film = Film::new(256, 256);
             film.pixels[257].add_sample([1.0, 2.0, 3.0]);
             store
-                .write(vec![Op::Finish {
-                    id: "j".into(),
-                    state: "completed".into(),
-                    finished_ms: 1,
-                    error: None,
-                    end_summary_json: "{}".into(),
-                    film: Some(crate::render::output::film_to_bytes(&film)),
-                }])
+                .write(vec![crate::farm::store::tests::completed(
+                    "j",
+                    Some(crate::render::output::film_to_bytes(&film)),
+                )])
                 .await
                 .expect("end");
         }

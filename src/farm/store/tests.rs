@@ -147,6 +147,18 @@ pub(crate) fn job_row(id: &str) -> JobRow {
     }
 }
 
+/// Job `id`'s end as completed, with `film`.
+pub(crate) fn completed(id: &str, film: Option<Vec<u8>>) -> Op {
+    Op::Finish {
+        id: id.into(),
+        state: "completed".into(),
+        finished_ms: 1,
+        error: None,
+        end_summary_json: "{}".into(),
+        film,
+    }
+}
+
 fn unit_rows(store: &Store) -> i64 {
     store
         .with_read(|c| c.query_row("SELECT COUNT(*) FROM units", [], |r| r.get(0)))
@@ -508,14 +520,7 @@ async fn a_fold_takes_the_place_of_the_rows_it_read() {
     assert_eq!(store.partial("j").expect("partial"), Some(partial(2)));
     store.write(vec![unit(3)]).await.expect("row");
     store
-        .write(vec![Op::Finish {
-            id: "j".into(),
-            state: "completed".into(),
-            finished_ms: 1,
-            error: None,
-            end_summary_json: "{}".into(),
-            film: Some(vec![9]),
-        }])
+        .write(vec![completed("j", Some(vec![9]))])
         .await
         .expect("finish");
     assert_eq!(store.partial("j").expect("partial"), None);
@@ -542,14 +547,7 @@ fn a_forgotten_job_leaves_no_rows() {
     conn.set_limit(Limit::SQLITE_LIMIT_LENGTH, 1000)
         .expect("limit");
     let count = |sql: &str| -> i64 { conn.query_row(sql, [], |r| r.get(0)).expect("count") };
-    let finish = |id: &str, film: Option<Vec<u8>>| Op::Finish {
-        id: id.into(),
-        state: "completed".into(),
-        finished_ms: 1,
-        error: None,
-        end_summary_json: "{}".into(),
-        film,
-    };
+    let finish = completed;
     for (id, seq, scene) in [("a", 1, "s1"), ("b", 2, "s1"), ("c", 3, "s2")] {
         let mut row = job_row(id);
         (row.seq, row.scene_hash) = (seq, scene.into());
@@ -660,18 +658,7 @@ fn blobs_longer_than_sqlite_takes_are_stored_in_parts() {
         );
     }
     apply(&conn, &fold(bytes(1200, 1))).expect("fold");
-    apply(
-        &conn,
-        &Op::Finish {
-            id: "j".into(),
-            state: "completed".into(),
-            finished_ms: 1,
-            error: None,
-            end_summary_json: "{}".into(),
-            film: Some(bytes(2500, 3)),
-        },
-    )
-    .expect("finish");
+    apply(&conn, &completed("j", Some(bytes(2500, 3)))).expect("finish");
     assert_eq!(parts(PARTIAL), 0, "the partial went, parts and all");
     assert_eq!(parts(FILM), 4);
     let head: Vec<u8> = conn
@@ -720,14 +707,7 @@ async fn another_renderer_drops_unfinished_units_and_voids_leases() {
         .await
         .expect("write");
     store
-        .write(vec![Op::Finish {
-            id: "done".into(),
-            state: "completed".into(),
-            finished_ms: 1,
-            error: None,
-            end_summary_json: "{}".into(),
-            film: Some(vec![7; 5]),
-        }])
+        .write(vec![completed("done", Some(vec![7; 5]))])
         .await
         .expect("finish");
     store.close();
@@ -822,16 +802,14 @@ async fn another_layout_drops_unfinished_units_as_another_renderer_does() {
     let store = open(UNRECORDED_LAYOUT).expect("open");
     assert_eq!(recorded(&store), "r1", "as versions before layouts did");
     let key = store.lease_key();
+    let unit0 = || Op::Unit {
+        job_id: "running".into(),
+        unit: 0,
+        data: vec![1, 2, 3],
+        worker_id: None,
+    };
     store
-        .write(vec![
-            Op::Job(Box::new(job_row("running"))),
-            Op::Unit {
-                job_id: "running".into(),
-                unit: 0,
-                data: vec![1, 2, 3],
-                worker_id: None,
-            },
-        ])
+        .write(vec![Op::Job(Box::new(job_row("running"))), unit0()])
         .await
         .expect("write");
     store.close();
@@ -853,15 +831,7 @@ async fn another_layout_drops_unfinished_units_as_another_renderer_does() {
         "not r1's to a version that reads r1"
     );
     let key2 = store.lease_key();
-    store
-        .write(vec![Op::Unit {
-            job_id: "running".into(),
-            unit: 0,
-            data: vec![1, 2, 3],
-            worker_id: None,
-        }])
-        .await
-        .expect("a unit in l2");
+    store.write(vec![unit0()]).await.expect("a unit in l2");
     store.close();
     drop(store);
 
@@ -921,14 +891,7 @@ async fn a_fold_and_an_end_reuse_the_pages_of_what_they_replace() {
     store.write(rows(32).collect()).await.expect("rows");
     let before = pages();
     store
-        .write(vec![Op::Finish {
-            id: "j".into(),
-            state: "completed".into(),
-            finished_ms: 1,
-            error: None,
-            end_summary_json: "{}".into(),
-            film: Some(vec![9; 1 << 20]),
-        }])
+        .write(vec![completed("j", Some(vec![9; 1 << 20]))])
         .await
         .expect("finish");
     assert!(

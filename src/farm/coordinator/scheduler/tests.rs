@@ -331,6 +331,18 @@ fn a_batch_takes_units_in_the_order_single_leases_would() {
     assert!(a.lease("w", now).is_none());
 }
 
+/// A scheduler whose film budget holds two films of 8x4.
+fn two_films_of_8x4() -> Scheduler {
+    Scheduler::new(
+        SchedConfig {
+            lease: Duration::from_secs(10),
+            max_film_pixels: 64,
+            ..SchedConfig::default()
+        },
+        KEY,
+    )
+}
+
 /// The films of running jobs share a budget: a job that holds none
 /// starts only while its own fits beside theirs, whatever its priority,
 /// and once one of them ends (which wakes the long polls). Every job a
@@ -339,15 +351,7 @@ fn a_batch_takes_units_in_the_order_single_leases_would() {
 fn films_of_running_jobs_share_a_budget() {
     use futures::FutureExt;
     let t0 = Instant::now();
-    let mut s = Scheduler::new(
-        SchedConfig {
-            lease: Duration::from_secs(10),
-            // Two films of 8x4.
-            max_film_pixels: 64,
-            ..SchedConfig::default()
-        },
-        KEY,
-    );
+    let mut s = two_films_of_8x4();
     let leased = |s: &mut Scheduler| s.lease("w", t0).map(|g| (g.job_id, g.unit));
     // Each job: 8x4 pixels in two 4x4 tiles, one pass.
     s.add_job(job(&s, "a", 0, 8, 4));
@@ -393,15 +397,7 @@ fn films_of_running_jobs_share_a_budget() {
 fn an_ended_jobs_film_counts_until_its_end_is_stored() {
     use futures::FutureExt;
     let t0 = Instant::now();
-    let mut s = Scheduler::new(
-        SchedConfig {
-            lease: Duration::from_secs(10),
-            // Two films of 8x4.
-            max_film_pixels: 64,
-            ..SchedConfig::default()
-        },
-        KEY,
-    );
+    let mut s = two_films_of_8x4();
     // One priority: oldest first.
     for id in ["a", "b", "c"] {
         s.add_job(job(&s, id, 0, 8, 4));
