@@ -1205,7 +1205,7 @@ components:
           description: |-
             Workers whose results were merged into the image, with their unit
             counts (stored with the units, so kept across restarts), by id: the
-            [`JOB_WORKERS_SHOWN`] that rendered the most units, when more did.
+            32 that rendered the most units, when more did (`JOB_WORKERS_SHOWN`).
     JobEvent:
       oneOf:
       - type: object
@@ -1411,7 +1411,7 @@ components:
           minimum: 0
     OtherWorkers:
       type: object
-      description: The workers of a job past [`JOB_WORKERS_SHOWN`].
+      description: The workers of a job past the 32 its answer names (`JOB_WORKERS_SHOWN`).
       required:
       - workers
       - units
@@ -1515,7 +1515,7 @@ components:
         renderer:
           type: string
           description: |-
-            The worker's [`crate::render::version::renderer_id`]: it must equal
+            The worker's renderer id (`portalfarm --version`): it must equal
             the coordinator's, or the worker's samples would differ from the
             other workers' (DESIGN section 3). Missing counts as different.
         slots:

@@ -133,7 +133,7 @@ pub struct Job {
     pub clipped_count: u64,
     /// Workers whose results were merged into the image, with their unit
     /// counts (stored with the units, so kept across restarts), by id: the
-    /// [`JOB_WORKERS_SHOWN`] that rendered the most units, when more did.
+    /// 32 that rendered the most units, when more did (`JOB_WORKERS_SHOWN`).
     #[serde(default)]
     pub workers: Vec<JobWorker>,
     /// The workers left out of `workers`, and the units they rendered;
@@ -148,7 +148,7 @@ pub struct Job {
 /// list.
 pub const JOB_WORKERS_SHOWN: usize = 32;
 
-/// The workers of a job past [`JOB_WORKERS_SHOWN`].
+/// The workers of a job past the 32 its answer names (`JOB_WORKERS_SHOWN`).
 #[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize, ToSchema)]
 pub struct OtherWorkers {
     pub workers: u64,
@@ -325,7 +325,7 @@ pub struct RegisterWorker {
     #[serde(default = "one")]
     #[schema(minimum = 1, maximum = 4096)]
     pub slots: u32,
-    /// The worker's [`crate::render::version::renderer_id`]: it must equal
+    /// The worker's renderer id (`portalfarm --version`): it must equal
     /// the coordinator's, or the worker's samples would differ from the
     /// other workers' (DESIGN section 3). Missing counts as different.
     #[serde(default)]

@@ -28,4 +28,11 @@ fn openapi_yaml_is_current() {
     ] {
         assert!(generated.contains(needle), "document lacks {needle}");
     }
+    // Doc comments become the API's descriptions: a rustdoc link there
+    // reads as `[`crate::...`]` to the API's users.
+    let links: Vec<&str> = generated.lines().filter(|l| l.contains("[`")).collect();
+    assert!(
+        links.is_empty(),
+        "rustdoc links in the document: {links:#?}"
+    );
 }
