@@ -983,6 +983,13 @@ fn split_parts<'a>(
     Ok((head, rest.chunks(part)))
 }
 
+/// Deletes job `job_id`'s partial film, its row and its parts.
+fn delete_partial(conn: &Connection, job_id: &str) -> Result<(), rusqlite::Error> {
+    conn.prepare_cached("DELETE FROM partials WHERE job_id = ?1")?
+        .execute([job_id])?;
+    put_parts(conn, job_id, PARTIAL, std::iter::empty())
+}
+
 /// Replaces the parts after the first of job `job_id`'s `blob`.
 fn put_parts<'a>(
     conn: &Connection,
@@ -1126,9 +1133,7 @@ fn apply(conn: &Connection, op: &Op) -> Result<(), rusqlite::Error> {
                 for unit in consumed {
                     delete.execute(params![job_id, i64::from(*unit)])?;
                 }
-                conn.prepare_cached("DELETE FROM partials WHERE job_id = ?1")?
-                    .execute([job_id])?;
-                put_parts(conn, job_id, PARTIAL, std::iter::empty())?;
+                delete_partial(conn, job_id)?;
                 let (head, rest) = split_parts(conn, &partial.film)?;
                 conn.prepare_cached(
                     "INSERT INTO partials(job_id, film, done, summary) VALUES (?1, ?2, ?3, ?4)",
@@ -1160,9 +1165,7 @@ fn apply(conn: &Connection, op: &Op) -> Result<(), rusqlite::Error> {
             // for it, as in a fold).
             conn.prepare_cached("DELETE FROM units WHERE job_id = ?1")?
                 .execute([id])?;
-            conn.prepare_cached("DELETE FROM partials WHERE job_id = ?1")?
-                .execute([id])?;
-            put_parts(conn, id, PARTIAL, std::iter::empty())?;
+            delete_partial(conn, id)?;
             if let Some(film) = film {
                 // Not for a job forgotten meanwhile: its film would stay,
                 // named by no job.
