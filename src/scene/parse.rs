@@ -1493,13 +1493,18 @@ enum MtlColour {
 }
 
 /// How an `.mtl` material maps to ours: non-zero `Ke` is emissive, else
-/// non-zero `Ks` is a mirror tinted `Ks`, else diffuse with albedo `Kd`
-/// (0.8 grey when `Kd` is absent, the MTL default).
+/// non-zero `Ks` is a mirror tinted `Ks` unless `illum` turns reflection
+/// off, else diffuse with albedo `Kd` (0.8 grey when `Kd` is absent, the
+/// MTL default).
 fn mtl_kind(m: &tobj::Material) -> (MaterialKind, MtlColour) {
     let non_zero = |c: Rgb| c.iter().any(|x| *x != 0.0);
     if let Some(ke) = m.emissive.map(rgb_of).filter(|c| non_zero(*c)) {
         (MaterialKind::Emissive { radiance: ke }, MtlColour::Ke)
-    } else if let Some(ks) = m.specular.map(rgb_of).filter(|c| non_zero(*c)) {
+    } else if let Some(ks) = m
+        .specular
+        .map(rgb_of)
+        .filter(|c| non_zero(*c) && reflects(m.illumination_model))
+    {
         (MaterialKind::Mirror { tint: ks }, MtlColour::Ks)
     } else if let Some(kd) = m.diffuse.map(rgb_of) {
         (MaterialKind::Diffuse { albedo: kd }, MtlColour::Kd)
@@ -1509,6 +1514,18 @@ fn mtl_kind(m: &tobj::Material) -> (MaterialKind, MtlColour) {
             MtlColour::Default,
         )
     }
+}
+
+/// Whether `Ks` is a reflection under illumination model `illum`. Models
+/// 0 to 2 have none: in model 2, `Ks` colours a Phong highlight, and
+/// Blender writes `illum 2` with `Ks 0.5` for every non-metallic material,
+/// which read as a mirror made half of a scene mirrors. Models 3 and up
+/// reflect (3 and 8 are "reflection on"; of the glass models 4 to 7 and
+/// 9, the reflection is the part a mirror models), and so does a block
+/// that names no model: there `Ks` is what a hand-written library means
+/// by a mirror.
+fn reflects(illum: Option<u8>) -> bool {
+    illum.is_none_or(|i| i >= 3)
 }
 
 /// One `newmtl` block of an `.mtl` file: its line, and the line of the last

@@ -958,7 +958,10 @@ fn mtllib_materials_map_to_ours() {
     write(
         tmp.path(),
         "mats/m.mtl",
-        "# test\nnewmtl matte\nKd 0.2 0.4 0.6\nKs 0 0 0\n\nnewmtl shiny\nKd 0.1 0.1 0.1\nKs 0.9 0.8 0.7\n\nnewmtl lamp\nKe 5 5 5\n",
+        "# test\nnewmtl matte\nKd 0.2 0.4 0.6\nKs 0 0 0\n\nnewmtl shiny\nKd 0.1 0.1 0.1\nKs 0.9 0.8 0.7\n\nnewmtl lamp\nKe 5 5 5\n\n\
+         # As Blender writes a plastic (a highlight) and a metal (a reflection).\n\
+         newmtl plastic\nKd 0.8 0.1 0.1\nKs 0.5 0.5 0.5\nillum 2\n\n\
+         newmtl metal\nKd 0.1 0.1 0.1\nKs 0.9 0.6 0.3\nillum 3\n",
     );
     let scene = write(
         tmp.path(),
@@ -977,6 +980,18 @@ fn mtllib_materials_map_to_ours() {
     );
     assert!(matches!(find("shiny"), MaterialKind::Mirror { .. }));
     assert_eq!(find("lamp"), MaterialKind::Emissive { radiance: [5.0; 3] });
+    assert_eq!(
+        find("plastic"),
+        MaterialKind::Diffuse {
+            albedo: [0.8, 0.1, 0.1]
+        }
+    );
+    assert_eq!(
+        find("metal"),
+        MaterialKind::Mirror {
+            tint: [0.9, 0.6, 0.3]
+        }
+    );
     let mats: Vec<&str> = d
         .meshes
         .iter()
