@@ -485,45 +485,141 @@ mod tests {
         assert_eq!(p.units().collect::<Vec<_>>(), vec![3]);
     }
 
+    /// A data folder in `dir` as a coordinator left it: jobs `ids`, of
+    /// settings `s`, running, each with the rows of `units` ([`row`]).
+    async fn left_running(
+        dir: &std::path::Path,
+        s: &RenderSettings,
+        ids: &[&str],
+        units: std::ops::Range<u32>,
+    ) {
+        use crate::farm::store::{Durability, tests::job_row};
+        let layout = Layout::new(s);
+        let renderer = crate::render::version::renderer_id();
+        let store =
+            Store::open(dir, renderer, &Layout::fingerprint(), Durability::Process).expect("open");
+        let mut ops = vec![Op::Scene {
+            hash: "h".into(),
+            json: std::sync::Arc::new(b"{}".to_vec()),
+        }];
+        for (seq, id) in (1..).zip(ids) {
+            let mut job = job_row(id);
+            (job.seq, job.state, job.started_ms) = (seq, "running".into(), Some(1));
+            job.settings_json = serde_json::to_string(s).expect("settings");
+            ops.push(Op::Job(Box::new(job)));
+            ops.extend(units.clone().map(|u| Op::Unit {
+                job_id: (*id).into(),
+                unit: u,
+                data: row(&layout, u),
+                worker_id: None,
+            }));
+        }
+        store.write(ops).await.expect("rows");
+        store.close();
+    }
+
+    /// A result the store refuses for a full disk starts a fold of the
+    /// job with the most unfolded rows, and the fold makes room: its write
+    /// deletes the rows before it stores the partial, in their pages. The
+    /// worker's retry of the result is then stored. Before, a job due for
+    /// a fold was folded only after its next stored result, and at a full
+    /// disk none was: every result was refused until room was made by hand.
+    #[tokio::test]
+    async fn a_result_refused_for_a_full_disk_starts_the_fold_that_makes_room() {
+        use axum::body::{Body, to_bytes};
+        use axum::http::{Request, StatusCode};
+        use tower::ServiceExt;
+        // Rows of 16x16 pixels: each takes pages of its own, so none fits
+        // in a page's spare bytes at the cap.
+        let s = crate::render::SettingsOverrides {
+            width: Some(64),
+            height: Some(32),
+            spp: Some(16),
+            samples_per_pass: Some(2),
+            tile: Some(16),
+            ..Default::default()
+        }
+        .resolve(&Default::default(), &Default::default())
+        .expect("settings");
+        let layout = Layout::new(&s);
+        let n = layout.len() as u32;
+        let dir = tempfile::tempdir().expect("tempdir");
+        // Seven passes of eight stored, the last to render.
+        left_running(dir.path(), &s, &["a"], 0..n - n / 8).await;
+        let mut cfg = super::super::CoordinatorConfig::new(dir.path());
+        cfg.fold_bytes = 0;
+        let (state, _stop, _) = super::super::open_state(cfg).await.expect("state");
+        let (unfolded, pixels) = state.sched().note_stored("a", 0).expect("a runs");
+        assert!(unfolded >= fold_threshold(0, pixels, u64::MAX), "a is due");
+        let worker = state.sched().register("w".into(), 1);
+        // The disk is full: the database may not grow by a page.
+        state
+            .store
+            .write(vec![Op::CapPages(Some(0))])
+            .await
+            .expect("cap");
+        let app = super::super::api::router(state.clone());
+        let lease = app
+            .clone()
+            .oneshot(
+                Request::post("/v1/worker/lease")
+                    .header("content-type", "application/json")
+                    .body(Body::from(
+                        serde_json::json!({ "worker_id": worker }).to_string(),
+                    ))
+                    .expect("request"),
+            )
+            .await
+            .expect("lease");
+        assert_eq!(lease.status(), StatusCode::OK);
+        let lease: crate::farm::protocol::Lease =
+            serde_json::from_slice(&to_bytes(lease.into_body(), 1 << 20).await.expect("body"))
+                .expect("a lease");
+        // Black, and nothing clipped (`row`'s counts are not a worker's).
+        let (rect, pass) = layout.unit(lease.unit).expect("unit");
+        let mut tile = TileBuffer::new(rect);
+        for p in &mut tile.pixels {
+            p.count = pass.end - pass.start;
+        }
+        let body = tile.encode();
+        let result = || {
+            Request::put(format!("/v1/worker/leases/{}/result", lease.lease_id))
+                .header("content-type", crate::farm::protocol::RESULT_MEDIA_TYPE)
+                .body(Body::from(body.clone()))
+                .expect("request")
+        };
+        assert!(state.store.partial("a").expect("read").is_none());
+        let refused = app.clone().oneshot(result()).await.expect("answer");
+        assert_eq!(refused.status(), StatusCode::SERVICE_UNAVAILABLE);
+        assert!(state.store.disk_full());
+        let t0 = std::time::Instant::now();
+        let partial = loop {
+            if let Some(p) = state.store.partial("a").expect("read") {
+                break p;
+            }
+            assert!(
+                t0.elapsed() < std::time::Duration::from_secs(20),
+                "the refusal folded nothing"
+            );
+            tokio::time::sleep(std::time::Duration::from_millis(20)).await;
+        };
+        let partial = Partial::decode(&partial, &s, layout.len()).expect("partial");
+        assert_eq!(partial.units().count() as u32, n - n / 8);
+        let stored = app.oneshot(result()).await.expect("answer");
+        assert_eq!(stored.status(), StatusCode::OK);
+        assert!(!state.store.disk_full());
+    }
+
     /// A job that came due while another's fold ran is folded once that
     /// one ends: turned away then, it waited for its next stored result,
     /// and on a disk that refuses results none came.
     #[tokio::test]
     async fn a_job_due_while_another_folds_is_folded_next() {
-        use crate::farm::store::{Durability, tests::job_row};
         let s = settings();
-        let layout = Layout::new(&s);
-        let n = layout.len() as u32;
+        let n = Layout::new(&s).len() as u32;
         let dir = tempfile::tempdir().expect("tempdir");
-        {
-            let renderer = crate::render::version::renderer_id();
-            let store = Store::open(
-                dir.path(),
-                renderer,
-                &Layout::fingerprint(),
-                Durability::Process,
-            )
-            .expect("open");
-            let mut ops = vec![Op::Scene {
-                hash: "h".into(),
-                json: std::sync::Arc::new(b"{}".to_vec()),
-            }];
-            for (seq, id) in [(1, "a"), (2, "b")] {
-                let mut job = job_row(id);
-                (job.seq, job.state, job.started_ms) = (seq, "running".into(), Some(1));
-                job.settings_json = serde_json::to_string(&s).expect("settings");
-                ops.push(Op::Job(Box::new(job)));
-                // All but one unit: running still.
-                ops.extend((0..n - 1).map(|u| Op::Unit {
-                    job_id: id.into(),
-                    unit: u,
-                    data: row(&layout, u),
-                    worker_id: None,
-                }));
-            }
-            store.write(ops).await.expect("rows");
-            store.close();
-        }
+        // All but one unit: running still.
+        left_running(dir.path(), &s, &["a", "b"], 0..n - 1).await;
         let mut cfg = super::super::CoordinatorConfig::new(dir.path());
         cfg.fold_bytes = 0;
         let (state, _stop, _) = super::super::open_state(cfg).await.expect("state");

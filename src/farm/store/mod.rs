@@ -137,6 +137,12 @@ pub enum Op {
     Forget {
         ids: Vec<String>,
     },
+    /// Tests only: from this commit on, the writer refuses as a full disk
+    /// would (`SQLITE_FULL`) any commit that grows the database past its
+    /// pages now plus `Some(spare)` pages (SQLite's `max_page_count`, a
+    /// setting of the writer's connection); `None` lifts the cap.
+    #[cfg(test)]
+    CapPages(Option<u32>),
 }
 
 /// A job as loaded at startup; its completed units are read one at a time
@@ -987,18 +993,24 @@ fn split_parts<'a>(
 fn delete_partial(conn: &Connection, job_id: &str) -> Result<(), rusqlite::Error> {
     conn.prepare_cached("DELETE FROM partials WHERE job_id = ?1")?
         .execute([job_id])?;
-    put_parts(conn, job_id, PARTIAL, std::iter::empty())
+    delete_parts(conn, job_id, PARTIAL)
 }
 
-/// Replaces the parts after the first of job `job_id`'s `blob`.
-fn put_parts<'a>(
+/// Deletes the parts after the first of job `job_id`'s `blob`.
+fn delete_parts(conn: &Connection, job_id: &str, blob: &str) -> Result<(), rusqlite::Error> {
+    conn.prepare_cached("DELETE FROM blob_parts WHERE job_id = ?1 AND blob = ?2")?
+        .execute(params![job_id, blob])?;
+    Ok(())
+}
+
+/// Stores `parts` as the parts after the first of job `job_id`'s `blob`,
+/// which has none ([`delete_parts`]).
+fn insert_parts<'a>(
     conn: &Connection,
     job_id: &str,
     blob: &str,
     parts: impl Iterator<Item = &'a [u8]>,
 ) -> Result<(), rusqlite::Error> {
-    conn.prepare_cached("DELETE FROM blob_parts WHERE job_id = ?1 AND blob = ?2")?
-        .execute(params![job_id, blob])?;
     let mut insert = conn.prepare_cached(
         "INSERT INTO blob_parts(job_id, blob, part, data) VALUES (?1, ?2, ?3, ?4)",
     )?;
@@ -1139,7 +1151,7 @@ fn apply(conn: &Connection, op: &Op) -> Result<(), rusqlite::Error> {
                     "INSERT INTO partials(job_id, film, done, summary) VALUES (?1, ?2, ?3, ?4)",
                 )?
                 .execute(params![job_id, head, partial.done, partial.summary])?;
-                put_parts(conn, job_id, PARTIAL, rest)?;
+                insert_parts(conn, job_id, PARTIAL, rest)?;
             }
         }
         Op::Finish {
@@ -1170,6 +1182,8 @@ fn apply(conn: &Connection, op: &Op) -> Result<(), rusqlite::Error> {
                 // Not for a job forgotten meanwhile: its film would stay,
                 // named by no job.
                 let (head, rest) = split_parts(conn, film)?;
+                // An end written again replaces the film it stored.
+                delete_parts(conn, id, FILM)?;
                 let kept = conn
                     .prepare_cached(
                         "INSERT OR REPLACE INTO films(job_id, data)
@@ -1177,9 +1191,15 @@ fn apply(conn: &Connection, op: &Op) -> Result<(), rusqlite::Error> {
                     )?
                     .execute(params![id, head])?;
                 if kept > 0 {
-                    put_parts(conn, id, FILM, rest)?;
+                    insert_parts(conn, id, FILM, rest)?;
                 }
             }
+        }
+        #[cfg(test)]
+        Op::CapPages(spare) => {
+            let pages: i64 = conn.query_row("PRAGMA page_count", [], |r| r.get(0))?;
+            let cap = spare.map_or(i64::from(u32::MAX - 1), |n| pages + i64::from(n));
+            conn.pragma_update(None, "max_page_count", cap)?;
         }
         Op::Forget { ids } => {
             let mut scenes = Vec::new();

@@ -670,6 +670,19 @@ fn blobs_longer_than_sqlite_takes_are_stored_in_parts() {
         with_parts(&conn, "j", FILM, head).expect("parts"),
         bytes(2500, 3)
     );
+    // An end written again replaces the film (`INSERT OR REPLACE`), and
+    // its parts with it.
+    apply(&conn, &completed("j", Some(bytes(1100, 4)))).expect("finish again");
+    assert_eq!(parts(FILM), 2);
+    let head: Vec<u8> = conn
+        .query_row("SELECT data FROM films WHERE job_id = 'j'", [], |r| {
+            r.get(0)
+        })
+        .expect("film");
+    assert_eq!(
+        with_parts(&conn, "j", FILM, head).expect("parts"),
+        bytes(1100, 4)
+    );
 }
 
 #[tokio::test]
