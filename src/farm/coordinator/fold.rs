@@ -263,18 +263,21 @@ pub fn fold_if_due(s: &AppState, job_id: &str, unfolded: u64, pixels: u64) {
         }
         s.folding.store(false, Ordering::Release);
         // A job that came due meanwhile was turned away.
-        fold_the_most_unfolded(&s);
+        fold_the_most_due(&s);
     });
 }
 
-/// Starts a fold of the running job with the most unfolded bytes, if it
-/// is due: after a fold ends (a job that came due while it ran was turned
-/// away, and waited for its next stored result), and when the store
-/// refuses results for a full disk (none is stored then, and a fold is
+/// Starts a fold of the running job furthest past its threshold (the most
+/// times over it), if one is due: after a fold ends (a job that came due
+/// while it ran was turned away, and waited for its next stored result),
+/// and when the store refuses results for a full disk (none is stored then, and a fold is
 /// the room the farm can make itself: it deletes the rows it folds before
 /// writing the partial, in their pages).
-pub fn fold_the_most_unfolded(s: &AppState) {
-    let most = s.sched().most_unfolded();
+pub fn fold_the_most_due(s: &AppState) {
+    let room = s.store.room();
+    let most = s
+        .sched()
+        .most_due(|pixels| fold_threshold(s.cfg.fold_bytes, pixels, room));
     if let Some((job_id, unfolded, pixels)) = most {
         fold_if_due(s, &job_id, unfolded, pixels);
     }
@@ -485,16 +488,27 @@ mod tests {
         assert_eq!(p.units().collect::<Vec<_>>(), vec![3]);
     }
 
-    /// A data folder in `dir` as a coordinator left it: jobs `ids`, of
-    /// settings `s`, running, each with the rows of `units` ([`row`]).
+    /// 64x32 pixels in tiles of 16, at 8 passes.
+    fn wide() -> RenderSettings {
+        crate::render::SettingsOverrides {
+            width: Some(64),
+            height: Some(32),
+            spp: Some(16),
+            samples_per_pass: Some(2),
+            tile: Some(16),
+            ..Default::default()
+        }
+        .resolve(&Default::default(), &Default::default())
+        .expect("settings")
+    }
+
+    /// A data folder in `dir` as a coordinator left it: each job `(id,
+    /// settings, units)` running, with the rows of `units` ([`row`]).
     async fn left_running(
         dir: &std::path::Path,
-        s: &RenderSettings,
-        ids: &[&str],
-        units: std::ops::Range<u32>,
+        jobs: &[(&str, &RenderSettings, std::ops::Range<u32>)],
     ) {
         use crate::farm::store::{Durability, tests::job_row};
-        let layout = Layout::new(s);
         let renderer = crate::render::version::renderer_id();
         let store =
             Store::open(dir, renderer, &Layout::fingerprint(), Durability::Process).expect("open");
@@ -502,7 +516,8 @@ mod tests {
             hash: "h".into(),
             json: std::sync::Arc::new(b"{}".to_vec()),
         }];
-        for (seq, id) in (1..).zip(ids) {
+        for (seq, (id, s, units)) in (1..).zip(jobs) {
+            let layout = Layout::new(s);
             let mut job = job_row(id);
             (job.seq, job.state, job.started_ms) = (seq, "running".into(), Some(1));
             job.settings_json = serde_json::to_string(s).expect("settings");
@@ -519,7 +534,7 @@ mod tests {
     }
 
     /// A result the store refuses for a full disk starts a fold of the
-    /// job with the most unfolded rows, and the fold makes room: its write
+    /// job furthest past its fold threshold, and the fold makes room: its write
     /// deletes the rows before it stores the partial, in their pages. The
     /// worker's retry of the result is then stored. Before, a job due for
     /// a fold was folded only after its next stored result, and at a full
@@ -531,21 +546,12 @@ mod tests {
         use tower::ServiceExt;
         // Rows of 16x16 pixels: each takes pages of its own, so none fits
         // in a page's spare bytes at the cap.
-        let s = crate::render::SettingsOverrides {
-            width: Some(64),
-            height: Some(32),
-            spp: Some(16),
-            samples_per_pass: Some(2),
-            tile: Some(16),
-            ..Default::default()
-        }
-        .resolve(&Default::default(), &Default::default())
-        .expect("settings");
+        let s = wide();
         let layout = Layout::new(&s);
         let n = layout.len() as u32;
         let dir = tempfile::tempdir().expect("tempdir");
         // Seven passes of eight stored, the last to render.
-        left_running(dir.path(), &s, &["a"], 0..n - n / 8).await;
+        left_running(dir.path(), &[("a", &s, 0..n - n / 8)]).await;
         let mut cfg = super::super::CoordinatorConfig::new(dir.path());
         cfg.fold_bytes = 0;
         let (state, _stop, _) = super::super::open_state(cfg).await.expect("state");
@@ -610,6 +616,52 @@ mod tests {
         assert!(!state.store.disk_full());
     }
 
+    /// The job folded after a fold, or after a refusal for a full disk, is
+    /// the one furthest past its own threshold. It was the one with the
+    /// most unfolded bytes, and when that was a large frame not yet due, a
+    /// small job that was due waited for its next stored result.
+    #[tokio::test]
+    async fn the_job_folded_next_is_the_one_furthest_past_its_threshold() {
+        let (big, small) = (wide(), settings());
+        let nb = Layout::new(&big).len() as u32;
+        let ns = Layout::new(&small).len() as u32;
+        let dir = tempfile::tempdir().expect("tempdir");
+        // One pass of eight of the large frame, all but a unit of the small.
+        let jobs = [("big", &big, 0..nb / 8), ("small", &small, 0..ns - 1)];
+        left_running(dir.path(), &jobs).await;
+        let mut cfg = super::super::CoordinatorConfig::new(dir.path());
+        cfg.fold_bytes = 0;
+        let (state, _stop, _) = super::super::open_state(cfg).await.expect("state");
+        let (b, b_pixels) = state.sched().note_stored("big", 0).expect("big runs");
+        let (m, m_pixels) = state.sched().note_stored("small", 0).expect("small runs");
+        assert!(b > m, "the large frame has the most unfolded bytes");
+        assert!(b < fold_threshold(0, b_pixels, u64::MAX), "but is not due");
+        assert!(
+            m >= fold_threshold(0, m_pixels, u64::MAX),
+            "the small one is"
+        );
+        // Relative to each threshold: by bytes, then by bytes a pixel.
+        let most_due = |per_pixel: u64| {
+            state
+                .sched()
+                .most_due(|pixels| pixels * per_pixel)
+                .map(|(id, ..)| id)
+        };
+        assert_eq!(most_due(0).as_deref(), Some("big"));
+        assert_eq!(most_due(1).as_deref(), Some("small"));
+        assert_eq!(most_due(1 << 20), None, "none is due");
+        fold_the_most_due(&state);
+        let t0 = std::time::Instant::now();
+        while state.store.partial("small").expect("read").is_none() {
+            assert!(
+                t0.elapsed() < std::time::Duration::from_secs(20),
+                "the job that was due was never folded"
+            );
+            tokio::time::sleep(std::time::Duration::from_millis(20)).await;
+        }
+        assert!(state.store.partial("big").expect("read").is_none());
+    }
+
     /// A job that came due while another's fold ran is folded once that
     /// one ends: turned away then, it waited for its next stored result,
     /// and on a disk that refuses results none came.
@@ -619,7 +671,7 @@ mod tests {
         let n = Layout::new(&s).len() as u32;
         let dir = tempfile::tempdir().expect("tempdir");
         // All but one unit: running still.
-        left_running(dir.path(), &s, &["a", "b"], 0..n - 1).await;
+        left_running(dir.path(), &[("a", &s, 0..n - 1), ("b", &s, 0..n - 1)]).await;
         let mut cfg = super::super::CoordinatorConfig::new(dir.path());
         cfg.fold_bytes = 0;
         let (state, _stop, _) = super::super::open_state(cfg).await.expect("state");

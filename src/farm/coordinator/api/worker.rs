@@ -641,7 +641,7 @@ async fn merge_durably(
         && let Err(e) = s.store.write(ops).await
     {
         if s.store.disk_full() {
-            fold::fold_the_most_unfolded(s);
+            fold::fold_the_most_due(s);
         }
         return Err(ApiError::Unavailable(e.to_string()));
     }

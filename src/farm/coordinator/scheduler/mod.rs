@@ -1411,14 +1411,22 @@ impl Scheduler {
         self.merge_from(lease_id, job_id, unit, tile, None)
     }
 
-    /// The unfinished job with the most stored rows not yet folded, if any
-    /// has some: its id, those rows' bytes, and its pixels.
-    pub fn most_unfolded(&self) -> Option<(String, u64, u64)> {
+    /// The unfinished job whose stored rows not yet folded are the most
+    /// times over `threshold(its pixels)`, if one has reached its own: its
+    /// id, those rows' bytes, and its pixels. Relative, so a large job not
+    /// yet due does not hide a smaller one that is.
+    pub fn most_due(&self, threshold: impl Fn(u64) -> u64) -> Option<(String, u64, u64)> {
         self.unfinished_jobs()
-            .filter_map(|j| Some((j, j.run.as_ref()?.unfolded)))
-            .filter(|(_, u)| *u > 0)
-            .max_by_key(|(_, u)| *u)
-            .map(|(j, u)| (j.id.clone(), u, j.pixels()))
+            .filter_map(|j| {
+                let unfolded = j.run.as_ref()?.unfolded;
+                let at = threshold(j.pixels()).max(1);
+                (unfolded >= at).then_some((j, unfolded, at))
+            })
+            // a/b against c/d as a*d against c*b.
+            .max_by(|(_, a, b), (_, c, d)| {
+                (u128::from(*a) * u128::from(*d)).cmp(&(u128::from(*c) * u128::from(*b)))
+            })
+            .map(|(j, u, _)| (j.id.clone(), u, j.pixels()))
     }
 
     /// Counts `bytes` more stored rows of job `job_id`; its unfolded bytes
