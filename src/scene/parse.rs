@@ -1007,7 +1007,10 @@ impl<'a> Parser<'a> {
     fn face(&mut self, a: Args<'_>) -> Result<(), SceneError> {
         let mut corners = 0usize;
         for (i, t) in a.tokens.clone().enumerate() {
-            let parts: Vec<&str> = t.split('/').collect();
+            // At most four parts: a fourth is already too many, and all
+            // of a corner's 2.7e8 slashes made 4.3 GB of parts (a 256 MiB
+            // scene sent over HTTP).
+            let parts: Vec<&str> = t.splitn(4, '/').collect();
             if parts.len() > 3 {
                 return Err(a.err(format!(
                     "corner {} `{t}`: expected v, v/vt, v//vn or v/vt/vn",

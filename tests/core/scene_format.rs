@@ -1690,3 +1690,20 @@ fn errors_quote_input_briefly_and_visibly() {
     assert!(shown.contains("`white\\u{0}`"), "{shown}");
     assert!(!shown.contains('\u{0}'), "{shown}");
 }
+
+/// A face corner has at most three parts. One of four is refused, and so
+/// is one of 100 000 slashes, quoted cut short; the parts of such a corner
+/// were all collected before they were counted, 16 bytes a slash: 4.3 GB
+/// for a 256 MiB scene sent over HTTP.
+#[test]
+fn a_face_corner_of_more_than_three_parts_is_refused() {
+    let tri = format!("{BASE}v 0 0 0\nv 1 0 0\nv 0 1 0\n");
+    for corner in ["1/1/1/1".to_string(), format!("1{}", "/".repeat(100_000))] {
+        let e = assert_err(&format!("{tri}f 1 2 {corner}\n"), 14, "corner 3 `1/");
+        assert!(
+            e.message.contains("expected v, v/vt, v//vn or v/vt/vn"),
+            "{e}"
+        );
+        assert!(e.to_string().len() < 300, "{e}");
+    }
+}
