@@ -1635,7 +1635,13 @@ fn prescan_mtl(
             {
                 return Err(err("missing texture file name".into()));
             }
-            _ => {}
+            // Given to tobj as a blank line: it keeps every statement it
+            // does not know by keyword (a 16 MiB library of distinct ones
+            // made about 250 MB), and no other statement makes a material.
+            _ => {
+                clean.push('\n');
+                continue;
+            }
         }
         clean.push_str(raw);
         clean.push('\n');
@@ -1671,6 +1677,17 @@ mod tests {
 
     const MINI: &str =
         "camera 0 1 5  0 1 0  0 1 0  40\nmaterial w diffuse 0.8 0.8 0.8\nsphere 0 1 0 1 w\n";
+
+    /// The `.mtl` text tobj is given holds, line for line, only the
+    /// statements that make a material: tobj keeps every other statement
+    /// by keyword (a 16 MiB library of distinct ones made about 250 MB).
+    #[test]
+    fn an_mtl_reader_gets_only_the_statements_that_make_a_material() {
+        let text = "newmtl a # note\nk1 x\nKd 0.5\nmap_Kd a.png\nPr 0.2\nillum 2\n";
+        let (blocks, clean) = prescan_mtl(text, Path::new("m.mtl"), 1, 10, 10).expect("a library");
+        assert_eq!(blocks.len(), 1);
+        assert_eq!(clean, "newmtl a\n\nKd 0.5 0.5 0.5\n\n\nillum 2\n");
+    }
 
     #[test]
     fn mini_parses() {
