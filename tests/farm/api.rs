@@ -2426,7 +2426,7 @@ async fn a_stop_cuts_a_held_up_upload_short() {
 }
 
 /// A worker stopped while its results cannot be delivered (the
-/// coordinator's store failing) tries once more, then gives their leases
+/// coordinator's store failing) tries again for 8 s, then gives their leases
 /// back: it dropped them, and each lease lapsed a lease later with a
 /// failure counted against the unit and the worker, its finished work
 /// rendered again only then.

@@ -531,11 +531,28 @@ async fn pump(w: Arc<Inner>) -> Result<(), WorkerError> {
                 // At once, stopping or not: each try halves the batch, down
                 // to one result, which is judged alone.
                 Err(SendError::Smaller) => {}
-                // Stopping, and the last try (of the first batch) failed
-                // too: the coordinator is away or cannot store them, so
-                // every held result's lease is given back, and others redo
-                // the units now rather than a lease later, with a failure
-                // counted for each.
+                // Stopping, with some of STOP_UPLOAD left: tried again
+                // soon. Given back at the first failure, every held
+                // result went, those the failed batch did not carry too,
+                // where the coordinator was often back at once (a
+                // kept-alive connection it had just closed, a restart
+                // beside its workers).
+                Err(e) if stopping && !upload_time_left(&w.stopped_at).is_zero() => {
+                    let asked = match e {
+                        SendError::NotStored { retry_after, .. } => retry_after,
+                        _ => None,
+                    };
+                    let pause = backoff
+                        .max(asked.unwrap_or_default())
+                        .min(upload_time_left(&w.stopped_at));
+                    let nap = tokio::time::sleep(pause);
+                    polling(&w, nap, &mut poll, &mut units, &mut stop, &mut poll_delay).await?;
+                    backoff = (backoff * 2).min(Duration::from_secs(1));
+                }
+                // Stopping, and STOP_UPLOAD is over: the coordinator is
+                // away or cannot store them, so every held result's lease
+                // is given back, and others redo the units now rather than
+                // a lease later, with a failure counted for each.
                 Err(_) if stopping => {
                     let undelivered = std::mem::take(&mut pending);
                     let leases = undelivered.iter().map(|d| d.lease.lease_id.as_str());
@@ -624,9 +641,10 @@ async fn pump(w: Arc<Inner>) -> Result<(), WorkerError> {
                         &mut poll_delay,
                     )
                     .await?;
-                    // A stop that comes meanwhile gets one more try above,
-                    // unless STOP_UPLOAD has passed since it (a failure
-                    // report begun before the stop keeps its own 10 s).
+                    // A stop that comes meanwhile ends the nap: the tries
+                    // after it go on until STOP_UPLOAD has passed since it
+                    // (a failure report begun before the stop keeps its
+                    // own 10 s).
                     let mut napping = stop.clone();
                     let nap = nap(&mut napping, jittered(pause));
                     polling(&w, nap, &mut poll, &mut units, &mut stop, &mut poll_delay).await?;
@@ -689,6 +707,14 @@ async fn cut_at_stop<T>(
         return None;
     }
     tokio::time::timeout_at(at, work).await.ok()
+}
+
+/// What is left of [`STOP_UPLOAD`] since `stopped_at` (all of it before
+/// the stop).
+fn upload_time_left(stopped_at: &std::sync::OnceLock<tokio::time::Instant>) -> Duration {
+    stopped_at.get().map_or(STOP_UPLOAD, |at| {
+        (*at + STOP_UPLOAD).saturating_duration_since(tokio::time::Instant::now())
+    })
 }
 
 /// Drives `work` to its end, acting on the answer of a poll that comes

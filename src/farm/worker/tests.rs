@@ -829,6 +829,88 @@ async fn result_after_a_stop(
     (uploads.load(Ordering::Relaxed), said)
 }
 
+/// A worker told to stop whose uploads fail goes on trying, within
+/// [`STOP_UPLOAD`], before it gives the results' leases back: the first
+/// failure after the stop gave them all back, where the coordinator was
+/// often back at once (a kept-alive connection it had just closed, a
+/// restart beside its workers). Here the upload in flight at the stop and
+/// the next fail, and the third is stored.
+#[tokio::test]
+async fn a_stopped_worker_tries_its_uploads_again_before_it_gives_them_back() {
+    use axum::response::IntoResponse;
+    use std::sync::atomic::AtomicUsize;
+    let (bytes, hash) = scene(1);
+    let lease = unit("l_0", &hash, 8, 2, 30_000);
+    let (uploads, releases) = (Arc::new(AtomicUsize::new(0)), Arc::new(AtomicUsize::new(0)));
+    let (stopped_tx, stopped_rx) = watch::channel(false);
+    let router = granting(30_000, vec![lease], bytes)
+        .route(
+            "/v1/worker/leases/{id}/heartbeat",
+            post(|| async {
+                Json(HeartbeatReply {
+                    deadline_ms: 0,
+                    cancel: false,
+                    reason: None,
+                    lease_ms: Some(30_000),
+                })
+            }),
+        )
+        .route(
+            "/v1/worker/leases/{id}",
+            delete({
+                let releases = releases.clone();
+                move || async move {
+                    releases.fetch_add(1, Ordering::Relaxed);
+                    StatusCode::NO_CONTENT
+                }
+            }),
+        )
+        .route(
+            "/v1/worker/results",
+            post({
+                let uploads = uploads.clone();
+                move || async move {
+                    match uploads.fetch_add(1, Ordering::Relaxed) {
+                        0 => {
+                            // Answered once the worker has the stop.
+                            let _ = stopped_rx.clone().wait_for(|s| *s).await;
+                            tokio::time::sleep(Duration::from_millis(100)).await;
+                            StatusCode::SERVICE_UNAVAILABLE.into_response()
+                        }
+                        1 => StatusCode::SERVICE_UNAVAILABLE.into_response(),
+                        _ => Json(ResultBatchReply {
+                            results: vec![crate::farm::protocol::BatchItemReply {
+                                lease_id: "l_0".into(),
+                                status: BatchItemStatus::Accepted,
+                                error: None,
+                            }],
+                            leases: Vec::new(),
+                        })
+                        .into_response(),
+                    }
+                }
+            }),
+        );
+    let (shutdown_tx, worker) = one_thread_worker(router).await;
+    let t0 = tokio::time::Instant::now();
+    while uploads.load(Ordering::Relaxed) == 0 {
+        assert!(t0.elapsed() < Duration::from_secs(10), "no upload came");
+        tokio::time::sleep(Duration::from_millis(10)).await;
+    }
+    let _ = shutdown_tx.send(());
+    stopped_tx.send_replace(true);
+    let ran = tokio::time::timeout(Duration::from_secs(20), worker).await;
+    ran.expect("the worker stops")
+        .expect("join")
+        .expect("worker ok");
+    assert_eq!(
+        uploads.load(Ordering::Relaxed),
+        3,
+        "stored at the third try"
+    );
+    assert_eq!(releases.load(Ordering::Relaxed), 0, "nothing given back");
+}
+
 /// A heartbeat that says the unit was leased to another worker leaves
 /// the finished result useful (the coordinator takes a result for a
 /// unit that is still open): after a failed upload it is sent again,
