@@ -3,7 +3,8 @@
 use std::time::Duration;
 
 use crate::farm::protocol::{
-    ErrorBody, IDEMPOTENCY_HEADER, Job, JobEvent, JobState, SubmitJob, time_for_body, token_problem,
+    ErrorBody, IDEMPOTENCY_HEADER, Job, JobEvent, JobState, SubmitJob, path_segment, time_for_body,
+    token_problem,
 };
 use crate::render::output::ImageFormat;
 
@@ -314,7 +315,10 @@ impl Client {
 
     pub async fn job(&self, id: &str) -> Result<Job, ClientError> {
         let r = self
-            .req(reqwest::Method::GET, &format!("/v1/jobs/{id}"))
+            .req(
+                reqwest::Method::GET,
+                &format!("/v1/jobs/{}", path_segment(id)),
+            )
             .send()
             .await?;
         job_answer(r).await
@@ -322,7 +326,10 @@ impl Client {
 
     pub async fn cancel(&self, id: &str) -> Result<Job, ClientError> {
         let r = self
-            .req(reqwest::Method::DELETE, &format!("/v1/jobs/{id}"))
+            .req(
+                reqwest::Method::DELETE,
+                &format!("/v1/jobs/{}", path_segment(id)),
+            )
             .send()
             .await?;
         job_answer(r).await
@@ -343,7 +350,11 @@ impl Client {
         format: ImageFormat,
         max_len: u64,
     ) -> Result<Vec<u8>, ClientError> {
-        let path = format!("/v1/jobs/{id}/image?format={}", format.name());
+        let path = format!(
+            "/v1/jobs/{}/image?format={}",
+            path_segment(id),
+            format.name()
+        );
         let mut outage = Outage::default();
         loop {
             match self.image_once(&path, max_len).await {
@@ -453,7 +464,10 @@ impl Client {
         on_update: &mut impl FnMut(&Job),
     ) -> Result<Option<Job>, ClientError> {
         let send = self
-            .req(reqwest::Method::GET, &format!("/v1/jobs/{id}/events"))
+            .req(
+                reqwest::Method::GET,
+                &format!("/v1/jobs/{}/events", path_segment(id)),
+            )
             // The stream lasts as long as the job; the silence bounds here
             // and below guard it instead of the client's per-request limit.
             .timeout(Duration::from_secs(7 * 24 * 3600))
@@ -804,6 +818,40 @@ mod tests {
             assert!(!e.contains("s3cret") && !e.contains("u@"), "{bad}: {e}");
             assert!(e.contains("h:1"), "{bad}: {e}");
         }
+    }
+
+    /// A job id goes into a path as one segment: `a/b?c` asked for the
+    /// image of job `a`, or for job `a/b` with a query.
+    #[tokio::test]
+    async fn a_job_id_is_one_path_segment() {
+        let seen = std::sync::Arc::new(std::sync::Mutex::new(Vec::<String>::new()));
+        let app = axum::Router::new().fallback({
+            let seen = seen.clone();
+            move |uri: axum::http::Uri| async move {
+                seen.lock().expect("lock").push(uri.to_string());
+                axum::http::StatusCode::NOT_FOUND
+            }
+        });
+        let listener = tokio::net::TcpListener::bind("127.0.0.1:0")
+            .await
+            .expect("bind");
+        let addr = listener.local_addr().expect("addr");
+        let served = tokio::spawn(async move { axum::serve(listener, app).await });
+        let c = Client::new(&format!("http://{addr}"), None).expect("client");
+        let id = "a/../b?c#d e";
+        assert!(c.job(id).await.is_err());
+        assert!(c.cancel(id).await.is_err());
+        assert!(c.image(id, ImageFormat::Pfm, 1 << 10).await.is_err());
+        served.abort();
+        let one = "a%2F%2E%2E%2Fb%3Fc%23d%20e";
+        assert_eq!(
+            *seen.lock().expect("lock"),
+            [
+                format!("/v1/jobs/{one}"),
+                format!("/v1/jobs/{one}"),
+                format!("/v1/jobs/{one}/image?format=pfm"),
+            ]
+        );
     }
 
     /// An error answer's body is read up to its cap: a proxy's endless

@@ -419,6 +419,16 @@ pub struct Lease {
     pub lease_ms: u64,
 }
 
+/// An id as one segment of a farm URL's path, escaped: the farm's own ids
+/// are `[0-9a-z_]`, which pass unchanged, but a `/`, `?`, `#` or `..` in
+/// one from a broken or hostile peer (a lease id, a scene hash) or typed
+/// by a user (a job id) must not make another URL.
+pub fn path_segment(id: &str) -> percent_encoding::PercentEncode<'_> {
+    const SEGMENT: &percent_encoding::AsciiSet =
+        &percent_encoding::NON_ALPHANUMERIC.remove(b'_').remove(b'-');
+    percent_encoding::utf8_percent_encode(id, SEGMENT)
+}
+
 /// Why `token` cannot be one of the farm's bearer tokens, if it cannot.
 ///
 /// HTTP trims the spaces around a header's value and refuses control

@@ -11,14 +11,8 @@ pub(super) fn url(base: &str, path: &str) -> String {
     format!("{}{path}", base.trim_end_matches('/'))
 }
 
-/// A path segment from the coordinator (a lease id, a scene hash), escaped:
-/// its own ids are `[0-9a-z_]`, which pass unchanged, but a `/`, `?`, `#` or
-/// `..` from a broken or hostile peer must not make another URL.
-pub(super) fn seg(id: &str) -> percent_encoding::PercentEncode<'_> {
-    const SEGMENT: &percent_encoding::AsciiSet =
-        &percent_encoding::NON_ALPHANUMERIC.remove(b'_').remove(b'-');
-    percent_encoding::utf8_percent_encode(id, SEGMENT)
-}
+/// A path segment from the coordinator (a lease id, a scene hash), escaped.
+pub(super) use crate::farm::protocol::path_segment as seg;
 
 pub(super) fn authed(
     rb: reqwest::RequestBuilder,
