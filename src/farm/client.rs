@@ -27,6 +27,9 @@ pub enum ClientError {
     Tls(#[from] crate::farm::tls::TlsError),
     #[error("encoding the request: {0}")]
     Encode(String),
+    /// A job id no path can carry: empty, `.` or `..` ([`crate::farm::protocol::dot_segment`]).
+    #[error("`{0}` cannot be a job id")]
+    BadJobId(String),
     /// An image answer longer than any encoding of its frame can be
     /// ([`crate::render::output::max_encoded_len`]): not the coordinator's.
     #[error(
@@ -315,10 +318,7 @@ impl Client {
 
     pub async fn job(&self, id: &str) -> Result<Job, ClientError> {
         let r = self
-            .req(
-                reqwest::Method::GET,
-                &format!("/v1/jobs/{}", path_segment(id)),
-            )
+            .req(reqwest::Method::GET, &job_path(id, "")?)
             .send()
             .await?;
         job_answer(r).await
@@ -326,10 +326,7 @@ impl Client {
 
     pub async fn cancel(&self, id: &str) -> Result<Job, ClientError> {
         let r = self
-            .req(
-                reqwest::Method::DELETE,
-                &format!("/v1/jobs/{}", path_segment(id)),
-            )
+            .req(reqwest::Method::DELETE, &job_path(id, "")?)
             .send()
             .await?;
         job_answer(r).await
@@ -350,11 +347,7 @@ impl Client {
         format: ImageFormat,
         max_len: u64,
     ) -> Result<Vec<u8>, ClientError> {
-        let path = format!(
-            "/v1/jobs/{}/image?format={}",
-            path_segment(id),
-            format.name()
-        );
+        let path = job_path(id, &format!("/image?format={}", format.name()))?;
         let mut outage = Outage::default();
         loop {
             match self.image_once(&path, max_len).await {
@@ -464,10 +457,7 @@ impl Client {
         on_update: &mut impl FnMut(&Job),
     ) -> Result<Option<Job>, ClientError> {
         let send = self
-            .req(
-                reqwest::Method::GET,
-                &format!("/v1/jobs/{}/events", path_segment(id)),
-            )
+            .req(reqwest::Method::GET, &job_path(id, "/events")?)
             // The stream lasts as long as the job; the silence bounds here
             // and below guard it instead of the client's per-request limit.
             .timeout(Duration::from_secs(7 * 24 * 3600))
@@ -647,6 +637,16 @@ impl SseReader {
     }
 }
 
+/// The path of job `id`'s resource `rest` (`""`, `"/events"`...), the id
+/// escaped as one segment; an empty id, `.` or `..` is refused, as URL
+/// parsers resolve those (`%2E%2E` too) to another path.
+fn job_path(id: &str, rest: &str) -> Result<String, ClientError> {
+    if crate::farm::protocol::dot_segment(id) {
+        return Err(ClientError::BadJobId(id.to_owned()));
+    }
+    Ok(format!("/v1/jobs/{}{rest}", path_segment(id)))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -699,11 +699,7 @@ mod tests {
 
         // An answer that is not the JSON asked for.
         let app = axum::Router::new().route("/", axum::routing::get(|| async { "not json" }));
-        let listener = tokio::net::TcpListener::bind("127.0.0.1:0")
-            .await
-            .expect("bind");
-        let addr = listener.local_addr().expect("addr");
-        let served = tokio::spawn(async move { axum::serve(listener, app).await });
+        let (addr, served) = serving(app).await;
         let r = http
             .get(format!("http://{addr}/"))
             .send()
@@ -832,16 +828,19 @@ mod tests {
                 axum::http::StatusCode::NOT_FOUND
             }
         });
-        let listener = tokio::net::TcpListener::bind("127.0.0.1:0")
-            .await
-            .expect("bind");
-        let addr = listener.local_addr().expect("addr");
-        let served = tokio::spawn(async move { axum::serve(listener, app).await });
+        let (addr, served) = serving(app).await;
         let c = Client::new(&format!("http://{addr}"), None).expect("client");
         let id = "a/../b?c#d e";
         assert!(c.job(id).await.is_err());
         assert!(c.cancel(id).await.is_err());
         assert!(c.image(id, ImageFormat::Pfm, 1 << 10).await.is_err());
+        // Dot segments, however escaped, are another path: never sent.
+        for id in ["", ".", ".."] {
+            assert!(matches!(c.job(id).await, Err(ClientError::BadJobId(_))));
+            assert!(matches!(c.cancel(id).await, Err(ClientError::BadJobId(_))));
+            let image = c.image(id, ImageFormat::Pfm, 1 << 10).await;
+            assert!(matches!(image, Err(ClientError::BadJobId(_))));
+        }
         served.abort();
         let one = "a%2F%2E%2E%2Fb%3Fc%23d%20e";
         assert_eq!(
@@ -852,6 +851,23 @@ mod tests {
                 format!("/v1/jobs/{one}/image?format=pfm"),
             ]
         );
+    }
+
+    /// Serves `app` on a port of its own until the handle is aborted.
+    async fn serving(
+        app: axum::Router,
+    ) -> (
+        std::net::SocketAddr,
+        tokio::task::JoinHandle<std::io::Result<()>>,
+    ) {
+        let listener = tokio::net::TcpListener::bind("127.0.0.1:0")
+            .await
+            .expect("bind");
+        let addr = listener.local_addr().expect("addr");
+        (
+            addr,
+            tokio::spawn(async move { axum::serve(listener, app).await }),
+        )
     }
 
     /// An error answer's body is read up to its cap: a proxy's endless
@@ -908,11 +924,7 @@ mod tests {
         }
 
         let app = axum::Router::new().route("/v1/jobs/j_1", axum::routing::get(|| async { "{}" }));
-        let listener = tokio::net::TcpListener::bind("127.0.0.1:0")
-            .await
-            .expect("bind");
-        let addr = listener.local_addr().expect("addr");
-        let served = tokio::spawn(async move { axum::serve(listener, app).await });
+        let (addr, served) = serving(app).await;
         let c = Client::new(&format!("http://{addr}"), None).expect("client");
         let e = c.job("j_1").await.expect_err("not a job");
         served.abort();

@@ -420,13 +420,20 @@ pub struct Lease {
 }
 
 /// An id as one segment of a farm URL's path, escaped: the farm's own ids
-/// are `[0-9a-z_]`, which pass unchanged, but a `/`, `?`, `#` or `..` in
-/// one from a broken or hostile peer (a lease id, a scene hash) or typed
-/// by a user (a job id) must not make another URL.
+/// are `[0-9a-z_]`, which pass unchanged, but a `/`, `?` or `#` in one
+/// from a broken or hostile peer (a lease id, a scene hash) or typed by a
+/// user (a job id) must not make another URL. Not for a [`dot_segment`]:
+/// escaped or not, URL parsers resolve those to another path.
 pub fn path_segment(id: &str) -> percent_encoding::PercentEncode<'_> {
     const SEGMENT: &percent_encoding::AsciiSet =
         &percent_encoding::NON_ALPHANUMERIC.remove(b'_').remove(b'-');
     percent_encoding::utf8_percent_encode(id, SEGMENT)
+}
+
+/// Whether `id` is empty, `.` or `..`: a path segment no escaping keeps
+/// (`%2E%2E` is `..` to a URL parser), so no id of the farm's.
+pub fn dot_segment(id: &str) -> bool {
+    matches!(id, "" | "." | "..")
 }
 
 /// Why `token` cannot be one of the farm's bearer tokens, if it cannot.

@@ -1547,8 +1547,9 @@ struct MtlBlock {
 /// materials the scene may still have, of `max_materials`). Also returns
 /// the text to give tobj, line for line: comments cut off (`#` starts one
 /// anywhere, as in scene files; tobj kept `newmtl red # note` as the name)
-/// and a colour of one value written out as three (the MTL form `Kd r`
-/// means `Kd r r r`; tobj panics on it).
+/// a colour of one value written out as three (the MTL form `Kd r`
+/// means `Kd r r r`; tobj panics on it), and every statement but those
+/// that make a material (colours, `Ns`, `Ni`, `d`, `illum`) blank.
 fn prescan_mtl(
     text: &str,
     file: &Path,

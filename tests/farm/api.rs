@@ -2433,7 +2433,10 @@ async fn a_stop_cuts_a_held_up_upload_short() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_stopped_worker_gives_back_the_leases_of_results_it_holds() {
     use std::sync::atomic::Ordering;
-    let s = Server::start(lenient_with_lease(1500)).await;
+    // Leases of 5 s: the held results' heartbeats go on through the 8 s of
+    // tries, and a beat late by a lease on a loaded machine is not what
+    // this tests.
+    let s = Server::start(lenient_with_lease(5000)).await;
     let c = http();
     let j = submit_ok(&c, &s.url, &small(), 0).await;
     let (proxy, failing, failed) = proxy_failing_results(s.url.clone()).await;
@@ -2446,7 +2449,7 @@ async fn a_stopped_worker_gives_back_the_leases_of_results_it_holds() {
     .await;
     w.stop().await.expect("the worker ends cleanly");
     // Another worker finishes the job; no lease ran out on the way (one
-    // that lapsed would have kept its unit for 1.5 s first).
+    // that lapsed would have kept its unit for 5 s first).
     render_through(&c, &s.url, &j.id, s.url.clone(), "after").await;
     let expired = metric(&c, &s.url, "portalfarm_units_total{event=\"expired\"}").await;
     assert_eq!(expired, Some(0), "a held result's lease was left to lapse");

@@ -657,32 +657,25 @@ fn blobs_longer_than_sqlite_takes_are_stored_in_parts() {
             "{n} bytes: old parts are replaced"
         );
     }
+    // Job j's film, read as `Store::film` reads it.
+    let film = || {
+        let head: Vec<u8> = conn
+            .query_row("SELECT data FROM films WHERE job_id = 'j'", [], |r| {
+                r.get(0)
+            })
+            .expect("film");
+        with_parts(&conn, "j", FILM, head).expect("parts")
+    };
     apply(&conn, &fold(bytes(1200, 1))).expect("fold");
     apply(&conn, &completed("j", Some(bytes(2500, 3)))).expect("finish");
     assert_eq!(parts(PARTIAL), 0, "the partial went, parts and all");
     assert_eq!(parts(FILM), 4);
-    let head: Vec<u8> = conn
-        .query_row("SELECT data FROM films WHERE job_id = 'j'", [], |r| {
-            r.get(0)
-        })
-        .expect("film");
-    assert_eq!(
-        with_parts(&conn, "j", FILM, head).expect("parts"),
-        bytes(2500, 3)
-    );
+    assert_eq!(film(), bytes(2500, 3));
     // An end written again replaces the film (`INSERT OR REPLACE`), and
     // its parts with it.
     apply(&conn, &completed("j", Some(bytes(1100, 4)))).expect("finish again");
     assert_eq!(parts(FILM), 2);
-    let head: Vec<u8> = conn
-        .query_row("SELECT data FROM films WHERE job_id = 'j'", [], |r| {
-            r.get(0)
-        })
-        .expect("film");
-    assert_eq!(
-        with_parts(&conn, "j", FILM, head).expect("parts"),
-        bytes(1100, 4)
-    );
+    assert_eq!(film(), bytes(1100, 4));
 }
 
 #[tokio::test]

@@ -193,6 +193,12 @@ pub(super) const MAX_LEASE_ID_BYTES: usize = 1024;
 /// draw samples the sampler does not have, or send a batch that fails
 /// every result in it.
 pub(super) fn lease_problem(l: &Lease) -> Option<String> {
+    if crate::farm::protocol::dot_segment(&l.lease_id) {
+        return Some(format!(
+            "lease id `{}` cannot be a path segment",
+            l.lease_id
+        ));
+    }
     if l.lease_id.len() > MAX_LEASE_ID_BYTES {
         return Some(format!(
             "lease id of {} bytes, above {MAX_LEASE_ID_BYTES}",

@@ -513,6 +513,10 @@ async fn pump(w: Arc<Inner>) -> Result<(), WorkerError> {
                 // now (below), without another try.
                 None => (Err(SendError::Retry), true),
             };
+            let retry_in = match &sent {
+                Err(e) if stopping => stop_retry_in(e, backoff, upload_time_left(&w.stopped_at)),
+                _ => None,
+            };
             match sent {
                 Ok(leases) => {
                     // Another result landed; one refused alone still waits,
@@ -531,25 +535,25 @@ async fn pump(w: Arc<Inner>) -> Result<(), WorkerError> {
                 // At once, stopping or not: each try halves the batch, down
                 // to one result, which is judged alone.
                 Err(SendError::Smaller) => {}
-                // Stopping, with some of STOP_UPLOAD left: tried again
-                // soon. Given back at the first failure, every held
+                // Stopping, with time for another try before STOP_UPLOAD
+                // is over: tried again soon. Given back at the first failure, every held
                 // result went, those the failed batch did not carry too,
                 // where the coordinator was often back at once (a
                 // kept-alive connection it had just closed, a restart
                 // beside its workers).
-                Err(e) if stopping && !upload_time_left(&w.stopped_at).is_zero() => {
-                    let asked = match e {
-                        SendError::NotStored { retry_after, .. } => retry_after,
-                        _ => None,
-                    };
-                    let pause = backoff
-                        .max(asked.unwrap_or_default())
-                        .min(upload_time_left(&w.stopped_at));
-                    let nap = tokio::time::sleep(pause);
+                Err(_) if retry_in.is_some() => {
+                    // Those the coordinator called useless meanwhile go;
+                    // a probe that failed goes to the back, as below.
+                    drop_given_up(&mut pending);
+                    if batch.probe && pending.len() > 1 {
+                        pending.rotate_left(1);
+                    }
+                    let nap = tokio::time::sleep(retry_in.unwrap_or_default());
                     polling(&w, nap, &mut poll, &mut units, &mut stop, &mut poll_delay).await?;
-                    backoff = (backoff * 2).min(Duration::from_secs(1));
+                    backoff = (backoff * 2).min(STOP_RETRY_MAX);
                 }
-                // Stopping, and STOP_UPLOAD is over: the coordinator is
+                // Stopping, and STOP_UPLOAD is over (or would be before
+                // the next try): the coordinator is
                 // away or cannot store them, so every held result's lease
                 // is given back, and others redo the units now rather than
                 // a lease later, with a failure counted for each.
@@ -707,6 +711,23 @@ async fn cut_at_stop<T>(
         return None;
     }
     tokio::time::timeout_at(at, work).await.ok()
+}
+
+/// The longest pause between two tries of an upload after the stop.
+const STOP_RETRY_MAX: Duration = Duration::from_secs(1);
+
+/// When a stopping worker tries an upload that failed with `e` again: after
+/// `backoff` (at most [`STOP_RETRY_MAX`]) or the `Retry-After` a 503 asks
+/// for, if that comes before the `left` of [`STOP_UPLOAD`] is over; else
+/// `None`, and the results' leases are given back now, not after a nap to
+/// the deadline.
+fn stop_retry_in(e: &SendError, backoff: Duration, left: Duration) -> Option<Duration> {
+    let asked = match e {
+        SendError::NotStored { retry_after, .. } => retry_after.unwrap_or_default(),
+        _ => Duration::ZERO,
+    };
+    let pause = backoff.min(STOP_RETRY_MAX).max(asked);
+    (pause < left).then_some(pause)
 }
 
 /// What is left of [`STOP_UPLOAD`] since `stopped_at` (all of it before

@@ -75,6 +75,24 @@ fn grant_once(leases: Vec<Lease>) -> axum::routing::MethodRouter {
     })
 }
 
+/// A heartbeat's answer: the lease goes on, for `lease_ms`.
+fn extended(lease_ms: u64) -> HeartbeatReply {
+    HeartbeatReply {
+        deadline_ms: 0,
+        cancel: false,
+        reason: None,
+        lease_ms: Some(lease_ms),
+    }
+}
+
+/// A stub's `DELETE /v1/worker/leases/{id}` (a release), counted in `n`.
+fn counting(n: Arc<std::sync::atomic::AtomicUsize>) -> axum::routing::MethodRouter {
+    delete(move || {
+        n.fetch_add(1, Ordering::Relaxed);
+        async { StatusCode::NO_CONTENT }
+    })
+}
+
 /// A stub coordinator that registers workers with `lease_ms`, grants
 /// `leases` to the first poll (later ones wait for ever) and serves the
 /// scene `bytes`; a test adds the heartbeat and result routes it watches.
@@ -829,12 +847,38 @@ async fn result_after_a_stop(
     (uploads.load(Ordering::Relaxed), said)
 }
 
+/// A stopping worker tries a failed upload again after its back-off (at
+/// most a second) or the 503's `Retry-After`, unless that comes only
+/// after [`STOP_UPLOAD`]: then it gives the leases back now, not after a
+/// nap to the deadline.
+#[test]
+fn a_stopping_worker_tries_again_only_in_its_time() {
+    let ms = Duration::from_millis;
+    let full_disk = |s| SendError::NotStored {
+        status: StatusCode::SERVICE_UNAVAILABLE,
+        waits: true,
+        retry_after: Some(Duration::from_secs(s)),
+    };
+    let left = Duration::from_secs(8);
+    assert_eq!(
+        stop_retry_in(&SendError::Retry, ms(100), left),
+        Some(ms(100))
+    );
+    assert_eq!(
+        stop_retry_in(&SendError::Slow, ms(2000), left),
+        Some(STOP_RETRY_MAX)
+    );
+    assert_eq!(stop_retry_in(&full_disk(5), ms(100), left), Some(ms(5000)));
+    assert_eq!(stop_retry_in(&full_disk(5), ms(100), ms(4000)), None);
+    assert_eq!(stop_retry_in(&SendError::Retry, ms(100), ms(100)), None);
+}
+
 /// A worker told to stop whose uploads fail goes on trying, within
 /// [`STOP_UPLOAD`], before it gives the results' leases back: the first
 /// failure after the stop gave them all back, where the coordinator was
 /// often back at once (a kept-alive connection it had just closed, a
-/// restart beside its workers). Here the upload in flight at the stop and
-/// the next fail, and the third is stored.
+/// restart beside its workers). Here the upload in flight at the stop
+/// and the next two fail, and the fourth is stored.
 #[tokio::test]
 async fn a_stopped_worker_tries_its_uploads_again_before_it_gives_them_back() {
     use axum::response::IntoResponse;
@@ -846,25 +890,9 @@ async fn a_stopped_worker_tries_its_uploads_again_before_it_gives_them_back() {
     let router = granting(30_000, vec![lease], bytes)
         .route(
             "/v1/worker/leases/{id}/heartbeat",
-            post(|| async {
-                Json(HeartbeatReply {
-                    deadline_ms: 0,
-                    cancel: false,
-                    reason: None,
-                    lease_ms: Some(30_000),
-                })
-            }),
+            post(|| async { Json(extended(30_000)) }),
         )
-        .route(
-            "/v1/worker/leases/{id}",
-            delete({
-                let releases = releases.clone();
-                move || async move {
-                    releases.fetch_add(1, Ordering::Relaxed);
-                    StatusCode::NO_CONTENT
-                }
-            }),
-        )
+        .route("/v1/worker/leases/{id}", counting(releases.clone()))
         .route(
             "/v1/worker/results",
             post({
@@ -874,10 +902,10 @@ async fn a_stopped_worker_tries_its_uploads_again_before_it_gives_them_back() {
                         0 => {
                             // Answered once the worker has the stop.
                             let _ = stopped_rx.clone().wait_for(|s| *s).await;
-                            tokio::time::sleep(Duration::from_millis(100)).await;
+                            tokio::time::sleep(Duration::from_millis(300)).await;
                             StatusCode::SERVICE_UNAVAILABLE.into_response()
                         }
-                        1 => StatusCode::SERVICE_UNAVAILABLE.into_response(),
+                        1 | 2 => StatusCode::SERVICE_UNAVAILABLE.into_response(),
                         _ => Json(ResultBatchReply {
                             results: vec![crate::farm::protocol::BatchItemReply {
                                 lease_id: "l_0".into(),
@@ -905,8 +933,8 @@ async fn a_stopped_worker_tries_its_uploads_again_before_it_gives_them_back() {
         .expect("worker ok");
     assert_eq!(
         uploads.load(Ordering::Relaxed),
-        3,
-        "stored at the third try"
+        4,
+        "stored at the fourth try"
     );
     assert_eq!(releases.load(Ordering::Relaxed), 0, "nothing given back");
 }
@@ -1010,16 +1038,7 @@ async fn units_granted_past_what_was_asked_for_are_given_back() {
         .collect();
     let router =
         granting(30_000, leases, bytes)
-            .route(
-                "/v1/worker/leases/{id}",
-                delete({
-                    let released = released.clone();
-                    move || async move {
-                        released.fetch_add(1, Ordering::Relaxed);
-                        StatusCode::NO_CONTENT
-                    }
-                }),
-            )
+            .route("/v1/worker/leases/{id}", counting(released.clone()))
             .route(
                 "/v1/worker/results",
                 post({
@@ -1155,14 +1174,22 @@ fn only_a_tile_of_the_frame_and_a_range_of_its_samples_is_rendered() {
 
 /// A lease id too long for a result batch's 16-bit length is refused
 /// before any work: sent, it would corrupt the batch and fail every
-/// result in it.
+/// result in it. So is one no path can carry.
 #[test]
-fn a_lease_id_too_long_for_a_batch_is_refused() {
+fn a_lease_id_too_long_for_a_batch_or_a_path_is_refused() {
     let mut l = lease(Rect::new(0, 0, 16, 16), 0, 8);
     l.lease_id = "l".repeat(super::lease::MAX_LEASE_ID_BYTES);
     assert_eq!(lease_problem(&l), None);
     l.lease_id = "l".repeat(usize::from(u16::MAX) + 1);
     assert!(lease_problem(&l).is_some_and(|p| p.contains("lease id")));
+    // `..` however escaped made `/v1/worker/leases/../heartbeat` another
+    // route's path.
+    for id in ["", ".", ".."] {
+        l.lease_id = id.into();
+        assert!(lease_problem(&l).is_some_and(|p| p.contains("path segment")));
+    }
+    l.lease_id = "...".into();
+    assert_eq!(lease_problem(&l), None);
 }
 
 /// Timeouts halve a batch and it grows back once uploads are quick
@@ -1315,13 +1342,7 @@ async fn refusing_stub(
                 if beats_fail {
                     return StatusCode::BAD_GATEWAY.into_response();
                 }
-                Json(HeartbeatReply {
-                    deadline_ms: 0,
-                    cancel: false,
-                    reason: None,
-                    lease_ms: Some(lease_ms),
-                })
-                .into_response()
+                Json(extended(lease_ms)).into_response()
             }),
         )
         .route(
@@ -1405,12 +1426,7 @@ async fn a_hung_heartbeat_is_given_up_within_its_lease() {
                     if beats.fetch_add(1, Ordering::Relaxed) == 0 {
                         std::future::pending::<()>().await;
                     }
-                    Json(HeartbeatReply {
-                        deadline_ms: 0,
-                        cancel: false,
-                        reason: None,
-                        lease_ms: Some(600),
-                    })
+                    Json(extended(600))
                 }
             }),
         )
@@ -1578,14 +1594,7 @@ fn granting_each_poll(units: usize, granted: Arc<std::sync::atomic::AtomicUsize>
         )
         .route(
             "/v1/worker/leases/{id}/heartbeat",
-            post(|| async {
-                Json(HeartbeatReply {
-                    deadline_ms: 0,
-                    cancel: false,
-                    reason: None,
-                    lease_ms: Some(30_000),
-                })
-            }),
+            post(|| async { Json(extended(30_000)) }),
         )
 }
 
@@ -1743,13 +1752,7 @@ async fn no_units_are_asked_for_while_a_held_lease_is_unheard() {
                         refused_beats.fetch_add(1, Ordering::Relaxed);
                         return StatusCode::SERVICE_UNAVAILABLE.into_response();
                     }
-                    Json(HeartbeatReply {
-                        deadline_ms: 0,
-                        cancel: false,
-                        reason: None,
-                        lease_ms: Some(600),
-                    })
-                    .into_response()
+                    Json(extended(600)).into_response()
                 }
             }),
         )
@@ -1806,13 +1809,7 @@ async fn a_heartbeat_on_a_connection_closed_under_it_is_sent_again() {
         .await
         .expect("bind");
     let addr = listener.local_addr().expect("addr");
-    let reply = serde_json::to_string(&HeartbeatReply {
-        deadline_ms: 0,
-        cancel: false,
-        reason: None,
-        lease_ms: Some(30_000),
-    })
-    .expect("json");
+    let reply = serde_json::to_string(&extended(30_000)).expect("json");
     // Each connection's first request is answered, kept alive; its second
     // is read and the connection closed without a word.
     let server = tokio::spawn(async move {
