@@ -270,9 +270,9 @@ pub fn fold_if_due(s: &AppState, job_id: &str, unfolded: u64, pixels: u64) {
 /// Starts a fold of the running job furthest past its threshold (the most
 /// times over it), if one is due: after a fold ends (a job that came due
 /// while it ran was turned away, and waited for its next stored result),
-/// and when the store refuses results for a full disk (none is stored then, and a fold is
-/// the room the farm can make itself: it deletes the rows it folds before
-/// writing the partial, in their pages).
+/// and when the store refuses results for a full disk (none is stored
+/// then, and a fold is the room the farm can make itself: it deletes the
+/// rows it folds before writing the partial, in their pages).
 pub fn fold_the_most_due(s: &AppState) {
     let room = s.store.room();
     let most = s
@@ -534,9 +534,9 @@ mod tests {
     }
 
     /// A result the store refuses for a full disk starts a fold of the
-    /// job furthest past its fold threshold, and the fold makes room: its write
-    /// deletes the rows before it stores the partial, in their pages. The
-    /// worker's retry of the result is then stored. Before, a job due for
+    /// job furthest past its fold threshold, and the fold makes room: its
+    /// write deletes the rows before it stores the partial, in their pages.
+    /// The worker's retry of the result is then stored. Before, a job due for
     /// a fold was folded only after its next stored result, and at a full
     /// disk none was: every result was refused until room was made by hand.
     #[tokio::test]

@@ -536,11 +536,11 @@ async fn pump(w: Arc<Inner>) -> Result<(), WorkerError> {
                 // to one result, which is judged alone.
                 Err(SendError::Smaller) => {}
                 // Stopping, with time for another try before STOP_UPLOAD
-                // is over: tried again soon. Given back at the first failure, every held
-                // result went, those the failed batch did not carry too,
-                // where the coordinator was often back at once (a
-                // kept-alive connection it had just closed, a restart
-                // beside its workers).
+                // is over: tried again soon. Given back at the first
+                // failure, every held result went, those the failed batch
+                // did not carry too, where the coordinator was often back
+                // at once (a kept-alive connection it had just closed, a
+                // restart beside its workers).
                 Err(_) if retry_in.is_some() => {
                     // Those the coordinator called useless meanwhile go;
                     // a probe that failed goes to the back, as below.
@@ -553,10 +553,10 @@ async fn pump(w: Arc<Inner>) -> Result<(), WorkerError> {
                     backoff = (backoff * 2).min(STOP_RETRY_MAX);
                 }
                 // Stopping, and STOP_UPLOAD is over (or would be before
-                // the next try): the coordinator is
-                // away or cannot store them, so every held result's lease
-                // is given back, and others redo the units now rather than
-                // a lease later, with a failure counted for each.
+                // the next try): the coordinator is away or cannot store
+                // them, so every held result's lease is given back, and
+                // others redo the units now rather than a lease later,
+                // with a failure counted for each.
                 Err(_) if stopping => {
                     let undelivered = std::mem::take(&mut pending);
                     let leases = undelivered.iter().map(|d| d.lease.lease_id.as_str());
