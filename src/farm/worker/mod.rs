@@ -138,9 +138,15 @@ impl Inner {
     /// left of the stop's time for them once the worker is stopping (at
     /// least a millisecond: past it a request fails at once).
     pub(super) fn bounded(&self, usual: Duration) -> Duration {
+        self.bounded_past(usual, Duration::ZERO)
+    }
+
+    /// [`Inner::bounded`], for a request whose time ends `past` after the
+    /// releases' (the goodbye's [`STOP_LEAVE`]).
+    pub(super) fn bounded_past(&self, usual: Duration, past: Duration) -> Duration {
         match self.stopped_at.get() {
             None => usual,
-            Some(&at) => (at + STOP_UPLOAD + STOP_RELEASE)
+            Some(&at) => (at + STOP_UPLOAD + STOP_RELEASE + past)
                 .saturating_duration_since(tokio::time::Instant::now())
                 .min(usual)
                 .max(Duration::from_millis(1)),
@@ -685,6 +691,12 @@ const STOP_UPLOAD: Duration = Duration::from_secs(8);
 /// another, and a worker stopped against a hung coordinator took 18-20 s
 /// instead of 13.
 const STOP_RELEASE: Duration = Duration::from_secs(5);
+
+/// How long the goodbye ([`unit::leave`]) may take past [`STOP_RELEASE`]:
+/// sent after the releases, it had what they left, a millisecond against a
+/// slow coordinator, and the units granted to the stop's dropped poll,
+/// which only the goodbye requeues, waited out a lease.
+const STOP_LEAVE: Duration = Duration::from_secs(1);
 
 /// `work`'s output, or `None` once the worker has been told to stop (or
 /// was already) and [`STOP_UPLOAD`] has passed since `stopped_at` without

@@ -314,6 +314,7 @@ async fn uploads_after_a_stop_share_one_deadline() {
 /// [`STOP_UPLOAD`] + [`STOP_RELEASE`] after it: each had its own timeout,
 /// so against a hung coordinator every round of results that finished
 /// meanwhile added 5 s (a stopped worker took 18-20 s to exit, not 13).
+/// The goodbye after them ends [`STOP_LEAVE`] later.
 #[tokio::test(start_paused = true)]
 async fn releases_after_a_stop_end_within_its_time() {
     // Connections are taken into the backlog and never answered.
@@ -344,6 +345,11 @@ async fn releases_after_a_stop_end_within_its_time() {
     let t2 = tokio::time::Instant::now();
     assert!(!release(&w, "l_3").await);
     assert!(t2.elapsed() <= Duration::from_millis(1), "past it: at once");
+    // The goodbye has a second of its own past the releases: it had what
+    // they left, here a millisecond.
+    let t3 = tokio::time::Instant::now();
+    super::unit::leave(&w).await;
+    assert_eq!(stop.elapsed(), end + STOP_LEAVE, "{:?}", t3.elapsed());
 }
 
 /// A TLS listener on 127.0.0.1 with a self-signed certificate (which no

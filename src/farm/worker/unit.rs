@@ -432,7 +432,7 @@ pub(super) async fn release(w: &Inner, lease_id: &str) -> bool {
 pub(super) async fn leave(w: &Inner) {
     let path = format!("/v1/worker/workers/{}", seg(&w.reg().worker_id));
     let r = authed(w.http.delete(url(&w.cfg.coordinator, &path)), &w.cfg.token)
-        .timeout(w.bounded(Duration::from_secs(5)))
+        .timeout(w.bounded_past(Duration::from_secs(5), super::STOP_LEAVE))
         .send()
         .await;
     match r {
