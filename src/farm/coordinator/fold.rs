@@ -237,7 +237,7 @@ fn fold_in(r: &Reader<'_>, job_id: &str, s: &RenderSettings) -> Result<Option<Fo
 }
 
 /// Starts a fold of job `job_id` if its `unfolded` bytes passed the
-/// threshold and no fold is running (one at a time: each holds a film).
+/// threshold and no fold is running.
 pub fn fold_if_due(s: &AppState, job_id: &str, unfolded: u64, pixels: u64) {
     // The volume is asked only past the least threshold its room can make:
     // not once per merged result.
@@ -246,6 +246,12 @@ pub fn fold_if_due(s: &AppState, job_id: &str, unfolded: u64, pixels: u64) {
     {
         return;
     }
+    start_fold(s, job_id);
+}
+
+/// Starts a fold of job `job_id` unless one is running (one at a time:
+/// each holds a film).
+fn start_fold(s: &AppState, job_id: &str) {
     if s.folding.swap(true, Ordering::AcqRel) {
         return;
     }
@@ -278,8 +284,8 @@ pub fn fold_the_most_due(s: &AppState) {
     let most = s
         .sched()
         .most_due(|pixels| fold_threshold(s.cfg.fold_bytes, pixels, room));
-    if let Some((job_id, unfolded, pixels)) = most {
-        fold_if_due(s, &job_id, unfolded, pixels);
+    if let Some(job_id) = most {
+        start_fold(s, &job_id);
     }
 }
 
@@ -641,12 +647,7 @@ mod tests {
             "the small one is"
         );
         // Relative to each threshold: by bytes, then by bytes a pixel.
-        let most_due = |per_pixel: u64| {
-            state
-                .sched()
-                .most_due(|pixels| pixels * per_pixel)
-                .map(|(id, ..)| id)
-        };
+        let most_due = |per_pixel: u64| state.sched().most_due(|pixels| pixels * per_pixel);
         assert_eq!(most_due(0).as_deref(), Some("big"));
         assert_eq!(most_due(1).as_deref(), Some("small"));
         assert_eq!(most_due(1 << 20), None, "none is due");

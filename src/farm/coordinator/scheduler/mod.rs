@@ -1412,10 +1412,10 @@ impl Scheduler {
     }
 
     /// The unfinished job whose stored rows not yet folded are the most
-    /// times over `threshold(its pixels)`, if one has reached its own: its
-    /// id, those rows' bytes, and its pixels. Relative, so a large job not
-    /// yet due does not hide a smaller one that is.
-    pub fn most_due(&self, threshold: impl Fn(u64) -> u64) -> Option<(String, u64, u64)> {
+    /// times over `threshold(its pixels)`, if one has reached its own.
+    /// Relative, so a large job not yet due does not hide a smaller one
+    /// that is.
+    pub fn most_due(&self, threshold: impl Fn(u64) -> u64) -> Option<String> {
         self.unfinished_jobs()
             .filter_map(|j| {
                 let unfolded = j.run.as_ref()?.unfolded;
@@ -1426,7 +1426,7 @@ impl Scheduler {
             .max_by(|(_, a, b), (_, c, d)| {
                 (u128::from(*a) * u128::from(*d)).cmp(&(u128::from(*c) * u128::from(*b)))
             })
-            .map(|(j, u, _)| (j.id.clone(), u, j.pixels()))
+            .map(|(j, ..)| j.id.clone())
     }
 
     /// Counts `bytes` more stored rows of job `job_id`; its unfolded bytes
