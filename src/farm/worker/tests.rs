@@ -945,6 +945,63 @@ async fn a_stopped_worker_tries_its_uploads_again_before_it_gives_them_back() {
     assert_eq!(releases.load(Ordering::Relaxed), 0, "nothing given back");
 }
 
+/// A heartbeat refused for the token (401) stops the unit and, at the
+/// worker's next request, the worker: a unit went on rendering, unheard,
+/// for as long as it took, and its upload was what ended the worker. Here
+/// the render would take seconds; its beats come every 20 ms.
+#[tokio::test]
+async fn a_heartbeat_refused_for_the_token_stops_the_worker() {
+    use std::sync::atomic::AtomicUsize;
+    let (bytes, hash) = scene(1);
+    let lease = unit("l_0", &hash, 256, 256, 60);
+    let uploads = Arc::new(AtomicUsize::new(0));
+    let granted = Arc::new(AtomicBool::new(false));
+    let router = Router::new()
+        .route(
+            "/v1/worker/register",
+            post(|| async { Json(registered(60)) }),
+        )
+        .route(
+            "/v1/worker/leases",
+            post(move || {
+                let (granted, lease) = (granted.clone(), lease.clone());
+                async move {
+                    use axum::response::IntoResponse;
+                    if granted.swap(true, Ordering::Relaxed) {
+                        return StatusCode::UNAUTHORIZED.into_response();
+                    }
+                    Json(LeaseBatch {
+                        leases: vec![lease],
+                    })
+                    .into_response()
+                }
+            }),
+        )
+        .route(
+            "/v1/worker/scenes/{hash}",
+            get(move || async move { bytes }),
+        )
+        .route(
+            "/v1/worker/leases/{id}/heartbeat",
+            post(|| async { StatusCode::UNAUTHORIZED }),
+        )
+        .route(
+            "/v1/worker/results",
+            post({
+                let uploads = uploads.clone();
+                move || async move {
+                    uploads.fetch_add(1, Ordering::Relaxed);
+                    StatusCode::UNAUTHORIZED
+                }
+            }),
+        );
+    let (_shutdown_tx, worker) = one_thread_worker(router).await;
+    let ran = tokio::time::timeout(Duration::from_secs(30), worker).await;
+    let ended = ran.expect("the worker ends").expect("join");
+    assert!(matches!(ended, Err(WorkerError::Unauthorized)), "{ended:?}");
+    assert_eq!(uploads.load(Ordering::Relaxed), 0, "the render was stopped");
+}
+
 /// A heartbeat that says the unit was leased to another worker leaves
 /// the finished result useful (the coordinator takes a result for a
 /// unit that is still open): after a failed upload it is sent again,

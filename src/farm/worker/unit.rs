@@ -385,6 +385,13 @@ pub(super) async fn heartbeat(w: &Inner, lease_id: &str, timeout: Duration) -> B
                 Err(_) => Beat::Unheard,
             }
         }
+        // The token is refused: whatever this unit comes to, no upload of
+        // it will be taken (a 401 there ends the worker). Stopped now, its
+        // render ends and the worker's next request ends it, where it
+        // rendered on, unheard, for as long as the unit took.
+        Ok(r) if r.status() == StatusCode::UNAUTHORIZED => {
+            Beat::Stop("this worker's token is refused (401)".into())
+        }
         // The coordinator's own word, not a proxy's 404 (which says
         // nothing about the lease: stopping on it would let the lease lapse).
         Ok(r) if r.status() == StatusCode::NOT_FOUND => {
