@@ -2429,7 +2429,10 @@ async fn a_stop_cuts_a_held_up_upload_short() {
 /// coordinator's store failing) tries again for 8 s, then gives their leases
 /// back: it dropped them, and each lease lapsed a lease later with a
 /// failure counted against the unit and the worker, its finished work
-/// rendered again only then.
+/// rendered again only then. A unit granted as it stops, its answer on the
+/// way, reaches it meanwhile and goes back with them: the stop dropped that
+/// poll, and the unit waited for the goodbye after the 8 s, its lease (of
+/// 5 s here) lapsing first.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_stopped_worker_gives_back_the_leases_of_results_it_holds() {
     use std::sync::atomic::Ordering;
@@ -2439,20 +2442,39 @@ async fn a_stopped_worker_gives_back_the_leases_of_results_it_holds() {
     let s = Server::start(lenient_with_lease(5000)).await;
     let c = http();
     let j = submit_ok(&c, &s.url, &small(), 0).await;
-    let (proxy, failing, failed) = proxy_failing_results(s.url.clone()).await;
-    failing.store(true, Ordering::SeqCst);
+    let failed = Counter::default();
+    let polls = Counter::default();
+    let (fails, polled) = (failed.clone(), polls.clone());
+    // Results are refused; the answers to lease requests after the first
+    // take 300 ms to come back, so the stop finds the second's grant on
+    // its way.
+    let proxy = proxy(s.url.clone(), move |path| {
+        if path.starts_with("/v1/worker/results") || path.ends_with("/result") {
+            fails.fetch_add(1, Ordering::SeqCst);
+            Hold::Fail(503)
+        } else if path.starts_with("/v1/worker/leases") && polled.fetch_add(1, Ordering::SeqCst) > 0
+        {
+            Hold::DelayAnswer(Duration::from_millis(300))
+        } else {
+            Hold::Pass
+        }
+    })
+    .await;
     let w = InProcessWorker::start(&proxy, 2, "stopping");
     wait_until(
-        || failed.load(Ordering::SeqCst) > 0,
-        "no result upload seen",
+        || failed.load(Ordering::SeqCst) > 0 && polls.load(Ordering::SeqCst) > 1,
+        "no refused result and second lease request seen",
     )
     .await;
     w.stop().await.expect("the worker ends cleanly");
     // Another worker finishes the job; no lease ran out on the way (one
     // that lapsed would have kept its unit for 5 s first).
+    // The second request was granted units: more than the first's two.
+    let leased = metric(&c, &s.url, "portalfarm_units_total{event=\"leased\"}").await;
+    assert!(leased > Some(2), "{leased:?}");
     render_through(&c, &s.url, &j.id, s.url.clone(), "after").await;
     let expired = metric(&c, &s.url, "portalfarm_units_total{event=\"expired\"}").await;
-    assert_eq!(expired, Some(0), "a held result's lease was left to lapse");
+    assert_eq!(expired, Some(0), "a lease was left to lapse");
     s.stop().await;
 }
 

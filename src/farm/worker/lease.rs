@@ -32,7 +32,8 @@ pub(super) fn too_soon(took: Duration, poll_wait_ms: u64) -> bool {
 /// to do. A task of its own: a unit that ends while it waits must not
 /// cancel it, since a poll dropped mid-answer loses units the coordinator
 /// already granted (they wait out a lease before anyone else gets them).
-/// Dropped, it is aborted (the worker is stopping).
+/// Dropped, it is aborted (the worker is stopping, with nothing left to
+/// wait for).
 pub(super) struct Poll {
     /// Units it asks for; the results' replies ask for the rest.
     pub(super) asked: usize,
@@ -57,6 +58,11 @@ impl Poll {
             let mut quick = Duration::from_millis(100);
             loop {
                 super::unit::all_heard(&w).await;
+                // A poll sent before the stop is answered; none is sent
+                // after it.
+                if *w.stop.borrow() {
+                    return Ok(None);
+                }
                 let sent = tokio::time::Instant::now();
                 match lease_batch(&w, asked).await {
                     Ok(Some(leases)) if !leases.is_empty() => {

@@ -463,18 +463,17 @@ async fn pump(w: Arc<Inner>) -> Result<(), WorkerError> {
             refusals = Refusals::default();
             batch.probe = false;
         }
+        // A poll running at the stop is kept while results or units keep
+        // the worker (it sends no request after the stop), and the units
+        // its answer brings start only to be given back at once. Dropped
+        // at the stop, a grant on its way waited for the goodbye, up to
+        // STOP_UPLOAD + STOP_RELEASE later, and lapsed first under leases
+        // shorter than that. The worker's return drops it: a grant then
+        // is requeued by the goodbye.
         let stopping = *stop.borrow();
         if stopping && poll.as_ref().is_some_and(|p| p.task.is_finished()) {
-            // Its units start only to be given back at once: released, not
-            // left to lapse against this worker.
             let a = answer(&mut poll).await;
             take_answer(&w, a, &mut units, &mut stop, &mut poll_delay).await?;
-        }
-        if stopping {
-            // Aborted as it is dropped: units granted on the way never reach
-            // this worker, and are requeued when it says it stopped
-            // ([`unit::leave`]).
-            poll = None;
         }
         // Render threads with nothing to do: a long poll asks for that many
         // units, also while other units run or results wait to go, so a job

@@ -945,6 +945,101 @@ async fn a_stopped_worker_tries_its_uploads_again_before_it_gives_them_back() {
     assert_eq!(releases.load(Ordering::Relaxed), 0, "nothing given back");
 }
 
+/// A poll on its way at the stop is kept while results keep the worker
+/// (`a_stopped_worker_gives_back_the_leases_of_results_it_holds` in
+/// tests/farm has its grant given back), but none is sent after the stop:
+/// here the poll waiting at the stop is answered 503, which a poll task
+/// tries again, while the result is tried twice more.
+#[tokio::test]
+async fn no_poll_is_sent_after_a_stop() {
+    use axum::response::IntoResponse;
+    use std::sync::atomic::AtomicUsize;
+    let (bytes, hash) = scene(1);
+    let lease = unit("l_0", &hash, 8, 2, 30_000);
+    let (uploads, polls) = (Arc::new(AtomicUsize::new(0)), Arc::new(AtomicUsize::new(0)));
+    let (stopped_tx, stopped_rx) = watch::channel(false);
+    let router = Router::new()
+        .route(
+            "/v1/worker/register",
+            post(|| async { Json(registered(30_000)) }),
+        )
+        .route(
+            "/v1/worker/scenes/{hash}",
+            get(move || async move { bytes }),
+        )
+        .route(
+            "/v1/worker/leases",
+            post({
+                let (polls, stopped_rx) = (polls.clone(), stopped_rx.clone());
+                move || {
+                    let (polls, lease, mut stopped) =
+                        (polls.clone(), lease.clone(), stopped_rx.clone());
+                    async move {
+                        if polls.fetch_add(1, Ordering::Relaxed) == 0 {
+                            return Json(LeaseBatch {
+                                leases: vec![lease],
+                            })
+                            .into_response();
+                        }
+                        let _ = stopped.wait_for(|s| *s).await;
+                        tokio::time::sleep(Duration::from_millis(50)).await;
+                        StatusCode::SERVICE_UNAVAILABLE.into_response()
+                    }
+                }
+            }),
+        )
+        .route(
+            "/v1/worker/leases/{id}/heartbeat",
+            post(|| async { Json(extended(30_000)) }),
+        )
+        .route(
+            "/v1/worker/results",
+            post({
+                let uploads = uploads.clone();
+                move || async move {
+                    match uploads.fetch_add(1, Ordering::Relaxed) {
+                        0 => {
+                            let _ = stopped_rx.clone().wait_for(|s| *s).await;
+                            tokio::time::sleep(Duration::from_millis(300)).await;
+                            StatusCode::SERVICE_UNAVAILABLE.into_response()
+                        }
+                        1 => StatusCode::SERVICE_UNAVAILABLE.into_response(),
+                        _ => Json(ResultBatchReply {
+                            results: vec![crate::farm::protocol::BatchItemReply {
+                                lease_id: "l_0".into(),
+                                status: BatchItemStatus::Accepted,
+                                error: None,
+                            }],
+                            leases: Vec::new(),
+                        })
+                        .into_response(),
+                    }
+                }
+            }),
+        );
+    let (shutdown_tx, worker) = one_thread_worker(router).await;
+    let t0 = tokio::time::Instant::now();
+    while uploads.load(Ordering::Relaxed) == 0 || polls.load(Ordering::Relaxed) < 2 {
+        assert!(
+            t0.elapsed() < Duration::from_secs(10),
+            "no upload and poll came"
+        );
+        tokio::time::sleep(Duration::from_millis(10)).await;
+    }
+    let _ = shutdown_tx.send(());
+    stopped_tx.send_replace(true);
+    let ran = tokio::time::timeout(Duration::from_secs(20), worker).await;
+    ran.expect("the worker stops")
+        .expect("join")
+        .expect("worker ok");
+    assert_eq!(
+        uploads.load(Ordering::Relaxed),
+        3,
+        "stored at the third try"
+    );
+    assert_eq!(polls.load(Ordering::Relaxed), 2, "a poll after the stop");
+}
+
 /// A heartbeat refused for the token (401) stops the unit and, at the
 /// worker's next request, the worker: a unit went on rendering, unheard,
 /// for as long as it took, and its upload was what ended the worker. Here
