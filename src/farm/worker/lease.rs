@@ -1,7 +1,7 @@
 //! Asking the coordinator for units: the long poll, kept in a task of its
 //! own, and the lease batch request it sends.
 
-use super::http::{answers, authed, jittered, read_json, refusal_detail, url};
+use super::http::{answers, authed, jittered, read_json, refusal_detail, retry_after, url};
 use super::upload::SendError;
 use super::*;
 
@@ -75,6 +75,12 @@ impl Poll {
                     Ok(_) => return Ok(None),
                     Err(SendError::Retry) => {
                         tokio::time::sleep(jittered(backoff)).await;
+                        backoff = (backoff * 2).min(Duration::from_secs(2));
+                    }
+                    // Refused (a 429 or 5xx): at least as long as it asks.
+                    Err(SendError::NotStored { retry_after, .. }) => {
+                        let pause = backoff.max(retry_after.unwrap_or_default());
+                        tokio::time::sleep(jittered(pause)).await;
                         backoff = (backoff * 2).min(Duration::from_secs(2));
                     }
                     other => return other,
@@ -163,6 +169,7 @@ pub(super) async fn lease_batch(w: &Inner, max: usize) -> Result<Option<Vec<Leas
         }
         Ok(r) => {
             let status = r.status();
+            let retry_after = retry_after(&r);
             let detail = refusal_detail(r).await;
             if status == StatusCode::BAD_REQUEST && reg.takes_wait_ms && detail.contains("wait_ms")
             {
@@ -176,7 +183,11 @@ pub(super) async fn lease_batch(w: &Inner, max: usize) -> Result<Option<Vec<Leas
             } else {
                 tracing::warn!(%status, detail, "lease request refused; retrying");
             }
-            Err(SendError::Retry)
+            Err(SendError::NotStored {
+                status,
+                waits: false,
+                retry_after,
+            })
         }
         Err(e) => {
             tracing::debug!(error = %e, "coordinator not reachable");

@@ -51,7 +51,7 @@ mod scenes;
 mod unit;
 mod upload;
 
-use http::{MAX_SHORT_REPLY, authed, jittered, read_json, refusal_detail, url};
+use http::{MAX_SHORT_REPLY, authed, jittered, read_json, refusal_detail, retry_after, url};
 use lease::{Poll, Polled, answer};
 use scenes::{MAX_SCENE_FETCHES, SCENE_CACHE, SceneCache, SceneError};
 use unit::{release_all, work};
@@ -328,6 +328,8 @@ async fn register(
     // like a coordinator that is not up yet (one line in either case).
     let mut warned: Option<std::time::Instant> = None;
     loop {
+        // A refusal's `Retry-After` (a proxy's 429, a 503): followed.
+        let mut asked = Duration::ZERO;
         let req = authed(
             http.post(url(&cfg.coordinator, "/v1/worker/register")),
             &cfg.token,
@@ -381,6 +383,7 @@ async fn register(
             }
             Ok(r) => {
                 let status = r.status();
+                asked = retry_after(&r).unwrap_or_default();
                 let detail = refusal_detail(r).await;
                 // Every 2 s for as long as the coordinator is busy: said
                 // once per 30 s, as an unreachable one is.
@@ -417,7 +420,7 @@ async fn register(
             }
             Err(e) => tracing::debug!(error = %e, "coordinator not reachable; retrying"),
         }
-        if nap(stop, jittered(backoff)).await {
+        if nap(stop, jittered(backoff.max(asked))).await {
             return Ok(None);
         }
         backoff = (backoff * 2).min(Duration::from_secs(2));

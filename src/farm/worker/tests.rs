@@ -1607,6 +1607,54 @@ async fn a_hung_heartbeat_is_given_up_within_its_lease() {
     assert_eq!(super::unit::beat_timeout(30_000), Duration::from_secs(10));
 }
 
+/// A registration or lease request refused with a `Retry-After` (a
+/// proxy's 429, a coordinator's 503) is sent again no sooner than it asks:
+/// the pauses were the back-off's, 0.1 s doubling to 2 s, whatever it
+/// said.
+#[tokio::test]
+async fn a_refused_request_for_work_waits_as_asked() {
+    use axum::response::IntoResponse;
+    use std::sync::atomic::AtomicUsize;
+    let refused = || {
+        (
+            StatusCode::SERVICE_UNAVAILABLE,
+            [(axum::http::header::RETRY_AFTER, "1")],
+        )
+            .into_response()
+    };
+    for path in ["/v1/worker/register", "/v1/worker/leases"] {
+        let calls = Arc::new(AtomicUsize::new(0));
+        let counted = {
+            let calls = calls.clone();
+            post(move || async move {
+                calls.fetch_add(1, Ordering::Relaxed);
+                refused()
+            })
+        };
+        let router = if path == "/v1/worker/register" {
+            Router::new().route(path, counted)
+        } else {
+            Router::new()
+                .route(
+                    "/v1/worker/register",
+                    post(|| async { Json(registered(30_000)) }),
+                )
+                .route(path, counted)
+        };
+        let (shutdown_tx, worker) = one_thread_worker(router).await;
+        let t0 = tokio::time::Instant::now();
+        while calls.load(Ordering::Relaxed) == 0 && t0.elapsed() < Duration::from_secs(20) {
+            tokio::time::sleep(Duration::from_millis(5)).await;
+        }
+        tokio::time::sleep(Duration::from_millis(1500)).await;
+        stop_worker(shutdown_tx, worker).await;
+        // The second at 1 s or later (1.5 s with its jitter), the third at
+        // 2 s or later. With the back-off's pauses: four by 1.05 s.
+        let calls = calls.load(Ordering::Relaxed);
+        assert!((1..=2).contains(&calls), "{path}: {calls} calls in 1.5 s");
+    }
+}
+
 /// Empty answers that come at once (a proxy's, a buggy server's) are
 /// followed by a pause before the next poll: it came at once, hundreds a
 /// second. One that waited as a long poll does is followed at once.

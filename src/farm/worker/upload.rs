@@ -220,7 +220,8 @@ pub(super) enum SendError {
     /// The coordinator is away or not durable yet: send again later.
     Retry,
     /// Answered, but not stored: a 5xx, a 429 or a 404 that is not about
-    /// the lease. Sent again later; `waits` says the coordinator itself
+    /// the lease (a lease request's refusal too, with `waits` false). Sent
+    /// again later; `waits` says the coordinator itself
     /// said it cannot store now (its `unavailable`), where waiting loses
     /// nothing, else (a proxy in the way, say) the results are given up
     /// after a while ([`refused_for`]).
