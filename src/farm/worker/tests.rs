@@ -97,12 +97,17 @@ fn counting(n: Arc<std::sync::atomic::AtomicUsize>) -> axum::routing::MethodRout
 /// `leases` to the first poll (later ones wait for ever) and serves the
 /// scene `bytes`; a test adds the heartbeat and result routes it watches.
 fn granting(lease_ms: u64, leases: Vec<Lease>, bytes: Vec<u8>) -> Router {
+    registering(lease_ms, bytes).route("/v1/worker/leases", grant_once(leases))
+}
+
+/// A stub coordinator that registers workers with `lease_ms` and serves
+/// the scene `bytes`; a test adds the routes for units.
+fn registering(lease_ms: u64, bytes: Vec<u8>) -> Router {
     Router::new()
         .route(
             "/v1/worker/register",
             post(move || async move { Json(registered(lease_ms)) }),
         )
-        .route("/v1/worker/leases", grant_once(leases))
         .route(
             "/v1/worker/scenes/{hash}",
             get(move || async move { bytes }),
@@ -786,7 +791,6 @@ async fn result_after_a_stop(
     reason: &'static str,
     done: fn(usize, &str) -> bool,
 ) -> (usize, String) {
-    use axum::response::IntoResponse;
     use std::sync::atomic::AtomicUsize;
     let (log, _guard) = Captured::start();
     let (bytes, hash) = scene(1);
@@ -814,29 +818,10 @@ async fn result_after_a_stop(
                 }
             }),
         )
+        // (The heartbeat's answer is in before the first upload's.)
         .route(
             "/v1/worker/results",
-            post({
-                let uploads = uploads.clone();
-                move || async move {
-                    if uploads.fetch_add(1, Ordering::Relaxed) == 0 {
-                        let mut rx = stopped_rx.clone();
-                        let _ = rx.wait_for(|s| *s).await;
-                        // The heartbeat's answer is in before this one.
-                        tokio::time::sleep(Duration::from_millis(100)).await;
-                        return StatusCode::SERVICE_UNAVAILABLE.into_response();
-                    }
-                    Json(ResultBatchReply {
-                        results: vec![crate::farm::protocol::BatchItemReply {
-                            lease_id: "l_0".into(),
-                            status: BatchItemStatus::Accepted,
-                            error: None,
-                        }],
-                        leases: Vec::new(),
-                    })
-                    .into_response()
-                }
-            }),
+            stored_at_try(2, Duration::from_millis(100), uploads.clone(), stopped_rx),
         );
     let (shutdown_tx, worker) = one_thread_worker(router).await;
     let t0 = tokio::time::Instant::now();
@@ -879,6 +864,40 @@ fn a_stopping_worker_tries_again_only_in_its_time() {
     assert_eq!(stop_retry_in(&SendError::Retry, ms(100), ms(100)), None);
 }
 
+/// A stub's `POST /v1/worker/results`, counting `uploads`: the first is
+/// answered 503 once `stopped` is set (and `pause` more), the ones after
+/// it 503 at once, and try `stored` (from 1) and later ones store `l_0`.
+fn stored_at_try(
+    stored: usize,
+    pause: Duration,
+    uploads: Arc<std::sync::atomic::AtomicUsize>,
+    stopped: watch::Receiver<bool>,
+) -> axum::routing::MethodRouter {
+    use axum::response::IntoResponse;
+    post(move || {
+        let (uploads, mut stopped) = (uploads.clone(), stopped.clone());
+        async move {
+            let n = uploads.fetch_add(1, Ordering::Relaxed) + 1;
+            if n == 1 {
+                let _ = stopped.wait_for(|s| *s).await;
+                tokio::time::sleep(pause).await;
+            }
+            if n < stored {
+                return StatusCode::SERVICE_UNAVAILABLE.into_response();
+            }
+            Json(ResultBatchReply {
+                results: vec![crate::farm::protocol::BatchItemReply {
+                    lease_id: "l_0".into(),
+                    status: BatchItemStatus::Accepted,
+                    error: None,
+                }],
+                leases: Vec::new(),
+            })
+            .into_response()
+        }
+    })
+}
+
 /// A worker told to stop whose uploads fail goes on trying, within
 /// [`STOP_UPLOAD`], before it gives the results' leases back: the first
 /// failure after the stop gave them all back, where the coordinator was
@@ -887,7 +906,6 @@ fn a_stopping_worker_tries_again_only_in_its_time() {
 /// and the next two fail, and the fourth is stored.
 #[tokio::test]
 async fn a_stopped_worker_tries_its_uploads_again_before_it_gives_them_back() {
-    use axum::response::IntoResponse;
     use std::sync::atomic::AtomicUsize;
     let (bytes, hash) = scene(1);
     let lease = unit("l_0", &hash, 8, 2, 30_000);
@@ -901,29 +919,7 @@ async fn a_stopped_worker_tries_its_uploads_again_before_it_gives_them_back() {
         .route("/v1/worker/leases/{id}", counting(releases.clone()))
         .route(
             "/v1/worker/results",
-            post({
-                let uploads = uploads.clone();
-                move || async move {
-                    match uploads.fetch_add(1, Ordering::Relaxed) {
-                        0 => {
-                            // Answered once the worker has the stop.
-                            let _ = stopped_rx.clone().wait_for(|s| *s).await;
-                            tokio::time::sleep(Duration::from_millis(300)).await;
-                            StatusCode::SERVICE_UNAVAILABLE.into_response()
-                        }
-                        1 | 2 => StatusCode::SERVICE_UNAVAILABLE.into_response(),
-                        _ => Json(ResultBatchReply {
-                            results: vec![crate::farm::protocol::BatchItemReply {
-                                lease_id: "l_0".into(),
-                                status: BatchItemStatus::Accepted,
-                                error: None,
-                            }],
-                            leases: Vec::new(),
-                        })
-                        .into_response(),
-                    }
-                }
-            }),
+            stored_at_try(4, Duration::from_millis(300), uploads.clone(), stopped_rx),
         );
     let (shutdown_tx, worker) = one_thread_worker(router).await;
     let t0 = tokio::time::Instant::now();
@@ -931,12 +927,9 @@ async fn a_stopped_worker_tries_its_uploads_again_before_it_gives_them_back() {
         assert!(t0.elapsed() < Duration::from_secs(10), "no upload came");
         tokio::time::sleep(Duration::from_millis(10)).await;
     }
-    let _ = shutdown_tx.send(());
+    // (The first upload's answer comes 300 ms after this.)
     stopped_tx.send_replace(true);
-    let ran = tokio::time::timeout(Duration::from_secs(20), worker).await;
-    ran.expect("the worker stops")
-        .expect("join")
-        .expect("worker ok");
+    stop_worker(shutdown_tx, worker).await;
     assert_eq!(
         uploads.load(Ordering::Relaxed),
         4,
@@ -958,15 +951,7 @@ async fn no_poll_is_sent_after_a_stop() {
     let lease = unit("l_0", &hash, 8, 2, 30_000);
     let (uploads, polls) = (Arc::new(AtomicUsize::new(0)), Arc::new(AtomicUsize::new(0)));
     let (stopped_tx, stopped_rx) = watch::channel(false);
-    let router = Router::new()
-        .route(
-            "/v1/worker/register",
-            post(|| async { Json(registered(30_000)) }),
-        )
-        .route(
-            "/v1/worker/scenes/{hash}",
-            get(move || async move { bytes }),
-        )
+    let router = registering(30_000, bytes)
         .route(
             "/v1/worker/leases",
             post({
@@ -994,28 +979,7 @@ async fn no_poll_is_sent_after_a_stop() {
         )
         .route(
             "/v1/worker/results",
-            post({
-                let uploads = uploads.clone();
-                move || async move {
-                    match uploads.fetch_add(1, Ordering::Relaxed) {
-                        0 => {
-                            let _ = stopped_rx.clone().wait_for(|s| *s).await;
-                            tokio::time::sleep(Duration::from_millis(300)).await;
-                            StatusCode::SERVICE_UNAVAILABLE.into_response()
-                        }
-                        1 => StatusCode::SERVICE_UNAVAILABLE.into_response(),
-                        _ => Json(ResultBatchReply {
-                            results: vec![crate::farm::protocol::BatchItemReply {
-                                lease_id: "l_0".into(),
-                                status: BatchItemStatus::Accepted,
-                                error: None,
-                            }],
-                            leases: Vec::new(),
-                        })
-                        .into_response(),
-                    }
-                }
-            }),
+            stored_at_try(3, Duration::from_millis(300), uploads.clone(), stopped_rx),
         );
     let (shutdown_tx, worker) = one_thread_worker(router).await;
     let t0 = tokio::time::Instant::now();
@@ -1026,12 +990,9 @@ async fn no_poll_is_sent_after_a_stop() {
         );
         tokio::time::sleep(Duration::from_millis(10)).await;
     }
-    let _ = shutdown_tx.send(());
+    // (The first upload's answer comes 300 ms after this.)
     stopped_tx.send_replace(true);
-    let ran = tokio::time::timeout(Duration::from_secs(20), worker).await;
-    ran.expect("the worker stops")
-        .expect("join")
-        .expect("worker ok");
+    stop_worker(shutdown_tx, worker).await;
     assert_eq!(
         uploads.load(Ordering::Relaxed),
         3,
@@ -1917,15 +1878,7 @@ async fn no_units_are_asked_for_while_a_held_lease_is_unheard() {
     // Requests for units by phase: polls, and uploads asking for some.
     let asked = Arc::new(Mutex::new([0usize; 3]));
     let granted = Arc::new(AtomicBool::new(false));
-    let router = Router::new()
-        .route(
-            "/v1/worker/register",
-            post(|| async { Json(registered(600)) }),
-        )
-        .route(
-            "/v1/worker/scenes/{hash}",
-            get(move || async move { bytes }),
-        )
+    let router = registering(600, bytes)
         .route(
             "/v1/worker/leases",
             post({
