@@ -2452,8 +2452,7 @@ async fn a_stopped_worker_gives_back_the_leases_of_results_it_holds() {
         if path.starts_with("/v1/worker/results") || path.ends_with("/result") {
             fails.fetch_add(1, Ordering::SeqCst);
             Hold::Fail(503)
-        } else if path.starts_with("/v1/worker/leases") && polled.fetch_add(1, Ordering::SeqCst) > 0
-        {
+        } else if path == "/v1/worker/leases" && polled.fetch_add(1, Ordering::SeqCst) > 0 {
             Hold::DelayAnswer(Duration::from_millis(300))
         } else {
             Hold::Pass
@@ -2479,7 +2478,8 @@ async fn a_stopped_worker_gives_back_the_leases_of_results_it_holds() {
 }
 
 /// A unit granted to a worker's long poll as the worker stops never
-/// reaches it (the answer is on its way; the stop drops the poll). The
+/// reaches it (the answer is on its way; the worker, idle, ends at once
+/// and drops the poll). The
 /// worker's goodbye requeues it at once: it was left to lapse, a lease
 /// later, counted as a failure against the unit.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]

@@ -696,8 +696,8 @@ const STOP_RELEASE: Duration = Duration::from_secs(5);
 
 /// How long the goodbye ([`unit::leave`]) may take past [`STOP_RELEASE`]:
 /// sent after the releases, it had what they left, a millisecond against a
-/// slow coordinator, and the units granted to the stop's dropped poll,
-/// which only the goodbye requeues, waited out a lease.
+/// slow coordinator, and the units granted to a poll still waiting when
+/// the worker ends, which only the goodbye requeues, waited out a lease.
 const STOP_LEAVE: Duration = Duration::from_secs(1);
 
 /// `work`'s output, or `None` once the worker has been told to stop (or
@@ -808,9 +808,21 @@ async fn take_answer(
     Ok(())
 }
 
+/// Starts rendering a unit, or, once the worker is stopping, gives its
+/// lease back without fetching its scene.
 fn start_unit(w: &Arc<Inner>, units: &mut JoinSet<Option<Done>>, lease: Lease) {
     let span = tracing::info_span!("unit", job = %lease.job_id, unit = lease.unit, lease = %lease.lease_id);
     let w = w.clone();
+    if *w.stop.borrow() {
+        units.spawn(
+            async move {
+                unit::release(&w, &lease.lease_id).await;
+                None
+            }
+            .instrument(span),
+        );
+        return;
+    }
     units.spawn(async move { work(&w, lease).await }.instrument(span));
 }
 

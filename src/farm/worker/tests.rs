@@ -938,67 +938,108 @@ async fn a_stopped_worker_tries_its_uploads_again_before_it_gives_them_back() {
     assert_eq!(releases.load(Ordering::Relaxed), 0, "nothing given back");
 }
 
-/// A poll on its way at the stop is kept while results keep the worker
-/// (`a_stopped_worker_gives_back_the_leases_of_results_it_holds` in
-/// tests/farm has its grant given back), but none is sent after the stop:
-/// here the poll waiting at the stop is answered 503, which a poll task
-/// tries again, while the result is tried twice more.
+/// A poll on its way at the stop is kept while results keep the worker,
+/// and a unit its answer brings is given back without its scene fetched;
+/// but no poll is sent after the stop. Here the poll waiting at the stop
+/// is answered after it, once with a unit and once 503 (which a poll task
+/// tries again), while the result is tried until it is stored.
 #[tokio::test]
-async fn no_poll_is_sent_after_a_stop() {
+async fn a_poll_on_its_way_at_a_stop_is_answered_and_none_sent_after() {
     use axum::response::IntoResponse;
     use std::sync::atomic::AtomicUsize;
-    let (bytes, hash) = scene(1);
-    let lease = unit("l_0", &hash, 8, 2, 30_000);
-    let (uploads, polls) = (Arc::new(AtomicUsize::new(0)), Arc::new(AtomicUsize::new(0)));
-    let (stopped_tx, stopped_rx) = watch::channel(false);
-    let router = registering(30_000, bytes)
-        .route(
-            "/v1/worker/leases",
-            post({
-                let (polls, stopped_rx) = (polls.clone(), stopped_rx.clone());
-                move || {
-                    let (polls, lease, mut stopped) =
-                        (polls.clone(), lease.clone(), stopped_rx.clone());
-                    async move {
-                        if polls.fetch_add(1, Ordering::Relaxed) == 0 {
-                            return Json(LeaseBatch {
-                                leases: vec![lease],
-                            })
-                            .into_response();
+    for grant in [true, false] {
+        let (bytes, hash) = scene(1);
+        let (_, late_hash) = scene(2);
+        let lease = unit("l_0", &hash, 8, 2, 30_000);
+        let late = unit("l_1", &late_hash, 8, 2, 30_000);
+        let count = || Arc::new(AtomicUsize::new(0));
+        let (uploads, polls, releases, late_fetches) = (count(), count(), count(), count());
+        let (stopped_tx, stopped_rx) = watch::channel(false);
+        let router = registering(30_000, bytes)
+            .route(
+                "/v1/worker/leases",
+                post({
+                    let (polls, stopped_rx) = (polls.clone(), stopped_rx.clone());
+                    move || {
+                        let (polls, lease, late, mut stopped) = (
+                            polls.clone(),
+                            lease.clone(),
+                            late.clone(),
+                            stopped_rx.clone(),
+                        );
+                        async move {
+                            if polls.fetch_add(1, Ordering::Relaxed) == 0 {
+                                return Json(LeaseBatch {
+                                    leases: vec![lease],
+                                })
+                                .into_response();
+                            }
+                            let _ = stopped.wait_for(|s| *s).await;
+                            tokio::time::sleep(Duration::from_millis(50)).await;
+                            if grant {
+                                return Json(LeaseBatch { leases: vec![late] }).into_response();
+                            }
+                            StatusCode::SERVICE_UNAVAILABLE.into_response()
                         }
-                        let _ = stopped.wait_for(|s| *s).await;
-                        tokio::time::sleep(Duration::from_millis(50)).await;
-                        StatusCode::SERVICE_UNAVAILABLE.into_response()
                     }
-                }
-            }),
-        )
-        .route(
-            "/v1/worker/leases/{id}/heartbeat",
-            post(|| async { Json(extended(30_000)) }),
-        )
-        .route(
-            "/v1/worker/results",
-            stored_at_try(3, Duration::from_millis(300), uploads.clone(), stopped_rx),
-        );
-    let (shutdown_tx, worker) = one_thread_worker(router).await;
-    let t0 = tokio::time::Instant::now();
-    while uploads.load(Ordering::Relaxed) == 0 || polls.load(Ordering::Relaxed) < 2 {
-        assert!(
-            t0.elapsed() < Duration::from_secs(10),
-            "no upload and poll came"
-        );
-        tokio::time::sleep(Duration::from_millis(10)).await;
+                }),
+            )
+            .route(
+                &format!("/v1/worker/scenes/{late_hash}"),
+                get({
+                    let n = late_fetches.clone();
+                    move || async move {
+                        n.fetch_add(1, Ordering::Relaxed);
+                        StatusCode::NOT_FOUND
+                    }
+                }),
+            )
+            .route(
+                "/v1/worker/leases/{id}/heartbeat",
+                post(|| async { Json(extended(30_000)) }),
+            )
+            .route("/v1/worker/leases/{id}", counting(releases.clone()))
+            .route(
+                "/v1/worker/results",
+                post({
+                    let (uploads, seen) = (uploads.clone(), Arc::new(std::sync::OnceLock::new()));
+                    move || async move {
+                        uploads.fetch_add(1, Ordering::Relaxed);
+                        // Refused until 200 ms after the stop: the worker
+                        // naps between its tries, and the stop ends a nap.
+                        let stopped = *stopped_rx.borrow();
+                        let since = stopped.then(|| seen.get_or_init(tokio::time::Instant::now));
+                        if since.is_none_or(|t| t.elapsed() < Duration::from_millis(200)) {
+                            return StatusCode::SERVICE_UNAVAILABLE.into_response();
+                        }
+                        Json(ResultBatchReply {
+                            results: vec![crate::farm::protocol::BatchItemReply {
+                                lease_id: "l_0".into(),
+                                status: BatchItemStatus::Accepted,
+                                error: None,
+                            }],
+                            leases: Vec::new(),
+                        })
+                        .into_response()
+                    }
+                }),
+            );
+        let (shutdown_tx, worker) = one_thread_worker(router).await;
+        let t0 = tokio::time::Instant::now();
+        while uploads.load(Ordering::Relaxed) == 0 || polls.load(Ordering::Relaxed) < 2 {
+            assert!(
+                t0.elapsed() < Duration::from_secs(10),
+                "no upload and poll came"
+            );
+            tokio::time::sleep(Duration::from_millis(10)).await;
+        }
+        stopped_tx.send_replace(true);
+        stop_worker(shutdown_tx, worker).await;
+        let n = |c: &Arc<AtomicUsize>| c.load(Ordering::Relaxed);
+        assert_eq!(n(&polls), 2, "a poll after the stop (grant: {grant})");
+        assert_eq!(n(&releases), usize::from(grant), "the late unit given back");
+        assert_eq!(n(&late_fetches), 0, "the late unit's scene fetched");
     }
-    // (The first upload's answer comes 300 ms after this.)
-    stopped_tx.send_replace(true);
-    stop_worker(shutdown_tx, worker).await;
-    assert_eq!(
-        uploads.load(Ordering::Relaxed),
-        3,
-        "stored at the third try"
-    );
-    assert_eq!(polls.load(Ordering::Relaxed), 2, "a poll after the stop");
 }
 
 /// A heartbeat refused for the token (401) stops the unit and, at the

@@ -433,7 +433,7 @@ pub(super) async fn release(w: &Inner, lease_id: &str) -> bool {
 
 /// Tells the coordinator this worker stopped, once its leases are given
 /// back; the coordinator requeues any unit still leased to it (a grant
-/// the stop's dropped poll never received). Unheard, the worker goes
+/// to a poll still waiting when the worker ended). Unheard, the worker goes
 /// offline after a long poll and a lease anyway, and such a unit waits out
 /// its lease.
 pub(super) async fn leave(w: &Inner) {
