@@ -708,7 +708,7 @@ async fn worker_protocol_results_fencing_and_image() {
 #[tokio::test]
 async fn lease_expiry_requeues_and_late_result_lands() {
     let s = Server::start(|c| {
-        c.sched.lease = Duration::from_millis(300);
+        c.sched.lease = Duration::from_millis(1000);
         c.poll_wait = Duration::from_millis(50);
     })
     .await;
@@ -2393,7 +2393,10 @@ async fn results_held_through_a_long_outage_are_delivered() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_stop_cuts_a_held_up_upload_short() {
     use std::sync::atomic::Ordering;
-    let s = Server::start(lenient_with_lease(1500)).await;
+    // Leases of 5 s: the held results' heartbeats go on through the 8 s of
+    // the cut upload, and a beat late by two thirds of a shorter lease on
+    // a loaded machine lapsed one.
+    let s = Server::start(lenient_with_lease(5000)).await;
     let c = http();
     let j = submit_ok(&c, &s.url, &small(), 0).await;
     let uploads = Counter::default();
@@ -2485,7 +2488,15 @@ async fn a_stopped_worker_gives_back_the_leases_of_results_it_holds() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_grant_lost_to_a_stop_is_requeued_when_the_worker_leaves() {
     use std::sync::atomic::Ordering;
-    let s = Server::start(lenient_with_lease(1500)).await;
+    // A long poll that outwaits the test: the job is submitted once the
+    // poll is parked, whenever that is (a 300 ms wait missed by a slow
+    // submit was answered empty, and the poll, its answer held, never
+    // came again).
+    let s = Server::start(|c| {
+        lenient_with_lease(1500)(c);
+        c.poll_wait = Duration::from_secs(60);
+    })
+    .await;
     let c = http();
     let polls = Counter::default();
     let seen = polls.clone();
@@ -2501,6 +2512,14 @@ async fn a_grant_lost_to_a_stop_is_requeued_when_the_worker_leaves() {
     .await;
     let w = InProcessWorker::start(&proxy, 2, "stopping");
     wait_until(|| polls.load(Ordering::SeqCst) > 0, "no long poll seen").await;
+    for _ in 0..1000 {
+        if metric(&c, &s.url, "portalfarm_parked_polls").await == Some(1) {
+            break;
+        }
+        tokio::time::sleep(Duration::from_millis(10)).await;
+    }
+    let parked = metric(&c, &s.url, "portalfarm_parked_polls").await;
+    assert_eq!(parked, Some(1), "the poll never parked");
     let j = submit_ok(&c, &s.url, &small(), 0).await;
     for _ in 0..500 {
         if metric(&c, &s.url, "portalfarm_units_total{event=\"leased\"}").await > Some(0) {
@@ -2712,9 +2731,9 @@ async fn a_batch_refused_as_too_large_is_sent_in_smaller_ones() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_result_that_never_arrives_in_time_is_given_up() {
     use std::sync::atomic::Ordering;
-    // (The tries' pauses, not the lease, set its length; 1.5 s leases leave
+    // (The tries' pauses, not the lease, set its length; 5 s leases leave
     // room for a heartbeat late on a loaded machine.)
-    let s = Server::start(lenient_with_lease(1500)).await;
+    let s = Server::start(lenient_with_lease(5000)).await;
     let c = http();
     let one = one_unit();
     submit_ok(&c, &s.url, &one, 0).await;
@@ -2737,7 +2756,8 @@ async fn a_result_that_never_arrives_in_time_is_given_up() {
 /// round, no failure counted, and the job stuck.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_scene_that_can_never_be_fetched_fails_its_units() {
-    let s = Server::start(lenient_with_lease(1500)).await;
+    // (The fetches' pauses, not the lease, set its length.)
+    let s = Server::start(lenient_with_lease(5000)).await;
     let c = http();
     submit_ok(&c, &s.url, &small(), 0).await;
     let (proxy, refused) = proxy_failing_scene_fetches(s.url.clone(), usize::MAX).await;
@@ -2890,12 +2910,13 @@ async fn cancel(c: &reqwest::Client, url: &str, id: &str) {
 /// worker and its unit, and enough such workers failed the job).
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn leases_live_through_a_slow_scene_fetch() {
-    // A fetch of 2.5 leases of 1 s (leases of 600 ms were a late heartbeat
-    // away from an expiry on a loaded machine).
-    let s = Server::start(|c| c.sched.lease = Duration::from_secs(1)).await;
+    // A fetch of 2.7 leases of 3 s: unbeaten, every lease lapses; beaten
+    // every second, a beat may be 2 s late (leases of 600 ms, then 1 s,
+    // were a late heartbeat away from an expiry on a loaded machine).
+    let s = Server::start(|c| c.sched.lease = Duration::from_secs(3)).await;
     let c = http();
     let j = submit_ok(&c, &s.url, &small(), 0).await;
-    let (proxy, ..) = proxy_scene_fetches(s.url.clone(), 0, Duration::from_millis(2500)).await;
+    let (proxy, ..) = proxy_scene_fetches(s.url.clone(), 0, Duration::from_millis(8000)).await;
     render_through(&c, &s.url, &j.id, proxy, "slow-link").await;
     let expired = metric(&c, &s.url, "portalfarm_units_total{event=\"expired\"}").await;
     assert_eq!(expired, Some(0));

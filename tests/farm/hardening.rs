@@ -425,8 +425,10 @@ async fn an_unread_image_holds_its_memory_until_the_send_deadline() {
 
 #[tokio::test]
 async fn malformed_or_stale_results_change_no_image() {
+    // Leases of 1 s: one must lapse below, and none before it (a lease of
+    // 300 ms could, on a loaded machine, before its result was sent).
     let s = Server::start(|c| {
-        c.sched.lease = Duration::from_millis(300);
+        c.sched.lease = Duration::from_millis(1000);
         c.poll_wait = Duration::from_millis(50);
         lenient_failures(c);
     })
@@ -458,8 +460,10 @@ async fn malformed_or_stale_results_change_no_image() {
 
     // A lease that expired and was re-leased: a malformed result from the
     // old holder is refused and leaves the image alone.
+    let expired = "portalfarm_units_total{event=\"expired\"}";
+    let before = farm_support::metric(&c, url, expired).await.unwrap_or(0);
     let old = lease(&c, url, &w1.worker_id).await.expect("requeued");
-    wait_for_expiries(&c, url, 1).await;
+    wait_for_expiries(&c, url, before + 1).await;
     let w2 = register(&c, url).await;
     let new = lease(&c, url, &w2.worker_id)
         .await
