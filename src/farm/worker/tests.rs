@@ -1616,7 +1616,6 @@ async fn a_hung_heartbeat_is_given_up_within_its_lease() {
 #[tokio::test]
 async fn a_refused_request_for_work_waits_as_asked() {
     use axum::response::IntoResponse;
-    use std::sync::atomic::AtomicUsize;
     let refused = || {
         (
             StatusCode::SERVICE_UNAVAILABLE,
@@ -1625,11 +1624,12 @@ async fn a_refused_request_for_work_waits_as_asked() {
             .into_response()
     };
     for path in ["/v1/worker/register", "/v1/worker/leases"] {
-        let calls = Arc::new(AtomicUsize::new(0));
+        let calls = Arc::new(Mutex::new(Vec::new()));
         let counted = {
             let calls = calls.clone();
             post(move || async move {
-                calls.fetch_add(1, Ordering::Relaxed);
+                let mut calls = calls.lock().unwrap_or_else(|p| p.into_inner());
+                calls.push(tokio::time::Instant::now());
                 refused()
             })
         };
@@ -1645,15 +1645,20 @@ async fn a_refused_request_for_work_waits_as_asked() {
         };
         let (shutdown_tx, worker) = one_thread_worker(router).await;
         let t0 = tokio::time::Instant::now();
-        while calls.load(Ordering::Relaxed) == 0 && t0.elapsed() < Duration::from_secs(20) {
+        let count = || calls.lock().unwrap_or_else(|p| p.into_inner()).len();
+        while count() < 2 {
+            assert!(
+                t0.elapsed() < Duration::from_secs(10),
+                "{path}: no second call"
+            );
             tokio::time::sleep(Duration::from_millis(5)).await;
         }
-        tokio::time::sleep(Duration::from_millis(1500)).await;
         stop_worker(shutdown_tx, worker).await;
-        // The second at 1 s or later (1.5 s with its jitter), the third at
-        // 2 s or later. With the back-off's pauses: four by 1.05 s.
-        let calls = calls.load(Ordering::Relaxed);
-        assert!((1..=2).contains(&calls), "{path}: {calls} calls in 1.5 s");
+        // The second at 1 s or later (1.5 s with its jitter); with the
+        // back-off's pause, 0.1 s (0.15 s). A stall only lengthens it.
+        let calls = calls.lock().unwrap_or_else(|p| p.into_inner());
+        let gap = calls[1] - calls[0];
+        assert!(gap >= Duration::from_secs(1), "{path}: again after {gap:?}");
     }
 }
 
