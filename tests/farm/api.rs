@@ -1044,11 +1044,12 @@ async fn heartbeats_follow_a_lease_shortened_by_a_restart() {
     }
     let addr = s.addr;
     let dir = s.stop().await;
-    // (900 ms: a beat every 300 ms, against the old pace's 2 s, with room
-    // for a beat late on a loaded machine while the render takes the cores.)
-    let s = Server::start_at(addr, dir, lease(900)).await;
+    // (1.5 s: a beat every 500 ms, against the old pace's 2 s, with a
+    // second's room for a beat late on a loaded machine while the render
+    // takes the cores; 900 ms left 600 ms.)
+    let s = Server::start_at(addr, dir, lease(1500)).await;
     // The old pace (2 s) brings the first beat, which resumes the lease;
-    // then 3 s of beats every 300 ms, or an expiry at the old pace.
+    // then 3 s of beats every 500 ms, or an expiry at the old pace.
     let expired = || async {
         let text = c
             .get(format!("{}/metrics", s.url))
