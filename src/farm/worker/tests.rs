@@ -864,6 +864,18 @@ fn a_stopping_worker_tries_again_only_in_its_time() {
     assert_eq!(stop_retry_in(&SendError::Retry, ms(100), ms(100)), None);
 }
 
+/// A result batch's answer: `l_0`'s result stored.
+fn stored_l0() -> Json<ResultBatchReply> {
+    Json(ResultBatchReply {
+        results: vec![crate::farm::protocol::BatchItemReply {
+            lease_id: "l_0".into(),
+            status: BatchItemStatus::Accepted,
+            error: None,
+        }],
+        leases: Vec::new(),
+    })
+}
+
 /// A stub's `POST /v1/worker/results`, counting `uploads`: the first is
 /// answered 503 once `stopped` is set (and `pause` more), the ones after
 /// it 503 at once, and try `stored` (from 1) and later ones store `l_0`.
@@ -885,15 +897,7 @@ fn stored_at_try(
             if n < stored {
                 return StatusCode::SERVICE_UNAVAILABLE.into_response();
             }
-            Json(ResultBatchReply {
-                results: vec![crate::farm::protocol::BatchItemReply {
-                    lease_id: "l_0".into(),
-                    status: BatchItemStatus::Accepted,
-                    error: None,
-                }],
-                leases: Vec::new(),
-            })
-            .into_response()
+            stored_l0().into_response()
         }
     })
 }
@@ -1012,15 +1016,7 @@ async fn a_poll_on_its_way_at_a_stop_is_answered_and_none_sent_after() {
                         if since.is_none_or(|t| t.elapsed() < Duration::from_millis(200)) {
                             return StatusCode::SERVICE_UNAVAILABLE.into_response();
                         }
-                        Json(ResultBatchReply {
-                            results: vec![crate::farm::protocol::BatchItemReply {
-                                lease_id: "l_0".into(),
-                                status: BatchItemStatus::Accepted,
-                                error: None,
-                            }],
-                            leases: Vec::new(),
-                        })
-                        .into_response()
+                        stored_l0().into_response()
                     }
                 }),
             );
@@ -1147,14 +1143,7 @@ async fn a_unit_re_leased_while_it_renders_is_finished_and_sent() {
                 let beats = beats.clone();
                 move || async move {
                     results_tx.send_replace(Some(beats.load(Ordering::Relaxed)));
-                    Json(ResultBatchReply {
-                        results: vec![crate::farm::protocol::BatchItemReply {
-                            lease_id: "l_0".into(),
-                            status: BatchItemStatus::Accepted,
-                            error: None,
-                        }],
-                        leases: Vec::new(),
-                    })
+                    stored_l0()
                 }
             }),
         );
