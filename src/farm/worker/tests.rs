@@ -85,6 +85,17 @@ fn extended(lease_ms: u64) -> HeartbeatReply {
     }
 }
 
+/// A stub's `POST` route answering `status`, its calls counted in `n`.
+fn answering(
+    n: Arc<std::sync::atomic::AtomicUsize>,
+    status: StatusCode,
+) -> axum::routing::MethodRouter {
+    post(move || {
+        n.fetch_add(1, Ordering::Relaxed);
+        async move { status }
+    })
+}
+
 /// A stub's `DELETE /v1/worker/leases/{id}` (a release), counted in `n`.
 fn counting(n: Arc<std::sync::atomic::AtomicUsize>) -> axum::routing::MethodRouter {
     delete(move || {
@@ -1080,13 +1091,7 @@ async fn a_heartbeat_refused_for_the_token_stops_the_worker() {
         )
         .route(
             "/v1/worker/results",
-            post({
-                let uploads = uploads.clone();
-                move || async move {
-                    uploads.fetch_add(1, Ordering::Relaxed);
-                    StatusCode::UNAUTHORIZED
-                }
-            }),
+            answering(uploads.clone(), StatusCode::UNAUTHORIZED),
         );
     let (_shutdown_tx, worker) = one_thread_worker(router).await;
     let ran = tokio::time::timeout(Duration::from_secs(30), worker).await;
@@ -1677,13 +1682,7 @@ async fn empty_answers_that_did_not_wait_slow_the_polls_down() {
         )
         .route(
             "/v1/worker/leases",
-            post({
-                let polls = polls.clone();
-                move || async move {
-                    polls.fetch_add(1, Ordering::Relaxed);
-                    StatusCode::NO_CONTENT
-                }
-            }),
+            answering(polls.clone(), StatusCode::NO_CONTENT),
         );
     let (shutdown_tx, worker) = one_thread_worker(router).await;
     // Counted over the 2 s from the first poll (the worker's start is not
