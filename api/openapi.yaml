@@ -571,7 +571,11 @@ paths:
     delete:
       tags:
       - worker
-      summary: Give a lease back (the worker is stopping); its unit is requeued at once.
+      summary: |-
+        Give a lease back (the worker is stopping, or cannot start the unit);
+        its unit is requeued at once. With `stopping=true` the lease's worker
+        is stopping: it is granted nothing more, and a long poll of its is
+        answered 204 at once (its own poll took the unit back).
       operationId: release
       parameters:
       - name: id
@@ -580,11 +584,21 @@ paths:
         required: true
         schema:
           type: string
+      - name: stopping
+        in: query
+        description: 'The worker is stopping: grant it nothing more (default false)'
+        required: false
+        schema:
+          type: boolean
       responses:
         '204':
           description: Released (or had already ended)
         '400':
-          $ref: '#/components/responses/BadQueryOrId'
+          description: Unknown or repeated query parameter, stopping not true or false, or a malformed id
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/ErrorBody'
         '401':
           $ref: '#/components/responses/Unauthorized'
         '403':
@@ -1551,6 +1565,12 @@ components:
           format: int64
           description: How long `POST /v1/worker/lease` waits for work before answering 204.
           minimum: 0
+        takes_stopping:
+          type: boolean
+          description: |-
+            Whether lease releases may carry `stopping=true`. A coordinator
+            built before it refuses the query, so a worker adds it only when
+            told (as `takes_wait_ms`).
         takes_wait_ms:
           type: boolean
           description: |-
@@ -1823,6 +1843,7 @@ components:
       enum:
       - idle
       - rendering
+      - stopping
       - offline
     WorkerView:
       type: object

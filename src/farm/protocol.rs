@@ -212,6 +212,10 @@ pub enum WorkerState {
     Idle,
     /// Holding at least one live lease.
     Rendering,
+    /// Said it is stopping (it gave a lease back with `stopping=true`):
+    /// granted nothing more, it delivers or gives back what it holds, then
+    /// says it stopped.
+    Stopping,
     /// Not heard from for longer than a lease plus a long poll, or said it
     /// stopped (`DELETE /v1/worker/workers/{id}`).
     Offline,
@@ -219,9 +223,10 @@ pub enum WorkerState {
 
 impl WorkerState {
     /// Every state, in the order the metrics list them.
-    pub const ALL: [WorkerState; 3] = [
+    pub const ALL: [WorkerState; 4] = [
         WorkerState::Idle,
         WorkerState::Rendering,
+        WorkerState::Stopping,
         WorkerState::Offline,
     ];
 
@@ -230,6 +235,7 @@ impl WorkerState {
         match self {
             WorkerState::Idle => "idle",
             WorkerState::Rendering => "rendering",
+            WorkerState::Stopping => "stopping",
             WorkerState::Offline => "offline",
         }
     }
@@ -392,6 +398,11 @@ pub struct Registered {
     /// older coordinator of the same renderer, and never rendered.
     #[serde(default)]
     pub takes_wait_ms: bool,
+    /// Whether lease releases may carry `stopping=true`. A coordinator
+    /// built before it refuses the query, so a worker adds it only when
+    /// told (as `takes_wait_ms`).
+    #[serde(default)]
+    pub takes_stopping: bool,
 }
 
 #[derive(Debug, Clone, Serialize, Deserialize, ToSchema)]

@@ -2539,6 +2539,73 @@ async fn a_grant_lost_to_a_stop_is_requeued_when_the_worker_leaves() {
     s.stop().await;
 }
 
+/// A worker that stops gives back the unit it holds, and its own long
+/// poll, parked for its other thread, is answered empty: woken by the
+/// requeue, it was granted that unit straight back, which the stopping
+/// worker gave back a second time.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_stopping_worker_is_not_granted_back_what_it_gives_back() {
+    use std::sync::atomic::Ordering;
+    // A long poll that outwaits the test, so the second thread's stays
+    // parked until the stop.
+    let s = Server::start(|c| {
+        lenient_with_lease(5000)(c);
+        c.poll_wait = Duration::from_secs(60);
+    })
+    .await;
+    let c = http();
+    let one_unit = SettingsOverrides {
+        width: Some(8),
+        height: Some(8),
+        spp: Some(2),
+        tile: Some(8),
+        samples_per_pass: Some(2),
+        ..Default::default()
+    };
+    let j = submit_ok(&c, &s.url, &one_unit, 0).await;
+    let (fetches, releases) = (Counter::default(), Counter::default());
+    let (fetched, released) = (fetches.clone(), releases.clone());
+    // The scene never comes: the unit is held, fetching, at the stop.
+    let proxy = proxy(s.url.clone(), move |path| {
+        if path.starts_with("/v1/worker/scenes/") {
+            fetched.fetch_add(1, Ordering::SeqCst);
+            Hold::DelayAnswer(Duration::from_secs(300))
+        } else {
+            // A release is the lease's own path (its other calls add a
+            // segment).
+            let lease = path.strip_prefix("/v1/worker/leases/");
+            if lease.is_some_and(|rest| !rest.split('?').next().unwrap_or("").contains('/')) {
+                released.fetch_add(1, Ordering::SeqCst);
+            }
+            Hold::Pass
+        }
+    })
+    .await;
+    let w = InProcessWorker::start(&proxy, 2, "stopping");
+    wait_until(|| fetches.load(Ordering::SeqCst) > 0, "no scene fetch seen").await;
+    for _ in 0..1000 {
+        if metric(&c, &s.url, "portalfarm_parked_polls").await == Some(1) {
+            break;
+        }
+        tokio::time::sleep(Duration::from_millis(10)).await;
+    }
+    let parked = metric(&c, &s.url, "portalfarm_parked_polls").await;
+    assert_eq!(parked, Some(1), "the second thread's poll never parked");
+    tokio::time::timeout(Duration::from_secs(30), w.stop())
+        .await
+        .expect("stopped within 30 s")
+        .expect("the worker ends cleanly");
+    let leased = metric(&c, &s.url, "portalfarm_units_total{event=\"leased\"}").await;
+    assert_eq!(leased, Some(1), "the unit given back was granted again");
+    assert_eq!(releases.load(Ordering::SeqCst), 1, "releases");
+    render_through(&c, &s.url, &j.id, s.url.clone(), "after").await;
+    for event in ["expired", "failed"] {
+        let series = format!("portalfarm_units_total{{event=\"{event}\"}}");
+        assert_eq!(metric(&c, &s.url, &series).await, Some(0), "{event}");
+    }
+    s.stop().await;
+}
+
 /// The status of one long poll of worker `id` for a unit.
 async fn poll_status(c: &reqwest::Client, url: &str, id: &str) -> u16 {
     c.post(format!("{url}/v1/worker/leases"))
@@ -2583,6 +2650,82 @@ async fn a_long_poll_ends_within_the_workers_own_wait() {
         took >= Duration::from_millis(200) && took < Duration::from_secs(5),
         "{took:?}"
     );
+}
+
+/// A release with `stopping=true` says its worker is stopping: that
+/// worker's parked long poll is answered 204 at once (it took the unit
+/// straight back, and without the mark waited out its poll), nor does a
+/// new poll of its wait or take a unit; other workers take the unit, and
+/// the unit it still holds goes on. A bad `stopping` is a 400.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_release_at_a_stop_answers_the_workers_parked_poll() {
+    let s = Server::start(|c| c.poll_wait = Duration::from_secs(30)).await;
+    let c = http();
+    let a = farm_support::register(&c, &s.url).await.worker_id;
+    let two_units = SettingsOverrides {
+        width: Some(16),
+        height: Some(8),
+        spp: Some(2),
+        tile: Some(8),
+        samples_per_pass: Some(2),
+        ..Default::default()
+    };
+    let j = submit_ok(&c, &s.url, &two_units, 0).await;
+    let first = farm_support::lease(&c, &s.url, &a).await.expect("unit 0");
+    let last = farm_support::lease(&c, &s.url, &a).await.expect("unit 1");
+    for bad in ["stopping=yes", "stopping=true&stopping=false", "other=1"] {
+        let url = format!("{}/v1/worker/leases/{}?{bad}", s.url, first.lease_id);
+        let r = c.delete(url).send().await.expect("send");
+        assert_eq!(r.status().as_u16(), 400, "{bad}");
+    }
+    let parked = tokio::spawn({
+        let (c, url, a) = (c.clone(), s.url.clone(), a.clone());
+        async move { poll_status(&c, &url, &a).await }
+    });
+    for _ in 0..500 {
+        if metric(&c, &s.url, "portalfarm_parked_polls").await == Some(1) {
+            break;
+        }
+        tokio::time::sleep(Duration::from_millis(10)).await;
+    }
+    assert_eq!(metric(&c, &s.url, "portalfarm_parked_polls").await, Some(1));
+    let url = format!(
+        "{}/v1/worker/leases/{}?stopping=true",
+        s.url, first.lease_id
+    );
+    let r = c.delete(url).send().await.expect("send");
+    assert_eq!(r.status().as_u16(), 204);
+    let woken = tokio::time::timeout(Duration::from_secs(5), parked).await;
+    assert_eq!(
+        woken.ok().and_then(|r| r.ok()),
+        Some(204),
+        "the parked poll"
+    );
+    let t0 = std::time::Instant::now();
+    assert_eq!(poll_status(&c, &s.url, &a).await, 204, "a new poll");
+    assert!(t0.elapsed() < Duration::from_secs(5), "{:?}", t0.elapsed());
+    let beat = c
+        .post(format!(
+            "{}/v1/worker/leases/{}/heartbeat",
+            s.url, last.lease_id
+        ))
+        .send()
+        .await
+        .expect("send");
+    assert_eq!(beat.status().as_u16(), 200, "the unit it holds");
+    let reply: HeartbeatReply = beat.json().await.expect("reply");
+    assert!(!reply.cancel);
+    let list = farm_support::workers(&c, &s.url).await;
+    assert_eq!(
+        list.workers[0].state,
+        portalfarm::farm::protocol::WorkerState::Stopping
+    );
+    let b = farm_support::register(&c, &s.url).await.worker_id;
+    let l = farm_support::lease(&c, &s.url, &b)
+        .await
+        .expect("a unit for b");
+    assert_eq!((l.job_id.as_str(), l.unit), (j.id.as_str(), first.unit));
+    s.stop().await;
 }
 
 /// A worker that left (or was made to leave, by hand) is retired: its

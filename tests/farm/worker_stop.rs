@@ -80,6 +80,7 @@ async fn a_second_sigterm_ends_a_stopping_worker_at_once() {
                     heartbeat_ms: 10_000,
                     poll_wait_ms: 1_000,
                     takes_wait_ms: true,
+                    takes_stopping: true,
                 })
             }),
         )

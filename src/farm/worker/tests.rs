@@ -132,6 +132,7 @@ fn registered(lease_ms: u64) -> Registered {
         heartbeat_ms: lease_ms / 3,
         poll_wait_ms: 1000,
         takes_wait_ms: true,
+        takes_stopping: true,
     }
 }
 
@@ -366,6 +367,37 @@ async fn releases_after_a_stop_end_within_its_time() {
     let t3 = tokio::time::Instant::now();
     super::unit::leave(&w).await;
     assert_eq!(stop.elapsed(), end + STOP_LEAVE, "{:?}", t3.elapsed());
+}
+
+/// A release says the worker is stopping once it is, and only to a
+/// coordinator whose registration says it takes that (an older one
+/// refuses the query, and the lease would lapse).
+#[tokio::test]
+async fn a_release_says_stopping_only_once_stopped_and_only_when_taken() {
+    let queries = Arc::new(Mutex::new(Vec::new()));
+    let seen = queries.clone();
+    let router = Router::new().route(
+        "/v1/worker/leases/{id}",
+        delete(move |axum::extract::RawQuery(q): axum::extract::RawQuery| {
+            let seen = seen.clone();
+            async move {
+                seen.lock().expect("queries").push(q);
+                StatusCode::NO_CONTENT
+            }
+        }),
+    );
+    let base = serve(router).await;
+    let (w, stop) = inner(&base, 1);
+    assert!(release(&w, "l_1").await);
+    let _ = stop.send(true);
+    assert!(release(&w, "l_2").await);
+    w.set_reg(Registered {
+        takes_stopping: false,
+        ..(*w.reg()).clone()
+    });
+    assert!(release(&w, "l_3").await);
+    let got = queries.lock().expect("queries").clone();
+    assert_eq!(got, [None, Some("stopping=true".to_string()), None]);
 }
 
 /// A TLS listener on 127.0.0.1 with a self-signed certificate (which no

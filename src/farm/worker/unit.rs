@@ -408,8 +408,14 @@ pub(super) async fn heartbeat(w: &Inner, lease_id: &str, timeout: Duration) -> B
 /// Gives a lease back; whether the coordinator took it (or had no such
 /// lease, so nothing is left to lapse). Not taken, the lease lapses within
 /// its lease time and counts as a failure of the unit and of this worker.
+/// Once the worker is stopping it says so (where the coordinator takes
+/// it), and is granted nothing more: else its own long poll, kept for a
+/// grant on its way, took the unit straight back.
 pub(super) async fn release(w: &Inner, lease_id: &str) -> bool {
-    let path = format!("/v1/worker/leases/{}", seg(lease_id));
+    let mut path = format!("/v1/worker/leases/{}", seg(lease_id));
+    if *w.stop.borrow() && w.reg().takes_stopping {
+        path.push_str("?stopping=true");
+    }
     let r = authed(w.http.delete(url(&w.cfg.coordinator, &path)), &w.cfg.token)
         .timeout(w.bounded(Duration::from_secs(5)))
         .send()

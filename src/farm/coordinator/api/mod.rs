@@ -94,10 +94,7 @@ fn routes(state: AppState) -> Router {
         .route("/v1/worker/leases/{id}/heartbeat", post(heartbeat))
         .route("/v1/worker/leases/{id}/result", put(submit_result))
         .route("/v1/worker/leases/{id}/failure", bare(post(report_failure)))
-        .route(
-            "/v1/worker/leases/{id}",
-            bare(axum::routing::delete(release)),
-        )
+        .route("/v1/worker/leases/{id}", axum::routing::delete(release))
         .route(
             "/v1/worker/workers/{id}",
             bare(axum::routing::delete(leave)),

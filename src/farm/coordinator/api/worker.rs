@@ -100,6 +100,7 @@ pub async fn register(
         heartbeat_ms: (lease_ms / 3).max(1),
         poll_wait_ms: s.cfg.poll_wait.as_millis() as u64,
         takes_wait_ms: true,
+        takes_stopping: true,
     }))
 }
 
@@ -260,10 +261,13 @@ pub(super) async fn lease_units(
             // Woken: this poll's own share is no longer held for it.
             sc.unpark(std::mem::take(&mut parked.n));
             let leases = sc.lease_for(worker_id, max, wait, Instant::now());
-            if leases.is_empty() && wait {
+            // A stopping worker's poll is answered at once: it waits for
+            // nothing more.
+            let stopping = sc.is_stopping(worker_id);
+            if leases.is_empty() && wait && !stopping {
                 parked.n = sc.park(worker_id, max);
             }
-            Some(leases)
+            Some((leases, stopping))
         })
         .ok_or_else(|| {
             ApiError::UnknownWorker(format!(
@@ -272,7 +276,8 @@ pub(super) async fn lease_units(
                 shown(worker_id)
             ))
         })?;
-        if !leases.is_empty() || !wait {
+        let (leases, stopping) = leases;
+        if !leases.is_empty() || !wait || stopping {
             let waited = asked.elapsed();
             for l in &leases {
                 // Lease requests only: a results reply's units never wait,
@@ -963,15 +968,45 @@ pub async fn leave(State(s): State<AppState>, PathId(id): PathId) -> ApiResult<S
     Ok(StatusCode::NO_CONTENT)
 }
 
-/// Give a lease back (the worker is stopping); its unit is requeued at once.
+/// Give a lease back (the worker is stopping, or cannot start the unit);
+/// its unit is requeued at once. With `stopping=true` the lease's worker
+/// is stopping: it is granted nothing more, and a long poll of its is
+/// answered 204 at once (its own poll took the unit back).
 #[utoipa::path(delete, path = "/v1/worker/leases/{id}", tag = "worker",
-    params(("id" = String, Path, description = "Lease id")),
-    responses((status = 400, response = super::request::BadQueryOrId),
+    params(("id" = String, Path, description = "Lease id"),
+           ("stopping" = Option<bool>, Query, description = "The worker is stopping: grant it nothing more (default false)")),
+    responses((status = 400, description = "Unknown or repeated query parameter, stopping not true or false, or a malformed id", body = crate::farm::protocol::ErrorBody),
               (status = 204, description = "Released (or had already ended)"),
               (status = 404, description = "Not a lease of this farm", body = crate::farm::protocol::ErrorBody)),
     security(("worker_token" = [])))]
-pub async fn release(State(s): State<AppState>, PathId(id): PathId) -> ApiResult<StatusCode> {
-    if s.sched().release(&id) {
+pub async fn release(
+    State(s): State<AppState>,
+    PathId(id): PathId,
+    RawQuery(q): RawQuery,
+) -> ApiResult<StatusCode> {
+    let mut stopping = false;
+    for (k, v) in query_pairs(&q)? {
+        match k.as_str() {
+            "stopping" => {
+                stopping = v.parse().map_err(|_| {
+                    ApiError::BadRequest(format!(
+                        "stopping must be true or false, not {:?}",
+                        shown(&v)
+                    ))
+                })?;
+            }
+            other => return Err(unknown_query(other)),
+        }
+    }
+    let released = {
+        let mut sc = s.sched();
+        if stopping {
+            sc.release_at_stop(&id)
+        } else {
+            sc.release(&id)
+        }
+    };
+    if released {
         Ok(StatusCode::NO_CONTENT)
     } else {
         Err(ApiError::UnknownLease(format!("no lease {}", shown(&id))))

@@ -156,6 +156,10 @@ pub struct WorkerEntry {
     /// Said it stopped ([`Scheduler::leave`]): offline, and its id retired
     /// (a call under it is an unknown worker's).
     pub left: bool,
+    /// Said it is stopping ([`Scheduler::release_at_stop`]): granted
+    /// nothing more, and a long poll of its is answered empty at once. Its
+    /// heartbeats and results are taken as before, until it leaves.
+    pub stopping: bool,
 }
 
 impl WorkerEntry {
@@ -168,6 +172,7 @@ impl WorkerEntry {
             samples_done: 0,
             rate: None,
             left: false,
+            stopping: false,
         }
     }
 }
@@ -800,6 +805,7 @@ impl Scheduler {
             .filter(move |(id, w)| {
                 id.as_str() != worker_id
                     && !w.left
+                    && !w.stopping
                     && now.saturating_duration_since(w.last_seen) < self.cfg.lease
                     && !self.kept_off(run, id, now)
             })
@@ -988,6 +994,9 @@ impl Scheduler {
         // First: a worker known only from before a restart gets back its
         // slots here, which its idle share is judged by.
         self.touch_worker(worker_id, now);
+        if self.is_stopping(worker_id) {
+            return Vec::new();
+        }
         let idle = if long_poll {
             self.idle_part(worker_id, max)
         } else {
@@ -1216,11 +1225,35 @@ impl Scheduler {
         Some(held.len())
     }
 
-    /// A worker gives a lease back (shutting down): no failure is counted.
-    /// False for an id that is not one of ours; giving back a lease that
-    /// already ended changes nothing.
+    /// A worker gives a lease back (shutting down, or a unit it cannot
+    /// start): no failure is counted. False for an id that is not one of
+    /// ours; giving back a lease that already ended changes nothing.
     pub fn release(&mut self, lease_id: &str) -> bool {
         self.close_lease(lease_id).is_some() || self.unit_of(lease_id).is_some()
+    }
+
+    /// [`Scheduler::release`] by a worker that is stopping, which is
+    /// granted nothing more from now on ([`WorkerEntry::stopping`]), marked
+    /// before the unit is requeued: a long poll of its own, parked here and
+    /// woken by the requeue, took the unit straight back, and the worker
+    /// gave it back again, a round trip later (or, that release missing
+    /// its deadline, at its goodbye). A lease that already ended names no
+    /// worker, and marks none.
+    pub fn release_at_stop(&mut self, lease_id: &str) -> bool {
+        let worker = self.leases.get(lease_id).and_then(|l| l.worker_id.clone());
+        if let Some(w) = worker.and_then(|id| self.workers.get_mut(&id))
+            && !w.stopping
+        {
+            w.stopping = true;
+            // Its parked poll answers now, whether or not a unit is requeued.
+            self.work.notify_waiters();
+        }
+        self.release(lease_id)
+    }
+
+    /// Whether worker `id` said it is stopping ([`WorkerEntry::stopping`]).
+    pub fn is_stopping(&self, id: &str) -> bool {
+        self.workers.get(id).is_some_and(|w| w.stopping)
     }
 
     /// Ends a lease at its worker's word ([`Scheduler::end_lease`]), live
@@ -1869,6 +1902,8 @@ impl Scheduler {
                 let age = now.saturating_duration_since(w.last_seen);
                 let state = if w.left || age > offline_after {
                     WorkerState::Offline
+                } else if w.stopping {
+                    WorkerState::Stopping
                 } else if cur.is_empty() {
                     WorkerState::Idle
                 } else {

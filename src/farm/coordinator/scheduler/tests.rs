@@ -653,6 +653,53 @@ fn a_resumed_lease_that_fails_counts_one_failure() {
     assert_eq!(of_k(&s), (vec![1, 1, 1], Some(3)));
 }
 
+/// A release at a worker's stop marks it stopping before its unit is
+/// requeued: its own long poll, woken by the requeue, took the unit back.
+/// It is granted nothing more, and not counted as one who may take a unit
+/// another worker failed; its heartbeats go on.
+#[test]
+fn a_worker_stopping_is_granted_nothing_more() {
+    let t0 = Instant::now();
+    let mut s = sched(Duration::from_secs(10));
+    s.add_job(job(&s, "j", 0, 8, 4));
+    let a = s.register("a".into(), 2);
+    let b = s.register("b".into(), 1);
+    let held = s.lease_for(&a, 2, true, t0);
+    assert_eq!(held.len(), 2, "both units");
+    assert!(!s.is_stopping(&a));
+    assert!(
+        s.release(&held[0].lease_id),
+        "a plain release marks nothing"
+    );
+    assert!(!s.is_stopping(&a));
+    let again = s.lease_for(&a, 1, true, t0);
+    assert_eq!(again.len(), 1, "taken back after a plain release");
+    let run = s.jobs["j"].run.as_ref().expect("running");
+    assert!(s.another_may_take(run, &b, t0));
+    assert!(s.release_at_stop(&again[0].lease_id));
+    assert!(s.is_stopping(&a));
+    assert!(
+        s.lease_for(&a, 2, true, t0).is_empty(),
+        "its poll takes nothing"
+    );
+    assert!(
+        s.lease_for(&a, 2, false, t0).is_empty(),
+        "nor a results reply"
+    );
+    let run = s.jobs["j"].run.as_ref().expect("running");
+    assert!(!s.another_may_take(run, &b, t0), "a takes nothing more");
+    let beat = s.heartbeat(&held[1].lease_id, Some(a.as_str()), t0);
+    assert!(beat.is_some_and(|r| !r.cancel), "the unit it holds goes on");
+    let views = s.worker_views(t0, Duration::from_secs(60));
+    let state = views.iter().find(|v| v.id == a).map(|v| v.state);
+    assert_eq!(state, Some(WorkerState::Stopping));
+    assert_eq!(s.lease(&b, t0).map(|l| l.unit), Some(again[0].unit));
+    assert_eq!(s.leave(&a), Some(1), "the unit still under it");
+    let views = s.worker_views(t0, Duration::from_secs(60));
+    let state = views.iter().find(|v| v.id == a).map(|v| v.state);
+    assert_eq!(state, Some(WorkerState::Offline));
+}
+
 /// A worker that says it stopped is offline at once and no longer one
 /// who may take a job; the lease still under it (granted to a poll it
 /// dropped) is requeued with nobody blamed, and its id is retired.
