@@ -362,11 +362,23 @@ impl Farm {
     }
 }
 
-/// Until worker `name` holds a unit (10 s at most: then the kill goes on,
-/// and the expiry check at the end says what came of it).
-async fn wait_holding(c: &reqwest::Client, url: &str, name: &str) {
+/// Until worker `name` holds a unit, the backlog kept up meanwhile (the
+/// jobs it would hold may have ended). Given up after 30 s, which fails
+/// the test here: the kill went on, and a victim found idle at every kill
+/// after the last restart failed the expiry check at the end instead, its
+/// cause unsaid.
+async fn wait_holding(c: &reqwest::Client, url: &str, name: &str, jobs: &mut Vec<(u64, String)>) {
     let t0 = Instant::now();
-    while t0.elapsed() < Duration::from_secs(10) {
+    let mut topped = Instant::now();
+    loop {
+        assert!(
+            t0.elapsed() < Duration::from_secs(30),
+            "worker {name} held no unit within 30 s"
+        );
+        if topped.elapsed() > Duration::from_millis(500) {
+            keep_backlog(c, url, jobs).await;
+            topped = Instant::now();
+        }
         if let Ok(r) = c.get(format!("{url}/v1/workers")).send().await
             && let Ok(list) = r.json::<portalfarm::farm::protocol::WorkerList>().await
             && list
@@ -544,7 +556,7 @@ async fn jobs_survive_killed_workers_restarted_coordinator_and_cut_uploads() {
                 // killed once it holds one (a replacement started a
                 // moment before may hold none yet).
                 if last_restart.is_some_and(|r| i > r) {
-                    wait_holding(&c, &url, &farm.names[slot]).await;
+                    wait_holding(&c, &url, &farm.names[slot], &mut jobs).await;
                 }
                 tokio::task::block_in_place(|| farm.kill_worker(slot));
                 kills += 1;
