@@ -2513,14 +2513,7 @@ async fn a_grant_lost_to_a_stop_is_requeued_when_the_worker_leaves() {
     .await;
     let w = InProcessWorker::start(&proxy, 2, "stopping");
     wait_until(|| polls.load(Ordering::SeqCst) > 0, "no long poll seen").await;
-    for _ in 0..1000 {
-        if metric(&c, &s.url, "portalfarm_parked_polls").await == Some(1) {
-            break;
-        }
-        tokio::time::sleep(Duration::from_millis(10)).await;
-    }
-    let parked = metric(&c, &s.url, "portalfarm_parked_polls").await;
-    assert_eq!(parked, Some(1), "the poll never parked");
+    one_poll_parked(&c, &s.url, "the worker's poll").await;
     let j = submit_ok(&c, &s.url, &small(), 0).await;
     for _ in 0..500 {
         if metric(&c, &s.url, "portalfarm_units_total{event=\"leased\"}").await > Some(0) {
@@ -2583,14 +2576,7 @@ async fn a_stopping_worker_is_not_granted_back_what_it_gives_back() {
     .await;
     let w = InProcessWorker::start(&proxy, 2, "stopping");
     wait_until(|| fetches.load(Ordering::SeqCst) > 0, "no scene fetch seen").await;
-    for _ in 0..1000 {
-        if metric(&c, &s.url, "portalfarm_parked_polls").await == Some(1) {
-            break;
-        }
-        tokio::time::sleep(Duration::from_millis(10)).await;
-    }
-    let parked = metric(&c, &s.url, "portalfarm_parked_polls").await;
-    assert_eq!(parked, Some(1), "the second thread's poll never parked");
+    one_poll_parked(&c, &s.url, "the second thread's poll").await;
     tokio::time::timeout(Duration::from_secs(30), w.stop())
         .await
         .expect("stopped within 30 s")
@@ -2604,6 +2590,19 @@ async fn a_stopping_worker_is_not_granted_back_what_it_gives_back() {
         assert_eq!(metric(&c, &s.url, &series).await, Some(0), "{event}");
     }
     s.stop().await;
+}
+
+/// Waits up to 10 s until exactly one long poll is parked at `url`;
+/// fails the test saying `what` if none is.
+async fn one_poll_parked(c: &reqwest::Client, url: &str, what: &str) {
+    for _ in 0..1000 {
+        if metric(c, url, "portalfarm_parked_polls").await == Some(1) {
+            return;
+        }
+        tokio::time::sleep(Duration::from_millis(10)).await;
+    }
+    let parked = metric(c, url, "portalfarm_parked_polls").await;
+    panic!("{what} never parked: {parked:?} parked polls");
 }
 
 /// The status of one long poll of worker `id` for a unit.
@@ -2682,13 +2681,7 @@ async fn a_release_at_a_stop_answers_the_workers_parked_poll() {
         let (c, url, a) = (c.clone(), s.url.clone(), a.clone());
         async move { poll_status(&c, &url, &a).await }
     });
-    for _ in 0..500 {
-        if metric(&c, &s.url, "portalfarm_parked_polls").await == Some(1) {
-            break;
-        }
-        tokio::time::sleep(Duration::from_millis(10)).await;
-    }
-    assert_eq!(metric(&c, &s.url, "portalfarm_parked_polls").await, Some(1));
+    one_poll_parked(&c, &s.url, "the worker's poll").await;
     let url = format!(
         "{}/v1/worker/leases/{}?stopping=true",
         s.url, first.lease_id
@@ -2749,12 +2742,7 @@ async fn a_worker_that_left_stays_retired_after_a_restart() {
         let (c, url, a) = (c.clone(), s.url.clone(), a.clone());
         async move { poll_status(&c, &url, &a).await }
     });
-    for _ in 0..500 {
-        if metric(&c, &s.url, "portalfarm_parked_polls").await == Some(1) {
-            break;
-        }
-        tokio::time::sleep(Duration::from_millis(10)).await;
-    }
+    one_poll_parked(&c, &s.url, "a's poll").await;
     assert_eq!(leave_status(&c, &s.url, a).await, 204);
     let woken = tokio::time::timeout(Duration::from_secs(5), parked).await;
     assert_eq!(
