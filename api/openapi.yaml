@@ -575,7 +575,8 @@ paths:
         Give a lease back (the worker is stopping, or cannot start the unit);
         its unit is requeued at once. With `stopping=true` the lease's worker
         is stopping: it is granted nothing more, and a long poll of its is
-        answered 204 at once (its own poll took the unit back).
+        answered 204 at once (else, woken by the requeue, that poll would be
+        granted the unit back).
       operationId: release
       parameters:
       - name: id

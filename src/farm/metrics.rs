@@ -186,7 +186,7 @@ impl Metrics {
         gauge_family(
             &mut out,
             "portalfarm_workers",
-            "Workers seen in the last hour, by state (idle, rendering, offline).",
+            "Workers seen in the last hour, by state (idle, rendering, stopping, offline).",
             &g.workers,
         );
         let gauge = |out: &mut String, name: &str, help: &str, v: u64| {

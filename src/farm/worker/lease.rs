@@ -179,7 +179,7 @@ pub(super) async fn lease_batch(w: &Inner, max: usize) -> Result<Option<Vec<Leas
                 // that, and long polls without it wait out a lease for a
                 // unit granted as the worker's side times them out.)
                 tracing::warn!(detail, "lease request refused; asking without wait_ms");
-                w.drop_wait_ms(&reg);
+                w.downgrade(&reg, |r| r.takes_wait_ms = false);
             } else {
                 tracing::warn!(%status, detail, "lease request refused; retrying");
             }

@@ -205,15 +205,17 @@ impl Inner {
         }
     }
 
-    /// Stops sending `wait_ms` under the registration `seen` (a newer one
-    /// says anew): the coordinator refused a request that had it.
-    fn drop_wait_ms(&self, seen: &Arc<Registered>) {
+    /// Stops using what `drop` turns off under the registration `seen` (a
+    /// newer one says anew): the coordinator refused a request that had it
+    /// (`wait_ms`, `stopping=true`), a coordinator rolled back on the same
+    /// data folder, which knows this worker's id, so no new registration
+    /// comes to say it.
+    fn downgrade(&self, seen: &Arc<Registered>, drop: impl FnOnce(&mut Registered)) {
         let mut r = self.reg.write().unwrap_or_else(|p| p.into_inner());
         if Arc::ptr_eq(&r, seen) {
-            *r = Arc::new(Registered {
-                takes_wait_ms: false,
-                ..(**seen).clone()
-            });
+            let mut reg = (**seen).clone();
+            drop(&mut reg);
+            *r = Arc::new(reg);
         }
     }
 

@@ -369,35 +369,74 @@ async fn releases_after_a_stop_end_within_its_time() {
     assert_eq!(stop.elapsed(), end + STOP_LEAVE, "{:?}", t3.elapsed());
 }
 
-/// A release says the worker is stopping once it is, and only to a
-/// coordinator whose registration says it takes that (an older one
-/// refuses the query, and the lease would lapse).
+/// A release says the worker is stopping once it is (`halt`, set a moment
+/// before `stop`, counts), and only to a coordinator whose registration
+/// says it takes that. One that refuses the query naming it (an older
+/// coordinator rolled back on the same data folder, which knows this
+/// worker's id) gets the release again without it, and no more: every
+/// lease given back at the stop failed, and lapsed unless the goodbye came.
 #[tokio::test]
 async fn a_release_says_stopping_only_once_stopped_and_only_when_taken() {
     let queries = Arc::new(Mutex::new(Vec::new()));
-    let seen = queries.clone();
+    let refuse = Arc::new(AtomicBool::new(false));
+    let (seen, refusing) = (queries.clone(), refuse.clone());
     let router = Router::new().route(
         "/v1/worker/leases/{id}",
         delete(move |axum::extract::RawQuery(q): axum::extract::RawQuery| {
-            let seen = seen.clone();
+            let (seen, refusing) = (seen.clone(), refusing.clone());
             async move {
+                let refused = q.is_some() && refusing.load(Ordering::Relaxed);
                 seen.lock().expect("queries").push(q);
-                StatusCode::NO_CONTENT
+                if refused {
+                    let body = ErrorBody {
+                        error: "bad_request".into(),
+                        detail: "unknown query parameter \"stopping\"".into(),
+                        line: None,
+                    };
+                    axum::response::IntoResponse::into_response((
+                        StatusCode::BAD_REQUEST,
+                        Json(body),
+                    ))
+                } else {
+                    axum::response::IntoResponse::into_response(StatusCode::NO_CONTENT)
+                }
             }
         }),
     );
     let base = serve(router).await;
     let (w, stop) = inner(&base, 1);
     assert!(release(&w, "l_1").await);
-    let _ = stop.send(true);
+    w.halt.store(true, Ordering::Relaxed);
     assert!(release(&w, "l_2").await);
+    let _ = stop.send(true);
+    assert!(release(&w, "l_3").await);
+    refuse.store(true, Ordering::Relaxed);
+    assert!(release(&w, "l_4").await, "given back without the query");
+    assert!(release(&w, "l_5").await);
+    let got = queries.lock().expect("queries").clone();
+    let stopping = Some("stopping=true".to_string());
+    assert_eq!(
+        got,
+        [
+            None,
+            stopping.clone(),
+            stopping.clone(),
+            stopping,
+            None,
+            None
+        ]
+    );
+    assert!(!w.reg().takes_stopping);
+    // Not told: never sent.
+    queries.lock().expect("queries").clear();
+    let (w, stop) = inner(&base, 1);
     w.set_reg(Registered {
         takes_stopping: false,
         ..(*w.reg()).clone()
     });
-    assert!(release(&w, "l_3").await);
-    let got = queries.lock().expect("queries").clone();
-    assert_eq!(got, [None, Some("stopping=true".to_string()), None]);
+    let _ = stop.send(true);
+    assert!(release(&w, "l_6").await);
+    assert_eq!(*queries.lock().expect("queries"), [None]);
 }
 
 /// A TLS listener on 127.0.0.1 with a self-signed certificate (which no
@@ -1772,7 +1811,7 @@ async fn lease_requests_carry_wait_ms_only_when_the_coordinator_takes_it() {
                         return (StatusCode::BAD_REQUEST, Json(body)).into_response();
                     }
                     tokio::time::sleep(Duration::from_millis(100)).await;
-                    StatusCode::NO_CONTENT.into_response()
+                    axum::response::IntoResponse::into_response(StatusCode::NO_CONTENT)
                 }),
             );
         let (shutdown_tx, worker) = one_thread_worker(router).await;

@@ -1,7 +1,7 @@
 //! One unit's life on a worker: its scene, its render queued on the pool, its
 //! heartbeats, and its release or failure report.
 
-use super::http::{MAX_SHORT_REPLY, answers, authed, read_json, seg, url};
+use super::http::{MAX_SHORT_REPLY, answers, authed, read_json, refusal_detail, seg, url};
 use super::lease::lease_problem;
 use super::scenes::scene_for;
 use super::upload::{Done, KeepAlive, still_useful};
@@ -412,15 +412,29 @@ pub(super) async fn heartbeat(w: &Inner, lease_id: &str, timeout: Duration) -> B
 /// it), and is granted nothing more: else its own long poll, kept for a
 /// grant on its way, took the unit straight back.
 pub(super) async fn release(w: &Inner, lease_id: &str) -> bool {
-    let mut path = format!("/v1/worker/leases/{}", seg(lease_id));
-    if *w.stop.borrow() && w.reg().takes_stopping {
-        path.push_str("?stopping=true");
-    }
-    let r = authed(w.http.delete(url(&w.cfg.coordinator, &path)), &w.cfg.token)
-        .timeout(w.bounded(Duration::from_secs(5)))
-        .send()
-        .await;
-    match taken(r).await {
+    let reg = w.reg();
+    // `halt` comes a moment before `stop`: a queued unit its render
+    // thread skipped for it is released in between.
+    let stopping = reg.takes_stopping && (w.halt.load(Ordering::Relaxed) || *w.stop.borrow());
+    let outcome = match send_release(w, lease_id, stopping).await {
+        Ok(r) if stopping && r.status() == StatusCode::BAD_REQUEST => {
+            let detail = refusal_detail(r).await;
+            // Only the coordinator's word naming the parameter, as for
+            // `wait_ms`: a coordinator rolled back past it refuses it.
+            if detail.contains("stopping") {
+                tracing::warn!(
+                    detail,
+                    "release refused; giving leases back without stopping=true"
+                );
+                w.downgrade(&reg, |r| r.takes_stopping = false);
+                taken(send_release(w, lease_id, false).await).await
+            } else {
+                Err(format!("HTTP 400: {detail}"))
+            }
+        }
+        r => taken(r).await,
+    };
+    match outcome {
         Ok(()) => {
             tracing::info!(lease = %lease_id, "lease released");
             true
@@ -435,6 +449,22 @@ pub(super) async fn release(w: &Inner, lease_id: &str) -> bool {
             false
         }
     }
+}
+
+/// `DELETE`s lease `lease_id`, saying the worker is `stopping`.
+async fn send_release(
+    w: &Inner,
+    lease_id: &str,
+    stopping: bool,
+) -> Result<reqwest::Response, reqwest::Error> {
+    let mut path = format!("/v1/worker/leases/{}", seg(lease_id));
+    if stopping {
+        path.push_str("?stopping=true");
+    }
+    authed(w.http.delete(url(&w.cfg.coordinator, &path)), &w.cfg.token)
+        .timeout(w.bounded(Duration::from_secs(5)))
+        .send()
+        .await
 }
 
 /// Tells the coordinator this worker stopped, once its leases are given

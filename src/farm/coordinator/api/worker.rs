@@ -971,7 +971,8 @@ pub async fn leave(State(s): State<AppState>, PathId(id): PathId) -> ApiResult<S
 /// Give a lease back (the worker is stopping, or cannot start the unit);
 /// its unit is requeued at once. With `stopping=true` the lease's worker
 /// is stopping: it is granted nothing more, and a long poll of its is
-/// answered 204 at once (its own poll took the unit back).
+/// answered 204 at once (else, woken by the requeue, that poll would be
+/// granted the unit back).
 #[utoipa::path(delete, path = "/v1/worker/leases/{id}", tag = "worker",
     params(("id" = String, Path, description = "Lease id"),
            ("stopping" = Option<bool>, Query, description = "The worker is stopping: grant it nothing more (default false)")),

@@ -1234,11 +1234,11 @@ impl Scheduler {
 
     /// [`Scheduler::release`] by a worker that is stopping, which is
     /// granted nothing more from now on ([`WorkerEntry::stopping`]), marked
-    /// before the unit is requeued: a long poll of its own, parked here and
-    /// woken by the requeue, took the unit straight back, and the worker
-    /// gave it back again, a round trip later (or, that release missing
-    /// its deadline, at its goodbye). A lease that already ended names no
-    /// worker, and marks none.
+    /// in the same step as the requeue: a long poll of its own, parked here
+    /// and woken by the requeue, finds it marked (it took the unit straight
+    /// back, and the worker gave it back again, a round trip later, or,
+    /// that release missing its deadline, at its goodbye). The worker is
+    /// the lease's: one that already ended names none, and marks none.
     pub fn release_at_stop(&mut self, lease_id: &str) -> bool {
         let worker = self.leases.get(lease_id).and_then(|l| l.worker_id.clone());
         if let Some(w) = worker.and_then(|id| self.workers.get_mut(&id))
