@@ -2547,15 +2547,7 @@ async fn a_stopping_worker_is_not_granted_back_what_it_gives_back() {
     })
     .await;
     let c = http();
-    let one_unit = SettingsOverrides {
-        width: Some(8),
-        height: Some(8),
-        spp: Some(2),
-        tile: Some(8),
-        samples_per_pass: Some(2),
-        ..Default::default()
-    };
-    let j = submit_ok(&c, &s.url, &one_unit, 0).await;
+    let j = submit_ok(&c, &s.url, &one_unit(), 0).await;
     let (fetches, releases) = (Counter::default(), Counter::default());
     let (fetched, released) = (fetches.clone(), releases.clone());
     // The scene never comes: the unit is held, fetching, at the stop.
@@ -2663,11 +2655,7 @@ async fn a_release_at_a_stop_answers_the_workers_parked_poll() {
     let a = farm_support::register(&c, &s.url).await.worker_id;
     let two_units = SettingsOverrides {
         width: Some(16),
-        height: Some(8),
-        spp: Some(2),
-        tile: Some(8),
-        samples_per_pass: Some(2),
-        ..Default::default()
+        ..one_unit()
     };
     let j = submit_ok(&c, &s.url, &two_units, 0).await;
     let first = farm_support::lease(&c, &s.url, &a).await.expect("unit 0");
