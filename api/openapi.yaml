@@ -188,7 +188,7 @@ paths:
               schema:
                 $ref: '#/components/schemas/ErrorBody'
         '503':
-          description: '`queue_full`: the unfinished jobs hold as many work units as `--max-open-units` allows, are as many as `--max-open-jobs` allows, or hold as many bytes of scenes as `--max-open-scene-bytes` allows (the detail says which and how many), or `unavailable`: its store could not record the job. Retry after `Retry-After` seconds (with the same Idempotency-Key, the job is not made twice)'
+          description: '`queue_full`: the unfinished jobs hold as many work units as `--max-open-units` allows, are as many as `--max-open-jobs` allows, or hold as many bytes of scenes as `--max-open-scene-bytes` allows (the detail says which and how many), `unavailable`: its store could not record the job, or `busy`: a body without Content-Length grew past 1 MiB while other submissions held the memory it needed. Retry after `Retry-After` seconds (with the same Idempotency-Key, the job is not made twice)'
           headers:
             Retry-After:
               schema:
@@ -787,7 +787,7 @@ paths:
               schema:
                 $ref: '#/components/schemas/ErrorBody'
         '503':
-          description: Not durable yet; retry
+          description: 'Not durable yet; or `busy`: a body without Content-Length grew past 1 MiB while other uploads held the memory it needed; retry'
           content:
             application/json:
               schema:
@@ -906,7 +906,7 @@ paths:
               schema:
                 $ref: '#/components/schemas/ErrorBody'
         '503':
-          description: Not durable yet; nothing was applied; retry
+          description: 'Not durable yet; nothing was applied; or `busy`: a body without Content-Length grew past 1 MiB while other uploads held the memory it needed; retry'
           content:
             application/json:
               schema:

@@ -1853,10 +1853,14 @@ async fn batch_leases_results_fencing_and_image() {
     assert!(ls.iter().all(|l| l.job_id == j.id && l.deadline_ms > 0));
     let scene = scene_for(&c, url, &ls[0].scene_hash).await;
 
-    // One batch: good, bad (wrong sample count), unknown lease, good, and
-    // the first result again. Each item is judged on its own.
+    // One batch: good, bad (wrong sample count), unknown lease, good, the
+    // first result again, and a good copy of the bad one (a lease's later
+    // copies are duplicates whatever the first was: the bad one reopened
+    // the unit, which the good one then took). Each item is judged on its
+    // own.
     let good0 = render_unit(&scene, &ls[0]);
     let bad1 = render_tile(&scene, &ls[1].settings, ls[1].rect, 0..3).encode();
+    let good1 = render_unit(&scene, &ls[1]);
     let good2 = render_unit(&scene, &ls[2]);
     let body = encode_result_batch([
         (ls[0].lease_id.as_str(), good0.as_slice()),
@@ -1864,6 +1868,7 @@ async fn batch_leases_results_fencing_and_image() {
         ("l_nope", good2.as_slice()),
         (ls[2].lease_id.as_str(), good2.as_slice()),
         (ls[0].lease_id.as_str(), good0.as_slice()),
+        (ls[1].lease_id.as_str(), good1.as_slice()),
     ]);
     let q = format!("worker_id={}&lease=2", w.worker_id);
     // (Media types are case-insensitive.)
@@ -1878,7 +1883,17 @@ async fn batch_leases_results_fencing_and_image() {
     let rep: ResultBatchReply = r.json().await.expect("reply");
     let st: Vec<_> = rep.results.iter().map(|r| r.status).collect();
     use BatchItemStatus::*;
-    assert_eq!(st, [Accepted, Rejected, UnknownLease, Accepted, Duplicate]);
+    assert_eq!(
+        st,
+        [
+            Accepted,
+            Rejected,
+            UnknownLease,
+            Accepted,
+            Duplicate,
+            Duplicate
+        ]
+    );
     assert!(rep.results[1].error.is_some());
     assert_eq!(rep.results[2].lease_id, "l_nope");
     // The rejected unit went back to the queue and is leased first.

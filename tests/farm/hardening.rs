@@ -193,6 +193,100 @@ async fn chunked_body_stops_being_read_at_the_limit() {
     s.stop().await;
 }
 
+/// Opens `POST /v1/jobs` with a chunked body and sends `sent` of it as one
+/// chunk, leaving the rest owed.
+async fn chunked_submission(addr: std::net::SocketAddr, sent: &[u8]) -> TcpStream {
+    let mut st = TcpStream::connect(addr).await.expect("connect");
+    let head = format!(
+        "POST /v1/jobs HTTP/1.1\r\nhost: {addr}\r\ncontent-type: application/json\r\ntransfer-encoding: chunked\r\n\r\n{:x}\r\n",
+        sent.len()
+    );
+    st.write_all(head.as_bytes()).await.expect("head");
+    st.write_all(sent).await.expect("chunk");
+    st.write_all(b"\r\n").await.expect("chunk end");
+    st
+}
+
+/// Ends a chunked body and reads the answer's status.
+async fn end_chunked(mut st: TcpStream) -> String {
+    st.write_all(b"0\r\n\r\n").await.expect("last chunk");
+    read_head(&mut st).await
+}
+
+/// A job request whose body is `pad` bytes longer than it, in whitespace.
+fn padded_job(pad: usize) -> Vec<u8> {
+    let mut body = serde_json::to_vec(&serde_json::json!({"scene": SCENE})).expect("json");
+    body.resize(body.len() + pad, b' ');
+    body
+}
+
+#[tokio::test]
+async fn a_chunked_submission_does_not_shut_out_the_others() {
+    let s = Server::start(|c| c.body_timeout = Duration::from_secs(300)).await;
+    // Charged its whole limit up front (48 MiB, more than the 32 MiB of the
+    // scene budget), this one held every submission off until its body
+    // came or its deadline passed.
+    let trickling = chunked_submission(s.addr, b"{\"scene\": \"").await;
+    // (Its handler is waiting for the rest by now.)
+    tokio::time::sleep(Duration::from_millis(300)).await;
+    let c = http();
+    let o = SettingsOverrides {
+        spp: Some(1),
+        ..small()
+    };
+    tokio::time::timeout(PATIENCE, submit(&c, &s.url, &o))
+        .await
+        .expect("a sized submission waited behind a chunked one");
+    drop(trickling);
+    s.stop().await;
+}
+
+#[tokio::test]
+async fn a_chunked_body_grows_only_into_free_memory() {
+    // A scene budget of 2 MiB; a chunked body is charged 1 MiB first.
+    let s = Server::start(|c| {
+        c.max_scene_bytes = 1 << 20;
+        c.body_timeout = Duration::from_secs(300);
+    })
+    .await;
+    let body = padded_job(3 << 19); // 1.5 MiB and a bit
+    // With the budget free it grows to what it needs, and is taken.
+    let st = chunked_submission(s.addr, &body).await;
+    let head = end_chunked(st).await;
+    assert_eq!(status_of(&head), Some(201), "{head}");
+
+    // A sized body owed in full holds 0.75 MiB of the budget meanwhile.
+    let mut holder = TcpStream::connect(s.addr).await.expect("connect");
+    let held = format!(
+        "POST /v1/jobs HTTP/1.1\r\nhost: {}\r\ncontent-type: application/json\r\ncontent-length: {}\r\n\r\n",
+        s.addr,
+        3 << 18
+    );
+    holder.write_all(held.as_bytes()).await.expect("head");
+    tokio::time::sleep(Duration::from_millis(300)).await;
+    // The chunked body cannot grow past its first MiB: answered at once,
+    // not after the holder's deadline.
+    let mut st = chunked_submission(s.addr, &body).await;
+    let head = read_head(&mut st).await;
+    assert_eq!(status_of(&head), Some(503), "{head}");
+    assert!(
+        head.to_ascii_lowercase().contains("retry-after: 1"),
+        "{head}"
+    );
+    let (rest, _) = read_all(&mut st).await;
+    let rest = String::from_utf8_lossy(&rest);
+    assert!(
+        rest.contains("\"busy\"") && rest.contains("Content-Length"),
+        "{rest}"
+    );
+    // One below its first charge is taken while the holder waits.
+    let st = chunked_submission(s.addr, &padded_job(1 << 19)).await;
+    let head = end_chunked(st).await;
+    assert_eq!(status_of(&head), Some(201), "{head}");
+    drop(holder);
+    s.stop().await;
+}
+
 #[tokio::test]
 async fn half_header_line_is_disconnected_after_the_header_timeout() {
     let timeout = Duration::from_millis(400);

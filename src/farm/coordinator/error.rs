@@ -49,6 +49,10 @@ pub enum ApiError {
     /// Storage or another internal part failed; the cause is logged only.
     #[error("unavailable")]
     Unavailable(String),
+    /// Other requests hold the memory this one needs (its detail says
+    /// what); retry in a moment.
+    #[error("busy")]
+    Busy(String),
 }
 
 impl ApiError {
@@ -68,7 +72,9 @@ impl ApiError {
             ApiError::Conflict(_) => StatusCode::CONFLICT,
             ApiError::UnsupportedMedia(_) => StatusCode::UNSUPPORTED_MEDIA_TYPE,
             ApiError::MethodNotAllowed => StatusCode::METHOD_NOT_ALLOWED,
-            ApiError::QueueFull(_) | ApiError::Unavailable(_) => StatusCode::SERVICE_UNAVAILABLE,
+            ApiError::QueueFull(_) | ApiError::Unavailable(_) | ApiError::Busy(_) => {
+                StatusCode::SERVICE_UNAVAILABLE
+            }
         }
     }
 
@@ -90,6 +96,7 @@ impl ApiError {
             ApiError::MethodNotAllowed => "method_not_allowed",
             ApiError::QueueFull(_) => "queue_full",
             ApiError::Unavailable(_) => "unavailable",
+            ApiError::Busy(_) => "busy",
         }
     }
 
@@ -106,7 +113,8 @@ impl ApiError {
             | ApiError::Conflict(d)
             | ApiError::UnsupportedMedia(d)
             | ApiError::Forbidden(d)
-            | ApiError::QueueFull(d) => (d.clone(), None),
+            | ApiError::QueueFull(d)
+            | ApiError::Busy(d) => (d.clone(), None),
             ApiError::InvalidScene { detail, line } => (detail.clone(), *line),
             // Say nothing about which token or why.
             ApiError::Unauthorized => ("missing or invalid bearer token".to_string(), None),
@@ -139,6 +147,7 @@ impl IntoResponse for ApiError {
         let retry = match self {
             ApiError::QueueFull(_) => Some("30"),
             ApiError::Unavailable(_) => Some("5"),
+            ApiError::Busy(_) => Some("1"),
             _ => None,
         };
         if let Some(secs) = retry {

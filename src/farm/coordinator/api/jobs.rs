@@ -15,7 +15,8 @@ use tokio::sync::broadcast;
 
 use super::ApiResult;
 use super::request::{
-    PathId, job_body_limit, parse_json, query_pairs, read_body, require_json, shown, unknown_query,
+    Budget, PathId, job_body_limit, parse_json, query_pairs, read_body_in_budget, require_json,
+    shown, unknown_query,
 };
 use crate::farm::coordinator::error::ApiError;
 use crate::farm::coordinator::key_locks::KeyGuard;
@@ -63,7 +64,7 @@ pub(super) fn job_response(status: StatusCode, job: Job) -> Response {
         (status = 413, description = "Scene or body too large (a scene's canonical JSON larger than `--max-open-scene-bytes` too)", body = crate::farm::protocol::ErrorBody),
         (status = 415, description = "Not JSON", body = crate::farm::protocol::ErrorBody),
         (status = 422, description = "Invalid scene (with line) or settings", body = crate::farm::protocol::ErrorBody),
-        (status = 503, description = "`queue_full`: the unfinished jobs hold as many work units as `--max-open-units` allows, are as many as `--max-open-jobs` allows, or hold as many bytes of scenes as `--max-open-scene-bytes` allows (the detail says which and how many), or `unavailable`: its store could not record the job. Retry after `Retry-After` seconds (with the same Idempotency-Key, the job is not made twice)", body = crate::farm::protocol::ErrorBody,
+        (status = 503, description = "`queue_full`: the unfinished jobs hold as many work units as `--max-open-units` allows, are as many as `--max-open-jobs` allows, or hold as many bytes of scenes as `--max-open-scene-bytes` allows (the detail says which and how many), `unavailable`: its store could not record the job, or `busy`: a body without Content-Length grew past 1 MiB while other submissions held the memory it needed. Retry after `Retry-After` seconds (with the same Idempotency-Key, the job is not made twice)", body = crate::farm::protocol::ErrorBody,
          headers(("Retry-After" = u32, description = "Seconds to wait before a retry"))),
     ),
     security(("client_token" = [])))]
@@ -89,8 +90,13 @@ pub async fn create_job(
         Some(k) => Some(s.submitting.lock(k).await),
         None => None,
     };
-    let parsing = submission_permit(&s, declared, limit).await?;
-    let bytes = read_body(body, limit).await?;
+    let budget = Budget {
+        sem: &s.scene_bytes,
+        unit: 1,
+        cap: crate::farm::coordinator::scene_budget(&s.cfg),
+    };
+    // Held while the scene is parsed and built (`parse_scene_in_budget`).
+    let (bytes, parsing) = read_body_in_budget(body, limit, budget).await?;
     let request_hash = scene_io::hash_bytes(&bytes);
     if let Some(k) = &key
         && let Some(r) = idempotent_replay(&s, k, &request_hash)
@@ -98,6 +104,9 @@ pub async fn create_job(
         return r;
     }
     let submit = parse_submission(&s, &bytes)?;
+    // The scene text is copied out; the rest waits for the store, outside
+    // the budget.
+    drop(bytes);
     let limits = scene_limits(&s.cfg.limits, &submit.settings);
     let (desc, scene_json) = parse_scene_in_budget(parsing, submit.scene, limits).await?;
     let settings = submit
@@ -232,28 +241,6 @@ fn parse_submission(s: &Shared, bytes: &[u8]) -> ApiResult<SubmitJob> {
         name: sub.name,
         priority: sub.priority,
     })
-}
-
-/// Leave to read, parse and build a submission of at most `limit` bytes:
-/// its `declared` length if it has one, else `limit`, within
-/// [`crate::farm::coordinator::scene_budget`] (a larger one waits for all
-/// of it). Taken before the body is read, as a result upload's is: a
-/// hundred 48 MiB bodies read at once were 4.8 GB outside any budget.
-async fn submission_permit(
-    s: &Shared,
-    declared: Option<u64>,
-    limit: usize,
-) -> ApiResult<tokio::sync::OwnedSemaphorePermit> {
-    // (A body with no declared length may be as long as the limit.)
-    let bytes = declared.unwrap_or(limit as u64);
-    let cost = u32::try_from(bytes)
-        .unwrap_or(u32::MAX)
-        .clamp(1, crate::farm::coordinator::scene_budget(&s.cfg));
-    s.scene_bytes
-        .clone()
-        .acquire_many_owned(cost)
-        .await
-        .map_err(|e| ApiError::Unavailable(e.to_string()))
 }
 
 /// The limits a submitted scene is read with: the scene defaults, and this

@@ -2,6 +2,7 @@
 //! under a size limit and a deadline, JSON, query strings, and JSON answers
 //! sized ahead.
 
+use std::sync::Arc;
 use std::time::Duration;
 
 use axum::body::{Body, Bytes};
@@ -9,7 +10,9 @@ use axum::extract::{FromRequestParts, Path, Request, State};
 use axum::http::{HeaderMap, HeaderValue, header};
 use axum::middleware::Next;
 use axum::response::{IntoResponse, Response};
+use http_body_util::BodyExt;
 use serde::de::DeserializeOwned;
+use tokio::sync::{AcquireError, OwnedSemaphorePermit, Semaphore, TryAcquireError};
 
 use super::ApiResult;
 use crate::farm::coordinator::AppState;
@@ -42,24 +45,121 @@ impl<S: Send + Sync> FromRequestParts<S> for PathId {
 /// being read at the limit: either way hyper then closes the connection
 /// rather than drain the rest.
 pub(super) async fn read_body(body: Body, limit: usize) -> ApiResult<Bytes> {
-    let too_large = || ApiError::TooLarge(format!("body larger than {limit} bytes"));
     if http_body::Body::size_hint(&body).lower() > limit as u64 {
-        return Err(too_large());
+        return Err(too_large(limit));
     }
-    axum::body::to_bytes(body, limit).await.map_err(|e| {
-        let e = e.into_inner();
-        let mut cause: Option<&(dyn std::error::Error + 'static)> = Some(&*e);
-        while let Some(c) = cause {
-            if c.is::<http_body_util::LengthLimitError>() {
-                return too_large();
-            }
-            if c.is::<BodyTimeout>() {
-                return ApiError::Timeout(c.to_string());
-            }
-            cause = c.source();
+    axum::body::to_bytes(body, limit)
+        .await
+        .map_err(|e| read_error(e, limit))
+}
+
+fn too_large(limit: usize) -> ApiError {
+    ApiError::TooLarge(format!("body larger than {limit} bytes"))
+}
+
+/// What a body that could not be read is answered with: past its limit
+/// (413), past its deadline (408), else cut off (400).
+fn read_error(e: axum::Error, limit: usize) -> ApiError {
+    let e = e.into_inner();
+    let mut cause: Option<&(dyn std::error::Error + 'static)> = Some(&*e);
+    while let Some(c) = cause {
+        if c.is::<http_body_util::LengthLimitError>() {
+            return too_large(limit);
         }
-        ApiError::BadRequest(format!("could not read body: {e}"))
-    })
+        if c.is::<BodyTimeout>() {
+            return ApiError::Timeout(c.to_string());
+        }
+        cause = c.source();
+    }
+    ApiError::BadRequest(format!("could not read body: {e}"))
+}
+
+/// A memory budget for request bodies: `sem`'s permits, each `unit` bytes,
+/// at most `cap` of them to one body (a body larger than that holds all of
+/// them, so it waits for the others to end).
+pub(super) struct Budget<'a> {
+    pub sem: &'a Arc<Semaphore>,
+    pub unit: u64,
+    pub cap: u32,
+}
+
+impl Budget<'_> {
+    /// Permits for `bytes`, at most `cap`.
+    fn permits(&self, bytes: u64) -> u32 {
+        u32::try_from(bytes.div_ceil(self.unit.max(1)))
+            .unwrap_or(u32::MAX)
+            .min(self.cap)
+    }
+}
+
+/// What a body without a declared length (chunked) is charged before it is
+/// read. It takes more only as it grows, doubling, and only what the budget
+/// has free at that moment: else it is answered 503 `busy`. Charged its
+/// whole limit up front, as before, a chunked submission of a kilobyte
+/// waited for every other one and then shut all others out while it
+/// arrived (for the body deadline, 60 s, if it trickled); and two half-read
+/// bodies each waiting for more would wait for each other for good.
+pub(super) const UNSIZED_FIRST_BYTES: u64 = 1 << 20;
+
+/// Reads a whole body of at most `limit` bytes (as [`read_body`]) holding
+/// its share of `budget`, which it returns with the bytes to hold while
+/// they are used. A declared length is charged whole before a byte is read
+/// (waiting for it in turn); a body without one, see
+/// [`UNSIZED_FIRST_BYTES`].
+pub(super) async fn read_body_in_budget(
+    body: Body,
+    limit: usize,
+    budget: Budget<'_>,
+) -> ApiResult<(Bytes, OwnedSemaphorePermit)> {
+    let closed = |e: AcquireError| ApiError::Unavailable(e.to_string());
+    let declared = http_body::Body::size_hint(&body).upper();
+    if let Some(n) = declared {
+        if n > limit as u64 {
+            // Refused unread, without waiting for the budget.
+            return Err(too_large(limit));
+        }
+        let held = budget
+            .sem
+            .clone()
+            .acquire_many_owned(budget.permits(n))
+            .await;
+        let held = held.map_err(closed)?;
+        return Ok((read_body(body, limit).await?, held));
+    }
+    let first = budget.permits(UNSIZED_FIRST_BYTES.min(limit as u64));
+    let held = budget.sem.clone().acquire_many_owned(first).await;
+    let mut held = held.map_err(closed)?;
+    let (mut body, mut read) = (body, Vec::new());
+    while let Some(frame) = body.frame().await {
+        let frame = frame.map_err(|e| read_error(e, limit))?;
+        let Ok(data) = frame.into_data() else {
+            continue; // trailers
+        };
+        let len = read.len() + data.len();
+        if len > limit {
+            return Err(too_large(limit));
+        }
+        let (need, have) = (budget.permits(len as u64), held.num_permits() as u32);
+        if need > have {
+            let want = need.max(have.saturating_mul(2)).min(budget.cap);
+            match budget.sem.clone().try_acquire_many_owned(want - have) {
+                Ok(more) => held.merge(more),
+                Err(TryAcquireError::Closed) => {
+                    return Err(ApiError::Unavailable("body budget closed".into()));
+                }
+                Err(TryAcquireError::NoPermits) => {
+                    return Err(ApiError::Busy(format!(
+                        "other request bodies hold the memory this one needs: a body \
+                         without Content-Length takes more than {UNSIZED_FIRST_BYTES} bytes \
+                         only of memory free at once; retry, or send Content-Length to wait \
+                         for it"
+                    )));
+                }
+            }
+        }
+        read.extend_from_slice(&data);
+    }
+    Ok((Bytes::from(read), held))
 }
 
 /// The error a body past its deadline ends with.

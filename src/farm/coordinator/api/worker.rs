@@ -2,6 +2,7 @@
 //! heartbeat, send results (one or a batch), report a failure, release,
 //! leave (a worker that stops).
 
+use std::collections::HashSet;
 use std::time::{Duration, Instant};
 
 use axum::body::Body;
@@ -12,7 +13,8 @@ use tracing::Instrument;
 
 use super::ApiResult;
 use super::request::{
-    PathId, json_body, json_sized, query_pairs, read_body, require_media, shown, unknown_query,
+    Budget, PathId, json_body, json_sized, query_pairs, read_body_in_budget, require_media, shown,
+    unknown_query,
 };
 use crate::farm::coordinator::error::ApiError;
 use crate::farm::coordinator::scheduler::{
@@ -409,7 +411,7 @@ pub async fn heartbeat(
               (status = 413, description = "Body larger than the unit allows", body = crate::farm::protocol::ErrorBody),
               (status = 415, description = "Not application/octet-stream", body = crate::farm::protocol::ErrorBody),
               (status = 422, description = "Wrong rectangle, size or sample counts", body = crate::farm::protocol::ErrorBody),
-              (status = 503, description = "Not durable yet; retry", body = crate::farm::protocol::ErrorBody)),
+              (status = 503, description = "Not durable yet; or `busy`: a body without Content-Length grew past 1 MiB while other uploads held the memory it needed; retry", body = crate::farm::protocol::ErrorBody)),
     security(("worker_token" = [])))]
 pub async fn submit_result(
     State(s): State<AppState>,
@@ -462,9 +464,8 @@ async fn accept_result(
         return Err(ApiError::UnknownLease(format!("no lease {}", shown(&id))));
     };
     let (rect, limit) = (*rect, result_limit(*rect, samples));
-    let _body_memory = body_permit(&s, declared_len(&body), limit).await?;
-    let bytes = match read_body(body, limit).await {
-        Ok(b) => b,
+    let (bytes, _body_memory) = match read_body_in_budget(body, limit, result_budget(&s)).await {
+        Ok(read) => read,
         Err(e) => {
             // Only an oversized body is the worker's fault. A body cut by the
             // network says nothing about the unit: the lease stays, and the
@@ -720,33 +721,14 @@ async fn result_permit(s: &Shared, pixels: u64) -> ApiResult<tokio::sync::OwnedS
         .map_err(|e| ApiError::Unavailable(e.to_string()))
 }
 
-/// A body's declared length (its `Content-Length`), if it has one.
-fn declared_len(body: &Body) -> Option<u64> {
-    http_body::Body::size_hint(body).upper()
-}
-
-/// Leave to read and hold a result body of at most `limit` bytes: its
-/// `declared` length if it has one, else `limit`, within
-/// [`crate::farm::coordinator::RESULT_BODY_KIB`] (a larger one waits for
-/// all of it). Held while the request is served.
-async fn body_permit(
-    s: &Shared,
-    declared: Option<u64>,
-    limit: usize,
-) -> ApiResult<tokio::sync::OwnedSemaphorePermit> {
-    let bytes = match declared {
-        // Refused unread (`read_body`), not after a wait.
-        Some(n) if n > limit as u64 => 0,
-        Some(n) => n,
-        None => limit as u64,
-    };
-    let kib = bytes.div_ceil(1024);
-    let want = kib.min(u64::from(crate::farm::coordinator::RESULT_BODY_KIB)) as u32;
-    s.result_body_kib
-        .clone()
-        .acquire_many_owned(want)
-        .await
-        .map_err(|e| ApiError::Unavailable(e.to_string()))
+/// Result bodies' memory ([`crate::farm::coordinator::RESULT_BODY_KIB`]),
+/// held from before a body is read until its request is served.
+fn result_budget(s: &Shared) -> Budget<'_> {
+    Budget {
+        sem: &s.result_body_kib,
+        unit: 1024,
+        cap: crate::farm::coordinator::RESULT_BODY_KIB,
+    }
 }
 
 /// The longest result body a unit may have.
@@ -767,6 +749,21 @@ pub(super) fn validate_result(
     let n = samples.end - samples.start;
     if let Some(p) = tile.pixels.iter().find(|p| p.count != n) {
         return Err(format!("a pixel has {} samples; the unit has {n}", p.count));
+    }
+    // Each sample adds an i64 (`render::film::to_fixed`). A sum past what
+    // n of them make saturates the pixel's merge (`PixelSum::merge`),
+    // swallowing the other passes' samples of it, and with sums of both
+    // signs makes the image depend on the merge order.
+    let most = i128::from(n) * i128::from(i64::MAX);
+    let least = i128::from(n) * i128::from(i64::MIN);
+    if tile
+        .pixels
+        .iter()
+        .any(|p| p.sum.iter().any(|s| !(least..=most).contains(s)))
+    {
+        return Err(format!(
+            "a pixel's sums are more than {n} samples add up to"
+        ));
     }
     let nf = &tile.non_finite;
     let all = u64::from(n) * rect.area() as u64;
@@ -815,7 +812,7 @@ pub(super) fn validate_result(
               (status = 400, description = "Malformed batch framing or query, or more than 256 items or leases", body = crate::farm::protocol::ErrorBody),
               (status = 413, description = "Body larger than 64 MiB", body = crate::farm::protocol::ErrorBody),
               (status = 415, description = "Not application/octet-stream", body = crate::farm::protocol::ErrorBody),
-              (status = 503, description = "Not durable yet; nothing was applied; retry", body = crate::farm::protocol::ErrorBody)),
+              (status = 503, description = "Not durable yet; nothing was applied; or `busy`: a body without Content-Length grew past 1 MiB while other uploads held the memory it needed; retry", body = crate::farm::protocol::ErrorBody)),
     security(("worker_token" = [])))]
 pub async fn submit_results(
     State(s): State<AppState>,
@@ -825,8 +822,8 @@ pub async fn submit_results(
 ) -> ApiResult<Response> {
     let (worker_id, want) = results_query(&q)?;
     require_media(&headers, RESULT_BATCH_MEDIA_TYPE)?;
-    let _body_memory = body_permit(&s, declared_len(&body), MAX_BATCH_BYTES).await?;
-    let bytes = read_body(body, MAX_BATCH_BYTES).await?;
+    let (bytes, _body_memory) =
+        read_body_in_budget(body, MAX_BATCH_BYTES, result_budget(&s)).await?;
     let items = decode_result_batch(&bytes).map_err(ApiError::BadRequest)?;
     let (targets, known_sender): (Vec<ResultTarget>, _) = {
         let sc = s.sched();
@@ -845,20 +842,29 @@ pub async fn submit_results(
         .sum();
     let memory = result_permit(&s, pixels).await?;
     // Every item is judged before anything changes (see `Verdict`).
-    let mut seen = std::collections::HashSet::new();
+    let (mut seen_ids, mut seen_units) = (HashSet::new(), HashSet::new());
     let verdicts: Vec<Verdict> = items
         .iter()
         .zip(targets)
-        .map(
-            |((id, data), t)| match judge(id, t, data, known_sender.as_deref()) {
-                // The same unit twice in one batch: the later copy is a
-                // duplicate.
-                Verdict::Good { job_id, unit, .. } if !seen.insert((job_id.clone(), unit)) => {
+        .map(|((id, data), t)| {
+            // A lease twice in one batch: the later copy is a duplicate,
+            // whatever the first was (a bad copy and then a good one were
+            // both applied: the failure reopened the unit, counted against
+            // it and the worker, and the good one then took it).
+            if !seen_ids.insert(*id) {
+                return Verdict::Done(BatchItemStatus::Duplicate);
+            }
+            match judge(id, t, data, known_sender.as_deref()) {
+                // The same unit under two leases: the later one is a
+                // duplicate too.
+                Verdict::Good { job_id, unit, .. }
+                    if !seen_units.insert((job_id.clone(), unit)) =>
+                {
                     Verdict::Done(BatchItemStatus::Duplicate)
                 }
                 v => v,
-            },
-        )
+            }
+        })
         .collect();
     // Durable, and the jobs they ended too, which is what the reply tells.
     let results = store_and_merge(&s, &items, verdicts, worker_id.as_deref(), memory).await?;
@@ -1019,6 +1025,30 @@ mod tests {
     use axum::body::Body;
     use axum::http::{Request, StatusCode};
     use tower::ServiceExt;
+
+    /// A pixel's sums are at most what its samples can add up to: each
+    /// sample adds an i64 per channel.
+    #[test]
+    fn a_result_whose_sums_no_samples_make_is_refused() {
+        use crate::render::{Rect, TileBuffer};
+        let rect = Rect::new(0, 0, 2, 1);
+        let with = |sum: i128| {
+            let mut t = TileBuffer::new(rect);
+            for p in &mut t.pixels {
+                p.count = 3;
+            }
+            t.pixels[1].sum[2] = sum;
+            super::validate_result(&t.encode(), rect, 5..8)
+        };
+        let most = 3 * i128::from(i64::MAX);
+        let least = 3 * i128::from(i64::MIN);
+        assert!(with(most).is_ok());
+        assert!(with(least).is_ok());
+        for sum in [most + 1, least - 1, i128::MAX, i128::MIN] {
+            let e = with(sum).expect_err("sums past 3 samples'");
+            assert!(e.contains("more than 3 samples"), "{e}");
+        }
+    }
 
     /// A result body is read only within the bodies' memory budget: every
     /// upload read its body whole before any budget counted it (12 uploads
