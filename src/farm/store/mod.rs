@@ -1110,6 +1110,13 @@ fn apply(conn: &Connection, op: &Op) -> Result<(), rusqlite::Error> {
                  VALUES (?1, ?2, ?3, ?4)",
             )?
             .execute(params![id, name, slots, *registered_ms as i64])?;
+            // The table's bound while running, as `Store::open`'s at a start
+            // (by insertion order: one rowid range, a row or none each
+            // time): a worker registering in a loop grew it without end.
+            conn.prepare_cached(
+                "DELETE FROM workers WHERE rowid <= (SELECT max(rowid) FROM workers) - ?1",
+            )?
+            .execute([REMEMBERED_WORKERS as i64])?;
         }
         Op::WorkerLeft { id, left_ms } => {
             // A worker whose registration was not stored has no row: one

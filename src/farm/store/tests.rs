@@ -244,6 +244,29 @@ async fn old_worker_rows_load_as_not_left() {
     );
 }
 
+/// Registrations keep the workers table to [`REMEMBERED_WORKERS`] rows
+/// while the store runs, not only at the next open: a worker registering
+/// in a loop grew it without end. The newest rows stay.
+#[tokio::test]
+async fn registrations_keep_the_workers_table_bounded() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let store = Store::open(dir.path(), "r1", "l1", Durability::Process).expect("open");
+    let n = REMEMBERED_WORKERS + 3;
+    let rows: Vec<Op> = (0..n)
+        .map(|i| Op::Worker {
+            id: format!("w_{i}"),
+            name: "w".into(),
+            slots: 1,
+            registered_ms: i as u64,
+        })
+        .collect();
+    store.write(rows).await.expect("write");
+    let rows = store.load_workers().expect("workers");
+    assert_eq!(rows.len(), REMEMBERED_WORKERS);
+    assert_eq!(rows[0].id, format!("w_{}", n - 1), "the newest first");
+    assert!(rows.iter().all(|w| w.id != "w_2"), "the oldest go");
+}
+
 /// A job row with a negative seq (damaged, or edited by hand) is
 /// skipped at load: read as a `u64` it was near `u64::MAX`, and the
 /// next submission's number overflowed. The other jobs load.

@@ -26,6 +26,11 @@ use crate::farm::protocol::{
     REASON_RE_LEASED, SampleRange, WorkerState, WorkerView,
 };
 use crate::farm::store::REMEMBERED_WORKERS;
+
+/// Most workers listed ([`Scheduler::workers`]) after a registration
+/// grew the list an eighth past it: the longest silent of those holding
+/// no lease are taken off (`Scheduler::unlist_the_longest_silent`).
+pub const MAX_LISTED_WORKERS: usize = REMEMBERED_WORKERS;
 use crate::render::{Film, Rect, TileBuffer};
 
 pub mod by_seq;
@@ -261,10 +266,13 @@ pub struct Scheduler {
     /// Makes every lease id distinct; starts at random, so ids differ across
     /// restarts too.
     nonce: u64,
-    /// Every deadline a lease was given (at grant and at each heartbeat),
-    /// earliest first. An entry whose lease has since been extended or ended
-    /// is dropped when it comes up, so [`Scheduler::reap`] touches only the
-    /// deadlines that passed.
+    /// A deadline for each lease, at or before its own, earliest first:
+    /// pushed when a lease is granted (or resumed), not when it is extended.
+    /// An entry that comes up for a lease extended since is pushed again at
+    /// the lease's deadline, and one for a lease that ended is dropped, so
+    /// [`Scheduler::reap`] touches only the deadlines that passed. (A push at
+    /// every heartbeat left entries behind as fast as a worker beat, for a
+    /// lease each.)
     deadlines: BinaryHeap<Reverse<(Instant, String)>>,
     /// Leases their worker's own word ended (a reported failure, a rejected
     /// result, a release), and when: a heartbeat already on its way must
@@ -636,7 +644,49 @@ impl Scheduler {
         let id = lease_id::mint_worker(&self.lease_key, self.nonce);
         self.workers
             .insert(id.clone(), WorkerEntry::new(name, slots, Instant::now()));
+        // An eighth over, so that the sort is paid once per many.
+        if self.workers.len() > MAX_LISTED_WORKERS + MAX_LISTED_WORKERS / 8 {
+            self.unlist_the_longest_silent();
+        }
         id
+    }
+
+    /// Takes the workers silent longest, of those holding no lease, off the
+    /// list down to [`MAX_LISTED_WORKERS`], as [`Scheduler::reap`] takes
+    /// those silent for an hour: a worker that registers in a loop (a bug,
+    /// or a crash loop of many) grew the list, `GET /v1/workers` and
+    /// `/metrics` with each registration for an hour.
+    fn unlist_the_longest_silent(&mut self) {
+        let holding: HashSet<&str> = self
+            .leases
+            .values()
+            .filter_map(|l| l.worker_id.as_deref())
+            .collect();
+        let mut idle: Vec<(Instant, String)> = self
+            .workers
+            .iter()
+            .filter(|(id, _)| !holding.contains(id.as_str()))
+            .map(|(id, w)| (w.last_seen, id.clone()))
+            .collect();
+        idle.sort_unstable();
+        let excess = self.workers.len().saturating_sub(MAX_LISTED_WORKERS);
+        for (_, id) in idle.into_iter().take(excess) {
+            self.unlist_worker(id);
+        }
+    }
+
+    /// Takes a worker off the list, not out of mind: one that calls again
+    /// is taken back under its name, as after a restart; one that left
+    /// stays retired.
+    fn unlist_worker(&mut self, id: String) {
+        let Some(w) = self.workers.remove(&id) else {
+            return;
+        };
+        if w.left {
+            self.retire_worker(id);
+        } else if self.remembered.len() < REMEMBERED_WORKERS {
+            self.remembered.insert(id, (w.name, w.slots));
+        }
     }
 
     /// Remembers a worker registered before a restart ([`Store::load_workers`]).
@@ -1160,10 +1210,10 @@ impl Scheduler {
                         resumed: true,
                     },
                 );
+                self.deadlines
+                    .push(Reverse((deadline, lease_id.to_string())));
             }
         }
-        self.deadlines
-            .push(Reverse((deadline, lease_id.to_string())));
         Some(HeartbeatReply {
             deadline_ms: now_ms() + lease_dur.as_millis() as u64,
             cancel: false,
@@ -1778,12 +1828,10 @@ impl Scheduler {
     /// leases would count failures against them (three pauses would fail
     /// a job). A worker that died meanwhile costs one lease more.
     pub fn renew_all_leases(&mut self, now: Instant) {
+        // (Their entries in `deadlines` come up early and are pushed again.)
         let deadline = now + self.cfg.lease;
-        for (id, l) in &mut self.leases {
-            if l.deadline < deadline {
-                l.deadline = deadline;
-                self.deadlines.push(Reverse((deadline, id.clone())));
-            }
+        for l in self.leases.values_mut() {
+            l.deadline = l.deadline.max(deadline);
         }
     }
 
@@ -1801,10 +1849,12 @@ impl Scheduler {
             let Some(Reverse((_, id))) = self.deadlines.pop() else {
                 break;
             };
-            // Extended since (a later entry stands for it) or ended: nothing
-            // to do.
-            if self.leases.get(&id).is_some_and(|l| l.deadline <= now) {
-                expired.push(id);
+            match self.leases.get(&id) {
+                Some(l) if l.deadline <= now => expired.push(id),
+                // Extended since: due again at its deadline.
+                Some(l) => self.deadlines.push(Reverse((l.deadline, id))),
+                // Ended: nothing to do.
+                None => {}
             }
         }
         let mut out = Vec::new();
@@ -1843,24 +1893,17 @@ impl Scheduler {
             .retain(|_, t| now.saturating_duration_since(*t) < keep);
         self.expired
             .retain(|_, e| now.saturating_duration_since(e.at) < keep);
+        // (One that calls again after a long silence, its coordinator
+        // unreachable, say, is taken back.)
         let stale = Duration::from_secs(3600);
-        let remembered = &mut self.remembered;
-        let mut left = Vec::new();
-        self.workers.retain(|id, w| {
-            let keep = now.saturating_duration_since(w.last_seen) < stale;
-            // Out of the list, not forgotten: one that calls again after
-            // a long silence (its coordinator unreachable, say) is taken
-            // back under its name, as after a restart; one that left stays
-            // retired.
-            if !keep && w.left {
-                left.push(id.clone());
-            } else if !keep && remembered.len() < REMEMBERED_WORKERS {
-                remembered.insert(id.clone(), (std::mem::take(&mut w.name), w.slots));
-            }
-            keep
-        });
-        for id in left {
-            self.retire_worker(id);
+        let silent: Vec<String> = self
+            .workers
+            .iter()
+            .filter(|(_, w)| now.saturating_duration_since(w.last_seen) >= stale)
+            .map(|(id, _)| id.clone())
+            .collect();
+        for id in silent {
+            self.unlist_worker(id);
         }
         #[cfg(test)]
         self.check_index();

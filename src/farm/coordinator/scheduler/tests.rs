@@ -1707,3 +1707,68 @@ fn a_job_answer_names_the_workers_that_rendered_most() {
     assert_eq!(v.workers.last().map(|w| w.worker_id.as_str()), Some("w31"));
     assert_eq!(j.end_summary().workers.len(), 40, "the summary keeps all");
 }
+
+/// A heartbeat extends its lease without queueing a deadline of its own
+/// (one per beat piled up for as long as a worker beat), and the lease
+/// still expires at its extended deadline, not at the one it was granted.
+#[test]
+fn heartbeats_queue_no_deadlines_and_the_last_one_counts() {
+    let t0 = Instant::now();
+    let lease = Duration::from_secs(10);
+    let mut s = sched(lease);
+    s.add_job(job(&s, "j", 0, 8, 8));
+    let a = s.register("a".into(), 1);
+    let l = s.lease(&a, t0).expect("unit").lease_id;
+    let mut t = t0;
+    for _ in 0..1000 {
+        t += Duration::from_millis(10);
+        assert!(s.heartbeat(&l, Some(&a), t).is_some());
+    }
+    assert_eq!(s.deadlines.len(), 1, "one deadline per lease");
+    // Its granted deadline passes: it lives on, its entry due again.
+    assert!(s.reap(t0 + lease).is_empty());
+    assert!(s.leases.contains_key(&l));
+    assert_eq!(s.deadlines.len(), 1);
+    // Just before the last beat's deadline, then at it.
+    assert!(s.reap(t + lease - Duration::from_millis(1)).is_empty());
+    assert!(s.leases.contains_key(&l));
+    assert!(s.reap(t + lease).is_empty());
+    assert!(
+        !s.leases.contains_key(&l),
+        "expired at the last beat's deadline"
+    );
+    assert!(s.deadlines.is_empty());
+}
+
+/// A worker registering in a loop lists at most about
+/// [`MAX_LISTED_WORKERS`]: the longest silent go first, a worker holding a
+/// lease stays, and one taken off is still known (taken back if it calls).
+#[test]
+fn a_registration_loop_lists_a_bounded_number_of_workers() {
+    let t0 = Instant::now();
+    let mut s = sched(Duration::from_secs(10));
+    s.add_job(job(&s, "j", 0, 8, 8));
+    let holder = s.register("holder".into(), 1);
+    assert!(s.lease(&holder, t0).is_some());
+    let silent = s.register("silent".into(), 1);
+    let long_ago = t0.checked_sub(Duration::from_secs(5)).expect("an instant");
+    s.workers.get_mut(&holder).expect("listed").last_seen = long_ago;
+    s.workers.get_mut(&silent).expect("listed").last_seen = long_ago;
+    let mut last = String::new();
+    for i in 0..MAX_LISTED_WORKERS + MAX_LISTED_WORKERS / 8 {
+        last = s.register(format!("w{i}"), 1);
+    }
+    let listed = s.workers.len();
+    assert!(
+        (MAX_LISTED_WORKERS..=MAX_LISTED_WORKERS + MAX_LISTED_WORKERS / 8).contains(&listed),
+        "{listed} listed"
+    );
+    assert!(s.workers.contains_key(&holder), "holds a lease");
+    assert!(s.workers.contains_key(&last));
+    assert!(!s.workers.contains_key(&silent), "silent longest");
+    assert!(s.knows_worker(&silent));
+    assert_eq!(
+        s.remembered.get(&silent).map(|r| r.0.as_str()),
+        Some("silent")
+    );
+}
