@@ -207,19 +207,6 @@ async fn chunked_submission(addr: std::net::SocketAddr, sent: &[u8]) -> TcpStrea
     st
 }
 
-/// Ends a chunked body and reads the answer's status.
-async fn end_chunked(mut st: TcpStream) -> String {
-    st.write_all(b"0\r\n\r\n").await.expect("last chunk");
-    read_head(&mut st).await
-}
-
-/// A job request whose body is `pad` bytes longer than it, in whitespace.
-fn padded_job(pad: usize) -> Vec<u8> {
-    let mut body = serde_json::to_vec(&serde_json::json!({"scene": SCENE})).expect("json");
-    body.resize(body.len() + pad, b' ');
-    body
-}
-
 #[tokio::test]
 async fn a_chunked_submission_does_not_shut_out_the_others() {
     let s = Server::start(|c| c.body_timeout = Duration::from_secs(300)).await;
@@ -238,52 +225,6 @@ async fn a_chunked_submission_does_not_shut_out_the_others() {
         .await
         .expect("a sized submission waited behind a chunked one");
     drop(trickling);
-    s.stop().await;
-}
-
-#[tokio::test]
-async fn a_chunked_body_grows_only_into_free_memory() {
-    // A scene budget of 2 MiB; a chunked body is charged 1 MiB first.
-    let s = Server::start(|c| {
-        c.max_scene_bytes = 1 << 20;
-        c.body_timeout = Duration::from_secs(300);
-    })
-    .await;
-    let body = padded_job(3 << 19); // 1.5 MiB and a bit
-    // With the budget free it grows to what it needs, and is taken.
-    let st = chunked_submission(s.addr, &body).await;
-    let head = end_chunked(st).await;
-    assert_eq!(status_of(&head), Some(201), "{head}");
-
-    // A sized body owed in full holds 0.75 MiB of the budget meanwhile.
-    let mut holder = TcpStream::connect(s.addr).await.expect("connect");
-    let held = format!(
-        "POST /v1/jobs HTTP/1.1\r\nhost: {}\r\ncontent-type: application/json\r\ncontent-length: {}\r\n\r\n",
-        s.addr,
-        3 << 18
-    );
-    holder.write_all(held.as_bytes()).await.expect("head");
-    tokio::time::sleep(Duration::from_millis(300)).await;
-    // The chunked body cannot grow past its first MiB: answered at once,
-    // not after the holder's deadline.
-    let mut st = chunked_submission(s.addr, &body).await;
-    let head = read_head(&mut st).await;
-    assert_eq!(status_of(&head), Some(503), "{head}");
-    assert!(
-        head.to_ascii_lowercase().contains("retry-after: 1"),
-        "{head}"
-    );
-    let (rest, _) = read_all(&mut st).await;
-    let rest = String::from_utf8_lossy(&rest);
-    assert!(
-        rest.contains("\"busy\"") && rest.contains("Content-Length"),
-        "{rest}"
-    );
-    // One below its first charge is taken while the holder waits.
-    let st = chunked_submission(s.addr, &padded_job(1 << 19)).await;
-    let head = end_chunked(st).await;
-    assert_eq!(status_of(&head), Some(201), "{head}");
-    drop(holder);
     s.stop().await;
 }
 

@@ -1113,6 +1113,9 @@ fn apply(conn: &Connection, op: &Op) -> Result<(), rusqlite::Error> {
             // The table's bound while running, as `Store::open`'s at a start
             // (by insertion order: one rowid range, a row or none each
             // time): a worker registering in a loop grew it without end.
+            // Like that one it drops the oldest rows whatever they hold: a
+            // worker that left 10 000 registrations ago is no longer retired
+            // after a restart (its id is still refused until then).
             conn.prepare_cached(
                 "DELETE FROM workers WHERE rowid <= (SELECT max(rowid) FROM workers) - ?1",
             )?

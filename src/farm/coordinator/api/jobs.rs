@@ -824,6 +824,104 @@ mod tests {
         (s, app, body, stop)
     }
 
+    /// A chunked submission is charged 1 MiB first and grows into what is
+    /// free at that moment: double what it holds, else what it needs, else
+    /// it is answered 503 `busy` at once (it waited for its whole limit
+    /// before, holding every other submission off while it arrived). What
+    /// it holds after the read is exactly its size.
+    #[tokio::test]
+    async fn a_chunked_submission_grows_only_into_free_memory() {
+        use axum::body::Body;
+        use axum::http::{Request, StatusCode};
+        use tower::ServiceExt;
+
+        let dir = tempfile::tempdir().expect("tempdir");
+        let mut cfg = crate::farm::coordinator::CoordinatorConfig::new(dir.path());
+        // A scene budget of 2 MiB.
+        cfg.max_scene_bytes = 1 << 20;
+        let (s, _stop, _) = crate::farm::coordinator::open_state(cfg)
+            .await
+            .expect("state");
+        let app = crate::farm::coordinator::api::router(s.clone());
+        let budget = s.scene_bytes.available_permits();
+        assert_eq!(budget, 2 << 20);
+        // A job request padded with whitespace to `len` bytes, in 64 KiB
+        // chunks.
+        let submit = |len: usize| {
+            let mut body = serde_json::json!({ "scene": SMALL_SCENE }).to_string();
+            body.push_str(&" ".repeat(len - body.len()));
+            let chunks: Vec<Result<bytes::Bytes, std::io::Error>> = body
+                .as_bytes()
+                .chunks(64 << 10)
+                .map(|c| Ok(bytes::Bytes::copy_from_slice(c)))
+                .collect();
+            let req = Request::post("/v1/jobs")
+                .header("content-type", "application/json")
+                .body(Body::from_stream(futures::stream::iter(chunks)))
+                .expect("request");
+            // Each is answered at once: none waits for the budget.
+            let answer =
+                tokio::time::timeout(std::time::Duration::from_secs(10), app.clone().oneshot(req));
+            async move { answer.await.expect("answered at once").expect("answer") }
+        };
+        let hold = |bytes: u32| {
+            s.scene_bytes
+                .clone()
+                .try_acquire_many_owned(bytes)
+                .expect("free")
+        };
+        let big = 3 << 19; // 1.5 MiB
+
+        // Free: it doubles to the whole budget.
+        assert_eq!(submit(big).await.status(), StatusCode::CREATED);
+        assert_eq!(s.scene_bytes.available_permits(), budget, "all given back");
+        // 0.4 MiB held: the double is not free, what it needs is.
+        let held = hold(400 << 10);
+        assert_eq!(submit(big).await.status(), StatusCode::CREATED);
+        // 0.75 MiB held: neither is.
+        drop(held);
+        let held = hold(3 << 18);
+        let r = submit(big).await;
+        assert_eq!(r.status(), StatusCode::SERVICE_UNAVAILABLE);
+        assert_eq!(
+            r.headers().get("retry-after").map(|v| v.as_bytes()),
+            Some(&b"1"[..])
+        );
+        let body = axum::body::to_bytes(r.into_body(), 1 << 20)
+            .await
+            .expect("body");
+        let e: crate::farm::protocol::ErrorBody = serde_json::from_slice(&body).expect("error");
+        assert_eq!(e.error, "busy");
+        assert!(e.detail.contains("Content-Length"), "{}", e.detail);
+        // Below its first charge it is taken meanwhile.
+        assert_eq!(submit(1 << 19).await.status(), StatusCode::CREATED);
+        drop(held);
+        assert_eq!(s.scene_bytes.available_permits(), budget);
+    }
+
+    /// What a body without a declared length holds once read is what it
+    /// takes, not the doubled charge it grew by.
+    #[tokio::test]
+    async fn a_chunked_body_holds_its_size_once_read() {
+        use axum::body::Body;
+        let sem = std::sync::Arc::new(tokio::sync::Semaphore::new(4 << 20));
+        let budget = super::Budget {
+            sem: &sem,
+            unit: 1,
+            cap: 4 << 20,
+        };
+        let chunks: Vec<Result<bytes::Bytes, std::io::Error>> = (0..24)
+            .map(|_| Ok(bytes::Bytes::from(vec![b' '; 64 << 10])))
+            .collect();
+        let body = Body::from_stream(futures::stream::iter(chunks));
+        let (bytes, held) = super::read_body_in_budget(body, 8 << 20, budget)
+            .await
+            .expect("read");
+        assert_eq!(bytes.len(), 24 * (64 << 10));
+        assert_eq!(held.num_permits(), bytes.len());
+        assert_eq!(sem.available_permits(), (4 << 20) - bytes.len());
+    }
+
     /// A submission whose request is dropped (its client hung up) after
     /// its row committed is still queued, and its key's retry is answered
     /// with it: the job stayed on disk only, and every retry met the

@@ -141,25 +141,35 @@ pub(super) async fn read_body_in_budget(
         }
         let (need, have) = (budget.permits(len as u64), held.num_permits() as u32);
         if need > have {
-            let want = need.max(have.saturating_mul(2)).min(budget.cap);
-            match budget.sem.clone().try_acquire_many_owned(want - have) {
-                Ok(more) => held.merge(more),
-                Err(TryAcquireError::Closed) => {
-                    return Err(ApiError::Unavailable("body budget closed".into()));
-                }
-                Err(TryAcquireError::NoPermits) => {
-                    return Err(ApiError::Busy(format!(
-                        "other request bodies hold the memory this one needs: a body \
-                         without Content-Length takes more than {UNSIZED_FIRST_BYTES} bytes \
-                         only of memory free at once; retry, or send Content-Length to wait \
-                         for it"
-                    )));
-                }
-            }
+            held.merge(grow(&budget, have, need)?);
         }
         read.extend_from_slice(&data);
     }
+    // Held while the bytes are used: exactly what they take.
+    read.shrink_to_fit();
+    let need = budget.permits(read.len() as u64) as usize;
+    drop(held.split(held.num_permits().saturating_sub(need)));
     Ok((Bytes::from(read), held))
+}
+
+/// More of `budget` for a body holding `have` permits that needs `need`:
+/// double what it holds if that is free, else what it needs, else it is
+/// answered `busy`.
+fn grow(budget: &Budget<'_>, have: u32, need: u32) -> ApiResult<OwnedSemaphorePermit> {
+    let doubled = need.max(have.saturating_mul(2)).min(budget.cap);
+    let sem = || budget.sem.clone();
+    match sem()
+        .try_acquire_many_owned(doubled - have)
+        .or_else(|_| sem().try_acquire_many_owned(need - have))
+    {
+        Ok(more) => Ok(more),
+        Err(TryAcquireError::Closed) => Err(ApiError::Unavailable("body budget closed".into())),
+        Err(TryAcquireError::NoPermits) => Err(ApiError::Busy(format!(
+            "other request bodies hold the memory this one needs: a body without \
+             Content-Length takes more than {UNSIZED_FIRST_BYTES} bytes only of memory \
+             free at once; retry, or send Content-Length to wait for it"
+        ))),
+    }
 }
 
 /// The error a body past its deadline ends with.

@@ -289,6 +289,9 @@ pub struct Scheduler {
     /// Name and slots of workers registered before a restart, from the
     /// store: a worker that calls again is taken back under them.
     remembered: HashMap<String, (String, u32)>,
+    /// Above this many listed workers a registration unlists some
+    /// (`Scheduler::unlist_the_longest_silent`).
+    unlist_above: usize,
     /// Ids of workers that left ([`Scheduler::leave`]) and are no longer
     /// listed (an hour on, or before a restart): still retired. At most
     /// [`REMEMBERED_WORKERS`], as the store's rows.
@@ -397,6 +400,7 @@ impl Scheduler {
             workers: HashMap::new(),
             remembered: HashMap::new(),
             retired: HashSet::new(),
+            unlist_above: MAX_LISTED_WORKERS + MAX_LISTED_WORKERS / 8,
             idempotency: HashMap::new(),
             scenes: HashMap::new(),
             scenes_kept: 0,
@@ -644,8 +648,7 @@ impl Scheduler {
         let id = lease_id::mint_worker(&self.lease_key, self.nonce);
         self.workers
             .insert(id.clone(), WorkerEntry::new(name, slots, Instant::now()));
-        // An eighth over, so that the sort is paid once per many.
-        if self.workers.len() > MAX_LISTED_WORKERS + MAX_LISTED_WORKERS / 8 {
+        if self.workers.len() > self.unlist_above {
             self.unlist_the_longest_silent();
         }
         id
@@ -665,7 +668,8 @@ impl Scheduler {
         let mut idle: Vec<(Instant, String)> = self
             .workers
             .iter()
-            .filter(|(id, _)| !holding.contains(id.as_str()))
+            // (A stopping worker, unlisted, would be granted units again.)
+            .filter(|(id, w)| !holding.contains(id.as_str()) && !w.stopping)
             .map(|(id, w)| (w.last_seen, id.clone()))
             .collect();
         idle.sort_unstable();
@@ -673,6 +677,9 @@ impl Scheduler {
         for (_, id) in idle.into_iter().take(excess) {
             self.unlist_worker(id);
         }
+        // An eighth over what is left, so that the sort is paid once per
+        // many registrations, also when few could go.
+        self.unlist_above = self.workers.len().max(MAX_LISTED_WORKERS) + MAX_LISTED_WORKERS / 8;
     }
 
     /// Takes a worker off the list, not out of mind: one that calls again

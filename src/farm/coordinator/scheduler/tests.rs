@@ -1742,7 +1742,8 @@ fn heartbeats_queue_no_deadlines_and_the_last_one_counts() {
 
 /// A worker registering in a loop lists at most about
 /// [`MAX_LISTED_WORKERS`]: the longest silent go first, a worker holding a
-/// lease stays, and one taken off is still known (taken back if it calls).
+/// lease or stopping stays, and one taken off is still known (taken back if
+/// it calls).
 #[test]
 fn a_registration_loop_lists_a_bounded_number_of_workers() {
     let t0 = Instant::now();
@@ -1751,9 +1752,13 @@ fn a_registration_loop_lists_a_bounded_number_of_workers() {
     let holder = s.register("holder".into(), 1);
     assert!(s.lease(&holder, t0).is_some());
     let silent = s.register("silent".into(), 1);
+    let stopping = s.register("stopping".into(), 1);
     let long_ago = t0.checked_sub(Duration::from_secs(5)).expect("an instant");
-    s.workers.get_mut(&holder).expect("listed").last_seen = long_ago;
-    s.workers.get_mut(&silent).expect("listed").last_seen = long_ago;
+    for w in [&holder, &silent, &stopping] {
+        s.workers.get_mut(w).expect("listed").last_seen = long_ago;
+    }
+    // (Unlisted, it would be granted units again.)
+    s.workers.get_mut(&stopping).expect("listed").stopping = true;
     let mut last = String::new();
     for i in 0..MAX_LISTED_WORKERS + MAX_LISTED_WORKERS / 8 {
         last = s.register(format!("w{i}"), 1);
@@ -1764,6 +1769,7 @@ fn a_registration_loop_lists_a_bounded_number_of_workers() {
         "{listed} listed"
     );
     assert!(s.workers.contains_key(&holder), "holds a lease");
+    assert!(s.workers.contains_key(&stopping), "stopping");
     assert!(s.workers.contains_key(&last));
     assert!(!s.workers.contains_key(&silent), "silent longest");
     assert!(s.knows_worker(&silent));
