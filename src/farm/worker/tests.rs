@@ -1609,19 +1609,34 @@ async fn refusing_stub(
 /// keeping them from every other worker.
 #[tokio::test]
 async fn results_that_cannot_be_stored_count_as_held_units() {
-    use axum::response::IntoResponse;
-    let unavailable = || {
-        let body = crate::farm::protocol::ErrorBody {
-            error: "unavailable".into(),
-            detail: "the server cannot serve this right now".into(),
-            line: None,
-        };
-        (StatusCode::SERVICE_UNAVAILABLE, Json(body)).into_response()
-    };
+    let unavailable = || refused_with_503("unavailable");
     // 5 s to see no third lease come (each unit renders in microseconds).
     let (granted, failures) = refusing_stub(30_000, unavailable, false, |g, _| g > 2).await;
     assert_eq!(granted, 2, "one slot: one unit rendering, one queued");
     assert!(failures.is_empty(), "{failures:?}");
+}
+
+/// Its 503 "busy" (other uploads hold the memory a body without a length
+/// needs) is its own word too: the results wait, where a proxy's 503 is
+/// given up after four leases
+/// (`results_refused_by_a_proxy_are_given_up_after_four_leases`).
+#[tokio::test]
+async fn results_the_coordinator_is_busy_for_are_not_given_up() {
+    let busy = || refused_with_503("busy");
+    // 5 s: more than four leases of 300 ms.
+    let (_, failures) = refusing_stub(300, busy, false, |_, f| !f.is_empty()).await;
+    assert!(failures.is_empty(), "{failures:?}");
+}
+
+/// The coordinator's own 503 with error `code`.
+fn refused_with_503(code: &str) -> axum::response::Response {
+    use axum::response::IntoResponse;
+    let body = crate::farm::protocol::ErrorBody {
+        error: code.into(),
+        detail: "not now".into(),
+        line: None,
+    };
+    (StatusCode::SERVICE_UNAVAILABLE, Json(body)).into_response()
 }
 
 /// A heartbeat that hangs is given up after half a lease, and the next

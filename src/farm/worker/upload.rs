@@ -526,7 +526,9 @@ pub(super) async fn refused(
             && body.as_ref().is_none_or(|b| b.error != "unknown_lease");
     if not_stored {
         tracing::debug!(%status, "results not stored yet; retrying");
-        let waits = body.is_some_and(|b| b.error == "unavailable");
+        // The coordinator's own word that it will take them: its store
+        // cannot write now, or other uploads hold the memory a body needs.
+        let waits = body.is_some_and(|b| b.error == "unavailable" || b.error == "busy");
         return Err(SendError::NotStored {
             status,
             waits,
