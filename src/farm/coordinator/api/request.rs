@@ -93,8 +93,9 @@ impl Budget<'_> {
 }
 
 /// What a body without a declared length (chunked) is charged before it is
-/// read. It takes more only as it grows, doubling, and only what the budget
-/// has free at that moment: else it is answered 503 `busy`. Charged its
+/// read. It takes more only as it grows, and only what the budget has free
+/// at that moment (twice what it holds, else what it needs): else it is
+/// answered 503 `busy`. Charged its
 /// whole limit up front, as before, a chunked submission of a kilobyte
 /// waited for every other one and then shut all others out while it
 /// arrived (for the body deadline, 60 s, if it trickled); and two half-read
@@ -166,8 +167,8 @@ fn grow(budget: &Budget<'_>, have: u32, need: u32) -> ApiResult<OwnedSemaphorePe
         Err(TryAcquireError::Closed) => Err(ApiError::Unavailable("body budget closed".into())),
         Err(TryAcquireError::NoPermits) => Err(ApiError::Busy(format!(
             "other request bodies hold the memory this one needs: a body without \
-             Content-Length takes more than {UNSIZED_FIRST_BYTES} bytes only of memory \
-             free at once; retry, or send Content-Length to wait for it"
+             Content-Length grows past {UNSIZED_FIRST_BYTES} bytes only into memory \
+             free at that moment; retry, or send Content-Length to wait for it"
         ))),
     }
 }

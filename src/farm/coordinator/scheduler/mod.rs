@@ -26,17 +26,17 @@ use crate::farm::protocol::{
     REASON_RE_LEASED, SampleRange, WorkerState, WorkerView,
 };
 use crate::farm::store::REMEMBERED_WORKERS;
-
-/// Most workers listed ([`Scheduler::workers`]) after a registration
-/// grew the list an eighth past it: the longest silent of those holding
-/// no lease are taken off (`Scheduler::unlist_the_longest_silent`).
-pub const MAX_LISTED_WORKERS: usize = REMEMBERED_WORKERS;
 use crate::render::{Film, Rect, TileBuffer};
 
 pub mod by_seq;
 pub mod job;
 
 pub use job::{EndSummary, JobEntry, Layout, NewJob, RunData};
+
+/// Most workers listed ([`Scheduler::workers`]) after a registration
+/// grew the list an eighth past it: the longest silent of those holding
+/// no lease are taken off (`Scheduler::unlist_the_longest_silent`).
+pub const MAX_LISTED_WORKERS: usize = REMEMBERED_WORKERS;
 
 pub fn now_ms() -> u64 {
     SystemTime::now()
