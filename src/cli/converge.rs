@@ -1192,8 +1192,35 @@ pub fn plot(
     points: &[Point],
     ref_rmse: f64,
 ) -> Result<(), Box<dyn Error>> {
-    use plotters::prelude::*;
     register_font()?;
+    // Drawn into memory and encoded with our own `image`: plotters' file
+    // encoder would build a second, older copy of the image crate.
+    let mut rgb = vec![0u8; PLOT_SIZE.0 as usize * PLOT_SIZE.1 as usize * 3];
+    draw_plot(&mut rgb, scene, methods, points, ref_rmse)?;
+    let mut png = Vec::new();
+    image::ImageEncoder::write_image(
+        image::codecs::png::PngEncoder::new(&mut png),
+        &rgb,
+        PLOT_SIZE.0,
+        PLOT_SIZE.1,
+        image::ExtendedColorType::Rgb8,
+    )?;
+    write_file(path, &png)
+}
+
+/// The plot's size in pixels.
+const PLOT_SIZE: (u32, u32) = (900, 640);
+
+/// Draws [`plot`]'s chart into `rgb`, [`PLOT_SIZE`] pixels of RGB8, row
+/// by row from the top.
+fn draw_plot(
+    rgb: &mut [u8],
+    scene: &str,
+    methods: &[Method],
+    points: &[Point],
+    ref_rmse: f64,
+) -> Result<(), Box<dyn Error>> {
+    use plotters::prelude::*;
     let pos = |v: f64| v.is_finite() && v > 0.0;
     let xs: Vec<f64> = points
         .iter()
@@ -1215,7 +1242,7 @@ pub fn plot(
     };
     let (x0, x1) = range(&xs);
     let (y0, y1) = range(&ys);
-    let root = BitMapBackend::new(path, (900, 640)).into_drawing_area();
+    let root = BitMapBackend::with_buffer(rgb, PLOT_SIZE).into_drawing_area();
     root.fill(&WHITE)?;
     let mut chart = ChartBuilder::on(&root)
         .caption(

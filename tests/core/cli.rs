@@ -155,6 +155,13 @@ fn converge_references_follow_the_material_libraries() {
     let run = || run_with(&[]);
     let first = run();
     assert_eq!(first.len(), 1, "{first:?}");
+    // The plot: a 900x640 PNG with a chart drawn on its white.
+    let plot = image::open(dir.join("out/convergence.png"))
+        .expect("convergence.png decodes")
+        .to_rgb8();
+    assert_eq!(plot.dimensions(), (900, 640));
+    let drawn = plot.pixels().filter(|p| p.0 != [255, 255, 255]).count();
+    assert!(drawn > 1000, "{drawn} pixels drawn");
     assert_eq!(run(), first, "the same scene reuses its reference");
     std::fs::write(dir.join("m.mtl"), "newmtl grey\nKd 0.2 0.2 0.2\n").expect("mtl");
     let second = run();
