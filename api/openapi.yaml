@@ -1564,7 +1564,9 @@ components:
         poll_wait_ms:
           type: integer
           format: int64
-          description: How long `POST /v1/worker/lease` waits for work before answering 204.
+          description: |-
+            How long `POST /v1/worker/lease` waits for work before answering
+            204: at most 600 000 (10 minutes).
           minimum: 0
         takes_stopping:
           type: boolean

@@ -119,7 +119,7 @@ pub struct CoordinatorOpts {
     pub max_film_pixels: Option<u64>,
     /// How long a worker's lease request waits for work, in milliseconds
     /// (10 ms to 10 minutes).
-    #[arg(long, default_value_t = 20_000, value_parser = within(10, 600_000))]
+    #[arg(long, default_value_t = 20_000, value_parser = within(10, crate::farm::protocol::MAX_POLL_WAIT_MS))]
     pub poll_wait_ms: u64,
     /// Longest wait for a request's headers, and for the next request on an
     /// idle kept-alive connection, in milliseconds; then the connection closes.

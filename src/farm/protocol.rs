@@ -380,6 +380,21 @@ fn one() -> u32 {
     1
 }
 
+/// Longest lease poll a coordinator holds (`--poll-wait-ms`); a worker
+/// told more waits no longer (its poll's timeout is this plus 15 s).
+pub const MAX_POLL_WAIT_MS: u64 = 600_000;
+
+/// A string enum read leniently: a value this build does not know (a
+/// newer peer's) is kept as written, for the reader to take as "other"
+/// (README: the API's enums gain values), where reading it strictly
+/// would refuse the whole answer it came in.
+#[derive(Debug, Clone, PartialEq, Eq, Deserialize)]
+#[serde(untagged)]
+pub enum Lenient<T> {
+    Known(T),
+    Unknown(String),
+}
+
 /// The coordinator's answer to a registration: the worker's id and the
 /// timings it should follow.
 #[derive(Debug, Clone, Serialize, Deserialize, ToSchema)]
@@ -389,7 +404,8 @@ pub struct Registered {
     pub lease_ms: u64,
     /// How often to heartbeat a lease.
     pub heartbeat_ms: u64,
-    /// How long `POST /v1/worker/lease` waits for work before answering 204.
+    /// How long `POST /v1/worker/lease` waits for work before answering
+    /// 204: at most 600 000 (10 minutes).
     pub poll_wait_ms: u64,
     /// Whether lease requests may carry `wait_ms`. A coordinator built
     /// before the field refuses it (lease requests deny unknown fields),

@@ -37,9 +37,9 @@ use tracing::Instrument;
 
 use crate::farm::protocol::{
     BatchItemStatus, ErrorBody, FailureReport, HeartbeatReply, Lease, LeaseBatch,
-    LeaseBatchRequest, MAX_BATCH, MAX_BATCH_BYTES, REASON_ENDED_BY_WORKER, REASON_RE_LEASED,
-    RESULT_BATCH_MEDIA_TYPE, RegisterWorker, Registered, ResultBatchReply, encode_result_batch,
-    encode_result_batch_len, framed_item_len, time_for_body,
+    LeaseBatchRequest, Lenient, MAX_BATCH, MAX_BATCH_BYTES, MAX_POLL_WAIT_MS,
+    REASON_ENDED_BY_WORKER, REASON_RE_LEASED, RESULT_BATCH_MEDIA_TYPE, RegisterWorker, Registered,
+    encode_result_batch, encode_result_batch_len, framed_item_len, time_for_body,
 };
 use crate::farm::scene_io;
 use crate::render::{Limits, TileBuffer, render_tile_until};
@@ -227,6 +227,21 @@ impl Inner {
     }
 }
 
+/// The registration with its poll wait at most [`MAX_POLL_WAIT_MS`], as
+/// any coordinator of ours sends it: the poll's timeout follows it, so a
+/// peer's `u64::MAX` left a poll that a silent connection held for good,
+/// and the worker never asked for work again.
+fn bounded(mut reg: Registered) -> Registered {
+    if reg.poll_wait_ms > MAX_POLL_WAIT_MS {
+        tracing::warn!(
+            poll_wait_ms = reg.poll_wait_ms,
+            "the coordinator's poll wait is past {MAX_POLL_WAIT_MS} ms; waiting at most that"
+        );
+        reg.poll_wait_ms = MAX_POLL_WAIT_MS;
+    }
+    reg
+}
+
 /// Sets its flag when dropped.
 struct SetOnDrop(Arc<AtomicBool>);
 
@@ -363,7 +378,7 @@ async fn register(
             }
             Ok(r) if r.status().is_success() => {
                 match read_json::<Registered>(r, MAX_SHORT_REPLY).await {
-                    Ok(reg) => return Ok(Some(reg)),
+                    Ok(reg) => return Ok(Some(bounded(reg))),
                     Err(e) => tracing::warn!(error = %e, "bad registration answer"),
                 }
             }

@@ -4,7 +4,7 @@ use super::scenes::{SCENE_CACHE_BYTES, fetch_and_build, scene_for};
 use super::unit::{queue_render, release, report_failure, ticker};
 use super::upload::BATCH_BYTES;
 use super::*;
-use crate::farm::protocol::SampleRange;
+use crate::farm::protocol::{ResultBatchReply, SampleRange};
 use crate::render::{Rect, SettingsOverrides};
 use crate::scene::SceneDesc;
 use axum::routing::{delete, get, post};
@@ -1316,6 +1316,67 @@ async fn units_granted_past_what_was_asked_for_are_given_back() {
         (1 + want, 49 + 30),
         "one asked for by the poll, {want} by the results"
     );
+}
+
+/// A registration's poll wait past any coordinator's is taken as the
+/// longest one: the poll's timeout follows it, and at `u64::MAX` a
+/// connection that never answered held the poll for good.
+#[test]
+fn a_poll_wait_past_any_coordinators_is_bounded() {
+    let mut reg = registered(300);
+    reg.poll_wait_ms = u64::MAX;
+    assert_eq!(bounded(reg).poll_wait_ms, MAX_POLL_WAIT_MS);
+    assert_eq!(bounded(registered(300)).poll_wait_ms, 1000);
+}
+
+/// A batch's answer is read item by item: a status this worker does not
+/// know (a newer coordinator's) is taken as delivered and the leases the
+/// answer grants are kept; a result the answer does not name is sent
+/// again once, then given up. Read whole, the unknown status made the
+/// answer unreadable: the batch went again and again, and the granted
+/// lease was never seen.
+#[tokio::test]
+async fn a_batch_answer_is_read_item_by_item() {
+    let (log, _guard) = Captured::start();
+    let (bytes, hash) = scene(1);
+    let posts = Arc::new(Mutex::new(Vec::<Vec<String>>::new()));
+    let next = unit("m_0", &hash, 4, 1, 30_000);
+    let router = granting(30_000, vec![unit("l_0", &hash, 4, 1, 30_000)], bytes).route(
+        "/v1/worker/results",
+        post({
+            let posts = posts.clone();
+            move |q: axum::extract::Query<HashMap<String, String>>, body: axum::body::Bytes| async move {
+                let items = crate::farm::protocol::decode_result_batch(&body).expect("batch");
+                let ids: Vec<String> = items.iter().map(|(id, _)| id.to_string()).collect();
+                let mut posts = posts.lock().expect("lock");
+                posts.push(ids.clone());
+                if posts.len() > 1 {
+                    return Json(serde_json::json!({ "results": [] }));
+                }
+                let room: usize = q.get("lease").and_then(|n| n.parse().ok()).expect("lease=N");
+                assert!(room >= 1, "the worker asks for more with its results");
+                Json(serde_json::json!({
+                    "results": [{ "lease_id": ids[0], "status": "deferred" }],
+                    "leases": [next],
+                }))
+            }
+        }),
+    );
+    let (shutdown_tx, worker) = one_thread_worker(router).await;
+    let count = || posts.lock().expect("lock").len();
+    let t0 = tokio::time::Instant::now();
+    while count() < 3 && t0.elapsed() < Duration::from_secs(10) {
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+    // A fourth would come at once (or after a back-off of under 2 s).
+    tokio::time::sleep(Duration::from_secs(3)).await;
+    stop_worker(shutdown_tx, worker).await;
+    let said = log.take();
+    let posts = posts.lock().expect("lock").clone();
+    assert_eq!(posts, [["l_0"], ["m_0"], ["m_0"]], "{said}");
+    for warning in ["does not know", "sending them again", "unanswered twice"] {
+        assert!(said.contains(warning), "no {warning:?} in {said}");
+    }
 }
 
 /// A result the coordinator has no use for (its unit complete) is

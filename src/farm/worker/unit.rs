@@ -260,6 +260,7 @@ pub(super) async fn work(w: &Arc<Inner>, lease: Lease) -> Option<Done> {
         lease,
         slow: 0,
         suspect: false,
+        unanswered: false,
     })
 }
 

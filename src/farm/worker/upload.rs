@@ -2,6 +2,8 @@
 //! while they wait, retries while the coordinator is away, and when to give
 //! one up.
 
+use std::collections::HashSet;
+
 use super::http::{MAX_SHORT_REPLY, authed, read_json, retry_after, seg, url};
 use super::lease::{MAX_LEASE_REPLY, keep_asked};
 use super::unit::{Beat, Pace, report_failure, sender};
@@ -100,6 +102,9 @@ pub(super) struct Done {
     /// given up when refusals last ([`Refusals`]) are these, not those
     /// never tried alone.
     pub(super) suspect: bool,
+    /// Sent in a batch whose answer did not name it: sent again once,
+    /// then given up with a warning.
+    pub(super) unanswered: bool,
 }
 
 impl Done {
@@ -445,7 +450,7 @@ pub(super) async fn send_results(
             return Ok(Vec::new());
         }
     };
-    let reply = read_json::<ResultBatchReply>(r, MAX_LEASE_REPLY)
+    let reply = read_json::<BatchAnswer>(r, MAX_LEASE_REPLY)
         .await
         .map_err(|e| {
             // Cut on the way back: the results are durable or not; a
@@ -454,19 +459,74 @@ pub(super) async fn send_results(
             SendError::Retry
         })?;
     for item in &reply.results {
-        match item.status {
-            BatchItemStatus::Rejected | BatchItemStatus::UnknownLease => tracing::warn!(
+        match &item.status {
+            Lenient::Known(st @ (BatchItemStatus::Rejected | BatchItemStatus::UnknownLease)) => {
+                tracing::warn!(
+                    lease = %item.lease_id,
+                    status = ?st,
+                    error = item.error.as_deref().unwrap_or(""),
+                    "result refused"
+                )
+            }
+            Lenient::Known(st) => {
+                tracing::debug!(lease = %item.lease_id, status = ?st, "result delivered")
+            }
+            // Judged, by a newer coordinator: sent again, it would be
+            // judged the same.
+            Lenient::Unknown(st) => tracing::warn!(
                 lease = %item.lease_id,
-                status = ?item.status,
+                status = %st,
                 error = item.error.as_deref().unwrap_or(""),
-                "result refused"
+                "result answered with a status this worker does not know; taken as delivered"
             ),
-            st => tracing::debug!(lease = %item.lease_id, status = ?st, "result delivered"),
         }
     }
-    pending.drain(..n);
+    let answered: HashSet<&str> = reply.results.iter().map(|i| i.lease_id.as_str()).collect();
+    let sent: Vec<Done> = pending.drain(..n).collect();
+    let mut again = Vec::new();
+    for mut d in sent {
+        if answered.contains(d.lease.lease_id.as_str()) {
+            continue;
+        }
+        if d.unanswered {
+            tracing::warn!(
+                lease = %d.lease.lease_id,
+                "result left unanswered twice by the coordinator; given up"
+            );
+        } else {
+            d.unanswered = true;
+            again.push(d);
+        }
+    }
+    if !again.is_empty() {
+        tracing::warn!(
+            results = again.len(),
+            "the coordinator's answer left results unanswered; sending them again"
+        );
+    }
+    pending.splice(0..0, again);
     batch.delivered(bytes, sent_at.elapsed());
     Ok(keep_asked(w, reply.leases, want))
+}
+
+/// A result batch's answer ([`ResultBatchReply`](crate::farm::protocol::ResultBatchReply)) as this worker reads it:
+/// an item's status this build does not know does not make the whole
+/// answer unreadable. Read strictly, every resend of the batch met the
+/// same status, the results counted as held so little else was leased,
+/// and the leases the answer granted were never seen.
+#[derive(Debug, serde::Deserialize)]
+struct BatchAnswer {
+    results: Vec<ItemAnswer>,
+    #[serde(default)]
+    leases: Vec<Lease>,
+}
+
+#[derive(Debug, serde::Deserialize)]
+struct ItemAnswer {
+    lease_id: String,
+    status: Lenient<BatchItemStatus>,
+    #[serde(default)]
+    error: Option<String>,
 }
 
 /// Results refused for good: the answer's status and what its body said.
