@@ -77,9 +77,11 @@ pub fn render_tile(
     tile.unwrap_or_else(|| TileBuffer::new(rect))
 }
 
-/// [`render_tile`], given up (`None`) at the next pixel once `stop` is set:
-/// a farm worker's unit whose job was canceled, or whose lease was lost,
-/// stops costing CPU within one pixel's samples instead of the whole unit's.
+/// [`render_tile`], given up (`None`) once `stop` is set, at the next pixel
+/// or within 256 samples of one: a farm worker's unit
+/// whose job was canceled, or whose lease was lost, stops costing CPU at
+/// once instead of after the whole unit (or a pixel of 2^32 samples,
+/// which `--max-spp` allows).
 pub fn render_tile_until(
     scene: &Scene,
     settings: &RenderSettings,
@@ -101,6 +103,11 @@ pub fn render_tile_until(
             i += 1;
             let pixel_sampler = PixelSampler::new(settings.seed, x, y);
             for s in samples.clone() {
+                if (s - samples.start) % STOP_CHECK_SAMPLES == STOP_CHECK_SAMPLES - 1
+                    && stop.load(Ordering::Relaxed)
+                {
+                    return None;
+                }
                 let (l, st) = render_pixel_sample(&ctx, &pixel_sampler, x, y, s);
                 rays += st.rays;
                 match pixel.add_sample(l.to_array()) {
@@ -115,6 +122,10 @@ pub fn render_tile_until(
     tile.clipped = clipped;
     Some(tile)
 }
+
+/// How many samples of one pixel go between two looks at a stop flag
+/// ([`render_tile_until`]): a look is a load, a sample a traced path.
+const STOP_CHECK_SAMPLES: u32 = 256;
 
 /// What a local render did.
 #[derive(Debug, Clone, Default)]
@@ -297,5 +308,52 @@ portal b  1.5 1.5 -1  1.5707963267949 3.14159265358979 0  0.4 a
         // The assertions saw long paths and portal estimators at work.
         assert!(bounces_seen >= 5, "{bounces_seen}");
         assert!(portal_reads > 0);
+    }
+}
+
+#[cfg(test)]
+mod stop_tests {
+    use std::sync::atomic::{AtomicBool, Ordering};
+    use std::sync::{Arc, mpsc};
+    use std::time::Duration;
+
+    use super::*;
+    use crate::render::settings::{Limits, SettingsOverrides};
+
+    /// A stop is seen within a pixel: a 1x1 tile of 2^32 - 1 samples (days
+    /// of work) set to stop once it began ends at once, where the look at
+    /// each pixel's start saw it only after the pixel.
+    #[test]
+    fn a_stop_ends_a_pixel_of_many_samples() {
+        let scene = Arc::new(crate::scene::build::test_scene(
+            "camera 0 1 5  0 1 0  0 1 0  40\nmaterial w diffuse 0.5 0.5 0.5\nplane 0 0 0  0 1 0  w\n",
+        ));
+        let settings = SettingsOverrides {
+            width: Some(1),
+            height: Some(1),
+            ..SettingsOverrides::default()
+        }
+        .resolve(&scene.defaults, &Limits::default())
+        .expect("settings");
+        let stop = Arc::new(AtomicBool::new(false));
+        let (tx, rx) = mpsc::channel();
+        std::thread::spawn({
+            let stop = stop.clone();
+            move || {
+                let rect = Rect {
+                    x0: 0,
+                    y0: 0,
+                    x1: 1,
+                    y1: 1,
+                };
+                let tile = render_tile_until(&scene, &settings, rect, 0..u32::MAX, &stop);
+                let _ = tx.send(tile.is_none());
+            }
+        });
+        std::thread::sleep(Duration::from_millis(50));
+        stop.store(true, Ordering::Relaxed);
+        // A left-over render thread of a failed run ends with the process.
+        let stopped = rx.recv_timeout(Duration::from_secs(60));
+        assert_eq!(stopped, Ok(true), "the render went on past the stop");
     }
 }

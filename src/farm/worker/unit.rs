@@ -195,7 +195,7 @@ pub(super) async fn work(w: &Arc<Inner>, lease: Lease) -> Option<Done> {
     // Queued on the render threads now; set when this task ends, however it
     // ends (a result, a cancel, shutdown, or the task dropped with the
     // worker), so a unit still queued then is skipped and one rendering
-    // stops at its next pixel.
+    // stops within a pixel's 256 samples.
     let abandoned = Arc::new(AtomicBool::new(false));
     let _skip_if_queued = SetOnDrop(abandoned.clone());
     let mut done_rx = queue_render(w, scene, &lease, abandoned.clone());
