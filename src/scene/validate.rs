@@ -1215,14 +1215,19 @@ fn shape_area(s: &ShapeDesc) -> Option<f64> {
 }
 
 /// The light table weighs each light by [`Light::power`]; an infinite one
-/// would leave no share for any other light.
+/// would leave no share for any other light. Each channel's power is
+/// checked too: the luminance weighs blue at 0.07, so a blue channel
+/// could overflow where the weight did not, and its light samples with it.
 fn area_power_check(radiance: &Rgb, area: f64) -> Result<(), String> {
     let light = Light::Area {
         surface: 0,
         radiance: DVec3::from_array(*radiance),
         area,
     };
-    if light.power().is_finite() {
+    let per_channel = radiance
+        .iter()
+        .all(|c| (c * area * std::f64::consts::PI).is_finite());
+    if per_channel && light.power().is_finite() {
         Ok(())
     } else {
         Err(format!(
@@ -1237,7 +1242,10 @@ fn point_power_check(intensity: &Rgb) -> Result<(), String> {
         position: DVec3::ZERO,
         intensity: DVec3::from_array(*intensity),
     };
-    if light.power().is_finite() {
+    let per_channel = intensity
+        .iter()
+        .all(|c| (c * 4.0 * std::f64::consts::PI).is_finite());
+    if per_channel && light.power().is_finite() {
         Ok(())
     } else {
         Err(format!(
@@ -1403,6 +1411,10 @@ mod tests {
         assert!(e.message.contains("power"), "{}", e.message);
         s.point_lights[0].intensity = [1e300, 0.0, 0.0];
         assert_eq!(validate(&s), Ok(()));
+        // Blue weighs 0.07 in the luminance: finite there, not in blue.
+        s.point_lights[0].intensity = [0.0, 0.0, 1.5e308];
+        let e = validate(&s).expect_err("a channel of infinite power");
+        assert!(e.message.contains("power"), "{}", e.message);
 
         let mut s = scene();
         s.materials.push(MaterialDesc {
@@ -1424,6 +1436,21 @@ mod tests {
                 kind: "sphere"
             }
         );
+        // Blue alone: 1e9 x 4 pi (1e149)^2 x pi = 3.9e308, past the
+        // largest float; 2.9e307 in the luminance, where blue weighs 0.07.
+        s.materials[1].kind = MaterialKind::Emissive {
+            radiance: [0.0, 0.0, MAX_RADIANCE],
+        };
+        s.shapes[1] = ShapeDesc::Sphere {
+            center: [0.0; 3],
+            radius: 1e149,
+            material: "lamp".into(),
+        };
+        let e = validate(&s).expect_err("a channel of infinite power");
+        assert!(e.message.contains("power"), "{}", e.message);
+        s.materials[1].kind = MaterialKind::Emissive {
+            radiance: [MAX_RADIANCE; 3],
+        };
         s.shapes.pop();
         s.meshes = vec![MeshDesc {
             name: "m".into(),
