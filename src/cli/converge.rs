@@ -644,8 +644,7 @@ pub fn run(args: ConvergeArgs) -> Result<(), Box<dyn Error>> {
     write_file(&args.out.join("convergence.md"), table.as_bytes())?;
 
     let png = args.out.join("convergence.png");
-    plot(&png, &scene_name, &args.methods, &points, reference.rmse)
-        .map_err(|e| format!("{}: {e}", png.display()))?;
+    plot(&png, &scene_name, &args.methods, &points, reference.rmse)?;
     let maps = args.out.join("errors.png");
     error_maps(&last_images, &reference.image)
         .save(&maps)
@@ -1196,7 +1195,8 @@ pub fn plot(
     // Drawn into memory and encoded with our own `image`: plotters' file
     // encoder would build a second, older copy of the image crate.
     let mut rgb = vec![0u8; PLOT_SIZE.0 as usize * PLOT_SIZE.1 as usize * 3];
-    draw_plot(&mut rgb, scene, methods, points, ref_rmse)?;
+    let at = |e: &dyn std::fmt::Display| format!("{}: {e}", path.display());
+    draw_plot(&mut rgb, scene, methods, points, ref_rmse).map_err(|e| at(&e))?;
     let mut png = Vec::new();
     image::ImageEncoder::write_image(
         image::codecs::png::PngEncoder::new(&mut png),
@@ -1204,7 +1204,9 @@ pub fn plot(
         PLOT_SIZE.0,
         PLOT_SIZE.1,
         image::ExtendedColorType::Rgb8,
-    )?;
+    )
+    .map_err(|e| at(&e))?;
+    // (Its errors name the path already.)
     write_file(path, &png)
 }
 

@@ -392,7 +392,8 @@ pub const MAX_POLL_WAIT_MS: u64 = 600_000;
 #[serde(untagged)]
 pub enum Lenient<T> {
     Known(T),
-    Unknown(String),
+    /// Anything else: another string, or not a string at all.
+    Unknown(serde_json::Value),
 }
 
 /// The coordinator's answer to a registration: the worker's id and the
@@ -705,7 +706,21 @@ pub fn decode_result_batch(bytes: &[u8]) -> Result<Vec<(&str, &[u8])>, String> {
 
 #[cfg(test)]
 mod tests {
-    use super::{JobState, WorkerState};
+    use super::{BatchItemStatus, JobState, Lenient, WorkerState};
+
+    /// A known value reads as itself, anything else (another string, or
+    /// not a string) as `Unknown`, never as an error.
+    #[test]
+    fn lenient_values_read_known_or_unknown() {
+        let read = |j: &str| serde_json::from_str::<Lenient<BatchItemStatus>>(j).expect(j);
+        assert_eq!(
+            read("\"unknown_lease\""),
+            Lenient::Known(BatchItemStatus::UnknownLease)
+        );
+        assert_eq!(read("\"archived\""), Lenient::Unknown("archived".into()));
+        assert_eq!(read("null"), Lenient::Unknown(serde_json::Value::Null));
+        assert_eq!(read("7"), Lenient::Unknown(7.into()));
+    }
 
     /// A state's name is its JSON, every state is listed once, and a job
     /// state's name reads back as it.

@@ -336,6 +336,7 @@ mod stop_tests {
         .resolve(&scene.defaults, &Limits::default())
         .expect("settings");
         let stop = Arc::new(AtomicBool::new(false));
+        let (started_tx, started) = mpsc::channel();
         let (tx, rx) = mpsc::channel();
         std::thread::spawn({
             let stop = stop.clone();
@@ -346,10 +347,14 @@ mod stop_tests {
                     x1: 1,
                     y1: 1,
                 };
-                let tile = render_tile_until(&scene, &settings, rect, 0..u32::MAX, &stop);
+                let _ = started_tx.send(());
+                // (From 7: the count is the pixel's, not the sample index.)
+                let tile = render_tile_until(&scene, &settings, rect, 7..u32::MAX, &stop);
                 let _ = tx.send(tile.is_none());
             }
         });
+        // Set once the pixel has begun, past the look at its start.
+        started.recv().expect("render thread started");
         std::thread::sleep(Duration::from_millis(50));
         stop.store(true, Ordering::Relaxed);
         // A left-over render thread of a failed run ends with the process.

@@ -15,8 +15,9 @@
 //! - Colours that reflect (diffuse albedo, mirror and glossy tints) must lie in
 //!   `[0, 1]` per channel (energy conservation). Radiances and intensities must
 //!   be finite and `>= 0`, and so must each emitter's power (the weight the
-//!   light table gives it: radiance x area x pi, or intensity x 4 pi), which
-//!   is checked on the shape, mesh triangle or point light.
+//!   light table gives it: radiance x area x pi, or intensity x 4 pi, in
+//!   luminance) and each channel's (what its light samples carry), which is
+//!   checked on the shape, mesh triangle or point light.
 //! - Degenerate (zero-area) mesh triangles are allowed; they are never hit.
 //! - Coordinates, lengths, radii, quad areas and the eye-target distance lie
 //!   within `1e-150..1e150` ([`MAX_MAGNITUDE`]; coordinates may be 0), where
@@ -1216,8 +1217,9 @@ fn shape_area(s: &ShapeDesc) -> Option<f64> {
 
 /// The light table weighs each light by [`Light::power`]; an infinite one
 /// would leave no share for any other light. Each channel's power is
-/// checked too: the luminance weighs blue at 0.07, so a blue channel
-/// could overflow where the weight did not, and its light samples with it.
+/// checked too: the luminance weighs each channel under 1 (blue 0.07), so
+/// a channel could overflow where the weight did not, and its light
+/// samples with it.
 fn area_power_check(radiance: &Rgb, area: f64) -> Result<(), String> {
     let light = Light::Area {
         surface: 0,
@@ -1414,6 +1416,7 @@ mod tests {
         // Blue weighs 0.07 in the luminance: finite there, not in blue.
         s.point_lights[0].intensity = [0.0, 0.0, 1.5e308];
         let e = validate(&s).expect_err("a channel of infinite power");
+        assert_eq!(e.item, Item::PointLight { index: 0 });
         assert!(e.message.contains("power"), "{}", e.message);
 
         let mut s = scene();
@@ -1447,6 +1450,13 @@ mod tests {
             material: "lamp".into(),
         };
         let e = validate(&s).expect_err("a channel of infinite power");
+        assert_eq!(
+            e.item,
+            Item::Shape {
+                index: 1,
+                kind: "sphere"
+            }
+        );
         assert!(e.message.contains("power"), "{}", e.message);
         s.materials[1].kind = MaterialKind::Emissive {
             radiance: [MAX_RADIANCE; 3],

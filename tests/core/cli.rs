@@ -160,8 +160,12 @@ fn converge_references_follow_the_material_libraries() {
         .expect("convergence.png decodes")
         .to_rgb8();
     assert_eq!(plot.dimensions(), (900, 640));
-    let drawn = plot.pixels().filter(|p| p.0 != [255, 255, 255]).count();
-    assert!(drawn > 1000, "{drawn} pixels drawn");
+    let white = plot.pixels().filter(|p| p.0 == [255, 255, 255]).count();
+    let drawn = plot.pixels().len() - white;
+    assert!(
+        drawn > 1000 && white > 900 * 640 / 2,
+        "{drawn} drawn, {white} white"
+    );
     assert_eq!(run(), first, "the same scene reuses its reference");
     std::fs::write(dir.join("m.mtl"), "newmtl grey\nKd 0.2 0.2 0.2\n").expect("mtl");
     let second = run();

@@ -1327,6 +1327,9 @@ fn a_poll_wait_past_any_coordinators_is_bounded() {
     reg.poll_wait_ms = u64::MAX;
     assert_eq!(bounded(reg).poll_wait_ms, MAX_POLL_WAIT_MS);
     assert_eq!(bounded(registered(300)).poll_wait_ms, 1000);
+    reg = registered(300);
+    reg.poll_wait_ms = MAX_POLL_WAIT_MS;
+    assert_eq!(bounded(reg).poll_wait_ms, MAX_POLL_WAIT_MS);
 }
 
 /// A batch's answer is read item by item: a status this worker does not
@@ -1340,28 +1343,43 @@ async fn a_batch_answer_is_read_item_by_item() {
     let (log, _guard) = Captured::start();
     let (bytes, hash) = scene(1);
     let posts = Arc::new(Mutex::new(Vec::<Vec<String>>::new()));
+    let asked = Arc::new(Mutex::new(None::<usize>));
+    let failed = Arc::new(Mutex::new(Vec::<String>::new()));
     let next = unit("m_0", &hash, 4, 1, 30_000);
-    let router = granting(30_000, vec![unit("l_0", &hash, 4, 1, 30_000)], bytes).route(
-        "/v1/worker/results",
-        post({
-            let posts = posts.clone();
-            move |q: axum::extract::Query<HashMap<String, String>>, body: axum::body::Bytes| async move {
-                let items = crate::farm::protocol::decode_result_batch(&body).expect("batch");
-                let ids: Vec<String> = items.iter().map(|(id, _)| id.to_string()).collect();
-                let mut posts = posts.lock().expect("lock");
-                posts.push(ids.clone());
-                if posts.len() > 1 {
-                    return Json(serde_json::json!({ "results": [] }));
-                }
-                let room: usize = q.get("lease").and_then(|n| n.parse().ok()).expect("lease=N");
-                assert!(room >= 1, "the worker asks for more with its results");
-                Json(serde_json::json!({
-                    "results": [{ "lease_id": ids[0], "status": "deferred" }],
-                    "leases": [next],
-                }))
-            }
-        }),
-    );
+    let router =
+        granting(30_000, vec![unit("l_0", &hash, 4, 1, 30_000)], bytes)
+            .route(
+                "/v1/worker/leases/{id}/failure",
+                post({
+                    let failed = failed.clone();
+                    move |axum::extract::Path(id): axum::extract::Path<String>| async move {
+                        failed.lock().expect("lock").push(id);
+                        StatusCode::NO_CONTENT
+                    }
+                }),
+            )
+            .route(
+                "/v1/worker/results",
+                post({
+                    let (posts, asked) = (posts.clone(), asked.clone());
+                    move |q: axum::extract::Query<HashMap<String, String>>,
+                          body: axum::body::Bytes| async move {
+                        let items =
+                            crate::farm::protocol::decode_result_batch(&body).expect("batch");
+                        let ids: Vec<String> = items.iter().map(|(id, _)| id.to_string()).collect();
+                        let mut posts = posts.lock().expect("lock");
+                        posts.push(ids.clone());
+                        if posts.len() > 1 {
+                            return Json(serde_json::json!({ "results": [] }));
+                        }
+                        *asked.lock().expect("lock") = q.get("lease").and_then(|n| n.parse().ok());
+                        Json(serde_json::json!({
+                            "results": [{ "lease_id": ids[0], "status": "archived" }],
+                            "leases": [next],
+                        }))
+                    }
+                }),
+            );
     let (shutdown_tx, worker) = one_thread_worker(router).await;
     let count = || posts.lock().expect("lock").len();
     let t0 = tokio::time::Instant::now();
@@ -1373,7 +1391,13 @@ async fn a_batch_answer_is_read_item_by_item() {
     stop_worker(shutdown_tx, worker).await;
     let said = log.take();
     let posts = posts.lock().expect("lock").clone();
+    let asked = *asked.lock().expect("lock");
+    assert!(
+        asked >= Some(1),
+        "the first upload asked for {asked:?} units"
+    );
     assert_eq!(posts, [["l_0"], ["m_0"], ["m_0"]], "{said}");
+    assert_eq!(*failed.lock().expect("lock"), ["m_0"], "reported failed");
     for warning in ["does not know", "sending them again", "unanswered twice"] {
         assert!(said.contains(warning), "no {warning:?} in {said}");
     }

@@ -195,7 +195,7 @@ pub(super) async fn work(w: &Arc<Inner>, lease: Lease) -> Option<Done> {
     // Queued on the render threads now; set when this task ends, however it
     // ends (a result, a cancel, shutdown, or the task dropped with the
     // worker), so a unit still queued then is skipped and one rendering
-    // stops within a pixel's 256 samples.
+    // stops within 256 samples of a pixel.
     let abandoned = Arc::new(AtomicBool::new(false));
     let _skip_if_queued = SetOnDrop(abandoned.clone());
     let mut done_rx = queue_render(w, scene, &lease, abandoned.clone());
@@ -293,8 +293,8 @@ pub(super) fn encode_tile(tile: &TileBuffer) -> Vec<u8> {
 
 /// Queues `lease`'s unit on the render threads. The answer comes once it is
 /// rendered; the sender is dropped unsent when the unit is skipped (it was
-/// `abandoned`, or the worker halted, before it started), or given up at a
-/// pixel once `abandoned`.
+/// `abandoned`, or the worker halted, before it started), or given up once
+/// `abandoned`, at the next pixel or within 256 samples of one.
 pub(super) fn queue_render(
     w: &Inner,
     scene: Arc<Scene>,

@@ -103,7 +103,7 @@ pub(super) struct Done {
     /// never tried alone.
     pub(super) suspect: bool,
     /// Sent in a batch whose answer did not name it: sent again once,
-    /// then given up with a warning.
+    /// then given up with a warning and reported failed.
     pub(super) unanswered: bool,
 }
 
@@ -483,7 +483,10 @@ pub(super) async fn send_results(
     }
     let answered: HashSet<&str> = reply.results.iter().map(|i| i.lease_id.as_str()).collect();
     let sent: Vec<Done> = pending.drain(..n).collect();
-    let mut again = Vec::new();
+    let any_answered = sent
+        .iter()
+        .any(|d| answered.contains(d.lease.lease_id.as_str()));
+    let (mut again, mut given_up) = (Vec::new(), Vec::new());
     for mut d in sent {
         if answered.contains(d.lease.lease_id.as_str()) {
             continue;
@@ -493,6 +496,7 @@ pub(super) async fn send_results(
                 lease = %d.lease.lease_id,
                 "result left unanswered twice by the coordinator; given up"
             );
+            given_up.push(d);
         } else {
             d.unanswered = true;
             again.push(d);
@@ -505,7 +509,18 @@ pub(super) async fn send_results(
         );
     }
     pending.splice(0..0, again);
-    batch.delivered(bytes, sent_at.elapsed());
+    // Reported, as other results given up are: a failure counted now, not
+    // a lease lapsing a lease later with the unit idle meanwhile.
+    report_all(
+        w,
+        &given_up,
+        "result not delivered: the coordinator's answer did not name it, twice",
+    )
+    .await;
+    // An answer that named none of them says nothing of the link.
+    if any_answered {
+        batch.delivered(bytes, sent_at.elapsed());
+    }
     Ok(keep_asked(w, reply.leases, want))
 }
 
