@@ -78,10 +78,10 @@ pub fn render_tile(
 }
 
 /// [`render_tile`], given up (`None`) once `stop` is set, at the next pixel
-/// or within 256 samples of one: a farm worker's unit
-/// whose job was canceled, or whose lease was lost, stops costing CPU at
-/// once instead of after the whole unit (or a pixel of 2^32 samples,
-/// which `--max-spp` allows).
+/// or within 256 samples of one: a farm worker's unit whose job was
+/// canceled, or whose lease was lost, stops costing CPU at once instead of
+/// after the whole unit (or a pixel of 2^32 samples, which `--max-spp`
+/// allows).
 pub fn render_tile_until(
     scene: &Scene,
     settings: &RenderSettings,
@@ -341,12 +341,7 @@ mod stop_tests {
         std::thread::spawn({
             let stop = stop.clone();
             move || {
-                let rect = Rect {
-                    x0: 0,
-                    y0: 0,
-                    x1: 1,
-                    y1: 1,
-                };
+                let rect = Rect::new(0, 0, 1, 1);
                 let _ = started_tx.send(());
                 // (From 7: the count is the pixel's, not the sample index.)
                 let tile = render_tile_until(&scene, &settings, rect, 7..u32::MAX, &stop);

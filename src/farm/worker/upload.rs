@@ -483,12 +483,11 @@ pub(super) async fn send_results(
     }
     let answered: HashSet<&str> = reply.results.iter().map(|i| i.lease_id.as_str()).collect();
     let sent: Vec<Done> = pending.drain(..n).collect();
-    let any_answered = sent
-        .iter()
-        .any(|d| answered.contains(d.lease.lease_id.as_str()));
     let (mut again, mut given_up) = (Vec::new(), Vec::new());
+    let mut any_answered = false;
     for mut d in sent {
         if answered.contains(d.lease.lease_id.as_str()) {
+            any_answered = true;
             continue;
         }
         if d.unanswered {
