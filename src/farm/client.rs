@@ -43,7 +43,8 @@ pub enum ClientError {
     #[error("job {id} {state}{}", error.as_ref().map(|e| format!(": {e}")).unwrap_or_default())]
     JobEnded {
         id: String,
-        state: &'static str,
+        /// The state's name: a known terminal one, or a newer server's.
+        state: String,
         error: Option<String>,
     },
 }
@@ -207,7 +208,49 @@ async fn job_answer(r: reqwest::Response) -> Result<Job, ClientError> {
         }
         other => other?,
     };
-    serde_json::from_slice(&bytes).map_err(|e| ClientError::Unreadable(format!("not a job: {e}")))
+    read_job(serde_json::from_slice(&bytes).map_err(|e| not_a_job(&e))?)
+}
+
+fn not_a_job(e: &serde_json::Error) -> ClientError {
+    ClientError::Unreadable(format!("not a job: {e}"))
+}
+
+/// A job read with its state taken leniently (README: the API's string
+/// enums gain values, and a client reads an unknown one as "other"): a
+/// state this build does not know, on a job without `finished_ms`, is read
+/// as `running`, so a wait goes on to a state it knows (warned once a
+/// process); on a job with `finished_ms` (the coordinator sets it at every
+/// end) it is the job's end, [`ClientError::JobEnded`] under the server's
+/// name for it. Anything else not a [`Job`] is [`ClientError::Unreadable`].
+fn read_job(mut v: serde_json::Value) -> Result<Job, ClientError> {
+    if let Some(name) = v.get("state").and_then(|s| s.as_str())
+        && JobState::from_name(name).is_none()
+    {
+        let name = name.to_owned();
+        let ended = v
+            .pointer("/timings/finished_ms")
+            .is_some_and(|f| !f.is_null());
+        v["state"] = JobState::Running.name().into();
+        let job: Job = serde_json::from_value(v).map_err(|e| not_a_job(&e))?;
+        if ended {
+            return Err(ClientError::JobEnded {
+                id: job.id,
+                state: name,
+                error: job.error,
+            });
+        }
+        static WARNED: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(false);
+        if !WARNED.swap(true, std::sync::atomic::Ordering::Relaxed) {
+            tracing::warn!(
+                job = %job.id,
+                state = %name,
+                "the server names a job state this client does not know (a newer server's); \
+                 taken as running until the job reaches one it knows or ends"
+            );
+        }
+        return Ok(job);
+    }
+    serde_json::from_value(v).map_err(|e| not_a_job(&e))
 }
 
 fn api_message(status: u16, b: &ErrorBody) -> String {
@@ -400,6 +443,7 @@ impl Client {
             }
             let streamed = match followed {
                 Ok(Some(job)) => return Self::ended(job),
+                Err(e @ ClientError::JobEnded { .. }) => return Err(e),
                 // The server's streams have a longest life, and a silent one
                 // is given up: subscribe again at once, unless it ended at
                 // once (a server shutting down).
@@ -443,14 +487,15 @@ impl Client {
         }
         Err(ClientError::JobEnded {
             id: job.id,
-            state: job.state.name(),
+            state: job.state.name().to_owned(),
             error: job.error,
         })
     }
 
     /// Reads the job's event stream until it ends: `Some(job)` once the job
     /// is in a terminal state, `None` when the server ended the stream or it
-    /// fell silent.
+    /// fell silent, [`ClientError::JobEnded`] when it ended in a state this
+    /// client does not know ([`read_job`]).
     async fn follow(
         &self,
         id: &str,
@@ -479,7 +524,36 @@ impl Client {
             for data in events.push(&chunk)? {
                 // An event this client does not know (a newer server) is
                 // skipped; the end is still seen, by a later state or poll.
-                let event: JobEvent = match serde_json::from_str(&data) {
+                let event: serde_json::Value = match serde_json::from_str(&data) {
+                    Ok(e) => e,
+                    Err(e) => {
+                        tracing::debug!(error = %e, "event skipped");
+                        continue;
+                    }
+                };
+                // A state event's job is read as a job answer is, its state
+                // leniently.
+                if event.get("type").and_then(|t| t.as_str()) == Some("state") {
+                    let job = match event.get("job").cloned().map(read_job) {
+                        Some(Ok(job)) => job,
+                        Some(Err(e @ ClientError::JobEnded { .. })) => return Err(e),
+                        Some(Err(e)) => {
+                            tracing::debug!(error = %e, "state event skipped");
+                            continue;
+                        }
+                        None => {
+                            tracing::debug!("state event without a job skipped");
+                            continue;
+                        }
+                    };
+                    on_update(&job);
+                    if job.state.is_terminal() {
+                        return Ok(Some(job));
+                    }
+                    last = Some(job);
+                    continue;
+                }
+                let event: JobEvent = match serde_json::from_value(event) {
                     Ok(e) => e,
                     Err(e) => {
                         tracing::debug!(error = %e, "event skipped");
@@ -487,13 +561,8 @@ impl Client {
                     }
                 };
                 match event {
-                    JobEvent::State { job } => {
-                        on_update(&job);
-                        if job.state.is_terminal() {
-                            return Ok(Some(*job));
-                        }
-                        last = Some(*job);
-                    }
+                    // Read above.
+                    JobEvent::State { .. } => {}
                     JobEvent::Progress { progress, .. } => {
                         if let Some(job) = &mut last {
                             job.progress = progress;
@@ -868,6 +937,140 @@ mod tests {
             addr,
             tokio::spawn(async move { axum::serve(listener, app).await }),
         )
+    }
+
+    /// A job as the coordinator sends it, with `state` replaced by `state`
+    /// and `finished_ms` set when `ended`.
+    fn job_json(state: &str, ended: bool) -> serde_json::Value {
+        use crate::farm::protocol::{Progress, Timings};
+        let settings = crate::render::SettingsOverrides::default()
+            .resolve(&Default::default(), &Default::default())
+            .expect("settings");
+        let job = Job {
+            id: "j_1".into(),
+            name: String::new(),
+            state: JobState::Queued,
+            priority: 0,
+            scene_hash: String::new(),
+            settings,
+            progress: Progress {
+                units_done: 0,
+                units_total: 1,
+                samples_done: 0,
+                samples_total: 1,
+                fraction: 0.0,
+                eta_seconds: None,
+            },
+            timings: Timings {
+                created_ms: 1,
+                started_ms: None,
+                finished_ms: ended.then_some(2),
+                render_seconds: None,
+            },
+            error: None,
+            non_finite_count: 0,
+            non_finite: vec![],
+            clipped_count: 0,
+            workers: vec![],
+            other_workers: None,
+        };
+        let mut v = serde_json::to_value(job).expect("json");
+        v["state"] = state.into();
+        v
+    }
+
+    /// A job state this build does not know (a newer server's: README, the
+    /// API's enums gain values) is read as `running` while the job has no
+    /// `finished_ms`, so a wait goes on to the end it knows, and as the
+    /// job's end, under the server's name, once it has; in a job answer
+    /// and in a state event alike. It made every answer "not a job".
+    #[tokio::test]
+    async fn a_job_state_this_client_does_not_know_is_read_as_other() {
+        use axum::response::IntoResponse;
+        let submitted = read_job(job_json("pending", false)).expect("a job");
+        assert_eq!(submitted.state, JobState::Running);
+        let ended = read_job(job_json("archived", true));
+        assert!(
+            matches!(&ended, Err(ClientError::JobEnded { id, state, .. })
+                if id == "j_1" && state == "archived"),
+            "{ended:?}"
+        );
+        // Not a job is still not one.
+        let mut v = job_json("pending", false);
+        v["progress"] = serde_json::Value::Null;
+        assert!(matches!(read_job(v), Err(ClientError::Unreadable(_))));
+
+        // Polled (no event stream), then streamed: each server answers
+        // with its states in turn, the last one again after them.
+        for streamed in [false, true] {
+            for (states, want) in [
+                (vec![("paused", false), ("completed", true)], Ok(())),
+                (vec![("paused", false), ("archived", true)], Err("archived")),
+            ] {
+                let asked = std::sync::Arc::new(std::sync::atomic::AtomicUsize::new(0));
+                let answer = move |asked: &std::sync::atomic::AtomicUsize| {
+                    let k = asked.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+                    let (state, ended) = states[k.min(states.len() - 1)];
+                    job_json(state, ended)
+                };
+                let answer = std::sync::Arc::new(answer);
+                let app = axum::Router::new()
+                    .route(
+                        "/v1/jobs/j_1",
+                        axum::routing::get({
+                            let (asked, answer) = (asked.clone(), answer.clone());
+                            move || async move { axum::Json(answer(&asked)) }
+                        }),
+                    )
+                    .route(
+                        "/v1/jobs/j_1/events",
+                        axum::routing::get({
+                            let (asked, answer) = (asked.clone(), answer.clone());
+                            move || async move {
+                                if !streamed {
+                                    return axum::http::StatusCode::NOT_FOUND.into_response();
+                                }
+                                let mut body = String::new();
+                                for _ in 0..2 {
+                                    let event = serde_json::json!({
+                                        "type": "state", "job": answer(&asked)
+                                    });
+                                    body += &format!("event: state\ndata: {event}\n\n");
+                                }
+                                // Held open: only the events end the wait.
+                                let rest =
+                                    futures::stream::pending::<Result<String, std::io::Error>>();
+                                let head = futures::stream::once(async move { Ok(body) });
+                                axum::body::Body::from_stream(futures::StreamExt::chain(head, rest))
+                                    .into_response()
+                            }
+                        }),
+                    );
+                let (addr, served) = serving(app).await;
+                let c = Client::new(&format!("http://{addr}"), None).expect("client");
+                let mut seen = Vec::new();
+                let r = tokio::time::timeout(
+                    Duration::from_secs(20),
+                    c.wait("j_1", |j| seen.push(j.state)),
+                )
+                .await
+                .expect("in time");
+                served.abort();
+                match (r, want) {
+                    (Ok(job), Ok(())) => assert_eq!(job.state, JobState::Completed),
+                    (Err(ClientError::JobEnded { state, .. }), Err(name)) => {
+                        assert_eq!(state, name)
+                    }
+                    (r, want) => panic!("streamed {streamed}: {r:?}, not {want:?}"),
+                }
+                assert_eq!(seen[0], JobState::Running, "streamed {streamed}");
+                assert_eq!(
+                    asked.load(std::sync::atomic::Ordering::Relaxed),
+                    2,
+                    "streamed {streamed}"
+                );
+            }
+        }
     }
 
     /// An error answer's body is read up to its cap: a proxy's endless

@@ -1799,10 +1799,7 @@ async fn client_wait_polls_when_event_streams_end_at_once() {
     assert!(
         matches!(
             &ended,
-            Err(portalfarm::farm::client::ClientError::JobEnded {
-                state: "canceled",
-                ..
-            })
+            Err(portalfarm::farm::client::ClientError::JobEnded { state, .. }) if state == "canceled"
         ),
         "{ended:?}"
     );
