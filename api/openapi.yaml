@@ -666,7 +666,9 @@ paths:
     post:
       tags:
       - worker
-      summary: Extend a lease. `cancel` tells the worker to drop the unit.
+      summary: |-
+        Extend a lease. `cancel` says the lease is no longer the worker's alone;
+        its `reason` says whether to drop the unit or keep a finished result.
       operationId: heartbeat
       parameters:
       - name: id
@@ -1120,8 +1122,12 @@ components:
         cancel:
           type: boolean
           description: |-
-            Stop working on this unit: its job was canceled or finished, or the
-            unit was completed by someone else.
+            The lease is no longer this worker's alone. `reason` says why: the
+            job was canceled or finished, or the unit was completed by someone
+            else (stop working on it); or the unit was re-leased to another
+            worker, or this worker ended the lease (reasons `unit re-leased`,
+            `lease ended by its worker`), when the unit is still open and a
+            result on this lease is still taken: keep a finished one.
         deadline_ms:
           type: integer
           format: int64

@@ -11,8 +11,9 @@
 //! high sample count, as two independent halves with different seeds. Their
 //! mean is the reference; half the RMSE between them estimates the
 //! reference's own RMSE. Both halves are cached under the output folder in
-//! files named by the reference's settings and a hash of the scene file and
-//! those settings, so later runs reuse them. The metadata name the renderer
+//! files named by the reference's settings and a hash of the scene as
+//! parsed (its canonical JSON, material libraries included) and those
+//! settings, so later runs reuse them. The metadata name the renderer
 //! that made them (`render::version`); a later run by another renderer says
 //! so, since a fix of an estimator's bias would make the cache wrong.
 //!

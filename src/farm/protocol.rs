@@ -498,8 +498,12 @@ pub const REASON_ENDED_BY_WORKER: &str = "lease ended by its worker";
 pub struct HeartbeatReply {
     /// New deadline, milliseconds since the Unix epoch.
     pub deadline_ms: u64,
-    /// Stop working on this unit: its job was canceled or finished, or the
-    /// unit was completed by someone else.
+    /// The lease is no longer this worker's alone. `reason` says why: the
+    /// job was canceled or finished, or the unit was completed by someone
+    /// else (stop working on it); or the unit was re-leased to another
+    /// worker, or this worker ended the lease (reasons `unit re-leased`,
+    /// `lease ended by its worker`), when the unit is still open and a
+    /// result on this lease is still taken: keep a finished one.
     pub cancel: bool,
     /// Why `cancel` is set.
     #[serde(default, skip_serializing_if = "Option::is_none")]

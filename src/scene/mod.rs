@@ -5,7 +5,7 @@
 //! - [`parse`]: the paper's `.obj`-extended text format (`tobj` reads meshes).
 //! - [`validate`]: checks that every parser shares (links, radii, normals...).
 //! - [`bounded`]: the counts a JSON scene may hold, checked while it is read.
-//! - [`mod@write`]: the description back as `.obj`-extended text.
+//! - [`mod@write`]: the description back as `.obj`-extended text or JSON.
 //! - [`build`]: turns a valid description into a traceable [`Scene`].
 
 // Samples must be the same bits on every CPU and C library: no platform

@@ -7,9 +7,9 @@
 //! (the unit rows and the partial are then dropped). A film longer than
 //! SQLite's largest value (a billion bytes: an 8192x8192 frame is 1.3 GB
 //! encoded) is stored in parts, the first in its row and the rest in
-//! `blob_parts`. Scheduling state
-//! (leases, queues, workers) is memory only: it is rebuilt from this on
-//! restart.
+//! `blob_parts`. Workers' registrations and departures are stored too
+//! (names, slots: up to `REMEMBERED_WORKERS`). Scheduling state (leases,
+//! queues) is memory only: it is rebuilt from this on restart.
 //!
 //! All writes go through one writer thread that gathers whatever batches are
 //! waiting into one transaction (group commit): callers await the commit, so

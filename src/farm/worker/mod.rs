@@ -12,7 +12,9 @@
 //! threads: a thread that finishes a unit takes the next queued one at once
 //! instead of idling for the result's round trip, and without a hand-over
 //! through the async runtime (a wake-up per unit that cost milliseconds
-//! with every core busy). On shutdown every unit's lease is given back at once; a killed
+//! with every core busy). On shutdown finished results are uploaded for up
+//! to 8 s (`STOP_UPLOAD`), then the leases of every unit not delivered
+//! (results, units rendering or queued) are given back at once; a killed
 //! worker costs at most the lease time.
 //!
 //! # Layout

@@ -227,7 +227,7 @@ pub(super) enum SendError {
     /// Answered, but not stored: a 5xx, a 429 or a 404 that is not about
     /// the lease (a lease request's refusal too, with `waits` false). Sent
     /// again later; `waits` says the coordinator itself said it cannot
-    /// store now (its `unavailable`), where waiting loses nothing, else (a
+    /// store now (its `unavailable` or `busy`), where waiting loses nothing, else (a
     /// proxy in the way, say) the results are given up after a while
     /// ([`refused_for`]).
     NotStored {

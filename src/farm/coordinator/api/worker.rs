@@ -373,7 +373,8 @@ impl AsRef<[u8]> for SceneText {
     }
 }
 
-/// Extend a lease. `cancel` tells the worker to drop the unit.
+/// Extend a lease. `cancel` says the lease is no longer the worker's alone;
+/// its `reason` says whether to drop the unit or keep a finished result.
 #[utoipa::path(post, path = "/v1/worker/leases/{id}/heartbeat", tag = "worker",
     params(("id" = String, Path, description = "Lease id"),
            ("worker_id" = Option<String>, Query, description = "The sender: named the renderer of a lease from before a coordinator restart, which this heartbeat takes back")),

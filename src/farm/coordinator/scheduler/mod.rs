@@ -95,13 +95,13 @@ impl Default for SchedConfig {
     }
 }
 
-/// An unfinished job's place in the order jobs are served
-/// ([`JobEntry::rank`]), its id last so that every key is its own.
 /// Rays a sample can trace, at most, as `/metrics` counts them: far past
 /// any path's (64 bounces, each with its light connection through the
 /// portal chains and its disc points).
 const RAYS_PER_SAMPLE_MAX: u64 = 1 << 24;
 
+/// An unfinished job's place in the order jobs are served
+/// ([`JobEntry::rank`]), its id last so that every key is its own.
 type Ranked = ((std::cmp::Reverse<i32>, u64), String);
 
 fn ranked(j: &JobEntry) -> Ranked {
