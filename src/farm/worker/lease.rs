@@ -201,8 +201,8 @@ pub(super) async fn lease_batch(w: &Inner, max: usize) -> Result<Option<Vec<Leas
 /// one past 64 KiB corrupted the whole batch it was sent in.
 pub(super) const MAX_LEASE_ID_BYTES: usize = 1024;
 
-/// Why this worker cannot render a lease, if it cannot: its id past
-/// [`MAX_LEASE_ID_BYTES`], its settings past the renderer's limits (any
+/// Why this worker cannot render a lease, if it cannot: its id or scene
+/// hash no path segment can carry, its id past [`MAX_LEASE_ID_BYTES`], its settings past the renderer's limits (any
 /// frame size and spp: those limits are the coordinator's), its rectangle
 /// not within one tile of the frame, or its samples not a range of the
 /// pixel's. A coordinator's bug or a forged reply must not have the worker
@@ -214,6 +214,14 @@ pub(super) fn lease_problem(l: &Lease) -> Option<String> {
         return Some(format!(
             "lease id `{}` cannot be a path segment",
             l.lease_id
+        ));
+    }
+    // The scene is fetched by its hash as one segment too: `..` asked for
+    // `/v1/worker/`, and its 404 read as "no such scene".
+    if crate::farm::protocol::dot_segment(&l.scene_hash) {
+        return Some(format!(
+            "scene hash `{}` cannot be a path segment",
+            l.scene_hash
         ));
     }
     if l.lease_id.len() > MAX_LEASE_ID_BYTES {
