@@ -700,8 +700,17 @@ impl<'a> Parser<'a> {
                 self.obj_text.push('\n');
                 Ok(())
             }
-            // Smoothing groups do not matter to a ray tracer.
-            "s" => Ok(()),
+            // Smoothing groups do not matter to a ray tracer, but the line
+            // is still one (`s foo bar` was taken).
+            "s" => {
+                let group = a.token("smoothing group")?;
+                if group != "off" && group.parse::<u64>().is_err() {
+                    return Err(a.err(format!(
+                        "smoothing group: expected `off` or a whole number, found `{group}`"
+                    )));
+                }
+                a.end()
+            }
             "usemtl" => {
                 let name = rest_of_line(text, keyword);
                 if name.is_empty() {
@@ -1027,6 +1036,14 @@ impl<'a> Parser<'a> {
                 if part.is_empty() {
                     if k == 0 {
                         return Err(a.err(format!("corner {} `{t}`: missing vertex index", i + 1)));
+                    }
+                    // Only `v//vn` leaves a part out: `1/`, `1//` and
+                    // `1/2/` name an index they do not give.
+                    if k == 2 || parts.len() == 2 {
+                        return Err(a.err(format!(
+                            "corner {} `{t}`: expected v, v/vt, v//vn or v/vt/vn",
+                            i + 1
+                        )));
                     }
                     continue;
                 }

@@ -1691,19 +1691,48 @@ fn errors_quote_input_briefly_and_visibly() {
     assert!(!shown.contains('\u{0}'), "{shown}");
 }
 
-/// A face corner has at most three parts. One of four is refused, and so
+/// A face corner has at most three parts, and only `v//vn` leaves one
+/// empty (`1/`, `1//` and `1/1/` were taken). One of four is refused, and so
 /// is one of 100 000 slashes, quoted cut short; the parts of such a corner
 /// were all collected before they were counted, 16 bytes a slash: 4.3 GB
 /// for a 256 MiB scene sent over HTTP.
 #[test]
 fn a_face_corner_of_more_than_three_parts_is_refused() {
-    let tri = format!("{BASE}v 0 0 0\nv 1 0 0\nv 0 1 0\n");
-    for corner in ["1/1/1/1".to_string(), format!("1{}", "/".repeat(100_000))] {
-        let e = assert_err(&format!("{tri}f 1 2 {corner}\n"), 14, "corner 3 `1/");
+    let tri = format!("{BASE}v 0 0 0\nv 1 0 0\nv 0 1 0\nvt 0 0\n");
+    // Nor may a part be empty, but the texture coordinate of `v//vn`.
+    for corner in [
+        "1/1/1/1".to_string(),
+        format!("1{}", "/".repeat(100_000)),
+        "1/".into(),
+        "1//".into(),
+        "1/1/".into(),
+    ] {
+        let e = assert_err(&format!("{tri}f 1 2 {corner}\n"), 15, "corner 3 `1/");
         assert!(
             e.message.contains("expected v, v/vt, v//vn or v/vt/vn"),
             "{e}"
         );
         assert!(e.to_string().len() < 300, "{e}");
     }
+}
+
+/// A smoothing-group line is ignored but still read: one whole number or
+/// `off` (`s foo bar` was taken without a word).
+#[test]
+fn a_smoothing_group_is_a_number_or_off() {
+    for s in ["s 1", "s 0", "s off", "s 12  # a comment"] {
+        ok(&format!("{BASE}{s}\n"));
+    }
+    assert_err(
+        &format!("{BASE}s foo\n"),
+        11,
+        "expected `off` or a whole number",
+    );
+    assert_err(
+        &format!("{BASE}s -1\n"),
+        11,
+        "expected `off` or a whole number",
+    );
+    assert_err(&format!("{BASE}s 1 2\n"), 11, "unexpected extra argument");
+    assert_err(&format!("{BASE}s\n"), 11, "missing smoothing group");
 }
