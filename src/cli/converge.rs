@@ -453,10 +453,10 @@ fn check_ladders(
 /// against the reference would include without a word.
 fn warn_unusual([non_finite, clipped]: [u64; 2], what: &str) {
     if non_finite > 0 {
-        eprintln!("warning: {what}: {non_finite} non-finite samples (counted as zero)");
+        tell!("warning: {what}: {non_finite} non-finite samples (counted as zero)");
     }
     if clipped > 0 {
-        eprintln!("warning: {what}: {clipped} samples clipped at radiance 2^31 in some channel");
+        tell!("warning: {what}: {clipped} samples clipped at radiance 2^31 in some channel");
     }
 }
 
@@ -578,7 +578,7 @@ pub fn run(args: ConvergeArgs) -> Result<(), Box<dyn Error>> {
         )?;
     }
     let reference = reference(&r, &args, &scene_name, &scene_json)?;
-    eprintln!(
+    tell!(
         "reference: {} ({}; {}); its estimated RMSE {:.3e}, relMSE {:.3e}",
         reference.description,
         if reference.cached {
@@ -608,9 +608,13 @@ pub fn run(args: ConvergeArgs) -> Result<(), Box<dyn Error>> {
             warn_unusual(unusual, &format!("{} at {spp} spp", m.label));
             spent += secs;
             let e = error(&img, &reference.image);
-            eprintln!(
+            tell!(
                 "{:>10} {:>6} spp {:>8.3} s  rmse {:.4e}  relmse {:.4e}",
-                m.label, spp, secs, e.rmse, e.relmse
+                m.label,
+                spp,
+                secs,
+                e.rmse,
+                e.relmse
             );
             points.push(Point {
                 method: m.label.clone(),
@@ -641,7 +645,7 @@ pub fn run(args: ConvergeArgs) -> Result<(), Box<dyn Error>> {
 
     let mut table = table(&scene_name, &args, &reference, &points);
     table.push_str(&error_share_table(&last_images, &reference.image));
-    print!("{table}");
+    say!("{}", table.strip_suffix('\n').unwrap_or(&table));
     write_file(&args.out.join("convergence.md"), table.as_bytes())?;
 
     let png = args.out.join("convergence.png");
@@ -650,7 +654,7 @@ pub fn run(args: ConvergeArgs) -> Result<(), Box<dyn Error>> {
     error_maps(&last_images, &reference.image)
         .save(&maps)
         .map_err(|e| format!("{}: {e}", maps.display()))?;
-    eprintln!(
+    tell!(
         "wrote {}, {}, {} and {}",
         args.out.join("convergence.csv").display(),
         args.out.join("convergence.md").display(),
@@ -877,7 +881,7 @@ fn reference(
             let ours = crate::render::version::renderer_id();
             let theirs = meta["renderer"].as_str().map(str::to_string);
             if theirs.as_deref() != Some(ours) {
-                eprintln!(
+                tell!(
                     "note: the cached reference {} was rendered by {}, this is {ours}; \
                      if the tracer's expectation changed since, delete it to render it again",
                     path_a.display(),
@@ -892,7 +896,7 @@ fn reference(
             )
         }
         _ => {
-            eprintln!(
+            tell!(
                 "rendering the reference: {description} -> {}",
                 path_a.display()
             );

@@ -478,7 +478,7 @@ pub fn run_serve(args: ServeArgs) -> CliResult {
         });
         let served =
             coordinator::run_notify(listener, until_stop_or_failed(cstop, ended), cfg, || {
-                println!("{}", banner(addr, token, tls_cert.as_deref()))
+                say!("{}", banner(addr, token, tls_cert.as_deref()))
             })
             .await;
         let worker_result = if workers.is_finished() {
@@ -533,7 +533,7 @@ pub fn run_coordinator(args: CoordinatorArgs) -> CliResult {
         // Tests and scripts read the bound address (port 0 picks one), once
         // the coordinator serves.
         coordinator::run_notify(listener, terminate(), cfg, || {
-            println!("portalfarm coordinator listening on {scheme}://{addr}");
+            say!("portalfarm coordinator listening on {scheme}://{addr}");
         })
         .await?;
         Ok(())
@@ -598,6 +598,7 @@ pub fn run_submit(args: SubmitArgs) -> CliResult {
     };
     // Checked before the job is rendered, not after.
     if let Some(out) = args.output.as_deref() {
+        super::check_not_input(out, &args.scene)?;
         super::check_output_writable(out)?;
     }
     let scene = scene_text(&args.scene)?;
@@ -634,7 +635,7 @@ pub fn run_submit(args: SubmitArgs) -> CliResult {
                     if waits && body.error == "queue_full" =>
                 {
                     if !told {
-                        eprintln!(
+                        tell!(
                             "the server's queue is full ({}); asking again every {} s \
                              (Ctrl-C to stop)",
                             body.detail,
@@ -647,16 +648,16 @@ pub fn run_submit(args: SubmitArgs) -> CliResult {
                 r => break r?,
             }
         };
-        eprintln!("job {} {}", job.id, job.state.name());
+        tell!("job {} {}", job.id, job.state.name());
         if !args.wait && format.is_none() {
-            println!("{}", job.id);
+            say!("{}", job.id);
             return Ok(());
         }
         let bar = progress_bar(&job);
         let done = client.wait(&job.id, |j| update_bar(&bar, j)).await;
         bar.finish_and_clear();
         let done = done?;
-        eprintln!(
+        tell!(
             "job {} completed in {:.1} s",
             done.id,
             done.timings.render_seconds.unwrap_or(0.0)
@@ -667,9 +668,9 @@ pub fn run_submit(args: SubmitArgs) -> CliResult {
             let max_len = max_encoded_len(done.settings.width, done.settings.height);
             let bytes = client.image(&done.id, format, max_len).await?;
             super::write_output(path, &bytes)?;
-            eprintln!("wrote {}", path.display());
+            tell!("wrote {}", path.display());
         }
-        println!("{}", done.id);
+        say!("{}", done.id);
         Ok(())
     })
 }

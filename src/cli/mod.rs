@@ -6,6 +6,28 @@
 //! - `converge`: error against wall time per portal-light method ([`converge`]).
 //! - `serve`, `coordinator`, `worker`, `submit`: the farm roles ([`farm`]).
 //! - `health`: a health probe, GET a URL and exit 0 on 200 ([`farm`]).
+//!
+//! Output goes through `say!` and `tell!`, never `println!`/`eprintln!`
+//! (clippy's `disallowed_macros`, on here): those panic when the reader
+//! is gone.
+#![warn(clippy::disallowed_macros)]
+
+/// `println!` that never panics: a reader gone (`| head`) is no error of
+/// ours, so a broken pipe is ignored (the render or the job is done all
+/// the same), and any other failure to write is warned of on stderr.
+macro_rules! say {
+    ($($arg:tt)*) => {
+        $crate::cli::say_line(format_args!($($arg)*))
+    };
+}
+
+/// `eprintln!` that never panics: standard error closed (`2>&1 | head`)
+/// loses the message, not the run.
+macro_rules! tell {
+    ($($arg:tt)*) => {
+        $crate::cli::tell_line(format_args!($($arg)*))
+    };
+}
 
 pub mod converge;
 pub mod farm;
@@ -25,6 +47,21 @@ use crate::render::{
     IntegratorKind, Limits, PortalLight, SettingsOverrides, render_frame, render_sample,
 };
 use crate::scene::{Scene, parse};
+
+pub(crate) fn say_line(args: std::fmt::Arguments<'_>) {
+    use std::io::Write;
+    let written = writeln!(std::io::stdout().lock(), "{args}");
+    if let Err(e) = written
+        && e.kind() != std::io::ErrorKind::BrokenPipe
+    {
+        tell_line(format_args!("warning: writing to standard output: {e}"));
+    }
+}
+
+pub(crate) fn tell_line(args: std::fmt::Arguments<'_>) {
+    use std::io::Write;
+    let _ = writeln!(std::io::stderr().lock(), "{args}");
+}
 
 /// Render settings on the command line (`render`, `submit`);
 /// unset ones take the scene's defaults.
@@ -237,7 +274,7 @@ pub fn main() -> ExitCode {
     match result {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
-            eprintln!("error: {e}");
+            tell!("error: {e}");
             ExitCode::FAILURE
         }
     }
@@ -285,7 +322,7 @@ fn render(args: RenderArgs) -> Result<(), Box<dyn Error>> {
         let (l, stats) = render_sample(&ctx, x, y, s);
         // The bits and the renderer too: two hosts that print the same
         // renderer must print the same bits (DESIGN section 3).
-        println!(
+        say!(
             "pixel ({x}, {y}) sample {s}: radiance {:.9} {:.9} {:.9}, {} rays\n\
              bits {:016x} {:016x} {:016x}, renderer {}",
             l.x,
@@ -309,6 +346,7 @@ fn render(args: RenderArgs) -> Result<(), Box<dyn Error>> {
         )
     })?;
     // Before the render: a long one must not be lost to a typo.
+    check_not_input(&output, &args.scene)?;
     check_output_writable(&output)?;
     let pool = rayon::ThreadPoolBuilder::new()
         .num_threads(args.threads.unwrap_or(0))
@@ -352,7 +390,7 @@ fn render(args: RenderArgs) -> Result<(), Box<dyn Error>> {
     write_output(&output, &bytes)?;
     let first = stats.non_finite.first.iter().map(|n| [n.x, n.y, n.sample]);
     warn_samples(first, stats.non_finite.count, stats.clipped);
-    println!(
+    say!(
         "{}x{}, {} spp, {:.3} s, {:.1} M rays, {:.2} M rays/s -> {}",
         settings.width,
         settings.height,
@@ -365,7 +403,22 @@ fn render(args: RenderArgs) -> Result<(), Box<dyn Error>> {
     Ok(())
 }
 
+/// Refuses an output that is the scene file itself: `render scene.png`
+/// wrote its image over the scene (the default output is the scene's name
+/// with `.png`), and `convert a.obj -o a.obj` rewrote it without its
+/// comments.
+pub(crate) fn check_not_input(output: &Path, input: &Path) -> Result<(), String> {
+    match (std::fs::canonicalize(output), std::fs::canonicalize(input)) {
+        (Ok(o), Ok(i)) if o == i => Err(format!(
+            "{}: is the scene file itself; name another output with -o",
+            output.display()
+        )),
+        _ => Ok(()),
+    }
+}
+
 fn convert(args: ConvertArgs) -> Result<(), Box<dyn Error>> {
+    check_not_input(&args.output, &args.input)?;
     let desc = parse::load_file(&args.input)?;
     let text = converted(&desc, &args.output)?;
     write_output(&args.output, text.as_bytes())?;
@@ -377,13 +430,13 @@ fn convert(args: ConvertArgs) -> Result<(), Box<dyn Error>> {
 /// how many were clipped.
 pub(crate) fn warn_samples(first: impl Iterator<Item = [u32; 3]>, non_finite: u64, clipped: u64) {
     for [x, y, s] in first.take(5) {
-        eprintln!("warning: non-finite sample at pixel ({x}, {y}) sample {s} (counted as zero)");
+        tell!("warning: non-finite sample at pixel ({x}, {y}) sample {s} (counted as zero)");
     }
     if non_finite > 5 {
-        eprintln!("warning: {non_finite} non-finite samples in all");
+        tell!("warning: {non_finite} non-finite samples in all");
     }
     if clipped > 0 {
-        eprintln!(
+        tell!(
             "warning: {clipped} samples clipped at radiance 2^31 in some channel (added at that \
              bound; the image is darker there than the scene)"
         );
@@ -501,11 +554,18 @@ fn part_path(path: &Path) -> Option<PathBuf> {
 }
 
 /// An error naming the path if the output cannot be written there: its
-/// folder does not exist, the path is a folder, or neither a file beside it
-/// nor the path itself can be opened for writing. Checked before rendering,
-/// so a render is not lost when its write fails (`-o` a folder, or a
-/// read-only place, failed only once the render was done).
+/// folder does not exist, the path is or names a folder (`x.png/`), or
+/// neither a file beside it nor the path itself can be opened for writing.
+/// Checked before rendering, so a render is not lost when its write fails
+/// (`-o` a folder, or a read-only place, failed only once the render was
+/// done).
 pub(crate) fn check_output_writable(output: &Path) -> Result<(), String> {
+    // `x.png/` has the name `x.png` and no parent, so the checks below
+    // passed it, and only the write after the render found it a folder.
+    let raw = output.as_os_str().as_encoded_bytes();
+    if raw.ends_with(b"/") || raw.ends_with(b"/.") || output.file_name().is_none() {
+        return Err(format!("{}: names a folder, not a file", output.display()));
+    }
     let dir = output.parent().filter(|d| !d.as_os_str().is_empty());
     if let Some(dir) = dir
         && !dir.is_dir()

@@ -282,7 +282,23 @@ fn render_and_submit_check_the_image_folder_first() {
     let folder = tmp.path().join("dir.png");
     std::fs::create_dir(&folder).expect("folder");
     let folder = folder.to_string_lossy().into_owned();
+    // A path ending in a slash names a folder whether anything is there or
+    // a file is: both were found out only by the write after the render.
+    let file = tmp.path().join("file.png");
+    std::fs::write(&file, b"x").expect("file");
+    let (slashed_file, slashed_new) = (
+        format!("{}/", file.display()),
+        format!("{}/", tmp.path().join("new.png").display()),
+    );
     for (path, needle) in [
+        (
+            slashed_file.as_str(),
+            format!("{slashed_file}: names a folder"),
+        ),
+        (
+            slashed_new.as_str(),
+            format!("{slashed_new}: names a folder"),
+        ),
         (
             out[1],
             "/nonexistent-portalfarm-dir: no such folder".to_string(),
@@ -320,7 +336,104 @@ fn render_and_submit_check_the_image_folder_first() {
         .map(|e| e.file_name())
         .collect();
     left.sort();
-    assert_eq!(left, ["a.png", "dir.png"].map(std::ffi::OsString::from));
+    assert_eq!(
+        left,
+        ["a.png", "dir.png", "file.png"].map(std::ffi::OsString::from)
+    );
+}
+
+/// No command writes over its scene file: `render scene.png` took the
+/// scene's name with `.png` as its output, the scene itself, and
+/// `convert a.obj -o a.obj` rewrote it without its comments.
+#[test]
+fn the_scene_file_is_never_the_output() {
+    let tmp = tempfile::tempdir().expect("tempdir");
+    let scene = std::fs::read("scenes/basic.obj").expect("scene");
+    let as_png = tmp.path().join("scene.png");
+    let as_obj = tmp.path().join("scene.obj");
+    std::fs::write(&as_png, &scene).expect("write");
+    std::fs::write(&as_obj, &scene).expect("write");
+    let small = ["--width", "8", "--height", "8", "--spp", "1"];
+    let png = as_png.to_string_lossy().into_owned();
+    let obj = as_obj.to_string_lossy().into_owned();
+    // The same file under another spelling is still the same file.
+    let again = |name: &str| {
+        tmp.path()
+            .join(".")
+            .join(name)
+            .to_string_lossy()
+            .into_owned()
+    };
+    let (png_again, obj_again) = (again("scene.png"), again("scene.obj"));
+    let runs: [Vec<&str>; 4] = [
+        [vec!["render", &png], small.to_vec()].concat(),
+        [vec!["render", &png, "-o", &png_again], small.to_vec()].concat(),
+        vec!["convert", &obj, "-o", &obj_again],
+        vec![
+            "submit",
+            &png,
+            "--server",
+            "http://127.0.0.1:9",
+            "-o",
+            &png_again,
+        ],
+    ];
+    for args in runs {
+        let o = portalfarm().args(&args).output().expect("run portalfarm");
+        assert!(!o.status.success(), "{args:?}");
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert!(err.contains("is the scene file itself"), "{args:?}: {err}");
+    }
+    assert_eq!(std::fs::read(&as_png).expect("read"), scene);
+    assert_eq!(std::fs::read(&as_obj).expect("read"), scene);
+}
+
+/// Nobody reading the output (`| head`) is no failure: `println!` panicked
+/// (exit 101, "failed printing to stdout: Broken pipe") once the image was
+/// written. Standard output and standard error are closed before the
+/// render ends, so its summary line finds them closed; so is an error's
+/// standard error.
+#[test]
+fn a_closed_output_is_no_failure() {
+    let tmp = tempfile::tempdir().expect("tempdir");
+    let out = tmp.path().join("a.png");
+    for closed in ["stdout", "stderr", "both"] {
+        let mut cmd = portalfarm();
+        cmd.args([
+            "render",
+            "scenes/hallway.obj",
+            "--width",
+            "160",
+            "--height",
+            "120",
+        ])
+        .arg("-o")
+        .arg(&out)
+        .stdin(std::process::Stdio::null());
+        let piped = || std::process::Stdio::piped();
+        match closed {
+            "stdout" => cmd.stdout(piped()).stderr(std::process::Stdio::null()),
+            "stderr" => cmd.stdout(std::process::Stdio::null()).stderr(piped()),
+            _ => cmd.stdout(piped()).stderr(piped()),
+        };
+        let mut child = cmd.spawn().expect("run portalfarm");
+        // The read ends dropped: every write after this is a broken pipe.
+        drop(child.stdout.take());
+        drop(child.stderr.take());
+        let status = child.wait().expect("wait");
+        assert!(status.success(), "{closed} closed: {status}");
+        assert!(out.exists(), "{closed} closed: no image");
+        std::fs::remove_file(&out).expect("remove");
+    }
+    // An error told to nobody still fails as an error (1), not a panic (101).
+    let mut child = portalfarm()
+        .args(["render", "no-such-scene.obj"])
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .expect("run portalfarm");
+    drop(child.stderr.take());
+    assert_eq!(child.wait().expect("wait").code(), Some(1));
 }
 
 #[test]
