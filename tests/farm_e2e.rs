@@ -153,6 +153,53 @@ async fn submit_warns_of_clipped_samples() {
     );
 }
 
+/// A scene the server refuses (past its `--max-spp` here) is told as a
+/// local parse error is: file, line, keyword, once (it was `server said
+/// 422 invalid_scene: line 3: samples: ... (line 3)`, no file); a scene
+/// sent as JSON (it has a material library) says its error names JSON's
+/// paths.
+#[tokio::test]
+async fn submit_tells_the_servers_scene_error_at_the_files_line() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let (_c, url) = coordinator(
+        &dir.path().join("data"),
+        "127.0.0.1:0",
+        5000,
+        &["--max-spp", "8"],
+    );
+    let text = std::fs::read_to_string(hallway()).expect("scene");
+    let plain = dir.path().join("plain.obj");
+    std::fs::write(&plain, &text).expect("scene");
+    let with_mtl = dir.path().join("with-mtl.obj");
+    std::fs::write(&with_mtl, format!("{text}mtllib m.mtl\n")).expect("scene");
+    std::fs::write(dir.path().join("m.mtl"), "newmtl grey\nKd 0.5 0.5 0.5\n").expect("mtl");
+    let line = text
+        .lines()
+        .position(|l| l.starts_with("samples "))
+        .expect("a samples line")
+        + 1;
+    for (scene, want) in [
+        (&plain, format!("{}:{line}: samples: ", plain.display())),
+        (
+            &with_mtl,
+            format!("{}: defaults.samples", with_mtl.display()),
+        ),
+    ] {
+        let o = Command::new(BIN)
+            .arg("submit")
+            .arg(scene)
+            .args(["--server", &url])
+            .output()
+            .expect("submit");
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert!(!o.status.success(), "{err}");
+        assert!(err.contains(&want), "{err}");
+        assert!(err.contains("(server said 422 invalid_scene)"), "{err}");
+        assert_eq!(err.matches("line").count(), 0, "{err}");
+        assert_eq!(err.contains("sent as JSON"), scene == &with_mtl, "{err}");
+    }
+}
+
 /// `submit --wait` against a full queue waits for room, as it waits out a
 /// coordinator that is away (it failed at once on the 503 `queue_full`);
 /// without `--wait` it still fails at once.

@@ -574,16 +574,51 @@ pub fn run_worker(args: WorkerArgs) -> CliResult {
 
 /// Scene text to send: the file as is when it stands alone, else its JSON
 /// description (a scene with `mtllib` files needs them resolved here).
-fn scene_text(path: &std::path::Path) -> Result<String, Box<dyn Error>> {
+/// The scene as sent: the file's own text, or its JSON form when the file
+/// needs others (`mtllib`), which the server cannot read; `true` when
+/// sent as JSON converted here.
+fn scene_text(path: &std::path::Path) -> Result<(String, bool), Box<dyn Error>> {
     let desc = crate::scene::parse::load_file(path)?;
     let text = std::fs::read_to_string(path)?;
     let is_json = path
         .extension()
         .is_some_and(|e| e.eq_ignore_ascii_case("json"));
     if is_json || crate::scene::parse::parse_str(&text, None).is_ok() {
-        return Ok(text);
+        return Ok((text, false));
     }
-    Ok(serde_json::to_string(&desc)?)
+    Ok((serde_json::to_string(&desc)?, true))
+}
+
+/// The server's refusal of the scene said as a local parse error is, with
+/// the file's name: `scenes/x.obj:4: samples: ...` (a server's limit, say:
+/// its `--max-spp`); for a scene sent as JSON, whose errors name JSON
+/// paths, it says so. Any other error is passed on.
+fn scene_refusal(path: &std::path::Path, converted: bool, e: ClientError) -> Box<dyn Error> {
+    let ClientError::Api { status, body } = &e else {
+        return e.into();
+    };
+    if body.error != "invalid_scene" {
+        return e.into();
+    }
+    let told = format!("(server said {status} {})", body.error);
+    let shown = match body.line {
+        Some(l) => {
+            let detail = body.detail.strip_prefix(&format!("line {l}: "));
+            format!(
+                "{}:{l}: {} {told}",
+                path.display(),
+                detail.unwrap_or(&body.detail)
+            )
+        }
+        None if converted => format!(
+            "{}: {} {told}; the scene was sent as JSON (it has material \
+             libraries), so the error names JSON's paths: `portalfarm convert` shows that form",
+            path.display(),
+            body.detail
+        ),
+        None => format!("{}: {} {told}", path.display(), body.detail),
+    };
+    shown.into()
 }
 
 pub fn run_submit(args: SubmitArgs) -> CliResult {
@@ -601,7 +636,7 @@ pub fn run_submit(args: SubmitArgs) -> CliResult {
         super::check_not_input(out, &args.scene)?;
         super::check_output_writable(out)?;
     }
-    let scene = scene_text(&args.scene)?;
+    let (scene, converted) = scene_text(&args.scene)?;
     let rt = runtime()?;
     rt.block_on(async move {
         let client =
@@ -645,7 +680,7 @@ pub fn run_submit(args: SubmitArgs) -> CliResult {
                     }
                     tokio::time::sleep(QUEUE_FULL_RETRY).await;
                 }
-                r => break r?,
+                r => break r.map_err(|e| scene_refusal(&args.scene, converted, e))?,
             }
         };
         tell!("job {} {}", job.id, job.state.name());

@@ -255,8 +255,11 @@ fn read_job(mut v: serde_json::Value) -> Result<Job, ClientError> {
 
 fn api_message(status: u16, b: &ErrorBody) -> String {
     let msg = match b.line {
-        Some(l) => format!("server said {status} {}: {} (line {l})", b.error, b.detail),
-        None => format!("server said {status} {}: {}", b.error, b.detail),
+        // A scene error's detail names its line already (`line 4: ...`).
+        Some(l) if !b.detail.starts_with(&format!("line {l}:")) => {
+            format!("server said {status} {}: {} (line {l})", b.error, b.detail)
+        }
+        _ => format!("server said {status} {}: {}", b.error, b.detail),
     };
     if status == 401 {
         format!("{msg} (pass the coordinator's client token: --token or PORTALFARM_TOKEN)")
@@ -937,6 +940,24 @@ mod tests {
             addr,
             tokio::spawn(async move { axum::serve(listener, app).await }),
         )
+    }
+
+    /// A scene error's line is said once: its detail names it already.
+    #[test]
+    fn an_error_names_its_line_once() {
+        let body = |detail: &str| ErrorBody {
+            error: "invalid_scene".into(),
+            detail: detail.into(),
+            line: Some(3),
+        };
+        assert_eq!(
+            api_message(422, &body("line 3: samples: too many")),
+            "server said 422 invalid_scene: line 3: samples: too many"
+        );
+        assert_eq!(
+            api_message(422, &body("samples: too many")),
+            "server said 422 invalid_scene: samples: too many (line 3)"
+        );
     }
 
     /// A job as the coordinator sends it, with `state` replaced by `state`
