@@ -422,6 +422,18 @@ pub fn run_serve(args: ServeArgs) -> CliResult {
         let listener = bind(args.coordinator.addr).await?;
         let addr = listener.local_addr()?;
         let cfg = args.coordinator.config();
+        // Refused here, or the workers would refuse it at every try while
+        // the coordinator took jobs nobody rendered.
+        if let Some(t) = &cfg.tls {
+            crate::farm::tls::check_trusted_as(&t.cert, "localhost").map_err(|e| {
+                format!(
+                    "{e}\nserve's own workers trust the certificate file itself and ask for \
+                     `localhost`: give serve a self-signed certificate naming localhost that \
+                     is not a CA (openssl req -x509 ... -addext basicConstraints=critical,CA:FALSE), \
+                     or the chain up to its CA; or run `coordinator` and `worker --ca-cert`"
+                )
+            })?;
+        }
         let tls_cert = cfg.tls.as_ref().map(|t| t.cert.clone());
         let token = cfg.client_token.is_some();
         let (stop_tx, stop_rx) = tokio::sync::watch::channel(false);

@@ -41,16 +41,22 @@ pub fn install_provider() {
     let _ = provider.install_default();
 }
 
-/// The server side of TLS: `cert` holds the certificate chain, leaf first,
-/// and `key` its private key (PKCS#8, PKCS#1 or SEC1), both PEM.
-pub fn acceptor(cert: &Path, key: &Path) -> Result<tokio_rustls::TlsAcceptor, TlsError> {
-    install_provider();
+/// The certificates of a PEM file, at least one.
+fn certificates(cert: &Path) -> Result<Vec<CertificateDer<'static>>, TlsError> {
     let certs: Vec<CertificateDer<'static>> = CertificateDer::pem_slice_iter(&read(cert)?)
         .collect::<Result<_, _>>()
         .map_err(|e| file_error(cert, format!("not PEM certificates: {e}")))?;
     if certs.is_empty() {
         return Err(file_error(cert, "no certificate in the file"));
     }
+    Ok(certs)
+}
+
+/// The server side of TLS: `cert` holds the certificate chain, leaf first,
+/// and `key` its private key (PKCS#8, PKCS#1 or SEC1), both PEM.
+pub fn acceptor(cert: &Path, key: &Path) -> Result<tokio_rustls::TlsAcceptor, TlsError> {
+    install_provider();
+    let certs = certificates(cert)?;
     let key_der = PrivateKeyDer::from_pem_slice(&read(key)?)
         .map_err(|e| file_error(key, format!("no PEM private key: {e}")))?;
     let mut cfg = rustls::ServerConfig::builder()
@@ -66,6 +72,37 @@ pub fn acceptor(cert: &Path, key: &Path) -> Result<tokio_rustls::TlsAcceptor, Tl
         })?;
     cfg.alpn_protocols = vec![b"http/1.1".to_vec()];
     Ok(tokio_rustls::TlsAcceptor::from(Arc::new(cfg)))
+}
+
+/// Whether a client that trusts only the certificates in `cert` (as
+/// [`client_builder`] with that file does: `serve`'s in-process workers)
+/// accepts the chain in it, leaf first, for the host `name`, checked as
+/// rustls checks a handshake (webpki: names, validity dates, a CA
+/// certificate refused as a leaf). `serve` given a certificate its own
+/// workers refused started, took jobs, and never rendered one, with a
+/// warning every 30 s.
+pub fn check_trusted_as(cert: &Path, name: &str) -> Result<(), TlsError> {
+    use rustls::client::danger::ServerCertVerifier;
+    install_provider();
+    let certs = certificates(cert)?;
+    let mut roots = rustls::RootCertStore::empty();
+    for c in &certs {
+        roots
+            .add(c.clone())
+            .map_err(|e| file_error(cert, format!("not a certificate to trust: {e}")))?;
+    }
+    let verifier = rustls::client::WebPkiServerVerifier::builder(Arc::new(roots))
+        .build()
+        .map_err(|e| TlsError::Setup(e.to_string()))?;
+    let host = rustls::pki_types::ServerName::try_from(name.to_owned())
+        .map_err(|e| TlsError::Setup(format!("`{name}`: {e}")))?;
+    let (leaf, chain) = certs
+        .split_first()
+        .ok_or_else(|| file_error(cert, "no certificate"))?;
+    verifier
+        .verify_server_cert(leaf, chain, &host, &[], rustls::pki_types::UnixTime::now())
+        .map(|_| ())
+        .map_err(|e| file_error(cert, format!("not trusted for `{name}` by itself: {e}")))
 }
 
 /// How long a client keeps an idle connection for its next request.

@@ -400,3 +400,85 @@ impl Drop for KillOnDrop {
         let _ = self.0.wait();
     }
 }
+
+/// Which certificate files `serve`'s own workers, trusting the file itself
+/// and asking for `localhost`, accept ([`portalfarm::farm::tls::check_trusted_as`]),
+/// and `serve` refusing at start-up one they would not: it started with a
+/// self-signed CA certificate, took jobs, and never rendered one.
+#[test]
+fn serve_refuses_a_certificate_its_own_workers_would_not_trust() {
+    use portalfarm::farm::tls::check_trusted_as;
+    let dir = tempfile::tempdir().expect("tempdir");
+    let write = |name: &str, pem: &str| {
+        let p = dir.path().join(name);
+        std::fs::write(&p, pem).expect("write");
+        p
+    };
+    let names = || vec!["localhost".to_string()];
+    // A self-signed leaf naming localhost: trusted.
+    let (plain, _) = certificate_for(dir.path(), &["localhost"]);
+    assert!(check_trusted_as(&plain, "localhost").is_ok());
+    // The same naming another host only: not.
+    let other = rcgen::generate_simple_self_signed(vec!["example.com".to_string()]).expect("cert");
+    let other = write("other.pem", &other.cert.pem());
+    assert!(check_trusted_as(&other, "localhost").is_err());
+    // A self-signed CA certificate naming localhost (openssl's default
+    // CA:TRUE): a CA is no leaf.
+    let ca_key = rcgen::KeyPair::generate().expect("key");
+    let mut ca_params = rcgen::CertificateParams::new(names()).expect("params");
+    ca_params.is_ca = rcgen::IsCa::Ca(rcgen::BasicConstraints::Unconstrained);
+    let ca_cert = ca_params.self_signed(&ca_key).expect("ca");
+    let ca = write("ca.pem", &ca_cert.pem());
+    let ca_key_file = write("ca-key.pem", &ca_key.serialize_pem());
+    assert!(check_trusted_as(&ca, "localhost").is_err());
+    // A leaf signed by that CA: not alone, but with the CA after it.
+    let leaf_key = rcgen::KeyPair::generate().expect("key");
+    let issuer = rcgen::Issuer::new(ca_params, &ca_key);
+    let leaf = rcgen::CertificateParams::new(names())
+        .expect("params")
+        .signed_by(&leaf_key, &issuer)
+        .expect("leaf");
+    let alone = write("leaf.pem", &leaf.pem());
+    assert!(check_trusted_as(&alone, "localhost").is_err());
+    let chain = write("chain.pem", &format!("{}{}", leaf.pem(), ca_cert.pem()));
+    assert!(check_trusted_as(&chain, "localhost").is_ok());
+
+    // `serve` given the CA certificate stops at once, saying why (a
+    // `serve` that started would run on: it is given 60 s).
+    let mut child = std::process::Command::new(env!("CARGO_BIN_EXE_portalfarm"))
+        .args(["serve", "--workers", "1", "--addr", "127.0.0.1:0"])
+        .arg("--data")
+        .arg(dir.path().join("data"))
+        .arg("--tls-cert")
+        .arg(&ca)
+        .arg("--tls-key")
+        .arg(&ca_key_file)
+        .env_remove("PORTALFARM_TOKEN")
+        .env_remove("PORTALFARM_WORKER_TOKEN")
+        .stdin(std::process::Stdio::null())
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .expect("run serve");
+    let t0 = std::time::Instant::now();
+    let status = loop {
+        if let Some(st) = child.try_wait().expect("poll") {
+            break st;
+        }
+        if t0.elapsed() > Duration::from_secs(60) {
+            let _ = child.kill();
+            let _ = child.wait();
+            panic!("serve started with a certificate its workers refuse");
+        }
+        std::thread::sleep(Duration::from_millis(50));
+    };
+    let mut err = String::new();
+    std::io::Read::read_to_string(&mut child.stderr.take().expect("stderr"), &mut err)
+        .expect("read");
+    assert!(!status.success(), "{err}");
+    assert!(
+        err.contains("ca.pem") && err.contains("not trusted for `localhost`"),
+        "{err}"
+    );
+    assert!(err.contains("not a CA"), "{err}");
+}
