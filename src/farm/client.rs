@@ -527,7 +527,7 @@ impl Client {
             for data in events.push(&chunk)? {
                 // An event this client does not know (a newer server) is
                 // skipped; the end is still seen, by a later state or poll.
-                let event: serde_json::Value = match serde_json::from_str(&data) {
+                let mut event: serde_json::Value = match serde_json::from_str(&data) {
                     Ok(e) => e,
                     Err(e) => {
                         tracing::debug!(error = %e, "event skipped");
@@ -537,7 +537,11 @@ impl Client {
                 // A state event's job is read as a job answer is, its state
                 // leniently.
                 if event.get("type").and_then(|t| t.as_str()) == Some("state") {
-                    let job = match event.get("job").cloned().map(read_job) {
+                    let job = match event
+                        .get_mut("job")
+                        .map(serde_json::Value::take)
+                        .map(read_job)
+                    {
                         Some(Ok(job)) => job,
                         Some(Err(e @ ClientError::JobEnded { .. })) => return Err(e),
                         Some(Err(e)) => {
