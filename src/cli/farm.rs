@@ -425,8 +425,11 @@ pub fn run_serve(args: ServeArgs) -> CliResult {
         // Refused here, or the workers would refuse it at every try while
         // the coordinator took jobs nobody rendered.
         if let Some(t) = &cfg.tls {
-            crate::farm::tls::check_trusted_as(&t.cert, "localhost").map_err(|e| {
-                format!(
+            crate::farm::tls::check_trusted_as(&t.cert, "localhost").map_err(|e| match e {
+                // The file itself unusable: its own error says what to mend.
+                e @ (crate::farm::tls::TlsError::File { .. }
+                | crate::farm::tls::TlsError::Setup(_)) => e.to_string(),
+                e @ crate::farm::tls::TlsError::Untrusted { .. } => format!(
                     "{e}\nserve's own workers trust the certificate file itself and ask for \
                      `localhost`: give serve a self-signed certificate naming localhost that \
                      is not a CA (openssl req -x509 ... -addext basicConstraints=critical,CA:FALSE), \
@@ -584,8 +587,6 @@ pub fn run_worker(args: WorkerArgs) -> CliResult {
     Ok(())
 }
 
-/// Scene text to send: the file as is when it stands alone, else its JSON
-/// description (a scene with `mtllib` files needs them resolved here).
 /// The scene as sent: the file's own text, or its JSON form when the file
 /// needs others (`mtllib`), which the server cannot read; `true` when
 /// sent as JSON converted here.
@@ -613,15 +614,13 @@ fn scene_refusal(path: &std::path::Path, converted: bool, e: ClientError) -> Box
         return e.into();
     }
     let told = format!("(server said {status} {})", body.error);
-    let shown = match body.line {
-        Some(l) => {
-            let detail = body.detail.strip_prefix(&format!("line {l}: "));
-            format!(
-                "{}:{l}: {} {told}",
-                path.display(),
-                detail.unwrap_or(&body.detail)
-            )
-        }
+    // A line of the JSON sent (one line, serde's) is no line of the file.
+    let shown = match body.line.filter(|_| !converted) {
+        Some(l) => format!(
+            "{}:{l}: {} {told}",
+            path.display(),
+            crate::farm::client::detail_past_line(body).unwrap_or(&body.detail)
+        ),
         None if converted => format!(
             "{}: {} {told}; the scene was sent as JSON (it has material \
              libraries), so the error names JSON's paths: `portalfarm convert` shows that form",

@@ -408,12 +408,33 @@ fn render(args: RenderArgs) -> Result<(), Box<dyn Error>> {
 /// with `.png`), and `convert a.obj -o a.obj` rewrote it without its
 /// comments.
 pub(crate) fn check_not_input(output: &Path, input: &Path) -> Result<(), String> {
-    match (std::fs::canonicalize(output), std::fs::canonicalize(input)) {
-        (Ok(o), Ok(i)) if o == i => Err(format!(
+    if same_file(output, input) {
+        return Err(format!(
             "{}: is the scene file itself; name another output with -o",
             output.display()
-        )),
-        _ => Ok(()),
+        ));
+    }
+    Ok(())
+}
+
+/// Whether two paths are one file: another spelling, a symbolic link, or
+/// (on Unix) a hard link, which an image written in place (a read-only
+/// folder's fallback) would write through.
+fn same_file(a: &Path, b: &Path) -> bool {
+    #[cfg(unix)]
+    {
+        use std::os::unix::fs::MetadataExt;
+        match (std::fs::metadata(a), std::fs::metadata(b)) {
+            (Ok(a), Ok(b)) => a.dev() == b.dev() && a.ino() == b.ino(),
+            _ => false,
+        }
+    }
+    #[cfg(not(unix))]
+    {
+        match (std::fs::canonicalize(a), std::fs::canonicalize(b)) {
+            (Ok(a), Ok(b)) => a == b,
+            _ => false,
+        }
     }
 }
 
@@ -560,8 +581,9 @@ fn part_path(path: &Path) -> Option<PathBuf> {
 /// (`-o` a folder, or a read-only place, failed only once the render was
 /// done).
 pub(crate) fn check_output_writable(output: &Path) -> Result<(), String> {
-    // `x.png/` has the name `x.png` and no parent, so the checks below
-    // passed it, and only the write after the render found it a folder.
+    // `dir/x.png/` has the name `x.png`; not being a folder, and with a
+    // part file creatable beside it, it passed the checks below, and only
+    // the write after the render failed on it.
     let raw = output.as_os_str().as_encoded_bytes();
     if raw.ends_with(b"/") || raw.ends_with(b"/.") || output.file_name().is_none() {
         return Err(format!("{}: names a folder, not a file", output.display()));

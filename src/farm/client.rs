@@ -196,9 +196,10 @@ async fn read_body(r: reqwest::Response, max_len: u64) -> Result<Vec<u8>, Client
         })
 }
 
-/// The job a `submit`, `job` or `cancel` answered with: its error answer
-/// as [`ClientError::Api`], a body past [`MAX_JOB_ANSWER`] or not a job as
-/// [`ClientError::Unreadable`].
+/// The job a `submit`, `job` or `cancel` answered with, read by
+/// [`read_job`]: its error answer as [`ClientError::Api`], a body past
+/// [`MAX_JOB_ANSWER`] or not a job as [`ClientError::Unreadable`], a job
+/// ended in a state this client does not know as [`ClientError::JobEnded`].
 async fn job_answer(r: reqwest::Response) -> Result<Job, ClientError> {
     let bytes = match read_body(Client::check(r).await?, MAX_JOB_ANSWER).await {
         Err(ClientError::TooLarge(n)) => {
@@ -215,13 +216,16 @@ fn not_a_job(e: &serde_json::Error) -> ClientError {
     ClientError::Unreadable(format!("not a job: {e}"))
 }
 
-/// A job read with its state taken leniently (README: the API's string
-/// enums gain values, and a client reads an unknown one as "other"): a
-/// state this build does not know, on a job without `finished_ms`, is read
-/// as `running`, so a wait goes on to a state it knows (warned once a
-/// process); on a job with `finished_ms` (the coordinator sets it at every
-/// end) it is the job's end, [`ClientError::JobEnded`] under the server's
-/// name for it. Anything else not a [`Job`] is [`ClientError::Unreadable`].
+/// A job (any answer or state event that holds one) read with its state
+/// taken leniently (README: the API's string enums gain values, and a
+/// client reads an unknown one as "other"): a state this build does not
+/// know, on a job without `finished_ms` (absent or null), is read as
+/// `running`, so a wait goes on to a state it knows, and a submission's
+/// job is said to be running (warned once a process); on a job with
+/// `finished_ms` (the coordinator sets it at every end) it is the job's
+/// end, [`ClientError::JobEnded`] under the server's name for it, from
+/// `job` and `cancel` too. Anything else not a [`Job`] is
+/// [`ClientError::Unreadable`].
 fn read_job(mut v: serde_json::Value) -> Result<Job, ClientError> {
     if let Some(name) = v.get("state").and_then(|s| s.as_str())
         && JobState::from_name(name).is_none()
@@ -253,10 +257,15 @@ fn read_job(mut v: serde_json::Value) -> Result<Job, ClientError> {
     serde_json::from_value(v).map_err(|e| not_a_job(&e))
 }
 
+/// A scene error's detail past the line it names first (`line 4: ...`,
+/// as the coordinator writes one with a `line`); `None` when it does not.
+pub fn detail_past_line(b: &ErrorBody) -> Option<&str> {
+    b.detail.strip_prefix(&format!("line {}: ", b.line?))
+}
+
 fn api_message(status: u16, b: &ErrorBody) -> String {
     let msg = match b.line {
-        // A scene error's detail names its line already (`line 4: ...`).
-        Some(l) if !b.detail.starts_with(&format!("line {l}:")) => {
+        Some(l) if detail_past_line(b).is_none() => {
             format!("server said {status} {}: {} (line {l})", b.error, b.detail)
         }
         _ => format!("server said {status} {}: {}", b.error, b.detail),
@@ -964,8 +973,8 @@ mod tests {
         );
     }
 
-    /// A job as the coordinator sends it, with `state` replaced by `state`
-    /// and `finished_ms` set when `ended`.
+    /// A job as the coordinator sends it but in the state named `state`
+    /// (any name), with `finished_ms` set when `ended`.
     fn job_json(state: &str, ended: bool) -> serde_json::Value {
         use crate::farm::protocol::{Progress, Timings};
         let settings = crate::render::SettingsOverrides::default()

@@ -17,6 +17,10 @@ pub enum TlsError {
     File { path: PathBuf, why: String },
     #[error("TLS set-up: {0}")]
     Setup(String),
+    /// A readable certificate file that a client trusting only it would
+    /// refuse for the name asked ([`check_trusted_as`]).
+    #[error("{}: {why}", path.display())]
+    Untrusted { path: PathBuf, why: String },
 }
 
 fn file_error(path: &Path, why: impl Into<String>) -> TlsError {
@@ -102,7 +106,10 @@ pub fn check_trusted_as(cert: &Path, name: &str) -> Result<(), TlsError> {
     verifier
         .verify_server_cert(leaf, chain, &host, &[], rustls::pki_types::UnixTime::now())
         .map(|_| ())
-        .map_err(|e| file_error(cert, format!("not trusted for `{name}` by itself: {e}")))
+        .map_err(|e| TlsError::Untrusted {
+            path: cert.to_path_buf(),
+            why: format!("not trusted for `{name}` by itself: {e}"),
+        })
 }
 
 /// How long a client keeps an idle connection for its next request.

@@ -365,9 +365,14 @@ fn the_scene_file_is_never_the_output() {
             .into_owned()
     };
     let (png_again, obj_again) = (again("scene.png"), again("scene.obj"));
-    let runs: [Vec<&str>; 4] = [
+    // And a hard link to it (an image written in place writes through).
+    let linked = tmp.path().join("linked.png");
+    std::fs::hard_link(&as_png, &linked).expect("hard link");
+    let linked = linked.to_string_lossy().into_owned();
+    let runs: [Vec<&str>; 5] = [
         [vec!["render", &png], small.to_vec()].concat(),
         [vec!["render", &png, "-o", &png_again], small.to_vec()].concat(),
+        [vec!["render", &png, "-o", &linked], small.to_vec()].concat(),
         vec!["convert", &obj, "-o", &obj_again],
         vec![
             "submit",
@@ -391,25 +396,28 @@ fn the_scene_file_is_never_the_output() {
 /// Nobody reading the output (`| head`) is no failure: `println!` panicked
 /// (exit 101, "failed printing to stdout: Broken pipe") once the image was
 /// written. Standard output and standard error are closed before the
-/// render ends, so its summary line finds them closed; so is an error's
-/// standard error.
+/// render ends, so its summary line (stdout) and its warning of clipped
+/// samples (stderr) find them closed; so does an error's message.
 #[test]
 fn a_closed_output_is_no_failure() {
     let tmp = tempfile::tempdir().expect("tempdir");
     let out = tmp.path().join("a.png");
+    let lamp = tmp.path().join("lamp.obj");
+    std::fs::write(
+        &lamp,
+        "camera 0 1 0  0 0 0  0 0 -1  60\nmaterial w diffuse 0.8 0.8 0.8\n\
+         plane 0 0 0  0 1 0  w\npointlight 0 0.15 0  1e9 1e9 1e9\n\
+         sphere 0 0 -3  1 w\n",
+    )
+    .expect("scene");
     for closed in ["stdout", "stderr", "both"] {
         let mut cmd = portalfarm();
-        cmd.args([
-            "render",
-            "scenes/hallway.obj",
-            "--width",
-            "160",
-            "--height",
-            "120",
-        ])
-        .arg("-o")
-        .arg(&out)
-        .stdin(std::process::Stdio::null());
+        cmd.arg("render")
+            .arg(&lamp)
+            .args(["--width", "160", "--height", "120", "--spp", "16"])
+            .arg("-o")
+            .arg(&out)
+            .stdin(std::process::Stdio::null());
         let piped = || std::process::Stdio::piped();
         match closed {
             "stdout" => cmd.stdout(piped()).stderr(std::process::Stdio::null()),

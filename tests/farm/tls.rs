@@ -444,41 +444,49 @@ fn serve_refuses_a_certificate_its_own_workers_would_not_trust() {
     assert!(check_trusted_as(&chain, "localhost").is_ok());
 
     // `serve` given the CA certificate stops at once, saying why (a
-    // `serve` that started would run on: it is given 60 s).
-    let mut child = std::process::Command::new(env!("CARGO_BIN_EXE_portalfarm"))
-        .args(["serve", "--workers", "1", "--addr", "127.0.0.1:0"])
-        .arg("--data")
-        .arg(dir.path().join("data"))
-        .arg("--tls-cert")
-        .arg(&ca)
-        .arg("--tls-key")
-        .arg(&ca_key_file)
-        .env_remove("PORTALFARM_TOKEN")
-        .env_remove("PORTALFARM_WORKER_TOKEN")
-        .stdin(std::process::Stdio::null())
-        .stdout(std::process::Stdio::null())
-        .stderr(std::process::Stdio::piped())
-        .spawn()
-        .expect("run serve");
-    let t0 = std::time::Instant::now();
-    let status = loop {
-        if let Some(st) = child.try_wait().expect("poll") {
-            break st;
-        }
-        if t0.elapsed() > Duration::from_secs(60) {
-            let _ = child.kill();
-            let _ = child.wait();
-            panic!("serve started with a certificate its workers refuse");
-        }
-        std::thread::sleep(Duration::from_millis(50));
+    // `serve` that started would run on: it is given 60 s); given no
+    // certificate at all, it says that, not how to make one.
+    let serve = |cert: &Path| {
+        let mut child = std::process::Command::new(env!("CARGO_BIN_EXE_portalfarm"))
+            .args(["serve", "--workers", "1", "--addr", "127.0.0.1:0"])
+            .arg("--data")
+            .arg(dir.path().join("data"))
+            .arg("--tls-cert")
+            .arg(cert)
+            .arg("--tls-key")
+            .arg(&ca_key_file)
+            .env_remove("PORTALFARM_TOKEN")
+            .env_remove("PORTALFARM_WORKER_TOKEN")
+            .stdin(std::process::Stdio::null())
+            .stdout(std::process::Stdio::null())
+            .stderr(std::process::Stdio::piped())
+            .spawn()
+            .expect("run serve");
+        let t0 = std::time::Instant::now();
+        let status = loop {
+            if let Some(st) = child.try_wait().expect("poll") {
+                break st;
+            }
+            if t0.elapsed() > Duration::from_secs(60) {
+                let _ = child.kill();
+                let _ = child.wait();
+                panic!("serve started with {}", cert.display());
+            }
+            std::thread::sleep(Duration::from_millis(50));
+        };
+        let mut err = String::new();
+        std::io::Read::read_to_string(&mut child.stderr.take().expect("stderr"), &mut err)
+            .expect("read");
+        assert!(!status.success(), "{err}");
+        err
     };
-    let mut err = String::new();
-    std::io::Read::read_to_string(&mut child.stderr.take().expect("stderr"), &mut err)
-        .expect("read");
-    assert!(!status.success(), "{err}");
+    let err = serve(&ca);
     assert!(
         err.contains("ca.pem") && err.contains("not trusted for `localhost`"),
         "{err}"
     );
     assert!(err.contains("not a CA"), "{err}");
+    let err = serve(&dir.path().join("missing.pem"));
+    assert!(err.contains("missing.pem"), "{err}");
+    assert!(!err.contains("not a CA"), "{err}");
 }

@@ -202,8 +202,9 @@ pub(super) async fn lease_batch(w: &Inner, max: usize) -> Result<Option<Vec<Leas
 pub(super) const MAX_LEASE_ID_BYTES: usize = 1024;
 
 /// Why this worker cannot render a lease, if it cannot: its id or scene
-/// hash no path segment can carry, its id past [`MAX_LEASE_ID_BYTES`], its settings past the renderer's limits (any
-/// frame size and spp: those limits are the coordinator's), its rectangle
+/// hash no path segment can carry, its id past [`MAX_LEASE_ID_BYTES`], its
+/// settings past the renderer's limits (any frame size and spp: those
+/// limits are the coordinator's), its rectangle
 /// not within one tile of the frame, or its samples not a range of the
 /// pixel's. A coordinator's bug or a forged reply must not have the worker
 /// allocate a tile of terabytes (a failed allocation aborts the process),

@@ -1484,7 +1484,7 @@ fn only_a_tile_of_the_frame_and_a_range_of_its_samples_is_rendered() {
 
 /// A lease id too long for a result batch's 16-bit length is refused
 /// before any work: sent, it would corrupt the batch and fail every
-/// result in it. So is one no path can carry, and a scene hash that.
+/// result in it. So is one no path can carry, and so is such a scene hash.
 #[test]
 fn a_lease_id_too_long_for_a_batch_or_a_path_is_refused() {
     let mut l = lease(Rect::new(0, 0, 16, 16), 0, 8);
