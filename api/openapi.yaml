@@ -998,7 +998,7 @@ paths:
     get:
       tags:
       - jobs
-      summary: 'The workers seen in the last hour: state, current units, throughput.'
+      summary: 'The workers seen in the last hour (since the coordinator started): state, current units, throughput.'
       operationId: list_workers
       responses:
         '200':

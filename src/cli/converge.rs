@@ -1096,9 +1096,12 @@ fn table(scene: &str, args: &ConvergeArgs, reference: &Reference, points: &[Poin
     // Past half the target's MSE, the reference's own error decides which
     // rung crosses the target, not the method's.
     let noisy = floor >= 0.5 * target * target && target > 0.0;
+    // Three significant digits: a budget of a second or less put 0.015 s
+    // in the header as 0.02.
+    let digits = (2.0 - t_eq.log10().floor()).clamp(2.0, 6.0) as usize;
     let _ = writeln!(
         s,
-        "| method | spp reached | seconds | ms per spp | RMSE | relMSE | RMSE at {t_eq:.2} s (equal time) | RMSE / stochastic's at equal time | time to stochastic's RMSE{} | time vs stochastic |",
+        "| method | spp reached | seconds | ms per spp | RMSE | relMSE | RMSE at {t_eq:.digits$} s (equal time) | RMSE / stochastic's at equal time | time to stochastic's RMSE{} | time vs stochastic |",
         stoch_last
             .map(|p| format!(" ({:.3e})", p.rmse))
             .unwrap_or_default()

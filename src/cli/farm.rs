@@ -567,6 +567,15 @@ fn default_worker_name() -> String {
     format!("{host}-{}", std::process::id())
 }
 
+/// `--name`, or `<hostname>-<pid>`. Empty is unset
+/// (`PORTALFARM_WORKER_NAME=` from a template with no value): such a
+/// worker was listed with no name at all.
+fn worker_name(given: Option<String>) -> String {
+    given
+        .filter(|n| !n.is_empty())
+        .unwrap_or_else(default_worker_name)
+}
+
 pub fn run_worker(args: WorkerArgs) -> CliResult {
     init_tracing();
     let rt = runtime()?;
@@ -574,7 +583,7 @@ pub fn run_worker(args: WorkerArgs) -> CliResult {
         coordinator: args.coordinator,
         token: args.worker_token,
         threads: threads_or_cores(args.threads),
-        name: args.name.unwrap_or_else(default_worker_name),
+        name: worker_name(args.name),
         ca_cert: args.ca_cert,
         connect_to: None,
     };
@@ -757,6 +766,18 @@ fn update_bar(bar: &ProgressBar, j: &Job) {
 
 #[cfg(test)]
 mod tests {
+    /// An empty `--name` (or `PORTALFARM_WORKER_NAME`) takes the default.
+    #[test]
+    fn an_empty_worker_name_is_the_default() {
+        let default = super::worker_name(None);
+        assert!(
+            default.ends_with(&format!("-{}", std::process::id())),
+            "{default}"
+        );
+        assert_eq!(super::worker_name(Some(String::new())), default);
+        assert_eq!(super::worker_name(Some("w1".into())), "w1");
+    }
+
     /// `--addr` takes a host name as well as an IP (`localhost:8080` was
     /// refused as "invalid socket address syntax"), and says what it wants
     /// otherwise.

@@ -48,7 +48,7 @@ pub async fn openapi_yaml() -> Response {
     }
 }
 
-/// The workers seen in the last hour: state, current units, throughput.
+/// The workers seen in the last hour (since the coordinator started): state, current units, throughput.
 #[utoipa::path(get, path = "/v1/workers", tag = "jobs",
     responses((status = 400, response = super::request::BadQuery),
               (status = 200, body = WorkerList)),
