@@ -426,15 +426,14 @@ pub fn run_serve(args: ServeArgs) -> CliResult {
         // the coordinator took jobs nobody rendered.
         if let Some(t) = &cfg.tls {
             crate::farm::tls::check_trusted_as(&t.cert, "localhost").map_err(|e| match e {
-                // The file itself unusable: its own error says what to mend.
-                e @ (crate::farm::tls::TlsError::File { .. }
-                | crate::farm::tls::TlsError::Setup(_)) => e.to_string(),
                 e @ crate::farm::tls::TlsError::Untrusted { .. } => format!(
                     "{e}\nserve's own workers trust the certificate file itself and ask for \
                      `localhost`: give serve a self-signed certificate naming localhost that \
                      is not a CA (openssl req -x509 ... -addext basicConstraints=critical,CA:FALSE), \
                      or the chain up to its CA; or run `coordinator` and `worker --ca-cert`"
-                )
+                ),
+                // The file itself unusable: its own error says what to mend.
+                e => e.to_string(),
             })?;
         }
         let tls_cert = cfg.tls.as_ref().map(|t| t.cert.clone());

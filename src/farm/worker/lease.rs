@@ -211,19 +211,12 @@ pub(super) const MAX_LEASE_ID_BYTES: usize = 1024;
 /// draw samples the sampler does not have, or send a batch that fails
 /// every result in it.
 pub(super) fn lease_problem(l: &Lease) -> Option<String> {
-    if crate::farm::protocol::dot_segment(&l.lease_id) {
-        return Some(format!(
-            "lease id `{}` cannot be a path segment",
-            l.lease_id
-        ));
-    }
     // The scene is fetched by its hash as one segment too: `..` asked for
     // `/v1/worker/`, and its 404 read as "no such scene".
-    if crate::farm::protocol::dot_segment(&l.scene_hash) {
-        return Some(format!(
-            "scene hash `{}` cannot be a path segment",
-            l.scene_hash
-        ));
+    for (what, id) in [("lease id", &l.lease_id), ("scene hash", &l.scene_hash)] {
+        if crate::farm::protocol::dot_segment(id) {
+            return Some(format!("{what} `{id}` cannot be a path segment"));
+        }
     }
     if l.lease_id.len() > MAX_LEASE_ID_BYTES {
         return Some(format!(
